@@ -1,0 +1,40 @@
+# One-command set-up: every target below creates .venv and builds the colcon workspace first,
+# and both steps are no-ops when nothing they depend on changed.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+VENV_STAMP := $(VENV)/.installed
+BUILD_STAMP := ros2_ws/install/.built
+PKG_FILES := $(shell find sls_thermal_plant sls_pid_controller sls_uq_monitor \
+	\( -name package.xml -o -name setup.py -o -name setup.cfg -o -path '*/resource/*' \
+	   -o -path '*/config/*' -o -path '*/launch/*' \) -type f 2>/dev/null)
+ENV := source env.sh &&
+PYTEST_ARGS ?=
+
+.PHONY: setup test demo bench clean lint
+
+setup: $(BUILD_STAMP)
+
+$(VENV_STAMP): requirements.txt constraints.txt
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt
+	@touch $@
+
+# --symlink-install: edits to the Python sources take effect without a rebuild.
+$(BUILD_STAMP): $(VENV_STAMP) $(PKG_FILES)
+	@cd ros2_ws && ../$(VENV)/bin/colcon build --symlink-install > log-build.txt 2>&1 \
+	    || { cat log-build.txt; exit 1; }
+	@echo "colcon build: ok (ros2_ws/log-build.txt)"
+	@touch $@
+
+test: setup
+	$(ENV) python -m pytest $(PYTEST_ARGS)
+
+demo: setup
+	$(ENV) sls-uq demo
+
+bench: setup
+	$(ENV) sls-uq bench
+
+clean:
+	rm -rf ros2_ws/build ros2_ws/install ros2_ws/log

@@ -1,0 +1,128 @@
+"""Print-area geometry: the tensile-specimen layer, its hatch scan path, and camera pixel footprints.
+
+Coordinates are millimetres on the 90 mm x 90 mm print area, x to the right (the specimen's long
+axis), y up; the origin is the print area's lower-left corner. Pure numpy, no ROS.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PRINT_AREA_MM = 90.0  # the printer's recommended print area is 90 mm x 90 mm (paper, sec. 4.1)
+
+# The MLX90640's pixel array: 24 rows x 32 columns.
+CAMERA_ROWS = 24
+CAMERA_COLS = 32
+
+
+@dataclass(frozen=True)
+class TensileSpecimen:
+    """The paper's tensile specimen (its fig. 5): total length 90 mm, grips 27 mm x 13.5 mm,
+    gauge 28.8 mm long and 5.4 mm wide. The grips and gauge are joined by straight tapers; the
+    paper's "25 mm between shoulders" does not fit its other dimensions and is not used.
+    The specimen is centred on the print area with its long axis along x."""
+
+    total_length: float = 90.0
+    grip_length: float = 27.0
+    grip_width: float = 13.5
+    gauge_length: float = 28.8
+    gauge_width: float = 5.4
+    centre: tuple[float, float] = (PRINT_AREA_MM / 2, PRINT_AREA_MM / 2)
+
+    def half_width(self, x):
+        """Half the specimen's width (mm) at abscissa x (mm); 0 outside the specimen."""
+        u = np.abs(np.asarray(x, dtype=float) - self.centre[0])
+        g = self.gauge_length / 2
+        s = self.total_length / 2 - self.grip_length  # where the grip starts
+        taper = (u - g) / max(s - g, 1e-12)
+        w = np.where(u <= g, self.gauge_width / 2,
+                     np.where(u >= s, self.grip_width / 2,
+                              self.gauge_width / 2 + taper * (self.grip_width - self.gauge_width) / 2))
+        return np.where(u <= self.total_length / 2, w, 0.0)
+
+    def contains(self, x, y):
+        return np.abs(np.asarray(y, dtype=float) - self.centre[1]) <= self.half_width(x)
+
+    def area_mm2(self) -> float:
+        xs = np.linspace(self.centre[0] - self.total_length / 2, self.centre[0] + self.total_length / 2, 90001)
+        return float(np.trapezoid(2 * self.half_width(xs), xs))
+
+
+class HatchPath:
+    """A serpentine hatch over one specimen layer, repeated layer after layer.
+
+    Hatch lines run along y (across the specimen), spaced ``hatch`` mm apart along x; consecutive
+    lines are joined by a short move along the outline, so the path is continuous and the laser
+    moves at the scan speed the whole time (galvo jump and recoating times are not modelled).
+    """
+
+    def __init__(self, specimen: TensileSpecimen, hatch_mm: float = 0.175, speed_mm_s: float = 450.0):
+        if hatch_mm <= 0 or speed_mm_s <= 0:
+            raise ValueError("hatch distance and scan speed must be > 0")
+        self.specimen = specimen
+        self.speed = speed_mm_s
+        x0 = specimen.centre[0] - specimen.total_length / 2
+        xs = x0 + hatch_mm / 2 + hatch_mm * np.arange(int(specimen.total_length / hatch_mm))
+        hw = specimen.half_width(xs)
+        keep = hw > 0
+        xs, hw = xs[keep], hw[keep]
+        yc = specimen.centre[1]
+        # Vertices of the serpentine: each line goes from one edge to the other, alternating.
+        starts = np.where(np.arange(xs.size) % 2 == 0, yc - hw, yc + hw)
+        ends = np.where(np.arange(xs.size) % 2 == 0, yc + hw, yc - hw)
+        vx = np.repeat(xs, 2)
+        vy = np.column_stack([starts, ends]).ravel()
+        self._vx, self._vy = vx, vy
+        seg = np.hypot(np.diff(vx), np.diff(vy))
+        self._cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self.layer_length_mm = float(self._cum[-1])
+
+    @property
+    def layer_time_s(self) -> float:
+        return self.layer_length_mm / self.speed
+
+    def position(self, t):
+        """Laser spot centre (x, y) in mm at time(s) t in s since the first layer started."""
+        s = np.mod(np.asarray(t, dtype=float) * self.speed, self.layer_length_mm)
+        i = np.clip(np.searchsorted(self._cum, s, side="right") - 1, 0, self._cum.size - 2)
+        f = (s - self._cum[i]) / np.maximum(self._cum[i + 1] - self._cum[i], 1e-15)
+        return (self._vx[i] + f * (self._vx[i + 1] - self._vx[i]),
+                self._vy[i] + f * (self._vy[i + 1] - self._vy[i]))
+
+
+def overlap_matrix(out_edges: np.ndarray, in_edges: np.ndarray) -> np.ndarray:
+    """Matrix W with W[i, j] = fraction of output interval i covered by input interval j.
+
+    Rows sum to 1 where the output interval lies within the input range, so ``W @ f`` averages
+    a piecewise-constant function over each output interval exactly."""
+    lo = np.maximum(out_edges[:-1, None], in_edges[None, :-1])
+    hi = np.minimum(out_edges[1:, None], in_edges[None, 1:])
+    return np.clip(hi - lo, 0.0, None) / np.diff(out_edges)[:, None]
+
+
+def pixel_edges(rows: int = CAMERA_ROWS, cols: int = CAMERA_COLS, extent_mm: float = PRINT_AREA_MM):
+    """Edges (mm) of the camera pixel footprints when the image covers the whole print area.
+
+    Row 0 of the image is the top of the print area (largest y), as in an image."""
+    y_edges_top_down = np.linspace(extent_mm, 0.0, rows + 1)
+    x_edges = np.linspace(0.0, extent_mm, cols + 1)
+    return y_edges_top_down, x_edges
+
+
+def specimen_roi_mask(specimen: TensileSpecimen | None = None, rows: int = CAMERA_ROWS,
+                      cols: int = CAMERA_COLS, samples_per_pixel: int = 32) -> np.ndarray:
+    """Boolean (rows, cols) mask of the camera pixels whose footprint touches the specimen.
+
+    Every point the laser heats lies inside this region, so its mean temperature is what the
+    laser power controls (see ``control_model``)."""
+    specimen = specimen or TensileSpecimen()
+    y_edges, x_edges = pixel_edges(rows, cols)
+    mask = np.zeros((rows, cols), dtype=bool)
+    f = (np.arange(samples_per_pixel) + 0.5) / samples_per_pixel
+    for r in range(rows):
+        ys = y_edges[r] + f * (y_edges[r + 1] - y_edges[r])
+        for c in range(cols):
+            xs = x_edges[c] + f * (x_edges[c + 1] - x_edges[c])
+            mask[r, c] = bool(np.any(specimen.contains(xs[None, :], ys[:, None])))
+    return mask

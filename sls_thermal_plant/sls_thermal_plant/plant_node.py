@@ -1,0 +1,244 @@
+"""`thermal_plant` node: runs the heat-bed grid simulator, owns simulated time.
+
+Each control tick k (sim time t_k = k * dt, dt = 1 / control_rate_hz) it publishes /clock = t_k,
+the temperature field and the true ROI temperature, all stamped t_k. In lockstep mode it then waits
+for the controller's power command stamped t_k, applies it over [t_k, t_k+1) and publishes tick
+k+1; a run is deterministic and as fast as the CPU allows. If no answer comes within
+``resend_timeout`` (wall clock) it re-publishes tick k (the camera re-sends an identical frame).
+In real-time mode a wall-clock timer advances the plant every dt with the latest command.
+The laser power applied is always clamped to [0, laser_p_max].
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import fields
+
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import Image, JointState, Temperature
+
+from .camera_model import CameraConfig, ThermalCamera
+from .geometry import specimen_roi_mask
+from .node_common import (
+    Param,
+    StartupError,
+    command_qos,
+    control_period,
+    declare,
+    ns_to_stamp,
+    run_node,
+    sensor_qos,
+    shared_params,
+    stamp_to_ns,
+)
+from .plant_model import HeatBedPlant, PlantParams
+
+FIELD_TOPIC = "/sls/plant/temperature_field"
+ROI_TOPIC = "/sls/plant/roi_temperature"
+POWER_TOPIC = "/sls/laser/power"
+IMAGE_TOPIC = "/sls/camera/image"
+
+_PLANT_DOC = {
+    "density": ("kg/m^3", "powder bulk density rho"),
+    "heat_capacity": ("J/(kg K)", "specific heat capacity c"),
+    "conductivity": ("W/(m K)", "thermal conductivity k of the powder bed"),
+    "absorptivity": ("-", "absorptivity A of the powder at the laser wavelength, (0, 1]"),
+    "beam_radius": ("m", "1/e^2 beam radius w (eq. 5)"),
+    "penetration_depth": ("m", "optical penetration depth d_p (eq. 5)"),
+    "layer_depth": ("m", "thickness of the modelled top layer"),
+    "h_top": ("W/(m^2 K)", "surface loss coefficient (convection + linearised radiation)"),
+    "h_cake": ("W/(m^2 K)", "conduction loss coefficient into the powder cake"),
+    "heater_temperature": ("degC", "temperature the heaters hold with the laser off"),
+    "initial_temperature": ("degC", "surface temperature at t = 0"),
+    "layer_height_mm": ("mm", "layer height"),
+    "hatch_mm": ("mm", "hatch distance"),
+    "scan_speed_mm_s": ("mm/s", "scan speed"),
+    "cell_mm": ("mm", "grid cell size; must divide 90 mm"),
+    "substeps": ("-", "diffusion sub-steps per control period"),
+    "path_step_mm": ("mm", "spacing of laser positions integrated along the path"),
+    "laser_p_max": ("W", "laser power limit; the plant never applies more"),
+}
+_RANGES = {"absorptivity": (1e-6, 1.0), "substeps": (1, 10000), "heater_temperature": (-50.0, 400.0),
+           "initial_temperature": (-50.0, 400.0)}
+
+
+def plant_param_list() -> list[Param]:
+    out = []
+    for f in fields(PlantParams):
+        unit, text = _PLANT_DOC[f.name]
+        default = f.default
+        low, high = _RANGES.get(f.name, (0.0, 1e9) if f.name not in ("h_top", "h_cake") else (0.0, 1e6))
+        out.append(Param(f.name, default, f"{text} ({unit})", low, high))
+    return out
+
+
+def image_from_array(arr: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
+    msg = Image()
+    ns_to_stamp(stamp_ns, msg.header.stamp)
+    msg.header.frame_id = frame_id
+    a = np.ascontiguousarray(arr, dtype="<f4")
+    msg.height, msg.width = a.shape
+    msg.encoding = "32FC1"
+    msg.is_bigendian = 0
+    msg.step = 4 * a.shape[1]
+    msg.data = a.tobytes()
+    return msg
+
+
+class ThermalPlantNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("thermal_plant", **kwargs)
+        shared = declare(self, shared_params())
+        values = declare(self, plant_param_list() + [
+            Param("wait_for_subscribers", ["/sls/plant/temperature_field:1", "/sls/camera/image:1",
+                                           "/sls/laser/power:1"],
+                  "Start condition, 'topic:count' entries: tick 0 is published once every topic has at "
+                  "least that many subscriptions"),
+            Param("start_delay", 0.3, "Wall seconds to wait after the start condition holds (lets DDS "
+                  "endpoints match)", 0.0, 60.0),
+            Param("resend_timeout", 1.0, "Lockstep: wall seconds without an answer before tick k is "
+                  "published again", 0.01, 3600.0),
+            Param("command_timeout", 1.0, "Real time: wall seconds without a power command before the "
+                  "plant applies 0 W", 0.01, 3600.0),
+        ])
+        try:
+            self.dt = control_period(shared["control_rate_hz"])
+            self.params_ = PlantParams(**{f.name: values[f.name] for f in fields(PlantParams)})
+            self.start_condition = _parse_start_condition(values["wait_for_subscribers"])
+        except ValueError as exc:
+            raise StartupError(f"thermal_plant: {exc}") from exc
+        self.lockstep = shared["lockstep"]
+        self.iterations = shared["iterations"]
+        self.start_delay = values["start_delay"]
+        self.resend_timeout = values["resend_timeout"]
+        self.command_timeout = values["command_timeout"]
+
+        self.plant = HeatBedPlant(self.params_)
+        self._camera_geometry = ThermalCamera(CameraConfig(noise="none"), self.plant.n)
+        self._roi = specimen_roi_mask(self.plant.specimen)
+
+        self.clock_pub = self.create_publisher(ClockMsg, "/clock", command_qos())
+        self.field_pub = self.create_publisher(Image, FIELD_TOPIC, sensor_qos(self.lockstep))
+        self.roi_pub = self.create_publisher(Temperature, ROI_TOPIC, command_qos())
+        self.create_subscription(JointState, POWER_TOPIC, self._on_power, command_qos())
+
+        self.tick = 0
+        self.started = False
+        self.finished = False
+        self._condition_met_at = None
+        self._last_publish = 0.0
+        self._latest_power = 0.0
+        self._latest_power_wall = None
+        self.applied_powers: list[float] = []
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._watchdog = self.create_timer(0.05, self._on_watchdog, clock=steady)
+        if not self.lockstep:
+            self._rt_timer = None
+        self.get_logger().info(
+            f"plant ready: dt={self.dt} s, {'lockstep' if self.lockstep else 'real time'}, "
+            f"iterations={self.iterations or 'unlimited'}, grid {self.plant.n}x{self.plant.n} cells, "
+            f"layer scan time {self.plant.path.layer_time_s:.2f} s")
+
+    # -- time and publishing ---------------------------------------------------------------
+    def stamp_ns(self, tick: int) -> int:
+        return int(round(tick * self.dt * 1e9))
+
+    def _publish_tick(self):
+        ns = self.stamp_ns(self.tick)
+        clock = ClockMsg()
+        ns_to_stamp(ns, clock.clock)
+        self.clock_pub.publish(clock)
+        field = self.plant.field
+        self.field_pub.publish(image_from_array(np.flipud(field), ns, "print_bed"))
+        roi = Temperature()
+        ns_to_stamp(ns, roi.header.stamp)
+        roi.header.frame_id = "print_bed"
+        roi.temperature = float(self._camera_geometry.true_image(field)[self._roi].mean())
+        roi.variance = 0.0
+        self.roi_pub.publish(roi)
+        self._last_publish = time.monotonic()
+
+    def _advance(self, power: float):
+        p = min(max(float(power), 0.0), self.params_.laser_p_max)
+        self.applied_powers.append(p)
+        self.plant.step(p, self.dt)
+        self.tick += 1
+        if self.iterations and self.tick >= self.iterations:
+            self.finished = True
+            self.get_logger().info(f"run complete: {self.tick} ticks")
+            return
+        self._publish_tick()
+
+    # -- callbacks -------------------------------------------------------------------------
+    def _on_power(self, msg: JointState):
+        if not msg.effort or not math.isfinite(msg.effort[0]):
+            self.get_logger().warning("ignored a power command without a finite effort[0]",
+                                      throttle_duration_sec=1.0)
+            return
+        power = float(msg.effort[0])
+        if self.lockstep:
+            if not self.started or self.finished:
+                return
+            if stamp_to_ns(msg.header.stamp) != self.stamp_ns(self.tick):
+                return  # stale answer to an earlier tick (a re-sent frame), already applied
+            self._advance(power)
+        else:
+            self._latest_power = power
+            self._latest_power_wall = time.monotonic()
+
+    def _on_watchdog(self):
+        now = time.monotonic()
+        if not self.started:
+            if not self._start_condition_holds():
+                self._condition_met_at = None
+                return
+            if self._condition_met_at is None:
+                self._condition_met_at = now
+            if now - self._condition_met_at < self.start_delay:
+                return
+            self.started = True
+            self.get_logger().info("start condition met: publishing tick 0")
+            self._publish_tick()
+            if not self.lockstep:
+                self._rt_timer = self.create_timer(self.dt, self._on_realtime_tick,
+                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
+            return
+        if self.lockstep and not self.finished and now - self._last_publish > self.resend_timeout:
+            self.get_logger().warning(f"no power command for tick {self.tick} within {self.resend_timeout} s: "
+                                      "publishing it again", throttle_duration_sec=5.0)
+            self._publish_tick()
+
+    def _on_realtime_tick(self):
+        if self.finished:
+            return
+        power = self._latest_power
+        if self._latest_power_wall is None or time.monotonic() - self._latest_power_wall > self.command_timeout:
+            if self.tick > 0:
+                self.get_logger().warning(f"no power command for {self.command_timeout} s: applying 0 W",
+                                          throttle_duration_sec=5.0)
+            power = 0.0
+        self._advance(power)
+
+    def _start_condition_holds(self) -> bool:
+        return all(self.count_subscribers(topic) >= count for topic, count in self.start_condition)
+
+
+def _parse_start_condition(entries) -> list[tuple[str, int]]:
+    out = []
+    for e in entries:
+        topic, sep, count = str(e).rpartition(":")
+        if not sep or not topic.startswith("/") or not count.isdigit():
+            raise ValueError(f"parameter 'wait_for_subscribers' entry {e!r} must look like '/topic:count'")
+        out.append((topic, int(count)))
+    return out
+
+
+def main(args=None):
+    raise SystemExit(run_node(ThermalPlantNode, args))
+
+
+if __name__ == "__main__":
+    main()

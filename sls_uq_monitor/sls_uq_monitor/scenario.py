@@ -1,0 +1,146 @@
+"""Scenarios: one ROS 2 parameter file configures every node and the offline analysis.
+
+``load_scenario('paper-gaussian')`` (or 'paper-uniform', or a path to such a YAML) reads the
+same file the nodes get with ``--params-file`` and builds the pure models from it, so the live
+graph, the monitor's twin and the offline analysis cannot disagree on a parameter. Pure Python.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import yaml
+
+from sls_pid_controller.pid import PidConfig
+from sls_thermal_plant.camera_model import CameraConfig
+from sls_thermal_plant.control_model import ControlModel
+from sls_thermal_plant.plant_model import PlantParams
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+SCENARIO_FORMAT_VERSION = 1
+NODES = ("thermal_plant", "thermal_camera", "pid_controller", "uq_monitor", "recorder")
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem.replace("_", "-") for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def scenario_path(name_or_path) -> Path:
+    """The YAML file of a scenario name ('paper-gaussian') or an existing path."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        if not p.is_file():
+            raise FileNotFoundError(f"scenario file {p} does not exist")
+        return p
+    candidate = SCENARIO_DIR / (str(name_or_path).replace("-", "_") + ".yaml")
+    if not candidate.is_file():
+        raise ValueError(f"unknown scenario '{name_or_path}': use one of {', '.join(scenario_names())} "
+                         "or the path of a scenario YAML")
+    return candidate
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything the analysis needs from a scenario file."""
+
+    name: str
+    yaml_text: str
+    params: dict            # node name -> its parameters (shared '/**' values merged in)
+    iterations: int
+    control_rate_hz: float
+    lockstep: bool
+    plant: PlantParams
+    camera: CameraConfig
+    pid: PidConfig
+    safe_power: float
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def noise(self):
+        """The per-frame measurement error eps_t (frozen scipy.stats distribution) or None."""
+        return self.camera.noise_distribution
+
+    def control_model(self) -> ControlModel:
+        return ControlModel.from_plant(self.plant, self.dt)
+
+    def node_params(self, node: str) -> dict:
+        return dict(self.params.get(node, {}))
+
+    def with_overrides(self, **changes) -> "Scenario":
+        """A copy with shared or per-node parameters changed, e.g. ``iterations=50`` or
+        ``thermal_camera={'seed': 3}``."""
+        doc = yaml.safe_load(self.yaml_text)
+        for key, value in changes.items():
+            if isinstance(value, dict):
+                doc.setdefault(key, {}).setdefault("ros__parameters", {}).update(value)
+            else:
+                doc.setdefault("/**", {}).setdefault("ros__parameters", {})[key] = value
+        return parse_scenario(yaml.safe_dump(doc, sort_keys=False), self.name)
+
+
+def _section(doc: dict, key: str) -> dict:
+    block = doc.get(key) or {}
+    if not isinstance(block, dict) or not isinstance(block.get("ros__parameters", {}), dict):
+        raise ValueError(f"scenario section '{key}' must hold a 'ros__parameters' mapping")
+    return dict(block.get("ros__parameters") or {})
+
+
+def parse_scenario(text: str, default_name: str = "custom") -> Scenario:
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"scenario is not valid YAML: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise ValueError("scenario must be a YAML mapping of node names to 'ros__parameters'")
+    shared = _section(doc, "/**")
+    unknown = set(doc) - set(NODES) - {"/**"}
+    if unknown:
+        raise ValueError(f"scenario has sections for unknown nodes {sorted(unknown)}; known: {list(NODES)}")
+    params = {node: {**shared, **_section(doc, node)} for node in NODES}
+    version = shared.get("scenario_version", SCENARIO_FORMAT_VERSION)
+    if version != SCENARIO_FORMAT_VERSION:
+        raise ValueError(f"scenario_version {version} is not supported (this software reads version "
+                         f"{SCENARIO_FORMAT_VERSION})")
+    rate = float(shared.get("control_rate_hz", 4.0))
+    iterations = shared.get("iterations", 200)
+    if not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"scenario parameter 'iterations' must be an integer >= 1 (got {iterations!r})")
+
+    def pick(node, cls, rename=None):
+        rename = rename or {}
+        names = {f.name for f in fields(cls)}
+        out = {}
+        for key, value in params[node].items():
+            key = rename.get(key, key)
+            if key in names:
+                out[key] = value
+        return out
+
+    plant = PlantParams(**pick("thermal_plant", PlantParams))
+    cam = params["thermal_camera"]
+    camera = CameraConfig(refresh_rate_hz=rate, noise=cam.get("noise", "gaussian"),
+                          noise_parameters=tuple(cam.get("noise_parameters", ())),
+                          pixel_noise_std=float(cam.get("pixel_noise_std", 0.0)),
+                          quantization=float(cam.get("quantization", 0.0)), seed=int(cam.get("seed", 0)))
+    ctl = params["pid_controller"]
+    pid_kwargs = pick("pid_controller", PidConfig)
+    pid_kwargs.pop("dt", None)
+    if not pid_kwargs.get("tracking_time"):
+        pid_kwargs["tracking_time"] = None
+    pid = PidConfig(dt=1.0 / rate, **pid_kwargs)
+    safe_power = float(ctl.get("safe_power", 0.0))
+    if not (math.isfinite(safe_power) and pid.p_min <= safe_power <= pid.p_max):
+        raise ValueError(f"pid_controller parameter 'safe_power' must lie in [p_min, p_max] (got {safe_power})")
+    return Scenario(name=str(shared.get("scenario", default_name)), yaml_text=text, params=params,
+                    iterations=iterations, control_rate_hz=rate, lockstep=bool(shared.get("lockstep", True)),
+                    plant=plant, camera=camera, pid=pid, safe_power=safe_power)
+
+
+def load_scenario(name_or_path) -> Scenario:
+    """Load a scenario by name ('paper-gaussian', 'paper-uniform') or from a YAML path."""
+    path = scenario_path(name_or_path)
+    return parse_scenario(path.read_text(), path.stem.replace("_", "-"))

@@ -115,6 +115,10 @@ class HeatBedPlant:
         self.path = HatchPath(self.specimen, p.hatch_mm, p.scan_speed_mm_s)
         self.n = int(round(PRINT_AREA_MM / p.cell_mm))
         self.edges_mm = np.linspace(0.0, PRINT_AREA_MM, self.n + 1)
+        # For the laser deposit the outer edges reach to infinity: the part of a spot beyond an
+        # insulated edge is mirrored back into the edge cell, so no laser energy is lost.
+        self._deposit_edges = self.edges_mm.copy()
+        self._deposit_edges[[0, -1]] = [-np.inf, np.inf]
         self.alpha = p.conductivity / (p.density * p.heat_capacity)  # m^2/s
         self.reset()
 
@@ -133,8 +137,8 @@ class HeatBedPlant:
         c = self.params.cell_mm
         i0 = np.clip(np.floor(centre_mm / c).astype(int), 1, self.n - 2)
         idx = i0[:, None] + np.array([-1, 0, 1])[None, :]
-        lo = self.edges_mm[idx] - centre_mm[:, None]
-        hi = self.edges_mm[idx + 1] - centre_mm[:, None]
+        lo = self._deposit_edges[idx] - centre_mm[:, None]
+        hi = self._deposit_edges[idx + 1] - centre_mm[:, None]
         # exp(-2 x^2 / w^2) is a Gaussian with standard deviation w/2.
         wts = 0.5 * (erf(math.sqrt(2) * hi / w_mm) - erf(math.sqrt(2) * lo / w_mm))
         return idx, wts

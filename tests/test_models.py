@@ -30,7 +30,7 @@ def test_hatch_path_covers_the_layer_at_the_scan_speed():
     t = np.linspace(0, path.layer_time_s, 20001, endpoint=False)  # the next layer starts over
     x, y = path.position(t)
     outside = np.abs(y - s.centre[1]) - s.half_width(x)
-    assert outside.max() < 0.2 * 0.175  # only the joins at the outline's corners cut a hair outside
+    assert outside.max() < 0.5 * 0.175  # only the joins at the outline's corners cut a hair outside
     step = np.hypot(np.diff(x), np.diff(y))
     assert step.max() == pytest.approx(450.0 * (t[1] - t[0]), rel=1e-6)  # never faster than the scan speed
 

@@ -1,0 +1,359 @@
+"""`recorder` node: records the graph's topics to a rosbag2 bag with MCAP storage.
+
+``ros2 run sls_uq_monitor recorder --ros-args -p bag:=bags/run1 -p scenario_file:=paper.yaml``
+
+* Subscribes at start-up to every topic of the graph's built-in table (:data:`GRAPH_TOPICS`) that
+  ``topics`` selects, so a launcher can count these subscriptions in the plant's
+  ``wait_for_subscribers`` (:func:`startup_topics` lists them). Other selected topics are
+  discovered from the graph (polled every ``discovery_period`` s) with the type they are published
+  with; if the graph shows another type or incompatible QoS than the table assumed, the
+  subscription is re-created to match the publishers (best effort / transient local like rosbag2).
+* Subscriptions are raw (``raw=True``): the CDR bytes are written as received, header stamps stay in
+  the messages, with a deep queue (``queue_depth``) so nothing is dropped when the recorder lags.
+* Log time = the wall-clock (system, ns since the epoch) time the recorder received the message,
+  kept non-decreasing, so the file order is the log-time order. Sim time is in ``/clock`` and in
+  each message's header stamp.
+* ``offered_qos_profiles`` of every topic = the publishers' QoS as the graph reports them.
+* Chunks of ``chunk_size`` bytes, and at least every ``flush_interval`` s, go to the OS: a SIGKILL
+  loses only the pending chunk; `sls-uq bag repair` makes such a bag proper again.
+* custom_data: scenario YAML (``scenario_file``, else the ``--params-file`` of the command line),
+  software version, git commit, bag format, the shared parameters.
+* SIGINT/SIGTERM: the bag is closed properly (summary, metadata.yaml), exit 0. No space left on
+  device: the bag is closed with everything up to the last complete chunk, a clear error is
+  printed, exit status 3. A bad parameter: exit 2.
+"""
+from __future__ import annotations
+
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+# Built-in table of the graph's topics: name -> (type, QoS kind). 'sensor' = sensor_qos(lockstep).
+GRAPH_TOPICS = {
+    "/clock": ("rosgraph_msgs/msg/Clock", "command"),
+    "/sls/plant/temperature_field": ("sensor_msgs/msg/Image", "sensor"),
+    "/sls/plant/roi_temperature": ("sensor_msgs/msg/Temperature", "command"),
+    "/sls/camera/image": ("sensor_msgs/msg/Image", "sensor"),
+    "/sls/controller/measured_temperature": ("sensor_msgs/msg/Temperature", "command"),
+    "/sls/laser/power": ("sensor_msgs/msg/JointState", "command"),
+    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", "command"),
+    "/sls/uq/error": ("std_msgs/msg/Float64MultiArray", "command"),
+    "/sls/uq/power": ("std_msgs/msg/Float64MultiArray", "command"),
+    "/sls/uq/status": ("diagnostic_msgs/msg/DiagnosticArray", "command"),
+}
+DEFAULT_TOPICS = ["/clock", "/diagnostics", "/sls/**"]
+EXIT_NO_SPACE = 3
+
+
+def topic_matcher(patterns):
+    """Predicate for topic selection: exact names, '*' (within one name level) and '**' (any depth,
+    e.g. '/sls/**')."""
+    regexes = []
+    for p in patterns:
+        p = str(p).strip()
+        if not p:
+            continue
+        rx = ""
+        i = 0
+        while i < len(p):
+            if p.startswith("**", i):
+                rx += ".*"
+                i += 2
+            elif p[i] == "*":
+                rx += "[^/]*"
+                i += 1
+            elif p[i] == "?":
+                rx += "[^/]"
+                i += 1
+            else:
+                rx += re.escape(p[i])
+                i += 1
+        regexes.append(re.compile(rx + r"\Z"))
+    return lambda topic: any(r.match(topic) for r in regexes)
+
+
+def startup_topics(patterns=None) -> list[str]:
+    """The topics the recorder subscribes to as soon as it starts (for wait_for_subscribers)."""
+    match = topic_matcher(patterns if patterns is not None else DEFAULT_TOPICS)
+    return [t for t in GRAPH_TOPICS if match(t)]
+
+
+def default_bag_path() -> str:
+    return os.path.join("bags", time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
+
+
+def _params_file_from(argv) -> str | None:
+    argv = list(argv or [])
+    for i, a in enumerate(argv):
+        if a == "--params-file" and i + 1 < len(argv):
+            return argv[i + 1]
+    return None
+
+
+def _import_msg(msgtype: str):
+    import importlib
+    pkg, kind, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def make_recorder_node(**kwargs):
+    """Build the recorder node (kwargs as for rclpy Node: cli_args, parameter_overrides, ...)."""
+    return _build_recorder_class()(**kwargs)
+
+
+def __getattr__(name):  # `from sls_uq_monitor.recorder import RecorderNode`, built lazily (rclpy)
+    if name == "RecorderNode":
+        return _build_recorder_class()
+    raise AttributeError(name)
+
+
+_CLASS = []
+
+
+def _build_recorder_class():
+    if _CLASS:
+        return _CLASS[0]
+    from rclpy.clock import Clock, ClockType
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from sls_thermal_plant.node_common import (
+        Param,
+        StartupError,
+        command_qos,
+        declare,
+        sensor_qos,
+        shared_params,
+    )
+
+    from . import bagio
+
+    class RecorderNode(Node):
+        """See the module docstring. ``counts()`` = messages written per topic; ``close()`` finishes the bag."""
+
+        def __init__(self, **kwargs):
+            super().__init__("recorder", **kwargs)
+            shared = declare(self, shared_params())
+            v = declare(self, [
+                Param("bag", "", "Output bag folder (must not exist); empty = bags/<UTC timestamp>"),
+                Param("topics", list(DEFAULT_TOPICS), "Topics to record: names, '*' within a level, '**' any depth"),
+                Param("scenario_file", "", "Scenario YAML whose text is stored in the bag (custom_data); "
+                      "empty = the --params-file of the command line, if any"),
+                Param("chunk_size", bagio.DEFAULT_CHUNK_SIZE, "Bytes per MCAP chunk before it is written out "
+                      "(what a SIGKILL can lose at most)", 1024, 64 * 1024 * 1024),
+                Param("flush_interval", 0.25, "Wall seconds after which a pending chunk is written out anyway",
+                      0.01, 3600.0),
+                Param("queue_depth", 1000, "Depth of each subscription's queue (keep last)", 1, 100000),
+                Param("discovery_period", 0.2, "Wall seconds between graph polls for new topics/publishers",
+                      0.01, 60.0),
+                Param("compress", True, "zstd chunk compression (MCAP storage compression)"),
+            ])
+            self.lockstep = shared["lockstep"]
+            self.queue_depth = v["queue_depth"]
+            self.match = topic_matcher(v["topics"])
+            if not any(str(t).strip() for t in v["topics"]):
+                raise StartupError("recorder: parameter 'topics' selects no topic")
+            bag = v["bag"] or default_bag_path()
+            if os.path.exists(bag):
+                raise StartupError(f"recorder: parameter 'bag': {bag} exists already; choose a new folder")
+            scenario_file = v["scenario_file"] or _params_file_from(kwargs.get("cli_args")) \
+                or _params_file_from(sys.argv)
+            scenario_text = None
+            if scenario_file:
+                try:
+                    scenario_text = Path(scenario_file).read_text()
+                except OSError as exc:
+                    raise StartupError(f"recorder: parameter 'scenario_file': cannot read {scenario_file}: "
+                                       f"{exc.strerror or exc}") from exc
+            custom = bagio.provenance(scenario_text, scenario_file or None,
+                                      **{f"param.{k}": shared[k] for k in shared})
+            Path(bag).parent.mkdir(parents=True, exist_ok=True)
+            try:
+                self.writer = bagio.BagWriter(bag, custom, chunk_size=v["chunk_size"], compress=v["compress"])
+            except bagio.BagError as exc:
+                raise StartupError(f"recorder: parameter 'bag': {exc}") from exc
+            self.bag_path = Path(bag)
+            self.failed: bagio.BagSpaceError | None = None
+            self._last_log_time = 0
+            self._subs: dict[str, tuple] = {}     # topic -> (subscription, msgtype, reliability, durability)
+            self._counts: dict[str, int] = {}
+            self._qos = {"sensor": sensor_qos(self.lockstep), "command": command_qos()}
+            self._QoSProfile, self._Hist = QoSProfile, HistoryPolicy
+            self._Rel, self._Dur = ReliabilityPolicy, DurabilityPolicy
+            for topic, (msgtype, kind) in GRAPH_TOPICS.items():
+                if self.match(topic):
+                    base = self._qos[kind]
+                    self._subscribe(topic, msgtype, base.reliability, DurabilityPolicy.VOLATILE)
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            self.create_timer(v["flush_interval"], self._on_flush, clock=steady)
+            self.create_timer(v["discovery_period"], self._on_discovery, clock=steady)
+            self.get_logger().info(f"recording to {self.bag_path} ({len(self._subs)} topics at start-up; "
+                                   f"selection {list(v['topics'])})")
+
+        # -- subscriptions
+        def _subscribe(self, topic, msgtype, reliability, durability):
+            try:
+                cls = _import_msg(msgtype)
+            except (ImportError, AttributeError, ValueError):
+                self.get_logger().warning(f"not recording {topic}: message type {msgtype} is not available")
+                self._subs[topic] = (None, msgtype, reliability, durability)
+                return
+            old = self._subs.get(topic)
+            if old and old[0] is not None:
+                self.destroy_subscription(old[0])
+            qos = self._QoSProfile(history=self._Hist.KEEP_LAST, depth=self.queue_depth,
+                                   reliability=reliability, durability=durability)
+            sub = self.create_subscription(cls, topic, lambda data, t=topic: self._on_message(t, data), qos,
+                                           raw=True)
+            self._subs[topic] = (sub, msgtype, reliability, durability)
+
+        def _on_discovery(self):
+            if self.failed is not None:
+                return
+            try:
+                names_types = self.get_topic_names_and_types()
+            except Exception:   # context shutting down
+                return
+            for topic, types in names_types:
+                if not self.match(topic) or not types:
+                    continue
+                pubs = self.get_publishers_info_by_topic(topic)
+                if not pubs:
+                    if topic not in self._subs and topic not in GRAPH_TOPICS:
+                        continue
+                    if topic in self._subs:
+                        continue
+                msgtype = pubs[0].topic_type if pubs else types[0]
+                rel = (self._Rel.BEST_EFFORT if any(p.qos_profile.reliability == self._Rel.BEST_EFFORT for p in pubs)
+                       else self._Rel.RELIABLE)
+                dur = (self._Dur.TRANSIENT_LOCAL if pubs and all(p.qos_profile.durability == self._Dur.TRANSIENT_LOCAL
+                                                                 for p in pubs) else self._Dur.VOLATILE)
+                cur = self._subs.get(topic)
+                if cur is None:
+                    self.get_logger().info(f"recording {topic} ({msgtype}), discovered in the graph")
+                    self._subscribe(topic, msgtype, rel, dur)
+                elif (cur[1], cur[2], cur[3]) != (msgtype, rel, dur) and pubs:
+                    if self._counts.get(topic) and cur[1] != msgtype:
+                        self.get_logger().warning(f"{topic} is now published as {msgtype} (recorded as {cur[1]}): "
+                                                  "ignored", throttle_duration_sec=10.0)
+                        continue
+                    if cur[1] == msgtype and cur[2] == self._Rel.BEST_EFFORT and rel == self._Rel.RELIABLE \
+                            and cur[3] == dur:
+                        continue   # a best-effort subscription already receives reliable publishers
+                    self.get_logger().info(f"re-subscribing {topic} to match its publishers "
+                                           f"({msgtype}, {rel.name.lower()}, {dur.name.lower()})")
+                    self._subscribe(topic, msgtype, rel, dur)
+
+        # -- writing
+        def _on_message(self, topic: str, data: bytes):
+            if self.failed is not None or self.writer.closed:
+                return
+            now = time.time_ns()
+            if now < self._last_log_time:
+                now = self._last_log_time   # keep file order == log-time order across clock steps
+            self._last_log_time = now
+            try:
+                if not self.writer.has_topic(topic):
+                    self._add_connection(topic)
+                self.writer.write(topic, now, data)
+            except bagio.BagSpaceError as exc:
+                self._fail(exc)
+                return
+            self._counts[topic] = self._counts.get(topic, 0) + 1
+
+        def _add_connection(self, topic):
+            msgtype = self._subs[topic][1]
+            try:
+                pubs = [p for p in self.get_publishers_info_by_topic(topic) if p.topic_type == msgtype]
+            except Exception:
+                pubs = []
+            if pubs:
+                profiles = [bagio.qos_to_dict(p.qos_profile) for p in pubs]
+            else:
+                profiles = [bagio.qos_to_dict(self._subs[topic][0].qos_profile)]
+            self.writer.add_topic(topic, msgtype, profiles)
+
+        def _on_flush(self):
+            if self.failed is not None or self.writer.closed:
+                return
+            try:
+                self.writer.flush()
+            except bagio.BagSpaceError as exc:
+                self._fail(exc)
+
+        def _fail(self, exc):
+            self.failed = exc
+            self.get_logger().error(f"{exc}")
+            if _standalone[0]:   # stand-alone process: stop spinning, main() exits non-zero
+                import rclpy
+                rclpy.try_shutdown(context=self.context)
+
+        # -- public
+        def counts(self) -> dict[str, int]:
+            return dict(self._counts)
+
+        def close(self):
+            """Finish the bag (idempotent)."""
+            if not self.writer.closed:
+                try:
+                    self.writer.close()
+                except bagio.BagSpaceError as exc:
+                    self.failed = exc
+                    self.get_logger().error(str(exc))
+                    return
+                self.get_logger().info(f"bag closed: {self.bag_path} "
+                                       f"({sum(self._counts.values())} messages, {len(self._counts)} topics)")
+
+        def destroy_node(self):
+            self.close()
+            return super().destroy_node()
+
+    _CLASS.append(RecorderNode)
+    return RecorderNode
+
+
+_standalone = [False]   # main() sets it: the recorder then shuts rclpy down itself on ENOSPC
+
+
+def main(args=None):
+    """Entry point of `ros2 run sls_uq_monitor recorder`."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from sls_thermal_plant.node_common import StartupError
+
+    _standalone[0] = True
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    status = 0
+    try:
+        node = _build_recorder_class()()
+        rclpy.spin(node)
+    except StartupError as exc:
+        print(f"[FATAL] {exc}", file=sys.stderr)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.close()
+            except Exception as exc:   # never leave without trying to keep the bag
+                print(f"[ERROR] recorder: closing the bag failed: {exc}", file=sys.stderr)
+                status = status or 1
+            if node.failed is not None:
+                print(f"[FATAL] recorder: {node.failed}", file=sys.stderr)
+                status = EXIT_NO_SPACE
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        if rclpy.ok():
+            rclpy.try_shutdown()
+    raise SystemExit(status)
+
+
+if __name__ == "__main__":
+    main()

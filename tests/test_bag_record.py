@@ -1,7 +1,6 @@
 """Recorder in the same process as the graph: nothing lost, the bag readable by every reader,
 metadata.yaml as Jazzy's `ros2 bag info` expects, ENOSPC handled, replay reproduces the power."""
 import errno
-import io
 from collections import Counter
 
 import pytest
@@ -107,7 +106,8 @@ def test_metadata_is_what_jazzy_ros2_bag_info_reads(recorded):
         assert tm["serialization_format"] == "cdr" and tm["type_description_hash"].startswith("RIHS01_")
         qos = tm["offered_qos_profiles"]
         assert isinstance(qos, list) and len(qos) == 1           # v9: a list of mappings, one per publisher
-        assert qos[0]["reliability"] == "reliable" and qos[0]["history"] == "keep_last"
+        # as rosbag2 records them: discovered publisher QoS (DDS does not announce history: "unknown")
+        assert qos[0]["reliability"] == "reliable" and qos[0]["history"] in ("keep_last", "unknown")
         assert set(qos[0]) >= {"depth", "durability", "deadline", "lifespan", "liveliness",
                                "liveliness_lease_duration", "avoid_ros_namespace_conventions"}
     assert topics["/sls/camera/image"]["topic_metadata"]["type"] == "sensor_msgs/msg/Image"
@@ -167,7 +167,7 @@ def test_no_space_left_keeps_the_bag_and_reports(ros_context, tmp_path):
     with a clear error and the bag is closed with everything up to the last complete chunk."""
     bag = tmp_path / "full"
 
-    class FullDisk(io.RawIOBase):
+    class FullDisk:
         def __init__(self, real, allow):
             self.real, self.allow = real, allow
 
@@ -186,10 +186,7 @@ def test_no_space_left_keeps_the_bag_and_reports(ros_context, tmp_path):
             return self.real.tell()
 
         def close(self):
-            try:
-                self.real.close()
-            finally:
-                super().close()
+            self.real.close()
 
     def fill_disk(recorder):
         storage = recorder.writer._storage

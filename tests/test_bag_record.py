@@ -203,3 +203,39 @@ def test_no_space_left_keeps_the_bag_and_reports(ros_context, tmp_path):
     assert 0 < info["message_count"] <= written
     assert sum(1 for _ in bagio.iter_raw(bag)) == info["message_count"]
     assert not (bag / bagio.RESERVE_NAME).exists()
+
+
+def test_replayed_frames_reproduce_the_recorded_power_exactly(recorded):
+    """Recorded camera frames fed (lockstep) into a fresh pid_controller give the same floats."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from sls_thermal_plant.node_common import command_qos, stamp_to_ns
+    from sls_uq_monitor import replay
+
+    bag, _, _, _ = recorded
+    recorded_power = {}
+    for m in bagio.read_messages(bag, ["/sls/laser/power"]):
+        s = m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
+        assert recorded_power.setdefault(s, float(m.msg.effort[0])) == float(m.msg.effort[0])
+    args = ["--ros-args", "--params-file", str(GAUSSIAN_YAML)]
+    controller = PidControllerNode(cli_args=args, parameter_overrides=[
+        Parameter("iterations", value=TICKS), Parameter("control_rate_hz", value=RATE)])
+    probe = Node("power_probe")
+    live = {}
+    probe.create_subscription(JointState, "/sls/laser/power",
+                              lambda m: live.setdefault(stamp_to_ns(m.header.stamp), m.effort[0]), command_qos())
+    ex = SingleThreadedExecutor()
+    ex.add_node(controller)
+    ex.add_node(probe)
+    try:
+        opts = replay.parse_args([str(bag), "--lockstep", "--topics", "/clock", "/sls/camera/image", "--quiet"])
+        stats = replay.play(opts, executor=ex)
+        spin_until(ex, lambda: len(live) >= len(recorded_power), 30)
+    finally:
+        for n in (controller, probe):
+            ex.remove_node(n)
+            n.destroy_node()
+    assert stats["published"]["/sls/camera/image"] >= TICKS and "/sls/laser/power" not in stats["published"]
+    assert len(live) == len(recorded_power) == TICKS
+    assert live == recorded_power                                 # same stamps, same floats, exactly

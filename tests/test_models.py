@@ -264,3 +264,13 @@ def test_nominal_grid_loop_reproduces_the_paper(grid_run):
     assert np.all((powers >= 0) & (powers <= 2.3))
     assert 0 < powers[0] <= 0.3
     assert powers[199] == pytest.approx(2.0, abs=0.15)
+
+
+def test_models_and_analysis_import_without_ros():
+    import subprocess
+    import sys
+    code = ("import sys; import sls_thermal_plant.plant_model, sls_thermal_plant.camera_model, "
+            "sls_thermal_plant.control_model, sls_pid_controller.pid, sls_pid_controller.measurement, "
+            "sls_uq_monitor.analysis; print('rclpy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

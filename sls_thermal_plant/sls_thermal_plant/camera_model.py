@@ -31,6 +31,14 @@ NOISE_PRESETS = {
 }
 
 
+def control_period(rate_hz: float) -> float:
+    """Control period (s) for ``control_rate_hz``; ValueError unless it is an MLX90640 rate."""
+    if rate_hz not in MLX90640_RATES_HZ:
+        raise ValueError(f"parameter 'control_rate_hz' must be one of the MLX90640 refresh rates "
+                         f"{list(MLX90640_RATES_HZ)} Hz (got {rate_hz})")
+    return 1.0 / rate_hz
+
+
 def measurement_noise(name: str, parameters=()):
     """The per-frame measurement error eps_t as a frozen scipy.stats distribution, or None.
 

@@ -22,6 +22,8 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 
+from .camera_model import control_period  # noqa: F401,E402  (re-exported for the nodes)
+
 # Shared by every node (the scenario's `/**` section).
 SHARED_PARAMS = ("control_rate_hz", "lockstep", "iterations", "scenario", "scenario_version")
 
@@ -81,15 +83,6 @@ def shared_params() -> list[Param]:
         Param("scenario", "custom", "Name of the scenario this configuration belongs to"),
         Param("scenario_version", 1, "Version of the scenario file format", 1, 1000),
     ]
-
-
-def control_period(rate_hz: float) -> float:
-    """Control period (s) for ``control_rate_hz``; ValueError unless it is an MLX90640 rate."""
-    from .camera_model import MLX90640_RATES_HZ
-    if rate_hz not in MLX90640_RATES_HZ:
-        raise ValueError(f"parameter 'control_rate_hz' must be one of the MLX90640 refresh rates "
-                         f"{list(MLX90640_RATES_HZ)} Hz (got {rate_hz})")
-    return 1.0 / rate_hz
 
 
 def sensor_qos(lockstep: bool) -> QoSProfile:

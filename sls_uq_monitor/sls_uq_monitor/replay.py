@@ -37,8 +37,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.description = (__doc__ or "").split("\n\n")[0] + (
         " Timed playback by default; --lockstep re-runs a node on recorded inputs deterministically.")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.epilog = ("Lockstep example: feed recorded frames to a fresh pid_controller and get the recorded\n"
-                     "power back:  replay BAG --lockstep --topics /clock /sls/camera/image")
+    parser.epilog = "\n\n".join((__doc__ or "").split("\n\n")[2:])
     parser.add_argument("bag", help="bag folder (rosbag2 with MCAP storage); a damaged bag is played up to "
                         "its damage with --recover")
     parser.add_argument("--rate", type=float, default=1.0,

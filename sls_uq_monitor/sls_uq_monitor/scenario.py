@@ -13,7 +13,7 @@ from pathlib import Path
 import yaml
 
 from sls_pid_controller.pid import PidConfig
-from sls_thermal_plant.camera_model import CameraConfig
+from sls_thermal_plant.camera_model import CameraConfig, control_period
 from sls_thermal_plant.control_model import ControlModel
 from sls_thermal_plant.plant_model import PlantParams
 
@@ -106,6 +106,7 @@ def parse_scenario(text: str, default_name: str = "custom") -> Scenario:
         raise ValueError(f"scenario_version {version} is not supported (this software reads version "
                          f"{SCENARIO_FORMAT_VERSION})")
     rate = float(shared.get("control_rate_hz", 4.0))
+    control_period(rate)  # ValueError naming 'control_rate_hz' unless it is an MLX90640 rate
     iterations = shared.get("iterations", 200)
     if not isinstance(iterations, int) or iterations < 1:
         raise ValueError(f"scenario parameter 'iterations' must be an integer >= 1 (got {iterations!r})")

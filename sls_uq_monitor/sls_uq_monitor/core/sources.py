@@ -46,13 +46,15 @@ class SourceRegistry:
         self.k4 = np.zeros(capacity)       # standardised 4th cumulant (= excess kurtosis)
         self.err = np.zeros(capacity)      # W1 error per unit |coefficient| (approximations)
         self.kind = np.zeros(capacity, dtype=np.int8)
+        self.slo = np.zeros(capacity)      # standardised support (phantom: 0)
+        self.shi = np.zeros(capacity)
         self.sources: list = []
 
     def add(self, src) -> int:
         i = self.n
         if i >= self.var.shape[0]:
             cap = 2 * self.var.shape[0]
-            for name in ("var", "k3", "k4", "err", "kind"):
+            for name in ("var", "k3", "k4", "err", "kind", "slo", "shi"):
                 old = getattr(self, name)
                 new = np.zeros(cap, dtype=old.dtype)
                 new[:i] = old[:i]
@@ -62,9 +64,28 @@ class SourceRegistry:
         self.k4[i] = src.k4
         self.err[i] = src.err_unit
         self.kind[i] = src.kind_code
+        self.slo[i] = src.lo if src.var_weight > 0 else 0.0
+        self.shi[i] = src.hi if src.var_weight > 0 else 0.0
         self.sources.append(src)
         self.n = i + 1
         src.id = i
+        return i
+
+    def add_phantom(self, err_unit: float) -> int:
+        """Fast path for a zero-variance error-tracking source (no Source object)."""
+        i = self.n
+        if i >= self.var.shape[0]:
+            self.add(PhantomSource(err_unit, "clip"))
+            return i
+        self.var[i] = 0.0
+        self.k3[i] = 0.0
+        self.k4[i] = 0.0
+        self.err[i] = err_unit
+        self.kind[i] = 9
+        self.slo[i] = 0.0
+        self.shi[i] = 0.0
+        self.sources.append(None)
+        self.n = i + 1
         return i
 
 
@@ -80,6 +101,7 @@ class Source:
     ``mu`` and ``sigma`` give the natural-unit variable ``mu + sigma * Z``.
     """
     kind = "generic"
+    heavy = True       # tails possibly heavier than Gaussian (affects the clip fast path)
     var_weight = 1.0
     err_unit = 0.0
     bounded = False
@@ -181,6 +203,7 @@ class ScipySource(Source):
         self.lo = (lo - m) / self.sigma
         self.hi = (hi - m) / self.sigma
         self.bounded = math.isfinite(self.lo) and math.isfinite(self.hi)
+        self.heavy = not (self.bounded or kind == "norm")
         if kind == "norm":
             self.k3, self.k4 = 0.0, 0.0
         elif kind == "uniform":
@@ -365,6 +388,7 @@ class EmpiricalSource(Source):
 class ResidualSource(Source):
     """Gaussian remainder of a statistical linearisation (mean 0, variance 1 standardised)."""
     kind = "residual"
+    heavy = False
 
     def __init__(self, err_unit, what=""):
         super().__init__(what)
@@ -398,6 +422,7 @@ class ResidualSource(Source):
 class PhantomSource(Source):
     """Zero-variance marker carrying the sensitivity to an approximation's error."""
     kind = "phantom"
+    heavy = False
     var_weight = 0.0
 
     def __init__(self, err_unit, what=""):

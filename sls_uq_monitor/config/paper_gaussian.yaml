@@ -1,0 +1,1 @@
+../sls_uq_monitor/scenarios/paper_gaussian.yaml

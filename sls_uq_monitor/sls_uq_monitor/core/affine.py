@@ -1,0 +1,899 @@
+"""Uncertain values: eager affine forms over independent sources plus a recorded expression graph.
+
+An :class:`UncertainValue` ``v`` carries
+
+* its affine form ``v = c + sum_j a_j Z_j`` over the standardised sources ``Z_j`` of the registry
+  (``sources.REGISTRY``), stored as a float ``_c``, a dense coefficient vector ``_a`` and the id
+  ``_o`` of the source ``_a[0]`` belongs to (``_a[i]`` multiplies source ``_o + i``). Coefficient
+  arrays are never mutated, so values can share them;
+* the operation that produced it (``_op``, ``_args``): the expression graph that the ``mc`` and
+  ``ttr`` evaluators replay with samples / Dirac mixtures.
+
+Linear operations (``+ - * /`` with constants, ``+ -`` between uncertain values, ``@`` with a
+constant matrix on arrays) act exactly on the affine form, so ``x - x`` is exactly 0 and all
+covariances are right. Nonlinear operations are *statistically linearised* (documented in
+:func:`_linearise_unary`, :func:`_mul_uncertain` and :func:`_clip`): the result is replaced by
+``alpha + beta * v + sigma_r * R`` where ``R`` is a new independent (Gaussian) residual source and
+``alpha, beta, sigma_r`` match the exact mean, covariance and variance. The residual source also
+carries the sensitivity of later results to the approximation: the estimated W1 error of a result
+is ``sum_r |a_r| * err_unit_r`` over the approximation sources in its form.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+import numbers
+
+import numpy as np
+
+from . import sources as _sources
+from .sources import REGISTRY
+
+_EMPTY = np.zeros(0)
+_new_obj = object.__new__
+_INF = math.inf
+#: W1 error bound per unit coefficient of a Gaussian residual source (coupling argument:
+#: E|g(v) - alpha - beta v| + E|sigma_r R| <= sigma_r (1 + sqrt(2/pi))).
+RESIDUAL_ERR_UNIT = 1.0 + math.sqrt(2.0 / math.pi)
+#: A clip whose (Gaussian-approximated) expected excess E|clip(v) - v| is below this fraction of
+#: std(v) is propagated as the identity plus a phantom error source; otherwise it is linearised.
+CLIP_SKIP_REL = 1e-7
+
+_BOOL_MSG = ("an uncertain value has no single truth value: use np.clip / np.maximum / "
+             "np.minimum instead of Python comparisons and 'if', or evaluate it first "
+             "(uq.evaluate(x).cdf(0) gives P(x <= 0))")
+
+
+def _check_const(k, what="constant"):
+    """Plain-number operand -> float; NaN/inf -> ValueError."""
+    if isinstance(k, bool):
+        k = float(k)
+    try:
+        f = float(k)
+    except (TypeError, ValueError):
+        raise TypeError(f"unsupported operand type {type(k).__name__} for an uncertain value")
+    if not -_INF < f < _INF:
+        raise ValueError(f"{what} must be finite, got {f!r}")
+    return f
+
+
+def _new(c, a, o, op, args):
+    r = _new_obj(UncertainValue)
+    r._c = c
+    r._a = a
+    r._o = o
+    r._op = op
+    r._args = args
+    return r
+
+
+def _lin2(a1, o1, s1, a2, o2, s2):
+    """s1*a1 + s2*a2 for coefficient vectors at offsets o1, o2 -> (array, offset)."""
+    n1 = a1.shape[0]
+    n2 = a2.shape[0]
+    if n2 == 0:
+        return (a1 if s1 == 1.0 else a1 * s1), o1
+    if n1 == 0:
+        return (a2 if s2 == 1.0 else a2 * s2), o2
+    o = o1 if o1 < o2 else o2
+    e1 = o1 + n1
+    e2 = o2 + n2
+    r = np.zeros((e1 if e1 > e2 else e2) - o)
+    if s1 == 1.0:
+        r[o1 - o:e1 - o] = a1
+    else:
+        np.multiply(a1, s1, out=r[o1 - o:e1 - o])
+    if s2 == 1.0:
+        r[o2 - o:e2 - o] += a2
+    else:
+        r[o2 - o:e2 - o] += a2 * s2
+    return r, o
+
+
+def _append_source(a, o, src_id, coef):
+    """Coefficient vector a (offset o) extended to include source src_id with coefficient."""
+    n = a.shape[0]
+    if n == 0:
+        return np.array([coef]), src_id
+    r = np.zeros(src_id + 1 - o)
+    r[:n] = a
+    r[-1] = coef
+    return r, o
+
+
+def _as_operand(other):
+    """Classify the other operand: ('u', UV) / ('k', float) / ('arr', ndarray) / None."""
+    t = type(other)
+    if t is UncertainValue:
+        return 0
+    if t is float or t is int:
+        return 1
+    if isinstance(other, UncertainArray):
+        return 3
+    if isinstance(other, np.ndarray):
+        return 1 if other.ndim == 0 else 2
+    if isinstance(other, (numbers.Real, np.generic)):
+        return 1
+    return -1
+
+
+class UncertainValue:
+    """A scalar uncertain value (see the module docstring).
+
+    Cheap statistics of the (possibly linearised) affine form, without any distribution
+    computation: :meth:`mean`, :meth:`var`, :meth:`std`, :meth:`skewness`, :meth:`kurtosis`,
+    :meth:`cumulants`. For the full distribution use ``uq.evaluate(value, method=...)``.
+    """
+    __slots__ = ("_c", "_a", "_o", "_op", "_args", "__weakref__")
+    __array_priority__ = 1000
+    shape = ()
+    ndim = 0
+
+    # ------------------------------------------------------------------ linear arithmetic ----
+    def __add__(self, other):
+        t = type(other)
+        if t is UncertainValue:
+            a1 = self._a
+            a2 = other._a
+            if self._o == other._o and a1.shape[0] == a2.shape[0]:
+                return _new(self._c + other._c, a1 + a2, self._o, "add", (self, other))
+            a, o = _lin2(a1, self._o, 1.0, a2, other._o, 1.0)
+            return _new(self._c + other._c, a, o, "add", (self, other))
+        if t is float or t is int:
+            if not -_INF < other < _INF:
+                _check_const(other)
+            return _new(self._c + other, self._a, self._o, "addc", (self, other))
+        return self._dispatch("add", other, False)
+
+    def __radd__(self, other):
+        t = type(other)
+        if t is float or t is int:
+            if not -_INF < other < _INF:
+                _check_const(other)
+            return _new(self._c + other, self._a, self._o, "addc", (self, other))
+        return self._dispatch("add", other, True)
+
+    def __sub__(self, other):
+        t = type(other)
+        if t is UncertainValue:
+            a1 = self._a
+            a2 = other._a
+            if self._o == other._o and a1.shape[0] == a2.shape[0]:
+                return _new(self._c - other._c, a1 - a2, self._o, "sub", (self, other))
+            a, o = _lin2(a1, self._o, 1.0, a2, other._o, -1.0)
+            return _new(self._c - other._c, a, o, "sub", (self, other))
+        if t is float or t is int:
+            if not -_INF < other < _INF:
+                _check_const(other)
+            return _new(self._c - other, self._a, self._o, "addc", (self, -other))
+        return self._dispatch("sub", other, False)
+
+    def __rsub__(self, other):
+        t = type(other)
+        if t is float or t is int:
+            if not -_INF < other < _INF:
+                _check_const(other)
+            return _new(other - self._c, -self._a, self._o, "rsubc", (self, other))
+        return self._dispatch("sub", other, True)
+
+    def __mul__(self, other):
+        t = type(other)
+        if t is float or t is int:
+            if not -_INF < other < _INF:
+                _check_const(other)
+            return _new(self._c * other, self._a * other, self._o, "mulc", (self, other))
+        if t is UncertainValue:
+            return _mul_uncertain(self, other)
+        return self._dispatch("mul", other, False)
+
+    def __rmul__(self, other):
+        t = type(other)
+        if t is float or t is int:
+            if not -_INF < other < _INF:
+                _check_const(other)
+            return _new(self._c * other, self._a * other, self._o, "mulc", (self, other))
+        return self._dispatch("mul", other, True)
+
+    def __truediv__(self, other):
+        t = type(other)
+        if t is float or t is int:
+            if not -_INF < other < _INF:
+                _check_const(other)
+            if other == 0:
+                raise ZeroDivisionError("division of an uncertain value by zero")
+            k = 1.0 / other
+            return _new(self._c * k, self._a * k, self._o, "divc", (self, other))
+        if t is UncertainValue:
+            return _div_uncertain(self, other)
+        return self._dispatch("div", other, False)
+
+    def __rtruediv__(self, other):
+        t = type(other)
+        if t is float or t is int or _as_operand(other) == 1:
+            k = _check_const(other)
+            r = _linearise_unary(self, "reciprocal")
+            # k / x  ==  k * (1/x): record as one node for the sample evaluators
+            out = r * k
+            out._op = "rdivc"
+            out._args = (self, k)
+            return out
+        return self._dispatch("div", other, True)
+
+    def __neg__(self):
+        return _new(-self._c, -self._a, self._o, "neg", (self,))
+
+    def __pos__(self):
+        return self
+
+    def __pow__(self, p):
+        kind = _as_operand(p)
+        if kind == 1:
+            p = _check_const(p, "exponent")
+            if p == 1.0:
+                return self
+            if p == 0.0:
+                return _new(1.0, _EMPTY, 0, "powc", (self, p))
+            out = _linearise_unary(self, "power", p)
+            return out
+        if kind == 0:
+            # x ** y = exp(y * log x)   (x > 0)
+            return np.exp(p * np.log(self))
+        return self._dispatch("pow", p, False)
+
+    def __rpow__(self, base):
+        k = _check_const(base, "base")
+        if k <= 0:
+            raise ValueError(f"base of a power with an uncertain exponent must be > 0, got {k}")
+        return np.exp(self * math.log(k))
+
+    def _dispatch(self, name, other, reflected):
+        kind = _as_operand(other)
+        if kind == 1:
+            k = _check_const(other)
+            ops = {"add": (UncertainValue.__add__, UncertainValue.__radd__),
+                   "sub": (UncertainValue.__sub__, UncertainValue.__rsub__),
+                   "mul": (UncertainValue.__mul__, UncertainValue.__rmul__),
+                   "div": (UncertainValue.__truediv__, UncertainValue.__rtruediv__),
+                   "pow": (UncertainValue.__pow__, None)}[name]
+            return ops[1](self, k) if reflected else ops[0](self, k)
+        if kind in (2, 3):
+            arr = other if kind == 3 else UncertainArray(np.asarray(other, dtype=object))
+            mine = UncertainArray(np.array(self, dtype=object).reshape(()))
+            fn = {"add": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.true_divide,
+                  "pow": np.power}[name]
+            return fn(arr, mine) if reflected else fn(mine, arr)
+        return NotImplemented
+
+    # -------------------------------------------------------------------- numpy protocol ----
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        if method != "__call__":
+            return NotImplemented
+        out = kwargs.pop("out", None)
+        if out is not None and not (isinstance(out, tuple) and all(o is None for o in out)):
+            raise TypeError(f"np.{ufunc.__name__}: out= is not supported for uncertain values")
+        if kwargs:
+            kwargs.pop("casting", None)
+            kwargs.pop("dtype", None)
+        if any(isinstance(x, (np.ndarray, UncertainArray)) and np.ndim(x) > 0 for x in inputs):
+            return UncertainArray._apply_ufunc(ufunc, inputs)
+        return _scalar_ufunc(ufunc, inputs)
+
+    def clip(self, lo=None, hi=None, out=None, **kwargs):
+        """``np.clip(x, lo, hi)`` (numpy calls this method)."""
+        if out is not None:
+            raise TypeError("np.clip: out= is not supported for uncertain values")
+        return _clip(self, lo, hi)
+
+    # elementwise methods numpy calls on object arrays
+    def exp(self):
+        return _linearise_unary(self, "exp")
+
+    def log(self):
+        return _linearise_unary(self, "log")
+
+    def sqrt(self):
+        return _linearise_unary(self, "sqrt")
+
+    def __abs__(self):
+        return _linearise_unary(self, "absolute")
+
+    # ---------------------------------------------------------------- truthiness guards -----
+    def __bool__(self):
+        raise TypeError(_BOOL_MSG)
+
+    def _cmp(self, other):
+        raise TypeError("comparing uncertain values is not defined: " + _BOOL_MSG)
+
+    __lt__ = __le__ = __gt__ = __ge__ = _cmp
+
+    def __eq__(self, other):
+        raise TypeError("'==' on an uncertain value is not defined: " + _BOOL_MSG)
+
+    def __ne__(self, other):
+        raise TypeError("'!=' on an uncertain value is not defined: " + _BOOL_MSG)
+
+    __hash__ = object.__hash__
+
+    def __float__(self):
+        raise TypeError("an uncertain value is not a float: use uq.evaluate(x).mean() (or "
+                        "x.mean()) for a number, and np.exp/np.log/... instead of math.*")
+
+    __int__ = __index__ = __complex__ = __float__
+
+    # ----------------------------------------------------------------- cheap statistics -----
+    def cumulants(self):
+        """First four cumulants (kappa_1..kappa_4) of the affine form -- exact for linear
+        expressions, from the linearisation otherwise. Cost: a few dot products."""
+        a = self._a
+        n = a.shape[0]
+        if n == 0:
+            return (self._c, 0.0, 0.0, 0.0)
+        o = self._o
+        a2 = a * a
+        var = REGISTRY.var[o:o + n]
+        k2 = float(a2 @ var)
+        a3 = a2 * a
+        k3 = float(a3 @ REGISTRY.k3[o:o + n])
+        k4 = float((a3 * a) @ REGISTRY.k4[o:o + n])
+        return (self._c, k2, k3, k4)
+
+    def mean(self):
+        return self._c
+
+    def var(self):
+        a = self._a
+        n = a.shape[0]
+        if n == 0:
+            return 0.0
+        return float((a * a) @ REGISTRY.var[self._o:self._o + n])
+
+    def std(self):
+        return math.sqrt(self.var())
+
+    def skewness(self):
+        _, k2, k3, _ = self.cumulants()
+        return k3 / k2 ** 1.5 if k2 > 0 else 0.0
+
+    def kurtosis(self):
+        """Pearson kurtosis (3 for a Gaussian)."""
+        _, k2, _, k4 = self.cumulants()
+        return 3.0 + k4 / (k2 * k2) if k2 > 0 else 3.0
+
+    def error_estimate(self):
+        """Estimated W1 error of the affine form due to nonlinear approximations."""
+        a = self._a
+        n = a.shape[0]
+        if n == 0:
+            return 0.0
+        return float(np.abs(a) @ REGISTRY.err[self._o:self._o + n])
+
+    def coefficients(self):
+        """(constant, {source_id: coefficient}) of the affine form, zero terms dropped."""
+        nz = np.nonzero(self._a)[0]
+        return self._c, {int(self._o + i): float(self._a[i]) for i in nz}
+
+    def __repr__(self):
+        return (f"<UncertainValue mean={self._c:.6g} std={self.std():.6g} "
+                f"terms={int(np.count_nonzero(self._a))} op={self._op}>")
+
+
+# ------------------------------------------------------------------------------ sources -----
+def new_source(spec, bandwidth=None, name=None, shape=None):
+    """An independent source (see ``core.source``)."""
+    if shape is not None:
+        shp = (shape,) if isinstance(shape, int) else tuple(shape)
+        n = int(np.prod(shp)) if shp else 1
+        elems = [new_source(spec, bandwidth=bandwidth, name=name) for _ in range(n)]
+        arr = np.empty(n, dtype=object)
+        arr[:] = elems
+        return UncertainArray(arr.reshape(shp))
+    src = _sources.make_source(spec, bandwidth=bandwidth, name=name)
+    sid = REGISTRY.add(src)
+    if src.heavy:
+        _HEAVY_IDS.append(sid)
+    return _new(src.mu, np.array([src.sigma]), sid, "src", (src,))
+
+
+_HEAVY_IDS: list = []    # ids of sources whose tails may be heavier than Gaussian (sorted)
+
+
+def _involves_heavy(o, n):
+    if not _HEAVY_IDS or _HEAVY_IDS[-1] < o:
+        return False
+    i = bisect.bisect_left(_HEAVY_IDS, o)
+    return i < len(_HEAVY_IDS) and _HEAVY_IDS[i] < o + n
+
+
+def _new_residual(sigma_r, what):
+    src = _sources.ResidualSource(RESIDUAL_ERR_UNIT, what)
+    return REGISTRY.add(src)
+
+
+# --------------------------------------------------------------------------- nonlinear ------
+_UNARY = {
+    "exp": np.exp, "log": np.log, "sqrt": np.sqrt, "absolute": np.abs, "square": np.square,
+    "reciprocal": lambda x: 1.0 / x, "log1p": np.log1p, "expm1": np.expm1, "exp2": np.exp2,
+    "log2": np.log2, "log10": np.log10, "sin": np.sin, "cos": np.cos, "tan": np.tan,
+    "tanh": np.tanh, "sinh": np.sinh, "cosh": np.cosh, "arctan": np.arctan, "cbrt": np.cbrt,
+}
+_DOMAIN_POS = {"log": True, "log2": True, "log10": True}
+_DOMAIN_NONNEG = {"sqrt": True}
+
+
+def unary_function(name, param=None):
+    if name == "power":
+        p = param
+        return lambda x: np.power(x, p)
+    return _UNARY[name]
+
+
+def _linearise_unary(x, name, param=None):
+    """Statistical linearisation of g(x) for a unary function g.
+
+    The exact moments E[g(v)], E[g(v)(v - mu)] and E[g(v)^2] are computed by quadrature over the
+    *exact* distribution of the affine form v (its source's quantile nodes for a single source,
+    Gauss-Hermite-type nodes for a Gaussian form, the COS density grid otherwise). The result is
+    ``E[g] + beta (v - mu) + sigma_r R`` with ``beta = Cov(g, v) / Var(v)`` and an independent
+    Gaussian residual ``R`` whose variance makes Var exact. The approximation's W1 error is
+    estimated by ``(1 + sqrt(2/pi)) sigma_r`` (a coupling bound). Non-finite moments (e.g. 1/x
+    with mass near 0) give a result whose error estimate is infinite, so ``evaluate`` falls back
+    to Monte Carlo.
+    """
+    fn = unary_function(name, param)
+    args = (x, name) if param is None else (x, name, param)
+    op = "unary"
+    a = x._a
+    n = a.shape[0]
+    if n == 0 or not a.any():
+        with np.errstate(all="ignore"):
+            val = float(fn(np.float64(x._c)))
+        return _new(val, _EMPTY, 0, op, args)
+    from . import exact as _exact
+    nodes, w = _exact.quadrature_nodes(x)
+    mu = x._c
+    var = x.var()
+    with np.errstate(all="ignore"):
+        g = fn(nodes)
+    if name in _DOMAIN_POS or name in _DOMAIN_NONNEG or name in ("reciprocal", "power"):
+        bad = ~np.isfinite(g)
+        if np.any(bad & (w > 1e-14)):
+            eg = math.nan
+        else:
+            g = np.where(bad, 0.0, g)
+            eg = None
+    else:
+        eg = None
+    with np.errstate(all="ignore"):
+        if eg is None:
+            eg = float(g @ w)
+            egv = float((g * (nodes - mu)) @ w)
+            eg2 = float((g * g) @ w)
+        else:
+            egv = eg2 = math.nan
+    finite = math.isfinite(eg) and math.isfinite(egv) and math.isfinite(eg2)
+    if not finite:
+        # no usable linearisation: constant + phantom with infinite error -> MC fallback
+        pid = REGISTRY.add(_sources.PhantomSource(math.inf, f"{name}: non-finite moments"))
+        coef, o = _append_source(a * 0.0, x._o, pid, 1.0)
+        return _new(eg if math.isfinite(eg) else 0.0, coef, o, op, args)
+    beta = egv / var if var > 0 else 0.0
+    var_g = max(eg2 - eg * eg, 0.0)
+    res_var = var_g - beta * beta * var
+    scale = max(abs(eg), math.sqrt(var_g), 1e-300)
+    if res_var <= (1e-13 * scale) ** 2:
+        return _new(eg, a * beta, x._o, op, args)
+    sid = _new_residual(math.sqrt(res_var), name)
+    coef, o = _append_source(a * beta, x._o, sid, math.sqrt(res_var))
+    return _new(eg, coef, o, op, args)
+
+
+def _mul_uncertain(x, y):
+    """Product of two uncertain values: exact second-order statistical linearisation.
+
+    With standardised independent sources (E Z = 0, E Z^2 = 1, E Z^3 = g_j, E Z^4 = 3 + k_j),
+    x = cx + X, y = cy + Y, the mean, the covariance with every source and the variance of x*y
+    are computed exactly:  E[xy] = cx cy + sum a_j b_j;  Cov(xy, Z_j) = cx b_j + cy a_j +
+    a_j b_j g_j;  E[X^2 Y^2] = (sum a^2)(sum b^2) + 2 (sum ab)^2 + sum a^2 b^2 k_j.
+    The remaining variance goes to an independent Gaussian residual source.
+    """
+    ax, ay = x._a, y._a
+    if ax.shape[0] == 0 or not ax.any():
+        out = y * x._c
+        out._op, out._args = "mul", (x, y)
+        return out
+    if ay.shape[0] == 0 or not ay.any():
+        out = x * y._c
+        out._op, out._args = "mul", (x, y)
+        return out
+    # align
+    o = min(x._o, y._o)
+    e = max(x._o + ax.shape[0], y._o + ay.shape[0])
+    A = np.zeros(e - o)
+    B = np.zeros(e - o)
+    A[x._o - o:x._o - o + ax.shape[0]] = ax
+    B[y._o - o:y._o - o + ay.shape[0]] = ay
+    var = REGISTRY.var[o:e]
+    g3 = REGISTRY.k3[o:e]
+    k4 = REGISTRY.k4[o:e]
+    cx, cy = x._c, y._c
+    AB = A * B * var
+    sab = float(AB.sum())
+    saa = float((A * A) @ var)
+    sbb = float((B * B) @ var)
+    mean = cx * cy + sab
+    beta = cx * B + cy * A + A * B * g3
+    ex2y = float((A * A * B) @ g3)
+    exy2 = float((A * B * B) @ g3)
+    ex2y2 = saa * sbb + 2 * sab * sab + float((AB * A * B) @ k4)
+    second = (cx * cy) ** 2 + cx * cx * sbb + cy * cy * saa + ex2y2 + 4 * cx * cy * sab \
+        + 2 * cx * exy2 + 2 * cy * ex2y
+    var_xy = max(second - mean * mean, 0.0)
+    lin_var = float((beta * beta) @ var)
+    res_var = var_xy - lin_var
+    scale = max(abs(mean), math.sqrt(var_xy), 1e-300)
+    if res_var <= (1e-13 * scale) ** 2:
+        return _new(mean, beta, o, "mul", (x, y))
+    sid = _new_residual(math.sqrt(res_var), "product")
+    coef, o2 = _append_source(beta, o, sid, math.sqrt(res_var))
+    return _new(mean, coef, o2, "mul", (x, y))
+
+
+def _div_uncertain(x, y):
+    """x / y = x * (1/y): reciprocal linearised (see _linearise_unary), then the product."""
+    ay = y._a
+    if ay.shape[0] == 0 or not ay.any():
+        if y._c == 0:
+            raise ZeroDivisionError("division by an uncertain value that is exactly 0")
+        out = x * (1.0 / y._c)
+        out._op, out._args = "div", (x, y)
+        return out
+    r = _linearise_unary(y, "reciprocal")
+    out = _mul_uncertain(x, r) if type(x) is UncertainValue else r * x
+    out._op, out._args = "div", (x, y)
+    return out
+
+
+def _gauss_excess(z):
+    """E[(Z - z)+] for a standard normal Z."""
+    if z > 38:
+        return 0.0
+    return math.exp(-0.5 * z * z) / 2.5066282746310002 - z * 0.5 * math.erfc(z / 1.4142135623730951)
+
+
+def _clip(x, lo, hi):
+    """np.clip of an uncertain value.
+
+    * ``evaluate`` of the clipped value (or of a scalar affine map of it) gives its exact
+      distribution: the affine form's continuous part between the bounds plus the masses
+      F(lo) at lo and 1 - F(hi) at hi.
+    * For further propagation the clip is statistically linearised. Fast path: when the
+      expected excess E|clip(v) - v| is below ``CLIP_SKIP_REL * std(v)`` (Gaussian tail
+      approximation; for forms involving heavy-tailed sources it is computed from the exact
+      distribution instead) the clip is the identity plus a zero-variance *phantom* source that
+      carries that excess as its error. Otherwise alpha, beta and the residual variance come from
+      the exact distribution of v (quadrature), as for smooth unary functions.
+    """
+    if type(x) is not UncertainValue:
+        raise TypeError("clip: expected an uncertain value")
+    lo_f = -_INF if lo is None else _check_const(lo, "clip lower bound")
+    hi_f = _INF if hi is None else _check_const(hi, "clip upper bound")
+    if lo_f > hi_f:
+        raise ValueError(f"clip: lower bound {lo_f} is above upper bound {hi_f}")
+    args = (x, lo_f, hi_f)
+    a = x._a
+    n = a.shape[0]
+    c = x._c
+    if n == 0:
+        return _new(min(max(c, lo_f), hi_f), _EMPTY, 0, "clip", args)
+    o = x._o
+    var = float((a * a) @ REGISTRY.var[o:o + n])
+    if var <= 0.0:
+        val = min(max(c, lo_f), hi_f)
+        return _new(val, a * (1.0 if lo_f < c < hi_f else 0.0), o, "clip", args)
+    sd = math.sqrt(var)
+    zl = (c - lo_f) / sd
+    zh = (hi_f - c) / sd
+    heavy = _involves_heavy(o, n)
+    if not heavy:
+        excess = _gauss_excess(zl) + _gauss_excess(zh)
+        if excess <= CLIP_SKIP_REL:
+            pid = REGISTRY.add_phantom(excess * sd)
+            r = np.zeros(pid + 1 - o)
+            r[:n] = a
+            r[-1] = 1.0
+            return _new(c, r, o, "clip", args)
+    from . import exact as _exact
+    nodes, w = _exact.quadrature_nodes(x)
+    excess_exact = float(((np.maximum(lo_f - nodes, 0.0) + np.maximum(nodes - hi_f, 0.0))) @ w)
+    if excess_exact <= CLIP_SKIP_REL * sd:
+        pid = REGISTRY.add_phantom(excess_exact)
+        coef, o2 = _append_source(a, o, pid, 1.0)
+        return _new(c, coef, o2, "clip", args)
+    g = np.clip(nodes, lo_f, hi_f)
+    eg = float(g @ w)
+    egv = float((g * (nodes - c)) @ w)
+    eg2 = float((g * g) @ w)
+    beta = egv / var
+    var_g = max(eg2 - eg * eg, 0.0)
+    res_var = var_g - beta * beta * var
+    if res_var <= (1e-13 * max(abs(eg), math.sqrt(var_g), 1e-300)) ** 2:
+        return _new(eg, a * beta, o, "clip", args)
+    sid = _new_residual(math.sqrt(res_var), "clip")
+    coef, o2 = _append_source(a * beta, o, sid, math.sqrt(res_var))
+    return _new(eg, coef, o2, "clip", args)
+
+
+def _maximum(x, y):
+    kx, ky = _as_operand(x), _as_operand(y)
+    if kx == 0 and ky == 0:
+        return y + _clip(x - y, 0.0, None)
+    if kx == 0:
+        return _clip(x, y, None)
+    return _clip(y, x, None)
+
+
+def _minimum(x, y):
+    kx, ky = _as_operand(x), _as_operand(y)
+    if kx == 0 and ky == 0:
+        return y + _clip(x - y, None, 0.0)
+    if kx == 0:
+        return _clip(x, None, y)
+    return _clip(y, None, x)
+
+
+_BINARY = {
+    "add": lambda x, y: x + y, "subtract": lambda x, y: x - y, "multiply": lambda x, y: x * y,
+    "true_divide": lambda x, y: x / y, "divide": lambda x, y: x / y,
+    "power": lambda x, y: x ** y, "maximum": _maximum, "minimum": _minimum,
+    "fmax": _maximum, "fmin": _minimum,
+}
+
+
+def _scalar_ufunc(ufunc, inputs):
+    name = ufunc.__name__
+    if name == "clip" and len(inputs) == 3:
+        x, lo, hi = inputs
+        if type(x) is not UncertainValue:
+            raise TypeError("np.clip with uncertain bounds is not supported; clip an uncertain "
+                            "value between constant bounds")
+        lo = None if lo is None else lo
+        return _clip(x, lo, hi)
+    if len(inputs) == 1:
+        x = inputs[0]
+        if name == "negative":
+            return -x
+        if name == "positive":
+            return x
+        if name in _UNARY:
+            return _linearise_unary(x, name)
+        raise TypeError(f"np.{name} is not supported on uncertain values")
+    if len(inputs) == 2:
+        x, y = inputs
+        if name in _BINARY:
+            if name in ("maximum", "minimum", "fmax", "fmin"):
+                return _BINARY[name](x, y)
+            # numpy scalars -> floats so that the fast paths apply
+            if not isinstance(x, UncertainValue):
+                x = _check_const(x)
+            if not isinstance(y, UncertainValue):
+                y = _check_const(y)
+            return _BINARY[name](x, y)
+        raise TypeError(f"np.{name} is not supported on uncertain values")
+    raise TypeError(f"np.{name} is not supported on uncertain values")
+
+
+# ------------------------------------------------------------------------------ arrays ------
+class UncertainArray:
+    """A numpy-shaped array of uncertain values (an object ndarray of :class:`UncertainValue`
+    and plain floats). Supports shape, indexing, iteration, ``+ - * / **`` and ufuncs
+    (elementwise, broadcasting) and ``@`` with constant matrices (both sides)."""
+    __array_priority__ = 1001
+
+    def __init__(self, data):
+        arr = np.asarray(data, dtype=object) if not isinstance(data, np.ndarray) else data
+        if arr.dtype != object:
+            arr = arr.astype(object)
+        self._data = arr
+
+    @property
+    def shape(self):
+        return self._data.shape
+
+    @property
+    def ndim(self):
+        return self._data.ndim
+
+    @property
+    def size(self):
+        return self._data.size
+
+    def __len__(self):
+        return len(self._data)
+
+    def __iter__(self):
+        for i in range(len(self._data)):
+            yield self[i]
+
+    def __getitem__(self, idx):
+        r = self._data[idx]
+        if isinstance(r, np.ndarray):
+            return UncertainArray(r)
+        return r
+
+    def tolist(self):
+        return self._data.tolist()
+
+    def as_object_array(self):
+        return self._data
+
+    def reshape(self, *shape):
+        return UncertainArray(self._data.reshape(*shape))
+
+    @property
+    def T(self):
+        return UncertainArray(self._data.T)
+
+    def sum(self, axis=None):
+        r = self._data.sum(axis=axis)
+        return UncertainArray(r) if isinstance(r, np.ndarray) else r
+
+    def mean(self, axis=None):
+        """Mean of the elements (an uncertain value), NOT a statistic: use uq.evaluate."""
+        r = self.sum(axis=axis)
+        n = self._data.size if axis is None else self._data.shape[axis]
+        return r / n
+
+    @staticmethod
+    def _unwrap(x):
+        if isinstance(x, UncertainArray):
+            return x._data
+        if isinstance(x, UncertainValue):
+            a = np.empty((), dtype=object)
+            a[()] = x
+            return a
+        return x
+
+    @staticmethod
+    def _apply_ufunc(ufunc, inputs):
+        name = ufunc.__name__
+        if name == "matmul":
+            x, y = (UncertainArray._unwrap(v) for v in inputs)
+            x = np.asarray(x)
+            y = np.asarray(y)
+            for v in (x, y):
+                if v.dtype != object and not np.all(np.isfinite(v)):
+                    raise ValueError("matmul: constant matrix must be finite")
+            r = _obj_matmul(x, y)
+            return UncertainArray(r) if isinstance(r, np.ndarray) and r.ndim else (
+                r[()] if isinstance(r, np.ndarray) else r)
+        arrs = [np.asarray(UncertainArray._unwrap(v), dtype=object) if isinstance(
+            v, (UncertainArray, UncertainValue, np.ndarray)) else v for v in inputs]
+        shapes = [np.shape(v) for v in arrs]
+        shape = np.broadcast_shapes(*shapes)
+        bs = [np.broadcast_to(np.asarray(v, dtype=object), shape) for v in arrs]
+        out = np.empty(shape, dtype=object)
+        for idx in np.ndindex(*shape):
+            elems = [b[idx] for b in bs]
+            if any(isinstance(e, UncertainValue) for e in elems):
+                out[idx] = _scalar_ufunc(ufunc, elems)
+            else:
+                out[idx] = ufunc(*[float(e) if e is not None else None for e in elems])
+        return UncertainArray(out)
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        if method != "__call__":
+            return NotImplemented
+        out = kwargs.pop("out", None)
+        if out is not None and not (isinstance(out, tuple) and all(o is None for o in out)):
+            raise TypeError(f"np.{ufunc.__name__}: out= is not supported for uncertain values")
+        return UncertainArray._apply_ufunc(ufunc, inputs)
+
+    def clip(self, lo=None, hi=None, out=None, **kwargs):
+        if out is not None:
+            raise TypeError("np.clip: out= is not supported for uncertain values")
+        lo_a = np.broadcast_to(np.asarray(lo if lo is not None else -np.inf, dtype=float),
+                               self.shape)
+        hi_a = np.broadcast_to(np.asarray(hi if hi is not None else np.inf, dtype=float),
+                               self.shape)
+        out_arr = np.empty(self.shape, dtype=object)
+        for idx in np.ndindex(*self.shape):
+            e = self._data[idx]
+            lo_v = None if not np.isfinite(lo_a[idx]) else float(lo_a[idx])
+            hi_v = None if not np.isfinite(hi_a[idx]) else float(hi_a[idx])
+            if isinstance(e, UncertainValue):
+                out_arr[idx] = _clip(e, lo_v, hi_v)
+            else:
+                out_arr[idx] = float(np.clip(e, lo_a[idx], hi_a[idx]))
+        return UncertainArray(out_arr)
+
+    def _bin(self, other, ufunc, reflected=False):
+        return ufunc(other, self) if reflected else ufunc(self, other)
+
+    def __add__(self, o): return UncertainArray._apply_ufunc(np.add, (self, o))
+    def __radd__(self, o): return UncertainArray._apply_ufunc(np.add, (o, self))
+    def __sub__(self, o): return UncertainArray._apply_ufunc(np.subtract, (self, o))
+    def __rsub__(self, o): return UncertainArray._apply_ufunc(np.subtract, (o, self))
+    def __mul__(self, o): return UncertainArray._apply_ufunc(np.multiply, (self, o))
+    def __rmul__(self, o): return UncertainArray._apply_ufunc(np.multiply, (o, self))
+    def __truediv__(self, o): return UncertainArray._apply_ufunc(np.true_divide, (self, o))
+    def __rtruediv__(self, o): return UncertainArray._apply_ufunc(np.true_divide, (o, self))
+    def __pow__(self, o): return UncertainArray._apply_ufunc(np.power, (self, o))
+    def __neg__(self): return UncertainArray._apply_ufunc(np.negative, (self,))
+    def __pos__(self): return self
+    def __matmul__(self, o): return UncertainArray._apply_ufunc(np.matmul, (self, o))
+    def __rmatmul__(self, o): return UncertainArray._apply_ufunc(np.matmul, (o, self))
+
+    def __bool__(self):
+        raise TypeError(_BOOL_MSG)
+
+    def _cmp(self, other):
+        raise TypeError("comparing uncertain values is not defined: " + _BOOL_MSG)
+
+    __lt__ = __le__ = __gt__ = __ge__ = __eq__ = __ne__ = _cmp
+    __hash__ = object.__hash__
+
+    def means(self):
+        return np.vectorize(lambda e: e.mean() if isinstance(e, UncertainValue) else float(e),
+                            otypes=[float])(self._data)
+
+    def stds(self):
+        return np.vectorize(lambda e: e.std() if isinstance(e, UncertainValue) else 0.0,
+                            otypes=[float])(self._data)
+
+    def cov(self):
+        """Covariance matrix of a 1-D array of uncertain values (exact for the affine forms)."""
+        flat = self._data.reshape(-1)
+        vals = [e for e in flat]
+        n = len(vals)
+        los = [e._o for e in vals if isinstance(e, UncertainValue) and e._a.shape[0]]
+        if not los:
+            return np.zeros((n, n))
+        o = min(los)
+        e_ = max(e._o + e._a.shape[0] for e in vals if isinstance(e, UncertainValue)
+                 and e._a.shape[0])
+        M = np.zeros((n, e_ - o))
+        for i, v in enumerate(vals):
+            if isinstance(v, UncertainValue) and v._a.shape[0]:
+                M[i, v._o - o:v._o - o + v._a.shape[0]] = v._a
+        return (M * REGISTRY.var[o:e_]) @ M.T
+
+    def __repr__(self):
+        return f"<UncertainArray shape={self.shape}>"
+
+
+def _obj_matmul(x, y):
+    """Matrix product where one side holds uncertain values: sums of scalar products."""
+    x = np.asarray(x, dtype=object)
+    y = np.asarray(y, dtype=object)
+    vec_x = x.ndim == 1
+    vec_y = y.ndim == 1
+    X = x.reshape(1, -1) if vec_x else x
+    Y = y.reshape(-1, 1) if vec_y else y
+    if X.ndim != 2 or Y.ndim != 2 or X.shape[1] != Y.shape[0]:
+        raise ValueError(f"matmul: shapes {x.shape} and {y.shape} are not aligned")
+    out = np.empty((X.shape[0], Y.shape[1]), dtype=object)
+    for i in range(X.shape[0]):
+        for j in range(Y.shape[1]):
+            acc = 0.0
+            first = True
+            for k in range(X.shape[1]):
+                xi, yk = X[i, k], Y[k, j]
+                if not isinstance(xi, UncertainValue):
+                    xi = float(xi)
+                    if xi == 0.0:
+                        continue
+                if not isinstance(yk, UncertainValue):
+                    yk = float(yk)
+                    if yk == 0.0:
+                        continue
+                term = xi * yk
+                acc = term if first else acc + term
+                first = False
+            out[i, j] = acc
+    if vec_x and vec_y:
+        return out[0, 0]
+    if vec_x:
+        return out[0]
+    if vec_y:
+        return out[:, 0]
+    return out

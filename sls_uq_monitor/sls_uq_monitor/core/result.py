@@ -1,0 +1,835 @@
+"""Distribution results returned by ``evaluate`` and the 1-Wasserstein distance between them.
+
+All results share one interface: ``mean() std() var() skewness() kurtosis()`` (Pearson: 3 for a
+Gaussian), ``mode() quantile(q) cdf(x) pdf(x) interval(p) sample(n, rng) histogram(bins)`` and
+the attributes ``method`` (how it was computed) and ``error_estimate`` (estimated W1 error, or
+None when the method gives none). ``info`` holds method-specific details (clipped masses,
+number of COS terms, approximation steps, ...).
+
+Kinds: :class:`PointMass`, :class:`NormalDist`, :class:`AffineSourceDist` (an affine map of one
+source, exact through scipy), :class:`CosDist` (Fourier-cosine recovery of a density from its
+characteristic function), :class:`AffineMapDist`, :class:`ClippedDist` (continuous part plus
+point masses at the bounds), :class:`MonotoneDist` (exp/log/sqrt/... of a distribution),
+:class:`FoldedDist` (abs), :class:`DiracMixture` (TTR atoms) and :class:`SampleDist` (MC).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import fft as _fft
+from scipy import special, stats
+
+_SQRT2PI = math.sqrt(2 * math.pi)
+
+
+def _rng(rng):
+    if isinstance(rng, np.random.Generator):
+        return rng
+    return np.random.default_rng(rng)
+
+
+def _check_n(n):
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"sample: n must be a non-negative integer, got {n!r}")
+    return int(n)
+
+
+def _check_q(q):
+    qa = np.asarray(q, dtype=float)
+    if np.any(~np.isfinite(qa)) or np.any((qa < 0) | (qa > 1)):
+        raise ValueError(f"quantile: q must lie in [0, 1], got {q!r}")
+    return qa
+
+
+def _moments_from_nodes(x, w):
+    m = float(w @ x)
+    d = x - m
+    d2 = d * d
+    v = float(w @ d2)
+    if v <= 0:
+        return m, 0.0, math.nan, math.nan
+    s = float(w @ (d2 * d)) / v ** 1.5
+    k = float(w @ (d2 * d2)) / (v * v)
+    return m, v, s, k
+
+
+class Distribution:
+    """Common interface (see module docstring)."""
+    method = None
+    error_estimate = None
+    is_discrete = False
+
+    def __init__(self):
+        self.info = {}
+        self._mom = None
+
+    # ---- to provide: cdf, pdf, quantile, bounds, _quad (nodes for smooth integrals) ----------
+    def cdf_left(self, x):
+        return self.cdf(x)
+
+    def jumps(self):
+        return np.zeros(0)
+
+    def _moments(self):
+        if self._mom is None:
+            x, w = self._quad()
+            self._mom = _moments_from_nodes(np.asarray(x, float), np.asarray(w, float))
+        return self._mom
+
+    def mean(self):
+        return self._moments()[0]
+
+    def var(self):
+        return self._moments()[1]
+
+    def std(self):
+        return math.sqrt(max(self.var(), 0.0))
+
+    def skewness(self):
+        return self._moments()[2]
+
+    def kurtosis(self):
+        """Pearson kurtosis (3 for a Gaussian, 1.8 for a uniform)."""
+        return self._moments()[3]
+
+    def cumulants(self):
+        m, v, s, k = self._moments()
+        return (m, v, s * v ** 1.5, (k - 3.0) * v * v)
+
+    def interval(self, p):
+        p = float(p)
+        if not 0 < p < 1:
+            raise ValueError(f"interval: p must lie in (0, 1), got {p!r}")
+        return (float(self.quantile((1 - p) / 2)), float(self.quantile((1 + p) / 2)))
+
+    def median(self):
+        return float(self.quantile(0.5))
+
+    def sample(self, n, rng=None):
+        n = _check_n(n)
+        return np.asarray(self.quantile(_rng(rng).random(n)), dtype=float)
+
+    def histogram(self, bins=50, range=None):
+        """(density, edges) like ``np.histogram(..., density=True)`` of an infinite sample."""
+        if np.ndim(bins) == 0:
+            nb = int(bins)
+            if nb < 1:
+                raise ValueError(f"histogram: bins must be >= 1, got {bins!r}")
+            lo, hi = range if range is not None else (float(self.quantile(1e-6)),
+                                                      float(self.quantile(1 - 1e-6)))
+            if hi <= lo:
+                hi = lo + 1e-12 + abs(lo) * 1e-12
+            edges = np.linspace(lo, hi, nb + 1)
+        else:
+            edges = np.asarray(bins, dtype=float)
+        F = np.asarray(self.cdf(edges), dtype=float)
+        F[0] = self.cdf_left(edges[0])
+        mass = np.diff(F)
+        total = F[-1] - F[0]
+        dens = mass / np.diff(edges) / (total if total > 0 else 1.0)
+        return dens, edges
+
+    def mode(self):
+        lo, hi = self.bounds()
+        if not hi > lo:
+            return float(lo)
+        xs = np.linspace(lo, hi, 8193)
+        f = np.asarray(self.pdf(xs), dtype=float)
+        i = int(np.argmax(f))
+        if 0 < i < xs.size - 1:
+            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
+            den = y0 - 2 * y1 + y2
+            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
+            return float(xs[i] + off * (xs[1] - xs[0]))
+        return float(xs[i])
+
+    def _invert(self, q):
+        """Generic vectorised bisection of the cdf."""
+        q = np.asarray(q, dtype=float)
+        lo, hi = self.bounds()
+        a = np.full(q.shape, lo, dtype=float)
+        b = np.full(q.shape, hi, dtype=float)
+        for _ in range(64):
+            m = 0.5 * (a + b)
+            below = np.asarray(self.cdf(m)) < q
+            a = np.where(below, m, a)
+            b = np.where(below, b, m)
+        return b
+
+    def __repr__(self):
+        return (f"<{type(self).__name__} method={self.method} mean={self.mean():.6g} "
+                f"std={self.std():.6g}>")
+
+
+class PointMass(Distribution):
+    is_discrete = True
+
+    def __init__(self, c):
+        super().__init__()
+        self.c = float(c)
+        self._mom = (self.c, 0.0, math.nan, math.nan)
+
+    def cdf(self, x):
+        return (np.asarray(x, dtype=float) >= self.c).astype(float)
+
+    def cdf_left(self, x):
+        return (np.asarray(x, dtype=float) > self.c).astype(float)
+
+    def pdf(self, x):
+        return np.zeros(np.shape(x))
+
+    def quantile(self, q):
+        qa = _check_q(q)
+        return np.full(qa.shape, self.c) if qa.ndim else self.c
+
+    def bounds(self):
+        return (self.c, self.c)
+
+    def jumps(self):
+        return np.array([self.c])
+
+    def atoms(self):
+        return np.array([self.c]), np.array([1.0])
+
+    def mode(self):
+        return self.c
+
+    def _quad(self):
+        return np.array([self.c]), np.array([1.0])
+
+
+class NormalDist(Distribution):
+    def __init__(self, mu, sigma):
+        super().__init__()
+        self.mu = float(mu)
+        self.sigma = float(sigma)
+        self._mom = (self.mu, self.sigma ** 2, 0.0, 3.0)
+
+    def cdf(self, x):
+        return special.ndtr((np.asarray(x, dtype=float) - self.mu) / self.sigma)
+
+    def pdf(self, x):
+        z = (np.asarray(x, dtype=float) - self.mu) / self.sigma
+        return np.exp(-0.5 * z * z) / (_SQRT2PI * self.sigma)
+
+    def quantile(self, q):
+        return self.mu + self.sigma * special.ndtri(_check_q(q))
+
+    def bounds(self):
+        return (self.mu - 12 * self.sigma, self.mu + 12 * self.sigma)
+
+    def mode(self):
+        return self.mu
+
+    def _quad(self):
+        z = np.linspace(-9, 9, 2001)
+        w = np.exp(-0.5 * z * z)
+        return self.mu + self.sigma * z, w / w.sum()
+
+
+class AffineSourceDist(Distribution):
+    """c + a * Z for one standardised source Z: exact (scipy's cdf/pdf/ppf)."""
+
+    def __init__(self, src, c, a, cumulants):
+        super().__init__()
+        self.src = src
+        self.c = float(c)
+        self.a = float(a)
+        k1, k2, k3, k4 = cumulants
+        self._mom = (k1, k2, k3 / k2 ** 1.5, 3.0 + k4 / (k2 * k2))
+        self._empirical = getattr(src, "kind", "") == "empirical"
+        self._dist = getattr(src, "dist", None)
+        if self._dist is None and not self._empirical:
+            self._dist = stats.norm()
+            self._mu, self._sig = 0.0, 1.0
+        else:
+            self._mu, self._sig = getattr(src, "mu", 0.0), getattr(src, "sigma", 1.0)
+
+    def _z(self, x):
+        return (np.asarray(x, dtype=float) - self.c) / self.a
+
+    def _zcdf(self, z):
+        if self._empirical:
+            return self.src.cdf(z)
+        return self._dist.cdf(self._mu + self._sig * z) if self._dist is not None else \
+            special.ndtr(z)
+
+    def _zpdf(self, z):
+        if self._empirical:
+            d = np.subtract.outer(np.asarray(z, float), self.src.points) / self.src.h
+            return (np.exp(-0.5 * d * d) / (_SQRT2PI * self.src.h)).mean(axis=-1)
+        return self._sig * self._dist.pdf(self._mu + self._sig * z)
+
+    def _zppf(self, q):
+        if self._empirical:
+            return self.src.ppf_z(special.ndtri(q))
+        return (self._dist.ppf(q) - self._mu) / self._sig
+
+    def cdf(self, x):
+        z = self._z(x)
+        return self._zcdf(z) if self.a > 0 else 1.0 - self._zcdf(z)
+
+    def pdf(self, x):
+        return self._zpdf(self._z(x)) / abs(self.a)
+
+    def quantile(self, q):
+        q = _check_q(q)
+        return self.c + self.a * self._zppf(q if self.a > 0 else 1.0 - q)
+
+    def bounds(self):
+        lo, hi = self.src.lo, self.src.hi
+        if not math.isfinite(lo):
+            lo = float(self._zppf(1e-14))
+        if not math.isfinite(hi):
+            hi = float(self._zppf(1 - 1e-14))
+        e = sorted((self.c + self.a * lo, self.c + self.a * hi))
+        return (e[0], e[1])
+
+    def _quad(self):
+        x, w = self.src.nodes()
+        return self.c + self.a * x, w
+
+    def mode(self):
+        if getattr(self.src, "kind", "") in ("norm", "residual"):
+            return self.c
+        if self._dist is not None and getattr(self.src, "family", "") == "uniform":
+            return self.c   # any point of the support is a mode; report the centre
+        return super().mode()
+
+
+def _hermite(x0, h, y, dy, x):
+    pos = (x - x0) / h
+    n = y.shape[0]
+    i = np.clip(np.floor(pos).astype(np.int64), 0, n - 2)
+    t = pos - i
+    t2 = t * t
+    t3 = t2 * t
+    return ((2 * t3 - 3 * t2 + 1) * y[i] + (t3 - 2 * t2 + t) * h * dy[i]
+            + (-2 * t3 + 3 * t2) * y[i + 1] + (t3 - t2) * h * dy[i + 1])
+
+
+class CosDist(Distribution):
+    """Density recovered by the COS method on [a, b] from cosine coefficients ``Fk``.
+
+    Exact cumulants are supplied (the affine form's); cdf, pdf and quantiles come from the
+    series, tabulated on a uniform grid by fast cosine/sine transforms and evaluated in between
+    by cubic Hermite interpolation with the exact derivative.
+    """
+
+    def __init__(self, a, b, Fk, cumulants):
+        super().__init__()
+        self.a = float(a)
+        self.b = float(b)
+        self.Fk = np.asarray(Fk, dtype=float)
+        k1, k2, k3, k4 = cumulants
+        self._mom = (k1, k2, k3 / k2 ** 1.5 if k2 > 0 else 0.0,
+                     3.0 + k4 / (k2 * k2) if k2 > 0 else 3.0)
+        self._tab = None
+
+    def _table(self):
+        if self._tab is None:
+            K = self.Fk.size
+            M = 4096
+            while M < 8 * K:
+                M *= 2
+            L = self.b - self.a
+            X = np.zeros(M + 1)
+            X[:K] = 0.5 * self.Fk
+            f = _fft.dct(X, type=1)
+            k = np.arange(1, K, dtype=float)
+            S = np.zeros(M - 1)
+            S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
+            Fint = _fft.dst(S, type=1)
+            S2 = np.zeros(M - 1)
+            S2[:K - 1] = -0.5 * self.Fk[1:] * (k * math.pi / L)
+            fp = np.concatenate(([0.0], _fft.dst(S2, type=1), [0.0]))
+            x = np.linspace(self.a, self.b, M + 1)
+            F = np.empty(M + 1)
+            F[0] = 0.0
+            F[-1] = 1.0
+            F[1:-1] = 0.5 * self.Fk[0] * (x[1:-1] - self.a) + Fint
+            F = np.maximum.accumulate(np.clip(F, 0.0, 1.0))
+            self._tab = (x, F, f, fp, L / M)
+        return self._tab
+
+    def cdf(self, x):
+        xg, F, f, _, h = self._table()
+        x = np.asarray(x, dtype=float)
+        v = np.clip(_hermite(self.a, h, F, f, x), 0.0, 1.0)
+        return np.where(x <= self.a, 0.0, np.where(x >= self.b, 1.0, v))
+
+    def pdf(self, x):
+        xg, F, f, fp, h = self._table()
+        x = np.asarray(x, dtype=float)
+        v = np.maximum(_hermite(self.a, h, f, fp, x), 0.0)
+        return np.where((x < self.a) | (x > self.b), 0.0, v)
+
+    def quantile(self, q):
+        q = _check_q(q)
+        xg, F, f, _, h = self._table()
+        x = np.interp(q, F, xg)
+        # Newton refinement inside the bracketing cell
+        i = np.clip(np.searchsorted(F, q), 1, F.size - 1)
+        lo = xg[i - 1]
+        hi = xg[i]
+        for _ in range(3):
+            Fx = self.cdf(x)
+            fx = self.pdf(x)
+            step = np.where(fx > 1e-300, (Fx - q) / np.maximum(fx, 1e-300), 0.0)
+            x = np.clip(x - step, lo, hi)
+        return x
+
+    def bounds(self):
+        return (self.a, self.b)
+
+    def mode(self):
+        xg, F, f, _, h = self._table()
+        i = int(np.argmax(f))
+        if 0 < i < f.size - 1:
+            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
+            den = y0 - 2 * y1 + y2
+            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
+            return float(xg[i] + off * h)
+        return float(xg[i])
+
+    def _quad(self):
+        xg, F, f, _, h = self._table()
+        w = np.maximum(f, 0.0) * h
+        w[0] *= 0.5
+        w[-1] *= 0.5
+        return xg, w / w.sum()
+
+
+class AffineMapDist(Distribution):
+    """s * X + t for a distribution X (s != 0)."""
+
+    def __init__(self, base, s, t):
+        super().__init__()
+        self.base, self.s, self.t = base, float(s), float(t)
+        self.is_discrete = base.is_discrete
+
+    def _inv(self, y):
+        return (np.asarray(y, dtype=float) - self.t) / self.s
+
+    def cdf(self, y):
+        return self.base.cdf(self._inv(y)) if self.s > 0 else 1.0 - self.base.cdf_left(self._inv(y))
+
+    def cdf_left(self, y):
+        return self.base.cdf_left(self._inv(y)) if self.s > 0 else 1.0 - self.base.cdf(self._inv(y))
+
+    def pdf(self, y):
+        return self.base.pdf(self._inv(y)) / abs(self.s)
+
+    def quantile(self, q):
+        q = _check_q(q)
+        return self.t + self.s * self.base.quantile(q if self.s > 0 else 1.0 - q)
+
+    def bounds(self):
+        lo, hi = self.base.bounds()
+        e = sorted((self.t + self.s * lo, self.t + self.s * hi))
+        return (e[0], e[1])
+
+    def jumps(self):
+        return self.t + self.s * self.base.jumps()
+
+    def mode(self):
+        return self.t + self.s * self.base.mode()
+
+    def _quad(self):
+        x, w = self.base._quad()
+        return self.t + self.s * x, w
+
+    def __getattr__(self, name):
+        if name in ("mass_lo", "mass_hi", "clip_bounds"):
+            v = getattr(self.base, name)
+            if name == "clip_bounds":
+                return tuple(sorted(self.t + self.s * b for b in v))
+            return v
+        raise AttributeError(name)
+
+
+class ClippedDist(Distribution):
+    """clip(V, lo, hi): V's continuous part on (lo, hi) plus point masses F(lo) at lo and
+    1 - F(hi-) at hi (``mass_lo``, ``mass_hi``). ``pdf`` is the density of the continuous part
+    (the atoms are reported separately by ``atoms()``)."""
+
+    def __init__(self, base, lo, hi):
+        super().__init__()
+        self.base = base
+        self.lo = float(lo)
+        self.hi = float(hi)
+        self.mass_lo = float(base.cdf(self.lo)) if math.isfinite(self.lo) else 0.0
+        self.mass_hi = float(1.0 - base.cdf_left(self.hi)) if math.isfinite(self.hi) else 0.0
+        self.clip_bounds = (self.lo, self.hi)
+
+    def cdf(self, y):
+        y = np.asarray(y, dtype=float)
+        return np.where(y < self.lo, 0.0, np.where(y >= self.hi, 1.0, self.base.cdf(y)))
+
+    def cdf_left(self, y):
+        y = np.asarray(y, dtype=float)
+        return np.where(y <= self.lo, 0.0, np.where(y > self.hi, 1.0, self.base.cdf_left(y)))
+
+    def pdf(self, y):
+        y = np.asarray(y, dtype=float)
+        return np.where((y > self.lo) & (y < self.hi), self.base.pdf(y), 0.0)
+
+    def quantile(self, q):
+        return np.clip(self.base.quantile(_check_q(q)), self.lo, self.hi)
+
+    def bounds(self):
+        lo, hi = self.base.bounds()
+        return (min(max(lo, self.lo), self.hi), max(min(hi, self.hi), self.lo))
+
+    def jumps(self):
+        j = []
+        if self.mass_lo > 0:
+            j.append(self.lo)
+        if self.mass_hi > 0:
+            j.append(self.hi)
+        return np.array(j)
+
+    def atoms(self):
+        j, m = [], []
+        if self.mass_lo > 0:
+            j.append(self.lo)
+            m.append(self.mass_lo)
+        if self.mass_hi > 0:
+            j.append(self.hi)
+            m.append(self.mass_hi)
+        return np.array(j), np.array(m)
+
+    def _quad(self):
+        x, w = self.base._quad()
+        return np.clip(x, self.lo, self.hi), w
+
+    def _moments(self):
+        if self._mom is None:
+            x, w = self.base._quad()
+            inside = (x > self.lo) & (x < self.hi)
+            wi = np.where(inside, w, 0.0)
+            cont = float(wi.sum())
+            # exact masses at the bounds, continuous part from the quadrature
+            tot = cont + self.mass_lo + self.mass_hi
+            xs = np.concatenate((x[inside], [self.lo, self.hi]))
+            ws = np.concatenate((wi[inside] * ((1.0 - self.mass_lo - self.mass_hi) /
+                                                cont if cont > 0 else 0.0),
+                                 [self.mass_lo, self.mass_hi]))
+            ok = np.isfinite(xs)
+            del tot
+            self._mom = _moments_from_nodes(xs[ok], ws[ok] / ws[ok].sum())
+        return self._mom
+
+    def mode(self):
+        lo, hi = self.bounds()
+        m = self.base.mode()
+        m = min(max(m, self.lo), self.hi)
+        # an atom is the mode when it holds more mass than a 0.1-std bin around the density peak
+        width = 0.1 * max(self.base.std(), 1e-300)
+        peak = float(self.base.cdf(m + width / 2) - self.base.cdf(m - width / 2))
+        best, best_mass = m, peak
+        for loc, mass in ((self.lo, self.mass_lo), (self.hi, self.mass_hi)):
+            if mass > best_mass:
+                best, best_mass = loc, mass
+        return float(best)
+
+
+_MONO = {
+    # name: (g, ginv, d ginv/dy, domain lo of x, increasing)
+    "exp": (np.exp, np.log, lambda y: 1.0 / y, -np.inf),
+    "log": (np.log, np.exp, np.exp, 0.0),
+    "sqrt": (np.sqrt, np.square, lambda y: 2.0 * y, 0.0),
+    "log10": (np.log10, lambda y: 10.0 ** y, lambda y: math.log(10.0) * 10.0 ** y, 0.0),
+    "log2": (np.log2, np.exp2, lambda y: math.log(2.0) * np.exp2(y), 0.0),
+    "log1p": (np.log1p, np.expm1, np.exp, -1.0),
+    "expm1": (np.expm1, np.log1p, lambda y: 1.0 / (1.0 + y), -np.inf),
+    "cbrt": (np.cbrt, lambda y: y ** 3, lambda y: 3.0 * y * y, -np.inf),
+    "arctan": (np.arctan, np.tan, lambda y: 1.0 / np.cos(y) ** 2, -np.inf),
+    "tanh": (np.tanh, np.arctanh, lambda y: 1.0 / (1.0 - y * y), -np.inf),
+    "sinh": (np.sinh, np.arcsinh, lambda y: 1.0 / np.sqrt(1.0 + y * y), -np.inf),
+}
+
+
+class MonotoneDist(Distribution):
+    """g(X) for a strictly increasing function g (exact change of variables)."""
+
+    def __init__(self, base, name):
+        super().__init__()
+        self.base = base
+        self.name = name
+        self.g, self.ginv, self.dginv, self.dom = _MONO[name]
+
+    def _x(self, y):
+        y = np.asarray(y, dtype=float)
+        with np.errstate(all="ignore"):
+            x = self.ginv(y)
+        lo_y, hi_y = self._range()
+        x = np.where(y <= lo_y, -np.inf, np.where(y >= hi_y, np.inf, x))
+        return x
+
+    def _range(self):
+        with np.errstate(all="ignore"):
+            lo = float(self.g(np.float64(max(self.dom, -np.inf)))) if np.isfinite(self.dom) \
+                else float(self.g(np.float64(-np.inf)))
+            hi = float(self.g(np.float64(np.inf)))
+        return lo, hi
+
+    def cdf(self, y):
+        x = self._x(y)
+        with np.errstate(all="ignore"):
+            return np.where(np.isneginf(x), 0.0, np.where(np.isposinf(x), 1.0, self.base.cdf(x)))
+
+    def pdf(self, y):
+        y = np.asarray(y, dtype=float)
+        x = self._x(y)
+        with np.errstate(all="ignore"):
+            v = self.base.pdf(np.where(np.isfinite(x), x, 0.0)) * self.dginv(y)
+        return np.where(np.isfinite(x) & np.isfinite(v), v, 0.0)
+
+    def quantile(self, q):
+        with np.errstate(all="ignore"):
+            return self.g(self.base.quantile(_check_q(q)))
+
+    def bounds(self):
+        lo, hi = self.base.bounds()
+        with np.errstate(all="ignore"):
+            return (float(self.g(np.float64(max(lo, self.dom)))), float(self.g(np.float64(hi))))
+
+    def _quad(self):
+        x, w = self.base._quad()
+        with np.errstate(all="ignore"):
+            y = self.g(x)
+        ok = np.isfinite(y)
+        return y[ok], w[ok] / w[ok].sum()
+
+    def mode(self):
+        lo, hi = self.bounds()
+        # density of g(X) on a grid in x mapped to y
+        xq = np.asarray(self.base.quantile(np.linspace(1e-6, 1 - 1e-6, 8193)))
+        with np.errstate(all="ignore"):
+            ys = self.g(xq)
+        f = self.pdf(ys)
+        return float(ys[int(np.nanargmax(f))])
+
+
+class FoldedDist(Distribution):
+    """|X| (exact: F(y) = F_X(y) - F_X(-y-))."""
+
+    def __init__(self, base):
+        super().__init__()
+        self.base = base
+
+    def cdf(self, y):
+        y = np.asarray(y, dtype=float)
+        return np.where(y < 0, 0.0, self.base.cdf(y) - self.base.cdf_left(-y))
+
+    def cdf_left(self, y):
+        y = np.asarray(y, dtype=float)
+        return np.where(y <= 0, 0.0, self.base.cdf_left(y) - self.base.cdf(-y))
+
+    def pdf(self, y):
+        y = np.asarray(y, dtype=float)
+        return np.where(y < 0, 0.0, self.base.pdf(y) + self.base.pdf(-y))
+
+    def quantile(self, q):
+        return self._invert(_check_q(q))
+
+    def bounds(self):
+        lo, hi = self.base.bounds()
+        return (0.0 if lo <= 0 <= hi else min(abs(lo), abs(hi)), max(abs(lo), abs(hi)))
+
+    def _quad(self):
+        x, w = self.base._quad()
+        return np.abs(x), w
+
+
+def _kde_mode(x, w):
+    m, v, _, _ = _moments_from_nodes(x, w)
+    if v <= 0:
+        return float(m)
+    neff = 1.0 / float(np.sum(w * w))
+    h = 1.06 * math.sqrt(v) * neff ** (-0.2)
+    grid = np.linspace(x.min() - 3 * h, x.max() + 3 * h, 2049)
+    if x.size > 20000:
+        hist, edges = np.histogram(x, bins=4096, weights=w)
+        x = 0.5 * (edges[1:] + edges[:-1])
+        w = hist
+    dens = np.zeros(grid.size)
+    for s in range(0, grid.size, 256):
+        d = (grid[s:s + 256, None] - x[None, :]) / h
+        dens[s:s + 256] = np.exp(-0.5 * d * d) @ w
+    return float(grid[int(np.argmax(dens))])
+
+
+class DiracMixture(Distribution):
+    """A weighted mixture of point masses (TTR result): ``atoms`` and ``weights``."""
+    is_discrete = True
+
+    def __init__(self, atoms, weights):
+        super().__init__()
+        x = np.asarray(atoms, dtype=float)
+        w = np.asarray(weights, dtype=float)
+        order = np.argsort(x, kind="stable")
+        self.x = x[order]
+        self.w = w[order] / w.sum()
+        self._cw = np.cumsum(self.w)
+
+    @property
+    def size(self):
+        return self.x.size
+
+    def atoms(self):
+        return self.x.copy(), self.w.copy()
+
+    def cdf(self, y):
+        i = np.searchsorted(self.x, np.asarray(y, dtype=float), side="right")
+        return np.where(i > 0, self._cw[np.maximum(i - 1, 0)], 0.0)
+
+    def cdf_left(self, y):
+        i = np.searchsorted(self.x, np.asarray(y, dtype=float), side="left")
+        return np.where(i > 0, self._cw[np.maximum(i - 1, 0)], 0.0)
+
+    def pdf(self, y):
+        """Gaussian-kernel smoothed density of the atoms (a mixture has no density)."""
+        m, v, _, _ = self._moments()
+        neff = 1.0 / float(np.sum(self.w * self.w))
+        h = max(1.06 * math.sqrt(max(v, 1e-300)) * neff ** (-0.2), 1e-300)
+        y = np.asarray(y, dtype=float)
+        d = (y[..., None] - self.x) / h
+        return (np.exp(-0.5 * d * d) @ self.w) / (_SQRT2PI * h)
+
+    def quantile(self, q):
+        q = _check_q(q)
+        i = np.searchsorted(self._cw, q * self._cw[-1] - 1e-15, side="left")
+        return self.x[np.clip(i, 0, self.x.size - 1)]
+
+    def bounds(self):
+        return (float(self.x[0]), float(self.x[-1]))
+
+    def jumps(self):
+        return self.x
+
+    def _quad(self):
+        return self.x, self.w
+
+    def sample(self, n, rng=None):
+        n = _check_n(n)
+        return _rng(rng).choice(self.x, size=n, p=self.w)
+
+    def mode(self):
+        return _kde_mode(self.x, self.w)
+
+
+class SampleDist(Distribution):
+    """An empirical distribution of (equally weighted) samples (MC result)."""
+    is_discrete = True
+
+    def __init__(self, samples):
+        super().__init__()
+        s = np.sort(np.asarray(samples, dtype=float).reshape(-1))
+        self.samples = s
+
+    @property
+    def size(self):
+        return self.samples.size
+
+    def cdf(self, y):
+        return np.searchsorted(self.samples, np.asarray(y, dtype=float), side="right") \
+            / self.samples.size
+
+    def cdf_left(self, y):
+        return np.searchsorted(self.samples, np.asarray(y, dtype=float), side="left") \
+            / self.samples.size
+
+    def pdf(self, y):
+        """Gaussian-kernel density estimate (Silverman bandwidth)."""
+        if not hasattr(self, "_kde"):
+            sub = self.samples if self.samples.size <= 20000 else \
+                self.samples[np.linspace(0, self.samples.size - 1, 20000).astype(int)]
+            self._kde = stats.gaussian_kde(sub)
+        return self._kde(np.atleast_1d(np.asarray(y, dtype=float))).reshape(np.shape(y))
+
+    def quantile(self, q):
+        q = _check_q(q)
+        return np.quantile(self.samples, q)
+
+    def bounds(self):
+        return (float(self.samples[0]), float(self.samples[-1]))
+
+    def jumps(self):
+        return self.samples
+
+    def _quad(self):
+        return self.samples, np.full(self.samples.size, 1.0 / self.samples.size)
+
+    def _moments(self):
+        if self._mom is None:
+            s = self.samples
+            m = float(s.mean())
+            d = s - m
+            v = float(np.mean(d * d))
+            if v <= 0:
+                self._mom = (m, 0.0, math.nan, math.nan)
+            else:
+                self._mom = (m, v, float(np.mean(d ** 3)) / v ** 1.5,
+                             float(np.mean(d ** 4)) / v ** 2)
+        return self._mom
+
+    def sample(self, n, rng=None):
+        n = _check_n(n)
+        return _rng(rng).choice(self.samples, size=n)
+
+    def mode(self):
+        return _kde_mode(self.samples, np.full(self.samples.size, 1.0 / self.samples.size))
+
+
+# ------------------------------------------------------------------------------- W1 --------
+def as_distribution(x):
+    if isinstance(x, Distribution):
+        return x
+    arr = np.asarray(x, dtype=float)
+    if arr.ndim != 1 or arr.size < 1:
+        raise ValueError("wasserstein: a sample set must be a non-empty 1-D array")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("wasserstein: samples must be finite")
+    return SampleDist(arr)
+
+
+def wasserstein(p, q, grid_points=65537):
+    """1-Wasserstein distance between two results (or 1-D sample arrays).
+
+    Discrete vs discrete (atoms, samples): exact, via ``scipy.stats.wasserstein_distance`` with
+    weights. Otherwise W1 = integral |F_p - F_q| dx on a fine grid over both supports that also
+    contains every jump point; on each cell step parts are exact and continuous parts linear.
+    """
+    P = as_distribution(p)
+    Q = as_distribution(q)
+
+    def atoms(D):
+        if isinstance(D, SampleDist):
+            return D.samples, None
+        if isinstance(D, (DiracMixture, PointMass)):
+            return D.atoms()
+        return None
+
+    ap, aq = atoms(P), atoms(Q)
+    if ap is not None and aq is not None:
+        return float(stats.wasserstein_distance(ap[0], aq[0], ap[1], aq[1]))
+    lo = min(P.bounds()[0], Q.bounds()[0])
+    hi = max(P.bounds()[1], Q.bounds()[1])
+    if not hi > lo:
+        return 0.0
+    g = np.linspace(lo, hi, grid_points)
+    jumps = np.concatenate((np.asarray(P.jumps(), float), np.asarray(Q.jumps(), float)))
+    if jumps.size:
+        g = np.unique(np.concatenate((g, jumps[(jumps >= lo) & (jumps <= hi)])))
+    d0 = np.asarray(P.cdf(g[:-1]), float) - np.asarray(Q.cdf(g[:-1]), float)
+    d1 = np.asarray(P.cdf_left(g[1:]), float) - np.asarray(Q.cdf_left(g[1:]), float)
+    h = np.diff(g)
+    a0, a1 = np.abs(d0), np.abs(d1)
+    same = (d0 * d1) >= 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cross = (d0 * d0 + d1 * d1) / (2 * (a0 + a1))
+    val = np.where(same, 0.5 * (a0 + a1), np.where(a0 + a1 > 0, cross, 0.0))
+    return float(np.sum(val * h))

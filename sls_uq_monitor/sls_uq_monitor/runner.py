@@ -1,0 +1,251 @@
+"""`sls-uq run`: the whole graph as separate processes (each through `ros2 run`), recorded.
+
+The runner writes the scenario (with the command line's overrides applied) to one parameter file
+that every node reads, starts the nodes, follows the run through its own small rclpy node (it
+counts the controller's answers), and after N ticks stops every process with SIGINT, the
+recorder last so it sees every message. Ctrl-C stops the run the same way.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+DEFAULT_BAG_ROOT = Path(os.environ.get("SLS_UQ_ROOT", ".")) / "bags"
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="paper-gaussian",
+                   help="scenario name (paper-gaussian, paper-uniform) or path of a scenario YAML "
+                        "(default: %(default)s)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="control ticks to run (default: the scenario's, 200 for the paper scenarios)")
+    p.add_argument("--seed", type=int, default=None, help="camera noise seed (default: the scenario's)")
+    p.add_argument("--noise", default=None,
+                   help="override the measurement noise: none, gaussian, uniform or a scipy.stats name")
+    p.add_argument("--realtime", action="store_true",
+                   help="free-running real time instead of lockstep (the plant advances on a wall-clock timer)")
+    p.add_argument("--bag", type=Path, default=None,
+                   help="record into this bag directory (default: bags/<UTC timestamp>; must not exist)")
+    p.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    p.add_argument("--no-monitor", action="store_true", help="do not start the uq_monitor node")
+    p.add_argument("--timeout", type=float, default=600.0,
+                   help="give up (exit 1) if the run has not finished after this many wall seconds "
+                        "(default: %(default)s)")
+    p.add_argument("--log-dir", type=Path, default=None,
+                   help="keep each node's output in this directory (default: a temporary one, shown on failure)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the run summary as JSON on stdout")
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list
+    log_path: Path
+    proc: subprocess.Popen | None = None
+    log_file: object = None
+
+    def start(self, env):
+        self.log_file = open(self.log_path, "w")
+        self.proc = subprocess.Popen(self.argv, stdout=self.log_file, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 15.0) -> int | None:
+        """SIGINT, then SIGTERM, then SIGKILL the process group; returns the exit code."""
+        if self.proc is None:
+            return None
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            if self.proc.poll() is not None:
+                break
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.proc.wait(wait)
+            except subprocess.TimeoutExpired:
+                continue
+        self.log_file.close()
+        return self.proc.returncode
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "".join(self.log_path.read_text(errors="replace").splitlines(True)[-lines:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class RunResult:
+    ticks: int
+    wall_s: float
+    bag: str | None
+    scenario: str
+    exit_codes: dict = field(default_factory=dict)
+    final_power_w: float | None = None
+    interrupted: bool = False
+
+
+def _start_condition(record: bool, monitor: bool) -> list[str]:
+    """How many subscriptions each topic must have before the plant publishes tick 0."""
+    field_subs = 1 + record                    # camera (+ recorder)
+    image_subs = 1 + monitor + record          # controller (+ monitor, recorder)
+    power_subs = 2 + monitor + record          # plant, runner (+ monitor, recorder)
+    return [f"/sls/plant/temperature_field:{field_subs}", f"/sls/camera/image:{image_subs}",
+            f"/sls/laser/power:{power_subs}"]
+
+
+def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtime=False, bag=None,
+        record=True, monitor=True, timeout=600.0, log_dir=None, progress=True) -> RunResult:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from sls_thermal_plant.node_common import command_qos, stamp_to_ns
+
+    from .scenario import load_scenario, parse_scenario
+
+    scenario = load_scenario(config)
+    shared = {"iterations": iterations or scenario.iterations, "lockstep": not realtime}
+    camera = {}
+    if seed is not None:
+        camera["seed"] = seed
+    if noise is not None:
+        camera["noise"] = noise
+        camera["noise_parameters"] = []
+    overrides = dict(shared)
+    if camera:
+        overrides["thermal_camera"] = camera
+    overrides["thermal_plant"] = {"wait_for_subscribers": _start_condition(record, monitor)}
+    scenario = scenario.with_overrides(**overrides)
+    parse_scenario(scenario.yaml_text)  # validate the overrides before any process starts
+    n_ticks = scenario.iterations
+
+    tmp = tempfile.TemporaryDirectory(prefix="sls-uq-run-")
+    params_file = Path(tmp.name) / f"{scenario.name}.yaml"
+    params_file.write_text(scenario.yaml_text)
+    logs = Path(log_dir) if log_dir else Path(tmp.name)
+    logs.mkdir(parents=True, exist_ok=True)
+    if record:
+        bag = Path(bag) if bag else DEFAULT_BAG_ROOT / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        if bag.exists():
+            raise FileExistsError(f"bag directory {bag} already exists: choose another --bag")
+        bag.parent.mkdir(parents=True, exist_ok=True)
+    ros_args = ["--ros-args", "--params-file", str(params_file)]
+    specs = []
+    if record:
+        specs.append(("recorder", ["ros2", "run", "sls_uq_monitor", "recorder", *ros_args,
+                                   "-p", f"recorder:bag:={bag}", "-p", f"recorder:scenario_file:={params_file}"]))
+    if monitor:
+        specs.append(("uq_monitor", ["ros2", "run", "sls_uq_monitor", "uq_monitor", *ros_args]))
+    specs += [("pid_controller", ["ros2", "run", "sls_pid_controller", "pid_controller", *ros_args]),
+              ("thermal_camera", ["ros2", "run", "sls_thermal_plant", "thermal_camera", *ros_args]),
+              ("thermal_plant", ["ros2", "run", "sls_thermal_plant", "thermal_plant", *ros_args])]
+    children = [Child(name, argv, logs / f"{name}.log") for name, argv in specs]
+
+    stamps: set[int] = set()
+    last_power = [None]
+    interrupted = [False]
+
+    def on_sigint(signum, frame):
+        interrupted[0] = True
+
+    rclpy.init(args=["--ros-args", "-r", "__node:=sls_uq_runner"])
+    node = Node("sls_uq_runner")
+
+    def on_power(msg):
+        stamps.add(stamp_to_ns(msg.header.stamp))
+        last_power[0] = float(msg.effort[0]) if msg.effort else None
+
+    node.create_subscription(JointState, "/sls/laser/power", on_power, command_qos())
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    env = dict(os.environ)
+    old_handlers = {s: signal.signal(s, on_sigint) for s in (signal.SIGINT, signal.SIGTERM)}
+    bar = None
+    t0 = time.monotonic()
+    failure = None
+    try:
+        for child in children:
+            child.start(env)
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=n_ticks, desc=f"{scenario.name}", unit="tick", file=sys.stderr, leave=False)
+        while len(stamps) < n_ticks and not interrupted[0]:
+            executor.spin_once(timeout_sec=0.1)
+            if bar is not None and len(stamps) > bar.n:
+                bar.update(len(stamps) - bar.n)
+            dead = [c for c in children if not c.alive()]
+            if dead:
+                failure = f"{dead[0].name} exited early with code {dead[0].proc.returncode}"
+                break
+            if time.monotonic() - t0 > timeout:
+                failure = f"run did not finish {n_ticks} ticks within {timeout} s ({len(stamps)} done)"
+                break
+        # let the monitor and recorder take the last tick's messages
+        settle = time.monotonic() + 0.5
+        while time.monotonic() < settle:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        if bar is not None:
+            bar.close()
+        codes = {}
+        for child in reversed(children):  # plant first, recorder last
+            codes[child.name] = child.stop()
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+        executor.remove_node(node)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    bad = {n: c for n, c in codes.items() if c not in (0, -signal.SIGINT)}
+    if failure is None and bad:
+        failure = "processes did not exit cleanly: " + ", ".join(f"{n}={c}" for n, c in bad.items())
+    if failure is not None:
+        details = "\n".join(f"--- {c.name} ({c.log_path}) ---\n{c.tail()}" for c in children)
+        if log_dir is None:
+            tmp_keep = Path(tempfile.mkdtemp(prefix="sls-uq-run-logs-"))
+            for c in children:
+                if c.log_path.exists():
+                    (tmp_keep / c.log_path.name).write_text(c.log_path.read_text(errors="replace"))
+            details += f"\n(node logs kept in {tmp_keep})"
+        tmp.cleanup()
+        raise RuntimeError(f"sls-uq run: {failure}\n{details}")
+    tmp.cleanup()
+    return RunResult(ticks=len(stamps), wall_s=time.monotonic() - t0, bag=str(bag) if record else None,
+                     scenario=scenario.name, exit_codes=codes, final_power_w=last_power[0],
+                     interrupted=interrupted[0])
+
+
+def main(args) -> int:
+    try:
+        result = run(config=args.config, iterations=args.iterations, seed=args.seed, noise=args.noise,
+                     realtime=args.realtime, bag=args.bag, record=not args.no_record,
+                     monitor=not args.no_monitor, timeout=args.timeout, log_dir=args.log_dir,
+                     progress=not args.no_progress and not args.json)
+    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
+        print(f"sls-uq run: {exc}" if not str(exc).startswith("sls-uq run") else str(exc), file=sys.stderr)
+        return 1
+    summary = {"scenario": result.scenario, "ticks": result.ticks, "wall_s": round(result.wall_s, 3),
+               "bag": result.bag, "final_power_w": result.final_power_w, "interrupted": result.interrupted,
+               "exit_codes": result.exit_codes}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        state = "interrupted after" if result.interrupted else "completed"
+        print(f"{result.scenario}: {state} {result.ticks} ticks in {result.wall_s:.1f} s"
+              + (f", final laser power {result.final_power_w:.3f} W" if result.final_power_w is not None else "")
+              + (f"; bag: {result.bag}" if result.bag else ""))
+    return 0

@@ -1,0 +1,145 @@
+"""The recorder as its own process (`ros2 run sls_uq_monitor recorder`) next to an in-process graph:
+SIGTERM closes the bag properly with every published message; SIGKILL leaves a bag readable up to
+its last complete chunk, and `sls-uq bag repair` makes it a proper bag."""
+import os
+import signal
+import subprocess
+import time
+import warnings
+from collections import Counter
+
+import pytest
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from helpers import GAUSSIAN_YAML, ros2_run, spin_until
+from sls_pid_controller.controller_node import PidControllerNode
+from sls_thermal_plant.camera_node import ThermalCameraNode
+from sls_thermal_plant.plant_node import ThermalPlantNode
+from sls_uq_monitor import bagio
+
+RATE = 64.0
+
+
+def _kill_group(proc, sig=signal.SIGKILL):
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+class Graph:
+    def __init__(self, iterations):
+        args = ["--ros-args", "--params-file", str(GAUSSIAN_YAML)]
+        shared = [Parameter("iterations", value=iterations), Parameter("control_rate_hz", value=RATE)]
+        wait = ["/sls/plant/temperature_field:2", "/sls/camera/image:2", "/sls/laser/power:2", "/clock:3",
+                "/sls/plant/roi_temperature:1", "/sls/controller/measured_temperature:1", "/diagnostics:1"]
+        self.plant = ThermalPlantNode(cli_args=args, parameter_overrides=shared + [
+            Parameter("start_delay", value=0.5), Parameter("wait_for_subscribers", value=wait)])
+        self.nodes = [self.plant, ThermalCameraNode(cli_args=args, parameter_overrides=shared),
+                      PidControllerNode(cli_args=args, parameter_overrides=shared)]
+        self.published = Counter()
+        cam, ctl = self.nodes[1], self.nodes[2]
+        for pub in (self.plant.clock_pub, self.plant.field_pub, self.plant.roi_pub, cam.image_pub,
+                    ctl.power_pub, ctl.measured_pub, ctl.diag_pub):
+            orig = pub.publish
+
+            def publish(msg, _orig=orig, _topic=pub.topic_name):
+                _orig(msg)
+                self.published[_topic] += 1
+            pub.publish = publish
+        self.ex = SingleThreadedExecutor()
+        for n in self.nodes:
+            self.ex.add_node(n)
+
+    def close(self):
+        for n in self.nodes:
+            self.ex.remove_node(n)
+            n.destroy_node()
+
+
+def _on_disk(bag) -> Counter:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            return Counter(m.topic for m in bagio.iter_raw(bagio.open_bag(bag, recover=True), recover=True))
+        except bagio.BagError:
+            return Counter()
+
+
+def _start_recorder(bag):
+    return ros2_run("sls_uq_monitor", "recorder", "--ros-args", "--params-file", str(GAUSSIAN_YAML),
+                    "-p", f"bag:={bag}", "-p", "chunk_size:=16384", "-p", f"control_rate_hz:={RATE}",
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def test_sigterm_closes_the_bag_with_every_message(ros_context, tmp_path):
+    bag = tmp_path / "term"
+    rec = _start_recorder(bag)
+    graph = None
+    try:
+        graph = Graph(iterations=300)
+        assert spin_until(graph.ex, lambda: graph.plant.finished, 120), "graph did not finish"
+        # wait until the recorder has everything on disk (it flushes every flush_interval)
+        deadline = time.monotonic() + 60
+        while _on_disk(bag) != graph.published and time.monotonic() < deadline:
+            spin_until(graph.ex, lambda: False, 0.2)
+        _kill_group(rec, signal.SIGTERM)
+        out, _ = rec.communicate(timeout=30)
+        assert rec.returncode == 0, out
+    finally:
+        _kill_group(rec)
+        if graph:
+            graph.close()
+    b = bagio.open_bag(bag)
+    assert b.complete and b.scenario_yaml == GAUSSIAN_YAML.read_text()
+    assert {t.name: t.count for t in b.topics()} == dict(graph.published)
+
+
+def test_sigkill_leaves_a_readable_bag_that_repair_makes_proper(ros_context, tmp_path):
+    bag = tmp_path / "killed"
+    rec = _start_recorder(bag)
+    graph = None
+    mcap = bag / "killed.mcap"
+    try:
+        graph = Graph(iterations=100000)
+        ok = spin_until(graph.ex, lambda: graph.plant.tick >= 400 and mcap.exists()
+                        and mcap.stat().st_size > 300_000, 120)
+        assert ok, "recording did not get going"
+        _kill_group(rec, signal.SIGKILL)                 # mid-run
+        rec.wait(timeout=30)
+        for _ in range(5):
+            graph.ex.spin_once(timeout_sec=0.01)
+    finally:
+        _kill_group(rec)
+        if graph:
+            graph.close()
+        if rec.stdout:
+            rec.stdout.close()
+    assert not (bag / "metadata.yaml").exists()
+    with pytest.raises(bagio.BagDamagedError) as err:
+        bagio.open_bag(bag)
+    assert "metadata.yaml" in str(err.value)
+    from rosbags.rosbag2 import Reader
+    with pytest.raises(Exception):
+        Reader(bag).open()                               # what plain rosbags makes of it
+    b = bagio.open_bag(bag, recover=True)
+    assert b.scenario_yaml == GAUSSIAN_YAML.read_text()  # provenance from the .mcap itself
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        read = list(bagio.read_messages(b))
+    counts = Counter(m.topic for m in read)
+    assert counts["/sls/laser/power"] >= 100 and counts["/sls/camera/image"] >= 100
+    # readable up to the last complete chunk: the power answers form an unbroken prefix of the run
+    stamps = sorted({m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
+                     for m in read if m.topic == "/sls/laser/power"})
+    assert stamps == [round(k * 1e9 / RATE) for k in range(len(stamps))]
+    assert all(counts[t] <= graph.published[t] for t in counts)
+
+    r = subprocess.run(["sls-uq", "bag", "repair", str(bag)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    fixed = bagio.open_bag(bag)
+    assert fixed.complete and fixed.scenario_yaml == GAUSSIAN_YAML.read_text()
+    assert {t.name: t.count for t in fixed.topics()} == dict(counts)
+    with Reader(bag) as reader:
+        assert reader.message_count == len(read)

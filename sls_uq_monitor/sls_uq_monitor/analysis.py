@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import Any, Callable
 
 import numpy as np
@@ -59,3 +60,101 @@ def sample_noise(scenario: Scenario, samples: int, seed: int = 0, noise=None, it
     if dist is None:
         return np.zeros((n, samples))
     return dist.rvs(size=(n, samples), random_state=np.random.default_rng(seed))
+
+
+class LazyResults(Sequence):
+    """Per-iteration results, evaluated on first access (a run has 2 x iterations of them)."""
+
+    def __init__(self, count: int, make: Callable[[int], Any]):
+        self._make = make
+        self._cache: dict[int, Any] = {}
+        self._count = count
+
+    def __len__(self):
+        return self._count
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return [self[i] for i in range(*k.indices(self._count))]
+        if k < 0:
+            k += self._count
+        if not 0 <= k < self._count:
+            raise IndexError(f"iteration {k} out of range 0..{self._count - 1}")
+        if k not in self._cache:
+            self._cache[k] = self._make(k)
+        return self._cache[k]
+
+
+@dataclass
+class Propagation:
+    """What ``propagate`` returns: ``error[k]`` and ``power[k]`` are the core's results (mean, std,
+    quantile, cdf, ...) of the tracking error (degC) and laser power (W) at iteration k."""
+
+    scenario: Scenario
+    method: str
+    error: Sequence
+    power: Sequence
+    runtime_s: float
+    options: dict = field(default_factory=dict)
+    values: tuple | None = None  # (error values, power values) of the core, for method exact/ttr
+
+    def __len__(self):
+        return len(self.error)
+
+
+METHODS = ("exact", "ttr", "mc")
+
+
+def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, samples: int = 100_000,
+              seed: int = 0, noise=None, iterations: int | None = None, **core_options) -> Propagation:
+    """Run the control model + PID over the scenario's iterations with the core.
+
+    ``method``: 'exact' (dependence-tracking affine forms, distribution by characteristic
+    functions), 'ttr' (the paper's Laplace-style Dirac mixtures of ``size`` atoms) or 'mc'
+    (``samples`` Monte Carlo runs, seeded). ``noise`` overrides the scenario's measurement error
+    with any frozen scipy.stats distribution. Extra keyword arguments go to ``core.evaluate``.
+    ``runtime_s`` covers building the loop and evaluating the last iteration's distributions."""
+    from . import core as uq
+
+    if isinstance(scenario, str):
+        scenario = load_scenario(scenario)
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}: use one of {', '.join(METHODS)}")
+    n = iterations or scenario.iterations
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+    dist = scenario.noise if noise is None else noise
+    options = {"size": size, "samples": samples, "seed": seed, **core_options}
+    t0 = time.perf_counter()
+    if method == "mc":
+        if not isinstance(samples, int) or samples < 1:
+            raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
+        err, pw = simulate(scenario, sample_noise(scenario, samples, seed, dist, n))
+        runtime = time.perf_counter() - t0
+        return Propagation(scenario, method, LazyResults(n, lambda k: uq.SampleDist(err[k])),
+                           LazyResults(n, lambda k: uq.SampleDist(pw[k])), runtime, options)
+    model = scenario.control_model()
+    x, state = model.x0, PidState()
+    errors, powers = [], []
+    for _ in range(n):
+        eps = 0.0 if dist is None else uq.source(dist)
+        x, state, e, p = loop_step(model, scenario.pid, x, state, eps)
+        errors.append(e)
+        powers.append(p)
+
+    def evaluator(values):
+        def make(k):
+            return uq.evaluate(values[k], method=method, **_method_options(method, size, samples, seed, core_options))
+        return make
+
+    res = Propagation(scenario, method, LazyResults(n, evaluator(errors)), LazyResults(n, evaluator(powers)),
+                      0.0, options, (errors, powers))
+    res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)  # the distribution itself, not just moments
+    res.runtime_s = time.perf_counter() - t0
+    return res
+
+
+def _method_options(method, size, samples, seed, extra):
+    if method == "ttr":
+        return {"size": size, **extra}
+    return dict(extra)

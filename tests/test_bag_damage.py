@@ -7,7 +7,6 @@ import subprocess
 import warnings
 
 import pytest
-import yaml
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState
 

@@ -346,6 +346,7 @@ class BagWriter:
     def _on_no_space(self, exc: OSError):
         """Drop the chunk that did not fit, free the reserve, finish the bag, raise BagSpaceError."""
         from collections import defaultdict
+        from io import BytesIO
 
         from rosbags.rosbag2.storage_mcap import PendingChunk
         st, w = self._storage, self._writer
@@ -354,7 +355,7 @@ class BagWriter:
         for cid, n in self._pending.items():
             w.counts[cid] -= n
             st.channel_stats[cid] -= n
-        st.chunk = PendingChunk(2**63 - 1, 0, __import__("io").BytesIO(), defaultdict(list))
+        st.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
         if len(st.chunks) and self._good_offset < _chunk_index_end(st.chunks[-1]):
             st.chunks.pop()   # its chunk record was cut off
         lo = self._committed_min if self._committed_min is not None else 0

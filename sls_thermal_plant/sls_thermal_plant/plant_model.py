@@ -42,13 +42,13 @@ class PlantParams:
     density: float = 450.0             # kg/m^3, PA12 powder bulk density (PA2200 data sheet: 0.45 g/cm^3)
     heat_capacity: float = 2200.0      # J/(kg*K), PA12 near 165 degC, below the melting peak (DSC order of magnitude)
     conductivity: float = 0.1          # W/(m*K), loose PA12 powder bed (literature: 0.08-0.12)
-    absorptivity: float = 0.47         # -, PA12 powder at the 445 nm diode-laser wavelength (estimate)
+    absorptivity: float = 0.49         # -, PA12 powder at the 445 nm diode-laser wavelength (estimate)
     beam_radius: float = 0.15e-3       # m, 1/e^2 radius w of the 2.3 W diode laser's spot (eq. 5)
     penetration_depth: float = 0.2e-3  # m, optical penetration depth d_p of eq. 5 (about two powder layers)
-    layer_depth: float = 0.2e-3        # m, thickness d of the modelled top layer (eq. 5 integrated over it)
+    layer_depth: float = 1.0e-3        # m, thermally active depth d (~10 layers; eq. 5 integrated over it)
     h_top: float = 20.0                # W/(m^2*K), convection + linearised radiation (4*eps*sigma*T^3 ~ 17 at 440 K)
-    h_cake: float = 79.0               # W/(m^2*K), conduction into the powder cake below (k / ~1.27 mm)
-    heater_temperature: float = 162.5  # degC, surface temperature the IR/bed heaters hold with the laser off
+    h_cake: float = 145.0              # W/(m^2*K), conduction into the powder cake below (k / ~0.7 mm)
+    heater_temperature: float = 164.25  # degC, surface temperature the IR/bed heaters hold with the laser off
     initial_temperature: float = 165.0  # degC, surface temperature when the loop starts (paper: E0 = 2.5 degC)
     layer_height_mm: float = 0.1       # mm, layer height (paper: 100 um); bookkeeping of the layer count
     hatch_mm: float = 0.175            # mm, hatch distance (paper)

@@ -16,13 +16,13 @@ thermal_plant:
     density: 450.0              # kg/m^3
     heat_capacity: 2200.0       # J/(kg K)
     conductivity: 0.1           # W/(m K)
-    absorptivity: 0.47
+    absorptivity: 0.49
     beam_radius: 0.00015        # m
     penetration_depth: 0.0002   # m
-    layer_depth: 0.0002         # m
+    layer_depth: 0.001          # m
     h_top: 20.0                 # W/(m^2 K)
-    h_cake: 79.0                # W/(m^2 K)
-    heater_temperature: 162.5   # degC
+    h_cake: 145.0               # W/(m^2 K)
+    heater_temperature: 164.25  # degC
     initial_temperature: 165.0  # degC
     hatch_mm: 0.175
     scan_speed_mm_s: 450.0

@@ -90,14 +90,29 @@ def _lin2(a1, o1, s1, a2, o2, s2):
     return r, o
 
 
+#: Coefficient vectors cover whole blocks of source ids (offset and length are multiples of
+#: BLOCK), so values built in the same stretch of a loop have identical layouts and combine
+#: with a single numpy operation (no re-alignment).
+BLOCK = 128
+
+
 def _append_source(a, o, src_id, coef):
     """Coefficient vector a (offset o) extended to include source src_id with coefficient."""
     n = a.shape[0]
     if n == 0:
-        return np.array([coef]), src_id
-    r = np.zeros(src_id + 1 - o)
+        o = src_id - src_id % BLOCK
+        r = np.zeros(BLOCK)
+        r[src_id - o] = coef
+        return r, o
+    if src_id < o + n:
+        r = a.copy()
+        r[src_id - o] = coef
+        return r, o
+    end = src_id + 1
+    end = end + (-end) % BLOCK
+    r = np.zeros(end - o)
     r[:n] = a
-    r[-1] = coef
+    r[src_id - o] = coef
     return r, o
 
 
@@ -391,7 +406,8 @@ def new_source(spec, bandwidth=None, name=None, shape=None):
     sid = REGISTRY.add(src)
     if src.heavy:
         _HEAVY_IDS.append(sid)
-    return _new(src.mu, np.array([src.sigma]), sid, "src", (src,))
+    coef, o = _append_source(_EMPTY, 0, sid, src.sigma)
+    return _new(src.mu, coef, o, "src", (src,))
 
 
 _HEAVY_IDS: list = []    # ids of sources whose tails may be heavier than Gaussian (sorted)
@@ -560,6 +576,38 @@ def _gauss_excess(z):
     return math.exp(-0.5 * z * z) / 2.5066282746310002 - z * 0.5 * math.erfc(z / 1.4142135623730951)
 
 
+def _h_excess(z):
+    """H(z) = integral_z^inf E[(Z - u)+] du = ((1 + z^2) Phi(-z) - z phi(z)) / 2."""
+    if z > 38:
+        return 0.0
+    return 0.5 * ((1 + z * z) * 0.5 * math.erfc(z / 1.4142135623730951)
+                  - z * math.exp(-0.5 * z * z) / 2.5066282746310002)
+
+
+def _uniform_gauss_excess(a, o, n, var, tl, th):
+    """Expected excess E[(v - mu - th)+] + E[(mu - tl - v)+] approximating v - mu as its largest
+    uniform term (exact, half-width R) plus a Gaussian with the remaining variance: closed form
+    (s^2 / 2R) [H((t - R)/s) - H((t + R)/s)]. Tails of forms dominated by a few uniform terms
+    are far lighter than the Gaussian approximation of equal variance says."""
+    au = np.abs(a) * REGISTRY.unif[o:o + n]
+    i = int(np.argmax(au))
+    a1 = float(au[i])
+    if a1 <= 0.0:
+        return math.inf
+    R = 1.7320508075688772 * a1
+    s2 = var - a1 * a1
+    out = 0.0
+    for t in (tl, th):
+        if not math.isfinite(t):
+            continue
+        if s2 <= 1e-24 * var:
+            out += max(R - t, 0.0) ** 2 / (4 * R)
+        else:
+            s = math.sqrt(s2)
+            out += s2 / (2 * R) * (_h_excess((t - R) / s) - _h_excess((t + R) / s))
+    return out
+
+
 def _clip(x, lo, hi):
     """np.clip of an uncertain value.
 
@@ -596,11 +644,15 @@ def _clip(x, lo, hi):
     heavy = _involves_heavy(o, n)
     if not heavy:
         excess = _gauss_excess(zl) + _gauss_excess(zh)
+        if excess > CLIP_SKIP_REL:
+            excess = _uniform_gauss_excess(a, o, n, var, c - lo_f, hi_f - c) / sd
         if excess <= CLIP_SKIP_REL:
             pid = REGISTRY.add_phantom(excess * sd)
-            r = np.zeros(pid + 1 - o)
-            r[:n] = a
-            r[-1] = 1.0
+            if pid < o + n:
+                r = a.copy()
+                r[pid - o] = 1.0
+            else:
+                r, o = _append_source(a, o, pid, 1.0)
             return _new(c, r, o, "clip", args)
     from . import exact as _exact
     nodes, w = _exact.quadrature_nodes(x)

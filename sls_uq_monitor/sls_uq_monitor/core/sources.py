@@ -26,6 +26,7 @@ Kinds of source and how the exact method gets their characteristic function (cf)
 """
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -48,13 +49,14 @@ class SourceRegistry:
         self.kind = np.zeros(capacity, dtype=np.int8)
         self.slo = np.zeros(capacity)      # standardised support (phantom: 0)
         self.shi = np.zeros(capacity)
+        self.unif = np.zeros(capacity)     # 1.0 for uniform sources (clip tail approximation)
         self.sources: list = []
 
     def add(self, src) -> int:
         i = self.n
         if i >= self.var.shape[0]:
             cap = 2 * self.var.shape[0]
-            for name in ("var", "k3", "k4", "err", "kind", "slo", "shi"):
+            for name in ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif"):
                 old = getattr(self, name)
                 new = np.zeros(cap, dtype=old.dtype)
                 new[:i] = old[:i]
@@ -66,6 +68,7 @@ class SourceRegistry:
         self.kind[i] = src.kind_code
         self.slo[i] = src.lo if src.var_weight > 0 else 0.0
         self.shi[i] = src.hi if src.var_weight > 0 else 0.0
+        self.unif[i] = 1.0 if src.kind == "uniform" else 0.0
         self.sources.append(src)
         self.n = i + 1
         src.id = i
@@ -84,6 +87,7 @@ class SourceRegistry:
         self.kind[i] = 9
         self.slo[i] = 0.0
         self.shi[i] = 0.0
+        self.unif[i] = 0.0
         self.sources.append(None)
         self.n = i + 1
         return i
@@ -443,14 +447,43 @@ class PhantomSource(Source):
         return f"phantom({self.name})"
 
 
+_PROTOTYPES: dict = {}
+
+
+def _proto_key(dist):
+    try:
+        key = (dist.dist.name, tuple(float(a) for a in dist.args),
+               tuple(sorted((k, float(v)) for k, v in dist.kwds.items())))
+        hash(key)
+        return key
+    except (TypeError, ValueError):
+        return None
+
+
 def make_source(spec, bandwidth=None, name=None) -> Source:
-    """Build a Source from a frozen scipy.stats continuous distribution or a 1-D sample array."""
+    """Build a Source from a frozen scipy.stats continuous distribution or a 1-D sample array.
+
+    Scipy sources with the same family and parameters share one prototype (moments, quadrature
+    nodes, TTR atoms), so creating a new source per control tick is cheap.
+    """
     if hasattr(spec, "dist") and hasattr(spec, "rvs") and hasattr(spec, "stats"):
         if not isinstance(getattr(spec, "dist", None), stats.rv_continuous):
             raise TypeError("source: only continuous scipy.stats distributions are supported "
                             f"(got {type(getattr(spec, 'dist', spec)).__name__}); for discrete "
                             "data pass the samples as an array")
-        return ScipySource(spec, name=name)
+        key = _proto_key(spec)
+        proto = _PROTOTYPES.get(key) if key is not None else None
+        if proto is None:
+            proto = ScipySource(spec)
+            proto.nodes()  # compute the shared quadrature table once
+            if key is not None:
+                if len(_PROTOTYPES) > 4096:
+                    _PROTOTYPES.clear()
+                _PROTOTYPES[key] = proto
+        src = copy.copy(proto)
+        src.name = name
+        src.id = -1
+        return src
     if isinstance(spec, (list, tuple, np.ndarray)):
         return EmpiricalSource(spec, bandwidth=bandwidth, name=name)
     raise TypeError(f"source: expected a frozen scipy.stats continuous distribution or a 1-D "

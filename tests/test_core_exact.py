@@ -1,0 +1,271 @@
+"""The exact method against independent analytic references (sls_uq_monitor.core)."""
+import math
+
+import numpy as np
+import pytest
+from scipy import special, stats
+
+from sls_uq_monitor import core as uq
+
+
+def w1_cdf(cdf_a, cdf_b, lo, hi, n=200001):
+    """Independent W1 = integral |F_a - F_b| on a fine grid (trapezoid)."""
+    g = np.linspace(lo, hi, n)
+    return float(np.trapezoid(np.abs(np.asarray(cdf_a(g)) - np.asarray(cdf_b(g))), g))
+
+
+def irwin_hall_cdf(x, n):
+    x = np.asarray(x, dtype=float)
+    out = np.zeros_like(x)
+    for k in range(n + 1):
+        out += (-1) ** k * math.comb(n, k) * np.clip(x - k, 0.0, None) ** n
+    return np.clip(out / math.factorial(n), 0.0, 1.0)
+
+
+def test_sum_of_normals_is_the_analytic_normal():
+    rng = np.random.default_rng(1)
+    mus = rng.normal(size=7)
+    sds = rng.uniform(0.1, 2.0, size=7)
+    coefs = rng.normal(size=7)
+    v = 3.0
+    for m, s, c in zip(mus, sds, coefs):
+        v = v + c * uq.source(stats.norm(m, s))
+    mu = 3.0 + float(coefs @ mus)
+    sd = math.sqrt(float(np.sum((coefs * sds) ** 2)))
+    d = uq.evaluate(v)
+    assert d.mean() == pytest.approx(mu, abs=1e-12)
+    assert d.std() == pytest.approx(sd, rel=1e-12)
+    x = np.linspace(mu - 5 * sd, mu + 5 * sd, 101)
+    np.testing.assert_allclose(d.cdf(x), stats.norm(mu, sd).cdf(x), atol=1e-12)
+    np.testing.assert_allclose(d.quantile([0.01, 0.5, 0.99]), stats.norm(mu, sd).ppf([0.01, 0.5, 0.99]),
+                               rtol=1e-10)
+    assert d.kurtosis() == pytest.approx(3.0)
+    assert d.skewness() == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 12])
+def test_irwin_hall(n):
+    s = uq.source(stats.uniform(0, 1))
+    for _ in range(n - 1):
+        s = s + uq.source(stats.uniform(0, 1))
+    d = uq.evaluate(s)
+    sd = math.sqrt(n / 12)
+    assert d.std() == pytest.approx(sd, rel=1e-12)
+    assert d.kurtosis() == pytest.approx(3 - 6 / (5 * n), rel=1e-12)
+    w1 = w1_cdf(d.cdf, lambda g: irwin_hall_cdf(g, n), 0, n)
+    assert w1 <= 1e-5 * sd
+    g = np.linspace(0, n, 2001)
+    assert np.max(np.abs(d.cdf(g) - irwin_hall_cdf(g, n))) < 1e-5
+    assert d.error_estimate <= 1e-5 * sd
+    assert d.quantile(0.5) == pytest.approx(n / 2, abs=1e-6)
+
+
+def test_normal_plus_uniform_closed_form_and_interval():
+    # X = N(0, s^2) + U(-R, R): F(x) = s/(2R) [Psi((x+R)/s) - Psi((x-R)/s)], Psi(z) = z Phi(z) + phi(z)
+    s, R = 0.3, 1.2
+    v = uq.source(stats.norm(0, s)) + uq.source(stats.uniform(-R, 2 * R))
+
+    def psi(z):
+        return z * special.ndtr(z) + np.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
+
+    def ref(x):
+        return s / (2 * R) * (psi((x + R) / s) - psi((x - R) / s))
+
+    d = uq.evaluate(v)
+    sd = math.sqrt(s * s + R * R / 3)
+    assert w1_cdf(d.cdf, ref, -R - 8 * s, R + 8 * s) <= 1e-5 * sd
+    lo, hi = d.interval(0.9)
+    assert ref(np.array(hi)) - ref(np.array(lo)) == pytest.approx(0.9, abs=1e-7)
+    # pdf integrates to one and matches the derivative of the reference
+    g = np.linspace(-R - 8 * s, R + 8 * s, 20001)
+    assert np.trapezoid(d.pdf(g), g) == pytest.approx(1.0, abs=1e-6)
+    fref = (special.ndtr((g + R) / s) - special.ndtr((g - R) / s)) / (2 * R)
+    assert np.max(np.abs(d.pdf(g) - fref)) < 1e-5
+
+
+def test_long_sum_of_uniforms_w1_below_1e5_std():
+    """10^4 uniform terms with random coefficients vs the Edgeworth expansion to O(1/n^2).
+
+    For a symmetric sum with standardised cumulants l4 = k4/k2^2, l6 = k6/k2^3 (uniform:
+    k4/k2^2 = -6/5, k6/k2^3 = 48/7 per term) the cdf is
+    Phi(z) - phi(z) [l4/24 He3 + l6/720 He5 + l4^2/1152 He7] + O(n^-2) with n = 10^4, i.e. a
+    reference error ~1e-8 std, far below the 1e-5 std being tested.
+    """
+    rng = np.random.default_rng(7)
+    a = rng.uniform(0.5, 1.5, size=10_000)
+    srcs = uq.source(stats.uniform(-1, 2), shape=a.size)
+    # built through the public operators (sum of scaled sources)
+    v = 0.0
+    for coef, s in zip(a, srcs):
+        v = v + coef * s
+    k2 = float(np.sum(a ** 2)) / 3.0
+    sd = math.sqrt(k2)
+    l4 = float(np.sum(a ** 4)) * (-2 / 15) / k2 ** 2
+    l6 = float(np.sum(a ** 6)) * (16 / 63) / k2 ** 3
+
+    def ref(x):
+        z = x / sd
+        he3 = z ** 3 - 3 * z
+        he5 = z ** 5 - 10 * z ** 3 + 15 * z
+        he7 = z ** 7 - 21 * z ** 5 + 105 * z ** 3 - 105 * z
+        phi = np.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
+        return special.ndtr(z) - phi * (l4 / 24 * he3 + l6 / 720 * he5 + l4 * l4 / 1152 * he7)
+
+    d = uq.evaluate(v)
+    assert d.kurtosis() == pytest.approx(3 + l4, rel=1e-9)
+    w1 = w1_cdf(d.cdf, ref, -10 * sd, 10 * sd)
+    assert w1 <= 1e-5 * sd
+    assert d.error_estimate <= 1e-5 * sd
+    # and the Gaussian alone is measurably worse (the test can see kurtosis effects)
+    assert w1_cdf(lambda x: special.ndtr(x / sd), ref, -10 * sd, 10 * sd) > 10 * w1
+
+
+def test_tighter_tolerance_uses_more_terms_and_agrees():
+    v = uq.source(stats.uniform(0, 1)) + 0.7 * uq.source(stats.uniform(0, 1)) \
+        + 0.2 * uq.source(stats.laplace(0, 1))
+    d1 = uq.evaluate(v, tolerance=1e-4)
+    d2 = uq.evaluate(v, tolerance=1e-9)
+    assert d2.info["cos_terms"] > d1.info["cos_terms"]
+    assert uq.wasserstein(d1, d2) <= 2e-4 * d2.std()
+    assert d2.error_estimate <= 1e-9 * d2.std() * 1.01
+
+
+def test_mixture_of_source_types_against_monte_carlo():
+    m = 10 ** 6
+    v = (0.5 * uq.source(stats.laplace(1, 0.4)) - 0.3 * uq.source(stats.expon(scale=2))
+         + uq.source(stats.beta(2, 5)) + 0.2 * uq.source(stats.t(df=7)) + uq.source(stats.logistic(0, 0.2)))
+    d = uq.evaluate(v)
+    mc = uq.evaluate(v, method="mc", samples=m, seed=3)
+    sd = d.std()
+    assert mc.mean() == pytest.approx(d.mean(), abs=5 * sd / math.sqrt(m))
+    assert uq.wasserstein(d, mc) <= 4 * 1.29 * sd / math.sqrt(m)
+    # skewness of the expon term is visible and exact from cumulants
+    ref_k3 = 0.5 ** 3 * 0 + (-0.3 * 2) ** 3 * 2 + stats.beta(2, 5).stats("s") * stats.beta(2, 5).std() ** 3
+    assert d.skewness() * sd ** 3 == pytest.approx(float(ref_k3), rel=1e-6)
+
+
+def test_kurtosis_uniform_and_normal():
+    assert uq.evaluate(uq.source(stats.uniform(-1.5, 3))).kurtosis() == pytest.approx(1.8)
+    assert uq.evaluate(uq.source(stats.norm(0, 0.5))).kurtosis() == pytest.approx(3.0)
+    u = uq.source(stats.uniform(-1.5, 3))
+    assert u.kurtosis() == pytest.approx(1.8)
+    assert (2 * u + 1).kurtosis() == pytest.approx(1.8)
+
+
+def test_clip_keeps_exact_masses_at_the_bounds():
+    s, R = 0.4, 1.0
+    v = uq.source(stats.norm(0, s)) + uq.source(stats.uniform(-R, 2 * R))
+    base = uq.evaluate(v)
+    c = np.clip(v, -0.8, 0.5)
+    d = uq.evaluate(c)
+    assert d.mass_lo == pytest.approx(float(base.cdf(-0.8)), abs=1e-12)
+    assert d.mass_hi == pytest.approx(1 - float(base.cdf(0.5)), abs=1e-12)
+    assert 0.05 < d.mass_lo < 0.5 and 0.05 < d.mass_hi < 0.5
+    assert float(d.cdf(-0.8)) - float(d.cdf_left(-0.8)) == pytest.approx(d.mass_lo, abs=1e-12)
+    assert float(d.cdf(0.5)) == 1.0
+    assert float(d.cdf(0.49999)) == pytest.approx(float(base.cdf(0.49999)), abs=1e-12)
+    assert d.info["clip_mass_lo"] == d.mass_lo
+    # moments of the mixed distribution vs 10^6-sample MC
+    m = 10 ** 6
+    mc = uq.evaluate(c, method="mc", samples=m, seed=1)
+    assert d.mean() == pytest.approx(mc.mean(), abs=5 * d.std() / math.sqrt(m))
+    assert d.std() == pytest.approx(mc.std(), rel=5e-3)
+    assert uq.wasserstein(d, mc) <= 4 * 1.29 * d.std() / math.sqrt(m)
+    # one-sided forms and scalar maps of a clip keep the masses
+    d2 = uq.evaluate(2.0 * np.maximum(v, 0.0) + 1.0)
+    assert float(d2.cdf(1.0)) == pytest.approx(float(base.cdf(0.0)), abs=1e-12)
+    d3 = uq.evaluate(np.minimum(v, 0.5))
+    assert float(d3.cdf(0.5)) == 1.0
+    assert float(d3.cdf_left(0.5)) == pytest.approx(float(base.cdf(0.5)), abs=1e-12)
+
+
+def test_clipped_value_propagates_with_statistical_linearisation():
+    m = 10 ** 6
+    v = uq.source(stats.norm(0, 1))
+    w = np.clip(v, -0.5, 2.0) + 0.5 * uq.source(stats.uniform(-1, 2))
+    d = uq.evaluate(w)
+    mc = uq.evaluate(w, method="mc", samples=m, seed=2)
+    # mean and variance are exact by construction of the linearisation
+    assert d.mean() == pytest.approx(mc.mean(), abs=5 * d.std() / math.sqrt(m))
+    assert d.var() == pytest.approx(mc.var(), rel=5e-3)
+    # the distribution is approximate; the estimate must cover the true error
+    true_w1 = uq.wasserstein(d, mc)
+    assert d.error_estimate >= true_w1 - 4 * 1.29 * d.std() / math.sqrt(m)
+    assert d.error_estimate < 2 * d.std()
+
+
+def test_inactive_clip_is_cheap_identity_with_tiny_error():
+    v = 10.0 + uq.source(stats.norm(0, 1))
+    c = np.clip(v, 0.0, 20.0)
+    assert c.mean() == 10.0 and c.std() == pytest.approx(1.0)
+    d = uq.evaluate(c + 0.0 * v + 1.0 - 1.0 + c * 0.0)
+    assert d.error_estimate < 1e-12
+    e = c - v                      # exactly the clip's (negligible) effect
+    assert e.std() == 0.0
+
+
+def test_products_exp_log_against_monte_carlo():
+    m = 10 ** 6
+    x = uq.source(stats.norm(2.0, 0.2))
+    y = uq.source(stats.uniform(1.0, 0.5))
+    z = x * y + 0.3 * np.exp(0.5 * x) - np.log(y) + np.sqrt(y) / x
+    d = uq.evaluate(z, fallback=None)
+    assert d.method == "exact"
+    mc = uq.evaluate(z, method="mc", samples=m, seed=5)
+    sd = mc.std()
+    mc_err = 4 * 1.29 * sd / math.sqrt(m)
+    assert d.mean() == pytest.approx(mc.mean(), abs=1e-3 * sd + 5 * sd / math.sqrt(m))
+    assert d.std() == pytest.approx(sd, rel=2e-2)
+    assert uq.wasserstein(d, mc) <= d.error_estimate + mc_err
+    assert d.error_estimate < 0.5 * sd   # a conservative coupling bound
+    # the product alone has exact mean and variance
+    p = uq.evaluate(x * y, fallback=None)
+    assert p.method == "exact"
+    pm = uq.evaluate(x * y, method="mc", samples=m, seed=6)
+    ex, vx = 2.0, 0.04
+    ey, vy = 1.25, 0.25 / 12
+    assert p.mean() == pytest.approx(ex * ey, rel=1e-12)
+    assert p.var() == pytest.approx((vx + ex ** 2) * (vy + ey ** 2) - (ex * ey) ** 2, rel=1e-9)
+    assert p.var() == pytest.approx(pm.var(), rel=1e-2)
+    assert (x * x).mean() == pytest.approx(4.04, rel=1e-12)
+    assert (x * x).var() == pytest.approx(4 * 4 * 0.04 + 2 * 0.04 ** 2, rel=1e-9)
+
+
+def test_final_monotone_functions_are_exact():
+    x = uq.source(stats.norm(0.3, 0.25))
+    d = uq.evaluate(np.exp(x))
+    ref = stats.lognorm(s=0.25, scale=math.exp(0.3))
+    q = np.linspace(0.5, 3.0, 101)
+    np.testing.assert_allclose(d.cdf(q), ref.cdf(q), atol=1e-10)
+    assert d.mean() == pytest.approx(ref.mean(), rel=1e-6)
+    assert d.std() == pytest.approx(ref.std(), rel=1e-5)
+    u = uq.source(stats.uniform(1, 1))
+    dl = uq.evaluate(np.log(u))
+    y = np.linspace(0.01, 0.68, 50)
+    np.testing.assert_allclose(dl.cdf(y), np.exp(y) - 1, atol=1e-10)
+    da = uq.evaluate(np.abs(x))
+    np.testing.assert_allclose(da.cdf(np.array([0.2, 0.5])),
+                               stats.norm(0.3, 0.25).cdf([0.2, 0.5]) - stats.norm(0.3, 0.25).cdf([-0.2, -0.5]),
+                               atol=1e-10)
+
+
+def test_fallback_to_monte_carlo_when_linearisation_error_is_large():
+    x = uq.source(stats.norm(0, 1))
+    z = np.exp(2.0 * x) * x
+    d = uq.evaluate(z, fallback_samples=20000)
+    assert d.method == "mc (fallback from exact)"
+    d2 = uq.evaluate(z, fallback=None)
+    assert d2.method == "exact" and d2.error_estimate > 0.01 * d2.std()
+
+
+def test_empirical_source():
+    rng = np.random.default_rng(11)
+    data = rng.gamma(3.0, 1.0, size=4000)
+    e = uq.source(data)
+    assert e.mean() == pytest.approx(data.mean())
+    assert e.std() == pytest.approx(data.std())
+    v = e + uq.source(stats.norm(0, 0.5))
+    d = uq.evaluate(v)
+    mc = uq.evaluate(v, method="mc", samples=10 ** 6, seed=4)
+    assert uq.wasserstein(d, mc) <= 4 * 1.29 * d.std() / 1000
+    assert d.skewness() == pytest.approx(mc.skewness(), abs=0.02)

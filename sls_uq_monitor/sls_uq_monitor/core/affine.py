@@ -30,6 +30,7 @@ from . import sources as _sources
 from .sources import REGISTRY
 
 _EMPTY = np.zeros(0)
+_np_clip = np.clip
 _new_obj = object.__new__
 _INF = math.inf
 #: W1 error bound per unit coefficient of a Gaussian residual source (coupling argument:
@@ -57,14 +58,27 @@ def _check_const(k, what="constant"):
     return f
 
 
+_NOARG = object()   # marks an absent second graph argument
+
+
 def _new(c, a, o, op, args):
+    """Generic constructor (rare paths); the hot operators inline the same steps."""
     r = _new_obj(UncertainValue)
     r._c = c
     r._a = a
     r._o = o
     r._op = op
-    r._args = args
+    n = len(args)
+    r._p = args[0]
+    r._q = _NOARG if n == 1 else (args[1] if n == 2 else args[1:])
     return r
+
+
+def _set_args(r, op, *args):
+    r._op = op
+    r._p = args[0]
+    n = len(args)
+    r._q = _NOARG if n == 1 else (args[1] if n == 2 else args[1:])
 
 
 def _lin2(a1, o1, s1, a2, o2, s2):
@@ -75,9 +89,23 @@ def _lin2(a1, o1, s1, a2, o2, s2):
         return (a1 if s1 == 1.0 else a1 * s1), o1
     if n1 == 0:
         return (a2 if s2 == 1.0 else a2 * s2), o2
-    o = o1 if o1 < o2 else o2
     e1 = o1 + n1
     e2 = o2 + n2
+    if o1 <= o2 and e2 <= e1:       # a2's range inside a1's (e.g. state + new source)
+        r = a1.copy() if s1 == 1.0 else a1 * s1
+        if s2 == 1.0:
+            r[o2 - o1:e2 - o1] += a2
+        else:
+            r[o2 - o1:e2 - o1] += a2 * s2
+        return r, o1
+    if o2 <= o1 and e1 <= e2:
+        r = a2.copy() if s2 == 1.0 else a2 * s2
+        if s1 == 1.0:
+            r[o1 - o2:e1 - o2] += a1
+        else:
+            r[o1 - o2:e1 - o2] += a1 * s1
+        return r, o2
+    o = o1 if o1 < o2 else o2
     r = np.zeros((e1 if e1 > e2 else e2) - o)
     if s1 == 1.0:
         r[o1 - o:e1 - o] = a1
@@ -139,7 +167,19 @@ class UncertainValue:
     computation: :meth:`mean`, :meth:`var`, :meth:`std`, :meth:`skewness`, :meth:`kurtosis`,
     :meth:`cumulants`. For the full distribution use ``uq.evaluate(value, method=...)``.
     """
-    __slots__ = ("_c", "_a", "_o", "_op", "_args", "__weakref__")
+    # _p, _q: the graph arguments (one UncertainValue or constant each; _q is _NOARG for unary
+    # nodes and a tuple of the remaining arguments for nodes with more than two). Storing them
+    # in slots instead of a tuple halves the garbage-collector-tracked allocations per op.
+    __slots__ = ("_c", "_a", "_o", "_op", "_p", "_q", "__weakref__")
+
+    @property
+    def _args(self):
+        q = self._q
+        if q is _NOARG:
+            return (self._p,)
+        if type(q) is tuple:
+            return (self._p,) + q
+        return (self._p, q)
     __array_priority__ = 1000
     shape = ()
     ndim = 0
@@ -151,13 +191,34 @@ class UncertainValue:
             a1 = self._a
             a2 = other._a
             if self._o == other._o and a1.shape[0] == a2.shape[0]:
-                return _new(self._c + other._c, a1 + a2, self._o, "add", (self, other))
+                r = _new_obj(UncertainValue)
+                r._c = self._c + other._c
+                r._a = a1 + a2
+                r._o = self._o
+                r._op = "add"
+                r._p = self
+                r._q = other
+                return r
             a, o = _lin2(a1, self._o, 1.0, a2, other._o, 1.0)
-            return _new(self._c + other._c, a, o, "add", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c + other._c
+            r._a = a
+            r._o = o
+            r._op = "add"
+            r._p = self
+            r._q = other
+            return r
         if t is float or t is int:
             if not -_INF < other < _INF:
                 _check_const(other)
-            return _new(self._c + other, self._a, self._o, "addc", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c + other
+            r._a = self._a
+            r._o = self._o
+            r._op = "addc"
+            r._p = self
+            r._q = other
+            return r
         return self._dispatch("add", other, False)
 
     def __radd__(self, other):
@@ -165,7 +226,14 @@ class UncertainValue:
         if t is float or t is int:
             if not -_INF < other < _INF:
                 _check_const(other)
-            return _new(self._c + other, self._a, self._o, "addc", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c + other
+            r._a = self._a
+            r._o = self._o
+            r._op = "addc"
+            r._p = self
+            r._q = other
+            return r
         return self._dispatch("add", other, True)
 
     def __sub__(self, other):
@@ -174,13 +242,34 @@ class UncertainValue:
             a1 = self._a
             a2 = other._a
             if self._o == other._o and a1.shape[0] == a2.shape[0]:
-                return _new(self._c - other._c, a1 - a2, self._o, "sub", (self, other))
+                r = _new_obj(UncertainValue)
+                r._c = self._c - other._c
+                r._a = a1 - a2
+                r._o = self._o
+                r._op = "sub"
+                r._p = self
+                r._q = other
+                return r
             a, o = _lin2(a1, self._o, 1.0, a2, other._o, -1.0)
-            return _new(self._c - other._c, a, o, "sub", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c - other._c
+            r._a = a
+            r._o = o
+            r._op = "sub"
+            r._p = self
+            r._q = other
+            return r
         if t is float or t is int:
             if not -_INF < other < _INF:
                 _check_const(other)
-            return _new(self._c - other, self._a, self._o, "addc", (self, -other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c - other
+            r._a = self._a
+            r._o = self._o
+            r._op = "addc"
+            r._p = self
+            r._q = -other
+            return r
         return self._dispatch("sub", other, False)
 
     def __rsub__(self, other):
@@ -188,7 +277,14 @@ class UncertainValue:
         if t is float or t is int:
             if not -_INF < other < _INF:
                 _check_const(other)
-            return _new(other - self._c, -self._a, self._o, "rsubc", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = other - self._c
+            r._a = -self._a
+            r._o = self._o
+            r._op = "rsubc"
+            r._p = self
+            r._q = other
+            return r
         return self._dispatch("sub", other, True)
 
     def __mul__(self, other):
@@ -196,7 +292,14 @@ class UncertainValue:
         if t is float or t is int:
             if not -_INF < other < _INF:
                 _check_const(other)
-            return _new(self._c * other, self._a * other, self._o, "mulc", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c * other
+            r._a = self._a * other
+            r._o = self._o
+            r._op = "mulc"
+            r._p = self
+            r._q = other
+            return r
         if t is UncertainValue:
             return _mul_uncertain(self, other)
         return self._dispatch("mul", other, False)
@@ -206,7 +309,14 @@ class UncertainValue:
         if t is float or t is int:
             if not -_INF < other < _INF:
                 _check_const(other)
-            return _new(self._c * other, self._a * other, self._o, "mulc", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c * other
+            r._a = self._a * other
+            r._o = self._o
+            r._op = "mulc"
+            r._p = self
+            r._q = other
+            return r
         return self._dispatch("mul", other, True)
 
     def __truediv__(self, other):
@@ -217,7 +327,14 @@ class UncertainValue:
             if other == 0:
                 raise ZeroDivisionError("division of an uncertain value by zero")
             k = 1.0 / other
-            return _new(self._c * k, self._a * k, self._o, "divc", (self, other))
+            r = _new_obj(UncertainValue)
+            r._c = self._c * k
+            r._a = self._a * k
+            r._o = self._o
+            r._op = "divc"
+            r._p = self
+            r._q = other
+            return r
         if t is UncertainValue:
             return _div_uncertain(self, other)
         return self._dispatch("div", other, False)
@@ -229,8 +346,7 @@ class UncertainValue:
             r = _linearise_unary(self, "reciprocal")
             # k / x  ==  k * (1/x): record as one node for the sample evaluators
             out = r * k
-            out._op = "rdivc"
-            out._args = (self, k)
+            _set_args(out, "rdivc", self, k)
             return out
         return self._dispatch("div", other, True)
 
@@ -292,6 +408,22 @@ class UncertainValue:
         if any(isinstance(x, (np.ndarray, UncertainArray)) and np.ndim(x) > 0 for x in inputs):
             return UncertainArray._apply_ufunc(ufunc, inputs)
         return _scalar_ufunc(ufunc, inputs)
+
+    def __array_function__(self, func, types, args, kwargs):
+        # np.clip is by far the most frequent numpy function on a value (once per control
+        # tick); this protocol is ~3x cheaper than numpy's default path to the .clip method.
+        if func is _np_clip:
+            if kwargs.get("out") is not None:
+                raise TypeError("np.clip: out= is not supported for uncertain values")
+            a = args[0] if args else kwargs.get("a")
+            if a is self and len(args) >= 1:
+                lo = args[1] if len(args) > 1 else kwargs.get("a_min", kwargs.get("min"))
+                hi = args[2] if len(args) > 2 else kwargs.get("a_max", kwargs.get("max"))
+                return _clip(self, lo, hi)
+        impl = getattr(func, "_implementation", None)
+        if impl is None:
+            return NotImplemented
+        return impl(*args, **kwargs)
 
     def clip(self, lo=None, hi=None, out=None, **kwargs):
         """``np.clip(x, lo, hi)`` (numpy calls this method)."""
@@ -515,11 +647,11 @@ def _mul_uncertain(x, y):
     ax, ay = x._a, y._a
     if ax.shape[0] == 0 or not ax.any():
         out = y * x._c
-        out._op, out._args = "mul", (x, y)
+        _set_args(out, "mul", x, y)
         return out
     if ay.shape[0] == 0 or not ay.any():
         out = x * y._c
-        out._op, out._args = "mul", (x, y)
+        _set_args(out, "mul", x, y)
         return out
     # align
     o = min(x._o, y._o)
@@ -561,11 +693,11 @@ def _div_uncertain(x, y):
         if y._c == 0:
             raise ZeroDivisionError("division by an uncertain value that is exactly 0")
         out = x * (1.0 / y._c)
-        out._op, out._args = "div", (x, y)
+        _set_args(out, "div", x, y)
         return out
     r = _linearise_unary(y, "reciprocal")
     out = _mul_uncertain(x, r) if type(x) is UncertainValue else r * x
-    out._op, out._args = "div", (x, y)
+    _set_args(out, "div", x, y)
     return out
 
 
@@ -623,8 +755,14 @@ def _clip(x, lo, hi):
     """
     if type(x) is not UncertainValue:
         raise TypeError("clip: expected an uncertain value")
-    lo_f = -_INF if lo is None else _check_const(lo, "clip lower bound")
-    hi_f = _INF if hi is None else _check_const(hi, "clip upper bound")
+    if type(lo) is float and -_INF < lo < _INF:
+        lo_f = lo
+    else:
+        lo_f = -_INF if lo is None else _check_const(lo, "clip lower bound")
+    if type(hi) is float and -_INF < hi < _INF:
+        hi_f = hi
+    else:
+        hi_f = _INF if hi is None else _check_const(hi, "clip upper bound")
     if lo_f > hi_f:
         raise ValueError(f"clip: lower bound {lo_f} is above upper bound {hi_f}")
     args = (x, lo_f, hi_f)
@@ -634,7 +772,7 @@ def _clip(x, lo, hi):
     if n == 0:
         return _new(min(max(c, lo_f), hi_f), _EMPTY, 0, "clip", args)
     o = x._o
-    var = float((a * a) @ REGISTRY.var[o:o + n])
+    var = float(a.dot(a * REGISTRY.var[o:o + n]))
     if var <= 0.0:
         val = min(max(c, lo_f), hi_f)
         return _new(val, a * (1.0 if lo_f < c < hi_f else 0.0), o, "clip", args)

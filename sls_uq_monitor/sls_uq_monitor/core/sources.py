@@ -71,7 +71,6 @@ class SourceRegistry:
         self.unif[i] = 1.0 if src.kind == "uniform" else 0.0
         self.sources.append(src)
         self.n = i + 1
-        src.id = i
         return i
 
     def add_phantom(self, err_unit: float) -> int:
@@ -460,12 +459,20 @@ def _proto_key(dist):
         return None
 
 
+_BY_ID: dict = {}
+
+
 def make_source(spec, bandwidth=None, name=None) -> Source:
     """Build a Source from a frozen scipy.stats continuous distribution or a 1-D sample array.
 
-    Scipy sources with the same family and parameters share one prototype (moments, quadrature
-    nodes, TTR atoms), so creating a new source per control tick is cheap.
+    Scipy sources with the same family and parameters share one (immutable, standardised)
+    Source object -- moments, quadrature nodes, TTR atoms -- so creating a new independent
+    source per control tick is cheap; independence comes from the distinct registry ids and
+    graph nodes, not from distinct objects.
     """
+    hit = _BY_ID.get(id(spec))
+    if hit is not None and hit[0] is spec:
+        return hit[1]
     if hasattr(spec, "dist") and hasattr(spec, "rvs") and hasattr(spec, "stats"):
         if not isinstance(getattr(spec, "dist", None), stats.rv_continuous):
             raise TypeError("source: only continuous scipy.stats distributions are supported "
@@ -480,10 +487,10 @@ def make_source(spec, bandwidth=None, name=None) -> Source:
                 if len(_PROTOTYPES) > 4096:
                     _PROTOTYPES.clear()
                 _PROTOTYPES[key] = proto
-        src = copy.copy(proto)
-        src.name = name
-        src.id = -1
-        return src
+        if len(_BY_ID) > 4096:
+            _BY_ID.clear()
+        _BY_ID[id(spec)] = (spec, proto)   # keeps spec alive, so its id is not reused
+        return proto
     if isinstance(spec, (list, tuple, np.ndarray)):
         return EmpiricalSource(spec, bandwidth=bandwidth, name=name)
     raise TypeError(f"source: expected a frozen scipy.stats continuous distribution or a 1-D "

@@ -241,3 +241,16 @@ def test_result_interface_all_methods():
     ex = uq.evaluate(z)
     assert ex.mass_lo == pytest.approx(float(uq.evaluate(z, method="mc", samples=10 ** 6).cdf(0.0)),
                                        abs=3e-3)
+
+
+def test_ttr_memo_gives_identical_results_per_iteration():
+    x = uq.source(stats.norm(0, 1))
+    vals = []
+    v = 0.0
+    for _ in range(5):
+        v = 0.5 * v + uq.source(stats.uniform(-1, 2)) + 0.1 * x
+        vals.append(v)
+    first = [uq.evaluate(v, method="ttr", size=16) for v in vals]
+    again = uq.evaluate(vals[-1], method="ttr", size=16)
+    np.testing.assert_array_equal(first[-1].atoms()[0], again.atoms()[0])
+    assert uq.evaluate(vals[2], method="ttr", size=32).size == 32

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 
-def topological(roots):
+def topological(roots, stop=None):
     """Nodes reachable from ``roots`` in dependency order and the number of consumers of each
-    (so evaluators can free intermediate values after their last use)."""
+    (so evaluators can free intermediate values after their last use). ``stop(node)`` true:
+    the node is included but its arguments are not visited (already-known values)."""
     from .affine import UncertainValue
     order = []
     seen = set()
@@ -20,6 +21,8 @@ def topological(roots):
             continue
         seen.add(nid)
         stack.append((node, True))
+        if stop is not None and stop(node):
+            continue
         for arg in node._args:
             if type(arg) is UncertainValue:
                 consumers[id(arg)] = consumers.get(id(arg), 0) + 1

@@ -15,7 +15,12 @@ Modes (``ttr_mode``):
   mixtures; every binary operation between two uncertain operands forms the N**2 pairwise
   results with product weights, *assuming the operands independent*, and reduces them back to
   N atoms by the same splitting. Operations with constants and unary functions act on the atoms.
-  Dependence is ignored, so e.g. ``x - x`` is not 0 (variance 2 var(x)).
+  Dependence is ignored, so e.g. ``x - x`` is not 0 (variance 2 var(x)). Beware: in the
+  closed loop with back-calculation anti-windup (``integral += (clip(u) - u) * k``) the
+  independence assumption turns the (almost always zero) anti-windup term into a large random
+  one and the error distribution drifts far from the truth (W1 ~ 2 degC at N = 32 for the
+  paper's Gaussian case); without that term it stays at the quantisation floor. Node results
+  are memoised, so evaluating every iteration of a loop in turn costs about one evaluation.
 * ``"tracked"``: source tracking. The affine form of the result (computed exactly, as in the
   ``exact`` method, with its statistical linearisations) is evaluated as a sum of independent
   terms ``a_j T_j`` where ``T_j`` is the N-atom TTR of source j (all Gaussian terms merged into
@@ -25,6 +30,7 @@ Modes (``ttr_mode``):
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 
@@ -130,12 +136,37 @@ def _binary(op, X, Y, N):
 _BIN_OPS = {"add": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.true_divide}
 
 
+_MEMO: dict = {}          # (id(node), N) -> (weakref(node), atoms) of earlier evaluations
+_MEMO_ATOMS = 4_000_000   # memory bound (number of stored atoms)
+
+
+def _memo_get(node, N):
+    hit = _MEMO.get((id(node), N))
+    if hit is not None and hit[0]() is node:
+        return hit[1]
+    return None
+
+
+def _memo_put(node, N, value):
+    if len(_MEMO) * N > _MEMO_ATOMS:
+        _MEMO.clear()
+    try:
+        _MEMO[(id(node), N)] = (weakref.ref(node), value)
+    except TypeError:  # pragma: no cover
+        pass
+
+
 def evaluate_independent(root, N):
+    """Replay the graph with N-atom mixtures (independence between operands). Node results are
+    memoised (weakly, bounded), so evaluating every iteration of a loop in turn costs O(n)."""
     from .affine import UncertainValue, unary_function
-    order, consumers = topological([root])
+    order, consumers = topological([root], stop=lambda n: _memo_get(n, N) is not None)
     vals = {}
-    remaining = dict(consumers)
     for node in order:
+        hit = _memo_get(node, N)
+        if hit is not None:
+            vals[id(node)] = hit
+            continue
         op = node._op
         args = node._args
 
@@ -186,12 +217,7 @@ def evaluate_independent(root, N):
                 else:
                     r = float(f(np.float64(X)))
         vals[id(node)] = r
-        for arg in args:
-            if type(arg) is UncertainValue:
-                k = id(arg)
-                remaining[k] -= 1
-                if remaining[k] == 0 and arg is not root:
-                    vals.pop(k, None)
+        _memo_put(node, N, r)
     res = vals[id(root)]
     if not isinstance(res, tuple):
         return np.array([res]), np.array([1.0])

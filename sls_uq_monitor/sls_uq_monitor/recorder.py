@@ -336,6 +336,10 @@ def main(args=None):
         status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM while starting up: rclpy's context is already shut down; close the bag below
     finally:
         if node is not None:
             try:

@@ -286,6 +286,10 @@ def main(args=None) -> int:
         status = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM: the context was shut down under the player
     finally:
         if rclpy.ok():
             rclpy.try_shutdown()

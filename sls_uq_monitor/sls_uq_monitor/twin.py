@@ -1,0 +1,356 @@
+"""The distributional twin of the live loop: the control model + PID on the core's uncertain values.
+
+``DistributionalTwin(scenario)`` starts from the scenario's initial state (plant state ``x0``,
+fresh PID memory). ``advance()`` runs ONE closed-loop tick with ``analysis.loop_step`` -- the same
+function the live nodes' models and the offline Monte Carlo run -- on a new, independent
+measurement-noise source: the scenario's per-frame error eps_t (``scenario.noise``) plus, if the
+camera's ``pixel_noise_std`` > 0, the ROI average of the independent per-pixel noise, an extra
+N(0, pixel_noise_std^2 / n_roi) source. It returns the tick's tracking error E_k and laser power
+P_k as uncertain values; ``evaluate`` turns them into distributions with the chosen method
+(``exact`` default, ``ttr``, ``mc``).
+
+Bounded cost (a tick's cost must not grow with the run's length)
+-----------------------------------------------------------------
+The closed loop is stable (spectral radius 0.97 per tick for the paper's scenario), so the weight
+of an old noise draw in today's state decays geometrically. Every ``merge_every`` ticks the twin
+keeps the newest ``window`` noise sources exactly and replaces everything older -- old noise
+sources, the clip linearisation's residual and phantom sources, and the aggregates of the previous
+merge -- by a few new independent aggregate sources:
+
+* the state's merged part is a vector T = A Z over the merged sources (at most 3 state values:
+  plant state, PID integral, previous error). It is split into its Gaussian part (Gaussian noise
+  and residual sources) and its non-Gaussian part; each part T_g / T_n is written via an SVD
+  A = U S W^T as  U S G  with G = W^T Z uncorrelated standardised combinations;
+* the Gaussian part is replaced by independent standard normals: **exact** (same joint law);
+* each non-Gaussian component G_i is replaced by an independent aggregate with the same mean,
+  variance, skewness and excess kurtosis (``aggregate_components``: normal + uniform for
+  negative excess kurtosis, normal + Laplace for positive, normal + gamma when skewed), so the
+  covariance of the state is exact and the components' cumulants match up to order 4;
+* **error bound** (W1, rigorous): with the independent coupling of T_n and its replacement T_n',
+  E|T_nj - T_nj'| <= sqrt(2 Var T_nj). For a later output y = c + w . T + (rest),
+  W1(y, y') <= sum_j |w_j| sqrt(2 Var T_nj). The twin tracks this automatically: the merge adds
+  one zero-variance *phantom* source per state value (coefficient 1 in that value, error unit
+  sqrt(2 Var T_nj)); the loop propagates the phantom's coefficient exactly like the state, so
+  ``truncation_bound(y)`` = sum over the twin's phantoms of |coefficient| * error unit is the
+  bound for y at any later tick (phantoms of earlier merges are folded into the new ones by the
+  triangle inequality). The approximation errors the core had attached to merged clip phantoms /
+  residuals are carried the same way in separate phantoms (``approximation_carry``), so the core's
+  own ``error_estimate`` of a result stays an upper estimate.
+* With Gaussian noise the merge is exact (bound 0), so the default window is small there (16);
+  otherwise it is 256 (bound ~5e-4 degC on the paper-uniform error).
+
+Core capability added here (not in ``core``): merging sources into aggregates. It reads the
+documented representation (``UncertainValue._c/_a/_o`` over ``sources.REGISTRY``) and rebuilds the
+state with ordinary public arithmetic on source handles, so the ``mc`` and ``ttr`` evaluators can
+still replay the (now bounded) expression graph. Only the zero-variance phantom handle uses the
+core's internal constructor (``affine._new``) and ``sources.PhantomSource``.
+
+Limitation: the core's source registry never shrinks (about 60 bytes per source, ~2-3 sources per
+tick); the twin releases the Source objects it merged away, so memory grows by those few bytes per
+tick only.
+
+Pure Python, no ROS.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from sls_pid_controller.pid import PidState
+
+from . import analysis
+from . import core as uq
+from .core import affine as _affine
+from .core import sources as _sources
+from .scenario import Scenario
+
+METHODS = ("exact", "ttr", "mc")
+_GAUSS_KINDS = (_sources.KIND_CODES["norm"], _sources.KIND_CODES["residual"])
+DEFAULT_WINDOW_GAUSSIAN = 16
+DEFAULT_WINDOW = 256
+DEFAULT_MERGE_EVERY = 64
+
+
+class TwinError(ValueError):
+    """The scenario cannot be handled by the twin; ``parameter`` names the culprit."""
+
+    def __init__(self, parameter: str, message: str):
+        super().__init__(message)
+        self.parameter = parameter
+
+
+def roi_pixel_count() -> int:
+    from sls_pid_controller.measurement import default_roi
+    return int(np.count_nonzero(default_roi()))
+
+
+def aggregate_components(k3: float, k4: float):
+    """Independent pieces [(coef, frozen dist)]: sum_i coef_i (D_i - E D_i) / std D_i has mean 0, variance 1,
+    third cumulant ``k3`` and fourth cumulant ``k4`` (as far as feasible, see module docstring)."""
+    eps = 1e-12
+    if abs(k3) <= eps and abs(k4) <= eps:
+        return [(1.0, stats.norm(0.0, 1.0))]
+    if abs(k3) <= eps:
+        if k4 < 0:   # uniform (standardised: excess kurtosis -1.2)
+            beta = min(1.0, (-k4 / 1.2) ** 0.25)
+            piece = stats.uniform(-math.sqrt(3.0), 2 * math.sqrt(3.0))
+        else:        # Laplace (standardised: excess kurtosis 3)
+            beta = min(1.0, (k4 / 3.0) ** 0.25)
+            piece = stats.laplace(0.0, 1.0 / math.sqrt(2.0))
+    else:            # gamma, standardised: skewness 2/sqrt(a), excess kurtosis 6/a
+        if k4 > 0 and 1.5 * k3 * k3 / k4 <= 1.0:
+            beta = math.sqrt(1.5 * k3 * k3 / k4)
+        else:
+            beta = 1.0
+        a = 4.0 * beta ** 6 / (k3 * k3)
+        out = [(math.copysign(beta, k3), stats.gamma(a))]   # standardised by the caller
+        if beta < 1.0:
+            out.append((math.sqrt(1.0 - beta * beta), stats.norm(0.0, 1.0)))
+        return out
+    out = [(beta, piece)]
+    if beta < 1.0:
+        out.append((math.sqrt(1.0 - beta * beta), stats.norm(0.0, 1.0)))
+    return out
+
+
+def _phantom(err_unit: float, what: str):
+    """A zero-variance source carrying ``err_unit`` of W1 error per unit coefficient.
+
+    Uses the core's representation directly (no public constructor exists): the value is
+    0 + 1 * P with P a ``PhantomSource`` (variance weight 0); the ``mc``/``ttr`` evaluators replay
+    it as the constant 0."""
+    src = _sources.PhantomSource(err_unit, what)
+    sid = _sources.REGISTRY.add(src)
+    coef, o = _affine._append_source(_affine._EMPTY, 0, sid, 1.0)
+    return _affine._new(0.0, coef, o, "src", (src,)), sid
+
+
+@dataclass
+class TickValues:
+    tick: int
+    error: object   # UncertainValue (or float without noise)
+    power: object
+
+
+class DistributionalTwin:
+    """See the module docstring."""
+
+    def __init__(self, scenario: Scenario, method: str = "exact", window: int = 0,
+                 merge_every: int = DEFAULT_MERGE_EVERY, size: int = 32, samples: int = 10_000,
+                 seed: int = 0, tolerance: float = 1e-6):
+        if method not in METHODS:
+            raise TwinError("method", f"method must be one of {METHODS} (got {method!r})")
+        if scenario.camera.quantization > 0:
+            raise TwinError("quantization", "the twin cannot model the camera's output quantisation "
+                            f"({scenario.camera.quantization} degC): set thermal_camera 'quantization' to 0")
+        if merge_every < 1:
+            raise TwinError("merge_every", f"merge_every must be >= 1 (got {merge_every})")
+        self.scenario = scenario
+        self.model = scenario.control_model()
+        self.pid = scenario.pid
+        self.method = method
+        self.size = size
+        self.samples = samples
+        self.seed = seed
+        self.tolerance = tolerance
+        self.noise = scenario.noise
+        self.pixel_std = scenario.camera.pixel_noise_std / math.sqrt(roi_pixel_count()) \
+            if scenario.camera.pixel_noise_std > 0 else 0.0
+        self.pixel = stats.norm(0.0, self.pixel_std) if self.pixel_std > 0 else None
+        gaussian = (self.noise is None or getattr(self.noise.dist, "name", "") == "norm")
+        self.window = int(window) if window else (DEFAULT_WINDOW_GAUSSIAN if gaussian else DEFAULT_WINDOW)
+        if self.window < 1:
+            raise TwinError("window", f"window must be >= 1 (got {window})")
+        self.merge_every = int(merge_every)
+        if self.noise is not None:   # validate once: the core needs finite mean and variance
+            try:
+                uq.source(self.noise)
+            except (ValueError, TypeError) as exc:
+                raise TwinError("noise", f"the measurement noise cannot be propagated: {exc}") from exc
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self):
+        self.tick = 0                 # ticks advanced so far (the next advance is tick `self.tick`)
+        self.x = self.model.x0
+        self.state = PidState()
+        self._noise_ids: list[int] = []        # exact noise sources, oldest first
+        self._handles: dict[int, object] = {}  # source id -> its uncertain value (mu + sigma Z)
+        self._trunc_ids: set[int] = set()      # phantoms carrying the truncation bound
+        self._carry_ids: set[int] = set()      # phantoms carrying merged approximation errors
+        self.merges = 0
+
+    def advance(self) -> TickValues:
+        """One closed-loop tick on a new noise source; returns the tick's (error, power)."""
+        noise = 0.0
+        for dist in (self.noise, self.pixel):
+            if dist is not None:
+                v = uq.source(dist)
+                sid = v._o + int(np.flatnonzero(v._a)[0])
+                self._noise_ids.append(sid)
+                self._handles[sid] = v
+                noise = noise + v
+        self.x, self.state, error, power = analysis.loop_step(self.model, self.pid, self.x, self.state, noise)
+        out = TickValues(self.tick, error, power)
+        self.tick += 1
+        per_tick = (self.noise is not None) + (self.pixel is not None)
+        if per_tick and len(self._noise_ids) >= (self.window + self.merge_every) * per_tick:
+            self._merge(len(self._noise_ids) - self.window * per_tick)
+        return out
+
+    def evaluate(self, value):
+        if self.method == "exact":
+            # never the (slow) Monte Carlo fallback online: the estimate is reported instead
+            return uq.evaluate(value, "exact", tolerance=self.tolerance, fallback=None)
+        if self.method == "ttr":
+            return uq.evaluate(value, "ttr", size=self.size)
+        return uq.evaluate(value, "mc", samples=self.samples, seed=self.seed + self.tick)
+
+    # ------------------------------------------------------------------------------------------
+    def state_values(self):
+        return [v for v in (self.x, self.state.integral, self.state.prev_error) if uq.is_uncertain(v)]
+
+    def tracked_sources(self) -> int:
+        """Number of sources with a non-zero coefficient in the twin's state (bounded)."""
+        ids = set()
+        for v in self.state_values():
+            ids.update((v._o + np.flatnonzero(v._a)).tolist())
+        return len(ids)
+
+    def coefficient_span(self) -> int:
+        """Length of the state's coefficient vectors (what a tick's arithmetic costs)."""
+        vals = self.state_values()
+        if not vals:
+            return 0
+        lo = min(v._o for v in vals)
+        hi = max(v._o + v._a.shape[0] for v in vals)
+        return hi - lo
+
+    def truncation_bound(self, value) -> float:
+        """W1 bound on ``value``'s distribution from the merges so far (module docstring)."""
+        if not uq.is_uncertain(value) or not self._trunc_ids:
+            return 0.0
+        return self._phantom_sum(value, self._trunc_ids)
+
+    def approximation_carry(self, value) -> float:
+        if not uq.is_uncertain(value) or not self._carry_ids:
+            return 0.0
+        return self._phantom_sum(value, self._carry_ids)
+
+    @staticmethod
+    def _phantom_sum(value, ids) -> float:
+        a, o = value._a, value._o
+        total = 0.0
+        for sid in ids:
+            i = sid - o
+            if 0 <= i < a.shape[0]:
+                total += abs(float(a[i])) * float(_sources.REGISTRY.err[sid])
+        return total
+
+    # ------------------------------------------------------------------------------------------
+    def _merge(self, n_old_noise: int):
+        """Keep the newest noise sources exactly; aggregate everything else (module docstring)."""
+        reg = _sources.REGISTRY
+        slots = [("x", self.x), ("integral", self.state.integral), ("prev_error", self.state.prev_error)]
+        live = [(name, v) for name, v in slots if uq.is_uncertain(v)]
+        if not live:
+            return
+        keep = self._noise_ids[n_old_noise:]
+        dropped = self._noise_ids[:n_old_noise]
+        keep_set = set(keep)
+        lo = min(v._o for _, v in live)
+        hi = max(v._o + v._a.shape[0] for _, v in live)
+        A = np.zeros((len(live), hi - lo))
+        for j, (_, v) in enumerate(live):
+            A[j, v._o - lo:v._o - lo + v._a.shape[0]] = v._a
+        ids = np.arange(lo, hi)
+        kept_mask = np.isin(ids, np.fromiter(keep_set, dtype=np.int64, count=len(keep_set)))
+        merged = (~kept_mask) & np.any(A != 0.0, axis=0)
+        m_ids = ids[merged]
+        Am = A[:, merged]
+        var = reg.var[m_ids]
+        err = reg.err[m_ids]
+        kinds = reg.kind[m_ids]
+        real = var > 0
+        gauss = real & np.isin(kinds, _GAUSS_KINDS)
+        nongauss = real & ~gauss
+        # merged approximation errors (clip phantoms / residuals) and earlier bounds, per value
+        trunc_prev = np.zeros(len(live))
+        carry = np.zeros(len(live))
+        for col, sid in enumerate(m_ids.tolist()):
+            if sid in self._trunc_ids:
+                trunc_prev += np.abs(Am[:, col]) * err[col]
+            elif err[col] > 0:
+                carry += np.abs(Am[:, col]) * err[col]
+        # new representation of the merged part: c_j + sum terms over fresh sources
+        terms: list[tuple[np.ndarray, object]] = []   # (coefficient per value, source handle)
+        for part in (gauss, nongauss):
+            if not part.any():
+                continue
+            Ap = Am[:, part] * np.sqrt(var[part])
+            U, S, Wt = np.linalg.svd(Ap, full_matrices=False)
+            rank = int(np.sum(S > 1e-14 * max(S[0], 1e-300)))
+            for i in range(rank):
+                w = Wt[i]
+                coefs = U[:, i] * S[i]
+                if part is gauss:
+                    terms.append((coefs, uq.source(stats.norm(0.0, 1.0), name="twin aggregate")))
+                    continue
+                pk = m_ids[part]
+                k3 = float(np.sum(w ** 3 * reg.k3[pk]))
+                k4 = float(np.sum(w ** 4 * reg.k4[pk]))
+                for c, dist in aggregate_components(k3, k4):
+                    src = uq.source(dist, name="twin aggregate")
+                    mu = float(dist.mean())
+                    sd = float(dist.std())
+                    # standardised piece Z = (src - mu) / sd, scaled by c
+                    terms.append((coefs * (c / sd), src - mu))
+        trunc = trunc_prev.copy()
+        if nongauss.any():
+            Ap = Am[:, nongauss]
+            trunc += np.sqrt(2.0 * (Ap * Ap) @ var[nongauss])
+        new_vals = []
+        new_trunc, new_carry = set(), set()
+        phantoms = []
+        for j in range(len(live)):
+            for amount, target, what in ((trunc[j], new_trunc, "twin truncation bound"),
+                                         (carry[j], new_carry, "twin carried approximation")):
+                if amount > 0:
+                    ph, sid = _phantom(float(amount), what)
+                    target.add(sid)
+                    phantoms.append((j, ph))
+        for j, (name, v) in enumerate(live):
+            # constant: value minus all its source terms (handles carry their own means)
+            acc = float(v._c)
+            for sid in keep:
+                i = sid - v._o
+                if 0 <= i < v._a.shape[0] and v._a[i] != 0.0:
+                    h = self._handles[sid]
+                    src = reg.sources[sid]
+                    scale = float(v._a[i]) / src.sigma
+                    acc = acc + (h - src.mu) * scale
+            for coefs, handle in terms:
+                if coefs[j] != 0.0:
+                    acc = acc + handle * float(coefs[j])
+            for jj, ph in phantoms:
+                if jj == j:
+                    acc = acc + ph
+            new_vals.append((name, acc))
+        for name, val in new_vals:
+            if name == "x":
+                self.x = val
+            elif name == "integral":
+                self.state = PidState(integral=val, prev_error=self.state.prev_error)
+            else:
+                self.state = PidState(integral=self.state.integral, prev_error=val)
+        # release what was merged away (the registry's arrays keep their slots; see docstring)
+        for sid in dropped:
+            self._handles.pop(sid, None)
+            reg.sources[sid] = None
+        self._noise_ids = list(keep)
+        self._trunc_ids = new_trunc
+        self._carry_ids = new_carry
+        self.merges += 1

@@ -206,6 +206,7 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
     from .analysis import nominal, propagate
 
     t_start = time.perf_counter()
+    phases = {}
     bag, scenario, live = load_bag(bag_path)
     repeats = repeats or (QUICK["repeats"] if quick else 30)
     truth_samples = truth_samples or (QUICK["truth_samples"] if quick else FULL_TRUTH_SAMPLES)
@@ -240,6 +241,7 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
         bar.close()
     truth = table1.ground_truth(scenario, mc=(mc_err, mc_pow))
     truth.mc_seed = table1.TRUTH_SEED
+    phases["offline_mc_per_tick_s"] = time.perf_counter() - t_start
 
     # live run vs offline prediction
     m_live = min(live["iterations"], n)
@@ -252,7 +254,10 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
         monitor.update(_compare_monitor(live["uq"], offline, scenario))
 
     # Table 1
+    t0 = time.perf_counter()
     tab = table1.build(scenario, repeats=repeats, sizes=sizes, samples=samples, truth=truth, progress=progress)
+    phases["table1_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
 
     # figures
     figs = {}
@@ -280,7 +285,8 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
         figs["accuracy_runtime"] = F.accuracy_runtime(fig_dir / "accuracy_runtime.png", [tab])
         figs["steady_state_histograms"] = F.steady_state_histograms(
             fig_dir / "steady_state_histograms.png", tab,
-            ["exact", "ttr N=4", "ttr N=32", "ttr N=128", "mc m=256", "mc m=2048", "mc m=32000"])
+            ["exact", "ttr N=4", "ttr N=32", "ttr-tracked N=4", "ttr-tracked N=32", "ttr-tracked N=128",
+             "mc m=256", "mc m=2048", "mc m=32000"])
         figs["live_vs_offline"] = F.live_vs_offline(fig_dir / "live_vs_offline.png", offline.error, offline.power,
                                                     live["error"][:m_live], live["power"][:m_live], cov)
         figs["per_tick_w1"] = F.per_tick_w1(fig_dir / "per_tick_w1.png", w1_err, w1_pow, exp_err, exp_pow,
@@ -296,6 +302,7 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
             figs["calibration"] = cal
         figs = {k: v for k, v in figs.items() if v is not None}
     del mc_err, mc_pow
+    phases["figures_s"] = time.perf_counter() - t0
 
     last = n - 1
     report = {
@@ -322,6 +329,7 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
     }
     report["report"] = str(out / "index.md")
     report["wall_s"] = time.perf_counter() - t_start
+    report["phases_s"] = phases
     out.mkdir(parents=True, exist_ok=True)
     (out / "index.md").write_text(markdown_report(report, tab))
     (out / "report.json").write_text(json.dumps(report, indent=1, default=_json_default))

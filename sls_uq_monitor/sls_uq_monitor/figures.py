@@ -15,6 +15,7 @@ STAT_TITLES = {"mean": "mean", "std": "standard deviation", "skewness": "skewnes
 UNITS = {"error": "°C", "power": "W"}
 NAMES = {"error": "tracking error E = T* − T_meas", "power": "laser power P"}
 DPI = 110
+DIRAC = 1.25    # Dirac-mixture floor constant (see table1)
 
 
 def _plt():
@@ -214,17 +215,23 @@ def accuracy_runtime(path, tables):
     fig, axes = plt.subplots(len(tables), 2, figsize=(13, 4.4 * len(tables)), squeeze=False)
     for row_axes, tab in zip(axes, tables):
         noise = tab.truth.noise
-        ttr = [r for r in tab.rows if r.method == "ttr"]
         mc = [r for r in tab.rows if r.method == "mc"]
         ex = next(r for r in tab.rows if r.method == "exact")
         a0, a1 = row_axes
-        floor = 1e-9
+        floor = 1e-8
+        styles = {"independent": ("tab:purple", "o-", "ours: ttr independent (N)"),
+                  "tracked": ("tab:brown", "D-", "ours: ttr tracked (N)")}
+        for mode, (color, fmt, lab) in styles.items():
+            ttr = [r for r in tab.rows if r.method == "ttr" and r.mode == mode]
+            if not ttr:
+                continue
+            a0.plot([r.n for r in ttr], [max(r.w1_mean, floor) for r in ttr], fmt, color=color, label=lab)
+            a1.plot([r.n for r in ttr], [r.ms_mean for r in ttr], fmt, color=color, label=lab)
+        ttr = [r for r in tab.rows if r.method == "ttr"]
         if ttr:
-            a0.plot([r.n for r in ttr], [max(r.w1_mean, floor) for r in ttr], "o-", color="tab:purple",
-                    label="ours: ttr (N atoms)")
-            a0.plot([r.n for r in ttr], [r.theory_w1 for r in ttr], ":", color="tab:purple",
+            ns = sorted({r.n for r in ttr})
+            a0.plot(ns, [DIRAC * tab.truth.sigma / n for n in ns], ":", color="grey",
                     label="Dirac floor 1.25σ/N")
-            a1.plot([r.n for r in ttr], [r.ms_mean for r in ttr], "o-", color="tab:purple", label="ours: ttr")
         if mc:
             a0.errorbar([r.n for r in mc], [r.w1_mean for r in mc], yerr=[r.w1_std for r in mc], fmt="s-",
                         color="tab:red", ms=4, capsize=2, label="ours: mc (m samples)")
@@ -233,7 +240,7 @@ def accuracy_runtime(path, tables):
             a1.errorbar([r.n for r in mc], [r.ms_mean for r in mc], yerr=[r.ms_std for r in mc], fmt="s-",
                         color="tab:red", ms=4, capsize=2, label="ours: mc")
         a0.axhline(max(ex.w1_mean, floor), color="tab:blue", lw=1.4,
-                   label=f"ours: exact (W1 {ex.w1_mean:.1e})")
+                   label=f"ours: exact (W1 {ex.w1_mean:.1e}" + (", drawn at 1e-8)" if ex.w1_mean < floor else ")"))
         a1.axhline(ex.ms_mean, color="tab:blue", lw=1.4, label=f"ours: exact ({ex.ms_mean:.1f} ms)")
         if noise in ref.NOISES:
             for core, color, marker in (("laplace", "tab:green", "^"), ("mc", "tab:orange", "v")):
@@ -266,8 +273,12 @@ def steady_state_histograms(path, table, labels=None):
     fig, axes = plt.subplots(nrows, cols, figsize=(3.6 * cols, 3.0 * nrows), squeeze=False, sharex=True)
     truth = table.truth.error
     lo, hi = (float(v) for v in np.atleast_1d(truth.quantile([0.0005, 0.9995])))
-    pad = 0.15 * (hi - lo)
-    x = np.linspace(lo - pad, hi + pad, 400)
+    for r in rows:   # widen to every atom / sample so nothing is cut off
+        if r.method in ("ttr", "mc"):
+            pts = r.dist.atoms()[0] if r.method == "ttr" else r.dist.samples
+            lo, hi = min(lo, float(np.min(pts))), max(hi, float(np.max(pts)))
+    pad = 0.08 * (hi - lo)
+    x = np.linspace(lo - pad, hi + pad, 600)
     f = truth.pdf(x)
     for ax, r in zip(axes.ravel(), rows):
         d = r.dist

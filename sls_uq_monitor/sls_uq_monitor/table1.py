@@ -8,7 +8,10 @@ Protocol (stated above every table this module prints, see :func:`protocol_text`
   vectorised Monte Carlo (``analysis.simulate``) with >= 10^6 runs. The two agree when their W1 is
   within the MC's own sampling error, E[W1] ~ sqrt(2/(pi m)) * integral sqrt(F(1-F)) dx (for a
   Gaussian of std sigma that is ~1.29*sigma/sqrt(m)).
-* **Rows**: ``exact`` (default tolerance), ``ttr`` with N atoms and ``mc`` with m samples. W1 is
+* **Rows**: ``exact`` (default tolerance), ``ttr`` with N atoms -- both of the core's modes:
+  ``independent`` (the paper's pairwise arithmetic under independence) and ``tracked`` (TTR of
+  each source, affine forms propagated exactly, the result quantised to N atoms) -- and ``mc``
+  with m samples. W1 is
   taken between the method's full output (the numerical cdf of ``exact``, the weighted atoms of
   the Dirac mixture, the empirical samples of MC) and the truth's cdf, mean +- std over the
   repeats; exact and ttr are deterministic, so their repeat std of W1 is 0 (stated, not measured).
@@ -41,6 +44,7 @@ TRUTH_SAMPLES = 1_000_000
 TRUTH_SEED = 20240917          # ground-truth MC seed; repeat r of an MC row uses seed 1 + r
 GAUSS_MC_CONST = 1.29          # E[W1] of m Gaussian samples ~ 1.29 sigma / sqrt(m)
 DIRAC_FLOOR_CONST = 1.25       # min W1 of an N-atom mixture to a Gaussian ~ 1.25 sigma / N
+TTR_MODES = ("independent", "tracked")   # the core's ttr_mode options, both reported
 MAX_REPEATS_LARGE_MC = 3       # MC rows with >= 10^5 samples are repeated at most this often
 AGREEMENT_FACTOR = 2.0         # truth vs MC "agree": W1 <= factor * expected sampling error
 
@@ -195,6 +199,7 @@ def ground_truth(scenario, noise=None, mc_samples: int = TRUTH_SAMPLES, seed: in
 class Row:
     method: str                   # exact | ttr | mc
     n: int | None                 # ttr size N or mc samples m (None for exact)
+    mode: str = ""                # ttr: 'independent' (the paper's pairwise arithmetic) or 'tracked'
     w1: list = field(default_factory=list)
     runtime_s: list = field(default_factory=list)
     deterministic: bool = False
@@ -205,7 +210,9 @@ class Row:
 
     @property
     def label(self) -> str:
-        return {"exact": "exact", "ttr": f"ttr N={self.n}", "mc": f"mc m={self.n}"}[self.method]
+        if self.method == "ttr":
+            return f"ttr N={self.n}" if self.mode == "independent" else f"ttr-{self.mode} N={self.n}"
+        return {"exact": "exact", "mc": f"mc m={self.n}"}[self.method]
 
     @property
     def w1_mean(self):
@@ -224,23 +231,23 @@ class Row:
         return float(np.std(self.runtime_s, ddof=1)) * 1e3 if len(self.runtime_s) > 1 else 0.0
 
     def to_dict(self) -> dict:
-        return {"method": self.method, "label": self.label, "n": self.n, "repeats": len(self.runtime_s),
+        return {"method": self.method, "label": self.label, "n": self.n, "ttr_mode": self.mode or None, "repeats": len(self.runtime_s),
                 "w1_mean": self.w1_mean, "w1_std": self.w1_std, "w1_std_is_zero_by_determinism": self.deterministic,
                 "runtime_ms_mean": self.ms_mean, "runtime_ms_std": self.ms_std, "result_kind": self.result_kind,
                 "theory_w1": self.theory_w1, "paper": self.paper}
 
 
-def _measure(scenario, method, n, truth, noise, repeats, bar):
+def _measure(scenario, method, n, truth, noise, repeats, bar, mode=""):
     from . import core as uq
     from .analysis import propagate
     from . import paper_reference as ref
 
-    row = Row(method, n, deterministic=method != "mc")
+    row = Row(method, n, mode=mode, deterministic=method != "mc")
     reps = repeats
     if method == "mc" and n >= 100_000:
         reps = max(1, min(repeats, MAX_REPEATS_LARGE_MC))
     for r in range(reps):
-        kw = {"exact": {}, "ttr": {"size": n}, "mc": {"samples": n, "seed": 1 + r}}[method]
+        kw = {"exact": {}, "ttr": {"size": n, "ttr_mode": mode}, "mc": {"samples": n, "seed": 1 + r}}[method]
         t0 = time.perf_counter()
         res = propagate(scenario, method=method, noise=noise, **kw)
         d = res.error[-1]
@@ -260,17 +267,18 @@ def _measure(scenario, method, n, truth, noise, repeats, bar):
     elif method == "ttr":
         row.theory_w1 = DIRAC_FLOOR_CONST * sigma / n
     paper_core = {"ttr": "laplace", "mc": "mc"}.get(method)
-    if paper_core and truth.noise in ref.NOISES:
+    if paper_core and truth.noise in ref.NOISES and mode != "tracked":
         row.paper = ref.lookup(truth.noise, paper_core, n)
     return row
 
 
 def measure_rows(scenario, truth: GroundTruth, sizes=SIZES, samples=SAMPLES, repeats: int = 30,
-                 noise=None, progress=False) -> list[Row]:
-    specs = [("exact", None)] + [("ttr", int(n)) for n in sizes] + [("mc", int(m)) for m in samples]
+                 noise=None, progress=False, ttr_modes=TTR_MODES) -> list[Row]:
+    specs = ([("exact", None, "")] + [("ttr", int(n), mode) for mode in ttr_modes for n in sizes]
+             + [("mc", int(m), "") for m in samples])
     bar = _bar(progress, len(specs) * repeats, f"Table 1 {truth.noise}")
     try:
-        rows = [_measure(scenario, method, n, truth, noise, repeats, bar) for method, n in specs]
+        rows = [_measure(scenario, method, n, truth, noise, repeats, bar, mode) for method, n, mode in specs]
     finally:
         if bar is not None:
             bar.close()
@@ -327,10 +335,11 @@ class Table1:
 
 
 def build(scenario, noise=None, repeats: int = 30, sizes=SIZES, samples=SAMPLES,
-          truth_samples: int = TRUTH_SAMPLES, truth: GroundTruth | None = None, progress=False) -> Table1:
+          truth_samples: int = TRUTH_SAMPLES, truth: GroundTruth | None = None, progress=False,
+          ttr_modes=TTR_MODES) -> Table1:
     if truth is None:
         truth = ground_truth(scenario, noise, truth_samples, progress=progress)
-    rows = measure_rows(scenario, truth, sizes, samples, repeats, noise, progress)
+    rows = measure_rows(scenario, truth, sizes, samples, repeats, noise, progress, ttr_modes)
     exact = next(r for r in rows if r.method == "exact")
     speedups = {"exact": speedup(rows, exact)}
     ttr_rows = [r for r in rows if r.method == "ttr"]
@@ -378,7 +387,7 @@ def markdown(table: Table1) -> str:
         w1 = f"{r.w1_mean:.2e} ± {r.w1_std:.1e}" + (" (det.)" if r.deterministic else "")
         paper_w1 = f"{p['w1_mean']:.5f} ± {p['w1_std']:.5f}" if p else "-"
         paper_t = f"{p['runtime_ms_mean']:.1f} ± {p['runtime_ms_std']:.1f}" if p else "-"
-        lines.append(f"| {r.method} | {r.n if r.n is not None else '-'} | {w1} | "
+        lines.append(f"| {r.method}{(' (' + r.mode + ')') if r.mode else ''} | {r.n if r.n is not None else '-'} | {w1} | "
                      f"{(f'{r.theory_w1:.2e}' if r.theory_w1 is not None else '-')} | "
                      f"{r.ms_mean:.2f} ± {r.ms_std:.2f} | {r.result_kind} | {paper_w1} | {paper_t} |")
     lines.append("")
@@ -393,11 +402,11 @@ def markdown(table: Table1) -> str:
 
 def text(table: Table1) -> str:
     """Plain-text rendering for the terminal."""
-    out = [f"{'method':<14} {'W1 mean':>10} {'W1 std':>9} {'theory':>9} {'ms mean':>10} {'ms std':>8} | "
+    out = [f"{'method':<18} {'W1 mean':>10} {'W1 std':>9} {'theory':>9} {'ms mean':>10} {'ms std':>8} | "
            f"{'paper W1':>9} {'paper ms':>9}"]
     for r in table.rows:
         p = r.paper or {}
-        out.append(f"{r.label:<14} {r.w1_mean:>10.2e} {r.w1_std:>9.1e} "
+        out.append(f"{r.label:<18} {r.w1_mean:>10.2e} {r.w1_std:>9.1e} "
                    f"{(f'{r.theory_w1:.2e}' if r.theory_w1 is not None else '-'):>9} {r.ms_mean:>10.2f} "
                    f"{r.ms_std:>8.2f} | {(format(p['w1_mean'], '.5f') if p else '-'):>9} "
                    f"{(format(p['runtime_ms_mean'], '.1f') if p else '-'):>9}")

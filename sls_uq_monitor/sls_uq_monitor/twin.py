@@ -119,13 +119,23 @@ def aggregate_components(k3: float, k4: float):
 def _phantom(err_unit: float, what: str):
     """A zero-variance source carrying ``err_unit`` of W1 error per unit coefficient.
 
-    Uses the core's representation directly (no public constructor exists): the value is
-    0 + 1 * P with P a ``PhantomSource`` (variance weight 0); the ``mc``/``ttr`` evaluators replay
-    it as the constant 0."""
+    Uses the core's representation directly (no public constructor exists): returns the
+    block-aligned coefficient vector (coefficient 1 on the new ``PhantomSource``), its offset and
+    the source id. Phantoms enter only affine forms (``_with_terms``), never the expression graph,
+    so the ``mc``/``ttr`` evaluators do not see them (as for the core's own clip phantoms)."""
     src = _sources.PhantomSource(err_unit, what)
     sid = _sources.REGISTRY.add(src)
     coef, o = _affine._append_source(_affine._EMPTY, 0, sid, 1.0)
-    return _affine._new(0.0, coef, o, "src", (src,)), sid
+    return coef, o, sid
+
+
+def _with_terms(value, extra):
+    """``value`` with the (coefficient vector, offset) pairs ``extra`` added to its affine form;
+    same expression-graph node (the added sources have zero variance)."""
+    a, o = value._a, value._o
+    for ea, eo in extra:
+        a, o = _affine._lin2(a, o, 1.0, ea, eo, 1.0)
+    return _affine._new(value._c, a, o, value._op, value._args)
 
 
 @dataclass
@@ -181,6 +191,8 @@ class DistributionalTwin:
         self._handles: dict[int, object] = {}  # source id -> its uncertain value (mu + sigma Z)
         self._trunc_ids: set[int] = set()      # phantoms carrying the truncation bound
         self._carry_ids: set[int] = set()      # phantoms carrying merged approximation errors
+        self._prev_trunc_ids: set[int] = set()  # ... of the merge before
+        self._prev_carry_ids: set[int] = set()
         self.merges = 0
 
     def advance(self) -> TickValues:
@@ -231,14 +243,15 @@ class DistributionalTwin:
 
     def truncation_bound(self, value) -> float:
         """W1 bound on ``value``'s distribution from the merges so far (module docstring)."""
-        if not uq.is_uncertain(value) or not self._trunc_ids:
+        if not uq.is_uncertain(value):
             return 0.0
-        return self._phantom_sum(value, self._trunc_ids)
+        # a value computed just before the latest merge carries the previous merge's phantoms
+        return self._phantom_sum(value, self._trunc_ids | self._prev_trunc_ids)
 
     def approximation_carry(self, value) -> float:
-        if not uq.is_uncertain(value) or not self._carry_ids:
+        if not uq.is_uncertain(value):
             return 0.0
-        return self._phantom_sum(value, self._carry_ids)
+        return self._phantom_sum(value, self._carry_ids | self._prev_carry_ids)
 
     @staticmethod
     def _phantom_sum(value, ids) -> float:
@@ -319,9 +332,9 @@ class DistributionalTwin:
             for amount, target, what in ((trunc[j], new_trunc, "twin truncation bound"),
                                          (carry[j], new_carry, "twin carried approximation")):
                 if amount > 0:
-                    ph, sid = _phantom(float(amount), what)
+                    coef, o, sid = _phantom(float(amount), what)
                     target.add(sid)
-                    phantoms.append((j, ph))
+                    phantoms.append((j, (coef, o)))
         for j, (name, v) in enumerate(live):
             # constant: value minus all its source terms (handles carry their own means)
             acc = float(v._c)
@@ -335,9 +348,9 @@ class DistributionalTwin:
             for coefs, handle in terms:
                 if coefs[j] != 0.0:
                     acc = acc + handle * float(coefs[j])
-            for jj, ph in phantoms:
-                if jj == j:
-                    acc = acc + ph
+            extra = [ph for jj, ph in phantoms if jj == j]
+            if extra and uq.is_uncertain(acc):
+                acc = _with_terms(acc, extra)
             new_vals.append((name, acc))
         for name, val in new_vals:
             if name == "x":
@@ -351,6 +364,7 @@ class DistributionalTwin:
             self._handles.pop(sid, None)
             reg.sources[sid] = None
         self._noise_ids = list(keep)
+        self._prev_trunc_ids, self._prev_carry_ids = self._trunc_ids, self._carry_ids
         self._trunc_ids = new_trunc
         self._carry_ids = new_carry
         self.merges += 1

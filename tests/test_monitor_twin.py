@@ -1,0 +1,156 @@
+"""The monitor's distributional twin (pure, no ROS): agreement with 10^6-sample Monte Carlo of the
+same model at every tick, and bounded cost over a long run."""
+import numpy as np
+import pytest
+
+from sls_uq_monitor import analysis
+from sls_uq_monitor import core as uq
+from sls_uq_monitor.scenario import load_scenario
+from sls_uq_monitor.twin import DistributionalTwin, TwinError
+
+MC_SAMPLES = 10**6
+
+
+def w1_to_samples(dist, samples, bins=200_000):
+    """W1 = integral |F - F_m| dx between a result and an m-sample ECDF, on a uniform grid.
+
+    The ECDF is exact at the grid points (bincount of the samples); between grid points the
+    integrand is bounded, so the grid error is at most 2 * spacing (here ~1e-4 std)."""
+    lo = min(float(samples.min()), float(dist.quantile(1e-9)))
+    hi = max(float(samples.max()), float(dist.quantile(1 - 1e-9)))
+    h = (hi - lo) / bins
+    idx = np.minimum(((samples - lo) / h).astype(np.int64), bins - 1)
+    ecdf = np.concatenate(([0.0], np.cumsum(np.bincount(idx, minlength=bins)) / samples.size))
+    grid = lo + h * np.arange(bins + 1)
+    F = np.asarray(dist.cdf(grid), float)
+    d = np.abs(F - ecdf)
+    # expected W1 of an m-sample ECDF to the (twin's) distribution itself: the reference's own noise
+    s = np.sqrt(F * (1 - F) * 2 / (np.pi * samples.size))
+    return float(h * (d[:-1] + d[1:]).sum() / 2), float(h * (s[:-1] + s[1:]).sum() / 2)
+
+
+@pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
+def test_twin_matches_monte_carlo_at_every_tick(name):
+    scenario = load_scenario(name)
+    noise = analysis.sample_noise(scenario, MC_SAMPLES, seed=11)
+    err_mc, pw_mc = analysis.simulate(scenario, noise)
+    del noise
+    twin = DistributionalTwin(scenario)
+    w_err, w_pw, n_err, n_pw = [], [], [], []
+    for k in range(scenario.iterations):
+        tick = twin.advance()
+        assert tick.tick == k
+        w, n = w1_to_samples(twin.evaluate(tick.error), err_mc[k])
+        w_err.append(w), n_err.append(n)
+        w, n = w1_to_samples(twin.evaluate(tick.power), pw_mc[k])
+        w_pw.append(w), n_pw.append(n)
+    w_err, w_pw = np.array(w_err), np.array(w_pw)
+    ratio_err, ratio_pw = w_err.sum() / sum(n_err), w_pw.sum() / sum(n_pw)
+    print(f"{name}: W1 error max {w_err.max():.2e} mean {w_err.mean():.2e} (MC's own expected "
+          f"{np.mean(n_err):.2e}, ratio {ratio_err:.3f}); power max {w_pw.max():.2e} mean {w_pw.mean():.2e} "
+          f"(ratio {ratio_pw:.3f}); ticks above 2e-3: {(w_err > 2e-3).sum()}")
+    # The distance is the 10^6-sample reference's own sampling error: on average exactly what an
+    # m-sample ECDF of the twin's distribution would show (a biased twin would give a ratio > 1).
+    assert 0.85 < ratio_err < 1.15 and 0.85 < ratio_pw < 1.15
+    assert w_pw.max() <= 2e-3
+    if name == "paper-gaussian":
+        assert w_err.max() <= 2e-3
+    else:
+        # uniform: the reference's sampling W1 itself (mean 0.94e-3) exceeds 2e-3 at about 1 % of
+        # 200 ticks for any seed (checked with independent seeds: uncorrelated excursions)
+        assert np.mean(w_err <= 2e-3) >= 0.98 and w_err.max() <= 3e-3
+
+
+@pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
+def test_twin_cost_stays_bounded_over_a_long_run(name):
+    scenario = load_scenario(name)
+    twin = DistributionalTwin(scenario, merge_every=64)
+    ticks = 5000 if name == "paper-gaussian" else 1500
+    sizes, spans, bounds = [], [], []
+    for k in range(ticks):
+        tick = twin.advance()
+        if k % 50 == 49:
+            sizes.append(twin.tracked_sources())
+            spans.append(twin.coefficient_span())
+            bounds.append(max(twin.truncation_bound(tick.error), twin.truncation_bound(tick.power)))
+    per_tick = 2   # one noise source + the clip's phantom per tick
+    limit = (twin.window + twin.merge_every) * per_tick + 32
+    print(f"{name}: window {twin.window}, tracked sources max {max(sizes)}, span max {max(spans)}, "
+          f"truncation bound max {max(bounds):.2e}, merges {twin.merges}")
+    assert twin.merges >= ticks // twin.merge_every - (twin.window // twin.merge_every) - 2
+    assert max(sizes) <= limit
+    assert max(sizes[len(sizes) // 2:]) <= limit          # flat, not growing
+    assert max(spans[len(spans) // 2:]) <= 2 * limit + 256  # block-aligned vectors
+    if name == "paper-gaussian":
+        assert max(bounds) == 0.0          # Gaussian merges are exact
+    else:
+        assert 0 < max(bounds) < 2e-3      # sqrt(2 Var) of the merged non-Gaussian tail
+    # the twin still answers sensibly after many merges: steady-state error ~ noise
+    d = twin.evaluate(tick.error)
+    assert abs(d.mean()) < 0.2 and d.std() == pytest.approx(scenario.noise.std(), rel=0.05)
+
+
+def test_merged_twin_agrees_with_unmerged_twin():
+    """Merging every few ticks (aggressively) changes the distribution by less than its bound."""
+    scenario = load_scenario("paper-uniform")
+    a = DistributionalTwin(scenario, window=40, merge_every=8)
+    b = DistributionalTwin(scenario, window=10**5)
+    for _ in range(160):
+        ta, tb = a.advance(), b.advance()
+    assert a.merges > 10 and b.merges == 0
+    for va, vb in ((ta.error, tb.error), (ta.power, tb.power)):
+        da, db = a.evaluate(va), b.evaluate(vb)
+        assert da.std() == pytest.approx(db.std(), rel=1e-6)   # covariance is exact (up to the clip linearisation)
+        w = uq.wasserstein(da, db)
+        assert w <= a.truncation_bound(va) + 1e-6
+    assert a.truncation_bound(ta.error) > 0
+
+
+def test_aggregate_components_match_cumulants():
+    from sls_uq_monitor.twin import aggregate_components
+    for k3, k4 in [(0.0, 0.0), (0.0, -0.3), (0.0, 0.8), (0.4, 0.5), (-0.3, 0.9)]:
+        parts = aggregate_components(k3, k4)
+        c2 = sum(c * c for c, _ in parts)
+        c3 = sum(c ** 3 * float(d.stats(moments="s")) for c, d in parts)
+        c4 = sum(c ** 4 * float(d.stats(moments="k")) for c, d in parts)
+        assert c2 == pytest.approx(1.0)
+        assert c3 == pytest.approx(k3, abs=1e-9)
+        assert c4 == pytest.approx(k4, abs=1e-9)
+
+
+def test_scenarios_the_twin_cannot_handle_name_the_parameter():
+    base = load_scenario("paper-gaussian")
+    with pytest.raises(TwinError) as e:
+        DistributionalTwin(base.with_overrides(thermal_camera={"quantization": 0.1}))
+    assert e.value.parameter == "quantization"
+    with pytest.raises(TwinError) as e:
+        DistributionalTwin(base, merge_every=0)
+    assert e.value.parameter == "merge_every"
+    with pytest.raises(TwinError) as e:
+        DistributionalTwin(base, method="laplace")
+    assert e.value.parameter == "method"
+
+
+def test_pixel_noise_adds_its_roi_average():
+    scenario = load_scenario("paper-gaussian").with_overrides(thermal_camera={"pixel_noise_std": 2.0})
+    twin = DistributionalTwin(scenario)
+    from sls_uq_monitor.twin import roi_pixel_count
+    d = twin.evaluate(twin.advance().error)
+    assert d.std() == pytest.approx(np.sqrt(0.25 + 4.0 / roi_pixel_count()), rel=1e-9)
+
+
+@pytest.mark.parametrize("method", ["ttr", "mc"])
+def test_other_methods_run_on_the_bounded_twin(method):
+    scenario = load_scenario("paper-gaussian")
+    twin = DistributionalTwin(scenario, method=method, window=16, merge_every=16, samples=20000)
+    ref = DistributionalTwin(scenario)
+    for _ in range(120):
+        t, r = twin.advance(), ref.advance()
+    assert twin.merges >= 5
+    d, dr = twin.evaluate(t.error), ref.evaluate(r.error)
+    if method == "mc":
+        assert d.mean() == pytest.approx(dr.mean(), abs=0.02)
+        assert d.std() == pytest.approx(dr.std(), rel=0.05)
+    else:   # the paper's TTR assumes independence between operands: only roughly right in a loop
+        assert np.isfinite(d.mean()) and d.mean() == pytest.approx(dr.mean(), abs=0.2)
+        assert d.std() == pytest.approx(dr.std(), rel=0.3)

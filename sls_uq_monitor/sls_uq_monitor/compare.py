@@ -127,37 +127,26 @@ def monitor_options(scenario) -> dict:
     return opts
 
 
-def _uq_summary(msgs) -> dict | None:
-    """Best-effort decoding of recorded monitor messages: per tick (stamp -> {mean, std, ...}).
-
-    The monitor's message layout is documented in monitor_node's docstring; this reads the common
-    shapes: Float64MultiArray-like (``layout.dim`` labels + ``data``), DiagnosticArray key/values,
-    or objects with ``header`` and named float fields."""
-    out = {}
+def decode_uq(msgs) -> dict:
+    """Recorded monitor messages (std_msgs/Float64MultiArray, layout documented in monitor_node:
+    ``layout.dim[0].label = "sls_uq_dist_v1:<names>"`` or ``"sls_uq_status_v1:<names>"``) ->
+    {tick: {name: value}}. Messages with another layout are skipped (counted in '_skipped')."""
+    out, skipped = {}, 0
     for msg in msgs:
-        rec = {}
-        stamp = None
-        header = getattr(msg, "header", None)
-        if header is not None:
-            stamp = header.stamp.sec + header.stamp.nanosec * 1e-9
-        if hasattr(msg, "status"):              # DiagnosticArray
-            for st in msg.status:
-                for kv in st.values:
-                    try:
-                        rec[kv.key] = float(kv.value)
-                    except ValueError:
-                        rec[kv.key] = kv.value
-        elif hasattr(msg, "data") and hasattr(msg, "layout"):
-            labels = [d.label for d in msg.layout.dim]
-            rec["data"] = [float(v) for v in msg.data]
-            rec["labels"] = labels
-        elif hasattr(msg, "name") and hasattr(msg, "position"):   # JointState-like
-            rec.update({str(nm): float(v) for nm, v in zip(msg.name, msg.position)})
-        if stamp is None:
-            stamp = rec.get("stamp", rec.get("tick"))
-        if stamp is not None:
-            out[stamp] = rec
-    return out or None
+        dims = getattr(getattr(msg, "layout", None), "dim", None) or []
+        label = dims[0].label if dims else ""
+        kind, _, names = label.partition(":")
+        if kind not in ("sls_uq_dist_v1", "sls_uq_status_v1") or not names:
+            skipped += 1
+            continue
+        rec = dict(zip(names.split(","), (float(v) for v in msg.data)))
+        if "tick" not in rec:
+            skipped += 1
+            continue
+        out[int(round(rec["tick"]))] = rec
+    if skipped:
+        out["_skipped"] = skipped
+    return out
 
 
 # --- offline comparison ------------------------------------------------------------------------------
@@ -337,41 +326,59 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
 
 
 def _compare_monitor(uq, offline, scenario) -> dict:
-    """Recorded monitor outputs vs the offline reproduction (best effort: mean/std when found)."""
+    """Recorded monitor distributions vs their offline reproduction: per tick |d mean|, |d std| and
+    the largest quantile difference over the published levels; the status' live PIT and flags."""
+    import numpy as np
+
     res = {}
-    rate = scenario.control_rate_hz
-    for topic, name in (("/sls/uq/error", "error"), ("/sls/uq/power", "power")):
+    n = len(offline.error)
+    for topic, name, results in (("/sls/uq/error", "error", offline.error), ("/sls/uq/power", "power", offline.power)):
         msgs = uq.get(topic)
         if not msgs:
             continue
-        recs = _uq_summary(msgs) or {}
-        dm, ds, count = [], [], 0
-        for stamp, rec in recs.items():
-            k = int(round(float(stamp) * rate))
-            if not 0 <= k < len(offline.error):
+        recs = decode_uq(msgs)
+        skipped = recs.pop("_skipped", 0)
+        dm, ds, dq, trunc = [], [], [], []
+        for k, rec in sorted(recs.items()):
+            if not 0 <= k < n:
                 continue
-            d = (offline.error if name == "error" else offline.power)[k]
-            mean, std = _find_stat(rec, "mean"), _find_stat(rec, "std")
-            if mean is not None:
-                dm.append(abs(mean - float(d.mean())))
-            if std is not None:
-                ds.append(abs(std - float(d.std())))
-            count += 1
-        res[name] = {"messages": len(msgs), "ticks_matched": count,
-                     "max_abs_mean_diff": max(dm) if dm else None, "max_abs_std_diff": max(ds) if ds else None,
-                     "decoded": bool(dm or ds)}
+            d = results[k]
+            dm.append(abs(rec.get("mean", math.nan) - float(d.mean())))
+            ds.append(abs(rec.get("std", math.nan) - float(d.std())))
+            qs = {float(key[1:]): v for key, v in rec.items() if key.startswith("q") and key[1:].replace(".", "").isdigit()}
+            if qs:
+                lv = np.array(sorted(qs))
+                off = np.atleast_1d(d.quantile(lv))
+                dq.append(float(np.max(np.abs(np.array([qs[x] for x in lv]) - off))))
+            trunc.append(rec.get("truncation_bound", math.nan))
+        res[name] = {"messages": len(msgs), "ticks_matched": len(dm), "undecoded": skipped,
+                     "max_abs_mean_diff": _nanmax(dm), "max_abs_std_diff": _nanmax(ds),
+                     "max_abs_quantile_diff": _nanmax(dq), "max_truncation_bound": _nanmax(trunc),
+                     "decoded": bool(dm)}
+    if uq.get("/sls/uq/status"):
+        recs = decode_uq(uq["/sls/uq/status"])
+        recs.pop("_skipped", None)
+        pit_e = [r["live_error_cdf"] for r in recs.values() if r.get("live_error_cdf", -1) >= 0]
+        pit_p = [r["live_power_cdf"] for r in recs.values() if r.get("live_power_cdf", -1) >= 0]
+        flags = 0
+        for r in recs.values():
+            flags |= int(r.get("flags", 0))
+        lat = [r["latency_ms"] for r in recs.values() if "latency_ms" in r]
+        res["status"] = {"messages": len(uq["/sls/uq/status"]), "ticks": len(recs), "flags_seen": flags,
+                         "live_error_pit_mean": float(np.mean(pit_e)) if pit_e else None,
+                         "live_power_pit_mean": float(np.mean(pit_p)) if pit_p else None,
+                         "live_error_inside_90": float(np.mean([(0.05 <= u <= 0.95) for u in pit_e])) if pit_e else None,
+                         "live_power_inside_90": float(np.mean([(0.05 <= u <= 0.95) for u in pit_p])) if pit_p else None,
+                         "latency_ms_median": float(np.median(lat)) if lat else None,
+                         "latency_ms_max": float(np.max(lat)) if lat else None}
     return res
 
 
-def _find_stat(rec, key):
-    for k in (key, f"{key}_c", f"{key}_w", "stddev" if key == "std" else key):
-        if k in rec and isinstance(rec[k], float):
-            return rec[k]
-    if "labels" in rec and "data" in rec:
-        for lab, v in zip(rec["labels"], rec["data"]):
-            if lab == key:
-                return v
-    return None
+def _nanmax(v):
+    import numpy as np
+    a = np.asarray(v, float)
+    a = a[np.isfinite(a)]
+    return float(a.max()) if a.size else None
 
 
 def _f(v):
@@ -446,13 +453,23 @@ def markdown_report(r: dict, tab) -> str:
           "sampling noise when that ratio stays near 1–2.", ""]
     mon = r["monitor"]
     if mon["present"]:
-        L.append(f"Recorded monitor topics: {', '.join(mon['topics'])}.")
+        L.append(f"Recorded monitor topics: {', '.join(mon['topics'])}. Recorded distributions against their "
+                 "offline reproduction (same method and options; the monitor's twin merges old noise sources, "
+                 "bounded by its truncation bound):")
+        L.append("")
         for q in ("error", "power"):
             if q in mon:
                 m = mon[q]
-                L.append(f"- {q}: {m['messages']} messages, {m['ticks_matched']} matched to ticks; "
-                         f"max |Δmean| {m['max_abs_mean_diff']}, max |Δstd| {m['max_abs_std_diff']}"
-                         + ("" if m["decoded"] else " (layout not decoded)"))
+                L.append(f"- {q}: {m['messages']} messages, {m['ticks_matched']} ticks matched; max |Δmean| "
+                         f"{_fmt_opt(m['max_abs_mean_diff'])}, max |Δstd| {_fmt_opt(m['max_abs_std_diff'])}, "
+                         f"max |Δquantile| {_fmt_opt(m['max_abs_quantile_diff'])}, max truncation bound "
+                         f"{_fmt_opt(m['max_truncation_bound'])}" + ("" if m["decoded"] else " (layout not decoded)"))
+        if "status" in mon:
+            st = mon["status"]
+            L.append(f"- status: {st['ticks']} ticks; live values inside the monitor's own 90 % interval: error "
+                     f"{_fmt_pct(st['live_error_inside_90'])}, power {_fmt_pct(st['live_power_inside_90'])}; "
+                     f"flags seen {st['flags_seen']}; latency median {_fmt_opt(st['latency_ms_median'])} ms, "
+                     f"max {_fmt_opt(st['latency_ms_max'])} ms")
     else:
         L.append("The bag has no /sls/uq/* topics (recorded without the monitor): the monitor's outputs are "
                  "reproduced offline only.")
@@ -490,6 +507,14 @@ def markdown_report(r: dict, tab) -> str:
           f"sls_uq_monitor {v['sls_uq_monitor']}",
           f"- settings: {r['settings']}", ""]
     return "\n".join(L)
+
+
+def _fmt_opt(x):
+    return "-" if x is None else f"{x:.3g}"
+
+
+def _fmt_pct(x):
+    return "-" if x is None else f"{100 * x:.0f} %"
 
 
 def _fmt_ratio(x):

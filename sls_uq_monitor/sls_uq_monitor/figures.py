@@ -296,6 +296,7 @@ def steady_state_histograms(path, table, labels=None):
         ax.set_title(f"{r.label}: W1 {r.w1_mean:.1e} °C", fontsize=9)
         ax.set_xlabel("tracking error E (°C)")
         ax.set_ylabel("density (1/°C)")
+        ax.tick_params(labelbottom=True)
         ax.legend(fontsize=6)
     for ax in axes.ravel()[len(rows):]:
         ax.set_visible(False)

@@ -85,19 +85,26 @@ def shared_params() -> list[Param]:
     ]
 
 
+#: History kept by every lockstep publisher: a subscriber (a recorder in another process, say) may
+#: fall this many ticks behind before anything is lost.
+LOCKSTEP_DEPTH = 1000
+
+
 def sensor_qos(lockstep: bool) -> QoSProfile:
     """Camera/field QoS. Real time: the sensor-data convention (best effort, keep last 5).
-    Lockstep: reliable, so no frame is lost and a run is deterministic."""
+    Lockstep: like ``command_qos``, so no frame is lost and a run is deterministic."""
     if not lockstep:
         return qos_profile_sensor_data
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    return command_qos()
 
 
 def command_qos() -> QoSProfile:
-    """Commands and per-tick results: reliable, keep last 10."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+    """Commands, lockstep frames and per-tick results: reliable, transient local, keep last 1000.
+
+    Transient local lets a subscriber that matched late (DDS discovery can take seconds) still
+    receive every message from the first tick on; volatile subscribers match it too."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=LOCKSTEP_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def stamp_to_ns(stamp) -> int:

@@ -35,21 +35,25 @@ def nominal(scenario: Scenario, iterations: int | None = None) -> tuple[np.ndarr
     return err[:, 0], pw[:, 0]
 
 
-def simulate(scenario: Scenario, noise_samples) -> tuple[np.ndarray, np.ndarray]:
+def simulate(scenario: Scenario, noise_samples, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray]:
     """Monte Carlo with noise the caller chooses: ``noise_samples`` of shape (iterations, m) is the
-    measurement error of each tick and run. Returns (error, power), each of that shape."""
+    measurement error of each tick and run. Returns (error, power), each of that shape.
+
+    Runs are independent, so they are simulated ``chunk`` columns at a time (cache-friendly)."""
     noise = np.asarray(noise_samples, dtype=float)
     if noise.ndim != 2:
         raise ValueError(f"noise_samples must have shape (iterations, m), got {noise.shape}")
     if not np.all(np.isfinite(noise)):
         raise ValueError("noise_samples contains NaN or infinite values")
     model = scenario.control_model()
-    x = np.full(noise.shape[1], model.x0)
-    state = PidState()
     error = np.empty_like(noise)
     power = np.empty_like(noise)
-    for k in range(noise.shape[0]):
-        x, state, error[k], power[k] = loop_step(model, scenario.pid, x, state, noise[k])
+    for j in range(0, noise.shape[1], chunk):
+        cols = slice(j, j + chunk)
+        x = np.full(noise[:, cols].shape[1], model.x0)
+        state = PidState()
+        for k in range(noise.shape[0]):
+            x, state, error[k, cols], power[k, cols] = loop_step(model, scenario.pid, x, state, noise[k, cols])
     return error, power
 
 
@@ -57,9 +61,12 @@ def sample_noise(scenario: Scenario, samples: int, seed: int = 0, noise=None, it
     """(iterations, samples) draws of the scenario's measurement error (or ``noise``)."""
     dist = scenario.noise if noise is None else noise
     n = iterations or scenario.iterations
-    if dist is None:
-        return np.zeros((n, samples))
-    return dist.rvs(size=(n, samples), random_state=np.random.default_rng(seed))
+    out = np.zeros((n, samples))
+    if dist is not None:
+        rng = np.random.default_rng(seed)
+        for k in range(n):  # row by row: no (n, samples) temporaries, same stream for any n
+            out[k] = dist.rvs(size=samples, random_state=rng)
+    return out
 
 
 class LazyResults(Sequence):
@@ -112,7 +119,8 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
     ``method``: 'exact' (dependence-tracking affine forms, distribution by characteristic
     functions), 'ttr' (the paper's Laplace-style Dirac mixtures of ``size`` atoms) or 'mc'
     (``samples`` Monte Carlo runs, seeded). ``noise`` overrides the scenario's measurement error
-    with any frozen scipy.stats distribution. Extra keyword arguments go to ``core.evaluate``.
+    with any frozen scipy.stats distribution. Extra keyword arguments go to ``core.evaluate``
+    (for 'exact' its Monte Carlo fallback is off unless ``fallback='mc'`` is passed).
     ``runtime_s`` covers building the loop and evaluating the last iteration's distributions."""
     from . import core as uq
 
@@ -120,7 +128,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
         scenario = load_scenario(scenario)
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}: use one of {', '.join(METHODS)}")
-    n = iterations or scenario.iterations
+    n = scenario.iterations if iterations is None else iterations
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
     dist = scenario.noise if noise is None else noise
@@ -157,4 +165,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
 def _method_options(method, size, samples, seed, extra):
     if method == "ttr":
         return {"size": size, **extra}
-    return dict(extra)
+    # The loop's clip at p_max is active at steady state (~0.3 % of the mass for uniform noise);
+    # the core's conservative bound on its linearisation error would switch to Monte Carlo.
+    # Keep the exact method's answer and let ``result.error_estimate`` report that bound.
+    return {"fallback": None, **extra}

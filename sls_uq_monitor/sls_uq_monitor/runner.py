@@ -36,6 +36,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bag", type=Path, default=None,
                    help="record into this bag directory (default: bags/<UTC timestamp>; must not exist)")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder")
+    p.add_argument("--record-topics", nargs="+", default=None, metavar="TOPIC",
+                   help="topics the recorder records (names, '*' within a level, '**' any depth; "
+                        "default: /clock /diagnostics /sls/**)")
     p.add_argument("--no-monitor", action="store_true", help="do not start the uq_monitor node")
     p.add_argument("--timeout", type=float, default=600.0,
                    help="give up (exit 1) if the run has not finished after this many wall seconds "
@@ -98,17 +101,22 @@ class RunResult:
     interrupted: bool = False
 
 
-def _start_condition(record: bool, monitor: bool) -> list[str]:
-    """How many subscriptions each topic must have before the plant publishes tick 0."""
-    field_subs = 1 + record                    # camera (+ recorder)
-    image_subs = 1 + monitor + record          # controller (+ monitor, recorder)
-    power_subs = 2 + monitor + record          # plant, runner (+ monitor, recorder)
-    return [f"/sls/plant/temperature_field:{field_subs}", f"/sls/camera/image:{image_subs}",
-            f"/sls/laser/power:{power_subs}"]
+def _start_condition(record_topics: list | None, monitor: bool) -> list[str]:
+    """How many subscriptions each topic must have before the plant publishes tick 0.
+
+    ``record_topics``: the recorder's topic patterns, or None without a recorder."""
+    recorded = set()
+    if record_topics is not None:
+        from .recorder import startup_topics
+        recorded = set(startup_topics(record_topics))
+    counts = {"/sls/plant/temperature_field": 1,   # camera
+              "/sls/camera/image": 1 + monitor,      # controller (+ monitor)
+              "/sls/laser/power": 2 + monitor}       # plant, runner (+ monitor)
+    return [f"{topic}:{n + (topic in recorded)}" for topic, n in counts.items()]
 
 
 def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtime=False, bag=None,
-        record=True, monitor=True, timeout=600.0, log_dir=None, progress=True) -> RunResult:
+        record=True, monitor=True, timeout=600.0, log_dir=None, progress=True, record_topics=None) -> RunResult:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -129,7 +137,13 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     overrides = dict(shared)
     if camera:
         overrides["thermal_camera"] = camera
-    overrides["thermal_plant"] = {"wait_for_subscribers": _start_condition(record, monitor)}
+    if record:
+        from .recorder import DEFAULT_TOPICS
+        record_topics = list(record_topics or DEFAULT_TOPICS)
+    overrides["thermal_plant"] = {"wait_for_subscribers": _start_condition(record_topics if record else None,
+                                                                           monitor)}
+    if record:
+        overrides["recorder"] = {"topics": record_topics}
     scenario = scenario.with_overrides(**overrides)
     parse_scenario(scenario.yaml_text)  # validate the overrides before any process starts
     n_ticks = scenario.iterations
@@ -234,7 +248,7 @@ def main(args) -> int:
         result = run(config=args.config, iterations=args.iterations, seed=args.seed, noise=args.noise,
                      realtime=args.realtime, bag=args.bag, record=not args.no_record,
                      monitor=not args.no_monitor, timeout=args.timeout, log_dir=args.log_dir,
-                     progress=not args.no_progress and not args.json)
+                     progress=not args.no_progress and not args.json, record_topics=args.record_topics)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
         print(f"sls-uq run: {exc}" if not str(exc).startswith("sls-uq run") else str(exc), file=sys.stderr)
         return 1

@@ -17,7 +17,8 @@ model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from 
   happened), flag BAD_FRAME.
 * for every tick the node publishes the predicted distributions of the tracking error E_k and the
   laser power P_k, then -- when the controller's measured temperature and power for that tick have
-  arrived (or the next frame came, or ``status_timeout`` wall seconds passed) -- the status.
+  arrived (they may come after the next frame; up to 8 ticks wait, in order), or ``status_timeout``
+  wall seconds passed -- the status.
   No published number is ever NaN or infinite (such a value is replaced as documented below and
   flagged NONFINITE_OUTPUT).
 
@@ -118,6 +119,9 @@ from sls_thermal_plant.node_common import (
 from sls_thermal_plant.plant_node import IMAGE_TOPIC, POWER_TOPIC
 
 from .twin import METHODS, DistributionalTwin, TwinError
+
+#: At most this many ticks wait for their controller messages; older ones are published without.
+MAX_PENDING_TICKS = 8
 
 ERROR_TOPIC = "/sls/uq/error"
 POWER_UQ_TOPIC = "/sls/uq/power"
@@ -222,7 +226,7 @@ def _finite(value, flags_box, replacement=0.0) -> float:
 class _Tick:
     """Per-tick record: predictions, then the live controller messages, then the status."""
     __slots__ = ("tick", "stamp", "flags", "missed", "err", "pw", "latency_ms", "measured", "power",
-                 "bad_frame", "born", "pub_error", "pub_power")
+                 "bad_frame", "born", "pub_error", "pub_power", "tracked_sources")
 
     def __init__(self, tick, stamp):
         self.tick = tick
@@ -273,7 +277,9 @@ class UqMonitorNode(Node):
         self.roi = default_roi()
 
         self._last_stamp = None
-        self._pending: _Tick | None = None
+        # ticks whose status waits for the controller's messages, oldest first (a frame k+1 can
+        # arrive before the answer to frame k: the status of k must still get its live values)
+        self._pending: dict[int, _Tick] = {}
         self._early: dict[int, dict] = {}        # controller messages that arrived before their frame
         self._carry_flags = 0                     # duplicate/out-of-order frames -> next tick's status
         self.counts = {"ticks": 0, "bad_frames": 0, "duplicate_frames": 0, "out_of_order_frames": 0,
@@ -332,8 +338,8 @@ class UqMonitorNode(Node):
             return
         self._last_stamp = stamp
         tick = int(round(stamp / self.dt_ns))
-        if self._pending is not None:
-            self._finish(self._pending)
+        while len(self._pending) >= MAX_PENDING_TICKS:
+            self._finish(next(iter(self._pending.values())))
         rec = _Tick(tick, stamp)
         rec.flags |= self._carry_flags
         self._carry_flags = 0
@@ -359,17 +365,18 @@ class UqMonitorNode(Node):
             for _ in range(missed):
                 self.twin.advance()
         values = self.twin.advance()
+        rec.tracked_sources = self.twin.tracked_sources()  # the twin's size at this tick
         self._predict(rec, values)
         rec.latency_ms = (time.perf_counter() - t_in) * 1e3
         self.latencies.append(rec.latency_ms)
         self.counts["ticks"] += 1
-        self._pending = rec
+        self._pending[stamp] = rec
         early = self._early.pop(stamp, None)
         if early:
             for kind, value in early.items():
                 self._attach(rec, kind, value)
         self._early = {s: e for s, e in self._early.items() if s > stamp}
-        self._maybe_finish(rec)
+        self._flush_complete()
 
     def _predict(self, rec: _Tick, values):
         flags = [0]
@@ -422,16 +429,17 @@ class UqMonitorNode(Node):
         self._controller_msg(stamp_to_ns(msg.header.stamp), "power", value)
 
     def _controller_msg(self, stamp: int, kind: str, value: float):
-        rec = self._pending
-        if rec is not None and stamp == rec.stamp:
+        rec = self._pending.get(stamp)
+        if rec is not None:
             if getattr(rec, kind) is not None:
                 self._stale(f"repeated {kind} message for tick {rec.tick}: ignored", rec)
                 return
             self._attach(rec, kind, value)
-            self._maybe_finish(rec)
+            self._flush_complete()
             return
         if self._last_stamp is not None and stamp <= self._last_stamp:
-            self._stale(f"{kind} message for an old tick (stamp {stamp * 1e-9:.3f} s): ignored", rec)
+            newest = next(reversed(self._pending.values()), None)
+            self._stale(f"{kind} message for an old tick (stamp {stamp * 1e-9:.3f} s): ignored", newest)
             return
         if len(self._early) < 64:
             self._early.setdefault(stamp, {})[kind] = value
@@ -460,23 +468,33 @@ class UqMonitorNode(Node):
             value = math.nan
         setattr(rec, kind, value)
 
-    def _maybe_finish(self, rec: _Tick):
-        have_power = rec.power is not None
-        have_measured = rec.measured is not None or rec.bad_frame
-        if have_power and have_measured:
+    @staticmethod
+    def _complete(rec: _Tick) -> bool:
+        return rec.power is not None and (rec.measured is not None or rec.bad_frame)
+
+    def _flush_complete(self):
+        """Publish the statuses of the oldest pending ticks that have their controller messages,
+        in tick order."""
+        while self._pending:
+            rec = next(iter(self._pending.values()))
+            if not self._complete(rec):
+                return
             self._finish(rec)
 
     def _on_timer(self):
-        rec = self._pending
-        if rec is not None and time.monotonic() - rec.born > self.p["status_timeout"]:
+        while self._pending:
+            rec = next(iter(self._pending.values()))
+            if time.monotonic() - rec.born <= self.p["status_timeout"]:
+                break
             self._finish(rec)
+        self._flush_complete()
         if time.monotonic() - self._last_diag_wall > self.p["diagnostic_period"] and self._latest is not None:
             self._publish_diagnostics(periodic=True)
 
     # -- status ------------------------------------------------------------------------------
     def _finish(self, rec: _Tick):
-        if self._pending is rec:
-            self._pending = None
+        if self._pending.get(rec.stamp) is rec:
+            del self._pending[rec.stamp]
         flags = [0]
         if rec.measured is None:
             if not rec.bad_frame:   # a bad frame gets no measurement from the controller by design
@@ -519,7 +537,7 @@ class UqMonitorNode(Node):
                "p_error_exceeds": e["p_exceeds"], "latency_ms": rec.latency_ms,
                "truncation_bound_error": e["truncation_bound"], "truncation_bound_power": p["truncation_bound"],
                "error_estimate_error": e["error_estimate"], "error_estimate_power": p["error_estimate"],
-               "tracked_sources": self.twin.tracked_sources()}
+               "tracked_sources": rec.tracked_sources}
         data = [_finite(row[k], [0]) for k in STATUS_FIELDS]
         msg = Float64MultiArray()
         msg.layout.dim = [MultiArrayDimension(label=self.status_label, size=len(data), stride=len(data))]
@@ -603,8 +621,8 @@ class UqMonitorNode(Node):
 
     def destroy_node(self):
         try:
-            if self._pending is not None:
-                self._finish(self._pending)
+            for rec in list(self._pending.values()):
+                self._finish(rec)
         except Exception:  # shutting down
             pass
         return super().destroy_node()

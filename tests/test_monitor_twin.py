@@ -73,7 +73,9 @@ def test_twin_cost_stays_bounded_over_a_long_run(name):
             sizes.append(twin.tracked_sources())
             spans.append(twin.coefficient_span())
             bounds.append(max(twin.truncation_bound(tick.error), twin.truncation_bound(tick.power)))
-    per_tick = 2   # one noise source + the clip's phantom per tick
+    # per tick: one noise source, the power clip's residual and the anti-windup's two maxima
+    # (np.maximum(u - p_max, 0): residual; np.maximum(p_min - u, 0): constant + phantom)
+    per_tick = 4
     limit = (twin.window + twin.merge_every) * per_tick + 32
     print(f"{name}: window {twin.window}, tracked sources max {max(sizes)}, span max {max(spans)}, "
           f"truncation bound max {max(bounds):.2e}, merges {twin.merges}")

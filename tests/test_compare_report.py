@@ -1,10 +1,12 @@
-"""`sls-uq compare --quick` on a bag recorded here by the whole graph (separate processes):
-Table 1 with every row, MC rows following sampling theory, figures as valid PNGs referenced by
-report/index.md, --json parses, ground-truth cross-check, live coverage. No timing assertions."""
+"""`sls-uq compare --quick` on the committed example bag (bags/example: 200 ticks of the whole graph,
+separate processes, with the monitor's topics): Table 1 with every row, MC rows following
+sampling theory, figures as valid PNGs referenced by report/index.md, --json parses, ground-truth
+cross-check, the recorded monitor distributions reproduced, live coverage. No timing assertions."""
 import contextlib
 import io
 import json
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -14,15 +16,13 @@ from sls_uq_monitor import cli, table1
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
+EXAMPLE_BAG = Path(__file__).resolve().parents[1] / "bags" / "example"
+
+
 @pytest.fixture(scope="module")
 def compared(tmp_path_factory):
-    from sls_uq_monitor.runner import run
-
-    root = tmp_path_factory.mktemp("compare")
-    bag = root / "bag"
-    result = run(config="paper-gaussian", iterations=200, bag=bag, record=True, monitor=False, progress=False,
-                 timeout=300)
-    assert result.ticks == 200
+    bag = tmp_path_factory.mktemp("compare") / "example"
+    shutil.copytree(EXAMPLE_BAG, bag, ignore=shutil.ignore_patterns("report"))  # the report goes to tmp
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = cli.main(["compare", str(bag), "--quick", "--json", "--no-progress"])
@@ -91,3 +91,14 @@ def test_figures_are_pngs_referenced_by_the_report(compared):
     assert "## Table 1" in index and "| exact |" in index and "Protocol" in index
     assert "CPU" in index
     assert json.loads((report_dir / "report.json").read_text())["table1"]["rows"]
+
+
+def test_recorded_monitor_distributions_are_reproduced_offline(compared):
+    _, rep = compared
+    mon = rep["monitor"]
+    assert mon["present"]
+    for name in ("error", "power"):
+        m = mon[name]
+        assert m["decoded"] and m["messages"] == m["ticks_matched"] == 200 and m["undecoded"] == 0
+        # the online twin and the offline analysis are the same computation: equal to rounding
+        assert m["max_abs_mean_diff"] < 1e-9 and m["max_abs_std_diff"] < 1e-9 and m["max_abs_quantile_diff"] < 1e-9

@@ -6,6 +6,7 @@ axis), y up; the origin is the print area's lower-left corner. Pure numpy, no RO
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -110,19 +111,19 @@ def pixel_edges(rows: int = CAMERA_ROWS, cols: int = CAMERA_COLS, extent_mm: flo
     return y_edges_top_down, x_edges
 
 
+@lru_cache(maxsize=16)
 def specimen_roi_mask(specimen: TensileSpecimen | None = None, rows: int = CAMERA_ROWS,
                       cols: int = CAMERA_COLS, samples_per_pixel: int = 32) -> np.ndarray:
     """Boolean (rows, cols) mask of the camera pixels whose footprint touches the specimen.
 
     Every point the laser heats lies inside this region, so its mean temperature is what the
-    laser power controls (see ``control_model``)."""
+    laser power controls (see ``control_model``). Cached: the result is read-only."""
     specimen = specimen or TensileSpecimen()
     y_edges, x_edges = pixel_edges(rows, cols)
-    mask = np.zeros((rows, cols), dtype=bool)
     f = (np.arange(samples_per_pixel) + 0.5) / samples_per_pixel
-    for r in range(rows):
-        ys = y_edges[r] + f * (y_edges[r + 1] - y_edges[r])
-        for c in range(cols):
-            xs = x_edges[c] + f * (x_edges[c + 1] - x_edges[c])
-            mask[r, c] = bool(np.any(specimen.contains(xs[None, :], ys[:, None])))
+    ys = y_edges[:-1, None] + f[None, :] * np.diff(y_edges)[:, None]   # (rows, samples)
+    xs = x_edges[:-1, None] + f[None, :] * np.diff(x_edges)[:, None]   # (cols, samples)
+    inside = specimen.contains(xs[None, None, :, :], ys[:, :, None, None])  # (rows, s, cols, s)
+    mask = inside.any(axis=(1, 3))
+    mask.setflags(write=False)
     return mask

@@ -116,8 +116,20 @@ def ns_to_stamp(ns: int, msg_stamp):
     return msg_stamp
 
 
-def run_node(factory: Callable[[], Any], args=None) -> int:
-    """Create the node, spin it, shut down cleanly. A StartupError exits with status 2."""
+def params_file_from_argv(argv) -> str | None:
+    """The ``--params-file`` given on a node's command line, if any."""
+    argv = list(argv or [])
+    for i, a in enumerate(argv):
+        if a == "--params-file" and i + 1 < len(argv):
+            return argv[i + 1]
+    return None
+
+
+def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int | None] | None = None) -> int:
+    """Create the node, spin it, shut down cleanly; returns the exit status.
+
+    A StartupError exits with status 2. ``on_exit(node)`` runs before the node is destroyed
+    (e.g. to close a file) and may return a non-zero status."""
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     status = 0
@@ -129,8 +141,14 @@ def run_node(factory: Callable[[], Any], args=None) -> int:
         status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM while the node was starting: the context is already shut down
     finally:
         if node is not None:
+            if on_exit is not None:
+                status = on_exit(node) or status
             try:
                 node.destroy_node()
             except Exception:  # already gone while shutting down

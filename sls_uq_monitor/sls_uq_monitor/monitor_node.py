@@ -111,6 +111,7 @@ from sls_thermal_plant.node_common import (
     control_period,
     declare,
     ns_to_stamp,
+    params_file_from_argv,
     run_node,
     sensor_qos,
     shared_params,
@@ -176,14 +177,6 @@ def decode(msg: Float64MultiArray) -> dict:
 
 def flag_names(flags: int) -> list[str]:
     return [name for bit, name in FLAG_NAMES.items() if int(flags) & bit]
-
-
-def _params_file_from(argv) -> str | None:
-    argv = list(argv or [])
-    for i, a in enumerate(argv):
-        if a == "--params-file" and i + 1 < len(argv):
-            return argv[i + 1]
-    return None
 
 
 def monitor_param_list() -> list[Param]:
@@ -308,7 +301,7 @@ class UqMonitorNode(Node):
     # -- start-up ----------------------------------------------------------------------------
     def _load_scenario(self, scenario_file, shared, cli_args):
         from .scenario import load_scenario, scenario_names
-        path = scenario_file or _params_file_from(cli_args) or _params_file_from(sys.argv)
+        path = scenario_file or params_file_from_argv(cli_args) or params_file_from_argv(sys.argv)
         try:
             if path:
                 if not Path(path).is_file():

@@ -84,14 +84,6 @@ def default_bag_path() -> str:
     return os.path.join("bags", time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
 
 
-def _params_file_from(argv) -> str | None:
-    argv = list(argv or [])
-    for i, a in enumerate(argv):
-        if a == "--params-file" and i + 1 < len(argv):
-            return argv[i + 1]
-    return None
-
-
 def _import_msg(msgtype: str):
     import importlib
     pkg, kind, name = msgtype.split("/")
@@ -124,6 +116,7 @@ def _build_recorder_class():
         StartupError,
         command_qos,
         declare,
+        params_file_from_argv,
         sensor_qos,
         shared_params,
     )
@@ -158,8 +151,8 @@ def _build_recorder_class():
             bag = v["bag"] or default_bag_path()
             if os.path.exists(bag):
                 raise StartupError(f"recorder: parameter 'bag': {bag} exists already; choose a new folder")
-            scenario_file = v["scenario_file"] or _params_file_from(kwargs.get("cli_args")) \
-                or _params_file_from(sys.argv)
+            scenario_file = v["scenario_file"] or params_file_from_argv(kwargs.get("cli_args")) \
+                or params_file_from_argv(sys.argv)
             scenario_text = None
             if scenario_file:
                 try:
@@ -317,46 +310,26 @@ def _build_recorder_class():
 _standalone = [False]   # main() sets it: the recorder then shuts rclpy down itself on ENOSPC
 
 
+def _close(node) -> int | None:
+    """Close the bag whatever happened; the exit status if that or the recording failed."""
+    status = None
+    try:
+        node.close()
+    except Exception as exc:   # never leave without trying to keep the bag
+        print(f"[ERROR] recorder: closing the bag failed: {exc}", file=sys.stderr)
+        status = 1
+    if node.failed is not None:
+        print(f"[FATAL] recorder: {node.failed}", file=sys.stderr)
+        status = EXIT_NO_SPACE
+    return status
+
+
 def main(args=None):
     """Entry point of `ros2 run sls_uq_monitor recorder`."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-
-    from sls_thermal_plant.node_common import StartupError
+    from sls_thermal_plant.node_common import run_node
 
     _standalone[0] = True
-    rclpy.init(args=args if args is not None else sys.argv)
-    node = None
-    status = 0
-    try:
-        node = _build_recorder_class()()
-        rclpy.spin(node)
-    except StartupError as exc:
-        print(f"[FATAL] {exc}", file=sys.stderr)
-        status = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM while starting up: rclpy's context is already shut down; close the bag below
-    finally:
-        if node is not None:
-            try:
-                node.close()
-            except Exception as exc:   # never leave without trying to keep the bag
-                print(f"[ERROR] recorder: closing the bag failed: {exc}", file=sys.stderr)
-                status = status or 1
-            if node.failed is not None:
-                print(f"[FATAL] recorder: {node.failed}", file=sys.stderr)
-                status = EXIT_NO_SPACE
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        if rclpy.ok():
-            rclpy.try_shutdown()
-    raise SystemExit(status)
+    raise SystemExit(run_node(lambda: _build_recorder_class()(), args, on_exit=_close))
 
 
 if __name__ == "__main__":

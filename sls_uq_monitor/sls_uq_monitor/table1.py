@@ -142,8 +142,14 @@ class GroundTruth:
 
     @property
     def agrees(self) -> bool:
-        return (self.w1_error_vs_mc <= AGREEMENT_FACTOR * self.expected_error_mc_w1
-                and self.w1_power_vs_mc <= AGREEMENT_FACTOR * self.expected_power_mc_w1)
+        """The truth's tracking-error distribution (what Table 1 measures) agrees with the MC."""
+        return self.w1_error_vs_mc <= AGREEMENT_FACTOR * self.expected_error_mc_w1
+
+    @property
+    def power_agrees(self) -> bool:
+        """The same for the laser power. Near p_max the exact method linearises the propagated
+        clamp, which can leave it a few 1e-4 W from the truth: visible to 10^6 runs."""
+        return self.w1_power_vs_mc <= AGREEMENT_FACTOR * self.expected_power_mc_w1
 
     @property
     def sigma(self) -> float:
@@ -159,7 +165,8 @@ class GroundTruth:
                 "expected_error_mc_w1": self.expected_error_mc_w1,
                 "expected_power_mc_w1": self.expected_power_mc_w1,
                 "gaussian_error_mc_w1": self.gaussian_error_mc_w1,
-                "agreement_factor": AGREEMENT_FACTOR, "agrees": self.agrees, "runtime_s": self.runtime_s}
+                "agreement_factor": AGREEMENT_FACTOR, "agrees": self.agrees, "power_agrees": self.power_agrees,
+                "runtime_s": self.runtime_s}
 
 
 def ground_truth(scenario, noise=None, mc_samples: int = TRUTH_SAMPLES, seed: int = TRUTH_SEED,
@@ -360,7 +367,10 @@ def protocol_text(truth: GroundTruth) -> str:
         f"{truth.expected_error_mc_w1:.2e} (sqrt(2/(pi m))*int sqrt(F(1-F)) dx; 1.29 sigma/sqrt(m) = "
         f"{truth.gaussian_error_mc_w1:.2e}) -> {'agree' if truth.agrees else 'DISAGREE'} "
         f"(criterion: within {AGREEMENT_FACTOR:g}x); power: W1 {truth.w1_power_vs_mc:.2e} W vs "
-        f"{truth.expected_power_mc_w1:.2e} W expected. "
+        f"{truth.expected_power_mc_w1:.2e} W expected -> "
+        + ("agree. " if truth.power_agrees else
+           "above the MC's sampling error (the exact method linearises the clamp at p_max where it "
+           "propagates it; the error distribution is unaffected). ") +
         "Each row: W1 between the method's full output (numerical cdf for exact, weighted atoms for ttr, "
         "empirical samples for mc) and the truth's cdf, mean +- std over the repeats (exact and ttr are "
         "deterministic: their W1 repeat std is 0 by construction); run time = the whole "

@@ -1,5 +1,12 @@
 """Replay: the camera frames of a recorded multi-process run, fed in lockstep to a fresh controller
-and a fresh monitor, reproduce the recorded power and monitor outputs exactly (same floats)."""
+and a fresh monitor (each its own process, as `ros2 run` starts them), reproduce the recorded power
+and monitor outputs exactly (same floats).
+
+A fresh process matters for the monitor: the core numbers its sources globally, and the layout of
+coefficient vectors (hence the last bits of a sum) follows those numbers."""
+import contextlib
+import os
+import signal
 import subprocess
 import sys
 
@@ -10,8 +17,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from helpers import REPO, spin_until
-from sls_pid_controller.controller_node import PidControllerNode
+from helpers import REPO, ros2_run, spin_until
 from sls_thermal_plant.node_common import command_qos, stamp_to_ns
 from sls_uq_monitor import bagio, replay
 from sls_uq_monitor import monitor_node as mn
@@ -45,8 +51,9 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
     params = tmp_path / "scenario.yaml"
     params.write_text(bagio.open_bag(bag).scenario_yaml)
     args = ["--ros-args", "--params-file", str(params)]
-    controller = PidControllerNode(cli_args=args)
-    monitor = mn.UqMonitorNode(cli_args=args)
+    nodes = [ros2_run("sls_pid_controller", "pid_controller", *args, stdout=subprocess.DEVNULL,
+                      stderr=subprocess.DEVNULL),
+             ros2_run("sls_uq_monitor", "uq_monitor", *args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     probe = Node("replay_probe")
     live = {"power": {}, "/sls/uq/error": {}, "/sls/uq/power": {}, "/sls/uq/status": {}}
     probe.create_subscription(JointState, "/sls/laser/power",
@@ -57,16 +64,26 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
                                   lambda m, t=topic: live[t].setdefault(int(m.data[0]), np.asarray(m.data)),
                                   command_qos())
     ex = SingleThreadedExecutor()
-    for n in (controller, monitor, probe):
-        ex.add_node(n)
+    ex.add_node(probe)
     try:
-        opts = replay.parse_args([str(bag), "--lockstep", "--topics", "/clock", "/sls/camera/image", "--quiet"])
+        # both fresh nodes subscribe to the frames (and the monitor also to the power) before replay
+        assert spin_until(ex, lambda: probe.count_subscribers("/sls/camera/image") >= 2
+                          and probe.count_publishers("/sls/uq/status") >= 1, 60)
+        opts = replay.parse_args([str(bag), "--lockstep", "--topics", "/clock", "/sls/camera/image", "--quiet",
+                                  "--wait-for", "/sls/camera/image:2", "--delay", "0.5"])
         replay.play(opts, executor=ex)
         assert spin_until(ex, lambda: len(live["/sls/uq/status"]) >= TICKS, 60)
     finally:
-        for n in (controller, monitor, probe):
-            ex.remove_node(n)
-            n.destroy_node()
+        for proc in nodes:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGINT)
+        for proc in nodes:
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+        ex.remove_node(probe)
+        probe.destroy_node()
     assert live["power"] == _recorded(bag, "/sls/laser/power")  # same stamps, same floats
     latency = mn.STATUS_FIELDS.index("latency_ms")
     for topic in ("/sls/uq/error", "/sls/uq/power", "/sls/uq/status"):

@@ -31,6 +31,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="camera noise seed (default: the scenario's)")
     p.add_argument("--noise", default=None,
                    help="override the measurement noise: none, gaussian, uniform or a scipy.stats name")
+    p.add_argument("--control-rate", type=float, default=None, metavar="HZ",
+                   help="control rate = camera refresh rate, one of the MLX90640 rates 0.5, 1, 2, 4, 8, 16, 32, "
+                        "64 Hz (default: the scenario's, 4 Hz for the paper scenarios)")
     p.add_argument("--realtime", action="store_true",
                    help="free-running real time instead of lockstep (the plant advances on a wall-clock timer)")
     p.add_argument("--bag", type=Path, default=None,
@@ -116,7 +119,8 @@ def _start_condition(record_topics: list | None, monitor: bool) -> list[str]:
 
 
 def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtime=False, bag=None,
-        record=True, monitor=True, timeout=600.0, log_dir=None, progress=True, record_topics=None) -> RunResult:
+        record=True, monitor=True, timeout=600.0, log_dir=None, progress=True, record_topics=None,
+        control_rate=None) -> RunResult:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -128,6 +132,8 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
 
     scenario = load_scenario(config)
     shared = {"iterations": iterations or scenario.iterations, "lockstep": not realtime}
+    if control_rate is not None:
+        shared["control_rate_hz"] = float(control_rate)
     camera = {}
     if seed is not None:
         camera["seed"] = seed
@@ -248,7 +254,8 @@ def main(args) -> int:
         result = run(config=args.config, iterations=args.iterations, seed=args.seed, noise=args.noise,
                      realtime=args.realtime, bag=args.bag, record=not args.no_record,
                      monitor=not args.no_monitor, timeout=args.timeout, log_dir=args.log_dir,
-                     progress=not args.no_progress and not args.json, record_topics=args.record_topics)
+                     progress=not args.no_progress and not args.json, record_topics=args.record_topics,
+                     control_rate=args.control_rate)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
         print(f"sls-uq run: {exc}" if not str(exc).startswith("sls-uq run") else str(exc), file=sys.stderr)
         return 1

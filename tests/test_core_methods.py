@@ -254,3 +254,30 @@ def test_ttr_memo_gives_identical_results_per_iteration():
     again = uq.evaluate(vals[-1], method="ttr", size=16)
     np.testing.assert_array_equal(first[-1].atoms()[0], again.atoms()[0])
     assert uq.evaluate(vals[2], method="ttr", size=32).size == 32
+
+
+def test_registry_release_compacts_and_keeps_live_sources():
+    """Released sources are reclaimed (bounded storage); ids are never reused; a live source
+    left among released ones stays readable; a released id looked up individually raises."""
+    from sls_uq_monitor.core import sources as S
+    reg = S.SourceRegistry()
+    src = S.make_source(stats.uniform(0, 1))
+    pinned = reg.add(src)                      # stays live for the whole run
+    recent = []
+    for k in range(20_000):
+        recent.append(reg.add(src) if k % 3 else reg.add_phantom(0.5))
+        if len(recent) > 300:
+            reg.release(recent[:100])
+            del recent[:100]
+    assert reg.n == 20_001 and reg.live_count() == 1 + len(recent)
+    assert reg.stored_count() <= 4096 and reg.base > 10_000
+    assert reg.var[pinned] == 1.0 and reg.unif[pinned] == 1.0 and reg.sources[pinned] is src
+    assert np.array_equal(reg.k4[np.array([pinned, recent[-1]])], [-1.2, reg.k4[recent[-1]]])
+    lo = reg.base - 256
+    assert np.array_equal(reg.var[lo:reg.base], np.zeros(256))   # block padding over released ids
+    with pytest.raises(S.ReleasedSourceError):
+        reg.var[np.array([pinned + 1])]
+    with pytest.raises(S.ReleasedSourceError):
+        reg.sources[pinned + 1]
+    reg.release([pinned])
+    assert reg.live_count() == len(recent)

@@ -154,3 +154,29 @@ def test_other_methods_run_on_the_bounded_twin(method):
     else:   # the paper's TTR assumes independence between operands: only roughly right in a loop
         assert np.isfinite(d.mean()) and d.mean() == pytest.approx(dr.mean(), abs=0.2)
         assert d.std() == pytest.approx(dr.std(), rel=0.3)
+
+
+@pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
+def test_source_registry_stays_bounded_over_a_long_run(name):
+    """The twin releases what it merged away: the registry's live sources (and its storage)
+    do not grow with the run's length (a count, not a timing)."""
+    from sls_uq_monitor.core import sources as S
+    reg = S.REGISTRY
+    twin = DistributionalTwin(load_scenario(name))
+    live0 = reg.live_count()
+    n0 = reg.n
+    live = []
+    ticks = 2000 if name == "paper-gaussian" else 1200
+    for k in range(ticks):
+        tick = twin.advance()
+        if k % 100 == 99:
+            live.append(reg.live_count() - live0)
+            # storage follows the live sources (other tests' values may pin some), not n
+            assert reg.stored_count() <= 8 * reg.live_count() + 2048
+    assert reg.n - n0 > 2 * ticks                      # sources keep being created ...
+    per_tick = 3
+    cap = 3 * (twin.window + 2 * twin.merge_every) * per_tick
+    assert max(live) <= cap                            # ... but few stay live
+    assert max(live[len(live) // 2:]) <= max(live[:len(live) // 2]) + 64
+    d = twin.evaluate(tick.error)                      # the current values still evaluate
+    assert np.isfinite(d.quantile(0.5)) and d.std() > 0

@@ -45,9 +45,11 @@ state with ordinary public arithmetic on source handles, so the ``mc`` and ``ttr
 still replay the (now bounded) expression graph. Only the zero-variance phantom handle uses the
 core's internal constructor (``affine._new``) and ``sources.PhantomSource``.
 
-Limitation: the core's source registry never shrinks (about 60 bytes per source, ~2-3 sources per
-tick); the twin releases the Source objects it merged away, so memory grows by those few bytes per
-tick only.
+Memory: the twin releases (``core.affine.release_sources``) every registry source it created that
+its state no longer uses, one merge after merging it away -- so the registry's live sources, and its
+storage, stay bounded over an arbitrarily long run. Values returned by ``advance()`` stay evaluable
+until the merge after next (at least ``merge_every`` ticks); evaluating an older one raises
+``sources.ReleasedSourceError`` instead of giving a wrong distribution.
 
 Pure Python, no ROS.
 """
@@ -87,19 +89,38 @@ def roi_pixel_count() -> int:
     return int(np.count_nonzero(default_roi()))
 
 
+# Frozen pieces shared by all merges (a new frozen scipy distribution per aggregate would fill the
+# core's source caches with identical copies).
+_STD_NORMAL = stats.norm(0.0, 1.0)
+_STD_UNIFORM = stats.uniform(-math.sqrt(3.0), 2 * math.sqrt(3.0))
+_STD_LAPLACE = stats.laplace(0.0, 1.0 / math.sqrt(2.0))
+_MEAN_STD: dict = {}
+
+
+def _mean_std(dist):
+    """(mean, std) of a frozen piece, computed once per shared piece."""
+    hit = _MEAN_STD.get(id(dist))
+    if hit is not None and hit[0] is dist:
+        return hit[1], hit[2]
+    m, s = float(dist.mean()), float(dist.std())
+    if dist is _STD_NORMAL or dist is _STD_UNIFORM or dist is _STD_LAPLACE:
+        _MEAN_STD[id(dist)] = (dist, m, s)
+    return m, s
+
+
 def aggregate_components(k3: float, k4: float):
     """Independent pieces [(coef, frozen dist)]: sum_i coef_i (D_i - E D_i) / std D_i has mean 0, variance 1,
     third cumulant ``k3`` and fourth cumulant ``k4`` (as far as feasible, see module docstring)."""
     eps = 1e-12
     if abs(k3) <= eps and abs(k4) <= eps:
-        return [(1.0, stats.norm(0.0, 1.0))]
+        return [(1.0, _STD_NORMAL)]
     if abs(k3) <= eps:
         if k4 < 0:   # uniform (standardised: excess kurtosis -1.2)
             beta = min(1.0, (-k4 / 1.2) ** 0.25)
-            piece = stats.uniform(-math.sqrt(3.0), 2 * math.sqrt(3.0))
+            piece = _STD_UNIFORM
         else:        # Laplace (standardised: excess kurtosis 3)
             beta = min(1.0, (k4 / 3.0) ** 0.25)
-            piece = stats.laplace(0.0, 1.0 / math.sqrt(2.0))
+            piece = _STD_LAPLACE
     else:            # gamma, standardised: skewness 2/sqrt(a), excess kurtosis 6/a
         if k4 > 0 and 1.5 * k3 * k3 / k4 <= 1.0:
             beta = math.sqrt(1.5 * k3 * k3 / k4)
@@ -108,11 +129,11 @@ def aggregate_components(k3: float, k4: float):
         a = 4.0 * beta ** 6 / (k3 * k3)
         out = [(math.copysign(beta, k3), stats.gamma(a))]   # standardised by the caller
         if beta < 1.0:
-            out.append((math.sqrt(1.0 - beta * beta), stats.norm(0.0, 1.0)))
+            out.append((math.sqrt(1.0 - beta * beta), _STD_NORMAL))
         return out
     out = [(beta, piece)]
     if beta < 1.0:
-        out.append((math.sqrt(1.0 - beta * beta), stats.norm(0.0, 1.0)))
+        out.append((math.sqrt(1.0 - beta * beta), _STD_NORMAL))
     return out
 
 
@@ -177,9 +198,10 @@ class DistributionalTwin:
         self.merge_every = int(merge_every)
         if self.noise is not None:   # validate once: the core needs finite mean and variance
             try:
-                uq.source(self.noise)
+                probe = uq.source(self.noise)
             except (ValueError, TypeError) as exc:
                 raise TwinError("noise", f"the measurement noise cannot be propagated: {exc}") from exc
+            _affine.release_sources(probe._o + np.flatnonzero(probe._a))
         self.reset()
 
     # ------------------------------------------------------------------------------------------
@@ -193,11 +215,15 @@ class DistributionalTwin:
         self._carry_ids: set[int] = set()      # phantoms carrying merged approximation errors
         self._prev_trunc_ids: set[int] = set()  # ... of the merge before
         self._prev_carry_ids: set[int] = set()
+        self._owned: list[int] = []            # registry ids created by this twin, not yet released
+        self._to_release: list[int] = []       # ids merged away at the latest merge (see _merge)
         self.merges = 0
 
     def advance(self) -> TickValues:
         """One closed-loop tick on a new noise source; returns the tick's (error, power)."""
         noise = 0.0
+        reg = _sources.REGISTRY
+        n0 = reg.n
         for dist in (self.noise, self.pixel):
             if dist is not None:
                 v = uq.source(dist)
@@ -206,6 +232,7 @@ class DistributionalTwin:
                 self._handles[sid] = v
                 noise = noise + v
         self.x, self.state, error, power = analysis.loop_step(self.model, self.pid, self.x, self.state, noise)
+        self._owned.extend(range(n0, reg.n))
         out = TickValues(self.tick, error, power)
         self.tick += 1
         per_tick = (self.noise is not None) + (self.pixel is not None)
@@ -267,6 +294,7 @@ class DistributionalTwin:
     def _merge(self, n_old_noise: int):
         """Keep the newest noise sources exactly; aggregate everything else (module docstring)."""
         reg = _sources.REGISTRY
+        n0 = reg.n
         slots = [("x", self.x), ("integral", self.state.integral), ("prev_error", self.state.prev_error)]
         live = [(name, v) for name, v in slots if uq.is_uncertain(v)]
         if not live:
@@ -310,15 +338,14 @@ class DistributionalTwin:
                 w = Wt[i]
                 coefs = U[:, i] * S[i]
                 if part is gauss:
-                    terms.append((coefs, uq.source(stats.norm(0.0, 1.0), name="twin aggregate")))
+                    terms.append((coefs, uq.source(_STD_NORMAL, name="twin aggregate")))
                     continue
                 pk = m_ids[part]
                 k3 = float(np.sum(w ** 3 * reg.k3[pk]))
                 k4 = float(np.sum(w ** 4 * reg.k4[pk]))
                 for c, dist in aggregate_components(k3, k4):
                     src = uq.source(dist, name="twin aggregate")
-                    mu = float(dist.mean())
-                    sd = float(dist.std())
+                    mu, sd = _mean_std(dist)
                     # standardised piece Z = (src - mu) / sd, scaled by c
                     terms.append((coefs * (c / sd), src - mu))
         trunc = trunc_prev.copy()
@@ -359,10 +386,14 @@ class DistributionalTwin:
                 self.state = PidState(integral=val, prev_error=self.state.prev_error)
             else:
                 self.state = PidState(integral=self.state.integral, prev_error=val)
-        # release what was merged away (the registry's arrays keep their slots; see docstring)
+        # release what was merged away: the dropped noise handles now, the registry slots of
+        # everything this twin created that the new state no longer uses one merge later (values
+        # returned by advance() before the previous merge are then no longer evaluable)
         for sid in dropped:
             self._handles.pop(sid, None)
-            reg.sources[sid] = None
+        _affine.release_sources(self._to_release)
+        self._to_release = [sid for sid in self._owned if sid not in keep_set]
+        self._owned = list(keep) + list(range(n0, reg.n))
         self._noise_ids = list(keep)
         self._prev_trunc_ids, self._prev_carry_ids = self._trunc_ids, self._carry_ids
         self._trunc_ids = new_trunc

@@ -562,6 +562,20 @@ def _involves_heavy(o, n):
     return i < len(_HEAVY_IDS) and _HEAVY_IDS[i] < o + n
 
 
+def release_sources(ids):
+    """Release the sources ``ids`` (no live value uses them any more): see
+    ``sources.SourceRegistry.release``. Also forgets them in the heavy / other id indexes."""
+    ids = [int(i) for i in ids]
+    if not ids:
+        return
+    REGISTRY.release(ids)
+    lo = min(ids)
+    for lst in (_HEAVY_IDS, _OTHER_IDS):
+        if lst and lst[-1] >= lo:
+            gone = set(ids)
+            lst[:] = [i for i in lst if i not in gone]
+
+
 def _new_residual(sigma_r, what):
     src = _sources.ResidualSource(RESIDUAL_ERR_UNIT, what)
     return REGISTRY.add(src)

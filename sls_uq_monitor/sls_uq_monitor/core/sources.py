@@ -37,59 +37,255 @@ _Z_NODES = 4097          # normal-score quadrature nodes for generic sources
 _Z_MAX = 8.5
 
 
+_COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif")
+_DTYPES = (float, float, float, float, np.int8, float, float, float)
+_ALIGN = 128             # the registry's dense range starts at a multiple of this (= affine.BLOCK)
+_OVERFLOW_COST = 4       # a live id kept outside the dense range costs about this many slots
+
+
+class ReleasedSourceError(LookupError):
+    """A released source id was looked up (a value over it was kept past its owner's release)."""
+
+
+class _IdColumn:
+    """One per-source column indexed by *global* source id (ints, slices, id arrays).
+
+    The registry stores ids ``[base, n)`` densely; the few live ids below ``base`` (sources kept
+    alive while everything around them was released) sit in a small overflow table, and released
+    ids below ``base`` read as 0 in slices (only zero coefficients of block-aligned vectors ever
+    cover them) but raise :class:`ReleasedSourceError` when looked up individually."""
+    __slots__ = ("_reg", "_j")
+
+    def __init__(self, reg, j):
+        self._reg = reg
+        self._j = j
+
+    @property
+    def dtype(self):
+        return self._reg._cols[self._j].dtype
+
+    @property
+    def shape(self):
+        return (self._reg.n,)
+
+    def __len__(self):
+        return self._reg.n
+
+    def __getitem__(self, key):
+        reg = self._reg
+        b = reg.base
+        if type(key) is slice:
+            start = key.start
+            if start is not None and key.step is None and start >= b and key.stop is not None:
+                return reg._cols[self._j][start - b:key.stop - b]
+            start, stop, step = key.indices(max(reg.n, key.stop or 0))
+            return self._gather(np.arange(start, stop, step), strict=False)
+        if isinstance(key, (int, np.integer)):
+            k = int(key)
+            if k < 0:
+                k += reg.n
+            if k >= b:
+                return reg._cols[self._j][k - b]
+            return self._gather(np.array([k]), strict=True)[0]
+        ids = np.asarray(key)
+        if ids.dtype == bool:
+            ids = np.flatnonzero(ids)
+        if ids.size == 0 or int(ids.min()) >= b:
+            return reg._cols[self._j][ids - b]
+        return self._gather(ids, strict=True)
+
+    def _gather(self, ids, strict):
+        reg = self._reg
+        b = reg.base
+        col = reg._cols[self._j]
+        out = np.zeros(ids.shape, dtype=col.dtype)
+        hi = ids >= b
+        out[hi] = col[ids[hi] - b]
+        for pos in zip(*np.nonzero(~hi)):
+            k = int(ids[pos])
+            row = reg._overflow.get(k)
+            if row is not None:
+                out[pos] = row[self._j]
+            elif strict:
+                raise ReleasedSourceError(f"source {k} was released from the registry")
+        return out
+
+    def __array__(self, dtype=None, copy=None):
+        arr = self[0:self._reg.n]
+        return arr if dtype is None else arr.astype(dtype)
+
+
+class _SourceList:
+    """The Source objects by global id (None for phantoms and released sources)."""
+    __slots__ = ("_reg",)
+
+    def __init__(self, reg):
+        self._reg = reg
+
+    def __len__(self):
+        return self._reg.n
+
+    def __getitem__(self, k):
+        reg = self._reg
+        k = int(k)
+        if k < 0:
+            k += reg.n
+        if not 0 <= k < reg.n:
+            raise IndexError(f"source id {k} out of range")
+        if k >= reg.base:
+            return reg._src[k - reg.base]
+        row = reg._overflow.get(k)
+        if row is None:
+            raise ReleasedSourceError(f"source {k} was released from the registry")
+        return row[-1]
+
+    def __setitem__(self, k, value):
+        reg = self._reg
+        k = int(k)
+        if k >= reg.base:
+            reg._src[k - reg.base] = value
+        elif k in reg._overflow:
+            row = reg._overflow[k]
+            reg._overflow[k] = row[:-1] + (value,)
+
+
 class SourceRegistry:
-    """Growable per-source arrays indexed by source id (never shrinks)."""
+    """Per-source data indexed by global source id.
+
+    Ids are handed out in increasing order and never reused (coefficient vectors are laid out by
+    id). Sources that no live value uses any more can be *released* (:meth:`release`); the
+    registry then drops their Source objects and, once enough were released, compacts its storage
+    to the range of ids still live, so a long-running program that releases what it merged away
+    (the monitor's twin) keeps a bounded registry. ``var``, ``k3``, ``k4``, ``err``, ``kind``,
+    ``slo``, ``shi``, ``unif`` and ``sources`` are indexed by global id as before.
+    """
 
     def __init__(self, capacity: int = 1024):
         self.n = 0
-        self.var = np.zeros(capacity)      # variance weight: 1 real source, 0 phantom
-        self.k3 = np.zeros(capacity)       # standardised 3rd cumulant (= skewness)
-        self.k4 = np.zeros(capacity)       # standardised 4th cumulant (= excess kurtosis)
-        self.err = np.zeros(capacity)      # W1 error per unit |coefficient| (approximations)
-        self.kind = np.zeros(capacity, dtype=np.int8)
-        self.slo = np.zeros(capacity)      # standardised support (phantom: 0)
-        self.shi = np.zeros(capacity)
-        self.unif = np.zeros(capacity)     # 1.0 for uniform sources (clip tail approximation)
-        self.sources: list = []
+        self.base = 0                      # the dense arrays hold ids [base, base + capacity)
+        self._cols = [np.zeros(capacity, dtype=dt) for dt in _DTYPES]
+        self._live = np.zeros(capacity, dtype=bool)
+        self._src: list = []
+        self._overflow: dict = {}          # live id < base -> (column values..., Source)
+        self._released = 0                 # released ids in the dense range
+        for j, name in enumerate(_COLUMNS):
+            setattr(self, name, _IdColumn(self, j))
+        self.sources = _SourceList(self)
+
+    # ---- sizes ------------------------------------------------------------------------------
+    def live_count(self) -> int:
+        """Sources not released (what the registry's memory is proportional to)."""
+        return self.n - self.base - self._released + len(self._overflow)
+
+    def stored_count(self) -> int:
+        """Slots the registry currently stores (dense range + overflow)."""
+        return self._cols[0].shape[0] + len(self._overflow)
+
+    # ---- adding -----------------------------------------------------------------------------
+    def _slot(self):
+        i = self.n - self.base
+        if i >= self._cols[0].shape[0]:
+            if self._released * 2 >= i:
+                self._compact()
+                i = self.n - self.base
+            if i >= self._cols[0].shape[0]:
+                self._resize(max(2 * self._cols[0].shape[0], _ALIGN))
+        return i
+
+    def _resize(self, cap):
+        i = self.n - self.base
+        cap = cap + (-cap) % _ALIGN
+        for j, old in enumerate(self._cols):
+            new = np.zeros(cap, dtype=old.dtype)
+            new[:i] = old[:i]
+            self._cols[j] = new
+        live = np.zeros(cap, dtype=bool)
+        live[:i] = self._live[:i]
+        self._live = live
 
     def add(self, src) -> int:
-        i = self.n
-        if i >= self.var.shape[0]:
-            cap = 2 * self.var.shape[0]
-            for name in ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif"):
-                old = getattr(self, name)
-                new = np.zeros(cap, dtype=old.dtype)
-                new[:i] = old[:i]
-                setattr(self, name, new)
-        self.var[i] = src.var_weight
-        self.k3[i] = src.k3
-        self.k4[i] = src.k4
-        self.err[i] = src.err_unit
-        self.kind[i] = src.kind_code
-        self.slo[i] = src.lo if src.var_weight > 0 else 0.0
-        self.shi[i] = src.hi if src.var_weight > 0 else 0.0
-        self.unif[i] = 1.0 if src.kind == "uniform" else 0.0
-        self.sources.append(src)
-        self.n = i + 1
-        return i
+        i = self._slot()
+        real = src.var_weight > 0
+        row = (src.var_weight, src.k3, src.k4, src.err_unit, src.kind_code,
+               src.lo if real else 0.0, src.hi if real else 0.0,
+               1.0 if src.kind == "uniform" else 0.0)
+        for col, v in zip(self._cols, row):
+            col[i] = v
+        self._live[i] = True
+        self._src.append(src)
+        k = self.n
+        self.n = k + 1
+        return k
 
     def add_phantom(self, err_unit: float) -> int:
         """Fast path for a zero-variance error-tracking source (no Source object)."""
-        i = self.n
-        if i >= self.var.shape[0]:
-            self.add(PhantomSource(err_unit, "clip"))
-            return i
-        self.var[i] = 0.0
-        self.k3[i] = 0.0
-        self.k4[i] = 0.0
-        self.err[i] = err_unit
-        self.kind[i] = 9
-        self.slo[i] = 0.0
-        self.shi[i] = 0.0
-        self.unif[i] = 0.0
-        self.sources.append(None)
-        self.n = i + 1
-        return i
+        i = self._slot()
+        c = self._cols
+        c[0][i] = 0.0
+        c[1][i] = 0.0
+        c[2][i] = 0.0
+        c[3][i] = err_unit
+        c[4][i] = 9
+        c[5][i] = 0.0
+        c[6][i] = 0.0
+        c[7][i] = 0.0
+        self._live[i] = True
+        self._src.append(None)
+        k = self.n
+        self.n = k + 1
+        return k
+
+    # ---- releasing --------------------------------------------------------------------------
+    def release(self, ids) -> None:
+        """Mark the sources ``ids`` as no longer used by any live value (their Source objects are
+        dropped; their slots are reclaimed by a later compaction). Releasing an id twice, or an id
+        some live value still has a non-zero coefficient on, is the caller's error: such a value
+        can no longer be evaluated (``ReleasedSourceError``) once the slot is reclaimed."""
+        b = self.base
+        for k in ids:
+            k = int(k)
+            if k >= b:
+                i = k - b
+                if k < self.n and self._live[i]:
+                    self._live[i] = False
+                    self._src[i] = None
+                    self._released += 1
+            else:
+                self._overflow.pop(k, None)
+        if self._released >= max(4096, self.n - self.base - self._released):
+            self._compact()
+
+    def _compact(self):
+        """Move the dense range up to the live ids (a few stragglers go to the overflow)."""
+        b = self.base
+        m = self.n - b
+        live = np.flatnonzero(self._live[:m])
+        if live.size:
+            # keep ids >= live[k] dense, live[:k] in the overflow: minimise the stored size
+            cost = (m - live) + _OVERFLOW_COST * np.arange(live.size)
+            k = int(np.argmin(cost))
+            new_b = b + int(live[k])
+        else:
+            k = 0
+            new_b = self.n
+        new_b -= new_b % _ALIGN
+        for i in live[:k].tolist():
+            if b + i < new_b:
+                self._overflow[b + i] = tuple(col[i].item() for col in self._cols) + (self._src[i],)
+        s = new_b - b
+        keep = m - s
+        cap = max(2 * keep, 1024)
+        cap += (-cap) % _ALIGN
+        for j, old in enumerate(self._cols):
+            new = np.zeros(cap, dtype=old.dtype)
+            new[:keep] = old[s:m]
+            self._cols[j] = new
+        live_arr = np.zeros(cap, dtype=bool)
+        live_arr[:keep] = self._live[s:m]
+        self._live = live_arr
+        self._src = self._src[s:]
+        self.base = new_b
+        self._released = keep - int(np.count_nonzero(live_arr[:keep]))
 
 
 REGISTRY = SourceRegistry()
@@ -460,6 +656,10 @@ def _proto_key(dist):
 
 
 _BY_ID: dict = {}
+#: Size limit of the two caches above: each entry keeps a frozen scipy
+#: distribution (a few kB) or a prototype with its quadrature table (64 kB) alive; the least
+#: recently used entry is dropped first.
+_CACHE_MAX = 128
 
 
 def make_source(spec, bandwidth=None, name=None) -> Source:
@@ -472,6 +672,8 @@ def make_source(spec, bandwidth=None, name=None) -> Source:
     """
     hit = _BY_ID.get(id(spec))
     if hit is not None and hit[0] is spec:
+        if len(_BY_ID) > 1:
+            _BY_ID[id(spec)] = _BY_ID.pop(id(spec))   # least recently used entries go first
         return hit[1]
     if hasattr(spec, "dist") and hasattr(spec, "rvs") and hasattr(spec, "stats"):
         if not isinstance(getattr(spec, "dist", None), stats.rv_continuous):
@@ -479,16 +681,18 @@ def make_source(spec, bandwidth=None, name=None) -> Source:
                             f"(got {type(getattr(spec, 'dist', spec)).__name__}); for discrete "
                             "data pass the samples as an array")
         key = _proto_key(spec)
-        proto = _PROTOTYPES.get(key) if key is not None else None
-        if proto is None:
+        proto = _PROTOTYPES.pop(key, None) if key is not None else None
+        if proto is not None:
+            _PROTOTYPES[key] = proto
+        else:
             proto = ScipySource(spec)
             proto.nodes()  # compute the shared quadrature table once
             if key is not None:
-                if len(_PROTOTYPES) > 4096:
-                    _PROTOTYPES.clear()
+                if len(_PROTOTYPES) >= _CACHE_MAX:
+                    del _PROTOTYPES[next(iter(_PROTOTYPES))]
                 _PROTOTYPES[key] = proto
-        if len(_BY_ID) > 4096:
-            _BY_ID.clear()
+        if len(_BY_ID) >= _CACHE_MAX:
+            del _BY_ID[next(iter(_BY_ID))]
         _BY_ID[id(spec)] = (spec, proto)   # keeps spec alive, so its id is not reused
         return proto
     if isinstance(spec, (list, tuple, np.ndarray)):

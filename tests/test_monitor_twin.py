@@ -172,7 +172,7 @@ def test_source_registry_stays_bounded_over_a_long_run(name):
         if k % 100 == 99:
             live.append(reg.live_count() - live0)
             # storage follows the live sources (other tests' values may pin some), not n
-            assert reg.stored_count() <= 8 * reg.live_count() + 2048
+            assert reg.stored_count() <= 32 * reg.live_count() + 2048
     assert reg.n - n0 > 2 * ticks                      # sources keep being created ...
     per_tick = 3
     cap = 3 * (twin.window + 2 * twin.merge_every) * per_tick

@@ -159,6 +159,64 @@ def _with_terms(value, extra):
     return _affine._new(value._c, a, o, value._op, value._args)
 
 
+def _rebuild(v, kept, terms, j):
+    """State value ``v`` rebuilt as  const + sum_kept (h - mu) * a / sigma + sum_terms handle * coef.
+
+    Same result, bit for bit, and same expression graph as that sum written with the core's
+    operators, term after term (constant first), but without the intermediate coefficient vectors:
+    the terms are on distinct sources, so each partial sum only adds one coefficient (exactly) and
+    the final vector covers the union of the terms' blocks. The graph's intermediate nodes, which
+    the ``mc``/``ttr`` evaluators replay by operation and arguments only, get empty forms."""
+    new, empty = _affine._new, _affine._EMPTY
+    a, o, n = v._a, v._o, v._a.shape[0]
+    acc = float(v._c)
+    node = None                      # the graph of the partial sum (None while it is a float)
+    entries = []                     # (source id, coefficient) of the final form
+    for sid, h, src in kept:
+        i = sid - o
+        if 0 <= i < n and a[i] != 0.0:
+            scale = float(a[i]) / src.sigma
+            hc = h._c - src.mu
+            t1 = new(hc, empty, 0, "addc", (h, -src.mu))
+            tc = hc * scale
+            term = new(tc, empty, 0, "mulc", (t1, scale))
+            k = sid - h._o
+            entries.append((sid, float(h._a[k]) * scale))
+            if node is None:
+                acc = tc + acc
+                node = new(acc, empty, 0, "addc", (term, float(v._c)))
+            else:
+                acc = acc + tc
+                node = new(acc, empty, 0, "add", (node, term))
+    for coefs, handle in terms:
+        cj = coefs[j]
+        if cj != 0.0:
+            cj = float(cj)
+            tc = handle._c * cj
+            term = new(tc, empty, 0, "mulc", (handle, cj))
+            ha = handle._a
+            k = int(np.flatnonzero(ha)[0])
+            entries.append((handle._o + k, float(ha[k]) * cj))
+            if node is None:
+                acc = tc + acc
+                node = new(acc, empty, 0, "addc", (term, float(v._c)))
+            else:
+                acc = acc + tc
+                node = new(acc, empty, 0, "add", (node, term))
+    if node is None:
+        return acc
+    block = _affine.BLOCK
+    ids = [sid for sid, _ in entries]
+    lo = min(ids) // block * block
+    hi = max(ids) // block * block + block
+    coef = np.zeros(hi - lo)
+    for sid, c in entries:
+        coef[sid - lo] = c
+    node._a = coef
+    node._o = lo
+    return node
+
+
 @dataclass
 class TickValues:
     tick: int
@@ -319,13 +377,13 @@ class DistributionalTwin:
         gauss = real & np.isin(kinds, _GAUSS_KINDS)
         nongauss = real & ~gauss
         # merged approximation errors (clip phantoms / residuals) and earlier bounds, per value
+        # (column sums in column order: np.add.accumulate is a sequential scan)
+        in_trunc = np.isin(m_ids, np.fromiter(self._trunc_ids, dtype=np.int64, count=len(self._trunc_ids)))
         trunc_prev = np.zeros(len(live))
         carry = np.zeros(len(live))
-        for col, sid in enumerate(m_ids.tolist()):
-            if sid in self._trunc_ids:
-                trunc_prev += np.abs(Am[:, col]) * err[col]
-            elif err[col] > 0:
-                carry += np.abs(Am[:, col]) * err[col]
+        for out, mask in ((trunc_prev, in_trunc), (carry, ~in_trunc & (err > 0))):
+            if mask.any():
+                out += np.add.accumulate(np.abs(Am[:, mask]) * err[mask], axis=1)[:, -1]
         # new representation of the merged part: c_j + sum terms over fresh sources
         terms: list[tuple[np.ndarray, object]] = []   # (coefficient per value, source handle)
         for part in (gauss, nongauss):
@@ -362,19 +420,9 @@ class DistributionalTwin:
                     coef, o, sid = _phantom(float(amount), what)
                     target.add(sid)
                     phantoms.append((j, (coef, o)))
+        kept = [(sid, self._handles[sid], reg.sources[sid]) for sid in keep]
         for j, (name, v) in enumerate(live):
-            # constant: value minus all its source terms (handles carry their own means)
-            acc = float(v._c)
-            for sid in keep:
-                i = sid - v._o
-                if 0 <= i < v._a.shape[0] and v._a[i] != 0.0:
-                    h = self._handles[sid]
-                    src = reg.sources[sid]
-                    scale = float(v._a[i]) / src.sigma
-                    acc = acc + (h - src.mu) * scale
-            for coefs, handle in terms:
-                if coefs[j] != 0.0:
-                    acc = acc + handle * float(coefs[j])
+            acc = _rebuild(v, kept, terms, j)
             extra = [ph for jj, ph in phantoms if jj == j]
             if extra and uq.is_uncertain(acc):
                 acc = _with_terms(acc, extra)

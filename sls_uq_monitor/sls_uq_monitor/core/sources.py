@@ -40,7 +40,7 @@ _Z_MAX = 8.5
 _COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif")
 _DTYPES = (float, float, float, float, np.int8, float, float, float)
 _ALIGN = 128             # the registry's dense range starts at a multiple of this (= affine.BLOCK)
-_OVERFLOW_COST = 4       # a live id kept outside the dense range costs about this many slots
+_OVERFLOW_COST = 16      # a live id moved out of the dense range must save this many slots
 
 
 class ReleasedSourceError(LookupError):
@@ -101,13 +101,16 @@ class _IdColumn:
         out = np.zeros(ids.shape, dtype=col.dtype)
         hi = ids >= b
         out[hi] = col[ids[hi] - b]
-        for pos in zip(*np.nonzero(~hi)):
-            k = int(ids[pos])
-            row = reg._overflow.get(k)
-            if row is not None:
-                out[pos] = row[self._j]
-            elif strict:
-                raise ReleasedSourceError(f"source {k} was released from the registry")
+        low = ids[~hi]
+        ov = reg._ov_ids
+        pos = np.minimum(np.searchsorted(ov, low), max(ov.size - 1, 0))
+        found = ov[pos] == low if ov.size else np.zeros(low.shape, dtype=bool)
+        if strict and not found.all():
+            k = int(low[~found][0])
+            raise ReleasedSourceError(f"source {k} was released from the registry")
+        vals = np.zeros(low.shape, dtype=col.dtype)
+        vals[found] = reg._ov_cols[self._j][pos[found]]
+        out[~hi] = vals
         return out
 
     def __array__(self, dtype=None, copy=None):
@@ -167,6 +170,8 @@ class SourceRegistry:
         self._live = np.zeros(capacity, dtype=bool)
         self._src: list = []
         self._overflow: dict = {}          # live id < base -> (column values..., Source)
+        self._ov_ids = np.zeros(0, dtype=np.int64)   # the overflow's ids (sorted) and columns
+        self._ov_cols = [np.zeros(0, dtype=dt) for dt in _DTYPES]
         self._released = 0                 # released ids in the dense range
         for j, name in enumerate(_COLUMNS):
             setattr(self, name, _IdColumn(self, j))
@@ -242,6 +247,7 @@ class SourceRegistry:
         some live value still has a non-zero coefficient on, is the caller's error: such a value
         can no longer be evaluated (``ReleasedSourceError``) once the slot is reclaimed."""
         b = self.base
+        ov_changed = False
         for k in ids:
             k = int(k)
             if k >= b:
@@ -250,10 +256,18 @@ class SourceRegistry:
                     self._live[i] = False
                     self._src[i] = None
                     self._released += 1
-            else:
-                self._overflow.pop(k, None)
+            elif self._overflow.pop(k, None) is not None:
+                ov_changed = True
+        if ov_changed:
+            self._overflow_arrays()
         if self._released >= max(4096, self.n - self.base - self._released):
             self._compact()
+
+    def _overflow_arrays(self):
+        ids = sorted(self._overflow)
+        self._ov_ids = np.array(ids, dtype=np.int64)
+        self._ov_cols = [np.array([self._overflow[k][j] for k in ids], dtype=dt)
+                         for j, dt in enumerate(_DTYPES)]
 
     def _compact(self):
         """Move the dense range up to the live ids (a few stragglers go to the overflow)."""
@@ -272,6 +286,7 @@ class SourceRegistry:
         for i in live[:k].tolist():
             if b + i < new_b:
                 self._overflow[b + i] = tuple(col[i].item() for col in self._cols) + (self._src[i],)
+        self._overflow_arrays()
         s = new_b - b
         keep = m - s
         cap = max(2 * keep, 1024)

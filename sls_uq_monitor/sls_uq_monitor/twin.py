@@ -159,6 +159,23 @@ def _with_terms(value, extra):
     return _affine._new(value._c, a, o, value._op, value._args)
 
 
+def _node(c, op, p, q):
+    """A graph node with an empty affine form (see ``_rebuild``); ``affine._new`` inlined."""
+    r = _NEW_OBJ(_UV)
+    r._c = c
+    r._a = _EMPTY
+    r._o = 0
+    r._op = op
+    r._p = p
+    r._q = q
+    return r
+
+
+_UV = _affine.UncertainValue
+_NEW_OBJ = object.__new__
+_EMPTY = _affine._EMPTY
+
+
 def _rebuild(v, kept, terms, j):
     """State value ``v`` rebuilt as  const + sum_kept (h - mu) * a / sigma + sum_terms handle * coef.
 
@@ -166,52 +183,50 @@ def _rebuild(v, kept, terms, j):
     operators, term after term (constant first), but without the intermediate coefficient vectors:
     the terms are on distinct sources, so each partial sum only adds one coefficient (exactly) and
     the final vector covers the union of the terms' blocks. The graph's intermediate nodes, which
-    the ``mc``/``ttr`` evaluators replay by operation and arguments only, get empty forms."""
-    new, empty = _affine._new, _affine._EMPTY
+    the ``mc``/``ttr`` evaluators replay by operation and arguments only, get empty forms.
+    ``kept``: [(source id, handle, Source, shared node h - mu)]."""
     a, o, n = v._a, v._o, v._a.shape[0]
-    acc = float(v._c)
+    c0 = float(v._c)
+    acc = c0
     node = None                      # the graph of the partial sum (None while it is a float)
-    entries = []                     # (source id, coefficient) of the final form
-    for sid, h, src in kept:
+    ids, vals = [], []               # the final form's terms
+    for sid, h, src, t1 in kept:
         i = sid - o
         if 0 <= i < n and a[i] != 0.0:
             scale = float(a[i]) / src.sigma
-            hc = h._c - src.mu
-            t1 = new(hc, empty, 0, "addc", (h, -src.mu))
-            tc = hc * scale
-            term = new(tc, empty, 0, "mulc", (t1, scale))
-            k = sid - h._o
-            entries.append((sid, float(h._a[k]) * scale))
+            tc = t1._c * scale
+            term = _node(tc, "mulc", t1, scale)
+            ids.append(sid)
+            vals.append(float(h._a[sid - h._o]) * scale)
             if node is None:
                 acc = tc + acc
-                node = new(acc, empty, 0, "addc", (term, float(v._c)))
+                node = _node(acc, "addc", term, c0)
             else:
                 acc = acc + tc
-                node = new(acc, empty, 0, "add", (node, term))
+                node = _node(acc, "add", node, term)
     for coefs, handle in terms:
         cj = coefs[j]
         if cj != 0.0:
             cj = float(cj)
             tc = handle._c * cj
-            term = new(tc, empty, 0, "mulc", (handle, cj))
+            term = _node(tc, "mulc", handle, cj)
             ha = handle._a
             k = int(np.flatnonzero(ha)[0])
-            entries.append((handle._o + k, float(ha[k]) * cj))
+            ids.append(handle._o + k)
+            vals.append(float(ha[k]) * cj)
             if node is None:
                 acc = tc + acc
-                node = new(acc, empty, 0, "addc", (term, float(v._c)))
+                node = _node(acc, "addc", term, c0)
             else:
                 acc = acc + tc
-                node = new(acc, empty, 0, "add", (node, term))
+                node = _node(acc, "add", node, term)
     if node is None:
         return acc
     block = _affine.BLOCK
-    ids = [sid for sid, _ in entries]
     lo = min(ids) // block * block
     hi = max(ids) // block * block + block
     coef = np.zeros(hi - lo)
-    for sid, c in entries:
-        coef[sid - lo] = c
+    coef[np.array(ids) - lo] = vals
     node._a = coef
     node._o = lo
     return node
@@ -420,7 +435,12 @@ class DistributionalTwin:
                     coef, o, sid = _phantom(float(amount), what)
                     target.add(sid)
                     phantoms.append((j, (coef, o)))
-        kept = [(sid, self._handles[sid], reg.sources[sid]) for sid in keep]
+        kept = []
+        for sid in keep:
+            h = self._handles[sid]
+            src = reg.sources[sid]
+            # h - mu, shared by the state values (the core's "addc" node)
+            kept.append((sid, h, src, _node(h._c - src.mu, "addc", h, -src.mu)))
         for j, (name, v) in enumerate(live):
             acc = _rebuild(v, kept, terms, j)
             extra = [ph for jj, ph in phantoms if jj == j]

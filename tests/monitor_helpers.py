@@ -1,5 +1,4 @@
 """Helpers for the uq_monitor tests: the live graph in one process with the monitor and a probe."""
-import numpy as np
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter

@@ -2,7 +2,6 @@
 import contextlib
 import io
 
-import pytest
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState
 

@@ -1,6 +1,5 @@
 """table1: the ground truth agrees with plain MC within the MC's own sampling error; sampling-theory
 and speed-up helpers. No ROS, no timing assertions."""
-import math
 
 import numpy as np
 import pytest

@@ -14,7 +14,6 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from scipy import stats
 from sensor_msgs.msg import Image, JointState, Temperature
-from std_msgs.msg import Float64MultiArray
 
 from helpers import GAUSSIAN_YAML, REPO, spin_until
 from monitor_helpers import UqProbe, make_monitor, run_live_graph

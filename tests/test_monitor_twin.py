@@ -3,7 +3,6 @@ same model at every tick, and bounded cost over a long run."""
 import numpy as np
 import pytest
 
-from sls_uq_monitor import analysis
 from sls_uq_monitor import core as uq
 from sls_uq_monitor.scenario import load_scenario
 from sls_uq_monitor.twin import DistributionalTwin, TwinError

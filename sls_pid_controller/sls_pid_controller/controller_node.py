@@ -10,7 +10,6 @@ wall seconds it commands ``safe_power`` until they return. The command is always
 """
 from __future__ import annotations
 
-import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue

@@ -14,7 +14,7 @@ the tick and the field, so a run is reproducible and a re-sent frame is identica
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import stats

@@ -22,7 +22,7 @@ control period (zero-order hold), as the controller commands it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 from scipy.special import erf

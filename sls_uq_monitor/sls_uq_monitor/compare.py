@@ -533,7 +533,6 @@ def main(args) -> int:
         json.dump(report, sys.stdout, default=_json_default)
         print()
         return 0
-    from . import table1
     print(f"{report['scenario']} ({report['noise']} noise), {report['run']['ticks']} ticks: report {report['report']}")
     g = report["table1"]["ground_truth"]
     print(f"ground truth: W1(exact, {g['mc_samples']:,}-run MC) = {g['w1_error_vs_mc']:.2e} degC, "

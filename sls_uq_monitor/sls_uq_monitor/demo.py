@@ -96,7 +96,7 @@ def main(args) -> int:
     print()
     for r in rows:
         print(f"report: {r['report']}")
-    print(f"std E / std P: offline prediction at the last tick; W1 exact: to the ground truth (exact at 100x "
+    print("std E / std P: offline prediction at the last tick; W1 exact: to the ground truth (exact at 100x "
           f"tighter tolerance); W1 truth~MC: the truth's cross-check against the comparison's MC; speed-up: MC "
           f"time at exact's W1 / exact time (>= : a lower bound; see the reports)")
     if not use_monitor:

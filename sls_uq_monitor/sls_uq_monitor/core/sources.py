@@ -26,7 +26,6 @@ Kinds of source and how the exact method gets their characteristic function (cf)
 """
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np

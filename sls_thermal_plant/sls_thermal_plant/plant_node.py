@@ -135,8 +135,7 @@ class ThermalPlantNode(Node):
         self.applied_powers: list[float] = []
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._watchdog = self.create_timer(0.05, self._on_watchdog, clock=steady)
-        if not self.lockstep:
-            self._rt_timer = None
+        self._rt_timer = None  # real time: created once the run starts
         self.get_logger().info(
             f"plant ready: dt={self.dt} s, {'lockstep' if self.lockstep else 'real time'}, "
             f"iterations={self.iterations or 'unlimited'}, grid {self.plant.n}x{self.plant.n} cells, "

@@ -152,7 +152,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
 
     def evaluator(values):
         def make(k):
-            return uq.evaluate(values[k], method=method, **_method_options(method, size, samples, seed, core_options))
+            return uq.evaluate(values[k], method=method, **_method_options(method, size, core_options))
         return make
 
     res = Propagation(scenario, method, LazyResults(n, evaluator(errors)), LazyResults(n, evaluator(powers)),
@@ -162,7 +162,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
     return res
 
 
-def _method_options(method, size, samples, seed, extra):
+def _method_options(method, size, extra):
     if method == "ttr":
         return {"size": size, **extra}
     # The loop's clip at p_max is active at steady state (~0.3 % of the mass for uniform noise);

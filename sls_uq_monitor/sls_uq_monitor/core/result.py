@@ -511,13 +511,11 @@ class ClippedDist(Distribution):
             wi = np.where(inside, w, 0.0)
             cont = float(wi.sum())
             # exact masses at the bounds, continuous part from the quadrature
-            tot = cont + self.mass_lo + self.mass_hi
             xs = np.concatenate((x[inside], [self.lo, self.hi]))
             ws = np.concatenate((wi[inside] * ((1.0 - self.mass_lo - self.mass_hi) /
                                                 cont if cont > 0 else 0.0),
                                  [self.mass_lo, self.mass_hi]))
             ok = np.isfinite(xs)
-            del tot
             self._mom = _moments_from_nodes(xs[ok], ws[ok] / ws[ok].sum())
         return self._mom
 

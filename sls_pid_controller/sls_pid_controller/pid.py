@@ -7,7 +7,7 @@ Discretisation (control period ``dt``, tick k):
     D_k = (E_k - E_{k-1}) / dt   (D_0 = 0: no derivative kick on the first frame)
     u_k = Kp*E_k + Ki*I_k + Kd*D_k                       unclamped command, W
     P_k = clip(u_k, p_min, p_max)                        commanded laser power, W
-    X_k = max(u_k - p_max, 0) - max(p_min - u_k, 0)      excess over the clamp (= u_k - P_k)
+    X_k = (max(u_k, p_max) - p_max) - (p_min - min(u_k, p_min))   excess over the clamp (= u_k - P_k)
     I_k <- I_k - X_k * dt / (Ki * T_t)                   back-calculation anti-windup
 
 Anti-windup is back-calculation (Astrom & Hagglund, *Advanced PID Control*, 2006, sec. 3.5) with
@@ -16,7 +16,9 @@ It is written with ``np.clip``/``np.maximum`` only, so the same step runs unchan
 numpy sample arrays (Monte Carlo) and on the uncertainty core's values: no Python ``if`` ever
 looks at a value that may be uncertain. The excess X_k is computed from u_k alone rather than as
 u_k - P_k: an evaluator that treats operands as independent (the paper's Laplace-style TTR) would
-otherwise turn the difference of two almost equal values into spurious noise.
+otherwise turn the difference of two almost equal values into spurious noise. Both of its terms
+clamp u_k itself (not u_k - p_max), so the core linearises three clamps of one value and shares
+their tail statistics; on floats each term is exactly 0 inside the clamp.
 """
 from __future__ import annotations
 
@@ -89,6 +91,6 @@ def pid_step(cfg: PidConfig, state: PidState, measured: Any) -> tuple[Any, Any, 
     unclamped = cfg.kp * error + cfg.ki * integral + cfg.kd * derivative
     power = np.clip(unclamped, cfg.p_min, cfg.p_max)
     if cfg.ki > 0:
-        excess = np.maximum(unclamped - cfg.p_max, 0.0) - np.maximum(cfg.p_min - unclamped, 0.0)
+        excess = (np.maximum(unclamped, cfg.p_max) - cfg.p_max) - (cfg.p_min - np.minimum(unclamped, cfg.p_min))
         integral = integral - excess * (cfg.dt / (cfg.ki * cfg.effective_tracking_time))
     return power, error, replace(state, integral=integral, prev_error=error)

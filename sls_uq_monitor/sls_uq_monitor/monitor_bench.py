@@ -3,8 +3,8 @@ statistics), without ROS: latency p50/p99 over many ticks and memory growth (res
 
 ``python -m sls_uq_monitor.monitor_bench [--config paper-gaussian] [--ticks 10000] [--json]``
 
-Prints absolute times with a machine description. (The real-time 64 Hz graph run is not part of
-this module yet.) Timing never enters the tests.
+Prints absolute times with a machine description. (The real-time 64 Hz check is a graph run:
+``sls-uq run --realtime --control-rate 64``, see the README.) Timing never enters the tests.
 """
 from __future__ import annotations
 
@@ -30,45 +30,68 @@ def _rss() -> int:
 
 
 def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, window=0) -> dict:
+    """The monitor node's per-frame work without ROS. Latency = what the node reports: the twin's
+    tick, both distributions and every published statistic; then, as the node does after
+    publishing, the tick's values are dropped and a due merge runs ("housekeeping"). The work
+    per tick is the sum of both."""
     scenario = load_scenario(config)
     twin = DistributionalTwin(scenario, method=method, window=window)
     levels = np.concatenate((np.arange(1, quantiles + 1) / (quantiles + 1), [0.025, 0.975]))
     lat = np.empty(ticks)
+    work = np.empty(ticks)
+    merge_ms = []
     mem = []
     for k in range(ticks):
         t0 = time.perf_counter()
-        tv = twin.advance()
+        tv = twin.advance(merge=False)
+        twin.tracked_sources()
         for v in (tv.error, tv.power):
             d = twin.evaluate(v)
             d.quantile(levels), d.mean(), d.std(), d.skewness(), d.kurtosis(), d.mode(), d.cdf(0.0)
             twin.truncation_bound(v)
-        lat[k] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        del tv, v, d
+        t2 = time.perf_counter()
+        if twin.merge_if_due():
+            merge_ms.append((time.perf_counter() - t2) * 1e3)
+        t3 = time.perf_counter()
+        lat[k] = t1 - t0
+        work[k] = t3 - t0
         if k % max(1, ticks // 10) == 0:
             mem.append(_rss())
-    half = lat[ticks // 10:]   # after the start-up transient
+    after = slice(ticks // 10, None)   # after the start-up transient
+    ms = lambda a, q: float(np.percentile(a[after], q) * 1e3)  # noqa: E731
     return {"config": config, "method": method, "ticks": ticks, "window": twin.window,
-            "latency_ms_p50": float(np.percentile(half, 50) * 1e3),
-            "latency_ms_p99": float(np.percentile(half, 99) * 1e3),
-            "latency_ms_max": float(half.max() * 1e3),
+            "merge_every": twin.merge_every,
+            "latency_ms_p50": ms(lat, 50), "latency_ms_p99": ms(lat, 99),
+            "latency_ms_max": float(lat[after].max() * 1e3),
+            "work_ms_p50": ms(work, 50), "work_ms_p99": ms(work, 99),
+            "merge_ms_mean": float(np.mean(merge_ms)) if merge_ms else 0.0,
             "rss_mb": [round(m / 2**20, 1) for m in mem],
             "tracked_sources_final": twin.tracked_sources(), "merges": twin.merges, "machine": machine()}
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default="paper-gaussian")
-    p.add_argument("--ticks", type=int, default=10_000)
-    p.add_argument("--method", default="exact", choices=("exact", "ttr", "mc"))
-    p.add_argument("--window", type=int, default=0)
-    p.add_argument("--json", action="store_true")
+    p = argparse.ArgumentParser(description="Benchmark of the uq_monitor's per-tick work without ROS: "
+                                "latency percentiles, merge cost and memory over a long run.")
+    p.add_argument("--config", default="paper-gaussian",
+                   help="scenario name (paper-gaussian, paper-uniform) or scenario YAML path (default: %(default)s)")
+    p.add_argument("--ticks", type=int, default=10_000, help="control ticks to run (default: %(default)s)")
+    p.add_argument("--method", default="exact", choices=("exact", "ttr", "mc"),
+                   help="the twin's evaluation method (default: %(default)s)")
+    p.add_argument("--window", type=int, default=0,
+                   help="noise sources kept exactly before merging (0 = the twin's default for the noise)")
+    p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     a = p.parse_args(argv)
     r = bench(a.config, a.ticks, a.method, window=a.window)
     if a.json:
         print(json.dumps(r, indent=2))
     else:
-        print(f"{r['config']} ({r['method']}, window {r['window']}): {r['ticks']} ticks, per-tick latency "
-              f"p50 {r['latency_ms_p50']:.3f} ms, p99 {r['latency_ms_p99']:.3f} ms, max {r['latency_ms_max']:.2f} ms; "
-              f"RSS {r['rss_mb']} MB; {r['machine']}")
+        print(f"{r['config']} ({r['method']}, window {r['window']}, merge every {r['merge_every']}): "
+              f"{r['ticks']} ticks, per-tick latency p50 {r['latency_ms_p50']:.3f} ms, "
+              f"p99 {r['latency_ms_p99']:.3f} ms, max {r['latency_ms_max']:.2f} ms; work incl. merges "
+              f"p50 {r['work_ms_p50']:.3f} ms, p99 {r['work_ms_p99']:.3f} ms (merge {r['merge_ms_mean']:.2f} ms "
+              f"every {r['merge_every']} ticks); RSS {r['rss_mb']} MB; {r['machine']}")
     return 0
 
 

@@ -279,6 +279,7 @@ class UqMonitorNode(Node):
                        "missed_ticks": 0, "bad_measurements": 0, "missing_measurements": 0, "bad_powers": 0,
                        "missing_powers": 0, "stale_controller_messages": 0, "nonfinite_outputs": 0}
         self.latencies = deque(maxlen=1000)
+        self.work_ms = deque(maxlen=1000)   # whole frame callback, including a due merge
         self._frame_problem = None                # (tick until, message)
         self._ctl_problem = None
         self._diag_state = None
@@ -357,7 +358,7 @@ class UqMonitorNode(Node):
                                       tick)
             for _ in range(missed):
                 self.twin.advance()
-        values = self.twin.advance()
+        values = self.twin.advance(merge=False)
         rec.tracked_sources = self.twin.tracked_sources()  # the twin's size at this tick
         self._predict(rec, values)
         rec.latency_ms = (time.perf_counter() - t_in) * 1e3
@@ -370,6 +371,9 @@ class UqMonitorNode(Node):
                 self._attach(rec, kind, value)
         self._early = {s: e for s, e in self._early.items() if s > stamp}
         self._flush_complete()
+        del values   # the tick's graph; its last reference can free a merged-away history
+        self.twin.merge_if_due()   # off the latency path: the distributions are published
+        self.work_ms.append((time.perf_counter() - t_in) * 1e3)
 
     def _predict(self, rec: _Tick, values):
         flags = [0]
@@ -577,6 +581,7 @@ class UqMonitorNode(Node):
                           ci95_lo=row["power_ci95_lo"], ci95_hi=row["power_ci95_hi"],
                           latency_ms_p50=float(np.percentile(self.latencies, 50)) if self.latencies else 0.0,
                           latency_ms_p99=float(np.percentile(self.latencies, 99)) if self.latencies else 0.0,
+                          work_ms_p99=float(np.percentile(self.work_ms, 99)) if self.work_ms else 0.0,
                           tracked_sources=int(row["tracked_sources"]))))
         c = self.counts
         if self._frame_problem is not None and tick <= self._frame_problem[0]:

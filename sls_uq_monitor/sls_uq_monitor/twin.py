@@ -160,7 +160,8 @@ def _with_terms(value, extra):
 
 
 def _node(c, op, p, q):
-    """A graph node with an empty affine form (see ``_rebuild``); ``affine._new`` inlined."""
+    """A graph node with an empty affine form (the shared ``h - mu`` of a kept source, whose form
+    only ``_rebuild``'s coefficients carry); ``affine._new`` inlined."""
     r = _NEW_OBJ(_UV)
     r._c = c
     r._a = _EMPTY
@@ -176,60 +177,34 @@ _NEW_OBJ = object.__new__
 _EMPTY = _affine._EMPTY
 
 
-def _rebuild(v, kept, terms, j):
-    """State value ``v`` rebuilt as  const + sum_kept (h - mu) * a / sigma + sum_terms handle * coef.
+@dataclass
+class _Parts:
+    """What a merge rebuilds the state values from: single-source handles (kept noise sources as
+    ``h - mu``, then the fresh aggregates), their source ids and coefficients on them, and for
+    the kept ones the source's sigma (a state value's coefficient a on source i becomes weight
+    a / sigma_i on the standardised handle)."""
+    handles: tuple
+    ids: np.ndarray
+    unit: np.ndarray
+    kept_sigma: np.ndarray
+    term_coefs: np.ndarray   # (number of aggregate handles, number of state values)
+    consts: np.ndarray       # the handles' constants
 
-    Same result, bit for bit, and same expression graph as that sum written with the core's
-    operators, term after term (constant first), but without the intermediate coefficient vectors:
-    the terms are on distinct sources, so each partial sum only adds one coefficient (exactly) and
-    the final vector covers the union of the terms' blocks. The graph's intermediate nodes, which
-    the ``mc``/``ttr`` evaluators replay by operation and arguments only, get empty forms.
-    ``kept``: [(source id, handle, Source, shared node h - mu)]."""
+
+def _rebuild(v, parts: _Parts, j):
+    """State value ``v`` rebuilt as  const + sum_kept (h - mu) * a / sigma + sum_terms handle * coef,
+    one ``lincomb`` node of the core (an exact affine form; the ``mc``/``ttr`` evaluators fold it
+    term by term)."""
     a, o, n = v._a, v._o, v._a.shape[0]
-    c0 = float(v._c)
-    acc = c0
-    node = None                      # the graph of the partial sum (None while it is a float)
-    ids, vals = [], []               # the final form's terms
-    for sid, h, src, t1 in kept:
-        i = sid - o
-        if 0 <= i < n and a[i] != 0.0:
-            scale = float(a[i]) / src.sigma
-            tc = t1._c * scale
-            term = _node(tc, "mulc", t1, scale)
-            ids.append(sid)
-            vals.append(float(h._a[sid - h._o]) * scale)
-            if node is None:
-                acc = tc + acc
-                node = _node(acc, "addc", term, c0)
-            else:
-                acc = acc + tc
-                node = _node(acc, "add", node, term)
-    for coefs, handle in terms:
-        cj = coefs[j]
-        if cj != 0.0:
-            cj = float(cj)
-            tc = handle._c * cj
-            term = _node(tc, "mulc", handle, cj)
-            ha = handle._a
-            k = int(np.flatnonzero(ha)[0])
-            ids.append(handle._o + k)
-            vals.append(float(ha[k]) * cj)
-            if node is None:
-                acc = tc + acc
-                node = _node(acc, "addc", term, c0)
-            else:
-                acc = acc + tc
-                node = _node(acc, "add", node, term)
-    if node is None:
-        return acc
-    block = _affine.BLOCK
-    lo = min(ids) // block * block
-    hi = max(ids) // block * block + block
-    coef = np.zeros(hi - lo)
-    coef[np.array(ids) - lo] = vals
-    node._a = coef
-    node._o = lo
-    return node
+    nk = parts.kept_sigma.shape[0]
+    idx = parts.ids[:nk] - o
+    inside = (idx >= 0) & (idx < n)
+    w = np.zeros(parts.ids.shape[0])
+    w[:nk][inside] = a[idx[inside]] / parts.kept_sigma[inside]
+    if parts.term_coefs.size:
+        w[nk:] = parts.term_coefs[:, j]
+    return _affine.lincomb_single_sources(float(v._c), parts.handles, w, parts.ids, parts.unit,
+                                          parts.consts)
 
 
 @dataclass
@@ -284,6 +259,7 @@ class DistributionalTwin:
         self.state = PidState()
         self._noise_ids: list[int] = []        # exact noise sources, oldest first
         self._handles: dict[int, object] = {}  # source id -> its uncertain value (mu + sigma Z)
+        self._kept_info: dict[int, tuple] = {}  # source id -> (h - mu node, coefficient, sigma)
         self._trunc_ids: set[int] = set()      # phantoms carrying the truncation bound
         self._carry_ids: set[int] = set()      # phantoms carrying merged approximation errors
         self._prev_trunc_ids: set[int] = set()  # ... of the merge before
@@ -292,8 +268,15 @@ class DistributionalTwin:
         self._to_release: list[int] = []       # ids merged away at the latest merge (see _merge)
         self.merges = 0
 
-    def advance(self) -> TickValues:
-        """One closed-loop tick on a new noise source; returns the tick's (error, power)."""
+    def advance(self, merge: bool = True) -> TickValues:
+        """One closed-loop tick on a new noise source; returns the tick's (error, power).
+
+        Then merges old sources when due (every ``merge_every`` ticks). ``merge=False`` leaves a
+        due merge to :meth:`merge_if_due`, so an online user can publish the tick's distributions
+        first and do the merge (~1 ms) off the latency path; the next ``advance`` merges anyway
+        if it was not done, so the state stays bounded."""
+        if self._merge_due():
+            self.merge_if_due()
         noise = 0.0
         reg = _sources.REGISTRY
         n0 = reg.n
@@ -308,10 +291,22 @@ class DistributionalTwin:
         self._owned.extend(range(n0, reg.n))
         out = TickValues(self.tick, error, power)
         self.tick += 1
-        per_tick = (self.noise is not None) + (self.pixel is not None)
-        if per_tick and len(self._noise_ids) >= (self.window + self.merge_every) * per_tick:
-            self._merge(len(self._noise_ids) - self.window * per_tick)
+        if merge:
+            self.merge_if_due()
         return out
+
+    def _merge_due(self) -> bool:
+        per_tick = (self.noise is not None) + (self.pixel is not None)
+        return bool(per_tick) and len(self._noise_ids) >= (self.window + self.merge_every) * per_tick
+
+    def merge_if_due(self) -> bool:
+        """Merge old sources if ``merge_every`` ticks have passed since the last merge (see the
+        module docstring). Returns whether it merged."""
+        if not self._merge_due():
+            return False
+        per_tick = (self.noise is not None) + (self.pixel is not None)
+        self._merge(len(self._noise_ids) - self.window * per_tick)
+        return True
 
     def evaluate(self, value):
         if self.method == "exact":
@@ -327,10 +322,10 @@ class DistributionalTwin:
 
     def tracked_sources(self) -> int:
         """Number of sources with a non-zero coefficient in the twin's state (bounded)."""
-        ids = set()
-        for v in self.state_values():
-            ids.update((v._o + np.flatnonzero(v._a)).tolist())
-        return len(ids)
+        vals = self.state_values()
+        if not vals:
+            return 0
+        return int(np.unique(np.concatenate([v._o + np.flatnonzero(v._a) for v in vals])).size)
 
     def coefficient_span(self) -> int:
         """Length of the state's coefficient vectors (what a tick's arithmetic costs)."""
@@ -435,14 +430,30 @@ class DistributionalTwin:
                     coef, o, sid = _phantom(float(amount), what)
                     target.add(sid)
                     phantoms.append((j, (coef, o)))
-        kept = []
+        handles, ids, unit, sigma = [], [], [], []
+        info = self._kept_info
         for sid in keep:
-            h = self._handles[sid]
-            src = reg.sources[sid]
-            # h - mu, shared by the state values (the core's "addc" node)
-            kept.append((sid, h, src, _node(h._c - src.mu, "addc", h, -src.mu)))
+            kept = info.get(sid)
+            if kept is None:   # first merge that keeps this source
+                h = self._handles[sid]
+                src = reg.sources[sid]
+                # h - mu, shared by the state values (the core's "addc" node)
+                kept = info[sid] = (_node(h._c - src.mu, "addc", h, -src.mu), float(h._a[sid - h._o]),
+                                    src.sigma)
+            handles.append(kept[0])
+            unit.append(kept[1])
+            sigma.append(kept[2])
+        ids.extend(keep)
+        for coefs, handle in terms:
+            k = int(np.flatnonzero(handle._a)[0])
+            handles.append(handle)
+            ids.append(handle._o + k)
+            unit.append(float(handle._a[k]))
+        parts = _Parts(tuple(handles), np.array(ids, dtype=np.int64), np.array(unit),
+                       np.array(sigma), np.array([c for c, _ in terms]).reshape(len(terms), len(live)),
+                       np.array([h._c for h in handles]))
         for j, (name, v) in enumerate(live):
-            acc = _rebuild(v, kept, terms, j)
+            acc = _rebuild(v, parts, j)
             extra = [ph for jj, ph in phantoms if jj == j]
             if extra and uq.is_uncertain(acc):
                 acc = _with_terms(acc, extra)
@@ -459,6 +470,7 @@ class DistributionalTwin:
         # returned by advance() before the previous merge are then no longer evaluable)
         for sid in dropped:
             self._handles.pop(sid, None)
+            info.pop(sid, None)
         _affine.release_sources(self._to_release)
         self._to_release = [sid for sid in self._owned if sid not in keep_set]
         self._owned = list(keep) + list(range(n0, reg.n))

@@ -565,20 +565,64 @@ def _involves_heavy(o, n):
 def release_sources(ids):
     """Release the sources ``ids`` (no live value uses them any more): see
     ``sources.SourceRegistry.release``. Also forgets them in the heavy / other id indexes."""
-    ids = [int(i) for i in ids]
-    if not ids:
+    ids = np.asarray(ids, dtype=np.int64)
+    if ids.size == 0:
         return
     REGISTRY.release(ids)
-    lo = min(ids)
+    lo = int(ids.min())
     for lst in (_HEAVY_IDS, _OTHER_IDS):
         if lst and lst[-1] >= lo:
-            gone = set(ids)
+            gone = set(ids.tolist())
             lst[:] = [i for i in lst if i not in gone]
 
 
 def _new_residual(sigma_r, what):
     src = _sources.ResidualSource(RESIDUAL_ERR_UNIT, what)
     return REGISTRY.add(src)
+
+
+class LincombArgs:
+    """First graph argument of a ``lincomb`` node (not a value): its constant and weights."""
+    __slots__ = ("c", "w")
+
+    def __init__(self, c, w):
+        self.c = c
+        self.w = w
+
+
+def lincomb_single_sources(c, values, weights, ids, unit, consts=None):
+    """``c + sum_i weights[i] * values[i]`` as ONE graph node, for values that each depend on a
+    single distinct source: ``values[i]`` (a tuple) has coefficient ``unit[i]`` on source
+    ``ids[i]`` and constant ``consts[i]`` (default: read from the values).
+
+    The same exact affine form as that sum written with ``+`` and ``*`` (up to rounding of the
+    constant), built in O(n) numpy instead of 2n graph nodes and coefficient vectors; the sample
+    evaluators fold the sum term by term. Zero weights are dropped (weights: 1-D float array)."""
+    w = np.asarray(weights, dtype=float)
+    if consts is None:
+        consts = np.fromiter((v._c for v in values), dtype=float, count=len(values))
+    nz = np.flatnonzero(w)
+    if nz.size == 0:
+        return float(c)
+    vals = values
+    sid = np.asarray(ids, dtype=np.int64)
+    unit = np.asarray(unit, dtype=float)
+    if nz.size < w.size:
+        vals = tuple(values[i] for i in nz.tolist())
+        w, sid, unit, consts = w[nz], sid[nz], unit[nz], consts[nz]
+    const = float(c) + float(w @ consts)
+    lo = int(sid.min()) // BLOCK * BLOCK
+    hi = int(sid.max()) // BLOCK * BLOCK + BLOCK
+    coef = np.zeros(hi - lo)
+    coef[sid - lo] = w * unit
+    r = _new_obj(UncertainValue)
+    r._c = const
+    r._a = coef
+    r._o = lo
+    r._op = "lincomb"
+    r._p = LincombArgs(float(c), w)
+    r._q = vals
+    return r
 
 
 # --------------------------------------------------------------------------- nonlinear ------
@@ -793,9 +837,37 @@ def _psi(z, nmax):
     return out
 
 
+#: Memo of tail moments and Edgeworth terms: the clips of one value (the PID's clamp and the two
+#: sides of its anti-windup excess) need the same few tails; cleared when it grows past 64 keys.
+_TAIL_MEMO: dict = {}
+
+
 def _tail_moments(t, s, R):
-    """(P(D > t), E(D - t)_+, E(D - t)_+^2) for D = sum_i R_i U_i + s Z (U_i uniform on [-1, 1]):
-    each uniform is a central difference of the next-order Gaussian partial moment."""
+    """(P(D > t), E(D - t)_+, E(D - t)_+^2) for D = sum_i R_i U_i + s Z (U_i uniform on [-1, 1]).
+
+    Memoised. For t < 0 (the tail holding most of the mass) from the memo of -t when present,
+    by the symmetry of D: (D - t)_+ = (D - t) + (t - D)_+ and t - D ~ D + t."""
+    key = (t, s, R)
+    memo = _TAIL_MEMO
+    hit = memo.get(key)
+    if hit is not None:
+        return hit
+    if len(memo) >= 64:
+        memo.clear()
+    mirror = memo.get((-t, s, R)) if t < 0.0 and (s > 0.0 or R) else None
+    if mirror is not None:
+        p, e1, e2 = mirror
+        var_d = s * s + sum(r * r for r in R) / 3.0
+        out = (1.0 - p, e1 - t, max(var_d + t * t - e2, 0.0))
+    else:
+        out = _tail_moments_direct(t, s, R)
+    memo[key] = out
+    return out
+
+
+def _tail_moments_direct(t, s, R):
+    """_tail_moments computed: each uniform is a central difference of the next-order Gaussian
+    partial moment."""
     m = len(R)
     if m == 0:
         if s <= 0.0:
@@ -832,7 +904,19 @@ def _tail_moments(t, s, R):
 
 def _edgeworth(t, s, R, k4):
     """|kappa_4 / 24 * d^4/dt^4 E(D - t)_+|: the leading Edgeworth correction to the excess when the
-    non-exact part of D (fourth cumulant -k4) is replaced by a Gaussian of std s."""
+    non-exact part of D (fourth cumulant -k4) is replaced by a Gaussian of std s. Even in t (D is
+    symmetric), memoised."""
+    t = abs(t)
+    key = ("edgeworth", t, s, R, k4)
+    hit = _TAIL_MEMO.get(key)
+    if hit is None:
+        if len(_TAIL_MEMO) >= 64:
+            _TAIL_MEMO.clear()
+        hit = _TAIL_MEMO[key] = _edgeworth_direct(t, s, R, k4)
+    return hit
+
+
+def _edgeworth_direct(t, s, R, k4):
     m = len(R)
     if s <= 0.0 or m == 0:
         return 0.0

@@ -5,20 +5,28 @@ For ``v = c + sum_j a_j Z_j`` with independent standardised sources, the cumulan
 ``phi_v(t) = exp(i c t) prod_j phi_j(a_j t)``. Gaussian terms (sources and linearisation
 residuals) are merged into one variance; uniform terms use ``sinc`` (with a cumulant series for
 the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; others their own cf.
+Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
 
 The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)
 on ``[a, b] = kappa_1 -+ L sqrt(kappa_2 + sqrt|kappa_4|)`` (``L`` = 10, 12 for tolerances below
-1e-9), intersected with the exact support when all sources are bounded. The number of terms
-``K`` doubles from 64 until the estimated W1 truncation error
-``(b - a) sqrt(sum_{K/2 <= k < K} 2 |phi(t_k)|^2 / (k pi)^2)`` (Parseval bound on the cdf error,
-tail estimated by the last half of the computed terms) is below ``tolerance * std``; at most
-``2**16`` terms. Single-source and all-Gaussian forms are returned in closed form instead.
+1e-9), intersected with the exact support when all sources are bounded. Forms of Gaussian and
+uniform terms only are sub-Gaussian with variance proxy = variance (a uniform is strictly
+sub-Gaussian: sinh(x)/x <= exp(x^2/6)), so the half-width is instead ``sum R_top + L s_rest``
+(the largest uniform half-widths taken whole, the rest by its std; mass outside
+``<= 2 exp(-L^2/2)``), the smallest over 0..3 top terms: a loop's error, one dominant uniform
+term plus a narrow rest, gets an interval ~4x narrower than its support and as many fewer terms.
+The number of terms ``K`` doubles from 64 until the estimated W1 truncation error is below
+``tolerance * std``: the Parseval bound on the cdf error ``(b - a) sqrt(sum_{k >= K} 2 |phi(t_k)|^2
+/ (k pi)^2)`` with the omitted terms either estimated by the last half of the computed ones or
+bounded by ``_CharFunction.bound`` (non-increasing), whichever is smaller; at most ``2**16``
+terms. Single-source and all-Gaussian forms are returned in closed form instead.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from scipy.special import zeta as _zeta
 
 from .result import (AffineMapDist, AffineSourceDist, ClippedDist, CosDist, FoldedDist,
                      MonotoneDist, NormalDist, PointMass, _MONO)
@@ -27,7 +35,14 @@ from .sources import REGISTRY
 SQRT3 = math.sqrt(3.0)
 K_MIN = 64
 K_MAX = 2 ** 16
+K_START_MAX = 2 ** 12   # largest K chosen up front from the cf bound
 _GAUSS = (0, 8)      # norm, residual
+# kind code -> is Gaussian / is sub-Gaussian with variance proxy = variance (norm, uniform, residual);
+# table lookups: np.isin costs ~30 us per call
+_IS_GAUSS = np.zeros(16, dtype=bool)
+_IS_GAUSS[[0, 8]] = True
+_IS_SUBGAUSS = _IS_GAUSS.copy()
+_IS_SUBGAUSS[1] = True
 _Z = np.linspace(-9.0, 9.0, 2049)
 _ZW = np.exp(-0.5 * _Z * _Z)
 _ZW /= _ZW.sum()
@@ -62,53 +77,124 @@ def approximation_error(uv):
     return float(np.abs(a) @ REGISTRY.err[uv._o:uv._o + n])
 
 
-def _log_sinc_series(p2, p4, p6, p8, p10, t):
-    """sum_j log sinc(sqrt3 a_j t) for small |sqrt3 a_j t| from power sums p_r = sum a^r."""
-    u2 = 3.0 * t * t
-    return -(u2 * p2 / 6.0 + u2 ** 2 * p4 / 180.0 + u2 ** 3 * p6 / 2835.0
-             + u2 ** 4 * p8 / 37800.0 + u2 ** 5 * p10 / 467775.0)
+#: log sinc x = -sum_n c_n x^(2n),  c_n = zeta(2n) / (n pi^(2n))  (from sin x = x prod(1 - x^2/(k pi)^2)).
+#: 16 terms for x <= 1.5: truncation <= 1e-12 per term (c_17 1.5^34 / (1 - (1.5/pi)^2)).
+_SERIES_X = 1.5
+_SINC_SWITCH = 2.1298834838961294   # exp(-x^2/6) = 1/x
+_SERIES_C = np.array([_zeta(2 * n) / (n * math.pi ** (2 * n)) for n in range(1, 17)])
+
+
+def _log_sinc_sum(w, t):
+    """sum_j log sinc(w_j t) for terms with w_j t <= _SERIES_X (w > 0), by the series on power
+    sums of the w_j scaled by their maximum; as many series terms as the largest w_j t needs for
+    a truncation error below 1e-13 per term. (w_max t)^2 stays below ~1e10 (t <= K_MAX pi /
+    width and the COS interval is wider than the largest uniform term): y^n cannot overflow."""
+    wmax = float(w.max())
+    xmax = wmax * float(np.max(np.abs(t)))
+    r = xmax / math.pi
+    n_terms = _SERIES_C.size if r >= 0.45 else max(1, min(_SERIES_C.size, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
+    r2 = (w / wmax) ** 2
+    p = np.cumprod(np.broadcast_to(r2, (n_terms, r2.size)), axis=0).sum(axis=1)
+    y = (wmax * t) ** 2
+    acc = np.zeros(t.shape)
+    for cn, pn in zip(_SERIES_C[n_terms - 1::-1].tolist(), p[::-1].tolist()):   # Horner in y
+        acc = (acc + cn * pn) * y
+    return -acc
+
+
+def _sinc_product(w, t):
+    """prod_j sin(w_j t) / (w_j t) over a 1-D t (np.sinc's pi scaling and zero guard, ~2x slower,
+    are not needed: only t = 0 can make w_j t vanish, and there the product is 1)."""
+    prod = np.ones(t.shape)
+    nz = t != 0.0
+    tz = t[nz]
+    if tz.size == 0:
+        return prod
+    acc = np.ones(tz.shape)
+    step = max(1, 2 ** 20 // tz.size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for s in range(0, w.size, step):
+            y = np.multiply.outer(w[s:s + step], tz)
+            acc *= np.prod(np.sin(y) / y, axis=0)
+    prod[nz] = acc
+    return prod
+
+
+class _CharFunction:
+    """phi_v(t) of the form c + sum coef_j Z_{ids_j}, set up once per form.
+
+    Gaussian terms (sources and residuals) give one variance; uniform terms sinc(sqrt3 a_j t),
+    by the series on power sums for the terms with sqrt3 |a_j| t <= 1.5 at the chunk's largest
+    t and explicitly for the rest; Laplace terms 1/(1 + a^2 t^2 / 2); others their own cf.
+    ``bound(t)`` is a cheap upper bound on |phi(t)|, non-increasing in t: |sinc x| <= exp(-x^2/6)
+    for x <= pi (all terms of log sinc are negative) and <= 1/x, the smaller of the two switching
+    at x = 2.1299; Laplace and other terms bounded by 1."""
+
+    def __init__(self, c, ids, coef):
+        kinds = REGISTRY.kind[ids]
+        self.c = c
+        g = _IS_GAUSS[kinds]
+        self.s2 = float(coef[g] @ coef[g]) if g.any() else 0.0
+        u = kinds == 1
+        self.w = np.sort(np.abs(coef[u]) * SQRT3)      # uniform half-widths, ascending
+        self.w2cum = np.concatenate(([0.0], np.cumsum(self.w ** 2)))
+        self.logw_tail = np.concatenate((np.cumsum(np.log(self.w)[::-1])[::-1], [0.0]))
+        lp = kinds == 2
+        self.laplace = coef[lp]
+        other = ~(g | u | lp)
+        self.other = [(REGISTRY.sources[int(sid)], a) for sid, a in zip(ids[other], coef[other])]
+
+    def __call__(self, t):
+        t = np.asarray(t, dtype=float)
+        logmag = -0.5 * self.s2 * t * t
+        extra = None
+        w = self.w
+        if w.size and t.size:
+            tmax = float(np.max(np.abs(t)))
+            n_small = int(np.searchsorted(w, _SERIES_X / tmax, side="right")) if tmax > 0 else w.size
+            if n_small:
+                logmag = logmag + _log_sinc_sum(w[:n_small], t)
+            if n_small < w.size:
+                extra = _sinc_product(w[n_small:], t)
+        cl = self.laplace
+        if cl.size:
+            step = max(1, 2 ** 21 // max(1, t.size))
+            for s in range(0, cl.size, step):
+                logmag = logmag - np.log1p(0.5 * np.multiply.outer(cl[s:s + step], t) ** 2).sum(axis=0)
+        out = np.exp(logmag + 1j * self.c * t)
+        if extra is not None:
+            out *= extra
+        for src, a in self.other:
+            out *= src.cf(a * t)
+        return out
+
+    def bound(self, t):
+        """Upper bound on |phi(t)| for t > 0 (1-D), non-increasing in t."""
+        t = np.asarray(t, dtype=float)
+        log_b = -0.5 * self.s2 * t * t
+        w = self.w
+        if w.size:
+            j = np.searchsorted(w, _SINC_SWITCH / t, side="right")   # terms with w t <= switch
+            log_b = log_b - t * t / 6.0 * self.w2cum[j] - (self.logw_tail[j] + (w.size - j) * np.log(t))
+        return np.exp(log_b)
 
 
 def char_function(c, ids, coef, t):
     """phi_v(t) for the form c + sum coef_j Z_{ids_j} (vectorised over a 1-D array t)."""
-    t = np.asarray(t, dtype=float)
-    kinds = REGISTRY.kind[ids]
-    logmag = np.zeros(t.shape)
-    phase = c * t
-    extra = np.ones(t.shape, dtype=complex)
-    g = np.isin(kinds, _GAUSS)
-    if g.any():
-        s2 = float(coef[g] @ coef[g])
-        logmag -= 0.5 * s2 * t * t
-    tmax = float(np.max(np.abs(t))) if t.size else 0.0
-    u = kinds == 1
-    if u.any():
-        cu = coef[u]
-        small = np.abs(cu) * SQRT3 * tmax <= 0.5
-        if small.sum() > 32:
-            cs = cu[small]
-            c2 = cs * cs
-            logmag += _log_sinc_series(c2.sum(), (c2 * c2).sum(), (c2 ** 3).sum(),
-                                       (c2 ** 4).sum(), (c2 ** 5).sum(), t)
-            cu = cu[~small]
-        if cu.size:
-            prod = np.ones(t.shape)
-            step = max(1, 2 ** 21 // max(1, t.size))
-            for s in range(0, cu.size, step):
-                prod *= np.prod(np.sinc(np.multiply.outer(cu[s:s + step], t) * (SQRT3 / math.pi)),
-                                axis=0)
-            extra *= prod
-    lp = kinds == 2
-    if lp.any():
-        cl = coef[lp]
-        step = max(1, 2 ** 21 // max(1, t.size))
-        for s in range(0, cl.size, step):
-            logmag -= np.log1p(0.5 * np.multiply.outer(cl[s:s + step], t) ** 2).sum(axis=0)
-    other = ~(g | u | lp)
-    if other.any():
-        for sid, a in zip(ids[other], coef[other]):
-            extra *= REGISTRY.sources[int(sid)].cf(a * t)
-    return np.exp(logmag + 1j * phase) * extra
+    return _CharFunction(c, ids, coef)(t)
+
+
+def _subgaussian_half_width(coef, kinds, k2, L):
+    """min over m = 0..3 of (sum of the m largest uniform half-widths) + L * std(rest)."""
+    cu = np.abs(coef[kinds == 1])
+    top = np.sort(cu[np.argpartition(cu, -3)[-3:]] if cu.size > 3 else cu)[::-1]
+    best = L * math.sqrt(k2)
+    whole, rest = 0.0, k2
+    for a in top.tolist():
+        whole += SQRT3 * a
+        rest = max(rest - a * a, 0.0)
+        best = min(best, whole + L * math.sqrt(rest))
+    return best
 
 
 def _support(c, ids, coef):
@@ -142,7 +228,7 @@ def _affine_dist(c, ids, coef, tolerance):
         d.numeric_error = 0.0
         d.info["cos_terms"] = 0
         return d
-    if np.all(np.isin(kinds, _GAUSS)):
+    if _IS_GAUSS[kinds].all():
         d = NormalDist(c, math.sqrt(cum[1]))
         d.numeric_error = 0.0
         d.info["cos_terms"] = 0
@@ -155,22 +241,53 @@ def _cos(c, ids, coef, cum, tolerance):
     sd = math.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
+    kinds = REGISTRY.kind[ids]
+    if _IS_SUBGAUSS[kinds].all():
+        half = min(half, _subgaussian_half_width(coef, kinds, k2, L))
     a, b = k1 - half, k1 + half
     slo, shi = _support(c, ids, coef)
     a, b = max(a, slo), min(b, shi)
     width = b - a
-    K = K_MIN
-    k = np.arange(K, dtype=float)
-    phi = char_function(c, ids, coef, k * math.pi / width)
     target = tolerance * sd
+    cf = _CharFunction(c, ids, coef)
+    # terms whose |phi| bound is below `skip` are set to 0 without computing them: even all
+    # K_MAX of them would move the cdf by < 1e-5 of the target (Parseval, as the estimate below)
+    skip = 1e-5 * target / width
+
+    def chunk(k0, k1):
+        t = np.arange(k0, k1, dtype=float) * math.pi / width
+        phi = np.zeros(t.shape, dtype=complex)
+        mag = np.ones(t.shape)
+        pos = t > 0
+        mag[pos] = cf.bound(t[pos])
+        need = mag > skip
+        if need.any():
+            phi[need] = cf(t[need])
+            mag[need] = np.abs(phi[need])
+        return phi, mag
+
+    def tail(K):
+        # the omitted terms k >= K are below the bound at t_K (non-increasing), so their Parseval
+        # sum is <= 2 B(t_K)^2 sum_{k >= K} 1/(k pi)^2 <= 2 B(t_K)^2 / (pi^2 (K - 1))
+        return width * float(cf.bound(K * math.pi / width)) * math.sqrt(2.0 / (math.pi ** 2 * (K - 1)))
+
+    # start where the bound already meets the target (one pass), else double from K_MIN
+    K = K_MIN
+    while K < K_START_MAX and tail(K) > target:
+        K *= 2
+    if tail(K) > target:
+        K = K_MIN
+    phi, mag = chunk(0, K)
     err = math.inf
     while True:
         kk = np.arange(K // 2, K, dtype=float)
-        err = width * math.sqrt(float(np.sum(2.0 * np.abs(phi[K // 2:]) ** 2 / (kk * math.pi) ** 2)))
+        err = width * math.sqrt(float(np.sum(2.0 * mag[K // 2:] ** 2 / (kk * math.pi) ** 2)))
+        err = min(err, tail(K))
         if err <= target or K >= K_MAX:
             break
-        knew = np.arange(K, 2 * K, dtype=float)
-        phi = np.concatenate((phi, char_function(c, ids, coef, knew * math.pi / width)))
+        p2, m2 = chunk(K, 2 * K)
+        phi = np.concatenate((phi, p2))
+        mag = np.concatenate((mag, m2))
         K *= 2
     # trim negligible trailing terms (cheaper tables)
     mag = np.abs(phi)
@@ -197,7 +314,7 @@ def quadrature_nodes(uv):
     if ids.size == 1:
         x, w = REGISTRY.sources[int(ids[0])].nodes()
         return c + coef[0] * x, w
-    if np.all(np.isin(kinds, _GAUSS)):
+    if _IS_GAUSS[kinds].all():
         return c + math.sqrt(float(coef @ coef)) * _Z, _ZW
     d = _affine_dist(c, ids, coef, 1e-7)
     return d._quad()

@@ -51,6 +51,12 @@ def _apply(node, vals, n, rng):
         return np.ones(n) if args[1] == 0 else v(0) ** args[1]
     if op == "clip":
         return np.clip(v(0), args[1], args[2])
+    if op == "lincomb":   # c + sum w_i v_i, folded term by term
+        spec = args[0]
+        acc = v(1) * spec.w[0] + spec.c
+        for i in range(1, len(spec.w)):
+            acc += v(i + 1) * spec.w[i]
+        return acc
     if op == "unary":
         from .affine import unary_function
         fn = unary_function(args[1], args[2] if len(args) > 2 else None)

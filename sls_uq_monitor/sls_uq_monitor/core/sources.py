@@ -246,16 +246,17 @@ class SourceRegistry:
         some live value still has a non-zero coefficient on, is the caller's error: such a value
         can no longer be evaluated (``ReleasedSourceError``) once the slot is reclaimed."""
         b = self.base
+        ids = np.unique(np.asarray(ids, dtype=np.int64))
+        i = ids[(ids >= b) & (ids < self.n)] - b
+        i = i[self._live[i]]
+        self._live[i] = False
+        src = self._src
+        for j in i.tolist():
+            src[j] = None
+        self._released += int(i.size)
         ov_changed = False
-        for k in ids:
-            k = int(k)
-            if k >= b:
-                i = k - b
-                if k < self.n and self._live[i]:
-                    self._live[i] = False
-                    self._src[i] = None
-                    self._released += 1
-            elif self._overflow.pop(k, None) is not None:
+        for k in ids[ids < b].tolist():
+            if self._overflow.pop(k, None) is not None:
                 ov_changed = True
         if ov_changed:
             self._overflow_arrays()

@@ -179,6 +179,20 @@ def evaluate_independent(root, N):
                 src = args[0]
                 zx, zw = source_atoms(src, N)
                 r = (src.mu + src.sigma * zx, zw)
+            elif op == "lincomb":   # c + sum w_i v_i: scaled terms added pairwise in order
+                spec = args[0]
+                r = float(spec.c)
+                for i, w in enumerate(spec.w.tolist()):
+                    X = v(i + 1)
+                    term = (X[0] * w, X[1]) if isinstance(X, tuple) else float(X) * w
+                    if isinstance(r, tuple) and isinstance(term, tuple):
+                        r = _binary(np.add, r, term, N)
+                    elif isinstance(r, tuple):
+                        r = (r[0] + term, r[1])
+                    elif isinstance(term, tuple):
+                        r = (term[0] + r, term[1])
+                    else:
+                        r = r + term
             elif op in _BIN_OPS:
                 X, Y = v(0), v(1)
                 fn = _BIN_OPS[op]

@@ -269,3 +269,71 @@ def test_empirical_source():
     mc = uq.evaluate(v, method="mc", samples=10 ** 6, seed=4)
     assert uq.wasserstein(d, mc) <= 4 * 1.29 * d.std() / 1000
     assert d.skewness() == pytest.approx(mc.skewness(), abs=0.02)
+
+
+def _loop_like_form(seed=3, n_small=400):
+    """One dominant uniform term plus many small uniform and a few Gaussian terms: the shape of
+    the closed loop's tracking error (the case the cf series, bound and interval are built for)."""
+    rng = np.random.default_rng(seed)
+    coef = np.concatenate(([1.0], rng.uniform(0.001, 0.03, n_small), [0.05, 0.02]))
+    srcs = [uq.source(stats.uniform(-1, 2)) for _ in range(n_small + 1)] + \
+        [uq.source(stats.norm(0, 1)) for _ in range(2)]
+    v = 0.0
+    for c, s in zip(coef, srcs):
+        v = v + c * s
+    return v, coef[:n_small + 1], coef[n_small + 1:]
+
+
+def test_char_function_series_and_bound_against_direct_products():
+    """The cf (series for the small terms, explicit sines for the rest) equals the direct product
+    of sincs to ~1e-11 relative, and the cheap bound is never below |phi|."""
+    from sls_uq_monitor.core import exact
+    v, cu, cg = _loop_like_form()
+    c, ids, coef = exact.terms(v)
+    cf = exact._CharFunction(c, ids, coef)
+    t = np.linspace(0.0, 400.0, 4001)
+    direct = (np.exp(1j * c * t) * np.exp(-0.5 * float(cg @ cg) * t * t)
+              * np.prod(np.sinc(np.outer(cu, t) / math.pi), axis=0))   # c U[-1, 1]: sinc(c t)
+    for part in (t[:40], t[40:600], t[600:]):      # the series is chosen per chunk of frequencies
+        ref = direct[np.searchsorted(t, part)]
+        got = cf(part)
+        assert np.max(np.abs(got - ref)) <= 1e-12 + 1e-10 * np.max(np.abs(ref))
+        pos = part > 0
+        assert np.all(cf.bound(part[pos]) >= np.abs(ref[pos]) * (1 - 1e-9))
+    b = cf.bound(t[1:])
+    assert np.all(np.diff(b) <= 1e-300)          # non-increasing (the tail estimate relies on it)
+
+
+def test_loop_like_form_against_monte_carlo_and_interval():
+    """The narrow sub-Gaussian interval loses no mass: W1 to 10^6 exact samples of the same form
+    within their sampling error, numeric error estimate tiny, few cosine terms."""
+    v, cu, cg = _loop_like_form(seed=5)
+    d = uq.evaluate(v)
+    rng = np.random.default_rng(11)
+    m = 10 ** 6
+    samples = np.zeros(m)
+    for c in cu:
+        samples += c * rng.uniform(-1.0, 1.0, m)
+    for c in cg:
+        samples += c * rng.standard_normal(m)
+    sd = d.std()
+    assert sd == pytest.approx(samples.std(), rel=5e-3)
+    assert uq.wasserstein(d, samples) <= 3 * 1.29 * sd / math.sqrt(m)
+    assert d.error_estimate <= 1e-6 * sd
+    lo, hi = d.info["cos_interval"]
+    assert hi - lo < 0.6 * 2 * float(np.sum(cu))    # well inside the support
+    assert d.info["cos_terms"] <= 256
+
+
+def test_quantile_inverts_the_cdf():
+    """quantile(q) is the inverse of cdf to 1e-12 for a COS distribution, also in the tails and
+    at 0 and 1."""
+    v, _, _ = _loop_like_form(seed=9, n_small=50)
+    d = uq.evaluate(v)
+    q = np.concatenate(([0.0, 1e-9, 1e-4], np.linspace(0.01, 0.99, 99), [1 - 1e-4, 1.0]))
+    x = d.quantile(q)
+    assert np.all(np.diff(x) >= 0)
+    inner = (q > 0) & (q < 1)
+    assert np.max(np.abs(d.cdf(x[inner]) - q[inner])) <= 1e-12
+    lo, hi = d.bounds()
+    assert lo <= x[0] and x[-1] <= hi

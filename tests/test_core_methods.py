@@ -281,3 +281,35 @@ def test_registry_release_compacts_and_keeps_live_sources():
         reg.sources[pinned + 1]
     reg.release([pinned])
     assert reg.live_count() == len(recent)
+
+
+def test_lincomb_node_is_the_sum_for_every_method():
+    """affine.lincomb_single_sources (the twin's merge) is c + sum w_i v_i: the same exact form as
+    the operator sum, the same TTR atoms (folded in the same order) and Monte Carlo samples of
+    the same law."""
+    from sls_uq_monitor.core import affine
+    rng = np.random.default_rng(2)
+    dists = [stats.uniform(-1, 2), stats.norm(0.5, 2.0), stats.laplace(0, 1)] * 3
+    vals = [uq.source(d) for d in dists]
+    w = rng.normal(size=len(vals))
+    w[4] = 0.0                                    # zero weights are dropped
+    ids = [v._o + int(np.flatnonzero(v._a)[0]) for v in vals]
+    unit = [float(v._a[i - v._o]) for v, i in zip(vals, ids)]
+    lc = affine.lincomb_single_sources(1.5, tuple(vals), w, ids, unit)
+    ref = 1.5
+    for wi, v in zip(w, vals):
+        if wi != 0.0:
+            ref = ref + wi * v
+    assert lc._op == "lincomb" and len(lc._args) == 1 + np.count_nonzero(w)
+    assert lc.mean() == pytest.approx(ref.mean(), abs=1e-12)
+    c1, f1 = lc.coefficients()
+    c2, f2 = ref.coefficients()
+    assert f1.keys() == f2.keys() and all(f1[k] == pytest.approx(f2[k], rel=1e-14) for k in f1)
+    a = uq.evaluate(lc, "ttr", size=16)
+    b = uq.evaluate(ref, "ttr", size=16)
+    np.testing.assert_allclose(np.sort(a.atoms()[0]), np.sort(b.atoms()[0]), rtol=1e-12, atol=1e-12)
+    m = 200_000
+    s1 = uq.evaluate(lc, "mc", samples=m, seed=4)
+    s2 = uq.evaluate(ref, "mc", samples=m, seed=5)
+    assert uq.wasserstein(s1, s2) <= 4 * 1.29 * ref.std() * math.sqrt(2.0 / m)
+    assert uq.wasserstein(uq.evaluate(lc), s1) <= 4 * 1.29 * ref.std() / math.sqrt(m)

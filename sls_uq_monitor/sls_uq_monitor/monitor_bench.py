@@ -15,6 +15,7 @@ import platform
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .scenario import load_scenario
 from .twin import DistributionalTwin
@@ -83,7 +84,8 @@ def main(argv=None) -> int:
                    help="noise sources kept exactly before merging (0 = the twin's default for the noise)")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     a = p.parse_args(argv)
-    r = bench(a.config, a.ticks, a.method, window=a.window)
+    with threadpool_limits(limits=1, user_api="blas"):   # as the uq_monitor node runs
+        r = bench(a.config, a.ticks, a.method, window=a.window)
     if a.json:
         print(json.dumps(r, indent=2))
     else:

@@ -325,6 +325,11 @@ class DistributionalTwin:
         vals = self.state_values()
         if not vals:
             return 0
+        if all(v._o == vals[0]._o and v._a.shape == vals[0]._a.shape for v in vals):   # usual layout
+            used = vals[0]._a != 0.0
+            for v in vals[1:]:
+                used |= v._a != 0.0
+            return int(np.count_nonzero(used))
         return int(np.unique(np.concatenate([v._o + np.flatnonzero(v._a) for v in vals])).size)
 
     def coefficient_span(self) -> int:

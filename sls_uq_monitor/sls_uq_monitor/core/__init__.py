@@ -132,10 +132,9 @@ def evaluate(x, method="exact", *, size=32, ttr_mode="independent", samples=100_
         if not (isinstance(max_error, (int, float)) and max_error > 0):
             raise ValueError(f"evaluate: max_error must be > 0, got max_error={max_error!r}")
         d = _exact.evaluate_exact(x, tol)
-        sd = d.std()
         approx = d.approximation_error
         if fallback == "mc" and (not math.isfinite(approx) or
-                                 approx > max_error * max(sd, 1e-300)):
+                                 approx > max_error * max(d.std(), 1e-300)):
             m = _check_samples(fallback_samples)
             s = _mc.sample_graph([x], m, seed=seed, chunk=chunk)[0]
             fb = SampleDist(s)

@@ -130,8 +130,9 @@ class _CharFunction:
     for x <= pi (all terms of log sinc are negative) and <= 1/x, the smaller of the two switching
     at x = 2.1299; Laplace and other terms bounded by 1."""
 
-    def __init__(self, c, ids, coef):
-        kinds = REGISTRY.kind[ids]
+    def __init__(self, c, ids, coef, kinds=None):
+        if kinds is None:
+            kinds = REGISTRY.kind[ids]
         self.c = c
         g = _IS_GAUSS[kinds]
         self.s2 = float(coef[g] @ coef[g]) if g.any() else 0.0
@@ -184,15 +185,14 @@ def char_function(c, ids, coef, t):
     return _CharFunction(c, ids, coef)(t)
 
 
-def _subgaussian_half_width(coef, kinds, k2, L):
-    """min over m = 0..3 of (sum of the m largest uniform half-widths) + L * std(rest)."""
-    cu = np.abs(coef[kinds == 1])
-    top = np.sort(cu[np.argpartition(cu, -3)[-3:]] if cu.size > 3 else cu)[::-1]
+def _subgaussian_half_width(w, k2, L):
+    """min over m = 0..3 of (sum of the m largest uniform half-widths) + L * std(rest);
+    ``w``: the uniform half-widths sqrt3 |a_j|, ascending."""
     best = L * math.sqrt(k2)
     whole, rest = 0.0, k2
-    for a in top.tolist():
-        whole += SQRT3 * a
-        rest = max(rest - a * a, 0.0)
+    for r in w[:-4:-1].tolist():
+        whole += r
+        rest = max(rest - r * r / 3.0, 0.0)
         best = min(best, whole + L * math.sqrt(rest))
     return best
 
@@ -242,14 +242,15 @@ def _cos(c, ids, coef, cum, tolerance):
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
     kinds = REGISTRY.kind[ids]
+    cf = _CharFunction(c, ids, coef, kinds)
     if _IS_SUBGAUSS[kinds].all():
-        half = min(half, _subgaussian_half_width(coef, kinds, k2, L))
+        half = min(half, _subgaussian_half_width(cf.w, k2, L))
     a, b = k1 - half, k1 + half
-    slo, shi = _support(c, ids, coef)
-    a, b = max(a, slo), min(b, shi)
+    if not _IS_GAUSS[kinds].any():      # (any Gaussian term: unbounded support)
+        slo, shi = _support(c, ids, coef)
+        a, b = max(a, slo), min(b, shi)
     width = b - a
     target = tolerance * sd
-    cf = _CharFunction(c, ids, coef)
     # terms whose |phi| bound is below `skip` are set to 0 without computing them: even all
     # K_MAX of them would move the cdf by < 1e-5 of the target (Parseval, as the estimate below)
     skip = 1e-5 * target / width

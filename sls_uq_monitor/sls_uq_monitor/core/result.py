@@ -326,15 +326,16 @@ class CosDist(Distribution):
         self._mom = (k1, k2, k3 / k2 ** 1.5 if k2 > 0 else 0.0,
                      3.0 + k4 / (k2 * k2) if k2 > 0 else 3.0)
         self._tab = None
+        self._fp = None
 
     def _table(self):
         if self._tab is None:
             K = self.Fk.size
-            # cubic Hermite on M >= 8K cells: interpolation error ~(pi/8)^4/384 of the highest
-            # term's amplitude (measured: W1 < 1e-10 std for the paper's loop), far below any
-            # COS tolerance
-            M = 512
-            while M < 8 * K:
+            # cubic Hermite on M >= 4K cells: interpolation error ~(pi/4)^4/384 of the highest
+            # term's amplitude (measured: W1 < 2e-9 std for the paper's loop), far below the
+            # COS tolerances used
+            M = 256
+            while M < 4 * K:
                 M *= 2
             L = self.b - self.a
             X = np.zeros(M + 1)
@@ -344,26 +345,54 @@ class CosDist(Distribution):
             S = np.zeros(M - 1)
             S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
             Fint = _fft.dst(S, type=1)
-            S2 = np.zeros(M - 1)
-            S2[:K - 1] = -0.5 * self.Fk[1:] * (k * math.pi / L)
-            fp = np.concatenate(([0.0], _fft.dst(S2, type=1), [0.0]))
-            x = np.linspace(self.a, self.b, M + 1)
+            x = self.a + (L / M) * np.arange(M + 1.0)
+            x[-1] = self.b
             F = np.empty(M + 1)
             F[0] = 0.0
             F[-1] = 1.0
             F[1:-1] = 0.5 * self.Fk[0] * (x[1:-1] - self.a) + Fint
             F = np.maximum.accumulate(np.clip(F, 0.0, 1.0))
-            self._tab = (x, F, f, fp, L / M)
+            self._tab = (x, F, f, None, L / M)
         return self._tab
+
+    def _deriv_table(self):
+        """The density's derivative on the table's grid (only the pdf's interpolation needs it)."""
+        if self._fp is None:
+            x, F, f, _, h = self._table()
+            K = self.Fk.size
+            M = x.size - 1
+            L = self.b - self.a
+            k = np.arange(1, K, dtype=float)
+            S2 = np.zeros(M - 1)
+            S2[:K - 1] = -0.5 * self.Fk[1:] * (k * math.pi / L)
+            self._fp = np.concatenate(([0.0], _fft.dst(S2, type=1), [0.0]))
+        return self._fp
 
     def cdf(self, x):
         xg, F, f, _, h = self._table()
+        if type(x) is float:   # scalar fast path (the monitor asks a few per tick): same formula
+            return np.float64(self._cdf_scalar(x, F, f, h))
         x = np.asarray(x, dtype=float)
         v = np.clip(_hermite(self.a, h, F, f, x), 0.0, 1.0)
         return np.where(x <= self.a, 0.0, np.where(x >= self.b, 1.0, v))
 
+    def _cdf_scalar(self, x, F, f, h):
+        if not x > self.a:
+            return 0.0
+        if x >= self.b:
+            return 1.0
+        pos = (x - self.a) / h
+        i = min(max(int(math.floor(pos)), 0), F.shape[0] - 2)
+        t = pos - i
+        t2 = t * t
+        t3 = t2 * t
+        v = ((2 * t3 - 3 * t2 + 1) * float(F[i]) + (t3 - 2 * t2 + t) * h * float(f[i])
+             + (-2 * t3 + 3 * t2) * float(F[i + 1]) + (t3 - t2) * h * float(f[i + 1]))
+        return min(max(v, 0.0), 1.0)
+
     def pdf(self, x):
-        xg, F, f, fp, h = self._table()
+        xg, F, f, _, h = self._table()
+        fp = self._deriv_table()
         x = np.asarray(x, dtype=float)
         v = np.maximum(_hermite(self.a, h, f, fp, x), 0.0)
         return np.where((x < self.a) | (x > self.b), 0.0, v)
@@ -376,12 +405,15 @@ class CosDist(Distribution):
         y0, y1 = F[i - 1], F[i]
         d0, d1 = f[i - 1] * h, f[i] * h
         dy = y1 - y0
-        t = np.clip(np.where(dy > 0, (q - y0) / np.where(dy > 0, dy, 1.0), 0.5), 0.0, 1.0)
-        for _ in range(3):
-            t2 = t * t
-            H = (y0 + d0 * t + (3 * dy - 2 * d0 - d1) * t2 + (d0 + d1 - 2 * dy) * t2 * t)
-            dH = d0 + 2 * (3 * dy - 2 * d0 - d1) * t + 3 * (d0 + d1 - 2 * dy) * t2
-            t = np.clip(t - np.where(dH > 1e-300, (H - q) / np.maximum(dH, 1e-300), 0.0), 0.0, 1.0)
+        c2 = 3 * dy - 2 * d0 - d1        # H(t) = y0 + t (d0 + t (c2 + t c3)) on the cell
+        c3 = d0 + d1 - 2 * dy
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = np.clip((q - y0) / dy, 0.0, 1.0)
+            for _ in range(3):
+                H = y0 + t * (d0 + t * (c2 + t * c3))
+                dH = d0 + t * (2 * c2 + 3 * t * c3)
+                t = np.clip(t - (H - q) / dH, 0.0, 1.0)
+        t = np.where(np.isfinite(t), t, 0.5)   # flat cell (zero density): its midpoint
         return xg[i - 1] + t * h
 
     def bounds(self):
@@ -468,10 +500,14 @@ class ClippedDist(Distribution):
         self.clip_bounds = (self.lo, self.hi)
 
     def cdf(self, y):
+        if type(y) is float:   # scalar fast path, same rule
+            return np.float64(0.0 if y < self.lo else 1.0 if y >= self.hi else self.base.cdf(y))
         y = np.asarray(y, dtype=float)
         return np.where(y < self.lo, 0.0, np.where(y >= self.hi, 1.0, self.base.cdf(y)))
 
     def cdf_left(self, y):
+        if type(y) is float:
+            return np.float64(0.0 if y <= self.lo else 1.0 if y > self.hi else self.base.cdf_left(y))
         y = np.asarray(y, dtype=float)
         return np.where(y <= self.lo, 0.0, np.where(y > self.hi, 1.0, self.base.cdf_left(y)))
 

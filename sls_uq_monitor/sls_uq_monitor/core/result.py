@@ -327,6 +327,7 @@ class CosDist(Distribution):
                      3.0 + k4 / (k2 * k2) if k2 > 0 else 3.0)
         self._tab = None
         self._fp = None
+        self._quad_nodes = None
 
     def _table(self):
         if self._tab is None:
@@ -430,11 +431,49 @@ class CosDist(Distribution):
         return float(xg[i])
 
     def _quad(self):
+        """Nodes and weights for E[g(X)]: the density on a grid of >= 4096 cells (trapezoid;
+        finer than the interpolation table, for the linearisation of kinked g such as clip)."""
+        if self._quad_nodes is None:
+            K = self.Fk.size
+            M = 4096
+            while M < 8 * K:
+                M *= 2
+            X = np.zeros(M + 1)
+            X[:K] = 0.5 * self.Fk
+            w = np.maximum(_fft.dct(X, type=1), 0.0)
+            w[0] *= 0.5
+            w[-1] *= 0.5
+            x = self.a + ((self.b - self.a) / M) * np.arange(M + 1.0)
+            self._quad_nodes = (x, w / w.sum())
+        return self._quad_nodes
+
+    def density_nodes(self, u, v):
+        """Gauss-Legendre nodes and weights of the interpolated density on [u, v] (within
+        [a, b]), 2 per table cell, cells split at u and v: integrals of y^j against the density
+        whose integral is ``cdf`` (the moments of a clipped part): exact for the mass and mean,
+        relative error O(h^4) ~ 1e-9 for the higher moments (h = cell / std ~ 5e-3)."""
         xg, F, f, _, h = self._table()
-        w = np.maximum(f, 0.0) * h
-        w[0] *= 0.5
-        w[-1] *= 0.5
-        return xg, w / w.sum()
+        u, v = max(u, self.a), min(v, self.b)
+        if not v > u:
+            return np.zeros(0), np.zeros(0)
+        i0 = min(int((u - self.a) / h), F.size - 2)
+        i1 = min(max(int(math.ceil((v - self.a) / h)), i0 + 1), F.size - 1)
+        i = np.arange(i0, i1)
+        left = np.maximum(xg[i], u)
+        right = np.minimum(xg[i + 1], v)
+        d0, d1 = f[i] * h, f[i + 1] * h
+        dy = F[i + 1] - F[i]
+        c2 = 3 * dy - 2 * d0 - d1
+        c3 = d0 + d1 - 2 * dy
+        half = 0.5 * (right - left)
+        y = (0.5 * (left + right))[:, None] + half[:, None] * _GL_X
+        t = (y - xg[i][:, None]) / h
+        dens = (d0[:, None] + t * (2 * c2[:, None] + 3 * c3[:, None] * t)) / h
+        w = half[:, None] * _GL_W * dens
+        return y.reshape(-1), w.reshape(-1)
+
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(2)
 
 
 class AffineMapDist(Distribution):
@@ -545,6 +584,14 @@ class ClippedDist(Distribution):
         return np.clip(x, self.lo, self.hi), w
 
     def _moments(self):
+        if self._mom is None and isinstance(self.base, CosDist):
+            # the continuous part integrated exactly on the cdf's interpolant, cells split at
+            # the bounds, plus the exact atoms
+            x, w = self.base.density_nodes(self.lo, self.hi)
+            xs = np.concatenate((x, [self.lo, self.hi]))
+            ws = np.concatenate((w, [self.mass_lo, self.mass_hi]))
+            ok = np.isfinite(xs) & (ws > 0)
+            self._mom = _moments_from_nodes(xs[ok], ws[ok] / ws[ok].sum())
         if self._mom is None:
             x, w = self.base._quad()
             inside = (x > self.lo) & (x < self.hi)

@@ -1,11 +1,16 @@
 """The monitor's distributional twin (pure, no ROS): agreement with high-sample Monte Carlo of the
 same model at every tick, and bounded cost over a long run."""
+import math
+
 import numpy as np
 import pytest
 
+from sls_pid_controller.pid import PidState
+from sls_uq_monitor import analysis
 from sls_uq_monitor import core as uq
 from sls_uq_monitor.scenario import load_scenario
 from sls_uq_monitor.twin import DistributionalTwin, TwinError
+
 
 def w1_to_samples(dist, samples, bins=200_000):
     """W1 = integral |F - F_m| dx between a result and an m-sample ECDF, on a uniform grid.
@@ -179,3 +184,36 @@ def test_source_registry_stays_bounded_over_a_long_run(name):
     assert max(live[len(live) // 2:]) <= max(live[:len(live) // 2]) + 64
     d = twin.evaluate(tick.error)                      # the current values still evaluate
     assert np.isfinite(d.quantile(0.5)) and d.std() > 0
+
+
+def test_bad_frame_tick_mirrors_the_controllers_safe_power():
+    """A bad frame: the controller commands safe_power and keeps its PID memory; the twin does the
+    same, and its later distributions match Monte Carlo of that loop (W1 within sampling error)."""
+    scenario = load_scenario("paper-uniform")
+    twin = DistributionalTwin(scenario)
+    bad = {40, 41, 90}
+    out = [twin.advance(bad_frame=k in bad) for k in range(120)]
+    assert uq.evaluate(out[40].power).mean() == scenario.safe_power
+    # Monte Carlo of the same rule on the same step functions
+    m = 300_000
+    noise = analysis.sample_noise(scenario, m, seed=3, iterations=120)
+    model, pid = scenario.control_model(), scenario.pid
+    x, state = np.full(m, model.x0), PidState()
+    err, pw = np.empty((120, m)), np.empty((120, m))
+    for k in range(120):
+        if k in bad:
+            err[k] = pid.setpoint - (model.output(x) + noise[k])
+            pw[k] = scenario.safe_power
+            x = model.step(x, pw[k])
+        else:
+            x, state, err[k], pw[k] = analysis.loop_step(model, pid, x, state, noise[k])
+    for k in (42, 60, 91, 119):
+        for v, s in ((out[k].error, err[k]), (out[k].power, pw[k])):
+            d = twin.evaluate(v)
+            assert uq.wasserstein(d, s) <= 4 * 1.29 * d.std() / math.sqrt(m) + 2e-4
+    # ignoring the bad frames would be visibly wrong (the test can see the rule)
+    plain = DistributionalTwin(scenario)
+    ref = [plain.advance() for _ in range(120)]
+    for k in (42, 91):
+        d = plain.evaluate(ref[k].error)
+        assert uq.wasserstein(d, err[k]) > 5 * (4 * 1.29 * d.std() / math.sqrt(m) + 2e-4)

@@ -14,7 +14,8 @@ model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from 
   ``camera frames`` diagnostic is raised and the next published tick carries the flag. A frame
   that is malformed or has non-finite ROI pixels (checked with the controller's own
   ``measurement.decode_frame`` / ``frame_temperature``) still advances the twin (the tick
-  happened), flag BAD_FRAME.
+  happened), flag BAD_FRAME, the way the controller handles it: the plant on ``safe_power``, the
+  PID memory unchanged (``DistributionalTwin.advance(bad_frame=True)``).
 * for every tick the node publishes the predicted distributions of the tracking error E_k and the
   laser power P_k, then -- when the controller's measured temperature and power for that tick have
   arrived (they may come after the next frame; up to 8 ticks wait, in order), or ``status_timeout``
@@ -359,7 +360,7 @@ class UqMonitorNode(Node):
                                       tick)
             for _ in range(missed):
                 self.twin.advance()
-        values = self.twin.advance(merge=False)
+        values = self.twin.advance(merge=False, bad_frame=rec.bad_frame)   # mirrors safe_power
         rec.tracked_sources = self.twin.tracked_sources()  # the twin's size at this tick
         self._predict(rec, values)
         rec.latency_ms = (time.perf_counter() - t_in) * 1e3

@@ -268,8 +268,13 @@ class DistributionalTwin:
         self._to_release: list[int] = []       # ids merged away at the latest merge (see _merge)
         self.merges = 0
 
-    def advance(self, merge: bool = True) -> TickValues:
+    def advance(self, merge: bool = True, bad_frame: bool = False) -> TickValues:
         """One closed-loop tick on a new noise source; returns the tick's (error, power).
+
+        ``bad_frame=True`` mirrors what the controller does with a frame it cannot use: it
+        commands ``safe_power`` and leaves its PID memory untouched, so the twin advances the plant
+        on that constant power and keeps its PID state; the returned error is still the error a
+        good frame would have shown (setpoint minus the noisy measurement), the power the constant.
 
         Then merges old sources when due (every ``merge_every`` ticks). ``merge=False`` leaves a
         due merge to :meth:`merge_if_due`, so an online user can publish the tick's distributions
@@ -287,7 +292,13 @@ class DistributionalTwin:
                 self._noise_ids.append(sid)
                 self._handles[sid] = v
                 noise = noise + v
-        self.x, self.state, error, power = analysis.loop_step(self.model, self.pid, self.x, self.state, noise)
+        if bad_frame:
+            error = self.pid.setpoint - (self.model.output(self.x) + noise)
+            power = self.scenario.safe_power
+            self.x = self.model.step(self.x, power)
+        else:
+            self.x, self.state, error, power = analysis.loop_step(self.model, self.pid, self.x, self.state,
+                                                                  noise)
         self._owned.extend(range(n0, reg.n))
         out = TickValues(self.tick, error, power)
         self.tick += 1

@@ -54,14 +54,13 @@ def test_live_error_is_calibrated_against_the_prediction(long_run):
     assert ks.pvalue > 0.01
     assert all(int(s["flags"]) & ~mn.ERROR_LIMIT == 0 for s in status)   # no input problems
     # the twin's state stayed bounded over the run: it does not grow with run length, and holds the
-    # sources of at most window + merge_every + 1 ticks (a tick adds its noise source and the
-    # markers of the PID's clamp steps: measured from the first, unmerged ticks; the status is
-    # taken before the tick's due merge, which the node runs after publishing)
+    # sources of at most window + merge_every + 1 ticks (the status is taken before the tick's due
+    # merge, which the node runs after publishing): per tick its noise source and at most one
+    # marker per clamp step of the PID (three), plus the merge's aggregates and bound carriers
     tracked = [s["tracked_sources"] for s in status]
-    per_tick = tracked[1] - tracked[0]
-    assert 1 <= per_tick <= 8
+    assert 1 <= tracked[1] - tracked[0] <= 4
     assert max(tracked[1300:]) <= max(tracked[300:1300])
-    assert max(tracked) <= per_tick * (monitor.twin.window + monitor.twin.merge_every + 1) + 32
+    assert max(tracked) <= 4 * (monitor.twin.window + monitor.twin.merge_every + 1) + 32
 
 
 def test_status_is_consistent_with_the_distributions(long_run):

@@ -964,12 +964,8 @@ def _form_stats(a, o, n):
             st = (var, (), math.sqrt(var), 0.0, 0.0)
         else:
             k = CLIP_EXACT_UNIFORMS
-            if au2.shape[0] > k:
-                top = np.argpartition(au2, -k)[-k:]
-            else:
-                top = np.arange(au2.shape[0])
-            t2 = np.sort(au2[top])[::-1]
-            t2 = t2[t2 > 0.0].tolist()
+            t2 = np.sort(au2)[:-k - 1:-1]     # the k largest, descending (a full sort of ~1e3
+            t2 = t2[t2 > 0.0].tolist()         # floats is ~10x faster than argpartition)
             s4 = 1.2 * float(au2 @ au2)        # |kappa_4| of all uniform terms
             target = CLIP_CLOSED_REL * math.sqrt(var)
             R1 = _SQRT3 * math.sqrt(t2[0])

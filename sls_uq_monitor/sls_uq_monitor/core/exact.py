@@ -267,10 +267,14 @@ def _cos(c, ids, coef, cum, tolerance):
             mag[need] = np.abs(phi[need])
         return phi, mag
 
+    tails = {}
+
     def tail(K):
         # the omitted terms k >= K are below the bound at t_K (non-increasing), so their Parseval
         # sum is <= 2 B(t_K)^2 sum_{k >= K} 1/(k pi)^2 <= 2 B(t_K)^2 / (pi^2 (K - 1))
-        return width * float(cf.bound(K * math.pi / width)) * math.sqrt(2.0 / (math.pi ** 2 * (K - 1)))
+        if K not in tails:
+            tails[K] = width * float(cf.bound(K * math.pi / width)) * math.sqrt(2.0 / (math.pi ** 2 * (K - 1)))
+        return tails[K]
 
     # start where the bound already meets the target (one pass), else double from K_MIN
     K = K_MIN

@@ -37,7 +37,7 @@ def _check_n(n):
 
 def _check_q(q):
     qa = np.asarray(q, dtype=float)
-    if np.any(~np.isfinite(qa)) or np.any((qa < 0) | (qa > 1)):
+    if qa.size and not (qa.min() >= 0.0 and qa.max() <= 1.0):   # (NaN fails both comparisons)
         raise ValueError(f"quantile: q must lie in [0, 1], got {q!r}")
     return qa
 
@@ -408,12 +408,13 @@ class CosDist(Distribution):
         dy = y1 - y0
         c2 = 3 * dy - 2 * d0 - d1        # H(t) = y0 + t (d0 + t (c2 + t c3)) on the cell
         c3 = d0 + d1 - 2 * dy
+        mx, mn = np.maximum, np.minimum    # (np.clip's Python wrapper costs more than the math)
         with np.errstate(invalid="ignore", divide="ignore"):
-            t = np.clip((q - y0) / dy, 0.0, 1.0)
+            t = mn(mx((q - y0) / dy, 0.0), 1.0)
             for _ in range(3):
                 H = y0 + t * (d0 + t * (c2 + t * c3))
                 dH = d0 + t * (2 * c2 + 3 * t * c3)
-                t = np.clip(t - (H - q) / dH, 0.0, 1.0)
+                t = mn(mx(t - (H - q) / dH, 0.0), 1.0)
         t = np.where(np.isfinite(t), t, 0.5)   # flat cell (zero density): its midpoint
         return xg[i - 1] + t * h
 

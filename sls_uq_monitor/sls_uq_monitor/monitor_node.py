@@ -83,7 +83,8 @@ level or message class changes and every ``diagnostic_period`` wall seconds; fou
   out-of-order or missing frame, naming the problem and the tick; OK "frames good".
 * ``uq_monitor: controller messages`` -- WARN after a non-finite or missing measured temperature /
   power, or a stale one; OK otherwise.
-Each status carries KeyValues (tick, counters, latency p50/p99 over the last 1000 ticks, ...).
+Each status carries KeyValues (tick, counters, latency p50/p99 over the last 1000 ticks, the p99 of
+the whole frame callback including merges (``work_ms_p99``), ...).
 
 Parameters: see ``monitor_param_list`` (all read-only, validated at start-up; a scenario the
 twin cannot handle stops the node with a message naming the parameter).

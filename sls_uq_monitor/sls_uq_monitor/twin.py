@@ -40,10 +40,11 @@ merge -- by a few new independent aggregate sources:
   otherwise it is 256 (bound ~5e-4 degC on the paper-uniform error).
 
 Core capability added here (not in ``core``): merging sources into aggregates. It reads the
-documented representation (``UncertainValue._c/_a/_o`` over ``sources.REGISTRY``) and rebuilds the
-state with ordinary public arithmetic on source handles, so the ``mc`` and ``ttr`` evaluators can
-still replay the (now bounded) expression graph. Only the zero-variance phantom handle uses the
-core's internal constructor (``affine._new``) and ``sources.PhantomSource``.
+documented representation (``UncertainValue._c/_a/_o`` over ``sources.REGISTRY``) and rebuilds each
+state value as one ``lincomb`` node of the core over the kept and aggregate source handles
+(``affine.lincomb_single_sources``: the exact affine form, built in O(n) numpy), so the ``mc`` and
+``ttr`` evaluators can still replay the (now bounded) expression graph. The zero-variance phantom
+handles use the core's internal constructor (``affine._new``) and ``sources.PhantomSource``.
 
 Memory: the twin releases (``core.affine.release_sources``) every registry source it created that
 its state no longer uses, one merge after merging it away -- so the registry's live sources, and its
@@ -280,8 +281,7 @@ class DistributionalTwin:
         due merge to :meth:`merge_if_due`, so an online user can publish the tick's distributions
         first and do the merge (~1 ms) off the latency path; the next ``advance`` merges anyway
         if it was not done, so the state stays bounded."""
-        if self._merge_due():
-            self.merge_if_due()
+        self.merge_if_due()   # one left over by advance(merge=False)
         noise = 0.0
         reg = _sources.REGISTRY
         n0 = reg.n

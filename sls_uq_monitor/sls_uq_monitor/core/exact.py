@@ -36,7 +36,6 @@ SQRT3 = math.sqrt(3.0)
 K_MIN = 64
 K_MAX = 2 ** 16
 K_START_MAX = 2 ** 12   # largest K chosen up front from the cf bound
-_GAUSS = (0, 8)      # norm, residual
 # kind code -> is Gaussian / is sub-Gaussian with variance proxy = variance (norm, uniform, residual);
 # table lookups: np.isin costs ~30 us per call
 _IS_GAUSS = np.zeros(16, dtype=bool)
@@ -86,13 +85,15 @@ _SERIES_C = np.array([_zeta(2 * n) / (n * math.pi ** (2 * n)) for n in range(1, 
 
 def _log_sinc_sum(w, t):
     """sum_j log sinc(w_j t) for terms with w_j t <= _SERIES_X (w > 0), by the series on power
-    sums of the w_j scaled by their maximum; as many series terms as the largest w_j t needs for
-    a truncation error below 1e-13 per term. (w_max t)^2 stays below ~1e10 (t <= K_MAX pi /
-    width and the COS interval is wider than the largest uniform term): y^n cannot overflow."""
+    sums of the w_j scaled by their maximum; as many series terms as the largest w_j t needs
+    ((x/pi)^(2n) <= 1e-15, all 16 from x ~ 1.4 on: truncation <= 1e-12 per term). (w_max t)^2
+    stays below ~1e10 (t <= K_MAX pi / width and the COS interval is wider than the largest
+    uniform term): y^n cannot overflow."""
     wmax = float(w.max())
-    xmax = wmax * float(np.max(np.abs(t)))
-    r = xmax / math.pi
-    n_terms = _SERIES_C.size if r >= 0.45 else max(1, min(_SERIES_C.size, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
+    r = wmax * float(np.max(np.abs(t))) / math.pi
+    n_terms = _SERIES_C.size
+    if r < 0.45:
+        n_terms = max(1, min(n_terms, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
     r2 = (w / wmax) ** 2
     p = np.cumprod(np.broadcast_to(r2, (n_terms, r2.size)), axis=0).sum(axis=1)
     y = (wmax * t) ** 2

@@ -378,7 +378,9 @@ class CosDist(Distribution):
         return np.where(x <= self.a, 0.0, np.where(x >= self.b, 1.0, v))
 
     def _cdf_scalar(self, x, F, f, h):
-        if not x > self.a:
+        if x != x:
+            return math.nan
+        if x <= self.a:
             return 0.0
         if x >= self.b:
             return 1.0

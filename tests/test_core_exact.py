@@ -286,7 +286,7 @@ def _loop_like_form(seed=3, n_small=400):
 
 def test_char_function_series_and_bound_against_direct_products():
     """The cf (series for the small terms, explicit sines for the rest) equals the direct product
-    of sincs to ~1e-11 relative, and the cheap bound is never below |phi|."""
+    of sincs to 1e-10 relative, and the cheap bound is never below |phi|."""
     from sls_uq_monitor.core import exact
     v, cu, cg = _loop_like_form()
     c, ids, coef = exact.terms(v)

@@ -209,7 +209,7 @@ def test_bad_frame_tick_mirrors_the_controllers_safe_power():
             x, state, err[k], pw[k] = analysis.loop_step(model, pid, x, state, noise[k])
     for k in (42, 60, 91, 119):
         for v, s in ((out[k].error, err[k]), (out[k].power, pw[k])):
-            d = twin.evaluate(v)
+            d = twin.evaluate(v)   # (+2e-4: the clamp linearisation's small bias near p_max)
             assert uq.wasserstein(d, s) <= 4 * 1.29 * d.std() / math.sqrt(m) + 2e-4
     # ignoring the bad frames would be visibly wrong (the test can see the rule)
     plain = DistributionalTwin(scenario)

@@ -69,11 +69,7 @@ def cumulants_of(c, ids, coef):
 
 def approximation_error(uv):
     """sum |a_j| err_j over the approximation (residual/phantom) sources of the form."""
-    a = uv._a
-    n = a.shape[0]
-    if n == 0:
-        return 0.0
-    return float(np.abs(a) @ REGISTRY.err[uv._o:uv._o + n])
+    return uv.error_estimate()
 
 
 #: log sinc x = -sum_n c_n x^(2n),  c_n = zeta(2n) / (n pi^(2n))  (from sin x = x prod(1 - x^2/(k pi)^2)).

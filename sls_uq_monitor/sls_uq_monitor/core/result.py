@@ -339,9 +339,7 @@ class CosDist(Distribution):
             while M < 4 * K:
                 M *= 2
             L = self.b - self.a
-            X = np.zeros(M + 1)
-            X[:K] = 0.5 * self.Fk
-            f = _fft.dct(X, type=1)
+            f = self._density_grid(M)
             k = np.arange(1, K, dtype=float)
             S = np.zeros(M - 1)
             S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
@@ -355,6 +353,21 @@ class CosDist(Distribution):
             F = np.maximum.accumulate(np.clip(F, 0.0, 1.0))
             self._tab = (x, F, f, None, L / M)
         return self._tab
+
+    def _density_grid(self, M):
+        """The cosine series' density at the M + 1 points a + (b - a) j / M (a type-1 DCT)."""
+        X = np.zeros(M + 1)
+        X[:self.Fk.size] = 0.5 * self.Fk
+        return _fft.dct(X, type=1)
+
+    def _cell_cubics(self, i):
+        """The cdf's cubic Hermite piece on table cells i (array):
+        H(t) = y0 + t (d0 + t (c2 + t c3)), t in [0, 1] across the cell; returns (y0, d0, c2, c3)."""
+        _, F, f, _, h = self._table()
+        y0 = F[i]
+        d0, d1 = f[i] * h, f[i + 1] * h
+        dy = F[i + 1] - y0
+        return y0, d0, 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
 
     def _deriv_table(self):
         """The density's derivative on the table's grid (only the pdf's interpolation needs it)."""
@@ -402,23 +415,19 @@ class CosDist(Distribution):
 
     def quantile(self, q):
         q = _check_q(q)
-        xg, F, f, _, h = self._table()
+        xg, F, _, _, h = self._table()
         # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton steps
-        i = np.clip(np.searchsorted(F, q), 1, F.size - 1)
-        y0, y1 = F[i - 1], F[i]
-        d0, d1 = f[i - 1] * h, f[i] * h
-        dy = y1 - y0
-        c2 = 3 * dy - 2 * d0 - d1        # H(t) = y0 + t (d0 + t (c2 + t c3)) on the cell
-        c3 = d0 + d1 - 2 * dy
+        i = np.clip(np.searchsorted(F, q), 1, F.size - 1) - 1
+        y0, d0, c2, c3 = self._cell_cubics(i)
         mx, mn = np.maximum, np.minimum    # (np.clip's Python wrapper costs more than the math)
         with np.errstate(invalid="ignore", divide="ignore"):
-            t = mn(mx((q - y0) / dy, 0.0), 1.0)
+            t = mn(mx((q - y0) / (F[i + 1] - y0), 0.0), 1.0)
             for _ in range(3):
                 H = y0 + t * (d0 + t * (c2 + t * c3))
                 dH = d0 + t * (2 * c2 + 3 * t * c3)
                 t = mn(mx(t - (H - q) / dH, 0.0), 1.0)
         t = np.where(np.isfinite(t), t, 0.5)   # flat cell (zero density): its midpoint
-        return xg[i - 1] + t * h
+        return xg[i] + t * h
 
     def bounds(self):
         return (self.a, self.b)
@@ -441,9 +450,7 @@ class CosDist(Distribution):
             M = 4096
             while M < 8 * K:
                 M *= 2
-            X = np.zeros(M + 1)
-            X[:K] = 0.5 * self.Fk
-            w = np.maximum(_fft.dct(X, type=1), 0.0)
+            w = np.maximum(self._density_grid(M), 0.0)
             w[0] *= 0.5
             w[-1] *= 0.5
             x = self.a + ((self.b - self.a) / M) * np.arange(M + 1.0)
@@ -464,10 +471,7 @@ class CosDist(Distribution):
         i = np.arange(i0, i1)
         left = np.maximum(xg[i], u)
         right = np.minimum(xg[i + 1], v)
-        d0, d1 = f[i] * h, f[i + 1] * h
-        dy = F[i + 1] - F[i]
-        c2 = 3 * dy - 2 * d0 - d1
-        c3 = d0 + d1 - 2 * dy
+        _, d0, c2, c3 = self._cell_cubics(i)
         half = 0.5 * (right - left)
         y = (0.5 * (left + right))[:, None] + half[:, None] * _GL_X
         t = (y - xg[i][:, None]) / h

@@ -6,7 +6,8 @@ import pytest
 from scipy import stats
 
 from sls_pid_controller.pid import PidConfig, PidState, pid_step
-from sls_thermal_plant.camera_model import CameraConfig, ThermalCamera, measurement_noise
+from sls_thermal_plant.camera_model import CameraConfig, ThermalCamera
+from sls_thermal_plant.measurement_noise import frame_error_distribution
 from sls_thermal_plant.control_model import ControlModel
 from sls_thermal_plant.geometry import HatchPath, TensileSpecimen, overlap_matrix, specimen_roi_mask
 from sls_thermal_plant.plant_model import HeatBedPlant, PlantParams
@@ -169,9 +170,9 @@ def test_camera_rejects_bad_configuration(kwargs, match):
 
 
 def test_measurement_noise_none_and_presets():
-    assert measurement_noise("none") is None
-    assert measurement_noise("gaussian").std() == pytest.approx(0.5)
-    assert measurement_noise("uniform").support() == pytest.approx((-1.5, 1.5))
+    assert frame_error_distribution("none") is None
+    assert frame_error_distribution("gaussian").std() == pytest.approx(0.5)
+    assert frame_error_distribution("uniform").support() == pytest.approx((-1.5, 1.5))
 
 
 # --- PID --------------------------------------------------------------------------------------

@@ -179,8 +179,8 @@ def test_bad_parameters_stop_the_monitor_naming_the_parameter(ros_context, tmp_p
     with pytest.raises(StartupError, match="'method'"):
         make_monitor(GAUSSIAN_YAML, [Parameter("method", value="laplace")]).destroy_node()
     bad = tmp_path / "q.yaml"
-    bad.write_text(GAUSSIAN_YAML.read_text().replace("quantization: 0.0", "quantization: 0.5"))
-    with pytest.raises(StartupError, match="'quantization'"):
+    bad.write_text(GAUSSIAN_YAML.read_text().replace("pixel_noise_std: 0.0", "pixel_noise_std: -1.0"))
+    with pytest.raises(StartupError, match="'pixel_noise_std'"):
         make_monitor(bad).destroy_node()
 
 

@@ -125,9 +125,6 @@ def test_aggregate_components_match_cumulants():
 def test_scenarios_the_twin_cannot_handle_name_the_parameter():
     base = load_scenario("paper-gaussian")
     with pytest.raises(TwinError) as e:
-        DistributionalTwin(base.with_overrides(thermal_camera={"quantization": 0.1}))
-    assert e.value.parameter == "quantization"
-    with pytest.raises(TwinError) as e:
         DistributionalTwin(base, merge_every=0)
     assert e.value.parameter == "merge_every"
     with pytest.raises(TwinError) as e:
@@ -135,12 +132,14 @@ def test_scenarios_the_twin_cannot_handle_name_the_parameter():
     assert e.value.parameter == "method"
 
 
-def test_pixel_noise_adds_its_roi_average():
-    scenario = load_scenario("paper-gaussian").with_overrides(thermal_camera={"pixel_noise_std": 2.0})
+def test_pixel_noise_and_quantisation_add_their_roi_averages():
+    scenario = load_scenario("paper-gaussian").with_overrides(thermal_camera={"pixel_noise_std": 2.0,
+                                                                              "quantization": 0.5})
     twin = DistributionalTwin(scenario)
-    from sls_uq_monitor.twin import roi_pixel_count
+    from sls_uq_monitor.scenario import roi_pixel_count
     d = twin.evaluate(twin.advance().error)
-    assert d.std() == pytest.approx(np.sqrt(0.25 + 4.0 / roi_pixel_count()), rel=1e-9)
+    n = roi_pixel_count()
+    assert d.std() == pytest.approx(np.sqrt(0.25 + 4.0 / n + 0.25 / (12 * n)), rel=1e-9)
 
 
 @pytest.mark.parametrize("method", ["ttr", "mc"])

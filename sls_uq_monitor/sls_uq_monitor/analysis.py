@@ -58,14 +58,32 @@ def simulate(scenario: Scenario, noise_samples, chunk: int = 32768) -> tuple[np.
 
 
 def sample_noise(scenario: Scenario, samples: int, seed: int = 0, noise=None, iterations: int | None = None):
-    """(iterations, samples) draws of the scenario's measurement error (or ``noise``)."""
-    dist = scenario.noise if noise is None else noise
+    """(iterations, samples) Monte Carlo draws of the error of the controller's measurement: every
+    term of the scenario's camera noise model (``noise``, a frozen scipy.stats distribution,
+    replaces its per-frame error eps_t). ``seed``: anything ``numpy.random.default_rng`` takes,
+    a Generator included (its stream then continues)."""
     n = iterations or scenario.iterations
     out = np.zeros((n, samples))
-    if dist is not None:
-        rng = np.random.default_rng(seed)
-        for k in range(n):  # row by row: no (n, samples) temporaries, same stream for any n
-            out[k] = dist.rvs(size=samples, random_state=rng)
+    terms = scenario.measurement_error_terms(noise)
+    rng = np.random.default_rng(seed)
+    for k in range(n):  # row by row: no (n, samples) temporaries, same stream for any n
+        for term in terms:
+            out[k] += term.distribution.rvs(size=samples, random_state=rng)
+    return out
+
+
+def noise_sources(terms) -> list:
+    """One tick's measurement error on the core: a new independent source per error term
+    (``Scenario.measurement_error_terms``)."""
+    from . import core as uq
+    return [uq.source(term.distribution) for term in terms]
+
+
+def total(values):
+    """Sum of uncertain values (0.0 for none), left to right."""
+    out = values[0] if values else 0.0
+    for v in values[1:]:
+        out = out + v
     return out
 
 
@@ -118,8 +136,10 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
 
     ``method``: 'exact' (dependence-tracking affine forms, distribution by characteristic
     functions), 'ttr' (the paper's Laplace-style Dirac mixtures of ``size`` atoms) or 'mc'
-    (``samples`` Monte Carlo runs, seeded). ``noise`` overrides the scenario's measurement error
-    with any frozen scipy.stats distribution. Extra keyword arguments go to ``core.evaluate``
+    (``samples`` Monte Carlo runs, seeded). The measurement error of each tick is the scenario's
+    camera noise model (``Scenario.measurement_error_terms``: per-frame error, ROI mean of the pixel
+    noise and of the rounding); ``noise``, any frozen scipy.stats distribution, replaces its
+    per-frame error. Extra keyword arguments go to ``core.evaluate``
     (for 'exact' its Monte Carlo fallback is off unless ``fallback='mc'`` is passed).
     ``runtime_s`` covers building the loop and evaluating the last iteration's distributions."""
     from . import core as uq
@@ -131,13 +151,13 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
     n = scenario.iterations if iterations is None else iterations
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
-    dist = scenario.noise if noise is None else noise
+    terms = scenario.measurement_error_terms(noise)
     options = {"size": size, "samples": samples, "seed": seed, **core_options}
     t0 = time.perf_counter()
     if method == "mc":
         if not isinstance(samples, int) or samples < 1:
             raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
-        err, pw = simulate(scenario, sample_noise(scenario, samples, seed, dist, n))
+        err, pw = simulate(scenario, sample_noise(scenario, samples, seed, noise, n))
         runtime = time.perf_counter() - t0
         return Propagation(scenario, method, LazyResults(n, lambda k: uq.SampleDist(err[k])),
                            LazyResults(n, lambda k: uq.SampleDist(pw[k])), runtime, options)
@@ -145,8 +165,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
     x, state = model.x0, PidState()
     errors, powers = [], []
     for _ in range(n):
-        eps = 0.0 if dist is None else uq.source(dist)
-        x, state, e, p = loop_step(model, scenario.pid, x, state, eps)
+        x, state, e, p = loop_step(model, scenario.pid, x, state, total(noise_sources(terms)))
         errors.append(e)
         powers.append(p)
 

@@ -8,18 +8,28 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
 import yaml
 
+from sls_pid_controller.measurement import default_roi
 from sls_pid_controller.pid import PidConfig
 from sls_thermal_plant.camera_model import CameraConfig, control_period
 from sls_thermal_plant.control_model import ControlModel
+from sls_thermal_plant.measurement_noise import ErrorTerm, MeasurementNoise
 from sls_thermal_plant.plant_model import PlantParams
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SCENARIO_FORMAT_VERSION = 1
 NODES = ("thermal_plant", "thermal_camera", "pid_controller", "uq_monitor", "recorder")
+
+
+@lru_cache(maxsize=1)
+def roi_pixel_count() -> int:
+    """Pixels the controller averages (its region of interest)."""
+    return int(np.count_nonzero(default_roi()))
 
 
 def scenario_names() -> list[str]:
@@ -63,6 +73,19 @@ class Scenario:
     def noise(self):
         """The per-frame measurement error eps_t (frozen scipy.stats distribution) or None."""
         return self.camera.noise_distribution
+
+    @property
+    def measurement_noise(self) -> MeasurementNoise:
+        """The camera's whole noise model (per-frame error, pixel noise, quantisation)."""
+        return self.camera.noise_model
+
+    def measurement_error_terms(self, frame_error=None) -> tuple[ErrorTerm, ...]:
+        """The independent terms of the error of the controller's measurement (the ROI mean), one
+        draw of each per tick; ``frame_error`` (a frozen scipy.stats distribution) replaces the
+        camera's per-frame error eps_t."""
+        noise = self.measurement_noise if frame_error is None else \
+            self.measurement_noise.with_frame_error(frame_error)
+        return noise.roi_error_terms(roi_pixel_count())
 
     def control_model(self) -> ControlModel:
         return ControlModel.from_plant(self.plant, self.dt)

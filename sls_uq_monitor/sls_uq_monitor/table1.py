@@ -57,7 +57,7 @@ def default_tolerance() -> float:
 
 
 def noise_name(scenario) -> str:
-    return "none" if scenario.noise is None else str(scenario.camera.noise)
+    return "none" if not scenario.measurement_error_terms() else str(scenario.camera.noise)
 
 
 def expected_mc_w1(dist, m: int, points: int = 4001) -> float:
@@ -77,19 +77,18 @@ def gaussian_mc_w1(sigma: float, m: int) -> float:
 
 def mc_paths(scenario, samples: int, seed: int = TRUTH_SEED, noise=None, chunk: int = 100_000,
              dtype=np.float32, progress=None):
-    """Plain MC (``analysis.simulate``) in chunks of runs, memory-light: returns (error, power),
-    each (iterations, samples) of ``dtype`` (float32 halves the memory of 10^6 runs)."""
-    from .analysis import simulate
+    """Plain MC (``analysis.simulate`` on ``analysis.sample_noise`` draws) in chunks of runs,
+    memory-light: returns (error, power), each (iterations, samples) of ``dtype`` (float32 halves
+    the memory of 10^6 runs). ``noise`` replaces the scenario's per-frame error."""
+    from .analysis import sample_noise, simulate
 
-    dist = scenario.noise if noise is None else noise
     n = scenario.iterations
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)   # one stream over the chunks
     err = np.empty((n, samples), dtype=dtype)
     pw = np.empty((n, samples), dtype=dtype)
     for start in range(0, samples, chunk):
         c = min(chunk, samples - start)
-        eps = np.zeros((n, c)) if dist is None else dist.rvs(size=(n, c), random_state=rng)
-        e, p = simulate(scenario, eps)
+        e, p = simulate(scenario, sample_noise(scenario, c, seed=rng, noise=noise))
         err[:, start:start + c] = e
         pw[:, start:start + c] = p
         if progress is not None:

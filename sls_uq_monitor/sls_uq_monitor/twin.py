@@ -2,10 +2,10 @@
 
 ``DistributionalTwin(scenario)`` starts from the scenario's initial state (plant state ``x0``,
 fresh PID memory). ``advance()`` runs ONE closed-loop tick with ``analysis.loop_step`` -- the same
-function the live nodes' models and the offline Monte Carlo run -- on a new, independent
-measurement-noise source: the scenario's per-frame error eps_t (``scenario.noise``) plus, if the
-camera's ``pixel_noise_std`` > 0, the ROI average of the independent per-pixel noise, an extra
-N(0, pixel_noise_std^2 / n_roi) source. It returns the tick's tracking error E_k and laser power
+function the live nodes' models and the offline Monte Carlo run -- on new, independent
+measurement-noise sources, one per term of the camera's noise model
+(``Scenario.measurement_error_terms``: the per-frame error eps_t, and when configured the ROI mean
+of the per-pixel noise and of the rounding), exactly as ``analysis.propagate`` does. It returns the tick's tracking error E_k and laser power
 P_k as uncertain values; ``evaluate`` turns them into distributions with the chosen method
 (``exact`` default, ``ttr``, ``mc``).
 
@@ -83,11 +83,6 @@ class TwinError(ValueError):
     def __init__(self, parameter: str, message: str):
         super().__init__(message)
         self.parameter = parameter
-
-
-def roi_pixel_count() -> int:
-    from sls_pid_controller.measurement import default_roi
-    return int(np.count_nonzero(default_roi()))
 
 
 # Frozen pieces shared by all merges (a new frozen scipy distribution per aggregate would fill the
@@ -223,9 +218,6 @@ class DistributionalTwin:
                  seed: int = 0, tolerance: float = 1e-6):
         if method not in METHODS:
             raise TwinError("method", f"method must be one of {METHODS} (got {method!r})")
-        if scenario.camera.quantization > 0:
-            raise TwinError("quantization", "the twin cannot model the camera's output quantisation "
-                            f"({scenario.camera.quantization} degC): set thermal_camera 'quantization' to 0")
         if merge_every < 1:
             raise TwinError("merge_every", f"merge_every must be >= 1 (got {merge_every})")
         self.scenario = scenario
@@ -236,20 +228,17 @@ class DistributionalTwin:
         self.samples = samples
         self.seed = seed
         self.tolerance = tolerance
-        self.noise = scenario.noise
-        self.pixel_std = scenario.camera.pixel_noise_std / math.sqrt(roi_pixel_count()) \
-            if scenario.camera.pixel_noise_std > 0 else 0.0
-        self.pixel = stats.norm(0.0, self.pixel_std) if self.pixel_std > 0 else None
-        gaussian = (self.noise is None or getattr(self.noise.dist, "name", "") == "norm")
+        self.noise_terms = scenario.measurement_error_terms()
+        gaussian = all(getattr(t.distribution.dist, "name", "") == "norm" for t in self.noise_terms)
         self.window = int(window) if window else (DEFAULT_WINDOW_GAUSSIAN if gaussian else DEFAULT_WINDOW)
         if self.window < 1:
             raise TwinError("window", f"window must be >= 1 (got {window})")
         self.merge_every = int(merge_every)
-        if self.noise is not None:   # validate once: the core needs finite mean and variance
+        for term in self.noise_terms:   # validate once: the core needs finite mean and variance
             try:
-                probe = uq.source(self.noise)
+                probe = uq.source(term.distribution)
             except (ValueError, TypeError) as exc:
-                raise TwinError("noise", f"the measurement noise cannot be propagated: {exc}") from exc
+                raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             _affine.release_sources(probe._o + np.flatnonzero(probe._a))
         self.reset()
 
@@ -282,16 +271,14 @@ class DistributionalTwin:
         first and do the merge (~1 ms) off the latency path; the next ``advance`` merges anyway
         if it was not done, so the state stays bounded."""
         self.merge_if_due()   # one left over by advance(merge=False)
-        noise = 0.0
         reg = _sources.REGISTRY
         n0 = reg.n
-        for dist in (self.noise, self.pixel):
-            if dist is not None:
-                v = uq.source(dist)
-                sid = v._o + int(np.flatnonzero(v._a)[0])
-                self._noise_ids.append(sid)
-                self._handles[sid] = v
-                noise = noise + v
+        sources = analysis.noise_sources(self.noise_terms)
+        for v in sources:
+            sid = v._o + int(np.flatnonzero(v._a)[0])
+            self._noise_ids.append(sid)
+            self._handles[sid] = v
+        noise = analysis.total(sources)
         if bad_frame:
             error = self.pid.setpoint - (self.model.output(self.x) + noise)
             power = self.scenario.safe_power
@@ -307,7 +294,7 @@ class DistributionalTwin:
         return out
 
     def _merge_due(self) -> bool:
-        per_tick = (self.noise is not None) + (self.pixel is not None)
+        per_tick = len(self.noise_terms)
         return bool(per_tick) and len(self._noise_ids) >= (self.window + self.merge_every) * per_tick
 
     def merge_if_due(self) -> bool:
@@ -315,7 +302,7 @@ class DistributionalTwin:
         module docstring). Returns whether it merged."""
         if not self._merge_due():
             return False
-        per_tick = (self.noise is not None) + (self.pixel is not None)
+        per_tick = len(self.noise_terms)
         self._merge(len(self._noise_ids) - self.window * per_tick)
         return True
 

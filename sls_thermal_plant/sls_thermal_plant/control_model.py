@@ -13,8 +13,12 @@ system; with the power held over a control period dt (zero-order hold) it is exa
     a = exp(-dt/tau),  b = K (1 - a),  tau = rho*c*d / h,  K = A*eta / (h*S)  [degC/W]
 
 The state-space form is (A, B, C, D) = ([[a]], [[b]], [[1]], [[0]]) with output offset T_heater.
-``tests/test_models.py`` checks that its closed-loop prediction stays within 0.1 degC of the grid
-simulator over the paper's 200-iteration nominal run.
+
+That derivation (``from_plant``) explains the model's form but its gain misses the lateral
+leakage (2.5 %): the model the loop analysis and the monitor use has the same form with K and tau
+identified from the grid simulator (``from_identified``, ``model_identification``).
+``tests/test_model_identification.py`` checks the identified model's closed-loop power against
+the grid simulator's.
 
 ``step`` is pure arithmetic, so it runs unchanged on floats, numpy sample arrays and the
 uncertainty core's values.
@@ -40,6 +44,7 @@ class ControlModel:
     dt: float           # s, control period
     gain: float         # degC/W, static gain K
     time_constant: float  # s, tau
+    origin: str = "physics"  # how a and b were obtained: "physics" or "identified <fingerprint>"
 
     @classmethod
     def from_plant(cls, params: PlantParams, dt: float, roi_mask: np.ndarray | None = None,
@@ -57,6 +62,17 @@ class ControlModel:
         return cls(a=a, b=gain * (1 - a), offset=params.heater_temperature,
                    x0=params.initial_temperature - params.heater_temperature, dt=dt, gain=gain,
                    time_constant=tau)
+
+    @classmethod
+    def from_identified(cls, identified, params: PlantParams, dt: float) -> "ControlModel":
+        """The zero-order-hold discretisation at ``dt`` of a model identified from the grid
+        simulator (``model_identification``): a = exp(-dt/tau), b = K (1 - a)."""
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"control period must be > 0 s, got {dt}")
+        a = math.exp(-dt / identified.time_constant)
+        return cls(a=a, b=identified.gain * (1 - a), offset=params.heater_temperature,
+                   x0=params.initial_temperature - params.heater_temperature, dt=dt, gain=identified.gain,
+                   time_constant=identified.time_constant, origin=f"identified {identified.fingerprint}")
 
     def output(self, x: Any) -> Any:
         """Controlled temperature (degC) of state x."""
@@ -76,4 +92,5 @@ class ControlModel:
             "A": [[self.a]], "B": [[self.b]], "C": [[1.0]], "D": [[0.0]],
             "y_offset": self.offset, "x0": [self.x0], "dt": self.dt,
             "static_gain_degC_per_W": self.gain, "time_constant_s": self.time_constant,
+            "origin": self.origin,
         }

@@ -19,6 +19,7 @@ from sls_pid_controller.pid import PidConfig
 from sls_thermal_plant.camera_model import CameraConfig, control_period
 from sls_thermal_plant.control_model import ControlModel
 from sls_thermal_plant.measurement_noise import ErrorTerm, MeasurementNoise
+from sls_thermal_plant.model_identification import load_identified
 from sls_thermal_plant.plant_model import PlantParams
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
@@ -88,7 +89,9 @@ class Scenario:
         return noise.roi_error_terms(roi_pixel_count())
 
     def control_model(self) -> ControlModel:
-        return ControlModel.from_plant(self.plant, self.dt)
+        """The reduced model identified from the grid simulator for this scenario's plant
+        (``model_identification``); StaleModelError (a ValueError) if none was identified."""
+        return ControlModel.from_identified(load_identified(self.plant), self.plant, self.dt)
 
     def node_params(self, node: str) -> dict:
         return dict(self.params.get(node, {}))

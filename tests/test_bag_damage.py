@@ -11,7 +11,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState
 
 from helpers import GAUSSIAN_YAML
-from sls_uq_monitor import bagio
+from sls_uq_monitor import bag as bags
 
 N = 300
 
@@ -38,8 +38,8 @@ def _make_bag(path, scenario_text=None):
         msgs.append(("/sls/camera/image", 10**18 + k * 1000, _frame(k)))
         msgs.append(("/sls/laser/power", 10**18 + k * 1000 + 1, _power(k)))
     topics = {"/sls/camera/image": "sensor_msgs/msg/Image", "/sls/laser/power": "sensor_msgs/msg/JointState"}
-    bagio.write_bag(path, msgs, topics, bagio.provenance(scenario_text or GAUSSIAN_YAML.read_text()),
-                    chunk_size=8192)
+    bags.write_bag(path, msgs, topics, bags.provenance(scenario_text or GAUSSIAN_YAML.read_text()),
+                   chunk_size=8192)
     return msgs
 
 
@@ -67,11 +67,11 @@ def _is_prefix(read, msgs):
 
 def test_good_bag_round_trip(bag):
     path, msgs = bag
-    b = bagio.open_bag(path)
+    b = bags.open_bag(path)
     assert b.complete and b.scenario_yaml == GAUSSIAN_YAML.read_text()
-    read = list(bagio.iter_raw(b))
+    read = list(bags.iter_raw(b))
     assert [(m.topic, m.log_time_ns, m.data) for m in read] == msgs
-    assert [m.msg.effort[0] for m in bagio.read_messages(path, ["/sls/laser/power"])] == \
+    assert [m.msg.effort[0] for m in bags.read_messages(path, ["/sls/laser/power"])] == \
         [0.001 * k for k in range(N)]
     assert len(_chunk_offsets(b.mcap_path)) > 20          # small chunks
 
@@ -79,13 +79,13 @@ def test_good_bag_round_trip(bag):
 def test_missing_metadata_yaml(bag):
     path, msgs = bag
     (path / "metadata.yaml").unlink()
-    with pytest.raises(bagio.BagDamagedError) as err:
-        bagio.open_bag(path)
+    with pytest.raises(bags.BagDamagedError) as err:
+        bags.open_bag(path)
     assert str(path / "metadata.yaml") in str(err.value) and "missing" in str(err.value)
-    b = bagio.open_bag(path, recover=True)
+    b = bags.open_bag(path, recover=True)
     assert b.scenario_yaml == GAUSSIAN_YAML.read_text()     # provenance survives in the .mcap
-    assert [(m.topic, m.log_time_ns, m.data) for m in bagio.iter_raw(b)] == msgs
-    info = bagio.info(path)
+    assert [(m.topic, m.log_time_ns, m.data) for m in bags.iter_raw(b)] == msgs
+    info = bags.info(path)
     assert not info["complete"] and info["message_count"] == len(msgs)
 
 
@@ -95,20 +95,20 @@ def test_truncated_mcap_reads_up_to_the_damage_and_repairs(bag):
     cut = _chunk_offsets(mcap)[10] + 100                     # in the middle of chunk 10
     with open(mcap, "r+b") as f:
         f.truncate(cut)
-    with pytest.raises(bagio.BagDamagedError) as err:
-        bagio.open_bag(path)
+    with pytest.raises(bags.BagDamagedError) as err:
+        bags.open_bag(path)
     assert str(mcap) in str(err.value) and "truncated" in str(err.value)
-    b = bagio.open_bag(path, recover=True)
+    b = bags.open_bag(path, recover=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        read = list(bagio.iter_raw(b))
+        read = list(bags.iter_raw(b))
     assert _is_prefix(read, msgs)
     r = _sls_uq("bag", "repair", str(path))
     assert r.returncode == 0, r.stderr
     assert "repaired" in r.stdout
-    fixed = bagio.open_bag(path)
+    fixed = bags.open_bag(path)
     assert fixed.complete and fixed.scenario_yaml == GAUSSIAN_YAML.read_text()
-    assert [(m.topic, m.log_time_ns, m.data) for m in bagio.iter_raw(fixed)] == \
+    assert [(m.topic, m.log_time_ns, m.data) for m in bags.iter_raw(fixed)] == \
         [(m.topic, m.log_time_ns, m.data) for m in read]
     from rosbags.rosbag2 import Reader
     with Reader(path) as reader:
@@ -122,16 +122,16 @@ def test_corrupt_chunk_raises_naming_the_file_after_the_messages_before(bag):
     with open(mcap, "r+b") as f:                # garbage over chunk 7's record header
         f.seek(offset)
         f.write(b"\x06" + (2**40).to_bytes(8, "little"))
-    b = bagio.open_bag(path)                     # footer intact: damage is found while reading
+    b = bags.open_bag(path)                     # footer intact: damage is found while reading
     read = []
-    with pytest.raises(bagio.BagDamagedError) as err:
-        for m in bagio.iter_raw(b):
+    with pytest.raises(bags.BagDamagedError) as err:
+        for m in bags.iter_raw(b):
             read.append(m)
     assert str(mcap) in str(err.value) and "corrupt" in str(err.value)
     assert _is_prefix(read, msgs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        again = list(bagio.iter_raw(b, recover=True))
+        again = list(bags.iter_raw(b, recover=True))
     assert again == read
 
 
@@ -139,21 +139,21 @@ def test_other_scenario_version_is_refused(tmp_path):
     text = GAUSSIAN_YAML.read_text().replace("scenario_version: 1", "scenario_version: 2")
     path = tmp_path / "v2"
     _make_bag(path, scenario_text=text)
-    with pytest.raises(bagio.BagError) as err:
-        bagio.open_bag(path)
+    with pytest.raises(bags.BagError) as err:
+        bags.open_bag(path)
     assert str(path / "metadata.yaml") in str(err.value) and "scenario_version 2" in str(err.value)
 
 
 def test_not_a_bag_and_bad_metadata(tmp_path, bag):
-    with pytest.raises(bagio.BagError, match="does not exist"):
-        bagio.open_bag(tmp_path / "nope")
+    with pytest.raises(bags.BagError, match="does not exist"):
+        bags.open_bag(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(bagio.BagError, match="not a bag"):
-        bagio.open_bag(tmp_path / "empty")
+    with pytest.raises(bags.BagError, match="not a bag"):
+        bags.open_bag(tmp_path / "empty")
     path, _ = bag
     (path / "metadata.yaml").write_text("rosbag2_bagfile_information: [")
-    with pytest.raises(bagio.BagError) as err:
-        bagio.open_bag(path)
+    with pytest.raises(bags.BagError) as err:
+        bags.open_bag(path)
     assert "metadata.yaml" in str(err.value)
 
 

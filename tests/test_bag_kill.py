@@ -16,7 +16,7 @@ from helpers import GAUSSIAN_YAML, ros2_run, spin_until
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_thermal_plant.camera_node import ThermalCameraNode
 from sls_thermal_plant.plant_node import ThermalPlantNode
-from sls_uq_monitor import bagio
+from sls_uq_monitor import bag as bags
 
 RATE = 64.0
 GATE = "/sls/test/go"
@@ -76,8 +76,8 @@ def _on_disk(bag) -> Counter:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            return Counter(m.topic for m in bagio.iter_raw(bagio.open_bag(bag, recover=True), recover=True))
-        except bagio.BagError:
+            return Counter(m.topic for m in bags.iter_raw(bags.open_bag(bag, recover=True), recover=True))
+        except bags.BagError:
             return Counter()
 
 
@@ -97,7 +97,7 @@ def _chunk_ends(mcap):
 
 
 def _on_disk_after_close(bag) -> Counter:
-    return Counter(m.topic for m in bagio.iter_raw(bag))
+    return Counter(m.topic for m in bags.iter_raw(bag))
 
 
 def _start_recorder(bag):
@@ -124,7 +124,7 @@ def test_sigterm_closes_the_bag_with_every_message(ros_context, tmp_path):
         _kill_group(rec)
         if graph:
             graph.close()
-    b = bagio.open_bag(bag)
+    b = bags.open_bag(bag)
     assert b.complete and b.scenario_yaml == GAUSSIAN_YAML.read_text()
     in_bag = {t.name: t.count for t in b.topics()}
     # Exact equality is asserted in-process (test_bag_record). Across processes the graph's publishers
@@ -155,17 +155,17 @@ def test_sigkill_leaves_a_readable_bag_that_repair_makes_proper(ros_context, tmp
         if rec.stdout:
             rec.stdout.close()
     assert not (bag / "metadata.yaml").exists()
-    with pytest.raises(bagio.BagDamagedError) as err:
-        bagio.open_bag(bag)
+    with pytest.raises(bags.BagDamagedError) as err:
+        bags.open_bag(bag)
     assert "metadata.yaml" in str(err.value)
     from rosbags.rosbag2 import Reader
     with pytest.raises(Exception):
         Reader(bag).open()                               # what plain rosbags makes of it
-    b = bagio.open_bag(bag, recover=True)
+    b = bags.open_bag(bag, recover=True)
     assert b.scenario_yaml == GAUSSIAN_YAML.read_text()  # provenance from the .mcap itself
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        read = list(bagio.read_messages(b))
+        read = list(bags.read_messages(b))
     counts = Counter(m.topic for m in read)
     assert counts["/sls/plant/temperature_field"] >= 20 and counts["/sls/camera/image"] >= 20
     assert all(counts[t] <= graph.published[t] for t in counts)
@@ -174,7 +174,7 @@ def test_sigkill_leaves_a_readable_bag_that_repair_makes_proper(ros_context, tmp
 
     r = subprocess.run(["sls-uq", "bag", "repair", str(bag)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    fixed = bagio.open_bag(bag)
+    fixed = bags.open_bag(bag)
     assert fixed.complete and fixed.scenario_yaml == GAUSSIAN_YAML.read_text()
     assert {t.name: t.count for t in fixed.topics()} == dict(counts)
     with Reader(bag) as reader:

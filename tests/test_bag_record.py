@@ -12,7 +12,7 @@ from helpers import GAUSSIAN_YAML, spin_until
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_thermal_plant.camera_node import ThermalCameraNode
 from sls_thermal_plant.plant_node import ThermalPlantNode
-from sls_uq_monitor import bagio
+from sls_uq_monitor import bag as bags
 from sls_uq_monitor.recorder import make_recorder_node
 
 TICKS = 2000
@@ -78,14 +78,14 @@ def test_no_message_lost(recorded):
     assert plant.finished and plant.tick == TICKS
     assert set(published) == set(GRAPH_TOPICS)
     assert published["/sls/laser/power"] >= TICKS and published["/clock"] >= TICKS
-    in_bag = {t["name"]: t["count"] for t in bagio.info(bag)["topics"]}
+    in_bag = {t["name"]: t["count"] for t in bags.info(bag)["topics"]}
     assert in_bag == dict(published)                       # recorded count == published count
-    read = Counter(m.topic for m in bagio.iter_raw(bag))
+    read = Counter(m.topic for m in bags.iter_raw(bag))
     assert read == published
     # stamps kept in the messages; one power answer per tick (re-sent ticks repeat a stamp)
-    stamps = sorted({bagio.deserialize(m.data, m.msgtype).header.stamp.sec * 10**9 +
-                     bagio.deserialize(m.data, m.msgtype).header.stamp.nanosec
-                     for m in bagio.iter_raw(bag, ["/sls/laser/power"])})
+    stamps = sorted({bags.deserialize(m.data, m.msgtype).header.stamp.sec * 10**9 +
+                     bags.deserialize(m.data, m.msgtype).header.stamp.nanosec
+                     for m in bags.iter_raw(bag, ["/sls/laser/power"])})
     assert stamps == [round(k * 1e9 / RATE) for k in range(TICKS)]
 
 
@@ -148,14 +148,14 @@ def test_readable_by_rosbags_mcap_and_rclpy(recorded):
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import JointState
     powers = [deserialize_message(m.data, JointState).effort[0]
-              for m in bagio.iter_raw(bag, ["/sls/laser/power"])]
-    ours = [m.msg.effort[0] for m in bagio.read_messages(bag, ["/sls/laser/power"])]
+              for m in bags.iter_raw(bag, ["/sls/laser/power"])]
+    ours = [m.msg.effort[0] for m in bags.read_messages(bag, ["/sls/laser/power"])]
     assert powers == ours and len(powers) == published["/sls/laser/power"]
 
 
 def test_info_reports_topics_and_scenario(recorded):
     bag, published, _, _ = recorded
-    info = bagio.info(bag)
+    info = bags.info(bag)
     assert info["complete"] and info["problems"] == []
     assert info["message_count"] == sum(published.values())
     assert info["scenario"] == "paper-gaussian" and "thermal_plant" in info["scenario_yaml"]
@@ -194,15 +194,15 @@ def test_no_space_left_keeps_the_bag_and_reports(ros_context, tmp_path):
 
     published, recorder, plant = record_run(bag, ticks=400, recorder_overrides=[
         Parameter("chunk_size", value=16384)], before_spin=fill_disk)
-    assert isinstance(recorder.failed, bagio.BagSpaceError)
+    assert isinstance(recorder.failed, bags.BagSpaceError)
     assert "no space left on device" in str(recorder.failed) and "full.mcap" in str(recorder.failed)
-    b = bagio.open_bag(bag)                       # closed properly: metadata.yaml, footer
+    b = bags.open_bag(bag)                       # closed properly: metadata.yaml, footer
     assert b.complete
-    info = bagio.info(bag)
+    info = bags.info(bag)
     written = sum(recorder.counts().values())
     assert 0 < info["message_count"] <= written
-    assert sum(1 for _ in bagio.iter_raw(bag)) == info["message_count"]
-    assert not (bag / bagio.RESERVE_NAME).exists()
+    assert sum(1 for _ in bags.iter_raw(bag)) == info["message_count"]
+    assert not (bag / bags.RESERVE_NAME).exists()
 
 
 def test_replayed_frames_reproduce_the_recorded_power_exactly(recorded):
@@ -215,7 +215,7 @@ def test_replayed_frames_reproduce_the_recorded_power_exactly(recorded):
 
     bag, _, _, _ = recorded
     recorded_power = {}
-    for m in bagio.read_messages(bag, ["/sls/laser/power"]):
+    for m in bags.read_messages(bag, ["/sls/laser/power"]):
         s = m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
         assert recorded_power.setdefault(s, float(m.msg.effort[0])) == float(m.msg.effort[0])
     args = ["--ros-args", "--params-file", str(GAUSSIAN_YAML)]

@@ -6,7 +6,8 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState
 
 from helpers import GAUSSIAN_YAML
-from sls_uq_monitor import bagio, cli
+from sls_uq_monitor import bag as bags
+from sls_uq_monitor import cli
 
 
 def _stamp(m, k):
@@ -38,8 +39,8 @@ def _compare(bag):
 def test_bag_without_scenario(tmp_path):
     bag = tmp_path / "noscenario"
     msgs = [("/sls/laser/power", 10**18 + k, _power(k)) for k in range(5)]
-    custom = {k: v for k, v in bagio.provenance().items() if k != "scenario_yaml"}
-    bagio.write_bag(bag, msgs, {"/sls/laser/power": "sensor_msgs/msg/JointState"}, custom)
+    custom = {k: v for k, v in bags.provenance().items() if k != "scenario_yaml"}
+    bags.write_bag(bag, msgs, {"/sls/laser/power": "sensor_msgs/msg/JointState"}, custom)
     code, err = _compare(bag)
     assert code != 0
     assert "scenario" in err and "scenario_yaml" in err
@@ -48,8 +49,8 @@ def test_bag_without_scenario(tmp_path):
 def test_bag_without_the_needed_topics(tmp_path):
     bag = tmp_path / "notopics"
     msgs = [("/sls/camera/image", 10**18 + k, _frame(k)) for k in range(5)]
-    bagio.write_bag(bag, msgs, {"/sls/camera/image": "sensor_msgs/msg/Image"},
-                    bagio.provenance(GAUSSIAN_YAML.read_text()))
+    bags.write_bag(bag, msgs, {"/sls/camera/image": "sensor_msgs/msg/Image"},
+                   bags.provenance(GAUSSIAN_YAML.read_text()))
     code, err = _compare(bag)
     assert code != 0
     assert "/sls/laser/power" in err and "/sls/controller/measured_temperature" in err
@@ -58,8 +59,8 @@ def test_bag_without_the_needed_topics(tmp_path):
 def test_bag_with_power_only_names_the_missing_topic(tmp_path):
     bag = tmp_path / "poweronly"
     msgs = [("/sls/laser/power", 10**18 + k, _power(k)) for k in range(5)]
-    bagio.write_bag(bag, msgs, {"/sls/laser/power": "sensor_msgs/msg/JointState"},
-                    bagio.provenance(GAUSSIAN_YAML.read_text()))
+    bags.write_bag(bag, msgs, {"/sls/laser/power": "sensor_msgs/msg/JointState"},
+                   bags.provenance(GAUSSIAN_YAML.read_text()))
     code, err = _compare(bag)
     assert code != 0
     assert "/sls/controller/measured_temperature" in err and "no messages on /sls/laser/power" not in err

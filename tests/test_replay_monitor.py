@@ -19,7 +19,8 @@ from std_msgs.msg import Float64MultiArray
 
 from helpers import REPO, ros2_run, spin_until
 from sls_thermal_plant.node_common import command_qos, stamp_to_ns
-from sls_uq_monitor import bagio, replay
+from sls_uq_monitor import bag as bags
+from sls_uq_monitor import replay
 from sls_uq_monitor import monitor_node as mn
 
 TICKS = 120
@@ -37,7 +38,7 @@ def recorded_run(tmp_path_factory):
 
 def _recorded(bag, topic):
     out = {}
-    for m in bagio.read_messages(bag, [topic]):
+    for m in bags.read_messages(bag, [topic]):
         if topic == "/sls/laser/power":
             out[m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec] = float(m.msg.effort[0])
         else:
@@ -49,7 +50,7 @@ def _recorded(bag, topic):
 def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, tmp_path):
     bag = recorded_run
     params = tmp_path / "scenario.yaml"
-    params.write_text(bagio.open_bag(bag).scenario_yaml)
+    params.write_text(bags.open_bag(bag).scenario_yaml)
     args = ["--ros-args", "--params-file", str(params)]
     nodes = [ros2_run("sls_pid_controller", "pid_controller", *args, stdout=subprocess.DEVNULL,
                       stderr=subprocess.DEVNULL),

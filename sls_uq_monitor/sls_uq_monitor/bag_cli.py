@@ -38,11 +38,11 @@ def _fmt_time(ns):
 def main(args) -> int:
     import warnings
 
-    from . import bagio
+    from .bag import BagError, info, repair
     warnings.simplefilter("ignore", UserWarning)   # damage is reported in the output instead
     try:
         if args.bag_command == "info":
-            data = bagio.info(args.bag)
+            data = info(args.bag)
             if args.json:
                 out = dict(data)
                 if not args.scenario:
@@ -69,7 +69,7 @@ def main(args) -> int:
                     print(data["scenario_yaml"])
             return 0 if data["complete"] else 4
         if args.bag_command == "repair":
-            result = bagio.repair(args.bag, keep_backup=not args.no_backup)
+            result = repair(args.bag, keep_backup=not args.no_backup)
             if args.json:
                 print(json.dumps(result, indent=2))
             elif result["repaired"]:
@@ -79,7 +79,7 @@ def main(args) -> int:
             else:
                 print(f"{args.bag} is complete: nothing to repair ({result['messages']} messages)")
             return 0
-    except bagio.BagError as exc:
+    except BagError as exc:
         print(f"sls-uq bag {args.bag_command}: {exc}", file=sys.stderr)
         return 1
     return 2

@@ -66,12 +66,12 @@ def _stamp_s(msg) -> float:
 
 def load_bag(path):
     """(bag, scenario, live dict) or CompareError naming what is missing."""
-    from . import bagio
+    from .bag import BagError, open_bag, read_messages
     from .scenario import parse_scenario
 
     try:
-        bag = bagio.open_bag(path)
-    except bagio.BagError as exc:
+        bag = open_bag(path)
+    except BagError as exc:
         raise CompareError(str(exc)) from exc
     if not bag.scenario_yaml:
         raise CompareError(f"{bag.path}: the bag stores no scenario (custom_data 'scenario_yaml' is missing); "
@@ -88,7 +88,7 @@ def load_bag(path):
     rate = scenario.control_rate_hz
     power, measured = {}, {}
     uq_msgs = {t: [] for t in UQ_TOPICS if t in topics}
-    for m in bagio.read_messages(bag, [POWER_TOPIC, MEASURED_TOPIC, *uq_msgs]):
+    for m in read_messages(bag, [POWER_TOPIC, MEASURED_TOPIC, *uq_msgs]):
         if m.topic == POWER_TOPIC:
             if len(m.msg.effort):
                 power[int(round(_stamp_s(m.msg) * rate))] = float(m.msg.effort[0])
@@ -190,9 +190,10 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
                 figures=True, progress=True) -> dict:
     import numpy as np
 
-    from . import bagio, table1
+    from . import table1
     from . import paper_reference as ref
     from .analysis import nominal, propagate
+    from .bag import git_commit
 
     t_start = time.perf_counter()
     phases = {}
@@ -312,7 +313,7 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
         "coverage": cov, "monitor": monitor, "table1": tab.to_dict(),
         "table1_markdown": table1.markdown(tab),
         "figures": {k: str(Path(v).relative_to(out)) for k, v in figs.items()}, "notes": notes,
-        "machine": table1.machine(), "versions": _versions(), "git_commit": bagio.git_commit(),
+        "machine": table1.machine(), "versions": _versions(), "git_commit": git_commit(),
         "settings": {"quick": quick, "repeats": repeats, "sizes": list(sizes), "samples": list(samples),
                      "truth_samples": truth_samples},
     }

@@ -121,7 +121,7 @@ def _build_recorder_class():
         shared_params,
     )
 
-    from . import bagio
+    from .bag import DEFAULT_CHUNK_SIZE, BagError, BagSpaceError, BagWriter, provenance, qos_to_dict
 
     class RecorderNode(Node):
         """See the module docstring. ``counts()`` = messages written per topic; ``close()`` finishes the bag."""
@@ -134,7 +134,7 @@ def _build_recorder_class():
                 Param("topics", list(DEFAULT_TOPICS), "Topics to record: names, '*' within a level, '**' any depth"),
                 Param("scenario_file", "", "Scenario YAML whose text is stored in the bag (custom_data); "
                       "empty = the --params-file of the command line, if any"),
-                Param("chunk_size", bagio.DEFAULT_CHUNK_SIZE, "Bytes per MCAP chunk before it is written out "
+                Param("chunk_size", DEFAULT_CHUNK_SIZE, "Bytes per MCAP chunk before it is written out "
                       "(what a SIGKILL can lose at most)", 1024, 64 * 1024 * 1024),
                 Param("flush_interval", 0.25, "Wall seconds after which a pending chunk is written out anyway",
                       0.01, 3600.0),
@@ -160,15 +160,15 @@ def _build_recorder_class():
                 except OSError as exc:
                     raise StartupError(f"recorder: parameter 'scenario_file': cannot read {scenario_file}: "
                                        f"{exc.strerror or exc}") from exc
-            custom = bagio.provenance(scenario_text, scenario_file or None,
-                                      **{f"param.{k}": shared[k] for k in shared})
+            custom = provenance(scenario_text, scenario_file or None,
+                                **{f"param.{k}": shared[k] for k in shared})
             Path(bag).parent.mkdir(parents=True, exist_ok=True)
             try:
-                self.writer = bagio.BagWriter(bag, custom, chunk_size=v["chunk_size"], compress=v["compress"])
-            except bagio.BagError as exc:
+                self.writer = BagWriter(bag, custom, chunk_size=v["chunk_size"], compress=v["compress"])
+            except BagError as exc:
                 raise StartupError(f"recorder: parameter 'bag': {exc}") from exc
             self.bag_path = Path(bag)
-            self.failed: bagio.BagSpaceError | None = None
+            self.failed: BagSpaceError | None = None
             self._last_log_time = 0
             self._subs: dict[str, tuple] = {}     # topic -> (subscription, msgtype, reliability, durability)
             self._counts: dict[str, int] = {}
@@ -251,7 +251,7 @@ def _build_recorder_class():
                 if not self.writer.has_topic(topic):
                     self._add_connection(topic)
                 self.writer.write(topic, now, data)
-            except bagio.BagSpaceError as exc:
+            except BagSpaceError as exc:
                 self._fail(exc)
                 return
             self._counts[topic] = self._counts.get(topic, 0) + 1
@@ -263,9 +263,9 @@ def _build_recorder_class():
             except Exception:
                 pubs = []
             if pubs:
-                profiles = [bagio.qos_to_dict(p.qos_profile) for p in pubs]
+                profiles = [qos_to_dict(p.qos_profile) for p in pubs]
             else:
-                profiles = [bagio.qos_to_dict(self._subs[topic][0].qos_profile)]
+                profiles = [qos_to_dict(self._subs[topic][0].qos_profile)]
             self.writer.add_topic(topic, msgtype, profiles)
 
         def _on_flush(self):
@@ -273,7 +273,7 @@ def _build_recorder_class():
                 return
             try:
                 self.writer.flush()
-            except bagio.BagSpaceError as exc:
+            except BagSpaceError as exc:
                 self._fail(exc)
 
         def _fail(self, exc):
@@ -292,7 +292,7 @@ def _build_recorder_class():
             if not self.writer.closed:
                 try:
                     self.writer.close()
-                except bagio.BagSpaceError as exc:
+                except BagSpaceError as exc:
                     self.failed = exc
                     self.get_logger().error(str(exc))
                     return

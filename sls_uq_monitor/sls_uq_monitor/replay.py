@@ -101,8 +101,8 @@ def _conditions(items):
 
 
 def _stamp_ns(data: bytes, msgtype: str, store) -> int | None:
-    from . import bagio
-    msg = bagio.deserialize(data, msgtype, store)
+    from .bag import deserialize
+    msg = deserialize(data, msgtype, store)
     header = getattr(msg, "header", None)
     if header is None:
         return None
@@ -133,13 +133,13 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from . import bagio
+    from .bag import iter_raw, open_bag, typestore
     from .recorder import topic_matcher
 
     if options.rate < 0:
         raise ValueError("--rate must be >= 0")
     remap = _remaps(options.remap)
-    bag = bagio.open_bag(options.bag, recover=options.recover)
+    bag = open_bag(options.bag, recover=options.recover)
     topics = {t.name: t for t in bag.topics()}
     select = topic_matcher(options.topics) if options.topics else (lambda _t: True)
     exclude = topic_matcher(options.exclude) if options.exclude else (lambda _t: False)
@@ -154,7 +154,7 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
     node = node or Node("replay")
     ex = executor or SingleThreadedExecutor()
     ex.add_node(node)
-    store = bagio.typestore()
+    store = typestore()
     pubs = {}
     for t in played:
         info = topics[t]
@@ -197,7 +197,7 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
         while True:
             first = None
             wall0 = time.monotonic()
-            for m in bagio.iter_raw(bag, list(pubs), recover=options.recover or None):
+            for m in iter_raw(bag, list(pubs), recover=options.recover or None):
                 if first is None:
                     first = m.log_time_ns
                 rel = (m.log_time_ns - first) * 1e-9 - options.start_offset
@@ -267,7 +267,7 @@ def main(args=None) -> int:
     from rclpy.executors import ExternalShutdownException
     from rclpy.utilities import remove_ros_args
 
-    from . import bagio
+    from .bag import BagError
 
     standalone = not isinstance(args, argparse.Namespace)
     argv = sys.argv if args is None else (args if standalone else None)
@@ -281,7 +281,7 @@ def main(args=None) -> int:
     status = 0
     try:
         play(options)
-    except (bagio.BagError, ReplayError, ValueError) as exc:
+    except (BagError, ReplayError, ValueError) as exc:
         print(f"[ERROR] replay: {exc}", file=sys.stderr)
         status = 1
     except (KeyboardInterrupt, ExternalShutdownException):

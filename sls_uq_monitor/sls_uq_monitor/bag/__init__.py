@@ -1,0 +1,17 @@
+"""Bags on disk: rosbag2 bags with MCAP storage, pure Python (no rclpy). Written with `rosbags`,
+readable by `ros2 bag info/play`, rosbags' Reader, `mcap` + `mcap_ros2` and rclpy.
+
+errors (BagError and kin), writer (BagWriter, write_bag), reader (open_bag, iter_raw,
+read_messages, deserialize), provenance (custom_data and its copy in the .mcap), info, repair.
+"""
+from .errors import BagDamagedError, BagError, BagSpaceError
+from .info import info
+from .provenance import BAG_FORMAT, PROVENANCE_RECORD, git_commit, provenance
+from .reader import Bag, Message, RawMessage, TopicInfo, deserialize, iter_raw, open_bag, read_messages, typestore
+from .repair import repair
+from .writer import DEFAULT_CHUNK_SIZE, RESERVE_BYTES, RESERVE_NAME, BagWriter, qos_from_dict, qos_to_dict, write_bag
+
+__all__ = ["BAG_FORMAT", "DEFAULT_CHUNK_SIZE", "PROVENANCE_RECORD", "RESERVE_BYTES", "RESERVE_NAME", "Bag",
+           "BagDamagedError", "BagError", "BagSpaceError", "BagWriter", "Message", "RawMessage", "TopicInfo",
+           "deserialize", "git_commit", "info", "iter_raw", "open_bag", "provenance", "qos_from_dict",
+           "qos_to_dict", "read_messages", "repair", "typestore", "write_bag"]

@@ -1,0 +1,361 @@
+"""Opening and reading bags: :func:`open_bag` -> :class:`Bag`, :func:`iter_raw` (CDR bytes),
+:func:`read_messages` (deserialised), :func:`deserialize`, the shared :func:`typestore`.
+
+A bag is a directory ``<bag>/`` holding ``metadata.yaml`` (rosbag2 version 9, storage ``mcap``)
+and ``<bag>/<name>.mcap``, the layout `ros2 bag record -s mcap` of Jazzy produces.
+
+:func:`open_bag` checks the folder (metadata.yaml present and parseable, storage mcap, the .mcap
+complete, the bag's scenario format version) and raises :class:`BagError` naming the file and the
+problem. With ``recover=True`` a damaged bag is opened anyway and :func:`read_messages` yields every
+message before the damage (a sequential MCAP record reader, no summary needed); without it, reading
+raises :class:`BagDamagedError` at the damage, after yielding what came before.
+
+Messages are returned in file order, which is log-time order for bags of our recorder (it writes
+log time = receive time, non-decreasing). Deserialised messages are rosbags' Jazzy typestore
+dataclasses (no rclpy needed); :func:`iter_raw` gives the CDR bytes for rclpy or replay.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator, NamedTuple
+
+import yaml
+
+from .errors import BagDamagedError, BagError
+from .provenance import BAG_FORMAT, read_record
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_ROSBAG2_MAX_VERSION = 9
+
+
+# --- records ------------------------------------------------------------------------------------
+class RawMessage(NamedTuple):
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    data: bytes
+
+
+class Message(NamedTuple):
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    msg: object
+
+
+@dataclass
+class TopicInfo:
+    name: str
+    msgtype: str
+    count: int
+    offered_qos_profiles: list = field(default_factory=list)   # v9 dicts
+    serialization_format: str = "cdr"
+    type_description_hash: str = ""
+
+
+@dataclass
+class Bag:
+    """An opened bag. ``complete`` is False for a bag opened with recover=True despite problems."""
+
+    path: Path                         # the bag folder
+    mcap_path: Path
+    metadata: dict | None              # 'rosbag2_bagfile_information' of metadata.yaml, or None
+    custom_data: dict
+    problems: list = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        return not self.problems
+
+    @property
+    def scenario_yaml(self) -> str | None:
+        return self.custom_data.get("scenario_yaml")
+
+    @property
+    def software_version(self) -> str | None:
+        return self.custom_data.get("software_version")
+
+    @property
+    def git_commit(self) -> str | None:
+        return self.custom_data.get("git_commit")
+
+    def topics(self) -> list[TopicInfo]:
+        """Topics from metadata.yaml, or (no metadata) by reading what is readable."""
+        if self.metadata is not None:
+            out = []
+            for t in self.metadata.get("topics_with_message_count") or []:
+                tm = t["topic_metadata"]
+                qos = tm.get("offered_qos_profiles") or []
+                if isinstance(qos, str):
+                    qos = yaml.safe_load(qos) or []
+                out.append(TopicInfo(tm["name"], tm["type"], int(t.get("message_count", 0)), qos,
+                                     tm.get("serialization_format", "cdr"), tm.get("type_description_hash", "")))
+            return out
+        return scan_topics(self)[0]
+
+
+# --- typestore ------------------------------------------------------------------------------------
+_TYPESTORE = None
+
+
+def typestore():
+    """rosbags' Jazzy typestore (shared; types found in bags are registered into it)."""
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+# --- opening --------------------------------------------------------------------------------------
+def _find_mcap(path: Path, metadata: dict | None) -> Path:
+    if metadata is not None:
+        files = metadata.get("relative_file_paths") or []
+        if len(files) != 1:
+            raise BagError(path / "metadata.yaml", f"expected exactly one storage file, found {files!r}")
+        return path / files[0]
+    found = sorted(path.glob("*.mcap"))
+    if not found:
+        raise BagError(path, "not a bag: neither metadata.yaml nor an .mcap file in this folder")
+    if len(found) > 1:
+        raise BagError(path, f"several .mcap files and no metadata.yaml: {[p.name for p in found]}")
+    return found[0]
+
+
+def _mcap_is_complete(mcap: Path) -> str | None:
+    """None if ``mcap`` starts and ends like a finished MCAP file, else what is wrong."""
+    try:
+        size = mcap.stat().st_size
+        with open(mcap, "rb") as f:
+            head = f.read(8)
+            if head != _MCAP_MAGIC:
+                return "not an MCAP file (bad magic at the start)"
+            if size < 8 + 29 + 8:
+                return f"truncated: only {size} bytes"
+            f.seek(size - 37)
+            tail = f.read(37)
+    except OSError as exc:
+        return f"cannot read: {exc.strerror or exc}"
+    if tail[-8:] != _MCAP_MAGIC or tail[0] != 0x02:
+        return ("truncated or incomplete: no MCAP footer at the end (the recorder was killed or the file was "
+                "cut)")
+    return None
+
+
+def open_bag(path, *, recover: bool = False, check_version: bool = True) -> Bag | None:
+    """Open the bag folder ``path`` (or its .mcap file). Raises :class:`BagError` naming the file and
+    the problem; with ``recover=True`` damage (missing metadata.yaml, incomplete .mcap) is recorded
+    in ``Bag.problems`` instead and reading stops at the damage."""
+    if isinstance(path, Bag):
+        return path
+    path = Path(path)
+    if path.is_file() and path.suffix == ".mcap":
+        path = path.parent
+    if not path.exists():
+        raise BagError(path, "no such bag (the folder does not exist)")
+    if not path.is_dir():
+        raise BagError(path, "not a bag folder")
+    problems = []
+    meta_path = path / "metadata.yaml"
+    metadata = None
+    if meta_path.is_file():
+        try:
+            doc = yaml.safe_load(meta_path.read_text())
+            metadata = doc["rosbag2_bagfile_information"]
+            if not isinstance(metadata, dict):
+                raise TypeError
+        except (yaml.YAMLError, KeyError, TypeError) as exc:
+            raise BagError(meta_path, f"not a rosbag2 metadata file ({type(exc).__name__}: {exc})",
+                           f"`sls-uq bag repair {path}` rebuilds it from the .mcap") from exc
+        version = metadata.get("version")
+        if not isinstance(version, int) or not 1 <= version <= _ROSBAG2_MAX_VERSION:
+            raise BagError(meta_path, f"rosbag2 metadata version {version!r} is not supported "
+                           f"(this software reads versions up to {_ROSBAG2_MAX_VERSION})")
+        storage = metadata.get("storage_identifier")
+        if storage != "mcap":
+            raise BagError(meta_path, f"storage '{storage}' is not supported: only MCAP bags are read")
+        if metadata.get("compression_mode"):
+            raise BagError(meta_path, f"file/message compression '{metadata.get('compression_mode')}' is not "
+                           "supported (use MCAP chunk compression)")
+    else:
+        problems.append(BagDamagedError(meta_path, "metadata.yaml is missing: the recording did not finish "
+                                        "(recorder killed?)",
+                                        f"messages up to the last complete chunk are readable with recover=True; "
+                                        f"`sls-uq bag repair {path}` makes it a proper bag"))
+    mcap = _find_mcap(path, metadata)
+    if not mcap.is_file():
+        raise BagError(mcap, "storage file listed in metadata.yaml is missing")
+    wrong = _mcap_is_complete(mcap)
+    if wrong:
+        if wrong.startswith("not an MCAP") or wrong.startswith("cannot read"):
+            raise BagError(mcap, wrong)
+        problems.append(BagDamagedError(mcap, wrong, f"messages before the damage are readable with recover=True; "
+                                        f"`sls-uq bag repair {path}` rebuilds a proper bag"))
+    custom = {}
+    if metadata is not None:
+        custom = {str(k): str(v) for k, v in (metadata.get("custom_data") or {}).items()}
+    else:
+        custom = read_record(mcap)
+    bag = Bag(path=path, mcap_path=mcap, metadata=metadata, custom_data=custom, problems=problems)
+    if check_version:
+        _check_versions(bag)
+    if problems and not recover:
+        raise problems[0]
+    return bag
+
+
+def _check_versions(bag: Bag):
+    where = bag.path / "metadata.yaml" if bag.metadata is not None else bag.mcap_path
+    fmt = bag.custom_data.get("sls_uq_bag_format")
+    if fmt is not None and fmt != BAG_FORMAT:
+        raise BagError(where, f"bag format {fmt} is not supported (this software reads format {BAG_FORMAT})")
+    version = bag.custom_data.get("scenario_version")
+    if version is not None:
+        from ..scenario import SCENARIO_FORMAT_VERSION
+        if str(version) != str(SCENARIO_FORMAT_VERSION):
+            raise BagError(where, f"the stored scenario has scenario_version {version}; this software reads "
+                           f"scenario_version {SCENARIO_FORMAT_VERSION}")
+
+
+# --- reading --------------------------------------------------------------------------------------
+def records(bag: Bag, *, recover: bool):
+    """Yield (schema, channel, mcap Message) in file order. On damage: stop (recover) or raise."""
+    from mcap.records import Channel, Footer, Message, Schema
+    from mcap.stream_reader import StreamReader
+    schemas, channels = {}, {}
+    f = open(bag.mcap_path, "rb")
+    try:
+        reader = StreamReader(f, validate_crcs=True)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        raise ValueError(f"message for unknown channel {rec.channel_id}")
+                    yield schemas.get(ch.schema_id), ch, rec
+                elif isinstance(rec, Footer):
+                    return
+        except GeneratorExit:
+            raise
+        except Exception as exc:  # EndOfFile, McapError, CRC, zstd, struct errors: the file ends or is corrupt
+            offset = f.tell()
+            at_end = type(exc).__name__ == "EndOfFile" or offset >= os.fstat(f.fileno()).st_size
+            kind = (f"ends at byte {offset} before its footer (truncated: last record incomplete)" if at_end
+                    else f"is corrupt near byte {offset} ({type(exc).__name__}: {exc})")
+            err = BagDamagedError(bag.mcap_path, f"{bag.mcap_path.name} {kind}; messages before it were read",
+                                  f"`sls-uq bag repair {bag.path}` keeps what is readable")
+            if recover:
+                if not any(str(p) == str(err) for p in bag.problems):
+                    bag.problems.append(err)
+                warnings.warn(str(err), stacklevel=3)
+                return
+            raise err from exc
+    finally:
+        f.close()
+
+
+def iter_raw(bag, topics: Iterable[str] | None = None, *, recover: bool | None = None) -> Iterator[RawMessage]:
+    """(topic, msgtype, log_time_ns, cdr bytes) for every readable message, in file order.
+
+    ``bag`` is a path or a :class:`Bag`. ``recover`` (default: True if the Bag was opened with
+    problems) stops silently at damage instead of raising :class:`BagDamagedError`."""
+    if not isinstance(bag, Bag):
+        bag = open_bag(bag, recover=bool(recover))
+    if recover is None:
+        recover = not bag.complete
+    wanted = set(topics) if topics is not None else None
+    for schema, ch, rec in records(bag, recover=recover):
+        if wanted is not None and ch.topic not in wanted:
+            continue
+        yield RawMessage(ch.topic, schema.name if schema else "", rec.log_time, bytes(rec.data))
+
+
+def read_messages(bag, topics: Iterable[str] | None = None, *,
+                  recover: bool | None = None) -> Iterator[Message]:
+    """(topic, msgtype, log_time_ns, message) with messages deserialised by rosbags' Jazzy
+    typestore (dataclasses, e.g. ``msg.header.stamp.sec``, ``msg.effort``); see :func:`iter_raw`."""
+    if not isinstance(bag, Bag):
+        bag = open_bag(bag, recover=bool(recover))
+    store = typestore()
+    known = set()
+    for raw in iter_raw(bag, topics, recover=recover):
+        if raw.msgtype not in known:
+            ensure_type(store, bag, raw.msgtype)
+            known.add(raw.msgtype)
+        yield Message(raw.topic, raw.msgtype, raw.log_time_ns, deserialize(raw.data, raw.msgtype, store))
+
+
+def deserialize(data: bytes, msgtype: str, store=None):
+    """CDR bytes -> rosbags message. Like ``Typestore.deserialize_cdr`` but tolerant of trailing
+    bytes after the message (rclpy's serialize_message can leave some; rclpy and mcap_ros2 ignore them)."""
+    from rosbags.serde import SerdeError
+    store = store or typestore()
+    if len(data) < 4 or bytes(data[:2]) not in (b"\x00\x00", b"\x00\x01"):
+        raise SerdeError(f"invalid or unsupported CDR encapsulation for {msgtype!r}")
+    msgdef = store.get_msgdef(msgtype)
+    func = msgdef.deserialize_cdr_le if data[1] else msgdef.deserialize_cdr_be
+    try:
+        message, _pos = func(memoryview(data)[4:], 0, msgdef.cls, store)
+    except Exception as exc:
+        raise SerdeError(f"could not deserialize {msgtype!r}: {exc}") from exc
+    return message
+
+
+def ensure_type(store, bag: Bag, msgtype: str):
+    if msgtype in store.fielddefs:
+        return
+    from mcap.records import Schema
+    from mcap.stream_reader import StreamReader
+    from rosbags.typesys import get_types_from_msg
+    with open(bag.mcap_path, "rb") as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Schema) and rec.name == msgtype:
+                    store.register(_types_from_msgdef(rec.data.decode(), msgtype, get_types_from_msg))
+                    return
+        except Exception:
+            pass
+    raise BagError(bag.mcap_path, f"message type {msgtype} is unknown and its definition is not in the bag")
+
+
+def _types_from_msgdef(text: str, msgtype: str, get_types_from_msg) -> dict:
+    """Types of a ros2msg schema (main definition + '=====\\nMSG: pkg/Name' dependencies)."""
+    types = {}
+    parts = text.split("=" * 80 + "\n")
+    types.update(get_types_from_msg(parts[0], msgtype))
+    for part in parts[1:]:
+        head, _, body = part.partition("\n")
+        if head.startswith("MSG: "):
+            name = head[5:].strip()
+            if "/msg/" not in name:
+                name = name.replace("/", "/msg/")
+            types.update(get_types_from_msg(body, name))
+    return types
+
+
+def channel_qos(channel) -> list:
+    """The offered QoS profiles (metadata v9 dicts) stored with an MCAP channel of a rosbag2 bag."""
+    qos = channel.metadata.get("offered_qos_profiles", "")
+    return (yaml.safe_load(qos) if qos else []) or []
+
+
+def scan_topics(bag: Bag) -> tuple[list[TopicInfo], int | None, int | None]:
+    """Topics counted by reading what is readable, and the first and last log time (ns; None if none)."""
+    counts: dict[str, TopicInfo] = {}
+    start = end = None
+    for schema, ch, rec in records(bag, recover=True):
+        t = counts.get(ch.topic)
+        if t is None:
+            t = counts[ch.topic] = TopicInfo(ch.topic, schema.name if schema else "", 0, channel_qos(ch),
+                                             ch.message_encoding)
+        t.count += 1
+        start = rec.log_time if start is None else min(start, rec.log_time)
+        end = rec.log_time if end is None else max(end, rec.log_time)
+    return list(counts.values()), start, end

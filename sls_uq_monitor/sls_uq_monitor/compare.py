@@ -27,9 +27,6 @@ import sys
 import time
 from pathlib import Path
 
-POWER_TOPIC = "/sls/laser/power"
-MEASURED_TOPIC = "/sls/controller/measured_temperature"
-UQ_TOPICS = ("/sls/uq/error", "/sls/uq/power", "/sls/uq/status")
 QUICK = {"repeats": 3, "truth_samples": 200_000}
 FULL_TRUTH_SAMPLES = 1_000_000
 STATS_MC_MAX = 200_000          # MC runs used for the per-iteration statistics panels
@@ -60,55 +57,24 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 # --- reading the bag -----------------------------------------------------------------------------------
-def _stamp_s(msg) -> float:
-    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-
-
 def load_bag(path):
-    """(bag, scenario, live dict) or CompareError naming what is missing."""
-    from .bag import BagError, open_bag, read_messages
-    from .scenario import parse_scenario
+    """(run, live dict) from the bag's tick-joined view, or CompareError naming what is missing. The
+    live power and error are those of the closed loop's ticks (both a power and a measured
+    temperature recorded), up to the last such tick."""
+    import numpy as np
+
+    from .bag import BagError, open_run
 
     try:
-        bag = open_bag(path)
+        run = open_run(path)
     except BagError as exc:
         raise CompareError(str(exc)) from exc
-    if not bag.scenario_yaml:
-        raise CompareError(f"{bag.path}: the bag stores no scenario (custom_data 'scenario_yaml' is missing); "
-                           "record it with `sls-uq run` or the project's recorder")
-    try:
-        scenario = parse_scenario(bag.scenario_yaml, default_name=bag.custom_data.get("scenario", "custom"))
-    except (ValueError, TypeError, KeyError) as exc:
-        raise CompareError(f"{bag.path}: the stored scenario is invalid: {exc}") from exc
-    topics = {t.name: t for t in bag.topics()}
-    missing = [t for t in (POWER_TOPIC, MEASURED_TOPIC) if t not in topics or topics[t].count == 0]
-    if missing:
-        raise CompareError(f"{bag.path}: the bag has no messages on {', '.join(missing)} "
-                           f"(needed for the live run; topics present: {', '.join(sorted(topics)) or 'none'})")
-    rate = scenario.control_rate_hz
-    power, measured = {}, {}
-    uq_msgs = {t: [] for t in UQ_TOPICS if t in topics}
-    for m in read_messages(bag, [POWER_TOPIC, MEASURED_TOPIC, *uq_msgs]):
-        if m.topic == POWER_TOPIC:
-            if len(m.msg.effort):
-                power[int(round(_stamp_s(m.msg) * rate))] = float(m.msg.effort[0])
-        elif m.topic == MEASURED_TOPIC:
-            measured[int(round(_stamp_s(m.msg) * rate))] = float(m.msg.temperature)
-        else:
-            uq_msgs[m.topic].append(m.msg)
-    ticks = sorted(set(power) & set(measured))
-    if not ticks:
-        raise CompareError(f"{bag.path}: no tick has both a power and a measured temperature")
-    n = min(ticks[-1] + 1, scenario.iterations)
-    import numpy as np
-    live_power = np.full(n, np.nan)
-    live_error = np.full(n, np.nan)
-    for k in ticks:
-        if k < n:
-            live_power[k] = power[k]
-            live_error[k] = scenario.pid.setpoint - measured[k]
-    return bag, scenario, {"ticks": len(ticks), "iterations": n, "power": live_power, "error": live_error,
-                           "uq": uq_msgs, "topics": sorted(topics)}
+    ticks = run.ticks
+    n = min(int(ticks[-1]) + 1, run.n_ticks)
+    loop = np.zeros(n, dtype=bool)
+    loop[ticks[ticks < n]] = True
+    return run, {"ticks": len(ticks), "iterations": n, "power": np.where(loop, run.power[:n], np.nan),
+                 "error": np.where(loop, run.error[:n], np.nan), "topics": sorted(run.topics)}
 
 
 def monitor_options(scenario) -> dict:
@@ -125,28 +91,6 @@ def monitor_options(scenario) -> dict:
     if "tolerance" in p and opts["method"] == "exact":
         opts["tolerance"] = float(p["tolerance"])
     return opts
-
-
-def decode_uq(msgs) -> dict:
-    """Recorded monitor messages (std_msgs/Float64MultiArray, layout documented in monitor_node:
-    ``layout.dim[0].label = "sls_uq_dist_v1:<names>"`` or ``"sls_uq_status_v1:<names>"``) ->
-    {tick: {name: value}}. Messages with another layout are skipped (counted in '_skipped')."""
-    out, skipped = {}, 0
-    for msg in msgs:
-        dims = getattr(getattr(msg, "layout", None), "dim", None) or []
-        label = dims[0].label if dims else ""
-        kind, _, names = label.partition(":")
-        if kind not in ("sls_uq_dist_v1", "sls_uq_status_v1") or not names:
-            skipped += 1
-            continue
-        rec = dict(zip(names.split(","), (float(v) for v in msg.data)))
-        if "tick" not in rec:
-            skipped += 1
-            continue
-        out[int(round(rec["tick"]))] = rec
-    if skipped:
-        out["_skipped"] = skipped
-    return out
 
 
 # --- offline comparison ------------------------------------------------------------------------------
@@ -197,7 +141,8 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
 
     t_start = time.perf_counter()
     phases = {}
-    bag, scenario, live = load_bag(bag_path)
+    run, live = load_bag(bag_path)
+    bag, scenario = run.bag, run.scenario
     repeats = repeats or (QUICK["repeats"] if quick else 30)
     truth_samples = truth_samples or (QUICK["truth_samples"] if quick else FULL_TRUTH_SAMPLES)
     sizes = tuple(sizes or table1.SIZES)
@@ -239,9 +184,9 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
            "power": coverage(offline.power[:m_live], live["power"][:m_live])}
 
     # recorded monitor outputs
-    monitor = {"present": bool(live["uq"]), "topics": sorted(live["uq"])}
-    if live["uq"]:
-        monitor.update(_compare_monitor(live["uq"], offline, scenario))
+    monitor = {"present": bool(run.uq), "topics": sorted(run.uq)}
+    if run.uq:
+        monitor.update(_compare_monitor(run, offline, scenario))
 
     # Table 1
     t0 = time.perf_counter()
@@ -326,7 +271,7 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
     return report
 
 
-def _compare_monitor(uq, offline, scenario) -> dict:
+def _compare_monitor(run, offline, scenario) -> dict:
     """Recorded monitor distributions vs their offline reproduction: per tick |d mean|, |d std| and
     the largest quantile difference over the published levels; the status' live PIT and flags."""
     import numpy as np
@@ -334,11 +279,11 @@ def _compare_monitor(uq, offline, scenario) -> dict:
     res = {}
     n = len(offline.error)
     for topic, name, results in (("/sls/uq/error", "error", offline.error), ("/sls/uq/power", "power", offline.power)):
-        msgs = uq.get(topic)
-        if not msgs:
+        count = run.counts.get(topic)
+        if not count or not count.messages:
             continue
-        recs = decode_uq(msgs)
-        skipped = recs.pop("_skipped", 0)
+        recs = run.uq[topic]
+        skipped = count.undecodable
         dm, ds, dq, trunc = [], [], [], []
         for k, rec in sorted(recs.items()):
             if not 0 <= k < n:
@@ -352,20 +297,20 @@ def _compare_monitor(uq, offline, scenario) -> dict:
                 off = np.atleast_1d(d.quantile(lv))
                 dq.append(float(np.max(np.abs(np.array([qs[x] for x in lv]) - off))))
             trunc.append(rec.get("truncation_bound", math.nan))
-        res[name] = {"messages": len(msgs), "ticks_matched": len(dm), "undecoded": skipped,
+        res[name] = {"messages": count.messages, "ticks_matched": len(dm), "undecoded": skipped,
                      "max_abs_mean_diff": _nanmax(dm), "max_abs_std_diff": _nanmax(ds),
                      "max_abs_quantile_diff": _nanmax(dq), "max_truncation_bound": _nanmax(trunc),
                      "decoded": bool(dm)}
-    if uq.get("/sls/uq/status"):
-        recs = decode_uq(uq["/sls/uq/status"])
-        recs.pop("_skipped", None)
+    status = run.counts.get("/sls/uq/status")
+    if status and status.messages:
+        recs = run.uq["/sls/uq/status"]
         pit_e = [r["live_error_cdf"] for r in recs.values() if r.get("live_error_cdf", -1) >= 0]
         pit_p = [r["live_power_cdf"] for r in recs.values() if r.get("live_power_cdf", -1) >= 0]
         flags = 0
         for r in recs.values():
             flags |= int(r.get("flags", 0))
         lat = [r["latency_ms"] for r in recs.values() if "latency_ms" in r]
-        res["status"] = {"messages": len(uq["/sls/uq/status"]), "ticks": len(recs), "flags_seen": flags,
+        res["status"] = {"messages": status.messages, "ticks": len(recs), "flags_seen": flags,
                          "live_error_pit_mean": float(np.mean(pit_e)) if pit_e else None,
                          "live_power_pit_mean": float(np.mean(pit_p)) if pit_p else None,
                          "live_error_inside_90": float(np.mean([(0.05 <= u <= 0.95) for u in pit_e])) if pit_e else None,

@@ -77,20 +77,20 @@ TYPES = {POWER_TOPIC: "sensor_msgs/msg/JointState", MEASURED_TOPIC: "sensor_msgs
          IMAGE_TOPIC: "sensor_msgs/msg/Image", "/sls/uq/error": "std_msgs/msg/Float64MultiArray"}
 
 
-def _stamp(m, k):
-    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(k * 1e9 / RATE), 10**9)
+def _stamp(m, k, rate=RATE):
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(round(k * 1e9 / rate), 10**9)
 
 
-def _power(k, value=None, effort=True):
+def _power(k, value=None, effort=True, rate=RATE):
     m = JointState()
-    _stamp(m, k)
+    _stamp(m, k, rate)
     m.name, m.effort = ["laser"], ([0.01 * k if value is None else value] if effort else [])
     return serialize_message(m)
 
 
-def _measured(k):
+def _measured(k, rate=RATE):
     m = Temperature()
-    _stamp(m, k)
+    _stamp(m, k, rate)
     m.temperature = 160.0 + k
     return serialize_message(m)
 
@@ -110,8 +110,8 @@ def _uq(k, mean, label="sls_uq_dist_v1:tick,stamp_sec,stamp_nanosec,mean"):
     return serialize_message(m)
 
 
-def _write(path, msgs, scenario=True):
-    custom = bags.provenance(GAUSSIAN_YAML.read_text())
+def _write(path, msgs, scenario=True, **params):
+    custom = bags.provenance(GAUSSIAN_YAML.read_text(), **{f"param.{k}": v for k, v in params.items()})
     if not scenario:
         del custom["scenario_yaml"]
     topics = {t: TYPES[t] for t, _ in msgs}
@@ -175,3 +175,14 @@ def test_decode_uq_is_the_single_decoder():
     assert bags.decode_uq(msg) is None
     msg.layout.dim = []
     assert bags.decode_uq(msg) is None
+
+
+def test_ticks_follow_the_recorded_control_rate(tmp_path):
+    """A graph started with `-p control_rate_hz:=64 -p iterations:=6` over the 4 Hz scenario file:
+    the recorder stores those in custom_data ('param.*') and the view joins at 64 Hz."""
+    msgs = [(t, f(k, rate=64.0)) for k in range(8) for t, f in ((POWER_TOPIC, _power), (MEASURED_TOPIC, _measured))]
+    run = bags.open_run(_write(tmp_path / "fast", msgs, control_rate_hz=64.0, iterations=6))
+    assert run.rate_hz == run.scenario.control_rate_hz == 64.0 and run.scenario.iterations == 6
+    assert run.counts[POWER_TOPIC].ticks == 8 and run.counts[POWER_TOPIC].duplicates == 0
+    assert list(run.ticks) == list(range(8)) and run.n_ticks == 6          # the arrays stop at iterations
+    assert np.array_equal(run.power, 0.01 * np.arange(6))

@@ -1,8 +1,10 @@
 """One tick-joined view of a recorded run: ``open_run(path) -> RecordedRun``.
 
 Every per-tick message of the graph is joined to its control tick ``k = round(stamp * control
-rate)`` (stamp = the message's header stamp in s, rate = the stored scenario's ``control_rate_hz``);
-the monitor's ``/sls/uq/*`` messages carry their tick in their ``tick`` field. The view gives, per
+rate)`` (stamp = the message's header stamp in s); the monitor's ``/sls/uq/*`` messages carry their
+tick in their ``tick`` field. ``scenario`` is the stored scenario YAML with the shared parameters
+the recorder stored as it ran (``param.control_rate_hz``, ``param.iterations``) where they differ
+(a graph started with ``-p control_rate_hz:=64`` over a 4 Hz file). The view gives, per
 tick k = 0 … n_ticks - 1 (NaN where a tick has no message):
 
 * ``power`` (W, /sls/laser/power ``effort[0]``), ``measured`` (°C, the controller's measured
@@ -25,6 +27,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import yaml
 
 from .errors import BagError
 from .reader import deserialize, ensure_type, iter_raw, open_bag, typestore
@@ -36,6 +39,7 @@ IMAGE_TOPIC = "/sls/camera/image"
 UQ_TOPICS = ("/sls/uq/error", "/sls/uq/power", "/sls/uq/status")
 LOOP_TOPICS = (POWER_TOPIC, MEASURED_TOPIC)
 UQ_LAYOUTS = ("sls_uq_dist_v1", "sls_uq_status_v1")
+RECORDED_SHARED = ("control_rate_hz", "iterations")    # custom_data 'param.<name>' the view applies
 
 
 class RunError(BagError):
@@ -234,6 +238,17 @@ def open_run(path, *, require=LOOP_TOPICS, frames: bool = False, recover: bool =
                        "record it with `sls-uq run` or the project's recorder")
     try:
         scenario = parse_scenario(bag.scenario_yaml, default_name=bag.custom_data.get("scenario", "custom"))
-    except (ValueError, TypeError, KeyError) as exc:
+        scenario = _as_recorded(scenario, bag.custom_data)
+    except (ValueError, TypeError, KeyError, yaml.YAMLError) as exc:
         raise RunError(bag.path, f"the stored scenario is invalid: {exc}") from exc
     return RecordedRun(bag, scenario, tuple(require), frames)
+
+
+def _as_recorded(scenario, custom_data: dict):
+    """``scenario`` with the recorded shared parameters (custom_data ``param.*``) where they differ."""
+    changes = {}
+    for key in RECORDED_SHARED:
+        text = custom_data.get(f"param.{key}")
+        if text is not None and yaml.safe_load(text) != getattr(scenario, key):
+            changes[key] = yaml.safe_load(text)
+    return scenario.with_overrides(**changes) if changes else scenario

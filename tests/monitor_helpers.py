@@ -10,7 +10,8 @@ from sls_pid_controller.controller_node import PidControllerNode
 from sls_thermal_plant.camera_node import ThermalCameraNode
 from sls_thermal_plant.node_common import command_qos
 from sls_thermal_plant.plant_node import ThermalPlantNode
-from sls_uq_monitor.monitor_node import UqMonitorNode, decode
+from sls_uq_monitor.bag import decode_uq
+from sls_uq_monitor.monitor_node import UqMonitorNode
 
 
 class UqProbe(Node):
@@ -27,7 +28,7 @@ class UqProbe(Node):
     def _cb(self, store):
         def f(msg):
             self.raw.append(list(msg.data))
-            store.append(decode(msg))
+            store.append(decode_uq(msg))
         return f
 
     def monitor_statuses(self):

@@ -214,10 +214,9 @@ def test_replayed_frames_reproduce_the_recorded_power_exactly(recorded):
     from sls_uq_monitor import replay
 
     bag, _, _, _ = recorded
-    recorded_power = {}
-    for m in bags.read_messages(bag, ["/sls/laser/power"]):
-        s = m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
-        assert recorded_power.setdefault(s, float(m.msg.effort[0])) == float(m.msg.effort[0])
+    run = bags.open_run(bag)
+    assert run.counts["/sls/laser/power"].conflicting == 0        # a re-sent tick got the same answer
+    recorded_power = {k: float(run.power[k]) for k in range(run.n_ticks)}
     args = ["--ros-args", "--params-file", str(GAUSSIAN_YAML)]
     controller = PidControllerNode(cli_args=args, parameter_overrides=[
         Parameter("iterations", value=TICKS), Parameter("control_rate_hz", value=RATE)])
@@ -238,4 +237,4 @@ def test_replayed_frames_reproduce_the_recorded_power_exactly(recorded):
             n.destroy_node()
     assert stats["published"]["/sls/camera/image"] >= TICKS and "/sls/laser/power" not in stats["published"]
     assert len(live) == len(recorded_power) == TICKS
-    assert live == recorded_power                                 # same stamps, same floats, exactly
+    assert {run.tick_of(s): p for s, p in live.items()} == recorded_power   # same ticks, same floats, exactly

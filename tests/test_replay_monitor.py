@@ -21,7 +21,7 @@ from helpers import REPO, ros2_run, spin_until
 from sls_thermal_plant.node_common import command_qos, stamp_to_ns
 from sls_uq_monitor import bag as bags
 from sls_uq_monitor import replay
-from sls_uq_monitor import monitor_node as mn
+from sls_uq_monitor.bag.run import UQ_TOPICS
 
 TICKS = 120
 
@@ -36,21 +36,11 @@ def recorded_run(tmp_path_factory):
     return bag
 
 
-def _recorded(bag, topic):
-    out = {}
-    for m in bags.read_messages(bag, [topic]):
-        if topic == "/sls/laser/power":
-            out[m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec] = float(m.msg.effort[0])
-        else:
-            data = np.asarray(m.msg.data, dtype=float)
-            out[int(data[0])] = data
-    return out
-
-
 def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, tmp_path):
     bag = recorded_run
     params = tmp_path / "scenario.yaml"
-    params.write_text(bags.open_bag(bag).scenario_yaml)
+    run = bags.open_run(bag)
+    params.write_text(run.bag.scenario_yaml)
     args = ["--ros-args", "--params-file", str(params)]
     nodes = [ros2_run("sls_pid_controller", "pid_controller", *args, stdout=subprocess.DEVNULL,
                       stderr=subprocess.DEVNULL),
@@ -60,10 +50,12 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
     probe.create_subscription(JointState, "/sls/laser/power",
                               lambda m: live["power"].setdefault(stamp_to_ns(m.header.stamp), m.effort[0]),
                               command_qos())
-    for topic in ("/sls/uq/error", "/sls/uq/power", "/sls/uq/status"):
-        probe.create_subscription(Float64MultiArray, topic,
-                                  lambda m, t=topic: live[t].setdefault(int(m.data[0]), np.asarray(m.data)),
-                                  command_qos())
+
+    def on_uq(msg, topic):
+        rec = bags.decode_uq(msg)
+        live[topic].setdefault(int(rec["tick"]), rec)
+    for topic in UQ_TOPICS:
+        probe.create_subscription(Float64MultiArray, topic, lambda m, t=topic: on_uq(m, t), command_qos())
     ex = SingleThreadedExecutor()
     ex.add_node(probe)
     try:
@@ -85,13 +77,14 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
                 os.killpg(proc.pid, signal.SIGKILL)
         ex.remove_node(probe)
         probe.destroy_node()
-    assert live["power"] == _recorded(bag, "/sls/laser/power")  # same stamps, same floats
-    latency = mn.STATUS_FIELDS.index("latency_ms")
-    for topic in ("/sls/uq/error", "/sls/uq/power", "/sls/uq/status"):
-        rec = _recorded(bag, topic)
+    power = {run.tick_of(s): p for s, p in live["power"].items()}
+    assert run.n_ticks == TICKS and sorted(power) == list(range(TICKS))
+    assert np.array_equal([power[k] for k in range(TICKS)], run.power)   # same ticks, same floats
+    for topic in UQ_TOPICS:
+        rec = run.uq[topic]
         assert sorted(rec) == sorted(live[topic]) == list(range(TICKS))
         for k in range(TICKS):
-            a, b = rec[k], live[topic][k]
+            a, b = dict(rec[k]), dict(live[topic][k])
             if topic == "/sls/uq/status":  # the compute latency is the only wall-clock field
-                a, b = np.delete(a, latency), np.delete(b, latency)
-            assert np.array_equal(a, b), (topic, k)
+                del a["latency_ms"], b["latency_ms"]
+            assert a == b, (topic, k)

@@ -11,6 +11,7 @@ import pytest
 from helpers import GAUSSIAN_YAML, REPO
 from sls_uq_monitor import compare
 from sls_uq_monitor.analysis import propagate
+from sls_uq_monitor.bag import open_run
 
 TICKS = 150
 
@@ -33,11 +34,12 @@ def noisy_pixel_bag(tmp_path_factory):
 
 
 def test_offline_reproduction_matches_the_recorded_monitor(noisy_pixel_bag):
-    _, scenario, live = compare.load_bag(noisy_pixel_bag)
+    run = open_run(noisy_pixel_bag)
+    scenario = run.scenario
     assert scenario.camera.pixel_noise_std == 0.2 and scenario.camera.quantization == 0.1
     assert len(scenario.measurement_error_terms()) == 3
     offline = propagate(scenario, **compare.monitor_options(scenario))
-    res = compare._compare_monitor(live["uq"], offline, scenario)
+    res = compare._compare_monitor(run, offline, scenario)
     for name in ("error", "power"):
         r = res[name]
         assert r["ticks_matched"] == TICKS

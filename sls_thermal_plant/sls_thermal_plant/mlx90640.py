@@ -6,68 +6,71 @@ documentation shipped with the reference data (``mlx90640-driver.pdf``, sections
 ``MLX90640_CalculateTo``, 3.5.1 ``MLX90640_BadPixelsCorrection``) describes the API and the data
 layout (832 EEPROM words from 0x2400; 834 frame words: 768 pixels from RAM 0x0400, 64 auxiliary
 words from 0x0700, control register 1 (0x800D), subpage number; emissivity; reflected temperature
-Tr = Ta - 8 degC in open air). That document does NOT contain the formulas: they are those of the
-MLX90640 datasheet, chapter 11 "Calculation" (11.1 "Restoring calibration data from EEPROM",
-11.2 "Temperature calculation"), implemented here from that description. The section names below
-are the datasheet's.
+Tr = Ta - 8 degC in open air). That document does NOT contain the formulas (its README says it
+does): they are those of the MLX90640 datasheet, chapter "Calculation" ("Restoring calibration
+data from EEPROM", "Temperature calculation"), implemented here from that description; the step
+names below are the datasheet's (its section numbering differs between revisions, so none is
+given). The manufacturer's C library was not used.
 
 Units: voltages in V, temperatures in degC (Kelvin internally where the datasheet uses
 (T + 273.15)^4), raw words as ADC counts (uint16, two's complement where signed).
 
-Parameters (11.1, :func:`extract_parameters`, all constants)
-    11.1.1 Vdd sensor:  kVdd = signed(EE[0x2433] >> 8) * 2^5,
-                        vdd25 = ((EE[0x2433] & 0xFF) - 256) * 2^5 - 2^13
-    11.1.2 Ta sensor:   KvPTAT = signed6(EE[0x2432] >> 10) / 2^12,
-                        KtPTAT = signed10(EE[0x2432] & 0x3FF) / 2^3,
-                        vPTAT25 = signed(EE[0x2431]), alphaPTAT = (EE[0x2410] >> 12) / 2^2 + 8
-    11.1.3 Offset:      offset = offsetAverage(0x2411) + OCCrow * 2^occScaleRow
-                        + OCCcolumn * 2^occScaleColumn + signed6(EE[pix] >> 10) * 2^occScaleRemnant
-    11.1.4 Sensitivity: alpha = (alphaRef(0x2421) + ACCrow * 2^accScaleRow + ACCcolumn * 2^accScaleColumn
-                        + signed6(EE[pix] >> 4 & 0x3F) * 2^accScaleRemnant) / 2^(alphaScale + 30)
-    11.1.5 Kv:          kv = KvRC(0x2434, by row/column parity) / 2^KvScale(0x2438)
-    11.1.6 Kta:         kta = (KtaRC(0x2436/0x2437) + signed3(EE[pix] >> 1 & 7) * 2^KtaScale2)
-                        / 2^(KtaScale1 + 8)
-    11.1.7 GAIN (0x2430), 11.1.8 KsTa (0x243C high byte / 2^13), 11.1.9 corner temperatures CT
-    and KsTo of the 4 ranges (0x243D..0x243F), 11.1.10 compensation pixel (CP) alpha/offset,
-    Kv/Kta (0x2439..0x243B), 11.1.11 TGC (0x243C low byte / 2^5), 11.1.12 resolution control
+Parameters ("Restoring calibration data from EEPROM", :func:`extract_parameters`; constants)
+    Vdd sensor:   kVdd = signed8(EE[0x2433] >> 8) * 2^5, vdd25 = ((EE[0x2433] & 0xFF) - 256) * 2^5 - 2^13
+    Ta sensor:    KvPTAT = signed6(EE[0x2432] >> 10) / 2^12, KtPTAT = signed10(EE[0x2432] & 0x3FF) / 2^3,
+                  vPTAT25 = signed16(EE[0x2431]), alphaPTAT = (EE[0x2410] >> 12) / 2^2 + 8
+    Offset:       offset = offsetAverage(0x2411) + OCCrow(0x2412..) 2^occScaleRow
+                  + OCCcolumn(0x2418..) 2^occScaleColumn + signed6(EE[pix] >> 10) 2^occScaleRemnant
+    Sensitivity:  alpha = (alphaRef(0x2421) + ACCrow(0x2422..) 2^accScaleRow + ACCcolumn(0x2428..)
+                  2^accScaleColumn + signed6((EE[pix] >> 4) & 0x3F) 2^accScaleRemnant) / 2^(alphaScale + 30)
+    Kv:           kv = KvRC(0x2434, by row/column parity) / 2^KvScale (0x2438 bits 8..11)
+    Kta:          kta = (KtaRC(0x2436/0x2437, by parity) + signed3((EE[pix] >> 1) & 7) 2^KtaScale2)
+                  / 2^(KtaScale1 + 8)
+    GAIN (0x2430), KsTa (0x243C high byte / 2^13), corner temperatures CT and KsTo of the 4
+    ranges (0x243D..0x243F; CT1 = -40, CT2 = 0 degC), compensation pixel (CP) alpha/offset of both
+    subpages and its Kv/Kta (0x2439..0x243B), TGC (0x243C low byte / 2^5), resolution control
     (0x2438 bits 12..13), chess/interleave constants ilChessC (0x2435) and the calibration
     pattern (0x240A bit 11: 0 = calibrated in chess pattern).
-    Pixel words 0x2440..0x273F: 0x0000 = broken pixel, bit 0 set = outlier (datasheet table 10
-    notes 1..3). Checked: at most 4 broken + outlier pixels, no two of them adjacent (the 8 grid
+    Pixel words 0x2440..0x273F: 0x0000 = broken pixel, bit 0 set = outlier (datasheet EEPROM map
+    notes). Checked: at most 4 broken + outlier pixels, no two of them adjacent (the 8 grid
     neighbours), device-select bit 6 of 0x240A clear (the EEPROM is a MLX90640's), every
     parameter that is a divisor or must be positive (kVdd, KtPTAT, GAIN, alpha, CP alpha, the
-    alpha of every range) is so, CT2 < CT3 < CT4. A violation raises :class:`Mlx90640Error`
-    naming the EEPROM address.
+    alpha correction of every range) is so, CT2 < CT3 < CT4. A violation raises
+    :class:`Mlx90640Error` naming the EEPROM address and the problem.
 
-Conversion of one subpage frame (11.2, :func:`pixel_temperature` / :func:`object_temperatures`)
-    11.2.1 resolution correction  resolutionCorr = 2^resolutionEE / 2^resolutionRAM,
-           resolutionRAM = control register bits 10..11 (frame word 832)
-    11.2.2.1 supply voltage       Vdd = (resolutionCorr * VDDpix(0x072A) - vdd25) / kVdd + 3.3
-    11.2.2.2 ambient temperature  VPTATart = VPTAT(0x0720) / (VPTAT * alphaPTAT + VBE(0x0700)) * 2^18,
-                                  Ta = (VPTATart / (1 + KvPTAT (Vdd - 3.3)) - vPTAT25) / KtPTAT + 25
-    11.2.2.3 gain compensation    Kgain = GAIN / gain(0x070A); pix_gain = pixel * Kgain
-    11.2.2.5 offset, Ta, Vdd compensation
-                                  pix_os = pix_gain - offset (1 + kta (Ta - 25)) (1 + kv (Vdd - 3.3))
-             (interleaved frames of a chess-calibrated device, or the reverse: + ilChessC3 (2 il - 1)
-              - ilChessC2 * conversionPattern, and ilChessC1 added to the subpage-1 CP offset)
-    11.2.2.6 CP: pix_os_cp_spX = CP(0x0708 / 0x0728) * Kgain - offCP_spX (1 + KtaCP (Ta - 25))
-                                 (1 + KvCP (Vdd - 3.3))
-    11.2.2.5.4 emissivity         V_IR = pix_os / emissivity
-    11.2.2.7 gradient (TGC)       V_IR -= TGC * pix_os_cp_sp(subpage)
-    11.2.2.8 normalising to sensitivity
-                                  alpha_comp = (alpha - TGC alphaCP_sp(subpage)) (1 + KsTa (Ta - 25))
-    11.2.2.9 To                   Ta_r = Tr_K^4 - (Tr_K^4 - Ta_K^4) / emissivity,
-                                  Sx = KsTo2 (alpha_comp^3 V_IR + alpha_comp^4 Ta_r)^(1/4),
-                                  To = (V_IR / (alpha_comp (1 - KsTo2 * 273.15) + Sx) + Ta_r)^(1/4) - 273.15
-             extended ranges      To = (V_IR / (alpha_comp * g(To)) + Ta_r)^(1/4) - 273.15, with
-                                  g(T) = alphaCorrR_x (1 + KsTo_x (T - CT_x)) in the range x of T.
-                                  g is continuous and piecewise linear in T; it is written with
-                                  np.minimum / np.maximum (no branch on T), so the same code runs on
-                                  floats, numpy arrays and the project's uncertain values. This
-                                  step is applied to every pixel (also in range 2, where it is one
-                                  fixed-point refinement of the closed form), as the manufacturer's
-                                  library does: with it the reference temperatures of this
-                                  device match to 2.3e-4 degC, with the closed form alone to 4.5e-3.
+Conversion of one subpage frame ("Temperature calculation"; :func:`pixel_temperature`,
+:func:`object_temperatures`)
+    resolution correction   resolutionCorr = 2^resolutionEE / 2^resolutionRAM,
+                            resolutionRAM = control register 1 bits 10..11 (frame word 832)
+    supply voltage          Vdd = (resolutionCorr * VDDpix(0x072A) - vdd25) / kVdd + 3.3   [V]
+    ambient temperature     VPTATart = VPTAT(0x0720) / (VPTAT * alphaPTAT + VBE(0x0700)) * 2^18,
+                            Ta = (VPTATart / (1 + KvPTAT (Vdd - 3.3)) - vPTAT25) / KtPTAT + 25   [degC]
+    gain compensation       Kgain = GAIN / gain(0x070A); pix_gain = pixel * Kgain
+    offset, Ta and Vdd compensation
+                            pix_os = pix_gain - offset (1 + kta (Ta - 25)) (1 + kv (Vdd - 3.3))
+                            (a frame read in the other pattern than the calibration one: + ilChessC3
+                            (2 ilPattern - 1) - ilChessC2 conversionPattern, and ilChessC1 added to
+                            the subpage-1 CP offset; NOT checked against reference data)
+    compensation pixel      pix_os_cp_spX = CP(0x0708 / 0x0728) Kgain - offCP_spX (1 + KtaCP (Ta - 25))
+                            (1 + KvCP (Vdd - 3.3))
+    emissivity compensation V_IR = pix_os / emissivity
+    gradient compensation   V_IR -= TGC pix_os_cp_sp(subpage)
+    normalising to sensitivity
+                            alpha_comp = (alpha - TGC alphaCP_sp(subpage)) (1 + KsTa (Ta - 25))
+    calculating To          Ta_r = Tr_K^4 - (Tr_K^4 - Ta_K^4) / emissivity,
+                            Sx = KsTo2 (alpha_comp^3 V_IR + alpha_comp^4 Ta_r)^(1/4),
+                            To = (V_IR / (alpha_comp (1 - KsTo2 273.15) + Sx) + Ta_r)^(1/4) - 273.15
+    extended temperature ranges
+                            To = (V_IR / (alpha_comp g(To)) + Ta_r)^(1/4) - 273.15, with
+                            g(T) = alphaCorrR_x (1 + KsTo_x (T - CT_x)) in the range x of T.
+                            g is continuous and piecewise linear in T; it is written with
+                            np.minimum / np.maximum (no branch on T), so the same code runs on
+                            floats, numpy arrays and the project's uncertain values. It is applied
+                            to every pixel, also in range 2 (0 .. CT3), where it is one fixed-point
+                            refinement of the closed form: with it this device's reference
+                            temperatures (the manufacturer's library) match to 2.3e-4 degC, with the
+                            closed form alone only to 4.5e-3 degC. Ranges 1, 3, 4 (To < 0 or > CT3)
+                            are implemented but not covered by the reference data (21..50 degC).
     Pixel pattern: row = p // 32, column = p % 32, ilPattern = row % 2, chessPattern = ilPattern
     xor column % 2; a pixel belongs to the frame's subpage in chess mode if chessPattern ==
     subpage, in interleaved mode if ilPattern == subpage. The mode comes from control register
@@ -79,14 +82,22 @@ Conversion of one subpage frame (11.2, :func:`pixel_temperature` / :func:`object
     same subpage (chess: the diagonal neighbours; interleaved: left/right in the same row), i.e. a
     fixed linear filter, so it also propagates uncertain values. The manufacturer's library may
     use a median / other neighbour set; it is not the same code. Disable with ``correct_bad=False``.
+    The reference device has no broken or outlier pixel, so this correction is tested only on
+    synthetic EEPROMs (a pixel word set to 0x0000).
 
 Two's complement of raw words on uncertain inputs: a word is decoded from its nominal value
 (the float itself, per sample for numpy arrays, the mean for an uncertain value); an uncertain word
 whose distribution reaches the wrap-around at 32767.5 (mean within 10 std) is refused.
 
-Not implemented: MLX90640_GetImage (3.4.4), the I2C/configuration functions (2, 3.1, 3.3),
-the EEPROM-side storage quantisation of the manufacturer's library (parameters here are exact
-rationals from the EEPROM fields; the library's rescaled integer copies differ by < 1e-4 relative).
+Uncertain values: the "exact" method linearises each nonlinear step with a Gaussian residual; for
+pixel 400 of the reference frame with word quantisation U(-0.5, 0.5) and emissivity U(0.93, 0.97)
+its W1 to a 10^6-sample Monte Carlo is ~1.5e-3 degC (0.7 % of the std 0.224 degC), about 9x the
+Monte Carlo noise floor; nearly all of it comes from the emissivity (1/emissivity linearised).
+Mean and std agree to ~1e-5 degC. See tests/test_mlx90640.py.
+
+Not implemented: MLX90640_GetImage (3.4.4), the I2C/configuration functions (2, 3.1, 3.3). The
+parameters are the exact values of the EEPROM fields (whatever rounding the manufacturer's library
+applies when storing them is not reproduced; the reference matches to 2.3e-4 degC regardless).
 """
 from __future__ import annotations
 
@@ -438,18 +449,32 @@ def validate_frame(frame):
     sub = _const_word(frame, _W_SUBPAGE, "subpage number")
     if sub not in (0, 1):
         raise Mlx90640Error(f"frame word {_W_SUBPAGE} (subpage number) = {sub}, must be 0 or 1")
-    if isinstance(frame, np.ndarray) and frame.dtype != object:
+    plain = isinstance(frame, np.ndarray) and frame.dtype != object
+    if not plain:
+        try:        # all entries plain numbers: one vectorised check
+            arr = np.array(frame, dtype=float)
+            plain = arr.shape == (FRAME_WORDS,)
+        except Exception:   # uncertain values / sample arrays among the words
+            plain = False
+    else:
         arr = frame.astype(float)
+    if plain:
         bad = ~np.isfinite(arr) | (arr < -0.5) | (arr > 0xFFFF + 0.5)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise Mlx90640Error(f"frame word {i} = {frame[i]!r} is outside 0..0xFFFF")
-    else:
-        for i in range(FRAME_WORDS - 2):
-            w = frame[i]
-            v = np.asarray(float(w.mean()) if _is_uncertain(w) else w, dtype=float)
-            if not np.all(np.isfinite(v)) or np.any(v < -0.5) or np.any(v > 0xFFFF + 0.5):
-                raise Mlx90640Error(f"frame word {i} = {w!r} is outside 0..0xFFFF")
+        return ctrl, sub
+    # mixed entries (numbers, sample arrays, uncertain values): the mean of an uncertain word,
+    # every sample of an array, must lie in 0..0xFFFF (within the +-0.5 of quantisation)
+    for i in range(FRAME_WORDS - 2):
+        w = frame[i]
+        if isinstance(w, (int, float, np.integer, np.floating)) and not isinstance(w, bool):
+            v = float(w)
+            if np.isfinite(v) and -0.5 <= v <= 0xFFFF + 0.5:
+                continue
+        v = np.asarray(float(w.mean()) if _is_uncertain(w) else w, dtype=float)
+        if not np.all(np.isfinite(v)) or np.any(v < -0.5) or np.any(v > 0xFFFF + 0.5):
+            raise Mlx90640Error(f"frame word {i} = {w!r} is outside 0..0xFFFF")
     return ctrl, sub
 
 
@@ -517,9 +542,11 @@ class _Aux:
         self.pix_os_cp = (_signed(cp_word) * self.kgain
                           - cp_off * (1.0 + p.cpKta * dta) * (1.0 + p.cpKv * dv))
         self.cp_alpha = p.cpAlpha[sub]
+        # 1/emissivity once: an uncertain emissivity is then linearised once, not twice
+        self.inv_em = 1.0 / emissivity
         tak4 = (self.ta + 273.15) ** 4
         trk4 = (self.tr + 273.15) ** 4
-        self.ta_r = trk4 - (trk4 - tak4) / emissivity                              # 11.2.2.9
+        self.ta_r = trk4 - (trk4 - tak4) * self.inv_em                             # 11.2.2.9
 
 
 def _g_range(params, t):
@@ -540,13 +567,13 @@ def _to_core(params, aux, raw, alpha, offset, kta, kv, il, conv):
     pix = pix - offset * (1.0 + kta * aux.dta) * (1.0 + kv * aux.dv)               # 11.2.2.5
     if aux.mode != p.calibrationModeEE:                                             # constant branch
         pix = pix + p.ilChessC[2] * (2.0 * il - 1.0) - p.ilChessC[1] * conv
-    v_ir = pix / aux.emissivity                                                     # emissivity
+    v_ir = pix * aux.inv_em                                                         # emissivity
     v_ir = v_ir - p.tgc * aux.pix_os_cp                                             # 11.2.2.7
     a = (alpha - p.tgc * aux.cp_alpha) * (1.0 + p.KsTa * aux.dta)                  # 11.2.2.8
     ks2 = p.ksTo[1]
-    sx = ks2 * np.sqrt(np.sqrt(a ** 3 * v_ir + a ** 4 * aux.ta_r))
-    to = np.sqrt(np.sqrt(v_ir / (a * (1.0 - ks2 * 273.15) + sx) + aux.ta_r)) - 273.15
-    return np.sqrt(np.sqrt(v_ir / (a * _g_range(p, to)) + aux.ta_r)) - 273.15  # extended ranges
+    sx = ks2 * (a ** 3 * v_ir + a ** 4 * aux.ta_r) ** 0.25
+    to = (v_ir / (a * (1.0 - ks2 * 273.15) + sx) + aux.ta_r) ** 0.25 - 273.15
+    return (v_ir / (a * _g_range(p, to)) + aux.ta_r) ** 0.25 - 273.15          # extended ranges
 
 
 def _pixel_consts(params, pixel):

@@ -1,0 +1,365 @@
+"""MLX90640 conversion (sls_thermal_plant.mlx90640) against one real device's data.
+
+Pure and fast (no ROS). The reference temperatures are the manufacturer's library's (emissivity
+0.95, reflected temperature Ta - 8 degC, both subpages): the library's CalculateTo fills only the
+pixels of a frame's subpage, so the image is the subpage-1 frame's pixels plus the subpage-0
+frame's pixels, each with its own frame's Ta - 8 as Tr. ``mlx.temperatures`` does the same.
+"""
+import os
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sls_thermal_plant import mlx90640 as mlx
+
+REF = mlx.REFERENCE_DIR
+
+
+@pytest.fixture(scope="module")
+def params():
+    return mlx.extract_parameters(mlx.load_eeprom())
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return mlx.load_frames()
+
+
+def frame_of(frames, sub):
+    return next(f for f in frames if f[833] == sub)
+
+
+# ---------------------------------------------------------------------------------------------
+# data files
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.skipif(not os.path.isdir(REF), reason="reference folder not on this machine")
+@pytest.mark.parametrize("name", ["eeprom", "frames", "reference"])
+def test_packaged_copies_equal_reference_files(name):
+    with open(mlx.data_path(name), "rb") as a, open(os.path.join(REF, mlx._DATA_FILES[name]), "rb") as b:
+        assert a.read() == b.read()
+
+
+def test_data_path_accepts_a_user_file(tmp_path):
+    p = tmp_path / "ee.csv"
+    p.write_text(", ".join(str(w) for w in mlx.load_eeprom()) + "\n")
+    assert np.array_equal(mlx.load_eeprom(p), mlx.load_eeprom())
+    with pytest.raises(mlx.Mlx90640Error, match="does not exist"):
+        mlx.load_eeprom(tmp_path / "missing.csv")
+
+
+def test_shipped_data_shapes(frames):
+    assert mlx.load_eeprom().shape == (832,)
+    assert [f.shape for f in frames] == [(834,), (834,)]
+    assert [int(f[833]) for f in frames] == [1, 0]
+
+
+# ---------------------------------------------------------------------------------------------
+# parameters
+# ---------------------------------------------------------------------------------------------
+
+def test_parameters_of_the_reference_device(params):
+    p = params
+    assert (p.kVdd, p.vdd25) == (-2880.0, -11968.0)
+    assert p.resolutionEE == 2 and p.calibrationModeEE == 1          # 18 bit, chess-calibrated
+    assert p.ct == (-40.0, 0.0, 120.0, 240.0)
+    assert p.tgc == 0.0 and p.gainEE == 6010.0
+    assert p.brokenPixels == () and p.outlierPixels == ()
+    assert p.alpha.shape == p.offset.shape == p.kta.shape == p.kv.shape == (768,)
+    assert np.all(p.alpha > 0) and np.all((p.alpha > 1e-8) & (p.alpha < 1e-6))
+    with pytest.raises(ValueError):
+        p.alpha[0] = 1.0                                                 # read-only
+    with pytest.raises(AttributeError):
+        p.kVdd = 0.0                                                     # frozen
+
+
+def _ee():
+    return mlx.load_eeprom().copy()
+
+
+@pytest.mark.parametrize("addr, value, match", [
+    (0x2433, 0x008A, r"0x2433.*kVdd = 0"),                  # high byte (kVdd) zeroed
+    (0x2432, 0x2400, r"0x2432.*KtPTAT = 0"),
+    (0x2430, 0x0000, r"0x2430.*GAIN = 0"),
+    (0x243F, 0x0669, r"0x243F.*corner temperatures"),       # step bits cleared -> CT3 = CT4 = 0
+    (0x2439, 0x0000, r"0x2439.*compensation-pixel alpha"),
+    (0x240A, 0x04D9, r"0x240A.*not a MLX90640"),            # device-select bit 6
+    (0x2421, 0x0000, r"0x2421.*alpha .* not > 0"),          # alphaRef 0 -> negative alphas
+])
+def test_corrupted_eeprom_word_is_an_error_naming_the_address(addr, value, match):
+    ee = _ee()
+    ee[addr - 0x2400] = value
+    with pytest.raises(mlx.Mlx90640Error, match=match):
+        mlx.extract_parameters(ee)
+
+
+def test_eeprom_length_and_word_range():
+    with pytest.raises(mlx.Mlx90640Error, match="expected 832 words"):
+        mlx.extract_parameters(_ee()[:831])
+    ee = _ee()
+    ee[100] = 0x10000
+    with pytest.raises(mlx.Mlx90640Error, match="word 100 .*0..0xFFFF"):
+        mlx.extract_parameters(ee)
+    ee = _ee().astype(float)
+    ee[5] = 3.5
+    with pytest.raises(mlx.Mlx90640Error, match="word 5 "):
+        mlx.extract_parameters(ee)
+
+
+def test_bad_pixel_rules():
+    ee = _ee()
+    for p in (10, 200, 400, 600, 700):                      # 5 broken, none adjacent
+        ee[0x40 + p] = 0
+    with pytest.raises(mlx.Mlx90640Error, match="5 broken .* more than the 4"):
+        mlx.extract_parameters(ee)
+    ee = _ee()
+    ee[0x40 + 400] = 0                                      # broken
+    ee[0x40 + 433] |= 1                                     # outlier, diagonal neighbour of 400
+    with pytest.raises(mlx.Mlx90640Error, match="0x25D0 and 0x25F1: adjacent"):
+        mlx.extract_parameters(ee)
+    ee = _ee()
+    ee[0x40 + 31] = 0
+    ee[0x40 + 32] = 0                                        # consecutive indices, not neighbours
+    p = mlx.extract_parameters(ee)
+    assert p.brokenPixels == (31, 32) and p.outlierPixels == ()
+
+
+def test_broken_pixel_is_the_mean_of_its_same_subpage_neighbours(frames):
+    ee = _ee()
+    ee[0x40 + 400] = 0
+    p = mlx.extract_parameters(ee)
+    f = frame_of(frames, int(mlx.pixel_subpage(400)))
+    to = mlx.object_temperatures(p, f)
+    nb = [367, 369, 431, 433]                               # chess: the 4 diagonal neighbours
+    assert to[400] == pytest.approx(np.mean(to[nb]), abs=1e-12)
+    assert mlx.pixel_temperature(p, list(f), 400) == pytest.approx(to[400], abs=1e-9)
+    raw = mlx.object_temperatures(p, f, correct_bad=False)
+    assert np.isfinite(raw[400]) and raw[400] != to[400]
+
+
+# ---------------------------------------------------------------------------------------------
+# conversion against the manufacturer's library
+# ---------------------------------------------------------------------------------------------
+
+def test_every_pixel_matches_the_reference_within_0_01_degC(params, frames):
+    # both subpages combined as the reference was made: each frame gives the pixels of its
+    # subpage (chess pattern), with emissivity 0.95 and Tr = that frame's Ta - 8 degC
+    img = mlx.temperatures(params, frames, emissivity=0.95)
+    ref = mlx.load_reference_temperatures().reshape(24, 32)
+    assert img.shape == (24, 32) and np.all(np.isfinite(img))
+    err = np.abs(img - ref)
+    assert err.max() <= 0.01, err.max()
+    assert err.max() < 5e-4                                  # measured: 2.3e-4 degC (pixel 100)
+    # explicit reflected temperature = Ta - 8 gives the same image
+    f1, f0 = frames
+    img1 = mlx.object_temperatures(params, f1, 0.95, mlx.ta(params, f1) - 8.0)
+    assert np.allclose(img.ravel()[np.isfinite(img1)], img1[np.isfinite(img1)], atol=1e-12, rtol=0)
+    # frame order does not matter
+    assert np.array_equal(mlx.temperatures(params, [f0, f1]), img, equal_nan=True)
+
+
+def test_ta_and_vdd_are_plausible(params, frames):
+    for f in frames:                       # both frames carry the same auxiliary words
+        v, t = mlx.vdd(params, f), mlx.ta(params, f)
+        # Vdd = (4 * (-3004) + 11968) / -2880 + 3.3 = 3.31667 V (resolution correction 2^2 / 2^0)
+        assert v == pytest.approx(3.3 + 48.0 / 2880.0, abs=1e-12)
+        assert t == pytest.approx(25.7495, abs=1e-3)        # degC, a room-temperature sensor
+        assert 3.0 < v < 3.6 and 0.0 < t < 50.0
+
+
+# ---------------------------------------------------------------------------------------------
+# frame validation
+# ---------------------------------------------------------------------------------------------
+
+def test_frame_of_wrong_length_is_an_error(params, frames):
+    f = frame_of(frames, 0)
+    for bad in (f[:833], np.append(f, 0), f[:768]):
+        with pytest.raises(mlx.Mlx90640Error, match="expected 834 words"):
+            mlx.ta(params, bad)
+        with pytest.raises(mlx.Mlx90640Error, match="expected 834 words"):
+            mlx.object_temperatures(params, bad)
+    with pytest.raises(mlx.Mlx90640Error, match="expected 834 words"):
+        mlx.pixel_temperature(params, list(f[:833]), 400)
+
+
+@pytest.mark.parametrize("value", [2, 65535, 0.5, -1])
+def test_subpage_word_out_of_range_is_an_error(params, frames, value):
+    f = frame_of(frames, 0).astype(float)
+    f[833] = value
+    with pytest.raises(mlx.Mlx90640Error, match="word 833 \\(subpage number\\)"):
+        mlx.object_temperatures(params, f)
+    with pytest.raises(mlx.Mlx90640Error, match="word 833"):
+        mlx.pixel_temperature(params, list(f), 400)
+
+
+def test_frame_words_out_of_range_are_errors(params, frames):
+    f = frame_of(frames, 0).astype(float)
+    g = f.copy()
+    g[5] = 70000
+    with pytest.raises(mlx.Mlx90640Error, match="frame word 5 .*outside"):
+        mlx.object_temperatures(params, g)
+    g = f.copy()
+    g[810] = np.nan
+    with pytest.raises(mlx.Mlx90640Error, match="frame word 810"):
+        mlx.vdd(params, g)
+    g = f.copy()
+    g[832] = 70000
+    with pytest.raises(mlx.Mlx90640Error, match="word 832 \\(control register 1\\)"):
+        mlx.ta(params, g)
+    words = list(f)
+    words[3] = np.array([1.0, 70000.0])
+    with pytest.raises(mlx.Mlx90640Error, match="frame word 3 "):
+        mlx.pixel_temperature(params, words, 400)
+    with pytest.raises(mlx.Mlx90640Error, match="not measured in subpage 0"):
+        mlx.pixel_temperature(params, list(f), 401)
+    with pytest.raises(mlx.Mlx90640Error, match="pixel must be"):
+        mlx.pixel_temperature(params, list(f), 768)
+    with pytest.raises(mlx.Mlx90640Error, match="pattern"):
+        mlx.object_temperatures(params, f, pattern="zigzag")
+
+
+# ---------------------------------------------------------------------------------------------
+# scalar path == vectorised path; reading patterns
+# ---------------------------------------------------------------------------------------------
+
+def test_scalar_path_equals_vectorised_path(params, frames):
+    for f in frames:
+        vec = mlx.object_temperatures(params, f)
+        words = [float(w) for w in f]
+        mine = np.flatnonzero(mlx.pixel_subpage(np.arange(768)) == f[833])
+        assert np.all(np.isnan(np.delete(vec, mine)))
+        sc = np.array([mlx.pixel_temperature(params, words, int(p)) for p in mine])
+        assert np.max(np.abs(sc - vec[mine])) <= 1e-12
+
+
+@pytest.mark.parametrize("sub", [0, 1])
+def test_interleaved_pattern(params, frames, sub):
+    # the same words read as an interleaved frame (control register bit 12 cleared): pixels are
+    # those of the rows of parity `sub`; the device is chess-calibrated, so the documented
+    # interleave correction (ilChessC) applies. Not checked against reference values.
+    f = frame_of(frames, sub).astype(float)
+    f[832] = int(f[832]) & ~0x1000
+    to = mlx.object_temperatures(params, f)
+    rows = np.arange(768) // 32
+    assert np.all(np.isfinite(to[rows % 2 == sub])) and np.all(np.isnan(to[rows % 2 != sub]))
+    forced = mlx.object_temperatures(params, frame_of(frames, sub), pattern="interleaved")
+    assert np.array_equal(forced, to, equal_nan=True)
+    words = list(f)
+    for p in np.flatnonzero(rows % 2 == sub)[::37]:
+        assert mlx.pixel_temperature(params, words, int(p)) == pytest.approx(to[p], abs=1e-12)
+    # the chess reading of the same words on the common pixels differs by the correction only
+    chess = mlx.object_temperatures(params, frame_of(frames, sub))
+    both = np.isfinite(chess) & np.isfinite(to)
+    d = np.abs(chess[both] - to[both])
+    assert 0 < d.max() < 1.0
+
+
+def test_range_function_is_the_piecewise_definition(params):
+    p = params
+    k, ct, r = p.ksTo, p.ct, p.alphaCorrR
+    t = np.linspace(-80, 400, 4801)
+    rng = np.select([t < ct[1], t < ct[2], t < ct[3]], [0, 1, 2], 3)
+    ref = np.array([r[x] * (1 + k[x] * (ti - ct[x])) for ti, x in zip(t, rng, strict=True)])
+    assert np.max(np.abs(mlx._g_range(p, t) - ref)) < 1e-14
+
+
+# ---------------------------------------------------------------------------------------------
+# floats, sample arrays, uncertain values
+# ---------------------------------------------------------------------------------------------
+
+PIX = 400
+
+
+def test_numpy_sample_array_input(params, frames):
+    f = frame_of(frames, int(mlx.pixel_subpage(PIX)))
+    rng = np.random.default_rng(20261215)
+    words = [float(w) for w in f]
+    x0 = mlx.pixel_temperature(params, words, PIX)
+    words[PIX] = f[PIX] + rng.uniform(-0.5, 0.5, 1000)
+    t = mlx.pixel_temperature(params, words, PIX)
+    assert t.shape == (1000,) and np.all(np.isfinite(t))
+    assert t.std() > 0.05 and abs(t.mean() - x0) < 0.05
+    # the vectorised path on 1000 frames gives the same samples
+    many = np.tile(f.astype(float), (1000, 1))
+    many[:, PIX] = words[PIX]
+    assert np.max(np.abs(mlx.object_temperatures(params, many)[:, PIX] - t)) < 1e-12
+
+
+def _uq_pixel(params, f, word=True, eps=True):
+    from sls_uq_monitor import core as uq
+    words = [float(w) for w in f]
+    if word:
+        words[PIX] = f[PIX] + uq.source(stats.uniform(-0.5, 1.0))
+    e = uq.source(stats.uniform(0.93, 0.04)) if eps else 0.95
+    v = mlx.pixel_temperature(params, words, PIX, emissivity=e)
+    return uq.evaluate(v, "exact", fallback=None)           # no silent Monte Carlo fallback
+
+
+def _mc_pixel(params, f, seed, m=10**6, word=True, eps=True):
+    rng = np.random.default_rng(seed)
+    words = [float(w) for w in f]
+    if word:
+        words[PIX] = f[PIX] + rng.uniform(-0.5, 0.5, m)
+    e = rng.uniform(0.93, 0.97, m) if eps else 0.95
+    return mlx.pixel_temperature(params, words, PIX, emissivity=e)
+
+
+@pytest.fixture(scope="module")
+def exact_and_mc(params, frames):
+    """Pixel 400: quantisation U(-0.5, 0.5) of its word, emissivity U(0.93, 0.97); the exact
+    method and two independent 10^6-sample Monte Carlo sets of the same conversion."""
+    f = frame_of(frames, int(mlx.pixel_subpage(PIX)))
+    return _uq_pixel(params, f), _mc_pixel(params, f, 1), _mc_pixel(params, f, 2)
+
+
+def test_uncertain_input_moments_agree_with_monte_carlo(exact_and_mc):
+    d, a, b = exact_and_mc
+    assert d.method == "exact"
+    se = a.std() / np.sqrt(a.size)
+    assert abs(d.mean() - a.mean()) < 4 * se                 # measured 1.3e-5 degC (se 2.2e-4)
+    assert abs(d.std() - a.std()) < 0.005 * a.std()          # measured 0.224 vs 0.224
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "the exact method (statistical linearisation, Gaussian residuals) is ~9x the MC noise floor for "
+    "this conversion: measured W1(exact, MC 1e6) = 1.46e-3 degC vs noise floor W1(MC, MC) = 1.7e-4 "
+    "(std 0.224 degC); nearly all from the emissivity path (1/emissivity linearised), see "
+    "test_uncertain_quantisation_only_meets_the_monte_carlo_noise_floor"))
+def test_uncertain_input_exact_matches_monte_carlo_in_w1(exact_and_mc):
+    from sls_uq_monitor import core as uq
+    d, a, b = exact_and_mc
+    floor = stats.wasserstein_distance(a, b)                 # two independent MC sets
+    w1 = uq.wasserstein(d, a)
+    assert w1 <= 3 * floor, (w1, floor, 1.29 * a.std() / np.sqrt(a.size))
+
+
+def test_uncertain_input_exact_w1_measured_level(exact_and_mc):
+    # what the exact method achieves here (not the target above): W1 < 1 % of the std
+    from sls_uq_monitor import core as uq
+    d, a, _ = exact_and_mc
+    w1 = uq.wasserstein(d, a)
+    assert w1 < 0.01 * a.std(), w1                           # measured 1.46e-3 = 0.65 % of 0.224
+
+
+def test_uncertain_quantisation_only_meets_the_monte_carlo_noise_floor(params, frames):
+    # word quantisation alone (emissivity 0.95 fixed): the conversion is nearly affine in the
+    # word and the exact method is within 3x the MC noise floor (measured W1 1.2e-4, floor ~1.4e-4)
+    from sls_uq_monitor import core as uq
+    f = frame_of(frames, int(mlx.pixel_subpage(PIX)))
+    d = _uq_pixel(params, f, eps=False)
+    a, b = _mc_pixel(params, f, 3, eps=False), _mc_pixel(params, f, 4, eps=False)
+    assert uq.wasserstein(d, a) <= 3 * stats.wasserstein_distance(a, b)
+
+
+def test_uncertain_word_at_the_twos_complement_wrap_is_refused(params, frames):
+    from sls_uq_monitor import core as uq
+    f = frame_of(frames, 0)
+    words = [float(w) for w in f]
+    words[PIX] = 32767.5 + uq.source(stats.uniform(-0.5, 1.0))
+    with pytest.raises(mlx.Mlx90640Error, match="wrap-around"):
+        mlx.pixel_temperature(params, words, PIX)
+    words = [float(w) for w in f]
+    words[833] = uq.source(stats.uniform(-0.5, 1.0))
+    with pytest.raises(mlx.Mlx90640Error, match="word 833 .* must be a constant"):
+        mlx.pixel_temperature(params, words, PIX)

@@ -286,6 +286,35 @@ def test_numpy_sample_array_input(params, frames):
     assert np.max(np.abs(mlx.object_temperatures(params, many)[:, PIX] - t)) < 1e-12
 
 
+def test_sample_arrays_of_emissivity_and_tr_in_the_vectorised_path(params, frames):
+    f = frame_of(frames, 0)
+    e = np.array([0.93, 0.95, 0.97])
+    tr = np.array([15.0, 17.75, 20.0])
+    to = mlx.object_temperatures(params, f, emissivity=e, tr=tr)
+    assert to.shape == (3, 768)
+    for k in range(3):
+        one = mlx.object_temperatures(params, f, emissivity=float(e[k]), tr=float(tr[k]))
+        assert np.allclose(to[k], one, atol=1e-12, rtol=0, equal_nan=True)
+        assert mlx.pixel_temperature(params, list(f), PIX, e, tr)[k] == pytest.approx(one[PIX], abs=1e-12)
+
+
+def test_uncertain_auxiliary_words_and_reflected_temperature(params, frames):
+    # any word may be uncertain (here PTAT, the gain word and the CP word too) and so may Tr;
+    # the exact result's mean is the float conversion's to second order
+    from sls_uq_monitor import core as uq
+    f = frame_of(frames, 0)
+    words = [float(w) for w in f]
+    for i in (PIX, 800, 778, 776):
+        words[i] = f[i] + uq.source(stats.uniform(-0.5, 1.0))
+    tr = 17.75 + uq.source(stats.norm(0.0, 1.0))
+    v = mlx.pixel_temperature(params, words, PIX, emissivity=0.95, tr=tr)
+    d = uq.evaluate(v, "exact", fallback=None)
+    x0 = mlx.pixel_temperature(params, [float(w) for w in f], PIX, tr=17.75)
+    assert abs(d.mean() - x0) < 0.01 and 0.1 < d.std() < 1.0
+    t = mlx.ta(params, words)                                # Ta of an uncertain PTAT word
+    assert abs(uq.evaluate(t, "exact", fallback=None).mean() - mlx.ta(params, f)) < 1e-3
+
+
 def _uq_pixel(params, f, word=True, eps=True):
     from sls_uq_monitor import core as uq
     words = [float(w) for w in f]

@@ -628,9 +628,19 @@ def pixel_temperature(params, frame_words, pixel, emissivity=0.95, tr=None, *, p
 
 def object_temperatures(params, frame, emissivity=0.95, tr=None, *, pattern=None, correct_bad=True):
     """Vectorised path: To (degC) of all 768 pixels from one raw subpage frame of float/int words
-    (shape (834,), or (n, 834) for n frames/samples, broadcast with emissivity / tr of shape
-    () or (n,)); pixels of the other subpage are NaN. Returns an array of shape (..., 768)."""
+    (shape (834,), or (n, 834) for n frames/samples; emissivity / tr of shape () or (n,), a single
+    frame is then repeated n times); pixels of the other subpage are NaN. Returns an array of
+    shape (768,) or (n, 768)."""
     fr = np.asarray(frame, dtype=float)
+    em = np.asarray(emissivity, dtype=float)
+    trv = None if tr is None else np.asarray(tr, dtype=float)
+    if fr.ndim == 1 and (em.ndim or (trv is not None and trv.ndim)):
+        # one frame, n emissivities / reflected temperatures: n copies of the frame
+        n = np.broadcast_shapes(em.shape, () if trv is None else trv.shape)
+        if len(n) != 1:
+            raise Mlx90640Error(f"emissivity / tr: expected scalars or shape (n,), got {em.shape}, "
+                                f"{None if trv is None else trv.shape}")
+        fr = np.broadcast_to(fr, n + fr.shape)
     if fr.ndim == 1:
         ctrl, sub = validate_frame(fr)
     elif fr.ndim == 2:
@@ -642,8 +652,6 @@ def object_temperatures(params, frame, emissivity=0.95, tr=None, *, pattern=None
         raise Mlx90640Error(f"frame: expected shape (834,) or (n, 834), got {fr.shape}")
     mode = _mode(ctrl, pattern)
     w = fr.T                                     # (834,) or (834, n): words along axis 0
-    em = np.asarray(emissivity, dtype=float)
-    trv = None if tr is None else np.asarray(tr, dtype=float)
     aux = _Aux(params, w, ctrl, sub, mode, em, trv)
     p = np.arange(PIXELS)
     il = ((p // COLUMNS) % 2).astype(float)

@@ -95,6 +95,10 @@ its W1 to a 10^6-sample Monte Carlo is ~1.5e-3 degC (0.7 % of the std 0.224 degC
 Monte Carlo noise floor; nearly all of it comes from the emissivity (1/emissivity linearised).
 Mean and std agree to ~1e-5 degC. See tests/test_mlx90640.py.
 
+Cost on floats (2 shared cores): one pixel ~0.1 ms (frame as an ndarray; ~0.25 ms as a list of 834
+floats, mostly the frame check), one subpage of 768 pixels ~0.4 ms, the full image from 2 frames
+~0.6 ms; the exact method for pixel 400 with 2 uncertain inputs ~10 ms.
+
 Not implemented: MLX90640_GetImage (3.4.4), the I2C/configuration functions (2, 3.1, 3.3). The
 parameters are the exact values of the EEPROM fields (whatever rounding the manufacturer's library
 applies when storing them is not reproduced; the reference matches to 2.3e-4 degC regardless).
@@ -674,7 +678,8 @@ def object_temperatures(params, frame, emissivity=0.95, tr=None, *, pattern=None
 def temperatures(params, frames, emissivity=0.95, tr=None, *, pattern=None, correct_bad=True):
     """Full 24x32 To image (degC) from two subpage frames (one of each subpage, any order): each
     pixel comes from the frame of its subpage, with that frame's Ta (Tr default: that frame's
-    Ta - 8 degC). Returns a (24, 32) float array."""
+    Ta - 8 degC). Float words only (the vectorised path); for uncertain words use
+    :func:`pixel_temperature` per pixel. Returns a (24, 32) float array."""
     if len(frames) != 2:
         raise Mlx90640Error(f"temperatures: expected 2 subpage frames, got {len(frames)}")
     out = np.full(PIXELS, np.nan)

@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 VENV_STAMP := $(VENV)/.installed
 BUILD_STAMP := ros2_ws/install/.built
-PKG_FILES := $(shell find sls_thermal_plant sls_pid_controller sls_uq_monitor \
+PKG_FILES := $(shell find sls_graph sls_thermal_plant sls_pid_controller sls_uq_monitor \
 	\( -name package.xml -o -name setup.py -o -name setup.cfg -o -path '*/resource/*' \
 	   -o -path '*/config/*' -o -path '*/launch/*' \) -type f 2>/dev/null)
 ENV := source env.sh &&

@@ -15,6 +15,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>sls_graph</exec_depend>
   <exec_depend>sls_thermal_plant</exec_depend>
   <exec_depend>sls_pid_controller</exec_depend>
   <test_depend>python3-pytest</test_depend>

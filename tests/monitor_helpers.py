@@ -6,9 +6,9 @@ from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray
 
 from helpers import GAUSSIAN_YAML, spin_until
+from sls_graph.qos import command_qos
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_thermal_plant.camera_node import ThermalCameraNode
-from sls_thermal_plant.node_common import command_qos
 from sls_thermal_plant.plant_node import ThermalPlantNode
 from sls_uq_monitor.monitor_node import UqMonitorNode, decode
 

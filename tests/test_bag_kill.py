@@ -128,7 +128,7 @@ def test_sigterm_closes_the_bag_with_every_message(ros_context, tmp_path):
     assert b.complete and b.scenario_yaml == GAUSSIAN_YAML.read_text()
     in_bag = {t.name: t.count for t in b.topics()}
     # Exact equality is asserted in-process (test_bag_record). Across processes the graph's publishers
-    # keep only their last 10 samples (node_common QoS), so a recorder lagging more than 10 ticks behind
+    # keep only their last 10 samples (sls_graph.qos), so a recorder lagging more than 10 ticks behind
     # the lockstep loop on a loaded machine can miss samples; the bag then holds what was received.
     assert set(in_bag) == set(graph.published) and all(in_bag[t] <= graph.published[t] for t in in_bag)
     assert in_bag == dict(_on_disk_after_close(bag))

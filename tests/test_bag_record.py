@@ -210,7 +210,8 @@ def test_replayed_frames_reproduce_the_recorded_power_exactly(recorded):
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from sls_thermal_plant.node_common import command_qos, stamp_to_ns
+    from sls_graph.qos import command_qos
+    from sls_graph.stamps import stamp_to_ns
     from sls_uq_monitor import replay
 
     bag, _, _, _ = recorded

@@ -11,10 +11,12 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, JointState
 
 from helpers import GAUSSIAN_YAML, ros2_run, spin_until
+from sls_graph.image import FrameError, decode_frame, image_from_array
+from sls_graph.params import StartupError
+from sls_graph.qos import command_qos, sensor_qos
+from sls_graph.stamps import ns_to_stamp, stamp_to_ns
 from sls_pid_controller.controller_node import PidControllerNode
-from sls_pid_controller.measurement import FrameError, decode_frame, default_roi, frame_temperature
-from sls_thermal_plant.node_common import StartupError, command_qos, ns_to_stamp, sensor_qos, stamp_to_ns
-from sls_thermal_plant.plant_node import image_from_array
+from sls_pid_controller.measurement import default_roi, frame_temperature
 
 
 def frame(tick, value=165.0, shape=(24, 32), encoding=None, nan_roi=False, inf=False):

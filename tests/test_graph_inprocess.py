@@ -7,9 +7,10 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, JointState, Temperature
 
 from helpers import GAUSSIAN_YAML, spin_until
+from sls_graph.qos import command_qos, sensor_qos
+from sls_graph.stamps import stamp_to_ns
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_thermal_plant.camera_node import ThermalCameraNode
-from sls_thermal_plant.node_common import command_qos, sensor_qos, stamp_to_ns
 from sls_thermal_plant.plant_node import ThermalPlantNode
 
 

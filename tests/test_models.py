@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from sls_graph.geometry import TensileSpecimen, overlap_matrix, specimen_roi_mask
 from sls_pid_controller.pid import PidConfig, PidState, pid_step
 from sls_thermal_plant.camera_model import CameraConfig, ThermalCamera, measurement_noise
 from sls_thermal_plant.control_model import ControlModel
-from sls_thermal_plant.geometry import HatchPath, TensileSpecimen, overlap_matrix, specimen_roi_mask
 from sls_thermal_plant.plant_model import HeatBedPlant, PlantParams
+from sls_thermal_plant.scan_path import HatchPath
 
 
 # --- geometry -------------------------------------------------------------------------------

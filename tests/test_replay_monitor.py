@@ -18,7 +18,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from helpers import REPO, ros2_run, spin_until
-from sls_thermal_plant.node_common import command_qos, stamp_to_ns
+from sls_graph.qos import command_qos
+from sls_graph.stamps import stamp_to_ns
 from sls_uq_monitor import bagio, replay
 from sls_uq_monitor import monitor_node as mn
 

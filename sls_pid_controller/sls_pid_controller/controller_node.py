@@ -17,24 +17,15 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState, Temperature
 
-from sls_thermal_plant.node_common import (
-    Param,
-    StartupError,
-    command_qos,
-    control_period,
-    declare,
-    ns_to_stamp,
-    run_node,
-    sensor_qos,
-    shared_params,
-    stamp_to_ns,
-)
-from sls_thermal_plant.plant_node import IMAGE_TOPIC, POWER_TOPIC
+from sls_graph.geometry import control_period
+from sls_graph.image import FrameError, decode_image
+from sls_graph.node import create_publisher, create_subscription, run_node
+from sls_graph.params import Param, StartupError, declare, shared_params
+from sls_graph.stamps import ns_to_stamp, stamp_to_ns
+from sls_graph.topics import DIAGNOSTICS_TOPIC, IMAGE_TOPIC, MEASURED_TOPIC, POWER_TOPIC
 
-from .measurement import FrameError, decode_frame, default_roi, frame_temperature
+from .measurement import default_roi, frame_temperature
 from .pid import PAPER_KD, PAPER_KI, PAPER_KP, PAPER_SETPOINT, LASER_P_MAX, PidConfig, PidState, pid_step
-
-MEASURED_TOPIC = "/sls/controller/measured_temperature"
 
 
 def controller_param_list() -> list[Param]:
@@ -75,10 +66,10 @@ class PidControllerNode(Node):
         self._last_frame_wall = None
         self._status = (DiagnosticStatus.OK, "waiting for frames")
         self.bad_frames = 0
-        self.power_pub = self.create_publisher(JointState, POWER_TOPIC, command_qos())
-        self.measured_pub = self.create_publisher(Temperature, MEASURED_TOPIC, command_qos())
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", command_qos())
-        self.create_subscription(Image, IMAGE_TOPIC, self._on_frame, sensor_qos(shared["lockstep"]))
+        self.power_pub = create_publisher(self, POWER_TOPIC)
+        self.measured_pub = create_publisher(self, MEASURED_TOPIC)
+        self.diag_pub = create_publisher(self, DIAGNOSTICS_TOPIC)
+        create_subscription(self, IMAGE_TOPIC, self._on_frame, shared["lockstep"])
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(min(0.25, self.frame_timeout / 4), self._on_watchdog, clock=steady)
         self.get_logger().info(f"controller ready: Kp={self.cfg.kp} Ki={self.cfg.ki} Kd={self.cfg.kd} "
@@ -117,7 +108,7 @@ class PidControllerNode(Node):
             return
         self._last_stamp = stamp
         try:
-            pixels = decode_frame(msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data)
+            pixels = decode_image(msg)
             measured = frame_temperature(pixels, self.roi)
         except FrameError as exc:
             self.bad_frames += 1

@@ -19,24 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from .geometry import CAMERA_COLS, CAMERA_ROWS, PRINT_AREA_MM, overlap_matrix, pixel_edges
-
-#: The MLX90640's refresh rates (Hz), from its data sheet.
-MLX90640_RATES_HZ = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+from sls_graph.geometry import CAMERA_COLS, CAMERA_ROWS, MLX90640_RATES_HZ, PRINT_AREA_MM, overlap_matrix, pixel_edges
 
 #: Named noise presets: the paper's two cases. Parameters: gaussian [sigma], uniform [half_width].
 NOISE_PRESETS = {
     "gaussian": (0.5,),   # eps ~ N(0, 0.5^2) degC (paper: N(0, 0.5), std 0.5)
     "uniform": (1.5,),    # eps ~ U[-1.5, 1.5] degC (paper)
 }
-
-
-def control_period(rate_hz: float) -> float:
-    """Control period (s) for ``control_rate_hz``; ValueError unless it is an MLX90640 rate."""
-    if rate_hz not in MLX90640_RATES_HZ:
-        raise ValueError(f"parameter 'control_rate_hz' must be one of the MLX90640 refresh rates "
-                         f"{list(MLX90640_RATES_HZ)} Hz (got {rate_hz})")
-    return 1.0 / rate_hz
 
 
 def measurement_noise(name: str, parameters=()):

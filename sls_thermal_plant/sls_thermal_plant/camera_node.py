@@ -11,18 +11,15 @@ import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 
+from sls_graph.geometry import control_period
+from sls_graph.image import image_from_array
+from sls_graph.node import run_node
+from sls_graph.params import Param, StartupError, declare, shared_params
+from sls_graph.qos import sensor_qos
+from sls_graph.stamps import stamp_to_ns
+from sls_graph.topics import FIELD_TOPIC, IMAGE_TOPIC
+
 from .camera_model import CameraConfig, ThermalCamera
-from .node_common import (
-    Param,
-    StartupError,
-    control_period,
-    declare,
-    run_node,
-    sensor_qos,
-    shared_params,
-    stamp_to_ns,
-)
-from .plant_node import FIELD_TOPIC, IMAGE_TOPIC, image_from_array
 
 
 def camera_param_list() -> list[Param]:

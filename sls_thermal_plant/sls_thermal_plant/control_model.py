@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import CAMERA_COLS, CAMERA_ROWS, PRINT_AREA_MM, TensileSpecimen, specimen_roi_mask
+from sls_graph.geometry import CAMERA_COLS, CAMERA_ROWS, PRINT_AREA_MM, TensileSpecimen, specimen_roi_mask
+
 from .plant_model import PlantParams
 
 

@@ -11,7 +11,7 @@ where ``q_laser`` is eq. 5 integrated over z in [0, d] (the surface is z = 0, z0
 into the chamber, and conduction into the powder cake below; both sinks are held at
 ``heater_temperature`` by the printer's IR and bed heaters. The edges of the print area are
 insulated. The equation is linear, has no phase change, and the laser follows the hatch path of
-``geometry.HatchPath``.
+``scan_path.HatchPath``.
 
 Discretisation: finite volumes of ``cell_mm`` on a side, operator splitting per sub-step: the
 laser energy of the sub-step is deposited (eq. 5 integrated exactly over each cell with erf),
@@ -27,7 +27,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 from scipy.special import erf
 
-from .geometry import PRINT_AREA_MM, HatchPath, TensileSpecimen
+from sls_graph.geometry import PRINT_AREA_MM, TensileSpecimen
+
+from .scan_path import HatchPath
 
 
 @dataclass(frozen=True)

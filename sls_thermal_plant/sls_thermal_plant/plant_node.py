@@ -18,28 +18,25 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import Image, JointState, Temperature
+from sensor_msgs.msg import Temperature
+
+from sls_graph.geometry import control_period, specimen_roi_mask
+from sls_graph.image import image_from_array
+from sls_graph.node import create_publisher, create_subscription, run_node
+from sls_graph.params import Param, StartupError, declare, shared_params
+from sls_graph.stamps import ns_to_stamp, stamp_of_tick, stamp_to_ns
+from sls_graph.topics import (
+    CLOCK_TOPIC,
+    FIELD_TOPIC,
+    IMAGE_TOPIC,
+    POWER_TOPIC,
+    ROI_TOPIC,
+    format_topic_counts,
+    parse_topic_counts,
+)
 
 from .camera_model import CameraConfig, ThermalCamera
-from .geometry import specimen_roi_mask
-from .node_common import (
-    Param,
-    StartupError,
-    command_qos,
-    control_period,
-    declare,
-    ns_to_stamp,
-    run_node,
-    sensor_qos,
-    shared_params,
-    stamp_to_ns,
-)
 from .plant_model import HeatBedPlant, PlantParams
-
-FIELD_TOPIC = "/sls/plant/temperature_field"
-ROI_TOPIC = "/sls/plant/roi_temperature"
-POWER_TOPIC = "/sls/laser/power"
-IMAGE_TOPIC = "/sls/camera/image"
 
 _PLANT_DOC = {
     "density": ("kg/m^3", "powder bulk density rho"),
@@ -75,26 +72,12 @@ def plant_param_list() -> list[Param]:
     return out
 
 
-def image_from_array(arr: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
-    msg = Image()
-    ns_to_stamp(stamp_ns, msg.header.stamp)
-    msg.header.frame_id = frame_id
-    a = np.ascontiguousarray(arr, dtype="<f4")
-    msg.height, msg.width = a.shape
-    msg.encoding = "32FC1"
-    msg.is_bigendian = 0
-    msg.step = 4 * a.shape[1]
-    msg.data = a.tobytes()
-    return msg
-
-
 class ThermalPlantNode(Node):
     def __init__(self, **kwargs):
         super().__init__("thermal_plant", **kwargs)
         shared = declare(self, shared_params())
         values = declare(self, plant_param_list() + [
-            Param("wait_for_subscribers", ["/sls/plant/temperature_field:1", "/sls/camera/image:1",
-                                           "/sls/laser/power:1"],
+            Param("wait_for_subscribers", format_topic_counts({FIELD_TOPIC: 1, IMAGE_TOPIC: 1, POWER_TOPIC: 1}),
                   "Start condition, 'topic:count' entries: tick 0 is published once every topic has at "
                   "least that many subscriptions"),
             Param("start_delay", 0.3, "Wall seconds to wait after the start condition holds (lets DDS "
@@ -107,7 +90,8 @@ class ThermalPlantNode(Node):
         try:
             self.dt = control_period(shared["control_rate_hz"])
             self.params_ = PlantParams(**{f.name: values[f.name] for f in fields(PlantParams)})
-            self.start_condition = _parse_start_condition(values["wait_for_subscribers"])
+            self.start_condition = parse_topic_counts(values["wait_for_subscribers"],
+                                                     "parameter 'wait_for_subscribers' entry")
         except ValueError as exc:
             raise StartupError(f"thermal_plant: {exc}") from exc
         self.lockstep = shared["lockstep"]
@@ -120,10 +104,10 @@ class ThermalPlantNode(Node):
         self._camera_geometry = ThermalCamera(CameraConfig(noise="none"), self.plant.n)
         self._roi = specimen_roi_mask(self.plant.specimen)
 
-        self.clock_pub = self.create_publisher(ClockMsg, "/clock", command_qos())
-        self.field_pub = self.create_publisher(Image, FIELD_TOPIC, sensor_qos(self.lockstep))
-        self.roi_pub = self.create_publisher(Temperature, ROI_TOPIC, command_qos())
-        self.create_subscription(JointState, POWER_TOPIC, self._on_power, command_qos())
+        self.clock_pub = create_publisher(self, CLOCK_TOPIC)
+        self.field_pub = create_publisher(self, FIELD_TOPIC, self.lockstep)
+        self.roi_pub = create_publisher(self, ROI_TOPIC)
+        create_subscription(self, POWER_TOPIC, self._on_power)
 
         self.tick = 0
         self.started = False
@@ -143,7 +127,7 @@ class ThermalPlantNode(Node):
 
     # -- time and publishing ---------------------------------------------------------------
     def stamp_ns(self, tick: int) -> int:
-        return int(round(tick * self.dt * 1e9))
+        return stamp_of_tick(tick, self.dt)
 
     def _publish_tick(self):
         ns = self.stamp_ns(self.tick)
@@ -172,7 +156,7 @@ class ThermalPlantNode(Node):
         self._publish_tick()
 
     # -- callbacks -------------------------------------------------------------------------
-    def _on_power(self, msg: JointState):
+    def _on_power(self, msg):
         if not msg.effort or not math.isfinite(msg.effort[0]):
             self.get_logger().warning("ignored a power command without a finite effort[0]",
                                       throttle_duration_sec=1.0)
@@ -223,16 +207,6 @@ class ThermalPlantNode(Node):
 
     def _start_condition_holds(self) -> bool:
         return all(self.count_subscribers(topic) >= count for topic, count in self.start_condition)
-
-
-def _parse_start_condition(entries) -> list[tuple[str, int]]:
-    out = []
-    for e in entries:
-        topic, sep, count = str(e).rpartition(":")
-        if not sep or not topic.startswith("/") or not count.isdigit():
-            raise ValueError(f"parameter 'wait_for_subscribers' entry {e!r} must look like '/topic:count'")
-        out.append((topic, int(count)))
-    return out
 
 
 def main(args=None):

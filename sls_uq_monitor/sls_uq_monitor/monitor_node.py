@@ -105,22 +105,14 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState, Temperature
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from sls_pid_controller.controller_node import MEASURED_TOPIC
-from sls_pid_controller.measurement import FrameError, decode_frame, default_roi, frame_temperature
-from sls_thermal_plant.node_common import (
-    Param,
-    StartupError,
-    command_qos,
-    control_period,
-    declare,
-    ns_to_stamp,
-    params_file_from_argv,
-    run_node,
-    sensor_qos,
-    shared_params,
-    stamp_to_ns,
-)
-from sls_thermal_plant.plant_node import IMAGE_TOPIC, POWER_TOPIC
+from sls_graph.geometry import control_period
+from sls_graph.image import FrameError, decode_image
+from sls_graph.node import run_node
+from sls_graph.params import Param, StartupError, declare, params_file_from_argv, shared_params
+from sls_graph.qos import command_qos, sensor_qos
+from sls_graph.stamps import ns_to_stamp, stamp_to_ns
+from sls_graph.topics import IMAGE_TOPIC, MEASURED_TOPIC, POWER_TOPIC
+from sls_pid_controller.measurement import default_roi, frame_temperature
 
 from .twin import METHODS, DistributionalTwin, TwinError
 
@@ -341,7 +333,7 @@ class UqMonitorNode(Node):
         rec.flags |= self._carry_flags
         self._carry_flags = 0
         try:
-            pixels = decode_frame(msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data)
+            pixels = decode_image(msg)
             frame_temperature(pixels, self.roi)
         except FrameError as exc:
             rec.flags |= BAD_FRAME

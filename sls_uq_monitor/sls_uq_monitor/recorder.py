@@ -111,15 +111,8 @@ def _build_recorder_class():
     from rclpy.node import Node
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from sls_thermal_plant.node_common import (
-        Param,
-        StartupError,
-        command_qos,
-        declare,
-        params_file_from_argv,
-        sensor_qos,
-        shared_params,
-    )
+    from sls_graph.params import Param, StartupError, declare, params_file_from_argv, shared_params
+    from sls_graph.qos import command_qos, sensor_qos
 
     from . import bagio
 
@@ -326,7 +319,7 @@ def _close(node) -> int | None:
 
 def main(args=None):
     """Entry point of `ros2 run sls_uq_monitor recorder`."""
-    from sls_thermal_plant.node_common import run_node
+    from sls_graph.node import run_node
 
     _standalone[0] = True
     raise SystemExit(run_node(lambda: _build_recorder_class()(), args, on_exit=_close))

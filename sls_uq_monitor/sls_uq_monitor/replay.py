@@ -173,7 +173,7 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
             GRAPH_TOPICS.get(options.answer, ("",))[0]
         if not answer_type:
             raise ReplayError(f"--lockstep: type of answer topic {options.answer} unknown (not in the bag)")
-        from sls_thermal_plant.node_common import command_qos
+        from sls_graph.qos import command_qos
 
         def on_answer(data, _type=answer_type):
             s = _stamp_ns(data, _type, store)

@@ -126,7 +126,8 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from sls_thermal_plant.node_common import command_qos, stamp_to_ns
+    from sls_graph.qos import command_qos
+    from sls_graph.stamps import stamp_to_ns
 
     from .scenario import load_scenario, parse_scenario
 

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import yaml
 
+from sls_graph.geometry import control_period
 from sls_pid_controller.pid import PidConfig
-from sls_thermal_plant.camera_model import CameraConfig, control_period
+from sls_thermal_plant.camera_model import CameraConfig
 from sls_thermal_plant.control_model import ControlModel
 from sls_thermal_plant.plant_model import PlantParams
 

@@ -1,4 +1,8 @@
-"""Print-area geometry: the tensile-specimen layer, its hatch scan path, and camera pixel footprints.
+"""What the simulator and the controller both assume about the camera and the print job.
+
+The MLX90640's pixel layout and refresh rates (the control period is one frame), and the geometry
+a frame is interpreted with: the tensile specimen on the print area, the camera pixel footprints
+and the region of interest (the pixels that see the specimen).
 
 Coordinates are millimetres on the 90 mm x 90 mm print area, x to the right (the specimen's long
 axis), y up; the origin is the print area's lower-left corner. Pure numpy, no ROS.
@@ -15,6 +19,17 @@ PRINT_AREA_MM = 90.0  # the printer's recommended print area is 90 mm x 90 mm (p
 # The MLX90640's pixel array: 24 rows x 32 columns.
 CAMERA_ROWS = 24
 CAMERA_COLS = 32
+
+#: The MLX90640's refresh rates (Hz), from its data sheet.
+MLX90640_RATES_HZ = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+
+
+def control_period(rate_hz: float) -> float:
+    """Control period (s) for ``control_rate_hz``; ValueError unless it is an MLX90640 rate."""
+    if rate_hz not in MLX90640_RATES_HZ:
+        raise ValueError(f"parameter 'control_rate_hz' must be one of the MLX90640 refresh rates "
+                         f"{list(MLX90640_RATES_HZ)} Hz (got {rate_hz})")
+    return 1.0 / rate_hz
 
 
 @dataclass(frozen=True)
@@ -50,48 +65,6 @@ class TensileSpecimen:
         return float(np.trapezoid(2 * self.half_width(xs), xs))
 
 
-class HatchPath:
-    """A serpentine hatch over one specimen layer, repeated layer after layer.
-
-    Hatch lines run along y (across the specimen), spaced ``hatch`` mm apart along x; consecutive
-    lines are joined by a short move along the outline, so the path is continuous and the laser
-    moves at the scan speed the whole time (galvo jump and recoating times are not modelled).
-    """
-
-    def __init__(self, specimen: TensileSpecimen, hatch_mm: float = 0.175, speed_mm_s: float = 450.0):
-        if hatch_mm <= 0 or speed_mm_s <= 0:
-            raise ValueError("hatch distance and scan speed must be > 0")
-        self.specimen = specimen
-        self.speed = speed_mm_s
-        x0 = specimen.centre[0] - specimen.total_length / 2
-        xs = x0 + hatch_mm / 2 + hatch_mm * np.arange(int(specimen.total_length / hatch_mm))
-        hw = specimen.half_width(xs)
-        keep = hw > 0
-        xs, hw = xs[keep], hw[keep]
-        yc = specimen.centre[1]
-        # Vertices of the serpentine: each line goes from one edge to the other, alternating.
-        starts = np.where(np.arange(xs.size) % 2 == 0, yc - hw, yc + hw)
-        ends = np.where(np.arange(xs.size) % 2 == 0, yc + hw, yc - hw)
-        vx = np.repeat(xs, 2)
-        vy = np.column_stack([starts, ends]).ravel()
-        self._vx, self._vy = vx, vy
-        seg = np.hypot(np.diff(vx), np.diff(vy))
-        self._cum = np.concatenate([[0.0], np.cumsum(seg)])
-        self.layer_length_mm = float(self._cum[-1])
-
-    @property
-    def layer_time_s(self) -> float:
-        return self.layer_length_mm / self.speed
-
-    def position(self, t):
-        """Laser spot centre (x, y) in mm at time(s) t in s since the first layer started."""
-        s = np.mod(np.asarray(t, dtype=float) * self.speed, self.layer_length_mm)
-        i = np.clip(np.searchsorted(self._cum, s, side="right") - 1, 0, self._cum.size - 2)
-        f = (s - self._cum[i]) / np.maximum(self._cum[i + 1] - self._cum[i], 1e-15)
-        return (self._vx[i] + f * (self._vx[i + 1] - self._vx[i]),
-                self._vy[i] + f * (self._vy[i + 1] - self._vy[i]))
-
-
 def overlap_matrix(out_edges: np.ndarray, in_edges: np.ndarray) -> np.ndarray:
     """Matrix W with W[i, j] = fraction of output interval i covered by input interval j.
 
@@ -117,7 +90,7 @@ def specimen_roi_mask(specimen: TensileSpecimen | None = None, rows: int = CAMER
     """Boolean (rows, cols) mask of the camera pixels whose footprint touches the specimen.
 
     Every point the laser heats lies inside this region, so its mean temperature is what the
-    laser power controls (see ``control_model``). Cached: the result is read-only."""
+    laser power controls (see ``sls_thermal_plant.control_model``). Cached: the result is read-only."""
     specimen = specimen or TensileSpecimen()
     y_edges, x_edges = pixel_edges(rows, cols)
     f = (np.arange(samples_per_pixel) + 0.5) / samples_per_pixel

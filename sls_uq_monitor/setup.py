@@ -23,7 +23,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            'uq_monitor = sls_uq_monitor.monitor_node:main',
+            'uq_monitor = sls_uq_monitor.monitor.node:main',
             'recorder = sls_uq_monitor.recorder:main',
             'replay = sls_uq_monitor.replay:main',
             'sls-uq = sls_uq_monitor.cli:main',

@@ -7,10 +7,11 @@ from std_msgs.msg import Float64MultiArray
 
 from helpers import GAUSSIAN_YAML, spin_until
 from sls_graph.qos import command_qos
+from sls_graph.uq_wire import decode
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_thermal_plant.camera_node import ThermalCameraNode
 from sls_thermal_plant.plant_node import ThermalPlantNode
-from sls_uq_monitor.monitor_node import UqMonitorNode, decode
+from sls_uq_monitor.monitor.node import UqMonitorNode
 
 
 class UqProbe(Node):

@@ -17,12 +17,12 @@ from sensor_msgs.msg import Image, JointState, Temperature
 
 from helpers import GAUSSIAN_YAML, REPO, spin_until
 from monitor_helpers import UqProbe, make_monitor, run_live_graph
+from sls_graph import uq_wire as mn
 from sls_graph.image import image_from_array
 from sls_graph.params import StartupError
 from sls_graph.qos import command_qos, sensor_qos
 from sls_graph.stamps import ns_to_stamp
 from sls_pid_controller.measurement import default_roi
-from sls_uq_monitor import monitor_node as mn
 
 DT_NS = 250_000_000
 

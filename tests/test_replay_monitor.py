@@ -18,10 +18,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from helpers import REPO, ros2_run, spin_until
+from sls_graph import uq_wire as mn
 from sls_graph.qos import command_qos
 from sls_graph.stamps import stamp_to_ns
 from sls_uq_monitor import bagio, replay
-from sls_uq_monitor import monitor_node as mn
 
 TICKS = 120
 

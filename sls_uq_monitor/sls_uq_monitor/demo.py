@@ -33,7 +33,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def monitor_available() -> bool:
-    return importlib.util.find_spec("sls_uq_monitor.monitor_node") is not None
+    return importlib.util.find_spec("sls_uq_monitor.monitor.node") is not None
 
 
 def main(args) -> int:
@@ -100,7 +100,7 @@ def main(args) -> int:
           f"tighter tolerance); W1 truth~MC: the truth's cross-check against the comparison's MC; speed-up: MC "
           f"time at exact's W1 / exact time (>= : a lower bound; see the reports)")
     if not use_monitor:
-        print("note: sls_uq_monitor.monitor_node is not available: the graph ran without the uq_monitor node; "
+        print("note: sls_uq_monitor.monitor.node is not available: the graph ran without the uq_monitor node; "
               "the monitor's outputs were reproduced offline only")
     print(f"demo wall time {wall:.1f} s")
     return 0

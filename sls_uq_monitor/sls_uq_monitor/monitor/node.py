@@ -1,0 +1,328 @@
+"""`uq_monitor` node: online uncertainty quantification of the live loop, every control tick.
+
+``ros2 run sls_uq_monitor uq_monitor --ros-args --params-file <scenario.yaml>``
+
+The node builds the distributional twin (``twin.DistributionalTwin``: the scenario's control
+model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from the scenario file
+(parameter ``scenario_file``, else the ``--params-file`` of the command line, else the shared
+``scenario`` name if it is a built-in scenario) and follows the live loop tick by tick:
+
+* a tick is each new camera frame stamp on ``/sls/camera/image``; tick k = round(stamp / dt).
+  If stamps jump by more than dt (missing frames), the twin is advanced once per missed tick and
+  the status says so (flag MISSED_FRAMES, field ``missed_ticks``). A frame with a stamp equal to
+  the last one (re-sent) or older (out of order) does not advance the twin; it is counted, the
+  ``camera frames`` diagnostic is raised and the next published tick carries the flag. A frame
+  that is malformed or has non-finite ROI pixels (checked with the controller's own
+  ``sls_graph.image.decode_frame`` and ``measurement.frame_temperature``) still advances the twin
+  (the tick happened), flag BAD_FRAME, the way the controller handles it: the plant on ``safe_power``, the
+  PID memory unchanged (``DistributionalTwin.advance(bad_frame=True)``).
+* for every tick the node publishes the predicted distributions of the tracking error E_k and the
+  laser power P_k, then -- when the controller's measured temperature and power for that tick have
+  arrived (they may come after the next frame; up to 8 ticks wait, in order: ``monitor.ticks``), or
+  ``status_timeout`` wall seconds passed -- the status.
+  No published number is ever NaN or infinite (such a value is replaced as ``monitor.summary`` says
+  and flagged NONFINITE_OUTPUT).
+
+Topics: ``/sls/uq/error``, ``/sls/uq/power``, ``/sls/uq/status`` (``std_msgs/Float64MultiArray``,
+reliable, one per tick; layouts, fields and flags in ``sls_graph.uq_wire``) and ``/diagnostics``
+(``diagnostic_msgs/DiagnosticArray``, stamp = latest tick, published when a level or message class
+changes and every ``diagnostic_period`` wall seconds; the rules in ``monitor.health``).
+
+Parameters: see ``monitor_param_list`` (all read-only, validated at start-up; a scenario the
+twin cannot handle stops the node with a message naming the parameter).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from threadpoolctl import threadpool_limits
+
+from sls_graph import uq_wire
+from sls_graph.geometry import control_period
+from sls_graph.image import FrameError, decode_image
+from sls_graph.node import create_publisher, create_subscription, run_node
+from sls_graph.params import Param, StartupError, declare, params_file_from_argv, shared_params
+from sls_graph.stamps import ns_to_stamp, period_ns, stamp_to_ns
+from sls_graph.topics import (
+    DIAGNOSTICS_TOPIC,
+    IMAGE_TOPIC,
+    MEASURED_TOPIC,
+    POWER_TOPIC,
+    UQ_ERROR_TOPIC,
+    UQ_POWER_TOPIC,
+    UQ_STATUS_TOPIC,
+)
+from sls_pid_controller.measurement import default_roi, frame_temperature
+
+from ..twin import METHODS, DistributionalTwin, TwinError
+from .health import ERROR, OK, WARN, Health
+from .summary import Finite, exceedance, finite_row, status_row, summarize
+from .ticks import Tick, TickBook
+
+_LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
+
+
+def _multiarray(label: str, data: list) -> Float64MultiArray:
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=label, size=len(data), stride=len(data))]
+    msg.layout.data_offset = 0
+    msg.data = data
+    return msg
+
+
+def monitor_param_list() -> list[Param]:
+    return [
+        Param("scenario_file", "", "Scenario YAML the twin is built from; empty = the --params-file of the "
+              "command line (or the built-in scenario named by 'scenario')"),
+        Param("method", "exact", "Evaluation method of the distributions: exact | ttr | mc",
+              additional_constraints="exact | ttr | mc"),
+        Param("size", 32, "ttr: number of Dirac atoms (power of two)", 4, 256),
+        Param("samples", 10000, "mc: samples per tick", 100, 10**7),
+        Param("seed", 0, "mc: base seed (tick k uses seed + k)", 0, 2**31 - 1),
+        Param("tolerance", 1e-6, "exact: COS numerical tolerance relative to the std", 1e-12, 0.1),
+        Param("quantile_count", 19, "Quantiles published per distribution, at p = i/(n+1)", 1, 199),
+        Param("window", 0, "Noise sources kept exactly in the twin; older ones are merged "
+              "(0 = auto: 16 for Gaussian noise, 256 otherwise)", 0, 100000),
+        Param("merge_every", 64, "Ticks between merges of old sources", 1, 100000),
+        Param("error_limit", 2.5, "|E| limit (degC) for the exceedance probability", 0.0, 1000.0),
+        Param("error_exceedance_warn", 0.05, "WARN when P(|E| > error_limit) exceeds this", 0.0, 1.0),
+        Param("error_exceedance_error", 0.25, "ERROR when P(|E| > error_limit) exceeds this", 0.0, 1.0),
+        Param("power_interval_warn", 0.5, "WARN when the 95 % interval of the laser power is wider (W)",
+              0.0, 1000.0),
+        Param("power_interval_error", 1.0, "ERROR when the 95 % interval of the laser power is wider (W)",
+              0.0, 1000.0),
+        Param("problem_hold_ticks", 20, "Ticks a frame/controller-message problem keeps its diagnostic at WARN",
+              1, 10**6),
+        Param("status_timeout", 0.5, "Wall seconds to wait for the controller's messages of a tick before "
+              "its status is published without them", 0.001, 3600.0),
+        Param("diagnostic_period", 1.0, "Wall seconds between periodic /diagnostics messages", 0.01, 3600.0),
+    ]
+
+
+class UqMonitorNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("uq_monitor", **kwargs)
+        shared = declare(self, shared_params())
+        v = declare(self, monitor_param_list())
+        self.p = v
+        if v["method"] not in METHODS:
+            raise StartupError(f"uq_monitor: parameter 'method' must be one of {', '.join(METHODS)} "
+                               f"(got {v['method']!r})")
+        if v["method"] == "ttr" and v["size"] & (v["size"] - 1):
+            raise StartupError(f"uq_monitor: parameter 'size' must be a power of two (got {v['size']})")
+        if v["error_exceedance_error"] < v["error_exceedance_warn"]:
+            raise StartupError("uq_monitor: parameter 'error_exceedance_error' must be >= error_exceedance_warn")
+        if v["power_interval_error"] < v["power_interval_warn"]:
+            raise StartupError("uq_monitor: parameter 'power_interval_error' must be >= power_interval_warn")
+        try:
+            self.dt = control_period(shared["control_rate_hz"])
+        except ValueError as exc:
+            raise StartupError(f"uq_monitor: {exc}") from exc
+        self.dt_ns = period_ns(self.dt)
+        self.scenario = self._load_scenario(v["scenario_file"], shared, kwargs.get("cli_args"))
+        if abs(self.scenario.dt - self.dt) > 1e-12:
+            raise StartupError(f"uq_monitor: parameter 'control_rate_hz' ({shared['control_rate_hz']} Hz) differs "
+                               f"from the scenario file's ({self.scenario.control_rate_hz} Hz)")
+        try:
+            self.twin = DistributionalTwin(self.scenario, method=v["method"], window=v["window"],
+                                           merge_every=v["merge_every"], size=v["size"], samples=v["samples"],
+                                           seed=v["seed"], tolerance=v["tolerance"])
+        except TwinError as exc:
+            raise StartupError(f"uq_monitor: scenario parameter '{exc.parameter}': {exc}") from exc
+        self.setpoint = self.scenario.pid.setpoint
+        self.levels = uq_wire.quantile_levels(v["quantile_count"])
+        self._all_levels = np.concatenate((self.levels, [0.025, 0.975]))
+        self.roi = default_roi()
+
+        self.book = TickBook(self.dt_ns)
+        self.counts = self.book.counts
+        self.health = Health(v)
+        self.latencies = deque(maxlen=1000)
+        self.work_ms = deque(maxlen=1000)   # whole frame callback, including a due merge
+        self._last_diag_wall = 0.0
+        self._latest = None                       # latest status row, for the diagnostics
+
+        self.error_pub = create_publisher(self, UQ_ERROR_TOPIC)
+        self.power_pub = create_publisher(self, UQ_POWER_TOPIC)
+        self.status_pub = create_publisher(self, UQ_STATUS_TOPIC)
+        self.diag_pub = create_publisher(self, DIAGNOSTICS_TOPIC)
+        create_subscription(self, IMAGE_TOPIC, self._on_frame, shared["lockstep"])
+        create_subscription(self, MEASURED_TOPIC, self._on_measured)
+        create_subscription(self, POWER_TOPIC, self._on_power)
+        self.create_timer(0.05, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(
+            f"uq monitor ready: scenario {self.scenario.name}, method {v['method']}, noise "
+            f"{self.scenario.camera.noise}{list(self.scenario.camera.noise_parameters)}, window {self.twin.window} "
+            f"sources, merge every {self.twin.merge_every} ticks")
+
+    # -- start-up ----------------------------------------------------------------------------
+    def _load_scenario(self, scenario_file, shared, cli_args):
+        from ..scenario import load_scenario, scenario_names
+        path = scenario_file or params_file_from_argv(cli_args) or params_file_from_argv(sys.argv)
+        try:
+            if path:
+                if not Path(path).is_file():
+                    raise StartupError(f"uq_monitor: parameter 'scenario_file': {path} does not exist")
+                return load_scenario(path)
+            if shared["scenario"] in scenario_names():
+                return load_scenario(shared["scenario"])
+        except ValueError as exc:
+            raise StartupError(f"uq_monitor: parameter 'scenario_file': {exc}") from exc
+        raise StartupError("uq_monitor: parameter 'scenario_file': no scenario given (set scenario_file, pass "
+                           "--params-file, or name a built-in scenario with 'scenario')")
+
+    # -- frames ------------------------------------------------------------------------------
+    def _on_frame(self, msg):
+        t_in = time.perf_counter()
+        stamp = stamp_to_ns(msg.header.stamp)
+        book = self.book
+        dup = stamp == book.last_stamp
+        what = book.old_frame(stamp)
+        if what is not None:
+            self._raise_frame_problem(f"{what}: ignored", self.twin.tick)
+            if not dup:
+                self.get_logger().warning(f"ignored an {what}", throttle_duration_sec=1.0)
+            return
+        tick = book.accept_frame(stamp)
+        while book.full():
+            self._finish(book.oldest())
+        rec = book.new_tick(tick, stamp)
+        try:
+            frame_temperature(decode_image(msg), self.roi)
+        except FrameError as exc:
+            book.mark_bad_frame(rec)
+            self._raise_frame_problem(f"bad frame at tick {tick}: {exc}", tick)
+        missed = book.align(rec, self.twin.tick)
+        if missed > 0:
+            self._raise_frame_problem(f"{missed} frame(s) missing before tick {rec.tick}: twin advanced without them",
+                                      rec.tick)
+            for _ in range(missed):
+                self.twin.advance()
+        values = self.twin.advance(merge=False, bad_frame=rec.bad_frame)   # mirrors safe_power
+        rec.tracked_sources = self.twin.tracked_sources()  # the twin's size at this tick
+        self._predict(rec, values)
+        rec.latency_ms = (time.perf_counter() - t_in) * 1e3
+        self.latencies.append(rec.latency_ms)
+        for kind, value in book.add(rec):
+            self._attach(rec, kind, value)
+        book.drop_early_before(stamp)
+        self._flush_complete()
+        del values   # the tick's graph; its last reference can free a merged-away history
+        self.twin.merge_if_due()   # off the latency path: the distributions are published
+        self.work_ms.append((time.perf_counter() - t_in) * 1e3)
+
+    def _predict(self, rec: Tick, values):
+        finite = Finite()
+        out = []
+        for value, pub in ((values.error, self.error_pub), (values.power, self.power_pub)):
+            d = self.twin.evaluate(value)
+            stats_ = summarize(d, self._all_levels, self.twin.truncation_bound(value), finite)
+            pub.publish(_multiarray(*uq_wire.encode_dist(rec.tick, rec.stamp, stats_, stats_["quantiles"])))
+            out.append(stats_)
+        rec.err, rec.pw = out
+        rec.err["p_exceeds"] = finite(exceedance(rec.err["dist"], self.p["error_limit"]))
+        if rec.err["p_exceeds"] > self.p["error_exceedance_warn"]:
+            rec.flags |= uq_wire.ERROR_LIMIT
+        if rec.pw["ci95"][1] - rec.pw["ci95"][0] > self.p["power_interval_warn"]:
+            rec.flags |= uq_wire.POWER_INTERVAL_LIMIT
+        if finite.replaced:
+            rec.flags |= uq_wire.NONFINITE_OUTPUT
+            self.counts["nonfinite_outputs"] += 1
+
+    # -- controller messages -----------------------------------------------------------------
+    def _on_measured(self, msg):
+        self._controller_msg(stamp_to_ns(msg.header.stamp), "measured", float(msg.temperature))
+
+    def _on_power(self, msg):
+        value = float(msg.effort[0]) if len(msg.effort) else float("nan")
+        self._controller_msg(stamp_to_ns(msg.header.stamp), "power", value)
+
+    def _controller_msg(self, stamp: int, kind: str, value: float):
+        verdict, rec = self.book.controller_msg(stamp, kind, value)
+        if verdict == "repeated":
+            self._stale(f"repeated {kind} message for tick {rec.tick}: ignored", rec)
+        elif verdict == "attach":
+            self._attach(rec, kind, value)
+            self._flush_complete()
+        elif verdict == "old":
+            self._stale(f"{kind} message for an old tick (stamp {stamp * 1e-9:.3f} s): ignored", rec)
+
+    def _stale(self, message: str, rec):
+        self.book.stale(rec)
+        self.health.raise_controller_problem(message, self.twin.tick)
+        self._publish_diagnostics(force_check=True)
+
+    def _attach(self, rec: Tick, kind: str, value: float):
+        text = self.book.attach(rec, kind, value)
+        if text is not None:
+            self.health.raise_controller_problem(text, rec.tick)
+            self.get_logger().warning(text, throttle_duration_sec=1.0)
+
+    def _flush_complete(self):
+        """Publish the statuses of the oldest pending ticks that have their controller messages,
+        in tick order."""
+        while (rec := self.book.next_complete()) is not None:
+            self._finish(rec)
+
+    def _on_timer(self):
+        while (rec := self.book.next_timed_out(self.p["status_timeout"])) is not None:
+            self._finish(rec)
+        self._flush_complete()
+        if time.monotonic() - self._last_diag_wall > self.p["diagnostic_period"] and self._latest is not None:
+            self._publish_diagnostics(periodic=True)
+
+    # -- status ------------------------------------------------------------------------------
+    def _finish(self, rec: Tick):
+        problem = self.book.close(rec)
+        if problem is not None:
+            self.health.raise_controller_problem(problem, rec.tick)
+        row = status_row(rec, self.setpoint)
+        self.status_pub.publish(_multiarray(*uq_wire.encode_status(finite_row(row))))
+        self._latest = row
+        self._publish_diagnostics(force_check=True)
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def _raise_frame_problem(self, message: str, tick: int):
+        self.health.raise_frame_problem(message, tick)
+        self.get_logger().warning(message, throttle_duration_sec=1.0)
+        self._publish_diagnostics(force_check=True)
+
+    def _publish_diagnostics(self, force_check=False, periodic=False):
+        statuses = self.health.statuses(self._latest, self.twin.tick - 1, self.counts, self.latencies, self.work_ms)
+        if not self.health.should_publish(statuses, periodic):
+            return
+        arr = DiagnosticArray()
+        ns_to_stamp(self.book.last_stamp or 0, arr.header.stamp)
+        arr.status = [DiagnosticStatus(level=_LEVELS[s.level], name=s.name, hardware_id="sls_uq_monitor",
+                                       message=s.message, values=[KeyValue(key=k, value=t) for k, t in s.values])
+                      for s in statuses]
+        self.diag_pub.publish(arr)
+        self._last_diag_wall = time.monotonic()
+
+    def destroy_node(self):
+        try:
+            for rec in list(self.book.pending.values()):
+                self._finish(rec)
+        except Exception:  # shutting down
+            pass
+        return super().destroy_node()
+
+
+def main(args=None):
+    # the twin's linear algebra is on 3 x n matrices: BLAS worker threads only add wake-up jitter
+    # to the per-tick latency (measured: p99 -0.3 ms on the paper-uniform bench)
+    with threadpool_limits(limits=1, user_api="blas"):
+        code = run_node(UqMonitorNode, args)
+    raise SystemExit(code)
+
+
+if __name__ == "__main__":
+    main()

@@ -27,9 +27,8 @@ import sys
 import time
 from pathlib import Path
 
-POWER_TOPIC = "/sls/laser/power"
-MEASURED_TOPIC = "/sls/controller/measured_temperature"
-UQ_TOPICS = ("/sls/uq/error", "/sls/uq/power", "/sls/uq/status")
+from sls_graph.topics import MEASURED_TOPIC, POWER_TOPIC, UQ_TOPICS
+
 QUICK = {"repeats": 3, "truth_samples": 200_000}
 FULL_TRUTH_SAMPLES = 1_000_000
 STATS_MC_MAX = 200_000          # MC runs used for the per-iteration statistics panels

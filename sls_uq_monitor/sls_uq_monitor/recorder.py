@@ -2,8 +2,8 @@
 
 ``ros2 run sls_uq_monitor recorder --ros-args -p bag:=bags/run1 -p scenario_file:=paper.yaml``
 
-* Subscribes at start-up to every topic of the graph's built-in table (:data:`GRAPH_TOPICS`) that
-  ``topics`` selects, so a launcher can count these subscriptions in the plant's
+* Subscribes at start-up to every topic of the graph's table (``sls_graph.topics.TOPICS``, with
+  its message types and QoS kinds) that ``topics`` selects, so a launcher can count these subscriptions in the plant's
   ``wait_for_subscribers`` (:func:`startup_topics` lists them). Other selected topics are
   discovered from the graph (polled every ``discovery_period`` s) with the type they are published
   with; if the graph shows another type or incompatible QoS than the table assumed, the
@@ -30,21 +30,21 @@ import sys
 import time
 from pathlib import Path
 
-# Built-in table of the graph's topics: name -> (type, QoS kind). 'sensor' = sensor_qos(lockstep).
-GRAPH_TOPICS = {
-    "/clock": ("rosgraph_msgs/msg/Clock", "command"),
-    "/sls/plant/temperature_field": ("sensor_msgs/msg/Image", "sensor"),
-    "/sls/plant/roi_temperature": ("sensor_msgs/msg/Temperature", "command"),
-    "/sls/camera/image": ("sensor_msgs/msg/Image", "sensor"),
-    "/sls/controller/measured_temperature": ("sensor_msgs/msg/Temperature", "command"),
-    "/sls/laser/power": ("sensor_msgs/msg/JointState", "command"),
-    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", "command"),
-    "/sls/uq/error": ("std_msgs/msg/Float64MultiArray", "command"),
-    "/sls/uq/power": ("std_msgs/msg/Float64MultiArray", "command"),
-    "/sls/uq/status": ("diagnostic_msgs/msg/DiagnosticArray", "command"),
-}
-DEFAULT_TOPICS = ["/clock", "/diagnostics", "/sls/**"]
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from sls_graph.node import run_node
+from sls_graph.params import Param, StartupError, declare, params_file_from_argv, shared_params
+from sls_graph.qos import qos_of_kind
+from sls_graph.topics import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, TOPICS, message_class
+
+from . import bagio
+
+DEFAULT_TOPICS = [CLOCK_TOPIC, DIAGNOSTICS_TOPIC, "/sls/**"]
 EXIT_NO_SPACE = 3
+_standalone = [False]   # main() sets it: the recorder then shuts rclpy down itself on ENOSPC
 
 
 def topic_matcher(patterns):
@@ -77,230 +77,194 @@ def topic_matcher(patterns):
 def startup_topics(patterns=None) -> list[str]:
     """The topics the recorder subscribes to as soon as it starts (for wait_for_subscribers)."""
     match = topic_matcher(patterns if patterns is not None else DEFAULT_TOPICS)
-    return [t for t in GRAPH_TOPICS if match(t)]
+    return [t for t in TOPICS if match(t)]
 
 
 def default_bag_path() -> str:
     return os.path.join("bags", time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
 
 
-def _import_msg(msgtype: str):
-    import importlib
-    pkg, kind, name = msgtype.split("/")
-    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+class RecorderNode(Node):
+    """See the module docstring. ``counts()`` = messages written per topic; ``close()`` finishes the bag."""
 
-
-def make_recorder_node(**kwargs):
-    """Build the recorder node (kwargs as for rclpy Node: cli_args, parameter_overrides, ...)."""
-    return _build_recorder_class()(**kwargs)
-
-
-def __getattr__(name):  # `from sls_uq_monitor.recorder import RecorderNode`, built lazily (rclpy)
-    if name == "RecorderNode":
-        return _build_recorder_class()
-    raise AttributeError(name)
-
-
-_CLASS = []
-
-
-def _build_recorder_class():
-    if _CLASS:
-        return _CLASS[0]
-    from rclpy.clock import Clock, ClockType
-    from rclpy.node import Node
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    from sls_graph.params import Param, StartupError, declare, params_file_from_argv, shared_params
-    from sls_graph.qos import command_qos, sensor_qos
-
-    from . import bagio
-
-    class RecorderNode(Node):
-        """See the module docstring. ``counts()`` = messages written per topic; ``close()`` finishes the bag."""
-
-        def __init__(self, **kwargs):
-            super().__init__("recorder", **kwargs)
-            shared = declare(self, shared_params())
-            v = declare(self, [
-                Param("bag", "", "Output bag folder (must not exist); empty = bags/<UTC timestamp>"),
-                Param("topics", list(DEFAULT_TOPICS), "Topics to record: names, '*' within a level, '**' any depth"),
-                Param("scenario_file", "", "Scenario YAML whose text is stored in the bag (custom_data); "
-                      "empty = the --params-file of the command line, if any"),
-                Param("chunk_size", bagio.DEFAULT_CHUNK_SIZE, "Bytes per MCAP chunk before it is written out "
-                      "(what a SIGKILL can lose at most)", 1024, 64 * 1024 * 1024),
-                Param("flush_interval", 0.25, "Wall seconds after which a pending chunk is written out anyway",
-                      0.01, 3600.0),
-                Param("queue_depth", 1000, "Depth of each subscription's queue (keep last)", 1, 100000),
-                Param("discovery_period", 0.2, "Wall seconds between graph polls for new topics/publishers",
-                      0.01, 60.0),
-                Param("compress", True, "zstd chunk compression (MCAP storage compression)"),
-            ])
-            self.lockstep = shared["lockstep"]
-            self.queue_depth = v["queue_depth"]
-            self.match = topic_matcher(v["topics"])
-            if not any(str(t).strip() for t in v["topics"]):
-                raise StartupError("recorder: parameter 'topics' selects no topic")
-            bag = v["bag"] or default_bag_path()
-            if os.path.exists(bag):
-                raise StartupError(f"recorder: parameter 'bag': {bag} exists already; choose a new folder")
-            scenario_file = v["scenario_file"] or params_file_from_argv(kwargs.get("cli_args")) \
-                or params_file_from_argv(sys.argv)
-            scenario_text = None
-            if scenario_file:
-                try:
-                    scenario_text = Path(scenario_file).read_text()
-                except OSError as exc:
-                    raise StartupError(f"recorder: parameter 'scenario_file': cannot read {scenario_file}: "
-                                       f"{exc.strerror or exc}") from exc
-            custom = bagio.provenance(scenario_text, scenario_file or None,
-                                      **{f"param.{k}": shared[k] for k in shared})
-            Path(bag).parent.mkdir(parents=True, exist_ok=True)
+    def __init__(self, **kwargs):
+        super().__init__("recorder", **kwargs)
+        shared = declare(self, shared_params())
+        v = declare(self, [
+            Param("bag", "", "Output bag folder (must not exist); empty = bags/<UTC timestamp>"),
+            Param("topics", list(DEFAULT_TOPICS), "Topics to record: names, '*' within a level, '**' any depth"),
+            Param("scenario_file", "", "Scenario YAML whose text is stored in the bag (custom_data); "
+                  "empty = the --params-file of the command line, if any"),
+            Param("chunk_size", bagio.DEFAULT_CHUNK_SIZE, "Bytes per MCAP chunk before it is written out "
+                  "(what a SIGKILL can lose at most)", 1024, 64 * 1024 * 1024),
+            Param("flush_interval", 0.25, "Wall seconds after which a pending chunk is written out anyway",
+                  0.01, 3600.0),
+            Param("queue_depth", 1000, "Depth of each subscription's queue (keep last)", 1, 100000),
+            Param("discovery_period", 0.2, "Wall seconds between graph polls for new topics/publishers",
+                  0.01, 60.0),
+            Param("compress", True, "zstd chunk compression (MCAP storage compression)"),
+        ])
+        self.lockstep = shared["lockstep"]
+        self.queue_depth = v["queue_depth"]
+        self.match = topic_matcher(v["topics"])
+        if not any(str(t).strip() for t in v["topics"]):
+            raise StartupError("recorder: parameter 'topics' selects no topic")
+        bag = v["bag"] or default_bag_path()
+        if os.path.exists(bag):
+            raise StartupError(f"recorder: parameter 'bag': {bag} exists already; choose a new folder")
+        scenario_file = v["scenario_file"] or params_file_from_argv(kwargs.get("cli_args")) \
+            or params_file_from_argv(sys.argv)
+        scenario_text = None
+        if scenario_file:
             try:
-                self.writer = bagio.BagWriter(bag, custom, chunk_size=v["chunk_size"], compress=v["compress"])
-            except bagio.BagError as exc:
-                raise StartupError(f"recorder: parameter 'bag': {exc}") from exc
-            self.bag_path = Path(bag)
-            self.failed: bagio.BagSpaceError | None = None
-            self._last_log_time = 0
-            self._subs: dict[str, tuple] = {}     # topic -> (subscription, msgtype, reliability, durability)
-            self._counts: dict[str, int] = {}
-            self._qos = {"sensor": sensor_qos(self.lockstep), "command": command_qos()}
-            self._QoSProfile, self._Hist = QoSProfile, HistoryPolicy
-            self._Rel, self._Dur = ReliabilityPolicy, DurabilityPolicy
-            for topic, (msgtype, kind) in GRAPH_TOPICS.items():
-                if self.match(topic):
-                    base = self._qos[kind]
-                    self._subscribe(topic, msgtype, base.reliability, DurabilityPolicy.VOLATILE)
-            steady = Clock(clock_type=ClockType.STEADY_TIME)
-            self.create_timer(v["flush_interval"], self._on_flush, clock=steady)
-            self.create_timer(v["discovery_period"], self._on_discovery, clock=steady)
-            self.get_logger().info(f"recording to {self.bag_path} ({len(self._subs)} topics at start-up; "
-                                   f"selection {list(v['topics'])})")
+                scenario_text = Path(scenario_file).read_text()
+            except OSError as exc:
+                raise StartupError(f"recorder: parameter 'scenario_file': cannot read {scenario_file}: "
+                                   f"{exc.strerror or exc}") from exc
+        custom = bagio.provenance(scenario_text, scenario_file or None,
+                                  **{f"param.{k}": shared[k] for k in shared})
+        Path(bag).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.writer = bagio.BagWriter(bag, custom, chunk_size=v["chunk_size"], compress=v["compress"])
+        except bagio.BagError as exc:
+            raise StartupError(f"recorder: parameter 'bag': {exc}") from exc
+        self.bag_path = Path(bag)
+        self.failed: bagio.BagSpaceError | None = None
+        self._last_log_time = 0
+        self._subs: dict[str, tuple] = {}     # topic -> (subscription, msgtype, reliability, durability)
+        self._counts: dict[str, int] = {}
+        for topic in TOPICS.values():
+            if self.match(topic.name):
+                base = qos_of_kind(topic.qos, self.lockstep)
+                self._subscribe(topic.name, topic.msgtype, base.reliability, DurabilityPolicy.VOLATILE)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(v["flush_interval"], self._on_flush, clock=steady)
+        self.create_timer(v["discovery_period"], self._on_discovery, clock=steady)
+        self.get_logger().info(f"recording to {self.bag_path} ({len(self._subs)} topics at start-up; "
+                               f"selection {list(v['topics'])})")
 
-        # -- subscriptions
-        def _subscribe(self, topic, msgtype, reliability, durability):
-            try:
-                cls = _import_msg(msgtype)
-            except (ImportError, AttributeError, ValueError):
-                self.get_logger().warning(f"not recording {topic}: message type {msgtype} is not available")
-                self._subs[topic] = (None, msgtype, reliability, durability)
-                return
-            old = self._subs.get(topic)
-            if old and old[0] is not None:
-                self.destroy_subscription(old[0])
-            qos = self._QoSProfile(history=self._Hist.KEEP_LAST, depth=self.queue_depth,
-                                   reliability=reliability, durability=durability)
-            sub = self.create_subscription(cls, topic, lambda data, t=topic: self._on_message(t, data), qos,
-                                           raw=True)
-            self._subs[topic] = (sub, msgtype, reliability, durability)
+    # -- subscriptions
+    def _subscribe(self, topic, msgtype, reliability, durability):
+        try:
+            cls = message_class(msgtype)
+        except (ImportError, AttributeError, ValueError):
+            self.get_logger().warning(f"not recording {topic}: message type {msgtype} is not available")
+            self._subs[topic] = (None, msgtype, reliability, durability)
+            return
+        old = self._subs.get(topic)
+        if old and old[0] is not None:
+            self.destroy_subscription(old[0])
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.queue_depth,
+                         reliability=reliability, durability=durability)
+        sub = self.create_subscription(cls, topic, lambda data, t=topic: self._on_message(t, data), qos,
+                                       raw=True)
+        self._subs[topic] = (sub, msgtype, reliability, durability)
 
-        def _on_discovery(self):
-            if self.failed is not None:
-                return
-            try:
-                names_types = self.get_topic_names_and_types()
-            except Exception:   # context shutting down
-                return
-            for topic, types in names_types:
-                if not self.match(topic) or not types:
+    def _on_discovery(self):
+        if self.failed is not None:
+            return
+        try:
+            names_types = self.get_topic_names_and_types()
+        except Exception:   # context shutting down
+            return
+        for topic, types in names_types:
+            if not self.match(topic) or not types:
+                continue
+            pubs = self.get_publishers_info_by_topic(topic)
+            if not pubs:
+                if topic not in self._subs and topic not in TOPICS:
                     continue
-                pubs = self.get_publishers_info_by_topic(topic)
-                if not pubs:
-                    if topic not in self._subs and topic not in GRAPH_TOPICS:
-                        continue
-                    if topic in self._subs:
-                        continue
-                msgtype = pubs[0].topic_type if pubs else types[0]
-                rel = (self._Rel.BEST_EFFORT if any(p.qos_profile.reliability == self._Rel.BEST_EFFORT for p in pubs)
-                       else self._Rel.RELIABLE)
-                dur = (self._Dur.TRANSIENT_LOCAL if pubs and all(p.qos_profile.durability == self._Dur.TRANSIENT_LOCAL
-                                                                 for p in pubs) else self._Dur.VOLATILE)
-                cur = self._subs.get(topic)
-                if cur is None:
-                    self.get_logger().info(f"recording {topic} ({msgtype}), discovered in the graph")
-                    self._subscribe(topic, msgtype, rel, dur)
-                elif (cur[1], cur[2], cur[3]) != (msgtype, rel, dur) and pubs:
-                    if self._counts.get(topic) and cur[1] != msgtype:
-                        self.get_logger().warning(f"{topic} is now published as {msgtype} (recorded as {cur[1]}): "
-                                                  "ignored", throttle_duration_sec=10.0)
-                        continue
-                    if cur[1] == msgtype and cur[2] == self._Rel.BEST_EFFORT and rel == self._Rel.RELIABLE \
-                            and cur[3] == dur:
-                        continue   # a best-effort subscription already receives reliable publishers
-                    self.get_logger().info(f"re-subscribing {topic} to match its publishers "
-                                           f"({msgtype}, {rel.name.lower()}, {dur.name.lower()})")
-                    self._subscribe(topic, msgtype, rel, dur)
+                if topic in self._subs:
+                    continue
+            msgtype = pubs[0].topic_type if pubs else types[0]
+            rel = (ReliabilityPolicy.BEST_EFFORT if any(p.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for p in pubs)
+                   else ReliabilityPolicy.RELIABLE)
+            dur = (DurabilityPolicy.TRANSIENT_LOCAL if pubs and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                                             for p in pubs) else DurabilityPolicy.VOLATILE)
+            cur = self._subs.get(topic)
+            if cur is None:
+                self.get_logger().info(f"recording {topic} ({msgtype}), discovered in the graph")
+                self._subscribe(topic, msgtype, rel, dur)
+            elif (cur[1], cur[2], cur[3]) != (msgtype, rel, dur) and pubs:
+                if self._counts.get(topic) and cur[1] != msgtype:
+                    self.get_logger().warning(f"{topic} is now published as {msgtype} (recorded as {cur[1]}): "
+                                              "ignored", throttle_duration_sec=10.0)
+                    continue
+                if cur[1] == msgtype and cur[2] == ReliabilityPolicy.BEST_EFFORT and rel == ReliabilityPolicy.RELIABLE \
+                        and cur[3] == dur:
+                    continue   # a best-effort subscription already receives reliable publishers
+                self.get_logger().info(f"re-subscribing {topic} to match its publishers "
+                                       f"({msgtype}, {rel.name.lower()}, {dur.name.lower()})")
+                self._subscribe(topic, msgtype, rel, dur)
 
-        # -- writing
-        def _on_message(self, topic: str, data: bytes):
-            if self.failed is not None or self.writer.closed:
-                return
-            now = time.time_ns()
-            if now < self._last_log_time:
-                now = self._last_log_time   # keep file order == log-time order across clock steps
-            self._last_log_time = now
+    # -- writing
+    def _on_message(self, topic: str, data: bytes):
+        if self.failed is not None or self.writer.closed:
+            return
+        now = time.time_ns()
+        if now < self._last_log_time:
+            now = self._last_log_time   # keep file order == log-time order across clock steps
+        self._last_log_time = now
+        try:
+            if not self.writer.has_topic(topic):
+                self._add_connection(topic)
+            self.writer.write(topic, now, data)
+        except bagio.BagSpaceError as exc:
+            self._fail(exc)
+            return
+        self._counts[topic] = self._counts.get(topic, 0) + 1
+
+    def _add_connection(self, topic):
+        msgtype = self._subs[topic][1]
+        try:
+            pubs = [p for p in self.get_publishers_info_by_topic(topic) if p.topic_type == msgtype]
+        except Exception:
+            pubs = []
+        if pubs:
+            profiles = [bagio.qos_to_dict(p.qos_profile) for p in pubs]
+        else:
+            profiles = [bagio.qos_to_dict(self._subs[topic][0].qos_profile)]
+        self.writer.add_topic(topic, msgtype, profiles)
+
+    def _on_flush(self):
+        if self.failed is not None or self.writer.closed:
+            return
+        try:
+            self.writer.flush()
+        except bagio.BagSpaceError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc):
+        self.failed = exc
+        self.get_logger().error(f"{exc}")
+        if _standalone[0]:   # stand-alone process: stop spinning, main() exits non-zero
+            rclpy.try_shutdown(context=self.context)
+
+    # -- public
+    def counts(self) -> dict[str, int]:
+        return dict(self._counts)
+
+    def close(self):
+        """Finish the bag (idempotent)."""
+        if not self.writer.closed:
             try:
-                if not self.writer.has_topic(topic):
-                    self._add_connection(topic)
-                self.writer.write(topic, now, data)
+                self.writer.close()
             except bagio.BagSpaceError as exc:
-                self._fail(exc)
+                self.failed = exc
+                self.get_logger().error(str(exc))
                 return
-            self._counts[topic] = self._counts.get(topic, 0) + 1
+            self.get_logger().info(f"bag closed: {self.bag_path} "
+                                   f"({sum(self._counts.values())} messages, {len(self._counts)} topics)")
 
-        def _add_connection(self, topic):
-            msgtype = self._subs[topic][1]
-            try:
-                pubs = [p for p in self.get_publishers_info_by_topic(topic) if p.topic_type == msgtype]
-            except Exception:
-                pubs = []
-            if pubs:
-                profiles = [bagio.qos_to_dict(p.qos_profile) for p in pubs]
-            else:
-                profiles = [bagio.qos_to_dict(self._subs[topic][0].qos_profile)]
-            self.writer.add_topic(topic, msgtype, profiles)
-
-        def _on_flush(self):
-            if self.failed is not None or self.writer.closed:
-                return
-            try:
-                self.writer.flush()
-            except bagio.BagSpaceError as exc:
-                self._fail(exc)
-
-        def _fail(self, exc):
-            self.failed = exc
-            self.get_logger().error(f"{exc}")
-            if _standalone[0]:   # stand-alone process: stop spinning, main() exits non-zero
-                import rclpy
-                rclpy.try_shutdown(context=self.context)
-
-        # -- public
-        def counts(self) -> dict[str, int]:
-            return dict(self._counts)
-
-        def close(self):
-            """Finish the bag (idempotent)."""
-            if not self.writer.closed:
-                try:
-                    self.writer.close()
-                except bagio.BagSpaceError as exc:
-                    self.failed = exc
-                    self.get_logger().error(str(exc))
-                    return
-                self.get_logger().info(f"bag closed: {self.bag_path} "
-                                       f"({sum(self._counts.values())} messages, {len(self._counts)} topics)")
-
-        def destroy_node(self):
-            self.close()
-            return super().destroy_node()
-
-    _CLASS.append(RecorderNode)
-    return RecorderNode
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
 
 
-_standalone = [False]   # main() sets it: the recorder then shuts rclpy down itself on ENOSPC
+def make_recorder_node(**kwargs) -> RecorderNode:
+    """Build the recorder node (kwargs as for rclpy Node: cli_args, parameter_overrides, ...)."""
+    return RecorderNode(**kwargs)
+
 
 
 def _close(node) -> int | None:
@@ -319,10 +283,8 @@ def _close(node) -> int | None:
 
 def main(args=None):
     """Entry point of `ros2 run sls_uq_monitor recorder`."""
-    from sls_graph.node import run_node
-
     _standalone[0] = True
-    raise SystemExit(run_node(lambda: _build_recorder_class()(), args, on_exit=_close))
+    raise SystemExit(run_node(RecorderNode, args, on_exit=_close))
 
 
 if __name__ == "__main__":

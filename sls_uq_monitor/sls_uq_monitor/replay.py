@@ -29,8 +29,11 @@ import argparse
 import sys
 import time
 
-DEFAULT_TRIGGER = "/sls/camera/image"
-DEFAULT_ANSWER = "/sls/laser/power"
+from sls_graph.stamps import stamp_to_ns
+from sls_graph.topics import IMAGE_TOPIC, POWER_TOPIC, TOPICS, message_class, parse_topic_counts
+
+DEFAULT_TRIGGER = IMAGE_TOPIC
+DEFAULT_ANSWER = POWER_TOPIC
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -90,23 +93,13 @@ def _remaps(items) -> dict:
     return out
 
 
-def _conditions(items):
-    out = []
-    for e in items:
-        topic, sep, count = str(e).rpartition(":")
-        if not sep or not topic.startswith("/") or not count.isdigit():
-            raise ValueError(f"--wait-for {e!r} must look like /topic:count")
-        out.append((topic, int(count)))
-    return out
-
-
 def _stamp_ns(data: bytes, msgtype: str, store) -> int | None:
     from . import bagio
     msg = bagio.deserialize(data, msgtype, store)
     header = getattr(msg, "header", None)
     if header is None:
         return None
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    return stamp_to_ns(header.stamp)
 
 
 def _qos_for(profiles: list):
@@ -159,8 +152,7 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
     for t in played:
         info = topics[t]
         try:
-            from .recorder import _import_msg
-            cls = _import_msg(info.msgtype)
+            cls = message_class(info.msgtype)
         except (ImportError, AttributeError, ValueError):
             log(f"[WARN] not playing {t}: message type {info.msgtype} is not available")
             continue
@@ -168,9 +160,8 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
 
     answers = {}
     if options.lockstep:
-        from .recorder import GRAPH_TOPICS, _import_msg
         answer_type = topics[options.answer].msgtype if options.answer in topics else \
-            GRAPH_TOPICS.get(options.answer, ("",))[0]
+            (TOPICS[options.answer].msgtype if options.answer in TOPICS else "")
         if not answer_type:
             raise ReplayError(f"--lockstep: type of answer topic {options.answer} unknown (not in the bag)")
         from sls_graph.qos import command_qos
@@ -179,11 +170,11 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
             s = _stamp_ns(data, _type, store)
             if s is not None:
                 answers[s] = answers.get(s, 0) + 1
-        node.create_subscription(_import_msg(answer_type), options.answer, on_answer, command_qos(), raw=True)
+        node.create_subscription(message_class(answer_type), options.answer, on_answer, command_qos(), raw=True)
 
     stats = {"published": {}, "answers": 0, "resends": 0, "loops": 0}
     try:
-        conditions = _conditions(options.wait_for)
+        conditions = parse_topic_counts(options.wait_for, "--wait-for", "/topic:count")
         if options.lockstep and not options.wait_for:
             conditions = [(remap.get(options.trigger, options.trigger), 1)]
         deadline = time.monotonic() + options.wait_timeout

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
+from sls_graph.topics import FIELD_TOPIC, IMAGE_TOPIC, POWER_TOPIC, format_topic_counts
+
 DEFAULT_BAG_ROOT = Path(os.environ.get("SLS_UQ_ROOT", ".")) / "bags"
 
 
@@ -112,10 +114,10 @@ def _start_condition(record_topics: list | None, monitor: bool) -> list[str]:
     if record_topics is not None:
         from .recorder import startup_topics
         recorded = set(startup_topics(record_topics))
-    counts = {"/sls/plant/temperature_field": 1,   # camera
-              "/sls/camera/image": 1 + monitor,      # controller (+ monitor)
-              "/sls/laser/power": 2 + monitor}       # plant, runner (+ monitor)
-    return [f"{topic}:{n + (topic in recorded)}" for topic, n in counts.items()]
+    counts = {FIELD_TOPIC: 1,                # camera
+              IMAGE_TOPIC: 1 + monitor,      # controller (+ monitor)
+              POWER_TOPIC: 2 + monitor}      # plant, runner (+ monitor)
+    return format_topic_counts({topic: n + (topic in recorded) for topic, n in counts.items()})
 
 
 def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtime=False, bag=None,
@@ -124,9 +126,8 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from sensor_msgs.msg import JointState
 
-    from sls_graph.qos import command_qos
+    from sls_graph.node import create_subscription
     from sls_graph.stamps import stamp_to_ns
 
     from .scenario import load_scenario, parse_scenario
@@ -191,7 +192,7 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         stamps.add(stamp_to_ns(msg.header.stamp))
         last_power[0] = float(msg.effort[0]) if msg.effort else None
 
-    node.create_subscription(JointState, "/sls/laser/power", on_power, command_qos())
+    create_subscription(node, POWER_TOPIC, on_power)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     env = dict(os.environ)

@@ -26,6 +26,13 @@ def test_ament_index_finds_each_package_and_its_files(package):
     assert any(f.endswith(".launch.py") for f in os.listdir(os.path.join(share, "launch")))
 
 
+def test_ament_index_finds_the_graph_contract_package():
+    # sls_graph has no executables, configuration or launch files: only the index entry and package.xml
+    prefix = get_package_prefix("sls_graph")
+    assert os.path.isfile(os.path.join(prefix, "share", "ament_index", "resource_index", "packages", "sls_graph"))
+    assert os.path.isfile(os.path.join(get_package_share_directory("sls_graph"), "package.xml"))
+
+
 def test_ros2_pkg_executables_lists_every_node():
     out = subprocess.run(["ros2", "pkg", "executables"], capture_output=True, text=True, check=True).stdout
     listed = {tuple(line.split()) for line in out.splitlines()}

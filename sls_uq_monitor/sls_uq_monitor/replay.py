@@ -255,8 +255,9 @@ def _await_answer(ex, pub, data, stamp, answers, options, stats):
 def main(args=None) -> int:
     """`sls-uq replay` (args = parsed Namespace) or `ros2 run sls_uq_monitor replay` (argv)."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
     from rclpy.utilities import remove_ros_args
+
+    from sls_graph.node import run_guarded
 
     from . import bagio
 
@@ -269,21 +270,7 @@ def main(args=None) -> int:
         options = args
         ros_argv = None
     rclpy.init(args=ros_argv)
-    status = 0
-    try:
-        play(options)
-    except (bagio.BagError, ReplayError, ValueError) as exc:
-        print(f"[ERROR] replay: {exc}", file=sys.stderr)
-        status = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM: the context was shut down under the player
-    finally:
-        if rclpy.ok():
-            rclpy.try_shutdown()
+    status = run_guarded(lambda: play(options), ((bagio.BagError, ReplayError, ValueError), 1, "[ERROR] replay:"))
     if standalone and args is None:
         raise SystemExit(status)
     return status

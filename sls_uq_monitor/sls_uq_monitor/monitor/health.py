@@ -35,6 +35,12 @@ def key_values(**kw) -> list[tuple[str, str]]:
     return [(k, f"{v:.6g}" if isinstance(v, float) else str(v)) for k, v in kw.items()]
 
 
+def _grade(value: float, warn: float, error: float):
+    """(level, the limit it is compared with, "within"/"above") of ``value`` against two limits."""
+    level = ERROR if value > error else WARN if value > warn else OK
+    return level, error if level == ERROR else warn, "within" if level == OK else "above"
+
+
 def _percentile(values, q) -> float:
     return float(np.percentile(values, q)) if values else 0.0
 
@@ -69,9 +75,7 @@ class Health:
         out = []
         if row is not None:
             pe = row["p_error_exceeds"]
-            level = ERROR if pe > p["error_exceedance_error"] else WARN if pe > p["error_exceedance_warn"] else OK
-            limit = p["error_exceedance_error"] if level == ERROR else p["error_exceedance_warn"]
-            word = "within" if level == OK else "above"
+            level, limit, word = _grade(pe, p["error_exceedance_warn"], p["error_exceedance_error"])
             out.append(Status(
                 level, "uq_monitor: tracking error",
                 f"P(|E| > {p['error_limit']:g} degC) = {100 * pe:.2f} % ({word} the {100 * limit:g} % limit)",
@@ -79,9 +83,7 @@ class Health:
                            ci95_lo=row["error_ci95_lo"], ci95_hi=row["error_ci95_hi"], p_exceeds=pe,
                            live_error=row["live_error"], live_error_cdf=row["live_error_cdf"])))
             width = row["power_ci95_hi"] - row["power_ci95_lo"]
-            level = ERROR if width > p["power_interval_error"] else WARN if width > p["power_interval_warn"] else OK
-            limit = p["power_interval_error"] if level == ERROR else p["power_interval_warn"]
-            word = "within" if level == OK else "above"
+            level, limit, word = _grade(width, p["power_interval_warn"], p["power_interval_error"])
             out.append(Status(
                 level, "uq_monitor: laser power",
                 f"95 % interval of the laser power is {width:.3f} W wide ({word} the {limit:g} W limit)",

@@ -6,12 +6,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64MultiArray
 
 from helpers import GAUSSIAN_YAML, spin_until
+from sls_graph.qos import command_qos
+from sls_graph.uq_wire import decode
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_thermal_plant.camera_node import ThermalCameraNode
-from sls_thermal_plant.node_common import command_qos
 from sls_thermal_plant.plant_node import ThermalPlantNode
-from sls_uq_monitor.bag import decode_uq
-from sls_uq_monitor.monitor_node import UqMonitorNode
+from sls_uq_monitor.monitor.node import UqMonitorNode
 
 
 class UqProbe(Node):
@@ -28,7 +28,7 @@ class UqProbe(Node):
     def _cb(self, store):
         def f(msg):
             self.raw.append(list(msg.data))
-            store.append(decode_uq(msg))
+            store.append(decode(msg))
         return f
 
     def monitor_statuses(self):

@@ -12,7 +12,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from helpers import GAUSSIAN_YAML
 from sls_pid_controller.measurement import default_roi, frame_temperature
 from sls_uq_monitor import bag as bags
-from sls_uq_monitor.bag.run import IMAGE_TOPIC, MEASURED_TOPIC, POWER_TOPIC, ROI_TOPIC, UQ_TOPICS
+from sls_graph import uq_wire
+from sls_graph.topics import IMAGE_TOPIC, MEASURED_TOPIC, POWER_TOPIC, ROI_TOPIC, UQ_TOPICS
 
 EXAMPLE_BAG = Path(__file__).resolve().parents[1] / "bags" / "example"
 TICKS = 200
@@ -166,15 +167,17 @@ def test_duplicate_ticks_are_counted_not_double_counted(tmp_path):
     assert run.uq["/sls/uq/error"][1] == {"tick": 1.0, "stamp_sec": 0.0, "stamp_nanosec": 0.0, "mean": 11.0}
 
 
-def test_decode_uq_is_the_single_decoder():
+def test_the_view_decodes_with_the_wire_module():
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label="sls_uq_status_v1:tick,flags", size=2, stride=2)]
     msg.data = [3.0, 256.0]
-    assert bags.decode_uq(msg) == {"tick": 3.0, "flags": 256.0}
+    assert uq_wire.decode(msg) == {"tick": 3.0, "flags": 256.0}
     msg.layout.dim[0].label = "sls_uq_status_v1:flags,latency_ms"          # no tick: not a tick record
-    assert bags.decode_uq(msg) is None
+    with pytest.raises(uq_wire.WireError):
+        uq_wire.decode(msg)
     msg.layout.dim = []
-    assert bags.decode_uq(msg) is None
+    with pytest.raises(uq_wire.WireError):
+        uq_wire.decode(msg)
 
 
 def test_ticks_follow_the_recorded_control_rate(tmp_path):

@@ -23,7 +23,7 @@ def fresh():
 def _grid_nominal_power(scenario):
     """The nominal closed loop on the grid simulator itself (noise off)."""
     from sls_thermal_plant.camera_model import CameraConfig, ThermalCamera
-    from sls_thermal_plant.geometry import specimen_roi_mask
+    from sls_graph.geometry import specimen_roi_mask
     from sls_thermal_plant.plant_model import HeatBedPlant
     plant = HeatBedPlant(scenario.plant)
     cam = ThermalCamera(CameraConfig(noise="none"), plant.n)

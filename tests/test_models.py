@@ -5,12 +5,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from sls_graph.geometry import TensileSpecimen, overlap_matrix, specimen_roi_mask
 from sls_pid_controller.pid import PidConfig, PidState, pid_step
 from sls_thermal_plant.camera_model import CameraConfig, ThermalCamera
 from sls_thermal_plant.measurement_noise import frame_error_distribution
 from sls_thermal_plant.control_model import ControlModel
-from sls_thermal_plant.geometry import HatchPath, TensileSpecimen, overlap_matrix, specimen_roi_mask
 from sls_thermal_plant.plant_model import HeatBedPlant, PlantParams
+from sls_thermal_plant.scan_path import HatchPath
 
 
 # --- geometry -------------------------------------------------------------------------------

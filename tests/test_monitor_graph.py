@@ -17,10 +17,12 @@ from sensor_msgs.msg import Image, JointState, Temperature
 
 from helpers import GAUSSIAN_YAML, REPO, spin_until
 from monitor_helpers import UqProbe, make_monitor, run_live_graph
+from sls_graph import uq_wire
+from sls_graph.image import image_from_array
+from sls_graph.params import StartupError
+from sls_graph.qos import command_qos, sensor_qos
+from sls_graph.stamps import ns_to_stamp
 from sls_pid_controller.measurement import default_roi
-from sls_thermal_plant.node_common import command_qos, ns_to_stamp, sensor_qos, StartupError
-from sls_thermal_plant.plant_node import image_from_array
-from sls_uq_monitor import monitor_node as mn
 
 DT_NS = 250_000_000
 
@@ -52,7 +54,7 @@ def test_live_error_is_calibrated_against_the_prediction(long_run):
     print(f"calibration over {len(steady)} ticks: 90 % interval coverage {coverage:.4f}, KS p = {ks.pvalue:.3f}")
     assert abs(coverage - 0.90) <= 0.03
     assert ks.pvalue > 0.01
-    assert all(int(s["flags"]) & ~mn.ERROR_LIMIT == 0 for s in status)   # no input problems
+    assert all(int(s["flags"]) & ~uq_wire.ERROR_LIMIT == 0 for s in status)   # no input problems
     # the twin's state stayed bounded over the run: it does not grow with run length, and holds the
     # sources of at most window + merge_every + 1 ticks (the status is taken before the tick's due
     # merge, which the node runs after publishing): per tick its noise source and at most one
@@ -150,7 +152,7 @@ def test_bad_input_keeps_ticking_flags_and_raises_diagnostics(ros_context):
     by_tick = {int(s["tick"]): s for s in probe.status}
     assert sorted(by_tick) == [0, 1, 2, 3, 6, 7, 8, 9]
     assert len(probe.status) == 8 and len(probe.error) == 8 and len(probe.power) == 8
-    flags = {k: set(mn.flag_names(s["flags"])) - {"ERROR_LIMIT"} for k, s in by_tick.items()}
+    flags = {k: set(uq_wire.flag_names(s["flags"])) - {"ERROR_LIMIT"} for k, s in by_tick.items()}
     assert flags[0] == set()
     assert flags[1] == {"BAD_MEASUREMENT"} and by_tick[1]["live_error_cdf"] == -1.0
     assert {"DUPLICATE_FRAME", "OUT_OF_ORDER_FRAME", "BAD_FRAME"} <= flags[2]

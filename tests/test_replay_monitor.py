@@ -18,10 +18,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from helpers import REPO, ros2_run, spin_until
-from sls_thermal_plant.node_common import command_qos, stamp_to_ns
+from sls_graph import uq_wire
+from sls_graph.qos import command_qos
+from sls_graph.stamps import stamp_to_ns
+from sls_graph.topics import UQ_TOPICS
 from sls_uq_monitor import bag as bags
 from sls_uq_monitor import replay
-from sls_uq_monitor.bag.run import UQ_TOPICS
 
 TICKS = 120
 
@@ -52,7 +54,7 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
                               command_qos())
 
     def on_uq(msg, topic):
-        rec = bags.decode_uq(msg)
+        rec = uq_wire.decode(msg)
         live[topic].setdefault(int(rec["tick"]), rec)
     for topic in UQ_TOPICS:
         probe.create_subscription(Float64MultiArray, topic, lambda m, t=topic: on_uq(m, t), command_qos())

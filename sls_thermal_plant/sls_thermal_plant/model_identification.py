@@ -36,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sls_graph.geometry import specimen_roi_mask
+
 from .camera_model import CameraConfig, ThermalCamera
-from .geometry import specimen_roi_mask
 from .plant_model import HeatBedPlant, PlantParams
 
 #: Identification protocol (bump PROTOCOL when any of these changes: stored models become stale).

@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from sls_graph.geometry import control_period
 from sls_pid_controller.measurement import default_roi
 from sls_pid_controller.pid import PidConfig
-from sls_thermal_plant.camera_model import CameraConfig, control_period
+from sls_thermal_plant.camera_model import CameraConfig
 from sls_thermal_plant.control_model import ControlModel
 from sls_thermal_plant.measurement_noise import ErrorTerm, MeasurementNoise
 from sls_thermal_plant.model_identification import load_identified

@@ -10,11 +10,11 @@ from .info import info
 from .provenance import BAG_FORMAT, PROVENANCE_RECORD, git_commit, provenance
 from .reader import Bag, Message, RawMessage, TopicInfo, deserialize, iter_raw, open_bag, read_messages, typestore
 from .repair import repair
-from .run import RecordedRun, RunError, TopicCount, decode_uq, open_run
+from .run import RecordedRun, RunError, TopicCount, open_run
 from .writer import DEFAULT_CHUNK_SIZE, RESERVE_BYTES, RESERVE_NAME, BagWriter, qos_from_dict, qos_to_dict, write_bag
 
 __all__ = ["BAG_FORMAT", "DEFAULT_CHUNK_SIZE", "PROVENANCE_RECORD", "RESERVE_BYTES", "RESERVE_NAME", "Bag",
            "BagDamagedError", "BagError", "BagSpaceError", "BagWriter", "Message", "RawMessage", "RecordedRun",
-           "RunError", "TopicCount", "TopicInfo", "decode_uq", "deserialize", "git_commit", "info", "iter_raw",
+           "RunError", "TopicCount", "TopicInfo", "deserialize", "git_commit", "info", "iter_raw",
            "open_bag", "open_run", "provenance", "qos_from_dict", "qos_to_dict", "read_messages", "repair",
            "typestore", "write_bag"]

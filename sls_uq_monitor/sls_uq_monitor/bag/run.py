@@ -13,7 +13,7 @@ tick k = 0 … n_ticks - 1 (NaN where a tick has no message):
 * ``frames`` (n_ticks × 24 × 32 float °C, /sls/camera/image), read on first use (or at once with
   ``open_run(path, frames=True)``);
 * ``uq[topic][k] = {field: value}`` for /sls/uq/error, /sls/uq/power, /sls/uq/status (decoded by
-  :func:`decode_uq`) and ``uq_field(topic, field)`` as a per-tick array;
+  ``sls_graph.uq_wire.decode``) and ``uq_field(topic, field)`` as a per-tick array;
 * ``counts[topic]``: messages, distinct ticks, duplicates (a re-sent tick: the first message is
   kept, the others are counted, never double-counted), conflicting duplicates (same tick, other
   value) and undecodable messages.
@@ -29,34 +29,19 @@ from dataclasses import dataclass
 import numpy as np
 import yaml
 
+from sls_graph import uq_wire
+from sls_graph.image import decode_frame
+from sls_graph.topics import IMAGE_TOPIC, MEASURED_TOPIC, POWER_TOPIC, ROI_TOPIC, UQ_TOPICS
+
 from .errors import BagError
 from .reader import deserialize, ensure_type, iter_raw, open_bag, typestore
 
-POWER_TOPIC = "/sls/laser/power"
-MEASURED_TOPIC = "/sls/controller/measured_temperature"
-ROI_TOPIC = "/sls/plant/roi_temperature"
-IMAGE_TOPIC = "/sls/camera/image"
-UQ_TOPICS = ("/sls/uq/error", "/sls/uq/power", "/sls/uq/status")
 LOOP_TOPICS = (POWER_TOPIC, MEASURED_TOPIC)
-UQ_LAYOUTS = ("sls_uq_dist_v1", "sls_uq_status_v1")
 RECORDED_SHARED = ("control_rate_hz", "iterations")    # custom_data 'param.<name>' the view applies
 
 
 class RunError(BagError):
     """The bag cannot give the view asked for (no scenario, a topic without messages, ...)."""
-
-
-def decode_uq(msg) -> dict | None:
-    """One recorded monitor message (std_msgs/Float64MultiArray, layout documented in monitor_node:
-    ``layout.dim[0].label = "sls_uq_dist_v1:<names>"`` or ``"sls_uq_status_v1:<names>"``) ->
-    {name: value}; None for another layout or a record without its ``tick``."""
-    dims = getattr(getattr(msg, "layout", None), "dim", None) or []
-    label = dims[0].label if len(dims) else ""
-    kind, _, names = label.partition(":")
-    if kind not in UQ_LAYOUTS or not names:
-        return None
-    rec = dict(zip(names.split(","), (float(v) for v in msg.data)))
-    return rec if "tick" in rec else None
 
 
 def tick_of(stamp, rate_hz: float) -> int:
@@ -87,7 +72,6 @@ def _temperature(msg):
 
 
 def _frame(msg):
-    from sls_pid_controller.measurement import decode_frame
     return decode_frame(msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian, msg.data)
 
 
@@ -95,16 +79,9 @@ def _no_frame(_msg):
     return True          # the first pass only counts the frames and their ticks
 
 
-def _uq(msg):
-    rec = decode_uq(msg)
-    if rec is None:
-        raise ValueError("not an sls_uq layout")
-    return rec
-
-
 # topic -> the per-tick value of one of its messages
 _VALUES = {POWER_TOPIC: _power, MEASURED_TOPIC: _temperature, ROI_TOPIC: _temperature,
-           **{t: _uq for t in UQ_TOPICS}}
+           **{t: uq_wire.decode for t in UQ_TOPICS}}
 
 
 def _same(a, b) -> bool:

@@ -13,10 +13,9 @@ from sensor_msgs.msg import Image
 
 from sls_graph.geometry import control_period
 from sls_graph.image import image_from_array
-from sls_graph.node import run_node
+from sls_graph.node import create_publisher, create_subscription, run_node
 from sls_graph.params import Param, StartupError, declare, shared_params
-from sls_graph.qos import sensor_qos
-from sls_graph.stamps import stamp_to_ns
+from sls_graph.stamps import stamp_to_ns, tick_of_stamp
 from sls_graph.topics import FIELD_TOPIC, IMAGE_TOPIC
 
 from .camera_model import CameraConfig, ThermalCamera
@@ -30,7 +29,8 @@ def camera_param_list() -> list[Param]:
         Param("noise_parameters", [0.5], "Noise parameters: gaussian [sigma]; uniform [half_width]; "
               "scipy names: [shapes..., loc, scale] (degC)"),
         Param("pixel_noise_std", 0.0, "Independent per-pixel noise std (degC); 0 = off", 0.0, 100.0),
-        Param("quantization", 0.0, "Output quantisation step (degC); 0 = off", 0.0, 100.0),
+        Param("quantization", 0.0, "Output quantisation step (degC): each pixel rounded to a multiple of it; "
+              "0 = off", 0.0, 100.0),
         Param("seed", 0, "Seed of the noise generator", 0, 2**31 - 1),
         Param("frame_id", "mlx90640_optical_frame", "frame_id of the published images"),
     ]
@@ -51,9 +51,8 @@ class ThermalCameraNode(Node):
             raise StartupError(f"thermal_camera: {exc}") from exc
         self.frame_id = values["frame_id"]
         self._camera = None
-        qos = sensor_qos(shared["lockstep"])
-        self.image_pub = self.create_publisher(Image, IMAGE_TOPIC, qos)
-        self.create_subscription(Image, FIELD_TOPIC, self._on_field, qos)
+        self.image_pub = create_publisher(self, IMAGE_TOPIC, shared["lockstep"])
+        create_subscription(self, FIELD_TOPIC, self._on_field, shared["lockstep"])
         self.get_logger().info(f"camera ready: {self.config.refresh_rate_hz} Hz, noise {self.config.noise}"
                                f"{list(self.config.noise_parameters)}, seed {self.config.seed}")
 
@@ -67,8 +66,8 @@ class ThermalCameraNode(Node):
             self._camera = ThermalCamera(self.config, msg.height)
             self._camera_cells = msg.height
         ns = stamp_to_ns(msg.header.stamp)
-        tick = int(round(ns * 1e-9 / self.dt))
-        self.image_pub.publish(image_from_array(self._camera.frame(field, tick), ns, self.frame_id))
+        self.image_pub.publish(image_from_array(self._camera.frame(field, tick_of_stamp(ns, self.dt)), ns,
+                                                self.frame_id))
 
 
 def main(args=None):

@@ -284,10 +284,10 @@ def test_registry_release_compacts_and_keeps_live_sources():
 
 
 def test_lincomb_node_is_the_sum_for_every_method():
-    """affine.lincomb_single_sources (the twin's merge) is c + sum w_i v_i: the same exact form as
+    """value.lincomb_single_sources (the twin's merge) is c + sum w_i v_i: the same exact form as
     the operator sum, the same TTR atoms (folded in the same order) and Monte Carlo samples of
     the same law."""
-    from sls_uq_monitor.core import affine
+    from sls_uq_monitor.core import value as core_value
     rng = np.random.default_rng(2)
     dists = [stats.uniform(-1, 2), stats.norm(0.5, 2.0), stats.laplace(0, 1)] * 3
     vals = [uq.source(d) for d in dists]
@@ -295,7 +295,7 @@ def test_lincomb_node_is_the_sum_for_every_method():
     w[4] = 0.0                                    # zero weights are dropped
     ids = [v._o + int(np.flatnonzero(v._a)[0]) for v in vals]
     unit = [float(v._a[i - v._o]) for v, i in zip(vals, ids)]
-    lc = affine.lincomb_single_sources(1.5, tuple(vals), w, ids, unit)
+    lc = core_value.lincomb_single_sources(1.5, tuple(vals), w, ids, unit)
     ref = 1.5
     for wi, v in zip(w, vals):
         if wi != 0.0:

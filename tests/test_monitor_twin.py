@@ -58,7 +58,7 @@ def test_twin_matches_monte_carlo_at_every_tick(name, mc_reference):
     else:
         # Known approximation, visible only to this many runs: at steady state ~0.03 % of the
         # uniform case's power mass lies beyond p_max, and the exact method linearises the clamp
-        # where it propagates it (core.affine._clip), a bias of a few 1e-5 W on top of the
+        # where it propagates it (core.clip._clip), a bias of a few 1e-5 W on top of the
         # reference's own ~1e-4 W sampling error (measured ratio 1.32; it was hidden at 10^6 runs).
         assert 0.85 < ratio_pw < 1.5
 

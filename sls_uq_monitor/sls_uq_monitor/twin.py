@@ -66,7 +66,8 @@ from sls_pid_controller.pid import PidState
 
 from . import analysis
 from . import core as uq
-from .core import affine as _affine
+from .core import forms as _forms
+from .core import value as _value
 from .core import sources as _sources
 from .scenario import Scenario
 
@@ -147,7 +148,7 @@ def _phantom(err_unit: float, what: str):
     so the ``mc``/``ttr`` evaluators do not see them (as for the core's own clip phantoms)."""
     src = _sources.PhantomSource(err_unit, what)
     sid = _sources.REGISTRY.add(src)
-    coef, o = _affine._append_source(_affine._EMPTY, 0, sid, 1.0)
+    coef, o = _forms._append_source(_forms._EMPTY, 0, sid, 1.0)
     return coef, o, sid
 
 
@@ -156,8 +157,8 @@ def _with_terms(value, extra):
     same expression-graph node (the added sources have zero variance)."""
     a, o = value._a, value._o
     for ea, eo in extra:
-        a, o = _affine._lin2(a, o, 1.0, ea, eo, 1.0)
-    return _affine._new(value._c, a, o, value._op, value._args)
+        a, o = _forms._lin2(a, o, 1.0, ea, eo, 1.0)
+    return _value._new(value._c, a, o, value._op, value._args)
 
 
 def _node(c, op, p, q):
@@ -173,9 +174,9 @@ def _node(c, op, p, q):
     return r
 
 
-_UV = _affine.UncertainValue
+_UV = _value.UncertainValue
 _NEW_OBJ = object.__new__
-_EMPTY = _affine._EMPTY
+_EMPTY = _forms._EMPTY
 
 
 @dataclass
@@ -204,7 +205,7 @@ def _rebuild(v, parts: _Parts, j):
     w[:nk][inside] = a[idx[inside]] / parts.kept_sigma[inside]
     if parts.term_coefs.size:
         w[nk:] = parts.term_coefs[:, j]
-    return _affine.lincomb_single_sources(float(v._c), parts.handles, w, parts.ids, parts.unit,
+    return _value.lincomb_single_sources(float(v._c), parts.handles, w, parts.ids, parts.unit,
                                           parts.consts)
 
 
@@ -250,7 +251,7 @@ class DistributionalTwin:
                 probe = uq.source(self.noise)
             except (ValueError, TypeError) as exc:
                 raise TwinError("noise", f"the measurement noise cannot be propagated: {exc}") from exc
-            _affine.release_sources(probe._o + np.flatnonzero(probe._a))
+            _forms.release_sources(probe._o + np.flatnonzero(probe._a))
         self.reset()
 
     # ------------------------------------------------------------------------------------------
@@ -487,7 +488,7 @@ class DistributionalTwin:
         for sid in dropped:
             self._handles.pop(sid, None)
             info.pop(sid, None)
-        _affine.release_sources(self._to_release)
+        _forms.release_sources(self._to_release)
         self._to_release = [sid for sid in self._owned if sid not in keep_set]
         self._owned = list(keep) + list(range(n0, reg.n))
         self._noise_ids = list(keep)

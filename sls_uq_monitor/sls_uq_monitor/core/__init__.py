@@ -30,11 +30,13 @@ import math
 
 import numpy as np
 
+from .value import UncertainValue, new_source  # first: the value type's modules import it
 from . import exact as _exact
 from . import mc as _mc
 from . import ttr as _ttr
-from .affine import (CLIP_SKIP_REL, RESIDUAL_ERR_UNIT, UncertainArray, UncertainValue,
-                     new_source)
+from .arrays import UncertainArray
+from .clip import CLIP_SKIP_REL
+from .linearise import RESIDUAL_ERR_UNIT
 from .result import (AffineMapDist, AffineSourceDist, ClippedDist, CosDist, DiracMixture,
                      Distribution, FoldedDist, MonotoneDist, NormalDist, PointMass, SampleDist,
                      wasserstein)

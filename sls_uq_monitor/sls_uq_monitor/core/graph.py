@@ -1,12 +1,63 @@
-"""Expression-graph traversal shared by the sample-based evaluators (``mc``, ``ttr``)."""
+"""The expression graph: its op table and its traversal, shared by everything that replays it.
+
+Every :class:`~.value.UncertainValue` records the operation that produced it (``_op``) and its
+arguments (``_args``: value operands first, then constants). :data:`OPS` is the one table of
+those operations: op -> (number of value operands, numpy-level function of the operands and the
+constants). The sample-based evaluators (``mc`` on sample arrays, ``ttr`` on Dirac-mixture atoms)
+replay the graph through it; only the two ops that are not elementwise functions of their
+operands are evaluator-specific: ``src`` (a source: sampled / its atoms) and ``lincomb`` (a
+weighted sum with a :class:`~.value.LincombArgs` first argument, folded term by term).
+"""
 from __future__ import annotations
+
+import numpy as np
+
+#: The unary functions values support (``np.<name>`` and a few methods), by ufunc name.
+UNARY = {
+    "exp": np.exp, "log": np.log, "sqrt": np.sqrt, "absolute": np.abs, "square": np.square,
+    "reciprocal": lambda x: 1.0 / x, "log1p": np.log1p, "expm1": np.expm1, "exp2": np.exp2,
+    "log2": np.log2, "log10": np.log10, "sin": np.sin, "cos": np.cos, "tan": np.tan,
+    "tanh": np.tanh, "sinh": np.sinh, "cosh": np.cosh, "arctan": np.arctan, "cbrt": np.cbrt,
+}
+
+
+def unary_function(name, param=None):
+    if name == "power":
+        p = param
+        return lambda x: np.power(x, p)
+    return UNARY[name]
+
+
+def _unary(x, name, param=None):
+    return unary_function(name, param)(x)
+
+
+#: op -> (number of value operands, function(operands..., constants...)). Value operands may be
+#: arrays or plain floats (a constant argument of a binary node).
+OPS = {
+    "addc": (1, lambda x, k: x + k),
+    "mulc": (1, lambda x, k: x * k),
+    "divc": (1, lambda x, k: x / k),
+    "rsubc": (1, lambda x, k: k - x),
+    "neg": (1, lambda x: -x),
+    "rdivc": (1, lambda x, k: k / x),
+    "powc": (1, lambda x, p: x ** p),
+    "clip": (1, lambda x, lo, hi: np.clip(x, lo, hi)),
+    "unary": (1, _unary),
+    "add": (2, np.add),
+    "sub": (2, np.subtract),
+    "mul": (2, np.multiply),
+    "div": (2, np.true_divide),
+}
+#: Ops each replaying evaluator implements itself (see the module docstring).
+SPECIAL_OPS = ("src", "lincomb")
 
 
 def topological(roots, stop=None):
     """Nodes reachable from ``roots`` in dependency order and the number of consumers of each
     (so evaluators can free intermediate values after their last use). ``stop(node)`` true:
     the node is included but its arguments are not visited (already-known values)."""
-    from .affine import UncertainValue
+    from .value import UncertainValue
     order = []
     seen = set()
     consumers = {}

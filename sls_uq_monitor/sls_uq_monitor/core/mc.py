@@ -2,7 +2,8 @@
 
 Every source is sampled once per chunk (``samples`` draws in total, shared by every node that
 uses it, so dependence is exact); every node of the recorded graph -- including the nonlinear
-ones, exactly as written (``np.clip``, ``np.exp``, products, ...) -- is applied to whole arrays.
+ones, exactly as written (``np.clip``, ``np.exp``, products, ...) -- is applied to whole arrays
+through the graph's op table (``graph.OPS``).
 Samples are processed in chunks (default 2**16) and intermediate arrays are freed after their
 last use, so 10**6 samples of a 200-iteration loop need only a few MB. Reproducible for a given
 ``seed`` and ``chunk``. Floating-point overflow gives the IEEE limits (exp -> inf, 1/inf -> 0).
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .graph import OPS as _OPS
 from .graph import topological
 
 DEFAULT_CHUNK = 2 ** 16
@@ -19,49 +21,24 @@ DEFAULT_CHUNK = 2 ** 16
 def _apply(node, vals, n, rng):
     op = node._op
     args = node._args
-
-    def v(i):
-        a = args[i]
-        return vals[id(a)] if type(a) is type(node) else a
-
     if op == "src":
         src = args[0]
         return src.mu + src.sigma * src.sample(rng, n)
-    if op == "addc":
-        return v(0) + args[1]
-    if op == "mulc":
-        return v(0) * args[1]
-    if op == "divc":
-        return v(0) / args[1]
-    if op == "rsubc":
-        return args[1] - v(0)
-    if op == "neg":
-        return -v(0)
-    if op == "add":
-        return v(0) + v(1)
-    if op == "sub":
-        return v(0) - v(1)
-    if op == "mul":
-        return v(0) * v(1)
-    if op == "div":
-        return v(0) / v(1)
-    if op == "rdivc":
-        return args[1] / v(0)
-    if op == "powc":
-        return np.ones(n) if args[1] == 0 else v(0) ** args[1]
-    if op == "clip":
-        return np.clip(v(0), args[1], args[2])
     if op == "lincomb":   # c + sum w_i v_i, folded term by term
         spec = args[0]
-        acc = v(1) * spec.w[0] + spec.c
+        tp = type(node)
+        acc = (vals[id(args[1])] if type(args[1]) is tp else args[1]) * spec.w[0] + spec.c
         for i in range(1, len(spec.w)):
-            acc += v(i + 1) * spec.w[i]
+            a = args[i + 1]
+            acc += (vals[id(a)] if type(a) is tp else a) * spec.w[i]
         return acc
-    if op == "unary":
-        from .affine import unary_function
-        fn = unary_function(args[1], args[2] if len(args) > 2 else None)
-        return fn(v(0))
-    raise RuntimeError(f"mc: unknown graph operation {op!r}")  # pragma: no cover
+    entry = _OPS.get(op)
+    if entry is None:  # pragma: no cover
+        raise RuntimeError(f"mc: unknown graph operation {op!r}")
+    arity, fn = entry
+    tp = type(node)
+    operands = [vals[id(a)] if type(a) is tp else a for a in args[:arity]]
+    return fn(*operands, *args[arity:])
 
 
 def sample_graph(roots, samples, seed=0, chunk=DEFAULT_CHUNK):

@@ -38,7 +38,7 @@ _Z_MAX = 8.5
 
 _COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif")
 _DTYPES = (float, float, float, float, np.int8, float, float, float)
-_ALIGN = 128             # the registry's dense range starts at a multiple of this (= affine.BLOCK)
+_ALIGN = 128             # the registry's dense range starts at a multiple of this (= forms.BLOCK)
 _OVERFLOW_COST = 16      # a live id moved out of the dense range must save this many slots
 
 

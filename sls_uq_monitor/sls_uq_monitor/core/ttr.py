@@ -34,7 +34,8 @@ import weakref
 
 import numpy as np
 
-from .graph import topological
+from .graph import OPS as _OPS
+from .graph import topological, unary_function
 from .sources import REGISTRY, ResidualSource
 
 ALLOWED_SIZES = (4, 8, 16, 32, 64, 128, 256)
@@ -133,9 +134,6 @@ def _binary(op, X, Y, N):
     return reduce(z, wz, N)
 
 
-_BIN_OPS = {"add": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.true_divide}
-
-
 _MEMO: dict = {}          # (id(node), N) -> (weakref(node), atoms) of earlier evaluations
 _MEMO_ATOMS = 4_000_000   # memory bound (number of stored atoms)
 
@@ -159,7 +157,7 @@ def _memo_put(node, N, value):
 def evaluate_independent(root, N):
     """Replay the graph with N-atom mixtures (independence between operands). Node results are
     memoised (weakly, bounded), so evaluating every iteration of a loop in turn costs O(n)."""
-    from .affine import UncertainValue, unary_function
+    from .value import UncertainValue
     order, consumers = topological([root], stop=lambda n: _memo_get(n, N) is not None)
     vals = {}
     for node in order:
@@ -193,43 +191,27 @@ def evaluate_independent(root, N):
                         r = (term[0] + r, term[1])
                     else:
                         r = r + term
-            elif op in _BIN_OPS:
-                X, Y = v(0), v(1)
-                fn = _BIN_OPS[op]
-                if isinstance(X, tuple) and isinstance(Y, tuple):
-                    r = _binary(fn, X, Y, N)
-                elif isinstance(X, tuple):
-                    r = (fn(X[0], Y), X[1])
-                elif isinstance(Y, tuple):
-                    r = (fn(X, Y[0]), Y[1])
+            elif op in _OPS:
+                arity, fn = _OPS[op]
+                consts = args[arity:]
+                if arity == 2:
+                    X, Y = v(0), v(1)
+                    if isinstance(X, tuple) and isinstance(Y, tuple):
+                        r = _binary(fn, X, Y, N)
+                    elif isinstance(X, tuple):
+                        r = (fn(X[0], Y), X[1])
+                    elif isinstance(Y, tuple):
+                        r = (fn(X, Y[0]), Y[1])
+                    else:
+                        r = float(fn(X, Y))
                 else:
-                    r = float(fn(X, Y))
-            else:
-                X = v(0)
-                if op == "addc":
-                    f = lambda a: a + args[1]
-                elif op == "mulc":
-                    f = lambda a: a * args[1]
-                elif op == "divc":
-                    f = lambda a: a / args[1]
-                elif op == "rsubc":
-                    f = lambda a: args[1] - a
-                elif op == "neg":
-                    f = lambda a: -a
-                elif op == "rdivc":
-                    f = lambda a: args[1] / a
-                elif op == "powc":
-                    f = lambda a: a ** args[1]
-                elif op == "clip":
-                    f = lambda a: np.clip(a, args[1], args[2])
-                elif op == "unary":
-                    f = unary_function(args[1], args[2] if len(args) > 2 else None)
-                else:  # pragma: no cover
-                    raise RuntimeError(f"ttr: unknown graph operation {op!r}")
-                if isinstance(X, tuple):
-                    r = (np.asarray(f(X[0]), dtype=float), X[1])
-                else:
-                    r = float(f(np.float64(X)))
+                    X = v(0)
+                    if isinstance(X, tuple):
+                        r = (np.asarray(fn(X[0], *consts), dtype=float), X[1])
+                    else:
+                        r = float(fn(np.float64(X), *consts))
+            else:  # pragma: no cover
+                raise RuntimeError(f"ttr: unknown graph operation {op!r}")
         vals[id(node)] = r
         _memo_put(node, N, r)
     res = vals[id(root)]
@@ -272,7 +254,6 @@ def evaluate_tracked(uv, N):
         if final[0] == "clip":
             x = np.clip(x, final[1], final[2])
         else:
-            from .affine import unary_function
             with np.errstate(all="ignore"):
                 x = unary_function(final[1])(x)
         x = s * x + t

@@ -1,0 +1,363 @@
+"""``np.clip`` (and ``np.maximum`` / ``np.minimum`` with a constant) of an uncertain value.
+
+For further propagation a clip is statistically linearised (:func:`_clip`), with a fast path
+that keeps the value and adds a zero-variance *phantom* source when the clipped mass is
+negligible, closed-form tail moments for forms of Gaussian and uniform sources (the largest
+uniform terms exact, the rest Gaussian, with an Edgeworth error estimate) and quadrature over the
+exact distribution otherwise. ``evaluate`` of a clipped value itself is exact (``exact``).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import sources as _sources
+from .forms import _EMPTY, _append_source, _involves_heavy, _involves_other
+from .linearise import RESIDUAL_ERR_UNIT, _new_residual
+from .sources import REGISTRY
+from .value import UncertainValue, _check_const, _new
+
+_INF = math.inf
+#: A clip whose (Gaussian-approximated) expected excess E|clip(v) - v| is below this fraction of
+#: std(v) is propagated as the identity plus a phantom error source; otherwise it is linearised.
+CLIP_SKIP_REL = 1e-7
+
+
+def _gauss_excess(z):
+    """E[(Z - z)+] for a standard normal Z."""
+    if z > 38:
+        return 0.0
+    return math.exp(-0.5 * z * z) / 2.5066282746310002 - z * 0.5 * math.erfc(z / 1.4142135623730951)
+
+
+def _h_excess(z):
+    """H(z) = integral_z^inf E[(Z - u)+] du = ((1 + z^2) Phi(-z) - z phi(z)) / 2."""
+    if z > 38:
+        return 0.0
+    return 0.5 * ((1 + z * z) * 0.5 * math.erfc(z / 1.4142135623730951)
+                  - z * math.exp(-0.5 * z * z) / 2.5066282746310002)
+
+
+def _uniform_gauss_excess(a, o, n, var, tl, th):
+    """Expected excess E[(v - mu - th)+] + E[(mu - tl - v)+] approximating v - mu as its largest
+    uniform term (exact, half-width R) plus a Gaussian with the remaining variance: closed form
+    (s^2 / 2R) [H((t - R)/s) - H((t + R)/s)]. Tails of forms dominated by a few uniform terms
+    are far lighter than the Gaussian approximation of equal variance says."""
+    au = np.abs(a) * REGISTRY.unif[o:o + n]
+    i = int(np.argmax(au))
+    a1 = float(au[i])
+    if a1 <= 0.0:
+        return math.inf
+    R = 1.7320508075688772 * a1
+    s2 = var - a1 * a1
+    out = 0.0
+    for t in (tl, th):
+        if not math.isfinite(t):
+            continue
+        if s2 <= 1e-24 * var:
+            out += max(R - t, 0.0) ** 2 / (4 * R)
+        else:
+            s = math.sqrt(s2)
+            out += s2 / (2 * R) * (_h_excess((t - R) / s) - _h_excess((t + R) / s))
+    return out
+
+
+#: Closed-form clip moments for forms made of Gaussian and uniform sources only: the ``m`` largest
+#: uniform terms (at most CLIP_EXACT_UNIFORMS) are integrated exactly and the rest is replaced by a
+#: Gaussian of the same variance. Accepted when the leading Edgeworth estimate of that
+#: replacement's effect on the tail moments, ``|kappa_4(rest)| / (48 R_1 s_rest^2)`` (``R_1`` the
+#: largest uniform half-width, which bounds the smoothed tail function's curvature by 1/(2 R_1)),
+#: is below CLIP_CLOSED_REL * std(v); otherwise quadrature over the exact COS distribution is
+#: used. The error carried by the clip (3x, for mean, slope and residual std) is the leading
+#: Edgeworth correction at the actual bounds, ``|kappa_4(rest)| / 24 * |d^4/dt^4 E(D - t)_+|``
+#: (``_edgeworth``): an estimate, not a rigorous bound (Goldstein's W1 bound sum E|X|^3 / s^2 would
+#: be ~100x larger for the paper's loop).
+CLIP_EXACT_UNIFORMS = 3
+CLIP_CLOSED_REL = 1e-3
+_SQRT2PI = 2.5066282746310002
+_SQRT3 = 1.7320508075688772
+_E3_UNIF = 3.0 * _SQRT3 / 4.0        # E|a U|^3 / |a|^3 for a standardised uniform U
+_ERFC = math.erfc
+_EXP = math.exp
+
+
+def _psi(z, nmax):
+    """[E (Z - z)_+^n for n = 0..nmax], Z standard normal (recurrence from Stein's identity)."""
+    q = 0.5 * _ERFC(z * 0.7071067811865476)
+    ph = _EXP(-0.5 * z * z) / _SQRT2PI if z * z < 1400.0 else 0.0
+    out = [q, ph - z * q]
+    for n in range(2, nmax + 1):
+        out.append((n - 1) * out[n - 2] - z * out[n - 1])
+    return out
+
+
+#: Memo of tail moments and Edgeworth terms: the clips of one value (the PID's clamp and the two
+#: sides of its anti-windup excess) need the same few tails; cleared when it grows past 64 keys.
+_TAIL_MEMO: dict = {}
+
+
+def _tail_moments(t, s, R):
+    """(P(D > t), E(D - t)_+, E(D - t)_+^2) for D = sum_i R_i U_i + s Z (U_i uniform on [-1, 1]).
+
+    Memoised. For t < 0 (the tail holding most of the mass) from the memo of -t when present,
+    by the symmetry of D: (D - t)_+ = (D - t) + (t - D)_+ and t - D ~ D + t."""
+    key = (t, s, R)
+    memo = _TAIL_MEMO
+    hit = memo.get(key)
+    if hit is not None:
+        return hit
+    if len(memo) >= 64:
+        memo.clear()
+    mirror = memo.get((-t, s, R)) if t < 0.0 and (s > 0.0 or R) else None
+    if mirror is not None:
+        p, e1, e2 = mirror
+        var_d = s * s + sum(r * r for r in R) / 3.0
+        out = (1.0 - p, e1 - t, max(var_d + t * t - e2, 0.0))
+    else:
+        out = _tail_moments_direct(t, s, R)
+    memo[key] = out
+    return out
+
+
+def _tail_moments_direct(t, s, R):
+    """_tail_moments computed: each uniform is a central difference of the next-order Gaussian
+    partial moment."""
+    m = len(R)
+    if m == 0:
+        if s <= 0.0:
+            return (1.0 if t < 0 else 0.0, max(-t, 0.0), max(-t, 0.0) ** 2)
+        p = _psi(t / s, 2)
+        return p[0], s * p[1], s * s * p[2]
+    # sum over the 2^m corners: sign * Psi_{k+m}(t + sum eps_i R_i) / prod(2 R_i)
+    acc = [0.0, 0.0, 0.0]
+    fact = (1.0, 1.0, 2.0, 6.0, 24.0, 120.0)
+    den = 1.0
+    for r in R:
+        den *= 2.0 * r
+    for mask in range(1 << m):
+        shift = t
+        sign = 1.0
+        for i in range(m):
+            if mask >> i & 1:
+                shift += R[i]
+                sign = -sign
+            else:
+                shift -= R[i]
+        if s > 0.0:
+            p = _psi(shift / s, m + 2)
+            for k in range(3):
+                n = k + m
+                acc[k] += sign * s ** n * p[n] / fact[n]
+        else:
+            y = max(-shift, 0.0)
+            for k in range(3):
+                n = k + m
+                acc[k] += sign * y ** n / fact[n]
+    return acc[0] / den, acc[1] / den, 2.0 * acc[2] / den
+
+
+def _edgeworth(t, s, R, k4):
+    """|kappa_4 / 24 * d^4/dt^4 E(D - t)_+|: the leading Edgeworth correction to the excess when the
+    non-exact part of D (fourth cumulant -k4) is replaced by a Gaussian of std s. Even in t (D is
+    symmetric), memoised."""
+    t = abs(t)
+    key = ("edgeworth", t, s, R, k4)
+    hit = _TAIL_MEMO.get(key)
+    if hit is None:
+        if len(_TAIL_MEMO) >= 64:
+            _TAIL_MEMO.clear()
+        hit = _TAIL_MEMO[key] = _edgeworth_direct(t, s, R, k4)
+    return hit
+
+
+def _edgeworth_direct(t, s, R, k4):
+    m = len(R)
+    if s <= 0.0 or m == 0:
+        return 0.0
+    den = 1.0
+    for r in R:
+        den *= 2.0 * r
+    acc = 0.0
+    for mask in range(1 << m):
+        shift = t
+        sign = 1.0
+        for i in range(m):
+            if mask >> i & 1:
+                shift += R[i]
+                sign = -sign
+            else:
+                shift -= R[i]
+        z = shift / s
+        if m == 3:
+            g = 0.5 * _ERFC(z * 0.7071067811865476)
+        else:
+            ph = _EXP(-0.5 * z * z) / _SQRT2PI if z * z < 1400.0 else 0.0
+            g = ph / s if m == 2 else z * ph / (s * s)
+        acc += sign * g
+    return k4 / 24.0 * abs(acc / den)
+
+
+_CLIP_CACHE = [None, 0, None]   # last (coefficient array, offset, form statistics)
+
+
+def _form_stats(a, o, n):
+    """(var, uniform half-widths kept exactly, Gaussian rest std, W1 bound) of a form of Gaussian
+    and uniform sources, or None when the closed form does not apply / is not accurate enough."""
+    c = _CLIP_CACHE
+    if c[0] is a and c[1] == o:
+        return c[2]
+    reg = REGISTRY
+    a2 = a * a
+    var = float(a2 @ reg.var[o:o + n])
+    if _involves_other(o, n):
+        st = (var, None, 0.0, _INF, 0.0)
+    else:
+        au2 = a2 * reg.unif[o:o + n]
+        vu = float(au2.sum())
+        if vu <= 0.0:
+            st = (var, (), math.sqrt(var), 0.0, 0.0)
+        else:
+            k = CLIP_EXACT_UNIFORMS
+            t2 = np.sort(au2)[:-k - 1:-1]     # the k largest, descending (a full sort of ~1e3
+            t2 = t2[t2 > 0.0].tolist()         # floats is ~10x faster than argpartition)
+            s4 = 1.2 * float(au2 @ au2)        # |kappa_4| of all uniform terms
+            target = CLIP_CLOSED_REL * math.sqrt(var)
+            R1 = _SQRT3 * math.sqrt(t2[0])
+            st = (var, None, 0.0, _INF, 0.0)
+            for m in range(1, len(t2) + 1):     # fewest exact terms meeting the target
+                ex = t2[:m]
+                rest2 = max(var - sum(ex), 0.0)
+                k4 = max(s4 - 1.2 * sum(v * v for v in ex), 0.0)
+                if k4 <= 1e-15 * s4:
+                    bound = 0.0
+                else:   # leading Edgeworth term: |kappa_4(rest)| sup|h''''| / 24
+                    bound = k4 / (48.0 * R1 * rest2) if rest2 > 0.0 else _INF
+                if bound <= target or m == len(t2):
+                    R = tuple(_SQRT3 * math.sqrt(v) for v in ex)
+                    st = (var, R, math.sqrt(rest2), bound, k4)
+                    break
+    c[0], c[1], c[2] = a, o, st
+    return st
+
+
+def _clip(x, lo, hi):
+    """np.clip of an uncertain value.
+
+    * ``evaluate`` of the clipped value (or of a scalar affine map of it) gives its exact
+      distribution: the affine form's continuous part between the bounds plus the masses
+      F(lo) at lo and 1 - F(hi) at hi.
+    * For further propagation the clip is statistically linearised. Fast path: when the
+      expected excess E|clip(v) - v| is below ``CLIP_SKIP_REL * std(v)`` the clip is the
+      identity plus a zero-variance *phantom* source that carries that excess as its error (and
+      when E|clip(v) - bound| is that small, the constant bound plus such a phantom). Otherwise
+      alpha, beta and the residual variance are the exact mean, covariance and variance: in
+      closed form for Gaussian forms; for Gaussian + uniform forms with the largest uniform terms
+      exact and the rest Gaussian (``CLIP_CLOSED_REL``; its W1 bound joins the residual's error);
+      otherwise by quadrature over the exact distribution of v, as for smooth unary functions.
+      Excess estimates for forms with other (e.g. heavy-tailed) sources come from the exact
+      distribution.
+    """
+    if type(x) is not UncertainValue:
+        raise TypeError("clip: expected an uncertain value")
+    if type(lo) is float and -_INF < lo < _INF:
+        lo_f = lo
+    else:
+        lo_f = -_INF if lo is None else _check_const(lo, "clip lower bound")
+    if type(hi) is float and -_INF < hi < _INF:
+        hi_f = hi
+    else:
+        hi_f = _INF if hi is None else _check_const(hi, "clip upper bound")
+    if lo_f > hi_f:
+        raise ValueError(f"clip: lower bound {lo_f} is above upper bound {hi_f}")
+    args = (x, lo_f, hi_f)
+    a = x._a
+    n = a.shape[0]
+    c = x._c
+    if n == 0:
+        return _new(min(max(c, lo_f), hi_f), _EMPTY, 0, "clip", args)
+    o = x._o
+    var, R, s_rest, bound, k4_rest = _form_stats(a, o, n)
+    if var <= 0.0:
+        val = min(max(c, lo_f), hi_f)
+        return _new(val, a * (1.0 if lo_f < c < hi_f else 0.0), o, "clip", args)
+    sd = math.sqrt(var)
+    if R is not None and bound <= CLIP_CLOSED_REL * sd:
+        tl = lo_f - c
+        th = hi_f - c
+        # upper excess U = (D - th)+, lower L = (tl - D)+ (D = v - c is symmetric)
+        pu, eu, eu2 = _tail_moments(th, s_rest, R) if th < _INF else (0.0, 0.0, 0.0)
+        pl, el, el2 = _tail_moments(-tl, s_rest, R) if tl > -_INF else (0.0, 0.0, 0.0)
+        skip = CLIP_SKIP_REL * sd
+        if k4_rest > 0.0:   # error estimate of the Gaussian replacement at these bounds
+            bound = (_edgeworth(th, s_rest, R, k4_rest) if th < _INF else 0.0) + \
+                (_edgeworth(-tl, s_rest, R, k4_rest) if tl > -_INF else 0.0)
+        if el + eu <= skip:
+            pid = REGISTRY.add_phantom(el + eu + bound)
+            if pid < o + n:
+                r = a.copy()
+                r[pid - o] = 1.0
+            else:
+                r, o = _append_source(a, o, pid, 1.0)
+            return _new(c, r, o, "clip", args)
+        # all mass beyond one bound: the constant bound (|clip(v) - lo| <= (v - lo)+ and
+        # |clip(v) - hi| <= (hi - v)+)
+        for bnd, t_mirror in ((lo_f, tl), (hi_f, -th)):
+            if -_INF < bnd < _INF:
+                other = _tail_moments(t_mirror, s_rest, R)[1]
+                if other <= skip:
+                    pid = REGISTRY.add_phantom(other + bound)
+                    r, o2 = _append_source(_EMPTY, 0, pid, 1.0)
+                    return _new(bnd, r, o2, "clip", args)
+        mu_ = eu2 + th * eu if th < _INF else 0.0            # E[D U]
+        ml_ = -(el2 - tl * el) if tl > -_INF else 0.0         # E[D L]
+        eg = c + el - eu
+        beta = 1.0 + (ml_ - mu_) / var
+        res_var = el2 + eu2 - (el - eu) ** 2 - (ml_ - mu_) ** 2 / var
+        var_g = beta * beta * var + max(res_var, 0.0)
+        if res_var <= (1e-13 * max(abs(eg), math.sqrt(var_g), 1e-300)) ** 2 and bound == 0.0:
+            return _new(eg, a * beta, o, "clip", args)
+        sr = math.sqrt(max(res_var, 0.0))
+        if sr <= 0.0:
+            pid = REGISTRY.add_phantom(3.0 * bound)
+            coef, o2 = _append_source(a * beta, o, pid, 1.0)
+            return _new(eg, coef, o2, "clip", args)
+        # moment errors of the Gaussian replacement: |d alpha| + |d beta| sd + |d sigma| ~ bound
+        src = _sources.ResidualSource(RESIDUAL_ERR_UNIT + 3.0 * bound / sr, "clip")
+        sid = REGISTRY.add(src)
+        coef, o2 = _append_source(a * beta, o, sid, sr)
+        return _new(eg, coef, o2, "clip", args)
+    heavy = _involves_heavy(o, n)
+    if not heavy:
+        zl = (c - lo_f) / sd
+        zh = (hi_f - c) / sd
+        excess = _gauss_excess(zl) + _gauss_excess(zh)
+        if excess > CLIP_SKIP_REL:
+            excess = _uniform_gauss_excess(a, o, n, var, c - lo_f, hi_f - c) / sd
+        if excess <= CLIP_SKIP_REL:
+            pid = REGISTRY.add_phantom(excess * sd)
+            if pid < o + n:
+                r = a.copy()
+                r[pid - o] = 1.0
+            else:
+                r, o = _append_source(a, o, pid, 1.0)
+            return _new(c, r, o, "clip", args)
+    from . import exact as _exact
+    nodes, w = _exact.quadrature_nodes(x)
+    excess_exact = float(((np.maximum(lo_f - nodes, 0.0) + np.maximum(nodes - hi_f, 0.0))) @ w)
+    if excess_exact <= CLIP_SKIP_REL * sd:
+        pid = REGISTRY.add_phantom(excess_exact)
+        coef, o2 = _append_source(a, o, pid, 1.0)
+        return _new(c, coef, o2, "clip", args)
+    g = np.clip(nodes, lo_f, hi_f)
+    eg = float(g @ w)
+    egv = float((g * (nodes - c)) @ w)
+    eg2 = float((g * g) @ w)
+    beta = egv / var
+    var_g = max(eg2 - eg * eg, 0.0)
+    res_var = var_g - beta * beta * var
+    if res_var <= (1e-13 * max(abs(eg), math.sqrt(var_g), 1e-300)) ** 2:
+        return _new(eg, a * beta, o, "clip", args)
+    sid = _new_residual(math.sqrt(res_var), "clip")
+    coef, o2 = _append_source(a * beta, o, sid, math.sqrt(res_var))
+    return _new(eg, coef, o2, "clip", args)

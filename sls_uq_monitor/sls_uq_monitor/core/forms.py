@@ -1,0 +1,123 @@
+"""Coefficient algebra of affine forms: dense coefficient vectors over blocks of source ids.
+
+A value's affine form ``c + sum_j a_j Z_j`` (see ``value``) stores its coefficients as a dense
+vector ``a`` with the offset ``o`` of the source id ``a[0]`` belongs to. This module holds the
+operations on such (vector, offset) pairs -- linear combination (:func:`_lin2`), extension by one
+source (:func:`_append_source`) -- the registration of new sources with the indexes of kinds the
+clip fast path must know about, and :func:`release_sources`. Coefficient arrays are never
+mutated in place, so values can share them.
+"""
+from __future__ import annotations
+
+import bisect
+
+import numpy as np
+
+from .sources import REGISTRY
+
+_EMPTY = np.zeros(0)
+
+
+def _lin2(a1, o1, s1, a2, o2, s2):
+    """s1*a1 + s2*a2 for coefficient vectors at offsets o1, o2 -> (array, offset)."""
+    n1 = a1.shape[0]
+    n2 = a2.shape[0]
+    if n2 == 0:
+        return (a1 if s1 == 1.0 else a1 * s1), o1
+    if n1 == 0:
+        return (a2 if s2 == 1.0 else a2 * s2), o2
+    e1 = o1 + n1
+    e2 = o2 + n2
+    if o1 <= o2 and e2 <= e1:       # a2's range inside a1's (e.g. state + new source)
+        r = a1.copy() if s1 == 1.0 else a1 * s1
+        if s2 == 1.0:
+            r[o2 - o1:e2 - o1] += a2
+        else:
+            r[o2 - o1:e2 - o1] += a2 * s2
+        return r, o1
+    if o2 <= o1 and e1 <= e2:
+        r = a2.copy() if s2 == 1.0 else a2 * s2
+        if s1 == 1.0:
+            r[o1 - o2:e1 - o2] += a1
+        else:
+            r[o1 - o2:e1 - o2] += a1 * s1
+        return r, o2
+    o = o1 if o1 < o2 else o2
+    r = np.zeros((e1 if e1 > e2 else e2) - o)
+    if s1 == 1.0:
+        r[o1 - o:e1 - o] = a1
+    else:
+        np.multiply(a1, s1, out=r[o1 - o:e1 - o])
+    if s2 == 1.0:
+        r[o2 - o:e2 - o] += a2
+    else:
+        r[o2 - o:e2 - o] += a2 * s2
+    return r, o
+
+
+#: Coefficient vectors cover whole blocks of source ids (offset and length are multiples of
+#: BLOCK), so values built in the same stretch of a loop have identical layouts and combine
+#: with a single numpy operation (no re-alignment).
+BLOCK = 128
+
+
+def _append_source(a, o, src_id, coef):
+    """Coefficient vector a (offset o) extended to include source src_id with coefficient."""
+    n = a.shape[0]
+    if n == 0:
+        o = src_id - src_id % BLOCK
+        r = np.zeros(BLOCK)
+        r[src_id - o] = coef
+        return r, o
+    if src_id < o + n:
+        r = a.copy()
+        r[src_id - o] = coef
+        return r, o
+    end = src_id + 1
+    end = end + (-end) % BLOCK
+    r = np.zeros(end - o)
+    r[:n] = a
+    r[src_id - o] = coef
+    return r, o
+
+
+def add_source(src):
+    """Register ``src`` in the registry (and the heavy / other id indexes); its id."""
+    sid = REGISTRY.add(src)
+    if src.heavy:
+        _HEAVY_IDS.append(sid)
+    if src.kind not in ("norm", "uniform", "residual", "phantom"):
+        _OTHER_IDS.append(sid)
+    return sid
+
+
+_HEAVY_IDS: list = []    # ids of sources whose tails may be heavier than Gaussian (sorted)
+_OTHER_IDS: list = []    # ids of real sources other than norm / uniform / residual (sorted)
+
+
+def _involves_other(o, n):
+    if not _OTHER_IDS or _OTHER_IDS[-1] < o:
+        return False
+    i = bisect.bisect_left(_OTHER_IDS, o)
+    return i < len(_OTHER_IDS) and _OTHER_IDS[i] < o + n
+
+
+def _involves_heavy(o, n):
+    if not _HEAVY_IDS or _HEAVY_IDS[-1] < o:
+        return False
+    i = bisect.bisect_left(_HEAVY_IDS, o)
+    return i < len(_HEAVY_IDS) and _HEAVY_IDS[i] < o + n
+
+
+def release_sources(ids):
+    """Release the sources ``ids`` (no live value uses them any more): see
+    ``sources.SourceRegistry.release``. Also forgets them in the heavy / other id indexes."""
+    ids = np.asarray(ids, dtype=np.int64)
+    if ids.size == 0:
+        return
+    REGISTRY.release(ids)
+    lo = int(ids.min())
+    for lst in (_HEAVY_IDS, _OTHER_IDS):
+        if lst and lst[-1] >= lo:
+            gone = set(ids.tolist())
+            lst[:] = [i for i in lst if i not in gone]

@@ -16,6 +16,7 @@ import numpy as np
 from sls_pid_controller.pid import PidConfig, PidState, pid_step
 from sls_thermal_plant.control_model import ControlModel
 
+from . import core as uq
 from .scenario import Scenario, load_scenario  # noqa: F401  (re-exported: analysis.load_scenario)
 
 
@@ -109,11 +110,9 @@ class Propagation:
         return len(self.error)
 
 
-METHODS = ("exact", "ttr", "mc")
-
-
-def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, samples: int = 100_000,
-              seed: int = 0, noise=None, iterations: int | None = None, **core_options) -> Propagation:
+def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.option_default("ttr", "size"),
+              samples: int = uq.option_default("mc", "samples"), seed: int = uq.option_default("mc", "seed"),
+              noise=None, iterations: int | None = None, **core_options) -> Propagation:
     """Run the control model + PID over the scenario's iterations with the core.
 
     ``method``: 'exact' (dependence-tracking affine forms, distribution by characteristic
@@ -122,12 +121,10 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
     with any frozen scipy.stats distribution. Extra keyword arguments go to ``core.evaluate``
     (for 'exact' its Monte Carlo fallback is off unless ``fallback='mc'`` is passed).
     ``runtime_s`` covers building the loop and evaluating the last iteration's distributions."""
-    from . import core as uq
-
     if isinstance(scenario, str):
         scenario = load_scenario(scenario)
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}: use one of {', '.join(METHODS)}")
+    if method not in uq.METHODS:
+        raise ValueError(f"unknown method {method!r}: use one of {', '.join(uq.METHODS)}")
     n = scenario.iterations if iterations is None else iterations
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
@@ -150,9 +147,14 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
         errors.append(e)
         powers.append(p)
 
+    # The loop's clip at p_max is active at steady state (~0.3 % of the mass for uniform noise);
+    # the core's conservative bound on its linearisation error would switch to Monte Carlo.
+    # Keep the exact method's answer and let ``result.error_estimate`` report that bound.
+    opts = uq.options_for(method, **{"size": size, "fallback": None, **core_options}).params()
+
     def evaluator(values):
         def make(k):
-            return uq.evaluate(values[k], method=method, **_method_options(method, size, core_options))
+            return uq.evaluate(values[k], method=method, **opts)
         return make
 
     res = Propagation(scenario, method, LazyResults(n, evaluator(errors)), LazyResults(n, evaluator(powers)),
@@ -161,11 +163,3 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = 32, s
     res.runtime_s = time.perf_counter() - t0
     return res
 
-
-def _method_options(method, size, extra):
-    if method == "ttr":
-        return {"size": size, **extra}
-    # The loop's clip at p_max is active at steady state (~0.3 % of the mass for uniform noise);
-    # the core's conservative bound on its linearisation error would switch to Monte Carlo.
-    # Keep the exact method's answer and let ``result.error_estimate`` report that bound.
-    return {"fallback": None, **extra}

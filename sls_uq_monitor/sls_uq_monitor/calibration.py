@@ -88,10 +88,14 @@ def calibrate_distribution(raw: float = 59000.0, method: str = "exact", **option
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--raw", type=float, default=59000.0, help="raw camera reading (counts; default: %(default)s)")
-    p.add_argument("--method", choices=("exact", "ttr", "mc"), default="exact",
+    from . import core as uq
+
+    p.add_argument("--method", choices=uq.METHODS, default=uq.METHODS[0],
                    help="core method for the distribution (default: %(default)s)")
-    p.add_argument("--size", type=int, default=32, help="ttr representation size (default: %(default)s)")
-    p.add_argument("--samples", type=int, default=100_000, help="samples of --method mc (default: %(default)s)")
+    p.add_argument("--size", type=int, default=uq.option_default("ttr", "size"),
+                   help="ttr representation size (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=uq.option_default("mc", "samples"),
+                   help="samples of --method mc (default: %(default)s)")
     p.add_argument("--mc-samples", type=int, default=10**6,
                    help="samples of the reference Monte Carlo it is compared with (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
@@ -107,7 +111,10 @@ def main(args) -> int:
         _check_raw(args.raw)
         if args.quantiles < 1 or args.mc_samples < 2:
             raise ValueError("--quantiles must be >= 1 and --mc-samples >= 2")
-        options = {"ttr": {"size": args.size}, "mc": {"samples": args.samples, "seed": args.seed}}.get(args.method, {})
+        given = {"size": args.size, "samples": args.samples}
+        if args.method == "mc":
+            given["seed"] = args.seed   # (the exact method's fallback keeps its own seed)
+        options = uq.options_for(args.method, **given).params()
         t0 = time.perf_counter()
         dist = calibrate_distribution(args.raw, args.method, **options)
         levels = (np.arange(args.quantiles) + 0.5) / args.quantiles

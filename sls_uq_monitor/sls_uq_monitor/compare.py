@@ -113,18 +113,13 @@ def load_bag(path):
 
 def monitor_options(scenario) -> dict:
     """The propagate options the monitor uses (the scenario's uq_monitor section; default exact)."""
+    from . import core as uq
+
     p = scenario.node_params("uq_monitor")
     method = str(p.get("method", "exact"))
-    opts = {"method": method if method in ("exact", "ttr", "mc") else "exact"}
-    if "size" in p:
-        opts["size"] = int(p["size"])
-    if "samples" in p:
-        opts["samples"] = int(p["samples"])
-    if "seed" in p:
-        opts["seed"] = int(p["seed"])
-    if "tolerance" in p and opts["method"] == "exact":
-        opts["tolerance"] = float(p["tolerance"])
-    return opts
+    method = method if method in uq.METHODS else "exact"
+    given = uq.methods.get(method).options.from_params(p).params()   # the section's keys of this method
+    return {"method": method, **{k: v for k, v in given.items() if k in p}}
 
 
 def decode_uq(msgs) -> dict:

@@ -122,7 +122,8 @@ from sls_thermal_plant.node_common import (
 )
 from sls_thermal_plant.plant_node import IMAGE_TOPIC, POWER_TOPIC
 
-from .twin import METHODS, DistributionalTwin, TwinError
+from . import core as uq
+from .twin import DistributionalTwin, TwinError
 
 #: At most this many ticks wait for their controller messages; older ones are published without.
 MAX_PENDING_TICKS = 8
@@ -186,8 +187,8 @@ def monitor_param_list() -> list[Param]:
     return [
         Param("scenario_file", "", "Scenario YAML the twin is built from; empty = the --params-file of the "
               "command line (or the built-in scenario named by 'scenario')"),
-        Param("method", "exact", "Evaluation method of the distributions: exact | ttr | mc",
-              additional_constraints="exact | ttr | mc"),
+        Param("method", uq.METHODS[0], f"Evaluation method of the distributions: {' | '.join(uq.METHODS)}",
+              additional_constraints=" | ".join(uq.METHODS)),
         Param("size", 32, "ttr: number of Dirac atoms (power of two)", 4, 256),
         Param("samples", 10000, "mc: samples per tick", 100, 10**7),
         Param("seed", 0, "mc: base seed (tick k uses seed + k)", 0, 2**31 - 1),
@@ -241,8 +242,8 @@ class UqMonitorNode(Node):
         shared = declare(self, shared_params())
         v = declare(self, monitor_param_list())
         self.p = v
-        if v["method"] not in METHODS:
-            raise StartupError(f"uq_monitor: parameter 'method' must be one of {', '.join(METHODS)} "
+        if v["method"] not in uq.METHODS:
+            raise StartupError(f"uq_monitor: parameter 'method' must be one of {', '.join(uq.METHODS)} "
                                f"(got {v['method']!r})")
         if v["method"] == "ttr" and v["size"] & (v["size"] - 1):
             raise StartupError(f"uq_monitor: parameter 'size' must be a power of two (got {v['size']})")
@@ -261,8 +262,8 @@ class UqMonitorNode(Node):
                                f"from the scenario file's ({self.scenario.control_rate_hz} Hz)")
         try:
             self.twin = DistributionalTwin(self.scenario, method=v["method"], window=v["window"],
-                                           merge_every=v["merge_every"], size=v["size"], samples=v["samples"],
-                                           seed=v["seed"], tolerance=v["tolerance"])
+                                           merge_every=v["merge_every"],
+                                           **{k: v[k] for k in uq.option_names() if k in v})
         except TwinError as exc:
             raise StartupError(f"uq_monitor: scenario parameter '{exc.parameter}': {exc}") from exc
         self.setpoint = self.scenario.pid.setpoint

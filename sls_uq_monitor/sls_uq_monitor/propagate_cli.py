@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from . import core as uq
+
 STAT_NAMES = ("mean", "std", "skewness", "kurtosis", "mode", "ci95_low", "ci95_high")
 
 
@@ -14,14 +16,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="scenario name (paper-gaussian, paper-uniform) or scenario YAML path (default: %(default)s)")
     p.add_argument("--noise", choices=("gaussian", "uniform", "none"), default=None,
                    help="measurement noise: the paper's presets or none (default: the scenario's)")
-    p.add_argument("--method", choices=("exact", "ttr", "mc"), default="exact",
-                   help="exact: dependence-tracking affine forms + characteristic functions; ttr: the paper's "
-                        "Laplace-style Dirac mixture of --size atoms; mc: Monte Carlo with --samples runs "
-                        "(default: %(default)s)")
-    p.add_argument("--size", type=int, default=32, help="ttr representation size, a power of two 4..256 "
-                   "(default: %(default)s)")
-    p.add_argument("--samples", type=int, default=100_000, help="mc samples (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="mc seed (default: %(default)s)")
+    p.add_argument("--method", choices=uq.METHODS, default=uq.METHODS[0],
+                   help="; ".join(f"{m.name}: {m.summary}" for m in map(uq.methods.get, uq.METHODS)) +
+                   " (default: %(default)s)")
+    p.add_argument("--size", type=int, default=uq.option_default("ttr", "size"),
+                   help="ttr representation size, a power of two 4..256 (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=uq.option_default("mc", "samples"),
+                   help="mc samples (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=uq.option_default("mc", "seed"), help="mc seed (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=None, help="iterations (default: the scenario's)")
     p.add_argument("--quantiles", type=int, default=1001,
                    help="number Q of quantiles of the last iteration's distributions, at levels (i + 0.5)/Q "

@@ -27,7 +27,6 @@ Pure Python (numpy/scipy), no ROS.
 """
 from __future__ import annotations
 
-import inspect
 import math
 import os
 import platform
@@ -37,6 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import core as uq
+
 SIZES = (4, 16, 32, 64, 128)
 SAMPLES = (256, 512, 1152, 2048, 4096, 8192, 16000, 32000)
 BENCH_SAMPLES = SAMPLES + (1_000_000,)
@@ -44,7 +45,7 @@ TRUTH_SAMPLES = 1_000_000
 TRUTH_SEED = 20240917          # ground-truth MC seed; repeat r of an MC row uses seed 1 + r
 GAUSS_MC_CONST = 1.29          # E[W1] of m Gaussian samples ~ 1.29 sigma / sqrt(m)
 DIRAC_FLOOR_CONST = 1.25       # min W1 of an N-atom mixture to a Gaussian ~ 1.25 sigma / N
-TTR_MODES = ("independent", "tracked")   # the core's ttr_mode options, both reported
+TTR_MODES = uq.TTR_MODES               # the core's ttr_mode options, both reported
 MAX_REPEATS_LARGE_MC = 3       # MC rows with >= 10^5 samples are repeated at most this often
 AGREEMENT_FACTOR = 2.0         # truth vs MC "agree": W1 <= factor * expected sampling error
 
@@ -52,8 +53,7 @@ AGREEMENT_FACTOR = 2.0         # truth vs MC "agree": W1 <= factor * expected sa
 # --- helpers -------------------------------------------------------------------------------------
 def default_tolerance() -> float:
     """The core's default ``evaluate(tolerance=...)``."""
-    from . import core as uq
-    return float(inspect.signature(uq.evaluate).parameters["tolerance"].default)
+    return float(uq.option_default("exact", "tolerance"))
 
 
 def noise_name(scenario) -> str:

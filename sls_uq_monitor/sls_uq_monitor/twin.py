@@ -71,7 +71,10 @@ from .core import value as _value
 from .core import sources as _sources
 from .scenario import Scenario
 
-METHODS = ("exact", "ttr", "mc")
+#: The twin's own defaults for the core's evaluation options (where the method has the option):
+#: never the (slow) Monte Carlo fallback online -- the exact estimate is reported instead -- and
+#: fewer Monte Carlo samples per tick than an offline evaluation.
+ONLINE_DEFAULTS = {"fallback": None, "samples": 10_000}
 _GAUSS_KINDS = (_sources.KIND_CODES["norm"], _sources.KIND_CODES["residual"])
 DEFAULT_WINDOW_GAUSSIAN = 16
 DEFAULT_WINDOW = 256
@@ -220,10 +223,17 @@ class DistributionalTwin:
     """See the module docstring."""
 
     def __init__(self, scenario: Scenario, method: str = "exact", window: int = 0,
-                 merge_every: int = DEFAULT_MERGE_EVERY, size: int = 32, samples: int = 10_000,
-                 seed: int = 0, tolerance: float = 1e-6):
-        if method not in METHODS:
-            raise TwinError("method", f"method must be one of {METHODS} (got {method!r})")
+                 merge_every: int = DEFAULT_MERGE_EVERY, **options):
+        """``options``: the core's evaluation options (``core.evaluate`` keywords, e.g. size,
+        samples, seed, tolerance); those of other methods are ignored, defaults are the core's
+        except ``ONLINE_DEFAULTS``. With ``mc``, tick k uses seed ``seed + k``."""
+        if method not in uq.METHODS:
+            raise TwinError("method", f"method must be one of {uq.METHODS} (got {method!r})")
+        try:
+            self.options = uq.options_for(method, **{**ONLINE_DEFAULTS, **options})
+        except (TypeError, ValueError) as exc:
+            bad = next((k for k in options if k in str(exc)), "method")
+            raise TwinError(bad, str(exc)) from exc
         if scenario.camera.quantization > 0:
             raise TwinError("quantization", "the twin cannot model the camera's output quantisation "
                             f"({scenario.camera.quantization} degC): set thermal_camera 'quantization' to 0")
@@ -233,10 +243,6 @@ class DistributionalTwin:
         self.model = scenario.control_model()
         self.pid = scenario.pid
         self.method = method
-        self.size = size
-        self.samples = samples
-        self.seed = seed
-        self.tolerance = tolerance
         self.noise = scenario.noise
         self.pixel_std = scenario.camera.pixel_noise_std / math.sqrt(roi_pixel_count()) \
             if scenario.camera.pixel_noise_std > 0 else 0.0
@@ -321,12 +327,9 @@ class DistributionalTwin:
         return True
 
     def evaluate(self, value):
-        if self.method == "exact":
-            # never the (slow) Monte Carlo fallback online: the estimate is reported instead
-            return uq.evaluate(value, "exact", tolerance=self.tolerance, fallback=None)
-        if self.method == "ttr":
-            return uq.evaluate(value, "ttr", size=self.size)
-        return uq.evaluate(value, "mc", samples=self.samples, seed=self.seed + self.tick)
+        """The distribution of a tick's value with the twin's method and options (a seeded
+        method's seed advances with the tick)."""
+        return uq.evaluate(value, self.method, **self.options.reseeded(self.tick).params())
 
     # ------------------------------------------------------------------------------------------
     def state_values(self):

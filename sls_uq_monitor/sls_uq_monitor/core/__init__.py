@@ -19,34 +19,49 @@ matrices. Cheap exact-form statistics without a distribution: ``x.mean() x.std()
 x.skewness() x.kurtosis() x.cumulants()`` (the affine form's cumulants; use
 :func:`cumulants` / :func:`moments` for many values at once).
 
-Methods (see :func:`evaluate`): ``exact`` (affine forms with dependence tracking + COS
-characteristic-function inversion; modules ``affine``, ``exact``), ``ttr`` (the paper's
-Laplace-style Dirac mixture; module ``ttr``), ``mc`` (Monte Carlo graph replay; module ``mc``).
+Methods (see :func:`evaluate`; the registry is ``methods``, one module per method: name ->
+options dataclass -> evaluate): ``exact`` (affine forms with dependence tracking + COS
+characteristic-function inversion; module ``exact``), ``ttr`` (the paper's Laplace-style Dirac
+mixture; module ``ttr``), ``mc`` (Monte Carlo graph replay; module ``mc``).
+:func:`method_names`, :func:`options_for` and :func:`option_names` give every user of the core
+its method choices, defaults and option mapping.
+
+Modules: ``value`` (the value type and its inlined linear arithmetic), ``forms`` (coefficient
+algebra of affine forms), ``linearise`` (unary functions, products, quotients), ``clip``,
+``ufuncs`` (numpy dispatch), ``arrays`` (:class:`UncertainArray`), ``graph`` (the expression
+graph's op table and traversal), ``sources`` (sources and their registry), ``merge`` (aggregating
+sources into cumulant-matched ones), ``exact``, ``ttr``, ``mc`` (the algorithms), ``methods``
+(the evaluator registry), ``result`` (distribution results and :func:`wasserstein`).
 No ROS imports.
 """
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
 
 from .value import UncertainValue, new_source  # first: the value type's modules import it
-from . import exact as _exact
-from . import mc as _mc
-from . import ttr as _ttr
+from . import methods as _methods
 from .arrays import UncertainArray
 from .clip import CLIP_SKIP_REL
 from .linearise import RESIDUAL_ERR_UNIT
+from .methods import ttr as _ttr_method
 from .result import (AffineMapDist, AffineSourceDist, ClippedDist, CosDist, DiracMixture,
-                     Distribution, FoldedDist, MonotoneDist, NormalDist, PointMass, SampleDist,
-                     wasserstein)
+                     Distribution, FoldedDist, MonotoneDist, NormalDist, PointMass, Provenance,
+                     SampleDist, stamp, wasserstein)
 from .sources import REGISTRY
 
 __all__ = ["source", "evaluate", "wasserstein", "cumulants", "moments", "is_uncertain",
-           "UncertainValue", "UncertainArray", "Distribution", "METHODS"]
+           "UncertainValue", "UncertainArray", "Distribution", "Provenance", "METHODS",
+           "method_names", "option_names", "options_for", "option_default"]
 
-METHODS = ("exact", "ttr", "mc")
-TTR_MODES = ("independent", "tracked")
+METHODS = _methods.method_names()
+TTR_MODES = _ttr_method.MODES
+method_names = _methods.method_names
+option_names = _methods.option_names
+options_for = _methods.options_for
+option_default = _methods.default
 
 
 def source(spec, *, shape=None, bandwidth=None, name=None):
@@ -64,110 +79,58 @@ def is_uncertain(x):
     return isinstance(x, (UncertainValue, UncertainArray))
 
 
-def _check_tolerance(tolerance):
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.floating)):
-        raise TypeError(f"evaluate: tolerance must be a number, got {tolerance!r}")
-    tol = float(tolerance)
-    if not (math.isfinite(tol) and 1e-14 <= tol <= 0.1):
-        raise ValueError(f"evaluate: tolerance must lie in [1e-14, 0.1], got tolerance={tolerance!r}")
-    return tol
-
-
-def _check_samples(samples):
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)):
-        if isinstance(samples, float) and samples.is_integer() and samples > 0:
-            samples = int(samples)
-        else:
-            raise ValueError(f"evaluate: samples must be a positive integer, got samples={samples!r}")
-    if samples < 1:
-        raise ValueError(f"evaluate: samples must be a positive integer, got samples={samples!r}")
-    return int(samples)
-
-
-def evaluate(x, method="exact", *, size=32, ttr_mode="independent", samples=100_000, seed=0,
-             tolerance=1e-6, max_error=0.05, fallback="mc", fallback_samples=1_000_000,
-             chunk=_mc.DEFAULT_CHUNK):
+def evaluate(x, method="exact", **options):
     """Distribution of an uncertain value (a :class:`Distribution`).
 
     Parameters
     ----------
-    method : "exact" | "ttr" | "mc"
+    method : one of :data:`METHODS` ("exact" | "ttr" | "mc"; the registry ``core.methods``)
     tolerance : exact only. Target numerical W1 error of the COS inversion relative to the
         result's std (default 1e-6); tighter tolerance -> more cosine terms.
     max_error, fallback, fallback_samples : exact only. If the estimated W1 error from
         nonlinear approximations exceeds ``max_error * std`` and ``fallback == "mc"``, the value
         is evaluated by Monte Carlo with ``fallback_samples`` samples (seed ``seed``) instead;
-        the result's ``method`` is then ``"mc (fallback from exact)"`` and ``info`` records the
-        exact estimate. ``fallback=None`` always returns the exact-method result.
+        the result's ``method`` is then ``"mc (fallback from exact)"`` and its ``provenance``
+        says requested "exact", method "mc" and why (``info`` records the exact estimate).
+        ``fallback=None`` always returns the exact-method result.
     size : ttr only. Number of atoms N, a power of two in 4..256.
     ttr_mode : ttr only. "independent" (paper, default) or "tracked" (see ``core.ttr``).
     samples, seed, chunk : mc only. Samples per source, RNG seed, samples per chunk.
 
-    An :class:`UncertainArray` gives an object ndarray of results (same shape); a plain number
-    gives a point mass.
+    The keywords and their defaults are those of the methods' options (``core.methods``);
+    keywords of another method than ``method`` are ignored, unknown ones are a TypeError. The
+    result's :attr:`Distribution.provenance` records the method used, the validated options and
+    the error estimate. An :class:`UncertainArray` gives an object ndarray of results (same
+    shape); a plain number gives a point mass.
     """
-    if method not in METHODS:
+    if method not in _methods.method_names():
         raise ValueError(f"evaluate: unknown method={method!r}; choose one of {METHODS}")
+    opts = _methods.options_for(method, **options)
+    return _evaluate(x, _methods.get(method), opts)
+
+
+evaluate.__signature__ = inspect.Signature(
+    [inspect.Parameter("x", inspect.Parameter.POSITIONAL_OR_KEYWORD),
+     inspect.Parameter("method", inspect.Parameter.POSITIONAL_OR_KEYWORD, default="exact")] +
+    [inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=v)
+     for k, v in _methods.option_defaults().items()])
+
+
+def _evaluate(x, method, opts):
     if isinstance(x, UncertainArray):
         out = np.empty(x.shape, dtype=object)
         for idx in np.ndindex(*x.shape):
-            out[idx] = evaluate(x._data[idx], method, size=size, ttr_mode=ttr_mode,
-                                samples=samples, seed=seed, tolerance=tolerance,
-                                max_error=max_error, fallback=fallback,
-                                fallback_samples=fallback_samples, chunk=chunk)
+            out[idx] = _evaluate(x[idx], method, opts)
         return out
     if not isinstance(x, UncertainValue):
         if isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool):
             f = float(x)
             if not math.isfinite(f):
                 raise ValueError(f"evaluate: value must be finite, got {f!r}")
-            d = PointMass(f)
-            d.method = method
-            d.error_estimate = 0.0
-            return d
+            return stamp(PointMass(f), Provenance(method.name, method.name, opts, 0.0))
         raise TypeError(f"evaluate: expected an uncertain value, an UncertainArray or a number, "
                         f"got {type(x).__name__}")
-    if method == "exact":
-        tol = _check_tolerance(tolerance)
-        if fallback not in (None, "mc"):
-            raise ValueError(f"evaluate: fallback must be None or 'mc', got fallback={fallback!r}")
-        if not (isinstance(max_error, (int, float)) and max_error > 0):
-            raise ValueError(f"evaluate: max_error must be > 0, got max_error={max_error!r}")
-        d = _exact.evaluate_exact(x, tol)
-        approx = d.approximation_error
-        if fallback == "mc" and (not math.isfinite(approx) or
-                                 approx > max_error * max(d.std(), 1e-300)):
-            m = _check_samples(fallback_samples)
-            s = _mc.sample_graph([x], m, seed=seed, chunk=chunk)[0]
-            fb = SampleDist(s)
-            fb.method = "mc (fallback from exact)"
-            fb.error_estimate = 1.29 * fb.std() / math.sqrt(m)
-            fb.info = {"exact_error_estimate": d.error_estimate, "samples": m, "seed": seed}
-            return fb
-        return d
-    if method == "ttr":
-        N = _ttr.check_size(size)
-        if ttr_mode not in TTR_MODES:
-            raise ValueError(f"evaluate: ttr_mode must be one of {TTR_MODES}, got "
-                             f"ttr_mode={ttr_mode!r}")
-        if ttr_mode == "independent":
-            ax, aw = _ttr.evaluate_independent(x, N)
-        else:
-            ax, aw = _ttr.evaluate_tracked(x, N)
-        d = DiracMixture(ax, aw)
-        d.method = "ttr"
-        d.error_estimate = None
-        d.info = {"size": N, "ttr_mode": ttr_mode}
-        return d
-    m = _check_samples(samples)
-    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
-        raise ValueError(f"evaluate: chunk must be a positive integer, got chunk={chunk!r}")
-    s = _mc.sample_graph([x], m, seed=seed, chunk=int(chunk))[0]
-    d = SampleDist(s)
-    d.method = "mc"
-    d.error_estimate = 1.29 * d.std() / math.sqrt(m)   # Gaussian-case E[W1] of m samples
-    d.info = {"samples": m, "seed": seed}
-    return d
+    return method.evaluate(x, opts)
 
 
 def cumulants(values):

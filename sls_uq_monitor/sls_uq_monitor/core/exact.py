@@ -214,7 +214,7 @@ def affine_distribution(uv, tolerance=1e-6):
 def _affine_dist(c, ids, coef, tolerance):
     if ids.size == 0:
         d = PointMass(c)
-        d.info["cos_terms"] = 0
+        d.details["cos_terms"] = 0
         d.numeric_error = 0.0
         return d
     cum = cumulants_of(c, ids, coef)
@@ -223,12 +223,12 @@ def _affine_dist(c, ids, coef, tolerance):
         src = REGISTRY.sources[int(ids[0])]
         d = AffineSourceDist(src, c, float(coef[0]), cum)
         d.numeric_error = 0.0
-        d.info["cos_terms"] = 0
+        d.details["cos_terms"] = 0
         return d
     if _IS_GAUSS[kinds].all():
         d = NormalDist(c, math.sqrt(cum[1]))
         d.numeric_error = 0.0
-        d.info["cos_terms"] = 0
+        d.details["cos_terms"] = 0
         return d
     return _cos(c, ids, coef, cum, tolerance)
 
@@ -302,8 +302,8 @@ def _cos(c, ids, coef, cum, tolerance):
     Fk[0] = 2.0 / width     # exactly (phi(0) = 1); CosDist halves the k = 0 term
     d = CosDist(a, b, Fk, cum)
     d.numeric_error = float(err)
-    d.info["cos_terms"] = int(K)
-    d.info["cos_interval"] = (float(a), float(b))
+    d.details["cos_terms"] = int(K)
+    d.details["cos_interval"] = (float(a), float(b))
     return d
 
 
@@ -356,8 +356,11 @@ def evaluate_exact(uv, tolerance=1e-6):
     If the value is (a scalar affine map of) ``clip``, ``np.maximum/np.minimum`` with a constant,
     a monotone function (exp, log, sqrt, ...) or ``abs`` of an uncertain value, that last step is
     applied exactly to the distribution of its argument (clip keeps the exact point masses at
-    the bounds). Otherwise the distribution of the affine form is returned, whose approximation
-    error (from earlier nonlinear steps) is ``error_estimate`` minus the numerical COS error.
+    the bounds). Otherwise the distribution of the affine form is returned.
+
+    Returns ``(distribution, error_estimate, approximation_error)``: the estimated W1 error is the
+    numerical COS error plus the approximation error of earlier nonlinear steps (the method
+    module ``methods.exact`` records both in the result's provenance).
     """
     node, s, t = _structure(uv)
     op = node._op
@@ -371,9 +374,9 @@ def evaluate_exact(uv, tolerance=1e-6):
                 dist = ClippedDist(base, lo, hi)
                 dist.numeric_error = base.numeric_error
                 approx_from = inner
-                dist.info.update(base.info)
-                dist.info["clip_mass_lo"] = dist.mass_lo
-                dist.info["clip_mass_hi"] = dist.mass_hi
+                dist.details.update(base.details)
+                dist.details["clip_mass_lo"] = dist.mass_lo
+                dist.details["clip_mass_hi"] = dist.mass_hi
         elif op == "unary" and node._args[1] in _MONO:
             inner = node._args[0]
             base = affine_distribution(inner, tolerance)
@@ -381,14 +384,14 @@ def evaluate_exact(uv, tolerance=1e-6):
             if not math.isfinite(dom) or float(base.cdf(dom)) <= 1e-15:
                 dist = MonotoneDist(base, node._args[1])
                 dist.numeric_error = base.numeric_error
-                dist.info.update(base.info)
+                dist.details.update(base.details)
                 approx_from = inner
         elif op == "unary" and node._args[1] == "absolute":
             inner = node._args[0]
             base = affine_distribution(inner, tolerance)
             dist = FoldedDist(base)
             dist.numeric_error = base.numeric_error
-            dist.info.update(base.info)
+            dist.details.update(base.details)
             approx_from = inner
     if dist is None:
         dist = affine_distribution(uv, tolerance)
@@ -397,15 +400,12 @@ def evaluate_exact(uv, tolerance=1e-6):
         approx = approximation_error(approx_from)
         if s != 1.0 or t != 0.0:
             num = dist.numeric_error
-            info = dist.info
+            details = dist.details
             dist = AffineMapDist(dist, s, t)
-            dist.info = info
+            dist.details = details
             dist.numeric_error = num * abs(s)
             approx *= abs(s)
-    dist.method = "exact"
-    dist.approximation_error = approx
-    dist.error_estimate = float(dist.numeric_error + approx)
-    dist.info["tolerance"] = tolerance
-    dist.info["approximation_error"] = approx
-    dist.info["numeric_error"] = dist.numeric_error
-    return dist
+    dist.details["tolerance"] = tolerance
+    dist.details["approximation_error"] = approx
+    dist.details["numeric_error"] = dist.numeric_error
+    return dist, float(dist.numeric_error + approx), approx

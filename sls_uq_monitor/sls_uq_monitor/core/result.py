@@ -2,9 +2,10 @@
 
 All results share one interface: ``mean() std() var() skewness() kurtosis()`` (Pearson: 3 for a
 Gaussian), ``mode() quantile(q) cdf(x) pdf(x) interval(p) sample(n, rng) histogram(bins)`` and
-the attributes ``method`` (how it was computed) and ``error_estimate`` (estimated W1 error, or
-None when the method gives none). ``info`` holds method-specific details (clipped masses,
-number of COS terms, approximation steps, ...).
+a :class:`Provenance` -- the typed record of how it was made (method actually used, method
+requested, validated options, error estimate, fallback reason, method-specific details such as
+clipped masses or the number of COS terms) -- stamped once by the evaluator that made it
+(``core.methods``). ``method``, ``error_estimate`` and ``info`` are read-only views of it.
 
 Kinds: :class:`PointMass`, :class:`NormalDist`, :class:`AffineSourceDist` (an affine map of one
 source, exact through scipy), :class:`CosDist` (Fourier-cosine recovery of a density from its
@@ -15,6 +16,9 @@ point masses at the bounds), :class:`MonotoneDist` (exp/log/sqrt/... of a distri
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Mapping
 
 import numpy as np
 from scipy import fft as _fft
@@ -54,15 +58,73 @@ def _moments_from_nodes(x, w):
     return m, v, s, k
 
 
+_NO_INFO = MappingProxyType({})
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """How a distribution was made.
+
+    ``method``: the method that actually produced the numbers; ``requested``: the method asked for
+    (they differ for a fallback, e.g. requested "exact", method "mc", ``fallback_reason`` says
+    why); ``options``: the validated options of the requested method; ``error_estimate``:
+    estimated W1 error of the result (None when the method gives none); ``info``: method-specific
+    details (read-only)."""
+    method: str
+    requested: str
+    options: Any = None
+    error_estimate: float | None = None
+    fallback_reason: str | None = None
+    info: Mapping = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "info", MappingProxyType(dict(self.info)))
+
+    @property
+    def label(self) -> str:
+        """``method``, or ``"<method> (fallback from <requested>)"`` for a fallback."""
+        if self.method == self.requested:
+            return self.method
+        return f"{self.method} (fallback from {self.requested})"
+
+
+def stamp(dist, provenance: Provenance):
+    """Attach ``provenance`` to a new distribution, once (the evaluator that made it does)."""
+    if dist._provenance is not None:
+        raise ValueError("a distribution's provenance is set once, by the evaluator that made it")
+    dist._provenance = provenance
+    return dist
+
+
 class Distribution:
     """Common interface (see module docstring)."""
-    method = None
-    error_estimate = None
     is_discrete = False
 
     def __init__(self):
-        self.info = {}
+        self.details = {}          # method-specific details while the evaluator builds it
+        self._provenance = None
         self._mom = None
+
+    @property
+    def provenance(self) -> Provenance | None:
+        """How it was made (None for a distribution built directly, not by ``evaluate``)."""
+        return self._provenance
+
+    @property
+    def method(self):
+        """The method that produced it (``Provenance.label``: e.g. "mc (fallback from exact)")."""
+        p = self._provenance
+        return None if p is None else p.label
+
+    @property
+    def error_estimate(self):
+        p = self._provenance
+        return None if p is None else p.error_estimate
+
+    @property
+    def info(self) -> Mapping:
+        p = self._provenance
+        return _NO_INFO if p is None else p.info
 
     # ---- to provide: cdf, pdf, quantile, bounds, _quad (nodes for smooth integrals) ----------
     def cdf_left(self, x):

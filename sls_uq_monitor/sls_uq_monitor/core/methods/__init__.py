@@ -1,0 +1,153 @@
+"""The evaluator registry: method name -> options (a validated dataclass) -> evaluate.
+
+Each module of this package defines one evaluator and registers it with :func:`register`::
+
+    @dataclass(frozen=True)
+    class FooOptions(MethodOptions):
+        size: int = 32
+        def __post_init__(self): ...            # validate / normalise (object.__setattr__)
+
+    def evaluate(x, options) -> Distribution:   # x: an UncertainValue
+        ...                                     # result stamped with a Provenance
+
+    register(Method("name", FooOptions, evaluate, rank=3, summary="..."))
+
+Every module here is imported (and so registered) when the package is, so adding an evaluator is
+adding ONE module to this package: ``core.evaluate``, ``core.METHODS``, :func:`method_names`,
+:func:`options_for` and every CLI, the twin, the monitor and compare pick it up. ``rank`` orders
+:func:`method_names` (exact, ttr, mc).
+
+The result of an evaluation carries a :class:`~..result.Provenance`: the method that actually
+produced it, the method requested, the validated options, the error estimate and, for a
+fallback, why.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import pkgutil
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+from ..result import Provenance  # noqa: F401  (re-exported for method modules)
+
+
+class MethodOptions:
+    """Base of the per-method options dataclasses (frozen; validated in ``__post_init__``)."""
+
+    @classmethod
+    def field_names(cls) -> tuple:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def defaults(cls) -> dict:
+        return {f.name: f.default for f in dataclasses.fields(cls)}
+
+    @classmethod
+    def from_params(cls, params: Mapping):
+        """Options from a parameter mapping (e.g. a scenario's ``uq_monitor`` section): the
+        entries naming a field of this method, converted to the type of the field's default
+        (int / float / str); other entries (``method``, ``window``, ...) are ignored."""
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name in params:
+                v = params[f.name]
+                d = f.default
+                if v is not None and d is not None and type(d) in (int, float, str) and \
+                        not isinstance(v, bool):
+                    v = type(d)(v)
+                kw[f.name] = v
+        return cls(**kw)
+
+    def params(self) -> dict:
+        """The options as keyword arguments of ``core.evaluate``."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def reseeded(self, offset: int):
+        """The same options with ``seed + offset`` (unchanged when the method has no seed)."""
+        if "seed" not in self.field_names():
+            return self
+        return dataclasses.replace(self, seed=self.seed + int(offset))
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    options: type                 # a frozen MethodOptions dataclass
+    evaluate: Callable            # (UncertainValue, options) -> Distribution with a Provenance
+    rank: int = 100               # position in method_names()
+    summary: str = ""             # one line for help texts
+
+
+_REGISTRY: dict = {}
+
+
+def register(method: Method) -> Method:
+    if method.name in _REGISTRY:
+        raise ValueError(f"method {method.name!r} is registered twice")
+    for other in _REGISTRY.values():   # a keyword of core.evaluate has one default for all methods
+        od = other.options.defaults()
+        for k, v in method.options.defaults().items():
+            if k in od and od[k] != v:
+                raise ValueError(f"method {method.name!r}: option {k!r} default {v!r} differs from "
+                                 f"method {other.name!r}'s {od[k]!r}")
+    _REGISTRY[method.name] = method
+    return method
+
+
+def method_names() -> tuple:
+    """The registered method names, in rank order: ('exact', 'ttr', 'mc')."""
+    return tuple(m.name for m in sorted(_REGISTRY.values(), key=lambda m: (m.rank, m.name)))
+
+
+def get(name: str) -> Method:
+    m = _REGISTRY.get(name)
+    if m is None:
+        raise ValueError(f"evaluate: unknown method={name!r}; choose one of {method_names()}")
+    return m
+
+
+def option_names() -> tuple:
+    """Every option name of every method (the keywords of ``core.evaluate`` after ``method``)."""
+    out = []
+    for name in method_names():
+        for k in _REGISTRY[name].options.field_names():
+            if k not in out:
+                out.append(k)
+    return tuple(out)
+
+
+def option_defaults() -> dict:
+    """option name -> its default (the same for every method that has it)."""
+    out = {}
+    for name in method_names():
+        out.update(_REGISTRY[name].options.defaults())
+    return out
+
+
+def default(method: str, option: str):
+    """The default of one option of one method (for help texts and parameter declarations)."""
+    return get(method).options.defaults()[option]
+
+
+def options_for(method: str, **kwargs):
+    """The validated options of ``method`` from ``core.evaluate``-style keyword arguments.
+
+    Keywords of other methods are ignored (``evaluate(x, "exact", size=8)`` is valid, as it always
+    was); a keyword no method knows is a TypeError."""
+    m = get(method)
+    known = option_names()
+    for k in kwargs:
+        if k not in known:
+            raise TypeError(f"evaluate() got an unexpected keyword argument {k!r}")
+    mine = m.options.field_names()
+    return m.options(**{k: v for k, v in kwargs.items() if k in mine})
+
+
+def _load():
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda i: i.name):
+        if not info.name.startswith("_"):   # helpers, not methods
+            importlib.import_module(f"{__name__}.{info.name}")
+
+
+_load()

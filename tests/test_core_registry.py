@@ -1,0 +1,115 @@
+"""The evaluator registry (core.methods) and the results' provenance record."""
+import dataclasses
+import inspect
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sls_uq_monitor import core as uq
+from sls_uq_monitor.core import methods
+
+#: core.evaluate's keywords and defaults before the registry existed (its public signature)
+_SIGNATURE = {"size": 32, "ttr_mode": "independent", "samples": 100_000, "seed": 0,
+              "tolerance": 1e-6, "max_error": 0.05, "fallback": "mc", "fallback_samples": 1_000_000,
+              "chunk": 2 ** 16}
+
+
+def test_method_names_and_public_signature():
+    assert uq.METHODS == uq.method_names() == ("exact", "ttr", "mc")
+    sig = inspect.signature(uq.evaluate)
+    params = dict(sig.parameters)
+    assert list(params)[:2] == ["x", "method"] and params["method"].default == "exact"
+    kw = {k: p.default for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY}
+    assert kw == _SIGNATURE
+    assert set(uq.option_names()) == set(_SIGNATURE)
+    assert uq.option_default("ttr", "size") == 32 and uq.option_default("mc", "samples") == 100_000
+
+
+def test_options_validation_and_keywords():
+    x = uq.source(stats.norm(0, 1))
+    with pytest.raises(TypeError, match="unexpected keyword argument 'sizes'"):
+        uq.evaluate(x, "ttr", sizes=8)
+    assert uq.evaluate(x, "exact", size=8).method == "exact"      # another method's keyword: ignored
+    with pytest.raises(ValueError, match="unknown method"):
+        uq.evaluate(x, "laplace")
+    with pytest.raises(ValueError, match="size must be a power of two"):
+        uq.options_for("ttr", size=12)
+    with pytest.raises(TypeError, match="tolerance must be a number"):
+        uq.options_for("exact", tolerance="1e-6")
+    with pytest.raises(ValueError, match="samples must be a positive integer"):
+        uq.options_for("mc", samples=0)
+    o = uq.options_for("mc", samples=2000.0, size=4)
+    assert o.samples == 2000 and isinstance(o.samples, int)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        o.samples = 3
+    assert o.reseeded(5).seed == 5 and uq.options_for("ttr").reseeded(5) == uq.options_for("ttr")
+
+
+def test_options_from_params():
+    section = {"method": "ttr", "size": "16", "samples": 50, "seed": 3, "tolerance": 1e-4, "window": 9}
+    assert methods.get("ttr").options.from_params(section) == uq.options_for("ttr", size=16)
+    mc = methods.get("mc").options.from_params(section)
+    assert (mc.samples, mc.seed) == (50, 3)
+    ex = methods.get("exact").options.from_params(section)
+    assert ex.tolerance == 1e-4 and ex.seed == 3
+
+
+@pytest.mark.parametrize("method", uq.METHODS)
+def test_provenance_is_the_record_of_how_a_result_was_made(method):
+    x = np.clip(uq.source(stats.uniform(-1, 2)) + 0.3 * uq.source(stats.norm(0, 1)), -0.8, 0.9)
+    d = uq.evaluate(x, method, samples=4000, size=16)
+    p = d.provenance
+    assert isinstance(p, uq.Provenance)
+    assert p.method == p.requested == method == d.method
+    assert p.options == uq.options_for(method, samples=4000, size=16)
+    assert d.error_estimate == p.error_estimate and d.info == p.info
+    assert p.fallback_reason is None
+    with pytest.raises(AttributeError):
+        d.method = "other"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.method = "other"
+    with pytest.raises(TypeError):
+        d.info["x"] = 1
+    if method == "mc":
+        assert p.error_estimate == pytest.approx(1.29 * d.std() / math.sqrt(4000))
+    if method == "ttr":
+        assert p.error_estimate is None and p.info["size"] == 16
+    if method == "exact":
+        assert p.info["clip_mass_lo"] == d.mass_lo
+    pm = uq.evaluate(2.5, method)
+    assert pm.provenance.method == method and pm.error_estimate == 0.0
+    assert uq.SampleDist(np.arange(3.0)).provenance is None   # built directly: no record
+
+
+def test_fallback_provenance_names_the_method_used_and_why():
+    x = uq.source(stats.norm(0, 1))
+    d = uq.evaluate(np.exp(2.0 * x) * x, fallback_samples=20000)
+    p = d.provenance
+    assert (p.requested, p.method) == ("exact", "mc")
+    assert d.method == p.label == "mc (fallback from exact)"
+    assert "max_error" in p.fallback_reason and p.options.fallback_samples == 20000
+    assert p.info["samples"] == 20000 and p.info["exact_error_estimate"] > 0
+
+
+def test_a_new_evaluator_is_one_registration():
+    @dataclasses.dataclass(frozen=True)
+    class MeanOptions(methods.MethodOptions):
+        seed: int = 0
+
+    def evaluate(x, options):
+        return uq.stamp(uq.PointMass(x.mean()), uq.Provenance("mean", "mean", options, None))
+
+    methods.register(methods.Method("mean", MeanOptions, evaluate, rank=9))
+    try:
+        assert uq.method_names() == ("exact", "ttr", "mc", "mean")
+        d = uq.evaluate(uq.source(stats.norm(2, 1)), "mean")
+        assert d.method == "mean" and d.mean() == 2.0
+        bad = dataclasses.make_dataclass("BadOptions", [("seed", int, 1)], bases=(methods.MethodOptions,),
+                                         frozen=True)
+        with pytest.raises(ValueError, match="differs"):    # one default per evaluate keyword
+            methods.register(methods.Method("bad", bad, evaluate))
+    finally:
+        methods._REGISTRY.pop("mean")
+    assert uq.method_names() == uq.METHODS

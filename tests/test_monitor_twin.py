@@ -111,7 +111,7 @@ def test_merged_twin_agrees_with_unmerged_twin():
 
 
 def test_aggregate_components_match_cumulants():
-    from sls_uq_monitor.twin import aggregate_components
+    from sls_uq_monitor.core.merge import aggregate_components
     for k3, k4 in [(0.0, 0.0), (0.0, -0.3), (0.0, 0.8), (0.4, 0.5), (-0.3, 0.9)]:
         parts = aggregate_components(k3, k4)
         c2 = sum(c * c for c, _ in parts)

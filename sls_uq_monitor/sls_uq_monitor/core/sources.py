@@ -20,7 +20,7 @@ Kinds of source and how the exact method gets their characteristic function (cf)
   and variance equal the sample's (``ddof=0``). All three methods use this same smoothed
   distribution (so they agree with each other); its cf is the sample cf times ``exp(-h^2 t^2/2)``.
 * ``residual``: the independent remainder introduced by a statistical linearisation of a
-  nonlinear step (Gaussian with the matching variance), see ``affine``.
+  nonlinear step (Gaussian with the matching variance), see ``linearise``.
 * ``phantom``: a zero-variance marker that only carries the sensitivity of the result to the
   error of an approximation (e.g. a clip whose clipped mass was negligible).
 """

@@ -1,4 +1,6 @@
-"""The ``ttr`` method: the paper's Laplace-style fixed-size Dirac-mixture representation.
+"""The ``ttr`` method: TTR, Laplace's "Telescoping Torques Representation" -- the fixed-size
+Dirac-mixture representation of distributions in the Laplace architecture the paper uses
+(Tsoutsouras et al. 2022) -- reimplemented in software.
 
 A distribution is represented by N = 2**n atoms built by *recursive splitting at the
 conditional mean*: the first level splits the distribution at its mean into the parts below and

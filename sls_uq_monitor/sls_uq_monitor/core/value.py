@@ -14,6 +14,9 @@ the affine form, so ``x - x`` is exactly 0 and all covariances are right; they a
 inline here on purpose (the hot path of every control tick). Nonlinear operations are
 *statistically linearised* (``linearise``: unary functions, products, quotients; ``clip``: clip,
 maximum, minimum); numpy ufuncs are dispatched by ``ufuncs``; arrays of values are ``arrays``.
+Outside the core, a value's form is read with :meth:`UncertainValue.form` and
+:meth:`UncertainValue.source_ids`; values are built by ``new_source``,
+``lincomb_single_sources`` and ``merge``.
 """
 from __future__ import annotations
 
@@ -440,6 +443,16 @@ class UncertainValue:
         if n == 0:
             return 0.0
         return float(np.abs(a) @ REGISTRY.err[self._o:self._o + n])
+
+    def form(self):
+        """The affine form ``c + sum_i a[i] Z_(o + i)`` as ``(c, a, o)`` (public read access;
+        ``a`` is shared between values: never modify it). Per-source data (var, k3, k4, err,
+        kind, ...) are the columns of ``sources.REGISTRY`` indexed by id."""
+        return self._c, self._a, self._o
+
+    def source_ids(self):
+        """Ids of the sources the form has a non-zero coefficient on (ascending)."""
+        return self._o + np.flatnonzero(self._a)
 
     def coefficients(self):
         """(constant, {source_id: coefficient}) of the affine form, zero terms dropped."""

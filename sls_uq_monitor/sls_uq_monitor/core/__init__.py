@@ -31,7 +31,8 @@ algebra of affine forms), ``linearise`` (unary functions, products, quotients), 
 ``ufuncs`` (numpy dispatch), ``arrays`` (:class:`UncertainArray`), ``graph`` (the expression
 graph's op table and traversal), ``sources`` (sources and their registry), ``merge`` (aggregating
 sources into cumulant-matched ones), ``exact``, ``ttr``, ``mc`` (the algorithms), ``methods``
-(the evaluator registry), ``result`` (distribution results and :func:`wasserstein`).
+(the evaluator registry), ``result`` (distribution results and their :class:`Provenance`),
+``cos`` (the COS density result), ``distance`` (:func:`wasserstein`).
 No ROS imports.
 """
 from __future__ import annotations
@@ -47,9 +48,11 @@ from .arrays import UncertainArray
 from .clip import CLIP_SKIP_REL
 from .linearise import RESIDUAL_ERR_UNIT
 from .methods import ttr as _ttr_method
-from .result import (AffineMapDist, AffineSourceDist, ClippedDist, CosDist, DiracMixture,
-                     Distribution, FoldedDist, MonotoneDist, NormalDist, PointMass, Provenance,
-                     SampleDist, stamp, wasserstein)
+from .cos import CosDist
+from .distance import wasserstein
+from .result import (AffineMapDist, AffineSourceDist, ClippedDist, DiracMixture, Distribution,
+                     FoldedDist, MonotoneDist, NormalDist, PointMass, Provenance, SampleDist,
+                     stamp)
 from .sources import REGISTRY
 
 __all__ = ["source", "evaluate", "wasserstein", "cumulants", "moments", "is_uncertain",

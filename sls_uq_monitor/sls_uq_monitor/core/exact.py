@@ -28,7 +28,8 @@ import math
 import numpy as np
 from scipy.special import zeta as _zeta
 
-from .result import (AffineMapDist, AffineSourceDist, ClippedDist, CosDist, FoldedDist,
+from .cos import CosDist
+from .result import (AffineMapDist, AffineSourceDist, ClippedDist, FoldedDist,
                      MonotoneDist, NormalDist, PointMass, _MONO)
 from .sources import REGISTRY
 

@@ -1,4 +1,4 @@
-"""Distribution results returned by ``evaluate`` and the 1-Wasserstein distance between them.
+"""Distribution results returned by ``evaluate`` and the record of how they were made.
 
 All results share one interface: ``mean() std() var() skewness() kurtosis()`` (Pearson: 3 for a
 Gaussian), ``mode() quantile(q) cdf(x) pdf(x) interval(p) sample(n, rng) histogram(bins)`` and
@@ -8,8 +8,8 @@ clipped masses or the number of COS terms) -- stamped once by the evaluator that
 (``core.methods``). ``method``, ``error_estimate`` and ``info`` are read-only views of it.
 
 Kinds: :class:`PointMass`, :class:`NormalDist`, :class:`AffineSourceDist` (an affine map of one
-source, exact through scipy), :class:`CosDist` (Fourier-cosine recovery of a density from its
-characteristic function), :class:`AffineMapDist`, :class:`ClippedDist` (continuous part plus
+source, exact through scipy), ``cos.CosDist`` (Fourier-cosine recovery of a density from its
+characteristic function, module ``cos``), :class:`AffineMapDist`, :class:`ClippedDist` (continuous part plus
 point masses at the bounds), :class:`MonotoneDist` (exp/log/sqrt/... of a distribution),
 :class:`FoldedDist` (abs), :class:`DiracMixture` (TTR atoms) and :class:`SampleDist` (MC).
 """
@@ -21,7 +21,6 @@ from types import MappingProxyType
 from typing import Any, Mapping
 
 import numpy as np
-from scipy import fft as _fft
 from scipy import special, stats
 
 _SQRT2PI = math.sqrt(2 * math.pi)
@@ -360,191 +359,6 @@ class AffineSourceDist(Distribution):
         return super().mode()
 
 
-def _hermite(x0, h, y, dy, x):
-    pos = (x - x0) / h
-    n = y.shape[0]
-    i = np.clip(np.floor(pos).astype(np.int64), 0, n - 2)
-    t = pos - i
-    t2 = t * t
-    t3 = t2 * t
-    return ((2 * t3 - 3 * t2 + 1) * y[i] + (t3 - 2 * t2 + t) * h * dy[i]
-            + (-2 * t3 + 3 * t2) * y[i + 1] + (t3 - t2) * h * dy[i + 1])
-
-
-class CosDist(Distribution):
-    """Density recovered by the COS method on [a, b] from cosine coefficients ``Fk``.
-
-    Exact cumulants are supplied (the affine form's); cdf, pdf and quantiles come from the
-    series, tabulated on a uniform grid by fast cosine/sine transforms and evaluated in between
-    by cubic Hermite interpolation with the exact derivative.
-    """
-
-    def __init__(self, a, b, Fk, cumulants):
-        super().__init__()
-        self.a = float(a)
-        self.b = float(b)
-        self.Fk = np.asarray(Fk, dtype=float)
-        k1, k2, k3, k4 = cumulants
-        self._mom = (k1, k2, k3 / k2 ** 1.5 if k2 > 0 else 0.0,
-                     3.0 + k4 / (k2 * k2) if k2 > 0 else 3.0)
-        self._tab = None
-        self._fp = None
-        self._quad_nodes = None
-
-    def _table(self):
-        if self._tab is None:
-            K = self.Fk.size
-            # cubic Hermite on M >= 4K cells: interpolation error ~(pi/4)^4/384 of the highest
-            # term's amplitude (measured: W1 < 2e-9 std for the paper's loop), far below the
-            # COS tolerances used
-            M = 256
-            while M < 4 * K:
-                M *= 2
-            L = self.b - self.a
-            f = self._density_grid(M)
-            k = np.arange(1, K, dtype=float)
-            S = np.zeros(M - 1)
-            S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
-            Fint = _fft.dst(S, type=1)
-            x = self.a + (L / M) * np.arange(M + 1.0)
-            x[-1] = self.b
-            F = np.empty(M + 1)
-            F[0] = 0.0
-            F[-1] = 1.0
-            F[1:-1] = 0.5 * self.Fk[0] * (x[1:-1] - self.a) + Fint
-            F = np.maximum.accumulate(np.clip(F, 0.0, 1.0))
-            self._tab = (x, F, f, None, L / M)
-        return self._tab
-
-    def _density_grid(self, M):
-        """The cosine series' density at the M + 1 points a + (b - a) j / M (a type-1 DCT)."""
-        X = np.zeros(M + 1)
-        X[:self.Fk.size] = 0.5 * self.Fk
-        return _fft.dct(X, type=1)
-
-    def _cell_cubics(self, i):
-        """The cdf's cubic Hermite piece on table cells i (array):
-        H(t) = y0 + t (d0 + t (c2 + t c3)), t in [0, 1] across the cell; returns (y0, d0, c2, c3)."""
-        _, F, f, _, h = self._table()
-        y0 = F[i]
-        d0, d1 = f[i] * h, f[i + 1] * h
-        dy = F[i + 1] - y0
-        return y0, d0, 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-
-    def _deriv_table(self):
-        """The density's derivative on the table's grid (only the pdf's interpolation needs it)."""
-        if self._fp is None:
-            x, F, f, _, h = self._table()
-            K = self.Fk.size
-            M = x.size - 1
-            L = self.b - self.a
-            k = np.arange(1, K, dtype=float)
-            S2 = np.zeros(M - 1)
-            S2[:K - 1] = -0.5 * self.Fk[1:] * (k * math.pi / L)
-            self._fp = np.concatenate(([0.0], _fft.dst(S2, type=1), [0.0]))
-        return self._fp
-
-    def cdf(self, x):
-        xg, F, f, _, h = self._table()
-        if type(x) is float:   # scalar fast path (the monitor asks a few per tick): same formula
-            return np.float64(self._cdf_scalar(x, F, f, h))
-        x = np.asarray(x, dtype=float)
-        v = np.clip(_hermite(self.a, h, F, f, x), 0.0, 1.0)
-        return np.where(x <= self.a, 0.0, np.where(x >= self.b, 1.0, v))
-
-    def _cdf_scalar(self, x, F, f, h):
-        if x != x:
-            return math.nan
-        if x <= self.a:
-            return 0.0
-        if x >= self.b:
-            return 1.0
-        pos = (x - self.a) / h
-        i = min(max(int(math.floor(pos)), 0), F.shape[0] - 2)
-        t = pos - i
-        t2 = t * t
-        t3 = t2 * t
-        v = ((2 * t3 - 3 * t2 + 1) * float(F[i]) + (t3 - 2 * t2 + t) * h * float(f[i])
-             + (-2 * t3 + 3 * t2) * float(F[i + 1]) + (t3 - t2) * h * float(f[i + 1]))
-        return min(max(v, 0.0), 1.0)
-
-    def pdf(self, x):
-        xg, F, f, _, h = self._table()
-        fp = self._deriv_table()
-        x = np.asarray(x, dtype=float)
-        v = np.maximum(_hermite(self.a, h, f, fp, x), 0.0)
-        return np.where((x < self.a) | (x > self.b), 0.0, v)
-
-    def quantile(self, q):
-        q = _check_q(q)
-        xg, F, _, _, h = self._table()
-        # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton steps
-        i = np.clip(np.searchsorted(F, q), 1, F.size - 1) - 1
-        y0, d0, c2, c3 = self._cell_cubics(i)
-        mx, mn = np.maximum, np.minimum    # (np.clip's Python wrapper costs more than the math)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = mn(mx((q - y0) / (F[i + 1] - y0), 0.0), 1.0)
-            for _ in range(3):
-                H = y0 + t * (d0 + t * (c2 + t * c3))
-                dH = d0 + t * (2 * c2 + 3 * t * c3)
-                t = mn(mx(t - (H - q) / dH, 0.0), 1.0)
-        t = np.where(np.isfinite(t), t, 0.5)   # flat cell (zero density): its midpoint
-        return xg[i] + t * h
-
-    def bounds(self):
-        return (self.a, self.b)
-
-    def mode(self):
-        xg, F, f, _, h = self._table()
-        i = int(np.argmax(f))
-        if 0 < i < f.size - 1:
-            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
-            den = y0 - 2 * y1 + y2
-            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
-            return float(xg[i] + off * h)
-        return float(xg[i])
-
-    def _quad(self):
-        """Nodes and weights for E[g(X)]: the density on a grid of >= 4096 cells (trapezoid;
-        finer than the interpolation table, for the linearisation of kinked g such as clip)."""
-        if self._quad_nodes is None:
-            K = self.Fk.size
-            M = 4096
-            while M < 8 * K:
-                M *= 2
-            w = np.maximum(self._density_grid(M), 0.0)
-            w[0] *= 0.5
-            w[-1] *= 0.5
-            x = self.a + ((self.b - self.a) / M) * np.arange(M + 1.0)
-            self._quad_nodes = (x, w / w.sum())
-        return self._quad_nodes
-
-    def density_nodes(self, u, v):
-        """Gauss-Legendre nodes and weights of the interpolated density on [u, v] (within
-        [a, b]), 2 per table cell, cells split at u and v: integrals of y^j against the density
-        whose integral is ``cdf`` (the moments of a clipped part): exact for the mass and mean,
-        relative error O(h^4) ~ 1e-9 for the higher moments (h = cell / std ~ 5e-3)."""
-        xg, F, f, _, h = self._table()
-        u, v = max(u, self.a), min(v, self.b)
-        if not v > u:
-            return np.zeros(0), np.zeros(0)
-        i0 = min(int((u - self.a) / h), F.size - 2)
-        i1 = min(max(int(math.ceil((v - self.a) / h)), i0 + 1), F.size - 1)
-        i = np.arange(i0, i1)
-        left = np.maximum(xg[i], u)
-        right = np.minimum(xg[i + 1], v)
-        _, d0, c2, c3 = self._cell_cubics(i)
-        half = 0.5 * (right - left)
-        y = (0.5 * (left + right))[:, None] + half[:, None] * _GL_X
-        t = (y - xg[i][:, None]) / h
-        dens = (d0[:, None] + t * (2 * c2[:, None] + 3 * c3[:, None] * t)) / h
-        w = half[:, None] * _GL_W * dens
-        return y.reshape(-1), w.reshape(-1)
-
-
-_GL_X, _GL_W = np.polynomial.legendre.leggauss(2)
-
-
 class AffineMapDist(Distribution):
     """s * X + t for a distribution X (s != 0)."""
 
@@ -653,6 +467,7 @@ class ClippedDist(Distribution):
         return np.clip(x, self.lo, self.hi), w
 
     def _moments(self):
+        from .cos import CosDist
         if self._mom is None and isinstance(self.base, CosDist):
             # the continuous part integrated exactly on the cdf's interpolant, cells split at
             # the bounds, plus the exact atoms
@@ -939,51 +754,3 @@ class SampleDist(Distribution):
 
 
 # ------------------------------------------------------------------------------- W1 --------
-def as_distribution(x):
-    if isinstance(x, Distribution):
-        return x
-    arr = np.asarray(x, dtype=float)
-    if arr.ndim != 1 or arr.size < 1:
-        raise ValueError("wasserstein: a sample set must be a non-empty 1-D array")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("wasserstein: samples must be finite")
-    return SampleDist(arr)
-
-
-def wasserstein(p, q, grid_points=65537):
-    """1-Wasserstein distance between two results (or 1-D sample arrays).
-
-    Discrete vs discrete (atoms, samples): exact, via ``scipy.stats.wasserstein_distance`` with
-    weights. Otherwise W1 = integral |F_p - F_q| dx on a fine grid over both supports that also
-    contains every jump point; on each cell step parts are exact and continuous parts linear.
-    """
-    P = as_distribution(p)
-    Q = as_distribution(q)
-
-    def atoms(D):
-        if isinstance(D, SampleDist):
-            return D.samples, None
-        if isinstance(D, (DiracMixture, PointMass)):
-            return D.atoms()
-        return None
-
-    ap, aq = atoms(P), atoms(Q)
-    if ap is not None and aq is not None:
-        return float(stats.wasserstein_distance(ap[0], aq[0], ap[1], aq[1]))
-    lo = min(P.bounds()[0], Q.bounds()[0])
-    hi = max(P.bounds()[1], Q.bounds()[1])
-    if not hi > lo:
-        return 0.0
-    g = np.linspace(lo, hi, grid_points)
-    jumps = np.concatenate((np.asarray(P.jumps(), float), np.asarray(Q.jumps(), float)))
-    if jumps.size:
-        g = np.unique(np.concatenate((g, jumps[(jumps >= lo) & (jumps <= hi)])))
-    d0 = np.asarray(P.cdf(g[:-1]), float) - np.asarray(Q.cdf(g[:-1]), float)
-    d1 = np.asarray(P.cdf_left(g[1:]), float) - np.asarray(Q.cdf_left(g[1:]), float)
-    h = np.diff(g)
-    a0, a1 = np.abs(d0), np.abs(d1)
-    same = (d0 * d1) >= 0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cross = (d0 * d0 + d1 * d1) / (2 * (a0 + a1))
-    val = np.where(same, 0.5 * (a0 + a1), np.where(a0 + a1 > 0, cross, 0.0))
-    return float(np.sum(val * h))

@@ -29,8 +29,6 @@ import pkgutil
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
-from ..result import Provenance  # noqa: F401  (re-exported for method modules)
-
 
 class MethodOptions:
     """Base of the per-method options dataclasses (frozen; validated in ``__post_init__``)."""

@@ -45,6 +45,11 @@ def test_options_validation_and_keywords():
     with pytest.raises(dataclasses.FrozenInstanceError):
         o.samples = 3
     assert o.reseeded(5).seed == 5 and uq.options_for("ttr").reseeded(5) == uq.options_for("ttr")
+    assert uq.options_for("exact", fallback=None).reseeded(5).seed == 0    # seed unused: unchanged
+    assert uq.options_for("exact").reseeded(5).seed == 5
+    assert uq.options_for("mc", samples=2000) is uq.options_for("mc", samples=2000)   # immutable, shared
+    d = uq.evaluate_with(uq.source(stats.uniform(0, 1)), uq.options_for("ttr", size=8))
+    assert d.method == "ttr" and d.provenance.options.size == 8
 
 
 def test_options_from_params():
@@ -111,5 +116,5 @@ def test_a_new_evaluator_is_one_registration():
         with pytest.raises(ValueError, match="differs"):    # one default per evaluate keyword
             methods.register(methods.Method("bad", bad, evaluate))
     finally:
-        methods._REGISTRY.pop("mean")
+        methods.unregister("mean")
     assert uq.method_names() == uq.METHODS

@@ -193,7 +193,7 @@ class DistributionalTwin:
     def evaluate(self, value):
         """The distribution of a tick's value with the twin's method and options (a seeded
         method's seed advances with the tick)."""
-        return uq.evaluate(value, self.method, **self.options.reseeded(self.tick).params())
+        return uq.evaluate_with(value, self.options.reseeded(self.tick))
 
     # ------------------------------------------------------------------------------------------
     def state_values(self):

@@ -57,7 +57,7 @@ from .sources import REGISTRY
 
 __all__ = ["source", "evaluate", "wasserstein", "cumulants", "moments", "is_uncertain",
            "UncertainValue", "UncertainArray", "Distribution", "Provenance", "METHODS",
-           "method_names", "option_names", "options_for", "option_default"]
+           "method_names", "option_names", "options_for", "option_default", "evaluate_with"]
 
 METHODS = _methods.method_names()
 TTR_MODES = _ttr_method.MODES
@@ -107,7 +107,7 @@ def evaluate(x, method="exact", **options):
     shape); a plain number gives a point mass.
     """
     if method not in _methods.method_names():
-        raise ValueError(f"evaluate: unknown method={method!r}; choose one of {METHODS}")
+        raise ValueError(f"evaluate: unknown method={method!r}; choose one of {_methods.method_names()}")
     opts = _methods.options_for(method, **options)
     return _evaluate(x, _methods.get(method), opts)
 
@@ -117,6 +117,12 @@ evaluate.__signature__ = inspect.Signature(
      inspect.Parameter("method", inspect.Parameter.POSITIONAL_OR_KEYWORD, default="exact")] +
     [inspect.Parameter(k, inspect.Parameter.KEYWORD_ONLY, default=v)
      for k, v in _methods.option_defaults().items()])
+
+
+def evaluate_with(x, options):
+    """:func:`evaluate` with options already validated by :func:`options_for` (the method is the
+    one the options belong to): for callers that evaluate many values with the same options."""
+    return _evaluate(x, _methods.method_of(options), options)
 
 
 def _evaluate(x, method, opts):

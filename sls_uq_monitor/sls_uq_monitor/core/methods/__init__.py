@@ -15,7 +15,9 @@ Each module of this package defines one evaluator and registers it with :func:`r
 Every module here is imported (and so registered) when the package is, so adding an evaluator is
 adding ONE module to this package: ``core.evaluate``, ``core.METHODS``, :func:`method_names`,
 :func:`options_for` and every CLI, the twin, the monitor and compare pick it up. ``rank`` orders
-:func:`method_names` (exact, ttr, mc).
+:func:`method_names` (exact, ttr, mc). A keyword shared by several methods (``seed``, ``chunk``)
+has one default. Options objects are immutable and shared per keyword set (:func:`options_for`);
+``core.evaluate_with(x, options)`` evaluates with options built once (the twin, per tick).
 
 The result of an evaluation carries a :class:`~..result.Provenance`: the method that actually
 produced it, the method requested, the validated options, the error estimate and, for a
@@ -35,7 +37,10 @@ class MethodOptions:
 
     @classmethod
     def field_names(cls) -> tuple:
-        return tuple(f.name for f in dataclasses.fields(cls))
+        names = _FIELD_NAMES.get(cls)
+        if names is None:
+            names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
+        return names
 
     @classmethod
     def defaults(cls) -> dict:
@@ -59,13 +64,17 @@ class MethodOptions:
 
     def params(self) -> dict:
         """The options as keyword arguments of ``core.evaluate``."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {k: getattr(self, k) for k in self.field_names()}
 
     def reseeded(self, offset: int):
-        """The same options with ``seed + offset`` (unchanged when the method has no seed)."""
-        if "seed" not in self.field_names():
+        """The same options with ``seed + offset`` for a method whose numbers depend on its seed
+        (itself otherwise; a method module overrides this when the seed only sometimes matters)."""
+        if "seed" not in self.field_names() or offset == 0:
             return self
         return dataclasses.replace(self, seed=self.seed + int(offset))
+
+
+_FIELD_NAMES: dict = {}
 
 
 @dataclass(frozen=True)
@@ -78,6 +87,8 @@ class Method:
 
 
 _REGISTRY: dict = {}
+_BY_OPTIONS: dict = {}      # options class -> Method
+_CACHE: dict = {}           # method_names(), option_names() (cleared by register)
 
 
 def register(method: Method) -> Method:
@@ -90,12 +101,27 @@ def register(method: Method) -> Method:
                 raise ValueError(f"method {method.name!r}: option {k!r} default {v!r} differs from "
                                  f"method {other.name!r}'s {od[k]!r}")
     _REGISTRY[method.name] = method
+    _BY_OPTIONS[method.options] = method
+    _CACHE.clear()
+    _OPTIONS_CACHE.clear()
     return method
+
+
+def unregister(name: str) -> None:
+    """Remove a method (tests of the registry)."""
+    m = _REGISTRY.pop(name)
+    _BY_OPTIONS.pop(m.options, None)
+    _CACHE.clear()
+    _OPTIONS_CACHE.clear()
 
 
 def method_names() -> tuple:
     """The registered method names, in rank order: ('exact', 'ttr', 'mc')."""
-    return tuple(m.name for m in sorted(_REGISTRY.values(), key=lambda m: (m.rank, m.name)))
+    names = _CACHE.get("names")
+    if names is None:
+        names = _CACHE["names"] = tuple(
+            m.name for m in sorted(_REGISTRY.values(), key=lambda m: (m.rank, m.name)))
+    return names
 
 
 def get(name: str) -> Method:
@@ -107,12 +133,23 @@ def get(name: str) -> Method:
 
 def option_names() -> tuple:
     """Every option name of every method (the keywords of ``core.evaluate`` after ``method``)."""
-    out = []
-    for name in method_names():
-        for k in _REGISTRY[name].options.field_names():
-            if k not in out:
-                out.append(k)
-    return tuple(out)
+    out = _CACHE.get("options")
+    if out is None:
+        out = []
+        for name in method_names():
+            for k in _REGISTRY[name].options.field_names():
+                if k not in out:
+                    out.append(k)
+        out = _CACHE["options"] = tuple(out)
+    return out
+
+
+def method_of(options) -> Method:
+    """The registered method an options object belongs to."""
+    m = _BY_OPTIONS.get(type(options))
+    if m is None:
+        raise TypeError(f"not the options of a registered method: {options!r}")
+    return m
 
 
 def option_defaults() -> dict:
@@ -133,13 +170,28 @@ def options_for(method: str, **kwargs):
 
     Keywords of other methods are ignored (``evaluate(x, "exact", size=8)`` is valid, as it always
     was); a keyword no method knows is a TypeError."""
+    try:    # options are immutable: the same keywords give the same (shared) options object
+        key = (method,) + tuple((k, type(v), v) for k, v in kwargs.items())
+        hit = _OPTIONS_CACHE.get(key)
+    except TypeError:   # an unhashable value: validated below, not cached
+        key = hit = None
+    if hit is not None:
+        return hit
     m = get(method)
     known = option_names()
     for k in kwargs:
         if k not in known:
             raise TypeError(f"evaluate() got an unexpected keyword argument {k!r}")
     mine = m.options.field_names()
-    return m.options(**{k: v for k, v in kwargs.items() if k in mine})
+    opts = m.options(**{k: v for k, v in kwargs.items() if k in mine})
+    if key is not None:
+        if len(_OPTIONS_CACHE) >= 256:
+            _OPTIONS_CACHE.clear()
+        _OPTIONS_CACHE[key] = opts
+    return opts
+
+
+_OPTIONS_CACHE: dict = {}
 
 
 def _load():

@@ -36,6 +36,10 @@ class ExactOptions(MethodOptions):
                                                                    "fallback_samples"))
         object.__setattr__(self, "chunk", check_chunk(self.chunk))
 
+    def reseeded(self, offset: int):
+        """The seed only drives the Monte Carlo fallback: without one the options are unchanged."""
+        return self if self.fallback is None else super().reseeded(offset)
+
 
 def evaluate(x, options: ExactOptions):
     d, err, approx = _exact.evaluate_exact(x, options.tolerance)

@@ -20,7 +20,7 @@ Kinds of source and how the exact method gets their characteristic function (cf)
   and variance equal the sample's (``ddof=0``). All three methods use this same smoothed
   distribution (so they agree with each other); its cf is the sample cf times ``exp(-h^2 t^2/2)``.
 * ``residual``: the independent remainder introduced by a statistical linearisation of a
-  nonlinear step (Gaussian with the matching variance), see ``affine``.
+  nonlinear step (Gaussian with the matching variance), see ``linearise``.
 * ``phantom``: a zero-variance marker that only carries the sensitivity of the result to the
   error of an approximation (e.g. a clip whose clipped mass was negligible).
 """
@@ -38,7 +38,7 @@ _Z_MAX = 8.5
 
 _COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif")
 _DTYPES = (float, float, float, float, np.int8, float, float, float)
-_ALIGN = 128             # the registry's dense range starts at a multiple of this (= affine.BLOCK)
+_ALIGN = 128             # the registry's dense range starts at a multiple of this (= forms.BLOCK)
 _OVERFLOW_COST = 16      # a live id moved out of the dense range must save this many slots
 
 

@@ -62,7 +62,8 @@ from sls_graph.topics import (
 )
 from sls_pid_controller.measurement import default_roi, frame_temperature
 
-from ..twin import METHODS, DistributionalTwin, TwinError
+from .. import core as uq
+from ..twin import ONLINE_DEFAULTS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
 from .summary import Finite, exceedance, finite_row, status_row, summarize
 from .ticks import Tick, TickBook
@@ -82,12 +83,13 @@ def monitor_param_list() -> list[Param]:
     return [
         Param("scenario_file", "", "Scenario YAML the twin is built from; empty = the --params-file of the "
               "command line (or the built-in scenario named by 'scenario')"),
-        Param("method", "exact", "Evaluation method of the distributions: exact | ttr | mc",
-              additional_constraints="exact | ttr | mc"),
-        Param("size", 32, "ttr: number of Dirac atoms (power of two)", 4, 256),
-        Param("samples", 10000, "mc: samples per tick", 100, 10**7),
-        Param("seed", 0, "mc: base seed (tick k uses seed + k)", 0, 2**31 - 1),
-        Param("tolerance", 1e-6, "exact: COS numerical tolerance relative to the std", 1e-12, 0.1),
+        Param("method", uq.METHODS[0], f"Evaluation method of the distributions: {' | '.join(uq.METHODS)}",
+              additional_constraints=" | ".join(uq.METHODS)),
+        Param("size", uq.option_default("ttr", "size"), "ttr: number of Dirac atoms (power of two)", 4, 256),
+        Param("samples", ONLINE_DEFAULTS["samples"], "mc: samples per tick", 100, 10**7),
+        Param("seed", uq.option_default("mc", "seed"), "mc: base seed (tick k uses seed + k)", 0, 2**31 - 1),
+        Param("tolerance", uq.option_default("exact", "tolerance"),
+              "exact: COS numerical tolerance relative to the std", 1e-12, 0.1),
         Param("quantile_count", 19, "Quantiles published per distribution, at p = i/(n+1)", 1, 199),
         Param("window", 0, "Noise sources kept exactly in the twin; older ones are merged "
               "(0 = auto: 16 for Gaussian noise, 256 otherwise)", 0, 100000),
@@ -113,8 +115,8 @@ class UqMonitorNode(Node):
         shared = declare(self, shared_params())
         v = declare(self, monitor_param_list())
         self.p = v
-        if v["method"] not in METHODS:
-            raise StartupError(f"uq_monitor: parameter 'method' must be one of {', '.join(METHODS)} "
+        if v["method"] not in uq.METHODS:
+            raise StartupError(f"uq_monitor: parameter 'method' must be one of {', '.join(uq.METHODS)} "
                                f"(got {v['method']!r})")
         if v["method"] == "ttr" and v["size"] & (v["size"] - 1):
             raise StartupError(f"uq_monitor: parameter 'size' must be a power of two (got {v['size']})")
@@ -133,8 +135,8 @@ class UqMonitorNode(Node):
                                f"from the scenario file's ({self.scenario.control_rate_hz} Hz)")
         try:
             self.twin = DistributionalTwin(self.scenario, method=v["method"], window=v["window"],
-                                           merge_every=v["merge_every"], size=v["size"], samples=v["samples"],
-                                           seed=v["seed"], tolerance=v["tolerance"])
+                                           merge_every=v["merge_every"],
+                                           **{k: v[k] for k in uq.option_names() if k in v})
         except TwinError as exc:
             raise StartupError(f"uq_monitor: scenario parameter '{exc.parameter}': {exc}") from exc
         self.setpoint = self.scenario.pid.setpoint

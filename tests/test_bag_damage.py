@@ -132,7 +132,9 @@ def test_corrupt_chunk_raises_naming_the_file_after_the_messages_before(bag):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         again = list(bags.iter_raw(b, recover=True))
-    assert again == read
+    # recover skips the damaged chunk and reads every intact one after it (bag-integrity)
+    assert again[:len(read)] == read and len(again) == len(msgs) - sum(err.value.lost.values()) > len(read)
+    assert set((m.topic, m.log_time_ns, m.data) for m in again) <= set(msgs)
 
 
 def test_other_scenario_version_is_refused(tmp_path):

@@ -194,6 +194,17 @@ def open_bag(path, *, recover: bool = False, check_version: bool = True) -> Bag 
             raise BagError(mcap, wrong)
         problems.append(BagDamagedError(mcap, wrong, f"messages before the damage are readable with recover=True; "
                                         f"`sls-uq bag repair {path}` rebuilds a proper bag"))
+    else:
+        from .integrity import read_summary
+        try:
+            summary = read_summary(mcap)
+        except OSError as exc:
+            raise BagError(mcap, f"cannot read: {exc.strerror or exc}") from exc
+        if summary.problems:
+            problems.append(BagDamagedError(mcap, f"{mcap.name}: summary section damaged: "
+                                            + "; ".join(summary.problems),
+                                            "the chunks are read without it with recover=True; "
+                                            f"`sls-uq bag repair {path}` rewrites the summary"))
     custom = {}
     if metadata is not None:
         custom = {str(k): str(v) for k, v in (metadata.get("custom_data") or {}).items()}
@@ -221,44 +232,140 @@ def _check_versions(bag: Bag):
 
 
 # --- reading --------------------------------------------------------------------------------------
+def _key(err):
+    damage = getattr(err, "damage", None)
+    return ("chunk", damage[0].offset) if damage else str(err)
+
+
+def _note(bag: Bag, err: BagDamagedError, stacklevel: int = 4):
+    if not any(_key(p) == _key(err) for p in bag.problems):
+        bag.problems.append(err)
+        warnings.warn(str(err), stacklevel=stacklevel)
+
+
+_SHOW = 5   # damaged chunks described in an error message
+
+
+def damage_error(bag: Bag, damage: list, *, truncated: str | None = None, lost: dict | None = None,
+                 read: int | None = None) -> BagDamagedError:
+    """The :class:`BagDamagedError` for damaged chunks (:class:`~.integrity.ChunkDamage`) of ``bag``:
+    names the .mcap, every damaged chunk with its byte and time range and what it held, the total
+    lost per topic. ``err.damage`` is the list, ``err.lost`` {topic: messages}."""
+    name = bag.mcap_path.name
+    parts = []
+    if truncated:
+        parts.append(truncated)
+    if damage:
+        shown = "; ".join(d.describe() for d in damage[:_SHOW])
+        if len(damage) > _SHOW:
+            shown += f"; ... and {len(damage) - _SHOW} more (`sls-uq bag info {bag.path}` lists them all)"
+        parts.append(f"{len(damage)} damaged chunk(s): {shown}")
+    if lost is None:
+        lost = {}
+        for d in damage:
+            for t, n in d.lost.items():
+                lost[t] = lost.get(t, 0) + n
+    if damage:
+        parts.append("lost in total: " + (", ".join(f"{t} {n}" for t, n in sorted(lost.items())) if lost
+                                          else "unknown"))
+    if read is not None:
+        parts.append(f"{read} intact message(s) readable")
+    err = BagDamagedError(bag.mcap_path, f"{name} is corrupt: " + " | ".join(parts) if damage else
+                          f"{name} {truncated}; messages before it were read",
+                          (f"recover=True (--recover) reads every intact chunk; " if damage else "")
+                          + f"`sls-uq bag repair {bag.path}` keeps what is readable")
+    err.damage, err.lost = list(damage), dict(lost)
+    return err
+
+
 def records(bag: Bag, *, recover: bool):
-    """Yield (schema, channel, mcap Message) in file order. On damage: stop (recover) or raise."""
-    from mcap.records import Channel, Footer, Message, Schema
-    from mcap.stream_reader import StreamReader
-    schemas, channels = {}, {}
-    f = open(bag.mcap_path, "rb")
+    """Yield (schema, channel, record with .log_time/.data) of every intact chunk in file order, each
+    chunk checked first (:mod:`.integrity`: CRC, decompression, framing, message and chunk indexes).
+
+    A damaged chunk: without ``recover`` the rest of the file is checked (nothing more is yielded)
+    and :class:`BagDamagedError` names every damaged chunk, its time range and what is lost; with
+    ``recover`` it is skipped (noted in ``bag.problems``, warned) and reading goes on. A truncated
+    file (recorder killed) ends the messages at its last complete chunk, as before."""
+    from .integrity import Scan
     try:
-        reader = StreamReader(f, validate_crcs=True)
+        sc = Scan(bag.mcap_path)
+    except OSError as exc:
+        raise BagError(bag.mcap_path, f"cannot read: {exc.strerror or exc}") from exc
+    try:
         try:
-            for rec in reader.records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        raise ValueError(f"message for unknown channel {rec.channel_id}")
-                    yield schemas.get(ch.schema_id), ch, rec
-                elif isinstance(rec, Footer):
-                    return
-        except GeneratorExit:
+            walk = sc.chunks()
+            for kind, item in walk:
+                if kind == "chunk":
+                    for rec in item:
+                        ch = sc.channels[rec.channel_id]
+                        yield sc.schemas.get(ch.schema_id), ch, rec
+                elif not recover:
+                    for _ in walk:     # the whole picture: every damaged chunk, times, what is lost
+                        pass
+                    raise damage_error(bag, sc.damage, truncated=_truncated_text(sc))
+                else:
+                    _note(bag, damage_error(bag, [item]))
+        except ValueError as exc:
+            if "bad magic" in str(exc):
+                raise BagError(bag.mcap_path, str(exc)) from exc
             raise
-        except Exception as exc:  # EndOfFile, McapError, CRC, zstd, struct errors: the file ends or is corrupt
-            offset = f.tell()
-            at_end = type(exc).__name__ == "EndOfFile" or offset >= os.fstat(f.fileno()).st_size
-            kind = (f"ends at byte {offset} before its footer (truncated: last record incomplete)" if at_end
-                    else f"is corrupt near byte {offset} ({type(exc).__name__}: {exc})")
-            err = BagDamagedError(bag.mcap_path, f"{bag.mcap_path.name} {kind}; messages before it were read",
-                                  f"`sls-uq bag repair {bag.path}` keeps what is readable")
-            if recover:
-                if not any(str(p) == str(err) for p in bag.problems):
-                    bag.problems.append(err)
-                warnings.warn(str(err), stacklevel=3)
-                return
-            raise err from exc
+        if sc.truncated:
+            err = damage_error(bag, [], truncated=_truncated_text(sc))
+            if not recover:
+                raise err
+            _note(bag, err)
+        for p in sc.file_problems:
+            _note(bag, BagDamagedError(bag.mcap_path, f"{bag.mcap_path.name}: {p}",
+                                       f"the messages are intact; `sls-uq bag repair {bag.path}` rewrites the file"))
     finally:
-        f.close()
+        sc.close()
+
+
+def check_bag(bag) -> "Integrity":
+    """Check every chunk of ``bag`` (a path or :class:`Bag`, see :func:`.integrity.check`); damage
+    found is added to ``bag.problems``. Returns the :class:`~.integrity.Integrity` (``.bag`` = the Bag)."""
+    from .integrity import check
+    if not isinstance(bag, Bag):
+        bag = open_bag(bag, recover=True)
+    try:
+        integ = check(bag.mcap_path)
+    except OSError as exc:
+        raise BagError(bag.mcap_path, f"cannot read: {exc.strerror or exc}") from exc
+    known = {str(p) for p in bag.problems}
+    known_chunks = {_key(p) for p in bag.problems}
+    if integ.truncated and not any("truncated" in k for k in known):
+        bag.problems.append(damage_error(bag, [], truncated=_truncated_text(integ)))
+    for d in integ.damage:
+        err = damage_error(bag, [d])
+        if _key(err) not in known_chunks:
+            bag.problems.append(err)
+        else:   # found while reading: replace by the complete description (times after the damage)
+            bag.problems[:] = [err if _key(p) == _key(err) else p for p in bag.problems]
+    for p in integ.file_problems + ([] if any("summary section" in k for k in known) else
+                                    [f"summary section damaged: {p}" for p in integ.summary_problems]):
+        bag.problems.append(BagDamagedError(bag.mcap_path, f"{bag.mcap_path.name}: {p}",
+                                            f"`sls-uq bag repair {bag.path}` rewrites the file"))
+    integ.bag = bag
+    return integ
+
+
+def require_intact(bag) -> "Integrity":
+    """:func:`check_bag`, raising :class:`BagDamagedError` (every damaged chunk, time range, what is
+    lost) if anything is damaged: what replay does before it plays a bag."""
+    integ = check_bag(bag)
+    bag = integ.bag
+    if integ.damage:
+        raise damage_error(bag, integ.damage, truncated=_truncated_text(integ), lost=integ.lost or None,
+                           read=sum(integ.counts.values()))
+    if bag.problems:
+        raise bag.problems[0]
+    return integ
+
+
+def _truncated_text(sc) -> str | None:
+    if not sc.truncated:
+        return None
+    return f"ends at byte {sc.truncated_at} before its footer (truncated: last record incomplete)"
 
 
 def iter_raw(bag, topics: Iterable[str] | None = None, *, recover: bool | None = None) -> Iterator[RawMessage]:

@@ -8,6 +8,9 @@ What :class:`BagWriter` adds to a plain `rosbags.rosbag2.Writer`:
   so on a timer) and flushes it to the OS, so a SIGKILL loses at most the pending chunk.
 * **The run's provenance inside the .mcap.** ``custom_data`` goes into metadata.yaml *and* into
   the ``sls_uq`` MCAP Metadata record (see :mod:`.provenance`).
+* **CRCs.** Every chunk carries the CRC32 of its uncompressed records (``uncompressed_crc``), DataEnd
+  the data section's CRC and the Footer the summary's (rosbags alone writes 0 = none); the reader
+  checks them (:mod:`.integrity`). Sealing re-reads the file once at close (~1 ms per MB).
 * **Disk full.** :class:`BagWriter` keeps a small reserve file in the bag folder. On ENOSPC it cuts
   the .mcap back to the end of its last complete chunk, deletes the reserve and finishes the bag
   properly (summary, footer, metadata.yaml); it then raises :class:`BagSpaceError`.
@@ -86,6 +89,7 @@ class BagWriter:
         try:
             self._writer.open()
             self._storage = self._writer.storage
+            self._storage.close_chunk = lambda st=self._storage: _close_chunk_with_crc(st)
             self.mcap_path = Path(self._storage.path)
             write_record(self._storage.bio, self.custom_data)
             self._storage.bio.flush()
@@ -211,6 +215,7 @@ class BagWriter:
             st.bio.seek(self._good_offset)
             w.close()
             self.closed = True
+            _seal(self.mcap_path)
             problem += "; the bag was closed with everything written before"
         except OSError as exc2:
             self.closed = True
@@ -230,6 +235,7 @@ class BagWriter:
         try:
             self.flush()
             self._writer.close()
+            _seal(self.mcap_path)
         except OSError as exc:
             if exc.errno == errno.ENOSPC and not self.closed:
                 self._on_no_space(exc)
@@ -257,6 +263,88 @@ class BagWriter:
             except Exception:
                 self.abort()
         return False
+
+
+def _close_chunk_with_crc(st) -> None:
+    """rosbags' McapWriter.close_chunk, with the chunk's uncompressed_crc (rosbags writes 0)."""
+    import zlib
+    from collections import defaultdict
+    from io import BytesIO
+
+    from rosbags.rosbag2.storage_mcap import (PendingChunk, write_record, write_string, write_uint16, write_uint32,
+                                              write_uint64)
+    raw = st.chunk.bio.getvalue()
+    rec = BytesIO()
+    write_uint64(rec, st.chunk.message_start_time)
+    write_uint64(rec, st.chunk.message_end_time)
+    write_uint64(rec, len(raw))
+    write_uint32(rec, zlib.crc32(raw))
+    compressed = st.compressor(raw)
+    write_string(rec, st.compression)
+    write_uint64(rec, len(compressed))
+    rec.write(compressed)
+    chunk_start = st.bio.tell()
+    write_record(st.bio, 0x06, rec)
+    chunk_end = st.bio.tell()
+    offsets = []
+    for cid, msgs in st.chunk.msgs.items():
+        offsets.append((cid, st.bio.tell()))
+        rec = BytesIO()
+        write_uint16(rec, cid)
+        write_uint32(rec, len(msgs) * 16)
+        for ts, offset in msgs:
+            write_uint64(rec, ts)
+            write_uint64(rec, offset)
+        write_record(st.bio, 0x07, rec)
+    rec = BytesIO()
+    write_uint64(rec, st.chunk.message_start_time)
+    write_uint64(rec, st.chunk.message_end_time)
+    write_uint64(rec, chunk_start)
+    write_uint64(rec, chunk_end - chunk_start)
+    write_uint32(rec, len(offsets) * 10)
+    for cid, offset in offsets:
+        write_uint16(rec, cid)
+        write_uint64(rec, offset)
+    write_uint64(rec, st.bio.tell() - chunk_end)
+    write_string(rec, st.compression)
+    write_uint64(rec, len(compressed))
+    write_uint64(rec, len(raw))
+    st.chunks.append(rec)
+    st.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
+
+
+def _seal(mcap_path) -> None:
+    """Write the data-section CRC (DataEnd) and the summary CRC (Footer) into a finished .mcap."""
+    import struct
+    import zlib
+
+    from .integrity import MAGIC, OP_DATAEND, OP_FOOTER
+    with open(mcap_path, "r+b") as f:
+        size = f.seek(0, 2)
+        f.seek(size - 8 - 29)
+        tail = f.read(29 + 8)
+        if tail[0] != OP_FOOTER or tail[-8:] != MAGIC:
+            return
+        summary_start = struct.unpack_from("<Q", tail, 9)[0]
+        f.seek(summary_start - 13)
+        de = f.read(13)
+        if summary_start < 21 or de[0] != OP_DATAEND or struct.unpack_from("<Q", de, 1)[0] != 4:
+            return
+
+        def crc(a, b):
+            f.seek(a)
+            value = 0
+            while a < b:
+                block = f.read(min(1 << 22, b - a))
+                value = zlib.crc32(block, value)
+                a += len(block)
+            return value
+        data_crc = crc(0, summary_start - 13)
+        summary_crc = crc(summary_start, size - 8 - 4)
+        f.seek(summary_start - 4)
+        f.write(struct.pack("<I", data_crc))
+        f.seek(size - 8 - 4)
+        f.write(struct.pack("<I", summary_crc))
 
 
 def _chunk_index_end(chunk_index_bio) -> int:

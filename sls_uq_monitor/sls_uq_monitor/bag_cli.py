@@ -1,7 +1,10 @@
 """`sls-uq bag info BAG [--json]` and `sls-uq bag repair BAG`: inspect or repair a recorded bag.
 
 Exit status: 0 ok; 1 the bag cannot be read (the message names the file and the problem);
-`info` returns 4 for a damaged bag (it still reports what is readable).
+`info` returns 4 for a damaged bag: truncated or killed recording, a damaged chunk (CRC, compression,
+framing or message index wrong: its messages are lost), a damaged summary or data section (it still
+reports what is readable, and for each damaged chunk its time range and the messages lost per topic).
+`repair` returns 0 when the bag is (now) proper; what was lost is printed.
 """
 from __future__ import annotations
 
@@ -14,15 +17,18 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="bag_command", metavar="ACTION", required=True)
     p = sub.add_parser("info", help="topics, types, message counts, duration and the stored scenario",
                        description="Show a bag's topics (type, count, QoS), message count, start/end/duration "
-                       "(log time), the stored scenario and software provenance. A damaged bag (no "
-                       "metadata.yaml, truncated .mcap) is reported with what is readable and exit status 4.")
+                       "(log time), the stored scenario and software provenance, and check every chunk (CRC when "
+                       "stored, decompression, framing, message and chunk indexes vs the summary). A damaged "
+                       "bag (no metadata.yaml, truncated .mcap, damaged chunk or summary) is reported with what is "
+                       "readable, each damaged chunk's time range and messages lost, and exit status 4.")
     p.add_argument("bag", help="bag folder (or its .mcap file)")
     p.add_argument("--json", action="store_true", help="machine-readable output (one JSON object)")
     p.add_argument("--scenario", action="store_true", help="also print the stored scenario YAML")
     r = sub.add_parser("repair", help="rebuild metadata.yaml and a clean .mcap from what is readable",
                        description="Make a damaged bag (recorder killed: no metadata.yaml, .mcap without "
-                       "summary/footer, or a truncated/corrupt .mcap) a proper bag with every message "
-                       "readable before the damage. The old .mcap is kept as <name>.mcap.damaged.")
+                       "summary/footer, a truncated .mcap, damaged chunks or summary) a proper bag with every "
+                       "intact chunk's messages, and print what was lost (chunks, time ranges, messages per "
+                       "topic). The old .mcap is kept as <name>.mcap.damaged.")
     r.add_argument("bag", help="bag folder (or its .mcap file)")
     r.add_argument("--json", action="store_true", help="machine-readable output")
     r.add_argument("--no-backup", action="store_true", help="delete the damaged .mcap instead of keeping it")
@@ -53,6 +59,14 @@ def main(args) -> int:
                 print(f"Complete:       {'yes' if data['complete'] else 'NO'}")
                 for p in data["problems"]:
                     print(f"  problem: {p}")
+                integ = data["integrity"]
+                total = integ["chunks_total"]
+                crcs = (f"chunk CRCs checked: {integ['chunk_crcs']}" if integ["chunk_crcs"] else
+                        "no chunk CRCs stored (written before CRCs or by another writer): structure checked")
+                print(f"Chunks:         {integ['chunks_read']} intact"
+                      + (f" of {total}" if total is not None else "") + f"; {crcs}")
+                if integ["lost"]:
+                    print("Lost:           " + ", ".join(f"{t} {n}" for t, n in sorted(integ["lost"].items())))
                 print(f"Messages:       {data['message_count']}")
                 print(f"Start / end:    {_fmt_time(data['start_ns'])} / {_fmt_time(data['end_ns'])}")
                 print(f"Duration:       {data['duration_s']:.3f} s")
@@ -76,6 +90,14 @@ def main(args) -> int:
                 print(f"repaired {args.bag}: {result['messages']} messages on {result['topics']} topics kept")
                 for p in result["problems"]:
                     print(f"  was: {p}")
+                if result["damaged_chunks"]:
+                    print(f"lost {len(result['damaged_chunks'])} damaged chunk(s):")
+                    for d in result["damaged_chunks"]:
+                        print(f"  {d['description']}")
+                print("lost messages: " + (", ".join(f"{t} {n}" for t, n in sorted(result["lost"].items()))
+                                           if result["lost"] else "none known" if result["damaged_chunks"] or
+                                           any("truncated" in p or "missing" in p for p in result["problems"])
+                                           else "none"))
             else:
                 print(f"{args.bag} is complete: nothing to repair ({result['messages']} messages)")
             return 0

@@ -1,14 +1,16 @@
 """`sls-uq bag info`: a bag's summary (topics, counts, QoS, duration, stored scenario, problems)."""
 from __future__ import annotations
 
-from .reader import open_bag, scan_topics
+from .reader import check_bag, open_bag, scan_topics
 
 
 def info(bag) -> dict:
     """Summary of a bag (JSON-serialisable): topics (type, count, QoS), message count, start, end and
-    duration (log time), stored scenario and provenance, completeness and problems. Works on a damaged
-    bag (what is readable is counted)."""
+    duration (log time), stored scenario and provenance, completeness and problems, and ``integrity``:
+    every chunk read and checked (:mod:`.integrity`), the damaged ones with time range and the
+    messages lost per topic. Works on a damaged bag (what is readable is counted)."""
     bag = open_bag(bag, recover=True)
+    integ = check_bag(bag)
     start = end = None
     if bag.metadata is not None and bag.complete:
         topics = bag.topics()
@@ -37,4 +39,5 @@ def info(bag) -> dict:
         "software_version": bag.software_version,
         "git_commit": bag.git_commit,
         "custom_data_keys": sorted(bag.custom_data),
+        "integrity": integ.as_dict(),
     }

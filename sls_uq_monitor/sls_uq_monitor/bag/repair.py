@@ -1,5 +1,5 @@
-"""`sls-uq bag repair`: rebuild a damaged bag (recorder killed, truncated or corrupt .mcap) from
-what is readable."""
+"""`sls-uq bag repair`: rebuild a damaged bag (recorder killed, truncated or corrupt .mcap, damaged
+chunks, damaged summary) from every intact chunk, and say what was lost."""
 from __future__ import annotations
 
 import os
@@ -7,19 +7,23 @@ import shutil
 
 import yaml
 
-from .reader import channel_qos, ensure_type, open_bag, records, typestore
+from .reader import channel_qos, check_bag, ensure_type, open_bag, records, typestore
 from .writer import RESERVE_NAME, BagWriter
 
 
 def repair(bag, *, keep_backup: bool = True) -> dict:
-    """Make ``bag`` a proper bag from what is readable: a clean .mcap (summary, footer) and
-    metadata.yaml with the stored provenance. The old .mcap is kept as ``<name>.mcap.damaged``
-    (unless keep_backup=False). A complete bag is left alone. Returns {'repaired', 'messages',
-    'topics', 'problems'}."""
+    """Make ``bag`` a proper bag from every intact chunk (each checked, see :mod:`.integrity`): a
+    clean .mcap (chunk, data and summary CRCs, summary, footer) and metadata.yaml with the stored
+    provenance. The old .mcap is kept as ``<name>.mcap.damaged`` (unless keep_backup=False). An
+    intact bag is left alone. Returns {'repaired', 'messages', 'topics', 'problems', 'lost' (topic ->
+    messages lost, where the summary or the chunks' indexes give them), 'damaged_chunks' (each with
+    its byte and time range and what it held)}."""
     bag = open_bag(bag, recover=True, check_version=False)
+    integ = check_bag(bag)
+    lost = {"lost": integ.lost, "damaged_chunks": [d.as_dict() for d in integ.damage]}
     if bag.complete:
         return {"repaired": False, "messages": sum(t.count for t in bag.topics()), "topics": len(bag.topics()),
-                "problems": []}
+                "problems": [], **lost}
     problems = [str(p) for p in bag.problems]
     work = bag.path.parent / f".{bag.path.name}.repair-{os.getpid()}"
     tmp = work / bag.path.name
@@ -60,6 +64,9 @@ def repair(bag, *, keep_backup: bool = True) -> dict:
         if meta["rosbag2_bagfile_information"].get("custom_data") is None:
             meta["rosbag2_bagfile_information"]["custom_data"] = {}
         meta["rosbag2_bagfile_information"]["custom_data"]["repaired"] = "; ".join(problems)
+        if integ.lost:
+            meta["rosbag2_bagfile_information"]["custom_data"]["repair_lost"] = ", ".join(
+                f"{t} {k}" for t, k in sorted(integ.lost.items()))
         mtmp = bag.path / "metadata.yaml.tmp"
         mtmp.write_text(yaml.safe_dump(meta, sort_keys=False))
         os.replace(mtmp, bag.path / "metadata.yaml")
@@ -69,5 +76,5 @@ def repair(bag, *, keep_backup: bool = True) -> dict:
             pass
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return {"repaired": True, "messages": n, "topics": len(seen), "problems": problems}
+    return {"repaired": True, "messages": n, "topics": len(seen), "problems": problems, **lost}
 

@@ -38,8 +38,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         " Timed playback by default; --lockstep re-runs a node on recorded inputs deterministically.")
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.epilog = "\n\n".join((__doc__ or "").split("\n\n")[2:])
-    parser.add_argument("bag", help="bag folder (rosbag2 with MCAP storage); a damaged bag is played up to "
-                        "its damage with --recover")
+    parser.add_argument("bag", help="bag folder (rosbag2 with MCAP storage); every chunk is checked before "
+                        "playing and a damaged bag is refused (exit 1, naming the damaged chunks, their time range "
+                        "and the messages lost); --recover plays its intact chunks")
     parser.add_argument("--rate", type=float, default=1.0,
                         help="playback speed factor on the recorded log time (2 = twice as fast); "
                         "0 = as fast as possible (default 1)")
@@ -70,7 +71,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--delay", type=float, default=0.3, metavar="S",
                         help="wall seconds to wait after the conditions hold (default 0.3)")
     parser.add_argument("--recover", action="store_true",
-                        help="play a damaged bag (no metadata.yaml, truncated) up to the damage")
+                        help="play a damaged bag: every intact chunk (a damaged chunk is skipped with a warning; "
+                        "a truncated bag up to its last complete chunk)")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -133,13 +135,15 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from .bag import iter_raw, open_bag, typestore
+    from .bag import iter_raw, open_bag, require_intact, typestore
     from .recorder import topic_matcher
 
     if options.rate < 0:
         raise ValueError("--rate must be >= 0")
     remap = _remaps(options.remap)
     bag = open_bag(options.bag, recover=options.recover)
+    if not options.recover:
+        require_intact(bag)   # refuse a damaged bag before anything is published
     topics = {t.name: t for t in bag.topics()}
     select = topic_matcher(options.topics) if options.topics else (lambda _t: True)
     exclude = topic_matcher(options.exclude) if options.exclude else (lambda _t: False)

@@ -116,8 +116,9 @@ def _same(a, b) -> bool:
 class RecordedRun:
     """A recorded run joined by tick; see the module docstring. Build it with :func:`open_run`."""
 
-    def __init__(self, bag, scenario, require=LOOP_TOPICS, frames=False):
+    def __init__(self, bag, scenario, require=LOOP_TOPICS, frames=False, recover=False):
         self.bag = bag
+        self.recover = bool(recover)
         self.path = bag.path
         self.scenario = scenario
         self.rate_hz = float(scenario.control_rate_hz)
@@ -151,7 +152,7 @@ class RecordedRun:
             self.counts[t] = TopicCount()
             self._values[t] = {}
         known = set()
-        for raw in iter_raw(self.bag, list(readers)):
+        for raw in iter_raw(self.bag, list(readers), recover=self.recover):
             count, values = self.counts[raw.topic], self._values[raw.topic]
             count.messages += 1
             try:
@@ -183,6 +184,11 @@ class RecordedRun:
             if 0 <= k < self.n_ticks:
                 out[k] = v
         return out
+
+    @property
+    def problems(self) -> list[str]:
+        """What is damaged in the bag (empty for an intact bag); only with ``recover=True``."""
+        return [str(p) for p in self.bag.problems]
 
     def has(self, topic: str) -> bool:
         """True if the bag holds messages on ``topic``."""
@@ -228,7 +234,9 @@ class RecordedRun:
 
 def open_run(path, *, require=LOOP_TOPICS, frames: bool = False, recover: bool = False) -> RecordedRun:
     """The tick-joined view of the bag at ``path``. Raises :class:`BagError` if the bag cannot be
-    opened, :class:`RunError` if it stores no (valid) scenario, has no messages on a topic of
+    opened, :class:`BagDamagedError` (naming every damaged chunk, its time range and the messages
+    lost) if a chunk is damaged (``recover=True``: the intact chunks are used, ``run.problems`` says
+    what is missing), :class:`RunError` if it stores no (valid) scenario, has no messages on a topic of
     ``require`` (default: the power and the measured temperature) or no tick with both of them."""
     from ..scenario import parse_scenario
 
@@ -241,7 +249,7 @@ def open_run(path, *, require=LOOP_TOPICS, frames: bool = False, recover: bool =
         scenario = _as_recorded(scenario, bag.custom_data)
     except (ValueError, TypeError, KeyError, yaml.YAMLError) as exc:
         raise RunError(bag.path, f"the stored scenario is invalid: {exc}") from exc
-    return RecordedRun(bag, scenario, tuple(require), frames)
+    return RecordedRun(bag, scenario, tuple(require), frames, recover)
 
 
 def _as_recorded(scenario, custom_data: dict):

@@ -479,9 +479,10 @@ class Scan:
         from mcap.records import Channel, Schema
         length, start, end, usize, crc, comp, dstart, dlen = header
         self.crc_chunks += bool(crc)
-        if ci is not None and (ci.chunk_length != 9 + length or ci.message_start_time != start
-                               or ci.message_end_time != end or ci.uncompressed_size != usize
-                               or ci.compressed_size != dlen or ci.compression != comp):
+        disagrees = ci is not None and (ci.chunk_length != 9 + length or ci.message_start_time != start
+                                        or ci.message_end_time != end or ci.uncompressed_size != usize
+                                        or ci.compressed_size != dlen or ci.compression != comp)
+        if disagrees and self.summary.crc_checked:     # the summary is proven good: the chunk is not
             return None, "its header disagrees with the summary's chunk index"
         try:
             data = _decompress(self.mm[dstart:dstart + dlen], comp, usize)
@@ -527,6 +528,9 @@ class Scan:
                 return None, "its messages disagree with its message index"
             self.file_problems.append(f"the message index of the chunk at byte {pos} is damaged (the chunk's CRC "
                                       "is good: its messages are read)")
+        if disagrees:     # the chunk checks out by itself; the summary (without a CRC) is what is wrong
+            self.file_problems.append(f"the summary's chunk index for byte {pos} disagrees with the chunk "
+                                      "(the chunk itself is intact)")
         if ci is not None and idx and set(ci.message_index_offsets) != set(idx):
             self.file_problems.append(f"summary chunk index for byte {pos} lists other channels than the "
                                       "chunk's message index")

@@ -173,12 +173,16 @@ def test_open_run_refuses_and_recovers(crc_bag):
 
 
 def test_replay_refuses_a_damaged_bag(crc_bag):
-    path, _ = crc_bag
-    _flip_payload(path, 20)
+    path, msgs = crc_bag
+    lost = _in_chunk(msgs, _flip_payload(path, 20))
     r = _sls_uq("replay", str(path), "--rate", "0", "--quiet", timeout=180)
     assert r.returncode == 1, r.stdout + r.stderr
     assert str(path) in r.stderr and "chunk 21 of" in r.stderr and "lost" in r.stderr
     assert "log time" in r.stderr
+    r = _sls_uq("replay", str(path), "--rate", "0", "--recover", timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "[WARN] replay --recover" in r.stdout and "chunk 21 of" in r.stdout
+    assert f"{len(msgs) - len(lost)} messages from" in r.stdout
 
 
 def test_repair_keeps_exactly_the_intact_chunks(crc_bag):
@@ -231,3 +235,12 @@ def test_damaged_summary_only(which, crc_bag, example_copy):
     assert res["repaired"] and res["lost"] == {} and not res["damaged_chunks"]
     assert bags.open_bag(path).complete and _msgs(path) == msgs
     assert bags.check_bag(path).ok
+
+
+def test_compare_refuses_a_damaged_bag(crc_bag):
+    from sls_uq_monitor.compare import CompareError, load_bag
+    path, _ = crc_bag
+    _flip_payload(path, 20)
+    with pytest.raises(CompareError) as err:
+        load_bag(path)
+    assert str(path) in str(err.value) and "chunk 21 of" in str(err.value) and "lost" in str(err.value)

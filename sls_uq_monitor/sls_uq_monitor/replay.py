@@ -135,7 +135,8 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from .bag import iter_raw, open_bag, require_intact, typestore
+    from .bag import check_bag, iter_raw, open_bag, require_intact, typestore
+    from .bag.reader import damage_error
     from .recorder import topic_matcher
 
     if options.rate < 0:
@@ -144,6 +145,11 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
     bag = open_bag(options.bag, recover=options.recover)
     if not options.recover:
         require_intact(bag)   # refuse a damaged bag before anything is published
+    else:
+        integ = check_bag(bag)
+        if integ.damage:
+            log(f"[WARN] replay --recover: {damage_error(bag, integ.damage, lost=integ.lost or None)}; "
+                "playing every intact chunk")
     topics = {t.name: t for t in bag.topics()}
     select = topic_matcher(options.topics) if options.topics else (lambda _t: True)
     exclude = topic_matcher(options.exclude) if options.exclude else (lambda _t: False)

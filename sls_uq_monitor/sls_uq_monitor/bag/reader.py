@@ -265,7 +265,7 @@ def damage_error(bag: Bag, damage: list, *, truncated: str | None = None, lost: 
         for d in damage:
             for t, n in d.lost.items():
                 lost[t] = lost.get(t, 0) + n
-    if damage:
+    if len(damage) > 1:
         parts.append("lost in total: " + (", ".join(f"{t} {n}" for t, n in sorted(lost.items())) if lost
                                           else "unknown"))
     if read is not None:

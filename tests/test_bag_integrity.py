@@ -9,6 +9,7 @@ import json
 import os
 import random
 import shutil
+import struct
 import subprocess
 import sys
 import warnings
@@ -16,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sls_uq_monitor.bag.run import POWER_TOPIC
 
 from sls_uq_monitor import bag as bags
-from sls_uq_monitor.bag.run import POWER_TOPIC
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "bags" / "example"
 REPO = EXAMPLE.parents[1]
@@ -211,15 +212,9 @@ def test_repair_keeps_exactly_the_intact_chunks(crc_bag):
 def test_damaged_summary_only(which, crc_bag, example_copy):
     path, msgs = crc_bag if which == "crc" else (example_copy, _msgs(example_copy))
     mcap = path / f"{path.name}.mcap"
-    from mcap.reader import make_reader
-    with open(mcap, "rb") as f:
-        reader = make_reader(f)
-        summary_start = reader._footer.summary_start if hasattr(reader, "_footer") else None
-    if summary_start is None:
-        from mcap.stream_reader import StreamReader
-        from mcap.records import Footer
-        with open(mcap, "rb") as f:
-            summary_start = [r for r in StreamReader(f).records if isinstance(r, Footer)][0].summary_start
+    with open(mcap, "rb") as f:                    # Footer: opcode, length, summary_start, ...; magic
+        f.seek(-8 - 29, 2)
+        summary_start = struct.unpack_from("<Q", f.read(29), 9)[0]
     size = os.path.getsize(mcap)
     with open(mcap, "r+b") as f:                   # 64 random bytes amid the summary's chunk indexes
         f.seek(summary_start + (size - summary_start) // 2)

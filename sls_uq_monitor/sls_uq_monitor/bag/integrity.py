@@ -51,7 +51,7 @@ _CLOCK = "/clock"
 class RawRecord:
     """One message of a chunk: channel id, log time (ns), CDR bytes (a memoryview into the chunk)."""
 
-    __slots__ = ("channel_id", "log_time", "data")
+    __slots__ = ("channel_id", "data", "log_time")
 
     def __init__(self, channel_id, log_time, data):
         self.channel_id, self.log_time, self.data = channel_id, log_time, data
@@ -148,10 +148,20 @@ def _parse(cls, buf, *args):
     return rec
 
 
+def _definition(op, body, schemas: dict, channels: dict) -> bool:
+    """Parse a Schema or Channel record into ``schemas``/``channels`` (by id); False for other records."""
+    from mcap.records import Channel, Schema
+    if op not in (OP_SCHEMA, OP_CHANNEL):
+        return False
+    rec = _parse(Schema if op == OP_SCHEMA else Channel, body)
+    (schemas if op == OP_SCHEMA else channels)[rec.id] = rec
+    return True
+
+
 def read_summary(path, mm=None, size=None) -> Summary:
     """The summary section of a finished .mcap (footer at the end), checked for framing, CRC (when
     stored) and self-consistency. No footer: ``Summary()`` (summary_start None, no problems)."""
-    from mcap.records import Channel, ChunkIndex, Footer, Schema, Statistics
+    from mcap.records import ChunkIndex, Footer, Statistics
     own = mm is None
     if own:
         f, mm, size = _open_map(path)
@@ -195,12 +205,8 @@ def read_summary(path, mm=None, size=None) -> Summary:
                     out.chunk_indexes.append(_parse(ChunkIndex, body))
                 elif op == OP_STATS:
                     out.statistics = _parse(Statistics, body)
-                elif op == OP_SCHEMA:
-                    s = _parse(Schema, body)
-                    out.schemas[s.id] = s
-                elif op == OP_CHANNEL:
-                    c = _parse(Channel, body)
-                    out.channels[c.id] = c
+                else:
+                    _definition(op, body, out.schemas, out.channels)
             except Exception as exc:
                 out.problems.append(f"summary record at byte {pos} (opcode {op:#04x}) unreadable ({exc})")
                 break
@@ -365,7 +371,6 @@ class Scan:
     def chunks(self):
         """Yield ('chunk', [RawRecord, ...]) per intact chunk and ('damage', ChunkDamage) per damaged
         chunk or region, in file order; top-level messages come as ('chunk', [record])."""
-        from mcap.records import Channel, Schema
         mm, size = self.mm, self.size
         if size < 8 or mm[:8] != MAGIC:
             raise ValueError("not an MCAP file (bad magic at the start)")
@@ -385,11 +390,10 @@ class Scan:
             rec_end = pos + 9 + length
             header = _chunk_header(mm, pos, data_end) if op == OP_CHUNK else None
             if op not in _DATA_OPS or rec_end > data_end or (op == OP_CHUNK and header is None):
-                if rec_end > size and op in _DATA_OPS and not summ.summary_start:
-                    if op != OP_CHUNK or header is None:
-                        self._truncated(pos, "last record incomplete")
-                        break
                 nxt = self._resync(pos, data_end, by_offset)
+                if nxt is None and rec_end > size and op in _DATA_OPS and summ.summary_start is None:
+                    self._truncated(pos, "last record incomplete")   # no chunk after it: the file was cut
+                    break
                 if nxt is None:
                     nxt = data_end
                 d = self._damage_region(pos, nxt, op, length, by_offset, seen_offsets)
@@ -424,12 +428,8 @@ class Scan:
                 continue
             body = mm[pos + 9:rec_end]
             try:
-                if op == OP_SCHEMA:
-                    s = _parse(Schema, body)
-                    self.schemas[s.id] = s
-                elif op == OP_CHANNEL:
-                    c = _parse(Channel, body)
-                    self.channels[c.id] = c
+                if _definition(op, body, self.schemas, self.channels):
+                    pass
                 elif op == OP_MESSAGE:
                     cid, _seq, log_time = struct.unpack_from("<HIQ", body, 0)
                     if cid not in self.channels:
@@ -468,15 +468,14 @@ class Scan:
     def _emit_pending(self, pending, next_start):
         if pending is not None and pending.time_source == "neighbours" and pending.end_ns is None:
             pending.end_ns = next_start if next_start is not None else pending.start_ns
-        return None
 
     def _truncated(self, pos, why):
         self.truncated = True
         self.truncated_at = pos
+        self.truncated_why = why
 
     def _read_chunk(self, pos, header, idx, ci):
         """(messages, None) for an intact chunk, (None, problem) for a damaged one."""
-        from mcap.records import Channel, Schema
         length, start, end, usize, crc, comp, dstart, dlen = header
         self.crc_chunks += bool(crc)
         disagrees = ci is not None and (ci.chunk_length != 9 + length or ci.message_start_time != start
@@ -512,13 +511,7 @@ class Scan:
                         raise ValueError(f"message log time {log_time} outside the chunk's {start}..{end}")
                     msgs.append(RawRecord(cid, log_time, view[p + 9 + 22:q]))
                     found.setdefault(cid, []).append((log_time, p))
-                elif op == OP_CHANNEL:
-                    c = _parse(Channel, data[p + 9:q])
-                    new_channels[c.id] = c
-                elif op == OP_SCHEMA:
-                    s = _parse(Schema, data[p + 9:q])
-                    new_schemas[s.id] = s
-                else:
+                elif not _definition(op, data[p + 9:q], new_schemas, new_channels):
                     raise ValueError(f"unexpected record opcode {op:#04x} at chunk offset {p}")
                 p = q
         except (ValueError, struct.error) as exc:

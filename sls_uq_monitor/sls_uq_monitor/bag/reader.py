@@ -16,16 +16,18 @@ dataclasses (no rclpy needed); :func:`iter_raw` gives the CDR bytes for rclpy or
 """
 from __future__ import annotations
 
-import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, NamedTuple
+from typing import TYPE_CHECKING, Iterable, Iterator, NamedTuple
 
 import yaml
 
 from .errors import BagDamagedError, BagError
 from .provenance import BAG_FORMAT, read_record
+
+if TYPE_CHECKING:
+    from .integrity import Integrity
 
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 _ROSBAG2_MAX_VERSION = 9
@@ -272,7 +274,7 @@ def damage_error(bag: Bag, damage: list, *, truncated: str | None = None, lost: 
         parts.append(f"{read} intact message(s) readable")
     err = BagDamagedError(bag.mcap_path, f"{name} is corrupt: " + " | ".join(parts) if damage else
                           f"{name} {truncated}; messages before it were read",
-                          (f"recover=True (--recover) reads every intact chunk; " if damage else "")
+                          ("recover=True (--recover) reads every intact chunk; " if damage else "")
                           + f"`sls-uq bag repair {bag.path}` keeps what is readable")
     err.damage, err.lost = list(damage), dict(lost)
     return err
@@ -321,7 +323,7 @@ def records(bag: Bag, *, recover: bool):
         sc.close()
 
 
-def check_bag(bag) -> "Integrity":
+def check_bag(bag) -> Integrity:
     """Check every chunk of ``bag`` (a path or :class:`Bag`, see :func:`.integrity.check`); damage
     found is added to ``bag.problems``. Returns the :class:`~.integrity.Integrity` (``.bag`` = the Bag)."""
     from .integrity import check
@@ -349,7 +351,7 @@ def check_bag(bag) -> "Integrity":
     return integ
 
 
-def require_intact(bag) -> "Integrity":
+def require_intact(bag) -> Integrity:
     """:func:`check_bag`, raising :class:`BagDamagedError` (every damaged chunk, time range, what is
     lost) if anything is damaged: what replay does before it plays a bag."""
     integ = check_bag(bag)

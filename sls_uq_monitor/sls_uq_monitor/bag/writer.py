@@ -89,7 +89,8 @@ class BagWriter:
         try:
             self._writer.open()
             self._storage = self._writer.storage
-            self._storage.close_chunk = lambda st=self._storage: _close_chunk_with_crc(st)
+            self._storage.close_chunk = (lambda st=self._storage, close=self._storage.close_chunk:
+                                         _close_chunk_with_crc(st, close))
             self.mcap_path = Path(self._storage.path)
             write_record(self._storage.bio, self.custom_data)
             self._storage.bio.flush()
@@ -265,52 +266,18 @@ class BagWriter:
         return False
 
 
-def _close_chunk_with_crc(st) -> None:
-    """rosbags' McapWriter.close_chunk, with the chunk's uncompressed_crc (rosbags writes 0)."""
+def _close_chunk_with_crc(st, close_chunk) -> None:
+    """rosbags' McapWriter.close_chunk, then the chunk's uncompressed_crc patched in (rosbags writes
+    0). The CRC field stands at byte 33 of the Chunk record (opcode, length, start, end, size)."""
+    import struct
     import zlib
-    from collections import defaultdict
-    from io import BytesIO
-
-    from rosbags.rosbag2.storage_mcap import (PendingChunk, write_record, write_string, write_uint16, write_uint32,
-                                              write_uint64)
-    raw = st.chunk.bio.getvalue()
-    rec = BytesIO()
-    write_uint64(rec, st.chunk.message_start_time)
-    write_uint64(rec, st.chunk.message_end_time)
-    write_uint64(rec, len(raw))
-    write_uint32(rec, zlib.crc32(raw))
-    compressed = st.compressor(raw)
-    write_string(rec, st.compression)
-    write_uint64(rec, len(compressed))
-    rec.write(compressed)
-    chunk_start = st.bio.tell()
-    write_record(st.bio, 0x06, rec)
-    chunk_end = st.bio.tell()
-    offsets = []
-    for cid, msgs in st.chunk.msgs.items():
-        offsets.append((cid, st.bio.tell()))
-        rec = BytesIO()
-        write_uint16(rec, cid)
-        write_uint32(rec, len(msgs) * 16)
-        for ts, offset in msgs:
-            write_uint64(rec, ts)
-            write_uint64(rec, offset)
-        write_record(st.bio, 0x07, rec)
-    rec = BytesIO()
-    write_uint64(rec, st.chunk.message_start_time)
-    write_uint64(rec, st.chunk.message_end_time)
-    write_uint64(rec, chunk_start)
-    write_uint64(rec, chunk_end - chunk_start)
-    write_uint32(rec, len(offsets) * 10)
-    for cid, offset in offsets:
-        write_uint16(rec, cid)
-        write_uint64(rec, offset)
-    write_uint64(rec, st.bio.tell() - chunk_end)
-    write_string(rec, st.compression)
-    write_uint64(rec, len(compressed))
-    write_uint64(rec, len(raw))
-    st.chunks.append(rec)
-    st.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
+    crc = zlib.crc32(st.chunk.bio.getvalue())
+    start = st.bio.tell()
+    close_chunk()
+    end = st.bio.tell()
+    st.bio.seek(start + 33)
+    st.bio.write(struct.pack("<I", crc))
+    st.bio.seek(end)
 
 
 def _seal(mcap_path) -> None:

@@ -239,3 +239,28 @@ def test_compare_refuses_a_damaged_bag(crc_bag):
     with pytest.raises(CompareError) as err:
         load_bag(path)
     assert str(path) in str(err.value) and "chunk 21 of" in str(err.value) and "lost" in str(err.value)
+
+
+def test_killed_recording_with_a_damaged_chunk_reads_past_it(crc_bag):
+    """No summary, no metadata.yaml (recorder killed) and a damaged chunk in the middle: the damaged
+    chunk is skipped (found again by the next chunk header), reading ends at the cut, as before."""
+    path, msgs = crc_bag
+    mcap = path / "crc.mcap"
+    cis = _chunk_indexes(mcap)
+    ci = _flip_payload(path, 20)
+    cut = cis[60]
+    os.truncate(mcap, cut.chunk_start_offset + cut.chunk_length // 2)       # in the middle of chunk 61
+    (path / "metadata.yaml").unlink()
+    with pytest.raises(bags.BagDamagedError, match="metadata.yaml"):
+        bags.open_bag(path)
+    b = bags.open_bag(path, recover=True)
+    with pytest.raises(bags.BagDamagedError) as err:
+        list(bags.iter_raw(b, recover=False))
+    assert "CRC mismatch" in str(err.value) and "truncated" in str(err.value)
+    expect = [m for m in msgs if m[1] < cut.message_start_time and m not in _in_chunk(msgs, ci)]
+    assert _msgs(path, recover=True) == expect
+    r = _sls_uq("bag", "info", str(path))
+    assert r.returncode == 4 and "CRC mismatch" in r.stdout and "truncated" in r.stdout
+    res = bags.repair(path)
+    assert res["repaired"] and len(res["damaged_chunks"]) == 1
+    assert _msgs(path) == expect and bags.check_bag(path).ok

@@ -27,8 +27,11 @@ $(BUILD_STAMP): $(VENV_STAMP) $(PKG_FILES)
 	@echo "colcon build: ok (ros2_ws/log-build.txt)"
 	@touch $@
 
-test: setup
+test: setup lint
 	$(ENV) python -m pytest $(PYTEST_ARGS)
+
+lint: setup
+	$(ENV) ruff check .
 
 demo: setup
 	$(ENV) sls-uq demo

@@ -171,11 +171,11 @@ def test_the_status_row_carries_every_field_and_flags_a_non_finite_cdf():
 
 
 # -------------------------------------------------------------------------------- health ---
-def row(p_exceeds=0.0, width=0.1, tick=9):
-    keys = ("error_mean", "error_std", "error_ci95_lo", "error_ci95_hi", "power_mean", "power_std", "live_error",
+def row(p_exceeds=0.0, width=0.1, tick=9, error_std=0.0):
+    keys = ("error_mean", "error_ci95_lo", "error_ci95_hi", "power_mean", "power_std", "live_error",
             "live_error_cdf")
     return {**dict.fromkeys(keys, 0.0), "tick": tick, "p_error_exceeds": p_exceeds, "power_ci95_lo": 1.0,
-            "power_ci95_hi": 1.0 + width, "tracked_sources": 3}
+            "power_ci95_hi": 1.0 + width, "tracked_sources": 3, "error_std": error_std}
 
 
 COUNTS = dict.fromkeys(("ticks", "bad_frames", "duplicate_frames", "out_of_order_frames", "missed_ticks",
@@ -183,14 +183,22 @@ COUNTS = dict.fromkeys(("ticks", "bad_frames", "duplicate_frames", "out_of_order
                         "stale_controller_messages"), 0)
 
 
-@pytest.mark.parametrize("pe, level, text", [(0.0, OK, "= 0.00 % (within the 5 % limit)"),
-                                              (0.1, WARN, "= 10.00 % (above the 5 % limit)"),
-                                              (0.5, ERROR, "= 50.00 % (above the 25 % limit)")])
-def test_tracking_error_levels_follow_the_exceedance_limits(pe, level, text):
-    s = Health(LIMITS).statuses(row(p_exceeds=pe), 9, COUNTS)
+# the spread P(|E - E_nom| > 2.5) of a normal error with these stds: 0 %, 10.0 %, 50.0 %
+@pytest.mark.parametrize("std, level, text", [
+    (0.5, OK, "tracking as expected: P(|E - E_nom| > 2.5 degC) = 0.00 %, live error off the nominal on 0 of "
+              "the last 20 ticks (within the 5 % limit); E_nom = 0.00 degC"),
+    (1.5198, WARN, "tracking error off the nominal: P(|E - E_nom| > 2.5 degC) = 10.00 %, live error off the "
+                   "nominal on 0 of the last 20 ticks (above the 5 % limit); E_nom = 0.00 degC"),
+    (3.7065, ERROR, "tracking error off the nominal: P(|E - E_nom| > 2.5 degC) = 50.00 %, live error off the "
+                    "nominal on 0 of the last 20 ticks (above the 25 % limit); E_nom = 0.00 degC")])
+def test_tracking_error_levels_follow_the_exceedance_limits(std, level, text):
+    s = Health(LIMITS).statuses(row(error_std=std), 9, COUNTS)
     assert [x.name for x in s] == ["uq_monitor: tracking error", "uq_monitor: laser power",
                                    "uq_monitor: camera frames", "uq_monitor: controller messages"]
-    assert s[0].level == level and s[0].message == "P(|E| > 2.5 degC) " + text
+    assert s[0].level == level and s[0].message == text
+    # the twin's absolute P(|E| > 2.5 degC) alone (the designed start-up transient) is not an alarm
+    s = Health(LIMITS).statuses(row(p_exceeds=0.5, error_std=0.5), 9, COUNTS)
+    assert s[0].level == OK and s[0].message.startswith("start-up transient (expected): ")
 
 
 @pytest.mark.parametrize("width, level, text", [(0.1, OK, "0.100 W wide (within the 0.5 W limit)"),

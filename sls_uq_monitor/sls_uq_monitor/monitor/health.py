@@ -2,8 +2,27 @@
 
 Four statuses, ``hardware_id`` "sls_uq_monitor":
 
-* ``uq_monitor: tracking error`` -- OK / WARN if P(|E| > error_limit) > error_exceedance_warn /
-  ERROR if > error_exceedance_error; message e.g. "P(|E| > 2.5 degC) = 0.00 % (within the 5 % limit)".
+* ``uq_monitor: tracking error`` -- graded *relative to the nominal trajectory*, so the designed
+  start-up transient (the loop starts 2.5 degC below the setpoint) is not an alarm while a fault is.
+  E_nom(k) = the mean of the twin's predicted error at tick k (the model's expected trajectory
+  under zero-mean noise: ``error_mean`` of the status row). Two exceedance figures, each graded
+  WARN above error_exceedance_warn / ERROR above error_exceedance_error, the worse one counts:
+
+  - spread: P(|E - E_nom| > error_limit), the predicted error's deviation from its own nominal
+    (normal approximation from ``error_std``: the error is a sum of many noise terms);
+  - live: the share of the last ``TRACKING_WINDOW`` ticks whose measured error (setpoint -
+    measured ROI temperature, ``live_error``) is more than error_limit off E_nom(k); ticks without
+    a measurement are not counted. A bias (a plant that cannot reach the setpoint, a wrong
+    model) or noise far above the assumption shows here.
+
+  Message classes (text before the first ':'): "start-up transient (expected)" while both
+  figures are within their limits but the twin's P(|E| > error_limit) is above
+  error_exceedance_warn (the nominal trajectory itself is that far from the setpoint, as at the
+  start of every run, which the absolute rule graded ERROR for ~20 ticks), "tracking as expected"
+  otherwise when OK, "tracking error off the nominal" for WARN/ERROR; e.g. "tracking as
+  expected: P(|E - E_nom| > 2.5 degC) = 0.00 %, live error off the nominal on 0 of the last 20
+  ticks (within the 5 % limit)". The twin's own P(|E| > error_limit) stays in the key/values
+  (``p_exceeds``) and in /sls/uq/status.
 * ``uq_monitor: laser power`` -- 95 % interval width vs power_interval_warn / power_interval_error.
 * ``uq_monitor: camera frames`` -- WARN for ``problem_hold_ticks`` ticks after a bad, duplicated,
   out-of-order or missing frame, naming the problem and the tick; OK "frames good".
@@ -15,12 +34,15 @@ p99 of the whole frame callback including merges (``work_ms_p99``), ...).
 """
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 OK, WARN, ERROR = 0, 1, 2   # diagnostic_msgs/DiagnosticStatus levels
 HARDWARE_ID = "sls_uq_monitor"
+TRACKING_WINDOW = 20   # ticks over which the live error's deviation from the nominal is counted
 
 
 @dataclass(frozen=True)
@@ -41,6 +63,13 @@ def _grade(value: float, warn: float, error: float):
     return level, error if level == ERROR else warn, "within" if level == OK else "above"
 
 
+def spread_exceedance(limit: float, std: float) -> float:
+    """P(|E - E_nom| > limit) for E ~ N(E_nom, std^2)."""
+    if not std > 0 or not math.isfinite(std):
+        return 0.0
+    return float(math.erfc(limit / (std * math.sqrt(2.0))))
+
+
 def _percentile(values, q) -> float:
     return float(np.percentile(values, q)) if values else 0.0
 
@@ -56,6 +85,47 @@ class Health:
         self.frame_problem = None      # (last tick it is reported for, message)
         self.ctl_problem = None
         self._state = None
+        self._live_tick = None                           # last status row counted in the window
+        self._live_off = deque(maxlen=TRACKING_WINDOW)   # per tick: live error off the nominal?
+
+    def _observe(self, row):
+        """Count the row's live error once per tick (statuses() is called several times a tick)."""
+        tick = int(row["tick"])
+        if tick == self._live_tick:
+            return
+        self._live_tick = tick
+        if row["live_error_cdf"] < 0:   # no (finite) measured temperature for this tick
+            return
+        deviation = row["live_error"] - row["error_mean"]
+        self._live_off.append(bool(abs(deviation) > self.p["error_limit"]))
+
+    def _tracking(self, row) -> Status:
+        p = self.p
+        limit = p["error_limit"]
+        self._observe(row)
+        nominal = row["error_mean"]
+        spread = spread_exceedance(limit, row["error_std"])
+        off = sum(self._live_off)
+        live = off / TRACKING_WINDOW
+        warn, error = p["error_exceedance_warn"], p["error_exceedance_error"]
+        level_s, limit_s, word_s = _grade(spread, warn, error)
+        level_l, limit_l, word_l = _grade(live, warn, error)
+        level, limit_pct, word = (level_l, limit_l, word_l) if level_l >= level_s else (level_s, limit_s, word_s)
+        share = f"live error off the nominal on {off} of the last {TRACKING_WINDOW} ticks"
+        if level != OK:
+            head = "tracking error off the nominal"
+        elif row["p_error_exceeds"] > warn:   # the old absolute rule would alarm: the nominal is far off
+            head = "start-up transient (expected)"
+        else:
+            head = "tracking as expected"
+        message = (f"{head}: P(|E - E_nom| > {limit:g} degC) = {100 * spread:.2f} %, {share} "
+                   f"({word} the {100 * limit_pct:g} % limit); E_nom = {nominal:.2f} degC")
+        return Status(level, "uq_monitor: tracking error", message,
+                      key_values(tick=int(row["tick"]), mean=row["error_mean"], std=row["error_std"],
+                                 ci95_lo=row["error_ci95_lo"], ci95_hi=row["error_ci95_hi"],
+                                 p_exceeds=row["p_error_exceeds"], nominal=nominal, p_spread_exceeds=spread,
+                                 live_off_nominal=off, live_window=TRACKING_WINDOW,
+                                 live_error=row["live_error"], live_error_cdf=row["live_error_cdf"]))
 
     def raise_frame_problem(self, message: str, tick: int):
         self.frame_problem = (tick + self.p["problem_hold_ticks"], message)
@@ -74,14 +144,7 @@ class Health:
         p = self.p
         out = []
         if row is not None:
-            pe = row["p_error_exceeds"]
-            level, limit, word = _grade(pe, p["error_exceedance_warn"], p["error_exceedance_error"])
-            out.append(Status(
-                level, "uq_monitor: tracking error",
-                f"P(|E| > {p['error_limit']:g} degC) = {100 * pe:.2f} % ({word} the {100 * limit:g} % limit)",
-                key_values(tick=int(row["tick"]), mean=row["error_mean"], std=row["error_std"],
-                           ci95_lo=row["error_ci95_lo"], ci95_hi=row["error_ci95_hi"], p_exceeds=pe,
-                           live_error=row["live_error"], live_error_cdf=row["live_error_cdf"])))
+            out.append(self._tracking(row))
             width = row["power_ci95_hi"] - row["power_ci95_lo"]
             level, limit, word = _grade(width, p["power_interval_warn"], p["power_interval_error"])
             out.append(Status(

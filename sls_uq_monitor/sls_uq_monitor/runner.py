@@ -2,8 +2,25 @@
 
 The runner writes the scenario (with the command line's overrides applied) to one parameter file
 that every node reads, starts the nodes, follows the run through its own small rclpy node (it
-counts the controller's answers), and after N ticks stops every process with SIGINT, the
-recorder last so it sees every message. Ctrl-C stops the run the same way.
+records the ticks the plant published on /clock and the controller's answers on /sls/laser/power),
+and when the run is complete stops every process with SIGINT, the recorder last so it sees every
+message. Ctrl-C stops the run the same way.
+
+The run is complete (whichever comes first; none of them can wait for ever):
+
+* every one of the N ticks has its power command (the only way in lockstep, where the plant waits);
+* the plant logged "run complete: N ticks" (its log file, polled by the runner); or
+* real time: /clock of the last tick N-1 arrived more than one control period plus
+  ``ANSWER_GRACE_S`` ago (the plant completes one period after publishing it, and does not wait
+  for the answer).
+
+After that the runner waits at most ``ANSWER_GRACE_S`` for answers still on their way.
+*Unanswered ticks* = ticks the plant published (/clock seen) without a power command for them; in
+real time the plant then applied the latest command it had. Exit status (``main``): 0 = complete,
+unanswered ticks (real time) listed in the summary and in ``--json`` but not a failure; 2 = complete
+but data is missing: a tick 0..N-1 with neither /clock nor power seen, or an unanswered tick in
+lockstep (where the plant cannot advance without the answer, so the runner lost it); 1 = the run
+failed (timeout, a node exited early, bad options).
 """
 from __future__ import annotations
 
@@ -19,9 +36,26 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
-from sls_graph.topics import FIELD_TOPIC, IMAGE_TOPIC, POWER_TOPIC, format_topic_counts
+from sls_graph.topics import (
+    CLOCK_TOPIC,
+    FIELD_TOPIC,
+    IMAGE_TOPIC,
+    POWER_TOPIC,
+    format_topic_counts,
+)
 
 DEFAULT_BAG_ROOT = Path(os.environ.get("SLS_UQ_ROOT", ".")) / "bags"
+ANSWER_GRACE_S = 1.0      # wall seconds the runner waits for the last answers once the plant is done
+COMPLETE_LINE = "run complete:"   # the plant's log line (plant_node.ThermalPlantNode._advance)
+EXIT_DATA_MISSING = 2
+#: The command of each node before its ``--ros-args`` (tests may swap one for a stand-in)
+NODE_COMMANDS = {
+    "recorder": ["ros2", "run", "sls_uq_monitor", "recorder"],
+    "uq_monitor": ["ros2", "run", "sls_uq_monitor", "uq_monitor"],
+    "pid_controller": ["ros2", "run", "sls_pid_controller", "pid_controller"],
+    "thermal_camera": ["ros2", "run", "sls_thermal_plant", "thermal_camera"],
+    "thermal_plant": ["ros2", "run", "sls_thermal_plant", "thermal_plant"],
+}
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -51,7 +85,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-dir", type=Path, default=None,
                    help="keep each node's output in this directory (default: a temporary one, shown on failure)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", action="store_true", help="print the run summary as JSON on stdout")
+    p.add_argument("--json", action="store_true",
+                   help="print the run summary as JSON on stdout (with unanswered_ticks: ticks the plant "
+                        "published without a power command, missing_ticks, completion: the signal that "
+                        "ended the run); exit status 0 = complete, 2 = complete but data missing, 1 = failed")
 
 
 @dataclass
@@ -104,6 +141,18 @@ class RunResult:
     exit_codes: dict = field(default_factory=dict)
     final_power_w: float | None = None
     interrupted: bool = False
+    unanswered_ticks: list = field(default_factory=list)   # /clock seen, no power command
+    missing_ticks: list = field(default_factory=list)      # neither /clock nor power seen
+    completion: str = ""    # which signal ended the run: answers | plant log | last clock
+    lockstep: bool = True
+
+    @property
+    def data_missing(self) -> bool:
+        """Complete but with data missing (exit 2): a tick neither published nor answered as far as
+        the runner saw, or an unanswered tick in lockstep. An interrupted run is never that."""
+        if self.interrupted:
+            return False
+        return bool(self.missing_ticks) or (self.lockstep and bool(self.unanswered_ticks))
 
 
 def _start_condition(record_topics: list | None, monitor: bool) -> list[str]:
@@ -127,8 +176,9 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
+    from sls_graph.geometry import control_period
     from sls_graph.node import create_subscription
-    from sls_graph.stamps import stamp_to_ns
+    from sls_graph.stamps import stamp_to_ns, tick_of_stamp
 
     from .scenario import load_scenario, parse_scenario
 
@@ -155,6 +205,7 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     scenario = scenario.with_overrides(**overrides)
     parse_scenario(scenario.yaml_text)  # validate the overrides before any process starts
     n_ticks = scenario.iterations
+    dt = control_period(scenario.control_rate_hz)
 
     tmp = tempfile.TemporaryDirectory(prefix="sls-uq-run-")
     params_file = Path(tmp.name) / f"{scenario.name}.yaml"
@@ -169,16 +220,16 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     ros_args = ["--ros-args", "--params-file", str(params_file)]
     specs = []
     if record:
-        specs.append(("recorder", ["ros2", "run", "sls_uq_monitor", "recorder", *ros_args,
+        specs.append(("recorder", [*NODE_COMMANDS["recorder"], *ros_args,
                                    "-p", f"recorder:bag:={bag}", "-p", f"recorder:scenario_file:={params_file}"]))
     if monitor:
-        specs.append(("uq_monitor", ["ros2", "run", "sls_uq_monitor", "uq_monitor", *ros_args]))
-    specs += [("pid_controller", ["ros2", "run", "sls_pid_controller", "pid_controller", *ros_args]),
-              ("thermal_camera", ["ros2", "run", "sls_thermal_plant", "thermal_camera", *ros_args]),
-              ("thermal_plant", ["ros2", "run", "sls_thermal_plant", "thermal_plant", *ros_args])]
+        specs.append(("uq_monitor", [*NODE_COMMANDS["uq_monitor"], *ros_args]))
+    specs += [(name, [*NODE_COMMANDS[name], *ros_args]) for name in ("pid_controller", "thermal_camera", "thermal_plant")]
     children = [Child(name, argv, logs / f"{name}.log") for name, argv in specs]
 
-    stamps: set[int] = set()
+    stamps: set[int] = set()        # power commands (header stamps, ns)
+    clock_ticks: set[int] = set()   # ticks the plant published
+    last_clock_wall = [None]        # wall time /clock of the last tick arrived
     last_power = [None]
     interrupted = [False]
 
@@ -192,7 +243,33 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         stamps.add(stamp_to_ns(msg.header.stamp))
         last_power[0] = float(msg.effort[0]) if msg.effort else None
 
+    def on_clock(msg):
+        k = tick_of_stamp(stamp_to_ns(msg.clock), dt)
+        clock_ticks.add(k)
+        if k == n_ticks - 1 and last_clock_wall[0] is None:
+            last_clock_wall[0] = time.monotonic()
+
     create_subscription(node, POWER_TOPIC, on_power)
+    create_subscription(node, CLOCK_TOPIC, on_clock, not realtime)
+    plant_log = next(c for c in children if c.name == "thermal_plant").log_path
+    log_pos = [0]
+
+    def plant_complete() -> bool:
+        """The plant's "run complete" line is in its log (read incrementally)."""
+        start = max(0, log_pos[0] - len(COMPLETE_LINE))   # overlap: a line split between two reads
+        try:
+            with open(plant_log, "rb") as f:
+                f.seek(start)
+                text = f.read()
+        except OSError:
+            return False
+        log_pos[0] = start + len(text)
+        return COMPLETE_LINE.encode() in text
+
+    def answered() -> int:
+        return sum(1 for ns in stamps if 0 <= tick_of_stamp(ns, dt) < n_ticks)
+
+    completion = ""
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     env = dict(os.environ)
@@ -206,10 +283,24 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=n_ticks, desc=f"{scenario.name}", unit="tick", file=sys.stderr, leave=False)
-        while len(stamps) < n_ticks and not interrupted[0]:
+        next_log_check = 0.0
+        while not interrupted[0]:
             executor.spin_once(timeout_sec=0.1)
-            if bar is not None and len(stamps) > bar.n:
-                bar.update(len(stamps) - bar.n)
+            done = answered()
+            if bar is not None and done > bar.n:
+                bar.update(done - bar.n)
+            if done >= n_ticks:
+                completion = "answers"
+                break
+            now = time.monotonic()
+            if now >= next_log_check:
+                next_log_check = now + 0.25
+                if plant_complete():
+                    completion = "plant log"
+                    break
+            if realtime and last_clock_wall[0] is not None and now - last_clock_wall[0] > dt + ANSWER_GRACE_S:
+                completion = "last clock"
+                break
             dead = [c for c in children if not c.alive()]
             if dead:
                 failure = f"{dead[0].name} exited early with code {dead[0].proc.returncode}"
@@ -217,9 +308,10 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
             if time.monotonic() - t0 > timeout:
                 failure = f"run did not finish {n_ticks} ticks within {timeout} s ({len(stamps)} done)"
                 break
-        # let the monitor and recorder take the last tick's messages
+        # let the monitor and recorder take the last tick's messages (and late answers arrive)
         settle = time.monotonic() + 0.5
-        while time.monotonic() < settle:
+        late = time.monotonic() + (ANSWER_GRACE_S if completion and completion != "answers" else 0.0)
+        while time.monotonic() < settle or (time.monotonic() < late and answered() < n_ticks):
             executor.spin_once(timeout_sec=0.05)
     finally:
         if bar is not None:
@@ -246,9 +338,17 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         tmp.cleanup()
         raise RuntimeError(f"sls-uq run: {failure}\n{details}")
     tmp.cleanup()
-    return RunResult(ticks=len(stamps), wall_s=time.monotonic() - t0, bag=str(bag) if record else None,
-                     scenario=scenario.name, exit_codes=codes, final_power_w=last_power[0],
-                     interrupted=interrupted[0])
+    power_ticks = {tick_of_stamp(ns, dt) for ns in stamps}
+    if interrupted[0]:
+        seen = set(range(max(clock_ticks | power_ticks, default=-1) + 1))
+    else:
+        seen = set(range(n_ticks))
+    return RunResult(ticks=len(power_ticks & seen), wall_s=time.monotonic() - t0,
+                     bag=str(bag) if record else None, scenario=scenario.name, exit_codes=codes,
+                     final_power_w=last_power[0], interrupted=interrupted[0],
+                     unanswered_ticks=sorted((clock_ticks - power_ticks) & seen),
+                     missing_ticks=sorted(seen - clock_ticks - power_ticks),
+                     completion=completion or ("interrupted" if interrupted[0] else ""), lockstep=not realtime)
 
 
 def main(args) -> int:
@@ -263,7 +363,9 @@ def main(args) -> int:
         return 1
     summary = {"scenario": result.scenario, "ticks": result.ticks, "wall_s": round(result.wall_s, 3),
                "bag": result.bag, "final_power_w": result.final_power_w, "interrupted": result.interrupted,
-               "exit_codes": result.exit_codes}
+               "exit_codes": result.exit_codes, "completion": result.completion,
+               "unanswered_ticks": result.unanswered_ticks, "missing_ticks": result.missing_ticks,
+               "data_missing": result.data_missing}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -271,4 +373,15 @@ def main(args) -> int:
         print(f"{result.scenario}: {state} {result.ticks} ticks in {result.wall_s:.1f} s"
               + (f", final laser power {result.final_power_w:.3f} W" if result.final_power_w is not None else "")
               + (f"; bag: {result.bag}" if result.bag else ""))
-    return 0
+        if result.unanswered_ticks:
+            print(f"{len(result.unanswered_ticks)} unanswered tick(s) (published, no power command; "
+                  f"the plant applied the latest command): {_tick_list(result.unanswered_ticks)}")
+        if result.missing_ticks:
+            print(f"data missing: no /clock and no power command seen for tick(s) "
+                  f"{_tick_list(result.missing_ticks)}", file=sys.stderr)
+    return EXIT_DATA_MISSING if result.data_missing else 0
+
+
+def _tick_list(ticks: list, limit: int = 20) -> str:
+    shown = ", ".join(str(k) for k in ticks[:limit])
+    return shown + (f", ... ({len(ticks)} in all)" if len(ticks) > limit else "")

@@ -1,0 +1,51 @@
+"""Issue #14 item 3: `sls-uq run --realtime` ends when the plant completes, and lists the ticks
+that went unanswered, instead of waiting for its --timeout."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from helpers import REPO
+from sls_uq_monitor import runner
+
+TIMEOUT = 300.0     # large on purpose: the run must end on the plant's completion, not on this
+FAKE_CONTROLLER = [sys.executable, str(REPO / "tests" / "fake_controller.py")]
+
+
+def test_realtime_run_ends_on_completion_and_lists_unanswered_ticks():
+    t0 = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", "sls_uq_monitor", "run", "--realtime", "--control-rate", "16",
+                             "--iterations", "80", "--no-record", "--json", "--timeout", str(TIMEOUT)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=TIMEOUT + 60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    wall = time.monotonic() - t0
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert wall < 60, summary           # 5 s of ticks: it did not wait for the 300 s timeout
+    assert isinstance(summary["unanswered_ticks"], list) and summary["missing_ticks"] == []
+    assert set(summary["unanswered_ticks"]) <= set(range(80))
+    assert summary["ticks"] == 80 - len(summary["unanswered_ticks"])
+    assert summary["completion"] in ("answers", "plant log", "last clock") and not summary["data_missing"]
+
+
+def test_a_tick_without_answer_does_not_make_the_runner_wait_for_its_timeout(monkeypatch):
+    """The measured fault: the controller never answers tick 5 and the last tick 39. The plant
+    completes anyway (real time); the runner ends and names both ticks."""
+    monkeypatch.setitem(runner.NODE_COMMANDS, "pid_controller", FAKE_CONTROLLER)
+    monkeypatch.setenv("SLS_FAKE_SKIP_TICKS", "5,39")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(REPO / "tests"), os.environ.get("PYTHONPATH", "")]))
+    t0 = time.monotonic()
+    result = runner.run(realtime=True, control_rate=16, iterations=40, record=False, monitor=False,
+                        timeout=TIMEOUT, progress=False)
+    assert time.monotonic() - t0 < 60
+    assert {5, 39} <= set(result.unanswered_ticks), result
+    assert result.completion in ("plant log", "last clock") and result.missing_ticks == []
+    assert not result.data_missing and not result.interrupted   # real time: listed, not a failure
+    assert result.ticks == 40 - len(result.unanswered_ticks)

@@ -10,6 +10,17 @@
   subscription is re-created to match the publishers (best effort / transient local like rosbag2).
 * Subscriptions are raw (``raw=True``): the CDR bytes are written as received, header stamps stay in
   the messages, with a deep queue (``queue_depth``) so nothing is dropped when the recorder lags.
+* Re-deliveries are not written twice. A re-created subscription matches the transient-local
+  publishers again and they deliver their history a second time. A message is such a re-delivery
+  when a message already written on the same topic has the same DDS sample identity -- the
+  publisher's source timestamp and publication sequence number (rmw message info) -- and the same
+  serialized bytes (so the same header stamp). It is dropped, counted per topic in custom_data
+  ``dedup.<topic>`` (metadata.yaml, written at close; only topics with a dropped copy), and logged
+  once per topic. A re-publication by the publisher itself (the plant re-sending tick k after
+  ``resend_timeout``, the camera's identical frame) is a new sample (new sequence number and
+  source timestamp): it is kept, even with the same stamp and bytes. Without sample identity
+  (source timestamp 0) nothing is dropped. The identities of the last ``dedup_window`` messages
+  per topic are kept.
 * Log time = the wall-clock (system, ns since the epoch) time the recorder received the message,
   kept non-decreasing, so the file order is the log-time order. Sim time is in ``/clock`` and in
   each message's header stamp.
@@ -24,10 +35,12 @@
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import sys
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 import rclpy
@@ -103,6 +116,8 @@ class RecorderNode(Node):
             Param("discovery_period", 0.2, "Wall seconds between graph polls for new topics/publishers",
                   0.01, 60.0),
             Param("compress", True, "zstd chunk compression (MCAP storage compression)"),
+            Param("dedup_window", 20000, "Messages per topic whose sample identity is kept to drop "
+                  "re-delivered copies (after a re-subscription)", 1, 10**7),
         ])
         self.lockstep = shared["lockstep"]
         self.queue_depth = v["queue_depth"]
@@ -133,6 +148,9 @@ class RecorderNode(Node):
         self._last_log_time = 0
         self._subs: dict[str, tuple] = {}     # topic -> (subscription, msgtype, reliability, durability)
         self._counts: dict[str, int] = {}
+        self.dedup_window = v["dedup_window"]
+        self._seen: dict[str, OrderedDict] = {}   # topic -> sample identities written (bounded)
+        self._dropped: dict[str, int] = {}         # topic -> re-delivered copies dropped
         for topic in TOPICS.values():
             if self.match(topic.name):
                 base = qos_of_kind(topic.qos, self.lockstep)
@@ -156,8 +174,10 @@ class RecorderNode(Node):
             self.destroy_subscription(old[0])
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.queue_depth,
                          reliability=reliability, durability=durability)
-        sub = self.create_subscription(cls, topic, lambda data, t=topic: self._on_message(t, data), qos,
-                                       raw=True)
+        def on_message(data, info, t=topic):
+            self._on_message(t, data, info)
+
+        sub = self.create_subscription(cls, topic, on_message, qos, raw=True)
         self._subs[topic] = (sub, msgtype, reliability, durability)
 
     def _on_discovery(self):
@@ -198,8 +218,31 @@ class RecorderNode(Node):
                 self._subscribe(topic, msgtype, rel, dur)
 
     # -- writing
-    def _on_message(self, topic: str, data: bytes):
+    def _redelivered(self, topic: str, data: bytes, info) -> bool:
+        """True for a copy of a sample already written on ``topic`` (see the module docstring);
+        otherwise remembers the sample."""
+        source = (info or {}).get("source_timestamp") or 0
+        if not source:
+            return False
+        key = (source, (info or {}).get("publication_sequence_number"), len(data),
+               hashlib.blake2b(data, digest_size=16).digest())
+        seen = self._seen.setdefault(topic, OrderedDict())
+        if key in seen:
+            return True
+        seen[key] = None
+        if len(seen) > self.dedup_window:
+            seen.popitem(last=False)
+        return False
+
+    def _on_message(self, topic: str, data: bytes, info=None):
         if self.failed is not None or self.writer.closed:
+            return
+        if self._redelivered(topic, data, info):
+            n = self._dropped[topic] = self._dropped.get(topic, 0) + 1
+            if n == 1:
+                self.get_logger().info(f"{topic}: dropping copies of messages already recorded, re-delivered "
+                                       f"by its publishers' history after re-subscribing (counted in "
+                                       f"custom_data dedup.{topic})")
             return
         now = time.time_ns()
         if now < self._last_log_time:
@@ -244,9 +287,22 @@ class RecorderNode(Node):
     def counts(self) -> dict[str, int]:
         return dict(self._counts)
 
+    def dropped(self) -> dict[str, int]:
+        """Re-delivered copies dropped per topic (custom_data ``dedup.<topic>``)."""
+        return dict(self._dropped)
+
+    def _store_dedup_counts(self):
+        for topic, n in sorted(self._dropped.items()):
+            self.writer.custom_data[f"dedup.{topic}"] = str(n)
+            self.writer._writer.set_custom_data(f"dedup.{topic}", str(n))   # into metadata.yaml at close
+        if self._dropped:
+            self.get_logger().info("dropped re-delivered copies: " + ", ".join(
+                f"{t} {n}" for t, n in sorted(self._dropped.items())))
+
     def close(self):
         """Finish the bag (idempotent)."""
         if not self.writer.closed:
+            self._store_dedup_counts()
             try:
                 self.writer.close()
             except BagSpaceError as exc:

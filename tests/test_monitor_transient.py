@@ -79,3 +79,15 @@ def test_a_plant_that_cannot_reach_the_setpoint_still_raises_the_tracking_error(
     assert out[-1][1] == ERROR, out[-1]
     published = [s for s in probe.monitor_statuses() if s.name == NAME]
     assert any(s.level == b"\x02" for s in published)
+
+
+def test_camera_noise_far_above_the_assumption_warns_after_the_transient(ros_context, tmp_path):
+    # the camera's noise std is 1.5 degC, three times the 0.5 degC the monitor assumes
+    noisy = tmp_path / "noisy_camera.yaml"
+    noisy.write_text(GAUSSIAN_YAML.read_text().replace("noise_parameters: [0.5]", "noise_parameters: [1.5]", 1))
+    assert noisy.read_text() != GAUSSIAN_YAML.read_text()
+    _, probe, _ = run_live_graph(
+        200, seed=7, yaml=noisy, monitor_overrides=[Parameter("scenario_file", value=str(GAUSSIAN_YAML))])
+    out = tracking_levels(probe.status)
+    late = [level for tick, level, _ in out if tick >= 60]   # well after the start-up transient
+    assert sum(level >= WARN for level in late) > len(late) // 4, out[-1]

@@ -19,7 +19,8 @@ setup(
     zip_safe=True,
     maintainer="SLS-UQ maintainers",
     maintainer_email="maintainers@sls-uq.example.org",
-    description="Heat-bed thermal plant (paper eq. 4/5 on a grid), its reduced-order control model, and the MLX90640 thermal-camera model, with their ROS 2 nodes.",
+    description=("Heat-bed thermal plant (paper eq. 4/5 on a grid), its reduced-order control model, and "
+                 "the MLX90640 thermal-camera model, with their ROS 2 nodes."),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [

@@ -19,7 +19,8 @@ setup(
     zip_safe=True,
     maintainer="SLS-UQ maintainers",
     maintainer_email="maintainers@sls-uq.example.org",
-    description="Distribution-propagation core, online uncertainty monitor, MCAP recorder, bag replay, offline Monte Carlo comparison and the sls-uq command line.",
+    description=("Distribution-propagation core, online uncertainty monitor, MCAP recorder, bag replay, "
+                 "offline Monte Carlo comparison and the sls-uq command line."),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [

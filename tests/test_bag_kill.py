@@ -159,7 +159,7 @@ def test_sigkill_leaves_a_readable_bag_that_repair_makes_proper(ros_context, tmp
         bags.open_bag(bag)
     assert "metadata.yaml" in str(err.value)
     from rosbags.rosbag2 import Reader
-    with pytest.raises(Exception):
+    with pytest.raises(FileNotFoundError, match="metadata"):
         Reader(bag).open()                               # what plain rosbags makes of it
     b = bags.open_bag(bag, recover=True)
     assert b.scenario_yaml == GAUSSIAN_YAML.read_text()  # provenance from the .mcap itself

@@ -19,15 +19,14 @@ from sls_graph.stamps import stamp_to_ns, tick_of_stamp
 from sls_graph.topics import FIELD_TOPIC, IMAGE_TOPIC
 
 from .camera_model import CameraConfig, ThermalCamera
+from .measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP
 
 
 def camera_param_list() -> list[Param]:
     return [
-        Param("noise", "gaussian", "Per-frame measurement error eps_t: none, gaussian, uniform, or the name "
-              "of a continuous scipy.stats distribution",
-              additional_constraints="none | gaussian | uniform | scipy.stats continuous distribution name"),
-        Param("noise_parameters", [0.5], "Noise parameters: gaussian [sigma]; uniform [half_width]; "
-              "scipy names: [shapes..., loc, scale] (degC)"),
+        Param("noise", "gaussian", "Per-frame measurement error eps_t: " + ", ".join(NOISE_NAMES),
+              additional_constraints=" | ".join(NOISE_NAMES)),
+        Param("noise_parameters", [0.5], "Noise parameters: " + NOISE_PARAMETERS_HELP),
         Param("pixel_noise_std", 0.0, "Independent per-pixel noise std (degC); 0 = off", 0.0, 100.0),
         Param("quantization", 0.0, "Output quantisation step (degC): each pixel rounded to a multiple of it; "
               "0 = off", 0.0, 100.0),

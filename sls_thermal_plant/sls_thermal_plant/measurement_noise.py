@@ -45,6 +45,11 @@ NOISE_PRESETS = {
     "uniform": (1.5,),    # eps ~ U[-1.5, 1.5] degC (paper)
 }
 
+#: What the camera's ``noise`` parameter accepts (for parameter descriptions and help texts).
+NOISE_NAMES = ("none", *NOISE_PRESETS, "<any continuous scipy.stats distribution name>")
+#: What ``noise_parameters`` holds for each kind of name.
+NOISE_PARAMETERS_HELP = "gaussian [sigma]; uniform [half_width]; scipy names: [shapes..., loc, scale] (degC)"
+
 #: E|U|^3 / sigma^3 of a uniform U (for the Irwin-Hall -> normal W1 bound).
 _UNIFORM_THIRD_ABS = 3.0 * math.sqrt(3.0) / 4.0
 

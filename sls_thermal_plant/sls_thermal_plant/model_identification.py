@@ -154,7 +154,8 @@ def identify(params: PlantParams, ticks: int = TICKS, seed: int = SEED) -> Ident
     a, b, _ = _arx_fit(x, u, 1, 0, ticks)          # the chosen order on all the data
     a1, b1 = float(a[0]), float(b[0])
     if not 0.0 < a1 < 1.0 or b1 <= 0.0:
-        raise IdentificationError(f"identified model is not a stable, positive-gain first-order system (a={a1}, b={b1})")
+        raise IdentificationError(f"identified model is not a stable, positive-gain first-order system "
+                                  f"(a={a1}, b={b1})")
     return IdentifiedModel(gain=b1 / (1.0 - a1), time_constant=-DT / math.log(a1), fingerprint=fingerprint(params),
                            protocol=PROTOCOL, dt_identified=DT,
                            orders={str(k): v for k, v in orders.items()}, order=order,

@@ -97,8 +97,8 @@ def main(args) -> int:
     for r in rows:
         print(f"report: {r['report']}")
     print("std E / std P: offline prediction at the last tick; W1 exact: to the ground truth (exact at 100x "
-          f"tighter tolerance); W1 truth~MC: the truth's cross-check against the comparison's MC; speed-up: MC "
-          f"time at exact's W1 / exact time (>= : a lower bound; see the reports)")
+          "tighter tolerance); W1 truth~MC: the truth's cross-check against the comparison's MC; speed-up: MC "
+          "time at exact's W1 / exact time (>= : a lower bound; see the reports)")
     if not use_monitor:
         print("note: sls_uq_monitor.monitor.node is not available: the graph ran without the uq_monitor node; "
               "the monitor's outputs were reproduced offline only")

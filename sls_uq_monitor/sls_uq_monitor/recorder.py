@@ -293,8 +293,7 @@ class RecorderNode(Node):
 
     def _store_dedup_counts(self):
         for topic, n in sorted(self._dropped.items()):
-            self.writer.custom_data[f"dedup.{topic}"] = str(n)
-            self.writer._writer.set_custom_data(f"dedup.{topic}", str(n))   # into metadata.yaml at close
+            self.writer.set_custom_data(f"dedup.{topic}", n)
         if self._dropped:
             self.get_logger().info("dropped re-delivered copies: " + ", ".join(
                 f"{t} {n}" for t, n in sorted(self._dropped.items())))

@@ -43,6 +43,7 @@ from sls_graph.topics import (
     POWER_TOPIC,
     format_topic_counts,
 )
+from sls_thermal_plant.measurement_noise import NOISE_NAMES
 
 DEFAULT_BAG_ROOT = Path(os.environ.get("SLS_UQ_ROOT", ".")) / "bags"
 ANSWER_GRACE_S = 1.0      # wall seconds the runner waits for the last answers once the plant is done
@@ -66,7 +67,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="control ticks to run (default: the scenario's, 200 for the paper scenarios)")
     p.add_argument("--seed", type=int, default=None, help="camera noise seed (default: the scenario's)")
     p.add_argument("--noise", default=None,
-                   help="override the measurement noise: none, gaussian, uniform or a scipy.stats name")
+                   help="override the camera's per-frame measurement noise: " + ", ".join(NOISE_NAMES))
     p.add_argument("--control-rate", type=float, default=None, metavar="HZ",
                    help="control rate = camera refresh rate, one of the MLX90640 rates 0.5, 1, 2, 4, 8, 16, 32, "
                         "64 Hz (default: the scenario's, 4 Hz for the paper scenarios)")

@@ -400,7 +400,7 @@ def markdown(table: Table1) -> str:
                      f"{(f'{r.theory_w1:.2e}' if r.theory_w1 is not None else '-')} | "
                      f"{r.ms_mean:.2f} ± {r.ms_std:.2f} | {r.result_kind} | {paper_w1} | {paper_t} |")
     lines.append("")
-    for key, s in table.speedups.items():
+    for s in table.speedups.values():
         if s.get("ratio") is None:
             continue
         sign = {"lower": "≥ ", "upper": "≤ "}.get(s.get("bound"), "")
@@ -419,7 +419,7 @@ def text(table: Table1) -> str:
                    f"{(f'{r.theory_w1:.2e}' if r.theory_w1 is not None else '-'):>9} {r.ms_mean:>10.2f} "
                    f"{r.ms_std:>8.2f} | {(format(p['w1_mean'], '.5f') if p else '-'):>9} "
                    f"{(format(p['runtime_ms_mean'], '.1f') if p else '-'):>9}")
-    for key, s in table.speedups.items():
+    for s in table.speedups.values():
         if s.get("ratio") is None:
             continue
         sign = {"lower": ">= ", "upper": "<= "}.get(s.get("bound"), "")

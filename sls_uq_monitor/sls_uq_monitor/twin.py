@@ -5,8 +5,8 @@ fresh PID memory). ``advance()`` runs ONE closed-loop tick with ``analysis.loop_
 function the live nodes' models and the offline Monte Carlo run -- on new, independent
 measurement-noise sources, one per term of the camera's noise model
 (``Scenario.measurement_error_terms``: the per-frame error eps_t, and when configured the ROI mean
-of the per-pixel noise and of the rounding), exactly as ``analysis.propagate`` does. It returns the tick's tracking error E_k and laser power
-P_k as uncertain values; ``evaluate`` turns them into distributions with the chosen method
+of the per-pixel noise and of the rounding), exactly as ``analysis.propagate`` does. It returns the
+tick's tracking error E_k and laser power P_k as uncertain values; ``evaluate`` turns them into distributions with the chosen method
 (``exact`` default, ``ttr``, ``mc``).
 
 Bounded cost (a tick's cost must not grow with the run's length)

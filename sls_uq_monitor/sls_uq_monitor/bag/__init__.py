@@ -19,4 +19,5 @@ from .writer import DEFAULT_CHUNK_SIZE, RESERVE_BYTES, RESERVE_NAME, BagWriter, 
 __all__ = ["BAG_FORMAT", "DEFAULT_CHUNK_SIZE", "PROVENANCE_RECORD", "RESERVE_BYTES", "RESERVE_NAME", "Bag",
            "BagDamagedError", "BagError", "BagSpaceError", "BagWriter", "ChunkDamage", "Integrity", "Message",
            "RawMessage", "RecordedRun", "RunError", "TopicCount", "TopicInfo", "check_bag", "deserialize",
-           "git_commit", "info", "iter_raw", "open_bag", "open_run", "provenance", "qos_from_dict", "qos_to_dict", "read_messages", "repair", "require_intact", "typestore", "write_bag"]
+           "git_commit", "info", "iter_raw", "open_bag", "open_run", "provenance", "qos_from_dict", "qos_to_dict",
+           "read_messages", "repair", "require_intact", "typestore", "write_bag"]

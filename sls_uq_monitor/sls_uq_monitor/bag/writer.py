@@ -127,6 +127,12 @@ class BagWriter:
     def has_topic(self, topic: str) -> bool:
         return topic in self._connections
 
+    def set_custom_data(self, key: str, value) -> None:
+        """Add or change a custom_data entry of metadata.yaml (written at ``close``); the copy in
+        the .mcap's provenance record keeps the values given at open."""
+        self.custom_data[str(key)] = str(value)
+        self._writer.set_custom_data(str(key), str(value))
+
     def add_topic(self, topic: str, msgtype: str, offered_qos_profiles: Iterable = (), *,
                   msgdef: str | None = None, rihs01: str | None = None):
         """Register ``topic`` (type 'pkg/msg/Name'); QoS as rclpy QoSProfiles or v9 dicts."""

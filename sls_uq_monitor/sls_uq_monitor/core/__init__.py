@@ -45,18 +45,12 @@ import numpy as np
 from .value import UncertainValue, new_source  # first: the value type's modules import it
 from . import methods as _methods
 from .arrays import UncertainArray
-from .clip import CLIP_SKIP_REL
-from .linearise import RESIDUAL_ERR_UNIT
 from .methods import ttr as _ttr_method
-from .cos import CosDist
 from .distance import wasserstein
-from .result import (AffineMapDist, AffineSourceDist, ClippedDist, DiracMixture, Distribution,
-                     FoldedDist, MonotoneDist, NormalDist, PointMass, Provenance, SampleDist,
-                     stamp)
-from .sources import REGISTRY
+from .result import Distribution, PointMass, Provenance, SampleDist, stamp
 
 __all__ = ["source", "evaluate", "wasserstein", "cumulants", "moments", "is_uncertain",
-           "UncertainValue", "UncertainArray", "Distribution", "Provenance", "METHODS",
+           "UncertainValue", "UncertainArray", "Distribution", "SampleDist", "Provenance", "METHODS",
            "method_names", "option_names", "options_for", "option_default", "evaluate_with"]
 
 METHODS = _methods.method_names()

@@ -255,7 +255,7 @@ def merge_state(values, keep, handles, kept_cache: dict, trunc_ids=()) -> MergeR
         unit.append(kept[1])
         sigma.append(kept[2])
     hids.extend(keep)
-    for coefs, handle in terms:
+    for _coefs, handle in terms:
         k = int(np.flatnonzero(handle._a)[0])
         hs.append(handle)
         hids.append(handle._o + k)

@@ -170,7 +170,7 @@ def evaluate_independent(root, N):
         op = node._op
         args = node._args
 
-        def v(i):
+        def v(i, args=args):   # bound now: v is called within this iteration only
             a = args[i]
             return vals[id(a)] if type(a) is UncertainValue else a
 

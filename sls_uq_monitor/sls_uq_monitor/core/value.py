@@ -45,7 +45,7 @@ def _check_const(k, what="constant"):
     try:
         f = float(k)
     except (TypeError, ValueError):
-        raise TypeError(f"unsupported operand type {type(k).__name__} for an uncertain value")
+        raise TypeError(f"unsupported operand type {type(k).__name__} for an uncertain value") from None
     if not -_INF < f < _INF:
         raise ValueError(f"{what} must be finite, got {f!r}")
     return f

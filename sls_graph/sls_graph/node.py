@@ -1,13 +1,16 @@
 """Node start-up and shutdown, and publishers/subscriptions made from the topic table."""
 from __future__ import annotations
 
+import os
+import re
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
 
-from .params import StartupError
+from . import params as _params
+from .params import Param, StartupError
 from .qos import topic_qos
 from .topics import TOPICS
 
@@ -50,12 +53,72 @@ def run_guarded(body: Callable[[], None], failure=((), 1, "[ERROR]"),
     return status
 
 
-def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int | None] | None = None) -> int:
+def _init_error(exc: Exception) -> str:
+    """rcl's start-up error as one line: which file or argument, and what is wrong with it."""
+    text = " ".join(str(exc).split())
+    m = re.search(r"Couldn't parse params file: '--params-file (.*?)'\. Error: (.*?)(?:, at /\S+)*$", text)
+    if m:
+        return f"cannot parse params file {m.group(1)}: {m.group(2).rstrip(' ,.')}"
+    text = re.sub(r"(, at /\S+:\d+)+", "", text)
+    text = text.removeprefix("failed to initialize rcl: ")
+    return f"invalid --ros-args: {text}"
+
+
+def node_help(factory, executable: str, params: Sequence[Param] | None = None) -> str:
+    """The --help text of a node executable, from the parameters its class declares."""
+    plist = list(params) if params is not None else _params.declared_params(factory)
+    module = sys.modules.get(getattr(factory, "__module__", ""))
+    doc = (getattr(module, "__doc__", None) or "").strip()
+    summary = doc.split("\n\n")[0] if doc else ""
+    node_name = _node_name_of(factory) or executable
+    return _params.format_params_help(executable, node_name, plist, summary)
+
+
+def _node_name_of(factory) -> str | None:
+    """The node name a node class passes to ``super().__init__`` (for the help text)."""
+    import ast
+    import inspect
+    import textwrap
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(factory.__init__)))
+    except (OSError, TypeError, SyntaxError):
+        return None
+    for call in ast.walk(tree):
+        if (isinstance(call, ast.Call) and isinstance(call.func, ast.Attribute) and call.func.attr == "__init__"
+                and call.args and isinstance(call.args[0], ast.Constant) and isinstance(call.args[0].value, str)):
+            return call.args[0].value
+    return None
+
+
+def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int | None] | None = None,
+             params: Sequence[Param] | None = None) -> int:
     """Create the node, spin it, shut down cleanly; returns the exit status.
 
-    A StartupError exits with status 2. ``on_exit(node)`` runs before the node is destroyed
-    (e.g. to close a file) and may return a non-zero status."""
-    rclpy.init(args=args if args is not None else sys.argv)
+    ``args`` is the process's argv (default ``sys.argv``; ``args[0]`` is the program). ``-h`` /
+    ``--help`` before ``--ros-args`` prints the node's parameters (``params``, default: those its
+    class declares) and returns 0 without creating a context. An unreadable or unparsable
+    ``--params-file``, invalid ROS arguments, or a StartupError (a bad parameter, including a
+    command-line value of the wrong type) print one "[FATAL] <node>: ..." line and return 2.
+    ``on_exit(node)`` runs before the node is destroyed (e.g. to close a file) and may return a
+    non-zero status."""
+    argv = [str(a) for a in (args if args is not None else sys.argv)]
+    executable = os.path.basename(argv[0]) if argv else getattr(factory, "__name__", "node")
+    who = _node_name_of(factory) or executable
+    if _params.help_requested(argv):
+        sys.stdout.write(node_help(factory, executable, params))
+        return 0
+    try:
+        _params.check_params_files(argv)
+        rclpy.init(args=argv)
+    except StartupError as exc:
+        print(f"[FATAL] {who}: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # rclpy's RCLError and friends: rcl rejected the ROS arguments
+        if type(exc).__module__.startswith("rclpy"):
+            print(f"[FATAL] {who}: {_init_error(exc)}", file=sys.stderr)
+            return 2
+        raise
+    _params.set_command_line(argv)
     nodes = []
 
     def body():
@@ -63,6 +126,7 @@ def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int
         rclpy.spin(nodes[0])
 
     def finish(status: int) -> int:
+        _params.set_command_line(None)
         if nodes:
             if on_exit is not None:
                 status = on_exit(nodes[0]) or status

@@ -25,13 +25,16 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser; ``parser.subcommands`` maps each command to its sub-parser."""
     parser = argparse.ArgumentParser(
         prog="sls-uq",
         description="SLS laser-power control loop under measurement uncertainty: run the ROS 2 graph, "
                     "propagate uncertainty with the distribution core, record, replay and compare.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser.subcommands = {}
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
+        parser.subcommands[name] = p
         p.set_defaults(_module=module)
         try:
             importlib.import_module(module).configure_parser(p)
@@ -42,11 +45,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _innermost(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
+    """The deepest sub-parser ``args`` went through (e.g. `sls-uq bag info`'s)."""
+    while True:
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                chosen = getattr(args, action.dest, None) if action.dest != argparse.SUPPRESS else None
+                if chosen in action.choices:
+                    parser = action.choices[chosen]
+                    break
+        else:
+            return parser
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    # argparse hands a sub-command's unknown options back to the top-level parser, whose error
+    # shows the top-level usage; report them with the sub-command's own usage instead (exit 2)
+    args, extras = parser.parse_known_args(argv)
+    sub = _innermost(parser.subcommands[args.command], args)
+    if extras:
+        sub.error(f"unrecognized arguments: {' '.join(extras)}")
     if getattr(args, "_missing", False):
-        parser.error(f"command '{args.command}' is not available in this build")
+        sub.error(f"command '{args.command}' is not available in this build")
     return int(importlib.import_module(args._module).main(args) or 0)
 
 

@@ -107,7 +107,8 @@ def set_command_line(argv) -> None:
 def ros_args(argv) -> list[str]:
     """The arguments inside ``--ros-args`` sections of ``argv`` (up to ``--`` or the next section)."""
     out, inside = [], False
-    for a in list(argv or [])[1:]:
+    argv = list(argv or [])
+    for a in (argv if argv[:1] == ["--ros-args"] else argv[1:]):
         if a == "--ros-args":
             inside = True
         elif a == "--" and inside:

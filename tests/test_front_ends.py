@@ -65,26 +65,36 @@ def test_wrong_type_override_without_node_prefix_and_for_a_shared_parameter():
     _assert_fatal(proc, "thermal_camera", "'control_rate_hz'", "fast")
 
 
-def test_right_type_override_is_applied():
-    # the check must not reject what rcl types as a double (1e-3 is a string to PyYAML, not to rcl)
-    proc = subprocess.Popen(["ros2", "run", "sls_pid_controller", "pid_controller", "--ros-args",
-                             "--params-file", str(SCENARIO), "-p", "pid_controller:kp:=1e-3"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+def _start_until(argv, wanted, timeout=30):
+    """Start ``argv``, collect its output lines until one contains ``wanted``, stop it (SIGINT)."""
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seen = []
+    timer = threading.Timer(timeout, proc.send_signal, (signal.SIGINT,))
+    timer.start()
     try:
-        seen = []
-        deadline = time.monotonic() + 30
         for line in proc.stdout:
             seen.append(line)
-            if "controller ready" in line or time.monotonic() > deadline:
+            if wanted in line:
                 break
-        assert any("controller ready" in s and "Kp=0.001" in s for s in seen), "".join(seen)
     finally:
+        timer.cancel()
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+    return "".join(seen)
+
+
+def test_right_type_override_is_applied_and_an_unknown_name_is_warned_about():
+    # the check must not reject what rcl types as a double (1e-3 is a string to PyYAML, not to rcl);
+    # a misspelt name is ignored by rcl, so the node warns (on the original code: no warning)
+    out = _start_until(["ros2", "run", "sls_pid_controller", "pid_controller", "--ros-args",
+                        "--params-file", str(SCENARIO), "-p", "pid_controller:kp:=1e-3",
+                        "-p", "pid_controller:kpp:=1.0"], "no parameter 'kpp'")
+    assert "controller ready: Kp=0.001" in out, out
+    assert "[WARN]" in out and "no parameter 'kpp' (-p pid_controller:kpp:=1.0): ignored" in out, out
 
 
 def test_missing_params_file_exits_2_naming_the_file(tmp_path):

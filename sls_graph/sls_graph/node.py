@@ -123,6 +123,8 @@ def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int
 
     def body():
         nodes.append(factory())
+        for what in _params.undeclared_overrides(nodes[0]):
+            nodes[0].get_logger().warning(f"no parameter {what}: ignored (see {executable} --help)")
         rclpy.spin(nodes[0])
 
     def finish(status: int) -> int:

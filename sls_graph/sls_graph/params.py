@@ -322,6 +322,28 @@ def check_command_line_override(node, p: Param) -> None:
                     f"expected {_article(type_name(p.default))} (like the default {p.default!r})")
 
 
+def undeclared_overrides(node) -> list[str]:
+    """Command-line parameter values addressed to this node by name (``-p NODE:NAME:=VALUE`` or a
+    ``NODE:`` params-file section) for parameters it does not declare: rcl ignores them silently,
+    so a misspelt name would go unnoticed."""
+    if _COMMAND_LINE is None:
+        return []
+    out = []
+    for kind, src in parameter_sources(_COMMAND_LINE):
+        if kind == "file":
+            data = _FILE_CACHE.get(src)
+            for key, flat in _file_sections(data):
+                if key != "/**" and _node_matches(key, node):
+                    out += [f"'{name}' (params file {src}, section '{key.strip('/')}')"
+                            for name in flat if not node.has_parameter(name)]
+        else:
+            pattern, name, _text, rule = src
+            if pattern is not None and pattern.strip("/") not in ("**", "*") and _node_matches(pattern, node) \
+                    and not node.has_parameter(name):
+                out.append(f"'{name}' (-p {rule})")
+    return out
+
+
 def _article(name: str) -> str:
     return ("an " if name[0] in "aeiou" else "a ") + name
 

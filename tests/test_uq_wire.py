@@ -51,10 +51,10 @@ def test_status_round_trip_keeps_every_field():
 
 def test_flag_bits_are_distinct_powers_of_two_with_names():
     bits = list(W.FLAG_NAMES)
-    assert bits == [1 << i for i in range(12)]
+    assert bits == [1 << i for i in range(13)]
     assert all(getattr(W, name) == bit for bit, name in W.FLAG_NAMES.items())
     assert W.flag_names(0) == [] and W.flag_names(sum(bits)) == list(W.FLAG_NAMES.values())
-    assert W.flag_names(4096.0) == []   # unknown bits are not named
+    assert W.flag_names(8192.0) == []   # unknown bits are not named
 
 
 def test_decode_many_joins_ticks_and_counts_what_it_skips():

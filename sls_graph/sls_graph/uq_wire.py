@@ -47,7 +47,12 @@ Flags: 1 BAD_FRAME, 2 DUPLICATE_FRAME, 4 OUT_OF_ORDER_FRAME, 8 MISSED_FRAMES, 16
 256 ERROR_LIMIT (P(|E| > error_limit) > error_exceedance_warn), 512 POWER_INTERVAL_LIMIT (95 %
 interval of P wider than power_interval_warn), 1024 NONFINITE_OUTPUT (a computed value was not
 finite and was replaced by 0; -1 for a cdf), 2048 STALE_CONTROLLER_MESSAGE (a controller message
-for an older tick, or a repeated one, arrived and was ignored).
+for an older tick, or a repeated one, arrived and was ignored), 4096 BAD_STAMP (a frame or controller
+message with an implausible stamp arrived and was rejected: negative, off the tick grid, beyond the
+monitor's sim time by more than one control period, or -- without a sim clock -- more than
+``sls_graph.stamps.MAX_STAMP_JUMP_TICKS`` periods past the latest frame; also set, with
+MISSED_FRAMES, on a frame after a clock-confirmed gap longer than that bound, for which the twin
+was advanced only that many ticks; see ``sls_graph.stamps.stamp_problem``).
 """
 from __future__ import annotations
 
@@ -81,11 +86,12 @@ ERROR_LIMIT = 256
 POWER_INTERVAL_LIMIT = 512
 NONFINITE_OUTPUT = 1024
 STALE_CONTROLLER_MESSAGE = 2048
+BAD_STAMP = 4096
 FLAG_NAMES = {BAD_FRAME: "BAD_FRAME", DUPLICATE_FRAME: "DUPLICATE_FRAME", OUT_OF_ORDER_FRAME: "OUT_OF_ORDER_FRAME",
               MISSED_FRAMES: "MISSED_FRAMES", NO_MEASUREMENT: "NO_MEASUREMENT", BAD_MEASUREMENT: "BAD_MEASUREMENT",
               NO_POWER: "NO_POWER", BAD_POWER: "BAD_POWER", ERROR_LIMIT: "ERROR_LIMIT",
               POWER_INTERVAL_LIMIT: "POWER_INTERVAL_LIMIT", NONFINITE_OUTPUT: "NONFINITE_OUTPUT",
-              STALE_CONTROLLER_MESSAGE: "STALE_CONTROLLER_MESSAGE"}
+              STALE_CONTROLLER_MESSAGE: "STALE_CONTROLLER_MESSAGE", BAD_STAMP: "BAD_STAMP"}
 
 
 class WireError(ValueError):

@@ -16,6 +16,14 @@ model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from 
   ``sls_graph.image.decode_frame`` and ``measurement.frame_temperature``) still advances the twin
   (the tick happened), flag BAD_FRAME, the way the controller handles it: the plant on ``safe_power``, the
   PID memory unchanged (``DistributionalTwin.advance(bad_frame=True)``).
+* stamps are checked first (``sls_graph.stamps.stamp_problem``): a frame or controller message
+  stamped negative, more than 1 ms off the tick grid, more than one control period beyond the
+  node's sim time (/clock) or, before the first /clock message, more than
+  ``MAX_STAMP_JUMP_TICKS`` periods past the latest frame, is rejected -- counted (``bad_stamps``),
+  warned about (throttled, naming the stamp and the reference), the ``camera frames`` /
+  ``controller messages`` diagnostic raised, flag BAD_STAMP on the next tick -- and never becomes
+  the latest stamp. A clock-confirmed gap longer than ``monitor.ticks.MAX_CATCHUP_TICKS`` is
+  flagged BAD_STAMP too and the twin catches up only that many ticks (bounded work per frame).
 * for every tick the node publishes the predicted distributions of the tracking error E_k and the
   laser power P_k, then -- when the controller's measured temperature and power for that tick have
   arrived (they may come after the next frame; up to 8 ticks wait, in order: ``monitor.ticks``), or
@@ -50,7 +58,7 @@ from sls_graph.geometry import control_period
 from sls_graph.image import FrameError, decode_image
 from sls_graph.node import create_publisher, create_subscription, run_node
 from sls_graph.params import Param, StartupError, declare, params_file_from_argv, shared_params
-from sls_graph.stamps import ns_to_stamp, period_ns, stamp_to_ns
+from sls_graph.stamps import ns_to_stamp, period_ns, sim_clock_ns, stamp_problem, stamp_to_ns
 from sls_graph.topics import (
     DIAGNOSTICS_TOPIC,
     IMAGE_TOPIC,
@@ -184,6 +192,13 @@ class UqMonitorNode(Node):
         t_in = time.perf_counter()
         stamp = stamp_to_ns(msg.header.stamp)
         book = self.book
+        clock = sim_clock_ns(self)
+        problem = stamp_problem(stamp, self.dt_ns, clock, book.last_stamp)
+        if problem is not None:
+            text = book.reject("frame", stamp, problem)
+            self._raise_frame_problem(f"{text} (stamp {stamp} ns, reference {self._reference(clock)}): ignored",
+                                      self.twin.tick)
+            return
         dup = stamp == book.last_stamp
         what = book.old_frame(stamp)
         if what is not None:
@@ -200,12 +215,18 @@ class UqMonitorNode(Node):
         except FrameError as exc:
             book.mark_bad_frame(rec)
             self._raise_frame_problem(f"bad frame at tick {tick}: {exc}", tick)
-        missed = book.align(rec, self.twin.tick)
-        if missed > 0:
-            self._raise_frame_problem(f"{missed} frame(s) missing before tick {rec.tick}: twin advanced without them",
+        catch_up = book.align(rec, self.twin.tick)
+        if catch_up < rec.missed:
+            self._raise_frame_problem(f"{rec.missed} frame(s) missing before tick {rec.tick} (more than "
+                                      f"{catch_up}: a stamp fault): twin advanced {catch_up} ticks without them",
                                       rec.tick)
-            for _ in range(missed):
-                self.twin.advance()
+        elif rec.missed > 0:
+            self._raise_frame_problem(f"{rec.missed} frame(s) missing before tick {rec.tick}: twin advanced "
+                                      "without them", rec.tick)
+        for _ in range(catch_up):
+            self.twin.advance()
+        if self.twin.tick < rec.tick:
+            self.twin.tick = rec.tick   # resynchronised after a gap longer than the catch-up bound
         values = self.twin.advance(merge=False, bad_frame=rec.bad_frame)   # mirrors safe_power
         rec.tracked_sources = self.twin.tracked_sources()  # the twin's size at this tick
         self._predict(rec, values)
@@ -245,7 +266,22 @@ class UqMonitorNode(Node):
         value = float(msg.effort[0]) if len(msg.effort) else float("nan")
         self._controller_msg(stamp_to_ns(msg.header.stamp), "power", value)
 
+    def _reference(self, clock) -> str:
+        if clock is not None:
+            return f"sim time {clock} ns"
+        last = self.book.last_stamp
+        return f"latest frame stamp {last} ns" if last is not None else "no reference yet"
+
     def _controller_msg(self, stamp: int, kind: str, value: float):
+        clock = sim_clock_ns(self)
+        problem = stamp_problem(stamp, self.dt_ns, clock, self.book.last_stamp)
+        if problem is not None:
+            text = self.book.reject(f"{kind} message", stamp, problem)
+            text = f"{text} (stamp {stamp} ns, reference {self._reference(clock)}): ignored"
+            self.health.raise_controller_problem(text, self.twin.tick)
+            self.get_logger().warning(text, throttle_duration_sec=1.0)
+            self._publish_diagnostics(force_check=True)
+            return
         verdict, rec = self.book.controller_msg(stamp, kind, value)
         if verdict == "repeated":
             self._stale(f"repeated {kind} message for tick {rec.tick}: ignored", rec)

@@ -6,6 +6,13 @@ carried to the next tick's status. If the new tick is more than one after the tw
 in between were missed. Each tick then waits (``pending``, oldest first, at most
 ``MAX_PENDING_TICKS``) for the controller's measured temperature and power of its stamp, which may
 come after the next frame; messages that come before their frame wait in ``early``.
+
+Stamps are checked first (``sls_graph.stamps.stamp_problem``, against the monitor's sim time, or
+the latest frame stamp before the first /clock message): an implausible frame or controller
+message is rejected (``reject``: counted in ``bad_stamps``, flag BAD_STAMP on the next tick) and
+never becomes ``last_stamp`` nor an ``early`` entry. A gap the sim clock confirms but that is longer
+than ``MAX_CATCHUP_TICKS`` is a stamp fault too: the tick is kept, flagged BAD_STAMP and
+MISSED_FRAMES, and the twin catches up at most that many ticks (``align`` returns the count to run).
 """
 from __future__ import annotations
 
@@ -13,15 +20,19 @@ import math
 import time
 
 from sls_graph import uq_wire as W
+from sls_graph.stamps import MAX_STAMP_JUMP_TICKS
 
 #: At most this many ticks wait for their controller messages; older ones are published without.
 MAX_PENDING_TICKS = 8
 #: At most this many stamps of controller messages that came before their frame are kept.
 MAX_EARLY_STAMPS = 64
+#: At most this many missed ticks are run through the twin before a new tick (each costs a twin
+#: step); a longer gap is a stamp fault, not a run of missed frames.
+MAX_CATCHUP_TICKS = MAX_STAMP_JUMP_TICKS
 
 COUNTERS = ("ticks", "bad_frames", "duplicate_frames", "out_of_order_frames", "missed_ticks",
             "bad_measurements", "missing_measurements", "bad_powers", "missing_powers",
-            "stale_controller_messages", "nonfinite_outputs")
+            "stale_controller_messages", "nonfinite_outputs", "bad_stamps")
 
 
 class Tick:
@@ -56,6 +67,14 @@ class TickBook:
         self.early: dict[int, dict] = {}        # controller messages that arrived before their frame
         self.carry_flags = 0                     # duplicate/out-of-order frames -> next tick's status
         self.counts = dict.fromkeys(COUNTERS, 0)
+
+    # -- stamps
+    def reject(self, what: str, stamp: int, problem: str) -> str:
+        """Count a frame or controller message (``what``) with an implausible stamp and flag the next
+        tick; returns the text to report. The stamp is not remembered anywhere."""
+        self.counts["bad_stamps"] += 1
+        self.carry_flags |= W.BAD_STAMP
+        return f"{what} rejected: {problem}"
 
     # -- frames
     def old_frame(self, stamp: int) -> str | None:
@@ -92,7 +111,9 @@ class TickBook:
         self.counts["bad_frames"] += 1
 
     def align(self, rec: Tick, twin_tick: int) -> int:
-        """Put ``rec`` at or after the twin's next tick; returns the ticks missed before it."""
+        """Put ``rec`` at or after the twin's next tick; returns how many missed ticks the twin must
+        run before it: the ticks missed, at most ``MAX_CATCHUP_TICKS`` (a longer gap also sets
+        BAD_STAMP; the caller then moves the twin's tick counter up to ``rec.tick``)."""
         if rec.tick < twin_tick:
             # stamp newer than the last one but rounding to an already advanced tick
             rec.tick = twin_tick
@@ -101,6 +122,10 @@ class TickBook:
             rec.flags |= W.MISSED_FRAMES
             rec.missed = missed
             self.counts["missed_ticks"] += missed
+        if missed > MAX_CATCHUP_TICKS:
+            rec.flags |= W.BAD_STAMP
+            self.counts["bad_stamps"] += 1
+            return MAX_CATCHUP_TICKS
         return missed
 
     def add(self, rec: Tick) -> list[tuple[str, float]]:

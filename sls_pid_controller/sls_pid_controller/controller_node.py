@@ -7,6 +7,17 @@ never reaches the integrator: the controller commands ``safe_power`` for that ti
 naming the problem, and resumes with the next good frame. If frames stop for ``frame_timeout``
 wall seconds it commands ``safe_power`` until they return. The command is always within
 [p_min, p_max]. A re-sent frame (same stamp) gets the same answer again; an older one is ignored.
+
+Stamp sanity (``sls_graph.stamps.stamp_problem``): a frame whose stamp is negative, more than 1 ms
+off the tick grid, more than one control period beyond the node's sim time (/clock), or -- before
+the first /clock message -- more than ``MAX_STAMP_JUMP_TICKS`` periods past the latest accepted
+stamp, is rejected: no command is published for it, it never becomes the latest stamp (so real
+frames keep being answered) and it does not feed the frame watchdog; a throttled warning names the
+stamp and the reference, /diagnostics goes WARN ("rejected frame stamp: ...", key ``bad_stamps``).
+
+End of run: with ``iterations`` > 0 the run ends after tick ``iterations - 1``; once that tick is
+answered the controller logs "run complete" (info, once), publishes OK "run complete" and its
+frame watchdog stays silent. A gap before that still warns and commands ``safe_power``.
 """
 from __future__ import annotations
 
@@ -21,7 +32,7 @@ from sls_graph.geometry import control_period
 from sls_graph.image import FrameError, decode_image
 from sls_graph.node import create_publisher, create_subscription, run_node
 from sls_graph.params import Param, StartupError, declare, shared_params
-from sls_graph.stamps import ns_to_stamp, stamp_to_ns
+from sls_graph.stamps import ns_to_stamp, period_ns, sim_clock_ns, stamp_of_tick, stamp_problem, stamp_to_ns
 from sls_graph.topics import DIAGNOSTICS_TOPIC, IMAGE_TOPIC, MEASURED_TOPIC, POWER_TOPIC
 
 from .measurement import default_roi, frame_temperature
@@ -59,6 +70,11 @@ class PidControllerNode(Node):
                                f"[{self.cfg.p_min}, {self.cfg.p_max}] W (got {v['safe_power']})")
         self.safe_power = v["safe_power"]
         self.frame_timeout = v["frame_timeout"]
+        self.dt_ns = period_ns(self.cfg.dt)
+        self.iterations = shared["iterations"]
+        # stamp of the run's last tick: once it is answered, silence is the normal end of the run
+        self._final_stamp = stamp_of_tick(self.iterations - 1, self.cfg.dt) if self.iterations else None
+        self.run_complete = False
         self.roi = default_roi()
         self.state = PidState()
         self._last_stamp = None
@@ -66,6 +82,8 @@ class PidControllerNode(Node):
         self._last_frame_wall = None
         self._status = (DiagnosticStatus.OK, "waiting for frames")
         self.bad_frames = 0
+        self.bad_stamps = 0
+        self.last_problem = None     # what was wrong with the latest frame (None: it was used)
         self.power_pub = create_publisher(self, POWER_TOPIC)
         self.measured_pub = create_publisher(self, MEASURED_TOPIC)
         self.diag_pub = create_publisher(self, DIAGNOSTICS_TOPIC)
@@ -93,25 +111,53 @@ class PidControllerNode(Node):
             ns_to_stamp(stamp_ns, arr.header.stamp)
             arr.status = [DiagnosticStatus(level=level, name="pid_controller: measurement",
                                            message=message, hardware_id="mlx90640",
-                                           values=[KeyValue(key="bad_frames", value=str(self.bad_frames))])]
+                                           values=[KeyValue(key="bad_frames", value=str(self.bad_frames)),
+                                                   KeyValue(key="bad_stamps", value=str(self.bad_stamps))])]
             self.diag_pub.publish(arr)
 
     def _on_frame(self, msg: Image):
         stamp = stamp_to_ns(msg.header.stamp)
-        self._last_frame_wall = time.monotonic()
+        self.last_problem = None
+        clock = sim_clock_ns(self)
+        problem = stamp_problem(stamp, self.dt_ns, clock, self._last_stamp)
+        if problem is not None:
+            self._reject_stamp(stamp, problem, clock)
+            return
         if self._last_stamp is not None and stamp <= self._last_stamp:
             if stamp == self._last_stamp and self._last_power is not None:
+                self._last_frame_wall = time.monotonic()      # the camera is alive: re-sent frame
                 self._publish_power(stamp, self._last_power)  # re-sent frame: same answer
             else:
-                self.get_logger().warning(f"ignored an out-of-order frame (stamp {stamp} ns <= {self._last_stamp})",
-                                          throttle_duration_sec=1.0)
+                self.last_problem = f"out-of-order frame (stamp {stamp} ns <= {self._last_stamp} ns)"
+                self.get_logger().warning(f"ignored an {self.last_problem}", throttle_duration_sec=1.0)
             return
         self._last_stamp = stamp
+        self._last_frame_wall = time.monotonic()
+        try:
+            self._control(msg, stamp)
+        finally:
+            if stamp == self._final_stamp and not self.run_complete:
+                self.run_complete = True
+                self.get_logger().info(f"run complete: tick {self.iterations - 1} answered, "
+                                       f"no more frames expected")
+                self._set_status(DiagnosticStatus.OK, "run complete", stamp)
+
+    def _reject_stamp(self, stamp: int, problem: str, clock):
+        self.bad_stamps += 1
+        self.last_problem = f"rejected frame stamp: {problem}"
+        ref = (f"sim time {clock} ns" if clock is not None else
+               f"latest accepted stamp {self._last_stamp} ns" if self._last_stamp is not None else "no reference")
+        self.get_logger().warning(f"{self.last_problem} (stamp {stamp} ns, reference {ref}): frame ignored",
+                                  throttle_duration_sec=1.0)
+        self._set_status(DiagnosticStatus.WARN, self.last_problem, self._last_stamp or 0)
+
+    def _control(self, msg: Image, stamp: int):
         try:
             pixels = decode_image(msg)
             measured = frame_temperature(pixels, self.roi)
         except FrameError as exc:
             self.bad_frames += 1
+            self.last_problem = f"bad frame: {exc}"
             self.get_logger().warning(f"bad frame at t={stamp * 1e-9:.3f} s: {exc}; commanding safe power "
                                       f"{self.safe_power} W", throttle_duration_sec=1.0)
             self._set_status(DiagnosticStatus.WARN, f"bad frame: {exc}", stamp)
@@ -128,6 +174,8 @@ class PidControllerNode(Node):
         self._publish_power(stamp, float(power))
 
     def _on_watchdog(self):
+        if self.run_complete:
+            return   # the plant stopped after the last tick: silence is expected
         if self._last_frame_wall is None or time.monotonic() - self._last_frame_wall < self.frame_timeout:
             return
         now_ns = self.get_clock().now().nanoseconds

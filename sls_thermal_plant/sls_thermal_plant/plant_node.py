@@ -7,6 +7,13 @@ k+1; a run is deterministic and as fast as the CPU allows. If no answer comes wi
 ``resend_timeout`` (wall clock) it re-publishes tick k (the camera re-sends an identical frame).
 In real-time mode a wall-clock timer advances the plant every dt with the latest command.
 The laser power applied is always clamped to [0, laser_p_max].
+
+Power commands are stamp-checked against the plant's own sim time t_k (``sls_graph.stamps.
+stamp_problem``): a negative stamp, one more than 1 ms off the tick grid or one beyond t_k + dt is
+rejected (throttled warning naming the stamp and t_k, counted in ``rejected_commands``) and never
+applied: in lockstep only the answer stamped t_k advances the plant (older ones are stale re-sent
+answers, ignored silently), in real time a rejected command does not count as a fresh command, so
+the command timeout still falls back to 0 W.
 """
 from __future__ import annotations
 
@@ -24,7 +31,7 @@ from sls_graph.geometry import control_period, specimen_roi_mask
 from sls_graph.image import image_from_array
 from sls_graph.node import create_publisher, create_subscription, run_node
 from sls_graph.params import Param, StartupError, declare, shared_params
-from sls_graph.stamps import ns_to_stamp, stamp_of_tick, stamp_to_ns
+from sls_graph.stamps import ns_to_stamp, period_ns, stamp_of_tick, stamp_problem, stamp_to_ns
 from sls_graph.topics import (
     CLOCK_TOPIC,
     FIELD_TOPIC,
@@ -117,6 +124,7 @@ class ThermalPlantNode(Node):
         self._latest_power = 0.0
         self._latest_power_wall = None
         self.applied_powers: list[float] = []
+        self.rejected_commands = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._watchdog = self.create_timer(0.05, self._on_watchdog, clock=steady)
         self._rt_timer = None  # real time: created once the run starts
@@ -162,10 +170,18 @@ class ThermalPlantNode(Node):
                                       throttle_duration_sec=1.0)
             return
         power = float(msg.effort[0])
+        stamp = stamp_to_ns(msg.header.stamp)
+        now = self.stamp_ns(self.tick)
+        problem = stamp_problem(stamp, period_ns(self.dt), now, None)
+        if problem is not None:
+            self.rejected_commands += 1
+            self.get_logger().warning(f"rejected a power command stamped {stamp} ns (sim time t_{self.tick} = {now} ns):"
+                                      f" {problem}", throttle_duration_sec=1.0)
+            return
         if self.lockstep:
             if not self.started or self.finished:
                 return
-            if stamp_to_ns(msg.header.stamp) != self.stamp_ns(self.tick):
+            if stamp != now:
                 return  # stale answer to an earlier tick (a re-sent frame), already applied
             self._advance(power)
         else:

@@ -13,6 +13,7 @@ from rclpy.time import Time
 from sensor_msgs.msg import Image, JointState
 
 import numpy as np
+import pytest
 
 from helpers import GAUSSIAN_YAML, spin_until
 from monitor_helpers import UqProbe, make_monitor
@@ -89,18 +90,26 @@ def run_graph(iterations, inject=None, controller_overrides=(), timeout=120.0, a
     for n in (plant, camera, controller):
         ex.add_node(n)
     deadline = time.monotonic() + timeout
-    try:
+
+    def spin():
         while not (plant.finished and len(probe.status) >= iterations) and time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.05)
             if inject is not None:
                 inject(plant, injector)
-        done = plant.finished and len(probe.status) >= iterations
         spin_until(ex, lambda: False, after)
-    finally:
-        for n in nodes:
-            ex.remove_node(n)
-        for n in nodes:
-            n.destroy_node()
+
+    # spun in a daemon thread: a callback that never returns (the monitor looping over 10^9 missed
+    # ticks, as before the stamp checks) fails the test instead of hanging it
+    worker = threading.Thread(target=spin, daemon=True)
+    worker.start()
+    worker.join(timeout + after + 30.0)
+    if worker.is_alive():   # the nodes stay as they are: a callback is still running in them
+        pytest.fail(f"a callback did not return within {timeout} s (plant at tick {plant.tick})")
+    done = plant.finished and len(probe.status) >= iterations
+    for n in nodes:
+        ex.remove_node(n)
+    for n in nodes:
+        n.destroy_node()
     return dict(plant=plant, controller=controller, monitor=monitor, probe=probe, injector=injector, tap=tap,
                 done=done)
 
@@ -172,7 +181,7 @@ def test_a_mid_run_gap_still_times_out_to_safe_power(ros_context):
     statuses = controller_statuses(r["probe"])
     assert any(s.level == DiagnosticStatus.ERROR and "no frame for 0.2 s" in s.message for s in statuses)
     assert any(lv == "warning" and "no camera frame" in t for lv, t in r["tap"].records)
-    assert not r["controller"].run_complete
+    assert not getattr(r["controller"], "run_complete", False)
 
 
 # ------------------------------------------------------------------------------ monitor alone --

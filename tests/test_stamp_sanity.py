@@ -55,3 +55,37 @@ def test_the_catch_up_after_a_long_gap_is_bounded_and_flagged():
     assert rec.missed == 10**9 - 1 and set(W.flag_names(rec.flags)) == {"MISSED_FRAMES", "BAD_STAMP"}
     rec = book.new_tick(book.accept_frame(stamp + 3 * DT), stamp + 3 * DT)
     assert book.align(rec, 10**9 + 1) == 2 and W.flag_names(rec.flags) == ["MISSED_FRAMES"]
+
+
+# ------------------------------------------------------------------------- the plant's commands --
+def _command(stamp_ns, power=1.0):
+    from sensor_msgs.msg import JointState
+
+    from sls_graph.stamps import ns_to_stamp
+    msg = JointState()
+    ns_to_stamp(stamp_ns, msg.header.stamp)
+    msg.name, msg.effort = ["laser"], [power]
+    return msg
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_the_plant_rejects_implausible_command_stamps_and_never_applies_them(ros_context, lockstep):
+    from rclpy.parameter import Parameter
+
+    from helpers import GAUSSIAN_YAML
+    from sls_thermal_plant.plant_node import ThermalPlantNode
+    plant = ThermalPlantNode(cli_args=["--ros-args", "--params-file", str(GAUSSIAN_YAML)],
+                             parameter_overrides=[Parameter("lockstep", value=lockstep)])
+    try:
+        plant.started = True                      # as if tick 0 had been published
+        for stamp in (WALL, -DT, 2 * DT, DT // 2):   # wall clock, negative, 2 periods ahead, off the grid
+            plant._on_power(_command(stamp, 2.0))
+        assert plant.rejected_commands == 4
+        assert plant.tick == 0 and plant.applied_powers == [] and plant._latest_power_wall is None
+        plant._on_power(_command(DT, 2.0))       # one period ahead: plausible, but not tick 0's answer
+        assert plant.tick == 0 and plant.rejected_commands == 4
+        if lockstep:
+            plant._on_power(_command(0, 1.5))     # the answer to tick 0 advances the plant
+            assert plant.tick == 1 and plant.applied_powers == [1.5]
+    finally:
+        plant.destroy_node()

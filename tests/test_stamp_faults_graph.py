@@ -46,11 +46,11 @@ class LogTap:
 class Injector(Node):
     """Keeps the latest real camera frame and republishes copies of it with other stamps."""
 
-    def __init__(self):
+    def __init__(self, lockstep=True):
         super().__init__("stamp_injector")
         self.last = None
-        self.pub = self.create_publisher(Image, "/sls/camera/image", sensor_qos(True))
-        self.create_subscription(Image, "/sls/camera/image", self._on, sensor_qos(True))
+        self.pub = self.create_publisher(Image, "/sls/camera/image", sensor_qos(lockstep))
+        self.create_subscription(Image, "/sls/camera/image", self._on, sensor_qos(lockstep))
         self.powers = []
         self.create_subscription(JointState, "/sls/laser/power",
                                  lambda m: self.powers.append((stamp_to_ns(m.header.stamp), m.effort[0])),
@@ -66,14 +66,14 @@ class Injector(Node):
         self.pub.publish(fake)
 
 
-def run_graph(iterations, inject=None, controller_overrides=(), timeout=120.0, after=0.2):
+def run_graph(iterations, inject=None, controller_overrides=(), timeout=120.0, after=0.2, lockstep=True):
     """plant + camera + controller + monitor + UqProbe + Injector, lockstep, one executor.
     ``inject(plant, injector)`` is called after every spin; returns the nodes and whether the run
     completed in time."""
     args = ["--ros-args", "--params-file", str(GAUSSIAN_YAML)]
-    shared = [Parameter("iterations", value=iterations)]
-    monitor = make_monitor(GAUSSIAN_YAML, [Parameter("iterations", value=iterations)])
-    probe, injector = UqProbe("stamp_probe"), Injector()
+    shared = [Parameter("iterations", value=iterations), Parameter("lockstep", value=lockstep)]
+    monitor = make_monitor(GAUSSIAN_YAML, shared)
+    probe, injector = UqProbe("stamp_probe"), Injector(lockstep)
     ex = SingleThreadedExecutor()
     for n in (monitor, probe, injector):
         ex.add_node(n)
@@ -151,6 +151,31 @@ def test_future_stamped_frames_do_not_stop_the_lockstep_loop(ros_context):
     assert monitor.book.last_stamp == (n - 1) * DT_NS and monitor.twin.tick == n
     # every command the plant applied is within the clamp
     assert all(0.0 <= p <= 2.3 for p in plant.applied_powers)
+
+
+def test_a_burst_of_future_frames_in_real_time_leaves_the_loop_controlled(ros_context):
+    # real time, 4 Hz: 100 frames stamped k+1 ... k+100 at tick 8 (measured before the stamp checks:
+    # ~25 s without control, the plant falling to 0 W); now at most the next tick is taken from the burst
+    injected = {}
+
+    def inject(plant, injector):
+        if plant.tick >= 8 and not injected and injector.last is not None:
+            k = stamp_to_ns(injector.last.header.stamp) // DT_NS
+            injected["k"] = k
+            for j in range(1, 101):
+                injector.inject((k + j) * DT_NS)
+
+    n = 24
+    r = run_graph(n, inject, timeout=60.0, lockstep=False)
+    plant, controller = r["plant"], r["controller"]
+    assert r["done"] and injected
+    k = injected["k"]
+    answered = {s for s, _ in r["injector"].powers}
+    # every tick after the burst is answered by the controller, and the answers are not safe power
+    assert {t * DT_NS for t in range(k + 2, n)} <= answered, sorted(answered)
+    assert controller._last_stamp == (n - 1) * DT_NS
+    assert controller.bad_stamps >= 1
+    assert min(plant.applied_powers[k + 3:]) > 0.0      # never fell to 0 W after the burst
 
 
 def test_a_normal_run_ends_without_the_frame_timeout_warning(ros_context):

@@ -16,7 +16,7 @@ from helpers import GAUSSIAN_YAML
 from monitor_helpers import make_monitor
 from sls_graph import uq_wire
 from sls_graph.image import FrameError, decode_frame
-from sls_graph.stamps import ns_to_stamp, stamp_problem, stamp_to_ns
+from sls_graph.stamps import stamp_problem, stamp_to_ns
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_pid_controller.measurement import default_roi, frame_temperature
 

@@ -182,6 +182,7 @@ def test_a_normal_run_ends_without_the_frame_timeout_warning(ros_context):
     r = run_graph(30, controller_overrides=[Parameter("frame_timeout", value=0.2)], after=1.0)
     assert r["done"]
     controller, probe, tap = r["controller"], r["probe"], r["tap"]
+    assert controller.run_complete
     statuses = controller_statuses(probe)
     assert not [s for s in statuses if s.level == DiagnosticStatus.ERROR], [s.message for s in statuses]
     assert statuses[-1].level == DiagnosticStatus.OK and statuses[-1].message == "run complete"

@@ -16,7 +16,9 @@ from helpers import GAUSSIAN_YAML
 from monitor_helpers import make_monitor
 from sls_graph import uq_wire
 from sls_graph.image import FrameError, decode_frame
-from sls_graph.stamps import stamp_problem, stamp_to_ns
+from rclpy.time import Time
+
+from sls_graph.stamps import sim_clock_ns, stamp_problem, stamp_to_ns
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_pid_controller.measurement import default_roi, frame_temperature
 
@@ -128,6 +130,16 @@ def stamps(draw, last_ns):
     return 1_765_000_000 * 10**9
 
 
+def set_clock(node, data, last_ns):
+    """Give the node's sim clock a random state: not set yet (0), at the latest stamp, one period
+    on, or far ahead; returns what the node now reads (None = no clock)."""
+    last = 0 if last_ns is None else last_ns
+    ns = data.draw(st.sampled_from([0, last, last + DT, last + 3 * DT]))
+    clock = node.get_clock()
+    clock.set_ros_time_override(Time(nanoseconds=ns, clock_type=clock.clock_type))
+    return sim_clock_ns(node)
+
+
 @pytest.fixture(scope="module")
 def controller(ros_context):
     node = PidControllerNode(cli_args=["--ros-args", "--params-file", str(GAUSSIAN_YAML)],
@@ -142,6 +154,7 @@ def controller(ros_context):
 def test_the_controller_callback_never_raises_and_names_every_unused_frame(controller, data):
     ctl = controller
     last = ctl._last_stamp
+    clock = set_clock(ctl, data, last)
     stamp = data.draw(stamps(last))
     f = data.draw(frames())
     msg = image(f, stamp)
@@ -150,7 +163,7 @@ def test_the_controller_callback_never_raises_and_names_every_unused_frame(contr
     ctl._on_frame(msg)                                       # must not raise
     powers = [m.effort[0] for m in ctl.power_pub.msgs[n_power:]]
     assert all(math.isfinite(p) and ctl.cfg.p_min <= p <= ctl.cfg.p_max for p in powers)
-    stamp_bad = stamp_problem(stamp, DT, None, last)
+    stamp_bad = stamp_problem(stamp, DT, clock, last)
     if stamp_bad is not None:
         assert powers == [] and ctl._last_stamp == last
         assert ctl.last_problem.startswith("rejected frame stamp: ") and ctl._status[0] == b"\x01"
@@ -182,6 +195,7 @@ def monitor(ros_context):
 def test_the_monitor_callback_never_raises_flags_every_unused_frame_and_publishes_finite_numbers(monitor, data):
     book = monitor.book
     last = book.last_stamp
+    clock = set_clock(monitor, data, last)
     stamp = data.draw(stamps(last))
     f = data.draw(frames())
     msg = image(f, stamp)
@@ -190,7 +204,7 @@ def test_the_monitor_callback_never_raises_flags_every_unused_frame_and_publishe
     monitor._on_frame(msg)                                   # must not raise
     for pub in (monitor.error_pub, monitor.power_pub, monitor.status_pub):
         assert all(math.isfinite(v) for m in pub.msgs[-10:] for v in m.data)
-    if stamp_problem(stamp, DT, None, last) is not None:
+    if stamp_problem(stamp, DT, clock, last) is not None:
         assert book.last_stamp == last and monitor.counts["bad_stamps"] == counts["bad_stamps"] + 1
         assert book.carry_flags & uq_wire.BAD_STAMP
         assert monitor.health.frame_problem[1].startswith("frame rejected: ")

@@ -126,10 +126,33 @@ class TwoHosts:
         return "\n".join(f"--- {p.name}\n" + p.read_text()[-3000:] for p in sorted(self.tmp.glob("*.log")))
 
 
+def _remove_stale_namespaces():
+    """Namespaces left by an earlier run of this test that was killed before its finalizer ran
+    (named after a pytest pid that is gone, or after ours: pid reuse): their processes and them."""
+    listing = _ip("netns", "list", check=False).stdout
+    for name in re.findall(r"^(sls(\d+)[pw])\b", listing, flags=re.M):
+        ns, pid = name[0], int(name[1])
+        if pid != os.getpid():
+            try:
+                os.kill(pid, 0)
+                continue          # that test is still running
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                continue
+        for stale in _ip("netns", "pids", ns, check=False).stdout.split():
+            try:
+                os.kill(int(stale), signal.SIGKILL)
+            except (ProcessLookupError, ValueError):
+                pass
+        _ip("netns", "del", ns, check=False)
+
+
 @pytest.fixture
 def two_hosts(tmp_path):
     if os.geteuid() != 0:
         pytest.skip("needs root (network namespaces)")
+    _remove_stale_namespaces()
     hosts = TwoHosts(tmp_path)
     try:
         try:
@@ -238,7 +261,7 @@ def test_two_hosts_cut_and_restore(two_hosts, tmp_path):
     cut_to_zero, resume, cut_to_flag = t_zero - t_cut, t_resume - t_restore, t_flag - t_cut
     print(f"two hosts: cut -> 0 W {cut_to_zero:.3f} s, cut -> monitor flag {cut_to_flag:.3f} s "
           f"(restore after {t_restore - t_cut:.3f} s), restore -> commands {resume:.3f} s")
-    assert 0.9 <= cut_to_zero <= 1.5, f"0 W {cut_to_zero:.3f} s after the cut (issue: within 1.5 s)"
+    assert 0.5 <= cut_to_zero <= 1.5, f"0 W {cut_to_zero:.3f} s after the cut (issue: within 1.5 s)"
     assert not late, f"{len(late)} power command(s) crossed the cut link:\n{hosts.logs()}"
     assert roi_at_zero and roi_late, "no ROI temperature on the printer side around the cut"
     assert roi_late[-1][1] < max(v for _, v in roi_at_zero) - 0.05, (

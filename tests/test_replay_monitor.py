@@ -61,8 +61,12 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
     ex = SingleThreadedExecutor()
     ex.add_node(probe)
     try:
-        # both fresh nodes subscribe to the frames (and the monitor also to the power) before replay
+        # both fresh nodes subscribe to the frames, and the monitor to the controller's power (with this
+        # probe: 2) and measured temperature, before replay: a monitor whose controller subscriptions
+        # are not matched yet publishes tick 0's status without them (NO_MEASUREMENT | NO_POWER)
         assert spin_until(ex, lambda: probe.count_subscribers("/sls/camera/image") >= 2
+                          and probe.count_subscribers("/sls/laser/power") >= 2
+                          and probe.count_subscribers("/sls/controller/measured_temperature") >= 1
                           and probe.count_publishers("/sls/uq/status") >= 1, 60)
         opts = replay.parse_args([str(bag), "--lockstep", "--topics", "/clock", "/sls/camera/image", "--quiet",
                                   "--wait-for", "/sls/camera/image:2", "--delay", "0.5"])

@@ -111,7 +111,9 @@ def monitor_param_list() -> list[Param]:
               0.0, 1000.0),
         Param("problem_hold_ticks", 20, "Ticks a frame/controller-message problem keeps its diagnostic at WARN",
               1, 10**6),
-        Param("status_timeout", 0.5, "Wall seconds to wait for the controller's messages of a tick before "
+        # 2 s: longer than the lockstep plant's 1 s re-send timeout, so a controller answer that the loop
+        # itself still waits for is never reported missing; in real time at most 8 ticks wait anyway
+        Param("status_timeout", 2.0, "Wall seconds to wait for the controller's messages of a tick before "
               "its status is published without them", 0.001, 3600.0),
         Param("diagnostic_period", 1.0, "Wall seconds between periodic /diagnostics messages", 0.01, 3600.0),
     ]

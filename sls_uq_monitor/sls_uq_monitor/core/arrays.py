@@ -7,7 +7,7 @@ import numpy as np
 from .clip import _clip
 from .sources import REGISTRY
 from .ufuncs import _scalar_ufunc
-from .value import _BOOL_MSG, UncertainValue
+from .value import _BOOL_MSG, UncertainValue, reject_out
 
 
 class UncertainArray:
@@ -110,9 +110,7 @@ class UncertainArray:
     def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
         if method != "__call__":
             return NotImplemented
-        out = kwargs.pop("out", None)
-        if out is not None and not (isinstance(out, tuple) and all(o is None for o in out)):
-            raise TypeError(f"np.{ufunc.__name__}: out= is not supported for uncertain values")
+        reject_out(ufunc, kwargs)
         return UncertainArray._apply_ufunc(ufunc, inputs)
 
     def clip(self, lo=None, hi=None, out=None, **kwargs):

@@ -120,6 +120,28 @@ def _tail_moments(t, s, R):
     return out
 
 
+def _corners(t, R):
+    """The 2^m corners of a sum of m uniforms: [(t + sum_i eps_i R_i, prod_i eps_i)] over the sign
+    choices eps (the central-difference stencil both tail functions below sum over), and
+    prod(2 R_i)."""
+    m = len(R)
+    den = 1.0
+    for r in R:
+        den *= 2.0 * r
+    out = []
+    for mask in range(1 << m):
+        shift = t
+        sign = 1.0
+        for i in range(m):
+            if mask >> i & 1:
+                shift += R[i]
+                sign = -sign
+            else:
+                shift -= R[i]
+        out.append((shift, sign))
+    return out, den
+
+
 def _tail_moments_direct(t, s, R):
     """_tail_moments computed: each uniform is a central difference of the next-order Gaussian
     partial moment."""
@@ -132,18 +154,8 @@ def _tail_moments_direct(t, s, R):
     # sum over the 2^m corners: sign * Psi_{k+m}(t + sum eps_i R_i) / prod(2 R_i)
     acc = [0.0, 0.0, 0.0]
     fact = (1.0, 1.0, 2.0, 6.0, 24.0, 120.0)
-    den = 1.0
-    for r in R:
-        den *= 2.0 * r
-    for mask in range(1 << m):
-        shift = t
-        sign = 1.0
-        for i in range(m):
-            if mask >> i & 1:
-                shift += R[i]
-                sign = -sign
-            else:
-                shift -= R[i]
+    corners, den = _corners(t, R)
+    for shift, sign in corners:
         if s > 0.0:
             p = _psi(shift / s, m + 2)
             for k in range(3):
@@ -175,19 +187,9 @@ def _edgeworth_direct(t, s, R, k4):
     m = len(R)
     if s <= 0.0 or m == 0:
         return 0.0
-    den = 1.0
-    for r in R:
-        den *= 2.0 * r
+    corners, den = _corners(t, R)
     acc = 0.0
-    for mask in range(1 << m):
-        shift = t
-        sign = 1.0
-        for i in range(m):
-            if mask >> i & 1:
-                shift += R[i]
-                sign = -sign
-            else:
-                shift -= R[i]
+    for shift, sign in corners:
         z = shift / s
         if m == 3:
             g = 0.5 * _ERFC(z * 0.7071067811865476)

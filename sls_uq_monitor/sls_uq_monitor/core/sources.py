@@ -599,10 +599,11 @@ class EmpiricalSource(Source):
         return self.points[idx] + self.h * rng.standard_normal(n)
 
 
-class ResidualSource(Source):
-    """Gaussian remainder of a statistical linearisation (mean 0, variance 1 standardised)."""
-    kind = "residual"
+class _ApproximationSource(Source):
+    """A source an approximation adds: centred, no higher cumulants, standard deviation
+    ``SIGMA``, carrying ``err_unit`` of W1 error per unit coefficient."""
     heavy = False
+    SIGMA = 1.0
 
     def __init__(self, err_unit, what=""):
         super().__init__(what)
@@ -610,7 +611,12 @@ class ResidualSource(Source):
         self.k3 = 0.0
         self.k4 = 0.0
         self.mu = 0.0
-        self.sigma = 1.0
+        self.sigma = self.SIGMA
+
+
+class ResidualSource(_ApproximationSource):
+    """Gaussian remainder of a statistical linearisation (mean 0, variance 1 standardised)."""
+    kind = "residual"
 
     def cf(self, t):
         t = np.asarray(t, dtype=float)
@@ -633,19 +639,11 @@ class ResidualSource(Source):
         return f"residual({self.name})"
 
 
-class PhantomSource(Source):
+class PhantomSource(_ApproximationSource):
     """Zero-variance marker carrying the sensitivity to an approximation's error."""
     kind = "phantom"
-    heavy = False
     var_weight = 0.0
-
-    def __init__(self, err_unit, what=""):
-        super().__init__(what)
-        self.err_unit = float(err_unit)
-        self.k3 = 0.0
-        self.k4 = 0.0
-        self.mu = 0.0
-        self.sigma = 0.0
+    SIGMA = 0.0
 
     def cf(self, t):
         return np.ones(np.shape(t), dtype=complex)

@@ -90,6 +90,14 @@ def _as_operand(other):
     return -1
 
 
+def reject_out(ufunc, kwargs) -> None:
+    """Drop an empty ``out=`` from a ufunc call's keywords; TypeError for a real one (results are
+    new values, never written into arrays)."""
+    out = kwargs.pop("out", None)
+    if out is not None and not (isinstance(out, tuple) and all(o is None for o in out)):
+        raise TypeError(f"np.{ufunc.__name__}: out= is not supported for uncertain values")
+
+
 class UncertainValue:
     """A scalar uncertain value (see the module docstring).
 
@@ -329,9 +337,7 @@ class UncertainValue:
     def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
         if method != "__call__":
             return NotImplemented
-        out = kwargs.pop("out", None)
-        if out is not None and not (isinstance(out, tuple) and all(o is None for o in out)):
-            raise TypeError(f"np.{ufunc.__name__}: out= is not supported for uncertain values")
+        reject_out(ufunc, kwargs)
         if kwargs:
             kwargs.pop("casting", None)
             kwargs.pop("dtype", None)

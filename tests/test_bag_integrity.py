@@ -59,6 +59,22 @@ def originals(tmp_path_factory):
     return ex, crc, _msgs(crc)
 
 
+@pytest.fixture(scope="module")
+def legacy(originals, tmp_path_factory):
+    """The example's messages written by plain rosbags, which stores no CRCs (as bags made before
+    the project's writer stored them, the committed example's first recordings among them)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    ex = originals[0]
+    path = tmp_path_factory.mktemp("legacy") / "legacy"
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {t.name: w.add_connection(t.name, t.msgtype, typestore=store) for t in bags.open_bag(EXAMPLE).topics()}
+        for topic, ts, data in ex:
+            w.write(conns[topic], ts, data)
+    return path
+
+
 @pytest.fixture
 def crc_bag(originals, tmp_path):
     _, crc, msgs = originals
@@ -98,17 +114,18 @@ def _random_middle(path, n=4096, seed=1):
 
 
 # --- a good bag: no false alarm ---------------------------------------------------------------------
-def test_good_bags_no_false_alarm(originals):
+def test_good_bags_no_false_alarm(originals, legacy):
     ex, crc, msgs = originals
     assert msgs == ex                                          # the rewrite holds the example exactly
-    for path, with_crc in ((EXAMPLE, False), (crc, True)):
+    assert _msgs(legacy) == ex
+    for path, with_crc in ((EXAMPLE, True), (crc, True), (legacy, False)):
         r = _sls_uq("bag", "info", str(path), "--json")
         assert r.returncode == 0, r.stderr
         integ = json.loads(r.stdout)["integrity"]
         assert integ["ok"] and not integ["damaged_chunks"] and integ["lost"] == {}
         assert integ["chunks_read"] == integ["chunks_total"] == len(_chunk_indexes(path / f"{path.name}.mcap"))
         assert (integ["chunk_crcs"] == integ["chunks_total"]) == with_crc and integ["summary_crc"] == with_crc
-        res = bags.repair(path) if path != EXAMPLE else {"repaired": False}
+        res = bags.repair(path) if path == crc else {"repaired": False}
         assert not res["repaired"]
     run = bags.open_run(crc)
     assert run.n_ticks == 200 and not run.problems

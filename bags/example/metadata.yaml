@@ -2,15 +2,15 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    git_commit: ca057bd3d052ff97c67d7ed58e6f819e78d57b8c
+    git_commit: c2d31e80dcd978ff83a572405d322775650b0c1f
     param.control_rate_hz: '4.0'
     param.iterations: '200'
     param.lockstep: 'True'
     param.scenario: paper-gaussian
     param.scenario_version: '1'
-    recorded_at_utc: '2026-12-13T05:23:37Z'
+    recorded_at_utc: '2026-12-15T06:07:41Z'
     scenario: paper-gaussian
-    scenario_file: /tmp/sls-uq-run-ui7ev2zl/paper-gaussian.yaml
+    scenario_file: /tmp/sls-uq-run-2w1j8k0s/paper-gaussian.yaml
     scenario_version: '1'
     scenario_yaml: "/**:\n  ros__parameters:\n    scenario: paper-gaussian\n    scenario_version:
       1\n    control_rate_hz: 4.0\n    lockstep: true\n    iterations: 200\nthermal_plant:\n\
@@ -31,20 +31,20 @@ rosbag2_bagfile_information:
     sls_uq_bag_format: '1'
     software_version: 0.1.0
   duration:
-    nanoseconds: 2812980533
+    nanoseconds: 2649311049
   files:
   - duration:
-      nanoseconds: 2812980533
-    message_count: 1883
+      nanoseconds: 2649311049
+    message_count: 1835
     path: example.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797139417985983570
-  message_count: 1883
+      nanoseconds_since_epoch: 1797314865542174056
+  message_count: 1835
   relative_file_paths:
   - example.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797139417985983570
+    nanoseconds_since_epoch: 1797314865542174056
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 200
@@ -70,7 +70,7 @@ rosbag2_bagfile_information:
       type: rosgraph_msgs/msg/Clock
       type_description_hash: 
         RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564
-  - message_count: 83
+  - message_count: 35
     topic_metadata:
       name: /diagnostics
       offered_qos_profiles:
@@ -108,29 +108,6 @@ rosbag2_bagfile_information:
       type: diagnostic_msgs/msg/DiagnosticArray
       type_description_hash: 
         RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-  - message_count: 200
-    topic_metadata:
-      name: /sls/camera/image
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: transient_local
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: sensor_msgs/msg/Image
-      type_description_hash: 
-        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   - message_count: 200
     topic_metadata:
       name: /sls/controller/measured_temperature
@@ -177,6 +154,29 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
+  - message_count: 200
+    topic_metadata:
+      name: /sls/camera/image
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: transient_local
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: sensor_msgs/msg/Image
+      type_description_hash: 
+        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   - message_count: 200
     topic_metadata:
       name: /sls/plant/roi_temperature

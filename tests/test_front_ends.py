@@ -143,12 +143,22 @@ def test_node_help_lists_parameters_and_exits_0(package, executable, names):
     assert "[INFO]" not in proc.stderr  # no node was started
 
 
-def test_help_is_generated_from_the_declared_params():
-    from sls_graph.params import declared_params, format_params_help
+def test_help_lists_the_params_the_node_declares():
+    import rclpy
+
+    from sls_graph.params import format_params_help, shared_params
     from sls_pid_controller.controller_node import PidControllerNode, controller_param_list
-    declared = declared_params(PidControllerNode)
-    assert [p.name for p in controller_param_list()] == [p.name for p in declared][-len(controller_param_list()):]
-    text = format_params_help("pid_controller", "pid_controller", declared)
+    listed = shared_params() + controller_param_list()
+    ctx = rclpy.Context()   # a private context: the default one stays uninitialised for the test below
+    rclpy.init(context=ctx)
+    node = PidControllerNode(context=ctx)
+    try:   # what main() passes to run_node for --help is exactly what the node declares (besides rclpy's own)
+        own = {"use_sim_time", "start_type_description_service"}
+        assert sorted(p.name for p in listed) == sorted(n for n in node._parameters if n not in own)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    text = format_params_help("pid_controller", "pid_controller", listed)
     assert "kp  double  default 0.1  [0.0, 1e+06]" in text
     assert "Proportional gain (W/degC)" in text
 
@@ -163,7 +173,7 @@ def test_run_node_help_creates_no_context(capsys):
         def __init__(self):
             raise AssertionError("the node must not be constructed for --help")
 
-    assert run_node(Never, ["never", "-h"], params=[Param("gain", 1.0, "A gain", 0.0, 2.0)]) == 0
+    assert run_node(Never, ["never", "-h"], name="never", params=[Param("gain", 1.0, "A gain", 0.0, 2.0)]) == 0
     assert not rclpy.ok()
     assert "gain  double  default 1.0  [0.0, 2.0]" in capsys.readouterr().out
 

@@ -64,48 +64,29 @@ def _init_error(exc: Exception) -> str:
     return f"invalid --ros-args: {text}"
 
 
-def node_help(factory, executable: str, params: Sequence[Param] | None = None) -> str:
-    """The --help text of a node executable, from the parameters its class declares."""
-    plist = list(params) if params is not None else _params.declared_params(factory)
-    module = sys.modules.get(getattr(factory, "__module__", ""))
-    doc = (getattr(module, "__doc__", None) or "").strip()
-    summary = doc.split("\n\n")[0] if doc else ""
-    node_name = _node_name_of(factory) or executable
-    return _params.format_params_help(executable, node_name, plist, summary)
+def node_help(name: str, executable: str, params: Sequence[Param], doc: str = "") -> str:
+    """The --help text of a node executable: its summary (``doc``'s first paragraph) and parameters."""
+    summary = doc.strip().split("\n\n")[0] if doc else ""
+    return _params.format_params_help(executable, name, list(params), summary)
 
 
-def _node_name_of(factory) -> str | None:
-    """The node name a node class passes to ``super().__init__`` (for the help text)."""
-    import ast
-    import inspect
-    import textwrap
-    try:
-        tree = ast.parse(textwrap.dedent(inspect.getsource(factory.__init__)))
-    except (OSError, TypeError, SyntaxError):
-        return None
-    for call in ast.walk(tree):
-        if (isinstance(call, ast.Call) and isinstance(call.func, ast.Attribute) and call.func.attr == "__init__"
-                and call.args and isinstance(call.args[0], ast.Constant) and isinstance(call.args[0].value, str)):
-            return call.args[0].value
-    return None
-
-
-def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int | None] | None = None,
-             params: Sequence[Param] | None = None) -> int:
+def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int | None] | None = None, *,
+             name: str, params: Sequence[Param]) -> int:
     """Create the node, spin it, shut down cleanly; returns the exit status.
 
     ``args`` is the process's argv (default ``sys.argv``; ``args[0]`` is the program). ``-h`` /
-    ``--help`` before ``--ros-args`` prints the node's parameters (``params``, default: those its
-    class declares) and returns 0 without creating a context. An unreadable or unparsable
+    ``--help`` before ``--ros-args`` prints the node ``name``'s parameters ``params`` (what it
+    declares) and returns 0 without creating a context. An unreadable or unparsable
     ``--params-file``, invalid ROS arguments, or a StartupError (a bad parameter, including a
     command-line value of the wrong type) print one "[FATAL] <node>: ..." line and return 2.
     ``on_exit(node)`` runs before the node is destroyed (e.g. to close a file) and may return a
     non-zero status."""
     argv = [str(a) for a in (args if args is not None else sys.argv)]
     executable = os.path.basename(argv[0]) if argv else getattr(factory, "__name__", "node")
-    who = _node_name_of(factory) or executable
+    who = name
     if _params.help_requested(argv):
-        sys.stdout.write(node_help(factory, executable, params))
+        module = sys.modules.get(getattr(factory, "__module__", ""))
+        sys.stdout.write(node_help(name, executable, params, getattr(module, "__doc__", None) or ""))
         return 0
     try:
         _params.check_params_files(argv)

@@ -1,8 +1,6 @@
 """Parameter declaration with descriptors and start-up validation that names the bad parameter."""
 from __future__ import annotations
 
-import ast
-import inspect
 import math
 import textwrap
 from dataclasses import dataclass
@@ -350,31 +348,6 @@ def _article(name: str) -> str:
 
 def _describe(value) -> str:
     return f"{_article(type_name(value))} ({value!r})"
-
-
-def declared_params(node_class) -> list[Param]:
-    """The parameters ``node_class.__init__`` declares, read from its ``declare(self, EXPR)``
-    calls: each EXPR (e.g. ``shared_params()``, ``plant_param_list() + [Param(...)]``) is
-    evaluated in the node module's globals. For --help, without creating a ROS context."""
-    init = getattr(node_class, "__init__", None)
-    try:
-        source = textwrap.dedent(inspect.getsource(init))
-        module = inspect.getmodule(init)
-    except (OSError, TypeError):
-        return []
-    out, seen = [], set()
-    for call in ast.walk(ast.parse(source)):
-        if (isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id == "declare"
-                and len(call.args) == 2):
-            try:
-                params = eval(compile(ast.Expression(call.args[1]), "<declare>", "eval"), vars(module))
-            except Exception:  # refers to values computed in __init__: not listable statically
-                continue
-            for p in params:
-                if isinstance(p, Param) and p.name not in seen:
-                    seen.add(p.name)
-                    out.append(p)
-    return out
 
 
 def _fmt_number(x) -> str:

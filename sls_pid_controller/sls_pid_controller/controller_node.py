@@ -189,7 +189,8 @@ class PidControllerNode(Node):
 
 
 def main(args=None):
-    raise SystemExit(run_node(PidControllerNode, args))
+    raise SystemExit(run_node(PidControllerNode, args, name="pid_controller",
+                              params=shared_params() + controller_param_list()))
 
 
 if __name__ == "__main__":

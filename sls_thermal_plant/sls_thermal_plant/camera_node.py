@@ -70,7 +70,8 @@ class ThermalCameraNode(Node):
 
 
 def main(args=None):
-    raise SystemExit(run_node(ThermalCameraNode, args))
+    raise SystemExit(run_node(ThermalCameraNode, args, name="thermal_camera",
+                              params=shared_params() + camera_param_list()))
 
 
 if __name__ == "__main__":

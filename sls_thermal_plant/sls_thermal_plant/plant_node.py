@@ -79,21 +79,26 @@ def plant_param_list() -> list[Param]:
     return out
 
 
+def plant_node_param_list() -> list[Param]:
+    """Every parameter of the thermal_plant node (besides the shared ones): the physics, start-up and timeouts."""
+    return plant_param_list() + [
+        Param("wait_for_subscribers", format_topic_counts({FIELD_TOPIC: 1, IMAGE_TOPIC: 1, POWER_TOPIC: 1}),
+              "Start condition, 'topic:count' entries: tick 0 is published once every topic has at "
+              "least that many subscriptions"),
+        Param("start_delay", 0.3, "Wall seconds to wait after the start condition holds (lets DDS "
+              "endpoints match)", 0.0, 60.0),
+        Param("resend_timeout", 1.0, "Lockstep: wall seconds without an answer before tick k is "
+              "published again", 0.01, 3600.0),
+        Param("command_timeout", 1.0, "Real time: wall seconds without a power command before the "
+              "plant applies 0 W", 0.01, 3600.0),
+    ]
+
+
 class ThermalPlantNode(Node):
     def __init__(self, **kwargs):
         super().__init__("thermal_plant", **kwargs)
         shared = declare(self, shared_params())
-        values = declare(self, plant_param_list() + [
-            Param("wait_for_subscribers", format_topic_counts({FIELD_TOPIC: 1, IMAGE_TOPIC: 1, POWER_TOPIC: 1}),
-                  "Start condition, 'topic:count' entries: tick 0 is published once every topic has at "
-                  "least that many subscriptions"),
-            Param("start_delay", 0.3, "Wall seconds to wait after the start condition holds (lets DDS "
-                  "endpoints match)", 0.0, 60.0),
-            Param("resend_timeout", 1.0, "Lockstep: wall seconds without an answer before tick k is "
-                  "published again", 0.01, 3600.0),
-            Param("command_timeout", 1.0, "Real time: wall seconds without a power command before the "
-                  "plant applies 0 W", 0.01, 3600.0),
-        ])
+        values = declare(self, plant_node_param_list())
         try:
             self.dt = control_period(shared["control_rate_hz"])
             self.params_ = PlantParams(**{f.name: values[f.name] for f in fields(PlantParams)})
@@ -226,7 +231,8 @@ class ThermalPlantNode(Node):
 
 
 def main(args=None):
-    raise SystemExit(run_node(ThermalPlantNode, args))
+    raise SystemExit(run_node(ThermalPlantNode, args, name="thermal_plant",
+                              params=shared_params() + plant_node_param_list()))
 
 
 if __name__ == "__main__":

@@ -97,28 +97,33 @@ def default_bag_path() -> str:
     return os.path.join("bags", time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()))
 
 
+def recorder_param_list() -> list[Param]:
+    """The recorder's parameters (besides the shared ones)."""
+    return [
+        Param("bag", "", "Output bag folder (must not exist); empty = bags/<UTC timestamp>"),
+        Param("topics", list(DEFAULT_TOPICS), "Topics to record: names, '*' within a level, '**' any depth"),
+        Param("scenario_file", "", "Scenario YAML whose text is stored in the bag (custom_data); "
+              "empty = the --params-file of the command line, if any"),
+        Param("chunk_size", DEFAULT_CHUNK_SIZE, "Bytes per MCAP chunk before it is written out "
+              "(what a SIGKILL can lose at most)", 1024, 64 * 1024 * 1024),
+        Param("flush_interval", 0.25, "Wall seconds after which a pending chunk is written out anyway",
+              0.01, 3600.0),
+        Param("queue_depth", 1000, "Depth of each subscription's queue (keep last)", 1, 100000),
+        Param("discovery_period", 0.2, "Wall seconds between graph polls for new topics/publishers",
+              0.01, 60.0),
+        Param("compress", True, "zstd chunk compression (MCAP storage compression)"),
+        Param("dedup_window", 20000, "Messages per topic whose sample identity is kept to drop "
+              "re-delivered copies (after a re-subscription)", 1, 10**7),
+    ]
+
+
 class RecorderNode(Node):
     """See the module docstring. ``counts()`` = messages written per topic; ``close()`` finishes the bag."""
 
     def __init__(self, **kwargs):
         super().__init__("recorder", **kwargs)
         shared = declare(self, shared_params())
-        v = declare(self, [
-            Param("bag", "", "Output bag folder (must not exist); empty = bags/<UTC timestamp>"),
-            Param("topics", list(DEFAULT_TOPICS), "Topics to record: names, '*' within a level, '**' any depth"),
-            Param("scenario_file", "", "Scenario YAML whose text is stored in the bag (custom_data); "
-                  "empty = the --params-file of the command line, if any"),
-            Param("chunk_size", DEFAULT_CHUNK_SIZE, "Bytes per MCAP chunk before it is written out "
-                  "(what a SIGKILL can lose at most)", 1024, 64 * 1024 * 1024),
-            Param("flush_interval", 0.25, "Wall seconds after which a pending chunk is written out anyway",
-                  0.01, 3600.0),
-            Param("queue_depth", 1000, "Depth of each subscription's queue (keep last)", 1, 100000),
-            Param("discovery_period", 0.2, "Wall seconds between graph polls for new topics/publishers",
-                  0.01, 60.0),
-            Param("compress", True, "zstd chunk compression (MCAP storage compression)"),
-            Param("dedup_window", 20000, "Messages per topic whose sample identity is kept to drop "
-                  "re-delivered copies (after a re-subscription)", 1, 10**7),
-        ])
+        v = declare(self, recorder_param_list())
         self.lockstep = shared["lockstep"]
         self.queue_depth = v["queue_depth"]
         self.match = topic_matcher(v["topics"])
@@ -339,7 +344,8 @@ def _close(node) -> int | None:
 def main(args=None):
     """Entry point of `ros2 run sls_uq_monitor recorder`."""
     _standalone[0] = True
-    raise SystemExit(run_node(RecorderNode, args, on_exit=_close))
+    raise SystemExit(run_node(RecorderNode, args, on_exit=_close, name="recorder",
+                              params=shared_params() + recorder_param_list()))
 
 
 if __name__ == "__main__":

@@ -360,7 +360,7 @@ def main(args=None):
     # the twin's linear algebra is on 3 x n matrices: BLAS worker threads only add wake-up jitter
     # to the per-tick latency (measured: p99 -0.3 ms on the paper-uniform bench)
     with threadpool_limits(limits=1, user_api="blas"):
-        code = run_node(UqMonitorNode, args)
+        code = run_node(UqMonitorNode, args, name="uq_monitor", params=shared_params() + monitor_param_list())
     raise SystemExit(code)
 
 

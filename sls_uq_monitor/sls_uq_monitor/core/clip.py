@@ -243,6 +243,18 @@ def _form_stats(a, o, n):
     return st
 
 
+def _identity_plus_phantom(c, a, o, n, err, args):
+    """clip(v) propagated as v itself (constant c, coefficients a at offset o, n of them) plus a
+    zero-variance phantom source carrying ``err``, the clip's negligible expected excess."""
+    pid = REGISTRY.add_phantom(err)
+    if pid < o + n:
+        r = a.copy()
+        r[pid - o] = 1.0
+    else:
+        r, o = _append_source(a, o, pid, 1.0)
+    return _new(c, r, o, "clip", args)
+
+
 def _clip(x, lo, hi):
     """np.clip of an uncertain value.
 
@@ -295,13 +307,7 @@ def _clip(x, lo, hi):
             bound = (_edgeworth(th, s_rest, R, k4_rest) if th < _INF else 0.0) + \
                 (_edgeworth(-tl, s_rest, R, k4_rest) if tl > -_INF else 0.0)
         if el + eu <= skip:
-            pid = REGISTRY.add_phantom(el + eu + bound)
-            if pid < o + n:
-                r = a.copy()
-                r[pid - o] = 1.0
-            else:
-                r, o = _append_source(a, o, pid, 1.0)
-            return _new(c, r, o, "clip", args)
+            return _identity_plus_phantom(c, a, o, n, el + eu + bound, args)
         # all mass beyond one bound: the constant bound (|clip(v) - lo| <= (v - lo)+ and
         # |clip(v) - hi| <= (hi - v)+)
         for bnd, t_mirror in ((lo_f, tl), (hi_f, -th)):
@@ -337,13 +343,7 @@ def _clip(x, lo, hi):
         if excess > CLIP_SKIP_REL:
             excess = _uniform_gauss_excess(a, o, n, var, c - lo_f, hi_f - c) / sd
         if excess <= CLIP_SKIP_REL:
-            pid = REGISTRY.add_phantom(excess * sd)
-            if pid < o + n:
-                r = a.copy()
-                r[pid - o] = 1.0
-            else:
-                r, o = _append_source(a, o, pid, 1.0)
-            return _new(c, r, o, "clip", args)
+            return _identity_plus_phantom(c, a, o, n, excess * sd, args)
     from . import exact as _exact
     nodes, w = _exact.quadrature_nodes(x)
     excess_exact = float(((np.maximum(lo_f - nodes, 0.0) + np.maximum(nodes - hi_f, 0.0))) @ w)

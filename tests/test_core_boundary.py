@@ -77,3 +77,22 @@ def test_no_module_outside_core_uses_private_core_names():
     assert any(p.name == "twin.py" for p in files)
     found = [v for p in files for v in violations(p.read_text(), str(p.relative_to(ROOT)))]
     assert found == [], "\n".join(found)
+
+
+#: the value type and its arithmetic (what every evaluator builds on)
+VALUE_MODULES = ("value", "forms", "linearise", "clip", "ufuncs", "arrays")
+EVALUATORS = {"exact", "ttr", "mc", "methods"}
+
+
+def test_the_value_type_imports_no_evaluator():
+    """The value type's modules use the affine form's law (``affine_law``), never an evaluator:
+    not at the top and not inside a function (it did, lazily, before the core was split)."""
+    core = ROOT / "sls_uq_monitor" / "sls_uq_monitor" / "core"
+    bad = []
+    for name in VALUE_MODULES:
+        tree = ast.parse((core / f"{name}.py").read_text(), name)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                mods = {node.module} if node.module else {a.name for a in node.names}
+                bad += [f"{name}.py:{node.lineno}: {m}" for m in mods if m and m.split(".")[0] in EVALUATORS]
+    assert not bad, bad

@@ -287,10 +287,10 @@ def _loop_like_form(seed=3, n_small=400):
 def test_char_function_series_and_bound_against_direct_products():
     """The cf (series for the small terms, explicit sines for the rest) equals the direct product
     of sincs to 1e-10 relative, and the cheap bound is never below |phi|."""
-    from sls_uq_monitor.core import exact
+    from sls_uq_monitor.core import affine_law
     v, cu, cg = _loop_like_form()
-    c, ids, coef = exact.terms(v)
-    cf = exact._CharFunction(c, ids, coef)
+    c, ids, coef = affine_law.terms(v)
+    cf = affine_law._CharFunction(c, ids, coef)
     t = np.linspace(0.0, 400.0, 4001)
     direct = (np.exp(1j * c * t) * np.exp(-0.5 * float(cg @ cg) * t * t)
               * np.prod(np.sinc(np.outer(cu, t) / math.pi), axis=0))   # c U[-1, 1]: sinc(c t)

@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from . import sources as _sources
+from .affine_law import quadrature_nodes
 from .forms import _EMPTY, _append_source, _involves_heavy, _involves_other
 from .linearise import RESIDUAL_ERR_UNIT, _new_residual
 from .sources import REGISTRY
@@ -344,8 +345,7 @@ def _clip(x, lo, hi):
             excess = _uniform_gauss_excess(a, o, n, var, c - lo_f, hi_f - c) / sd
         if excess <= CLIP_SKIP_REL:
             return _identity_plus_phantom(c, a, o, n, excess * sd, args)
-    from . import exact as _exact
-    nodes, w = _exact.quadrature_nodes(x)
+    nodes, w = quadrature_nodes(x)
     excess_exact = float(((np.maximum(lo_f - nodes, 0.0) + np.maximum(nodes - hi_f, 0.0))) @ w)
     if excess_exact <= CLIP_SKIP_REL * sd:
         pid = REGISTRY.add_phantom(excess_exact)

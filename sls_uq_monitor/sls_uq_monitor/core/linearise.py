@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from . import sources as _sources
+from .affine_law import quadrature_nodes
 from .forms import _EMPTY, _append_source
 from .graph import unary_function
 from .sources import REGISTRY
@@ -53,8 +54,7 @@ def _linearise_unary(x, name, param=None):
         with np.errstate(all="ignore"):
             val = float(fn(np.float64(x._c)))
         return _new(val, _EMPTY, 0, op, args)
-    from . import exact as _exact
-    nodes, w = _exact.quadrature_nodes(x)
+    nodes, w = quadrature_nodes(x)
     mu = x._c
     var = x.var()
     with np.errstate(all="ignore"):

@@ -223,7 +223,8 @@ def evaluate_independent(root, N):
 
 
 def evaluate_tracked(uv, N):
-    from .exact import _structure, terms
+    from .affine_law import terms
+    from .exact import _structure
     node, s, t = _structure(uv)
     final = None
     inner = uv

@@ -1,0 +1,325 @@
+"""The exact law of an affine form: cumulants, characteristic function, COS density, quadrature.
+
+Used by the ``exact`` evaluator (``core.exact``) and by the linearisation of nonlinear steps
+(``linearise``, ``clip``), which need E[g(v)] over the exact distribution of v.
+
+For ``v = c + sum_j a_j Z_j`` with independent standardised sources, the cumulants are exact
+(``kappa_r = sum_j a_j^r kappa_r(Z_j)``, ``kappa_1 = c``) and the characteristic function is
+``phi_v(t) = exp(i c t) prod_j phi_j(a_j t)``. Gaussian terms (sources and linearisation
+residuals) are merged into one variance; uniform terms use ``sinc`` (with a cumulant series for
+the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; others their own cf.
+Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
+
+The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)
+on ``[a, b] = kappa_1 -+ L sqrt(kappa_2 + sqrt|kappa_4|)`` (``L`` = 10, 12 for tolerances below
+1e-9), intersected with the exact support when all sources are bounded. Forms of Gaussian and
+uniform terms only are sub-Gaussian with variance proxy = variance (a uniform is strictly
+sub-Gaussian: sinh(x)/x <= exp(x^2/6)), so the half-width is instead ``sum R_top + L s_rest``
+(the largest uniform half-widths taken whole, the rest by its std; mass outside
+``<= 2 exp(-L^2/2)``), the smallest over 0..3 top terms: a loop's error, one dominant uniform
+term plus a narrow rest, gets an interval ~4x narrower than its support and as many fewer terms.
+The number of terms ``K`` doubles from 64 until the estimated W1 truncation error is below
+``tolerance * std``: the Parseval bound on the cdf error ``(b - a) sqrt(sum_{k >= K} 2 |phi(t_k)|^2
+/ (k pi)^2)`` with the omitted terms either estimated by the last half of the computed ones or
+bounded by ``_CharFunction.bound`` (non-increasing), whichever is smaller; at most ``2**16``
+terms. Single-source and all-Gaussian forms are returned in closed form instead.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.special import zeta as _zeta
+
+from .cos import CosDist
+from .result import AffineSourceDist, NormalDist, PointMass
+from .sources import REGISTRY
+
+SQRT3 = math.sqrt(3.0)
+K_MIN = 64
+K_MAX = 2 ** 16
+K_START_MAX = 2 ** 12   # largest K chosen up front from the cf bound
+# kind code -> is Gaussian / is sub-Gaussian with variance proxy = variance (norm, uniform, residual);
+# table lookups: np.isin costs ~30 us per call
+_IS_GAUSS = np.zeros(16, dtype=bool)
+_IS_GAUSS[[0, 8]] = True
+_IS_SUBGAUSS = _IS_GAUSS.copy()
+_IS_SUBGAUSS[1] = True
+_Z = np.linspace(-9.0, 9.0, 2049)
+_ZW = np.exp(-0.5 * _Z * _Z)
+_ZW /= _ZW.sum()
+
+
+def terms(uv):
+    """(c, ids, coefs) of the non-zero, non-phantom terms of an uncertain value's form."""
+    a = uv._a
+    if a.shape[0] == 0:
+        return uv._c, np.zeros(0, dtype=np.int64), np.zeros(0)
+    nz = np.flatnonzero(a)
+    ids = uv._o + nz
+    coef = a[nz]
+    keep = REGISTRY.var[ids] > 0
+    return uv._c, ids[keep], coef[keep]
+
+
+def cumulants_of(c, ids, coef):
+    a2 = coef * coef
+    k2 = float(a2.sum())
+    k3 = float((a2 * coef) @ REGISTRY.k3[ids])
+    k4 = float((a2 * a2) @ REGISTRY.k4[ids])
+    return (c, k2, k3, k4)
+
+
+def approximation_error(uv):
+    """sum |a_j| err_j over the approximation (residual/phantom) sources of the form."""
+    return uv.error_estimate()
+
+
+#: log sinc x = -sum_n c_n x^(2n),  c_n = zeta(2n) / (n pi^(2n))  (from sin x = x prod(1 - x^2/(k pi)^2)).
+#: 16 terms for x <= 1.5: truncation <= 1e-12 per term (c_17 1.5^34 / (1 - (1.5/pi)^2)).
+_SERIES_X = 1.5
+_SINC_SWITCH = 2.1298834838961294   # exp(-x^2/6) = 1/x
+_SERIES_C = np.array([_zeta(2 * n) / (n * math.pi ** (2 * n)) for n in range(1, 17)])
+
+
+def _log_sinc_sum(w, t):
+    """sum_j log sinc(w_j t) for terms with w_j t <= _SERIES_X (w > 0), by the series on power
+    sums of the w_j scaled by their maximum; as many series terms as the largest w_j t needs
+    ((x/pi)^(2n) <= 1e-15, all 16 from x ~ 1.4 on: truncation <= 1e-12 per term). (w_max t)^2
+    stays below ~1e10 (t <= K_MAX pi / width and the COS interval is wider than the largest
+    uniform term): y^n cannot overflow."""
+    wmax = float(w.max())
+    r = wmax * float(np.max(np.abs(t))) / math.pi
+    n_terms = _SERIES_C.size
+    if r < 0.45:
+        n_terms = max(1, min(n_terms, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
+    r2 = (w / wmax) ** 2
+    p = np.cumprod(np.broadcast_to(r2, (n_terms, r2.size)), axis=0).sum(axis=1)
+    y = (wmax * t) ** 2
+    acc = np.zeros(t.shape)
+    for cn, pn in zip(_SERIES_C[n_terms - 1::-1].tolist(), p[::-1].tolist()):   # Horner in y
+        acc = (acc + cn * pn) * y
+    return -acc
+
+
+def _sinc_product(w, t):
+    """prod_j sin(w_j t) / (w_j t) over a 1-D t (np.sinc's pi scaling and zero guard, ~2x slower,
+    are not needed: only t = 0 can make w_j t vanish, and there the product is 1)."""
+    prod = np.ones(t.shape)
+    nz = t != 0.0
+    tz = t[nz]
+    if tz.size == 0:
+        return prod
+    acc = np.ones(tz.shape)
+    step = max(1, 2 ** 20 // tz.size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for s in range(0, w.size, step):
+            y = np.multiply.outer(w[s:s + step], tz)
+            acc *= np.prod(np.sin(y) / y, axis=0)
+    prod[nz] = acc
+    return prod
+
+
+class _CharFunction:
+    """phi_v(t) of the form c + sum coef_j Z_{ids_j}, set up once per form.
+
+    Gaussian terms (sources and residuals) give one variance; uniform terms sinc(sqrt3 a_j t),
+    by the series on power sums for the terms with sqrt3 |a_j| t <= 1.5 at the chunk's largest
+    t and explicitly for the rest; Laplace terms 1/(1 + a^2 t^2 / 2); others their own cf.
+    ``bound(t)`` is a cheap upper bound on |phi(t)|, non-increasing in t: |sinc x| <= exp(-x^2/6)
+    for x <= pi (all terms of log sinc are negative) and <= 1/x, the smaller of the two switching
+    at x = 2.1299; Laplace and other terms bounded by 1."""
+
+    def __init__(self, c, ids, coef, kinds=None):
+        if kinds is None:
+            kinds = REGISTRY.kind[ids]
+        self.c = c
+        g = _IS_GAUSS[kinds]
+        self.s2 = float(coef[g] @ coef[g]) if g.any() else 0.0
+        u = kinds == 1
+        self.w = np.sort(np.abs(coef[u]) * SQRT3)      # uniform half-widths, ascending
+        self.w2cum = np.concatenate(([0.0], np.cumsum(self.w ** 2)))
+        self.logw_tail = np.concatenate((np.cumsum(np.log(self.w)[::-1])[::-1], [0.0]))
+        lp = kinds == 2
+        self.laplace = coef[lp]
+        other = ~(g | u | lp)
+        self.other = [(REGISTRY.sources[int(sid)], a) for sid, a in zip(ids[other], coef[other])]
+
+    def __call__(self, t):
+        t = np.asarray(t, dtype=float)
+        logmag = -0.5 * self.s2 * t * t
+        extra = None
+        w = self.w
+        if w.size and t.size:
+            tmax = float(np.max(np.abs(t)))
+            n_small = int(np.searchsorted(w, _SERIES_X / tmax, side="right")) if tmax > 0 else w.size
+            if n_small:
+                logmag = logmag + _log_sinc_sum(w[:n_small], t)
+            if n_small < w.size:
+                extra = _sinc_product(w[n_small:], t)
+        cl = self.laplace
+        if cl.size:
+            step = max(1, 2 ** 21 // max(1, t.size))
+            for s in range(0, cl.size, step):
+                logmag = logmag - np.log1p(0.5 * np.multiply.outer(cl[s:s + step], t) ** 2).sum(axis=0)
+        out = np.exp(logmag + 1j * self.c * t)
+        if extra is not None:
+            out *= extra
+        for src, a in self.other:
+            out *= src.cf(a * t)
+        return out
+
+    def bound(self, t):
+        """Upper bound on |phi(t)| for t > 0 (1-D), non-increasing in t."""
+        t = np.asarray(t, dtype=float)
+        log_b = -0.5 * self.s2 * t * t
+        w = self.w
+        if w.size:
+            j = np.searchsorted(w, _SINC_SWITCH / t, side="right")   # terms with w t <= switch
+            log_b = log_b - t * t / 6.0 * self.w2cum[j] - (self.logw_tail[j] + (w.size - j) * np.log(t))
+        return np.exp(log_b)
+
+
+def char_function(c, ids, coef, t):
+    """phi_v(t) for the form c + sum coef_j Z_{ids_j} (vectorised over a 1-D array t)."""
+    return _CharFunction(c, ids, coef)(t)
+
+
+def _subgaussian_half_width(w, k2, L):
+    """min over m = 0..3 of (sum of the m largest uniform half-widths) + L * std(rest);
+    ``w``: the uniform half-widths sqrt3 |a_j|, ascending."""
+    best = L * math.sqrt(k2)
+    whole, rest = 0.0, k2
+    for r in w[:-4:-1].tolist():
+        whole += r
+        rest = max(rest - r * r / 3.0, 0.0)
+        best = min(best, whole + L * math.sqrt(rest))
+    return best
+
+
+def _support(c, ids, coef):
+    lo = REGISTRY.slo[ids]
+    hi = REGISTRY.shi[ids]
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        return -math.inf, math.inf
+    p = coef > 0
+    low = c + float(np.sum(np.where(p, coef * lo, coef * hi)))
+    high = c + float(np.sum(np.where(p, coef * hi, coef * lo)))
+    return low, high
+
+
+def affine_distribution(uv, tolerance=1e-6):
+    """Exact distribution of the affine form of an uncertain value (no final nonlinearity)."""
+    c, ids, coef = terms(uv)
+    return _affine_dist(c, ids, coef, tolerance)
+
+
+def _affine_dist(c, ids, coef, tolerance):
+    if ids.size == 0:
+        d = PointMass(c)
+        d.details["cos_terms"] = 0
+        d.numeric_error = 0.0
+        return d
+    cum = cumulants_of(c, ids, coef)
+    kinds = REGISTRY.kind[ids]
+    if ids.size == 1:
+        src = REGISTRY.sources[int(ids[0])]
+        d = AffineSourceDist(src, c, float(coef[0]), cum)
+        d.numeric_error = 0.0
+        d.details["cos_terms"] = 0
+        return d
+    if _IS_GAUSS[kinds].all():
+        d = NormalDist(c, math.sqrt(cum[1]))
+        d.numeric_error = 0.0
+        d.details["cos_terms"] = 0
+        return d
+    return _cos(c, ids, coef, cum, tolerance)
+
+
+def _cos(c, ids, coef, cum, tolerance):
+    k1, k2, k3, k4 = cum
+    sd = math.sqrt(k2)
+    L = 10.0 if tolerance >= 1e-9 else 12.0
+    half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
+    kinds = REGISTRY.kind[ids]
+    cf = _CharFunction(c, ids, coef, kinds)
+    if _IS_SUBGAUSS[kinds].all():
+        half = min(half, _subgaussian_half_width(cf.w, k2, L))
+    a, b = k1 - half, k1 + half
+    if not _IS_GAUSS[kinds].any():      # (any Gaussian term: unbounded support)
+        slo, shi = _support(c, ids, coef)
+        a, b = max(a, slo), min(b, shi)
+    width = b - a
+    target = tolerance * sd
+    # terms whose |phi| bound is below `skip` are set to 0 without computing them: even all
+    # K_MAX of them would move the cdf by < 1e-5 of the target (Parseval, as the estimate below)
+    skip = 1e-5 * target / width
+
+    def chunk(k0, k1):
+        t = np.arange(k0, k1, dtype=float) * math.pi / width
+        phi = np.zeros(t.shape, dtype=complex)
+        mag = np.ones(t.shape)
+        pos = t > 0
+        mag[pos] = cf.bound(t[pos])
+        need = mag > skip
+        if need.any():
+            phi[need] = cf(t[need])
+            mag[need] = np.abs(phi[need])
+        return phi, mag
+
+    tails = {}
+
+    def tail(K):
+        # the omitted terms k >= K are below the bound at t_K (non-increasing), so their Parseval
+        # sum is <= 2 B(t_K)^2 sum_{k >= K} 1/(k pi)^2 <= 2 B(t_K)^2 / (pi^2 (K - 1))
+        if K not in tails:
+            tails[K] = width * float(cf.bound(K * math.pi / width)) * math.sqrt(2.0 / (math.pi ** 2 * (K - 1)))
+        return tails[K]
+
+    # start where the bound already meets the target (one pass), else double from K_MIN
+    K = K_MIN
+    while K < K_START_MAX and tail(K) > target:
+        K *= 2
+    if tail(K) > target:
+        K = K_MIN
+    phi, mag = chunk(0, K)
+    err = math.inf
+    while True:
+        kk = np.arange(K // 2, K, dtype=float)
+        err = width * math.sqrt(float(np.sum(2.0 * mag[K // 2:] ** 2 / (kk * math.pi) ** 2)))
+        err = min(err, tail(K))
+        if err <= target or K >= K_MAX:
+            break
+        p2, m2 = chunk(K, 2 * K)
+        phi = np.concatenate((phi, p2))
+        mag = np.concatenate((mag, m2))
+        K *= 2
+    # trim negligible trailing terms (cheaper tables)
+    mag = np.abs(phi)
+    tiny = 1e-16 * mag[0]
+    last = int(np.flatnonzero(mag > tiny)[-1]) + 1 if np.any(mag > tiny) else 1
+    Kt = max(16, last)
+    phi = phi[:Kt]
+    t = np.arange(Kt, dtype=float) * math.pi / width
+    Fk = (2.0 / width) * np.real(phi * np.exp(-1j * t * a))
+    Fk[0] = 2.0 / width     # exactly (phi(0) = 1); CosDist halves the k = 0 term
+    d = CosDist(a, b, Fk, cum)
+    d.numeric_error = float(err)
+    d.details["cos_terms"] = int(K)
+    d.details["cos_interval"] = (float(a), float(b))
+    return d
+
+
+def quadrature_nodes(uv):
+    """Nodes and weights for E[g(v)] over the exact distribution of v's affine form."""
+    c, ids, coef = terms(uv)
+    if ids.size == 0:
+        return np.array([c]), np.array([1.0])
+    kinds = REGISTRY.kind[ids]
+    if ids.size == 1:
+        x, w = REGISTRY.sources[int(ids[0])].nodes()
+        return c + coef[0] * x, w
+    if _IS_GAUSS[kinds].all():
+        return c + math.sqrt(float(coef @ coef)) * _Z, _ZW
+    d = _affine_dist(c, ids, coef, 1e-7)
+    return d._quad()

@@ -94,3 +94,31 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
             if topic == "/sls/uq/status":  # the compute latency is the only wall-clock field
                 del a["latency_ms"], b["latency_ms"]
             assert a == b, (topic, k)
+
+
+def test_lockstep_plays_in_sim_time_order():
+    """A recorder that matched the camera late logs its frame history after newer clocks and
+    frames: lockstep replay sends the frames by sim time (tick k after tick k-1), /clock with them."""
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import Image
+
+    from sls_uq_monitor.bag import RawMessage, typestore
+    from sls_uq_monitor.replay import _in_sim_time_order, _sim_time_ns
+
+    def clock(k):
+        m = Clock()
+        m.clock.sec, m.clock.nanosec = divmod(k * 250_000_000, 10**9)
+        return RawMessage("/clock", "rosgraph_msgs/msg/Clock", 0, serialize_message(m))
+
+    def frame(k):
+        m = Image()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * 250_000_000, 10**9)
+        return RawMessage("/sls/camera/image", "sensor_msgs/msg/Image", 0, serialize_message(m))
+
+    logged = [clock(0), clock(1), frame(1), clock(2), frame(0), frame(2), frame(2)]   # frame 0 late, 2 re-sent
+    store = typestore()
+    played = [(m.topic, _sim_time_ns(m.data, m.msgtype, store) // 250_000_000)
+              for m in _in_sim_time_order(logged, store)]
+    c, f = "/clock", "/sls/camera/image"
+    assert played == [(c, 0), (f, 0), (c, 1), (f, 1), (c, 2), (f, 2), (f, 2)]

@@ -58,7 +58,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="start again from the beginning at the end")
     parser.add_argument("--lockstep", action="store_true",
                         help="after each --trigger message wait for the live --answer with the same header "
-                        "stamp (ignores --rate); the recorded --answer messages are not played")
+                        "stamp (ignores --rate); messages are played in sim-time order (header stamp, /clock "
+                        "time), not in logged order; the recorded --answer messages are not played")
     parser.add_argument("--trigger", default=DEFAULT_TRIGGER, help=f"lockstep trigger topic (default {DEFAULT_TRIGGER})")
     parser.add_argument("--answer", default=DEFAULT_ANSWER, help=f"lockstep answer topic (default {DEFAULT_ANSWER})")
     parser.add_argument("--answer-timeout", type=float, default=1.0, metavar="S",
@@ -102,6 +103,28 @@ def _stamp_ns(data: bytes, msgtype: str, store) -> int | None:
     if header is None:
         return None
     return stamp_to_ns(header.stamp)
+
+
+def _sim_time_ns(data: bytes, msgtype: str, store) -> int | None:
+    """The sim time a message belongs to: its header stamp, or a /clock message's time."""
+    if msgtype == "rosgraph_msgs/msg/Clock":
+        from .bag import deserialize
+        return stamp_to_ns(deserialize(data, msgtype, store).clock)
+    return _stamp_ns(data, msgtype, store)
+
+
+def _in_sim_time_order(messages, store) -> list:
+    """The messages ordered by sim time (stable: same-time messages keep their logged order; one
+    without a stamp stays behind the message logged before it). A recorder whose subscription
+    matched a transient-local publisher late logs that publisher's history after newer messages
+    of other topics; lockstep replay must still send tick k's frame after tick k-1's."""
+    keyed, last = [], -1
+    for m in messages:
+        t = _sim_time_ns(m.data, m.msgtype, store)
+        last = last if t is None else t
+        keyed.append((last, m))
+    keyed.sort(key=lambda km: km[0])
+    return [m for _, m in keyed]
 
 
 def _qos_for(profiles: list):
@@ -198,7 +221,10 @@ def play(options: argparse.Namespace, *, executor=None, node=None, log=print) ->
         while True:
             first = None
             wall0 = time.monotonic()
-            for m in iter_raw(bag, list(pubs), recover=options.recover or None):
+            messages = iter_raw(bag, list(pubs), recover=options.recover or None)
+            if options.lockstep:
+                messages = _in_sim_time_order(messages, store)
+            for m in messages:
                 if first is None:
                     first = m.log_time_ns
                 rel = (m.log_time_ns - first) * 1e-9 - options.start_offset

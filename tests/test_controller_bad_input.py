@@ -97,9 +97,13 @@ def test_bad_frames_command_safe_power_and_never_reach_the_integrator(ros_contex
         h.pub.publish(frame(3))
         spin_until(h.ex, lambda: False, 0.3)
         assert len(h.power) == n
-        # absurd temperatures: the command stays within the clamp
-        assert h.send(frame(6, value=-1e30)) == 2.3
-        assert h.send(frame(7, value=1e30)) == 0.0
+        # temperatures outside the MLX90640's range [-40, 300] degC are no measurement: safe power, integrator
+        # untouched (finite but absurd values used to reach the PID and could overflow its integral to NaN)
+        integral = h.ctl.state.integral
+        assert h.send(frame(6, value=-1e30)) == 0.5
+        assert h.send(frame(7, value=1e30)) == 0.5
+        assert h.send(frame(8, value=301.0)) == 0.5
+        assert h.ctl.state.integral == integral and "outside the MLX90640's range" in h.ctl.last_problem
     finally:
         h.close()
 

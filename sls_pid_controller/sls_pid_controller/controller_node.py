@@ -21,6 +21,7 @@ frame watchdog stays silent. A gap before that still warns and commands ``safe_p
 """
 from __future__ import annotations
 
+import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -94,7 +95,12 @@ class PidControllerNode(Node):
                                f"setpoint={self.cfg.setpoint} degC, clamp [{self.cfg.p_min}, {self.cfg.p_max}] W")
 
     def _publish_power(self, stamp_ns: int, power: float):
-        power = min(max(float(power), self.cfg.p_min), self.cfg.p_max)  # never outside the clamp
+        power = float(power)
+        if not math.isfinite(power):   # min/max pass NaN through: never command it
+            self.get_logger().error(f"non-finite power command {power}: commanding safe power {self.safe_power} W",
+                                    throttle_duration_sec=1.0)
+            power = self.safe_power
+        power = min(max(power, self.cfg.p_min), self.cfg.p_max)  # never outside the clamp
         msg = JointState()
         ns_to_stamp(stamp_ns, msg.header.stamp)
         msg.header.frame_id = "laser"

@@ -19,10 +19,21 @@ def default_roi() -> np.ndarray:
     return specimen_roi_mask()
 
 
+#: The MLX90640's object-temperature range (degC, data sheet): a pixel outside it is no measurement
+#: (and a huge finite value would overflow the PID's integral).
+SENSOR_RANGE_C = (-40.0, 300.0)
+
+
 def frame_temperature(pixels: np.ndarray, roi: np.ndarray) -> float:
-    """Mean of the ROI pixels (degC); FrameError if any of them is NaN or infinite."""
+    """Mean of the ROI pixels (degC); FrameError if any of them is NaN, infinite or outside the
+    sensor's range."""
     values = pixels[roi]
     bad = ~np.isfinite(values)
     if bad.any():
         raise FrameError(f"{int(bad.sum())} of {values.size} ROI pixels are NaN or infinite")
+    lo, hi = SENSOR_RANGE_C
+    out = (values < lo) | (values > hi)
+    if out.any():
+        raise FrameError(f"{int(out.sum())} of {values.size} ROI pixels lie outside the MLX90640's range "
+                         f"[{lo:g}, {hi:g}] degC")
     return float(values.mean())

@@ -44,9 +44,14 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
     run = bags.open_run(bag)
     params.write_text(run.bag.scenario_yaml)
     args = ["--ros-args", "--params-file", str(params)]
+    # The probe sees the monitor's subscriptions, not whether the controller (another process) has
+    # matched them: under load that took longer than the monitor's 2 s status_timeout once in CI, and
+    # tick 0's status went out without the controller's messages. The controller's topics are transient
+    # local, so a monitor that waits longer gets them: it waits up to 60 s here.
     nodes = [ros2_run("sls_pid_controller", "pid_controller", *args, stdout=subprocess.DEVNULL,
                       stderr=subprocess.DEVNULL),
-             ros2_run("sls_uq_monitor", "uq_monitor", *args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+             ros2_run("sls_uq_monitor", "uq_monitor", *args, "-p", "status_timeout:=60.0",
+                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     probe = Node("replay_probe")
     live = {"power": {}, "/sls/uq/error": {}, "/sls/uq/power": {}, "/sls/uq/status": {}}
     probe.create_subscription(JointState, "/sls/laser/power",
@@ -71,7 +76,7 @@ def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, 
         opts = replay.parse_args([str(bag), "--lockstep", "--topics", "/clock", "/sls/camera/image", "--quiet",
                                   "--wait-for", "/sls/camera/image:2", "--delay", "0.5"])
         replay.play(opts, executor=ex)
-        assert spin_until(ex, lambda: len(live["/sls/uq/status"]) >= TICKS, 60)
+        assert spin_until(ex, lambda: len(live["/sls/uq/status"]) >= TICKS, 120)
     finally:
         for proc in nodes:
             with contextlib.suppress(ProcessLookupError):

@@ -41,7 +41,7 @@ def test_identified_model_follows_the_grid_power_within_a_tenth_of_its_std():
     every tick (the physics-derived model: 1 std off at steady state)."""
     sc = load_scenario("paper-gaussian")
     grid = _grid_nominal_power(sc)
-    identified = sc.identified_control_model()
+    identified = sc.control_model()
     x, state, model_power = identified.x0, PidState(), []
     for _ in range(sc.iterations):
         p, _, state = pid_step(sc.pid, state, identified.output(x))
@@ -69,7 +69,7 @@ def test_shipped_model_is_what_identification_gives(fresh):
 def test_other_plant_parameters_need_their_own_model(tmp_path, monkeypatch):
     sc = load_scenario("paper-gaussian").with_overrides(thermal_plant={"absorptivity": 0.45})
     with pytest.raises(ident.StaleModelError, match="sls-uq model identify"):
-        sc.identified_control_model()
+        sc.control_model()
     monkeypatch.setenv("SLS_UQ_MODEL_PATH", str(tmp_path))
     out = io.StringIO()
     yaml = tmp_path / "other.yaml"
@@ -77,9 +77,9 @@ def test_other_plant_parameters_need_their_own_model(tmp_path, monkeypatch):
     with contextlib.redirect_stdout(out):
         assert cli.main(["model", "identify", "--config", str(yaml), "--out", str(tmp_path), "--json"]) == 0
     exported = json.loads(out.getvalue())
-    model = sc.identified_control_model()
+    model = sc.control_model()
     assert exported["origin"] == model.origin == f"identified {ident.fingerprint(sc.plant)}"
-    base = load_scenario("paper-gaussian").identified_control_model()
+    base = load_scenario("paper-gaussian").control_model()
     # the plant is linear in the power: the gain scales with the absorptivity, the time constant stays
     # (up to the fit's weighting of the unscaled initial transient)
     assert model.gain == pytest.approx(base.gain * 0.45 / 0.49, rel=2e-3)
@@ -95,7 +95,7 @@ def test_fingerprint_ignores_int_vs_float_and_follows_every_parameter():
 
 def test_model_rates_are_the_zero_order_hold_of_one_continuous_model():
     sc = load_scenario("paper-gaussian")
-    fast = sc.with_overrides(control_rate_hz=64.0).identified_control_model()
-    slow = sc.identified_control_model()
+    fast = sc.with_overrides(control_rate_hz=64.0).control_model()
+    slow = sc.control_model()
     assert fast.a ** 16 == pytest.approx(slow.a, rel=1e-12)
     assert fast.b / (1 - fast.a) == pytest.approx(slow.b / (1 - slow.a), rel=1e-12)

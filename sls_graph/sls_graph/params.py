@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.parameter import Parameter
 from rclpy.exceptions import (
     InvalidParameterTypeException,
     InvalidParameterValueException,
@@ -51,8 +52,13 @@ def declare(node, params: Sequence[Param]) -> dict:
             elif isinstance(p.default, float):
                 desc.floating_point_range = [FloatingPointRange(from_value=float(p.low), to_value=float(p.high),
                                                                 step=0.0)]
+        # an empty tuple default declares a double array that is empty unless given: rclpy would type a
+        # plain [] as a byte array and then refuse a double array from the params file
+        empty_doubles = isinstance(p.default, tuple) and not p.default
         try:
-            values[p.name] = node.declare_parameter(p.name, p.default, desc).value
+            value = node.declare_parameter(p.name, Parameter.Type.DOUBLE_ARRAY if empty_doubles else p.default,
+                                           desc).value
+            values[p.name] = [] if empty_doubles and value is None else value
         except InvalidParameterValueException as exc:
             allowed = f"[{p.low}, {p.high}]" if p.low is not None else p.additional_constraints
             raise StartupError(f"{who}: parameter '{p.name}' has an invalid value ({_reason(exc)}); allowed: {allowed}"
@@ -270,6 +276,8 @@ def type_name(value) -> str:
         return "string"
     if isinstance(value, (bytes, bytearray)):
         return "byte array"
+    if isinstance(value, tuple) and not value:
+        return "double array"   # a Param default: an empty double array (see declare)
     if isinstance(value, (list, tuple)):
         kinds = {type_name(v) for v in value}
         if any(isinstance(v, (list, tuple)) for v in value):
@@ -384,7 +392,8 @@ def format_params_help(executable: str, node_name: str, params: Sequence[Param],
             rng = f"  [{_fmt_number(p.low)}, {_fmt_number(p.high)}]"
         if p.additional_constraints:
             rng += f"  ({p.additional_constraints})"
-        default = _fmt_number(p.default) if isinstance(p.default, float) else repr(p.default)
+        default = _fmt_number(p.default) if isinstance(p.default, float) else repr(list(p.default)) \
+            if isinstance(p.default, tuple) else repr(p.default)
         ro = "" if p.read_only else "  (changeable at run time)"
         lines.append(f"  {p.name}  {type_name(p.default)}  default {default}{rng}{ro}")
         lines += textwrap.wrap(p.description, 92, initial_indent="      ", subsequent_indent="      ")

@@ -90,6 +90,29 @@ def frame_error_distribution(name: str, parameters=()):
     return frozen
 
 
+def parse_noise_spec(spec: str) -> tuple[str, tuple[float, ...]]:
+    """``name[:p1,p2,...]`` -> (name, parameters), the command-line form of the camera's ``noise`` /
+    ``noise_parameters`` (same parameter convention), e.g. ``gaussian:0.75``, ``uniform:1.5``,
+    ``norm:0.5,0.5`` (loc 0.5, scale 0.5), ``laplace:0,0.35``; a bare name keeps its defaults.
+    The spec is checked by building its distribution: ValueError naming the problem."""
+    name, _, rest = str(spec).strip().partition(":")
+    name = name.strip()
+    if not name:
+        raise ValueError(f"noise spec {spec!r}: expected name[:p1,p2,...], e.g. gaussian:0.5 or laplace:0,0.35")
+    try:
+        params = tuple(float(v) for v in rest.split(",")) if rest.strip() else ()
+    except ValueError:
+        raise ValueError(f"noise spec {spec!r}: parameters must be numbers separated by commas") from None
+    frame_error_distribution(name, params)
+    return name, params
+
+
+def format_noise_spec(name: str, parameters=()) -> str:
+    """The inverse of :func:`parse_noise_spec`."""
+    params = ",".join(f"{float(v):g}" for v in parameters)
+    return f"{name}:{params}" if params else name
+
+
 def quantization_w1_bound(quantization: float, roi_pixels: int) -> float:
     """W1 bound (degC) of replacing the ROI mean of ``roi_pixels`` iid U(-q/2, q/2) rounding errors
     by the normal law of the same variance (module docstring, term 3)."""

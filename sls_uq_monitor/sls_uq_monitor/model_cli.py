@@ -33,7 +33,7 @@ def main(args) -> int:
                       f"{identified.gain:.5f} degC/W, time constant {identified.time_constant:.4f} s; "
                       f"validation RMS by order {[round(v['validation_rms'], 6) for v in identified.orders.values()]} "
                       f"degC; stored in {path}")
-        shown = scenario.identified_control_model() if args.action == "identify" else scenario.control_model()
+        shown = scenario.control_model()
         model = shown.as_dict()
     except (ValueError, FileNotFoundError) as exc:
         print(f"sls-uq model: {exc}")

@@ -90,18 +90,10 @@ class Scenario:
         return noise.roi_error_terms(roi_pixel_count())
 
     def control_model(self) -> ControlModel:
-        """The reduced model derived from the plant's physics (``ControlModel.from_plant``).
-
-        Not yet the one identified from the grid simulator (``identified_control_model``), which
-        matches the grid's power: with it the upper clamp carries ~0.5 % of the mass at steady state
-        under the paper's uniform noise, and the exact method's clamp linearisation then drifts
-        (error mean 6e-3 degC off 4e5-sample Monte Carlo at tick 199) -- to be fixed in the core
-        before the switch."""
-        return ControlModel.from_plant(self.plant, self.dt)
-
-    def identified_control_model(self) -> ControlModel:
-        """The reduced model identified from the grid simulator for this scenario's plant
-        (``model_identification``); StaleModelError (a ValueError) if none was identified."""
+        """The reduced model the loop analysis and the monitor's twin run: the one identified from
+        the grid simulator for this scenario's plant (``model_identification``; its closed-loop
+        power matches the grid's). StaleModelError (a ValueError naming the command that
+        regenerates it) when the plant parameters differ from those it was identified for."""
         return ControlModel.from_identified(load_identified(self.plant), self.plant, self.dt)
 
     def node_params(self, node: str) -> dict:

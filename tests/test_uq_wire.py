@@ -43,18 +43,24 @@ def test_status_round_trip_keeps_every_field():
     row = {k: float(i) * 1.5 for i, k in enumerate(W.STATUS_FIELDS)}
     row["flags"] = W.BAD_FRAME | W.MISSED_FRAMES
     label, data = W.encode_status(row)
-    assert label == W.STATUS_LABEL and len(data) == len(W.STATUS_FIELDS) == 30
+    assert label == W.STATUS_LABEL and len(data) == len(W.STATUS_FIELDS) == 33
     rec = W.decode(message(label, data))
     assert list(rec) == list(W.STATUS_FIELDS) and rec == row
     assert W.flag_names(rec["flags"]) == ["BAD_FRAME", "MISSED_FRAMES"]
 
 
+def test_status_v1_of_older_bags_still_decodes():
+    names = W.STATUS_FIELDS[:30]   # before the innovation fields
+    rec = W.decode(message("sls_uq_status_v1:" + ",".join(names), [float(i) for i in range(30)]))
+    assert list(rec) == list(names) and rec["tracked_sources"] == 29.0
+
+
 def test_flag_bits_are_distinct_powers_of_two_with_names():
     bits = list(W.FLAG_NAMES)
-    assert bits == [1 << i for i in range(13)]
+    assert bits == [1 << i for i in range(14)]
     assert all(getattr(W, name) == bit for bit, name in W.FLAG_NAMES.items())
     assert W.flag_names(0) == [] and W.flag_names(sum(bits)) == list(W.FLAG_NAMES.values())
-    assert W.flag_names(8192.0) == []   # unknown bits are not named
+    assert W.flag_names(16384.0) == []   # unknown bits are not named
 
 
 def test_decode_many_joins_ticks_and_counts_what_it_skips():

@@ -28,7 +28,7 @@ idx   name                   meaning
                              19: p = 0.05, 0.10, ..., 0.95); the label names each, e.g. ``q0.05``
 ====  =====================  ===========================================================
 
-``/sls/uq/status`` (layout ``sls_uq_status_v1``), label ``"sls_uq_status_v1:" + names``:
+``/sls/uq/status`` (layout ``sls_uq_status_v2``), label ``"sls_uq_status_v2:" + names``:
 
  0 tick, 1 stamp_sec, 2 stamp_nanosec, 3 flags (bit mask below), 4 missed_ticks (ticks advanced
  without a frame just before this one), 5 error_mean, 6 error_std, 7 error_skewness,
@@ -40,7 +40,11 @@ idx   name                   meaning
  22 live_power_cdf (-1 if not available), 23 p_error_exceeds (P(|E| > error_limit)),
  24 latency_ms (wall time from the frame's arrival to the distributions being published),
  25 truncation_bound_error, 26 truncation_bound_power, 27 error_estimate_error,
- 28 error_estimate_power, 29 tracked_sources (sources in the twin's state: bounded).
+ 28 error_estimate_power, 29 tracked_sources (sources in the twin's state: bounded),
+ 30 innovation (the controller's measured temperature minus the model's prediction from the
+ commanded powers, degC; 0 if not available, ``sls_uq_monitor.noise_check``), 31 innovation_pit
+ (its value of the assumed noise cdf; -1 if not available), 32 noise_check (the noise check's
+ score: >= 1 the assumed noise is rejected). Layout v1 (older bags) has fields 0..29.
 
 Flags: 1 BAD_FRAME, 2 DUPLICATE_FRAME, 4 OUT_OF_ORDER_FRAME, 8 MISSED_FRAMES, 16 NO_MEASUREMENT,
 32 BAD_MEASUREMENT (non-finite), 64 NO_POWER, 128 BAD_POWER (missing/non-finite effort[0]),
@@ -52,13 +56,15 @@ message with an implausible stamp arrived and was rejected: negative, off the ti
 monitor's sim time by more than one control period, or -- without a sim clock -- more than
 ``sls_graph.stamps.MAX_STAMP_JUMP_TICKS`` periods past the latest frame; also set, with
 MISSED_FRAMES, on a frame after a clock-confirmed gap longer than that bound, for which the twin
-was advanced only that many ticks; see ``sls_graph.stamps.stamp_problem``).
+was advanced only that many ticks; see ``sls_graph.stamps.stamp_problem``), 8192 NOISE_INCONSISTENT
+(the innovations reject the assumed measurement noise: noise_check >= 1).
 """
 from __future__ import annotations
 
 DIST_VERSION = "sls_uq_dist_v1"
-STATUS_VERSION = "sls_uq_status_v1"
-VERSIONS = (DIST_VERSION, STATUS_VERSION)
+STATUS_VERSION = "sls_uq_status_v2"
+#: Layouts ``decode`` reads: v1 statuses (bags recorded before the innovations) lack the last three fields.
+VERSIONS = (DIST_VERSION, STATUS_VERSION, "sls_uq_status_v1")
 
 DIST_HEADER = ("tick", "stamp_sec", "stamp_nanosec", "mean", "std", "skewness", "kurtosis", "mode",
                "mass_lower", "mass_upper", "error_estimate", "truncation_bound")
@@ -71,7 +77,8 @@ STATUS_FIELDS = ("tick", "stamp_sec", "stamp_nanosec", "flags", "missed_ticks",
                  "power_ci95_lo", "power_ci95_hi",
                  "live_error", "live_error_cdf", "live_power", "live_power_cdf", "p_error_exceeds",
                  "latency_ms", "truncation_bound_error", "truncation_bound_power",
-                 "error_estimate_error", "error_estimate_power", "tracked_sources")
+                 "error_estimate_error", "error_estimate_power", "tracked_sources",
+                 "innovation", "innovation_pit", "noise_check")
 STATUS_LABEL = STATUS_VERSION + ":" + ",".join(STATUS_FIELDS)
 
 BAD_FRAME = 1
@@ -87,11 +94,13 @@ POWER_INTERVAL_LIMIT = 512
 NONFINITE_OUTPUT = 1024
 STALE_CONTROLLER_MESSAGE = 2048
 BAD_STAMP = 4096
+NOISE_INCONSISTENT = 8192
 FLAG_NAMES = {BAD_FRAME: "BAD_FRAME", DUPLICATE_FRAME: "DUPLICATE_FRAME", OUT_OF_ORDER_FRAME: "OUT_OF_ORDER_FRAME",
               MISSED_FRAMES: "MISSED_FRAMES", NO_MEASUREMENT: "NO_MEASUREMENT", BAD_MEASUREMENT: "BAD_MEASUREMENT",
               NO_POWER: "NO_POWER", BAD_POWER: "BAD_POWER", ERROR_LIMIT: "ERROR_LIMIT",
               POWER_INTERVAL_LIMIT: "POWER_INTERVAL_LIMIT", NONFINITE_OUTPUT: "NONFINITE_OUTPUT",
-              STALE_CONTROLLER_MESSAGE: "STALE_CONTROLLER_MESSAGE", BAD_STAMP: "BAD_STAMP"}
+              STALE_CONTROLLER_MESSAGE: "STALE_CONTROLLER_MESSAGE", BAD_STAMP: "BAD_STAMP",
+              NOISE_INCONSISTENT: "NOISE_INCONSISTENT"}
 
 
 class WireError(ValueError):

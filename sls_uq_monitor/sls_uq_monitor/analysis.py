@@ -60,12 +60,13 @@ def simulate(scenario: Scenario, noise_samples, chunk: int = 32768) -> tuple[np.
 
 def sample_noise(scenario: Scenario, samples: int, seed: int = 0, noise=None, iterations: int | None = None):
     """(iterations, samples) Monte Carlo draws of the error of the controller's measurement: every
-    term of the scenario's camera noise model (``noise``, a frozen scipy.stats distribution,
-    replaces its per-frame error eps_t). ``seed``: anything ``numpy.random.default_rng`` takes,
+    term of the noise the monitor assumes (``Scenario.assumed_error_terms``: the camera's noise model
+    unless the scenario's uq_monitor section sets noise_model; ``noise``, a frozen scipy.stats
+    distribution, replaces the camera's per-frame error eps_t instead). ``seed``: anything ``numpy.random.default_rng`` takes,
     a Generator included (its stream then continues)."""
     n = iterations or scenario.iterations
     out = np.zeros((n, samples))
-    terms = scenario.measurement_error_terms(noise)
+    terms = scenario.assumed_error_terms() if noise is None else scenario.measurement_error_terms(noise)
     rng = np.random.default_rng(seed)
     for k in range(n):  # row by row: no (n, samples) temporaries, same stream for any n
         for term in terms:
@@ -135,10 +136,11 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
 
     ``method``: 'exact' (dependence-tracking affine forms, distribution by characteristic
     functions), 'ttr' (the paper's Laplace-style Dirac mixtures of ``size`` atoms) or 'mc'
-    (``samples`` Monte Carlo runs, seeded). The measurement error of each tick is the scenario's
-    camera noise model (``Scenario.measurement_error_terms``: per-frame error, ROI mean of the pixel
-    noise and of the rounding); ``noise``, any frozen scipy.stats distribution, replaces its
-    per-frame error. Extra keyword arguments go to ``core.evaluate``
+    (``samples`` Monte Carlo runs, seeded). The measurement error of each tick is the noise the
+    monitor assumes (``Scenario.assumed_error_terms``: the camera's noise model -- per-frame error,
+    ROI mean of the pixel noise and of the rounding -- with the uq_monitor's noise_model as the
+    per-frame error when the scenario sets one); ``noise``, any frozen scipy.stats distribution,
+    replaces the camera's per-frame error instead. Extra keyword arguments go to ``core.evaluate``
     (for 'exact' its Monte Carlo fallback is off unless ``fallback='mc'`` is passed).
     ``runtime_s`` covers building the loop and evaluating the last iteration's distributions."""
     if isinstance(scenario, str):
@@ -148,7 +150,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     n = scenario.iterations if iterations is None else iterations
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
-    terms = scenario.measurement_error_terms(noise)
+    terms = scenario.assumed_error_terms() if noise is None else scenario.measurement_error_terms(noise)
     options = {"size": size, "samples": samples, "seed": seed, **core_options}
     t0 = time.perf_counter()
     if method == "mc":

@@ -146,7 +146,7 @@ def run_compare(bag_path, repeats=None, sizes=None, samples=None, truth_samples=
         raise CompareError("--repeats must be >= 1, --truth-samples >= 1000, sizes and samples >= 1")
     out = Path(out) if out else Path(bag.path) / "report"
     fig_dir = out / "figures"
-    if not scenario.measurement_error_terms():
+    if not scenario.assumed_error_terms():
         raise CompareError(f"{bag.path}: the stored scenario has no measurement noise: nothing to compare")
     n = scenario.iterations
     noise = table1.noise_name(scenario)

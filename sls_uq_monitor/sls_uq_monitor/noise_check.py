@@ -15,8 +15,8 @@ a 1500-tick run (tests/test_noise_check.py), against a noise std of 0.5 degC.
 
 The check
 ---------
-Under the assumed noise law F (the sum of the ROI error terms, ``NoiseLaw``), u_k = F(nu_k) are
-iid uniform and z_k = Phi^-1(u_k) iid standard normal. Eight one-sided CUSUMs (Page 1954:
+Under the assumed noise law F (the sum of the ROI error terms, ``NoiseLaw``, widened by the model's
+error ``MODEL_ERROR``), u_k = F(nu_k) are iid uniform and z_k = Phi^-1(u_k) iid standard normal. Eight one-sided CUSUMs (Page 1954:
 S_k = max(0, S_{k-1} + x_k), alarm when S_k >= h) watch z_k for the departures a person can act on:
 
 ====================  ============================================================  ======
@@ -53,6 +53,12 @@ import numpy as np
 from scipy import special
 
 SUMMARY_WINDOW = 500     # ticks of innovations behind the mean/std/skewness/kurtosis in messages
+#: degC: the model's own error in the innovation (< 0.008 degC on the paper's grid plant, measured in
+#: tests/test_noise_check.py). The check tests the law of noise + U(-MODEL_ERROR, MODEL_ERROR): for a
+#: law with bounded support (uniform noise) an innovation a few mK past its edge is then unlikely,
+#: not impossible -- without it, such innovations alarm the check at nominal within ~2000 ticks.
+MODEL_ERROR = 0.01
+_SMOOTH_NODES, _SMOOTH_WEIGHTS = np.polynomial.legendre.leggauss(8)
 _U_CLIP = 1e-9           # PIT values kept inside [1e-9, 1 - 1e-9]: |z| <= 6, bounded increments
 
 
@@ -118,9 +124,12 @@ def cusum_paths(u) -> np.ndarray:
 
 @dataclass(frozen=True)
 class NoiseLaw:
-    """The assumed law of one tick's measurement error: cdf and moments, and what it is."""
+    """The assumed law of one tick's measurement error: cdf and moments, and what it is.
 
-    cdf: object          # callable: x -> F(x)
+    ``cdf`` is the law's own; ``pit`` is what the check uses: the cdf of the law plus the model's
+    error U(-MODEL_ERROR, MODEL_ERROR) (8-node Gauss-Legendre average of the cdf over the window)."""
+
+    cdf: object          # callable: x -> F(x), vectorised
     mean: float
     std: float
     skewness: float
@@ -131,6 +140,11 @@ class NoiseLaw:
     def from_scipy(cls, dist, describe: str) -> "NoiseLaw":
         m, v, s, k = (float(x) for x in dist.stats(moments="mvsk"))
         return cls(dist.cdf, m, math.sqrt(v), s, k + 3.0, describe)
+
+    def pit(self, x):
+        x = np.asarray(x, dtype=float)
+        shifted = x[..., None] + MODEL_ERROR * _SMOOTH_NODES
+        return np.clip(np.asarray(self.cdf(shifted)) @ (_SMOOTH_WEIGHTS / 2.0), 0.0, 1.0)
 
     @classmethod
     def from_terms(cls, terms, describe: str) -> "NoiseLaw | None":
@@ -204,7 +218,7 @@ class NoiseCheck:
         if self.law is None or not math.isfinite(innovation):
             self.last_pit = -1.0
             return self.last_pit
-        u = float(self.law.cdf(innovation))
+        u = float(self.law.pit(innovation))
         self.s = np.maximum(0.0, self.s + increments(u))
         self.checked += 1
         self._recent.append(float(innovation))
@@ -243,7 +257,8 @@ class NoiseCheck:
         values += [(f"cusum {s.name}", float(v)) for s, v in zip(STATISTICS, self.s)]
         window = min(self.checked, SUMMARY_WINDOW)
         if score < 1.0:
-            return Verdict(0, f"consistent with the assumed noise ({law.describe}) over {self.checked} ticks: "
+            # the text before ':' is the message class (monitor.health publishes when it changes): no counts in it
+            return Verdict(0, f"consistent with the assumed noise: {law.describe}, {self.checked} ticks checked, "
                               f"innovations mean {got['mean']:+.2f} degC, std {got['std']:.2f} degC (assumed "
                               f"{law.mean:+.2f}, {law.std:.2f}; last {window} ticks)", values)
         stat = STATISTICS[i]

@@ -43,7 +43,7 @@ from sls_graph.topics import (
     POWER_TOPIC,
     format_topic_counts,
 )
-from sls_thermal_plant.measurement_noise import NOISE_NAMES
+from sls_thermal_plant.measurement_noise import NOISE_NAMES, parse_noise_spec
 
 DEFAULT_BAG_ROOT = Path(os.environ.get("SLS_UQ_ROOT", ".")) / "bags"
 ANSWER_GRACE_S = 1.0      # wall seconds the runner waits for the last answers once the plant is done
@@ -66,8 +66,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterations", type=int, default=None,
                    help="control ticks to run (default: the scenario's, 200 for the paper scenarios)")
     p.add_argument("--seed", type=int, default=None, help="camera noise seed (default: the scenario's)")
-    p.add_argument("--noise", default=None,
-                   help="override the camera's per-frame measurement noise: " + ", ".join(NOISE_NAMES))
+    p.add_argument("--noise", default=None, metavar="SPEC",
+                   help="override the camera's per-frame measurement noise, SPEC = name[:p1,p2,...] with the "
+                        "parameters of the camera's noise_parameters (e.g. gaussian:0.75, uniform:1.5, "
+                        "norm:0.5,0.5 = loc 0.5 scale 0.5, laplace:0,0.35; a bare name keeps its defaults); "
+                        "names: " + ", ".join(NOISE_NAMES))
+    p.add_argument("--monitor-noise", default=None, metavar="SPEC",
+                   help="the per-frame noise the uq_monitor assumes (its noise_model / noise_model_parameters; "
+                        "same SPEC form; default: the camera's)")
     p.add_argument("--control-rate", type=float, default=None, metavar="HZ",
                    help="control rate = camera refresh rate, one of the MLX90640 rates 0.5, 1, 2, 4, 8, 16, 32, "
                         "64 Hz (default: the scenario's, 4 Hz for the paper scenarios)")
@@ -172,7 +178,9 @@ def _start_condition(record_topics: list | None, monitor: bool) -> list[str]:
 
 def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtime=False, bag=None,
         record=True, monitor=True, timeout=600.0, log_dir=None, progress=True, record_topics=None,
-        control_rate=None) -> RunResult:
+        control_rate=None, monitor_noise=None) -> RunResult:
+    """Run the graph (see the module docstring); ``noise`` / ``monitor_noise``: noise specs
+    (``measurement_noise.parse_noise_spec``) for the camera / the monitor's assumption."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
@@ -191,11 +199,14 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     if seed is not None:
         camera["seed"] = seed
     if noise is not None:
-        camera["noise"] = noise
-        camera["noise_parameters"] = []
+        camera["noise"], params = parse_noise_spec(noise)
+        camera["noise_parameters"] = list(params)
     overrides = dict(shared)
     if camera:
         overrides["thermal_camera"] = camera
+    if monitor_noise is not None:
+        name, params = parse_noise_spec(monitor_noise)
+        overrides["uq_monitor"] = {"noise_model": name, "noise_model_parameters": list(params)}
     if record:
         from .recorder import DEFAULT_TOPICS
         record_topics = list(record_topics or DEFAULT_TOPICS)
@@ -358,7 +369,7 @@ def main(args) -> int:
                      realtime=args.realtime, bag=args.bag, record=not args.no_record,
                      monitor=not args.no_monitor, timeout=args.timeout, log_dir=args.log_dir,
                      progress=not args.no_progress and not args.json, record_topics=args.record_topics,
-                     control_rate=args.control_rate)
+                     control_rate=args.control_rate, monitor_noise=args.monitor_noise)
     except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
         print(f"sls-uq run: {exc}" if not str(exc).startswith("sls-uq run") else str(exc), file=sys.stderr)
         return 1

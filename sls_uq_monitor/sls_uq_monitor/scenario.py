@@ -19,7 +19,7 @@ from sls_pid_controller.measurement import default_roi
 from sls_pid_controller.pid import PidConfig
 from sls_thermal_plant.camera_model import CameraConfig
 from sls_thermal_plant.control_model import ControlModel
-from sls_thermal_plant.measurement_noise import ErrorTerm, MeasurementNoise
+from sls_thermal_plant.measurement_noise import ErrorTerm, MeasurementNoise, frame_error_distribution
 from sls_thermal_plant.model_identification import load_identified
 from sls_thermal_plant.plant_model import PlantParams
 
@@ -88,6 +88,24 @@ class Scenario:
         noise = self.measurement_noise if frame_error is None else \
             self.measurement_noise.with_frame_error(frame_error)
         return noise.roi_error_terms(roi_pixel_count())
+
+    def assumed_noise(self, name: str | None = None, parameters=()) -> tuple[str, tuple[float, ...]]:
+        """The per-frame noise the monitor assumes, as (name, parameters): ``name`` if given, else the
+        uq_monitor section's ``noise_model`` / ``noise_model_parameters``, else the camera's own."""
+        if name is None:
+            p = self.node_params("uq_monitor")
+            name, parameters = str(p.get("noise_model", "") or ""), tuple(p.get("noise_model_parameters", ()) or ())
+        if not name:
+            return self.camera.noise, tuple(self.camera.noise_parameters)
+        return name, tuple(float(v) for v in parameters)
+
+    def assumed_error_terms(self, name: str | None = None, parameters=()) -> tuple[ErrorTerm, ...]:
+        """The terms of the measurement error the monitor's twin propagates: the camera's pixel noise
+        and rounding with the assumed per-frame error (``assumed_noise``); ValueError naming the
+        bad noise."""
+        name, parameters = self.assumed_noise(name, parameters)
+        frame_error = frame_error_distribution(name, parameters)
+        return self.measurement_noise.with_frame_error(frame_error, name).roi_error_terms(roi_pixel_count())
 
     def control_model(self) -> ControlModel:
         """The reduced model the loop analysis and the monitor's twin run: the one identified from
@@ -165,9 +183,15 @@ def parse_scenario(text: str, default_name: str = "custom") -> Scenario:
     safe_power = float(ctl.get("safe_power", 0.0))
     if not (math.isfinite(safe_power) and pid.p_min <= safe_power <= pid.p_max):
         raise ValueError(f"pid_controller parameter 'safe_power' must lie in [p_min, p_max] (got {safe_power})")
-    return Scenario(name=str(shared.get("scenario", default_name)), yaml_text=text, params=params,
-                    iterations=iterations, control_rate_hz=rate, lockstep=bool(shared.get("lockstep", True)),
-                    plant=plant, camera=camera, pid=pid, safe_power=safe_power)
+    scenario = Scenario(name=str(shared.get("scenario", default_name)), yaml_text=text, params=params,
+                        iterations=iterations, control_rate_hz=rate, lockstep=bool(shared.get("lockstep", True)),
+                        plant=plant, camera=camera, pid=pid, safe_power=safe_power)
+    if params["uq_monitor"].get("noise_model"):
+        try:
+            scenario.assumed_error_terms()
+        except ValueError as exc:
+            raise ValueError(f"uq_monitor parameter 'noise_model' / 'noise_model_parameters': {exc}") from None
+    return scenario
 
 
 def load_scenario(name_or_path) -> Scenario:

@@ -57,7 +57,7 @@ def default_tolerance() -> float:
 
 
 def noise_name(scenario) -> str:
-    return "none" if not scenario.measurement_error_terms() else str(scenario.camera.noise)
+    return "none" if not scenario.assumed_error_terms() else str(scenario.assumed_noise()[0])
 
 
 def expected_mc_w1(dist, m: int, points: int = 4001) -> float:

@@ -4,8 +4,9 @@
 fresh PID memory). ``advance()`` runs ONE closed-loop tick with ``analysis.loop_step`` -- the same
 function the live nodes' models and the offline Monte Carlo run -- on new, independent
 measurement-noise sources, one per term of the camera's noise model
-(``Scenario.measurement_error_terms``: the per-frame error eps_t, and when configured the ROI mean
-of the per-pixel noise and of the rounding), exactly as ``analysis.propagate`` does. It returns the
+(``Scenario.assumed_error_terms``: the per-frame error eps_t the monitor assumes -- its
+``noise_model``, by default the camera's -- and when configured the ROI mean of the per-pixel noise
+and of the rounding), exactly as ``analysis.propagate`` does. It returns the
 tick's tracking error E_k and laser power P_k as uncertain values; ``evaluate`` turns them into distributions with the chosen method
 (``exact`` default, ``ttr``, ``mc``).
 
@@ -80,10 +81,12 @@ class DistributionalTwin:
     """See the module docstring."""
 
     def __init__(self, scenario: Scenario, method: str = "exact", window: int = 0,
-                 merge_every: int = DEFAULT_MERGE_EVERY, **options):
+                 merge_every: int = DEFAULT_MERGE_EVERY, noise_terms=None, **options):
         """``options``: the core's evaluation options (``core.evaluate`` keywords, e.g. size,
         samples, seed, tolerance); those of other methods are ignored, defaults are the core's
-        except ``ONLINE_DEFAULTS``. With ``mc``, tick k uses seed ``seed + k``."""
+        except ``ONLINE_DEFAULTS``. With ``mc``, tick k uses seed ``seed + k``. ``noise_terms``:
+        the measurement error terms the twin assumes (default: the scenario's
+        ``assumed_error_terms``, i.e. the monitor's noise_model or else the camera's noise)."""
         if method not in uq.METHODS:
             raise TwinError("method", f"method must be one of {uq.METHODS} (got {method!r})")
         try:
@@ -97,7 +100,10 @@ class DistributionalTwin:
         self.model = scenario.control_model()
         self.pid = scenario.pid
         self.method = method
-        self.noise_terms = scenario.measurement_error_terms()
+        try:
+            self.noise_terms = tuple(scenario.assumed_error_terms() if noise_terms is None else noise_terms)
+        except ValueError as exc:
+            raise TwinError("noise_model", str(exc)) from exc
         gaussian = all(getattr(t.distribution.dist, "name", "") == "norm" for t in self.noise_terms)
         self.window = int(window) if window else (DEFAULT_WINDOW_GAUSSIAN if gaussian else DEFAULT_WINDOW)
         if self.window < 1:

@@ -1,6 +1,6 @@
 """The uq_monitor's /diagnostics rules. Pure Python/numpy, no ROS.
 
-Four statuses, ``hardware_id`` "sls_uq_monitor":
+Five statuses, ``hardware_id`` "sls_uq_monitor":
 
 * ``uq_monitor: tracking error`` -- graded *relative to the nominal trajectory*, so the designed
   start-up transient (the loop starts 2.5 degC below the setpoint) is not an alarm while a fault is.
@@ -28,6 +28,10 @@ Four statuses, ``hardware_id`` "sls_uq_monitor":
   out-of-order or missing frame, naming the problem and the tick; OK "frames good".
 * ``uq_monitor: controller messages`` -- WARN after a non-finite or missing measured temperature /
   power, or a stale one; OK otherwise.
+* ``uq_monitor: measurement noise`` -- the sequential check of the innovations against the assumed
+  noise (``sls_uq_monitor.noise_check``): OK "consistent with the assumed noise: ...", WARN / ERROR
+  "measurement noise inconsistent with the model after N ticks (noisier than assumed): innovations
+  std 0.74 degC vs assumed 0.50 degC ...".
 
 Each status carries key/values (tick, counters, latency p50/p99 over the last 1000 ticks, the
 p99 of the whole frame callback including merges (``work_ms_p99``), ...).
@@ -139,8 +143,9 @@ class Health:
             return WARN, problem[1]
         return OK, ok_message
 
-    def statuses(self, row, tick: int, counts: dict, latencies=(), work_ms=()) -> list[Status]:
-        """The statuses at ``tick`` (the twin's latest); ``row`` = the latest status row or None."""
+    def statuses(self, row, tick: int, counts: dict, latencies=(), work_ms=(), noise=None) -> list[Status]:
+        """The statuses at ``tick`` (the twin's latest); ``row`` = the latest status row or None;
+        ``noise`` = the noise check's ``Verdict`` (``noise_check``) or None."""
         p = self.p
         out = []
         if row is not None:
@@ -164,6 +169,8 @@ class Health:
             bad_measurements=c["bad_measurements"], missing_measurements=c["missing_measurements"],
             bad_powers=c["bad_powers"], missing_powers=c["missing_powers"],
             stale_messages=c["stale_controller_messages"])))
+        if noise is not None:
+            out.append(Status(noise.level, "uq_monitor: measurement noise", noise.message, key_values(**dict(noise.values))))
         return out
 
     def should_publish(self, statuses, periodic: bool = False) -> bool:

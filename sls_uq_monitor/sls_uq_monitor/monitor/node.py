@@ -70,11 +70,14 @@ from sls_graph.topics import (
 )
 from sls_pid_controller.measurement import default_roi, frame_temperature
 
+from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP, format_noise_spec
+
 from .. import core as uq
+from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw
 from ..twin import ONLINE_DEFAULTS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
 from .summary import Finite, exceedance, finite_row, status_row, summarize
-from .ticks import Tick, TickBook
+from .ticks import MAX_CATCHUP_TICKS, Tick, TickBook
 
 _LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
 
@@ -116,6 +119,10 @@ def monitor_param_list() -> list[Param]:
         Param("status_timeout", 2.0, "Wall seconds to wait for the controller's messages of a tick before "
               "its status is published without them", 0.001, 3600.0),
         Param("diagnostic_period", 1.0, "Wall seconds between periodic /diagnostics messages", 0.01, 3600.0),
+        Param("noise_model", "", "Per-frame measurement error the twin assumes: " + ", ".join(NOISE_NAMES)
+              + "; empty = the camera's (noise / noise_parameters of the scenario)"),
+        Param("noise_model_parameters", (), "Parameters of noise_model: " + NOISE_PARAMETERS_HELP
+              + "; empty = the name's defaults"),
     ]
 
 
@@ -144,11 +151,21 @@ class UqMonitorNode(Node):
             raise StartupError(f"uq_monitor: parameter 'control_rate_hz' ({shared['control_rate_hz']} Hz) differs "
                                f"from the scenario file's ({self.scenario.control_rate_hz} Hz)")
         try:
+            noise_name, noise_params = self.scenario.assumed_noise(v["noise_model"] or None,
+                                                                   v["noise_model_parameters"])
+            terms = self.scenario.assumed_error_terms(noise_name, noise_params)
+        except ValueError as exc:
+            raise StartupError(f"uq_monitor: parameter 'noise_model' / 'noise_model_parameters': {exc}") from exc
+        self.noise_spec = format_noise_spec(noise_name, noise_params)
+        try:
             self.twin = DistributionalTwin(self.scenario, method=v["method"], window=v["window"],
-                                           merge_every=v["merge_every"],
+                                           merge_every=v["merge_every"], noise_terms=terms,
                                            **{k: v[k] for k in uq.option_names() if k in v})
         except TwinError as exc:
             raise StartupError(f"uq_monitor: scenario parameter '{exc.parameter}': {exc}") from exc
+        self.innovations = InnovationTracker(self.twin.model)
+        others = [t.what.split(" (")[0] for t in terms if not t.what.startswith("per-frame")]
+        self.noise_check = NoiseCheck(NoiseLaw.from_terms(terms, " + ".join([self.noise_spec, *others])))
         self.setpoint = self.scenario.pid.setpoint
         self.levels = uq_wire.quantile_levels(v["quantile_count"])
         self._all_levels = np.concatenate((self.levels, [0.025, 0.975]))
@@ -171,8 +188,9 @@ class UqMonitorNode(Node):
         create_subscription(self, POWER_TOPIC, self._on_power)
         self.create_timer(0.05, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
-            f"uq monitor ready: scenario {self.scenario.name}, method {v['method']}, noise "
-            f"{self.scenario.camera.noise}{list(self.scenario.camera.noise_parameters)}, window {self.twin.window} "
+            f"uq monitor ready: scenario {self.scenario.name}, method {v['method']}, assumed noise "
+            f"{self.noise_spec} (camera: {format_noise_spec(self.scenario.camera.noise, self.scenario.camera.noise_parameters)}), "
+            f"model {self.twin.model.origin}, window {self.twin.window} "
             f"sources, merge every {self.twin.merge_every} ticks")
 
     # -- start-up ----------------------------------------------------------------------------
@@ -324,10 +342,31 @@ class UqMonitorNode(Node):
         problem = self.book.close(rec)
         if problem is not None:
             self.health.raise_controller_problem(problem, rec.tick)
+        self._innovate(rec)
         row = status_row(rec, self.setpoint)
         self.status_pub.publish(_multiarray(*uq_wire.encode_status(finite_row(row))))
         self._latest = row
         self._publish_diagnostics(force_check=True)
+
+    def _innovate(self, rec: Tick):
+        """The tick's innovation (measured minus the model's prediction from the commanded powers),
+        fed to the noise check; then the prediction advances on the tick's power (the safe power
+        when the monitor never got it: what the plant does without a command)."""
+        tracker = self.innovations
+        if rec.tick - tracker.tick > MAX_CATCHUP_TICKS:   # after a stamp fault: bounded work, then resync
+            tracker.skip_to(tracker.tick + MAX_CATCHUP_TICKS, self.scenario.safe_power)
+            tracker.tick = rec.tick
+        tracker.skip_to(rec.tick, self.scenario.safe_power)
+        if tracker.tick != rec.tick:   # a tick older than the prediction (cannot happen: ticks finish in order)
+            return
+        if not rec.bad_frame and rec.measured is not None and np.isfinite(rec.measured):
+            rec.innovation = tracker.innovation(rec.measured)
+            rec.innovation_pit = self.noise_check.update(rec.innovation)
+        power = rec.power if rec.power is not None and np.isfinite(rec.power) else self.scenario.safe_power
+        tracker.advance(power)
+        rec.noise_score = self.noise_check.score()
+        if rec.noise_score >= 1.0:
+            rec.flags |= uq_wire.NOISE_INCONSISTENT
 
     # -- diagnostics -------------------------------------------------------------------------
     def _raise_frame_problem(self, message: str, tick: int):
@@ -336,7 +375,8 @@ class UqMonitorNode(Node):
         self._publish_diagnostics(force_check=True)
 
     def _publish_diagnostics(self, force_check=False, periodic=False):
-        statuses = self.health.statuses(self._latest, self.twin.tick - 1, self.counts, self.latencies, self.work_ms)
+        statuses = self.health.statuses(self._latest, self.twin.tick - 1, self.counts, self.latencies, self.work_ms,
+                                        noise=self.noise_check.verdict())
         if not self.health.should_publish(statuses, periodic):
             return
         arr = DiagnosticArray()

@@ -85,7 +85,9 @@ def status_row(rec, setpoint: float) -> dict:
             "p_error_exceeds": e["p_exceeds"], "latency_ms": rec.latency_ms,
             "truncation_bound_error": e["truncation_bound"], "truncation_bound_power": p["truncation_bound"],
             "error_estimate_error": e["error_estimate"], "error_estimate_power": p["error_estimate"],
-            "tracked_sources": rec.tracked_sources}
+            "tracked_sources": rec.tracked_sources,
+            "innovation": 0.0 if rec.innovation is None else finite(rec.innovation, counted=False),
+            "innovation_pit": rec.innovation_pit, "noise_check": rec.noise_score}
 
 
 def finite_row(row: dict) -> dict:

@@ -38,7 +38,8 @@ COUNTERS = ("ticks", "bad_frames", "duplicate_frames", "out_of_order_frames", "m
 class Tick:
     """Per-tick record: predictions, then the live controller messages, then the status."""
     __slots__ = ("tick", "stamp", "flags", "missed", "err", "pw", "latency_ms", "measured", "power",
-                 "bad_frame", "born", "pub_error", "pub_power", "tracked_sources")
+                 "bad_frame", "born", "pub_error", "pub_power", "tracked_sources", "innovation",
+                 "innovation_pit", "noise_score")
 
     def __init__(self, tick, stamp):
         self.tick = tick
@@ -49,6 +50,9 @@ class Tick:
         self.power = None
         self.bad_frame = False
         self.born = time.monotonic()
+        self.innovation = None    # measured minus the model's prediction (noise_check), set at the status
+        self.innovation_pit = -1.0
+        self.noise_score = 0.0
 
     def complete(self) -> bool:
         """Has the controller's answer (a bad frame gets no measured temperature by design)."""

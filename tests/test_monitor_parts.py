@@ -159,7 +159,7 @@ def test_summaries_replace_non_finite_values_and_say_so():
 def test_the_status_row_carries_every_field_and_flags_a_non_finite_cdf():
     finite = Finite()
     rec = SimpleNamespace(tick=4, stamp=DT * 4, flags=0, missed=0, measured=166.0, power=1.2, latency_ms=1.0,
-                          tracked_sources=17)
+                          tracked_sources=17, innovation=0.25, innovation_pit=0.6, noise_score=0.1)
     rec.err = summarize(Dist(), [0.5, 0.025, 0.975], 0.0, finite)
     rec.pw = summarize(Dist(bad=True), [0.5, 0.025, 0.975], 0.0, finite)
     rec.err["p_exceeds"] = 0.0
@@ -167,6 +167,7 @@ def test_the_status_row_carries_every_field_and_flags_a_non_finite_cdf():
     assert list(row) == list(W.STATUS_FIELDS)
     assert (row["stamp_sec"], row["stamp_nanosec"], row["live_error"], row["live_error_cdf"]) == (1, 0, 1.5, 0.5)
     assert row["live_power_cdf"] == -1.0 and row["flags"] == W.NONFINITE_OUTPUT
+    assert (row["innovation"], row["innovation_pit"], row["noise_check"]) == (0.25, 0.6, 0.1)
     assert finite_row({"a": math.nan, "b": 2})["a"] == 0.0
 
 

@@ -1,0 +1,135 @@
+"""Is the monitor calibrated on the plant it watches? Pooled coverage of the twin's bands over many
+seeds of the pure models: the grid plant, the camera, the PID (no ROS).
+
+``python -m sls_uq_monitor.coverage_check --config paper-gaussian --seeds 8 --ticks 1500``
+
+The twin's per-tick distributions do not depend on the live data (they are the closed loop's
+predicted distributions), so they are computed once (``DistributionalTwin``, the monitor's method
+and options). Each seed then runs the loop the live graph runs -- ``HeatBedPlant`` stepped on the
+commanded power, ``ThermalCamera`` frames with that seed, the controller's ROI mean, ``pid_step``
+-- and counts how often the live error and power lie inside the central 90 % band and below the
+predicted median. A calibrated monitor gives 90 % and 50 %. Ticks of one run are correlated (the
+power strongly: with a perfect model the below-median share of one 1500-tick run has a std of
+~0.05), so only the pooled figures over several seeds are meaningful.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from sls_graph.geometry import specimen_roi_mask
+from sls_pid_controller.pid import PidState, pid_step
+from sls_thermal_plant.camera_model import ThermalCamera
+from sls_thermal_plant.plant_model import HeatBedPlant
+
+from .scenario import Scenario, load_scenario
+from .twin import DistributionalTwin
+
+LEVELS = (0.05, 0.5, 0.95)
+
+
+@dataclass
+class Coverage:
+    seeds: int
+    ticks: int
+    error_inside: float        # share of ticks with the live error inside the central 90 % band
+    error_below_median: float
+    power_inside: float
+    power_below_median: float
+    per_seed: list             # [(error_inside, power_inside, error_below, power_below)] per seed
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def predicted_bands(scenario: Scenario, ticks: int, method: str = "exact") -> np.ndarray:
+    """(ticks, 6): error q05, q50, q95, power q05, q50, q95 of the monitor's twin."""
+    twin = DistributionalTwin(scenario, method=method)
+    out = np.empty((ticks, 6))
+    for k in range(ticks):
+        v = twin.advance()
+        e, p = twin.evaluate(v.error), twin.evaluate(v.power)
+        out[k] = [*(float(e.quantile(q)) for q in LEVELS), *(float(p.quantile(q)) for q in LEVELS)]
+    return out
+
+
+def live_run(scenario: Scenario, seed: int, ticks: int) -> tuple[np.ndarray, np.ndarray]:
+    """The grid plant's closed loop with the camera's noise of ``seed``: (error, power) per tick."""
+    plant = HeatBedPlant(scenario.plant)
+    camera = ThermalCamera(replace(scenario.camera, seed=seed), plant.n)
+    roi = specimen_roi_mask(plant.specimen)
+    state = PidState()
+    err, pw = np.empty(ticks), np.empty(ticks)
+    for k in range(ticks):
+        measured = float(camera.frame(plant.field, k)[roi].mean())
+        p, e, state = pid_step(scenario.pid, state, measured)
+        err[k], pw[k] = e, p
+        plant.step(float(p), scenario.dt)
+    return err, pw
+
+
+def coverage(scenario: Scenario, seeds, ticks: int, bands=None, progress: bool = False) -> Coverage:
+    seeds = list(seeds)
+    bands = predicted_bands(scenario, ticks) if bands is None else bands
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(seeds) * ticks, desc="grid-plant runs", unit="tick", file=sys.stderr, leave=False)
+    per_seed = []
+    for seed in seeds:
+        e, p = live_run(scenario, seed, ticks)
+        per_seed.append((float(np.mean((e >= bands[:, 0]) & (e <= bands[:, 2]))),
+                         float(np.mean((p >= bands[:, 3]) & (p <= bands[:, 5]))),
+                         float(np.mean(e < bands[:, 1])), float(np.mean(p < bands[:, 4]))))
+        if bar is not None:
+            bar.update(ticks)
+    if bar is not None:
+        bar.close()
+    a = np.array(per_seed)
+    return Coverage(len(seeds), ticks, float(a[:, 0].mean()), float(a[:, 2].mean()), float(a[:, 1].mean()),
+                    float(a[:, 3].mean()), per_seed)
+
+
+def main(argv=None) -> int:
+    from sls_thermal_plant.measurement_noise import parse_noise_spec
+    ap = argparse.ArgumentParser(prog="python -m sls_uq_monitor.coverage_check", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="paper-gaussian", help="scenario name or YAML (default: %(default)s)")
+    ap.add_argument("--noise", default=None, metavar="SPEC",
+                    help="camera noise spec name[:p1,...] (e.g. laplace:0,0.35); the monitor assumes the same")
+    ap.add_argument("--seeds", type=int, default=8, help="camera seeds 1..N (default: %(default)s)")
+    ap.add_argument("--ticks", type=int, default=1500, help="ticks per run (default: %(default)s)")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    if args.seeds < 1 or args.ticks < 1:
+        ap.error("--seeds and --ticks must be >= 1")
+    try:
+        scenario = load_scenario(args.config)
+        changes = {"iterations": args.ticks}
+        if args.noise:
+            name, params = parse_noise_spec(args.noise)
+            changes["thermal_camera"] = {"noise": name, "noise_parameters": list(params)}
+        scenario = scenario.with_overrides(**changes)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"coverage_check: {exc}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    res = coverage(scenario, range(1, args.seeds + 1), args.ticks, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps({**res.as_dict(), "scenario": scenario.name, "noise": args.noise or scenario.camera.noise,
+                          "seconds": round(time.perf_counter() - t0, 1)}, indent=2))
+    else:
+        print(f"{scenario.name} ({args.noise or scenario.camera.noise}), {res.seeds} seeds x {res.ticks} ticks of the "
+              f"grid plant: error inside the 90 % band {100 * res.error_inside:.1f} %, below the median "
+              f"{100 * res.error_below_median:.1f} %; power inside {100 * res.power_inside:.1f} %, below the median "
+              f"{100 * res.power_below_median:.1f} % ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,65 @@
+"""Issue #12 end to end, each through a recorded `sls-uq run` of the whole graph (grid plant, every node
+its own process), read back from the bag:
+
+* no bias: a noise-free camera, the monitor assuming the paper's noise -- from tick 20 on the live
+  power and error stay within 0.1 predicted std of the predicted mean (the twin's identified model
+  matches the grid plant);
+* a wrong noise is told: the camera's noise std is 1.5 x the assumed one -- the status's
+  noise_check passes 1 (flag NOISE_INCONSISTENT) within 200 ticks and /diagnostics says so in a
+  "measurement noise" status a person can act on; the innovations are the camera's noise."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from helpers import REPO
+from sls_graph import uq_wire
+from sls_graph.topics import DIAGNOSTICS_TOPIC, UQ_STATUS_TOPIC
+from sls_uq_monitor import bag as bags
+from sls_uq_monitor.bag.reader import deserialize, iter_raw
+
+
+def record(tmp_path, *args, ticks=200):
+    bag = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "sls_uq_monitor", "run", "--config", "paper-gaussian",
+                           "--iterations", str(ticks), "--bag", str(bag), "--no-progress", *args],
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return bags.open_run(bag)
+
+
+@pytest.mark.parametrize("assumed", ["gaussian:0.5", "uniform:1.5"])
+def test_noise_free_run_follows_the_predicted_mean(tmp_path, assumed):
+    run = record(tmp_path, "--noise", "none", "--monitor-noise", assumed)
+    err, pw = (run.uq_field(UQ_STATUS_TOPIC, f) for f in ("error_mean", "power_mean"))
+    err_sd, pw_sd = (run.uq_field(UQ_STATUS_TOPIC, f) for f in ("error_std", "power_std"))
+    k = np.arange(20, run.n_ticks)
+    assert np.all(np.isfinite(run.power[k])) and np.all(np.isfinite(err[k]))
+    dev_p = np.abs(run.power[k] - pw[k]) / pw_sd[k]
+    dev_e = np.abs(run.error[k] - err[k]) / err_sd[k]
+    assert dev_p.max() <= 0.1, (int(k[np.argmax(dev_p)]), dev_p.max())
+    assert dev_e.max() <= 0.1, (int(k[np.argmax(dev_e)]), dev_e.max())
+
+
+def test_too_noisy_camera_is_reported_within_200_ticks(tmp_path):
+    run = record(tmp_path, "--noise", "gaussian:0.75", "--monitor-noise", "gaussian:0.5")
+    score = run.uq_field(UQ_STATUS_TOPIC, "noise_check")
+    flags = run.uq_field(UQ_STATUS_TOPIC, "flags").astype(int)
+    alarmed = np.nonzero(score >= 1.0)[0]
+    assert alarmed.size and alarmed[0] < 200, score.max()
+    assert np.all(flags[alarmed] & uq_wire.NOISE_INCONSISTENT)
+    assert not np.any(flags[: alarmed[0]] & uq_wire.NOISE_INCONSISTENT)
+    # the innovations are the camera's noise: std 0.75, not the assumed 0.5
+    innov = run.uq_field(UQ_STATUS_TOPIC, "innovation")
+    assert np.std(innov) == pytest.approx(0.75, rel=0.15)
+    pit = run.uq_field(UQ_STATUS_TOPIC, "innovation_pit")
+    assert np.all((pit >= 0) & (pit <= 1))
+    messages = []
+    for m in iter_raw(run.bag, [DIAGNOSTICS_TOPIC]):
+        arr = deserialize(m.data, m.msgtype)
+        messages += [(s.level, s.message) for s in arr.status if s.name == "uq_monitor: measurement noise"]
+    alarms = [text for level, text in messages if level >= 1]
+    assert messages and messages[0][0] == 0 and alarms, messages[:3]
+    assert "measurement noise inconsistent with the model after" in alarms[0]
+    assert "(noisier than assumed): innovations std 0.7" in alarms[0] and "vs assumed 0.50 degC" in alarms[0]

@@ -1,0 +1,191 @@
+"""ADC-level MLX90640 camera (sls_thermal_plant.mlx90640_camera): image -> raw subpage frames ->
+conversion round trip, auxiliary words, pixel noise, the nominal loop. Pure (no ROS)."""
+import numpy as np
+import pytest
+
+from sls_graph.geometry import specimen_roi_mask
+from sls_pid_controller.pid import PidConfig, PidState, pid_step
+from sls_thermal_plant import mlx90640 as mlx
+from sls_thermal_plant import mlx90640_camera as mc
+from sls_thermal_plant.camera_model import CameraConfig, ThermalCamera
+from sls_thermal_plant.plant_model import HeatBedPlant
+
+
+@pytest.fixture(scope="module")
+def params():
+    return mlx.extract_parameters(mlx.load_eeprom())
+
+
+def _fields():
+    rng = np.random.default_rng(5)
+    yield "uniform 25", np.full((24, 32), 25.0)
+    yield "ramp -30..290", np.linspace(-30.0, 290.0, 768).reshape(24, 32)
+    yield "random 20..250", rng.uniform(20.0, 250.0, (24, 32))
+    yield "hot 170", 170.0 + rng.normal(0.0, 3.0, (24, 32))
+
+
+def _half_step(cam, frame, x, pixels):
+    """max(|To(x + 1/2) - To(x)|, |To(x) - To(x - 1/2)|): what rounding x to an integer can
+    change the (monotone) conversion by."""
+    ctrl, sub = int(frame[832]), int(frame[833])
+    aux = mlx._Aux(cam.params, frame.astype(float), ctrl, sub, mlx._mode(ctrl, None),
+                   cam.config.conversion_emissivity, cam.config.conversion_tr)
+    c = mc._pixel_setup(cam.params, pixels)
+    t = mc._forward(cam.params, aux, x, c)
+    return np.maximum(np.abs(mc._forward(cam.params, aux, x + 0.5, c) - t),
+                      np.abs(t - mc._forward(cam.params, aux, x - 0.5, c)))
+
+
+def _check_round_trip(cam, img):
+    """Every pixel: |conversion(raw) - img| <= what half a count changes the pixel's To by."""
+    raw = cam.render(img)
+    conv = cam.convert(raw)
+    worst = 0.0
+    for s in (0, 1):
+        out, x, pixels = cam._render_words(img, s)
+        assert np.array_equal(raw[s][:768][pixels], mc._u16(np.round(x))[:]), "pixel words are round(x)"
+        half = _half_step(cam, out, x, pixels)
+        err = np.abs(conv.reshape(-1)[pixels] - img.reshape(-1)[pixels])
+        assert np.all(err <= half + 1e-9), (s, np.max(err / half))
+        worst = max(worst, float(np.max(err / half)))
+    return worst
+
+
+@pytest.mark.parametrize("pattern", ["chess", "interleaved"])
+@pytest.mark.parametrize("ta, vdd", [(None, None), (31.0, 3.25)])
+def test_round_trip_every_pixel_within_the_quantisation_step(pattern, ta, vdd):
+    cam = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0, pattern=pattern, ta=ta, vdd=vdd))
+    worst = []
+    for _name, img in _fields():
+        worst.append(_check_round_trip(cam, img))
+    # the rounding is real: somewhere a pixel is off by most of half a step
+    assert max(worst) > 0.9
+
+
+def test_real_words_convert_back_exactly_on_the_scalar_path(params):
+    # the inverse, checked with the conversion's other (per-pixel, scalar) code path
+    cam = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0, emissivity=0.93, tr=15.0))
+    img = np.linspace(0.0, 280.0, 768)
+    for s in (0, 1):
+        out, x, pixels = cam._render_words(img, s)
+        words = [float(w) for w in out]
+        for k in range(0, len(pixels), 23):
+            words[pixels[k]] = x[k] + 65536.0 * (x[k] < 0)          # two's complement of a real word
+            t = mlx.pixel_temperature(params, words, int(pixels[k]), 0.93, 15.0)
+            assert t == pytest.approx(img[pixels[k]], abs=1e-8)
+
+
+def test_the_quantisation_step_is_one_count(params):
+    cam = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0))
+    out, x, pixels = cam._render_words(np.full(768, 25.0), 0)
+    step = mc.quantisation_step(params, out, x, pixels)
+    k = 10
+    f = out.astype(float)
+    lo, hi = f.copy(), f.copy()
+    lo[pixels[k]], hi[pixels[k]] = (x[k] - 0.5) % 65536, (x[k] + 0.5) % 65536
+    d = mlx.pixel_temperature(params, list(hi), int(pixels[k])) - mlx.pixel_temperature(params, list(lo), int(pixels[k]))
+    assert step[k] == pytest.approx(abs(d), rel=1e-9)
+    # the shipped device is read at 16-bit resolution (control register bits 10..11 = 0): ~1 degC/count
+    assert 0.5 < np.median(step) < 1.5
+
+
+def test_auxiliary_words_encode_the_chosen_ta_and_vdd(params):
+    tmpl = mlx.load_frames()[0]
+    for ta, vdd in [(20.0, 3.3), (31.0, 3.25), (60.0, 3.4)]:
+        for sub in (0, 1):
+            f = mc.encode_aux(params, tmpl, sub, ta=ta, vdd=vdd, pattern="chess", refresh_rate_hz=8.0)
+            assert f[833] == sub and int(f[832]) & 0x1000 and (int(f[832]) >> 7) & 7 == 4
+            v, t = mlx.vdd(params, f), mlx.ta(params, f)
+            # within half the change one count of the VDD / PTAT word makes
+            g = f.astype(float)
+            g[810] += 1
+            assert abs(v - vdd) <= 0.5 * abs(mlx.vdd(params, g) - v) + 1e-12
+            g = f.astype(float)
+            g[800] += 1
+            assert abs(t - ta) <= 0.5 * abs(mlx.ta(params, g) - t) + 1e-9
+            # compensation pixels: the template's compensated CP signal, to half a count
+            ctrl = int(f[832])
+            a_new = mlx._Aux(params, f.astype(float), ctrl, sub, 1, 0.95, None)
+            a_old = mlx._Aux(params, tmpl.astype(float), ctrl, sub, 1, 0.95, None)
+            assert abs(a_new.pix_os_cp - a_old.pix_os_cp) <= 0.5 * a_new.kgain + 1e-9
+            # everything else is the template's
+            keep = np.ones(834, bool)
+            keep[[800, 810, 776, 808, 832, 833]] = False
+            assert np.array_equal(f[keep], tmpl[keep])
+    f = mc.encode_aux(params, tmpl, 1, pattern="interleaved")
+    assert not int(f[832]) & 0x1000 and np.array_equal(f[:832], tmpl[:832])   # None: template's words
+    with pytest.raises(mlx.Mlx90640Error, match="Vdd: word .* outside"):
+        mc.encode_aux(params, tmpl, 0, vdd=100.0)
+
+
+def test_netd_figure_and_its_scaling():
+    assert mc.netd(1.0) == pytest.approx(0.1)                    # datasheet: 0.1 K rms at 1 Hz
+    assert mc.netd(4.0) == pytest.approx(0.2) and mc.netd(64.0) == pytest.approx(0.8)
+    assert mc.AdcCameraConfig(image_rate_hz=4.0).netd_k == pytest.approx(0.1 * np.sqrt(8.0))
+    with pytest.raises(mlx.Mlx90640Error, match="refresh_rate_hz must be one of"):
+        mc.AdcCameraConfig(image_rate_hz=64.0)                   # the device would need 128 Hz
+
+
+def test_pixel_noise_at_the_netd():
+    # a large NETD (3 K, ~3 counts) so that rounding is additive U(-1/2, 1/2) noise (Widrow):
+    # per-pixel error variance = NETD^2 + step^2 / 12 at a 25 degC scene
+    cam = mc.AdcCamera(mc.AdcCameraConfig(netd=3.0, seed=4))
+    quiet = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0))
+    img = np.full((24, 32), 25.0)
+    n = 400
+    errs = np.array([cam.frame(img, k)[1].reshape(-1) - 25.0 for k in range(n)])
+    out, x, pixels = quiet._render_words(img, 0)
+    step = mc.quantisation_step(quiet.params, out, x, pixels)
+    var = errs[:, pixels].var(axis=0)
+    expected = 3.0 ** 2 + step ** 2 / 12
+    # pooled over 384 pixels x 400 frames: the relative sampling error of the mean variance ~0.4 %
+    assert np.mean(var) / np.mean(expected) == pytest.approx(1.0, abs=0.03)
+    # the noise is in counts, To ~ (counts)^(1/4): second-order bias -1.5 var / T_K (Jensen)
+    e = errs[:, pixels]
+    bias = -1.5 * np.mean(expected) / 298.15                     # -0.046 degC
+    assert abs(e.mean() - bias) < 5 * np.sqrt(np.mean(expected) / e.size), (e.mean(), bias)
+    # reproducible per (seed, tick), fresh per tick
+    a, b = cam.frame(img, 7)[0], cam.frame(img, 7)[0]
+    assert np.array_equal(a, b) and not np.array_equal(a, cam.frame(img, 8)[0])
+    with pytest.raises(mlx.Mlx90640Error, match="needs an rng"):
+        cam.render(img)
+
+
+def test_bad_config_and_images_are_errors():
+    for kw, match in [({"pattern": "zigzag"}, "pattern"), ({"emissivity": 0.0}, "emissivity"),
+                      ({"conversion_emissivity": 1.5}, "conversion_emissivity"), ({"netd": -1.0}, "netd"),
+                      ({"vdd": 5.0}, "vdd"), ({"ta": float("nan")}, "ta")]:
+        with pytest.raises(mlx.Mlx90640Error, match=match):
+            mc.AdcCameraConfig(**kw)
+    cam = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0))
+    with pytest.raises(mlx.Mlx90640Error, match="expected 24x32"):
+        cam.render(np.zeros((24, 31)))
+    with pytest.raises(mlx.Mlx90640Error, match="finite"):
+        cam.render(np.full((24, 32), np.nan))
+
+
+def _nominal_fields(iterations=200, dt=0.25):
+    """The nominal closed loop (grid simulator, today's camera with noise off): the field of
+    every tick and today's frame of it."""
+    plant = HeatBedPlant()
+    cam = ThermalCamera(CameraConfig(noise="none"), plant.n)
+    roi = specimen_roi_mask()
+    cfg, s = PidConfig(dt=dt), PidState()
+    frames = []
+    for _ in range(iterations):
+        img = cam.true_image(plant.field)
+        frames.append(img)
+        p, _, s = pid_step(cfg, s, float(img[roi].mean()))
+        plant.step(float(p), dt)
+    return frames
+
+
+def test_adc_camera_on_the_nominal_loop_agrees_with_today_s_camera_within_the_step():
+    frames = _nominal_fields()
+    adc = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0, image_rate_hz=4.0))
+    for k in list(range(0, 200, 9)) + [199]:
+        _check_round_trip(adc, frames[k])
+    # the ROI mean the controller would compute differs by less than the largest half step
+    roi = specimen_roi_mask()
+    conv = adc.convert(adc.render(frames[199]))
+    assert abs(conv[roi].mean() - frames[199][roi].mean()) < 0.5 * 0.3   # step at ~170 degC: < 0.3

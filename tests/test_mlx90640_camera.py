@@ -189,3 +189,100 @@ def test_adc_camera_on_the_nominal_loop_agrees_with_today_s_camera_within_the_st
     roi = specimen_roi_mask()
     conv = adc.convert(adc.render(frames[199]))
     assert abs(conv[roi].mean() - frames[199][roi].mean()) < 0.5 * 0.3   # step at ~170 degC: < 0.3
+
+
+# ---------------------------------------------------------------------------------------------
+# the camera node (in-process, one node)
+# ---------------------------------------------------------------------------------------------
+
+def _spin_camera(overrides, field, stamp_ns):
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from helpers import spin_until
+    from sls_graph.image import image_from_array
+    from sls_graph.node import create_publisher, create_subscription
+    from sls_graph.topics import EEPROM_TOPIC, FIELD_TOPIC, IMAGE_TOPIC, RAW_TOPIC
+    from sls_thermal_plant.camera_node import ThermalCameraNode
+    import rclpy
+
+    cam = ThermalCameraNode(parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+    probe = rclpy.create_node("adc_probe")
+    got = {IMAGE_TOPIC: [], RAW_TOPIC: [], EEPROM_TOPIC: []}
+    for t in got:
+        create_subscription(probe, t, got[t].append, True)
+    pub = create_publisher(probe, FIELD_TOPIC, True)
+    ex = SingleThreadedExecutor()
+    ex.add_node(cam)
+    ex.add_node(probe)
+    try:
+        assert spin_until(ex, lambda: pub.get_subscription_count() > 0 and
+                          (got[EEPROM_TOPIC] or not overrides.get("adc_level")), 20)
+        pub.publish(image_from_array(np.flipud(field), stamp_ns, "field"))   # the node flips it back
+        assert spin_until(ex, lambda: got[IMAGE_TOPIC], 20)
+        ex.spin_once(timeout_sec=0.2)
+    finally:
+        ex.remove_node(cam)
+        ex.remove_node(probe)
+        cam.destroy_node()
+        probe.destroy_node()
+    return got
+
+
+def _words(msg):
+    assert msg.encoding == "mono16" and msg.is_bigendian == 0 and msg.step == 2 * msg.width
+    return np.frombuffer(bytes(msg.data), dtype="<u2").reshape(msg.height, msg.width).astype(np.int64)
+
+
+def test_camera_node_publishes_raw_frames_their_conversion_and_the_eeprom(ros_context):
+    from sls_graph.image import decode_image
+    from sls_graph.stamps import stamp_to_ns
+    from sls_graph.topics import EEPROM_TOPIC, IMAGE_TOPIC, RAW_TOPIC
+
+    plant = HeatBedPlant()
+    for _ in range(40):
+        plant.step(1.5, 0.25)
+    field = plant.field.copy()
+    ns = 3 * 250_000_000                                         # tick 3 at 4 Hz
+    got = _spin_camera({"noise": "none", "adc_level": True, "adc_netd": 0.0, "adc_ta": 28.0}, field, ns)
+    (ee,), (raw,), (img,) = got[EEPROM_TOPIC], got[RAW_TOPIC], got[IMAGE_TOPIC]
+    assert np.array_equal(_words(ee)[0], mlx.load_eeprom()) and ee.width == 832
+    assert (raw.height, raw.width) == (2, 834) and stamp_to_ns(raw.header.stamp) == ns
+    assert raw.header.frame_id == img.header.frame_id == "mlx90640_optical_frame"
+    frames = _words(raw)
+    assert [int(f[833]) for f in frames] == [0, 1] and (int(frames[0][832]) >> 7) & 7 == 4   # device at 8 Hz
+    # the raw frames are the pure model's of the true image; the image is their conversion
+    # (the field travels as float32, and today's camera's frame is float32)
+    truth = ThermalCamera(CameraConfig(noise="none"), plant.n).frame(field.astype(np.float32).astype(float), 3)
+    adc = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0, ta=28.0, vdd=3.3))    # adc_vdd's default
+    assert np.array_equal(frames, adc.render(truth))
+    conv = decode_image(img)
+    assert np.array_equal(conv, adc.convert(frames).astype(np.float32).astype(float))
+    assert np.max(np.abs(conv - truth)) < 0.6                    # within half a count (~1 degC at 25)
+
+
+def test_camera_node_without_adc_level_publishes_no_raw_frames(ros_context, tmp_path):
+    from sls_graph.params import StartupError
+    from sls_graph.topics import EEPROM_TOPIC, RAW_TOPIC
+    from sls_thermal_plant.camera_node import ThermalCameraNode
+    from rclpy.parameter import Parameter
+
+    field = np.full((HeatBedPlant().n,) * 2, 25.0)
+    ee = mlx.load_eeprom().copy()
+    ee[100] ^= 0x0400                                            # any valid change of a pixel word
+    path = tmp_path / "ee.csv"
+    path.write_text(",".join(str(w) for w in ee))
+    got = _spin_camera({"noise": "none", "eeprom_file": str(path)}, field, 0)
+    assert got[RAW_TOPIC] == [] and got[EEPROM_TOPIC] == []      # the default graph is unchanged
+    got = _spin_camera({"noise": "none", "eeprom_file": str(path), "adc_level": True}, field, 0)
+    assert np.array_equal(_words(got[EEPROM_TOPIC][0])[0], ee) and len(got[RAW_TOPIC]) == 1
+    ee[0x33] = 0x008A                                            # kVdd = 0
+    path.write_text(",".join(str(w) for w in ee))
+    with pytest.raises(StartupError, match=r"'eeprom_file'.*0x2433.*kVdd = 0"):
+        ThermalCameraNode(parameter_overrides=[Parameter("eeprom_file", value=str(path))])
+    with pytest.raises(StartupError, match=r"'adc_pattern'"):
+        ThermalCameraNode(parameter_overrides=[Parameter("adc_level", value=True),
+                                               Parameter("adc_pattern", value="zigzag")])
+    with pytest.raises(StartupError, match=r"ADC level .*control_rate_hz 64"):
+        ThermalCameraNode(parameter_overrides=[Parameter("adc_level", value=True),
+                                               Parameter("control_rate_hz", value=64.0)])

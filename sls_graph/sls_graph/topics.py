@@ -20,6 +20,8 @@ CLOCK_TOPIC = "/clock"
 FIELD_TOPIC = "/sls/plant/temperature_field"
 ROI_TOPIC = "/sls/plant/roi_temperature"
 IMAGE_TOPIC = "/sls/camera/image"
+RAW_TOPIC = "/sls/camera/raw"
+EEPROM_TOPIC = "/sls/camera/eeprom"
 MEASURED_TOPIC = "/sls/controller/measured_temperature"
 POWER_TOPIC = "/sls/laser/power"
 DIAGNOSTICS_TOPIC = "/diagnostics"
@@ -56,6 +58,8 @@ TOPICS = {t.name: t for t in (
     Topic(FIELD_TOPIC, "sensor_msgs/msg/Image", SENSOR),
     Topic(ROI_TOPIC, "sensor_msgs/msg/Temperature", COMMAND),
     Topic(IMAGE_TOPIC, "sensor_msgs/msg/Image", SENSOR),
+    Topic(RAW_TOPIC, "sensor_msgs/msg/Image", SENSOR),
+    Topic(EEPROM_TOPIC, "sensor_msgs/msg/Image", COMMAND),
     Topic(MEASURED_TOPIC, "sensor_msgs/msg/Temperature", COMMAND),
     Topic(POWER_TOPIC, "sensor_msgs/msg/JointState", COMMAND),
     Topic(UQ_ERROR_TOPIC, "std_msgs/msg/Float64MultiArray", COMMAND),

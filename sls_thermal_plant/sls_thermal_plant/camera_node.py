@@ -4,6 +4,15 @@ Subscribes to the plant's temperature field and publishes, for every field, one 
 (`sensor_msgs/Image`, encoding 32FC1, degC, row 0 = top of the print area) stamped with the
 field's tick. The frame's noise is drawn from (seed, tick), so a re-sent field gives an identical
 frame and a run is reproducible.
+
+With ``adc_level`` the camera is the ADC-level device (``mlx90640_camera``): it publishes the
+device's 832 EEPROM words once at start-up (``/sls/camera/eeprom``, `sensor_msgs/Image` mono16,
+1 x 832, stamp 0, transient local; file parameter ``eeprom_file``, default the shipped device,
+validated at start-up either way), and each tick's scene (the true image plus the configured ``noise``) is rendered
+into the two raw subpage frames the device measures during the tick (subpage 0 then 1, the
+device at twice the control rate), published on ``/sls/camera/raw`` (`sensor_msgs/Image` mono16,
+2 x 834: row k = the k-th subpage frame, little-endian uint16 words, stamp = the tick's), and
+``/sls/camera/image`` is their conversion with the device's calibration.
 """
 from __future__ import annotations
 
@@ -16,10 +25,13 @@ from sls_graph.image import image_from_array
 from sls_graph.node import create_publisher, create_subscription, run_node
 from sls_graph.params import Param, StartupError, declare, shared_params
 from sls_graph.stamps import stamp_to_ns, tick_of_stamp
-from sls_graph.topics import FIELD_TOPIC, IMAGE_TOPIC
+from sls_graph.stamps import ns_to_stamp
+from sls_graph.topics import EEPROM_TOPIC, FIELD_TOPIC, IMAGE_TOPIC, RAW_TOPIC
 
 from .camera_model import CameraConfig, ThermalCamera
+from . import mlx90640 as mlx
 from .measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP
+from .mlx90640_camera import AdcCamera, AdcCameraConfig
 
 
 def camera_param_list() -> list[Param]:
@@ -32,6 +44,24 @@ def camera_param_list() -> list[Param]:
               "0 = off", 0.0, 100.0),
         Param("seed", 0, "Seed of the noise generator", 0, 2**31 - 1),
         Param("frame_id", "mlx90640_optical_frame", "frame_id of the published images"),
+        Param("eeprom_file", "", "File of the device's 832 EEPROM words (integers, comma/space separated; "
+              "published once on /sls/camera/eeprom); empty = the shipped device "
+              "(sls_thermal_plant/data/mlx90640/eeprom-words.csv)"),
+        Param("adc_level", False, "ADC-level camera: render each tick's scene into the device's two raw "
+              "subpage frames (published on /sls/camera/raw) and publish their conversion as the image; "
+              "false = the degC model alone (no raw frames)"),
+        Param("adc_pattern", "chess", "ADC level: reading pattern of the subpages (control register bit 12)",
+              additional_constraints="chess | interleaved"),
+        Param("adc_ta", 25.0, "ADC level: the sensor's ambient temperature Ta (degC) the frames encode",
+              -40.0, 85.0),
+        Param("adc_vdd", 3.3, "ADC level: the supply voltage Vdd (V) the frames encode", 3.0, 3.6),
+        Param("adc_emissivity", 0.95, "ADC level: the scene's emissivity used to render the raw frames "
+              "(reflected temperature Ta - 8 degC)", 0.01, 1.0),
+        Param("adc_conversion_emissivity", 0.95, "ADC level: the emissivity the conversion assumes "
+              "(reflected temperature Ta - 8 degC)", 0.01, 1.0),
+        Param("adc_netd", -1.0, "ADC level: pixel noise (K rms at a 25 degC scene, applied in ADC counts); "
+              "-1 = the datasheet figure at the device's refresh rate (0.1 K x sqrt(rate / 1 Hz), rate = "
+              "2 x control rate), 0 = off", -1.0, 10.0),
     ]
 
 
@@ -50,10 +80,57 @@ class ThermalCameraNode(Node):
             raise StartupError(f"thermal_camera: {exc}") from exc
         self.frame_id = values["frame_id"]
         self._camera = None
+        self._adc = self._make_adc(values, shared["control_rate_hz"])
         self.image_pub = create_publisher(self, IMAGE_TOPIC, shared["lockstep"])
+        # always created (the graph contract lists them); messages only with adc_level, so the
+        # default graph's bags are what they were
+        self.raw_pub = create_publisher(self, RAW_TOPIC, shared["lockstep"])
+        self.eeprom_pub = create_publisher(self, EEPROM_TOPIC, shared["lockstep"])
+        if self._adc is not None:
+            self.eeprom_pub.publish(self._words_msg(self._eeprom, 0, 1))
         create_subscription(self, FIELD_TOPIC, self._on_field, shared["lockstep"])
+        adc = "off" if self._adc is None else (f"on (Ta {self._adc.ta:.2f} degC, Vdd {self._adc.vdd:.3f} V, "
+                                               f"NETD {self._adc.config.netd_k:.3g} K)")
         self.get_logger().info(f"camera ready: {self.config.refresh_rate_hz} Hz, noise {self.config.noise}"
-                               f"{list(self.config.noise_parameters)}, seed {self.config.seed}")
+                               f"{list(self.config.noise_parameters)}, seed {self.config.seed}, ADC level {adc}")
+
+    def _make_adc(self, values, rate):
+        path = values["eeprom_file"] or None
+        try:
+            self._eeprom = mlx.load_eeprom(path)
+            mlx.extract_parameters(self._eeprom)   # validates every word (names the bad one)
+        except mlx.Mlx90640Error as exc:
+            raise StartupError(f"thermal_camera: parameter 'eeprom_file' ({path or 'shipped device'}): {exc}") from exc
+        if not values["adc_level"]:
+            return None
+        if values["adc_pattern"] not in ("chess", "interleaved"):
+            raise StartupError(f"thermal_camera: parameter 'adc_pattern' must be 'chess' or 'interleaved' "
+                               f"(got {values['adc_pattern']!r})")
+        if values["adc_netd"] < 0 and values["adc_netd"] != -1.0:
+            raise StartupError(f"thermal_camera: parameter 'adc_netd' must be -1 (datasheet) or >= 0 "
+                               f"(got {values['adc_netd']})")
+        try:
+            cfg = AdcCameraConfig(image_rate_hz=rate, ta=values["adc_ta"], vdd=values["adc_vdd"],
+                                  emissivity=values["adc_emissivity"],
+                                  conversion_emissivity=values["adc_conversion_emissivity"],
+                                  pattern=values["adc_pattern"],
+                                  netd=None if values["adc_netd"] < 0 else values["adc_netd"], seed=values["seed"])
+            return AdcCamera(cfg, self._eeprom)
+        except mlx.Mlx90640Error as exc:
+            raise StartupError(f"thermal_camera: ADC level (adc_* parameters, control_rate_hz {rate}): {exc}") from exc
+
+    def _words_msg(self, words, stamp_ns, rows):
+        """A mono16 Image (little-endian uint16) of ``words`` in ``rows`` rows."""
+        msg = Image()
+        ns_to_stamp(stamp_ns, msg.header.stamp)
+        msg.header.frame_id = self.frame_id
+        w = np.ascontiguousarray(words, dtype="<u2").reshape(rows, -1)
+        msg.height, msg.width = w.shape
+        msg.encoding = "mono16"
+        msg.is_bigendian = 0
+        msg.step = 2 * w.shape[1]
+        msg.data = w.tobytes()
+        return msg
 
     def _on_field(self, msg: Image):
         if msg.encoding != "32FC1" or msg.height != msg.width or len(msg.data) != 4 * msg.height * msg.width:
@@ -65,8 +142,18 @@ class ThermalCameraNode(Node):
             self._camera = ThermalCamera(self.config, msg.height)
             self._camera_cells = msg.height
         ns = stamp_to_ns(msg.header.stamp)
-        self.image_pub.publish(image_from_array(self._camera.frame(field, tick_of_stamp(ns, self.dt)), ns,
-                                                self.frame_id))
+        tick = tick_of_stamp(ns, self.dt)
+        frame = self._camera.frame(field, tick)
+        if self._adc is not None:
+            try:
+                raw, frame = self._adc.frame(frame, tick)
+            except mlx.Mlx90640Error as exc:
+                # a scene the device cannot encode: a NaN frame, which the controller rejects
+                self.get_logger().error(f"tick {tick}: ADC-level camera: {exc}", throttle_duration_sec=1.0)
+                frame = np.full(frame.shape, np.nan)
+            else:
+                self.raw_pub.publish(self._words_msg(raw, ns, 2))
+        self.image_pub.publish(image_from_array(frame, ns, self.frame_id))
 
 
 def main(args=None):

@@ -16,6 +16,8 @@ COMMANDS = {
     "propagate": ("sls_uq_monitor.propagate_cli", "propagate measurement uncertainty through the loop (no ROS)"),
     "model": ("sls_uq_monitor.model_cli", "export the reduced-order control model"),
     "calibration": ("sls_uq_monitor.calibration", "propagate calibration-parameter uncertainty (FLIR equation)"),
+    "mlx90640": ("sls_uq_monitor.mlx90640_cli", "MLX90640 conversion of EEPROM + raw frames with quantisation and "
+                 "emissivity uncertainty"),
     "bench": ("sls_uq_monitor.bench", "benchmark the core's methods against Monte Carlo (paper's Table 1)"),
     "bag": ("sls_uq_monitor.bag_cli", "inspect or repair a recorded bag (info, repair)"),
     "replay": ("sls_uq_monitor.replay", "play a recorded bag back into a live graph"),

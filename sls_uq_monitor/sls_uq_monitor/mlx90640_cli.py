@@ -173,7 +173,7 @@ def _load(args):
         raise ValueError(f"--frame {args.frames}: no frames in the file")
     for k, f in enumerate(frames):
         try:
-            mlx.validate_frame(f)
+            mlx.validate_frame([int(w) for w in f])      # (plain ints: the message shows the word as read)
         except mlx.Mlx90640Error as exc:
             raise ValueError(f"--frame {args.frames or 'shipped'}: frame {k} (line {k + 1}): {exc}") from None
     return params, frames

@@ -42,7 +42,11 @@ def pixel_temperatures(params, frames, pixels, emissivity=0.95, tr=None, *, patt
     bad = set(params.brokenPixels) | set(params.outlierPixels)
     out = []
     for p in pixels:
-        k = frame_for_pixel(frames, p, pattern)
+        # (each frame validated once above: validating a frame of uncertain words is a loop over them)
+        k = next((i for i, (_, sub, mode) in enumerate(info) if int(mlx.pixel_subpage(p, mode)) == sub), None)
+        if k is None:
+            raise mlx.Mlx90640Error(f"pixel {p} is not measured in the given frame(s) (subpages "
+                                    f"{[sub for _, sub, _ in info]})")
         ctrl, sub, mode = info[k]
         if k not in aux:
             aux[k] = mlx._Aux(params, frames[k], ctrl, sub, mode, emissivity, tr)

@@ -286,3 +286,50 @@ def test_camera_node_without_adc_level_publishes_no_raw_frames(ros_context, tmp_
     with pytest.raises(StartupError, match=r"ADC level .*control_rate_hz 64"):
         ThermalCameraNode(parameter_overrides=[Parameter("adc_level", value=True),
                                                Parameter("control_rate_hz", value=64.0)])
+
+
+def test_the_recorder_records_raw_frames_and_the_eeprom(ros_context, tmp_path):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from helpers import spin_until
+    from sls_graph.image import image_from_array
+    from sls_graph.node import create_publisher
+    from sls_graph.topics import EEPROM_TOPIC, FIELD_TOPIC, RAW_TOPIC
+    from sls_thermal_plant.camera_node import ThermalCameraNode
+    from sls_uq_monitor import bag as bags
+    from sls_uq_monitor.recorder import make_recorder_node
+
+    bag = tmp_path / "bag"
+    recorder = make_recorder_node(cli_args=["--ros-args", "-p", f"bag:={bag}"])
+    cam = ThermalCameraNode(parameter_overrides=[Parameter("noise", value="none"), Parameter("adc_level", value=True),
+                                                 Parameter("adc_netd", value=0.0)])
+    probe = rclpy.create_node("adc_field")
+    pub = create_publisher(probe, FIELD_TOPIC, True)
+    ex = SingleThreadedExecutor()
+    nodes = [recorder, cam, probe]
+    for n in nodes:
+        ex.add_node(n)
+    n = HeatBedPlant().n
+    fields = [np.full((n, n), 30.0), np.full((n, n), 30.0) + np.linspace(0, 150, n)]
+    try:
+        assert spin_until(ex, lambda: pub.get_subscription_count() >= 2, 20)   # camera + recorder
+        for k, f in enumerate(fields):
+            pub.publish(image_from_array(np.flipud(f), k * 250_000_000, "field"))
+        assert spin_until(ex, lambda: recorder.counts().get(RAW_TOPIC, 0) >= 2 and
+                          recorder.counts().get(EEPROM_TOPIC, 0) >= 1, 30)
+        recorder.close()
+    finally:
+        for nd in nodes:
+            ex.remove_node(nd)
+            nd.destroy_node()
+    raw = [bags.deserialize(m.data, m.msgtype) for m in bags.iter_raw(bag, [RAW_TOPIC])]
+    ee = [bags.deserialize(m.data, m.msgtype) for m in bags.iter_raw(bag, [EEPROM_TOPIC])]
+    assert len(raw) == 2 and len(ee) == 1
+    assert np.array_equal(_words(ee[0])[0], mlx.load_eeprom())
+    adc = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0, ta=25.0, vdd=3.3))
+    today = ThermalCamera(CameraConfig(noise="none"), n)
+    for k, (msg, f) in enumerate(zip(raw, fields, strict=True)):
+        assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == k * 250_000_000
+        assert np.array_equal(_words(msg), adc.render(today.frame(f.astype(np.float32).astype(float), k)))

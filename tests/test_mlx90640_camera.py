@@ -333,3 +333,55 @@ def test_the_recorder_records_raw_frames_and_the_eeprom(ros_context, tmp_path):
     for k, (msg, f) in enumerate(zip(raw, fields, strict=True)):
         assert msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec == k * 250_000_000
         assert np.array_equal(_words(msg), adc.render(today.frame(f.astype(np.float32).astype(float), k)))
+
+
+def _closed_loop(camera_overrides, iterations=200):
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Temperature
+
+    from helpers import GAUSSIAN_YAML, spin_until
+    from sls_graph.qos import command_qos
+    from sls_pid_controller.controller_node import PidControllerNode
+    from sls_thermal_plant.camera_node import ThermalCameraNode
+    from sls_thermal_plant.plant_node import ThermalPlantNode
+
+    args = ["--ros-args", "--params-file", str(GAUSSIAN_YAML)]
+    shared = [Parameter("iterations", value=iterations)]
+    plant = ThermalPlantNode(cli_args=args, parameter_overrides=shared + [
+        Parameter("start_delay", value=0.0),
+        Parameter("wait_for_subscribers", value=["/sls/plant/temperature_field:1", "/sls/camera/image:1",
+                                                 "/sls/laser/power:1"])])
+    camera = ThermalCameraNode(cli_args=args, parameter_overrides=shared + [
+        Parameter(k, value=v) for k, v in camera_overrides.items()])
+    controller = PidControllerNode(cli_args=args, parameter_overrides=shared)
+    probe = Node("adc_loop_probe")
+    measured = []
+    probe.create_subscription(Temperature, "/sls/controller/measured_temperature",
+                              lambda m: measured.append(m.temperature), command_qos())
+    ex = SingleThreadedExecutor()
+    nodes = [plant, camera, controller, probe]
+    for n in nodes:
+        ex.add_node(n)
+    try:
+        assert spin_until(ex, lambda: plant.finished and len(measured) >= iterations, 180)
+    finally:
+        for n in nodes:
+            ex.remove_node(n)
+            n.destroy_node()
+    return np.array(measured[:iterations])
+
+
+def test_the_live_loop_runs_on_the_adc_level_camera(ros_context):
+    # plant + camera + controller in one process, 200 lockstep ticks, noise off: the controller
+    # accepts every converted frame, and its measurements (ROI means) follow today's camera's
+    # nominal loop within the rounding: the ROI mean of 108 pixel rounding errors, each ~U(+-step/2)
+    # with a step <= 1.2 degC, has std <= 1.2 / sqrt(12 * 108) = 0.033 degC; 3 std = 0.1
+    # (measured: 0.011 at tick 0, at most 0.023 over the run)
+    today = _closed_loop({"noise": "none"})
+    adc = _closed_loop({"noise": "none", "adc_level": True, "adc_netd": 0.0})
+    assert len(adc) == len(today) == 200 and np.all(np.isfinite(adc))
+    d = np.abs(adc - today)
+    assert np.max(d) < 0.1, (d[0], np.max(d))
+    assert np.max(d) > 0                                            # (the words are rounded)

@@ -385,3 +385,25 @@ def test_the_live_loop_runs_on_the_adc_level_camera(ros_context):
     d = np.abs(adc - today)
     assert np.max(d) < 0.1, (d[0], np.max(d))
     assert np.max(d) > 0                                            # (the words are rounded)
+
+
+def test_render_subpage_is_the_camera_s_frame(params):
+    img = np.linspace(10.0, 250.0, 768).reshape(24, 32)
+    cam = mc.AdcCamera(mc.AdcCameraConfig(netd=0.0, ta=27.0, vdd=3.3, emissivity=0.9, tr=12.0,
+                                          conversion_emissivity=0.9, conversion_tr=12.0))
+    raw = cam.render(img)
+    for s in (0, 1):
+        f, x, pixels = mc.render_subpage(params, img, s, ta=27.0, vdd=3.3, emissivity=0.9, tr=12.0,
+                                         refresh_rate_hz=8.0)
+        assert np.array_equal(f, raw[s])
+        conv = mlx.object_temperatures(params, f, 0.9, 12.0)
+        assert np.all(np.abs(conv[pixels] - img.reshape(-1)[pixels]) <= 0.6)
+        g, _, _ = mc.render_subpage(params, img, s, ta=27.0, vdd=3.3, emissivity=0.9, tr=12.0,
+                                    refresh_rate_hz=8.0, noise_counts=2.0, rng=np.random.default_rng(1))
+        d = g[pixels].astype(np.int64) - f[pixels]
+        d = np.where(d > 32767, d - 65536, np.where(d < -32767, d + 65536, d))
+        assert 1.8 < d.std() < 2.3               # sqrt(4 + <= 1/6) counts; std error ~0.07 (384 pixels)
+    with pytest.raises(mlx.Mlx90640Error, match="needs an rng"):
+        mc.render_subpage(params, img, 0, noise_counts=1.0)
+    with pytest.raises(mlx.Mlx90640Error, match="subpage must be 0 or 1"):
+        mc.render_subpage(params, img, 2)

@@ -67,7 +67,17 @@ def parse_range(text, what: str, low=-np.inf, high=np.inf):
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
-    p.description = __doc__.split("\n\n")[0].replace("`sls-uq mlx90640`: ", "")
+    p.description = (
+        "The MLX90640 conversion of a device's EEPROM and raw subpage frames, with the uncertainties of\n"
+        "the reading (ADC quantisation of the pixel and auxiliary words, emissivity, reflected\n"
+        "temperature) propagated by the core. --json has the keys of 'sls-uq calibration --json'\n"
+        "(nominal, method, mean, std, quantiles {levels, values}); 'method' is the method that produced\n"
+        "the numbers, e.g. 'mc (fallback from exact)'.")
+    p.epilog = ("examples:\n"
+                "  sls-uq mlx90640 --adc-quantisation --emissivity 0.93,0.97          # pixel 400, exact\n"
+                "  sls-uq mlx90640 --pixel 12,16 --adc-quantisation --method mc --json\n"
+                "  sls-uq mlx90640 --all --eeprom ee.csv --frame frames.csv --json\n"
+                "bad input (EEPROM word, frame length, word out of range, option) exits 2 naming it.")
     p.add_argument("--eeprom", metavar="FILE", help="file of the device's 832 EEPROM words (integers 0..65535, "
                    "comma/space separated; default: the shipped device, sls_thermal_plant/data/mlx90640)")
     p.add_argument("--frame", "--frames", dest="frames", metavar="FILE",

@@ -58,7 +58,8 @@ def declare(node, params: Sequence[Param]) -> dict:
         try:
             value = node.declare_parameter(p.name, Parameter.Type.DOUBLE_ARRAY if empty_doubles else p.default,
                                            desc).value
-            values[p.name] = [] if empty_doubles and value is None else value
+            # an empty YAML list arrives as "not set" (None): it means an empty array here
+            values[p.name] = [] if value is None and isinstance(p.default, (list, tuple)) else value
         except InvalidParameterValueException as exc:
             allowed = f"[{p.low}, {p.high}]" if p.low is not None else p.additional_constraints
             raise StartupError(f"{who}: parameter '{p.name}' has an invalid value ({_reason(exc)}); allowed: {allowed}"

@@ -104,7 +104,7 @@ class DistributionalTwin:
             self.noise_terms = tuple(scenario.assumed_error_terms() if noise_terms is None else noise_terms)
         except ValueError as exc:
             raise TwinError("noise_model", str(exc)) from exc
-        gaussian = all(getattr(t.distribution.dist, "name", "") == "norm" for t in self.noise_terms)
+        gaussian = all(getattr(getattr(t.distribution, "dist", None), "name", "") == "norm" for t in self.noise_terms)
         self.window = int(window) if window else (DEFAULT_WINDOW_GAUSSIAN if gaussian else DEFAULT_WINDOW)
         if self.window < 1:
             raise TwinError("window", f"window must be >= 1 (got {window})")

@@ -98,7 +98,8 @@ def test_calibration_exp_overflow_is_the_limit_not_nan():
 
 def test_calibration_core_distribution_matches_monte_carlo():
     from sls_uq_monitor.calibration import calibrate_distribution
-    d = calibrate_distribution(59000, "exact")
+    d = calibrate_distribution(59000)      # auto: qmc (exact falls back to MC here, see test_calibration)
+    assert d.method == "qmc"
     x = monte_carlo(59000, 10**6, seed=5)
     assert d.mean() == pytest.approx(x.mean(), abs=0.05)
     assert d.std() == pytest.approx(x.std(), rel=0.01)

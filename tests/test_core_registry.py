@@ -13,11 +13,11 @@ from sls_uq_monitor.core import methods
 #: core.evaluate's keywords and defaults before the registry existed (its public signature)
 _SIGNATURE = {"size": 32, "ttr_mode": "independent", "samples": 100_000, "seed": 0,
               "tolerance": 1e-6, "max_error": 0.05, "fallback": "mc", "fallback_samples": 1_000_000,
-              "chunk": 2 ** 16}
+              "chunk": 2 ** 16, "points": 2 ** 16, "replicates": 16}   # + qmc's (issue 11)
 
 
 def test_method_names_and_public_signature():
-    assert uq.METHODS == uq.method_names() == ("exact", "ttr", "mc")
+    assert uq.METHODS == uq.method_names() == ("exact", "ttr", "mc", "qmc")
     sig = inspect.signature(uq.evaluate)
     params = dict(sig.parameters)
     assert list(params)[:2] == ["x", "method"] and params["method"].default == "exact"
@@ -83,6 +83,8 @@ def test_provenance_is_the_record_of_how_a_result_was_made(method):
         assert p.error_estimate is None and p.info["size"] == 16
     if method == "exact":
         assert p.info["clip_mass_lo"] == d.mass_lo
+    if method == "qmc":
+        assert p.info["sources"] == 2 and 0 < p.error_estimate < 1.29 * d.std() / math.sqrt(2 ** 20)
     pm = uq.evaluate(2.5, method)
     assert pm.provenance.method == method and pm.error_estimate == 0.0
     assert uq.SampleDist(np.arange(3.0)).provenance is None   # built directly: no record
@@ -108,7 +110,7 @@ def test_a_new_evaluator_is_one_registration():
 
     methods.register(methods.Method("mean", MeanOptions, evaluate, rank=9))
     try:
-        assert uq.method_names() == ("exact", "ttr", "mc", "mean")
+        assert uq.method_names() == ("exact", "ttr", "mc", "qmc", "mean")
         d = uq.evaluate(uq.source(stats.norm(2, 1)), "mean")
         assert d.method == "mean" and d.mean() == 2.0
         bad = dataclasses.make_dataclass("BadOptions", [("seed", int, 1)], bases=(methods.MethodOptions,),

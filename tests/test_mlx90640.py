@@ -350,17 +350,25 @@ def test_uncertain_input_moments_agree_with_monte_carlo(exact_and_mc):
     assert abs(d.std() - a.std()) < 0.005 * a.std()          # measured 0.224 vs 0.224
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the exact method (statistical linearisation, Gaussian residuals) is ~9x the MC noise floor for "
-    "this conversion: measured W1(exact, MC 1e6) = 1.46e-3 degC vs noise floor W1(MC, MC) = 1.7e-4 "
-    "(std 0.224 degC); nearly all from the emissivity path (1/emissivity linearised), see "
-    "test_uncertain_quantisation_only_meets_the_monte_carlo_noise_floor"))
-def test_uncertain_input_exact_matches_monte_carlo_in_w1(exact_and_mc):
+def test_uncertain_input_qmc_matches_monte_carlo_in_w1(params, frames, exact_and_mc):
+    # the exact method (statistical linearisation, Gaussian residuals) is ~9x the MC noise floor
+    # here: measured W1(exact, MC 1e6) = 1.46e-3 degC vs floor W1(MC, MC) = 1.7e-4 (std 0.224
+    # degC), nearly all from the emissivity path (1/emissivity linearised; see the two tests
+    # below). The core's qmc method (scrambled Sobol over the value's 2 sources, graph replayed
+    # exactly) meets the MC criterion: measured W1 1.6e-4 (floor 1.7e-4), its own error estimate
+    # 1.4e-5 degC (W1 between two of its seeds 2.2e-5 ~ sqrt(2) x the estimate).
     from sls_uq_monitor import core as uq
-    d, a, b = exact_and_mc
+    f = frame_of(frames, int(mlx.pixel_subpage(PIX)))
+    words = [float(w) for w in f]
+    words[PIX] = f[PIX] + uq.source(stats.uniform(-0.5, 1.0))
+    v = mlx.pixel_temperature(params, words, PIX, emissivity=uq.source(stats.uniform(0.93, 0.04)))
+    d = uq.evaluate(v, "qmc")
+    assert d.provenance.method == d.provenance.requested == "qmc" and d.provenance.info["sources"] == 2
+    _, a, b = exact_and_mc
     floor = stats.wasserstein_distance(a, b)                 # two independent MC sets
     w1 = uq.wasserstein(d, a)
     assert w1 <= 3 * floor, (w1, floor, 1.29 * a.std() / np.sqrt(a.size))
+    assert d.error_estimate < 0.25 * floor, d.error_estimate  # well below MC's sampling error
 
 
 def test_uncertain_input_exact_w1_measured_level(exact_and_mc):

@@ -75,27 +75,56 @@ def monte_carlo(raw: float = 59000.0, samples: int = 10**6, seed: int = 0) -> np
         return flir_temperature(float(raw), **sample_parameters(samples, seed))
 
 
-def calibrate_distribution(raw: float = 59000.0, method: str = "exact", **options):
-    """The calibrated temperature's distribution from the core (``method`` exact, ttr or mc)."""
+#: ``method="auto"`` evaluates by ``qmc`` when the value depends on at most this many sources
+#: (randomised QMC beats the exact method's linearisation and MC on a few sources), else ``exact``.
+AUTO_QMC_MAX_SOURCES = 16
+
+
+def uncertain_temperature(raw: float = 59000.0):
+    """The calibrated temperature as a core value over the uniform parameter sources."""
     from scipy import stats
 
     from . import core as uq
 
     _check_raw(raw)
     params = {k: uq.source(stats.uniform(v - h, 2 * h)) for k, (v, h, _) in PARAMETERS.items()}
-    return uq.evaluate(flir_temperature(float(raw), **params), method=method, **options)
+    return flir_temperature(float(raw), **params)
+
+
+def auto_method(value) -> str:
+    """The method ``auto`` picks for ``value``: ``qmc`` for a few sources, ``exact`` otherwise."""
+    from .core.methods.qmc import graph_sources
+    return "qmc" if len(graph_sources(value)) <= AUTO_QMC_MAX_SOURCES else "exact"
+
+
+def calibrate_distribution(raw: float = 59000.0, method: str = "auto", **options):
+    """The calibrated temperature's distribution from the core: ``method`` "auto" (default:
+    ``qmc`` over the 11 parameter sources, see :func:`auto_method`) or any core method. The
+    result's ``provenance`` names the method that actually produced it (a fallback of ``exact``
+    to Monte Carlo reads "mc (fallback from exact)")."""
+    from . import core as uq
+
+    value = uncertain_temperature(raw)
+    if method == "auto":
+        method = auto_method(value)
+    return uq.evaluate(value, method=method, **options)
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--raw", type=float, default=59000.0, help="raw camera reading (counts; default: %(default)s)")
     from . import core as uq
 
-    p.add_argument("--method", choices=uq.METHODS, default=uq.METHODS[0],
-                   help="core method for the distribution (default: %(default)s)")
+    p.add_argument("--method", choices=("auto",) + uq.METHODS, default="auto",
+                   help=f"core method for the distribution; auto: qmc when the value has at most "
+                        f"{AUTO_QMC_MAX_SOURCES} sources (here 11), else exact (default: %(default)s)")
     p.add_argument("--size", type=int, default=uq.option_default("ttr", "size"),
                    help="ttr representation size (default: %(default)s)")
     p.add_argument("--samples", type=int, default=uq.option_default("mc", "samples"),
                    help="samples of --method mc (default: %(default)s)")
+    p.add_argument("--points", type=int, default=uq.option_default("qmc", "points"),
+                   help="Sobol points per randomisation of --method qmc (default: %(default)s)")
+    p.add_argument("--replicates", type=int, default=uq.option_default("qmc", "replicates"),
+                   help="independent randomisations of --method qmc (default: %(default)s)")
     p.add_argument("--mc-samples", type=int, default=10**6,
                    help="samples of the reference Monte Carlo it is compared with (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed (default: %(default)s)")
@@ -111,12 +140,15 @@ def main(args) -> int:
         _check_raw(args.raw)
         if args.quantiles < 1 or args.mc_samples < 2:
             raise ValueError("--quantiles must be >= 1 and --mc-samples >= 2")
-        given = {"size": args.size, "samples": args.samples}
-        if args.method == "mc":
+        value = uncertain_temperature(args.raw)
+        method = auto_method(value) if args.method == "auto" else args.method
+        given = {"size": args.size, "samples": args.samples, "points": args.points,
+                 "replicates": args.replicates}
+        if method in ("mc", "qmc"):
             given["seed"] = args.seed   # (the exact method's fallback keeps its own seed)
-        options = uq.options_for(args.method, **given).params()
+        options = uq.options_for(method, **given)
         t0 = time.perf_counter()
-        dist = calibrate_distribution(args.raw, args.method, **options)
+        dist = uq.evaluate_with(value, options)
         levels = (np.arange(args.quantiles) + 0.5) / args.quantiles
         quantiles = np.atleast_1d(dist.quantile(levels))
         runtime = time.perf_counter() - t0
@@ -127,8 +159,13 @@ def main(args) -> int:
         print(f"sls-uq calibration: {exc}", file=sys.stderr)
         return 2
     lo99, hi99 = np.quantile(mc, [0.005, 0.995])
+    prov = dist.provenance
     out = {
-        "raw": args.raw, "method": args.method, "nominal": nominal_temperature(args.raw), "unit": "degC",
+        "raw": args.raw, "method": prov.label, "requested": args.method, "nominal": nominal_temperature(args.raw),
+        "unit": "degC",
+        "provenance": {"method": prov.method, "requested": prov.requested, "label": prov.label,
+                       "error_estimate": prov.error_estimate, "fallback_reason": prov.fallback_reason,
+                       "options": options.params(), "info": dict(prov.info)},
         "mean": float(dist.mean()), "std": float(dist.std()), "skewness": float(dist.skewness()),
         "kurtosis": float(dist.kurtosis()), "interval99": [float(v) for v in dist.interval(0.99)],
         "quantiles": {"levels": levels.tolist(), "values": [float(v) for v in quantiles]},
@@ -140,12 +177,16 @@ def main(args) -> int:
         "parameters": {k: {"nominal": v, "half_width": h, "unit": u} for k, (v, h, u) in PARAMETERS.items()},
     }
     if args.json:
-        print(json.dumps(out))
+        from .compare import _json_default
+        print(json.dumps(out, default=_json_default))
         return 0
     m = out["monte_carlo"]
     print(f"raw {args.raw:g}: nominal {out['nominal']:.2f} degC")
-    print(f"  {args.method:>5}: mean {out['mean']:.2f}, std {out['std']:.2f}, 99 % in "
-          f"[{out['interval99'][0]:.1f}, {out['interval99'][1]:.1f}] degC ({out['runtime_ms']:.1f} ms)")
+    print(f"  {out['method']}: mean {out['mean']:.2f}, std {out['std']:.2f}, 99 % in "
+          f"[{out['interval99'][0]:.1f}, {out['interval99'][1]:.1f}] degC ({out['runtime_ms']:.1f} ms)"
+          + (f"; estimated W1 error {prov.error_estimate:.2g} degC" if prov.error_estimate is not None else ""))
+    if prov.fallback_reason:
+        print(f"  (asked for {prov.requested}: {prov.fallback_reason})")
     print(f"  MC {args.mc_samples:g}: mean {m['mean']:.2f}, std {m['std']:.2f}, 99 % in "
           f"[{m['interval99'][0]:.1f}, {m['interval99'][1]:.1f}] degC ({m['runtime_ms']:.0f} ms); "
           f"W1(method, MC) = {m['w1_to_method']:.3f} degC")

@@ -355,7 +355,7 @@ def calibration(path, raw: float = 59000.0, mc_samples: int = 200_000):
         return None
     from . import calibration as cal
     plt = _plt()
-    d = cal.calibrate_distribution(raw, method="exact")
+    d = cal.calibrate_distribution(raw)      # method "auto" (qmc over the 11 parameter sources)
     s = cal.monte_carlo(raw, mc_samples, seed=1)
     s = s[np.isfinite(s)]
     lo, hi = np.quantile(s, [0.0005, 0.9995])
@@ -363,7 +363,7 @@ def calibration(path, raw: float = 59000.0, mc_samples: int = 200_000):
     fig, ax = plt.subplots(figsize=(8, 4.5))
     ax.hist(s, bins=120, range=(lo, hi), density=True, color="tab:grey", alpha=0.5,
             label=f"MC ({s.size:,} parameter draws)")
-    ax.plot(x, d.pdf(x), color="tab:blue", lw=1.5, label=f"core exact ({getattr(d, 'method', 'exact')})")
+    ax.plot(x, d.pdf(x), color="tab:blue", lw=1.5, label=f"core method {d.method}")   # the one used
     t0 = cal.nominal_temperature(raw)
     ax.axvline(t0, color="k", ls="--", lw=1, label=f"nominal parameters: {t0:.2f} °C")
     a, b = d.interval(0.99)

@@ -15,7 +15,7 @@ Each module of this package defines one evaluator and registers it with :func:`r
 Every module here is imported (and so registered) when the package is, so adding an evaluator is
 adding ONE module to this package: ``core.evaluate``, ``core.METHODS``, :func:`method_names`,
 :func:`options_for` and every CLI, the twin, the monitor and compare pick it up. ``rank`` orders
-:func:`method_names` (exact, ttr, mc). A keyword shared by several methods (``seed``, ``chunk``)
+:func:`method_names` (exact, ttr, mc, qmc). A keyword shared by several methods (``seed``, ``chunk``)
 has one default. Options objects are immutable and shared per keyword set (:func:`options_for`);
 ``core.evaluate_with(x, options)`` evaluates with options built once (the twin, per tick).
 
@@ -116,7 +116,7 @@ def unregister(name: str) -> None:
 
 
 def method_names() -> tuple:
-    """The registered method names, in rank order: ('exact', 'ttr', 'mc')."""
+    """The registered method names, in rank order: ('exact', 'ttr', 'mc', 'qmc')."""
     names = _CACHE.get("names")
     if names is None:
         names = _CACHE["names"] = tuple(

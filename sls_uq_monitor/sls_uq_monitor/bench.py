@@ -34,6 +34,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def goals(tab) -> dict:
+    from . import table1
     ex = tab.row("exact")
     sp = tab.speedups["exact"]
     return {
@@ -44,6 +45,8 @@ def goals(tab) -> dict:
                               "truth_vs_mc_expected": tab.truth.expected_error_mc_w1,
                               "truth_agrees_with_mc": tab.truth.agrees},
         "speedup_vs_mc_at_equal_w1": {"value": sp.get("ratio"), "bound": sp.get("bound"), "rule": sp.get("rule"),
+                                      "mc_samples_max": sp.get("mc_samples_max"),
+                                      "text": table1.speedup_text(sp),
                                       "goal": f">= {GOAL_SPEEDUP:g}x",
                                       "met": sp.get("ratio") is not None and sp["ratio"] >= GOAL_SPEEDUP
                                       and sp.get("bound") in ("equal", "lower")},
@@ -103,7 +106,6 @@ def main(args) -> int:
               f"{pe['mc_ms'] / pe['laplace_ms']:.0f}x ({ref.PAPER_SPEEDUP_TEXT})")
         g = res["goals"][noise]
         sp = g["speedup_vs_mc_at_equal_w1"]
-        sign = {"lower": ">= ", "upper": "<= "}.get(sp["bound"], "")
         print("goals (reported, not asserted):")
         print(f"  exact 200-iteration analysis {g['exact_runtime_ms']['value']:.2f} ms "
               f"(goal {g['exact_runtime_ms']['goal']}): {'met' if g['exact_runtime_ms']['met'] else 'NOT met'}")
@@ -111,9 +113,8 @@ def main(args) -> int:
               f"{'met' if g['exact_w1_to_truth']['met'] else 'NOT met'}; truth vs {tab.truth.mc_samples:,}-run MC "
               f"W1 {tab.truth.w1_error_vs_mc:.2e} (expected {tab.truth.expected_error_mc_w1:.2e}: "
               f"{'agree' if tab.truth.agrees else 'DISAGREE'})")
-        ratio = sp["value"]
-        print(f"  MC time / exact time at equal W1: {sign}{ratio:.1f}x (goal {sp['goal']}): "
-              f"{'met' if sp['met'] else 'NOT met'} — {sp['rule']}" if ratio is not None else
+        print(f"  MC time / exact time at equal W1: {sp['text']} (goal {sp['goal']}): "
+              f"{'met' if sp['met'] else 'NOT met'} — {sp['rule']}" if sp["value"] is not None else
               "  speed-up: no MC rows")
     print(f"\nwall time {res['wall_s']:.1f} s")
     return 0

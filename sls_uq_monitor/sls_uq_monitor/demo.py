@@ -37,7 +37,7 @@ def monitor_available() -> bool:
 
 
 def main(args) -> int:
-    from . import compare
+    from . import compare, table1
     from .runner import DEFAULT_BAG_ROOT, run
 
     root = Path(args.bag_root) if args.bag_root else DEFAULT_BAG_ROOT
@@ -75,6 +75,8 @@ def main(args) -> int:
                      "truth_vs_mc_w1_c": t["ground_truth"]["w1_error_vs_mc"],
                      "truth_vs_mc_expected_c": t["ground_truth"]["expected_error_mc_w1"],
                      "speedup": sp.get("ratio"), "speedup_bound": sp.get("bound"),
+                     "speedup_mc_samples_max": sp.get("mc_samples_max"),
+                     "speedup_text": table1.speedup_text(sp),
                      "coverage90_error": rep["coverage"]["error"]["0.9"],
                      "coverage90_power": rep["coverage"]["power"]["0.9"]})
     wall = time.perf_counter() - t0
@@ -82,25 +84,32 @@ def main(args) -> int:
         print(json.dumps({"wall_s": wall, "monitor": use_monitor, "scenarios": rows}, indent=2))
         return 0
     print()
-    print(f"{'scenario':<16} {'ticks':>5} {'P final':>8} {'std E':>8} {'std P':>8} {'W1 exact':>9} "
-          f"{'exact ms':>8} {'W1 truth~MC':>11} {'speed-up':>9} {'90% cov E/P':>11}")
-    print(f"{'':<16} {'':>5} {'(W)':>8} {'(degC)':>8} {'(W)':>8} {'(degC)':>9} {'':>8} {'(degC)':>11}")
-    for r in rows:
-        sign = {"lower": ">=", "upper": "<="}.get(r["speedup_bound"], "")
-        sp = f"{sign}{r['speedup']:.0f}x" if r["speedup"] is not None else "-"
-        fp = f"{r['final_power_w']:.3f}" if r["final_power_w"] is not None else "-"
-        print(f"{r['scenario']:<16} {r['ticks']:>5} {fp:>8} {r['last_error_std_c']:>8.4f} "
-              f"{r['last_power_std_w']:>8.4f} {r['exact_w1_c']:>9.1e} {r['exact_ms']:>8.1f} "
-              f"{r['truth_vs_mc_w1_c']:>11.1e} {sp:>9} "
-              f"{100 * r['coverage90_error']:>5.0f}/{100 * r['coverage90_power']:.0f}%")
-    print()
-    for r in rows:
-        print(f"report: {r['report']}")
-    print("std E / std P: offline prediction at the last tick; W1 exact: to the ground truth (exact at 100x "
-          "tighter tolerance); W1 truth~MC: the truth's cross-check against the comparison's MC; speed-up: MC "
-          "time at exact's W1 / exact time (>= : a lower bound; see the reports)")
-    if not use_monitor:
-        print("note: sls_uq_monitor.monitor.node is not available: the graph ran without the uq_monitor node; "
-              "the monitor's outputs were reproduced offline only")
+    print(summary_text(rows, use_monitor))
     print(f"demo wall time {wall:.1f} s")
     return 0
+
+
+def summary_text(rows: list, use_monitor: bool) -> str:
+    """The demo's summary table (one row per scenario, as collected by :func:`main`). The speed-up
+    is ``table1.speedup_text`` of the comparison's figure: with the MC rows it rests on."""
+    lines = [
+        f"{'scenario':<16} {'ticks':>5} {'P final':>8} {'std E':>8} {'std P':>8} {'W1 exact':>9} "
+        f"{'exact ms':>8} {'W1 truth~MC':>11} {'90% cov E/P':>11}  speed-up at equal W1",
+        f"{'':<16} {'':>5} {'(W)':>8} {'(degC)':>8} {'(W)':>8} {'(degC)':>9} {'':>8} {'(degC)':>11}"]
+    for r in rows:
+        fp = f"{r['final_power_w']:.3f}" if r["final_power_w"] is not None else "-"
+        cov = f"{100 * r['coverage90_error']:.0f}/{100 * r['coverage90_power']:.0f}%"
+        lines.append(f"{r['scenario']:<16} {r['ticks']:>5} {fp:>8} {r['last_error_std_c']:>8.4f} "
+                     f"{r['last_power_std_w']:>8.4f} {r['exact_w1_c']:>9.1e} {r['exact_ms']:>8.1f} "
+                     f"{r['truth_vs_mc_w1_c']:>11.1e} {cov:>11}  {r['speedup_text']}")
+    lines.append("")
+    lines += [f"report: {r['report']}" for r in rows]
+    lines.append("std E / std P: offline prediction at the last tick; W1 exact: to the ground truth (exact at "
+                 "100x tighter tolerance); W1 truth~MC: the truth's cross-check against the comparison's MC; "
+                 "speed-up: MC time at exact's W1 / exact time, over the MC rows named (those of the quick "
+                 "comparison; >= : a lower bound, which grows with the largest MC row: `sls-uq bench` adds "
+                 "m = 10^6 and so reports a larger one; see the reports)")
+    if not use_monitor:
+        lines.append("note: sls_uq_monitor.monitor.node is not available: the graph ran without the uq_monitor "
+                     "node; the monitor's outputs were reproduced offline only")
+    return "\n".join(lines)

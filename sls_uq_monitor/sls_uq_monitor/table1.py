@@ -21,7 +21,10 @@ Protocol (stated above every table this module prints, see :func:`protocol_text`
   paper's Laplace figures lie below that floor: they were measured by another protocol.
 * **Speed-up** at equal W1: MC time at the method's W1 (log-log interpolation between the MC
   rows that bracket it) / the method's time; when no MC row is as accurate, a lower bound
-  (largest MC row's time / the method's time) -- the result says which.
+  (largest MC row's time / the method's time) -- the result says which. One function computes
+  it (:func:`speedup`) and one renders it (:func:`speedup_text`), always with the MC rows it
+  rests on: a lower bound grows with the largest MC row (the quick comparison's rows stop at
+  m = 32,000, the bench's at 10^6), so a figure without its rows is not comparable.
 
 Pure Python (numpy/scipy), no ROS.
 """
@@ -293,10 +296,15 @@ def measure_rows(scenario, truth: GroundTruth, sizes=SIZES, samples=SAMPLES, rep
 
 # --- speed-up ---------------------------------------------------------------------------------------
 def speedup(rows: list[Row], ref: Row) -> dict:
-    """MC time at ``ref``'s W1 divided by ``ref``'s time (see module docstring for the rule)."""
+    """THE speed-up figure (the one definition every output uses; see module docstring for the
+    rule): MC time at ``ref``'s W1 divided by ``ref``'s time, over the MC rows of ``rows``.
+    ``mc_samples`` lists the MC rows it rests on (``mc_samples_max`` the largest): a lower bound
+    grows with the largest MC row, so the figure is always reported with them
+    (:func:`speedup_text`)."""
     mc = sorted((r for r in rows if r.method == "mc"), key=lambda r: r.n)
     target = ref.w1_mean
-    out = {"reference": ref.label, "reference_w1": target, "reference_ms": ref.ms_mean}
+    out = {"reference": ref.label, "reference_w1": target, "reference_ms": ref.ms_mean,
+           "mc_samples": [r.n for r in mc], "mc_samples_max": mc[-1].n if mc else None}
     if not mc or not math.isfinite(target):
         return {**out, "ratio": None, "rule": "no MC rows"}
     for a, b in zip(mc, mc[1:]):
@@ -315,6 +323,33 @@ def speedup(rows: list[Row], ref: Row) -> dict:
     return {**out, "ratio": big.ms_mean / ref.ms_mean, "mc_ms_at_equal_w1": None,
             "rule": f"no MC row reaches the reference's W1; the largest ({big.label}, W1 {big.w1_mean:.2e}) "
                     "is still less accurate: its time / the reference's is a lower bound", "bound": "lower"}
+
+
+def _count(n: int, unicode: bool) -> str:
+    if unicode and n >= 10 ** 6 and math.log10(n).is_integer():
+        return "10" + str(int(math.log10(n))).translate(str.maketrans("0123456789", "⁰¹²³⁴⁵⁶⁷⁸⁹"))
+    return f"{n:,}".replace(",", " " if unicode else ",")
+
+
+def speedup_text(s: dict, unicode: bool = False, rule: bool = False) -> str:
+    """The one rendering of a :func:`speedup` figure, used by every output (bench, compare,
+    demo, README): bound sign, ratio, and the MC rows it rests on, e.g.
+    ``">= 653x over MC m = 256..1,000,000"``; ``rule=True`` appends how it was obtained."""
+    if s.get("ratio") is None:
+        return "- (no MC rows)"
+    sign = {"lower": ">= ", "upper": "<= "}.get(s.get("bound"), "")
+    x = "x"
+    ratio = s["ratio"]
+    num = f"{ratio:.0f}" if ratio >= 100 else f"{ratio:.1f}"
+    ms = s["mc_samples"]
+    rows = f"MC m = {_count(ms[0], unicode)}..{_count(ms[-1], unicode)}" if len(ms) > 1 else \
+        f"MC m = {_count(ms[0], unicode)}"
+    if unicode:
+        sign = sign.replace(">=", "≥").replace("<=", "≤")
+        x = "×"
+        rows = rows.replace("..", " … ")
+    out = f"{sign}{num}{x} over {rows}"
+    return out + (f" ({s['rule']})" if rule else "")
 
 
 # --- the whole table -----------------------------------------------------------------------------------
@@ -403,9 +438,8 @@ def markdown(table: Table1) -> str:
     for s in table.speedups.values():
         if s.get("ratio") is None:
             continue
-        sign = {"lower": "≥ ", "upper": "≤ "}.get(s.get("bound"), "")
         lines.append(f"- speed-up of {s['reference']} (W1 {s['reference_w1']:.2e}, {s['reference_ms']:.2f} ms) "
-                     f"over MC at equal W1: **{sign}{s['ratio']:.1f}×** — {s['rule']}.")
+                     f"at equal W1: **{speedup_text(s, unicode=True)}** — {s['rule']}.")
     return "\n".join(lines)
 
 
@@ -422,6 +456,5 @@ def text(table: Table1) -> str:
     for s in table.speedups.values():
         if s.get("ratio") is None:
             continue
-        sign = {"lower": ">= ", "upper": "<= "}.get(s.get("bound"), "")
-        out.append(f"speed-up {s['reference']}: {sign}{s['ratio']:.1f}x ({s['rule']})")
+        out.append(f"speed-up {s['reference']}: {speedup_text(s, rule=True)}")
     return "\n".join(out)

@@ -13,7 +13,7 @@ from sls_uq_monitor.core import methods
 #: core.evaluate's keywords and defaults before the registry existed (its public signature)
 _SIGNATURE = {"size": 32, "ttr_mode": "independent", "samples": 100_000, "seed": 0,
               "tolerance": 1e-6, "max_error": 0.05, "fallback": "mc", "fallback_samples": 1_000_000,
-              "chunk": 2 ** 16, "points": 2 ** 16, "replicates": 16}   # + qmc's (issue 11)
+              "chunk": 2 ** 16, "points": 2 ** 11, "nodes": 32, "replicates": 16}   # + qmc's (issue 11)
 
 
 def test_method_names_and_public_signature():
@@ -84,7 +84,7 @@ def test_provenance_is_the_record_of_how_a_result_was_made(method):
     if method == "exact":
         assert p.info["clip_mass_lo"] == d.mass_lo
     if method == "qmc":
-        assert p.info["sources"] == 2 and 0 < p.error_estimate < 1.29 * d.std() / math.sqrt(2 ** 20)
+        assert p.info["sources"] == 2 and 0 < p.error_estimate < 1.29 * d.std() / math.sqrt(p.info["evaluations"])
     pm = uq.evaluate(2.5, method)
     assert pm.provenance.method == method and pm.error_estimate == 0.0
     assert uq.SampleDist(np.arange(3.0)).provenance is None   # built directly: no record

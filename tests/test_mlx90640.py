@@ -355,8 +355,9 @@ def test_uncertain_input_qmc_matches_monte_carlo_in_w1(params, frames, exact_and
     # here: measured W1(exact, MC 1e6) = 1.46e-3 degC vs floor W1(MC, MC) = 1.7e-4 (std 0.224
     # degC), nearly all from the emissivity path (1/emissivity linearised; see the two tests
     # below). The core's qmc method (scrambled Sobol over the value's 2 sources, graph replayed
-    # exactly) meets the MC criterion: measured W1 1.6e-4 (floor 1.7e-4), its own error estimate
-    # 1.4e-5 degC (W1 between two of its seeds 2.2e-5 ~ sqrt(2) x the estimate).
+    # exactly; its plain estimator, as the conversion's piecewise-linear Ta terms are clips) meets
+    # the MC criterion: measured W1 1.6e-4 (floor 1.7e-4: MC's noise alone), its own error
+    # estimate 1.4e-5 degC.
     from sls_uq_monitor import core as uq
     f = frame_of(frames, int(mlx.pixel_subpage(PIX)))
     words = [float(w) for w in f]

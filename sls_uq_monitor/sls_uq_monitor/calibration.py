@@ -123,6 +123,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="samples of --method mc (default: %(default)s)")
     p.add_argument("--points", type=int, default=uq.option_default("qmc", "points"),
                    help="Sobol points per randomisation of --method qmc (default: %(default)s)")
+    p.add_argument("--nodes", type=int, default=uq.option_default("qmc", "nodes"),
+                   help="cells of the integrated source of --method qmc (default: %(default)s)")
     p.add_argument("--replicates", type=int, default=uq.option_default("qmc", "replicates"),
                    help="independent randomisations of --method qmc (default: %(default)s)")
     p.add_argument("--mc-samples", type=int, default=10**6,
@@ -143,7 +145,7 @@ def main(args) -> int:
         value = uncertain_temperature(args.raw)
         method = auto_method(value) if args.method == "auto" else args.method
         given = {"size": args.size, "samples": args.samples, "points": args.points,
-                 "replicates": args.replicates}
+                 "nodes": args.nodes, "replicates": args.replicates}
         if method in ("mc", "qmc"):
             given["seed"] = args.seed   # (the exact method's fallback keeps its own seed)
         options = uq.options_for(method, **given)

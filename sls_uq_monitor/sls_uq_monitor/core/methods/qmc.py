@@ -2,22 +2,32 @@
 
 For a nonlinear function of a few sources (a calibration equation, a sensor conversion) the exact
 method's statistical linearisation is biased and plain Monte Carlo converges as m^-1/2. Here the
-value's expression graph is replayed -- every node exactly as written, like ``mc`` -- on
-``replicates`` independent Owen-scrambled Sobol point sets of ``points`` points each in the unit
-cube of the graph's sources, each coordinate mapped to its source by the source's quantile
-function. The result is the empirical distribution of all ``replicates * points`` outputs
-(equally weighted nodes).
+value's expression graph is replayed -- every node exactly as written, like ``mc`` -- at points of
+the unit cube of its d sources, each coordinate mapped to its source by the source's quantile
+function; the sources get the coordinates in decreasing order of their linear sensitivity (the
+affine form's coefficient), the most sensitive first.
 
-Why it is better than MC: for a smooth function of d sources the scrambled net's error falls like
-m^-1/2-1/(2d) or faster (much faster when a few sources dominate), against MC's m^-1/2; the
-sources are given the Sobol coordinates in decreasing order of their linear sensitivity (the
-affine form's coefficient), since the first coordinates are the most uniform.
+**Smoothed estimator** (the most sensitive source is bounded, e.g. a uniform, and the graph has no
+clip or abs, whose kinks and point masses a linear interpolation would smear): that source is
+integrated along a grid instead of sampled. For each of ``points`` Owen-scrambled Sobol points of
+the other d - 1 sources the value is evaluated at ``nodes + 1`` equally spaced levels u_k = k/K of
+the first source's cdf, and between two levels it is taken as linear in u: the conditional law is
+a mixture of K uniform cells [y_k, y_k+1] of mass 1/K each (a flat cell is a point mass). The
+result is the mixture of all cells over all points and ``replicates`` independent scramblings
+(:class:`CellMixture`: exact cdf, quantile and moments of that mixture). Integrating one source
+out makes the cdf a continuous function of the others, so the scrambled net's error falls about
+as m^-1 instead of the indicator's m^-1/2 (measured on the FLIR calibration: the error estimate
+falls 4x per 4x points; MC: 2x).
+**Plain estimator** (otherwise): the empirical distribution of the values at
+``points * 2^floor(log2(nodes + 1))`` scrambled Sobol points in all d sources per randomisation
+(about the same budget).
 
-The error estimate is computed, not assumed: every scrambled set is an unbiased estimate of the
-output's cdf F (each point is uniform in the cube), so the pooled cdf's error at x has standard
-deviation s(x) / sqrt(R), s(x) the spread of the R replicates' cdfs at x; the estimated W1 error
-is sqrt(2/pi) * integral s(x) / sqrt(R) dx (the mean absolute value of a centred normal error),
-summed over quantiles of the pooled sample.
+**Error estimate** (W1, computed): every scrambled set is an unbiased estimate of its cdf (each
+point is uniform in the cube), so the pooled cdf's error at x has standard deviation
+s(x) / sqrt(R), s(x) the spread of the R replicates' cdfs at x; the random part of the estimate
+is sqrt(2/pi) * integral s(x) / sqrt(R) dx (the mean absolute value of a centred normal error).
+The smoothed estimator adds the bias of the linear interpolation between levels, O(K^-2): the W1
+between the results with K and K/2 cells (every other level, same evaluations) divided by 3.
 """
 from __future__ import annotations
 
@@ -30,12 +40,13 @@ from scipy.stats import qmc as _scipy_qmc
 
 from .. import mc as _mc
 from ..graph import topological
-from ..result import Provenance, SampleDist, stamp
+from ..result import Distribution, Provenance, SampleDist, _check_q, stamp
 from . import Method, MethodOptions, register
 
 #: scipy's Sobol generator supports this many dimensions (direction numbers of Joe & Kuo).
 MAX_SOURCES = 21201
 _U_LO, _U_HI = 2.0 ** -60, 1.0 - 2.0 ** -53     # keep quantile maps finite at the cube's faces
+_GRID = 8193                                      # knots of the error-estimate integrals
 
 
 def _check_pow2(value, what, lo, hi):
@@ -47,21 +58,28 @@ def _check_pow2(value, what, lo, hi):
 
 @dataclass(frozen=True)
 class QmcOptions(MethodOptions):
-    """``points``: Sobol points per randomisation (a power of two, 2**4..2**22); ``replicates``:
-    independent scramblings (2..1024; their spread gives the error estimate); ``seed``: of the
-    scramblings."""
-    points: int = 2 ** 16
+    """``points``: Sobol points per randomisation (a power of two, 2**2..2**22); ``nodes``: cells K
+    of the integrated source (an even number 2..1024; see the module docstring);
+    ``replicates``: independent scramblings (2..1024; their spread gives the error estimate);
+    ``seed``: of the scramblings."""
+    points: int = 2 ** 11
+    nodes: int = 32
     replicates: int = 16
     seed: int = 0
 
     def __post_init__(self):
-        object.__setattr__(self, "points", _check_pow2(self.points, "points", 2 ** 4, 2 ** 22))
+        object.__setattr__(self, "points", _check_pow2(self.points, "points", 2 ** 2, 2 ** 22))
+        k = self.nodes
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 2 <= k <= 1024 or k % 2:
+            raise ValueError(f"evaluate: nodes must be an even integer in 2..1024, got nodes={k!r}")
+        object.__setattr__(self, "nodes", int(k))
         r = self.replicates
         if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or not 2 <= r <= 1024:
             raise ValueError(f"evaluate: replicates must be an integer in 2..1024, got replicates={r!r}")
         object.__setattr__(self, "replicates", int(r))
 
 
+# ---- the value's sources and its replay at given points ----------------------------------------
 def graph_sources(x):
     """The source nodes of ``x``'s expression graph (one per independent source), ordered by
     decreasing |linear coefficient| of ``x`` on them (ties: graph order)."""
@@ -102,27 +120,171 @@ def replay(x, nodes, u):
                     remaining[k] -= 1
                     if remaining[k] == 0 and arg is not x:
                         vals.pop(k, None)
-    return np.broadcast_to(np.asarray(vals[id(x)], dtype=float), (u.shape[0],))
+    y = np.broadcast_to(np.asarray(vals[id(x)], dtype=float), (u.shape[0],))
+    bad = int(np.count_nonzero(~np.isfinite(y)))
+    if bad:
+        raise ValueError(f"evaluate: method 'qmc': the value is not finite at {bad} of {y.size} points "
+                         "(e.g. the log or the quotient of an argument that can reach 0 or below)")
+    return y
 
 
-def w1_error_estimate(replicate_samples, pooled=None, grid_points=8193):
-    """sqrt(2/pi) * integral sd_r(F_r(x)) / sqrt(R) dx (module docstring): the expected W1 error
-    of the pooled distribution of R independent unbiased replicates. The integrand is smooth, so
-    it is summed on ``grid_points`` quantiles of the pooled sample (midpoint rule), not on every
-    point."""
-    R = len(replicate_samples)
+#: ops with a kink or a flat part: linear interpolation across one would smear a point mass
+_KINKED = ("clip",)
+_KINKED_UNARY = ("absolute",)
+
+
+def _smooth(x):
+    """Whether ``x``'s graph has no clip / abs (the smoothed estimator's cells need a smooth map)."""
+    order, _ = topological([x])
+    return not any(n._op in _KINKED or (n._op == "unary" and n._args[1] in _KINKED_UNARY) for n in order)
+
+
+def _sobol(d, m, seed, r):
+    rng = np.random.default_rng([seed, r])
+    return _scipy_qmc.Sobol(d, scramble=True, seed=rng).random_base2(m)
+
+
+# ---- the mixture of uniform cells ----------------------------------------------------------------
+class CellMixture(Distribution):
+    """A mixture of uniform distributions on cells [lo_c, hi_c] with weights w_c and of point
+    masses (cells of zero width): its cdf is piecewise linear between the cells' ends, so cdf,
+    quantile and moments are exact (moments by 3-point Gauss-Legendre per cell)."""
+
+    def __init__(self, a, b, w):
+        super().__init__()
+        a, b, w = (np.asarray(v, dtype=float).reshape(-1) for v in (a, b, w))
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        flat = hi <= lo
+        self._lo, self._hi, self._w = lo[~flat], hi[~flat], w[~flat]
+        o = np.argsort(lo[flat], kind="stable")
+        self._atoms, self._aw = lo[flat][o], w[flat][o]
+        self._acum = np.concatenate(([0.0], np.cumsum(self._aw)))
+        # F_cont(x) = S(x) x - ST(x): sums of the slopes w/(hi-lo) switched on at lo, off at hi
+        self._c = float(np.median(np.concatenate((a, b)))) if a.size else 0.0   # (less cancellation)
+        s = self._w / (self._hi - self._lo)
+        t = np.concatenate((self._lo, self._hi)) - self._c
+        ss = np.concatenate((s, -s))
+        o = np.argsort(t, kind="stable")
+        self._t, ss = t[o], ss[o]
+        self._S = np.concatenate(([0.0], np.cumsum(ss)))
+        self._ST = np.concatenate(([0.0], np.cumsum(ss * self._t)))
+        self._total = float(self._w.sum() + self._aw.sum())
+        self._knots = None
+
+    def _cont(self, x):
+        xc = np.asarray(x, dtype=float) - self._c
+        k = np.searchsorted(self._t, xc, side="right")
+        return np.clip(self._S[k] * xc - self._ST[k], 0.0, None), k
+
+    def cdf(self, x):
+        F, _ = self._cont(x)
+        A = self._acum[np.searchsorted(self._atoms, np.asarray(x, dtype=float), side="right")]
+        return np.minimum((F + A) / self._total, 1.0)
+
+    def cdf_left(self, x):
+        F, _ = self._cont(x)
+        A = self._acum[np.searchsorted(self._atoms, np.asarray(x, dtype=float), side="left")]
+        return np.minimum((F + A) / self._total, 1.0)
+
+    def pdf(self, x):
+        _, k = self._cont(x)
+        return np.maximum(self._S[k], 0.0) / self._total
+
+    def bounds(self):
+        ends = np.concatenate((self._t + self._c, self._atoms))
+        return (float(ends.min()), float(ends.max()))
+
+    def jumps(self):
+        return self._atoms
+
+    def _cdf_knots(self):
+        """(x, F) at every cell end and both sides of every atom: the cdf is linear between."""
+        if self._knots is None:
+            x = np.concatenate((self._t + self._c, self._atoms, self._atoms))
+            o = np.argsort(x, kind="stable")
+            x = x[o]
+            left = np.concatenate((np.zeros(self._t.size, bool), np.ones(self._atoms.size, bool),
+                                   np.zeros(self._atoms.size, bool)))[o]   # an atom's left side first
+            F = np.where(left, self.cdf_left(x), self.cdf(x))
+            self._knots = (x, np.maximum.accumulate(F))
+        return self._knots
+
+    def quantile(self, q):
+        qa = _check_q(q)
+        x, F = self._cdf_knots()
+        out = np.interp(qa, F, x)
+        return float(out) if np.ndim(out) == 0 else out
+
+    def _quad(self):
+        mid, half = 0.5 * (self._lo + self._hi), 0.5 * (self._hi - self._lo)
+        g = math.sqrt(0.6)
+        x = np.concatenate((mid - g * half, mid, mid + g * half, self._atoms))
+        w = np.concatenate((self._w * (5 / 18), self._w * (8 / 18), self._w * (5 / 18), self._aw))
+        return x, w / self._total
+
+
+# ---- error estimates -------------------------------------------------------------------------------
+def _w1_on_grid(F1, F2, g):
+    return float(np.sum(0.5 * (np.abs(F1[1:] - F2[1:]) + np.abs(F1[:-1] - F2[:-1])) * np.diff(g)))
+
+
+def spread_error(cdfs, g):
+    """sqrt(2/pi) * integral sd_r(F_r(x)) / sqrt(R) dx on the knots ``g`` (module docstring): the
+    expected W1 error of the pooled cdf of R independent unbiased replicates ``cdfs`` (R, len(g))."""
+    F = np.asarray(cdfs, dtype=float)
+    R = F.shape[0]
+    sd = F.std(axis=0, ddof=1) / math.sqrt(R)
+    return float(math.sqrt(2.0 / math.pi) * np.sum(0.5 * (sd[1:] + sd[:-1]) * np.diff(g)))
+
+
+def w1_error_estimate(replicate_samples, pooled=None, grid_points=_GRID):
+    """:func:`spread_error` of R replicate sample sets (the plain estimator)."""
     if pooled is None:
         pooled = np.sort(np.concatenate(replicate_samples))
     g = pooled[np.linspace(0, pooled.size - 1, grid_points).round().astype(np.int64)]
-    mid = 0.5 * (g[:-1] + g[1:])
-    s1 = np.zeros(mid.size)
-    s2 = np.zeros(mid.size)
-    for s in replicate_samples:
-        F = np.searchsorted(np.sort(s), mid, side="right") / s.size
-        s1 += F
-        s2 += F * F
-    var = np.maximum(s2 - s1 * s1 / R, 0.0) / (R - 1)
-    return float(math.sqrt(2.0 / math.pi) * np.sum(np.sqrt(var / R) * np.diff(g)))
+    cdfs = [np.searchsorted(np.sort(s), g, side="right") / s.size for s in replicate_samples]
+    return spread_error(cdfs, g)
+
+
+# ---- the evaluator ---------------------------------------------------------------------------------
+def _smoothed(x, nodes, options):
+    n, K, R = options.points, options.nodes, options.replicates
+    d = len(nodes)
+    levels = np.linspace(0.0, 1.0, K + 1)
+    cells, coarse = [], []
+    for r in range(R):
+        outer = _sobol(d - 1, n.bit_length() - 1, options.seed, r) if d > 1 else np.empty((1, 0))
+        rows = outer.shape[0]
+        u = np.empty((rows * (K + 1), d))
+        u[:, 0] = np.tile(levels, rows)
+        u[:, 1:] = np.repeat(outer, K + 1, axis=0)
+        y = replay(x, nodes, np.clip(u, _U_LO, _U_HI)).reshape(rows, K + 1)
+        cells.append((y[:, :-1], y[:, 1:]))
+        coarse.append((y[:, :-2:2], y[:, 2::2]))     # every other level: K/2 cells
+
+    def mix(parts):
+        a = np.concatenate([p[0].reshape(-1) for p in parts])
+        b = np.concatenate([p[1].reshape(-1) for p in parts])
+        return CellMixture(a, b, np.ones(a.size))
+
+    dist = mix(cells)
+    lo, hi = dist.bounds()
+    g = np.linspace(lo, hi, _GRID)
+    random = spread_error([mix([c]).cdf(g) for c in cells], g) if d > 1 else 0.0
+    interp = _w1_on_grid(dist.cdf(g), mix(coarse).cdf(g), g) / 3.0
+    info = {"estimator": "smoothed", "integrated_source": nodes[0]._args[0].describe(),
+            "random_error": random, "interpolation_error": interp,
+            "evaluations": R * (n if d > 1 else 1) * (K + 1)}
+    return dist, random + interp, info
+
+
+def _plain(x, nodes, options):
+    n = options.points * (1 << int(math.log2(options.nodes + 1)))   # ~ the smoothed one's budget
+    reps = [replay(x, nodes, np.clip(_sobol(len(nodes), n.bit_length() - 1, options.seed, r), _U_LO, _U_HI))
+            for r in range(options.replicates)]
+    dist = SampleDist(np.concatenate(reps))
+    err = w1_error_estimate(reps, dist.samples)
+    return dist, err, {"estimator": "plain", "random_error": err, "evaluations": n * options.replicates}
 
 
 def evaluate(x, options: QmcOptions):
@@ -131,25 +293,17 @@ def evaluate(x, options: QmcOptions):
     if d > MAX_SOURCES:
         raise ValueError(f"evaluate: method 'qmc' supports at most {MAX_SOURCES} sources (Sobol "
                          f"dimensions); this value depends on {d}")
-    n, R = options.points, options.replicates
-    m = n.bit_length() - 1
-    reps = []
-    for r in range(R):
-        rng = np.random.default_rng([options.seed, r])
-        u = _scipy_qmc.Sobol(d, scramble=True, seed=rng).random_base2(m) if d else np.empty((n, 0))
-        y = replay(x, nodes, np.clip(u, _U_LO, _U_HI))
-        bad = int(np.count_nonzero(~np.isfinite(y)))
-        if bad:
-            raise ValueError(f"evaluate: method 'qmc': the value is not finite at {bad} of {n} points "
-                             "(e.g. the log or the quotient of an argument that can reach 0 or below)")
-        reps.append(y)
-    dist = SampleDist(np.concatenate(reps))
-    err = w1_error_estimate(reps, dist.samples)
-    return stamp(dist, Provenance("qmc", "qmc", options, err,
-                                  info={"points": n, "replicates": R, "sources": d,
-                                        "evaluations": n * R, "seed": options.seed}))
+    if d and getattr(nodes[0]._args[0], "bounded", False) and _smooth(x):
+        dist, err, info = _smoothed(x, nodes, options)
+    elif d:
+        dist, err, info = _plain(x, nodes, options)
+    else:   # pragma: no cover - an uncertain value always has a source
+        raise ValueError("evaluate: method 'qmc': the value depends on no source")
+    info.update({"sources": d, "points": options.points, "nodes": options.nodes,
+                 "replicates": options.replicates, "seed": options.seed})
+    return stamp(dist, Provenance("qmc", "qmc", options, err, info=info))
 
 
 register(Method("qmc", QmcOptions, evaluate, rank=3,
                 summary="randomised quasi-Monte Carlo (scrambled Sobol) over the value's few sources, "
-                        "error from independent scramblings"))
+                        "one bounded source integrated on a grid; error from independent scramblings"))

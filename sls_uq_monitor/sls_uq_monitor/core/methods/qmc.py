@@ -156,15 +156,15 @@ class CellMixture(Distribution):
         lo, hi = np.minimum(a, b), np.maximum(a, b)
         flat = hi <= lo
         self._lo, self._hi, self._w = lo[~flat], hi[~flat], w[~flat]
-        o = np.argsort(lo[flat], kind="stable")
-        self._atoms, self._aw = lo[flat][o], w[flat][o]
+        self._atoms = np.sort(lo[flat])
+        self._aw = w[flat][np.argsort(lo[flat])]
         self._acum = np.concatenate(([0.0], np.cumsum(self._aw)))
         # F_cont(x) = S(x) x - ST(x): sums of the slopes w/(hi-lo) switched on at lo, off at hi
-        self._c = float(np.median(np.concatenate((a, b)))) if a.size else 0.0   # (less cancellation)
+        self._c = float(np.median(lo)) if lo.size else 0.0     # (less cancellation)
         s = self._w / (self._hi - self._lo)
         t = np.concatenate((self._lo, self._hi)) - self._c
         ss = np.concatenate((s, -s))
-        o = np.argsort(t, kind="stable")
+        o = np.argsort(t)     # (ties in any order: the slope sums agree after every tie)
         self._t, ss = t[o], ss[o]
         self._S = np.concatenate(([0.0], np.cumsum(ss)))
         self._ST = np.concatenate(([0.0], np.cumsum(ss * self._t)))
@@ -200,13 +200,21 @@ class CellMixture(Distribution):
     def _cdf_knots(self):
         """(x, F) at every cell end and both sides of every atom: the cdf is linear between."""
         if self._knots is None:
-            x = np.concatenate((self._t + self._c, self._atoms, self._atoms))
-            o = np.argsort(x, kind="stable")
-            x = x[o]
-            left = np.concatenate((np.zeros(self._t.size, bool), np.ones(self._atoms.size, bool),
-                                   np.zeros(self._atoms.size, bool)))[o]   # an atom's left side first
-            F = np.where(left, self.cdf_left(x), self.cdf(x))
-            self._knots = (x, np.maximum.accumulate(F))
+            t = self._t
+            Fc = np.clip(self._S[1:] * t - self._ST[1:], 0.0, None)   # continuous part at the ends
+            x = t + self._c
+            if self._atoms.size:
+                a = self._atoms
+                x = np.concatenate((x, a, a))
+                Fa = self._cont(a)[0]
+                Fc = np.concatenate((Fc + self._acum[np.searchsorted(a, x[:t.size], side="right")],
+                                     Fa + self._acum[np.searchsorted(a, a, side="left")],
+                                     Fa + self._acum[np.searchsorted(a, a, side="right")]))
+                first = np.ones(x.size, dtype=np.int8)
+                first[t.size:t.size + a.size] = 0         # an atom's left side first
+                o = np.lexsort((first, x))
+                x, Fc = x[o], Fc[o]
+            self._knots = (x, np.maximum.accumulate(np.minimum(Fc / self._total, 1.0)))
         return self._knots
 
     def quantile(self, q):
@@ -224,6 +232,23 @@ class CellMixture(Distribution):
 
 
 # ---- error estimates -------------------------------------------------------------------------------
+def cells_cdf_on_grid(a, b, g):
+    """The cdf of the equal-weight mixture of uniform cells [a_c, b_c] (a flat cell: a point
+    mass) at the sorted knots ``g`` (binned slope sums: no sort of the cells)."""
+    a, b = np.asarray(a, float).reshape(-1), np.asarray(b, float).reshape(-1)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    flat = hi <= lo
+    s = np.where(flat, 0.0, 1.0 / np.where(flat, 1.0, hi - lo))
+    G = g.size
+    # slope sums S(g_m) and S*t sums over the ends t <= g_m; flat cells are steps at lo
+    i_lo = np.searchsorted(g, lo, side="left")
+    i_hi = np.searchsorted(g, hi, side="left")
+    S = np.cumsum(np.bincount(i_lo, s, G + 1) - np.bincount(i_hi, s, G + 1))[:G]
+    ST = np.cumsum(np.bincount(i_lo, s * lo, G + 1) - np.bincount(i_hi, s * hi, G + 1))[:G]
+    step = np.cumsum(np.bincount(np.searchsorted(g, lo[flat], side="left"), None, G + 1))[:G]
+    return np.clip((S * g - ST + step) / a.size, 0.0, 1.0)
+
+
 def _w1_on_grid(F1, F2, g):
     return float(np.sum(0.5 * (np.abs(F1[1:] - F2[1:]) + np.abs(F1[:-1] - F2[:-1])) * np.diff(g)))
 
@@ -262,16 +287,15 @@ def _smoothed(x, nodes, options):
         cells.append((y[:, :-1], y[:, 1:]))
         coarse.append((y[:, :-2:2], y[:, 2::2]))     # every other level: K/2 cells
 
-    def mix(parts):
-        a = np.concatenate([p[0].reshape(-1) for p in parts])
-        b = np.concatenate([p[1].reshape(-1) for p in parts])
-        return CellMixture(a, b, np.ones(a.size))
-
-    dist = mix(cells)
+    a = np.concatenate([c[0].reshape(-1) for c in cells])
+    b = np.concatenate([c[1].reshape(-1) for c in cells])
+    dist = CellMixture(a, b, np.ones(a.size))
     lo, hi = dist.bounds()
     g = np.linspace(lo, hi, _GRID)
-    random = spread_error([mix([c]).cdf(g) for c in cells], g) if d > 1 else 0.0
-    interp = _w1_on_grid(dist.cdf(g), mix(coarse).cdf(g), g) / 3.0
+    random = spread_error([cells_cdf_on_grid(*c, g) for c in cells], g) if d > 1 else 0.0
+    ca = np.concatenate([c[0].reshape(-1) for c in coarse])
+    cb = np.concatenate([c[1].reshape(-1) for c in coarse])
+    interp = _w1_on_grid(cells_cdf_on_grid(a, b, g), cells_cdf_on_grid(ca, cb, g), g) / 3.0
     info = {"estimator": "smoothed", "integrated_source": nodes[0]._args[0].describe(),
             "random_error": random, "interpolation_error": interp,
             "evaluations": R * (n if d > 1 else 1) * (K + 1)}

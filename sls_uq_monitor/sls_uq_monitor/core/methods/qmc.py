@@ -277,7 +277,7 @@ def _smoothed(x, nodes, options):
     d = len(nodes)
     levels = np.linspace(0.0, 1.0, K + 1)
     cells, coarse = [], []
-    for r in range(R):
+    for r in range(R if d > 1 else 1):      # (one source: nothing random, one set of cells)
         outer = _sobol(d - 1, n.bit_length() - 1, options.seed, r) if d > 1 else np.empty((1, 0))
         rows = outer.shape[0]
         u = np.empty((rows * (K + 1), d))
@@ -298,7 +298,7 @@ def _smoothed(x, nodes, options):
     interp = _w1_on_grid(cells_cdf_on_grid(a, b, g), cells_cdf_on_grid(ca, cb, g), g) / 3.0
     info = {"estimator": "smoothed", "integrated_source": nodes[0]._args[0].describe(),
             "random_error": random, "interpolation_error": interp,
-            "evaluations": R * (n if d > 1 else 1) * (K + 1)}
+            "evaluations": (R * n if d > 1 else 1) * (K + 1)}
     return dist, random + interp, info
 
 

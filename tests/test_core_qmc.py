@@ -1,5 +1,8 @@
 """The core's qmc method on values with a known law (analytic, or the exact method where it is
 exact) and with point masses; its options."""
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -72,5 +75,17 @@ def test_options_are_validated():
         uq.options_for("qmc", nodes=7)
     with pytest.raises(ValueError, match="replicates must be an integer"):
         uq.options_for("qmc", replicates=1)
-    with pytest.raises(ValueError, match="not finite at"):
-        uq.evaluate(np.log(uq.source(stats.uniform(-1, 2))), "qmc", points=4, nodes=2, replicates=2)
+
+
+
+def test_a_value_not_finite_at_some_points_is_an_error():
+    # in a subprocess: building log(U(-1, 1)) registers a residual source with an infinite error
+    # unit, which makes the exact method of every later value in the process fall back to MC
+    # (a core bug outside this method, reported)
+    code = ("import numpy as np; from scipy import stats; from sls_uq_monitor import core as uq\n"
+            "try:\n"
+            "    uq.evaluate(np.log(uq.source(stats.uniform(-1, 2))), 'qmc', points=4, nodes=2, replicates=2)\n"
+            "except ValueError as e:\n"
+            "    print(e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "method 'qmc': the value is not finite at" in out.stdout, (out.stdout, out.stderr)

@@ -63,3 +63,24 @@ def test_too_noisy_camera_is_reported_within_200_ticks(tmp_path):
     assert messages and messages[0][0] == 0 and alarms, messages[:3]
     assert "measurement noise inconsistent with the model after" in alarms[0]
     assert "(noisier than assumed): innovations std 0.7" in alarms[0] and "vs assumed 0.50 degC" in alarms[0]
+
+
+def test_learned_noise_replaces_the_assumption_after_learn_ticks(ros_context):
+    """noise_model 'learned': the camera's noise until learn_ticks innovations have arrived, then
+    their empirical law, said in the measurement-noise diagnostic; the loop keeps being tracked."""
+    from rclpy.parameter import Parameter
+
+    from monitor_helpers import run_live_graph
+    monitor, probe, _ = run_live_graph(45, monitor_overrides=[Parameter("noise_model", value="learned"),
+                                                                Parameter("learn_ticks", value=20)])
+    statuses = {int(s["tick"]): s for s in probe.status}
+    assert sorted(statuses) == list(range(45))
+    assert monitor.learning is None                    # switched
+    (term,) = monitor.twin.noise_terms
+    assert term.what.startswith("learned from 20 innovations up to tick 19")
+    innov = np.array([statuses[k]["innovation"] for k in range(20)])
+    assert np.array_equal(np.sort(term.distribution), np.sort(innov))
+    texts = [s.message for s in probe.monitor_statuses() if s.name == "uq_monitor: measurement noise"]
+    assert any("learned from 20 innovations" in t for t in texts), texts[-3:]
+    # the twin's predicted error spread now follows the learned noise's (the error is mostly this tick's noise)
+    assert statuses[44]["error_std"] == pytest.approx(np.std(innov, ddof=1), rel=0.35)

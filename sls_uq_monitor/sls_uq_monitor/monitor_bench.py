@@ -17,9 +17,8 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from . import core as uq
 from .scenario import load_scenario
-from .twin import DistributionalTwin
+from .twin import ONLINE_METHODS, DistributionalTwin
 
 
 def machine() -> str:
@@ -79,7 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--config", default="paper-gaussian",
                    help="scenario name (paper-gaussian, paper-uniform) or scenario YAML path (default: %(default)s)")
     p.add_argument("--ticks", type=int, default=10_000, help="control ticks to run (default: %(default)s)")
-    p.add_argument("--method", default=uq.METHODS[0], choices=uq.METHODS,
+    p.add_argument("--method", default=ONLINE_METHODS[0], choices=ONLINE_METHODS,
                    help="the twin's evaluation method (default: %(default)s)")
     p.add_argument("--window", type=int, default=0,
                    help="noise sources kept exactly before merging (0 = the twin's default for the noise)")

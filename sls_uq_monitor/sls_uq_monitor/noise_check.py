@@ -154,7 +154,7 @@ class NoiseLaw:
         terms = list(terms)
         if not terms:
             return None
-        if len(terms) == 1:
+        if len(terms) == 1 and hasattr(terms[0].distribution, "stats"):   # a scipy law (not a sample array)
             return cls.from_scipy(terms[0].distribution, describe)
         from . import analysis
         from . import core as uq

@@ -23,6 +23,9 @@ from sls_thermal_plant.measurement_noise import ErrorTerm, MeasurementNoise, fra
 from sls_thermal_plant.model_identification import load_identified
 from sls_thermal_plant.plant_model import PlantParams
 
+#: The uq_monitor's noise_model that learns the noise from the innovations (monitor.node).
+LEARNED = "learned"
+
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SCENARIO_FORMAT_VERSION = 1
 NODES = ("thermal_plant", "thermal_camera", "pid_controller", "uq_monitor", "recorder")
@@ -91,11 +94,12 @@ class Scenario:
 
     def assumed_noise(self, name: str | None = None, parameters=()) -> tuple[str, tuple[float, ...]]:
         """The per-frame noise the monitor assumes, as (name, parameters): ``name`` if given, else the
-        uq_monitor section's ``noise_model`` / ``noise_model_parameters``, else the camera's own."""
+        uq_monitor section's ``noise_model`` / ``noise_model_parameters``, else the camera's own (also
+        for ``noise_model: learned`` until the monitor has learned one: ``noise_check.LEARNED``)."""
         if name is None:
             p = self.node_params("uq_monitor")
             name, parameters = str(p.get("noise_model", "") or ""), tuple(p.get("noise_model_parameters", ()) or ())
-        if not name:
+        if not name or name == LEARNED:   # a learned noise starts from the camera's
             return self.camera.noise, tuple(self.camera.noise_parameters)
         return name, tuple(float(v) for v in parameters)
 

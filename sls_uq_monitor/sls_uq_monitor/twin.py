@@ -57,6 +57,8 @@ from .scenario import Scenario
 #: never the (slow) Monte Carlo fallback online -- the exact estimate is reported instead -- and
 #: fewer Monte Carlo samples per tick than an offline evaluation.
 ONLINE_DEFAULTS = {"fallback": None, "samples": 10_000}
+#: The core's methods a tick can afford (qmc replays the graph ~10^6 times: for few-source values offline).
+ONLINE_METHODS = tuple(m for m in uq.METHODS if m != "qmc")
 DEFAULT_WINDOW_GAUSSIAN = 16
 DEFAULT_WINDOW = 256
 DEFAULT_MERGE_EVERY = 64
@@ -87,8 +89,8 @@ class DistributionalTwin:
         except ``ONLINE_DEFAULTS``. With ``mc``, tick k uses seed ``seed + k``. ``noise_terms``:
         the measurement error terms the twin assumes (default: the scenario's
         ``assumed_error_terms``, i.e. the monitor's noise_model or else the camera's noise)."""
-        if method not in uq.METHODS:
-            raise TwinError("method", f"method must be one of {uq.METHODS} (got {method!r})")
+        if method not in ONLINE_METHODS:
+            raise TwinError("method", f"method must be one of {', '.join(ONLINE_METHODS)} (got {method!r})")
         try:
             self.options = uq.options_for(method, **{**ONLINE_DEFAULTS, **options})
         except (TypeError, ValueError) as exc:
@@ -167,6 +169,18 @@ class DistributionalTwin:
         if merge:
             self.merge_if_due()
         return out
+
+    def set_noise_terms(self, terms) -> None:
+        """Assume other measurement error terms from the next tick on (e.g. a noise learned from the
+        innovations). Sources already drawn keep their law; the merge window counts ticks as before."""
+        terms = tuple(terms)
+        for term in terms:
+            try:
+                probe = uq.source(term.distribution)
+            except (ValueError, TypeError) as exc:
+                raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
+            release_sources(probe.source_ids())
+        self.noise_terms = terms
 
     def _merge_due(self) -> bool:
         per_tick = len(self.noise_terms)

@@ -70,11 +70,12 @@ from sls_graph.topics import (
 )
 from sls_pid_controller.measurement import default_roi, frame_temperature
 
-from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP, format_noise_spec
+from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP, ErrorTerm, format_noise_spec
 
 from .. import core as uq
 from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw
-from ..twin import ONLINE_DEFAULTS, DistributionalTwin, TwinError
+from ..scenario import LEARNED
+from ..twin import ONLINE_DEFAULTS, ONLINE_METHODS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
 from .summary import Finite, exceedance, finite_row, status_row, summarize
 from .ticks import MAX_CATCHUP_TICKS, Tick, TickBook
@@ -94,8 +95,8 @@ def monitor_param_list() -> list[Param]:
     return [
         Param("scenario_file", "", "Scenario YAML the twin is built from; empty = the --params-file of the "
               "command line (or the built-in scenario named by 'scenario')"),
-        Param("method", uq.METHODS[0], f"Evaluation method of the distributions: {' | '.join(uq.METHODS)}",
-              additional_constraints=" | ".join(uq.METHODS)),
+        Param("method", ONLINE_METHODS[0], f"Evaluation method of the distributions: {' | '.join(ONLINE_METHODS)}",
+              additional_constraints=" | ".join(ONLINE_METHODS)),
         Param("size", uq.option_default("ttr", "size"), "ttr: number of Dirac atoms (power of two)", 4, 256),
         Param("samples", ONLINE_DEFAULTS["samples"], "mc: samples per tick", 100, 10**7),
         Param("seed", uq.option_default("mc", "seed"), "mc: base seed (tick k uses seed + k)", 0, 2**31 - 1),
@@ -120,7 +121,10 @@ def monitor_param_list() -> list[Param]:
               "its status is published without them", 0.001, 3600.0),
         Param("diagnostic_period", 1.0, "Wall seconds between periodic /diagnostics messages", 0.01, 3600.0),
         Param("noise_model", "", "Per-frame measurement error the twin assumes: " + ", ".join(NOISE_NAMES)
-              + "; empty = the camera's (noise / noise_parameters of the scenario)"),
+              + "; empty = the camera's (noise / noise_parameters of the scenario); 'learned' = the camera's "
+              "until learn_ticks innovations have arrived, then the noise learned from them"),
+        Param("learn_ticks", 500, "noise_model 'learned': innovations collected before the twin switches to "
+              "their empirical law", 20, 10**6),
         Param("noise_model_parameters", (), "Parameters of noise_model: " + NOISE_PARAMETERS_HELP
               + "; empty = the name's defaults"),
     ]
@@ -132,8 +136,8 @@ class UqMonitorNode(Node):
         shared = declare(self, shared_params())
         v = declare(self, monitor_param_list())
         self.p = v
-        if v["method"] not in uq.METHODS:
-            raise StartupError(f"uq_monitor: parameter 'method' must be one of {', '.join(uq.METHODS)} "
+        if v["method"] not in ONLINE_METHODS:
+            raise StartupError(f"uq_monitor: parameter 'method' must be one of {', '.join(ONLINE_METHODS)} "
                                f"(got {v['method']!r})")
         if v["method"] == "ttr" and v["size"] & (v["size"] - 1):
             raise StartupError(f"uq_monitor: parameter 'size' must be a power of two (got {v['size']})")
@@ -164,6 +168,7 @@ class UqMonitorNode(Node):
         except TwinError as exc:
             raise StartupError(f"uq_monitor: scenario parameter '{exc.parameter}': {exc}") from exc
         self.innovations = InnovationTracker(self.twin.model)
+        self.learning = [] if v["noise_model"] == LEARNED else None   # innovations collected to learn from
         others = [t.what.split(" (")[0] for t in terms if not t.what.startswith("per-frame")]
         self.noise_check = NoiseCheck(NoiseLaw.from_terms(terms, " + ".join([self.noise_spec, *others])))
         self.setpoint = self.scenario.pid.setpoint
@@ -189,7 +194,7 @@ class UqMonitorNode(Node):
         self.create_timer(0.05, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f"uq monitor ready: scenario {self.scenario.name}, method {v['method']}, assumed noise "
-            f"{self.noise_spec} (camera: {format_noise_spec(self.scenario.camera.noise, self.scenario.camera.noise_parameters)}), "
+            f"{self.noise_spec}{' (learned after %d innovations)' % v['learn_ticks'] if self.learning is not None else ''} (camera: {format_noise_spec(self.scenario.camera.noise, self.scenario.camera.noise_parameters)}), "
             f"model {self.twin.model.origin}, window {self.twin.window} "
             f"sources, merge every {self.twin.merge_every} ticks")
 
@@ -362,11 +367,31 @@ class UqMonitorNode(Node):
         if not rec.bad_frame and rec.measured is not None and np.isfinite(rec.measured):
             rec.innovation = tracker.innovation(rec.measured)
             rec.innovation_pit = self.noise_check.update(rec.innovation)
+            if self.learning is not None:
+                self._learn(rec)
         power = rec.power if rec.power is not None and np.isfinite(rec.power) else self.scenario.safe_power
         tracker.advance(power)
         rec.noise_score = self.noise_check.score()
         if rec.noise_score >= 1.0:
             rec.flags |= uq_wire.NOISE_INCONSISTENT
+
+    def _learn(self, rec: Tick):
+        """noise_model 'learned': collect innovations; after learn_ticks of them the twin assumes their
+        empirical law (the core's kernel-smoothed empirical source) from the next tick on, in place of
+        all the camera's error terms (the innovations hold them all), and the noise check restarts
+        against it. Said in the log and in the measurement-noise diagnostic."""
+        self.learning.append(rec.innovation)
+        if len(self.learning) < self.p["learn_ticks"]:
+            return
+        samples = np.asarray(self.learning)
+        what = (f"learned from {samples.size} innovations up to tick {rec.tick} (mean {samples.mean():+.3f}, "
+                f"std {samples.std(ddof=1):.3f} degC)")
+        terms = (ErrorTerm(what, samples),)
+        self.twin.set_noise_terms(terms)
+        self.noise_spec = what
+        self.noise_check = NoiseCheck(NoiseLaw.from_terms(terms, what))
+        self.learning = None
+        self.get_logger().info(f"measurement noise {what}: the twin assumes it from tick {rec.tick + 1} on")
 
     # -- diagnostics -------------------------------------------------------------------------
     def _raise_frame_problem(self, message: str, tick: int):

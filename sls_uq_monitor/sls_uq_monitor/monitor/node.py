@@ -192,11 +192,12 @@ class UqMonitorNode(Node):
         create_subscription(self, MEASURED_TOPIC, self._on_measured)
         create_subscription(self, POWER_TOPIC, self._on_power)
         self.create_timer(0.05, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        camera = format_noise_spec(self.scenario.camera.noise, self.scenario.camera.noise_parameters)
+        learned = f" (learned after {v['learn_ticks']} innovations)" if self.learning is not None else ""
         self.get_logger().info(
             f"uq monitor ready: scenario {self.scenario.name}, method {v['method']}, assumed noise "
-            f"{self.noise_spec}{' (learned after %d innovations)' % v['learn_ticks'] if self.learning is not None else ''} (camera: {format_noise_spec(self.scenario.camera.noise, self.scenario.camera.noise_parameters)}), "
-            f"model {self.twin.model.origin}, window {self.twin.window} "
-            f"sources, merge every {self.twin.merge_every} ticks")
+            f"{self.noise_spec}{learned} (camera: {camera}), model {self.twin.model.origin}, window "
+            f"{self.twin.window} sources, merge every {self.twin.merge_every} ticks")
 
     # -- start-up ----------------------------------------------------------------------------
     def _load_scenario(self, scenario_file, shared, cli_args):

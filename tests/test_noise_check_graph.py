@@ -4,9 +4,11 @@ its own process), read back from the bag:
 * no bias: a noise-free camera, the monitor assuming the paper's noise -- from tick 20 on the live
   power and error stay within 0.1 predicted std of the predicted mean (the twin's identified model
   matches the grid plant);
-* a wrong noise is told: the camera's noise std is 1.5 x the assumed one -- the status's
-  noise_check passes 1 (flag NOISE_INCONSISTENT) within 200 ticks and /diagnostics says so in a
-  "measurement noise" status a person can act on; the innovations are the camera's noise."""
+* a wrong noise is told: the camera's noise std is 1.5 x the assumed one, or biased by +0.5 degC --
+  the status's noise_check passes 1 (flag NOISE_INCONSISTENT) within 200 ticks and /diagnostics
+  says so in a "measurement noise" status a person can act on; the innovations are the camera's
+  noise. (Uniform noise assumed Gaussian takes ~230-370 ticks: tests/test_noise_check.py, 100 seeds.)
+* noise_model 'learned' switches after learn_ticks innovations (in-process graph)."""
 import subprocess
 import sys
 
@@ -42,17 +44,22 @@ def test_noise_free_run_follows_the_predicted_mean(tmp_path, assumed):
     assert dev_e.max() <= 0.1, (int(k[np.argmax(dev_e)]), dev_e.max())
 
 
-def test_too_noisy_camera_is_reported_within_200_ticks(tmp_path):
-    run = record(tmp_path, "--noise", "gaussian:0.75", "--monitor-noise", "gaussian:0.5")
+@pytest.mark.parametrize("camera, departure, figures, innovation_mean, innovation_std", [
+    ("gaussian:0.75", "noisier than assumed", "innovations std 0.7", 0.0, 0.75),
+    ("norm:0.5,0.5", "biased high", "innovations mean +0.", 0.5, 0.5)])
+def test_wrong_noise_is_reported_within_200_ticks(tmp_path, camera, departure, figures, innovation_mean,
+                                                  innovation_std):
+    run = record(tmp_path, "--noise", camera, "--monitor-noise", "gaussian:0.5")
     score = run.uq_field(UQ_STATUS_TOPIC, "noise_check")
     flags = run.uq_field(UQ_STATUS_TOPIC, "flags").astype(int)
     alarmed = np.nonzero(score >= 1.0)[0]
     assert alarmed.size and alarmed[0] < 200, score.max()
     assert np.all(flags[alarmed] & uq_wire.NOISE_INCONSISTENT)
     assert not np.any(flags[: alarmed[0]] & uq_wire.NOISE_INCONSISTENT)
-    # the innovations are the camera's noise: std 0.75, not the assumed 0.5
+    # the innovations are the camera's noise, not the assumed N(0, 0.5^2)
     innov = run.uq_field(UQ_STATUS_TOPIC, "innovation")
-    assert np.std(innov) == pytest.approx(0.75, rel=0.15)
+    assert np.std(innov) == pytest.approx(innovation_std, rel=0.15)
+    assert abs(np.mean(innov) - innovation_mean) < 4 * innovation_std / np.sqrt(innov.size)
     pit = run.uq_field(UQ_STATUS_TOPIC, "innovation_pit")
     assert np.all((pit >= 0) & (pit <= 1))
     messages = []
@@ -62,7 +69,7 @@ def test_too_noisy_camera_is_reported_within_200_ticks(tmp_path):
     alarms = [text for level, text in messages if level >= 1]
     assert messages and messages[0][0] == 0 and alarms, messages[:3]
     assert "measurement noise inconsistent with the model after" in alarms[0]
-    assert "(noisier than assumed): innovations std 0.7" in alarms[0] and "vs assumed 0.50 degC" in alarms[0]
+    assert f"({departure}): {figures}" in alarms[0] and "vs assumed" in alarms[0]
 
 
 def test_learned_noise_replaces_the_assumption_after_learn_ticks(ros_context):

@@ -49,3 +49,25 @@ def test_a_tick_without_answer_does_not_make_the_runner_wait_for_its_timeout(mon
     assert result.completion in ("plant log", "last clock") and result.missing_ticks == []
     assert not result.data_missing and not result.interrupted   # real time: listed, not a failure
     assert result.ticks == 40 - len(result.unanswered_ticks)
+
+
+def test_a_monitor_that_skipped_ticks_fails_the_run_loudly(monkeypatch, capsys):
+    """Issue #11: `sls-uq run` names the ticks the monitor published no status for and exits 2."""
+    monkeypatch.setitem(runner.NODE_COMMANDS, "uq_monitor", [sys.executable, str(REPO / "tests" / "fake_monitor.py")])
+    monkeypatch.setenv("SLS_FAKE_SKIP_TICKS", "3,7")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(REPO / "tests"), os.environ.get("PYTHONPATH", "")]))
+    result = runner.run(iterations=20, record=False, timeout=TIMEOUT, progress=False)
+    assert result.monitor_missing_ticks == [3, 7] and result.data_missing, result
+    assert result.missing_ticks == [] and result.unanswered_ticks == []
+
+
+def test_lockstep_waits_for_a_slow_monitor_so_every_tick_gets_its_status(monkeypatch):
+    """Issue #11: a monitor slower than the loop (0.25 s a tick; 40 ticks = 10 s, more than the ~2 s the
+    plant alone takes plus the runner's 5 s grace) still has every tick's status: the plant waits for it."""
+    monkeypatch.setitem(runner.NODE_COMMANDS, "uq_monitor", [sys.executable, str(REPO / "tests" / "fake_monitor.py")])
+    monkeypatch.setenv("SLS_FAKE_DELAY_S", "0.25")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(REPO / "tests"), os.environ.get("PYTHONPATH", "")]))
+    t0 = time.monotonic()
+    result = runner.run(iterations=40, record=False, timeout=TIMEOUT, progress=False)
+    assert result.monitor_missing_ticks == [] and not result.data_missing, result
+    assert time.monotonic() - t0 > 40 * 0.25 * 0.9    # it went at the monitor's pace

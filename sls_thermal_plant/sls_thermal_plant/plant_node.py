@@ -5,6 +5,10 @@ the temperature field and the true ROI temperature, all stamped t_k. In lockstep
 for the controller's power command stamped t_k, applies it over [t_k, t_k+1) and publishes tick
 k+1; a run is deterministic and as fast as the CPU allows. If no answer comes within
 ``resend_timeout`` (wall clock) it re-publishes tick k (the camera re-sends an identical frame).
+With ``monitor_max_lag`` >= 0 (``sls-uq run`` sets 8 when it starts a monitor) the plant also
+waits, before publishing tick k+1, until the uq_monitor has published its status for tick
+k - monitor_max_lag, so a lockstep run goes at the monitor's pace and its bag has every monitor
+tick; a monitor silent for ``monitor_timeout`` s is no longer waited for (warned).
 In real-time mode a wall-clock timer advances the plant every dt with the latest command.
 The laser power applied is always clamped to [0, laser_p_max].
 
@@ -27,6 +31,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Temperature
 
+from sls_graph import uq_wire
 from sls_graph.geometry import control_period, specimen_roi_mask
 from sls_graph.image import image_from_array
 from sls_graph.node import create_publisher, create_subscription, run_node
@@ -38,6 +43,7 @@ from sls_graph.topics import (
     IMAGE_TOPIC,
     POWER_TOPIC,
     ROI_TOPIC,
+    UQ_STATUS_TOPIC,
     format_topic_counts,
     parse_topic_counts,
 )
@@ -91,6 +97,10 @@ def plant_node_param_list() -> list[Param]:
               "published again", 0.01, 3600.0),
         Param("command_timeout", 1.0, "Real time: wall seconds without a power command before the "
               "plant applies 0 W", 0.01, 3600.0),
+        Param("monitor_max_lag", -1, "Lockstep: advance past tick k only once the uq_monitor has published its "
+              "status for tick k - monitor_max_lag (-1 = do not wait for a monitor)", -1, 10**6),
+        Param("monitor_timeout", 10.0, "Lockstep: wall seconds to wait for a lagging monitor before the plant "
+              "stops waiting for it (with a warning)", 0.1, 3600.0),
     ]
 
 
@@ -111,6 +121,11 @@ class ThermalPlantNode(Node):
         self.start_delay = values["start_delay"]
         self.resend_timeout = values["resend_timeout"]
         self.command_timeout = values["command_timeout"]
+        self.monitor_max_lag = values["monitor_max_lag"] if self.lockstep else -1
+        self.monitor_timeout = values["monitor_timeout"]
+        self._monitor_tick = -1          # latest tick the monitor published a status for
+        self._held_power = None          # lockstep: the answer to this tick, held while the monitor lags
+        self._held_since = 0.0
 
         self.plant = HeatBedPlant(self.params_)
         self._camera_geometry = ThermalCamera(CameraConfig(noise="none"), self.plant.n)
@@ -120,6 +135,8 @@ class ThermalPlantNode(Node):
         self.field_pub = create_publisher(self, FIELD_TOPIC, self.lockstep)
         self.roi_pub = create_publisher(self, ROI_TOPIC)
         create_subscription(self, POWER_TOPIC, self._on_power)
+        if self.monitor_max_lag >= 0:
+            create_subscription(self, UQ_STATUS_TOPIC, self._on_monitor_status)
 
         self.tick = 0
         self.started = False
@@ -188,10 +205,29 @@ class ThermalPlantNode(Node):
                 return
             if stamp != now:
                 return  # stale answer to an earlier tick (a re-sent frame), already applied
+            if self._monitor_lags():
+                self._held_power, self._held_since = power, time.monotonic()
+                return
             self._advance(power)
         else:
             self._latest_power = power
             self._latest_power_wall = time.monotonic()
+
+    def _monitor_lags(self) -> bool:
+        return self.monitor_max_lag >= 0 and self.tick - self._monitor_tick > self.monitor_max_lag
+
+    def _on_monitor_status(self, msg):
+        try:
+            tick = int(round(uq_wire.decode(msg)["tick"]))
+        except uq_wire.WireError:
+            return
+        self._monitor_tick = max(self._monitor_tick, tick)
+        self._release_held()
+
+    def _release_held(self):
+        if self._held_power is not None and not self._monitor_lags():
+            power, self._held_power = self._held_power, None
+            self._advance(power)
 
     def _on_watchdog(self):
         now = time.monotonic()
@@ -210,7 +246,15 @@ class ThermalPlantNode(Node):
                 self._rt_timer = self.create_timer(self.dt, self._on_realtime_tick,
                                                    clock=Clock(clock_type=ClockType.STEADY_TIME))
             return
-        if self.lockstep and not self.finished and now - self._last_publish > self.resend_timeout:
+        if self._held_power is not None and now - self._held_since > self.monitor_timeout:
+            self.get_logger().warning(f"the uq_monitor published no status for tick {self.tick - self.monitor_max_lag} "
+                                      f"within {self.monitor_timeout} s (latest: {self._monitor_tick}): no longer "
+                                      "waiting for it")
+            self.monitor_max_lag = -1
+            self._release_held()
+            return
+        if self.lockstep and not self.finished and self._held_power is None \
+                and now - self._last_publish > self.resend_timeout:
             self.get_logger().warning(f"no power command for tick {self.tick} within {self.resend_timeout} s: "
                                       "publishing it again", throttle_duration_sec=5.0)
             self._publish_tick()

@@ -41,12 +41,15 @@ from sls_graph.topics import (
     FIELD_TOPIC,
     IMAGE_TOPIC,
     POWER_TOPIC,
+    UQ_STATUS_TOPIC,
     format_topic_counts,
 )
 from sls_thermal_plant.measurement_noise import NOISE_NAMES, parse_noise_spec
 
 DEFAULT_BAG_ROOT = Path(os.environ.get("SLS_UQ_ROOT", ".")) / "bags"
 ANSWER_GRACE_S = 1.0      # wall seconds the runner waits for the last answers once the plant is done
+MONITOR_MAX_LAG = 8        # lockstep: ticks the monitor may fall behind the plant (plant_node)
+MONITOR_GRACE_S = 5.0     # ... and for the monitor's last statuses (its status_timeout is 2 s)
 COMPLETE_LINE = "run complete:"   # the plant's log line (plant_node.ThermalPlantNode._advance)
 EXIT_DATA_MISSING = 2
 #: The command of each node before its ``--ros-args`` (tests may swap one for a stand-in)
@@ -94,7 +97,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true",
                    help="print the run summary as JSON on stdout (with unanswered_ticks: ticks the plant "
-                        "published without a power command, missing_ticks, completion: the signal that "
+                        "published without a power command, missing_ticks, monitor_missing_ticks: ticks "
+                        "without a uq_monitor status, completion: the signal that "
                         "ended the run); exit status 0 = complete, 2 = complete but data missing, 1 = failed")
 
 
@@ -152,6 +156,7 @@ class RunResult:
     missing_ticks: list = field(default_factory=list)      # neither /clock nor power seen
     completion: str = ""    # which signal ended the run: answers | plant log | last clock
     lockstep: bool = True
+    monitor_missing_ticks: list = field(default_factory=list)   # ticks of the run without a monitor status
 
     @property
     def data_missing(self) -> bool:
@@ -159,7 +164,8 @@ class RunResult:
         the runner saw, or an unanswered tick in lockstep. An interrupted run is never that."""
         if self.interrupted:
             return False
-        return bool(self.missing_ticks) or (self.lockstep and bool(self.unanswered_ticks))
+        return bool(self.missing_ticks) or (self.lockstep and bool(self.unanswered_ticks)) \
+            or bool(self.monitor_missing_ticks)
 
 
 def _start_condition(record_topics: list | None, monitor: bool) -> list[str]:
@@ -212,6 +218,8 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         record_topics = list(record_topics or DEFAULT_TOPICS)
     overrides["thermal_plant"] = {"wait_for_subscribers": _start_condition(record_topics if record else None,
                                                                            monitor)}
+    if monitor and not realtime:   # lockstep at the monitor's pace: every tick gets its monitor status
+        overrides["thermal_plant"]["monitor_max_lag"] = MONITOR_MAX_LAG
     if record:
         overrides["recorder"] = {"topics": record_topics}
     scenario = scenario.with_overrides(**overrides)
@@ -251,6 +259,15 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     rclpy.init(args=["--ros-args", "-r", "__node:=sls_uq_runner"])
     node = Node("sls_uq_runner")
 
+    monitor_ticks: set[int] = set()   # ticks the monitor published a status for
+
+    def on_status(msg):
+        from sls_graph import uq_wire
+        try:
+            monitor_ticks.add(int(round(uq_wire.decode(msg)["tick"])))
+        except uq_wire.WireError:
+            pass
+
     def on_power(msg):
         stamps.add(stamp_to_ns(msg.header.stamp))
         last_power[0] = float(msg.effort[0]) if msg.effort else None
@@ -263,6 +280,8 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
 
     create_subscription(node, POWER_TOPIC, on_power)
     create_subscription(node, CLOCK_TOPIC, on_clock, not realtime)
+    if monitor:
+        create_subscription(node, UQ_STATUS_TOPIC, on_status)
     plant_log = next(c for c in children if c.name == "thermal_plant").log_path
     log_pos = [0]
 
@@ -325,6 +344,10 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         late = time.monotonic() + (ANSWER_GRACE_S if completion and completion != "answers" else 0.0)
         while time.monotonic() < settle or (time.monotonic() < late and answered() < n_ticks):
             executor.spin_once(timeout_sec=0.05)
+        until = time.monotonic() + MONITOR_GRACE_S
+        while monitor and not interrupted[0] and failure is None and time.monotonic() < until \
+                and len(monitor_ticks & set(range(n_ticks))) < n_ticks:
+            executor.spin_once(timeout_sec=0.05)
     finally:
         if bar is not None:
             bar.close()
@@ -360,7 +383,8 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
                      final_power_w=last_power[0], interrupted=interrupted[0],
                      unanswered_ticks=sorted((clock_ticks - power_ticks) & seen),
                      missing_ticks=sorted(seen - clock_ticks - power_ticks),
-                     completion=completion or ("interrupted" if interrupted[0] else ""), lockstep=not realtime)
+                     completion=completion or ("interrupted" if interrupted[0] else ""), lockstep=not realtime,
+                     monitor_missing_ticks=sorted(seen - monitor_ticks) if monitor else [])
 
 
 def main(args) -> int:
@@ -377,7 +401,7 @@ def main(args) -> int:
                "bag": result.bag, "final_power_w": result.final_power_w, "interrupted": result.interrupted,
                "exit_codes": result.exit_codes, "completion": result.completion,
                "unanswered_ticks": result.unanswered_ticks, "missing_ticks": result.missing_ticks,
-               "data_missing": result.data_missing}
+               "monitor_missing_ticks": result.monitor_missing_ticks, "data_missing": result.data_missing}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -391,6 +415,9 @@ def main(args) -> int:
         if result.missing_ticks:
             print(f"data missing: no /clock and no power command seen for tick(s) "
                   f"{_tick_list(result.missing_ticks)}", file=sys.stderr)
+        if result.monitor_missing_ticks:
+            print(f"data missing: the uq_monitor published no status for {len(result.monitor_missing_ticks)} "
+                  f"tick(s) of the run: {_tick_list(result.monitor_missing_ticks)}", file=sys.stderr)
     return EXIT_DATA_MISSING if result.data_missing else 0
 
 

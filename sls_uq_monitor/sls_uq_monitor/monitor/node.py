@@ -69,7 +69,6 @@ from sls_graph.topics import (
     UQ_STATUS_TOPIC,
 )
 from sls_pid_controller.measurement import default_roi, frame_temperature
-
 from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP, ErrorTerm, format_noise_spec
 
 from .. import core as uq
@@ -392,7 +391,8 @@ class UqMonitorNode(Node):
         self.noise_spec = what
         self.noise_check = NoiseCheck(NoiseLaw.from_terms(terms, what))
         self.learning = None
-        self.get_logger().info(f"measurement noise {what}: the twin assumes it from tick {rec.tick + 1} on")
+        # the twin may already be a few ticks ahead of this status (ticks wait for the controller's answers)
+        self.get_logger().info(f"measurement noise {what}: the twin assumes it from tick {self.twin.tick} on")
 
     # -- diagnostics -------------------------------------------------------------------------
     def _raise_frame_problem(self, message: str, tick: int):

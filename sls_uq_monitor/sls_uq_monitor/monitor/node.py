@@ -27,7 +27,8 @@ model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from 
 * for every tick the node publishes the predicted distributions of the tracking error E_k and the
   laser power P_k, then -- when the controller's measured temperature and power for that tick have
   arrived (they may come after the next frame; up to 8 ticks wait, in order: ``monitor.ticks``), or
-  ``status_timeout`` wall seconds passed -- the status.
+  ``status_timeout`` wall seconds passed (``UNMATCHED_STATUS_TIMEOUT`` while no controller publisher
+  is matched yet: discovery under load) -- the status.
   No published number is ever NaN or infinite (such a value is replaced as ``monitor.summary`` says
   and flagged NONFINITE_OUTPUT).
 
@@ -79,6 +80,7 @@ from .health import ERROR, OK, WARN, Health
 from .summary import Finite, exceedance, finite_row, status_row, summarize
 from .ticks import MAX_CATCHUP_TICKS, Tick, TickBook
 
+UNMATCHED_STATUS_TIMEOUT = 30.0   # wall s a tick's status waits while no controller is matched at all
 _LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
 
 
@@ -335,8 +337,18 @@ class UqMonitorNode(Node):
         while (rec := self.book.next_complete()) is not None:
             self._finish(rec)
 
+    def _status_timeout(self) -> float:
+        """status_timeout -- or UNMATCHED_STATUS_TIMEOUT while no controller publisher is matched yet:
+        DDS discovery between two processes can take longer than 2 s under load, and the controller's
+        topics are transient local, so its first answers still arrive once it matches."""
+        timeout = self.p["status_timeout"]
+        if self.count_publishers(POWER_TOPIC) == 0 or self.count_publishers(MEASURED_TOPIC) == 0:
+            return max(timeout, UNMATCHED_STATUS_TIMEOUT)
+        return timeout
+
     def _on_timer(self):
-        while (rec := self.book.next_timed_out(self.p["status_timeout"])) is not None:
+        while self.book.next_timed_out(self.p["status_timeout"]) is not None \
+                and (rec := self.book.next_timed_out(self._status_timeout())) is not None:
             self._finish(rec)
         self._flush_complete()
         if time.monotonic() - self._last_diag_wall > self.p["diagnostic_period"] and self._latest is not None:

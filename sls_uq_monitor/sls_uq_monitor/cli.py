@@ -21,6 +21,7 @@ COMMANDS = {
     "bench": ("sls_uq_monitor.bench", "benchmark the core's methods against Monte Carlo (paper's Table 1)"),
     "bag": ("sls_uq_monitor.bag_cli", "inspect or repair a recorded bag (info, repair)"),
     "replay": ("sls_uq_monitor.replay", "play a recorded bag back into a live graph"),
+    "noise": ("sls_uq_monitor.noise_cli", "measurement noise of a recorded run (estimate: fit it from the innovations)"),
     "compare": ("sls_uq_monitor.compare", "offline Monte Carlo comparison, figures and report for a bag"),
     "demo": ("sls_uq_monitor.demo", "run both paper scenarios, compare them and print a summary"),
 }

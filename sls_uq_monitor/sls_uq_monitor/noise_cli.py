@@ -234,8 +234,8 @@ def estimate(x, scenario, extra_families=(), source: str = "", from_tick: int = 
     x = np.asarray(x, float)
     n = x.size
     if n < MIN_INNOVATIONS:
-        raise NoiseEstimateError(f"only {n} innovations (at least {MIN_INNOVATIONS} are needed): a longer run, "
-                                 "or a smaller --from-tick")
+        raise NoiseEstimateError(f"only {n} innovations from tick {from_tick} on (at least {MIN_INNOVATIONS} are "
+                                 "needed): a longer run, or a smaller --from-tick")
     mean, sd = float(x.mean()), float(x.std(ddof=1))
     half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
     boot = stats.bootstrap((x,), lambda a, axis: np.std(a, ddof=1, axis=axis), n_resamples=BOOTSTRAP_RESAMPLES,
@@ -303,7 +303,9 @@ def figure(path, x, result: dict) -> Path:
     ax_h.hist(x, bins=min(80, max(10, x.size // 25)), density=True, alpha=0.45, label=f"innovations (n = {x.size})")
     grid = np.linspace(x[0] - 0.1 * (x[-1] - x[0]), x[-1] + 0.1 * (x[-1] - x[0]), 600)
     for f, law in zip(shown, laws):
-        ax_h.plot(grid, law.pdf(grid), lw=1.5, label=f"{f['family']} (AIC {f['aic']:.1f})")
+        with np.errstate(all="ignore"):   # gennorm at a huge shape overflows to a density of 0 outside
+            density = law.pdf(grid)
+        ax_h.plot(grid, density, lw=1.5, label=f"{f['family']} (AIC {f['aic']:.1f})")
     ax_h.set(xlabel="innovation (°C)", ylabel="density (1/°C)", title="histogram and the best two fits")
     ax_h.legend()
     fig.suptitle(f"measurement noise from the innovations: mean {result['innovations']['mean']:+.3f} °C, "

@@ -1,11 +1,13 @@
 """`sls-uq noise estimate BAG` (sls_uq_monitor.noise_cli): on recorded 2000-tick runs of the whole
 graph with the paper's two noises it recovers the camera's std within 5 % and picks the true family,
 and its snippet, fed back through load_scenario, makes the monitor assume that noise; both routes
-to the innovations (the status field, recomputed from measured + power) agree; the fits are the
-analytic maximum-likelihood ones; the other ROI error terms are taken out of the snippet's law;
-bad input is a clear exit 2."""
+to the innovations (the status field; recomputed from measured + power, what a v1 bag rebuilt from a
+recorded one gets) agree; the fits are the analytic maximum-likelihood ones; the other ROI error
+terms are taken out of the snippet's law; bad input is a clear exit 2."""
+import dataclasses
 import json
 import math
+import re
 import subprocess
 import sys
 
@@ -15,8 +17,11 @@ import yaml
 from scipy import stats
 
 from helpers import GAUSSIAN_YAML, REPO
-from sls_graph.topics import UQ_STATUS_TOPIC
+from sls_graph import uq_wire
+from sls_graph.topics import MEASURED_TOPIC, POWER_TOPIC, UQ_STATUS_TOPIC
 from sls_uq_monitor import bag as bags
+from sls_uq_monitor.bag import BagWriter
+from sls_uq_monitor.bag.reader import deserialize, iter_raw, open_bag, typestore
 from sls_uq_monitor import cli, noise_cli
 from sls_uq_monitor.scenario import load_scenario, roi_pixel_count
 
@@ -59,9 +64,10 @@ def fed_back(tmp_path, config, snippet):
 def test_estimate_recovers_the_camera_noise(bag_dir, config, capsys, tmp_path):
     out = estimate_json(capsys, bag_dir[config], "--figure", tmp_path / "qq.png", "--snippet", tmp_path / "s.yaml")
     family, preset = FAMILY[config]
-    assert "status layout v2" in out["source"]
+    # the monitor's innovations, unless it missed controller messages (a loaded machine) -- then recomputed
+    assert ("status layout v2" in out["source"]) != bool(out["warnings"]), (out["source"], out["warnings"])
     inn = out["innovations"]
-    assert inn["count"] == TICKS
+    assert inn["count"] >= 0.9 * TICKS       # (the status of the last ticks can be lost under load)
     # the innovations' std and the chosen law's std within 5 % of the camera's
     assert inn["std"] == pytest.approx(CAMERA_STD[config], rel=0.05)
     assert out["best"]["std"] == pytest.approx(CAMERA_STD[config], rel=0.05)
@@ -88,38 +94,125 @@ def test_estimate_recovers_the_camera_noise(bag_dir, config, capsys, tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 
 
-def test_both_routes_to_the_innovations_agree(bag_dir, capsys):
-    """The status field and the innovations recomputed from measured + power (what a v1 bag gets)."""
+def rewrite_bag(src_path, dst, status=None):
+    """A copy of a recorded run's power, measured temperature and status (each status message's
+    (label, data) passed through ``status(tick, label, data)`` when given) with its scenario."""
+    src = open_bag(src_path)
+    store = typestore()
+    topics = {t.name: t for t in src.topics()}
+    wanted = (POWER_TOPIC, MEASURED_TOPIC, UQ_STATUS_TOPIC)
+    with BagWriter(dst, src.custom_data, reserve_bytes=0) as w:
+        for name in wanted:
+            w.add_topic(name, topics[name].msgtype)
+        for raw in iter_raw(src, wanted):
+            data = raw.data
+            if raw.topic == UQ_STATUS_TOPIC and status is not None:
+                msg = deserialize(raw.data, raw.msgtype, store)
+                label, values = status(int(msg.data[0]), msg.layout.dim[0].label, np.array(msg.data, float))
+                dim = dataclasses.replace(msg.layout.dim[0], label=label, size=len(values), stride=len(values))
+                msg = dataclasses.replace(msg, layout=dataclasses.replace(msg.layout, dim=[dim]), data=values)
+                data = bytes(store.serialize_cdr(msg, raw.msgtype))
+            w.write(raw.topic, raw.log_time_ns, data)
+    return dst
+
+
+def as_v1(tick, label, data):
+    """The v1 status layout (fields 0..29): what bags recorded before the innovations hold."""
+    return "sls_uq_status_v1:" + ",".join(uq_wire.STATUS_FIELDS[:30]), data[:30]
+
+
+def monitor_view(run):
+    """(measured, power) per tick as the monitor saw them, from its status: its measurement where it
+    had one; its power, NaN (-> the safe power) where it had none, the last one on ticks without a
+    status (the tracker skips those on the last power)."""
+    rows = run.uq[UQ_STATUS_TOPIC]
+    no_measurement = uq_wire.BAD_FRAME | uq_wire.NO_MEASUREMENT | uq_wire.BAD_MEASUREMENT
+    measured, power = np.full(run.n_ticks, np.nan), np.full(run.n_ticks, np.nan)
+    last = math.nan
+    for k in range(run.n_ticks):
+        row = rows.get(k)
+        if row is None:
+            power[k] = last
+            continue
+        flags = int(row["flags"])
+        if not flags & no_measurement:
+            measured[k] = run.setpoint - row["live_error"]
+        power[k] = math.nan if flags & (uq_wire.NO_POWER | uq_wire.BAD_POWER) else row["live_power"]
+        last = power[k] if math.isfinite(power[k]) else run.scenario.safe_power
+    return measured, power
+
+
+def test_both_routes_to_the_innovations_agree(bag_dir, capsys, tmp_path):
+    """The status field and the innovations recomputed from measured + power (what a v1 bag gets)
+    agree to 1e-9 degC given the same loop: recomputed from what the monitor saw (its status), on
+    every tick; from the bag's record wherever the monitor saw the same (all ticks unless it missed
+    messages under load)."""
     for path in bag_dir.values():
         run = bags.open_run(path)
         recorded = noise_cli.recorded_innovations(run)
+        model = run.scenario.control_model()
+        seen = noise_cli.loop_innovations(model, *monitor_view(run), run.scenario.safe_power)
+        has = np.isfinite(recorded)
+        assert has.sum() >= 0.9 * TICKS and np.array_equal(has, np.isfinite(seen))
+        assert np.max(np.abs(recorded[has] - seen[has])) < 1e-9
+        measured, power = monitor_view(run)
+        same = np.cumprod(np.isclose(measured, run.measured, rtol=0, atol=1e-12) & (power == run.power)) > 0
         recomputed = noise_cli.recomputed_innovations(run)
-        both = np.isfinite(recorded)
-        assert both.sum() == TICKS and np.array_equal(both, np.isfinite(recomputed))
-        assert np.max(np.abs(recorded[both] - recomputed[both])) < 1e-9
-        # they are the noise: against the status field's own raw values
-        raw = run.uq_field(UQ_STATUS_TOPIC, "innovation")
-        assert np.array_equal(raw[both], recorded[both])
-    # a v1-like bag: the status without the innovation field -> recomputed
-    run = bags.open_run(bag_dir["paper-uniform"])
-    for row in run.uq[UQ_STATUS_TOPIC].values():
-        for key in ("innovation", "innovation_pit", "noise_check"):
-            row.pop(key)
-    assert noise_cli.recorded_innovations(run) is None
-    ticks, x, source = noise_cli.innovations_of(run, from_tick=100)
-    assert "recomputed" in source and "no innovation field" in source
+        assert np.max(np.abs(recorded[same] - recomputed[same]), initial=0.0) < 1e-9
+        assert np.all(np.isfinite(recomputed))       # the bag records the whole loop
+    # a v1 bag: the same run with its status re-encoded in layout v1 (no innovation field) -> recomputed
+    v1 = rewrite_bag(bag_dir["paper-uniform"], tmp_path / "v1", as_v1)
+    run = bags.open_run(v1)
+    assert "innovation" not in run.uq[UQ_STATUS_TOPIC][5] and noise_cli.recorded_innovations(run) is None
+    ticks, x, source, notes = noise_cli.innovations_of(run, from_tick=100)
+    assert "recomputed" in source and "no /sls/uq/status innovation field" in source and not notes
     assert ticks[0] == 100 and x.size == TICKS - 100
-    via_cli = estimate_json(capsys, bag_dir["paper-uniform"], "--recompute", "--from-tick", 100)
-    assert "recomputed" in via_cli["source"] and via_cli["innovations"]["count"] == TICKS - 100
-    assert via_cli["innovations"]["mean"] == pytest.approx(np.mean(x), abs=1e-12)
-    assert via_cli["best"]["family"] == "uniform"
+    via_v1 = estimate_json(capsys, v1, "--from-tick", 100)
+    assert "recomputed" in via_v1["source"] and via_v1["innovations"]["count"] == TICKS - 100
+    assert via_v1["innovations"]["mean"] == pytest.approx(np.mean(x), abs=1e-12)
+    assert via_v1["best"]["family"] == "uniform"
+    forced = estimate_json(capsys, bag_dir["paper-uniform"], "--source", "recompute", "--from-tick", 100)
+    assert "--source recompute" in forced["source"] and forced["innovations"] == via_v1["innovations"]
+    assert cli.main(["noise", "estimate", str(v1), "--source", "status"]) == 2
+    assert "no /sls/uq/status innovation field" in capsys.readouterr().err
+
+
+def test_a_monitor_that_missed_the_start_is_told_and_not_used(bag_dir, capsys, tmp_path):
+    """The monitor without the controller's first 21 powers (what a loaded machine did to one run:
+    it subscribed late) predicts on the safe power, so its innovations are off for a few hundred
+    ticks and hide the uniform law; the estimate sees the disagreement with the recorded loop, says
+    so and uses the recomputed innovations."""
+    src = bags.open_run(bag_dir["paper-uniform"])
+    measured, power = monitor_view(src)
+    power[:21] = math.nan
+    late = noise_cli.loop_innovations(src.scenario.control_model(), measured, power, src.scenario.safe_power)
+    fields = uq_wire.STATUS_FIELDS
+
+    def missed_start(tick, label, data):
+        data = data.copy()
+        if tick < 21:
+            data[fields.index("flags")] = int(data[fields.index("flags")]) | uq_wire.NO_POWER
+            data[fields.index("live_power")] = 0.0
+        if math.isfinite(late[tick]):
+            data[fields.index("innovation")] = late[tick]
+        return label, data
+
+    bad = rewrite_bag(bag_dir["paper-uniform"], tmp_path / "late", missed_start)
+    out = estimate_json(capsys, bad)
+    assert "disagree with the recorded loop" in out["source"]
+    (warning,) = out["warnings"]
+    assert "lacked the controller's messages at 21 ticks in 0-20" in warning and "by up to 0.6" in warning
+    assert out["best"]["family"] == "uniform" and out["innovations"]["count"] == TICKS
+    forced = estimate_json(capsys, bad, "--source", "status")
+    assert "status layout v2" in forced["source"] and forced["warnings"] == []
+    assert forced["best"]["family"] != "uniform"      # what the monitor's innovations would have told
 
 
 def test_text_output_states_source_terms_and_snippet(bag_dir, capsys):
     assert cli.main(["noise", "estimate", str(bag_dir["paper-gaussian"]), "--from-tick", "50"]) == 0
     text = capsys.readouterr().out
-    assert "1950 innovations, ticks 50-1999" in text
-    assert "status layout v2" in text and "per-frame noise eps_t (the camera's: gaussian:0.5)" in text
+    assert re.search(r": \d{4} innovations, ticks 50-\d{4}, source: (the bag's /sls/uq/status|recomputed)", text)
+    assert "per-frame noise eps_t (the camera's: gaussian:0.5)" in text
     assert "optimistic" in text and "noise_model: gaussian" in text
 
 

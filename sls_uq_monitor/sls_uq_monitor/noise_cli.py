@@ -7,10 +7,14 @@ error: the camera's per-frame noise eps_t plus, when the scenario has them, the 
 per-pixel noise and of the rounding errors (``measurement_noise.roi_error_terms``), plus the model's
 own error (< 0.01 degC on the paper's grid plant). The estimate is of that sum.
 
-Source: the bag's ``/sls/uq/status`` ``innovation`` field (status layout v2) when recorded, else
-recomputed from the recorded measured temperatures and powers with the stored scenario's control
-model, the way the monitor does it (a tick without a power advances on the safe power). Ticks
-without a measurement are skipped.
+Source (``--source``, default auto): the bag's ``/sls/uq/status`` ``innovation`` field (status
+layout v2) when recorded, else recomputed from the recorded measured temperatures and powers with
+the stored scenario's control model, the way the monitor does it (a tick without a power advances
+on the safe power). Both routes are computed and compared: when the monitor missed controller
+messages (a loaded machine: it subscribed late and had no power for the first ticks) it predicted
+on the safe power and its innovations are off by up to ~0.6 degC for ~100 ticks after -- enough to
+hide a uniform law --, so when the bag records the whole loop and the two disagree, the recomputed
+ones are used and a warning says why. Ticks without a measurement are skipped.
 
 Fits: candidate scipy.stats families (``FAMILIES`` and the camera's configured one) by maximum
 likelihood (``rv_continuous.fit``), ranked by AIC = 2 k - 2 log L. The chosen family ("best") is
@@ -52,6 +56,7 @@ ANDERSON = ("norm", "logistic")
 MIN_INNOVATIONS = 20
 AIC_TIE = 2.0
 BOOTSTRAP_RESAMPLES = 2000
+AGREE = 1e-6     # degC: the two routes to the innovations agree to ~1e-12 when they saw the same loop
 PRESET_FAMILY = {"gaussian": "norm", "uniform": "uniform"}
 
 
@@ -71,8 +76,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     p.add_argument("bag", help="bag folder (or its .mcap file) recorded with `sls-uq run`")
     p.add_argument("--from-tick", type=int, default=0, metavar="N",
                    help="leave out the ticks before N (a start-up part; default: %(default)s)")
-    p.add_argument("--recompute", action="store_true",
-                   help="recompute the innovations from measured + power even if the bag has them")
+    p.add_argument("--source", choices=("auto", "status", "recompute"), default="auto",
+                   help="where the innovations come from: status = the monitor's published ones, recompute = from "
+                        "the recorded measured temperatures and powers; auto (default) = the status's unless the "
+                        "bag has no such field or they disagree with the recorded loop (the monitor missed messages)")
     p.add_argument("--family", action="append", default=[], metavar="NAME",
                    help="also fit this scipy.stats family (repeatable)")
     p.add_argument("--figure", type=Path, metavar="PNG",
@@ -100,33 +107,85 @@ def recorded_innovations(run):
     return out
 
 
-def recomputed_innovations(run, model=None):
-    """Per-tick innovations from the recorded measured temperatures and powers with the stored
-    scenario's control model, as the monitor computes them (NaN where no measurement)."""
+def loop_innovations(model, measured, power, safe_power: float):
+    """Innovations of a loop record: per tick, ``measured`` minus the model's prediction from the
+    powers before it (NaN where ``measured`` is NaN); a NaN power advances on ``safe_power``, as the
+    monitor does for a tick without a command."""
     from .noise_check import InnovationTracker
 
-    tracker = InnovationTracker(model if model is not None else run.scenario.control_model())
-    measured, power = run.measured, run.power
-    out = np.full(run.n_ticks, np.nan)
-    for k in range(run.n_ticks):
-        if math.isfinite(measured[k]):
-            out[k] = tracker.innovation(measured[k])
-        tracker.advance(power[k] if math.isfinite(power[k]) else run.scenario.safe_power)
+    tracker = InnovationTracker(model)
+    out = np.full(len(measured), np.nan)
+    for k, (m, p) in enumerate(zip(measured, power)):
+        if math.isfinite(m):
+            out[k] = tracker.innovation(m)
+        tracker.advance(p if math.isfinite(p) else safe_power)
     return out
 
 
-def innovations_of(run, from_tick: int = 0, recompute: bool = False):
-    """(ticks, innovations, source) of a recorded run from ``from_tick`` on."""
-    per_tick = None if recompute else recorded_innovations(run)
-    if per_tick is not None:
-        source = "the bag's /sls/uq/status 'innovation' field (status layout v2)"
+def recomputed_innovations(run, model=None):
+    """Per-tick innovations from the recorded measured temperatures and powers with the stored
+    scenario's control model, as the monitor computes them (NaN where no measurement)."""
+    return loop_innovations(model if model is not None else run.scenario.control_model(), run.measured, run.power,
+                            run.scenario.safe_power)
+
+
+def _span(ticks) -> str:
+    ticks = np.asarray(ticks)
+    return f"tick {ticks[0]}" if ticks.size == 1 else f"{ticks.size} ticks in {ticks[0]}-{ticks[-1]}"
+
+
+def innovations_of(run, from_tick: int = 0, source: str = "auto"):
+    """(ticks, innovations, source text, warnings) of a recorded run from ``from_tick`` on.
+
+    ``source``: 'status' the monitor's published innovations (status layout v2); 'recompute' from the
+    recorded measured temperatures and powers; 'auto' the status's unless the bag records the whole
+    loop (a power and a measured temperature at every tick) and the two disagree (> ``AGREE`` degC)
+    somewhere: then the monitor missed controller messages and predicted on the safe power, and its
+    innovations are off for the plant's time constants after -- the recomputed ones are used."""
+    from sls_graph import uq_wire
+    from sls_graph.topics import UQ_STATUS_TOPIC
+
+    notes = []
+    status = None if source == "recompute" else recorded_innovations(run)
+    if source == "status" and status is None:
+        raise NoiseEstimateError(f"{run.path}: the bag has no /sls/uq/status innovation field (status layout v1 or "
+                                 "no monitor): use --source recompute")
+    recomputed = None if source == "status" else recomputed_innovations(run)
+    if status is None:
+        per_tick = recomputed
+        text = ("recomputed from the recorded measured temperatures and powers with the stored scenario's control "
+                "model (" + ("--source recompute" if source == "recompute" else
+                             "the bag has no /sls/uq/status innovation field") + ")")
     else:
-        source = ("recomputed from the recorded measured temperatures and powers with the stored scenario's "
-                  "control model (" + ("--recompute" if recompute else "the bag's status has no innovation field") + ")")
-        per_tick = recomputed_innovations(run)
+        per_tick, text = status, "the bag's /sls/uq/status 'innovation' field (status layout v2)"
+        if recomputed is not None:
+            both = np.isfinite(status) & np.isfinite(recomputed)
+            off = np.nonzero(both & (np.abs(np.where(both, status - recomputed, 0.0)) > AGREE))[0]
+            complete = bool(np.all(np.isfinite(run.power)) and np.all(np.isfinite(run.measured)))
+            if off.size and complete:
+                flags = run.uq_field(UQ_STATUS_TOPIC, "flags")
+                lacking = np.nonzero(np.isnan(flags) | (np.nan_to_num(flags).astype(int) & (
+                    uq_wire.NO_POWER | uq_wire.BAD_POWER | uq_wire.NO_MEASUREMENT | uq_wire.BAD_MEASUREMENT)
+                    != 0))[0]
+                worst = float(np.max(np.abs(status[off] - recomputed[off])))
+                notes.append(f"the monitor's innovations differ from the recomputed ones at {_span(off)} (by up to "
+                             f"{worst:.3g} degC): it lacked the controller's messages at {_span(lacking)} and predicted "
+                             "on the safe power there; the bag records the whole loop, so the recomputed innovations "
+                             "are used (--source status to use the monitor's anyway)")
+                per_tick = recomputed
+                text = ("recomputed from the recorded measured temperatures and powers with the stored scenario's "
+                        "control model (the status's innovations disagree with the recorded loop)")
+            elif off.size:
+                notes.append(f"the monitor's innovations differ from the recomputed ones at {_span(off)}, but the bag "
+                             "does not record a power and a measurement at every tick: the monitor's are used")
+            else:
+                missing = int(np.sum(np.isfinite(recomputed) & ~np.isfinite(status)))
+                text += f"; recomputed from the recorded loop they agree within {AGREE:g} degC"
+                if missing:
+                    text += f" (the status lacks {missing} of the recorded measurements)"
     ticks = np.nonzero(np.isfinite(per_tick))[0]
     ticks = ticks[ticks >= from_tick]
-    return ticks, per_tick[ticks], source
+    return ticks, per_tick[ticks], text, notes
 
 
 # -- fits ----------------------------------------------------------------------------------------
@@ -337,10 +396,11 @@ def run_estimate(args) -> dict:
         raise NoiseEstimateError(f"--from-tick must be >= 0 (got {args.from_tick})")
     try:
         run = open_run(args.bag)
-        ticks, x, source = innovations_of(run, args.from_tick, args.recompute)
+        ticks, x, source, notes = innovations_of(run, args.from_tick, args.source)
     except BagError as exc:
         raise NoiseEstimateError(str(exc)) from None
     result = estimate(x, run.scenario, args.family, source, args.from_tick)
+    result["warnings"] = notes
     result["bag"] = str(args.bag)
     result["ticks"] = [int(ticks[0]), int(ticks[-1])]
     if args.figure:
@@ -352,6 +412,19 @@ def run_estimate(args) -> dict:
     return result
 
 
+def _finite(obj):
+    """JSON has no inf/nan (a family that failed to fit has AIC inf): null instead."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def main(args) -> int:
     try:
         result = run_estimate(args)
@@ -359,9 +432,11 @@ def main(args) -> int:
         print(f"sls-uq noise {args.noise_command}: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(result, indent=2, default=float))
+        print(json.dumps(_finite(result), indent=2))
         return 0
     inn, best = result["innovations"], result["best"]
+    for note in result["warnings"]:
+        print(f"sls-uq noise estimate: warning: {note}", file=sys.stderr)
     print(f"{result['bag']}: {inn['count']} innovations, ticks {result['ticks'][0]}-{result['ticks'][1]}, "
           f"source: {result['source']}")
     print(f"They estimate {result['estimates']}.")

@@ -24,7 +24,7 @@ e.g. gennorm or t, nests the Gaussian and beats it by AIC on ~16 % of Gaussian s
 Goodness of fit: the Kolmogorov-Smirnov test against the fitted law (its p-value treats the fitted
 parameters as known: optimistic) and, for the families ``scipy.stats.anderson`` knows (norm,
 logistic), the Anderson-Darling test with its own p-value for estimated parameters (interpolated
-in tables, clipped to [0.01, 0.15] or so).
+in scipy's tables, so clipped to their range: norm 0.01-0.15, logistic 0.005-0.25).
 
 The snippet gives the chosen law in the convention of the monitor's ``noise_model`` /
 ``noise_model_parameters`` (that of the camera's ``noise`` / ``noise_parameters``): gaussian
@@ -319,7 +319,7 @@ def estimate(x, scenario, extra_families=(), source: str = "", from_tick: int = 
     terms = [f"the per-frame noise eps_t (the camera's: {_spec(scenario.camera.noise, scenario.camera.noise_parameters)})",
              *(t.what for t in others), "the control model's own error (< 0.01 degC on the paper's grid plant)"]
     describe = (f"per-frame measurement noise estimated from {n} innovations by `sls-uq noise estimate`: "
-                f"{chosen['family']} (lowest AIC within {AIC_TIE:g} with the fewest parameters)"
+                f"{chosen['family']} (the fewest parameters within {AIC_TIE:g} of the lowest AIC)"
                 + (f"; {'; '.join(notes)}" if notes else ""))
     return {
         "source": source,
@@ -361,10 +361,10 @@ def figure(path, x, result: dict) -> Path:
     ax_qq.legend()
     ax_h.hist(x, bins=min(80, max(10, x.size // 25)), density=True, alpha=0.45, label=f"innovations (n = {x.size})")
     grid = np.linspace(x[0] - 0.1 * (x[-1] - x[0]), x[-1] + 0.1 * (x[-1] - x[0]), 600)
-    for f, law in zip(shown, laws):
+    for f, law, style in zip(shown, laws, ("-", "--")):   # dashed: the second may lie on the first
         with np.errstate(all="ignore"):   # gennorm at a huge shape overflows to a density of 0 outside
             density = law.pdf(grid)
-        ax_h.plot(grid, density, lw=1.5, label=f"{f['family']} (AIC {f['aic']:.1f})")
+        ax_h.plot(grid, density, style, lw=1.5, label=f"{f['family']} (AIC {f['aic']:.1f})")
     ax_h.set(xlabel="innovation (°C)", ylabel="density (1/°C)", title="histogram and the best two fits")
     ax_h.legend()
     fig.suptitle(f"measurement noise from the innovations: mean {result['innovations']['mean']:+.3f} °C, "
@@ -444,7 +444,8 @@ def main(args) -> int:
           f" std {inn['std']:.4f} degC (95 % bootstrap BCa {inn['std_ci95'][0]:.4f} .. {inn['std_ci95'][1]:.4f}),"
           f" lag-1 autocorrelation {inn['lag1_autocorrelation']:+.3f}")
     print("Maximum-likelihood fits, by AIC (KS p-values treat the fitted parameters as known: optimistic; AD p "
-          "from scipy.stats.anderson accounts for the estimation, norm/logistic only):")
+          "from scipy.stats.anderson accounts for the estimation, norm/logistic only, clipped to its tables' range "
+          "(norm 0.01-0.15, logistic 0.005-0.25)):")
     print("\n".join(_table(result["fits"])))
     print(f"Best: {best['family']} ({best['rule']}) -> {best['spec']}, std {best['std']:.4f} degC"
           + (f"; {'; '.join(best['notes'])}" if best["notes"] else ""))

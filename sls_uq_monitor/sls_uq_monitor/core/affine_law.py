@@ -7,7 +7,9 @@ For ``v = c + sum_j a_j Z_j`` with independent standardised sources, the cumulan
 (``kappa_r = sum_j a_j^r kappa_r(Z_j)``, ``kappa_1 = c``) and the characteristic function is
 ``phi_v(t) = exp(i c t) prod_j phi_j(a_j t)``. Gaussian terms (sources and linearisation
 residuals) are merged into one variance; uniform terms use ``sinc`` (with a cumulant series for
-the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; others their own cf.
+the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; others the cf table of
+their source (``sources.CfTable``: computed once per source, interpolated; its error bound joins
+the COS error), one vectorised lookup per group of terms sharing a source.
 Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
 
 The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)
@@ -45,6 +47,19 @@ _IS_GAUSS = np.zeros(16, dtype=bool)
 _IS_GAUSS[[0, 8]] = True
 _IS_SUBGAUSS = _IS_GAUSS.copy()
 _IS_SUBGAUSS[1] = True
+_BOUND_TOP = 8          # terms per source group bounded by the table's envelope (rest: quadratic)
+_LAPLACE = []
+
+
+def _laplace_table():
+    """The standard Laplace's cf table (for the cf bound of Laplace terms)."""
+    if not _LAPLACE:
+        from scipy import stats
+        from .sources import make_source
+        _LAPLACE.append(make_source(stats.laplace(0.0, math.sqrt(0.5))).cf_table())
+    return _LAPLACE[0]
+
+
 _Z = np.linspace(-9.0, 9.0, 2049)
 _ZW = np.exp(-0.5 * _Z * _Z)
 _ZW /= _ZW.sum()
@@ -128,7 +143,9 @@ class _CharFunction:
     t and explicitly for the rest; Laplace terms 1/(1 + a^2 t^2 / 2); others their own cf.
     ``bound(t)`` is a cheap upper bound on |phi(t)|, non-increasing in t: |sinc x| <= exp(-x^2/6)
     for x <= pi (all terms of log sinc are negative) and <= 1/x, the smaller of the two switching
-    at x = 2.1299; Laplace and other terms bounded by 1."""
+    at x = 2.1299; Laplace and other terms (grouped by source) by their cf table's envelope for
+    the ``_BOUND_TOP`` largest coefficients and ``exp(-q_c min(s, s0)^2 / 2)`` for the rest
+    (``sources.CfTable``; beyond a table's end its envelope is an estimate)."""
 
     def __init__(self, c, ids, coef, kinds=None):
         if kinds is None:
@@ -143,7 +160,27 @@ class _CharFunction:
         lp = kinds == 2
         self.laplace = coef[lp]
         other = ~(g | u | lp)
-        self.other = [(REGISTRY.sources[int(sid)], a) for sid, a in zip(ids[other], coef[other])]
+        # other sources grouped by their (shared, standardised) Source object: one table lookup
+        # over (terms x frequencies) per group
+        groups: dict = {}
+        srcs = REGISTRY.sources
+        for sid, a in zip(ids[other].tolist(), coef[other].tolist()):
+            src = srcs[sid]
+            hit = groups.get(id(src))
+            if hit is None:
+                groups[id(src)] = (src, [a])
+            else:
+                hit[1].append(a)
+        self.groups = [(src.cf_table(), np.array(a)) for src, a in groups.values()]
+        self.table_error = float(sum(tab.error * a.size for tab, a in self.groups))
+        # bound terms: (table, |a| descending) for the Laplace and the other groups
+        self.bound_groups = [(tab, -np.sort(-np.abs(a))) for tab, a in self.groups]
+        if self.laplace.size:
+            self.bound_groups.append((_laplace_table(), -np.sort(-np.abs(self.laplace))))
+        self._bprep = []
+        for tab, aa in self.bound_groups:
+            top, rest = aa[:_BOUND_TOP], aa[_BOUND_TOP:][::-1]      # rest ascending
+            self._bprep.append((tab, top, rest, np.concatenate(([0.0], np.cumsum(rest * rest)))))
 
     def __call__(self, t):
         t = np.asarray(t, dtype=float)
@@ -165,8 +202,10 @@ class _CharFunction:
         out = np.exp(logmag + 1j * self.c * t)
         if extra is not None:
             out *= extra
-        for src, a in self.other:
-            out *= src.cf(a * t)
+        for tab, a in self.groups:
+            step = max(1, 2 ** 20 // max(1, t.size))
+            for s in range(0, a.size, step):
+                out *= np.prod(tab(np.multiply.outer(a[s:s + step], t)), axis=0)
         return out
 
     def bound(self, t):
@@ -177,6 +216,14 @@ class _CharFunction:
         if w.size:
             j = np.searchsorted(w, _SINC_SWITCH / t, side="right")   # terms with w t <= switch
             log_b = log_b - t * t / 6.0 * self.w2cum[j] - (self.logw_tail[j] + (w.size - j) * np.log(t))
+        for tab, top, rest, r2cum in self._bprep:
+            # the largest terms by the table's envelope, the rest by exp(-q_c min(s, s0)^2 / 2)
+            if top.size:
+                log_b = log_b + tab.log_envelope(np.multiply.outer(top, t)).sum(axis=0)
+            if rest.size:
+                s0 = tab.q_s0
+                k = np.searchsorted(rest, s0 / t, side="right")
+                log_b = log_b - 0.5 * tab.q_c * (t * t * r2cum[k] + (rest.size - k) * s0 * s0)
         return np.exp(log_b)
 
 
@@ -304,14 +351,29 @@ def _cos(c, ids, coef, cum, tolerance):
     Fk = (2.0 / width) * np.real(phi * np.exp(-1j * t * a))
     Fk[0] = 2.0 / width     # exactly (phi(0) = 1); CosDist halves the k = 0 term
     d = CosDist(a, b, Fk, cum)
-    d.numeric_error = float(err)
+    # plus the cf tables' interpolation/quadrature error: |d phi_v| <= sum_j err_j at every t, so
+    # the Parseval sum over k >= 1 adds <= width * sum_j err_j * sqrt(2 sum 1/(k pi)^2)
+    d.numeric_error = float(err + width * cf.table_error / math.sqrt(3.0))
     d.details["cos_terms"] = int(K)
     d.details["cos_interval"] = (float(a), float(b))
     return d
 
 
+_QN_LAST = [None, 0, 0.0, None]    # (coefficient array, offset, constant, nodes) of the last form
+
+
 def quadrature_nodes(uv):
-    """Nodes and weights for E[g(v)] over the exact distribution of v's affine form."""
+    """Nodes and weights for E[g(v)] over the exact distribution of v's affine form (the last
+    form's are kept: a PID clamp and its anti-windup clip the same value three times)."""
+    last = _QN_LAST
+    if last[0] is uv._a and last[1] == uv._o and last[2] == uv._c:
+        return last[3]
+    out = _quadrature_nodes(uv)
+    last[0], last[1], last[2], last[3] = uv._a, uv._o, uv._c, out
+    return out
+
+
+def _quadrature_nodes(uv):
     c, ids, coef = terms(uv)
     if ids.size == 0:
         return np.array([c]), np.array([1.0])

@@ -36,6 +36,115 @@ _Z_NODES = 4097          # normal-score quadrature nodes for generic sources
 _Z_MAX = 8.5
 
 
+# ---- the characteristic function of a standardised source, tabulated once ---------------------
+#: Cubic Lagrange interpolation on a grid of step ds has error <= (9/16)/24 ds^4 sup|phi''''| and
+#: |phi''''(s)| = |E[Z^4 e^{isZ}]| <= E Z^4: a bound of 0.0234 ds^4 E Z^4.
+_LAGRANGE_C = 9.0 / 16.0 / 24.0
+_CF_DS = 0.005               # grid step (standardised frequency): interpolation <= 1.5e-11 E Z^4
+_CF_S_CLOSED = 32.0          # closed forms: tabulated up to here, evaluated directly beyond
+_CF_S_NUMERIC = 64.0         # numerical transforms: at most up to here (see _numeric_table)
+_CF_TINY = 1e-15             # |phi| below this from s on: the table ends there, phi = 0 beyond
+_CF_BLOCK = 128
+
+
+class CfTable:
+    """phi(s) of a standardised source on s = 0, ds, ..., s_max, evaluated at any real s by cubic
+    Lagrange interpolation on the 4 surrounding grid points (phi(-s) = conj phi(s)); beyond
+    s_max the source's direct cf (``direct``), or 0 when |phi| <= ``_CF_TINY`` on the table's
+    last stretch and no direct form is given.
+
+    ``error``: bound on |interpolated - true phi| inside the table: the interpolation bound
+    0.0234 ds^4 E Z^4 (``m4``; without a finite fourth moment, twice the largest deviation
+    measured at the cell midpoints) plus ``value_error``, the error of the tabulated values (0
+    for closed forms, the quadrature's estimate for numerical transforms).
+    ``log_envelope(s)``: log of a non-increasing function >= |phi(s)| on the grid (the running
+    maximum of |phi| from the right); beyond s_max ``env(s_max) s_max / s`` (the Riemann-Lebesgue
+    decay of a density of bounded variation: an estimate, not a bound)."""
+
+    __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log")
+
+    def __init__(self, values, ds, m4=None, value_error=0.0, direct=None, values_at=None):
+        """``values``: phi at s = -ds, 0, ds, ..., (M + 2) ds (M + 4 of them)."""
+        v = np.asarray(values, dtype=complex).copy()
+        v[1] = 1.0                                 # phi(0), exactly
+        v[0] = np.conj(v[2])                       # phi(-ds)
+        M = v.size - 4
+        self.ds = float(ds)
+        self.M = M
+        self.s_max = M * self.ds
+        self.v = v
+        self.direct = direct
+        env = np.maximum.accumulate(np.abs(v[1:M + 2])[::-1])[::-1]
+        if env[-1] <= _CF_TINY:
+            self.direct = None
+        if m4 is not None and math.isfinite(m4):
+            interp = _LAGRANGE_C * ds ** 4 * m4
+        else:   # no fourth moment: measure at the midpoints
+            mid = (np.arange(M) + 0.5) * ds
+            interp = 2.0 * float(np.max(np.abs(self(mid) - values_at(mid))))
+        self.error = float(interp + value_error)
+        # |phi(s)| <= exp(-q_c min(s, q_s0)^2 / 2) for every s >= 0 (env non-increasing): the
+        # bound's cheap path for the many small terms of a long sum
+        k = max(2, min(M, int(round(1.0 / ds))))
+        sk = np.arange(1, k + 1) * ds
+        with np.errstate(divide="ignore"):
+            c = -2.0 * np.log(np.minimum(env[1:k + 1], 1.0)) / (sk * sk)
+            self._env_log = np.log(np.minimum(env, 1.0))
+        self.q_s0 = float(k * ds)
+        self.q_c = float(max(np.min(c), 0.0))
+
+    def __call__(self, s):
+        s = np.asarray(s, dtype=float)
+        a = np.abs(s)
+        u = a * (1.0 / self.ds)
+        i = np.minimum(u.astype(np.int64), self.M)
+        f = u - i
+        v = self.v
+        fm1 = f - 1.0
+        fm2 = f - 2.0
+        fp1 = f + 1.0
+        g = f * fm1
+        # weights of the points i-1, i, i+1, i+2 (table index i + 1 holds phi(i ds))
+        out = (-g * fm2 / 6.0) * v[i] + (0.5 * fp1 * fm1 * fm2) * v[i + 1] \
+            - (0.5 * fp1 * f * fm2) * v[i + 2] + (fp1 * g / 6.0) * v[i + 3]
+        out = np.where(s < 0, np.conj(out), out)
+        beyond = a > self.s_max
+        if beyond.any():
+            if self.direct is None:
+                out = np.where(beyond, 0.0, out)
+            else:
+                out[beyond] = self.direct(s[beyond])
+        return out
+
+    def log_envelope(self, s):
+        """log of the envelope at s >= 0 (array)."""
+        s = np.asarray(s, dtype=float)
+        i = np.minimum((s * (1.0 / self.ds)).astype(np.int64), self.M)
+        out = self._env_log[i]
+        beyond = s > self.s_max
+        if beyond.any():
+            with np.errstate(divide="ignore"):
+                out = np.where(beyond, self._env_log[self.M] + np.log(self.s_max / np.maximum(s, 1e-300)), out)
+        return out
+
+
+def _grid_values(fn, ds, s_max):
+    """fn at s = -ds, 0, ds, ..., (M + 2) ds with M = ceil(s_max / ds)."""
+    M = max(8, int(math.ceil(s_max / ds)))
+    return fn(np.arange(-1, M + 3, dtype=float) * ds)
+
+
+def _node_transform(x, w, ds, n):
+    """sum_m w_m exp(i s x_m) at s = (j - 1) ds, j = 0..n-1, by blocks: exp(i (bB + j) ds x) =
+    exp(i j ds x) exp(i bB ds x), so the whole table is one complex matrix product (B x N) @
+    (N x blocks) instead of n N complex exponentials."""
+    B = _CF_BLOCK
+    nb = -(-n // B)
+    inner = np.exp(1j * np.multiply.outer(np.arange(B) * ds, x))                 # (B, N)
+    outer = np.exp(1j * np.multiply.outer(x, (np.arange(nb) * B - 1) * ds)) * w[:, None]  # (N, nb)
+    return (inner @ outer).T.reshape(-1)[:n]
+
+
 _COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif")
 _DTYPES = (float, float, float, float, np.int8, float, float, float)
 _ALIGN = 128             # the registry's dense range starts at a multiple of this (= forms.BLOCK)
@@ -306,7 +415,12 @@ class SourceRegistry:
 REGISTRY = SourceRegistry()
 
 KIND_CODES = {"norm": 0, "uniform": 1, "laplace": 2, "logistic": 3, "expon": 4, "gamma": 5,
-              "generic": 6, "empirical": 7, "residual": 8, "phantom": 9}
+              "generic": 6, "empirical": 7, "residual": 8, "phantom": 9, "triang": 10, "t": 11,
+              "mixture": 12}
+#: scipy families with a closed-form cf; all but norm/uniform/laplace (evaluated in closed form
+#: by the exact method's vectorised paths; Laplace's table only serves the cf bound) are
+#: evaluated from a table of it (``CfTable``)
+_CLOSED_KINDS = ("norm", "uniform", "laplace", "logistic", "expon", "gamma", "triang", "t")
 
 
 class Source:
@@ -334,6 +448,22 @@ class Source:
 
     # ---- characteristic function of Z, vectorised over t (any shape) -------------------------
     def cf(self, t):
+        """phi_Z(t) from the source's cf table (``cf_table``; computed once per source)."""
+        t = np.asarray(t, dtype=float)
+        return self.cf_table()(t.reshape(-1)).reshape(t.shape)
+
+    def cf_table(self):
+        """The source's :class:`CfTable` (built on first use, then shared by every evaluation)."""
+        tab = self.__dict__.get("_cf_tab")
+        if tab is None:
+            tab = self._cf_tab = self._make_cf_table()
+        return tab
+
+    def _make_cf_table(self):
+        return _numeric_table(self)
+
+    def _direct_cf(self, t):
+        """phi_Z(t) by the normal-score quadrature over ``nodes()`` (no table)."""
         x, w = self.nodes()
         t = np.asarray(t, dtype=float)
         flat = t.reshape(-1)
@@ -410,8 +540,18 @@ class ScipySource(Source):
         self.k3 = s if math.isfinite(s) else 0.0
         self.k4 = k if math.isfinite(k) else math.inf
         self.family = family
-        kind = family if family in ("norm", "uniform", "laplace", "logistic", "expon", "gamma") \
-            else "generic"
+        kind = family if family in _CLOSED_KINDS else "generic"
+        if kind in ("triang", "t"):
+            shapes, loc, scale = dist.dist._parse_args(*dist.args, **dist.kwds)
+            self._shapes = tuple(float(np.asarray(v)) for v in shapes)
+            self._loc, self._scale = float(np.asarray(loc)), float(np.asarray(scale))
+            if kind == "triang":
+                c = self._shapes[0]
+                if not 1e-6 < c < 1.0 - 1e-6:   # degenerate triangles: numerical transform
+                    kind = "generic"
+                else:   # raw moments of Y on [0, 1] for the small-u series
+                    y = dist.dist(c)
+                    self._raw_moments_y = tuple(float(y.moment(n)) for n in range(1, 5))
         self.kind = kind
         lo, hi = (float(b) for b in dist.support())
         self.lo = (lo - m) / self.sigma
@@ -437,6 +577,18 @@ class ScipySource(Source):
 
     # closed forms of the cf of Z (the standardised variable)
     def cf(self, t):
+        if self.kind in ("norm", "uniform", "laplace"):
+            return self._closed_cf(t)
+        return super().cf(t)     # the cf table (from the closed form, or numerical)
+
+    def _make_cf_table(self):
+        if self.kind in _CLOSED_KINDS:
+            m4 = 3.0 + self.k4 if not self.heavy_tailed else None
+            vals = _grid_values(self._closed_cf, _CF_DS, _CF_S_CLOSED)
+            return CfTable(vals, _CF_DS, m4=m4, direct=self._closed_cf, values_at=self._closed_cf)
+        return _numeric_table(self)
+
+    def _closed_cf(self, t):
         k = self.kind
         t = np.asarray(t, dtype=float)
         if k == "norm":
@@ -457,7 +609,31 @@ class ScipySource(Source):
             a = self.shape
             sa = math.sqrt(a)
             return np.exp(-a * np.log(1.0 - 1j * t / sa) - 1j * sa * t)
-        return super().cf(t)
+        # loc-scale families: Z = (loc + scale Y - mu) / sigma, phi_Z(t) = e^{i t (loc - mu)/sigma}
+        # phi_Y(t scale / sigma)
+        u = t * (self._scale / self.sigma)
+        shift = np.exp(1j * t * ((self._loc - self.mu) / self.sigma))
+        if k == "triang":
+            # Y triangular on [0, 1], mode c: phi(u) = -2 ((1 - c) - e^{iuc} + c e^{iu}) / (c (1 - c) u^2)
+            # (-2 [(b - c) e^{iua} - (b - a) e^{iuc} + (c - a) e^{iub}] / ((b-a)(c-a)(b-c) u^2));
+            # for |u| < 1e-3 its Taylor series (the closed form cancels catastrophically there)
+            c = self._shapes[0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                big = -2.0 * ((1.0 - c) - np.exp(1j * u * c) + c * np.exp(1j * u)) / (c * (1.0 - c) * u * u)
+            m1, m2, m3, m4 = self._raw_moments_y
+            small = 1.0 + 1j * u * m1 - u * u * m2 / 2.0 - 1j * u ** 3 * m3 / 6.0 + u ** 4 * m4 / 24.0
+            return shift * np.where(np.abs(u) < 1e-3, small, big)
+        if k == "t":
+            # Student t with nu degrees of freedom: phi(u) = K_{nu/2}(sqrt(nu)|u|) (sqrt(nu)|u|)^{nu/2}
+            # / (Gamma(nu/2) 2^{nu/2 - 1})   (Hurst 1995; in logs, with the scaled Bessel kve)
+            nu = self._shapes[0]
+            x = math.sqrt(nu) * np.abs(u)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                lg = np.log(special.kve(0.5 * nu, np.maximum(x, 1e-300))) - x + 0.5 * nu * np.log(np.maximum(x, 1e-300)) \
+                    - special.gammaln(0.5 * nu) - (0.5 * nu - 1.0) * math.log(2.0)
+                r = np.where(x < 1e-12, 1.0, np.exp(lg))
+            return shift * r
+        raise AssertionError(f"no closed-form cf for {k}")  # pragma: no cover
 
     def ppf_z(self, z):
         z = np.asarray(z, dtype=float)
@@ -496,6 +672,51 @@ class ScipySource(Source):
         if self.kind == "uniform":
             return SQRT3 * (2.0 * rng.random(n) - 1.0)
         return (self.dist.rvs(size=n, random_state=rng) - self.mu) / self.sigma
+
+
+_NUM_NODES = 8193           # normal-score nodes of the numerical transform
+_NUM_ZMAX = 8.5             # (mass beyond |z| = 8.5: 2e-17)
+_NUM_TOL = 1e-10            # the table ends where the tabulated values' error estimate exceeds this
+
+
+def _numeric_table(src, ds=_CF_DS, s_cap=_CF_S_NUMERIC):
+    """cf table of a source without a closed form: the normal-score quadrature
+    ``phi(s) = sum_m w_m exp(i s x_m)``, ``x_m = Q_Z(Phi(z_m))`` on a uniform grid of
+    ``_NUM_NODES`` normal scores ``z_m`` (trapezoid rule in z: exponentially convergent for a
+    smooth quantile function, and exact in the tails where a density may be singular), all
+    frequencies at once (``_node_transform``). The tabulated values' error is estimated by the
+    same rule on every other node (the full rule converges much faster than that difference);
+    the table stops where this estimate first exceeds ``_NUM_TOL`` (the quadrature no longer
+    resolves the oscillation: heavier tails, larger s), at most at ``s_cap``; beyond, the same
+    quadrature evaluated directly (estimated error: the last tabulated one)."""
+    z = np.linspace(-_NUM_ZMAX, _NUM_ZMAX, _NUM_NODES)
+    w = np.exp(-0.5 * z * z)
+    w /= w.sum()
+    x = np.asarray(src.ppf_z(z), dtype=float)
+    ok = np.isfinite(x)
+    x, w = x[ok], w[ok] / w[ok].sum()
+    x = x - float(x @ w)          # the quadrature's mean exactly 0 (Z is centred)
+    M = max(8, int(math.ceil(s_cap / ds)))
+    full = _node_transform(x, w, ds, M + 4)
+    wh = w[::2] / w[::2].sum()
+    half = _node_transform(x[::2] - float(x[::2] @ wh), wh, ds, M + 4)
+    est = np.abs(full - half)
+    bad = np.flatnonzero(est[1:] > _NUM_TOL)
+    if bad.size:
+        M = max(8, int(bad[0]) - 3)
+    vals = full[:M + 4]
+    value_error = float(est[:M + 4].max())
+    m4 = 3.0 + src.k4 if (math.isfinite(src.k4) and not getattr(src, "heavy_tailed", False)) else None
+
+    def direct(t):
+        t = np.asarray(t, dtype=float)
+        out = np.empty(t.shape, dtype=complex)
+        step = max(1, 2 ** 21 // x.size)
+        for s0 in range(0, t.size, step):
+            out[s0:s0 + step] = np.exp(1j * np.multiply.outer(t[s0:s0 + step], x)) @ w
+        return out
+
+    return CfTable(vals, ds, m4=m4, value_error=value_error, direct=direct, values_at=direct)
 
 
 class EmpiricalSource(Source):

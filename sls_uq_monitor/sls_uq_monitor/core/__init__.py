@@ -48,8 +48,9 @@ from .arrays import UncertainArray
 from .methods import ttr as _ttr_method
 from .distance import wasserstein
 from .result import Distribution, PointMass, Provenance, SampleDist, stamp
+from .sources import Mixture, mixture
 
-__all__ = ["source", "evaluate", "wasserstein", "cumulants", "moments", "is_uncertain",
+__all__ = ["source", "mixture", "Mixture", "evaluate", "wasserstein", "cumulants", "moments", "is_uncertain",
            "UncertainValue", "UncertainArray", "Distribution", "SampleDist", "Provenance", "METHODS",
            "method_names", "option_names", "options_for", "option_default", "evaluate_with"]
 
@@ -65,9 +66,11 @@ def source(spec, *, shape=None, bandwidth=None, name=None):
     """A new independent source of uncertainty.
 
     ``spec``: a frozen continuous ``scipy.stats`` distribution (finite mean and variance, > 0
-    variance) or a 1-D array of at least 2 finite samples (empirical source; smoothed with a
-    variance-preserving Gaussian kernel, Silverman bandwidth unless ``bandwidth`` is given, see
-    ``sources``). ``shape``: an :class:`UncertainArray` of that many independent draws.
+    variance), a :func:`mixture` of such distributions (``uq.source(uq.mixture([0.3, 0.7],
+    [stats.norm(-1, 0.3), stats.laplace(1, 0.5)]))``) or a 1-D array of at least 2 finite samples
+    (empirical source; smoothed with a variance-preserving Gaussian kernel, bandwidth by the
+    improved Sheather-Jones rule unless ``bandwidth`` is given, see ``sources``).
+    ``shape``: an :class:`UncertainArray` of that many independent draws.
     """
     return new_source(spec, bandwidth=bandwidth, name=name, shape=shape)
 

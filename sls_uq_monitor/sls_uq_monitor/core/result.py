@@ -318,8 +318,7 @@ class AffineSourceDist(Distribution):
 
     def _zpdf(self, z):
         if self._empirical:
-            d = np.subtract.outer(np.asarray(z, float), self.src.points) / self.src.h
-            return (np.exp(-0.5 * d * d) / (_SQRT2PI * self.src.h)).mean(axis=-1)
+            return self.src.pdf(np.asarray(z, float))
         return self._sig * self._dist.pdf(self._mu + self._sig * z)
 
     def _zppf(self, q):

@@ -8,17 +8,30 @@ coefficient of the approximation the source stands for (0 for real sources).
 
 Kinds of source and how the exact method gets their characteristic function (cf):
 
-* ``norm``, ``uniform``, ``laplace``, ``logistic``, ``expon``, ``gamma``: closed-form cf.
-* any other continuous ``scipy.stats`` frozen distribution (``generic``): the cf is computed by
-  quadrature once per evaluation from a fixed table of quantile nodes
-  ``x_m = Q(Phi(z_m))`` on a uniform normal-score grid ``z_m`` (trapezoid rule in ``z``,
-  exponentially convergent for smooth quantile functions, and exact in the tails where the
-  density may be singular); this table is computed once per source from ``ppf``/``isf``.
+* ``norm``, ``uniform``, ``laplace``: closed-form cf (the exact method's vectorised paths).
+* ``logistic``, ``expon``, ``gamma``, ``triang``, ``t`` (Bessel K form): closed-form cf, tabulated
+  once per source on a grid of step 0.005 up to |s| = 32 and interpolated (``CfTable``: cubic
+  Lagrange, error <= 0.0234 ds^4 E Z^4 ~ 1.5e-11 E Z^4), the closed form beyond.
+* any other continuous ``scipy.stats`` frozen distribution (``generic``): the cf is computed once
+  per source on the same grid by quadrature over quantile nodes ``x_m = Q(Phi(z_m))`` on a
+  uniform normal-score grid ``z_m`` (trapezoid rule in ``z``, exponentially convergent for smooth
+  quantile functions, and exact in the tails where the density may be singular), the whole grid
+  in one complex matrix product (``_node_transform``); the values' error is estimated by the
+  rule on half the nodes and the table ends where that estimate exceeds 1e-10 (``_numeric_table``).
+  ``CfTable.error`` states the bound; ``affine_law`` adds it to the COS error.
 * ``empirical`` (a 1-D sample array): a variance-preserving Gaussian kernel smoothing of the
   sample -- ``Z = lambda * z_J + h * xi`` with ``J`` a uniformly drawn sample index, ``xi`` standard
-  normal, Silverman's bandwidth ``h`` (standardised units) and ``lambda = sqrt(1 - h^2)`` so mean
-  and variance equal the sample's (``ddof=0``). All three methods use this same smoothed
-  distribution (so they agree with each other); its cf is the sample cf times ``exp(-h^2 t^2/2)``.
+  normal, bandwidth ``h`` (standardised units) and ``lambda = sqrt(1 - h^2)`` so mean and variance
+  equal the sample's (``ddof=0``). All three methods use this same smoothed distribution (so they
+  agree with each other); its cf is the sample cf times ``exp(-h^2 t^2/2)``. The bandwidth is the
+  improved Sheather-Jones rule (Botev et al. 2010, ``isj_bandwidth``): it estimates the density's
+  roughness from the data instead of assuming a normal shape, so it does not oversmooth
+  multimodal data the way Silverman's rule does (which assumes a unimodal, near-normal density;
+  still available as ``bandwidth="silverman"``). Large samples are binned onto a grid once
+  (cdf, density, partial expectation by FFT convolution), so evaluating a 10^5-value source
+  costs a few ms, not a pass over every sample per point.
+* ``mixture`` (:class:`Mixture` of frozen scipy components): exact cf, cdf, quantile, sampling
+  and moments from the components'.
 * ``residual``: the independent remainder introduced by a statistical linearisation of a
   nonlinear step (Gaussian with the matching variance), see ``linearise``.
 * ``phantom``: a zero-variance marker that only carries the sensitivity of the result to the
@@ -719,8 +732,247 @@ def _numeric_table(src, ds=_CF_DS, s_cap=_CF_S_NUMERIC):
     return CfTable(vals, ds, m4=m4, value_error=value_error, direct=direct, values_at=direct)
 
 
+def _check_component(comp, what):
+    if not (hasattr(comp, "dist") and isinstance(getattr(comp, "dist", None), stats.rv_continuous)):
+        raise TypeError(f"mixture: {what} must be a frozen continuous scipy.stats distribution, got "
+                        f"{type(comp).__name__}")
+
+
+class Mixture:
+    """A finite mixture of frozen continuous scipy.stats distributions, usable as a source spec
+    (``core.source(core.mixture(weights, components))``): weights > 0 (normalised to sum 1),
+    components each with finite mean and variance. Natural-unit ``mean var std cdf sf pdf ppf
+    isf rvs`` as a frozen scipy distribution has them (the quantile by bisection of the exact
+    mixture cdf, to double precision)."""
+
+    def __init__(self, weights, components):
+        comps = list(components)
+        w = np.asarray(weights, dtype=float).reshape(-1)
+        if len(comps) < 1 or w.size != len(comps):
+            raise ValueError(f"mixture: need as many weights as components, got {w.size} weights for "
+                             f"{len(comps)} components")
+        if not np.all(np.isfinite(w)) or np.any(w <= 0):
+            raise ValueError(f"mixture: weights must be finite and > 0, got {w.tolist()}")
+        for i, c in enumerate(comps):
+            _check_component(c, f"component {i}")
+        self.weights = w / w.sum()
+        self.components = tuple(comps)
+        raw = np.zeros(5)
+        for i, (wi, c) in enumerate(zip(self.weights, comps)):
+            m, v, sk, ku = (float(np.asarray(q)) for q in c.stats(moments="mvsk"))
+            if not (math.isfinite(m) and math.isfinite(v)):
+                raise ValueError(f"mixture: component {i} ({c.dist.name}) has no finite mean and "
+                                 f"variance (mean={m}, var={v})")
+            sd = math.sqrt(v)
+            sk = sk if math.isfinite(sk) else 0.0
+            ku = ku if math.isfinite(ku) else math.inf
+            # raw moments of the component from its central ones
+            c2, c3, c4 = v, sk * sd ** 3, (ku + 3.0) * v * v
+            raw += wi * np.array([1.0, m, m * m + c2, m ** 3 + 3 * m * c2 + c3,
+                                  m ** 4 + 6 * m * m * c2 + 4 * m * c3 + c4])
+        mu = raw[1]
+        var = raw[2] - mu * mu
+        if not var > 0:
+            raise ValueError("mixture: zero variance")
+        self._mean, self._var = float(mu), float(var)
+        m3 = raw[3] - 3 * mu * raw[2] + 2 * mu ** 3
+        m4 = raw[4] - 4 * mu * raw[3] + 6 * mu * mu * raw[2] - 3 * mu ** 4
+        self._skew = float(m3 / var ** 1.5)
+        self._exkurt = float(m4 / var ** 2 - 3.0) if math.isfinite(m4) else math.inf
+        sup = [tuple(float(b) for b in c.support()) for c in comps]
+        self._support = (min(a for a, _ in sup), max(b for _, b in sup))
+
+    def mean(self):
+        return self._mean
+
+    def var(self):
+        return self._var
+
+    def std(self):
+        return math.sqrt(self._var)
+
+    def support(self):
+        return self._support
+
+    def stats(self, moments="mv"):
+        table = {"m": self._mean, "v": self._var, "s": self._skew, "k": self._exkurt}
+        return tuple(table[k] for k in moments)
+
+    def cdf(self, x):
+        x = np.asarray(x, dtype=float)
+        return sum(w * c.cdf(x) for w, c in zip(self.weights, self.components))
+
+    def sf(self, x):
+        x = np.asarray(x, dtype=float)
+        return sum(w * c.sf(x) for w, c in zip(self.weights, self.components))
+
+    def pdf(self, x):
+        x = np.asarray(x, dtype=float)
+        return sum(w * c.pdf(x) for w, c in zip(self.weights, self.components))
+
+    def _solve(self, fn, target, decreasing):
+        """x with fn(x) = target (fn monotone), by bisection inside the components' quantiles."""
+        target = np.asarray(target, dtype=float)
+        lo = np.full(target.shape, min(float(c.ppf(1e-300)) for c in self.components))
+        hi = np.full(target.shape, max(float(c.isf(1e-300)) for c in self.components))
+        lo = np.where(np.isfinite(lo), lo, self._mean - 1e3 * self.std())
+        hi = np.where(np.isfinite(hi), hi, self._mean + 1e3 * self.std())
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            f = fn(mid)
+            up = (f > target) if decreasing else (f < target)
+            lo = np.where(up, mid, lo)
+            hi = np.where(up, hi, mid)
+            if np.all(hi - lo <= 4e-16 * np.maximum(np.abs(lo), np.abs(hi)) + 1e-300):
+                break
+        return 0.5 * (lo + hi)
+
+    def ppf(self, q):
+        q = np.asarray(q, dtype=float)
+        out = self._solve(self.cdf, q, decreasing=False)
+        return np.where(q <= 0, self._support[0], np.where(q >= 1, self._support[1], out))
+
+    def isf(self, q):
+        q = np.asarray(q, dtype=float)
+        out = self._solve(self.sf, q, decreasing=True)
+        return np.where(q <= 0, self._support[1], np.where(q >= 1, self._support[0], out))
+
+    def rvs(self, size=None, random_state=None):
+        rng = np.random.default_rng(random_state) if not isinstance(random_state, np.random.Generator) \
+            else random_state
+        n = int(np.prod(size)) if size is not None else 1
+        pick = rng.choice(len(self.components), size=n, p=self.weights)
+        out = np.empty(n)
+        for i, c in enumerate(self.components):
+            sel = pick == i
+            if sel.any():
+                out[sel] = c.rvs(size=int(sel.sum()), random_state=rng)
+        return out.reshape(size) if size is not None else float(out[0])
+
+    def __repr__(self):
+        parts = ", ".join(f"{w:.3g}*{c.dist.name}" for w, c in zip(self.weights, self.components))
+        return f"mixture({parts})"
+
+
+def mixture(weights, components):
+    """A :class:`Mixture` of frozen scipy.stats components (see there)."""
+    return Mixture(weights, components)
+
+
+class MixtureSource(Source):
+    """A finite mixture of scipy sources, standardised. Exact cf (the weighted sum of the
+    components' cfs, each shifted and scaled to the mixture's standardisation, tabulated like a
+    closed form), cdf, quantile (``Mixture``), sampling and moments (from the components')."""
+    kind = "mixture"
+
+    def __init__(self, spec: Mixture, name=None):
+        super().__init__(name)
+        self.dist = spec
+        self.family = "mixture"
+        self.mu = spec.mean()
+        self.sigma = spec.std()
+        self.k3 = spec._skew
+        self.heavy_tailed = not math.isfinite(spec._exkurt)
+        self.k4 = 0.0 if self.heavy_tailed else spec._exkurt
+        lo, hi = spec.support()
+        self.lo = (lo - self.mu) / self.sigma
+        self.hi = (hi - self.mu) / self.sigma
+        self.bounded = math.isfinite(self.lo) and math.isfinite(self.hi)
+        self.heavy = not self.bounded
+        self._parts = [(float(w), make_source(c)) for w, c in zip(spec.weights, spec.components)]
+
+    def describe(self):
+        return f"{self.dist!r}(mean={self.mu:.6g}, std={self.sigma:.6g})"
+
+    def _closed_cf(self, t):
+        t = np.asarray(t, dtype=float)
+        out = np.zeros(t.shape, dtype=complex)
+        for w, src in self._parts:
+            out += w * np.exp(1j * t * ((src.mu - self.mu) / self.sigma)) * src.cf(t * (src.sigma / self.sigma))
+        return out
+
+    def _make_cf_table(self):
+        vals = _grid_values(self._closed_cf, _CF_DS, _CF_S_CLOSED)
+        err = sum(w * (src.cf_table().error if src.kind not in ("norm", "uniform", "laplace") else 0.0)
+                  for w, src in self._parts)
+        return CfTable(vals, _CF_DS, m4=None if self.heavy_tailed else 3.0 + self.k4,
+                       value_error=err, direct=self._closed_cf, values_at=self._closed_cf)
+
+    def ppf_z(self, z):
+        z = np.asarray(z, dtype=float)
+        lower = self.dist.ppf(special.ndtr(np.minimum(z, 0.0)))
+        upper = self.dist.isf(special.ndtr(-np.maximum(z, 0.0)))
+        return (np.where(z <= 0, lower, upper) - self.mu) / self.sigma
+
+    def cdf(self, x):
+        return self.dist.cdf(self.mu + self.sigma * np.asarray(x, dtype=float))
+
+    def sample(self, rng, n):
+        return (self.dist.rvs(size=n, random_state=rng) - self.mu) / self.sigma
+
+
+def isj_bandwidth(z):
+    """Improved Sheather-Jones bandwidth (Botev, Grotowski & Kroese, Ann. Stat. 38, 2010) of the
+    sample ``z``: the fixed point t = xi gamma^[7](t) of the plug-in equations for the Gaussian
+    KDE's AMISE-optimal bandwidth, solved on the sample's DCT over a 2^14-bin histogram. Unlike
+    Silverman's rule it assumes nothing about the shape (no normal reference), so multimodal data
+    are not oversmoothed. Written here: neither scipy nor any installed package provides it
+    (scipy's gaussian_kde offers Scott/Silverman only). Returns None when the equation has no
+    root (e.g. data on very few distinct values)."""
+    from scipy import fft as _fft
+    from scipy.optimize import brentq
+    n_bins = 2 ** 14
+    lo, hi = float(z.min()), float(z.max())
+    span = hi - lo
+    lo, hi = lo - span / 10.0, hi + span / 10.0
+    R = hi - lo
+    hist, _ = np.histogram(z, bins=n_bins, range=(lo, hi))
+    a = _fft.dct(hist / z.size, type=2)
+    k2 = np.arange(1, n_bins, dtype=float) ** 2
+    a2 = (a[1:] / 2.0) ** 2
+    N = z.size
+
+    keep = a2 > 1e-300 * a2.max()       # (terms that are exactly 0 change nothing)
+    k2, a2 = k2[keep], a2[keep]
+    ka = {s: k2 ** s * a2 for s in range(2, 8)}
+    pk2 = -k2 * math.pi ** 2
+
+    def term(s, t):
+        # sum_k k^(2s) a_k^2 exp(-k^2 pi^2 t) over the terms above exp(-700) (denormals are slow)
+        n = int(np.searchsorted(k2, 700.0 / (math.pi ** 2 * t))) if t > 0 else k2.size
+        return 2.0 * math.pi ** (2 * s) * float(np.sum(ka[s][:n] * np.exp(pk2[:n] * t)))
+
+    def xi_gamma(t):
+        ell = 7
+        f = term(ell, t)
+        for s in range(ell - 1, 1, -1):
+            K0 = float(np.prod(np.arange(1, 2 * s, 2))) / math.sqrt(2.0 * math.pi)
+            const = (1.0 + 0.5 ** (s + 0.5)) / 3.0
+            time = (2.0 * const * K0 / (N * f)) ** (2.0 / (3.0 + 2.0 * s))
+            f = term(s, time)
+        return t - (2.0 * N * math.sqrt(math.pi) * f) ** (-0.4)
+
+    grid = [1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.1]
+    vals = [xi_gamma(t) for t in grid]
+    for (t0, v0), (t1, v1) in zip(zip(grid, vals), zip(grid[1:], vals[1:])):
+        if np.isfinite(v0) and np.isfinite(v1) and v0 < 0 <= v1:
+            return math.sqrt(brentq(xi_gamma, t0, t1, xtol=1e-14, rtol=1e-10)) * R
+    return None
+
+
+_GRID_N = 8192      # samples above this size use the density grid (binned, FFT convolution)
+_GRID_BINS = 2 ** 15
+
+
 class EmpiricalSource(Source):
-    """Variance-preserving Gaussian-kernel smoothing of a 1-D sample (see module docstring)."""
+    """Variance-preserving Gaussian-kernel smoothing of a 1-D sample (see module docstring).
+
+    Bandwidth: the improved Sheather-Jones rule (``isj_bandwidth``; Silverman's rule of thumb
+    when it has no root), or ``bandwidth`` (natural units), or ``bandwidth="silverman"``. For
+    more than ``_GRID_N`` samples the points are linearly binned onto ``_GRID_BINS`` cells and
+    the cdf, density and partial expectation are tabulated by FFT convolution with the kernel's
+    (cdf, pdf) once; the binning moves each point by at most half a cell keeping its mass and
+    mean, so the tabulated cdf is within ``dx^2 / (8 h^2) max|phi'|`` of the exact KDE's."""
     kind = "empirical"
 
     def __init__(self, samples, bandwidth=None, name=None):
@@ -738,11 +990,19 @@ class EmpiricalSource(Source):
             raise ValueError("source: empirical samples have zero spread; use a plain float for a "
                              "constant")
         z = (x - m) / s
+        h = None
+        self.bandwidth_rule = "given"
         if bandwidth is None:
+            h = isj_bandwidth(z)
+            self.bandwidth_rule = "isj"
+            if h is not None and not 0 < h < 1:
+                h = None
+        if h is None and (bandwidth is None or bandwidth == "silverman"):
             q75, q25 = np.percentile(z, [75, 25])
             spread = min(1.0, (q75 - q25) / 1.34) if q75 > q25 else 1.0
             h = 0.9 * spread * x.size ** (-0.2)
-        else:
+            self.bandwidth_rule = "silverman"
+        elif h is None:
             h = float(bandwidth) / s
             if not (math.isfinite(h) and 0 < h < 1):
                 raise ValueError(f"source: bandwidth must be > 0 and below the sample std "
@@ -753,20 +1013,51 @@ class EmpiricalSource(Source):
         self.points = np.sort(lam * z)
         self.mu = m
         self.sigma = s
-        self.k3 = float(lam ** 3 * np.mean(z ** 3))
-        self.k4 = float(lam ** 4 * (np.mean(z ** 4) - 3.0))
+        z2 = z * z      # (np.sum, not a BLAS dot: ~100x faster on a loaded machine here)
+        self.k3 = float(lam ** 3 * np.sum(z2 * z) / z.size)
+        self.k4 = float(lam ** 4 * (np.sum(z2 * z2) / z.size - 3.0))
         self.n_samples = x.size
         # cf support: binned points for large samples (linear binning, error << bandwidth)
-        if x.size > 8192:
+        if x.size > _GRID_N:
             edges = np.linspace(self.points[0], self.points[-1], 4097)
             centres = 0.5 * (edges[1:] + edges[:-1])
             wts, _ = np.histogram(self.points, bins=edges)
             keep = wts > 0
             self._cf_pts = centres[keep]
             self._cf_w = wts[keep] / x.size
+            self._grid = self._make_grid()
         else:
             self._cf_pts = self.points
             self._cf_w = np.full(x.size, 1.0 / x.size)
+            self._grid = None
+
+    def _make_grid(self):
+        """(grid, cdf, pdf, partial expectation) of the KDE on a uniform grid: linear binning +
+        FFT convolution with the kernel's cdf / pdf (kernel cut at 9 h: mass beyond 2e-19)."""
+        from scipy.signal import fftconvolve
+        h = self.h
+        lo, hi = self.points[0] - 9.5 * h, self.points[-1] + 9.5 * h
+        G = _GRID_BINS
+        g = np.linspace(lo, hi, G)
+        dx = g[1] - g[0]
+        pos = (self.points - lo) / dx
+        i = np.minimum(pos.astype(np.int64), G - 2)
+        f = pos - i
+        w = np.bincount(i, 1.0 - f, G) + np.bincount(i + 1, f, G)
+        w /= self.points.size
+        m = int(math.ceil(9.0 * h / dx))
+        u = np.arange(-m, m + 1) * dx / h
+        k_cdf = special.ndtr(u)
+        k_pdf = np.exp(-0.5 * u * u) / (math.sqrt(2 * math.pi) * h)
+        below = np.concatenate((np.zeros(m + 1), np.cumsum(w)[:G - m - 1]))   # bins < i - m
+        cdf = fftconvolve(w, k_cdf)[m:m + G] + below
+        pdf = fftconvolve(w, k_pdf)[m:m + G]
+        # E[Z; Z <= x] = sum_b w_b (c_b Phi(d) - h phi(d)), d = (x - c_b) / h
+        wc = w * g
+        below_c = np.concatenate((np.zeros(m + 1), np.cumsum(wc)[:G - m - 1]))
+        pe = fftconvolve(wc, k_cdf)[m:m + G] + below_c - h * h * pdf
+        cdf = np.maximum.accumulate(np.clip(cdf, 0.0, 1.0))
+        return g, cdf, np.maximum(pdf, 0.0), pe
 
     def describe(self):
         return f"empirical(n={self.n_samples}, mean={self.mu:.6g}, std={self.sigma:.6g})"
@@ -782,8 +1073,16 @@ class EmpiricalSource(Source):
                 * np.exp(-0.5 * self.h ** 2 * tt * tt)
         return out.reshape(t.shape)
 
+    def cf_table(self):   # pragma: no cover - the exact method calls cf() for empirical sources
+        raise NotImplementedError
+
     def cdf(self, x):
         x = np.asarray(x, dtype=float)
+        if self._grid is not None:
+            g, F, f, _ = self._grid
+            from .cos import _hermite
+            v = np.clip(_hermite(g[0], g[1] - g[0], F, f, x), 0.0, 1.0)
+            return np.where(x <= g[0], 0.0, np.where(x >= g[-1], 1.0, v))
         flat = x.reshape(-1)
         out = np.empty(flat.shape)
         step = max(1, 2 ** 22 // self.points.size)
@@ -792,8 +1091,20 @@ class EmpiricalSource(Source):
                 np.subtract.outer(flat[s:s + step], self.points) / self.h).mean(axis=1)
         return out.reshape(x.shape)
 
+    def pdf(self, x):
+        x = np.asarray(x, dtype=float)
+        if self._grid is not None:
+            g, _, f, _ = self._grid
+            return np.interp(x, g, f, left=0.0, right=0.0)
+        d = np.subtract.outer(x, self.points) / self.h
+        return (np.exp(-0.5 * d * d) / (math.sqrt(2 * math.pi) * self.h)).mean(axis=-1)
+
     def partial_expectation(self, x):
         x = np.asarray(x, dtype=float)
+        if self._grid is not None:
+            g, _, _, pe = self._grid
+            out = np.interp(x, g, pe, left=0.0, right=0.0)
+            return np.where(np.isinf(x), 0.0, out)
         flat = x.reshape(-1)
         out = np.empty(flat.shape)
         step = max(1, 2 ** 22 // self.points.size)
@@ -809,6 +1120,10 @@ class EmpiricalSource(Source):
 
     def ppf_z(self, z):
         u = special.ndtr(np.asarray(z, dtype=float))
+        if self._grid is not None:
+            g, F, _, _ = self._grid
+            keep = np.concatenate(([True], np.diff(F) > 0))
+            return np.interp(u, F[keep], g[keep])
         lo = self.points[0] - 12 * self.h
         hi = self.points[-1] + 12 * self.h
         grid = np.linspace(lo, hi, 8193)
@@ -909,6 +1224,12 @@ def make_source(spec, bandwidth=None, name=None) -> Source:
         if len(_BY_ID) > 1:
             _BY_ID[id(spec)] = _BY_ID.pop(id(spec))   # least recently used entries go first
         return hit[1]
+    if isinstance(spec, Mixture):
+        src = MixtureSource(spec, name=name)
+        if len(_BY_ID) >= _CACHE_MAX:
+            del _BY_ID[next(iter(_BY_ID))]
+        _BY_ID[id(spec)] = (spec, src)
+        return src
     if hasattr(spec, "dist") and hasattr(spec, "rvs") and hasattr(spec, "stats"):
         if not isinstance(getattr(spec, "dist", None), stats.rv_continuous):
             raise TypeError("source: only continuous scipy.stats distributions are supported "

@@ -35,7 +35,7 @@ from scipy.special import zeta as _zeta
 
 from .cos import CosDist
 from .result import AffineSourceDist, NormalDist, PointMass
-from .sources import REGISTRY
+from .sources import REGISTRY, group_source
 
 SQRT3 = math.sqrt(3.0)
 K_MIN = 64
@@ -162,16 +162,21 @@ class _CharFunction:
         other = ~(g | u | lp)
         # other sources grouped by their (shared, standardised) Source object: one table lookup
         # over (terms x frequencies) per group
-        groups: dict = {}
-        srcs = REGISTRY.sources
-        for sid, a in zip(ids[other].tolist(), coef[other].tolist()):
-            src = srcs[sid]
-            hit = groups.get(id(src))
-            if hit is None:
-                groups[id(src)] = (src, [a])
-            else:
-                hit[1].append(a)
-        self.groups = [(src.cf_table(), np.array(a)) for src, a in groups.values()]
+        self.groups = []
+        if other.any():
+            grp = REGISTRY.grp[ids[other]]
+            oc = coef[other]
+            order = np.argsort(grp, kind="stable")
+            gs = grp[order]
+            cuts = np.flatnonzero(np.diff(gs)) + 1
+            starts = np.concatenate(([0], cuts)).tolist()
+            for lo, hi in zip(starts, np.concatenate((cuts, [gs.size])).tolist()):
+                self.groups.append((group_source(int(gs[lo])).cf_table(), oc[order[lo:hi]]))
+        # phi(-s) = conj phi(s): each group's terms split by sign, evaluated at |a| t >= 0
+        self._eval = [(tab, a[a > 0], -a[a < 0]) for tab, a in self.groups]
+        # above this frequency some term falls beyond a table without an exact continuation
+        self.t_beyond = min((tab.s_max / float(np.max(np.abs(a))) for tab, a in self.groups
+                             if tab.direct is None and not tab.tiny_beyond), default=math.inf)
         self.table_error = float(sum(tab.error * a.size for tab, a in self.groups))
         # bound terms: (table, |a| descending) for the Laplace and the other groups
         self.bound_groups = [(tab, -np.sort(-np.abs(a))) for tab, a in self.groups]
@@ -202,10 +207,19 @@ class _CharFunction:
         out = np.exp(logmag + 1j * self.c * t)
         if extra is not None:
             out *= extra
-        for tab, a in self.groups:
+        if self._eval:
+            ta = np.abs(t)
+            neg_t = bool(np.any(t < 0))
             step = max(1, 2 ** 20 // max(1, t.size))
-            for s in range(0, a.size, step):
-                out *= np.prod(tab(np.multiply.outer(a[s:s + step], t)), axis=0)
+            for tab, apos, aneg in self._eval:
+                for a, conj in ((apos, False), (aneg, True)):
+                    for s in range(0, a.size, step):
+                        p = np.prod(tab.at_nonneg(np.multiply.outer(a[s:s + step], ta)), axis=0)
+                        if conj:
+                            p = np.conj(p)
+                        if neg_t:
+                            p = np.where(t < 0, np.conj(p), p)
+                        out *= p
         return out
 
     def bound(self, t):
@@ -310,9 +324,21 @@ def _cos(c, ids, coef, cum, tolerance):
         mag[pos] = cf.bound(t[pos])
         need = mag > skip
         if need.any():
+            bnd = mag[need]
             phi[need] = cf(t[need])
             mag[need] = np.abs(phi[need])
+            far = t[need] > cf.t_beyond
+            if far.any():
+                # a numerical cf table ended below some a_j t: that factor was taken as 0; its
+                # true value is within the bound (the tables' envelopes), which joins the error
+                kf = np.arange(k0, k1)[need][far]
+                beyond[0] += float(np.sum(2.0 * bnd[far] ** 2 / (kf * math.pi) ** 2))
+                m = mag[need]
+                m[far] = np.maximum(m[far], bnd[far])
+                mag[need] = m
         return phi, mag
+
+    beyond = [0.0]
 
     tails = {}
 
@@ -353,7 +379,7 @@ def _cos(c, ids, coef, cum, tolerance):
     d = CosDist(a, b, Fk, cum)
     # plus the cf tables' interpolation/quadrature error: |d phi_v| <= sum_j err_j at every t, so
     # the Parseval sum over k >= 1 adds <= width * sum_j err_j * sqrt(2 sum 1/(k pi)^2)
-    d.numeric_error = float(err + width * cf.table_error / math.sqrt(3.0))
+    d.numeric_error = float(err + width * cf.table_error / math.sqrt(3.0) + width * math.sqrt(beyond[0]))
     d.details["cos_terms"] = int(K)
     d.details["cos_interval"] = (float(a), float(b))
     return d

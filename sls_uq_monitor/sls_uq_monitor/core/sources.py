@@ -40,6 +40,7 @@ Kinds of source and how the exact method gets their characteristic function (cf)
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 from scipy import special, stats
@@ -74,7 +75,8 @@ class CfTable:
     maximum of |phi| from the right); beyond s_max ``env(s_max) s_max / s`` (the Riemann-Lebesgue
     decay of a density of bounded variation: an estimate, not a bound)."""
 
-    __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log")
+    __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log", "_poly",
+                 "tiny_beyond")
 
     def __init__(self, values, ds, m4=None, value_error=0.0, direct=None, values_at=None):
         """``values``: phi at s = -ds, 0, ds, ..., (M + 2) ds (M + 4 of them)."""
@@ -87,8 +89,14 @@ class CfTable:
         self.s_max = M * self.ds
         self.v = v
         self.direct = direct
+        # cell i's cubic through the points i-1..i+2 (table entries i..i+3), in powers of the
+        # cell fraction f: the Lagrange weights -f(f-1)(f-2)/6, (f+1)(f-1)(f-2)/2, ... expanded
+        y0, y1, y2, y3 = v[0:M + 1], v[1:M + 2], v[2:M + 3], v[3:M + 4]
+        self._poly = (y1.copy(), -y0 / 3.0 - y1 / 2.0 + y2 - y3 / 6.0, y0 / 2.0 - y1 + y2 / 2.0,
+                      (y3 - y0) / 6.0 + (y1 - y2) / 2.0)
         env = np.maximum.accumulate(np.abs(v[1:M + 2])[::-1])[::-1]
-        if env[-1] <= _CF_TINY:
+        self.tiny_beyond = bool(env[-1] <= _CF_TINY)
+        if self.tiny_beyond:
             self.direct = None
         if m4 is not None and math.isfinite(m4):
             interp = _LAGRANGE_C * ds ** 4 * m4
@@ -108,25 +116,22 @@ class CfTable:
 
     def __call__(self, s):
         s = np.asarray(s, dtype=float)
-        a = np.abs(s)
+        out = self.at_nonneg(np.abs(s))
+        return np.where(s < 0, np.conj(out), out)
+
+    def at_nonneg(self, a):
+        """phi at the frequencies ``a >= 0`` (array): the cell's cubic in Horner form."""
         u = a * (1.0 / self.ds)
         i = np.minimum(u.astype(np.int64), self.M)
         f = u - i
-        v = self.v
-        fm1 = f - 1.0
-        fm2 = f - 2.0
-        fp1 = f + 1.0
-        g = f * fm1
-        # weights of the points i-1, i, i+1, i+2 (table index i + 1 holds phi(i ds))
-        out = (-g * fm2 / 6.0) * v[i] + (0.5 * fp1 * fm1 * fm2) * v[i + 1] \
-            - (0.5 * fp1 * f * fm2) * v[i + 2] + (fp1 * g / 6.0) * v[i + 3]
-        out = np.where(s < 0, np.conj(out), out)
-        beyond = a > self.s_max
-        if beyond.any():
+        c0, c1, c2, c3 = self._poly
+        out = c0[i] + f * (c1[i] + f * (c2[i] + f * c3[i]))
+        if a.size and float(a.max()) > self.s_max:
+            beyond = a > self.s_max
             if self.direct is None:
-                out = np.where(beyond, 0.0, out)
+                out[beyond] = 0.0
             else:
-                out[beyond] = self.direct(s[beyond])
+                out[beyond] = self.direct(a[beyond])
         return out
 
     def log_envelope(self, s):
@@ -158,8 +163,29 @@ def _node_transform(x, w, ds, n):
     return (inner @ outer).T.reshape(-1)[:n]
 
 
-_COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif")
-_DTYPES = (float, float, float, float, np.int8, float, float, float)
+_COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif", "grp")
+_DTYPES = (float, float, float, float, np.int8, float, float, float, np.int64)
+#: group number of a source object (``grp`` column): sources sharing one standardised Source
+#: object (scipy prototypes) share it, so the exact method groups a form's terms with numpy.
+#: Weak values: a group disappears with its last source (the registry's rows hold them).
+_GROUPS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+_GROUP_OF: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_NEXT_GROUP = [0]
+
+
+def group_of(src) -> int:
+    g = _GROUP_OF.get(src)
+    if g is None:
+        g = _NEXT_GROUP[0]
+        _NEXT_GROUP[0] = g + 1
+        _GROUP_OF[src] = g
+        _GROUPS[g] = src
+    return g
+
+
+def group_source(g):
+    """The Source object of group ``g``."""
+    return _GROUPS[g]
 _ALIGN = 128             # the registry's dense range starts at a multiple of this (= forms.BLOCK)
 _OVERFLOW_COST = 16      # a live id moved out of the dense range must save this many slots
 
@@ -334,7 +360,7 @@ class SourceRegistry:
         real = src.var_weight > 0
         row = (src.var_weight, src.k3, src.k4, src.err_unit, src.kind_code,
                src.lo if real else 0.0, src.hi if real else 0.0,
-               1.0 if src.kind == "uniform" else 0.0)
+               1.0 if src.kind == "uniform" else 0.0, group_of(src) if real else -1)
         for col, v in zip(self._cols, row):
             col[i] = v
         self._live[i] = True
@@ -355,6 +381,7 @@ class SourceRegistry:
         c[5][i] = 0.0
         c[6][i] = 0.0
         c[7][i] = 0.0
+        c[8][i] = -1
         self._live[i] = True
         self._src.append(None)
         k = self.n
@@ -700,8 +727,8 @@ def _numeric_table(src, ds=_CF_DS, s_cap=_CF_S_NUMERIC):
     frequencies at once (``_node_transform``). The tabulated values' error is estimated by the
     same rule on every other node (the full rule converges much faster than that difference);
     the table stops where this estimate first exceeds ``_NUM_TOL`` (the quadrature no longer
-    resolves the oscillation: heavier tails, larger s), at most at ``s_cap``; beyond, the same
-    quadrature evaluated directly (estimated error: the last tabulated one)."""
+    resolves the oscillation: heavier tails, larger s), at most at ``s_cap``; beyond it the
+    table gives 0 and ``affine_law`` counts the envelope there as error."""
     z = np.linspace(-_NUM_ZMAX, _NUM_ZMAX, _NUM_NODES)
     w = np.exp(-0.5 * z * z)
     w /= w.sum()
@@ -729,13 +756,19 @@ def _numeric_table(src, ds=_CF_DS, s_cap=_CF_S_NUMERIC):
             out[s0:s0 + step] = np.exp(1j * np.multiply.outer(t[s0:s0 + step], x)) @ w
         return out
 
-    return CfTable(vals, ds, m4=m4, value_error=value_error, direct=direct, values_at=direct)
+    # no direct continuation beyond the table (the quadrature there is slow and no longer
+    # accurate): the exact method takes the factor as 0 and adds its envelope to the COS error
+    return CfTable(vals, ds, m4=m4, value_error=value_error, direct=None, values_at=direct)
 
 
 def _check_component(comp, what):
     if not (hasattr(comp, "dist") and isinstance(getattr(comp, "dist", None), stats.rv_continuous)):
         raise TypeError(f"mixture: {what} must be a frozen continuous scipy.stats distribution, got "
                         f"{type(comp).__name__}")
+
+
+class _MixtureFamily:
+    name = "mixture"
 
 
 class Mixture:
@@ -757,6 +790,8 @@ class Mixture:
             _check_component(c, f"component {i}")
         self.weights = w / w.sum()
         self.components = tuple(comps)
+        # what code that labels a frozen scipy distribution reads (``dist.dist.name``)
+        self.dist = _MixtureFamily
         raw = np.zeros(5)
         for i, (wi, c) in enumerate(zip(self.weights, comps)):
             m, v, sk, ku = (float(np.asarray(q)) for q in c.stats(moments="mvsk"))

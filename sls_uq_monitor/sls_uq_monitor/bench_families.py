@@ -1,0 +1,164 @@
+"""Benchmark: the exact loop analysis with any measurement-noise family (``python -m
+sls_uq_monitor.bench_families [--iterations N] [--samples M]``).
+
+For each family of the per-frame error (shifted and scaled to mean 0, std 0.5 degC) on the
+paper-gaussian scenario: the time of ``analysis.propagate(sc, method="exact", noise=...)`` over
+200 iterations (warm: the source's cf table is built once per distinct distribution and then
+shared; its one-time cost is printed separately), the ratio to the Gaussian's time measured in
+the same run, and the W1 distance of the error and the power at the last iteration to an
+M = 10^6-sample Monte Carlo of the same loop, divided by the Monte Carlo's own sampling error.
+The sampling error is measured, not assumed: W1 between the two independent halves of the
+sample divided by 2 (W1 between two m/2-sample sets ~ sqrt(2) * sqrt(2) * E W1(m samples,
+truth), the usual 1/sqrt(m) scaling). Then the empirical source: time to build and evaluate a
+10^5-value source, and W1 of its smoothed distribution to the true (bimodal) distribution for
+the improved Sheather-Jones and Silverman bandwidths, over the sampling error of 10^5 values.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+from scipy import stats
+
+from . import analysis
+from . import core as uq
+
+
+def _std05(family, *shapes):
+    """``family(*shapes)`` shifted and scaled to mean 0, std 0.5."""
+    d0 = family(*shapes)
+    m, s = float(d0.mean()), float(d0.std())
+    k = 0.5 / s
+    return family(*shapes, loc=-m * k, scale=k)
+
+
+def families() -> dict:
+    """name -> frozen distribution (or core.mixture) with mean 0 and std 0.5."""
+    return {
+        "norm": _std05(stats.norm),
+        "uniform": _std05(stats.uniform),
+        "laplace": _std05(stats.laplace),
+        "logistic": _std05(stats.logistic),
+        "triang(0.3)": _std05(stats.triang, 0.3),
+        "t(5)": _std05(stats.t, 5),
+        "lognorm(0.5)": _std05(stats.lognorm, 0.5),
+        "gamma(3)": _std05(stats.gamma, 3.0),
+        "beta(2,5)": _std05(stats.beta, 2.0, 5.0),
+        "gennorm(1.5)": _std05(stats.gennorm, 1.5),
+        "truncnorm(-1,2)": _std05(stats.truncnorm, -1.0, 2.0),
+        "weibull_min(1.5)": _std05(stats.weibull_min, 1.5),
+        # var = 0.3^2 + 0.4^2 = 0.25: std 0.5
+        "mixture 0.5 N(-0.4,0.3) + 0.5 N(0.4,0.3)": uq.mixture(
+            [0.5, 0.5], [stats.norm(-0.4, 0.3), stats.norm(0.4, 0.3)]),
+    }
+
+
+def w1_sorted(result, sorted_samples) -> float:
+    """W1 between a result and the empirical distribution of ``sorted_samples``: the mean of
+    |x_(i) - Q((i + 1/2) / m)| (the quantile coupling, exact for an empirical distribution up to
+    the midpoint rule inside each 1/m level)."""
+    m = sorted_samples.size
+    q = np.asarray(result.quantile((np.arange(m) + 0.5) / m), dtype=float)
+    return float(np.mean(np.abs(sorted_samples - q)))
+
+
+def monte_carlo_last(sc, noise, samples, iterations, seed=20261215, chunk=125_000):
+    """(error, power) at the last iteration of a ``samples``-run Monte Carlo of the loop."""
+    err, pw = [], []
+    for i, j in enumerate(range(0, samples, chunk)):
+        n = min(chunk, samples - j)
+        e, p = analysis.simulate(sc, analysis.sample_noise(sc, n, seed=seed + i, noise=noise,
+                                                           iterations=iterations))
+        err.append(e[-1].copy())
+        pw.append(p[-1].copy())
+    return np.concatenate(err), np.concatenate(pw)
+
+
+def _half_w1(x) -> float:
+    """The Monte Carlo's sampling error in W1: W1(first half, second half) / 2 (see module doc)."""
+    h = x.size // 2
+    return float(stats.wasserstein_distance(x[:h], x[h:2 * h])) / 2.0
+
+
+def _timed(fn, repeat):
+    best = np.inf
+    out = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def run(iterations=200, samples=10**6, repeat=3):
+    sc = analysis.load_scenario("paper-gaussian")
+    print("# bench_families: exact loop analysis per measurement-noise family (paper-gaussian loop)")
+    print(f"# machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); python "
+          f"{platform.python_version()}, numpy {np.__version__}")
+    print(f"# {iterations} iterations; time = best of {repeat} warm runs; table = extra time of the "
+          f"first run (the source's cf table, once per distinct distribution)")
+    print(f"# W1/se: W1(exact, {samples:.0e}-sample MC) / MC sampling error (W1 of its two halves / 2), "
+          f"at k = {iterations - 1}")
+    print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'table':>8s} "
+          f"{'W1/se err':>10s} {'W1/se pow':>10s} {'se err':>9s} {'se pow':>9s}")
+    gauss_time = None
+    rows = []
+    for name, dist in families().items():
+        t0 = time.perf_counter()
+        analysis.propagate(sc, method="exact", noise=dist, iterations=iterations)
+        first = time.perf_counter() - t0
+        warm, res = _timed(lambda d=dist: analysis.propagate(sc, method="exact", noise=d,
+                                                             iterations=iterations), repeat)
+        if gauss_time is None:
+            gauss_time = warm
+        e_mc, p_mc = monte_carlo_last(sc, dist, samples, iterations)
+        se_e, se_p = _half_w1(e_mc), _half_w1(p_mc)
+        e_mc.sort()
+        p_mc.sort()
+        k = iterations - 1
+        w_e = w1_sorted(res.error[k], e_mc)
+        w_p = w1_sorted(res.power[k], p_mc)
+        rows.append((name, warm, w_e / se_e, w_p / se_p))
+        print(f"{name:44s} {warm * 1e3:7.1f}ms {warm / gauss_time:7.2f}x {max(first - warm, 0) * 1e3:6.0f}ms "
+              f"{w_e / se_e:10.2f} {w_p / se_p:10.2f} {se_e:9.2e} {se_p:9.2e}", flush=True)
+    _empirical()
+    return rows
+
+
+def _empirical(n=10**5):
+    mix = uq.mixture([0.5, 0.5], [stats.norm(-1.0, 0.25), stats.norm(1.0, 0.25)])
+    x = mix.rvs(size=n, random_state=7)
+
+    def build_and_evaluate():
+        d = uq.evaluate(uq.source(x))
+        d.quantile(np.linspace(0.001, 0.999, 999))
+        d.cdf(0.3)
+        return d
+
+    t, d = _timed(build_and_evaluate, 5)
+    truth = np.asarray(mix.ppf((np.arange(200_000) + 0.5) / 200_000))
+    w_isj = uq.wasserstein(d, truth)
+    w_silv = uq.wasserstein(uq.evaluate(uq.source(x, bandwidth="silverman")), truth)
+    se = float(np.mean([stats.wasserstein_distance(mix.rvs(size=n, random_state=100 + i), truth)
+                        for i in range(4)]))
+    print(f"# empirical source of {n} values (bimodal 0.5 N(-1, 0.25^2) + 0.5 N(1, 0.25^2)): "
+          f"build + evaluate (999 quantiles, a cdf) {t * 1e3:.1f} ms (best of 5)")
+    print(f"#   W1 to the true mixture / sampling error of {n} values ({se:.2e}): "
+          f"improved Sheather-Jones {w_isj / se:.2f}, Silverman {w_silv / se:.2f}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--iterations", type=int, default=200)
+    ap.add_argument("--samples", type=int, default=10**6)
+    ap.add_argument("--repeat", type=int, default=3)
+    a = ap.parse_args(argv)
+    run(a.iterations, a.samples, a.repeat)
+
+
+if __name__ == "__main__":
+    main()

@@ -99,7 +99,9 @@ class CfTable:
         if self.tiny_beyond:
             self.direct = None
         if m4 is not None and math.isfinite(m4):
-            interp = _LAGRANGE_C * ds ** 4 * m4
+            # (+ 1e-14: rounding of the cubic's evaluation; the bound itself is attained near
+            # s = 0, where the fourth derivative is ~ E Z^4)
+            interp = _LAGRANGE_C * ds ** 4 * m4 + 1e-14
         else:   # no fourth moment: measure at the midpoints
             mid = (np.arange(M) + 0.5) * ds
             interp = 2.0 * float(np.max(np.abs(self(mid) - values_at(mid))))
@@ -591,7 +593,9 @@ class ScipySource(Source):
                     kind = "generic"
                 else:   # raw moments of Y on [0, 1] for the small-u series
                     y = dist.dist(c)
-                    self._raw_moments_y = tuple(float(y.moment(n)) for n in range(1, 5))
+                    # (7 terms: truncation <= 0.05^8 / 8! ~ 1e-15 for |u| < 0.05; the closed
+                    # form's cancellation there is ~ 1e-16 / u^2 <= 4e-14)
+                    self._raw_moments_y = tuple(float(y.moment(n)) for n in range(1, 8))
         self.kind = kind
         lo, hi = (float(b) for b in dist.support())
         self.lo = (lo - m) / self.sigma
@@ -656,13 +660,16 @@ class ScipySource(Source):
         if k == "triang":
             # Y triangular on [0, 1], mode c: phi(u) = -2 ((1 - c) - e^{iuc} + c e^{iu}) / (c (1 - c) u^2)
             # (-2 [(b - c) e^{iua} - (b - a) e^{iuc} + (c - a) e^{iub}] / ((b-a)(c-a)(b-c) u^2));
-            # for |u| < 1e-3 its Taylor series (the closed form cancels catastrophically there)
+            # for |u| < 0.05 its Taylor series (the closed form cancels catastrophically there)
             c = self._shapes[0]
             with np.errstate(divide="ignore", invalid="ignore"):
                 big = -2.0 * ((1.0 - c) - np.exp(1j * u * c) + c * np.exp(1j * u)) / (c * (1.0 - c) * u * u)
-            m1, m2, m3, m4 = self._raw_moments_y
-            small = 1.0 + 1j * u * m1 - u * u * m2 / 2.0 - 1j * u ** 3 * m3 / 6.0 + u ** 4 * m4 / 24.0
-            return shift * np.where(np.abs(u) < 1e-3, small, big)
+            small = np.ones(u.shape, dtype=complex)
+            term = np.ones(u.shape, dtype=complex)
+            for n, mn in enumerate(self._raw_moments_y, start=1):   # sum (iu)^n E Y^n / n!
+                term = term * (1j * u) / n
+                small = small + term * mn
+            return shift * np.where(np.abs(u) < 0.05, small, big)
         if k == "t":
             # Student t with nu degrees of freedom: phi(u) = K_{nu/2}(sqrt(nu)|u|) (sqrt(nu)|u|)^{nu/2}
             # / (Gamma(nu/2) 2^{nu/2 - 1})   (Hurst 1995; in logs, with the scaled Bessel kve)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import special as _special
 
 from . import sources as _sources
 from .affine_law import quadrature_nodes
@@ -357,9 +358,64 @@ def _clip(x, lo, hi):
     eg2 = float((g * g) @ w)
     beta = egv / var
     var_g = max(eg2 - eg * eg, 0.0)
+    coefs = a * beta
     res_var = var_g - beta * beta * var
+    split = _dominant_split(c, a, o, n, var, lo_f, hi_f, egv, var_g)
+    if split is not None:
+        coefs, res_var = split
     if res_var <= (1e-13 * max(abs(eg), math.sqrt(var_g), 1e-300)) ** 2:
-        return _new(eg, a * beta, o, "clip", args)
+        return _new(eg, coefs, o, "clip", args)
     sid = _new_residual(math.sqrt(res_var), "clip")
-    coef, o2 = _append_source(a * beta, o, sid, math.sqrt(res_var))
+    coef, o2 = _append_source(coefs, o, sid, math.sqrt(res_var))
     return _new(eg, coef, o2, "clip", args)
+
+
+def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
+    """Coefficients matching the clip's covariance with its dominant non-Gaussian source too.
+
+    A statistical linearisation alpha + beta v + residual matches Cov(clip(v), v), and for
+    jointly Gaussian sources then also the covariance with every source (Stein's lemma). With a
+    dominant non-Gaussian source Z_j (v = c + a_j Z_j + R) it does not: a heavy-tailed Z_j is
+    where the clipped mass comes from, so Cov(clip(v), Z_j) differs from beta a_j, and a
+    feedback loop that reuses Z_j downstream (the PID's anti-windup feeds 20 x the excess back
+    into the integral) then gets the variance wrong (Laplace noise: power std -0.5 %, 3.5
+    sampling errors off 10^6-sample MC at k = 199; without the clamp: 1.0). Here
+    kappa_j = Cov(clip(v), Z_j) = E[Z_j E_R clip(c + a_j Z_j + R)] is computed by quadrature over
+    Z_j's nodes with R ~ Normal(0, Var v - a_j^2) (the rest: many small terms; the Gaussian
+    clip moments in closed form); the rest's terms keep a common slope
+    beta_R = (Cov(clip, v) - a_j kappa_j) / Var R, so Cov(clip, v) stays exact; the residual takes
+    Var clip - kappa_j^2 - beta_R^2 Var R. Returns (coefficients, residual variance), or None
+    when there is no such source or the split is inconsistent (negative residual variance)."""
+    reg = REGISTRY
+    kinds = reg.kind[o:o + n]
+    real = reg.var[o:o + n] > 0
+    cand = real & (kinds != 0) & (kinds != 8)        # non-Gaussian real sources
+    if not cand.any():
+        return None
+    i = int(np.argmax(np.where(cand, np.abs(a), 0.0)))
+    aj = float(a[i])
+    var_r = var - aj * aj
+    if not var_r > 1e-12 * var:
+        return None
+    src = reg.sources[o + i]
+    if src is None:
+        return None
+    x, wz = src.nodes()
+    sr = math.sqrt(var_r)
+    y = c + aj * x
+    # E[clip(Y)] for Y ~ N(y, sr^2): lo + sr psi((lo - y)/sr) - sr psi((hi - y)/sr),
+    # psi(z) = E(Z - z)_+ = phi(z) - z Phi(-z)
+    h = np.full(y.shape, lo) if math.isfinite(lo) else y.copy()   # E[max(Y, lo)] or E[Y]
+    for bound, sign in ((lo, 1.0), (hi, -1.0)):
+        if math.isfinite(bound):
+            z = (bound - y) / sr
+            psi = np.exp(-0.5 * z * z) / _SQRT2PI - z * 0.5 * _special.erfc(z / math.sqrt(2.0))
+            h = h + sign * sr * psi
+    kappa = float(np.sum(x * h * wz))
+    beta_r = (egv - aj * kappa) / var_r
+    res_var = var_g - kappa * kappa - beta_r * beta_r * var_r
+    if not res_var >= 0.0:
+        return None
+    coefs = a * beta_r
+    coefs[i] = kappa
+    return coefs, res_var

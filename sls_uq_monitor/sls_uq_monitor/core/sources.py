@@ -1059,14 +1059,22 @@ class EmpiricalSource(Source):
         self.k3 = float(lam ** 3 * np.sum(z2 * z) / z.size)
         self.k4 = float(lam ** 4 * (np.sum(z2 * z2) / z.size - 3.0))
         self.n_samples = x.size
-        # cf support: binned points for large samples (linear binning, error << bandwidth)
+        # cf support: for large samples the points linearly binned onto 2^14 cells (each point's
+        # mass and mean kept, so |d phi(s)| <= (s dx)^2 / 8 before the kernel's exp(-h^2 s^2/2):
+        # <= dx^2 / (4 e h^2) in all)
+        self._cf_bin_err = 0.0
         if x.size > _GRID_N:
-            edges = np.linspace(self.points[0], self.points[-1], 4097)
-            centres = 0.5 * (edges[1:] + edges[:-1])
-            wts, _ = np.histogram(self.points, bins=edges)
+            G = 2 ** 14
+            lo, hi = float(self.points[0]), float(self.points[-1])
+            dx = (hi - lo) / (G - 1)
+            pos = (self.points - lo) / dx
+            i = np.minimum(pos.astype(np.int64), G - 2)
+            f = pos - i
+            wts = np.bincount(i, 1.0 - f, G) + np.bincount(i + 1, f, G)
             keep = wts > 0
-            self._cf_pts = centres[keep]
+            self._cf_pts = (lo + dx * np.arange(G))[keep]
             self._cf_w = wts[keep] / x.size
+            self._cf_bin_err = dx * dx / (4.0 * math.e * h * h)
             self._grid = self._make_grid()
         else:
             self._cf_pts = self.points
@@ -1115,8 +1123,15 @@ class EmpiricalSource(Source):
                 * np.exp(-0.5 * self.h ** 2 * tt * tt)
         return out.reshape(t.shape)
 
-    def cf_table(self):   # pragma: no cover - the exact method calls cf() for empirical sources
-        raise NotImplementedError
+    def _make_cf_table(self):
+        # the (binned) sample cf on the grid in one matrix product, times the kernel's cf; the
+        # table ends where the kernel's factor is below 1e-17 (or at 64), the exact sum beyond
+        s_max = min(_CF_S_NUMERIC, 8.8 / self.h)
+        M = max(8, int(math.ceil(s_max / _CF_DS)))
+        sg = np.arange(-1, M + 3, dtype=float) * _CF_DS
+        vals = _node_transform(self._cf_pts, self._cf_w, _CF_DS, M + 4) * np.exp(-0.5 * self.h ** 2 * sg * sg)
+        return CfTable(vals, _CF_DS, m4=3.0 + self.k4, value_error=self._cf_bin_err, direct=self.cf,
+                       values_at=self.cf)
 
     def cdf(self, x):
         x = np.asarray(x, dtype=float)

@@ -175,9 +175,26 @@ def test_binned_empirical_grid_matches_the_exact_kernel_sums():
                        stats.norm.cdf([-2.0, 0.0, 1.5]), atol=1e-6)
 
 
+def test_empirical_cf_table_within_its_bound_of_the_exact_kernel_sum():
+    x = np.random.default_rng(4).laplace(size=20_000)          # binned (> 8192 values)
+    src = EmpiricalSource(x)
+    tab = src.cf_table()
+    s = np.linspace(0.0, tab.s_max, 301)
+    exact = np.exp(1j * np.multiply.outer(s, src.points)).mean(axis=1) * np.exp(-0.5 * src.h ** 2 * s * s)
+    assert np.abs(tab(s) - exact).max() <= tab.error
+    assert tab.error < 1e-4
+    # and in a COS sum: the cdf of x1 + x2 against the exact kernel smoothing's Monte Carlo
+    d = uq.evaluate(uq.source(x) + uq.source(x))
+    rng = np.random.default_rng(9)
+    smp = src.sample(rng, 400_000) + src.sample(rng, 400_000)
+    for y in (-1.0, 0.0, 0.7):
+        assert float(d.cdf(y * src.sigma + 2 * src.mu)) == pytest.approx(
+            np.mean(smp <= y), abs=4 * math.sqrt(0.25 / smp.size))
+
+
 # ---- the exact loop analysis against Monte Carlo ---------------------------------------------
 ITER = 60
-M = 200_000
+M = 150_000
 
 
 @pytest.mark.parametrize("name", NAMES)

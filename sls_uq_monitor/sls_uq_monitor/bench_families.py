@@ -7,9 +7,10 @@ paper-gaussian scenario: the time of ``analysis.propagate(sc, method="exact", no
 shared; its one-time cost is printed separately), the ratio to the Gaussian's time measured in
 the same run, and the W1 distance of the error and the power at the last iteration to an
 M = 10^6-sample Monte Carlo of the same loop, divided by the Monte Carlo's own sampling error.
-The sampling error is measured, not assumed: W1 between the two independent halves of the
-sample divided by 2 (W1 between two m/2-sample sets ~ sqrt(2) * sqrt(2) * E W1(m samples,
-truth), the usual 1/sqrt(m) scaling). Then the empirical source: time to build and evaluate a
+The sampling error is measured, not assumed: the mean W1 between disjoint pairs of the
+sample's 8 independent parts, / sqrt(2) / sqrt(8) (``_sampling_error``; the usual 1/sqrt(m)
+scaling), i.e. the expected W1 of the 10^6-sample MC to the truth: a ratio ~1 is agreement.
+Then the empirical source: time to build and evaluate a
 10^5-value source, and W1 of its smoothed distribution to the true (bimodal) distribution for
 the improved Sheather-Jones and Silverman bandwidths, over the sampling error of 10^5 values.
 """
@@ -77,10 +78,15 @@ def monte_carlo_last(sc, noise, samples, iterations, seed=20261215, chunk=125_00
     return np.concatenate(err), np.concatenate(pw)
 
 
-def _half_w1(x) -> float:
-    """The Monte Carlo's sampling error in W1: W1(first half, second half) / 2 (see module doc)."""
-    h = x.size // 2
-    return float(stats.wasserstein_distance(x[:h], x[h:2 * h])) / 2.0
+def _sampling_error(x, parts=8) -> float:
+    """The Monte Carlo's sampling error in W1, measured: the mean W1 between disjoint pairs of
+    its ``parts`` independent parts of m / parts samples (E W1 between two such parts ~ sqrt(2)
+    E W1(m / parts samples, truth)), scaled to m samples by sqrt(1 / parts); averaging the pairs
+    keeps the estimate's own noise at ~10 %."""
+    n = x.size // parts
+    ws = [stats.wasserstein_distance(x[(2 * i) * n:(2 * i + 1) * n], x[(2 * i + 1) * n:(2 * i + 2) * n])
+          for i in range(parts // 2)]
+    return float(np.mean(ws)) / np.sqrt(2.0) / np.sqrt(parts)
 
 
 def _timed(fn, repeat):
@@ -101,13 +107,13 @@ def run(iterations=200, samples=10**6, repeat=3):
           f"{platform.python_version()}, numpy {np.__version__}")
     print(f"# {iterations} iterations; time = best of {repeat} warm runs; table = extra time of the "
           f"first run (the source's cf table, once per distinct distribution)")
-    print(f"# W1/se: W1(exact, {samples:.0e}-sample MC) / MC sampling error (W1 of its two halves / 2), "
+    print(f"# W1/se: W1(exact, {samples:.0e}-sample MC) / MC sampling error (measured: W1 between its parts), "
           f"at k = {iterations - 1}")
     print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'table':>8s} "
           f"{'W1/se err':>10s} {'W1/se pow':>10s} {'se err':>9s} {'se pow':>9s}")
     gauss_time = None
     rows = []
-    for name, dist in families().items():
+    for index, (name, dist) in enumerate(families().items()):
         t0 = time.perf_counter()
         analysis.propagate(sc, method="exact", noise=dist, iterations=iterations)
         first = time.perf_counter() - t0
@@ -115,8 +121,9 @@ def run(iterations=200, samples=10**6, repeat=3):
                                                              iterations=iterations), repeat)
         if gauss_time is None:
             gauss_time = warm
-        e_mc, p_mc = monte_carlo_last(sc, dist, samples, iterations)
-        se_e, se_p = _half_w1(e_mc), _half_w1(p_mc)
+        # independent Monte Carlo streams per family (a shared seed would share its flukes)
+        e_mc, p_mc = monte_carlo_last(sc, dist, samples, iterations, seed=20261215 + 1000 * index)
+        se_e, se_p = _sampling_error(e_mc), _sampling_error(p_mc)
         e_mc.sort()
         p_mc.sort()
         k = iterations - 1

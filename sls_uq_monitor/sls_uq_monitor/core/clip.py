@@ -370,6 +370,17 @@ def _clip(x, lo, hi):
     return _new(eg, coef, o2, "clip", args)
 
 
+def _split_nodes(src):
+    """Every 4th of the source's normal-score nodes (1025; the integrand is smoothed by the
+    Gaussian rest, so the trapezoid rule in z keeps converging fast), cached on the source."""
+    hit = src.__dict__.get("_split_nodes")
+    if hit is None:
+        x, w = src.nodes()
+        x, w = x[::4], w[::4] / w[::4].sum()
+        hit = src._split_nodes = (x - float(x @ w), w)
+    return hit
+
+
 def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     """Coefficients matching the clip's covariance with its dominant non-Gaussian source too.
 
@@ -400,7 +411,7 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     src = reg.sources[o + i]
     if src is None:
         return None
-    x, wz = src.nodes()
+    x, wz = _split_nodes(src)
     sr = math.sqrt(var_r)
     y = c + aj * x
     # E[clip(Y)] for Y ~ N(y, sr^2): lo + sr psi((lo - y)/sr) - sr psi((hi - y)/sr),

@@ -8,17 +8,30 @@ coefficient of the approximation the source stands for (0 for real sources).
 
 Kinds of source and how the exact method gets their characteristic function (cf):
 
-* ``norm``, ``uniform``, ``laplace``, ``logistic``, ``expon``, ``gamma``: closed-form cf.
-* any other continuous ``scipy.stats`` frozen distribution (``generic``): the cf is computed by
-  quadrature once per evaluation from a fixed table of quantile nodes
-  ``x_m = Q(Phi(z_m))`` on a uniform normal-score grid ``z_m`` (trapezoid rule in ``z``,
-  exponentially convergent for smooth quantile functions, and exact in the tails where the
-  density may be singular); this table is computed once per source from ``ppf``/``isf``.
+* ``norm``, ``uniform``, ``laplace``: closed-form cf (the exact method's vectorised paths).
+* ``logistic``, ``expon``, ``gamma``, ``triang``, ``t`` (Bessel K form): closed-form cf, tabulated
+  once per source on a grid of step 0.005 up to |s| = 32 and interpolated (``CfTable``: cubic
+  Lagrange, error <= 0.0234 ds^4 E Z^4 ~ 1.5e-11 E Z^4), the closed form beyond.
+* any other continuous ``scipy.stats`` frozen distribution (``generic``): the cf is computed once
+  per source on the same grid by quadrature over quantile nodes ``x_m = Q(Phi(z_m))`` on a
+  uniform normal-score grid ``z_m`` (trapezoid rule in ``z``, exponentially convergent for smooth
+  quantile functions, and exact in the tails where the density may be singular), the whole grid
+  in one complex matrix product (``_node_transform``); the values' error is estimated by the
+  rule on half the nodes and the table ends where that estimate exceeds 1e-10 (``_numeric_table``).
+  ``CfTable.error`` states the bound; ``affine_law`` adds it to the COS error.
 * ``empirical`` (a 1-D sample array): a variance-preserving Gaussian kernel smoothing of the
   sample -- ``Z = lambda * z_J + h * xi`` with ``J`` a uniformly drawn sample index, ``xi`` standard
-  normal, Silverman's bandwidth ``h`` (standardised units) and ``lambda = sqrt(1 - h^2)`` so mean
-  and variance equal the sample's (``ddof=0``). All three methods use this same smoothed
-  distribution (so they agree with each other); its cf is the sample cf times ``exp(-h^2 t^2/2)``.
+  normal, bandwidth ``h`` (standardised units) and ``lambda = sqrt(1 - h^2)`` so mean and variance
+  equal the sample's (``ddof=0``). All three methods use this same smoothed distribution (so they
+  agree with each other); its cf is the sample cf times ``exp(-h^2 t^2/2)``. The bandwidth is the
+  improved Sheather-Jones rule (Botev et al. 2010, ``isj_bandwidth``): it estimates the density's
+  roughness from the data instead of assuming a normal shape, so it does not oversmooth
+  multimodal data the way Silverman's rule does (which assumes a unimodal, near-normal density;
+  still available as ``bandwidth="silverman"``). Large samples are binned onto a grid once
+  (cdf, density, partial expectation by FFT convolution), so evaluating a 10^5-value source
+  costs a few ms, not a pass over every sample per point.
+* ``mixture`` (:class:`Mixture` of frozen scipy components): exact cf, cdf, quantile, sampling
+  and moments from the components'.
 * ``residual``: the independent remainder introduced by a statistical linearisation of a
   nonlinear step (Gaussian with the matching variance), see ``linearise``.
 * ``phantom``: a zero-variance marker that only carries the sensitivity of the result to the
@@ -27,6 +40,7 @@ Kinds of source and how the exact method gets their characteristic function (cf)
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 from scipy import special, stats
@@ -36,8 +50,144 @@ _Z_NODES = 4097          # normal-score quadrature nodes for generic sources
 _Z_MAX = 8.5
 
 
-_COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif")
-_DTYPES = (float, float, float, float, np.int8, float, float, float)
+# ---- the characteristic function of a standardised source, tabulated once ---------------------
+#: Cubic Lagrange interpolation on a grid of step ds has error <= (9/16)/24 ds^4 sup|phi''''| and
+#: |phi''''(s)| = |E[Z^4 e^{isZ}]| <= E Z^4: a bound of 0.0234 ds^4 E Z^4.
+_LAGRANGE_C = 9.0 / 16.0 / 24.0
+_CF_DS = 0.005               # grid step (standardised frequency): interpolation <= 1.5e-11 E Z^4
+_CF_S_CLOSED = 32.0          # closed forms: tabulated up to here, evaluated directly beyond
+_CF_S_NUMERIC = 64.0         # numerical transforms: at most up to here (see _numeric_table)
+_CF_TINY = 1e-15             # |phi| below this from s on: the table ends there, phi = 0 beyond
+_CF_BLOCK = 128
+
+
+class CfTable:
+    """phi(s) of a standardised source on s = 0, ds, ..., s_max, evaluated at any real s by cubic
+    Lagrange interpolation on the 4 surrounding grid points (phi(-s) = conj phi(s)); beyond
+    s_max the source's direct cf (``direct``), or 0 when |phi| <= ``_CF_TINY`` on the table's
+    last stretch and no direct form is given.
+
+    ``error``: bound on |interpolated - true phi| inside the table: the interpolation bound
+    0.0234 ds^4 E Z^4 (``m4``; without a finite fourth moment, twice the largest deviation
+    measured at the cell midpoints) plus ``value_error``, the error of the tabulated values (0
+    for closed forms, the quadrature's estimate for numerical transforms).
+    ``log_envelope(s)``: log of a non-increasing function >= |phi(s)| on the grid (the running
+    maximum of |phi| from the right); beyond s_max ``env(s_max) s_max / s`` (the Riemann-Lebesgue
+    decay of a density of bounded variation: an estimate, not a bound)."""
+
+    __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log", "_poly",
+                 "tiny_beyond")
+
+    def __init__(self, values, ds, m4=None, value_error=0.0, direct=None, values_at=None):
+        """``values``: phi at s = -ds, 0, ds, ..., (M + 2) ds (M + 4 of them)."""
+        v = np.asarray(values, dtype=complex).copy()
+        v[1] = 1.0                                 # phi(0), exactly
+        v[0] = np.conj(v[2])                       # phi(-ds)
+        M = v.size - 4
+        self.ds = float(ds)
+        self.M = M
+        self.s_max = M * self.ds
+        self.v = v
+        self.direct = direct
+        # cell i's cubic through the points i-1..i+2 (table entries i..i+3), in powers of the
+        # cell fraction f: the Lagrange weights -f(f-1)(f-2)/6, (f+1)(f-1)(f-2)/2, ... expanded
+        y0, y1, y2, y3 = v[0:M + 1], v[1:M + 2], v[2:M + 3], v[3:M + 4]
+        self._poly = (y1.copy(), -y0 / 3.0 - y1 / 2.0 + y2 - y3 / 6.0, y0 / 2.0 - y1 + y2 / 2.0,
+                      (y3 - y0) / 6.0 + (y1 - y2) / 2.0)
+        env = np.maximum.accumulate(np.abs(v[1:M + 2])[::-1])[::-1]
+        self.tiny_beyond = bool(env[-1] <= _CF_TINY)
+        if self.tiny_beyond:
+            self.direct = None
+        if m4 is not None and math.isfinite(m4):
+            # (+ 1e-14: rounding of the cubic's evaluation; the bound itself is attained near
+            # s = 0, where the fourth derivative is ~ E Z^4)
+            interp = _LAGRANGE_C * ds ** 4 * m4 + 1e-14
+        else:   # no fourth moment: measure at the midpoints
+            mid = (np.arange(M) + 0.5) * ds
+            interp = 2.0 * float(np.max(np.abs(self(mid) - values_at(mid))))
+        self.error = float(interp + value_error)
+        # |phi(s)| <= exp(-q_c min(s, q_s0)^2 / 2) for every s >= 0 (env non-increasing): the
+        # bound's cheap path for the many small terms of a long sum
+        k = max(2, min(M, int(round(1.0 / ds))))
+        sk = np.arange(1, k + 1) * ds
+        with np.errstate(divide="ignore"):
+            c = -2.0 * np.log(np.minimum(env[1:k + 1], 1.0)) / (sk * sk)
+            self._env_log = np.log(np.minimum(env, 1.0))
+        self.q_s0 = float(k * ds)
+        self.q_c = float(max(np.min(c), 0.0))
+
+    def __call__(self, s):
+        s = np.asarray(s, dtype=float)
+        out = self.at_nonneg(np.abs(s))
+        return np.where(s < 0, np.conj(out), out)
+
+    def at_nonneg(self, a):
+        """phi at the frequencies ``a >= 0`` (array): the cell's cubic in Horner form."""
+        u = a * (1.0 / self.ds)
+        i = np.minimum(u.astype(np.int64), self.M)
+        f = u - i
+        c0, c1, c2, c3 = self._poly
+        out = c0[i] + f * (c1[i] + f * (c2[i] + f * c3[i]))
+        if a.size and float(a.max()) > self.s_max:
+            beyond = a > self.s_max
+            if self.direct is None:
+                out[beyond] = 0.0
+            else:
+                out[beyond] = self.direct(a[beyond])
+        return out
+
+    def log_envelope(self, s):
+        """log of the envelope at s >= 0 (array)."""
+        s = np.asarray(s, dtype=float)
+        i = np.minimum((s * (1.0 / self.ds)).astype(np.int64), self.M)
+        out = self._env_log[i]
+        beyond = s > self.s_max
+        if beyond.any():
+            with np.errstate(divide="ignore"):
+                out = np.where(beyond, self._env_log[self.M] + np.log(self.s_max / np.maximum(s, 1e-300)), out)
+        return out
+
+
+def _grid_values(fn, ds, s_max):
+    """fn at s = -ds, 0, ds, ..., (M + 2) ds with M = ceil(s_max / ds)."""
+    M = max(8, int(math.ceil(s_max / ds)))
+    return fn(np.arange(-1, M + 3, dtype=float) * ds)
+
+
+def _node_transform(x, w, ds, n):
+    """sum_m w_m exp(i s x_m) at s = (j - 1) ds, j = 0..n-1, by blocks: exp(i (bB + j) ds x) =
+    exp(i j ds x) exp(i bB ds x), so the whole table is one complex matrix product (B x N) @
+    (N x blocks) instead of n N complex exponentials."""
+    B = _CF_BLOCK
+    nb = -(-n // B)
+    inner = np.exp(1j * np.multiply.outer(np.arange(B) * ds, x))                 # (B, N)
+    outer = np.exp(1j * np.multiply.outer(x, (np.arange(nb) * B - 1) * ds)) * w[:, None]  # (N, nb)
+    return (inner @ outer).T.reshape(-1)[:n]
+
+
+_COLUMNS = ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif", "grp")
+_DTYPES = (float, float, float, float, np.int8, float, float, float, np.int64)
+#: group number of a source object (``grp`` column): sources sharing one standardised Source
+#: object (scipy prototypes) share it, so the exact method groups a form's terms with numpy.
+#: Weak values: a group disappears with its last source (the registry's rows hold them).
+_GROUPS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+_GROUP_OF: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_NEXT_GROUP = [0]
+
+
+def group_of(src) -> int:
+    g = _GROUP_OF.get(src)
+    if g is None:
+        g = _NEXT_GROUP[0]
+        _NEXT_GROUP[0] = g + 1
+        _GROUP_OF[src] = g
+        _GROUPS[g] = src
+    return g
+
+
+def group_source(g):
+    """The Source object of group ``g``."""
+    return _GROUPS[g]
 _ALIGN = 128             # the registry's dense range starts at a multiple of this (= forms.BLOCK)
 _OVERFLOW_COST = 16      # a live id moved out of the dense range must save this many slots
 
@@ -212,7 +362,7 @@ class SourceRegistry:
         real = src.var_weight > 0
         row = (src.var_weight, src.k3, src.k4, src.err_unit, src.kind_code,
                src.lo if real else 0.0, src.hi if real else 0.0,
-               1.0 if src.kind == "uniform" else 0.0)
+               1.0 if src.kind == "uniform" else 0.0, group_of(src) if real else -1)
         for col, v in zip(self._cols, row):
             col[i] = v
         self._live[i] = True
@@ -233,6 +383,7 @@ class SourceRegistry:
         c[5][i] = 0.0
         c[6][i] = 0.0
         c[7][i] = 0.0
+        c[8][i] = -1
         self._live[i] = True
         self._src.append(None)
         k = self.n
@@ -306,7 +457,12 @@ class SourceRegistry:
 REGISTRY = SourceRegistry()
 
 KIND_CODES = {"norm": 0, "uniform": 1, "laplace": 2, "logistic": 3, "expon": 4, "gamma": 5,
-              "generic": 6, "empirical": 7, "residual": 8, "phantom": 9}
+              "generic": 6, "empirical": 7, "residual": 8, "phantom": 9, "triang": 10, "t": 11,
+              "mixture": 12}
+#: scipy families with a closed-form cf; all but norm/uniform/laplace (evaluated in closed form
+#: by the exact method's vectorised paths; Laplace's table only serves the cf bound) are
+#: evaluated from a table of it (``CfTable``)
+_CLOSED_KINDS = ("norm", "uniform", "laplace", "logistic", "expon", "gamma", "triang", "t")
 
 
 class Source:
@@ -334,6 +490,22 @@ class Source:
 
     # ---- characteristic function of Z, vectorised over t (any shape) -------------------------
     def cf(self, t):
+        """phi_Z(t) from the source's cf table (``cf_table``; computed once per source)."""
+        t = np.asarray(t, dtype=float)
+        return self.cf_table()(t.reshape(-1)).reshape(t.shape)
+
+    def cf_table(self):
+        """The source's :class:`CfTable` (built on first use, then shared by every evaluation)."""
+        tab = self.__dict__.get("_cf_tab")
+        if tab is None:
+            tab = self._cf_tab = self._make_cf_table()
+        return tab
+
+    def _make_cf_table(self):
+        return _numeric_table(self)
+
+    def _direct_cf(self, t):
+        """phi_Z(t) by the normal-score quadrature over ``nodes()`` (no table)."""
         x, w = self.nodes()
         t = np.asarray(t, dtype=float)
         flat = t.reshape(-1)
@@ -410,8 +582,20 @@ class ScipySource(Source):
         self.k3 = s if math.isfinite(s) else 0.0
         self.k4 = k if math.isfinite(k) else math.inf
         self.family = family
-        kind = family if family in ("norm", "uniform", "laplace", "logistic", "expon", "gamma") \
-            else "generic"
+        kind = family if family in _CLOSED_KINDS else "generic"
+        if kind in ("triang", "t"):
+            shapes, loc, scale = dist.dist._parse_args(*dist.args, **dist.kwds)
+            self._shapes = tuple(float(np.asarray(v)) for v in shapes)
+            self._loc, self._scale = float(np.asarray(loc)), float(np.asarray(scale))
+            if kind == "triang":
+                c = self._shapes[0]
+                if not 1e-6 < c < 1.0 - 1e-6:   # degenerate triangles: numerical transform
+                    kind = "generic"
+                else:   # raw moments of Y on [0, 1] for the small-u series
+                    y = dist.dist(c)
+                    # (7 terms: truncation <= 0.05^8 / 8! ~ 1e-15 for |u| < 0.05; the closed
+                    # form's cancellation there is ~ 1e-16 / u^2 <= 4e-14)
+                    self._raw_moments_y = tuple(float(y.moment(n)) for n in range(1, 8))
         self.kind = kind
         lo, hi = (float(b) for b in dist.support())
         self.lo = (lo - m) / self.sigma
@@ -437,6 +621,18 @@ class ScipySource(Source):
 
     # closed forms of the cf of Z (the standardised variable)
     def cf(self, t):
+        if self.kind in ("norm", "uniform", "laplace"):
+            return self._closed_cf(t)
+        return super().cf(t)     # the cf table (from the closed form, or numerical)
+
+    def _make_cf_table(self):
+        if self.kind in _CLOSED_KINDS:
+            m4 = 3.0 + self.k4 if not self.heavy_tailed else None
+            vals = _grid_values(self._closed_cf, _CF_DS, _CF_S_CLOSED)
+            return CfTable(vals, _CF_DS, m4=m4, direct=self._closed_cf, values_at=self._closed_cf)
+        return _numeric_table(self)
+
+    def _closed_cf(self, t):
         k = self.kind
         t = np.asarray(t, dtype=float)
         if k == "norm":
@@ -457,7 +653,34 @@ class ScipySource(Source):
             a = self.shape
             sa = math.sqrt(a)
             return np.exp(-a * np.log(1.0 - 1j * t / sa) - 1j * sa * t)
-        return super().cf(t)
+        # loc-scale families: Z = (loc + scale Y - mu) / sigma, phi_Z(t) = e^{i t (loc - mu)/sigma}
+        # phi_Y(t scale / sigma)
+        u = t * (self._scale / self.sigma)
+        shift = np.exp(1j * t * ((self._loc - self.mu) / self.sigma))
+        if k == "triang":
+            # Y triangular on [0, 1], mode c: phi(u) = -2 ((1 - c) - e^{iuc} + c e^{iu}) / (c (1 - c) u^2)
+            # (-2 [(b - c) e^{iua} - (b - a) e^{iuc} + (c - a) e^{iub}] / ((b-a)(c-a)(b-c) u^2));
+            # for |u| < 0.05 its Taylor series (the closed form cancels catastrophically there)
+            c = self._shapes[0]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                big = -2.0 * ((1.0 - c) - np.exp(1j * u * c) + c * np.exp(1j * u)) / (c * (1.0 - c) * u * u)
+            small = np.ones(u.shape, dtype=complex)
+            term = np.ones(u.shape, dtype=complex)
+            for n, mn in enumerate(self._raw_moments_y, start=1):   # sum (iu)^n E Y^n / n!
+                term = term * (1j * u) / n
+                small = small + term * mn
+            return shift * np.where(np.abs(u) < 0.05, small, big)
+        if k == "t":
+            # Student t with nu degrees of freedom: phi(u) = K_{nu/2}(sqrt(nu)|u|) (sqrt(nu)|u|)^{nu/2}
+            # / (Gamma(nu/2) 2^{nu/2 - 1})   (Hurst 1995; in logs, with the scaled Bessel kve)
+            nu = self._shapes[0]
+            x = math.sqrt(nu) * np.abs(u)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                lg = np.log(special.kve(0.5 * nu, np.maximum(x, 1e-300))) - x + 0.5 * nu * np.log(np.maximum(x, 1e-300)) \
+                    - special.gammaln(0.5 * nu) - (0.5 * nu - 1.0) * math.log(2.0)
+                r = np.where(x < 1e-12, 1.0, np.exp(lg))
+            return shift * r
+        raise AssertionError(f"no closed-form cf for {k}")  # pragma: no cover
 
     def ppf_z(self, z):
         z = np.asarray(z, dtype=float)
@@ -498,8 +721,300 @@ class ScipySource(Source):
         return (self.dist.rvs(size=n, random_state=rng) - self.mu) / self.sigma
 
 
+_NUM_NODES = 8193           # normal-score nodes of the numerical transform
+_NUM_ZMAX = 8.5             # (mass beyond |z| = 8.5: 2e-17)
+_NUM_TOL = 1e-10            # the table ends where the tabulated values' error estimate exceeds this
+
+
+def _numeric_table(src, ds=_CF_DS, s_cap=_CF_S_NUMERIC):
+    """cf table of a source without a closed form: the normal-score quadrature
+    ``phi(s) = sum_m w_m exp(i s x_m)``, ``x_m = Q_Z(Phi(z_m))`` on a uniform grid of
+    ``_NUM_NODES`` normal scores ``z_m`` (trapezoid rule in z: exponentially convergent for a
+    smooth quantile function, and exact in the tails where a density may be singular), all
+    frequencies at once (``_node_transform``). The tabulated values' error is estimated by the
+    same rule on every other node (the full rule converges much faster than that difference);
+    the table stops where this estimate first exceeds ``_NUM_TOL`` (the quadrature no longer
+    resolves the oscillation: heavier tails, larger s), at most at ``s_cap``; beyond it the
+    table gives 0 and ``affine_law`` counts the envelope there as error."""
+    z = np.linspace(-_NUM_ZMAX, _NUM_ZMAX, _NUM_NODES)
+    w = np.exp(-0.5 * z * z)
+    w /= w.sum()
+    x = np.asarray(src.ppf_z(z), dtype=float)
+    ok = np.isfinite(x)
+    x, w = x[ok], w[ok] / w[ok].sum()
+    x = x - float(x @ w)          # the quadrature's mean exactly 0 (Z is centred)
+    M = max(8, int(math.ceil(s_cap / ds)))
+    full = _node_transform(x, w, ds, M + 4)
+    wh = w[::2] / w[::2].sum()
+    half = _node_transform(x[::2] - float(x[::2] @ wh), wh, ds, M + 4)
+    est = np.abs(full - half)
+    bad = np.flatnonzero(est[1:] > _NUM_TOL)
+    if bad.size:
+        M = max(8, int(bad[0]) - 3)
+    vals = full[:M + 4]
+    value_error = float(est[:M + 4].max())
+    m4 = 3.0 + src.k4 if (math.isfinite(src.k4) and not getattr(src, "heavy_tailed", False)) else None
+
+    def direct(t):
+        t = np.asarray(t, dtype=float)
+        out = np.empty(t.shape, dtype=complex)
+        step = max(1, 2 ** 21 // x.size)
+        for s0 in range(0, t.size, step):
+            out[s0:s0 + step] = np.exp(1j * np.multiply.outer(t[s0:s0 + step], x)) @ w
+        return out
+
+    # no direct continuation beyond the table (the quadrature there is slow and no longer
+    # accurate): the exact method takes the factor as 0 and adds its envelope to the COS error
+    return CfTable(vals, ds, m4=m4, value_error=value_error, direct=None, values_at=direct)
+
+
+def _check_component(comp, what):
+    if not (hasattr(comp, "dist") and isinstance(getattr(comp, "dist", None), stats.rv_continuous)):
+        raise TypeError(f"mixture: {what} must be a frozen continuous scipy.stats distribution, got "
+                        f"{type(comp).__name__}")
+
+
+class _MixtureFamily:
+    name = "mixture"
+
+
+class Mixture:
+    """A finite mixture of frozen continuous scipy.stats distributions, usable as a source spec
+    (``core.source(core.mixture(weights, components))``): weights > 0 (normalised to sum 1),
+    components each with finite mean and variance. Natural-unit ``mean var std cdf sf pdf ppf
+    isf rvs`` as a frozen scipy distribution has them (the quantile by bisection of the exact
+    mixture cdf, to double precision)."""
+
+    def __init__(self, weights, components):
+        comps = list(components)
+        w = np.asarray(weights, dtype=float).reshape(-1)
+        if len(comps) < 1 or w.size != len(comps):
+            raise ValueError(f"mixture: need as many weights as components, got {w.size} weights for "
+                             f"{len(comps)} components")
+        if not np.all(np.isfinite(w)) or np.any(w <= 0):
+            raise ValueError(f"mixture: weights must be finite and > 0, got {w.tolist()}")
+        for i, c in enumerate(comps):
+            _check_component(c, f"component {i}")
+        self.weights = w / w.sum()
+        self.components = tuple(comps)
+        # what code that labels a frozen scipy distribution reads (``dist.dist.name``)
+        self.dist = _MixtureFamily
+        raw = np.zeros(5)
+        for i, (wi, c) in enumerate(zip(self.weights, comps)):
+            m, v, sk, ku = (float(np.asarray(q)) for q in c.stats(moments="mvsk"))
+            if not (math.isfinite(m) and math.isfinite(v)):
+                raise ValueError(f"mixture: component {i} ({c.dist.name}) has no finite mean and "
+                                 f"variance (mean={m}, var={v})")
+            sd = math.sqrt(v)
+            sk = sk if math.isfinite(sk) else 0.0
+            ku = ku if math.isfinite(ku) else math.inf
+            # raw moments of the component from its central ones
+            c2, c3, c4 = v, sk * sd ** 3, (ku + 3.0) * v * v
+            raw += wi * np.array([1.0, m, m * m + c2, m ** 3 + 3 * m * c2 + c3,
+                                  m ** 4 + 6 * m * m * c2 + 4 * m * c3 + c4])
+        mu = raw[1]
+        var = raw[2] - mu * mu
+        if not var > 0:
+            raise ValueError("mixture: zero variance")
+        self._mean, self._var = float(mu), float(var)
+        m3 = raw[3] - 3 * mu * raw[2] + 2 * mu ** 3
+        m4 = raw[4] - 4 * mu * raw[3] + 6 * mu * mu * raw[2] - 3 * mu ** 4
+        self._skew = float(m3 / var ** 1.5)
+        self._exkurt = float(m4 / var ** 2 - 3.0) if math.isfinite(m4) else math.inf
+        sup = [tuple(float(b) for b in c.support()) for c in comps]
+        self._support = (min(a for a, _ in sup), max(b for _, b in sup))
+
+    def mean(self):
+        return self._mean
+
+    def var(self):
+        return self._var
+
+    def std(self):
+        return math.sqrt(self._var)
+
+    def support(self):
+        return self._support
+
+    def stats(self, moments="mv"):
+        table = {"m": self._mean, "v": self._var, "s": self._skew, "k": self._exkurt}
+        return tuple(table[k] for k in moments)
+
+    def cdf(self, x):
+        x = np.asarray(x, dtype=float)
+        return sum(w * c.cdf(x) for w, c in zip(self.weights, self.components))
+
+    def sf(self, x):
+        x = np.asarray(x, dtype=float)
+        return sum(w * c.sf(x) for w, c in zip(self.weights, self.components))
+
+    def pdf(self, x):
+        x = np.asarray(x, dtype=float)
+        return sum(w * c.pdf(x) for w, c in zip(self.weights, self.components))
+
+    def _solve(self, fn, target, decreasing):
+        """x with fn(x) = target (fn monotone), by bisection inside the components' quantiles."""
+        target = np.asarray(target, dtype=float)
+        lo = np.full(target.shape, min(float(c.ppf(1e-300)) for c in self.components))
+        hi = np.full(target.shape, max(float(c.isf(1e-300)) for c in self.components))
+        lo = np.where(np.isfinite(lo), lo, self._mean - 1e3 * self.std())
+        hi = np.where(np.isfinite(hi), hi, self._mean + 1e3 * self.std())
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            f = fn(mid)
+            up = (f > target) if decreasing else (f < target)
+            lo = np.where(up, mid, lo)
+            hi = np.where(up, hi, mid)
+            if np.all(hi - lo <= 4e-16 * np.maximum(np.abs(lo), np.abs(hi)) + 1e-300):
+                break
+        return 0.5 * (lo + hi)
+
+    def ppf(self, q):
+        q = np.asarray(q, dtype=float)
+        out = self._solve(self.cdf, q, decreasing=False)
+        return np.where(q <= 0, self._support[0], np.where(q >= 1, self._support[1], out))
+
+    def isf(self, q):
+        q = np.asarray(q, dtype=float)
+        out = self._solve(self.sf, q, decreasing=True)
+        return np.where(q <= 0, self._support[1], np.where(q >= 1, self._support[0], out))
+
+    def rvs(self, size=None, random_state=None):
+        rng = np.random.default_rng(random_state) if not isinstance(random_state, np.random.Generator) \
+            else random_state
+        n = int(np.prod(size)) if size is not None else 1
+        pick = rng.choice(len(self.components), size=n, p=self.weights)
+        out = np.empty(n)
+        for i, c in enumerate(self.components):
+            sel = pick == i
+            if sel.any():
+                out[sel] = c.rvs(size=int(sel.sum()), random_state=rng)
+        return out.reshape(size) if size is not None else float(out[0])
+
+    def __repr__(self):
+        parts = ", ".join(f"{w:.3g}*{c.dist.name}" for w, c in zip(self.weights, self.components))
+        return f"mixture({parts})"
+
+
+def mixture(weights, components):
+    """A :class:`Mixture` of frozen scipy.stats components (see there)."""
+    return Mixture(weights, components)
+
+
+class MixtureSource(Source):
+    """A finite mixture of scipy sources, standardised. Exact cf (the weighted sum of the
+    components' cfs, each shifted and scaled to the mixture's standardisation, tabulated like a
+    closed form), cdf, quantile (``Mixture``), sampling and moments (from the components')."""
+    kind = "mixture"
+
+    def __init__(self, spec: Mixture, name=None):
+        super().__init__(name)
+        self.dist = spec
+        self.family = "mixture"
+        self.mu = spec.mean()
+        self.sigma = spec.std()
+        self.k3 = spec._skew
+        self.heavy_tailed = not math.isfinite(spec._exkurt)
+        self.k4 = 0.0 if self.heavy_tailed else spec._exkurt
+        lo, hi = spec.support()
+        self.lo = (lo - self.mu) / self.sigma
+        self.hi = (hi - self.mu) / self.sigma
+        self.bounded = math.isfinite(self.lo) and math.isfinite(self.hi)
+        self.heavy = not self.bounded
+        self._parts = [(float(w), make_source(c)) for w, c in zip(spec.weights, spec.components)]
+
+    def describe(self):
+        return f"{self.dist!r}(mean={self.mu:.6g}, std={self.sigma:.6g})"
+
+    def _closed_cf(self, t):
+        t = np.asarray(t, dtype=float)
+        out = np.zeros(t.shape, dtype=complex)
+        for w, src in self._parts:
+            out += w * np.exp(1j * t * ((src.mu - self.mu) / self.sigma)) * src.cf(t * (src.sigma / self.sigma))
+        return out
+
+    def _make_cf_table(self):
+        vals = _grid_values(self._closed_cf, _CF_DS, _CF_S_CLOSED)
+        err = sum(w * (src.cf_table().error if src.kind not in ("norm", "uniform", "laplace") else 0.0)
+                  for w, src in self._parts)
+        return CfTable(vals, _CF_DS, m4=None if self.heavy_tailed else 3.0 + self.k4,
+                       value_error=err, direct=self._closed_cf, values_at=self._closed_cf)
+
+    def ppf_z(self, z):
+        z = np.asarray(z, dtype=float)
+        lower = self.dist.ppf(special.ndtr(np.minimum(z, 0.0)))
+        upper = self.dist.isf(special.ndtr(-np.maximum(z, 0.0)))
+        return (np.where(z <= 0, lower, upper) - self.mu) / self.sigma
+
+    def cdf(self, x):
+        return self.dist.cdf(self.mu + self.sigma * np.asarray(x, dtype=float))
+
+    def sample(self, rng, n):
+        return (self.dist.rvs(size=n, random_state=rng) - self.mu) / self.sigma
+
+
+def isj_bandwidth(z):
+    """Improved Sheather-Jones bandwidth (Botev, Grotowski & Kroese, Ann. Stat. 38, 2010) of the
+    sample ``z``: the fixed point t = xi gamma^[7](t) of the plug-in equations for the Gaussian
+    KDE's AMISE-optimal bandwidth, solved on the sample's DCT over a 2^14-bin histogram. Unlike
+    Silverman's rule it assumes nothing about the shape (no normal reference), so multimodal data
+    are not oversmoothed. Written here: neither scipy nor any installed package provides it
+    (scipy's gaussian_kde offers Scott/Silverman only). Returns None when the equation has no
+    root (e.g. data on very few distinct values)."""
+    from scipy import fft as _fft
+    from scipy.optimize import brentq
+    n_bins = 2 ** 14
+    lo, hi = float(z.min()), float(z.max())
+    span = hi - lo
+    lo, hi = lo - span / 10.0, hi + span / 10.0
+    R = hi - lo
+    hist, _ = np.histogram(z, bins=n_bins, range=(lo, hi))
+    a = _fft.dct(hist / z.size, type=2)
+    k2 = np.arange(1, n_bins, dtype=float) ** 2
+    a2 = (a[1:] / 2.0) ** 2
+    N = z.size
+
+    keep = a2 > 1e-300 * a2.max()       # (terms that are exactly 0 change nothing)
+    k2, a2 = k2[keep], a2[keep]
+    ka = {s: k2 ** s * a2 for s in range(2, 8)}
+    pk2 = -k2 * math.pi ** 2
+
+    def term(s, t):
+        # sum_k k^(2s) a_k^2 exp(-k^2 pi^2 t) over the terms above exp(-700) (denormals are slow)
+        n = int(np.searchsorted(k2, 700.0 / (math.pi ** 2 * t))) if t > 0 else k2.size
+        return 2.0 * math.pi ** (2 * s) * float(np.sum(ka[s][:n] * np.exp(pk2[:n] * t)))
+
+    def xi_gamma(t):
+        ell = 7
+        f = term(ell, t)
+        for s in range(ell - 1, 1, -1):
+            K0 = float(np.prod(np.arange(1, 2 * s, 2))) / math.sqrt(2.0 * math.pi)
+            const = (1.0 + 0.5 ** (s + 0.5)) / 3.0
+            time = (2.0 * const * K0 / (N * f)) ** (2.0 / (3.0 + 2.0 * s))
+            f = term(s, time)
+        return t - (2.0 * N * math.sqrt(math.pi) * f) ** (-0.4)
+
+    grid = [1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 0.1]
+    vals = [xi_gamma(t) for t in grid]
+    for (t0, v0), (t1, v1) in zip(zip(grid, vals), zip(grid[1:], vals[1:])):
+        if np.isfinite(v0) and np.isfinite(v1) and v0 < 0 <= v1:
+            return math.sqrt(brentq(xi_gamma, t0, t1, xtol=1e-14, rtol=1e-10)) * R
+    return None
+
+
+_GRID_N = 8192      # samples above this size use the density grid (binned, FFT convolution)
+_GRID_BINS = 2 ** 15
+
+
 class EmpiricalSource(Source):
-    """Variance-preserving Gaussian-kernel smoothing of a 1-D sample (see module docstring)."""
+    """Variance-preserving Gaussian-kernel smoothing of a 1-D sample (see module docstring).
+
+    Bandwidth: the improved Sheather-Jones rule (``isj_bandwidth``; Silverman's rule of thumb
+    when it has no root), or ``bandwidth`` (natural units), or ``bandwidth="silverman"``. For
+    more than ``_GRID_N`` samples the points are linearly binned onto ``_GRID_BINS`` cells and
+    the cdf, density and partial expectation are tabulated by FFT convolution with the kernel's
+    (cdf, pdf) once; the binning moves each point by at most half a cell keeping its mass and
+    mean, so the tabulated cdf is within ``dx^2 / (8 h^2) max|phi'|`` of the exact KDE's."""
     kind = "empirical"
 
     def __init__(self, samples, bandwidth=None, name=None):
@@ -517,11 +1032,19 @@ class EmpiricalSource(Source):
             raise ValueError("source: empirical samples have zero spread; use a plain float for a "
                              "constant")
         z = (x - m) / s
+        h = None
+        self.bandwidth_rule = "given"
         if bandwidth is None:
+            h = isj_bandwidth(z)
+            self.bandwidth_rule = "isj"
+            if h is not None and not 0 < h < 1:
+                h = None
+        if h is None and (bandwidth is None or bandwidth == "silverman"):
             q75, q25 = np.percentile(z, [75, 25])
             spread = min(1.0, (q75 - q25) / 1.34) if q75 > q25 else 1.0
             h = 0.9 * spread * x.size ** (-0.2)
-        else:
+            self.bandwidth_rule = "silverman"
+        elif h is None:
             h = float(bandwidth) / s
             if not (math.isfinite(h) and 0 < h < 1):
                 raise ValueError(f"source: bandwidth must be > 0 and below the sample std "
@@ -532,20 +1055,59 @@ class EmpiricalSource(Source):
         self.points = np.sort(lam * z)
         self.mu = m
         self.sigma = s
-        self.k3 = float(lam ** 3 * np.mean(z ** 3))
-        self.k4 = float(lam ** 4 * (np.mean(z ** 4) - 3.0))
+        z2 = z * z      # (np.sum, not a BLAS dot: ~100x faster on a loaded machine here)
+        self.k3 = float(lam ** 3 * np.sum(z2 * z) / z.size)
+        self.k4 = float(lam ** 4 * (np.sum(z2 * z2) / z.size - 3.0))
         self.n_samples = x.size
-        # cf support: binned points for large samples (linear binning, error << bandwidth)
-        if x.size > 8192:
-            edges = np.linspace(self.points[0], self.points[-1], 4097)
-            centres = 0.5 * (edges[1:] + edges[:-1])
-            wts, _ = np.histogram(self.points, bins=edges)
+        # cf support: for large samples the points linearly binned onto 2^14 cells (each point's
+        # mass and mean kept, so |d phi(s)| <= (s dx)^2 / 8 before the kernel's exp(-h^2 s^2/2):
+        # <= dx^2 / (4 e h^2) in all)
+        self._cf_bin_err = 0.0
+        if x.size > _GRID_N:
+            G = 2 ** 14
+            lo, hi = float(self.points[0]), float(self.points[-1])
+            dx = (hi - lo) / (G - 1)
+            pos = (self.points - lo) / dx
+            i = np.minimum(pos.astype(np.int64), G - 2)
+            f = pos - i
+            wts = np.bincount(i, 1.0 - f, G) + np.bincount(i + 1, f, G)
             keep = wts > 0
-            self._cf_pts = centres[keep]
+            self._cf_pts = (lo + dx * np.arange(G))[keep]
             self._cf_w = wts[keep] / x.size
+            self._cf_bin_err = dx * dx / (4.0 * math.e * h * h)
+            self._grid = self._make_grid()
         else:
             self._cf_pts = self.points
             self._cf_w = np.full(x.size, 1.0 / x.size)
+            self._grid = None
+
+    def _make_grid(self):
+        """(grid, cdf, pdf, partial expectation) of the KDE on a uniform grid: linear binning +
+        FFT convolution with the kernel's cdf / pdf (kernel cut at 9 h: mass beyond 2e-19)."""
+        from scipy.signal import fftconvolve
+        h = self.h
+        lo, hi = self.points[0] - 9.5 * h, self.points[-1] + 9.5 * h
+        G = _GRID_BINS
+        g = np.linspace(lo, hi, G)
+        dx = g[1] - g[0]
+        pos = (self.points - lo) / dx
+        i = np.minimum(pos.astype(np.int64), G - 2)
+        f = pos - i
+        w = np.bincount(i, 1.0 - f, G) + np.bincount(i + 1, f, G)
+        w /= self.points.size
+        m = int(math.ceil(9.0 * h / dx))
+        u = np.arange(-m, m + 1) * dx / h
+        k_cdf = special.ndtr(u)
+        k_pdf = np.exp(-0.5 * u * u) / (math.sqrt(2 * math.pi) * h)
+        below = np.concatenate((np.zeros(m + 1), np.cumsum(w)[:G - m - 1]))   # bins < i - m
+        cdf = fftconvolve(w, k_cdf)[m:m + G] + below
+        pdf = fftconvolve(w, k_pdf)[m:m + G]
+        # E[Z; Z <= x] = sum_b w_b (c_b Phi(d) - h phi(d)), d = (x - c_b) / h
+        wc = w * g
+        below_c = np.concatenate((np.zeros(m + 1), np.cumsum(wc)[:G - m - 1]))
+        pe = fftconvolve(wc, k_cdf)[m:m + G] + below_c - h * h * pdf
+        cdf = np.maximum.accumulate(np.clip(cdf, 0.0, 1.0))
+        return g, cdf, np.maximum(pdf, 0.0), pe
 
     def describe(self):
         return f"empirical(n={self.n_samples}, mean={self.mu:.6g}, std={self.sigma:.6g})"
@@ -561,8 +1123,23 @@ class EmpiricalSource(Source):
                 * np.exp(-0.5 * self.h ** 2 * tt * tt)
         return out.reshape(t.shape)
 
+    def _make_cf_table(self):
+        # the (binned) sample cf on the grid in one matrix product, times the kernel's cf; the
+        # table ends where the kernel's factor is below 1e-17 (or at 64), the exact sum beyond
+        s_max = min(_CF_S_NUMERIC, 8.8 / self.h)
+        M = max(8, int(math.ceil(s_max / _CF_DS)))
+        sg = np.arange(-1, M + 3, dtype=float) * _CF_DS
+        vals = _node_transform(self._cf_pts, self._cf_w, _CF_DS, M + 4) * np.exp(-0.5 * self.h ** 2 * sg * sg)
+        return CfTable(vals, _CF_DS, m4=3.0 + self.k4, value_error=self._cf_bin_err, direct=self.cf,
+                       values_at=self.cf)
+
     def cdf(self, x):
         x = np.asarray(x, dtype=float)
+        if self._grid is not None:
+            g, F, f, _ = self._grid
+            from .cos import _hermite
+            v = np.clip(_hermite(g[0], g[1] - g[0], F, f, x), 0.0, 1.0)
+            return np.where(x <= g[0], 0.0, np.where(x >= g[-1], 1.0, v))
         flat = x.reshape(-1)
         out = np.empty(flat.shape)
         step = max(1, 2 ** 22 // self.points.size)
@@ -571,8 +1148,20 @@ class EmpiricalSource(Source):
                 np.subtract.outer(flat[s:s + step], self.points) / self.h).mean(axis=1)
         return out.reshape(x.shape)
 
+    def pdf(self, x):
+        x = np.asarray(x, dtype=float)
+        if self._grid is not None:
+            g, _, f, _ = self._grid
+            return np.interp(x, g, f, left=0.0, right=0.0)
+        d = np.subtract.outer(x, self.points) / self.h
+        return (np.exp(-0.5 * d * d) / (math.sqrt(2 * math.pi) * self.h)).mean(axis=-1)
+
     def partial_expectation(self, x):
         x = np.asarray(x, dtype=float)
+        if self._grid is not None:
+            g, _, _, pe = self._grid
+            out = np.interp(x, g, pe, left=0.0, right=0.0)
+            return np.where(np.isinf(x), 0.0, out)
         flat = x.reshape(-1)
         out = np.empty(flat.shape)
         step = max(1, 2 ** 22 // self.points.size)
@@ -588,6 +1177,10 @@ class EmpiricalSource(Source):
 
     def ppf_z(self, z):
         u = special.ndtr(np.asarray(z, dtype=float))
+        if self._grid is not None:
+            g, F, _, _ = self._grid
+            keep = np.concatenate(([True], np.diff(F) > 0))
+            return np.interp(u, F[keep], g[keep])
         lo = self.points[0] - 12 * self.h
         hi = self.points[-1] + 12 * self.h
         grid = np.linspace(lo, hi, 8193)
@@ -688,6 +1281,12 @@ def make_source(spec, bandwidth=None, name=None) -> Source:
         if len(_BY_ID) > 1:
             _BY_ID[id(spec)] = _BY_ID.pop(id(spec))   # least recently used entries go first
         return hit[1]
+    if isinstance(spec, Mixture):
+        src = MixtureSource(spec, name=name)
+        if len(_BY_ID) >= _CACHE_MAX:
+            del _BY_ID[next(iter(_BY_ID))]
+        _BY_ID[id(spec)] = (spec, src)
+        return src
     if hasattr(spec, "dist") and hasattr(spec, "rvs") and hasattr(spec, "stats"):
         if not isinstance(getattr(spec, "dist", None), stats.rv_continuous):
             raise TypeError("source: only continuous scipy.stats distributions are supported "

@@ -73,19 +73,59 @@ def live_run(scenario: Scenario, seed: int, ticks: int) -> tuple[np.ndarray, np.
     return err, pw
 
 
-def coverage(scenario: Scenario, seeds, ticks: int, bands=None, progress: bool = False) -> Coverage:
+def learned_run(scenario: Scenario, seed: int, ticks: int, learn_ticks: int):
+    """The monitor's ``noise_model: learned`` on the grid plant's loop of ``seed``: the twin assumes the
+    scenario's noise until ``learn_ticks`` innovations (``noise_check.InnovationTracker``) have arrived,
+    then their empirical law, as ``monitor.node`` does. Returns (error, power, bands) per tick."""
+    from sls_thermal_plant.measurement_noise import ErrorTerm
+
+    from .noise_check import InnovationTracker
+    plant = HeatBedPlant(scenario.plant)
+    camera = ThermalCamera(replace(scenario.camera, seed=seed), plant.n)
+    roi = specimen_roi_mask(plant.specimen)
+    twin = DistributionalTwin(scenario)
+    tracker = InnovationTracker(twin.model)
+    state, learned = PidState(), []
+    err, pw, bands = np.empty(ticks), np.empty(ticks), np.empty((ticks, 6))
+    for k in range(ticks):
+        v = twin.advance()
+        e_d, p_d = twin.evaluate(v.error), twin.evaluate(v.power)
+        bands[k] = [*(float(e_d.quantile(q)) for q in LEVELS), *(float(p_d.quantile(q)) for q in LEVELS)]
+        measured = float(camera.frame(plant.field, k)[roi].mean())
+        p, e, state = pid_step(scenario.pid, state, measured)
+        err[k], pw[k] = e, p
+        if len(learned) < learn_ticks:
+            learned.append(tracker.innovation(measured))
+            if len(learned) == learn_ticks:
+                samples = np.array(learned)
+                samples.setflags(write=False)
+                twin.set_noise_terms((ErrorTerm("learned", samples),))
+        tracker.advance(float(p))
+        plant.step(float(p), scenario.dt)
+    return err, pw, bands
+
+
+def coverage(scenario: Scenario, seeds, ticks: int, bands=None, progress: bool = False,
+             learn_ticks: int | None = None) -> Coverage:
+    """Pooled coverage over ``seeds``; with ``learn_ticks`` the monitor learns its noise (per seed)
+    and only the ticks after the switch are counted."""
     seeds = list(seeds)
-    bands = predicted_bands(scenario, ticks) if bands is None else bands
+    if learn_ticks is None and bands is None:
+        bands = predicted_bands(scenario, ticks)
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(seeds) * ticks, desc="grid-plant runs", unit="tick", file=sys.stderr, leave=False)
     per_seed = []
     for seed in seeds:
-        e, p = live_run(scenario, seed, ticks)
-        per_seed.append((float(np.mean((e >= bands[:, 0]) & (e <= bands[:, 2]))),
-                         float(np.mean((p >= bands[:, 3]) & (p <= bands[:, 5]))),
-                         float(np.mean(e < bands[:, 1])), float(np.mean(p < bands[:, 4]))))
+        if learn_ticks is None:
+            (e, p), b = live_run(scenario, seed, ticks), bands
+        else:
+            e, p, b = learned_run(scenario, seed, ticks, learn_ticks)
+            e, p, b = e[learn_ticks:], p[learn_ticks:], b[learn_ticks:]
+        per_seed.append((float(np.mean((e >= b[:, 0]) & (e <= b[:, 2]))),
+                         float(np.mean((p >= b[:, 3]) & (p <= b[:, 5]))),
+                         float(np.mean(e < b[:, 1])), float(np.mean(p < b[:, 4]))))
         if bar is not None:
             bar.update(ticks)
     if bar is not None:
@@ -100,7 +140,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sls_uq_monitor.coverage_check", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="paper-gaussian", help="scenario name or YAML (default: %(default)s)")
     ap.add_argument("--noise", default=None, metavar="SPEC",
-                    help="camera noise spec name[:p1,...] (e.g. laplace:0,0.35); the monitor assumes the same")
+                    help="camera noise spec name[:p1,...] (e.g. laplace:0,0.35)")
+    ap.add_argument("--monitor-noise", default=None, metavar="SPEC",
+                    help="the noise the monitor assumes (default: the camera's), or 'learned': the scenario's "
+                         "camera noise until --learn-ticks innovations, then their empirical law (only the "
+                         "ticks after the switch are counted)")
+    ap.add_argument("--learn-ticks", type=int, default=500, help="with --monitor-noise learned (default: %(default)s)")
     ap.add_argument("--seeds", type=int, default=8, help="camera seeds 1..N (default: %(default)s)")
     ap.add_argument("--ticks", type=int, default=1500, help="ticks per run (default: %(default)s)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -114,14 +159,22 @@ def main(argv=None) -> int:
         if args.noise:
             name, params = parse_noise_spec(args.noise)
             changes["thermal_camera"] = {"noise": name, "noise_parameters": list(params)}
+        learn = args.monitor_noise == "learned"
+        if args.monitor_noise and not learn:
+            name, params = parse_noise_spec(args.monitor_noise)
+            changes["uq_monitor"] = {"noise_model": name, "noise_model_parameters": list(params)}
+        if learn and not 20 <= args.learn_ticks < args.ticks:
+            raise ValueError("--learn-ticks must be >= 20 and below --ticks")
         scenario = scenario.with_overrides(**changes)
     except (ValueError, FileNotFoundError) as exc:
         print(f"coverage_check: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    res = coverage(scenario, range(1, args.seeds + 1), args.ticks, progress=not args.no_progress)
+    res = coverage(scenario, range(1, args.seeds + 1), args.ticks, progress=not args.no_progress,
+                   learn_ticks=args.learn_ticks if learn else None)
     if args.json:
         print(json.dumps({**res.as_dict(), "scenario": scenario.name, "noise": args.noise or scenario.camera.noise,
+                          "monitor_noise": args.monitor_noise or "camera's",
                           "seconds": round(time.perf_counter() - t0, 1)}, indent=2))
     else:
         print(f"{scenario.name} ({args.noise or scenario.camera.noise}), {res.seeds} seeds x {res.ticks} ticks of the "

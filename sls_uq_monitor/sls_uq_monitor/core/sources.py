@@ -1307,6 +1307,14 @@ def make_source(spec, bandwidth=None, name=None) -> Source:
             del _BY_ID[next(iter(_BY_ID))]
         _BY_ID[id(spec)] = (spec, proto)   # keeps spec alive, so its id is not reused
         return proto
+    if isinstance(spec, np.ndarray) and not spec.flags.writeable and bandwidth is None and name is None:
+        # a read-only sample array cannot change: like a scipy law, one Source (bandwidth, cf table)
+        # serves every new source drawn from it (a learned noise: one per control tick)
+        src = EmpiricalSource(spec)
+        if len(_BY_ID) >= _CACHE_MAX:
+            del _BY_ID[next(iter(_BY_ID))]
+        _BY_ID[id(spec)] = (spec, src)
+        return src
     if isinstance(spec, (list, tuple, np.ndarray)):
         return EmpiricalSource(spec, bandwidth=bandwidth, name=name)
     raise TypeError(f"source: expected a frozen scipy.stats continuous distribution or a 1-D "

@@ -395,7 +395,8 @@ class UqMonitorNode(Node):
         self.learning.append(rec.innovation)
         if len(self.learning) < self.p["learn_ticks"]:
             return
-        samples = np.asarray(self.learning)
+        samples = np.array(self.learning)
+        samples.setflags(write=False)   # read-only: the core then builds its empirical source once
         what = (f"learned from {samples.size} innovations up to tick {rec.tick} (mean {samples.mean():+.3f}, "
                 f"std {samples.std(ddof=1):.3f} degC)")
         terms = (ErrorTerm(what, samples),)

@@ -179,3 +179,40 @@ def test_sigkill_leaves_a_readable_bag_that_repair_makes_proper(ros_context, tmp
     assert {t.name: t.count for t in fixed.topics()} == dict(counts)
     with Reader(bag) as reader:
         assert reader.message_count == len(read)
+
+
+def test_a_recorder_stopped_while_it_lags_still_writes_what_it_was_sent(ros_context, tmp_path):
+    """A burst published right before SIGTERM (a recorder lagging a fast lockstep run when `sls-uq run`
+    stops it): the recorder takes what is still queued before closing the bag."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+
+    from sls_graph.image import image_from_array
+    from sls_graph.node import create_publisher
+    from sls_graph.stamps import stamp_of_tick
+    import numpy as np
+
+    bag = tmp_path / "burst"
+    rec = _start_recorder(bag)
+    node = Node("burst_publisher")
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        pub = create_publisher(node, "/sls/camera/image")
+        assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, 60)
+        spin_until(ex, lambda: False, 1.0)
+        frame = np.full((24, 32), 170.0, dtype=np.float32)
+        n = 600
+        for k in range(n):
+            msg = image_from_array(frame, stamp_of_tick(k, 1.0 / RATE), "mlx90640_optical_frame")
+            assert isinstance(msg, Image)
+            pub.publish(msg)
+        _kill_group(rec, signal.SIGTERM)
+        out, _ = rec.communicate(timeout=60)
+        assert rec.returncode == 0, out
+    finally:
+        _kill_group(rec)
+        ex.remove_node(node)
+        node.destroy_node()
+    in_bag = {t.name: t.count for t in bags.open_bag(bag).topics()}
+    assert in_bag.get("/sls/camera/image") == n, in_bag

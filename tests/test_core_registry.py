@@ -120,3 +120,18 @@ def test_a_new_evaluator_is_one_registration():
     finally:
         methods.unregister("mean")
     assert uq.method_names() == uq.METHODS
+
+
+def test_a_source_with_an_infinite_error_unit_does_not_poison_later_values():
+    """A log of a value reaching 0 leaves a residual whose error unit is infinite; values that do not
+    use it keep a finite error estimate (it was 0 * inf = NaN for every later value covering its id,
+    so they all fell back to Monte Carlo for the rest of the process)."""
+    import numpy as np
+    from scipy import stats
+
+    from sls_uq_monitor import core as uq
+    with np.errstate(all="ignore"):
+        bad = np.log(uq.source(stats.uniform(-1, 2)))
+    assert not np.isfinite(bad.error_estimate()) or bad.error_estimate() > 0
+    d = uq.evaluate(uq.source(stats.norm(0, 1)), "exact", fallback="mc")
+    assert d.method == "exact" and d.provenance.error_estimate == 0.0

@@ -70,8 +70,33 @@ def node_help(name: str, executable: str, params: Sequence[Param], doc: str = ""
     return _params.format_params_help(executable, name, list(params), summary)
 
 
+DRAIN_IDLE_S = 0.5     # run_node(drain=...): stop once nothing new arrived for this long ...
+DRAIN_MAX_S = 10.0     # ... or after this long in all
+
+
+def _spin_until_signal(node, drain: Callable[[Any], int]) -> None:
+    """Spin until SIGINT/SIGTERM, then keep taking what is still queued (``drain(node)`` counts what
+    the node has taken) until it is idle: a recorder stopped while it lags the graph keeps the tail."""
+    import signal
+    import time
+    stop = []
+    previous = {s: signal.signal(s, lambda *_: stop.append(True)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not stop and rclpy.ok():
+            rclpy.spin_once(node, timeout_sec=0.1)
+        t0 = last = time.monotonic()
+        count = drain(node)
+        while rclpy.ok() and time.monotonic() - last < DRAIN_IDLE_S and time.monotonic() - t0 < DRAIN_MAX_S:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if (now := drain(node)) != count:
+                count, last = now, time.monotonic()
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int | None] | None = None, *,
-             name: str, params: Sequence[Param]) -> int:
+             name: str, params: Sequence[Param], drain: Callable[[Any], int] | None = None) -> int:
     """Create the node, spin it, shut down cleanly; returns the exit status.
 
     ``args`` is the process's argv (default ``sys.argv``; ``args[0]`` is the program). ``-h`` /
@@ -80,7 +105,9 @@ def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int
     ``--params-file``, invalid ROS arguments, or a StartupError (a bad parameter, including a
     command-line value of the wrong type) print one "[FATAL] <node>: ..." line and return 2.
     ``on_exit(node)`` runs before the node is destroyed (e.g. to close a file) and may return a
-    non-zero status."""
+    non-zero status. ``drain(node)`` (a count of what the node has taken, e.g. messages written):
+    on SIGINT/SIGTERM the node first takes what is still queued until the count stays unchanged for
+    ``DRAIN_IDLE_S`` (at most ``DRAIN_MAX_S``), then exits as above."""
     argv = [str(a) for a in (args if args is not None else sys.argv)]
     executable = os.path.basename(argv[0]) if argv else getattr(factory, "__name__", "node")
     who = name
@@ -90,7 +117,11 @@ def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int
         return 0
     try:
         _params.check_params_files(argv)
-        rclpy.init(args=argv)
+        if drain is None:
+            rclpy.init(args=argv)
+        else:   # the signals are ours: rclpy's handler would shut the context down at once
+            from rclpy.signals import SignalHandlerOptions
+            rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except StartupError as exc:
         print(f"[FATAL] {who}: {exc}", file=sys.stderr)
         return 2
@@ -106,7 +137,10 @@ def run_node(factory: Callable[[], Any], args=None, on_exit: Callable[[Any], int
         nodes.append(factory())
         for what in _params.undeclared_overrides(nodes[0]):
             nodes[0].get_logger().warning(f"no parameter {what}: ignored (see {executable} --help)")
-        rclpy.spin(nodes[0])
+        if drain is None:
+            rclpy.spin(nodes[0])
+        else:
+            _spin_until_signal(nodes[0], drain)
 
     def finish(status: int) -> int:
         _params.set_command_line(None)

@@ -29,7 +29,9 @@
   loses only the pending chunk; `sls-uq bag repair` makes such a bag proper again.
 * custom_data: scenario YAML (``scenario_file``, else the ``--params-file`` of the command line),
   software version, git commit, bag format, the shared parameters.
-* SIGINT/SIGTERM: the bag is closed properly (summary, metadata.yaml), exit 0. No space left on
+* SIGINT/SIGTERM: what is still queued is written first (until nothing arrived for 0.5 s, at most
+  10 s: a recorder that lags the graph keeps the tail), then the bag is closed properly (summary,
+  metadata.yaml), exit 0. No space left on
   device: the bag is closed with everything up to the last complete chunk, a clear error is
   printed, exit status 3. A bad parameter: exit 2.
 """
@@ -344,8 +346,10 @@ def _close(node) -> int | None:
 def main(args=None):
     """Entry point of `ros2 run sls_uq_monitor recorder`."""
     _standalone[0] = True
+    # drain: a recorder that lags the graph when it is stopped still writes what it was sent
     raise SystemExit(run_node(RecorderNode, args, on_exit=_close, name="recorder",
-                              params=shared_params() + recorder_param_list()))
+                              params=shared_params() + recorder_param_list(),
+                              drain=lambda node: sum(node.counts().values()) + sum(node.dropped().values())))
 
 
 if __name__ == "__main__":

@@ -448,7 +448,13 @@ class UncertainValue:
         n = a.shape[0]
         if n == 0:
             return 0.0
-        return float(np.abs(a) @ REGISTRY.err[self._o:self._o + n])
+        err = REGISTRY.err[self._o:self._o + n]
+        used = a != 0.0
+        if used.all():
+            return float(np.abs(a) @ err)
+        # only the sources the form uses: a zero coefficient on a source with an infinite error unit
+        # (a log of a value reaching 0, say) must not turn every later estimate into 0 * inf = NaN
+        return float(np.abs(a[used]) @ err[used])
 
     def form(self):
         """The affine form ``c + sum_i a[i] Z_(o + i)`` as ``(c, a, o)`` (public read access;

@@ -135,3 +135,23 @@ def test_a_source_with_an_infinite_error_unit_does_not_poison_later_values():
     assert not np.isfinite(bad.error_estimate()) or bad.error_estimate() > 0
     d = uq.evaluate(uq.source(stats.norm(0, 1)), "exact", fallback="mc")
     assert d.method == "exact" and d.provenance.error_estimate == 0.0
+
+
+def test_earlier_non_gaussian_sources_do_not_change_later_results():
+    """Forms are block-aligned, so a new form's id range also covers older sources it does not use;
+    whether those are heavy-tailed or 'other' kinds must not change how the form is evaluated
+    (it did: 9e-8 degC in the quantiles of a Gaussian analysis after a Laplace one, which broke the
+    exact offline reproduction of recorded runs in a long test session)."""
+    import numpy as np
+    from scipy import stats
+
+    from sls_uq_monitor import analysis
+    sc = analysis.load_scenario("paper-gaussian").with_overrides(
+        thermal_camera={"pixel_noise_std": 0.2, "quantization": 0.1}, iterations=60)
+
+    def quantiles():
+        r = analysis.propagate(sc)
+        return np.array([r.error[k].quantile([0.05, 0.5, 0.95]) for k in range(0, 60, 6)])
+    before = quantiles()
+    analysis.propagate(analysis.load_scenario("paper-gaussian"), noise=stats.laplace(0, 0.35), iterations=30)
+    assert np.array_equal(quantiles(), before)

@@ -21,6 +21,7 @@ from rclpy.time import Time
 from sls_graph.stamps import sim_clock_ns, stamp_problem, stamp_to_ns
 from sls_pid_controller.controller_node import PidControllerNode
 from sls_pid_controller.measurement import default_roi, frame_temperature
+from sls_uq_monitor.monitor.ticks import MAX_PENDING_TICKS
 
 DT = 250_000_000
 ROWS, COLS = 24, 32
@@ -186,6 +187,8 @@ def test_the_controller_callback_never_raises_and_names_every_unused_frame(contr
 def monitor(ros_context):
     node = make_monitor(GAUSSIAN_YAML, [Parameter("status_timeout", value=3600.0)])
     node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
+    # no controller here: keep the book as small as with a matched one, so statuses go out (8 pending)
+    node._pending_limit = lambda: MAX_PENDING_TICKS
     yield node
     node.destroy_node()
 

@@ -146,7 +146,8 @@ class PidControllerNode(Node):
                 self.run_complete = True
                 self.get_logger().info(f"run complete: tick {self.iterations - 1} answered, "
                                        f"no more frames expected")
-                self._set_status(DiagnosticStatus.OK, "run complete", stamp)
+                if self._status[0] == DiagnosticStatus.OK:   # a bad last frame keeps its WARN
+                    self._set_status(DiagnosticStatus.OK, "run complete", stamp)
 
     def _reject_stamp(self, stamp: int, problem: str, clock):
         self.bad_stamps += 1

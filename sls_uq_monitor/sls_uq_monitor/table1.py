@@ -141,6 +141,7 @@ class GroundTruth:
     runtime_s: float
     mc_error: np.ndarray | None = None   # steady-state MC samples (for figures)
     mc_power: np.ndarray | None = None
+    fallback_reason: str = ""             # why the truth is the MC sample instead of the exact result
 
     @property
     def agrees(self) -> bool:
@@ -168,7 +169,7 @@ class GroundTruth:
                 "expected_power_mc_w1": self.expected_power_mc_w1,
                 "gaussian_error_mc_w1": self.gaussian_error_mc_w1,
                 "agreement_factor": AGREEMENT_FACTOR, "agrees": self.agrees, "power_agrees": self.power_agrees,
-                "runtime_s": self.runtime_s}
+                "fallback_reason": self.fallback_reason, "runtime_s": self.runtime_s}
 
 
 def ground_truth(scenario, noise=None, mc_samples: int = TRUTH_SAMPLES, seed: int = TRUTH_SEED,
@@ -194,13 +195,21 @@ def ground_truth(scenario, noise=None, mc_samples: int = TRUTH_SAMPLES, seed: in
         mc_samples = e_mc.size
     w1e = uq.wasserstein(e_t, e_mc)
     w1p = uq.wasserstein(p_t, p_mc)
-    return GroundTruth(noise=noise_name(scenario), tolerance=tol, method=str(getattr(e_t, "method", "exact")),
+    expected_e = expected_mc_w1(e_t, mc_samples)
+    method, reason = str(getattr(e_t, "method", "exact")), ""
+    if w1e > AGREEMENT_FACTOR * expected_e:
+        # The exact result is not the truth here (its clamp linearisation drifts once the clamp holds
+        # mass): measuring the rows against it would report its drift as their error. The MC sample is.
+        reason = (f"the exact method is W1 {w1e:.2e} degC from {mc_samples:,}-sample MC, more than "
+                  f"{AGREEMENT_FACTOR:g}x that MC's sampling error {expected_e:.2e}: the MC sample is the truth")
+        e_t, p_t, method = uq.SampleDist(e_mc), uq.SampleDist(p_mc), f"mc ({mc_samples} samples)"
+    return GroundTruth(noise=noise_name(scenario), tolerance=tol, method=method,
                        error=e_t, power=p_t, mc_samples=int(mc_samples), mc_seed=seed,
                        w1_error_vs_mc=w1e, w1_power_vs_mc=w1p,
-                       expected_error_mc_w1=expected_mc_w1(e_t, mc_samples),
+                       expected_error_mc_w1=expected_e,
                        expected_power_mc_w1=expected_mc_w1(p_t, mc_samples),
                        gaussian_error_mc_w1=gaussian_mc_w1(float(e_t.std()), mc_samples),
-                       runtime_s=time.perf_counter() - t0, mc_error=e_mc, mc_power=p_mc)
+                       runtime_s=time.perf_counter() - t0, mc_error=e_mc, mc_power=p_mc, fallback_reason=reason)
 
 
 # --- rows --------------------------------------------------------------------------------------------
@@ -402,6 +411,8 @@ def protocol_text(truth: GroundTruth) -> str:
         f"{truth.gaussian_error_mc_w1:.2e}) -> {'agree' if truth.agrees else 'DISAGREE'} "
         f"(criterion: within {AGREEMENT_FACTOR:g}x); power: W1 {truth.w1_power_vs_mc:.2e} W vs "
         f"{truth.expected_power_mc_w1:.2e} W expected -> "
+        + (f"The truth used: {truth.method}, because {truth.fallback_reason}; the rows' W1 then include "
+           "that sample's own sampling error. " if truth.fallback_reason else "")
         + ("agree. " if truth.power_agrees else
            "above the MC's sampling error (the exact method linearises the clamp at p_max where it "
            "propagates it; the error distribution is unaffected). ") +

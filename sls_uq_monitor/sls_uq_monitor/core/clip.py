@@ -214,7 +214,7 @@ def _form_stats(a, o, n):
     reg = REGISTRY
     a2 = a * a
     var = float(a2 @ reg.var[o:o + n])
-    if _involves_other(o, n):
+    if _involves_other(o, n, a):
         st = (var, None, 0.0, _INF, 0.0)
     else:
         au2 = a2 * reg.unif[o:o + n]
@@ -337,7 +337,7 @@ def _clip(x, lo, hi):
         sid = REGISTRY.add(src)
         coef, o2 = _append_source(a * beta, o, sid, sr)
         return _new(eg, coef, o2, "clip", args)
-    heavy = _involves_heavy(o, n)
+    heavy = _involves_heavy(o, n, a)
     if not heavy:
         zl = (c - lo_f) / sd
         zh = (hi_f - c) / sd
@@ -400,7 +400,7 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     reg = REGISTRY
     kinds = reg.kind[o:o + n]
     real = reg.var[o:o + n] > 0
-    cand = real & (kinds != 0) & (kinds != 8)        # non-Gaussian real sources
+    cand = real & (kinds != 0) & (kinds != 8) & (a != 0.0)   # non-Gaussian real sources the form uses
     if not cand.any():
         return None
     i = int(np.argmax(np.where(cand, np.abs(a), 0.0)))

@@ -95,18 +95,26 @@ _HEAVY_IDS: list = []    # ids of sources whose tails may be heavier than Gaussi
 _OTHER_IDS: list = []    # ids of real sources other than norm / uniform / residual (sorted)
 
 
-def _involves_other(o, n):
-    if not _OTHER_IDS or _OTHER_IDS[-1] < o:
+def _involves(ids, o, n, a):
+    """Does the form (coefficients ``a`` over ids o .. o+n-1) have a non-zero coefficient on one of
+    ``ids`` (sorted)? Only non-zero ones count: a block-aligned form also covers older sources it
+    does not use, and which of those share its block must not change how it is evaluated."""
+    if not ids or ids[-1] < o:
         return False
-    i = bisect.bisect_left(_OTHER_IDS, o)
-    return i < len(_OTHER_IDS) and _OTHER_IDS[i] < o + n
+    i = bisect.bisect_left(ids, o)
+    while i < len(ids) and ids[i] < o + n:
+        if a[ids[i] - o] != 0.0:
+            return True
+        i += 1
+    return False
 
 
-def _involves_heavy(o, n):
-    if not _HEAVY_IDS or _HEAVY_IDS[-1] < o:
-        return False
-    i = bisect.bisect_left(_HEAVY_IDS, o)
-    return i < len(_HEAVY_IDS) and _HEAVY_IDS[i] < o + n
+def _involves_other(o, n, a):
+    return _involves(_OTHER_IDS, o, n, a)
+
+
+def _involves_heavy(o, n, a):
+    return _involves(_HEAVY_IDS, o, n, a)
 
 
 def release_sources(ids):

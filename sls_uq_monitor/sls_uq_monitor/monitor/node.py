@@ -27,8 +27,9 @@ model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from 
 * for every tick the node publishes the predicted distributions of the tracking error E_k and the
   laser power P_k, then -- when the controller's measured temperature and power for that tick have
   arrived (they may come after the next frame; up to 8 ticks wait, in order: ``monitor.ticks``), or
-  ``status_timeout`` wall seconds passed (``UNMATCHED_STATUS_TIMEOUT`` while no controller publisher
-  is matched yet: discovery under load) -- the status.
+  ``status_timeout`` wall seconds passed (while no controller publisher is matched yet -- discovery
+  under load -- up to ``UNMATCHED_PENDING_TICKS`` ticks wait up to ``UNMATCHED_STATUS_TIMEOUT``) -- the
+  status.
   No published number is ever NaN or infinite (such a value is replaced as ``monitor.summary`` says
   and flagged NONFINITE_OUTPUT).
 
@@ -78,9 +79,10 @@ from ..scenario import LEARNED
 from ..twin import ONLINE_DEFAULTS, ONLINE_METHODS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
 from .summary import Finite, exceedance, finite_row, status_row, summarize
-from .ticks import MAX_CATCHUP_TICKS, Tick, TickBook
+from .ticks import MAX_CATCHUP_TICKS, MAX_PENDING_TICKS, Tick, TickBook
 
 UNMATCHED_STATUS_TIMEOUT = 30.0   # wall s a tick's status waits while no controller is matched at all
+UNMATCHED_PENDING_TICKS = 1000    # ticks that may wait meanwhile (the publishers' history depth)
 _LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR}
 
 
@@ -190,8 +192,8 @@ class UqMonitorNode(Node):
         self.status_pub = create_publisher(self, UQ_STATUS_TOPIC)
         self.diag_pub = create_publisher(self, DIAGNOSTICS_TOPIC)
         create_subscription(self, IMAGE_TOPIC, self._on_frame, shared["lockstep"])
-        create_subscription(self, MEASURED_TOPIC, self._on_measured)
-        create_subscription(self, POWER_TOPIC, self._on_power)
+        self._controller_subs = (create_subscription(self, MEASURED_TOPIC, self._on_measured),
+                                 create_subscription(self, POWER_TOPIC, self._on_power))
         self.create_timer(0.05, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
         camera = format_noise_spec(self.scenario.camera.noise, self.scenario.camera.noise_parameters)
         learned = f" (learned after {v['learn_ticks']} innovations)" if self.learning is not None else ""
@@ -236,7 +238,7 @@ class UqMonitorNode(Node):
                 self.get_logger().warning(f"ignored an {what}", throttle_duration_sec=1.0)
             return
         tick = book.accept_frame(stamp)
-        while book.full():
+        while book.full(self._pending_limit()):
             self._finish(book.oldest())
         rec = book.new_tick(tick, stamp)
         try:
@@ -337,14 +339,23 @@ class UqMonitorNode(Node):
         while (rec := self.book.next_complete()) is not None:
             self._finish(rec)
 
+    def _controller_matched(self) -> bool:
+        """A controller's publishers are matched with our subscriptions (not merely in the ROS graph,
+        which can know them from ros_discovery_info before DDS has matched the endpoints)."""
+        return all(sub.get_publisher_count() > 0 for sub in self._controller_subs)
+
     def _status_timeout(self) -> float:
-        """status_timeout -- or UNMATCHED_STATUS_TIMEOUT while no controller publisher is matched yet:
-        DDS discovery between two processes can take longer than 2 s under load, and the controller's
+        """status_timeout, or UNMATCHED_STATUS_TIMEOUT while no controller is matched yet: DDS
+        discovery between two processes can take longer than 2 s under load, and the controller's
         topics are transient local, so its first answers still arrive once it matches."""
         timeout = self.p["status_timeout"]
-        if self.count_publishers(POWER_TOPIC) == 0 or self.count_publishers(MEASURED_TOPIC) == 0:
-            return max(timeout, UNMATCHED_STATUS_TIMEOUT)
-        return timeout
+        return timeout if self._controller_matched() else max(timeout, UNMATCHED_STATUS_TIMEOUT)
+
+    def _pending_limit(self) -> int:
+        """Ticks that may wait for the controller's answers: MAX_PENDING_TICKS, or UNMATCHED_PENDING_TICKS
+        while no controller is matched yet (frames keep coming from a replay or a lockstep plant while
+        the monitor's link to the controller is still being discovered; its answers arrive once it is)."""
+        return MAX_PENDING_TICKS if self._controller_matched() else UNMATCHED_PENDING_TICKS
 
     def _on_timer(self):
         while self.book.next_timed_out(self.p["status_timeout"]) is not None \

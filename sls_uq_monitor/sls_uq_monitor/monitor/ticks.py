@@ -97,8 +97,8 @@ class TickBook:
         self.last_stamp = stamp
         return int(round(stamp / self.dt_ns))
 
-    def full(self) -> bool:
-        return len(self.pending) >= MAX_PENDING_TICKS
+    def full(self, limit: int = MAX_PENDING_TICKS) -> bool:
+        return len(self.pending) >= limit
 
     def oldest(self) -> Tick | None:
         return next(iter(self.pending.values()), None)

@@ -4,9 +4,10 @@ inside the twin's central 90 % band on 90 % of ticks, below its median on 50 %, 
 * the twin against its own model as the plant, 200 seeds x 1500 ticks (vectorised over seeds):
   pooled figures within a few binomial standard errors -- any error in the twin's distributions
   (a biased mean, a wrong spread) shows;
-* the grid plant (coverage_check, the loop the live graph runs): a short pooled run; the physics-
-  derived model's 1-std power bias gave the power below the median on 16 % of ticks here, the
-  identified model on ~50 %. The full 8 seeds x 1500 ticks figures are in the README."""
+* the grid plant (coverage_check, the loop the live graph runs): a short pooled run; with the
+  physics-derived model's 1-std power bias the live power lay below the predicted median on 16 %
+  of ticks (issue #12's measurement over 1500 live ticks), far outside the bounds asserted here.
+  The full 8 seeds x 1500 ticks figures are in the README."""
 import numpy as np
 import pytest
 

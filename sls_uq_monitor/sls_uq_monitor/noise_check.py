@@ -11,13 +11,15 @@ control model's own ``step``), prediction_k = output(x_k). The innovation is
 (``InnovationTracker``). With a right model nu_k is the measurement error of tick k plus the
 model's own error, and the measurement errors are independent draws of the noise law (one per
 frame). The identified model's error on the paper's grid plant is below 0.008 degC at every tick of
-a 1500-tick run (tests/test_noise_check.py), against a noise std of 0.5 degC.
+a 1500-tick closed-loop run (measured; tests/test_noise_check.py checks 600 ticks against
+``MODEL_ERROR``), against a noise std of 0.5 degC.
 
 The check
 ---------
 Under the assumed noise law F (the sum of the ROI error terms, ``NoiseLaw``, widened by the model's
-error ``MODEL_ERROR``), u_k = F(nu_k) are iid uniform and z_k = Phi^-1(u_k) iid standard normal. Eight one-sided CUSUMs (Page 1954:
-S_k = max(0, S_{k-1} + x_k), alarm when S_k >= h) watch z_k for the departures a person can act on:
+error ``MODEL_ERROR``), u_k = F(nu_k) are iid uniform and z_k = Phi^-1(u_k) iid standard normal.
+Eight one-sided CUSUMs (Page 1954: S_k = max(0, S_{k-1} + x_k), alarm when S_k >= h) watch z_k
+for the departures a person can act on:
 
 ====================  ============================================================  ======
 statistic             increment x_k (log-likelihood ratio of an alternative for z)  h
@@ -33,10 +35,10 @@ A likelihood-ratio CUSUM is the fastest detector of its alternative for a given 
 (Lorden 1971); the skewness component is a bounded score (Legendre polynomial of u) because no one
 skewed alternative is natural. Thresholds were chosen by simulation under the model
 (``python -m sls_uq_monitor.noise_check --calibrate``): over 1000 runs of 10^5 ticks no
-statistic reached its threshold (the largest maxima: 16.9 of 18 and 33.3 of 38; 99.9 % quantiles 16.0 and
-30.6). Measured detection delays (300 runs each): a bias of
-+1 std median 34 / 95 % 61 ticks; std x 1.5: 77 / 153; uniform noise assumed Gaussian of the
-same std: 230 / 298; Laplace assumed Gaussian: 243 / 415.
+statistic reached its threshold (the largest maxima: 16.9 of 18 and 33.3 of 38; 99.9 % quantiles
+16.0 and 30.6). Measured detection delays (300 runs each): a bias of +1 std median 34 / 95 % 61
+ticks; std x 1.5: 77 / 153; uniform noise assumed Gaussian of the same std: 230 / 298; Laplace
+assumed Gaussian: 243 / 415.
 
 Level: WARN once a statistic reaches its threshold h, ERROR at 2 h (twice the evidence); the
 message names the departure and the figures behind it, e.g. "measurement noise inconsistent with

@@ -16,18 +16,23 @@ class FrameError(ValueError):
     """A frame that must not reach the controller, with the reason."""
 
 
-def image_from_array(arr: np.ndarray, stamp_ns: int, frame_id: str):
-    """A ``sensor_msgs/Image`` (32FC1, little endian) of the 2-D array ``arr``, stamped ``stamp_ns``."""
+#: Encodings ``image_from_array`` writes: numpy little-endian dtype of each.
+ENCODINGS = {"32FC1": "<f4", "mono16": "<u2"}
+
+
+def image_from_array(arr: np.ndarray, stamp_ns: int, frame_id: str, encoding: str = "32FC1"):
+    """A ``sensor_msgs/Image`` (little endian) of the 2-D array ``arr``, stamped ``stamp_ns``:
+    32FC1 (temperatures, degC) or mono16 (the MLX90640's raw 16-bit words)."""
     from sensor_msgs.msg import Image
 
     msg = Image()
     ns_to_stamp(stamp_ns, msg.header.stamp)
     msg.header.frame_id = frame_id
-    a = np.ascontiguousarray(arr, dtype="<f4")
+    a = np.ascontiguousarray(arr, dtype=ENCODINGS[encoding])
     msg.height, msg.width = a.shape
-    msg.encoding = "32FC1"
+    msg.encoding = encoding
     msg.is_bigendian = 0
-    msg.step = 4 * a.shape[1]
+    msg.step = a.itemsize * a.shape[1]
     msg.data = a.tobytes()
     return msg
 

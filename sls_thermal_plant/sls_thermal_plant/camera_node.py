@@ -25,7 +25,6 @@ from sls_graph.image import image_from_array
 from sls_graph.node import create_publisher, create_subscription, run_node
 from sls_graph.params import Param, StartupError, declare, shared_params
 from sls_graph.stamps import stamp_to_ns, tick_of_stamp
-from sls_graph.stamps import ns_to_stamp
 from sls_graph.topics import EEPROM_TOPIC, FIELD_TOPIC, IMAGE_TOPIC, RAW_TOPIC
 
 from .camera_model import CameraConfig, ThermalCamera
@@ -120,17 +119,8 @@ class ThermalCameraNode(Node):
             raise StartupError(f"thermal_camera: ADC level (adc_* parameters, control_rate_hz {rate}): {exc}") from exc
 
     def _words_msg(self, words, stamp_ns, rows):
-        """A mono16 Image (little-endian uint16) of ``words`` in ``rows`` rows."""
-        msg = Image()
-        ns_to_stamp(stamp_ns, msg.header.stamp)
-        msg.header.frame_id = self.frame_id
-        w = np.ascontiguousarray(words, dtype="<u2").reshape(rows, -1)
-        msg.height, msg.width = w.shape
-        msg.encoding = "mono16"
-        msg.is_bigendian = 0
-        msg.step = 2 * w.shape[1]
-        msg.data = w.tobytes()
-        return msg
+        """A mono16 Image of ``words`` in ``rows`` rows."""
+        return image_from_array(np.asarray(words).reshape(rows, -1), stamp_ns, self.frame_id, "mono16")
 
     def _on_field(self, msg: Image):
         if msg.encoding != "32FC1" or msg.height != msg.width or len(msg.data) != 4 * msg.height * msg.width:

@@ -47,61 +47,55 @@ class Coverage:
         return dict(vars(self))
 
 
+def _quantiles(twin, values) -> list[float]:
+    """Error q05, q50, q95 and power q05, q50, q95 of one tick's twin values."""
+    e, p = twin.evaluate(values.error), twin.evaluate(values.power)
+    return [*(float(e.quantile(q)) for q in LEVELS), *(float(p.quantile(q)) for q in LEVELS)]
+
+
 def predicted_bands(scenario: Scenario, ticks: int, method: str = "exact") -> np.ndarray:
     """(ticks, 6): error q05, q50, q95, power q05, q50, q95 of the monitor's twin."""
     twin = DistributionalTwin(scenario, method=method)
-    out = np.empty((ticks, 6))
-    for k in range(ticks):
-        v = twin.advance()
-        e, p = twin.evaluate(v.error), twin.evaluate(v.power)
-        out[k] = [*(float(e.quantile(q)) for q in LEVELS), *(float(p.quantile(q)) for q in LEVELS)]
-    return out
+    return np.array([_quantiles(twin, twin.advance()) for _ in range(ticks)])
 
 
-def live_run(scenario: Scenario, seed: int, ticks: int) -> tuple[np.ndarray, np.ndarray]:
-    """The grid plant's closed loop with the camera's noise of ``seed``: (error, power) per tick."""
+def _grid_loop(scenario: Scenario, seed: int, ticks: int):
+    """The grid plant's closed loop with the camera's noise of ``seed``, as the live graph runs it:
+    yields (measured ROI temperature, error, power) per tick; the plant steps on the power after."""
     plant = HeatBedPlant(scenario.plant)
     camera = ThermalCamera(replace(scenario.camera, seed=seed), plant.n)
     roi = specimen_roi_mask(plant.specimen)
     state = PidState()
-    err, pw = np.empty(ticks), np.empty(ticks)
     for k in range(ticks):
         measured = float(camera.frame(plant.field, k)[roi].mean())
         p, e, state = pid_step(scenario.pid, state, measured)
-        err[k], pw[k] = e, p
+        yield measured, float(e), float(p)
         plant.step(float(p), scenario.dt)
-    return err, pw
+
+
+def live_run(scenario: Scenario, seed: int, ticks: int) -> tuple[np.ndarray, np.ndarray]:
+    """(error, power) per tick of the grid plant's closed loop with the camera's noise of ``seed``."""
+    loop = np.array([(e, p) for _, e, p in _grid_loop(scenario, seed, ticks)])
+    return loop[:, 0], loop[:, 1]
 
 
 def learned_run(scenario: Scenario, seed: int, ticks: int, learn_ticks: int):
     """The monitor's ``noise_model: learned`` on the grid plant's loop of ``seed``: the twin assumes the
     scenario's noise until ``learn_ticks`` innovations (``noise_check.InnovationTracker``) have arrived,
-    then their empirical law, as ``monitor.node`` does. Returns (error, power, bands) per tick."""
-    from sls_thermal_plant.measurement_noise import ErrorTerm
-
-    from .noise_check import InnovationTracker
-    plant = HeatBedPlant(scenario.plant)
-    camera = ThermalCamera(replace(scenario.camera, seed=seed), plant.n)
-    roi = specimen_roi_mask(plant.specimen)
+    then their empirical law (``noise_check.learned_noise_terms``, as ``monitor.node`` does). Returns
+    (error, power, bands) per tick."""
+    from .noise_check import InnovationTracker, learned_noise_terms
     twin = DistributionalTwin(scenario)
     tracker = InnovationTracker(twin.model)
-    state, learned = PidState(), []
-    err, pw, bands = np.empty(ticks), np.empty(ticks), np.empty((ticks, 6))
-    for k in range(ticks):
-        v = twin.advance()
-        e_d, p_d = twin.evaluate(v.error), twin.evaluate(v.power)
-        bands[k] = [*(float(e_d.quantile(q)) for q in LEVELS), *(float(p_d.quantile(q)) for q in LEVELS)]
-        measured = float(camera.frame(plant.field, k)[roi].mean())
-        p, e, state = pid_step(scenario.pid, state, measured)
+    learned, err, pw, bands = [], np.empty(ticks), np.empty(ticks), np.empty((ticks, 6))
+    for k, (measured, e, p) in enumerate(_grid_loop(scenario, seed, ticks)):
+        bands[k] = _quantiles(twin, twin.advance())
         err[k], pw[k] = e, p
         if len(learned) < learn_ticks:
             learned.append(tracker.innovation(measured))
             if len(learned) == learn_ticks:
-                samples = np.array(learned)
-                samples.setflags(write=False)
-                twin.set_noise_terms((ErrorTerm("learned", samples),))
-        tracker.advance(float(p))
-        plant.step(float(p), scenario.dt)
+                twin.set_noise_terms(learned_noise_terms(learned, k))
+        tracker.advance(p)
     return err, pw, bands
 
 

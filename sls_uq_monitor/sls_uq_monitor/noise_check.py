@@ -54,6 +54,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import special
 
+from sls_thermal_plant.measurement_noise import ErrorTerm
+
 SUMMARY_WINDOW = 500     # ticks of innovations behind the mean/std/skewness/kurtosis in messages
 #: degC: the model's own error in the innovation (< 0.008 degC on the paper's grid plant, measured in
 #: tests/test_noise_check.py). The check tests the law of noise + U(-MODEL_ERROR, MODEL_ERROR): for a
@@ -167,6 +169,18 @@ class NoiseLaw:
                   float(d.kurtosis()), describe)
         release_sources(value.source_ids())
         return law
+
+
+def learned_noise_terms(innovations, last_tick: int):
+    """The error terms of a noise learned from ``innovations`` (collected up to ``last_tick``): one
+    term, their empirical law, standing for all the ROI error terms together (the innovations hold
+    them all). The sample array is read-only, so the core builds its empirical source once and every
+    tick's new source shares it."""
+    samples = np.array(innovations, dtype=float)
+    samples.setflags(write=False)
+    what = (f"learned from {samples.size} innovations up to tick {last_tick} (mean {samples.mean():+.3f}, "
+            f"std {samples.std(ddof=1):.3f} degC)")
+    return (ErrorTerm(what, samples),)
 
 
 class InnovationTracker:

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
+from sls_graph import uq_wire
 from sls_graph.topics import (
     CLOCK_TOPIC,
     FIELD_TOPIC,
@@ -262,7 +263,6 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
     monitor_ticks: set[int] = set()   # ticks the monitor published a status for
 
     def on_status(msg):
-        from sls_graph import uq_wire
         try:
             monitor_ticks.add(int(round(uq_wire.decode(msg)["tick"])))
         except uq_wire.WireError:

@@ -71,10 +71,10 @@ from sls_graph.topics import (
     UQ_STATUS_TOPIC,
 )
 from sls_pid_controller.measurement import default_roi, frame_temperature
-from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP, ErrorTerm, format_noise_spec
+from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP, format_noise_spec
 
 from .. import core as uq
-from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw
+from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw, learned_noise_terms
 from ..scenario import LEARNED
 from ..twin import ONLINE_DEFAULTS, ONLINE_METHODS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
@@ -358,8 +358,7 @@ class UqMonitorNode(Node):
         return MAX_PENDING_TICKS if self._controller_matched() else UNMATCHED_PENDING_TICKS
 
     def _on_timer(self):
-        while self.book.next_timed_out(self.p["status_timeout"]) is not None \
-                and (rec := self.book.next_timed_out(self._status_timeout())) is not None:
+        while (rec := self.book.next_timed_out(self._status_timeout())) is not None:
             self._finish(rec)
         self._flush_complete()
         if time.monotonic() - self._last_diag_wall > self.p["diagnostic_period"] and self._latest is not None:
@@ -406,11 +405,8 @@ class UqMonitorNode(Node):
         self.learning.append(rec.innovation)
         if len(self.learning) < self.p["learn_ticks"]:
             return
-        samples = np.array(self.learning)
-        samples.setflags(write=False)   # read-only: the core then builds its empirical source once
-        what = (f"learned from {samples.size} innovations up to tick {rec.tick} (mean {samples.mean():+.3f}, "
-                f"std {samples.std(ddof=1):.3f} degC)")
-        terms = (ErrorTerm(what, samples),)
+        terms = learned_noise_terms(self.learning, rec.tick)
+        what = terms[0].what
         self.twin.set_noise_terms(terms)
         self.noise_spec = what
         self.noise_check = NoiseCheck(NoiseLaw.from_terms(terms, what))

@@ -21,7 +21,7 @@ from helpers import REPO, ros2_run, spin_until
 from sls_graph import uq_wire
 from sls_graph.qos import command_qos
 from sls_graph.stamps import stamp_to_ns
-from sls_graph.topics import UQ_TOPICS
+from sls_graph.topics import UQ_STATUS_TOPIC, UQ_TOPICS
 from sls_uq_monitor import bag as bags
 from sls_uq_monitor import replay
 
@@ -30,12 +30,21 @@ TICKS = 120
 
 @pytest.fixture(scope="module")
 def recorded_run(tmp_path_factory):
-    bag = tmp_path_factory.mktemp("replay") / "run"
-    proc = subprocess.run([sys.executable, "-m", "sls_uq_monitor", "run", "--config", "paper-uniform",
-                           "--iterations", str(TICKS), "--bag", str(bag), "--no-progress"],
-                          cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    return bag
+    """A recorded run whose monitor had every controller message. Under load the recording monitor
+    has (rarely, seen twice in CI) published tick 0's status without them -- a discovery race while
+    recording, not what this module tests -- so such a recording is made again (at most 3 tries)."""
+    missing = uq_wire.NO_MEASUREMENT | uq_wire.NO_POWER
+    for _ in range(3):
+        bag = tmp_path_factory.mktemp("replay") / "run"
+        proc = subprocess.run([sys.executable, "-m", "sls_uq_monitor", "run", "--config", "paper-uniform",
+                               "--iterations", str(TICKS), "--bag", str(bag), "--no-progress"],
+                              cwd=REPO, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        flags = bags.open_run(bag).uq_field(UQ_STATUS_TOPIC, "flags").astype(int)
+        if not np.any(flags & missing):
+            return bag
+    pytest.fail(f"3 recordings in a row had monitor ticks without the controller's messages (ticks "
+                f"{np.nonzero(flags & missing)[0].tolist()[:10]})")
 
 
 def test_replay_reproduces_power_and_monitor_outputs(ros_context, recorded_run, tmp_path):

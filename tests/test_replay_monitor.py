@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -31,8 +32,9 @@ TICKS = 120
 @pytest.fixture(scope="module")
 def recorded_run(tmp_path_factory):
     """A recorded run whose monitor had every controller message. Under load the recording monitor
-    has (rarely, seen twice in CI) published tick 0's status without them -- a discovery race while
-    recording, not what this module tests -- so such a recording is made again (at most 3 tries)."""
+    published tick 0's status without them (seen twice in CI: the book filled between the DDS match
+    and the controller's history, fixed and tested in test_monitor_discovery.py); should a recording
+    still miss them, it is made again (at most 3 tries) with a warning: not what this module tests."""
     missing = uq_wire.NO_MEASUREMENT | uq_wire.NO_POWER
     for _ in range(3):
         bag = tmp_path_factory.mktemp("replay") / "run"
@@ -43,6 +45,8 @@ def recorded_run(tmp_path_factory):
         flags = bags.open_run(bag).uq_field(UQ_STATUS_TOPIC, "flags").astype(int)
         if not np.any(flags & missing):
             return bag
+        warnings.warn(f"recorded monitor ticks without the controller's messages: "
+                      f"{np.nonzero(flags & missing)[0].tolist()[:10]}; recording again", stacklevel=2)
     pytest.fail(f"3 recordings in a row had monitor ticks without the controller's messages (ticks "
                 f"{np.nonzero(flags & missing)[0].tolist()[:10]})")
 

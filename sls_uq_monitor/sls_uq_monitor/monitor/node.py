@@ -28,7 +28,9 @@ model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from 
   laser power P_k, then -- when the controller's measured temperature and power for that tick have
   arrived (they may come after the next frame; up to 8 ticks wait, in order: ``monitor.ticks``), or
   ``status_timeout`` wall seconds passed (while no controller publisher is matched yet -- discovery
-  under load -- up to ``UNMATCHED_PENDING_TICKS`` ticks wait up to ``UNMATCHED_STATUS_TIMEOUT``) -- the
+  under load -- and for ``status_timeout`` after the match, which precedes the delivery of the
+  controller's transient-local history, up to ``UNMATCHED_PENDING_TICKS`` ticks wait up to
+  ``UNMATCHED_STATUS_TIMEOUT``) -- the
   status.
   No published number is ever NaN or infinite (such a value is replaced as ``monitor.summary`` says
   and flagged NONFINITE_OUTPUT).
@@ -192,6 +194,7 @@ class UqMonitorNode(Node):
         self.status_pub = create_publisher(self, UQ_STATUS_TOPIC)
         self.diag_pub = create_publisher(self, DIAGNOSTICS_TOPIC)
         create_subscription(self, IMAGE_TOPIC, self._on_frame, shared["lockstep"])
+        self._matched_at = None                   # wall time the controller was first seen matched
         self._controller_subs = (create_subscription(self, MEASURED_TOPIC, self._on_measured),
                                  create_subscription(self, POWER_TOPIC, self._on_power))
         self.create_timer(0.05, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -344,18 +347,30 @@ class UqMonitorNode(Node):
         which can know them from ros_discovery_info before DDS has matched the endpoints)."""
         return all(sub.get_publisher_count() > 0 for sub in self._controller_subs)
 
+    def _controller_settled(self) -> bool:
+        """The controller is matched and has been for ``status_timeout`` wall seconds. A match comes
+        before the transient-local history it delivers: ticks that waited through discovery get
+        that long after the match before the normal limits finish them without their answers."""
+        if not self._controller_matched():
+            self._matched_at = None
+            return False
+        now = time.monotonic()
+        if self._matched_at is None:
+            self._matched_at = now
+        return now - self._matched_at >= self.p["status_timeout"]
+
     def _status_timeout(self) -> float:
-        """status_timeout, or UNMATCHED_STATUS_TIMEOUT while no controller is matched yet: DDS
+        """status_timeout, or UNMATCHED_STATUS_TIMEOUT until the controller is settled: DDS
         discovery between two processes can take longer than 2 s under load, and the controller's
         topics are transient local, so its first answers still arrive once it matches."""
         timeout = self.p["status_timeout"]
-        return timeout if self._controller_matched() else max(timeout, UNMATCHED_STATUS_TIMEOUT)
+        return timeout if self._controller_settled() else max(timeout, UNMATCHED_STATUS_TIMEOUT)
 
     def _pending_limit(self) -> int:
         """Ticks that may wait for the controller's answers: MAX_PENDING_TICKS, or UNMATCHED_PENDING_TICKS
-        while no controller is matched yet (frames keep coming from a replay or a lockstep plant while
+        until the controller is settled (frames keep coming from a replay or a lockstep plant while
         the monitor's link to the controller is still being discovered; its answers arrive once it is)."""
-        return MAX_PENDING_TICKS if self._controller_matched() else UNMATCHED_PENDING_TICKS
+        return MAX_PENDING_TICKS if self._controller_settled() else UNMATCHED_PENDING_TICKS
 
     def _on_timer(self):
         while (rec := self.book.next_timed_out(self._status_timeout())) is not None:

@@ -1,0 +1,59 @@
+"""The monitor's wait for the controller across DDS discovery (in-process, no controller node).
+
+A subscription matches a publisher before the publisher's transient-local history arrives. Ticks
+that waited through discovery must not be finished without their answers in that gap: under load
+a lockstep run recorded tick 0's status without the controller's messages (flags NO_MEASUREMENT |
+NO_POWER) when the 8-tick book filled right after the match."""
+import time
+
+import numpy as np
+from rclpy.parameter import Parameter
+
+from helpers import GAUSSIAN_YAML
+from monitor_helpers import make_monitor
+from sls_graph import uq_wire
+from sls_graph.image import image_from_array
+from sls_uq_monitor.monitor.node import UNMATCHED_PENDING_TICKS
+from sls_uq_monitor.monitor.ticks import MAX_PENDING_TICKS
+
+DT = 250_000_000
+STATUS_TIMEOUT = 0.5
+
+
+class Sink:
+    """Stands in for a publisher: keeps what would have been published."""
+
+    def __init__(self):
+        self.msgs = []
+
+    def publish(self, msg):
+        self.msgs.append(msg)
+
+
+def test_ticks_held_through_discovery_wait_for_the_history_after_the_match(ros_context):
+    node = make_monitor(GAUSSIAN_YAML, [Parameter("status_timeout", value=STATUS_TIMEOUT)])
+    try:
+        node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
+        matched = [False]
+        node._controller_matched = lambda: matched[0]
+        frame = np.full((24, 32), 167.0, dtype=np.float32)
+        for k in range(MAX_PENDING_TICKS + 1):        # discovery: more ticks than the matched book holds
+            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+        assert node.status_pub.msgs == [] and node._pending_limit() == UNMATCHED_PENDING_TICKS
+        matched[0] = True                                # matched; the history is still on its way
+        node._on_frame(image_from_array(frame, (MAX_PENDING_TICKS + 1) * DT, "mlx90640_optical_frame"))
+        node._on_timer()
+        assert node.status_pub.msgs == [], "a tick was finished before the controller's history could arrive"
+        for k in range(MAX_PENDING_TICKS + 2):           # the history arrives
+            node._controller_msg(k * DT, "measured", 167.0)
+            node._controller_msg(k * DT, "power", 1.2)
+        rows = [uq_wire.decode(m) for m in node.status_pub.msgs]
+        assert [int(r["tick"]) for r in rows] == list(range(MAX_PENDING_TICKS + 2))
+        missing = uq_wire.NO_MEASUREMENT | uq_wire.NO_POWER
+        assert all(int(r["flags"]) & missing == 0 for r in rows)
+        time.sleep(STATUS_TIMEOUT * 1.2)                 # settled: the normal limits hold again
+        assert node._pending_limit() == MAX_PENDING_TICKS and node._status_timeout() == STATUS_TIMEOUT
+        matched[0] = False                               # the controller went away: discovery again
+        assert node._pending_limit() == UNMATCHED_PENDING_TICKS
+    finally:
+        node.destroy_node()

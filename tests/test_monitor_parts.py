@@ -10,7 +10,7 @@ import pytest
 from sls_graph import uq_wire as W
 from sls_uq_monitor.monitor.health import ERROR, OK, WARN, Health
 from sls_uq_monitor.monitor.summary import Finite, exceedance, finite_row, status_row, summarize
-from sls_uq_monitor.monitor.ticks import MAX_PENDING_TICKS, TickBook
+from sls_uq_monitor.monitor.ticks import COUNTERS, MAX_PENDING_TICKS, TickBook
 
 DT = 250_000_000
 LIMITS = {"error_limit": 2.5, "error_exceedance_warn": 0.05, "error_exceedance_error": 0.25,
@@ -179,9 +179,7 @@ def row(p_exceeds=0.0, width=0.1, tick=9, error_std=0.0):
             "power_ci95_hi": 1.0 + width, "tracked_sources": 3, "error_std": error_std}
 
 
-COUNTS = dict.fromkeys(("ticks", "bad_frames", "duplicate_frames", "out_of_order_frames", "missed_ticks",
-                        "bad_measurements", "missing_measurements", "bad_powers", "missing_powers",
-                        "stale_controller_messages"), 0)
+COUNTS = dict.fromkeys(COUNTERS, 0)
 
 
 # the spread P(|E - E_nom| > 2.5) of a normal error with these stds: 0 %, 10.0 %, 50.0 %

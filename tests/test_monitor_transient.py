@@ -4,12 +4,11 @@ from helpers import GAUSSIAN_YAML
 from monitor_helpers import run_live_graph
 from rclpy.parameter import Parameter
 from sls_uq_monitor.monitor.health import ERROR, OK, TRACKING_WINDOW, WARN, Health
+from sls_uq_monitor.monitor.ticks import COUNTERS
 
 LIMITS = {"error_limit": 2.5, "error_exceedance_warn": 0.05, "error_exceedance_error": 0.25,
           "power_interval_warn": 0.5, "power_interval_error": 1.0, "problem_hold_ticks": 20}
-COUNTS = dict.fromkeys(("ticks", "bad_frames", "duplicate_frames", "out_of_order_frames", "missed_ticks",
-                        "bad_measurements", "missing_measurements", "bad_powers", "missing_powers",
-                        "stale_controller_messages"), 0)
+COUNTS = dict.fromkeys(COUNTERS, 0)
 NAME = "uq_monitor: tracking error"
 
 

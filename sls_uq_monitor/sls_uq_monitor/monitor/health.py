@@ -25,7 +25,10 @@ Five statuses, ``hardware_id`` "sls_uq_monitor":
   (``p_exceeds``) and in /sls/uq/status.
 * ``uq_monitor: laser power`` -- 95 % interval width vs power_interval_warn / power_interval_error.
 * ``uq_monitor: camera frames`` -- WARN for ``problem_hold_ticks`` ticks after a bad, duplicated,
-  out-of-order or missing frame, naming the problem and the tick; OK "frames good".
+  out-of-order or missing frame, naming the problem and the tick, and from ``frame_timeout`` wall
+  seconds without any frame (after the first, before the run's last tick) until
+  ``problem_hold_ticks`` ticks after they resume ("no camera frame for 3.1 s (last: tick 41)");
+  OK "frames good".
 * ``uq_monitor: controller messages`` -- WARN after a non-finite or missing measured temperature /
   power, or a stale one; OK otherwise.
 * ``uq_monitor: measurement noise`` -- the sequential check of the innovations against the assumed
@@ -163,7 +166,8 @@ class Health:
         level, message = self._held(self.frame_problem, tick, "frames good")
         out.append(Status(level, "uq_monitor: camera frames", message, key_values(
             ticks=c["ticks"], bad_frames=c["bad_frames"], duplicate_frames=c["duplicate_frames"],
-            out_of_order_frames=c["out_of_order_frames"], missed_ticks=c["missed_ticks"])))
+            out_of_order_frames=c["out_of_order_frames"], missed_ticks=c["missed_ticks"],
+            frame_outages=c["frame_outages"])))
         level, message = self._held(self.ctl_problem, tick, "controller messages good")
         out.append(Status(level, "uq_monitor: controller messages", message, key_values(
             bad_measurements=c["bad_measurements"], missing_measurements=c["missing_measurements"],

@@ -124,6 +124,8 @@ def monitor_param_list() -> list[Param]:
         # itself still waits for is never reported missing; in real time at most 8 ticks wait anyway
         Param("status_timeout", 2.0, "Wall seconds to wait for the controller's messages of a tick before "
               "its status is published without them", 0.001, 3600.0),
+        Param("frame_timeout", 2.0, "Wall seconds without a camera frame (after the first) before the 'camera "
+              "frames' diagnostic reports an outage", 0.01, 3600.0),
         Param("diagnostic_period", 1.0, "Wall seconds between periodic /diagnostics messages", 0.01, 3600.0),
         Param("noise_model", "", "Per-frame measurement error the twin assumes: " + ", ".join(NOISE_NAMES)
               + "; empty = the camera's (noise / noise_parameters of the scenario); 'learned' = the camera's "
@@ -194,6 +196,9 @@ class UqMonitorNode(Node):
         self.status_pub = create_publisher(self, UQ_STATUS_TOPIC)
         self.diag_pub = create_publisher(self, DIAGNOSTICS_TOPIC)
         create_subscription(self, IMAGE_TOPIC, self._on_frame, shared["lockstep"])
+        self._last_frame_wall = None              # wall time of the latest frame (of any kind)
+        self._outage = False                      # no frame for frame_timeout: reported
+        self._last_tick = shared["iterations"] - 1 if shared["iterations"] else None   # the run's end
         self._matched_at = None                   # wall time the controller was first seen matched
         self._controller_subs = (create_subscription(self, MEASURED_TOPIC, self._on_measured),
                                  create_subscription(self, POWER_TOPIC, self._on_power))
@@ -224,6 +229,7 @@ class UqMonitorNode(Node):
     # -- frames ------------------------------------------------------------------------------
     def _on_frame(self, msg):
         t_in = time.perf_counter()
+        self._frame_arrived()
         stamp = stamp_to_ns(msg.header.stamp)
         book = self.book
         clock = sim_clock_ns(self)
@@ -372,7 +378,32 @@ class UqMonitorNode(Node):
         the monitor's link to the controller is still being discovered; its answers arrive once it is)."""
         return MAX_PENDING_TICKS if self._controller_settled() else UNMATCHED_PENDING_TICKS
 
+    def _frame_arrived(self):
+        now = time.monotonic()
+        if self._outage:
+            self._outage = False
+            self.get_logger().info(f"camera frames resumed after {now - self._last_frame_wall:.1f} s")
+        self._last_frame_wall = now
+
+    def _check_frame_outage(self):
+        """A camera (or link) that stopped sends nothing to react to: the timer reports it (not
+        after the run's last tick: the normal end)."""
+        if self._last_frame_wall is None or (self._last_tick is not None and self.twin.tick > self._last_tick):
+            return
+        age = time.monotonic() - self._last_frame_wall
+        if age <= self.p["frame_timeout"]:
+            return
+        tick = self.twin.tick - 1
+        text = f"no camera frame for {age:.1f} s (last: tick {tick})"
+        self.health.raise_frame_problem(text, tick)   # the age stays current in the periodic messages
+        if not self._outage:
+            self._outage = True
+            self.counts["frame_outages"] += 1
+            self.get_logger().warning(text)
+            self._publish_diagnostics(force_check=True)
+
     def _on_timer(self):
+        self._check_frame_outage()
         while (rec := self.book.next_timed_out(self._status_timeout())) is not None:
             self._finish(rec)
         self._flush_complete()

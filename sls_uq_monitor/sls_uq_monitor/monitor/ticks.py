@@ -30,7 +30,7 @@ MAX_EARLY_STAMPS = 64
 #: step); a longer gap is a stamp fault, not a run of missed frames.
 MAX_CATCHUP_TICKS = MAX_STAMP_JUMP_TICKS
 
-COUNTERS = ("ticks", "bad_frames", "duplicate_frames", "out_of_order_frames", "missed_ticks",
+COUNTERS = ("ticks", "bad_frames", "duplicate_frames", "out_of_order_frames", "missed_ticks", "frame_outages",
             "bad_measurements", "missing_measurements", "bad_powers", "missing_powers",
             "stale_controller_messages", "nonfinite_outputs", "bad_stamps")
 

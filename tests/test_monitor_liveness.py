@@ -1,4 +1,5 @@
-"""The monitor's wait for the controller across DDS discovery (in-process, no controller node).
+"""The monitor's view of its peers going quiet (in-process, no other node): the controller across
+DDS discovery, and a camera outage.
 
 A subscription matches a publisher before the publisher's transient-local history arrives. Ticks
 that waited through discovery must not be finished without their answers in that gap: under load
@@ -55,5 +56,42 @@ def test_ticks_held_through_discovery_wait_for_the_history_after_the_match(ros_c
         assert node._pending_limit() == MAX_PENDING_TICKS and node._status_timeout() == STATUS_TIMEOUT
         matched[0] = False                               # the controller went away: discovery again
         assert node._pending_limit() == UNMATCHED_PENDING_TICKS
+    finally:
+        node.destroy_node()
+
+
+def _camera_status(node):
+    return next(s for s in node.diag_pub.msgs[-1].status if s.name == "uq_monitor: camera frames")
+
+
+def test_a_camera_outage_is_reported_once_and_clears_after_the_frames_resume(ros_context):
+    node = make_monitor(GAUSSIAN_YAML, [Parameter("frame_timeout", value=0.2)])
+    try:
+        node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
+        frame = np.full((24, 32), 167.0, dtype=np.float32)
+        node._on_timer()
+        assert node.counts["frame_outages"] == 0, "no frame yet is not an outage (the camera may start later)"
+        node._on_frame(image_from_array(frame, 0, "mlx90640_optical_frame"))
+        node._on_timer()
+        assert node.counts["frame_outages"] == 0
+        time.sleep(0.3)
+        node._on_timer()
+        node._on_timer()
+        assert node.counts["frame_outages"] == 1
+        status = _camera_status(node)
+        assert status.level == b"\x01" and status.message.startswith("no camera frame for ")
+        assert status.message.endswith("(last: tick 0)")
+        assert ("frame_outages", "1") in [(kv.key, kv.value) for kv in status.values]
+        hold = node.p["problem_hold_ticks"]
+        for k in range(1, hold + 2):      # frames resume: the warning is held, then clears
+            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+        node._publish_diagnostics(periodic=True)
+        assert _camera_status(node).message == "frames good" and node.counts["frame_outages"] == 1
+        last = node._last_tick                # the run's last tick: silence after it is its normal end
+        for k in range(hold + 2, last + 1):
+            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+        time.sleep(0.3)
+        node._on_timer()
+        assert node.counts["frame_outages"] == 1 and _camera_status(node).message == "frames good"
     finally:
         node.destroy_node()

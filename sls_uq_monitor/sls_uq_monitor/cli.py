@@ -23,6 +23,7 @@ COMMANDS = {
     "replay": ("sls_uq_monitor.replay", "play a recorded bag back into a live graph"),
     "noise": ("sls_uq_monitor.noise_cli", "measurement noise of a recorded run (estimate: fit it from the innovations)"),
     "compare": ("sls_uq_monitor.compare", "offline Monte Carlo comparison, figures and report for a bag"),
+    "sweep": ("sls_uq_monitor.sweep", "sweep gains x noise families x plant uncertainty x seeds on Dask (no ROS)"),
     "demo": ("sls_uq_monitor.demo", "run both paper scenarios, compare them and print a summary"),
 }
 

@@ -596,10 +596,18 @@ def figures(rows, out_dir) -> list[str]:
 
 # --- command line ----------------------------------------------------------------------------------
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.description = __doc__.split("\n\n")[0].split(": ", 1)[1]
+    p.description = (
+        "Sweep gains x measurement-noise families x plant-parameter uncertainty x seeds, on Dask. Per point "
+        "(Kp, Ki, Kd, noise, gain factor, tau factor): the exact analysis of the nominal loop (the scenario's "
+        "control model) predicts the settling tick, the steady-state power band, the clamp mass, the error std "
+        "and 90 % bands per tick; per seed, a seeded Monte Carlo of the loop on the TRUE plant (the model's "
+        "static gain and time constant times the factors) gives the same figures realised and how often the "
+        "realised error and power fall in the predicted bands. One table row per point and seed.")
     p.epilog = ("LIST: comma-separated numbers (0.05,0.1,0.2) or a range start:stop:n (n evenly spaced values, "
-                "ends included). The table has one row per point and seed; see the module sls_uq_monitor.sweep "
-                "for every column.")
+                "ends included). Columns: " + ", ".join(COLUMNS) + " (pred_*: the prediction; settling ticks -1: "
+                "not settled within the run). Every row is deterministic from its point, seed and the settings "
+                "(Monte Carlo noise from numpy.random.default_rng(seed)), so --serial and any cluster write the "
+                "same table. Details: the module sls_uq_monitor.sweep.")
     p.add_argument("--config", default="paper-gaussian",
                    help="scenario name (paper-gaussian, paper-uniform) or scenario YAML path (default: %(default)s)")
     for name, unit in (("kp", "W/degC"), ("ki", "W/(degC s)"), ("kd", "W s/degC")):
@@ -612,7 +620,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="true plant's static gain K as multiples of the control model's (default: %(default)s)")
     p.add_argument("--tau-factor", metavar="LIST", default="1",
                    help="true plant's time constant tau as multiples of the control model's (default: %(default)s)")
-    p.add_argument("--seeds", type=int, default=4, help="seeds 1..N per point, one table row each (default: %(default)s)")
+    p.add_argument("--seeds", type=int, default=4,
+                   help="Monte Carlo seeds 1..N per point, one table row each; a seed draws the same noise for "
+                        "every gain set and plant (common random numbers) (default: %(default)s)")
     p.add_argument("--runs", type=int, default=1000,
                    help="Monte Carlo closed-loop runs of the true plant per seed, >= 2 (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=None, help="ticks per run (default: the scenario's)")
@@ -688,6 +698,13 @@ def main(args) -> int:
     except ValueError as exc:
         print(f"sls-uq sweep: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"sls-uq sweep: interrupted; the finished points are in {Path(args.out) / TABLE}: continue with "
+              "--resume", file=sys.stderr)
+        return 130
+    except (RuntimeError, OSError) as exc:
+        print(f"sls-uq sweep: {exc}", file=sys.stderr)
+        return 1
     finally:
         if client is not None:
             client.close()

@@ -5,6 +5,9 @@ import json
 import math
 import os
 import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -23,6 +26,19 @@ def small_grid():
     """8 points x 2 seeds: 2 Kp x 2 noises x 2 true-plant gains."""
     return [sweep.Point(kp, 0.05, 5e-5, noise, gf, 1.0) for kp in (0.05, 0.1) for noise in ("gaussian", "laplace:0,0.35")
             for gf in (0.9, 1.1)], (1, 2)
+
+
+@pytest.fixture(scope="module")
+def serial_table(tmp_path_factory):
+    """The small grid's table from an uninterrupted serial run (bytes)."""
+    out = tmp_path_factory.mktemp("serial")
+    sweep.sweep(settings(), *small_grid(), out)
+    return (out / sweep.TABLE).read_bytes()
+
+
+#: `sls-uq sweep` options giving ``settings()`` and ``small_grid()``
+SMALL_ARGV = ["--kp", "0.05,0.1", "--noise", "gaussian", "laplace:0,0.35", "--gain-factor", "0.9,1.1", "--seeds", "2",
+              "--runs", "200", "--iterations", "60", "--no-figures", "--no-progress"]
 
 
 def test_true_plant_is_the_zero_order_hold_of_the_scaled_first_order_system():
@@ -83,10 +99,9 @@ def test_a_prediction_does_not_depend_on_what_its_process_computed_before():
     assert first["figures"] == again["figures"] and np.array_equal(first["bands"], again["bands"])
 
 
-def test_resume_after_an_interruption_gives_the_uninterrupted_table(tmp_path):
+def test_resume_after_an_interruption_gives_the_uninterrupted_table(tmp_path, serial_table):
     st = settings()
     points, seeds = small_grid()
-    full = sweep.sweep(st, points, seeds, tmp_path / "full")
 
     class Stop(Exception):
         pass
@@ -103,21 +118,20 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_table(tmp_path):
         f.write("0.1,0.05,5e-05,gaussian,1.1,1.0,1,exa")   # a torn last line (killed mid-write)
     res = sweep.sweep(st, points, seeds, tmp_path / "cut", resume=True)
     assert (res["resumed_points"], res["computed_points"]) == (3, len(points) - 3)
-    assert table.read_bytes() == (tmp_path / "full" / sweep.TABLE).read_bytes()
-    assert full["rows"] == len(points) * len(seeds) and len(sweep.read_table(table)) == full["rows"]
+    assert table.read_bytes() == serial_table
+    assert res["rows"] == len(points) * len(seeds) == len(sweep.read_table(table))
     with pytest.raises(ValueError, match="--resume"):
         sweep.sweep(settings(runs=300), points, seeds, tmp_path / "cut", resume=True)
 
 
 @pytest.mark.slow
-def test_a_2_worker_cluster_writes_the_serial_table_even_when_a_worker_is_killed(tmp_path):
+def test_a_2_worker_cluster_writes_the_serial_table_even_when_a_worker_is_killed(tmp_path, serial_table):
     import logging
 
     from distributed import Client, LocalCluster
     st = settings()
     points, seeds = small_grid()
-    sweep.sweep(st, points, seeds, tmp_path / "serial")
-    serial = (tmp_path / "serial" / sweep.TABLE).read_bytes()
+    serial = serial_table
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         sweep.sweep(st, points, seeds, tmp_path / "cluster", client=client)
@@ -136,6 +150,27 @@ def test_a_2_worker_cluster_writes_the_serial_table_even_when_a_worker_is_killed
         assert killed and killed[0] not in client.scheduler_info()["workers"]   # it really was lost
         assert res["rows"] == len(points) * len(seeds)
         assert (tmp_path / "killed" / sweep.TABLE).read_bytes() == serial
+
+
+def test_a_sweep_killed_mid_run_resumes_to_the_uninterrupted_table(tmp_path, serial_table, capsys):
+    """SIGKILL of the whole `sls-uq sweep` process group while it writes, then --resume."""
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "sls_uq_monitor", "sweep", "--serial", *SMALL_ARGV, "--out", str(out)],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    table = out / sweep.TABLE
+    deadline = time.monotonic() + 120   # only bounds a stuck test
+    while proc.poll() is None and time.monotonic() < deadline:
+        if table.exists() and len(sweep.read_table(table)) >= 4:   # two points written
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(sweep.read_table(table))
+    assert 4 <= done < 16, "the kill should have landed mid-sweep"
+    assert cli.main(["sweep", "--serial", *SMALL_ARGV, "--out", str(out), "--resume", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["resumed_points"] == done // 2 and summary["rows"] == 16
+    assert table.read_bytes() == serial_table
 
 
 # --- command line ----------------------------------------------------------------------------------

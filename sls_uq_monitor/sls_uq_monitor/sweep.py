@@ -646,7 +646,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true", help="write the table only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true",
-                   help="print a JSON summary (points, rows, seconds, outputs, workers) on stdout")
+                   help="print a JSON summary on stdout: points, rows, seconds (computing the points), total_seconds, "
+                        "outputs, workers, settings")
 
 
 def settings_from_args(args):
@@ -677,6 +678,7 @@ def main(args) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"sls-uq sweep: {exc}", file=sys.stderr)
         return 2
+    t_start = time.perf_counter()
     cluster = client = None
     workers = {"mode": "serial", "workers": 1}
     try:
@@ -716,12 +718,14 @@ def main(args) -> int:
         outputs["parquet"] = str(write_parquet(Path(args.out) / "sweep.parquet", rows))
     if not args.no_figures:
         outputs["figures"] = figures(rows, args.out)
-    summary.update(outputs=outputs, **workers, settings={k: v for k, v in settings.as_meta().items()})
+    # seconds: the points' computation; total_seconds also the cluster's start, the Parquet and the figures
+    summary.update(outputs=outputs, **workers, settings=settings.as_meta(),
+                   total_seconds=time.perf_counter() - t_start)
     if args.json:
         json.dump(summary, sys.stdout)
         print()
     else:
-        print(f"sweep: {summary['points']} points x {summary['seeds']} seeds = {summary['rows']} rows "
+        print(f"sweep: {summary['points']} point(s) x {summary['seeds']} seed(s) = {summary['rows']} rows "
               f"({summary['computed_points']} computed, {summary['resumed_points']} resumed) in "
               f"{summary['seconds']:.1f} s ({workers['mode']}, {workers['workers']} workers) -> {outputs['table']}")
     return 0

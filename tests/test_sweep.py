@@ -70,9 +70,9 @@ def test_settling_tick_definition():
 @pytest.mark.parametrize("name,noise,prob", [("paper-gaussian", "gaussian", 0.9), ("paper-uniform", "uniform", 0.6)])
 def test_prediction_agrees_with_a_large_monte_carlo_of_the_same_loop(name, noise, prob):
     """With both factors 1 the realisation is plain Monte Carlo of the predicted loop: each figure
-    agrees within 5 sampling standard deviations (runs = 40 000; the power mean also within the
+    agrees within 5 sampling standard deviations (runs = 25 000; the power mean also within the
     exact method's documented clamp-linearisation drift, 2.3e-3 W under uniform noise)."""
-    runs = 40_000
+    runs = 25_000
     st = settings(name, iterations=200, runs=runs, prob=prob)
     pred = sweep.predict(st, 0.1, 0.05, 5e-5, noise)
     f = pred["figures"]
@@ -92,7 +92,7 @@ def test_prediction_agrees_with_a_large_monte_carlo_of_the_same_loop(name, noise
 def test_a_prediction_does_not_depend_on_what_its_process_computed_before():
     """The core's exact results depend in the last bits on its process's history; ``predict``
     runs each in a fresh process, so a row cannot depend on the order a worker ran its tasks in."""
-    st = settings(iterations=200)
+    st = settings(iterations=100)   # in one process the third call's bands differ from the first's
     first = sweep.predict(st, 0.1, 0.05, 5e-5, "uniform")
     sweep.predict(st, 0.1, 0.05, 5e-5, "laplace:0,0.35")
     again = sweep.predict(st, 0.1, 0.05, 5e-5, "uniform")

@@ -155,3 +155,34 @@ def test_earlier_non_gaussian_sources_do_not_change_later_results():
     before = quantiles()
     analysis.propagate(analysis.load_scenario("paper-gaussian"), noise=stats.laplace(0, 0.35), iterations=30)
     assert np.array_equal(quantiles(), before)
+
+
+_PROBE = """
+from scipy import stats
+from sls_uq_monitor import analysis
+r = analysis.propagate('paper-gaussian', noise=stats.uniform(-1.5, 3), iterations=120)
+print(repr([float(v) for v in r.power[119].interval(0.95)] + [float(r.error[119].quantile(0.3))]))
+"""
+
+
+def test_exact_results_do_not_depend_on_what_the_process_evaluated_before():
+    """Results once depended, in the last bits, on the process's history: on which tails an earlier
+    analysis had left in the clip's memo, and on where in its id block the analysis's first source
+    fell (numpy's and BLAS's sums group terms by position; ``SourceRegistry.align``): a sweep's rows
+    then depended on which worker ran which task first."""
+    import subprocess
+    import sys
+
+    from scipy import stats
+
+    from sls_uq_monitor import analysis
+    env = {**__import__("os").environ, "OPENBLAS_NUM_THREADS": "1"}
+    fresh = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, env=env, check=True)
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(1):   # BLAS sums in one thread's order, like the fresh process's
+        for noise in (None, stats.laplace(0, 0.35), stats.logistic(0, 0.3)):
+            analysis.propagate("paper-uniform", noise=noise, iterations=120).power[119].std()
+        keep = [uq.source(stats.norm(0, 1)) for _ in range(5)]   # the next id mid-block
+        out = {}
+        exec(_PROBE.replace("print(", "out['v'] = ("), {"out": out})
+    assert out["v"] == fresh.stdout.strip() and keep

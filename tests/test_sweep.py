@@ -90,9 +90,9 @@ def test_prediction_agrees_with_a_large_monte_carlo_of_the_same_loop(name, noise
 
 
 def test_a_prediction_does_not_depend_on_what_its_process_computed_before():
-    """The core's exact results depend in the last bits on its process's history; ``predict``
-    runs each in a fresh process, so a row cannot depend on the order a worker ran its tasks in."""
-    st = settings(iterations=100)   # in one process the third call's bands differ from the first's
+    """A row cannot depend on the order a worker ran its tasks in (the core's memoised clip tails
+    once made the third call's bands differ from the first's in the last bits)."""
+    st = settings(iterations=100)
     first = sweep.predict(st, 0.1, 0.05, 5e-5, "uniform")
     sweep.predict(st, 0.1, 0.05, 5e-5, "laplace:0,0.35")
     again = sweep.predict(st, 0.1, 0.05, 5e-5, "uniform")

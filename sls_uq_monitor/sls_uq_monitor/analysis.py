@@ -17,6 +17,7 @@ from sls_pid_controller.pid import PidConfig, PidState, pid_step
 from sls_thermal_plant.control_model import ControlModel
 
 from . import core as uq
+from .core.sources import REGISTRY
 from .scenario import Scenario, load_scenario  # noqa: F401  (re-exported: analysis.load_scenario)
 
 
@@ -163,6 +164,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     model = scenario.control_model()
     x, state = model.x0, PidState()
     errors, powers = [], []
+    REGISTRY.align()   # the same bits whatever this process computed before (SourceRegistry.align)
     for _ in range(n):
         x, state, e, p = loop_step(model, scenario.pid, x, state, total(noise_sources(terms)))
         errors.append(e)

@@ -45,7 +45,6 @@ import json
 import math
 import os
 import sys
-import threading
 import time
 from dataclasses import dataclass, replace
 from functools import lru_cache
@@ -171,109 +170,13 @@ def _predict_body(settings: Settings, kp: float, ki: float, kd: float, noise: st
     return {"bands": bands, "figures": figures}
 
 
-# --- predictions in a pristine process --------------------------------------------------------------
-def _send(stream, payload: bytes) -> None:
-    stream.write(len(payload).to_bytes(8, "little") + payload)
-    stream.flush()
-
-
-def _receive(stream) -> bytes | None:
-    head = stream.read(8)
-    if len(head) < 8:
-        return None
-    size = int.from_bytes(head, "little")
-    data = stream.read(size)
-    if len(data) < size:
-        return None
-    return data
-
-
-def serve_predictions() -> int:
-    """The prediction server's loop (``python -c 'from sls_uq_monitor.sweep import
-    serve_predictions; serve_predictions()'``): it imports the analysis once, never runs one
-    itself, and forks a child per request, so every prediction starts from the same core state.
-    Requests and answers are length-prefixed pickles on stdin / the original stdout (stdout itself
-    goes to stderr, so nothing a library prints can corrupt the answers). Ends at stdin's end."""
-    import pickle
-    from . import analysis  # noqa: F401  (imported before any fork: the children share it)
-    answers = os.fdopen(os.dup(1), "wb")
-    os.dup2(2, 1)
-    requests = sys.stdin.buffer
-    while (request := _receive(requests)) is not None:
-        read_end, write_end = os.pipe()
-        pid = os.fork()
-        if pid == 0:   # the child: one prediction, then exit without running the parent's cleanup
-            os.close(read_end)
-            try:
-                answer = (True, _predict_here(*pickle.loads(request)))
-            except BaseException as exc:   # the error goes back to the caller, raised there
-                answer = (False, f"{type(exc).__name__}: {exc}")
-            with os.fdopen(write_end, "wb") as f:
-                f.write(pickle.dumps(answer))
-            os._exit(0)
-        os.close(write_end)
-        with os.fdopen(read_end, "rb") as f:
-            data = f.read()
-        os.waitpid(pid, 0)
-        try:
-            _send(answers, data)
-        except BrokenPipeError:
-            return 0
-    return 0
-
-
-class _PredictionServer:
-    """This process's client of its prediction server (started on first use, one request at a time)."""
-
-    def __init__(self):
-        import subprocess
-        # one BLAS thread everywhere: the order of BLAS sums depends on the thread count
-        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", "from sls_uq_monitor.sweep import serve_predictions; serve_predictions()"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-        self.pid = os.getpid()
-        self.lock = threading.Lock()
-        import atexit
-        atexit.register(self.close)
-
-    def close(self):
-        if self.proc.poll() is None:
-            self.proc.stdin.close()   # the server ends at the end of its requests
-            self.proc.wait(timeout=30)
-        self.proc.stdout.close()
-
-    def __call__(self, *args):
-        import pickle
-        with self.lock:
-            _send(self.proc.stdin, pickle.dumps(args))
-            data = _receive(self.proc.stdout)
-        if data is None:
-            raise RuntimeError(f"the sweep's prediction server (pid {self.proc.pid}) ended unexpectedly")
-        ok, value = pickle.loads(data)
-        if not ok:
-            raise RuntimeError(f"prediction for {args[1:]} failed: {value}")
-        return value
-
-
-_SERVER: list = [None]
-_SERVER_LOCK = threading.Lock()
-
-
 def predict(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> dict:
     """The exact analysis of the nominal loop for these gains and noise (module docstring):
-    per-tick bands (arrays) and the prediction's figures.
-
-    It runs in a fresh process (``serve_predictions``): the core's exact results depend, in the
-    last bits, on what its process evaluated before (memoised clip tails: ~1e-16 relative after
-    another analysis), and a sweep's rows must not depend on which worker ran which analysis
-    first. BLAS runs single-threaded there (the order of its sums depends on the thread count:
-    3e-15 relative in a Laplace analysis's power mean)."""
-    with _SERVER_LOCK:
-        server = _SERVER[0]
-        if server is None or server.pid != os.getpid() or server.proc.poll() is not None:
-            server = _SERVER[0] = _PredictionServer()
-    return server(settings, kp, ki, kd, noise)
+    per-tick bands (arrays) and the prediction's figures. Bit-identical wherever it runs: the
+    core's results depend only on their inputs (tests/test_core_registry.py), and BLAS runs in one
+    thread here as on a Dask worker (the order of its sums depends on the thread count: ~1e-13
+    relative in a Laplace analysis's power interval)."""
+    return _predict_here(settings, kp, ki, kd, noise)
 
 
 def realise(settings: Settings, point: Point, seed: int, prediction: dict) -> dict:

@@ -134,6 +134,7 @@ class DistributionalTwin:
         self._owned: list[int] = []            # registry ids created by this twin, not yet released
         self._to_release: list[int] = []       # ids merged away at the latest merge (see _merge)
         self.merges = 0
+        REGISTRY.align()   # the same bits whatever this process computed before (SourceRegistry.align)
 
     def advance(self, merge: bool = True, bad_frame: bool = False) -> TickValues:
         """One closed-loop tick on a new noise source; returns the tick's (error, power).

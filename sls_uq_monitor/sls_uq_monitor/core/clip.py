@@ -102,22 +102,22 @@ _TAIL_MEMO: dict = {}
 def _tail_moments(t, s, R):
     """(P(D > t), E(D - t)_+, E(D - t)_+^2) for D = sum_i R_i U_i + s Z (U_i uniform on [-1, 1]).
 
-    Memoised. For t < 0 (the tail holding most of the mass) from the memo of -t when present,
-    by the symmetry of D: (D - t)_+ = (D - t) + (t - D)_+ and t - D ~ D + t."""
+    Memoised. For t < 0 (the tail holding most of the mass) always from the moments at -t, by
+    the symmetry of D: (D - t)_+ = (D - t) + (t - D)_+ and t - D ~ D + t -- always, so the result
+    is a function of (t, s, R) alone, never of what the memo happened to hold."""
     key = (t, s, R)
     memo = _TAIL_MEMO
     hit = memo.get(key)
     if hit is not None:
         return hit
-    if len(memo) >= 64:
-        memo.clear()
-    mirror = memo.get((-t, s, R)) if t < 0.0 and (s > 0.0 or R) else None
-    if mirror is not None:
-        p, e1, e2 = mirror
+    if t < 0.0 and (s > 0.0 or R):
+        p, e1, e2 = _tail_moments(-t, s, R)
         var_d = s * s + sum(r * r for r in R) / 3.0
         out = (1.0 - p, e1 - t, max(var_d + t * t - e2, 0.0))
     else:
         out = _tail_moments_direct(t, s, R)
+    if len(memo) >= 64:
+        memo.clear()
     memo[key] = out
     return out
 

@@ -390,6 +390,25 @@ class SourceRegistry:
         self.n = k + 1
         return k
 
+    def align(self) -> None:
+        """Let the next id start a block of ``_ALIGN`` ids (the skipped ids are never used).
+
+        Forms lay their coefficients out by id in blocks, and numpy's and BLAS's sums group terms by
+        their position: where in its block a computation's first source falls changes the last
+        bits of its results (1 ulp in a loop analysis's power quantiles). An analysis that starts
+        aligned gives the same bits whatever the process computed before."""
+        pad = (-self.n) % _ALIGN
+        for _ in range(pad):
+            i = self._slot()
+            for col in self._cols:
+                col[i] = 0
+            self._cols[4][i] = 9            # kind and group of a zero-variance source (as add_phantom)
+            self._cols[-1][i] = -1
+            self._live[i] = False
+            self._src.append(None)
+            self.n += 1
+        self._released += pad
+
     # ---- releasing --------------------------------------------------------------------------
     def release(self, ids) -> None:
         """Mark the sources ``ids`` as no longer used by any live value (their Source objects are

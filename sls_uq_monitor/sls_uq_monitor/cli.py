@@ -24,6 +24,7 @@ COMMANDS = {
     "noise": ("sls_uq_monitor.noise_cli", "measurement noise of a recorded run (estimate: fit it from the innovations)"),
     "compare": ("sls_uq_monitor.compare", "offline Monte Carlo comparison, figures and report for a bag"),
     "demo": ("sls_uq_monitor.demo", "run both paper scenarios, compare them and print a summary"),
+    "tune": ("sls_uq_monitor.tune", "uncertainty-aware PID tuning on the loop's distributions (settling vs power band)"),
 }
 
 

@@ -121,8 +121,8 @@ def evaluate_gain_sets(scenario, gains, settle_within: float = 1.0, steady_ticks
     The only place tune calls the analysis (a batched analysis over gain sets can replace it)."""
     from .analysis import propagate
 
-    gains = np.atleast_2d(np.asarray(gains, dtype=float))
-    if gains.shape[1] != 3:
+    gains = np.asarray(gains, dtype=float).reshape(-1, 3) if np.size(gains) % 3 == 0 else np.asarray(gains)
+    if gains.ndim != 2 or gains.shape[1] != 3:
         raise ValueError(f"gains must have shape (sets, 3) = (Kp, Ki, Kd) rows, got {gains.shape}")
     out = []
     for kp, ki, kd in gains:
@@ -334,10 +334,14 @@ def tune(scenario, criteria: Criteria = Criteria(), ranges: dict | None = None, 
                    key=lambda i: (scores[i].settle, scores[i].crossing, scores[i].steady_band))
     for i in order[:5]:
         g = tuple(round_sig(v) for v in evaluated[i].gains)
-        s = evaluate_gain_sets(scenario, [g], bands=True, progress=None, **kw)[0]
-        sc = score(s, criteria, band_limit)
-        evaluated.append(s)
-        scores.append(sc)
+        hit = cache.get(tuple(round(v, 12) for v in g))
+        if hit is not None and hit[0].bands90 is not None:   # already analysed as written (e.g. the scenario's)
+            s, sc = hit
+        else:
+            s = evaluate_gain_sets(scenario, [g], bands=True, progress=None, **kw)[0]
+            sc = score(s, criteria, band_limit)
+            evaluated.append(s)
+            scores.append(sc)
         if sc.feasible:
             chosen, chosen_score = s, sc
             break

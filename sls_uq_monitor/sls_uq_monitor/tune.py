@@ -633,11 +633,13 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.description = (
         "Uncertainty-aware PID tuning on the loop's exact per-tick distributions: minimise the settling tick "
         "(first tick from which P(|E| <= --settle-within) >= --settle-probability at every later tick; E = "
-        "setpoint - measured temperature, noise included) subject to a steady-state power band (central 95 %% "
+        "setpoint - measured temperature, noise included) subject to a steady-state power band (central 95 % "
         "interval of the power pooled over the last --steady-ticks ticks) no wider than the limit and a clamp "
         "mass P(P <= p_min) + P(P >= p_max) <= --max-clamp-mass at every tick. Grid over (Kp, Ki, Kd), then "
         "Nelder-Mead on the interpolated crossing tick; writes a params YAML and a Pareto figure, and checks "
         "the chosen gains by Monte Carlo (and a live run with --verify-live).")
+    p.epilog = ("Exit status: 0 = gains chosen (and verified); 1 = no analysed gain set is feasible, or the Monte Carlo "
+                "or live check disagrees (said on stderr / in --json); 2 = bad options.")
     p.add_argument("--config", default="paper-gaussian",
                    help="scenario name (paper-gaussian, paper-uniform) or scenario YAML path (default: %(default)s)")
     p.add_argument("--iterations", type=_int_at_least(2), default=None,
@@ -675,10 +677,12 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--live-min-fraction", type=_probability, default=0.75, metavar="F",
                    help="--verify-live fails below this fraction of ticks in the 90 %% bands (default: %(default)s)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="output folder: <scenario>-tuned.yaml, pareto.png, live-bag/ (default: tuned/<scenario>)")
+                   help="output folder: <scenario>-tuned.yaml, pareto.png, live-bag-<UTC time>/ (default: tuned/<scenario>)")
     p.add_argument("--no-figure", action="store_true", help="do not write the Pareto figure")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
-    p.add_argument("--json", action="store_true", help="machine-readable result on stdout")
+    p.add_argument("--json", action="store_true",
+                   help="machine-readable result on stdout: kp, ki, kd, params_file, objective, constraints, evaluated "
+                        "(gain sets analysed), seconds, scenario_gains and chosen (their figures), monte_carlo, live")
 
 
 def _figures(s: GainSummary | None, sc: Score | None) -> dict | None:

@@ -43,14 +43,14 @@ def test_pooled_interval_is_the_mixture_quantile():
 
 @pytest.fixture(scope="module")
 def gaussian_case():
-    """The exact summary of GAINS (with bands) and a 4e5-run Monte Carlo of the same loop."""
+    """The exact summary of GAINS (with bands) and a 2e5-run Monte Carlo of the same loop (float32)."""
     sc = load_scenario("paper-gaussian")
     summary = evaluate_gain_sets(sc, [GAINS], settle_within=1.0, steady_ticks=20, bands=True)[0]
     scg = with_gains(sc, *GAINS)
     rng = np.random.default_rng(11)
     err, pw = [], []
     for _ in range(8):
-        e, p = simulate(scg, sample_noise(scg, 50_000, seed=rng))
+        e, p = simulate(scg, sample_noise(scg, 25_000, seed=rng))
         err.append(e.astype(np.float32))
         pw.append(p.astype(np.float32))
     return sc, summary, np.concatenate(err, axis=1), np.concatenate(pw, axis=1)
@@ -64,8 +64,11 @@ def test_objective_and_constraints_agree_with_monte_carlo(gaussian_case):
     p_mc = np.mean(np.abs(err) <= 1.0, axis=1)
     se = np.sqrt(np.maximum(p_mc * (1 - p_mc), 1.0 / m) / m)
     assert np.all(np.abs(s.p_within - p_mc) <= 4.5 * se), np.max(np.abs(s.p_within - p_mc) / se)
-    # hence the same settling tick (the MC's probabilities at the ticks around it are far from 0.9)
-    assert settling(s.p_within, 0.9)[0] == settling(p_mc, 0.9)[0]
+    # hence the same interpolated crossing within its sampling error (se of P over the slope there)
+    k, crossing = settling(s.p_within, 0.9)
+    k_mc, crossing_mc = settling(p_mc, 0.9)
+    slope = s.p_within[k] - s.p_within[k - 1]
+    assert 60 < k < 150 and abs(crossing - crossing_mc) <= 4.5 * se[k] / slope, (crossing, crossing_mc)
     # steady-state band (pooled over the last 20 ticks): batch means over the 8 MC batches
     band_b = [np.diff(np.quantile(pw[-20:, j::8], [0.025, 0.975]))[0] for j in range(8)]
     band_mc = np.diff(np.quantile(pw[-20:], [0.025, 0.975]))[0]

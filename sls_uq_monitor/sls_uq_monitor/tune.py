@@ -334,14 +334,20 @@ def tune(scenario, criteria: Criteria = Criteria(), ranges: dict | None = None, 
                    key=lambda i: (scores[i].settle, scores[i].crossing, scores[i].steady_band))
     for i in order[:5]:
         g = tuple(round_sig(v) for v in evaluated[i].gains)
-        hit = cache.get(tuple(round(v, 12) for v in g))
+        key = tuple(round(v, 12) for v in g)
+        hit = cache.get(key)
         if hit is not None and hit[0].bands90 is not None:   # already analysed as written (e.g. the scenario's)
             s, sc = hit
-        else:
+        else:   # with the bands verification needs; a set already analysed is replaced, not counted twice
             s = evaluate_gain_sets(scenario, [g], bands=True, progress=None, **kw)[0]
             sc = score(s, criteria, band_limit)
-            evaluated.append(s)
-            scores.append(sc)
+            j = next((j for j, e in enumerate(evaluated) if tuple(round(v, 12) for v in e.gains) == key), None)
+            if j is None:
+                evaluated.append(s)
+                scores.append(sc)
+            else:
+                evaluated[j], scores[j] = s, sc
+            cache[key] = (s, sc)
         if sc.feasible:
             chosen, chosen_score = s, sc
             break
@@ -793,7 +799,7 @@ def _print_report(r: dict) -> None:
     ob, co = r["objective"], r["constraints"]
     rest = r["evaluated"] - r["grid_sets"] - r["refine_sets"] - 1
     print(f"{r['scenario']}: {r['evaluated']} gain sets analysed ({r['grid_sets']} grid + {r['refine_sets']} "
-          f"refinement + the scenario's" + (f" + {rest} chosen as written" if rest else "") +
+          f"refinement + the scenario's" + (f" + {rest} rounded for the params file" if rest else "") +
           f") in {r['tune_seconds']:.1f} s, exact method")
     print(f"  objective: settling tick, P(|E| <= {ob['settle_within_degC']:g} degC) >= {ob['settle_probability']:g} "
           f"for good; constraints: steady 95 % power band <= {co['steady_band_max_W']:.4f} W (last "

@@ -4,6 +4,8 @@ params file that the scenario loader and the controller node accept, figure); ba
 naming the option; one live run of the graph with the tuned params file."""
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -199,14 +201,16 @@ def test_criteria_band_limit():
 
 
 @pytest.mark.slow
-def test_verify_live_run_lies_in_the_predicted_bands(tmp_path, capsys):
-    """The one live-graph test: tune on a 60-tick horizon (grid 1: the scenario's gains, so the set
-    is known feasible), then run the graph with the params file and check the bag against the bands."""
-    code, out, err = _run(["tune", "--iterations", "60", "--grid", "1", "--refine-evals", "0",
-                           "--settle-within", "1.5", "--settle-probability", "0.6", "--steady-ticks", "10",
-                           "--verify-samples", "0", "--verify-live", "--no-figure", "--out", str(tmp_path),
-                           "--json", "--no-progress"], capsys)
-    r = json.loads(out)
+def test_verify_live_run_lies_in_the_predicted_bands(tmp_path):
+    """The one live-graph test, `sls-uq tune` in its own process (the runner initialises rclpy):
+    tune on a 60-tick horizon (grid 1: the scenario's gains, so the set is known feasible), then
+    run the graph with the params file and check the recorded bag against the predicted bands."""
+    proc = subprocess.run([sys.executable, "-m", "sls_uq_monitor", "tune", "--iterations", "60", "--grid", "1",
+                           "--refine-evals", "0", "--settle-within", "1.5", "--settle-probability", "0.6",
+                           "--steady-ticks", "10", "--verify-samples", "0", "--verify-live", "--no-figure",
+                           "--out", str(tmp_path), "--json", "--no-progress"],
+                          capture_output=True, text=True, timeout=300)
+    code, r = proc.returncode, json.loads(proc.stdout)
     live = r["live"]
     assert "error" not in live, live
     assert live["live_ticks"] == 60

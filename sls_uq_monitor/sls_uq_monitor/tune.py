@@ -247,6 +247,11 @@ def round_sig(v: float, digits: int = ROUND_DIGITS) -> float:
     return float(f"{v:.{digits}g}") if v else 0.0
 
 
+def _key(gains) -> tuple:
+    """Cache key of a gain set: 12 significant digits (sets closer than that are one set)."""
+    return tuple(round_sig(float(v), 12) for v in gains)
+
+
 @dataclass
 class TuneResult:
     scenario: object
@@ -291,11 +296,11 @@ def tune(scenario, criteria: Criteria = Criteria(), ranges: dict | None = None, 
     def add(summaries):
         for s in summaries:
             sc = score(s, criteria, band_limit)
-            cache[tuple(round(g, 12) for g in s.gains)] = (s, sc)
+            cache[_key(s.gains)] = (s, sc)
             evaluated.append(s)
             scores.append(sc)
     add([own])
-    todo = [g for g in grid_sets if tuple(round(v, 12) for v in g) not in cache]
+    todo = [g for g in grid_sets if _key(g) not in cache]
     add(evaluate_gain_sets(scenario, todo, progress=bar, **kw))
     n_grid = len(todo)
 
@@ -309,7 +314,7 @@ def tune(scenario, criteria: Criteria = Criteria(), ranges: dict | None = None, 
 
     def objective(u):
         g = gains_at(u)
-        key = tuple(round(v, 12) for v in g)
+        key = _key(g)
         if key not in cache:
             if n_refine[0] >= refine_evals:
                 return math.inf
@@ -334,14 +339,14 @@ def tune(scenario, criteria: Criteria = Criteria(), ranges: dict | None = None, 
                    key=lambda i: (scores[i].settle, scores[i].crossing, scores[i].steady_band))
     for i in order[:5]:
         g = tuple(round_sig(v) for v in evaluated[i].gains)
-        key = tuple(round(v, 12) for v in g)
+        key = _key(g)
         hit = cache.get(key)
         if hit is not None and hit[0].bands90 is not None:   # already analysed as written (e.g. the scenario's)
             s, sc = hit
         else:   # with the bands verification needs; a set already analysed is replaced, not counted twice
             s = evaluate_gain_sets(scenario, [g], bands=True, progress=None, **kw)[0]
             sc = score(s, criteria, band_limit)
-            j = next((j for j, e in enumerate(evaluated) if tuple(round(v, 12) for v in e.gains) == key), None)
+            j = next((j for j, e in enumerate(evaluated) if _key(e.gains) == key), None)
             if j is None:
                 evaluated.append(s)
                 scores.append(sc)

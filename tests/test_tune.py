@@ -152,6 +152,16 @@ def test_tiny_tuning_run_end_to_end(tmp_path, capsys, ros_context):
         node.destroy_node()
 
 
+def test_infeasible_objective_exits_1_and_says_why(tmp_path, capsys):
+    """Uniform +-1.5 degC noise: P(|E| <= 1) <= 2/3 for any gains, so P >= 0.9 is never reached."""
+    code, out, err = _run(["tune", "--config", "paper-uniform", "--iterations", "60", "--grid", "1",
+                           "--refine-evals", "0", "--verify-samples", "0", "--no-figure", "--out", str(tmp_path),
+                           "--no-progress"], capsys)
+    assert code == 1
+    assert "no analysed gain set meets" in err and "measurement noise" in err
+    assert not list(tmp_path.glob("*.yaml"))
+
+
 def test_params_yaml_keeps_tiny_and_zero_gains_doubles(tmp_path):
     """Gains are written without exponents and with a '.', so both PyYAML and rcl read doubles."""
     sc = load_scenario("paper-uniform")

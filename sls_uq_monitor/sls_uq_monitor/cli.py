@@ -25,6 +25,7 @@ COMMANDS = {
     "compare": ("sls_uq_monitor.compare", "offline Monte Carlo comparison, figures and report for a bag"),
     "sweep": ("sls_uq_monitor.sweep", "sweep gains x noise families x plant uncertainty x seeds on Dask (no ROS)"),
     "demo": ("sls_uq_monitor.demo", "run both paper scenarios, compare them and print a summary"),
+    "tune": ("sls_uq_monitor.tune", "uncertainty-aware PID tuning on the loop's distributions (settling vs power band)"),
 }
 
 

@@ -91,3 +91,60 @@ def test_bad_parameters_name_the_parameter():
     with pytest.raises(ValueError, match="region of interest"):
         MeasurementNoise.from_parameters("gaussian").roi_error_terms(0)
     assert MeasurementNoise.from_parameters("none").roi_error_terms(10) == ()
+
+
+MIXTURE = "0.7*norm:-0.21,0.4 + 0.3*norm:0.49,0.3"   # bimodal, mean 0
+
+
+def test_a_mixture_spec_is_the_weighted_law_of_its_components():
+    from sls_thermal_plant.measurement_noise import format_noise_spec, frame_error_distribution, parse_noise_spec
+    name, params = parse_noise_spec("0.7*norm:-0.21,0.4+0.3*norm:0.49,0.3")
+    assert (name, params) == (MIXTURE, ()) and format_noise_spec(name, params) == MIXTURE
+    d = frame_error_distribution(name)
+    x = np.linspace(-2.0, 2.0, 41)
+    ref = 0.7 * stats.norm(-0.21, 0.4).cdf(x) + 0.3 * stats.norm(0.49, 0.3).cdf(x)
+    assert np.allclose(d.cdf(x), ref, rtol=0, atol=1e-15)
+    assert d.mean() == pytest.approx(0.7 * -0.21 + 0.3 * 0.49, abs=1e-15)
+    second = 0.7 * (0.4**2 + 0.21**2) + 0.3 * (0.3**2 + 0.49**2)
+    assert d.std() == pytest.approx(math.sqrt(second - d.mean() ** 2), rel=1e-12)
+    assert parse_noise_spec("2*gaussian:0.5 + 2*uniform:1.5")[0] == "2*gaussian:0.5 + 2*uniform:1.5"
+    assert frame_error_distribution("2*gaussian:0.5 + 2*uniform:1.5").weights.tolist() == [0.5, 0.5]
+
+
+def test_the_camera_draws_a_mixture_noise_from_its_law():
+    cfg = CameraConfig(noise="0.5*norm:-0.6,0.2 + 0.5*norm:0.6,0.2", noise_parameters=(), seed=7)
+    err = _roi_errors(cfg, 3000)
+    mix = cfg.noise_model.roi_error_terms(roi_pixel_count())[0].distribution
+    assert stats.kstest(err, mix.cdf).pvalue > 1e-3
+    # ... and a single normal of the same mean and std is rejected (the draws are bimodal)
+    assert stats.kstest(err, stats.norm(mix.mean(), mix.std()).cdf).pvalue < 1e-3
+
+
+def test_the_exact_loop_with_a_mixture_noise_matches_monte_carlo():
+    """60 ticks of the paper's loop under the mixture noise: W1 of the exact error and power to a
+    2e5-sample MC within 3 x its sampling error (1.3 sigma / sqrt(m)) at every 10th tick."""
+    from sls_uq_monitor import core as uq
+    sc = load_scenario("paper-gaussian").with_overrides(iterations=60,
+                                                        thermal_camera={"noise": MIXTURE, "noise_parameters": []})
+    exact = propagate(sc, "exact")
+    m = 200_000
+    mc = propagate(sc, "mc", samples=m, seed=11)
+    for k in range(0, 60, 10):
+        for a, b in ((exact.error[k], mc.error[k]), (exact.power[k], mc.power[k])):
+            assert uq.wasserstein(a, b) <= 3 * 1.3 * b.std() / math.sqrt(m)
+
+
+@pytest.mark.parametrize("spec, problem", [
+    ("0.7*norm:0,0.4 + 0.3", "term 2 ('0.3'): expected weight*name"),
+    ("0.7*norm + x*laplace", "the weight 'x' is not a number"),
+    ("0.7*norm + -1*laplace", "the weight must be finite and > 0"),
+    ("0.5*foo:1 + 0.5*norm", "unknown noise distribution 'foo'"),
+    ("0.5*t:1 + 0.5*norm", "must have a finite, positive std"),
+    ("1*none", "'none' cannot be a component"),
+    ("0.5*norm:nan + 0.5*norm", "finite"),
+])
+def test_a_bad_mixture_spec_names_the_term_and_the_problem(spec, problem):
+    from sls_thermal_plant.measurement_noise import parse_noise_spec
+    with pytest.raises(ValueError, match="mixture .*" + problem.replace("(", r"\(").replace(")", r"\)")
+                       .replace("*", r"\*").replace("+", r"\+")):
+        parse_noise_spec(spec)

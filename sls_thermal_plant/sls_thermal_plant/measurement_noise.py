@@ -33,6 +33,7 @@ Pure numpy/scipy, no ROS.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,9 +47,13 @@ NOISE_PRESETS = {
 }
 
 #: What the camera's ``noise`` parameter accepts (for parameter descriptions and help texts).
-NOISE_NAMES = ("none", *NOISE_PRESETS, "<any continuous scipy.stats distribution name>")
+NOISE_NAMES = ("none", *NOISE_PRESETS, "<any continuous scipy.stats distribution name>",
+               "a mixture 'w1*name1[:p,...] + w2*name2[:p,...]' (e.g. 0.7*norm:-0.21,0.4 + 0.3*norm:0.49,0.3)")
 #: What ``noise_parameters`` holds for each kind of name.
-NOISE_PARAMETERS_HELP = "gaussian [sigma]; uniform [half_width]; scipy names: [shapes..., loc, scale] (degC)"
+NOISE_PARAMETERS_HELP = ("gaussian [sigma]; uniform [half_width]; scipy names: [shapes..., loc, scale] (degC); "
+                         "a mixture: [] (its components carry theirs)")
+#: A '+' between two mixture terms (not the sign of an exponent, as in 1e+3).
+_MIXTURE_PLUS = re.compile(r"(?<![eE])\+")
 
 #: E|U|^3 / sigma^3 of a uniform U (for the Irwin-Hall -> normal W1 bound).
 _UNIFORM_THIRD_ABS = 3.0 * math.sqrt(3.0) / 4.0
@@ -66,6 +71,11 @@ def frame_error_distribution(name: str, parameters=()):
         raise ValueError(f"noise parameters must be finite, got {list(params)}")
     if name == "none":
         return None
+    if is_mixture_spec(name):
+        if params:
+            raise ValueError(f"a mixture noise ({name!r}) takes no noise_parameters: its components carry "
+                             f"theirs (got {list(params)})")
+        return mixture_distribution(name)
     if name == "gaussian":
         (sigma,) = params or NOISE_PRESETS["gaussian"]
         if sigma <= 0:
@@ -90,11 +100,54 @@ def frame_error_distribution(name: str, parameters=()):
     return frozen
 
 
+def is_mixture_spec(spec: str) -> bool:
+    """A mixture spec has weighted terms ``w*name...`` (a distribution name never holds '*')."""
+    return "*" in str(spec)
+
+
+def mixture_distribution(spec: str):
+    """The :class:`~sls_thermal_plant.mixture.Mixture` of ``'w1*name1[:p,...] + w2*name2[:p,...]'``:
+    each component a noise spec of :func:`parse_noise_spec` (``gaussian:0.4``, ``norm:-0.2,0.4``,
+    ``laplace:0,0.3``, ...), each weight > 0; weights are normalised to sum 1. ValueError naming the
+    bad term otherwise."""
+    from .mixture import Mixture
+
+    weights, components = [], []
+    for i, term in enumerate(_MIXTURE_PLUS.split(str(spec))):
+        w, star, comp = term.partition("*")
+        where = f"mixture {spec!r}, term {i + 1} ({term.strip()!r})"
+        if not star or not comp.strip():
+            raise ValueError(f"{where}: expected weight*name[:p1,...], e.g. 0.7*norm:0,0.4")
+        try:
+            weight = float(w)
+        except ValueError:
+            raise ValueError(f"{where}: the weight {w.strip()!r} is not a number") from None
+        if not (math.isfinite(weight) and weight > 0):
+            raise ValueError(f"{where}: the weight must be finite and > 0, got {weight}")
+        if is_mixture_spec(comp):
+            raise ValueError(f"{where}: a component cannot be a mixture itself")
+        try:
+            dist = frame_error_distribution(*parse_noise_spec(comp))
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        if dist is None:
+            raise ValueError(f"{where}: 'none' cannot be a component")
+        weights.append(weight)
+        components.append(dist)
+    return Mixture(weights, components)
+
+
 def parse_noise_spec(spec: str) -> tuple[str, tuple[float, ...]]:
     """``name[:p1,p2,...]`` -> (name, parameters), the command-line form of the camera's ``noise`` /
     ``noise_parameters`` (same parameter convention), e.g. ``gaussian:0.75``, ``uniform:1.5``,
-    ``norm:0.5,0.5`` (loc 0.5, scale 0.5), ``laplace:0,0.35``; a bare name keeps its defaults.
-    The spec is checked by building its distribution: ValueError naming the problem."""
+    ``norm:0.5,0.5`` (loc 0.5, scale 0.5), ``laplace:0,0.35``; a bare name keeps its defaults. A
+    mixture ``0.7*norm:-0.21,0.4 + 0.3*norm:0.49,0.3`` (:func:`mixture_distribution`) is its own
+    name, with no parameters. The spec is checked by building its distribution: ValueError naming
+    the problem."""
+    if is_mixture_spec(spec):
+        name = " + ".join(t.strip() for t in _MIXTURE_PLUS.split(str(spec).strip()))
+        mixture_distribution(name)
+        return name, ()
     name, _, rest = str(spec).strip().partition(":")
     name = name.strip()
     if not name:

@@ -17,6 +17,8 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from sls_thermal_plant.measurement_noise import format_noise_spec, parse_noise_spec
+
 from .scenario import load_scenario
 from .twin import ONLINE_METHODS, DistributionalTwin
 
@@ -30,12 +32,16 @@ def _rss() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, window=0) -> dict:
+def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, window=0, noise=None) -> dict:
     """The monitor node's per-frame work without ROS. Latency = what the node reports: the twin's
     tick, both distributions and every published statistic; then, as the node does after
     publishing, the tick's values are dropped and a due merge runs ("housekeeping"). The work
-    per tick is the sum of both."""
+    per tick is the sum of both. ``noise``: a noise spec (``measurement_noise.parse_noise_spec``)
+    replacing the camera's per-frame error, which the twin then assumes."""
     scenario = load_scenario(config)
+    if noise is not None:
+        name, params = parse_noise_spec(noise)
+        scenario = scenario.with_overrides(thermal_camera={"noise": name, "noise_parameters": list(params)})
     twin = DistributionalTwin(scenario, method=method, window=window)
     levels = np.concatenate((np.arange(1, quantiles + 1) / (quantiles + 1), [0.025, 0.975]))
     lat = np.empty(ticks)
@@ -62,7 +68,8 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
             mem.append(_rss())
     after = slice(ticks // 10, None)   # after the start-up transient
     ms = lambda a, q: float(np.percentile(a[after], q) * 1e3)  # noqa: E731
-    return {"config": config, "method": method, "ticks": ticks, "window": twin.window,
+    return {"config": config, "noise": format_noise_spec(scenario.camera.noise, scenario.camera.noise_parameters),
+            "method": method, "ticks": ticks, "window": twin.window,
             "merge_every": twin.merge_every,
             "latency_ms_p50": ms(lat, 50), "latency_ms_p99": ms(lat, 99),
             "latency_ms_max": float(lat[after].max() * 1e3),
@@ -82,14 +89,23 @@ def main(argv=None) -> int:
                    help="the twin's evaluation method (default: %(default)s)")
     p.add_argument("--window", type=int, default=0,
                    help="noise sources kept exactly before merging (0 = the twin's default for the noise)")
+    p.add_argument("--noise", default=None, metavar="SPEC",
+                   help="the camera's per-frame noise (and so the twin's), SPEC as `sls-uq run --noise` "
+                        "(e.g. laplace:0,0.3536, t:5,0,0.3873, a mixture 0.5*norm:-0.3,0.4 + 0.5*norm:0.3,0.4); "
+                        "default: the scenario's")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     a = p.parse_args(argv)
+    if a.noise is not None:
+        try:
+            parse_noise_spec(a.noise)
+        except ValueError as exc:
+            p.error(f"argument --noise: {exc}")
     with threadpool_limits(limits=1, user_api="blas"):   # as the uq_monitor node runs
-        r = bench(a.config, a.ticks, a.method, window=a.window)
+        r = bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise)
     if a.json:
         print(json.dumps(r, indent=2))
     else:
-        print(f"{r['config']} ({r['method']}, window {r['window']}, merge every {r['merge_every']}): "
+        print(f"{r['config']}, noise {r['noise']} ({r['method']}, window {r['window']}, merge every {r['merge_every']}): "
               f"{r['ticks']} ticks, per-tick latency p50 {r['latency_ms_p50']:.3f} ms, "
               f"p99 {r['latency_ms_p99']:.3f} ms, max {r['latency_ms_max']:.2f} ms; work incl. merges "
               f"p50 {r['work_ms_p50']:.3f} ms, p99 {r['work_ms_p99']:.3f} ms (merge {r['merge_ms_mean']:.2f} ms "

@@ -16,7 +16,7 @@ from scipy import special as _special
 from . import sources as _sources
 from .affine_law import quadrature_nodes
 from .forms import _EMPTY, _append_source, _involves_heavy, _involves_other
-from .linearise import RESIDUAL_ERR_UNIT, _new_residual
+from .linearise import RESIDUAL_ERR_UNIT
 from .sources import REGISTRY
 from .value import UncertainValue, _check_const, _new
 
@@ -245,37 +245,32 @@ def _form_stats(a, o, n):
     return st
 
 
-def _identity_plus_phantom(c, a, o, n, err, args):
-    """clip(v) propagated as v itself (constant c, coefficients a at offset o, n of them) plus a
-    zero-variance phantom source carrying ``err``, the clip's negligible expected excess."""
-    pid = REGISTRY.add_phantom(err)
-    if pid < o + n:
-        r = a.copy()
-        r[pid - o] = 1.0
-    else:
-        r, o = _append_source(a, o, pid, 1.0)
-    return _new(c, r, o, "clip", args)
-
-
 def _clip(x, lo, hi):
     """np.clip of an uncertain value.
 
     * ``evaluate`` of the clipped value (or of a scalar affine map of it) gives its exact
       distribution: the affine form's continuous part between the bounds plus the masses
       F(lo) at lo and 1 - F(hi) at hi.
-    * For further propagation the clip is statistically linearised. Fast path: when the
-      expected excess E|clip(v) - v| is below ``CLIP_SKIP_REL * std(v)`` the clip is the
-      identity plus a zero-variance *phantom* source that carries that excess as its error (and
-      when E|clip(v) - bound| is that small, the constant bound plus such a phantom). Otherwise
-      alpha, beta and the residual variance are the exact mean, covariance and variance: in
-      closed form for Gaussian forms; for Gaussian + uniform forms with the largest uniform terms
-      exact and the rest Gaussian (``CLIP_CLOSED_REL``; its W1 bound joins the residual's error);
-      otherwise by quadrature over the exact distribution of v, as for smooth unary functions.
-      Excess estimates for forms with other (e.g. heavy-tailed) sources come from the exact
-      distribution.
+    * For further propagation the clip is statistically linearised (:func:`clip_plan`). Fast
+      path: when the expected excess E|clip(v) - v| is below ``CLIP_SKIP_REL * std(v)`` the clip
+      is the identity plus a zero-variance *phantom* source that carries that excess as its error
+      (and when E|clip(v) - bound| is that small, the constant bound plus such a phantom).
+      Otherwise alpha, beta and the residual variance are the exact mean, covariance and
+      variance: in closed form for Gaussian forms; for Gaussian + uniform forms with the largest
+      uniform terms exact and the rest Gaussian (``CLIP_CLOSED_REL``; its W1 bound joins the
+      residual's error); otherwise by quadrature over the exact distribution of v, as for smooth
+      unary functions. Excess estimates for forms with other (e.g. heavy-tailed) sources come
+      from the exact distribution.
     """
     if type(x) is not UncertainValue:
         raise TypeError("clip: expected an uncertain value")
+    lo_f, hi_f = clip_bounds(lo, hi)
+    plan = clip_plan(x._c, x._a, x._o, lo_f, hi_f, x)
+    return apply_clip_plan(plan, (x, lo_f, hi_f))
+
+
+def clip_bounds(lo, hi):
+    """The clip's bounds as floats (None -> -inf / inf); ValueError for NaN or lo > hi."""
     if type(lo) is float and -_INF < lo < _INF:
         lo_f = lo
     else:
@@ -286,17 +281,49 @@ def _clip(x, lo, hi):
         hi_f = _INF if hi is None else _check_const(hi, "clip upper bound")
     if lo_f > hi_f:
         raise ValueError(f"clip: lower bound {lo_f} is above upper bound {hi_f}")
-    args = (x, lo_f, hi_f)
-    a = x._a
+    return lo_f, hi_f
+
+
+def apply_clip_plan(plan, args):
+    """The clipped value of a :func:`clip_plan`: registers the plan's new source (phantom or
+    residual), if any, and builds the value (graph node ``clip`` with ``args``)."""
+    kind = plan[0]
+    if kind == "value":
+        return _new(plan[1], plan[2], plan[3], "clip", args)
+    if kind == "bound":
+        pid = REGISTRY.add_phantom(plan[2])
+        r, o2 = _append_source(_EMPTY, 0, pid, 1.0)
+        return _new(plan[1], r, o2, "clip", args)
+    if kind == "phantom":
+        pid = REGISTRY.add_phantom(plan[4])
+        coef, o2 = _append_source(plan[2], plan[3], pid, 1.0)
+        return _new(plan[1], coef, o2, "clip", args)
+    sid = REGISTRY.add(_sources.ResidualSource(plan[5], "clip"))
+    coef, o2 = _append_source(plan[2], plan[3], sid, plan[4])
+    return _new(plan[1], coef, o2, "clip", args)
+
+
+def clip_plan(c, a, o, lo_f, hi_f, x=None):
+    """The statistical linearisation of clip(v, lo_f, hi_f) for the affine form v = c + a . Z
+    (coefficients ``a`` over source ids o, o+1, ...), without creating anything. One of
+
+    * ``("value", const, coefs, offset)``: const + coefs . Z, no new source;
+    * ``("phantom", const, coefs, offset, err)``: that plus a new phantom source carrying ``err``;
+    * ``("bound", bound, err)``: the constant bound plus a new phantom carrying ``err``;
+    * ``("residual", const, coefs, offset, sigma, err_unit)``: plus a new Gaussian residual
+      source with coefficient ``sigma`` and W1 error unit ``err_unit``.
+
+    ``coefs`` share the layout of ``a``. ``x``: the value itself when there is one (quadrature
+    over its exact law reuses the last form's nodes); built from (c, a, o) otherwise. Used by
+    :func:`_clip` and by the traced replay of a loop (``sls_uq_monitor.traced``), so both
+    linearise identically."""
     n = a.shape[0]
-    c = x._c
     if n == 0:
-        return _new(min(max(c, lo_f), hi_f), _EMPTY, 0, "clip", args)
-    o = x._o
+        return ("value", min(max(c, lo_f), hi_f), _EMPTY, 0)
     var, R, s_rest, bound, k4_rest = _form_stats(a, o, n)
     if var <= 0.0:
         val = min(max(c, lo_f), hi_f)
-        return _new(val, a * (1.0 if lo_f < c < hi_f else 0.0), o, "clip", args)
+        return ("value", val, a * (1.0 if lo_f < c < hi_f else 0.0), o)
     sd = math.sqrt(var)
     if R is not None and bound <= CLIP_CLOSED_REL * sd:
         tl = lo_f - c
@@ -309,16 +336,14 @@ def _clip(x, lo, hi):
             bound = (_edgeworth(th, s_rest, R, k4_rest) if th < _INF else 0.0) + \
                 (_edgeworth(-tl, s_rest, R, k4_rest) if tl > -_INF else 0.0)
         if el + eu <= skip:
-            return _identity_plus_phantom(c, a, o, n, el + eu + bound, args)
+            return ("phantom", c, a, o, el + eu + bound)
         # all mass beyond one bound: the constant bound (|clip(v) - lo| <= (v - lo)+ and
         # |clip(v) - hi| <= (hi - v)+)
         for bnd, t_mirror in ((lo_f, tl), (hi_f, -th)):
             if -_INF < bnd < _INF:
                 other = _tail_moments(t_mirror, s_rest, R)[1]
                 if other <= skip:
-                    pid = REGISTRY.add_phantom(other + bound)
-                    r, o2 = _append_source(_EMPTY, 0, pid, 1.0)
-                    return _new(bnd, r, o2, "clip", args)
+                    return ("bound", bnd, other + bound)
         mu_ = eu2 + th * eu if th < _INF else 0.0            # E[D U]
         ml_ = -(el2 - tl * el) if tl > -_INF else 0.0         # E[D L]
         eg = c + el - eu
@@ -326,17 +351,12 @@ def _clip(x, lo, hi):
         res_var = el2 + eu2 - (el - eu) ** 2 - (ml_ - mu_) ** 2 / var
         var_g = beta * beta * var + max(res_var, 0.0)
         if res_var <= (1e-13 * max(abs(eg), math.sqrt(var_g), 1e-300)) ** 2 and bound == 0.0:
-            return _new(eg, a * beta, o, "clip", args)
+            return ("value", eg, a * beta, o)
         sr = math.sqrt(max(res_var, 0.0))
         if sr <= 0.0:
-            pid = REGISTRY.add_phantom(3.0 * bound)
-            coef, o2 = _append_source(a * beta, o, pid, 1.0)
-            return _new(eg, coef, o2, "clip", args)
+            return ("phantom", eg, a * beta, o, 3.0 * bound)
         # moment errors of the Gaussian replacement: |d alpha| + |d beta| sd + |d sigma| ~ bound
-        src = _sources.ResidualSource(RESIDUAL_ERR_UNIT + 3.0 * bound / sr, "clip")
-        sid = REGISTRY.add(src)
-        coef, o2 = _append_source(a * beta, o, sid, sr)
-        return _new(eg, coef, o2, "clip", args)
+        return ("residual", eg, a * beta, o, sr, RESIDUAL_ERR_UNIT + 3.0 * bound / sr)
     heavy = _involves_heavy(o, n, a)
     if not heavy:
         zl = (c - lo_f) / sd
@@ -345,13 +365,13 @@ def _clip(x, lo, hi):
         if excess > CLIP_SKIP_REL:
             excess = _uniform_gauss_excess(a, o, n, var, c - lo_f, hi_f - c) / sd
         if excess <= CLIP_SKIP_REL:
-            return _identity_plus_phantom(c, a, o, n, excess * sd, args)
+            return ("phantom", c, a, o, excess * sd)
+    if x is None:
+        x = _new(c, a, o, "clip", (None,))
     nodes, w = quadrature_nodes(x)
     excess_exact = float(((np.maximum(lo_f - nodes, 0.0) + np.maximum(nodes - hi_f, 0.0))) @ w)
     if excess_exact <= CLIP_SKIP_REL * sd:
-        pid = REGISTRY.add_phantom(excess_exact)
-        coef, o2 = _append_source(a, o, pid, 1.0)
-        return _new(c, coef, o2, "clip", args)
+        return ("phantom", c, a, o, excess_exact)
     g = np.clip(nodes, lo_f, hi_f)
     eg = float(g @ w)
     egv = float((g * (nodes - c)) @ w)
@@ -364,10 +384,8 @@ def _clip(x, lo, hi):
     if split is not None:
         coefs, res_var = split
     if res_var <= (1e-13 * max(abs(eg), math.sqrt(var_g), 1e-300)) ** 2:
-        return _new(eg, coefs, o, "clip", args)
-    sid = _new_residual(math.sqrt(res_var), "clip")
-    coef, o2 = _append_source(coefs, o, sid, math.sqrt(res_var))
-    return _new(eg, coef, o2, "clip", args)
+        return ("value", eg, coefs, o)
+    return ("residual", eg, coefs, o, math.sqrt(res_var), RESIDUAL_ERR_UNIT)
 
 
 def _split_nodes(src):

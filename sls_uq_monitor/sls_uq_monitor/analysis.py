@@ -131,7 +131,7 @@ class Propagation:
 
 def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.option_default("ttr", "size"),
               samples: int = uq.option_default("mc", "samples"), seed: int = uq.option_default("mc", "seed"),
-              noise=None, iterations: int | None = None, **core_options) -> Propagation:
+              noise=None, iterations: int | None = None, traced: bool = True, **core_options) -> Propagation:
     """Run the control model + PID over the scenario's iterations with the core.
 
     ``method``: 'exact' (dependence-tracking affine forms, distribution by characteristic
@@ -142,7 +142,14 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     per-frame error when the scenario sets one); ``noise``, any frozen scipy.stats distribution,
     replaces the camera's per-frame error instead. Extra keyword arguments go to ``core.evaluate``
     (for 'exact' its Monte Carlo fallback is off unless ``fallback='mc'`` is passed).
-    ``runtime_s`` covers building the loop and evaluating the last iteration's distributions."""
+    ``runtime_s`` covers building the loop and evaluating the last iteration's distributions.
+
+    ``traced`` (method 'exact' only): True (default) runs ``loop_step`` once on tracers and
+    replays the recorded program on coefficient arrays (``traced``: same linearisation, results
+    equal to rounding); False runs it on the core's value objects every tick. When the loop or
+    the noise is something the tracer does not handle, the object path runs instead and
+    ``options['evaluator']`` says so (``'objects (traced fallback: <reason>)'``); otherwise it is
+    ``'traced'`` or ``'objects'``."""
     if isinstance(scenario, str):
         scenario = load_scenario(scenario)
     if method not in uq.METHODS:
@@ -160,6 +167,22 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
         runtime = time.perf_counter() - t0
         return Propagation(scenario, method, LazyResults(n, lambda k: uq.SampleDist(err[k])),
                            LazyResults(n, lambda k: uq.SampleDist(pw[k])), runtime, options)
+    # The loop's clip at p_max is active at steady state (~0.3 % of the mass for uniform noise);
+    # the core's conservative bound on its linearisation error would switch to Monte Carlo.
+    # Keep the exact method's answer and let ``result.error_estimate`` report that bound.
+    opts = uq.options_for(method, **{"size": size, "fallback": None, **core_options}).params()
+    evaluator_label = "objects"
+    if method == "exact" and traced:
+        from . import traced as _traced
+        try:
+            res = _traced.propagate_traced(scenario, opts, terms, n)
+        except _traced.TraceError as exc:
+            evaluator_label = f"objects (traced fallback: {exc})"   # runtime_s includes the attempt
+        else:
+            res.options = {**options, "evaluator": "traced"}
+            res.runtime_s = time.perf_counter() - t0
+            return res
+    options["evaluator"] = evaluator_label
     model = scenario.control_model()
     x, state = model.x0, PidState()
     errors, powers = [], []
@@ -167,11 +190,6 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
         x, state, e, p = loop_step(model, scenario.pid, x, state, total(noise_sources(terms)))
         errors.append(e)
         powers.append(p)
-
-    # The loop's clip at p_max is active at steady state (~0.3 % of the mass for uniform noise);
-    # the core's conservative bound on its linearisation error would switch to Monte Carlo.
-    # Keep the exact method's answer and let ``result.error_estimate`` report that bound.
-    opts = uq.options_for(method, **{"size": size, "fallback": None, **core_options}).params()
 
     def evaluator(values):
         def make(k):

@@ -1,0 +1,483 @@
+"""Traced exact analysis: ``analysis.loop_step`` run ONCE on tracer values, the recorded program
+replayed on arrays (no ROS).
+
+Tracing. ``loop_step`` (the control model and the PID, unchanged) runs on :class:`Lin` tracers:
+affine expressions over a few *symbols* -- the loop's registers at the start of a tick (plant
+state and every field of the PID state), the tick's measurement noise and the outputs of the
+clips met so far. Constants that may differ between gain sets (Kp, Ki, Kd, the setpoint) are
+:class:`Param` arrays with one entry per set, so one trace serves a whole batch. ``np.clip``,
+``np.maximum`` / ``np.minimum`` with a constant record a clip (a new symbol); any other nonlinear
+operation, a product of two uncertain values or a Python ``if`` on one raises :class:`TraceError`
+(the caller then falls back to the core's value objects, and says so). The first tick is traced
+separately (the PID has no previous error yet); every later tick runs the same program.
+
+Replay (:func:`propagate_traced`): the exact method's affine forms over the core's sources as
+dense coefficient rows -- every register one row, one tick a few array operations -- with each
+clip linearised by the core's own ``clip.clip_plan`` on the same form (same closed forms, same
+skip rule, same phantom / residual sources registered in the same order), so the results equal
+the object path's to rounding (<= 1e-12; ``tests/test_traced.py``). The tick's noise comes from
+``analysis.noise_sources`` as in the object path; a noise over sources seen before (a per-run
+term shared by every tick) is just more coefficients on those sources.
+
+The results are the core's: ``error[k]`` / ``power[k]`` are ``core.evaluate`` results of
+``UncertainValue`` objects built from the rows on first access (power: a ``clip`` node over the
+unclamped form, so its exact law keeps the point masses at the clamp). Those values carry the
+form only (graph op ``traced``): the sample evaluators cannot replay them.
+
+Batched over gain sets: :func:`propagate_gains` (``traced_batch``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from sls_pid_controller.pid import PidState
+
+from . import core as uq
+from .core import clip as _clip
+from .core.forms import BLOCK
+from .core.sources import REGISTRY, ResidualSource
+from .core.value import _new
+
+_INF = math.inf
+
+
+class TraceError(TypeError):
+    """The loop uses an operation the tracer cannot record (the caller falls back)."""
+
+
+# ------------------------------------------------------------------------------ tracers -----
+class Param:
+    """A constant with one value per gain set (shape (m,)): arithmetic with numbers and Params;
+    comparisons answer only when every set agrees."""
+    __slots__ = ("v",)
+    __array_ufunc__ = None      # ndarray op Param -> Param's reflected op
+
+    def __init__(self, v):
+        self.v = np.asarray(v, dtype=float)
+
+    @staticmethod
+    def _val(o):
+        if type(o) is Param:
+            return o.v
+        if isinstance(o, (int, float, np.floating, np.integer)) and not isinstance(o, bool):
+            return float(o)
+        return None
+
+    def _bin(self, o, fn):
+        ov = Param._val(o)
+        if ov is None:
+            return NotImplemented
+        return Param(fn(self.v, ov))
+
+    def __add__(self, o):
+        return self._bin(o, lambda a, b: a + b)
+
+    def __radd__(self, o):
+        return self._bin(o, lambda a, b: b + a)
+
+    def __sub__(self, o):
+        return self._bin(o, lambda a, b: a - b)
+
+    def __rsub__(self, o):
+        return self._bin(o, lambda a, b: b - a)
+
+    def __mul__(self, o):
+        return self._bin(o, lambda a, b: a * b)
+
+    def __rmul__(self, o):
+        return self._bin(o, lambda a, b: b * a)
+
+    def __truediv__(self, o):
+        return self._bin(o, lambda a, b: a / b)
+
+    def __rtruediv__(self, o):
+        return self._bin(o, lambda a, b: b / a)
+
+    def __neg__(self):
+        return Param(-self.v)
+
+    def _cmp(self, o, fn):
+        ov = Param._val(o)
+        if ov is None:
+            return NotImplemented
+        r = fn(self.v, ov)
+        if r.all():
+            return True
+        if not r.any():
+            return False
+        raise TraceError("a comparison of a PID constant differs between gain sets")
+
+    def __gt__(self, o):
+        return self._cmp(o, np.greater)
+
+    def __ge__(self, o):
+        return self._cmp(o, np.greater_equal)
+
+    def __lt__(self, o):
+        return self._cmp(o, np.less)
+
+    def __le__(self, o):
+        return self._cmp(o, np.less_equal)
+
+    def __bool__(self):
+        return self._cmp(0.0, np.not_equal)
+
+    def __float__(self):
+        if self.v.size == 1:
+            return float(self.v[0])
+        raise TraceError("a PID constant that differs between gain sets was used as a float")
+
+
+def _const(o):
+    """A number or Param -> its value (float or (m,) array); None for anything else."""
+    return Param._val(o)
+
+
+class Lin:
+    """A traced value: ``const + sum_s terms[s] * symbol_s`` (coefficients: floats or (m,)
+    arrays). Created by :class:`Tracer`; arithmetic records nothing (it is exact symbolic algebra
+    on affine expressions), clips become new symbols of the tracer."""
+    __slots__ = ("const", "terms", "tr")
+
+    def __init__(self, tr, const, terms):
+        self.tr = tr
+        self.const = const
+        self.terms = terms
+
+    # affine arithmetic
+    def _add(self, o, sign):
+        if type(o) is Lin:
+            t = dict(self.terms)
+            for s, c in o.terms.items():
+                t[s] = t[s] + c * sign if s in t else c * sign
+            return Lin(self.tr, self.const + o.const * sign, t)
+        k = _const(o)
+        if k is None:
+            return NotImplemented
+        return Lin(self.tr, self.const + k * sign, self.terms)
+
+    def __add__(self, o):
+        return self._add(o, 1.0)
+
+    __radd__ = __add__
+
+    def __sub__(self, o):
+        return self._add(o, -1.0)
+
+    def __rsub__(self, o):
+        k = _const(o)
+        if k is None:
+            return NotImplemented
+        return Lin(self.tr, k - self.const, {s: -c for s, c in self.terms.items()})
+
+    def __neg__(self):
+        return Lin(self.tr, -self.const, {s: -c for s, c in self.terms.items()})
+
+    def __pos__(self):
+        return self
+
+    def __mul__(self, o):
+        k = _const(o)
+        if k is None:
+            if type(o) is Lin:
+                raise TraceError("product of two uncertain values (not affine)")
+            return NotImplemented
+        return Lin(self.tr, self.const * k, {s: c * k for s, c in self.terms.items()})
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o):
+        k = _const(o)
+        if k is None:
+            if type(o) is Lin:
+                raise TraceError("division by an uncertain value (not affine)")
+            return NotImplemented
+        return Lin(self.tr, self.const / k, {s: c / k for s, c in self.terms.items()})
+
+    def __rtruediv__(self, o):
+        raise TraceError("division by an uncertain value (not affine)")
+
+    def __pow__(self, o):
+        raise TraceError("power of an uncertain value (not affine)")
+
+    def __bool__(self):
+        raise TraceError("Python truth value of an uncertain value")
+
+    def _cmp(self, o):
+        raise TraceError("comparison of an uncertain value")
+
+    __lt__ = __le__ = __gt__ = __ge__ = _cmp
+    __hash__ = object.__hash__
+
+    def __float__(self):
+        raise TraceError("an uncertain value was used as a float")
+
+    # numpy: clip / maximum / minimum with constant bounds
+    def clip(self, lo=None, hi=None, out=None, **kwargs):
+        if out is not None:
+            raise TraceError("np.clip with out=")
+        return self.tr.clip(self, lo, hi)
+
+    def __array_function__(self, func, types, args, kwargs):
+        if func is np.clip and args and args[0] is self and not kwargs.get("out"):
+            lo = args[1] if len(args) > 1 else kwargs.get("a_min", kwargs.get("min"))
+            hi = args[2] if len(args) > 2 else kwargs.get("a_max", kwargs.get("max"))
+            return self.tr.clip(self, lo, hi)
+        raise TraceError(f"numpy function {getattr(func, '__name__', func)} on an uncertain value")
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        if method != "__call__" or kwargs.get("out") is not None:
+            raise TraceError(f"np.{ufunc.__name__}.{method} on an uncertain value")
+        name = ufunc.__name__
+        if name in ("maximum", "minimum", "fmax", "fmin") and len(inputs) == 2:
+            x, y = inputs
+            if type(x) is not Lin:
+                x, y = y, x
+            if type(y) is Lin:
+                raise TraceError(f"np.{name} of two uncertain values")
+            if name in ("maximum", "fmax"):
+                return self.tr.clip(x, y, None)
+            return self.tr.clip(x, None, y)
+        if name == "clip" and len(inputs) == 3 and inputs[0] is self:
+            return self.tr.clip(self, inputs[1], inputs[2])
+        binary = {"add": lambda a, b: a + b, "subtract": lambda a, b: a - b,
+                  "multiply": lambda a, b: a * b, "true_divide": lambda a, b: a / b}
+        if name in binary and len(inputs) == 2:
+            a, b = inputs
+            a = Param(a) if isinstance(a, np.ndarray) else a
+            b = Param(b) if isinstance(b, np.ndarray) else b
+            return binary[name](a, b)
+        if name == "negative":
+            return -self
+        raise TraceError(f"np.{name} on an uncertain value (not traced)")
+
+
+class Tracer:
+    """Symbols of one traced tick: registers 0..R-1, the noise R, then the clips."""
+
+    def __init__(self, n_registers):
+        self.R = n_registers
+        self.n_symbols = n_registers + 1
+        self.clips = []          # (symbol, input Lin, lo, hi)
+
+    def symbol(self, s):
+        return Lin(self, 0.0, {s: 1.0})
+
+    def clip(self, x, lo, hi):
+        if type(x) is not Lin:
+            raise TraceError("clip of a non-traced value")
+        lo = -_INF if lo is None else _const(lo)
+        hi = _INF if hi is None else _const(hi)
+        if lo is None or hi is None:
+            raise TraceError("clip with uncertain bounds")
+        if not x.terms:    # a constant: clipped exactly
+            return Lin(self, np.minimum(np.maximum(x.const, lo), hi), {})
+        s = self.n_symbols
+        self.n_symbols += 1
+        self.clips.append((s, x, lo, hi))
+        return Lin(self, 0.0, {s: 1.0})
+
+
+@dataclasses.dataclass
+class Program:
+    """One traced tick: the clips in order and the outputs (next registers, error, power)."""
+    R: int
+    clips: list
+    outputs: list            # Lin per output: registers 0..R-1, error, power
+    n_symbols: int
+
+
+def _flatten_state(state):
+    return [getattr(state, f.name) for f in dataclasses.fields(state)]
+
+
+def _as_lin(tr, v):
+    if type(v) is Lin:
+        return v
+    k = _const(v)
+    if k is None:
+        raise TraceError(f"loop output of type {type(v).__name__}")
+    return Lin(tr, k, {})
+
+
+def trace_loop(model, pid, loop_step=None):
+    """Trace the first and a general tick of ``loop_step`` -> (first Program, general Program).
+    ``pid``: the PidConfig (its fields may be :class:`Param`)."""
+    if loop_step is None:
+        from .analysis import loop_step
+    names = [f.name for f in dataclasses.fields(PidState)]
+    programs = []
+    for first in (True, False):
+        tr = Tracer(1 + len(names))
+        if first:
+            x, state = model.x0, PidState()
+        else:
+            x = tr.symbol(0)
+            state = PidState(**{n: tr.symbol(1 + i) for i, n in enumerate(names)})
+        x1, state1, e, p = loop_step(model, pid, x, state, tr.symbol(tr.R))
+        regs = [x1] + _flatten_state(state1)
+        programs.append(Program(tr.R, tr.clips, [_as_lin(tr, v) for v in regs + [e, p]], tr.n_symbols))
+    return programs
+
+
+# ------------------------------------------------------------------------ exact replay -----
+def _scalar(v):
+    """A traced coefficient (float or 1-element array) as a float (the single-set replay)."""
+    return float(v) if not isinstance(v, np.ndarray) else float(v.reshape(-1)[0])
+
+
+def _width(base):
+    """Columns of a dense row at ``base``: up to the registry's next id, rounded up to a block
+    (the core's layout)."""
+    w = REGISTRY.n - base
+    return w + (-w) % BLOCK
+
+
+class UnsupportedNoise(TraceError):
+    pass
+
+
+def _matrices(prog):
+    """A program's linear maps as float arrays (single set): per distinct clip input its weights
+    over the symbols and constant; the outputs' weight matrix and constants."""
+    def vec(lin):
+        w = np.zeros(prog.n_symbols)
+        for s, c in lin.terms.items():
+            w[s] = _scalar(c)
+        return w, _scalar(lin.const)
+    inputs, index = [], {}
+    clips = []
+    for s, lin, lo, hi in prog.clips:
+        if id(lin) not in index:
+            index[id(lin)] = len(inputs)
+            inputs.append(vec(lin))
+        clips.append((s, index[id(lin)], _scalar(lo), _scalar(hi)))
+    outs = [vec(lin) for lin in prog.outputs]
+    W = np.array([w for w, _ in outs])
+    C = np.array([c for _, c in outs])
+    # the power output as a clip symbol (weight 1, constant 0): its exact law is the clipped one
+    power_clip = None
+    wp, cp = outs[prog.R + 1]
+    nz = np.flatnonzero(wp)
+    if cp == 0.0 and nz.size == 1 and wp[nz[0]] == 1.0:
+        power_clip = next((i for i, cl in enumerate(clips) if cl[0] == nz[0]), None)
+    return inputs, clips, W, C, power_clip
+
+
+def replay_exact(model, pid, terms, n, noise_sources=None):
+    """Replay the traced loop for ``n`` ticks on the exact method's affine forms.
+
+    Returns per tick ``(error (c, row), power (c, row), power clip (c, row, lo, hi) or None)``
+    and the base source id of the rows. Raises TraceError when tracing or the noise is not
+    supported."""
+    if noise_sources is None:
+        from .analysis import noise_sources
+    from .analysis import total
+    progs = [_matrices(p) for p in trace_loop(model, pid)]
+    R = 1 + len(dataclasses.fields(PidState))
+    base = REGISTRY.n - REGISTRY.n % BLOCK
+    reg = np.zeros((R, 0))
+    reg_c = np.zeros(R)
+    out = []
+    for k in range(n):
+        inputs, clips, W, C, power_clip = progs[0 if k == 0 else 1]
+        nv = total(noise_sources(terms))
+        width = _width(base)
+        spare = width + BLOCK * (1 + len(clips) // BLOCK)   # room for the clips' new sources
+        S = np.zeros((W.shape[1], spare))
+        consts = np.zeros(W.shape[1])
+        S[:R, :reg.shape[1]] = reg
+        consts[:R] = reg_c
+        consts[R], S[R, :width] = _noise_row(nv, base, width)
+        seen = {}
+        for s, j, lo, hi in clips:
+            if j not in seen:
+                w, c0 = inputs[j]
+                w_now = _width(base)
+                seen[j] = (c0 + float(w @ consts), w @ S[:, :w_now])
+            c, row = seen[j]
+            plan = _clip.clip_plan(c, row, base, lo, hi)
+            consts[s] = _apply_plan(plan, base, S[s])
+        width = _width(base)
+        vals = W @ S[:, :width]
+        cs = C + W @ consts
+        e = (float(cs[R]), vals[R])
+        p = (float(cs[R + 1]), vals[R + 1])
+        pc = None
+        if power_clip is not None:
+            c, row = seen[clips[power_clip][1]]
+            pc = (c, row, clips[power_clip][2], clips[power_clip][3])
+        out.append((e, p, pc))
+        reg, reg_c = vals[:R], cs[:R]
+    return out, base
+
+
+def _noise_row(nv, base, width):
+    """(const, dense row of ``width``) of one tick's noise (an UncertainValue or a number)."""
+    row = np.zeros(width)
+    if not isinstance(nv, uq.UncertainValue):
+        return float(nv), row
+    c, a, o = nv.form()
+    if o < base and np.any(a[:base - o]):
+        raise UnsupportedNoise("a tick's noise involves a source created before the analysis")
+    if o < base:
+        a, o = a[base - o:], base
+    row[o - base:o - base + a.shape[0]] = a
+    return c, row
+
+
+def _apply_plan(plan, base, row):
+    """Write a clip plan's coefficients into ``row`` (dense at ``base``, zeros, long enough),
+    registering its new source if any; returns the constant."""
+    kind = plan[0]
+    if kind == "value":
+        row[:plan[2].shape[0]] = plan[2]
+        return plan[1]
+    if kind == "bound":
+        row[REGISTRY.add_phantom(plan[2]) - base] = 1.0
+        return plan[1]
+    row[:plan[2].shape[0]] = plan[2]
+    if kind == "phantom":
+        row[REGISTRY.add_phantom(plan[4]) - base] = 1.0
+    else:
+        row[REGISTRY.add(ResidualSource(plan[5], "clip")) - base] = plan[4]
+    return plan[1]
+
+
+def _value(c, row, base, op="traced", args=(None,)):
+    return _new(c, row, base, op, args)
+
+
+def propagate_traced(scenario, method_options, terms, n, pid=None):
+    """The exact method's Propagation through the traced program (see the module docstring).
+    ``method_options``: keyword arguments of ``core.evaluate``. TraceError when unsupported."""
+    from .analysis import LazyResults, Propagation
+    t0 = time.perf_counter()
+    model = scenario.control_model()
+    ticks, base = replay_exact(model, scenario.pid if pid is None else pid, terms, n)
+
+    def err_value(k):
+        c, row = ticks[k][0]
+        return _value(c, row, base)
+
+    def pow_value(k):
+        (c, row), pc = ticks[k][1], ticks[k][2]
+        if pc is None:
+            return _value(c, row, base)
+        ci, ri, lo, hi = pc
+        return _value(c, row, base, "clip", (_value(ci, ri, base), lo, hi))
+
+    evals = [LazyResults(n, err_value), LazyResults(n, pow_value)]
+
+    def evaluator(values):
+        return lambda k: uq.evaluate(values[k], method="exact", **method_options)
+
+    res = Propagation(scenario, "exact", LazyResults(n, evaluator(evals[0])),
+                      LazyResults(n, evaluator(evals[1])), 0.0, {}, tuple(evals))
+    res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)
+    res.runtime_s = time.perf_counter() - t0
+    return res

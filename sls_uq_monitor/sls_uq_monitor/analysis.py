@@ -183,6 +183,16 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
             res.runtime_s = time.perf_counter() - t0
             return res
     options["evaluator"] = evaluator_label
+    res = propagate_objects(scenario, method, opts, terms, n)
+    res.options = options
+    res.runtime_s = time.perf_counter() - t0
+    return res
+
+
+def propagate_objects(scenario: Scenario, method: str, opts: dict, terms, n: int) -> Propagation:
+    """``loop_step`` on the core's value objects for ``n`` ticks with the measurement-error
+    ``terms`` (``propagate``'s object path; ``opts``: keyword arguments of ``core.evaluate``)."""
+    t0 = time.perf_counter()
     model = scenario.control_model()
     x, state = model.x0, PidState()
     errors, powers = [], []
@@ -197,7 +207,7 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
         return make
 
     res = Propagation(scenario, method, LazyResults(n, evaluator(errors)), LazyResults(n, evaluator(powers)),
-                      0.0, options, (errors, powers))
+                      0.0, {"evaluator": "objects"}, (errors, powers))
     res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)  # the distribution itself, not just moments
     res.runtime_s = time.perf_counter() - t0
     return res

@@ -43,6 +43,8 @@ from .core.sources import REGISTRY, ResidualSource
 from .core.value import _new
 
 _INF = math.inf
+#: Dense rows reach back at most this many source ids for a noise source created before the run.
+MAX_BACK = 8192
 
 
 class TraceError(TypeError):
@@ -338,7 +340,11 @@ def _width(base):
 
 
 class UnsupportedNoise(TraceError):
-    pass
+    """A tick's noise uses a source older than the rows' base (``offset``: its block)."""
+
+    def __init__(self, msg, offset):
+        super().__init__(msg)
+        self.offset = offset
 
 
 def _matrices(prog):
@@ -368,7 +374,7 @@ def _matrices(prog):
     return inputs, clips, W, C, power_clip
 
 
-def replay_exact(model, pid, terms, n, noise_sources=None):
+def replay_exact(model, pid, terms, n, noise_sources=None, base=None):
     """Replay the traced loop for ``n`` ticks on the exact method's affine forms.
 
     Returns per tick ``(error (c, row), power (c, row), power clip (c, row, lo, hi) or None)``
@@ -379,7 +385,8 @@ def replay_exact(model, pid, terms, n, noise_sources=None):
     from .analysis import total
     progs = [_matrices(p) for p in trace_loop(model, pid)]
     R = 1 + len(dataclasses.fields(PidState))
-    base = REGISTRY.n - REGISTRY.n % BLOCK
+    if base is None:
+        base = REGISTRY.n - REGISTRY.n % BLOCK
     reg = np.zeros((R, 0))
     reg_c = np.zeros(R)
     out = []
@@ -423,7 +430,9 @@ def _noise_row(nv, base, width):
         return float(nv), row
     c, a, o = nv.form()
     if o < base and np.any(a[:base - o]):
-        raise UnsupportedNoise("a tick's noise involves a source created before the analysis")
+        first = o + int(np.flatnonzero(a[:base - o])[0])
+        raise UnsupportedNoise(f"a tick's noise involves source {first}, created before the analysis",
+                               first - first % BLOCK)
     if o < base:
         a, o = a[base - o:], base
     row[o - base:o - base + a.shape[0]] = a
@@ -458,7 +467,15 @@ def propagate_traced(scenario, method_options, terms, n, pid=None):
     from .analysis import LazyResults, Propagation
     t0 = time.perf_counter()
     model = scenario.control_model()
-    ticks, base = replay_exact(model, scenario.pid if pid is None else pid, terms, n)
+    pid = scenario.pid if pid is None else pid
+    try:
+        ticks, base = replay_exact(model, pid, terms, n)
+    except UnsupportedNoise as exc:
+        # a per-run source shared by every tick, created before the run: rows from its block on
+        # (again, with new sources), unless that is a long way back
+        if REGISTRY.n - exc.offset > MAX_BACK:
+            raise
+        ticks, base = replay_exact(model, pid, terms, n, base=exc.offset)
 
     def err_value(k):
         c, row = ticks[k][0]

@@ -1,0 +1,173 @@
+"""The traced exact analysis (``traced``) against the core's value objects (``traced=False``).
+
+Both run the same loop_step and the same clip linearisation (``core.clip.clip_plan``); the traced
+replay folds the tick's linear algebra into a few array products, so results agree to rounding:
+<= 1e-12 asserted for the paper's noises (closed-form clips; measured max |diff| over every
+statistic and iteration: ~3e-14), the object path's own run-to-run spread (TOL_QUADRATURE) for
+families whose clips need quadrature.
+"""
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sls_uq_monitor import analysis, traced
+from sls_uq_monitor import core as uq
+from sls_thermal_plant.measurement_noise import ErrorTerm
+
+TOL = 1e-12
+#: Families whose clips go through quadrature over the exact law (Laplace, logistic, mixtures,
+#: samples): there the object path is not reproducible to 1e-12 even against itself -- a clip's
+#: residual variance at rounding level (~1e-26) falls on either side of its 1e-13 threshold from
+#: one run to the next, and the COS terms skipped by a bound shift with it (measured: two
+#: object-path runs of the Laplace loop differ by 5e-11). The traced replay is held to that spread.
+TOL_QUADRATURE = 1e-10
+OPTS = uq.options_for("exact", fallback=None).params()
+QS = (0.01, 0.1, 0.3, 0.5, 0.9, 0.99)
+
+
+def _stats(d, points):
+    out = [d.mean(), d.std()] + [float(d.quantile(q)) for q in QS]
+    return np.array(out + [float(d.cdf(x)) for x in points])
+
+
+def max_diff(a, b, n):
+    worst = 0.0
+    for k in range(n):
+        for pa, pb, pts in ((a.error[k], b.error[k], (-1.0, 0.0, 0.7)),
+                            (a.power[k], b.power[k], (0.0, 0.5, 1.5, 2.25))):
+            worst = max(worst, float(np.max(np.abs(_stats(pa, pts) - _stats(pb, pts)))))
+    return worst
+
+
+def both(sc, terms, n):
+    t = traced.propagate_traced(sc, OPTS, terms, n)
+    o = analysis.propagate_objects(sc, "exact", OPTS, terms, n)
+    return t, o
+
+
+@pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
+def test_paper_noises_every_iteration(name):
+    sc = analysis.load_scenario(name)
+    res = analysis.propagate(sc)
+    assert res.options["evaluator"] == "traced"
+    ref = analysis.propagate(sc, traced=False)
+    assert ref.options["evaluator"] == "objects"
+    d = max_diff(res, ref, sc.iterations)
+    print(f"{name}: max |traced - objects| = {d:.3g}")
+    assert d <= TOL
+    # the results are the core's: full API, clipped law with the point mass at the clamp
+    p = res.power[sc.iterations - 1]
+    assert p.provenance.method == "exact"
+    assert 0.0 < 1.0 - float(p.cdf(2.3 - 1e-9)) < 0.05
+    assert math.isclose(res.error[5].interval(0.9)[0], ref.error[5].interval(0.9)[0], abs_tol=TOL)
+
+
+def check_against_objects(sc, terms, n, label):
+    """Traced vs objects, held to the object path's own run-to-run spread (measured here too):
+    its quantiles come from a root finder and its clip decisions flip at rounding level, so two
+    object runs differ by 1e-11 (Laplace) .. 2e-9 (mixture's 0.99 quantile)."""
+    t, o = both(sc, terms, n)
+    again = analysis.propagate_objects(sc, "exact", OPTS, terms, n)
+    d, spread = max_diff(t, o, n), max_diff(again, o, n)
+    print(f"{label}: max |traced - objects| {d:.3g}, objects run to run {spread:.3g}")
+    assert d <= max(TOL_QUADRATURE, 20 * spread)
+    return t
+
+
+@pytest.mark.parametrize("dist", [stats.laplace(0, 0.35), stats.logistic(0, 0.3)], ids=["laplace", "logistic"])
+def test_other_families(dist):
+    sc = analysis.load_scenario("paper-gaussian")
+    res = analysis.propagate(sc, noise=dist, iterations=60)
+    assert res.options["evaluator"] == "traced"
+    check_against_objects(sc, sc.measurement_error_terms(dist), 60, dist.dist.name)
+
+
+def test_mixture_noise():
+    sc = analysis.load_scenario("paper-gaussian")
+    mix = uq.mixture([0.3, 0.7], [stats.norm(-0.6, 0.3), stats.laplace(0.25, 0.4)])
+    assert analysis.propagate(sc, noise=mix, iterations=5).options["evaluator"] == "traced"
+    check_against_objects(sc, sc.measurement_error_terms(mix), 40, "mixture")
+
+
+def test_sample_array_noise():
+    # a learned noise: a read-only sample array (bimodal), one empirical source per tick
+    rng = np.random.default_rng(4)
+    samples = np.concatenate((rng.normal(-0.5, 0.2, 1500), rng.normal(0.6, 0.3, 1000)))
+    samples.flags.writeable = False
+    sc = analysis.load_scenario("paper-gaussian")
+    terms = (ErrorTerm("learned", samples), ErrorTerm("pixel", stats.norm(0, 0.05)))
+    check_against_objects(sc, terms, 40, "samples")
+
+
+def test_noise_with_a_source_shared_by_every_tick(monkeypatch):
+    """A per-run term (emissivity-like: ONE source used by every tick) next to the per-tick
+    noise: the replay takes the tick's noise as whatever form it is, old sources included."""
+    sc = analysis.load_scenario("paper-uniform")
+    terms = sc.assumed_error_terms()
+    real = analysis.noise_sources
+
+    def run(path, created_before):
+        shared = [uq.source(stats.norm(0, 0.3))] if created_before else []
+
+        def noise_sources(ts):
+            if not shared:
+                shared.append(uq.source(stats.norm(0, 0.3)))
+            return real(ts) + [0.5 * shared[0]]
+        monkeypatch.setattr(analysis, "noise_sources", noise_sources)
+        try:
+            return path(), int(shared[0].source_ids()[0])
+        finally:
+            monkeypatch.setattr(analysis, "noise_sources", real)
+
+    for before in (False, True):
+        t, sid = run(lambda: traced.propagate_traced(sc, OPTS, terms, 50), before)
+        o, _ = run(lambda: analysis.propagate_objects(sc, "exact", OPTS, terms, 50), before)
+        assert max_diff(t, o, 50) <= TOL
+        # one source, its dependence kept across the run (the integrator has summed 50 draws of it)
+        c, coefs = t.values[0][49].coefficients()
+        assert sid in coefs and abs(coefs[sid]) > 1e-3
+
+
+def test_untraceable_loop_falls_back_labelled(monkeypatch):
+    sc = analysis.load_scenario("paper-gaussian")
+    real = analysis.loop_step
+
+    def squared_step(model, pid, x, state, noise):   # a product of two uncertain values
+        x1, st, e, p = real(model, pid, x, state, noise)
+        return x1, st, e, p * (1.0 + 0.0 * e * e)
+    monkeypatch.setattr(analysis, "loop_step", squared_step)
+    res = analysis.propagate(sc, iterations=5)
+    assert res.options["evaluator"].startswith("objects (traced fallback: product of two uncertain")
+    assert res.power[4].std() > 0
+
+
+def test_tracer_rejects_nonaffine_operations():
+    tr = traced.Tracer(1)
+    x = tr.symbol(0)
+    for bad in (lambda: x * x, lambda: np.exp(x), lambda: bool(x), lambda: x < 1.0, lambda: 1.0 / x):
+        with pytest.raises(traced.TraceError):
+            bad()
+    y = np.clip(2.0 * x + 1.0, 0.0, 3.0)
+    assert tr.clips[0][1].terms == {0: 2.0} and tr.clips[0][1].const == 1.0
+    assert y.terms == {2: 1.0}
+
+
+GUARD = ("from sls_uq_monitor import analysis; r=analysis.propagate({name!r}{extra}); "
+         "print(repr(float(r.error[199].quantile(0.3))), repr(r.power[199].std()))")
+
+
+@pytest.mark.parametrize("name,q,s", [("paper-uniform", -0.6059034773318243, 0.10910122313795244),
+                                      ("paper-gaussian", -0.27612095211155685, 0.06393051707450538)])
+def test_bitwise_guard(name, q, s):
+    """The object path is unchanged bit for bit (fresh process); the traced path within 1e-12."""
+    out = {}
+    for extra in (", traced=False", ""):
+        r = subprocess.run([sys.executable, "-c", GUARD.format(name=name, extra=extra)],
+                           capture_output=True, text=True, check=True)
+        out[extra] = [float(v) for v in r.stdout.split()]
+    assert out[", traced=False"] == [q, s]
+    assert abs(out[""][0] - q) <= TOL and abs(out[""][1] - s) <= TOL

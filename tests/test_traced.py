@@ -171,3 +171,92 @@ def test_bitwise_guard(name, q, s):
         out[extra] = [float(v) for v in r.stdout.split()]
     assert out[", traced=False"] == [q, s]
     assert abs(out[""][0] - q) <= TOL and abs(out[""][1] - s) <= TOL
+
+
+# ------------------------------------------------------------------ batched over gain sets -----
+from sls_uq_monitor import traced_batch  # noqa: E402
+
+GAINS = np.array([[0.1, 0.05, 5e-5], [0.2, 0.08, 1e-3], [0.05, 0.02, 0.0], [0.3, 0.2, 0.01]])
+
+
+def _clipped_normal_moments(mu, sd, lo, hi):
+    """Mean and std of clip(N(mu, sd^2), lo, hi) by scipy quadrature (independent reference)."""
+    from scipy import integrate
+    pts = [lo, hi]
+    m1 = integrate.quad(lambda x: np.clip(x, lo, hi) * stats.norm.pdf(x, mu, sd), mu - 14 * sd, mu + 14 * sd,
+                        points=pts, limit=200, epsabs=1e-15)[0]
+    m2 = integrate.quad(lambda x: np.clip(x, lo, hi) ** 2 * stats.norm.pdf(x, mu, sd), mu - 14 * sd, mu + 14 * sd,
+                        points=pts, limit=200, epsabs=1e-15)[0]
+    return m1, math.sqrt(max(m2 - m1 * m1, 0.0))
+
+
+def test_batch_results_are_per_set_propagations():
+    sc = analysis.load_scenario("paper-uniform")
+    b = traced_batch.propagate_gains(sc, GAINS[:2], iterations=60)
+    for i in range(2):
+        sci = b.scenario_for(i)
+        assert (sci.pid.kp, sci.pid.ki, sci.pid.kd) == tuple(GAINS[i])
+        ref = analysis.propagate(sci, iterations=60, traced=False)
+        assert max_diff(b.propagation(i), ref, 60) <= TOL
+
+
+def test_batch_summaries_gaussian_exact():
+    """Gaussian noise: the closed-form summaries are the exact results' (<= 1e-12), power moments
+    against scipy quadrature of the clipped normal (the core's ClippedDist(NormalDist) moments
+    come from a renormalised grid and are off by up to 3e-4: not used as the reference)."""
+    sc = analysis.load_scenario("paper-gaussian")
+    b = traced_batch.propagate_gains(sc, GAINS)
+    assert list(b.method) == ["closed form"] * len(GAINS)
+    s = b.summaries
+    worst = {}
+    for i in range(len(GAINS)):
+        res = b.propagation(i)
+        for k in range(0, sc.iterations, 7):
+            e, p = res.error[k], res.power[k]
+            vals = {"error_mean": e.mean(), "error_std": e.std(),
+                    "p_error_within_1": float(e.cdf(1.0)) - float(e.cdf(-1.0)),
+                    "power_q025": float(p.quantile(0.025)), "power_q975": float(p.quantile(0.975)),
+                    "clamp_mass": p.mass_lo + p.mass_hi}
+            mu, sd = p.base.mean(), p.base.std()
+            vals["power_mean"], vals["power_std"] = _clipped_normal_moments(mu, sd, p.lo, p.hi)
+            for name, v in vals.items():
+                worst[name] = max(worst.get(name, 0.0), abs(s[name][i, k] - v))
+    print("gaussian batch vs exact:", {k: f"{v:.2g}" for k, v in worst.items()})
+    for name, v in worst.items():
+        assert v <= (1e-10 if name in ("power_mean", "power_std") else TOL), name
+
+
+def test_batch_summaries_uniform_close_to_exact():
+    """Uniform noise: the closed form keeps the largest uniform terms exact and the rest Gaussian
+    (the core's clip closed form): an approximation of the exact (COS) results. Measured worst
+    deviations over the iterations: P(|E| <= 1) 1.3e-4, clamp mass 1.8e-4, 95 % bounds 7e-4 W,
+    power mean/std 2e-5; asserted with ~2x margin. Error moments are exact."""
+    sc = analysis.load_scenario("paper-uniform")
+    b = traced_batch.propagate_gains(sc, GAINS)
+    assert all(str(m).startswith("closed form") for m in b.method)
+    tol = {"error_mean": TOL, "error_std": TOL, "p_error_within_1": 3e-4, "clamp_mass": 4e-4,
+           "power_q025": 1.5e-3, "power_q975": 1.5e-3, "power_mean": 4e-5, "power_std": 4e-5}
+    for i in range(len(GAINS)):
+        ex = traced_batch._exact_summaries(b.propagation(i), sc.iterations)
+        for name, t in tol.items():
+            assert np.max(np.abs(b.summaries[name][i] - ex[name])) <= t, (i, name)
+
+
+def test_batch_other_noise_per_set_labelled():
+    sc = analysis.load_scenario("paper-gaussian")
+    b = traced_batch.propagate_gains(sc, GAINS[:2], iterations=20, noise=stats.laplace(0, 0.35))
+    assert all(m.startswith("exact per set (the noise is not") for m in b.method)
+    ex = traced_batch._exact_summaries(b.propagation(1), 20)
+    assert np.array_equal(b.summaries["power_std"][1], ex["power_std"])
+
+
+def test_batch_setpoints_and_validation():
+    sc = analysis.load_scenario("paper-gaussian")
+    b = traced_batch.propagate_gains(sc, GAINS[:2], setpoints=[160.0, 170.0], iterations=30)
+    ref = analysis.propagate(b.scenario_for(0), iterations=30)
+    assert b.scenario_for(0).pid.setpoint == 160.0
+    assert abs(b.summaries["error_mean"][0, 29] - ref.error[29].mean()) <= TOL
+    with pytest.raises(ValueError, match="'ki' must be >= 0"):
+        traced_batch.propagate_gains(sc, [[0.1, -0.1, 0.0]])
+    with pytest.raises(ValueError, match=r"shape \(m, 3\)"):
+        traced_batch.propagate_gains(sc, [0.1, 0.1, 0.0])

@@ -32,7 +32,7 @@ from .core import clip as _clip
 _SQRT3 = math.sqrt(3.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _INF = math.inf
-_FACT = (1.0, 1.0, 2.0, 6.0, 24.0, 120.0)
+_FACT = tuple(float(math.factorial(i)) for i in range(12))
 
 
 # -------------------------------------------------- the core's clip closed forms, vectorised -----
@@ -86,6 +86,22 @@ def tail_moments(t, s, R, m):
     return [np.where(fin, o, 0.0) for o in out]
 
 
+def tail_prob(t, s, R, m):
+    """P(D > t) alone (tail_moments' first entry, cheaper)."""
+    t = np.asarray(t, dtype=float)
+    pos = s > 0.0
+    ss = np.where(pos, s, 1.0)
+    corners, den = _corners(t, R, m)
+    acc = np.zeros(t.shape)
+    for shift, sign in corners:
+        p = _psi(shift / ss, max(m, 1))
+        y = np.maximum(-shift, 0.0)
+        acc = acc + sign * (np.where(pos, ss ** m * p[m], y ** m) / _FACT[m])
+    if m == 0:
+        return np.where(pos, acc, (t < 0.0).astype(float))
+    return acc / den
+
+
 def edgeworth(t, s, R, m, k4):
     """|kappa_4 / 24 d^4/dt^4 E(D - t)_+| (core.clip._edgeworth), arrays."""
     t = np.abs(np.asarray(t, dtype=float))
@@ -107,15 +123,18 @@ def edgeworth(t, s, R, m, k4):
     return np.where(pos, k4 / 24.0 * np.abs(acc / den), 0.0)
 
 
-def form_stats(var, au2):
+KMAX = 5   # exact uniform terms where the core's 3 do not meet its accuracy target
+
+
+def form_stats(var, au2, k=_clip.CLIP_EXACT_UNIFORMS):
     """core.clip._form_stats for forms of Gaussian and uniform sources, over sets: ``var`` (m,)
-    and ``au2`` (m, n): the squared coefficients of the uniform sources (0 where none). Returns
-    (m exact terms, R (sets, 3), s_rest, bound, k4_rest)."""
+    and ``au2`` (m, n): the squared coefficients of the uniform sources (0 where none); at most
+    ``k`` uniform terms exact (the core: 3). Returns (m exact terms, R (sets, KMAX), s_rest,
+    bound, k4_rest)."""
     sets = var.shape[0]
-    k = _clip.CLIP_EXACT_UNIFORMS
     if au2.shape[1] == 0:
         z = np.zeros(sets)
-        return np.zeros(sets, dtype=int), np.zeros((sets, k)), np.sqrt(var), z, z
+        return np.zeros(sets, dtype=int), np.zeros((sets, KMAX)), np.sqrt(var), z, z
     vu = au2.sum(axis=1)
     top = -np.sort(-au2, axis=1)[:, :k] if au2.shape[1] > k else -np.sort(-au2, axis=1)
     if top.shape[1] < k:
@@ -150,7 +169,8 @@ def form_stats(var, au2):
     s_rest = np.where(gauss, np.sqrt(var), np.sqrt(rest2_c))
     bound = np.where(gauss, 0.0, bound_c)
     k4_c = np.where(gauss, 0.0, k4_c)
-    R = _SQRT3 * np.sqrt(top) * (np.arange(k)[None, :] < chosen[:, None])
+    R = np.zeros((sets, KMAX))
+    R[:, :k] = _SQRT3 * np.sqrt(top) * (np.arange(k)[None, :] < chosen[:, None])
     return chosen, R, s_rest, bound, k4_c
 
 
@@ -159,7 +179,7 @@ class _Tails:
     uniform terms (memo per t-key, as the core's memo serves the PID's three clips)."""
 
     def __init__(self, mexact, R, s_rest, k4):
-        self.groups = [(mm, np.flatnonzero(mexact == mm)) for mm in range(4) if np.any(mexact == mm)]
+        self.groups = [(mm, np.flatnonzero(mexact == mm)) for mm in range(KMAX + 1) if np.any(mexact == mm)]
         self.R, self.s, self.k4 = R, s_rest, k4
         self.memo = {}
 
@@ -173,6 +193,24 @@ class _Tails:
                     o[idx] = v
             hit = self.memo[key] = out
         return hit
+
+    def prob(self, t):
+        out = np.zeros(t.shape)
+        for mm, idx in self.groups:
+            out[idx] = tail_prob(t[idx], self.s[idx], self.R[idx], mm)
+        return out
+
+    def quantile(self, u, sd):
+        """(Q_D(u), converged) per set: closed form for Gaussian groups, Newton otherwise."""
+        q = np.zeros(self.s.shape)
+        ok = np.ones(self.s.shape, dtype=bool)
+        z = math.sqrt(2.0) * float(special.erfinv(2.0 * u - 1.0))
+        for mm, idx in self.groups:
+            if mm == 0:
+                q[idx] = z * self.s[idx]
+            else:
+                q[idx], ok[idx] = quantile_closed(u, self.s[idx], self.R[idx], mm, sd[idx])
+        return q, ok
 
     def edgeworth(self, t):
         out = np.zeros(t.shape)
@@ -253,35 +291,27 @@ def _density(t, s, R, m):
     return np.maximum(acc / den, 0.0)
 
 
-def quantile_closed(u, s, R, mexact, sd, iterations=16):
-    """Quantile of D at probability u per set: Newton on the closed-form cdf, safeguarded by
-    bisection inside the bracket [-(sum R + 9 s), sum R + 9 s] (Gaussian start); returns
-    (q, converged: |F(q) - u| <= 1e-10)."""
-    sets = s.shape[0]
-    q = np.zeros(sets)
-    ok = np.zeros(sets, dtype=bool)
+def quantile_closed(u, s, R, m, sd, iterations=30):
+    """Quantile of D (m exact uniform terms) at probability u per set: Newton on the closed-form
+    cdf, safeguarded by bisection inside [-(sum R + 9 s), sum R + 9 s], from the Gaussian start;
+    stops when every set has |F(q) - u| <= 1e-12. Returns (q, converged: <= 1e-10)."""
     target = 1.0 - u
-    for mm in range(4):
-        idx = np.flatnonzero(mexact == mm)
-        if idx.size == 0:
-            continue
-        ss, RR = s[idx], R[idx]
-        b = RR.sum(axis=1) + 9.0 * ss
-        a = -b
-        t = np.clip(math.sqrt(2.0) * special.erfinv(2.0 * u - 1.0) * sd[idx], a, b)
-        for _ in range(iterations):
-            P = tail_moments(t, ss, RR, mm)[0]
-            f = _density(t, ss, RR, mm)
-            hi_side = P < target          # t above the quantile
-            b = np.where(hi_side, t, b)
-            a = np.where(hi_side, a, t)
-            newton = t + (P - target) / np.where(f > 0, f, 1.0)
-            step = np.where((f > 0) & (newton >= a) & (newton <= b), newton, 0.5 * (a + b))
-            t = np.where(np.abs(P - target) <= 1e-14, t, step)   # converged: stay
-        P = tail_moments(t, ss, RR, mm)[0]
-        q[idx] = t
-        ok[idx] = np.abs(P - target) <= 1e-10
-    return q, ok
+    b = R.sum(axis=1) + 9.0 * s
+    a = -b
+    t = np.clip(math.sqrt(2.0) * float(special.erfinv(2.0 * u - 1.0)) * sd, a, b)
+    for _ in range(iterations):
+        P = tail_prob(t, s, R, m)
+        err = P - target
+        if np.all(np.abs(err) <= 1e-12):
+            break
+        f = _density(t, s, R, m)
+        above = err < 0.0          # t above the quantile
+        b = np.where(above, t, b)
+        a = np.where(above, a, t)
+        newton = t + err / np.where(f > 0, f, 1.0)
+        step = np.where((f > 0) & (newton >= a) & (newton <= b), newton, 0.5 * (a + b))
+        t = np.where(np.abs(err) <= 1e-14, t, step)
+    return t, np.abs(tail_prob(t, s, R, m) - target) <= 1e-10
 
 
 # ------------------------------------------------------------------------------ the batch -----
@@ -398,105 +428,128 @@ def _program_arrays(prog, m):
     return inputs, clips, W, C, power_clip
 
 
+def _stats_of(var, au, k, ok, reason, what):
+    """form_stats with the core's 3 exact uniform terms; where they miss the core's accuracy
+    target (the core would use quadrature over the exact law) up to KMAX exact terms; sets still
+    missing it leave the batch (``ok``, ``reason``). Returns (stats, approximate mask)."""
+    au2 = au * au
+    st = list(form_stats(var, au2))
+    sd = np.sqrt(np.maximum(var, 0.0))
+    bad = ~((var > 0.0) & (st[3] <= _clip.CLIP_CLOSED_REL * sd))
+    approx = np.zeros(var.shape, dtype=bool)
+    for kk in (KMAX,):
+        if not bad.any():
+            break
+        idx = np.flatnonzero(bad)
+        more = form_stats(var[idx], au2[idx], kk)
+        good = (var[idx] > 0.0) & (more[3] <= _clip.CLIP_CLOSED_REL * sd[idx])
+        for j in range(5):
+            st[j][idx[good]] = more[j][good]
+        approx[idx[good]] = True
+        bad[idx[good]] = False
+    lost = np.flatnonzero(bad)
+    if lost.size:
+        reason[lost[ok[lost]]] = f"tick {k}: {what} leaves the closed form"
+        ok[lost] = False
+    return st, approx
+
+
+def _bmm(A, B):
+    """Stacked small matrix products with the set axis last: (a, b, m) x (b, c, m) -> (a, c, m)."""
+    out = A[:, 0, None, :] * B[None, 0, :, :]
+    for j in range(1, A.shape[1]):
+        out += A[:, j, None, :] * B[None, j, :, :]
+    return out
+
+
 def _forward(sc, g, sp, n, noise_terms):
-    """The closed-form forward pass over the sets -> (summaries, ok mask, reason per set)."""
+    """The closed-form forward pass over the sets -> (summaries, ok mask, reason per set,
+    approximate mask: some clip linearised with more exact uniform terms than the core's).
+    Arrays keep the set axis last (the small matrix products are a few vector operations)."""
     m = g.shape[0]
     pid = dataclasses.replace(sc.pid)
     for name, col in (("kp", g[:, 0]), ("ki", g[:, 1]), ("kd", g[:, 2]), ("setpoint", sp)):
         object.__setattr__(pid, name, _tr.Param(col))
     model = sc.control_model()
-    progs = [_program_arrays(p, m) for p in _tr.trace_loop(model, pid)]
-    R = progs[1][2].shape[2] - 1 - len(progs[1][1])
+    progs = []
+    for prog in _tr.trace_loop(model, pid):
+        inputs, clips, W, C, power_clip = _program_arrays(prog, m)
+        progs.append(([(np.ascontiguousarray(w.T), c0) for w, c0 in inputs], clips,
+                      np.ascontiguousarray(W.transpose(1, 2, 0)), np.ascontiguousarray(C.T), power_clip))
+    R = progs[1][2].shape[1] - 1 - len(progs[1][1])
     mu_n = sum(t[0] for t in noise_terms)
     var_n = sum(t[1] * t[1] for t in noise_terms)
     unif_sd = np.array([t[1] for t in noise_terms if t[2]])
-    reg_c = np.zeros((m, R))
-    G = np.zeros((m, R, R))
-    U = np.zeros((m, R, 0))
+    reg_c = np.zeros((R, m))
+    G = np.zeros((R, R, m))
+    U = np.zeros((R, 0, m))
     out = {k: np.zeros((m, n)) for k in SUMMARY_FIELDS}
     ok = np.ones(m, dtype=bool)
+    approx = np.zeros(m, dtype=bool)
     reason = np.full(m, "", dtype=object)
     for k in range(n):
         inputs, clips, W, C, power_clip = progs[0 if k == 0 else 1]
         nc = len(clips)
         forms = []
         for w, c0 in inputs:
-            wR, wn = w[:, :R], w[:, R]
-            c_v = c0 + np.einsum("mr,mr->m", wR, reg_c) + wn * mu_n
-            var_v = np.einsum("mi,mij,mj->m", wR, G, wR) + wn * wn * var_n
-            au = np.concatenate((np.einsum("mr,mrn->mn", wR, U), wn[:, None] * unif_sd[None, :]), axis=1)
-            mex, Rw, s_rest, bound, k4 = form_stats(var_v, au * au)
-            bad = ~((var_v > 0.0) & (bound <= _clip.CLIP_CLOSED_REL * np.sqrt(np.maximum(var_v, 0.0))))
-            if bad.any():
-                reason[bad & ok] = f"tick {k}: a clip's form needs the core's quadrature path"
-                ok &= ~bad
-            forms.append((c_v, np.where(var_v > 0, var_v, 1.0), _Tails(mex, Rw, s_rest, k4), bound, sd_all(var_v)))
-        eg = np.zeros((m, nc))
-        beta = np.zeros((m, nc))
-        sr = np.zeros((m, nc))
+            wR, wn = w[:R], w[R]
+            c_v = c0 + (wR * reg_c).sum(axis=0) + wn * mu_n
+            var_v = ((wR[:, None, :] * G).sum(axis=0) * wR).sum(axis=0) + wn * wn * var_n
+            au = np.concatenate(((wR[:, None, :] * U).sum(axis=0), wn[None, :] * unif_sd[:, None]), axis=0).T
+            (mex, Rw, s_rest, bound, k4), apx = _stats_of(var_v, au, k, ok, reason, "a clip's form")
+            approx |= apx
+            forms.append((c_v, np.where(var_v > 0, var_v, 1.0), _Tails(mex, Rw, s_rest, k4), bound,
+                          np.sqrt(np.maximum(var_v, 0.0))))
+        eg = np.zeros((nc, m))
+        beta = np.zeros((nc, m))
+        sr = np.zeros((nc, m))
         power_sum = None
         for jj, (_s, j, lo, hi) in enumerate(clips):
             c_v, var_v, tails, bound, _ = forms[j]
             lo_v = lo.v if isinstance(lo, _tr.Param) else lo
             hi_v = hi.v if isinstance(hi, _tr.Param) else hi
-            e_, b_, r_, summ = clip_closed(c_v, var_v, tails, bound, lo_v, hi_v)
-            eg[:, jj], beta[:, jj], sr[:, jj] = e_, b_, r_
+            eg[jj], beta[jj], sr[jj], summ = clip_closed(c_v, var_v, tails, bound, lo_v, hi_v)
             if jj == power_clip:
                 power_sum = (summ, forms[j], lo_v, hi_v)
         # outputs = A . [registers, noise, residuals] + mean
-        Wq = W[:, :, R + 1:]                       # (m, out, nc) weights on the clip symbols
-        A = W[:, :, :R + 1].copy()
-        mean = C + np.einsum("mor,mr->mo", W[:, :, :R], reg_c) + W[:, :, R] * mu_n
+        Wq = W[:, R + 1:]                          # (out, nc, m): weights on the clip symbols
+        A = W[:, :R + 1].copy()
+        mean = C + (W[:, :R] * reg_c[None]).sum(axis=1) + W[:, R] * mu_n
         for jj, (_s, j, _lo, _hi) in enumerate(clips):
-            w, _ = inputs[j]
-            A += (Wq[:, :, jj] * beta[:, jj, None])[:, :, None] * w[:, None, :]
-            mean += Wq[:, :, jj] * eg[:, jj, None]
-        Ares = Wq * sr[:, None, :]
-        AR, An = A[:, :, :R], A[:, :, R]
-        cov = np.einsum("mor,mrs,mps->mop", AR, G, AR) + var_n * An[:, :, None] * An[:, None, :] + \
-            np.einsum("moj,mpj->mop", Ares, Ares)
-        Unew = np.concatenate((np.einsum("mor,mrn->mon", AR, U), An[:, :, None] * unif_sd[None, None, :]), axis=2)
+            A += (Wq[:, jj] * beta[jj])[:, None, :] * inputs[j][0][None, :, :]
+            mean += Wq[:, jj] * eg[jj]
+        Ares = Wq * sr[None]
+        AR, An = A[:, :R], A[:, R]
+        cov = _bmm(_bmm(AR, G), AR.transpose(1, 0, 2)) + var_n * An[:, None, :] * An[None, :, :] + \
+            _bmm(Ares, Ares.transpose(1, 0, 2))
+        keep = AR[:R + 1]                          # the registers and the error
+        Unew = np.concatenate((_bmm(keep, U) if U.shape[1] else U[:1].repeat(R + 1, 0),
+                               An[:R + 1, None, :] * unif_sd[None, :, None]), axis=1)
         # summaries: error (an affine form) and power (the clip's exact clipped law, closed form)
-        ce, ve = mean[:, R], np.maximum(cov[:, R, R], 0.0)
+        ce, ve = mean[R], np.maximum(cov[R, R], 0.0)
         out["error_mean"][:, k] = ce
         out["error_std"][:, k] = np.sqrt(ve)
-        au_e = Unew[:, R, :]
-        mex, Rw, s_rest, bound, k4 = form_stats(ve, au_e * au_e)
+        (mex, Rw, s_rest, bound, k4), apx = _stats_of(ve, Unew[R].T, k, ok, reason, "the error's form")
         te = _Tails(mex, Rw, s_rest, k4)
-        bad = bound > _clip.CLIP_CLOSED_REL * np.sqrt(ve)
-        if bad.any():
-            reason[bad & ok] = f"tick {k}: the error's form leaves the closed form"
-            ok &= ~bad
-        out["p_error_within_1"][:, k] = 1.0 - te.moments("a", 1.0 - ce)[0] - te.moments("b", 1.0 + ce)[0]
+        out["p_error_within_1"][:, k] = 1.0 - te.prob(1.0 - ce) - te.prob(1.0 + ce)
         if power_sum is not None:
             (pl, pu, eg_lin, var_g), (c_v, var_v, tails, bound_v, sd_v), lo_v, hi_v = power_sum
             out["power_mean"][:, k] = eg_lin
             out["power_std"][:, k] = np.sqrt(var_g)
             out["clamp_mass"][:, k] = pl + pu
-            for name, u in (("power_q025", 0.025), ("power_q975", 0.975)):
-                q, conv = quantile_closed(u, tails.s, tails.R, _groups_m(tails, m), sd_v)
-                out[name][:, k] = np.clip(c_v + q, lo_v, hi_v)
-                if not conv.all():
-                    reason[~conv & ok] = f"tick {k}: the power quantile did not converge"
-                    ok &= conv
+            q, conv = tails.quantile(0.975, sd_v)      # D is symmetric: Q(0.025) = -Q(0.975)
+            out["power_q025"][:, k] = np.clip(c_v - q, lo_v, hi_v)
+            out["power_q975"][:, k] = np.clip(c_v + q, lo_v, hi_v)
+            if not conv.all():
+                reason[~conv & ok] = f"tick {k}: the power quantile did not converge"
+                ok &= conv
         else:   # power not a clip: an affine form
-            cp, vp = mean[:, R + 1], np.maximum(cov[:, R + 1, R + 1], 0.0)
+            cp, vp = mean[R + 1], np.maximum(cov[R + 1, R + 1], 0.0)
             out["power_mean"][:, k], out["power_std"][:, k] = cp, np.sqrt(vp)
             out["power_q025"][:, k] = np.nan
             out["power_q975"][:, k] = np.nan
-        reg_c, G, U = mean[:, :R], cov[:, :R, :R], Unew[:, :R, :]
-    return out, ok, reason
-
-
-def sd_all(var):
-    return np.sqrt(np.maximum(var, 0.0))
-
-
-def _groups_m(tails, m):
-    mex = np.zeros(m, dtype=int)
-    for mm, idx in tails.groups:
-        mex[idx] = mm
-    return mex
+        reg_c, G, U = mean[:R], cov[:R, :R], Unew[:R]
+    return out, ok, reason, approx
 
 
 def _exact_summaries(prop, n):
@@ -552,8 +605,9 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
         reason[:] = "the noise is not one new normal or uniform source per term and tick"
     else:
         try:
-            out, ok, reason = _forward(sc, g, sp, n, model)
+            out, ok, reason, approx = _forward(sc, g, sp, n, model)
             summaries = out
+            method[approx & ok] = f"closed form (some clips with up to {KMAX} exact uniform terms)"
         except _tr.TraceError as exc:
             reason[:] = f"not batched: {exc}"
             ok[:] = False

@@ -136,7 +136,10 @@ def form_stats(var, au2, k=_clip.CLIP_EXACT_UNIFORMS):
         z = np.zeros(sets)
         return np.zeros(sets, dtype=int), np.zeros((sets, KMAX)), np.sqrt(var), z, z
     vu = au2.sum(axis=1)
-    top = -np.sort(-au2, axis=1)[:, :k] if au2.shape[1] > k else -np.sort(-au2, axis=1)
+    if au2.shape[1] > k:   # the k largest, descending
+        top = -np.sort(-np.partition(au2, au2.shape[1] - k, axis=1)[:, -k:], axis=1)
+    else:
+        top = -np.sort(-au2, axis=1)
     if top.shape[1] < k:
         top = np.concatenate((top, np.zeros((sets, k - top.shape[1]))), axis=1)
     npos = (top > 0.0).sum(axis=1)
@@ -455,10 +458,13 @@ def _stats_of(var, au, k, ok, reason, what):
 
 
 def _bmm(A, B):
-    """Stacked small matrix products with the set axis last: (a, b, m) x (b, c, m) -> (a, c, m)."""
-    out = A[:, 0, None, :] * B[None, 0, :, :]
+    """Stacked small matrix products with the set axis last: (a, b, m) x (b, c, m) -> (a, c, m)
+    (in place: one temporary of the output's size)."""
+    out = np.multiply(A[:, 0, None, :], B[None, 0, :, :])
+    tmp = np.empty_like(out)
     for j in range(1, A.shape[1]):
-        out += A[:, j, None, :] * B[None, j, :, :]
+        np.multiply(A[:, j, None, :], B[None, j, :, :], out=tmp)
+        out += tmp
     return out
 
 

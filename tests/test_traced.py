@@ -260,3 +260,11 @@ def test_batch_setpoints_and_validation():
         traced_batch.propagate_gains(sc, [[0.1, -0.1, 0.0]])
     with pytest.raises(ValueError, match=r"shape \(m, 3\)"):
         traced_batch.propagate_gains(sc, [0.1, 0.1, 0.0])
+
+
+def test_traced_values_name_their_limit():
+    res = analysis.propagate("paper-gaussian", iterations=5)
+    v = res.values[1][4]
+    assert uq.evaluate(v, fallback=None).std() == pytest.approx(res.power[4].std(), abs=0.0)
+    with pytest.raises(TypeError, match="traced exact analysis carries its affine form only"):
+        uq.evaluate(v, method="mc", samples=100)

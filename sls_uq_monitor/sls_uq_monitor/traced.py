@@ -39,8 +39,9 @@ from sls_pid_controller.pid import PidState
 from . import core as uq
 from .core import clip as _clip
 from .core.forms import BLOCK
+from .core.graph import TRACED_OP
 from .core.sources import REGISTRY, ResidualSource
-from .core.value import _new
+from .core.value import from_form
 
 _INF = math.inf
 #: Dense rows reach back at most this many source ids for a noise source created before the run.
@@ -457,8 +458,8 @@ def _apply_plan(plan, base, row):
     return plan[1]
 
 
-def _value(c, row, base, op="traced", args=(None,)):
-    return _new(c, row, base, op, args)
+def _value(c, row, base, op=TRACED_OP, args=(None,)):
+    return from_form(c, row, base, op, args)
 
 
 def propagate_traced(scenario, method_options, terms, n, pid=None):

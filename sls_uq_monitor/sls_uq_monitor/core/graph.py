@@ -51,6 +51,9 @@ OPS = {
 }
 #: Ops each replaying evaluator implements itself (see the module docstring).
 SPECIAL_OPS = ("src", "lincomb")
+#: A value made by the traced replay of a loop (``sls_uq_monitor.traced``): its affine form
+#: only, no graph to replay.
+TRACED_OP = "traced"
 
 
 def topological(roots, stop=None):
@@ -71,6 +74,10 @@ def topological(roots, stop=None):
         if nid in seen:
             continue
         seen.add(nid)
+        if node._op == TRACED_OP:
+            raise TypeError("a value of the traced exact analysis carries its affine form only, no "
+                            "expression graph: evaluate it with method='exact', or run "
+                            "analysis.propagate(..., traced=False) for the sample evaluators")
         stack.append((node, True))
         if stop is not None and stop(node):
             continue

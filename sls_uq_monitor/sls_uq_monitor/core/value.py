@@ -67,6 +67,13 @@ def _new(c, a, o, op, args):
     return r
 
 
+def from_form(c, a, o, op, args):
+    """A value with the affine form ``c + sum_i a[i] Z_(o + i)`` (``a``: a float array that is
+    never modified afterwards) recorded as graph node ``op`` with arguments ``args`` -- for
+    evaluators that compute forms themselves (the traced replay of a loop)."""
+    return _new(float(c), a, int(o), op, tuple(args))
+
+
 def _set_args(r, op, *args):
     r._op = op
     r._p = args[0]

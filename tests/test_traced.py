@@ -268,3 +268,15 @@ def test_traced_values_name_their_limit():
     assert uq.evaluate(v, fallback=None).std() == pytest.approx(res.power[4].std(), abs=0.0)
     with pytest.raises(TypeError, match="traced exact analysis carries its affine form only"):
         uq.evaluate(v, method="mc", samples=100)
+
+
+def test_batch_mixed_integral_action():
+    """Sets with Ki = 0 trace to another program (no anti-windup): batched separately."""
+    sc = analysis.load_scenario("paper-gaussian")
+    g = np.array([[0.1, 0.05, 5e-5], [0.3, 0.0, 0.0]])
+    b = traced_batch.propagate_gains(sc, g, iterations=40)
+    assert list(b.method) == ["closed form", "closed form"]
+    for i in range(2):
+        res = b.propagation(i)
+        assert abs(b.summaries["error_std"][i, 39] - res.error[39].std()) <= TOL
+        assert abs(b.summaries["p_error_within_1"][i, 39] - (float(res.error[39].cdf(1.0)) - float(res.error[39].cdf(-1.0)))) <= TOL

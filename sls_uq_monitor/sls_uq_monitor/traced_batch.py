@@ -610,13 +610,19 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
     if model is None:
         reason[:] = "the noise is not one new normal or uniform source per term and tick"
     else:
-        try:
-            out, ok, reason, approx = _forward(sc, g, sp, n, model)
-            summaries = out
-            method[approx & ok] = f"closed form (some clips with up to {KMAX} exact uniform terms)"
-        except _tr.TraceError as exc:
-            reason[:] = f"not batched: {exc}"
-            ok[:] = False
+        # the PID's program depends on whether Ki > 0 (its anti-windup): one trace per group
+        for idx in (np.flatnonzero(g[:, 1] > 0), np.flatnonzero(g[:, 1] <= 0)):
+            if idx.size == 0:
+                continue
+            try:
+                out, ok_i, reason_i, approx = _forward(sc, g[idx], sp[idx], n, model)
+            except _tr.TraceError as exc:
+                reason[idx] = f"not batched: {exc}"
+                continue
+            for k in SUMMARY_FIELDS:
+                summaries[k][idx] = out[k]
+            ok[idx], reason[idx] = ok_i, reason_i
+            method[idx[approx & ok_i]] = f"closed form (some clips with up to {KMAX} exact uniform terms)"
     for i in np.flatnonzero(~ok):
         method[i] = f"exact per set ({reason[i]})"
         one = _exact_summaries(batch.propagation(i), n)

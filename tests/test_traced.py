@@ -192,7 +192,7 @@ def _clipped_normal_moments(mu, sd, lo, hi):
 
 def test_batch_results_are_per_set_propagations():
     sc = analysis.load_scenario("paper-uniform")
-    b = traced_batch.propagate_gains(sc, GAINS[:2], iterations=60)
+    b = analysis.propagate_gains(sc, GAINS[:2], iterations=60)
     for i in range(2):
         sci = b.scenario_for(i)
         assert (sci.pid.kp, sci.pid.ki, sci.pid.kd) == tuple(GAINS[i])

@@ -189,6 +189,13 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     return res
 
 
+def propagate_gains(scenario: Scenario | str, gains, setpoints=None, iterations: int | None = None, noise=None):
+    """The exact analysis for every gain set of ``gains`` ((m, 3): Kp, Ki, Kd) in one call:
+    ``traced_batch.propagate_gains`` (per-set results on demand, per-iteration summaries)."""
+    from .traced_batch import propagate_gains as _batched
+    return _batched(scenario, gains, setpoints=setpoints, iterations=iterations, noise=noise)
+
+
 def propagate_objects(scenario: Scenario, method: str, opts: dict, terms, n: int) -> Propagation:
     """``loop_step`` on the core's value objects for ``n`` ticks with the measurement-error
     ``terms`` (``propagate``'s object path; ``opts``: keyword arguments of ``core.evaluate``)."""

@@ -280,3 +280,9 @@ def test_batch_mixed_integral_action():
         res = b.propagation(i)
         assert abs(b.summaries["error_std"][i, 39] - res.error[39].std()) <= TOL
         assert abs(b.summaries["p_error_within_1"][i, 39] - (float(res.error[39].cdf(1.0)) - float(res.error[39].cdf(-1.0)))) <= TOL
+
+
+def test_mc_fallback_option_uses_the_object_path():
+    res = analysis.propagate("paper-gaussian", iterations=5, fallback="mc", fallback_samples=2000)
+    assert res.options["evaluator"] == "objects (fallback='mc' needs the expression graph)"
+    assert res.power[4].std() > 0

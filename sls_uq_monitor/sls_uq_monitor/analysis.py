@@ -172,7 +172,10 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     # Keep the exact method's answer and let ``result.error_estimate`` report that bound.
     opts = uq.options_for(method, **{"size": size, "fallback": None, **core_options}).params()
     evaluator_label = "objects"
-    if method == "exact" and traced:
+    if method == "exact" and traced and opts.get("fallback") is not None:
+        # the Monte Carlo fallback replays the expression graph, which traced values do not carry
+        evaluator_label = "objects (fallback='mc' needs the expression graph)"
+    elif method == "exact" and traced:
         from . import traced as _traced
         try:
             res = _traced.propagate_traced(scenario, opts, terms, n)

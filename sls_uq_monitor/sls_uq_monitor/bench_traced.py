@@ -72,6 +72,7 @@ def bench_batch(name, sets, single_ms, small=200):
     closed = float(np.mean([str(m).startswith("closed form") for m in b.method]))
     return {"scenario": name, "sets_small": small, "per_set_ms": per_set_ms,
             "per_set_vs_single": per_set_ms / single_ms, "sets": sets, "sets_wall_s": wall,
+            "per_set_ms_at_sets": 1e3 * wall / sets, "per_set_vs_single_at_sets": 1e3 * wall / sets / single_ms,
             "closed_form_fraction": closed}
 
 
@@ -99,9 +100,11 @@ def report(out) -> str:
             f"{key} {v['error']:.2e} / {v['power']:.2e}" for key, v in w.items()))
     for b in out["batch"]:
         lines.append(
-            f"{b['scenario']} batched: {b['per_set_ms']:.3f} ms per set over {b['sets_small']} sets = "
-            f"{b['per_set_vs_single']:.3f} of one traced analysis (target <= 1/20: "
-            f"{'met' if b['per_set_vs_single'] <= TARGETS['batch_fraction'] else 'NOT met'}); "
+            f"{b['scenario']} batched: per set {b['per_set_ms']:.3f} ms over {b['sets_small']} sets = "
+            f"{b['per_set_vs_single']:.3f} of one traced analysis, {b['per_set_ms_at_sets']:.3f} ms over "
+            f"{b['sets']} sets = {b['per_set_vs_single_at_sets']:.3f} (target <= 1/20: "
+            f"{'met' if b['per_set_vs_single_at_sets'] <= TARGETS['batch_fraction'] else 'NOT met'} at "
+            f"{b['sets']} sets); "
             f"{b['sets']} sets {b['sets_wall_s']:.1f} s (target <= {TARGETS['sets_10k_s']:.0f} s for 10^4: "
             + (("met" if b['sets_wall_s'] <= TARGETS['sets_10k_s'] else "NOT met") if b['sets'] == 10_000
                else "not measured at 10^4") + "), closed form for "

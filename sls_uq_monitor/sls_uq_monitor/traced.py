@@ -469,6 +469,7 @@ def propagate_traced(scenario, method_options, terms, n, pid=None):
     t0 = time.perf_counter()
     model = scenario.control_model()
     pid = scenario.pid if pid is None else pid
+    REGISTRY.align()   # the same bits whatever this process computed before (SourceRegistry.align)
     try:
         ticks, base = replay_exact(model, pid, terms, n)
     except UnsupportedNoise as exc:

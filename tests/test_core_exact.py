@@ -179,6 +179,28 @@ def test_clip_keeps_exact_masses_at_the_bounds():
     assert float(d3.cdf_left(0.5)) == pytest.approx(float(base.cdf(0.5)), abs=1e-12)
 
 
+@pytest.mark.parametrize("mu, lo, hi", [(2.0, 0.0, 2.3), (2.25, 0.0, 2.3), (2.4, 0.0, 2.3), (0.05, 0.0, 2.3)])
+@pytest.mark.parametrize("sources", [1, 2], ids=["one source", "two sources"])
+def test_moments_of_a_clipped_normal_are_the_quadrature_of_its_law(mu, lo, hi, sources):
+    """clip(N(mu, 0.06^2), lo, hi) -- the loop's clamped power: mean, std, skewness and kurtosis
+    against scipy's adaptive quadrature (a grid is first-order at the kinks: it was 1e-5 off)."""
+    from scipy import integrate
+    sd = 0.06
+    parts = [uq.source(stats.norm(0, sd / math.sqrt(sources))) for _ in range(sources)]
+    d = uq.evaluate(np.clip(mu + sum(parts[1:], parts[0]), lo, hi))
+
+    def moment(g):
+        f = lambda x: g(np.clip(x, lo, hi)) * stats.norm.pdf(x, mu, sd)  # noqa: E731
+        return integrate.quad(f, mu - 14 * sd, mu + 14 * sd, points=[lo, hi], limit=400, epsabs=1e-17,
+                              epsrel=1e-13)[0]
+    m = moment(lambda y: y)
+    var = moment(lambda y: (y - m) ** 2)
+    ref = (m, math.sqrt(var), moment(lambda y: (y - m) ** 3) / var ** 1.5, moment(lambda y: (y - m) ** 4) / var ** 2)
+    got = (d.mean(), d.std(), d.skewness(), d.kurtosis())
+    assert got[:2] == pytest.approx(ref[:2], rel=1e-11, abs=1e-14)
+    assert got[2:] == pytest.approx(ref[2:], rel=1e-8, abs=1e-9)
+
+
 def test_clipped_value_propagates_with_statistical_linearisation():
     m = 10 ** 6
     v = uq.source(stats.norm(0, 1))

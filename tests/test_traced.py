@@ -162,7 +162,7 @@ GUARD = ("from sls_uq_monitor import analysis; r=analysis.propagate({name!r}{ext
 
 
 @pytest.mark.parametrize("name,q,s", [("paper-uniform", -0.6059034773318243, 0.10910122313795255),
-                                      ("paper-gaussian", -0.27612095211155685, 0.06393051707450538)])
+                                      ("paper-gaussian", -0.27612095211155685, 0.06392975525318215)])
 def test_bitwise_guard(name, q, s):
     """The object path is unchanged bit for bit (fresh process); the traced path within 1e-12."""
     out = {}
@@ -202,9 +202,9 @@ def test_batch_results_are_per_set_propagations():
 
 
 def test_batch_summaries_gaussian_exact():
-    """Gaussian noise: the closed-form summaries are the exact results' (<= 1e-12), power moments
-    against scipy quadrature of the clipped normal (the core's ClippedDist(NormalDist) moments
-    come from a renormalised grid and are off by up to 3e-4: not used as the reference)."""
+    """Gaussian noise: the closed-form summaries are the exact results' (<= 1e-12), and the
+    results' clipped-power moments are scipy's quadrature of the clipped normal (the core's
+    ClippedDist(NormalDist) moments came from a grid, first-order at the kinks: 3e-4 W off)."""
     sc = analysis.load_scenario("paper-gaussian")
     b = traced_batch.propagate_gains(sc, GAINS)
     assert list(b.method) == ["closed form"] * len(GAINS)
@@ -218,13 +218,14 @@ def test_batch_summaries_gaussian_exact():
                     "p_error_within_1": float(e.cdf(1.0)) - float(e.cdf(-1.0)),
                     "power_q025": float(p.quantile(0.025)), "power_q975": float(p.quantile(0.975)),
                     "clamp_mass": p.mass_lo + p.mass_hi}
-            mu, sd = p.base.mean(), p.base.std()
-            vals["power_mean"], vals["power_std"] = _clipped_normal_moments(mu, sd, p.lo, p.hi)
+            vals["power_mean"], vals["power_std"] = p.mean(), p.std()
             for name, v in vals.items():
                 worst[name] = max(worst.get(name, 0.0), abs(s[name][i, k] - v))
+            ref = _clipped_normal_moments(p.base.mean(), p.base.std(), p.lo, p.hi)
+            worst["quadrature"] = max(worst.get("quadrature", 0.0), *np.abs(np.subtract(ref, (p.mean(), p.std()))))
     print("gaussian batch vs exact:", {k: f"{v:.2g}" for k, v in worst.items()})
     for name, v in worst.items():
-        assert v <= (1e-10 if name in ("power_mean", "power_std") else TOL), name
+        assert v <= TOL, name
 
 
 def test_batch_summaries_uniform_close_to_exact():

@@ -57,6 +57,44 @@ def _moments_from_nodes(x, w):
     return m, v, s, k
 
 
+def _normal_parameters(d):
+    """(mean, std) of a distribution that is exactly normal by construction, else None."""
+    if type(d) is NormalDist and d.sigma > 0:
+        return d.mu, d.sigma
+    if (type(d) is AffineSourceDist and not d._empirical and d.a != 0
+            and getattr(getattr(d._dist, "dist", None), "name", "") == "norm"):
+        return d.mean(), d.std()
+    return None
+
+
+def _clipped_normal_moments(mu, sigma, lo, hi):
+    """(mean, var, skewness, kurtosis) of clip(N(mu, sigma^2), lo, hi) in closed form. With
+    W = clip(Z, a, b), a = (lo - mu) / sigma, b = (hi - mu) / sigma: E W^n = a^n Phi(a) +
+    b^n Phi(-b) + M_n, M_n = int_a^b z^n phi(z) dz by M_n = (n-1) M_{n-2} + a^(n-1) phi(a) -
+    b^(n-1) phi(b). (A quadrature grid is only first-order accurate at the clip's kinks: 1e-5 of
+    the power's std in the paper's loop.)"""
+    a = (lo - mu) / sigma if math.isfinite(lo) else -math.inf
+    b = (hi - mu) / sigma if math.isfinite(hi) else math.inf
+
+    def tail_term(z, k):   # z^k phi(z), 0 at +-inf
+        return 0.0 if not math.isfinite(z) else z ** k * math.exp(-0.5 * z * z) / _SQRT2PI
+
+    cdf_a = float(special.ndtr(a)) if math.isfinite(a) else 0.0
+    sf_b = float(special.ndtr(-b)) if math.isfinite(b) else 0.0
+    inside = float(special.ndtr(-a) - special.ndtr(-b)) if a > 0 else float(special.ndtr(b) - special.ndtr(a))
+    M = [inside, tail_term(a, 0) - tail_term(b, 0)]
+    for n in range(2, 5):
+        M.append((n - 1) * M[n - 2] + tail_term(a, n - 1) - tail_term(b, n - 1))
+    raw = [(a ** n * cdf_a if cdf_a else 0.0) + (b ** n * sf_b if sf_b else 0.0) + M[n] for n in range(5)]
+    m = raw[1]
+    v = raw[2] - m * m
+    if not v > 0:
+        return mu + sigma * m, 0.0, math.nan, math.nan
+    c3 = raw[3] - 3 * m * raw[2] + 2 * m ** 3
+    c4 = raw[4] - 4 * m * raw[3] + 6 * m * m * raw[2] - 3 * m ** 4
+    return mu + sigma * m, sigma * sigma * v, c3 / v ** 1.5, c4 / (v * v)
+
+
 _NO_INFO = MappingProxyType({})
 
 
@@ -467,6 +505,9 @@ class ClippedDist(Distribution):
 
     def _moments(self):
         from .cos import CosDist
+        normal = _normal_parameters(self.base)
+        if self._mom is None and normal is not None:
+            self._mom = _clipped_normal_moments(*normal, self.lo, self.hi)
         if self._mom is None and isinstance(self.base, CosDist):
             # the continuous part integrated exactly on the cdf's interpolant, cells split at
             # the bounds, plus the exact atoms

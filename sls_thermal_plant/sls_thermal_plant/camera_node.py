@@ -31,6 +31,7 @@ from .camera_model import CameraConfig, ThermalCamera
 from . import mlx90640 as mlx
 from .measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP
 from .mlx90640_camera import AdcCamera, AdcCameraConfig
+from .mlx90640_noise import NAME as MLX_NOISE, from_camera_parameters
 
 
 def camera_param_list() -> list[Param]:
@@ -71,25 +72,43 @@ class ThermalCameraNode(Node):
         values = declare(self, camera_param_list())
         try:
             self.dt = control_period(shared["control_rate_hz"])
+            mlx_noise = values["noise"] == MLX_NOISE
+            sensor = from_camera_parameters(values, shared["control_rate_hz"]) if mlx_noise else None
             self.config = CameraConfig(refresh_rate_hz=shared["control_rate_hz"], noise=values["noise"],
-                                       noise_parameters=tuple(values["noise_parameters"]),
+                                       noise_parameters=() if mlx_noise else tuple(values["noise_parameters"]),
                                        pixel_noise_std=values["pixel_noise_std"],
-                                       quantization=values["quantization"], seed=values["seed"])
-        except ValueError as exc:
+                                       quantization=values["quantization"], seed=values["seed"], sensor=sensor)
+        except (ValueError, mlx.Mlx90640Error) as exc:
             raise StartupError(f"thermal_camera: {exc}") from exc
         self.frame_id = values["frame_id"]
         self._camera = None
-        self._adc = self._make_adc(values, shared["control_rate_hz"])
+        # noise mlx90640: the ThermalCamera itself is the run's ADC-level device (true eps / Tr drawn
+        # from the seed, converted with the nominal ones); the conversion runs HERE, so the controller
+        # keeps its degC contract (/sls/camera/image) and its frame checks for every noise model, as
+        # with a device whose host (e.g. the MCU driving it over I2C) runs the vendor's conversion. The
+        # raw words and EEPROM are published too, for a consumer that converts them itself.
+        if mlx_noise:
+            if values["eeprom_file"]:
+                raise StartupError("thermal_camera: noise mlx90640 renders the shipped device; parameter "
+                                   "'eeprom_file' must be empty")
+            self._eeprom, self._adc = mlx.load_eeprom(), None
+        else:
+            self._adc = self._make_adc(values, shared["control_rate_hz"])
         self.image_pub = create_publisher(self, IMAGE_TOPIC, shared["lockstep"])
         # always created (the graph contract lists them); messages only with adc_level, so the
         # default graph's bags are what they were
         self.raw_pub = create_publisher(self, RAW_TOPIC, shared["lockstep"])
         self.eeprom_pub = create_publisher(self, EEPROM_TOPIC, shared["lockstep"])
-        if self._adc is not None:
+        if self._adc is not None or mlx_noise:
             self.eeprom_pub.publish(self._words_msg(self._eeprom, 0, 1))
         create_subscription(self, FIELD_TOPIC, self._on_field, shared["lockstep"])
-        adc = "off" if self._adc is None else (f"on (Ta {self._adc.ta:.2f} degC, Vdd {self._adc.vdd:.3f} V, "
-                                               f"NETD {self._adc.config.netd_k:.3g} K)")
+        if mlx_noise:
+            eps, tr = self.config.sensor.run_draw(self.config.seed)
+            self.get_logger().info(f"noise mlx90640: this run's scene has emissivity {eps:.5f}, reflected "
+                                   f"temperature {tr:.3f} degC (conversion: {self.config.sensor.emissivity}, "
+                                   f"{self.config.sensor.nominal_tr():.3f} degC)")
+        adc = "on (noise mlx90640)" if mlx_noise else "off" if self._adc is None else (
+            f"on (Ta {self._adc.ta:.2f} degC, Vdd {self._adc.vdd:.3f} V, NETD {self._adc.config.netd_k:.3g} K)")
         self.get_logger().info(f"camera ready: {self.config.refresh_rate_hz} Hz, noise {self.config.noise}"
                                f"{list(self.config.noise_parameters)}, seed {self.config.seed}, ADC level {adc}")
 
@@ -133,6 +152,16 @@ class ThermalCameraNode(Node):
             self._camera_cells = msg.height
         ns = stamp_to_ns(msg.header.stamp)
         tick = tick_of_stamp(ns, self.dt)
+        if self.config.noise == MLX_NOISE:
+            try:
+                frame, raw = self._camera.frame_and_raw(field, tick)
+            except mlx.Mlx90640Error as exc:
+                self.get_logger().error(f"tick {tick}: ADC-level camera: {exc}", throttle_duration_sec=1.0)
+                frame = np.full((mlx.ROWS, mlx.COLUMNS), np.nan)
+            else:
+                self.raw_pub.publish(self._words_msg(raw, ns, 2))
+            self.image_pub.publish(image_from_array(frame, ns, self.frame_id))
+            return
         frame = self._camera.frame(field, tick)
         if self._adc is not None:
             try:

@@ -46,7 +46,7 @@ NOISE_PRESETS = {
 }
 
 #: What the camera's ``noise`` parameter accepts (for parameter descriptions and help texts).
-NOISE_NAMES = ("none", *NOISE_PRESETS, "<any continuous scipy.stats distribution name>")
+NOISE_NAMES = ("none", *NOISE_PRESETS, "mlx90640", "<any continuous scipy.stats distribution name>")
 #: What ``noise_parameters`` holds for each kind of name.
 NOISE_PARAMETERS_HELP = "gaussian [sigma]; uniform [half_width]; scipy names: [shapes..., loc, scale] (degC)"
 
@@ -122,12 +122,34 @@ def quantization_w1_bound(quantization: float, roi_pixels: int) -> float:
     return _UNIFORM_THIRD_ABS * sigma / math.sqrt(roi_pixels)
 
 
+class RunToken:
+    """Identity of one run's draw of a per-run error term (see :class:`ErrorTerm`)."""
+
+    __slots__ = ("__weakref__",)
+
+
 @dataclass(frozen=True)
 class ErrorTerm:
-    """One independent additive term of the ROI measurement error: what it models, its law."""
+    """One independent additive term of the ROI measurement error: what it models, its law.
+
+    ``per_run=False`` (default): a new, independent draw every frame (tick). ``per_run=True``: ONE
+    draw per run, shared by every tick of the run (e.g. the emissivity the scene really has): a
+    systematic offset the PID cannot see. The term object then stands for one run's draw: its
+    ``run`` token keys the draw (``analysis.noise_sources`` gives every call with the same token the
+    same source); :meth:`next_run` is the same law for a new, independent run."""
 
     what: str
-    distribution: object   # frozen scipy.stats distribution
+    distribution: object   # frozen scipy.stats distribution (or a sample array: empirical)
+    per_run: bool = False
+    run: object = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self):
+        if self.per_run and self.run is None:
+            object.__setattr__(self, "run", RunToken())
+
+    def next_run(self) -> "ErrorTerm":
+        """This term for a new run: a per-run term gets a new draw, a per-tick term is itself."""
+        return ErrorTerm(self.what, self.distribution, True) if self.per_run else self
 
 
 @dataclass(frozen=True)
@@ -204,9 +226,22 @@ class MeasurementNoise:
                          roi_pixels: int) -> np.ndarray:
         """(iterations, samples) Monte Carlo draws of the ROI measurement error, tick by tick
         (row k draws each term in order, so the first rows do not depend on ``iterations``)."""
-        out = np.zeros((iterations, samples))
-        terms = self.roi_error_terms(roi_pixels)
-        for k in range(iterations):   # row by row: no (iterations, samples) temporaries
-            for term in terms:
-                out[k] += term.distribution.rvs(size=samples, random_state=rng)
-        return out
+        return sample_error_terms(self.roi_error_terms(roi_pixels), rng, iterations, samples)
+
+
+def sample_error_terms(terms, rng: np.random.Generator, iterations: int, samples: int) -> np.ndarray:
+    """(iterations, samples) Monte Carlo draws of the sum of ``terms`` (column j = run j): a per-run
+    term (``ErrorTerm.per_run``) is drawn once per run, before the first row, and added to every
+    row; the others are drawn row by row, each term in order (so the first rows do not depend on
+    ``iterations``, and without per-run terms the stream is what it always was)."""
+    out = np.zeros((iterations, samples))
+    fixed = np.zeros(samples)
+    for term in terms:
+        if term.per_run:
+            fixed += term.distribution.rvs(size=samples, random_state=rng)
+    fresh = [t for t in terms if not t.per_run]
+    for k in range(iterations):   # row by row: no (iterations, samples) temporaries
+        out[k] += fixed
+        for term in fresh:
+            out[k] += term.distribution.rvs(size=samples, random_state=rng)
+    return out

@@ -7,6 +7,7 @@ uncertain values (``propagate`` and the online monitor). Pure Python, no ROS.
 from __future__ import annotations
 
 import time
+import weakref
 from dataclasses import dataclass, field
 from collections.abc import Sequence
 from typing import Any, Callable
@@ -15,6 +16,7 @@ import numpy as np
 
 from sls_pid_controller.pid import PidConfig, PidState, pid_step
 from sls_thermal_plant.control_model import ControlModel
+from sls_thermal_plant.measurement_noise import sample_error_terms
 
 from . import core as uq
 from .scenario import Scenario, load_scenario  # noqa: F401  (re-exported: analysis.load_scenario)
@@ -62,23 +64,36 @@ def sample_noise(scenario: Scenario, samples: int, seed: int = 0, noise=None, it
     """(iterations, samples) Monte Carlo draws of the error of the controller's measurement: every
     term of the noise the monitor assumes (``Scenario.assumed_error_terms``: the camera's noise model
     unless the scenario's uq_monitor section sets noise_model; ``noise``, a frozen scipy.stats
-    distribution, replaces the camera's per-frame error eps_t instead). ``seed``: anything ``numpy.random.default_rng`` takes,
-    a Generator included (its stream then continues)."""
+    distribution, replaces the camera's per-frame error eps_t instead). Column j is run j: a per-run
+    term (``ErrorTerm.per_run``, e.g. the emissivity of ``noise: mlx90640``) is drawn once per column
+    and shared by its rows (``measurement_noise.sample_error_terms``). ``seed``: anything
+    ``numpy.random.default_rng`` takes, a Generator included (its stream then continues)."""
     n = iterations or scenario.iterations
-    out = np.zeros((n, samples))
     terms = scenario.assumed_error_terms() if noise is None else scenario.measurement_error_terms(noise)
-    rng = np.random.default_rng(seed)
-    for k in range(n):  # row by row: no (n, samples) temporaries, same stream for any n
-        for term in terms:
-            out[k] += term.distribution.rvs(size=samples, random_state=rng)
-    return out
+    return sample_error_terms(terms, np.random.default_rng(seed), n, samples)
+
+
+#: per-run sources by the run token of their term (``ErrorTerm.run``): alive while the term is
+_RUN_SOURCES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def noise_sources(terms) -> list:
-    """One tick's measurement error on the core: a new independent source per error term
-    (``Scenario.measurement_error_terms``)."""
+    """One tick's measurement error on the core, one uncertain value per error term
+    (``Scenario.measurement_error_terms``): a new independent source for a per-tick term; for a
+    per-run term (``ErrorTerm.per_run``) the ONE source of its run, created on the first call and
+    returned again by every later call with the same term (its ``run`` token), so every tick of the
+    run shares it (the core keeps the correlation; ``ErrorTerm.next_run`` starts a new run)."""
     from . import core as uq
-    return [uq.source(term.distribution) for term in terms]
+    out = []
+    for term in terms:
+        if term.per_run:
+            src = _RUN_SOURCES.get(term.run)
+            if src is None:
+                src = _RUN_SOURCES[term.run] = uq.source(term.distribution)
+            out.append(src)
+        else:
+            out.append(uq.source(term.distribution))
+    return out
 
 
 def total(values):

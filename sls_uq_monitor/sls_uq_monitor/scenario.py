@@ -20,6 +20,7 @@ from sls_pid_controller.pid import PidConfig
 from sls_thermal_plant.camera_model import CameraConfig
 from sls_thermal_plant.control_model import ControlModel
 from sls_thermal_plant.measurement_noise import ErrorTerm, MeasurementNoise, frame_error_distribution
+from sls_thermal_plant.mlx90640_noise import NAME as MLX_NOISE, from_camera_parameters
 from sls_thermal_plant.model_identification import load_identified
 from sls_thermal_plant.plant_model import PlantParams
 
@@ -88,9 +89,27 @@ class Scenario:
         """The independent terms of the error of the controller's measurement (the ROI mean), one
         draw of each per tick; ``frame_error`` (a frozen scipy.stats distribution) replaces the
         camera's per-frame error eps_t."""
+        if frame_error is None and self.camera.sensor is not None:
+            return self.sensor_error_terms()
         noise = self.measurement_noise if frame_error is None else \
             self.measurement_noise.with_frame_error(frame_error)
         return noise.roi_error_terms(roi_pixel_count())
+
+    def sensor_error_terms(self) -> tuple[ErrorTerm, ...]:
+        """With the camera's ``noise: mlx90640``: the terms derived from the sensor
+        (``mlx90640_noise``: emissivity and reflected temperature per run, pixel noise and ADC
+        rounding per tick, at the setpoint), plus any degC-level pixel noise / rounding configured.
+        Every call is a new run (new per-run draws)."""
+        if self.camera.sensor is None:
+            raise ValueError("noise mlx90640 needs the camera's noise to be mlx90640 (thermal_camera: noise)")
+        return (self.camera.sensor.roi_error_terms(default_roi(), self.pid.setpoint)
+                + self.measurement_noise.roi_error_terms(roi_pixel_count()))
+
+    def sensor_error_model(self):
+        """How the sensor's terms were derived (``mlx90640_noise.Mlx90640ErrorModel``), or None."""
+        if self.camera.sensor is None:
+            return None
+        return self.camera.sensor.error_model(default_roi(), self.pid.setpoint)
 
     def assumed_noise(self, name: str | None = None, parameters=()) -> tuple[str, tuple[float, ...]]:
         """The per-frame noise the monitor assumes, as (name, parameters): ``name`` if given, else the
@@ -108,6 +127,8 @@ class Scenario:
         and rounding with the assumed per-frame error (``assumed_noise``); ValueError naming the
         bad noise."""
         name, parameters = self.assumed_noise(name, parameters)
+        if name == MLX_NOISE:
+            return self.sensor_error_terms()
         frame_error = frame_error_distribution(name, parameters)
         return self.measurement_noise.with_frame_error(frame_error, name).roi_error_terms(roi_pixel_count())
 
@@ -174,10 +195,12 @@ def parse_scenario(text: str, default_name: str = "custom") -> Scenario:
 
     plant = PlantParams(**pick("thermal_plant", PlantParams))
     cam = params["thermal_camera"]
+    mlx_noise = cam.get("noise", "gaussian") == MLX_NOISE
     camera = CameraConfig(refresh_rate_hz=rate, noise=cam.get("noise", "gaussian"),
                           noise_parameters=tuple(cam.get("noise_parameters", ())),
                           pixel_noise_std=float(cam.get("pixel_noise_std", 0.0)),
-                          quantization=float(cam.get("quantization", 0.0)), seed=int(cam.get("seed", 0)))
+                          quantization=float(cam.get("quantization", 0.0)), seed=int(cam.get("seed", 0)),
+                          sensor=from_camera_parameters(cam, rate) if mlx_noise else None)
     ctl = params["pid_controller"]
     pid_kwargs = pick("pid_controller", PidConfig)
     pid_kwargs.pop("dt", None)

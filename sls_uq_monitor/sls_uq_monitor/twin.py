@@ -3,10 +3,16 @@
 ``DistributionalTwin(scenario)`` starts from the scenario's initial state (plant state ``x0``,
 fresh PID memory). ``advance()`` runs ONE closed-loop tick with ``analysis.loop_step`` -- the same
 function the live nodes' models and the offline Monte Carlo run -- on new, independent
-measurement-noise sources, one per term of the camera's noise model
+measurement-noise sources, one per per-tick term of the camera's noise model
 (``Scenario.assumed_error_terms``: the per-frame error eps_t the monitor assumes -- its
 ``noise_model``, by default the camera's -- and when configured the ROI mean of the per-pixel noise
-and of the rounding), exactly as ``analysis.propagate`` does. It returns the
+and of the rounding), exactly as ``analysis.propagate`` does; a per-run term
+(``ErrorTerm.per_run``: the emissivity / reflected temperature of ``noise: mlx90640``) is ONE
+source per run (``reset`` starts a run), added at every tick and never merged, so the twin keeps
+its correlation across ticks (the PID cannot remove such an offset; only many runs show its
+spread). Cost: a per-run source is the run's oldest id, so the coefficient vectors (dense by id)
+span every id created since the run began -- a per-tick cost that grows with the run's length
+(slowly: ~5 ids per tick), unlike per-tick-only noise. It returns the
 tick's tracking error E_k and laser power P_k as uncertain values; ``evaluate`` turns them into distributions with the chosen method
 (``exact`` default, ``ttr``, ``mc``).
 
@@ -124,7 +130,12 @@ class DistributionalTwin:
         self.tick = 0                 # ticks advanced so far (the next advance is tick `self.tick`)
         self.x = self.model.x0
         self.state = PidState()
-        self._noise_ids: list[int] = []        # exact noise sources, oldest first
+        self._noise_ids: list[int] = []        # exact per-tick noise sources, oldest first
+        # a new run: per-run terms (ErrorTerm.per_run) get new draws, one source each for the run,
+        # shared by every tick and never merged (a merged copy would lose its correlation with the
+        # ticks still to come)
+        self._run_terms = tuple(t.next_run() for t in self.noise_terms)
+        self._run_ids: list[int] = []
         self._handles: dict[int, object] = {}  # source id -> its uncertain value (mu + sigma Z)
         self._kept_info: dict[int, tuple] = {}  # source id -> merge cache (h - mu node, ...)
         self._trunc_ids: set[int] = set()      # phantoms carrying the truncation bound
@@ -150,10 +161,15 @@ class DistributionalTwin:
         self.merge_if_due()   # one left over by advance(merge=False)
         reg = REGISTRY
         n0 = reg.n
-        sources = analysis.noise_sources(self.noise_terms)
-        for v in sources:
+        sources = analysis.noise_sources(self._run_terms)
+        for term, v in zip(self._run_terms, sources):
             sid = int(v.source_ids()[0])
-            self._noise_ids.append(sid)
+            if not term.per_run:
+                self._noise_ids.append(sid)
+            elif sid in self._handles:
+                continue                       # the run's source, already tracked
+            else:
+                self._run_ids.append(sid)
             self._handles[sid] = v
         noise = analysis.total(sources)
         if bad_frame:
@@ -181,9 +197,15 @@ class DistributionalTwin:
                 raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             release_sources(probe.source_ids())
         self.noise_terms = terms
+        # per-run terms among them start their draw now (the current run's sources stay in the state)
+        self._run_terms = tuple(t.next_run() for t in terms)
+
+    def _per_tick(self) -> int:
+        """Fresh noise sources per tick (per-run terms excluded)."""
+        return sum(1 for t in self.noise_terms if not t.per_run)
 
     def _merge_due(self) -> bool:
-        per_tick = len(self.noise_terms)
+        per_tick = self._per_tick()
         return bool(per_tick) and len(self._noise_ids) >= (self.window + self.merge_every) * per_tick
 
     def merge_if_due(self) -> bool:
@@ -191,8 +213,7 @@ class DistributionalTwin:
         module docstring). Returns whether it merged."""
         if not self._merge_due():
             return False
-        per_tick = len(self.noise_terms)
-        self._merge(len(self._noise_ids) - self.window * per_tick)
+        self._merge(len(self._noise_ids) - self.window * self._per_tick())
         return True
 
     def evaluate(self, value):
@@ -250,7 +271,8 @@ class DistributionalTwin:
         live = [(name, v) for name, v in slots if uq.is_uncertain(v)]
         if not live:
             return
-        keep = self._noise_ids[n_old_noise:]
+        fresh_kept = self._noise_ids[n_old_noise:]
+        keep = fresh_kept + self._run_ids      # the run's per-run sources: always exact
         dropped = self._noise_ids[:n_old_noise]
         keep_set = set(keep)
         res = merge_state([v for _, v in live], keep, self._handles, self._kept_info, self._trunc_ids)
@@ -270,7 +292,7 @@ class DistributionalTwin:
         release_sources(self._to_release)
         self._to_release = [sid for sid in self._owned if sid not in keep_set]
         self._owned = list(keep) + list(range(n0, reg.n))
-        self._noise_ids = list(keep)
+        self._noise_ids = list(fresh_kept)
         self._prev_trunc_ids, self._prev_carry_ids = self._trunc_ids, self._carry_ids
         self._trunc_ids = res.trunc_ids
         self._carry_ids = res.carry_ids

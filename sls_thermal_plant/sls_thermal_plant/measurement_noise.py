@@ -66,6 +66,9 @@ def frame_error_distribution(name: str, parameters=()):
         raise ValueError(f"noise parameters must be finite, got {list(params)}")
     if name == "none":
         return None
+    if name == "mlx90640":
+        raise ValueError("noise 'mlx90640' is the camera's ADC-level sensor model (its emissivity, reflected "
+                         "temperature, pixel noise and rounding), not a per-frame distribution")
     if name == "gaussian":
         (sigma,) = params or NOISE_PRESETS["gaussian"]
         if sigma <= 0:
@@ -103,6 +106,10 @@ def parse_noise_spec(spec: str) -> tuple[str, tuple[float, ...]]:
         params = tuple(float(v) for v in rest.split(",")) if rest.strip() else ()
     except ValueError:
         raise ValueError(f"noise spec {spec!r}: parameters must be numbers separated by commas") from None
+    if name == "mlx90640":   # the sensor model: its parameters are the camera's mlx_* / adc_* ones
+        if params:
+            raise ValueError(f"noise spec {spec!r}: mlx90640 takes no parameters (set the camera's mlx_* / adc_*)")
+        return name, params
     frame_error_distribution(name, params)
     return name, params
 

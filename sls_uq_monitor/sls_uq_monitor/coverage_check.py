@@ -11,6 +11,16 @@ commanded power, ``ThermalCamera`` frames with that seed, the controller's ROI m
 predicted median. A calibrated monitor gives 90 % and 50 %. Ticks of one run are correlated (the
 power strongly: with a perfect model the below-median share of one 1500-tick run has a std of
 ~0.05), so only the pooled figures over several seeds are meaningful.
+
+Across runs (``--runs N``, :func:`across_runs`): with a per-run noise term (``noise: mlx90640``: the
+scene's emissivity and reflected temperature are drawn once per run) one run's ticks share its
+offset, so only many runs test the spread. Each run (camera seed 1..N: its own emissivity draw and
+pixel noise) is one sample of the last tick's live error and power: their PIT values (the twin's
+cdf at the live value) must be uniform (KS test), and the pooled 90 % coverage over every tick of
+every run must be 90 %. ``--independent`` runs the twin that treats the per-run terms as fresh per
+tick (what the sharing is for: it must fail).
+
+``python -m sls_uq_monitor.coverage_check --config mlx90640 --runs 200``
 """
 from __future__ import annotations
 
@@ -19,6 +29,8 @@ import json
 import sys
 import time
 from dataclasses import dataclass, replace
+
+from scipy import stats
 
 import numpy as np
 
@@ -129,6 +141,75 @@ def coverage(scenario: Scenario, seeds, ticks: int, bands=None, progress: bool =
                     float(a[:, 3].mean()), per_seed)
 
 
+@dataclass
+class AcrossRuns:
+    runs: int
+    ticks: int
+    independent: bool          # the twin treated the per-run terms as fresh per tick
+    error_pit_ks_p: float      # KS p-value of the last tick's live-error PIT values vs U(0, 1)
+    power_pit_ks_p: float
+    error_inside: float        # pooled share of (run, tick) with the live error in the central 90 % band
+    power_inside: float
+    error_pit: list            # per run, the twin's cdf at the last tick's live error
+    power_pit: list
+    emissivity: list           # per run, the scene's true emissivity (when the camera draws one)
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def independent_terms(terms):
+    """``terms`` with every per-run term made per-tick (a new draw every tick): the twin that
+    ignores the sharing."""
+    from sls_thermal_plant.measurement_noise import ErrorTerm
+    return tuple(ErrorTerm(t.what + " [as per-tick]", t.distribution) if t.per_run else t for t in terms)
+
+
+def live_runs(scenario: Scenario, seeds, ticks: int, progress: bool = False) -> list:
+    """[(error, power) per tick] of the grid plant's loop for each camera seed."""
+    seeds = list(seeds)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(seeds), desc="grid-plant runs", unit="run", file=sys.stderr, leave=False)
+    out = []
+    for seed in seeds:
+        out.append(live_run(scenario, seed, ticks))
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def across_runs(scenario: Scenario, runs: int, ticks: int | None = None, independent: bool = False,
+                progress: bool = False, live=None) -> AcrossRuns:
+    """Calibration across runs (module docstring): camera seeds 1..``runs`` of the grid plant's loop
+    (``live``: their :func:`live_runs`, if already run)."""
+    ticks = ticks or scenario.iterations
+    terms = scenario.assumed_error_terms()
+    twin = DistributionalTwin(scenario, noise_terms=independent_terms(terms) if independent else terms)
+    bands = np.empty((ticks, 6))
+    for k in range(ticks):
+        values = twin.advance()
+        bands[k] = _quantiles(twin, values)
+    last_e, last_p = twin.evaluate(values.error), twin.evaluate(values.power)
+    if live is None:
+        live = live_runs(scenario, range(1, runs + 1), ticks, progress)
+    e_pit, p_pit, e_in, p_in, eps = [], [], [], [], []
+    for seed, (e, p) in zip(range(1, runs + 1), live, strict=True):
+        e, p = e[:ticks], p[:ticks]
+        e_pit.append(float(last_e.cdf(e[-1])))
+        p_pit.append(float(last_p.cdf(p[-1])))
+        e_in.append(np.mean((e >= bands[:, 0]) & (e <= bands[:, 2])))
+        p_in.append(np.mean((p >= bands[:, 3]) & (p <= bands[:, 5])))
+        if scenario.camera.sensor is not None:
+            eps.append(scenario.camera.sensor.run_draw(seed)[0])
+    return AcrossRuns(runs, ticks, independent, float(stats.kstest(e_pit, "uniform").pvalue),
+                      float(stats.kstest(p_pit, "uniform").pvalue), float(np.mean(e_in)), float(np.mean(p_in)),
+                      e_pit, p_pit, eps)
+
+
 def main(argv=None) -> int:
     from sls_thermal_plant.measurement_noise import parse_noise_spec
     ap = argparse.ArgumentParser(prog="python -m sls_uq_monitor.coverage_check", description=__doc__.split("\n\n")[0])
@@ -141,10 +222,19 @@ def main(argv=None) -> int:
                          "ticks after the switch are counted)")
     ap.add_argument("--learn-ticks", type=int, default=500, help="with --monitor-noise learned (default: %(default)s)")
     ap.add_argument("--seeds", type=int, default=8, help="camera seeds 1..N (default: %(default)s)")
-    ap.add_argument("--ticks", type=int, default=1500, help="ticks per run (default: %(default)s)")
+    ap.add_argument("--ticks", type=int, default=None, help="ticks per run (default: 1500; with --runs the "
+                    "scenario's iterations)")
+    ap.add_argument("--runs", type=int, default=0,
+                    help="calibration across runs instead: N runs (camera seeds 1..N, each its own per-run draws) "
+                         "of --ticks ticks (default: the scenario's iterations); KS of the last tick's PIT values")
+    ap.add_argument("--independent", action="store_true",
+                    help="with --runs: the twin treats per-run terms as fresh per tick (must fail)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
+    if args.runs:
+        return _main_runs(args)
+    args.ticks = args.ticks or 1500
     if args.seeds < 1 or args.ticks < 1:
         ap.error("--seeds and --ticks must be >= 1")
     try:
@@ -175,6 +265,31 @@ def main(argv=None) -> int:
               f"grid plant: error inside the 90 % band {100 * res.error_inside:.1f} %, below the median "
               f"{100 * res.error_below_median:.1f} %; power inside {100 * res.power_inside:.1f} %, below the median "
               f"{100 * res.power_below_median:.1f} % ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def _main_runs(args) -> int:
+    if args.runs < 2 or (args.ticks is not None and args.ticks < 1):
+        print("coverage_check: --runs must be >= 2 and --ticks >= 1", file=sys.stderr)
+        return 2
+    try:
+        scenario = load_scenario(args.config)
+        if args.ticks:
+            scenario = scenario.with_overrides(iterations=args.ticks)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"coverage_check: {exc}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    res = across_runs(scenario, args.runs, independent=args.independent, progress=not args.no_progress)
+    seconds = round(time.perf_counter() - t0, 1)
+    if args.json:
+        print(json.dumps({**res.as_dict(), "scenario": scenario.name, "seconds": seconds}, indent=2))
+    else:
+        twin = "per-run terms as per-tick (independent)" if args.independent else "per-run terms shared"
+        print(f"{scenario.name}: {res.runs} runs x {res.ticks} ticks of the grid plant, twin {twin}: last tick's "
+              f"PIT KS p = {res.error_pit_ks_p:.3g} (error), {res.power_pit_ks_p:.3g} (power); pooled 90 % band "
+              f"coverage {100 * res.error_inside:.1f} % (error), {100 * res.power_inside:.1f} % (power) "
+              f"({seconds:.0f} s)")
     return 0
 
 

@@ -53,6 +53,14 @@ def main(args) -> int:
         res = propagate(scenario, method=args.method, size=args.size, samples=args.samples, seed=args.seed,
                         iterations=args.iterations)
         per_iteration = {"error": [statistics(d) for d in res.error], "power": [statistics(d) for d in res.power]}
+        contributions = None
+        terms = scenario.assumed_error_terms()
+        if len(terms) > 1 or any(t.per_run for t in terms):
+            # what each term contributes (e.g. noise: mlx90640's emissivity vs rounding vs pixel noise)
+            from .noise_shares import noise_shares
+            shares, totals = noise_shares(scenario, len(res) - 1)
+            contributions = {"method": "exact variance shares (affine forms)", **totals,
+                             "terms": [s.as_dict() for s in shares]}
     except (ValueError, TypeError, FileNotFoundError) as exc:
         print(f"sls-uq propagate: {exc}", file=sys.stderr)
         return 2
@@ -63,6 +71,8 @@ def main(args) -> int:
     out = {"scenario": scenario.name, "method": args.method, "iterations": len(res),
            "noise": str(args.noise or scenario.camera.noise), "options": res.options,
            "runtime_ms": res.runtime_s * 1e3, "per_iteration": per_iteration, "last_iteration_quantiles": last}
+    if contributions is not None:
+        out["noise_contributions"] = contributions
     if args.json:
         json.dump(out, sys.stdout)
         print()
@@ -76,4 +86,7 @@ def main(args) -> int:
         e, p = per_iteration["error"][k], per_iteration["power"][k]
         print(f"{k:>4} | " + " ".join(f"{e[s]:>11.4f}" for s in STAT_NAMES[:5]) + " | " +
               " ".join(f"{p[s]:>10.4f}" for s in ("mean", "std", "mode")))
+    if contributions is not None:
+        from .noise_shares import Share, format_shares
+        print(format_shares([Share(**t) for t in contributions["terms"]], contributions))
     return 0

@@ -62,6 +62,12 @@ def camera_param_list() -> list[Param]:
         Param("adc_netd", -1.0, "ADC level: pixel noise (K rms at a 25 degC scene, applied in ADC counts); "
               "-1 = the datasheet figure at the device's refresh rate (0.1 K x sqrt(rate / 1 Hz), rate = "
               "2 x control rate), 0 = off", -1.0, 10.0),
+        Param("mlx_emissivity_range", [0.94, 0.96], "noise mlx90640: the scene's true emissivity is drawn once per "
+              "run, uniformly from [low, high] (seeded); the conversion uses adc_conversion_emissivity"),
+        Param("mlx_reflected_temperature", -300.0, "noise mlx90640: the reflected temperature the conversion "
+              "assumes (degC); below -273.15 = Ta - 8 degC", -300.0, 400.0),
+        Param("mlx_reflected_half_width", 0.0, "noise mlx90640: the scene's true reflected temperature is drawn "
+              "once per run from U[Tr - h, Tr + h] (degC)", 0.0, 100.0),
     ]
 
 

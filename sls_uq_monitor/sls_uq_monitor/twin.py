@@ -12,7 +12,10 @@ source per run (``reset`` starts a run), added at every tick and never merged, s
 its correlation across ticks (the PID cannot remove such an offset; only many runs show its
 spread). Cost: a per-run source is the run's oldest id, so the coefficient vectors (dense by id)
 span every id created since the run began -- a per-tick cost that grows with the run's length
-(slowly: ~5 ids per tick), unlike per-tick-only noise. It returns the
+(~5.1 ids per tick), unlike per-tick-only noise. Measured (scenario mlx90640, 2 shared cores): span
+1536 / 6144 / 15232 at ticks 300 / 1200 / 3000; ~2 ms per tick over ticks 1-300, ~12 ms at
+1500-1700, ~45 ms at 2400-3000 (mostly the clamp's statistics over the span). Fine for runs of a
+few thousand ticks; re-homing a per-run source to a new id at a merge is not implemented. It returns the
 tick's tracking error E_k and laser power P_k as uncertain values; ``evaluate`` turns them into distributions with the chosen method
 (``exact`` default, ``ttr``, ``mc``).
 

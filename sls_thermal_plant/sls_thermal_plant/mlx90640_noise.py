@@ -84,6 +84,8 @@ class Mlx90640Noise:
     pattern: str = "chess"
     netd: float | None = None
     image_rate_hz: float = 4.0
+    #: (eps, Tr) to use instead of the seeded draw (a calibration experiment's stratified draws)
+    run_override: tuple | None = None
 
     def __post_init__(self):
         rng = tuple(float(v) for v in self.emissivity_range)
@@ -115,6 +117,8 @@ class Mlx90640Noise:
 
     def run_draw(self, seed: int) -> tuple[float, float]:
         """(true emissivity, true reflected temperature degC) of the run of camera ``seed``."""
+        if self.run_override is not None:
+            return tuple(float(v) for v in self.run_override)
         rng = np.random.default_rng([int(seed), _RUN_STREAM])
         lo, hi = self.emissivity_range
         eps = float(rng.uniform(lo, hi))

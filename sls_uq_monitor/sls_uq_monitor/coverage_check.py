@@ -18,7 +18,10 @@ offset, so only many runs test the spread. Each run (camera seed 1..N: its own e
 pixel noise) is one sample of the last tick's live error and power: their PIT values (the twin's
 cdf at the live value) must be uniform (KS test), and the pooled 90 % coverage over every tick of
 every run must be 90 %. ``--independent`` runs the twin that treats the per-run terms as fresh per
-tick (what the sharing is for: it must fail).
+tick (what the sharing is for: it must fail). The pooled coverage over runs has the sampling error
+of the runs' own draws (a run's ticks share its offset): ~sqrt(0.09 / N), 2.1 % at N = 200;
+``--stratified`` draws the runs' emissivities stratified over the range (:func:`stratified_draws`)
+so that only the twin's own miss is left.
 
 ``python -m sls_uq_monitor.coverage_check --config mlx90640 --runs 200``
 """
@@ -71,11 +74,15 @@ def predicted_bands(scenario: Scenario, ticks: int, method: str = "exact") -> np
     return np.array([_quantiles(twin, twin.advance()) for _ in range(ticks)])
 
 
-def _grid_loop(scenario: Scenario, seed: int, ticks: int):
+def _grid_loop(scenario: Scenario, seed: int, ticks: int, run_override=None):
     """The grid plant's closed loop with the camera's noise of ``seed``, as the live graph runs it:
-    yields (measured ROI temperature, error, power) per tick; the plant steps on the power after."""
+    yields (measured ROI temperature, error, power) per tick; the plant steps on the power after.
+    ``run_override``: (eps, Tr) for a noise: mlx90640 camera instead of the seed's draw."""
     plant = HeatBedPlant(scenario.plant)
-    camera = ThermalCamera(replace(scenario.camera, seed=seed), plant.n)
+    config = replace(scenario.camera, seed=seed)
+    if run_override is not None:
+        config = replace(config, sensor=replace(config.sensor, run_override=tuple(run_override)))
+    camera = ThermalCamera(config, plant.n)
     roi = specimen_roi_mask(plant.specimen)
     state = PidState()
     for k in range(ticks):
@@ -85,9 +92,9 @@ def _grid_loop(scenario: Scenario, seed: int, ticks: int):
         plant.step(float(p), scenario.dt)
 
 
-def live_run(scenario: Scenario, seed: int, ticks: int) -> tuple[np.ndarray, np.ndarray]:
+def live_run(scenario: Scenario, seed: int, ticks: int, run_override=None) -> tuple[np.ndarray, np.ndarray]:
     """(error, power) per tick of the grid plant's closed loop with the camera's noise of ``seed``."""
-    loop = np.array([(e, p) for _, e, p in _grid_loop(scenario, seed, ticks)])
+    loop = np.array([(e, p) for _, e, p in _grid_loop(scenario, seed, ticks, run_override)])
     return loop[:, 0], loop[:, 1]
 
 
@@ -146,6 +153,7 @@ class AcrossRuns:
     runs: int
     ticks: int
     independent: bool          # the twin treated the per-run terms as fresh per tick
+    stratified: bool           # the runs' emissivities were stratified draws (not the seeds' i.i.d.)
     error_pit_ks_p: float      # KS p-value of the last tick's live-error PIT values vs U(0, 1)
     power_pit_ks_p: float
     error_inside: float        # pooled share of (run, tick) with the live error in the central 90 % band
@@ -165,16 +173,35 @@ def independent_terms(terms):
     return tuple(ErrorTerm(t.what + " [as per-tick]", t.distribution) if t.per_run else t for t in terms)
 
 
-def live_runs(scenario: Scenario, seeds, ticks: int, progress: bool = False) -> list:
-    """[(error, power) per tick] of the grid plant's loop for each camera seed."""
+def stratified_draws(scenario: Scenario, runs: int, seed: int = 0) -> list:
+    """(eps, Tr) per run, stratified: run j's emissivity is uniform in stratum pi(j) of ``runs``
+    equal parts of the range (pi a seeded permutation), its reflected temperature uniform in its
+    range. Each run's draw is still U[lo, hi] x U[Tr +- h]; the set covers the range evenly, so the
+    pooled coverage's sampling error from the draws (~sqrt(0.09 / runs) for i.i.d. draws) nearly
+    vanishes and what is left of a miss is the twin's (Latin-hypercube sampling)."""
+    sensor = scenario.camera.sensor
+    if sensor is None:
+        raise ValueError("stratified draws need the camera's noise mlx90640")
+    rng = np.random.default_rng([seed, 90642])
+    lo, hi = sensor.emissivity_range
+    strata = rng.permutation(runs)
+    eps = lo + (hi - lo) * (strata + rng.uniform(size=runs)) / runs
+    tr = sensor.nominal_tr() + sensor.reflected_half_width * rng.uniform(-1.0, 1.0, size=runs)
+    return [(float(e), float(t)) for e, t in zip(eps, tr)]
+
+
+def live_runs(scenario: Scenario, seeds, ticks: int, progress: bool = False, draws=None) -> list:
+    """[(error, power) per tick] of the grid plant's loop for each camera seed (``draws``: per seed
+    an (eps, Tr) override, e.g. :func:`stratified_draws`)."""
     seeds = list(seeds)
+    draws = [None] * len(seeds) if draws is None else list(draws)
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(seeds), desc="grid-plant runs", unit="run", file=sys.stderr, leave=False)
     out = []
-    for seed in seeds:
-        out.append(live_run(scenario, seed, ticks))
+    for seed, draw in zip(seeds, draws, strict=True):
+        out.append(live_run(scenario, seed, ticks, draw))
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -183,9 +210,11 @@ def live_runs(scenario: Scenario, seeds, ticks: int, progress: bool = False) -> 
 
 
 def across_runs(scenario: Scenario, runs: int, ticks: int | None = None, independent: bool = False,
-                progress: bool = False, live=None) -> AcrossRuns:
+                progress: bool = False, live=None, stratified: bool = False) -> AcrossRuns:
     """Calibration across runs (module docstring): camera seeds 1..``runs`` of the grid plant's loop
-    (``live``: their :func:`live_runs`, if already run)."""
+    (``live``: their :func:`live_runs`, if already run); ``stratified``: the runs' emissivity /
+    reflected temperature from :func:`stratified_draws` instead of the seeds' i.i.d. draws."""
+    draws = stratified_draws(scenario, runs) if stratified else None
     ticks = ticks or scenario.iterations
     terms = scenario.assumed_error_terms()
     twin = DistributionalTwin(scenario, noise_terms=independent_terms(terms) if independent else terms)
@@ -195,7 +224,7 @@ def across_runs(scenario: Scenario, runs: int, ticks: int | None = None, indepen
         bands[k] = _quantiles(twin, values)
     last_e, last_p = twin.evaluate(values.error), twin.evaluate(values.power)
     if live is None:
-        live = live_runs(scenario, range(1, runs + 1), ticks, progress)
+        live = live_runs(scenario, range(1, runs + 1), ticks, progress, draws)
     e_pit, p_pit, e_in, p_in, eps = [], [], [], [], []
     for seed, (e, p) in zip(range(1, runs + 1), live, strict=True):
         e, p = e[:ticks], p[:ticks]
@@ -203,9 +232,11 @@ def across_runs(scenario: Scenario, runs: int, ticks: int | None = None, indepen
         p_pit.append(float(last_p.cdf(p[-1])))
         e_in.append(np.mean((e >= bands[:, 0]) & (e <= bands[:, 2])))
         p_in.append(np.mean((p >= bands[:, 3]) & (p <= bands[:, 5])))
-        if scenario.camera.sensor is not None:
+        if draws is not None:
+            eps.append(draws[seed - 1][0])
+        elif scenario.camera.sensor is not None:
             eps.append(scenario.camera.sensor.run_draw(seed)[0])
-    return AcrossRuns(runs, ticks, independent, float(stats.kstest(e_pit, "uniform").pvalue),
+    return AcrossRuns(runs, ticks, independent, stratified, float(stats.kstest(e_pit, "uniform").pvalue),
                       float(stats.kstest(p_pit, "uniform").pvalue), float(np.mean(e_in)), float(np.mean(p_in)),
                       e_pit, p_pit, eps)
 
@@ -229,6 +260,9 @@ def main(argv=None) -> int:
                          "of --ticks ticks (default: the scenario's iterations); KS of the last tick's PIT values")
     ap.add_argument("--independent", action="store_true",
                     help="with --runs: the twin treats per-run terms as fresh per tick (must fail)")
+    ap.add_argument("--stratified", action="store_true",
+                    help="with --runs: stratified (Latin-hypercube) emissivity draws across the runs instead of "
+                         "the seeds' i.i.d. ones (removes the draws' sampling error from the pooled coverage)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
@@ -280,12 +314,14 @@ def _main_runs(args) -> int:
         print(f"coverage_check: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    res = across_runs(scenario, args.runs, independent=args.independent, progress=not args.no_progress)
+    res = across_runs(scenario, args.runs, independent=args.independent, progress=not args.no_progress,
+                      stratified=args.stratified)
     seconds = round(time.perf_counter() - t0, 1)
     if args.json:
         print(json.dumps({**res.as_dict(), "scenario": scenario.name, "seconds": seconds}, indent=2))
     else:
         twin = "per-run terms as per-tick (independent)" if args.independent else "per-run terms shared"
+        twin += ", stratified draws" if args.stratified else ""
         print(f"{scenario.name}: {res.runs} runs x {res.ticks} ticks of the grid plant, twin {twin}: last tick's "
               f"PIT KS p = {res.error_pit_ks_p:.3g} (error), {res.power_pit_ks_p:.3g} (power); pooled 90 % band "
               f"coverage {100 * res.error_inside:.1f} % (error), {100 * res.power_inside:.1f} % (power) "

@@ -11,6 +11,12 @@
 # with the setpoint at 166.0 degC (mid-authority) the PID can hold every run's offset without
 # saturating. The paper's 167.5 degC leaves 0.4 degC of headroom, and U[0.93, 0.97] (+-2 degC) is
 # wider than the whole authority: such runs saturate the laser.
+#
+# The monitor reports what this assumed emissivity knowledge costs: the laser power's 95 % interval
+# grows to ~1.24 W at steady state, beyond uq_monitor's default power_interval_error (1 W), so its
+# /diagnostics "laser power" goes WARN after ~40 ticks and ERROR after ~55 -- by design of the limits.
+# Its innovation-based noise check assumes i.i.d. innovations; a per-run offset breaks that (see
+# README, noise: mlx90640) and it may WARN "measurement noise inconsistent".
 /**:
   ros__parameters:
     scenario: mlx90640

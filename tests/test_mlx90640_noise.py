@@ -133,7 +133,10 @@ def test_the_twin_keeps_the_per_run_sources_exact_through_merges(scenario):
 def test_calibration_across_runs_catches_a_twin_that_ignores_the_sharing(scenario):
     # 60 runs of the pure grid-plant loop (60 ticks each: the power is still settling, and its spread
     # across runs is the emissivity's); the shared twin's last-tick PIT values are uniform, the
-    # twin drawing the emissivity afresh every tick is rejected (measured: power KS p ~1e-20)
+    # twin drawing the emissivity afresh every tick is rejected. Measured: shared KS p 0.079 (error) /
+    # 0.13 (power), pooled coverage 83 % / 83 % (these 60 seeds' emissivities lie in the central 90 %
+    # of the range in 80 % of the runs: the pooled figure's sampling error is the draws', ~4 % here);
+    # independent KS p 3e-6 / 2e-10, power coverage 33 %
     sc = scenario.with_overrides(iterations=60)
     live = coverage_check.live_runs(sc, range(1, 61), 60)
     good = coverage_check.across_runs(sc, 60, live=live)
@@ -160,3 +163,39 @@ def test_bad_parameters_are_named(scenario):
     assert Mlx90640Noise().run_draw(7) == Mlx90640Noise().run_draw(7) != Mlx90640Noise().run_draw(8)
     per_tick = ErrorTerm("x", stats.norm())
     assert per_tick.next_run() is per_tick and per_tick.run is None
+
+
+def test_the_variance_shares_against_monte_carlo_of_each_term_alone(scenario):
+    # each term's exact share at the last tick vs the variance of 40 000 MC runs of the loop with
+    # that term alone (the loop is linear away from the clamps): within 5 std of a sample variance
+    from sls_thermal_plant.measurement_noise import sample_error_terms
+    from sls_uq_monitor.noise_shares import noise_shares
+    shares, totals = noise_shares(scenario)
+    assert totals["tick"] == scenario.iterations - 1
+    # (the clamps' linearisation residual is what no term owns: ~3e-12 here)
+    assert totals["linearisation_error_var"] < 1e-6 * totals["error_var"]
+    for k in ("error", "power"):
+        assert sum(getattr(s, f"{k}_var") for s in shares) + totals[f"linearisation_{k}_var"] == \
+            pytest.approx(totals[f"{k}_var"], rel=1e-12)
+    n = 40_000
+    for j, term in enumerate(scenario.assumed_error_terms()):
+        noise = sample_error_terms([term], np.random.default_rng(j), scenario.iterations, n)
+        e, p = analysis.simulate(scenario, noise)
+        for got, want in ((np.var(e[-1]), shares[j].error_var), (np.var(p[-1]), shares[j].power_var)):
+            assert got == pytest.approx(want, rel=5 * math.sqrt(2 / n), abs=1e-12), (term.what, got, want)
+    # what the report says: the emissivity dominates the power, the per-tick terms the error
+    assert shares[0].power_share > 0.95 and shares[2].error_share + shares[3].error_share > 0.85
+
+
+def test_propagate_reports_the_contributions(scenario, capsys):
+    import json
+    from sls_uq_monitor.cli import main
+    assert main(["propagate", "--config", "mlx90640", "--json", "--quantiles", "5"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    terms = out["noise_contributions"]["terms"]
+    assert [t["per_run"] for t in terms] == [True, True, False, False]
+    assert sum(t["power_share"] for t in terms) == pytest.approx(1.0, abs=1e-9)
+    assert main(["propagate", "--config", "mlx90640", "--quantiles", "5"]) == 0
+    assert "noise contributions at tick 199" in capsys.readouterr().out
+    assert main(["propagate", "--config", "paper-gaussian", "--json", "--quantiles", "5"]) == 0
+    assert "noise_contributions" not in json.loads(capsys.readouterr().out)   # one term: nothing to split

@@ -79,3 +79,21 @@ def test_the_recorded_monitor_is_reproduced_offline(mlx_bag):
         assert r["max_abs_quantile_diff"] <= 1e-9, r
         assert r["max_abs_mean_diff"] <= 1e-9 and r["max_abs_std_diff"] <= 1e-9, r
     assert np.all(np.isfinite(run.power))
+
+
+def test_sls_uq_compare_reproduces_the_run(mlx_bag, tmp_path):
+    # the CLI end to end (--quick: 200 000 MC runs, ~15 s): the recorded monitor is reproduced
+    # exactly, and the offline distributions agree with plain Monte Carlo of the same sources
+    # (per-run ones drawn once per MC run) within 2x the MC's own W1 sampling error at every tick
+    # (measured: ratio <= 1.22)
+    import json
+    proc = subprocess.run([sys.executable, "-m", "sls_uq_monitor", "compare", str(mlx_bag), "--quick", "--no-figures",
+                           "--no-progress", "--json", "--out", str(tmp_path / "report")],
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads(proc.stdout)
+    for name in ("error", "power"):
+        m = rep["monitor"][name]
+        assert m["ticks_matched"] == TICKS and m["max_abs_quantile_diff"] <= 1e-9, m
+        assert rep["per_tick_w1"]["summary"][f"{name}_max_ratio_to_expected"] < 2.0, rep["per_tick_w1"]["summary"]
+    assert rep["table1"]["ground_truth"]["agrees"] and rep["table1"]["ground_truth"]["power_agrees"]

@@ -25,9 +25,10 @@ conversion, so its error has four independent parts (:meth:`Mlx90640Noise.roi_er
   ``quantisation_step``) the ROI mean gets N(0, sum s_i^2 sigma_i^2 / n^2) from the noise and, by
   Widrow's model (rounding error U(-1/2, 1/2) count, independent of the signal), the normal law of
   variance sum s_i^2 / (12 n^2) from the rounding. Widrow's model needs the dither (here sigma_i
-  ~0.37 count at 8 Hz) to spread a word over a few counts; at this sigma the rounding error's first
-  Fourier mode is exp(-2 pi^2 sigma^2) ~ 7 % of uniform's, so the variance is right to a few % and
-  a per-pixel bias of at most ~0.02 count remains (averaging over the ROI's pixels shrinks it).
+  ~0.38 count at 8 Hz) to spread a word over a few counts; at this sigma the rounding error's first
+  Fourier mode is exp(-2 pi^2 sigma^2) ~ 6 % of uniform's, so the variance is right to a few % and
+  a per-pixel bias of at most exp(-2 pi^2 sigma^2) / pi ~ 0.02 count remains (constant over a
+  run's steady ticks; averaging over the ROI's pixels shrinks it).
 """
 from __future__ import annotations
 

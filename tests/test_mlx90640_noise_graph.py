@@ -97,3 +97,13 @@ def test_sls_uq_compare_reproduces_the_run(mlx_bag, tmp_path):
         assert m["ticks_matched"] == TICKS and m["max_abs_quantile_diff"] <= 1e-9, m
         assert rep["per_tick_w1"]["summary"][f"{name}_max_ratio_to_expected"] < 2.0, rep["per_tick_w1"]["summary"]
     assert rep["table1"]["ground_truth"]["agrees"] and rep["table1"]["ground_truth"]["power_agrees"]
+
+
+def test_the_per_run_offset_is_no_noise_alarm(mlx_bag):
+    """The run's emissivity offset (+0.46 degC, a per-run term) is shared by every innovation: the
+    monitor's noise check tests it against the per-run range and the rest as per-tick noise, so
+    the live run raises no noise alarm (counting every term as per-tick noise alarmed at tick 42)."""
+    from sls_graph import uq_wire
+    from sls_graph.topics import UQ_STATUS_TOPIC
+    flags = open_run(mlx_bag).uq_field(UQ_STATUS_TOPIC, "flags").astype(int)
+    assert flags.size == TICKS and not np.any(flags & uq_wire.NOISE_INCONSISTENT)

@@ -165,3 +165,59 @@ def test_monitor_noise_in_the_scenario_changes_only_the_assumption():
     assert sc.assumed_noise() == ("gaussian", (0.5,))
     with pytest.raises(ValueError, match="noise_model"):
         sc.with_overrides(uq_monitor={"noise_model": "nosuch"})
+
+
+def _mlx_check():
+    from sls_uq_monitor.noise_check import noise_check_for
+    return noise_check_for(load_scenario("mlx90640").assumed_error_terms(), "mlx90640")
+
+
+def _recursive_residuals(nu):
+    k = np.arange(1, nu.size)
+    return (nu[1:] - np.cumsum(nu)[:-1] / k) * np.sqrt(k / (k + 1.0))
+
+
+def test_a_per_run_offset_is_checked_apart_from_the_per_tick_noise():
+    """noise: mlx90640: innovations = one per-run offset (emissivity, reflected temperature) + per-tick
+    noise (std 0.012 degC). Offsets drawn from the per-run law: the recursive residuals and the
+    running mean raise no alarm over 40 runs x 3000 ticks, while the same innovations taken as
+    draws of the sum of every term alarm in every run; the online check equals the vectorised one."""
+    check = _mlx_check()
+    law, offsets = check.law, check.offset_law
+    assert check.offset_range[0] < -0.9 and check.offset_range[1] > 0.9   # emissivity +-0.01 x 98.7 degC
+    from sls_uq_monitor.noise_check import NoiseLaw
+    terms = load_scenario("mlx90640").assumed_error_terms()
+    as_one = NoiseLaw.from_terms(terms, "every term per tick")
+    rng = np.random.default_rng(12)
+    lo, hi = offsets.quantile(0.001), offsets.quantile(0.999)
+    for run in range(40):
+        d = float(rng.uniform(lo, hi)) if run >= 2 else (lo, hi)[run]
+        nu = d + rng.normal(0.0, law.std, 3000)
+        assert np.max(cusum_paths(law.pit(_recursive_residuals(nu))) / THRESHOLDS) < 1.0
+        if run < 5:
+            assert np.max(cusum_paths(as_one.pit(nu[:200])) / THRESHOLDS) >= 1.0
+        if run < 4:   # the online check (offset range included): offsets from the 0.1 % to the 99.9 % quantile
+            online = _mlx_check()
+            for x in nu[:400]:
+                online.update(float(x))
+            assert online.score() < 1.0 and online.verdict().level == 0
+            ref = cusum_paths(law.pit(_recursive_residuals(nu[:400])))[-1]
+            assert np.allclose(online.s, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_a_per_run_offset_outside_its_range_or_noisier_ticks_are_reported():
+    check = _mlx_check()
+    rng = np.random.default_rng(5)
+    for x in 1.3 + rng.normal(0.0, check.law.std, 50):   # emissivity 0.963, outside U[0.94, 0.96]
+        check.update(float(x))
+    v = check.verdict()
+    assert v.level >= 1 and "(offset outside the per-run range): innovations mean +1.30 degC outside" in v.message
+    delays = []
+    for run in range(20):                                 # per-tick noise twice the sensor's
+        check = _mlx_check()
+        for x in 0.3 + rng.normal(0.0, 2 * check.law.std, 400):
+            check.update(float(x))
+        delays.append(check.first_alarm or 10**9)
+        if run == 0:
+            assert "(noisier than assumed): innovations std 0.02" in check.verdict().message
+    assert np.percentile(delays, 95) <= 150, delays

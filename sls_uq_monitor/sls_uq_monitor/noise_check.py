@@ -40,6 +40,19 @@ statistic reached its threshold (the largest maxima: 16.9 of 18 and 33.3 of 38; 
 ticks; std x 1.5: 77 / 153; uniform noise assumed Gaussian of the same std: 230 / 298; Laplace
 assumed Gaussian: 243 / 415.
 
+A per-run offset
+----------------
+Error terms drawn once per run (``ErrorTerm.per_run``: the emissivity of a ``noise: mlx90640``
+camera) add one offset d to every innovation, nu_k = d + eta_k, so the nu_k are not independent
+draws of one law. The check then splits them: the *recursive residuals*
+r_k = (nu_k - mean(nu_1 .. nu_{k-1})) sqrt((k-1)/k) do not contain d and are iid draws of the
+per-tick law (exactly for a Gaussian per-tick law; the eight CUSUMs watch them as above), and the
+running mean of the innovations must lie in the range the per-run law allows: its 1e-4 and 1 - 1e-4
+quantiles widened by MODEL_ERROR + 4 std(eta) / sqrt(k) (score = distance from the range's centre
+/ its half-width: >= 1 outside, WARN; >= 2 ERROR). Measured on the grid plant's mlx90640 loop: six
+600-tick runs, largest score 0.40 (the same innovations against the sum of all terms as one
+per-tick law alarm within a few ticks).
+
 Level: WARN once a statistic reaches its threshold h, ERROR at 2 h (twice the evidence); the
 message names the departure and the figures behind it, e.g. "measurement noise inconsistent with
 the model after 140 ticks (noisier than assumed): innovations std 0.74 degC vs assumed 0.50
@@ -145,6 +158,12 @@ class NoiseLaw:
         m, v, s, k = (float(x) for x in dist.stats(moments="mvsk"))
         return cls(dist.cdf, m, math.sqrt(v), s, k + 3.0, describe)
 
+    def quantile(self, q: float) -> float:
+        """x with cdf(x) = q (bisection: the law's cdf may be a table of the core's)."""
+        from scipy.optimize import brentq
+        lo, hi = self.mean - 40 * self.std, self.mean + 40 * self.std
+        return float(brentq(lambda x: float(self.cdf(x)) - q, lo, hi, xtol=1e-12 * max(self.std, 1e-300)))
+
     def pit(self, x):
         x = np.asarray(x, dtype=float)
         shifted = x[..., None] + MODEL_ERROR * _SMOOTH_NODES
@@ -218,34 +237,63 @@ class Verdict:
     values: list        # [(key, value)]
 
 
-class NoiseCheck:
-    """The sequential check of the innovations against ``law`` (module docstring)."""
+#: The per-run offset's range: these quantiles of its law (module docstring, "A per-run offset").
+OFFSET_TAIL = 1e-4
 
-    def __init__(self, law: NoiseLaw | None):
+
+class NoiseCheck:
+    """The sequential check of the innovations against ``law`` (module docstring); ``offset_law``:
+    the law of the error terms drawn once per run (their sum), None when every term is per tick."""
+
+    def __init__(self, law: NoiseLaw | None, offset_law: NoiseLaw | None = None):
         self.law = law
+        self.offset_law = offset_law if law is not None else None
         self.s = np.zeros(len(STATISTICS))
         self.checked = 0
         self.first_alarm = None          # checked-count when a statistic first reached its threshold
         self._recent = deque(maxlen=SUMMARY_WINDOW)
         self.last_pit = -1.0
+        self._sum, self._n = 0.0, 0      # innovations so far (their running mean: the offset)
+        self.offset_score = 0.0
+        if self.offset_law is not None:
+            self.offset_range = (offset_law.quantile(OFFSET_TAIL), offset_law.quantile(1.0 - OFFSET_TAIL))
 
     def update(self, innovation: float) -> float:
-        """Feed one innovation; returns its PIT value F(innovation) (-1 when no noise is assumed)."""
+        """Feed one innovation; returns the PIT value of what is tested: F(innovation), or with a
+        per-run offset F(recursive residual) (-1 for the first innovation then, and when no noise
+        is assumed)."""
         if self.law is None or not math.isfinite(innovation):
             self.last_pit = -1.0
             return self.last_pit
-        u = float(self.law.pit(innovation))
-        self.s = np.maximum(0.0, self.s + increments(u))
-        self.checked += 1
-        self._recent.append(float(innovation))
-        if self.first_alarm is None and np.any(self.s >= THRESHOLDS):
-            self.first_alarm = self.checked
+        x = float(innovation)
+        self._recent.append(x)
+        u = -1.0
+        if self.offset_law is None:
+            u = float(self.law.pit(x))
+        elif self._n > 0:
+            u = float(self.law.pit((x - self._sum / self._n) * math.sqrt(self._n / (self._n + 1.0))))
+        self._sum += x
+        self._n += 1
+        if u >= 0.0:
+            self.s = np.maximum(0.0, self.s + increments(u))
+            self.checked += 1
+        if self.offset_law is not None:
+            lo, hi = self.offset_allowed()
+            self.offset_score = abs(self._sum / self._n - 0.5 * (lo + hi)) / (0.5 * (hi - lo))
+        if self.first_alarm is None and self.score() >= 1.0:
+            self.first_alarm = self._n
         self.last_pit = u
         return u
 
+    def offset_allowed(self) -> tuple[float, float]:
+        """The range the running mean of the innovations may lie in (module docstring)."""
+        lo, hi = self.offset_range
+        w = MODEL_ERROR + 4.0 * self.law.std / math.sqrt(max(self._n, 1))
+        return lo - w, hi + w
+
     def score(self) -> float:
-        """max_i S_i / h_i: >= 1 is an alarm (WARN), >= 2 ERROR."""
-        return float(np.max(self.s / THRESHOLDS))
+        """max_i S_i / h_i (and the per-run offset's score): >= 1 is an alarm (WARN), >= 2 ERROR."""
+        return max(float(np.max(self.s / THRESHOLDS)), self.offset_score)
 
     def innovation_moments(self) -> dict:
         x = np.asarray(self._recent)
@@ -272,19 +320,47 @@ class NoiseCheck:
                   ("assumed_mean", law.mean), ("assumed_std", law.std)]
         values += [(f"cusum {s.name}", float(v)) for s, v in zip(STATISTICS, self.s)]
         window = min(self.checked, SUMMARY_WINDOW)
+        offset = ""
+        if self.offset_law is not None:
+            lo, hi = self.offset_allowed()
+            mean = self._sum / max(self._n, 1)
+            values += [("offset", mean), ("offset_allowed_lo", lo), ("offset_allowed_hi", hi),
+                       ("offset_score", self.offset_score)]
+            offset = f", per-run offset {mean:+.2f} degC (allowed {lo:+.2f} .. {hi:+.2f})"
+            if self.offset_score >= max(1.0, score):
+                return Verdict(2 if self.offset_score >= 2.0 else 1,
+                               f"measurement noise inconsistent with the model after {self.first_alarm} ticks "
+                               f"(offset outside the per-run range): innovations mean {mean:+.2f} degC outside "
+                               f"{lo:+.2f} .. {hi:+.2f} degC (assumed {law.describe})", values)
         if score < 1.0:
             # the text before ':' is the message class (monitor.health publishes when it changes): no counts in it
             return Verdict(0, f"consistent with the assumed noise: {law.describe}, {self.checked} ticks checked, "
                               f"innovations mean {got['mean']:+.2f} degC, std {got['std']:.2f} degC (assumed "
-                              f"{law.mean:+.2f}, {law.std:.2f}; last {window} ticks)", values)
+                              f"{law.mean:+.2f}, {law.std:.2f}; last {window} ticks){offset}", values)
         stat = STATISTICS[i]
         unit = " degC" if stat.shows in ("mean", "std") else ""
-        fmt = "{:+.2f}" if stat.shows == "mean" else "{:.2f}"
+        sign = "+" if stat.shows == "mean" else ""
+        ref = getattr(law, stat.shows)
+        # two decimals, or three significant digits for a small law (the sensor's ~0.01 degC per tick)
+        fmt = f"{{:{sign}.2f}}" if abs(ref) >= 0.1 or ref == 0 or stat.shows not in ("mean", "std") \
+            else f"{{:{sign}.3g}}"
         figures = (f"innovations {stat.shows} {fmt.format(got[stat.shows])}{unit} vs assumed "
-                   f"{fmt.format(getattr(law, stat.shows))}{unit}")
+                   f"{fmt.format(ref)}{unit}")
         return Verdict(2 if score >= 2.0 else 1,
                        f"measurement noise inconsistent with the model after {self.first_alarm} ticks ({stat.name}): "
                        f"{figures} (last {window} ticks; assumed {law.describe})", values)
+
+
+def noise_check_for(terms, noise_spec: str) -> NoiseCheck:
+    """The check of the monitor's assumed error terms: the per-tick terms' law, and the law of the
+    per-run terms as the offset's (fresh draws of them: the laws' sources are released after)."""
+    tick = [t for t in terms if not t.per_run]
+    run = [t.next_run() for t in terms if t.per_run]
+    describe = " + ".join([noise_spec, *(t.what.split(" (")[0] for t in terms if not t.what.startswith("per-frame"))])
+    law = NoiseLaw.from_terms(tick, describe) if tick else None
+    if law is None:
+        return NoiseCheck(None)
+    return NoiseCheck(law, NoiseLaw.from_terms(run, describe) if run else None)
 
 
 def calibrate(runs: int = 1000, ticks: int = 100_000, seed: int = 0):

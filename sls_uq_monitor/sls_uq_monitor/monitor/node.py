@@ -76,7 +76,7 @@ from sls_pid_controller.measurement import default_roi, frame_temperature
 from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HELP, format_noise_spec
 
 from .. import core as uq
-from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw, learned_noise_terms
+from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw, learned_noise_terms, noise_check_for
 from ..scenario import LEARNED
 from ..twin import ONLINE_DEFAULTS, ONLINE_METHODS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
@@ -176,8 +176,7 @@ class UqMonitorNode(Node):
             raise StartupError(f"uq_monitor: scenario parameter '{exc.parameter}': {exc}") from exc
         self.innovations = InnovationTracker(self.twin.model)
         self.learning = [] if v["noise_model"] == LEARNED else None   # innovations collected to learn from
-        others = [t.what.split(" (")[0] for t in terms if not t.what.startswith("per-frame")]
-        self.noise_check = NoiseCheck(NoiseLaw.from_terms(terms, " + ".join([self.noise_spec, *others])))
+        self.noise_check = noise_check_for(terms, self.noise_spec)
         self.setpoint = self.scenario.pid.setpoint
         self.levels = uq_wire.quantile_levels(v["quantile_count"])
         self._all_levels = np.concatenate((self.levels, [0.025, 0.975]))

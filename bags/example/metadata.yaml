@@ -2,15 +2,15 @@ rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
   custom_data:
-    git_commit: 2e6df2087a7a1d26cc638d3619a6f792800eea26
+    git_commit: de444469d2fb09fa8b5e9229a5771bae138a1087
     param.control_rate_hz: '4.0'
     param.iterations: '200'
     param.lockstep: 'True'
     param.scenario: paper-gaussian
     param.scenario_version: '1'
-    recorded_at_utc: '2026-12-15T08:45:07Z'
+    recorded_at_utc: '2026-12-15T11:41:19Z'
     scenario: paper-gaussian
-    scenario_file: /tmp/sls-uq-run-ystumbjs/paper-gaussian.yaml
+    scenario_file: /tmp/sls-uq-run-wb78gjqv/paper-gaussian.yaml
     scenario_version: '1'
     scenario_yaml: "/**:\n  ros__parameters:\n    scenario: paper-gaussian\n    scenario_version:
       1\n    control_rate_hz: 4.0\n    lockstep: true\n    iterations: 200\nthermal_plant:\n\
@@ -32,45 +32,22 @@ rosbag2_bagfile_information:
     sls_uq_bag_format: '1'
     software_version: 0.1.0
   duration:
-    nanoseconds: 3156691726
+    nanoseconds: 2933448288
   files:
   - duration:
-      nanoseconds: 3156691726
+      nanoseconds: 2933448288
     message_count: 1836
     path: example.mcap
     starting_time:
-      nanoseconds_since_epoch: 1797324311404961194
+      nanoseconds_since_epoch: 1797334883412668700
   message_count: 1836
   relative_file_paths:
   - example.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1797324311404961194
+    nanoseconds_since_epoch: 1797334883412668700
   storage_identifier: mcap
   topics_with_message_count:
-  - message_count: 200
-    topic_metadata:
-      name: /sls/camera/image
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: transient_local
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: sensor_msgs/msg/Image
-      type_description_hash: 
-        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   - message_count: 200
     topic_metadata:
       name: /clock
@@ -94,52 +71,6 @@ rosbag2_bagfile_information:
       type: rosgraph_msgs/msg/Clock
       type_description_hash: 
         RIHS01_692f7a66e93a3c83e71765d033b60349ba68023a8c689a79e48078bcb5c58564
-  - message_count: 200
-    topic_metadata:
-      name: /sls/plant/roi_temperature
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: transient_local
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: sensor_msgs/msg/Temperature
-      type_description_hash: 
-        RIHS01_72514a14126ab9f8a9abec974c78e5610a367b59db5da355ff1fb982d5bad4b8
-  - message_count: 200
-    topic_metadata:
-      name: /sls/plant/temperature_field
-      offered_qos_profiles:
-      - avoid_ros_namespace_conventions: false
-        deadline:
-          nsec: 854775807
-          sec: 9223372036
-        depth: 0
-        durability: transient_local
-        history: unknown
-        lifespan:
-          nsec: 854775807
-          sec: 9223372036
-        liveliness: automatic
-        liveliness_lease_duration:
-          nsec: 854775807
-          sec: 9223372036
-        reliability: reliable
-      serialization_format: cdr
-      type: sensor_msgs/msg/Image
-      type_description_hash: 
-        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   - message_count: 36
     topic_metadata:
       name: /diagnostics
@@ -224,6 +155,75 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
+  - message_count: 200
+    topic_metadata:
+      name: /sls/camera/image
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: transient_local
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: sensor_msgs/msg/Image
+      type_description_hash: 
+        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
+  - message_count: 200
+    topic_metadata:
+      name: /sls/plant/roi_temperature
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: transient_local
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: sensor_msgs/msg/Temperature
+      type_description_hash: 
+        RIHS01_72514a14126ab9f8a9abec974c78e5610a367b59db5da355ff1fb982d5bad4b8
+  - message_count: 200
+    topic_metadata:
+      name: /sls/plant/temperature_field
+      offered_qos_profiles:
+      - avoid_ros_namespace_conventions: false
+        deadline:
+          nsec: 854775807
+          sec: 9223372036
+        depth: 0
+        durability: transient_local
+        history: unknown
+        lifespan:
+          nsec: 854775807
+          sec: 9223372036
+        liveliness: automatic
+        liveliness_lease_duration:
+          nsec: 854775807
+          sec: 9223372036
+        reliability: reliable
+      serialization_format: cdr
+      type: sensor_msgs/msg/Image
+      type_description_hash: 
+        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
   - message_count: 200
     topic_metadata:
       name: /sls/uq/error

@@ -215,7 +215,7 @@ def test_batch_summaries_gaussian_exact():
         for k in range(0, sc.iterations, 7):
             e, p = res.error[k], res.power[k]
             vals = {"error_mean": e.mean(), "error_std": e.std(),
-                    "p_error_within_1": float(e.cdf(1.0)) - float(e.cdf(-1.0)),
+                    "p_error_within": float(e.cdf(1.0)) - float(e.cdf(-1.0)),
                     "power_q025": float(p.quantile(0.025)), "power_q975": float(p.quantile(0.975)),
                     "clamp_mass": p.mass_lo + p.mass_hi}
             vals["power_mean"], vals["power_std"] = p.mean(), p.std()
@@ -236,7 +236,7 @@ def test_batch_summaries_uniform_close_to_exact():
     sc = analysis.load_scenario("paper-uniform")
     b = traced_batch.propagate_gains(sc, GAINS)
     assert all(str(m).startswith("closed form") for m in b.method)
-    tol = {"error_mean": TOL, "error_std": TOL, "p_error_within_1": 3e-4, "clamp_mass": 4e-4,
+    tol = {"error_mean": TOL, "error_std": TOL, "p_error_within": 3e-4, "clamp_mass": 4e-4,
            "power_q025": 1.5e-3, "power_q975": 1.5e-3, "power_mean": 4e-5, "power_std": 4e-5}
     for i in range(len(GAINS)):
         ex = traced_batch._exact_summaries(b.propagation(i), sc.iterations)
@@ -281,10 +281,24 @@ def test_batch_mixed_integral_action():
     for i in range(2):
         res = b.propagation(i)
         assert abs(b.summaries["error_std"][i, 39] - res.error[39].std()) <= TOL
-        assert abs(b.summaries["p_error_within_1"][i, 39] - (float(res.error[39].cdf(1.0)) - float(res.error[39].cdf(-1.0)))) <= TOL
+        assert abs(b.summaries["p_error_within"][i, 39] - (float(res.error[39].cdf(1.0)) - float(res.error[39].cdf(-1.0)))) <= TOL
 
 
 def test_mc_fallback_option_uses_the_object_path():
     res = analysis.propagate("paper-gaussian", iterations=5, fallback="mc", fallback_samples=2000)
     assert res.options["evaluator"] == "objects (fallback='mc' needs the expression graph)"
     assert res.power[4].std() > 0
+
+
+def test_batch_settle_band_is_a_parameter():
+    """P(|E| <= within) for another band than 1 degC, against the per-set exact results."""
+    sc = analysis.load_scenario("paper-gaussian")
+    b = traced_batch.propagate_gains(sc, GAINS[:2], iterations=60, within=1.5)
+    assert b.within == 1.5
+    for i in range(2):
+        res = b.propagation(i)
+        for k in (0, 30, 59):
+            ref = float(res.error[k].cdf(1.5)) - float(res.error[k].cdf_left(-1.5))
+            assert abs(b.summaries["p_error_within"][i, k] - ref) <= TOL
+    with pytest.raises(ValueError, match="within"):
+        traced_batch.propagate_gains(sc, GAINS[:1], within=0.0)

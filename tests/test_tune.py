@@ -226,3 +226,20 @@ def test_verify_live_run_lies_in_the_predicted_bands(tmp_path):
     assert live["live_ticks"] == 60
     assert code == 0 and live["ok"], live
     assert 0.75 <= live["error_fraction_in_band"] <= 1.0 and 0.75 <= live["power_fraction_in_band"] <= 1.0
+
+
+def test_screening_is_the_exact_figures_for_gaussian_noise():
+    """The grid's batched screening vs the exact per-set analysis (paper-gaussian, 3 sets, 80 ticks):
+    per-tick P(|E| <= 1), 95 % power band and clamp mass equal to 1e-12; the screened steady band
+    bounds the exact pooled band from above."""
+    from sls_uq_monitor.tune import screen_gain_sets
+    sc = load_scenario("paper-gaussian").with_overrides(iterations=80)
+    gains = [(0.1, 0.05, 5e-5), (0.03, 0.06, 1e-5), (0.3, 0.1, 1e-3)]
+    screened = screen_gain_sets(sc, gains)
+    exact = evaluate_gain_sets(sc, gains)
+    for a, b in zip(screened, exact):
+        assert a.method.startswith("screened: closed form") and b.method == "exact"
+        assert np.max(np.abs(a.p_within - b.p_within)) <= 1e-12
+        assert np.max(np.abs(a.power_band95 - b.power_band95)) <= 1e-12
+        assert np.max(np.abs(a.clamp_mass - b.clamp_mass)) <= 1e-12
+        assert b.steady_band <= a.steady_band + 1e-12

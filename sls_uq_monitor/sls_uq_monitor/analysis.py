@@ -208,11 +208,13 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     return res
 
 
-def propagate_gains(scenario: Scenario | str, gains, setpoints=None, iterations: int | None = None, noise=None):
+def propagate_gains(scenario: Scenario | str, gains, setpoints=None, iterations: int | None = None, noise=None,
+                    within: float = 1.0):
     """The exact analysis for every gain set of ``gains`` ((m, 3): Kp, Ki, Kd) in one call:
-    ``traced_batch.propagate_gains`` (per-set results on demand, per-iteration summaries)."""
+    ``traced_batch.propagate_gains`` (per-set results on demand, per-iteration summaries;
+    ``within``: the band of the summary P(|E| <= within))."""
     from .traced_batch import propagate_gains as _batched
-    return _batched(scenario, gains, setpoints=setpoints, iterations=iterations, noise=noise)
+    return _batched(scenario, gains, setpoints=setpoints, iterations=iterations, noise=noise, within=within)
 
 
 def propagate_objects(scenario: Scenario, method: str, opts: dict, terms, n: int) -> Propagation:

@@ -318,7 +318,7 @@ def quantile_closed(u, s, R, m, sd, iterations=30):
 
 
 # ------------------------------------------------------------------------------ the batch -----
-SUMMARY_FIELDS = ("error_mean", "error_std", "p_error_within_1", "power_mean", "power_std",
+SUMMARY_FIELDS = ("error_mean", "error_std", "p_error_within", "power_mean", "power_std",
                   "power_q025", "power_q975", "clamp_mass")
 
 
@@ -333,6 +333,7 @@ class Batch:
     summaries: dict              # name -> (m, iterations) array
     method: np.ndarray           # (m,) str: how each set's summaries were computed
     runtime_s: float
+    within: float = 1.0          # degC: p_error_within = P(|E| <= within)
     _cache: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def __len__(self):
@@ -468,7 +469,7 @@ def _bmm(A, B):
     return out
 
 
-def _forward(sc, g, sp, n, noise_terms):
+def _forward(sc, g, sp, n, noise_terms, within=1.0):
     """The closed-form forward pass over the sets -> (summaries, ok mask, reason per set,
     approximate mask: some clip linearised with more exact uniform terms than the core's).
     Arrays keep the set axis last (the small matrix products are a few vector operations)."""
@@ -537,7 +538,7 @@ def _forward(sc, g, sp, n, noise_terms):
         out["error_std"][:, k] = np.sqrt(ve)
         (mex, Rw, s_rest, bound, k4), apx = _stats_of(ve, Unew[R].T, k, ok, reason, "the error's form")
         te = _Tails(mex, Rw, s_rest, k4)
-        out["p_error_within_1"][:, k] = 1.0 - te.prob(1.0 - ce) - te.prob(1.0 + ce)
+        out["p_error_within"][:, k] = 1.0 - te.prob(within - ce) - te.prob(within + ce)
         if power_sum is not None:
             (pl, pu, eg_lin, var_g), (c_v, var_v, tails, bound_v, sd_v), lo_v, hi_v = power_sum
             out["power_mean"][:, k] = eg_lin
@@ -558,20 +559,20 @@ def _forward(sc, g, sp, n, noise_terms):
     return out, ok, reason, approx
 
 
-def _exact_summaries(prop, n):
+def _exact_summaries(prop, n, within=1.0):
     """The summaries of one set from its full exact results (the per-set path)."""
     out = {k: np.zeros(n) for k in SUMMARY_FIELDS}
     for k in range(n):
         e, p = prop.error[k], prop.power[k]
         out["error_mean"][k], out["error_std"][k] = e.mean(), e.std()
-        out["p_error_within_1"][k] = float(e.cdf(1.0)) - float(e.cdf_left(-1.0))
+        out["p_error_within"][k] = float(e.cdf(within)) - float(e.cdf_left(-within))
         out["power_mean"][k], out["power_std"][k] = p.mean(), p.std()
         out["power_q025"][k], out["power_q975"][k] = (float(v) for v in p.quantile(np.array([0.025, 0.975])))
         out["clamp_mass"][k] = getattr(p, "mass_lo", 0.0) + getattr(p, "mass_hi", 0.0)
     return out
 
 
-def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None) -> Batch:
+def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None, within: float = 1.0) -> Batch:
     """The exact analysis of the scenario's loop for every gain set, in one call.
 
     ``gains``: (m, 3) array of (Kp, Ki, Kd); ``setpoints``: (m,) or None (the scenario's);
@@ -583,7 +584,7 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
       ``analysis.propagate(batch.scenario_for(i))`` (it is that call, made on first access);
     * ``batch.summaries``: per-iteration arrays of shape (m, iterations), no result objects:
       ``error_mean``, ``error_std`` (exact moments of the error's affine form),
-      ``p_error_within_1`` = P(|E| <= 1 degC), ``power_mean``, ``power_std``, ``power_q025`` /
+      ``p_error_within`` = P(|E| <= ``within`` degC), ``power_mean``, ``power_std``, ``power_q025`` /
       ``power_q975`` (the central 95 % power interval) and ``clamp_mass`` = P(power at p_min or
       p_max), all of the clipped law of the unclamped command;
     * ``batch.method[i]``: how set i's summaries were made -- ``"closed form"`` (the forward pass
@@ -603,7 +604,10 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
     terms = sc.assumed_error_terms() if noise is None else sc.measurement_error_terms(noise)
     model = _noise_model(terms)
     method = np.full(m, "closed form", dtype=object)
-    batch = Batch(sc, g, sp, n, noise, {}, method, 0.0)
+    within = float(within)
+    if not (math.isfinite(within) and within > 0):
+        raise ValueError(f"within must be a finite number of degC > 0, got {within!r}")
+    batch = Batch(sc, g, sp, n, noise, {}, method, 0.0, within)
     ok = np.zeros(m, dtype=bool)
     reason = np.full(m, "", dtype=object)
     summaries = {k: np.zeros((m, n)) for k in SUMMARY_FIELDS}
@@ -615,7 +619,7 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
             if idx.size == 0:
                 continue
             try:
-                out, ok_i, reason_i, approx = _forward(sc, g[idx], sp[idx], n, model)
+                out, ok_i, reason_i, approx = _forward(sc, g[idx], sp[idx], n, model, within)
             except _tr.TraceError as exc:
                 reason[idx] = f"not batched: {exc}"
                 continue
@@ -625,7 +629,7 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
             method[idx[approx & ok_i]] = f"closed form (some clips with up to {KMAX} exact uniform terms)"
     for i in np.flatnonzero(~ok):
         method[i] = f"exact per set ({reason[i]})"
-        one = _exact_summaries(batch.propagation(i), n)
+        one = _exact_summaries(batch.propagation(i), n, within)
         for k in SUMMARY_FIELDS:
             summaries[k][i] = one[k]
     batch.summaries = summaries

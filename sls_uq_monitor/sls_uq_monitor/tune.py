@@ -25,7 +25,11 @@ above every feasible one, more the further it misses (``penalised``). The chosen
 feasible set with the smallest settling tick (then surrogate, then band) over everything
 evaluated, rounded to 6 significant digits and evaluated again as written.
 
-Every exact analysis call is in :func:`evaluate_gain_sets` (so a batched analysis can replace it).
+The grid is screened in one batched analysis (:func:`screen_gain_sets`: the traced loop's
+closed-form summaries over all sets at once, ``analysis.propagate_gains``; the steady band bounded
+from above); the refinement and the candidates -- the best feasible sets, analysed again as
+written until one is feasible -- use the exact per-set analysis (:func:`evaluate_gain_sets`), so
+the chosen gains' figures are always exact.
 Verification: a Monte Carlo of the same loop with the chosen gains (:func:`verify_mc`) and, with
 ``--verify-live``, a recorded run of the graph with the written params file (:func:`verify_live`).
 Pure Python except ``verify_live`` (ROS through ``runner``).
@@ -51,6 +55,7 @@ ROUND_DIGITS = 6             # significant digits of the written (and re-evaluat
 LIVE_LEVEL = 0.90            # central band the live run is checked against
 SIGMAS = 4.0                 # MC agreement: within this many standard errors
 CROSSING_TOLERANCE = 0.1     # ticks: interpolated crossings this close agree
+CONFIRM_CANDIDATES = 10      # best feasible sets (screened or exact) analysed exactly, as written, in turn
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,7 @@ class GainSummary:
     steady_interval: tuple      # its (low, high), W
     bands90: dict | None = None     # {'error': (n, 2), 'power': (n, 2)} central 90 % intervals
     last: tuple | None = None       # (error, power) distributions of the last tick (core results)
+    method: str = "exact"           # or "screened: <how the batch made it>" (screen_gain_sets)
 
     @property
     def gains(self) -> tuple:
@@ -150,6 +156,34 @@ def evaluate_gain_sets(scenario, gains, settle_within: float = 1.0, steady_ticks
                                (res.error[n - 1], res.power[n - 1]) if bands else None))
         if progress is not None:
             progress.update(1)
+    return out
+
+
+def screen_gain_sets(scenario, gains, settle_within: float = 1.0, steady_ticks: int = 20,
+                     progress=None) -> list[GainSummary]:
+    """Screening figures of many gain sets in one batched analysis (``analysis.propagate_gains``'s
+    per-tick summaries, no result objects): P(|E| <= settle_within), the 95 % power band, the clamp
+    mass, and the steady band bounded from above by [min q2.5 %, max q97.5 %] over the window (the
+    pooled interval lies inside it: a mixture's quantiles lie between its components'). Gaussian
+    noise: the exact figures (<= 1e-12) but for that bound; uniform noise: the closed form's, within
+    a few 1e-4 (``traced_batch``). What tune chooses is analysed again by :func:`evaluate_gain_sets`."""
+    from .analysis import propagate_gains
+
+    gains = np.asarray(gains, dtype=float).reshape(-1, 3)
+    if gains.shape[0] == 0:
+        return []
+    b = propagate_gains(scenario, gains, within=settle_within)
+    s = b.summaries
+    out = []
+    for i, (kp, ki, kd) in enumerate(gains):
+        q025, q975 = s["power_q025"][i], s["power_q975"][i]
+        lo, hi = float(np.min(q025[-steady_ticks:])), float(np.max(q975[-steady_ticks:]))
+        band = hi - lo if math.isfinite(hi - lo) else math.inf
+        out.append(GainSummary(float(kp), float(ki), float(kd), np.clip(s["p_error_within"][i], 0.0, 1.0),
+                               q975 - q025, np.clip(s["clamp_mass"][i], 0.0, 1.0), band, (lo, hi),
+                               method=f"screened: {b.method[i]}"))
+    if progress is not None:
+        progress.update(len(out))
     return out
 
 
@@ -301,7 +335,7 @@ def tune(scenario, criteria: Criteria = Criteria(), ranges: dict | None = None, 
             scores.append(sc)
     add([own])
     todo = [g for g in grid_sets if _key(g) not in cache]
-    add(evaluate_gain_sets(scenario, todo, progress=bar, **kw))
+    add(screen_gain_sets(scenario, todo, progress=bar, **kw))   # one batch; the refinement is exact
     n_grid = len(todo)
 
     def gains_at(u):
@@ -337,7 +371,7 @@ def tune(scenario, criteria: Criteria = Criteria(), ranges: dict | None = None, 
     chosen = chosen_score = None
     order = sorted((i for i, s in enumerate(scores) if s.feasible),
                    key=lambda i: (scores[i].settle, scores[i].crossing, scores[i].steady_band))
-    for i in order[:5]:
+    for i in order[:CONFIRM_CANDIDATES]:
         g = tuple(round_sig(v) for v in evaluated[i].gains)
         key = _key(g)
         hit = cache.get(key)
@@ -805,7 +839,8 @@ def _print_report(r: dict) -> None:
     rest = r["evaluated"] - r["grid_sets"] - r["refine_sets"] - 1
     print(f"{r['scenario']}: {r['evaluated']} gain sets analysed ({r['grid_sets']} grid + {r['refine_sets']} "
           f"refinement + the scenario's" + (f" + {rest} rounded for the params file" if rest else "") +
-          f") in {r['tune_seconds']:.1f} s, exact method")
+          f") in {r['tune_seconds']:.1f} s: the grid screened in one batched analysis (closed-form "
+          f"summaries), the refinement and the chosen gains by the exact method")
     print(f"  objective: settling tick, P(|E| <= {ob['settle_within_degC']:g} degC) >= {ob['settle_probability']:g} "
           f"for good; constraints: steady 95 % power band <= {co['steady_band_max_W']:.4f} W (last "
           f"{co['steady_ticks']} ticks pooled), clamp mass <= {co['max_clamp_mass']:g} at every tick")

@@ -56,7 +56,7 @@ def test_true_plant_is_the_zero_order_hold_of_the_scaled_first_order_system():
 def test_closed_loop_on_the_unperturbed_plant_is_analysis_simulate():
     sc = load_scenario("paper-uniform")
     noise = analysis.sample_noise(sc, 300, seed=5, iterations=80)
-    e, p = sweep.closed_loop(sweep.true_plant(sc.control_model(), 1.0, 1.0), sc.pid, noise)
+    e, p = analysis.simulate(sc, noise, model=sweep.true_plant(sc.control_model(), 1.0, 1.0))
     e_ref, p_ref = analysis.simulate(sc, noise)
     assert np.array_equal(e, e_ref) and np.array_equal(p, p_ref)
 

@@ -39,9 +39,11 @@ def nominal(scenario: Scenario, iterations: int | None = None) -> tuple[np.ndarr
     return err[:, 0], pw[:, 0]
 
 
-def simulate(scenario: Scenario, noise_samples, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray]:
+def simulate(scenario: Scenario, noise_samples, chunk: int = 32768, model: ControlModel | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
     """Monte Carlo with noise the caller chooses: ``noise_samples`` of shape (iterations, m) is the
-    measurement error of each tick and run. Returns (error, power), each of that shape.
+    measurement error of each tick and run. Returns (error, power), each of that shape. ``model``:
+    the plant the loop runs on (default: the scenario's control model; a sweep's perturbed plant).
 
     Runs are independent, so they are simulated ``chunk`` columns at a time (cache-friendly)."""
     noise = np.asarray(noise_samples, dtype=float)
@@ -49,7 +51,7 @@ def simulate(scenario: Scenario, noise_samples, chunk: int = 32768) -> tuple[np.
         raise ValueError(f"noise_samples must have shape (iterations, m), got {noise.shape}")
     if not np.all(np.isfinite(noise)):
         raise ValueError("noise_samples contains NaN or infinite values")
-    model = scenario.control_model()
+    model = scenario.control_model() if model is None else model
     error = np.empty_like(noise)
     power = np.empty_like(noise)
     for j in range(0, noise.shape[1], chunk):

@@ -121,27 +121,12 @@ def true_plant(model, gain_factor: float, tau_factor: float):
                    origin=f"{model.origin}; true plant: gain x{gain_factor:g}, tau x{tau_factor:g}")
 
 
-def closed_loop(model, pid, noise_samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(error, power), each (iterations, runs), of the loop on ``model`` with the given measurement
-    errors: ``analysis.loop_step`` tick by tick on sample arrays."""
-    from sls_pid_controller.pid import PidState
-
-    from .analysis import loop_step
-    error = np.empty_like(noise_samples)
-    power = np.empty_like(noise_samples)
-    x, state = np.full(noise_samples.shape[1], model.x0), PidState()
-    for k in range(noise_samples.shape[0]):
-        x, state, error[k], power[k] = loop_step(model, pid, x, state, noise_samples[k])
-    return error, power
-
-
 def settling_tick(inside: np.ndarray, prob: float) -> int:
     """First tick after which ``inside`` (P(|E| <= band) per tick) stays >= ``prob``; -1 if the
-    last tick's is below it."""
-    bad = np.flatnonzero(np.asarray(inside) < prob)
-    if bad.size == 0:
-        return 0
-    return -1 if bad[-1] == len(inside) - 1 else int(bad[-1]) + 1
+    last tick's is below it (``tune.settling``, the one definition, with -1 for never)."""
+    from .tune import settling
+    tick, _ = settling(inside, prob)
+    return -1 if tick is None else tick
 
 
 def _predict_here(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> dict:
@@ -181,12 +166,12 @@ def predict(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> 
 
 def realise(settings: Settings, point: Point, seed: int, prediction: dict) -> dict:
     """One seed's Monte Carlo of the true plant's loop and its figures against the prediction."""
-    from .analysis import sample_noise
+    from .analysis import sample_noise, simulate
     scenario = _scenario(settings.scenario_yaml, settings.scenario_name, point.kp, point.ki, point.kd,
                          settings.iterations)
     model = true_plant(scenario.control_model(), point.gain_factor, point.tau_factor)
     noise = sample_noise(scenario, settings.runs, seed, _noise(point.noise), settings.iterations)
-    err, pw = closed_loop(model, scenario.pid, noise)
+    err, pw = simulate(scenario, noise, model=model)
     b = prediction["bands"]
     e_in = (err >= b[:, 0:1]) & (err <= b[:, 1:2])
     p_in = (pw >= b[:, 2:3]) & (pw <= b[:, 3:4])

@@ -148,3 +148,9 @@ def test_a_bad_mixture_spec_names_the_term_and_the_problem(spec, problem):
     with pytest.raises(ValueError, match="mixture .*" + problem.replace("(", r"\(").replace(")", r"\)")
                        .replace("*", r"\*").replace("+", r"\+")):
         parse_noise_spec(spec)
+
+
+def test_a_per_frame_noise_the_camera_cannot_draw_from_is_refused_by_name():
+    sc = load_scenario("paper-gaussian")
+    with pytest.raises(TypeError, match="per-frame noise must be a frozen scipy.stats distribution or a mixture.*ndarray"):
+        propagate(sc, noise=np.zeros(100), iterations=5)

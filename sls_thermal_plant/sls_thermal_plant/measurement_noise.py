@@ -237,7 +237,12 @@ class MeasurementNoise:
                    float(quantization), name=str(noise))
 
     def with_frame_error(self, distribution, name: str | None = None) -> "MeasurementNoise":
-        """The same camera with another per-frame error (a frozen scipy.stats distribution or None)."""
+        """The same camera with another per-frame error (a frozen scipy.stats distribution, a
+        :class:`~sls_thermal_plant.mixture.Mixture`, or None). TypeError naming the problem otherwise:
+        the camera draws frames from it (``rvs``)."""
+        if distribution is not None and not (hasattr(distribution, "rvs") and hasattr(distribution, "dist")):
+            raise TypeError(f"the per-frame noise must be a frozen scipy.stats distribution or a mixture "
+                            f"(something the camera can draw from), got {type(distribution).__name__}")
         label = name or ("none" if distribution is None else getattr(distribution.dist, "name", "custom"))
         return MeasurementNoise(distribution, self.pixel_std, self.quantization, name=label)
 

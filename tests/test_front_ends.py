@@ -193,6 +193,17 @@ def test_sls_uq_subcommand_error_shows_the_subcommand_usage(argv, usage):
     assert "unrecognized arguments: --bogus" in proc.stderr
 
 
+def test_a_reader_that_goes_away_is_no_traceback():
+    """`sls-uq bag info B | head -1`: the pipe closes after the first line; no traceback."""
+    bag = Path(__file__).resolve().parents[1] / "bags" / "example"
+    proc = subprocess.Popen([sys.executable, "-m", "sls_uq_monitor", "bag", "info", str(bag)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0)
+    proc.stdout.read(1)
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=TIMEOUT)
+    assert b"Traceback" not in err and b"BrokenPipe" not in err, err.decode()
+
+
 # ------------------------------------------------------------------ ros2 topic
 
 @pytest.fixture()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # command -> (module, one-line help)
@@ -73,7 +74,13 @@ def main(argv=None) -> int:
         sub.error(f"unrecognized arguments: {' '.join(extras)}")
     if getattr(args, "_missing", False):
         sub.error(f"command '{args.command}' is not available in this build")
-    return int(importlib.import_module(args._module).main(args) or 0)
+    try:
+        return int(importlib.import_module(args._module).main(args) or 0)
+    except BrokenPipeError:
+        # the reader went away (`sls-uq bag info B | head`): no traceback, as the Python docs advise
+        # (signal docs, "Note on SIGPIPE"): stdout to devnull so the interpreter's flush at exit is quiet
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

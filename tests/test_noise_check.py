@@ -219,5 +219,5 @@ def test_a_per_run_offset_outside_its_range_or_noisier_ticks_are_reported():
             check.update(float(x))
         delays.append(check.first_alarm or 10**9)
         if run == 0:
-            assert "(noisier than assumed): innovations std 0.02" in check.verdict().message
+            assert "(noisier than assumed): innovations less the run's offset std 0.02" in check.verdict().message
     assert np.percentile(delays, 95) <= 150, delays

@@ -266,12 +266,14 @@ class NoiseCheck:
             self.last_pit = -1.0
             return self.last_pit
         x = float(innovation)
-        self._recent.append(x)
         u = -1.0
         if self.offset_law is None:
             u = float(self.law.pit(x))
+            self._recent.append(x)
         elif self._n > 0:
-            u = float(self.law.pit((x - self._sum / self._n) * math.sqrt(self._n / (self._n + 1.0))))
+            r = (x - self._sum / self._n) * math.sqrt(self._n / (self._n + 1.0))
+            u = float(self.law.pit(r))
+            self._recent.append(r)   # what is tested: the figures in the messages are its
         self._sum += x
         self._n += 1
         if u >= 0.0:
@@ -332,11 +334,12 @@ class NoiseCheck:
                                f"measurement noise inconsistent with the model after {self.first_alarm} ticks "
                                f"(offset outside the per-run range): innovations mean {mean:+.2f} degC outside "
                                f"{lo:+.2f} .. {hi:+.2f} degC (assumed {law.describe})", values)
+        what = "innovations" if self.offset_law is None else "innovations less the run's offset"
         if score < 1.0:
             # the text before ':' is the message class (monitor.health publishes when it changes): no counts in it
             return Verdict(0, f"consistent with the assumed noise: {law.describe}, {self.checked} ticks checked, "
-                              f"innovations mean {got['mean']:+.2f} degC, std {got['std']:.2f} degC (assumed "
-                              f"{law.mean:+.2f}, {law.std:.2f}; last {window} ticks){offset}", values)
+                              f"{what} mean {got['mean']:+.3g} degC, std {got['std']:.3g} degC (assumed "
+                              f"{law.mean:+.3g}, {law.std:.3g}; last {window} ticks){offset}", values)
         stat = STATISTICS[i]
         unit = " degC" if stat.shows in ("mean", "std") else ""
         sign = "+" if stat.shows == "mean" else ""
@@ -344,7 +347,7 @@ class NoiseCheck:
         # two decimals, or three significant digits for a small law (the sensor's ~0.01 degC per tick)
         fmt = f"{{:{sign}.2f}}" if abs(ref) >= 0.1 or ref == 0 or stat.shows not in ("mean", "std") \
             else f"{{:{sign}.3g}}"
-        figures = (f"innovations {stat.shows} {fmt.format(got[stat.shows])}{unit} vs assumed "
+        figures = (f"{what} {stat.shows} {fmt.format(got[stat.shows])}{unit} vs assumed "
                    f"{fmt.format(ref)}{unit}")
         return Verdict(2 if score >= 2.0 else 1,
                        f"measurement noise inconsistent with the model after {self.first_alarm} ticks ({stat.name}): "

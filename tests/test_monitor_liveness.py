@@ -74,7 +74,7 @@ def test_a_camera_outage_is_reported_once_and_clears_after_the_frames_resume(ros
         node._on_frame(image_from_array(frame, 0, "mlx90640_optical_frame"))
         node._on_timer()
         assert node.counts["frame_outages"] == 0
-        time.sleep(0.3)
+        time.sleep(0.6)                       # past max(frame_timeout, 2 control periods = 0.5 s)
         node._on_timer()
         node._on_timer()
         assert node.counts["frame_outages"] == 1
@@ -90,7 +90,7 @@ def test_a_camera_outage_is_reported_once_and_clears_after_the_frames_resume(ros
         last = node._last_tick                # the run's last tick: silence after it is its normal end
         for k in range(hold + 2, last + 1):
             node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
-        time.sleep(0.3)
+        time.sleep(0.6)                       # past max(frame_timeout, 2 control periods = 0.5 s)
         node._on_timer()
         assert node.counts["frame_outages"] == 1 and _camera_status(node).message == "frames good"
     finally:

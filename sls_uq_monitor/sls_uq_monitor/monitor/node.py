@@ -125,7 +125,7 @@ def monitor_param_list() -> list[Param]:
         Param("status_timeout", 2.0, "Wall seconds to wait for the controller's messages of a tick before "
               "its status is published without them", 0.001, 3600.0),
         Param("frame_timeout", 2.0, "Wall seconds without a camera frame (after the first) before the 'camera "
-              "frames' diagnostic reports an outage", 0.01, 3600.0),
+              "frames' diagnostic reports an outage (at least two control periods)", 0.01, 3600.0),
         Param("diagnostic_period", 1.0, "Wall seconds between periodic /diagnostics messages", 0.01, 3600.0),
         Param("noise_model", "", "Per-frame measurement error the twin assumes: " + ", ".join(NOISE_NAMES)
               + "; empty = the camera's (noise / noise_parameters of the scenario); 'learned' = the camera's "
@@ -390,7 +390,7 @@ class UqMonitorNode(Node):
         if self._last_frame_wall is None or (self._last_tick is not None and self.twin.tick > self._last_tick):
             return
         age = time.monotonic() - self._last_frame_wall
-        if age <= self.p["frame_timeout"]:
+        if age <= max(self.p["frame_timeout"], 2.0 * self.dt):   # a slow refresh rate is no outage
             return
         tick = self.twin.tick - 1
         text = f"no camera frame for {age:.1f} s (last: tick {tick})"

@@ -129,14 +129,20 @@ def settling_tick(inside: np.ndarray, prob: float) -> int:
     return -1 if tick is None else tick
 
 
-def _predict_here(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> dict:
+def predict(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> dict:
+    """The exact analysis of the nominal loop for these gains and noise (module docstring):
+    per-tick bands (arrays) and the prediction's figures. Bit-identical wherever it runs: the
+    core's results depend only on their inputs (tests/test_core_registry.py), and BLAS runs in one
+    thread here as on a Dask worker (the order of its sums depends on the thread count: ~1e-13
+    relative in a Laplace analysis's power interval)."""
     from threadpoolctl import threadpool_limits
     with threadpool_limits(1):   # BLAS sums in one thread's order, wherever it runs (Dask sets 1 thread)
-        return _predict_body(settings, kp, ki, kd, noise)
+        return _predict(settings, kp, ki, kd, noise)
 
 
-def _predict_body(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> dict:
+def _predict(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> dict:
     from .analysis import propagate
+    from .tune import clamp_mass, within_probability
     scenario = _scenario(settings.scenario_yaml, settings.scenario_name, kp, ki, kd, settings.iterations)
     res = propagate(scenario, method="exact", noise=_noise(noise), iterations=settings.iterations)
     n, pid, band = settings.iterations, scenario.pid, settings.settle_band
@@ -145,23 +151,14 @@ def _predict_body(settings: Settings, kp: float, ki: float, kd: float, noise: st
     for k in range(n):
         e, p = res.error[k], res.power[k]
         bands[k] = [*(float(e.quantile(q)) for q in BAND_LEVELS), *(float(p.quantile(q)) for q in BAND_LEVELS)]
-        inside[k] = float(e.cdf(band)) - float(e.cdf_left(-band))
-        clamp[k] = float(p.cdf(pid.p_min)) + 1.0 - float(p.cdf_left(pid.p_max))
+        inside[k] = within_probability(e, band)
+        clamp[k] = clamp_mass(p, pid.p_min, pid.p_max)
     lo, hi = res.power[n - 1].interval(POWER_BAND)
     methods = sorted({str(res.error[n - 1].method), str(res.power[n - 1].method)})
     figures = {"pred_method": "+".join(methods), "pred_settling_tick": settling_tick(inside, settings.settle_prob),
                "pred_power_band": float(hi - lo), "pred_power_mean": float(res.power[n - 1].mean()),
                "pred_clamp_mass": float(clamp.max()), "pred_error_std": float(res.error[n - 1].std())}
     return {"bands": bands, "figures": figures}
-
-
-def predict(settings: Settings, kp: float, ki: float, kd: float, noise: str) -> dict:
-    """The exact analysis of the nominal loop for these gains and noise (module docstring):
-    per-tick bands (arrays) and the prediction's figures. Bit-identical wherever it runs: the
-    core's results depend only on their inputs (tests/test_core_registry.py), and BLAS runs in one
-    thread here as on a Dask worker (the order of its sums depends on the thread count: ~1e-13
-    relative in a Laplace analysis's power interval)."""
-    return _predict_here(settings, kp, ki, kd, noise)
 
 
 def realise(settings: Settings, point: Point, seed: int, prediction: dict) -> dict:

@@ -117,6 +117,16 @@ def pooled_interval(dists, level: float = 0.95) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def within_probability(error, band: float) -> float:
+    """P(|E| <= band) of an error result (the settling criterion's probability)."""
+    return float(error.cdf(band)) - float(error.cdf_left(-band))
+
+
+def clamp_mass(power, p_min: float, p_max: float) -> float:
+    """P(P <= p_min) + P(P >= p_max) of a power result: the clipped law's atoms at the bounds."""
+    return float(power.cdf(p_min)) + 1.0 - float(power.cdf_left(p_max))
+
+
 def evaluate_gain_sets(scenario, gains, settle_within: float = 1.0, steady_ticks: int = 20,
                        bands: bool = False, progress=None) -> list[GainSummary]:
     """Per-set summaries of the loop's exact per-tick distributions for each (Kp, Ki, Kd) row of
@@ -137,13 +147,13 @@ def evaluate_gain_sets(scenario, gains, settle_within: float = 1.0, steady_ticks
         n = len(res)
         lo, hi = sc.pid.p_min, sc.pid.p_max
         tol = float(settle_within)
-        p_within = np.array([float(d.cdf(tol) - d.cdf_left(-tol)) for d in res.error])
+        p_within = np.array([within_probability(d, tol) for d in res.error])
         clamp = np.empty(n)
         band95 = np.empty(n)
         bands90 = {"error": np.empty((n, 2)), "power": np.empty((n, 2))} if bands else None
         for k, d in enumerate(res.power):
             # the clipped power carries its atoms at the bounds: P(<= p_min) + P(>= p_max)
-            clamp[k] = float(d.cdf(lo)) + 1.0 - float(d.cdf_left(hi))
+            clamp[k] = clamp_mass(d, lo, hi)
             q = np.asarray(d.quantile([0.025, 0.975, 0.05, 0.95]), float)
             band95[k] = q[1] - q[0]
             if bands:

@@ -60,6 +60,48 @@ def test_ticks_held_through_discovery_wait_for_the_history_after_the_match(ros_c
         node.destroy_node()
 
 
+def test_a_history_slower_than_status_timeout_still_answers_the_held_ticks(ros_context, monkeypatch):
+    """Under load the history came more than status_timeout after the match (a CI run finished tick
+    0 without its measurement): the discovery limits hold until it has begun to arrive on every
+    controller topic; a matched controller that stays silent gets UNMATCHED_STATUS_TIMEOUT."""
+    from sls_uq_monitor.monitor import node as node_module
+    monkeypatch.setattr(node_module, "UNMATCHED_STATUS_TIMEOUT", 3 * STATUS_TIMEOUT)
+    node = make_monitor(GAUSSIAN_YAML, [Parameter("status_timeout", value=STATUS_TIMEOUT)])
+    try:
+        node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
+        matched = [True]
+        node._controller_matched = lambda: matched[0]
+        frame = np.full((24, 32), 167.0, dtype=np.float32)
+        for k in range(MAX_PENDING_TICKS + 2):
+            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+        time.sleep(STATUS_TIMEOUT * 1.5)                 # matched, history not here yet
+        node._on_frame(image_from_array(frame, (MAX_PENDING_TICKS + 2) * DT, "mlx90640_optical_frame"))
+        node._on_timer()
+        assert node.status_pub.msgs == [], "a held tick was finished while the history was still on its way"
+        node._controller_msg(0, "measured", 167.0)       # one topic's history begins: not yet settled
+        time.sleep(STATUS_TIMEOUT * 0.2)
+        node._on_timer()
+        assert node.status_pub.msgs == [] and node._pending_limit() == UNMATCHED_PENDING_TICKS
+        node._controller_msg(0, "power", 1.2)            # both topics: tick 0 answered
+        for k in range(1, MAX_PENDING_TICKS + 3):
+            node._controller_msg(k * DT, "measured", 167.0)
+            node._controller_msg(k * DT, "power", 1.2)
+        rows = [uq_wire.decode(m) for m in node.status_pub.msgs]
+        assert [int(r["tick"]) for r in rows] == list(range(MAX_PENDING_TICKS + 3))
+        assert all(int(r["flags"]) & (uq_wire.NO_MEASUREMENT | uq_wire.NO_POWER) == 0 for r in rows)
+        assert node._pending_limit() == UNMATCHED_PENDING_TICKS    # status_timeout after the history began
+        time.sleep(STATUS_TIMEOUT * 1.2)
+        assert node._pending_limit() == MAX_PENDING_TICKS and node._status_timeout() == STATUS_TIMEOUT
+        matched[0] = False                               # gone, back, and silent: settles after the long wait
+        assert node._pending_limit() == UNMATCHED_PENDING_TICKS
+        matched[0] = True
+        assert node._pending_limit() == UNMATCHED_PENDING_TICKS
+        time.sleep(STATUS_TIMEOUT * 3.2)
+        assert node._pending_limit() == MAX_PENDING_TICKS
+    finally:
+        node.destroy_node()
+
+
 def _camera_status(node):
     return next(s for s in node.diag_pub.msgs[-1].status if s.name == "uq_monitor: camera frames")
 

@@ -27,11 +27,12 @@ model + PID, run by ``analysis.loop_step`` on the core's uncertain values) from 
 * for every tick the node publishes the predicted distributions of the tracking error E_k and the
   laser power P_k, then -- when the controller's measured temperature and power for that tick have
   arrived (they may come after the next frame; up to 8 ticks wait, in order: ``monitor.ticks``), or
-  ``status_timeout`` wall seconds passed (while no controller publisher is matched yet -- discovery
-  under load -- and for ``status_timeout`` after the match, which precedes the delivery of the
-  controller's transient-local history, up to ``UNMATCHED_PENDING_TICKS`` ticks wait up to
-  ``UNMATCHED_STATUS_TIMEOUT``) -- the
-  status.
+  ``status_timeout`` wall seconds passed -- the status. Discovery under load: while no controller
+  publisher is matched, and after the match until the controller's transient-local history has
+  begun to arrive (a message on each of its topics; the match comes first, the history can take
+  seconds) and for ``status_timeout`` after that, up to ``UNMATCHED_PENDING_TICKS`` ticks wait up to
+  ``UNMATCHED_STATUS_TIMEOUT`` (a matched controller that stays silent that long: the normal
+  limits).
   No published number is ever NaN or infinite (such a value is replaced as ``monitor.summary`` says
   and flagged NONFINITE_OUTPUT).
 
@@ -199,6 +200,8 @@ class UqMonitorNode(Node):
         self._outage = False                      # no frame for frame_timeout: reported
         self._last_tick = shared["iterations"] - 1 if shared["iterations"] else None   # the run's end
         self._matched_at = None                   # wall time the controller was first seen matched
+        self._heard_kinds = set()                 # its topics heard from since the match
+        self._heard_at = None                     # wall time all of them had been (its history comes)
         self._controller_subs = (create_subscription(self, MEASURED_TOPIC, self._on_measured),
                                  create_subscription(self, POWER_TOPIC, self._on_power))
         self.create_timer(0.05, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -312,6 +315,10 @@ class UqMonitorNode(Node):
         return f"latest frame stamp {last} ns" if last is not None else "no reference yet"
 
     def _controller_msg(self, stamp: int, kind: str, value: float):
+        if self._heard_at is None:
+            self._heard_kinds.add(kind)
+            if len(self._heard_kinds) == len(self._controller_subs):
+                self._heard_at = time.monotonic()
         clock = sim_clock_ns(self)
         problem = stamp_problem(stamp, self.dt_ns, clock, self.book.last_stamp)
         if problem is not None:
@@ -353,16 +360,21 @@ class UqMonitorNode(Node):
         return all(sub.get_publisher_count() > 0 for sub in self._controller_subs)
 
     def _controller_settled(self) -> bool:
-        """The controller is matched and has been for ``status_timeout`` wall seconds. A match comes
-        before the transient-local history it delivers: ticks that waited through discovery get
-        that long after the match before the normal limits finish them without their answers."""
+        """The controller is matched, its transient-local history has begun to arrive (a message on
+        each of its topics since the match) and ``status_timeout`` wall seconds have passed since
+        then -- or, if it stays silent, UNMATCHED_STATUS_TIMEOUT since the match. A match comes
+        before the history it delivers, which under load can take longer than ``status_timeout``:
+        ticks that waited through discovery keep the discovery limits until their answers can come."""
         if not self._controller_matched():
-            self._matched_at = None
+            self._matched_at = self._heard_at = None
+            self._heard_kinds = set()
             return False
         now = time.monotonic()
         if self._matched_at is None:
             self._matched_at = now
-        return now - self._matched_at >= self.p["status_timeout"]
+        if self._heard_at is None:
+            return now - self._matched_at >= UNMATCHED_STATUS_TIMEOUT
+        return now - self._heard_at >= self.p["status_timeout"]
 
     def _status_timeout(self) -> float:
         """status_timeout, or UNMATCHED_STATUS_TIMEOUT until the controller is settled: DDS

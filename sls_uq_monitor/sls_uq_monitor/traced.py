@@ -38,7 +38,7 @@ from sls_pid_controller.pid import PidState
 
 from . import core as uq
 from .core import clip as _clip
-from .core.forms import BLOCK
+from .core.forms import BLOCK, _lin2
 from .core.graph import TRACED_OP
 from .core.sources import REGISTRY, ResidualSource
 from .core.value import from_form
@@ -144,12 +144,14 @@ class Lin:
     """A traced value: ``const + sum_s terms[s] * symbol_s`` (coefficients: floats or (m,)
     arrays). Created by :class:`Tracer`; arithmetic records nothing (it is exact symbolic algebra
     on affine expressions), clips become new symbols of the tracer."""
-    __slots__ = ("const", "terms", "tr")
+    __slots__ = ("const", "terms", "tr", "i")
 
-    def __init__(self, tr, const, terms):
+    def __init__(self, tr, const, terms, op=None):
         self.tr = tr
         self.const = const
         self.terms = terms
+        # the operation that made it, on the tracer's tape (see :func:`replay_tape`)
+        self.i = tr.record(op) if op is not None else -1
 
     # affine arithmetic
     def _add(self, o, sign):
@@ -157,11 +159,11 @@ class Lin:
             t = dict(self.terms)
             for s, c in o.terms.items():
                 t[s] = t[s] + c * sign if s in t else c * sign
-            return Lin(self.tr, self.const + o.const * sign, t)
+            return Lin(self.tr, self.const + o.const * sign, t, ("add" if sign > 0 else "sub", self.i, o.i))
         k = _const(o)
         if k is None:
             return NotImplemented
-        return Lin(self.tr, self.const + k * sign, self.terms)
+        return Lin(self.tr, self.const + k * sign, self.terms, ("addc" if sign > 0 else "subc", self.i, k))
 
     def __add__(self, o):
         return self._add(o, 1.0)
@@ -175,10 +177,10 @@ class Lin:
         k = _const(o)
         if k is None:
             return NotImplemented
-        return Lin(self.tr, k - self.const, {s: -c for s, c in self.terms.items()})
+        return Lin(self.tr, k - self.const, {s: -c for s, c in self.terms.items()}, ("rsubc", self.i, k))
 
     def __neg__(self):
-        return Lin(self.tr, -self.const, {s: -c for s, c in self.terms.items()})
+        return Lin(self.tr, -self.const, {s: -c for s, c in self.terms.items()}, ("neg", self.i))
 
     def __pos__(self):
         return self
@@ -189,7 +191,7 @@ class Lin:
             if type(o) is Lin:
                 raise TraceError("product of two uncertain values (not affine)")
             return NotImplemented
-        return Lin(self.tr, self.const * k, {s: c * k for s, c in self.terms.items()})
+        return Lin(self.tr, self.const * k, {s: c * k for s, c in self.terms.items()}, ("mulc", self.i, k))
 
     __rmul__ = __mul__
 
@@ -199,7 +201,7 @@ class Lin:
             if type(o) is Lin:
                 raise TraceError("division by an uncertain value (not affine)")
             return NotImplemented
-        return Lin(self.tr, self.const / k, {s: c / k for s, c in self.terms.items()})
+        return Lin(self.tr, self.const / k, {s: c / k for s, c in self.terms.items()}, ("divc", self.i, k))
 
     def __rtruediv__(self, o):
         raise TraceError("division by an uncertain value (not affine)")
@@ -266,23 +268,30 @@ class Tracer:
         self.R = n_registers
         self.n_symbols = n_registers + 1
         self.clips = []          # (symbol, input Lin, lo, hi)
+        # every operation in the order the loop ran it (the value objects' order): (kind, args)
+        self.tape = []
+
+    def record(self, op):
+        self.tape.append(op)
+        return len(self.tape) - 1
 
     def symbol(self, s):
-        return Lin(self, 0.0, {s: 1.0})
+        return Lin(self, 0.0, {s: 1.0}, ("sym", s))
 
     def clip(self, x, lo, hi):
         if type(x) is not Lin:
             raise TraceError("clip of a non-traced value")
+        raw = (lo, hi)
         lo = -_INF if lo is None else _const(lo)
         hi = _INF if hi is None else _const(hi)
         if lo is None or hi is None:
             raise TraceError("clip with uncertain bounds")
         if not x.terms:    # a constant: clipped exactly
-            return Lin(self, np.minimum(np.maximum(x.const, lo), hi), {})
+            return Lin(self, np.minimum(np.maximum(x.const, lo), hi), {}, ("clip", x.i) + raw)
         s = self.n_symbols
         self.n_symbols += 1
         self.clips.append((s, x, lo, hi))
-        return Lin(self, 0.0, {s: 1.0})
+        return Lin(self, 0.0, {s: 1.0}, ("clip", x.i) + raw)
 
 
 @dataclasses.dataclass
@@ -292,6 +301,7 @@ class Program:
     clips: list
     outputs: list            # Lin per output: registers 0..R-1, error, power
     n_symbols: int
+    tape: list = dataclasses.field(default_factory=list)   # Tracer.tape (replay_tape)
 
 
 def _flatten_state(state):
@@ -304,7 +314,21 @@ def _as_lin(tr, v):
     k = _const(v)
     if k is None:
         raise TraceError(f"loop output of type {type(v).__name__}")
-    return Lin(tr, k, {})
+    return Lin(tr, k, {}, ("const", k))
+
+
+def trace_tick(model, pid, step, x_symbol=True, state_symbols=True):
+    """Trace one tick of ``step(model, pid, x, state, noise)`` -> Program. Registers are symbols
+    (``x_symbol`` / ``state_symbols``) or the initial values (``model.x0`` / a fresh PidState,
+    whose ``prev_error`` is None)."""
+    names = [f.name for f in dataclasses.fields(PidState)]
+    tr = Tracer(1 + len(names))
+    x = tr.symbol(0) if x_symbol else model.x0
+    state = PidState(**{n: tr.symbol(1 + i) for i, n in enumerate(names)}) if state_symbols else PidState()
+    x1, state1, e, p = step(model, pid, x, state, tr.symbol(tr.R))
+    regs = [x1] + _flatten_state(state1)
+    outputs = [_as_lin(tr, v) for v in regs + [e, p]]
+    return Program(tr.R, tr.clips, outputs, tr.n_symbols, tr.tape)
 
 
 def trace_loop(model, pid, loop_step=None):
@@ -312,19 +336,78 @@ def trace_loop(model, pid, loop_step=None):
     ``pid``: the PidConfig (its fields may be :class:`Param`)."""
     if loop_step is None:
         from .analysis import loop_step
-    names = [f.name for f in dataclasses.fields(PidState)]
-    programs = []
-    for first in (True, False):
-        tr = Tracer(1 + len(names))
-        if first:
-            x, state = model.x0, PidState()
+    return [trace_tick(model, pid, loop_step, x_symbol=False, state_symbols=False),
+            trace_tick(model, pid, loop_step)]
+
+
+# ------------------------------------------------------------------------- tape replay -----
+def _form_add(x, y, sign):
+    """x + sign*y on numbers / forms (c, a, o), as ``UncertainValue.__add__`` / ``__sub__`` /
+    ``__radd__`` / ``__rsub__`` compute them (the same float operations in the same order)."""
+    fx, fy = type(x) is tuple, type(y) is tuple
+    if fx and fy:
+        (cx, ax, ox), (cy, ay, oy) = x, y
+        c = cx + cy if sign > 0 else cx - cy
+        if ox == oy and ax.shape[0] == ay.shape[0]:
+            return c, (ax + ay if sign > 0 else ax - ay), ox
+        a, o = _lin2(ax, ox, 1.0, ay, oy, sign)
+        return c, a, o
+    if fx:
+        return (x[0] + y if sign > 0 else x[0] - y), x[1], x[2]
+    if fy:
+        if sign > 0:
+            return y[0] + x, y[1], y[2]
+        return x - y[0], -y[1], y[2]
+    return x + y if sign > 0 else x - y
+
+
+def replay_tape(tape, symbols):
+    """Run a tracer's tape on numbers and the exact method's affine forms ``(c, a, o)`` (``a``
+    over source ids o, o+1, ...): every operation as the core's value objects do it -- the same
+    float operations in the same order, the same coefficient layout (``core.forms._lin2``), each
+    clip through ``clip.clip_plan`` / ``clip.apply_clip_plan`` (its new source registered at the
+    same point) -- so the forms are bit for bit the objects' forms, without building their graph.
+    ``symbols``: symbol -> number or form. Returns the value of every tape entry."""
+    vals = []
+    for op in tape:
+        kind = op[0]
+        if kind == "sym":
+            v = symbols[op[1]]
+        elif kind == "const":
+            v = op[1]
         else:
-            x = tr.symbol(0)
-            state = PidState(**{n: tr.symbol(1 + i) for i, n in enumerate(names)})
-        x1, state1, e, p = loop_step(model, pid, x, state, tr.symbol(tr.R))
-        regs = [x1] + _flatten_state(state1)
-        programs.append(Program(tr.R, tr.clips, [_as_lin(tr, v) for v in regs + [e, p]], tr.n_symbols))
-    return programs
+            x = vals[op[1]]
+            if kind == "add" or kind == "sub":
+                v = _form_add(x, vals[op[2]], 1.0 if kind == "add" else -1.0)
+            elif kind == "addc":
+                v = (x[0] + op[2], x[1], x[2]) if type(x) is tuple else x + op[2]
+            elif kind == "subc":
+                v = (x[0] - op[2], x[1], x[2]) if type(x) is tuple else x - op[2]
+            elif kind == "rsubc":
+                v = (op[2] - x[0], -x[1], x[2]) if type(x) is tuple else op[2] - x
+            elif kind == "neg":
+                v = (-x[0], -x[1], x[2]) if type(x) is tuple else -x
+            elif kind == "mulc":
+                k = op[2]
+                v = (x[0] * k, x[1] * k, x[2]) if type(x) is tuple else x * k
+            elif kind == "divc":
+                if type(x) is tuple:
+                    k = 1.0 / op[2]          # the core multiplies by the reciprocal
+                    v = (x[0] * k, x[1] * k, x[2])
+                else:
+                    v = x / op[2]
+            elif kind == "clip":
+                lo_f, hi_f = _clip.clip_bounds(op[2], op[3])
+                if type(x) is tuple:
+                    plan = _clip.clip_plan(x[0], x[1], x[2], lo_f, hi_f)
+                    u = _clip.apply_clip_plan(plan, (None, lo_f, hi_f))
+                    v = u.form()
+                else:
+                    v = float(min(max(x, lo_f), hi_f))
+            else:
+                raise TraceError(f"unknown tape operation {kind!r}")
+        vals.append(v)
+    return vals
 
 
 # ------------------------------------------------------------------------ exact replay -----
@@ -375,6 +458,39 @@ def _matrices(prog):
     return inputs, clips, W, C, power_clip
 
 
+def replay_tick(prog, reg, reg_c, base, nv):
+    """One tick of a program (``_matrices``) on the exact method's forms: registers ``reg``
+    (rows dense at ``base``) and ``reg_c`` (constants), the tick's noise ``nv``. Each clip is
+    linearised by ``clip.clip_plan`` (its new source registered as the object path does).
+    Returns (output rows, output constants, the power clip's (c, row, lo, hi) or None)."""
+    inputs, clips, W, C, power_clip = prog
+    R = reg_c.shape[0]
+    width = _width(base)
+    spare = width + BLOCK * (1 + len(clips) // BLOCK)   # room for the clips' new sources
+    S = np.zeros((W.shape[1], spare))
+    consts = np.zeros(W.shape[1])
+    S[:R, :reg.shape[1]] = reg
+    consts[:R] = reg_c
+    consts[R], S[R, :width] = _noise_row(nv, base, width)
+    seen = {}
+    for s, j, lo, hi in clips:
+        if j not in seen:
+            w, c0 = inputs[j]
+            w_now = _width(base)
+            seen[j] = (c0 + float(w @ consts), w @ S[:, :w_now])
+        c, row = seen[j]
+        plan = _clip.clip_plan(c, row, base, lo, hi)
+        consts[s] = _apply_plan(plan, base, S[s])
+    width = _width(base)
+    vals = W @ S[:, :width]
+    cs = C + W @ consts
+    pc = None
+    if power_clip is not None:
+        c, row = seen[clips[power_clip][1]]
+        pc = (c, row, clips[power_clip][2], clips[power_clip][3])
+    return vals, cs, pc
+
+
 def replay_exact(model, pid, terms, n, noise_sources=None, base=None):
     """Replay the traced loop for ``n`` ticks on the exact method's affine forms.
 
@@ -392,34 +508,9 @@ def replay_exact(model, pid, terms, n, noise_sources=None, base=None):
     reg_c = np.zeros(R)
     out = []
     for k in range(n):
-        inputs, clips, W, C, power_clip = progs[0 if k == 0 else 1]
         nv = total(noise_sources(terms))
-        width = _width(base)
-        spare = width + BLOCK * (1 + len(clips) // BLOCK)   # room for the clips' new sources
-        S = np.zeros((W.shape[1], spare))
-        consts = np.zeros(W.shape[1])
-        S[:R, :reg.shape[1]] = reg
-        consts[:R] = reg_c
-        consts[R], S[R, :width] = _noise_row(nv, base, width)
-        seen = {}
-        for s, j, lo, hi in clips:
-            if j not in seen:
-                w, c0 = inputs[j]
-                w_now = _width(base)
-                seen[j] = (c0 + float(w @ consts), w @ S[:, :w_now])
-            c, row = seen[j]
-            plan = _clip.clip_plan(c, row, base, lo, hi)
-            consts[s] = _apply_plan(plan, base, S[s])
-        width = _width(base)
-        vals = W @ S[:, :width]
-        cs = C + W @ consts
-        e = (float(cs[R]), vals[R])
-        p = (float(cs[R + 1]), vals[R + 1])
-        pc = None
-        if power_clip is not None:
-            c, row = seen[clips[power_clip][1]]
-            pc = (c, row, clips[power_clip][2], clips[power_clip][3])
-        out.append((e, p, pc))
+        vals, cs, pc = replay_tick(progs[0 if k == 0 else 1], reg, reg_c, base, nv)
+        out.append(((float(cs[R]), vals[R]), (float(cs[R + 1]), vals[R + 1]), pc))
         reg, reg_c = vals[:R], cs[:R]
     return out, base
 

@@ -57,9 +57,12 @@ from sls_pid_controller.pid import PidState
 
 from . import analysis
 from . import core as uq
+from . import traced as _traced
 from .core.forms import release_sources
+from .core.graph import TRACED_OP
 from .core.merge import error_contribution, merge_state
 from .core.sources import REGISTRY
+from .core.value import from_form
 from .scenario import Scenario
 
 #: The twin's own defaults for the core's evaluation options (where the method has the option):
@@ -71,6 +74,40 @@ ONLINE_METHODS = tuple(m for m in uq.METHODS if m != "qmc")
 DEFAULT_WINDOW_GAUSSIAN = 16
 DEFAULT_WINDOW = 256
 DEFAULT_MERGE_EVERY = 64
+_REGISTERS = 3   # x, PidState.integral, PidState.prev_error: the loop's state between ticks
+
+
+#: The twin's evaluators: ``traced`` replays the loop's traced program on coefficient rows (method
+#: exact only), ``objects`` runs ``loop_step`` on the core's value objects.
+EVALUATORS = ("traced", "objects")
+
+
+def bad_frame_step(model, pid, x, state, noise, safe_power):
+    """The controller's rule for a frame it cannot use (``advance(bad_frame=True)``): it commands
+    ``safe_power`` and keeps its PID memory; the error is what a good frame would have shown.
+    Same signature as ``analysis.loop_step`` (plus the power), so the tracer records it too."""
+    error = pid.setpoint - (model.output(x) + noise)
+    return model.step(x, safe_power), state, error, safe_power
+
+
+def _as_form(v):
+    """A number or an uncertain value's affine form (c, a, o)."""
+    return v.form() if type(v) is uq.UncertainValue else v
+
+
+def _value(v):
+    """A number or form (c, a, o) as the twin returns it: a number or an UncertainValue that
+    carries the form only (graph op ``traced``)."""
+    return from_form(*v, TRACED_OP, (None,)) if type(v) is tuple else v
+
+
+def _tape_program(prog):
+    """(tape, output tape indices, the power clip's input index or None, its (lo, hi) bounds)."""
+    outs = [lin.i for lin in prog.outputs]
+    op = prog.tape[outs[-1]]
+    if op[0] == "clip":
+        return prog.tape, outs, op[1], _traced._clip.clip_bounds(op[2], op[3])
+    return prog.tape, outs, None, None
 
 
 class TwinError(ValueError):
@@ -92,12 +129,17 @@ class DistributionalTwin:
     """See the module docstring."""
 
     def __init__(self, scenario: Scenario, method: str = "exact", window: int = 0,
-                 merge_every: int = DEFAULT_MERGE_EVERY, noise_terms=None, **options):
+                 merge_every: int = DEFAULT_MERGE_EVERY, noise_terms=None, evaluator: str = "traced",
+                 **options):
         """``options``: the core's evaluation options (``core.evaluate`` keywords, e.g. size,
         samples, seed, tolerance); those of other methods are ignored, defaults are the core's
         except ``ONLINE_DEFAULTS``. With ``mc``, tick k uses seed ``seed + k``. ``noise_terms``:
         the measurement error terms the twin assumes (default: the scenario's
-        ``assumed_error_terms``, i.e. the monitor's noise_model or else the camera's noise)."""
+        ``assumed_error_terms``, i.e. the monitor's noise_model or else the camera's noise).
+        ``evaluator``: ``traced`` (default) or ``objects`` (module docstring); what runs is in
+        ``self.evaluator`` (``'objects (traced fallback: <reason>)'`` when the trace cannot be used)."""
+        if evaluator not in EVALUATORS:
+            raise TwinError("evaluator", f"evaluator must be one of {', '.join(EVALUATORS)} (got {evaluator!r})")
         if method not in ONLINE_METHODS:
             raise TwinError("method", f"method must be one of {', '.join(ONLINE_METHODS)} (got {method!r})")
         try:
@@ -126,13 +168,38 @@ class DistributionalTwin:
             except (ValueError, TypeError) as exc:
                 raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             release_sources(probe.source_ids())
+        self.evaluator, self._programs = self._trace(evaluator)
         self.reset()
+
+    def _trace(self, evaluator):
+        """(label, programs): the traced tick programs (first good tick, later good ticks, bad
+        frame) as ``traced._matrices``, or None with the reason the value objects run instead."""
+        if evaluator == "objects":
+            return "objects", None
+        if self.method != "exact":
+            return f"objects (traced fallback: method {self.method!r} replays the expression graph)", None
+        if self.options.params().get("fallback") is not None:
+            return "objects (traced fallback: fallback='mc' needs the expression graph)", None
+        from .analysis import loop_step
+        safe = self.scenario.safe_power
+        try:
+            progs = (_traced.trace_tick(self.model, self.pid, loop_step, state_symbols=False),
+                     _traced.trace_tick(self.model, self.pid, loop_step),
+                     _traced.trace_tick(self.model, self.pid,
+                                        lambda m, p, x, st, n: bad_frame_step(m, p, x, st, n, safe)))
+        except _traced.TraceError as exc:
+            return f"objects (traced fallback: {exc})", None
+        return "traced", tuple(_tape_program(p) for p in progs)
 
     # ------------------------------------------------------------------------------------------
     def reset(self):
         self.tick = 0                 # ticks advanced so far (the next advance is tick `self.tick`)
-        self.x = self.model.x0
-        self.state = PidState()
+        self._x = self.model.x0
+        self._state = PidState()
+        # traced evaluator: the registers (plant state, PID integral, previous error), each a
+        # number or the exact method's affine form (c, a, o)
+        self._regs = [self.model.x0, 0.0, 0.0]
+        self._pid_fresh = True    # no good frame yet: PidState() memory (no previous error)
         self._noise_ids: list[int] = []        # exact per-tick noise sources, oldest first
         # a new run: per-run terms (ErrorTerm.per_run) get new draws, one source each for the run,
         # shared by every tick and never merged (a merged copy would lose its correlation with the
@@ -176,19 +243,58 @@ class DistributionalTwin:
                 self._run_ids.append(sid)
             self._handles[sid] = v
         noise = analysis.total(sources)
-        if bad_frame:
-            error = self.pid.setpoint - (self.model.output(self.x) + noise)
-            power = self.scenario.safe_power
-            self.x = self.model.step(self.x, power)
+        if self._programs is not None:
+            error, power = self._advance_traced(noise, bad_frame)
+        elif bad_frame:
+            self._x, self._state, error, power = bad_frame_step(self.model, self.pid, self._x, self._state,
+                                                                noise, self.scenario.safe_power)
         else:
-            self.x, self.state, error, power = analysis.loop_step(self.model, self.pid, self.x, self.state,
-                                                                  noise)
+            self._x, self._state, error, power = analysis.loop_step(self.model, self.pid, self._x, self._state,
+                                                                    noise)
         self._owned.extend(range(n0, reg.n))
         out = TickValues(self.tick, error, power)
         self.tick += 1
         if merge:
             self.merge_if_due()
         return out
+
+    def _advance_traced(self, noise, bad_frame):
+        """One tick through the traced program: its tape (``traced.replay_tape``) on the
+        registers' affine forms -- the objects' operations, clip plans and new sources in the same
+        order, so the same bits -- without building the expression graph."""
+        which = 2 if bad_frame else (0 if self._pid_fresh else 1)
+        tape, outs, power_in, bounds = self._programs[which]
+        symbols = {0: self._regs[0], 1: self._regs[1], 2: self._regs[2], _REGISTERS: _as_form(noise)}
+        vals = _traced.replay_tape(tape, symbols)
+        if not bad_frame:
+            self._pid_fresh = False
+        self._regs = [vals[i] for i in outs[:_REGISTERS]]
+        error, power = vals[outs[_REGISTERS]], vals[outs[_REGISTERS + 1]]
+        error = _value(error)
+        if power_in is not None and type(power) is tuple and type(vals[power_in]) is tuple:
+            # a clip node over the unclamped form, as np.clip makes: its exact law keeps the clamp's masses
+            power = from_form(*power, "clip", (_value(vals[power_in]),) + bounds)
+        else:
+            power = _value(power)
+        return error, power
+
+    def _register(self, i):
+        """Register i (0 x, 1 integral, 2 previous error) of the traced state as a value."""
+        return _value(self._regs[i])
+
+    @property
+    def x(self):
+        """The plant state (a number or an uncertain value)."""
+        return self._x if self._programs is None else self._register(0)
+
+    @property
+    def state(self) -> PidState:
+        """The PID memory."""
+        if self._programs is None:
+            return self._state
+        if self._pid_fresh:
+            return PidState()
+        return PidState(integral=self._register(1), prev_error=self._register(2))
 
     def set_noise_terms(self, terms) -> None:
         """Assume other measurement error terms from the next tick on (e.g. a noise learned from the
@@ -227,7 +333,8 @@ class DistributionalTwin:
 
     # ------------------------------------------------------------------------------------------
     def state_values(self):
-        return [v for v in (self.x, self.state.integral, self.state.prev_error) if uq.is_uncertain(v)]
+        st = self.state
+        return [v for v in (self.x, st.integral, st.prev_error) if uq.is_uncertain(v)]
 
     def tracked_sources(self) -> int:
         """Number of sources with a non-zero coefficient in the twin's state (bounded)."""
@@ -271,7 +378,8 @@ class DistributionalTwin:
         release what the state no longer uses one merge later."""
         reg = REGISTRY
         n0 = reg.n
-        slots = [("x", self.x), ("integral", self.state.integral), ("prev_error", self.state.prev_error)]
+        st = self.state
+        slots = [("x", self.x), ("integral", st.integral), ("prev_error", st.prev_error)]
         live = [(name, v) for name, v in slots if uq.is_uncertain(v)]
         if not live:
             return
@@ -280,13 +388,16 @@ class DistributionalTwin:
         dropped = self._noise_ids[:n_old_noise]
         keep_set = set(keep)
         res = merge_state([v for _, v in live], keep, self._handles, self._kept_info, self._trunc_ids)
-        for (name, _), val in zip(live, res.values):
-            if name == "x":
-                self.x = val
-            elif name == "integral":
-                self.state = PidState(integral=val, prev_error=self.state.prev_error)
-            else:
-                self.state = PidState(integral=self.state.integral, prev_error=val)
+        if self._programs is not None:
+            self._set_registers([name for name, _ in live], res.values)
+        else:
+            for (name, _), val in zip(live, res.values):
+                if name == "x":
+                    self._x = val
+                elif name == "integral":
+                    self._state = PidState(integral=val, prev_error=self._state.prev_error)
+                else:
+                    self._state = PidState(integral=self._state.integral, prev_error=val)
         # release what was merged away: the dropped noise handles now, the registry slots of
         # everything this twin created that the new state no longer uses one merge later (values
         # returned by advance() before the previous merge are then no longer evaluable)
@@ -301,3 +412,9 @@ class DistributionalTwin:
         self._trunc_ids = res.trunc_ids
         self._carry_ids = res.carry_ids
         self.merges += 1
+
+    def _set_registers(self, names, values):
+        """The traced state's registers from the merged values."""
+        index = {"x": 0, "integral": 1, "prev_error": 2}
+        for n, v in zip(names, values):
+            self._regs[index[n]] = _as_form(v)

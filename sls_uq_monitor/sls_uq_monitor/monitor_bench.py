@@ -3,7 +3,11 @@ statistics), without ROS: latency p50/p99 over many ticks and memory growth (res
 
 ``python -m sls_uq_monitor.monitor_bench [--config paper-gaussian] [--ticks 10000] [--json]``
 
-Prints absolute times with a machine description. (The real-time 64 Hz check is a graph run:
+Runs the twin's evaluators one after the other in the same process (``--evaluator both``, the
+default: ``traced``, the loop's traced tape on the affine forms, and ``objects``, loop_step on the
+core's value objects; their outputs are equal, ``tests/test_twin_traced.py``) and prints their
+figures side by side, with where a tick's time goes (the twin's tick; the exact distributions,
+``core.evaluate``; the published statistics). Absolute times with a machine description. (The real-time 64 Hz check is a graph run:
 ``sls-uq run --realtime --control-rate 64``, see the README.) Timing never enters the tests.
 """
 from __future__ import annotations
@@ -20,7 +24,7 @@ from threadpoolctl import threadpool_limits
 from sls_thermal_plant.measurement_noise import format_noise_spec, parse_noise_spec
 
 from .scenario import load_scenario
-from .twin import ONLINE_METHODS, DistributionalTwin
+from .twin import EVALUATORS, ONLINE_METHODS, DistributionalTwin
 
 
 def machine() -> str:
@@ -32,31 +36,42 @@ def _rss() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, window=0, noise=None) -> dict:
+def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, window=0, noise=None,
+          evaluator="traced") -> dict:
     """The monitor node's per-frame work without ROS. Latency = what the node reports: the twin's
     tick, both distributions and every published statistic; then, as the node does after
     publishing, the tick's values are dropped and a due merge runs ("housekeeping"). The work
     per tick is the sum of both. ``noise``: a noise spec (``measurement_noise.parse_noise_spec``)
-    replacing the camera's per-frame error, which the twin then assumes."""
+    replacing the camera's per-frame error, which the twin then assumes. ``evaluator``: the twin's
+    (``twin.EVALUATORS``); the result's ``evaluator`` is what ran (a fallback says so)."""
     scenario = load_scenario(config)
     if noise is not None:
         name, params = parse_noise_spec(noise)
         scenario = scenario.with_overrides(thermal_camera={"noise": name, "noise_parameters": list(params)})
-    twin = DistributionalTwin(scenario, method=method, window=window)
+    twin = DistributionalTwin(scenario, method=method, window=window, evaluator=evaluator)
     levels = np.concatenate((np.arange(1, quantiles + 1) / (quantiles + 1), [0.025, 0.975]))
     lat = np.empty(ticks)
     work = np.empty(ticks)
+    parts = np.empty((ticks, 3))    # the twin's tick, the distributions, the statistics
     merge_ms = []
     mem = []
+    clock = time.perf_counter
     for k in range(ticks):
-        t0 = time.perf_counter()
+        t0 = clock()
         tv = twin.advance(merge=False)
         twin.tracked_sources()
+        ta = clock()
+        te = ts = 0.0
         for v in (tv.error, tv.power):
+            tb = clock()
             d = twin.evaluate(v)
+            tc = clock()
             d.quantile(levels), d.mean(), d.std(), d.skewness(), d.kurtosis(), d.mode(), d.cdf(0.0)
             twin.truncation_bound(v)
-        t1 = time.perf_counter()
+            te += tc - tb
+            ts += clock() - tc
+        t1 = clock()
+        parts[k] = ta - t0, te, ts
         del tv, v, d
         t2 = time.perf_counter()
         if twin.merge_if_due():
@@ -69,11 +84,13 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
     after = slice(ticks // 10, None)   # after the start-up transient
     ms = lambda a, q: float(np.percentile(a[after], q) * 1e3)  # noqa: E731
     return {"config": config, "noise": format_noise_spec(scenario.camera.noise, scenario.camera.noise_parameters),
-            "method": method, "ticks": ticks, "window": twin.window,
+            "method": method, "evaluator": twin.evaluator, "ticks": ticks, "window": twin.window,
             "merge_every": twin.merge_every,
             "latency_ms_p50": ms(lat, 50), "latency_ms_p99": ms(lat, 99),
             "latency_ms_max": float(lat[after].max() * 1e3),
             "work_ms_p50": ms(work, 50), "work_ms_p99": ms(work, 99),
+            "tick_ms_p50": ms(parts[:, 0], 50), "distributions_ms_p50": ms(parts[:, 1], 50),
+            "statistics_ms_p50": ms(parts[:, 2], 50),
             "merge_ms_mean": float(np.mean(merge_ms)) if merge_ms else 0.0,
             "rss_mb": [round(m / 2**20, 1) for m in mem],
             "tracked_sources_final": twin.tracked_sources(), "merges": twin.merges, "machine": machine()}
@@ -93,6 +110,8 @@ def main(argv=None) -> int:
                    help="the camera's per-frame noise (and so the twin's), SPEC as `sls-uq run --noise` "
                         "(e.g. laplace:0,0.3536, t:5,0,0.3873, a mixture 0.5*norm:-0.3,0.4 + 0.5*norm:0.3,0.4); "
                         "default: the scenario's")
+    p.add_argument("--evaluator", default="both", choices=("both",) + EVALUATORS,
+                   help="the twin's evaluator(s), run one after the other in this process (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     a = p.parse_args(argv)
     if a.noise is not None:
@@ -100,16 +119,26 @@ def main(argv=None) -> int:
             parse_noise_spec(a.noise)
         except ValueError as exc:
             p.error(f"argument --noise: {exc}")
+    evaluators = EVALUATORS if a.evaluator == "both" else (a.evaluator,)
     with threadpool_limits(limits=1, user_api="blas"):   # as the uq_monitor node runs
-        r = bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise)
+        runs = [bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise, evaluator=e) for e in evaluators]
     if a.json:
-        print(json.dumps(r, indent=2))
-    else:
-        print(f"{r['config']}, noise {r['noise']} ({r['method']}, window {r['window']}, merge every {r['merge_every']}): "
-              f"{r['ticks']} ticks, per-tick latency p50 {r['latency_ms_p50']:.3f} ms, "
-              f"p99 {r['latency_ms_p99']:.3f} ms, max {r['latency_ms_max']:.2f} ms; work incl. merges "
-              f"p50 {r['work_ms_p50']:.3f} ms, p99 {r['work_ms_p99']:.3f} ms (merge {r['merge_ms_mean']:.2f} ms "
-              f"every {r['merge_every']} ticks); RSS {r['rss_mb']} MB; {r['machine']}")
+        print(json.dumps(runs if len(runs) > 1 else runs[0], indent=2))
+        return 0
+    r = runs[0]
+    print(f"{r['config']}, noise {r['noise']} ({r['method']}, window {r['window']}, merge every {r['merge_every']}), "
+          f"{r['ticks']} ticks; {r['machine']}")
+    for r in runs:
+        print(f"  {r['evaluator']:>8}: per-tick latency p50 {r['latency_ms_p50']:.3f} ms, p99 {r['latency_ms_p99']:.3f} ms, "
+              f"max {r['latency_ms_max']:.2f} ms (p50 of the twin's tick {r['tick_ms_p50']:.3f}, distributions "
+              f"{r['distributions_ms_p50']:.3f}, statistics {r['statistics_ms_p50']:.3f}); work incl. merges p50 "
+              f"{r['work_ms_p50']:.3f}, p99 {r['work_ms_p99']:.3f} ms (merge {r['merge_ms_mean']:.2f} ms); "
+              f"RSS {r['rss_mb']} MB")
+    if len(runs) == 2:
+        t, o = runs
+        print(f"  objects / traced: latency p50 {o['latency_ms_p50'] / t['latency_ms_p50']:.2f}x, "
+              f"p99 {o['latency_ms_p99'] / t['latency_ms_p99']:.2f}x; the twin's tick "
+              f"{o['tick_ms_p50'] / t['tick_ms_p50']:.2f}x")
     return 0
 
 

@@ -25,6 +25,13 @@ unclamped form, so its exact law keeps the point masses at the clamp). Those val
 form only (graph op ``traced``): the sample evaluators cannot replay them.
 
 Batched over gain sets: :func:`propagate_gains` (``traced_batch``).
+
+Tape (the monitor's twin, ``twin.DistributionalTwin``): the tracer also records every operation in
+the order the loop ran it (``Tracer.tape``); :func:`replay_tape` runs it on numbers and affine
+forms with the value objects' own float operations and coefficient layout (``core.forms._lin2``),
+each clip through ``clip_plan`` / ``apply_clip_plan``, so its forms are the objects' bit for bit --
+which a tick-by-tick twin needs (its merges and the exact method's bound-driven decisions then
+fall the same way; the composed rows above agree only to rounding).
 """
 from __future__ import annotations
 

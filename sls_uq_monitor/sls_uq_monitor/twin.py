@@ -45,6 +45,29 @@ storage, stay bounded over an arbitrarily long run. Values returned by ``advance
 until the merge after next (at least ``merge_every`` ticks); evaluating an older one raises
 ``sources.ReleasedSourceError`` instead of giving a wrong distribution.
 
+Evaluators (``evaluator=``, what ran in ``self.evaluator``)
+-------------------------------------------------------
+* ``traced`` (default, method ``exact``): the loop's step functions (``analysis.loop_step``, and
+  :func:`bad_frame_step` for a bad frame) are traced ONCE on ``traced.Lin`` tracers (the same
+  trace ``analysis.propagate`` uses); every tick replays the tracer's *tape* on the registers'
+  affine forms (``traced.replay_tape``): the value objects' own float operations in their order,
+  their coefficient layout, each clip through ``core.clip.clip_plan`` with its new source
+  registered at the same point -- so the twin's forms, merges and every published statistic are
+  the object twin's bit for bit (``tests/test_twin_traced.py``), without building an expression
+  graph. Three programs: the first good tick (no previous error yet), later good ticks, a bad
+  frame. The noise sources (per-tick and per-run), the window / merge (``core.merge``, on values
+  made from the forms) and the release of merged-away sources are the object twin's.
+  Its values carry their form only (graph op ``traced``): the ``mc`` / ``ttr`` methods cannot
+  replay them.
+* ``objects``: ``loop_step`` on the core's value objects every tick. Used for the methods that
+  replay the expression graph (``ttr``, ``mc``, the exact method's ``fallback='mc'``) and when the
+  loop cannot be traced; ``self.evaluator`` then says ``'objects (traced fallback: <reason>)'``.
+
+Measured (``python -m sls_uq_monitor.monitor_bench``, both evaluators in one run): the traced
+tick itself is ~1.25x cheaper than the objects' (its clips' linearisation and the new sources are
+the same work); a tick's latency is dominated by the exact distributions and their statistics
+(``core.evaluate``), which both evaluators share.
+
 Pure Python, no ROS.
 """
 from __future__ import annotations
@@ -338,17 +361,19 @@ class DistributionalTwin:
 
     def tracked_sources(self) -> int:
         """Number of sources with a non-zero coefficient in the twin's state (bounded)."""
-        vals = self.state_values()
-        if not vals:
+        if self._programs is not None:   # the registers' forms directly (no values built)
+            forms = [r for r in (self._regs[:1] if self._pid_fresh else self._regs) if type(r) is tuple]
+        else:
+            forms = [v.form() for v in self.state_values()]
+        if not forms:
             return 0
-        forms = [v.form() for v in vals]
         o0, a0 = forms[0][2], forms[0][1]
         if all(o == o0 and a.shape == a0.shape for _, a, o in forms):   # usual layout
             used = a0 != 0.0
             for _, a, _ in forms[1:]:
                 used |= a != 0.0
             return int(np.count_nonzero(used))
-        return int(np.unique(np.concatenate([v.source_ids() for v in vals])).size)
+        return int(np.unique(np.concatenate([o + np.flatnonzero(a) for _, a, o in forms])).size)
 
     def coefficient_span(self) -> int:
         """Length of the state's coefficient vectors (what a tick's arithmetic costs)."""

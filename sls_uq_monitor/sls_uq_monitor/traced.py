@@ -28,7 +28,8 @@ Batched over gain sets: :func:`propagate_gains` (``traced_batch``).
 
 Tape (the monitor's twin, ``twin.DistributionalTwin``): the tracer also records every operation in
 the order the loop ran it (``Tracer.tape``); :func:`replay_tape` runs it on numbers and affine
-forms with the value objects' own float operations and coefficient layout (``core.forms._lin2``),
+forms with the value objects' own float operations and coefficient layout (forms of different
+layouts are added by the core's own value arithmetic),
 each clip through ``clip_plan`` / ``apply_clip_plan``, so its forms are the objects' bit for bit --
 which a tick-by-tick twin needs (its merges and the exact method's bound-driven decisions then
 fall the same way; the composed rows above agree only to rounding).
@@ -45,7 +46,7 @@ from sls_pid_controller.pid import PidState
 
 from . import core as uq
 from .core import clip as _clip
-from .core.forms import BLOCK, _lin2
+from .core.forms import BLOCK
 from .core.graph import TRACED_OP
 from .core.sources import REGISTRY, ResidualSource
 from .core.value import from_form
@@ -355,10 +356,11 @@ def _form_add(x, y, sign):
     if fx and fy:
         (cx, ax, ox), (cy, ay, oy) = x, y
         c = cx + cy if sign > 0 else cx - cy
-        if ox == oy and ax.shape[0] == ay.shape[0]:
+        if ox == oy and ax.shape[0] == ay.shape[0]:   # the core's fast path: the same layout
             return c, (ax + ay if sign > 0 else ax - ay), ox
-        a, o = _lin2(ax, ox, 1.0, ay, oy, sign)
-        return c, a, o
+        # other layouts: the core's own operation (its layout rule), on values made from the forms
+        vx, vy = from_form(cx, ax, ox, TRACED_OP, (None,)), from_form(cy, ay, oy, TRACED_OP, (None,))
+        return (vx + vy if sign > 0 else vx - vy).form()
     if fx:
         return (x[0] + y if sign > 0 else x[0] - y), x[1], x[2]
     if fy:
@@ -371,7 +373,8 @@ def _form_add(x, y, sign):
 def replay_tape(tape, symbols):
     """Run a tracer's tape on numbers and the exact method's affine forms ``(c, a, o)`` (``a``
     over source ids o, o+1, ...): every operation as the core's value objects do it -- the same
-    float operations in the same order, the same coefficient layout (``core.forms._lin2``), each
+    float operations in the same order, the same coefficient layout (the core's own addition for
+    forms of different layouts), each
     clip through ``clip.clip_plan`` / ``clip.apply_clip_plan`` (its new source registered at the
     same point) -- so the forms are bit for bit the objects' forms, without building their graph.
     ``symbols``: symbol -> number or form. Returns the value of every tape entry."""

@@ -25,7 +25,7 @@ LEVELS = np.concatenate((np.arange(1, 20) / 20, [0.025, 0.975]))
 SCALARS = ("mean", "std", "skewness", "kurtosis", "mode", "mass_lower", "mass_upper", "error_estimate",
            "truncation_bound")
 LOCATION = {"mean", "std", "mode", "error_estimate", "truncation_bound"}
-BAD = {3, 40, 41, 77}
+BAD = {0, 1, 40, 41, 77}   # from tick 0: the plant state a number while the error is uncertain
 
 
 def _run(scenario, evaluator, ticks, noise_terms=None, switch=None, **kw):

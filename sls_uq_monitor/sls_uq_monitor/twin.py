@@ -81,6 +81,7 @@ from sls_pid_controller.pid import PidState
 from . import analysis
 from . import core as uq
 from . import traced as _traced
+from .core.clip import clip_bounds
 from .core.forms import release_sources
 from .core.graph import TRACED_OP
 from .core.merge import error_contribution, merge_state
@@ -100,7 +101,7 @@ DEFAULT_MERGE_EVERY = 64
 _REGISTERS = 3   # x, PidState.integral, PidState.prev_error: the loop's state between ticks
 
 
-#: The twin's evaluators: ``traced`` replays the loop's traced program on coefficient rows (method
+#: The twin's evaluators: ``traced`` replays the loop's traced tape on the affine forms (method
 #: exact only), ``objects`` runs ``loop_step`` on the core's value objects.
 EVALUATORS = ("traced", "objects")
 
@@ -129,7 +130,7 @@ def _tape_program(prog):
     outs = [lin.i for lin in prog.outputs]
     op = prog.tape[outs[-1]]
     if op[0] == "clip":
-        return prog.tape, outs, op[1], _traced._clip.clip_bounds(op[2], op[3])
+        return prog.tape, outs, op[1], clip_bounds(op[2], op[3])
     return prog.tape, outs, None, None
 
 
@@ -196,7 +197,7 @@ class DistributionalTwin:
 
     def _trace(self, evaluator):
         """(label, programs): the traced tick programs (first good tick, later good ticks, bad
-        frame) as ``traced._matrices``, or None with the reason the value objects run instead."""
+        frame) as :func:`_tape_program` tuples, or None with the reason the value objects run instead."""
         if evaluator == "objects":
             return "objects", None
         if self.method != "exact":

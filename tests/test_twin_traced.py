@@ -138,3 +138,33 @@ def test_traced_values_carry_the_form_only():
     tv = twin.advance()
     with pytest.raises(TypeError, match="affine form only"):
         uq.evaluate(tv.error, method="mc", samples=100)
+
+
+def test_the_example_bags_recorded_monitor_outputs_are_reproduced():
+    """bags/example (200 ticks of the whole graph, recorded with the monitor's object twin): the
+    traced twin gives every recorded statistic of /sls/uq/error and /sls/uq/power to <= 1e-12
+    (measured: identical)."""
+    from pathlib import Path
+
+    from sls_uq_monitor.compare import load_bag
+    run, _ = load_bag(Path(__file__).resolve().parents[1] / "bags" / "example")
+    sc = run.scenario
+    recs = {t: run.uq[t] for t in ("/sls/uq/error", "/sls/uq/power")}
+    assert all(len(r) == sc.iterations for r in recs.values())
+    twin = DistributionalTwin(sc)
+    assert twin.evaluator == "traced"
+    worst = 0.0
+    for k in range(sc.iterations):
+        tv = twin.advance(merge=False)
+        for v, topic in ((tv.error, "/sls/uq/error"), (tv.power, "/sls/uq/power")):
+            rec = recs[topic][k]
+            qk = sorted((float(key[1:]), key) for key in rec if key.startswith("q") and key[1:].replace(".", "").isdigit())
+            s = summarize(twin.evaluate(v), np.array([q for q, _ in qk] + [0.025, 0.975]),
+                          twin.truncation_bound(v), Finite())
+            pairs = [(n, rec[n], s[n]) for n in SCALARS] + [("q", rec[key], q) for (_, key), q in zip(qk, s["quantiles"])]
+            assert len(pairs) > 20
+            for n, want, got in pairs:
+                loc = n in LOCATION or n == "q"
+                worst = max(worst, abs(got - want) / max(abs(want), s["std"] if loc else 1.0, 1e-300))
+        twin.merge_if_due()
+    assert worst <= TOL

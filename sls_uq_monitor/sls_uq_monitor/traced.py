@@ -29,8 +29,8 @@ Batched over gain sets: :func:`propagate_gains` (``traced_batch``).
 Tape (the monitor's twin, ``twin.DistributionalTwin``): the tracer also records every operation in
 the order the loop ran it (``Tracer.tape``); :func:`replay_tape` runs it on numbers and affine
 forms with the value objects' own float operations and coefficient layout (forms of different
-layouts are added by the core's own value arithmetic),
-each clip through ``clip_plan`` / ``apply_clip_plan``, so its forms are the objects' bit for bit --
+layouts are added by the core's own value arithmetic), each clip through ``clip_plan`` /
+``apply_clip_plan``, so its forms are the objects' bit for bit --
 which a tick-by-tick twin needs (its merges and the exact method's bound-driven decisions then
 fall the same way; the composed rows above agree only to rounding).
 """
@@ -150,8 +150,8 @@ def _const(o):
 
 class Lin:
     """A traced value: ``const + sum_s terms[s] * symbol_s`` (coefficients: floats or (m,)
-    arrays). Created by :class:`Tracer`; arithmetic records nothing (it is exact symbolic algebra
-    on affine expressions), clips become new symbols of the tracer."""
+    arrays). Created by :class:`Tracer`; arithmetic is exact symbolic algebra on affine
+    expressions (and one entry on the tracer's tape), clips become new symbols of the tracer."""
     __slots__ = ("const", "terms", "tr", "i")
 
     def __init__(self, tr, const, terms, op=None):

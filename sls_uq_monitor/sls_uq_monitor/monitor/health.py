@@ -146,9 +146,11 @@ class Health:
             return WARN, problem[1]
         return OK, ok_message
 
-    def statuses(self, row, tick: int, counts: dict, latencies=(), work_ms=(), noise=None) -> list[Status]:
+    def statuses(self, row, tick: int, counts: dict, latencies=(), work_ms=(), noise=None,
+                 evaluator: str = "") -> list[Status]:
         """The statuses at ``tick`` (the twin's latest); ``row`` = the latest status row or None;
-        ``noise`` = the noise check's ``Verdict`` (``noise_check``) or None."""
+        ``noise`` = the noise check's ``Verdict`` (``noise_check``) or None; ``evaluator`` = what
+        computes the twin's tick (``DistributionalTwin.evaluator``, beside the latencies)."""
         p = self.p
         out = []
         if row is not None:
@@ -161,7 +163,8 @@ class Health:
                 key_values(tick=int(row["tick"]), mean=row["power_mean"], std=row["power_std"],
                            ci95_lo=row["power_ci95_lo"], ci95_hi=row["power_ci95_hi"],
                            latency_ms_p50=_percentile(latencies, 50), latency_ms_p99=_percentile(latencies, 99),
-                           work_ms_p99=_percentile(work_ms, 99), tracked_sources=int(row["tracked_sources"]))))
+                           work_ms_p99=_percentile(work_ms, 99), tracked_sources=int(row["tracked_sources"]),
+                           evaluator=evaluator)))
         c = counts
         level, message = self._held(self.frame_problem, tick, "frames good")
         out.append(Status(level, "uq_monitor: camera frames", message, key_values(

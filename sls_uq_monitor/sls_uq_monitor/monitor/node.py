@@ -208,7 +208,7 @@ class UqMonitorNode(Node):
         camera = format_noise_spec(self.scenario.camera.noise, self.scenario.camera.noise_parameters)
         learned = f" (learned after {v['learn_ticks']} innovations)" if self.learning is not None else ""
         self.get_logger().info(
-            f"uq monitor ready: scenario {self.scenario.name}, method {v['method']}, assumed noise "
+            f"uq monitor ready: scenario {self.scenario.name}, method {v['method']} ({self.twin.evaluator}), assumed noise "
             f"{self.noise_spec}{learned} (camera: {camera}), model {self.twin.model.origin}, window "
             f"{self.twin.window} sources, merge every {self.twin.merge_every} ticks")
 
@@ -479,7 +479,7 @@ class UqMonitorNode(Node):
 
     def _publish_diagnostics(self, force_check=False, periodic=False):
         statuses = self.health.statuses(self._latest, self.twin.tick - 1, self.counts, self.latencies, self.work_ms,
-                                        noise=self.noise_check.verdict())
+                                        noise=self.noise_check.verdict(), evaluator=self.twin.evaluator)
         if not self.health.should_publish(statuses, periodic):
             return
         arr = DiagnosticArray()

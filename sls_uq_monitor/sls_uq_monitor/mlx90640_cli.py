@@ -116,6 +116,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="number Q of quantiles reported, at levels (i + 0.5)/Q (default: %(default)s)")
     p.add_argument("--figure", metavar="PNG",
                    help="write a figure of the pixel's distribution beside its Monte Carlo histogram")
+    p.add_argument("--evaluator", choices=("batch", "per-pixel"), default="batch",
+                   help="with --all and --method exact: 'batch' evaluates every pixel at once (the exact method's "
+                   "numbers, to rounding; its 'method' label is 'exact (pixel batch)'), 'per-pixel' one pixel at a "
+                   "time (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
 
 
@@ -238,9 +242,23 @@ def _main(args) -> int:
     options = uq.options_for(args.method, **given)
     levels = (np.arange(args.quantiles) + 0.5) / args.quantiles
     t0 = time.perf_counter()
-    src = Inputs(frames, read, emissivity, tr, *flags, "uq")
-    values = pixel_temperatures(params, src.frames, pixels, src.emissivity, src.tr, pattern=args.pattern)
-    dists = [uq.evaluate_with(v, options) for v in values]
+    uncertain = args.adc_quantisation or args.adc_quantisation_aux or emissivity[0] < emissivity[1] or (
+        tr is not None and tr[0] < tr[1])
+    dists, evaluator = None, "per pixel"
+    # (a Monte Carlo reference of every pixel compares with the core's result objects: per pixel)
+    if args.all and args.method == "exact" and uncertain and args.evaluator == "batch" and (
+            args.figure or not mc_samples):
+        dists, evaluator = _batch(params, frames, pixels, emissivity, tr, flags, options, levels, args.pattern)
+        if dists is not None and args.figure:
+            dists[pixels.index(pixel)] = None      # the figure's pixel: the core's result (pdf, W1)
+    if dists is None or any(d is None for d in dists):
+        todo = [i for i in range(len(pixels)) if dists is None or dists[i] is None]
+        sub = [pixels[i] for i in todo]
+        src = Inputs(frames, _pixels_read(params, frames, sub, args.pattern), emissivity, tr, *flags, "uq")
+        values = pixel_temperatures(params, src.frames, sub, src.emissivity, src.tr, pattern=args.pattern)
+        dists = dists or [None] * len(pixels)
+        for i, v in zip(todo, values, strict=True):
+            dists[i] = uq.evaluate_with(v, options)
     runtime = time.perf_counter() - t0
     records = []
     for p, t_nom, d in zip(pixels, nominal_t, dists, strict=True):
@@ -283,6 +301,7 @@ def _main(args) -> int:
         records = [r for r in records if r["pixel"] == pixel]
     for r in records:
         r["inputs"] = inputs
+        r["evaluator"] = evaluator if r["method"] == _METHOD_BATCH else "per pixel"
         r["runtime_ms"] = runtime * 1e3 / len(pixels)
     if args.json:
         print(json.dumps(records if args.all else records[0]))
@@ -294,7 +313,8 @@ def _main(args) -> int:
             lo, hi = np.atleast_1d(d.quantile([0.05, 0.95]))
             print(f"{r['pixel']:5d} {r['row']:3d} {r['column']:3d} {r['nominal']:9.3f} {r['mean']:9.3f} "
                   f"{r['std']:7.4f} {lo:9.3f} {hi:9.3f}  {r['method']}")
-        print(f"# {len(records)} pixels, {runtime * 1e3:.0f} ms ({runtime * 1e3 / len(records):.2f} ms per pixel)")
+        print(f"# {len(records)} pixels, {runtime * 1e3:.0f} ms ({runtime * 1e3 / len(records):.2f} ms per pixel; "
+              f"{evaluator})")
         return 0
     r = records[0]
     print(f"pixel {r['pixel']} (row {r['row']}, column {r['column']}): nominal {r['nominal']:.4f} degC")
@@ -305,6 +325,23 @@ def _main(args) -> int:
         print(f"  MC {m['samples']:g}: mean {m['mean']:.4f}, std {m['std']:.4f} degC ({m['runtime_ms']:.0f} ms); "
               f"W1(method, MC) = {m['w1_to_method']:.2e} degC (MC sampling error ~{m['w1_sampling_error']:.1e})")
     return 0
+
+
+_METHOD_BATCH = "exact (pixel batch)"
+
+
+def _batch(params, frames, pixels, emissivity, tr, flags, options, levels, pattern):
+    """The laws of ``pixels`` by the all-pixel evaluator (``pixel_batch``: the exact method's
+    numbers, every pixel at once), or (None, reason) when it does not apply; None entries are
+    pixels it leaves to the per-pixel path (the exact method's Monte Carlo fallback)."""
+    from . import pixel_batch
+
+    try:
+        laws, fall = pixel_batch.evaluate_pixels(params, frames, pixels, emissivity, tr, *flags, options, levels,
+                                                 pattern=pattern)
+    except pixel_batch.NotBatchable as exc:
+        return None, f"per pixel (pixel batch not applicable: {exc})"
+    return laws, ("pixel batch" if not fall else f"pixel batch, {len(fall)} pixel(s) per pixel")
 
 
 def _figure(path, record, dist, samples):

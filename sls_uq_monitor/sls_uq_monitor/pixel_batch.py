@@ -1,0 +1,868 @@
+"""All pixels of the MLX90640 conversion by the exact method at once: a vectorised evaluator.
+
+The per-pixel path (``mlx90640_pixels.pixel_temperatures`` on the core's uncertain values, then
+``uq.evaluate`` per pixel) spends its time in the exact method's statistical linearisations: each
+nonlinear step of a pixel (``** 0.25``, a reciprocal, a product, the range clips) computes the
+exact law of that pixel's affine form (COS inversion, ``core.affine_law``) to integrate over it,
+and the final law is one more COS inversion -- ~6 COS inversions per pixel, each a few hundred us
+of Python and small numpy calls.
+
+Here the conversion (``sls_thermal_plant.mlx90640._to_core``: the same code, ONE model) runs once
+on :class:`Forms`: an array of affine forms, one row per pixel, over columns that are sources --
+a pixel's own (its word's quantisation, the residual of each of its nonlinear steps: one column
+for all pixels, a different source in every row) or shared (emissivity, reflected temperature,
+auxiliary words and what the frame-level quantities the core computes from them, e.g. the
+residual of 1/emissivity). Every nonlinear step is linearised for all rows at once with the
+core's rules: the product's exact second-order moments (``core.linearise._mul_uncertain``), the
+unary functions' quadrature over the exact law of each row's form (``_linearise_unary``: the
+source's own nodes for one source, Gauss-Hermite-type nodes for a Gaussian form, otherwise the
+COS density grid with the same interval, the same choice of the number of terms, the same trim
+and grid size as ``affine_law._cos`` / ``CosDist._quad``) and the clip's closed form for Gaussian
++ uniform forms (``traced_batch.form_stats`` / ``clip_closed``, the core's closed branch
+vectorised). Then each row's law is the exact method's (the COS density of its form at the
+options' tolerance, ``CosDist``'s cdf table and quantile inversion), vectorised over rows.
+
+The numbers agree with the per-pixel exact path to rounding (tests/test_mlx90640_batch.py: <=
+1e-9 relative on mean, std and quantiles). What is not vectorised raises :class:`NotBatchable`
+(other source kinds than uniform / Gaussian, a clip outside the closed form, non-finite moments,
+an approximation error above ``max_error``): the caller then uses the per-pixel path, and says so.
+Pure (no ROS).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import fft as _fft
+
+from .core import affine_law as _al
+from .core import clip as _clip
+from .core.graph import unary_function
+from .core.linearise import RESIDUAL_ERR_UNIT
+from .core.sources import REGISTRY
+
+__all__ = ["Forms", "Space", "NotBatchable", "laws", "batch_temperatures"]
+
+_SQRT3 = math.sqrt(3.0)
+_UNIFORM, _NORM, _RESID = 1, 0, 8
+
+
+class NotBatchable(ValueError):
+    """A step this evaluator does not vectorise (the per-pixel path must be used)."""
+
+
+# ------------------------------------------------------------------------------ columns -----
+class Space:
+    """The columns (sources) of a batch of P rows. Column j: ``kind`` (the core's kind code),
+    ``var`` (1 for a real standardised source, 0 for a phantom that only carries an error),
+    ``k3``/``k4`` (standardised cumulants), ``err`` (W1 error per unit coefficient, per row or
+    scalar), ``node_src`` (a Source whose standardised quadrature nodes serve a one-source form),
+    ``shared`` (registry id of a source shared by every row, else None: a source per row)."""
+
+    def __init__(self, rows):
+        self.rows = rows
+        self.kind, self.var, self.k3, self.k4, self.err, self.node_src, self.shared = ([] for _ in range(7))
+        self._by_id = {}
+
+    def add(self, kind, var, k3, k4, err, node_src=None, shared=None):
+        self.kind.append(int(kind))
+        self.var.append(float(var))
+        self.k3.append(float(k3))
+        self.k4.append(float(k4))
+        self.err.append(err)
+        self.node_src.append(node_src)
+        self.shared.append(shared)
+        return len(self.kind) - 1
+
+    def own(self, src):
+        """A column of independent copies of ``src`` (a core Source), one per row."""
+        return self.add(src.kind_code, src.var_weight, src.k3, src.k4, src.err_unit, src)
+
+    def registry(self, sid):
+        """The column of registry source ``sid`` (shared by every row)."""
+        j = self._by_id.get(sid)
+        if j is None:
+            j = self._by_id[sid] = self.add(REGISTRY.kind[sid], REGISTRY.var[sid], REGISTRY.k3[sid],
+                                            REGISTRY.k4[sid], float(REGISTRY.err[sid]),
+                                            REGISTRY.sources[sid], shared=sid)
+        return j
+
+    def residual(self, err=RESIDUAL_ERR_UNIT):
+        return self.add(_RESID, 1.0, 0.0, 0.0, err)
+
+    def phantom(self, err):
+        return self.add(-1, 0.0, 0.0, 0.0, err)
+
+    def arrays(self, n):
+        return (np.array(self.var[:n]), np.array(self.k3[:n]), np.array(self.k4[:n]),
+                np.array(self.kind[:n], dtype=np.int64))
+
+    def err_matrix(self, n):
+        return np.column_stack([np.broadcast_to(np.asarray(e, dtype=float), (self.rows,))
+                                for e in self.err[:n]]) if n else np.zeros((self.rows, 0))
+
+
+# ------------------------------------------------------------------------------- forms ------
+def _pad(A, n):
+    return A if A.shape[1] == n else np.pad(A, ((0, 0), (0, n - A.shape[1])))
+
+
+def _const(x, rows):
+    a = np.asarray(x, dtype=float)
+    if a.ndim not in (0, 1) or (a.ndim == 1 and a.shape[0] != rows):
+        raise NotBatchable(f"constant of shape {a.shape} for {rows} rows")
+    return a
+
+
+class Forms:
+    """Affine forms ``c[i] + sum_j A[i, j] Z_ij`` of the rows i over the columns of ``space``
+    (``Z_ij`` = the shared source of column j, or row i's own copy of it). Supports the
+    arithmetic and the numpy functions the conversion uses, with plain numbers, per-row arrays,
+    core uncertain values (shared by every row) and other Forms of the same space."""
+    __array_priority__ = 2000
+
+    def __init__(self, space, c, A):
+        self.space, self.c, self.A = space, c, A
+
+    # --- operands -------------------------------------------------------------------------
+    def _lift(self, other):
+        """other as Forms of this space, or None for a constant (returned as an array)."""
+        if isinstance(other, Forms):
+            return other
+        if hasattr(other, "form") and hasattr(other, "_o"):        # a core UncertainValue: shared
+            c, a, o = other.form()
+            nz = np.flatnonzero(a)
+            cols = [self.space.registry(int(o + i)) for i in nz]
+            n = len(self.space.kind)
+            A = np.zeros((self.space.rows, n))
+            A[:, cols] = a[nz]
+            return Forms(self.space, np.full(self.space.rows, float(c)), A)
+        return None
+
+    def _new(self, c, A):
+        return Forms(self.space, c, A)
+
+    def _aligned(self, other):
+        n = max(self.A.shape[1], other.A.shape[1])
+        return _pad(self.A, n), _pad(other.A, n)
+
+    def __add__(self, other):
+        o = self._lift(other)
+        if o is None:
+            k = _const(other, self.space.rows)
+            return self._new(self.c + k, self.A)
+        a, b = self._aligned(o)
+        return self._new(self.c + o.c, a + b)
+
+    __radd__ = __add__
+
+    def __sub__(self, other):
+        o = self._lift(other)
+        if o is None:
+            return self._new(self.c - _const(other, self.space.rows), self.A)
+        a, b = self._aligned(o)
+        return self._new(self.c - o.c, a - b)
+
+    def __rsub__(self, other):
+        o = self._lift(other)
+        if o is None:
+            return self._new(_const(other, self.space.rows) - self.c, -self.A)
+        return o - self
+
+    def __neg__(self):
+        return self._new(-self.c, -self.A)
+
+    def __mul__(self, other):
+        o = self._lift(other)
+        if o is None:
+            k = _const(other, self.space.rows)
+            return self._new(self.c * k, self.A * (k[:, None] if k.ndim else k))
+        return _mul(self, o)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, other):
+        o = self._lift(other)
+        if o is None:
+            k = _const(other, self.space.rows)
+            if np.any(k == 0):
+                raise ZeroDivisionError("division of an uncertain value by zero")
+            inv = 1.0 / k
+            return self._new(self.c * inv, self.A * (inv[:, None] if inv.ndim else inv))
+        return _div(self, o)
+
+    def __rtruediv__(self, other):
+        o = self._lift(other)
+        if o is None:
+            k = _const(other, self.space.rows)
+            r = _unary(self, "reciprocal")
+            return r * k
+        return _div(o, self)
+
+    def __pow__(self, p):
+        if isinstance(p, Forms) or hasattr(p, "_o"):
+            raise NotBatchable("uncertain exponent")
+        p = float(p)
+        if p == 1.0:
+            return self
+        if p == 0.0:
+            return self._new(np.ones(self.space.rows), np.zeros((self.space.rows, 0)))
+        return _unary(self, "power", p)
+
+    def __array_ufunc__(self, ufunc, method, *inputs, **kwargs):
+        if method != "__call__" or kwargs or len(inputs) != 2:
+            return NotImplemented
+        x, y = inputs
+        if ufunc is np.maximum or ufunc is np.minimum:
+            if isinstance(x, Forms) and not isinstance(y, Forms):
+                v, k = x, y
+            elif isinstance(y, Forms) and not isinstance(x, Forms):
+                v, k = y, x
+            else:
+                raise NotBatchable(f"np.{ufunc.__name__} of two uncertain values")
+            k = float(k)
+            return _clip_forms(v, k, None) if ufunc is np.maximum else _clip_forms(v, None, k)
+        ops = {np.add: "__add__", np.subtract: "__sub__", np.multiply: "__mul__", np.true_divide: "__truediv__"}
+        if ufunc in ops and isinstance(x, Forms):
+            return getattr(x, ops[ufunc])(y)
+        if ufunc in ops and isinstance(y, Forms):
+            return getattr(y, "__r" + ops[ufunc][2:])(x)
+        return NotImplemented
+
+    # --- statistics -----------------------------------------------------------------------
+    def var(self):
+        n = self.A.shape[1]
+        v = self.space.arrays(n)[0]
+        return (self.A * self.A) @ v
+
+    def approximation_error(self):
+        """sum_j |A_ij| err_ij (the core's ``error_estimate``)."""
+        n = self.A.shape[1]
+        return np.abs(self.A * self.space.err_matrix(n)).sum(axis=1)
+
+
+# ---------------------------------------------------------------------- nonlinear steps -----
+def _mul(x, y):
+    """core.linearise._mul_uncertain, for every row (exact mean, covariances and variance)."""
+    sp = x.space
+    A, B = x._aligned(y)
+    var, g3, k4, _ = sp.arrays(A.shape[1])
+    cx, cy = x.c, y.c
+    AB = A * B * var
+    sab = AB.sum(axis=1)
+    saa = (A * A) @ var
+    sbb = (B * B) @ var
+    mean = cx * cy + sab
+    beta = cx[:, None] * B + cy[:, None] * A + A * B * g3
+    ex2y = (A * A * B) @ g3
+    exy2 = (A * B * B) @ g3
+    ex2y2 = saa * sbb + 2 * sab * sab + (AB * A * B) @ k4
+    second = (cx * cy) ** 2 + cx * cx * sbb + cy * cy * saa + ex2y2 + 4 * cx * cy * sab \
+        + 2 * cx * exy2 + 2 * cy * ex2y
+    var_xy = np.maximum(second - mean * mean, 0.0)
+    res_var = var_xy - (beta * beta) @ var
+    scale = np.maximum(np.maximum(np.abs(mean), np.sqrt(var_xy)), 1e-300)
+    # a constant factor (no coefficient): the exact scaling, as the core does
+    xk, yk = ~A.any(axis=1), ~B.any(axis=1)
+    beta = np.where(xk[:, None], cx[:, None] * B, np.where(yk[:, None], cy[:, None] * A, beta))
+    mean = np.where(xk | yk, cx * cy, mean)
+    res = ~(xk | yk) & (res_var > (1e-13 * scale) ** 2)
+    return _with_residual(sp, mean, beta, np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
+
+
+def _with_residual(sp, c, A, sigma, err=RESIDUAL_ERR_UNIT):
+    if not np.any(sigma > 0):
+        return Forms(sp, c, A)
+    j = sp.residual(err)
+    A = _pad(A, j + 1)
+    A[:, j] = sigma
+    return Forms(sp, c, A)
+
+
+def _div(x, y):
+    """core.linearise._div_uncertain: x * (1 / y), the reciprocal linearised."""
+    yk = ~y.A.any(axis=1)
+    if yk.all():
+        return x / y.c
+    if yk.any():
+        raise NotBatchable("division by a form that is constant in some rows only")
+    return _mul(x, _unary(y, "reciprocal"))
+
+
+def _groups(x):
+    """Rows grouped by which real columns their forms use (the core's ``terms``): (rows, cols)."""
+    n = x.A.shape[1]
+    var = x.space.arrays(n)[0]
+    used = (x.A != 0.0) & (var > 0.0)
+    keys, inv = np.unique(used, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    return [(np.flatnonzero(inv == g), np.flatnonzero(keys[g])) for g in range(keys.shape[0])]
+
+
+def _unary(x, name, param=None):
+    """core.linearise._linearise_unary, every row: E g, Cov(g, v) / Var v and the residual
+    variance by quadrature over the exact law of each row's form."""
+    fn = unary_function(name, param)
+    sp = x.space
+    rows = sp.rows
+    n = x.A.shape[1]
+    _, _, _, kind = sp.arrays(n)
+    var = x.var()
+    eg, egv, eg2 = np.zeros(rows), np.zeros(rows), np.zeros(rows)
+    guard = name in ("log", "log2", "log10", "sqrt", "reciprocal", "power")
+    for idx, cols in _groups(x):
+        c = x.c[idx]
+        if cols.size == 0:
+            with np.errstate(all="ignore"):
+                eg[idx] = fn(c)
+            continue
+        for sub, nodes, w in _quadrature(x, idx, cols, kind):
+            mu = x.c[sub]
+            with np.errstate(all="ignore"):
+                g = fn(nodes)
+            if guard:
+                bad = ~np.isfinite(g)
+                if np.any(bad & (w > 1e-14)):
+                    raise NotBatchable(f"{name}: non-finite moments")
+                g = np.where(bad, 0.0, g)
+            # row by row with the core's dot products: Var g = E g^2 - (E g)^2 cancels ~8 digits
+            # for a narrow form, so the summation order shows in the result (einsum: 1e-8 std)
+            gv = g * (nodes - mu[:, None])
+            gg = g * g
+            for j, i in enumerate(sub.tolist()):
+                wj = w[j]
+                eg[i] = float(g[j] @ wj)
+                egv[i] = float(gv[j] @ wj)
+                eg2[i] = float(gg[j] @ wj)
+    with np.errstate(all="ignore"):
+        beta = np.where(var > 0, egv / np.where(var > 0, var, 1.0), 0.0)
+    var_g = np.maximum(eg2 - eg * eg, 0.0)
+    res_var = var_g - beta * beta * var
+    scale = np.maximum(np.maximum(np.abs(eg), np.sqrt(var_g)), 1e-300)
+    res = res_var > (1e-13 * scale) ** 2
+    return _with_residual(sp, eg, x.A * beta[:, None], np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
+
+
+_QUAD_BUDGET = 2 ** 22      # nodes x rows per quadrature chunk (memory)
+
+
+def _quadrature(x, idx, cols, kind):
+    """Yields (rows, nodes, weights) for the rows ``idx`` whose forms use exactly ``cols``:
+    ``affine_law._quadrature_nodes`` for every row."""
+    sp = x.space
+    coef = x.A[np.ix_(idx, cols)]
+    c = x.c[idx]
+    k = kind[cols]
+    if cols.size == 1:
+        if sp.node_src[int(cols[0])] is None:
+            raise NotBatchable("a one-source form of a residual")
+        z, w = sp.node_src[int(cols[0])].nodes()
+        yield idx, c[:, None] + coef[:, :1] * z[None, :], np.broadcast_to(w, (idx.size, w.size))
+        return
+    if np.all(_al._IS_GAUSS[k]):
+        s = np.sqrt(np.einsum("ij,ij->i", coef, coef))
+        yield idx, c[:, None] + s[:, None] * _al._Z[None, :], np.broadcast_to(_al._ZW, (idx.size, _al._ZW.size))
+        return
+    cos = _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7)
+    a, b, Fk, Kt = cos
+    M = np.full(idx.size, 4096)
+    while np.any(M < 8 * Kt):
+        M = np.where(M < 8 * Kt, 2 * M, M)
+    for m in np.unique(M):
+        rows = np.flatnonzero(M == m)
+        step = max(1, _QUAD_BUDGET // (int(m) + 1))
+        for s0 in range(0, rows.size, step):
+            r = rows[s0:s0 + step]
+            X = np.zeros((r.size, int(m) + 1))
+            kk = min(Fk.shape[1], int(m) + 1)
+            X[:, :kk] = 0.5 * Fk[r, :kk]
+            wq = np.maximum(_fft.dct(X, type=1, axis=1), 0.0)
+            wq[:, 0] *= 0.5
+            wq[:, -1] *= 0.5
+            nodes = a[r, None] + ((b[r] - a[r]) / m)[:, None] * np.arange(m + 1.0)[None, :]
+            yield idx[r], nodes, wq / wq.sum(axis=1, keepdims=True)
+
+
+def _clip_forms(x, lo, hi):
+    """core.clip.clip_plan's closed form (Gaussian + uniform forms) for every row
+    (``traced_batch.form_stats`` / ``clip_closed``)."""
+    from . import traced_batch as tb
+
+    sp = x.space
+    n = x.A.shape[1]
+    var_c, _, _, kind = sp.arrays(n)
+    used = (x.A != 0.0) & (var_c > 0.0)
+    if np.any(used & ~(_al._IS_GAUSS[kind] | (kind == _UNIFORM))[None, :]):
+        raise NotBatchable("clip of a form with other sources than Gaussian and uniform")
+    lo_f, hi_f = _clip.clip_bounds(lo, hi)
+    var = x.var()
+    flat = var <= 0.0
+    # a form without a real source (a constant plus phantoms): the clipped constant, the
+    # coefficients kept inside the bounds (the core's var <= 0 branch)
+    eg = np.minimum(np.maximum(x.c, lo_f), hi_f)
+    beta = np.where((lo_f < x.c) & (x.c < hi_f), 1.0, 0.0)
+    sr = np.zeros(x.c.size)
+    perr = np.zeros(x.c.size)
+    live = np.flatnonzero(~flat)
+    if live.size:
+        A = x.A[live]
+        v = var[live]
+        c = x.c[live]
+        au2 = (A * A) * (kind == _UNIFORM)[None, :] * var_c[None, :]
+        mexact, R, s_rest, bound, k4 = tb.form_stats(v, au2)
+        if np.any(bound > _clip.CLIP_CLOSED_REL * np.sqrt(v)):
+            raise NotBatchable("clip outside the closed form (the core would use quadrature)")
+        tails = tb._Tails(mexact, R, s_rest, k4)
+        e, b, s, _ = tb.clip_closed(c, v, tails, bound.copy(), lo_f, hi_f)
+        eg[live], beta[live], sr[live] = e, b, s
+        # the error the clip carries (only the error estimate reads it), as clip_plan: the
+        # identity -> a phantom with the excess + the Edgeworth estimate, all mass beyond a
+        # bound -> the other side's excess + it, a linearised clip -> its residual's unit
+        tl, th = lo_f - c, hi_f - c
+        lf, hf = np.isfinite(tl), np.isfinite(th)
+        z = np.zeros(c.size)
+        eu = tails.moments(("+", float(hi_f)), np.where(hf, th, np.inf))[1] if hf.any() else z
+        el = tails.moments(("-", float(lo_f)), np.where(lf, -tl, np.inf))[1] if lf.any() else z
+        eb = bound
+        if np.any(k4 > 0.0):
+            eb = np.where(k4 > 0.0, np.where(hf, tails.edgeworth(np.where(hf, th, 0.0)), 0.0)
+                          + np.where(lf, tails.edgeworth(np.where(lf, -tl, 0.0)), 0.0), bound)
+        skip = _clip.CLIP_SKIP_REL * np.sqrt(v)
+        ident = el + eu <= skip
+        err = np.where(ident, el + eu + eb, 3.0 * eb)
+        decided = ident.copy()
+        for sign, bk, fin, t_m in (("+", lo_f, lf, np.where(lf, tl, 0.0)), ("-", hi_f, hf, np.where(hf, -th, 0.0))):
+            if fin.any():
+                other = tails.moments((sign, float(bk)), np.where(fin, t_m, np.inf))[1]
+                at = ~decided & fin & (other <= skip)
+                err = np.where(at, other + eb, err)
+                decided |= at
+        perr[live] = np.where(s > 0, 0.0, err)
+        res_unit = np.where(s > 0, RESIDUAL_ERR_UNIT + 3.0 * eb / np.where(s > 0, s, 1.0), RESIDUAL_ERR_UNIT)
+        unit = np.full(x.c.size, RESIDUAL_ERR_UNIT)
+        unit[live] = res_unit
+    out = _with_residual(sp, eg, x.A * beta[:, None], sr, unit if live.size else RESIDUAL_ERR_UNIT)
+    if live.size and np.any(perr > 0):
+        j = sp.phantom(perr)
+        out.A = _pad(out.A, j + 1)
+        out.A[:, j] = np.where((sr > 0) | flat, 0.0, 1.0)
+    return out
+
+
+# ------------------------------------------------------------------------------- the law -----
+def _cos(c, coef, kinds, k4s, tolerance):
+    """affine_law._cos for rows of forms of uniform and Gaussian terms: (a, b, Fk (rows, K),
+    Kt (rows,)) -- the interval, the cosine coefficients (zero beyond each row's Kt) and their
+    count after the core's trim."""
+    if not np.all(_al._IS_SUBGAUSS[kinds]):
+        raise NotBatchable("a law of other sources than Gaussian and uniform")
+    rows = c.size
+    k2 = np.einsum("ij,ij->i", coef, coef)
+    k4 = (coef ** 4) @ k4s
+    sd = np.sqrt(k2)
+    L = 10.0 if tolerance >= 1e-9 else 12.0
+    half = L * np.sqrt(k2 + np.sqrt(np.abs(k4)))
+    g = _al._IS_GAUSS[kinds]
+    s2 = np.einsum("ij,ij->i", coef[:, g], coef[:, g]) if g.any() else np.zeros(rows)
+    W = np.sort(np.abs(coef[:, kinds == _UNIFORM]) * _SQRT3, axis=1)       # ascending
+    nu = W.shape[1]
+    # _subgaussian_half_width: the 0..3 largest uniform half-widths whole, the rest by its std
+    best = L * np.sqrt(k2)
+    whole, rest = np.zeros(rows), k2.copy()
+    for i in range(1, min(3, nu) + 1):
+        r = W[:, nu - i]
+        whole = whole + r
+        rest = np.maximum(rest - r * r / 3.0, 0.0)
+        best = np.minimum(best, whole + L * np.sqrt(rest))
+    half = np.minimum(half, best)
+    a, b = c - half, c + half
+    if not g.any():
+        sup = W.sum(axis=1)
+        a, b = np.maximum(a, c - sup), np.minimum(b, c + sup)
+    width = b - a
+    target = tolerance * sd
+    skip = 1e-5 * target / width
+    logW = np.log(W)
+
+    def bound(t):       # _CharFunction.bound for t > 0 (rows x frequencies)
+        log_b = -0.5 * s2[:, None] * t * t
+        lt = np.log(t)
+        for i in range(nu):
+            w = W[:, i:i + 1]
+            small = w * t <= _al._SINC_SWITCH
+            log_b = log_b - np.where(small, t * t / 6.0 * w * w, logW[:, i:i + 1] + lt)
+        return np.exp(log_b)
+
+    def tail(K, r):
+        t = (K * math.pi / width[r])[:, None]
+        return width[r] * bound(t)[:, 0] * math.sqrt(2.0 / (math.pi ** 2 * (K - 1)))
+
+    def chunk(r, k0, k1):
+        # phi(t) = exp(i c t) rho(t) with rho real (the sources are symmetric): rho is kept, the
+        # phase goes into the cosine coefficients below as cos(t (c - a))
+        kk = np.arange(k0, k1, dtype=float)
+        t = kk[None, :] * (math.pi / width[r])[:, None]
+        pos = t > 0
+        mag = np.where(pos, bound(np.where(pos, t, 1.0)), 1.0)
+        need = mag > skip[r, None]
+        rho = np.exp(-0.5 * s2[r, None] * t * t)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            for i in range(nu):
+                y = W[r, i:i + 1] * t
+                rho = rho * np.where(y == 0.0, 1.0, np.sin(y) / np.where(y == 0.0, 1.0, y))
+        rho = np.where(need, rho, 0.0)
+        return rho, np.where(need, np.abs(rho), mag)
+
+    K0 = np.full(rows, _al.K_MIN)
+    all_rows = np.arange(rows)
+    K = _al.K_MIN
+    pend = all_rows
+    while K < _al.K_START_MAX and pend.size:
+        over = tail(K, pend) > target[pend]
+        pend = pend[over]
+        K *= 2
+        K0[pend] = K
+    if pend.size:
+        back = pend[tail(_al.K_START_MAX, pend) > target[pend]]
+        K0[back] = _al.K_MIN
+    Kfin = np.zeros(rows, dtype=np.int64)
+    phis = {}
+    for k_start in np.unique(K0):
+        r = np.flatnonzero(K0 == k_start)
+        K = int(k_start)
+        phi, mag = chunk(r, 0, K)
+        while r.size:
+            kk = np.arange(K // 2, K, dtype=float)
+            err = width[r] * np.sqrt(np.sum(2.0 * mag[:, K // 2:] ** 2 / (kk * math.pi) ** 2, axis=1))
+            err = np.minimum(err, tail(K, r))
+            done = (err <= target[r]) | (K >= _al.K_MAX)
+            if done.any():
+                phis.setdefault(K, []).append((r[done], phi[done]))
+                Kfin[r[done]] = K
+            r, phi, mag = r[~done], phi[~done], mag[~done]
+            if r.size:
+                p2, m2 = chunk(r, K, 2 * K)
+                phi = np.concatenate((phi, p2), axis=1)
+                mag = np.concatenate((mag, m2), axis=1)
+                K *= 2
+    Kmax = int(Kfin.max())
+    Fk = np.zeros((rows, Kmax))
+    Kt = np.zeros(rows, dtype=np.int64)
+    for K, parts in phis.items():
+        for r, phi in parts:
+            m = np.abs(phi)
+            tiny = 1e-16 * m[:, :1]
+            big = m > tiny
+            last = np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1)
+            kt = np.maximum(16, last)
+            t = np.arange(K, dtype=float)[None, :] * (math.pi / width[r])[:, None]
+            F = (2.0 / width[r])[:, None] * phi * np.cos(t * (c[r] - a[r])[:, None])
+            F[:, 0] = 2.0 / width[r]
+            F = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
+            Fk[r, :K] = F
+            Kt[r] = kt
+    return a, b, Fk, Kt
+
+
+class RowLaws:
+    """The exact method's law of every row's affine form (COS density at ``tolerance``):
+    mean, std and quantiles as ``CosDist`` computes them (cdf table on >= 4K cells, cubic
+    Hermite inversion with 3 Newton steps)."""
+
+    def __init__(self, c, coef, kinds, k4s, tolerance):
+        self.mean = c.copy()
+        self.std = np.sqrt(np.einsum("ij,ij->i", coef, coef))
+        self.a, self.b, self.Fk, self.Kt = _cos(c, coef, kinds, k4s, tolerance)
+        self._tabs = {}
+        M = np.full(c.size, 256)
+        while np.any(M < 4 * self.Kt):
+            M = np.where(M < 4 * self.Kt, 2 * M, M)
+        self.M = M
+
+    def _table(self, m, r):
+        """CosDist._table for rows r (all with M = m): (x (rows, m+1), F, f, h)."""
+        a, b = self.a[r], self.b[r]
+        L = b - a
+        K = self.Fk.shape[1]
+        X = np.zeros((r.size, m + 1))
+        kk = min(K, m + 1)
+        X[:, :kk] = 0.5 * self.Fk[r, :kk]
+        f = _fft.dct(X, type=1, axis=1)
+        K = min(K, m)          # (the rows' coefficients beyond their own count are 0)
+        k = np.arange(1, K, dtype=float)
+        S = np.zeros((r.size, m - 1))
+        S[:, :K - 1] = 0.5 * self.Fk[r, 1:K] * L[:, None] / (k * math.pi)[None, :]
+        Fint = _fft.dst(S, type=1, axis=1)
+        x = a[:, None] + (L / m)[:, None] * np.arange(m + 1.0)[None, :]
+        x[:, -1] = b
+        F = np.empty((r.size, m + 1))
+        F[:, 0] = 0.0
+        F[:, -1] = 1.0
+        F[:, 1:-1] = 0.5 * self.Fk[r, :1] * (x[:, 1:-1] - a[:, None]) + Fint
+        F = np.maximum.accumulate(np.clip(F, 0.0, 1.0), axis=1)
+        return x, F, f, L / m
+
+    def quantile(self, q):
+        """(rows, len(q)) quantiles (CosDist.quantile per row)."""
+        q = np.atleast_1d(np.asarray(q, dtype=float))
+        out = np.empty((self.mean.size, q.size))
+        for m in np.unique(self.M):
+            r = np.flatnonzero(self.M == m)
+            xg, F, f, h = self._table(int(m), r)
+            i = np.empty((r.size, q.size), dtype=np.int64)
+            for j in range(r.size):
+                i[j] = np.searchsorted(F[j], q)
+            i = np.clip(i, 1, F.shape[1] - 1) - 1
+            y0 = np.take_along_axis(F, i, 1)
+            y1 = np.take_along_axis(F, i + 1, 1)
+            d0 = np.take_along_axis(f, i, 1) * h[:, None]
+            d1 = np.take_along_axis(f, i + 1, 1) * h[:, None]
+            dy = y1 - y0
+            c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
+            mx, mn = np.maximum, np.minimum
+            with np.errstate(invalid="ignore", divide="ignore"):
+                t = mn(mx((q[None, :] - y0) / (y1 - y0), 0.0), 1.0)
+                for _ in range(3):
+                    H = y0 + t * (d0 + t * (c2 + t * c3))
+                    dH = d0 + t * (2 * c2 + 3 * t * c3)
+                    t = mn(mx(t - (H - q[None, :]) / dH, 0.0), 1.0)
+            t = np.where(np.isfinite(t), t, 0.5)
+            out[r] = np.take_along_axis(xg, i, 1) + t * h[:, None]
+        return out
+
+
+class Laws:
+    """The exact method's law of each row of a :class:`Forms` (its affine form: the conversion's
+    last step is a ``** 0.25`` or a mean of such, which the exact method does not apply exactly):
+    ``mean``, ``std`` (rows,) and :meth:`quantile`. Rows are grouped by the sources their forms
+    use (a step whose residual vanishes in some rows leaves a zero coefficient there)."""
+
+    def __init__(self, x, tolerance=1e-6):
+        n = x.A.shape[1]
+        _, _, k4, kind = x.space.arrays(n)
+        self.mean = x.c.copy()
+        self.std = np.sqrt(x.var())
+        self.groups = []
+        for idx, cols in _groups(x):
+            if cols.size < 2 or np.all(_al._IS_GAUSS[kind[cols]]):
+                raise NotBatchable("a law of one source or of Gaussian sources only (closed form in the core)")
+            self.groups.append((idx, RowLaws(x.c[idx], x.A[np.ix_(idx, cols)], kind[cols], k4[cols], tolerance)))
+
+    def quantile(self, q):
+        q = np.atleast_1d(np.asarray(q, dtype=float))
+        out = np.empty((self.mean.size, q.size))
+        for idx, law in self.groups:
+            out[idx] = law.quantile(q)
+        return out
+
+
+def laws(x, tolerance=1e-6):
+    """:class:`Laws` of the rows of ``x``."""
+    return Laws(x, tolerance)
+
+
+# --------------------------------------------------------------------------- conversion -----
+class _AuxRows:
+    """A frame's auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
+    values: the same numbers as the per-pixel path) seen by the rows of a batch."""
+
+    def __init__(self, aux, space):
+        self.mode, self.sub = aux.mode, aux.sub
+        for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
+            v = getattr(aux, name)
+            if hasattr(v, "_o") and hasattr(v, "form"):
+                z = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0)))
+                v = z + v
+            setattr(self, name, v)
+
+
+def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None):
+    """To (degC) of ``pixels`` (all measured in the one subpage frame ``frame_words``: 834 words,
+    floats or core uncertain values for the auxiliary words) as :class:`Forms`, one row per
+    pixel: each pixel word read as word + ``quant_src`` (a core Source, one independent copy per
+    pixel; None: no quantisation). ``emissivity`` / ``tr``: floats or core uncertain values.
+    Runs ``mlx90640._Aux`` (core values, once) and ``mlx90640._to_core`` (once, on the rows)."""
+    from sls_thermal_plant import mlx90640 as mlx
+
+    ctrl, sub = mlx.validate_frame(frame_words)
+    mode = mlx._mode(ctrl, pattern)
+    pix = np.asarray(pixels, dtype=np.int64)
+    if np.any(mlx.pixel_subpage(pix, mode) != sub):
+        raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
+    space = Space(pix.size)
+    aux = _AuxRows(mlx._Aux(params, frame_words, ctrl, sub, mode, emissivity, tr), space)
+    w = np.array([float(frame_words[int(p)]) for p in pix])
+    c = w - np.where(w > 32767.5, 65536.0, 0.0)
+    if quant_src is None:
+        raw = c
+    else:
+        if np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
+            raise mlx.Mlx90640Error("an uncertain frame word reaches the two's-complement wrap-around at 32767.5")
+        j = space.own(quant_src)
+        A = np.zeros((pix.size, j + 1))
+        A[:, j] = quant_src.sigma
+        raw = Forms(space, c + quant_src.mu, A)
+    il = ((pix // mlx.COLUMNS) % 2).astype(float)
+    conv = np.array([0.0, -1.0, 0.0, 1.0])[pix % 4] * (1.0 - 2.0 * il)
+    return mlx._to_core(params, aux, raw, params.alpha[pix], params.offset[pix], params.kta[pix],
+                        params.kv[pix], il, conv)
+
+
+# ------------------------------------------------------------------------------ the tool -----
+METHOD_LABEL = "exact (pixel batch)"
+
+
+class _Provenance:
+    def __init__(self, requested, fallback_reason=None):
+        self.requested, self.fallback_reason = requested, fallback_reason
+
+
+class PixelLaw:
+    """One pixel's law from a batch: the exact method's mean, std and quantiles (precomputed at
+    the levels the caller named; other levels computed on demand for this row)."""
+
+    def __init__(self, laws, row, table):
+        self._laws, self._row, self._table = laws, row, table
+        self.method = METHOD_LABEL
+        self.provenance = _Provenance("exact")
+
+    def mean(self):
+        return float(self._laws.mean[self._row])
+
+    def std(self):
+        return float(self._laws.std[self._row])
+
+    def quantile(self, q):
+        qa = np.atleast_1d(np.asarray(q, dtype=float))
+        vals = [self._table.get(float(v)) for v in qa]
+        if any(v is None for v in vals):
+            sub = self._laws.row(self._row)
+            vals = list(sub.quantile(qa)[0])
+        out = np.array(vals, dtype=float)
+        return out if np.ndim(q) else float(out[0])
+
+    def interval(self, p):
+        return (self.quantile((1 - p) / 2), self.quantile((1 + p) / 2))
+
+
+def _law_rows(c, A, var, kind, k4, tolerance):
+    """RowLaws of rows (c, A) over columns (var, kind, k4), grouped by the columns used."""
+    used = (A != 0.0) & (var > 0.0)[None, :]
+    keys, inv = np.unique(used, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    out = []
+    for g in range(keys.shape[0]):
+        idx = np.flatnonzero(inv == g)
+        cols = np.flatnonzero(keys[g])
+        if cols.size < 2 or np.all(_al._IS_GAUSS[kind[cols]]):
+            raise NotBatchable("a law of one source or of Gaussian sources only (closed form in the core)")
+        out.append((idx, RowLaws(c[idx], A[np.ix_(idx, cols)], kind[cols], k4[cols], tolerance)))
+    return out
+
+
+class _Collected:
+    """mean / std per row and the quantile tables of every row of several frames' batches."""
+
+    def __init__(self, n):
+        self.mean = np.zeros(n)
+        self.std = np.zeros(n)
+        self.parts = []          # (rows of this collection, [(idx, RowLaws)])
+
+    def add(self, rows, c, A, var, kind, k4, tolerance):
+        self.mean[rows] = c
+        self.std[rows] = np.sqrt((A * A) @ var)
+        self.parts.append((rows, _law_rows(c, A, var, kind, k4, tolerance)))
+
+    def quantiles(self, q):
+        out = np.empty((self.mean.size, q.size))
+        for rows, groups in self.parts:
+            for idx, law in groups:
+                out[rows[idx]] = law.quantile(q)
+        return out
+
+    def row(self, i):
+        for rows, groups in self.parts:
+            for idx, law in groups:
+                hit = np.flatnonzero(rows[idx] == i)
+                if hit.size:
+                    one = RowLaws.__new__(RowLaws)
+                    j = int(hit[0])
+                    one.mean, one.std = law.mean[j:j + 1], law.std[j:j + 1]
+                    one.a, one.b, one.Fk, one.Kt, one.M = (law.a[j:j + 1], law.b[j:j + 1], law.Fk[j:j + 1],
+                                                           law.Kt[j:j + 1], law.M[j:j + 1])
+                    return one
+        raise KeyError(i)
+
+
+def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, options, levels, pattern=None):
+    """The exact method's law of each of ``pixels`` (the CLI's inputs: ``emissivity`` / ``tr``
+    (lo, hi) ranges or None, ``quant`` / ``quant_aux`` flags, ``options`` the exact method's),
+    computed per frame on :class:`Forms` rows. Returns (laws, per_pixel): one :class:`PixelLaw`
+    per pixel (None where the per-pixel path must be used: an approximation error above
+    ``options.max_error`` with the Monte Carlo fallback on) and the indices of those pixels.
+    Raises :class:`NotBatchable` when a step is not vectorised."""
+    from scipy import stats
+
+    from sls_thermal_plant import mlx90640 as mlx
+
+    from .core.sources import make_source
+    from .mlx90640_cli import Inputs
+
+    src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
+    qsrc = make_source(stats.uniform(-0.5, 1.0)) if quant else None
+    bad = set(params.brokenPixels) | set(params.outlierPixels)
+    index = {p: i for i, p in enumerate(pixels)}
+    col = _Collected(len(pixels))
+    approx = np.zeros(len(pixels))
+    info = [(mlx.validate_frame(f)[1], mlx._mode(mlx.validate_frame(f)[0], pattern)) for f in src.frames]
+    # each pixel from the first frame of its subpage (mlx90640_pixels.pixel_temperatures)
+    frame_of = {}
+    for p in pixels:
+        k = next((i for i, (sub, mode) in enumerate(info) if int(mlx.pixel_subpage(p, mode)) == sub), None)
+        if k is None:
+            raise mlx.Mlx90640Error(f"pixel {p} is not measured in the given frame(s)")
+        frame_of[p] = k
+    for k, f in enumerate(src.frames):
+        mode = info[k][1]
+        mine = [p for p in pixels if frame_of[p] == k]
+        if not mine:
+            continue
+        nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
+        rows_px = sorted({p for p in mine if p not in bad} | {j for v in nbs.values() for j in v})
+        T = batch_temperatures(params, f, qsrc, rows_px, src.emissivity, src.tr, pattern=pattern)
+        n = T.A.shape[1]
+        var, _, k4, kind = T.space.arrays(n)
+        err = T.space.err_matrix(n)
+        pos = {p: i for i, p in enumerate(rows_px)}
+        shared = np.array([s is not None for s in T.space.shared[:n]], dtype=bool)
+        good = [p for p in mine if p not in bad]
+        if good:
+            r = np.array([pos[p] for p in good])
+            out = np.array([index[p] for p in good])
+            col.add(out, T.c[r], T.A[r], var, kind, k4, options.tolerance)
+            approx[out] = np.abs(T.A[r] * err[r]).sum(axis=1)
+        for p, nb in nbs.items():
+            # the mean of the neighbours' conversions (mlx90640's correction): shared sources
+            # add up, each neighbour's own sources (its word, its steps' residuals) stay apart
+            r = [pos[j] for j in nb]
+            total = 0.0
+            for i in r:
+                total = total + T.c[i]
+            inv = 1.0 / len(nb)
+            own = ~shared
+            A1 = np.concatenate([T.A[r][:, shared].sum(axis=0) * inv]
+                                + [T.A[i, own] * inv for i in r])[None, :]
+            e1 = np.concatenate([err[r[0], shared]] + [err[i, own] for i in r])
+            col.add(np.array([index[p]]), np.array([total * inv]), A1,
+                    *(np.concatenate([a[shared]] + [a[own]] * len(r)) for a in (var, kind, k4)),
+                    options.tolerance)
+            approx[index[p]] = float(np.abs(A1[0] * e1).sum())
+    fall = []
+    if options.fallback == "mc":
+        fall = [i for i in range(len(pixels))
+                if not math.isfinite(approx[i]) or approx[i] > options.max_error * max(col.std[i], 1e-300)]
+    lv = np.unique(np.concatenate([np.asarray(levels, dtype=float), [0.005, 0.995, 0.05, 0.95]]))
+    Q = col.quantiles(lv)
+    keys = [float(v) for v in lv]
+    laws = [None if i in fall else PixelLaw(col, i, dict(zip(keys, Q[i].tolist()))) for i in range(len(pixels))]
+    return laws, fall

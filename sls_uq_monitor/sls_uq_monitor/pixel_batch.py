@@ -325,15 +325,13 @@ def _unary(x, name, param=None):
                 if np.any(bad & (w > 1e-14)):
                     raise NotBatchable(f"{name}: non-finite moments")
                 g = np.where(bad, 0.0, g)
-            # row by row with the core's dot products: Var g = E g^2 - (E g)^2 cancels ~8 digits
-            # for a narrow form, so the summation order shows in the result (einsum: 1e-8 std)
-            gv = g * (nodes - mu[:, None])
-            gg = g * g
-            for j, i in enumerate(sub.tolist()):
-                wj = w[j]
-                eg[i] = float(g[j] @ wj)
-                egv[i] = float(gv[j] @ wj)
-                eg2[i] = float(gg[j] @ wj)
+            # the core's dot products (a stacked matmul: the same BLAS dot per row, bit for bit):
+            # Var g = E g^2 - (E g)^2 cancels ~8 digits for a narrow form, so the summation order
+            # shows in the result (einsum's: ~1e-8 relative on a pixel's std)
+            w3 = np.ascontiguousarray(w)[:, :, None]
+            eg[sub] = np.matmul(g[:, None, :], w3)[:, 0, 0]
+            egv[sub] = np.matmul((g * (nodes - mu[:, None]))[:, None, :], w3)[:, 0, 0]
+            eg2[sub] = np.matmul((g * g)[:, None, :], w3)[:, 0, 0]
     with np.errstate(all="ignore"):
         beta = np.where(var > 0, egv / np.where(var > 0, var, 1.0), 0.0)
     var_g = np.maximum(eg2 - eg * eg, 0.0)
@@ -484,18 +482,18 @@ def _cos(c, coef, kinds, k4s, tolerance):
     skip = 1e-5 * target / width
     logW = np.log(W)
 
-    def bound(t):       # _CharFunction.bound for t > 0 (rows x frequencies)
-        log_b = -0.5 * s2[:, None] * t * t
+    def bound(t, r):       # _CharFunction.bound for t > 0 (rows r x frequencies)
+        log_b = -0.5 * s2[r, None] * t * t
         lt = np.log(t)
         for i in range(nu):
-            w = W[:, i:i + 1]
+            w = W[r, i:i + 1]
             small = w * t <= _al._SINC_SWITCH
-            log_b = log_b - np.where(small, t * t / 6.0 * w * w, logW[:, i:i + 1] + lt)
+            log_b = log_b - np.where(small, t * t / 6.0 * w * w, logW[r, i:i + 1] + lt)
         return np.exp(log_b)
 
     def tail(K, r):
         t = (K * math.pi / width[r])[:, None]
-        return width[r] * bound(t)[:, 0] * math.sqrt(2.0 / (math.pi ** 2 * (K - 1)))
+        return width[r] * bound(t, r)[:, 0] * math.sqrt(2.0 / (math.pi ** 2 * (K - 1)))
 
     def chunk(r, k0, k1):
         # phi(t) = exp(i c t) rho(t) with rho real (the sources are symmetric): rho is kept, the
@@ -503,7 +501,7 @@ def _cos(c, coef, kinds, k4s, tolerance):
         kk = np.arange(k0, k1, dtype=float)
         t = kk[None, :] * (math.pi / width[r])[:, None]
         pos = t > 0
-        mag = np.where(pos, bound(np.where(pos, t, 1.0)), 1.0)
+        mag = np.where(pos, bound(np.where(pos, t, 1.0), r), 1.0)
         need = mag > skip[r, None]
         rho = np.exp(-0.5 * s2[r, None] * t * t)
         with np.errstate(invalid="ignore", divide="ignore"):

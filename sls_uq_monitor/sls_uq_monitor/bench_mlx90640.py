@@ -1,0 +1,133 @@
+"""Benchmark of `sls-uq mlx90640` by the exact method (issue #15), measured side by side in one run.
+
+    python -m sls_uq_monitor.bench_mlx90640 [--repeats 3] [--case quant-emissivity] [--json]
+
+Per case (the shipped device and frames; ``quant-emissivity``: every pixel word x read as
+x + U(-0.5, 0.5) and emissivity U[0.93, 0.97], the issue's case; ``quant-aux-emissivity``: the
+auxiliary words quantised too; ``quant``: quantisation only -- slow, see the README): the exact
+method for one pixel (400) by the per-pixel path (the conversion on the core's values, then
+``uq.evaluate``), all pixels by the per-pixel path (once: seconds) and all pixels by the
+all-pixel evaluator (``pixel_batch``), wall times (median of ``repeats`` after a warm-up, the
+per-pixel all-pixel run once), the ratio, and the largest relative differences of the two
+all-pixel results (mean, std, the 101 quantiles of the CLI). The issue's targets (<= 10 ms for one
+pixel, <= 50 ms for all 768) are printed next to the figures, not asserted (tests never time).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from .table1 import machine
+
+TARGETS = {"one_pixel_ms": 10.0, "all_pixels_ms": 50.0}
+CASES = {"quant-emissivity": dict(quant=True, aux=False, emissivity=(0.93, 0.97)),
+         "quant-aux-emissivity": dict(quant=True, aux=True, emissivity=(0.93, 0.97)),
+         "quant": dict(quant=True, aux=False, emissivity=(0.95, 0.95))}
+LEVELS = (np.arange(101) + 0.5) / 101
+
+
+def _per_pixel(params, frames, pixels, case, options):
+    from sls_thermal_plant.mlx90640_pixels import pixel_temperatures
+
+    from . import core as uq
+    from .mlx90640_cli import Inputs, _pixels_read
+
+    src = Inputs(frames, _pixels_read(params, frames, pixels, None), case["emissivity"], None, case["quant"],
+                 case["aux"], "uq")
+    vals = pixel_temperatures(params, src.frames, pixels, src.emissivity, src.tr)
+    out = []
+    for v in vals:
+        d = uq.evaluate_with(v, options)
+        out.append((d.mean(), d.std(), np.asarray(d.quantile(LEVELS)), d.method))
+    return out
+
+
+def _batch(params, frames, pixels, case, options):
+    from . import pixel_batch
+
+    laws, fall = pixel_batch.evaluate_pixels(params, frames, pixels, case["emissivity"], None, case["quant"],
+                                             case["aux"], options, LEVELS)
+    if fall:
+        raise RuntimeError(f"{len(fall)} pixel(s) left to the per-pixel path")
+    return [(d.mean(), d.std(), d.quantile(LEVELS), d.method) for d in laws]
+
+
+def _timed(fn, repeats):
+    out = fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), out
+
+
+def run(cases, repeats=3):
+    from sls_thermal_plant import mlx90640 as mlx
+
+    from . import core as uq
+    from .mlx90640_cli import _measured_pixels
+
+    params = mlx.extract_parameters(mlx.load_eeprom())
+    frames = mlx.load_frames()
+    pixels = _measured_pixels(frames, None)
+    options = uq.options_for("exact")
+    res = {"machine": machine(), "targets": TARGETS, "cases": []}
+    for name in cases:
+        case = CASES[name]
+        one_s, _ = _timed(lambda c=case: _per_pixel(params, frames, [400], c, options), repeats)
+        t0 = time.perf_counter()
+        ref = _per_pixel(params, frames, pixels, case, options)
+        all_pp = time.perf_counter() - t0
+        all_b, got = _timed(lambda c=case: _batch(params, frames, pixels, c, options), repeats)
+        one_b, _ = _timed(lambda c=case: _batch(params, frames, [400], c, options), repeats)
+        rel = np.array([[abs(g[0] / r[0] - 1), abs(g[1] / r[1] - 1), float(np.max(np.abs(g[2] / r[2] - 1)))]
+                        for g, r in zip(got, ref, strict=True)])
+        res["cases"].append({
+            "case": name, "pixels": len(pixels), "methods": sorted({r[3] for r in ref} | {g[3] for g in got}),
+            "one_pixel_per_pixel_ms": one_s * 1e3, "one_pixel_batch_ms": one_b * 1e3,
+            "all_pixels_per_pixel_ms": all_pp * 1e3, "all_pixels_batch_ms": all_b * 1e3,
+            "ratio_per_pixel_to_batch": all_pp / all_b,
+            "max_rel_diff": {"mean": float(rel[:, 0].max()), "std": float(rel[:, 1].max()),
+                             "quantiles": float(rel[:, 2].max())}})
+    return res
+
+
+def report(res):
+    m = res["machine"]
+    lines = [f"machine: {m['cpu']}, {m['cores']} cores, python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}",
+             f"targets (issue #15): one pixel <= {TARGETS['one_pixel_ms']:g} ms, all 768 <= "
+             f"{TARGETS['all_pixels_ms']:g} ms (reported, not asserted)"]
+    for c in res["cases"]:
+        d = c["max_rel_diff"]
+        lines += [f"{c['case']} ({c['pixels']} pixels; {', '.join(c['methods'])}):",
+                  f"  one pixel:  per-pixel path {c['one_pixel_per_pixel_ms']:8.1f} ms   batch {c['one_pixel_batch_ms']:8.1f} ms",
+                  f"  all pixels: per-pixel path {c['all_pixels_per_pixel_ms']:8.0f} ms   batch {c['all_pixels_batch_ms']:8.0f} ms"
+                  f"   ratio {c['ratio_per_pixel_to_batch']:.1f}x",
+                  f"  batch vs per-pixel, largest relative difference: mean {d['mean']:.1e}, std {d['std']:.1e}, "
+                  f"quantiles {d['quantiles']:.1e}"]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sls_uq_monitor.bench_mlx90640", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--case", action="append", choices=sorted(CASES),
+                   help="case(s) to run (default: quant-emissivity and quant-aux-emissivity)")
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats after a warm-up (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    a = p.parse_args(argv)
+    if a.repeats < 1:
+        p.error("--repeats must be >= 1")
+    res = run(a.case or ["quant-emissivity", "quant-aux-emissivity"], a.repeats)
+    print(json.dumps(res) if a.json else report(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""The all-pixel exact evaluator (``sls_uq_monitor.pixel_batch``) against the per-pixel exact path
+(the conversion on the core's uncertain values, ``uq.evaluate`` per pixel): the same mean, std and
+quantiles to <= 1e-9 relative, for quantisation only, emissivity U[0.93, 0.97] + quantisation,
+the auxiliary words quantised too, and a broken pixel (the mean of its neighbours); the CLI's
+label. Nothing is timed here (speed: ``python -m sls_uq_monitor.bench_mlx90640``). Pure (no ROS).
+
+The per-pixel path itself is reproducible only to a few 1e-10 in std (the same pixel computed
+among all 768 or alone: its sources' layout changes the rounding of Var g = E g^2 - (E g)^2,
+which cancels ~8 digits in the conversion's reciprocal steps), so 1e-9 is a tight bound.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from sls_thermal_plant import mlx90640 as mlx
+from sls_thermal_plant.mlx90640_pixels import pixel_temperatures
+from sls_uq_monitor import cli
+from sls_uq_monitor import core as uq
+from sls_uq_monitor import pixel_batch as pb
+from sls_uq_monitor.mlx90640_cli import Inputs, _pixels_read
+
+LEVELS = (np.arange(101) + 0.5) / 101
+OPTIONS = uq.options_for("exact")
+
+
+@pytest.fixture(scope="module")
+def params():
+    return mlx.extract_parameters(mlx.load_eeprom())
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return mlx.load_frames()
+
+
+def per_pixel(params, frames, pixels, emissivity, quant, aux):
+    src = Inputs(frames, _pixels_read(params, frames, pixels, None), emissivity, None, quant, aux, "uq")
+    vals = pixel_temperatures(params, src.frames, pixels, src.emissivity, src.tr)
+    out = []
+    for v in vals:
+        d = uq.evaluate_with(v, OPTIONS)
+        assert d.method == "exact"
+        out.append((d.mean(), d.std(), np.asarray(d.quantile(LEVELS))))
+    return out
+
+
+def batch(params, frames, pixels, emissivity, quant, aux):
+    laws, fall = pb.evaluate_pixels(params, frames, pixels, emissivity, None, quant, aux, OPTIONS, LEVELS)
+    assert fall == []
+    assert all(d.method == "exact (pixel batch)" for d in laws)
+    return [(d.mean(), d.std(), d.quantile(LEVELS)) for d in laws]
+
+
+#: std: the per-pixel path's own std moves by up to ~1.5e-9 when its pixel word moves by 1-3 ulp
+#: (test_the_per_pixel_std_is_defined_to_about_1e9 below), so the batch is held to 3e-9 there
+STD_RTOL = 3e-9
+
+
+def assert_same(got, ref, rtol=1e-9):
+    for (m, s, q), (m0, s0, q0) in zip(got, ref, strict=True):
+        assert s0 > 0.05                                  # (a real distribution, not a point)
+        assert abs(m / m0 - 1) <= rtol
+        assert abs(s / s0 - 1) <= STD_RTOL
+        assert np.max(np.abs(q / q0 - 1)) <= rtol
+        assert np.max(np.abs(q - q0)) <= 3e-8 * s0         # (also small against the spread)
+        assert np.all(np.diff(q) > 0)
+
+
+def test_the_per_pixel_std_is_defined_to_about_1e9(params, frames):
+    # why the std bound is 3e-9, not 1e-9: Var g = E g^2 - (E g)^2 in the core's linearisation of
+    # the conversion's reciprocals cancels ~8 digits, so a 1-ulp change of the input word (a
+    # 1e-16 change of the true std) moves the per-pixel exact path's std by ~1e-9
+    from scipy import stats
+
+    f = next(f for f in frames if f[833] == mlx.pixel_subpage(401))
+
+    def std(eps):
+        w = [float(x) for x in f]
+        w[401] = w[401] * (1 + eps) + uq.source(stats.uniform(-0.5, 1.0))
+        return uq.evaluate(mlx.pixel_temperature(params, w, 401, 0.95), "exact", fallback=None).std()
+
+    s0 = std(0.0)
+    moves = [abs(std(k * 2.0 ** -52) / s0 - 1) for k in (1, 2, 3, -1)]
+    assert 3e-10 < max(moves) < STD_RTOL
+
+
+# both subpages, corners and edges, the demo's pixel 400
+PIXELS = [0, 1, 31, 400, 401, 736, 767]
+
+
+@pytest.mark.parametrize("emissivity,aux", [((0.93, 0.97), False), ((0.93, 0.97), True)],
+                         ids=["quant+emissivity", "quant+aux+emissivity"])
+def test_same_numbers_as_the_per_pixel_exact_path(params, frames, emissivity, aux):
+    assert_same(batch(params, frames, PIXELS, emissivity, True, aux),
+                per_pixel(params, frames, PIXELS, emissivity, True, aux))
+
+
+def test_same_numbers_quantisation_only(params, frames):
+    # the slowest case of both paths (a uniform plus tiny residuals: 32768 COS terms per step)
+    pix = [400, 401]
+    assert_same(batch(params, frames, pix, (0.95, 0.95), True, False),
+                per_pixel(params, frames, pix, (0.95, 0.95), True, False))
+
+
+def test_broken_pixel_and_its_neighbours(frames):
+    ee = mlx.load_eeprom().copy()
+    ee[0x40 + 400] = 0                                   # pixel 400 broken
+    p = mlx.extract_parameters(ee)
+    assert p.brokenPixels == (400,)
+    pix = [400, 367, 369, 431, 433, 401]                 # it, its 4 chess neighbours, another subpage
+    got = batch(p, frames, pix, (0.93, 0.97), True, False)
+    assert_same(got, per_pixel(p, frames, pix, (0.93, 0.97), True, False))
+    # the correction averages 4 pixels whose words are quantised independently: a narrower law
+    # than any of them (the shared emissivity keeps most of the spread)
+    assert got[0][1] < min(g[1] for g in got[1:5])
+
+
+def test_the_cli_says_which_evaluator_produced_the_numbers(capsys, params, frames):
+    rc = cli.main(["mlx90640", "--all", "--adc-quantisation", "--emissivity", "0.93,0.97", "--json",
+                   "--quantiles", "5"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    rs = json.loads(out.out)
+    assert [r["pixel"] for r in rs] == list(range(768))
+    assert {r["method"] for r in rs} == {"exact (pixel batch)"} and {r["evaluator"] for r in rs} == {"pixel batch"}
+    assert {r["requested"] for r in rs} == {"exact"}
+    lv = (np.arange(5) + 0.5) / 5
+    laws, _ = pb.evaluate_pixels(params, frames, list(range(768)), (0.93, 0.97), None, True, False, OPTIONS, lv)
+    for pixel in (5, 400):
+        r, d = rs[pixel], laws[pixel]
+        assert r["mean"] == d.mean() and r["std"] == d.std()
+        assert r["quantiles"]["values"] == pytest.approx(list(d.quantile(lv)), rel=1e-12)
+        assert r["interval99"] == pytest.approx(list(d.interval(0.99)), rel=1e-12)
+    # the per-pixel path on request, labelled as before (one frame's pixels only here)
+    rc = cli.main(["mlx90640", "--pixel", "400", "--adc-quantisation", "--emissivity", "0.93,0.97", "--json",
+                   "--mc-samples", "0", "--quantiles", "5"])
+    one = json.loads(capsys.readouterr().out)
+    assert rc == 0 and one["method"] == "exact" and one["evaluator"] == "per pixel"
+    assert abs(one["std"] / rs[400]["std"] - 1) < 1e-9
+
+
+def test_not_vectorised_steps_are_refused_with_a_reason(params, frames):
+    # a Laplace source has no closed clip form here: NotBatchable, and the CLI falls back to the
+    # per-pixel path (its label says so)
+    from scipy import stats
+
+    s = pb.Space(2)
+    x = pb.Forms(s, np.array([1.0, 2.0]), np.zeros((2, 0)))
+    lap = uq.source(stats.laplace(0.0, 1.0))
+    with pytest.raises(pb.NotBatchable, match="Gaussian and uniform"):
+        np.maximum(x + lap, 0.5)

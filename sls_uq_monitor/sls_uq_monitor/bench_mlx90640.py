@@ -9,7 +9,9 @@ method for one pixel (400) by the per-pixel path (the conversion on the core's v
 ``uq.evaluate``), all pixels by the per-pixel path (once: seconds) and all pixels by the
 all-pixel evaluator (``pixel_batch``), wall times (median of ``repeats`` after a warm-up, the
 per-pixel all-pixel run once), the ratio, and the largest relative differences of the two
-all-pixel results (mean, std, the 101 quantiles of the CLI). The issue's targets (<= 10 ms for one
+all-pixel results (mean, std, the 101 quantiles of the CLI); the same for the batch with the
+core's COS-grid quadrature in every linearisation (``rule="core"``) instead of the product rule
+where the core's series converges by 512 terms (the default, ``pixel_batch``). The issue's targets (<= 10 ms for one
 pixel, <= 50 ms for all 768) are printed next to the figures, not asserted (tests never time).
 """
 from __future__ import annotations
@@ -47,14 +49,21 @@ def _per_pixel(params, frames, pixels, case, options):
     return out
 
 
-def _batch(params, frames, pixels, case, options):
+def _batch(params, frames, pixels, case, options, rule="gauss"):
     from . import pixel_batch
 
     laws, fall = pixel_batch.evaluate_pixels(params, frames, pixels, case["emissivity"], None, case["quant"],
-                                             case["aux"], options, LEVELS)
+                                             case["aux"], options, LEVELS, rule=rule)
     if fall:
         raise RuntimeError(f"{len(fall)} pixel(s) left to the per-pixel path")
     return [(d.mean(), d.std(), d.quantile(LEVELS), d.method) for d in laws]
+
+
+def _rel(got, ref):
+    """Largest relative differences of (mean, std, quantiles) over the pixels."""
+    d = np.array([[abs(g[0] / r[0] - 1), abs(g[1] / r[1] - 1), float(np.max(np.abs(g[2] / r[2] - 1)))]
+                  for g, r in zip(got, ref, strict=True)])
+    return {"mean": float(d[:, 0].max()), "std": float(d[:, 1].max()), "quantiles": float(d[:, 2].max())}
 
 
 def _timed(fn, repeats):
@@ -85,16 +94,16 @@ def run(cases, repeats=3):
         ref = _per_pixel(params, frames, pixels, case, options)
         all_pp = time.perf_counter() - t0
         all_b, got = _timed(lambda c=case: _batch(params, frames, pixels, c, options), repeats)
+        all_g, got_g = _timed(lambda c=case: _batch(params, frames, pixels, c, options, "core"), max(1, repeats // 2))
         one_b, _ = _timed(lambda c=case: _batch(params, frames, [400], c, options), repeats)
-        rel = np.array([[abs(g[0] / r[0] - 1), abs(g[1] / r[1] - 1), float(np.max(np.abs(g[2] / r[2] - 1)))]
-                        for g, r in zip(got, ref, strict=True)])
+
         res["cases"].append({
             "case": name, "pixels": len(pixels), "methods": sorted({r[3] for r in ref} | {g[3] for g in got}),
             "one_pixel_per_pixel_ms": one_s * 1e3, "one_pixel_batch_ms": one_b * 1e3,
             "all_pixels_per_pixel_ms": all_pp * 1e3, "all_pixels_batch_ms": all_b * 1e3,
+            "all_pixels_batch_grid_rule_ms": all_g * 1e3,
             "ratio_per_pixel_to_batch": all_pp / all_b,
-            "max_rel_diff": {"mean": float(rel[:, 0].max()), "std": float(rel[:, 1].max()),
-                             "quantiles": float(rel[:, 2].max())}})
+            "max_rel_diff": _rel(got, ref), "max_rel_diff_grid_rule": _rel(got_g, ref)})
     return res
 
 
@@ -104,13 +113,16 @@ def report(res):
              f"targets (issue #15): one pixel <= {TARGETS['one_pixel_ms']:g} ms, all 768 <= "
              f"{TARGETS['all_pixels_ms']:g} ms (reported, not asserted)"]
     for c in res["cases"]:
-        d = c["max_rel_diff"]
+        d, g = c["max_rel_diff"], c["max_rel_diff_grid_rule"]
         lines += [f"{c['case']} ({c['pixels']} pixels; {', '.join(c['methods'])}):",
                   f"  one pixel:  per-pixel path {c['one_pixel_per_pixel_ms']:8.1f} ms   batch {c['one_pixel_batch_ms']:8.1f} ms",
                   f"  all pixels: per-pixel path {c['all_pixels_per_pixel_ms']:8.0f} ms   batch {c['all_pixels_batch_ms']:8.0f} ms"
                   f"   ratio {c['ratio_per_pixel_to_batch']:.1f}x",
                   f"  batch vs per-pixel, largest relative difference: mean {d['mean']:.1e}, std {d['std']:.1e}, "
-                  f"quantiles {d['quantiles']:.1e}"]
+                  f"quantiles {d['quantiles']:.1e}",
+                  f"  batch with the core's grid rule in every step: {c['all_pixels_batch_grid_rule_ms']:.0f} ms; "
+                  f"largest relative difference: mean {g['mean']:.1e}, std {g['std']:.1e}, "
+                  f"quantiles {g['quantiles']:.1e}"]
     return "\n".join(lines)
 
 

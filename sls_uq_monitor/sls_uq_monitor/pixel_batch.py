@@ -59,8 +59,9 @@ class Space:
     scalar), ``node_src`` (a Source whose standardised quadrature nodes serve a one-source form),
     ``shared`` (registry id of a source shared by every row, else None: a source per row)."""
 
-    def __init__(self, rows):
+    def __init__(self, rows, rule="gauss"):
         self.rows = rows
+        self.rule = rule
         self.kind, self.var, self.k3, self.k4, self.err, self.node_src, self.shared = ([] for _ in range(7))
         self._by_id = {}
 
@@ -289,14 +290,33 @@ def _div(x, y):
     return _mul(x, _unary(y, "reciprocal"))
 
 
-def _groups(x):
-    """Rows grouped by which real columns their forms use (the core's ``terms``): (rows, cols)."""
-    n = x.A.shape[1]
-    var = x.space.arrays(n)[0]
-    used = (x.A != 0.0) & (var > 0.0)
-    keys, inv = np.unique(used, axis=0, return_inverse=True)
+def _row_groups(A, var, kind):
+    """Rows grouped by the sources their forms use (the core's ``terms``: non-zero coefficients on
+    real sources): [(rows, cols)]. Rows that use the same uniform sources and some Gaussian ones
+    share a group whose cols are all the Gaussian columns any of them uses: a zero Gaussian term
+    changes no sum (its variance, its cf factor and its tail are exactly those of no term); rows
+    of a single real term keep their exact columns (the core's one-source branch)."""
+    used = (A != 0.0) & (var > 0.0)[None, :]
+    gauss = _al._IS_GAUSS[kind]
+    ng = used[:, gauss].sum(axis=1)
+    single = used.sum(axis=1) <= 1
+    key = np.concatenate([used & (~gauss[None, :] | single[:, None]), (ng > 0)[:, None], single[:, None]], axis=1)
+    packed = np.ascontiguousarray(np.packbits(key, axis=1))
+    keys, first, inv = np.unique(packed.view(np.dtype((np.void, packed.shape[1]))).reshape(-1),
+                                 return_index=True, return_inverse=True)
     inv = np.asarray(inv).reshape(-1)
-    return [(np.flatnonzero(inv == g), np.flatnonzero(keys[g])) for g in range(keys.shape[0])]
+    out = []
+    for g in range(keys.shape[0]):
+        idx = np.flatnonzero(inv == g)
+        cols = np.flatnonzero(used[idx].any(axis=0))
+        out.append((idx, cols))
+    return out
+
+
+def _groups(x):
+    n = x.A.shape[1]
+    var, _, _, kind = x.space.arrays(n)
+    return _row_groups(x.A, var, kind)
 
 
 def _unary(x, name, param=None):
@@ -341,7 +361,8 @@ def _unary(x, name, param=None):
     return _with_residual(sp, eg, x.A * beta[:, None], np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
 
 
-_QUAD_BUDGET = 2 ** 22      # nodes x rows per quadrature chunk (memory)
+_QUAD_BUDGET = 2 ** 16      # nodes x rows per quadrature chunk (cache-sized arrays)
+_TABLE_BUDGET = 2 ** 16      # cells x rows per quantile table chunk
 
 
 def _quadrature(x, idx, cols, kind):
@@ -351,6 +372,16 @@ def _quadrature(x, idx, cols, kind):
     coef = x.A[np.ix_(idx, cols)]
     c = x.c[idx]
     k = kind[cols]
+    if sp.rule == "gauss" and np.all(_al._IS_SUBGAUSS[k]) and np.sum(k == _UNIFORM) <= GAUSS_MAX_UNIFORMS \
+            and cols.size > 1 and not np.all(_al._IS_GAUSS[k]):
+        # the product rule where the core's COS series converges by GAUSS_MAX_TERMS terms (a
+        # smooth density: its 4097-point grid then integrates to rounding, as the product rule does)
+        ok = _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7, probe=GAUSS_MAX_TERMS)
+        if ok.any():
+            yield (idx[ok],) + _product_rule(c[ok], coef[ok], k)
+        if ok.all():
+            return
+        idx, coef, c = idx[~ok], coef[~ok], c[~ok]
     if cols.size == 1:
         if sp.node_src[int(cols[0])] is None:
             raise NotBatchable("a one-source form of a residual")
@@ -381,6 +412,37 @@ def _quadrature(x, idx, cols, kind):
             yield idx[r], nodes, wq / wq.sum(axis=1, keepdims=True)
 
 
+#: the product rule (``rule="gauss"``): Gauss-Legendre nodes per uniform term, Gauss-Hermite for
+#: the Gaussian rest, for forms of at most this many uniform terms
+GAUSS_MAX_UNIFORMS = 3
+GAUSS_MAX_TERMS = 512
+GAUSS_NODES = (8, 6)
+_GL = np.polynomial.legendre.leggauss(GAUSS_NODES[0])
+_GH = np.polynomial.hermite_e.hermegauss(GAUSS_NODES[1])
+
+
+def _product_rule(c, coef, k):
+    """(nodes, weights) (rows x n) of the tensor-product rule for E g(v), v = c + sum_u a_u
+    sqrt3 U_u (U_u uniform on [-1, 1]) + s Z: exact for polynomials of degree < 2 n per term; the
+    conversion's steps are analytic on each form's narrow range, so it converges to machine
+    precision with few nodes (unlike the COS density grid it needs no 4097 points and no DCT)."""
+    u = k == _UNIFORM
+    R = np.abs(coef[:, u]) * _SQRT3
+    g = ~u
+    s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
+    x1, w1 = _GL[0], _GL[1] / 2.0
+    xg, wg = _GH[0], _GH[1] / _GH[1].sum()
+    nodes = c[:, None]
+    w = np.ones((1, 1))
+    for i in range(R.shape[1]):
+        nodes = (nodes[:, :, None] + R[:, i, None, None] * x1[None, None, :]).reshape(c.size, -1)
+        w = (w[:, :, None] * w1[None, None, :]).reshape(1, -1)
+    if np.any(s > 0):
+        nodes = (nodes[:, :, None] + s[:, None, None] * xg[None, None, :]).reshape(c.size, -1)
+        w = (w[:, :, None] * wg[None, None, :]).reshape(1, -1)
+    return nodes, np.broadcast_to(w, nodes.shape)
+
+
 def _clip_forms(x, lo, hi):
     """core.clip.clip_plan's closed form (Gaussian + uniform forms) for every row
     (``traced_batch.form_stats`` / ``clip_closed``)."""
@@ -402,6 +464,19 @@ def _clip_forms(x, lo, hi):
     sr = np.zeros(x.c.size)
     perr = np.zeros(x.c.size)
     live = np.flatnonzero(~flat)
+    if live.size:
+        # far from both bounds, or wholly beyond one (by the uniform half-widths + 40 std): the
+        # closed form's tail moments and Edgeworth terms underflow to exactly 0 there, so the core
+        # keeps the value (a phantom of error 0) or takes the bound: no need to compute them
+        c = x.c[live]
+        margin = (np.abs(x.A[live]) * (kind == _UNIFORM)[None, :]).sum(axis=1) * _SQRT3 + 40.0 * np.sqrt(var[live])
+        d_lo, d_hi = c - lo_f, hi_f - c
+        inside = (d_lo > margin) & (d_hi > margin)
+        below, above = d_lo < -margin, (d_hi < -margin) & (d_lo > margin)
+        if np.all(inside | below | above):
+            eg[live] = np.where(inside, c, np.where(below, lo_f, hi_f))
+            beta[live] = np.where(inside, 1.0, 0.0)
+            return Forms(sp, eg, x.A * beta[:, None])
     if live.size:
         A = x.A[live]
         v = var[live]
@@ -448,10 +523,11 @@ def _clip_forms(x, lo, hi):
 
 
 # ------------------------------------------------------------------------------- the law -----
-def _cos(c, coef, kinds, k4s, tolerance):
+def _cos(c, coef, kinds, k4s, tolerance, probe=None):
     """affine_law._cos for rows of forms of uniform and Gaussian terms: (a, b, Fk (rows, K),
     Kt (rows,)) -- the interval, the cosine coefficients (zero beyond each row's Kt) and their
-    count after the core's trim."""
+    count after the core's trim. ``probe=K``: only whether each row's cf bound meets the target
+    at K terms (then the core takes at most K terms: its series has converged by K)."""
     if not np.all(_al._IS_SUBGAUSS[kinds]):
         raise NotBatchable("a law of other sources than Gaussian and uniform")
     rows = c.size
@@ -511,8 +587,10 @@ def _cos(c, coef, kinds, k4s, tolerance):
         rho = np.where(need, rho, 0.0)
         return rho, np.where(need, np.abs(rho), mag)
 
-    K0 = np.full(rows, _al.K_MIN)
     all_rows = np.arange(rows)
+    if probe is not None:
+        return tail(probe, all_rows) <= target
+    K0 = np.full(rows, _al.K_MIN)
     K = _al.K_MIN
     pend = all_rows
     while K < _al.K_START_MAX and pend.size:
@@ -597,7 +675,7 @@ class RowLaws:
         F[:, 0] = 0.0
         F[:, -1] = 1.0
         F[:, 1:-1] = 0.5 * self.Fk[r, :1] * (x[:, 1:-1] - a[:, None]) + Fint
-        F = np.maximum.accumulate(np.clip(F, 0.0, 1.0), axis=1)
+        F = np.maximum.accumulate(np.minimum(np.maximum(F, 0.0), 1.0), axis=1)
         return x, F, f, L / m
 
     def quantile(self, q):
@@ -605,28 +683,34 @@ class RowLaws:
         q = np.atleast_1d(np.asarray(q, dtype=float))
         out = np.empty((self.mean.size, q.size))
         for m in np.unique(self.M):
-            r = np.flatnonzero(self.M == m)
-            xg, F, f, h = self._table(int(m), r)
-            i = np.empty((r.size, q.size), dtype=np.int64)
-            for j in range(r.size):
-                i[j] = np.searchsorted(F[j], q)
-            i = np.clip(i, 1, F.shape[1] - 1) - 1
-            y0 = np.take_along_axis(F, i, 1)
-            y1 = np.take_along_axis(F, i + 1, 1)
-            d0 = np.take_along_axis(f, i, 1) * h[:, None]
-            d1 = np.take_along_axis(f, i + 1, 1) * h[:, None]
-            dy = y1 - y0
-            c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-            mx, mn = np.maximum, np.minimum
-            with np.errstate(invalid="ignore", divide="ignore"):
-                t = mn(mx((q[None, :] - y0) / (y1 - y0), 0.0), 1.0)
-                for _ in range(3):
-                    H = y0 + t * (d0 + t * (c2 + t * c3))
-                    dH = d0 + t * (2 * c2 + 3 * t * c3)
-                    t = mn(mx(t - (H - q[None, :]) / dH, 0.0), 1.0)
-            t = np.where(np.isfinite(t), t, 0.5)
-            out[r] = np.take_along_axis(xg, i, 1) + t * h[:, None]
+            rows = np.flatnonzero(self.M == m)
+            step = max(1, _TABLE_BUDGET // (int(m) + 1))      # (rows per chunk: cache-sized tables)
+            for s0 in range(0, rows.size, step):
+                self._quantile_rows(rows[s0:s0 + step], int(m), q, out)
         return out
+
+    def _quantile_rows(self, r, m, q, out):
+        """CosDist.quantile for rows r (table size m), into out[r]."""
+        xg, F, f, h = self._table(m, r)
+        i = np.empty((r.size, q.size), dtype=np.int64)
+        for j in range(r.size):
+            i[j] = np.searchsorted(F[j], q)
+        i = np.clip(i, 1, F.shape[1] - 1) - 1
+        y0 = np.take_along_axis(F, i, 1)
+        y1 = np.take_along_axis(F, i + 1, 1)
+        d0 = np.take_along_axis(f, i, 1) * h[:, None]
+        d1 = np.take_along_axis(f, i + 1, 1) * h[:, None]
+        dy = y1 - y0
+        c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
+        mx, mn = np.maximum, np.minimum
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = mn(mx((q[None, :] - y0) / (y1 - y0), 0.0), 1.0)
+            for _ in range(3):
+                H = y0 + t * (d0 + t * (c2 + t * c3))
+                dH = d0 + t * (2 * c2 + 3 * t * c3)
+                t = mn(mx(t - (H - q[None, :]) / dH, 0.0), 1.0)
+        t = np.where(np.isfinite(t), t, 0.5)
+        out[r] = np.take_along_axis(xg, i, 1) + t * h[:, None]
 
 
 class Laws:
@@ -674,7 +758,7 @@ class _AuxRows:
             setattr(self, name, v)
 
 
-def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None):
+def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None, rule="gauss"):
     """To (degC) of ``pixels`` (all measured in the one subpage frame ``frame_words``: 834 words,
     floats or core uncertain values for the auxiliary words) as :class:`Forms`, one row per
     pixel: each pixel word read as word + ``quant_src`` (a core Source, one independent copy per
@@ -687,7 +771,7 @@ def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *
     pix = np.asarray(pixels, dtype=np.int64)
     if np.any(mlx.pixel_subpage(pix, mode) != sub):
         raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
-    space = Space(pix.size)
+    space = Space(pix.size, rule)
     aux = _AuxRows(mlx._Aux(params, frame_words, ctrl, sub, mode, emissivity, tr), space)
     w = np.array([float(frame_words[int(p)]) for p in pix])
     c = w - np.where(w > 32767.5, 65536.0, 0.0)
@@ -720,7 +804,7 @@ class PixelLaw:
     the levels the caller named; other levels computed on demand for this row)."""
 
     def __init__(self, laws, row, table):
-        self._laws, self._row, self._table = laws, row, table
+        self._laws, self._row, self._table = laws, row, table     # table: (level -> column, Q)
         self.method = METHOD_LABEL
         self.provenance = _Provenance("exact")
 
@@ -732,11 +816,13 @@ class PixelLaw:
 
     def quantile(self, q):
         qa = np.atleast_1d(np.asarray(q, dtype=float))
-        vals = [self._table.get(float(v)) for v in qa]
+        cols, Q = self._table
+        vals = [cols.get(float(v)) for v in qa]
         if any(v is None for v in vals):
             sub = self._laws.row(self._row)
-            vals = list(sub.quantile(qa)[0])
-        out = np.array(vals, dtype=float)
+            out = sub.quantile(qa)[0]
+        else:
+            out = Q[self._row, vals]
         return out if np.ndim(q) else float(out[0])
 
     def interval(self, p):
@@ -745,13 +831,8 @@ class PixelLaw:
 
 def _law_rows(c, A, var, kind, k4, tolerance):
     """RowLaws of rows (c, A) over columns (var, kind, k4), grouped by the columns used."""
-    used = (A != 0.0) & (var > 0.0)[None, :]
-    keys, inv = np.unique(used, axis=0, return_inverse=True)
-    inv = np.asarray(inv).reshape(-1)
     out = []
-    for g in range(keys.shape[0]):
-        idx = np.flatnonzero(inv == g)
-        cols = np.flatnonzero(keys[g])
+    for idx, cols in _row_groups(A, var, kind):
         if cols.size < 2 or np.all(_al._IS_GAUSS[kind[cols]]):
             raise NotBatchable("a law of one source or of Gaussian sources only (closed form in the core)")
         out.append((idx, RowLaws(c[idx], A[np.ix_(idx, cols)], kind[cols], k4[cols], tolerance)))
@@ -792,7 +873,8 @@ class _Collected:
         raise KeyError(i)
 
 
-def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, options, levels, pattern=None):
+def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, options, levels, pattern=None,
+                    rule="gauss"):
     """The exact method's law of each of ``pixels`` (the CLI's inputs: ``emissivity`` / ``tr``
     (lo, hi) ranges or None, ``quant`` / ``quant_aux`` flags, ``options`` the exact method's),
     computed per frame on :class:`Forms` rows. Returns (laws, per_pixel): one :class:`PixelLaw`
@@ -827,7 +909,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
         rows_px = sorted({p for p in mine if p not in bad} | {j for v in nbs.values() for j in v})
-        T = batch_temperatures(params, f, qsrc, rows_px, src.emissivity, src.tr, pattern=pattern)
+        T = batch_temperatures(params, f, qsrc, rows_px, src.emissivity, src.tr, pattern=pattern, rule=rule)
         n = T.A.shape[1]
         var, _, k4, kind = T.space.arrays(n)
         err = T.space.err_matrix(n)
@@ -861,6 +943,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
                 if not math.isfinite(approx[i]) or approx[i] > options.max_error * max(col.std[i], 1e-300)]
     lv = np.unique(np.concatenate([np.asarray(levels, dtype=float), [0.005, 0.995, 0.05, 0.95]]))
     Q = col.quantiles(lv)
-    keys = [float(v) for v in lv]
-    laws = [None if i in fall else PixelLaw(col, i, dict(zip(keys, Q[i].tolist()))) for i in range(len(pixels))]
+    table = ({float(v): j for j, v in enumerate(lv)}, Q)
+    fall_set = set(fall)
+    laws = [None if i in fall_set else PixelLaw(col, i, table) for i in range(len(pixels))]
     return laws, fall

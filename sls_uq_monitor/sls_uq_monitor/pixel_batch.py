@@ -14,18 +14,37 @@ for all pixels, a different source in every row) or shared (emissivity, reflecte
 auxiliary words and what the frame-level quantities the core computes from them, e.g. the
 residual of 1/emissivity). Every nonlinear step is linearised for all rows at once with the
 core's rules: the product's exact second-order moments (``core.linearise._mul_uncertain``), the
-unary functions' quadrature over the exact law of each row's form (``_linearise_unary``: the
-source's own nodes for one source, Gauss-Hermite-type nodes for a Gaussian form, otherwise the
-COS density grid with the same interval, the same choice of the number of terms, the same trim
-and grid size as ``affine_law._cos`` / ``CosDist._quad``) and the clip's closed form for Gaussian
-+ uniform forms (``traced_batch.form_stats`` / ``clip_closed``, the core's closed branch
-vectorised). Then each row's law is the exact method's (the COS density of its form at the
-options' tolerance, ``CosDist``'s cdf table and quantile inversion), vectorised over rows.
+clip's closed form for Gaussian + uniform forms (``traced_batch.form_stats`` / ``clip_closed``, the
+core's closed branch vectorised; when every row's tails underflow, the kept value or the bound
+directly), and the unary functions' statistical linearisation (``_linearise_unary``: E g, Cov(g, v)
+/ Var v and the residual variance) by a quadrature over the exact law of each row's form:
 
-The numbers agree with the per-pixel exact path to rounding (tests/test_mlx90640_batch.py: <=
-1e-9 relative on mean, std and quantiles). What is not vectorised raises :class:`NotBatchable`
-(other source kinds than uniform / Gaussian, a clip outside the closed form, non-finite moments,
-an approximation error above ``max_error``): the caller then uses the per-pixel path, and says so.
+* ``rule="core"``: the core's own nodes -- the source's nodes for one source, Gauss-Hermite-type
+  nodes for a Gaussian form, otherwise the COS density grid (>= 4097 points) with the same
+  interval, number of terms, trim and grid as ``affine_law._cos`` / ``CosDist._quad``;
+* ``rule="gauss"`` (default): where the core's COS series of the form converges by 512 terms (its
+  characteristic-function bound meets the target there: a smooth density, which the core's grid
+  integrates to rounding), a tensor-product rule instead -- Gauss-Legendre per uniform term (at
+  most 3), Gauss-Hermite for the Gaussian rest, 6 x 6 x 4 nodes; the conversion's steps are
+  analytic on each form's narrow range, so both rules give E g to rounding. Elsewhere (e.g.
+  quantisation alone: a uniform plus tiny residuals, 32768 COS terms) the core's rule.
+
+Then each row's law is the exact method's: the COS density of its form at the options' tolerance,
+``CosDist``'s cdf table and quantile inversion, vectorised over rows.
+
+Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
+<= 1e-9 relative (measured ~1e-14 and ~1e-10), std to <= 3e-9 (measured <= 2e-9 over all 768
+pixels). The std cannot be held to 1e-9: Var g = E g^2 - (E g)^2 in the core's linearisation of
+the conversion's reciprocals cancels ~8 digits, so the per-pixel path's own std moves by up to
+~1.5e-9 when its pixel word moves by 1-3 ulp (a test shows it); any difference of rounding, here
+or in the core, shows at that level. Cost: the 4097-point grid and its DCT per step and pixel
+(``rule="core"``) keep the batch at ~1 s for 768 pixels; the product rule needs ~150 nodes and no
+transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``).
+
+What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
+clip outside the closed form, non-finite moments, a one-source residual form): the caller then
+uses the per-pixel path and says so; pixels whose approximation error exceeds ``max_error`` (the
+exact method's Monte Carlo fallback) are left to the per-pixel path too.
 Pure (no ROS).
 """
 from __future__ import annotations
@@ -416,7 +435,7 @@ def _quadrature(x, idx, cols, kind):
 #: the Gaussian rest, for forms of at most this many uniform terms
 GAUSS_MAX_UNIFORMS = 3
 GAUSS_MAX_TERMS = 512
-GAUSS_NODES = (8, 6)
+GAUSS_NODES = (6, 4)     # (measured: (5, 4) and (8, 6) give the same numbers to 1e-15)
 _GL = np.polynomial.legendre.leggauss(GAUSS_NODES[0])
 _GH = np.polynomial.hermite_e.hermegauss(GAUSS_NODES[1])
 

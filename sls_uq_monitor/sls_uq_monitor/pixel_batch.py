@@ -678,23 +678,25 @@ class RowLaws:
         """CosDist._table for rows r (all with M = m): (x (rows, m+1), F, f, h)."""
         a, b = self.a[r], self.b[r]
         L = b - a
-        K = self.Fk.shape[1]
+        K = min(self.Fk.shape[1], m)       # (the rows' coefficients beyond their own count are 0)
+        Fk = self.Fk[r, :K]
         X = np.zeros((r.size, m + 1))
-        kk = min(K, m + 1)
-        X[:, :kk] = 0.5 * self.Fk[r, :kk]
-        f = _fft.dct(X, type=1, axis=1)
-        K = min(K, m)          # (the rows' coefficients beyond their own count are 0)
+        np.multiply(Fk, 0.5, out=X[:, :K])
+        f = _fft.dct(X, type=1, axis=1, overwrite_x=True)
         k = np.arange(1, K, dtype=float)
         S = np.zeros((r.size, m - 1))
-        S[:, :K - 1] = 0.5 * self.Fk[r, 1:K] * L[:, None] / (k * math.pi)[None, :]
-        Fint = _fft.dst(S, type=1, axis=1)
-        x = a[:, None] + (L / m)[:, None] * np.arange(m + 1.0)[None, :]
-        x[:, -1] = b
+        np.divide(0.5 * Fk[:, 1:] * L[:, None], (k * math.pi)[None, :], out=S[:, :K - 1])
         F = np.empty((r.size, m + 1))
+        F[:, 1:-1] = _fft.dst(S, type=1, axis=1, overwrite_x=True)
+        x = np.arange(m + 1.0)[None, :] * (L / m)[:, None]
+        x += a[:, None]
+        x[:, -1] = b
+        # F = 0.5 Fk[0] (x - a) + Fint inside, 0 and 1 at the ends; clipped to [0, 1], made monotone
+        F[:, 1:-1] += 0.5 * Fk[:, :1] * (x[:, 1:-1] - a[:, None])
         F[:, 0] = 0.0
         F[:, -1] = 1.0
-        F[:, 1:-1] = 0.5 * self.Fk[r, :1] * (x[:, 1:-1] - a[:, None]) + Fint
-        F = np.maximum.accumulate(np.minimum(np.maximum(F, 0.0), 1.0), axis=1)
+        np.clip(F, 0.0, 1.0, out=F)
+        np.maximum.accumulate(F, axis=1, out=F)
         return x, F, f, L / m
 
     def quantile(self, q):

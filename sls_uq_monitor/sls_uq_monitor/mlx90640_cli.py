@@ -10,6 +10,10 @@ core (``--method``: its registry, e.g. exact / ttr / mc); ``--json`` gives the k
 pixel, or a list of them with ``--all``. ``method`` is the method that produced the numbers (the
 result's provenance: "mc (fallback from exact)" when the exact method fell back to Monte Carlo).
 The Monte Carlo reference (``--mc-samples``) runs the same conversion on numpy sample arrays.
+``--all --method exact`` with an uncertain input evaluates every pixel at once (``pixel_batch``,
+``--evaluator batch``, the default: the exact method's numbers to the per-pixel path's own
+rounding, ``method`` "exact (pixel batch)", ``evaluator`` "pixel batch"); pixels it leaves to the
+per-pixel path (the exact method's Monte Carlo fallback) and ``--evaluator per-pixel`` say so.
 Pure Python, no ROS.
 """
 from __future__ import annotations

@@ -29,6 +29,7 @@ import numpy as np
 AUX_WORDS = {768: "VBE (0x0700)", 776: "compensation pixel subpage 0 (0x0708)", 778: "gain (0x070A)",
              800: "PTAT (0x0720)", 808: "compensation pixel subpage 1 (0x0728)", 810: "VDD (0x072A)"}
 DEFAULT_PIXEL = 400        # the pixel of Signaloid's demo
+METHOD_BATCH = "exact (pixel batch)"     # the label of pixel_batch's results (pixel_batch.METHOD_LABEL)
 
 
 def parse_pixel(text: str) -> int:
@@ -305,7 +306,7 @@ def _main(args) -> int:
         records = [r for r in records if r["pixel"] == pixel]
     for r in records:
         r["inputs"] = inputs
-        r["evaluator"] = evaluator if r["method"] == _METHOD_BATCH else "per pixel"
+        r["evaluator"] = evaluator if r["method"] == METHOD_BATCH else "per pixel"
         r["runtime_ms"] = runtime * 1e3 / len(pixels)
     if args.json:
         print(json.dumps(records if args.all else records[0]))
@@ -329,9 +330,6 @@ def _main(args) -> int:
         print(f"  MC {m['samples']:g}: mean {m['mean']:.4f}, std {m['std']:.4f} degC ({m['runtime_ms']:.0f} ms); "
               f"W1(method, MC) = {m['w1_to_method']:.2e} degC (MC sampling error ~{m['w1_sampling_error']:.1e})")
     return 0
-
-
-_METHOD_BATCH = "exact (pixel batch)"
 
 
 def _batch(params, frames, pixels, emissivity, tr, flags, options, levels, pattern):

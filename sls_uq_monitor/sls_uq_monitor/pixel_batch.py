@@ -812,7 +812,7 @@ def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *
 
 
 # ------------------------------------------------------------------------------ the tool -----
-METHOD_LABEL = "exact (pixel batch)"
+from .mlx90640_cli import METHOD_BATCH as METHOD_LABEL  # noqa: E402  (one label, the CLI's)
 
 
 class _Provenance:

@@ -9,6 +9,7 @@ among all 768 or alone: its sources' layout changes the rounding of Var g = E g^
 which cancels ~8 digits in the conversion's reciprocal steps), so 1e-9 is a tight bound.
 """
 import json
+import math
 
 import numpy as np
 import pytest
@@ -168,3 +169,35 @@ def test_product_rule_has_converged_and_matches_the_core_grid_rule(params, frame
         assert abs(g.std() / f.std() - 1) < STD_RTOL and abs(g.mean() / f.mean() - 1) < 1e-14
         assert abs(g.std() / c.std() - 1) < STD_RTOL and abs(g.mean() / c.mean() - 1) < 1e-12
         assert np.max(np.abs(g.quantile(LEVELS) / c.quantile(LEVELS) - 1)) < 1e-9
+
+
+def _moments(x, w, c):
+    g = 1.0 / x                                           # the conversion's reciprocal step
+    m = g @ w
+    d = g - m
+    return m, float((d * d) @ w), float((d * (x - c)) @ w)
+
+
+@pytest.mark.parametrize("b", [20.0, 0.1], ids=["smooth", "near-uniform"])
+def test_product_rule_against_a_high_order_rule_and_the_core_grid(b):
+    # v = c + a sqrt3 U + b Z (the shape of a pixel's reciprocal step: its word's quantisation and
+    # small residuals). Reference: the same product rule with 40 x 30 nodes (exponentially
+    # convergent for an analytic g). The default 6 x 4 nodes agree to ~1e-11 (centred moments);
+    # the core's COS grid agrees to ~1e-9 for a smooth law (the batch uses the product rule
+    # there: its series converges by 512 terms) but only to ~2e-6 for a near-uniform one (the
+    # batch keeps the core's grid there, so the numbers stay the per-pixel path's)
+    from scipy import stats
+
+    from sls_uq_monitor.core.affine_law import quadrature_nodes
+
+    c, a = 2.7e7, 800.0
+    ref = _moments(*pb._product_rule_nodes(c, a, b, 40, 30), c)
+    got = _moments(*pb._product_rule_nodes(c, a, b, *pb.GAUSS_NODES), c)
+    v = c + a * (uq.source(stats.uniform(-0.5, 1.0)) / math.sqrt(1 / 12)) + b * uq.source(stats.norm(0, 1))
+    x, w = quadrature_nodes(v)
+    core = _moments(x, w, c)
+    for i in range(3):
+        assert abs(got[i] / ref[i] - 1) < 1e-10
+    err = max(abs(core[i] / ref[i] - 1) for i in (1, 2))
+    assert (err < 1e-8) if b == 20.0 else (1e-7 < err < 1e-5)
+    assert (x.size == 4097) == (b == 20.0)

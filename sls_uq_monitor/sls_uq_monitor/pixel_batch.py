@@ -23,11 +23,13 @@ directly), and the unary functions' statistical linearisation (``_linearise_unar
   nodes for a Gaussian form, otherwise the COS density grid (>= 4097 points) with the same
   interval, number of terms, trim and grid as ``affine_law._cos`` / ``CosDist._quad``;
 * ``rule="gauss"`` (default): where the core's COS series of the form converges by 512 terms (its
-  characteristic-function bound meets the target there: a smooth density, which the core's grid
-  integrates to rounding), a tensor-product rule instead -- Gauss-Legendre per uniform term (at
-  most 3), Gauss-Hermite for the Gaussian rest, 6 x 6 x 4 nodes; the conversion's steps are
-  analytic on each form's narrow range, so both rules give E g to rounding. Elsewhere (e.g.
-  quantisation alone: a uniform plus tiny residuals, 32768 COS terms) the core's rule.
+  characteristic-function bound meets the target there: a smooth density), a tensor-product rule
+  instead -- Gauss-Legendre per uniform term (at most 3), Gauss-Hermite for the Gaussian rest,
+  6 x 6 x 4 nodes; the conversion's steps are analytic on each form's narrow range, so it gives
+  E g to rounding and Var g, Cov(g, v) to ~1e-11, the core's grid those to ~1e-9 (tests). Elsewhere
+  (e.g. quantisation alone: a uniform plus tiny residuals, 32768 COS terms) the core's rule: there
+  the core's grid is off by ~2e-6 in Var g and Cov(g, v) (a near-box density's ringing, clipped
+  at 0) and the product rule is not, so using it would change the numbers by ~1e-6 in std.
 
 Then each row's law is the exact method's: the COS density of its form at the options' tolerance,
 ``CosDist``'s cdf table and quantile inversion, vectorised over rows.
@@ -438,6 +440,15 @@ GAUSS_MAX_TERMS = 512
 GAUSS_NODES = (6, 4)     # (measured: (5, 4) and (8, 6) give the same numbers to 1e-15)
 _GL = np.polynomial.legendre.leggauss(GAUSS_NODES[0])
 _GH = np.polynomial.hermite_e.hermegauss(GAUSS_NODES[1])
+
+
+def _product_rule_nodes(c, a, b, nu, ng):
+    """(nodes, weights) of the product rule for one form c + a sqrt3 U + b Z with nu x ng nodes
+    (a test's reference and its default)."""
+    xl, wl = np.polynomial.legendre.leggauss(nu)
+    xh, wh = np.polynomial.hermite_e.hermegauss(ng)
+    x = c + a * _SQRT3 * xl[:, None] + b * xh[None, :]
+    return x.ravel(), ((wl / 2.0)[:, None] * (wh / wh.sum())[None, :]).ravel()
 
 
 def _product_rule(c, coef, k):

@@ -606,16 +606,22 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         # phase goes into the cosine coefficients below as cos(t (c - a))
         kk = np.arange(k0, k1, dtype=float)
         t = kk[None, :] * (math.pi / width[r])[:, None]
-        pos = t > 0
-        mag = np.where(pos, bound(np.where(pos, t, 1.0), r), 1.0)
-        need = mag > skip[r, None]
         rho = np.exp(-0.5 * s2[r, None] * t * t)
         with np.errstate(invalid="ignore", divide="ignore"):
             for i in range(nu):
                 y = W[r, i:i + 1] * t
                 rho = rho * np.where(y == 0.0, 1.0, np.sin(y) / np.where(y == 0.0, 1.0, y))
-        rho = np.where(need, rho, 0.0)
-        return rho, np.where(need, np.abs(rho), mag)
+        mag = np.abs(rho)
+        # the core sets phi to 0 where the cf bound is <= skip (and takes the bound as |phi|
+        # there); |rho| <= bound, so only where |rho| <= skip can that happen: the bound there only
+        low = mag <= skip[r, None]
+        if low.any():
+            ri, ki = np.nonzero(low)
+            b = bound(t[ri, ki][:, None], r[ri])[:, 0]
+            off = b <= skip[r[ri]]
+            rho[ri[off], ki[off]] = 0.0
+            mag[ri[off], ki[off]] = b[off]
+        return rho, mag
 
     all_rows = np.arange(rows)
     if probe is not None:

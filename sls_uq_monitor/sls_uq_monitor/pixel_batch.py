@@ -413,8 +413,17 @@ def _quadrature(x, idx, cols, kind):
         s = np.sqrt(np.einsum("ij,ij->i", coef, coef))
         yield idx, c[:, None] + s[:, None] * _al._Z[None, :], np.broadcast_to(_al._ZW, (idx.size, _al._ZW.size))
         return
-    cos = _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7)
-    a, b, Fk, Kt = cos
+    k4s = x.space.arrays(x.A.shape[1])[2][cols]
+    for b0 in range(0, idx.size, _COS_ROWS):      # (row blocks: a slowly decaying cf needs 32768 terms)
+        blk = slice(b0, b0 + _COS_ROWS)
+        yield from _grid_nodes(idx[blk], *_cos(c[blk], coef[blk], k, k4s, 1e-7))
+
+
+_COS_ROWS = 64
+
+
+def _grid_nodes(idx, a, b, Fk, Kt):
+    """CosDist._quad for rows: the COS density on >= 4096 cells (>= 8 Kt), trapezoid weights."""
     M = np.full(idx.size, 4096)
     while np.any(M < 8 * Kt):
         M = np.where(M < 8 * Kt, 2 * M, M)

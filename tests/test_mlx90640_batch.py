@@ -201,3 +201,13 @@ def test_product_rule_against_a_high_order_rule_and_the_core_grid(b):
     err = max(abs(core[i] / ref[i] - 1) for i in (1, 2))
     assert (err < 1e-8) if b == 20.0 else (1e-7 < err < 1e-5)
     assert (x.size == 4097) == (b == 20.0)
+
+
+def test_quantisation_alone_goes_per_pixel_in_the_cli(params, frames):
+    # its steps' COS series need 32768 terms (no faster batched): the CLI's batch declines, with
+    # the reason in its 'evaluator' label, and the per-pixel path computes the pixels
+    from sls_uq_monitor.mlx90640_cli import _batch, _measured_pixels
+
+    laws, evaluator = _batch(params, frames, _measured_pixels(frames, None), (0.95, 0.95), None, (True, False),
+                             OPTIONS, [0.5], None)
+    assert laws is None and evaluator.startswith("per pixel (pixel batch not applicable") and "4096" in evaluator

@@ -339,8 +339,10 @@ def _batch(params, frames, pixels, emissivity, tr, flags, options, levels, patte
     from . import pixel_batch
 
     try:
+        # (a step whose COS series needs more than 4096 terms -- quantisation alone -- is no faster
+        # batched: the per-pixel path then)
         laws, fall = pixel_batch.evaluate_pixels(params, frames, pixels, emissivity, tr, *flags, options, levels,
-                                                 pattern=pattern)
+                                                 pattern=pattern, max_terms=4096)
     except pixel_batch.NotBatchable as exc:
         return None, f"per pixel (pixel batch not applicable: {exc})"
     return laws, ("pixel batch" if not fall else f"pixel batch, {len(fall)} pixel(s) per pixel")

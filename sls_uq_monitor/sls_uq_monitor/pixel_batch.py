@@ -80,9 +80,10 @@ class Space:
     scalar), ``node_src`` (a Source whose standardised quadrature nodes serve a one-source form),
     ``shared`` (registry id of a source shared by every row, else None: a source per row)."""
 
-    def __init__(self, rows, rule="gauss"):
+    def __init__(self, rows, rule="gauss", max_terms=None):
         self.rows = rows
         self.rule = rule
+        self.max_terms = max_terms
         self.kind, self.var, self.k3, self.k4, self.err, self.node_src, self.shared = ([] for _ in range(7))
         self._by_id = {}
 
@@ -414,6 +415,10 @@ def _quadrature(x, idx, cols, kind):
         yield idx, c[:, None] + s[:, None] * _al._Z[None, :], np.broadcast_to(_al._ZW, (idx.size, _al._ZW.size))
         return
     k4s = x.space.arrays(x.A.shape[1])[2][cols]
+    if sp.max_terms is not None and not np.all(_cos(c, coef, k, k4s, 1e-7, probe=sp.max_terms)):
+        # (then the core's series and grid are long -- 32768 terms, 262145 nodes for quantisation
+        # alone -- and the batch is no faster than the per-pixel path)
+        raise NotBatchable(f"a form whose cf bound does not meet the COS target by {sp.max_terms} terms")
     for b0 in range(0, idx.size, _COS_ROWS):      # (row blocks: a slowly decaying cf needs 32768 terms)
         blk = slice(b0, b0 + _COS_ROWS)
         yield from _grid_nodes(idx[blk], *_cos(c[blk], coef[blk], k, k4s, 1e-7))
@@ -805,7 +810,8 @@ class _AuxRows:
             setattr(self, name, v)
 
 
-def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None, rule="gauss"):
+def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None, rule="gauss",
+                       max_terms=None):
     """To (degC) of ``pixels`` (all measured in the one subpage frame ``frame_words``: 834 words,
     floats or core uncertain values for the auxiliary words) as :class:`Forms`, one row per
     pixel: each pixel word read as word + ``quant_src`` (a core Source, one independent copy per
@@ -818,7 +824,7 @@ def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *
     pix = np.asarray(pixels, dtype=np.int64)
     if np.any(mlx.pixel_subpage(pix, mode) != sub):
         raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
-    space = Space(pix.size, rule)
+    space = Space(pix.size, rule, max_terms)
     aux = _AuxRows(mlx._Aux(params, frame_words, ctrl, sub, mode, emissivity, tr), space)
     w = np.array([float(frame_words[int(p)]) for p in pix])
     c = w - np.where(w > 32767.5, 65536.0, 0.0)
@@ -921,7 +927,7 @@ class _Collected:
 
 
 def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, options, levels, pattern=None,
-                    rule="gauss"):
+                    rule="gauss", max_terms=None):
     """The exact method's law of each of ``pixels`` (the CLI's inputs: ``emissivity`` / ``tr``
     (lo, hi) ranges or None, ``quant`` / ``quant_aux`` flags, ``options`` the exact method's),
     computed per frame on :class:`Forms` rows. Returns (laws, per_pixel): one :class:`PixelLaw`
@@ -956,7 +962,8 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
         rows_px = sorted({p for p in mine if p not in bad} | {j for v in nbs.values() for j in v})
-        T = batch_temperatures(params, f, qsrc, rows_px, src.emissivity, src.tr, pattern=pattern, rule=rule)
+        T = batch_temperatures(params, f, qsrc, rows_px, src.emissivity, src.tr, pattern=pattern, rule=rule,
+                               max_terms=max_terms)
         n = T.A.shape[1]
         var, _, k4, kind = T.space.arrays(n)
         err = T.space.err_matrix(n)

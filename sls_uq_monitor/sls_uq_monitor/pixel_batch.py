@@ -367,6 +367,11 @@ def _unary(x, name, param=None):
                 if np.any(bad & (w > 1e-14)):
                     raise NotBatchable(f"{name}: non-finite moments")
                 g = np.where(bad, 0.0, g)
+            if w.ndim == 1:         # the product rule: one set of weights for every row
+                eg[sub] = g @ w
+                egv[sub] = (g * (nodes - mu[:, None])) @ w
+                eg2[sub] = (g * g) @ w
+                continue
             # the core's dot products (a stacked matmul: the same BLAS dot per row, bit for bit):
             # Var g = E g^2 - (E g)^2 cancels ~8 digits for a narrow form, so the summation order
             # shows in the result (einsum's: ~1e-8 relative on a pixel's std)
@@ -466,7 +471,7 @@ def _product_rule_nodes(c, a, b, nu, ng):
 
 
 def _product_rule(c, coef, k):
-    """(nodes, weights) (rows x n) of the tensor-product rule for E g(v), v = c + sum_u a_u
+    """(nodes (rows x n), weights (n,)) of the tensor-product rule for E g(v), v = c + sum_u a_u
     sqrt3 U_u (U_u uniform on [-1, 1]) + s Z: exact for polynomials of degree < 2 n per term; the
     conversion's steps are analytic on each form's narrow range, so it converges to machine
     precision with few nodes (unlike the COS density grid it needs no 4097 points and no DCT)."""
@@ -484,7 +489,7 @@ def _product_rule(c, coef, k):
     if np.any(s > 0):
         nodes = (nodes[:, :, None] + s[:, None, None] * xg[None, None, :]).reshape(c.size, -1)
         w = (w[:, :, None] * wg[None, None, :]).reshape(1, -1)
-    return nodes, np.broadcast_to(w, nodes.shape)
+    return nodes, w[0]
 
 
 def _clip_forms(x, lo, hi):

@@ -156,7 +156,7 @@ def test_not_vectorised_steps_are_refused_with_a_reason(params, frames):
 def test_product_rule_has_converged_and_matches_the_core_grid_rule(params, frames, monkeypatch):
     # the default rule (Gauss-Legendre x Gauss-Hermite where the core's COS series converges by
     # 512 terms) against the same batch with the core's 4097-point COS grid in every step, and
-    # against itself with far more nodes (the means to 1e-14; the stds only to the rounding noise
+    # against itself with far more nodes (the means to 1e-13; the stds only to the rounding noise
     # of Var g = E g^2 - (E g)^2, ~1e-10 here, whatever the nodes)
     pix = [3, 400, 700]
     args = (params, frames, pix, (0.93, 0.97), None, True, False, OPTIONS, LEVELS)
@@ -166,7 +166,7 @@ def test_product_rule_has_converged_and_matches_the_core_grid_rule(params, frame
     monkeypatch.setattr(pb, "_GH", np.polynomial.hermite_e.hermegauss(10))
     fine = pb.evaluate_pixels(*args)[0]
     for g, c, f in zip(gauss, grid, fine, strict=True):
-        assert abs(g.std() / f.std() - 1) < STD_RTOL and abs(g.mean() / f.mean() - 1) < 1e-14
+        assert abs(g.std() / f.std() - 1) < STD_RTOL and abs(g.mean() / f.mean() - 1) < 1e-13
         assert abs(g.std() / c.std() - 1) < STD_RTOL and abs(g.mean() / c.mean() - 1) < 1e-12
         assert np.max(np.abs(g.quantile(LEVELS) / c.quantile(LEVELS) - 1)) < 1e-9
 

@@ -1,0 +1,213 @@
+"""The all-pixel exact evaluator (``sls_uq_monitor.pixel_batch``) against the per-pixel exact path
+(the conversion on the core's uncertain values, ``uq.evaluate`` per pixel): the same mean, std and
+quantiles to <= 1e-9 relative, for quantisation only, emissivity U[0.93, 0.97] + quantisation,
+the auxiliary words quantised too, and a broken pixel (the mean of its neighbours); the CLI's
+label. Nothing is timed here (speed: ``python -m sls_uq_monitor.bench_mlx90640``). Pure (no ROS).
+
+The per-pixel path itself is reproducible only to a few 1e-10 in std (the same pixel computed
+among all 768 or alone: its sources' layout changes the rounding of Var g = E g^2 - (E g)^2,
+which cancels ~8 digits in the conversion's reciprocal steps), so 1e-9 is a tight bound.
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sls_thermal_plant import mlx90640 as mlx
+from sls_thermal_plant.mlx90640_pixels import pixel_temperatures
+from sls_uq_monitor import cli
+from sls_uq_monitor import core as uq
+from sls_uq_monitor import pixel_batch as pb
+from sls_uq_monitor.mlx90640_cli import Inputs, _pixels_read
+
+LEVELS = (np.arange(101) + 0.5) / 101
+OPTIONS = uq.options_for("exact")
+
+
+@pytest.fixture(scope="module")
+def params():
+    return mlx.extract_parameters(mlx.load_eeprom())
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return mlx.load_frames()
+
+
+def per_pixel(params, frames, pixels, emissivity, quant, aux):
+    src = Inputs(frames, _pixels_read(params, frames, pixels, None), emissivity, None, quant, aux, "uq")
+    vals = pixel_temperatures(params, src.frames, pixels, src.emissivity, src.tr)
+    out = []
+    for v in vals:
+        d = uq.evaluate_with(v, OPTIONS)
+        assert d.method == "exact"
+        out.append((d.mean(), d.std(), np.asarray(d.quantile(LEVELS))))
+    return out
+
+
+def batch(params, frames, pixels, emissivity, quant, aux):
+    laws, fall = pb.evaluate_pixels(params, frames, pixels, emissivity, None, quant, aux, OPTIONS, LEVELS)
+    assert fall == []
+    assert all(d.method == "exact (pixel batch)" for d in laws)
+    return [(d.mean(), d.std(), d.quantile(LEVELS)) for d in laws]
+
+
+#: std: the per-pixel path's own std moves by up to ~1.5e-9 when its pixel word moves by 1-3 ulp
+#: (test_the_per_pixel_std_is_defined_to_about_1e9 below), so the batch is held to 3e-9 there
+STD_RTOL = 3e-9
+
+
+def assert_same(got, ref, rtol=1e-9):
+    for (m, s, q), (m0, s0, q0) in zip(got, ref, strict=True):
+        assert s0 > 0.05                                  # (a real distribution, not a point)
+        assert abs(m / m0 - 1) <= rtol
+        assert abs(s / s0 - 1) <= STD_RTOL
+        assert np.max(np.abs(q / q0 - 1)) <= rtol
+        assert np.max(np.abs(q - q0)) <= 3e-8 * s0         # (also small against the spread)
+        assert np.all(np.diff(q) > 0)
+
+
+def test_the_per_pixel_std_is_defined_to_about_1e9(params, frames):
+    # why the std bound is 3e-9, not 1e-9: Var g = E g^2 - (E g)^2 in the core's linearisation of
+    # the conversion's reciprocals cancels ~8 digits, so a 1-ulp change of the input word (a
+    # 1e-16 change of the true std) moves the per-pixel exact path's std by ~1e-9
+    from scipy import stats
+
+    f = next(f for f in frames if f[833] == mlx.pixel_subpage(401))
+
+    def std(eps):
+        w = [float(x) for x in f]
+        w[401] = w[401] * (1 + eps) + uq.source(stats.uniform(-0.5, 1.0))
+        return uq.evaluate(mlx.pixel_temperature(params, w, 401, 0.95), "exact", fallback=None).std()
+
+    s0 = std(0.0)
+    moves = [abs(std(k * 2.0 ** -52) / s0 - 1) for k in (1, 2, 3, -1)]
+    assert 3e-10 < max(moves) < STD_RTOL
+
+
+# both subpages, corners and edges, the demo's pixel 400
+PIXELS = [0, 1, 31, 400, 401, 736, 767]
+
+
+@pytest.mark.parametrize("emissivity,aux", [((0.93, 0.97), False), ((0.93, 0.97), True)],
+                         ids=["quant+emissivity", "quant+aux+emissivity"])
+def test_same_numbers_as_the_per_pixel_exact_path(params, frames, emissivity, aux):
+    assert_same(batch(params, frames, PIXELS, emissivity, True, aux),
+                per_pixel(params, frames, PIXELS, emissivity, True, aux))
+
+
+def test_same_numbers_quantisation_only(params, frames):
+    # the slowest case of both paths (a uniform plus tiny residuals: 32768 COS terms per step)
+    pix = [400, 401]
+    assert_same(batch(params, frames, pix, (0.95, 0.95), True, False),
+                per_pixel(params, frames, pix, (0.95, 0.95), True, False))
+
+
+def test_broken_pixel_and_its_neighbours(frames):
+    ee = mlx.load_eeprom().copy()
+    ee[0x40 + 400] = 0                                   # pixel 400 broken
+    p = mlx.extract_parameters(ee)
+    assert p.brokenPixels == (400,)
+    pix = [400, 367, 369, 431, 433, 401]                 # it, its 4 chess neighbours, another subpage
+    got = batch(p, frames, pix, (0.93, 0.97), True, False)
+    assert_same(got, per_pixel(p, frames, pix, (0.93, 0.97), True, False))
+    # the correction averages 4 pixels whose words are quantised independently: a narrower law
+    # than any of them (the shared emissivity keeps most of the spread)
+    assert got[0][1] < min(g[1] for g in got[1:5])
+
+
+def test_the_cli_says_which_evaluator_produced_the_numbers(capsys, params, frames):
+    rc = cli.main(["mlx90640", "--all", "--adc-quantisation", "--emissivity", "0.93,0.97", "--json",
+                   "--quantiles", "5"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    rs = json.loads(out.out)
+    assert [r["pixel"] for r in rs] == list(range(768))
+    assert {r["method"] for r in rs} == {"exact (pixel batch)"} and {r["evaluator"] for r in rs} == {"pixel batch"}
+    assert {r["requested"] for r in rs} == {"exact"}
+    lv = (np.arange(5) + 0.5) / 5
+    laws, _ = pb.evaluate_pixels(params, frames, list(range(768)), (0.93, 0.97), None, True, False, OPTIONS, lv)
+    for pixel in (5, 400):
+        r, d = rs[pixel], laws[pixel]
+        assert r["mean"] == d.mean() and r["std"] == d.std()
+        assert r["quantiles"]["values"] == pytest.approx(list(d.quantile(lv)), rel=1e-12)
+        assert r["interval99"] == pytest.approx(list(d.interval(0.99)), rel=1e-12)
+    # the per-pixel path on request, labelled as before (one frame's pixels only here)
+    rc = cli.main(["mlx90640", "--pixel", "400", "--adc-quantisation", "--emissivity", "0.93,0.97", "--json",
+                   "--mc-samples", "0", "--quantiles", "5"])
+    one = json.loads(capsys.readouterr().out)
+    assert rc == 0 and one["method"] == "exact" and one["evaluator"] == "per pixel"
+    assert abs(one["std"] / rs[400]["std"] - 1) < 1e-9
+
+
+def test_not_vectorised_steps_are_refused_with_a_reason(params, frames):
+    # a Laplace source has no closed clip form here: NotBatchable, and the CLI falls back to the
+    # per-pixel path (its label says so)
+    from scipy import stats
+
+    s = pb.Space(2)
+    x = pb.Forms(s, np.array([1.0, 2.0]), np.zeros((2, 0)))
+    lap = uq.source(stats.laplace(0.0, 1.0))
+    with pytest.raises(pb.NotBatchable, match="Gaussian and uniform"):
+        np.maximum(x + lap, 0.5)
+
+
+def test_product_rule_has_converged_and_matches_the_core_grid_rule(params, frames, monkeypatch):
+    # the default rule (Gauss-Legendre x Gauss-Hermite where the core's COS series converges by
+    # 512 terms) against the same batch with the core's 4097-point COS grid in every step, and
+    # against itself with far more nodes (the means to 1e-13; the stds only to the rounding noise
+    # of Var g = E g^2 - (E g)^2, ~1e-10 here, whatever the nodes)
+    pix = [3, 400, 700]
+    args = (params, frames, pix, (0.93, 0.97), None, True, False, OPTIONS, LEVELS)
+    gauss = pb.evaluate_pixels(*args)[0]
+    grid = pb.evaluate_pixels(*args, rule="core")[0]
+    monkeypatch.setattr(pb, "_GL", np.polynomial.legendre.leggauss(12))
+    monkeypatch.setattr(pb, "_GH", np.polynomial.hermite_e.hermegauss(10))
+    fine = pb.evaluate_pixels(*args)[0]
+    for g, c, f in zip(gauss, grid, fine, strict=True):
+        assert abs(g.std() / f.std() - 1) < STD_RTOL and abs(g.mean() / f.mean() - 1) < 1e-13
+        assert abs(g.std() / c.std() - 1) < STD_RTOL and abs(g.mean() / c.mean() - 1) < 1e-12
+        assert np.max(np.abs(g.quantile(LEVELS) / c.quantile(LEVELS) - 1)) < 1e-9
+
+
+def _moments(x, w, c):
+    g = 1.0 / x                                           # the conversion's reciprocal step
+    m = g @ w
+    d = g - m
+    return m, float((d * d) @ w), float((d * (x - c)) @ w)
+
+
+@pytest.mark.parametrize("b", [20.0, 0.1], ids=["smooth", "near-uniform"])
+def test_product_rule_against_a_high_order_rule_and_the_core_grid(b):
+    # v = c + a sqrt3 U + b Z (the shape of a pixel's reciprocal step: its word's quantisation and
+    # small residuals). Reference: the same product rule with 40 x 30 nodes (exponentially
+    # convergent for an analytic g). The default 6 x 4 nodes agree to ~1e-11 (centred moments);
+    # the core's COS grid agrees to ~1e-9 for a smooth law (the batch uses the product rule
+    # there: its series converges by 512 terms) but only to ~2e-6 for a near-uniform one (the
+    # batch keeps the core's grid there, so the numbers stay the per-pixel path's)
+    from scipy import stats
+
+    from sls_uq_monitor.core.affine_law import quadrature_nodes
+
+    c, a = 2.7e7, 800.0
+    ref = _moments(*pb._product_rule_nodes(c, a, b, 40, 30), c)
+    got = _moments(*pb._product_rule_nodes(c, a, b, *pb.GAUSS_NODES), c)
+    v = c + a * (uq.source(stats.uniform(-0.5, 1.0)) / math.sqrt(1 / 12)) + b * uq.source(stats.norm(0, 1))
+    x, w = quadrature_nodes(v)
+    core = _moments(x, w, c)
+    for i in range(3):
+        assert abs(got[i] / ref[i] - 1) < 1e-10
+    err = max(abs(core[i] / ref[i] - 1) for i in (1, 2))
+    assert (err < 1e-8) if b == 20.0 else (1e-7 < err < 1e-5)
+    assert (x.size == 4097) == (b == 20.0)
+
+
+def test_quantisation_alone_goes_per_pixel_in_the_cli(params, frames):
+    # its steps' COS series need 32768 terms (no faster batched): the CLI's batch declines, with
+    # the reason in its 'evaluator' label, and the per-pixel path computes the pixels
+    from sls_uq_monitor.mlx90640_cli import _batch, _measured_pixels
+
+    laws, evaluator = _batch(params, frames, _measured_pixels(frames, None), (0.95, 0.95), None, (True, False),
+                             OPTIONS, [0.5], None)
+    assert laws is None and evaluator.startswith("per pixel (pixel batch not applicable") and "4096" in evaluator

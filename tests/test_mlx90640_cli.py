@@ -177,8 +177,8 @@ def test_all_pixels_table_and_json(capsys, params, frames):
     assert np.max(np.abs(np.array([r["nominal"] for r in rs]) - img)) < 1e-12
     assert np.max(np.abs(img - mlx.load_reference_temperatures())) < 0.01
     assert all("monte_carlo" not in r for r in rs)
-    # the table (uncertain pixels go through the same per-pixel code as --pixel; ~20 ms each by
-    # the exact method, so not all 768 here)
+    # the table (with uncertain inputs every pixel's exact law is computed: the pixel batch,
+    # tests/test_mlx90640_batch.py; here the nominal table)
     rc, out, err = run(capsys, "--all")
     assert rc == 0, err
     lines = out.strip().splitlines()

@@ -97,7 +97,8 @@ Mean and std agree to ~1e-5 degC. See tests/test_mlx90640.py.
 
 Cost on floats (2 shared cores): one pixel ~0.1 ms (frame as an ndarray; ~0.25 ms as a list of 834
 floats, mostly the frame check), one subpage of 768 pixels ~0.4 ms, the full image from 2 frames
-~0.6 ms; the exact method for pixel 400 with 2 uncertain inputs ~10 ms.
+~0.6 ms; the exact method for pixel 400 with 2 uncertain inputs ~5 ms (all 768 pixels at once:
+``sls_uq_monitor.pixel_batch``, ~80 ms).
 
 Not implemented: MLX90640_GetImage (3.4.4), the I2C/configuration functions (2, 3.1, 3.3). The
 parameters are the exact values of the EEPROM fields (whatever rounding the manufacturer's library

@@ -5,8 +5,9 @@ For each family of the per-frame error (shifted and scaled to mean 0, std 0.5 de
 paper-gaussian scenario: the time of ``analysis.propagate(sc, method="exact", noise=...)`` over
 200 iterations (warm: the source's cf table is built once per distinct distribution and then
 shared; its one-time cost is printed separately), the ratio to the Gaussian's time measured in
-the same run, and the W1 distance of the error and the power at the last iteration to an
-M = 10^6-sample Monte Carlo of the same loop, divided by the Monte Carlo's own sampling error.
+the same run, and the W1 distance of the error and the power to an M = 10^6-sample Monte Carlo
+of the same loop, divided by the Monte Carlo's own sampling error: the largest over every
+iteration (``--stride S``: every S-th and the last) and the last iteration's.
 The sampling error is measured, not assumed: the mean W1 between disjoint pairs of the
 sample's 8 independent parts, / sqrt(2) / sqrt(8) (``_sampling_error``; the usual 1/sqrt(m)
 scaling), i.e. the expected W1 of the 10^6-sample MC to the truth: a ratio ~1 is agreement.
@@ -68,23 +69,34 @@ def w1_sorted(result, sorted_samples) -> float:
 
 def monte_carlo_last(sc, noise, samples, iterations, seed=20261215, chunk=125_000):
     """(error, power) at the last iteration of a ``samples``-run Monte Carlo of the loop."""
-    err, pw = [], []
+    err, pw = monte_carlo(sc, noise, samples, iterations, [iterations - 1], seed, chunk)
+    return err[0].astype(float), pw[0].astype(float)
+
+
+def monte_carlo(sc, noise, samples, iterations, keep, seed=20261215, chunk=125_000):
+    """(error, power) of a ``samples``-run Monte Carlo of the loop at the iterations ``keep``,
+    each (len(keep), samples) in float32 (its rounding, ~1e-7 of the values, is far below the
+    sampling error) so that every iteration of 10^6 runs fits in memory."""
+    keep = list(keep)
+    err = np.empty((len(keep), samples), dtype=np.float32)
+    pw = np.empty((len(keep), samples), dtype=np.float32)
     for i, j in enumerate(range(0, samples, chunk)):
         n = min(chunk, samples - j)
         e, p = analysis.simulate(sc, analysis.sample_noise(sc, n, seed=seed + i, noise=noise,
                                                            iterations=iterations))
-        err.append(e[-1].copy())
-        pw.append(p[-1].copy())
-    return np.concatenate(err), np.concatenate(pw)
+        err[:, j:j + n] = e[keep]
+        pw[:, j:j + n] = p[keep]
+    return err, pw
 
 
 def _sampling_error(x, parts=8) -> float:
     """The Monte Carlo's sampling error in W1, measured: the mean W1 between disjoint pairs of
     its ``parts`` independent parts of m / parts samples (E W1 between two such parts ~ sqrt(2)
     E W1(m / parts samples, truth)), scaled to m samples by sqrt(1 / parts); averaging the pairs
-    keeps the estimate's own noise at ~10 %."""
+    keeps the estimate's own noise at ~10 %. (Equal-size parts: W1 is the mean distance of their
+    order statistics.)"""
     n = x.size // parts
-    ws = [stats.wasserstein_distance(x[(2 * i) * n:(2 * i + 1) * n], x[(2 * i + 1) * n:(2 * i + 2) * n])
+    ws = [float(np.mean(np.abs(np.sort(x[(2 * i) * n:(2 * i + 1) * n]) - np.sort(x[(2 * i + 1) * n:(2 * i + 2) * n]))))
           for i in range(parts // 2)]
     return float(np.mean(ws)) / np.sqrt(2.0) / np.sqrt(parts)
 
@@ -99,7 +111,15 @@ def _timed(fn, repeat):
     return best, out
 
 
-def run(iterations=200, samples=10**6, repeat=3):
+def _w1_ratio(result, mc):
+    """W1(result, mc) / the sampling error of mc (a float32 sample of one iteration)."""
+    x = mc.astype(float)
+    se = _sampling_error(x)
+    x.sort()
+    return w1_sorted(result, x) / se, se
+
+
+def run(iterations=200, samples=10**6, repeat=3, stride=1):
     sc = analysis.load_scenario("paper-gaussian")
     print("# bench_families: exact loop analysis per measurement-noise family (paper-gaussian loop)")
     print(f"# machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
@@ -107,10 +127,12 @@ def run(iterations=200, samples=10**6, repeat=3):
           f"{platform.python_version()}, numpy {np.__version__}")
     print(f"# {iterations} iterations; time = best of {repeat} warm runs; table = extra time of the "
           f"first run (the source's cf table, once per distinct distribution)")
-    print(f"# W1/se: W1(exact, {samples:.0e}-sample MC) / MC sampling error (measured: W1 between its parts), "
-          f"at k = {iterations - 1}")
+    keep = sorted(set(range(0, iterations, stride)) | {iterations - 1})
+    what = "every iteration" if stride == 1 else f"every {stride}th iteration and the last ({len(keep)})"
+    print(f"# W1/se: W1(exact, {samples:.0e}-sample MC) / MC sampling error (measured: W1 between its parts); "
+          f"max over {what}, and at k = {iterations - 1}")
     print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'table':>8s} "
-          f"{'W1/se err':>10s} {'W1/se pow':>10s} {'se err':>9s} {'se pow':>9s}")
+          f"{'max err':>8s} {'max pow':>8s} {'last err':>8s} {'last pow':>8s} {'se err':>9s} {'se pow':>9s}")
     gauss_time = None
     rows = []
     for index, (name, dist) in enumerate(families().items()):
@@ -122,16 +144,19 @@ def run(iterations=200, samples=10**6, repeat=3):
         if gauss_time is None:
             gauss_time = warm
         # independent Monte Carlo streams per family (a shared seed would share its flukes)
-        e_mc, p_mc = monte_carlo_last(sc, dist, samples, iterations, seed=20261215 + 1000 * index)
-        se_e, se_p = _sampling_error(e_mc), _sampling_error(p_mc)
-        e_mc.sort()
-        p_mc.sort()
-        k = iterations - 1
-        w_e = w1_sorted(res.error[k], e_mc)
-        w_p = w1_sorted(res.power[k], p_mc)
-        rows.append((name, warm, w_e / se_e, w_p / se_p))
+        e_mc, p_mc = monte_carlo(sc, dist, samples, iterations, keep, seed=20261215 + 1000 * index)
+        ratios = []
+        for row, k in enumerate(keep):
+            r_e, se_e = _w1_ratio(res.error[k], e_mc[row])
+            r_p, se_p = _w1_ratio(res.power[k], p_mc[row])
+            ratios.append((r_e, r_p, k))
+        del e_mc, p_mc
+        worst_e = max(ratios, key=lambda r: r[0])
+        worst_p = max(ratios, key=lambda r: r[1])
+        rows.append((name, warm, worst_e[0], worst_p[1], ratios[-1][0], ratios[-1][1]))
         print(f"{name:44s} {warm * 1e3:7.1f}ms {warm / gauss_time:7.2f}x {max(first - warm, 0) * 1e3:6.0f}ms "
-              f"{w_e / se_e:10.2f} {w_p / se_p:10.2f} {se_e:9.2e} {se_p:9.2e}", flush=True)
+              f"{worst_e[0]:8.2f} {worst_p[1]:8.2f} {ratios[-1][0]:8.2f} {ratios[-1][1]:8.2f} "
+              f"{se_e:9.2e} {se_p:9.2e}   (max at k = {worst_e[2]} / {worst_p[2]})", flush=True)
     _empirical()
     return rows
 
@@ -163,8 +188,10 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=200)
     ap.add_argument("--samples", type=int, default=10**6)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--stride", type=int, default=1,
+                    help="compare with the Monte Carlo at every STRIDE-th iteration (and the last)")
     a = ap.parse_args(argv)
-    run(a.iterations, a.samples, a.repeat)
+    run(a.iterations, a.samples, a.repeat, a.stride)
 
 
 if __name__ == "__main__":

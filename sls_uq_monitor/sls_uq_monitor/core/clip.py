@@ -357,6 +357,10 @@ def clip_plan(c, a, o, lo_f, hi_f, x=None):
             return ("phantom", eg, a * beta, o, 3.0 * bound)
         # moment errors of the Gaussian replacement: |d alpha| + |d beta| sd + |d sigma| ~ bound
         return ("residual", eg, a * beta, o, sr, RESIDUAL_ERR_UNIT + 3.0 * bound / sr)
+    if R is None:     # non-Gaussian, non-uniform sources: the dominant one exact, the rest Edgeworth
+        plan = _split_plan(c, a, o, n, var, sd, lo_f, hi_f)
+        if plan is not None:
+            return plan
     heavy = _involves_heavy(o, n, a)
     if not heavy:
         zl = (c - lo_f) / sd
@@ -448,3 +452,198 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     coefs = a * beta_r
     coefs[i] = kappa
     return coefs, res_var
+
+
+# ---- forms with non-Gaussian, non-uniform sources: dominant source exact, the rest Edgeworth ------
+#: A clip of a form c + a_j Z_j + R whose largest non-Gaussian term is Z_j: E over Z_j by
+#: quadrature on its normal-score nodes, and given Z_j = x the rest R (many small terms) as a
+#: Gaussian of its variance s^2 corrected by the first Edgeworth terms of its exact cumulants
+#: k3, k4 (E g(m + R) ~ G + k3/6 G^(3) + k4/24 G^(4) + k3^2/72 G^(6), G(m) = E g(m + sZ); for the
+#: tail powers (m + R)_+^n all in closed form). The error estimate is the size of that correction
+#: (on the excess E(v - t)_+, summed over the bounds) times the rest's standardised
+#: |skewness| + |excess kurtosis| -- the factor by which each Edgeworth order is smaller than the
+#: last: an estimate, not a rigorous bound. Used when it is below CLIP_CLOSED_REL * std(v), the
+#: rest's std is at least SPLIT_MIN_REST * |a_j| (the Gaussian rest smooths the integrand over
+#: Z_j's nodes; narrower rests need more nodes than SPLIT_NODES) and every term of the rest has
+#: a finite fourth moment; otherwise quadrature over the exact (COS) law as before.
+SPLIT_NODES = 513
+SPLIT_MIN_REST = 0.1
+_SPLIT = [None, 0, 0.0, None, {}]    # last (coefficients, offset, constant, setup, tail sums by bound)
+
+
+def _split_nodes_unit(src):
+    """SPLIT_NODES normal-score nodes of a standardised source with the quadrature's own mean 0
+    and variance 1 exactly (so E v and Var v of the form are exact under it), in ascending and in
+    descending order, each with the suffix sums of w, x w, x^2 w (the nodes beyond a window,
+    where a tail power is a polynomial in x); cached on the source."""
+    hit = src.__dict__.get("_split_nodes_unit")
+    if hit is None:
+        x, w = src.nodes()
+        step = max(1, (x.size - 1) // (SPLIT_NODES - 1))
+        x, w = x[::step], w[::step] / w[::step].sum()
+        x = x - float(x @ w)
+        x = x / math.sqrt(float((x * x) @ w))
+        hit = []
+        for xs, ws in ((x, w), (x[::-1].copy(), w[::-1].copy())):
+            xw = xs * ws
+            suffix = np.zeros((3, xs.size + 1))
+            suffix[:, :-1] = np.cumsum(np.array([ws, xw, xs * xw])[:, ::-1], axis=1)[:, ::-1]
+            hit.append((xs, ws, xw, suffix))
+        src._split_nodes_unit = hit
+    return hit
+
+
+#: Beyond |m| = SPLIT_WINDOW s the Gaussian rest's tail terms are below phi(12) ~ 6e-32 (times
+#: a polynomial): (m + R)_+^n is then 0 or m^n given Z_j, summed in closed form.
+SPLIT_WINDOW = 12.0
+
+
+_HEAVY_GROUPS = [0, ()]   # (groups scanned: ids below this, ids of those with an infinite kurtosis)
+
+
+def _heavy_groups():
+    """Ids of the source groups whose fourth moment is infinite (group ids only grow: the new
+    ones are scanned once)."""
+    top = _sources._NEXT_GROUP[0]
+    if _HEAVY_GROUPS[0] < top:
+        groups = _sources._GROUPS
+        new = tuple(g for g in range(_HEAVY_GROUPS[0], top)
+                    if getattr(groups.get(g), "heavy_tailed", False))
+        _HEAVY_GROUPS[0], _HEAVY_GROUPS[1] = top, _HEAVY_GROUPS[1] + new
+    return _HEAVY_GROUPS[1]
+
+
+def _split_setup(c, a, o, n, var):
+    """(a_j, nodes x, weights w, x w, y = c + a_j x (ascending), s, k3, k4, lambda, j, suffix sums,
+    c) of the split, or None."""
+    reg = REGISTRY
+    kinds = reg.kind[o:o + n]
+    cand = (kinds != 0) & (kinds != 8) & (kinds != 9)     # real non-Gaussian sources
+    i = int(np.argmax(np.where(cand, np.abs(a), 0.0)))
+    aj = float(a[i])
+    if not cand[i] or aj == 0.0:
+        return None
+    src = reg.sources[o + i]
+    if src is None:
+        return None
+    s2 = var - aj * aj
+    if not s2 > (SPLIT_MIN_REST * aj) ** 2:
+        return None
+    heavy = _heavy_groups()
+    if heavy:       # every term of the rest needs a finite kurtosis
+        cand[i] = False
+        if np.any(np.isin(reg.grp[o:o + n][cand & (a != 0.0)], heavy)):
+            return None
+    a2 = a * a
+    k3 = float((a2 * a) @ reg.k3[o:o + n]) - aj ** 3 * float(reg.k3[o + i])
+    k4 = float((a2 * a2) @ reg.k4[o:o + n]) - aj ** 4 * float(reg.k4[o + i])
+    s = math.sqrt(s2)
+    lam = abs(k3) / (s2 * s) + abs(k4) / (s2 * s2)
+    x, w, xw, suffix = _split_nodes_unit(src)[0 if aj > 0 else 1]   # y = c + a_j x ascending
+    return aj, x, w, xw, c + aj * x, s, k3, k4, lam, i, suffix, c
+
+
+def _split_tail(st, t):
+    """Sums over Z_j's nodes at threshold t: (E U, E U^2, E Z_j U, correction size) for
+    U = (v - t)_+, R Gaussian + Edgeworth terms; m = c + a_j Z_j - t."""
+    aj, x, w, xw, y, s, k3, k4 = st[:8]
+    suffix, d = st[10], st[11] - t       # d = c - t
+    i0, i1 = np.searchsorted(y, (t - SPLIT_WINDOW * s, t + SPLIT_WINDOW * s)).tolist()
+    # nodes above the window: U = m + R, m = (c - t) + a_j x, so E[U | x] = m, E[U^2 | x] = m^2 + s^2
+    sw, sxw, sx2w = suffix[:, i1].tolist()
+    eu = d * sw + aj * sxw
+    eu2 = (d * d + s * s) * sw + 2.0 * d * aj * sxw + aj * aj * sx2w
+    ezu = d * sxw + aj * sx2w
+    if i1 <= i0:
+        return eu, eu2, ezu, 0.0
+    x, w, xw = x[i0:i1], w[i0:i1], xw[i0:i1]
+    m = y[i0:i1] - t
+    z = m * (1.0 / s)
+    q = _special.ndtr(z)
+    ph = np.exp(-0.5 * z * z) * (1.0 / _SQRT2PI)
+    f1 = s * ph + m * q                                   # E (m + sZ)_+
+    f2 = (m * m + s * s) * q + (m * s) * ph               # E (m + sZ)_+^2
+    z2 = z * z
+    # the Edgeworth terms: derivatives in m of f1, f2 (d/dm f_n = n f_{n-1}, f_0 = Phi(m/s))
+    c3, c4 = k3 / 6.0, k4 / 24.0
+    if k3 != 0.0:
+        c33 = k3 * k3 / 72.0
+        corr1 = ph * ((-c3 / (s * s)) * z + (c4 / s ** 3) * (z2 - 1.0) + (c33 / s ** 5) * ((z2 - 6.0) * z2 + 3.0))
+        corr2 = ph * ((2.0 * c3 / s) - (2.0 * c4 / (s * s)) * z - (2.0 * c33 / s ** 4) * (z2 - 3.0) * z)
+    else:
+        corr1 = ph * ((c4 / s ** 3) * (z2 - 1.0))
+        corr2 = ph * ((-2.0 * c4 / (s * s)) * z)
+    f1 = f1 + corr1
+    f2 = f2 + corr2
+    return (eu + float(f1 @ w), eu2 + float(f2 @ w), ezu + float(f1 @ xw), float(np.abs(corr1) @ w))
+
+
+def _split_plan(c, a, o, n, var, sd, lo_f, hi_f):
+    """clip_plan for a form with non-Gaussian, non-uniform sources by the split above, or None
+    when it does not apply or its error estimate is too large."""
+    last = _SPLIT
+    if last[0] is a and last[1] == o and last[2] == c:
+        st, tails = last[3], last[4]
+    else:
+        st, tails = _split_setup(c, a, o, n, var), {}
+        last[0], last[1], last[2], last[3], last[4] = a, o, c, st, tails
+    if st is None:
+        return None
+    aj, s, lam, i = st[0], st[5], st[8], st[9]
+    sums = {}
+    err = 0.0
+    for t in (lo_f, hi_f):
+        if -_INF < t < _INF:
+            hit = tails.get(t)
+            if hit is None:
+                hit = tails[t] = _split_tail(st, t)
+            sums[t] = hit
+            err += lam * hit[3]
+    if err > CLIP_CLOSED_REL * sd:
+        return None
+    # upper excess U = (v - hi)+; lower L = (lo - v)+ = U_lo - (v - lo) pointwise, so its sums
+    # too, with those of m = c + a_j Z_j - lo exact (the nodes have mean 0, variance 1)
+    eu, eu2, ezu = sums[hi_f][:3] if hi_f < _INF else (0.0, 0.0, 0.0)
+    if lo_f > -_INF:
+        u, u2, zu, _ = sums[lo_f]
+        em = c - lo_f
+        el, el2, ezl = u - em, em * em + aj * aj + s * s - u2, zu - aj
+    else:
+        el = el2 = ezl = 0.0
+    eu, el = max(eu, 0.0), max(el, 0.0)
+    skip = CLIP_SKIP_REL * sd
+    if el + eu <= skip:
+        return ("phantom", c, a, o, el + eu + err)
+    # all mass beyond one bound: the constant bound (|clip(v) - lo| <= (v - lo)+ and
+    # |clip(v) - hi| <= (hi - v)+)
+    if lo_f > -_INF:
+        other = max(sums[lo_f][0], 0.0)
+        if other <= skip:
+            return ("bound", lo_f, other + err)
+    if hi_f < _INF:
+        other = max(sums[hi_f][0] - (c - hi_f), 0.0)
+        if other <= skip:
+            return ("bound", hi_f, other + err)
+    th, tl = hi_f - c, lo_f - c
+    mu_ = eu2 + th * eu if hi_f < _INF else 0.0          # E[D U], D = v - c
+    ml_ = -(el2 - tl * el) if lo_f > -_INF else 0.0       # E[D L]
+    eg = c + el - eu
+    egv = var - mu_ + ml_                                 # Cov(clip(v), v)
+    var_g = max(var - 2.0 * mu_ + 2.0 * ml_ + eu2 + el2 - (el - eu) ** 2, 0.0)
+    # the dominant source's own covariance (as _dominant_split): kappa = Cov(clip(v), Z_j)
+    kappa = aj - ezu + ezl
+    beta_r = (egv - aj * kappa) / (s * s)
+    res_var = var_g - kappa * kappa - beta_r * beta_r * s * s
+    if res_var >= 0.0:
+        coefs = a * beta_r
+        coefs[i] = kappa
+    else:
+        beta = egv / var
+        coefs = a * beta
+        res_var = var_g - beta * beta * var
+    if res_var <= (1e-13 * max(abs(eg), math.sqrt(var_g), 1e-300)) ** 2 and err == 0.0:
+        return ("value", eg, coefs, o)
+    sr = math.sqrt(max(res_var, 0.0))
+    if sr <= 0.0:
+        return ("phantom", eg, coefs, o, 3.0 * err)
+    return ("residual", eg, coefs, o, sr, RESIDUAL_ERR_UNIT + 3.0 * err / sr)

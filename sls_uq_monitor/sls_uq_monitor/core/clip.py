@@ -534,9 +534,11 @@ def _split_setup(c, a, o, n, var):
         cand[i] = False
         if np.any(np.isin(reg.grp[o:o + n][cand & (a != 0.0)], heavy)):
             return None
-    a2 = a * a
-    k3 = float((a2 * a) @ reg.k3[o:o + n]) - aj ** 3 * float(reg.k3[o + i])
-    k4 = float((a2 * a2) @ reg.k4[o:o + n]) - aj ** 4 * float(reg.k4[o + i])
+    r = a.copy()
+    r[i] = 0.0                  # the rest's cumulants (not by subtraction: exact 0 when Gaussian)
+    r2 = r * r
+    k3 = float((r2 * r) @ reg.k3[o:o + n])
+    k4 = float((r2 * r2) @ reg.k4[o:o + n])
     s = math.sqrt(s2)
     lam = abs(k3) / (s2 * s) + abs(k4) / (s2 * s2)
     x, w, xw, suffix = _split_nodes_unit(src)[0 if aj > 0 else 1]   # y = c + a_j x ascending

@@ -119,30 +119,38 @@ def _w1_ratio(result, mc):
     return w1_sorted(result, x) / se, se
 
 
-def run(iterations=200, samples=10**6, repeat=3, stride=1):
+def run(iterations=200, samples=10**6, repeat=5, stride=1):
     sc = analysis.load_scenario("paper-gaussian")
     print("# bench_families: exact loop analysis per measurement-noise family (paper-gaussian loop)")
     print(f"# machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); python "
           f"{platform.python_version()}, numpy {np.__version__}")
-    print(f"# {iterations} iterations; time = best of {repeat} warm runs; table = extra time of the "
-          f"first run (the source's cf table, once per distinct distribution)")
+    print(f"# {iterations} iterations; time = best of {repeat} warm runs (all families timed first, "
+          f"round-robin); table = extra time of the first run (the source's cf table, once per "
+          f"distinct distribution)")
     keep = sorted(set(range(0, iterations, stride)) | {iterations - 1})
     what = "every iteration" if stride == 1 else f"every {stride}th iteration and the last ({len(keep)})"
     print(f"# W1/se: W1(exact, {samples:.0e}-sample MC) / MC sampling error (measured: W1 between its parts); "
           f"max over {what}, and at k = {iterations - 1}")
     print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'table':>8s} "
           f"{'max err':>8s} {'max pow':>8s} {'last err':>8s} {'last pow':>8s} {'se err':>9s} {'se pow':>9s}")
-    gauss_time = None
-    rows = []
-    for index, (name, dist) in enumerate(families().items()):
+    fams = list(families().items())
+    # all timings first, round-robin over the families (best of `repeat`), so that a change of
+    # the machine's load during the long Monte Carlo part shifts no ratio
+    first, warm, results = {}, {name: np.inf for name, _ in fams}, {}
+    for name, dist in fams:
         t0 = time.perf_counter()
         analysis.propagate(sc, method="exact", noise=dist, iterations=iterations)
-        first = time.perf_counter() - t0
-        warm, res = _timed(lambda d=dist: analysis.propagate(sc, method="exact", noise=d,
-                                                             iterations=iterations), repeat)
-        if gauss_time is None:
-            gauss_time = warm
+        first[name] = time.perf_counter() - t0
+    for _ in range(repeat):
+        for name, dist in fams:
+            t, results[name] = _timed(lambda d=dist: analysis.propagate(sc, method="exact", noise=d,
+                                                                        iterations=iterations), 1)
+            warm[name] = min(warm[name], t)
+    gauss_time = warm[fams[0][0]]
+    rows = []
+    for index, (name, dist) in enumerate(fams):
+        res = results[name]
         # independent Monte Carlo streams per family (a shared seed would share its flukes)
         e_mc, p_mc = monte_carlo(sc, dist, samples, iterations, keep, seed=20261215 + 1000 * index)
         ratios = []
@@ -153,8 +161,9 @@ def run(iterations=200, samples=10**6, repeat=3, stride=1):
         del e_mc, p_mc
         worst_e = max(ratios, key=lambda r: r[0])
         worst_p = max(ratios, key=lambda r: r[1])
-        rows.append((name, warm, worst_e[0], worst_p[1], ratios[-1][0], ratios[-1][1]))
-        print(f"{name:44s} {warm * 1e3:7.1f}ms {warm / gauss_time:7.2f}x {max(first - warm, 0) * 1e3:6.0f}ms "
+        w = warm[name]
+        rows.append((name, w, worst_e[0], worst_p[1], ratios[-1][0], ratios[-1][1]))
+        print(f"{name:44s} {w * 1e3:7.1f}ms {w / gauss_time:7.2f}x {max(first[name] - w, 0) * 1e3:6.0f}ms "
               f"{worst_e[0]:8.2f} {worst_p[1]:8.2f} {ratios[-1][0]:8.2f} {ratios[-1][1]:8.2f} "
               f"{se_e:9.2e} {se_p:9.2e}   (max at k = {worst_e[2]} / {worst_p[2]})", flush=True)
     _empirical()
@@ -187,7 +196,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--iterations", type=int, default=200)
     ap.add_argument("--samples", type=int, default=10**6)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--stride", type=int, default=1,
                     help="compare with the Monte Carlo at every STRIDE-th iteration (and the last)")
     a = ap.parse_args(argv)

@@ -3,8 +3,11 @@
 For further propagation a clip is statistically linearised (:func:`_clip`), with a fast path
 that keeps the value and adds a zero-variance *phantom* source when the clipped mass is
 negligible, closed-form tail moments for forms of Gaussian and uniform sources (the largest
-uniform terms exact, the rest Gaussian, with an Edgeworth error estimate) and quadrature over the
-exact distribution otherwise. ``evaluate`` of a clipped value itself is exact (``exact``).
+uniform terms exact, the rest Gaussian, with an Edgeworth error estimate), for forms with other
+sources quadrature over the dominant non-Gaussian source's nodes with the rest Gaussian plus its
+first Edgeworth terms in closed form (``_split_plan``, with an error estimate), and quadrature over
+the exact (COS) distribution when neither estimate is small enough. ``evaluate`` of a clipped
+value itself is exact (``exact``).
 """
 from __future__ import annotations
 
@@ -258,8 +261,10 @@ def _clip(x, lo, hi):
       Otherwise alpha, beta and the residual variance are the exact mean, covariance and
       variance: in closed form for Gaussian forms; for Gaussian + uniform forms with the largest
       uniform terms exact and the rest Gaussian (``CLIP_CLOSED_REL``; its W1 bound joins the
-      residual's error); otherwise by quadrature over the exact distribution of v, as for smooth
-      unary functions. Excess estimates for forms with other (e.g. heavy-tailed) sources come
+      residual's error); for forms with other sources by quadrature over the dominant
+      non-Gaussian source's nodes, the rest Gaussian + Edgeworth terms (``_split_plan``; its
+      estimate joins the residual's error likewise); otherwise by quadrature over the exact
+      distribution of v, as for smooth unary functions. Excess estimates for forms with other (e.g. heavy-tailed) sources come
       from the exact distribution.
     """
     if type(x) is not UncertainValue:

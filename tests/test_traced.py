@@ -1,10 +1,13 @@
 """The traced exact analysis (``traced``) against the core's value objects (``traced=False``).
 
-Both run the same loop_step and the same clip linearisation (``core.clip.clip_plan``); the traced
-replay folds the tick's linear algebra into a few array products, so results agree to rounding:
-<= 1e-12 asserted for the paper's noises (closed-form clips; measured max |diff| over every
-statistic and iteration: ~3e-14), TOL_QUADRATURE (measured, see there) for families whose clips
-need quadrature.
+Both run the same loop_step. The default path replays the tracer's tape (``traced.propagate_tape``):
+every operation of the tick with the value objects' own float operations, coefficient layout and
+clip plans (``core.clip.clip_plan``), so its results are the objects' bit for bit; asserted
+within the issue's 1e-12 for every noise family (measured max |diff| over every statistic and
+iteration: 0 for each below). The composed rows (``traced="rows"``: a tick as a few array
+products) agree only to rounding, which tips bound-based decisions of the exact method for
+families whose clips need quadrature (measured up to 6e-5, truncnorm: ``bench_traced
+--paths-only``); asserted here for the paper's closed-form noises only (measured ~3e-14).
 """
 import math
 import subprocess
@@ -16,18 +19,10 @@ from scipy import stats
 
 from sls_uq_monitor import analysis, traced
 from sls_uq_monitor import core as uq
+from sls_uq_monitor.bench_families import families
 from sls_thermal_plant.measurement_noise import ErrorTerm
 
 TOL = 1e-12
-#: Families whose clips go through quadrature over the exact law (Laplace, logistic, mixtures,
-#: samples). The object path reproduces itself bit for bit (an analysis starts on an id block:
-#: ``SourceRegistry.align``), but the traced replay's coefficients differ from its at rounding level,
-#: and decisions the exact method takes from bounds on them (how many COS terms, whether a clip's
-#: residual variance of ~1e-26 passes its 1e-13 threshold) can then fall the other way: measured
-#: max |traced - objects| over every statistic and iteration 4.8e-13 (logistic), 2.3e-11 (Laplace),
-#: 1.0e-9 (a sample array), 1.3e-8 (a mixture: power cdf at tick 9) -- far inside the method's own
-#: numerical tolerance (1e-6 of the std). Not the issue's 1e-12 for these families.
-TOL_QUADRATURE = 5e-8
 OPTS = uq.options_for("exact", fallback=None).params()
 QS = (0.01, 0.1, 0.3, 0.5, 0.9, 0.99)
 
@@ -47,7 +42,7 @@ def max_diff(a, b, n):
 
 
 def both(sc, terms, n):
-    t = traced.propagate_traced(sc, OPTS, terms, n)
+    t = traced.propagate_tape(sc, OPTS, terms, n)
     o = analysis.propagate_objects(sc, "exact", OPTS, terms, n)
     return t, o
 
@@ -56,12 +51,14 @@ def both(sc, terms, n):
 def test_paper_noises_every_iteration(name):
     sc = analysis.load_scenario(name)
     res = analysis.propagate(sc)
-    assert res.options["evaluator"] == "traced"
+    assert res.options["evaluator"] == "traced (tape)"
     ref = analysis.propagate(sc, traced=False)
     assert ref.options["evaluator"] == "objects"
-    d = max_diff(res, ref, sc.iterations)
-    print(f"{name}: max |traced - objects| = {d:.3g}")
-    assert d <= TOL
+    rows = analysis.propagate(sc, traced="rows")
+    assert rows.options["evaluator"] == "traced (composed rows)"
+    d, d_rows = max_diff(res, ref, sc.iterations), max_diff(rows, ref, sc.iterations)
+    print(f"{name}: max |traced - objects| = {d:.3g} (tape), {d_rows:.3g} (composed rows)")
+    assert d <= TOL and d_rows <= TOL
     # the results are the core's: full API, clipped law with the point mass at the clamp
     p = res.power[sc.iterations - 1]
     assert p.provenance.method == "exact"
@@ -70,27 +67,40 @@ def test_paper_noises_every_iteration(name):
 
 
 def check_against_objects(sc, terms, n, label):
-    """Traced vs objects within TOL_QUADRATURE; the object path itself is reproducible exactly."""
+    """Traced (tape) vs objects within TOL; the object path itself is reproducible exactly."""
     t, o = both(sc, terms, n)
     again = analysis.propagate_objects(sc, "exact", OPTS, terms, n)
     d, spread = max_diff(t, o, n), max_diff(again, o, n)
     print(f"{label}: max |traced - objects| {d:.3g}, objects run to run {spread:.3g}")
-    assert spread == 0.0 and d <= TOL_QUADRATURE
+    assert spread == 0.0 and d <= TOL
     return t
+
+
+FAMILIES = families()   # mean 0, std 0.5: norm, uniform, laplace, logistic, t(5), skewed, bounded, a mixture
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_every_family(name):
+    sc = analysis.load_scenario("paper-gaussian")
+    res = analysis.propagate(sc, noise=FAMILIES[name], iterations=40)
+    assert res.options["evaluator"] == "traced (tape)"
+    ref = analysis.propagate(sc, noise=FAMILIES[name], iterations=40, traced=False)
+    assert max_diff(res, ref, 40) <= TOL
+    check_against_objects(sc, sc.measurement_error_terms(FAMILIES[name]), 40, name)
 
 
 @pytest.mark.parametrize("dist", [stats.laplace(0, 0.35), stats.logistic(0, 0.3)], ids=["laplace", "logistic"])
 def test_other_families(dist):
     sc = analysis.load_scenario("paper-gaussian")
     res = analysis.propagate(sc, noise=dist, iterations=60)
-    assert res.options["evaluator"] == "traced"
+    assert res.options["evaluator"] == "traced (tape)"
     check_against_objects(sc, sc.measurement_error_terms(dist), 60, dist.dist.name)
 
 
 def test_mixture_noise():
     sc = analysis.load_scenario("paper-gaussian")
     mix = uq.mixture([0.3, 0.7], [stats.norm(-0.6, 0.3), stats.laplace(0.25, 0.4)])
-    assert analysis.propagate(sc, noise=mix, iterations=5).options["evaluator"] == "traced"
+    assert analysis.propagate(sc, noise=mix, iterations=5).options["evaluator"] == "traced (tape)"
     check_against_objects(sc, sc.measurement_error_terms(mix), 40, "mixture")
 
 
@@ -104,14 +114,29 @@ def test_sample_array_noise():
     check_against_objects(sc, terms, 40, "samples")
 
 
-def test_noise_with_a_source_shared_by_every_tick(monkeypatch):
+def test_mlx90640_per_run_terms():
+    """Emissivity and reflected temperature: one source each per run, shared by every tick.
+    Each ``propagate`` call is a new run (``assumed_error_terms``), so both paths start alike."""
+    sc = analysis.load_scenario("mlx90640")
+    res = analysis.propagate(sc, iterations=60)
+    assert res.options["evaluator"] == "traced (tape)"
+    ref = analysis.propagate(sc, iterations=60, traced=False)
+    d = max_diff(res, ref, 60)
+    print(f"mlx90640: max |traced - objects| {d:.3g}")
+    assert d <= TOL
+    assert sum(t.per_run for t in sc.assumed_error_terms()) == 2   # the case this test is about
+
+
+@pytest.mark.parametrize("path", ["tape", "rows"])
+def test_noise_with_a_source_shared_by_every_tick(monkeypatch, path):
     """A per-run term (emissivity-like: ONE source used by every tick) next to the per-tick
     noise: the replay takes the tick's noise as whatever form it is, old sources included."""
     sc = analysis.load_scenario("paper-uniform")
     terms = sc.assumed_error_terms()
     real = analysis.noise_sources
+    run_traced = traced.propagate_tape if path == "tape" else traced.propagate_traced
 
-    def run(path, created_before):
+    def run(fn, created_before):
         shared = [uq.source(stats.norm(0, 0.3))] if created_before else []
 
         def noise_sources(ts):
@@ -120,12 +145,12 @@ def test_noise_with_a_source_shared_by_every_tick(monkeypatch):
             return real(ts) + [0.5 * shared[0]]
         monkeypatch.setattr(analysis, "noise_sources", noise_sources)
         try:
-            return path(), int(shared[0].source_ids()[0])
+            return fn(), int(shared[0].source_ids()[0])
         finally:
             monkeypatch.setattr(analysis, "noise_sources", real)
 
     for before in (False, True):
-        t, sid = run(lambda: traced.propagate_traced(sc, OPTS, terms, 50), before)
+        t, sid = run(lambda: run_traced(sc, OPTS, terms, 50), before)
         o, _ = run(lambda: analysis.propagate_objects(sc, "exact", OPTS, terms, 50), before)
         assert max_diff(t, o, 50) <= TOL
         # one source, its dependence kept across the run (the integrator has summed 50 draws of it)
@@ -141,9 +166,12 @@ def test_untraceable_loop_falls_back_labelled(monkeypatch):
         x1, st, e, p = real(model, pid, x, state, noise)
         return x1, st, e, p * (1.0 + 0.0 * e * e)
     monkeypatch.setattr(analysis, "loop_step", squared_step)
-    res = analysis.propagate(sc, iterations=5)
-    assert res.options["evaluator"].startswith("objects (traced fallback: product of two uncertain")
-    assert res.power[4].std() > 0
+    for path in (True, "rows"):
+        res = analysis.propagate(sc, iterations=5, traced=path)
+        assert res.options["evaluator"].startswith("objects (traced fallback: product of two uncertain")
+        assert res.power[4].std() > 0
+    with pytest.raises(ValueError, match="traced must be True, False, 'tape' or 'rows'"):
+        analysis.propagate(sc, iterations=5, traced="numba")
 
 
 def test_tracer_rejects_nonaffine_operations():
@@ -164,14 +192,14 @@ GUARD = ("from sls_uq_monitor import analysis; r=analysis.propagate({name!r}{ext
 @pytest.mark.parametrize("name,q,s", [("paper-uniform", -0.6059034773318243, 0.10910122313795255),
                                       ("paper-gaussian", -0.27612095211155685, 0.06392975525318215)])
 def test_bitwise_guard(name, q, s):
-    """The object path is unchanged bit for bit (fresh process); the traced path within 1e-12."""
+    """The object path is unchanged bit for bit (fresh process), and so is the traced (tape) path."""
     out = {}
     for extra in (", traced=False", ""):
         r = subprocess.run([sys.executable, "-c", GUARD.format(name=name, extra=extra)],
                            capture_output=True, text=True, check=True)
         out[extra] = [float(v) for v in r.stdout.split()]
     assert out[", traced=False"] == [q, s]
-    assert abs(out[""][0] - q) <= TOL and abs(out[""][1] - s) <= TOL
+    assert out[""] == [q, s]
 
 
 # ------------------------------------------------------------------ batched over gain sets -----

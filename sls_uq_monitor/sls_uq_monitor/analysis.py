@@ -149,7 +149,7 @@ class Propagation:
 
 def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.option_default("ttr", "size"),
               samples: int = uq.option_default("mc", "samples"), seed: int = uq.option_default("mc", "seed"),
-              noise=None, iterations: int | None = None, traced: bool = True, **core_options) -> Propagation:
+              noise=None, iterations: int | None = None, traced: bool | str = True, **core_options) -> Propagation:
     """Run the control model + PID over the scenario's iterations with the core.
 
     ``method``: 'exact' (dependence-tracking affine forms, distribution by characteristic
@@ -162,16 +162,22 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     (for 'exact' its Monte Carlo fallback is off unless ``fallback='mc'`` is passed).
     ``runtime_s`` covers building the loop and evaluating the last iteration's distributions.
 
-    ``traced`` (method 'exact' only): True (default) runs ``loop_step`` once on tracers and
-    replays the recorded program on coefficient arrays (``traced``: same linearisation, results
-    equal to rounding); False runs it on the core's value objects every tick. When the loop or
-    the noise is something the tracer does not handle, the object path runs instead and
-    ``options['evaluator']`` says so (``'objects (traced fallback: <reason>)'``); otherwise it is
-    ``'traced'`` or ``'objects'``."""
+    ``traced`` (method 'exact' only): True (default) or ``'tape'`` runs ``loop_step`` once on
+    tracers and replays the tracer's tape of operations on the exact method's affine forms every
+    tick (``traced.propagate_tape``: the value objects' float operations, layout and clip plans,
+    so their results bit for bit, without the expression graph); ``'rows'`` replays the tick
+    composed into a few array products (``traced.propagate_traced``: equal to rounding, which
+    can tip the exact method's bound-based decisions for noises whose clips need quadrature);
+    False runs ``loop_step`` on the core's value objects every tick. When the loop is something
+    the tracer does not handle, the object path runs instead and ``options['evaluator']`` says so
+    (``'objects (traced fallback: <reason>)'``); otherwise it is ``'traced (tape)'``,
+    ``'traced (composed rows)'`` or ``'objects'``."""
     if isinstance(scenario, str):
         scenario = load_scenario(scenario)
     if method not in uq.METHODS:
         raise ValueError(f"unknown method {method!r}: use one of {', '.join(uq.METHODS)}")
+    if traced not in (True, False, "tape", "rows"):
+        raise ValueError(f"traced must be True, False, 'tape' or 'rows', got {traced!r}")
     n = scenario.iterations if iterations is None else iterations
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
@@ -195,12 +201,16 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
         evaluator_label = "objects (fallback='mc' needs the expression graph)"
     elif method == "exact" and traced:
         from . import traced as _traced
+        # the tape by default: bit for bit the objects' results for every noise, at about the
+        # composed rows' cost (bench_traced: per noise, both paths, README)
+        run, label = ((_traced.propagate_traced, "traced (composed rows)") if traced == "rows"
+                      else (_traced.propagate_tape, "traced (tape)"))
         try:
-            res = _traced.propagate_traced(scenario, opts, terms, n)
+            res = run(scenario, opts, terms, n)
         except _traced.TraceError as exc:
             evaluator_label = f"objects (traced fallback: {exc})"   # runtime_s includes the attempt
         else:
-            res.options = {**options, "evaluator": "traced"}
+            res.options = {**options, "evaluator": label}
             res.runtime_s = time.perf_counter() - t0
             return res
     options["evaluator"] = evaluator_label

@@ -61,6 +61,62 @@ def bench_noise(name, repeats, mc_repeats, truth_samples=10 ** 6):
             "evaluator": res["traced"].options["evaluator"]}
 
 
+def _max_diff(a, b, n):
+    """max |a - b| over mean, std, quantiles and cdf points of every iteration's error and power."""
+    qs = (0.01, 0.1, 0.3, 0.5, 0.9, 0.99)
+
+    def st(d, pts):
+        return np.array([d.mean(), d.std()] + [float(d.quantile(q)) for q in qs] + [float(d.cdf(x)) for x in pts])
+    worst = 0.0
+    for k in range(n):
+        for da, db, pts in ((a.error[k], b.error[k], (-1.0, 0.0, 0.7)), (a.power[k], b.power[k], (0.0, 0.5, 2.25))):
+            worst = max(worst, float(np.max(np.abs(st(da, pts) - st(db, pts)))))
+    return worst
+
+
+def path_cases():
+    """(label, scenario, error terms) of the per-noise comparison: the paper noises, every family
+    of ``bench_families`` (on paper-gaussian), a learned sample array, the mlx90640 scenario (its
+    per-run emissivity / reflected-temperature sources)."""
+    from sls_thermal_plant.measurement_noise import ErrorTerm
+    from scipy import stats
+    from .bench_families import families
+    gauss = analysis.load_scenario("paper-gaussian")
+    rng = np.random.default_rng(4)
+    samples = np.concatenate((rng.normal(-0.5, 0.2, 1500), rng.normal(0.6, 0.3, 1000)))
+    samples.flags.writeable = False
+    out = [(name, analysis.load_scenario(name), None) for name in ("paper-gaussian", "paper-uniform")]
+    out += [(name, gauss, gauss.measurement_error_terms(d)) for name, d in families().items()]
+    out += [("sample array (2500 values)", gauss, (ErrorTerm("learned", samples), ErrorTerm("pixel", stats.norm(0, 0.05)))),
+            ("mlx90640 (per-run terms)", analysis.load_scenario("mlx90640"), None)]
+    return [(label, sc, sc.assumed_error_terms() if terms is None else terms) for label, sc, terms in out]
+
+
+def bench_paths(repeats=3, iterations=200, only=None):
+    """Per noise: the exact analysis through the tape, the composed rows and the value objects
+    (median wall time of ``repeats`` warm runs; each run a new run of any per-run term), and each
+    traced path's max |difference| to the objects over every statistic and iteration."""
+    from . import traced
+    opts = uq.options_for("exact", fallback=None).params()
+    paths = {"tape": traced.propagate_tape, "rows": traced.propagate_traced,
+             "objects": lambda sc, o, terms, n: analysis.propagate_objects(sc, "exact", o, terms, n)}
+    rows = []
+    for label, sc, terms in path_cases():
+        if only and label not in only:
+            continue
+        times, res = {}, {}
+        for path, fn in paths.items():
+            def one(fn=fn, sc=sc, terms=terms):
+                return fn(sc, opts, tuple(t.next_run() for t in terms), iterations)
+            times[path] = _median_time(one, repeats)
+            res[path] = one()
+        rows.append({"noise": label, **{f"{p}_ms": 1e3 * t for p, t in times.items()},
+                     "tape_vs_rows": times["tape"] / times["rows"],
+                     "tape_max_diff": _max_diff(res["tape"], res["objects"], iterations),
+                     "rows_max_diff": _max_diff(res["rows"], res["objects"], iterations)})
+    return rows
+
+
 def bench_batch(name, sets, single_ms, small=200):
     sc = analysis.load_scenario(name)
     g = gain_grid(sets)
@@ -76,8 +132,9 @@ def bench_batch(name, sets, single_ms, small=200):
             "closed_form_fraction": closed}
 
 
-def run(sets=10_000, repeats=7, mc_repeats=2):
-    out = {"machine": machine(), "targets": TARGETS, "noises": [], "batch": []}
+def run(sets=10_000, repeats=7, mc_repeats=2, paths=True):
+    out = {"machine": machine(), "targets": TARGETS, "noises": [], "batch": [],
+           "paths": bench_paths() if paths else []}
     for name in ("paper-gaussian", "paper-uniform"):
         r = bench_noise(name, repeats, mc_repeats)
         out["noises"].append(r)
@@ -98,6 +155,12 @@ def report(out) -> str:
             f"{'met' if r['mc416k_vs_traced'] >= TARGETS['mc_ratio'] else 'NOT met'})")
         lines.append("    W1 to 1e6-sample MC at k=199 (error / power): " + ", ".join(
             f"{key} {v['error']:.2e} / {v['power']:.2e}" for key, v in w.items()))
+    if out["paths"]:
+        lines.append("per noise, 200 iterations, median warm time: tape / composed rows / value objects "
+                     "(tape / rows), max |traced - objects| over every statistic and iteration (tape / rows)")
+    for r in out["paths"]:
+        lines.append(f"    {r['noise']:42s} {r['tape_ms']:7.1f} / {r['rows_ms']:7.1f} / {r['objects_ms']:7.1f} ms "
+                     f"({r['tape_vs_rows']:.2f}x), diff {r['tape_max_diff']:.1e} / {r['rows_max_diff']:.1e}")
     for b in out["batch"]:
         lines.append(
             f"{b['scenario']} batched: per set {b['per_set_ms']:.3f} ms over {b['sets_small']} sets = "
@@ -118,8 +181,13 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=7, help="timed runs per exact figure (median)")
     p.add_argument("--mc-repeats", type=int, default=2, help="timed runs of the 416k-sample MC")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    p.add_argument("--paths-only", action="store_true",
+                   help="only the per-noise comparison of the tape, the composed rows and the value objects")
     args = p.parse_args(argv)
-    out = run(args.sets, args.repeats, args.mc_repeats)
+    if args.paths_only:
+        out = {"machine": machine(), "targets": TARGETS, "noises": [], "batch": [], "paths": bench_paths()}
+    else:
+        out = run(args.sets, args.repeats, args.mc_repeats)
     print(json.dumps(out, indent=2) if args.json else report(out))
     return 0
 

@@ -11,28 +11,32 @@ operation, a product of two uncertain values or a Python ``if`` on one raises :c
 (the caller then falls back to the core's value objects, and says so). The first tick is traced
 separately (the PID has no previous error yet); every later tick runs the same program.
 
-Replay (:func:`propagate_traced`): the exact method's affine forms over the core's sources as
-dense coefficient rows -- every register one row, one tick a few array operations -- with each
-clip linearised by the core's own ``clip.clip_plan`` on the same form (same closed forms, same
-skip rule, same phantom / residual sources registered in the same order), so the results equal
-the object path's to rounding (<= 1e-12; ``tests/test_traced.py``). The tick's noise comes from
-``analysis.noise_sources`` as in the object path; a noise over sources seen before (a per-run
-term shared by every tick) is just more coefficients on those sources.
+Exact analysis (``analysis.propagate(method="exact")``, by default :func:`propagate_tape`): the
+tracer's *tape* -- every operation in the order the loop ran it (``Tracer.tape``) -- replayed
+each tick by :func:`replay_tape` on numbers and the exact method's affine forms with the value
+objects' own float operations and coefficient layout (forms of different layouts are added by
+the core's own value arithmetic), each clip through ``clip_plan`` / ``apply_clip_plan`` (its new
+source registered at the same point), the tick's noise from ``analysis.noise_sources`` as in the
+object path. The forms, and so every result, are the objects' bit for bit for every noise
+(``tests/test_traced.py``), without building their expression graph. The monitor's twin
+(``twin.DistributionalTwin``) runs the same tape tick by tick.
+
+Composed rows (:func:`propagate_traced`, ``traced="rows"``): the same forms as dense
+coefficient rows -- every register one row, one tick a few array operations -- each clip through
+``clip.clip_plan`` on the composed form. Equal to the objects only to rounding, and the exact
+method takes decisions from bounds on those coefficients (how many COS terms, whether a clip's
+residual passes its threshold), so for noises whose clips need quadrature results can differ by
+far more than rounding (measured up to 6e-5, ``bench_traced --paths-only``); ~3e-14 for the
+paper's noises. Its cost is about the tape's (the clip plans and the noise sources dominate a
+tick), so it is not the default. A noise over sources seen before (a per-run term shared by
+every tick) is more coefficients on those sources in both.
 
 The results are the core's: ``error[k]`` / ``power[k]`` are ``core.evaluate`` results of
-``UncertainValue`` objects built from the rows on first access (power: a ``clip`` node over the
-unclamped form, so its exact law keeps the point masses at the clamp). Those values carry the
-form only (graph op ``traced``): the sample evaluators cannot replay them.
+``UncertainValue`` objects that carry the form only (graph op ``traced``; power: a ``clip`` node
+over the unclamped form, so its exact law keeps the point masses at the clamp): the sample
+evaluators cannot replay them.
 
 Batched over gain sets: :func:`propagate_gains` (``traced_batch``).
-
-Tape (the monitor's twin, ``twin.DistributionalTwin``): the tracer also records every operation in
-the order the loop ran it (``Tracer.tape``); :func:`replay_tape` runs it on numbers and affine
-forms with the value objects' own float operations and coefficient layout (forms of different
-layouts are added by the core's own value arithmetic), each clip through ``clip_plan`` /
-``apply_clip_plan``, so its forms are the objects' bit for bit --
-which a tick-by-tick twin needs (its merges and the exact method's bound-driven decisions then
-fall the same way; the composed rows above agree only to rounding).
 """
 from __future__ import annotations
 
@@ -561,6 +565,75 @@ def _apply_plan(plan, base, row):
 
 def _value(c, row, base, op=TRACED_OP, args=(None,)):
     return from_form(c, row, base, op, args)
+
+
+def tape_program(prog):
+    """A traced tick for :func:`replay_tape`: (tape, output tape indices, the power clip's input
+    index or None, its (lo, hi) bounds as floats)."""
+    outs = [lin.i for lin in prog.outputs]
+    op = prog.tape[outs[-1]]
+    if op[0] == "clip":
+        return prog.tape, outs, op[1], _clip.clip_bounds(op[2], op[3])
+    return prog.tape, outs, None, None
+
+
+def _tape_value(v):
+    """A tape result (number or form) as the Propagation's value (a number or an UncertainValue
+    that carries its form only)."""
+    return from_form(*v, TRACED_OP, (None,)) if type(v) is tuple else v
+
+
+def replay_tape_run(model, pid, terms, n, noise_sources=None, loop_step=None):
+    """``n`` ticks of the loop by its tape (:func:`replay_tape`): the first tick's program (fresh
+    PID memory) then the general one, each tick's noise from ``analysis.noise_sources`` as the
+    object path makes it -- so every form, and every source registered on the way (noise, clip
+    phantoms / residuals), is the value objects' bit for bit. Returns per tick (error value,
+    power value); power as a ``clip`` node over its unclamped form when the loop clips it last
+    (its exact law keeps the point masses at the clamp, as ``np.clip`` on the objects)."""
+    from . import analysis
+    noise_sources = analysis.noise_sources if noise_sources is None else noise_sources
+    step = analysis.loop_step if loop_step is None else loop_step
+    progs = [tape_program(trace_tick(model, pid, step, state_symbols=False)),
+             tape_program(trace_tick(model, pid, step))]
+    R = 1 + len(dataclasses.fields(PidState))
+    regs = [model.x0] + [0.0] * (R - 1)     # the first program reads only x (PidState() inside)
+    out = []
+    for k in range(n):
+        nv = analysis.total(noise_sources(terms))
+        tape, outs, power_in, bounds = progs[0 if k == 0 else 1]
+        symbols = dict(enumerate(regs))
+        symbols[R] = nv.form() if type(nv) is uq.UncertainValue else nv
+        vals = replay_tape(tape, symbols)
+        regs = [vals[i] for i in outs[:R]]
+        error, power = vals[outs[R]], vals[outs[R + 1]]
+        if power_in is not None and type(power) is tuple and type(vals[power_in]) is tuple:
+            power = from_form(*power, "clip", (_tape_value(vals[power_in]),) + bounds)
+        else:
+            power = _tape_value(power)
+        out.append((_tape_value(error), power))
+    return out
+
+
+def propagate_tape(scenario, method_options, terms, n, pid=None):
+    """The exact method's Propagation through the tracer's tape (:func:`replay_tape_run`): the
+    value objects' forms and sources bit for bit, so their results bit for bit, without building
+    the expression graph. TraceError when the loop cannot be traced."""
+    from .analysis import LazyResults, Propagation
+    t0 = time.perf_counter()
+    model = scenario.control_model()
+    pid = scenario.pid if pid is None else pid
+    REGISTRY.align()   # the same bits whatever this process computed before (SourceRegistry.align)
+    ticks = replay_tape_run(model, pid, terms, n)
+    errors, powers = [t[0] for t in ticks], [t[1] for t in ticks]
+
+    def evaluator(values):
+        return lambda k: uq.evaluate(values[k], method="exact", **method_options)
+
+    res = Propagation(scenario, "exact", LazyResults(n, evaluator(errors)), LazyResults(n, evaluator(powers)),
+                      0.0, {}, (errors, powers))
+    res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)
+    res.runtime_s = time.perf_counter() - t0
+    return res
 
 
 def propagate_traced(scenario, method_options, terms, n, pid=None):

@@ -50,7 +50,7 @@ from sls_pid_controller.pid import PidState
 
 from . import core as uq
 from .core import clip as _clip
-from .core.forms import BLOCK
+from .core.forms import BLOCK, _lin2
 from .core.graph import TRACED_OP
 from .core.sources import REGISTRY, ResidualSource
 from .core.value import from_form
@@ -362,9 +362,9 @@ def _form_add(x, y, sign):
         c = cx + cy if sign > 0 else cx - cy
         if ox == oy and ax.shape[0] == ay.shape[0]:   # the core's fast path: the same layout
             return c, (ax + ay if sign > 0 else ax - ay), ox
-        # other layouts: the core's own operation (its layout rule), on values made from the forms
-        vx, vy = from_form(cx, ax, ox, TRACED_OP, (None,)), from_form(cy, ay, oy, TRACED_OP, (None,))
-        return (vx + vy if sign > 0 else vx - vy).form()
+        # other layouts: the core's own combination (its layout rule), as UncertainValue.__add__
+        a, o = _lin2(ax, ox, 1.0, ay, oy, 1.0 if sign > 0 else -1.0)
+        return c, a, o
     if fx:
         return (x[0] + y if sign > 0 else x[0] - y), x[1], x[2]
     if fy:

@@ -201,8 +201,9 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
         evaluator_label = "objects (fallback='mc' needs the expression graph)"
     elif method == "exact" and traced:
         from . import traced as _traced
-        # the tape by default: bit for bit the objects' results for every noise, at about the
-        # composed rows' cost (bench_traced: per noise, both paths, README)
+        # the tape by default: bit for bit the objects' results for every noise; the composed
+        # rows are ~1.1-1.35x faster on closed-form clips only, and off by up to 6e-5 where the
+        # clips need quadrature (bench_traced, per noise, both paths; README)
         run, label = ((_traced.propagate_traced, "traced (composed rows)") if traced == "rows"
                       else (_traced.propagate_tape, "traced (tape)"))
         try:

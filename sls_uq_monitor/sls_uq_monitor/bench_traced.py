@@ -1,14 +1,19 @@
 """Benchmark of the traced exact analysis (issue #13), measured side by side in one run.
 
-    python -m sls_uq_monitor.bench_traced [--sets 10000] [--repeats 7] [--json]
+    python -m sls_uq_monitor.bench_traced [--sets 10000] [--repeats 7] [--json] [--paths-only]
 
-Per paper noise: the 200-iteration exact analysis through the traced replay and through the
-core's value objects (``traced=False``), and plain vectorised Monte Carlo with 416 000 samples
+Per paper noise: the 200-iteration exact analysis through the traced replay (``propagate``'s
+default: the tape) and through the core's value objects (``traced=False``), and plain
+vectorised Monte Carlo with 416 000 samples
 (``method='mc'``) -- median wall time of ``repeats`` runs after one warm-up (MC: fewer), the
 ratios, and W1 of each to a 10^6-sample MC (another seed) at k = 199, error and power. Batched
 (``traced_batch.propagate_gains``): a grid of gain sets around the paper's, per-set cost against
-one single traced analysis, and the wall time of ``--sets`` sets. The issue's targets are
-printed next to the figures, not asserted (tests never time anything).
+one single traced analysis, and the wall time of ``--sets`` sets. Per noise family (the paper
+noises, every ``bench_families`` family, a sample array, mlx90640's per-run terms): the two
+traced paths -- the tape (``traced.propagate_tape``) and the composed rows
+(``traced.propagate_traced``) -- and the value objects, median warm time and each traced path's
+max |difference| to the objects (``--paths-only``: just that). The issue's targets are printed
+next to the figures, not asserted (tests never time anything).
 """
 from __future__ import annotations
 
@@ -148,7 +153,7 @@ def report(out) -> str:
     for r in out["noises"]:
         w = r["w1_vs_mc1e6_k199"]
         lines.append(
-            f"{r['scenario']}: traced exact {r['traced_ms']:.1f} ms (target <= {TARGETS['exact_ms']} ms: "
+            f"{r['scenario']}: traced exact ({r['evaluator']}) {r['traced_ms']:.1f} ms (target <= {TARGETS['exact_ms']} ms: "
             f"{'met' if r['traced_ms'] <= TARGETS['exact_ms'] else 'NOT met'}), object path "
             f"{r['objects_ms']:.1f} ms ({r['traced_vs_objects']:.2f}x), MC 416k {r['mc416k_ms']:.0f} ms "
             f"({r['mc416k_vs_traced']:.0f}x the traced time; target >= {TARGETS['mc_ratio']:.0f}x: "

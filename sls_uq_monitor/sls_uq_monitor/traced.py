@@ -27,9 +27,11 @@ coefficient rows -- every register one row, one tick a few array operations -- e
 method takes decisions from bounds on those coefficients (how many COS terms, whether a clip's
 residual passes its threshold), so for noises whose clips need quadrature results can differ by
 far more than rounding (measured up to 6e-5, ``bench_traced --paths-only``); ~3e-14 for the
-paper's noises. Its cost is about the tape's (the clip plans and the noise sources dominate a
-tick), so it is not the default. A noise over sources seen before (a per-run term shared by
-every tick) is more coefficients on those sources in both.
+paper's noises. It is ~1.1-1.35x faster than the tape where the clips have closed forms (a few
+matrix products against the tape's ~27 elementwise operations per tick) and no faster where they
+need quadrature (which dominates): not the default, since only the tape is exact for every
+noise. A noise over sources seen before (a per-run term shared by every tick) is more
+coefficients on those sources in both.
 
 The results are the core's: ``error[k]`` / ``power[k]`` are ``core.evaluate`` results of
 ``UncertainValue`` objects that carry the form only (graph op ``traced``; power: a ``clip`` node

@@ -170,6 +170,8 @@ def test_untraceable_loop_falls_back_labelled(monkeypatch):
         res = analysis.propagate(sc, iterations=5, traced=path)
         assert res.options["evaluator"].startswith("objects (traced fallback: product of two uncertain")
         assert res.power[4].std() > 0
+    monkeypatch.setattr(analysis, "loop_step", real)
+    assert analysis.propagate(sc, iterations=3, traced="tape").options["evaluator"] == "traced (tape)"
     with pytest.raises(ValueError, match="traced must be True, False, 'tape' or 'rows'"):
         analysis.propagate(sc, iterations=5, traced="numba")
 

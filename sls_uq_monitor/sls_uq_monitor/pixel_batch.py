@@ -319,7 +319,7 @@ def _row_groups(A, var, kind):
     changes no sum (its variance, its cf factor and its tail are exactly those of no term); rows
     of a single real term keep their exact columns (the core's one-source branch)."""
     used = (A != 0.0) & (var > 0.0)[None, :]
-    gauss = _al._IS_GAUSS[kind]
+    gauss = _al.IS_GAUSS[kind]
     ng = used[:, gauss].sum(axis=1)
     single = used.sum(axis=1) <= 1
     key = np.concatenate([used & (~gauss[None, :] | single[:, None]), (ng > 0)[:, None], single[:, None]], axis=1)
@@ -399,8 +399,8 @@ def _quadrature(x, idx, cols, kind):
     coef = x.A[np.ix_(idx, cols)]
     c = x.c[idx]
     k = kind[cols]
-    if sp.rule == "gauss" and np.all(_al._IS_SUBGAUSS[k]) and np.sum(k == _UNIFORM) <= GAUSS_MAX_UNIFORMS \
-            and cols.size > 1 and not np.all(_al._IS_GAUSS[k]):
+    if sp.rule == "gauss" and np.all(_al.IS_SUBGAUSS[k]) and np.sum(k == _UNIFORM) <= GAUSS_MAX_UNIFORMS \
+            and cols.size > 1 and not np.all(_al.IS_GAUSS[k]):
         # the product rule where the core's COS series converges by GAUSS_MAX_TERMS terms (a
         # smooth density: its 4097-point grid then integrates to rounding, as the product rule does)
         ok = _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7, probe=GAUSS_MAX_TERMS)
@@ -415,9 +415,9 @@ def _quadrature(x, idx, cols, kind):
         z, w = sp.node_src[int(cols[0])].nodes()
         yield idx, c[:, None] + coef[:, :1] * z[None, :], np.broadcast_to(w, (idx.size, w.size))
         return
-    if np.all(_al._IS_GAUSS[k]):
+    if np.all(_al.IS_GAUSS[k]):
         s = np.sqrt(np.einsum("ij,ij->i", coef, coef))
-        yield idx, c[:, None] + s[:, None] * _al._Z[None, :], np.broadcast_to(_al._ZW, (idx.size, _al._ZW.size))
+        yield idx, c[:, None] + s[:, None] * _al.NORMAL_Z[None, :], np.broadcast_to(_al.NORMAL_W, (idx.size, _al.NORMAL_W.size))
         return
     k4s = x.space.arrays(x.A.shape[1])[2][cols]
     if sp.max_terms is not None and not np.all(_cos(c, coef, k, k4s, 1e-7, probe=sp.max_terms)):
@@ -501,7 +501,7 @@ def _clip_forms(x, lo, hi):
     n = x.A.shape[1]
     var_c, _, _, kind = sp.arrays(n)
     used = (x.A != 0.0) & (var_c > 0.0)
-    if np.any(used & ~(_al._IS_GAUSS[kind] | (kind == _UNIFORM))[None, :]):
+    if np.any(used & ~(_al.IS_GAUSS[kind] | (kind == _UNIFORM))[None, :]):
         raise NotBatchable("clip of a form with other sources than Gaussian and uniform")
     lo_f, hi_f = _clip.clip_bounds(lo, hi)
     var = x.var()
@@ -577,7 +577,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
     Kt (rows,)) -- the interval, the cosine coefficients (zero beyond each row's Kt) and their
     count after the core's trim. ``probe=K``: only whether each row's cf bound meets the target
     at K terms (then the core takes at most K terms: its series has converged by K)."""
-    if not np.all(_al._IS_SUBGAUSS[kinds]):
+    if not np.all(_al.IS_SUBGAUSS[kinds]):
         raise NotBatchable("a law of other sources than Gaussian and uniform")
     rows = c.size
     k2 = np.einsum("ij,ij->i", coef, coef)
@@ -585,7 +585,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
     sd = np.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * np.sqrt(k2 + np.sqrt(np.abs(k4)))
-    g = _al._IS_GAUSS[kinds]
+    g = _al.IS_GAUSS[kinds]
     s2 = np.einsum("ij,ij->i", coef[:, g], coef[:, g]) if g.any() else np.zeros(rows)
     W = np.sort(np.abs(coef[:, kinds == _UNIFORM]) * _SQRT3, axis=1)       # ascending
     nu = W.shape[1]
@@ -612,7 +612,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         lt = np.log(t)
         for i in range(nu):
             w = W[r, i:i + 1]
-            small = w * t <= _al._SINC_SWITCH
+            small = w * t <= _al.SINC_SWITCH
             log_b = log_b - np.where(small, t * t / 6.0 * w * w, logW[r, i:i + 1] + lt)
         return np.exp(log_b)
 
@@ -783,7 +783,7 @@ class Laws:
         self.std = np.sqrt(x.var())
         self.groups = []
         for idx, cols in _groups(x):
-            if cols.size < 2 or np.all(_al._IS_GAUSS[kind[cols]]):
+            if cols.size < 2 or np.all(_al.IS_GAUSS[kind[cols]]):
                 raise NotBatchable("a law of one source or of Gaussian sources only (closed form in the core)")
             self.groups.append((idx, RowLaws(x.c[idx], x.A[np.ix_(idx, cols)], kind[cols], k4[cols], tolerance)))
 
@@ -891,7 +891,7 @@ def _law_rows(c, A, var, kind, k4, tolerance):
     """RowLaws of rows (c, A) over columns (var, kind, k4), grouped by the columns used."""
     out = []
     for idx, cols in _row_groups(A, var, kind):
-        if cols.size < 2 or np.all(_al._IS_GAUSS[kind[cols]]):
+        if cols.size < 2 or np.all(_al.IS_GAUSS[kind[cols]]):
             raise NotBatchable("a law of one source or of Gaussian sources only (closed form in the core)")
         out.append((idx, RowLaws(c[idx], A[np.ix_(idx, cols)], kind[cols], k4[cols], tolerance)))
     return out

@@ -52,7 +52,7 @@ from sls_pid_controller.pid import PidState
 
 from . import core as uq
 from .core import clip as _clip
-from .core.forms import BLOCK, _lin2
+from .core.forms import BLOCK, lin_comb
 from .core.graph import TRACED_OP
 from .core.sources import REGISTRY, ResidualSource
 from .core.value import from_form
@@ -365,7 +365,7 @@ def _form_add(x, y, sign):
         if ox == oy and ax.shape[0] == ay.shape[0]:   # the core's fast path: the same layout
             return c, (ax + ay if sign > 0 else ax - ay), ox
         # other layouts: the core's own combination (its layout rule), as UncertainValue.__add__
-        a, o = _lin2(ax, ox, 1.0, ay, oy, 1.0 if sign > 0 else -1.0)
+        a, o = lin_comb(ax, ox, 1.0, ay, oy, 1.0 if sign > 0 else -1.0)
         return c, a, o
     if fx:
         return (x[0] + y if sign > 0 else x[0] - y), x[1], x[2]

@@ -41,12 +41,13 @@ SQRT3 = math.sqrt(3.0)
 K_MIN = 64
 K_MAX = 2 ** 16
 K_START_MAX = 2 ** 12   # largest K chosen up front from the cf bound
-# kind code -> is Gaussian / is sub-Gaussian with variance proxy = variance (norm, uniform, residual);
+# kind code -> is Gaussian / is sub-Gaussian with variance proxy = variance (norm, uniform, residual;
+# public: the pixel batch vectorises the same decisions);
 # table lookups: np.isin costs ~30 us per call
-_IS_GAUSS = np.zeros(16, dtype=bool)
-_IS_GAUSS[[0, 8]] = True
-_IS_SUBGAUSS = _IS_GAUSS.copy()
-_IS_SUBGAUSS[1] = True
+IS_GAUSS = np.zeros(16, dtype=bool)
+IS_GAUSS[[0, 8]] = True
+IS_SUBGAUSS = IS_GAUSS.copy()
+IS_SUBGAUSS[1] = True
 _BOUND_TOP = 8          # terms per source group bounded by the table's envelope (rest: quadratic)
 _LAPLACE = []
 
@@ -60,9 +61,10 @@ def _laplace_table():
     return _LAPLACE[0]
 
 
-_Z = np.linspace(-9.0, 9.0, 2049)
-_ZW = np.exp(-0.5 * _Z * _Z)
-_ZW /= _ZW.sum()
+#: standard-normal nodes and weights (Gaussian forms; shared with the pixel batch)
+NORMAL_Z = np.linspace(-9.0, 9.0, 2049)
+NORMAL_W = np.exp(-0.5 * NORMAL_Z * NORMAL_Z)
+NORMAL_W /= NORMAL_W.sum()
 
 
 def terms(uv):
@@ -93,7 +95,7 @@ def approximation_error(uv):
 #: log sinc x = -sum_n c_n x^(2n),  c_n = zeta(2n) / (n pi^(2n))  (from sin x = x prod(1 - x^2/(k pi)^2)).
 #: 16 terms for x <= 1.5: truncation <= 1e-12 per term (c_17 1.5^34 / (1 - (1.5/pi)^2)).
 _SERIES_X = 1.5
-_SINC_SWITCH = 2.1298834838961294   # exp(-x^2/6) = 1/x
+SINC_SWITCH = 2.1298834838961294   # exp(-x^2/6) = 1/x
 _SERIES_C = np.array([_zeta(2 * n) / (n * math.pi ** (2 * n)) for n in range(1, 17)])
 
 
@@ -151,7 +153,7 @@ class _CharFunction:
         if kinds is None:
             kinds = REGISTRY.kind[ids]
         self.c = c
-        g = _IS_GAUSS[kinds]
+        g = IS_GAUSS[kinds]
         self.s2 = float(coef[g] @ coef[g]) if g.any() else 0.0
         u = kinds == 1
         self.w = np.sort(np.abs(coef[u]) * SQRT3)      # uniform half-widths, ascending
@@ -228,7 +230,7 @@ class _CharFunction:
         log_b = -0.5 * self.s2 * t * t
         w = self.w
         if w.size:
-            j = np.searchsorted(w, _SINC_SWITCH / t, side="right")   # terms with w t <= switch
+            j = np.searchsorted(w, SINC_SWITCH / t, side="right")   # terms with w t <= switch
             log_b = log_b - t * t / 6.0 * self.w2cum[j] - (self.logw_tail[j] + (w.size - j) * np.log(t))
         for tab, top, rest, r2cum in self._bprep:
             # the largest terms by the table's envelope, the rest by exp(-q_c min(s, s0)^2 / 2)
@@ -289,7 +291,7 @@ def _affine_dist(c, ids, coef, tolerance):
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
         return d
-    if _IS_GAUSS[kinds].all():
+    if IS_GAUSS[kinds].all():
         d = NormalDist(c, math.sqrt(cum[1]))
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
@@ -304,10 +306,10 @@ def _cos(c, ids, coef, cum, tolerance):
     half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
     kinds = REGISTRY.kind[ids]
     cf = _CharFunction(c, ids, coef, kinds)
-    if _IS_SUBGAUSS[kinds].all():
+    if IS_SUBGAUSS[kinds].all():
         half = min(half, _subgaussian_half_width(cf.w, k2, L))
     a, b = k1 - half, k1 + half
-    if not _IS_GAUSS[kinds].any():      # (any Gaussian term: unbounded support)
+    if not IS_GAUSS[kinds].any():      # (any Gaussian term: unbounded support)
         slo, shi = _support(c, ids, coef)
         a, b = max(a, slo), min(b, shi)
     width = b - a
@@ -407,7 +409,7 @@ def _quadrature_nodes(uv):
     if ids.size == 1:
         x, w = REGISTRY.sources[int(ids[0])].nodes()
         return c + coef[0] * x, w
-    if _IS_GAUSS[kinds].all():
-        return c + math.sqrt(float(coef @ coef)) * _Z, _ZW
+    if IS_GAUSS[kinds].all():
+        return c + math.sqrt(float(coef @ coef)) * NORMAL_Z, NORMAL_W
     d = _affine_dist(c, ids, coef, 1e-7)
     return d._quad()

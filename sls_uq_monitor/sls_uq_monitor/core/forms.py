@@ -2,7 +2,7 @@
 
 A value's affine form ``c + sum_j a_j Z_j`` (see ``value``) stores its coefficients as a dense
 vector ``a`` with the offset ``o`` of the source id ``a[0]`` belongs to. This module holds the
-operations on such (vector, offset) pairs -- linear combination (:func:`_lin2`), extension by one
+operations on such (vector, offset) pairs -- linear combination (:func:`lin_comb`), extension by one
 source (:func:`_append_source`) -- the registration of new sources with the indexes of kinds the
 clip fast path must know about, and :func:`release_sources`. Coefficient arrays are never
 mutated in place, so values can share them.
@@ -18,7 +18,7 @@ from .sources import REGISTRY
 _EMPTY = np.zeros(0)
 
 
-def _lin2(a1, o1, s1, a2, o2, s2):
+def lin_comb(a1, o1, s1, a2, o2, s2):
     """s1*a1 + s2*a2 for coefficient vectors at offsets o1, o2 -> (array, offset)."""
     n1 = a1.shape[0]
     n2 = a2.shape[0]

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from .forms import _EMPTY, _append_source, _lin2
+from .forms import _EMPTY, _append_source, lin_comb
 from .sources import KIND_CODES, REGISTRY, PhantomSource
 from .value import UncertainValue, _new, lincomb_single_sources, new_source
 
@@ -114,7 +114,7 @@ def with_phantoms(value, phantoms):
     expression-graph node (phantoms have zero variance: the sample evaluators do not see them)."""
     a, o = value._a, value._o
     for ph in phantoms:
-        a, o = _lin2(a, o, 1.0, ph.coef, ph.offset, 1.0)
+        a, o = lin_comb(a, o, 1.0, ph.coef, ph.offset, 1.0)
     return _new(value._c, a, o, value._op, value._args)
 
 

@@ -26,7 +26,7 @@ import numbers
 import numpy as np
 
 from .forms import BLOCK as _BLOCK
-from .forms import _EMPTY, _append_source, _lin2, add_source
+from .forms import _EMPTY, _append_source, lin_comb, add_source
 from .sources import REGISTRY, make_source
 
 _np_clip = np.clip
@@ -144,7 +144,7 @@ class UncertainValue:
                 r._p = self
                 r._q = other
                 return r
-            a, o = _lin2(a1, self._o, 1.0, a2, other._o, 1.0)
+            a, o = lin_comb(a1, self._o, 1.0, a2, other._o, 1.0)
             r = _new_obj(UncertainValue)
             r._c = self._c + other._c
             r._a = a
@@ -195,7 +195,7 @@ class UncertainValue:
                 r._p = self
                 r._q = other
                 return r
-            a, o = _lin2(a1, self._o, 1.0, a2, other._o, -1.0)
+            a, o = lin_comb(a1, self._o, 1.0, a2, other._o, -1.0)
             r = _new_obj(UncertainValue)
             r._c = self._c - other._c
             r._a = a

@@ -711,29 +711,31 @@ class RowLaws:
         self.M = M
 
     def _table(self, m, r):
-        """CosDist._table for rows r (all with M = m): (x (rows, m+1), F, f, h)."""
-        a, b = self.a[r], self.b[r]
-        L = b - a
+        """CosDist._table for rows r (all with M = m): (F (rows, m+1), f, h); the grid is
+        x_j = a + j h (only the cells bracketing the asked levels need it: computed there)."""
+        L = self.b[r] - self.a[r]
         K = min(self.Fk.shape[1], m)       # (the rows' coefficients beyond their own count are 0)
-        Fk = self.Fk[r, :K]
-        X = np.zeros((r.size, m + 1))
-        np.multiply(Fk, 0.5, out=X[:, :K])
-        f = _fft.dct(X, type=1, axis=1, overwrite_x=True)
-        k = np.arange(1, K, dtype=float)
-        S = np.zeros((r.size, m - 1))
-        np.divide(0.5 * Fk[:, 1:] * L[:, None], (k * math.pi)[None, :], out=S[:, :K - 1])
+        A = 0.5 * self.Fk[r, :K]
+        # one real FFT of length 2m gives both of the core's transforms (half their work): z = the
+        # even extension of the density's coefficients A_k (DCT-I, the real part) + the odd
+        # extension of the cdf's sine coefficients B_k = A_k L / (k pi) (DST-I, minus the imaginary part)
+        B = A[:, 1:] * (L / math.pi)[:, None]
+        B /= np.arange(1, K, dtype=float)[None, :]
+        z = np.zeros((r.size, 2 * m))
+        z[:, 0] = A[:, 0]
+        np.add(A[:, 1:], B, out=z[:, 1:K])
+        np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])
+        Z = _fft.rfft(z, axis=1, overwrite_x=True)
+        f = Z.real
+        # F = 0.5 Fk[0] (x - a) + Fint = j / m + Fint inside (Fk[0] = 2 / L), 0 and 1 at the
+        # ends; clipped to [0, 1], made monotone
         F = np.empty((r.size, m + 1))
-        F[:, 1:-1] = _fft.dst(S, type=1, axis=1, overwrite_x=True)
-        x = np.arange(m + 1.0)[None, :] * (L / m)[:, None]
-        x += a[:, None]
-        x[:, -1] = b
-        # F = 0.5 Fk[0] (x - a) + Fint inside, 0 and 1 at the ends; clipped to [0, 1], made monotone
-        F[:, 1:-1] += 0.5 * Fk[:, :1] * (x[:, 1:-1] - a[:, None])
+        np.subtract(np.arange(1, m, dtype=float)[None, :] / m, Z.imag[:, 1:m], out=F[:, 1:-1])
         F[:, 0] = 0.0
         F[:, -1] = 1.0
         np.clip(F, 0.0, 1.0, out=F)
         np.maximum.accumulate(F, axis=1, out=F)
-        return x, F, f, L / m
+        return F, f, L / m
 
     def quantile(self, q):
         """(rows, len(q)) quantiles (CosDist.quantile per row)."""
@@ -748,7 +750,7 @@ class RowLaws:
 
     def _quantile_rows(self, r, m, q, out):
         """CosDist.quantile for rows r (table size m), into out[r]."""
-        xg, F, f, h = self._table(m, r)
+        F, f, h = self._table(m, r)
         i = np.empty((r.size, q.size), dtype=np.int64)
         for j in range(r.size):
             i[j] = np.searchsorted(F[j], q)
@@ -767,7 +769,7 @@ class RowLaws:
                 dH = d0 + t * (2 * c2 + 3 * t * c3)
                 t = mn(mx(t - (H - q[None, :]) / dH, 0.0), 1.0)
         t = np.where(np.isfinite(t), t, 0.5)
-        out[r] = np.take_along_axis(xg, i, 1) + t * h[:, None]
+        out[r] = (self.a[r, None] + i * h[:, None]) + t * h[:, None]
 
 
 class Laws:
@@ -857,12 +859,34 @@ class _Provenance:
         self.requested, self.fallback_reason = requested, fallback_reason
 
 
+class _LevelTable:
+    """The quantiles Q (pixels, levels) of every pixel at the sorted ``levels``; :meth:`columns`
+    maps asked levels to columns (None if one is not tabulated). Every pixel's law is asked the
+    same levels (the CLI, the benchmark): the lookup is cached by the levels' bytes, so 768
+    pixels x 101 levels cost no per-level Python work."""
+
+    def __init__(self, levels, Q):
+        self.levels, self.Q = levels, Q
+        self._cache = {}
+
+    def columns(self, qa):
+        key = qa.tobytes()
+        j = self._cache.get(key, False)
+        if j is False:
+            j = np.minimum(np.searchsorted(self.levels, qa), self.levels.size - 1)
+            j = j if np.array_equal(self.levels[j], qa) else None
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = j
+        return j
+
+
 class PixelLaw:
     """One pixel's law from a batch: the exact method's mean, std and quantiles (precomputed at
     the levels the caller named; other levels computed on demand for this row)."""
 
     def __init__(self, laws, row, table):
-        self._laws, self._row, self._table = laws, row, table     # table: (level -> column, Q)
+        self._laws, self._row, self._table = laws, row, table     # table: a _LevelTable
         self.method = METHOD_LABEL
         self.provenance = _Provenance("exact")
 
@@ -874,13 +898,11 @@ class PixelLaw:
 
     def quantile(self, q):
         qa = np.atleast_1d(np.asarray(q, dtype=float))
-        cols, Q = self._table
-        vals = [cols.get(float(v)) for v in qa]
-        if any(v is None for v in vals):
-            sub = self._laws.row(self._row)
-            out = sub.quantile(qa)[0]
+        j = self._table.columns(qa)
+        if j is None:
+            out = self._laws.row(self._row).quantile(qa)[0]
         else:
-            out = Q[self._row, vals]
+            out = self._table.Q[self._row, j]
         return out if np.ndim(q) else float(out[0])
 
     def interval(self, p):
@@ -1002,7 +1024,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
                 if not math.isfinite(approx[i]) or approx[i] > options.max_error * max(col.std[i], 1e-300)]
     lv = np.unique(np.concatenate([np.asarray(levels, dtype=float), [0.005, 0.995, 0.05, 0.95]]))
     Q = col.quantiles(lv)
-    table = ({float(v): j for j, v in enumerate(lv)}, Q)
+    table = _LevelTable(lv, Q)
     fall_set = set(fall)
     laws = [None if i in fall_set else PixelLaw(col, i, table) for i in range(len(pixels))]
     return laws, fall

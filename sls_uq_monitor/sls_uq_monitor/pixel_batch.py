@@ -127,7 +127,11 @@ class Space:
 
 # ------------------------------------------------------------------------------- forms ------
 def _pad(A, n):
-    return A if A.shape[1] == n else np.pad(A, ((0, 0), (0, n - A.shape[1])))
+    if A.shape[1] == n:
+        return A
+    out = np.zeros((A.shape[0], n))      # (np.pad's generality costs ~30 us a call, ~80 calls per frame)
+    out[:, :A.shape[1]] = A
+    return out
 
 
 def _const(x, rows):
@@ -581,7 +585,8 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         raise NotBatchable("a law of other sources than Gaussian and uniform")
     rows = c.size
     k2 = np.einsum("ij,ij->i", coef, coef)
-    k4 = (coef ** 4) @ k4s
+    c2 = coef * coef
+    k4 = (c2 * c2) @ k4s                  # (not coef ** 4: pow is ~10x slower than two multiplies)
     sd = np.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * np.sqrt(k2 + np.sqrt(np.abs(k4)))
@@ -629,7 +634,8 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         with np.errstate(invalid="ignore", divide="ignore"):
             for i in range(nu):
                 y = W[r, i:i + 1] * t
-                rho = rho * np.where(y == 0.0, 1.0, np.sin(y) / np.where(y == 0.0, 1.0, y))
+                sin_y = _trig_multiples(W[r, i] * (math.pi / width[r]), k0, k1).imag
+                rho *= np.where(y == 0.0, 1.0, sin_y / np.where(y == 0.0, 1.0, y))
         mag = np.abs(rho)
         # the core sets phi to 0 where the cf bound is <= skip (and takes the bound as |phi|
         # there); |rho| <= bound, so only where |rho| <= skip can that happen: the bound there only
@@ -686,13 +692,27 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
             big = m > tiny
             last = np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1)
             kt = np.maximum(16, last)
-            t = np.arange(K, dtype=float)[None, :] * (math.pi / width[r])[:, None]
-            F = (2.0 / width[r])[:, None] * phi * np.cos(t * (c[r] - a[r])[:, None])
+            F = (2.0 / width[r])[:, None] * phi * _trig_multiples((c[r] - a[r]) * (math.pi / width[r]), 0, K).real
             F[:, 0] = 2.0 / width[r]
             F = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
             Fk[r, :K] = F
             Kt[r] = kt
     return a, b, Fk, Kt
+
+
+_TRIG_STEP = 32
+_COS_LAW_ROWS = 128
+
+
+def _trig_multiples(theta, k0, k1):
+    """exp(i k theta) for k = k0 .. k1 - 1 (rows x (k1 - k0)): the products of those of 32 small and
+    (k1 - k0) / 32 large multiples (angle addition): a few ulp like direct cos / sin calls, but a
+    complex multiply per value instead of two transcendental calls (the COS coefficients' main cost)."""
+    n0 = k0 // _TRIG_STEP
+    lo = np.exp(1j * (theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :]))
+    hi = np.exp(1j * (theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :]))
+    off = k0 - n0 * _TRIG_STEP
+    return (hi[:, :, None] * lo[:, None, :]).reshape(theta.size, -1)[:, off:off + k1 - k0]
 
 
 class RowLaws:
@@ -703,16 +723,24 @@ class RowLaws:
     def __init__(self, c, coef, kinds, k4s, tolerance):
         self.mean = c.copy()
         self.std = np.sqrt(np.einsum("ij,ij->i", coef, coef))
-        self.a, self.b, self.Fk, self.Kt = _cos(c, coef, kinds, k4s, tolerance)
+        # (in row blocks: cache-sized temporaries, ~2x faster than one pass over 384 rows)
+        parts = [_cos(c[i:i + _COS_LAW_ROWS], coef[i:i + _COS_LAW_ROWS], kinds, k4s, tolerance)
+                 for i in range(0, c.size, _COS_LAW_ROWS)]
+        kmax = max(p[2].shape[1] for p in parts)
+        self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
+        self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
         self._tabs = {}
         M = np.full(c.size, 256)
         while np.any(M < 4 * self.Kt):
             M = np.where(M < 4 * self.Kt, 2 * M, M)
         self.M = M
 
-    def _table(self, m, r):
+    def _table(self, m, r, buf):
         """CosDist._table for rows r (all with M = m): (F (rows, m+1), f, h); the grid is
-        x_j = a + j h (only the cells bracketing the asked levels need it: computed there)."""
+        x_j = a + j h (only the cells bracketing the asked levels need it: computed there).
+        ``buf``: (z, Z, F) work arrays of at least r.size rows, reused across row chunks (fresh
+        ~1 MB temporaries cost page faults comparable to the arithmetic)."""
+        n = r.size
         L = self.b[r] - self.a[r]
         K = min(self.Fk.shape[1], m)       # (the rows' coefficients beyond their own count are 0)
         A = 0.5 * self.Fk[r, :K]
@@ -721,15 +749,14 @@ class RowLaws:
         # extension of the cdf's sine coefficients B_k = A_k L / (k pi) (DST-I, minus the imaginary part)
         B = A[:, 1:] * (L / math.pi)[:, None]
         B /= np.arange(1, K, dtype=float)[None, :]
-        z = np.zeros((r.size, 2 * m))
+        z, Z, F = buf[0][:n], buf[1][:n], buf[2][:n]
         z[:, 0] = A[:, 0]
         np.add(A[:, 1:], B, out=z[:, 1:K])
-        np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])
-        Z = _fft.rfft(z, axis=1, overwrite_x=True)
+        np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])     # (z[K:2m-K+1] stays 0)
+        np.fft.rfft(z, axis=1, out=Z)
         f = Z.real
         # F = 0.5 Fk[0] (x - a) + Fint = j / m + Fint inside (Fk[0] = 2 / L), 0 and 1 at the
         # ends; clipped to [0, 1], made monotone
-        F = np.empty((r.size, m + 1))
         np.subtract(np.arange(1, m, dtype=float)[None, :] / m, Z.imag[:, 1:m], out=F[:, 1:-1])
         F[:, 0] = 0.0
         F[:, -1] = 1.0
@@ -742,15 +769,17 @@ class RowLaws:
         q = np.atleast_1d(np.asarray(q, dtype=float))
         out = np.empty((self.mean.size, q.size))
         for m in np.unique(self.M):
+            m = int(m)
             rows = np.flatnonzero(self.M == m)
-            step = max(1, _TABLE_BUDGET // (int(m) + 1))      # (rows per chunk: cache-sized tables)
+            step = min(rows.size, max(1, _TABLE_BUDGET // (m + 1)))      # (rows per chunk: cache-sized tables)
+            buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex), np.empty((step, m + 1)))
             for s0 in range(0, rows.size, step):
-                self._quantile_rows(rows[s0:s0 + step], int(m), q, out)
+                self._quantile_rows(rows[s0:s0 + step], m, q, out, buf)
         return out
 
-    def _quantile_rows(self, r, m, q, out):
+    def _quantile_rows(self, r, m, q, out, buf):
         """CosDist.quantile for rows r (table size m), into out[r]."""
-        F, f, h = self._table(m, r)
+        F, f, h = self._table(m, r, buf)
         i = np.empty((r.size, q.size), dtype=np.int64)
         for j in range(r.size):
             i[j] = np.searchsorted(F[j], q)
@@ -976,15 +1005,16 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     approx = np.zeros(len(pixels))
     info = [(mlx.validate_frame(f)[1], mlx._mode(mlx.validate_frame(f)[0], pattern)) for f in src.frames]
     # each pixel from the first frame of its subpage (mlx90640_pixels.pixel_temperatures)
-    frame_of = {}
-    for p in pixels:
-        k = next((i for i, (sub, mode) in enumerate(info) if int(mlx.pixel_subpage(p, mode)) == sub), None)
-        if k is None:
-            raise mlx.Mlx90640Error(f"pixel {p} is not measured in the given frame(s)")
-        frame_of[p] = k
+    # (whole arrays: a Python call per pixel and frame cost ~3 ms of the 768-pixel batch)
+    pix = np.asarray(pixels, dtype=np.int64)
+    first = np.full(pix.size, -1)
+    for i, (sub, mode) in reversed(list(enumerate(info))):
+        first[mlx.pixel_subpage(pix, mode) == sub] = i
+    if np.any(first < 0):
+        raise mlx.Mlx90640Error(f"pixel {int(pix[np.argmax(first < 0)])} is not measured in the given frame(s)")
     for k, f in enumerate(src.frames):
         mode = info[k][1]
-        mine = [p for p in pixels if frame_of[p] == k]
+        mine = pix[first == k].tolist()
         if not mine:
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}

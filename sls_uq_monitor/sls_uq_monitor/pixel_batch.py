@@ -736,8 +736,8 @@ class RowLaws:
         self.M = M
 
     def _table(self, m, r, buf):
-        """CosDist._table for rows r (all with M = m): (F (rows, m+1), f, h); the grid is
-        x_j = a + j h (only the cells bracketing the asked levels need it: computed there).
+        """CosDist._table for rows r (all with M = m): (F (rows, m+1), Z (its real part: the
+        density f), h); the grid x_j = a + j h only where the quantiles need it (not tabulated).
         ``buf``: (z, Z, F) work arrays of at least r.size rows, reused across row chunks (fresh
         ~1 MB temporaries cost page faults comparable to the arithmetic)."""
         n = r.size
@@ -754,7 +754,6 @@ class RowLaws:
         np.add(A[:, 1:], B, out=z[:, 1:K])
         np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])     # (z[K:2m-K+1] stays 0)
         np.fft.rfft(z, axis=1, out=Z)
-        f = Z.real
         # F = 0.5 Fk[0] (x - a) + Fint = j / m + Fint inside (Fk[0] = 2 / L), 0 and 1 at the
         # ends; clipped to [0, 1], made monotone
         np.subtract(np.arange(1, m, dtype=float)[None, :] / m, Z.imag[:, 1:m], out=F[:, 1:-1])
@@ -762,43 +761,47 @@ class RowLaws:
         F[:, -1] = 1.0
         np.clip(F, 0.0, 1.0, out=F)
         np.maximum.accumulate(F, axis=1, out=F)
-        return F, f, L / m
+        return F, Z, L / m
 
     def quantile(self, q):
-        """(rows, len(q)) quantiles (CosDist.quantile per row)."""
+        """(rows, len(q)) quantiles (CosDist.quantile per row): per row chunk its table and the
+        cells bracketing q (F, f at both ends), then the cubic Hermite inversion for all rows
+        at once (per chunk, its ~40 small numpy calls would cost as much as the table)."""
         q = np.atleast_1d(np.asarray(q, dtype=float))
-        out = np.empty((self.mean.size, q.size))
+        n = self.mean.size
+        i = np.empty((n, q.size), dtype=np.int64)
+        y0, y1, d0, d1 = (np.empty((n, q.size)) for _ in range(4))
+        h = np.empty(n)
         for m in np.unique(self.M):
             m = int(m)
             rows = np.flatnonzero(self.M == m)
             step = min(rows.size, max(1, _TABLE_BUDGET // (m + 1)))      # (rows per chunk: cache-sized tables)
             buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex), np.empty((step, m + 1)))
             for s0 in range(0, rows.size, step):
-                self._quantile_rows(rows[s0:s0 + step], m, q, out, buf)
-        return out
-
-    def _quantile_rows(self, r, m, q, out, buf):
-        """CosDist.quantile for rows r (table size m), into out[r]."""
-        F, f, h = self._table(m, r, buf)
-        i = np.empty((r.size, q.size), dtype=np.int64)
-        for j in range(r.size):
-            i[j] = np.searchsorted(F[j], q)
-        i = np.clip(i, 1, F.shape[1] - 1) - 1
-        y0 = np.take_along_axis(F, i, 1)
-        y1 = np.take_along_axis(F, i + 1, 1)
-        d0 = np.take_along_axis(f, i, 1) * h[:, None]
-        d1 = np.take_along_axis(f, i + 1, 1) * h[:, None]
+                r = rows[s0:s0 + step]
+                F, Z, hr = self._table(m, r, buf)
+                ir = i[r]
+                for j in range(r.size):
+                    ir[j] = F[j].searchsorted(q)
+                np.clip(ir, 1, m, out=ir)
+                ir -= 1
+                # the bracketing values by flat indices into the chunk's (contiguous) tables
+                flat = ir + (np.arange(r.size) * (m + 1))[:, None]
+                i[r], h[r] = ir, hr
+                y0[r], y1[r] = F.ravel().take(flat), F.ravel().take(flat + 1)
+                d0[r] = Z.ravel().take(flat).real * hr[:, None]
+                d1[r] = Z.ravel().take(flat + 1).real * hr[:, None]
         dy = y1 - y0
         c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
         mx, mn = np.maximum, np.minimum
         with np.errstate(invalid="ignore", divide="ignore"):
-            t = mn(mx((q[None, :] - y0) / (y1 - y0), 0.0), 1.0)
+            t = mn(mx((q[None, :] - y0) / dy, 0.0), 1.0)
             for _ in range(3):
                 H = y0 + t * (d0 + t * (c2 + t * c3))
                 dH = d0 + t * (2 * c2 + 3 * t * c3)
                 t = mn(mx(t - (H - q[None, :]) / dH, 0.0), 1.0)
         t = np.where(np.isfinite(t), t, 0.5)
-        out[r] = (self.a[r, None] + i * h[:, None]) + t * h[:, None]
+        return (self.a[:, None] + i * h[:, None]) + t * h[:, None]
 
 
 class Laws:

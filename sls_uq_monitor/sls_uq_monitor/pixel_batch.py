@@ -368,9 +368,10 @@ def _unary(x, name, param=None):
                 g = fn(nodes)
             if guard:
                 bad = ~np.isfinite(g)
-                if np.any(bad & (w > 1e-14)):
-                    raise NotBatchable(f"{name}: non-finite moments")
-                g = np.where(bad, 0.0, g)
+                if bad.any():        # (rare: the checks only then)
+                    if np.any(bad & (w > 1e-14)):
+                        raise NotBatchable(f"{name}: non-finite moments")
+                    g = np.where(bad, 0.0, g)
             if w.ndim == 1:         # the product rule: one set of weights for every row
                 eg[sub] = g @ w
                 egv[sub] = (g * (nodes - mu[:, None])) @ w
@@ -487,11 +488,18 @@ def _product_rule(c, coef, k):
     xg, wg = _GH[0], _GH[1] / _GH[1].sum()
     nodes = c[:, None]
     w = np.ones((1, 1))
+
+    def spread(nodes, r, x):     # nodes[:, :, None] + r x: one whole-array add per new node (the
+        out = np.empty((c.size, nodes.shape[1], x.size))     # same sums as the broadcast, faster)
+        for j in range(x.size):
+            np.add(nodes, (r * x[j])[:, None], out=out[:, :, j])
+        return out.reshape(c.size, -1)
+
     for i in range(R.shape[1]):
-        nodes = (nodes[:, :, None] + R[:, i, None, None] * x1[None, None, :]).reshape(c.size, -1)
+        nodes = spread(nodes, R[:, i], x1)
         w = (w[:, :, None] * w1[None, None, :]).reshape(1, -1)
     if np.any(s > 0):
-        nodes = (nodes[:, :, None] + s[:, None, None] * xg[None, None, :]).reshape(c.size, -1)
+        nodes = spread(nodes, s, xg)
         w = (w[:, :, None] * wg[None, None, :]).reshape(1, -1)
     return nodes, w[0]
 

@@ -323,6 +323,8 @@ def _row_groups(A, var, kind):
     changes no sum (its variance, its cf factor and its tail are exactly those of no term); rows
     of a single real term keep their exact columns (the core's one-source branch)."""
     used = (A != 0.0) & (var > 0.0)[None, :]
+    if (used == used[:1]).all():       # (the usual case: every row went through the same steps)
+        return [(np.arange(A.shape[0]), np.flatnonzero(used[0]))] if A.shape[0] else []
     gauss = _al.IS_GAUSS[kind]
     ng = used[:, gauss].sum(axis=1)
     single = used.sum(axis=1) <= 1

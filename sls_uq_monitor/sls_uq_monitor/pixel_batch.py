@@ -995,6 +995,19 @@ class _Collected:
         raise KeyError(i)
 
 
+_QUANT_DIST = []
+
+
+def _quantisation_dist():
+    """U(-0.5, 0.5), one frozen scipy object (a new one costs ~0.5 ms; the core shares the
+    immutable Source made from it, each pixel's copy is its own column)."""
+    from scipy import stats
+
+    if not _QUANT_DIST:
+        _QUANT_DIST.append(stats.uniform(-0.5, 1.0))
+    return _QUANT_DIST[0]
+
+
 def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, options, levels, pattern=None,
                     rule="gauss", max_terms=None):
     """The exact method's law of each of ``pixels`` (the CLI's inputs: ``emissivity`` / ``tr``
@@ -1003,7 +1016,6 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     per pixel (None where the per-pixel path must be used: an approximation error above
     ``options.max_error`` with the Monte Carlo fallback on) and the indices of those pixels.
     Raises :class:`NotBatchable` when a step is not vectorised."""
-    from scipy import stats
 
     from sls_thermal_plant import mlx90640 as mlx
 
@@ -1011,7 +1023,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     from .mlx90640_cli import Inputs
 
     src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
-    qsrc = make_source(stats.uniform(-0.5, 1.0)) if quant else None
+    qsrc = make_source(_quantisation_dist()) if quant else None
     bad = set(params.brokenPixels) | set(params.outlierPixels)
     index = {p: i for i, p in enumerate(pixels)}
     col = _Collected(len(pixels))

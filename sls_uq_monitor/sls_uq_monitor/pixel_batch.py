@@ -641,11 +641,12 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         kk = np.arange(k0, k1, dtype=float)
         t = kk[None, :] * (math.pi / width[r])[:, None]
         rho = np.exp(-0.5 * s2[r, None] * t * t)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            for i in range(nu):
-                y = W[r, i:i + 1] * t
-                sin_y = _trig_multiples(W[r, i] * (math.pi / width[r]), k0, k1).imag
-                rho *= np.where(y == 0.0, 1.0, sin_y / np.where(y == 0.0, 1.0, y))
+        pw = math.pi / width[r]
+        for i in range(nu):
+            y = W[r, i:i + 1] * t
+            sinc = np.ones_like(y)       # sin(y) / y, 1 at y = 0
+            np.divide(_trig_multiples(W[r, i] * pw, k0, k1).imag, y, out=sinc, where=y != 0.0)
+            rho *= sinc
         mag = np.abs(rho)
         # the core sets phi to 0 where the cf bound is <= skip (and takes the bound as |phi|
         # there); |rho| <= bound, so only where |rho| <= skip can that happen: the bound there only
@@ -710,17 +711,24 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
     return a, b, Fk, Kt
 
 
-_TRIG_STEP = 32
+_TRIG_STEP = 16
 _COS_LAW_ROWS = 128
 
 
+def _cis(x):
+    out = np.empty(x.shape, dtype=complex)
+    out.real = np.cos(x)
+    out.imag = np.sin(x)
+    return out
+
+
 def _trig_multiples(theta, k0, k1):
-    """exp(i k theta) for k = k0 .. k1 - 1 (rows x (k1 - k0)): the products of those of 32 small and
-    (k1 - k0) / 32 large multiples (angle addition): a few ulp like direct cos / sin calls, but a
+    """exp(i k theta) for k = k0 .. k1 - 1 (rows x (k1 - k0)): the products of those of 16 small and
+    (k1 - k0) / 16 large multiples (angle addition): a few ulp like direct cos / sin calls, but a
     complex multiply per value instead of two transcendental calls (the COS coefficients' main cost)."""
     n0 = k0 // _TRIG_STEP
-    lo = np.exp(1j * (theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :]))
-    hi = np.exp(1j * (theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :]))
+    lo = _cis(theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :])
+    hi = _cis(theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :])
     off = k0 - n0 * _TRIG_STEP
     return (hi[:, :, None] * lo[:, None, :]).reshape(theta.size, -1)[:, off:off + k1 - k0]
 

@@ -8,8 +8,8 @@ auxiliary words quantised too; ``quant``: quantisation only -- slow, see the REA
 method for one pixel (400) by the per-pixel path (the conversion on the core's values, then
 ``uq.evaluate``), all pixels by the per-pixel path (once: seconds) and all pixels by the
 all-pixel evaluator (``pixel_batch``), wall times (median of ``repeats`` after a warm-up, the
-per-pixel all-pixel run once), the ratio, and the largest relative differences of the two
-all-pixel results (mean, std, the 101 quantiles of the CLI); the same for the batch with the
+per-pixel all-pixel run once; for the batch also its median process CPU time), the ratio, and
+the largest relative differences of the two all-pixel results (mean, std, the 101 quantiles of the CLI); the same for the batch with the
 core's COS-grid quadrature in every linearisation (``rule="core"``) instead of the product rule
 where the core's series converges by 512 terms (the default, ``pixel_batch``). The issue's targets (<= 10 ms for one
 pixel, <= 50 ms for all 768) are printed next to the figures, not asserted (tests never time).
@@ -66,13 +66,18 @@ def _rel(got, ref):
     return {"mean": float(d[:, 0].max()), "std": float(d[:, 1].max()), "quantiles": float(d[:, 2].max())}
 
 
-def _timed(fn, repeats):
+def _timed(fn, repeats, cpu=None):
+    """Median wall time of ``repeats`` calls after a warm-up (and, into ``cpu``, the median
+    process CPU time: on 2 shared cores the wall time also counts other processes' turns)."""
     out = fn()
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    if cpu is not None:
+        cpu.append(statistics.median(cs))
     return statistics.median(ts), out
 
 
@@ -93,7 +98,8 @@ def run(cases, repeats=3):
         t0 = time.perf_counter()
         ref = _per_pixel(params, frames, pixels, case, options)
         all_pp = time.perf_counter() - t0
-        all_b, got = _timed(lambda c=case: _batch(params, frames, pixels, c, options), repeats)
+        cpu = []
+        all_b, got = _timed(lambda c=case: _batch(params, frames, pixels, c, options), repeats, cpu)
         all_g, got_g = _timed(lambda c=case: _batch(params, frames, pixels, c, options, "core"), max(1, repeats // 2))
         one_b, _ = _timed(lambda c=case: _batch(params, frames, [400], c, options), repeats)
 
@@ -101,6 +107,7 @@ def run(cases, repeats=3):
             "case": name, "pixels": len(pixels), "methods": sorted({r[3] for r in ref} | {g[3] for g in got}),
             "one_pixel_per_pixel_ms": one_s * 1e3, "one_pixel_batch_ms": one_b * 1e3,
             "all_pixels_per_pixel_ms": all_pp * 1e3, "all_pixels_batch_ms": all_b * 1e3,
+            "all_pixels_batch_cpu_ms": cpu[0] * 1e3,
             "all_pixels_batch_grid_rule_ms": all_g * 1e3,
             "ratio_per_pixel_to_batch": all_pp / all_b,
             "max_rel_diff": _rel(got, ref), "max_rel_diff_grid_rule": _rel(got_g, ref)})
@@ -117,7 +124,7 @@ def report(res):
         lines += [f"{c['case']} ({c['pixels']} pixels; {', '.join(c['methods'])}):",
                   f"  one pixel:  per-pixel path {c['one_pixel_per_pixel_ms']:8.1f} ms   batch {c['one_pixel_batch_ms']:8.1f} ms",
                   f"  all pixels: per-pixel path {c['all_pixels_per_pixel_ms']:8.0f} ms   batch {c['all_pixels_batch_ms']:8.0f} ms"
-                  f"   ratio {c['ratio_per_pixel_to_batch']:.1f}x",
+                  f" (CPU {c['all_pixels_batch_cpu_ms']:.0f} ms)   ratio {c['ratio_per_pixel_to_batch']:.1f}x",
                   f"  batch vs per-pixel, largest relative difference: mean {d['mean']:.1e}, std {d['std']:.1e}, "
                   f"quantiles {d['quantiles']:.1e}",
                   f"  batch with the core's grid rule in every step: {c['all_pixels_batch_grid_rule_ms']:.0f} ms; "

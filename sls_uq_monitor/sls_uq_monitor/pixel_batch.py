@@ -809,17 +809,36 @@ class RowLaws:
                 y0[r], y1[r] = F.ravel().take(flat), F.ravel().take(flat + 1)
                 d0[r] = Z.ravel().take(flat).real * hr[:, None]
                 d1[r] = Z.ravel().take(flat + 1).real * hr[:, None]
+        # CosDist's inversion, the same operations in the same order, in place: fresh (rows, levels)
+        # temporaries (~300 kB each) cost page faults comparable to the arithmetic
         dy = y1 - y0
         c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-        mx, mn = np.maximum, np.minimum
+        c2x2 = 2 * c2
+        qb = np.broadcast_to(q[None, :], dy.shape)
+        t, H, dH = np.empty_like(dy), np.empty_like(dy), np.empty_like(dy)
         with np.errstate(invalid="ignore", divide="ignore"):
-            t = mn(mx((q[None, :] - y0) / dy, 0.0), 1.0)
+            np.subtract(qb, y0, out=t)
+            t /= dy
+            np.clip(t, 0.0, 1.0, out=t)
             for _ in range(3):
-                H = y0 + t * (d0 + t * (c2 + t * c3))
-                dH = d0 + t * (2 * c2 + 3 * t * c3)
-                t = mn(mx(t - (H - q[None, :]) / dH, 0.0), 1.0)
-        t = np.where(np.isfinite(t), t, 0.5)
-        return (self.a[:, None] + i * h[:, None]) + t * h[:, None]
+                np.multiply(t, c3, out=H)          # H = y0 + t (d0 + t (c2 + t c3)) - q
+                H += c2
+                H *= t
+                H += d0
+                H *= t
+                H += y0
+                H -= qb
+                np.multiply(t, 3, out=dH)          # dH = d0 + t (2 c2 + (3 t) c3)
+                dH *= c3
+                dH += c2x2
+                dH *= t
+                dH += d0
+                H /= dH
+                t -= H
+                np.clip(t, 0.0, 1.0, out=t)
+        t[~np.isfinite(t)] = 0.5
+        t *= h[:, None]
+        return (self.a[:, None] + i * h[:, None]) + t
 
 
 class Laws:

@@ -782,63 +782,70 @@ class RowLaws:
         return F, Z, L / m
 
     def quantile(self, q):
-        """(rows, len(q)) quantiles (CosDist.quantile per row): per row chunk its table and the
-        cells bracketing q (F, f at both ends), then the cubic Hermite inversion for all rows
-        at once (per chunk, its ~40 small numpy calls would cost as much as the table)."""
+        """(rows, len(q)) quantiles (CosDist.quantile per row), per row chunk: its table, the
+        cells bracketing q (F, f at both ends) and the cubic Hermite inversion, in work arrays
+        reused across chunks (fresh ~0.3-1 MB temporaries cost page faults comparable to the
+        arithmetic)."""
         q = np.atleast_1d(np.asarray(q, dtype=float))
-        n = self.mean.size
-        i = np.empty((n, q.size), dtype=np.int64)
-        y0, y1, d0, d1 = (np.empty((n, q.size)) for _ in range(4))
-        h = np.empty(n)
+        out = np.empty((self.mean.size, q.size))
         for m in np.unique(self.M):
             m = int(m)
             rows = np.flatnonzero(self.M == m)
             step = min(rows.size, max(1, _TABLE_BUDGET // (m + 1)))      # (rows per chunk: cache-sized tables)
             buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex), np.empty((step, m + 1)))
+            work = [np.empty((step, q.size)) for _ in range(7)]
+            cells = np.empty((step, q.size), dtype=np.int64)
             for s0 in range(0, rows.size, step):
                 r = rows[s0:s0 + step]
-                F, Z, hr = self._table(m, r, buf)
-                ir = i[r]
-                for j in range(r.size):
-                    ir[j] = F[j].searchsorted(q)
-                np.clip(ir, 1, m, out=ir)
-                ir -= 1
+                n = r.size
+                F, Z, h = self._table(m, r, buf)
+                i = cells[:n]
+                for j in range(n):
+                    i[j] = F[j].searchsorted(q)
+                np.clip(i, 1, m, out=i)
+                i -= 1
                 # the bracketing values by flat indices into the chunk's (contiguous) tables
-                flat = ir + (np.arange(r.size) * (m + 1))[:, None]
-                i[r], h[r] = ir, hr
-                y0[r], y1[r] = F.ravel().take(flat), F.ravel().take(flat + 1)
-                d0[r] = Z.ravel().take(flat).real * hr[:, None]
-                d1[r] = Z.ravel().take(flat + 1).real * hr[:, None]
-        # CosDist's inversion, the same operations in the same order, in place: fresh (rows, levels)
-        # temporaries (~300 kB each) cost page faults comparable to the arithmetic
-        dy = y1 - y0
-        c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-        c2x2 = 2 * c2
-        qb = np.broadcast_to(q[None, :], dy.shape)
-        t, H, dH = np.empty_like(dy), np.empty_like(dy), np.empty_like(dy)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            np.subtract(qb, y0, out=t)
-            t /= dy
+                flat = i + (np.arange(n) * (m + 1))[:, None]
+                y0, y1, d0, d1, t, H, dH = (w[:n] for w in work)
+                F.ravel().take(flat, out=y0)
+                F.ravel().take(flat + 1, out=y1)
+                np.multiply(Z.ravel().take(flat).real, h[:, None], out=d0)
+                np.multiply(Z.ravel().take(flat + 1).real, h[:, None], out=d1)
+                _invert(q, y0, y1, d0, d1, t, H, dH)
+                t *= h[:, None]
+                out[r] = (self.a[r, None] + i * h[:, None]) + t
+        return out
+
+
+def _invert(q, y0, y1, d0, d1, t, H, dH):
+    """CosDist's cubic Hermite inversion on the cells (y0, y1: the cdf at both ends, d0, d1: the
+    density times the cell width), into t (the position in the cell, 0..1); the same operations
+    in the same order, in place (H, dH: work arrays)."""
+    dy = y1 - y0
+    c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
+    c2x2 = 2 * c2
+    qb = np.broadcast_to(q[None, :], dy.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        np.subtract(qb, y0, out=t)
+        t /= dy
+        np.clip(t, 0.0, 1.0, out=t)
+        for _ in range(3):
+            np.multiply(t, c3, out=H)          # H = y0 + t (d0 + t (c2 + t c3)) - q
+            H += c2
+            H *= t
+            H += d0
+            H *= t
+            H += y0
+            H -= qb
+            np.multiply(t, 3, out=dH)          # dH = d0 + t (2 c2 + (3 t) c3)
+            dH *= c3
+            dH += c2x2
+            dH *= t
+            dH += d0
+            H /= dH
+            t -= H
             np.clip(t, 0.0, 1.0, out=t)
-            for _ in range(3):
-                np.multiply(t, c3, out=H)          # H = y0 + t (d0 + t (c2 + t c3)) - q
-                H += c2
-                H *= t
-                H += d0
-                H *= t
-                H += y0
-                H -= qb
-                np.multiply(t, 3, out=dH)          # dH = d0 + t (2 c2 + (3 t) c3)
-                dH *= c3
-                dH += c2x2
-                dH *= t
-                dH += d0
-                H /= dH
-                t -= H
-                np.clip(t, 0.0, 1.0, out=t)
-        t[~np.isfinite(t)] = 0.5
-        t *= h[:, None]
-        return (self.a[:, None] + i * h[:, None]) + t
+    t[~np.isfinite(t)] = 0.5
 
 
 class Laws:

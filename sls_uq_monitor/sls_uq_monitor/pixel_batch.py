@@ -936,25 +936,25 @@ class _Provenance:
 
 
 class _LevelTable:
-    """The quantiles Q (pixels, levels) of every pixel at the sorted ``levels``; :meth:`columns`
-    maps asked levels to columns (None if one is not tabulated). Every pixel's law is asked the
-    same levels (the CLI, the benchmark): the lookup is cached by the levels' bytes, so 768
-    pixels x 101 levels cost no per-level Python work."""
+    """The quantiles Q (pixels, levels) of every pixel at the sorted ``levels``; :meth:`at` gives
+    the columns of asked levels (None if one is not tabulated). Every pixel's law is asked the
+    same levels (the CLI, the benchmark): those columns are picked once per set of levels (cached
+    by the levels' bytes), so 768 pixels x 101 levels cost no per-level Python work."""
 
     def __init__(self, levels, Q):
         self.levels, self.Q = levels, Q
         self._cache = {}
 
-    def columns(self, qa):
+    def at(self, qa):
         key = qa.tobytes()
-        j = self._cache.get(key, False)
-        if j is False:
+        sub = self._cache.get(key, False)
+        if sub is False:
             j = np.minimum(np.searchsorted(self.levels, qa), self.levels.size - 1)
-            j = j if np.array_equal(self.levels[j], qa) else None
-            if len(self._cache) > 64:
+            sub = self.Q[:, j] if np.array_equal(self.levels[j], qa) else None
+            if len(self._cache) > 16:
                 self._cache.clear()
-            self._cache[key] = j
-        return j
+            self._cache[key] = sub
+        return sub
 
 
 class PixelLaw:
@@ -973,13 +973,13 @@ class PixelLaw:
         return float(self._laws.std[self._row])
 
     def quantile(self, q):
-        qa = np.atleast_1d(np.asarray(q, dtype=float))
-        j = self._table.columns(qa)
-        if j is None:
-            out = self._laws.row(self._row).quantile(qa)[0]
+        qa = np.asarray(q, dtype=float)
+        sub = self._table.at(qa.reshape(-1))
+        if sub is None:
+            out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]
         else:
-            out = self._table.Q[self._row, j]
-        return out if np.ndim(q) else float(out[0])
+            out = sub[self._row].copy()       # (a copy: the caller may change it)
+        return out if qa.ndim else float(out[0])
 
     def interval(self, p):
         return (self.quantile((1 - p) / 2), self.quantile((1 + p) / 2))

@@ -211,3 +211,33 @@ def test_quantisation_alone_goes_per_pixel_in_the_cli(params, frames):
     laws, evaluator = _batch(params, frames, _measured_pixels(frames, None), (0.95, 0.95), None, (True, False),
                              OPTIONS, [0.5], None)
     assert laws is None and evaluator.startswith("per pixel (pixel batch not applicable") and "4096" in evaluator
+
+
+def test_the_batch_cdf_tables_and_inversion_are_the_core_s(params, frames):
+    # the batch's quantiles of each final law (one real FFT for the density and cdf tables, the
+    # inversion vectorised) against the core's CosDist on the same COS coefficients: rounding only
+    from sls_uq_monitor.core.cos import CosDist
+
+    laws, _ = pb.evaluate_pixels(params, frames, list(range(0, 768, 7)), (0.93, 0.97), None, True, False,
+                                 OPTIONS, LEVELS)
+    col = laws[0]._laws
+    checked = 0
+    for _, groups in col.parts:
+        for _, law in groups:
+            Q = law.quantile(LEVELS)
+            for j in range(0, law.mean.size, 5):
+                kt = int(law.Kt[j])
+                ref = CosDist(law.a[j], law.b[j], law.Fk[j, :kt], (law.mean[j], law.std[j] ** 2, 0.0, 0.0))
+                assert np.max(np.abs(Q[j] / ref.quantile(LEVELS) - 1)) < 1e-14    # (measured 7e-16)
+                checked += 1
+    assert checked >= 20
+
+
+def test_trig_multiples_match_direct_cos_and_sin():
+    theta = np.array([0.0, 1e-3, 0.7, 2.9, 6.1])
+    for k0, k1 in ((0, 256), (256, 512), (5, 37)):
+        e = pb._trig_multiples(theta, k0, k1)
+        arg = theta[:, None] * np.arange(k0, k1)[None, :]
+        # the argument's own rounding (~1e-16 of up to ~3000 rad) bounds any evaluation's agreement
+        assert np.max(np.abs(e.real - np.cos(arg))) < 1e-12
+        assert np.max(np.abs(e.imag - np.sin(arg))) < 1e-12

@@ -35,13 +35,17 @@ Then each row's law is the exact method's: the COS density of its form at the op
 ``CosDist``'s cdf table and quantile inversion, vectorised over rows.
 
 Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
-<= 1e-9 relative (measured ~1e-14 and ~1e-10), std to <= 3e-9 (measured <= 2e-9 over all 768
+<= 1e-9 relative (measured ~4e-14 and ~7e-11), std to <= 3e-9 (measured <= 2.4e-9 over all 768
 pixels). The std cannot be held to 1e-9: Var g = E g^2 - (E g)^2 in the core's linearisation of
 the conversion's reciprocals cancels ~8 digits, so the per-pixel path's own std moves by up to
 ~1.5e-9 when its pixel word moves by 1-3 ulp (a test shows it); any difference of rounding, here
 or in the core, shows at that level. Cost: the 4097-point grid and its DCT per step and pixel
-(``rule="core"``) keep the batch at ~1 s for 768 pixels; the product rule needs ~150 nodes and no
-transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``).
+(``rule="core"``) keep the batch at ~0.5 s for 768 pixels; the product rule needs ~150 nodes and no
+transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``). With it, 768 pixels take ~45 ms:
+~11 ms the conversion, ~10 ms the final laws' COS coefficients, ~18 ms their cdf tables and the
+quantile inversion (of which ~4 ms the real FFTs, ~4 ms the tables' running maximum), the rest
+bookkeeping; most of the remaining cost is memory traffic, hence the row blocks and reused
+work arrays below.
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then

@@ -35,13 +35,17 @@ Then each row's law is the exact method's: the COS density of its form at the op
 ``CosDist``'s cdf table and quantile inversion, vectorised over rows.
 
 Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
-<= 1e-9 relative (measured ~1e-14 and ~1e-10), std to <= 3e-9 (measured <= 2e-9 over all 768
+<= 1e-9 relative (measured ~4e-14 and ~7e-11), std to <= 3e-9 (measured <= 2.4e-9 over all 768
 pixels). The std cannot be held to 1e-9: Var g = E g^2 - (E g)^2 in the core's linearisation of
 the conversion's reciprocals cancels ~8 digits, so the per-pixel path's own std moves by up to
 ~1.5e-9 when its pixel word moves by 1-3 ulp (a test shows it); any difference of rounding, here
 or in the core, shows at that level. Cost: the 4097-point grid and its DCT per step and pixel
-(``rule="core"``) keep the batch at ~1 s for 768 pixels; the product rule needs ~150 nodes and no
-transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``).
+(``rule="core"``) keep the batch at ~0.5 s for 768 pixels; the product rule needs ~150 nodes and no
+transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``). With it, 768 pixels take ~45 ms:
+~11 ms the conversion, ~10 ms the final laws' COS coefficients, ~18 ms their cdf tables and the
+quantile inversion (of which ~4 ms the real FFTs, ~4 ms the tables' running maximum), the rest
+bookkeeping; most of the remaining cost is memory traffic, hence the row blocks and reused
+work arrays below.
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then
@@ -127,7 +131,11 @@ class Space:
 
 # ------------------------------------------------------------------------------- forms ------
 def _pad(A, n):
-    return A if A.shape[1] == n else np.pad(A, ((0, 0), (0, n - A.shape[1])))
+    if A.shape[1] == n:
+        return A
+    out = np.zeros((A.shape[0], n))      # (np.pad's generality costs ~30 us a call, ~80 calls per frame)
+    out[:, :A.shape[1]] = A
+    return out
 
 
 def _const(x, rows):
@@ -319,6 +327,8 @@ def _row_groups(A, var, kind):
     changes no sum (its variance, its cf factor and its tail are exactly those of no term); rows
     of a single real term keep their exact columns (the core's one-source branch)."""
     used = (A != 0.0) & (var > 0.0)[None, :]
+    if (used == used[:1]).all():       # (the usual case: every row went through the same steps)
+        return [(np.arange(A.shape[0]), np.flatnonzero(used[0]))] if A.shape[0] else []
     gauss = _al.IS_GAUSS[kind]
     ng = used[:, gauss].sum(axis=1)
     single = used.sum(axis=1) <= 1
@@ -364,9 +374,10 @@ def _unary(x, name, param=None):
                 g = fn(nodes)
             if guard:
                 bad = ~np.isfinite(g)
-                if np.any(bad & (w > 1e-14)):
-                    raise NotBatchable(f"{name}: non-finite moments")
-                g = np.where(bad, 0.0, g)
+                if bad.any():        # (rare: the checks only then)
+                    if np.any(bad & (w > 1e-14)):
+                        raise NotBatchable(f"{name}: non-finite moments")
+                    g = np.where(bad, 0.0, g)
             if w.ndim == 1:         # the product rule: one set of weights for every row
                 eg[sub] = g @ w
                 egv[sub] = (g * (nodes - mu[:, None])) @ w
@@ -483,11 +494,18 @@ def _product_rule(c, coef, k):
     xg, wg = _GH[0], _GH[1] / _GH[1].sum()
     nodes = c[:, None]
     w = np.ones((1, 1))
+
+    def spread(nodes, r, x):     # nodes[:, :, None] + r x: one whole-array add per new node (the
+        out = np.empty((c.size, nodes.shape[1], x.size))     # same sums as the broadcast, faster)
+        for j in range(x.size):
+            np.add(nodes, (r * x[j])[:, None], out=out[:, :, j])
+        return out.reshape(c.size, -1)
+
     for i in range(R.shape[1]):
-        nodes = (nodes[:, :, None] + R[:, i, None, None] * x1[None, None, :]).reshape(c.size, -1)
+        nodes = spread(nodes, R[:, i], x1)
         w = (w[:, :, None] * w1[None, None, :]).reshape(1, -1)
     if np.any(s > 0):
-        nodes = (nodes[:, :, None] + s[:, None, None] * xg[None, None, :]).reshape(c.size, -1)
+        nodes = spread(nodes, s, xg)
         w = (w[:, :, None] * wg[None, None, :]).reshape(1, -1)
     return nodes, w[0]
 
@@ -581,7 +599,8 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         raise NotBatchable("a law of other sources than Gaussian and uniform")
     rows = c.size
     k2 = np.einsum("ij,ij->i", coef, coef)
-    k4 = (coef ** 4) @ k4s
+    c2 = coef * coef
+    k4 = (c2 * c2) @ k4s                  # (not coef ** 4: pow is ~10x slower than two multiplies)
     sd = np.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * np.sqrt(k2 + np.sqrt(np.abs(k4)))
@@ -626,10 +645,12 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         kk = np.arange(k0, k1, dtype=float)
         t = kk[None, :] * (math.pi / width[r])[:, None]
         rho = np.exp(-0.5 * s2[r, None] * t * t)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            for i in range(nu):
-                y = W[r, i:i + 1] * t
-                rho = rho * np.where(y == 0.0, 1.0, np.sin(y) / np.where(y == 0.0, 1.0, y))
+        pw = math.pi / width[r]
+        for i in range(nu):
+            y = W[r, i:i + 1] * t
+            sinc = np.ones_like(y)       # sin(y) / y, 1 at y = 0
+            np.divide(_trig_multiples(W[r, i] * pw, k0, k1).imag, y, out=sinc, where=y != 0.0)
+            rho *= sinc
         mag = np.abs(rho)
         # the core sets phi to 0 where the cf bound is <= skip (and takes the bound as |phi|
         # there); |rho| <= bound, so only where |rho| <= skip can that happen: the bound there only
@@ -686,13 +707,34 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
             big = m > tiny
             last = np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1)
             kt = np.maximum(16, last)
-            t = np.arange(K, dtype=float)[None, :] * (math.pi / width[r])[:, None]
-            F = (2.0 / width[r])[:, None] * phi * np.cos(t * (c[r] - a[r])[:, None])
+            F = (2.0 / width[r])[:, None] * phi * _trig_multiples((c[r] - a[r]) * (math.pi / width[r]), 0, K).real
             F[:, 0] = 2.0 / width[r]
             F = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
             Fk[r, :K] = F
             Kt[r] = kt
     return a, b, Fk, Kt
+
+
+_TRIG_STEP = 16
+_COS_LAW_ROWS = 128
+
+
+def _cis(x):
+    out = np.empty(x.shape, dtype=complex)
+    out.real = np.cos(x)
+    out.imag = np.sin(x)
+    return out
+
+
+def _trig_multiples(theta, k0, k1):
+    """exp(i k theta) for k = k0 .. k1 - 1 (rows x (k1 - k0)): the products of those of 16 small and
+    (k1 - k0) / 16 large multiples (angle addition): a few ulp like direct cos / sin calls, but a
+    complex multiply per value instead of two transcendental calls (the COS coefficients' main cost)."""
+    n0 = k0 // _TRIG_STEP
+    lo = _cis(theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :])
+    hi = _cis(theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :])
+    off = k0 - n0 * _TRIG_STEP
+    return (hi[:, :, None] * lo[:, None, :]).reshape(theta.size, -1)[:, off:off + k1 - k0]
 
 
 class RowLaws:
@@ -703,71 +745,111 @@ class RowLaws:
     def __init__(self, c, coef, kinds, k4s, tolerance):
         self.mean = c.copy()
         self.std = np.sqrt(np.einsum("ij,ij->i", coef, coef))
-        self.a, self.b, self.Fk, self.Kt = _cos(c, coef, kinds, k4s, tolerance)
+        # (in row blocks: cache-sized temporaries, ~2x faster than one pass over 384 rows)
+        parts = [_cos(c[i:i + _COS_LAW_ROWS], coef[i:i + _COS_LAW_ROWS], kinds, k4s, tolerance)
+                 for i in range(0, c.size, _COS_LAW_ROWS)]
+        kmax = max(p[2].shape[1] for p in parts)
+        self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
+        self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
         self._tabs = {}
         M = np.full(c.size, 256)
         while np.any(M < 4 * self.Kt):
             M = np.where(M < 4 * self.Kt, 2 * M, M)
         self.M = M
 
-    def _table(self, m, r):
-        """CosDist._table for rows r (all with M = m): (x (rows, m+1), F, f, h)."""
-        a, b = self.a[r], self.b[r]
-        L = b - a
+    def _table(self, m, r, buf):
+        """CosDist._table for rows r (all with M = m): (F (rows, m+1), Z (its real part: the
+        density f), h); the grid x_j = a + j h only where the quantiles need it (not tabulated).
+        ``buf``: (z, Z, F) work arrays of at least r.size rows, reused across row chunks (fresh
+        ~1 MB temporaries cost page faults comparable to the arithmetic)."""
+        n = r.size
+        L = self.b[r] - self.a[r]
         K = min(self.Fk.shape[1], m)       # (the rows' coefficients beyond their own count are 0)
-        Fk = self.Fk[r, :K]
-        X = np.zeros((r.size, m + 1))
-        np.multiply(Fk, 0.5, out=X[:, :K])
-        f = _fft.dct(X, type=1, axis=1, overwrite_x=True)
-        k = np.arange(1, K, dtype=float)
-        S = np.zeros((r.size, m - 1))
-        np.divide(0.5 * Fk[:, 1:] * L[:, None], (k * math.pi)[None, :], out=S[:, :K - 1])
-        F = np.empty((r.size, m + 1))
-        F[:, 1:-1] = _fft.dst(S, type=1, axis=1, overwrite_x=True)
-        x = np.arange(m + 1.0)[None, :] * (L / m)[:, None]
-        x += a[:, None]
-        x[:, -1] = b
-        # F = 0.5 Fk[0] (x - a) + Fint inside, 0 and 1 at the ends; clipped to [0, 1], made monotone
-        F[:, 1:-1] += 0.5 * Fk[:, :1] * (x[:, 1:-1] - a[:, None])
+        A = 0.5 * self.Fk[r, :K]
+        # one real FFT of length 2m gives both of the core's transforms (half their work): z = the
+        # even extension of the density's coefficients A_k (DCT-I, the real part) + the odd
+        # extension of the cdf's sine coefficients B_k = A_k L / (k pi) (DST-I, minus the imaginary part)
+        B = A[:, 1:] * (L / math.pi)[:, None]
+        B /= np.arange(1, K, dtype=float)[None, :]
+        z, Z, F = buf[0][:n], buf[1][:n], buf[2][:n]
+        z[:, 0] = A[:, 0]
+        np.add(A[:, 1:], B, out=z[:, 1:K])
+        np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])     # (z[K:2m-K+1] stays 0)
+        np.fft.rfft(z, axis=1, out=Z)
+        # F = 0.5 Fk[0] (x - a) + Fint = j / m + Fint inside (Fk[0] = 2 / L), 0 and 1 at the
+        # ends; clipped to [0, 1], made monotone
+        np.subtract(np.arange(1, m, dtype=float)[None, :] / m, Z.imag[:, 1:m], out=F[:, 1:-1])
         F[:, 0] = 0.0
         F[:, -1] = 1.0
         np.clip(F, 0.0, 1.0, out=F)
         np.maximum.accumulate(F, axis=1, out=F)
-        return x, F, f, L / m
+        return F, Z, L / m
 
     def quantile(self, q):
-        """(rows, len(q)) quantiles (CosDist.quantile per row)."""
+        """(rows, len(q)) quantiles (CosDist.quantile per row), per row chunk: its table, the
+        cells bracketing q (F, f at both ends) and the cubic Hermite inversion, in work arrays
+        reused across chunks (fresh ~0.3-1 MB temporaries cost page faults comparable to the
+        arithmetic)."""
         q = np.atleast_1d(np.asarray(q, dtype=float))
         out = np.empty((self.mean.size, q.size))
         for m in np.unique(self.M):
+            m = int(m)
             rows = np.flatnonzero(self.M == m)
-            step = max(1, _TABLE_BUDGET // (int(m) + 1))      # (rows per chunk: cache-sized tables)
+            step = min(rows.size, max(1, _TABLE_BUDGET // (m + 1)))      # (rows per chunk: cache-sized tables)
+            buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex), np.empty((step, m + 1)))
+            work = [np.empty((step, q.size)) for _ in range(7)]
+            cells = np.empty((step, q.size), dtype=np.int64)
             for s0 in range(0, rows.size, step):
-                self._quantile_rows(rows[s0:s0 + step], int(m), q, out)
+                r = rows[s0:s0 + step]
+                n = r.size
+                F, Z, h = self._table(m, r, buf)
+                i = cells[:n]
+                for j in range(n):
+                    i[j] = F[j].searchsorted(q)
+                np.clip(i, 1, m, out=i)
+                i -= 1
+                # the bracketing values by flat indices into the chunk's (contiguous) tables
+                flat = i + (np.arange(n) * (m + 1))[:, None]
+                y0, y1, d0, d1, t, H, dH = (w[:n] for w in work)
+                F.ravel().take(flat, out=y0)
+                F.ravel().take(flat + 1, out=y1)
+                np.multiply(Z.ravel().take(flat).real, h[:, None], out=d0)
+                np.multiply(Z.ravel().take(flat + 1).real, h[:, None], out=d1)
+                _invert(q, y0, y1, d0, d1, t, H, dH)
+                t *= h[:, None]
+                out[r] = (self.a[r, None] + i * h[:, None]) + t
         return out
 
-    def _quantile_rows(self, r, m, q, out):
-        """CosDist.quantile for rows r (table size m), into out[r]."""
-        xg, F, f, h = self._table(m, r)
-        i = np.empty((r.size, q.size), dtype=np.int64)
-        for j in range(r.size):
-            i[j] = np.searchsorted(F[j], q)
-        i = np.clip(i, 1, F.shape[1] - 1) - 1
-        y0 = np.take_along_axis(F, i, 1)
-        y1 = np.take_along_axis(F, i + 1, 1)
-        d0 = np.take_along_axis(f, i, 1) * h[:, None]
-        d1 = np.take_along_axis(f, i + 1, 1) * h[:, None]
-        dy = y1 - y0
-        c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-        mx, mn = np.maximum, np.minimum
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = mn(mx((q[None, :] - y0) / (y1 - y0), 0.0), 1.0)
-            for _ in range(3):
-                H = y0 + t * (d0 + t * (c2 + t * c3))
-                dH = d0 + t * (2 * c2 + 3 * t * c3)
-                t = mn(mx(t - (H - q[None, :]) / dH, 0.0), 1.0)
-        t = np.where(np.isfinite(t), t, 0.5)
-        out[r] = np.take_along_axis(xg, i, 1) + t * h[:, None]
+
+def _invert(q, y0, y1, d0, d1, t, H, dH):
+    """CosDist's cubic Hermite inversion on the cells (y0, y1: the cdf at both ends, d0, d1: the
+    density times the cell width), into t (the position in the cell, 0..1); the same operations
+    in the same order, in place (H, dH: work arrays)."""
+    dy = y1 - y0
+    c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
+    c2x2 = 2 * c2
+    qb = np.broadcast_to(q[None, :], dy.shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        np.subtract(qb, y0, out=t)
+        t /= dy
+        np.clip(t, 0.0, 1.0, out=t)
+        for _ in range(3):
+            np.multiply(t, c3, out=H)          # H = y0 + t (d0 + t (c2 + t c3)) - q
+            H += c2
+            H *= t
+            H += d0
+            H *= t
+            H += y0
+            H -= qb
+            np.multiply(t, 3, out=dH)          # dH = d0 + t (2 c2 + (3 t) c3)
+            dH *= c3
+            dH += c2x2
+            dH *= t
+            dH += d0
+            H /= dH
+            t -= H
+            np.clip(t, 0.0, 1.0, out=t)
+    t[~np.isfinite(t)] = 0.5
 
 
 class Laws:
@@ -857,12 +939,34 @@ class _Provenance:
         self.requested, self.fallback_reason = requested, fallback_reason
 
 
+class _LevelTable:
+    """The quantiles Q (pixels, levels) of every pixel at the sorted ``levels``; :meth:`at` gives
+    the columns of asked levels (None if one is not tabulated). Every pixel's law is asked the
+    same levels (the CLI, the benchmark): those columns are picked once per set of levels (cached
+    by the levels' bytes), so 768 pixels x 101 levels cost no per-level Python work."""
+
+    def __init__(self, levels, Q):
+        self.levels, self.Q = levels, Q
+        self._cache = {}
+
+    def at(self, qa):
+        key = qa.tobytes()
+        sub = self._cache.get(key, False)
+        if sub is False:
+            j = np.minimum(np.searchsorted(self.levels, qa), self.levels.size - 1)
+            sub = self.Q[:, j] if np.array_equal(self.levels[j], qa) else None
+            if len(self._cache) > 16:
+                self._cache.clear()
+            self._cache[key] = sub
+        return sub
+
+
 class PixelLaw:
     """One pixel's law from a batch: the exact method's mean, std and quantiles (precomputed at
     the levels the caller named; other levels computed on demand for this row)."""
 
     def __init__(self, laws, row, table):
-        self._laws, self._row, self._table = laws, row, table     # table: (level -> column, Q)
+        self._laws, self._row, self._table = laws, row, table     # table: a _LevelTable
         self.method = METHOD_LABEL
         self.provenance = _Provenance("exact")
 
@@ -873,15 +977,13 @@ class PixelLaw:
         return float(self._laws.std[self._row])
 
     def quantile(self, q):
-        qa = np.atleast_1d(np.asarray(q, dtype=float))
-        cols, Q = self._table
-        vals = [cols.get(float(v)) for v in qa]
-        if any(v is None for v in vals):
-            sub = self._laws.row(self._row)
-            out = sub.quantile(qa)[0]
+        qa = np.asarray(q, dtype=float)
+        sub = self._table.at(qa.reshape(-1))
+        if sub is None:
+            out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]
         else:
-            out = Q[self._row, vals]
-        return out if np.ndim(q) else float(out[0])
+            out = sub[self._row].copy()       # (a copy: the caller may change it)
+        return out if qa.ndim else float(out[0])
 
     def interval(self, p):
         return (self.quantile((1 - p) / 2), self.quantile((1 + p) / 2))
@@ -931,6 +1033,19 @@ class _Collected:
         raise KeyError(i)
 
 
+_QUANT_DIST = []
+
+
+def _quantisation_dist():
+    """U(-0.5, 0.5), one frozen scipy object (a new one costs ~0.5 ms; the core shares the
+    immutable Source made from it, each pixel's copy is its own column)."""
+    from scipy import stats
+
+    if not _QUANT_DIST:
+        _QUANT_DIST.append(stats.uniform(-0.5, 1.0))
+    return _QUANT_DIST[0]
+
+
 def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, options, levels, pattern=None,
                     rule="gauss", max_terms=None):
     """The exact method's law of each of ``pixels`` (the CLI's inputs: ``emissivity`` / ``tr``
@@ -939,7 +1054,6 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     per pixel (None where the per-pixel path must be used: an approximation error above
     ``options.max_error`` with the Monte Carlo fallback on) and the indices of those pixels.
     Raises :class:`NotBatchable` when a step is not vectorised."""
-    from scipy import stats
 
     from sls_thermal_plant import mlx90640 as mlx
 
@@ -947,22 +1061,23 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     from .mlx90640_cli import Inputs
 
     src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
-    qsrc = make_source(stats.uniform(-0.5, 1.0)) if quant else None
+    qsrc = make_source(_quantisation_dist()) if quant else None
     bad = set(params.brokenPixels) | set(params.outlierPixels)
     index = {p: i for i, p in enumerate(pixels)}
     col = _Collected(len(pixels))
     approx = np.zeros(len(pixels))
     info = [(mlx.validate_frame(f)[1], mlx._mode(mlx.validate_frame(f)[0], pattern)) for f in src.frames]
     # each pixel from the first frame of its subpage (mlx90640_pixels.pixel_temperatures)
-    frame_of = {}
-    for p in pixels:
-        k = next((i for i, (sub, mode) in enumerate(info) if int(mlx.pixel_subpage(p, mode)) == sub), None)
-        if k is None:
-            raise mlx.Mlx90640Error(f"pixel {p} is not measured in the given frame(s)")
-        frame_of[p] = k
+    # (whole arrays: a Python call per pixel and frame cost ~3 ms of the 768-pixel batch)
+    pix = np.asarray(pixels, dtype=np.int64)
+    first = np.full(pix.size, -1)
+    for i, (sub, mode) in reversed(list(enumerate(info))):
+        first[mlx.pixel_subpage(pix, mode) == sub] = i
+    if np.any(first < 0):
+        raise mlx.Mlx90640Error(f"pixel {int(pix[np.argmax(first < 0)])} is not measured in the given frame(s)")
     for k, f in enumerate(src.frames):
         mode = info[k][1]
-        mine = [p for p in pixels if frame_of[p] == k]
+        mine = pix[first == k].tolist()
         if not mine:
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
@@ -1002,7 +1117,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
                 if not math.isfinite(approx[i]) or approx[i] > options.max_error * max(col.std[i], 1e-300)]
     lv = np.unique(np.concatenate([np.asarray(levels, dtype=float), [0.005, 0.995, 0.05, 0.95]]))
     Q = col.quantiles(lv)
-    table = ({float(v): j for j, v in enumerate(lv)}, Q)
+    table = _LevelTable(lv, Q)
     fall_set = set(fall)
     laws = [None if i in fall_set else PixelLaw(col, i, table) for i in range(len(pixels))]
     return laws, fall

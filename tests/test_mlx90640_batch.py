@@ -4,9 +4,8 @@ quantiles to <= 1e-9 relative, for quantisation only, emissivity U[0.93, 0.97] +
 the auxiliary words quantised too, and a broken pixel (the mean of its neighbours); the CLI's
 label. Nothing is timed here (speed: ``python -m sls_uq_monitor.bench_mlx90640``). Pure (no ROS).
 
-The per-pixel path itself is reproducible only to a few 1e-10 in std (the same pixel computed
-among all 768 or alone: its sources' layout changes the rounding of Var g = E g^2 - (E g)^2,
-which cancels ~8 digits in the conversion's reciprocal steps), so 1e-9 is a tight bound.
+The std is held to 3e-9: the batch's product rule and the core's COS grid compute the
+linearisations' moments to ~1e-9 in std (with the core's grid in every step: ~6e-11).
 """
 import json
 import math
@@ -53,8 +52,7 @@ def batch(params, frames, pixels, emissivity, quant, aux):
     return [(d.mean(), d.std(), d.quantile(LEVELS)) for d in laws]
 
 
-#: std: the per-pixel path's own std moves by up to ~1.5e-9 when its pixel word moves by 1-3 ulp
-#: (test_the_per_pixel_std_is_defined_to_about_1e9 below), so the batch is held to 3e-9 there
+#: std: the product rule vs the core's COS grid for the linearisations' moments (~1.5e-9 measured)
 STD_RTOL = 3e-9
 
 
@@ -68,10 +66,10 @@ def assert_same(got, ref, rtol=1e-9):
         assert np.all(np.diff(q) > 0)
 
 
-def test_the_per_pixel_std_is_defined_to_about_1e9(params, frames):
-    # why the std bound is 3e-9, not 1e-9: Var g = E g^2 - (E g)^2 in the core's linearisation of
-    # the conversion's reciprocals cancels ~8 digits, so a 1-ulp change of the input word (a
-    # 1e-16 change of the true std) moves the per-pixel exact path's std by ~1e-9
+def test_the_per_pixel_std_is_stable_under_ulp_changes_of_the_input(params, frames):
+    # Var g is computed centred in the core's linearisation (E g^2 - (E g)^2 cancelled ~8 digits
+    # in the conversion's reciprocals: a 1-ulp change of the input word, a 1e-16 change of the
+    # true std, moved the per-pixel exact path's std by ~1.5e-9; now ~3e-11)
     from scipy import stats
 
     f = next(f for f in frames if f[833] == mlx.pixel_subpage(401))
@@ -83,7 +81,7 @@ def test_the_per_pixel_std_is_defined_to_about_1e9(params, frames):
 
     s0 = std(0.0)
     moves = [abs(std(k * 2.0 ** -52) / s0 - 1) for k in (1, 2, 3, -1)]
-    assert 3e-10 < max(moves) < STD_RTOL
+    assert max(moves) < 3e-10
 
 
 # both subpages, corners and edges, the demo's pixel 400

@@ -35,11 +35,12 @@ Then each row's law is the exact method's: the COS density of its form at the op
 ``CosDist``'s cdf table and quantile inversion, vectorised over rows.
 
 Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
-<= 1e-9 relative (measured ~4e-14 and ~7e-11), std to <= 3e-9 (measured <= 2.4e-9 over all 768
-pixels). The std cannot be held to 1e-9: Var g = E g^2 - (E g)^2 in the core's linearisation of
-the conversion's reciprocals cancels ~8 digits, so the per-pixel path's own std moves by up to
-~1.5e-9 when its pixel word moves by 1-3 ulp (a test shows it); any difference of rounding, here
-or in the core, shows at that level. Cost: the 4097-point grid and its DCT per step and pixel
+<= 1e-9 relative (measured ~4e-14 and ~3e-11), std to <= 3e-9 (measured <= 1.5e-9 over all 768
+pixels): the product rule and the core's COS grid compute the linearisations' moments to ~1e-9
+in std (with the core's grid in every step, ``rule="core"``, the batch agrees to ~6e-11). Both
+compute Var g centred (``E (g - E g)^2``: ``E g^2 - (E g)^2`` cancelled ~8 digits in the
+conversion's reciprocals), so the per-pixel std moves by only ~3e-11 when its pixel word moves by
+1-3 ulp (a test shows it). Cost: the 4097-point grid and its DCT per step and pixel
 (``rule="core"``) keep the batch at ~0.5 s for 768 pixels; the product rule needs ~150 nodes and no
 transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``). With it, 768 pixels take ~45 ms:
 ~11 ms the conversion, ~10 ms the final laws' COS coefficients, ~18 ms their cdf tables and the
@@ -360,7 +361,7 @@ def _unary(x, name, param=None):
     n = x.A.shape[1]
     _, _, _, kind = sp.arrays(n)
     var = x.var()
-    eg, egv, eg2 = np.zeros(rows), np.zeros(rows), np.zeros(rows)
+    eg, egv, var_g = np.zeros(rows), np.zeros(rows), np.zeros(rows)
     guard = name in ("log", "log2", "log10", "sqrt", "reciprocal", "power")
     for idx, cols in _groups(x):
         c = x.c[idx]
@@ -381,18 +382,18 @@ def _unary(x, name, param=None):
             if w.ndim == 1:         # the product rule: one set of weights for every row
                 eg[sub] = g @ w
                 egv[sub] = (g * (nodes - mu[:, None])) @ w
-                eg2[sub] = (g * g) @ w
+                d = g - eg[sub][:, None]        # centred, as the core
+                var_g[sub] = (d * d) @ w
                 continue
-            # the core's dot products (a stacked matmul: the same BLAS dot per row, bit for bit):
-            # Var g = E g^2 - (E g)^2 cancels ~8 digits for a narrow form, so the summation order
-            # shows in the result (einsum's: ~1e-8 relative on a pixel's std)
+            # the core's dot products (a stacked matmul: the same BLAS dot per row, bit for bit)
             w3 = np.ascontiguousarray(w)[:, :, None]
             eg[sub] = np.matmul(g[:, None, :], w3)[:, 0, 0]
             egv[sub] = np.matmul((g * (nodes - mu[:, None]))[:, None, :], w3)[:, 0, 0]
-            eg2[sub] = np.matmul((g * g)[:, None, :], w3)[:, 0, 0]
+            d = g - eg[sub][:, None]
+            var_g[sub] = np.matmul((d * d)[:, None, :], w3)[:, 0, 0]
     with np.errstate(all="ignore"):
         beta = np.where(var > 0, egv / np.where(var > 0, var, 1.0), 0.0)
-    var_g = np.maximum(eg2 - eg * eg, 0.0)
+    var_g = np.maximum(var_g, 0.0)
     res_var = var_g - beta * beta * var
     scale = np.maximum(np.maximum(np.abs(eg), np.sqrt(var_g)), 1e-300)
     res = res_var > (1e-13 * scale) ** 2

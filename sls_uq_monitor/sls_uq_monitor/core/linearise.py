@@ -72,17 +72,18 @@ def _linearise_unary(x, name, param=None):
         if eg is None:
             eg = float(g @ w)
             egv = float((g * (nodes - mu)) @ w)
-            eg2 = float((g * g) @ w)
+            d = g - eg     # centred: E g^2 - (E g)^2 cancels ~8 digits for a narrow form
+            var_g = float((d * d) @ w)
         else:
-            egv = eg2 = math.nan
-    finite = math.isfinite(eg) and math.isfinite(egv) and math.isfinite(eg2)
+            egv = var_g = math.nan
+    finite = math.isfinite(eg) and math.isfinite(egv) and math.isfinite(var_g)
     if not finite:
         # no usable linearisation: constant + phantom with infinite error -> MC fallback
         pid = REGISTRY.add(_sources.PhantomSource(math.inf, f"{name}: non-finite moments"))
         coef, o = _append_source(a * 0.0, x._o, pid, 1.0)
         return _new(eg if math.isfinite(eg) else 0.0, coef, o, op, args)
     beta = egv / var if var > 0 else 0.0
-    var_g = max(eg2 - eg * eg, 0.0)
+    var_g = max(var_g, 0.0)
     res_var = var_g - beta * beta * var
     scale = max(abs(eg), math.sqrt(var_g), 1e-300)
     if res_var <= (1e-13 * scale) ** 2:

@@ -16,11 +16,21 @@ from .topics import SENSOR, TOPICS
 LOCKSTEP_DEPTH = 1000
 
 
+#: Real time: frames a subscriber may have queued (not yet taken) before the oldest is dropped --
+#: one second at the camera's fastest refresh rate (64 Hz), so a process that two shared cores
+#: stall for a few hundred ms loses nothing (the sensor-data profile's 5 lost 12-20 frames per
+#: 1280-tick 64 Hz run here).
+REALTIME_SENSOR_DEPTH = 64
+
+
 def sensor_qos(lockstep: bool) -> QoSProfile:
-    """Camera/field QoS. Real time: the sensor-data convention (best effort, keep last 5).
-    Lockstep: like ``command_qos``, so no frame is lost and a run is deterministic."""
+    """Camera/field QoS. Real time: the sensor-data convention (best effort, volatile) with a
+    history of ``REALTIME_SENSOR_DEPTH``. Lockstep: like ``command_qos``, so no frame is lost and a
+    run is deterministic."""
     if not lockstep:
-        return qos_profile_sensor_data
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=REALTIME_SENSOR_DEPTH,
+                          reliability=qos_profile_sensor_data.reliability,
+                          durability=qos_profile_sensor_data.durability)
     return command_qos()
 
 

@@ -9,7 +9,10 @@ With ``monitor_max_lag`` >= 0 (``sls-uq run`` sets 8 when it starts a monitor) t
 waits, before publishing tick k+1, until the uq_monitor has published its status for tick
 k - monitor_max_lag, so a lockstep run goes at the monitor's pace and its bag has every monitor
 tick; a monitor silent for ``monitor_timeout`` s is no longer waited for (warned).
-In real-time mode a wall-clock timer advances the plant every dt with the latest command.
+In real-time mode a wall-clock timer advances the plant every dt with the latest command; it
+starts once tick 0 has been answered (re-published every ``resend_timeout`` until then): DDS
+discovery can take seconds under load, and best-effort frames sent before the controller's
+endpoints matched were lost (a 64 Hz run began with ~100 unanswered ticks).
 The laser power applied is always clamped to [0, laser_p_max].
 
 Power commands are stamp-checked against the plant's own sim time t_k (``sls_graph.stamps.
@@ -149,7 +152,7 @@ class ThermalPlantNode(Node):
         self.rejected_commands = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._watchdog = self.create_timer(0.05, self._on_watchdog, clock=steady)
-        self._rt_timer = None  # real time: created once the run starts
+        self._rt_timer = None  # real time: created once tick 0 has been answered
         self.get_logger().info(
             f"plant ready: dt={self.dt} s, {'lockstep' if self.lockstep else 'real time'}, "
             f"iterations={self.iterations or 'unlimited'}, grid {self.plant.n}x{self.plant.n} cells, "
@@ -212,6 +215,10 @@ class ThermalPlantNode(Node):
         else:
             self._latest_power = power
             self._latest_power_wall = time.monotonic()
+            if self._rt_timer is None and self.started and stamp == now:
+                # tick 0 answered: the loop is closed, the free-running clock starts
+                self._rt_timer = self.create_timer(self.dt, self._on_realtime_tick,
+                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _monitor_lags(self) -> bool:
         return self.monitor_max_lag >= 0 and self.tick - self._monitor_tick > self.monitor_max_lag
@@ -242,9 +249,6 @@ class ThermalPlantNode(Node):
             self.started = True
             self.get_logger().info("start condition met: publishing tick 0")
             self._publish_tick()
-            if not self.lockstep:
-                self._rt_timer = self.create_timer(self.dt, self._on_realtime_tick,
-                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
             return
         if self._held_power is not None and now - self._held_since > self.monitor_timeout:
             self.get_logger().warning(f"the uq_monitor published no status for tick {self.tick - self.monitor_max_lag} "
@@ -253,7 +257,7 @@ class ThermalPlantNode(Node):
             self.monitor_max_lag = -1
             self._release_held()
             return
-        if self.lockstep and not self.finished and self._held_power is None \
+        if (self.lockstep or self._rt_timer is None) and not self.finished and self._held_power is None \
                 and now - self._last_publish > self.resend_timeout:
             self.get_logger().warning(f"no power command for tick {self.tick} within {self.resend_timeout} s: "
                                       "publishing it again", throttle_duration_sec=5.0)

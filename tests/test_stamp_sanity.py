@@ -89,3 +89,34 @@ def test_the_plant_rejects_implausible_command_stamps_and_never_applies_them(ros
             assert plant.tick == 1 and plant.applied_powers == [1.5]
     finally:
         plant.destroy_node()
+
+
+def test_the_real_time_clock_starts_once_tick_0_is_answered(ros_context):
+    """Real time: tick 0 is re-published until the controller answers it, then the free-running
+    clock starts (frames sent before DDS discovery matched the controller were lost: a 64 Hz run
+    began with ~100 unanswered ticks)."""
+    import time
+
+    from rclpy.parameter import Parameter
+
+    from helpers import GAUSSIAN_YAML
+    from sls_thermal_plant.plant_node import ThermalPlantNode
+    plant = ThermalPlantNode(cli_args=["--ros-args", "--params-file", str(GAUSSIAN_YAML)],
+                             parameter_overrides=[Parameter("lockstep", value=False),
+                                                  Parameter("start_delay", value=0.0),
+                                                  Parameter("resend_timeout", value=0.05)])
+    try:
+        plant._start_condition_holds = lambda: True
+        plant._on_watchdog()
+        plant._on_watchdog()
+        assert plant.started and plant.tick == 0 and plant._rt_timer is None
+        first = plant._last_publish
+        time.sleep(0.1)
+        plant._on_watchdog()                      # no answer yet: tick 0 again, no clock
+        assert plant._last_publish > first and plant.tick == 0 and plant._rt_timer is None
+        plant._on_power(_command(DT, 1.0))        # not tick 0's answer
+        assert plant._rt_timer is None
+        plant._on_power(_command(0, 1.5))         # the loop is closed
+        assert plant._rt_timer is not None and plant._latest_power == 1.5 and plant.tick == 0
+    finally:
+        plant.destroy_node()

@@ -26,7 +26,7 @@ def test_realtime_run_ends_on_completion_and_lists_unanswered_ticks():
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     wall = time.monotonic() - t0
-    assert proc.returncode == 0, err
+    assert proc.returncode == 0, (out, err)      # (the summary names what is missing)
     summary = json.loads(out)
     assert wall < 60, summary           # 5 s of ticks: it did not wait for the 300 s timeout
     assert isinstance(summary["unanswered_ticks"], list) and summary["missing_ticks"] == []

@@ -96,8 +96,8 @@ def plant_node_param_list() -> list[Param]:
               "least that many subscriptions"),
         Param("start_delay", 0.3, "Wall seconds to wait after the start condition holds (lets DDS "
               "endpoints match)", 0.0, 60.0),
-        Param("resend_timeout", 1.0, "Lockstep: wall seconds without an answer before tick k is "
-              "published again", 0.01, 3600.0),
+        Param("resend_timeout", 1.0, "Lockstep (and real time until tick 0 is answered): wall seconds "
+              "without an answer before tick k is published again", 0.01, 3600.0),
         Param("command_timeout", 1.0, "Real time: wall seconds without a power command before the "
               "plant applies 0 W", 0.01, 3600.0),
         Param("monitor_max_lag", -1, "Lockstep: advance past tick k only once the uq_monitor has published its "

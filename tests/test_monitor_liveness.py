@@ -31,18 +31,29 @@ class Sink:
         self.msgs.append(msg)
 
 
+FRAME = np.full((24, 32), 167.0, dtype=np.float32)
+
+
+def _offline(node, matched: list):
+    """The node's publishers replaced by sinks; its controller 'matched' as ``matched[0]`` says."""
+    node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
+    node._controller_matched = lambda: matched[0]
+
+
+def _frame(node, k: int):
+    node._on_frame(image_from_array(FRAME, k * DT, "mlx90640_optical_frame"))
+
+
 def test_ticks_held_through_discovery_wait_for_the_history_after_the_match(ros_context):
     node = make_monitor(GAUSSIAN_YAML, [Parameter("status_timeout", value=STATUS_TIMEOUT)])
     try:
-        node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
         matched = [False]
-        node._controller_matched = lambda: matched[0]
-        frame = np.full((24, 32), 167.0, dtype=np.float32)
+        _offline(node, matched)
         for k in range(MAX_PENDING_TICKS + 1):        # discovery: more ticks than the matched book holds
-            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+            _frame(node, k)
         assert node.status_pub.msgs == [] and node._pending_limit() == UNMATCHED_PENDING_TICKS
         matched[0] = True                                # matched; the history is still on its way
-        node._on_frame(image_from_array(frame, (MAX_PENDING_TICKS + 1) * DT, "mlx90640_optical_frame"))
+        _frame(node, MAX_PENDING_TICKS + 1)
         node._on_timer()
         assert node.status_pub.msgs == [], "a tick was finished before the controller's history could arrive"
         for k in range(MAX_PENDING_TICKS + 2):           # the history arrives
@@ -68,14 +79,12 @@ def test_a_history_slower_than_status_timeout_still_answers_the_held_ticks(ros_c
     monkeypatch.setattr(node_module, "UNMATCHED_STATUS_TIMEOUT", 3 * STATUS_TIMEOUT)
     node = make_monitor(GAUSSIAN_YAML, [Parameter("status_timeout", value=STATUS_TIMEOUT)])
     try:
-        node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
         matched = [True]
-        node._controller_matched = lambda: matched[0]
-        frame = np.full((24, 32), 167.0, dtype=np.float32)
+        _offline(node, matched)
         for k in range(MAX_PENDING_TICKS + 2):
-            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+            _frame(node, k)
         time.sleep(STATUS_TIMEOUT * 1.5)                 # matched, history not here yet
-        node._on_frame(image_from_array(frame, (MAX_PENDING_TICKS + 2) * DT, "mlx90640_optical_frame"))
+        _frame(node, MAX_PENDING_TICKS + 2)
         node._on_timer()
         assert node.status_pub.msgs == [], "a held tick was finished while the history was still on its way"
         node._controller_msg(0, "measured", 167.0)       # one topic's history begins: not yet settled
@@ -110,10 +119,9 @@ def test_a_camera_outage_is_reported_once_and_clears_after_the_frames_resume(ros
     node = make_monitor(GAUSSIAN_YAML, [Parameter("frame_timeout", value=0.2)])
     try:
         node.error_pub, node.power_pub, node.status_pub, node.diag_pub = Sink(), Sink(), Sink(), Sink()
-        frame = np.full((24, 32), 167.0, dtype=np.float32)
         node._on_timer()
         assert node.counts["frame_outages"] == 0, "no frame yet is not an outage (the camera may start later)"
-        node._on_frame(image_from_array(frame, 0, "mlx90640_optical_frame"))
+        node._on_frame(image_from_array(FRAME, 0, "mlx90640_optical_frame"))
         node._on_timer()
         assert node.counts["frame_outages"] == 0
         time.sleep(0.6)                       # past max(frame_timeout, 2 control periods = 0.5 s)
@@ -126,12 +134,12 @@ def test_a_camera_outage_is_reported_once_and_clears_after_the_frames_resume(ros
         assert ("frame_outages", "1") in [(kv.key, kv.value) for kv in status.values]
         hold = node.p["problem_hold_ticks"]
         for k in range(1, hold + 2):      # frames resume: the warning is held, then clears
-            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+            _frame(node, k)
         node._publish_diagnostics(periodic=True)
         assert _camera_status(node).message == "frames good" and node.counts["frame_outages"] == 1
         last = node._last_tick                # the run's last tick: silence after it is its normal end
         for k in range(hold + 2, last + 1):
-            node._on_frame(image_from_array(frame, k * DT, "mlx90640_optical_frame"))
+            _frame(node, k)
         time.sleep(0.6)                       # past max(frame_timeout, 2 control periods = 0.5 s)
         node._on_timer()
         assert node.counts["frame_outages"] == 1 and _camera_status(node).message == "frames good"

@@ -187,6 +187,8 @@ def test_tracer_rejects_nonaffine_operations():
     assert y.terms == {2: 1.0}
 
 
+#: a code change moves these figures by far more (1e-9 and up); a CPU's rounding by ~1e-15
+GUARD_RTOL = 1e-13
 GUARD = ("from sls_uq_monitor import analysis; r=analysis.propagate({name!r}{extra}); "
          "print(repr(float(r.error[199].quantile(0.3))), repr(r.power[199].std()))")
 
@@ -194,14 +196,18 @@ GUARD = ("from sls_uq_monitor import analysis; r=analysis.propagate({name!r}{ext
 @pytest.mark.parametrize("name,q,s", [("paper-uniform", -0.6059034773318243, 0.10910122313795255),
                                       ("paper-gaussian", -0.27612095211155685, 0.06392975525318215)])
 def test_bitwise_guard(name, q, s):
-    """The object path is unchanged bit for bit (fresh process), and so is the traced (tape) path."""
+    """The traced (tape) path gives the object path's numbers bit for bit (fresh processes, one
+    machine), and both are the pinned values of the object path. The pins were taken on an
+    Intel Xeon; numpy picks its SIMD kernels (AVX-512 / AVX2) by CPU, whose reductions round
+    differently in the last bits, so across CPUs the pins hold to GUARD_RTOL (measured on an AMD
+    EPYC: 5.2e-15 relative on the uniform power std, 1.1e-15 on the Gaussian's; quantiles equal)."""
     out = {}
     for extra in (", traced=False", ""):
         r = subprocess.run([sys.executable, "-c", GUARD.format(name=name, extra=extra)],
                            capture_output=True, text=True, check=True)
         out[extra] = [float(v) for v in r.stdout.split()]
-    assert out[", traced=False"] == [q, s]
-    assert out[""] == [q, s]
+    assert out[""] == out[", traced=False"]
+    assert out[", traced=False"] == pytest.approx([q, s], rel=GUARD_RTOL, abs=0.0)
 
 
 # ------------------------------------------------------------------ batched over gain sets -----

@@ -20,6 +20,8 @@ from sls_uq_monitor.scenario import load_scenario
 from sls_uq_monitor.twin import DistributionalTwin, TwinError
 
 TOL = 1e-12
+#: the committed bag was recorded on another CPU (see the test that reads it)
+BAG_TOL = 1e-10
 LEVELS = np.concatenate((np.arange(1, 20) / 20, [0.025, 0.975]))
 #: summarize's scalar statistics; those in LOCATION are in the value's unit (degC / W)
 SCALARS = ("mean", "std", "skewness", "kurtosis", "mode", "mass_lower", "mass_upper", "error_estimate",
@@ -142,8 +144,10 @@ def test_traced_values_carry_the_form_only():
 
 def test_the_example_bags_recorded_monitor_outputs_are_reproduced():
     """bags/example (200 ticks of the whole graph, recorded with the monitor's object twin): the
-    traced twin gives every recorded statistic of /sls/uq/error and /sls/uq/power to <= 1e-12
-    (measured: identical)."""
+    traced twin gives every recorded statistic of /sls/uq/error and /sls/uq/power to <=
+    BAG_TOL (measured: identical on the recording CPU, an Intel Xeon; 9.8e-12 on an AMD EPYC,
+    where numpy's SIMD kernels round reductions differently and the quantile inversions and
+    200 ticks of feedback carry those last bits on)."""
     from pathlib import Path
 
     from sls_uq_monitor.compare import load_bag
@@ -167,4 +171,4 @@ def test_the_example_bags_recorded_monitor_outputs_are_reproduced():
                 loc = n in LOCATION or n == "q"
                 worst = max(worst, abs(got - want) / max(abs(want), s["std"] if loc else 1.0, 1e-300))
         twin.merge_if_due()
-    assert worst <= TOL
+    assert worst <= BAG_TOL, worst

@@ -10,6 +10,9 @@ PKG_FILES := $(shell find sls_graph sls_thermal_plant sls_pid_controller sls_uq_
 	   -o -path '*/config/*' -o -path '*/launch/*' \) -type f 2>/dev/null)
 ENV := source env.sh &&
 PYTEST_ARGS ?=
+# Test files run on two pytest-xdist workers, a file's tests on one worker (its module fixtures -
+# recorded graph runs - are made once). PYTEST_WORKERS=0 runs them in this process.
+PYTEST_WORKERS ?= 2
 
 .PHONY: setup test demo bench clean lint
 
@@ -28,7 +31,7 @@ $(BUILD_STAMP): $(VENV_STAMP) $(PKG_FILES)
 	@touch $@
 
 test: setup lint
-	$(ENV) python -m pytest $(PYTEST_ARGS)
+	$(ENV) python -m pytest -n $(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 lint: setup
 	$(ENV) ruff check .

@@ -1,7 +1,8 @@
 """Shared test set-up.
 
 Each pytest process gets its own ROS domain and keeps discovery on this host, so concurrent test
-runs (and anything else on the machine) cannot talk to each other's graphs."""
+runs (and anything else on the machine) cannot talk to each other's graphs; the workers of one
+pytest-xdist run (`make test`) get consecutive domains, so they never share one either."""
 import os
 import random
 
@@ -10,7 +11,23 @@ import pytest
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 if "SLS_TEST_KEEP_DOMAIN" not in os.environ:
     # Fast DDS supports domain ids 0..232 with default ports; stay in the well-tested 1..101.
-    os.environ["ROS_DOMAIN_ID"] = str(random.Random(os.getpid()).randint(1, 101))
+    _workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    _worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:])
+    _run = os.environ.get("PYTEST_XDIST_TESTRUNUID", str(os.getpid()))
+    os.environ["ROS_DOMAIN_ID"] = str(random.Random(_run).randint(1, 101 - _workers + 1) + _worker)
+
+#: Files whose module fixtures record long graph runs or large Monte Carlo references: scheduled
+#: first, so that under `--dist loadfile` the two workers finish close together (a stale entry
+#: costs only balance).
+SLOW_FIRST = ("test_noise_estimate.py", "test_monitor_twin.py", "test_analysis_propagate.py",
+              "test_mlx90640_noise.py", "test_compare_report.py", "test_monitor_graph.py",
+              "test_mlx90640_noise_graph.py", "test_measurement_noise.py", "test_bag_record.py",
+              "test_noise_check_graph.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: file order kept
 
 
 @pytest.fixture(scope="module")

@@ -211,3 +211,40 @@ def test_exact_loop_analysis_matches_monte_carlo(name):
             # sampling error: E W1(M samples, truth) ~ 1.3 sigma / sqrt(M) for a near-normal law
             se = 1.3 * float(mc.std()) / math.sqrt(M)
             assert w1 <= 3.0 * se, (k, w1, se)
+
+
+# ---- where the heavy-tailed families' power bias comes from (issue #11) -------------------------
+# At ITER = 60 the loop's clamp at p_max is not yet active. From k ~ 80 on it is (t(5): ~0.2 % of
+# the mass beyond 2.3 W per tick), and the anti-windup feeds the clamp's excess back into the
+# integral: its statistical linearisation (alpha + kappa Z_j + beta R + an independent remainder)
+# turns the excess, a hockey stick of the tick's heavy-tailed noise Z_j, into a term linear in
+# Z_j plus an independent remainder, so every later tick's power loses the one-sided jumps the
+# true loop has (t(5), k = 199: skewness -0.12 vs -0.35 in 2e5-sample MC, kurtosis 4.8 vs 6.2).
+# Measured ratios W1 / sampling error of the power (4e5 samples, k = 140): 8.9 with the
+# anti-windup, 0.9 without its feedback; the error stays ~1.3 in both.
+LONG_ITER = 141
+LONG_M = 400_000
+
+
+def _power_w1_over_se(sc, dist, k, seed):
+    from sls_uq_monitor.bench_families import _w1_ratio
+    res = analysis.propagate(sc, method="exact", noise=dist, iterations=k + 1)
+    _, pw = analysis.simulate(sc, analysis.sample_noise(sc, LONG_M, seed=seed, noise=dist, iterations=k + 1))
+    return _w1_ratio(res.power[k], pw[k])[0]   # sampling error measured from the MC's own parts
+
+
+@pytest.mark.parametrize("name", ["t(5)", "laplace"])
+def test_exact_power_with_an_active_clamp_matches_mc_without_anti_windup_feedback(name):
+    # the clamp itself (linearised into the plant, exact in the final law with its point mass)
+    # is not the bias: with the anti-windup's feedback off the power agrees with MC
+    import dataclasses
+    sc = analysis.load_scenario("paper-gaussian")
+    sc = dataclasses.replace(sc, pid=dataclasses.replace(sc.pid, tracking_time=1e9))
+    assert _power_w1_over_se(sc, FAMILIES[name], LONG_ITER - 1, seed=321) <= 3.0
+
+
+@pytest.mark.xfail(strict=True, reason="issue #11: the anti-windup excess of a heavy-tailed noise is "
+                   "linearised with a remainder independent of the tick's noise (W1/se ~9 at 4e5 samples)")
+def test_exact_power_with_anti_windup_matches_mc_for_t5():
+    sc = analysis.load_scenario("paper-gaussian")
+    assert _power_w1_over_se(sc, FAMILIES["t(5)"], LONG_ITER - 1, seed=321) <= 3.0

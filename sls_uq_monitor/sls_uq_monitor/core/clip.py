@@ -423,7 +423,13 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     clip moments in closed form); the rest's terms keep a common slope
     beta_R = (Cov(clip, v) - a_j kappa_j) / Var R, so Cov(clip, v) stays exact; the residual takes
     Var clip - kappa_j^2 - beta_R^2 Var R. Returns (coefficients, residual variance), or None
-    when there is no such source or the split is inconsistent (negative residual variance)."""
+    when there is no such source or the split is inconsistent (negative residual variance).
+
+    Limitation (measured, README "exact" section): the residual stays independent of Z_j. The
+    clip's excess is a hockey stick of a heavy-tailed Z_j. Once the anti-windup feeds that excess
+    back, later ticks lose its one-sided dependence on Z_j (t(5) power: W1 ~9 sampling errors of a
+    4e5-sample MC at k = 140, 0.9 without that feedback). Giving the residual a skewed marginal
+    does not fix this; the residual has to depend on Z_j."""
     reg = REGISTRY
     kinds = reg.kind[o:o + n]
     real = reg.var[o:o + n] > 0

@@ -1,5 +1,8 @@
 """Benchmark of `sls-uq mlx90640` by the exact method (issue #15), measured side by side in one run.
 
+The exact method as the CLI runs it: conditioned on the uncertain emissivity (4 strata,
+``core.condition``); the unconditioned exact method's times (before conditioning) in the same run.
+
     python -m sls_uq_monitor.bench_mlx90640 [--repeats 3] [--case quant-emissivity] [--json]
 
 Per case (the shipped device and frames; ``quant-emissivity``: every pixel word x read as
@@ -33,15 +36,18 @@ CASES = {"quant-emissivity": dict(quant=True, aux=False, emissivity=(0.93, 0.97)
 LEVELS = (np.arange(101) + 0.5) / 101
 
 
-def _per_pixel(params, frames, pixels, case, options):
+def _per_pixel(params, frames, pixels, case, options, condition=False):
     from sls_thermal_plant.mlx90640_pixels import pixel_temperatures
 
     from . import core as uq
-    from .mlx90640_cli import Inputs, _pixels_read
+    from .mlx90640_cli import Inputs, _pixels_read, conditioned_sources
 
     src = Inputs(frames, _pixels_read(params, frames, pixels, None), case["emissivity"], None, case["quant"],
                  case["aux"], "uq")
     vals = pixel_temperatures(params, src.frames, pixels, src.emissivity, src.tr)
+    nodes = tuple(conditioned_sources(src)) if condition else ()
+    if nodes:       # (as the CLI: the exact method conditioned on the emissivity)
+        options = uq.options_for("exact", strata=options.strata, condition_on=nodes)
     out = []
     for v in vals:
         d = uq.evaluate_with(v, options)
@@ -49,11 +55,11 @@ def _per_pixel(params, frames, pixels, case, options):
     return out
 
 
-def _batch(params, frames, pixels, case, options, rule="gauss"):
+def _batch(params, frames, pixels, case, options, rule="gauss", condition=False):
     from . import pixel_batch
 
     laws, fall = pixel_batch.evaluate_pixels(params, frames, pixels, case["emissivity"], None, case["quant"],
-                                             case["aux"], options, LEVELS, rule=rule)
+                                             case["aux"], options, LEVELS, rule=rule, condition=condition)
     if fall:
         raise RuntimeError(f"{len(fall)} pixel(s) left to the per-pixel path")
     return [(d.mean(), d.std(), d.quantile(LEVELS), d.method) for d in laws]
@@ -94,23 +100,28 @@ def run(cases, repeats=3):
     res = {"machine": machine(), "targets": TARGETS, "cases": []}
     for name in cases:
         case = CASES[name]
-        one_s, _ = _timed(lambda c=case: _per_pixel(params, frames, [400], c, options), repeats)
-        t0 = time.perf_counter()
-        ref = _per_pixel(params, frames, pixels, case, options)
-        all_pp = time.perf_counter() - t0
-        cpu = []
-        all_b, got = _timed(lambda c=case: _batch(params, frames, pixels, c, options), repeats, cpu)
-        all_g, got_g = _timed(lambda c=case: _batch(params, frames, pixels, c, options, "core"), max(1, repeats // 2))
-        one_b, _ = _timed(lambda c=case: _batch(params, frames, [400], c, options), repeats)
-
-        res["cases"].append({
-            "case": name, "pixels": len(pixels), "methods": sorted({r[3] for r in ref} | {g[3] for g in got}),
-            "one_pixel_per_pixel_ms": one_s * 1e3, "one_pixel_batch_ms": one_b * 1e3,
-            "all_pixels_per_pixel_ms": all_pp * 1e3, "all_pixels_batch_ms": all_b * 1e3,
-            "all_pixels_batch_cpu_ms": cpu[0] * 1e3,
-            "all_pixels_batch_grid_rule_ms": all_g * 1e3,
-            "ratio_per_pixel_to_batch": all_pp / all_b,
-            "max_rel_diff": _rel(got, ref), "max_rel_diff_grid_rule": _rel(got_g, ref)})
+        row = {"case": name, "pixels": len(pixels)}
+        # the CLI's exact method (conditioned on the emissivity where uncertain), then the
+        # unconditioned exact method (the figures before conditioning), measured in the same run
+        for tag, cond in (("", True), ("unconditioned_", False)):
+            one_s, _ = _timed(lambda c=case, k=cond: _per_pixel(params, frames, [400], c, options, k), repeats)
+            cpu = []
+            all_b, got = _timed(lambda c=case, k=cond: _batch(params, frames, pixels, c, options, condition=k),
+                                repeats, cpu)
+            one_b, _ = _timed(lambda c=case, k=cond: _batch(params, frames, [400], c, options, condition=k), repeats)
+            row.update({f"{tag}one_pixel_per_pixel_ms": one_s * 1e3, f"{tag}one_pixel_batch_ms": one_b * 1e3,
+                        f"{tag}all_pixels_batch_ms": all_b * 1e3, f"{tag}all_pixels_batch_cpu_ms": cpu[0] * 1e3,
+                        f"{tag}methods": sorted({g[3] for g in got})})
+            if cond:
+                t0 = time.perf_counter()
+                ref = _per_pixel(params, frames, pixels, case, options, True)
+                all_pp = time.perf_counter() - t0
+                row.update({"all_pixels_per_pixel_ms": all_pp * 1e3, "ratio_per_pixel_to_batch": all_pp / all_b,
+                            "max_rel_diff": _rel(got, ref)})
+                row["methods"] = sorted({r[3] for r in ref} | set(row["methods"]))
+        all_g, _ = _timed(lambda c=case: _batch(params, frames, pixels, c, options, "core"), max(1, repeats // 2))
+        row["unconditioned_all_pixels_batch_grid_rule_ms"] = all_g * 1e3
+        res["cases"].append(row)
     return res
 
 
@@ -120,16 +131,18 @@ def report(res):
              f"targets (issue #15): one pixel <= {TARGETS['one_pixel_ms']:g} ms, all 768 <= "
              f"{TARGETS['all_pixels_ms']:g} ms (reported, not asserted)"]
     for c in res["cases"]:
-        d, g = c["max_rel_diff"], c["max_rel_diff_grid_rule"]
+        d = c["max_rel_diff"]
         lines += [f"{c['case']} ({c['pixels']} pixels; {', '.join(c['methods'])}):",
                   f"  one pixel:  per-pixel path {c['one_pixel_per_pixel_ms']:8.1f} ms   batch {c['one_pixel_batch_ms']:8.1f} ms",
                   f"  all pixels: per-pixel path {c['all_pixels_per_pixel_ms']:8.0f} ms   batch {c['all_pixels_batch_ms']:8.0f} ms"
                   f" (CPU {c['all_pixels_batch_cpu_ms']:.0f} ms)   ratio {c['ratio_per_pixel_to_batch']:.1f}x",
                   f"  batch vs per-pixel, largest relative difference: mean {d['mean']:.1e}, std {d['std']:.1e}, "
                   f"quantiles {d['quantiles']:.1e}",
-                  f"  batch with the core's grid rule in every step: {c['all_pixels_batch_grid_rule_ms']:.0f} ms; "
-                  f"largest relative difference: mean {g['mean']:.1e}, std {g['std']:.1e}, "
-                  f"quantiles {g['quantiles']:.1e}"]
+                  f"  unconditioned ({', '.join(c['unconditioned_methods'])}): one pixel per-pixel path "
+                  f"{c['unconditioned_one_pixel_per_pixel_ms']:.1f} ms, batch {c['unconditioned_one_pixel_batch_ms']:.1f} ms;"
+                  f" all pixels batch {c['unconditioned_all_pixels_batch_ms']:.0f} ms "
+                  f"(CPU {c['unconditioned_all_pixels_batch_cpu_ms']:.0f} ms), with the core's grid rule in every step "
+                  f"{c['unconditioned_all_pixels_batch_grid_rule_ms']:.0f} ms"]
     return "\n".join(lines)
 
 

@@ -10,6 +10,9 @@ core (``--method``: its registry, e.g. exact / ttr / mc); ``--json`` gives the k
 pixel, or a list of them with ``--all``. ``method`` is the method that produced the numbers (the
 result's provenance: "mc (fallback from exact)" when the exact method fell back to Monte Carlo).
 The Monte Carlo reference (``--mc-samples``) runs the same conversion on numpy sample arrays.
+``--method exact`` conditions on the uncertain emissivity and reflected temperature (``--strata``
+equal-probability strata each, ``core.condition``: the linearised 1 / emissivity was most of the
+exact method's W1 to Monte Carlo), ``method`` then "exact (conditioned on 1 source, 4 strata)".
 ``--all --method exact`` with an uncertain input evaluates every pixel at once (``pixel_batch``,
 ``--evaluator batch``, the default: the exact method's numbers to the per-pixel path's own
 rounding, ``method`` "exact (pixel batch)", ``evaluator`` "pixel batch"); pixels it leaves to the
@@ -121,6 +124,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="number Q of quantiles reported, at levels (i + 0.5)/Q (default: %(default)s)")
     p.add_argument("--figure", metavar="PNG",
                    help="write a figure of the pixel's distribution beside its Monte Carlo histogram")
+    p.add_argument("--strata", type=int, default=uq.option_default("exact", "strata"),
+                   help="--method exact: conditioned on the uncertain emissivity and reflected temperature, each "
+                   "split into this many equal-probability strata (the mixture of the strata's exact laws; "
+                   "'method' then says 'conditioned on N source(s), M strata'); 0: the unconditioned exact "
+                   "method (default: %(default)s)")
     p.add_argument("--evaluator", choices=("batch", "per-pixel"), default="batch",
                    help="with --all and --method exact: 'batch' evaluates every pixel at once (the exact method's "
                    "numbers, to rounding; its 'method' label is 'exact (pixel batch)'), 'per-pixel' one pixel at a "
@@ -165,6 +173,14 @@ class Inputs:
             return draw(a, b)
         self.emissivity = value(emissivity)
         self.tr = None if tr is None else value(tr)
+
+
+def conditioned_sources(inputs):
+    """The sources the exact method conditions on in this conversion (``core.condition``): the
+    emissivity and the reflected temperature where uncertain (``Inputs`` of kind "uq"): the steps
+    1 / emissivity, its product with the pixel signal and (Tr + 273.15)^4 are curved over their
+    ranges (on pixel 400 the core's automatic rule picks the emissivity too)."""
+    return [v for v in (inputs.emissivity, inputs.tr) if getattr(v, "_op", None) == "src"]
 
 
 def _pixels_read(params, frames, pixels, pattern):
@@ -241,9 +257,14 @@ def _main(args) -> int:
 
     nominal = Inputs(frames, read, emissivity, tr, *flags, "nominal")
     nominal_t = pixel_temperatures(params, nominal.frames, pixels, nominal.emissivity, nominal.tr, pattern=args.pattern)
+    if args.strata < 0 or args.strata == 1 or args.strata > 64:
+        raise ValueError(f"--strata must be 0 (no conditioning) or 2..64, got {args.strata}")
     given = {"size": args.size, "samples": args.samples}
     if args.method == "mc":
         given["seed"] = args.seed
+    condition = args.method == "exact" and args.strata > 0
+    if condition:
+        given["strata"] = args.strata
     options = uq.options_for(args.method, **given)
     levels = (np.arange(args.quantiles) + 0.5) / args.quantiles
     t0 = time.perf_counter()
@@ -253,7 +274,8 @@ def _main(args) -> int:
     # (a Monte Carlo reference of every pixel compares with the core's result objects: per pixel)
     if args.all and args.method == "exact" and uncertain and args.evaluator == "batch" and (
             args.figure or not mc_samples):
-        dists, evaluator = _batch(params, frames, pixels, emissivity, tr, flags, options, levels, args.pattern)
+        dists, evaluator = _batch(params, frames, pixels, emissivity, tr, flags, options, levels, args.pattern,
+                                  condition)
         if dists is not None and args.figure:
             dists[pixels.index(pixel)] = None      # the figure's pixel: the core's result (pdf, W1)
     if dists is None or any(d is None for d in dists):
@@ -262,8 +284,10 @@ def _main(args) -> int:
         src = Inputs(frames, _pixels_read(params, frames, sub, args.pattern), emissivity, tr, *flags, "uq")
         values = pixel_temperatures(params, src.frames, sub, src.emissivity, src.tr, pattern=args.pattern)
         dists = dists or [None] * len(pixels)
+        nodes = tuple(conditioned_sources(src)) if condition else ()
+        opts = uq.options_for(args.method, **given, condition_on=nodes) if nodes else options
         for i, v in zip(todo, values, strict=True):
-            dists[i] = uq.evaluate_with(v, options)
+            dists[i] = uq.evaluate_with(v, opts)
     runtime = time.perf_counter() - t0
     records = []
     for p, t_nom, d in zip(pixels, nominal_t, dists, strict=True):
@@ -306,7 +330,7 @@ def _main(args) -> int:
         records = [r for r in records if r["pixel"] == pixel]
     for r in records:
         r["inputs"] = inputs
-        r["evaluator"] = evaluator if r["method"] == METHOD_BATCH else "per pixel"
+        r["evaluator"] = evaluator if r["method"].startswith(METHOD_BATCH[:-1]) else "per pixel"
         r["runtime_ms"] = runtime * 1e3 / len(pixels)
     if args.json:
         print(json.dumps(records if args.all else records[0]))
@@ -332,7 +356,7 @@ def _main(args) -> int:
     return 0
 
 
-def _batch(params, frames, pixels, emissivity, tr, flags, options, levels, pattern):
+def _batch(params, frames, pixels, emissivity, tr, flags, options, levels, pattern, condition):
     """The laws of ``pixels`` by the all-pixel evaluator (``pixel_batch``: the exact method's
     numbers, every pixel at once), or (None, reason) when it does not apply; None entries are
     pixels it leaves to the per-pixel path (the exact method's Monte Carlo fallback)."""
@@ -342,7 +366,7 @@ def _batch(params, frames, pixels, emissivity, tr, flags, options, levels, patte
         # (a step whose COS series needs more than 4096 terms -- quantisation alone -- is no faster
         # batched: the per-pixel path then)
         laws, fall = pixel_batch.evaluate_pixels(params, frames, pixels, emissivity, tr, *flags, options, levels,
-                                                 pattern=pattern, max_terms=4096)
+                                                 pattern=pattern, max_terms=4096, condition=condition)
     except pixel_batch.NotBatchable as exc:
         return None, f"per pixel (pixel batch not applicable: {exc})"
     return laws, ("pixel batch" if not fall else f"pixel batch, {len(fall)} pixel(s) per pixel")

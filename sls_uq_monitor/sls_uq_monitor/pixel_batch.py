@@ -64,6 +64,7 @@ from scipy import fft as _fft
 from .core import affine_law as _al
 from .core import clip as _clip
 from .core.graph import unary_function
+from .core import linearise as _lin
 from .core.linearise import RESIDUAL_ERR_UNIT
 from .core.sources import REGISTRY
 
@@ -411,13 +412,15 @@ def _quadrature(x, idx, cols, kind):
     coef = x.A[np.ix_(idx, cols)]
     c = x.c[idx]
     k = kind[cols]
-    if sp.rule == "gauss" and np.all(_al.IS_SUBGAUSS[k]) and np.sum(k == _UNIFORM) <= GAUSS_MAX_UNIFORMS \
-            and cols.size > 1 and not np.all(_al.IS_GAUSS[k]):
+    if sp.rule in ("gauss", "product") and np.all(_al.IS_SUBGAUSS[k]) and \
+            np.sum(k == _UNIFORM) <= GAUSS_MAX_UNIFORMS and cols.size > 1 and not np.all(_al.IS_GAUSS[k]):
         # the product rule where the core's COS series converges by GAUSS_MAX_TERMS terms (a
-        # smooth density: its 4097-point grid then integrates to rounding, as the product rule does)
-        ok = _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7, probe=GAUSS_MAX_TERMS)
+        # smooth density: its 4097-point grid then integrates to rounding, as the product rule does),
+        # or everywhere (``rule="product"``: the core's rule in its conditioned path)
+        ok = np.ones(idx.size, dtype=bool) if sp.rule == "product" else \
+            _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7, probe=GAUSS_MAX_TERMS)
         if ok.any():
-            yield (idx[ok],) + _product_rule(c[ok], coef[ok], k)
+            yield (idx[ok],) + _lin.product_rule(c[ok], coef[ok], k)
         if ok.all():
             return
         idx, coef, c = idx[~ok], coef[~ok], c[~ok]
@@ -464,13 +467,12 @@ def _grid_nodes(idx, a, b, Fk, Kt):
             yield idx[r], nodes, wq / wq.sum(axis=1, keepdims=True)
 
 
-#: the product rule (``rule="gauss"``): Gauss-Legendre nodes per uniform term, Gauss-Hermite for
-#: the Gaussian rest, for forms of at most this many uniform terms
-GAUSS_MAX_UNIFORMS = 3
+#: the product rule (``rule="gauss"``, ``rule="product"``): ``core.linearise.product_rule``, for
+#: forms of at most GAUSS_MAX_UNIFORMS uniform terms (``rule="gauss"``: where the core's COS series
+#: converges by GAUSS_MAX_TERMS terms; ``rule="product"``: wherever, as the core's conditioned path)
+GAUSS_MAX_UNIFORMS = _lin.PRODUCT_MAX_UNIFORMS
 GAUSS_MAX_TERMS = 512
-GAUSS_NODES = (6, 4)     # (measured: (5, 4) and (8, 6) give the same numbers to 1e-15)
-_GL = np.polynomial.legendre.leggauss(GAUSS_NODES[0])
-_GH = np.polynomial.hermite_e.hermegauss(GAUSS_NODES[1])
+GAUSS_NODES = _lin.PRODUCT_NODES
 
 
 def _product_rule_nodes(c, a, b, nu, ng):
@@ -480,35 +482,6 @@ def _product_rule_nodes(c, a, b, nu, ng):
     xh, wh = np.polynomial.hermite_e.hermegauss(ng)
     x = c + a * _SQRT3 * xl[:, None] + b * xh[None, :]
     return x.ravel(), ((wl / 2.0)[:, None] * (wh / wh.sum())[None, :]).ravel()
-
-
-def _product_rule(c, coef, k):
-    """(nodes (rows x n), weights (n,)) of the tensor-product rule for E g(v), v = c + sum_u a_u
-    sqrt3 U_u (U_u uniform on [-1, 1]) + s Z: exact for polynomials of degree < 2 n per term; the
-    conversion's steps are analytic on each form's narrow range, so it converges to machine
-    precision with few nodes (unlike the COS density grid it needs no 4097 points and no DCT)."""
-    u = k == _UNIFORM
-    R = np.abs(coef[:, u]) * _SQRT3
-    g = ~u
-    s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
-    x1, w1 = _GL[0], _GL[1] / 2.0
-    xg, wg = _GH[0], _GH[1] / _GH[1].sum()
-    nodes = c[:, None]
-    w = np.ones((1, 1))
-
-    def spread(nodes, r, x):     # nodes[:, :, None] + r x: one whole-array add per new node (the
-        out = np.empty((c.size, nodes.shape[1], x.size))     # same sums as the broadcast, faster)
-        for j in range(x.size):
-            np.add(nodes, (r * x[j])[:, None], out=out[:, :, j])
-        return out.reshape(c.size, -1)
-
-    for i in range(R.shape[1]):
-        nodes = spread(nodes, R[:, i], x1)
-        w = (w[:, :, None] * w1[None, None, :]).reshape(1, -1)
-    if np.any(s > 0):
-        nodes = spread(nodes, s, xg)
-        w = (w[:, :, None] * wg[None, None, :]).reshape(1, -1)
-    return nodes, w[0]
 
 
 def _clip_forms(x, lo, hi):
@@ -738,22 +711,173 @@ def _trig_multiples(theta, k0, k1):
     return (hi[:, :, None] * lo[:, None, :]).reshape(theta.size, -1)[:, off:off + k1 - k0]
 
 
+# ------------------------------------------------------------- conditioned (mixture) laws -----
+def row_terms(c, A, var, kind, k4):
+    """The law-relevant summary of rows of affine forms over uniform and Gaussian columns: (c, s2
+    (the Gaussian variance), W (rows, uniform half-widths, ascending; 0 = no term), k2, k4)."""
+    used = (A != 0.0) & (var > 0.0)[None, :]
+    if np.any(used & ~_al.IS_SUBGAUSS[kind][None, :]):
+        raise NotBatchable("a law of other sources than Gaussian and uniform")
+    g = _al.IS_GAUSS[kind]
+    Ag = A[:, g]
+    s2 = np.einsum("ij,ij->i", Ag, Ag)
+    W = np.sort(np.abs(A[:, kind == _UNIFORM]) * _SQRT3, axis=1)
+    A2 = A * A * np.where(var > 0.0, 1.0, 0.0)[None, :]
+    return c, s2, W, A2.sum(axis=1), (A2 * A2) @ k4
+
+
+def _stack_terms(parts):
+    """Row terms of several batches stacked (uniform columns padded with zero half-widths)."""
+    nu = max(p[2].shape[1] for p in parts)
+    W = np.concatenate([np.concatenate((np.zeros((p[2].shape[0], nu - p[2].shape[1])), p[2]), axis=1)
+                        for p in parts])
+    return tuple(np.concatenate([p[j] for p in parts]) for j in (0, 1)) + (W,) + \
+        tuple(np.concatenate([p[j] for p in parts]) for j in (3, 4))
+
+
+def mixture_series(comps, weights, tolerance):
+    """``core.condition.mixture_law`` for rows: the COS series of the mixture over the components
+    ``comps`` (one :func:`row_terms` per component, the same rows) with ``weights``: (mean, std,
+    a, b, Fk, Kt) -- the components' cumulants mixed, the union of their intervals, the mixture's
+    cf sum_j w_j phi_j, its terms doubled until the Parseval estimate (or the bound sum_j w_j B_j)
+    meets ``tolerance * std``, trimmed as the core trims."""
+    from .core import condition as _cond
+
+    w = np.asarray(weights, dtype=float)
+    C = np.array([p[0] for p in comps])                  # (components, rows)
+    K2 = np.array([p[3] for p in comps])
+    mean = w @ C
+    d = C - mean[None, :]
+    c2 = w @ (K2 + d * d)
+    sd = np.sqrt(c2)
+    rows = mean.size
+    L = 10.0 if tolerance >= 1e-9 else 12.0
+    lo, hi = np.full(rows, np.inf), np.full(rows, -np.inf)
+    for c, s2, W, k2, k4 in comps:            # each component's interval (affine_law._cos's rule)
+        half = L * np.sqrt(k2 + np.sqrt(np.abs(k4)))
+        best, whole, rest = L * np.sqrt(k2), np.zeros(rows), k2.copy()
+        nu = W.shape[1]
+        for i in range(1, min(3, nu) + 1):
+            r = W[:, nu - i]
+            whole = whole + r
+            rest = np.maximum(rest - r * r / 3.0, 0.0)
+            best = np.minimum(best, whole + L * np.sqrt(rest))
+        half = np.minimum(half, best)
+        a, b = c - half, c + half
+        sup = W.sum(axis=1)
+        bounded = s2 == 0.0
+        a = np.where(bounded, np.maximum(a, c - sup), a)
+        b = np.where(bounded, np.minimum(b, c + sup), b)
+        lo, hi = np.minimum(lo, a), np.maximum(hi, b)
+    width = hi - lo
+    target = tolerance * sd
+    skip = 1e-5 * target / width
+
+    def bound(t, r):           # sum_j w_j B_j(t) (rows r x frequencies t > 0)
+        out = 0.0
+        for wj, (_, s2, W, _, _) in zip(w, comps):
+            log_b = -0.5 * s2[r, None] * t * t
+            lt = np.log(t)
+            with np.errstate(divide="ignore"):
+                for i in range(W.shape[1]):
+                    x = W[r, i:i + 1]
+                    log_b = log_b - np.where(x * t <= _al.SINC_SWITCH, t * t / 6.0 * x * x, np.log(x) + lt)
+            out = out + wj * np.exp(log_b)
+        return out
+
+    def tail(K, r):
+        t = (K * math.pi / width[r])[:, None]
+        return _cond.tail_bound(bound(t, r)[:, 0], K, width[r])
+
+    def chunk(r, k0, k1):      # sum_j w_j phi_j(t) exp(-i t a) and its magnitude (the bound where skipped)
+        kk = np.arange(k0, k1, dtype=float)
+        pw = math.pi / width[r]
+        t = kk[None, :] * pw[:, None]
+        phi = np.zeros(t.shape, dtype=complex)
+        for wj, (c, s2, W, _, _) in zip(w, comps):
+            rho = np.exp(-0.5 * s2[r, None] * t * t)
+            for i in range(W.shape[1]):
+                y = W[r, i:i + 1] * t
+                sinc = np.ones_like(y)
+                np.divide(_trig_multiples(W[r, i] * pw, k0, k1).imag, y, out=sinc, where=y != 0.0)
+                rho *= sinc
+            phi += wj * rho * _trig_multiples((c[r] - lo[r]) * pw, k0, k1)
+        mag = np.abs(phi)
+        # the core zeroes phi where the bound B = sum_j w_j B_j <= skip (and takes B as |phi|);
+        # |phi| <= B, so only where |phi| <= skip can that happen: the bound there only
+        low = (mag <= skip[r, None]) & (t > 0)
+        if low.any():
+            ri, ki = np.nonzero(low)
+            B = bound(t[ri, ki][:, None], r[ri])[:, 0]
+            off = B <= skip[r[ri]]
+            phi[ri[off], ki[off]] = 0.0
+            mag[ri[off], ki[off]] = B[off]
+        return phi, mag
+
+    K0 = np.full(rows, _al.K_MIN)
+    pend = np.arange(rows)
+    K = _al.K_MIN
+    while K < _al.K_START_MAX and pend.size:
+        pend = pend[tail(K, pend) > target[pend]]
+        K *= 2
+        K0[pend] = K
+    if pend.size:
+        K0[pend[tail(_al.K_START_MAX, pend) > target[pend]]] = _al.K_MIN
+    out_Fk, Kt, Kfin = {}, np.zeros(rows, dtype=np.int64), np.zeros(rows, dtype=np.int64)
+    for k_start in np.unique(K0):
+        r = np.flatnonzero(K0 == k_start)
+        K = int(k_start)
+        phi, mag = chunk(r, 0, K)
+        while r.size:
+            kk = np.arange(K // 2, K, dtype=float)
+            err = width[r] * np.sqrt(np.sum(2.0 * mag[:, K // 2:] ** 2 / (kk * math.pi) ** 2, axis=1))
+            err = np.minimum(err, tail(K, r))
+            done = (err <= target[r]) | (K >= _al.K_MAX)
+            if done.any():
+                out_Fk.setdefault(K, []).append((r[done], phi[done]))
+                Kfin[r[done]] = K
+            r, phi, mag = r[~done], phi[~done], mag[~done]
+            if r.size:
+                p2, m2 = chunk(r, K, 2 * K)
+                phi, mag = np.concatenate((phi, p2), axis=1), np.concatenate((mag, m2), axis=1)
+                K *= 2
+    Fk = np.zeros((rows, int(Kfin.max())))
+    for K, parts in out_Fk.items():
+        for r, phi in parts:
+            big = np.abs(phi) > 1e-16 * np.abs(phi[:, :1])
+            kt = np.maximum(16, np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1))
+            F = (2.0 / width[r])[:, None] * phi.real
+            F[:, 0] = 2.0 / width[r]
+            Fk[r, :K] = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
+            Kt[r] = kt
+    return mean, sd, lo, hi, Fk, Kt
+
+
 class RowLaws:
     """The exact method's law of every row's affine form (COS density at ``tolerance``):
     mean, std and quantiles as ``CosDist`` computes them (cdf table on >= 4K cells, cubic
     Hermite inversion with 3 Newton steps)."""
 
     def __init__(self, c, coef, kinds, k4s, tolerance):
-        self.mean = c.copy()
-        self.std = np.sqrt(np.einsum("ij,ij->i", coef, coef))
         # (in row blocks: cache-sized temporaries, ~2x faster than one pass over 384 rows)
         parts = [_cos(c[i:i + _COS_LAW_ROWS], coef[i:i + _COS_LAW_ROWS], kinds, k4s, tolerance)
                  for i in range(0, c.size, _COS_LAW_ROWS)]
+        self._set(c, np.sqrt(np.einsum("ij,ij->i", coef, coef)), parts)
+
+    @classmethod
+    def of_series(cls, mean, std, parts):
+        """Laws from COS series already computed: ``parts`` [(a, b, Fk, Kt)] of consecutive rows."""
+        out = cls.__new__(cls)
+        out._set(mean, std, parts)
+        return out
+
+    def _set(self, mean, std, parts):
+        self.mean, self.std = np.array(mean, dtype=float), np.asarray(std, dtype=float)
         kmax = max(p[2].shape[1] for p in parts)
         self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
         self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
         self._tabs = {}
-        M = np.full(c.size, 256)
+        M = np.full(self.mean.size, 256)
         while np.any(M < 4 * self.Kt):
             M = np.where(M < 4 * self.Kt, 2 * M, M)
         self.M = M
@@ -966,9 +1090,9 @@ class PixelLaw:
     """One pixel's law from a batch: the exact method's mean, std and quantiles (precomputed at
     the levels the caller named; other levels computed on demand for this row)."""
 
-    def __init__(self, laws, row, table):
+    def __init__(self, laws, row, table, label=METHOD_LABEL):
         self._laws, self._row, self._table = laws, row, table     # table: a _LevelTable
-        self.method = METHOD_LABEL
+        self.method = label
         self.provenance = _Provenance("exact")
 
     def mean(self):
@@ -1013,6 +1137,13 @@ class _Collected:
         self.std[rows] = np.sqrt((A * A) @ var)
         self.parts.append((rows, _law_rows(c, A, var, kind, k4, tolerance)))
 
+    def add_series(self, rows, mean, std, parts):
+        """Rows whose COS series are already computed (the conditioned mixtures): ``parts``
+        [(a, b, Fk, Kt)] of consecutive rows."""
+        self.mean[rows] = mean
+        self.std[rows] = std
+        self.parts.append((rows, [(np.arange(rows.size), RowLaws.of_series(mean, std, parts))]))
+
     def quantiles(self, q):
         out = np.empty((self.mean.size, q.size))
         for rows, groups in self.parts:
@@ -1047,22 +1178,65 @@ def _quantisation_dist():
     return _QUANT_DIST[0]
 
 
+def _frame_rows(T, mine, bad, nbs, index):
+    """The output rows of one frame's batch ``T``: [(output indices, c, A, var, kind, k4, err)] --
+    the measured pixels' own rows, and per broken / outlier pixel the mean of its neighbours'
+    conversions (mlx90640's correction: shared sources add up, each neighbour's own sources --
+    its word, its steps' residuals -- stay apart)."""
+    n = T.A.shape[1]
+    var, _, k4, kind = T.space.arrays(n)
+    err = T.space.err_matrix(n)
+    pos = {p: i for i, p in enumerate(T.pixels)}
+    shared = np.array([s is not None for s in T.space.shared[:n]], dtype=bool)
+    out = []
+    good = [p for p in mine if p not in bad]
+    if good:
+        r = np.array([pos[p] for p in good])
+        out.append((np.array([index[p] for p in good]), T.c[r], T.A[r], var, kind, k4, err[r]))
+    own = ~shared
+    for p, nb in nbs.items():
+        r = [pos[j] for j in nb]
+        total = 0.0
+        for i in r:
+            total = total + T.c[i]
+        inv = 1.0 / len(nb)
+        A1 = np.concatenate([T.A[r][:, shared].sum(axis=0) * inv] + [T.A[i, own] * inv for i in r])[None, :]
+        e1 = np.concatenate([err[r[0], shared]] + [err[i, own] for i in r])[None, :]
+        out.append((np.array([index[p]]), np.array([total * inv]), A1,
+                    *(np.concatenate([a[shared]] + [a[own]] * len(r)) for a in (var, kind, k4)), e1))
+    return out
+
+
 def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, options, levels, pattern=None,
-                    rule="gauss", max_terms=None):
+                    rule="gauss", max_terms=None, condition=False):
     """The exact method's law of each of ``pixels`` (the CLI's inputs: ``emissivity`` / ``tr``
     (lo, hi) ranges or None, ``quant`` / ``quant_aux`` flags, ``options`` the exact method's),
     computed per frame on :class:`Forms` rows. Returns (laws, per_pixel): one :class:`PixelLaw`
     per pixel (None where the per-pixel path must be used: an approximation error above
     ``options.max_error`` with the Monte Carlo fallback on) and the indices of those pixels.
-    Raises :class:`NotBatchable` when a step is not vectorised."""
+    ``condition``: the exact method conditioned on the uncertain emissivity / reflected temperature
+    (:func:`conditioned_sources`, ``options.strata`` strata each; ``core.condition``): the
+    conversion runs once per stratum combination, each pixel's law is the mixture's
+    (:func:`mixture_series`). Raises :class:`NotBatchable` when a step is not vectorised."""
 
     from sls_thermal_plant import mlx90640 as mlx
 
+    from .core import condition as _cond
     from .core.sources import make_source
-    from .mlx90640_cli import Inputs
+    from .mlx90640_cli import Inputs, conditioned_sources
 
     src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
     qsrc = make_source(_quantisation_dist()) if quant else None
+    nodes = conditioned_sources(src) if condition else []
+    combos, weights = [(src.emissivity, src.tr)], np.ones(1)
+    if nodes:
+        parts = {id(n): _cond.stratum_sources(n, options.strata) for n in nodes}
+        combos, weights = [()], [1.0]
+        for v in (src.emissivity, src.tr):
+            alt = parts.get(id(v), [v])
+            combos = [c + (a,) for c in combos for a in alt]
+            weights = [w / len(alt) for w in weights for _ in alt]
+        weights = np.array(weights)
     bad = set(params.brokenPixels) | set(params.outlierPixels)
     index = {p: i for i, p in enumerate(pixels)}
     col = _Collected(len(pixels))
@@ -1083,35 +1257,28 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
         rows_px = sorted({p for p in mine if p not in bad} | {j for v in nbs.values() for j in v})
-        T = batch_temperatures(params, f, qsrc, rows_px, src.emissivity, src.tr, pattern=pattern, rule=rule,
-                               max_terms=max_terms)
-        n = T.A.shape[1]
-        var, _, k4, kind = T.space.arrays(n)
-        err = T.space.err_matrix(n)
-        pos = {p: i for i, p in enumerate(rows_px)}
-        shared = np.array([s is not None for s in T.space.shared[:n]], dtype=bool)
-        good = [p for p in mine if p not in bad]
-        if good:
-            r = np.array([pos[p] for p in good])
-            out = np.array([index[p] for p in good])
-            col.add(out, T.c[r], T.A[r], var, kind, k4, options.tolerance)
-            approx[out] = np.abs(T.A[r] * err[r]).sum(axis=1)
-        for p, nb in nbs.items():
-            # the mean of the neighbours' conversions (mlx90640's correction): shared sources
-            # add up, each neighbour's own sources (its word, its steps' residuals) stay apart
-            r = [pos[j] for j in nb]
-            total = 0.0
-            for i in r:
-                total = total + T.c[i]
-            inv = 1.0 / len(nb)
-            own = ~shared
-            A1 = np.concatenate([T.A[r][:, shared].sum(axis=0) * inv]
-                                + [T.A[i, own] * inv for i in r])[None, :]
-            e1 = np.concatenate([err[r[0], shared]] + [err[i, own] for i in r])
-            col.add(np.array([index[p]]), np.array([total * inv]), A1,
-                    *(np.concatenate([a[shared]] + [a[own]] * len(r)) for a in (var, kind, k4)),
-                    options.tolerance)
-            approx[index[p]] = float(np.abs(A1[0] * e1).sum())
+        per_combo = []
+        for em, trv in combos:
+            # (conditioned: the core's product rule in every step, linearise.product_rule_steps)
+            T = batch_temperatures(params, f, qsrc, rows_px, em, trv, pattern=pattern,
+                                   rule="product" if nodes else rule,
+                                   max_terms=max_terms)
+            T.pixels = rows_px
+            per_combo.append(_frame_rows(T, mine, bad, nbs, index))
+        if not nodes:
+            for out, c, A, var, kind, k4, err in per_combo[0]:
+                col.add(out, c, A, var, kind, k4, options.tolerance)
+                approx[out] = np.abs(A * err).sum(axis=1)
+            continue
+        for g in range(len(per_combo[0])):          # (the same output rows in every combination)
+            out = per_combo[0][g][0]
+            comps = [row_terms(*pc[g][1:6]) for pc in per_combo]
+            # (in row blocks: cache-sized temporaries, as RowLaws)
+            blocks = [mixture_series([tuple(v[i:i + _COS_LAW_ROWS] for v in cp) for cp in comps], weights,
+                                     options.tolerance) for i in range(0, out.size, _COS_LAW_ROWS)]
+            col.add_series(out, np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]),
+                           [b[2:] for b in blocks])
+            approx[out] = sum(w * np.abs(pc[g][2] * pc[g][6]).sum(axis=1) for w, pc in zip(weights, per_combo))
     fall = []
     if options.fallback == "mc":
         fall = [i for i in range(len(pixels))
@@ -1120,5 +1287,6 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     Q = col.quantiles(lv)
     table = _LevelTable(lv, Q)
     fall_set = set(fall)
-    laws = [None if i in fall_set else PixelLaw(col, i, table) for i in range(len(pixels))]
+    label = METHOD_LABEL if not nodes else f"{METHOD_LABEL[:-1]}, {_cond.describe(nodes, options.strata)})"
+    laws = [None if i in fall_set else PixelLaw(col, i, table, label) for i in range(len(pixels))]
     return laws, fall

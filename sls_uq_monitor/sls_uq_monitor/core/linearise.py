@@ -9,12 +9,13 @@ approximation sources in its form (``UncertainValue.error_estimate``). Clip is i
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
 
 from . import sources as _sources
-from .affine_law import quadrature_nodes
+from .affine_law import IS_GAUSS, IS_SUBGAUSS, quadrature_nodes, terms
 from .forms import _EMPTY, _append_source
 from .graph import unary_function
 from .sources import REGISTRY
@@ -28,6 +29,86 @@ RESIDUAL_ERR_UNIT = 1.0 + math.sqrt(2.0 / math.pi)
 def _new_residual(sigma_r, what):
     src = _sources.ResidualSource(RESIDUAL_ERR_UNIT, what)
     return REGISTRY.add(src)
+
+
+#: the product rule: Gauss-Legendre nodes per uniform term, Gauss-Hermite for the Gaussian rest,
+#: for forms of at most this many uniform terms
+PRODUCT_MAX_UNIFORMS = 3
+PRODUCT_NODES = (6, 4)     # (measured: (5, 4) and (8, 6) give the same numbers to 1e-15)
+_GL = np.polynomial.legendre.leggauss(PRODUCT_NODES[0])
+_GH = np.polynomial.hermite_e.hermegauss(PRODUCT_NODES[1])
+_SQRT3 = math.sqrt(3.0)
+_RULE = ["grid"]
+_KINKED = ("absolute",)
+
+
+def product_rule(c, coef, k):
+    """(nodes (rows x n), weights (n,)) of the tensor-product rule for E g(v), v = c + sum_u a_u
+    sqrt3 U_u (U_u uniform on [-1, 1]) + s Z: exact for polynomials of degree < 2 n per term; the
+    conversion's steps are analytic on each form's narrow range, so it converges to machine
+    precision with few nodes (unlike the COS density grid it needs no 4097 points and no DCT)."""
+    u = k == 1
+    R = np.abs(coef[:, u]) * _SQRT3
+    g = ~u
+    s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
+    x1, w1 = _GL[0], _GL[1] / 2.0
+    xg, wg = _GH[0], _GH[1] / _GH[1].sum()
+    nodes = c[:, None]
+    w = np.ones((1, 1))
+
+    def spread(nodes, r, x):     # nodes[:, :, None] + r x: one whole-array add per new node (the
+        out = np.empty((c.size, nodes.shape[1], x.size))     # same sums as the broadcast, faster)
+        for j in range(x.size):
+            np.add(nodes, (r * x[j])[:, None], out=out[:, :, j])
+        return out.reshape(c.size, -1)
+
+    for i in range(R.shape[1]):
+        nodes = spread(nodes, R[:, i], x1)
+        w = (w[:, :, None] * w1[None, None, :]).reshape(1, -1)
+    if np.any(s > 0):
+        nodes = spread(nodes, s, xg)
+        w = (w[:, :, None] * wg[None, None, :]).reshape(1, -1)
+    return nodes, w[0]
+
+
+
+@contextlib.contextmanager
+def product_rule_steps():
+    """Within: a smooth unary step of a form of 2+ uniform and Gaussian terms, at most
+    PRODUCT_MAX_UNIFORMS of them uniform, is linearised with :func:`product_rule` nodes instead of
+    the form's COS density grid (``quadrature_nodes``). For a near-box form (a uniform plus narrow
+    terms: the conditioned exact method's strata) the grid needs up to 32768 COS terms and its
+    ringing moves Var g by ~2e-6 relative; the product rule needs <= 864 nodes and is exact for
+    polynomials of degree < 12 per term (the unconditioned exact method keeps the grid)."""
+    prev = _RULE[0]
+    _RULE[0] = "product"
+    try:
+        yield
+    finally:
+        _RULE[0] = prev
+
+
+def _product_nodes(x):
+    """:func:`product_rule` nodes of ``x``'s form where the rule applies, else None."""
+    c, ids, coef = terms(x)
+    if ids.size < 2:
+        return None
+    kinds = REGISTRY.kind[ids]
+    if not IS_SUBGAUSS[kinds].all() or IS_GAUSS[kinds].all() or np.sum(kinds == 1) > PRODUCT_MAX_UNIFORMS:
+        return None
+    # (one form: outer sums, the same additions as product_rule's rows; ~10x faster for one row)
+    u = kinds == 1
+    nodes, w = np.array([c]), np.ones(1)
+    x1, w1 = _GL[0], _GL[1] / 2.0
+    for r in (np.abs(coef[u]) * _SQRT3).tolist():
+        nodes, w = np.add.outer(nodes, r * x1).ravel(), np.multiply.outer(w, w1).ravel()
+    g = coef[~u]
+    if g.size:
+        s = math.sqrt(float(g @ g))
+        if s > 0:
+            nodes = np.add.outer(nodes, s * _GH[0]).ravel()
+            w = np.multiply.outer(w, _GH[1] / _GH[1].sum()).ravel()
+    return nodes, w
 
 
 _DOMAIN_POS = {"log": True, "log2": True, "log10": True}
@@ -54,7 +135,8 @@ def _linearise_unary(x, name, param=None):
         with np.errstate(all="ignore"):
             val = float(fn(np.float64(x._c)))
         return _new(val, _EMPTY, 0, op, args)
-    nodes, w = quadrature_nodes(x)
+    pn = _product_nodes(x) if _RULE[0] == "product" and name not in _KINKED else None
+    nodes, w = pn if pn is not None else quadrature_nodes(x)
     mu = x._c
     var = x.var()
     with np.errstate(all="ignore"):

@@ -119,9 +119,11 @@ class Provenance:
 
     @property
     def label(self) -> str:
-        """``method``, or ``"<method> (fallback from <requested>)"`` for a fallback."""
+        """``method``, ``"<method> (<variant>)"`` when ``info`` names a variant of it (e.g. "exact
+        (conditioned on 1 source, 4 strata)"), or ``"<method> (fallback from <requested>)"``."""
         if self.method == self.requested:
-            return self.method
+            variant = self.info.get("variant")
+            return self.method if variant is None else f"{self.method} ({variant})"
         return f"{self.method} (fallback from {self.requested})"
 
 

@@ -359,3 +359,109 @@ def test_quantile_inverts_the_cdf():
     assert np.max(np.abs(d.cdf(x[inner]) - q[inner])) <= 1e-12
     lo, hi = d.bounds()
     assert lo <= x[0] and x[-1] <= hi
+
+
+# ---------------------------------------------------------------------------------------------
+# conditioning on a source (core.condition): strata, replay, the mixture's law
+# ---------------------------------------------------------------------------------------------
+
+def _mixed_cdf(lo, hi, nodes, weights, inner_cdf, n=4001):
+    """F(y) = sum_i w_i P(rest <= y - h(s_i)), an independent quadrature over the conditioned
+    source, tabulated on n points of [lo, hi] and interpolated (F is C1: error ~1e-9)."""
+    g = np.linspace(lo, hi, n)
+    F = np.zeros(n)
+    for h, w in zip(nodes, weights):
+        F += w * inner_cdf(g - h)
+    return lambda y: np.interp(y, g, F)
+
+
+def _reciprocal_case():
+    e = uq.source(stats.uniform(0.5, 1.0))                 # 1/e: a factor 3 over the range
+    w = uq.source(stats.uniform(-0.1, 0.2))
+    v = w + 1.0 / e
+    m = 20000                                              # midpoint rule in e (Lipschitz integrand)
+    es = 0.5 + (np.arange(m) + 0.5) / m
+
+    ref = _mixed_cdf(1 / 1.5 - 0.1, 2.1, 1.0 / es, np.full(m, 1.0 / m), lambda t: np.clip((t + 0.1) / 0.2, 0.0, 1.0))
+    return e, v, ref
+
+
+def test_conditioning_on_a_curved_uniform_source_converges_to_the_exact_law():
+    e, v, ref = _reciprocal_case()
+    lo, hi = 1 / 1.5 - 0.1, 2.0 + 0.1
+    plain = uq.evaluate(v, "exact", fallback=None)
+    w1 = {k: w1_cdf(uq.evaluate(v, "exact", fallback=None, condition_on=[e], strata=k).cdf, ref, lo, hi)
+          for k in (4, 8, 16)}
+    w1_plain = w1_cdf(plain.cdf, ref, lo, hi)
+    # measured: unconditioned 7.3e-2; 4 / 8 / 16 strata 4.5e-3 / 6.5e-4 / 6.4e-5 (std 0.29)
+    assert w1[4] < w1_plain / 10
+    assert w1[8] < w1[4] / 3 and w1[16] < w1[8] / 3
+    d = uq.evaluate(v, "exact", fallback=None, condition_on="auto", strata=8)
+    assert d.method == "exact (conditioned on 1 source, 8 strata)"
+    assert d.info["conditioned_on"] == [e._args[0].describe()]
+    assert d.error_estimate >= w1[8]                       # the stated bound holds
+    # moments: the mixture's cumulants from the strata's (exact affine forms) vs the reference
+    g = np.linspace(lo, hi, 400001)
+    pdf = np.gradient(ref(g), g)
+    mean = np.trapezoid(g * pdf, g)
+    assert d.mean() == pytest.approx(mean, abs=2e-4)
+    assert d.std() == pytest.approx(math.sqrt(np.trapezoid((g - mean) ** 2 * pdf, g)), rel=2e-3)
+
+
+def test_conditioning_on_a_normal_source_uses_truncated_normal_strata():
+    z = uq.source(stats.norm(0.0, 1.0))
+    u = uq.source(stats.uniform(-0.5, 1.0))
+    v = np.exp(0.5 * z) + u
+    x, wh = np.polynomial.hermite_e.hermegauss(200)           # E over z by Gauss-Hermite
+    lo, hi = -0.5, 12.0
+    ref = _mixed_cdf(lo, hi, np.exp(0.5 * x), wh / wh.sum(), lambda t: np.clip(t + 0.5, 0.0, 1.0), n=20001)
+    plain = uq.evaluate(v, "exact", fallback=None)
+    d = uq.evaluate(v, "exact", fallback=None, condition_on=[z], strata=8)
+    # measured: unconditioned 1.1e-1, 8 truncated-normal strata 7.3e-3
+    assert w1_cdf(d.cdf, ref, lo, hi) < w1_cdf(plain.cdf, ref, lo, hi) / 5
+    assert d.info["components"] == 8
+
+
+def test_mixture_cumulants_are_the_mixture_s():
+    from sls_uq_monitor.core.condition import mixture_cumulants
+    comps = [stats.norm(1.0, 0.5), stats.uniform(-1.0, 3.0), stats.gamma(2.0, 0.0, 0.7)]
+    w = np.array([0.2, 0.5, 0.3])
+    cums = []
+    for c in comps:
+        m, v, s, k = (float(t) for t in c.stats("mvsk"))
+        cums.append((m, v, s * v ** 1.5, k * v * v))
+    got = mixture_cumulants(cums, w)
+    raw = [sum(wi * c.moment(n) for wi, c in zip(w, comps)) for n in range(1, 5)]
+    m = raw[0]
+    c2 = raw[1] - m * m
+    c3 = raw[2] - 3 * m * raw[1] + 2 * m ** 3
+    c4 = raw[3] - 4 * m * raw[2] + 6 * m * m * raw[1] - 3 * m ** 4
+    assert np.allclose(got, (m, c2, c3, c4 - 3 * c2 * c2), rtol=1e-12, atol=1e-12)
+
+
+def test_replay_without_replacement_is_the_value_and_fresh_sources_keep_the_law():
+    from sls_uq_monitor.core import condition as cond
+    e, v, _ = _reciprocal_case()
+    assert cond.replay(v, {}) is v
+    _, srcs = cond._source_nodes(v)
+    r = cond.replay(v, {n: cond.fresh(n) for n in srcs})
+    assert r is not v and set(r.source_ids().tolist()).isdisjoint(v.source_ids().tolist())
+    assert r.mean() == pytest.approx(v.mean(), rel=1e-14) and r.std() == pytest.approx(v.std(), rel=1e-12)
+
+
+def test_condition_on_options_are_validated():
+    e, v, _ = _reciprocal_case()
+    other = uq.source(stats.uniform(0.0, 1.0))
+    with pytest.raises(ValueError, match="strata must be an integer in 2..64"):
+        uq.evaluate(v, "exact", condition_on=[e], strata=1)
+    with pytest.raises(ValueError, match="does not depend on that source"):
+        uq.evaluate(v, "exact", condition_on=[other])
+    with pytest.raises(ValueError, match="source values"):
+        uq.evaluate(v, "exact", condition_on=[1.0 / e])
+    with pytest.raises(ValueError, match="condition_on must be"):
+        uq.evaluate(v, "exact", condition_on="everything")
+    lap = uq.source(stats.laplace(0.0, 1.0))
+    with pytest.raises(ValueError, match="only uniform and normal"):
+        uq.evaluate(np.exp(0.1 * lap) + e, "exact", condition_on=[lap])
+    # no conditioning asked: the exact method as before (same numbers, plain label)
+    assert uq.evaluate(v, "exact", fallback=None).method == "exact"

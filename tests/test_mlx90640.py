@@ -351,13 +351,10 @@ def test_uncertain_input_moments_agree_with_monte_carlo(exact_and_mc):
 
 
 def test_uncertain_input_qmc_matches_monte_carlo_in_w1(params, frames, exact_and_mc):
-    # the exact method (statistical linearisation, Gaussian residuals) is ~9x the MC noise floor
-    # here: measured W1(exact, MC 1e6) = 1.46e-3 degC vs floor W1(MC, MC) = 1.7e-4 (std 0.224
-    # degC), nearly all from the emissivity path (1/emissivity linearised; see the two tests
-    # below). The core's qmc method (scrambled Sobol over the value's 2 sources, graph replayed
-    # exactly; its plain estimator, as the conversion's piecewise-linear Ta terms are clips) meets
-    # the MC criterion: measured W1 1.6e-4 (floor 1.7e-4: MC's noise alone), its own error
-    # estimate 1.4e-5 degC.
+    # the core's qmc method (scrambled Sobol over the value's 2 sources, graph replayed exactly;
+    # its plain estimator, as the conversion's piecewise-linear Ta terms are clips) meets the MC
+    # criterion: measured W1 1.6e-4 (floor 1.7e-4: MC's noise alone), its own error estimate
+    # 1.4e-5 degC.
     from sls_uq_monitor import core as uq
     f = frame_of(frames, int(mlx.pixel_subpage(PIX)))
     words = [float(w) for w in f]
@@ -372,12 +369,83 @@ def test_uncertain_input_qmc_matches_monte_carlo_in_w1(params, frames, exact_and
     assert d.error_estimate < 0.25 * floor, d.error_estimate  # well below MC's sampling error
 
 
-def test_uncertain_input_exact_w1_measured_level(exact_and_mc):
-    # what the exact method achieves here (not the target above): W1 < 1 % of the std
+def _broken_400():
+    ee = _ee()
+    ee[0x40 + 400] = 0                                       # pixel 400 broken: its 4 diagonal neighbours
+    return mlx.extract_parameters(ee)
+
+
+def _conditioned_case(params, frames, pixel, seed, m=10**6):
+    """The exact method (unconditioned and conditioned: ``condition_on="auto"``) and two independent
+    10^6-sample Monte Carlo sets of the conversion of ``pixel`` with quantisation U(-0.5, 0.5) of
+    every word it reads (its own, or its neighbours' for a broken pixel) and emissivity U(0.93, 0.97)."""
     from sls_uq_monitor import core as uq
-    d, a, _ = exact_and_mc
+    f = frame_of(frames, int(mlx.pixel_subpage(pixel)))
+    bad = pixel in params.brokenPixels
+    read = mlx._bad_neighbours(params, pixel, mlx._mode(mlx.validate_frame(f)[0], None)) if bad else [pixel]
+    words = [float(w) for w in f]
+    for j in read:
+        words[j] = f[j] + uq.source(stats.uniform(-0.5, 1.0))
+    e = uq.source(stats.uniform(0.93, 0.04))
+    v = mlx.pixel_temperature(params, words, pixel, emissivity=e)
+    plain = uq.evaluate(v, "exact", fallback=None)
+    cond = uq.evaluate(v, "exact", fallback=None, condition_on="auto")
+    mcs = []
+    for s in (seed, seed + 1):
+        rng = np.random.default_rng(s)
+        w = [float(x) for x in f]
+        for j in read:
+            w[j] = f[j] + rng.uniform(-0.5, 0.5, m)
+        mcs.append(np.asarray(mlx.pixel_temperature(params, w, pixel, emissivity=rng.uniform(0.93, 0.97, m))))
+    return plain, cond, e, mcs
+
+
+@pytest.mark.parametrize("case", ["pixel 400", "pixel 401 (other subpage)", "pixel 0 (corner)",
+                                  "pixel 400 broken (its neighbours' mean)"])
+def test_uncertain_input_exact_method_meets_monte_carlo_in_w1(params, frames, case):
+    # The exact method conditioned on the emissivity (4 equal-probability strata, core.condition;
+    # the automatic rule picks it): W1 to 10^6-sample Monte Carlo of the same conversion within 3x
+    # MC's own noise floor W1(MC, MC). Measured, degC (W1 conditioned / unconditioned / floor):
+    # 400: 1.6e-4 / 1.5e-3 / 3.5e-4; 401: 3.2e-4 / 1.3e-3 / 5.1e-4; 0: 4.8e-4 / 1.2e-3 / 5.9e-4;
+    # 400 broken: 1.3e-4 / 1.2e-3 / 1.6e-4. Unconditioned (statistical linearisation with Gaussian
+    # residuals over the whole emissivity range) it is 2-9x the floor, mostly from 1/emissivity and
+    # its product with the pixel signal. (Pixel 0's remaining 3.2e-4 against the qmc reference is
+    # the quantisation's linearised ** 0.25, not the emissivity: 8 strata give the same.)
+    from sls_uq_monitor import core as uq
+    p = _broken_400() if "broken" in case else params
+    pixel = int(case.split()[1])
+    plain, d, e, (a, b) = _conditioned_case(p, frames, pixel, seed=7 + pixel)
+    assert d.method == "exact (conditioned on 1 source, 4 strata)" and d.provenance.requested == "exact"
+    assert d.info["conditioned_on"] == [e._args[0].describe()] and d.info["components"] == 4
+    floor = stats.wasserstein_distance(a, b)                 # two independent MC sets
     w1 = uq.wasserstein(d, a)
-    assert w1 < 0.01 * a.std(), w1                           # measured 1.46e-3 = 0.65 % of 0.224
+    assert w1 <= 3 * floor, (w1, floor)
+    assert uq.wasserstein(plain, a) > 1.5 * w1              # (the unconditioned level, for contrast)
+    se = a.std() / np.sqrt(a.size)
+    assert abs(d.mean() - a.mean()) < 4 * se and abs(d.std() - a.std()) < 0.003 * a.std()
+    assert d.error_estimate >= w1 - floor                    # the stated bound (pessimistic: ~1.5e-3)
+
+
+def test_conditioned_exact_method_against_the_qmc_reference(params, frames, exact_and_mc):
+    # qmc (error estimate ~1e-5 degC, far below MC's noise) resolves the bias MC cannot: pixel 400,
+    # measured W1 to qmc 4.3e-5 conditioned (4 strata), 1.43e-3 unconditioned (d of the fixture)
+    from sls_uq_monitor import core as uq
+    f = frame_of(frames, int(mlx.pixel_subpage(PIX)))
+    words = [float(w) for w in f]
+    words[PIX] = f[PIX] + uq.source(stats.uniform(-0.5, 1.0))
+    e = uq.source(stats.uniform(0.93, 0.04))
+    v = mlx.pixel_temperature(params, words, PIX, emissivity=e)
+    q = uq.evaluate(v, "qmc")
+    assert q.error_estimate < 3e-5
+    da = uq.evaluate(v, "exact", fallback=None, condition_on="auto")
+    de = uq.evaluate(v, "exact", fallback=None, condition_on=[e])     # the automatic choice is e
+    lv = np.linspace(0.01, 0.99, 21)
+    assert np.allclose(da.quantile(lv), de.quantile(lv), rtol=0, atol=1e-12)
+    assert uq.wasserstein(da, q) < 1e-4
+    assert uq.wasserstein(exact_and_mc[0], q) > 1e-3
+    # quantisation alone: no residual reaches the rule's share (largest 2.8e-7): unconditioned
+    v0 = mlx.pixel_temperature(params, words, PIX, emissivity=0.95)
+    assert uq.evaluate(v0, "exact", fallback=None, condition_on="auto").method == "exact"
 
 
 def test_uncertain_quantisation_only_meets_the_monte_carlo_noise_floor(params, frames):

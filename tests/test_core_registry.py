@@ -13,7 +13,8 @@ from sls_uq_monitor.core import methods
 #: core.evaluate's keywords and defaults before the registry existed (its public signature)
 _SIGNATURE = {"size": 32, "ttr_mode": "independent", "samples": 100_000, "seed": 0,
               "tolerance": 1e-6, "max_error": 0.05, "fallback": "mc", "fallback_samples": 1_000_000,
-              "chunk": 2 ** 16, "points": 2 ** 11, "nodes": 32, "replicates": 16}   # + qmc's (issue 11)
+              "chunk": 2 ** 16, "points": 2 ** 11, "nodes": 32, "replicates": 16,   # + qmc's (issue 11)
+              "condition_on": None, "strata": 4}                                   # + exact's conditioning (#15)
 
 
 def test_method_names_and_public_signature():

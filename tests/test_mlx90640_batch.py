@@ -18,7 +18,7 @@ from sls_thermal_plant.mlx90640_pixels import pixel_temperatures
 from sls_uq_monitor import cli
 from sls_uq_monitor import core as uq
 from sls_uq_monitor import pixel_batch as pb
-from sls_uq_monitor.mlx90640_cli import Inputs, _pixels_read
+from sls_uq_monitor.mlx90640_cli import Inputs, _pixels_read, conditioned_sources
 
 LEVELS = (np.arange(101) + 0.5) / 101
 OPTIONS = uq.options_for("exact")
@@ -34,21 +34,26 @@ def frames():
     return mlx.load_frames()
 
 
-def per_pixel(params, frames, pixels, emissivity, quant, aux):
+COND = "conditioned on 1 source, 4 strata"
+
+
+def per_pixel(params, frames, pixels, emissivity, quant, aux, condition=False):
     src = Inputs(frames, _pixels_read(params, frames, pixels, None), emissivity, None, quant, aux, "uq")
     vals = pixel_temperatures(params, src.frames, pixels, src.emissivity, src.tr)
+    opts = uq.options_for("exact", condition_on=tuple(conditioned_sources(src))) if condition else OPTIONS
     out = []
     for v in vals:
-        d = uq.evaluate_with(v, OPTIONS)
-        assert d.method == "exact"
+        d = uq.evaluate_with(v, opts)
+        assert d.method == (f"exact ({COND})" if condition else "exact")
         out.append((d.mean(), d.std(), np.asarray(d.quantile(LEVELS))))
     return out
 
 
-def batch(params, frames, pixels, emissivity, quant, aux):
-    laws, fall = pb.evaluate_pixels(params, frames, pixels, emissivity, None, quant, aux, OPTIONS, LEVELS)
+def batch(params, frames, pixels, emissivity, quant, aux, condition=False):
+    laws, fall = pb.evaluate_pixels(params, frames, pixels, emissivity, None, quant, aux, OPTIONS, LEVELS,
+                                    condition=condition)
     assert fall == []
-    assert all(d.method == "exact (pixel batch)" for d in laws)
+    assert all(d.method == (f"exact (pixel batch, {COND})" if condition else "exact (pixel batch)") for d in laws)
     return [(d.mean(), d.std(), d.quantile(LEVELS)) for d in laws]
 
 
@@ -95,6 +100,25 @@ def test_same_numbers_as_the_per_pixel_exact_path(params, frames, emissivity, au
                 per_pixel(params, frames, PIXELS, emissivity, True, aux))
 
 
+@pytest.mark.parametrize("aux", [False, True], ids=["quant+emissivity", "quant+aux+emissivity"])
+def test_conditioned_same_numbers_as_the_per_pixel_exact_path(params, frames, aux):
+    # the CLI's exact method: conditioned on the emissivity (4 strata). The strata's steps use the
+    # core's product rule (linearise.product_rule_steps) in both paths, the mixture's COS series
+    # is pixel_batch.mixture_series vs core.condition.mixture_law: measured <= 4e-12 relative
+    # (mean, std, quantiles), within the unconditioned bounds above
+    assert_same(batch(params, frames, PIXELS, (0.93, 0.97), True, aux, condition=True),
+                per_pixel(params, frames, PIXELS, (0.93, 0.97), True, aux, condition=True))
+
+
+def test_conditioned_broken_pixel(frames):
+    ee = mlx.load_eeprom().copy()
+    ee[0x40 + 400] = 0
+    p = mlx.extract_parameters(ee)
+    pix = [400, 367, 401]
+    assert_same(batch(p, frames, pix, (0.93, 0.97), True, False, condition=True),
+                per_pixel(p, frames, pix, (0.93, 0.97), True, False, condition=True))
+
+
 def test_same_numbers_quantisation_only(params, frames):
     # the slowest case of both paths (a uniform plus tiny residuals: 32768 COS terms per step)
     pix = [400, 401]
@@ -122,10 +146,11 @@ def test_the_cli_says_which_evaluator_produced_the_numbers(capsys, params, frame
     assert rc == 0, out.err
     rs = json.loads(out.out)
     assert [r["pixel"] for r in rs] == list(range(768))
-    assert {r["method"] for r in rs} == {"exact (pixel batch)"} and {r["evaluator"] for r in rs} == {"pixel batch"}
+    assert {r["method"] for r in rs} == {f"exact (pixel batch, {COND})"} and {r["evaluator"] for r in rs} == {"pixel batch"}
     assert {r["requested"] for r in rs} == {"exact"}
     lv = (np.arange(5) + 0.5) / 5
-    laws, _ = pb.evaluate_pixels(params, frames, list(range(768)), (0.93, 0.97), None, True, False, OPTIONS, lv)
+    laws, _ = pb.evaluate_pixels(params, frames, list(range(768)), (0.93, 0.97), None, True, False, OPTIONS, lv,
+                                 condition=True)
     for pixel in (5, 400):
         r, d = rs[pixel], laws[pixel]
         assert r["mean"] == d.mean() and r["std"] == d.std()
@@ -135,7 +160,7 @@ def test_the_cli_says_which_evaluator_produced_the_numbers(capsys, params, frame
     rc = cli.main(["mlx90640", "--pixel", "400", "--adc-quantisation", "--emissivity", "0.93,0.97", "--json",
                    "--mc-samples", "0", "--quantiles", "5"])
     one = json.loads(capsys.readouterr().out)
-    assert rc == 0 and one["method"] == "exact" and one["evaluator"] == "per pixel"
+    assert rc == 0 and one["method"] == f"exact ({COND})" and one["evaluator"] == "per pixel"
     assert abs(one["std"] / rs[400]["std"] - 1) < 1e-9
 
 
@@ -160,8 +185,9 @@ def test_product_rule_has_converged_and_matches_the_core_grid_rule(params, frame
     args = (params, frames, pix, (0.93, 0.97), None, True, False, OPTIONS, LEVELS)
     gauss = pb.evaluate_pixels(*args)[0]
     grid = pb.evaluate_pixels(*args, rule="core")[0]
-    monkeypatch.setattr(pb, "_GL", np.polynomial.legendre.leggauss(12))
-    monkeypatch.setattr(pb, "_GH", np.polynomial.hermite_e.hermegauss(10))
+    from sls_uq_monitor.core import linearise as lin
+    monkeypatch.setattr(lin, "_GL", np.polynomial.legendre.leggauss(12))
+    monkeypatch.setattr(lin, "_GH", np.polynomial.hermite_e.hermegauss(10))
     fine = pb.evaluate_pixels(*args)[0]
     for g, c, f in zip(gauss, grid, fine, strict=True):
         assert abs(g.std() / f.std() - 1) < STD_RTOL and abs(g.mean() / f.mean() - 1) < 1e-13
@@ -207,7 +233,7 @@ def test_quantisation_alone_goes_per_pixel_in_the_cli(params, frames):
     from sls_uq_monitor.mlx90640_cli import _batch, _measured_pixels
 
     laws, evaluator = _batch(params, frames, _measured_pixels(frames, None), (0.95, 0.95), None, (True, False),
-                             OPTIONS, [0.5], None)
+                             OPTIONS, [0.5], None, True)
     assert laws is None and evaluator.startswith("per pixel (pixel batch not applicable") and "4096" in evaluator
 
 

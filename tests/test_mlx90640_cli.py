@@ -115,13 +115,19 @@ def test_quantisation_and_emissivity_moments_and_w1(capsys, params, frames):
     a = _mc(params, frames, m, 13, eps=(0.93, 0.97))
     r = run_json(capsys, "--adc-quantisation", "--emissivity", "0.93,0.97", "--quantiles", "1000",
                  "--mc-samples", "1000")
-    assert r["method"] == "exact"
+    assert r["method"] == "exact (conditioned on 1 source, 4 strata)" and r["requested"] == "exact"
     se = a.std() / np.sqrt(m)
     assert abs(r["mean"] - a.mean()) < 4 * se + 2e-5 and r["std"] == pytest.approx(a.std(), rel=5e-3)
-    # the exact method's known level here (tests/test_mlx90640.py: ~9x the MC noise floor, from the
-    # 1/emissivity linearisation): W1 < 1 % of the std, far above the MC sampling error 2.9e-4
-    w1 = _w1_quantiles(r["quantiles"]["levels"], r["quantiles"]["values"], a)
-    assert w1 < 0.01 * a.std(), w1
+    # conditioned on the emissivity, the exact method is within MC's noise (tests/test_mlx90640.py);
+    # unconditioned (--strata 0) it is ~9x MC's noise floor, from the 1/emissivity linearisation
+    lv = r["quantiles"]["levels"]
+    floor = _w1_quantiles(lv, np.quantile(_mc(params, frames, m, 15, eps=(0.93, 0.97)), lv), a)
+    w1 = _w1_quantiles(lv, r["quantiles"]["values"], a)
+    assert w1 <= 3 * floor, (w1, floor)
+    r0 = run_json(capsys, "--adc-quantisation", "--emissivity", "0.93,0.97", "--quantiles", "1000",
+                  "--mc-samples", "0", "--strata", "0")
+    assert r0["method"] == "exact"
+    assert _w1_quantiles(lv, r0["quantiles"]["values"], a) > 3 * w1
 
 
 def test_method_mc_and_an_honest_fallback_label(capsys, params, frames):
@@ -133,12 +139,18 @@ def test_method_mc_and_an_honest_fallback_label(capsys, params, frames):
     # MC(2e5) vs MC(1e6): means within the sampling error of both
     se = np.hypot(a.std() / np.sqrt(2e5), a.std() / np.sqrt(m))
     assert abs(r["mean"] - a.mean()) < 4 * se and r["std"] == pytest.approx(a.std(), rel=0.01)
-    # a reflected temperature U(15, 20) makes the exact method's error estimate too large: it falls
-    # back to Monte Carlo, and the output says so
-    r = run_json(capsys, "--adc-quantisation", "--adc-quantisation-aux", "--emissivity", "0.93,0.97",
-                 "--reflected-temperature", "15,20", "--mc-samples", "1000")
+    # a reflected temperature U(15, 20) makes the unconditioned exact method's error estimate too
+    # large: it falls back to Monte Carlo, and the output says so
+    args = ("--adc-quantisation", "--adc-quantisation-aux", "--emissivity", "0.93,0.97",
+            "--reflected-temperature", "15,20")
+    r = run_json(capsys, *args, "--mc-samples", "1000", "--strata", "0")
     assert r["method"] == "mc (fallback from exact)" and r["requested"] == "exact"
     assert "exceeds" in r["fallback_reason"]
+    # conditioned on both (4 x 4 strata) its error estimate is small enough, and it is within MC's
+    # noise (measured W1 to 10^6 MC samples 2.3e-4 degC, their sampling error 3.1e-4)
+    r = run_json(capsys, *args, "--mc-samples", "200000")
+    assert r["method"] == "exact (conditioned on 2 sources, 16 strata)" and r["fallback_reason"] is None
+    assert r["monte_carlo"]["w1_to_method"] < 3 * r["monte_carlo"]["w1_sampling_error"]
 
 
 def test_the_monte_carlo_block_states_its_sampling_error(capsys):

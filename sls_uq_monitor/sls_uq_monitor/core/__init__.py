@@ -93,6 +93,10 @@ def evaluate(x, method="exact", **options):
         the result's ``method`` is then ``"mc (fallback from exact)"`` and its ``provenance``
         says requested "exact", method "mc" and why (``info`` records the exact estimate).
         ``fallback=None`` always returns the exact-method result.
+    condition_on, strata : exact only. None (default), "auto" or source values of ``x``: the law
+        is the mixture over ``strata`` equal-probability strata of each such source, the graph
+        replayed per stratum (``core.condition``); the label says so, e.g. "exact (conditioned
+        on 1 source, 4 strata)".
     size : ttr only. Number of atoms N, a power of two in 4..256.
     ttr_mode : ttr only. "independent" (paper, default) or "tracked" (see ``core.ttr``).
     samples, seed, chunk : mc only. Samples per source, RNG seed, samples per chunk.

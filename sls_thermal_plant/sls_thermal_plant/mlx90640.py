@@ -92,13 +92,18 @@ whose distribution reaches the wrap-around at 32767.5 (mean within 10 std) is re
 Uncertain values: the "exact" method linearises each nonlinear step with a Gaussian residual; for
 pixel 400 of the reference frame with word quantisation U(-0.5, 0.5) and emissivity U(0.93, 0.97)
 its W1 to a 10^6-sample Monte Carlo is ~1.5e-3 degC (0.7 % of the std 0.224 degC), about 9x the
-Monte Carlo noise floor; nearly all of it comes from the emissivity (1/emissivity linearised).
-Mean and std agree to ~1e-5 degC. See tests/test_mlx90640.py.
+Monte Carlo noise floor; nearly all of it comes from the emissivity (1/emissivity and its product
+with the pixel signal linearised over the whole range). Conditioned on the emissivity
+(``evaluate(v, "exact", condition_on="auto")``: 4 equal-probability strata, the graph replayed per
+stratum, the mixture's law; what ``sls-uq mlx90640 --method exact`` does) it is 1.6e-4 degC, within
+the noise floor (1.7e-4 .. 3.5e-4 for the seeds tested), 4.3e-5 against the qmc reference (pixels
+401, 0 and a corrected broken pixel too: tests/test_mlx90640.py). Mean and std agree to ~1e-5 degC.
 
 Cost on floats (2 shared cores): one pixel ~0.1 ms (frame as an ndarray; ~0.25 ms as a list of 834
 floats, mostly the frame check), one subpage of 768 pixels ~0.4 ms, the full image from 2 frames
-~0.6 ms; the exact method for pixel 400 with 2 uncertain inputs ~5 ms (all 768 pixels at once:
-``sls_uq_monitor.pixel_batch``, ~80 ms).
+~0.6 ms; the exact method for pixel 400 with 2 uncertain inputs ~5 ms unconditioned, ~4x that
+conditioned on the emissivity (all 768 pixels at once: ``sls_uq_monitor.pixel_batch``; times on
+this machine: ``python -m sls_uq_monitor.bench_mlx90640``).
 
 Not implemented: MLX90640_GetImage (3.4.4), the I2C/configuration functions (2, 3.1, 3.3). The
 parameters are the exact values of the EEPROM fields (whatever rounding the manufacturer's library

@@ -48,6 +48,15 @@ quantile inversion (of which ~4 ms the real FFTs, ~4 ms the tables' running maxi
 bookkeeping; most of the remaining cost is memory traffic, hence the row blocks and reused
 work arrays below.
 
+Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
+on the uncertain emissivity / reflected temperature): the conversion runs once per stratum
+combination (each stratum's emissivity a new uniform source, every step by the core's product
+rule, ``rule="product"``, as the core's conditioned path does), and each pixel's law is the
+mixture's: one COS series of the summed characteristic function (:func:`mixture_series`, the
+vectorised ``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to
+<= 4e-12 relative (tests), at ~4-5x the unconditioned batch's cost: 4 conversions, 4 cfs per COS
+term and ~1024 terms (the strata's tiny residuals no longer smooth the law's kinks).
+
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then
 uses the per-pixel path and says so; pixels whose approximation error exceeds ``max_error`` (the
@@ -577,20 +586,11 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
     k4 = (c2 * c2) @ k4s                  # (not coef ** 4: pow is ~10x slower than two multiplies)
     sd = np.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
-    half = L * np.sqrt(k2 + np.sqrt(np.abs(k4)))
     g = _al.IS_GAUSS[kinds]
     s2 = np.einsum("ij,ij->i", coef[:, g], coef[:, g]) if g.any() else np.zeros(rows)
     W = np.sort(np.abs(coef[:, kinds == _UNIFORM]) * _SQRT3, axis=1)       # ascending
     nu = W.shape[1]
-    # _subgaussian_half_width: the 0..3 largest uniform half-widths whole, the rest by its std
-    best = L * np.sqrt(k2)
-    whole, rest = np.zeros(rows), k2.copy()
-    for i in range(1, min(3, nu) + 1):
-        r = W[:, nu - i]
-        whole = whole + r
-        rest = np.maximum(rest - r * r / 3.0, 0.0)
-        best = np.minimum(best, whole + L * np.sqrt(rest))
-    half = np.minimum(half, best)
+    half = _half_width(k2, k4, W, L)
     a, b = c - half, c + half
     if not g.any():
         sup = W.sum(axis=1)
@@ -640,17 +640,53 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
     all_rows = np.arange(rows)
     if probe is not None:
         return tail(probe, all_rows) <= target
+    phis, Kfin = _doubled_series(rows, chunk, tail, width, target)
+    Kmax = int(Kfin.max())
+    Fk = np.zeros((rows, Kmax))
+    Kt = np.zeros(rows, dtype=np.int64)
+    for K, parts in phis.items():
+        for r, phi in parts:
+            m = np.abs(phi)
+            tiny = 1e-16 * m[:, :1]
+            big = m > tiny
+            last = np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1)
+            kt = np.maximum(16, last)
+            F = (2.0 / width[r])[:, None] * phi * _trig_multiples((c[r] - a[r]) * (math.pi / width[r]), 0, K).real
+            F[:, 0] = 2.0 / width[r]
+            F = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
+            Fk[r, :K] = F
+            Kt[r] = kt
+    return a, b, Fk, Kt
+
+
+def _half_width(k2, k4, W, L):
+    """affine_law._cos's COS half-width for rows of uniform + Gaussian forms (cumulants k2, k4,
+    uniform half-widths W ascending): L sqrt(k2 + sqrt|k4|), or less by _subgaussian_half_width
+    (the 0..3 largest uniform half-widths whole, the rest by its std)."""
+    best, whole, rest = L * np.sqrt(k2), np.zeros(k2.size), k2.copy()
+    nu = W.shape[1]
+    for i in range(1, min(3, nu) + 1):
+        r = W[:, nu - i]
+        whole = whole + r
+        rest = np.maximum(rest - r * r / 3.0, 0.0)
+        best = np.minimum(best, whole + L * np.sqrt(rest))
+    return np.minimum(L * np.sqrt(k2 + np.sqrt(np.abs(k4))), best)
+
+
+def _doubled_series(rows, chunk, tail, width, target):
+    """affine_law._cos's choice of the number of terms, for rows: start where the cf bound's tail
+    (``tail(K, rows)``) meets ``target`` (else K_MIN), then double until the Parseval estimate of
+    the last half of the computed terms (``chunk(rows, k0, k1)`` -> (phi, |phi|)) or the tail
+    does, at most K_MAX. Returns ({K: [(rows, phi)]}, K per row)."""
     K0 = np.full(rows, _al.K_MIN)
     K = _al.K_MIN
-    pend = all_rows
+    pend = np.arange(rows)
     while K < _al.K_START_MAX and pend.size:
-        over = tail(K, pend) > target[pend]
-        pend = pend[over]
+        pend = pend[tail(K, pend) > target[pend]]
         K *= 2
         K0[pend] = K
     if pend.size:
-        back = pend[tail(_al.K_START_MAX, pend) > target[pend]]
-        K0[back] = _al.K_MIN
+        K0[pend[tail(_al.K_START_MAX, pend) > target[pend]]] = _al.K_MIN
     Kfin = np.zeros(rows, dtype=np.int64)
     phis = {}
     for k_start in np.unique(K0):
@@ -671,22 +707,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
                 phi = np.concatenate((phi, p2), axis=1)
                 mag = np.concatenate((mag, m2), axis=1)
                 K *= 2
-    Kmax = int(Kfin.max())
-    Fk = np.zeros((rows, Kmax))
-    Kt = np.zeros(rows, dtype=np.int64)
-    for K, parts in phis.items():
-        for r, phi in parts:
-            m = np.abs(phi)
-            tiny = 1e-16 * m[:, :1]
-            big = m > tiny
-            last = np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1)
-            kt = np.maximum(16, last)
-            F = (2.0 / width[r])[:, None] * phi * _trig_multiples((c[r] - a[r]) * (math.pi / width[r]), 0, K).real
-            F[:, 0] = 2.0 / width[r]
-            F = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
-            Fk[r, :K] = F
-            Kt[r] = kt
-    return a, b, Fk, Kt
+    return phis, Kfin
 
 
 _TRIG_STEP = 16
@@ -754,15 +775,7 @@ def mixture_series(comps, weights, tolerance):
     L = 10.0 if tolerance >= 1e-9 else 12.0
     lo, hi = np.full(rows, np.inf), np.full(rows, -np.inf)
     for c, s2, W, k2, k4 in comps:            # each component's interval (affine_law._cos's rule)
-        half = L * np.sqrt(k2 + np.sqrt(np.abs(k4)))
-        best, whole, rest = L * np.sqrt(k2), np.zeros(rows), k2.copy()
-        nu = W.shape[1]
-        for i in range(1, min(3, nu) + 1):
-            r = W[:, nu - i]
-            whole = whole + r
-            rest = np.maximum(rest - r * r / 3.0, 0.0)
-            best = np.minimum(best, whole + L * np.sqrt(rest))
-        half = np.minimum(half, best)
+        half = _half_width(k2, k4, W, L)
         a, b = c - half, c + half
         sup = W.sum(axis=1)
         bounded = s2 == 0.0
@@ -814,33 +827,8 @@ def mixture_series(comps, weights, tolerance):
             mag[ri[off], ki[off]] = B[off]
         return phi, mag
 
-    K0 = np.full(rows, _al.K_MIN)
-    pend = np.arange(rows)
-    K = _al.K_MIN
-    while K < _al.K_START_MAX and pend.size:
-        pend = pend[tail(K, pend) > target[pend]]
-        K *= 2
-        K0[pend] = K
-    if pend.size:
-        K0[pend[tail(_al.K_START_MAX, pend) > target[pend]]] = _al.K_MIN
-    out_Fk, Kt, Kfin = {}, np.zeros(rows, dtype=np.int64), np.zeros(rows, dtype=np.int64)
-    for k_start in np.unique(K0):
-        r = np.flatnonzero(K0 == k_start)
-        K = int(k_start)
-        phi, mag = chunk(r, 0, K)
-        while r.size:
-            kk = np.arange(K // 2, K, dtype=float)
-            err = width[r] * np.sqrt(np.sum(2.0 * mag[:, K // 2:] ** 2 / (kk * math.pi) ** 2, axis=1))
-            err = np.minimum(err, tail(K, r))
-            done = (err <= target[r]) | (K >= _al.K_MAX)
-            if done.any():
-                out_Fk.setdefault(K, []).append((r[done], phi[done]))
-                Kfin[r[done]] = K
-            r, phi, mag = r[~done], phi[~done], mag[~done]
-            if r.size:
-                p2, m2 = chunk(r, K, 2 * K)
-                phi, mag = np.concatenate((phi, p2), axis=1), np.concatenate((mag, m2), axis=1)
-                K *= 2
+    out_Fk, Kfin = _doubled_series(rows, chunk, tail, width, target)
+    Kt = np.zeros(rows, dtype=np.int64)
     Fk = np.zeros((rows, int(Kfin.max())))
     for K, parts in out_Fk.items():
         for r, phi in parts:

@@ -66,7 +66,8 @@ class Injector(Node):
         self.pub.publish(fake)
 
 
-def run_graph(iterations, inject=None, controller_overrides=(), timeout=120.0, after=0.2, lockstep=True):
+def run_graph(iterations, inject=None, controller_overrides=(), timeout=120.0, after=0.2, lockstep=True,
+              plant_overrides=()):
     """plant + camera + controller + monitor + UqProbe + Injector, lockstep, one executor.
     ``inject(plant, injector)`` is called after every spin; returns the nodes and whether the run
     completed in time."""
@@ -85,7 +86,7 @@ def run_graph(iterations, inject=None, controller_overrides=(), timeout=120.0, a
     plant = ThermalPlantNode(cli_args=args, parameter_overrides=shared + [
         Parameter("start_delay", value=0.2),
         Parameter("wait_for_subscribers", value=["/sls/plant/temperature_field:1", "/sls/camera/image:3",
-                                                 "/sls/laser/power:3"])])
+                                                 "/sls/laser/power:3"])] + list(plant_overrides))
     nodes = [plant, camera, controller, monitor, probe, injector]
     for n in (plant, camera, controller):
         ex.add_node(n)
@@ -166,7 +167,10 @@ def test_a_burst_of_future_frames_in_real_time_leaves_the_loop_controlled(ros_co
                 injector.inject((k + j) * DT_NS)
 
     n = 24
-    r = run_graph(n, inject, timeout=60.0, lockstep=False)
+    # the plant's watchdog at 4 s, not 1 s: all six nodes share one executor thread here, and with
+    # the other test worker on the second core it once stalled > 1 s (0 W for one tick, every tick
+    # still answered); the burst's failure mode is ~25 s without control, still caught
+    r = run_graph(n, inject, timeout=60.0, lockstep=False, plant_overrides=[Parameter("command_timeout", value=4.0)])
     plant, controller = r["plant"], r["controller"]
     assert r["done"] and injected
     k = injected["k"]

@@ -260,7 +260,7 @@ def test_the_batch_cdf_tables_and_inversion_are_the_core_s(params, frames):
 def test_trig_multiples_match_direct_cos_and_sin():
     theta = np.array([0.0, 1e-3, 0.7, 2.9, 6.1])
     for k0, k1 in ((0, 256), (256, 512), (5, 37)):
-        e = pb._trig_multiples(theta, k0, k1)
+        e = (lambda c, s: c + 1j * s)(*pb._multiples(theta, k0, k1, "both"))
         arg = theta[:, None] * np.arange(k0, k1)[None, :]
         # the argument's own rounding (~1e-16 of up to ~3000 rad) bounds any evaluation's agreement
         assert np.max(np.abs(e.real - np.cos(arg))) < 1e-12

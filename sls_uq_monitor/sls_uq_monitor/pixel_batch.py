@@ -356,10 +356,40 @@ def _row_groups(A, var, kind):
     return out
 
 
-def _groups(x):
+def _groups(x, merge=False):
+    """_row_groups of x; ``merge`` with ``rule="product"``: the groups whose columns differ but whose kinds
+    agree column by column (the conditioned strata as blocks of rows: each block its own
+    stratum's sources) merged, each as (rows, cols per row (rows x n)): the product rule's nodes
+    depend on a row's coefficients and their kinds only, so one call serves them all (the same
+    numbers, row by row, as a call per group)."""
     n = x.A.shape[1]
     var, _, _, kind = x.space.arrays(n)
-    return _row_groups(x.A, var, kind)
+    groups = _row_groups(x.A, var, kind)
+    if not merge or x.space.rule != "product" or len(groups) < 2:
+        return groups
+    by_kinds = {}
+    for idx, cols in groups:
+        by_kinds.setdefault(kind[cols].tobytes(), []).append((idx, cols))
+    out = []
+    for same in by_kinds.values():
+        if len(same) == 1 or not _product_eligible(kind[same[0][1]]):
+            out.extend(same)
+            continue
+        out.append((np.concatenate([i for i, _ in same]),
+                    np.concatenate([np.broadcast_to(cols, (i.size, cols.size)) for i, cols in same])))
+    return out
+
+
+def _product_eligible(k):
+    """Whether a form of the column kinds ``k`` takes the product rule (``_quadrature``)."""
+    return bool(np.all(_al.IS_SUBGAUSS[k]) and np.sum(k == _UNIFORM) <= GAUSS_MAX_UNIFORMS and k.size > 1
+                and not np.all(_al.IS_GAUSS[k]))
+
+
+def _merged(x, idx, cols, kind):
+    """_quadrature's product rule for a merged group (rows ``idx``, columns ``cols[i]`` per row)."""
+    k = kind[cols[0]]
+    yield (idx,) + _lin.product_rule(x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), k)
 
 
 def _unary(x, name, param=None):
@@ -373,13 +403,13 @@ def _unary(x, name, param=None):
     var = x.var()
     eg, egv, var_g = np.zeros(rows), np.zeros(rows), np.zeros(rows)
     guard = name in ("log", "log2", "log10", "sqrt", "reciprocal", "power")
-    for idx, cols in _groups(x):
+    for idx, cols in _groups(x, merge=True):
         c = x.c[idx]
         if cols.size == 0:
             with np.errstate(all="ignore"):
                 eg[idx] = fn(c)
             continue
-        for sub, nodes, w in _quadrature(x, idx, cols, kind):
+        for sub, nodes, w in (_quadrature(x, idx, cols, kind) if cols.ndim == 1 else _merged(x, idx, cols, kind)):
             mu = x.c[sub]
             with np.errstate(all="ignore"):
                 g = fn(nodes)
@@ -421,8 +451,7 @@ def _quadrature(x, idx, cols, kind):
     coef = x.A[np.ix_(idx, cols)]
     c = x.c[idx]
     k = kind[cols]
-    if sp.rule in ("gauss", "product") and np.all(_al.IS_SUBGAUSS[k]) and \
-            np.sum(k == _UNIFORM) <= GAUSS_MAX_UNIFORMS and cols.size > 1 and not np.all(_al.IS_GAUSS[k]):
+    if sp.rule in ("gauss", "product") and _product_eligible(k):
         # the product rule where the core's COS series converges by GAUSS_MAX_TERMS terms (a
         # smooth density: its 4097-point grid then integrates to rounding, as the product rule does),
         # or everywhere (``rule="product"``: the core's rule in its conditioned path)
@@ -623,7 +652,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
         for i in range(nu):
             y = W[r, i:i + 1] * t
             sinc = np.ones_like(y)       # sin(y) / y, 1 at y = 0
-            np.divide(_trig_multiples(W[r, i] * pw, k0, k1).imag, y, out=sinc, where=y != 0.0)
+            np.divide(_multiples(W[r, i] * pw, k0, k1, "sin"), y, out=sinc, where=y != 0.0)
             rho *= sinc
         mag = np.abs(rho)
         # the core sets phi to 0 where the cf bound is <= skip (and takes the bound as |phi|
@@ -651,7 +680,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
             big = m > tiny
             last = np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1)
             kt = np.maximum(16, last)
-            F = (2.0 / width[r])[:, None] * phi * _trig_multiples((c[r] - a[r]) * (math.pi / width[r]), 0, K).real
+            F = (2.0 / width[r])[:, None] * phi * _multiples((c[r] - a[r]) * (math.pi / width[r]), 0, K, "cos")
             F[:, 0] = 2.0 / width[r]
             F = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
             Fk[r, :K] = F
@@ -714,22 +743,46 @@ _TRIG_STEP = 16
 _COS_LAW_ROWS = 128
 
 
-def _cis(x):
-    out = np.empty(x.shape, dtype=complex)
-    out.real = np.cos(x)
-    out.imag = np.sin(x)
-    return out
-
-
-def _trig_multiples(theta, k0, k1):
-    """exp(i k theta) for k = k0 .. k1 - 1 (rows x (k1 - k0)): the products of those of 16 small and
-    (k1 - k0) / 16 large multiples (angle addition): a few ulp like direct cos / sin calls, but a
-    complex multiply per value instead of two transcendental calls (the COS coefficients' main cost)."""
+def _multiples(theta, k0, k1, part, out=None):
+    """cos and / or sin of k theta for k = k0 .. k1 - 1 (rows x (k1 - k0)) by angle addition from
+    those of 16 small and (k1 - k0) / 16 large multiples: a few ulp like direct cos / sin calls,
+    but two multiplies and an add per value instead of a transcendental call (the COS
+    coefficients' main cost). ``part``: "cos", "sin" or "both" ((cos, sin)). ``out``: work
+    arrays (:func:`_work`) the results are written into when k0 and k1 are multiples of 16 (the
+    doubled series' chunks): fresh ~1 MB temporaries cost page faults comparable to the arithmetic."""
     n0 = k0 // _TRIG_STEP
-    lo = _cis(theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :])
-    hi = _cis(theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :])
+    x_lo = theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :]
+    x_hi = theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :]
+    cl, sl = np.cos(x_lo)[:, None, :], np.sin(x_lo)[:, None, :]
+    ch, sh = np.cos(x_hi)[:, :, None], np.sin(x_hi)[:, :, None]
     off = k0 - n0 * _TRIG_STEP
-    return (hi[:, :, None] * lo[:, None, :]).reshape(theta.size, -1)[:, off:off + k1 - k0]
+    rows, n = theta.size, x_hi.shape[1]
+    exact = out is not None and off == 0 and (k1 - k0) == n * _TRIG_STEP
+    bufs = [o[:rows].reshape(rows, n, _TRIG_STEP) for o in out] if exact else [None] * 3
+
+    def product(p, q, u, v, sign, dst, tmp):      # p q + sign u v (numpy's complex product's parts)
+        dst = np.multiply(p, q, out=dst)
+        tmp = np.multiply(u, v, out=tmp)
+        dst = np.add(dst, tmp, out=dst) if sign > 0 else np.subtract(dst, tmp, out=dst)
+        return dst.reshape(rows, -1)[:, off:off + k1 - k0]
+
+    cos = product(ch, cl, sh, sl, -1, bufs[0], bufs[2]) if part != "sin" else None
+    sin = product(ch, sl, sh, cl, +1, bufs[1] if part == "both" else bufs[0], bufs[2]) if part != "cos" else None
+    return (cos, sin) if part == "both" else (cos if part == "cos" else sin)
+
+
+_WORK = {}
+
+
+def _work(n, shape):
+    """``n`` reused float work arrays of ``shape`` (per shape; the mixture series' row blocks)."""
+    key = (n,) + tuple(shape)
+    got = _WORK.get(key)
+    if got is None:
+        if len(_WORK) > 8:
+            _WORK.clear()
+        got = _WORK[key] = [np.empty(shape) for _ in range(n)]
+    return got
 
 
 # ------------------------------------------------------------- conditioned (mixture) laws -----
@@ -806,16 +859,32 @@ def mixture_series(comps, weights, tolerance):
         kk = np.arange(k0, k1, dtype=float)
         pw = math.pi / width[r]
         t = kk[None, :] * pw[:, None]
-        phi = np.zeros(t.shape, dtype=complex)
+        # (real and imaginary parts apart, in place in reused work arrays: a real-times-complex
+        # product would cast, fresh temporaries fault pages)
+        re, im, rho, sinc, *trig = _work(7, t.shape)
+        re[:] = 0.0
+        im[:] = 0.0
+        zero = t == 0.0
         for wj, (c, s2, W, _, _) in zip(w, comps):
-            rho = np.exp(-0.5 * s2[r, None] * t * t)
+            np.multiply(-0.5 * s2[r, None] * t, t, out=rho)
+            np.exp(rho, out=rho)
             for i in range(W.shape[1]):
-                y = W[r, i:i + 1] * t
-                sinc = np.ones_like(y)
-                np.divide(_trig_multiples(W[r, i] * pw, k0, k1).imag, y, out=sinc, where=y != 0.0)
+                x = W[r, i:i + 1]
+                np.multiply(x, t, out=sinc)
+                with np.errstate(invalid="ignore"):
+                    np.divide(_multiples(W[r, i] * pw, k0, k1, "sin", trig), sinc, out=sinc)
+                if zero.any() or not x.all():
+                    sinc[zero | (x == 0.0)] = 1.0        # sin(y) / y at y = 0
                 rho *= sinc
-            phi += wj * rho * _trig_multiples((c[r] - lo[r]) * pw, k0, k1)
-        mag = np.abs(phi)
+            rho *= wj
+            cs, sn = _multiples((c[r] - lo[r]) * pw, k0, k1, "both", trig)
+            cs *= rho
+            re += cs
+            sn *= rho
+            im += sn
+        phi = np.empty(t.shape, dtype=complex)
+        phi.real, phi.imag = re, im
+        mag = np.hypot(re, im)
         # the core zeroes phi where the bound B = sum_j w_j B_j <= skip (and takes B as |phi|);
         # |phi| <= B, so only where |phi| <= skip can that happen: the bound there only
         low = (mag <= skip[r, None]) & (t > 0)
@@ -998,25 +1067,38 @@ def laws(x, tolerance=1e-6):
 # --------------------------------------------------------------------------- conversion -----
 class _AuxRows:
     """A frame's auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
-    values: the same numbers as the per-pixel path) seen by the rows of a batch."""
+    values: the same numbers as the per-pixel path) seen by the rows of a batch; several frames'
+    ``auxes`` (the conditioned strata): block k of the rows (``n`` rows each) sees ``auxes[k]``."""
 
-    def __init__(self, aux, space):
-        self.mode, self.sub = aux.mode, aux.sub
+    def __init__(self, auxes, space, n):
+        self.mode, self.sub = auxes[0].mode, auxes[0].sub
         for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
-            v = getattr(aux, name)
-            if hasattr(v, "_o") and hasattr(v, "form"):
-                z = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0)))
-                v = z + v
+            vals = [getattr(x, name) for x in auxes]
+            v = vals[0]
+            if all(u is v for u in vals):
+                if hasattr(v, "_o") and hasattr(v, "form"):
+                    v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + v
+            else:       # per block: each lifted on all rows (its sources' columns), its block's rows kept
+                lifted = [Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + u for u in vals]
+                c, A = np.empty(space.rows), np.zeros((space.rows, len(space.kind)))
+                for k, f in enumerate(lifted):
+                    blk = slice(k * n, (k + 1) * n)
+                    c[blk] = f.c[blk]
+                    A[blk, :f.A.shape[1]] = f.A[blk]
+                v = Forms(space, c, A)
             setattr(self, name, v)
 
 
 def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None, rule="gauss",
-                       max_terms=None):
+                       max_terms=None, combos=None):
     """To (degC) of ``pixels`` (all measured in the one subpage frame ``frame_words``: 834 words,
     floats or core uncertain values for the auxiliary words) as :class:`Forms`, one row per
     pixel: each pixel word read as word + ``quant_src`` (a core Source, one independent copy per
-    pixel; None: no quantisation). ``emissivity`` / ``tr``: floats or core uncertain values.
-    Runs ``mlx90640._Aux`` (core values, once) and ``mlx90640._to_core`` (once, on the rows)."""
+    pixel; None: no quantisation). ``emissivity`` / ``tr``: floats or core uncertain values;
+    ``combos``: instead, [(emissivity, tr)] (the conditioned strata): one block of rows per
+    combination, block k = the pixels with ``combos[k]`` (one conversion for all: a conversion's
+    Python work is paid once, not per stratum; each block's forms use its own stratum's sources).
+    Runs ``mlx90640._Aux`` (core values, once per combination) and ``mlx90640._to_core`` (once)."""
     from sls_thermal_plant import mlx90640 as mlx
 
     ctrl, sub = mlx.validate_frame(frame_words)
@@ -1024,23 +1106,25 @@ def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *
     pix = np.asarray(pixels, dtype=np.int64)
     if np.any(mlx.pixel_subpage(pix, mode) != sub):
         raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
-    space = Space(pix.size, rule, max_terms)
-    aux = _AuxRows(mlx._Aux(params, frame_words, ctrl, sub, mode, emissivity, tr), space)
+    combos = [(emissivity, tr)] if combos is None else list(combos)
+    nb = len(combos)
+    space = Space(pix.size * nb, rule, max_terms)
+    aux = _AuxRows([mlx._Aux(params, frame_words, ctrl, sub, mode, em, t) for em, t in combos], space, pix.size)
     w = np.array([float(frame_words[int(p)]) for p in pix])
     c = w - np.where(w > 32767.5, 65536.0, 0.0)
     if quant_src is None:
-        raw = c
+        raw = np.tile(c, nb)
     else:
         if np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
             raise mlx.Mlx90640Error("an uncertain frame word reaches the two's-complement wrap-around at 32767.5")
         j = space.own(quant_src)
-        A = np.zeros((pix.size, j + 1))
+        A = np.zeros((space.rows, j + 1))
         A[:, j] = quant_src.sigma
-        raw = Forms(space, c + quant_src.mu, A)
+        raw = Forms(space, np.tile(c + quant_src.mu, nb), A)
     il = ((pix // mlx.COLUMNS) % 2).astype(float)
     conv = np.array([0.0, -1.0, 0.0, 1.0])[pix % 4] * (1.0 - 2.0 * il)
-    return mlx._to_core(params, aux, raw, params.alpha[pix], params.offset[pix], params.kta[pix],
-                        params.kv[pix], il, conv)
+    return mlx._to_core(params, aux, raw, *(np.tile(v, nb) for v in (params.alpha[pix], params.offset[pix],
+                        params.kta[pix], params.kv[pix], il, conv)))
 
 
 # ------------------------------------------------------------------------------ the tool -----
@@ -1166,16 +1250,24 @@ def _quantisation_dist():
     return _QUANT_DIST[0]
 
 
-def _frame_rows(T, mine, bad, nbs, index):
+def _frame_rows(T, mine, bad, nbs, index, block=None):
     """The output rows of one frame's batch ``T``: [(output indices, c, A, var, kind, k4, err)] --
     the measured pixels' own rows, and per broken / outlier pixel the mean of its neighbours'
     conversions (mlx90640's correction: shared sources add up, each neighbour's own sources --
-    its word, its steps' residuals -- stay apart)."""
+    its word, its steps' residuals -- stay apart). ``block``: (k, n), the rows of block k of a
+    stacked batch (``batch_temperatures(combos=...)``) over the columns they use."""
     n = T.A.shape[1]
     var, _, k4, kind = T.space.arrays(n)
     err = T.space.err_matrix(n)
-    pos = {p: i for i, p in enumerate(T.pixels)}
     shared = np.array([s is not None for s in T.space.shared[:n]], dtype=bool)
+    if block is not None:
+        k, m = block
+        rows = slice(k * m, (k + 1) * m)
+        cols = np.flatnonzero((T.A[rows] != 0.0).any(axis=0))
+        px, T = T.pixels, Forms(T.space, T.c[rows], T.A[rows][:, cols])
+        T.pixels = px
+        var, k4, kind, err, shared = var[cols], k4[cols], kind[cols], err[rows][:, cols], shared[cols]
+    pos = {p: i for i, p in enumerate(T.pixels)}
     out = []
     good = [p for p in mine if p not in bad]
     if good:
@@ -1245,14 +1337,13 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
         rows_px = sorted({p for p in mine if p not in bad} | {j for v in nbs.values() for j in v})
-        per_combo = []
-        for em, trv in combos:
-            # (conditioned: the core's product rule in every step, linearise.product_rule_steps)
-            T = batch_temperatures(params, f, qsrc, rows_px, em, trv, pattern=pattern,
-                                   rule="product" if nodes else rule,
-                                   max_terms=max_terms)
-            T.pixels = rows_px
-            per_combo.append(_frame_rows(T, mine, bad, nbs, index))
+        # (conditioned: the core's product rule in every step, linearise.product_rule_steps; the
+        # strata as blocks of rows of one conversion)
+        T = batch_temperatures(params, f, qsrc, rows_px, None, None, pattern=pattern,
+                               rule="product" if nodes else rule, max_terms=max_terms, combos=combos)
+        T.pixels = rows_px
+        per_combo = [_frame_rows(T, mine, bad, nbs, index, (k, len(rows_px)) if nodes else None)
+                     for k in range(len(combos))]
         if not nodes:
             for out, c, A, var, kind, k4, err in per_combo[0]:
                 col.add(out, c, A, var, kind, k4, options.tolerance)

@@ -395,7 +395,7 @@ def _merged(x, idx, cols, kind):
 def _unary(x, name, param=None):
     """core.linearise._linearise_unary, every row: E g, Cov(g, v) / Var v and the residual
     variance by quadrature over the exact law of each row's form."""
-    fn = unary_function(name, param)
+    fn = _FAST.get((name, param)) or unary_function(name, param)
     sp = x.space
     rows = sp.rows
     n = x.A.shape[1]
@@ -440,8 +440,12 @@ def _unary(x, name, param=None):
     return _with_residual(sp, eg, x.A * beta[:, None], np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
 
 
+#: the conversion's ``** 0.25`` at the quadrature nodes as two square roots: within an ulp of
+#: np.power's (both ~correctly rounded: the moments move by ~1e-16 relative), ~8x cheaper
+_FAST = {("power", 0.25): lambda x: np.sqrt(np.sqrt(x))}
+
 _QUAD_BUDGET = 2 ** 16      # nodes x rows per quadrature chunk (cache-sized arrays)
-_TABLE_BUDGET = 2 ** 16      # cells x rows per quantile table chunk
+_TABLE_BUDGET = 2 ** 17      # cells x rows per quantile table chunk (measured: ~12 % faster than 2^16)
 
 
 def _quadrature(x, idx, cols, kind):

@@ -388,8 +388,17 @@ def _product_eligible(k):
 
 def _merged(x, idx, cols, kind):
     """_quadrature's product rule for a merged group (rows ``idx``, columns ``cols[i]`` per row)."""
-    k = kind[cols[0]]
-    yield (idx,) + _lin.product_rule(x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), k)
+    yield from _product_chunks(idx, x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), kind[cols[0]])
+
+
+def _product_chunks(idx, c, coef, k):
+    """The product rule's (rows, nodes, weights) in row chunks of ~_QUAD_BUDGET nodes x rows
+    (cache-sized: the moments' passes over 1536 rows x 144 nodes ran from memory)."""
+    n = _lin.PRODUCT_NODES[0] ** int(np.sum(k == _UNIFORM)) * _lin.PRODUCT_NODES[1]
+    step = max(1, _QUAD_BUDGET // n)
+    for s0 in range(0, idx.size, step):
+        blk = slice(s0, s0 + step)
+        yield (idx[blk],) + _lin.product_rule(c[blk], coef[blk], k)
 
 
 def _unary(x, name, param=None):
@@ -462,7 +471,7 @@ def _quadrature(x, idx, cols, kind):
         ok = np.ones(idx.size, dtype=bool) if sp.rule == "product" else \
             _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7, probe=GAUSS_MAX_TERMS)
         if ok.any():
-            yield (idx[ok],) + _lin.product_rule(c[ok], coef[ok], k)
+            yield from _product_chunks(idx[ok], c[ok], coef[ok], k)
         if ok.all():
             return
         idx, coef, c = idx[~ok], coef[~ok], c[~ok]

@@ -864,9 +864,15 @@ def mixture_series(comps, weights, tolerance):
             out = out + wj * np.exp(log_b)
         return out
 
+    # the bound at every power-of-two K the doubling can ask for, all rows in one call (a call
+    # per K and row set cost ~0.1 ms each for a single pixel)
+    ks = 2 ** np.arange(int(math.log2(_al.K_MIN)), int(math.log2(_al.K_MAX)) + 1)
+    at_k = bound(ks[None, :] * (math.pi / width)[:, None], np.arange(rows))
+
     def tail(K, r):
-        t = (K * math.pi / width[r])[:, None]
-        return _cond.tail_bound(bound(t, r)[:, 0], K, width[r])
+        j = int(np.searchsorted(ks, K))
+        b = at_k[r, j] if j < ks.size and ks[j] == K else bound((K * math.pi / width[r])[:, None], r)[:, 0]
+        return _cond.tail_bound(b, K, width[r])
 
     def chunk(r, k0, k1):      # sum_j w_j phi_j(t) exp(-i t a) and its magnitude (the bound where skipped)
         kk = np.arange(k0, k1, dtype=float)
@@ -1270,9 +1276,12 @@ def _frame_rows(T, mine, bad, nbs, index, block=None):
     its word, its steps' residuals -- stay apart). ``block``: (k, n), the rows of block k of a
     stacked batch (``batch_temperatures(combos=...)``) over the columns they use."""
     n = T.A.shape[1]
-    var, _, k4, kind = T.space.arrays(n)
-    err = T.space.err_matrix(n)
-    shared = np.array([s is not None for s in T.space.shared[:n]], dtype=bool)
+    cached = getattr(T, "_columns", None)     # (the blocks of a stacked batch share them)
+    if cached is None or cached[0] != n:
+        var, _, k4, kind = T.space.arrays(n)
+        cached = T._columns = (n, var, k4, kind, T.space.err_matrix(n),
+                               np.array([s is not None for s in T.space.shared[:n]], dtype=bool))
+    _, var, k4, kind, err, shared = cached
     if block is not None:
         k, m = block
         rows = slice(k * m, (k + 1) * m)

@@ -49,13 +49,18 @@ bookkeeping; most of the remaining cost is memory traffic, hence the row blocks 
 work arrays below.
 
 Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
-on the uncertain emissivity / reflected temperature): the conversion runs once per stratum
-combination (each stratum's emissivity a new uniform source, every step by the core's product
-rule, ``rule="product"``, as the core's conditioned path does), and each pixel's law is the
-mixture's: one COS series of the summed characteristic function (:func:`mixture_series`, the
-vectorised ``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to
-<= 4e-12 relative (tests), at ~4-5x the unconditioned batch's cost: 4 conversions, 4 cfs per COS
-term and ~1024 terms (the strata's tiny residuals no longer smooth the law's kinks).
+on the uncertain emissivity / reflected temperature): ONE conversion per frame whose rows are the
+pixels once per stratum combination (``batch_temperatures(combos=...)``: block k of the rows
+sees stratum k's emissivity, a new uniform source; every step by the core's product rule,
+``rule="product"``, as the core's conditioned path does; the blocks' product-rule groups, which
+differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
+one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
+``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to <= 4e-12
+relative (tests). Its cost (768 pixels, 4 strata): ~45 % the mixture's series (4 cfs per COS
+term and ~1024 terms: the strata's tiny residuals no longer smooth the law's kinks; the trig
+multiples by angle addition in reused real work arrays), ~25 % the cdf tables (4096 cells per
+pixel) and inversion, ~20 % the two conversions of 1536 rows (the product rule's moments in
+cache-sized row chunks, ``** 0.25`` as two square roots).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then

@@ -265,3 +265,36 @@ def test_trig_multiples_match_direct_cos_and_sin():
         # the argument's own rounding (~1e-16 of up to ~3000 rad) bounds any evaluation's agreement
         assert np.max(np.abs(e.real - np.cos(arg))) < 1e-12
         assert np.max(np.abs(e.imag - np.sin(arg))) < 1e-12
+
+
+def test_strata_as_row_blocks_equal_one_conversion_per_stratum(params, frames):
+    # batch_temperatures(combos=...): block k of the one stacked conversion (its product-rule
+    # groups merged across blocks) against the conversion with stratum k's emissivity alone
+    from sls_uq_monitor.core import condition as cond
+    from sls_uq_monitor.core.sources import make_source
+
+    src = Inputs(frames, {}, (0.93, 0.97), None, False, False, "uq")
+    strata = cond.stratum_sources(conditioned_sources(src)[0], 4)
+    combos = [(e, src.tr) for e in strata]
+    f = src.frames[0]
+    ctrl, sub = mlx.validate_frame(f)
+    px = [p for p in range(0, 768, 5) if int(mlx.pixel_subpage(p, mlx._mode(ctrl, None))) == sub]
+    q = make_source(pb._quantisation_dist())
+    T = pb.batch_temperatures(params, f, q, px, None, None, rule="product", combos=combos)
+    n = len(px)
+    var_t = T.space.arrays(T.A.shape[1])[0]
+    for k, (em, tr) in enumerate(combos):
+        S = pb.batch_temperatures(params, f, q, px, em, tr, rule="product")
+        blk = slice(k * n, (k + 1) * n)
+        var_s = S.space.arrays(S.A.shape[1])[0]
+        # (the columns' order differs: the sums' rounding; measured c 5e-15, std 8e-13; another
+        # stratum's emissivity would move c by ~6e-3)
+        assert np.max(np.abs(T.c[blk] / S.c - 1)) < 1e-13
+        std_t, std_s = np.sqrt((T.A[blk] ** 2) @ var_t), np.sqrt((S.A ** 2) @ var_s)
+        assert np.max(np.abs(std_t / std_s - 1)) < 1e-11
+        # the same terms (the laws' inputs), up to column order: sorted |coefficients| per row (a
+        # tiny residual's sqrt(Var g - beta^2 Var v) amplifies that rounding: measured 9e-9 of the std)
+        a_t = np.sort(np.abs(T.A[blk][:, (T.A[blk] != 0).any(axis=0)]), axis=1)
+        a_s = np.sort(np.abs(S.A[:, (S.A != 0).any(axis=0)]), axis=1)
+        assert a_t.shape == a_s.shape
+        assert np.max(np.abs(a_t - a_s) / std_s[:, None]) < 1e-7

@@ -31,6 +31,20 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(scope="module")
+def params():
+    """The shipped MLX90640's calibration parameters (its EEPROM), for the mlx90640 test files."""
+    from sls_thermal_plant import mlx90640 as mlx
+    return mlx.extract_parameters(mlx.load_eeprom())
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """The shipped MLX90640's two raw subpage frames."""
+    from sls_thermal_plant import mlx90640 as mlx
+    return mlx.load_frames()
+
+
+@pytest.fixture(scope="module")
 def ros_context():
     """rclpy initialised for the module's tests, shut down after them."""
     import rclpy

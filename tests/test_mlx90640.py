@@ -16,16 +16,6 @@ from sls_thermal_plant import mlx90640 as mlx
 REF = mlx.REFERENCE_DIR
 
 
-@pytest.fixture(scope="module")
-def params():
-    return mlx.extract_parameters(mlx.load_eeprom())
-
-
-@pytest.fixture(scope="module")
-def frames():
-    return mlx.load_frames()
-
-
 def frame_of(frames, sub):
     return next(f for f in frames if f[833] == sub)
 

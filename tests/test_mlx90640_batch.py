@@ -24,16 +24,6 @@ LEVELS = (np.arange(101) + 0.5) / 101
 OPTIONS = uq.options_for("exact")
 
 
-@pytest.fixture(scope="module")
-def params():
-    return mlx.extract_parameters(mlx.load_eeprom())
-
-
-@pytest.fixture(scope="module")
-def frames():
-    return mlx.load_frames()
-
-
 COND = "conditioned on 1 source, 4 strata"
 
 

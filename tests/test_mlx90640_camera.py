@@ -11,11 +11,6 @@ from sls_thermal_plant.camera_model import CameraConfig, ThermalCamera
 from sls_thermal_plant.plant_model import HeatBedPlant
 
 
-@pytest.fixture(scope="module")
-def params():
-    return mlx.extract_parameters(mlx.load_eeprom())
-
-
 def _fields():
     rng = np.random.default_rng(5)
     yield "uniform 25", np.full((24, 32), 25.0)

@@ -13,16 +13,6 @@ from sls_uq_monitor import cli
 PIX = 400
 
 
-@pytest.fixture(scope="module")
-def params():
-    return mlx.extract_parameters(mlx.load_eeprom())
-
-
-@pytest.fixture(scope="module")
-def frames():
-    return mlx.load_frames()
-
-
 def run(capsys, *argv):
     rc = cli.main(["mlx90640", *argv])
     out = capsys.readouterr()

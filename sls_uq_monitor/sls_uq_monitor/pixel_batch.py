@@ -673,15 +673,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
             np.divide(_multiples(W[r, i] * pw, k0, k1, "sin"), y, out=sinc, where=y != 0.0)
             rho *= sinc
         mag = np.abs(rho)
-        # the core sets phi to 0 where the cf bound is <= skip (and takes the bound as |phi|
-        # there); |rho| <= bound, so only where |rho| <= skip can that happen: the bound there only
-        low = mag <= skip[r, None]
-        if low.any():
-            ri, ki = np.nonzero(low)
-            b = bound(t[ri, ki][:, None], r[ri])[:, 0]
-            off = b <= skip[r[ri]]
-            rho[ri[off], ki[off]] = 0.0
-            mag[ri[off], ki[off]] = b[off]
+        _skip_below_bound(rho, mag, t, r, skip, bound)
         return rho, mag
 
     all_rows = np.arange(rows)
@@ -718,6 +710,19 @@ def _half_width(k2, k4, W, L):
         rest = np.maximum(rest - r * r / 3.0, 0.0)
         best = np.minimum(best, whole + L * np.sqrt(rest))
     return np.minimum(L * np.sqrt(k2 + np.sqrt(np.abs(k4))), best)
+
+
+def _skip_below_bound(phi, mag, t, r, skip, bound):
+    """The core's skip rule, in place: phi = 0 and |phi| := the cf bound B where B <= skip (rows
+    ``r`` x frequencies ``t``). |phi| <= B, so only where |phi| <= skip can that happen: the
+    bound is computed there only (t = 0, where phi = 1, never)."""
+    low = (mag <= skip[r, None]) & (t > 0)
+    if low.any():
+        ri, ki = np.nonzero(low)
+        B = bound(t[ri, ki][:, None], r[ri])[:, 0]
+        off = B <= skip[r[ri]]
+        phi[ri[off], ki[off]] = 0.0
+        mag[ri[off], ki[off]] = B[off]
 
 
 def _doubled_series(rows, chunk, tail, width, target):
@@ -909,15 +914,7 @@ def mixture_series(comps, weights, tolerance):
         phi = np.empty(t.shape, dtype=complex)
         phi.real, phi.imag = re, im
         mag = np.hypot(re, im)
-        # the core zeroes phi where the bound B = sum_j w_j B_j <= skip (and takes B as |phi|);
-        # |phi| <= B, so only where |phi| <= skip can that happen: the bound there only
-        low = (mag <= skip[r, None]) & (t > 0)
-        if low.any():
-            ri, ki = np.nonzero(low)
-            B = bound(t[ri, ki][:, None], r[ri])[:, 0]
-            off = B <= skip[r[ri]]
-            phi[ri[off], ki[off]] = 0.0
-            mag[ri[off], ki[off]] = B[off]
+        _skip_below_bound(phi, mag, t, r, skip, bound)
         return phi, mag
 
     out_Fk, Kfin = _doubled_series(rows, chunk, tail, width, target)

@@ -81,6 +81,7 @@ from .core.graph import unary_function
 from .core import linearise as _lin
 from .core.linearise import RESIDUAL_ERR_UNIT
 from .core.sources import REGISTRY
+from . import pixel_kernels as _pk
 
 __all__ = ["Forms", "Space", "NotBatchable", "laws", "batch_temperatures"]
 
@@ -673,7 +674,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
             np.divide(_multiples(W[r, i] * pw, k0, k1, "sin"), y, out=sinc, where=y != 0.0)
             rho *= sinc
         mag = np.abs(rho)
-        _skip_below_bound(rho, mag, t, r, skip, bound)
+        _skip_below_bound(rho, mag, k0, pw, r, skip, bound)
         return rho, mag
 
     all_rows = np.arange(rows)
@@ -712,14 +713,16 @@ def _half_width(k2, k4, W, L):
     return np.minimum(L * np.sqrt(k2 + np.sqrt(np.abs(k4))), best)
 
 
-def _skip_below_bound(phi, mag, t, r, skip, bound):
+def _skip_below_bound(phi, mag, k0, pw, r, skip, bound):
     """The core's skip rule, in place: phi = 0 and |phi| := the cf bound B where B <= skip (rows
-    ``r`` x frequencies ``t``). |phi| <= B, so only where |phi| <= skip can that happen: the
-    bound is computed there only (t = 0, where phi = 1, never)."""
-    low = (mag <= skip[r, None]) & (t > 0)
+    ``r`` x frequencies t = k pw, k = k0, k0 + 1, ...). |phi| <= B, so only where |phi| <= skip can
+    that happen: the bound is computed there only (t = 0, where phi = 1, never)."""
+    low = mag <= skip[r, None]
+    if k0 == 0:
+        low[:, 0] = False
     if low.any():
         ri, ki = np.nonzero(low)
-        B = bound(t[ri, ki][:, None], r[ri])[:, 0]
+        B = bound(((k0 + ki).astype(float) * pw[ri])[:, None], r[ri])[:, 0]
         off = B <= skip[r[ri]]
         phi[ri[off], ki[off]] = 0.0
         mag[ri[off], ki[off]] = B[off]
@@ -766,46 +769,28 @@ _TRIG_STEP = 16
 _COS_LAW_ROWS = 128
 
 
-def _multiples(theta, k0, k1, part, out=None):
+def _multiples(theta, k0, k1, part):
     """cos and / or sin of k theta for k = k0 .. k1 - 1 (rows x (k1 - k0)) by angle addition from
     those of 16 small and (k1 - k0) / 16 large multiples: a few ulp like direct cos / sin calls,
     but two multiplies and an add per value instead of a transcendental call (the COS
-    coefficients' main cost). ``part``: "cos", "sin" or "both" ((cos, sin)). ``out``: work
-    arrays (:func:`_work`) the results are written into when k0 and k1 are multiples of 16 (the
-    doubled series' chunks): fresh ~1 MB temporaries cost page faults comparable to the arithmetic."""
+    coefficients' main cost). ``part``: "cos", "sin" or "both" ((cos, sin))."""
     n0 = k0 // _TRIG_STEP
     x_lo = theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :]
     x_hi = theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :]
     cl, sl = np.cos(x_lo)[:, None, :], np.sin(x_lo)[:, None, :]
     ch, sh = np.cos(x_hi)[:, :, None], np.sin(x_hi)[:, :, None]
     off = k0 - n0 * _TRIG_STEP
-    rows, n = theta.size, x_hi.shape[1]
-    exact = out is not None and off == 0 and (k1 - k0) == n * _TRIG_STEP
-    bufs = [o[:rows].reshape(rows, n, _TRIG_STEP) for o in out] if exact else [None] * 3
+    rows = theta.size
 
-    def product(p, q, u, v, sign, dst, tmp):      # p q + sign u v (numpy's complex product's parts)
-        dst = np.multiply(p, q, out=dst)
-        tmp = np.multiply(u, v, out=tmp)
-        dst = np.add(dst, tmp, out=dst) if sign > 0 else np.subtract(dst, tmp, out=dst)
+    def product(p, q, u, v, sign):      # p q + sign u v (numpy's complex product's parts)
+        dst = p * q
+        tmp = u * v
+        dst = dst + tmp if sign > 0 else dst - tmp
         return dst.reshape(rows, -1)[:, off:off + k1 - k0]
 
-    cos = product(ch, cl, sh, sl, -1, bufs[0], bufs[2]) if part != "sin" else None
-    sin = product(ch, sl, sh, cl, +1, bufs[1] if part == "both" else bufs[0], bufs[2]) if part != "cos" else None
+    cos = product(ch, cl, sh, sl, -1) if part != "sin" else None
+    sin = product(ch, sl, sh, cl, +1) if part != "cos" else None
     return (cos, sin) if part == "both" else (cos if part == "cos" else sin)
-
-
-_WORK = {}
-
-
-def _work(n, shape):
-    """``n`` reused float work arrays of ``shape`` (per shape; the mixture series' row blocks)."""
-    key = (n,) + tuple(shape)
-    got = _WORK.get(key)
-    if got is None:
-        if len(_WORK) > 8:
-            _WORK.clear()
-        got = _WORK[key] = [np.empty(shape) for _ in range(n)]
-    return got
 
 
 # ------------------------------------------------------------- conditioned (mixture) laws -----
@@ -884,37 +869,22 @@ def mixture_series(comps, weights, tolerance):
         b = at_k[r, j] if j < ks.size and ks[j] == K else bound((K * math.pi / width[r])[:, None], r)[:, 0]
         return _cond.tail_bound(b, K, width[r])
 
+    # the components stacked for the kernel: phase angles (c_j - a) pi / width, Gaussian variances,
+    # uniform half-widths (padded with zeros: no term)
+    pw_all = math.pi / width
+    theta = np.array([(p[0] - lo) * pw_all for p in comps])
+    S2 = np.array([p[1] for p in comps])
+    nu = max(p[2].shape[1] for p in comps)
+    Wst = np.zeros((len(comps), rows, nu))
+    for j, p in enumerate(comps):
+        Wst[j, :, nu - p[2].shape[1]:] = p[2]
+
     def chunk(r, k0, k1):      # sum_j w_j phi_j(t) exp(-i t a) and its magnitude (the bound where skipped)
-        kk = np.arange(k0, k1, dtype=float)
-        pw = math.pi / width[r]
-        t = kk[None, :] * pw[:, None]
-        # (real and imaginary parts apart, in place in reused work arrays: a real-times-complex
-        # product would cast, fresh temporaries fault pages)
-        re, im, rho, sinc, *trig = _work(7, t.shape)
-        re[:] = 0.0
-        im[:] = 0.0
-        zero = t == 0.0
-        for wj, (c, s2, W, _, _) in zip(w, comps):
-            np.multiply(-0.5 * s2[r, None] * t, t, out=rho)
-            np.exp(rho, out=rho)
-            for i in range(W.shape[1]):
-                x = W[r, i:i + 1]
-                np.multiply(x, t, out=sinc)
-                with np.errstate(invalid="ignore"):
-                    np.divide(_multiples(W[r, i] * pw, k0, k1, "sin", trig), sinc, out=sinc)
-                if zero.any() or not x.all():
-                    sinc[zero | (x == 0.0)] = 1.0        # sin(y) / y at y = 0
-                rho *= sinc
-            rho *= wj
-            cs, sn = _multiples((c[r] - lo[r]) * pw, k0, k1, "both", trig)
-            cs *= rho
-            re += cs
-            sn *= rho
-            im += sn
-        phi = np.empty(t.shape, dtype=complex)
-        phi.real, phi.imag = re, im
-        mag = np.hypot(re, im)
-        _skip_below_bound(phi, mag, t, r, skip, bound)
+        phi = np.empty((r.size, k1 - k0), dtype=complex)
+        mag = np.empty((r.size, k1 - k0))
+        _pk.mixture_cf(w, np.ascontiguousarray(theta[:, r]), np.ascontiguousarray(Wst[:, r]),
+                       np.ascontiguousarray(S2[:, r]), pw_all[r], k0, k1, phi, mag)
+        _skip_below_bound(phi, mag, k0, pw_all[r], r, skip, bound)
         return phi, mag
 
     out_Fk, Kfin = _doubled_series(rows, chunk, tail, width, target)
@@ -954,16 +924,15 @@ class RowLaws:
         kmax = max(p[2].shape[1] for p in parts)
         self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
         self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
-        self._tabs = {}
         M = np.full(self.mean.size, 256)
         while np.any(M < 4 * self.Kt):
             M = np.where(M < 4 * self.Kt, 2 * M, M)
         self.M = M
 
     def _table(self, m, r, buf):
-        """CosDist._table for rows r (all with M = m): (F (rows, m+1), Z (its real part: the
-        density f), h); the grid x_j = a + j h only where the quantiles need it (not tabulated).
-        ``buf``: (z, Z, F) work arrays of at least r.size rows, reused across row chunks (fresh
+        """The real FFT behind CosDist._table for rows r (all with M = m): (Z, h) -- the density on
+        the grid x_j = a + j h is Re Z_j, the cdf j / m - Im Z_j (``pixel_kernels.table_quantiles``).
+        ``buf``: (z, Z) work arrays of at least r.size rows, reused across row chunks (fresh
         ~1 MB temporaries cost page faults comparable to the arithmetic)."""
         n = r.size
         L = self.b[r] - self.a[r]
@@ -974,85 +943,31 @@ class RowLaws:
         # extension of the cdf's sine coefficients B_k = A_k L / (k pi) (DST-I, minus the imaginary part)
         B = A[:, 1:] * (L / math.pi)[:, None]
         B /= np.arange(1, K, dtype=float)[None, :]
-        z, Z, F = buf[0][:n], buf[1][:n], buf[2][:n]
+        z, Z = buf[0][:n], buf[1][:n]
         z[:, 0] = A[:, 0]
         np.add(A[:, 1:], B, out=z[:, 1:K])
         np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])     # (z[K:2m-K+1] stays 0)
         np.fft.rfft(z, axis=1, out=Z)
-        # F = 0.5 Fk[0] (x - a) + Fint = j / m + Fint inside (Fk[0] = 2 / L), 0 and 1 at the
-        # ends; clipped to [0, 1], made monotone
-        np.subtract(np.arange(1, m, dtype=float)[None, :] / m, Z.imag[:, 1:m], out=F[:, 1:-1])
-        F[:, 0] = 0.0
-        F[:, -1] = 1.0
-        np.clip(F, 0.0, 1.0, out=F)
-        np.maximum.accumulate(F, axis=1, out=F)
-        return F, Z, L / m
+        return Z, L / m
 
     def quantile(self, q):
-        """(rows, len(q)) quantiles (CosDist.quantile per row), per row chunk: its table, the
-        cells bracketing q (F, f at both ends) and the cubic Hermite inversion, in work arrays
-        reused across chunks (fresh ~0.3-1 MB temporaries cost page faults comparable to the
-        arithmetic)."""
+        """(rows, len(q)) quantiles (CosDist.quantile per row), per row chunk: its table's real FFT
+        (:meth:`_table`), then the table, the cells bracketing q and the cubic Hermite inversion
+        (``pixel_kernels.table_quantiles``)."""
         q = np.atleast_1d(np.asarray(q, dtype=float))
         out = np.empty((self.mean.size, q.size))
         for m in np.unique(self.M):
             m = int(m)
             rows = np.flatnonzero(self.M == m)
             step = min(rows.size, max(1, _TABLE_BUDGET // (m + 1)))      # (rows per chunk: cache-sized tables)
-            buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex), np.empty((step, m + 1)))
-            work = [np.empty((step, q.size)) for _ in range(7)]
-            cells = np.empty((step, q.size), dtype=np.int64)
+            buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex))
+            res = np.empty((step, q.size))
             for s0 in range(0, rows.size, step):
                 r = rows[s0:s0 + step]
-                n = r.size
-                F, Z, h = self._table(m, r, buf)
-                i = cells[:n]
-                for j in range(n):
-                    i[j] = F[j].searchsorted(q)
-                np.clip(i, 1, m, out=i)
-                i -= 1
-                # the bracketing values by flat indices into the chunk's (contiguous) tables
-                flat = i + (np.arange(n) * (m + 1))[:, None]
-                y0, y1, d0, d1, t, H, dH = (w[:n] for w in work)
-                F.ravel().take(flat, out=y0)
-                F.ravel().take(flat + 1, out=y1)
-                np.multiply(Z.ravel().take(flat).real, h[:, None], out=d0)
-                np.multiply(Z.ravel().take(flat + 1).real, h[:, None], out=d1)
-                _invert(q, y0, y1, d0, d1, t, H, dH)
-                t *= h[:, None]
-                out[r] = (self.a[r, None] + i * h[:, None]) + t
+                Z, h = self._table(m, r, buf)
+                _pk.table_quantiles(Z, q, self.a[r], h, res[:r.size])
+                out[r] = res[:r.size]
         return out
-
-
-def _invert(q, y0, y1, d0, d1, t, H, dH):
-    """CosDist's cubic Hermite inversion on the cells (y0, y1: the cdf at both ends, d0, d1: the
-    density times the cell width), into t (the position in the cell, 0..1); the same operations
-    in the same order, in place (H, dH: work arrays)."""
-    dy = y1 - y0
-    c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-    c2x2 = 2 * c2
-    qb = np.broadcast_to(q[None, :], dy.shape)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        np.subtract(qb, y0, out=t)
-        t /= dy
-        np.clip(t, 0.0, 1.0, out=t)
-        for _ in range(3):
-            np.multiply(t, c3, out=H)          # H = y0 + t (d0 + t (c2 + t c3)) - q
-            H += c2
-            H *= t
-            H += d0
-            H *= t
-            H += y0
-            H -= qb
-            np.multiply(t, 3, out=dH)          # dH = d0 + t (2 c2 + (3 t) c3)
-            dH *= c3
-            dH += c2x2
-            dH *= t
-            dH += d0
-            H /= dH
-            t -= H
-            np.clip(t, 0.0, 1.0, out=t)
-    t[~np.isfinite(t)] = 0.5
 
 
 class Laws:

@@ -1,0 +1,162 @@
+"""Compiled loops of the all-pixel exact evaluator (``pixel_batch``) and the conditioned law.
+
+Hand-written (numba) because numpy cannot fuse them: the mixture's characteristic function at
+~1024 frequencies x 4 strata x 768 pixels is ~3e6 complex values, each a product of a Gaussian
+factor, two sincs and a phase; as whole-array numpy passes that was ~10 temporaries of
+(rows x terms) per stratum (memory traffic, ~250 ms), and a transcendental call per value costs
+~20 ns on this machine. Here each row's terms are one loop with the cosines / sines and the
+Gaussian factor carried by recurrences (a complex rotation, a ratio), restarted exactly every
+``RESTART`` terms: their rounding grows ~linearly (trig, <= ~1e-14 absolute) and ~quadratically
+(the Gaussian factor's ratio, <= ~3e-13 relative) within a restart block, far below the
+tolerances of the numbers they feed (tests/test_mlx90640_batch.py checks the kernel against
+direct np.exp / np.cos / np.sin evaluations). No fastmath (no reassociation), no parallel
+(the cores are shared). Imported only by the modules that use the kernels (numba's import and
+first call from its cache take ~1 s).
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+#: terms per block: within a block the values are a block-start value times a table over the
+#: block's offsets (angle addition; exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
+#: exp(-2 alpha kb l)), a loop without a recurrence, so the compiler vectorises it
+BLOCK = 64
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _rotations(theta, n, c, s):
+    """c[l], s[l] = cos(l theta), sin(l theta) for l < n, by rotations (error ~l ulp)."""
+    rc, rs = math.cos(theta), math.sin(theta)
+    c[0], s[0] = 1.0, 0.0
+    for m in range(1, n):
+        c[m] = c[m - 1] * rc - s[m - 1] * rs
+        s[m] = s[m - 1] * rc + c[m - 1] * rs
+
+
+@numba.njit(cache=True, error_model="numpy")
+def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
+    """phi[r, k - k0] = sum_j w[j] exp(-s2[j, r] t^2 / 2) prod_i sinc(W[j, r, i] t) exp(i k theta_c[j, r])
+    with t = k pw[r], for k0 <= k < k1 (the mixture's cf times exp(-i t a): theta_c = (c_j - a) pw),
+    and mag = |phi|. sinc(0) = 1; a zero half-width W is no term."""
+    J, R, nu = W.shape
+    n = k1 - k0
+    B = BLOCK
+    re = np.empty(n)
+    im = np.empty(n)
+    buf = np.empty(B)
+    L = np.empty(B)          # exp(-alpha l^2)
+    T = np.empty(B)          # exp(-2 alpha B l): P's step from block to block
+    P = np.empty(B)          # exp(-2 alpha kb l)
+    cl = np.empty((nu + 1, B))
+    sl = np.empty((nu + 1, B))
+    th = np.empty(nu + 1)
+    C = np.empty(nu + 1)
+    S = np.empty(nu + 1)
+    RC = np.empty(nu + 1)
+    RS = np.empty(nu + 1)
+    x = np.empty(nu + 1)
+    for r in range(R):
+        p = pw[r]
+        re[:] = 0.0
+        im[:] = 0.0
+        for j in range(J):
+            wj = w[j]
+            alpha = 0.5 * s2[j, r] * p * p
+            L[0] = 1.0
+            ratio = math.exp(-alpha)
+            q = math.exp(-2.0 * alpha)
+            for m in range(1, B):
+                L[m] = L[m - 1] * ratio
+                ratio *= q
+            t1 = math.exp(-2.0 * alpha * B)
+            p1 = math.exp(-2.0 * alpha * k0)
+            T[0] = 1.0
+            P[0] = 1.0
+            for m in range(1, B):
+                T[m] = T[m - 1] * t1
+                P[m] = P[m - 1] * p1
+            # the angles: 0 the phase, 1.. the uniforms' (those of a non-zero half-width)
+            na = 1
+            th[0] = theta_c[j, r]
+            for i in range(nu):
+                if W[j, r, i] != 0.0:
+                    x[na] = W[j, r, i]
+                    th[na] = W[j, r, i] * p
+                    na += 1
+            for a in range(na):
+                _rotations(th[a], B, cl[a], sl[a])
+                C[a], S[a] = math.cos(th[a] * k0), math.sin(th[a] * k0)
+                RC[a], RS[a] = math.cos(th[a] * B), math.sin(th[a] * B)
+            for kb in range(k0, k1, B):
+                nl = min(B, k1 - kb)
+                o = kb - k0
+                A = wj * math.exp(-alpha * float(kb) * float(kb))
+                for m in range(nl):
+                    buf[m] = A * L[m] * P[m]
+                for a in range(1, na):
+                    ca, sa, xa = C[a], S[a], x[a]
+                    for m in range(nl):
+                        buf[m] *= (sa * cl[a, m] + ca * sl[a, m]) / (xa * ((kb + m) * p))
+                if kb == 0:
+                    buf[0] = A               # (sinc(0) = 1)
+                ca, sa = C[0], S[0]
+                for m in range(nl):
+                    re[o + m] += buf[m] * (ca * cl[0, m] - sa * sl[0, m])
+                    im[o + m] += buf[m] * (sa * cl[0, m] + ca * sl[0, m])
+                for m in range(B):
+                    P[m] *= T[m]
+                for a in range(na):
+                    c = C[a] * RC[a] - S[a] * RS[a]
+                    S[a] = S[a] * RC[a] + C[a] * RS[a]
+                    C[a] = c
+        for k in range(n):
+            phi[r, k] = complex(re[k], im[k])
+            mag[r, k] = math.sqrt(re[k] * re[k] + im[k] * im[k])
+
+
+@numba.njit(cache=True, error_model="numpy")
+def table_quantiles(Z, q, a, h, out):
+    """``CosDist``'s cdf table and quantile inversion for each row of the real FFT ``Z`` (rows x
+    (m + 1), ``pixel_batch.RowLaws._table``: the density f on the grid a + j h is Re Z_j): the
+    table F_j = j / m - Im Z_j (0 and 1 at the ends), clipped to [0, 1] and made monotone (its
+    running maximum); per level q the cell (F_i, F_i+1] of the first F_j >= q and the cubic
+    Hermite inversion on it (F and f h at both ends) with 3 Newton steps, clipped to the cell:
+    the same operations in the same order as ``CosDist.quantile``. Into ``out`` (rows x levels).
+    One pass over each row's table with the levels in ascending order (a merge instead of a
+    search; the table is never stored), up to the cell of the largest level."""
+    n, m1 = Z.shape
+    m = m1 - 1
+    order = np.argsort(q)
+    nq = q.size
+    for r in range(n):
+        hr = h[r]
+        k = 0
+        top = 0.0                # F_0
+        for j in range(1, m1):
+            if k == nq:
+                break
+            v = min(max(j / m - Z[r, j].imag, 0.0), 1.0) if j < m else 1.0
+            prev = top
+            top = max(top, v)
+            while k < nq and q[order[k]] <= top:
+                qk = q[order[k]]
+                i = j - 1
+                y0, y1 = prev, top
+                d0, d1 = Z[r, i].real * hr, Z[r, j].real * hr
+                dy = y1 - y0
+                c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
+                c2x2 = 2 * c2
+                t = (qk - y0) / dy
+                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                for _ in range(3):
+                    H = ((t * c3 + c2) * t + d0) * t + y0 - qk
+                    dH = ((t * 3) * c3 + c2x2) * t + d0
+                    t = t - H / dH
+                    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                if not math.isfinite(t):
+                    t = 0.5
+                out[r, order[k]] = (a[r] + i * hr) + t * hr
+                k += 1

@@ -428,18 +428,18 @@ def _unary(x, name, param=None):
             mu = x.c[sub]
             with np.errstate(all="ignore"):
                 g = fn(nodes)
+            if w.ndim == 1:         # the product rule: one set of weights for every row
+                m = [np.empty(sub.size) for _ in range(3)]
+                if not _pk.rule_moments(g, nodes, mu, w, guard, *m):
+                    raise NotBatchable(f"{name}: non-finite moments")
+                eg[sub], egv[sub], var_g[sub] = m
+                continue
             if guard:
                 bad = ~np.isfinite(g)
                 if bad.any():        # (rare: the checks only then)
                     if np.any(bad & (w > 1e-14)):
                         raise NotBatchable(f"{name}: non-finite moments")
                     g = np.where(bad, 0.0, g)
-            if w.ndim == 1:         # the product rule: one set of weights for every row
-                eg[sub] = g @ w
-                egv[sub] = (g * (nodes - mu[:, None])) @ w
-                d = g - eg[sub][:, None]        # centred, as the core
-                var_g[sub] = (d * d) @ w
-                continue
             # the core's dot products (a stacked matmul: the same BLAS dot per row, bit for bit)
             w3 = np.ascontiguousarray(w)[:, :, None]
             eg[sub] = np.matmul(g[:, None, :], w3)[:, 0, 0]
@@ -892,12 +892,9 @@ def mixture_series(comps, weights, tolerance):
     Fk = np.zeros((rows, int(Kfin.max())))
     for K, parts in out_Fk.items():
         for r, phi in parts:
-            big = np.abs(phi) > 1e-16 * np.abs(phi[:, :1])
-            kt = np.maximum(16, np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1))
-            F = (2.0 / width[r])[:, None] * phi.real
-            F[:, 0] = 2.0 / width[r]
-            Fk[r, :K] = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
-            Kt[r] = kt
+            F = np.empty((r.size, K))
+            Kt[r] = _pk.series_trim(phi, 2.0 / width[r], K, F)
+            Fk[r, :K] = F
     return mean, sd, lo, hi, Fk, Kt
 
 
@@ -937,16 +934,11 @@ class RowLaws:
         n = r.size
         L = self.b[r] - self.a[r]
         K = min(self.Fk.shape[1], m)       # (the rows' coefficients beyond their own count are 0)
-        A = 0.5 * self.Fk[r, :K]
         # one real FFT of length 2m gives both of the core's transforms (half their work): z = the
         # even extension of the density's coefficients A_k (DCT-I, the real part) + the odd
         # extension of the cdf's sine coefficients B_k = A_k L / (k pi) (DST-I, minus the imaginary part)
-        B = A[:, 1:] * (L / math.pi)[:, None]
-        B /= np.arange(1, K, dtype=float)[None, :]
         z, Z = buf[0][:n], buf[1][:n]
-        z[:, 0] = A[:, 0]
-        np.add(A[:, 1:], B, out=z[:, 1:K])
-        np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])     # (z[K:2m-K+1] stays 0)
+        _pk.table_input(self.Fk, r, L, m, K, z)      # (z[K:2m-K+1] stays 0)
         np.fft.rfft(z, axis=1, out=Z)
         return Z, L / m
 

@@ -160,3 +160,72 @@ def table_quantiles(Z, q, a, h, out):
                     t = 0.5
                 out[r, order[k]] = (a[r] + i * hr) + t * hr
                 k += 1
+
+
+@numba.njit(cache=True, error_model="numpy")
+def rule_moments(g, nodes, mu, w, guard, eg, egv, var_g):
+    """Per row of the product rule's nodes (rows x n, one set of weights ``w``): E g, E g (v - mu)
+    and the centred Var g = E (g - E g)^2 (``pixel_batch._unary``; centred as the core computes
+    it) into eg, egv, var_g. ``guard``: a non-finite g at a node of weight <= 1e-14 counts as 0
+    (the core's rule for a function's domain edge); returns False if one has a larger weight."""
+    rows, n = g.shape
+    for r in range(rows):
+        s = 0.0
+        sv = 0.0
+        m = mu[r]
+        for i in range(n):
+            gi = g[r, i]
+            if guard and not math.isfinite(gi):
+                if w[i] > 1e-14:
+                    return False
+                gi = 0.0
+                g[r, i] = 0.0
+            s += gi * w[i]
+            sv += (gi * (nodes[r, i] - m)) * w[i]
+        ss = 0.0
+        for i in range(n):
+            d = g[r, i] - s
+            ss += (d * d) * w[i]
+        eg[r] = s
+        egv[r] = sv
+        var_g[r] = ss
+    return True
+
+
+@numba.njit(cache=True, error_model="numpy")
+def table_input(Fk, r, L, m, K, z):
+    """The real FFT's input of ``pixel_batch.RowLaws._table`` for rows ``r`` of ``Fk``: with A_k =
+    Fk_k / 2 (the density's cosine coefficients) and B_k = A_k L / (k pi) (the cdf's sine
+    coefficients), z_0 = A_0, z_k = A_k + B_k and z_(2m-k) = A_k - B_k for 0 < k < K (the even
+    extension of A plus the odd extension of B); z's other entries are left as they are (0)."""
+    for i in range(r.size):
+        row = r[i]
+        s = L[i] / math.pi
+        z[i, 0] = 0.5 * Fk[row, 0]
+        for k in range(1, K):
+            a = 0.5 * Fk[row, k]
+            b = a * s / k
+            z[i, k] = a + b
+            z[i, 2 * m - k] = a - b
+
+
+@numba.njit(cache=True, error_model="numpy")
+def series_trim(phi, scale, K, Fk):
+    """The COS coefficients of rows of cf values ``phi`` (rows x K, times exp(-i t a)) as the core
+    trims them: Fk[:, k] = scale Re phi_k up to the last |phi_k| > 1e-16 |phi_0| (at least 16
+    terms), Fk[:, 0] = scale, zeros beyond; returns the counts (rows,)."""
+    rows = phi.shape[0]
+    kt = np.empty(rows, dtype=np.int64)
+    for i in range(rows):
+        th = 1e-16 * abs(phi[i, 0])
+        last = 1
+        for k in range(K - 1, -1, -1):
+            if abs(phi[i, k]) > th:
+                last = k + 1
+                break
+        n = max(16, last)
+        kt[i] = n
+        Fk[i, 0] = scale[i]
+        for k in range(1, K):
+            Fk[i, k] = scale[i] * phi[i, k].real if k < n else 0.0
+    return kt

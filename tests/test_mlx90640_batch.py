@@ -288,3 +288,87 @@ def test_strata_as_row_blocks_equal_one_conversion_per_stratum(params, frames):
         a_s = np.sort(np.abs(S.A[:, (S.A != 0).any(axis=0)]), axis=1)
         assert a_t.shape == a_s.shape
         assert np.max(np.abs(a_t - a_s) / std_s[:, None]) < 1e-7
+
+
+def _mixture_cf_direct(w, theta, W, s2, pw, k0, k1):
+    k = np.arange(k0, k1, dtype=float)
+    t = k[None, :] * pw[:, None]
+    out = 0.0
+    for j in range(w.size):
+        rho = np.exp(-0.5 * s2[j][:, None] * t * t)
+        for i in range(W.shape[2]):
+            y = W[j, :, i][:, None] * t
+            rho = rho * np.where(y != 0.0, np.sin(y) / np.where(y != 0.0, y, 1.0), 1.0)
+        out = out + w[j] * rho * np.exp(1j * theta[j][:, None] * k[None, :])
+    return out
+
+
+@pytest.mark.parametrize("k0,k1", [(0, 1024), (1024, 2048), (5, 77)])
+def test_mixture_cf_kernel_against_direct_evaluation(k0, k1):
+    # the kernel's recurrences (rotations, the Gaussian factor's ratio, restarted every block)
+    # against np.exp / np.sin / np.cos at every frequency: strata of unequal widths, a Gaussian
+    # part that decays to ~1e-6 by k = 2048, zero half-widths (no term), a chunk not starting at 0
+    from sls_uq_monitor import pixel_kernels as pk
+
+    rng = np.random.default_rng(3)
+    J, R, nu = 4, 9, 3
+    w = rng.dirichlet(np.ones(J))
+    W = rng.uniform(0.02, 0.6, (J, R, nu))
+    W[0, :3, 0] = 0.0
+    W[:, :, 2] = 0.0
+    s2 = rng.uniform(1e-7, 2e-6, (J, R))
+    pw = np.pi / rng.uniform(1.0, 1.5, R)
+    theta = rng.uniform(-0.5, 0.5, (J, R)) * pw
+    phi, mag = np.empty((R, k1 - k0), dtype=complex), np.empty((R, k1 - k0))
+    pk.mixture_cf(w, theta, W, s2, pw, k0, k1, phi, mag)
+    ref = _mixture_cf_direct(w, theta, W, s2, pw, k0, k1)
+    assert np.max(np.abs(phi - ref)) < 1e-14             # (measured ~5e-16; |phi| <= 1)
+    assert np.max(np.abs(mag - np.abs(ref))) < 1e-14
+    if k0 == 0:
+        assert phi[:, 0] == pytest.approx(np.ones(R), abs=1e-15)
+
+
+def test_rule_moments_kernel_against_numpy_and_its_guard():
+    from sls_uq_monitor import pixel_kernels as pk
+
+    rng = np.random.default_rng(4)
+    nodes = 2.7e7 + rng.uniform(-900.0, 900.0, (5, 144))
+    w = rng.dirichlet(np.ones(144))
+    mu = nodes @ w
+    g = 1.0 / nodes
+    eg, egv, vg = (np.empty(5) for _ in range(3))
+    assert pk.rule_moments(g.copy(), nodes, mu, w, True, eg, egv, vg)
+    # reference: exactly rounded sums (math.fsum); E g (v - mu) cancels (its terms' scale bounds
+    # any summation order's rounding)
+    for r in range(5):
+        m = math.fsum(g[r] * w)
+        terms = g[r] * (nodes[r] - mu[r]) * w
+        assert abs(eg[r] / m - 1) < 1e-14
+        assert abs(egv[r] - math.fsum(terms)) < 1e-14 * np.abs(terms).sum()
+        assert abs(vg[r] / math.fsum((g[r] - m) ** 2 * w) - 1) < 1e-12
+    # a domain edge at a node of negligible weight counts as 0 (the core's rule); of real weight: refused
+    w2 = w.copy()
+    w2[7] = 1e-16
+    bad = g.copy()
+    bad[2, 7] = np.inf
+    assert pk.rule_moments(bad, nodes, mu, w2, True, eg, egv, vg) and bad[2, 7] == 0.0
+    bad[2, 8] = np.nan
+    assert not pk.rule_moments(bad, nodes, mu, w2, True, eg, egv, vg)
+
+
+def test_the_batch_quantiles_in_any_order_of_levels_are_the_core_s(params, frames):
+    # the table kernel walks each row's table once with the levels sorted: unsorted and repeated
+    # levels give each level's own value, as CosDist.quantile on the same coefficients
+    from sls_uq_monitor.core.cos import CosDist
+
+    laws, _ = pb.evaluate_pixels(params, frames, [0, 400, 767], (0.93, 0.97), None, True, False, OPTIONS, LEVELS,
+                                 condition=True)
+    law = laws[0]._laws.parts[0][1][0][1]
+    q = np.array([0.9, 0.1, 0.5, 0.1, 1e-6, 0.999999, 0.5])
+    Q = law.quantile(q)
+    assert np.array_equal(Q[:, 1], Q[:, 3]) and np.array_equal(Q[:, 2], Q[:, 6])
+    for j in range(law.mean.size):
+        ref = CosDist(law.a[j], law.b[j], law.Fk[j, :int(law.Kt[j])], (law.mean[j], law.std[j] ** 2, 0.0, 0.0))
+        # (measured <= 1e-16 in the body, 2e-14 at the levels 1e-6 / 1 - 1e-6: the tables' rounding
+        # over a small density; the two tables come from different FFTs)
+        assert np.max(np.abs(Q[j] / ref.quantile(q) - 1)) < 1e-13

@@ -44,8 +44,9 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
     J, R, nu = W.shape
     n = k1 - k0
     B = BLOCK
-    re = np.empty(n)
-    im = np.empty(n)
+    nb = -(-n // BLOCK) * BLOCK      # (whole blocks: a constant trip count, the compiler vectorises)
+    re = np.empty(nb)
+    im = np.empty(nb)
     buf = np.empty(B)
     L = np.empty(B)          # exp(-alpha l^2)
     T = np.empty(B)          # exp(-2 alpha B l): P's step from block to block
@@ -91,21 +92,23 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
                 C[a], S[a] = math.cos(th[a] * k0), math.sin(th[a] * k0)
                 RC[a], RS[a] = math.cos(th[a] * B), math.sin(th[a] * B)
             for kb in range(k0, k1, B):
-                nl = min(B, k1 - kb)
                 o = kb - k0
                 A = wj * math.exp(-alpha * float(kb) * float(kb))
-                for m in range(nl):
+                for m in range(B):
                     buf[m] = A * L[m] * P[m]
                 for a in range(1, na):
                     ca, sa, xa = C[a], S[a], x[a]
-                    for m in range(nl):
-                        buf[m] *= (sa * cl[a, m] + ca * sl[a, m]) / (xa * ((kb + m) * p))
+                    cla, sla = cl[a], sl[a]
+                    for m in range(B):
+                        buf[m] *= (sa * cla[m] + ca * sla[m]) / (xa * ((kb + m) * p))
                 if kb == 0:
                     buf[0] = A               # (sinc(0) = 1)
                 ca, sa = C[0], S[0]
-                for m in range(nl):
-                    re[o + m] += buf[m] * (ca * cl[0, m] - sa * sl[0, m])
-                    im[o + m] += buf[m] * (sa * cl[0, m] + ca * sl[0, m])
+                cl0, sl0 = cl[0], sl[0]
+                reo, imo = re[o:o + B], im[o:o + B]
+                for m in range(B):
+                    reo[m] += buf[m] * (ca * cl0[m] - sa * sl0[m])
+                    imo[m] += buf[m] * (sa * cl0[m] + ca * sl0[m])
                 for m in range(B):
                     P[m] *= T[m]
                 for a in range(na):

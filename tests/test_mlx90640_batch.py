@@ -372,3 +372,39 @@ def test_the_batch_quantiles_in_any_order_of_levels_are_the_core_s(params, frame
         # (measured <= 1e-16 in the body, 2e-14 at the levels 1e-6 / 1 - 1e-6: the tables' rounding
         # over a small density; the two tables come from different FFTs)
         assert np.max(np.abs(Q[j] / ref.quantile(q) - 1)) < 1e-13
+
+
+def test_product_moments_kernel_against_enumeration():
+    # x y for x = cx + A Z, y = cy + B Z over 3 independent standardised discrete sources (skewed,
+    # so the third and fourth cumulants enter): mean, Cov(x y, Z_j) and Var(x y) by enumerating
+    # all 27 outcomes; a row with a constant factor takes the exact scaling
+    import itertools
+
+    from sls_uq_monitor import pixel_kernels as pk
+
+    vals = np.array([-1.0, 0.5, 3.0])
+    pr = np.array([0.3, 0.6, 0.1])
+    z = (vals - pr @ vals) / math.sqrt(pr @ (vals - pr @ vals) ** 2)
+    g3, k4 = np.full(3, pr @ z ** 3), np.full(3, pr @ z ** 4 - 3.0)
+    var = np.ones(3)
+    A = np.array([[0.3, -0.2, 0.0], [0.0, 0.0, 0.0], [1.1, 0.4, -0.7]])
+    B = np.array([[0.5, 0.1, 0.9], [0.2, -0.3, 0.1], [0.0, 0.0, 0.0]])
+    cx, cy = np.array([2.0, 1.5, -0.4]), np.array([-1.0, 3.0, 0.8])
+    out = [np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3)]
+    const = np.empty(3, dtype=bool)
+    pk.product_moments(A, B, var, g3, k4, cx, cy, *out, const)
+    beta, mean, var_xy, res_var = out
+    assert list(const) == [False, True, True]
+    outcomes = list(itertools.product(range(3), repeat=3))
+    p = np.array([pr[list(o)].prod() for o in outcomes])
+    Z = np.array([z[list(o)] for o in outcomes])
+    for i in range(3):
+        xy = (cx[i] + Z @ A[i]) * (cy[i] + Z @ B[i])
+        E = p @ xy
+        V = p @ (xy - E) ** 2
+        C = (p * (xy - E)) @ Z
+        assert mean[i] == pytest.approx(E, rel=1e-13)
+        assert beta[i] == pytest.approx(C, rel=1e-12, abs=1e-13)
+        if not const[i]:
+            assert var_xy[i] == pytest.approx(V, rel=1e-12)
+            assert res_var[i] == pytest.approx(V - C @ C, rel=1e-9, abs=1e-13)

@@ -296,25 +296,13 @@ def _mul(x, y):
     A, B = x._aligned(y)
     var, g3, k4, _ = sp.arrays(A.shape[1])
     cx, cy = x.c, y.c
-    AB = A * B * var
-    sab = AB.sum(axis=1)
-    saa = (A * A) @ var
-    sbb = (B * B) @ var
-    mean = cx * cy + sab
-    beta = cx[:, None] * B + cy[:, None] * A + A * B * g3
-    ex2y = (A * A * B) @ g3
-    exy2 = (A * B * B) @ g3
-    ex2y2 = saa * sbb + 2 * sab * sab + (AB * A * B) @ k4
-    second = (cx * cy) ** 2 + cx * cx * sbb + cy * cy * saa + ex2y2 + 4 * cx * cy * sab \
-        + 2 * cx * exy2 + 2 * cy * ex2y
-    var_xy = np.maximum(second - mean * mean, 0.0)
-    res_var = var_xy - (beta * beta) @ var
+    rows = cx.size
+    beta, mean, var_xy, res_var = np.empty(A.shape), np.empty(rows), np.empty(rows), np.empty(rows)
+    const = np.empty(rows, dtype=bool)
+    _pk.product_moments(np.ascontiguousarray(A), np.ascontiguousarray(B), var, g3, k4, np.ascontiguousarray(cx),
+                        np.ascontiguousarray(cy), beta, mean, var_xy, res_var, const)
     scale = np.maximum(np.maximum(np.abs(mean), np.sqrt(var_xy)), 1e-300)
-    # a constant factor (no coefficient): the exact scaling, as the core does
-    xk, yk = ~A.any(axis=1), ~B.any(axis=1)
-    beta = np.where(xk[:, None], cx[:, None] * B, np.where(yk[:, None], cy[:, None] * A, beta))
-    mean = np.where(xk | yk, cx * cy, mean)
-    res = ~(xk | yk) & (res_var > (1e-13 * scale) ** 2)
+    res = ~const & (res_var > (1e-13 * scale) ** 2)
     return _with_residual(sp, mean, beta, np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
 
 

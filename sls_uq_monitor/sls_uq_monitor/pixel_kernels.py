@@ -232,3 +232,55 @@ def series_trim(phi, scale, K, Fk):
         for k in range(1, K):
             Fk[i, k] = scale[i] * phi[i, k].real if k < n else 0.0
     return kt
+
+
+@numba.njit(cache=True, error_model="numpy")
+def product_moments(A, B, var, g3, k4, cx, cy, beta, mean, var_xy, res_var, const):
+    """``pixel_batch._mul``'s moments of x y for rows of forms x = cx + A Z, y = cy + B Z over
+    independent standardised columns (variance ``var``, third / fourth standardised cumulants
+    ``g3`` / ``k4``): the exact mean, the covariances with each column (``beta``), Var(x y) and the
+    residual variance Var(x y) - sum beta^2 var, by ``core.linearise._mul_uncertain``'s formulas;
+    one pass per row instead of a dozen whole-array passes. A row where x or y has no coefficient
+    (``const``): the exact scaling, mean cx cy and beta = cx B or cy A, as the core does."""
+    rows, n = A.shape
+    for i in range(rows):
+        x, y = cx[i], cy[i]
+        sab = 0.0
+        saa = 0.0
+        sbb = 0.0
+        ex2y = 0.0
+        exy2 = 0.0
+        q4 = 0.0
+        sb = 0.0
+        for j in range(n):
+            a, b = A[i, j], B[i, j]
+            ab = a * b
+            abv = ab * var[j]
+            sab += abv
+            saa += (a * a) * var[j]
+            sbb += (b * b) * var[j]
+            ex2y += ((a * a) * b) * g3[j]
+            exy2 += (ab * b) * g3[j]
+            q4 += ((abv * a) * b) * k4[j]
+            bj = x * b + y * a + ab * g3[j]
+            beta[i, j] = bj
+            sb += (bj * bj) * var[j]
+        xk = True
+        yk = True
+        for j in range(n):
+            xk = xk and A[i, j] == 0.0
+            yk = yk and B[i, j] == 0.0
+        const[i] = xk or yk
+        if xk:
+            for j in range(n):
+                beta[i, j] = x * B[i, j]
+        elif yk:
+            for j in range(n):
+                beta[i, j] = y * A[i, j]
+        m = x * y if (xk or yk) else x * y + sab
+        ex2y2 = saa * sbb + 2 * sab * sab + q4
+        second = (x * y) ** 2 + x * x * sbb + y * y * saa + ex2y2 + 4 * x * y * sab + 2 * x * exy2 + 2 * y * ex2y
+        v = max(second - (x * y + sab) ** 2, 0.0)
+        mean[i] = m
+        var_xy[i] = v
+        res_var[i] = v - sb

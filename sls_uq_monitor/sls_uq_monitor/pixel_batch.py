@@ -741,6 +741,10 @@ def _doubled_series(rows, chunk, tail, width, target):
             err = width[r] * np.sqrt(np.sum(2.0 * mag[:, K // 2:] ** 2 / (kk * math.pi) ** 2, axis=1))
             err = np.minimum(err, tail(K, r))
             done = (err <= target[r]) | (K >= _al.K_MAX)
+            if done.all():       # (the usual case: no copies of the (rows x K) arrays)
+                phis.setdefault(K, []).append((r, phi))
+                Kfin[r] = K
+                break
             if done.any():
                 phis.setdefault(K, []).append((r[done], phi[done]))
                 Kfin[r[done]] = K

@@ -134,6 +134,9 @@ def table_quantiles(Z, q, a, h, out):
     m = m1 - 1
     order = np.argsort(q)
     nq = q.size
+    grid = np.empty(m1)          # j / m (a division per cell costs more than the rest of the pass)
+    for j in range(m1):
+        grid[j] = j / m
     for r in range(n):
         hr = h[r]
         k = 0
@@ -141,7 +144,7 @@ def table_quantiles(Z, q, a, h, out):
         for j in range(1, m1):
             if k == nq:
                 break
-            v = min(max(j / m - Z[r, j].imag, 0.0), 1.0) if j < m else 1.0
+            v = min(max(grid[j] - Z[r, j].imag, 0.0), 1.0) if j < m else 1.0
             prev = top
             top = max(top, v)
             while k < nq and q[order[k]] <= top:

@@ -1,17 +1,22 @@
-"""Compiled loops of the all-pixel exact evaluator (``pixel_batch``) and the conditioned law.
+"""Compiled loops of the all-pixel exact evaluator (``pixel_batch``).
 
-Hand-written (numba) because numpy cannot fuse them: the mixture's characteristic function at
-~1024 frequencies x 4 strata x 768 pixels is ~3e6 complex values, each a product of a Gaussian
-factor, two sincs and a phase; as whole-array numpy passes that was ~10 temporaries of
-(rows x terms) per stratum (memory traffic, ~250 ms), and a transcendental call per value costs
-~20 ns on this machine. Here each row's terms are one loop with the cosines / sines and the
-Gaussian factor carried by recurrences (a complex rotation, a ratio), restarted exactly every
-``RESTART`` terms: their rounding grows ~linearly (trig, <= ~1e-14 absolute) and ~quadratically
-(the Gaussian factor's ratio, <= ~3e-13 relative) within a restart block, far below the
-tolerances of the numbers they feed (tests/test_mlx90640_batch.py checks the kernel against
-direct np.exp / np.cos / np.sin evaluations). No fastmath (no reassociation), no parallel
-(the cores are shared). Imported only by the modules that use the kernels (numba's import and
-first call from its cache take ~1 s).
+Hand-written (numba) because numpy cannot fuse them. The conditioned mixture's characteristic
+function at ~1024 frequencies x 4 strata x 768 pixels is ~3e6 complex values, each a Gaussian
+factor, two sincs and a phase: as whole-array numpy passes that was ~10 (rows x terms)
+temporaries per stratum (memory traffic: ~250 ms of the ~450 ms batch), and a transcendental call
+per value costs ~20 ns on this machine. :func:`mixture_cf` walks each row's terms in blocks of
+``BLOCK``: a block's values are block-start values times per-row tables of the offsets (angle
+addition for the cosines / sines, exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
+exp(-2 alpha kb l) for the Gaussian factor), the tables and the block starts by rotations /
+ratios from exact values -- rounding <= ~1e-14 absolute against direct np.exp / np.sin /
+np.cos (tests/test_mlx90640_batch.py), far below what the numbers it feeds resolve. The others
+fuse a row's passes into one loop without (rows x n) temporaries: the cdf table and quantile
+inversion (:func:`table_quantiles`, one merge pass per row), the real FFT's input
+(:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's moments
+(:func:`rule_moments`) and the product's moments (:func:`product_moments`). Sums run in
+order (no fastmath: no reassociation), so results move from the numpy passes' by rounding only
+(batch vs per-pixel path: still <= ~1e-12 relative). No parallel (the cores are shared).
+Imported only by ``pixel_batch`` (numba's import and first call from its cache take ~1 s).
 """
 from __future__ import annotations
 

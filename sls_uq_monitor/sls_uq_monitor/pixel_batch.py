@@ -57,8 +57,8 @@ differ only in their stratum's columns, share one call), and each pixel's law is
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
 ``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to <= 4e-12
 relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~190 ms, was
-~450-600 ms before the kernels): ~35 % the two conversions of 1536 rows (of which ~1/4 the core's
-product-rule nodes, ``linearise.product_rule``, and ~1/5 ``** 0.25`` as two square roots), ~25 %
+~450-600 ms before the kernels): ~35 % the two conversions of 1536 rows (of which ~1/3 the core's
+product-rule nodes, ``linearise.product_rule``, ~1/10 ``** 0.25`` as two square roots), ~25 %
 the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer
 smooth the law's kinks; ``pixel_kernels.mixture_cf``), ~30 % the cdf tables (4096 cells per
 pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~35 ms: a floor at the

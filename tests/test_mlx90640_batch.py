@@ -408,3 +408,12 @@ def test_product_moments_kernel_against_enumeration():
         if not const[i]:
             assert var_xy[i] == pytest.approx(V, rel=1e-12)
             assert res_var[i] == pytest.approx(V - C @ C, rel=1e-9, abs=1e-13)
+
+
+def test_a_pixel_law_refuses_levels_outside_0_1_as_the_core_does(params, frames):
+    laws, _ = pb.evaluate_pixels(params, frames, [400], (0.93, 0.97), None, True, False, OPTIONS, LEVELS,
+                                 condition=True)
+    for bad in (1.5, -0.1, float("nan"), [0.5, 2.0]):
+        with pytest.raises(ValueError, match="q must lie in"):
+            laws[0].quantile(bad)
+    assert laws[0].quantile(0.0) < laws[0].quantile(0.5) < laws[0].quantile(1.0)

@@ -171,6 +171,8 @@ def table_quantiles(Z, q, a, h, out):
                     t = 0.5
                 out[r, order[k]] = (a[r] + i * hr) + t * hr
                 k += 1
+        for kk in range(k, nq):      # (a level above 1 or NaN: none; the callers check levels)
+            out[r, order[kk]] = np.nan
 
 
 @numba.njit(cache=True, error_model="numpy")

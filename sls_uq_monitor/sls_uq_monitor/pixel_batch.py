@@ -42,11 +42,11 @@ compute Var g centred (``E (g - E g)^2``: ``E g^2 - (E g)^2`` cancelled ~8 digit
 conversion's reciprocals), so the per-pixel std moves by only ~3e-11 when its pixel word moves by
 1-3 ulp (a test shows it). Cost: the 4097-point grid and its DCT per step and pixel
 (``rule="core"``) keep the batch at ~0.5 s for 768 pixels; the product rule needs ~150 nodes and no
-transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``). With it, 768 pixels take ~45 ms:
-~11 ms the conversion, ~10 ms the final laws' COS coefficients, ~18 ms their cdf tables and the
-quantile inversion (of which ~4 ms the real FFTs, ~4 ms the tables' running maximum), the rest
-bookkeeping; most of the remaining cost is memory traffic, hence the row blocks and reused
-work arrays below.
+transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``). With it, 768 pixels took ~45 ms on
+the faster machine of the README's older figures (~11 ms the conversion, ~10 ms the final laws' COS
+coefficients, ~18 ms their cdf tables and the quantile inversion, the rest bookkeeping), ~90 ms
+CPU on this one (2 slow shared cores), ~67 ms with the kernels (``pixel_kernels``: the cdf table
+and inversion, the moments); most of the remaining cost is memory traffic, hence the row blocks.
 
 Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
 on the uncertain emissivity / reflected temperature): ONE conversion per frame whose rows are the

@@ -42,11 +42,11 @@ compute Var g centred (``E (g - E g)^2``: ``E g^2 - (E g)^2`` cancelled ~8 digit
 conversion's reciprocals), so the per-pixel std moves by only ~3e-11 when its pixel word moves by
 1-3 ulp (a test shows it). Cost: the 4097-point grid and its DCT per step and pixel
 (``rule="core"``) keep the batch at ~0.5 s for 768 pixels; the product rule needs ~150 nodes and no
-transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``). With it, 768 pixels take ~45 ms:
-~11 ms the conversion, ~10 ms the final laws' COS coefficients, ~18 ms their cdf tables and the
-quantile inversion (of which ~4 ms the real FFTs, ~4 ms the tables' running maximum), the rest
-bookkeeping; most of the remaining cost is memory traffic, hence the row blocks and reused
-work arrays below.
+transform (bench: ``python -m sls_uq_monitor.bench_mlx90640``). With it, 768 pixels took ~45 ms on
+the faster machine of the README's older figures (~11 ms the conversion, ~10 ms the final laws' COS
+coefficients, ~18 ms their cdf tables and the quantile inversion, the rest bookkeeping), ~90 ms
+CPU on this one (2 slow shared cores), ~67 ms with the kernels (``pixel_kernels``: the cdf table
+and inversion, the moments); most of the remaining cost is memory traffic, hence the row blocks.
 
 Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
 on the uncertain emissivity / reflected temperature): ONE conversion per frame whose rows are the
@@ -56,11 +56,14 @@ sees stratum k's emissivity, a new uniform source; every step by the core's prod
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
 ``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to <= 4e-12
-relative (tests). Its cost (768 pixels, 4 strata): ~45 % the mixture's series (4 cfs per COS
-term and ~1024 terms: the strata's tiny residuals no longer smooth the law's kinks; the trig
-multiples by angle addition in reused real work arrays), ~25 % the cdf tables (4096 cells per
-pixel) and inversion, ~20 % the two conversions of 1536 rows (the product rule's moments in
-cache-sized row chunks, ``** 0.25`` as two square roots).
+relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~190 ms, was
+~450-600 ms before the kernels): ~35 % the two conversions of 1536 rows (of which ~1/3 the core's
+product-rule nodes, ``linearise.product_rule``, ~1/10 ``** 0.25`` as two square roots), ~25 %
+the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer
+smooth the law's kinks; ``pixel_kernels.mixture_cf``), ~30 % the cdf tables (4096 cells per
+pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~35 ms: a floor at the
+core's table size, >= 4 cells per COS term). The loops numpy cannot fuse are numba kernels
+(``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then
@@ -80,7 +83,9 @@ from .core import clip as _clip
 from .core.graph import unary_function
 from .core import linearise as _lin
 from .core.linearise import RESIDUAL_ERR_UNIT
+from .core.result import _check_q
 from .core.sources import REGISTRY
+from . import pixel_kernels as _pk
 
 __all__ = ["Forms", "Space", "NotBatchable", "laws", "batch_temperatures"]
 
@@ -295,25 +300,13 @@ def _mul(x, y):
     A, B = x._aligned(y)
     var, g3, k4, _ = sp.arrays(A.shape[1])
     cx, cy = x.c, y.c
-    AB = A * B * var
-    sab = AB.sum(axis=1)
-    saa = (A * A) @ var
-    sbb = (B * B) @ var
-    mean = cx * cy + sab
-    beta = cx[:, None] * B + cy[:, None] * A + A * B * g3
-    ex2y = (A * A * B) @ g3
-    exy2 = (A * B * B) @ g3
-    ex2y2 = saa * sbb + 2 * sab * sab + (AB * A * B) @ k4
-    second = (cx * cy) ** 2 + cx * cx * sbb + cy * cy * saa + ex2y2 + 4 * cx * cy * sab \
-        + 2 * cx * exy2 + 2 * cy * ex2y
-    var_xy = np.maximum(second - mean * mean, 0.0)
-    res_var = var_xy - (beta * beta) @ var
+    rows = cx.size
+    beta, mean, var_xy, res_var = np.empty(A.shape), np.empty(rows), np.empty(rows), np.empty(rows)
+    const = np.empty(rows, dtype=bool)
+    _pk.product_moments(np.ascontiguousarray(A), np.ascontiguousarray(B), var, g3, k4, np.ascontiguousarray(cx),
+                        np.ascontiguousarray(cy), beta, mean, var_xy, res_var, const)
     scale = np.maximum(np.maximum(np.abs(mean), np.sqrt(var_xy)), 1e-300)
-    # a constant factor (no coefficient): the exact scaling, as the core does
-    xk, yk = ~A.any(axis=1), ~B.any(axis=1)
-    beta = np.where(xk[:, None], cx[:, None] * B, np.where(yk[:, None], cy[:, None] * A, beta))
-    mean = np.where(xk | yk, cx * cy, mean)
-    res = ~(xk | yk) & (res_var > (1e-13 * scale) ** 2)
+    res = ~const & (res_var > (1e-13 * scale) ** 2)
     return _with_residual(sp, mean, beta, np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
 
 
@@ -427,18 +420,18 @@ def _unary(x, name, param=None):
             mu = x.c[sub]
             with np.errstate(all="ignore"):
                 g = fn(nodes)
+            if w.ndim == 1:         # the product rule: one set of weights for every row
+                m = [np.empty(sub.size) for _ in range(3)]
+                if not _pk.rule_moments(g, nodes, mu, w, guard, *m):
+                    raise NotBatchable(f"{name}: non-finite moments")
+                eg[sub], egv[sub], var_g[sub] = m
+                continue
             if guard:
                 bad = ~np.isfinite(g)
                 if bad.any():        # (rare: the checks only then)
                     if np.any(bad & (w > 1e-14)):
                         raise NotBatchable(f"{name}: non-finite moments")
                     g = np.where(bad, 0.0, g)
-            if w.ndim == 1:         # the product rule: one set of weights for every row
-                eg[sub] = g @ w
-                egv[sub] = (g * (nodes - mu[:, None])) @ w
-                d = g - eg[sub][:, None]        # centred, as the core
-                var_g[sub] = (d * d) @ w
-                continue
             # the core's dot products (a stacked matmul: the same BLAS dot per row, bit for bit)
             w3 = np.ascontiguousarray(w)[:, :, None]
             eg[sub] = np.matmul(g[:, None, :], w3)[:, 0, 0]
@@ -673,7 +666,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
             np.divide(_multiples(W[r, i] * pw, k0, k1, "sin"), y, out=sinc, where=y != 0.0)
             rho *= sinc
         mag = np.abs(rho)
-        _skip_below_bound(rho, mag, t, r, skip, bound)
+        _skip_below_bound(rho, mag, k0, pw, r, skip, bound)
         return rho, mag
 
     all_rows = np.arange(rows)
@@ -712,14 +705,16 @@ def _half_width(k2, k4, W, L):
     return np.minimum(L * np.sqrt(k2 + np.sqrt(np.abs(k4))), best)
 
 
-def _skip_below_bound(phi, mag, t, r, skip, bound):
+def _skip_below_bound(phi, mag, k0, pw, r, skip, bound):
     """The core's skip rule, in place: phi = 0 and |phi| := the cf bound B where B <= skip (rows
-    ``r`` x frequencies ``t``). |phi| <= B, so only where |phi| <= skip can that happen: the
-    bound is computed there only (t = 0, where phi = 1, never)."""
-    low = (mag <= skip[r, None]) & (t > 0)
+    ``r`` x frequencies t = k pw, k = k0, k0 + 1, ...). |phi| <= B, so only where |phi| <= skip can
+    that happen: the bound is computed there only (t = 0, where phi = 1, never)."""
+    low = mag <= skip[r, None]
+    if k0 == 0:
+        low[:, 0] = False
     if low.any():
         ri, ki = np.nonzero(low)
-        B = bound(t[ri, ki][:, None], r[ri])[:, 0]
+        B = bound(((k0 + ki).astype(float) * pw[ri])[:, None], r[ri])[:, 0]
         off = B <= skip[r[ri]]
         phi[ri[off], ki[off]] = 0.0
         mag[ri[off], ki[off]] = B[off]
@@ -750,6 +745,10 @@ def _doubled_series(rows, chunk, tail, width, target):
             err = width[r] * np.sqrt(np.sum(2.0 * mag[:, K // 2:] ** 2 / (kk * math.pi) ** 2, axis=1))
             err = np.minimum(err, tail(K, r))
             done = (err <= target[r]) | (K >= _al.K_MAX)
+            if done.all():       # (the usual case: no copies of the (rows x K) arrays)
+                phis.setdefault(K, []).append((r, phi))
+                Kfin[r] = K
+                break
             if done.any():
                 phis.setdefault(K, []).append((r[done], phi[done]))
                 Kfin[r[done]] = K
@@ -766,46 +765,28 @@ _TRIG_STEP = 16
 _COS_LAW_ROWS = 128
 
 
-def _multiples(theta, k0, k1, part, out=None):
+def _multiples(theta, k0, k1, part):
     """cos and / or sin of k theta for k = k0 .. k1 - 1 (rows x (k1 - k0)) by angle addition from
     those of 16 small and (k1 - k0) / 16 large multiples: a few ulp like direct cos / sin calls,
     but two multiplies and an add per value instead of a transcendental call (the COS
-    coefficients' main cost). ``part``: "cos", "sin" or "both" ((cos, sin)). ``out``: work
-    arrays (:func:`_work`) the results are written into when k0 and k1 are multiples of 16 (the
-    doubled series' chunks): fresh ~1 MB temporaries cost page faults comparable to the arithmetic."""
+    coefficients' main cost). ``part``: "cos", "sin" or "both" ((cos, sin))."""
     n0 = k0 // _TRIG_STEP
     x_lo = theta[:, None] * np.arange(_TRIG_STEP, dtype=float)[None, :]
     x_hi = theta[:, None] * (np.arange(n0, -(-k1 // _TRIG_STEP), dtype=float) * _TRIG_STEP)[None, :]
     cl, sl = np.cos(x_lo)[:, None, :], np.sin(x_lo)[:, None, :]
     ch, sh = np.cos(x_hi)[:, :, None], np.sin(x_hi)[:, :, None]
     off = k0 - n0 * _TRIG_STEP
-    rows, n = theta.size, x_hi.shape[1]
-    exact = out is not None and off == 0 and (k1 - k0) == n * _TRIG_STEP
-    bufs = [o[:rows].reshape(rows, n, _TRIG_STEP) for o in out] if exact else [None] * 3
+    rows = theta.size
 
-    def product(p, q, u, v, sign, dst, tmp):      # p q + sign u v (numpy's complex product's parts)
-        dst = np.multiply(p, q, out=dst)
-        tmp = np.multiply(u, v, out=tmp)
-        dst = np.add(dst, tmp, out=dst) if sign > 0 else np.subtract(dst, tmp, out=dst)
+    def product(p, q, u, v, sign):      # p q + sign u v (numpy's complex product's parts)
+        dst = p * q
+        tmp = u * v
+        dst = dst + tmp if sign > 0 else dst - tmp
         return dst.reshape(rows, -1)[:, off:off + k1 - k0]
 
-    cos = product(ch, cl, sh, sl, -1, bufs[0], bufs[2]) if part != "sin" else None
-    sin = product(ch, sl, sh, cl, +1, bufs[1] if part == "both" else bufs[0], bufs[2]) if part != "cos" else None
+    cos = product(ch, cl, sh, sl, -1) if part != "sin" else None
+    sin = product(ch, sl, sh, cl, +1) if part != "cos" else None
     return (cos, sin) if part == "both" else (cos if part == "cos" else sin)
-
-
-_WORK = {}
-
-
-def _work(n, shape):
-    """``n`` reused float work arrays of ``shape`` (per shape; the mixture series' row blocks)."""
-    key = (n,) + tuple(shape)
-    got = _WORK.get(key)
-    if got is None:
-        if len(_WORK) > 8:
-            _WORK.clear()
-        got = _WORK[key] = [np.empty(shape) for _ in range(n)]
-    return got
 
 
 # ------------------------------------------------------------- conditioned (mixture) laws -----
@@ -884,37 +865,22 @@ def mixture_series(comps, weights, tolerance):
         b = at_k[r, j] if j < ks.size and ks[j] == K else bound((K * math.pi / width[r])[:, None], r)[:, 0]
         return _cond.tail_bound(b, K, width[r])
 
+    # the components stacked for the kernel: phase angles (c_j - a) pi / width, Gaussian variances,
+    # uniform half-widths (padded with zeros: no term)
+    pw_all = math.pi / width
+    theta = np.array([(p[0] - lo) * pw_all for p in comps])
+    S2 = np.array([p[1] for p in comps])
+    nu = max(p[2].shape[1] for p in comps)
+    Wst = np.zeros((len(comps), rows, nu))
+    for j, p in enumerate(comps):
+        Wst[j, :, nu - p[2].shape[1]:] = p[2]
+
     def chunk(r, k0, k1):      # sum_j w_j phi_j(t) exp(-i t a) and its magnitude (the bound where skipped)
-        kk = np.arange(k0, k1, dtype=float)
-        pw = math.pi / width[r]
-        t = kk[None, :] * pw[:, None]
-        # (real and imaginary parts apart, in place in reused work arrays: a real-times-complex
-        # product would cast, fresh temporaries fault pages)
-        re, im, rho, sinc, *trig = _work(7, t.shape)
-        re[:] = 0.0
-        im[:] = 0.0
-        zero = t == 0.0
-        for wj, (c, s2, W, _, _) in zip(w, comps):
-            np.multiply(-0.5 * s2[r, None] * t, t, out=rho)
-            np.exp(rho, out=rho)
-            for i in range(W.shape[1]):
-                x = W[r, i:i + 1]
-                np.multiply(x, t, out=sinc)
-                with np.errstate(invalid="ignore"):
-                    np.divide(_multiples(W[r, i] * pw, k0, k1, "sin", trig), sinc, out=sinc)
-                if zero.any() or not x.all():
-                    sinc[zero | (x == 0.0)] = 1.0        # sin(y) / y at y = 0
-                rho *= sinc
-            rho *= wj
-            cs, sn = _multiples((c[r] - lo[r]) * pw, k0, k1, "both", trig)
-            cs *= rho
-            re += cs
-            sn *= rho
-            im += sn
-        phi = np.empty(t.shape, dtype=complex)
-        phi.real, phi.imag = re, im
-        mag = np.hypot(re, im)
-        _skip_below_bound(phi, mag, t, r, skip, bound)
+        phi = np.empty((r.size, k1 - k0), dtype=complex)
+        mag = np.empty((r.size, k1 - k0))
+        _pk.mixture_cf(w, np.ascontiguousarray(theta[:, r]), np.ascontiguousarray(Wst[:, r]),
+                       np.ascontiguousarray(S2[:, r]), pw_all[r], k0, k1, phi, mag)
+        _skip_below_bound(phi, mag, k0, pw_all[r], r, skip, bound)
         return phi, mag
 
     out_Fk, Kfin = _doubled_series(rows, chunk, tail, width, target)
@@ -922,12 +888,9 @@ def mixture_series(comps, weights, tolerance):
     Fk = np.zeros((rows, int(Kfin.max())))
     for K, parts in out_Fk.items():
         for r, phi in parts:
-            big = np.abs(phi) > 1e-16 * np.abs(phi[:, :1])
-            kt = np.maximum(16, np.where(big.any(axis=1), K - np.argmax(big[:, ::-1], axis=1), 1))
-            F = (2.0 / width[r])[:, None] * phi.real
-            F[:, 0] = 2.0 / width[r]
-            Fk[r, :K] = np.where(np.arange(K)[None, :] < kt[:, None], F, 0.0)
-            Kt[r] = kt
+            F = np.empty((r.size, K))
+            Kt[r] = _pk.series_trim(phi, 2.0 / width[r], K, F)
+            Fk[r, :K] = F
     return mean, sd, lo, hi, Fk, Kt
 
 
@@ -954,105 +917,45 @@ class RowLaws:
         kmax = max(p[2].shape[1] for p in parts)
         self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
         self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
-        self._tabs = {}
         M = np.full(self.mean.size, 256)
         while np.any(M < 4 * self.Kt):
             M = np.where(M < 4 * self.Kt, 2 * M, M)
         self.M = M
 
     def _table(self, m, r, buf):
-        """CosDist._table for rows r (all with M = m): (F (rows, m+1), Z (its real part: the
-        density f), h); the grid x_j = a + j h only where the quantiles need it (not tabulated).
-        ``buf``: (z, Z, F) work arrays of at least r.size rows, reused across row chunks (fresh
+        """The real FFT behind CosDist._table for rows r (all with M = m): (Z, h) -- the density on
+        the grid x_j = a + j h is Re Z_j, the cdf j / m - Im Z_j (``pixel_kernels.table_quantiles``).
+        ``buf``: (z, Z) work arrays of at least r.size rows, reused across row chunks (fresh
         ~1 MB temporaries cost page faults comparable to the arithmetic)."""
         n = r.size
         L = self.b[r] - self.a[r]
         K = min(self.Fk.shape[1], m)       # (the rows' coefficients beyond their own count are 0)
-        A = 0.5 * self.Fk[r, :K]
         # one real FFT of length 2m gives both of the core's transforms (half their work): z = the
         # even extension of the density's coefficients A_k (DCT-I, the real part) + the odd
         # extension of the cdf's sine coefficients B_k = A_k L / (k pi) (DST-I, minus the imaginary part)
-        B = A[:, 1:] * (L / math.pi)[:, None]
-        B /= np.arange(1, K, dtype=float)[None, :]
-        z, Z, F = buf[0][:n], buf[1][:n], buf[2][:n]
-        z[:, 0] = A[:, 0]
-        np.add(A[:, 1:], B, out=z[:, 1:K])
-        np.subtract(A[:, :0:-1], B[:, ::-1], out=z[:, 2 * m - K + 1:])     # (z[K:2m-K+1] stays 0)
+        z, Z = buf[0][:n], buf[1][:n]
+        _pk.table_input(self.Fk, r, L, m, K, z)      # (z[K:2m-K+1] stays 0)
         np.fft.rfft(z, axis=1, out=Z)
-        # F = 0.5 Fk[0] (x - a) + Fint = j / m + Fint inside (Fk[0] = 2 / L), 0 and 1 at the
-        # ends; clipped to [0, 1], made monotone
-        np.subtract(np.arange(1, m, dtype=float)[None, :] / m, Z.imag[:, 1:m], out=F[:, 1:-1])
-        F[:, 0] = 0.0
-        F[:, -1] = 1.0
-        np.clip(F, 0.0, 1.0, out=F)
-        np.maximum.accumulate(F, axis=1, out=F)
-        return F, Z, L / m
+        return Z, L / m
 
     def quantile(self, q):
-        """(rows, len(q)) quantiles (CosDist.quantile per row), per row chunk: its table, the
-        cells bracketing q (F, f at both ends) and the cubic Hermite inversion, in work arrays
-        reused across chunks (fresh ~0.3-1 MB temporaries cost page faults comparable to the
-        arithmetic)."""
+        """(rows, len(q)) quantiles (CosDist.quantile per row), per row chunk: its table's real FFT
+        (:meth:`_table`), then the table, the cells bracketing q and the cubic Hermite inversion
+        (``pixel_kernels.table_quantiles``)."""
         q = np.atleast_1d(np.asarray(q, dtype=float))
         out = np.empty((self.mean.size, q.size))
         for m in np.unique(self.M):
             m = int(m)
             rows = np.flatnonzero(self.M == m)
             step = min(rows.size, max(1, _TABLE_BUDGET // (m + 1)))      # (rows per chunk: cache-sized tables)
-            buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex), np.empty((step, m + 1)))
-            work = [np.empty((step, q.size)) for _ in range(7)]
-            cells = np.empty((step, q.size), dtype=np.int64)
+            buf = (np.zeros((step, 2 * m)), np.empty((step, m + 1), dtype=complex))
+            res = np.empty((step, q.size))
             for s0 in range(0, rows.size, step):
                 r = rows[s0:s0 + step]
-                n = r.size
-                F, Z, h = self._table(m, r, buf)
-                i = cells[:n]
-                for j in range(n):
-                    i[j] = F[j].searchsorted(q)
-                np.clip(i, 1, m, out=i)
-                i -= 1
-                # the bracketing values by flat indices into the chunk's (contiguous) tables
-                flat = i + (np.arange(n) * (m + 1))[:, None]
-                y0, y1, d0, d1, t, H, dH = (w[:n] for w in work)
-                F.ravel().take(flat, out=y0)
-                F.ravel().take(flat + 1, out=y1)
-                np.multiply(Z.ravel().take(flat).real, h[:, None], out=d0)
-                np.multiply(Z.ravel().take(flat + 1).real, h[:, None], out=d1)
-                _invert(q, y0, y1, d0, d1, t, H, dH)
-                t *= h[:, None]
-                out[r] = (self.a[r, None] + i * h[:, None]) + t
+                Z, h = self._table(m, r, buf)
+                _pk.table_quantiles(Z, q, self.a[r], h, res[:r.size])
+                out[r] = res[:r.size]
         return out
-
-
-def _invert(q, y0, y1, d0, d1, t, H, dH):
-    """CosDist's cubic Hermite inversion on the cells (y0, y1: the cdf at both ends, d0, d1: the
-    density times the cell width), into t (the position in the cell, 0..1); the same operations
-    in the same order, in place (H, dH: work arrays)."""
-    dy = y1 - y0
-    c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-    c2x2 = 2 * c2
-    qb = np.broadcast_to(q[None, :], dy.shape)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        np.subtract(qb, y0, out=t)
-        t /= dy
-        np.clip(t, 0.0, 1.0, out=t)
-        for _ in range(3):
-            np.multiply(t, c3, out=H)          # H = y0 + t (d0 + t (c2 + t c3)) - q
-            H += c2
-            H *= t
-            H += d0
-            H *= t
-            H += y0
-            H -= qb
-            np.multiply(t, 3, out=dH)          # dH = d0 + t (2 c2 + (3 t) c3)
-            dH *= c3
-            dH += c2x2
-            dH *= t
-            dH += d0
-            H /= dH
-            t -= H
-            np.clip(t, 0.0, 1.0, out=t)
-    t[~np.isfinite(t)] = 0.5
 
 
 class Laws:
@@ -1195,7 +1098,7 @@ class PixelLaw:
         return float(self._laws.std[self._row])
 
     def quantile(self, q):
-        qa = np.asarray(q, dtype=float)
+        qa = _check_q(q)
         sub = self._table.at(qa.reshape(-1))
         if sub is None:
             out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]

@@ -1,0 +1,296 @@
+"""Compiled loops of the all-pixel exact evaluator (``pixel_batch``).
+
+Hand-written (numba) because numpy cannot fuse them. The conditioned mixture's characteristic
+function at ~1024 frequencies x 4 strata x 768 pixels is ~3e6 complex values, each a Gaussian
+factor, two sincs and a phase: as whole-array numpy passes that was ~10 (rows x terms)
+temporaries per stratum (memory traffic: ~250 ms of the ~450 ms batch), and a transcendental call
+per value costs ~20 ns on this machine. :func:`mixture_cf` walks each row's terms in blocks of
+``BLOCK``: a block's values are block-start values times per-row tables of the offsets (angle
+addition for the cosines / sines, exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
+exp(-2 alpha kb l) for the Gaussian factor), the tables and the block starts by rotations /
+ratios from exact values -- rounding <= ~1e-14 absolute against direct np.exp / np.sin /
+np.cos (tests/test_mlx90640_batch.py), far below what the numbers it feeds resolve. The others
+fuse a row's passes into one loop without (rows x n) temporaries: the cdf table and quantile
+inversion (:func:`table_quantiles`, one merge pass per row), the real FFT's input
+(:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's moments
+(:func:`rule_moments`) and the product's moments (:func:`product_moments`). Sums run in
+order (no fastmath: no reassociation), so results move from the numpy passes' by rounding only
+(batch vs per-pixel path: still <= ~1e-12 relative). No parallel (the cores are shared).
+Imported only by ``pixel_batch`` (numba's import and first call from its cache take ~1 s).
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+#: terms per block: within a block the values are a block-start value times a table over the
+#: block's offsets (angle addition; exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
+#: exp(-2 alpha kb l)), a loop without a recurrence, so the compiler vectorises it
+BLOCK = 64
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _rotations(theta, n, c, s):
+    """c[l], s[l] = cos(l theta), sin(l theta) for l < n, by rotations (error ~l ulp)."""
+    rc, rs = math.cos(theta), math.sin(theta)
+    c[0], s[0] = 1.0, 0.0
+    for m in range(1, n):
+        c[m] = c[m - 1] * rc - s[m - 1] * rs
+        s[m] = s[m - 1] * rc + c[m - 1] * rs
+
+
+@numba.njit(cache=True, error_model="numpy")
+def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
+    """phi[r, k - k0] = sum_j w[j] exp(-s2[j, r] t^2 / 2) prod_i sinc(W[j, r, i] t) exp(i k theta_c[j, r])
+    with t = k pw[r], for k0 <= k < k1 (the mixture's cf times exp(-i t a): theta_c = (c_j - a) pw),
+    and mag = |phi|. sinc(0) = 1; a zero half-width W is no term."""
+    J, R, nu = W.shape
+    n = k1 - k0
+    B = BLOCK
+    nb = -(-n // BLOCK) * BLOCK      # (whole blocks: a constant trip count, the compiler vectorises)
+    re = np.empty(nb)
+    im = np.empty(nb)
+    buf = np.empty(B)
+    L = np.empty(B)          # exp(-alpha l^2)
+    T = np.empty(B)          # exp(-2 alpha B l): P's step from block to block
+    P = np.empty(B)          # exp(-2 alpha kb l)
+    cl = np.empty((nu + 1, B))
+    sl = np.empty((nu + 1, B))
+    th = np.empty(nu + 1)
+    C = np.empty(nu + 1)
+    S = np.empty(nu + 1)
+    RC = np.empty(nu + 1)
+    RS = np.empty(nu + 1)
+    x = np.empty(nu + 1)
+    for r in range(R):
+        p = pw[r]
+        re[:] = 0.0
+        im[:] = 0.0
+        for j in range(J):
+            wj = w[j]
+            alpha = 0.5 * s2[j, r] * p * p
+            L[0] = 1.0
+            ratio = math.exp(-alpha)
+            q = math.exp(-2.0 * alpha)
+            for m in range(1, B):
+                L[m] = L[m - 1] * ratio
+                ratio *= q
+            t1 = math.exp(-2.0 * alpha * B)
+            p1 = math.exp(-2.0 * alpha * k0)
+            T[0] = 1.0
+            P[0] = 1.0
+            for m in range(1, B):
+                T[m] = T[m - 1] * t1
+                P[m] = P[m - 1] * p1
+            # the angles: 0 the phase, 1.. the uniforms' (those of a non-zero half-width)
+            na = 1
+            th[0] = theta_c[j, r]
+            for i in range(nu):
+                if W[j, r, i] != 0.0:
+                    x[na] = W[j, r, i]
+                    th[na] = W[j, r, i] * p
+                    na += 1
+            for a in range(na):
+                _rotations(th[a], B, cl[a], sl[a])
+                C[a], S[a] = math.cos(th[a] * k0), math.sin(th[a] * k0)
+                RC[a], RS[a] = math.cos(th[a] * B), math.sin(th[a] * B)
+            for kb in range(k0, k1, B):
+                o = kb - k0
+                A = wj * math.exp(-alpha * float(kb) * float(kb))
+                for m in range(B):
+                    buf[m] = A * L[m] * P[m]
+                for a in range(1, na):
+                    ca, sa, xa = C[a], S[a], x[a]
+                    cla, sla = cl[a], sl[a]
+                    for m in range(B):
+                        buf[m] *= (sa * cla[m] + ca * sla[m]) / (xa * ((kb + m) * p))
+                if kb == 0:
+                    buf[0] = A               # (sinc(0) = 1)
+                ca, sa = C[0], S[0]
+                cl0, sl0 = cl[0], sl[0]
+                reo, imo = re[o:o + B], im[o:o + B]
+                for m in range(B):
+                    reo[m] += buf[m] * (ca * cl0[m] - sa * sl0[m])
+                    imo[m] += buf[m] * (sa * cl0[m] + ca * sl0[m])
+                for m in range(B):
+                    P[m] *= T[m]
+                for a in range(na):
+                    c = C[a] * RC[a] - S[a] * RS[a]
+                    S[a] = S[a] * RC[a] + C[a] * RS[a]
+                    C[a] = c
+        for k in range(n):
+            phi[r, k] = complex(re[k], im[k])
+            mag[r, k] = math.sqrt(re[k] * re[k] + im[k] * im[k])
+
+
+@numba.njit(cache=True, error_model="numpy")
+def table_quantiles(Z, q, a, h, out):
+    """``CosDist``'s cdf table and quantile inversion for each row of the real FFT ``Z`` (rows x
+    (m + 1), ``pixel_batch.RowLaws._table``: the density f on the grid a + j h is Re Z_j): the
+    table F_j = j / m - Im Z_j (0 and 1 at the ends), clipped to [0, 1] and made monotone (its
+    running maximum); per level q the cell (F_i, F_i+1] of the first F_j >= q and the cubic
+    Hermite inversion on it (F and f h at both ends) with 3 Newton steps, clipped to the cell:
+    the same operations in the same order as ``CosDist.quantile``. Into ``out`` (rows x levels).
+    One pass over each row's table with the levels in ascending order (a merge instead of a
+    search; the table is never stored), up to the cell of the largest level."""
+    n, m1 = Z.shape
+    m = m1 - 1
+    order = np.argsort(q)
+    nq = q.size
+    grid = np.empty(m1)          # j / m (a division per cell costs more than the rest of the pass)
+    for j in range(m1):
+        grid[j] = j / m
+    for r in range(n):
+        hr = h[r]
+        k = 0
+        top = 0.0                # F_0
+        for j in range(1, m1):
+            if k == nq:
+                break
+            v = min(max(grid[j] - Z[r, j].imag, 0.0), 1.0) if j < m else 1.0
+            prev = top
+            top = max(top, v)
+            while k < nq and q[order[k]] <= top:
+                qk = q[order[k]]
+                i = j - 1
+                y0, y1 = prev, top
+                d0, d1 = Z[r, i].real * hr, Z[r, j].real * hr
+                dy = y1 - y0
+                c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
+                c2x2 = 2 * c2
+                t = (qk - y0) / dy
+                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                for _ in range(3):
+                    H = ((t * c3 + c2) * t + d0) * t + y0 - qk
+                    dH = ((t * 3) * c3 + c2x2) * t + d0
+                    t = t - H / dH
+                    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                if not math.isfinite(t):
+                    t = 0.5
+                out[r, order[k]] = (a[r] + i * hr) + t * hr
+                k += 1
+        for kk in range(k, nq):      # (a level above 1 or NaN: none; the callers check levels)
+            out[r, order[kk]] = np.nan
+
+
+@numba.njit(cache=True, error_model="numpy")
+def rule_moments(g, nodes, mu, w, guard, eg, egv, var_g):
+    """Per row of the product rule's nodes (rows x n, one set of weights ``w``): E g, E g (v - mu)
+    and the centred Var g = E (g - E g)^2 (``pixel_batch._unary``; centred as the core computes
+    it) into eg, egv, var_g. ``guard``: a non-finite g at a node of weight <= 1e-14 counts as 0
+    (the core's rule for a function's domain edge); returns False if one has a larger weight."""
+    rows, n = g.shape
+    for r in range(rows):
+        s = 0.0
+        sv = 0.0
+        m = mu[r]
+        for i in range(n):
+            gi = g[r, i]
+            if guard and not math.isfinite(gi):
+                if w[i] > 1e-14:
+                    return False
+                gi = 0.0
+                g[r, i] = 0.0
+            s += gi * w[i]
+            sv += (gi * (nodes[r, i] - m)) * w[i]
+        ss = 0.0
+        for i in range(n):
+            d = g[r, i] - s
+            ss += (d * d) * w[i]
+        eg[r] = s
+        egv[r] = sv
+        var_g[r] = ss
+    return True
+
+
+@numba.njit(cache=True, error_model="numpy")
+def table_input(Fk, r, L, m, K, z):
+    """The real FFT's input of ``pixel_batch.RowLaws._table`` for rows ``r`` of ``Fk``: with A_k =
+    Fk_k / 2 (the density's cosine coefficients) and B_k = A_k L / (k pi) (the cdf's sine
+    coefficients), z_0 = A_0, z_k = A_k + B_k and z_(2m-k) = A_k - B_k for 0 < k < K (the even
+    extension of A plus the odd extension of B); z's other entries are left as they are (0)."""
+    for i in range(r.size):
+        row = r[i]
+        s = L[i] / math.pi
+        z[i, 0] = 0.5 * Fk[row, 0]
+        for k in range(1, K):
+            a = 0.5 * Fk[row, k]
+            b = a * s / k
+            z[i, k] = a + b
+            z[i, 2 * m - k] = a - b
+
+
+@numba.njit(cache=True, error_model="numpy")
+def series_trim(phi, scale, K, Fk):
+    """The COS coefficients of rows of cf values ``phi`` (rows x K, times exp(-i t a)) as the core
+    trims them: Fk[:, k] = scale Re phi_k up to the last |phi_k| > 1e-16 |phi_0| (at least 16
+    terms), Fk[:, 0] = scale, zeros beyond; returns the counts (rows,)."""
+    rows = phi.shape[0]
+    kt = np.empty(rows, dtype=np.int64)
+    for i in range(rows):
+        th = 1e-16 * abs(phi[i, 0])
+        last = 1
+        for k in range(K - 1, -1, -1):
+            if abs(phi[i, k]) > th:
+                last = k + 1
+                break
+        n = max(16, last)
+        kt[i] = n
+        Fk[i, 0] = scale[i]
+        for k in range(1, K):
+            Fk[i, k] = scale[i] * phi[i, k].real if k < n else 0.0
+    return kt
+
+
+@numba.njit(cache=True, error_model="numpy")
+def product_moments(A, B, var, g3, k4, cx, cy, beta, mean, var_xy, res_var, const):
+    """``pixel_batch._mul``'s moments of x y for rows of forms x = cx + A Z, y = cy + B Z over
+    independent standardised columns (variance ``var``, third / fourth standardised cumulants
+    ``g3`` / ``k4``): the exact mean, the covariances with each column (``beta``), Var(x y) and the
+    residual variance Var(x y) - sum beta^2 var, by ``core.linearise._mul_uncertain``'s formulas;
+    one pass per row instead of a dozen whole-array passes. A row where x or y has no coefficient
+    (``const``): the exact scaling, mean cx cy and beta = cx B or cy A, as the core does."""
+    rows, n = A.shape
+    for i in range(rows):
+        x, y = cx[i], cy[i]
+        sab = 0.0
+        saa = 0.0
+        sbb = 0.0
+        ex2y = 0.0
+        exy2 = 0.0
+        q4 = 0.0
+        sb = 0.0
+        for j in range(n):
+            a, b = A[i, j], B[i, j]
+            ab = a * b
+            abv = ab * var[j]
+            sab += abv
+            saa += (a * a) * var[j]
+            sbb += (b * b) * var[j]
+            ex2y += ((a * a) * b) * g3[j]
+            exy2 += (ab * b) * g3[j]
+            q4 += ((abv * a) * b) * k4[j]
+            bj = x * b + y * a + ab * g3[j]
+            beta[i, j] = bj
+            sb += (bj * bj) * var[j]
+        xk = True
+        yk = True
+        for j in range(n):
+            xk = xk and A[i, j] == 0.0
+            yk = yk and B[i, j] == 0.0
+        const[i] = xk or yk
+        if xk:
+            for j in range(n):
+                beta[i, j] = x * B[i, j]
+        elif yk:
+            for j in range(n):
+                beta[i, j] = y * A[i, j]
+        m = x * y if (xk or yk) else x * y + sab
+        ex2y2 = saa * sbb + 2 * sab * sab + q4
+        second = (x * y) ** 2 + x * x * sbb + y * y * saa + ex2y2 + 4 * x * y * sab + 2 * x * exy2 + 2 * y * ex2y
+        v = max(second - (x * y + sab) ** 2, 0.0)
+        mean[i] = m
+        var_xy[i] = v
+        res_var[i] = v - sb

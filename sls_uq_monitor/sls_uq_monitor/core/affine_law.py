@@ -93,48 +93,21 @@ def approximation_error(uv):
 
 
 #: log sinc x = -sum_n c_n x^(2n),  c_n = zeta(2n) / (n pi^(2n))  (from sin x = x prod(1 - x^2/(k pi)^2)).
-#: 16 terms for x <= 1.5: truncation <= 1e-12 per term (c_17 1.5^34 / (1 - (1.5/pi)^2)).
+#: 16 terms for x <= 1.5: truncation <= 1e-12 per term (c_17 1.5^34 / (1 - (1.5/pi)^2)). The sum
+#: over the terms with w_j t <= _SERIES_X uses power sums of the w_j scaled by their maximum, as
+#: many series terms as the largest w_j t needs ((x/pi)^(2n) <= 1e-15, all 16 from x ~ 1.4 on);
+#: (w_max t)^2 stays below ~1e10 (t <= K_MAX pi / width, the COS interval wider than the largest
+#: uniform term): y^n cannot overflow (``cf_kernels.closed_phi``).
 _SERIES_X = 1.5
 SINC_SWITCH = 2.1298834838961294   # exp(-x^2/6) = 1/x
 _SERIES_C = np.array([_zeta(2 * n) / (n * math.pi ** (2 * n)) for n in range(1, 17)])
+_EMPTY = np.zeros(0)
 
 
-def _log_sinc_sum(w, t):
-    """sum_j log sinc(w_j t) for terms with w_j t <= _SERIES_X (w > 0), by the series on power
-    sums of the w_j scaled by their maximum; as many series terms as the largest w_j t needs
-    ((x/pi)^(2n) <= 1e-15, all 16 from x ~ 1.4 on: truncation <= 1e-12 per term). (w_max t)^2
-    stays below ~1e10 (t <= K_MAX pi / width and the COS interval is wider than the largest
-    uniform term): y^n cannot overflow."""
-    wmax = float(w.max())
-    r = wmax * float(np.max(np.abs(t))) / math.pi
-    n_terms = _SERIES_C.size
-    if r < 0.45:
-        n_terms = max(1, min(n_terms, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
-    r2 = (w / wmax) ** 2
-    p = np.cumprod(np.broadcast_to(r2, (n_terms, r2.size)), axis=0).sum(axis=1)
-    y = (wmax * t) ** 2
-    acc = np.zeros(t.shape)
-    for cn, pn in zip(_SERIES_C[n_terms - 1::-1].tolist(), p[::-1].tolist()):   # Horner in y
-        acc = (acc + cn * pn) * y
-    return -acc
-
-
-def _sinc_product(w, t):
-    """prod_j sin(w_j t) / (w_j t) over a 1-D t (np.sinc's pi scaling and zero guard, ~2x slower,
-    are not needed: only t = 0 can make w_j t vanish, and there the product is 1)."""
-    prod = np.ones(t.shape)
-    nz = t != 0.0
-    tz = t[nz]
-    if tz.size == 0:
-        return prod
-    acc = np.ones(tz.shape)
-    step = max(1, 2 ** 20 // tz.size)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for s in range(0, w.size, step):
-            y = np.multiply.outer(w[s:s + step], tz)
-            acc *= np.prod(np.sin(y) / y, axis=0)
-    prod[nz] = acc
-    return prod
+def _kernels():
+    """The compiled kernels (imported on first use: numba's import costs ~0.5 s)."""
+    from . import cf_kernels
+    return cf_kernels
 
 
 class _CharFunction:
@@ -162,8 +135,8 @@ class _CharFunction:
         lp = kinds == 2
         self.laplace = coef[lp]
         other = ~(g | u | lp)
-        # other sources grouped by their (shared, standardised) Source object: one table lookup
-        # over (terms x frequencies) per group
+        # other sources grouped by their (shared, standardised) Source object: one table per
+        # group; its terms split by sign (phi(-s) = conj phi(s)), evaluated at |a| t >= 0
         self.groups = []
         if other.any():
             grp = REGISTRY.grp[ids[other]]
@@ -173,74 +146,56 @@ class _CharFunction:
             cuts = np.flatnonzero(np.diff(gs)) + 1
             starts = np.concatenate(([0], cuts)).tolist()
             for lo, hi in zip(starts, np.concatenate((cuts, [gs.size])).tolist()):
-                self.groups.append((group_source(int(gs[lo])).cf_table(), oc[order[lo:hi]]))
-        # phi(-s) = conj phi(s): each group's terms split by sign, evaluated at |a| t >= 0
-        self._eval = [(tab, a[a > 0], -a[a < 0]) for tab, a in self.groups]
+                a = oc[order[lo:hi]]
+                self.groups.append((group_source(int(gs[lo])).cf_table(), a, a[a > 0], -a[a < 0]))
         # above this frequency some term falls beyond a table without an exact continuation
-        self.t_beyond = min((tab.s_max / float(np.max(np.abs(a))) for tab, a in self.groups
+        self.t_beyond = min((tab.s_max / float(np.max(np.abs(a))) for tab, a, _, _ in self.groups
                              if tab.direct is None and not tab.tiny_beyond), default=math.inf)
-        self.table_error = float(sum(tab.error * a.size for tab, a in self.groups))
+        self.table_error = float(sum(tab.error * a.size for tab, a, _, _ in self.groups))
         # bound terms: (table, |a| descending) for the Laplace and the other groups
-        self.bound_groups = [(tab, -np.sort(-np.abs(a))) for tab, a in self.groups]
+        self.bound_groups = [(tab, -np.sort(-np.abs(a))) for tab, a, _, _ in self.groups]
         if self.laplace.size:
             self.bound_groups.append((_laplace_table(), -np.sort(-np.abs(self.laplace))))
         self._bprep = []
         for tab, aa in self.bound_groups:
-            top, rest = aa[:_BOUND_TOP], aa[_BOUND_TOP:][::-1]      # rest ascending
+            top, rest = aa[:_BOUND_TOP], np.ascontiguousarray(aa[_BOUND_TOP:][::-1])   # rest ascending
             self._bprep.append((tab, top, rest, np.concatenate(([0.0], np.cumsum(rest * rest)))))
 
     def __call__(self, t):
         t = np.asarray(t, dtype=float)
-        logmag = -0.5 * self.s2 * t * t
-        extra = None
+        shape = t.shape
+        t = np.ascontiguousarray(t.reshape(-1))
+        kern = _kernels()
         w = self.w
+        ws = wx = _EMPTY
         if w.size and t.size:
             tmax = float(np.max(np.abs(t)))
             n_small = int(np.searchsorted(w, _SERIES_X / tmax, side="right")) if tmax > 0 else w.size
-            if n_small:
-                logmag = logmag + _log_sinc_sum(w[:n_small], t)
-            if n_small < w.size:
-                extra = _sinc_product(w[n_small:], t)
-        cl = self.laplace
-        if cl.size:
-            step = max(1, 2 ** 21 // max(1, t.size))
-            for s in range(0, cl.size, step):
-                logmag = logmag - np.log1p(0.5 * np.multiply.outer(cl[s:s + step], t) ** 2).sum(axis=0)
-        out = np.exp(logmag + 1j * self.c * t)
-        if extra is not None:
-            out *= extra
-        if self._eval:
-            ta = np.abs(t)
-            neg_t = bool(np.any(t < 0))
-            step = max(1, 2 ** 20 // max(1, t.size))
-            for tab, apos, aneg in self._eval:
-                for a, conj in ((apos, False), (aneg, True)):
-                    for s in range(0, a.size, step):
-                        p = np.prod(tab.at_nonneg(np.multiply.outer(a[s:s + step], ta)), axis=0)
-                        if conj:
-                            p = np.conj(p)
-                        if neg_t:
-                            p = np.where(t < 0, np.conj(p), p)
-                        out *= p
-        return out
+            ws, wx = w[:n_small], w[n_small:]
+        out = kern.closed_phi(t, self.c, self.s2, ws, _SERIES_C, wx, self.laplace)
+        for tab, a, apos, aneg in self.groups:
+            if kern.table_phi(out, t, apos, aneg, tab.cells, 1.0 / tab.ds, tab.M, tab.s_max,
+                              tab.direct is None):
+                # factors beyond the table's end: its direct cf, phi(-s) = conj phi(s)
+                ta = np.abs(t)
+                for aj in a[np.abs(a) * float(ta.max()) > tab.s_max].tolist():
+                    far = abs(aj) * ta > tab.s_max
+                    v = tab.direct(abs(aj) * ta[far])
+                    out[far] *= np.where((aj < 0) != (t[far] < 0), np.conj(v), v)
+        return out.reshape(shape)
 
     def bound(self, t):
-        """Upper bound on |phi(t)| for t > 0 (1-D), non-increasing in t."""
+        """Upper bound on |phi(t)| for t > 0, non-increasing in t."""
         t = np.asarray(t, dtype=float)
-        log_b = -0.5 * self.s2 * t * t
-        w = self.w
-        if w.size:
-            j = np.searchsorted(w, SINC_SWITCH / t, side="right")   # terms with w t <= switch
-            log_b = log_b - t * t / 6.0 * self.w2cum[j] - (self.logw_tail[j] + (w.size - j) * np.log(t))
+        shape = t.shape
+        t = np.ascontiguousarray(t.reshape(-1))
+        kern = _kernels()
+        log_b = kern.log_bound_uniform(t, self.s2, self.w, self.w2cum, self.logw_tail, SINC_SWITCH)
         for tab, top, rest, r2cum in self._bprep:
             # the largest terms by the table's envelope, the rest by exp(-q_c min(s, s0)^2 / 2)
-            if top.size:
-                log_b = log_b + tab.log_envelope(np.multiply.outer(top, t)).sum(axis=0)
-            if rest.size:
-                s0 = tab.q_s0
-                k = np.searchsorted(rest, s0 / t, side="right")
-                log_b = log_b - 0.5 * tab.q_c * (t * t * r2cum[k] + (rest.size - k) * s0 * s0)
-        return np.exp(log_b)
+            kern.log_bound_table(log_b, t, top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M,
+                                 tab.s_max, tab.q_c, tab.q_s0)
+        return np.exp(log_b).reshape(shape)
 
 
 def char_function(c, ids, coef, t):

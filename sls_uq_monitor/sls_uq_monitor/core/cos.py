@@ -129,19 +129,12 @@ class CosDist(Distribution):
 
     def quantile(self, q):
         q = _check_q(q)
-        xg, F, _, _, h = self._table()
-        # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton steps
-        i = np.clip(np.searchsorted(F, q), 1, F.size - 1) - 1
-        y0, d0, c2, c3 = self._cell_cubics(i)
-        mx, mn = np.maximum, np.minimum    # (np.clip's Python wrapper costs more than the math)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = mn(mx((q - y0) / (F[i + 1] - y0), 0.0), 1.0)
-            for _ in range(3):
-                H = y0 + t * (d0 + t * (c2 + t * c3))
-                dH = d0 + t * (2 * c2 + 3 * t * c3)
-                t = mn(mx(t - (H - q) / dH, 0.0), 1.0)
-        t = np.where(np.isfinite(t), t, 0.5)   # flat cell (zero density): its midpoint
-        return xg[i] + t * h
+        xg, F, f, _, h = self._table()
+        # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton
+        # steps (compiled: ~30 numpy calls on a few levels cost far more than the arithmetic)
+        from .cf_kernels import cubic_quantile
+        x = cubic_quantile(np.ascontiguousarray(q.reshape(-1)), xg, F, f, h)
+        return x.reshape(q.shape) if q.ndim else x[0]
 
     def bounds(self):
         return (self.a, self.b)

@@ -77,7 +77,7 @@ class CfTable:
     maximum of |phi| from the right); beyond s_max ``env(s_max) s_max / s`` (the Riemann-Lebesgue
     decay of a density of bounded variation: an estimate, not a bound)."""
 
-    __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log", "_poly",
+    __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log", "cells",
                  "tiny_beyond")
 
     def __init__(self, values, ds, m4=None, value_error=0.0, direct=None, values_at=None):
@@ -94,8 +94,10 @@ class CfTable:
         # cell i's cubic through the points i-1..i+2 (table entries i..i+3), in powers of the
         # cell fraction f: the Lagrange weights -f(f-1)(f-2)/6, (f+1)(f-1)(f-2)/2, ... expanded
         y0, y1, y2, y3 = v[0:M + 1], v[1:M + 2], v[2:M + 3], v[3:M + 4]
-        self._poly = (y1.copy(), -y0 / 3.0 - y1 / 2.0 + y2 - y3 / 6.0, y0 / 2.0 - y1 + y2 / 2.0,
-                      (y3 - y0) / 6.0 + (y1 - y2) / 2.0)
+        # (one row per cell: a lookup touches one cache line; ``cf_kernels`` evaluates them)
+        cubic = np.stack((y1, -y0 / 3.0 - y1 / 2.0 + y2 - y3 / 6.0, y0 / 2.0 - y1 + y2 / 2.0,
+                          (y3 - y0) / 6.0 + (y1 - y2) / 2.0), axis=1)
+        self.cells = np.ascontiguousarray(cubic).view(float)      # (M + 1, 8): re, im per power
         env = np.maximum.accumulate(np.abs(v[1:M + 2])[::-1])[::-1]
         self.tiny_beyond = bool(env[-1] <= _CF_TINY)
         if self.tiny_beyond:
@@ -125,11 +127,10 @@ class CfTable:
 
     def at_nonneg(self, a):
         """phi at the frequencies ``a >= 0`` (array): the cell's cubic in Horner form."""
-        u = a * (1.0 / self.ds)
-        i = np.minimum(u.astype(np.int64), self.M)
-        f = u - i
-        c0, c1, c2, c3 = self._poly
-        out = c0[i] + f * (c1[i] + f * (c2[i] + f * c3[i]))
+        from .cf_kernels import table_values
+        a = np.asarray(a, dtype=float)
+        out = table_values(self.cells, np.ascontiguousarray(a.reshape(-1)), 1.0 / self.ds,
+                           self.M).reshape(a.shape)
         if a.size and float(a.max()) > self.s_max:
             beyond = a > self.s_max
             if self.direct is None:

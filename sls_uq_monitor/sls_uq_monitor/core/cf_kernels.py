@@ -1,0 +1,212 @@
+"""Compiled kernels of the exact method's hot loops: the characteristic function of an affine
+form over all frequencies, its cheap bound, and the COS result's quantile inversion.
+
+Hand-written (numba) because the numpy versions built (terms x frequencies) temporaries and
+spent most of a monitor tick in numpy's per-call overhead on small arrays: these loops make one
+fused pass over the terms per frequency instead. They implement exactly the rules documented in
+``affine_law`` (``_CharFunction``), ``sources.CfTable`` and ``cos.CosDist``, operation by
+operation, so results agree with the former numpy code to rounding (libm vs numpy SIMD).
+Imported lazily by those modules: ROS nodes that never evaluate a distribution do not pay
+numba's import.
+"""
+from __future__ import annotations
+
+import cmath
+import math
+
+import numpy as np
+from numba import njit
+
+#: log sinc x = -sum_n c_n x^(2n): the series' own switch and maximal length (``affine_law``)
+_SERIES_N = 16
+
+
+@njit(cache=True)
+def closed_phi(t, c, s2, ws, series_c, wx, lap):
+    """exp(i c t - s2 t^2 / 2) prod_j sinc(w_j t) prod_l 1 / (1 + lap_l^2 t^2 / 2) at every t.
+
+    ``ws``: uniform half-widths summed by the log-sinc series on power sums scaled by their
+    maximum (as many series terms as the largest ``w t`` needs); ``wx``: the explicit sinc
+    terms (sin y / y; t = 0 gives 1)."""
+    n = t.size
+    logmag = np.empty(n)
+    tmax = 0.0
+    for k in range(n):
+        logmag[k] = -0.5 * s2 * t[k] * t[k]
+        tk = abs(t[k])
+        if tk > tmax:
+            tmax = tk
+    if ws.size:
+        wmax = ws.max()
+        r = wmax * tmax / math.pi
+        n_terms = _SERIES_N
+        if r < 0.45:
+            n_terms = max(1, min(n_terms, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
+        p = np.zeros(n_terms)
+        for j in range(ws.size):
+            r2 = (ws[j] / wmax) ** 2
+            q = 1.0
+            for m in range(n_terms):
+                q *= r2
+                p[m] += q
+        for k in range(n):
+            y = (wmax * t[k]) ** 2
+            acc = 0.0
+            for m in range(n_terms - 1, -1, -1):   # Horner in y
+                acc = (acc + series_c[m] * p[m]) * y
+            logmag[k] -= acc
+    if lap.size:
+        for k in range(n):
+            s = 0.0
+            for j in range(lap.size):
+                x = lap[j] * t[k]
+                s += math.log1p(0.5 * (x * x))
+            logmag[k] -= s
+    out = np.empty(n, dtype=np.complex128)
+    for k in range(n):
+        v = cmath.exp(complex(logmag[k], c * t[k]))
+        if wx.size and t[k] != 0.0:
+            prod = 1.0
+            for j in range(wx.size):
+                y = wx[j] * t[k]
+                prod *= math.sin(y) / y
+            v *= prod
+        out[k] = v
+    return out
+
+
+@njit(cache=True)
+def _cell_value(cells, s, inv_ds, M):
+    """phi(s), s >= 0, from a cf table's cubic cells: row i holds the cell's cubic in powers of
+    the cell fraction f (real and imaginary parts interleaved), evaluated in Horner form in real
+    arithmetic (the same operations numpy does on real f times complex coefficients); s beyond
+    the table reads the last cell: the caller overrides it."""
+    u = s * inv_ds
+    i = min(int(u), M)
+    f = u - i
+    re = cells[i, 0] + f * (cells[i, 2] + f * (cells[i, 4] + f * cells[i, 6]))
+    im = cells[i, 1] + f * (cells[i, 3] + f * (cells[i, 5] + f * cells[i, 7]))
+    return re, im
+
+
+@njit(cache=True)
+def table_values(cells, s, inv_ds, M):
+    """phi at every s >= 0 of a 1-D array (``CfTable.at_nonneg``)."""
+    out = np.empty(s.size, dtype=np.complex128)
+    for k in range(s.size):
+        re, im = _cell_value(cells, s[k], inv_ds, M)
+        out[k] = complex(re, im)
+    return out
+
+
+@njit(cache=True)
+def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond):
+    """(prod_j phi(a_j ta) as (re, im), any factor beyond the table skipped) for a_j, ta >= 0;
+    returns a zero product at once when a factor is beyond and ``zero_beyond``."""
+    pr = 1.0
+    pi = 0.0
+    skipped = False
+    for j in range(a.size):
+        s = a[j] * ta
+        if s > s_max:
+            if zero_beyond:
+                return 0.0, 0.0, False
+            skipped = True
+            continue
+        re, im = _cell_value(cells, s, inv_ds, M)
+        pr, pi = pr * re - pi * im, pr * im + pi * re
+    return pr, pi, skipped
+
+
+@njit(cache=True)
+def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+    """out[k] *= prod_j phi(a_j t_k) from a cf table, the terms split by sign (``apos`` the
+    positive coefficients, ``aneg`` the negated negative ones): phi(-s) = conj phi(s). Beyond
+    the table's end a factor is 0 when ``zero_beyond``; else it is skipped here and the caller
+    multiplies the table's direct cf in (returns whether any was skipped)."""
+    skipped = False
+    for k in range(t.size):
+        tk = t[k]
+        ta = abs(tk)
+        pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond)
+        nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond)
+        skipped = skipped or s1 or s2
+        if tk < 0.0:
+            pi = -pi
+        else:
+            ni = -ni
+        out[k] *= complex(pr * nr - pi * ni, pr * ni + pi * nr)
+    return skipped
+
+
+@njit(cache=True)
+def log_bound_uniform(t, s2, w, w2cum, logw_tail, switch):
+    """log of the Gaussian and uniform terms' bound on |phi(t)| (t > 0): each sinc by
+    exp(-x^2/6) up to x = ``switch``, by 1/x beyond (``w`` ascending)."""
+    n = t.size
+    out = np.empty(n)
+    nw = w.size
+    for k in range(n):
+        tk = t[k]
+        lb = -0.5 * s2 * tk * tk
+        if nw:
+            j = np.searchsorted(w, switch / tk, side="right")
+            lb = lb - tk * tk / 6.0 * w2cum[j] - (logw_tail[j] + (nw - j) * math.log(tk))
+        out[k] = lb
+    return out
+
+
+@njit(cache=True)
+def log_bound_table(log_b, t, top, rest, r2cum, env_log, inv_ds, M, s_max, q_c, q_s0):
+    """log_b += the bound of one source group's terms: the ``top`` coefficients by the table's
+    envelope (``CfTable.log_envelope``), the ``rest`` (ascending) by exp(-q_c min(s, s0)^2 / 2)."""
+    nr = rest.size
+    for k in range(t.size):
+        tk = t[k]
+        acc = 0.0
+        for j in range(top.size):
+            s = top[j] * tk
+            if s > s_max:
+                acc += env_log[M] + math.log(s_max / max(s, 1e-300))
+            else:
+                acc += env_log[min(int(s * inv_ds), M)]
+        lb = log_b[k] + acc
+        if nr:
+            i = np.searchsorted(rest, q_s0 / tk, side="right")
+            lb = lb - 0.5 * q_c * (tk * tk * r2cum[i] + (nr - i) * q_s0 * q_s0)
+        log_b[k] = lb
+
+
+@njit(cache=True)
+def _clamp01(x):
+    """x clamped to [0, 1], NaN kept (as np.minimum(np.maximum(x, 0), 1))."""
+    if x != x:
+        return x
+    return min(max(x, 0.0), 1.0)
+
+
+@njit(cache=True, error_model="numpy")
+def cubic_quantile(q, xg, F, f, h):
+    """Invert the cdf's cubic Hermite cells (``CosDist``): the bracketing cell by bisection,
+    a linear start, 3 Newton steps clamped to the cell; a flat cell (zero density, NaN step)
+    gives its midpoint. IEEE division (``error_model``) as numpy's."""
+    out = np.empty(q.size)
+    n = F.size
+    for m in range(q.size):
+        qm = q[m]
+        i = min(max(np.searchsorted(F, qm), 1), n - 1) - 1
+        y0 = F[i]
+        d0 = f[i] * h
+        d1 = f[i + 1] * h
+        dy = F[i + 1] - y0
+        c2 = 3 * dy - 2 * d0 - d1
+        c3 = d0 + d1 - 2 * dy
+        t = _clamp01((qm - y0) / dy)
+        for _ in range(3):
+            H = y0 + t * (d0 + t * (c2 + t * c3))
+            dH = d0 + t * (2 * c2 + 3 * t * c3)
+            t = _clamp01(t - (H - qm) / dH)
+        if not math.isfinite(t):
+            t = 0.5
+        out[m] = xg[i] + t * h
+    return out

@@ -1,0 +1,117 @@
+"""The compiled kernels of the exact method (``core.cf_kernels``) against independent references:
+the characteristic function of an affine form over every source kind (closed forms, cf tables
+with their sign/conjugation rule and what happens beyond a table's end) against the product of
+each scipy distribution's own cf written out here, the cf bound against |phi|, and the COS
+result's quantile against an analytic distribution."""
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sls_uq_monitor import core as uq
+from sls_uq_monitor.core import affine_law
+
+
+def _raw_cf(dist, t):
+    """phi_X(t) of a frozen scipy distribution X, from its textbook closed form."""
+    name = dist.dist.name
+    args, loc, scale = dist.dist._parse_args(*dist.args, **dist.kwds)
+    if name == "norm":
+        return np.exp(1j * loc * t - 0.5 * (scale * t) ** 2)
+    if name == "uniform":
+        return np.exp(1j * t * (loc + scale / 2)) * np.sinc(t * scale / 2 / math.pi)
+    if name == "laplace":
+        return np.exp(1j * loc * t) / (1 + (scale * t) ** 2)
+    if name == "gamma":
+        return np.exp(1j * loc * t) * (1 - 1j * scale * t) ** (-args[0])
+    if name == "logistic":
+        x = math.pi * scale * t
+        with np.errstate(invalid="ignore", over="ignore"):
+            r = np.where(x == 0, 1.0, x / np.sinh(np.where(x == 0, 1.0, x)))
+        return np.exp(1j * loc * t) * r
+    raise AssertionError(name)
+
+
+#: (distribution, coefficients): every kind the cf kernels treat differently; the gamma is
+#: asymmetric (its cf is complex: the conjugation rule matters) and reaches beyond its table's
+#: end (s_max = 32, direct closed form there); the logistic's table ends where |phi| < 1e-15
+#: (0 beyond)
+_TERMS = [
+    (stats.norm(0.1, 0.3), [0.7, -0.2]),
+    (stats.uniform(-1.0, 2.0), [1.1, -0.9, 0.004, -0.003, 0.02]),
+    (stats.laplace(0.2, 0.4), [0.8, -0.05]),
+    (stats.gamma(3.0, loc=-1.0, scale=0.5), [2.0, -1.5, 0.03, -0.01]),
+    (stats.logistic(0.0, 0.3), [2.0, -0.4, 0.02]),
+]
+
+
+def _form():
+    v = 0.25
+    ref_terms = []
+    for dist, coefs in _TERMS:
+        for k in coefs:
+            v = v + k * uq.source(dist)
+            ref_terms.append((dist, k))
+    return v, ref_terms
+
+
+def _reference(ref_terms, t):
+    out = np.exp(1j * 0.25 * t)
+    for dist, k in ref_terms:
+        out = out * _raw_cf(dist, k * t)
+    return out
+
+
+def test_affine_form_cf_matches_the_product_of_the_sources_own_cfs():
+    v, ref_terms = _form()
+    c, ids, coef = affine_law.terms(v)
+    cf = affine_law._CharFunction(c, ids, coef)
+    for tab, a, _, _ in cf.groups:      # both tables' ends are reached (gamma: direct, logistic: 0)
+        assert float(np.max(np.abs(a))) * 40.0 > tab.s_max
+    assert sorted(tab.direct is None for tab, _, _, _ in cf.groups) == [False, True]
+    t = np.concatenate((np.linspace(-40.0, 40.0, 801), [0.0, 1e-9, -1e-9]))
+    ref = _reference(ref_terms, t)
+    tol = cf.table_error + 1e-12
+    for part in (t, t[t > 0], t[np.abs(t) < 2.0], t[:7]):     # the series' split depends on max |t|
+        got = cf(part)
+        assert np.max(np.abs(got - _reference(ref_terms, part))) <= tol
+    # phi(-t) = conj phi(t) exactly (the same operations on conjugates), phi(0) = 1
+    ts = np.linspace(0.0, 40.0, 401)
+    got = cf(np.concatenate((-ts, ts)))
+    assert np.array_equal(got[:401], np.conj(got[401:]))
+    assert got[0] == 1.0
+    assert np.max(np.abs(ref)) > 0.99 and cf.table_error < 1e-8     # neither check is vacuous
+    # the shape of t is kept
+    assert cf(t[:10].reshape(2, 5)).shape == (2, 5)
+
+
+def test_cf_bound_is_above_the_cf_and_non_increasing():
+    v, ref_terms = _form()
+    c, ids, coef = affine_law.terms(v)
+    cf = affine_law._CharFunction(c, ids, coef)
+    t = np.linspace(0.01, 60.0, 3000)
+    b = cf.bound(t)
+    ref = np.abs(_reference(ref_terms, t))
+    assert np.all(b >= ref * (1 - 1e-9))
+    assert np.all(np.diff(b) <= 0.0)
+    assert b[0] > 0.9 and b[-1] < 1e-3           # tight enough to cut the series
+    assert float(cf.bound(1.0)) == pytest.approx(float(cf.bound(np.array([1.0]))[0]), rel=0, abs=0)
+
+
+@pytest.mark.parametrize("tolerance", [1e-6, 1e-10])
+def test_cos_quantile_matches_the_triangular_sum_of_two_uniforms(tolerance):
+    """U1 + U2 (U[0, 1]) is triangular on [0, 2]: its quantile in closed form."""
+    v = uq.source(stats.uniform(0, 1)) + uq.source(stats.uniform(0, 1))
+    d = affine_law.affine_distribution(v, tolerance)
+    q = np.array([0.0, 1e-6, 0.01, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 1.0 - 1e-6, 1.0])
+    exact = stats.triang(0.5, 0, 2).ppf(q)
+    got = d.quantile(q)
+    assert got.shape == q.shape
+    # the quantile error is the cdf error over the density (which vanishes at 0 and 2)
+    assert np.max(np.abs(got - exact)[2:-2]) <= 50 * tolerance
+    assert np.all(np.diff(got) >= 0)
+    # the inversion of the tabulated cdf itself: cdf(quantile(q)) = q
+    assert np.max(np.abs(d.cdf(got[1:-1]) - q[1:-1])) <= 1e-12
+    assert d.quantile(0.3) == got[4] and np.ndim(d.quantile(0.3)) == 0
+    assert d.quantile(q.reshape(1, -1)).shape == (1, q.size)

@@ -465,3 +465,19 @@ def test_condition_on_options_are_validated():
         uq.evaluate(np.exp(0.1 * lap) + e, "exact", condition_on=[lap])
     # no conditioning asked: the exact method as before (same numbers, plain label)
     assert uq.evaluate(v, "exact", fallback=None).method == "exact"
+
+
+@pytest.mark.parametrize("M", [8, 256, 4096])
+def test_cos_table_transforms_match_scipy_type1_dct_and_dst(M):
+    """CosDist's density and cdf grids come from one real FFT (``cos._dct1_dst1``): equal to
+    scipy's type-1 DCT and DST to rounding."""
+    from scipy import fft
+    from sls_uq_monitor.core.cos import _dct1_dst1
+    rng = np.random.default_rng(M)
+    X, S = rng.normal(size=M + 1), rng.normal(size=M - 1)
+    c, s = _dct1_dst1(X, S)
+    ref_c, ref_s = fft.dct(X, type=1), fft.dst(S, type=1)
+    assert np.max(np.abs(c - ref_c)) <= 1e-14 * np.max(np.abs(ref_c))
+    assert np.max(np.abs(s - ref_s)) <= 1e-14 * np.max(np.abs(ref_s))
+    c_only, none = _dct1_dst1(X, None)       # (the density grid alone)
+    assert none is None and np.max(np.abs(c_only - ref_c)) <= 1e-14 * np.max(np.abs(ref_c))

@@ -1,7 +1,7 @@
 """Benchmark of the monitor's per-tick work (twin advance + both distributions + the published
 statistics), without ROS: latency p50/p99 over many ticks and memory growth (resident set size).
 
-``python -m sls_uq_monitor.monitor_bench [--config paper-gaussian] [--ticks 10000] [--json]``
+``python -m sls_uq_monitor.monitor_bench [--config paper-gaussian] [--ticks 10000] [--repeat 3] [--json]``
 
 Runs the twin's evaluators one after the other in the same process (``--evaluator both``, the
 default: ``traced``, the loop's traced tape on the affine forms, and ``objects``, loop_step on the
@@ -90,10 +90,24 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
             "latency_ms_max": float(lat[after].max() * 1e3),
             "work_ms_p50": ms(work, 50), "work_ms_p99": ms(work, 99),
             "tick_ms_p50": ms(parts[:, 0], 50), "distributions_ms_p50": ms(parts[:, 1], 50),
-            "statistics_ms_p50": ms(parts[:, 2], 50),
+            "statistics_ms_p50": ms(parts[:, 2], 50), "tick_ms_p99": ms(parts[:, 0], 99),
+            "distributions_ms_p99": ms(parts[:, 1], 99), "statistics_ms_p99": ms(parts[:, 2], 99),
             "merge_ms_mean": float(np.mean(merge_ms)) if merge_ms else 0.0,
             "rss_mb": [round(m / 2**20, 1) for m in mem],
             "tracked_sources_final": twin.tracked_sources(), "merges": twin.merges, "machine": machine()}
+
+
+def _median_run(runs):
+    """One run's record with every timing figure replaced by its median over ``runs`` (and the
+    p99s' range over the runs as ``latency_ms_p99_range``)."""
+    out = dict(runs[0])
+    for key, v in out.items():
+        if key.endswith(("_p50", "_p99", "_max", "_mean")) and isinstance(v, float):
+            out[key] = float(np.median([r[key] for r in runs]))
+    p99 = [r["latency_ms_p99"] for r in runs]
+    out["repeats"] = len(runs)
+    out["latency_ms_p99_range"] = [min(p99), max(p99)]
+    return out
 
 
 def main(argv=None) -> int:
@@ -112,6 +126,9 @@ def main(argv=None) -> int:
                         "default: the scenario's")
     p.add_argument("--evaluator", default="both", choices=("both",) + EVALUATORS,
                    help="the twin's evaluator(s), run one after the other in this process (default: %(default)s)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="runs per evaluator (fresh twin each); the figures printed are the medians over the "
+                        "runs, the shared machine's noise shows in their spread (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     a = p.parse_args(argv)
     if a.noise is not None:
@@ -120,8 +137,11 @@ def main(argv=None) -> int:
         except ValueError as exc:
             p.error(f"argument --noise: {exc}")
     evaluators = EVALUATORS if a.evaluator == "both" else (a.evaluator,)
+    if a.repeat < 1:
+        p.error("argument --repeat: must be >= 1")
     with threadpool_limits(limits=1, user_api="blas"):   # as the uq_monitor node runs
-        runs = [bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise, evaluator=e) for e in evaluators]
+        runs = [_median_run([bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise, evaluator=e)
+                             for _ in range(a.repeat)]) for e in evaluators]
     if a.json:
         print(json.dumps(runs if len(runs) > 1 else runs[0], indent=2))
         return 0
@@ -131,9 +151,12 @@ def main(argv=None) -> int:
     for r in runs:
         print(f"  {r['evaluator']:>8}: per-tick latency p50 {r['latency_ms_p50']:.3f} ms, p99 {r['latency_ms_p99']:.3f} ms, "
               f"max {r['latency_ms_max']:.2f} ms (p50 of the twin's tick {r['tick_ms_p50']:.3f}, distributions "
-              f"{r['distributions_ms_p50']:.3f}, statistics {r['statistics_ms_p50']:.3f}); work incl. merges p50 "
+              f"{r['distributions_ms_p50']:.3f}, statistics {r['statistics_ms_p50']:.3f}; p99 {r['tick_ms_p99']:.3f}, "
+              f"{r['distributions_ms_p99']:.3f}, {r['statistics_ms_p99']:.3f}); work incl. merges p50 "
               f"{r['work_ms_p50']:.3f}, p99 {r['work_ms_p99']:.3f} ms (merge {r['merge_ms_mean']:.2f} ms); "
-              f"RSS {r['rss_mb']} MB")
+              f"RSS {r['rss_mb']} MB" + (f"; medians of {r['repeats']} runs (latency p99 from "
+                                         f"{r['latency_ms_p99_range'][0]:.3f} to {r['latency_ms_p99_range'][1]:.3f})"
+                                         if r["repeats"] > 1 else ""))
     if len(runs) == 2:
         t, o = runs
         print(f"  objects / traced: latency p50 {o['latency_ms_p50'] / t['latency_ms_p50']:.2f}x, "

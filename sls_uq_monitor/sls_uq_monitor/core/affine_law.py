@@ -106,8 +106,13 @@ _EMPTY = np.zeros(0)
 
 def _kernels():
     """The compiled kernels (imported on first use: numba's import costs ~0.5 s)."""
-    from . import cf_kernels
-    return cf_kernels
+    if not _KERNELS:
+        from . import cf_kernels
+        _KERNELS.append(cf_kernels)
+    return _KERNELS[0]
+
+
+_KERNELS = []
 
 
 class _CharFunction:
@@ -126,40 +131,40 @@ class _CharFunction:
         if kinds is None:
             kinds = REGISTRY.kind[ids]
         self.c = c
-        g = IS_GAUSS[kinds]
-        self.s2 = float(coef[g] @ coef[g]) if g.any() else 0.0
-        u = kinds == 1
-        self.w = np.sort(np.abs(coef[u]) * SQRT3)      # uniform half-widths, ascending
-        self.w2cum = np.concatenate(([0.0], np.cumsum(self.w ** 2)))
-        self.logw_tail = np.concatenate((np.cumsum(np.log(self.w)[::-1])[::-1], [0.0]))
-        lp = kinds == 2
-        self.laplace = coef[lp]
-        other = ~(g | u | lp)
+        self.s2, self.w, self.w2cum, self.logw_tail, self.laplace, other = _kernels().split_terms(
+            np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float), IS_GAUSS, SQRT3)
         # other sources grouped by their (shared, standardised) Source object: one table per
         # group; its terms split by sign (phi(-s) = conj phi(s)), evaluated at |a| t >= 0
         self.groups = []
+        # bound terms (table, top |a| descending, rest ascending, the rest's cumulative squares)
+        # for the Laplace and the other groups
+        self._bprep = []
+        self.t_beyond = math.inf     # above it some term falls beyond a table without continuation
+        self.table_error = 0.0
+        kern = _kernels()
         if other.any():
             grp = REGISTRY.grp[ids[other]]
             oc = coef[other]
-            order = np.argsort(grp, kind="stable")
-            gs = grp[order]
-            cuts = np.flatnonzero(np.diff(gs)) + 1
-            starts = np.concatenate(([0], cuts)).tolist()
-            for lo, hi in zip(starts, np.concatenate((cuts, [gs.size])).tolist()):
-                a = oc[order[lo:hi]]
-                self.groups.append((group_source(int(gs[lo])).cf_table(), a, a[a > 0], -a[a < 0]))
-        # above this frequency some term falls beyond a table without an exact continuation
-        self.t_beyond = min((tab.s_max / float(np.max(np.abs(a))) for tab, a, _, _ in self.groups
-                             if tab.direct is None and not tab.tiny_beyond), default=math.inf)
-        self.table_error = float(sum(tab.error * a.size for tab, a, _, _ in self.groups))
-        # bound terms: (table, |a| descending) for the Laplace and the other groups
-        self.bound_groups = [(tab, -np.sort(-np.abs(a))) for tab, a, _, _ in self.groups]
+            if grp[0] == grp.min() == grp.max():      # (the common case: one group)
+                parts = [(int(grp[0]), oc)]
+            else:
+                order = np.argsort(grp, kind="stable")
+                gs = grp[order]
+                cuts = np.flatnonzero(np.diff(gs)) + 1
+                starts = np.concatenate(([0], cuts)).tolist()
+                parts = [(int(gs[lo]), oc[order[lo:hi]])
+                         for lo, hi in zip(starts, np.concatenate((cuts, [gs.size])).tolist())]
+            for g, a in parts:
+                tab = group_source(g).cf_table()
+                apos, aneg, top, rest, r2cum, amax = kern.group_terms(np.ascontiguousarray(a), _BOUND_TOP)
+                self.groups.append((tab, a, apos, aneg))
+                self._bprep.append((tab, top, rest, r2cum))
+                if tab.direct is None and not tab.tiny_beyond:
+                    self.t_beyond = min(self.t_beyond, tab.s_max / amax)
+                self.table_error += tab.error * a.size
         if self.laplace.size:
-            self.bound_groups.append((_laplace_table(), -np.sort(-np.abs(self.laplace))))
-        self._bprep = []
-        for tab, aa in self.bound_groups:
-            top, rest = aa[:_BOUND_TOP], np.ascontiguousarray(aa[_BOUND_TOP:][::-1])   # rest ascending
-            self._bprep.append((tab, top, rest, np.concatenate(([0.0], np.cumsum(rest * rest)))))
+            self._bprep.append((_laplace_table(),) + kern.group_terms(self.laplace, _BOUND_TOP)[2:5])
+        self.table_error = float(self.table_error)
 
     def __call__(self, t):
         t = np.asarray(t, dtype=float)
@@ -246,25 +251,27 @@ def _affine_dist(c, ids, coef, tolerance):
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
         return d
-    if IS_GAUSS[kinds].all():
+    flags = _kernels().kind_flags(kinds, IS_GAUSS, IS_SUBGAUSS)
+    if flags[0]:
         d = NormalDist(c, math.sqrt(cum[1]))
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
         return d
-    return _cos(c, ids, coef, cum, tolerance)
+    return _cos(c, ids, coef, cum, tolerance, kinds, flags)
 
 
-def _cos(c, ids, coef, cum, tolerance):
+def _cos(c, ids, coef, cum, tolerance, kinds, flags):
+    """``kinds``: the terms' kind codes, ``flags``: their ``cf_kernels.kind_flags``."""
     k1, k2, k3, k4 = cum
     sd = math.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
-    kinds = REGISTRY.kind[ids]
+    _, any_gauss, all_subgauss = flags
     cf = _CharFunction(c, ids, coef, kinds)
-    if IS_SUBGAUSS[kinds].all():
+    if all_subgauss:
         half = min(half, _subgaussian_half_width(cf.w, k2, L))
     a, b = k1 - half, k1 + half
-    if not IS_GAUSS[kinds].any():      # (any Gaussian term: unbounded support)
+    if not any_gauss:      # (any Gaussian term: unbounded support)
         slo, shi = _support(c, ids, coef)
         a, b = max(a, slo), min(b, shi)
     width = b - a
@@ -275,24 +282,32 @@ def _cos(c, ids, coef, cum, tolerance):
 
     def chunk(k0, k1):
         t = np.arange(k0, k1, dtype=float) * math.pi / width
-        phi = np.zeros(t.shape, dtype=complex)
-        mag = np.ones(t.shape)
-        pos = t > 0
-        mag[pos] = cf.bound(t[pos])
+        mag = np.empty(t.size)
+        if k0 == 0:
+            mag[0] = 1.0
+            mag[1:] = cf.bound(t[1:])
+        else:
+            mag[:] = cf.bound(t)
         need = mag > skip
-        if need.any():
-            bnd = mag[need]
+        n_need = int(np.count_nonzero(need))
+        if n_need == t.size:
+            bnd = mag.copy()
+            phi = cf(t)
+            mag = np.abs(phi)
+        else:
+            phi = np.zeros(t.size, dtype=complex)
+            if not n_need:
+                return phi, mag
+            bnd = mag.copy()
             phi[need] = cf(t[need])
             mag[need] = np.abs(phi[need])
-            far = t[need] > cf.t_beyond
-            if far.any():
-                # a numerical cf table ended below some a_j t: that factor was taken as 0; its
-                # true value is within the bound (the tables' envelopes), which joins the error
-                kf = np.arange(k0, k1)[need][far]
-                beyond[0] += float(np.sum(2.0 * bnd[far] ** 2 / (kf * math.pi) ** 2))
-                m = mag[need]
-                m[far] = np.maximum(m[far], bnd[far])
-                mag[need] = m
+        if t[-1] > cf.t_beyond:
+            # a numerical cf table ended below some a_j t: that factor was taken as 0; its
+            # true value is within the bound (the tables' envelopes), which joins the error
+            far = need & (t > cf.t_beyond)
+            kf = np.arange(k0, k1)[far]
+            beyond[0] += float(np.sum(2.0 * bnd[far] ** 2 / (kf * math.pi) ** 2))
+            mag[far] = np.maximum(mag[far], bnd[far])
         return phi, mag
 
     beyond = [0.0]
@@ -326,13 +341,9 @@ def _cos(c, ids, coef, cum, tolerance):
         K *= 2
     # trim negligible trailing terms (cheaper tables)
     mag = np.abs(phi)
-    tiny = 1e-16 * mag[0]
-    last = int(np.flatnonzero(mag > tiny)[-1]) + 1 if np.any(mag > tiny) else 1
-    Kt = max(16, last)
-    phi = phi[:Kt]
-    t = np.arange(Kt, dtype=float) * math.pi / width
-    Fk = (2.0 / width) * np.real(phi * np.exp(-1j * t * a))
-    Fk[0] = 2.0 / width     # exactly (phi(0) = 1); CosDist halves the k = 0 term
+    nz = np.flatnonzero(mag > 1e-16 * mag[0])
+    Kt = max(16, int(nz[-1]) + 1 if nz.size else 1)
+    Fk = _kernels().cos_coefficients(phi[:Kt], width, a)
     d = CosDist(a, b, Fk, cum)
     # plus the cf tables' interpolation/quadrature error: |d phi_v| <= sum_j err_j at every t, so
     # the Parseval sum over k >= 1 adds <= width * sum_j err_j * sqrt(2 sum 1/(k pi)^2)

@@ -22,6 +22,104 @@ _SERIES_N = 16
 
 
 @njit(cache=True)
+def kind_flags(kinds, is_gauss, is_subgauss):
+    """(all terms Gaussian, any Gaussian, all sub-Gaussian with variance proxy = variance) of a
+    form's kind codes (a numpy lookup on int8 codes costs ~15 us here)."""
+    all_g = True
+    any_g = False
+    all_sub = True
+    for k in kinds:
+        g = is_gauss[k]
+        all_g = all_g and g
+        any_g = any_g or g
+        all_sub = all_sub and is_subgauss[k]
+    return all_g, any_g, all_sub
+
+
+@njit(cache=True)
+def split_terms(kinds, coef, is_gauss, sqrt3):
+    """A form's terms by kind: (Gaussian variance, uniform half-widths sqrt3 |a| ascending,
+    their cumulative squares from 0, log-sum of the widest ones from each index, Laplace
+    coefficients, mask of the terms of other kinds)."""
+    n = coef.size
+    s2 = 0.0
+    nu = 0
+    nl = 0
+    for j in range(n):
+        k = kinds[j]
+        if is_gauss[k]:
+            s2 += coef[j] * coef[j]
+        elif k == 1:
+            nu += 1
+        elif k == 2:
+            nl += 1
+    w = np.empty(nu)
+    lap = np.empty(nl)
+    other = np.zeros(n, dtype=np.bool_)
+    iu = 0
+    il = 0
+    for j in range(n):
+        k = kinds[j]
+        if is_gauss[k]:
+            continue
+        if k == 1:
+            w[iu] = abs(coef[j]) * sqrt3
+            iu += 1
+        elif k == 2:
+            lap[il] = coef[j]
+            il += 1
+        else:
+            other[j] = True
+    w.sort()
+    w2cum = np.empty(nu + 1)
+    w2cum[0] = 0.0
+    for j in range(nu):
+        w2cum[j + 1] = w2cum[j] + w[j] ** 2
+    logw_tail = np.empty(nu + 1)
+    logw_tail[nu] = 0.0
+    for j in range(nu - 1, -1, -1):
+        logw_tail[j] = logw_tail[j + 1] + math.log(w[j])
+    return s2, w, w2cum, logw_tail, lap, other
+
+
+@njit(cache=True)
+def group_terms(a, n_top):
+    """One source group's coefficients prepared for the cf and its bound: (positive ones,
+    negated negative ones, the ``n_top`` largest |a| descending, the rest ascending, the rest's
+    cumulative squares from 0, max |a|)."""
+    n = a.size
+    npos = 0
+    for j in range(n):
+        if a[j] > 0:
+            npos += 1
+    nneg = 0
+    for j in range(n):
+        if a[j] < 0:
+            nneg += 1
+    apos = np.empty(npos)
+    aneg = np.empty(nneg)
+    ip = 0
+    ineg = 0
+    for j in range(n):
+        if a[j] > 0:
+            apos[ip] = a[j]
+            ip += 1
+        elif a[j] < 0:
+            aneg[ineg] = -a[j]
+            ineg += 1
+    aa = np.sort(np.abs(a))                 # ascending
+    nt = min(n_top, n)
+    top = aa[n - nt:][::-1].copy()
+    rest = aa[:n - nt].copy()
+    r2cum = np.empty(rest.size + 1)
+    r2cum[0] = 0.0
+    for j in range(rest.size):
+        r2cum[j + 1] = r2cum[j] + rest[j] * rest[j]
+    amax = aa[n - 1] if n else 0.0
+    return apos, aneg, top, rest, r2cum, amax
+
+
+@njit(cache=True)
 def closed_phi(t, c, s2, ws, series_c, wx, lap):
     """exp(i c t - s2 t^2 / 2) prod_j sinc(w_j t) prod_l 1 / (1 + lap_l^2 t^2 / 2) at every t.
 
@@ -56,12 +154,20 @@ def closed_phi(t, c, s2, ws, series_c, wx, lap):
                 acc = (acc + series_c[m] * p[m]) * y
             logmag[k] -= acc
     if lap.size:
+        # sum_j log1p(x_j^2 / 2) as log1p of the product minus 1, q (one log per frequency
+        # instead of one per term): (1 + q)(1 + y) - 1 = q + y + q y keeps q's relative accuracy
+        # when every y is small; q is moved into the log before it could overflow
         for k in range(n):
             s = 0.0
+            q = 0.0
             for j in range(lap.size):
                 x = lap[j] * t[k]
-                s += math.log1p(0.5 * (x * x))
-            logmag[k] -= s
+                y = 0.5 * (x * x)
+                q = q + y + q * y
+                if q > 1e250:
+                    s += math.log1p(q)
+                    q = 0.0
+            logmag[k] -= s + math.log1p(q)
     out = np.empty(n, dtype=np.complex128)
     for k in range(n):
         v = cmath.exp(complex(logmag[k], c * t[k]))
@@ -175,6 +281,18 @@ def log_bound_table(log_b, t, top, rest, r2cum, env_log, inv_ds, M, s_max, q_c, 
             i = np.searchsorted(rest, q_s0 / tk, side="right")
             lb = lb - 0.5 * q_c * (tk * tk * r2cum[i] + (nr - i) * q_s0 * q_s0)
         log_b[k] = lb
+
+
+@njit(cache=True)
+def cos_coefficients(phi, width, a):
+    """The COS cosine coefficients F_k = (2 / width) Re(phi(t_k) exp(-i t_k a)), t_k = k pi / width;
+    F_0 = 2 / width exactly (phi(0) = 1; ``CosDist`` halves the k = 0 term)."""
+    out = np.empty(phi.size)
+    for k in range(phi.size):
+        x = k * math.pi / width * a
+        out[k] = (2.0 / width) * (phi[k].real * math.cos(x) + phi[k].imag * math.sin(x))
+    out[0] = 2.0 / width
+    return out
 
 
 @njit(cache=True)

@@ -7,9 +7,24 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import fft as _fft
 
 from .result import Distribution, _check_q
+
+
+def _dct1_dst1(X, S):
+    """(DCT-I of X, DST-I of S) as scipy's type-1 transforms (X: M + 1 values, S: M - 1 or
+    None) in one real FFT of length 2M: the even extension of X transforms to the real
+    DCT(X), the odd extension of S to -i DST(S) (one numpy call instead of two scipy ones,
+    whose dispatch cost more than the transforms here)."""
+    M = X.size - 1
+    z = np.empty(2 * M)
+    z[:M + 1] = X
+    z[M + 1:] = X[M - 1:0:-1]
+    if S is not None:
+        z[1:M] += S
+        z[M + 1:] -= S[::-1]
+    y = np.fft.rfft(z)
+    return np.ascontiguousarray(y.real), (None if S is None else -y.imag[1:M])
 
 
 def _hermite(x0, h, y, dy, x):
@@ -53,11 +68,10 @@ class CosDist(Distribution):
             while M < 4 * K:
                 M *= 2
             L = self.b - self.a
-            f = self._density_grid(M)
             k = np.arange(1, K, dtype=float)
             S = np.zeros(M - 1)
             S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
-            Fint = _fft.dst(S, type=1)
+            f, Fint = _dct1_dst1(self._cos_terms(M), S)
             x = self.a + (L / M) * np.arange(M + 1.0)
             x[-1] = self.b
             F = np.empty(M + 1)
@@ -68,11 +82,14 @@ class CosDist(Distribution):
             self._tab = (x, F, f, None, L / M)
         return self._tab
 
-    def _density_grid(self, M):
-        """The cosine series' density at the M + 1 points a + (b - a) j / M (a type-1 DCT)."""
+    def _cos_terms(self, M):
         X = np.zeros(M + 1)
         X[:self.Fk.size] = 0.5 * self.Fk
-        return _fft.dct(X, type=1)
+        return X
+
+    def _density_grid(self, M):
+        """The cosine series' density at the M + 1 points a + (b - a) j / M (a type-1 DCT)."""
+        return _dct1_dst1(self._cos_terms(M), None)[0]
 
     def _cell_cubics(self, i):
         """The cdf's cubic Hermite piece on table cells i (array):
@@ -93,7 +110,7 @@ class CosDist(Distribution):
             k = np.arange(1, K, dtype=float)
             S2 = np.zeros(M - 1)
             S2[:K - 1] = -0.5 * self.Fk[1:] * (k * math.pi / L)
-            self._fp = np.concatenate(([0.0], _fft.dst(S2, type=1), [0.0]))
+            self._fp = np.concatenate(([0.0], _dct1_dst1(np.zeros(M + 1), S2)[1], [0.0]))
         return self._fp
 
     def cdf(self, x):

@@ -328,3 +328,28 @@ def cubic_quantile(q, xg, F, f, h):
             t = 0.5
         out[m] = xg[i] + t * h
     return out
+
+
+@njit(cache=True)
+def cubic_density_nodes(xg, F, f, h, i0, i1, u, v, gl_x, gl_w):
+    """Gauss-Legendre nodes and weights of the density of the cdf's cubic Hermite cells i0..i1-1
+    (``CosDist.density_nodes``), each cell cut to [u, v]: (nodes, weights), len(gl_x) per cell."""
+    ng = gl_x.size
+    y = np.empty((i1 - i0) * ng)
+    w = np.empty((i1 - i0) * ng)
+    for i in range(i0, i1):
+        left = max(xg[i], u)
+        right = min(xg[i + 1], v)
+        d0 = f[i] * h
+        d1 = f[i + 1] * h
+        dy = F[i + 1] - F[i]
+        c2 = 3 * dy - 2 * d0 - d1
+        c3 = d0 + d1 - 2 * dy
+        half = 0.5 * (right - left)
+        mid = 0.5 * (left + right)
+        for g in range(ng):
+            m = (i - i0) * ng + g
+            y[m] = mid + half * gl_x[g]
+            t = (y[m] - xg[i]) / h
+            w[m] = half * gl_w[g] * ((d0 + t * (2 * c2 + 3 * c3 * t)) / h)
+    return y, w

@@ -91,15 +91,6 @@ class CosDist(Distribution):
         """The cosine series' density at the M + 1 points a + (b - a) j / M (a type-1 DCT)."""
         return _dct1_dst1(self._cos_terms(M), None)[0]
 
-    def _cell_cubics(self, i):
-        """The cdf's cubic Hermite piece on table cells i (array):
-        H(t) = y0 + t (d0 + t (c2 + t c3)), t in [0, 1] across the cell; returns (y0, d0, c2, c3)."""
-        _, F, f, _, h = self._table()
-        y0 = F[i]
-        d0, d1 = f[i] * h, f[i + 1] * h
-        dy = F[i + 1] - y0
-        return y0, d0, 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-
     def _deriv_table(self):
         """The density's derivative on the table's grid (only the pdf's interpolation needs it)."""
         if self._fp is None:
@@ -192,16 +183,8 @@ class CosDist(Distribution):
             return np.zeros(0), np.zeros(0)
         i0 = min(int((u - self.a) / h), F.size - 2)
         i1 = min(max(int(math.ceil((v - self.a) / h)), i0 + 1), F.size - 1)
-        i = np.arange(i0, i1)
-        left = np.maximum(xg[i], u)
-        right = np.minimum(xg[i + 1], v)
-        _, d0, c2, c3 = self._cell_cubics(i)
-        half = 0.5 * (right - left)
-        y = (0.5 * (left + right))[:, None] + half[:, None] * _GL_X
-        t = (y - xg[i][:, None]) / h
-        dens = (d0[:, None] + t * (2 * c2[:, None] + 3 * c3[:, None] * t)) / h
-        w = half[:, None] * _GL_W * dens
-        return y.reshape(-1), w.reshape(-1)
+        from .cf_kernels import cubic_density_nodes
+        return cubic_density_nodes(xg, F, f, h, i0, i1, u, v, _GL_X, _GL_W)
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(2)

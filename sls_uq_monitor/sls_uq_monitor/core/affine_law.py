@@ -9,7 +9,9 @@ For ``v = c + sum_j a_j Z_j`` with independent standardised sources, the cumulan
 residuals) are merged into one variance; uniform terms use ``sinc`` (with a cumulant series for
 the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; others the cf table of
 their source (``sources.CfTable``: computed once per source, interpolated; its error bound joins
-the COS error), one vectorised lookup per group of terms sharing a source.
+the COS error), one table per group of terms sharing a source.
+The per-frequency products, the bound and the COS coefficients run as compiled loops
+(``cf_kernels``: one fused pass over the terms per frequency).
 Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
 
 The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)

@@ -9,7 +9,9 @@ For ``v = c + sum_j a_j Z_j`` with independent standardised sources, the cumulan
 residuals) are merged into one variance; uniform terms use ``sinc`` (with a cumulant series for
 the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; others the cf table of
 their source (``sources.CfTable``: computed once per source, interpolated; its error bound joins
-the COS error), one vectorised lookup per group of terms sharing a source.
+the COS error), one table per group of terms sharing a source.
+The per-frequency products, the bound and the COS coefficients run as compiled loops
+(``cf_kernels``: one fused pass over the terms per frequency).
 Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
 
 The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)
@@ -93,48 +95,26 @@ def approximation_error(uv):
 
 
 #: log sinc x = -sum_n c_n x^(2n),  c_n = zeta(2n) / (n pi^(2n))  (from sin x = x prod(1 - x^2/(k pi)^2)).
-#: 16 terms for x <= 1.5: truncation <= 1e-12 per term (c_17 1.5^34 / (1 - (1.5/pi)^2)).
+#: 16 terms for x <= 1.5: truncation <= 1e-12 per term (c_17 1.5^34 / (1 - (1.5/pi)^2)). The sum
+#: over the terms with w_j t <= _SERIES_X uses power sums of the w_j scaled by their maximum, as
+#: many series terms as the largest w_j t needs ((x/pi)^(2n) <= 1e-15, all 16 from x ~ 1.4 on);
+#: (w_max t)^2 stays below ~1e10 (t <= K_MAX pi / width, the COS interval wider than the largest
+#: uniform term): y^n cannot overflow (``cf_kernels.closed_phi``).
 _SERIES_X = 1.5
 SINC_SWITCH = 2.1298834838961294   # exp(-x^2/6) = 1/x
 _SERIES_C = np.array([_zeta(2 * n) / (n * math.pi ** (2 * n)) for n in range(1, 17)])
+_EMPTY = np.zeros(0)
 
 
-def _log_sinc_sum(w, t):
-    """sum_j log sinc(w_j t) for terms with w_j t <= _SERIES_X (w > 0), by the series on power
-    sums of the w_j scaled by their maximum; as many series terms as the largest w_j t needs
-    ((x/pi)^(2n) <= 1e-15, all 16 from x ~ 1.4 on: truncation <= 1e-12 per term). (w_max t)^2
-    stays below ~1e10 (t <= K_MAX pi / width and the COS interval is wider than the largest
-    uniform term): y^n cannot overflow."""
-    wmax = float(w.max())
-    r = wmax * float(np.max(np.abs(t))) / math.pi
-    n_terms = _SERIES_C.size
-    if r < 0.45:
-        n_terms = max(1, min(n_terms, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
-    r2 = (w / wmax) ** 2
-    p = np.cumprod(np.broadcast_to(r2, (n_terms, r2.size)), axis=0).sum(axis=1)
-    y = (wmax * t) ** 2
-    acc = np.zeros(t.shape)
-    for cn, pn in zip(_SERIES_C[n_terms - 1::-1].tolist(), p[::-1].tolist()):   # Horner in y
-        acc = (acc + cn * pn) * y
-    return -acc
+def _kernels():
+    """The compiled kernels (imported on first use: numba's import costs ~0.5 s)."""
+    if not _KERNELS:
+        from . import cf_kernels
+        _KERNELS.append(cf_kernels)
+    return _KERNELS[0]
 
 
-def _sinc_product(w, t):
-    """prod_j sin(w_j t) / (w_j t) over a 1-D t (np.sinc's pi scaling and zero guard, ~2x slower,
-    are not needed: only t = 0 can make w_j t vanish, and there the product is 1)."""
-    prod = np.ones(t.shape)
-    nz = t != 0.0
-    tz = t[nz]
-    if tz.size == 0:
-        return prod
-    acc = np.ones(tz.shape)
-    step = max(1, 2 ** 20 // tz.size)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for s in range(0, w.size, step):
-            y = np.multiply.outer(w[s:s + step], tz)
-            acc *= np.prod(np.sin(y) / y, axis=0)
-    prod[nz] = acc
-    return prod
+_KERNELS = []
 
 
 class _CharFunction:
@@ -153,94 +133,76 @@ class _CharFunction:
         if kinds is None:
             kinds = REGISTRY.kind[ids]
         self.c = c
-        g = IS_GAUSS[kinds]
-        self.s2 = float(coef[g] @ coef[g]) if g.any() else 0.0
-        u = kinds == 1
-        self.w = np.sort(np.abs(coef[u]) * SQRT3)      # uniform half-widths, ascending
-        self.w2cum = np.concatenate(([0.0], np.cumsum(self.w ** 2)))
-        self.logw_tail = np.concatenate((np.cumsum(np.log(self.w)[::-1])[::-1], [0.0]))
-        lp = kinds == 2
-        self.laplace = coef[lp]
-        other = ~(g | u | lp)
-        # other sources grouped by their (shared, standardised) Source object: one table lookup
-        # over (terms x frequencies) per group
+        self.s2, self.w, self.w2cum, self.logw_tail, self.laplace, other = _kernels().split_terms(
+            np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float), IS_GAUSS, SQRT3)
+        # other sources grouped by their (shared, standardised) Source object: one table per
+        # group; its terms split by sign (phi(-s) = conj phi(s)), evaluated at |a| t >= 0
         self.groups = []
+        # bound terms (table, top |a| descending, rest ascending, the rest's cumulative squares)
+        # for the Laplace and the other groups
+        self._bprep = []
+        self.t_beyond = math.inf     # above it some term falls beyond a table without continuation
+        self.table_error = 0.0
+        kern = _kernels()
         if other.any():
             grp = REGISTRY.grp[ids[other]]
             oc = coef[other]
-            order = np.argsort(grp, kind="stable")
-            gs = grp[order]
-            cuts = np.flatnonzero(np.diff(gs)) + 1
-            starts = np.concatenate(([0], cuts)).tolist()
-            for lo, hi in zip(starts, np.concatenate((cuts, [gs.size])).tolist()):
-                self.groups.append((group_source(int(gs[lo])).cf_table(), oc[order[lo:hi]]))
-        # phi(-s) = conj phi(s): each group's terms split by sign, evaluated at |a| t >= 0
-        self._eval = [(tab, a[a > 0], -a[a < 0]) for tab, a in self.groups]
-        # above this frequency some term falls beyond a table without an exact continuation
-        self.t_beyond = min((tab.s_max / float(np.max(np.abs(a))) for tab, a in self.groups
-                             if tab.direct is None and not tab.tiny_beyond), default=math.inf)
-        self.table_error = float(sum(tab.error * a.size for tab, a in self.groups))
-        # bound terms: (table, |a| descending) for the Laplace and the other groups
-        self.bound_groups = [(tab, -np.sort(-np.abs(a))) for tab, a in self.groups]
+            if grp[0] == grp.min() == grp.max():      # (the common case: one group)
+                parts = [(int(grp[0]), oc)]
+            else:
+                order = np.argsort(grp, kind="stable")
+                gs = grp[order]
+                cuts = np.flatnonzero(np.diff(gs)) + 1
+                starts = np.concatenate(([0], cuts)).tolist()
+                parts = [(int(gs[lo]), oc[order[lo:hi]])
+                         for lo, hi in zip(starts, np.concatenate((cuts, [gs.size])).tolist())]
+            for g, a in parts:
+                tab = group_source(g).cf_table()
+                apos, aneg, top, rest, r2cum, amax = kern.group_terms(np.ascontiguousarray(a), _BOUND_TOP)
+                self.groups.append((tab, a, apos, aneg))
+                self._bprep.append((tab, top, rest, r2cum))
+                if tab.direct is None and not tab.tiny_beyond:
+                    self.t_beyond = min(self.t_beyond, tab.s_max / amax)
+                self.table_error += tab.error * a.size
         if self.laplace.size:
-            self.bound_groups.append((_laplace_table(), -np.sort(-np.abs(self.laplace))))
-        self._bprep = []
-        for tab, aa in self.bound_groups:
-            top, rest = aa[:_BOUND_TOP], aa[_BOUND_TOP:][::-1]      # rest ascending
-            self._bprep.append((tab, top, rest, np.concatenate(([0.0], np.cumsum(rest * rest)))))
+            self._bprep.append((_laplace_table(),) + kern.group_terms(self.laplace, _BOUND_TOP)[2:5])
+        self.table_error = float(self.table_error)
 
     def __call__(self, t):
         t = np.asarray(t, dtype=float)
-        logmag = -0.5 * self.s2 * t * t
-        extra = None
+        shape = t.shape
+        t = np.ascontiguousarray(t.reshape(-1))
+        kern = _kernels()
         w = self.w
+        ws = wx = _EMPTY
         if w.size and t.size:
             tmax = float(np.max(np.abs(t)))
             n_small = int(np.searchsorted(w, _SERIES_X / tmax, side="right")) if tmax > 0 else w.size
-            if n_small:
-                logmag = logmag + _log_sinc_sum(w[:n_small], t)
-            if n_small < w.size:
-                extra = _sinc_product(w[n_small:], t)
-        cl = self.laplace
-        if cl.size:
-            step = max(1, 2 ** 21 // max(1, t.size))
-            for s in range(0, cl.size, step):
-                logmag = logmag - np.log1p(0.5 * np.multiply.outer(cl[s:s + step], t) ** 2).sum(axis=0)
-        out = np.exp(logmag + 1j * self.c * t)
-        if extra is not None:
-            out *= extra
-        if self._eval:
-            ta = np.abs(t)
-            neg_t = bool(np.any(t < 0))
-            step = max(1, 2 ** 20 // max(1, t.size))
-            for tab, apos, aneg in self._eval:
-                for a, conj in ((apos, False), (aneg, True)):
-                    for s in range(0, a.size, step):
-                        p = np.prod(tab.at_nonneg(np.multiply.outer(a[s:s + step], ta)), axis=0)
-                        if conj:
-                            p = np.conj(p)
-                        if neg_t:
-                            p = np.where(t < 0, np.conj(p), p)
-                        out *= p
-        return out
+            ws, wx = w[:n_small], w[n_small:]
+        out = kern.closed_phi(t, self.c, self.s2, ws, _SERIES_C, wx, self.laplace)
+        for tab, a, apos, aneg in self.groups:
+            if kern.table_phi(out, t, apos, aneg, tab.cells, 1.0 / tab.ds, tab.M, tab.s_max,
+                              tab.direct is None):
+                # factors beyond the table's end: its direct cf, phi(-s) = conj phi(s)
+                ta = np.abs(t)
+                for aj in a[np.abs(a) * float(ta.max()) > tab.s_max].tolist():
+                    far = abs(aj) * ta > tab.s_max
+                    v = tab.direct(abs(aj) * ta[far])
+                    out[far] *= np.where((aj < 0) != (t[far] < 0), np.conj(v), v)
+        return out.reshape(shape)
 
     def bound(self, t):
-        """Upper bound on |phi(t)| for t > 0 (1-D), non-increasing in t."""
+        """Upper bound on |phi(t)| for t > 0, non-increasing in t."""
         t = np.asarray(t, dtype=float)
-        log_b = -0.5 * self.s2 * t * t
-        w = self.w
-        if w.size:
-            j = np.searchsorted(w, SINC_SWITCH / t, side="right")   # terms with w t <= switch
-            log_b = log_b - t * t / 6.0 * self.w2cum[j] - (self.logw_tail[j] + (w.size - j) * np.log(t))
+        shape = t.shape
+        t = np.ascontiguousarray(t.reshape(-1))
+        kern = _kernels()
+        log_b = kern.log_bound_uniform(t, self.s2, self.w, self.w2cum, self.logw_tail, SINC_SWITCH)
         for tab, top, rest, r2cum in self._bprep:
             # the largest terms by the table's envelope, the rest by exp(-q_c min(s, s0)^2 / 2)
-            if top.size:
-                log_b = log_b + tab.log_envelope(np.multiply.outer(top, t)).sum(axis=0)
-            if rest.size:
-                s0 = tab.q_s0
-                k = np.searchsorted(rest, s0 / t, side="right")
-                log_b = log_b - 0.5 * tab.q_c * (t * t * r2cum[k] + (rest.size - k) * s0 * s0)
-        return np.exp(log_b)
+            kern.log_bound_table(log_b, t, top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M,
+                                 tab.s_max, tab.q_c, tab.q_s0)
+        return np.exp(log_b).reshape(shape)
 
 
 def char_function(c, ids, coef, t):
@@ -291,25 +253,27 @@ def _affine_dist(c, ids, coef, tolerance):
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
         return d
-    if IS_GAUSS[kinds].all():
+    flags = _kernels().kind_flags(kinds, IS_GAUSS, IS_SUBGAUSS)
+    if flags[0]:
         d = NormalDist(c, math.sqrt(cum[1]))
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
         return d
-    return _cos(c, ids, coef, cum, tolerance)
+    return _cos(c, ids, coef, cum, tolerance, kinds, flags)
 
 
-def _cos(c, ids, coef, cum, tolerance):
+def _cos(c, ids, coef, cum, tolerance, kinds, flags):
+    """``kinds``: the terms' kind codes, ``flags``: their ``cf_kernels.kind_flags``."""
     k1, k2, k3, k4 = cum
     sd = math.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
-    kinds = REGISTRY.kind[ids]
+    _, any_gauss, all_subgauss = flags
     cf = _CharFunction(c, ids, coef, kinds)
-    if IS_SUBGAUSS[kinds].all():
+    if all_subgauss:
         half = min(half, _subgaussian_half_width(cf.w, k2, L))
     a, b = k1 - half, k1 + half
-    if not IS_GAUSS[kinds].any():      # (any Gaussian term: unbounded support)
+    if not any_gauss:      # (any Gaussian term: unbounded support)
         slo, shi = _support(c, ids, coef)
         a, b = max(a, slo), min(b, shi)
     width = b - a
@@ -320,24 +284,32 @@ def _cos(c, ids, coef, cum, tolerance):
 
     def chunk(k0, k1):
         t = np.arange(k0, k1, dtype=float) * math.pi / width
-        phi = np.zeros(t.shape, dtype=complex)
-        mag = np.ones(t.shape)
-        pos = t > 0
-        mag[pos] = cf.bound(t[pos])
+        mag = np.empty(t.size)
+        if k0 == 0:
+            mag[0] = 1.0
+            mag[1:] = cf.bound(t[1:])
+        else:
+            mag[:] = cf.bound(t)
         need = mag > skip
-        if need.any():
-            bnd = mag[need]
+        n_need = int(np.count_nonzero(need))
+        if n_need == t.size:
+            bnd = mag.copy()
+            phi = cf(t)
+            mag = np.abs(phi)
+        else:
+            phi = np.zeros(t.size, dtype=complex)
+            if not n_need:
+                return phi, mag
+            bnd = mag.copy()
             phi[need] = cf(t[need])
             mag[need] = np.abs(phi[need])
-            far = t[need] > cf.t_beyond
-            if far.any():
-                # a numerical cf table ended below some a_j t: that factor was taken as 0; its
-                # true value is within the bound (the tables' envelopes), which joins the error
-                kf = np.arange(k0, k1)[need][far]
-                beyond[0] += float(np.sum(2.0 * bnd[far] ** 2 / (kf * math.pi) ** 2))
-                m = mag[need]
-                m[far] = np.maximum(m[far], bnd[far])
-                mag[need] = m
+        if t[-1] > cf.t_beyond:
+            # a numerical cf table ended below some a_j t: that factor was taken as 0; its
+            # true value is within the bound (the tables' envelopes), which joins the error
+            far = need & (t > cf.t_beyond)
+            kf = np.arange(k0, k1)[far]
+            beyond[0] += float(np.sum(2.0 * bnd[far] ** 2 / (kf * math.pi) ** 2))
+            mag[far] = np.maximum(mag[far], bnd[far])
         return phi, mag
 
     beyond = [0.0]
@@ -371,13 +343,9 @@ def _cos(c, ids, coef, cum, tolerance):
         K *= 2
     # trim negligible trailing terms (cheaper tables)
     mag = np.abs(phi)
-    tiny = 1e-16 * mag[0]
-    last = int(np.flatnonzero(mag > tiny)[-1]) + 1 if np.any(mag > tiny) else 1
-    Kt = max(16, last)
-    phi = phi[:Kt]
-    t = np.arange(Kt, dtype=float) * math.pi / width
-    Fk = (2.0 / width) * np.real(phi * np.exp(-1j * t * a))
-    Fk[0] = 2.0 / width     # exactly (phi(0) = 1); CosDist halves the k = 0 term
+    nz = np.flatnonzero(mag > 1e-16 * mag[0])
+    Kt = max(16, int(nz[-1]) + 1 if nz.size else 1)
+    Fk = _kernels().cos_coefficients(phi[:Kt], width, a)
     d = CosDist(a, b, Fk, cum)
     # plus the cf tables' interpolation/quadrature error: |d phi_v| <= sum_j err_j at every t, so
     # the Parseval sum over k >= 1 adds <= width * sum_j err_j * sqrt(2 sum 1/(k pi)^2)

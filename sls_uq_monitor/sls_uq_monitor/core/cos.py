@@ -7,9 +7,24 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import fft as _fft
 
 from .result import Distribution, _check_q
+
+
+def _dct1_dst1(X, S):
+    """(DCT-I of X, DST-I of S) as scipy's type-1 transforms (X: M + 1 values, S: M - 1 or
+    None) in one real FFT of length 2M: the even extension of X transforms to the real
+    DCT(X), the odd extension of S to -i DST(S) (one numpy call instead of two scipy ones,
+    whose dispatch cost more than the transforms here)."""
+    M = X.size - 1
+    z = np.empty(2 * M)
+    z[:M + 1] = X
+    z[M + 1:] = X[M - 1:0:-1]
+    if S is not None:
+        z[1:M] += S
+        z[M + 1:] -= S[::-1]
+    y = np.fft.rfft(z)
+    return np.ascontiguousarray(y.real), (None if S is None else -y.imag[1:M])
 
 
 def _hermite(x0, h, y, dy, x):
@@ -53,11 +68,10 @@ class CosDist(Distribution):
             while M < 4 * K:
                 M *= 2
             L = self.b - self.a
-            f = self._density_grid(M)
             k = np.arange(1, K, dtype=float)
             S = np.zeros(M - 1)
             S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
-            Fint = _fft.dst(S, type=1)
+            f, Fint = _dct1_dst1(self._cos_terms(M), S)
             x = self.a + (L / M) * np.arange(M + 1.0)
             x[-1] = self.b
             F = np.empty(M + 1)
@@ -68,20 +82,14 @@ class CosDist(Distribution):
             self._tab = (x, F, f, None, L / M)
         return self._tab
 
-    def _density_grid(self, M):
-        """The cosine series' density at the M + 1 points a + (b - a) j / M (a type-1 DCT)."""
+    def _cos_terms(self, M):
         X = np.zeros(M + 1)
         X[:self.Fk.size] = 0.5 * self.Fk
-        return _fft.dct(X, type=1)
+        return X
 
-    def _cell_cubics(self, i):
-        """The cdf's cubic Hermite piece on table cells i (array):
-        H(t) = y0 + t (d0 + t (c2 + t c3)), t in [0, 1] across the cell; returns (y0, d0, c2, c3)."""
-        _, F, f, _, h = self._table()
-        y0 = F[i]
-        d0, d1 = f[i] * h, f[i + 1] * h
-        dy = F[i + 1] - y0
-        return y0, d0, 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
+    def _density_grid(self, M):
+        """The cosine series' density at the M + 1 points a + (b - a) j / M (a type-1 DCT)."""
+        return _dct1_dst1(self._cos_terms(M), None)[0]
 
     def _deriv_table(self):
         """The density's derivative on the table's grid (only the pdf's interpolation needs it)."""
@@ -93,7 +101,7 @@ class CosDist(Distribution):
             k = np.arange(1, K, dtype=float)
             S2 = np.zeros(M - 1)
             S2[:K - 1] = -0.5 * self.Fk[1:] * (k * math.pi / L)
-            self._fp = np.concatenate(([0.0], _fft.dst(S2, type=1), [0.0]))
+            self._fp = np.concatenate(([0.0], _dct1_dst1(np.zeros(M + 1), S2)[1], [0.0]))
         return self._fp
 
     def cdf(self, x):
@@ -129,19 +137,12 @@ class CosDist(Distribution):
 
     def quantile(self, q):
         q = _check_q(q)
-        xg, F, _, _, h = self._table()
-        # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton steps
-        i = np.clip(np.searchsorted(F, q), 1, F.size - 1) - 1
-        y0, d0, c2, c3 = self._cell_cubics(i)
-        mx, mn = np.maximum, np.minimum    # (np.clip's Python wrapper costs more than the math)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t = mn(mx((q - y0) / (F[i + 1] - y0), 0.0), 1.0)
-            for _ in range(3):
-                H = y0 + t * (d0 + t * (c2 + t * c3))
-                dH = d0 + t * (2 * c2 + 3 * t * c3)
-                t = mn(mx(t - (H - q) / dH, 0.0), 1.0)
-        t = np.where(np.isfinite(t), t, 0.5)   # flat cell (zero density): its midpoint
-        return xg[i] + t * h
+        xg, F, f, _, h = self._table()
+        # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton
+        # steps (compiled: ~30 numpy calls on a few levels cost far more than the arithmetic)
+        from .cf_kernels import cubic_quantile
+        x = cubic_quantile(np.ascontiguousarray(q.reshape(-1)), xg, F, f, h)
+        return x.reshape(q.shape) if q.ndim else x[0]
 
     def bounds(self):
         return (self.a, self.b)
@@ -182,16 +183,8 @@ class CosDist(Distribution):
             return np.zeros(0), np.zeros(0)
         i0 = min(int((u - self.a) / h), F.size - 2)
         i1 = min(max(int(math.ceil((v - self.a) / h)), i0 + 1), F.size - 1)
-        i = np.arange(i0, i1)
-        left = np.maximum(xg[i], u)
-        right = np.minimum(xg[i + 1], v)
-        _, d0, c2, c3 = self._cell_cubics(i)
-        half = 0.5 * (right - left)
-        y = (0.5 * (left + right))[:, None] + half[:, None] * _GL_X
-        t = (y - xg[i][:, None]) / h
-        dens = (d0[:, None] + t * (2 * c2[:, None] + 3 * c3[:, None] * t)) / h
-        w = half[:, None] * _GL_W * dens
-        return y.reshape(-1), w.reshape(-1)
+        from .cf_kernels import cubic_density_nodes
+        return cubic_density_nodes(xg, F, f, h, i0, i1, u, v, _GL_X, _GL_W)
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(2)

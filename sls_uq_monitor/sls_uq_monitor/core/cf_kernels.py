@@ -1,0 +1,355 @@
+"""Compiled kernels of the exact method's hot loops: the characteristic function of an affine
+form over all frequencies, its cheap bound, and the COS result's quantile inversion.
+
+Hand-written (numba) because the numpy versions built (terms x frequencies) temporaries and
+spent most of a monitor tick in numpy's per-call overhead on small arrays: these loops make one
+fused pass over the terms per frequency instead. They implement exactly the rules documented in
+``affine_law`` (``_CharFunction``), ``sources.CfTable`` and ``cos.CosDist``, operation by
+operation, so results agree with the former numpy code to rounding (libm vs numpy SIMD).
+Imported lazily by those modules: ROS nodes that never evaluate a distribution do not pay
+numba's import.
+"""
+from __future__ import annotations
+
+import cmath
+import math
+
+import numpy as np
+from numba import njit
+
+#: log sinc x = -sum_n c_n x^(2n): the series' own switch and maximal length (``affine_law``)
+_SERIES_N = 16
+
+
+@njit(cache=True)
+def kind_flags(kinds, is_gauss, is_subgauss):
+    """(all terms Gaussian, any Gaussian, all sub-Gaussian with variance proxy = variance) of a
+    form's kind codes (a numpy lookup on int8 codes costs ~15 us here)."""
+    all_g = True
+    any_g = False
+    all_sub = True
+    for k in kinds:
+        g = is_gauss[k]
+        all_g = all_g and g
+        any_g = any_g or g
+        all_sub = all_sub and is_subgauss[k]
+    return all_g, any_g, all_sub
+
+
+@njit(cache=True)
+def split_terms(kinds, coef, is_gauss, sqrt3):
+    """A form's terms by kind: (Gaussian variance, uniform half-widths sqrt3 |a| ascending,
+    their cumulative squares from 0, log-sum of the widest ones from each index, Laplace
+    coefficients, mask of the terms of other kinds)."""
+    n = coef.size
+    s2 = 0.0
+    nu = 0
+    nl = 0
+    for j in range(n):
+        k = kinds[j]
+        if is_gauss[k]:
+            s2 += coef[j] * coef[j]
+        elif k == 1:
+            nu += 1
+        elif k == 2:
+            nl += 1
+    w = np.empty(nu)
+    lap = np.empty(nl)
+    other = np.zeros(n, dtype=np.bool_)
+    iu = 0
+    il = 0
+    for j in range(n):
+        k = kinds[j]
+        if is_gauss[k]:
+            continue
+        if k == 1:
+            w[iu] = abs(coef[j]) * sqrt3
+            iu += 1
+        elif k == 2:
+            lap[il] = coef[j]
+            il += 1
+        else:
+            other[j] = True
+    w.sort()
+    w2cum = np.empty(nu + 1)
+    w2cum[0] = 0.0
+    for j in range(nu):
+        w2cum[j + 1] = w2cum[j] + w[j] ** 2
+    logw_tail = np.empty(nu + 1)
+    logw_tail[nu] = 0.0
+    for j in range(nu - 1, -1, -1):
+        logw_tail[j] = logw_tail[j + 1] + math.log(w[j])
+    return s2, w, w2cum, logw_tail, lap, other
+
+
+@njit(cache=True)
+def group_terms(a, n_top):
+    """One source group's coefficients prepared for the cf and its bound: (positive ones,
+    negated negative ones, the ``n_top`` largest |a| descending, the rest ascending, the rest's
+    cumulative squares from 0, max |a|)."""
+    n = a.size
+    npos = 0
+    for j in range(n):
+        if a[j] > 0:
+            npos += 1
+    nneg = 0
+    for j in range(n):
+        if a[j] < 0:
+            nneg += 1
+    apos = np.empty(npos)
+    aneg = np.empty(nneg)
+    ip = 0
+    ineg = 0
+    for j in range(n):
+        if a[j] > 0:
+            apos[ip] = a[j]
+            ip += 1
+        elif a[j] < 0:
+            aneg[ineg] = -a[j]
+            ineg += 1
+    aa = np.sort(np.abs(a))                 # ascending
+    nt = min(n_top, n)
+    top = aa[n - nt:][::-1].copy()
+    rest = aa[:n - nt].copy()
+    r2cum = np.empty(rest.size + 1)
+    r2cum[0] = 0.0
+    for j in range(rest.size):
+        r2cum[j + 1] = r2cum[j] + rest[j] * rest[j]
+    amax = aa[n - 1] if n else 0.0
+    return apos, aneg, top, rest, r2cum, amax
+
+
+@njit(cache=True)
+def closed_phi(t, c, s2, ws, series_c, wx, lap):
+    """exp(i c t - s2 t^2 / 2) prod_j sinc(w_j t) prod_l 1 / (1 + lap_l^2 t^2 / 2) at every t.
+
+    ``ws``: uniform half-widths summed by the log-sinc series on power sums scaled by their
+    maximum (as many series terms as the largest ``w t`` needs); ``wx``: the explicit sinc
+    terms (sin y / y; t = 0 gives 1)."""
+    n = t.size
+    logmag = np.empty(n)
+    tmax = 0.0
+    for k in range(n):
+        logmag[k] = -0.5 * s2 * t[k] * t[k]
+        tk = abs(t[k])
+        if tk > tmax:
+            tmax = tk
+    if ws.size:
+        wmax = ws.max()
+        r = wmax * tmax / math.pi
+        n_terms = _SERIES_N
+        if r < 0.45:
+            n_terms = max(1, min(n_terms, math.ceil(-15.0 / math.log10(max(r, 1e-300)) / 2.0)))
+        p = np.zeros(n_terms)
+        for j in range(ws.size):
+            r2 = (ws[j] / wmax) ** 2
+            q = 1.0
+            for m in range(n_terms):
+                q *= r2
+                p[m] += q
+        for k in range(n):
+            y = (wmax * t[k]) ** 2
+            acc = 0.0
+            for m in range(n_terms - 1, -1, -1):   # Horner in y
+                acc = (acc + series_c[m] * p[m]) * y
+            logmag[k] -= acc
+    if lap.size:
+        # sum_j log1p(x_j^2 / 2) as log1p of the product minus 1, q (one log per frequency
+        # instead of one per term): (1 + q)(1 + y) - 1 = q + y + q y keeps q's relative accuracy
+        # when every y is small; q is moved into the log before it could overflow
+        for k in range(n):
+            s = 0.0
+            q = 0.0
+            for j in range(lap.size):
+                x = lap[j] * t[k]
+                y = 0.5 * (x * x)
+                q = q + y + q * y
+                if q > 1e250:
+                    s += math.log1p(q)
+                    q = 0.0
+            logmag[k] -= s + math.log1p(q)
+    out = np.empty(n, dtype=np.complex128)
+    for k in range(n):
+        v = cmath.exp(complex(logmag[k], c * t[k]))
+        if wx.size and t[k] != 0.0:
+            prod = 1.0
+            for j in range(wx.size):
+                y = wx[j] * t[k]
+                prod *= math.sin(y) / y
+            v *= prod
+        out[k] = v
+    return out
+
+
+@njit(cache=True)
+def _cell_value(cells, s, inv_ds, M):
+    """phi(s), s >= 0, from a cf table's cubic cells: row i holds the cell's cubic in powers of
+    the cell fraction f (real and imaginary parts interleaved), evaluated in Horner form in real
+    arithmetic (the same operations numpy does on real f times complex coefficients); s beyond
+    the table reads the last cell: the caller overrides it."""
+    u = s * inv_ds
+    i = min(int(u), M)
+    f = u - i
+    re = cells[i, 0] + f * (cells[i, 2] + f * (cells[i, 4] + f * cells[i, 6]))
+    im = cells[i, 1] + f * (cells[i, 3] + f * (cells[i, 5] + f * cells[i, 7]))
+    return re, im
+
+
+@njit(cache=True)
+def table_values(cells, s, inv_ds, M):
+    """phi at every s >= 0 of a 1-D array (``CfTable.at_nonneg``)."""
+    out = np.empty(s.size, dtype=np.complex128)
+    for k in range(s.size):
+        re, im = _cell_value(cells, s[k], inv_ds, M)
+        out[k] = complex(re, im)
+    return out
+
+
+@njit(cache=True)
+def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond):
+    """(prod_j phi(a_j ta) as (re, im), any factor beyond the table skipped) for a_j, ta >= 0;
+    returns a zero product at once when a factor is beyond and ``zero_beyond``."""
+    pr = 1.0
+    pi = 0.0
+    skipped = False
+    for j in range(a.size):
+        s = a[j] * ta
+        if s > s_max:
+            if zero_beyond:
+                return 0.0, 0.0, False
+            skipped = True
+            continue
+        re, im = _cell_value(cells, s, inv_ds, M)
+        pr, pi = pr * re - pi * im, pr * im + pi * re
+    return pr, pi, skipped
+
+
+@njit(cache=True)
+def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+    """out[k] *= prod_j phi(a_j t_k) from a cf table, the terms split by sign (``apos`` the
+    positive coefficients, ``aneg`` the negated negative ones): phi(-s) = conj phi(s). Beyond
+    the table's end a factor is 0 when ``zero_beyond``; else it is skipped here and the caller
+    multiplies the table's direct cf in (returns whether any was skipped)."""
+    skipped = False
+    for k in range(t.size):
+        tk = t[k]
+        ta = abs(tk)
+        pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond)
+        nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond)
+        skipped = skipped or s1 or s2
+        if tk < 0.0:
+            pi = -pi
+        else:
+            ni = -ni
+        out[k] *= complex(pr * nr - pi * ni, pr * ni + pi * nr)
+    return skipped
+
+
+@njit(cache=True)
+def log_bound_uniform(t, s2, w, w2cum, logw_tail, switch):
+    """log of the Gaussian and uniform terms' bound on |phi(t)| (t > 0): each sinc by
+    exp(-x^2/6) up to x = ``switch``, by 1/x beyond (``w`` ascending)."""
+    n = t.size
+    out = np.empty(n)
+    nw = w.size
+    for k in range(n):
+        tk = t[k]
+        lb = -0.5 * s2 * tk * tk
+        if nw:
+            j = np.searchsorted(w, switch / tk, side="right")
+            lb = lb - tk * tk / 6.0 * w2cum[j] - (logw_tail[j] + (nw - j) * math.log(tk))
+        out[k] = lb
+    return out
+
+
+@njit(cache=True)
+def log_bound_table(log_b, t, top, rest, r2cum, env_log, inv_ds, M, s_max, q_c, q_s0):
+    """log_b += the bound of one source group's terms: the ``top`` coefficients by the table's
+    envelope (``CfTable.log_envelope``), the ``rest`` (ascending) by exp(-q_c min(s, s0)^2 / 2)."""
+    nr = rest.size
+    for k in range(t.size):
+        tk = t[k]
+        acc = 0.0
+        for j in range(top.size):
+            s = top[j] * tk
+            if s > s_max:
+                acc += env_log[M] + math.log(s_max / max(s, 1e-300))
+            else:
+                acc += env_log[min(int(s * inv_ds), M)]
+        lb = log_b[k] + acc
+        if nr:
+            i = np.searchsorted(rest, q_s0 / tk, side="right")
+            lb = lb - 0.5 * q_c * (tk * tk * r2cum[i] + (nr - i) * q_s0 * q_s0)
+        log_b[k] = lb
+
+
+@njit(cache=True)
+def cos_coefficients(phi, width, a):
+    """The COS cosine coefficients F_k = (2 / width) Re(phi(t_k) exp(-i t_k a)), t_k = k pi / width;
+    F_0 = 2 / width exactly (phi(0) = 1; ``CosDist`` halves the k = 0 term)."""
+    out = np.empty(phi.size)
+    for k in range(phi.size):
+        x = k * math.pi / width * a
+        out[k] = (2.0 / width) * (phi[k].real * math.cos(x) + phi[k].imag * math.sin(x))
+    out[0] = 2.0 / width
+    return out
+
+
+@njit(cache=True)
+def _clamp01(x):
+    """x clamped to [0, 1], NaN kept (as np.minimum(np.maximum(x, 0), 1))."""
+    if x != x:
+        return x
+    return min(max(x, 0.0), 1.0)
+
+
+@njit(cache=True, error_model="numpy")
+def cubic_quantile(q, xg, F, f, h):
+    """Invert the cdf's cubic Hermite cells (``CosDist``): the bracketing cell by bisection,
+    a linear start, 3 Newton steps clamped to the cell; a flat cell (zero density, NaN step)
+    gives its midpoint. IEEE division (``error_model``) as numpy's."""
+    out = np.empty(q.size)
+    n = F.size
+    for m in range(q.size):
+        qm = q[m]
+        i = min(max(np.searchsorted(F, qm), 1), n - 1) - 1
+        y0 = F[i]
+        d0 = f[i] * h
+        d1 = f[i + 1] * h
+        dy = F[i + 1] - y0
+        c2 = 3 * dy - 2 * d0 - d1
+        c3 = d0 + d1 - 2 * dy
+        t = _clamp01((qm - y0) / dy)
+        for _ in range(3):
+            H = y0 + t * (d0 + t * (c2 + t * c3))
+            dH = d0 + t * (2 * c2 + 3 * t * c3)
+            t = _clamp01(t - (H - qm) / dH)
+        if not math.isfinite(t):
+            t = 0.5
+        out[m] = xg[i] + t * h
+    return out
+
+
+@njit(cache=True)
+def cubic_density_nodes(xg, F, f, h, i0, i1, u, v, gl_x, gl_w):
+    """Gauss-Legendre nodes and weights of the density of the cdf's cubic Hermite cells i0..i1-1
+    (``CosDist.density_nodes``), each cell cut to [u, v]: (nodes, weights), len(gl_x) per cell."""
+    ng = gl_x.size
+    y = np.empty((i1 - i0) * ng)
+    w = np.empty((i1 - i0) * ng)
+    for i in range(i0, i1):
+        left = max(xg[i], u)
+        right = min(xg[i + 1], v)
+        d0 = f[i] * h
+        d1 = f[i + 1] * h
+        dy = F[i + 1] - F[i]
+        c2 = 3 * dy - 2 * d0 - d1
+        c3 = d0 + d1 - 2 * dy
+        half = 0.5 * (right - left)
+        mid = 0.5 * (left + right)
+        for g in range(ng):
+            m = (i - i0) * ng + g
+            y[m] = mid + half * gl_x[g]
+            t = (y[m] - xg[i]) / h
+            w[m] = half * gl_w[g] * ((d0 + t * (2 * c2 + 3 * c3 * t)) / h)
+    return y, w

@@ -1,6 +1,6 @@
 """Benchmark of the traced exact analysis (issue #13), measured side by side in one run.
 
-    python -m sls_uq_monitor.bench_traced [--sets 10000] [--repeats 7] [--json] [--paths-only]
+    python -m sls_uq_monitor.bench_traced [--sets 10000] [--repeats 7] [--json] [--paths-only | --batch-only]
 
 Per paper noise: the 200-iteration exact analysis through the traced replay (``propagate``'s
 default: the tape) and through the core's value objects (``traced=False``), and plain
@@ -123,8 +123,14 @@ def bench_paths(repeats=3, iterations=200, only=None):
 
 
 def bench_batch(name, sets, single_ms, small=200):
+    """Per-set cost of ``propagate_gains`` over ``small`` and over ``sets`` gain sets, against
+    ``single_ms`` (one traced analysis), after a warm-up call (its time: ``first_call_s``, the
+    compiled kernels' one-off load from numba's cache, or their compilation on a fresh clone)."""
     sc = analysis.load_scenario(name)
     g = gain_grid(sets)
+    t0 = time.perf_counter()
+    traced_batch.propagate_gains(sc, g[:2], iterations=3)
+    first_call = time.perf_counter() - t0
     b_small = traced_batch.propagate_gains(sc, g[:small])
     per_set_ms = 1e3 * b_small.runtime_s / small
     t0 = time.perf_counter()
@@ -134,13 +140,18 @@ def bench_batch(name, sets, single_ms, small=200):
     return {"scenario": name, "sets_small": small, "per_set_ms": per_set_ms,
             "per_set_vs_single": per_set_ms / single_ms, "sets": sets, "sets_wall_s": wall,
             "per_set_ms_at_sets": 1e3 * wall / sets, "per_set_vs_single_at_sets": 1e3 * wall / sets / single_ms,
-            "closed_form_fraction": closed}
+            "closed_form_fraction": closed, "first_call_s": first_call}
 
 
-def run(sets=10_000, repeats=7, mc_repeats=2, paths=True):
+def run(sets=10_000, repeats=7, mc_repeats=2, paths=True, batch_only=False):
     out = {"machine": machine(), "targets": TARGETS, "noises": [], "batch": [],
-           "paths": bench_paths() if paths else []}
+           "paths": bench_paths() if paths and not batch_only else []}
     for name in ("paper-gaussian", "paper-uniform"):
+        if batch_only:   # the single traced analysis only, as the batch's yardstick
+            sc = analysis.load_scenario(name)
+            single_ms = 1e3 * _median_time(lambda sc=sc: analysis.propagate(sc), repeats)
+            out["batch"].append(dict(bench_batch(name, sets, single_ms), single_traced_ms=single_ms))
+            continue
         r = bench_noise(name, repeats, mc_repeats)
         out["noises"].append(r)
         out["batch"].append(bench_batch(name, sets, r["traced_ms"]))
@@ -176,7 +187,8 @@ def report(out) -> str:
             f"{b['sets']} sets {b['sets_wall_s']:.1f} s (target <= {TARGETS['sets_10k_s']:.0f} s for 10^4: "
             + (("met" if b['sets_wall_s'] <= TARGETS['sets_10k_s'] else "NOT met") if b['sets'] == 10_000
                else "not measured at 10^4") + "), closed form for "
-            f"{100 * b['closed_form_fraction']:.1f} % of the sets")
+            f"{100 * b['closed_form_fraction']:.1f} % of the sets; first call (kernels load) {b['first_call_s']:.2f} s"
+            + (f"; one traced analysis {b['single_traced_ms']:.1f} ms" if "single_traced_ms" in b else ""))
     return "\n".join(lines)
 
 
@@ -186,13 +198,15 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=7, help="timed runs per exact figure (median)")
     p.add_argument("--mc-repeats", type=int, default=2, help="timed runs of the 416k-sample MC")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    p.add_argument("--batch-only", action="store_true",
+                   help="only the batched rows (and the single traced analysis they are measured against)")
     p.add_argument("--paths-only", action="store_true",
                    help="only the per-noise comparison of the tape, the composed rows and the value objects")
     args = p.parse_args(argv)
     if args.paths_only:
         out = {"machine": machine(), "targets": TARGETS, "noises": [], "batch": [], "paths": bench_paths()}
     else:
-        out = run(args.sets, args.repeats, args.mc_repeats)
+        out = run(args.sets, args.repeats, args.mc_repeats, batch_only=args.batch_only)
     print(json.dumps(out, indent=2) if args.json else report(out))
     return 0
 

@@ -26,199 +26,67 @@ import time
 import numpy as np
 from scipy import special
 
+from . import batch_kernels as _k
 from . import traced as _tr
 from .core import clip as _clip
 
-_SQRT3 = math.sqrt(3.0)
-_SQRT2PI = math.sqrt(2.0 * math.pi)
 _INF = math.inf
-_FACT = tuple(float(math.factorial(i)) for i in range(12))
+KMAX = _k.KMAX
 
 
-# -------------------------------------------------- the core's clip closed forms, vectorised -----
-def _psi(z, nmax):
-    """[E (Z - z)_+^n, n = 0..nmax] for arrays z (core.clip._psi)."""
-    q = 0.5 * special.erfc(z * 0.7071067811865476)
-    with np.errstate(under="ignore"):
-        ph = np.where(z * z < 1400.0, np.exp(-0.5 * z * z) / _SQRT2PI, 0.0)
-    out = [q, ph - z * q]
-    for n in range(2, nmax + 1):
-        out.append((n - 1) * out[n - 2] - z * out[n - 1])
-    return out
-
-
-def _corners(t, R, m):
-    """Corner shifts and signs of m uniform half-widths R[:, :m] (core.clip._corners)."""
-    den = np.prod(2.0 * R[:, :m], axis=1) if m else np.ones(t.shape)
-    out = []
-    for mask in range(1 << m):
-        shift = t.copy()
-        sign = 1.0
-        for i in range(m):
-            if mask >> i & 1:
-                shift = shift + R[:, i]
-                sign = -sign
-            else:
-                shift = shift - R[:, i]
-        out.append((shift, sign))
-    return out, den
-
-
-def tail_moments(t, s, R, m):
-    """(P(D > t), E(D - t)_+, E(D - t)_+^2) for D = sum_i R_i U_i + s Z, arrays over sets with m
-    exact uniform terms each (core.clip._tail_moments_direct); t = +inf gives zeros."""
-    t = np.asarray(t, dtype=float)
-    fin = np.isfinite(t)
-    tt = np.where(fin, t, 0.0)
-    acc = [np.zeros(t.shape) for _ in range(3)]
-    pos = s > 0.0
-    ss = np.where(pos, s, 1.0)
-    corners, den = _corners(tt, R, m)
-    for shift, sign in corners:
-        p = _psi(shift / ss, m + 2)
-        y = np.maximum(-shift, 0.0)
-        for k in range(3):
-            n = k + m
-            acc[k] = acc[k] + sign * (np.where(pos, ss ** n * p[n], y ** n) / _FACT[n])
-    out = [acc[0] / den, acc[1] / den, 2.0 * acc[2] / den]
-    if m == 0:   # no uniform term and s = 0: a point mass at 0
-        out[0] = np.where(pos, out[0], (tt < 0.0).astype(float))
-    return [np.where(fin, o, 0.0) for o in out]
-
-
-def tail_prob(t, s, R, m):
-    """P(D > t) alone (tail_moments' first entry, cheaper)."""
-    t = np.asarray(t, dtype=float)
-    pos = s > 0.0
-    ss = np.where(pos, s, 1.0)
-    corners, den = _corners(t, R, m)
-    acc = np.zeros(t.shape)
-    for shift, sign in corners:
-        p = _psi(shift / ss, max(m, 1))
-        y = np.maximum(-shift, 0.0)
-        acc = acc + sign * (np.where(pos, ss ** m * p[m], y ** m) / _FACT[m])
-    if m == 0:
-        return np.where(pos, acc, (t < 0.0).astype(float))
-    return acc / den
-
-
-def edgeworth(t, s, R, m, k4):
-    """|kappa_4 / 24 d^4/dt^4 E(D - t)_+| (core.clip._edgeworth), arrays."""
-    t = np.abs(np.asarray(t, dtype=float))
-    if m == 0:
-        return np.zeros(t.shape)
-    pos = s > 0.0
-    ss = np.where(pos, s, 1.0)
-    corners, den = _corners(t, R, m)
-    acc = np.zeros(t.shape)
-    for shift, sign in corners:
-        z = shift / ss
-        if m == 3:
-            g = 0.5 * special.erfc(z * 0.7071067811865476)
-        else:
-            with np.errstate(under="ignore"):
-                ph = np.where(z * z < 1400.0, np.exp(-0.5 * z * z) / _SQRT2PI, 0.0)
-            g = ph / ss if m == 2 else z * ph / (ss * ss)
-        acc = acc + sign * g
-    return np.where(pos, k4 / 24.0 * np.abs(acc / den), 0.0)
-
-
-KMAX = 5   # exact uniform terms where the core's 3 do not meet its accuracy target
+# ------------------------------------------- the core's clip closed forms, over sets (kernels) -----
+def _outs(sets):
+    return (np.zeros(sets, dtype=np.int64), np.zeros((sets, KMAX)), np.zeros(sets), np.zeros(sets), np.zeros(sets))
 
 
 def form_stats(var, au2, k=_clip.CLIP_EXACT_UNIFORMS):
     """core.clip._form_stats for forms of Gaussian and uniform sources, over sets: ``var`` (m,)
     and ``au2`` (m, n): the squared coefficients of the uniform sources (0 where none); at most
-    ``k`` uniform terms exact (the core: 3). Returns (m exact terms, R (sets, KMAX), s_rest,
-    bound, k4_rest)."""
-    sets = var.shape[0]
-    if au2.shape[1] == 0:
-        z = np.zeros(sets)
-        return np.zeros(sets, dtype=int), np.zeros((sets, KMAX)), np.sqrt(var), z, z
-    vu = au2.sum(axis=1)
-    if au2.shape[1] > k:   # the k largest, descending
-        top = -np.sort(-np.partition(au2, au2.shape[1] - k, axis=1)[:, -k:], axis=1)
-    else:
-        top = -np.sort(-au2, axis=1)
-    if top.shape[1] < k:
-        top = np.concatenate((top, np.zeros((sets, k - top.shape[1]))), axis=1)
-    npos = (top > 0.0).sum(axis=1)
-    s4 = 1.2 * np.einsum("ij,ij->i", au2, au2)
-    target = _clip.CLIP_CLOSED_REL * np.sqrt(var)
-    R1 = _SQRT3 * np.sqrt(top[:, 0])
-    chosen = np.zeros(sets, dtype=int)
-    rest2_c = np.zeros(sets)
-    bound_c = np.full(sets, _INF)
-    k4_c = np.zeros(sets)
-    done = npos == 0
-    ex_sum = np.zeros(sets)
-    ex_sq = np.zeros(sets)
-    for mm in range(1, k + 1):
-        ex_sum = ex_sum + top[:, mm - 1]
-        ex_sq = ex_sq + top[:, mm - 1] * top[:, mm - 1]
-        rest2 = np.maximum(var - ex_sum, 0.0)
-        k4 = np.maximum(s4 - 1.2 * ex_sq, 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            b = np.where(k4 <= 1e-15 * s4, 0.0,
-                         np.where(rest2 > 0.0, k4 / (48.0 * R1 * np.where(rest2 > 0, rest2, 1.0)), _INF))
-        take = ~done & (mm <= npos) & ((b <= target) | (mm == npos))
-        chosen = np.where(take, mm, chosen)
-        rest2_c = np.where(take, rest2, rest2_c)
-        bound_c = np.where(take, b, bound_c)
-        k4_c = np.where(take, k4, k4_c)
-        done = done | take
-    gauss = vu <= 0.0
-    chosen = np.where(gauss, 0, chosen)
-    s_rest = np.where(gauss, np.sqrt(var), np.sqrt(rest2_c))
-    bound = np.where(gauss, 0.0, bound_c)
-    k4_c = np.where(gauss, 0.0, k4_c)
-    R = np.zeros((sets, KMAX))
-    R[:, :k] = _SQRT3 * np.sqrt(top) * (np.arange(k)[None, :] < chosen[:, None])
-    return chosen, R, s_rest, bound, k4_c
+    ``k`` (<= KMAX) uniform terms exact (the core: 3). Returns (m exact terms, R (sets, KMAX),
+    s_rest, bound, k4_rest)."""
+    var = np.ascontiguousarray(var, dtype=float)
+    out = _outs(var.shape[0])
+    _k.form_stats(var, np.ascontiguousarray(au2, dtype=float), int(k), *out)
+    return out
 
 
 class _Tails:
-    """Tail moments of one form at several t, per group of sets with the same number of exact
-    uniform terms (memo per t-key, as the core's memo serves the PID's three clips)."""
+    """Tail moments of one form at several t, per set with its own number of exact uniform terms
+    (memo per t-key, as the core's memo serves the PID's three clips)."""
 
     def __init__(self, mexact, R, s_rest, k4):
-        self.groups = [(mm, np.flatnonzero(mexact == mm)) for mm in range(KMAX + 1) if np.any(mexact == mm)]
-        self.R, self.s, self.k4 = R, s_rest, k4
+        self.m = np.ascontiguousarray(mexact, dtype=np.int64)
+        self.R = np.ascontiguousarray(R, dtype=float)
+        self.s = np.ascontiguousarray(s_rest, dtype=float)
+        self.k4 = np.ascontiguousarray(k4, dtype=float)
         self.memo = {}
 
     def moments(self, key, t):
+        """(P(D > t), E(D - t)_+, E(D - t)_+^2) per set (t = +inf gives zeros)."""
         hit = self.memo.get(key)
         if hit is None:
-            out = [np.zeros(t.shape) for _ in range(3)]
-            for mm, idx in self.groups:
-                r = tail_moments(t[idx], self.s[idx], self.R[idx], mm)
-                for o, v in zip(out, r):
-                    o[idx] = v
-            hit = self.memo[key] = out
+            t = np.ascontiguousarray(t, dtype=float)
+            hit = self.memo[key] = [np.empty(t.shape) for _ in range(3)]
+            _k.tail_moments(t, self.s, self.R, self.m, *hit)
         return hit
 
     def prob(self, t):
-        out = np.zeros(t.shape)
-        for mm, idx in self.groups:
-            out[idx] = tail_prob(t[idx], self.s[idx], self.R[idx], mm)
+        out = np.empty(np.shape(t))
+        _k.tail_prob(np.ascontiguousarray(t, dtype=float), self.s, self.R, self.m, out)
         return out
 
     def quantile(self, u, sd):
-        """(Q_D(u), converged) per set: closed form for Gaussian groups, Newton otherwise."""
-        q = np.zeros(self.s.shape)
-        ok = np.ones(self.s.shape, dtype=bool)
+        """(Q_D(u), converged) per set: closed form without exact uniform terms, Newton otherwise."""
+        q = np.empty(self.s.shape)
+        ok = np.empty(self.s.shape, dtype=bool)
         z = math.sqrt(2.0) * float(special.erfinv(2.0 * u - 1.0))
-        for mm, idx in self.groups:
-            if mm == 0:
-                q[idx] = z * self.s[idx]
-            else:
-                q[idx], ok[idx] = quantile_closed(u, self.s[idx], self.R[idx], mm, sd[idx])
+        _k.quantile(float(u), z, self.s, self.R, self.m, np.ascontiguousarray(sd, dtype=float), q, ok)
         return q, ok
 
     def edgeworth(self, t):
-        out = np.zeros(t.shape)
-        for mm, idx in self.groups:
-            out[idx] = edgeworth(t[idx], self.s[idx], self.R[idx], mm, self.k4[idx])
+        """|kappa_4 / 24 d^4/dt^4 E(D - t)_+| per set."""
+        out = np.empty(np.shape(t))
+        _k.edgeworth(np.ascontiguousarray(t, dtype=float), self.s, self.R, self.m, self.k4, out)
         return out
 
 
@@ -274,47 +142,6 @@ def clip_closed(c, var, tails, bound, lo, hi):
     beta = np.where(ident, 1.0, beta)
     sr = np.where(ident, 0.0, sr)
     return eg, beta, sr, (pl, pu, eg_lin, var_g)
-
-
-def _density(t, s, R, m):
-    """Density of D = sum R_i U_i + s Z at t (the derivative of tail_moments' P(D > t))."""
-    pos = s > 0.0
-    ss = np.where(pos, s, 1.0)
-    if m == 0:
-        z = t / ss
-        return np.where(pos, np.exp(-0.5 * z * z) / (_SQRT2PI * ss), 0.0)
-    corners, den = _corners(t, R, m)
-    acc = np.zeros(t.shape)
-    n = m - 1
-    for shift, sign in corners:
-        p = _psi(shift / ss, max(n, 1))
-        y = np.maximum(-shift, 0.0)
-        g = np.where(pos, ss ** n * p[n], (y > 0.0) if n == 0 else y ** n) / _FACT[n]
-        acc = acc + sign * g
-    return np.maximum(acc / den, 0.0)
-
-
-def quantile_closed(u, s, R, m, sd, iterations=30):
-    """Quantile of D (m exact uniform terms) at probability u per set: Newton on the closed-form
-    cdf, safeguarded by bisection inside [-(sum R + 9 s), sum R + 9 s], from the Gaussian start;
-    stops when every set has |F(q) - u| <= 1e-12. Returns (q, converged: <= 1e-10)."""
-    target = 1.0 - u
-    b = R.sum(axis=1) + 9.0 * s
-    a = -b
-    t = np.clip(math.sqrt(2.0) * float(special.erfinv(2.0 * u - 1.0)) * sd, a, b)
-    for _ in range(iterations):
-        P = tail_prob(t, s, R, m)
-        err = P - target
-        if np.all(np.abs(err) <= 1e-12):
-            break
-        f = _density(t, s, R, m)
-        above = err < 0.0          # t above the quantile
-        b = np.where(above, t, b)
-        a = np.where(above, a, t)
-        newton = t + err / np.where(f > 0, f, 1.0)
-        step = np.where((f > 0) & (newton >= a) & (newton <= b), newton, 0.5 * (a + b))
-        t = np.where(np.abs(err) <= 1e-14, t, step)
-    return t, np.abs(tail_prob(t, s, R, m) - target) <= 1e-10
 
 
 # ------------------------------------------------------------------------------ the batch -----
@@ -432,30 +259,21 @@ def _program_arrays(prog, m):
     return inputs, clips, W, C, power_clip
 
 
-def _stats_of(var, au, k, ok, reason, what):
-    """form_stats with the core's 3 exact uniform terms; where they miss the core's accuracy
-    target (the core would use quadrature over the exact law) up to KMAX exact terms; sets still
+def _stats_of(var, top, s4, k, ok, reason, what):
+    """A form's statistics from its squared uniform coefficients' top-KMAX list and sum of
+    squared squares (batch_kernels.select): the fewest exact terms meeting the core's accuracy
+    target, so the core's choice when its 3 suffice (the same first three choices), more where
+    they do not (the core would use quadrature over the exact law: ``approx``); sets still
     missing it leave the batch (``ok``, ``reason``). Returns (stats, approximate mask)."""
-    au2 = au * au
-    st = list(form_stats(var, au2))
-    sd = np.sqrt(np.maximum(var, 0.0))
-    bad = ~((var > 0.0) & (st[3] <= _clip.CLIP_CLOSED_REL * sd))
-    approx = np.zeros(var.shape, dtype=bool)
-    for kk in (KMAX,):
-        if not bad.any():
-            break
-        idx = np.flatnonzero(bad)
-        more = form_stats(var[idx], au2[idx], kk)
-        good = (var[idx] > 0.0) & (more[3] <= _clip.CLIP_CLOSED_REL * sd[idx])
-        for j in range(5):
-            st[j][idx[good]] = more[j][good]
-        approx[idx[good]] = True
-        bad[idx[good]] = False
-    lost = np.flatnonzero(bad)
+    var = np.ascontiguousarray(var, dtype=float)
+    st = _outs(var.shape[0])
+    _k.select(var, top, s4, KMAX, *st)
+    good = (var > 0.0) & (st[3] <= _clip.CLIP_CLOSED_REL * np.sqrt(np.maximum(var, 0.0)))
+    lost = np.flatnonzero(~good)
     if lost.size:
         reason[lost[ok[lost]]] = f"tick {k}: {what} leaves the closed form"
         ok[lost] = False
-    return st, approx
+    return st, good & (st[0] > _clip.CLIP_EXACT_UNIFORMS)
 
 
 def _bmm(A, B):
@@ -486,10 +304,18 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
     R = progs[1][2].shape[1] - 1 - len(progs[1][1])
     mu_n = sum(t[0] for t in noise_terms)
     var_n = sum(t[1] * t[1] for t in noise_terms)
-    unif_sd = np.array([t[1] for t in noise_terms if t[2]])
+    unif_sd = np.array([t[1] for t in noise_terms if t[2]], dtype=float)
     reg_c = np.zeros((R, m))
     G = np.zeros((R, R, m))
-    U = np.zeros((R, 0, m))
+    # the registers' std-scaled coefficients on every uniform source so far, set-major (one
+    # set's block stays in cache while the kernels pass over its sources)
+    U = np.zeros((m, R, n * unif_sd.size))
+    ncol = 0
+    # the general tick's clip forms' weights on the registers: the pass that advances U also
+    # collects the next tick's clip forms' top uniform terms (top_c, s4_c); the error's: top_e, s4_e
+    Wn = np.ascontiguousarray(np.stack([w[:R] for w, _ in progs[1][0]]).transpose(2, 0, 1))
+    top_c, s4_c = np.zeros((Wn.shape[1], m, KMAX)), np.zeros((Wn.shape[1], m))
+    top_e, s4_e = np.zeros((m, KMAX)), np.zeros(m)
     out = {k: np.zeros((m, n)) for k in SUMMARY_FIELDS}
     ok = np.ones(m, dtype=bool)
     approx = np.zeros(m, dtype=bool)
@@ -498,12 +324,14 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
         inputs, clips, W, C, power_clip = progs[0 if k == 0 else 1]
         nc = len(clips)
         forms = []
-        for w, c0 in inputs:
+        for jf, (w, c0) in enumerate(inputs):
             wR, wn = w[:R], w[R]
             c_v = c0 + (wR * reg_c).sum(axis=0) + wn * mu_n
             var_v = ((wR[:, None, :] * G).sum(axis=0) * wR).sum(axis=0) + wn * wn * var_n
-            au = np.concatenate(((wR[:, None, :] * U).sum(axis=0), wn[None, :] * unif_sd[:, None]), axis=0).T
-            (mex, Rw, s_rest, bound, k4), apx = _stats_of(var_v, au, k, ok, reason, "a clip's form")
+            # its uniform terms: the registers' (from the last tick's pass) and the tick's noise
+            top, s4 = (top_c[jf].copy(), s4_c[jf].copy()) if k else (np.zeros((m, KMAX)), np.zeros(m))
+            _k.add_terms(top, s4, np.ascontiguousarray(wn), unif_sd, KMAX)
+            (mex, Rw, s_rest, bound, k4), apx = _stats_of(var_v, top, s4, k, ok, reason, "a clip's form")
             approx |= apx
             forms.append((c_v, np.where(var_v > 0, var_v, 1.0), _Tails(mex, Rw, s_rest, k4), bound,
                           np.sqrt(np.maximum(var_v, 0.0))))
@@ -529,14 +357,15 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
         AR, An = A[:, :R], A[:, R]
         cov = _bmm(_bmm(AR, G), AR.transpose(1, 0, 2)) + var_n * An[:, None, :] * An[None, :, :] + \
             _bmm(Ares, Ares.transpose(1, 0, 2))
-        keep = AR[:R + 1]                          # the registers and the error
-        Unew = np.concatenate((_bmm(keep, U) if U.shape[1] else U[:1].repeat(R + 1, 0),
-                               An[:R + 1, None, :] * unif_sd[None, :, None]), axis=1)
         # summaries: error (an affine form) and power (the clip's exact clipped law, closed form)
         ce, ve = mean[R], np.maximum(cov[R, R], 0.0)
         out["error_mean"][:, k] = ce
         out["error_std"][:, k] = np.sqrt(ve)
-        (mex, Rw, s_rest, bound, k4), apx = _stats_of(ve, Unew[R].T, k, ok, reason, "the error's form")
+        # the registers' uniform coefficients advance (in place) and the error's are read
+        keep = np.ascontiguousarray(AR[:R + 1].transpose(2, 0, 1))   # the registers and the error
+        kn = np.ascontiguousarray(An[:R + 1].T)
+        ncol = _k.advance_uniform(U, ncol, keep, kn, unif_sd, Wn, KMAX, top_e, s4_e, top_c, s4_c)
+        (mex, Rw, s_rest, bound, k4), _ = _stats_of(ve, top_e, s4_e, k, ok, reason, "the error's form")
         te = _Tails(mex, Rw, s_rest, k4)
         out["p_error_within"][:, k] = 1.0 - te.prob(within - ce) - te.prob(within + ce)
         if power_sum is not None:
@@ -555,7 +384,7 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
             out["power_mean"][:, k], out["power_std"][:, k] = cp, np.sqrt(vp)
             out["power_q025"][:, k] = np.nan
             out["power_q975"][:, k] = np.nan
-        reg_c, G, U = mean[:R], cov[:R, :R], Unew[:R]
+        reg_c, G = mean[:R], cov[:R, :R]
     return out, ok, reason, approx
 
 

@@ -1,0 +1,392 @@
+"""Compiled kernels of the batched closed-form clip linearisation (``traced_batch``), no ROS.
+
+Hand-written with numba because the work is a loop per gain set over the 2^m corners of its m
+exact uniform terms (m differs between sets) and over every uniform source of its forms (one
+per tick, so O(n^2) over a run): as numpy, each corner and each source cost a few (sets,)
+temporaries and a pass over memory; here one pass per set, with its coefficients in cache.
+Each kernel is the scalar form of the core's closed form (``core.clip``: ``_psi``,
+``_tail_moments_direct``, ``_edgeworth_direct``, ``_form_stats``) applied set by set, with the
+same rules and thresholds; only the last bits may differ (libm's erfc/exp, summation order).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .core import clip as _clip
+
+SQRT3 = math.sqrt(3.0)
+_SQRT2PI = math.sqrt(2.0 * math.pi)
+_FACT = np.array([float(math.factorial(i)) for i in range(24)])
+_CLOSED_REL = _clip.CLIP_CLOSED_REL
+#: Most exact uniform terms a form may keep (2^KMAX corners): where the core's
+#: CLIP_EXACT_UNIFORMS do not meet its accuracy target (the core would integrate the exact law
+#: by quadrature), the batch keeps up to this many exact (``traced_batch``, labelled).
+KMAX = 8
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _psi(z, nmax, out):
+    """out[n] = E (Z - z)_+^n for n = 0..nmax (core.clip._psi; nmax >= 1)."""
+    q = 0.5 * math.erfc(z * 0.7071067811865476)
+    ph = math.exp(-0.5 * z * z) / _SQRT2PI if z * z < 1400.0 else 0.0
+    out[0] = q
+    out[1] = ph - z * q
+    for n in range(2, nmax + 1):
+        out[n] = (n - 1) * out[n - 2] - z * out[n - 1]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _den(R, m):
+    d = 1.0
+    for i in range(m):
+        d *= 2.0 * R[i]
+    return d
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _shift(t, R, m, mask):
+    """The corner t + sum_i eps_i R_i of sign mask ``mask`` and its sign prod eps_i."""
+    shift = t
+    sign = 1.0
+    for i in range(m):
+        if mask >> i & 1:
+            shift += R[i]
+            sign = -sign
+        else:
+            shift -= R[i]
+    return shift, sign
+
+
+@njit(cache=True, error_model="numpy")
+def tail_moments(t, s, R, m, p0, p1, p2):
+    """(P(D > t), E(D - t)_+, E(D - t)_+^2) per set for D = sum_i R_i U_i + s Z with m[i] exact
+    uniform terms R[i, :m[i]] (core.clip._tail_moments_direct; t = +inf gives zeros), into p0..p2:
+    sum over the 2^m corners of sign * s^n Psi_n(corner / s) / n!, n = m, m+1, m+2, / prod(2 R_i)."""
+    ps = np.empty(KMAX + 3)
+    for i in range(t.shape[0]):
+        ti = t[i]
+        if not math.isfinite(ti):
+            p0[i] = 0.0
+            p1[i] = 0.0
+            p2[i] = 0.0
+            continue
+        mi = m[i]
+        Ri = R[i]
+        pos = s[i] > 0.0
+        ss = s[i] if pos else 1.0
+        c0 = ss ** mi / _FACT[mi]
+        c1 = ss ** (mi + 1) / _FACT[mi + 1]
+        c2 = ss ** (mi + 2) / _FACT[mi + 2]
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for mask in range(1 << mi):
+            shift, sign = _shift(ti, Ri, mi, mask)
+            if pos:
+                _psi(shift / ss, mi + 2, ps)
+                a0 += sign * (c0 * ps[mi])
+                a1 += sign * (c1 * ps[mi + 1])
+                a2 += sign * (c2 * ps[mi + 2])
+            else:
+                y = max(-shift, 0.0)
+                a0 += sign * (y ** mi / _FACT[mi])
+                a1 += sign * (y ** (mi + 1) / _FACT[mi + 1])
+                a2 += sign * (y ** (mi + 2) / _FACT[mi + 2])
+        if mi == 0:   # no uniform term: s = 0 is a point mass at 0
+            p0[i] = a0 if pos else (1.0 if ti < 0.0 else 0.0)
+            p1[i] = a1
+            p2[i] = 2.0 * a2
+        else:
+            d = _den(Ri, mi)
+            p0[i] = a0 / d
+            p1[i] = a1 / d
+            p2[i] = 2.0 * a2 / d
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _prob_density(t, s, R, m, ps):
+    """(P(D > t), density of D at t) of one set: one corner sum for both (the density is the
+    same stencil one order lower: -d/dt P(D > t)); the density clipped at 0."""
+    pos = s > 0.0
+    ss = s if pos else 1.0
+    if m == 0:
+        if not pos:
+            return (1.0 if t < 0.0 else 0.0), 0.0
+        z = t / ss
+        return 0.5 * math.erfc(z * 0.7071067811865476), math.exp(-0.5 * z * z) / (_SQRT2PI * ss)
+    cp = ss ** m / _FACT[m]
+    cd = ss ** (m - 1) / _FACT[m - 1]
+    p = 0.0
+    f = 0.0
+    for mask in range(1 << m):
+        shift, sign = _shift(t, R, m, mask)
+        if pos:
+            _psi(shift / ss, m, ps)
+            p += sign * (cp * ps[m])
+            f += sign * (cd * ps[m - 1])
+        else:
+            y = max(-shift, 0.0)
+            p += sign * (y ** m / _FACT[m])
+            f += sign * ((1.0 if y > 0.0 else 0.0) if m == 1 else y ** (m - 1) / _FACT[m - 1])
+    d = _den(R, m)
+    return p / d, max(f / d, 0.0)
+
+
+@njit(cache=True, error_model="numpy")
+def tail_prob(t, s, R, m, out):
+    """P(D > t) per set into ``out``."""
+    ps = np.empty(KMAX + 3)
+    for i in range(t.shape[0]):
+        out[i] = _prob_density(t[i], s[i], R[i], m[i], ps)[0]
+
+
+@njit(cache=True, error_model="numpy")
+def edgeworth(t, s, R, m, k4, out):
+    """|kappa_4 / 24 d^4/dt^4 E(D - t)_+| per set (core.clip._edgeworth_direct) into ``out``."""
+    for i in range(t.shape[0]):
+        mi = m[i]
+        if mi == 0 or not s[i] > 0.0:
+            out[i] = 0.0
+            continue
+        ss = s[i]
+        Ri = R[i]
+        acc = 0.0
+        for mask in range(1 << mi):
+            shift, sign = _shift(abs(t[i]), Ri, mi, mask)
+            z = shift / ss
+            if mi == 3:
+                g = 0.5 * math.erfc(z * 0.7071067811865476)
+            else:
+                ph = math.exp(-0.5 * z * z) / _SQRT2PI if z * z < 1400.0 else 0.0
+                g = ph / ss if mi == 2 else z * ph / (ss * ss)
+            acc += sign * g
+        out[i] = k4[i] / 24.0 * abs(acc / _den(Ri, mi))
+
+
+@njit(cache=True, error_model="numpy")
+def quantile(u, z, s, R, m, sd, q, ok, iterations=30):
+    """Q_D(u) per set into ``q`` (``z``: the standard normal quantile of u): closed form for sets
+    without exact uniform terms; otherwise Newton on the closed-form cdf, safeguarded by bisection
+    inside [-(sum R + 9 s), sum R + 9 s], from the Gaussian start, until |F(q) - u| <= 1e-12.
+    ``ok``: converged to <= 1e-10."""
+    ps = np.empty(KMAX + 3)
+    target = 1.0 - u
+    for i in range(s.shape[0]):
+        mi = m[i]
+        if mi == 0:
+            q[i] = z * s[i]
+            ok[i] = True
+            continue
+        Ri = R[i]
+        b = 9.0 * s[i]
+        for j in range(mi):
+            b += Ri[j]
+        a = -b
+        t = min(max(z * sd[i], a), b)
+        err = 1.0
+        for _ in range(iterations):
+            P, f = _prob_density(t, s[i], Ri, mi, ps)
+            err = P - target
+            if abs(err) <= 1e-12:
+                break
+            if err < 0.0:      # t above the quantile
+                b = t
+            else:
+                a = t
+            newton = t + err / (f if f > 0.0 else 1.0)
+            t = newton if (f > 0.0 and a <= newton <= b) else 0.5 * (a + b)
+        else:
+            err = _prob_density(t, s[i], Ri, mi, ps)[0] - target
+        q[i] = t
+        ok[i] = abs(err) <= 1e-10
+
+
+# ------------------------------------------------------------------ the forms' uniform terms -----
+@njit(cache=True, error_model="numpy", inline="always")
+def _push(top, row, x, k):
+    """Insert x into the descending top-k list top[row, :k] (kept when larger than its last)."""
+    if x <= top[row, k - 1]:
+        return
+    j = k - 1
+    while j > 0 and top[row, j - 1] < x:
+        top[row, j] = top[row, j - 1]
+        j -= 1
+    top[row, j] = x
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _select(i, var, top, s4, k, mex, Rw, s_rest, bound, k4o):
+    """core.clip._form_stats' choice for set i from its k largest squared uniform terms ``top``
+    (descending, 0 where fewer) and ``s4`` = 1.2 * the sum of all their squares (|kappa_4|): the
+    fewest exact terms whose Edgeworth bound meets CLIP_CLOSED_REL * std, else the last of them
+    (all positive ones, at most k) with its bound, which the caller then finds above the target."""
+    for j in range(Rw.shape[1]):
+        Rw[i, j] = 0.0
+    if not top[0] > 0.0:   # no uniform term: Gaussian
+        mex[i] = 0
+        s_rest[i] = math.sqrt(var)
+        bound[i] = 0.0
+        k4o[i] = 0.0
+        return
+    npos = 0
+    for j in range(k):
+        if top[j] > 0.0:
+            npos += 1
+    target = _CLOSED_REL * math.sqrt(var)
+    R1 = SQRT3 * math.sqrt(top[0])
+    ex_sum = 0.0
+    ex_sq = 0.0
+    for mm in range(1, npos + 1):
+        ex_sum += top[mm - 1]
+        ex_sq += top[mm - 1] * top[mm - 1]
+        rest2 = max(var - ex_sum, 0.0)
+        k4 = max(s4 - 1.2 * ex_sq, 0.0)
+        if k4 <= 1e-15 * s4:
+            b = 0.0
+        elif rest2 > 0.0:
+            b = k4 / (48.0 * R1 * rest2)
+        else:
+            b = math.inf
+        if b <= target or mm == npos:
+            mex[i] = mm
+            s_rest[i] = math.sqrt(rest2)
+            bound[i] = b
+            k4o[i] = k4
+            for j in range(mm):
+                Rw[i, j] = SQRT3 * math.sqrt(top[j])
+            return
+
+
+@njit(cache=True, error_model="numpy")
+def form_stats(var, au2, k, mex, Rw, s_rest, bound, k4o):
+    """core.clip._form_stats per row of squared uniform coefficients ``au2`` (rows, n)."""
+    top = np.empty((1, k))
+    for i in range(var.shape[0]):
+        top[0, :] = 0.0
+        s4 = 0.0
+        for j in range(au2.shape[1]):
+            x = au2[i, j]
+            s4 += x * x
+            _push(top, 0, x, k)
+        _select(i, var[i], top[0], 1.2 * s4, k, mex, Rw, s_rest, bound, k4o)
+
+
+@njit(cache=True, error_model="numpy")
+def select(var, top, s4, k, mex, Rw, s_rest, bound, k4o):
+    """_select per set from accumulated top-k lists ``top`` (sets, >= k) and sums of squared
+    squares ``s4`` (the outputs of :func:`advance_uniform` / :func:`add_terms`)."""
+    for i in range(var.shape[0]):
+        _select(i, var[i], top[i], 1.2 * s4[i], k, mex, Rw, s_rest, bound, k4o)
+
+
+@njit(cache=True, error_model="numpy")
+def add_terms(top, s4, wn, usd, k):
+    """Add the tick's new uniform sources, coefficient wn[i] * usd[t], to each set's top-k list
+    and sum of squared squares (in place)."""
+    for i in range(top.shape[0]):
+        for t in range(usd.shape[0]):
+            a = wn[i] * usd[t]
+            x = a * a
+            s4[i] += x * x
+            _push(top, i, x, k)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _row_stats(a, n, top, row, k, cand):
+    """Squares of a[:n] -> top[row] := their k largest (descending), and the sum of their squares
+    (four partial sums: independent chains). The list in top[row] on entry (the last tick's)
+    sets a threshold, half its k-th value: only squares above it are candidates (few, so few
+    mispredicted branches); exact whenever at least k are (every other square is below the
+    k-th largest), else all are ranked."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    j = 0
+    while j + 4 <= n:
+        x0 = a[j] * a[j]
+        x1 = a[j + 1] * a[j + 1]
+        x2 = a[j + 2] * a[j + 2]
+        x3 = a[j + 3] * a[j + 3]
+        s0 += x0 * x0
+        s1 += x1 * x1
+        s2 += x2 * x2
+        s3 += x3 * x3
+        j += 4
+    while j < n:
+        x0 = a[j] * a[j]
+        s0 += x0 * x0
+        j += 1
+    thr = 0.5 * top[row, k - 1]
+    nc = 0
+    for j in range(n):
+        x = a[j] * a[j]
+        if x >= thr:
+            cand[nc] = x
+            nc += 1
+    top[row, :] = 0.0
+    if nc < k and thr > 0.0:
+        for j in range(n):
+            _push(top, row, a[j] * a[j], k)
+    else:
+        for j in range(nc):
+            _push(top, row, cand[j], k)
+    return (s0 + s1) + (s2 + s3)
+
+
+@njit(cache=True, error_model="numpy")
+def advance_uniform(U, ncol, K, kn, usd, Wn, k, top_e, s4_e, top_c, s4_c):
+    """One tick of the registers' uniform coefficients, in place. U (sets, R, cap): the registers'
+    std-scaled coefficients on the ncol uniform sources so far; U[i, :, :ncol] <- K[i, :R] @
+    U[i, :, :ncol], and the tick's new sources at ncol, ncol+1, ... <- kn[i, :R] * usd. On the
+    way, the squared coefficients' top-k lists and sums of squares of the error (output row R:
+    K[i, R] @ U + kn[i, R] * usd) into top_e (sets, k) / s4_e (sets,), and of the next tick's
+    clip forms Wn[i, f] . registers (over the sources so far; that tick adds its own with
+    :func:`add_terms`) into top_c (f, sets, k) / s4_c (f, sets); their lists on entry (the last
+    tick's, or zeros) only set the candidates' threshold. Returns the new source count.
+    Loops over a set's sources innermost (contiguous rows: vectorised), one set at a time (its
+    block in cache)."""
+    nR = U.shape[1]
+    nf = Wn.shape[1]
+    nu = usd.shape[0]
+    n = ncol + nu
+    buf = np.empty((nR + 1, U.shape[2]))
+    cand = np.empty(U.shape[2])
+    for i in range(U.shape[0]):
+        Ui = U[i]
+        for r in range(nR + 1):
+            row = buf[r]
+            kr = K[i, r, 0]
+            u0 = Ui[0]
+            for j in range(ncol):
+                row[j] = kr * u0[j]
+            for q in range(1, nR):
+                kq = K[i, r, q]
+                uq = Ui[q]
+                for j in range(ncol):
+                    row[j] += kq * uq[j]
+            for t in range(nu):
+                row[ncol + t] = kn[i, r] * usd[t]
+        for r in range(nR):
+            ur = Ui[r]
+            row = buf[r]
+            for j in range(n):
+                ur[j] = row[j]
+        s4_e[i] = _row_stats(buf[nR], n, top_e, i, k, cand)
+        tci = top_c[:, i, :]
+        for f in range(nf):
+            row = buf[nR]
+            w0 = Wn[i, f, 0]
+            u0 = Ui[0]
+            for j in range(n):
+                row[j] = w0 * u0[j]
+            for r in range(1, nR):
+                wr = Wn[i, f, r]
+                ur = Ui[r]
+                for j in range(n):
+                    row[j] += wr * ur[j]
+            s4_c[f, i] = _row_stats(row, n, tci, f, k, cand)
+    return n

@@ -167,10 +167,11 @@ def edgeworth(t, s, R, m, k4, out):
 
 
 @njit(cache=True, error_model="numpy")
-def quantile(u, z, s, R, m, sd, q, ok, iterations=30):
+def quantile(u, z, s, R, m, sd, start, q, ok, iterations=30):
     """Q_D(u) per set into ``q`` (``z``: the standard normal quantile of u): closed form for sets
     without exact uniform terms; otherwise Newton on the closed-form cdf, safeguarded by bisection
-    inside [-(sum R + 9 s), sum R + 9 s], from the Gaussian start, until |F(q) - u| <= 1e-12.
+    inside [-(sum R + 9 s), sum R + 9 s], until |F(q) - u| <= 1e-12, from start[i] * sd[i]
+    (``start``: a guess in units of std, e.g. the last tick's; NaN: the Gaussian z).
     ``ok``: converged to <= 1e-10."""
     ps = np.empty(KMAX + 3)
     target = 1.0 - u
@@ -185,7 +186,7 @@ def quantile(u, z, s, R, m, sd, q, ok, iterations=30):
         for j in range(mi):
             b += Ri[j]
         a = -b
-        t = min(max(z * sd[i], a), b)
+        t = min(max((z if math.isnan(start[i]) else start[i]) * sd[i], a), b)
         err = 1.0
         for _ in range(iterations):
             P, f = _prob_density(t, s[i], Ri, mi, ps)
@@ -298,13 +299,15 @@ def add_terms(top, s4, wn, usd, k):
 def _row_stats(a, n, top, row, k, cand):
     """Squares of a[:n] -> top[row] := their k largest (descending), and the sum of their squares
     (four partial sums: independent chains). The list in top[row] on entry (the last tick's)
-    sets a threshold, half its k-th value: only squares above it are candidates (few, so few
-    mispredicted branches); exact whenever at least k are (every other square is below the
-    k-th largest), else all are ranked."""
+    sets a threshold, half its k-th value: squares above it are collected without a branch and
+    only they are ranked; exact whenever at least k are (every other square is below the k-th
+    largest), else all are ranked."""
+    thr = 0.8 * top[row, k - 1]
     s0 = 0.0
     s1 = 0.0
     s2 = 0.0
     s3 = 0.0
+    nc = 0
     j = 0
     while j + 4 <= n:
         x0 = a[j] * a[j]
@@ -315,18 +318,21 @@ def _row_stats(a, n, top, row, k, cand):
         s1 += x1 * x1
         s2 += x2 * x2
         s3 += x3 * x3
+        cand[nc] = x0
+        nc += x0 >= thr
+        cand[nc] = x1
+        nc += x1 >= thr
+        cand[nc] = x2
+        nc += x2 >= thr
+        cand[nc] = x3
+        nc += x3 >= thr
         j += 4
     while j < n:
         x0 = a[j] * a[j]
         s0 += x0 * x0
+        cand[nc] = x0
+        nc += x0 >= thr
         j += 1
-    thr = 0.5 * top[row, k - 1]
-    nc = 0
-    for j in range(n):
-        x = a[j] * a[j]
-        if x >= thr:
-            cand[nc] = x
-            nc += 1
     top[row, :] = 0.0
     if nc < k and thr > 0.0:
         for j in range(n):
@@ -337,56 +343,152 @@ def _row_stats(a, n, top, row, k, cand):
     return (s0 + s1) + (s2 + s3)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _lin_rows(out, coef, X, lo, hi):
+    """out[lo:hi] = sum_q coef[q] * X[q, lo:hi] (rows innermost: vectorised)."""
+    c0 = coef[0]
+    x0 = X[0]
+    for j in range(lo, hi):
+        out[j] = c0 * x0[j]
+    for q in range(1, X.shape[0]):
+        cq = coef[q]
+        xq = X[q]
+        for j in range(lo, hi):
+            out[j] += cq * xq[j]
+
+
+#: Ticks between folds of the accumulated transition into the stored coefficients (advance_uniform)
+FOLD_TICKS = 16
+
+
 @njit(cache=True, error_model="numpy")
-def advance_uniform(U, ncol, K, kn, usd, Wn, k, top_e, s4_e, top_c, s4_c):
-    """One tick of the registers' uniform coefficients, in place. U (sets, R, cap): the registers'
-    std-scaled coefficients on the ncol uniform sources so far; U[i, :, :ncol] <- K[i, :R] @
-    U[i, :, :ncol], and the tick's new sources at ncol, ncol+1, ... <- kn[i, :R] * usd. On the
-    way, the squared coefficients' top-k lists and sums of squares of the error (output row R:
-    K[i, R] @ U + kn[i, R] * usd) into top_e (sets, k) / s4_e (sets,), and of the next tick's
-    clip forms Wn[i, f] . registers (over the sources so far; that tick adds its own with
-    :func:`add_terms`) into top_c (f, sets, k) / s4_c (f, sets); their lists on entry (the last
-    tick's, or zeros) only set the candidates' threshold. Returns the new source count.
-    Loops over a set's sources innermost (contiguous rows: vectorised), one set at a time (its
-    block in cache)."""
+def advance_uniform(U, M, n_old, ncol, K, kn, usd, Wn, k, top_e, s4_e, top_c, s4_c, fold):
+    """One tick of the registers' uniform coefficients. The registers' std-scaled coefficients on
+    the uniform sources so far are M[i] @ U[i, :, j] for the n_old "old" sources j < n_old (U
+    stored at the last fold, M the transition since) and U[i, :, j] for the recent ones
+    (n_old <= j < ncol). The tick: M <- K[i, :R] @ M, recent columns <- K[i, :R] @ them, the
+    tick's new sources at ncol, ncol+1, ... <- kn[i, :R] * usd (recent too); with ``fold``, the
+    transition is applied to the old columns and every source becomes old (M = I). So an old
+    source costs two dot products a tick (read only), not a matrix product and a write-back.
+    On the way, the squared coefficients' top-k lists and sums of squares of the error (output
+    row R: K[i, R] @ coefficients + kn[i, R] * usd) into top_e (sets, k) / s4_e (sets,), and of
+    the next tick's clip forms Wn[i, f] . registers (over the sources so far; that tick adds its
+    own with :func:`add_terms`) into top_c (f, sets, k) / s4_c (f, sets); their lists on entry
+    (the last tick's, or zeros) only set the candidates' threshold. Returns (n_old, n) after."""
     nR = U.shape[1]
     nf = Wn.shape[1]
     nu = usd.shape[0]
     n = ncol + nu
-    buf = np.empty((nR + 1, U.shape[2]))
+    buf = np.empty((nR, U.shape[2]))
+    row = np.empty(U.shape[2])
     cand = np.empty(U.shape[2])
+    Mn = np.empty((nR, nR))
+    v = np.empty(nR)
     for i in range(U.shape[0]):
         Ui = U[i]
-        for r in range(nR + 1):
-            row = buf[r]
-            kr = K[i, r, 0]
-            u0 = Ui[0]
-            for j in range(ncol):
-                row[j] = kr * u0[j]
-            for q in range(1, nR):
-                kq = K[i, r, q]
-                uq = Ui[q]
-                for j in range(ncol):
-                    row[j] += kq * uq[j]
-            for t in range(nu):
-                row[ncol + t] = kn[i, r] * usd[t]
+        Mi = M[i]
+        Ki = K[i]
+        # M <- K[:R] @ M; the error's functional on the old columns: K[R] @ M (before)
+        for r in range(nR):
+            for c in range(nR):
+                a = 0.0
+                for q in range(nR):
+                    a += Ki[r, q] * Mi[q, c]
+                Mn[r, c] = a
+        for c in range(nR):
+            a = 0.0
+            for q in range(nR):
+                a += Ki[nR, q] * Mi[q, c]
+            v[c] = a
+        # the error row: old columns through K[R] @ M, recent through K[R], new sources
+        _lin_rows(row, v, Ui, 0, n_old)
+        _lin_rows(row, Ki[nR], Ui, n_old, ncol)
+        for t in range(nu):
+            row[ncol + t] = kn[i, nR] * usd[t]
+        s4_e[i] = _row_stats(row, n, top_e, i, k, cand)
+        # the recent columns advance, the new ones join them
+        for r in range(nR):
+            _lin_rows(buf[r], Ki[r], Ui, n_old, ncol)
         for r in range(nR):
             ur = Ui[r]
-            row = buf[r]
-            for j in range(n):
-                ur[j] = row[j]
-        s4_e[i] = _row_stats(buf[nR], n, top_e, i, k, cand)
+            br = buf[r]
+            for j in range(n_old, ncol):
+                ur[j] = br[j]
+            for t in range(nu):
+                ur[ncol + t] = kn[i, r] * usd[t]
+        Mi[:, :] = Mn
+        if fold:
+            for r in range(nR):
+                _lin_rows(buf[r], Mn[r], Ui, 0, n_old)
+            for r in range(nR):
+                ur = Ui[r]
+                br = buf[r]
+                for j in range(n_old):
+                    ur[j] = br[j]
+            Mi[:, :] = 0.0
+            for r in range(nR):
+                Mi[r, r] = 1.0
+        # the next tick's clip forms: old columns through Wn @ M, the others through Wn
         tci = top_c[:, i, :]
         for f in range(nf):
-            row = buf[nR]
-            w0 = Wn[i, f, 0]
-            u0 = Ui[0]
-            for j in range(n):
-                row[j] = w0 * u0[j]
-            for r in range(1, nR):
-                wr = Wn[i, f, r]
-                ur = Ui[r]
-                for j in range(n):
-                    row[j] += wr * ur[j]
+            for c in range(nR):
+                a = 0.0
+                for q in range(nR):
+                    a += Wn[i, f, q] * Mi[q, c]
+                v[c] = a
+            m_old = n if fold else n_old
+            _lin_rows(row, v, Ui, 0, m_old)
+            _lin_rows(row, Wn[i, f], Ui, m_old, n)
             s4_c[f, i] = _row_stats(row, n, tci, f, k, cand)
-    return n
+    return (n if fold else n_old), n
+
+
+# ------------------------------------------------------------------ the tick's Gaussian algebra -----
+@njit(cache=True, error_model="numpy")
+def outputs_step(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, mean, cov, keep, kn):
+    """A tick's outputs (the traced program's affine maps, set axis last) with its clips
+    linearised (clip j ~ eg + beta (input - its mean) + sr * residual): mean (out, m) and
+    covariance (out, out, m) of the outputs from the registers' means reg_c (R, m) and
+    covariance G (R, R, m) and the noise (mean mu_n, variance var_n); and the outputs' weights on
+    the registers and the noise, set-major, for the first R + 1 outputs (the registers and the
+    error): keep (m, R + 1, R), kn (m, R + 1). W (out, R + 1 + clips, m), C (out, m); win
+    (inputs, R + 1, m): the clips' input forms' weights, clip_in: each clip's input."""
+    nO = W.shape[0]
+    nR = reg_c.shape[0]
+    nc = beta.shape[0]
+    A = np.empty((nO, nR + 1))
+    T = np.empty((nO, nR))
+    for i in range(W.shape[2]):
+        for o in range(nO):
+            for c in range(nR + 1):
+                A[o, c] = W[o, c, i]
+            m0 = 0.0
+            for r in range(nR):
+                m0 += W[o, r, i] * reg_c[r, i]
+            mo = C[o, i] + m0 + W[o, nR, i] * mu_n
+            for jj in range(nc):
+                wq = W[o, nR + 1 + jj, i]
+                b = wq * beta[jj, i]
+                for c in range(nR + 1):
+                    A[o, c] += b * win[clip_in[jj], c, i]
+                mo += wq * eg[jj, i]
+            mean[o, i] = mo
+            for s in range(nR):
+                a = 0.0
+                for r in range(nR):
+                    a += A[o, r] * G[r, s, i]
+                T[o, s] = a
+        for o in range(nO):
+            for p in range(nO):
+                a = 0.0
+                for s in range(nR):
+                    a += T[o, s] * A[p, s]
+                a += var_n * A[o, nR] * A[p, nR]
+                r2 = 0.0
+                for jj in range(nc):
+                    r2 += (W[o, nR + 1 + jj, i] * sr[jj, i]) * (W[p, nR + 1 + jj, i] * sr[jj, i])
+                cov[o, p, i] = a + r2
+        for o in range(nR + 1):
+            for c in range(nR):
+                keep[i, o, c] = A[o, c]
+            kn[i, o] = A[o, nR]

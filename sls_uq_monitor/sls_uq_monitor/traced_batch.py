@@ -59,15 +59,33 @@ class _Tails:
         self.R = np.ascontiguousarray(R, dtype=float)
         self.s = np.ascontiguousarray(s_rest, dtype=float)
         self.k4 = np.ascontiguousarray(k4, dtype=float)
+        self.var_d = None     # Var D, when a tail at t < 0 needs it
         self.memo = {}
 
     def moments(self, key, t):
-        """(P(D > t), E(D - t)_+, E(D - t)_+^2) per set (t = +inf gives zeros)."""
+        """(P(D > t), E(D - t)_+, E(D - t)_+^2) per set (t = +inf gives zeros); for t < 0 from
+        the moments at -t by the symmetry of D, as the core's ``_tail_moments``: (1 - p, e1 - t,
+        Var D + t^2 - e2). ``key`` = (side, bound): the two sides of one bound (t = b - c and
+        c - b) share the moments at |t|."""
         hit = self.memo.get(key)
         if hit is None:
             t = np.ascontiguousarray(t, dtype=float)
-            hit = self.memo[key] = [np.empty(t.shape) for _ in range(3)]
-            _k.tail_moments(t, self.s, self.R, self.m, *hit)
+            at = np.abs(t)
+            pos = self.memo.get(("|t|", key[1]))
+            if pos is None or not np.array_equal(pos[0], at):
+                pos = (at, [np.empty(t.shape) for _ in range(3)])
+                _k.tail_moments(at, self.s, self.R, self.m, *pos[1])
+                self.memo[("|t|", key[1])] = pos
+            p, e1, e2 = pos[1]
+            neg = t < 0.0
+            if neg.any():
+                if self.var_d is None:
+                    self.var_d = self.s * self.s + (self.R * self.R).sum(axis=1) / 3.0
+                hit = [np.where(neg, 1.0 - p, p), np.where(neg, e1 - t, e1),
+                       np.where(neg, np.maximum(self.var_d + t * t - e2, 0.0), e2)]
+            else:
+                hit = pos[1]
+            self.memo[key] = hit
         return hit
 
     def prob(self, t):
@@ -75,19 +93,26 @@ class _Tails:
         _k.tail_prob(np.ascontiguousarray(t, dtype=float), self.s, self.R, self.m, out)
         return out
 
-    def quantile(self, u, sd):
-        """(Q_D(u), converged) per set: closed form without exact uniform terms, Newton otherwise."""
+    def quantile(self, u, sd, start=None):
+        """(Q_D(u), converged) per set: closed form without exact uniform terms, Newton otherwise,
+        from ``start`` * sd (a guess in units of std per set; None or NaN: the Gaussian one)."""
         q = np.empty(self.s.shape)
         ok = np.empty(self.s.shape, dtype=bool)
         z = math.sqrt(2.0) * float(special.erfinv(2.0 * u - 1.0))
-        _k.quantile(float(u), z, self.s, self.R, self.m, np.ascontiguousarray(sd, dtype=float), q, ok)
+        start = np.full(self.s.shape, np.nan) if start is None else np.ascontiguousarray(start, dtype=float)
+        _k.quantile(float(u), z, self.s, self.R, self.m, np.ascontiguousarray(sd, dtype=float), start, q, ok)
         return q, ok
 
-    def edgeworth(self, t):
-        """|kappa_4 / 24 d^4/dt^4 E(D - t)_+| per set."""
-        out = np.empty(np.shape(t))
-        _k.edgeworth(np.ascontiguousarray(t, dtype=float), self.s, self.R, self.m, self.k4, out)
-        return out
+    def edgeworth(self, t, key=None):
+        """|kappa_4 / 24 d^4/dt^4 E(D - t)_+| per set; even in t, so memoised per ``key`` (the
+        bound) when given: the PID's clips share their bounds."""
+        hit = None if key is None else self.memo.get(("e", key))
+        if hit is None:
+            hit = np.empty(np.shape(t))
+            _k.edgeworth(np.ascontiguousarray(t, dtype=float), self.s, self.R, self.m, self.k4, hit)
+            if key is not None:
+                self.memo[("e", key)] = hit
+        return hit
 
 
 def _key(b):
@@ -112,8 +137,8 @@ def clip_closed(c, var, tails, bound, lo, hi):
     skip = _clip.CLIP_SKIP_REL * sd
     has_k4 = tails.k4 > 0.0
     if has_k4.any():
-        eb = np.where(hfin, tails.edgeworth(np.where(hfin, th, 0.0)), 0.0) + \
-            np.where(lfin, tails.edgeworth(np.where(lfin, -tl, 0.0)), 0.0)
+        eb = (np.where(hfin, tails.edgeworth(np.where(hfin, th, 0.0), _key(hi)), 0.0) if hfin.any() else zero) + \
+            (np.where(lfin, tails.edgeworth(np.where(lfin, -tl, 0.0), _key(lo)), 0.0) if lfin.any() else zero)
         bound = np.where(has_k4, eb, bound)
     thz, tlz = np.where(hfin, th, 0.0), np.where(lfin, tl, 0.0)
     mu_ = np.where(hfin, eu2 + thz * eu, 0.0)
@@ -276,17 +301,6 @@ def _stats_of(var, top, s4, k, ok, reason, what):
     return st, good & (st[0] > _clip.CLIP_EXACT_UNIFORMS)
 
 
-def _bmm(A, B):
-    """Stacked small matrix products with the set axis last: (a, b, m) x (b, c, m) -> (a, c, m)
-    (in place: one temporary of the output's size)."""
-    out = np.multiply(A[:, 0, None, :], B[None, 0, :, :])
-    tmp = np.empty_like(out)
-    for j in range(1, A.shape[1]):
-        np.multiply(A[:, j, None, :], B[None, j, :, :], out=tmp)
-        out += tmp
-    return out
-
-
 def _forward(sc, g, sp, n, noise_terms, within=1.0):
     """The closed-form forward pass over the sets -> (summaries, ok mask, reason per set,
     approximate mask: some clip linearised with more exact uniform terms than the core's).
@@ -302,6 +316,9 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
         progs.append(([(np.ascontiguousarray(w.T), c0) for w, c0 in inputs], clips,
                       np.ascontiguousarray(W.transpose(1, 2, 0)), np.ascontiguousarray(C.T), power_clip))
     R = progs[1][2].shape[1] - 1 - len(progs[1][1])
+    # per program: the clips' input forms' weights (inputs, R + 1, m) and each clip's input
+    win = [np.ascontiguousarray(np.stack([w for w, _ in p[0]])) for p in progs]
+    clip_in = [np.array([j for _s, j, _lo, _hi in p[1]], dtype=np.int64) for p in progs]
     mu_n = sum(t[0] for t in noise_terms)
     var_n = sum(t[1] * t[1] for t in noise_terms)
     unif_sd = np.array([t[1] for t in noise_terms if t[2]], dtype=float)
@@ -310,12 +327,15 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
     # the registers' std-scaled coefficients on every uniform source so far, set-major (one
     # set's block stays in cache while the kernels pass over its sources)
     U = np.zeros((m, R, n * unif_sd.size))
-    ncol = 0
+    M = np.zeros((m, R, R))     # the transition since the last fold (batch_kernels.advance_uniform)
+    M[:, np.arange(R), np.arange(R)] = 1.0
+    n_old = ncol = 0
     # the general tick's clip forms' weights on the registers: the pass that advances U also
     # collects the next tick's clip forms' top uniform terms (top_c, s4_c); the error's: top_e, s4_e
     Wn = np.ascontiguousarray(np.stack([w[:R] for w, _ in progs[1][0]]).transpose(2, 0, 1))
     top_c, s4_c = np.zeros((Wn.shape[1], m, KMAX)), np.zeros((Wn.shape[1], m))
     top_e, s4_e = np.zeros((m, KMAX)), np.zeros(m)
+    q_last = None
     out = {k: np.zeros((m, n)) for k in SUMMARY_FIELDS}
     ok = np.ones(m, dtype=bool)
     approx = np.zeros(m, dtype=bool)
@@ -346,25 +366,19 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
             eg[jj], beta[jj], sr[jj], summ = clip_closed(c_v, var_v, tails, bound, lo_v, hi_v)
             if jj == power_clip:
                 power_sum = (summ, forms[j], lo_v, hi_v)
-        # outputs = A . [registers, noise, residuals] + mean
-        Wq = W[:, R + 1:]                          # (out, nc, m): weights on the clip symbols
-        A = W[:, :R + 1].copy()
-        mean = C + (W[:, :R] * reg_c[None]).sum(axis=1) + W[:, R] * mu_n
-        for jj, (_s, j, _lo, _hi) in enumerate(clips):
-            A += (Wq[:, jj] * beta[jj])[:, None, :] * inputs[j][0][None, :, :]
-            mean += Wq[:, jj] * eg[jj]
-        Ares = Wq * sr[None]
-        AR, An = A[:, :R], A[:, R]
-        cov = _bmm(_bmm(AR, G), AR.transpose(1, 0, 2)) + var_n * An[:, None, :] * An[None, :, :] + \
-            _bmm(Ares, Ares.transpose(1, 0, 2))
+        # outputs = A . [registers, noise, residuals] + mean: their means and covariance
+        nO = W.shape[0]
+        mean, cov = np.empty((nO, m)), np.empty((nO, nO, m))
+        keep, kn = np.empty((m, R + 1, R)), np.empty((m, R + 1))
+        _k.outputs_step(W, C, reg_c, G, float(mu_n), float(var_n), beta, eg, sr, win[0 if k == 0 else 1],
+                        clip_in[0 if k == 0 else 1], mean, cov, keep, kn)
         # summaries: error (an affine form) and power (the clip's exact clipped law, closed form)
         ce, ve = mean[R], np.maximum(cov[R, R], 0.0)
         out["error_mean"][:, k] = ce
         out["error_std"][:, k] = np.sqrt(ve)
         # the registers' uniform coefficients advance (in place) and the error's are read
-        keep = np.ascontiguousarray(AR[:R + 1].transpose(2, 0, 1))   # the registers and the error
-        kn = np.ascontiguousarray(An[:R + 1].T)
-        ncol = _k.advance_uniform(U, ncol, keep, kn, unif_sd, Wn, KMAX, top_e, s4_e, top_c, s4_c)
+        n_old, ncol = _k.advance_uniform(U, M, n_old, ncol, keep, kn, unif_sd, Wn, KMAX, top_e, s4_e, top_c, s4_c,
+                                         (k + 1) % _k.FOLD_TICKS == 0)
         (mex, Rw, s_rest, bound, k4), _ = _stats_of(ve, top_e, s4_e, k, ok, reason, "the error's form")
         te = _Tails(mex, Rw, s_rest, k4)
         out["p_error_within"][:, k] = 1.0 - te.prob(within - ce) - te.prob(within + ce)
@@ -373,7 +387,9 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
             out["power_mean"][:, k] = eg_lin
             out["power_std"][:, k] = np.sqrt(var_g)
             out["clamp_mass"][:, k] = pl + pu
-            q, conv = tails.quantile(0.975, sd_v)      # D is symmetric: Q(0.025) = -Q(0.975)
+            # D is symmetric: Q(0.025) = -Q(0.975); Newton from the last tick's (in units of std)
+            q, conv = tails.quantile(0.975, sd_v, q_last)
+            q_last = q / np.where(sd_v > 0, sd_v, np.nan)
             out["power_q025"][:, k] = np.clip(c_v - q, lo_v, hi_v)
             out["power_q975"][:, k] = np.clip(c_v + q, lo_v, hi_v)
             if not conv.all():
@@ -384,7 +400,7 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
             out["power_mean"][:, k], out["power_std"][:, k] = cp, np.sqrt(vp)
             out["power_q025"][:, k] = np.nan
             out["power_q975"][:, k] = np.nan
-        reg_c, G = mean[:R], cov[:R, :R]
+        reg_c, G = np.ascontiguousarray(mean[:R]), np.ascontiguousarray(cov[:R, :R])
     return out, ok, reason, approx
 
 

@@ -219,14 +219,14 @@ def _push(top, row, x, k):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _select(i, var, top, s4, k, mex, Rw, s_rest, bound, k4o):
-    """core.clip._form_stats' choice for set i from its k largest squared uniform terms ``top``
+def _select(i, var, top, row, s4, k, mex, Rw, s_rest, bound, k4o):
+    """core.clip._form_stats' choice for set i from its k largest squared uniform terms top[row]
     (descending, 0 where fewer) and ``s4`` = 1.2 * the sum of all their squares (|kappa_4|): the
     fewest exact terms whose Edgeworth bound meets CLIP_CLOSED_REL * std, else the last of them
     (all positive ones, at most k) with its bound, which the caller then finds above the target."""
     for j in range(Rw.shape[1]):
         Rw[i, j] = 0.0
-    if not top[0] > 0.0:   # no uniform term: Gaussian
+    if not top[row, 0] > 0.0:   # no uniform term: Gaussian
         mex[i] = 0
         s_rest[i] = math.sqrt(var)
         bound[i] = 0.0
@@ -234,15 +234,15 @@ def _select(i, var, top, s4, k, mex, Rw, s_rest, bound, k4o):
         return
     npos = 0
     for j in range(k):
-        if top[j] > 0.0:
+        if top[row, j] > 0.0:
             npos += 1
     target = _CLOSED_REL * math.sqrt(var)
-    R1 = SQRT3 * math.sqrt(top[0])
+    R1 = SQRT3 * math.sqrt(top[row, 0])
     ex_sum = 0.0
     ex_sq = 0.0
     for mm in range(1, npos + 1):
-        ex_sum += top[mm - 1]
-        ex_sq += top[mm - 1] * top[mm - 1]
+        ex_sum += top[row, mm - 1]
+        ex_sq += top[row, mm - 1] * top[row, mm - 1]
         rest2 = max(var - ex_sum, 0.0)
         k4 = max(s4 - 1.2 * ex_sq, 0.0)
         if k4 <= 1e-15 * s4:
@@ -257,7 +257,7 @@ def _select(i, var, top, s4, k, mex, Rw, s_rest, bound, k4o):
             bound[i] = b
             k4o[i] = k4
             for j in range(mm):
-                Rw[i, j] = SQRT3 * math.sqrt(top[j])
+                Rw[i, j] = SQRT3 * math.sqrt(top[row, j])
             return
 
 
@@ -272,7 +272,7 @@ def form_stats(var, au2, k, mex, Rw, s_rest, bound, k4o):
             x = au2[i, j]
             s4 += x * x
             _push(top, 0, x, k)
-        _select(i, var[i], top[0], 1.2 * s4, k, mex, Rw, s_rest, bound, k4o)
+        _select(i, var[i], top, 0, 1.2 * s4, k, mex, Rw, s_rest, bound, k4o)
 
 
 @njit(cache=True, error_model="numpy")
@@ -280,7 +280,7 @@ def select(var, top, s4, k, mex, Rw, s_rest, bound, k4o):
     """_select per set from accumulated top-k lists ``top`` (sets, >= k) and sums of squared
     squares ``s4`` (the outputs of :func:`advance_uniform` / :func:`add_terms`)."""
     for i in range(var.shape[0]):
-        _select(i, var[i], top[i], 1.2 * s4[i], k, mex, Rw, s_rest, bound, k4o)
+        _select(i, var[i], top, i, 1.2 * s4[i], k, mex, Rw, s_rest, bound, k4o)
 
 
 @njit(cache=True, error_model="numpy")
@@ -445,49 +445,71 @@ def advance_uniform(U, M, n_old, ncol, K, kn, usd, Wn, k, top_e, s4_e, top_c, s4
 
 # ------------------------------------------------------------------ the tick's Gaussian algebra -----
 @njit(cache=True, error_model="numpy")
+def form_moments(w, c0, reg_c, G, mu_n, var_n, c_out, var_out):
+    """Mean and variance of the forms c0 + w[:, :R] . registers + w[:, R] * noise per set (all
+    set-major): registers with means reg_c (m, R) and covariance G (m, R, R), noise mean mu_n,
+    variance var_n."""
+    nR = reg_c.shape[1]
+    for i in range(w.shape[0]):
+        a = 0.0
+        for r in range(nR):
+            a += w[i, r] * reg_c[i, r]
+        c_out[i] = c0[i] + a + w[i, nR] * mu_n
+        v = 0.0
+        for s in range(nR):
+            t = 0.0
+            for r in range(nR):
+                t += w[i, r] * G[i, r, s]
+            v += t * w[i, s]
+        var_out[i] = v + w[i, nR] * w[i, nR] * var_n
+
+
+@njit(cache=True, error_model="numpy")
 def outputs_step(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, mean, cov, keep, kn):
-    """A tick's outputs (the traced program's affine maps, set axis last) with its clips
-    linearised (clip j ~ eg + beta (input - its mean) + sr * residual): mean (out, m) and
-    covariance (out, out, m) of the outputs from the registers' means reg_c (R, m) and
-    covariance G (R, R, m) and the noise (mean mu_n, variance var_n); and the outputs' weights on
-    the registers and the noise, set-major, for the first R + 1 outputs (the registers and the
-    error): keep (m, R + 1, R), kn (m, R + 1). W (out, R + 1 + clips, m), C (out, m); win
-    (inputs, R + 1, m): the clips' input forms' weights, clip_in: each clip's input."""
-    nO = W.shape[0]
-    nR = reg_c.shape[0]
+    """A tick's outputs (the traced program's affine maps) with its clips linearised (clip j ~
+    eg + beta (input - its mean) + sr * residual): mean (m, out) and covariance (m, out, out)
+    of the outputs from the registers' means reg_c (m, R) and covariance G (m, R, R) and the
+    noise (mean mu_n, variance var_n); and the outputs' weights on the registers and the noise
+    for the first R + 1 outputs (the registers and the error): keep (m, R + 1, R), kn (m, R + 1).
+    W (m, out, R + 1 + clips), C (m, out); win (inputs, m, R + 1): the clips' input forms'
+    weights, clip_in: each clip's input; beta, eg, sr (clips, m)."""
+    nO = W.shape[1]
+    nR = reg_c.shape[1]
     nc = beta.shape[0]
     A = np.empty((nO, nR + 1))
     T = np.empty((nO, nR))
-    for i in range(W.shape[2]):
+    for i in range(W.shape[0]):
+        Wi = W[i]
         for o in range(nO):
             for c in range(nR + 1):
-                A[o, c] = W[o, c, i]
+                A[o, c] = Wi[o, c]
             m0 = 0.0
             for r in range(nR):
-                m0 += W[o, r, i] * reg_c[r, i]
-            mo = C[o, i] + m0 + W[o, nR, i] * mu_n
+                m0 += Wi[o, r] * reg_c[i, r]
+            mo = C[i, o] + m0 + Wi[o, nR] * mu_n
             for jj in range(nc):
-                wq = W[o, nR + 1 + jj, i]
+                wq = Wi[o, nR + 1 + jj]
                 b = wq * beta[jj, i]
                 for c in range(nR + 1):
-                    A[o, c] += b * win[clip_in[jj], c, i]
+                    A[o, c] += b * win[clip_in[jj], i, c]
                 mo += wq * eg[jj, i]
-            mean[o, i] = mo
+            mean[i, o] = mo
             for s in range(nR):
                 a = 0.0
                 for r in range(nR):
-                    a += A[o, r] * G[r, s, i]
+                    a += A[o, r] * G[i, r, s]
                 T[o, s] = a
         for o in range(nO):
-            for p in range(nO):
+            for p in range(o + 1):     # symmetric
                 a = 0.0
                 for s in range(nR):
                     a += T[o, s] * A[p, s]
                 a += var_n * A[o, nR] * A[p, nR]
                 r2 = 0.0
                 for jj in range(nc):
-                    r2 += (W[o, nR + 1 + jj, i] * sr[jj, i]) * (W[p, nR + 1 + jj, i] * sr[jj, i])
-                cov[o, p, i] = a + r2
+                    r2 += (Wi[o, nR + 1 + jj] * sr[jj, i]) * (Wi[p, nR + 1 + jj] * sr[jj, i])
+                cov[i, o, p] = a + r2
+                cov[i, p, o] = a + r2
         for o in range(nR + 1):
             for c in range(nR):
                 keep[i, o, c] = A[o, c]

@@ -286,13 +286,16 @@ def _program_arrays(prog, m):
 
 def _stats_of(var, top, s4, k, ok, reason, what):
     """A form's statistics from its squared uniform coefficients' top-KMAX list and sum of
-    squared squares (batch_kernels.select): the fewest exact terms meeting the core's accuracy
+    squared squares (batch_kernels.select; None: no uniform source): the fewest exact terms meeting the core's accuracy
     target, so the core's choice when its 3 suffice (the same first three choices), more where
     they do not (the core would use quadrature over the exact law: ``approx``); sets still
     missing it leave the batch (``ok``, ``reason``). Returns (stats, approximate mask)."""
     var = np.ascontiguousarray(var, dtype=float)
     st = _outs(var.shape[0])
-    _k.select(var, top, s4, KMAX, *st)
+    if top is None:   # no uniform source: Gaussian
+        st[2][:] = np.sqrt(var)
+    else:
+        _k.select(var, top, s4, KMAX, *st)
     good = (var > 0.0) & (st[3] <= _clip.CLIP_CLOSED_REL * np.sqrt(np.maximum(var, 0.0)))
     lost = np.flatnonzero(~good)
     if lost.size:
@@ -313,17 +316,17 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
     progs = []
     for prog in _tr.trace_loop(model, pid):
         inputs, clips, W, C, power_clip = _program_arrays(prog, m)
-        progs.append(([(np.ascontiguousarray(w.T), c0) for w, c0 in inputs], clips,
-                      np.ascontiguousarray(W.transpose(1, 2, 0)), np.ascontiguousarray(C.T), power_clip))
-    R = progs[1][2].shape[1] - 1 - len(progs[1][1])
-    # per program: the clips' input forms' weights (inputs, R + 1, m) and each clip's input
+        progs.append(([(np.ascontiguousarray(w), np.ascontiguousarray(c0)) for w, c0 in inputs], clips,
+                      np.ascontiguousarray(W), np.ascontiguousarray(C), power_clip))
+    R = progs[1][2].shape[2] - 1 - len(progs[1][1])
+    # per program: the clips' input forms' weights (inputs, m, R + 1) and each clip's input
     win = [np.ascontiguousarray(np.stack([w for w, _ in p[0]])) for p in progs]
     clip_in = [np.array([j for _s, j, _lo, _hi in p[1]], dtype=np.int64) for p in progs]
     mu_n = sum(t[0] for t in noise_terms)
     var_n = sum(t[1] * t[1] for t in noise_terms)
     unif_sd = np.array([t[1] for t in noise_terms if t[2]], dtype=float)
-    reg_c = np.zeros((R, m))
-    G = np.zeros((R, R, m))
+    reg_c = np.zeros((m, R))       # the registers' means and covariance, set-major
+    G = np.zeros((m, R, R))
     # the registers' std-scaled coefficients on every uniform source so far, set-major (one
     # set's block stays in cache while the kernels pass over its sources)
     U = np.zeros((m, R, n * unif_sd.size))
@@ -332,7 +335,7 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
     n_old = ncol = 0
     # the general tick's clip forms' weights on the registers: the pass that advances U also
     # collects the next tick's clip forms' top uniform terms (top_c, s4_c); the error's: top_e, s4_e
-    Wn = np.ascontiguousarray(np.stack([w[:R] for w, _ in progs[1][0]]).transpose(2, 0, 1))
+    Wn = np.ascontiguousarray(win[1][:, :, :R].transpose(1, 0, 2))
     top_c, s4_c = np.zeros((Wn.shape[1], m, KMAX)), np.zeros((Wn.shape[1], m))
     top_e, s4_e = np.zeros((m, KMAX)), np.zeros(m)
     q_last = None
@@ -345,12 +348,14 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
         nc = len(clips)
         forms = []
         for jf, (w, c0) in enumerate(inputs):
-            wR, wn = w[:R], w[R]
-            c_v = c0 + (wR * reg_c).sum(axis=0) + wn * mu_n
-            var_v = ((wR[:, None, :] * G).sum(axis=0) * wR).sum(axis=0) + wn * wn * var_n
+            c_v, var_v = np.empty(m), np.empty(m)
+            _k.form_moments(w, c0, reg_c, G, float(mu_n), float(var_n), c_v, var_v)
+            wn = np.ascontiguousarray(w[:, R])
             # its uniform terms: the registers' (from the last tick's pass) and the tick's noise
-            top, s4 = (top_c[jf].copy(), s4_c[jf].copy()) if k else (np.zeros((m, KMAX)), np.zeros(m))
-            _k.add_terms(top, s4, np.ascontiguousarray(wn), unif_sd, KMAX)
+            top = s4 = None
+            if unif_sd.size:
+                top, s4 = (top_c[jf].copy(), s4_c[jf].copy()) if k else (np.zeros((m, KMAX)), np.zeros(m))
+                _k.add_terms(top, s4, wn, unif_sd, KMAX)
             (mex, Rw, s_rest, bound, k4), apx = _stats_of(var_v, top, s4, k, ok, reason, "a clip's form")
             approx |= apx
             forms.append((c_v, np.where(var_v > 0, var_v, 1.0), _Tails(mex, Rw, s_rest, k4), bound,
@@ -367,19 +372,21 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
             if jj == power_clip:
                 power_sum = (summ, forms[j], lo_v, hi_v)
         # outputs = A . [registers, noise, residuals] + mean: their means and covariance
-        nO = W.shape[0]
-        mean, cov = np.empty((nO, m)), np.empty((nO, nO, m))
+        nO = W.shape[1]
+        mean, cov = np.empty((m, nO)), np.empty((m, nO, nO))
         keep, kn = np.empty((m, R + 1, R)), np.empty((m, R + 1))
         _k.outputs_step(W, C, reg_c, G, float(mu_n), float(var_n), beta, eg, sr, win[0 if k == 0 else 1],
                         clip_in[0 if k == 0 else 1], mean, cov, keep, kn)
         # summaries: error (an affine form) and power (the clip's exact clipped law, closed form)
-        ce, ve = mean[R], np.maximum(cov[R, R], 0.0)
+        ce, ve = mean[:, R].copy(), np.maximum(cov[:, R, R], 0.0)
         out["error_mean"][:, k] = ce
         out["error_std"][:, k] = np.sqrt(ve)
         # the registers' uniform coefficients advance (in place) and the error's are read
-        n_old, ncol = _k.advance_uniform(U, M, n_old, ncol, keep, kn, unif_sd, Wn, KMAX, top_e, s4_e, top_c, s4_c,
-                                         (k + 1) % _k.FOLD_TICKS == 0)
-        (mex, Rw, s_rest, bound, k4), _ = _stats_of(ve, top_e, s4_e, k, ok, reason, "the error's form")
+        if unif_sd.size:
+            n_old, ncol = _k.advance_uniform(U, M, n_old, ncol, keep, kn, unif_sd, Wn, KMAX, top_e, s4_e, top_c, s4_c,
+                                             (k + 1) % _k.FOLD_TICKS == 0)
+        (mex, Rw, s_rest, bound, k4), _ = _stats_of(ve, top_e if unif_sd.size else None, s4_e, k, ok, reason,
+                                                    "the error's form")
         te = _Tails(mex, Rw, s_rest, k4)
         out["p_error_within"][:, k] = 1.0 - te.prob(within - ce) - te.prob(within + ce)
         if power_sum is not None:
@@ -396,11 +403,11 @@ def _forward(sc, g, sp, n, noise_terms, within=1.0):
                 reason[~conv & ok] = f"tick {k}: the power quantile did not converge"
                 ok &= conv
         else:   # power not a clip: an affine form
-            cp, vp = mean[R + 1], np.maximum(cov[R + 1, R + 1], 0.0)
+            cp, vp = mean[:, R + 1], np.maximum(cov[:, R + 1, R + 1], 0.0)
             out["power_mean"][:, k], out["power_std"][:, k] = cp, np.sqrt(vp)
             out["power_q025"][:, k] = np.nan
             out["power_q975"][:, k] = np.nan
-        reg_c, G = np.ascontiguousarray(mean[:R]), np.ascontiguousarray(cov[:R, :R])
+        reg_c, G = np.ascontiguousarray(mean[:, :R]), np.ascontiguousarray(cov[:, :R, :R])
     return out, ok, reason, approx
 
 

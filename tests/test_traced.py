@@ -338,3 +338,169 @@ def test_batch_settle_band_is_a_parameter():
             assert abs(b.summaries["p_error_within"][i, k] - ref) <= TOL
     with pytest.raises(ValueError, match="within"):
         traced_batch.propagate_gains(sc, GAINS[:1], within=0.0)
+
+
+# ----------------------------------------------- the batch's compiled kernels (batch_kernels) -----
+from sls_uq_monitor import batch_kernels as bk  # noqa: E402
+from sls_uq_monitor.core import clip as core_clip  # noqa: E402
+
+
+def _tail_cases(rng, count=60, mmax=3):
+    """(t, s, R) with 0..mmax uniform half-widths, s = 0 included, t of either sign and +inf."""
+    out = []
+    for i in range(count):
+        m = i % (mmax + 1)
+        R = np.sort(rng.uniform(0.05, 1.0, m))[::-1]
+        s = 0.0 if i % 7 == 3 else rng.uniform(0.05, 1.0)
+        scale = R.sum() + 3 * s
+        out.append((float(rng.choice([rng.uniform(-1.2, 1.2) * scale, 0.0, np.inf], p=[0.9, 0.05, 0.05])), s, R))
+    return out
+
+
+def test_kernel_tail_moments_are_the_cores():
+    """The kernels' corner sums (tail moments, P(D > t) alone, Edgeworth term) against the core's
+    scalar closed forms (core.clip._tail_moments / _edgeworth_direct, written for its 0..3 exact
+    uniform terms); t < 0 through the symmetry, as the core. More terms: the next test."""
+    rng = np.random.default_rng(5)
+    cases = _tail_cases(rng)
+    n = len(cases)
+    t = np.array([c[0] for c in cases])
+    s = np.array([c[1] for c in cases])
+    R = np.zeros((n, bk.KMAX))
+    m = np.array([len(c[2]) for c in cases], dtype=np.int64)
+    for i, c in enumerate(cases):
+        R[i, :m[i]] = c[2]
+    k4 = rng.uniform(0.0, 0.1, n)
+    tails = traced_batch._Tails(m, R, s, k4)
+    got = tails.moments(("+", 0.0), t)
+    prob, edge = tails.prob(np.where(np.isfinite(t), t, 0.0)), tails.edgeworth(np.where(np.isfinite(t), t, 0.0))
+    for i, (ti, si, Ri) in enumerate(cases):
+        if not np.isfinite(ti):
+            assert [g[i] for g in got] == [0.0, 0.0, 0.0]
+            continue
+        core_clip._TAIL_MEMO.clear()
+        ref = core_clip._tail_moments(ti, si, tuple(float(r) for r in Ri))
+        scale = (Ri.sum() + 9 * si) if (si > 0 or len(Ri)) else 1.0
+        for g, r, sc in zip(got, ref, (1.0, scale, scale * scale)):
+            assert abs(g[i] - r) <= 1e-11 * sc, (i, len(Ri), g[i], r)
+        if si > 0 or len(Ri):
+            assert abs(prob[i] - core_clip._tail_moments_direct(ti, si, tuple(Ri))[0]) <= 1e-11, i
+        ref_e = core_clip._edgeworth_direct(abs(ti), si, tuple(float(r) for r in Ri), k4[i])
+        assert abs(edge[i] - ref_e) <= 1e-11 * max(abs(ref_e), 1e-3), i
+
+
+@pytest.mark.parametrize("R", [(0.9, 0.4), (0.8, 0.6, 0.5, 0.3, 0.2), (0.7, 0.6, 0.5, 0.45, 0.4, 0.3, 0.25, 0.2)])
+def test_kernel_tail_moments_independent_reference(R):
+    """E (D - t)_+, E (D - t)_+^2 and P(D > t) for D = sum R_i U_i + 0.3 Z (U on [-1, 1]; 2, 5 and
+    KMAX = 8 exact terms) against a numerical convolution of the densities on a fine grid
+    (independent of the corner sums)."""
+    from scipy.signal import fftconvolve
+    h, s = 5e-4, 0.3
+    half = sum(R) + 8 * s
+    x = np.arange(-half, half + h / 2, h)
+    dens = stats.norm.pdf(x, 0, s)
+    for r in R:
+        dens = fftconvolve(dens, np.where(np.abs(x) <= r, 1.0 / (2 * r), 0.0), "same") * h
+    dens /= dens.sum() * h
+    x = x - np.sum(x * dens) * h        # "same" convolutions shift the grid by h / 2 each
+    t = np.array([-0.8, 0.0, 0.35, 1.1, 0.5 * sum(R)])
+    Rm = np.zeros((t.size, bk.KMAX))
+    Rm[:, :len(R)] = R
+    tails = traced_batch._Tails(np.full(t.size, len(R)), Rm, np.full(t.size, s), np.zeros(t.size))
+    p, e1, e2 = tails.moments(("+", 1.0), t)
+    for i, ti in enumerate(t):
+        w = np.clip(x - ti, 0.0, None)
+        # the grid's error: P to about h * density (a half bin, 1.4e-4 seen), the moments 1e-7
+        assert p[i] == pytest.approx(np.sum(dens[x > ti]) * h, abs=3e-4)
+        assert e1[i] == pytest.approx(np.sum(w * dens) * h, abs=2e-7)
+        assert e2[i] == pytest.approx(np.sum(w * w * dens) * h, abs=5e-7)
+
+
+def test_kernel_quantile_inverts_the_cdf():
+    """The power quantile's Newton: F(q) = u to <= 1e-12 per set, from the Gaussian start and
+    from a poor one (units of std), for 1..KMAX exact terms; 0 terms: the Gaussian quantile."""
+    rng = np.random.default_rng(8)
+    n = 40
+    m = np.arange(n, dtype=np.int64) % (bk.KMAX + 1)
+    R = np.where(np.arange(bk.KMAX)[None, :] < m[:, None], rng.uniform(0.05, 1.0, (n, bk.KMAX)), 0.0)
+    s = rng.uniform(0.01, 0.8, n)
+    sd = np.sqrt(s * s + (R * R).sum(axis=1) / 3.0)
+    tails = traced_batch._Tails(m, R, s, np.zeros(n))
+    for start in (None, np.full(n, 3.5)):
+        q, ok = tails.quantile(0.975, sd, start)
+        assert ok.all()
+        assert np.abs(1.0 - tails.prob(q) - 0.975).max() <= 1e-12
+        assert np.allclose(q[m == 0], stats.norm.ppf(0.975) * s[m == 0], rtol=1e-14, atol=0)
+
+
+def test_kernel_form_stats_is_the_cores():
+    """form_stats (k = 3, the core's) against core.clip._form_stats of the same forms built from
+    the core's own uniform and normal sources: the exact terms, rest std, bound and kappa_4."""
+    rng = np.random.default_rng(9)
+    for nu in (0, 1, 2, 3, 5, 40):
+        ng = 2
+        us = [uq.source(stats.uniform(-1.0, 2.0)) for _ in range(nu)]
+        gs = [uq.source(stats.norm(0.0, 1.0)) for _ in range(ng)]
+        cu, cg = rng.normal(size=nu) * rng.uniform(0.01, 1.0, nu), rng.normal(size=ng) * 0.3
+        v = sum((c * u for c, u in zip(cu, us)), 0.0) + sum(c * g for c, g in zip(cg, gs))
+        core_clip._CLIP_CACHE[0] = None
+        var, R, s_rest, bound, k4 = core_clip._form_stats(v._a, v._o, v._a.shape[0])
+        au2 = (cu * cu / 3.0)[None, :]                      # Var(c U) for U on [-1, 1]
+        got = traced_batch.form_stats(np.array([var]), au2.reshape(1, nu))
+        assert got[0][0] == len(R)
+        assert np.allclose(got[1][0, :len(R)], R, rtol=1e-13, atol=0) and not got[1][0, len(R):].any()
+        assert got[2][0] == pytest.approx(s_rest, rel=1e-12, abs=1e-300)
+        assert got[3][0] == pytest.approx(bound, rel=1e-9, abs=1e-300)
+        assert got[4][0] == pytest.approx(k4, rel=1e-9, abs=1e-300)
+
+
+def test_kernel_advance_uniform_is_explicit_propagation():
+    """advance_uniform (old sources through the accumulated transition, folded every few ticks;
+    top-k from thresholded candidates) against explicit numpy: U <- K U per tick plus the new
+    sources, the error row and the next clip form's coefficients, their exact top-8 (sorted
+    squares) and sums of fourth powers. Coefficient magnitudes jump between ticks so the
+    candidates' threshold sometimes misses (the full ranking)."""
+    rng = np.random.default_rng(11)
+    sets, R, ticks = 5, 3, 40
+    usd = np.array([0.866, 0.2])
+    U = np.zeros((sets, R, ticks * usd.size))
+    M = np.tile(np.eye(R), (sets, 1, 1))
+    Wn = rng.normal(size=(sets, 1, R))
+    top_e, s4_e = np.zeros((sets, bk.KMAX)), np.zeros(sets)
+    top_c, s4_c = np.zeros((1, sets, bk.KMAX)), np.zeros((1, sets))
+    ref = np.zeros((sets, R, 0))
+    n_old = ncol = 0
+    for k in range(ticks):
+        K = rng.normal(size=(sets, R + 1, R)) * (0.6 if k % 9 else 3.0)
+        kn = rng.normal(size=(sets, R + 1))
+        err = np.concatenate((np.einsum("iq,iqj->ij", K[:, R], ref), kn[:, R, None] * usd[None, :]), axis=1)
+        ref = np.concatenate((np.einsum("irq,iqj->irj", K[:, :R], ref), kn[:, :R, None] * usd[None, None, :]), axis=2)
+        clip = np.einsum("iq,iqj->ij", Wn[:, 0], ref)
+        n_old, ncol = bk.advance_uniform(U, M, n_old, ncol, K, kn, usd, Wn, bk.KMAX, top_e, s4_e, top_c, s4_c,
+                                         (k + 1) % 4 == 0)
+        eff = np.concatenate((np.einsum("irq,iqj->irj", M, U[:, :, :n_old]), U[:, :, n_old:ncol]), axis=2)
+        assert ncol == ref.shape[2]
+        assert np.allclose(eff, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+        for row, top, s4 in ((err, top_e, s4_e), (clip, top_c[0], s4_c[0])):
+            sq = np.sort(row * row, axis=1)[:, ::-1]
+            want = np.zeros((sets, bk.KMAX))
+            want[:, :min(bk.KMAX, sq.shape[1])] = sq[:, :bk.KMAX]
+            assert np.allclose(top, want, rtol=1e-11, atol=0)
+            assert np.allclose(s4, (sq * sq).sum(axis=1), rtol=1e-12, atol=0)
+
+
+def test_batch_more_exact_uniform_terms_than_the_core():
+    """A set whose clip form at tick 5 needs more than the core's 3 (and the previous batch's 5)
+    exact uniform terms: closed form with up to KMAX, labelled, and still within the uniform
+    closed form's bounds of the per-set exact (COS) results."""
+    sc = analysis.load_scenario("paper-uniform")
+    g = np.array([[0.05302535, 0.0989584, 0.00012297], [0.1, 0.05, 5e-5]])
+    b = traced_batch.propagate_gains(sc, g, iterations=40)
+    assert b.method[0] == f"closed form (some clips with up to {bk.KMAX} exact uniform terms)"
+    assert b.method[1] == "closed form"
+    tol = {"error_mean": TOL, "error_std": TOL, "p_error_within": 3e-4, "clamp_mass": 4e-4,
+           "power_q025": 1.5e-3, "power_q975": 1.5e-3, "power_mean": 4e-5, "power_std": 4e-5}
+    for i in range(2):
+        ex = traced_batch._exact_summaries(b.propagation(i), 40)
+        for name, t in tol.items():
+            assert np.max(np.abs(b.summaries[name][i] - ex[name])) <= t, (i, name)

@@ -343,20 +343,6 @@ def _row_stats(a, n, top, row, k, cand):
     return (s0 + s1) + (s2 + s3)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _lin_rows(out, coef, X, lo, hi):
-    """out[lo:hi] = sum_q coef[q] * X[q, lo:hi] (rows innermost: vectorised)."""
-    c0 = coef[0]
-    x0 = X[0]
-    for j in range(lo, hi):
-        out[j] = c0 * x0[j]
-    for q in range(1, X.shape[0]):
-        cq = coef[q]
-        xq = X[q]
-        for j in range(lo, hi):
-            out[j] += cq * xq[j]
-
-
 #: Ticks between folds of the accumulated transition into the stored coefficients (advance_uniform)
 FOLD_TICKS = 16
 
@@ -369,77 +355,97 @@ def advance_uniform(U, M, n_old, ncol, K, kn, usd, Wn, k, top_e, s4_e, top_c, s4
     (n_old <= j < ncol). The tick: M <- K[i, :R] @ M, recent columns <- K[i, :R] @ them, the
     tick's new sources at ncol, ncol+1, ... <- kn[i, :R] * usd (recent too); with ``fold``, the
     transition is applied to the old columns and every source becomes old (M = I). So an old
-    source costs two dot products a tick (read only), not a matrix product and a write-back.
-    On the way, the squared coefficients' top-k lists and sums of squares of the error (output
-    row R: K[i, R] @ coefficients + kn[i, R] * usd) into top_e (sets, k) / s4_e (sets,), and of
-    the next tick's clip forms Wn[i, f] . registers (over the sources so far; that tick adds its
-    own with :func:`add_terms`) into top_c (f, sets, k) / s4_c (f, sets); their lists on entry
-    (the last tick's, or zeros) only set the candidates' threshold. Returns (n_old, n) after."""
+    source costs a few dot products a tick (read only, rows innermost: vectorised), not a matrix
+    product and a write-back. On the way, the squared coefficients' top-k lists and sums of
+    squares of the error (output row R: K[i, R] @ coefficients + kn[i, R] * usd) into top_e
+    (sets, k) / s4_e (sets,), and of the next tick's clip forms Wn[i, f] . registers (over the
+    sources so far; that tick adds its own with :func:`add_terms`) into top_c (f, sets, k) /
+    s4_c (f, sets); their lists on entry (the last tick's, or zeros) only set the candidates'
+    threshold. Returns (n_old, n) after."""
     nR = U.shape[1]
     nf = Wn.shape[1]
     nu = usd.shape[0]
     n = ncol + nu
-    buf = np.empty((nR, U.shape[2]))
-    row = np.empty(U.shape[2])
-    cand = np.empty(U.shape[2])
+    cap = U.shape[2]
+    rows = np.empty((1 + nf, cap))     # 0: the error's coefficients, 1 + f: clip form f's
+    buf = np.empty((nR, cap))
+    cand = np.empty(cap)
     Mn = np.empty((nR, nR))
-    v = np.empty(nR)
+    V = np.empty((1 + nf, nR))         # the rows' functionals on the old columns
     for i in range(U.shape[0]):
-        Ui = U[i]
-        Mi = M[i]
-        Ki = K[i]
-        # M <- K[:R] @ M; the error's functional on the old columns: K[R] @ M (before)
         for r in range(nR):
             for c in range(nR):
                 a = 0.0
                 for q in range(nR):
-                    a += Ki[r, q] * Mi[q, c]
+                    a += K[i, r, q] * M[i, q, c]
                 Mn[r, c] = a
         for c in range(nR):
             a = 0.0
             for q in range(nR):
-                a += Ki[nR, q] * Mi[q, c]
-            v[c] = a
-        # the error row: old columns through K[R] @ M, recent through K[R], new sources
-        _lin_rows(row, v, Ui, 0, n_old)
-        _lin_rows(row, Ki[nR], Ui, n_old, ncol)
-        for t in range(nu):
-            row[ncol + t] = kn[i, nR] * usd[t]
-        s4_e[i] = _row_stats(row, n, top_e, i, k, cand)
-        # the recent columns advance, the new ones join them
-        for r in range(nR):
-            _lin_rows(buf[r], Ki[r], Ui, n_old, ncol)
-        for r in range(nR):
-            ur = Ui[r]
-            br = buf[r]
-            for j in range(n_old, ncol):
-                ur[j] = br[j]
-            for t in range(nu):
-                ur[ncol + t] = kn[i, r] * usd[t]
-        Mi[:, :] = Mn
-        if fold:
-            for r in range(nR):
-                _lin_rows(buf[r], Mn[r], Ui, 0, n_old)
-            for r in range(nR):
-                ur = Ui[r]
-                br = buf[r]
-                for j in range(n_old):
-                    ur[j] = br[j]
-            Mi[:, :] = 0.0
-            for r in range(nR):
-                Mi[r, r] = 1.0
-        # the next tick's clip forms: old columns through Wn @ M, the others through Wn
-        tci = top_c[:, i, :]
+                a += K[i, nR, q] * M[i, q, c]
+            V[0, c] = a
         for f in range(nf):
             for c in range(nR):
                 a = 0.0
                 for q in range(nR):
-                    a += Wn[i, f, q] * Mi[q, c]
-                v[c] = a
-            m_old = n if fold else n_old
-            _lin_rows(row, v, Ui, 0, m_old)
-            _lin_rows(row, Wn[i, f], Ui, m_old, n)
-            s4_c[f, i] = _row_stats(row, n, tci, f, k, cand)
+                    a += Wn[i, f, q] * Mn[q, c]
+                V[1 + f, c] = a
+        # old columns: the error (through K[R] @ M) and the clip forms (through Wn @ K[:R] @ M)
+        for g in range(1 + nf):
+            v0 = V[g, 0]
+            for j in range(n_old):
+                rows[g, j] = v0 * U[i, 0, j]
+        for q in range(1, nR):
+            for g in range(1 + nf):
+                vq = V[g, q]
+                for j in range(n_old):
+                    rows[g, j] += vq * U[i, q, j]
+        # recent columns: the error from them, then they advance; the new sources join them
+        for j in range(n_old, ncol):
+            a = 0.0
+            for q in range(nR):
+                a += K[i, nR, q] * U[i, q, j]
+            rows[0, j] = a
+        for r in range(nR):
+            for j in range(n_old, ncol):
+                a = 0.0
+                for q in range(nR):
+                    a += K[i, r, q] * U[i, q, j]
+                buf[r, j] = a
+        for r in range(nR):
+            for j in range(n_old, ncol):
+                U[i, r, j] = buf[r, j]
+            for t in range(nu):
+                U[i, r, ncol + t] = kn[i, r] * usd[t]
+        for t in range(nu):
+            rows[0, ncol + t] = kn[i, nR] * usd[t]
+        for f in range(nf):
+            for j in range(n_old, n):
+                a = 0.0
+                for q in range(nR):
+                    a += Wn[i, f, q] * U[i, q, j]
+                rows[1 + f, j] = a
+        s4_e[i] = _row_stats(rows[0], n, top_e, i, k, cand)
+        for f in range(nf):
+            s4_c[f, i] = _row_stats(rows[1 + f], n, top_c[f], i, k, cand)
+        if fold:
+            for r in range(nR):
+                m0 = Mn[r, 0]
+                for j in range(n_old):
+                    buf[r, j] = m0 * U[i, 0, j]
+                for q in range(1, nR):
+                    mq = Mn[r, q]
+                    for j in range(n_old):
+                        buf[r, j] += mq * U[i, q, j]
+            for r in range(nR):
+                for j in range(n_old):
+                    U[i, r, j] = buf[r, j]
+                for c in range(nR):
+                    M[i, r, c] = 1.0 if r == c else 0.0
+        else:
+            for r in range(nR):
+                for c in range(nR):
+                    M[i, r, c] = Mn[r, c]
     return (n if fold else n_old), n
 
 

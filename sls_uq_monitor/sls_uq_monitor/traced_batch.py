@@ -6,10 +6,14 @@ linearisation reads from an affine form -- the mean, the variance (the registers
 matrix, propagated exactly: every source is independent) and, for uniform noise, the coefficient
 of every uniform source (for the largest terms and the fourth cumulant) -- and applies the
 core's closed-form clip linearisation (``core.clip``: Gaussian, Gaussian + the largest uniform
-terms exact, same skip rules, same thresholds) vectorised over the sets. Noise families without
-that closed form (Laplace, logistic, mixtures, samples, or a per-run source shared by the ticks)
-and sets whose forms leave it (the core would switch to quadrature) are analysed set by set with
-the single traced replay, and labelled (``Batch.per_set``).
+terms exact, same skip rules, same thresholds) set by set in compiled kernels
+(``batch_kernels``: the 2^m corner sums, the forms' top uniform terms, the registers' uniform
+coefficients -- O(ticks^2) per set -- and the tick's Gaussian algebra), with the Python tick
+loop over all sets at once. Where the core's 3 exact uniform terms miss its accuracy target (the
+core would integrate the exact law by quadrature) the batch keeps up to ``KMAX`` = 8 exact
+(labelled). Noise families without that closed form (Laplace, logistic, mixtures, samples, or a
+per-run source shared by the ticks) and sets whose forms leave it are analysed set by set with
+the single traced replay, and labelled (``Batch.method``).
 
 Results. ``Batch.propagation(i)`` is set i's full ``analysis.Propagation`` (the core's results:
 mean/std/quantile/cdf/... at every iteration), computed on first access by the single traced
@@ -442,8 +446,10 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
     * ``batch.method[i]``: how set i's summaries were made -- ``"closed form"`` (the forward pass
       vectorised over the sets: Gaussian noise exactly; uniform noise with the largest <= 3
       uniform terms exact and the rest Gaussian, the core's clip closed form, its Edgeworth
-      estimate below 1e-3 std) or ``"exact per set (<reason>)"`` (from ``propagation(i)``'s
-      results: noise families without that closed form, or forms that leave it).
+      estimate below 1e-3 std), ``"closed form (some clips with up to 8 exact uniform terms)"``
+      (where 3 do not meet that estimate and the core would use quadrature) or ``"exact per set
+      (<reason>)"`` (from ``propagation(i)``'s results: noise families without that closed
+      form, or forms that leave it).
     """
     from .analysis import load_scenario
     t0 = time.perf_counter()

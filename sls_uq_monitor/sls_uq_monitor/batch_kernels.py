@@ -48,15 +48,15 @@ def _den(R, m):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _shift(t, R, m, mask):
-    """The corner t + sum_i eps_i R_i of sign mask ``mask`` and its sign prod eps_i."""
+    """The corner t + sum_i eps_i R_i of the sign choices eps_i = +1 where bit i of ``mask`` is
+    set (else -1), and its stencil weight (-1)^(number of +1): without branches (eps_i R_i is
+    exact, so the same sums as core.clip._corners)."""
     shift = t
     sign = 1.0
     for i in range(m):
-        if mask >> i & 1:
-            shift += R[i]
-            sign = -sign
-        else:
-            shift -= R[i]
+        eps = 2.0 * ((mask >> i) & 1) - 1.0
+        shift += eps * R[i]
+        sign *= -eps
     return shift, sign
 
 

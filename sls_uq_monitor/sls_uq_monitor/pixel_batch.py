@@ -83,7 +83,7 @@ from .core import clip as _clip
 from .core.graph import unary_function
 from .core import linearise as _lin
 from .core.linearise import RESIDUAL_ERR_UNIT
-from .core.result import _check_q
+from .core.result import check_quantile_levels
 from .core.sources import REGISTRY
 from . import pixel_kernels as _pk
 
@@ -1098,7 +1098,7 @@ class PixelLaw:
         return float(self._laws.std[self._row])
 
     def quantile(self, q):
-        qa = _check_q(q)
+        qa = check_quantile_levels(q)
         sub = self._table.at(qa.reshape(-1))
         if sub is None:
             out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]

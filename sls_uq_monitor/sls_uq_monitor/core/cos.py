@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from .result import Distribution, _check_q
+from .result import Distribution, check_quantile_levels, mode_on_grid
 
 
 def _dct1_dst1(X, S):
@@ -136,7 +136,7 @@ class CosDist(Distribution):
         return np.where((x < self.a) | (x > self.b), 0.0, v)
 
     def quantile(self, q):
-        q = _check_q(q)
+        q = check_quantile_levels(q)
         xg, F, f, _, h = self._table()
         # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton
         # steps (compiled: ~30 numpy calls on a few levels cost far more than the arithmetic)
@@ -149,13 +149,7 @@ class CosDist(Distribution):
 
     def mode(self):
         xg, F, f, _, h = self._table()
-        i = int(np.argmax(f))
-        if 0 < i < f.size - 1:
-            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
-            den = y0 - 2 * y1 + y2
-            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
-            return float(xg[i] + off * h)
-        return float(xg[i])
+        return mode_on_grid(xg, f)
 
     def _quad(self):
         """Nodes and weights for E[g(X)]: the density on a grid of >= 4096 cells (trapezoid;

@@ -26,6 +26,46 @@ from scipy import special, stats
 _SQRT2PI = math.sqrt(2 * math.pi)
 
 
+#: Densities within this fraction of their maximum count as the maximum (:func:`mode_on_grid`).
+MODE_PLATEAU_REL = 1e-3
+
+
+def mode_on_grid(x, f):
+    """The mode of a density tabulated on an even grid ``x``: the centre of the run of cells
+    around the argmax whose density is within MODE_PLATEAU_REL of the maximum (its ends
+    interpolated linearly at that level), or for a run of one cell the vertex of the parabola
+    through its neighbours. A flat-topped density -- a uniform noise term convolved with a
+    narrower rest, the loop's error under the paper's uniform noise -- has no unique argmax: its
+    numerical ripple (up to ~1e-3 relative where the COS series has few terms) would pick one end
+    of the plateau or the other from the last bits (1.7 degC apart on the monitor's error), so
+    its centre is reported, as for a single uniform source. Around a smooth peak the run is
+    +-0.045 std wide (Gaussian) and its centre the peak to O(skewness * 1e-3) std."""
+    i = int(np.argmax(f))
+    top = f[i]
+    if not top > 0.0:
+        return float(x[i])
+    level = (1.0 - MODE_PLATEAU_REL) * top
+    n = f.size
+    lo = i
+    while lo > 0 and f[lo - 1] >= level:
+        lo -= 1
+    hi = i
+    while hi < n - 1 and f[hi + 1] >= level:
+        hi += 1
+    h = float(x[1] - x[0])
+    if lo == hi:
+        if 0 < i < n - 1:
+            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
+            den = y0 - 2 * y1 + y2
+            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
+            return float(x[i] + off * h)
+        return float(x[i])
+    # the run's ends where the density crosses the level (linear between the cells)
+    left = float(x[lo]) - (h * (f[lo] - level) / (f[lo] - f[lo - 1]) if lo > 0 else 0.0)
+    right = float(x[hi]) + (h * (f[hi] - level) / (f[hi] - f[hi + 1]) if hi < n - 1 else 0.0)
+    return 0.5 * (left + right)
+
+
 def _rng(rng):
     if isinstance(rng, np.random.Generator):
         return rng
@@ -38,7 +78,8 @@ def _check_n(n):
     return int(n)
 
 
-def _check_q(q):
+def check_quantile_levels(q):
+    """q as a float array; ValueError naming it unless every level lies in [0, 1] (NaN included)."""
     qa = np.asarray(q, dtype=float)
     if qa.size and not (qa.min() >= 0.0 and qa.max() <= 1.0):   # (NaN fails both comparisons)
         raise ValueError(f"quantile: q must lie in [0, 1], got {q!r}")
@@ -236,14 +277,7 @@ class Distribution:
         if not hi > lo:
             return float(lo)
         xs = np.linspace(lo, hi, 8193)
-        f = np.asarray(self.pdf(xs), dtype=float)
-        i = int(np.argmax(f))
-        if 0 < i < xs.size - 1:
-            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
-            den = y0 - 2 * y1 + y2
-            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
-            return float(xs[i] + off * (xs[1] - xs[0]))
-        return float(xs[i])
+        return mode_on_grid(xs, np.asarray(self.pdf(xs), dtype=float))
 
     def _invert(self, q):
         """Generic vectorised bisection of the cdf."""
@@ -281,7 +315,7 @@ class PointMass(Distribution):
         return np.zeros(np.shape(x))
 
     def quantile(self, q):
-        qa = _check_q(q)
+        qa = check_quantile_levels(q)
         return np.full(qa.shape, self.c) if qa.ndim else self.c
 
     def bounds(self):
@@ -315,7 +349,7 @@ class NormalDist(Distribution):
         return np.exp(-0.5 * z * z) / (_SQRT2PI * self.sigma)
 
     def quantile(self, q):
-        return self.mu + self.sigma * special.ndtri(_check_q(q))
+        return self.mu + self.sigma * special.ndtri(check_quantile_levels(q))
 
     def bounds(self):
         return (self.mu - 12 * self.sigma, self.mu + 12 * self.sigma)
@@ -374,7 +408,7 @@ class AffineSourceDist(Distribution):
         return self._zpdf(self._z(x)) / abs(self.a)
 
     def quantile(self, q):
-        q = _check_q(q)
+        q = check_quantile_levels(q)
         return self.c + self.a * self._zppf(q if self.a > 0 else 1.0 - q)
 
     def bounds(self):
@@ -419,7 +453,7 @@ class AffineMapDist(Distribution):
         return self.base.pdf(self._inv(y)) / abs(self.s)
 
     def quantile(self, q):
-        q = _check_q(q)
+        q = check_quantile_levels(q)
         return self.t + self.s * self.base.quantile(q if self.s > 0 else 1.0 - q)
 
     def bounds(self):
@@ -477,7 +511,7 @@ class ClippedDist(Distribution):
         return np.where((y > self.lo) & (y < self.hi), self.base.pdf(y), 0.0)
 
     def quantile(self, q):
-        return np.clip(self.base.quantile(_check_q(q)), self.lo, self.hi)
+        return np.clip(self.base.quantile(check_quantile_levels(q)), self.lo, self.hi)
 
     def bounds(self):
         lo, hi = self.base.bounds()
@@ -600,7 +634,7 @@ class MonotoneDist(Distribution):
 
     def quantile(self, q):
         with np.errstate(all="ignore"):
-            return self.g(self.base.quantile(_check_q(q)))
+            return self.g(self.base.quantile(check_quantile_levels(q)))
 
     def bounds(self):
         lo, hi = self.base.bounds()
@@ -644,7 +678,7 @@ class FoldedDist(Distribution):
         return np.where(y < 0, 0.0, self.base.pdf(y) + self.base.pdf(-y))
 
     def quantile(self, q):
-        return self._invert(_check_q(q))
+        return self._invert(check_quantile_levels(q))
 
     def bounds(self):
         lo, hi = self.base.bounds()
@@ -711,7 +745,7 @@ class DiracMixture(Distribution):
         return (np.exp(-0.5 * d * d) @ self.w) / (_SQRT2PI * h)
 
     def quantile(self, q):
-        q = _check_q(q)
+        q = check_quantile_levels(q)
         i = np.searchsorted(self._cw, q * self._cw[-1] - 1e-15, side="left")
         return self.x[np.clip(i, 0, self.x.size - 1)]
 
@@ -762,7 +796,7 @@ class SampleDist(Distribution):
         return self._kde(np.atleast_1d(np.asarray(y, dtype=float))).reshape(np.shape(y))
 
     def quantile(self, q):
-        q = _check_q(q)
+        q = check_quantile_levels(q)
         return np.quantile(self.samples, q)
 
     def bounds(self):

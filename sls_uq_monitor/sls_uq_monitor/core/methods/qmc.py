@@ -40,7 +40,7 @@ from scipy.stats import qmc as _scipy_qmc
 
 from .. import mc as _mc
 from ..graph import topological
-from ..result import Distribution, Provenance, SampleDist, _check_q, stamp
+from ..result import Distribution, Provenance, SampleDist, check_quantile_levels, stamp
 from . import Method, MethodOptions, register
 
 #: scipy's Sobol generator supports this many dimensions (direction numbers of Joe & Kuo).
@@ -218,7 +218,7 @@ class CellMixture(Distribution):
         return self._knots
 
     def quantile(self, q):
-        qa = _check_q(q)
+        qa = check_quantile_levels(q)
         x, F = self._cdf_knots()
         out = np.interp(qa, F, x)
         return float(out) if np.ndim(out) == 0 else out

@@ -25,6 +25,8 @@ import math
 import numba
 import numpy as np
 
+from .core.cf_kernels import hermite_cell_inverse
+
 #: terms per block: within a block the values are a block-start value times a table over the
 #: block's offsets (angle addition; exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
 #: exp(-2 alpha kb l)), a loop without a recurrence, so the compiler vectorises it
@@ -131,8 +133,8 @@ def table_quantiles(Z, q, a, h, out):
     (m + 1), ``pixel_batch.RowLaws._table``: the density f on the grid a + j h is Re Z_j): the
     table F_j = j / m - Im Z_j (0 and 1 at the ends), clipped to [0, 1] and made monotone (its
     running maximum); per level q the cell (F_i, F_i+1] of the first F_j >= q and the cubic
-    Hermite inversion on it (F and f h at both ends) with 3 Newton steps, clipped to the cell:
-    the same operations in the same order as ``CosDist.quantile``. Into ``out`` (rows x levels).
+    Hermite inversion on it (F and f h at both ends; ``cf_kernels.hermite_cell_inverse``, as
+    ``CosDist.quantile``). Into ``out`` (rows x levels).
     One pass over each row's table with the levels in ascending order (a merge instead of a
     search; the table is never stored), up to the cell of the largest level."""
     n, m1 = Z.shape
@@ -153,22 +155,8 @@ def table_quantiles(Z, q, a, h, out):
             prev = top
             top = max(top, v)
             while k < nq and q[order[k]] <= top:
-                qk = q[order[k]]
                 i = j - 1
-                y0, y1 = prev, top
-                d0, d1 = Z[r, i].real * hr, Z[r, j].real * hr
-                dy = y1 - y0
-                c2, c3 = 3 * dy - 2 * d0 - d1, d0 + d1 - 2 * dy
-                c2x2 = 2 * c2
-                t = (qk - y0) / dy
-                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-                for _ in range(3):
-                    H = ((t * c3 + c2) * t + d0) * t + y0 - qk
-                    dH = ((t * 3) * c3 + c2x2) * t + d0
-                    t = t - H / dH
-                    t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-                if not math.isfinite(t):
-                    t = 0.5
+                t = hermite_cell_inverse(q[order[k]], prev, top - prev, Z[r, i].real * hr, Z[r, j].real * hr)
                 out[r, order[k]] = (a[r] + i * hr) + t * hr
                 k += 1
         for kk in range(k, nq):      # (a level above 1 or NaN: none; the callers check levels)

@@ -303,29 +303,34 @@ def _clamp01(x):
     return min(max(x, 0.0), 1.0)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def hermite_cell_inverse(q, y0, dy, d0, d1):
+    """The cell fraction t in [0, 1] where a cdf's cubic Hermite cell (values y0 and y0 + dy,
+    slopes d0 and d1 per cell width) reaches q: a linear start, 3 Newton steps clamped to the
+    cell; a flat cell (zero density, NaN step) gives its midpoint. IEEE division
+    (``error_model``) as numpy's. Shared by ``CosDist`` and the pixel batch's tables."""
+    c2 = 3 * dy - 2 * d0 - d1
+    c3 = d0 + d1 - 2 * dy
+    t = _clamp01((q - y0) / dy)
+    for _ in range(3):
+        H = y0 + t * (d0 + t * (c2 + t * c3))
+        dH = d0 + t * (2 * c2 + 3 * t * c3)
+        t = _clamp01(t - (H - q) / dH)
+    if not math.isfinite(t):
+        t = 0.5
+    return t
+
+
 @njit(cache=True, error_model="numpy")
 def cubic_quantile(q, xg, F, f, h):
     """Invert the cdf's cubic Hermite cells (``CosDist``): the bracketing cell by bisection,
-    a linear start, 3 Newton steps clamped to the cell; a flat cell (zero density, NaN step)
-    gives its midpoint. IEEE division (``error_model``) as numpy's."""
+    then :func:`hermite_cell_inverse` on it."""
     out = np.empty(q.size)
     n = F.size
     for m in range(q.size):
         qm = q[m]
         i = min(max(np.searchsorted(F, qm), 1), n - 1) - 1
-        y0 = F[i]
-        d0 = f[i] * h
-        d1 = f[i + 1] * h
-        dy = F[i + 1] - y0
-        c2 = 3 * dy - 2 * d0 - d1
-        c3 = d0 + d1 - 2 * dy
-        t = _clamp01((qm - y0) / dy)
-        for _ in range(3):
-            H = y0 + t * (d0 + t * (c2 + t * c3))
-            dH = d0 + t * (2 * c2 + 3 * t * c3)
-            t = _clamp01(t - (H - qm) / dH)
-        if not math.isfinite(t):
-            t = 0.5
+        t = hermite_cell_inverse(qm, F[i], F[i + 1] - F[i], f[i] * h, f[i + 1] * h)
         out[m] = xg[i] + t * h
     return out
 

@@ -804,15 +804,6 @@ def row_terms(c, A, var, kind, k4):
     return c, s2, W, A2.sum(axis=1), (A2 * A2) @ k4
 
 
-def _stack_terms(parts):
-    """Row terms of several batches stacked (uniform columns padded with zero half-widths)."""
-    nu = max(p[2].shape[1] for p in parts)
-    W = np.concatenate([np.concatenate((np.zeros((p[2].shape[0], nu - p[2].shape[1])), p[2]), axis=1)
-                        for p in parts])
-    return tuple(np.concatenate([p[j] for p in parts]) for j in (0, 1)) + (W,) + \
-        tuple(np.concatenate([p[j] for p in parts]) for j in (3, 4))
-
-
 def mixture_series(comps, weights, tolerance):
     """``core.condition.mixture_law`` for rows: the COS series of the mixture over the components
     ``comps`` (one :func:`row_terms` per component, the same rows) with ``weights``: (mean, std,

@@ -148,7 +148,7 @@ class CosDist(Distribution):
         return (self.a, self.b)
 
     def mode(self):
-        xg, F, f, _, h = self._table()
+        xg, _, f, _, _ = self._table()
         return mode_on_grid(xg, f)
 
     def _quad(self):

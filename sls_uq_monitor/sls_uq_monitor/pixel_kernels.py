@@ -25,6 +25,8 @@ import math
 import numba
 import numpy as np
 
+# (inlined at compile time: numba's cache of this module does not notice a change there -- clear
+# __pycache__/pixel_kernels.* after editing it)
 from .core.cf_kernels import hermite_cell_inverse
 
 #: terms per block: within a block the values are a block-start value times a table over the

@@ -28,6 +28,8 @@ $(BUILD_STAMP): $(VENV_STAMP) $(PKG_FILES)
 	@cd ros2_ws && ../$(VENV)/bin/colcon build --symlink-install > log-build.txt 2>&1 \
 	    || { cat log-build.txt; exit 1; }
 	@echo "colcon build: ok (ros2_ws/log-build.txt)"
+	@# compile the numba kernels into their cache now, not inside a live graph's first ticks
+	@$(ENV) python -m sls_uq_monitor.warm_kernels
 	@touch $@
 
 test: setup lint

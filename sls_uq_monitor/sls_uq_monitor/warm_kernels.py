@@ -1,0 +1,44 @@
+"""Compile the compiled (numba) kernels into numba's cache: ``python -m sls_uq_monitor.warm_kernels``
+(``make setup`` runs it once per build).
+
+A kernel compiles on its first call in any process that finds no cache entry for it: ~10-20 s
+for a module on two slow cores. Inside a live graph that stall falls into the monitor's first
+ticks and outlasts its wait for the controller's answer (the tick is published without the
+measurement). Running the real code paths once here -- every source kind of the exact method,
+a clipped law, the paper's loops, the batched gain sets, the all-pixel MLX90640 batch -- leaves
+later processes only the cache load (~1 s, before their first tick's evaluation)."""
+from __future__ import annotations
+
+import contextlib
+import io
+import time
+
+import numpy as np
+from scipy import stats
+
+
+def main() -> None:
+    from . import analysis
+    from . import core as uq
+    from .cli import main as cli_main
+
+    t0 = time.perf_counter()
+    terms = [uq.source(d) for d in (stats.norm(0, 0.3), stats.uniform(-1, 2), stats.laplace(0, 0.3),
+                                    stats.t(5, 0, 0.3), stats.gamma(3, scale=0.2))]
+    v = sum(terms[1:], terms[0])
+    for value in (v, np.clip(v, -0.5, 0.5)):
+        d = uq.evaluate(value, "exact")
+        d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode()
+    for name in ("paper-gaussian", "paper-uniform"):
+        res = analysis.propagate(name, iterations=120)
+        res.error[119].quantile(0.5), res.power[119].quantile(0.5)
+        analysis.propagate_gains(name, [[0.1, 0.05, 5e-5], [0.12, 0.04, 5e-5]], iterations=20)
+    with contextlib.redirect_stdout(io.StringIO()):
+        if cli_main(["mlx90640", "--all", "--method", "exact", "--emissivity", "0.93,0.97",
+                     "--adc-quantisation", "--json"]) != 0:
+            raise SystemExit("warm_kernels: sls-uq mlx90640 --all failed")
+    print(f"numba kernels compiled / loaded from their cache ({time.perf_counter() - t0:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

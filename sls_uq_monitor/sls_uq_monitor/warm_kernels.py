@@ -4,7 +4,8 @@
 A kernel compiles on its first call in any process that finds no cache entry for it: ~10-20 s
 for a module on two slow cores. Inside a live graph that stall falls into the monitor's first
 ticks and outlasts its wait for the controller's answer (the tick is published without the
-measurement). Running the real code paths once here -- every source kind of the exact method,
+measurement); loading them from the cache costs ~1 s too, so the monitor loads its own at start-up
+(:func:`load_core_kernels`). Running the real code paths once here -- every source kind of the exact method,
 a clipped law, the paper's loops, the batched gain sets, the all-pixel MLX90640 batch -- leaves
 later processes only the cache load (~1 s, before their first tick's evaluation)."""
 from __future__ import annotations
@@ -17,18 +18,26 @@ import numpy as np
 from scipy import stats
 
 
-def main() -> None:
-    from . import analysis
+def load_core_kernels() -> None:
+    """Call every kernel of the exact method's laws once (every source kind, a clipped law), so
+    this process has them compiled or loaded from the cache: the monitor does it at start-up,
+    before its first tick (~1 s with a warm cache)."""
     from . import core as uq
-    from .cli import main as cli_main
 
-    t0 = time.perf_counter()
     terms = [uq.source(d) for d in (stats.norm(0, 0.3), stats.uniform(-1, 2), stats.laplace(0, 0.3),
                                     stats.t(5, 0, 0.3), stats.gamma(3, scale=0.2))]
     v = sum(terms[1:], terms[0])
     for value in (v, np.clip(v, -0.5, 0.5)):
         d = uq.evaluate(value, "exact")
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode()
+
+
+def main() -> None:
+    from . import analysis
+    from .cli import main as cli_main
+
+    t0 = time.perf_counter()
+    load_core_kernels()
     for name in ("paper-gaussian", "paper-uniform"):
         res = analysis.propagate(name, iterations=120)
         res.error[119].quantile(0.5), res.power[119].quantile(0.5)

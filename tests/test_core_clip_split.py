@@ -12,7 +12,6 @@ from scipy import integrate, special, stats
 from sls_uq_monitor import core as uq
 from sls_uq_monitor.bench_families import families
 from sls_uq_monitor.core import clip as C
-from sls_uq_monitor.core.linearise import RESIDUAL_ERR_UNIT
 from sls_uq_monitor.core.sources import REGISTRY
 
 FAM = families()
@@ -99,13 +98,14 @@ def test_clip_plan_uses_the_split_and_keeps_the_moments():
     lo, hi = 0.0, c + 2.0 * sd
     C._SPLIT[0] = None
     plan = C.clip_plan(c, a, o, lo, hi)
-    assert plan[0] == "residual"
+    assert plan[0] == "shared"
     nodes, w = uq.evaluate(v)._quad()
     g = np.clip(nodes, lo, hi)
     mean, var_g = float(g @ w), float((g * g) @ w) - float(g @ w) ** 2
     cov = float((g * (nodes - c)) @ w)
-    _, eg, coefs_p, o2, sr, unit = plan
-    err = (unit - RESIDUAL_ERR_UNIT) * sr / 3.0      # the split's error estimate, carried by the residual
+    _, eg, coefs_p, o2, shared, terms, err3 = plan
+    sr = math.hypot(*shared.combination(terms))   # the remainder's std
+    err = err3 / 3.0      # the split's error estimate, carried by a phantom
     assert 0.0 < err < C.CLIP_CLOSED_REL * sd
     ref_var_err = abs(float(((nodes - c) ** 2) @ w) - var)
     tol = err + 1e-5 * sd
@@ -119,3 +119,68 @@ def test_split_declines_a_rest_with_infinite_kurtosis():
     v = uq.source(FAM["t(5)"]) + 0.1 * uq.source(stats.t(3)) + 0.2 * uq.source(stats.norm())   # t(3) in the rest
     c, a, o, var = _form(v)
     assert C._split_setup(c, a, o, a.size, var) is None
+
+
+def _pid_clamps(u, lo, hi):
+    """The PID's clamp and its anti-windup excess, as ``sls_pid_controller.pid`` writes them."""
+    power = np.clip(u, lo, hi)
+    excess = (np.maximum(u, hi) - hi) - (lo - np.minimum(u, lo))
+    return power, excess
+
+
+def test_the_clamp_and_its_excess_share_their_remainders():
+    # X = u - P exactly; the linearised values keep it (one remainder per tail, shared), where
+    # independent remainders per clip would add a spurious term of variance Var(rho_P) + Var(rho_X)
+    dist = FAM["t(5)"]
+    u = 2.0 + 0.06 * uq.source(dist) + 0.03 * uq.source(dist) + 0.02 * uq.source(stats.norm())
+    sd = 0.07
+    C._SPLIT[0] = None
+    power, excess = _pid_clamps(u, 0.0, 2.0 + 2.5 * sd)
+    d = power + excess - u
+    _, a, o, var_d = _form(d)
+    # (the lower side's excess, below the skip level, is a constant bound in the excess' min)
+    skip = C.CLIP_SKIP_REL * sd
+    assert abs(d._c) <= skip and var_d <= skip ** 2
+    _, a_p, o_p, _ = _form(power)
+    kinds = REGISTRY.kind[o_p:o_p + a_p.size]
+    residual = float(np.sqrt(np.sum((a_p[kinds == 8]) ** 2)))
+    assert residual > 1e-2 * sd             # (the clamp's remainder is far from negligible here)
+
+
+def test_shared_tail_remainders_match_monte_carlo():
+    # the joint covariance of the two tails' remainders rho_t = U_t - E U_t - kappa_t Z_j -
+    # beta_t R (U_t = (u - t)_+; Z_j the dominant source, R the rest) against 10^6 draws
+    rng = np.random.default_rng(7)
+    dist = FAM["laplace"]
+    aj, ar = 0.8, 0.45
+    m = 1_000_000
+    z = dist.rvs(size=m, random_state=rng)
+    z = (z - dist.mean()) / dist.std()
+    r = ar * rng.standard_normal(m)
+    c = 0.3
+    lo, hi = c - 1.6, c + 1.9
+    u = c + aj * uq.source(FAM["laplace"]) / FAM["laplace"].std() + ar * uq.source(stats.norm())
+    u = u - float(FAM["laplace"].mean()) * aj / FAM["laplace"].std()
+    cu, a, o, var = _form(u)
+    assert cu == pytest.approx(c, abs=1e-12)
+    C._SPLIT[0] = None
+    plan = C.clip_plan(cu, a, o, lo, hi)
+    assert plan[0] == "shared"
+    shared = plan[4]
+    v = c + aj * z + r
+    rho = {}
+    for t in (lo, hi):
+        ut = np.maximum(v - t, 0.0)
+        kappa = np.mean(ut * z)
+        beta = np.mean(ut * r) / ar ** 2
+        rho[t] = ut - ut.mean() - kappa * z - beta * r
+    for s_, t in ((lo, lo), (hi, hi), (lo, hi)):
+        ref = float(np.mean(rho[s_] * rho[t]))
+        se = float(np.std(rho[s_] * rho[t])) / math.sqrt(m)
+        got = shared._cov(s_, t)
+        assert abs(got - ref) <= 4.0 * se + 1e-5 * var, (s_, t, got, ref, se)
+    rows = [shared.rows[lo], shared.rows[hi]]
+    k = max(len(x) for x in rows)
+    R = np.array([np.pad(x, (0, k - len(x))) for x in rows])
+    assert R @ R.T == pytest.approx(np.array([[shared._cov(lo, lo), shared._cov(lo, hi)],
+                                              [shared._cov(lo, hi), shared._cov(hi, hi)]]), abs=1e-15)

@@ -244,7 +244,7 @@ def test_exact_power_with_an_active_clamp_matches_mc_without_anti_windup_feedbac
 
 
 @pytest.mark.xfail(strict=True, reason="issue #11: the anti-windup excess of a heavy-tailed noise is "
-                   "linearised with a remainder independent of the tick's noise (W1/se ~9 at 4e5 samples)")
+                   "linearised with a remainder independent of the tick's noise (W1/se ~8.5 at 4e5 samples)")
 def test_exact_power_with_anti_windup_matches_mc_for_t5():
     sc = analysis.load_scenario("paper-gaussian")
     assert _power_w1_over_se(sc, FAMILIES["t(5)"], LONG_ITER - 1, seed=321) <= 3.0

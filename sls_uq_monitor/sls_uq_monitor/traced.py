@@ -54,7 +54,7 @@ from . import core as uq
 from .core import clip as _clip
 from .core.forms import BLOCK, lin_comb
 from .core.graph import TRACED_OP
-from .core.sources import REGISTRY, ResidualSource
+from .core.sources import REGISTRY
 from .core.value import from_form
 
 _INF = math.inf
@@ -482,7 +482,7 @@ def replay_tick(prog, reg, reg_c, base, nv):
     inputs, clips, W, C, power_clip = prog
     R = reg_c.shape[0]
     width = _width(base)
-    spare = width + BLOCK * (1 + len(clips) // BLOCK)   # room for the clips' new sources
+    spare = width + BLOCK * (1 + 3 * len(clips) // BLOCK)   # room for the clips' new sources (<= 3 each)
     S = np.zeros((W.shape[1], spare))
     consts = np.zeros(W.shape[1])
     S[:R, :reg.shape[1]] = reg
@@ -561,7 +561,8 @@ def _apply_plan(plan, base, row):
     if kind == "phantom":
         row[REGISTRY.add_phantom(plan[4]) - base] = 1.0
     else:
-        row[REGISTRY.add(ResidualSource(plan[5], "clip")) - base] = plan[4]
+        for sid, k in _clip.plan_sources(plan):
+            row[sid - base] = k
     return plan[1]
 
 

@@ -303,9 +303,27 @@ def apply_clip_plan(plan, args):
         pid = REGISTRY.add_phantom(plan[4])
         coef, o2 = _append_source(plan[2], plan[3], pid, 1.0)
         return _new(plan[1], coef, o2, "clip", args)
-    sid = REGISTRY.add(_sources.ResidualSource(plan[5], "clip"))
-    coef, o2 = _append_source(plan[2], plan[3], sid, plan[4])
+    coef, o2 = plan[2], plan[3]
+    for sid, k in plan_sources(plan):
+        coef, o2 = _append_source(coef, o2, sid, k)
     return _new(plan[1], coef, o2, "clip", args)
+
+
+def plan_sources(plan):
+    """The sources of a ``residual`` or ``shared`` clip plan beyond its coefficients: [(id,
+    coefficient)], registering the new ones (a new residual; the shared remainders' basis
+    sources not registered yet, then a phantom for the plan's error estimate)."""
+    if plan[0] == "residual":
+        return [(REGISTRY.add(_sources.ResidualSource(plan[5], "clip")), plan[4])]
+    shared, terms, err = plan[4], plan[5], plan[6]
+    comb = shared.combination(terms)
+    ids = shared.ids
+    while len(ids) < len(comb):
+        ids.append(REGISTRY.add(_sources.ResidualSource(RESIDUAL_ERR_UNIT, "clip tail")))
+    out = [(ids[j], k) for j, k in enumerate(comb) if k != 0.0]
+    if err > 0.0:
+        out.append((REGISTRY.add_phantom(err), 1.0))
+    return out
 
 
 def clip_plan(c, a, o, lo_f, hi_f, x=None):
@@ -316,7 +334,10 @@ def clip_plan(c, a, o, lo_f, hi_f, x=None):
     * ``("phantom", const, coefs, offset, err)``: that plus a new phantom source carrying ``err``;
     * ``("bound", bound, err)``: the constant bound plus a new phantom carrying ``err``;
     * ``("residual", const, coefs, offset, sigma, err_unit)``: plus a new Gaussian residual
-      source with coefficient ``sigma`` and W1 error unit ``err_unit``.
+      source with coefficient ``sigma`` and W1 error unit ``err_unit``;
+    * ``("shared", const, coefs, offset, remainders, terms, err)``: plus a combination of the
+      form's shared tail remainders (``_TailRemainders``: Gaussian residual sources registered
+      once per form and threshold, reused by its other clips) and a phantom carrying ``err``.
 
     ``coefs`` share the layout of ``a``. ``x``: the value itself when there is one (quadrature
     over its exact law reuses the last form's nodes); built from (c, a, o) otherwise. Used by
@@ -479,7 +500,8 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
 #: a finite fourth moment; otherwise quadrature over the exact (COS) law as before.
 SPLIT_NODES = 513
 SPLIT_MIN_REST = 0.1
-_SPLIT = [None, 0, 0.0, None, {}]    # last (coefficients, offset, constant, setup, tail sums by bound)
+_SPLIT = [None, 0, 0.0, None, {}, None]   # last (coefficients, offset, constant, setup, tail sums
+#                                           by bound, its shared tail remainders)
 
 
 def _split_nodes_unit(src):
@@ -591,15 +613,87 @@ def _split_tail(st, t):
     return (eu + float(f1 @ w), eu2 + float(f2 @ w), ezu + float(f1 @ xw), float(np.abs(corr1) @ w))
 
 
+class _TailRemainders:
+    """The remainders rho_t = U_t - lin(U_t) of the tails U_t = (v - t)_+ of one form v, shared by
+    every clip of v that the split linearises, as combinations of new independent Gaussian
+    residual sources with their exact joint covariance (Gram-Schmidt in the order the
+    thresholds first appear).
+
+    A clip of v at (lo, hi) is lo + U_lo - U_hi, max(v, lo) is lo + U_lo, min(v, hi) is v - U_hi,
+    and the linearisation (E f, Cov(f, Z_j), Cov(f, R)) is linear in f: so their remainders are
+    rho_lo - rho_hi, rho_lo, -rho_hi. The PID clamps u to P and computes its anti-windup excess
+    X = u - P from the two one-sided clamps of u: with a remainder source of its own per clip, the
+    plant (through P) and the integrator (through X) saw independent remainders although
+    X + P = u exactly, a spurious difference in the loop's later ticks. With the shared
+    remainders X + P = u holds for the linearised values too (measured on the t(5) loop: power
+    W1 to 4e5-sample MC 8.9 -> 8.5 sampling errors at k = 140, ~5 % less at every k; the rest of
+    that bias is the remainder's independence of the tick's noise, README "exact").
+
+    Per threshold (the split's sums at t): E U_t, Var U_t, kappa_t = Cov(U_t, Z_j) and
+    beta_t = Cov(U_t, R) / s^2; Cov(rho_s, rho_t) = Cov(U_s, U_t) - kappa_s kappa_t
+    - beta_s beta_t s^2 with, for s < t, E[U_s U_t] = E U_t^2 + (t - s) E U_t."""
+    __slots__ = ("c", "aj", "s2", "tol2", "stats", "rows", "owner", "ids")
+
+    def __init__(self, c, aj, s, sd):
+        self.c, self.aj, self.s2 = c, aj, s * s
+        self.tol2 = (1e-13 * sd) ** 2     # a component below this is 0 (as the plain residual's)
+        self.stats = {}       # t -> (E U_t, E U_t^2, kappa_t, beta_t)
+        self.rows = {}        # t -> coefficients of rho_t on the basis (its first len(row) vectors)
+        self.owner = []       # the threshold that added each basis vector
+        self.ids = []         # the basis's registry ids (registered by ``plan_sources``)
+
+    def _cov(self, s, t):
+        lo, hi = min(s, t), max(s, t)
+        m_lo, _, k_lo, b_lo = self.stats[lo]
+        m_hi, m2_hi, k_hi, b_hi = self.stats[hi]
+        cov_u = m2_hi + (hi - lo) * m_hi - m_lo * m_hi       # Cov(U_lo, U_hi) (Var U_t at s = t)
+        return cov_u - k_lo * k_hi - b_lo * b_hi * self.s2
+
+    def add(self, parts):
+        """Make sure every threshold of ``parts`` [(t, sign, split sums at t)] has its row; False
+        when a threshold's remainder would need a negative variance (inconsistent sums)."""
+        for t, _, sums in parts:
+            if t in self.rows:
+                continue
+            eu, eu2, ezu = sums[:3]
+            beta = (eu2 + (t - self.c) * eu - self.aj * ezu) / self.s2   # Cov(U_t, R) / s^2
+            self.stats[t] = (eu, eu2, ezu, beta)
+            # forward substitution on the basis vectors' owners (each row is lower-triangular)
+            r = []
+            for j, b in enumerate(self.owner):
+                rb = self.rows[b]
+                r.append((self._cov(t, b) - sum(r[i] * rb[i] for i in range(j))) / rb[j])
+            var_t = self._cov(t, t)
+            left = var_t - sum(x * x for x in r)
+            if left < -max(self.tol2, 1e-12 * var_t):
+                del self.stats[t]         # (the rows added before it are valid and stay)
+                return False
+            if left > self.tol2:
+                r.append(math.sqrt(left))
+                self.owner.append(t)
+            self.rows[t] = r
+        return True
+
+    def combination(self, terms):
+        """sum of sign * rho_t over ``terms`` [(t, sign)] as coefficients on the basis."""
+        out = [0.0] * max((len(self.rows[t]) for t, _ in terms), default=0)
+        for t, sign in terms:
+            for i, x in enumerate(self.rows[t]):
+                out[i] += sign * x
+        return out
+
+
 def _split_plan(c, a, o, n, var, sd, lo_f, hi_f):
     """clip_plan for a form with non-Gaussian, non-uniform sources by the split above, or None
     when it does not apply or its error estimate is too large."""
     last = _SPLIT
     if last[0] is a and last[1] == o and last[2] == c:
-        st, tails = last[3], last[4]
+        st, tails, shared = last[3], last[4], last[5]
     else:
-        st, tails = _split_setup(c, a, o, n, var), {}
-        last[0], last[1], last[2], last[3], last[4] = a, o, c, st, tails
+        st, tails, shared = _split_setup(c, a, o, n, var), {}, None
+        if st is not None:
+            shared = _TailRemainders(c, st[0], st[5], sd)
+        last[0], last[1], last[2], last[3], last[4], last[5] = a, o, c, st, tails, shared
     if st is None:
         return None
     aj, s, lam, i = st[0], st[5], st[8], st[9]
@@ -637,9 +731,20 @@ def _split_plan(c, a, o, n, var, sd, lo_f, hi_f):
         other = max(sums[hi_f][0] - (c - hi_f), 0.0)
         if other <= skip:
             return ("bound", hi_f, other + err)
+    # a side whose excess is below the skip level is left out, its excess joining the error:
+    # the clip is then linearised as the other side's one-sided clip, which is how that one is
+    # planned on its own (the PID's clamp and its excess' one-sided clamps: the same tails)
+    lo_on = lo_f > -_INF and el > skip
+    hi_on = hi_f < _INF and eu > skip
+    if not lo_on:
+        err += el
+        el = el2 = ezl = 0.0
+    if not hi_on:
+        err += eu
+        eu = eu2 = ezu = 0.0
     th, tl = hi_f - c, lo_f - c
-    mu_ = eu2 + th * eu if hi_f < _INF else 0.0          # E[D U], D = v - c
-    ml_ = -(el2 - tl * el) if lo_f > -_INF else 0.0       # E[D L]
+    mu_ = eu2 + th * eu if hi_on else 0.0                # E[D U], D = v - c
+    ml_ = -(el2 - tl * el) if lo_on else 0.0              # E[D L]
     eg = c + el - eu
     egv = var - mu_ + ml_                                 # Cov(clip(v), v)
     var_g = max(var - 2.0 * mu_ + 2.0 * ml_ + eu2 + el2 - (el - eu) ** 2, 0.0)
@@ -650,6 +755,10 @@ def _split_plan(c, a, o, n, var, sd, lo_f, hi_f):
     if res_var >= 0.0:
         coefs = a * beta_r
         coefs[i] = kappa
+        # the remainder as the tails' shared remainders (clip = lo + U_lo - U_hi)
+        parts = [(t, sign, sums[t]) for t, sign, on in ((lo_f, 1.0, lo_on), (hi_f, -1.0, hi_on)) if on]
+        if shared.add(parts):
+            return ("shared", eg, coefs, o, shared, [(t, sign) for t, sign, _ in parts], 3.0 * err)
     else:
         beta = egv / var
         coefs = a * beta

@@ -417,3 +417,61 @@ def test_a_pixel_law_refuses_levels_outside_0_1_as_the_core_does(params, frames)
         with pytest.raises(ValueError, match="q must lie in"):
             laws[0].quantile(bad)
     assert laws[0].quantile(0.0) < laws[0].quantile(0.5) < laws[0].quantile(1.0)
+
+
+@pytest.mark.parametrize("kinds", [[1, 8, 8], [8, 1, 0, 1], [1, 1, 1, 8], [1, 1]], ids=["1u", "2u", "3u", "no-gauss"])
+def test_product_rule_nodes_kernel_against_enumeration(kinds):
+    # pixel_kernels.product_nodes (pixel_batch._product_rule) against every node enumerated:
+    # ((c + R_1 x_i1) + R_2 x_i2 ...) + s z_l in that order (the former numpy outer sums: the same
+    # additions, so equal bit for bit), weights the products of the 1-D rules' weights
+    import itertools
+
+    from sls_uq_monitor.core import linearise as lin
+
+    rng = np.random.default_rng(5)
+    k = np.array(kinds)
+    c = rng.uniform(1e6, 3e7, 7)
+    coef = rng.normal(size=(7, k.size)) * rng.uniform(1.0, 900.0, k.size)
+    nodes, w = pb._product_rule(c, coef, k)
+    u = k == 1
+    xl, wl = lin._GL[0], lin._GL[1] / 2.0
+    xg, wg = (lin._GH[0], lin._GH[1] / lin._GH[1].sum()) if (~u).any() else (np.zeros(1), np.ones(1))
+    grids = [range(xl.size)] * int(u.sum()) + [range(xg.size)]
+    assert nodes.shape == (7, xl.size ** int(u.sum()) * (xg.size if (~u).any() else 1)) and w.shape == nodes.shape[1:]
+    for r in range(7):
+        R = np.abs(coef[r, u]) * math.sqrt(3.0)
+        s = math.sqrt(float(np.sum(coef[r, ~u] ** 2)))
+        ref, ref_w = [], []
+        for idx in itertools.product(*grids):
+            v = c[r]
+            for i, j in enumerate(idx[:-1]):
+                v = v + R[i] * xl[j]
+            if (~u).any():
+                v = v + s * xg[idx[-1]]
+            ref.append(v)
+            ref_w.append(np.prod([wl[j] for j in idx[:-1]]) * wg[idx[-1]])
+        assert np.allclose(nodes[r], ref, rtol=1e-15, atol=0.0)      # (s: a sum of squares' rounding)
+        assert np.array_equal(nodes[r], ref) or (~u).any()
+        assert np.allclose(w, ref_w, rtol=1e-14, atol=0.0) and abs(w.sum() - 1.0) < 1e-14
+
+
+def test_the_batch_inputs_are_the_cli_s(frames):
+    # pixel_batch._inputs (cached frozen laws) against mlx90640_cli.Inputs: the same words, the
+    # same laws for the emissivity and the auxiliary words' quantisation, a point range a float
+    from sls_uq_monitor.mlx90640_cli import AUX_WORDS
+
+    for em, aux in (((0.93, 0.97), True), ((0.95, 0.95), False)):
+        got = pb._inputs(frames, em, None, aux)
+        ref = Inputs(frames, {}, em, None, False, aux, "uq")
+        assert got.tr is None and ref.tr is None
+        for v, r in [(got.emissivity, ref.emissivity)] + [(g[i], f[i]) for g, f in zip(got.frames, ref.frames)
+                                                          for i in AUX_WORDS]:
+            if isinstance(r, float):
+                assert isinstance(v, float) and v == r and not aux
+            else:
+                d, e = uq.evaluate(v, "exact"), uq.evaluate(r, "exact")
+                assert (d.mean(), d.std()) == pytest.approx((e.mean(), e.std()), rel=1e-15)
+                assert d.quantile(0.0) == pytest.approx(e.quantile(0.0), rel=1e-12)
+                assert d.quantile(1.0) == pytest.approx(e.quantile(1.0), rel=1e-12)
+        others = [i for i in range(834) if i not in AUX_WORDS]
+        assert all(g[i] == f[i] for g, f in zip(got.frames, ref.frames) for i in others)

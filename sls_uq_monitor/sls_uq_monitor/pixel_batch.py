@@ -362,6 +362,16 @@ def _groups(x, merge=False):
     numbers, row by row, as a call per group)."""
     n = x.A.shape[1]
     var, _, _, kind = x.space.arrays(n)
+    if merge and x.space.rule == "product" and x.A.shape[0]:
+        # (the usual stacked case directly: every row uses as many columns, of the same kinds in
+        # the same order -- the merge below, without _row_groups' keys and a group per block)
+        used = (x.A != 0.0) & (var > 0.0)[None, :]
+        cnt = used.sum(axis=1)
+        if cnt[0] > 1 and np.all(cnt == cnt[0]):
+            cols = np.nonzero(used)[1].reshape(cnt.size, int(cnt[0]))
+            kr = kind[cols]
+            if np.all(kr == kr[:1]) and _product_eligible(kr[0]):
+                return [(np.arange(cnt.size), cols[0] if np.all(cols == cols[:1]) else cols)]
     groups = _row_groups(x.A, var, kind)
     if not merge or x.space.rule != "product" or len(groups) < 2:
         return groups
@@ -396,7 +406,30 @@ def _product_chunks(idx, c, coef, k):
     step = max(1, _QUAD_BUDGET // n)
     for s0 in range(0, idx.size, step):
         blk = slice(s0, s0 + step)
-        yield (idx[blk],) + _lin.product_rule(c[blk], coef[blk], k)
+        yield (idx[blk],) + _product_rule(c[blk], coef[blk], k)
+
+
+def _product_rule(c, coef, k):
+    """(nodes (rows x n), weights (n,)) of the tensor-product rule for E g(v), v = c + sum_u a_u
+    sqrt3 U_u (U_u uniform on [-1, 1]) + s Z: Gauss-Legendre per uniform term, Gauss-Hermite for
+    the Gaussian rest (``core.linearise``'s nodes, as its one-form ``_product_nodes``): exact for
+    polynomials of degree < 2 n per term; the conversion's steps are analytic on each form's
+    narrow range, so it converges to machine precision with few nodes (unlike the COS density
+    grid it needs no 4097 points and no DCT). The nodes by ``pixel_kernels.product_nodes``."""
+    u = k == _UNIFORM
+    R = np.abs(coef[:, u]) * _SQRT3
+    g = ~u
+    s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
+    x1, w = _lin._GL[0], np.ones(1)
+    for _ in range(R.shape[1]):
+        w = np.multiply.outer(w, _lin._GL[1] / 2.0).ravel()
+    xg = np.empty(0)
+    if np.any(s > 0):
+        xg = _lin._GH[0]
+        w = np.multiply.outer(w, _lin._GH[1] / _lin._GH[1].sum()).ravel()
+    nodes = np.empty((c.size, w.size))
+    _pk.product_nodes(np.ascontiguousarray(c), np.ascontiguousarray(R), s, x1, xg, nodes)
+    return nodes, w
 
 
 def _unary(x, name, param=None):
@@ -1152,17 +1185,49 @@ class _Collected:
         raise KeyError(i)
 
 
-_QUANT_DIST = []
+_UNIFORM_LAWS: dict = {}
+
+
+def _uniform_law(lo, hi):
+    """U(lo, hi) as one frozen scipy object per range (a new one costs ~1.5 ms; the core shares
+    the immutable Source made from it, each draw is still its own registry source)."""
+    from scipy import stats
+
+    key = (float(lo), float(hi))
+    law = _UNIFORM_LAWS.get(key)
+    if law is None:
+        if len(_UNIFORM_LAWS) >= 64:
+            _UNIFORM_LAWS.clear()
+        law = _UNIFORM_LAWS[key] = stats.uniform(key[0], key[1] - key[0])
+    return law
 
 
 def _quantisation_dist():
-    """U(-0.5, 0.5), one frozen scipy object (a new one costs ~0.5 ms; the core shares the
-    immutable Source made from it, each pixel's copy is its own column)."""
-    from scipy import stats
+    """U(-0.5, 0.5): a word's quantisation (each pixel's copy is its own column)."""
+    return _uniform_law(-0.5, 0.5)
 
-    if not _QUANT_DIST:
-        _QUANT_DIST.append(stats.uniform(-0.5, 1.0))
-    return _QUANT_DIST[0]
+
+def _inputs(frames, emissivity, tr, quant_aux):
+    """``mlx90640_cli.Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")`` with its uniform
+    draws (emissivity, reflected temperature, auxiliary words' quantisation) from the frozen laws
+    of :func:`_uniform_law`: the same sources, without a new frozen scipy law per draw (~1.5 ms
+    each: the one-pixel batch's largest single cost)."""
+    from . import core as uq
+    from .mlx90640_cli import AUX_WORDS, Inputs
+
+    def mid(r):
+        return None if r is None else (0.5 * (r[0] + r[1]),) * 2
+
+    def value(r):        # (Inputs' rule: a point range is its value)
+        return None if r is None else 0.5 * (r[0] + r[1]) if r[0] == r[1] else uq.source(_uniform_law(*r))
+
+    src = Inputs(frames, {}, mid(emissivity), mid(tr), False, False, "nominal")
+    if quant_aux:
+        for words in src.frames:
+            for i in AUX_WORDS:
+                words[i] = words[i] + uq.source(_quantisation_dist())
+    src.emissivity, src.tr = value(emissivity), value(tr)
+    return src
 
 
 def _frame_rows(T, mine, bad, nbs, index, block=None):
@@ -1221,9 +1286,9 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
 
     from .core import condition as _cond
     from .core.sources import make_source
-    from .mlx90640_cli import Inputs, conditioned_sources
+    from .mlx90640_cli import conditioned_sources
 
-    src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
+    src = _inputs(frames, emissivity, tr, quant_aux)
     qsrc = make_source(_quantisation_dist()) if quant else None
     nodes = conditioned_sources(src) if condition else []
     combos, weights = [(src.emissivity, src.tr)], np.ones(1)

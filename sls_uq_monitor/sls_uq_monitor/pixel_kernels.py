@@ -196,6 +196,28 @@ def rule_moments(g, nodes, mu, w, guard, eg, egv, var_g):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def product_nodes(c, R, s, x1, xg, out):
+    """The product rule's nodes of rows of forms c + sum_u R_u x_u + s z (``pixel_batch._product_rule``):
+    out[r, (..(i_1 n1 + i_2) n1 ..) ng + l] = ((c_r + R_r1 x1_i1) + R_r2 x1_i2 ..) + s_r xg_l, the
+    same sums in the same order as the former numpy outer sums (one pass per row instead of a
+    whole-array pass and a temporary per node; ``xg`` empty: no Gaussian part)."""
+    rows, nu = R.shape
+    ng = xg.size
+    for r in range(rows):
+        out[r, 0] = c[r]
+        n = 1
+        for i in range(nu + (1 if ng else 0)):
+            rad = R[r, i] if i < nu else s[r]
+            x = x1 if i < nu else xg
+            m = x.size
+            for p in range(n - 1, -1, -1):        # (in place from the back: the writes land at >= p m)
+                v = out[r, p]
+                for j in range(m - 1, -1, -1):
+                    out[r, p * m + j] = v + rad * x[j]
+            n *= m
+
+
+@numba.njit(cache=True, error_model="numpy")
 def table_input(Fk, r, L, m, K, z):
     """The real FFT's input of ``pixel_batch.RowLaws._table`` for rows ``r`` of ``Fk``: with A_k =
     Fk_k / 2 (the density's cosine coefficients) and B_k = A_k L / (k pi) (the cdf's sine

@@ -42,40 +42,10 @@ _RULE = ["grid"]
 _KINKED = ("absolute",)
 
 
-def product_rule(c, coef, k):
-    """(nodes (rows x n), weights (n,)) of the tensor-product rule for E g(v), v = c + sum_u a_u
-    sqrt3 U_u (U_u uniform on [-1, 1]) + s Z: exact for polynomials of degree < 2 n per term; the
-    conversion's steps are analytic on each form's narrow range, so it converges to machine
-    precision with few nodes (unlike the COS density grid it needs no 4097 points and no DCT)."""
-    u = k == 1
-    R = np.abs(coef[:, u]) * _SQRT3
-    g = ~u
-    s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
-    x1, w1 = _GL[0], _GL[1] / 2.0
-    xg, wg = _GH[0], _GH[1] / _GH[1].sum()
-    nodes = c[:, None]
-    w = np.ones((1, 1))
-
-    def spread(nodes, r, x):     # nodes[:, :, None] + r x: one whole-array add per new node (the
-        out = np.empty((c.size, nodes.shape[1], x.size))     # same sums as the broadcast, faster)
-        for j in range(x.size):
-            np.add(nodes, (r * x[j])[:, None], out=out[:, :, j])
-        return out.reshape(c.size, -1)
-
-    for i in range(R.shape[1]):
-        nodes = spread(nodes, R[:, i], x1)
-        w = (w[:, :, None] * w1[None, None, :]).reshape(1, -1)
-    if np.any(s > 0):
-        nodes = spread(nodes, s, xg)
-        w = (w[:, :, None] * wg[None, None, :]).reshape(1, -1)
-    return nodes, w[0]
-
-
-
 @contextlib.contextmanager
 def product_rule_steps():
     """Within: a smooth unary step of a form of 2+ uniform and Gaussian terms, at most
-    PRODUCT_MAX_UNIFORMS of them uniform, is linearised with :func:`product_rule` nodes instead of
+    PRODUCT_MAX_UNIFORMS of them uniform, is linearised with the product rule's nodes instead of
     the form's COS density grid (``quadrature_nodes``). For a near-box form (a uniform plus narrow
     terms: the conditioned exact method's strata) the grid needs up to 32768 COS terms and its
     ringing moves Var g by ~2e-6 relative; the product rule needs <= 864 nodes and is exact for
@@ -89,14 +59,15 @@ def product_rule_steps():
 
 
 def _product_nodes(x):
-    """:func:`product_rule` nodes of ``x``'s form where the rule applies, else None."""
+    """The product rule's nodes of ``x``'s form where the rule applies, else None (Gauss-Legendre
+    per uniform term, Gauss-Hermite for the Gaussian rest; rows of forms: ``pixel_batch._product_rule``)."""
     c, ids, coef = terms(x)
     if ids.size < 2:
         return None
     kinds = REGISTRY.kind[ids]
     if not IS_SUBGAUSS[kinds].all() or IS_GAUSS[kinds].all() or np.sum(kinds == 1) > PRODUCT_MAX_UNIFORMS:
         return None
-    # (one form: outer sums, the same additions as product_rule's rows; ~10x faster for one row)
+    # (one form: outer sums, the same additions as pixel_batch._product_rule's rows)
     u = kinds == 1
     nodes, w = np.array([c]), np.ones(1)
     x1, w1 = _GL[0], _GL[1] / 2.0

@@ -328,32 +328,41 @@ def test_mixture_cf_kernel_against_direct_evaluation(k0, k1):
         assert phi[:, 0] == pytest.approx(np.ones(R), abs=1e-15)
 
 
-def test_rule_moments_kernel_against_numpy_and_its_guard():
+@pytest.mark.parametrize("fn", ["reciprocal", "fourth-root", "power"])
+def test_rule_linearise_kernel_against_exact_sums_and_its_guard(fn):
+    # the fused kernel (nodes, g, moments per row) against exactly rounded sums (math.fsum) over
+    # the nodes enumerated by the reference rule (pixel_batch._product_rule_nodes, numpy outer sums)
     from sls_uq_monitor import pixel_kernels as pk
 
+    code, p, g_of = {"reciprocal": (pk.RECIPROCAL, 0.0, lambda v: 1.0 / v),
+                     "fourth-root": (pk.FOURTH_ROOT, 0.25, lambda v: np.sqrt(np.sqrt(v))),
+                     "power": (pk.POWER, -1.5, lambda v: v ** -1.5)}[fn]
     rng = np.random.default_rng(4)
-    nodes = 2.7e7 + rng.uniform(-900.0, 900.0, (5, 144))
-    w = rng.dirichlet(np.ones(144))
-    mu = nodes @ w
-    g = 1.0 / nodes
+    c = 2.7e7 + rng.uniform(-1e6, 1e6, 5)
+    a, b = rng.uniform(100.0, 900.0, 5), rng.uniform(0.1, 30.0, 5)
+    rule = pb._product_rule(c, np.column_stack([a, b]), np.array([1, 0]))      # (a: the uniform std)
     eg, egv, vg = (np.empty(5) for _ in range(3))
-    assert pk.rule_moments(g.copy(), nodes, mu, w, True, eg, egv, vg)
-    # reference: exactly rounded sums (math.fsum); E g (v - mu) cancels (its terms' scale bounds
-    # any summation order's rounding)
+    assert pk.rule_linearise(rule.c, rule.R, rule.s, rule.x1, rule.xg, rule.w, code, p, True, eg, egv, vg)
     for r in range(5):
-        m = math.fsum(g[r] * w)
-        terms = g[r] * (nodes[r] - mu[r]) * w
+        x, w = pb._product_rule_nodes(c[r], a[r], b[r], *pb.GAUSS_NODES)
+        g = g_of(x)
+        assert np.all(np.abs(g / x ** (-1.0 if fn == "reciprocal" else p) - 1) <= 2.3e-16)    # (<= 1 ulp)
+        m = math.fsum(g * w)
+        terms = g * (x - c[r]) * w
         assert abs(eg[r] / m - 1) < 1e-14
+        # (E g (v - c) cancels: its terms' scale bounds any summation order's rounding)
         assert abs(egv[r] - math.fsum(terms)) < 1e-14 * np.abs(terms).sum()
-        assert abs(vg[r] / math.fsum((g[r] - m) ** 2 * w) - 1) < 1e-12
-    # a domain edge at a node of negligible weight counts as 0 (the core's rule); of real weight: refused
-    w2 = w.copy()
-    w2[7] = 1e-16
-    bad = g.copy()
-    bad[2, 7] = np.inf
-    assert pk.rule_moments(bad, nodes, mu, w2, True, eg, egv, vg) and bad[2, 7] == 0.0
-    bad[2, 8] = np.nan
-    assert not pk.rule_moments(bad, nodes, mu, w2, True, eg, egv, vg)
+        assert abs(vg[r] / math.fsum((g - m) ** 2 * w) - 1) < 1e-12
+    # a domain edge at a node of negligible weight counts as 0 (the core's rule); of real weight:
+    # refused. Row 2: nodes c + 3 x1_i (+ 0 z_l), its first uniform node at 0 (-0.5 for sqrt)
+    R, sg, c2 = rule.R.copy(), rule.s.copy(), rule.c.copy()
+    R[2], sg[2] = 3.0, 0.0
+    c2[2] = -(3.0 * rule.x1[0]) - (0.5 if fn == "fourth-root" else 0.0)
+    w2 = rule.w.copy()
+    w2[:rule.xg.size] = 1e-16                             # (the first uniform node's weights)
+    assert pk.rule_linearise(c2, R, sg, rule.x1, rule.xg, w2, code, p, True, eg, egv, vg)
+    assert all(math.isfinite(v[2]) for v in (eg, egv, vg))
+    assert not pk.rule_linearise(c2, R, sg, rule.x1, rule.xg, rule.w, code, p, True, eg, egv, vg)
 
 
 def test_the_batch_quantiles_in_any_order_of_levels_are_the_core_s(params, frames):
@@ -421,9 +430,9 @@ def test_a_pixel_law_refuses_levels_outside_0_1_as_the_core_does(params, frames)
 
 @pytest.mark.parametrize("kinds", [[1, 8, 8], [8, 1, 0, 1], [1, 1, 1, 8], [1, 1]], ids=["1u", "2u", "3u", "no-gauss"])
 def test_product_rule_nodes_kernel_against_enumeration(kinds):
-    # pixel_kernels.product_nodes (pixel_batch._product_rule) against every node enumerated:
-    # ((c + R_1 x_i1) + R_2 x_i2 ...) + s z_l in that order (the former numpy outer sums: the same
-    # additions, so equal bit for bit), weights the products of the 1-D rules' weights
+    # the compiled product rule's nodes (pixel_kernels._rule_nodes via pixel_batch._product_rule)
+    # against every node enumerated: ((c + R_1 x_i1) + R_2 x_i2 ...) + s z_l in that order (the
+    # former numpy outer sums: the same additions), weights the products of the 1-D rules' weights
     import itertools
 
     from sls_uq_monitor.core import linearise as lin
@@ -432,7 +441,8 @@ def test_product_rule_nodes_kernel_against_enumeration(kinds):
     k = np.array(kinds)
     c = rng.uniform(1e6, 3e7, 7)
     coef = rng.normal(size=(7, k.size)) * rng.uniform(1.0, 900.0, k.size)
-    nodes, w = pb._product_rule(c, coef, k)
+    rule = pb._product_rule(c, coef, k)
+    nodes, w = rule.nodes(), rule.w
     u = k == 1
     xl, wl = lin._GL[0], lin._GL[1] / 2.0
     xg, wg = (lin._GH[0], lin._GH[1] / lin._GH[1].sum()) if (~u).any() else (np.zeros(1), np.ones(1))

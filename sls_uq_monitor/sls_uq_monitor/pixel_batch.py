@@ -396,40 +396,57 @@ def _product_eligible(k):
 
 def _merged(x, idx, cols, kind):
     """_quadrature's product rule for a merged group (rows ``idx``, columns ``cols[i]`` per row)."""
-    yield from _product_chunks(idx, x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), kind[cols[0]])
+    yield idx, _product_rule(x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), kind[cols[0]])
 
 
-def _product_chunks(idx, c, coef, k):
-    """The product rule's (rows, nodes, weights) in row chunks of ~_QUAD_BUDGET nodes x rows
-    (cache-sized: the moments' passes over 1536 rows x 144 nodes ran from memory)."""
-    n = _lin.PRODUCT_NODES[0] ** int(np.sum(k == _UNIFORM)) * _lin.PRODUCT_NODES[1]
-    step = max(1, _QUAD_BUDGET // n)
-    for s0 in range(0, idx.size, step):
-        blk = slice(s0, s0 + step)
-        yield (idx[blk],) + _product_rule(c[blk], coef[blk], k)
+class _ProductRule:
+    """The tensor-product rule for E g(v) over rows of forms v = c + sum_u a_u sqrt3 U_u (U_u
+    uniform on [-1, 1]) + s Z: Gauss-Legendre per uniform term, Gauss-Hermite for the Gaussian
+    rest (``core.linearise``'s nodes, as its one-form ``_product_nodes``); exact for polynomials of
+    degree < 2 n per term. The conversion's steps are analytic on each form's narrow range, so it
+    converges to machine precision with few nodes (unlike the COS density grid it needs no 4097
+    points and no DCT). Evaluated by ``pixel_kernels.rule_linearise`` (nodes, g and moments per
+    row); ``w``: the weights."""
+
+    def __init__(self, c, R, s, x1, xg, w):
+        self.c, self.R, self.s, self.x1, self.xg, self.w = c, R, s, x1, xg, w
+
+    def nodes(self):
+        """(rows x n) the nodes (as the kernel forms them: a test's view)."""
+        out = np.empty((self.c.size, self.w.size))
+        scratch = np.empty((3, max(self.w.size, self.x1.size, self.xg.size)))
+        for r in range(self.c.size):
+            _pk._rule_nodes(self.c[r], self.R[r], self.s[r], self.x1, self.xg, out[r], scratch)
+        return out
 
 
 def _product_rule(c, coef, k):
-    """(nodes (rows x n), weights (n,)) of the tensor-product rule for E g(v), v = c + sum_u a_u
-    sqrt3 U_u (U_u uniform on [-1, 1]) + s Z: Gauss-Legendre per uniform term, Gauss-Hermite for
-    the Gaussian rest (``core.linearise``'s nodes, as its one-form ``_product_nodes``): exact for
-    polynomials of degree < 2 n per term; the conversion's steps are analytic on each form's
-    narrow range, so it converges to machine precision with few nodes (unlike the COS density
-    grid it needs no 4097 points and no DCT). The nodes by ``pixel_kernels.product_nodes``."""
+    """The :class:`_ProductRule` of rows (c, coef) over columns of kinds ``k``."""
     u = k == _UNIFORM
-    R = np.abs(coef[:, u]) * _SQRT3
+    R = np.ascontiguousarray(np.abs(coef[:, u]) * _SQRT3)
     g = ~u
     s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
-    x1, w = _lin._GL[0], np.ones(1)
+    w = np.ones(1)
     for _ in range(R.shape[1]):
         w = np.multiply.outer(w, _lin._GL[1] / 2.0).ravel()
     xg = np.empty(0)
     if np.any(s > 0):
         xg = _lin._GH[0]
         w = np.multiply.outer(w, _lin._GH[1] / _lin._GH[1].sum()).ravel()
-    nodes = np.empty((c.size, w.size))
-    _pk.product_nodes(np.ascontiguousarray(c), np.ascontiguousarray(R), s, x1, xg, nodes)
-    return nodes, w
+    return _ProductRule(np.ascontiguousarray(c), R, s, _lin._GL[0], xg, w)
+
+
+#: the functions the compiled product rule evaluates: (name, param) -> (code, p)
+_RULE_FUNCTIONS = {("reciprocal", None): (_pk.RECIPROCAL, 0.0), ("power", 0.25): (_pk.FOURTH_ROOT, 0.25)}
+
+
+def _rule_function(name, param):
+    hit = _RULE_FUNCTIONS.get((name, param))
+    if hit is None and name == "power":
+        hit = (_pk.POWER, float(param))
+    if hit is None:
+        raise NotBatchable(f"{name}: the compiled product rule has no such function")
+    return hit
 
 
 def _unary(x, name, param=None):
@@ -449,16 +466,18 @@ def _unary(x, name, param=None):
             with np.errstate(all="ignore"):
                 eg[idx] = fn(c)
             continue
-        for sub, nodes, w in (_quadrature(x, idx, cols, kind) if cols.ndim == 1 else _merged(x, idx, cols, kind)):
-            mu = x.c[sub]
-            with np.errstate(all="ignore"):
-                g = fn(nodes)
-            if w.ndim == 1:         # the product rule: one set of weights for every row
+        for sub, nodes, *w in (_quadrature(x, idx, cols, kind) if cols.ndim == 1 else _merged(x, idx, cols, kind)):
+            if isinstance(nodes, _ProductRule):
                 m = [np.empty(sub.size) for _ in range(3)]
-                if not _pk.rule_moments(g, nodes, mu, w, guard, *m):
+                if not _pk.rule_linearise(nodes.c, nodes.R, nodes.s, nodes.x1, nodes.xg, nodes.w,
+                                          *_rule_function(name, param), guard, *m):
                     raise NotBatchable(f"{name}: non-finite moments")
                 eg[sub], egv[sub], var_g[sub] = m
                 continue
+            w = w[0]
+            mu = x.c[sub]
+            with np.errstate(all="ignore"):
+                g = fn(nodes)
             if guard:
                 bad = ~np.isfinite(g)
                 if bad.any():        # (rare: the checks only then)
@@ -484,7 +503,7 @@ def _unary(x, name, param=None):
 #: np.power's (both ~correctly rounded: the moments move by ~1e-16 relative), ~8x cheaper
 _FAST = {("power", 0.25): lambda x: np.sqrt(np.sqrt(x))}
 
-_QUAD_BUDGET = 2 ** 16      # nodes x rows per quadrature chunk (cache-sized arrays)
+_QUAD_BUDGET = 2 ** 16      # nodes x rows per COS-grid quadrature chunk (cache-sized arrays)
 _TABLE_BUDGET = 2 ** 17      # cells x rows per quantile table chunk (measured: ~12 % faster than 2^16)
 
 
@@ -502,7 +521,7 @@ def _quadrature(x, idx, cols, kind):
         ok = np.ones(idx.size, dtype=bool) if sp.rule == "product" else \
             _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7, probe=GAUSS_MAX_TERMS)
         if ok.any():
-            yield from _product_chunks(idx[ok], c[ok], coef[ok], k)
+            yield idx[ok], _product_rule(c[ok], coef[ok], k)
         if ok.all():
             return
         idx, coef, c = idx[~ok], coef[~ok], c[~ok]

@@ -12,8 +12,8 @@ ratios from exact values -- rounding <= ~1e-14 absolute against direct np.exp / 
 np.cos (tests/test_mlx90640_batch.py), far below what the numbers it feeds resolve. The others
 fuse a row's passes into one loop without (rows x n) temporaries: the cdf table and quantile
 inversion (:func:`table_quantiles`, one merge pass per row), the real FFT's input
-(:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's moments
-(:func:`rule_moments`) and the product's moments (:func:`product_moments`). Sums run in
+(:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's nodes, g
+at them and the moments (:func:`rule_linearise`) and the product's moments (:func:`product_moments`). Sums run in
 order (no fastmath: no reassociation), so results move from the numpy passes' by rounding only
 (batch vs per-pixel path: still <= ~1e-12 relative). No parallel (the cores are shared).
 Imported only by ``pixel_batch`` (numba's import and first call from its cache take ~1 s).
@@ -165,56 +165,117 @@ def table_quantiles(Z, q, a, h, out):
             out[r, order[kk]] = np.nan
 
 
+#: the functions :func:`rule_linearise` evaluates (``pixel_batch._RULE_FUNCTIONS``)
+RECIPROCAL, FOURTH_ROOT, POWER = 0, 1, 2
+
+
 @numba.njit(cache=True, error_model="numpy")
-def rule_moments(g, nodes, mu, w, guard, eg, egv, var_g):
-    """Per row of the product rule's nodes (rows x n, one set of weights ``w``): E g, E g (v - mu)
-    and the centred Var g = E (g - E g)^2 (``pixel_batch._unary``; centred as the core computes
-    it) into eg, egv, var_g. ``guard``: a non-finite g at a node of weight <= 1e-14 counts as 0
-    (the core's rule for a function's domain edge); returns False if one has a larger weight."""
-    rows, n = g.shape
-    for r in range(rows):
-        s = 0.0
+def _rule_nodes(c, R, s, x1, xg, out, scratch):
+    """One row's product-rule nodes into ``out``: out[(..(i_1 n1 + i_2) n1 ..) ng + l] =
+    ((c + R_1 x1_i1) + R_2 x1_i2 ..) + s xg_l (these sums in this order; ``xg`` empty: no
+    Gaussian part), stage by stage (``scratch``: 2 rows of >= n / ng values and one of >= the 1-D
+    rules' sizes for the stage's products R x)."""
+    nu = R.size
+    stages = nu + (1 if xg.size else 0)
+    out[0] = c
+    scratch[0, 0] = c
+    rx = scratch[2]
+    n = 1
+    for i in range(stages):
+        rad = R[i] if i < nu else s
+        x = x1 if i < nu else xg
+        m = x.size
+        for j in range(m):
+            rx[j] = rad * x[j]
+        src = scratch[i % 2]
+        dst = out if i == stages - 1 else scratch[(i + 1) % 2]
+        for p in range(n):
+            v = src[p]
+            for j in range(m):
+                dst[p * m + j] = v + rx[j]
+        n *= m
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _row_moments(g, v, w, m, guard):
+    """(E g, E g (v - m), Var g centred, ok) of one row (``rule_linearise``)."""
+    n = w.size
+    # (4 interleaved partial sums, added pairwise at the end: the sequential sums' add latency
+    # bound the loop; rounding only moves, ~1e-16 of the terms' scale)
+    a0 = a1 = a2 = a3 = 0.0
+    b0 = b1 = b2 = b3 = 0.0
+    n4 = n - n % 4
+    for i in range(0, n4, 4):
+        a0 += g[i] * w[i]
+        a1 += g[i + 1] * w[i + 1]
+        a2 += g[i + 2] * w[i + 2]
+        a3 += g[i + 3] * w[i + 3]
+        b0 += (g[i] * (v[i] - m)) * w[i]
+        b1 += (g[i + 1] * (v[i + 1] - m)) * w[i + 1]
+        b2 += (g[i + 2] * (v[i + 2] - m)) * w[i + 2]
+        b3 += (g[i + 3] * (v[i + 3] - m)) * w[i + 3]
+    for i in range(n4, n):
+        a0 += g[i] * w[i]
+        b0 += (g[i] * (v[i] - m)) * w[i]
+    sm = (a0 + a1) + (a2 + a3)
+    sv = (b0 + b1) + (b2 + b3)
+    if guard and not (math.isfinite(sm) and math.isfinite(sv)):
+        # (a non-finite g somewhere: the sums again, one at a negligible weight counting as 0)
+        sm = 0.0
         sv = 0.0
-        m = mu[r]
         for i in range(n):
-            gi = g[r, i]
-            if guard and not math.isfinite(gi):
+            if not math.isfinite(g[i]):
                 if w[i] > 1e-14:
-                    return False
-                gi = 0.0
-                g[r, i] = 0.0
-            s += gi * w[i]
-            sv += (gi * (nodes[r, i] - m)) * w[i]
-        ss = 0.0
-        for i in range(n):
-            d = g[r, i] - s
-            ss += (d * d) * w[i]
-        eg[r] = s
+                    return sm, sv, 0.0, False
+                g[i] = 0.0
+            sm += g[i] * w[i]
+            sv += (g[i] * (v[i] - m)) * w[i]
+    c0 = c1 = c2 = c3 = 0.0
+    for i in range(0, n4, 4):
+        d0, d1, d2, d3 = g[i] - sm, g[i + 1] - sm, g[i + 2] - sm, g[i + 3] - sm
+        c0 += (d0 * d0) * w[i]
+        c1 += (d1 * d1) * w[i + 1]
+        c2 += (d2 * d2) * w[i + 2]
+        c3 += (d3 * d3) * w[i + 3]
+    for i in range(n4, n):
+        d = g[i] - sm
+        c0 += (d * d) * w[i]
+    return sm, sv, (c0 + c1) + (c2 + c3), True
+
+
+@numba.njit(cache=True, error_model="numpy")
+def rule_linearise(c, R, s, x1, xg, w, code, p, guard, eg, egv, var_g):
+    """``pixel_batch._unary``'s moments by the product rule for rows of forms c + sum_u R_u U_u +
+    s Z (``pixel_batch._product_rule``: half-widths R, Gaussian std s, the 1-D rules' nodes x1 /
+    xg, the tensor weights w): per row its nodes (:func:`_rule_nodes`), g at them (``code``:
+    RECIPROCAL 1 / v, FOURTH_ROOT sqrt(sqrt(v)), POWER v ** p), E g, E g (v - c) and the centred
+    Var g = E (g - E g)^2 (centred as the core computes it) into eg, egv, var_g -- one pass per
+    row in cache instead of (rows x nodes) arrays for the nodes, g and each product.
+    ``guard``: a non-finite g at a node of weight <= 1e-14 counts as 0 (the core's rule for a
+    function's domain edge); returns False if one has a larger weight."""
+    rows = c.size
+    n = w.size
+    v = np.empty(n)
+    g = np.empty(n)
+    scratch = np.empty((3, max(n, x1.size, xg.size)))
+    for r in range(rows):
+        _rule_nodes(c[r], R[r], s[r], x1, xg, v, scratch)
+        if code == RECIPROCAL:
+            for i in range(n):
+                g[i] = 1.0 / v[i]
+        elif code == FOURTH_ROOT:
+            for i in range(n):
+                g[i] = math.sqrt(math.sqrt(v[i]))
+        else:
+            for i in range(n):
+                g[i] = v[i] ** p
+        sm, sv, ss, ok = _row_moments(g, v, w, c[r], guard)
+        if not ok:
+            return False
+        eg[r] = sm
         egv[r] = sv
         var_g[r] = ss
     return True
-
-
-@numba.njit(cache=True, error_model="numpy")
-def product_nodes(c, R, s, x1, xg, out):
-    """The product rule's nodes of rows of forms c + sum_u R_u x_u + s z (``pixel_batch._product_rule``):
-    out[r, (..(i_1 n1 + i_2) n1 ..) ng + l] = ((c_r + R_r1 x1_i1) + R_r2 x1_i2 ..) + s_r xg_l, the
-    same sums in the same order as the former numpy outer sums (one pass per row instead of a
-    whole-array pass and a temporary per node; ``xg`` empty: no Gaussian part)."""
-    rows, nu = R.shape
-    ng = xg.size
-    for r in range(rows):
-        out[r, 0] = c[r]
-        n = 1
-        for i in range(nu + (1 if ng else 0)):
-            rad = R[r, i] if i < nu else s[r]
-            x = x1 if i < nu else xg
-            m = x.size
-            for p in range(n - 1, -1, -1):        # (in place from the back: the writes land at >= p m)
-                v = out[r, p]
-                for j in range(m - 1, -1, -1):
-                    out[r, p * m + j] = v + rad * x[j]
-            n *= m
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -111,6 +111,7 @@ class Space:
         self.max_terms = max_terms
         self.kind, self.var, self.k3, self.k4, self.err, self.node_src, self.shared = ([] for _ in range(7))
         self._by_id = {}
+        self._arrays = {}
 
     def add(self, kind, var, k3, k4, err, node_src=None, shared=None):
         self.kind.append(int(kind))
@@ -142,8 +143,15 @@ class Space:
         return self.add(-1, 0.0, 0.0, 0.0, err)
 
     def arrays(self, n):
-        return (np.array(self.var[:n]), np.array(self.k3[:n]), np.array(self.k4[:n]),
-                np.array(self.kind[:n], dtype=np.int64))
+        """(var, k3, k4, kind) of the first n columns (cached: columns are only appended, and a
+        conversion asks for them ~200 times)."""
+        out = self._arrays.get(n)
+        if out is None:
+            out = self._arrays[n] = (np.array(self.var[:n]), np.array(self.k3[:n]), np.array(self.k4[:n]),
+                                     np.array(self.kind[:n], dtype=np.int64))
+            for a in out:
+                a.flags.writeable = False
+        return out
 
     def err_matrix(self, n):
         return np.column_stack([np.broadcast_to(np.asarray(e, dtype=float), (self.rows,))
@@ -1042,7 +1050,9 @@ class _AuxRows:
         for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
             vals = [getattr(x, name) for x in auxes]
             v = vals[0]
-            if all(u is v for u in vals):
+            # (the same value in every block: the same object, or equal plain numbers -- each
+            # stratum's _Aux computes its own floats for the quantities that do not depend on it)
+            if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
                 if hasattr(v, "_o") and hasattr(v, "form"):
                     v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + v
             else:       # per block: each lifted on all rows (its sources' columns), its block's rows kept

@@ -68,10 +68,13 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
     RC = np.empty(nu + 1)
     RS = np.empty(nu + 1)
     x = np.empty(nu + 1)
+    it = np.empty(nb)        # 1 / t at the row's terms: one division per term, not one per sinc
     for r in range(R):
         p = pw[r]
         re[:] = 0.0
         im[:] = 0.0
+        for m in range(nb):
+            it[m] = 1.0 / ((k0 + m) * p)
         for j in range(J):
             wj = w[j]
             alpha = 0.5 * s2[j, r] * p * p
@@ -93,7 +96,7 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
             th[0] = theta_c[j, r]
             for i in range(nu):
                 if W[j, r, i] != 0.0:
-                    x[na] = W[j, r, i]
+                    x[na] = 1.0 / W[j, r, i]
                     th[na] = W[j, r, i] * p
                     na += 1
             for a in range(na):
@@ -108,8 +111,9 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
                 for a in range(1, na):
                     ca, sa, xa = C[a], S[a], x[a]
                     cla, sla = cl[a], sl[a]
+                    ito = it[o:o + B]
                     for m in range(B):
-                        buf[m] *= (sa * cla[m] + ca * sla[m]) / (xa * ((kb + m) * p))
+                        buf[m] *= (sa * cla[m] + ca * sla[m]) * (ito[m] * xa)
                 if kb == 0:
                     buf[0] = A               # (sinc(0) = 1)
                 ca, sa = C[0], S[0]

@@ -894,16 +894,29 @@ def mixture_series(comps, weights, tolerance):
     target = tolerance * sd
     skip = 1e-5 * target / width
 
-    def bound(t, r):           # sum_j w_j B_j(t) (rows r x frequencies t > 0)
-        out = 0.0
-        for wj, (_, s2, W, _, _) in zip(w, comps):
-            log_b = -0.5 * s2[r, None] * t * t
-            lt = np.log(t)
-            with np.errstate(divide="ignore"):
-                for i in range(W.shape[1]):
-                    x = W[r, i:i + 1]
-                    log_b = log_b - np.where(x * t <= _al.SINC_SWITCH, t * t / 6.0 * x * x, np.log(x) + lt)
-            out = out + wj * np.exp(log_b)
+    # the components stacked (the bound's and the kernel's inputs): phase angles (c_j - a) pi /
+    # width, Gaussian variances, uniform half-widths (padded with zeros in front: no term)
+    pw_all = math.pi / width
+    theta = np.array([(p[0] - lo) * pw_all for p in comps])
+    S2 = np.array([p[1] for p in comps])
+    nu = max(p[2].shape[1] for p in comps)
+    Wst = np.zeros((len(comps), rows, nu))
+    for j, p in enumerate(comps):
+        Wst[j, :, nu - p[2].shape[1]:] = p[2]
+    with np.errstate(divide="ignore"):
+        logW = np.log(Wst)
+
+    def bound(t, r):           # sum_j w_j B_j(t) (rows r x frequencies t > 0), every component at once
+        t = t[None]
+        log_b = -0.5 * S2[:, r, None] * t * t
+        lt = np.log(t)
+        for i in range(nu):    # (a padded zero takes the first branch: exactly 0)
+            x = Wst[:, r, i, None]
+            log_b = log_b - np.where(x * t <= _al.SINC_SWITCH, t * t / 6.0 * x * x, logW[:, r, i, None] + lt)
+        e = np.exp(log_b)
+        out = w[0] * e[0]
+        for j in range(1, w.size):
+            out = out + w[j] * e[j]
         return out
 
     # the bound at every power-of-two K the doubling can ask for, all rows in one call (a call
@@ -915,16 +928,6 @@ def mixture_series(comps, weights, tolerance):
         j = int(np.searchsorted(ks, K))
         b = at_k[r, j] if j < ks.size and ks[j] == K else bound((K * math.pi / width[r])[:, None], r)[:, 0]
         return _cond.tail_bound(b, K, width[r])
-
-    # the components stacked for the kernel: phase angles (c_j - a) pi / width, Gaussian variances,
-    # uniform half-widths (padded with zeros: no term)
-    pw_all = math.pi / width
-    theta = np.array([(p[0] - lo) * pw_all for p in comps])
-    S2 = np.array([p[1] for p in comps])
-    nu = max(p[2].shape[1] for p in comps)
-    Wst = np.zeros((len(comps), rows, nu))
-    for j, p in enumerate(comps):
-        Wst[j, :, nu - p[2].shape[1]:] = p[2]
 
     def chunk(r, k0, k1):      # sum_j w_j phi_j(t) exp(-i t a) and its magnitude (the bound where skipped)
         phi = np.empty((r.size, k1 - k0), dtype=complex)

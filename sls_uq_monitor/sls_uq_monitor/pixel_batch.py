@@ -1275,6 +1275,13 @@ def _frame_rows(T, mine, bad, nbs, index, block=None):
         cached = T._columns = (n, var, k4, kind, T.space.err_matrix(n),
                                np.array([s is not None for s in T.space.shared[:n]], dtype=bool))
     _, var, k4, kind, err, shared = cached
+    rows_of = getattr(T, "_rows_of", None)    # (the same rows in every block: found once)
+    if rows_of is None:
+        pos = {p: i for i, p in enumerate(T.pixels)}
+        good = [p for p in mine if p not in bad]
+        rows_of = T._rows_of = (pos, np.array([pos[p] for p in good], dtype=np.int64),
+                                np.array([index[p] for p in good], dtype=np.int64))
+    pos, r_good, out_good = rows_of
     if block is not None:
         k, m = block
         rows = slice(k * m, (k + 1) * m)
@@ -1282,12 +1289,9 @@ def _frame_rows(T, mine, bad, nbs, index, block=None):
         px, T = T.pixels, Forms(T.space, T.c[rows], T.A[rows][:, cols])
         T.pixels = px
         var, k4, kind, err, shared = var[cols], k4[cols], kind[cols], err[rows][:, cols], shared[cols]
-    pos = {p: i for i, p in enumerate(T.pixels)}
     out = []
-    good = [p for p in mine if p not in bad]
-    if good:
-        r = np.array([pos[p] for p in good])
-        out.append((np.array([index[p] for p in good]), T.c[r], T.A[r], var, kind, k4, err[r]))
+    if r_good.size:
+        out.append((out_good, T.c[r_good], T.A[r_good], var, kind, k4, err[r_good]))
     own = ~shared
     for p, nb in nbs.items():
         r = [pos[j] for j in nb]

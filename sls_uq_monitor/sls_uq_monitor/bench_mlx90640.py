@@ -11,7 +11,8 @@ auxiliary words quantised too; ``quant``: quantisation only -- slow, see the REA
 method for one pixel (400) by the per-pixel path (the conversion on the core's values, then
 ``uq.evaluate``), all pixels by the per-pixel path (once: seconds) and all pixels by the
 all-pixel evaluator (``pixel_batch``), wall times (median of ``repeats`` after a warm-up, the
-per-pixel all-pixel run once; for the batch also its median process CPU time), the ratio, and
+per-pixel all-pixel run once; for the batch also its median process CPU time: on 2 shared cores the
+wall time also counts the other processes' turns), the ratio, and
 the largest relative differences of the two all-pixel results (mean, std, the 101 quantiles of the CLI); the same for the batch with the
 core's COS-grid quadrature in every linearisation (``rule="core"``) instead of the product rule
 where the core's series converges by 512 terms (the default, ``pixel_batch``). The issue's targets (<= 10 ms for one
@@ -108,8 +109,10 @@ def run(cases, repeats=3):
             cpu = []
             all_b, got = _timed(lambda c=case, k=cond: _batch(params, frames, pixels, c, options, condition=k),
                                 repeats, cpu)
-            one_b, _ = _timed(lambda c=case, k=cond: _batch(params, frames, [400], c, options, condition=k), repeats)
+            one_b, _ = _timed(lambda c=case, k=cond: _batch(params, frames, [400], c, options, condition=k), repeats,
+                              cpu)
             row.update({f"{tag}one_pixel_per_pixel_ms": one_s * 1e3, f"{tag}one_pixel_batch_ms": one_b * 1e3,
+                        f"{tag}one_pixel_batch_cpu_ms": cpu[1] * 1e3,
                         f"{tag}all_pixels_batch_ms": all_b * 1e3, f"{tag}all_pixels_batch_cpu_ms": cpu[0] * 1e3,
                         f"{tag}methods": sorted({g[3] for g in got})})
             if cond:
@@ -133,7 +136,8 @@ def report(res):
     for c in res["cases"]:
         d = c["max_rel_diff"]
         lines += [f"{c['case']} ({c['pixels']} pixels; {', '.join(c['methods'])}):",
-                  f"  one pixel:  per-pixel path {c['one_pixel_per_pixel_ms']:8.1f} ms   batch {c['one_pixel_batch_ms']:8.1f} ms",
+                  f"  one pixel:  per-pixel path {c['one_pixel_per_pixel_ms']:8.1f} ms   batch {c['one_pixel_batch_ms']:8.1f} ms"
+                  f" (CPU {c['one_pixel_batch_cpu_ms']:.1f} ms)",
                   f"  all pixels: per-pixel path {c['all_pixels_per_pixel_ms']:8.0f} ms   batch {c['all_pixels_batch_ms']:8.0f} ms"
                   f" (CPU {c['all_pixels_batch_cpu_ms']:.0f} ms)   ratio {c['ratio_per_pixel_to_batch']:.1f}x",
                   f"  batch vs per-pixel, largest relative difference: mean {d['mean']:.1e}, std {d['std']:.1e}, "

@@ -507,8 +507,9 @@ def _unary(x, name, param=None):
     return _with_residual(sp, eg, x.A * beta[:, None], np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
 
 
-#: the conversion's ``** 0.25`` at the quadrature nodes as two square roots: within an ulp of
-#: np.power's (both ~correctly rounded: the moments move by ~1e-16 relative), ~8x cheaper
+#: the conversion's ``** 0.25`` at the COS grid's nodes as two square roots (as the product rule's
+#: kernel, ``pixel_kernels.FOURTH_ROOT``): within an ulp of np.power's (both ~correctly rounded: the
+#: moments move by ~1e-16 relative), ~8x cheaper
 _FAST = {("power", 0.25): lambda x: np.sqrt(np.sqrt(x))}
 
 _QUAD_BUDGET = 2 ** 16      # nodes x rows per COS-grid quadrature chunk (cache-sized arrays)
@@ -576,7 +577,7 @@ def _grid_nodes(idx, a, b, Fk, Kt):
             yield idx[r], nodes, wq / wq.sum(axis=1, keepdims=True)
 
 
-#: the product rule (``rule="gauss"``, ``rule="product"``): ``core.linearise.product_rule``, for
+#: the product rule (``rule="gauss"``, ``rule="product"``): :class:`_ProductRule`, for
 #: forms of at most GAUSS_MAX_UNIFORMS uniform terms (``rule="gauss"``: where the core's COS series
 #: converges by GAUSS_MAX_TERMS terms; ``rule="product"``: wherever, as the core's conditioned path)
 GAUSS_MAX_UNIFORMS = _lin.PRODUCT_MAX_UNIFORMS

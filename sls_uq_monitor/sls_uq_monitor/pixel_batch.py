@@ -144,13 +144,11 @@ class Space:
 
     def arrays(self, n):
         """(var, k3, k4, kind) of the first n columns (cached: columns are only appended, and a
-        conversion asks for them ~200 times)."""
+        conversion asks for them ~200 times; callers do not write to them)."""
         out = self._arrays.get(n)
         if out is None:
             out = self._arrays[n] = (np.array(self.var[:n]), np.array(self.k3[:n]), np.array(self.k4[:n]),
                                      np.array(self.kind[:n], dtype=np.int64))
-            for a in out:
-                a.flags.writeable = False
         return out
 
     def err_matrix(self, n):
@@ -434,14 +432,24 @@ def _product_rule(c, coef, k):
     R = np.ascontiguousarray(np.abs(coef[:, u]) * _SQRT3)
     g = ~u
     s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
-    w = np.ones(1)
-    for _ in range(R.shape[1]):
-        w = np.multiply.outer(w, _lin._GL[1] / 2.0).ravel()
-    xg = np.empty(0)
-    if np.any(s > 0):
-        xg = _lin._GH[0]
-        w = np.multiply.outer(w, _lin._GH[1] / _lin._GH[1].sum()).ravel()
-    return _ProductRule(np.ascontiguousarray(c), R, s, _lin._GL[0], xg, w)
+    gauss = bool(np.any(s > 0))
+    key = (R.shape[1], gauss, id(_lin._GL), id(_lin._GH))
+    hit = _RULE_WEIGHTS.get(key)
+    if hit is None or hit[0] is not _lin._GL or hit[1] is not _lin._GH:
+        w = np.ones(1)
+        for _ in range(R.shape[1]):
+            w = np.multiply.outer(w, _lin._GL[1] / 2.0).ravel()
+        if gauss:
+            w = np.multiply.outer(w, _lin._GH[1] / _lin._GH[1].sum()).ravel()
+        if len(_RULE_WEIGHTS) >= 16:
+            _RULE_WEIGHTS.clear()
+        hit = _RULE_WEIGHTS[key] = (_lin._GL, _lin._GH, w)
+    return _ProductRule(np.ascontiguousarray(c), R, s, _lin._GL[0], _lin._GH[0] if gauss else _NO_NODES, hit[2])
+
+
+#: the tensor weights per (uniform terms, Gaussian part, the 1-D rules) (the same for every row)
+_RULE_WEIGHTS: dict = {}
+_NO_NODES = np.empty(0)
 
 
 #: the functions the compiled product rule evaluates: (name, param) -> (code, p)
@@ -608,6 +616,19 @@ def _clip_forms(x, lo, hi):
     lo_f, hi_f = _clip.clip_bounds(lo, hi)
     var = x.var()
     flat = var <= 0.0
+    uni = (kind == _UNIFORM).astype(float)
+    if not flat.any():
+        # (the usual case first, on whole arrays: every row far from both bounds or wholly beyond
+        # one -- see below)
+        margin = (np.abs(x.A) @ uni) * _SQRT3 + 40.0 * np.sqrt(var)
+        d_lo, d_hi = x.c - lo_f, hi_f - x.c
+        inside = (d_lo > margin) & (d_hi > margin)
+        if inside.all():
+            return Forms(sp, x.c.copy(), x.A.copy())
+        below, above = d_lo < -margin, (d_hi < -margin) & (d_lo > margin)
+        if np.all(inside | below | above):
+            beta = np.where(inside, 1.0, 0.0)
+            return Forms(sp, np.where(inside, x.c, np.where(below, lo_f, hi_f)), x.A * beta[:, None])
     # a form without a real source (a constant plus phantoms): the clipped constant, the
     # coefficients kept inside the bounds (the core's var <= 0 branch)
     eg = np.minimum(np.maximum(x.c, lo_f), hi_f)
@@ -615,12 +636,12 @@ def _clip_forms(x, lo, hi):
     sr = np.zeros(x.c.size)
     perr = np.zeros(x.c.size)
     live = np.flatnonzero(~flat)
-    if live.size:
+    if live.size and flat.any():
         # far from both bounds, or wholly beyond one (by the uniform half-widths + 40 std): the
         # closed form's tail moments and Edgeworth terms underflow to exactly 0 there, so the core
         # keeps the value (a phantom of error 0) or takes the bound: no need to compute them
         c = x.c[live]
-        margin = (np.abs(x.A[live]) * (kind == _UNIFORM)[None, :]).sum(axis=1) * _SQRT3 + 40.0 * np.sqrt(var[live])
+        margin = (np.abs(x.A[live]) @ uni) * _SQRT3 + 40.0 * np.sqrt(var[live])
         d_lo, d_hi = c - lo_f, hi_f - c
         inside = (d_lo > margin) & (d_hi > margin)
         below, above = d_lo < -margin, (d_hi < -margin) & (d_lo > margin)

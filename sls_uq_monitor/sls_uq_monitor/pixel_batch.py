@@ -1142,7 +1142,8 @@ class _LevelTable:
     """The quantiles Q (pixels, levels) of every pixel at the sorted ``levels``; :meth:`at` gives
     the columns of asked levels (None if one is not tabulated). Every pixel's law is asked the
     same levels (the CLI, the benchmark): those columns are picked once per set of levels (cached
-    by the levels' bytes), so 768 pixels x 101 levels cost no per-level Python work."""
+    by the levels' bytes), so 768 pixels x 101 levels cost no per-level Python work; the levels are
+    checked (``check_quantile_levels``: a ValueError outside [0, 1]) when first asked, not per pixel."""
 
     def __init__(self, levels, Q):
         self.levels, self.Q = levels, Q
@@ -1152,6 +1153,7 @@ class _LevelTable:
         key = qa.tobytes()
         sub = self._cache.get(key, False)
         if sub is False:
+            check_quantile_levels(qa)
             j = np.minimum(np.searchsorted(self.levels, qa), self.levels.size - 1)
             sub = self.Q[:, j] if np.array_equal(self.levels[j], qa) else None
             if len(self._cache) > 16:
@@ -1176,8 +1178,8 @@ class PixelLaw:
         return float(self._laws.std[self._row])
 
     def quantile(self, q):
-        qa = check_quantile_levels(q)
-        sub = self._table.at(qa.reshape(-1))
+        qa = np.asarray(q, dtype=float)
+        sub = self._table.at(qa.reshape(-1))      # (it checks the levels)
         if sub is None:
             out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]
         else:

@@ -56,14 +56,17 @@ sees stratum k's emissivity, a new uniform source; every step by the core's prod
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
 ``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to <= 4e-12
-relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~190 ms, was
-~450-600 ms before the kernels): ~35 % the two conversions of 1536 rows (of which ~1/3 the core's
-product-rule nodes, ``linearise.product_rule``, ~1/10 ``** 0.25`` as two square roots), ~25 %
-the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer
-smooth the law's kinks; ``pixel_kernels.mixture_cf``), ~30 % the cdf tables (4096 cells per
-pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~35 ms: a floor at the
-core's table size, >= 4 cells per COS term). The loops numpy cannot fuse are numba kernels
-(``pixel_kernels``).
+relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140-150 ms,
+was ~190 ms before the fused product rule, ~450-600 ms before the kernels): ~35 % the cdf tables
+(4096 cells per pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~31 ms: a
+floor at the core's table size, >= 4 cells per COS term; ``pixel_kernels.table_quantiles`` ~14 ms),
+~25 % the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no
+longer smooth the law's kinks; ``pixel_kernels.mixture_cf`` ~18 ms), ~25 % the two conversions of
+1536 rows (the product rule's nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``,
+~10 ms; the rest ~50 vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
+(~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms (of which the strata's ``_Aux``
+on the core's values ~1.2 ms), the mixture's series ~1.3 ms. The loops numpy cannot fuse are
+numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then

@@ -906,28 +906,27 @@ def mixture_series(comps, weights, tolerance):
     sd = np.sqrt(c2)
     rows = mean.size
     L = 10.0 if tolerance >= 1e-9 else 12.0
-    lo, hi = np.full(rows, np.inf), np.full(rows, -np.inf)
-    for c, s2, W, k2, k4 in comps:            # each component's interval (affine_law._cos's rule)
-        half = _half_width(k2, k4, W, L)
-        a, b = c - half, c + half
-        sup = W.sum(axis=1)
-        bounded = s2 == 0.0
-        a = np.where(bounded, np.maximum(a, c - sup), a)
-        b = np.where(bounded, np.minimum(b, c + sup), b)
-        lo, hi = np.minimum(lo, a), np.maximum(hi, b)
+    # the components stacked (the intervals', the bound's and the kernel's inputs): Gaussian
+    # variances, uniform half-widths (ascending, padded with zeros in front: no term, no width)
+    J = len(comps)
+    S2 = np.array([p[1] for p in comps])
+    nu = max(p[2].shape[1] for p in comps)
+    Wst = np.zeros((J, rows, nu))
+    for j, p in enumerate(comps):
+        Wst[j, :, nu - p[2].shape[1]:] = p[2]
+    # each component's interval (affine_law._cos's rule), all at once; their union
+    half = _half_width(K2.ravel(), np.array([p[4] for p in comps]).ravel(), Wst.reshape(J * rows, nu),
+                       L).reshape(J, rows)
+    a, b = C - half, C + half
+    sup = Wst.sum(axis=2)
+    bounded = S2 == 0.0
+    lo = np.where(bounded, np.maximum(a, C - sup), a).min(axis=0)
+    hi = np.where(bounded, np.minimum(b, C + sup), b).max(axis=0)
     width = hi - lo
     target = tolerance * sd
     skip = 1e-5 * target / width
-
-    # the components stacked (the bound's and the kernel's inputs): phase angles (c_j - a) pi /
-    # width, Gaussian variances, uniform half-widths (padded with zeros in front: no term)
     pw_all = math.pi / width
-    theta = np.array([(p[0] - lo) * pw_all for p in comps])
-    S2 = np.array([p[1] for p in comps])
-    nu = max(p[2].shape[1] for p in comps)
-    Wst = np.zeros((len(comps), rows, nu))
-    for j, p in enumerate(comps):
-        Wst[j, :, nu - p[2].shape[1]:] = p[2]
+    theta = (C - lo[None, :]) * pw_all[None, :]       # phase angles (c_j - a) pi / width
     with np.errstate(divide="ignore"):
         logW = np.log(Wst)
 

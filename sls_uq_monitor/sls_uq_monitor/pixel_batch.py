@@ -962,6 +962,10 @@ def mixture_series(comps, weights, tolerance):
         return phi, mag
 
     out_Fk, Kfin = _doubled_series(rows, chunk, tail, width, target)
+    (K, parts), *more = out_Fk.items()
+    if not more and len(parts) == 1 and parts[0][0].size == rows:   # (the usual case: all rows at one K)
+        Fk = np.empty((rows, K))               # (written whole by the trim: no zeros, no copy)
+        return mean, sd, lo, hi, Fk, _pk.series_trim(parts[0][1], 2.0 / width, K, Fk)
     Kt = np.zeros(rows, dtype=np.int64)
     Fk = np.zeros((rows, int(Kfin.max())))
     for K, parts in out_Fk.items():

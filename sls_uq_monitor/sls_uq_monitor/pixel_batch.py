@@ -56,14 +56,17 @@ sees stratum k's emissivity, a new uniform source; every step by the core's prod
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
 ``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to <= 4e-12
-relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~190 ms, was
-~450-600 ms before the kernels): ~35 % the two conversions of 1536 rows (of which ~1/3 the core's
-product-rule nodes, ``linearise.product_rule``, ~1/10 ``** 0.25`` as two square roots), ~25 %
-the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer
-smooth the law's kinks; ``pixel_kernels.mixture_cf``), ~30 % the cdf tables (4096 cells per
-pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~35 ms: a floor at the
-core's table size, >= 4 cells per COS term). The loops numpy cannot fuse are numba kernels
-(``pixel_kernels``).
+relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140-150 ms,
+was ~190 ms before the fused product rule, ~450-600 ms before the kernels): ~35 % the cdf tables
+(4096 cells per pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~31 ms: a
+floor at the core's table size, >= 4 cells per COS term; ``pixel_kernels.table_quantiles`` ~14 ms),
+~25 % the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no
+longer smooth the law's kinks; ``pixel_kernels.mixture_cf`` ~18 ms), ~25 % the two conversions of
+1536 rows (the product rule's nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``,
+~10 ms; the rest ~50 vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
+(~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms (of which the strata's ``_Aux``
+on the core's values ~1.2 ms), the mixture's series ~1.3 ms. The loops numpy cannot fuse are
+numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then
@@ -111,6 +114,7 @@ class Space:
         self.max_terms = max_terms
         self.kind, self.var, self.k3, self.k4, self.err, self.node_src, self.shared = ([] for _ in range(7))
         self._by_id = {}
+        self._arrays = {}
 
     def add(self, kind, var, k3, k4, err, node_src=None, shared=None):
         self.kind.append(int(kind))
@@ -142,8 +146,13 @@ class Space:
         return self.add(-1, 0.0, 0.0, 0.0, err)
 
     def arrays(self, n):
-        return (np.array(self.var[:n]), np.array(self.k3[:n]), np.array(self.k4[:n]),
-                np.array(self.kind[:n], dtype=np.int64))
+        """(var, k3, k4, kind) of the first n columns (cached: columns are only appended, and a
+        conversion asks for them ~200 times; callers do not write to them)."""
+        out = self._arrays.get(n)
+        if out is None:
+            out = self._arrays[n] = (np.array(self.var[:n]), np.array(self.k3[:n]), np.array(self.k4[:n]),
+                                     np.array(self.kind[:n], dtype=np.int64))
+        return out
 
     def err_matrix(self, n):
         return np.column_stack([np.broadcast_to(np.asarray(e, dtype=float), (self.rows,))
@@ -362,6 +371,16 @@ def _groups(x, merge=False):
     numbers, row by row, as a call per group)."""
     n = x.A.shape[1]
     var, _, _, kind = x.space.arrays(n)
+    if merge and x.space.rule == "product" and x.A.shape[0]:
+        # (the usual stacked case directly: every row uses as many columns, of the same kinds in
+        # the same order -- the merge below, without _row_groups' keys and a group per block)
+        used = (x.A != 0.0) & (var > 0.0)[None, :]
+        cnt = used.sum(axis=1)
+        if cnt[0] > 1 and np.all(cnt == cnt[0]):
+            cols = np.nonzero(used)[1].reshape(cnt.size, int(cnt[0]))
+            kr = kind[cols]
+            if np.all(kr == kr[:1]) and _product_eligible(kr[0]):
+                return [(np.arange(cnt.size), cols[0] if np.all(cols == cols[:1]) else cols)]
     groups = _row_groups(x.A, var, kind)
     if not merge or x.space.rule != "product" or len(groups) < 2:
         return groups
@@ -386,17 +405,67 @@ def _product_eligible(k):
 
 def _merged(x, idx, cols, kind):
     """_quadrature's product rule for a merged group (rows ``idx``, columns ``cols[i]`` per row)."""
-    yield from _product_chunks(idx, x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), kind[cols[0]])
+    yield idx, _product_rule(x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), kind[cols[0]])
 
 
-def _product_chunks(idx, c, coef, k):
-    """The product rule's (rows, nodes, weights) in row chunks of ~_QUAD_BUDGET nodes x rows
-    (cache-sized: the moments' passes over 1536 rows x 144 nodes ran from memory)."""
-    n = _lin.PRODUCT_NODES[0] ** int(np.sum(k == _UNIFORM)) * _lin.PRODUCT_NODES[1]
-    step = max(1, _QUAD_BUDGET // n)
-    for s0 in range(0, idx.size, step):
-        blk = slice(s0, s0 + step)
-        yield (idx[blk],) + _lin.product_rule(c[blk], coef[blk], k)
+class _ProductRule:
+    """The tensor-product rule for E g(v) over rows of forms v = c + sum_u a_u sqrt3 U_u (U_u
+    uniform on [-1, 1]) + s Z: Gauss-Legendre per uniform term, Gauss-Hermite for the Gaussian
+    rest (``core.linearise``'s nodes, as its one-form ``_product_nodes``); exact for polynomials of
+    degree < 2 n per term. The conversion's steps are analytic on each form's narrow range, so it
+    converges to machine precision with few nodes (unlike the COS density grid it needs no 4097
+    points and no DCT). Evaluated by ``pixel_kernels.rule_linearise`` (nodes, g and moments per
+    row); ``w``: the weights."""
+
+    def __init__(self, c, R, s, x1, xg, w):
+        self.c, self.R, self.s, self.x1, self.xg, self.w = c, R, s, x1, xg, w
+
+    def nodes(self):
+        """(rows x n) the nodes (as the kernel forms them: a test's view)."""
+        out = np.empty((self.c.size, self.w.size))
+        scratch = np.empty((3, max(self.w.size, self.x1.size, self.xg.size)))
+        for r in range(self.c.size):
+            _pk._rule_nodes(self.c[r], self.R[r], self.s[r], self.x1, self.xg, out[r], scratch)
+        return out
+
+
+def _product_rule(c, coef, k):
+    """The :class:`_ProductRule` of rows (c, coef) over columns of kinds ``k``."""
+    u = k == _UNIFORM
+    R = np.ascontiguousarray(np.abs(coef[:, u]) * _SQRT3)
+    g = ~u
+    s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
+    gauss = bool(np.any(s > 0))
+    key = (R.shape[1], gauss, id(_lin._GL), id(_lin._GH))
+    hit = _RULE_WEIGHTS.get(key)
+    if hit is None or hit[0] is not _lin._GL or hit[1] is not _lin._GH:
+        w = np.ones(1)
+        for _ in range(R.shape[1]):
+            w = np.multiply.outer(w, _lin._GL[1] / 2.0).ravel()
+        if gauss:
+            w = np.multiply.outer(w, _lin._GH[1] / _lin._GH[1].sum()).ravel()
+        if len(_RULE_WEIGHTS) >= 16:
+            _RULE_WEIGHTS.clear()
+        hit = _RULE_WEIGHTS[key] = (_lin._GL, _lin._GH, w)
+    return _ProductRule(np.ascontiguousarray(c), R, s, _lin._GL[0], _lin._GH[0] if gauss else _NO_NODES, hit[2])
+
+
+#: the tensor weights per (uniform terms, Gaussian part, the 1-D rules) (the same for every row)
+_RULE_WEIGHTS: dict = {}
+_NO_NODES = np.empty(0)
+
+
+#: the functions the compiled product rule evaluates: (name, param) -> (code, p)
+_RULE_FUNCTIONS = {("reciprocal", None): (_pk.RECIPROCAL, 0.0), ("power", 0.25): (_pk.FOURTH_ROOT, 0.25)}
+
+
+def _rule_function(name, param):
+    hit = _RULE_FUNCTIONS.get((name, param))
+    if hit is None and name == "power":
+        hit = (_pk.POWER, float(param))
+    if hit is None:
+        raise NotBatchable(f"{name}: the compiled product rule has no such function")
+    return hit
 
 
 def _unary(x, name, param=None):
@@ -416,16 +485,18 @@ def _unary(x, name, param=None):
             with np.errstate(all="ignore"):
                 eg[idx] = fn(c)
             continue
-        for sub, nodes, w in (_quadrature(x, idx, cols, kind) if cols.ndim == 1 else _merged(x, idx, cols, kind)):
-            mu = x.c[sub]
-            with np.errstate(all="ignore"):
-                g = fn(nodes)
-            if w.ndim == 1:         # the product rule: one set of weights for every row
+        for sub, nodes, *w in (_quadrature(x, idx, cols, kind) if cols.ndim == 1 else _merged(x, idx, cols, kind)):
+            if isinstance(nodes, _ProductRule):
                 m = [np.empty(sub.size) for _ in range(3)]
-                if not _pk.rule_moments(g, nodes, mu, w, guard, *m):
+                if not _pk.rule_linearise(nodes.c, nodes.R, nodes.s, nodes.x1, nodes.xg, nodes.w,
+                                          *_rule_function(name, param), guard, *m):
                     raise NotBatchable(f"{name}: non-finite moments")
                 eg[sub], egv[sub], var_g[sub] = m
                 continue
+            w = w[0]
+            mu = x.c[sub]
+            with np.errstate(all="ignore"):
+                g = fn(nodes)
             if guard:
                 bad = ~np.isfinite(g)
                 if bad.any():        # (rare: the checks only then)
@@ -447,11 +518,12 @@ def _unary(x, name, param=None):
     return _with_residual(sp, eg, x.A * beta[:, None], np.where(res, np.sqrt(np.where(res, res_var, 0.0)), 0.0))
 
 
-#: the conversion's ``** 0.25`` at the quadrature nodes as two square roots: within an ulp of
-#: np.power's (both ~correctly rounded: the moments move by ~1e-16 relative), ~8x cheaper
+#: the conversion's ``** 0.25`` at the COS grid's nodes as two square roots (as the product rule's
+#: kernel, ``pixel_kernels.FOURTH_ROOT``): within an ulp of np.power's (both ~correctly rounded: the
+#: moments move by ~1e-16 relative), ~8x cheaper
 _FAST = {("power", 0.25): lambda x: np.sqrt(np.sqrt(x))}
 
-_QUAD_BUDGET = 2 ** 16      # nodes x rows per quadrature chunk (cache-sized arrays)
+_QUAD_BUDGET = 2 ** 16      # nodes x rows per COS-grid quadrature chunk (cache-sized arrays)
 _TABLE_BUDGET = 2 ** 17      # cells x rows per quantile table chunk (measured: ~12 % faster than 2^16)
 
 
@@ -469,7 +541,7 @@ def _quadrature(x, idx, cols, kind):
         ok = np.ones(idx.size, dtype=bool) if sp.rule == "product" else \
             _cos(c, coef, k, x.space.arrays(x.A.shape[1])[2][cols], 1e-7, probe=GAUSS_MAX_TERMS)
         if ok.any():
-            yield from _product_chunks(idx[ok], c[ok], coef[ok], k)
+            yield idx[ok], _product_rule(c[ok], coef[ok], k)
         if ok.all():
             return
         idx, coef, c = idx[~ok], coef[~ok], c[~ok]
@@ -516,7 +588,7 @@ def _grid_nodes(idx, a, b, Fk, Kt):
             yield idx[r], nodes, wq / wq.sum(axis=1, keepdims=True)
 
 
-#: the product rule (``rule="gauss"``, ``rule="product"``): ``core.linearise.product_rule``, for
+#: the product rule (``rule="gauss"``, ``rule="product"``): :class:`_ProductRule`, for
 #: forms of at most GAUSS_MAX_UNIFORMS uniform terms (``rule="gauss"``: where the core's COS series
 #: converges by GAUSS_MAX_TERMS terms; ``rule="product"``: wherever, as the core's conditioned path)
 GAUSS_MAX_UNIFORMS = _lin.PRODUCT_MAX_UNIFORMS
@@ -547,6 +619,19 @@ def _clip_forms(x, lo, hi):
     lo_f, hi_f = _clip.clip_bounds(lo, hi)
     var = x.var()
     flat = var <= 0.0
+    uni = (kind == _UNIFORM).astype(float)
+    if not flat.any():
+        # (the usual case first, on whole arrays: every row far from both bounds or wholly beyond
+        # one -- see below)
+        margin = (np.abs(x.A) @ uni) * _SQRT3 + 40.0 * np.sqrt(var)
+        d_lo, d_hi = x.c - lo_f, hi_f - x.c
+        inside = (d_lo > margin) & (d_hi > margin)
+        if inside.all():
+            return Forms(sp, x.c.copy(), x.A.copy())
+        below, above = d_lo < -margin, (d_hi < -margin) & (d_lo > margin)
+        if np.all(inside | below | above):
+            beta = np.where(inside, 1.0, 0.0)
+            return Forms(sp, np.where(inside, x.c, np.where(below, lo_f, hi_f)), x.A * beta[:, None])
     # a form without a real source (a constant plus phantoms): the clipped constant, the
     # coefficients kept inside the bounds (the core's var <= 0 branch)
     eg = np.minimum(np.maximum(x.c, lo_f), hi_f)
@@ -554,12 +639,12 @@ def _clip_forms(x, lo, hi):
     sr = np.zeros(x.c.size)
     perr = np.zeros(x.c.size)
     live = np.flatnonzero(~flat)
-    if live.size:
+    if live.size and flat.any():
         # far from both bounds, or wholly beyond one (by the uniform half-widths + 40 std): the
         # closed form's tail moments and Edgeworth terms underflow to exactly 0 there, so the core
         # keeps the value (a phantom of error 0) or takes the bound: no need to compute them
         c = x.c[live]
-        margin = (np.abs(x.A[live]) * (kind == _UNIFORM)[None, :]).sum(axis=1) * _SQRT3 + 40.0 * np.sqrt(var[live])
+        margin = (np.abs(x.A[live]) @ uni) * _SQRT3 + 40.0 * np.sqrt(var[live])
         d_lo, d_hi = c - lo_f, hi_f - c
         inside = (d_lo > margin) & (d_hi > margin)
         below, above = d_lo < -margin, (d_hi < -margin) & (d_lo > margin)
@@ -821,29 +906,41 @@ def mixture_series(comps, weights, tolerance):
     sd = np.sqrt(c2)
     rows = mean.size
     L = 10.0 if tolerance >= 1e-9 else 12.0
-    lo, hi = np.full(rows, np.inf), np.full(rows, -np.inf)
-    for c, s2, W, k2, k4 in comps:            # each component's interval (affine_law._cos's rule)
-        half = _half_width(k2, k4, W, L)
-        a, b = c - half, c + half
-        sup = W.sum(axis=1)
-        bounded = s2 == 0.0
-        a = np.where(bounded, np.maximum(a, c - sup), a)
-        b = np.where(bounded, np.minimum(b, c + sup), b)
-        lo, hi = np.minimum(lo, a), np.maximum(hi, b)
+    # the components stacked (the intervals', the bound's and the kernel's inputs): Gaussian
+    # variances, uniform half-widths (ascending, padded with zeros in front: no term, no width)
+    J = len(comps)
+    S2 = np.array([p[1] for p in comps])
+    nu = max(p[2].shape[1] for p in comps)
+    Wst = np.zeros((J, rows, nu))
+    for j, p in enumerate(comps):
+        Wst[j, :, nu - p[2].shape[1]:] = p[2]
+    # each component's interval (affine_law._cos's rule), all at once; their union
+    half = _half_width(K2.ravel(), np.array([p[4] for p in comps]).ravel(), Wst.reshape(J * rows, nu),
+                       L).reshape(J, rows)
+    a, b = C - half, C + half
+    sup = Wst.sum(axis=2)
+    bounded = S2 == 0.0
+    lo = np.where(bounded, np.maximum(a, C - sup), a).min(axis=0)
+    hi = np.where(bounded, np.minimum(b, C + sup), b).max(axis=0)
     width = hi - lo
     target = tolerance * sd
     skip = 1e-5 * target / width
+    pw_all = math.pi / width
+    theta = (C - lo[None, :]) * pw_all[None, :]       # phase angles (c_j - a) pi / width
+    with np.errstate(divide="ignore"):
+        logW = np.log(Wst)
 
-    def bound(t, r):           # sum_j w_j B_j(t) (rows r x frequencies t > 0)
-        out = 0.0
-        for wj, (_, s2, W, _, _) in zip(w, comps):
-            log_b = -0.5 * s2[r, None] * t * t
-            lt = np.log(t)
-            with np.errstate(divide="ignore"):
-                for i in range(W.shape[1]):
-                    x = W[r, i:i + 1]
-                    log_b = log_b - np.where(x * t <= _al.SINC_SWITCH, t * t / 6.0 * x * x, np.log(x) + lt)
-            out = out + wj * np.exp(log_b)
+    def bound(t, r):           # sum_j w_j B_j(t) (rows r x frequencies t > 0), every component at once
+        t = t[None]
+        log_b = -0.5 * S2[:, r, None] * t * t
+        lt = np.log(t)
+        for i in range(nu):    # (a padded zero takes the first branch: exactly 0)
+            x = Wst[:, r, i, None]
+            log_b = log_b - np.where(x * t <= _al.SINC_SWITCH, t * t / 6.0 * x * x, logW[:, r, i, None] + lt)
+        e = np.exp(log_b)
+        out = w[0] * e[0]
+        for j in range(1, w.size):
+            out = out + w[j] * e[j]
         return out
 
     # the bound at every power-of-two K the doubling can ask for, all rows in one call (a call
@@ -856,16 +953,6 @@ def mixture_series(comps, weights, tolerance):
         b = at_k[r, j] if j < ks.size and ks[j] == K else bound((K * math.pi / width[r])[:, None], r)[:, 0]
         return _cond.tail_bound(b, K, width[r])
 
-    # the components stacked for the kernel: phase angles (c_j - a) pi / width, Gaussian variances,
-    # uniform half-widths (padded with zeros: no term)
-    pw_all = math.pi / width
-    theta = np.array([(p[0] - lo) * pw_all for p in comps])
-    S2 = np.array([p[1] for p in comps])
-    nu = max(p[2].shape[1] for p in comps)
-    Wst = np.zeros((len(comps), rows, nu))
-    for j, p in enumerate(comps):
-        Wst[j, :, nu - p[2].shape[1]:] = p[2]
-
     def chunk(r, k0, k1):      # sum_j w_j phi_j(t) exp(-i t a) and its magnitude (the bound where skipped)
         phi = np.empty((r.size, k1 - k0), dtype=complex)
         mag = np.empty((r.size, k1 - k0))
@@ -875,6 +962,10 @@ def mixture_series(comps, weights, tolerance):
         return phi, mag
 
     out_Fk, Kfin = _doubled_series(rows, chunk, tail, width, target)
+    (K, parts), *more = out_Fk.items()
+    if not more and len(parts) == 1 and parts[0][0].size == rows:   # (the usual case: all rows at one K)
+        Fk = np.empty((rows, K))               # (written whole by the trim: no zeros, no copy)
+        return mean, sd, lo, hi, Fk, _pk.series_trim(parts[0][1], 2.0 / width, K, Fk)
     Kt = np.zeros(rows, dtype=np.int64)
     Fk = np.zeros((rows, int(Kfin.max())))
     for K, parts in out_Fk.items():
@@ -990,7 +1081,9 @@ class _AuxRows:
         for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
             vals = [getattr(x, name) for x in auxes]
             v = vals[0]
-            if all(u is v for u in vals):
+            # (the same value in every block: the same object, or equal plain numbers -- each
+            # stratum's _Aux computes its own floats for the quantities that do not depend on it)
+            if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
                 if hasattr(v, "_o") and hasattr(v, "form"):
                     v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + v
             else:       # per block: each lifted on all rows (its sources' columns), its block's rows kept
@@ -1055,7 +1148,8 @@ class _LevelTable:
     """The quantiles Q (pixels, levels) of every pixel at the sorted ``levels``; :meth:`at` gives
     the columns of asked levels (None if one is not tabulated). Every pixel's law is asked the
     same levels (the CLI, the benchmark): those columns are picked once per set of levels (cached
-    by the levels' bytes), so 768 pixels x 101 levels cost no per-level Python work."""
+    by the levels' bytes), so 768 pixels x 101 levels cost no per-level Python work; the levels are
+    checked (``check_quantile_levels``: a ValueError outside [0, 1]) when first asked, not per pixel."""
 
     def __init__(self, levels, Q):
         self.levels, self.Q = levels, Q
@@ -1065,6 +1159,7 @@ class _LevelTable:
         key = qa.tobytes()
         sub = self._cache.get(key, False)
         if sub is False:
+            check_quantile_levels(qa)
             j = np.minimum(np.searchsorted(self.levels, qa), self.levels.size - 1)
             sub = self.Q[:, j] if np.array_equal(self.levels[j], qa) else None
             if len(self._cache) > 16:
@@ -1089,8 +1184,8 @@ class PixelLaw:
         return float(self._laws.std[self._row])
 
     def quantile(self, q):
-        qa = check_quantile_levels(q)
-        sub = self._table.at(qa.reshape(-1))
+        qa = np.asarray(q, dtype=float)
+        sub = self._table.at(qa.reshape(-1))      # (it checks the levels)
         if sub is None:
             out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]
         else:
@@ -1152,17 +1247,49 @@ class _Collected:
         raise KeyError(i)
 
 
-_QUANT_DIST = []
+_UNIFORM_LAWS: dict = {}
+
+
+def _uniform_law(lo, hi):
+    """U(lo, hi) as one frozen scipy object per range (a new one costs ~1.5 ms; the core shares
+    the immutable Source made from it, each draw is still its own registry source)."""
+    from scipy import stats
+
+    key = (float(lo), float(hi))
+    law = _UNIFORM_LAWS.get(key)
+    if law is None:
+        if len(_UNIFORM_LAWS) >= 64:
+            _UNIFORM_LAWS.clear()
+        law = _UNIFORM_LAWS[key] = stats.uniform(key[0], key[1] - key[0])
+    return law
 
 
 def _quantisation_dist():
-    """U(-0.5, 0.5), one frozen scipy object (a new one costs ~0.5 ms; the core shares the
-    immutable Source made from it, each pixel's copy is its own column)."""
-    from scipy import stats
+    """U(-0.5, 0.5): a word's quantisation (each pixel's copy is its own column)."""
+    return _uniform_law(-0.5, 0.5)
 
-    if not _QUANT_DIST:
-        _QUANT_DIST.append(stats.uniform(-0.5, 1.0))
-    return _QUANT_DIST[0]
+
+def _inputs(frames, emissivity, tr, quant_aux):
+    """``mlx90640_cli.Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")`` with its uniform
+    draws (emissivity, reflected temperature, auxiliary words' quantisation) from the frozen laws
+    of :func:`_uniform_law`: the same sources, without a new frozen scipy law per draw (~1.5 ms
+    each: the one-pixel batch's largest single cost)."""
+    from . import core as uq
+    from .mlx90640_cli import AUX_WORDS, Inputs
+
+    def mid(r):
+        return None if r is None else (0.5 * (r[0] + r[1]),) * 2
+
+    def value(r):        # (Inputs' rule: a point range is its value)
+        return None if r is None else 0.5 * (r[0] + r[1]) if r[0] == r[1] else uq.source(_uniform_law(*r))
+
+    src = Inputs(frames, {}, mid(emissivity), mid(tr), False, False, "nominal")
+    if quant_aux:
+        for words in src.frames:
+            for i in AUX_WORDS:
+                words[i] = words[i] + uq.source(_quantisation_dist())
+    src.emissivity, src.tr = value(emissivity), value(tr)
+    return src
 
 
 def _frame_rows(T, mine, bad, nbs, index, block=None):
@@ -1178,6 +1305,13 @@ def _frame_rows(T, mine, bad, nbs, index, block=None):
         cached = T._columns = (n, var, k4, kind, T.space.err_matrix(n),
                                np.array([s is not None for s in T.space.shared[:n]], dtype=bool))
     _, var, k4, kind, err, shared = cached
+    rows_of = getattr(T, "_rows_of", None)    # (the same rows in every block: found once)
+    if rows_of is None:
+        pos = {p: i for i, p in enumerate(T.pixels)}
+        good = [p for p in mine if p not in bad]
+        rows_of = T._rows_of = (pos, np.array([pos[p] for p in good], dtype=np.int64),
+                                np.array([index[p] for p in good], dtype=np.int64))
+    pos, r_good, out_good = rows_of
     if block is not None:
         k, m = block
         rows = slice(k * m, (k + 1) * m)
@@ -1185,12 +1319,9 @@ def _frame_rows(T, mine, bad, nbs, index, block=None):
         px, T = T.pixels, Forms(T.space, T.c[rows], T.A[rows][:, cols])
         T.pixels = px
         var, k4, kind, err, shared = var[cols], k4[cols], kind[cols], err[rows][:, cols], shared[cols]
-    pos = {p: i for i, p in enumerate(T.pixels)}
     out = []
-    good = [p for p in mine if p not in bad]
-    if good:
-        r = np.array([pos[p] for p in good])
-        out.append((np.array([index[p] for p in good]), T.c[r], T.A[r], var, kind, k4, err[r]))
+    if r_good.size:
+        out.append((out_good, T.c[r_good], T.A[r_good], var, kind, k4, err[r_good]))
     own = ~shared
     for p, nb in nbs.items():
         r = [pos[j] for j in nb]
@@ -1221,9 +1352,9 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
 
     from .core import condition as _cond
     from .core.sources import make_source
-    from .mlx90640_cli import Inputs, conditioned_sources
+    from .mlx90640_cli import conditioned_sources
 
-    src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
+    src = _inputs(frames, emissivity, tr, quant_aux)
     qsrc = make_source(_quantisation_dist()) if quant else None
     nodes = conditioned_sources(src) if condition else []
     combos, weights = [(src.emissivity, src.tr)], np.ones(1)

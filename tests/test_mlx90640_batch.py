@@ -176,8 +176,8 @@ def test_product_rule_has_converged_and_matches_the_core_grid_rule(params, frame
     gauss = pb.evaluate_pixels(*args)[0]
     grid = pb.evaluate_pixels(*args, rule="core")[0]
     from sls_uq_monitor.core import linearise as lin
-    monkeypatch.setattr(lin, "_GL", np.polynomial.legendre.leggauss(12))
-    monkeypatch.setattr(lin, "_GH", np.polynomial.hermite_e.hermegauss(10))
+    monkeypatch.setattr(lin, "PRODUCT_LEGENDRE", np.polynomial.legendre.leggauss(12))
+    monkeypatch.setattr(lin, "PRODUCT_HERMITE", np.polynomial.hermite_e.hermegauss(10))
     fine = pb.evaluate_pixels(*args)[0]
     for g, c, f in zip(gauss, grid, fine, strict=True):
         assert abs(g.std() / f.std() - 1) < STD_RTOL and abs(g.mean() / f.mean() - 1) < 1e-13
@@ -444,8 +444,8 @@ def test_product_rule_nodes_kernel_against_enumeration(kinds):
     rule = pb._product_rule(c, coef, k)
     nodes, w = rule.nodes(), rule.w
     u = k == 1
-    xl, wl = lin._GL[0], lin._GL[1] / 2.0
-    xg, wg = (lin._GH[0], lin._GH[1] / lin._GH[1].sum()) if (~u).any() else (np.zeros(1), np.ones(1))
+    xl, wl = lin.PRODUCT_LEGENDRE[0], lin.PRODUCT_LEGENDRE[1] / 2.0
+    xg, wg = (lin.PRODUCT_HERMITE[0], lin.PRODUCT_HERMITE[1] / lin.PRODUCT_HERMITE[1].sum()) if (~u).any() else (np.zeros(1), np.ones(1))
     grids = [range(xl.size)] * int(u.sum()) + [range(xg.size)]
     assert nodes.shape == (7, xl.size ** int(u.sum()) * (xg.size if (~u).any() else 1)) and w.shape == nodes.shape[1:]
     for r in range(7):

@@ -436,18 +436,18 @@ def _product_rule(c, coef, k):
     g = ~u
     s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
     gauss = bool(np.any(s > 0))
-    key = (R.shape[1], gauss, id(_lin._GL), id(_lin._GH))
+    key = (R.shape[1], gauss, id(_lin.PRODUCT_LEGENDRE), id(_lin.PRODUCT_HERMITE))
     hit = _RULE_WEIGHTS.get(key)
-    if hit is None or hit[0] is not _lin._GL or hit[1] is not _lin._GH:
+    if hit is None or hit[0] is not _lin.PRODUCT_LEGENDRE or hit[1] is not _lin.PRODUCT_HERMITE:
         w = np.ones(1)
         for _ in range(R.shape[1]):
-            w = np.multiply.outer(w, _lin._GL[1] / 2.0).ravel()
+            w = np.multiply.outer(w, _lin.PRODUCT_LEGENDRE[1] / 2.0).ravel()
         if gauss:
-            w = np.multiply.outer(w, _lin._GH[1] / _lin._GH[1].sum()).ravel()
+            w = np.multiply.outer(w, _lin.PRODUCT_HERMITE[1] / _lin.PRODUCT_HERMITE[1].sum()).ravel()
         if len(_RULE_WEIGHTS) >= 16:
             _RULE_WEIGHTS.clear()
-        hit = _RULE_WEIGHTS[key] = (_lin._GL, _lin._GH, w)
-    return _ProductRule(np.ascontiguousarray(c), R, s, _lin._GL[0], _lin._GH[0] if gauss else _NO_NODES, hit[2])
+        hit = _RULE_WEIGHTS[key] = (_lin.PRODUCT_LEGENDRE, _lin.PRODUCT_HERMITE, w)
+    return _ProductRule(np.ascontiguousarray(c), R, s, _lin.PRODUCT_LEGENDRE[0], _lin.PRODUCT_HERMITE[0] if gauss else _NO_NODES, hit[2])
 
 
 #: the tensor weights per (uniform terms, Gaussian part, the 1-D rules) (the same for every row)

@@ -35,8 +35,9 @@ def _new_residual(sigma_r, what):
 #: for forms of at most this many uniform terms
 PRODUCT_MAX_UNIFORMS = 3
 PRODUCT_NODES = (6, 4)     # (measured: (5, 4) and (8, 6) give the same numbers to 1e-15)
-_GL = np.polynomial.legendre.leggauss(PRODUCT_NODES[0])
-_GH = np.polynomial.hermite_e.hermegauss(PRODUCT_NODES[1])
+#: (nodes, weights) of the two rules (public: the pixel batch builds the same rule for rows of forms)
+PRODUCT_LEGENDRE = np.polynomial.legendre.leggauss(PRODUCT_NODES[0])
+PRODUCT_HERMITE = np.polynomial.hermite_e.hermegauss(PRODUCT_NODES[1])
 _SQRT3 = math.sqrt(3.0)
 _RULE = ["grid"]
 _KINKED = ("absolute",)
@@ -70,15 +71,15 @@ def _product_nodes(x):
     # (one form: outer sums, the same additions as pixel_batch._product_rule's rows)
     u = kinds == 1
     nodes, w = np.array([c]), np.ones(1)
-    x1, w1 = _GL[0], _GL[1] / 2.0
+    x1, w1 = PRODUCT_LEGENDRE[0], PRODUCT_LEGENDRE[1] / 2.0
     for r in (np.abs(coef[u]) * _SQRT3).tolist():
         nodes, w = np.add.outer(nodes, r * x1).ravel(), np.multiply.outer(w, w1).ravel()
     g = coef[~u]
     if g.size:
         s = math.sqrt(float(g @ g))
         if s > 0:
-            nodes = np.add.outer(nodes, s * _GH[0]).ravel()
-            w = np.multiply.outer(w, _GH[1] / _GH[1].sum()).ravel()
+            nodes = np.add.outer(nodes, s * PRODUCT_HERMITE[0]).ravel()
+            w = np.multiply.outer(w, PRODUCT_HERMITE[1] / PRODUCT_HERMITE[1].sum()).ravel()
     return nodes, w
 
 

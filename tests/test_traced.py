@@ -373,7 +373,9 @@ def test_kernel_tail_moments_are_the_cores():
     k4 = rng.uniform(0.0, 0.1, n)
     tails = traced_batch._Tails(m, R, s, k4)
     got = tails.moments(("+", 0.0), t)
-    prob, edge = tails.prob(np.where(np.isfinite(t), t, 0.0)), tails.edgeworth(np.where(np.isfinite(t), t, 0.0))
+    ps = np.empty(bk.KMAX + 3)
+    prob = [bk._prob_density(float(ti) if np.isfinite(ti) else 0.0, s[i], R[i], int(m[i]), ps)[0] for i, ti in enumerate(t)]
+    edge = tails.edgeworth(np.where(np.isfinite(t), t, 0.0))
     for i, (ti, si, Ri) in enumerate(cases):
         if not np.isfinite(ti):
             assert [g[i] for g in got] == [0.0, 0.0, 0.0]
@@ -391,9 +393,9 @@ def test_kernel_tail_moments_are_the_cores():
 
 @pytest.mark.parametrize("R", [(0.9, 0.4), (0.8, 0.6, 0.5, 0.3, 0.2), (0.7, 0.6, 0.5, 0.45, 0.4, 0.3, 0.25, 0.2)])
 def test_kernel_tail_moments_independent_reference(R):
-    """E (D - t)_+, E (D - t)_+^2 and P(D > t) for D = sum R_i U_i + 0.3 Z (U on [-1, 1]; 2, 5 and
-    KMAX = 8 exact terms) against a numerical convolution of the densities on a fine grid
-    (independent of the corner sums)."""
+    """E (D - t)_+, E (D - t)_+^2, P(D > t) and the Edgeworth term |d^4/dt^4 E (D - t)_+| = |f''(t)|
+    for D = sum R_i U_i + 0.3 Z (U on [-1, 1]; 2, 5 and KMAX = 8 exact terms) against a numerical
+    convolution of the densities on a fine grid (independent of the corner sums)."""
     from scipy.signal import fftconvolve
     h, s = 5e-4, 0.3
     half = sum(R) + 8 * s
@@ -414,6 +416,13 @@ def test_kernel_tail_moments_independent_reference(R):
         assert p[i] == pytest.approx(np.sum(dens[x > ti]) * h, abs=3e-4)
         assert e1[i] == pytest.approx(np.sum(w * dens) * h, abs=2e-7)
         assert e2[i] == pytest.approx(np.sum(w * w * dens) * h, abs=5e-7)
+    # the Edgeworth term (k4 = 24): |f''(t)|, f'' by a central difference over 40 grid steps (its
+    # error ~ H^2 / 12 |f^(4)|, ~1e-3 of max |f''|; the batch's first form for > 3 terms was off by far more)
+    H = 40
+    f2 = (dens[2 * H:] - 2 * dens[H:-H] + dens[:-2 * H]) / (H * h) ** 2
+    edge = traced_batch._Tails(np.full(t.size, len(R)), Rm, np.full(t.size, s), np.full(t.size, 24.0)).edgeworth(t)
+    for i, ti in enumerate(t):
+        assert edge[i] == pytest.approx(abs(np.interp(ti, x[H:-H], f2)), abs=5e-3 * np.abs(f2).max())
 
 
 def test_kernel_quantile_inverts_the_cdf():
@@ -425,12 +434,15 @@ def test_kernel_quantile_inverts_the_cdf():
     R = np.where(np.arange(bk.KMAX)[None, :] < m[:, None], rng.uniform(0.05, 1.0, (n, bk.KMAX)), 0.0)
     s = rng.uniform(0.01, 0.8, n)
     sd = np.sqrt(s * s + (R * R).sum(axis=1) / 3.0)
-    tails = traced_batch._Tails(m, R, s, np.zeros(n))
-    for start in (None, np.full(n, 3.5)):
-        q, ok = tails.quantile(0.975, sd, start)
-        assert ok.all()
-        assert np.abs(1.0 - tails.prob(q) - 0.975).max() <= 1e-12
-        assert np.allclose(q[m == 0], stats.norm.ppf(0.975) * s[m == 0], rtol=1e-14, atol=0)
+    ps = np.empty(bk.KMAX + 3)
+    z = stats.norm.ppf(0.975)
+    for start in (np.nan, 3.5):
+        for i in range(n):
+            q, ok = bk._quantile(0.975, z, s[i], R[i], int(m[i]), sd[i], start, ps)
+            assert ok
+            assert abs(1.0 - bk._prob_density(q, s[i], R[i], int(m[i]), ps)[0] - 0.975) <= 1e-12
+            if m[i] == 0:
+                assert q == pytest.approx(z * s[i], rel=1e-14, abs=0)
 
 
 def test_kernel_form_stats_is_the_cores():
@@ -455,38 +467,39 @@ def test_kernel_form_stats_is_the_cores():
 
 
 def test_kernel_advance_uniform_is_explicit_propagation():
-    """advance_uniform (old sources through the accumulated transition, folded every few ticks;
-    top-k from thresholded candidates) against explicit numpy: U <- K U per tick plus the new
-    sources, the error row and the next clip form's coefficients, their exact top-8 (sorted
+    """_advance (one set's tick: old sources through the accumulated transition, folded every few
+    ticks; top-k from thresholded candidates) against explicit numpy: U <- K U per tick plus the
+    new sources, the error row and the next clip form's coefficients, their exact top-8 (sorted
     squares) and sums of fourth powers. Coefficient magnitudes jump between ticks so the
     candidates' threshold sometimes misses (the full ranking)."""
     rng = np.random.default_rng(11)
     sets, R, ticks = 5, 3, 40
     usd = np.array([0.866, 0.2])
-    U = np.zeros((sets, R, ticks * usd.size))
-    M = np.tile(np.eye(R), (sets, 1, 1))
-    Wn = rng.normal(size=(sets, 1, R))
-    top_e, s4_e = np.zeros((sets, bk.KMAX)), np.zeros(sets)
-    top_c, s4_c = np.zeros((1, sets, bk.KMAX)), np.zeros((1, sets))
-    ref = np.zeros((sets, R, 0))
-    n_old = ncol = 0
-    for k in range(ticks):
-        K = rng.normal(size=(sets, R + 1, R)) * (0.6 if k % 9 else 3.0)
-        kn = rng.normal(size=(sets, R + 1))
-        err = np.concatenate((np.einsum("iq,iqj->ij", K[:, R], ref), kn[:, R, None] * usd[None, :]), axis=1)
-        ref = np.concatenate((np.einsum("irq,iqj->irj", K[:, :R], ref), kn[:, :R, None] * usd[None, None, :]), axis=2)
-        clip = np.einsum("iq,iqj->ij", Wn[:, 0], ref)
-        n_old, ncol = bk.advance_uniform(U, M, n_old, ncol, K, kn, usd, Wn, bk.KMAX, top_e, s4_e, top_c, s4_c,
-                                         (k + 1) % 4 == 0)
-        eff = np.concatenate((np.einsum("irq,iqj->irj", M, U[:, :, :n_old]), U[:, :, n_old:ncol]), axis=2)
-        assert ncol == ref.shape[2]
-        assert np.allclose(eff, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
-        for row, top, s4 in ((err, top_e, s4_e), (clip, top_c[0], s4_c[0])):
-            sq = np.sort(row * row, axis=1)[:, ::-1]
-            want = np.zeros((sets, bk.KMAX))
-            want[:, :min(bk.KMAX, sq.shape[1])] = sq[:, :bk.KMAX]
-            assert np.allclose(top, want, rtol=1e-11, atol=0)
-            assert np.allclose(s4, (sq * sq).sum(axis=1), rtol=1e-12, atol=0)
+    cap = ticks * usd.size
+    for _set in range(sets):
+        U, M = np.zeros((R, cap)), np.eye(R)
+        Wn = rng.normal(size=(1, R))
+        top_e, top_c, s4_c = np.zeros(bk.KMAX), np.zeros((1, bk.KMAX)), np.zeros(1)
+        scratch = (np.empty((2, cap)), np.empty((R, cap)), np.empty(cap), np.empty((R, R)), np.empty((2, R)))
+        ref = np.zeros((R, 0))
+        n_old = ncol = 0
+        for k in range(ticks):
+            K = rng.normal(size=(R + 1, R)) * (0.6 if k % 9 else 3.0)
+            kn = rng.normal(size=R + 1)
+            err = np.concatenate((K[R] @ ref, kn[R] * usd))
+            ref = np.concatenate((K[:R] @ ref, kn[:R, None] * usd[None, :]), axis=1)
+            clip = Wn[0] @ ref
+            n_old, ncol, s4_e = bk._advance(U, M, n_old, ncol, K, kn, usd, Wn, bk.KMAX, top_e, top_c, s4_c,
+                                            (k + 1) % 4 == 0, *scratch)
+            eff = np.concatenate((M @ U[:, :n_old], U[:, n_old:ncol]), axis=1)
+            assert ncol == ref.shape[1]
+            assert np.allclose(eff, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+            for row, top, s4 in ((err, top_e, s4_e), (clip, top_c[0], s4_c[0])):
+                sq = np.sort(row * row)[::-1]
+                want = np.zeros(bk.KMAX)
+                want[:min(bk.KMAX, sq.size)] = sq[:bk.KMAX]
+                assert np.allclose(top, want, rtol=1e-11, atol=0)
+                assert s4 == pytest.approx((sq * sq).sum(), rel=1e-12, abs=0)
 
 
 def test_batch_more_exact_uniform_terms_than_the_core():

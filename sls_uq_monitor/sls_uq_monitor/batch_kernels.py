@@ -1,11 +1,14 @@
-"""Compiled kernels of the batched closed-form clip linearisation (``traced_batch``), no ROS.
+"""Compiled kernels of the batched closed-form analysis (``traced_batch``), no ROS.
 
-Hand-written with numba because the work is a loop per gain set over the 2^m corners of its m
-exact uniform terms (m differs between sets) and over every uniform source of its forms (one
-per tick, so O(n^2) over a run): as numpy, each corner and each source cost a few (sets,)
-temporaries and a pass over memory; here one pass per set, with its coefficients in cache.
-Each kernel is the scalar form of the core's closed form (``core.clip``: ``_psi``,
-``_tail_moments_direct``, ``_edgeworth_direct``, ``_form_stats``) applied set by set, with the
+Hand-written with numba because the work is scalar loops whose shape differs from set to set:
+the 2^m corners of a form's m exact uniform terms (m differs between sets and ticks), every
+uniform source of its forms (one per tick, so O(n^2) over a run) and the tick's small affine
+maps. :func:`forward` runs the whole forward pass of one gain set -- every tick's register
+moments, clip linearisations, uniform coefficients and summaries -- before the next set, so a
+set's state (a few KB) stays in cache and nothing returns to Python between ticks; as numpy passes
+over all sets per tick, each step cost temporaries, a pass over memory and Python dispatch.
+Each function is the scalar form of the core's closed form (``core.clip``: ``_psi``,
+``_tail_moments``, ``_edgeworth_direct``, ``_form_stats``, ``clip_plan``'s closed branch) with the
 same rules and thresholds; only the last bits may differ (libm's erfc/exp, summation order).
 """
 from __future__ import annotations
@@ -21,21 +24,32 @@ SQRT3 = math.sqrt(3.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _FACT = np.array([float(math.factorial(i)) for i in range(24)])
 _CLOSED_REL = _clip.CLIP_CLOSED_REL
+_SKIP_REL = _clip.CLIP_SKIP_REL
+_EXACT_UNIFORMS = _clip.CLIP_EXACT_UNIFORMS
 #: Most exact uniform terms a form may keep (2^KMAX corners): where the core's
 #: CLIP_EXACT_UNIFORMS do not meet its accuracy target (the core would integrate the exact law
 #: by quadrature), the batch keeps up to this many exact (``traced_batch``, labelled).
 KMAX = 8
+#: forward's failure codes (traced_batch words them)
+FAIL_CLIP_FORM, FAIL_ERROR_FORM, FAIL_QUANTILE = 1, 2, 3
 
 
+# ------------------------------------------------------------ the closed form's corner sums -----
 @njit(cache=True, error_model="numpy", inline="always")
 def _psi(z, nmax, out):
-    """out[n] = E (Z - z)_+^n for n = 0..nmax (core.clip._psi; nmax >= 1)."""
+    """out[n] = E (Z - z)_+^n for n = 0..nmax (core.clip._psi; nmax >= 1); returns the normal
+    density at z."""
+    if z > 40.0:   # erfc(z / sqrt 2) underflows to 0 beyond z = 38.6 and phi beyond 37.4: all exactly 0
+        for n in range(nmax + 1):
+            out[n] = 0.0
+        return 0.0
     q = 0.5 * math.erfc(z * 0.7071067811865476)
     ph = math.exp(-0.5 * z * z) / _SQRT2PI if z * z < 1400.0 else 0.0
     out[0] = q
     out[1] = ph - z * q
     for n in range(2, nmax + 1):
         out[n] = (n - 1) * out[n - 2] - z * out[n - 1]
+    return ph
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -60,55 +74,98 @@ def _shift(t, R, m, mask):
     return shift, sign
 
 
-@njit(cache=True, error_model="numpy")
-def tail_moments(t, s, R, m, p0, p1, p2):
-    """(P(D > t), E(D - t)_+, E(D - t)_+^2) per set for D = sum_i R_i U_i + s Z with m[i] exact
-    uniform terms R[i, :m[i]] (core.clip._tail_moments_direct; t = +inf gives zeros), into p0..p2:
-    sum over the 2^m corners of sign * s^n Psi_n(corner / s) / n!, n = m, m+1, m+2, / prod(2 R_i)."""
-    ps = np.empty(KMAX + 3)
-    for i in range(t.shape[0]):
-        ti = t[i]
-        if not math.isfinite(ti):
-            p0[i] = 0.0
-            p1[i] = 0.0
-            p2[i] = 0.0
-            continue
-        mi = m[i]
-        Ri = R[i]
-        pos = s[i] > 0.0
-        ss = s[i] if pos else 1.0
-        c0 = ss ** mi / _FACT[mi]
-        c1 = ss ** (mi + 1) / _FACT[mi + 1]
-        c2 = ss ** (mi + 2) / _FACT[mi + 2]
-        a0 = 0.0
-        a1 = 0.0
-        a2 = 0.0
-        for mask in range(1 << mi):
-            shift, sign = _shift(ti, Ri, mi, mask)
-            if pos:
-                _psi(shift / ss, mi + 2, ps)
-                a0 += sign * (c0 * ps[mi])
-                a1 += sign * (c1 * ps[mi + 1])
-                a2 += sign * (c2 * ps[mi + 2])
+@njit(cache=True, error_model="numpy", inline="always")
+def _corners(t, s, R, m, ps):
+    """For D = sum_i R_i U_i + s Z (m exact uniform terms R[:m], U_i on [-1, 1]) at a finite t:
+    (P(D > t), E(D - t)_+, E(D - t)_+^2, |d^4/dt^4 E(D - t)_+|), the last the Edgeworth term's
+    derivative (0 without uniform terms or s = 0), all from one pass over the 2^m corners
+    (core.clip._tail_moments_direct / _edgeworth_direct): sign * s^n Psi_n(corner / s) / n!,
+    n = m, m+1, m+2, / prod(2 R_i); the derivative is the stencil of s^(m-3) Psi_(m-3) / (m-3)!
+    (m >= 3), Psi_(-1) = phi / s, Psi_(-2) = z phi / s^2."""
+    pos = s > 0.0
+    ss = s if pos else 1.0
+    c0 = ss ** m / _FACT[m]
+    c1 = ss ** (m + 1) / _FACT[m + 1]
+    c2 = ss ** (m + 2) / _FACT[m + 2]
+    ce = ss ** (m - 3) / _FACT[m - 3] if m >= 3 else 0.0
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    ae = 0.0
+    for mask in range(1 << m):
+        shift, sign = _shift(t, R, m, mask)
+        if pos:
+            z = shift / ss
+            ph = _psi(z, m + 2, ps)
+            a0 += sign * (c0 * ps[m])
+            a1 += sign * (c1 * ps[m + 1])
+            a2 += sign * (c2 * ps[m + 2])
+            if m == 3:
+                g = ps[0]
+            elif m == 2:
+                g = ph / ss
+            elif m == 1:
+                g = z * ph / (ss * ss)
+            elif m > 3:
+                g = ce * ps[m - 3]
             else:
-                y = max(-shift, 0.0)
-                a0 += sign * (y ** mi / _FACT[mi])
-                a1 += sign * (y ** (mi + 1) / _FACT[mi + 1])
-                a2 += sign * (y ** (mi + 2) / _FACT[mi + 2])
-        if mi == 0:   # no uniform term: s = 0 is a point mass at 0
-            p0[i] = a0 if pos else (1.0 if ti < 0.0 else 0.0)
-            p1[i] = a1
-            p2[i] = 2.0 * a2
+                g = 0.0
+            ae += sign * g
         else:
-            d = _den(Ri, mi)
-            p0[i] = a0 / d
-            p1[i] = a1 / d
-            p2[i] = 2.0 * a2 / d
+            y = max(-shift, 0.0)
+            a0 += sign * (y ** m / _FACT[m])
+            a1 += sign * (y ** (m + 1) / _FACT[m + 1])
+            a2 += sign * (y ** (m + 2) / _FACT[m + 2])
+    if m == 0:   # no uniform term: s = 0 is a point mass at 0
+        return (a0 if pos else (1.0 if t < 0.0 else 0.0)), a1, 2.0 * a2, 0.0
+    d = _den(R, m)
+    return a0 / d, a1 / d, 2.0 * a2 / d, (abs(ae / d) if pos else 0.0)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _var_d(s, R):
+    """Var D = s^2 + sum R_i^2 / 3 (the row R zero beyond its exact terms)."""
+    a = 0.0
+    for j in range(R.shape[0]):
+        a += R[j] * R[j]
+    return s * s + a / 3.0
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _from_abs(t, p, e1, e2, var_d):
+    """The tail moments at t from those at |t| (p, e1, e2), by the symmetry of D as the core's
+    ``_tail_moments``: for t < 0, (1 - p, e1 - t, Var D + t^2 - e2)."""
+    if t < 0.0:
+        return 1.0 - p, e1 - t, max(var_d + t * t - e2, 0.0)
+    return p, e1, e2
+
+
+@njit(cache=True, error_model="numpy")
+def corner_sums(at, s, R, m, k4, p0, p1, p2, edge):
+    """Per row, at |t| = at[i] (+inf gives zeros): P(D > |t|), E(D - |t|)_+, E(D - |t|)_+^2 and
+    the Edgeworth term |kappa_4 / 24 d^4/dt^4 E(D - t)_+| (core.clip._edgeworth_direct)."""
+    ps = np.empty(KMAX + 3)
+    for i in range(at.shape[0]):
+        if not math.isfinite(at[i]):
+            p0[i] = p1[i] = p2[i] = edge[i] = 0.0
+            continue
+        a, b, c, e = _corners(at[i], s[i], R[i], m[i], ps)
+        p0[i] = a
+        p1[i] = b
+        p2[i] = c
+        edge[i] = k4[i] / 24.0 * e
+
+
+@njit(cache=True, error_model="numpy")
+def signed_moments(t, p, e1, e2, s, R, o0, o1, o2):
+    """_from_abs per row: the tail moments at t from those at |t|."""
+    for i in range(t.shape[0]):
+        o0[i], o1[i], o2[i] = _from_abs(t[i], p[i], e1[i], e2[i], _var_d(s[i], R[i]))
+
+
+@njit(cache=True, error_model="numpy")
 def _prob_density(t, s, R, m, ps):
-    """(P(D > t), density of D at t) of one set: one corner sum for both (the density is the
+    """(P(D > t), density of D at t) of one form: one corner sum for both (the density is the
     same stencil one order lower: -d/dt P(D > t)); the density clipped at 0."""
     pos = s > 0.0
     ss = s if pos else 1.0
@@ -136,113 +193,126 @@ def _prob_density(t, s, R, m, ps):
 
 
 @njit(cache=True, error_model="numpy")
-def tail_prob(t, s, R, m, out):
-    """P(D > t) per set into ``out``."""
-    ps = np.empty(KMAX + 3)
-    for i in range(t.shape[0]):
-        out[i] = _prob_density(t[i], s[i], R[i], m[i], ps)[0]
-
-
-@njit(cache=True, error_model="numpy")
-def edgeworth(t, s, R, m, k4, out):
-    """|kappa_4 / 24 d^4/dt^4 E(D - t)_+| per set (core.clip._edgeworth_direct) into ``out``."""
-    for i in range(t.shape[0]):
-        mi = m[i]
-        if mi == 0 or not s[i] > 0.0:
-            out[i] = 0.0
-            continue
-        ss = s[i]
-        Ri = R[i]
-        acc = 0.0
-        for mask in range(1 << mi):
-            shift, sign = _shift(abs(t[i]), Ri, mi, mask)
-            z = shift / ss
-            if mi == 3:
-                g = 0.5 * math.erfc(z * 0.7071067811865476)
-            else:
-                ph = math.exp(-0.5 * z * z) / _SQRT2PI if z * z < 1400.0 else 0.0
-                g = ph / ss if mi == 2 else z * ph / (ss * ss)
-            acc += sign * g
-        out[i] = k4[i] / 24.0 * abs(acc / _den(Ri, mi))
-
-
-@njit(cache=True, error_model="numpy")
-def quantile(u, z, s, R, m, sd, start, q, ok, iterations=30):
-    """Q_D(u) per set into ``q`` (``z``: the standard normal quantile of u): closed form for sets
+def _quantile(u, z, s, R, m, sd, start, ps):
+    """(Q_D(u), converged) of one form (``z``: the standard normal quantile of u): closed form
     without exact uniform terms; otherwise Newton on the closed-form cdf, safeguarded by bisection
-    inside [-(sum R + 9 s), sum R + 9 s], until |F(q) - u| <= 1e-12, from start[i] * sd[i]
-    (``start``: a guess in units of std, e.g. the last tick's; NaN: the Gaussian z).
-    ``ok``: converged to <= 1e-10."""
-    ps = np.empty(KMAX + 3)
+    inside [-(sum R + 9 s), sum R + 9 s], until |F(q) - u| <= 1e-12, from start * sd (``start``:
+    a guess in units of std, e.g. the last tick's; NaN: the Gaussian z). Converged: to <= 1e-10."""
+    if m == 0:
+        return z * s, True
     target = 1.0 - u
-    for i in range(s.shape[0]):
-        mi = m[i]
-        if mi == 0:
-            q[i] = z * s[i]
-            ok[i] = True
-            continue
-        Ri = R[i]
-        b = 9.0 * s[i]
-        for j in range(mi):
-            b += Ri[j]
-        a = -b
-        t = min(max((z if math.isnan(start[i]) else start[i]) * sd[i], a), b)
-        err = 1.0
-        for _ in range(iterations):
-            P, f = _prob_density(t, s[i], Ri, mi, ps)
-            err = P - target
-            if abs(err) <= 1e-12:
-                break
-            if err < 0.0:      # t above the quantile
-                b = t
-            else:
-                a = t
-            newton = t + err / (f if f > 0.0 else 1.0)
-            t = newton if (f > 0.0 and a <= newton <= b) else 0.5 * (a + b)
+    b = 9.0 * s
+    for j in range(m):
+        b += R[j]
+    a = -b
+    t = min(max((z if math.isnan(start) else start) * sd, a), b)
+    err = 1.0
+    for _ in range(30):
+        P, f = _prob_density(t, s, R, m, ps)
+        err = P - target
+        if abs(err) <= 1e-12:
+            break
+        if err < 0.0:      # t above the quantile
+            b = t
         else:
-            err = _prob_density(t, s[i], Ri, mi, ps)[0] - target
-        q[i] = t
-        ok[i] = abs(err) <= 1e-10
+            a = t
+        newton = t + err / (f if f > 0.0 else 1.0)
+        t = newton if (f > 0.0 and a <= newton <= b) else 0.5 * (a + b)
+    else:
+        err = _prob_density(t, s, R, m, ps)[0] - target
+    return t, abs(err) <= 1e-10
+
+
+# ------------------------------------------------------------------------- the clip's decision -----
+@njit(cache=True, error_model="numpy", inline="always")
+def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
+    """The core's closed-form clip decision (``core.clip.clip_plan``'s closed branch) of one
+    form (mean c, variance var > 0, fourth cumulant of its Gaussian rest k4, accuracy bound)
+    clipped to [lo, hi]: (eg, beta, sigma_r) of clip(v) ~ eg + beta (v - c) + sigma_r R, and
+    (P(v < lo), P(v > hi), E clip(v), Var clip(v)). ``mlo`` / ``mhi``: the corner sums
+    (P, E_+, E_+^2, Edgeworth term) at |lo - c| / |hi - c| (unread for an infinite bound)."""
+    sd = math.sqrt(var)
+    tl = lo - c
+    th = hi - c
+    hfin = math.isfinite(th)
+    lfin = math.isfinite(tl)
+    pu = eu = eu2 = 0.0
+    pl = el = el2 = 0.0
+    if hfin:
+        pu, eu, eu2 = _from_abs(th, mhi[0], mhi[1], mhi[2], var_d)
+    if lfin:
+        pl, el, el2 = _from_abs(-tl, mlo[0], mlo[1], mlo[2], var_d)
+    skip = _SKIP_REL * sd
+    if k4 > 0.0:   # the Edgeworth estimate at the actual bounds replaces the form's bound
+        bound = (mhi[3] if hfin else 0.0) + (mlo[3] if lfin else 0.0)
+    mu_ = eu2 + th * eu if hfin else 0.0
+    ml_ = -(el2 - tl * el) if lfin else 0.0
+    eg_lin = c + el - eu
+    dm = ml_ - mu_
+    beta = 1.0 + dm / var
+    de = el - eu
+    res_var = el2 + eu2 - de * de - dm * dm / var
+    var_g = beta * beta * var + max(res_var, 0.0)
+    lim = 1e-13 * max(max(abs(eg_lin), math.sqrt(var_g)), 1e-300)
+    tiny = res_var <= lim * lim and bound == 0.0
+    sr = 0.0 if tiny else math.sqrt(max(res_var, 0.0))
+    eg = eg_lin
+    # in the core's order: the identity when the clip is negligible, then all mass at lo, at hi
+    ident = el + eu <= skip
+    decided = ident
+    if lfin and not decided and _from_abs(tl, mlo[0], mlo[1], mlo[2], var_d)[1] <= skip:
+        eg, beta, sr, decided = lo, 0.0, 0.0, True
+    if hfin and not decided and _from_abs(-th, mhi[0], mhi[1], mhi[2], var_d)[1] <= skip:
+        eg, beta, sr = hi, 0.0, 0.0
+    if ident:
+        eg, beta, sr = c, 1.0, 0.0
+    return eg, beta, sr, pl, pu, eg_lin, var_g
+
+
+@njit(cache=True, error_model="numpy")
+def clip_rows(c, var, s, R, k4, bound, lo, hi, mlo, mhi, eg, beta, sr, pl, pu, eg_lin, var_g):
+    """_clip per row: mlo / mhi (4, rows), the corner sums at |lo - c| / |hi - c|."""
+    for i in range(c.shape[0]):
+        eg[i], beta[i], sr[i], pl[i], pu[i], eg_lin[i], var_g[i] = _clip(
+            c[i], var[i], k4[i], bound[i], lo[i], hi[i], mlo[:, i], mhi[:, i], _var_d(s[i], R[i]))
 
 
 # ------------------------------------------------------------------ the forms' uniform terms -----
 @njit(cache=True, error_model="numpy", inline="always")
-def _push(top, row, x, k):
-    """Insert x into the descending top-k list top[row, :k] (kept when larger than its last)."""
-    if x <= top[row, k - 1]:
+def _push(top, x, k):
+    """Insert x into the descending top-k list top[:k] (kept when larger than its last)."""
+    if x <= top[k - 1]:
         return
     j = k - 1
-    while j > 0 and top[row, j - 1] < x:
-        top[row, j] = top[row, j - 1]
+    while j > 0 and top[j - 1] < x:
+        top[j] = top[j - 1]
         j -= 1
-    top[row, j] = x
+    top[j] = x
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _select(i, var, top, row, s4, k, mex, Rw, s_rest, bound, k4o):
-    """core.clip._form_stats' choice for set i from its k largest squared uniform terms top[row]
-    (descending, 0 where fewer) and ``s4`` = 1.2 * the sum of all their squares (|kappa_4|): the
-    fewest exact terms whose Edgeworth bound meets CLIP_CLOSED_REL * std, else the last of them
-    (all positive ones, at most k) with its bound, which the caller then finds above the target."""
-    for j in range(Rw.shape[1]):
-        Rw[i, j] = 0.0
-    if not top[row, 0] > 0.0:   # no uniform term: Gaussian
-        mex[i] = 0
-        s_rest[i] = math.sqrt(var)
-        bound[i] = 0.0
-        k4o[i] = 0.0
-        return
+def _select(var, top, s4, k, Rw):
+    """core.clip._form_stats' choice for one form from its k largest squared uniform terms
+    ``top`` (descending, 0 where fewer) and ``s4`` = 1.2 * the sum of all their squares
+    (|kappa_4|): the fewest exact terms whose Edgeworth bound meets CLIP_CLOSED_REL * std, else
+    the last of them (all positive ones, at most k) with its bound, which the caller then finds
+    above the target. Returns (exact terms m, s_rest, bound, k4 of the rest); their half-widths
+    into Rw (zero beyond m)."""
+    for j in range(Rw.shape[0]):
+        Rw[j] = 0.0
+    if not top[0] > 0.0:   # no uniform term: Gaussian
+        return 0, math.sqrt(var), 0.0, 0.0
     npos = 0
     for j in range(k):
-        if top[row, j] > 0.0:
+        if top[j] > 0.0:
             npos += 1
     target = _CLOSED_REL * math.sqrt(var)
-    R1 = SQRT3 * math.sqrt(top[row, 0])
+    R1 = SQRT3 * math.sqrt(top[0])
     ex_sum = 0.0
     ex_sq = 0.0
     for mm in range(1, npos + 1):
-        ex_sum += top[row, mm - 1]
-        ex_sq += top[row, mm - 1] * top[row, mm - 1]
+        ex_sum += top[mm - 1]
+        ex_sq += top[mm - 1] * top[mm - 1]
         rest2 = max(var - ex_sum, 0.0)
         k4 = max(s4 - 1.2 * ex_sq, 0.0)
         if k4 <= 1e-15 * s4:
@@ -252,62 +322,38 @@ def _select(i, var, top, row, s4, k, mex, Rw, s_rest, bound, k4o):
         else:
             b = math.inf
         if b <= target or mm == npos:
-            mex[i] = mm
-            s_rest[i] = math.sqrt(rest2)
-            bound[i] = b
-            k4o[i] = k4
             for j in range(mm):
-                Rw[i, j] = SQRT3 * math.sqrt(top[row, j])
-            return
+                Rw[j] = SQRT3 * math.sqrt(top[j])
+            return mm, math.sqrt(rest2), b, k4
+    return 0, math.sqrt(var), 0.0, 0.0   # not reached (npos >= 1)
 
 
 @njit(cache=True, error_model="numpy")
 def form_stats(var, au2, k, mex, Rw, s_rest, bound, k4o):
     """core.clip._form_stats per row of squared uniform coefficients ``au2`` (rows, n)."""
-    top = np.empty((1, k))
+    top = np.empty(k)
     for i in range(var.shape[0]):
-        top[0, :] = 0.0
+        top[:] = 0.0
         s4 = 0.0
         for j in range(au2.shape[1]):
             x = au2[i, j]
             s4 += x * x
-            _push(top, 0, x, k)
-        _select(i, var[i], top, 0, 1.2 * s4, k, mex, Rw, s_rest, bound, k4o)
-
-
-@njit(cache=True, error_model="numpy")
-def select(var, top, s4, k, mex, Rw, s_rest, bound, k4o):
-    """_select per set from accumulated top-k lists ``top`` (sets, >= k) and sums of squared
-    squares ``s4`` (the outputs of :func:`advance_uniform` / :func:`add_terms`)."""
-    for i in range(var.shape[0]):
-        _select(i, var[i], top, i, 1.2 * s4[i], k, mex, Rw, s_rest, bound, k4o)
-
-
-@njit(cache=True, error_model="numpy")
-def add_terms(top, s4, wn, usd, k):
-    """Add the tick's new uniform sources, coefficient wn[i] * usd[t], to each set's top-k list
-    and sum of squared squares (in place)."""
-    for i in range(top.shape[0]):
-        for t in range(usd.shape[0]):
-            a = wn[i] * usd[t]
-            x = a * a
-            s4[i] += x * x
-            _push(top, i, x, k)
+            _push(top, x, k)
+        mex[i], s_rest[i], bound[i], k4o[i] = _select(var[i], top, 1.2 * s4, k, Rw[i])
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _row_stats(a, n, top, row, k, cand):
-    """Squares of a[:n] -> top[row] := their k largest (descending), and the sum of their squares
-    (four partial sums: independent chains). The list in top[row] on entry (the last tick's)
-    sets a threshold, half its k-th value: squares above it are collected without a branch and
-    only they are ranked; exact whenever at least k are (every other square is below the k-th
+def _row_stats(a, n, top, k, cand):
+    """Squares of a[:n] -> top := their k largest (descending), and the sum of their squares
+    (four partial sums: independent chains). The list in top on entry (the last tick's) sets a
+    threshold, 0.8 of its k-th value: squares above it (few: a rarely taken branch) are the
+    candidates ranked; exact whenever at least k are (every other square is below the k-th
     largest), else all are ranked."""
-    thr = 0.8 * top[row, k - 1]
+    thr = 0.8 * top[k - 1]
     s0 = 0.0
     s1 = 0.0
     s2 = 0.0
     s3 = 0.0
-    nc = 0
     j = 0
     while j + 4 <= n:
         x0 = a[j] * a[j]
@@ -318,205 +364,388 @@ def _row_stats(a, n, top, row, k, cand):
         s1 += x1 * x1
         s2 += x2 * x2
         s3 += x3 * x3
-        cand[nc] = x0
-        nc += x0 >= thr
-        cand[nc] = x1
-        nc += x1 >= thr
-        cand[nc] = x2
-        nc += x2 >= thr
-        cand[nc] = x3
-        nc += x3 >= thr
         j += 4
     while j < n:
         x0 = a[j] * a[j]
         s0 += x0 * x0
-        cand[nc] = x0
-        nc += x0 >= thr
         j += 1
-    top[row, :] = 0.0
+    nc = 0
+    for j in range(n):
+        x = a[j] * a[j]
+        if x >= thr:
+            cand[nc] = x
+            nc += 1
+    top[:] = 0.0
     if nc < k and thr > 0.0:
         for j in range(n):
-            _push(top, row, a[j] * a[j], k)
+            _push(top, a[j] * a[j], k)
     else:
         for j in range(nc):
-            _push(top, row, cand[j], k)
+            _push(top, cand[j], k)
     return (s0 + s1) + (s2 + s3)
 
 
-#: Ticks between folds of the accumulated transition into the stored coefficients (advance_uniform)
+#: Ticks between folds of the accumulated transition into the stored coefficients (_advance)
 FOLD_TICKS = 16
 
 
 @njit(cache=True, error_model="numpy")
-def advance_uniform(U, M, n_old, ncol, K, kn, usd, Wn, k, top_e, s4_e, top_c, s4_c, fold):
-    """One tick of the registers' uniform coefficients. The registers' std-scaled coefficients on
-    the uniform sources so far are M[i] @ U[i, :, j] for the n_old "old" sources j < n_old (U
-    stored at the last fold, M the transition since) and U[i, :, j] for the recent ones
-    (n_old <= j < ncol). The tick: M <- K[i, :R] @ M, recent columns <- K[i, :R] @ them, the
-    tick's new sources at ncol, ncol+1, ... <- kn[i, :R] * usd (recent too); with ``fold``, the
-    transition is applied to the old columns and every source becomes old (M = I). So an old
-    source costs a few dot products a tick (read only, rows innermost: vectorised), not a matrix
-    product and a write-back. On the way, the squared coefficients' top-k lists and sums of
-    squares of the error (output row R: K[i, R] @ coefficients + kn[i, R] * usd) into top_e
-    (sets, k) / s4_e (sets,), and of the next tick's clip forms Wn[i, f] . registers (over the
-    sources so far; that tick adds its own with :func:`add_terms`) into top_c (f, sets, k) /
-    s4_c (f, sets); their lists on entry (the last tick's, or zeros) only set the candidates'
-    threshold. Returns (n_old, n) after."""
-    nR = U.shape[1]
-    nf = Wn.shape[1]
+def _advance(U, M, n_old, ncol, K, kn, usd, Wn, k, top_e, top_c, s4_c, fold, rows, buf, cand, Mn, V):
+    """One tick of one set's registers' uniform coefficients. Their std-scaled coefficients on the
+    uniform sources so far are M @ U[:, j] for the n_old "old" sources j < n_old (U stored at the
+    last fold, M the transition since) and U[:, j] for the recent ones (n_old <= j < ncol). The
+    tick: M <- K[:R] @ M, recent columns <- K[:R] @ them, the tick's new sources at ncol,
+    ncol+1, ... <- kn[:R] * usd (recent too); with ``fold``, the transition is applied to the old
+    columns and every source becomes old (M = I). So an old source costs a few dot products a
+    tick (read only), not a matrix product and a write-back. On the way, the squared
+    coefficients' top-k list of the error (output row R: K[R] @ coefficients + kn[R] * usd) into
+    top_e, and of the next tick's clip forms Wn[f] . registers (over the sources so far; that tick
+    adds its own) into top_c[f], their sums of squared squares into s4_c[f]; the lists on entry
+    (the last tick's, or zeros) only set the candidates' threshold. ``rows`` (1 + forms, cap),
+    ``buf`` (R, cap), ``cand`` (cap,), ``Mn`` (R, R), ``V`` (1 + forms, R): scratch.
+    Returns (n_old, n) after and the error's sum of squared squares."""
+    nR = U.shape[0]
+    nf = Wn.shape[0]
     nu = usd.shape[0]
     n = ncol + nu
-    cap = U.shape[2]
-    rows = np.empty((1 + nf, cap))     # 0: the error's coefficients, 1 + f: clip form f's
-    buf = np.empty((nR, cap))
-    cand = np.empty(cap)
-    Mn = np.empty((nR, nR))
-    V = np.empty((1 + nf, nR))         # the rows' functionals on the old columns
-    for i in range(U.shape[0]):
-        for r in range(nR):
-            for c in range(nR):
-                a = 0.0
-                for q in range(nR):
-                    a += K[i, r, q] * M[i, q, c]
-                Mn[r, c] = a
+    for r in range(nR):
         for c in range(nR):
             a = 0.0
             for q in range(nR):
-                a += K[i, nR, q] * M[i, q, c]
-            V[0, c] = a
-        for f in range(nf):
-            for c in range(nR):
-                a = 0.0
-                for q in range(nR):
-                    a += Wn[i, f, q] * Mn[q, c]
-                V[1 + f, c] = a
-        # old columns: the error (through K[R] @ M) and the clip forms (through Wn @ K[:R] @ M)
+                a += K[r, q] * M[q, c]
+            Mn[r, c] = a
+    for c in range(nR):
+        a = 0.0
+        for q in range(nR):
+            a += K[nR, q] * M[q, c]
+        V[0, c] = a
+    for f in range(nf):
+        for c in range(nR):
+            a = 0.0
+            for q in range(nR):
+                a += Wn[f, q] * Mn[q, c]
+            V[1 + f, c] = a
+    # old columns: the error (through K[R] @ M) and the clip forms (through Wn @ K[:R] @ M)
+    for g in range(1 + nf):
+        v0 = V[g, 0]
+        for j in range(n_old):
+            rows[g, j] = v0 * U[0, j]
+    for q in range(1, nR):
         for g in range(1 + nf):
-            v0 = V[g, 0]
+            vq = V[g, q]
             for j in range(n_old):
-                rows[g, j] = v0 * U[i, 0, j]
-        for q in range(1, nR):
-            for g in range(1 + nf):
-                vq = V[g, q]
-                for j in range(n_old):
-                    rows[g, j] += vq * U[i, q, j]
-        # recent columns: the error from them, then they advance; the new sources join them
+                rows[g, j] += vq * U[q, j]
+    # recent columns: the error from them, then they advance; the new sources join them
+    for j in range(n_old, ncol):
+        a = 0.0
+        for q in range(nR):
+            a += K[nR, q] * U[q, j]
+        rows[0, j] = a
+    for r in range(nR):
         for j in range(n_old, ncol):
             a = 0.0
             for q in range(nR):
-                a += K[i, nR, q] * U[i, q, j]
-            rows[0, j] = a
-        for r in range(nR):
-            for j in range(n_old, ncol):
-                a = 0.0
-                for q in range(nR):
-                    a += K[i, r, q] * U[i, q, j]
-                buf[r, j] = a
-        for r in range(nR):
-            for j in range(n_old, ncol):
-                U[i, r, j] = buf[r, j]
-            for t in range(nu):
-                U[i, r, ncol + t] = kn[i, r] * usd[t]
+                a += K[r, q] * U[q, j]
+            buf[r, j] = a
+    for r in range(nR):
+        for j in range(n_old, ncol):
+            U[r, j] = buf[r, j]
         for t in range(nu):
-            rows[0, ncol + t] = kn[i, nR] * usd[t]
-        for f in range(nf):
-            for j in range(n_old, n):
-                a = 0.0
-                for q in range(nR):
-                    a += Wn[i, f, q] * U[i, q, j]
-                rows[1 + f, j] = a
-        s4_e[i] = _row_stats(rows[0], n, top_e, i, k, cand)
-        for f in range(nf):
-            s4_c[f, i] = _row_stats(rows[1 + f], n, top_c[f], i, k, cand)
-        if fold:
-            for r in range(nR):
-                m0 = Mn[r, 0]
+            U[r, ncol + t] = kn[r] * usd[t]
+    for t in range(nu):
+        rows[0, ncol + t] = kn[nR] * usd[t]
+    for f in range(nf):
+        for j in range(n_old, n):
+            a = 0.0
+            for q in range(nR):
+                a += Wn[f, q] * U[q, j]
+            rows[1 + f, j] = a
+    s4_e = _row_stats(rows[0], n, top_e, k, cand)
+    for f in range(nf):
+        s4_c[f] = _row_stats(rows[1 + f], n, top_c[f], k, cand)
+    if fold:
+        for r in range(nR):
+            m0 = Mn[r, 0]
+            for j in range(n_old):
+                buf[r, j] = m0 * U[0, j]
+            for q in range(1, nR):
+                mq = Mn[r, q]
                 for j in range(n_old):
-                    buf[r, j] = m0 * U[i, 0, j]
-                for q in range(1, nR):
-                    mq = Mn[r, q]
-                    for j in range(n_old):
-                        buf[r, j] += mq * U[i, q, j]
-            for r in range(nR):
-                for j in range(n_old):
-                    U[i, r, j] = buf[r, j]
-                for c in range(nR):
-                    M[i, r, c] = 1.0 if r == c else 0.0
-        else:
-            for r in range(nR):
-                for c in range(nR):
-                    M[i, r, c] = Mn[r, c]
-    return (n if fold else n_old), n
+                    buf[r, j] += mq * U[q, j]
+        for r in range(nR):
+            for j in range(n_old):
+                U[r, j] = buf[r, j]
+            for c in range(nR):
+                M[r, c] = 1.0 if r == c else 0.0
+    else:
+        for r in range(nR):
+            for c in range(nR):
+                M[r, c] = Mn[r, c]
+    return (n if fold else n_old), n, s4_e
 
 
 # ------------------------------------------------------------------ the tick's Gaussian algebra -----
-@njit(cache=True, error_model="numpy")
-def form_moments(w, c0, reg_c, G, mu_n, var_n, c_out, var_out):
-    """Mean and variance of the forms c0 + w[:, :R] . registers + w[:, R] * noise per set (all
-    set-major): registers with means reg_c (m, R) and covariance G (m, R, R), noise mean mu_n,
-    variance var_n."""
-    nR = reg_c.shape[1]
-    for i in range(w.shape[0]):
-        a = 0.0
+@njit(cache=True, error_model="numpy", inline="always")
+def _form_moments(w, c0, reg_c, G, mu_n, var_n):
+    """Mean and variance of the form c0 + w[:R] . registers + w[R] * noise: registers with means
+    reg_c (R,) and covariance G (R, R), noise mean mu_n, variance var_n."""
+    nR = reg_c.shape[0]
+    a = 0.0
+    for r in range(nR):
+        a += w[r] * reg_c[r]
+    c = c0 + a + w[nR] * mu_n
+    v = 0.0
+    for s in range(nR):
+        t = 0.0
         for r in range(nR):
-            a += w[i, r] * reg_c[i, r]
-        c_out[i] = c0[i] + a + w[i, nR] * mu_n
-        v = 0.0
-        for s in range(nR):
-            t = 0.0
-            for r in range(nR):
-                t += w[i, r] * G[i, r, s]
-            v += t * w[i, s]
-        var_out[i] = v + w[i, nR] * w[i, nR] * var_n
+            t += w[r] * G[r, s]
+        v += t * w[s]
+    return c, v + w[nR] * w[nR] * var_n
 
 
-@njit(cache=True, error_model="numpy")
-def outputs_step(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, mean, cov, keep, kn):
+@njit(cache=True, error_model="numpy", inline="always")
+def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, cov, keep, kn, A, T):
     """A tick's outputs (the traced program's affine maps) with its clips linearised (clip j ~
-    eg + beta (input - its mean) + sr * residual): mean (m, out) and covariance (m, out, out)
-    of the outputs from the registers' means reg_c (m, R) and covariance G (m, R, R) and the
-    noise (mean mu_n, variance var_n); and the outputs' weights on the registers and the noise
-    for the first R + 1 outputs (the registers and the error): keep (m, R + 1, R), kn (m, R + 1).
-    W (m, out, R + 1 + clips), C (m, out); win (inputs, m, R + 1): the clips' input forms'
-    weights, clip_in: each clip's input; beta, eg, sr (clips, m)."""
-    nO = W.shape[1]
-    nR = reg_c.shape[1]
-    nc = beta.shape[0]
+    eg + beta (input - its mean) + sr * residual): mean (out,) and covariance (out, out) of the
+    outputs from the registers' means reg_c (R,) and covariance G (R, R) and the noise (mean
+    mu_n, variance var_n) -- the covariance of the first nV outputs only (the others' is not
+    read); and the outputs' weights on the registers and the noise for the first
+    R + 1 outputs (the registers and the error): keep (R + 1, R), kn (R + 1,). W (out, R + 1 +
+    clips), C (out,); win (inputs, R + 1): the clips' input forms' weights, clip_in: each clip's
+    input; beta, eg, sr (clips,); A (out, R + 1), T (out, R): scratch."""
+    nO = W.shape[0]
+    nR = reg_c.shape[0]
+    nc = clip_in.shape[0]
+    for o in range(nO):
+        for c in range(nR + 1):
+            A[o, c] = W[o, c]
+        m0 = 0.0
+        for r in range(nR):
+            m0 += W[o, r] * reg_c[r]
+        mo = C[o] + m0 + W[o, nR] * mu_n
+        for jj in range(nc):
+            wq = W[o, nR + 1 + jj]
+            b = wq * beta[jj]
+            for c in range(nR + 1):
+                A[o, c] += b * win[clip_in[jj], c]
+            mo += wq * eg[jj]
+        mean[o] = mo
+        if o >= nV:
+            continue
+        for s in range(nR):
+            a = 0.0
+            for r in range(nR):
+                a += A[o, r] * G[r, s]
+            T[o, s] = a
+    for o in range(nV):
+        for p in range(o + 1):     # symmetric
+            a = 0.0
+            for s in range(nR):
+                a += T[o, s] * A[p, s]
+            a += var_n * A[o, nR] * A[p, nR]
+            r2 = 0.0
+            for jj in range(nc):
+                r2 += (W[o, nR + 1 + jj] * sr[jj]) * (W[p, nR + 1 + jj] * sr[jj])
+            cov[o, p] = a + r2
+            cov[p, o] = a + r2
+    for o in range(nR + 1):
+        for c in range(nR):
+            keep[o, c] = A[o, c]
+        kn[o] = A[o, nR]
+
+
+# --------------------------------------------------------------------- the whole forward pass -----
+@njit(cache=True, error_model="numpy")
+def forward(idx, n, within, mu_n, var_n, usd, z975,
+            W0, C0, win0, c00, clip_in0, lo0, hi0, pc0,
+            W1, C1, win1, c01, clip_in1, lo1, hi1, pc1,
+            out, fail_tick, fail_code, approx):
+    """The closed-form forward pass of every gain set, one set after the other (``traced_batch``).
+
+    Per program (0: the first tick, 1: the others), per set i: W (m, out, R + 1 + clips) and
+    C (m, out), the outputs' affine maps on [registers, noise, clip outputs]; win (m, inputs,
+    R + 1) and c0 (m, inputs), the clips' input forms; clip_in (clips,) each clip's input; lo, hi
+    (m, clips) its bounds; pc the clip that is the power (-1: none). The noise: mean mu_n,
+    variance var_n, of which the std-scaled uniform sources usd (one source each per tick).
+    Writes set i's summaries into out[:, idx[i], :] (traced_batch.SUMMARY_FIELDS' order);
+    a set whose forms leave the closed form stops there: fail_tick[i], fail_code[i]. approx[i]:
+    some clip kept more than the core's CLIP_EXACT_UNIFORMS exact uniform terms."""
+    m = W1.shape[0]
+    nR = W1.shape[2] - 1 - clip_in1.shape[0]
+    nu = usd.shape[0]
+    nf = win1.shape[1]
+    nfx = max(nf, win0.shape[1])
+    ncx = max(clip_in0.shape[0], clip_in1.shape[0])
+    nO = W1.shape[1]
+    cap = max(n * nu, 1)
+    ps = np.empty(KMAX + 3)
+    reg_c = np.empty(nR)
+    G = np.empty((nR, nR))
+    mean = np.empty(nO)
+    cov = np.empty((nO, nO))
+    keep = np.empty((nR + 1, nR))
+    kn = np.empty(nR + 1)
     A = np.empty((nO, nR + 1))
     T = np.empty((nO, nR))
-    for i in range(W.shape[0]):
-        Wi = W[i]
-        for o in range(nO):
-            for c in range(nR + 1):
-                A[o, c] = Wi[o, c]
-            m0 = 0.0
+    eg = np.empty(ncx)
+    beta = np.empty(ncx)
+    sr = np.empty(ncx)
+    # the clip forms: mean, variance, std, exact terms, their half-widths, rest std, bound, k4,
+    # Var D; and the corner sums at each distinct finite bound (a form's clips share bounds)
+    fc = np.empty(nfx)
+    fvar = np.empty(nfx)
+    fsd = np.empty(nfx)
+    fmex = np.empty(nfx, dtype=np.int64)
+    fR = np.empty((nfx, KMAX))
+    fs = np.empty(nfx)
+    fbound = np.empty(nfx)
+    fk4 = np.empty(nfx)
+    fvd = np.empty(nfx)
+    nb = np.empty(nfx, dtype=np.int64)
+    bval = np.empty((nfx, 2 * ncx))
+    bmom = np.empty((nfx, 2 * ncx, 4))
+    ftop = np.empty(KMAX)
+    eR = np.empty(KMAX)
+    # the registers' uniform coefficients (_advance) and their scratch
+    U = np.empty((nR, cap))
+    M = np.empty((nR, nR))
+    top_e = np.empty(KMAX)
+    top_c = np.empty((nf, KMAX))
+    s4_c = np.empty(nf)
+    rows = np.empty((1 + nf, cap))
+    buf = np.empty((nR, cap))
+    cand = np.empty(cap)
+    Mn = np.empty((nR, nR))
+    V = np.empty((1 + nf, nR))
+    Wn = np.empty((nf, nR))
+    for i in range(m):
+        o = idx[i]
+        reg_c[:] = 0.0
+        G[:] = 0.0
+        M[:] = 0.0
+        for r in range(nR):
+            M[r, r] = 1.0
+        top_e[:] = 0.0
+        top_c[:] = 0.0
+        s4_c[:] = 0.0
+        for f in range(nf):
             for r in range(nR):
-                m0 += Wi[o, r] * reg_c[i, r]
-            mo = C[i, o] + m0 + Wi[o, nR] * mu_n
-            for jj in range(nc):
-                wq = Wi[o, nR + 1 + jj]
-                b = wq * beta[jj, i]
-                for c in range(nR + 1):
-                    A[o, c] += b * win[clip_in[jj], i, c]
-                mo += wq * eg[jj, i]
-            mean[i, o] = mo
-            for s in range(nR):
-                a = 0.0
-                for r in range(nR):
-                    a += A[o, r] * G[i, r, s]
-                T[o, s] = a
-        for o in range(nO):
-            for p in range(o + 1):     # symmetric
-                a = 0.0
-                for s in range(nR):
-                    a += T[o, s] * A[p, s]
-                a += var_n * A[o, nR] * A[p, nR]
-                r2 = 0.0
-                for jj in range(nc):
-                    r2 += (Wi[o, nR + 1 + jj] * sr[jj, i]) * (Wi[p, nR + 1 + jj] * sr[jj, i])
-                cov[i, o, p] = a + r2
-                cov[i, p, o] = a + r2
-        for o in range(nR + 1):
-            for c in range(nR):
-                keep[i, o, c] = A[o, c]
-            kn[i, o] = A[o, nR]
+                Wn[f, r] = win1[i, f, r]
+        n_old = 0
+        ncol = 0
+        q_last = math.nan
+        for k in range(n):
+            first = k == 0
+            W = W0[i] if first else W1[i]
+            C = C0[i] if first else C1[i]
+            win = win0[i] if first else win1[i]
+            c0 = c00[i] if first else c01[i]
+            clip_in = clip_in0 if first else clip_in1
+            lo_ = lo0[i] if first else lo1[i]
+            hi_ = hi0[i] if first else hi1[i]
+            pc = pc0 if first else pc1
+            code = 0
+            # the clips' input forms: moments, uniform terms (the registers' from the last tick's
+            # _advance, plus the tick's noise), the core's exact-term choice
+            for jf in range(win.shape[0]):
+                w = win[jf]
+                cv, vv = _form_moments(w, c0[jf], reg_c, G, mu_n, var_n)
+                if nu:
+                    s4 = 0.0
+                    for j in range(KMAX):
+                        ftop[j] = 0.0 if first else top_c[jf, j]
+                    if not first:
+                        s4 = s4_c[jf]
+                    for t in range(nu):
+                        a = w[nR] * usd[t]
+                        x = a * a
+                        s4 += x * x
+                        _push(ftop, x, KMAX)
+                    mex, s_rest, bnd, k4 = _select(vv, ftop, 1.2 * s4, KMAX, fR[jf])
+                else:
+                    fR[jf, :] = 0.0
+                    mex, s_rest, bnd, k4 = 0, math.sqrt(vv), 0.0, 0.0
+                if not (vv > 0.0 and bnd <= _CLOSED_REL * math.sqrt(max(vv, 0.0))):
+                    code = FAIL_CLIP_FORM
+                    break
+                if mex > _EXACT_UNIFORMS:
+                    approx[i] = True
+                fc[jf], fvar[jf], fsd[jf], fmex[jf], fs[jf] = cv, vv, math.sqrt(vv), mex, s_rest
+                fbound[jf], fk4[jf], fvd[jf], nb[jf] = bnd, k4, _var_d(s_rest, fR[jf]), 0
+            if code:
+                fail_tick[i], fail_code[i] = k, code
+                break
+            # the clips, each form's corner sums once per distinct finite bound
+            pj = -1
+            p_l = p_u = p_eg = p_vg = p_lo = p_hi = 0.0
+            for jj in range(clip_in.shape[0]):
+                j = clip_in[jj]
+                lo = lo_[jj]
+                hi = hi_[jj]
+                mlo = mhi = bmom[j, 0]   # read only at a finite bound
+                for side in range(2):
+                    b = lo if side == 0 else hi
+                    if not math.isfinite(b - fc[j]):
+                        continue
+                    hit = -1
+                    for q in range(nb[j]):
+                        if bval[j, q] == b:
+                            hit = q
+                    if hit < 0:
+                        hit = nb[j]
+                        nb[j] += 1
+                        bval[j, hit] = b
+                        a0, a1, a2, ae = _corners(abs(b - fc[j]), fs[j], fR[j], fmex[j], ps)
+                        bmom[j, hit, 0] = a0
+                        bmom[j, hit, 1] = a1
+                        bmom[j, hit, 2] = a2
+                        bmom[j, hit, 3] = fk4[j] / 24.0 * ae
+                    if side == 0:
+                        mlo = bmom[j, hit]
+                    else:
+                        mhi = bmom[j, hit]
+                eg[jj], beta[jj], sr[jj], cpl, cpu, ceg, cvg = _clip(fc[j], fvar[j], fk4[j], fbound[j], lo, hi,
+                                                                     mlo, mhi, fvd[j])
+                if jj == pc:
+                    pj, p_l, p_u, p_eg, p_vg, p_lo, p_hi = j, cpl, cpu, ceg, cvg, lo, hi
+            # the outputs: the registers, the error, the power
+            _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nR + 1 if pc >= 0 else nR + 2,
+                     mean, cov, keep, kn, A, T)
+            ce = mean[nR]
+            ve = max(cov[nR, nR], 0.0)
+            out[0, o, k] = ce
+            out[1, o, k] = math.sqrt(ve)
+            # the registers' uniform coefficients advance and the error's are read
+            if nu:
+                n_old, ncol, s4_e = _advance(U, M, n_old, ncol, keep, kn, usd, Wn, KMAX, top_e, top_c, s4_c,
+                                             (k + 1) % FOLD_TICKS == 0, rows, buf, cand, Mn, V)
+                mex, s_rest, bnd, k4 = _select(ve, top_e, 1.2 * s4_e, KMAX, eR)
+            else:
+                eR[:] = 0.0
+                mex, s_rest, bnd, k4 = 0, math.sqrt(ve), 0.0, 0.0
+            if not (ve > 0.0 and bnd <= _CLOSED_REL * math.sqrt(ve)):
+                fail_tick[i], fail_code[i] = k, FAIL_ERROR_FORM
+                break
+            out[2, o, k] = 1.0 - _prob_density(within - ce, s_rest, eR, mex, ps)[0] \
+                - _prob_density(within + ce, s_rest, eR, mex, ps)[0]
+            if pj >= 0:   # the power's clip: its exact clipped law, closed form
+                out[3, o, k] = p_eg
+                out[4, o, k] = math.sqrt(p_vg)
+                out[7, o, k] = p_l + p_u
+                # D is symmetric: Q(0.025) = -Q(0.975); Newton from the last tick's (in units of std)
+                q, conv = _quantile(0.975, z975, fs[pj], fR[pj], fmex[pj], fsd[pj], q_last, ps)
+                q_last = q / fsd[pj] if fsd[pj] > 0.0 else math.nan
+                out[5, o, k] = min(max(fc[pj] - q, p_lo), p_hi)
+                out[6, o, k] = min(max(fc[pj] + q, p_lo), p_hi)
+                if not conv:
+                    fail_tick[i], fail_code[i] = k, FAIL_QUANTILE
+                    break
+            else:   # power not a clip: an affine form
+                out[3, o, k] = mean[nR + 1]
+                out[4, o, k] = math.sqrt(max(cov[nR + 1, nR + 1], 0.0))
+                out[5, o, k] = math.nan
+                out[6, o, k] = math.nan
+            for r in range(nR):
+                reg_c[r] = mean[r]
+                for c in range(nR):
+                    G[r, c] = cov[r, c]

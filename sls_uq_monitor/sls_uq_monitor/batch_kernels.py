@@ -525,6 +525,8 @@ def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, 
         mo = C[o] + m0 + W[o, nR] * mu_n
         for jj in range(nc):
             wq = W[o, nR + 1 + jj]
+            if wq == 0.0:   # most outputs read few clips: skip the exact zeros
+                continue
             b = wq * beta[jj]
             for c in range(nR + 1):
                 A[o, c] += b * win[clip_in[jj], c]
@@ -545,7 +547,8 @@ def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, 
             a += var_n * A[o, nR] * A[p, nR]
             r2 = 0.0
             for jj in range(nc):
-                r2 += (W[o, nR + 1 + jj] * sr[jj]) * (W[p, nR + 1 + jj] * sr[jj])
+                if W[o, nR + 1 + jj] != 0.0 and W[p, nR + 1 + jj] != 0.0:
+                    r2 += (W[o, nR + 1 + jj] * sr[jj]) * (W[p, nR + 1 + jj] * sr[jj])
             cov[o, p] = a + r2
             cov[p, o] = a + r2
     for o in range(nR + 1):

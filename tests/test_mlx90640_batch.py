@@ -465,23 +465,18 @@ def test_product_rule_nodes_kernel_against_enumeration(kinds):
         assert np.allclose(w, ref_w, rtol=1e-14, atol=0.0) and abs(w.sum() - 1.0) < 1e-14
 
 
-def test_the_batch_inputs_are_the_cli_s(frames):
-    # pixel_batch._inputs (cached frozen laws) against mlx90640_cli.Inputs: the same words, the
-    # same laws for the emissivity and the auxiliary words' quantisation, a point range a float
-    from sls_uq_monitor.mlx90640_cli import AUX_WORDS
+def test_the_inputs_draw_independent_sources_from_one_frozen_law_per_range(frames):
+    # mlx90640_cli.Inputs (also the batch's inputs): a new frozen scipy law per draw cost ~1.5 ms;
+    # one per range is shared, and each draw is still its own source (independent)
+    from sls_uq_monitor.mlx90640_cli import AUX_WORDS, uniform_law
 
-    for em, aux in (((0.93, 0.97), True), ((0.95, 0.95), False)):
-        got = pb._inputs(frames, em, None, aux)
-        ref = Inputs(frames, {}, em, None, False, aux, "uq")
-        assert got.tr is None and ref.tr is None
-        for v, r in [(got.emissivity, ref.emissivity)] + [(g[i], f[i]) for g, f in zip(got.frames, ref.frames)
-                                                          for i in AUX_WORDS]:
-            if isinstance(r, float):
-                assert isinstance(v, float) and v == r and not aux
-            else:
-                d, e = uq.evaluate(v, "exact"), uq.evaluate(r, "exact")
-                assert (d.mean(), d.std()) == pytest.approx((e.mean(), e.std()), rel=1e-15)
-                assert d.quantile(0.0) == pytest.approx(e.quantile(0.0), rel=1e-12)
-                assert d.quantile(1.0) == pytest.approx(e.quantile(1.0), rel=1e-12)
-        others = [i for i in range(834) if i not in AUX_WORDS]
-        assert all(g[i] == f[i] for g, f in zip(got.frames, ref.frames) for i in others)
+    src = Inputs(frames, {}, (0.93, 0.97), None, False, True, "uq")
+    a, b = (src.frames[0][i] for i in sorted(AUX_WORDS)[:2])
+    d = uq.evaluate(a - b, "exact")
+    assert d.std() == pytest.approx(math.sqrt(2.0 / 12.0), rel=1e-12)   # independent: U - U
+    assert uniform_law(-0.5, 0.5) is uniform_law(-0.5, 0.5)
+    e = uq.evaluate(src.emissivity, "exact")
+    assert (e.quantile(0.0), e.quantile(1.0)) == pytest.approx((0.93, 0.97), rel=1e-12)
+    assert src.emissivity._args[0].dist is uniform_law(0.93, 0.97)
+    point = Inputs(frames, {}, (0.95, 0.95), None, False, False, "uq")
+    assert point.emissivity == 0.95 and point.tr is None

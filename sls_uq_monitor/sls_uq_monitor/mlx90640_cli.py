@@ -140,18 +140,33 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 # inputs: floats (nominal), the core's sources, or Monte Carlo sample arrays
 # --------------------------------------------------------------------------------------------
 
+_UNIFORM_LAWS: dict = {}
+
+
+def uniform_law(lo, hi):
+    """U(lo, hi) as one frozen scipy object per range: a new one costs ~1.5 ms here, and the core
+    shares the immutable Source made from it -- each draw is still its own registry source."""
+    from scipy import stats
+
+    key = (float(lo), float(hi))
+    law = _UNIFORM_LAWS.get(key)
+    if law is None:
+        if len(_UNIFORM_LAWS) >= 64:
+            _UNIFORM_LAWS.clear()
+        law = _UNIFORM_LAWS[key] = stats.uniform(key[0], key[1] - key[0])
+    return law
+
+
 class Inputs:
     """The words of every frame, the emissivity and the reflected temperature, as floats, as the
     core's sources or as sample arrays (``kind``: "nominal" | "uq" | "mc")."""
 
     def __init__(self, frames, pixels_read, emissivity, tr, quant, quant_aux, kind, rng=None, m=0):
-        from scipy import stats
-
         from . import core as uq
 
         def draw(lo, hi):
             if kind == "uq":
-                return uq.source(stats.uniform(lo, hi - lo))
+                return uq.source(uniform_law(lo, hi))
             return rng.uniform(lo, hi, m)
 
         self.frames = []

@@ -1247,49 +1247,10 @@ class _Collected:
         raise KeyError(i)
 
 
-_UNIFORM_LAWS: dict = {}
-
-
-def _uniform_law(lo, hi):
-    """U(lo, hi) as one frozen scipy object per range (a new one costs ~1.5 ms; the core shares
-    the immutable Source made from it, each draw is still its own registry source)."""
-    from scipy import stats
-
-    key = (float(lo), float(hi))
-    law = _UNIFORM_LAWS.get(key)
-    if law is None:
-        if len(_UNIFORM_LAWS) >= 64:
-            _UNIFORM_LAWS.clear()
-        law = _UNIFORM_LAWS[key] = stats.uniform(key[0], key[1] - key[0])
-    return law
-
-
 def _quantisation_dist():
     """U(-0.5, 0.5): a word's quantisation (each pixel's copy is its own column)."""
-    return _uniform_law(-0.5, 0.5)
-
-
-def _inputs(frames, emissivity, tr, quant_aux):
-    """``mlx90640_cli.Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")`` with its uniform
-    draws (emissivity, reflected temperature, auxiliary words' quantisation) from the frozen laws
-    of :func:`_uniform_law`: the same sources, without a new frozen scipy law per draw (~1.5 ms
-    each: the one-pixel batch's largest single cost)."""
-    from . import core as uq
-    from .mlx90640_cli import AUX_WORDS, Inputs
-
-    def mid(r):
-        return None if r is None else (0.5 * (r[0] + r[1]),) * 2
-
-    def value(r):        # (Inputs' rule: a point range is its value)
-        return None if r is None else 0.5 * (r[0] + r[1]) if r[0] == r[1] else uq.source(_uniform_law(*r))
-
-    src = Inputs(frames, {}, mid(emissivity), mid(tr), False, False, "nominal")
-    if quant_aux:
-        for words in src.frames:
-            for i in AUX_WORDS:
-                words[i] = words[i] + uq.source(_quantisation_dist())
-    src.emissivity, src.tr = value(emissivity), value(tr)
-    return src
+    from .mlx90640_cli import uniform_law
+    return uniform_law(-0.5, 0.5)
 
 
 def _frame_rows(T, mine, bad, nbs, index, block=None):
@@ -1354,7 +1315,8 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     from .core.sources import make_source
     from .mlx90640_cli import conditioned_sources
 
-    src = _inputs(frames, emissivity, tr, quant_aux)
+    from .mlx90640_cli import Inputs
+    src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
     qsrc = make_source(_quantisation_dist()) if quant else None
     nodes = conditioned_sources(src) if condition else []
     combos, weights = [(src.emissivity, src.tr)], np.ones(1)

@@ -26,13 +26,20 @@ def test_realtime_run_ends_on_completion_and_lists_unanswered_ticks():
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     wall = time.monotonic() - t0
-    assert proc.returncode == 0, (out, err)      # (the summary names what is missing)
     summary = json.loads(out)
+    # In real time nothing waits for the monitor: a stall of its process longer than its frame
+    # queue (seen once in CI beside the other test worker: ticks 14-22 without a status) loses
+    # frames, and the run then exits 2 naming those ticks -- by design (issue #11). Anything
+    # else missing is a failure here.
+    monitor_gap = proc.returncode == 2 and summary["monitor_missing_ticks"] and summary["missing_ticks"] == []
+    assert proc.returncode == 0 or monitor_gap, (out, err)      # (the summary names what is missing)
     assert wall < 60, summary           # 5 s of ticks: it did not wait for the 300 s timeout
     assert isinstance(summary["unanswered_ticks"], list) and summary["missing_ticks"] == []
     assert set(summary["unanswered_ticks"]) <= set(range(80))
+    assert set(summary["monitor_missing_ticks"]) <= set(range(80))
     assert summary["ticks"] == 80 - len(summary["unanswered_ticks"])
-    assert summary["completion"] in ("answers", "plant log", "last clock") and not summary["data_missing"]
+    assert summary["completion"] in ("answers", "plant log", "last clock")
+    assert summary["data_missing"] == bool(monitor_gap)
 
 
 def test_a_tick_without_answer_does_not_make_the_runner_wait_for_its_timeout(monkeypatch):

@@ -436,8 +436,8 @@ def _product_rule(c, coef, k):
     g = ~u
     s = np.sqrt(np.einsum("ij,ij->i", coef[:, g], coef[:, g])) if g.any() else np.zeros(c.size)
     gauss = bool(np.any(s > 0))
-    key = (R.shape[1], gauss, id(_lin.PRODUCT_LEGENDRE), id(_lin.PRODUCT_HERMITE))
-    hit = _RULE_WEIGHTS.get(key)
+    key = (R.shape[1], gauss)
+    hit = _RULE_WEIGHTS.get(key)      # (recomputed when the 1-D rules are other objects: a test's)
     if hit is None or hit[0] is not _lin.PRODUCT_LEGENDRE or hit[1] is not _lin.PRODUCT_HERMITE:
         w = np.ones(1)
         for _ in range(R.shape[1]):
@@ -619,19 +619,6 @@ def _clip_forms(x, lo, hi):
     lo_f, hi_f = _clip.clip_bounds(lo, hi)
     var = x.var()
     flat = var <= 0.0
-    uni = (kind == _UNIFORM).astype(float)
-    if not flat.any():
-        # (the usual case first, on whole arrays: every row far from both bounds or wholly beyond
-        # one -- see below)
-        margin = (np.abs(x.A) @ uni) * _SQRT3 + 40.0 * np.sqrt(var)
-        d_lo, d_hi = x.c - lo_f, hi_f - x.c
-        inside = (d_lo > margin) & (d_hi > margin)
-        if inside.all():
-            return Forms(sp, x.c.copy(), x.A.copy())
-        below, above = d_lo < -margin, (d_hi < -margin) & (d_lo > margin)
-        if np.all(inside | below | above):
-            beta = np.where(inside, 1.0, 0.0)
-            return Forms(sp, np.where(inside, x.c, np.where(below, lo_f, hi_f)), x.A * beta[:, None])
     # a form without a real source (a constant plus phantoms): the clipped constant, the
     # coefficients kept inside the bounds (the core's var <= 0 branch)
     eg = np.minimum(np.maximum(x.c, lo_f), hi_f)
@@ -639,12 +626,13 @@ def _clip_forms(x, lo, hi):
     sr = np.zeros(x.c.size)
     perr = np.zeros(x.c.size)
     live = np.flatnonzero(~flat)
-    if live.size and flat.any():
+    # (the usual case, no flat row: the whole arrays, no row selection)
+    A, v, c = (x.A, var, x.c) if live.size == flat.size else (x.A[live], var[live], x.c[live])
+    if live.size:
         # far from both bounds, or wholly beyond one (by the uniform half-widths + 40 std): the
         # closed form's tail moments and Edgeworth terms underflow to exactly 0 there, so the core
         # keeps the value (a phantom of error 0) or takes the bound: no need to compute them
-        c = x.c[live]
-        margin = (np.abs(x.A[live]) @ uni) * _SQRT3 + 40.0 * np.sqrt(var[live])
+        margin = (np.abs(A) @ (kind == _UNIFORM).astype(float)) * _SQRT3 + 40.0 * np.sqrt(v)
         d_lo, d_hi = c - lo_f, hi_f - c
         inside = (d_lo > margin) & (d_hi > margin)
         below, above = d_lo < -margin, (d_hi < -margin) & (d_lo > margin)
@@ -652,10 +640,6 @@ def _clip_forms(x, lo, hi):
             eg[live] = np.where(inside, c, np.where(below, lo_f, hi_f))
             beta[live] = np.where(inside, 1.0, 0.0)
             return Forms(sp, eg, x.A * beta[:, None])
-    if live.size:
-        A = x.A[live]
-        v = var[live]
-        c = x.c[live]
         au2 = (A * A) * (kind == _UNIFORM)[None, :] * var_c[None, :]
         mexact, R, s_rest, bound, k4 = tb.form_stats(v, au2)
         if np.any(bound > _clip.CLIP_CLOSED_REL * np.sqrt(v)):

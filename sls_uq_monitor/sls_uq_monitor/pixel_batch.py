@@ -1297,9 +1297,8 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
 
     from .core import condition as _cond
     from .core.sources import make_source
-    from .mlx90640_cli import conditioned_sources
+    from .mlx90640_cli import Inputs, conditioned_sources
 
-    from .mlx90640_cli import Inputs
     src = Inputs(frames, {}, emissivity, tr, False, quant_aux, "uq")
     qsrc = make_source(_quantisation_dist()) if quant else None
     nodes = conditioned_sources(src) if condition else []

@@ -5,6 +5,11 @@ PYTHON ?= python3
 VENV := .venv
 VENV_STAMP := $(VENV)/.installed
 BUILD_STAMP := ros2_ws/install/.built
+KERNEL_STAMP := ros2_ws/install/.kernels
+# the numba kernels' sources (sls_uq_monitor.kernel_cache.KERNEL_SOURCES, checked by a test):
+# a change to one of them gives the kernels a fresh cache, compiled here again
+KERNEL_SOURCES := $(addprefix sls_uq_monitor/sls_uq_monitor/,core/cf_kernels.py pixel_kernels.py \
+	batch_kernels.py core/clip.py kernel_cache.py)
 PKG_FILES := $(shell find sls_graph sls_thermal_plant sls_pid_controller sls_uq_monitor \
 	\( -name package.xml -o -name setup.py -o -name setup.cfg -o -path '*/resource/*' \
 	   -o -path '*/config/*' -o -path '*/launch/*' \) -type f 2>/dev/null)
@@ -16,7 +21,7 @@ PYTEST_WORKERS ?= 2
 
 .PHONY: setup test demo bench clean lint
 
-setup: $(BUILD_STAMP)
+setup: $(BUILD_STAMP) $(KERNEL_STAMP)
 
 $(VENV_STAMP): requirements.txt constraints.txt
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
@@ -28,7 +33,10 @@ $(BUILD_STAMP): $(VENV_STAMP) $(PKG_FILES)
 	@cd ros2_ws && ../$(VENV)/bin/colcon build --symlink-install > log-build.txt 2>&1 \
 	    || { cat log-build.txt; exit 1; }
 	@echo "colcon build: ok (ros2_ws/log-build.txt)"
-	@# compile the numba kernels into their cache now, not inside a live graph's first ticks
+	@touch $@
+
+# compile the numba kernels into their cache now, not inside a live graph's first ticks
+$(KERNEL_STAMP): $(BUILD_STAMP) $(KERNEL_SOURCES)
 	@$(ENV) python -m sls_uq_monitor.warm_kernels
 	@touch $@
 

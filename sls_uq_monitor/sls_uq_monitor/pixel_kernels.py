@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
-# (inlined at compile time: numba's cache of this module does not notice a change there -- clear
-# __pycache__/pixel_kernels.* after editing it)
+# (inlined at compile time: kernel_cache's hash over both files keeps the cache in step with it)
 from .core.cf_kernels import hermite_cell_inverse
+from .kernel_cache import njit
 
 #: terms per block: within a block the values are a block-start value times a table over the
 #: block's offsets (angle addition; exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
@@ -35,7 +34,7 @@ from .core.cf_kernels import hermite_cell_inverse
 BLOCK = 64
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _rotations(theta, n, c, s):
     """c[l], s[l] = cos(l theta), sin(l theta) for l < n, by rotations (error ~l ulp)."""
     rc, rs = math.cos(theta), math.sin(theta)
@@ -45,7 +44,7 @@ def _rotations(theta, n, c, s):
         s[m] = s[m - 1] * rc + c[m - 1] * rs
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
     """phi[r, k - k0] = sum_j w[j] exp(-s2[j, r] t^2 / 2) prod_i sinc(W[j, r, i] t) exp(i k theta_c[j, r])
     with t = k pw[r], for k0 <= k < k1 (the mixture's cf times exp(-i t a): theta_c = (c_j - a) pw),
@@ -133,7 +132,7 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
             mag[r, k] = math.sqrt(re[k] * re[k] + im[k] * im[k])
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def table_quantiles(Z, q, a, h, out):
     """``CosDist``'s cdf table and quantile inversion for each row of the real FFT ``Z`` (rows x
     (m + 1), ``pixel_batch.RowLaws._table``: the density f on the grid a + j h is Re Z_j): the
@@ -173,7 +172,7 @@ def table_quantiles(Z, q, a, h, out):
 RECIPROCAL, FOURTH_ROOT, POWER = 0, 1, 2
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _rule_nodes(c, R, s, x1, xg, out, scratch):
     """One row's product-rule nodes into ``out``: out[(..(i_1 n1 + i_2) n1 ..) ng + l] =
     ((c + R_1 x1_i1) + R_2 x1_i2 ..) + s xg_l (these sums in this order; ``xg`` empty: no
@@ -200,7 +199,7 @@ def _rule_nodes(c, R, s, x1, xg, out, scratch):
         n *= m
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _row_moments(g, v, w, m, guard):
     """(E g, E g (v - m), Var g centred, ok) of one row (``rule_linearise``)."""
     n = w.size
@@ -247,7 +246,7 @@ def _row_moments(g, v, w, m, guard):
     return sm, sv, (c0 + c1) + (c2 + c3), True
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def rule_linearise(c, R, s, x1, xg, w, code, p, guard, eg, egv, var_g):
     """``pixel_batch._unary``'s moments by the product rule for rows of forms c + sum_u R_u U_u +
     s Z (``pixel_batch._product_rule``: half-widths R, Gaussian std s, the 1-D rules' nodes x1 /
@@ -282,7 +281,7 @@ def rule_linearise(c, R, s, x1, xg, w, code, p, guard, eg, egv, var_g):
     return True
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def table_input(Fk, r, L, m, K, z):
     """The real FFT's input of ``pixel_batch.RowLaws._table`` for rows ``r`` of ``Fk``: with A_k =
     Fk_k / 2 (the density's cosine coefficients) and B_k = A_k L / (k pi) (the cdf's sine
@@ -299,7 +298,7 @@ def table_input(Fk, r, L, m, K, z):
             z[i, 2 * m - k] = a - b
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def series_trim(phi, scale, K, Fk):
     """The COS coefficients of rows of cf values ``phi`` (rows x K, times exp(-i t a)) as the core
     trims them: Fk[:, k] = scale Re phi_k up to the last |phi_k| > 1e-16 |phi_0| (at least 16
@@ -321,7 +320,7 @@ def series_trim(phi, scale, K, Fk):
     return kt
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def product_moments(A, B, var, g3, k4, cx, cy, beta, mean, var_xy, res_var, const):
     """``pixel_batch._mul``'s moments of x y for rows of forms x = cx + A Z, y = cy + B Z over
     independent standardised columns (variance ``var``, third / fourth standardised cumulants

@@ -15,7 +15,7 @@ import cmath
 import math
 
 import numpy as np
-from numba import njit
+from ..kernel_cache import njit
 
 #: log sinc x = -sum_n c_n x^(2n): the series' own switch and maximal length (``affine_law``)
 _SERIES_N = 16

@@ -14,6 +14,15 @@ scaling), i.e. the expected W1 of the 10^6-sample MC to the truth: a ratio ~1 is
 Then the empirical source: time to build and evaluate a
 10^5-value source, and W1 of its smoothed distribution to the true (bimodal) distribution for
 the improved Sheather-Jones and Silverman bandwidths, over the sampling error of 10^5 values.
+
+``--null R``: what the largest W1/se over the iterations reaches by chance. For each family, R
+pairs of independent Monte Carlo runs of the loop (``--null-samples`` each): W1 between the
+pair over sqrt(2) x their sampling error, every iteration. Both samples are of the true law, so
+this is the W1/se statistic of a method without bias (asymptotically the same law, jointly over
+the iterations: sqrt(m)(F_a - F_b) / sqrt(2) is a Brownian bridge in F, as sqrt(m)(F_m - F) is,
+whatever m). Printed: per family the null's largest ratio over the iterations (median and largest
+over the R pairs) and, pooled over every family and pair, its 50 / 90 / 95 % quantiles: a family
+whose max lies above the pooled 95 % quantile is flagged at a 5 % false-alarm rate per family.
 """
 from __future__ import annotations
 
@@ -99,6 +108,48 @@ def _sampling_error(x, parts=8) -> float:
     ws = [float(np.mean(np.abs(np.sort(x[(2 * i) * n:(2 * i + 1) * n]) - np.sort(x[(2 * i + 1) * n:(2 * i + 2) * n]))))
           for i in range(parts // 2)]
     return float(np.mean(ws)) / np.sqrt(2.0) / np.sqrt(parts)
+
+
+def null_ratios(sc, noise, samples, iterations, reps, seed):
+    """(reps, 2, iterations) W1/se of independent Monte Carlo pairs (module docstring, ``--null``):
+    [:, 0] the error's, [:, 1] the power's."""
+    out = np.empty((reps, 2, iterations))
+    keep = range(iterations)
+    for r in range(reps):
+        a = monte_carlo(sc, noise, samples, iterations, keep, seed=seed + 2 * r * 1000)
+        b = monte_carlo(sc, noise, samples, iterations, keep, seed=seed + (2 * r + 1) * 1000)
+        for q in range(2):
+            for k in range(iterations):
+                xa, xb = a[q][k].astype(float), b[q][k].astype(float)
+                se = 0.5 * (_sampling_error(xa) + _sampling_error(xb))
+                out[r, q, k] = float(np.mean(np.abs(np.sort(xa) - np.sort(xb)))) / (np.sqrt(2.0) * se)
+        del a, b
+    return out
+
+
+def run_null(iterations=200, reps=4, samples=10**5, observed=None):
+    """The ``--null`` table (module docstring); ``observed``: rows of :func:`run` to flag."""
+    sc = analysis.load_scenario("paper-gaussian")
+    print(f"# null: W1/se of {reps} pairs of independent {samples:.0e}-sample Monte Carlo runs per family "
+          f"(both of the true law), max over the {iterations} iterations: median (largest) over the pairs")
+    print(f"{'family':44s} {'null max err':>14s} {'null max pow':>14s} {'null k=last err':>16s} {'pow':>6s}")
+    pooled = []
+    for index, (name, dist) in enumerate(families().items()):
+        z = null_ratios(sc, dist, samples, iterations, reps, seed=7_000_000 + 100_000 * index)
+        mx = z.max(axis=2)
+        pooled.append(mx)
+        print(f"{name:44s} {np.median(mx[:, 0]):7.2f} ({mx[:, 0].max():4.2f}) {np.median(mx[:, 1]):7.2f} "
+              f"({mx[:, 1].max():4.2f}) {np.median(z[:, 0, -1]):16.2f} {np.median(z[:, 1, -1]):6.2f}", flush=True)
+    allmax = np.concatenate(pooled).ravel()
+    q50, q90, q95 = np.quantile(allmax, [0.5, 0.9, 0.95])
+    print(f"# pooled null of the max over {iterations} iterations ({allmax.size} values: every family, pair, "
+          f"error and power): 50 % {q50:.2f}, 90 % {q90:.2f}, 95 % {q95:.2f}")
+    if observed:
+        flagged = [f"{row[0]} ({'error' if row[2] > q95 else ''}{' ' if row[2] > q95 and row[3] > q95 else ''}"
+                   f"{'power' if row[3] > q95 else ''})" for row in observed if max(row[2], row[3]) > q95]
+        print(f"# above the null's 95 % quantile (bias at a 5 % false-alarm rate per family and output): "
+              f"{', '.join(flagged) or 'none'}")
+    return q50, q90, q95
 
 
 def _timed(fn, repeat):
@@ -199,8 +250,22 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--stride", type=int, default=1,
                     help="compare with the Monte Carlo at every STRIDE-th iteration (and the last)")
+    ap.add_argument("--null", type=int, default=0, metavar="R",
+                    help="also measure the chance level of the max W1/se: R pairs of independent Monte Carlo "
+                         "runs per family (default 0: off; see the module docstring)")
+    ap.add_argument("--null-samples", type=int, default=10**5,
+                    help="samples per Monte Carlo run of the null (default 10^5; the statistic's law does "
+                         "not depend on it)")
+    ap.add_argument("--null-only", action="store_true", help="only the null table (no timings, no W1 rows)")
     a = ap.parse_args(argv)
-    run(a.iterations, a.samples, a.repeat, a.stride)
+    for name in ("iterations", "samples", "repeat", "stride", "null_samples"):
+        if getattr(a, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1")
+    if a.null < 0:
+        ap.error("--null must be >= 0")
+    rows = None if a.null_only else run(a.iterations, a.samples, a.repeat, a.stride)
+    if a.null or a.null_only:
+        run_null(a.iterations, max(a.null, 1), a.null_samples, rows)
 
 
 if __name__ == "__main__":

@@ -39,12 +39,49 @@ def per_pixel(params, frames, pixels, emissivity, quant, aux, condition=False):
     return out
 
 
+def series_density_and_cdf(law, x):
+    """The COS series' own density and cdf of a one-row RowLaws at points x, by direct summation
+    (the reference of the tables: no FFT, no grid)."""
+    L = law.b[0] - law.a[0]
+    Fk = law.Fk[0, :int(law.Kt[0])]
+    k = np.arange(1, Fk.size, dtype=float)[:, None]
+    arg = k * math.pi * ((np.asarray(x) - law.a[0]) / L)[None, :]
+    f = 0.5 * Fk[0] + (Fk[1:, None] * np.cos(arg)).sum(axis=0)
+    F = (x - law.a[0]) / L + (Fk[1:, None] * (L / (k * math.pi)) * np.sin(arg)).sum(axis=0)
+    return f, F
+
+
+def hermite_cdf_bound(law, M):
+    """The cubic Hermite table's cdf error bound on M cells, derived here: h^4 / 384 max |f'''| with
+    |f'''| <= sum_k |Fk_k| (k pi / L)^3."""
+    L = law.b[0] - law.a[0]
+    Fk = law.Fk[0, :int(law.Kt[0])]
+    return (L / M) ** 4 / 384.0 * float(np.abs(Fk) @ (np.arange(Fk.size) * math.pi / L) ** 3)
+
+
+def core_cells(kt):
+    m = 256
+    while m < 4 * kt:
+        m *= 2
+    return m
+
+
 def batch(params, frames, pixels, emissivity, quant, aux, condition=False):
+    """[(mean, std, quantiles, slack)]: slack per level, the two cdf tables' interpolation bounds
+    over the density there (the batch's table, pixel_batch.table_cells, and the core's CosDist
+    table of >= 4 cells per term interpolate the same series: their quantiles may differ by that)."""
     laws, fall = pb.evaluate_pixels(params, frames, pixels, emissivity, None, quant, aux, OPTIONS, LEVELS,
                                     condition=condition)
     assert fall == []
     assert all(d.method == (f"exact (pixel batch, {COND})" if condition else "exact (pixel batch)") for d in laws)
-    return [(d.mean(), d.std(), d.quantile(LEVELS)) for d in laws]
+    out = []
+    for i, d in enumerate(laws):
+        q = d.quantile(LEVELS)
+        law = d._laws.row(i)
+        f, _ = series_density_and_cdf(law, q)
+        eb = hermite_cdf_bound(law, int(law.M[0])) + hermite_cdf_bound(law, core_cells(int(law.Kt[0])))
+        out.append((d.mean(), d.std(), q, eb / f))
+    return out
 
 
 #: std: the product rule vs the core's COS grid for the linearisations' moments (~1.5e-9 measured)
@@ -52,12 +89,13 @@ STD_RTOL = 3e-9
 
 
 def assert_same(got, ref, rtol=1e-9):
-    for (m, s, q), (m0, s0, q0) in zip(got, ref, strict=True):
+    for (m, s, q, slack), (m0, s0, q0) in zip(got, ref, strict=True):
         assert s0 > 0.05                                  # (a real distribution, not a point)
         assert abs(m / m0 - 1) <= rtol
         assert abs(s / s0 - 1) <= STD_RTOL
         assert np.max(np.abs(q / q0 - 1)) <= rtol
-        assert np.max(np.abs(q - q0)) <= 3e-8 * s0         # (also small against the spread)
+        # (also small against the spread: the linearisations' moments, plus the tables' bound)
+        assert np.all(np.abs(q - q0) <= 3e-8 * s0 + slack)
         assert np.all(np.diff(q) > 0)
 
 
@@ -227,11 +265,14 @@ def test_quantisation_alone_goes_per_pixel_in_the_cli(params, frames):
     assert laws is None and evaluator.startswith("per pixel (pixel batch not applicable") and "4096" in evaluator
 
 
-def test_the_batch_cdf_tables_and_inversion_are_the_core_s(params, frames):
+def test_the_batch_cdf_tables_and_inversion_are_the_core_s(params, frames, monkeypatch):
     # the batch's quantiles of each final law (one real FFT for the density and cdf tables, the
-    # inversion vectorised) against the core's CosDist on the same COS coefficients: rounding only
+    # inversion vectorised) against the core's CosDist on the same COS coefficients, on the core's
+    # cells (no share of the tolerance for the table: pixel_batch.table_cells takes the core's M):
+    # rounding only
     from sls_uq_monitor.core.cos import CosDist
 
+    monkeypatch.setattr(pb, "TABLE_W1_SHARE", 0.0)
     laws, _ = pb.evaluate_pixels(params, frames, list(range(0, 768, 7)), (0.93, 0.97), None, True, False,
                                  OPTIONS, LEVELS)
     col = laws[0]._laws
@@ -245,6 +286,32 @@ def test_the_batch_cdf_tables_and_inversion_are_the_core_s(params, frames):
                 assert np.max(np.abs(Q[j] / ref.quantile(LEVELS) - 1)) < 1e-14    # (measured 7e-16)
                 checked += 1
     assert checked >= 20
+
+
+@pytest.mark.parametrize("condition", [True, False], ids=["conditioned", "unconditioned"])
+def test_the_table_cells_keep_their_stated_bound(params, frames, condition):
+    # pixel_batch.table_cells: the fewest cells whose cubic Hermite interpolation keeps the table's
+    # W1 within TABLE_W1_SHARE of the COS target; each quantile x_q then satisfies
+    # |F(x_q) - q| <= the cdf bound, F the series' own cdf by direct summation
+    pix = [0, 1, 31, 400, 401, 736, 767]
+    laws, _ = pb.evaluate_pixels(params, frames, pix, (0.93, 0.97), None, True, False, OPTIONS, LEVELS,
+                                 condition=condition)
+    fewer = 0
+    for i, d in enumerate(laws):
+        law = d._laws.row(i)
+        M, kt = int(law.M[0]), int(law.Kt[0])
+        L = law.b[0] - law.a[0]
+        eb = hermite_cdf_bound(law, M)
+        assert law.table_bound[0] == pytest.approx(L * eb, rel=1e-12)
+        assert L * eb <= pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0]
+        assert kt <= M <= core_cells(kt) and (M == max(256, kt) or L * hermite_cdf_bound(law, M // 2)
+                                              > pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0])
+        fewer += M < core_cells(kt)
+        q = np.array([0.005, 0.05, 0.3, 0.5, 0.7, 0.95, 0.995])
+        _, F = series_density_and_cdf(law, d.quantile(q))
+        assert np.all(np.abs(F - q) <= eb + 1e-13)
+    if condition:      # (the conditioned pixels' series need 2 cells per term, not the core's 4)
+        assert fewer == len(pix)
 
 
 def test_trig_multiples_match_direct_cos_and_sin():
@@ -365,11 +432,12 @@ def test_rule_linearise_kernel_against_exact_sums_and_its_guard(fn):
     assert not pk.rule_linearise(c2, R, sg, rule.x1, rule.xg, rule.w, code, p, True, eg, egv, vg)
 
 
-def test_the_batch_quantiles_in_any_order_of_levels_are_the_core_s(params, frames):
+def test_the_batch_quantiles_in_any_order_of_levels_are_the_core_s(params, frames, monkeypatch):
     # the table kernel walks each row's table once with the levels sorted: unsorted and repeated
-    # levels give each level's own value, as CosDist.quantile on the same coefficients
+    # levels give each level's own value, as CosDist.quantile on the same coefficients (and cells)
     from sls_uq_monitor.core.cos import CosDist
 
+    monkeypatch.setattr(pb, "TABLE_W1_SHARE", 0.0)
     laws, _ = pb.evaluate_pixels(params, frames, [0, 400, 767], (0.93, 0.97), None, True, False, OPTIONS, LEVELS,
                                  condition=True)
     law = laws[0]._laws.parts[0][1][0][1]

@@ -960,33 +960,65 @@ def mixture_series(comps, weights, tolerance):
     return mean, sd, lo, hi, Fk, Kt
 
 
+#: the share of the COS target (W1 <= tolerance * std) the cdf table's interpolation may add
+#: (:func:`table_cells`)
+TABLE_W1_SHARE = 0.05
+
+
+def table_cells(a, b, Fk, Kt, std, tolerance):
+    """Cells M per row of the cdf table and their error bound: the fewest (a power of two >= 256
+    and >= the row's terms, at most the core's ``CosDist`` table of >= 4 cells per term) whose
+    cubic Hermite interpolation keeps the table's W1 distance to the series' own cdf within
+    TABLE_W1_SHARE of the COS target ``tolerance * std``. Bound: on a cell of width h = L / M the
+    Hermite cubic through the exact F and f = F' errs by <= h^4 / 384 max |f'''| (the cdf's 4th
+    derivative), the series' |f'''| <= sum_k |Fk_k| (k pi / L)^3, and W1 <= L times that. The
+    batch's quantiles then differ from the core's (always >= 4 cells per term) by at most the
+    two tables' cdf bounds over the density (tests/test_mlx90640_batch.py). Returns (M, the W1
+    bound at M)."""
+    L = b - a
+    K = Fk.shape[1]
+    # >= max |f'''| (einsum: a BLAS matrix-vector product cost ~3x more here)
+    d3 = np.einsum("ij,j->i", np.abs(Fk), (np.arange(K, dtype=float) * math.pi) ** 3) / L ** 3
+    core = np.full(Kt.size, 256)
+    while np.any(core < 4 * Kt):
+        core = np.where(core < 4 * Kt, 2 * core, core)
+    M = np.full(Kt.size, 256)
+    while np.any(M < Kt):      # (fewer cells than terms would alias the series)
+        M = np.where(M < Kt, 2 * M, M)
+    limit = TABLE_W1_SHARE * tolerance * std
+
+    def bound(m):
+        return L * (L / m) ** 4 / 384.0 * d3
+
+    while np.any(more := (M < core) & (bound(M) > limit)):
+        M = np.where(more, 2 * M, M)
+    return M, bound(M)
+
+
 class RowLaws:
     """The exact method's law of every row's affine form (COS density at ``tolerance``):
-    mean, std and quantiles as ``CosDist`` computes them (cdf table on >= 4K cells, cubic
-    Hermite inversion with 3 Newton steps)."""
+    mean, std and quantiles as ``CosDist`` computes them (cdf table, cubic Hermite inversion with
+    3 Newton steps), the table on the cells its error bound needs (:func:`table_cells`)."""
 
     def __init__(self, c, coef, kinds, k4s, tolerance):
         # (in row blocks: cache-sized temporaries, ~2x faster than one pass over 384 rows)
         parts = [_cos(c[i:i + _COS_LAW_ROWS], coef[i:i + _COS_LAW_ROWS], kinds, k4s, tolerance)
                  for i in range(0, c.size, _COS_LAW_ROWS)]
-        self._set(c, np.sqrt(np.einsum("ij,ij->i", coef, coef)), parts)
+        self._set(c, np.sqrt(np.einsum("ij,ij->i", coef, coef)), parts, tolerance)
 
     @classmethod
-    def of_series(cls, mean, std, parts):
+    def of_series(cls, mean, std, parts, tolerance):
         """Laws from COS series already computed: ``parts`` [(a, b, Fk, Kt)] of consecutive rows."""
         out = cls.__new__(cls)
-        out._set(mean, std, parts)
+        out._set(mean, std, parts, tolerance)
         return out
 
-    def _set(self, mean, std, parts):
+    def _set(self, mean, std, parts, tolerance):
         self.mean, self.std = np.array(mean, dtype=float), np.asarray(std, dtype=float)
         kmax = max(p[2].shape[1] for p in parts)
         self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
         self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
-        M = np.full(self.mean.size, 256)
-        while np.any(M < 4 * self.Kt):
-            M = np.where(M < 4 * self.Kt, 2 * M, M)
-        self.M = M
+        self.M, self.table_bound = table_cells(self.a, self.b, self.Fk, self.Kt, self.std, tolerance)
 
     def _table(self, m, r, buf):
         """The real FFT behind CosDist._table for rows r (all with M = m): (Z, h) -- the density on
@@ -1203,12 +1235,12 @@ class _Collected:
         self.std[rows] = np.sqrt((A * A) @ var)
         self.parts.append((rows, _law_rows(c, A, var, kind, k4, tolerance)))
 
-    def add_series(self, rows, mean, std, parts):
+    def add_series(self, rows, mean, std, parts, tolerance):
         """Rows whose COS series are already computed (the conditioned mixtures): ``parts``
         [(a, b, Fk, Kt)] of consecutive rows."""
         self.mean[rows] = mean
         self.std[rows] = std
-        self.parts.append((rows, [(np.arange(rows.size), RowLaws.of_series(mean, std, parts))]))
+        self.parts.append((rows, [(np.arange(rows.size), RowLaws.of_series(mean, std, parts, tolerance))]))
 
     def quantiles(self, q):
         out = np.empty((self.mean.size, q.size))
@@ -1225,8 +1257,9 @@ class _Collected:
                     one = RowLaws.__new__(RowLaws)
                     j = int(hit[0])
                     one.mean, one.std = law.mean[j:j + 1], law.std[j:j + 1]
-                    one.a, one.b, one.Fk, one.Kt, one.M = (law.a[j:j + 1], law.b[j:j + 1], law.Fk[j:j + 1],
-                                                           law.Kt[j:j + 1], law.M[j:j + 1])
+                    one.a, one.b, one.Fk, one.Kt, one.M, one.table_bound = (
+                        law.a[j:j + 1], law.b[j:j + 1], law.Fk[j:j + 1], law.Kt[j:j + 1], law.M[j:j + 1],
+                        law.table_bound[j:j + 1])
                     return one
         raise KeyError(i)
 
@@ -1350,7 +1383,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             blocks = [mixture_series([tuple(v[i:i + _COS_LAW_ROWS] for v in cp) for cp in comps], weights,
                                      options.tolerance) for i in range(0, out.size, _COS_LAW_ROWS)]
             col.add_series(out, np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]),
-                           [b[2:] for b in blocks])
+                           [b[2:] for b in blocks], options.tolerance)
             approx[out] = sum(w * np.abs(pc[g][2] * pc[g][6]).sum(axis=1) for w, pc in zip(weights, per_combo))
     fall = []
     if options.fallback == "mc":

@@ -811,7 +811,8 @@ def _doubled_series(rows, chunk, tail, width, target):
         phi, mag = chunk(r, 0, K)
         while r.size:
             kk = np.arange(K // 2, K, dtype=float)
-            err = width[r] * np.sqrt(np.sum(2.0 * mag[:, K // 2:] ** 2 / (kk * math.pi) ** 2, axis=1))
+            half = mag[:, K // 2:]
+            err = width[r] * np.sqrt(np.einsum("ij,ij,j->i", half, half, 2.0 / (kk * math.pi) ** 2))
             err = np.minimum(err, tail(K, r))
             done = (err <= target[r]) | (K >= _al.K_MAX)
             if done.all():       # (the usual case: no copies of the (rows x K) arrays)
@@ -976,9 +977,9 @@ def table_cells(a, b, Fk, Kt, std, tolerance):
     two tables' cdf bounds over the density (tests/test_mlx90640_batch.py). Returns (M, the W1
     bound at M)."""
     L = b - a
-    K = Fk.shape[1]
-    # >= max |f'''| (einsum: a BLAS matrix-vector product cost ~3x more here)
-    d3 = np.einsum("ij,j->i", np.abs(Fk), (np.arange(K, dtype=float) * math.pi) ** 3) / L ** 3
+    d3 = np.empty(L.size)
+    _pk.cube_weighted_sums(Fk, d3)
+    d3 *= (math.pi / L) ** 3             # >= max |f'''|
     core = np.full(Kt.size, 256)
     while np.any(core < 4 * Kt):
         core = np.where(core < 4 * Kt, 2 * core, core)

@@ -371,3 +371,16 @@ def product_moments(A, B, var, g3, k4, cx, cy, beta, mean, var_xy, res_var, cons
         mean[i] = m
         var_xy[i] = v
         res_var[i] = v - sb
+
+
+@numba.njit(cache=True, error_model="numpy")
+def cube_weighted_sums(Fk, out):
+    """out[i] = sum_k |Fk[i, k]| k^3 (``pixel_batch.table_cells``' bound on the density's third
+    derivative): one pass, no (rows x K) temporary."""
+    rows, K = Fk.shape
+    for i in range(rows):
+        s = 0.0
+        for k in range(1, K):
+            fk = float(k)
+            s += abs(Fk[i, k]) * (fk * fk * fk)
+        out[i] = s

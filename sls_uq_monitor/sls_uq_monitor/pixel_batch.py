@@ -1089,12 +1089,12 @@ def laws(x, tolerance=1e-6):
 
 # --------------------------------------------------------------------------- conversion -----
 class _AuxRows:
-    """A frame's auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
-    values: the same numbers as the per-pixel path) seen by the rows of a batch; several frames'
-    ``auxes`` (the conditioned strata): block k of the rows (``n`` rows each) sees ``auxes[k]``."""
+    """Frames' auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
+    values: the same numbers as the per-pixel path) seen by the rows of a batch: the rows of
+    ``blocks[k]`` (a slice) see ``auxes[k]`` (the conditioned strata, the frames)."""
 
-    def __init__(self, auxes, space, n):
-        self.mode, self.sub = auxes[0].mode, auxes[0].sub
+    def __init__(self, auxes, space, blocks):
+        self.mode = auxes[0].mode        # (one reading pattern: stacked_temperatures' callers group by it)
         for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
             vals = [getattr(x, name) for x in auxes]
             v = vals[0]
@@ -1103,11 +1103,14 @@ class _AuxRows:
             if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
                 if hasattr(v, "_o") and hasattr(v, "form"):
                     v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + v
+            elif all(isinstance(u, float) for u in vals):     # (plain numbers per block: per row)
+                v = np.empty(space.rows)
+                for blk, u in zip(blocks, vals):
+                    v[blk] = u
             else:       # per block: each lifted on all rows (its sources' columns), its block's rows kept
                 lifted = [Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + u for u in vals]
                 c, A = np.empty(space.rows), np.zeros((space.rows, len(space.kind)))
-                for k, f in enumerate(lifted):
-                    blk = slice(k * n, (k + 1) * n)
+                for blk, f in zip(blocks, lifted):
                     c[blk] = f.c[blk]
                     A[blk, :f.A.shape[1]] = f.A[blk]
                 v = Forms(space, c, A)
@@ -1121,35 +1124,56 @@ def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *
     pixel: each pixel word read as word + ``quant_src`` (a core Source, one independent copy per
     pixel; None: no quantisation). ``emissivity`` / ``tr``: floats or core uncertain values;
     ``combos``: instead, [(emissivity, tr)] (the conditioned strata): one block of rows per
-    combination, block k = the pixels with ``combos[k]`` (one conversion for all: a conversion's
-    Python work is paid once, not per stratum; each block's forms use its own stratum's sources).
-    Runs ``mlx90640._Aux`` (core values, once per combination) and ``mlx90640._to_core`` (once)."""
+    combination, block k = the pixels with ``combos[k]`` (each block's forms use its own
+    stratum's sources). One frame of :func:`stacked_temperatures`."""
+    combos = [(emissivity, tr)] if combos is None else list(combos)
+    return stacked_temperatures(params, [(frame_words, pixels)], quant_src, combos, pattern=pattern, rule=rule,
+                                max_terms=max_terms)
+
+
+def stacked_temperatures(params, parts, quant_src, combos, *, pattern=None, rule="gauss", max_terms=None):
+    """:func:`batch_temperatures` of several frames in ONE conversion: ``parts`` [(frame_words,
+    pixels)], ``combos`` [(emissivity, tr)]; block (f, k) of the rows = part f's pixels with
+    combination k (frame-major), its rows ``T.blocks[f][k]`` (a slice). A conversion's Python work
+    (~50 vectorised steps, the strata's ``_Aux`` on the core's values) is paid once, not per
+    frame and stratum; every row's numbers are its own frame's and stratum's (the steps work
+    row by row; per-block quantities are per-row constants or per-block forms). Runs
+    ``mlx90640._Aux`` once per frame and combination and ``mlx90640._to_core`` once."""
     from sls_thermal_plant import mlx90640 as mlx
 
-    ctrl, sub = mlx.validate_frame(frame_words)
-    mode = mlx._mode(ctrl, pattern)
-    pix = np.asarray(pixels, dtype=np.int64)
-    if np.any(mlx.pixel_subpage(pix, mode) != sub):
-        raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
-    combos = [(emissivity, tr)] if combos is None else list(combos)
-    nb = len(combos)
-    space = Space(pix.size * nb, rule, max_terms)
-    aux = _AuxRows([mlx._Aux(params, frame_words, ctrl, sub, mode, em, t) for em, t in combos], space, pix.size)
-    w = np.array([float(frame_words[int(p)]) for p in pix])
-    c = w - np.where(w > 32767.5, 65536.0, 0.0)
-    if quant_src is None:
-        raw = np.tile(c, nb)
-    else:
-        if np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
+    auxes, blocks, words, pix_all = [], [], [], []
+    start = 0
+    for frame_words, pixels in parts:
+        ctrl, sub = mlx.validate_frame(frame_words)
+        mode = mlx._mode(ctrl, pattern)
+        pix = np.asarray(pixels, dtype=np.int64)
+        if np.any(mlx.pixel_subpage(pix, mode) != sub):
+            raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
+        w = np.array([float(frame_words[int(p)]) for p in pix])
+        if quant_src is not None and np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
             raise mlx.Mlx90640Error("an uncertain frame word reaches the two's-complement wrap-around at 32767.5")
+        auxes += [mlx._Aux(params, frame_words, ctrl, sub, mode, em, t) for em, t in combos]
+        blocks.append([slice(start + k * pix.size, start + (k + 1) * pix.size) for k in range(len(combos))])
+        start += pix.size * len(combos)
+        words.append(np.tile(w - np.where(w > 32767.5, 65536.0, 0.0), len(combos)))
+        pix_all.append(np.tile(pix, len(combos)))
+    space = Space(start, rule, max_terms)
+    aux = _AuxRows(auxes, space, [b for bs in blocks for b in bs])
+    c = np.concatenate(words)
+    pix = np.concatenate(pix_all)
+    if quant_src is None:
+        raw = c
+    else:
         j = space.own(quant_src)
         A = np.zeros((space.rows, j + 1))
         A[:, j] = quant_src.sigma
-        raw = Forms(space, np.tile(c + quant_src.mu, nb), A)
+        raw = Forms(space, c + quant_src.mu, A)
     il = ((pix // mlx.COLUMNS) % 2).astype(float)
     conv = np.array([0.0, -1.0, 0.0, 1.0])[pix % 4] * (1.0 - 2.0 * il)
-    return mlx._to_core(params, aux, raw, *(np.tile(v, nb) for v in (params.alpha[pix], params.offset[pix],
-                        params.kta[pix], params.kv[pix], il, conv)))
+    T = mlx._to_core(params, aux, raw, params.alpha[pix], params.offset[pix], params.kta[pix], params.kv[pix],
+                     il, conv)
+    T.blocks = blocks
+    return T
 
 
 # ------------------------------------------------------------------------------ the tool -----
@@ -1271,12 +1295,21 @@ def _quantisation_dist():
     return uniform_law(-0.5, 0.5)
 
 
-def _frame_rows(T, mine, bad, nbs, index, block=None):
-    """The output rows of one frame's batch ``T``: [(output indices, c, A, var, kind, k4, err)] --
-    the measured pixels' own rows, and per broken / outlier pixel the mean of its neighbours'
-    conversions (mlx90640's correction: shared sources add up, each neighbour's own sources --
-    its word, its steps' residuals -- stay apart). ``block``: (k, n), the rows of block k of a
-    stacked batch (``batch_temperatures(combos=...)``) over the columns they use."""
+def _row_selection(rows_px, mine, bad, index):
+    """(position of each pixel in ``rows_px``, the rows of ``mine``'s measured pixels, their output
+    indices): the same in every block of a frame."""
+    pos = {p: i for i, p in enumerate(rows_px)}
+    good = [p for p in mine if p not in bad]
+    return pos, np.array([pos[p] for p in good], dtype=np.int64), np.array([index[p] for p in good], dtype=np.int64)
+
+
+def _frame_rows(T, sel, nbs, index, rows):
+    """The output rows of one block ``rows`` (a slice: a frame's pixels ``rows_px`` with one
+    combination) of a stacked batch ``T`` (:func:`stacked_temperatures`), over the columns they
+    use: [(output indices, c, A, var, kind, k4, err)] -- the measured pixels' own rows, and per
+    broken / outlier pixel the mean of its neighbours' conversions (mlx90640's correction: shared
+    sources add up, each neighbour's own sources -- its word, its steps' residuals -- stay
+    apart). ``sel``: :func:`_row_selection` of the frame."""
     n = T.A.shape[1]
     cached = getattr(T, "_columns", None)     # (the blocks of a stacked batch share them)
     if cached is None or cached[0] != n:
@@ -1284,20 +1317,10 @@ def _frame_rows(T, mine, bad, nbs, index, block=None):
         cached = T._columns = (n, var, k4, kind, T.space.err_matrix(n),
                                np.array([s is not None for s in T.space.shared[:n]], dtype=bool))
     _, var, k4, kind, err, shared = cached
-    rows_of = getattr(T, "_rows_of", None)    # (the same rows in every block: found once)
-    if rows_of is None:
-        pos = {p: i for i, p in enumerate(T.pixels)}
-        good = [p for p in mine if p not in bad]
-        rows_of = T._rows_of = (pos, np.array([pos[p] for p in good], dtype=np.int64),
-                                np.array([index[p] for p in good], dtype=np.int64))
-    pos, r_good, out_good = rows_of
-    if block is not None:
-        k, m = block
-        rows = slice(k * m, (k + 1) * m)
-        cols = np.flatnonzero((T.A[rows] != 0.0).any(axis=0))
-        px, T = T.pixels, Forms(T.space, T.c[rows], T.A[rows][:, cols])
-        T.pixels = px
-        var, k4, kind, err, shared = var[cols], k4[cols], kind[cols], err[rows][:, cols], shared[cols]
+    pos, r_good, out_good = sel
+    cols = np.flatnonzero((T.A[rows] != 0.0).any(axis=0))
+    T = Forms(T.space, T.c[rows], T.A[rows][:, cols])
+    var, k4, kind, err, shared = var[cols], k4[cols], kind[cols], err[rows][:, cols], shared[cols]
     out = []
     if r_good.size:
         out.append((out_good, T.c[r_good], T.A[r_good], var, kind, k4, err[r_good]))
@@ -1358,6 +1381,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
         first[mlx.pixel_subpage(pix, mode) == sub] = i
     if np.any(first < 0):
         raise mlx.Mlx90640Error(f"pixel {int(pix[np.argmax(first < 0)])} is not measured in the given frame(s)")
+    jobs = []
     for k, f in enumerate(src.frames):
         mode = info[k][1]
         mine = pix[first == k].tolist()
@@ -1365,13 +1389,18 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
         rows_px = sorted({p for p in mine if p not in bad} | {j for v in nbs.values() for j in v})
-        # (conditioned: the core's product rule in every step, linearise.product_rule_steps; the
-        # strata as blocks of rows of one conversion)
-        T = batch_temperatures(params, f, qsrc, rows_px, None, None, pattern=pattern,
-                               rule="product" if nodes else rule, max_terms=max_terms, combos=combos)
-        T.pixels = rows_px
-        per_combo = [_frame_rows(T, mine, bad, nbs, index, (k, len(rows_px)) if nodes else None)
-                     for k in range(len(combos))]
+        jobs.append((f, mode, nbs, rows_px, _row_selection(rows_px, mine, bad, index)))
+    # (conditioned: the core's product rule in every step, linearise.product_rule_steps) ONE
+    # conversion of every frame and stratum combination (frames of one reading pattern), its
+    # blocks of rows per frame and combination
+    stacked = []
+    for mode in dict.fromkeys(j[1] for j in jobs):
+        mine_jobs = [j for j in jobs if j[1] == mode]
+        T = stacked_temperatures(params, [(j[0], j[3]) for j in mine_jobs], qsrc, combos, pattern=pattern,
+                                 rule="product" if nodes else rule, max_terms=max_terms)
+        stacked += [(T, fb, j) for fb, j in zip(T.blocks, mine_jobs)]
+    for T, frame_blocks, (_, _, nbs, _, sel) in stacked:
+        per_combo = [_frame_rows(T, sel, nbs, index, blk) for blk in frame_blocks]
         if not nodes:
             for out, c, A, var, kind, k4, err in per_combo[0]:
                 col.add(out, c, A, var, kind, k4, options.tolerance)

@@ -439,14 +439,10 @@ def _product_rule(c, coef, k):
     key = (R.shape[1], gauss)
     hit = _RULE_WEIGHTS.get(key)      # (recomputed when the 1-D rules are other objects: a test's)
     if hit is None or hit[0] is not _lin.PRODUCT_LEGENDRE or hit[1] is not _lin.PRODUCT_HERMITE:
-        w = np.ones(1)
-        for _ in range(R.shape[1]):
-            w = np.multiply.outer(w, _lin.PRODUCT_LEGENDRE[1] / 2.0).ravel()
-        if gauss:
-            w = np.multiply.outer(w, _lin.PRODUCT_HERMITE[1] / _lin.PRODUCT_HERMITE[1].sum()).ravel()
         if len(_RULE_WEIGHTS) >= 16:
             _RULE_WEIGHTS.clear()
-        hit = _RULE_WEIGHTS[key] = (_lin.PRODUCT_LEGENDRE, _lin.PRODUCT_HERMITE, w)
+        hit = _RULE_WEIGHTS[key] = (_lin.PRODUCT_LEGENDRE, _lin.PRODUCT_HERMITE,
+                                    _lin.product_rule_weights(R.shape[1], gauss))
     return _ProductRule(np.ascontiguousarray(c), R, s, _lin.PRODUCT_LEGENDRE[0], _lin.PRODUCT_HERMITE[0] if gauss else _NO_NODES, hit[2])
 
 

@@ -68,19 +68,31 @@ def _product_nodes(x):
     kinds = REGISTRY.kind[ids]
     if not IS_SUBGAUSS[kinds].all() or IS_GAUSS[kinds].all() or np.sum(kinds == 1) > PRODUCT_MAX_UNIFORMS:
         return None
-    # (one form: outer sums, the same additions as pixel_batch._product_rule's rows)
+    # (one form: outer sums, the same additions as the pixel batch's compiled rows,
+    # pixel_kernels._rule_nodes)
     u = kinds == 1
-    nodes, w = np.array([c]), np.ones(1)
-    x1, w1 = PRODUCT_LEGENDRE[0], PRODUCT_LEGENDRE[1] / 2.0
+    nodes = np.array([c])
+    x1 = PRODUCT_LEGENDRE[0]
     for r in (np.abs(coef[u]) * _SQRT3).tolist():
-        nodes, w = np.add.outer(nodes, r * x1).ravel(), np.multiply.outer(w, w1).ravel()
+        nodes = np.add.outer(nodes, r * x1).ravel()
     g = coef[~u]
-    if g.size:
-        s = math.sqrt(float(g @ g))
-        if s > 0:
-            nodes = np.add.outer(nodes, s * PRODUCT_HERMITE[0]).ravel()
-            w = np.multiply.outer(w, PRODUCT_HERMITE[1] / PRODUCT_HERMITE[1].sum()).ravel()
-    return nodes, w
+    s = math.sqrt(float(g @ g)) if g.size else 0.0
+    if s > 0:
+        nodes = np.add.outer(nodes, s * PRODUCT_HERMITE[0]).ravel()
+    return nodes, product_rule_weights(int(u.sum()), s > 0)
+
+
+def product_rule_weights(n_uniform, gauss):
+    """The product rule's tensor weights for forms of ``n_uniform`` uniform terms and, if
+    ``gauss``, a Gaussian rest (node order as :func:`_product_nodes`; the same for every such
+    form: the pixel batch uses them for all its rows)."""
+    w = np.ones(1)
+    w1 = PRODUCT_LEGENDRE[1] / 2.0
+    for _ in range(n_uniform):
+        w = np.multiply.outer(w, w1).ravel()
+    if gauss:
+        w = np.multiply.outer(w, PRODUCT_HERMITE[1] / PRODUCT_HERMITE[1].sum()).ravel()
+    return w
 
 
 _DOMAIN_POS = {"log": True, "log2": True, "log10": True}

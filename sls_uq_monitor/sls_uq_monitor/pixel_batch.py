@@ -32,10 +32,14 @@ directly), and the unary functions' statistical linearisation (``_linearise_unar
   at 0) and the product rule is not, so using it would change the numbers by ~1e-6 in std.
 
 Then each row's law is the exact method's: the COS density of its form at the options' tolerance,
-``CosDist``'s cdf table and quantile inversion, vectorised over rows.
+``CosDist``'s cdf table and quantile inversion, vectorised over rows -- the table on the cells its
+interpolation bound needs (:func:`table_cells`: the cubic Hermite cells' W1 error <= 5 % of the
+COS target; the core's ``CosDist`` always takes >= 4 cells per COS term, the conditioned pixels'
+series need 2), so the batch's quantiles may differ from the core's by the two tables' cdf
+bounds over the density (a few 1e-8 std at the 0.5 % levels; measured <= ~1e-10 relative).
 
 Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
-<= 1e-9 relative (measured ~4e-14 and ~3e-11), std to <= 3e-9 (measured <= 1.5e-9 over all 768
+<= 1e-9 relative (measured ~4e-14 and ~1e-10), std to <= 3e-9 (measured <= 1.5e-9 over all 768
 pixels): the product rule and the core's COS grid compute the linearisations' moments to ~1e-9
 in std (with the core's grid in every step, ``rule="core"``, the batch agrees to ~6e-11). Both
 compute Var g centred (``E (g - E g)^2``: ``E g^2 - (E g)^2`` cancelled ~8 digits in the
@@ -49,21 +53,22 @@ CPU on this one (2 slow shared cores), ~67 ms with the kernels (``pixel_kernels`
 and inversion, the moments); most of the remaining cost is memory traffic, hence the row blocks.
 
 Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
-on the uncertain emissivity / reflected temperature): ONE conversion per frame whose rows are the
-pixels once per stratum combination (``batch_temperatures(combos=...)``: block k of the rows
-sees stratum k's emissivity, a new uniform source; every step by the core's product rule,
+on the uncertain emissivity / reflected temperature): ONE conversion for all frames whose rows are
+the pixels once per frame and stratum combination (:func:`stacked_temperatures`: block (f, k) of
+the rows sees frame f and stratum k's emissivity, a new uniform source; every step by the core's product rule,
 ``rule="product"``, as the core's conditioned path does; the blocks' product-rule groups, which
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
-``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to <= 4e-12
-relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140-150 ms,
-was ~190 ms before the fused product rule, ~450-600 ms before the kernels): ~35 % the cdf tables
-(4096 cells per pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~31 ms: a
-floor at the core's table size, >= 4 cells per COS term; ``pixel_kernels.table_quantiles`` ~14 ms),
-~25 % the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no
-longer smooth the law's kinks; ``pixel_kernels.mixture_cf`` ~18 ms), ~25 % the two conversions of
-1536 rows (the product rule's nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``,
-~10 ms; the rest ~50 vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
+``core.condition.mixture_law``). Its series equal the per-pixel conditioned exact path's to
+<= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured ~1e-10 relative).
+Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140 ms before this session's
+table rule and single conversion, ~450-600 ms before the kernels; the shares measured with them,
+under load): ~30 % the cdf tables (2048 cells per pixel: real FFTs of length 4096, two thirds
+of it, and ``pixel_kernels.table_quantiles``), ~25 % the mixture's series (4 cfs per COS term
+and 1024 terms: the strata's tiny residuals no longer smooth the law's kinks;
+``pixel_kernels.mixture_cf`` ~2/3 of it), ~30 % the conversion of 3072 rows (the product rule's
+nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``, ~1/3 of it; the rest ~50
+vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
 (~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms (of which the strata's ``_Aux``
 on the core's values ~1.2 ms), the mixture's series ~1.3 ms. The loops numpy cannot fuse are
 numba kernels (``pixel_kernels``).

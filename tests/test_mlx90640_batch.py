@@ -304,7 +304,8 @@ def test_the_table_cells_keep_their_stated_bound(params, frames, condition):
         eb = hermite_cdf_bound(law, M)
         assert law.table_bound[0] == pytest.approx(L * eb, rel=1e-12)
         assert L * eb <= pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0]
-        assert kt <= M <= core_cells(kt) and (M == max(256, kt) or L * hermite_cdf_bound(law, M // 2)
+        # (the fewest: half as many would break the bound, or alias the series, or go below 256)
+        assert kt <= M <= core_cells(kt) and (M // 2 < max(256, kt) or L * hermite_cdf_bound(law, M // 2)
                                               > pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0])
         fewer += M < core_cells(kt)
         q = np.array([0.005, 0.05, 0.3, 0.5, 0.7, 0.95, 0.995])

@@ -981,20 +981,24 @@ def table_cells(a, b, Fk, Kt, std, tolerance):
     d3 = np.empty(L.size)
     _pk.cube_weighted_sums(Fk, d3)
     d3 *= (math.pi / L) ** 3             # >= max |f'''|
-    core = np.full(Kt.size, 256)
-    while np.any(core < 4 * Kt):
-        core = np.where(core < 4 * Kt, 2 * core, core)
-    M = np.full(Kt.size, 256)
-    while np.any(M < Kt):      # (fewer cells than terms would alias the series)
-        M = np.where(M < Kt, 2 * M, M)
+    core = _power_of_two_at_least(4 * Kt)
     limit = TABLE_W1_SHARE * tolerance * std
 
     def bound(m):
         return L * (L / m) ** 4 / 384.0 * d3
 
-    while np.any(more := (M < core) & (bound(M) > limit)):
-        M = np.where(more, 2 * M, M)
+    # the bound's M^-4 solved for M, then rounded up to a power of two (at least the row's terms:
+    # fewer cells would alias the series), one doubling where that rounding fell short
+    need = np.sqrt(np.sqrt(L ** 5 * d3 / 384.0)) / np.sqrt(np.sqrt(np.maximum(limit, 1e-300)))
+    M = np.minimum(_power_of_two_at_least(np.fmax(need, Kt)), core)
+    M = np.where((M < core) & (bound(M) > limit), 2 * M, M)
     return M, bound(M)
+
+
+def _power_of_two_at_least(x):
+    """The least power of two >= x and >= 256 (CosDist's smallest table), per element (int64)."""
+    e = np.ceil(np.log2(np.maximum(np.asarray(x, dtype=float), 256.0)))
+    return (2 ** np.minimum(e, 62)).astype(np.int64)
 
 
 class RowLaws:

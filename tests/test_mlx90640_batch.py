@@ -133,7 +133,7 @@ def test_conditioned_same_numbers_as_the_per_pixel_exact_path(params, frames, au
     # the CLI's exact method: conditioned on the emissivity (4 strata). The strata's steps use the
     # core's product rule (linearise.product_rule_steps) in both paths, the mixture's COS series
     # is pixel_batch.mixture_series vs core.condition.mixture_law: measured <= 4e-12 relative
-    # (mean, std, quantiles), within the unconditioned bounds above
+    # (mean, std; the quantiles within the two cdf tables' bounds, ~8e-11), within the bounds above
     assert_same(batch(params, frames, PIXELS, (0.93, 0.97), True, aux, condition=True),
                 per_pixel(params, frames, PIXELS, (0.93, 0.97), True, aux, condition=True))
 

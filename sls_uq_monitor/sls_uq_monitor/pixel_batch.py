@@ -36,10 +36,10 @@ Then each row's law is the exact method's: the COS density of its form at the op
 interpolation bound needs (:func:`table_cells`: the cubic Hermite cells' W1 error <= 5 % of the
 COS target; the core's ``CosDist`` always takes >= 4 cells per COS term, the conditioned pixels'
 series need 2), so the batch's quantiles may differ from the core's by the two tables' cdf
-bounds over the density (a few 1e-8 std at the 0.5 % levels; measured <= ~1e-10 relative).
+bounds over the density (a few 1e-8 std at the 0.5 % levels; measured <= 8e-11 relative, conditioned).
 
 Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
-<= 1e-9 relative (measured ~4e-14 and ~1e-10), std to <= 3e-9 (measured <= 1.5e-9 over all 768
+<= 1e-9 relative (measured ~4e-14 and ~3e-11), std to <= 3e-9 (measured <= 1.5e-9 over all 768
 pixels): the product rule and the core's COS grid compute the linearisations' moments to ~1e-9
 in std (with the core's grid in every step, ``rule="core"``, the batch agrees to ~6e-11). Both
 compute Var g centred (``E (g - E g)^2``: ``E g^2 - (E g)^2`` cancelled ~8 digits in the
@@ -60,7 +60,8 @@ the rows sees frame f and stratum k's emissivity, a new uniform source; every st
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
 ``core.condition.mixture_law``). Its series equal the per-pixel conditioned exact path's to
-<= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured ~1e-10 relative).
+<= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured <= 8e-11 relative
+over all 768 pixels, bench).
 Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140 ms before this session's
 table rule and single conversion, ~450-600 ms before the kernels; the shares measured with them,
 under load): ~30 % the cdf tables (2048 cells per pixel: real FFTs of length 4096, two thirds

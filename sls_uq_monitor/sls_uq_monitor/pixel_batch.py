@@ -32,7 +32,11 @@ directly), and the unary functions' statistical linearisation (``_linearise_unar
   at 0) and the product rule is not, so using it would change the numbers by ~1e-6 in std.
 
 Then each row's law is the exact method's: the COS density of its form at the options' tolerance,
-``CosDist``'s cdf table and quantile inversion, vectorised over rows.
+``CosDist``'s cdf table and quantile inversion, vectorised over rows -- the table on the cells its
+interpolation bound needs (:func:`table_cells`: the cubic Hermite cells' W1 error <= 5 % of the
+COS target; the core's ``CosDist`` always takes >= 4 cells per COS term, the conditioned pixels'
+series need 2), so the batch's quantiles may differ from the core's by the two tables' cdf
+bounds over the density (a few 1e-8 std at the 0.5 % levels; measured <= 8e-11 relative, conditioned).
 
 Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
 <= 1e-9 relative (measured ~4e-14 and ~3e-11), std to <= 3e-9 (measured <= 1.5e-9 over all 768
@@ -49,21 +53,23 @@ CPU on this one (2 slow shared cores), ~67 ms with the kernels (``pixel_kernels`
 and inversion, the moments); most of the remaining cost is memory traffic, hence the row blocks.
 
 Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
-on the uncertain emissivity / reflected temperature): ONE conversion per frame whose rows are the
-pixels once per stratum combination (``batch_temperatures(combos=...)``: block k of the rows
-sees stratum k's emissivity, a new uniform source; every step by the core's product rule,
+on the uncertain emissivity / reflected temperature): ONE conversion for all frames whose rows are
+the pixels once per frame and stratum combination (:func:`stacked_temperatures`: block (f, k) of
+the rows sees frame f and stratum k's emissivity, a new uniform source; every step by the core's product rule,
 ``rule="product"``, as the core's conditioned path does; the blocks' product-rule groups, which
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
-``core.condition.mixture_law``). It equals the per-pixel conditioned exact path to <= 4e-12
-relative (tests). Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140-150 ms,
-was ~190 ms before the fused product rule, ~450-600 ms before the kernels): ~35 % the cdf tables
-(4096 cells per pixel) and inversion, of which the real FFTs of length 8192 take ~2/3 (~31 ms: a
-floor at the core's table size, >= 4 cells per COS term; ``pixel_kernels.table_quantiles`` ~14 ms),
-~25 % the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no
-longer smooth the law's kinks; ``pixel_kernels.mixture_cf`` ~18 ms), ~25 % the two conversions of
-1536 rows (the product rule's nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``,
-~10 ms; the rest ~50 vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
+``core.condition.mixture_law``). Its series equal the per-pixel conditioned exact path's to
+<= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured <= 8e-11 relative
+over all 768 pixels, bench).
+Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140 ms before this session's
+table rule and single conversion, ~450-600 ms before the kernels; the shares measured with them,
+under load): ~30 % the cdf tables (2048 cells per pixel: real FFTs of length 4096, two thirds
+of it, and ``pixel_kernels.table_quantiles``), ~25 % the mixture's series (4 cfs per COS term
+and 1024 terms: the strata's tiny residuals no longer smooth the law's kinks;
+``pixel_kernels.mixture_cf`` ~2/3 of it), ~30 % the conversion of 3072 rows (the product rule's
+nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``, ~1/3 of it; the rest ~50
+vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
 (~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms (of which the strata's ``_Aux``
 on the core's values ~1.2 ms), the mixture's series ~1.3 ms. The loops numpy cannot fuse are
 numba kernels (``pixel_kernels``).
@@ -439,14 +445,10 @@ def _product_rule(c, coef, k):
     key = (R.shape[1], gauss)
     hit = _RULE_WEIGHTS.get(key)      # (recomputed when the 1-D rules are other objects: a test's)
     if hit is None or hit[0] is not _lin.PRODUCT_LEGENDRE or hit[1] is not _lin.PRODUCT_HERMITE:
-        w = np.ones(1)
-        for _ in range(R.shape[1]):
-            w = np.multiply.outer(w, _lin.PRODUCT_LEGENDRE[1] / 2.0).ravel()
-        if gauss:
-            w = np.multiply.outer(w, _lin.PRODUCT_HERMITE[1] / _lin.PRODUCT_HERMITE[1].sum()).ravel()
         if len(_RULE_WEIGHTS) >= 16:
             _RULE_WEIGHTS.clear()
-        hit = _RULE_WEIGHTS[key] = (_lin.PRODUCT_LEGENDRE, _lin.PRODUCT_HERMITE, w)
+        hit = _RULE_WEIGHTS[key] = (_lin.PRODUCT_LEGENDRE, _lin.PRODUCT_HERMITE,
+                                    _lin.product_rule_weights(R.shape[1], gauss))
     return _ProductRule(np.ascontiguousarray(c), R, s, _lin.PRODUCT_LEGENDRE[0], _lin.PRODUCT_HERMITE[0] if gauss else _NO_NODES, hit[2])
 
 
@@ -811,7 +813,8 @@ def _doubled_series(rows, chunk, tail, width, target):
         phi, mag = chunk(r, 0, K)
         while r.size:
             kk = np.arange(K // 2, K, dtype=float)
-            err = width[r] * np.sqrt(np.sum(2.0 * mag[:, K // 2:] ** 2 / (kk * math.pi) ** 2, axis=1))
+            half = mag[:, K // 2:]
+            err = width[r] * np.sqrt(np.einsum("ij,ij,j->i", half, half, 2.0 / (kk * math.pi) ** 2))
             err = np.minimum(err, tail(K, r))
             done = (err <= target[r]) | (K >= _al.K_MAX)
             if done.all():       # (the usual case: no copies of the (rows x K) arrays)
@@ -960,33 +963,69 @@ def mixture_series(comps, weights, tolerance):
     return mean, sd, lo, hi, Fk, Kt
 
 
+#: the share of the COS target (W1 <= tolerance * std) the cdf table's interpolation may add
+#: (:func:`table_cells`)
+TABLE_W1_SHARE = 0.05
+
+
+def table_cells(a, b, Fk, Kt, std, tolerance):
+    """Cells M per row of the cdf table and their error bound: the fewest (a power of two >= 256
+    and >= the row's terms, at most the core's ``CosDist`` table of >= 4 cells per term) whose
+    cubic Hermite interpolation keeps the table's W1 distance to the series' own cdf within
+    TABLE_W1_SHARE of the COS target ``tolerance * std``. Bound: on a cell of width h = L / M the
+    Hermite cubic through the exact F and f = F' errs by <= h^4 / 384 max |f'''| (the cdf's 4th
+    derivative), the series' |f'''| <= sum_k |Fk_k| (k pi / L)^3, and W1 <= L times that. The
+    batch's quantiles then differ from the core's (always >= 4 cells per term) by at most the
+    two tables' cdf bounds over the density (tests/test_mlx90640_batch.py). Returns (M, the W1
+    bound at M)."""
+    L = b - a
+    d3 = np.empty(L.size)
+    _pk.cube_weighted_sums(Fk, d3)
+    d3 *= (math.pi / L) ** 3             # >= max |f'''|
+    core = _power_of_two_at_least(4 * Kt)
+    limit = TABLE_W1_SHARE * tolerance * std
+
+    def bound(m):
+        return L * (L / m) ** 4 / 384.0 * d3
+
+    # the bound's M^-4 solved for M, then rounded up to a power of two (at least the row's terms:
+    # fewer cells would alias the series), one doubling where that rounding fell short
+    need = np.sqrt(np.sqrt(L ** 5 * d3 / 384.0)) / np.sqrt(np.sqrt(np.maximum(limit, 1e-300)))
+    M = np.minimum(_power_of_two_at_least(np.fmax(need, Kt)), core)
+    M = np.where((M < core) & (bound(M) > limit), 2 * M, M)
+    return M, bound(M)
+
+
+def _power_of_two_at_least(x):
+    """The least power of two >= x and >= 256 (CosDist's smallest table), per element (int64)."""
+    e = np.ceil(np.log2(np.maximum(np.asarray(x, dtype=float), 256.0)))
+    return (2 ** np.minimum(e, 62)).astype(np.int64)
+
+
 class RowLaws:
     """The exact method's law of every row's affine form (COS density at ``tolerance``):
-    mean, std and quantiles as ``CosDist`` computes them (cdf table on >= 4K cells, cubic
-    Hermite inversion with 3 Newton steps)."""
+    mean, std and quantiles as ``CosDist`` computes them (cdf table, cubic Hermite inversion with
+    3 Newton steps), the table on the cells its error bound needs (:func:`table_cells`)."""
 
     def __init__(self, c, coef, kinds, k4s, tolerance):
         # (in row blocks: cache-sized temporaries, ~2x faster than one pass over 384 rows)
         parts = [_cos(c[i:i + _COS_LAW_ROWS], coef[i:i + _COS_LAW_ROWS], kinds, k4s, tolerance)
                  for i in range(0, c.size, _COS_LAW_ROWS)]
-        self._set(c, np.sqrt(np.einsum("ij,ij->i", coef, coef)), parts)
+        self._set(c, np.sqrt(np.einsum("ij,ij->i", coef, coef)), parts, tolerance)
 
     @classmethod
-    def of_series(cls, mean, std, parts):
+    def of_series(cls, mean, std, parts, tolerance):
         """Laws from COS series already computed: ``parts`` [(a, b, Fk, Kt)] of consecutive rows."""
         out = cls.__new__(cls)
-        out._set(mean, std, parts)
+        out._set(mean, std, parts, tolerance)
         return out
 
-    def _set(self, mean, std, parts):
+    def _set(self, mean, std, parts, tolerance):
         self.mean, self.std = np.array(mean, dtype=float), np.asarray(std, dtype=float)
         kmax = max(p[2].shape[1] for p in parts)
         self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
         self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
-        M = np.full(self.mean.size, 256)
-        while np.any(M < 4 * self.Kt):
-            M = np.where(M < 4 * self.Kt, 2 * M, M)
-        self.M = M
+        self.M, self.table_bound = table_cells(self.a, self.b, self.Fk, self.Kt, self.std, tolerance)
 
     def _table(self, m, r, buf):
         """The real FFT behind CosDist._table for rows r (all with M = m): (Z, h) -- the density on
@@ -1056,12 +1095,12 @@ def laws(x, tolerance=1e-6):
 
 # --------------------------------------------------------------------------- conversion -----
 class _AuxRows:
-    """A frame's auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
-    values: the same numbers as the per-pixel path) seen by the rows of a batch; several frames'
-    ``auxes`` (the conditioned strata): block k of the rows (``n`` rows each) sees ``auxes[k]``."""
+    """Frames' auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
+    values: the same numbers as the per-pixel path) seen by the rows of a batch: the rows of
+    ``blocks[k]`` (a slice) see ``auxes[k]`` (the conditioned strata, the frames)."""
 
-    def __init__(self, auxes, space, n):
-        self.mode, self.sub = auxes[0].mode, auxes[0].sub
+    def __init__(self, auxes, space, blocks):
+        self.mode = auxes[0].mode        # (one reading pattern: stacked_temperatures' callers group by it)
         for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
             vals = [getattr(x, name) for x in auxes]
             v = vals[0]
@@ -1070,11 +1109,14 @@ class _AuxRows:
             if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
                 if hasattr(v, "_o") and hasattr(v, "form"):
                     v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + v
+            elif all(isinstance(u, float) for u in vals):     # (plain numbers per block: per row)
+                v = np.empty(space.rows)
+                for blk, u in zip(blocks, vals):
+                    v[blk] = u
             else:       # per block: each lifted on all rows (its sources' columns), its block's rows kept
                 lifted = [Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + u for u in vals]
                 c, A = np.empty(space.rows), np.zeros((space.rows, len(space.kind)))
-                for k, f in enumerate(lifted):
-                    blk = slice(k * n, (k + 1) * n)
+                for blk, f in zip(blocks, lifted):
                     c[blk] = f.c[blk]
                     A[blk, :f.A.shape[1]] = f.A[blk]
                 v = Forms(space, c, A)
@@ -1088,35 +1130,56 @@ def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *
     pixel: each pixel word read as word + ``quant_src`` (a core Source, one independent copy per
     pixel; None: no quantisation). ``emissivity`` / ``tr``: floats or core uncertain values;
     ``combos``: instead, [(emissivity, tr)] (the conditioned strata): one block of rows per
-    combination, block k = the pixels with ``combos[k]`` (one conversion for all: a conversion's
-    Python work is paid once, not per stratum; each block's forms use its own stratum's sources).
-    Runs ``mlx90640._Aux`` (core values, once per combination) and ``mlx90640._to_core`` (once)."""
+    combination, block k = the pixels with ``combos[k]`` (each block's forms use its own
+    stratum's sources). One frame of :func:`stacked_temperatures`."""
+    combos = [(emissivity, tr)] if combos is None else list(combos)
+    return stacked_temperatures(params, [(frame_words, pixels)], quant_src, combos, pattern=pattern, rule=rule,
+                                max_terms=max_terms)
+
+
+def stacked_temperatures(params, parts, quant_src, combos, *, pattern=None, rule="gauss", max_terms=None):
+    """:func:`batch_temperatures` of several frames in ONE conversion: ``parts`` [(frame_words,
+    pixels)], ``combos`` [(emissivity, tr)]; block (f, k) of the rows = part f's pixels with
+    combination k (frame-major), its rows ``T.blocks[f][k]`` (a slice). A conversion's Python work
+    (~50 vectorised steps, the strata's ``_Aux`` on the core's values) is paid once, not per
+    frame and stratum; every row's numbers are its own frame's and stratum's (the steps work
+    row by row; per-block quantities are per-row constants or per-block forms). Runs
+    ``mlx90640._Aux`` once per frame and combination and ``mlx90640._to_core`` once."""
     from sls_thermal_plant import mlx90640 as mlx
 
-    ctrl, sub = mlx.validate_frame(frame_words)
-    mode = mlx._mode(ctrl, pattern)
-    pix = np.asarray(pixels, dtype=np.int64)
-    if np.any(mlx.pixel_subpage(pix, mode) != sub):
-        raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
-    combos = [(emissivity, tr)] if combos is None else list(combos)
-    nb = len(combos)
-    space = Space(pix.size * nb, rule, max_terms)
-    aux = _AuxRows([mlx._Aux(params, frame_words, ctrl, sub, mode, em, t) for em, t in combos], space, pix.size)
-    w = np.array([float(frame_words[int(p)]) for p in pix])
-    c = w - np.where(w > 32767.5, 65536.0, 0.0)
-    if quant_src is None:
-        raw = np.tile(c, nb)
-    else:
-        if np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
+    auxes, blocks, words, pix_all = [], [], [], []
+    start = 0
+    for frame_words, pixels in parts:
+        ctrl, sub = mlx.validate_frame(frame_words)
+        mode = mlx._mode(ctrl, pattern)
+        pix = np.asarray(pixels, dtype=np.int64)
+        if np.any(mlx.pixel_subpage(pix, mode) != sub):
+            raise mlx.Mlx90640Error(f"pixels not measured in subpage {sub}")
+        w = np.array([float(frame_words[int(p)]) for p in pix])
+        if quant_src is not None and np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
             raise mlx.Mlx90640Error("an uncertain frame word reaches the two's-complement wrap-around at 32767.5")
+        auxes += [mlx._Aux(params, frame_words, ctrl, sub, mode, em, t) for em, t in combos]
+        blocks.append([slice(start + k * pix.size, start + (k + 1) * pix.size) for k in range(len(combos))])
+        start += pix.size * len(combos)
+        words.append(np.tile(w - np.where(w > 32767.5, 65536.0, 0.0), len(combos)))
+        pix_all.append(np.tile(pix, len(combos)))
+    space = Space(start, rule, max_terms)
+    aux = _AuxRows(auxes, space, [b for bs in blocks for b in bs])
+    c = np.concatenate(words)
+    pix = np.concatenate(pix_all)
+    if quant_src is None:
+        raw = c
+    else:
         j = space.own(quant_src)
         A = np.zeros((space.rows, j + 1))
         A[:, j] = quant_src.sigma
-        raw = Forms(space, np.tile(c + quant_src.mu, nb), A)
+        raw = Forms(space, c + quant_src.mu, A)
     il = ((pix // mlx.COLUMNS) % 2).astype(float)
     conv = np.array([0.0, -1.0, 0.0, 1.0])[pix % 4] * (1.0 - 2.0 * il)
-    return mlx._to_core(params, aux, raw, *(np.tile(v, nb) for v in (params.alpha[pix], params.offset[pix],
-                        params.kta[pix], params.kv[pix], il, conv)))
+    T = mlx._to_core(params, aux, raw, params.alpha[pix], params.offset[pix], params.kta[pix], params.kv[pix],
+                     il, conv)
+    T.blocks = blocks
+    return T
 
 
 # ------------------------------------------------------------------------------ the tool -----
@@ -1203,12 +1266,12 @@ class _Collected:
         self.std[rows] = np.sqrt((A * A) @ var)
         self.parts.append((rows, _law_rows(c, A, var, kind, k4, tolerance)))
 
-    def add_series(self, rows, mean, std, parts):
+    def add_series(self, rows, mean, std, parts, tolerance):
         """Rows whose COS series are already computed (the conditioned mixtures): ``parts``
         [(a, b, Fk, Kt)] of consecutive rows."""
         self.mean[rows] = mean
         self.std[rows] = std
-        self.parts.append((rows, [(np.arange(rows.size), RowLaws.of_series(mean, std, parts))]))
+        self.parts.append((rows, [(np.arange(rows.size), RowLaws.of_series(mean, std, parts, tolerance))]))
 
     def quantiles(self, q):
         out = np.empty((self.mean.size, q.size))
@@ -1225,8 +1288,9 @@ class _Collected:
                     one = RowLaws.__new__(RowLaws)
                     j = int(hit[0])
                     one.mean, one.std = law.mean[j:j + 1], law.std[j:j + 1]
-                    one.a, one.b, one.Fk, one.Kt, one.M = (law.a[j:j + 1], law.b[j:j + 1], law.Fk[j:j + 1],
-                                                           law.Kt[j:j + 1], law.M[j:j + 1])
+                    one.a, one.b, one.Fk, one.Kt, one.M, one.table_bound = (
+                        law.a[j:j + 1], law.b[j:j + 1], law.Fk[j:j + 1], law.Kt[j:j + 1], law.M[j:j + 1],
+                        law.table_bound[j:j + 1])
                     return one
         raise KeyError(i)
 
@@ -1237,12 +1301,21 @@ def _quantisation_dist():
     return uniform_law(-0.5, 0.5)
 
 
-def _frame_rows(T, mine, bad, nbs, index, block=None):
-    """The output rows of one frame's batch ``T``: [(output indices, c, A, var, kind, k4, err)] --
-    the measured pixels' own rows, and per broken / outlier pixel the mean of its neighbours'
-    conversions (mlx90640's correction: shared sources add up, each neighbour's own sources --
-    its word, its steps' residuals -- stay apart). ``block``: (k, n), the rows of block k of a
-    stacked batch (``batch_temperatures(combos=...)``) over the columns they use."""
+def _row_selection(rows_px, mine, bad, index):
+    """(position of each pixel in ``rows_px``, the rows of ``mine``'s measured pixels, their output
+    indices): the same in every block of a frame."""
+    pos = {p: i for i, p in enumerate(rows_px)}
+    good = [p for p in mine if p not in bad]
+    return pos, np.array([pos[p] for p in good], dtype=np.int64), np.array([index[p] for p in good], dtype=np.int64)
+
+
+def _frame_rows(T, sel, nbs, index, rows):
+    """The output rows of one block ``rows`` (a slice: a frame's pixels ``rows_px`` with one
+    combination) of a stacked batch ``T`` (:func:`stacked_temperatures`), over the columns they
+    use: [(output indices, c, A, var, kind, k4, err)] -- the measured pixels' own rows, and per
+    broken / outlier pixel the mean of its neighbours' conversions (mlx90640's correction: shared
+    sources add up, each neighbour's own sources -- its word, its steps' residuals -- stay
+    apart). ``sel``: :func:`_row_selection` of the frame."""
     n = T.A.shape[1]
     cached = getattr(T, "_columns", None)     # (the blocks of a stacked batch share them)
     if cached is None or cached[0] != n:
@@ -1250,20 +1323,10 @@ def _frame_rows(T, mine, bad, nbs, index, block=None):
         cached = T._columns = (n, var, k4, kind, T.space.err_matrix(n),
                                np.array([s is not None for s in T.space.shared[:n]], dtype=bool))
     _, var, k4, kind, err, shared = cached
-    rows_of = getattr(T, "_rows_of", None)    # (the same rows in every block: found once)
-    if rows_of is None:
-        pos = {p: i for i, p in enumerate(T.pixels)}
-        good = [p for p in mine if p not in bad]
-        rows_of = T._rows_of = (pos, np.array([pos[p] for p in good], dtype=np.int64),
-                                np.array([index[p] for p in good], dtype=np.int64))
-    pos, r_good, out_good = rows_of
-    if block is not None:
-        k, m = block
-        rows = slice(k * m, (k + 1) * m)
-        cols = np.flatnonzero((T.A[rows] != 0.0).any(axis=0))
-        px, T = T.pixels, Forms(T.space, T.c[rows], T.A[rows][:, cols])
-        T.pixels = px
-        var, k4, kind, err, shared = var[cols], k4[cols], kind[cols], err[rows][:, cols], shared[cols]
+    pos, r_good, out_good = sel
+    cols = np.flatnonzero((T.A[rows] != 0.0).any(axis=0))
+    T = Forms(T.space, T.c[rows], T.A[rows][:, cols])
+    var, k4, kind, err, shared = var[cols], k4[cols], kind[cols], err[rows][:, cols], shared[cols]
     out = []
     if r_good.size:
         out.append((out_good, T.c[r_good], T.A[r_good], var, kind, k4, err[r_good]))
@@ -1324,6 +1387,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
         first[mlx.pixel_subpage(pix, mode) == sub] = i
     if np.any(first < 0):
         raise mlx.Mlx90640Error(f"pixel {int(pix[np.argmax(first < 0)])} is not measured in the given frame(s)")
+    jobs = []
     for k, f in enumerate(src.frames):
         mode = info[k][1]
         mine = pix[first == k].tolist()
@@ -1331,13 +1395,18 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             continue
         nbs = {p: mlx._bad_neighbours(params, p, mode) for p in mine if p in bad}
         rows_px = sorted({p for p in mine if p not in bad} | {j for v in nbs.values() for j in v})
-        # (conditioned: the core's product rule in every step, linearise.product_rule_steps; the
-        # strata as blocks of rows of one conversion)
-        T = batch_temperatures(params, f, qsrc, rows_px, None, None, pattern=pattern,
-                               rule="product" if nodes else rule, max_terms=max_terms, combos=combos)
-        T.pixels = rows_px
-        per_combo = [_frame_rows(T, mine, bad, nbs, index, (k, len(rows_px)) if nodes else None)
-                     for k in range(len(combos))]
+        jobs.append((f, mode, nbs, rows_px, _row_selection(rows_px, mine, bad, index)))
+    # (conditioned: the core's product rule in every step, linearise.product_rule_steps) ONE
+    # conversion of every frame and stratum combination (frames of one reading pattern), its
+    # blocks of rows per frame and combination
+    stacked = []
+    for mode in dict.fromkeys(j[1] for j in jobs):
+        mine_jobs = [j for j in jobs if j[1] == mode]
+        T = stacked_temperatures(params, [(j[0], j[3]) for j in mine_jobs], qsrc, combos, pattern=pattern,
+                                 rule="product" if nodes else rule, max_terms=max_terms)
+        stacked += [(T, fb, j) for fb, j in zip(T.blocks, mine_jobs)]
+    for T, frame_blocks, (_, _, nbs, _, sel) in stacked:
+        per_combo = [_frame_rows(T, sel, nbs, index, blk) for blk in frame_blocks]
         if not nodes:
             for out, c, A, var, kind, k4, err in per_combo[0]:
                 col.add(out, c, A, var, kind, k4, options.tolerance)
@@ -1350,7 +1419,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
             blocks = [mixture_series([tuple(v[i:i + _COS_LAW_ROWS] for v in cp) for cp in comps], weights,
                                      options.tolerance) for i in range(0, out.size, _COS_LAW_ROWS)]
             col.add_series(out, np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]),
-                           [b[2:] for b in blocks])
+                           [b[2:] for b in blocks], options.tolerance)
             approx[out] = sum(w * np.abs(pc[g][2] * pc[g][6]).sum(axis=1) for w, pc in zip(weights, per_combo))
     fall = []
     if options.fallback == "mc":

@@ -372,7 +372,7 @@ def product_moments(A, B, var, g3, k4, cx, cy, beta, mean, var_xy, res_var, cons
         res_var[i] = v - sb
 
 
-@numba.njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def cube_weighted_sums(Fk, out):
     """out[i] = sum_k |Fk[i, k]| k^3 (``pixel_batch.table_cells``' bound on the density's third
     derivative): one pass, no (rows x K) temporary."""

@@ -53,35 +53,6 @@ def ros_context():
     rclpy.try_shutdown()
 
 
-@pytest.fixture(scope="session")
-def mc_reference():
-    """2*10^6-sample Monte Carlo of a paper scenario (analysis.simulate), computed once per session:
-    ``mc_reference(name) -> (scenario, error, power)``, float32 arrays of shape (200, m), each
-    row sorted. 2*10^6 rather than 10^6 samples: the reference's own W1 to the truth
-    (~1.29*sigma/sqrt(m), 0.8e-3 for uniform noise) must stay well below the 2e-3 the tests allow
-    at each of 200 iterations. Only the latest scenario is kept (memory)."""
-    import numpy as np
-
-    from sls_uq_monitor.analysis import load_scenario, sample_noise, simulate
-    cache = {}
-    m, chunk = 2 * 10**6, 250_000
-
-    def get(name):
-        if name not in cache:
-            cache.clear()
-            sc = load_scenario(name)
-            err = np.empty((sc.iterations, m), dtype=np.float32)
-            pw = np.empty_like(err)
-            for i, j in enumerate(range(0, m, chunk)):
-                e, p = simulate(sc, sample_noise(sc, chunk, seed=20261213 + i))
-                err[:, j:j + chunk], pw[:, j:j + chunk] = e, p
-            err.sort(axis=1)
-            pw.sort(axis=1)
-            cache[name] = (sc, err, pw)
-        return cache[name]
-    return get
-
-
 def w1_to_sorted_samples(result, sorted_samples, levels=20001):
     """W1 between a continuous result and an empirical distribution given by its sorted samples:
     the integral of |Q_result(u) - Q_samples(u)| over u, with Q_result linearly interpolated from

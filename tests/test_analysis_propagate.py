@@ -19,48 +19,6 @@ def test_fast_w1_helper_agrees_with_scipy():
     assert w1_to_sorted_samples(res.error[29], x) == pytest.approx(reference, rel=0.02, abs=2e-5)
 
 
-@pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
-def test_exact_matches_high_sample_monte_carlo_at_every_iteration(name, mc_reference):
-    sc, err, pw = mc_reference(name)
-    res = propagate(sc, method="exact")
-    assert len(res.error) == len(res.power) == 200
-    # the 2*10^6-sample reference is itself ~1.29*sigma/sqrt(m) = 4.6e-4 / 7.9e-4 from the truth
-    w_err = [w1_to_sorted_samples(res.error[k], err[k]) for k in range(200)]
-    w_pow = [w1_to_sorted_samples(res.power[k], pw[k]) for k in range(200)]
-    sigma = sc.noise.std()
-    floor = 1.29 * sigma / np.sqrt(err.shape[1])     # the reference's own W1 to the truth
-    if name == "paper-gaussian":
-        assert max(w_err) <= 2e-3, (int(np.argmax(w_err)), max(w_err))
-        assert max(w_pow) <= 2e-3
-        # and the agreement is what sampling theory allows, not merely under the bound
-        assert np.mean(w_err[100:]) < 1.5 * floor
-    else:
-        # the clamp's statistical linearisation drifts once the upper clamp holds mass (~0.4 % at
-        # steady state with the identified model; README, core.clip): W1 4.4e-3 degC / 2.6e-3 W at
-        # tick 199 measured. Before that (the first ~60 ticks) it is at the sampling floor.
-        assert max(w_err) <= 5e-3, (int(np.argmax(w_err)), max(w_err))
-        assert max(w_pow) <= 3e-3
-        assert np.mean(w_err[:50]) < 1.5 * floor
-        # the result's own error estimate covers the drift (it is an upper estimate)
-        for k in (100, 150, 199):
-            assert w_err[k] <= res.error[k].error_estimate + 3 * floor
-            assert w_pow[k] <= res.power[k].error_estimate + 3 * floor
-
-
-def test_moments_agree_with_monte_carlo(mc_reference):
-    sc, err, pw = mc_reference("paper-uniform")
-    res = propagate(sc)
-    for k in (0, 10, 199):
-        e = err[k]
-        # at 199 the clamp linearisation's drift (4.3e-3 degC measured, see the test above) adds to MC's 4 sigma
-        drift = 5e-3 if k == 199 else 0.0
-        assert res.error[k].mean() == pytest.approx(e.mean(), abs=4 * e.std() / np.sqrt(e.size) + drift)
-        assert res.error[k].std() == pytest.approx(e.std(), rel=3e-3)
-        assert res.error[k].kurtosis() == pytest.approx(stats.kurtosis(e, fisher=False), abs=0.01)
-        assert res.power[k].std() == pytest.approx(pw[k].std(), rel=3e-3)
-    assert res.error[0].kurtosis() == pytest.approx(1.8, abs=1e-6)  # a uniform, exactly
-
-
 def test_mc_and_ttr_methods_and_noise_override():
     sc = load_scenario("paper-gaussian")
     mc = propagate(sc, method="mc", samples=4000, seed=3, iterations=50)

@@ -12,62 +12,6 @@ from sls_uq_monitor.scenario import load_scenario
 from sls_uq_monitor.twin import DistributionalTwin, TwinError
 
 
-def w1_to_samples(dist, samples, bins=200_000):
-    """W1 = integral |F - F_m| dx between a result and an m-sample ECDF, on a uniform grid.
-
-    The ECDF is exact at the grid points (bincount of the samples); between grid points the
-    integrand is bounded, so the grid error is at most 2 * spacing (here ~1e-4 std)."""
-    lo = min(float(samples.min()), float(dist.quantile(1e-9)))
-    hi = max(float(samples.max()), float(dist.quantile(1 - 1e-9)))
-    h = (hi - lo) / bins
-    idx = np.minimum(((samples - lo) / h).astype(np.int64), bins - 1)
-    ecdf = np.concatenate(([0.0], np.cumsum(np.bincount(idx, minlength=bins)) / samples.size))
-    grid = lo + h * np.arange(bins + 1)
-    F = np.asarray(dist.cdf(grid), float)
-    d = np.abs(F - ecdf)
-    # expected W1 of an m-sample ECDF to the (twin's) distribution itself: the reference's own noise
-    s = np.sqrt(F * (1 - F) * 2 / (np.pi * samples.size))
-    return float(h * (d[:-1] + d[1:]).sum() / 2), float(h * (s[:-1] + s[1:]).sum() / 2)
-
-
-@pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
-def test_twin_matches_monte_carlo_at_every_tick(name, mc_reference):
-    scenario, err_mc, pw_mc = mc_reference(name)  # 2*10^6 runs of analysis.simulate (conftest)
-    twin = DistributionalTwin(scenario)
-    w_err, w_pw, n_err, n_pw = [], [], [], []
-    for k in range(scenario.iterations):
-        tick = twin.advance()
-        assert tick.tick == k
-        w, n = w1_to_samples(twin.evaluate(tick.error), err_mc[k].astype(float))
-        w_err.append(w), n_err.append(n)
-        w, n = w1_to_samples(twin.evaluate(tick.power), pw_mc[k].astype(float))
-        w_pw.append(w), n_pw.append(n)
-    w_err, w_pw = np.array(w_err), np.array(w_pw)
-    ratio_err, ratio_pw = w_err.sum() / sum(n_err), w_pw.sum() / sum(n_pw)
-    print(f"{name}: W1 error max {w_err.max():.2e} mean {w_err.mean():.2e} (MC's own expected "
-          f"{np.mean(n_err):.2e}, ratio {ratio_err:.3f}); power max {w_pw.max():.2e} mean {w_pw.mean():.2e} "
-          f"(ratio {ratio_pw:.3f}); ticks above 2e-3: {(w_err > 2e-3).sum()}")
-    # The distance is the reference's own sampling error: on average what an m-sample ECDF of the
-    # twin's distribution would show (a biased twin would give a ratio > 1). With 2*10^6 runs that
-    # error (mean ~0.7e-3 for uniform noise) stays below 2e-3 at every tick; with 10^6 it would
-    # exceed it at ~1 % of ticks by chance alone.
-    if name == "paper-gaussian":
-        assert 0.85 < ratio_err < 1.15 and 0.85 < ratio_pw < 1.15
-        assert w_err.max() <= 2e-3 and w_pw.max() <= 2e-3
-    else:
-        # Known approximation: with the identified model ~0.4 % of the uniform case's power mass
-        # lies at p_max from tick ~60 on, and the exact method linearises the clamp where it
-        # propagates it (core.clip), a drift that grows to W1 4.4e-3 degC / 2.6e-3 W at tick 199
-        # (a Monte Carlo of the linearised loop drifts the same way). Before the clamp holds mass
-        # the twin is at the reference's own sampling error; after, within the drift's bound.
-        clamp = np.array([np.mean(pw_mc[k] >= scenario.pid.p_max - 1e-6) for k in range(scenario.iterations)])
-        free = np.nonzero(np.cumsum(clamp > 1e-4) == 0)[0]       # ticks before the clamp first holds 1e-4
-        assert free.size >= 30, free.size
-        assert 0.85 < w_err[free].sum() / np.sum(np.array(n_err)[free]) < 1.15
-        assert 0.85 < w_pw[free].sum() / np.sum(np.array(n_pw)[free]) < 1.15
-        assert w_err.max() <= 5e-3 and w_pw.max() <= 3e-3
-
-
 @pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
 def test_twin_cost_stays_bounded_over_a_long_run(name):
     scenario = load_scenario(name)

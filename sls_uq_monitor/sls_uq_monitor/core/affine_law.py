@@ -70,22 +70,40 @@ NORMAL_W /= NORMAL_W.sum()
 
 
 def terms(uv):
-    """(c, ids, coefs) of the non-zero, non-phantom terms of an uncertain value's form."""
+    """(c, ids, coef) of the non-zero, non-phantom terms of an uncertain value's form."""
+    return _terms_at(uv)[:3]
+
+
+def _terms_at(uv):
+    """(c, ids, coef, at) of :func:`terms`, with ``at(column)`` the registry column's values at
+    those ids: a slice of the dense range plus a small take when the form lies in it (a lookup by
+    id array checks for released ids first, ~10 us per column on a monitor's tick); by id
+    otherwise (a released id with a non-zero coefficient raises ``ReleasedSourceError``)."""
     a = uv._a
-    if a.shape[0] == 0:
-        return uv._c, np.zeros(0, dtype=np.int64), np.zeros(0)
+    n = a.shape[0]
+    if n == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return uv._c, empty, np.zeros(0), lambda col: col[empty]
+    o = uv._o
     nz = np.flatnonzero(a)
-    ids = uv._o + nz
-    coef = a[nz]
+    if o >= REGISTRY.base:
+        pos = nz[REGISTRY.var[o:o + n][nz] > 0]
+        return uv._c, o + pos, a[pos], lambda col: col[o:o + n][pos]
+    ids = o + nz
     keep = REGISTRY.var[ids] > 0
-    return uv._c, ids[keep], coef[keep]
+    ids = ids[keep]
+    return uv._c, ids, a[nz][keep], lambda col: col[ids]
 
 
 def cumulants_of(c, ids, coef):
+    return _cumulants(c, coef, REGISTRY.k3[ids], REGISTRY.k4[ids])
+
+
+def _cumulants(c, coef, k3, k4):
     a2 = coef * coef
     k2 = float(a2.sum())
-    k3 = float((a2 * coef) @ REGISTRY.k3[ids])
-    k4 = float((a2 * a2) @ REGISTRY.k4[ids])
+    k3 = float((a2 * coef) @ k3)
+    k4 = float((a2 * a2) @ k4)
     return (c, k2, k3, k4)
 
 
@@ -222,9 +240,11 @@ def _subgaussian_half_width(w, k2, L):
     return best
 
 
-def _support(c, ids, coef):
-    lo = REGISTRY.slo[ids]
-    hi = REGISTRY.shi[ids]
+def _support(c, ids, coef, at=None):
+    if at is None:
+        at = _by_id(ids)
+    lo = at(REGISTRY.slo)
+    hi = at(REGISTRY.shi)
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         return -math.inf, math.inf
     p = coef > 0
@@ -235,35 +255,45 @@ def _support(c, ids, coef):
 
 def affine_distribution(uv, tolerance=1e-6):
     """Exact distribution of the affine form of an uncertain value (no final nonlinearity)."""
-    c, ids, coef = terms(uv)
-    return _affine_dist(c, ids, coef, tolerance)
+    c, ids, coef, at = _terms_at(uv)
+    return _affine_dist(c, ids, coef, tolerance, at)
 
 
-def _affine_dist(c, ids, coef, tolerance):
+def _affine_dist(c, ids, coef, tolerance, at=None):
+    """``at``: the terms' registry columns (:func:`_terms_at`; by id when None)."""
     if ids.size == 0:
         d = PointMass(c)
         d.details["cos_terms"] = 0
         d.numeric_error = 0.0
         return d
-    cum = cumulants_of(c, ids, coef)
-    kinds = REGISTRY.kind[ids]
+    if at is None:
+        at = _by_id(ids)
+    kinds = at(REGISTRY.kind)
     if ids.size == 1:
         src = REGISTRY.sources[int(ids[0])]
-        d = AffineSourceDist(src, c, float(coef[0]), cum)
+        d = AffineSourceDist(src, c, float(coef[0]), _cumulants(c, coef, at(REGISTRY.k3), at(REGISTRY.k4)))
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
         return d
     flags = _kernels().kind_flags(kinds, IS_GAUSS, IS_SUBGAUSS)
-    if flags[0]:
-        d = NormalDist(c, math.sqrt(cum[1]))
+    if flags[0]:   # all Gaussian: the variance is all it takes (k2 as _cumulants sums it)
+        a2 = coef * coef
+        d = NormalDist(c, math.sqrt(float(a2.sum())))
         d.numeric_error = 0.0
         d.details["cos_terms"] = 0
         return d
-    return _cos(c, ids, coef, cum, tolerance, kinds, flags)
+    cum = _cumulants(c, coef, at(REGISTRY.k3), at(REGISTRY.k4))
+    return _cos(c, ids, coef, cum, tolerance, kinds, flags, at)
 
 
-def _cos(c, ids, coef, cum, tolerance, kinds, flags):
-    """``kinds``: the terms' kind codes, ``flags``: their ``cf_kernels.kind_flags``."""
+def _by_id(ids):
+    """``at(column)`` by id (a released id raises)."""
+    return lambda col: col[ids]
+
+
+def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
+    """``kinds``: the terms' kind codes, ``flags``: their ``cf_kernels.kind_flags``, ``at``: their
+    registry columns (:func:`_terms_at`)."""
     k1, k2, k3, k4 = cum
     sd = math.sqrt(k2)
     L = 10.0 if tolerance >= 1e-9 else 12.0
@@ -274,7 +304,7 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags):
         half = min(half, _subgaussian_half_width(cf.w, k2, L))
     a, b = k1 - half, k1 + half
     if not any_gauss:      # (any Gaussian term: unbounded support)
-        slo, shi = _support(c, ids, coef)
+        slo, shi = _support(c, ids, coef, at)
         a, b = max(a, slo), min(b, shi)
     width = b - a
     target = tolerance * sd
@@ -370,14 +400,14 @@ def quadrature_nodes(uv):
 
 
 def _quadrature_nodes(uv):
-    c, ids, coef = terms(uv)
+    c, ids, coef, at = _terms_at(uv)
     if ids.size == 0:
         return np.array([c]), np.array([1.0])
-    kinds = REGISTRY.kind[ids]
+    kinds = at(REGISTRY.kind)
     if ids.size == 1:
         x, w = REGISTRY.sources[int(ids[0])].nodes()
         return c + coef[0] * x, w
     if IS_GAUSS[kinds].all():
         return c + math.sqrt(float(coef @ coef)) * NORMAL_Z, NORMAL_W
-    d = _affine_dist(c, ids, coef, 1e-7)
+    d = _affine_dist(c, ids, coef, 1e-7, at)
     return d._quad()

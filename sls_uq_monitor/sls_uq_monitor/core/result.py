@@ -46,12 +46,12 @@ def mode_on_grid(x, f):
         return float(x[i])
     level = (1.0 - MODE_PLATEAU_REL) * top
     n = f.size
-    lo = i
-    while lo > 0 and f[lo - 1] >= level:
-        lo -= 1
-    hi = i
-    while hi < n - 1 and f[hi + 1] >= level:
-        hi += 1
+    # the run [lo, hi] around i of cells >= level: between the nearest cells below it (one
+    # comparison pass instead of a Python loop over a plateau of hundreds of cells)
+    below = np.flatnonzero(~(f >= level))   # (NaN ends a run, as a comparison does)
+    j = int(np.searchsorted(below, i))
+    lo = int(below[j - 1]) + 1 if j > 0 else 0
+    hi = int(below[j]) - 1 if j < below.size else n - 1
     h = float(x[1] - x[0])
     if lo == hi:
         if 0 < i < n - 1:
@@ -342,6 +342,8 @@ class NormalDist(Distribution):
         self._mom = (self.mu, self.sigma ** 2, 0.0, 3.0)
 
     def cdf(self, x):
+        if type(x) is float:   # scalar fast path, same arithmetic
+            return special.ndtr((x - self.mu) / self.sigma)
         return special.ndtr((np.asarray(x, dtype=float) - self.mu) / self.sigma)
 
     def pdf(self, x):

@@ -78,7 +78,7 @@ class CosDist(Distribution):
             F[0] = 0.0
             F[-1] = 1.0
             F[1:-1] = 0.5 * self.Fk[0] * (x[1:-1] - self.a) + Fint
-            F = np.maximum.accumulate(np.clip(F, 0.0, 1.0))
+            F = np.maximum.accumulate(np.minimum(np.maximum(F, 0.0), 1.0))   # (np.clip's wrapper: +4 us)
             self._tab = (x, F, f, None, L / M)
         return self._tab
 
@@ -109,7 +109,7 @@ class CosDist(Distribution):
         if type(x) is float:   # scalar fast path (the monitor asks a few per tick): same formula
             return np.float64(self._cdf_scalar(x, F, f, h))
         x = np.asarray(x, dtype=float)
-        v = np.clip(_hermite(self.a, h, F, f, x), 0.0, 1.0)
+        v = np.minimum(np.maximum(_hermite(self.a, h, F, f, x), 0.0), 1.0)
         return np.where(x <= self.a, 0.0, np.where(x >= self.b, 1.0, v))
 
     def _cdf_scalar(self, x, F, f, h):

@@ -513,7 +513,8 @@ class ClippedDist(Distribution):
         return np.where((y > self.lo) & (y < self.hi), self.base.pdf(y), 0.0)
 
     def quantile(self, q):
-        return np.clip(self.base.quantile(check_quantile_levels(q)), self.lo, self.hi)
+        # (np.minimum / np.maximum: the same values as np.clip without its wrapper's cost)
+        return np.minimum(np.maximum(self.base.quantile(check_quantile_levels(q)), self.lo), self.hi)
 
     def bounds(self):
         lo, hi = self.base.bounds()

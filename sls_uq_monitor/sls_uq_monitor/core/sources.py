@@ -173,6 +173,8 @@ _DTYPES = (float, float, float, float, np.int8, float, float, float, np.int64)
 #: group number of a source object (``grp`` column): sources sharing one standardised Source
 #: object (scipy prototypes) share it, so the exact method groups a form's terms with numpy.
 #: Weak values: a group disappears with its last source (the registry's rows hold them).
+#: Residual sources get none (-1): their cf is closed form, nothing groups them, and each
+#: linearisation makes a new one (two weak-dictionary entries per clip of a monitor's tick).
 _GROUPS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
 _GROUP_OF: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _NEXT_GROUP = [0]
@@ -365,7 +367,8 @@ class SourceRegistry:
         real = src.var_weight > 0
         row = (src.var_weight, src.k3, src.k4, src.err_unit, src.kind_code,
                src.lo if real else 0.0, src.hi if real else 0.0,
-               1.0 if src.kind == "uniform" else 0.0, group_of(src) if real else -1)
+               1.0 if src.kind == "uniform" else 0.0,
+               group_of(src) if real and src.kind != "residual" else -1)
         for col, v in zip(self._cols, row):
             col[i] = v
         self._live[i] = True

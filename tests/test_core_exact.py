@@ -481,3 +481,32 @@ def test_cos_table_transforms_match_scipy_type1_dct_and_dst(M):
     assert np.max(np.abs(s - ref_s)) <= 1e-14 * np.max(np.abs(ref_s))
     c_only, none = _dct1_dst1(X, None)       # (the density grid alone)
     assert none is None and np.max(np.abs(c_only - ref_c)) <= 1e-14 * np.max(np.abs(ref_c))
+
+
+def test_form_terms_and_cumulants_from_the_dense_registry_slice_match_scipy():
+    """The exact law reads a form's registry columns as a slice of the dense range
+    (``affine_law._terms_at``): its terms are those of a lookup by id (phantoms and zero
+    coefficients dropped), and the law's cumulants are the scipy laws' own, term by term."""
+    from sls_uq_monitor.core import affine_law
+    from sls_uq_monitor.core.sources import REGISTRY
+    dists = [stats.uniform(-1.0, 2.0), stats.laplace(0.3, 0.7), stats.norm(0.0, 0.4), stats.t(6, 0, 0.5)]
+    coefs = [0.8, -0.5, 0.3, 0.6]
+    v = 1.25
+    for d, a in zip(dists, coefs):
+        v = v + a * uq.source(d)
+    v = np.clip(v, -50.0, 50.0)     # a clip far from the mass: a phantom error source joins the form
+    c, a, o = v.form()
+    assert REGISTRY.var[o + np.flatnonzero(a)].min() == 0.0     # the phantom is in the form
+    ids_ref = o + np.flatnonzero(a)
+    ids_ref = ids_ref[REGISTRY.var[ids_ref] > 0]
+    c2, ids, coef = affine_law.terms(v)
+    assert c2 == c and np.array_equal(ids, ids_ref) and np.array_equal(coef, a[ids_ref - o])
+    k = [1.25 + sum(a * d.mean() for d, a in zip(dists, coefs)),
+         sum(a ** 2 * d.var() for d, a in zip(dists, coefs)),
+         sum(a ** 3 * d.stats("s") * d.var() ** 1.5 for d, a in zip(dists, coefs)),
+         sum(a ** 4 * d.stats("k") * d.var() ** 2 for d, a in zip(dists, coefs))]
+    got = affine_law.affine_distribution(v)     # the law of the form itself (not of the clip)
+    m, var, skew, kurt = got.mean(), got.var(), got.skewness(), got.kurtosis()
+    assert m == pytest.approx(k[0], rel=1e-12, abs=1e-12) and var == pytest.approx(k[1], rel=1e-12)
+    assert skew == pytest.approx(k[2] / k[1] ** 1.5, rel=1e-9, abs=1e-12)
+    assert kurt == pytest.approx(3.0 + k[3] / k[1] ** 2, rel=1e-9)

@@ -115,3 +115,32 @@ def test_cos_quantile_matches_the_triangular_sum_of_two_uniforms(tolerance):
     assert np.max(np.abs(d.cdf(got[1:-1]) - q[1:-1])) <= 1e-12
     assert d.quantile(0.3) == got[4] and np.ndim(d.quantile(0.3)) == 0
     assert d.quantile(q.reshape(1, -1)).shape == (1, q.size)
+
+
+def test_cos_table_is_the_cosine_series_and_its_integral():
+    """The COS table (``cf_kernels.cos_table_input`` / ``cos_table_output`` around one real FFT)
+    against the series written out term by term: density f(x) = F_0 / 2 + sum_k F_k cos(k pi u),
+    cdf F(x) = F_0 (x - a) / 2 + sum_k F_k L sin(k pi u) / (k pi) (u = (x - a) / L), clamped to
+    [0, 1] and made non-decreasing; a uniform + Laplace sum (an asymmetric law: both the cosine
+    and the sine parts matter)."""
+    v = 0.7 * uq.source(stats.uniform(-1.0, 2.0)) + uq.source(stats.laplace(0.2, 0.3)) \
+        + 0.4 * uq.source(stats.gamma(3.0))
+    d = affine_law.affine_distribution(v, 1e-8)
+    x, F, f, _, h = d._table()
+    a, b, Fk = d.a, d.b, d.Fk
+    L = b - a
+    assert x.size >= 4 * Fk.size and x[0] == a and x[-1] == b and h == pytest.approx(L / (x.size - 1))
+    u = (x - a) / L
+    k = np.arange(1, Fk.size)
+    dens = 0.5 * Fk[0] + np.cos(np.pi * np.outer(u, k)) @ Fk[1:]
+    cdf = 0.5 * Fk[0] * (x - a) + np.sin(np.pi * np.outer(u, k)) @ (Fk[1:] * L / (k * np.pi))
+    cdf[0], cdf[-1] = 0.0, 1.0
+    cdf = np.maximum.accumulate(np.clip(cdf, 0.0, 1.0))
+    assert np.max(np.abs(f - dens)) <= 1e-12 * np.max(np.abs(dens))
+    assert np.max(np.abs(F - cdf)) <= 1e-13
+    assert np.all(np.diff(F) >= 0) and F[0] == 0.0 and F[-1] == 1.0
+    # and the law it tabulates is the form's: mean and variance of the density on the grid
+    w = f * h
+    w[[0, -1]] *= 0.5
+    assert float(w @ x) == pytest.approx(v.mean(), abs=1e-7)
+    assert float(w @ (x - v.mean()) ** 2) == pytest.approx(v.var(), rel=1e-6)

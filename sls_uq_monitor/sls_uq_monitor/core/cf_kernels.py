@@ -358,3 +358,50 @@ def cubic_density_nodes(xg, F, f, h, i0, i1, u, v, gl_x, gl_w):
             t = (y[m] - xg[i]) / h
             w[m] = half * gl_w[g] * ((d0 + t * (2 * c2 + 3 * c3 * t)) / h)
     return y, w
+
+
+@njit(cache=True)
+def cos_table_input(Fk, L, M):
+    """The real FFT input (length 2M) of ``cos._dct1_dst1`` for the COS table (``CosDist._table``):
+    X = 0.5 Fk (zero-padded to M + 1) evenly extended, plus S_k = 0.5 Fk_k L / (k pi) (k = 1..K-1,
+    zero-padded to M - 1) oddly -- the same operations as the numpy code's arrays, in one pass."""
+    K = Fk.size
+    z = np.zeros(2 * M)
+    z[0] = 0.5 * Fk[0]
+    for j in range(1, M):
+        x = 0.5 * Fk[j] if j < K else 0.0
+        s = 0.5 * Fk[j] * L / (float(j) * math.pi) if j < K else 0.0
+        z[j] = x + s
+        z[2 * M - j] = x - s
+    z[M] = 0.5 * Fk[M] if M < K else 0.0
+    return z
+
+
+@njit(cache=True)
+def cos_table_output(y, Fk0, a, b, M, L):
+    """The COS table from the real FFT ``y`` of :func:`cos_table_input`: grid x (last point b),
+    cdf F (the integrated series clamped to [0, 1], running maximum; NaN propagates as in
+    np.maximum) and density f (the DCT part)."""
+    x = np.empty(M + 1)
+    F = np.empty(M + 1)
+    f = np.empty(M + 1)
+    step = L / M
+    for j in range(M + 1):
+        x[j] = a + step * float(j)
+        f[j] = y[j].real
+    x[M] = b
+    F[0] = 0.0
+    F[M] = 1.0
+    c = 0.5 * Fk0
+    for j in range(1, M):
+        F[j] = c * (x[j] - a) + (-y[j].imag)
+    run = _clamp01(F[0])
+    F[0] = run
+    for j in range(1, M + 1):
+        v = _clamp01(F[j])
+        if run != run or v != v:
+            run = math.nan
+        elif v > run:
+            run = v
+        F[j] = run
+    return x, F, f

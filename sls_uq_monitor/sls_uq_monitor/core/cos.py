@@ -68,17 +68,11 @@ class CosDist(Distribution):
             while M < 4 * K:
                 M *= 2
             L = self.b - self.a
-            k = np.arange(1, K, dtype=float)
-            S = np.zeros(M - 1)
-            S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
-            f, Fint = _dct1_dst1(self._cos_terms(M), S)
-            x = self.a + (L / M) * np.arange(M + 1.0)
-            x[-1] = self.b
-            F = np.empty(M + 1)
-            F[0] = 0.0
-            F[-1] = 1.0
-            F[1:-1] = 0.5 * self.Fk[0] * (x[1:-1] - self.a) + Fint
-            F = np.maximum.accumulate(np.minimum(np.maximum(F, 0.0), 1.0))   # (np.clip's wrapper: +4 us)
+            # one compiled pass before and after the FFT (the numpy version of the same
+            # operations, ~12 calls on small arrays, cost more than the transform)
+            from .cf_kernels import cos_table_input, cos_table_output
+            x, F, f = cos_table_output(np.fft.rfft(cos_table_input(self.Fk, L, M)), float(self.Fk[0]),
+                                       self.a, self.b, M, L)
             self._tab = (x, F, f, None, L / M)
         return self._tab
 

@@ -144,3 +144,42 @@ def test_cos_table_is_the_cosine_series_and_its_integral():
     w[[0, -1]] *= 0.5
     assert float(w @ x) == pytest.approx(v.mean(), abs=1e-7)
     assert float(w @ (x - v.mean()) ** 2) == pytest.approx(v.var(), rel=1e-6)
+
+
+@pytest.mark.parametrize("k3", [0.0, 0.37])
+def test_split_tail_window_matches_the_gaussian_tail_moments_with_edgeworth_terms(k3):
+    """``cf_kernels.split_tail_window`` (the clip split's window sums, ``clip._split_tail``)
+    against the formulas written out with scipy: E (m + sZ)_+ = s phi(m/s) + m Phi(m/s),
+    E (m + sZ)_+^2 = (m^2 + s^2) Phi + m s phi, plus the Edgeworth corrections in m (derivatives
+    of those: d/dm f_n = n f_{n-1}), summed against the node weights; and the uncorrected f1
+    against a quadrature of (m + sZ)_+ itself."""
+    from scipy import special
+    from sls_uq_monitor.core import cf_kernels
+    rng = np.random.default_rng(5)
+    n = 300
+    y = np.sort(rng.normal(0.0, 1.0, n))
+    w = rng.uniform(0.5, 1.5, n)
+    w /= w.sum()
+    xw = y * w
+    t, s, k4 = 0.4, 0.3, -0.05
+    c3, c4, c33 = k3 / 6.0, k4 / 24.0, k3 * k3 / 72.0
+    e1 = np.array((-c3 / s ** 2, c4 / s ** 3, c33 / s ** 5))
+    e2 = np.array((2.0 * c3 / s, -2.0 * c4 / s ** 2, -2.0 * c33 / s ** 4))
+    i0, i1 = 40, 260
+    got = cf_kernels.split_tail_window(w, xw, y, i0, i1, t, s, e1, e2)
+    m = y[i0:i1] - t
+    z = m / s
+    ph, q = stats.norm.pdf(z), special.ndtr(z)
+    f1 = s * ph + m * q
+    f2 = (m * m + s * s) * q + m * s * ph
+    # Edgeworth: -k3/6 f1''' + k4/24 f1'''' + k3^2/72 f1^(6) with f1' = Phi, f1'' = phi / s, ...
+    he = lambda k: special.eval_hermitenorm(k, z)  # noqa: E731
+    corr1 = ph * (-c3 / s ** 2 * he(1) + c4 / s ** 3 * he(2) + c33 / s ** 5 * he(4))
+    corr2 = ph * (2 * c3 / s * he(0) - 2 * c4 / s ** 2 * he(1) - 2 * c33 / s ** 4 * he(3))
+    ref = ((f1 + corr1) @ w[i0:i1], (f2 + corr2) @ w[i0:i1], (f1 + corr1) @ xw[i0:i1], np.abs(corr1) @ w[i0:i1])
+    assert np.allclose(got, ref, rtol=1e-13, atol=1e-16)
+    # the Gaussian part itself: E (m + sZ)_+ by the trapezoid rule on a fine grid in z
+    zg = np.linspace(-10.0, 10.0, 40001)
+    wg = stats.norm.pdf(zg) * (zg[1] - zg[0])
+    direct = np.maximum(m[:, None] + s * zg[None, :], 0.0) @ wg
+    assert np.max(np.abs(direct - f1)) <= 1e-8

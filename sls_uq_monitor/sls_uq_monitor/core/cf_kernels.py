@@ -405,3 +405,45 @@ def cos_table_output(y, Fk0, a, b, M, L):
             run = v
         F[j] = run
     return x, F, f
+
+
+@njit(cache=True)
+def _ndtr(a):
+    """Phi(a) as scipy.special.ndtr computes it (cephes: erf near 0, erfc in the tails)."""
+    x = a * 0.7071067811865476
+    z = abs(x)
+    if z < 0.7071067811865476:
+        return 0.5 + 0.5 * math.erf(x)
+    y = 0.5 * math.erfc(z)
+    return 1.0 - y if x > 0 else y
+
+
+@njit(cache=True)
+def split_tail_window(w, xw, y, i0, i1, t, s, e1, e2):
+    """The window sums of ``clip._split_tail`` over the dominant source's nodes i0..i1-1:
+    (sum f1 w, sum f2 w, sum f1 x w, sum |corr1| w) with m = y - t, z = m / s, f1 = E (m + sZ)_+
+    and f2 = E (m + sZ)_+^2 (Z standard normal) plus their Edgeworth corrections
+    corr1 = phi(z) (e1[0] z + e1[1] (z^2 - 1) + e1[2] ((z^2 - 6) z^2 + 3)) and
+    corr2 = phi(z) (e2[0] + e2[1] z + e2[2] (z^2 - 3) z) (the coefficients from k3, k4 and s,
+    computed by the caller). One pass instead of ~25 numpy calls on the window's few hundred
+    nodes; sums in order (not BLAS's), erfc / exp from libm: the sums agree to rounding."""
+    inv_s = 1.0 / s
+    inv_sqrt2pi = 1.0 / 2.5066282746310002
+    a1 = a2 = a3 = a4 = 0.0
+    for i in range(i0, i1):
+        m = y[i] - t
+        z = m * inv_s
+        q = _ndtr(z)
+        ph = math.exp(-0.5 * z * z) * inv_sqrt2pi
+        f1 = s * ph + m * q
+        f2 = (m * m + s * s) * q + (m * s) * ph
+        z2 = z * z
+        corr1 = ph * (e1[0] * z + e1[1] * (z2 - 1.0) + e1[2] * ((z2 - 6.0) * z2 + 3.0))
+        corr2 = ph * (e2[0] + e2[1] * z + e2[2] * (z2 - 3.0) * z)
+        f1 = f1 + corr1
+        f2 = f2 + corr2
+        a1 += f1 * w[i]
+        a2 += f2 * w[i]
+        a3 += f1 * xw[i]
+        a4 += abs(corr1) * w[i]
+    return a1, a2, a3, a4

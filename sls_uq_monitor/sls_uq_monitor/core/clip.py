@@ -17,7 +17,7 @@ import numpy as np
 from scipy import special as _special
 
 from . import sources as _sources
-from .affine_law import quadrature_nodes
+from .affine_law import _kernels, quadrature_nodes
 from .forms import _EMPTY, _append_source, _involves_heavy, _involves_other
 from .linearise import RESIDUAL_ERR_UNIT
 from .sources import REGISTRY
@@ -591,26 +591,14 @@ def _split_tail(st, t):
     ezu = d * sxw + aj * sx2w
     if i1 <= i0:
         return eu, eu2, ezu, 0.0
-    x, w, xw = x[i0:i1], w[i0:i1], xw[i0:i1]
-    m = y[i0:i1] - t
-    z = m * (1.0 / s)
-    q = _special.ndtr(z)
-    ph = np.exp(-0.5 * z * z) * (1.0 / _SQRT2PI)
-    f1 = s * ph + m * q                                   # E (m + sZ)_+
-    f2 = (m * m + s * s) * q + (m * s) * ph               # E (m + sZ)_+^2
-    z2 = z * z
-    # the Edgeworth terms: derivatives in m of f1, f2 (d/dm f_n = n f_{n-1}, f_0 = Phi(m/s))
+    # the Edgeworth terms: derivatives in m of f1, f2 (d/dm f_n = n f_{n-1}, f_0 = Phi(m/s)),
+    # corr1 = phi(z) (e1 . (z, z^2 - 1, (z^2 - 6) z^2 + 3)), corr2 = phi(z) (e2 . (1, z, (z^2 - 3) z))
     c3, c4 = k3 / 6.0, k4 / 24.0
-    if k3 != 0.0:
-        c33 = k3 * k3 / 72.0
-        corr1 = ph * ((-c3 / (s * s)) * z + (c4 / s ** 3) * (z2 - 1.0) + (c33 / s ** 5) * ((z2 - 6.0) * z2 + 3.0))
-        corr2 = ph * ((2.0 * c3 / s) - (2.0 * c4 / (s * s)) * z - (2.0 * c33 / s ** 4) * (z2 - 3.0) * z)
-    else:
-        corr1 = ph * ((c4 / s ** 3) * (z2 - 1.0))
-        corr2 = ph * ((-2.0 * c4 / (s * s)) * z)
-    f1 = f1 + corr1
-    f2 = f2 + corr2
-    return (eu + float(f1 @ w), eu2 + float(f2 @ w), ezu + float(f1 @ xw), float(np.abs(corr1) @ w))
+    c33 = k3 * k3 / 72.0
+    e1 = np.array((-c3 / (s * s), c4 / s ** 3, c33 / s ** 5))
+    e2 = np.array((2.0 * c3 / s, -2.0 * c4 / (s * s), -2.0 * c33 / s ** 4))
+    a1, a2, a3, a4 = _kernels().split_tail_window(w, xw, y, i0, i1, t, s, e1, e2)
+    return eu + a1, eu2 + a2, ezu + a3, a4
 
 
 class _TailRemainders:

@@ -63,7 +63,7 @@ def mode_on_grid(x, f):
     # the run's ends where the density crosses the level (linear between the cells)
     left = float(x[lo]) - (h * (f[lo] - level) / (f[lo] - f[lo - 1]) if lo > 0 else 0.0)
     right = float(x[hi]) + (h * (f[hi] - level) / (f[hi] - f[hi + 1]) if hi < n - 1 else 0.0)
-    return 0.5 * (left + right)
+    return float(0.5 * (left + right))   # (a float: scalar cdf fast paths take it)
 
 
 def _rng(rng):

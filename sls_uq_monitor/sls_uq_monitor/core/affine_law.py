@@ -147,9 +147,13 @@ class _CharFunction:
     the ``_BOUND_TOP`` largest coefficients and ``exp(-q_c min(s, s0)^2 / 2)`` for the rest
     (``sources.CfTable``; beyond a table's end its envelope is an estimate)."""
 
-    def __init__(self, c, ids, coef, kinds=None):
+    def __init__(self, c, ids, coef, kinds=None, at=None):
+        """``kinds``: the terms' kind codes, ``at``: their registry columns (:func:`_terms_at`),
+        by id when None."""
+        if at is None:
+            at = _by_id(ids)
         if kinds is None:
-            kinds = REGISTRY.kind[ids]
+            kinds = at(REGISTRY.kind)
         self.c = c
         self.s2, self.w, self.w2cum, self.logw_tail, self.laplace, other = _kernels().split_terms(
             np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float), IS_GAUSS, SQRT3)
@@ -163,7 +167,7 @@ class _CharFunction:
         self.table_error = 0.0
         kern = _kernels()
         if other.any():
-            grp = REGISTRY.grp[ids[other]]
+            grp = at(REGISTRY.grp)[other]
             oc = coef[other]
             if grp[0] == grp.min() == grp.max():      # (the common case: one group)
                 parts = [(int(grp[0]), oc)]
@@ -221,11 +225,6 @@ class _CharFunction:
             kern.log_bound_table(log_b, t, top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M,
                                  tab.s_max, tab.q_c, tab.q_s0)
         return np.exp(log_b).reshape(shape)
-
-
-def char_function(c, ids, coef, t):
-    """phi_v(t) for the form c + sum coef_j Z_{ids_j} (vectorised over a 1-D array t)."""
-    return _CharFunction(c, ids, coef)(t)
 
 
 def _subgaussian_half_width(w, k2, L):
@@ -299,7 +298,7 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
     _, any_gauss, all_subgauss = flags
-    cf = _CharFunction(c, ids, coef, kinds)
+    cf = _CharFunction(c, ids, coef, kinds, at)
     if all_subgauss:
         half = min(half, _subgaussian_half_width(cf.w, k2, L))
     a, b = k1 - half, k1 + half

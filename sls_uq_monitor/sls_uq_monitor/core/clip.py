@@ -565,7 +565,8 @@ def _split_setup(c, a, o, n, var):
     heavy = _heavy_groups()
     if heavy:       # every term of the rest needs a finite kurtosis
         cand[i] = False
-        if np.any(np.isin(reg.grp[o:o + n][cand & (a != 0.0)], heavy)):
+        used = reg.grp[o:o + n][cand & (a != 0.0)]
+        if any((used == g).any() for g in heavy):     # (np.isin: ~30 us for the few groups)
             return None
     r = a.copy()
     r[i] = 0.0                  # the rest's cumulants (not by subtraction: exact 0 when Gaussian)

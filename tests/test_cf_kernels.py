@@ -183,3 +183,20 @@ def test_split_tail_window_matches_the_gaussian_tail_moments_with_edgeworth_term
     wg = stats.norm.pdf(zg) * (zg[1] - zg[0])
     direct = np.maximum(m[:, None] + s * zg[None, :], 0.0) @ wg
     assert np.max(np.abs(direct - f1)) <= 1e-8
+
+
+def test_laplace_terms_log_magnitude_through_the_overflow_guard():
+    """The Laplace factors of ``cf_kernels.closed_phi`` (prod_j 1 / (1 + a_j^2 t^2 / 2), summed
+    as log1p of a running product that is moved into the log before it overflows) against
+    -sum_j log1p(a_j^2 t^2 / 2) by math.fsum, at frequencies where that product passes 1e250
+    (the guard) and where it stays small."""
+    from sls_uq_monitor.core import cf_kernels
+    rng = np.random.default_rng(9)
+    lap = rng.uniform(0.5, 1.5, 300) * rng.choice([-1.0, 1.0], 300)
+    t = np.array([0.0, 1e-3, 0.3, 1.0, 2.5, 3.0, 3.5])    # (1 + y)^300 ~ 1e30 .. 1e280
+    phi = cf_kernels.closed_phi(t, 0.0, 0.0, np.zeros(0), affine_law._SERIES_C, np.zeros(0), lap)
+    ref = np.array([-math.fsum(math.log1p(0.5 * (a * tk) ** 2) for a in lap) for tk in t])
+    assert ref[-1] < -250 * math.log(10) < ref[2]          # both regimes are exercised
+    assert np.all(phi.imag == 0.0) and phi[0] == 1.0
+    got = np.log(phi.real[1:])
+    assert np.allclose(got, ref[1:], rtol=1e-13, atol=1e-15)   # (log of phi ~ 1: absolute)

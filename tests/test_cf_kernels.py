@@ -115,3 +115,88 @@ def test_cos_quantile_matches_the_triangular_sum_of_two_uniforms(tolerance):
     assert np.max(np.abs(d.cdf(got[1:-1]) - q[1:-1])) <= 1e-12
     assert d.quantile(0.3) == got[4] and np.ndim(d.quantile(0.3)) == 0
     assert d.quantile(q.reshape(1, -1)).shape == (1, q.size)
+
+
+def test_cos_table_is_the_cosine_series_and_its_integral():
+    """The COS table (``cf_kernels.cos_table_input`` / ``cos_table_output`` around one real FFT)
+    against the series written out term by term: density f(x) = F_0 / 2 + sum_k F_k cos(k pi u),
+    cdf F(x) = F_0 (x - a) / 2 + sum_k F_k L sin(k pi u) / (k pi) (u = (x - a) / L), clamped to
+    [0, 1] and made non-decreasing; a uniform + Laplace sum (an asymmetric law: both the cosine
+    and the sine parts matter)."""
+    v = 0.7 * uq.source(stats.uniform(-1.0, 2.0)) + uq.source(stats.laplace(0.2, 0.3)) \
+        + 0.4 * uq.source(stats.gamma(3.0))
+    d = affine_law.affine_distribution(v, 1e-8)
+    x, F, f, _, h = d._table()
+    a, b, Fk = d.a, d.b, d.Fk
+    L = b - a
+    assert x.size >= 4 * Fk.size and x[0] == a and x[-1] == b and h == pytest.approx(L / (x.size - 1))
+    u = (x - a) / L
+    k = np.arange(1, Fk.size)
+    dens = 0.5 * Fk[0] + np.cos(np.pi * np.outer(u, k)) @ Fk[1:]
+    cdf = 0.5 * Fk[0] * (x - a) + np.sin(np.pi * np.outer(u, k)) @ (Fk[1:] * L / (k * np.pi))
+    cdf[0], cdf[-1] = 0.0, 1.0
+    cdf = np.maximum.accumulate(np.clip(cdf, 0.0, 1.0))
+    assert np.max(np.abs(f - dens)) <= 1e-12 * np.max(np.abs(dens))
+    assert np.max(np.abs(F - cdf)) <= 1e-13
+    assert np.all(np.diff(F) >= 0) and F[0] == 0.0 and F[-1] == 1.0
+    # and the law it tabulates is the form's: mean and variance of the density on the grid
+    w = f * h
+    w[[0, -1]] *= 0.5
+    assert float(w @ x) == pytest.approx(v.mean(), abs=1e-7)
+    assert float(w @ (x - v.mean()) ** 2) == pytest.approx(v.var(), rel=1e-6)
+
+
+@pytest.mark.parametrize("k3", [0.0, 0.37])
+def test_split_tail_window_matches_the_gaussian_tail_moments_with_edgeworth_terms(k3):
+    """``cf_kernels.split_tail_window`` (the clip split's window sums, ``clip._split_tail``)
+    against the formulas written out with scipy: E (m + sZ)_+ = s phi(m/s) + m Phi(m/s),
+    E (m + sZ)_+^2 = (m^2 + s^2) Phi + m s phi, plus the Edgeworth corrections in m (derivatives
+    of those: d/dm f_n = n f_{n-1}), summed against the node weights; and the uncorrected f1
+    against a quadrature of (m + sZ)_+ itself."""
+    from scipy import special
+    from sls_uq_monitor.core import cf_kernels
+    rng = np.random.default_rng(5)
+    n = 300
+    y = np.sort(rng.normal(0.0, 1.0, n))
+    w = rng.uniform(0.5, 1.5, n)
+    w /= w.sum()
+    xw = y * w
+    t, s, k4 = 0.4, 0.3, -0.05
+    c3, c4, c33 = k3 / 6.0, k4 / 24.0, k3 * k3 / 72.0
+    e1 = np.array((-c3 / s ** 2, c4 / s ** 3, c33 / s ** 5))
+    e2 = np.array((2.0 * c3 / s, -2.0 * c4 / s ** 2, -2.0 * c33 / s ** 4))
+    i0, i1 = 40, 260
+    got = cf_kernels.split_tail_window(w, xw, y, i0, i1, t, s, e1, e2)
+    m = y[i0:i1] - t
+    z = m / s
+    ph, q = stats.norm.pdf(z), special.ndtr(z)
+    f1 = s * ph + m * q
+    f2 = (m * m + s * s) * q + m * s * ph
+    # Edgeworth: -k3/6 f1''' + k4/24 f1'''' + k3^2/72 f1^(6) with f1' = Phi, f1'' = phi / s, ...
+    he = lambda k: special.eval_hermitenorm(k, z)  # noqa: E731
+    corr1 = ph * (-c3 / s ** 2 * he(1) + c4 / s ** 3 * he(2) + c33 / s ** 5 * he(4))
+    corr2 = ph * (2 * c3 / s * he(0) - 2 * c4 / s ** 2 * he(1) - 2 * c33 / s ** 4 * he(3))
+    ref = ((f1 + corr1) @ w[i0:i1], (f2 + corr2) @ w[i0:i1], (f1 + corr1) @ xw[i0:i1], np.abs(corr1) @ w[i0:i1])
+    assert np.allclose(got, ref, rtol=1e-13, atol=1e-16)
+    # the Gaussian part itself: E (m + sZ)_+ by the trapezoid rule on a fine grid in z
+    zg = np.linspace(-10.0, 10.0, 40001)
+    wg = stats.norm.pdf(zg) * (zg[1] - zg[0])
+    direct = np.maximum(m[:, None] + s * zg[None, :], 0.0) @ wg
+    assert np.max(np.abs(direct - f1)) <= 1e-8
+
+
+def test_laplace_terms_log_magnitude_through_the_overflow_guard():
+    """The Laplace factors of ``cf_kernels.closed_phi`` (prod_j 1 / (1 + a_j^2 t^2 / 2), summed
+    as log1p of a running product that is moved into the log before it overflows) against
+    -sum_j log1p(a_j^2 t^2 / 2) by math.fsum, at frequencies where that product passes 1e250
+    (the guard) and where it stays small."""
+    from sls_uq_monitor.core import cf_kernels
+    rng = np.random.default_rng(9)
+    lap = rng.uniform(0.5, 1.5, 300) * rng.choice([-1.0, 1.0], 300)
+    t = np.array([0.0, 1e-3, 0.3, 1.0, 2.5, 3.0, 3.5])    # (1 + y)^300 ~ 1e30 .. 1e280
+    phi = cf_kernels.closed_phi(t, 0.0, 0.0, np.zeros(0), affine_law._SERIES_C, np.zeros(0), lap)
+    ref = np.array([-math.fsum(math.log1p(0.5 * (a * tk) ** 2) for a in lap) for tk in t])
+    assert ref[-1] < -250 * math.log(10) < ref[2]          # both regimes are exercised
+    assert np.all(phi.imag == 0.0) and phi[0] == 1.0
+    got = np.log(phi.real[1:])
+    assert np.allclose(got, ref[1:], rtol=1e-13, atol=1e-15)   # (log of phi ~ 1: absolute)

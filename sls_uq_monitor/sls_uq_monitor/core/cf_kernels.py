@@ -156,18 +156,29 @@ def closed_phi(t, c, s2, ws, series_c, wx, lap):
     if lap.size:
         # sum_j log1p(x_j^2 / 2) as log1p of the product minus 1, q (one log per frequency
         # instead of one per term): (1 + q)(1 + y) - 1 = q + y + q y keeps q's relative accuracy
-        # when every y is small; q is moved into the log before it could overflow
-        for k in range(n):
-            s = 0.0
-            q = 0.0
-            for j in range(lap.size):
-                x = lap[j] * t[k]
+        # when every y is small; q is moved into the log before it could overflow. Terms outer,
+        # frequencies inner, the overflow test after each term's pass: each frequency's q sees
+        # the same operations in the same order, but the branch-free inner loop over independent
+        # frequencies vectorises (~7x faster than the latency-bound recurrence term by term)
+        q = np.zeros(n)
+        s = np.zeros(n)
+        for j in range(lap.size):
+            lj = lap[j]
+            over = 0
+            for k in range(n):
+                x = lj * t[k]
                 y = 0.5 * (x * x)
-                q = q + y + q * y
-                if q > 1e250:
-                    s += math.log1p(q)
-                    q = 0.0
-            logmag[k] -= s + math.log1p(q)
+                qk = q[k]
+                qk = qk + y + qk * y
+                q[k] = qk
+                over += qk > 1e250
+            if over:
+                for k in range(n):
+                    if q[k] > 1e250:
+                        s[k] += math.log1p(q[k])
+                        q[k] = 0.0
+        for k in range(n):
+            logmag[k] -= s[k] + math.log1p(q[k])
     out = np.empty(n, dtype=np.complex128)
     for k in range(n):
         v = cmath.exp(complex(logmag[k], c * t[k]))
@@ -358,3 +369,92 @@ def cubic_density_nodes(xg, F, f, h, i0, i1, u, v, gl_x, gl_w):
             t = (y[m] - xg[i]) / h
             w[m] = half * gl_w[g] * ((d0 + t * (2 * c2 + 3 * c3 * t)) / h)
     return y, w
+
+
+@njit(cache=True)
+def cos_table_input(Fk, L, M):
+    """The real FFT input (length 2M) of ``cos._dct1_dst1`` for the COS table (``CosDist._table``):
+    X = 0.5 Fk (zero-padded to M + 1) evenly extended, plus S_k = 0.5 Fk_k L / (k pi) (k = 1..K-1,
+    zero-padded to M - 1) oddly -- the same operations as the numpy code's arrays, in one pass."""
+    K = Fk.size
+    z = np.zeros(2 * M)
+    z[0] = 0.5 * Fk[0]
+    for j in range(1, M):
+        x = 0.5 * Fk[j] if j < K else 0.0
+        s = 0.5 * Fk[j] * L / (float(j) * math.pi) if j < K else 0.0
+        z[j] = x + s
+        z[2 * M - j] = x - s
+    z[M] = 0.5 * Fk[M] if M < K else 0.0
+    return z
+
+
+@njit(cache=True)
+def cos_table_output(y, Fk0, a, b, M, L):
+    """The COS table from the real FFT ``y`` of :func:`cos_table_input`: grid x (last point b),
+    cdf F (the integrated series clamped to [0, 1], running maximum; NaN propagates as in
+    np.maximum) and density f (the DCT part)."""
+    x = np.empty(M + 1)
+    F = np.empty(M + 1)
+    f = np.empty(M + 1)
+    step = L / M
+    for j in range(M + 1):
+        x[j] = a + step * float(j)
+        f[j] = y[j].real
+    x[M] = b
+    F[0] = 0.0
+    F[M] = 1.0
+    c = 0.5 * Fk0
+    for j in range(1, M):
+        F[j] = c * (x[j] - a) + (-y[j].imag)
+    run = _clamp01(F[0])
+    F[0] = run
+    for j in range(1, M + 1):
+        v = _clamp01(F[j])
+        if run != run or v != v:
+            run = math.nan
+        elif v > run:
+            run = v
+        F[j] = run
+    return x, F, f
+
+
+@njit(cache=True)
+def _ndtr(a):
+    """Phi(a) as scipy.special.ndtr computes it (cephes: erf near 0, erfc in the tails)."""
+    x = a * 0.7071067811865476
+    z = abs(x)
+    if z < 0.7071067811865476:
+        return 0.5 + 0.5 * math.erf(x)
+    y = 0.5 * math.erfc(z)
+    return 1.0 - y if x > 0 else y
+
+
+@njit(cache=True)
+def split_tail_window(w, xw, y, i0, i1, t, s, e1, e2):
+    """The window sums of ``clip._split_tail`` over the dominant source's nodes i0..i1-1:
+    (sum f1 w, sum f2 w, sum f1 x w, sum |corr1| w) with m = y - t, z = m / s, f1 = E (m + sZ)_+
+    and f2 = E (m + sZ)_+^2 (Z standard normal) plus their Edgeworth corrections
+    corr1 = phi(z) (e1[0] z + e1[1] (z^2 - 1) + e1[2] ((z^2 - 6) z^2 + 3)) and
+    corr2 = phi(z) (e2[0] + e2[1] z + e2[2] (z^2 - 3) z) (the coefficients from k3, k4 and s,
+    computed by the caller). One pass instead of ~25 numpy calls on the window's few hundred
+    nodes; sums in order (not BLAS's), erfc / exp from libm: the sums agree to rounding."""
+    inv_s = 1.0 / s
+    inv_sqrt2pi = 1.0 / 2.5066282746310002
+    a1 = a2 = a3 = a4 = 0.0
+    for i in range(i0, i1):
+        m = y[i] - t
+        z = m * inv_s
+        q = _ndtr(z)
+        ph = math.exp(-0.5 * z * z) * inv_sqrt2pi
+        f1 = s * ph + m * q
+        f2 = (m * m + s * s) * q + (m * s) * ph
+        z2 = z * z
+        corr1 = ph * (e1[0] * z + e1[1] * (z2 - 1.0) + e1[2] * ((z2 - 6.0) * z2 + 3.0))
+        corr2 = ph * (e2[0] + e2[1] * z + e2[2] * (z2 - 3.0) * z)
+        f1 = f1 + corr1
+        f2 = f2 + corr2
+        a1 += f1 * w[i]
+        a2 += f2 * w[i]
+        a3 += f1 * xw[i]
+        a4 += abs(corr1) * w[i]
+    return a1, a2, a3, a4

@@ -68,17 +68,11 @@ class CosDist(Distribution):
             while M < 4 * K:
                 M *= 2
             L = self.b - self.a
-            k = np.arange(1, K, dtype=float)
-            S = np.zeros(M - 1)
-            S[:K - 1] = 0.5 * self.Fk[1:] * L / (k * math.pi)
-            f, Fint = _dct1_dst1(self._cos_terms(M), S)
-            x = self.a + (L / M) * np.arange(M + 1.0)
-            x[-1] = self.b
-            F = np.empty(M + 1)
-            F[0] = 0.0
-            F[-1] = 1.0
-            F[1:-1] = 0.5 * self.Fk[0] * (x[1:-1] - self.a) + Fint
-            F = np.maximum.accumulate(np.clip(F, 0.0, 1.0))
+            # one compiled pass before and after the FFT (the numpy version of the same
+            # operations, ~12 calls on small arrays, cost more than the transform)
+            from .cf_kernels import cos_table_input, cos_table_output
+            x, F, f = cos_table_output(np.fft.rfft(cos_table_input(self.Fk, L, M)), float(self.Fk[0]),
+                                       self.a, self.b, M, L)
             self._tab = (x, F, f, None, L / M)
         return self._tab
 
@@ -109,7 +103,7 @@ class CosDist(Distribution):
         if type(x) is float:   # scalar fast path (the monitor asks a few per tick): same formula
             return np.float64(self._cdf_scalar(x, F, f, h))
         x = np.asarray(x, dtype=float)
-        v = np.clip(_hermite(self.a, h, F, f, x), 0.0, 1.0)
+        v = np.minimum(np.maximum(_hermite(self.a, h, F, f, x), 0.0), 1.0)
         return np.where(x <= self.a, 0.0, np.where(x >= self.b, 1.0, v))
 
     def _cdf_scalar(self, x, F, f, h):

@@ -46,12 +46,12 @@ def mode_on_grid(x, f):
         return float(x[i])
     level = (1.0 - MODE_PLATEAU_REL) * top
     n = f.size
-    lo = i
-    while lo > 0 and f[lo - 1] >= level:
-        lo -= 1
-    hi = i
-    while hi < n - 1 and f[hi + 1] >= level:
-        hi += 1
+    # the run [lo, hi] around i of cells >= level: between the nearest cells below it (one
+    # comparison pass instead of a Python loop over a plateau of hundreds of cells)
+    below = np.flatnonzero(~(f >= level))   # (NaN ends a run, as a comparison does)
+    j = int(np.searchsorted(below, i))
+    lo = int(below[j - 1]) + 1 if j > 0 else 0
+    hi = int(below[j]) - 1 if j < below.size else n - 1
     h = float(x[1] - x[0])
     if lo == hi:
         if 0 < i < n - 1:
@@ -63,7 +63,7 @@ def mode_on_grid(x, f):
     # the run's ends where the density crosses the level (linear between the cells)
     left = float(x[lo]) - (h * (f[lo] - level) / (f[lo] - f[lo - 1]) if lo > 0 else 0.0)
     right = float(x[hi]) + (h * (f[hi] - level) / (f[hi] - f[hi + 1]) if hi < n - 1 else 0.0)
-    return 0.5 * (left + right)
+    return float(0.5 * (left + right))   # (a float: scalar cdf fast paths take it)
 
 
 def _rng(rng):
@@ -342,6 +342,8 @@ class NormalDist(Distribution):
         self._mom = (self.mu, self.sigma ** 2, 0.0, 3.0)
 
     def cdf(self, x):
+        if type(x) is float:   # scalar fast path, same arithmetic
+            return special.ndtr((x - self.mu) / self.sigma)
         return special.ndtr((np.asarray(x, dtype=float) - self.mu) / self.sigma)
 
     def pdf(self, x):
@@ -511,7 +513,8 @@ class ClippedDist(Distribution):
         return np.where((y > self.lo) & (y < self.hi), self.base.pdf(y), 0.0)
 
     def quantile(self, q):
-        return np.clip(self.base.quantile(check_quantile_levels(q)), self.lo, self.hi)
+        # (np.minimum / np.maximum: the same values as np.clip without its wrapper's cost)
+        return np.minimum(np.maximum(self.base.quantile(check_quantile_levels(q)), self.lo), self.hi)
 
     def bounds(self):
         lo, hi = self.base.bounds()

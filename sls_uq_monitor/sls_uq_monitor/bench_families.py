@@ -105,9 +105,13 @@ def _sampling_error(x, parts=8) -> float:
     keeps the estimate's own noise at ~10 %. (Equal-size parts: W1 is the mean distance of their
     order statistics.)"""
     n = x.size // parts
-    ws = [float(np.mean(np.abs(np.sort(x[(2 * i) * n:(2 * i + 1) * n]) - np.sort(x[(2 * i + 1) * n:(2 * i + 2) * n]))))
-          for i in range(parts // 2)]
+    ws = [_w1_equal_size(x[(2 * i) * n:(2 * i + 1) * n], x[(2 * i + 1) * n:(2 * i + 2) * n]) for i in range(parts // 2)]
     return float(np.mean(ws)) / np.sqrt(2.0) / np.sqrt(parts)
+
+
+def _w1_equal_size(x, y) -> float:
+    """W1 between two samples of equal size: the mean distance of their order statistics."""
+    return float(np.mean(np.abs(np.sort(x) - np.sort(y))))
 
 
 def null_ratios(sc, noise, samples, iterations, reps, seed):
@@ -122,7 +126,7 @@ def null_ratios(sc, noise, samples, iterations, reps, seed):
             for k in range(iterations):
                 xa, xb = a[q][k].astype(float), b[q][k].astype(float)
                 se = 0.5 * (_sampling_error(xa) + _sampling_error(xb))
-                out[r, q, k] = float(np.mean(np.abs(np.sort(xa) - np.sort(xb)))) / (np.sqrt(2.0) * se)
+                out[r, q, k] = _w1_equal_size(xa, xb) / (np.sqrt(2.0) * se)
         del a, b
     return out
 
@@ -145,8 +149,11 @@ def run_null(iterations=200, reps=4, samples=10**5, observed=None):
     print(f"# pooled null of the max over {iterations} iterations ({allmax.size} values: every family, pair, "
           f"error and power): 50 % {q50:.2f}, 90 % {q90:.2f}, 95 % {q95:.2f}")
     if observed:
-        flagged = [f"{row[0]} ({'error' if row[2] > q95 else ''}{' ' if row[2] > q95 and row[3] > q95 else ''}"
-                   f"{'power' if row[3] > q95 else ''})" for row in observed if max(row[2], row[3]) > q95]
+        flagged = []
+        for name, _, max_err, max_pow, *_ in observed:
+            outputs = [what for what, v in (("error", max_err), ("power", max_pow)) if v > q95]
+            if outputs:
+                flagged.append(f"{name} ({' and '.join(outputs)})")
         print(f"# above the null's 95 % quantile (bias at a 5 % false-alarm rate per family and output): "
               f"{', '.join(flagged) or 'none'}")
     return q50, q90, q95

@@ -108,6 +108,10 @@ class PlantParams:
         return math.sqrt(math.pi / 8) * math.erf(math.sqrt(2) * self.layer_depth / self.penetration_depth)
 
 
+#: a spot's 4 cell edges around its cell index i0 (cells i0 - 1, i0, i0 + 1)
+_EDGE_OFFSETS = np.array([-1, 0, 1, 2])
+
+
 class HeatBedPlant:
     """The grid simulator. ``step(power, dt)`` advances one control period."""
 
@@ -122,12 +126,15 @@ class HeatBedPlant:
         self._deposit_edges = self.edges_mm.copy()
         self._deposit_edges[[0, -1]] = [-np.inf, np.inf]
         self.alpha = p.conductivity / (p.density * p.heat_capacity)  # m^2/s
+        # flat field index offsets of a spot's 3 x 3 cells from its first one
+        self._cell_offsets = np.arange(3)[:, None] * self.n + np.arange(3)[None, :]
         self.reset()
 
     def reset(self):
         self.time = 0.0
         # field[iy, ix]: row iy is y in [edges[iy], edges[iy+1]] (bottom row first), column ix is x.
         self.field = np.full((self.n, self.n), self.params.initial_temperature, dtype=float)
+        self._padded = np.empty((self.n + 2, self.n + 2))
 
     @property
     def layer_index(self) -> int:
@@ -137,13 +144,13 @@ class HeatBedPlant:
         """Fraction of a Gaussian spot (1/e^2 radius w) falling in each of 3 cells around it."""
         w_mm = self.params.beam_radius * 1e3
         c = self.params.cell_mm
-        i0 = np.clip(np.floor(centre_mm / c).astype(int), 1, self.n - 2)
-        idx = i0[:, None] + np.array([-1, 0, 1])[None, :]
-        lo = self._deposit_edges[idx] - centre_mm[:, None]
-        hi = self._deposit_edges[idx + 1] - centre_mm[:, None]
+        i0 = np.minimum(np.maximum(np.floor(centre_mm / c).astype(int), 1), self.n - 2)
+        # the 4 edges of the 3 cells: a cell's upper edge is the next one's lower edge, so erf is
+        # evaluated once per edge (the same numbers as per cell side)
+        edge = self._deposit_edges[i0[:, None] + _EDGE_OFFSETS] - centre_mm[:, None]
         # exp(-2 x^2 / w^2) is a Gaussian with standard deviation w/2.
-        wts = 0.5 * (erf(math.sqrt(2) * hi / w_mm) - erf(math.sqrt(2) * lo / w_mm))
-        return idx, wts
+        e = erf(math.sqrt(2) * edge / w_mm)
+        return i0 - 1, 0.5 * (e[:, 1:] - e[:, :-1])
 
     def _deposit(self, t0: float, t1: float, power: float) -> np.ndarray:
         """Energy per unit area (J/m^2) eq. 5 deposits in each cell while the laser runs t0..t1."""
@@ -153,13 +160,24 @@ class HeatBedPlant:
         ts = t0 + (np.arange(npts) + 0.5) * (t1 - t0) / npts
         x, y = self.path.position(ts)
         energy_per_point = p.absorptivity * p.depth_fraction * power * (t1 - t0) / npts  # J
-        ix, wx = self._cell_weights(np.asarray(x))
-        iy, wy = self._cell_weights(np.asarray(y))
-        q = np.zeros_like(self.field)
-        rows = np.broadcast_to(iy[:, :, None], (npts, 3, 3))
-        cols = np.broadcast_to(ix[:, None, :], (npts, 3, 3))
-        np.add.at(q, (rows, cols), energy_per_point * wy[:, :, None] * wx[:, None, :])
-        return q / (p.cell_mm * 1e-3) ** 2
+        i, w = self._cell_weights(np.concatenate((x, y)))    # x and y in one call
+        ix, iy, wx, wy = i[:npts], i[npts:], w[:npts], w[npts:]
+        # each point's 3 x 3 cells, summed in the points' order (bincount adds its weights in input
+        # order, as np.add.at does, at a fraction of the cost)
+        cells = (iy * self.n + ix)[:, None, None] + self._cell_offsets
+        e = energy_per_point * wy[:, :, None] * wx[:, None, :]
+        q = np.bincount(cells.ravel(), weights=e.ravel(), minlength=self.n * self.n)
+        return q.reshape(self.n, self.n) / (p.cell_mm * 1e-3) ** 2
+
+    def _laplacian(self, T: np.ndarray) -> np.ndarray:
+        """5-point sum of the neighbours minus 4 T, insulated edges (a missing neighbour is the cell
+        itself: zero normal gradient). The edge-padded copy is built in a reused buffer (np.pad
+        took ~70 % of the diffusion step's time); same operands, same order, same numbers."""
+        P = self._padded
+        P[1:-1, 1:-1] = T
+        P[0, 1:-1], P[-1, 1:-1] = T[0], T[-1]
+        P[1:-1, 0], P[1:-1, -1] = T[:, 0], T[:, -1]
+        return P[:-2, 1:-1] + P[2:, 1:-1] + P[1:-1, :-2] + P[1:-1, 2:] - 4 * T
 
     def step(self, power: float, dt: float) -> np.ndarray:
         """Advance by ``dt`` s with laser power ``power`` W (clamped to the laser's [0, laser_p_max]).
@@ -182,8 +200,7 @@ class HeatBedPlant:
             t0 = self.time + s * h
             if power > 0:
                 T += self._deposit(t0, t0 + h, power) / p.areal_heat_capacity
-            padded = np.pad(T, 1, mode="edge")  # insulated edges: zero normal gradient
-            lap = padded[:-2, 1:-1] + padded[2:, 1:-1] + padded[1:-1, :-2] + padded[1:-1, 2:] - 4 * T
+            lap = self._laplacian(T)
             T += (self.alpha * h / dx ** 2) * lap
             T -= Th
             T *= decay

@@ -46,7 +46,7 @@ class HatchPath:
     def position(self, t):
         """Laser spot centre (x, y) in mm at time(s) t in s since the first layer started."""
         s = np.mod(np.asarray(t, dtype=float) * self.speed, self.layer_length_mm)
-        i = np.clip(np.searchsorted(self._cum, s, side="right") - 1, 0, self._cum.size - 2)
+        i = np.minimum(np.maximum(np.searchsorted(self._cum, s, side="right") - 1, 0), self._cum.size - 2)
         f = (s - self._cum[i]) / np.maximum(self._cum[i + 1] - self._cum[i], 1e-15)
         return (self._vx[i] + f * (self._vx[i + 1] - self._vx[i]),
                 self._vy[i] + f * (self._vy[i + 1] - self._vy[i]))

@@ -166,7 +166,7 @@ def test_a_burst_of_future_frames_in_real_time_leaves_the_loop_controlled(ros_co
             for j in range(1, 101):
                 injector.inject((k + j) * DT_NS)
 
-    n = 24
+    n = 32
     # the plant's watchdog at 4 s, not 1 s: all six nodes share one executor thread here, and with
     # the other test worker on the second core it once stalled > 1 s (0 W for one tick, every tick
     # still answered); the burst's failure mode is ~25 s without control, still caught
@@ -175,8 +175,12 @@ def test_a_burst_of_future_frames_in_real_time_leaves_the_loop_controlled(ros_co
     assert r["done"] and injected
     k = injected["k"]
     answered = {s for s, _ in r["injector"].powers}
-    # every tick after the burst is answered by the controller, and the answers are not safe power
-    assert {t * DT_NS for t in range(k + 2, n)} <= answered, sorted(answered)
+    # every tick after the burst is answered by the controller, but for the few right after it while
+    # the executor that all six nodes share here works through the 100 frames: none on a quiet
+    # machine, ticks k + 2 ... k + 6 once under load 4 on the 2 cores (CI beside two other jobs).
+    # The burst taken as the next ticks' frames would leave every later tick unanswered.
+    missing = [t for t in range(k + 2, n) if t * DT_NS not in answered]
+    assert all(t < k + 2 + 8 for t in missing), (missing, sorted(answered))
     assert controller._last_stamp == (n - 1) * DT_NS
     assert controller.bad_stamps >= 1
     assert min(plant.applied_powers[k + 3:]) > 0.0      # never fell to 0 W after the burst

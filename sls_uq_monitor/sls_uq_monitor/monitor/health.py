@@ -146,11 +146,15 @@ class Health:
             return WARN, problem[1]
         return OK, ok_message
 
-    def statuses(self, row, tick: int, counts: dict, latencies=(), work_ms=(), noise=None,
+    def statuses(self, row, tick: int, counts: dict, latencies=None, work_ms=None, noise=None,
                  evaluator: str = "") -> list[Status]:
         """The statuses at ``tick`` (the twin's latest); ``row`` = the latest status row or None;
         ``noise`` = the noise check's ``Verdict`` (``noise_check``) or None; ``evaluator`` = what
-        computes the twin's tick (``DistributionalTwin.evaluator``, beside the latencies)."""
+        computes the twin's tick (``DistributionalTwin.evaluator``, beside the latencies).
+        ``latencies`` / ``work_ms`` (ms per tick): their percentiles go into the laser-power status's
+        values when given (None: left out; they set no level or message, so :meth:`should_publish`
+        decides the same without them, and the node computes them -- ~0.4 ms each on a 1000-tick
+        window -- only for a message it publishes)."""
         p = self.p
         out = []
         if row is not None:
@@ -162,9 +166,10 @@ class Health:
                 f"95 % interval of the laser power is {width:.3f} W wide ({word} the {limit:g} W limit)",
                 key_values(tick=int(row["tick"]), mean=row["power_mean"], std=row["power_std"],
                            ci95_lo=row["power_ci95_lo"], ci95_hi=row["power_ci95_hi"],
-                           latency_ms_p50=_percentile(latencies, 50), latency_ms_p99=_percentile(latencies, 99),
-                           work_ms_p99=_percentile(work_ms, 99), tracked_sources=int(row["tracked_sources"]),
-                           evaluator=evaluator)))
+                           **({} if latencies is None else
+                              {"latency_ms_p50": _percentile(latencies, 50), "latency_ms_p99": _percentile(latencies, 99),
+                               "work_ms_p99": _percentile(work_ms or (), 99)}),
+                           tracked_sources=int(row["tracked_sources"]), evaluator=evaluator)))
         c = counts
         level, message = self._held(self.frame_problem, tick, "frames good")
         out.append(Status(level, "uq_monitor: camera frames", message, key_values(

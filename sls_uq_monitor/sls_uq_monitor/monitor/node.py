@@ -484,10 +484,11 @@ class UqMonitorNode(Node):
         self._publish_diagnostics(force_check=True)
 
     def _publish_diagnostics(self, force_check=False, periodic=False):
-        statuses = self.health.statuses(self._latest, self.twin.tick - 1, self.counts, self.latencies, self.work_ms,
-                                        noise=self.noise_check.verdict(), evaluator=self.twin.evaluator)
-        if not self.health.should_publish(statuses, periodic):
+        args = (self._latest, self.twin.tick - 1, self.counts)
+        kw = {"noise": self.noise_check.verdict(), "evaluator": self.twin.evaluator}
+        if not self.health.should_publish(self.health.statuses(*args, **kw), periodic):
             return
+        statuses = self.health.statuses(*args, self.latencies, self.work_ms, **kw)   # + the latency percentiles
         arr = DiagnosticArray()
         ns_to_stamp(self.book.last_stamp or 0, arr.header.stamp)
         arr.status = [DiagnosticStatus(level=_LEVELS[s.level], name=s.name, hardware_id="sls_uq_monitor",

@@ -162,15 +162,19 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     (for 'exact' its Monte Carlo fallback is off unless ``fallback='mc'`` is passed).
     ``runtime_s`` covers building the loop and evaluating the last iteration's distributions.
 
-    ``traced`` (method 'exact' only): True (default) or ``'tape'`` runs ``loop_step`` once on
+    ``traced`` (method 'exact' only): ``'tape'`` runs ``loop_step`` once on
     tracers and replays the tracer's tape of operations on the exact method's affine forms every
     tick (``traced.propagate_tape``: the value objects' float operations, layout and clip plans,
-    so their results bit for bit, without the expression graph); ``'rows'`` replays the tick
+    so their results bit for bit, without the expression graph); True (default) runs the traced
+    program in one compiled pass (``traced.propagate_compiled``: the tape's results within
+    1e-12) when the noise is one new normal or uniform source per term and tick and every clip
+    has the core's closed form, else the tape (``'traced (tape; not compiled: <reason>)'``);
+    ``'rows'`` replays the tick
     composed into a few array products (``traced.propagate_traced``: equal to rounding, which
     can tip the exact method's bound-based decisions for noises whose clips need quadrature);
     False runs ``loop_step`` on the core's value objects every tick. When the loop is something
     the tracer does not handle, the object path runs instead and ``options['evaluator']`` says so
-    (``'objects (traced fallback: <reason>)'``); otherwise it is ``'traced (tape)'``,
+    (``'objects (traced fallback: <reason>)'``); otherwise it is ``'traced (compiled)'``, ``'traced (tape)'``,
     ``'traced (composed rows)'`` or ``'objects'``."""
     if isinstance(scenario, str):
         scenario = load_scenario(scenario)
@@ -201,13 +205,22 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
         evaluator_label = "objects (fallback='mc' needs the expression graph)"
     elif method == "exact" and traced:
         from . import traced as _traced
-        # the tape by default: bit for bit the objects' results for every noise; the composed
-        # rows are ~1.1-1.35x faster on closed-form clips only, and off by up to 6e-5 where the
-        # clips need quadrature (bench_traced, per noise, both paths; README)
+        # by default the compiled single run where it applies (the tape's results within 1e-12,
+        # one compiled pass), else the tape (bit for bit the objects' for every noise), saying
+        # why; the composed rows are off by up to 6e-5 where the clips need quadrature
+        # (bench_traced, per noise, every path; README)
         run, label = ((_traced.propagate_traced, "traced (composed rows)") if traced == "rows"
                       else (_traced.propagate_tape, "traced (tape)"))
         try:
-            res = run(scenario, opts, terms, n)
+            if traced is True:
+                try:
+                    res = _traced.propagate_compiled(scenario, opts, terms, n)
+                    label = "traced (compiled)"
+                except _traced.NotCompiled as exc:
+                    res = run(scenario, opts, terms, n)
+                    label = f"traced (tape; not compiled: {exc})"
+            else:
+                res = run(scenario, opts, terms, n)
         except _traced.TraceError as exc:
             evaluator_label = f"objects (traced fallback: {exc})"   # runtime_s includes the attempt
         else:

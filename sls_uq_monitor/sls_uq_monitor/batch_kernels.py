@@ -19,6 +19,7 @@ import numpy as np
 from .kernel_cache import njit
 
 from .core import clip as _clip
+from .core.linearise import RESIDUAL_ERR_UNIT
 
 SQRT3 = math.sqrt(3.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -32,6 +33,10 @@ _EXACT_UNIFORMS = _clip.CLIP_EXACT_UNIFORMS
 KMAX = 8
 #: forward's failure codes (traced_batch words them)
 FAIL_CLIP_FORM, FAIL_ERROR_FORM, FAIL_QUANTILE = 1, 2, 3
+#: the kinds of a closed-form clip plan (``_clip``; clip.clip_plan's "value", "phantom" over the
+#: input's coefficients, "bound" at lo / hi, "phantom" over scaled ones, "residual")
+PLAN_VALUE, PLAN_IDENTITY, PLAN_LO, PLAN_HI, PLAN_PHANTOM, PLAN_RESIDUAL = 0, 1, 2, 3, 4, 5
+_RESIDUAL_ERR_UNIT = RESIDUAL_ERR_UNIT
 
 
 # ------------------------------------------------------------ the closed form's corner sums -----
@@ -229,7 +234,9 @@ def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
     """The core's closed-form clip decision (``core.clip.clip_plan``'s closed branch) of one
     form (mean c, variance var > 0, fourth cumulant of its Gaussian rest k4, accuracy bound)
     clipped to [lo, hi]: (eg, beta, sigma_r) of clip(v) ~ eg + beta (v - c) + sigma_r R, and
-    (P(v < lo), P(v > hi), E clip(v), Var clip(v)). ``mlo`` / ``mhi``: the corner sums
+    (P(v < lo), P(v > hi), E clip(v), Var clip(v)), and the plan's kind (PLAN_*: clip_plan's
+    "value", "phantom" with the coefficients kept / scaled, "bound" at lo / hi, "residual") with
+    the W1 error unit its new source carries. ``mlo`` / ``mhi``: the corner sums
     (P, E_+, E_+^2, Edgeworth term) at |lo - c| / |hi - c| (unread for an infinite bound)."""
     sd = math.sqrt(var)
     tl = lo - c
@@ -257,23 +264,36 @@ def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
     tiny = res_var <= lim * lim and bound == 0.0
     sr = 0.0 if tiny else math.sqrt(max(res_var, 0.0))
     eg = eg_lin
-    # in the core's order: the identity when the clip is negligible, then all mass at lo, at hi
+    # in the core's order: the identity when the clip is negligible, then all mass at lo, at hi;
+    # the plan's kind and the error its new source carries as clip_plan's closed branch
     ident = el + eu <= skip
-    decided = ident
-    if lfin and not decided and _from_abs(tl, mlo[0], mlo[1], mlo[2], var_d)[1] <= skip:
-        eg, beta, sr, decided = lo, 0.0, 0.0, True
-    if hfin and not decided and _from_abs(-th, mhi[0], mhi[1], mhi[2], var_d)[1] <= skip:
-        eg, beta, sr = hi, 0.0, 0.0
+    plan = PLAN_IDENTITY if ident else PLAN_RESIDUAL
+    err = el + eu + bound
+    if lfin and not ident:
+        other = _from_abs(tl, mlo[0], mlo[1], mlo[2], var_d)[1]
+        if other <= skip:
+            eg, beta, sr, plan, err = lo, 0.0, 0.0, PLAN_LO, other + bound
+    if hfin and plan == PLAN_RESIDUAL:
+        other = _from_abs(-th, mhi[0], mhi[1], mhi[2], var_d)[1]
+        if other <= skip:
+            eg, beta, sr, plan, err = hi, 0.0, 0.0, PLAN_HI, other + bound
     if ident:
         eg, beta, sr = c, 1.0, 0.0
-    return eg, beta, sr, pl, pu, eg_lin, var_g
+    if plan == PLAN_RESIDUAL:
+        if tiny:
+            plan, err = PLAN_VALUE, 0.0
+        elif sr <= 0.0:
+            plan, err = PLAN_PHANTOM, 3.0 * bound
+        else:
+            err = _RESIDUAL_ERR_UNIT + 3.0 * bound / sr
+    return eg, beta, sr, pl, pu, eg_lin, var_g, plan, err
 
 
 @njit(cache=True, error_model="numpy")
 def clip_rows(c, var, s, R, k4, bound, lo, hi, mlo, mhi, eg, beta, sr, pl, pu, eg_lin, var_g):
     """_clip per row: mlo / mhi (4, rows), the corner sums at |lo - c| / |hi - c|."""
     for i in range(c.shape[0]):
-        eg[i], beta[i], sr[i], pl[i], pu[i], eg_lin[i], var_g[i] = _clip(
+        eg[i], beta[i], sr[i], pl[i], pu[i], eg_lin[i], var_g[i], _, _ = _clip(
             c[i], var[i], k4[i], bound[i], lo[i], hi[i], mlo[:, i], mhi[:, i], _var_d(s[i], R[i]))
 
 
@@ -707,8 +727,8 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
                         mlo = bmom[j, hit]
                     else:
                         mhi = bmom[j, hit]
-                eg[jj], beta[jj], sr[jj], cpl, cpu, ceg, cvg = _clip(fc[j], fvar[j], fk4[j], fbound[j], lo, hi,
-                                                                     mlo, mhi, fvd[j])
+                eg[jj], beta[jj], sr[jj], cpl, cpu, ceg, cvg, _, _ = _clip(fc[j], fvar[j], fk4[j], fbound[j], lo, hi,
+                                                                           mlo, mhi, fvd[j])
                 if jj == pc:
                     pj, p_l, p_u, p_eg, p_vg, p_lo, p_hi = j, cpl, cpu, ceg, cvg, lo, hi
             # the outputs: the registers, the error, the power
@@ -752,3 +772,208 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
                 reg_c[r] = mean[r]
                 for c in range(nR):
                     G[r, c] = cov[r, c]
+
+
+# ------------------------------------------------------------ one gain set, its forms exactly -----
+@njit(cache=True, error_model="numpy")
+def single_run(n, mu_n, sd_n, unif_n,
+               W0, C0, win0, c00, csym0, cin0, lo0, hi0, pc0,
+               W1, C1, win1, c01, csym1, cin1, lo1, hi1, pc1,
+               E, Ec, P, Pc, PI, PIc, width, col_code, col_err):
+    """The traced loop's ``n`` ticks for ONE gain set on the exact method's affine forms as dense
+    coefficient rows over the run's sources (``traced.propagate_compiled``), every clip through
+    the core's closed form (:func:`_clip`: ``clip.clip_plan``'s closed branch, the core's
+    CLIP_EXACT_UNIFORMS exact uniform terms).
+
+    Per program (0: the first tick, 1: the others; ``traced._matrices``): W (outputs, symbols)
+    and C (outputs,) the outputs' maps on the symbols [registers, noise, clip outputs]; win
+    (inputs, symbols) and c0 (inputs,) the clips' input forms; csym / cin (clips,) each clip's
+    symbol and input; lo, hi (clips,); pc the clip that is the power (-1: none). The noise: one
+    new source per term and tick, mean mu_n, coefficient sd_n, uniform where unif_n = 1 (else
+    normal). Source columns in the order the tape registers them: each tick's noise, then each
+    clip's new source (phantom or residual), if any.
+
+    Writes per tick k: the error's row E[k] and constant Ec[k], the power's P[k], Pc[k], the
+    power clip's input PI[k], PIc[k], the sources so far width[k]; per column col_code (the
+    noise term, -1 a clip residual, -2 a phantom) and col_err (the new source's err_unit).
+    Returns (columns, failed tick, code): code FAIL_CLIP_FORM where a clip's form leaves the
+    closed form (the core would integrate by quadrature), 0 when every tick ran."""
+    R = W1.shape[0] - 2
+    nsym = max(W0.shape[1], W1.shape[1])
+    nt = sd_n.shape[0]
+    cap = E.shape[1]
+    ninp = max(win0.shape[0], win1.shape[0])
+    ncl = max(csym0.shape[0], csym1.shape[0])
+    K = _EXACT_UNIFORMS
+    S = np.zeros((nsym, cap))
+    consts = np.zeros(nsym)
+    Rn = np.zeros((R, cap))
+    Rc = np.zeros(R)
+    varc = np.zeros(cap)
+    unifc = np.zeros(cap)
+    rin = np.zeros((ninp, cap))
+    cinp = np.zeros(ninp)
+    inw = np.zeros(ninp, dtype=np.int64)
+    have = np.zeros(ninp, dtype=np.bool_)
+    fvar = np.zeros(ninp)
+    fs = np.zeros(ninp)
+    fR = np.zeros((ninp, KMAX))
+    fm = np.zeros(ninp, dtype=np.int64)
+    fbound = np.zeros(ninp)
+    fk4 = np.zeros(ninp)
+    fvd = np.zeros(ninp)
+    nb = np.zeros(ninp, dtype=np.int64)
+    bval = np.zeros((ninp, 2 * ncl))
+    bmom = np.zeros((ninp, 2 * ncl, 4))
+    top = np.zeros(K)
+    ps = np.empty(KMAX + 3)
+    ncol = 0
+    for k in range(n):
+        first = k == 0
+        W = W0 if first else W1
+        C = C0 if first else C1
+        win = win0 if first else win1
+        c0 = c00 if first else c01
+        csym = csym0 if first else csym1
+        cin = cin0 if first else cin1
+        lo_ = lo0 if first else lo1
+        hi_ = hi0 if first else hi1
+        pc = pc0 if first else pc1
+        ns = W.shape[1]
+        # the tick's noise: its sources, its row (the noise symbol), its constant (total(): left to right)
+        for col in range(ncol):
+            S[R, col] = 0.0
+        cn = mu_n[0]
+        for t in range(1, nt):
+            cn = cn + mu_n[t]
+        for t in range(nt):
+            varc[ncol] = 1.0
+            unifc[ncol] = unif_n[t]
+            col_code[ncol] = t
+            col_err[ncol] = 0.0
+            for q in range(nsym):
+                S[q, ncol] = 0.0
+            S[R, ncol] = sd_n[t]
+            ncol += 1
+        consts[R] = cn
+        for j in range(ninp):
+            have[j] = False
+        for i in range(csym.shape[0]):
+            j = cin[i]
+            s = csym[i]
+            if not have[j]:
+                # the clip's input form, its variance and its largest uniform terms (clip._form_stats)
+                have[j] = True
+                c = c0[j]
+                for q in range(ns):
+                    if win[j, q] != 0.0:
+                        c += win[j, q] * consts[q]
+                for col in range(ncol):
+                    rin[j, col] = 0.0
+                for q in range(ns):
+                    w = win[j, q]
+                    if w != 0.0:
+                        for col in range(ncol):
+                            rin[j, col] += w * S[q, col]
+                var = 0.0
+                s4 = 0.0
+                top[:] = 0.0
+                for col in range(ncol):
+                    a2 = rin[j, col] * rin[j, col]
+                    var += a2 * varc[col]
+                    if unifc[col] != 0.0:
+                        s4 += a2 * a2
+                        _push(top, a2, K)
+                mex, s_rest, bnd, k4 = _select(var, top, 1.2 * s4, K, fR[j])
+                if var > 0.0 and not bnd <= _CLOSED_REL * math.sqrt(var):
+                    return ncol, k, FAIL_CLIP_FORM
+                cinp[j], inw[j], fvar[j], fs[j], fm[j] = c, ncol, var, s_rest, mex
+                fbound[j], fk4[j], fvd[j], nb[j] = bnd, k4, _var_d(s_rest, fR[j]), 0
+            c = cinp[j]
+            var = fvar[j]
+            wi = inw[j]
+            lo = lo_[i]
+            hi = hi_[i]
+            for col in range(wi, ncol):
+                S[s, col] = 0.0
+            if not var > 0.0:   # clip_plan: a constant form (its coefficients kept where inside)
+                keep = 1.0 if lo < c < hi else 0.0
+                for col in range(wi):
+                    S[s, col] = rin[j, col] * keep
+                consts[s] = min(max(c, lo), hi)
+                continue
+            # the corner sums at each distinct finite bound, once per form
+            mlo = mhi = bmom[j, 0]   # read only at a finite bound
+            for side in range(2):
+                b = lo if side == 0 else hi
+                if not math.isfinite(b - c):
+                    continue
+                hit = -1
+                for q in range(nb[j]):
+                    if bval[j, q] == b:
+                        hit = q
+                if hit < 0:
+                    hit = nb[j]
+                    nb[j] += 1
+                    bval[j, hit] = b
+                    a0, a1, a2, ae = _corners(abs(b - c), fs[j], fR[j], fm[j], ps)
+                    bmom[j, hit, 0] = a0
+                    bmom[j, hit, 1] = a1
+                    bmom[j, hit, 2] = a2
+                    bmom[j, hit, 3] = fk4[j] / 24.0 * ae
+                if side == 0:
+                    mlo = bmom[j, hit]
+                else:
+                    mhi = bmom[j, hit]
+            eg, beta, sr, _, _, _, _, plan, err = _clip(c, var, fk4[j], fbound[j], lo, hi, mlo, mhi, fvd[j])
+            if plan == PLAN_LO or plan == PLAN_HI:
+                for col in range(wi):
+                    S[s, col] = 0.0
+            elif plan == PLAN_IDENTITY:
+                for col in range(wi):
+                    S[s, col] = rin[j, col]
+            else:
+                for col in range(wi):
+                    S[s, col] = rin[j, col] * beta
+            consts[s] = eg
+            if plan != PLAN_VALUE:   # the plan's new source: a residual or a phantom
+                res = plan == PLAN_RESIDUAL
+                varc[ncol] = 1.0 if res else 0.0
+                unifc[ncol] = 0.0
+                col_code[ncol] = -1 if res else -2
+                col_err[ncol] = err
+                for q in range(nsym):
+                    S[q, ncol] = 0.0
+                S[s, ncol] = sr if res else 1.0
+                ncol += 1
+        # the outputs: the registers (the next tick's), the error, the power
+        for o in range(R + 2):
+            cst = C[o]
+            for q in range(ns):
+                if W[o, q] != 0.0:
+                    cst += W[o, q] * consts[q]
+            row = Rn[o] if o < R else (E[k] if o == R else P[k])
+            for col in range(ncol):
+                row[col] = 0.0
+            for q in range(ns):
+                w = W[o, q]
+                if w != 0.0:
+                    for col in range(ncol):
+                        row[col] += w * S[q, col]
+            if o < R:
+                Rc[o] = cst
+            elif o == R:
+                Ec[k] = cst
+            else:
+                Pc[k] = cst
+        for r in range(R):
+            for col in range(ncol):
+                S[r, col] = Rn[r, col]
+            consts[r] = Rc[r]
+        if pc >= 0:
+            j = cin[pc]
+            for col in range(inw[j]):
+                PI[k, col] = rin[j, col]
+            PIc[k] = cinp[j]
+        width[k] = ncol
+    return ncol, -1, 0

@@ -677,3 +677,127 @@ def propagate_traced(scenario, method_options, terms, n, pid=None):
     res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)
     res.runtime_s = time.perf_counter() - t0
     return res
+
+
+# ------------------------------------------------------------------- the compiled single run -----
+class NotCompiled(Exception):
+    """The compiled single run does not reproduce this analysis (the reason): the tape runs it."""
+
+
+#: Traced programs as the compiled run's arrays, by (loop_step, repr(model), repr(pid)): the trace
+#: is a function of exactly these (``trace_loop`` runs ``loop_step`` on the frozen model and PID
+#: config; repr keeps every float's bits, -0.0 included). Oldest entry dropped beyond _PROGRAMS_MAX.
+_PROGRAMS: dict = {}
+_PROGRAMS_MAX = 32
+
+
+def _program_arrays(model, pid, loop_step):
+    """(first, general) program as ``batch_kernels.single_run``'s arrays (W, C, win, c0, csym,
+    cin, lo, hi, pc) and each one's power clip bounds (lo, hi) or None; cached (``_PROGRAMS``)."""
+    key = (loop_step, repr(model), repr(pid))
+    hit = _PROGRAMS.get(key)
+    if hit is None:
+        out = []
+        for prog in trace_loop(model, pid, loop_step):
+            inputs, clips, W, C, power_clip = _matrices(prog)
+            arrs = (np.ascontiguousarray(W), np.ascontiguousarray(C),
+                    np.array([w for w, _ in inputs]).reshape(len(inputs), W.shape[1]),
+                    np.array([c for _, c in inputs], dtype=float),
+                    np.array([cl[0] for cl in clips], dtype=np.int64), np.array([cl[1] for cl in clips], dtype=np.int64),
+                    np.array([cl[2] for cl in clips], dtype=float), np.array([cl[3] for cl in clips], dtype=float),
+                    -1 if power_clip is None else int(power_clip))
+            bounds = None if power_clip is None else (clips[power_clip][2], clips[power_clip][3])
+            out.append((arrs, bounds))
+        if len(_PROGRAMS) >= _PROGRAMS_MAX:
+            del _PROGRAMS[next(iter(_PROGRAMS))]
+        hit = _PROGRAMS[key] = out
+    return hit
+
+
+def _register_block(ncol, code, col_err, noise):
+    """Register the compiled run's ``ncol`` new sources in one block (``SourceRegistry.add_block``)
+    in the run's order: a noise column as the source ``analysis.noise_sources`` made for its term
+    (the probe's registered row and Source object, ``noise[t][3]``), a clip residual as
+    ``clip.plan_sources`` makes it (ResidualSource(err_unit, "clip"), its object made on first
+    access), a phantom as ``add_phantom``. Returns the first id."""
+    from .core import sources as _sources
+    nt = len(noise)
+    code = code[:ncol]
+    idx = np.where(code >= 0, code, nt - 1 - code)        # noise terms, then residual (-1), phantom (-2)
+    sids = [t[3] for t in noise]
+    # per kind: var, k3, k4, err, kind, slo, shi, unif, grp (as SourceRegistry.add / add_phantom)
+    table = [[col[s] for s in sids] for col in (REGISTRY.var, REGISTRY.k3, REGISTRY.k4, REGISTRY.err, REGISTRY.kind,
+                                                 REGISTRY.slo, REGISTRY.shi, REGISTRY.unif, REGISTRY.grp)]
+    extra = ((1.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (_sources.KIND_CODES["residual"], _sources.KIND_CODES["phantom"]),
+             (-_INF, 0.0), (_INF, 0.0), (0.0, 0.0), (-1, -1))
+    columns = []
+    for j, (vals, more) in enumerate(zip(table, extra)):
+        col = np.array(list(vals) + list(more), dtype=_sources._DTYPES[j])[idx]
+        if j == 3:
+            col = np.where(code >= 0, col, col_err[:ncol])
+        columns.append(col)
+    objs = [REGISTRY.sources[s] for s in sids] + [_sources.LAZY_RESIDUAL, None]
+    return REGISTRY.add_block(columns, [objs[i] for i in idx.tolist()])
+
+
+def propagate_compiled(scenario, method_options, terms, n, pid=None):
+    """The exact method's Propagation by ONE compiled pass (``batch_kernels.single_run``): the
+    traced program's ticks on dense coefficient rows over the run's sources, every clip by the
+    core's closed form through the batch's own compiled kernels, the new sources registered in
+    one block afterwards. The forms are the tape's to rounding (every statistic within 1e-12,
+    ``tests/test_traced_compiled.py``). NotCompiled (nothing registered for the run) where it
+    does not apply: a noise that is not one new normal or uniform source per term and tick
+    (``traced_batch._noise_model``), or a tick whose clip the core would not linearise in closed
+    form; TraceError when the loop cannot be traced."""
+    from . import analysis
+    from . import batch_kernels as _k
+    from .core.forms import BLOCK as _B
+    from .traced_batch import _noise_model
+    t0 = time.perf_counter()
+    model = scenario.control_model()
+    pid = scenario.pid if pid is None else pid
+    noise = _noise_model(terms) if terms else None
+    if not noise:
+        raise NotCompiled("the noise is not one new normal or uniform source per term and tick")
+    (p0, b0), (p1, b1) = _program_arrays(model, pid, analysis.loop_step)
+    ncl = max(p0[4].shape[0], p1[4].shape[0])
+    cap = n * (len(noise) + ncl)
+    cap += (-cap) % _B
+    E, P, PI = np.zeros((n, cap)), np.zeros((n, cap)), np.zeros((n, cap))
+    Ec, Pc, PIc = np.zeros(n), np.zeros(n), np.zeros(n)
+    width = np.zeros(n, dtype=np.int64)
+    code = np.zeros(cap, dtype=np.int64)
+    col_err = np.zeros(cap)
+    mu = np.array([t[0] for t in noise], dtype=float)
+    sd = np.array([t[1] for t in noise], dtype=float)
+    unif = np.array([1.0 if t[2] else 0.0 for t in noise])
+    ncol, tick, fail = _k.single_run(n, mu, sd, unif, *p0, *p1, E, Ec, P, Pc, PI, PIc, width, code, col_err)
+    if fail:
+        raise NotCompiled(f"tick {tick}: a clip's form leaves the core's closed form")
+    REGISTRY.align()   # the run's sources from a block start, as the tape's (SourceRegistry.align)
+    base = _register_block(ncol, code, col_err, noise)
+
+    def cols(k):
+        w = int(width[k])
+        return min(w + (-w) % _B, cap)
+
+    def err_value(k):
+        return _value(Ec[k], E[k, :cols(k)], base)
+
+    def pow_value(k):
+        bounds = b0 if k == 0 else b1
+        row = P[k, :cols(k)]
+        if bounds is None:
+            return _value(Pc[k], row, base)
+        return _value(Pc[k], row, base, "clip", (_value(PIc[k], PI[k, :cols(k)], base),) + bounds)
+
+    evals = [analysis.LazyResults(n, err_value), analysis.LazyResults(n, pow_value)]
+
+    def evaluator(values):
+        return lambda k: uq.evaluate(values[k], method="exact", **method_options)
+
+    res = analysis.Propagation(scenario, "exact", analysis.LazyResults(n, evaluator(evals[0])),
+                               analysis.LazyResults(n, evaluator(evals[1])), 0.0, {}, tuple(evals))
+    res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)
+    res.runtime_s = time.perf_counter() - t0
+    return res

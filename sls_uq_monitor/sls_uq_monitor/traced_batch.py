@@ -156,8 +156,9 @@ def _scenario_with(sc, g, setpoint):
 
 
 def _noise_model(terms):
-    """Per-term (mean, std, is_uniform) when every term of a tick's noise is one new normal or
-    uniform source per tick (probed on ``analysis.noise_sources`` twice); None otherwise."""
+    """Per-term (mean, std, is_uniform, id of the probe's source) when every term of a tick's
+    noise is one new normal or uniform source per tick (probed on ``analysis.noise_sources``
+    twice); None otherwise."""
     from .analysis import noise_sources
     from .core.sources import REGISTRY
     seen = set()
@@ -177,7 +178,7 @@ def _noise_model(terms):
             if kind not in (0, 1):
                 return None
             _, coefs = v.coefficients()
-            cur.append((v.mean(), coefs[sid], kind == 1))
+            cur.append((v.mean(), coefs[sid], kind == 1, sid))
         out = cur
     return out
 

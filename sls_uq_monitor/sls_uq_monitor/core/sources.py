@@ -290,7 +290,10 @@ class _SourceList:
         if not 0 <= k < reg.n:
             raise IndexError(f"source id {k} out of range")
         if k >= reg.base:
-            return reg._src[k - reg.base]
+            src = reg._src[k - reg.base]
+            if src is LAZY_RESIDUAL:
+                src = reg._src[k - reg.base] = reg._residual(k - reg.base)
+            return src
         row = reg._overflow.get(k)
         if row is None:
             raise ReleasedSourceError(f"source {k} was released from the registry")
@@ -304,6 +307,12 @@ class _SourceList:
         elif k in reg._overflow:
             row = reg._overflow[k]
             reg._overflow[k] = row[:-1] + (value,)
+
+
+#: A registry slot whose Source object is a clip's ``ResidualSource`` not made yet: made from the
+#: slot's ``err`` column on first access (``SourceRegistry.add_block``: a compiled analysis
+#: registers hundreds per call, and only a few are ever looked up as objects).
+LAZY_RESIDUAL = object()
 
 
 class SourceRegistry:
@@ -396,6 +405,29 @@ class SourceRegistry:
         self.n = k + 1
         return k
 
+    def add_block(self, columns, sources) -> int:
+        """Register ``len(sources)`` sources at once: ``columns`` the 9 per-source arrays in
+        ``_COLUMNS`` order (the values :meth:`add` / :meth:`add_phantom` would write), ``sources``
+        their Source objects (None for phantoms, :data:`LAZY_RESIDUAL` for a clip residual made
+        on first access). Returns the first id; the ids are consecutive."""
+        m = len(sources)
+        first = self.n
+        if m == 0:
+            return first
+        i = self._slot()
+        if i + m > self._cols[0].shape[0]:
+            self._resize(max(2 * self._cols[0].shape[0], i + m))
+        for col, v in zip(self._cols, columns):
+            col[i:i + m] = v
+        self._live[i:i + m] = True
+        self._src.extend(sources)
+        self.n = first + m
+        return first
+
+    def _residual(self, i):
+        """The ResidualSource of a lazily registered clip residual at dense slot ``i``."""
+        return ResidualSource(float(self._cols[3][i]), "clip")
+
     def align(self) -> None:
         """Let the next id start a block of ``_ALIGN`` ids (the skipped ids are never used).
 
@@ -461,7 +493,8 @@ class SourceRegistry:
         new_b -= new_b % _ALIGN
         for i in live[:k].tolist():
             if b + i < new_b:
-                self._overflow[b + i] = tuple(col[i].item() for col in self._cols) + (self._src[i],)
+                src = self._residual(i) if self._src[i] is LAZY_RESIDUAL else self._src[i]
+                self._overflow[b + i] = tuple(col[i].item() for col in self._cols) + (src,)
         self._overflow_arrays()
         s = new_b - b
         keep = m - s

@@ -50,7 +50,7 @@ def both(sc, terms, n):
 @pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
 def test_paper_noises_every_iteration(name):
     sc = analysis.load_scenario(name)
-    res = analysis.propagate(sc)
+    res = analysis.propagate(sc, traced="tape")
     assert res.options["evaluator"] == "traced (tape)"
     ref = analysis.propagate(sc, traced=False)
     assert ref.options["evaluator"] == "objects"
@@ -202,12 +202,14 @@ def test_bitwise_guard(name, q, s):
     differently in the last bits, so across CPUs the pins hold to GUARD_RTOL (measured on an AMD
     EPYC: 5.2e-15 relative on the uniform power std, 1.1e-15 on the Gaussian's; quantiles equal)."""
     out = {}
-    for extra in (", traced=False", ""):
+    for extra in (", traced=False", ", traced='tape'", ""):
         r = subprocess.run([sys.executable, "-c", GUARD.format(name=name, extra=extra)],
                            capture_output=True, text=True, check=True)
         out[extra] = [float(v) for v in r.stdout.split()]
-    assert out[""] == out[", traced=False"]
+    assert out[", traced='tape'"] == out[", traced=False"]
     assert out[", traced=False"] == pytest.approx([q, s], rel=GUARD_RTOL, abs=0.0)
+    # the default (the compiled single run) equals them to rounding (test_traced_compiled)
+    assert out[""] == pytest.approx(out[", traced=False"], rel=0.0, abs=1e-12)
 
 
 # ------------------------------------------------------------------ batched over gain sets -----

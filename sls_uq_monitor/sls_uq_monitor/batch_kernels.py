@@ -775,46 +775,82 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
 
 
 # ------------------------------------------------------------ one gain set, its forms exactly -----
+@njit(cache=True, error_model="numpy", inline="always")
+def _combine(g, rows, m, out):
+    """out[:m] = sum_r g[r] rows[r, :m] over the first rows.shape[0] weights (axpy passes that
+    vectorise; zero weights skipped)."""
+    g0 = g[0]
+    for col in range(m):
+        out[col] = g0 * rows[0, col]
+    for r in range(1, rows.shape[0]):
+        w = g[r]
+        if w != 0.0:
+            for col in range(m):
+                out[col] += w * rows[r, col]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _weighted_squares(a, v):
+    """sum a[i]^2 v[i] in four partial sums (independent chains)."""
+    n = a.shape[0]
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    s3 = 0.0
+    j = 0
+    while j + 4 <= n:
+        s0 += a[j] * a[j] * v[j]
+        s1 += a[j + 1] * a[j + 1] * v[j + 1]
+        s2 += a[j + 2] * a[j + 2] * v[j + 2]
+        s3 += a[j + 3] * a[j + 3] * v[j + 3]
+        j += 4
+    while j < n:
+        s0 += a[j] * a[j] * v[j]
+        j += 1
+    return (s0 + s1) + (s2 + s3)
+
+
 @njit(cache=True, error_model="numpy")
 def single_run(n, mu_n, sd_n, unif_n,
                W0, C0, win0, c00, csym0, cin0, lo0, hi0, pc0,
                W1, C1, win1, c01, csym1, cin1, lo1, hi1, pc1,
-               E, Ec, P, Pc, PI, PIc, width, col_code, col_err):
+               E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err):
     """The traced loop's ``n`` ticks for ONE gain set on the exact method's affine forms as dense
     coefficient rows over the run's sources (``traced.propagate_compiled``), every clip through
-    the core's closed form (:func:`_clip`: ``clip.clip_plan``'s closed branch, the core's
+    the core's closed form (:func:`_clip`: ``clip.clip_plan``'s closed branch with the core's
     CLIP_EXACT_UNIFORMS exact uniform terms).
 
     Per program (0: the first tick, 1: the others; ``traced._matrices``): W (outputs, symbols)
-    and C (outputs,) the outputs' maps on the symbols [registers, noise, clip outputs]; win
-    (inputs, symbols) and c0 (inputs,) the clips' input forms; csym / cin (clips,) each clip's
-    symbol and input; lo, hi (clips,); pc the clip that is the power (-1: none). The noise: one
-    new source per term and tick, mean mu_n, coefficient sd_n, uniform where unif_n = 1 (else
-    normal). Source columns in the order the tape registers them: each tick's noise, then each
-    clip's new source (phantom or residual), if any.
+    and C (outputs,) the outputs' maps on the symbols [R registers, noise, clip outputs]; win
+    (inputs, symbols) and c0 (inputs,) the clips' input forms, which read no clip output; csym /
+    cin (clips,) each clip's symbol and input; lo, hi (clips,); pc the clip that is the power
+    (-1: none). The noise: one new source per term and tick, mean mu_n, coefficient sd_n,
+    uniform where unif_n = 1 (else normal). Source columns in the order the tape registers them:
+    each tick's noise, then each clip's new source (phantom or residual), if any.
 
-    Writes per tick k: the error's row E[k] and constant Ec[k], the power's P[k], Pc[k], the
-    power clip's input PI[k], PIc[k], the sources so far width[k]; per column col_code (the
-    noise term, -1 a clip residual, -2 a phantom) and col_err (the new source's err_unit).
-    Returns (columns, failed tick, code): code FAIL_CLIP_FORM where a clip's form leaves the
-    closed form (the core would integrate by quadrature), 0 when every tick ran."""
+    A clip symbol's row is beta (input's row) plus its new source, so every output of the tick
+    is G @ (the registers' rows) on the older columns, G (outputs, R + 1) composed per tick: one
+    pass over the columns for the clip inputs' statistics, one for the outputs.
+
+    Writes per tick k, packed at off[k] (the row's columns rounded up to a block of 128, zeros
+    beyond width[k], the sources so far): the error's row E and constant Ec[k], the power's P,
+    Pc[k], the power clip's input PI, PIc[k]; per column col_code (the noise term, -1 a clip
+    residual, -2 a phantom) and col_err (the new source's err_unit). Returns (columns, failed
+    tick, code): FAIL_CLIP_FORM where a clip's form leaves the closed form (the core would
+    integrate by quadrature), 0 when every tick ran."""
     R = W1.shape[0] - 2
-    nsym = max(W0.shape[1], W1.shape[1])
     nt = sd_n.shape[0]
-    cap = E.shape[1]
+    cap = col_code.shape[0]
     ninp = max(win0.shape[0], win1.shape[0])
     ncl = max(csym0.shape[0], csym1.shape[0])
+    nO = R + 2
     K = _EXACT_UNIFORMS
-    S = np.zeros((nsym, cap))
-    consts = np.zeros(nsym)
-    Rn = np.zeros((R, cap))
-    Rc = np.zeros(R)
+    reg = np.zeros((R, cap))
+    nxt = np.zeros((R, cap))
+    reg_c = np.zeros(R)
     varc = np.zeros(cap)
     unifc = np.zeros(cap)
-    rin = np.zeros((ninp, cap))
     cinp = np.zeros(ninp)
-    inw = np.zeros(ninp, dtype=np.int64)
-    have = np.zeros(ninp, dtype=np.bool_)
     fvar = np.zeros(ninp)
     fs = np.zeros(ninp)
     fR = np.zeros((ninp, KMAX))
@@ -825,9 +861,20 @@ def single_run(n, mu_n, sd_n, unif_n,
     nb = np.zeros(ninp, dtype=np.int64)
     bval = np.zeros((ninp, 2 * ncl))
     bmom = np.zeros((ninp, 2 * ncl, 4))
+    bet = np.zeros(ncl)      # each clip's slope on its input's row (0 at a bound, 1 the identity)
+    ccon = np.zeros(ncl)     # its constant
+    ccol = np.zeros(ncl, dtype=np.int64)    # its new source's column (-1: none) and coefficient
+    ccoef = np.zeros(ncl)
+    G = np.zeros((nO, R + 1))
+    cst = np.zeros(nO)
     top = np.zeros(K)
     ps = np.empty(KMAX + 3)
+    rin = np.zeros(cap)
+    any_unif = False
+    for t in range(nt):
+        any_unif = any_unif or unif_n[t] != 0.0
     ncol = 0
+    pos = 0
     for k in range(n):
         first = k == 0
         W = W0 if first else W1
@@ -839,11 +886,9 @@ def single_run(n, mu_n, sd_n, unif_n,
         lo_ = lo0 if first else lo1
         hi_ = hi0 if first else hi1
         pc = pc0 if first else pc1
-        ns = W.shape[1]
-        # the tick's noise: its sources, its row (the noise symbol), its constant (total(): left to right)
-        for col in range(ncol):
-            S[R, col] = 0.0
-        cn = mu_n[0]
+        pj = cin[pc] if pc >= 0 else -1
+        old = ncol           # columns the registers' rows cover
+        cn = mu_n[0]         # the noise's constant (total(): left to right)
         for t in range(1, nt):
             cn = cn + mu_n[t]
         for t in range(nt):
@@ -851,56 +896,48 @@ def single_run(n, mu_n, sd_n, unif_n,
             unifc[ncol] = unif_n[t]
             col_code[ncol] = t
             col_err[ncol] = 0.0
-            for q in range(nsym):
-                S[q, ncol] = 0.0
-            S[R, ncol] = sd_n[t]
             ncol += 1
-        consts[R] = cn
-        for j in range(ninp):
-            have[j] = False
-        for i in range(csym.shape[0]):
-            j = cin[i]
-            s = csym[i]
-            if not have[j]:
-                # the clip's input form, its variance and its largest uniform terms (clip._form_stats)
-                have[j] = True
-                c = c0[j]
-                for q in range(ns):
-                    if win[j, q] != 0.0:
-                        c += win[j, q] * consts[q]
+        off[k] = pos
+        # the clip inputs: constant, variance, largest uniform terms (clip._form_stats) in one pass
+        for j in range(win.shape[0]):
+            c = c0[j]
+            for r in range(R):
+                if win[j, r] != 0.0:
+                    c += win[j, r] * reg_c[r]
+            c += win[j, R] * cn
+            # the row (axpy passes over the registers' rows), then its sums (four partial sums:
+            # independent chains) and, with uniform noise, its largest squared uniform terms
+            row = PI[pos:pos + ncol] if j == pj else rin[:ncol]
+            _combine(win[j], reg, old, row)
+            for t in range(nt):
+                row[old + t] = win[j, R] * sd_n[t]
+            var = _weighted_squares(row, varc)
+            s4 = 0.0
+            top[:] = 0.0
+            if any_unif:
                 for col in range(ncol):
-                    rin[j, col] = 0.0
-                for q in range(ns):
-                    w = win[j, q]
-                    if w != 0.0:
-                        for col in range(ncol):
-                            rin[j, col] += w * S[q, col]
-                var = 0.0
-                s4 = 0.0
-                top[:] = 0.0
-                for col in range(ncol):
-                    a2 = rin[j, col] * rin[j, col]
-                    var += a2 * varc[col]
                     if unifc[col] != 0.0:
+                        a2 = row[col] * row[col]
                         s4 += a2 * a2
                         _push(top, a2, K)
-                mex, s_rest, bnd, k4 = _select(var, top, 1.2 * s4, K, fR[j])
-                if var > 0.0 and not bnd <= _CLOSED_REL * math.sqrt(var):
-                    return ncol, k, FAIL_CLIP_FORM
-                cinp[j], inw[j], fvar[j], fs[j], fm[j] = c, ncol, var, s_rest, mex
-                fbound[j], fk4[j], fvd[j], nb[j] = bnd, k4, _var_d(s_rest, fR[j]), 0
+            mex, s_rest, bnd, k4 = _select(var, top, 1.2 * s4, K, fR[j])
+            if var > 0.0 and not bnd <= _CLOSED_REL * math.sqrt(var):
+                return ncol, k, FAIL_CLIP_FORM
+            cinp[j], fvar[j], fs[j], fm[j] = c, var, s_rest, mex
+            fbound[j], fk4[j], fvd[j], nb[j] = bnd, k4, _var_d(s_rest, fR[j]), 0
+        if pj >= 0:
+            PIc[k] = cinp[pj]
+        # the clips in the tape's order, each plan's new source registered at its point
+        for i in range(csym.shape[0]):
+            j = cin[i]
             c = cinp[j]
             var = fvar[j]
-            wi = inw[j]
             lo = lo_[i]
             hi = hi_[i]
-            for col in range(wi, ncol):
-                S[s, col] = 0.0
+            ccol[i] = -1
             if not var > 0.0:   # clip_plan: a constant form (its coefficients kept where inside)
-                keep = 1.0 if lo < c < hi else 0.0
-                for col in range(wi):
-                    S[s, col] = rin[j, col] * keep
-                consts[s] = min(max(c, lo), hi)
+                bet[i] = 1.0 if lo < c < hi else 0.0
+                ccon[i] = min(max(c, lo), hi)
                 continue
             # the corner sums at each distinct finite bound, once per form
             mlo = mhi = bmom[j, 0]   # read only at a finite bound
@@ -926,54 +963,66 @@ def single_run(n, mu_n, sd_n, unif_n,
                 else:
                     mhi = bmom[j, hit]
             eg, beta, sr, _, _, _, _, plan, err = _clip(c, var, fk4[j], fbound[j], lo, hi, mlo, mhi, fvd[j])
-            if plan == PLAN_LO or plan == PLAN_HI:
-                for col in range(wi):
-                    S[s, col] = 0.0
-            elif plan == PLAN_IDENTITY:
-                for col in range(wi):
-                    S[s, col] = rin[j, col]
-            else:
-                for col in range(wi):
-                    S[s, col] = rin[j, col] * beta
-            consts[s] = eg
+            bet[i] = 0.0 if plan == PLAN_LO or plan == PLAN_HI else (1.0 if plan == PLAN_IDENTITY else beta)
+            ccon[i] = eg
             if plan != PLAN_VALUE:   # the plan's new source: a residual or a phantom
                 res = plan == PLAN_RESIDUAL
                 varc[ncol] = 1.0 if res else 0.0
                 unifc[ncol] = 0.0
                 col_code[ncol] = -1 if res else -2
                 col_err[ncol] = err
-                for q in range(nsym):
-                    S[q, ncol] = 0.0
-                S[s, ncol] = sr if res else 1.0
+                ccol[i] = ncol
+                ccoef[i] = sr if res else 1.0
                 ncol += 1
-        # the outputs: the registers (the next tick's), the error, the power
-        for o in range(R + 2):
-            cst = C[o]
-            for q in range(ns):
-                if W[o, q] != 0.0:
-                    cst += W[o, q] * consts[q]
-            row = Rn[o] if o < R else (E[k] if o == R else P[k])
-            for col in range(ncol):
-                row[col] = 0.0
-            for q in range(ns):
-                w = W[o, q]
+        # the outputs as G @ [registers' rows, the noise's row] plus the clips' new sources
+        for o in range(nO):
+            a = C[o]
+            for r in range(R):
+                if W[o, r] != 0.0:
+                    a += W[o, r] * reg_c[r]
+            a += W[o, R] * cn
+            for r in range(R + 1):
+                G[o, r] = W[o, r]
+            for i in range(csym.shape[0]):
+                w = W[o, csym[i]]
                 if w != 0.0:
-                    for col in range(ncol):
-                        row[col] += w * S[q, col]
-            if o < R:
-                Rc[o] = cst
-            elif o == R:
-                Ec[k] = cst
-            else:
-                Pc[k] = cst
+                    a += w * ccon[i]
+                    for r in range(R + 1):
+                        G[o, r] += w * bet[i] * win[cin[i], r]
+            cst[o] = a
+        for o in range(nO):
+            _combine(G[o], reg, old, nxt[o] if o < R else (E[pos:pos + old] if o == R else P[pos:pos + old]))
+        for col in range(old, ncol):
+            for o in range(nO):
+                a = G[o, R] * sd_n[col - old] if col < old + nt else 0.0
+                if o < R:
+                    nxt[o, col] = a
+                elif o == R:
+                    E[pos + col] = a
+                else:
+                    P[pos + col] = a
+        for i in range(csym.shape[0]):
+            if ccol[i] >= 0:
+                col = ccol[i]
+                for o in range(nO):
+                    a = W[o, csym[i]] * ccoef[i]
+                    if o < R:
+                        nxt[o, col] += a
+                    elif o == R:
+                        E[pos + col] += a
+                    else:
+                        P[pos + col] += a
+        wk = ncol + (-ncol) % 128
+        for col in range(ncol, wk):
+            E[pos + col] = 0.0
+            P[pos + col] = 0.0
+        for col in range(old + nt if pj >= 0 else wk, wk):
+            PI[pos + col] = 0.0
+        Ec[k] = cst[R]
+        Pc[k] = cst[R + 1]
         for r in range(R):
-            for col in range(ncol):
-                S[r, col] = Rn[r, col]
-            consts[r] = Rc[r]
-        if pc >= 0:
-            j = cin[pc]
-            for col in range(inw[j]):
-                PI[k, col] = rin[j, col]
-            PIc[k] = cinp[j]
+            reg_c[r] = cst[r]
+        reg, nxt = nxt, reg
         width[k] = ncol
+        pos += wk
     return ncol, -1, 0

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 
 import numpy as np
@@ -693,13 +694,17 @@ _PROGRAMS_MAX = 32
 
 def _program_arrays(model, pid, loop_step):
     """(first, general) program as ``batch_kernels.single_run``'s arrays (W, C, win, c0, csym,
-    cin, lo, hi, pc) and each one's power clip bounds (lo, hi) or None; cached (``_PROGRAMS``)."""
+    cin, lo, hi, pc) and each one's power clip bounds (lo, hi) or None -- arrays None where a clip's
+    input reads a clip's output; cached (``_PROGRAMS``)."""
     key = (loop_step, repr(model), repr(pid))
     hit = _PROGRAMS.get(key)
     if hit is None:
         out = []
         for prog in trace_loop(model, pid, loop_step):
             inputs, clips, W, C, power_clip = _matrices(prog)
+            if any(np.any(w[prog.R + 1:]) for w, _ in inputs):
+                out = [(None, None), (None, None)]     # single_run: clip inputs read no clip output
+                break
             arrs = (np.ascontiguousarray(W), np.ascontiguousarray(C),
                     np.array([w for w, _ in inputs]).reshape(len(inputs), W.shape[1]),
                     np.array([c for _, c in inputs], dtype=float),
@@ -712,6 +717,28 @@ def _program_arrays(model, pid, loop_step):
             del _PROGRAMS[next(iter(_PROGRAMS))]
         hit = _PROGRAMS[key] = out
     return hit
+
+
+#: Row buffers of earlier compiled runs (E, P and PI of one run in one array): a run's rows are
+#: ~2 MB for 200 ticks, and fresh pages cost more than the kernel (measured: 0.7 ms kernel, +1.1
+#: ms page faults). A buffer is reused only when nothing else refers to it (every row view of a
+#: Propagation holds its base), so no live result ever sees its rows overwritten.
+_BUFFERS: list = []
+_BUFFERS_MAX = 4
+
+
+def _row_buffer(size):
+    """A float array of at least ``size`` no live object refers to (from ``_BUFFERS`` if one is
+    free, else new)."""
+    for i in range(len(_BUFFERS)):
+        # references: the list's and getrefcount's argument only
+        if _BUFFERS[i].shape[0] >= size and sys.getrefcount(_BUFFERS[i]) == 2:
+            return _BUFFERS[i]
+    buf = np.empty(size)
+    if len(_BUFFERS) >= _BUFFERS_MAX:
+        _BUFFERS.pop(0)
+    _BUFFERS.append(buf)
+    return buf
 
 
 def _register_block(ncol, code, col_err, noise):
@@ -760,18 +787,22 @@ def propagate_compiled(scenario, method_options, terms, n, pid=None):
     if not noise:
         raise NotCompiled("the noise is not one new normal or uniform source per term and tick")
     (p0, b0), (p1, b1) = _program_arrays(model, pid, analysis.loop_step)
-    ncl = max(p0[4].shape[0], p1[4].shape[0])
-    cap = n * (len(noise) + ncl)
-    cap += (-cap) % _B
-    E, P, PI = np.zeros((n, cap)), np.zeros((n, cap)), np.zeros((n, cap))
-    Ec, Pc, PIc = np.zeros(n), np.zeros(n), np.zeros(n)
-    width = np.zeros(n, dtype=np.int64)
-    code = np.zeros(cap, dtype=np.int64)
-    col_err = np.zeros(cap)
+    if p0 is None:
+        raise NotCompiled("a clip's input reads a clip's output")
+    # every tick at most its noise terms and one source per clip: rows packed, a block each
+    per_tick = len(noise) + max(p0[4].shape[0], p1[4].shape[0])
+    w = per_tick * np.arange(1, n + 1)
+    size = int((w + (-w) % _B).sum())
+    rows = _row_buffer(3 * size)
+    E, P, PI = rows[:size], rows[size:2 * size], rows[2 * size:3 * size]
+    Ec, Pc, PIc = np.empty(n), np.empty(n), np.empty(n)
+    off, width = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    code = np.empty(n * per_tick, dtype=np.int64)
+    col_err = np.empty(n * per_tick)
     mu = np.array([t[0] for t in noise], dtype=float)
     sd = np.array([t[1] for t in noise], dtype=float)
     unif = np.array([1.0 if t[2] else 0.0 for t in noise])
-    ncol, tick, fail = _k.single_run(n, mu, sd, unif, *p0, *p1, E, Ec, P, Pc, PI, PIc, width, code, col_err)
+    ncol, tick, fail = _k.single_run(n, mu, sd, unif, *p0, *p1, E, Ec, P, Pc, PI, PIc, off, width, code, col_err)
     if fail:
         raise NotCompiled(f"tick {tick}: a clip's form leaves the core's closed form")
     REGISTRY.align()   # the run's sources from a block start, as the tape's (SourceRegistry.align)
@@ -779,17 +810,17 @@ def propagate_compiled(scenario, method_options, terms, n, pid=None):
 
     def cols(k):
         w = int(width[k])
-        return min(w + (-w) % _B, cap)
+        return slice(int(off[k]), int(off[k]) + w + (-w) % _B)
 
     def err_value(k):
-        return _value(Ec[k], E[k, :cols(k)], base)
+        return _value(Ec[k], E[cols(k)], base)
 
     def pow_value(k):
         bounds = b0 if k == 0 else b1
-        row = P[k, :cols(k)]
+        row = P[cols(k)]
         if bounds is None:
             return _value(Pc[k], row, base)
-        return _value(Pc[k], row, base, "clip", (_value(PIc[k], PI[k, :cols(k)], base),) + bounds)
+        return _value(Pc[k], row, base, "clip", (_value(PIc[k], PI[cols(k)], base),) + bounds)
 
     evals = [analysis.LazyResults(n, err_value), analysis.LazyResults(n, pow_value)]
 

@@ -407,7 +407,8 @@ class SourceRegistry:
 
     def add_block(self, columns, sources) -> int:
         """Register ``len(sources)`` sources at once: ``columns`` the 9 per-source arrays in
-        ``_COLUMNS`` order (the values :meth:`add` / :meth:`add_phantom` would write), ``sources``
+        ``_COLUMNS`` order (the values :meth:`add` / :meth:`add_phantom` would write; a scalar
+        for a column equal for all), ``sources``
         their Source objects (None for phantoms, :data:`LAZY_RESIDUAL` for a clip residual made
         on first access). Returns the first id; the ids are consecutive."""
         m = len(sources)
@@ -436,16 +437,12 @@ class SourceRegistry:
         bits of its results (1 ulp in a loop analysis's power quantiles). An analysis that starts
         aligned gives the same bits whatever the process computed before."""
         pad = (-self.n) % _ALIGN
-        for _ in range(pad):
-            i = self._slot()
-            for col in self._cols:
-                col[i] = 0
-            self._cols[4][i] = 9            # kind and group of a zero-variance source (as add_phantom)
-            self._cols[-1][i] = -1
-            self._live[i] = False
-            self._src.append(None)
-            self.n += 1
-        self._released += pad
+        if pad:
+            # one block of released zero-variance slots (kind and group as add_phantom)
+            first = self.add_block((0.0, 0.0, 0.0, 0.0, 9, 0.0, 0.0, 0.0, -1), [None] * pad)
+            i = first - self.base
+            self._live[i:i + pad] = False
+            self._released += pad
 
     # ---- releasing --------------------------------------------------------------------------
     def release(self, ids) -> None:

@@ -1,6 +1,7 @@
 """The traced exact analysis (``traced``) against the core's value objects (``traced=False``).
 
-Both run the same loop_step. The default path replays the tracer's tape (``traced.propagate_tape``):
+Both run the same loop_step. The tape (``traced.propagate_tape``, ``traced="tape"``; propagate's
+default where the compiled single run does not apply, test_traced_compiled.py) replays the tracer's tape:
 every operation of the tick with the value objects' own float operations, coefficient layout and
 clip plans (``core.clip.clip_plan``), so its results are the objects' bit for bit; asserted
 within the issue's 1e-12 for every noise family (measured max |diff| over every statistic and
@@ -23,6 +24,8 @@ from sls_uq_monitor.bench_families import families
 from sls_thermal_plant.measurement_noise import ErrorTerm
 
 TOL = 1e-12
+#: propagate's label where the compiled single run does not apply (test_traced_compiled.py)
+NOT_COMPILED = "traced (tape; not compiled: the noise is not one new normal or uniform source per term and tick)"
 OPTS = uq.options_for("exact", fallback=None).params()
 QS = (0.01, 0.1, 0.3, 0.5, 0.9, 0.99)
 
@@ -83,7 +86,7 @@ FAMILIES = families()   # mean 0, std 0.5: norm, uniform, laplace, logistic, t(5
 def test_every_family(name):
     sc = analysis.load_scenario("paper-gaussian")
     res = analysis.propagate(sc, noise=FAMILIES[name], iterations=40)
-    assert res.options["evaluator"] == "traced (tape)"
+    assert res.options["evaluator"] == ("traced (compiled)" if name in ("norm", "uniform") else NOT_COMPILED)
     ref = analysis.propagate(sc, noise=FAMILIES[name], iterations=40, traced=False)
     assert max_diff(res, ref, 40) <= TOL
     check_against_objects(sc, sc.measurement_error_terms(FAMILIES[name]), 40, name)
@@ -93,14 +96,14 @@ def test_every_family(name):
 def test_other_families(dist):
     sc = analysis.load_scenario("paper-gaussian")
     res = analysis.propagate(sc, noise=dist, iterations=60)
-    assert res.options["evaluator"] == "traced (tape)"
+    assert res.options["evaluator"] == NOT_COMPILED
     check_against_objects(sc, sc.measurement_error_terms(dist), 60, dist.dist.name)
 
 
 def test_mixture_noise():
     sc = analysis.load_scenario("paper-gaussian")
     mix = uq.mixture([0.3, 0.7], [stats.norm(-0.6, 0.3), stats.laplace(0.25, 0.4)])
-    assert analysis.propagate(sc, noise=mix, iterations=5).options["evaluator"] == "traced (tape)"
+    assert analysis.propagate(sc, noise=mix, iterations=5).options["evaluator"] == NOT_COMPILED
     check_against_objects(sc, sc.measurement_error_terms(mix), 40, "mixture")
 
 
@@ -119,7 +122,7 @@ def test_mlx90640_per_run_terms():
     Each ``propagate`` call is a new run (``assumed_error_terms``), so both paths start alike."""
     sc = analysis.load_scenario("mlx90640")
     res = analysis.propagate(sc, iterations=60)
-    assert res.options["evaluator"] == "traced (tape)"
+    assert res.options["evaluator"] == NOT_COMPILED
     ref = analysis.propagate(sc, iterations=60, traced=False)
     d = max_diff(res, ref, 60)
     print(f"mlx90640: max |traced - objects| {d:.3g}")

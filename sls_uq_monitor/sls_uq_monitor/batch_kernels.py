@@ -577,6 +577,47 @@ def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, 
         kn[o] = A[o, nR]
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _form_scratch(nf, ncl):
+    """Per clip form (nf forms, ncl clips): mean, variance, std, exact uniform terms, their
+    half-widths, rest std, bound, k4, Var D; and the corner-sum memo per distinct finite bound
+    (count, bounds, moments: a form's clips share bounds, :func:`_bound_moments`)."""
+    return (np.empty(nf), np.empty(nf), np.empty(nf), np.empty(nf, dtype=np.int64), np.zeros((nf, KMAX)),
+            np.empty(nf), np.empty(nf), np.empty(nf), np.empty(nf), np.zeros(nf, dtype=np.int64),
+            np.empty((nf, 2 * ncl)), np.empty((nf, 2 * ncl, 4)))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps):
+    """The corner sums (P, E_+, E_+^2, Edgeworth term) of clip form j (mean c, rest std fs[j],
+    exact half-widths fR[j, :fm[j]], rest fourth cumulant fk4[j]) at |lo - c| and |hi - c|:
+    computed once per distinct finite bound of the form (memo nb / bval / bmom), the rows
+    returned for _clip (an infinite bound's row is unread)."""
+    mlo = mhi = bmom[j, 0]
+    for side in range(2):
+        b = lo if side == 0 else hi
+        if not math.isfinite(b - c):
+            continue
+        hit = -1
+        for q in range(nb[j]):
+            if bval[j, q] == b:
+                hit = q
+        if hit < 0:
+            hit = nb[j]
+            nb[j] += 1
+            bval[j, hit] = b
+            a0, a1, a2, ae = _corners(abs(b - c), fs[j], fR[j], fm[j], ps)
+            bmom[j, hit, 0] = a0
+            bmom[j, hit, 1] = a1
+            bmom[j, hit, 2] = a2
+            bmom[j, hit, 3] = fk4[j] / 24.0 * ae
+        if side == 0:
+            mlo = bmom[j, hit]
+        else:
+            mhi = bmom[j, hit]
+    return mlo, mhi
+
+
 # --------------------------------------------------------------------- the whole forward pass -----
 @njit(cache=True, error_model="numpy")
 def forward(idx, n, within, mu_n, var_n, usd, z975,
@@ -613,20 +654,7 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
     eg = np.empty(ncx)
     beta = np.empty(ncx)
     sr = np.empty(ncx)
-    # the clip forms: mean, variance, std, exact terms, their half-widths, rest std, bound, k4,
-    # Var D; and the corner sums at each distinct finite bound (a form's clips share bounds)
-    fc = np.empty(nfx)
-    fvar = np.empty(nfx)
-    fsd = np.empty(nfx)
-    fmex = np.empty(nfx, dtype=np.int64)
-    fR = np.empty((nfx, KMAX))
-    fs = np.empty(nfx)
-    fbound = np.empty(nfx)
-    fk4 = np.empty(nfx)
-    fvd = np.empty(nfx)
-    nb = np.empty(nfx, dtype=np.int64)
-    bval = np.empty((nfx, 2 * ncx))
-    bmom = np.empty((nfx, 2 * ncx, 4))
+    fc, fvar, fsd, fmex, fR, fs, fbound, fk4, fvd, nb, bval, bmom = _form_scratch(nfx, ncx)
     ftop = np.empty(KMAX)
     eR = np.empty(KMAX)
     # the registers' uniform coefficients (_advance) and their scratch
@@ -705,28 +733,7 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
                 j = clip_in[jj]
                 lo = lo_[jj]
                 hi = hi_[jj]
-                mlo = mhi = bmom[j, 0]   # read only at a finite bound
-                for side in range(2):
-                    b = lo if side == 0 else hi
-                    if not math.isfinite(b - fc[j]):
-                        continue
-                    hit = -1
-                    for q in range(nb[j]):
-                        if bval[j, q] == b:
-                            hit = q
-                    if hit < 0:
-                        hit = nb[j]
-                        nb[j] += 1
-                        bval[j, hit] = b
-                        a0, a1, a2, ae = _corners(abs(b - fc[j]), fs[j], fR[j], fmex[j], ps)
-                        bmom[j, hit, 0] = a0
-                        bmom[j, hit, 1] = a1
-                        bmom[j, hit, 2] = a2
-                        bmom[j, hit, 3] = fk4[j] / 24.0 * ae
-                    if side == 0:
-                        mlo = bmom[j, hit]
-                    else:
-                        mhi = bmom[j, hit]
+                mlo, mhi = _bound_moments(j, fc[j], lo, hi, fs, fR, fmex, fk4, nb, bval, bmom, ps)
                 eg[jj], beta[jj], sr[jj], cpl, cpu, ceg, cvg, _, _ = _clip(fc[j], fvar[j], fk4[j], fbound[j], lo, hi,
                                                                            mlo, mhi, fvd[j])
                 if jj == pc:
@@ -791,23 +798,16 @@ def _combine(g, rows, m, out):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _weighted_squares(a, v):
-    """sum a[i]^2 v[i] in four partial sums (independent chains)."""
+    """sum a[i]^2 v[i], the even and odd terms in two partial sums (independent chains)."""
     n = a.shape[0]
-    s0 = 0.0
-    s1 = 0.0
-    s2 = 0.0
-    s3 = 0.0
-    j = 0
-    while j + 4 <= n:
-        s0 += a[j] * a[j] * v[j]
-        s1 += a[j + 1] * a[j + 1] * v[j + 1]
-        s2 += a[j + 2] * a[j + 2] * v[j + 2]
-        s3 += a[j + 3] * a[j + 3] * v[j + 3]
-        j += 4
-    while j < n:
-        s0 += a[j] * a[j] * v[j]
-        j += 1
-    return (s0 + s1) + (s2 + s3)
+    even = 0.0
+    odd = 0.0
+    for j in range(0, n - 1, 2):
+        even += a[j] * a[j] * v[j]
+        odd += a[j + 1] * a[j + 1] * v[j + 1]
+    if n % 2:
+        even += a[n - 1] * a[n - 1] * v[n - 1]
+    return even + odd
 
 
 @njit(cache=True, error_model="numpy")
@@ -850,17 +850,7 @@ def single_run(n, mu_n, sd_n, unif_n,
     reg_c = np.zeros(R)
     varc = np.zeros(cap)
     unifc = np.zeros(cap)
-    cinp = np.zeros(ninp)
-    fvar = np.zeros(ninp)
-    fs = np.zeros(ninp)
-    fR = np.zeros((ninp, KMAX))
-    fm = np.zeros(ninp, dtype=np.int64)
-    fbound = np.zeros(ninp)
-    fk4 = np.zeros(ninp)
-    fvd = np.zeros(ninp)
-    nb = np.zeros(ninp, dtype=np.int64)
-    bval = np.zeros((ninp, 2 * ncl))
-    bmom = np.zeros((ninp, 2 * ncl, 4))
+    cinp, fvar, _, fm, fR, fs, fbound, fk4, fvd, nb, bval, bmom = _form_scratch(ninp, ncl)
     bet = np.zeros(ncl)      # each clip's slope on its input's row (0 at a bound, 1 the identity)
     ccon = np.zeros(ncl)     # its constant
     ccol = np.zeros(ncl, dtype=np.int64)    # its new source's column (-1: none) and coefficient
@@ -940,28 +930,7 @@ def single_run(n, mu_n, sd_n, unif_n,
                 ccon[i] = min(max(c, lo), hi)
                 continue
             # the corner sums at each distinct finite bound, once per form
-            mlo = mhi = bmom[j, 0]   # read only at a finite bound
-            for side in range(2):
-                b = lo if side == 0 else hi
-                if not math.isfinite(b - c):
-                    continue
-                hit = -1
-                for q in range(nb[j]):
-                    if bval[j, q] == b:
-                        hit = q
-                if hit < 0:
-                    hit = nb[j]
-                    nb[j] += 1
-                    bval[j, hit] = b
-                    a0, a1, a2, ae = _corners(abs(b - c), fs[j], fR[j], fm[j], ps)
-                    bmom[j, hit, 0] = a0
-                    bmom[j, hit, 1] = a1
-                    bmom[j, hit, 2] = a2
-                    bmom[j, hit, 3] = fk4[j] / 24.0 * ae
-                if side == 0:
-                    mlo = bmom[j, hit]
-                else:
-                    mhi = bmom[j, hit]
+            mlo, mhi = _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps)
             eg, beta, sr, _, _, _, _, plan, err = _clip(c, var, fk4[j], fbound[j], lo, hi, mlo, mhi, fvd[j])
             bet[i] = 0.0 if plan == PLAN_LO or plan == PLAN_HI else (1.0 if plan == PLAN_IDENTITY else beta)
             ccon[i] = eg

@@ -2,16 +2,17 @@
 
     python -m sls_uq_monitor.bench_traced [--sets 10000] [--repeats 7] [--json] [--paths-only | --batch-only]
 
-Per paper noise: the 200-iteration exact analysis through the traced replay (``propagate``'s
-default: the tape) and through the core's value objects (``traced=False``), and plain
+Per paper noise: the 200-iteration exact analysis through ``propagate``'s default (the compiled
+single run, ``traced.propagate_compiled``, where it applies), through the tape
+(``traced='tape'``) and through the core's value objects (``traced=False``), and plain
 vectorised Monte Carlo with 416 000 samples
 (``method='mc'``) -- median wall time of ``repeats`` runs after one warm-up (MC: fewer), the
 ratios, and W1 of each to a 10^6-sample MC (another seed) at k = 199, error and power. Batched
 (``traced_batch.propagate_gains``): a grid of gain sets around the paper's, per-set cost against
 one single traced analysis, and the wall time of ``--sets`` sets. Per noise family (the paper
-noises, every ``bench_families`` family, a sample array, mlx90640's per-run terms): the two
-traced paths -- the tape (``traced.propagate_tape``) and the composed rows
-(``traced.propagate_traced``) -- and the value objects, median warm time and each traced path's
+noises, every ``bench_families`` family, a sample array, mlx90640's per-run terms): the compiled
+single run where it applies (``traced.propagate_compiled``), the tape
+(``traced.propagate_tape``), the composed rows (``traced.propagate_traced``) and the value objects, median warm time and each traced path's
 max |difference| to the objects (``--paths-only``: just that). The issue's targets are printed
 next to the figures, not asserted (tests never time anything).
 """
@@ -19,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import statistics
 import sys
 import time
@@ -52,7 +55,9 @@ def gain_grid(count, seed=0):
 def bench_noise(name, repeats, mc_repeats, truth_samples=10 ** 6):
     sc = analysis.load_scenario(name)
     k = sc.iterations - 1
+    load = os.getloadavg()[0]
     t_traced = _median_time(lambda: analysis.propagate(sc), repeats)
+    t_tape = _median_time(lambda: analysis.propagate(sc, traced="tape"), repeats)
     t_objects = _median_time(lambda: analysis.propagate(sc, traced=False), repeats)
     t_mc = _median_time(lambda: analysis.propagate(sc, method="mc", samples=416_000, seed=1), mc_repeats)
     truth = analysis.propagate(sc, method="mc", samples=truth_samples, seed=12345)
@@ -60,10 +65,10 @@ def bench_noise(name, repeats, mc_repeats, truth_samples=10 ** 6):
            "mc416k": analysis.propagate(sc, method="mc", samples=416_000, seed=1)}
     w1 = {key: {"error": uq.wasserstein(r.error[k], truth.error[k]),
                 "power": uq.wasserstein(r.power[k], truth.power[k])} for key, r in res.items()}
-    return {"scenario": name, "traced_ms": 1e3 * t_traced, "objects_ms": 1e3 * t_objects,
+    return {"scenario": name, "traced_ms": 1e3 * t_traced, "tape_ms": 1e3 * t_tape, "objects_ms": 1e3 * t_objects,
             "mc416k_ms": 1e3 * t_mc, "traced_vs_objects": t_objects / t_traced,
-            "mc416k_vs_traced": t_mc / t_traced, "w1_vs_mc1e6_k199": w1,
-            "evaluator": res["traced"].options["evaluator"]}
+            "mc416k_vs_traced": t_mc / t_traced, "mc416k_vs_tape": t_mc / t_tape, "w1_vs_mc1e6_k199": w1,
+            "evaluator": res["traced"].options["evaluator"], "load_1min": [load, os.getloadavg()[0]]}
 
 
 def _max_diff(a, b, n):
@@ -103,7 +108,7 @@ def bench_paths(repeats=3, iterations=200, only=None):
     traced path's max |difference| to the objects over every statistic and iteration."""
     from . import traced
     opts = uq.options_for("exact", fallback=None).params()
-    paths = {"tape": traced.propagate_tape, "rows": traced.propagate_traced,
+    paths = {"compiled": traced.propagate_compiled, "tape": traced.propagate_tape, "rows": traced.propagate_traced,
              "objects": lambda sc, o, terms, n: analysis.propagate_objects(sc, "exact", o, terms, n)}
     rows = []
     for label, sc, terms in path_cases():
@@ -113,10 +118,16 @@ def bench_paths(repeats=3, iterations=200, only=None):
         for path, fn in paths.items():
             def one(fn=fn, sc=sc, terms=terms):
                 return fn(sc, opts, tuple(t.next_run() for t in terms), iterations)
-            times[path] = _median_time(one, repeats)
+            try:
+                times[path] = _median_time(one, repeats)
+            except traced.NotCompiled:    # the compiled run does not apply to this noise
+                times[path], res[path] = math.nan, None
+                continue
             res[path] = one()
         rows.append({"noise": label, **{f"{p}_ms": 1e3 * t for p, t in times.items()},
                      "tape_vs_rows": times["tape"] / times["rows"],
+                     "compiled_max_diff": (math.nan if res["compiled"] is None
+                                           else _max_diff(res["compiled"], res["tape"], iterations)),
                      "tape_max_diff": _max_diff(res["tape"], res["objects"], iterations),
                      "rows_max_diff": _max_diff(res["rows"], res["objects"], iterations)})
     return rows
@@ -164,19 +175,22 @@ def report(out) -> str:
     for r in out["noises"]:
         w = r["w1_vs_mc1e6_k199"]
         lines.append(
-            f"{r['scenario']}: traced exact ({r['evaluator']}) {r['traced_ms']:.1f} ms (target <= {TARGETS['exact_ms']} ms: "
-            f"{'met' if r['traced_ms'] <= TARGETS['exact_ms'] else 'NOT met'}), object path "
+            f"{r['scenario']}: traced exact ({r['evaluator']}) {r['traced_ms']:.2f} ms (target <= {TARGETS['exact_ms']} ms: "
+            f"{'met' if r['traced_ms'] <= TARGETS['exact_ms'] else 'NOT met'}), tape {r['tape_ms']:.1f} ms, object path "
             f"{r['objects_ms']:.1f} ms ({r['traced_vs_objects']:.2f}x), MC 416k {r['mc416k_ms']:.0f} ms "
-            f"({r['mc416k_vs_traced']:.0f}x the traced time; target >= {TARGETS['mc_ratio']:.0f}x: "
-            f"{'met' if r['mc416k_vs_traced'] >= TARGETS['mc_ratio'] else 'NOT met'})")
+            f"({r['mc416k_vs_traced']:.0f}x the default's time, {r['mc416k_vs_tape']:.0f}x the tape's; target >= "
+            f"{TARGETS['mc_ratio']:.0f}x: {'met' if r['mc416k_vs_traced'] >= TARGETS['mc_ratio'] else 'NOT met'}); "
+            f"load (1 min) {r['load_1min'][0]:.1f} -> {r['load_1min'][1]:.1f}")
         lines.append("    W1 to 1e6-sample MC at k=199 (error / power): " + ", ".join(
             f"{key} {v['error']:.2e} / {v['power']:.2e}" for key, v in w.items()))
     if out["paths"]:
-        lines.append("per noise, 200 iterations, median warm time: tape / composed rows / value objects "
-                     "(tape / rows), max |traced - objects| over every statistic and iteration (tape / rows)")
+        lines.append("per noise, 200 iterations, median warm time: compiled (nan: not applicable) / tape / "
+                     "composed rows / value objects (tape / rows), max |traced - objects| over every statistic "
+                     "and iteration (tape / rows), max |compiled - tape|")
     for r in out["paths"]:
-        lines.append(f"    {r['noise']:42s} {r['tape_ms']:7.1f} / {r['rows_ms']:7.1f} / {r['objects_ms']:7.1f} ms "
-                     f"({r['tape_vs_rows']:.2f}x), diff {r['tape_max_diff']:.1e} / {r['rows_max_diff']:.1e}")
+        lines.append(f"    {r['noise']:42s} {r['compiled_ms']:6.2f} / {r['tape_ms']:7.1f} / {r['rows_ms']:7.1f} / "
+                     f"{r['objects_ms']:7.1f} ms ({r['tape_vs_rows']:.2f}x), diff {r['tape_max_diff']:.1e} / "
+                     f"{r['rows_max_diff']:.1e}, compiled {r['compiled_max_diff']:.1e}")
     for b in out["batch"]:
         lines.append(
             f"{b['scenario']} batched: per set {b['per_set_ms']:.3f} ms over {b['sets_small']} sets = "

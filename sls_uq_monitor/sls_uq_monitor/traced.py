@@ -21,6 +21,19 @@ object path. The forms, and so every result, are the objects' bit for bit for ev
 (``tests/test_traced.py``), without building their expression graph. The monitor's twin
 (``twin.DistributionalTwin``) runs the same tape tick by tick.
 
+Compiled single run (:func:`propagate_compiled`, ``analysis.propagate``'s default where it
+applies): for a noise of one new normal or uniform source per term and tick
+(``traced_batch._noise_model``) the traced program's ``n`` ticks run in ONE compiled pass
+(``batch_kernels.single_run``) on dense coefficient rows over the run's sources -- each tick's
+outputs composed as a small matrix times the registers' rows -- every clip by the core's closed
+form through the batch's own compiled kernels (``batch_kernels._clip`` / ``_corners`` /
+``_select``: ``clip.clip_plan``'s closed branch, its plan kinds and error units), its new sources
+registered afterwards in one block (``SourceRegistry.add_block``, in the tape's order). Equal to
+the tape to rounding (every statistic <= 1e-12, measured ~3e-14: ``tests/test_traced_compiled.py``);
+where a clip would leave the closed form (quadrature, more than the core's 3 exact uniform terms)
+it raises :class:`NotCompiled` before registering anything and the tape runs, labelled. The trace
+is cached per (loop_step, model, PID values).
+
 Composed rows (:func:`propagate_traced`, ``traced="rows"``): the same forms as dense
 coefficient rows -- every register one row, one tick a few array operations -- each clip through
 ``clip.clip_plan`` on the composed form. Equal to the objects only to rounding, and the exact

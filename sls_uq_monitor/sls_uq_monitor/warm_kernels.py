@@ -39,7 +39,7 @@ def main() -> None:
     t0 = time.perf_counter()
     load_core_kernels()
     for name in ("paper-gaussian", "paper-uniform"):
-        res = analysis.propagate(name, iterations=120)
+        res = analysis.propagate(name, iterations=120)   # the compiled single run (batch_kernels.single_run)
         res.error[119].quantile(0.5), res.power[119].quantile(0.5)
         analysis.propagate_gains(name, [[0.1, 0.05, 5e-5], [0.12, 0.04, 5e-5]], iterations=20)
     with contextlib.redirect_stdout(io.StringIO()):

@@ -19,7 +19,6 @@ import numpy as np
 from .kernel_cache import njit
 
 from .core import clip as _clip
-from .core.linearise import RESIDUAL_ERR_UNIT
 
 SQRT3 = math.sqrt(3.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -36,7 +35,6 @@ FAIL_CLIP_FORM, FAIL_ERROR_FORM, FAIL_QUANTILE = 1, 2, 3
 #: the kinds of a closed-form clip plan (``_clip``; clip.clip_plan's "value", "phantom" over the
 #: input's coefficients, "bound" at lo / hi, "phantom" over scaled ones, "residual")
 PLAN_VALUE, PLAN_IDENTITY, PLAN_LO, PLAN_HI, PLAN_PHANTOM, PLAN_RESIDUAL = 0, 1, 2, 3, 4, 5
-_RESIDUAL_ERR_UNIT = RESIDUAL_ERR_UNIT
 
 
 # ------------------------------------------------------------ the closed form's corner sums -----
@@ -236,7 +234,7 @@ def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
     clipped to [lo, hi]: (eg, beta, sigma_r) of clip(v) ~ eg + beta (v - c) + sigma_r R, and
     (P(v < lo), P(v > hi), E clip(v), Var clip(v)), and the plan's kind (PLAN_*: clip_plan's
     "value", "phantom" with the coefficients kept / scaled, "bound" at lo / hi, "residual") with
-    the W1 error unit its new source carries. ``mlo`` / ``mhi``: the corner sums
+    the W1 error unit its new source carries (a residual's: beyond RESIDUAL_ERR_UNIT). ``mlo`` / ``mhi``: the corner sums
     (P, E_+, E_+^2, Edgeworth term) at |lo - c| / |hi - c| (unread for an infinite bound)."""
     sd = math.sqrt(var)
     tl = lo - c
@@ -284,8 +282,8 @@ def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
             plan, err = PLAN_VALUE, 0.0
         elif sr <= 0.0:
             plan, err = PLAN_PHANTOM, 3.0 * bound
-        else:
-            err = _RESIDUAL_ERR_UNIT + 3.0 * bound / sr
+        else:   # beyond the residual's own error unit (the caller adds RESIDUAL_ERR_UNIT)
+            err = 3.0 * bound / sr
     return eg, beta, sr, pl, pu, eg_lin, var_g, plan, err
 
 
@@ -835,7 +833,8 @@ def single_run(n, mu_n, sd_n, unif_n,
     Writes per tick k, packed at off[k] (the row's columns rounded up to a block of 128, zeros
     beyond width[k], the sources so far): the error's row E and constant Ec[k], the power's P,
     Pc[k], the power clip's input PI, PIc[k]; per column col_code (the noise term, -1 a clip
-    residual, -2 a phantom) and col_err (the new source's err_unit). Returns (columns, failed
+    residual, -2 a phantom) and col_err (the new source's err_unit; a residual's beyond
+    RESIDUAL_ERR_UNIT). Returns (columns, failed
     tick, code): FAIL_CLIP_FORM where a clip's form leaves the closed form (the core would
     integrate by quadrature), 0 when every tick ran."""
     R = W1.shape[0] - 2

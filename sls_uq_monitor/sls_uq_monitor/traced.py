@@ -68,7 +68,8 @@ from . import core as uq
 from .core import clip as _clip
 from .core.forms import BLOCK, lin_comb
 from .core.graph import TRACED_OP
-from .core.sources import REGISTRY
+from .core.linearise import RESIDUAL_ERR_UNIT
+from .core.sources import KIND_CODES, LAZY_RESIDUAL, REGISTRY
 from .core.value import from_form
 
 _INF = math.inf
@@ -760,7 +761,6 @@ def _register_block(ncol, code, col_err, noise):
     (the probe's registered row and Source object, ``noise[t][3]``), a clip residual as
     ``clip.plan_sources`` makes it (ResidualSource(err_unit, "clip"), its object made on first
     access), a phantom as ``add_phantom``. Returns the first id."""
-    from .core import sources as _sources
     nt = len(noise)
     code = code[:ncol]
     idx = np.where(code >= 0, code, nt - 1 - code)        # noise terms, then residual (-1), phantom (-2)
@@ -768,15 +768,13 @@ def _register_block(ncol, code, col_err, noise):
     # per kind: var, k3, k4, err, kind, slo, shi, unif, grp (as SourceRegistry.add / add_phantom)
     table = [[col[s] for s in sids] for col in (REGISTRY.var, REGISTRY.k3, REGISTRY.k4, REGISTRY.err, REGISTRY.kind,
                                                  REGISTRY.slo, REGISTRY.shi, REGISTRY.unif, REGISTRY.grp)]
-    extra = ((1.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (_sources.KIND_CODES["residual"], _sources.KIND_CODES["phantom"]),
+    extra = ((1.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (KIND_CODES["residual"], KIND_CODES["phantom"]),
              (-_INF, 0.0), (_INF, 0.0), (0.0, 0.0), (-1, -1))
-    columns = []
-    for j, (vals, more) in enumerate(zip(table, extra)):
-        col = np.array(list(vals) + list(more), dtype=_sources._DTYPES[j])[idx]
-        if j == 3:
-            col = np.where(code >= 0, col, col_err[:ncol])
-        columns.append(col)
-    objs = [REGISTRY.sources[s] for s in sids] + [_sources.LAZY_RESIDUAL, None]
+    columns = [np.array(list(vals) + list(more))[idx] for vals, more in zip(table, extra)]
+    # err: the kernel's for the clips' sources (a residual's beyond its unit, added as clip_plan)
+    err = col_err[:ncol]
+    columns[3] = np.where(code >= 0, columns[3], np.where(code == -1, RESIDUAL_ERR_UNIT + err, err))
+    objs = [REGISTRY.sources[s] for s in sids] + [LAZY_RESIDUAL, None]
     return REGISTRY.add_block(columns, [objs[i] for i in idx.tolist()])
 
 

@@ -419,7 +419,7 @@ class SourceRegistry:
         if i + m > self._cols[0].shape[0]:
             self._resize(max(2 * self._cols[0].shape[0], i + m))
         for col, v in zip(self._cols, columns):
-            col[i:i + m] = v
+            col[i:i + m] = v      # (cast to the column's dtype)
         self._live[i:i + m] = True
         self._src.extend(sources)
         self.n = first + m

@@ -816,7 +816,9 @@ def single_run(n, mu_n, sd_n, unif_n,
     """The traced loop's ``n`` ticks for ONE gain set on the exact method's affine forms as dense
     coefficient rows over the run's sources (``traced.propagate_compiled``), every clip through
     the core's closed form (:func:`_clip`: ``clip.clip_plan``'s closed branch with the core's
-    CLIP_EXACT_UNIFORMS exact uniform terms).
+    CLIP_EXACT_UNIFORMS exact uniform terms). Hand-written because the tape's cost is Python
+    dispatch, not arithmetic: ~27 numpy operations and 3 clip plans per tick on rows of <= 800
+    floats (measured 47-70 ms a run against this kernel's ~0.7 ms, load ~5).
 
     Per program (0: the first tick, 1: the others; ``traced._matrices``): W (outputs, symbols)
     and C (outputs,) the outputs' maps on the symbols [R registers, noise, clip outputs]; win

@@ -32,6 +32,9 @@ _EXACT_UNIFORMS = _clip.CLIP_EXACT_UNIFORMS
 KMAX = 8
 #: forward's failure codes (traced_batch words them)
 FAIL_CLIP_FORM, FAIL_ERROR_FORM, FAIL_QUANTILE = 1, 2, 3
+#: the kinds of a closed-form clip plan (``_clip``; clip.clip_plan's "value", "phantom" over the
+#: input's coefficients, "bound" at lo / hi, "phantom" over scaled ones, "residual")
+PLAN_VALUE, PLAN_IDENTITY, PLAN_LO, PLAN_HI, PLAN_PHANTOM, PLAN_RESIDUAL = 0, 1, 2, 3, 4, 5
 
 
 # ------------------------------------------------------------ the closed form's corner sums -----
@@ -229,7 +232,9 @@ def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
     """The core's closed-form clip decision (``core.clip.clip_plan``'s closed branch) of one
     form (mean c, variance var > 0, fourth cumulant of its Gaussian rest k4, accuracy bound)
     clipped to [lo, hi]: (eg, beta, sigma_r) of clip(v) ~ eg + beta (v - c) + sigma_r R, and
-    (P(v < lo), P(v > hi), E clip(v), Var clip(v)). ``mlo`` / ``mhi``: the corner sums
+    (P(v < lo), P(v > hi), E clip(v), Var clip(v)), and the plan's kind (PLAN_*: clip_plan's
+    "value", "phantom" with the coefficients kept / scaled, "bound" at lo / hi, "residual") with
+    the W1 error unit its new source carries (a residual's: beyond RESIDUAL_ERR_UNIT). ``mlo`` / ``mhi``: the corner sums
     (P, E_+, E_+^2, Edgeworth term) at |lo - c| / |hi - c| (unread for an infinite bound)."""
     sd = math.sqrt(var)
     tl = lo - c
@@ -257,23 +262,36 @@ def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
     tiny = res_var <= lim * lim and bound == 0.0
     sr = 0.0 if tiny else math.sqrt(max(res_var, 0.0))
     eg = eg_lin
-    # in the core's order: the identity when the clip is negligible, then all mass at lo, at hi
+    # in the core's order: the identity when the clip is negligible, then all mass at lo, at hi;
+    # the plan's kind and the error its new source carries as clip_plan's closed branch
     ident = el + eu <= skip
-    decided = ident
-    if lfin and not decided and _from_abs(tl, mlo[0], mlo[1], mlo[2], var_d)[1] <= skip:
-        eg, beta, sr, decided = lo, 0.0, 0.0, True
-    if hfin and not decided and _from_abs(-th, mhi[0], mhi[1], mhi[2], var_d)[1] <= skip:
-        eg, beta, sr = hi, 0.0, 0.0
+    plan = PLAN_IDENTITY if ident else PLAN_RESIDUAL
+    err = el + eu + bound
+    if lfin and not ident:
+        other = _from_abs(tl, mlo[0], mlo[1], mlo[2], var_d)[1]
+        if other <= skip:
+            eg, beta, sr, plan, err = lo, 0.0, 0.0, PLAN_LO, other + bound
+    if hfin and plan == PLAN_RESIDUAL:
+        other = _from_abs(-th, mhi[0], mhi[1], mhi[2], var_d)[1]
+        if other <= skip:
+            eg, beta, sr, plan, err = hi, 0.0, 0.0, PLAN_HI, other + bound
     if ident:
         eg, beta, sr = c, 1.0, 0.0
-    return eg, beta, sr, pl, pu, eg_lin, var_g
+    if plan == PLAN_RESIDUAL:
+        if tiny:
+            plan, err = PLAN_VALUE, 0.0
+        elif sr <= 0.0:
+            plan, err = PLAN_PHANTOM, 3.0 * bound
+        else:   # beyond the residual's own error unit (the caller adds RESIDUAL_ERR_UNIT)
+            err = 3.0 * bound / sr
+    return eg, beta, sr, pl, pu, eg_lin, var_g, plan, err
 
 
 @njit(cache=True, error_model="numpy")
 def clip_rows(c, var, s, R, k4, bound, lo, hi, mlo, mhi, eg, beta, sr, pl, pu, eg_lin, var_g):
     """_clip per row: mlo / mhi (4, rows), the corner sums at |lo - c| / |hi - c|."""
     for i in range(c.shape[0]):
-        eg[i], beta[i], sr[i], pl[i], pu[i], eg_lin[i], var_g[i] = _clip(
+        eg[i], beta[i], sr[i], pl[i], pu[i], eg_lin[i], var_g[i], _, _ = _clip(
             c[i], var[i], k4[i], bound[i], lo[i], hi[i], mlo[:, i], mhi[:, i], _var_d(s[i], R[i]))
 
 
@@ -557,6 +575,47 @@ def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, 
         kn[o] = A[o, nR]
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _form_scratch(nf, ncl):
+    """Per clip form (nf forms, ncl clips): mean, variance, std, exact uniform terms, their
+    half-widths, rest std, bound, k4, Var D; and the corner-sum memo per distinct finite bound
+    (count, bounds, moments: a form's clips share bounds, :func:`_bound_moments`)."""
+    return (np.empty(nf), np.empty(nf), np.empty(nf), np.empty(nf, dtype=np.int64), np.zeros((nf, KMAX)),
+            np.empty(nf), np.empty(nf), np.empty(nf), np.empty(nf), np.zeros(nf, dtype=np.int64),
+            np.empty((nf, 2 * ncl)), np.empty((nf, 2 * ncl, 4)))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps):
+    """The corner sums (P, E_+, E_+^2, Edgeworth term) of clip form j (mean c, rest std fs[j],
+    exact half-widths fR[j, :fm[j]], rest fourth cumulant fk4[j]) at |lo - c| and |hi - c|:
+    computed once per distinct finite bound of the form (memo nb / bval / bmom), the rows
+    returned for _clip (an infinite bound's row is unread)."""
+    mlo = mhi = bmom[j, 0]
+    for side in range(2):
+        b = lo if side == 0 else hi
+        if not math.isfinite(b - c):
+            continue
+        hit = -1
+        for q in range(nb[j]):
+            if bval[j, q] == b:
+                hit = q
+        if hit < 0:
+            hit = nb[j]
+            nb[j] += 1
+            bval[j, hit] = b
+            a0, a1, a2, ae = _corners(abs(b - c), fs[j], fR[j], fm[j], ps)
+            bmom[j, hit, 0] = a0
+            bmom[j, hit, 1] = a1
+            bmom[j, hit, 2] = a2
+            bmom[j, hit, 3] = fk4[j] / 24.0 * ae
+        if side == 0:
+            mlo = bmom[j, hit]
+        else:
+            mhi = bmom[j, hit]
+    return mlo, mhi
+
+
 # --------------------------------------------------------------------- the whole forward pass -----
 @njit(cache=True, error_model="numpy")
 def forward(idx, n, within, mu_n, var_n, usd, z975,
@@ -593,20 +652,7 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
     eg = np.empty(ncx)
     beta = np.empty(ncx)
     sr = np.empty(ncx)
-    # the clip forms: mean, variance, std, exact terms, their half-widths, rest std, bound, k4,
-    # Var D; and the corner sums at each distinct finite bound (a form's clips share bounds)
-    fc = np.empty(nfx)
-    fvar = np.empty(nfx)
-    fsd = np.empty(nfx)
-    fmex = np.empty(nfx, dtype=np.int64)
-    fR = np.empty((nfx, KMAX))
-    fs = np.empty(nfx)
-    fbound = np.empty(nfx)
-    fk4 = np.empty(nfx)
-    fvd = np.empty(nfx)
-    nb = np.empty(nfx, dtype=np.int64)
-    bval = np.empty((nfx, 2 * ncx))
-    bmom = np.empty((nfx, 2 * ncx, 4))
+    fc, fvar, fsd, fmex, fR, fs, fbound, fk4, fvd, nb, bval, bmom = _form_scratch(nfx, ncx)
     ftop = np.empty(KMAX)
     eR = np.empty(KMAX)
     # the registers' uniform coefficients (_advance) and their scratch
@@ -685,30 +731,9 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
                 j = clip_in[jj]
                 lo = lo_[jj]
                 hi = hi_[jj]
-                mlo = mhi = bmom[j, 0]   # read only at a finite bound
-                for side in range(2):
-                    b = lo if side == 0 else hi
-                    if not math.isfinite(b - fc[j]):
-                        continue
-                    hit = -1
-                    for q in range(nb[j]):
-                        if bval[j, q] == b:
-                            hit = q
-                    if hit < 0:
-                        hit = nb[j]
-                        nb[j] += 1
-                        bval[j, hit] = b
-                        a0, a1, a2, ae = _corners(abs(b - fc[j]), fs[j], fR[j], fmex[j], ps)
-                        bmom[j, hit, 0] = a0
-                        bmom[j, hit, 1] = a1
-                        bmom[j, hit, 2] = a2
-                        bmom[j, hit, 3] = fk4[j] / 24.0 * ae
-                    if side == 0:
-                        mlo = bmom[j, hit]
-                    else:
-                        mhi = bmom[j, hit]
-                eg[jj], beta[jj], sr[jj], cpl, cpu, ceg, cvg = _clip(fc[j], fvar[j], fk4[j], fbound[j], lo, hi,
-                                                                     mlo, mhi, fvd[j])
+                mlo, mhi = _bound_moments(j, fc[j], lo, hi, fs, fR, fmex, fk4, nb, bval, bmom, ps)
+                eg[jj], beta[jj], sr[jj], cpl, cpu, ceg, cvg, _, _ = _clip(fc[j], fvar[j], fk4[j], fbound[j], lo, hi,
+                                                                           mlo, mhi, fvd[j])
                 if jj == pc:
                     pj, p_l, p_u, p_eg, p_vg, p_lo, p_hi = j, cpl, cpu, ceg, cvg, lo, hi
             # the outputs: the registers, the error, the power
@@ -752,3 +777,222 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
                 reg_c[r] = mean[r]
                 for c in range(nR):
                     G[r, c] = cov[r, c]
+
+
+# ------------------------------------------------------------ one gain set, its forms exactly -----
+@njit(cache=True, error_model="numpy", inline="always")
+def _combine(g, rows, m, out):
+    """out[:m] = sum_r g[r] rows[r, :m] over the first rows.shape[0] weights (axpy passes that
+    vectorise; zero weights skipped)."""
+    g0 = g[0]
+    for col in range(m):
+        out[col] = g0 * rows[0, col]
+    for r in range(1, rows.shape[0]):
+        w = g[r]
+        if w != 0.0:
+            for col in range(m):
+                out[col] += w * rows[r, col]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _weighted_squares(a, v):
+    """sum a[i]^2 v[i], the even and odd terms in two partial sums (independent chains)."""
+    n = a.shape[0]
+    even = 0.0
+    odd = 0.0
+    for j in range(0, n - 1, 2):
+        even += a[j] * a[j] * v[j]
+        odd += a[j + 1] * a[j + 1] * v[j + 1]
+    if n % 2:
+        even += a[n - 1] * a[n - 1] * v[n - 1]
+    return even + odd
+
+
+@njit(cache=True, error_model="numpy")
+def single_run(n, mu_n, sd_n, unif_n,
+               W0, C0, win0, c00, csym0, cin0, lo0, hi0, pc0,
+               W1, C1, win1, c01, csym1, cin1, lo1, hi1, pc1,
+               E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err):
+    """The traced loop's ``n`` ticks for ONE gain set on the exact method's affine forms as dense
+    coefficient rows over the run's sources (``traced.propagate_compiled``), every clip through
+    the core's closed form (:func:`_clip`: ``clip.clip_plan``'s closed branch with the core's
+    CLIP_EXACT_UNIFORMS exact uniform terms). Hand-written because the tape's cost is Python
+    dispatch, not arithmetic: ~27 numpy operations and 3 clip plans per tick on rows of <= 800
+    floats (measured 47-70 ms a run against this kernel's ~0.7 ms, load ~5).
+
+    Per program (0: the first tick, 1: the others; ``traced._matrices``): W (outputs, symbols)
+    and C (outputs,) the outputs' maps on the symbols [R registers, noise, clip outputs]; win
+    (inputs, symbols) and c0 (inputs,) the clips' input forms, which read no clip output; csym /
+    cin (clips,) each clip's symbol and input; lo, hi (clips,); pc the clip that is the power
+    (-1: none). The noise: one new source per term and tick, mean mu_n, coefficient sd_n,
+    uniform where unif_n = 1 (else normal). Source columns in the order the tape registers them:
+    each tick's noise, then each clip's new source (phantom or residual), if any.
+
+    A clip symbol's row is beta (input's row) plus its new source, so every output of the tick
+    is G @ (the registers' rows) on the older columns, G (outputs, R + 1) composed per tick: one
+    pass over the columns for the clip inputs' statistics, one for the outputs.
+
+    Writes per tick k, packed at off[k] (the row's columns rounded up to a block of 128, zeros
+    beyond width[k], the sources so far): the error's row E and constant Ec[k], the power's P,
+    Pc[k], the power clip's input PI, PIc[k]; per column col_code (the noise term, -1 a clip
+    residual, -2 a phantom) and col_err (the new source's err_unit; a residual's beyond
+    RESIDUAL_ERR_UNIT). Returns (columns, failed
+    tick, code): FAIL_CLIP_FORM where a clip's form leaves the closed form (the core would
+    integrate by quadrature), 0 when every tick ran."""
+    R = W1.shape[0] - 2
+    nt = sd_n.shape[0]
+    cap = col_code.shape[0]
+    ninp = max(win0.shape[0], win1.shape[0])
+    ncl = max(csym0.shape[0], csym1.shape[0])
+    nO = R + 2
+    K = _EXACT_UNIFORMS
+    reg = np.zeros((R, cap))
+    nxt = np.zeros((R, cap))
+    reg_c = np.zeros(R)
+    varc = np.zeros(cap)
+    unifc = np.zeros(cap)
+    cinp, fvar, _, fm, fR, fs, fbound, fk4, fvd, nb, bval, bmom = _form_scratch(ninp, ncl)
+    bet = np.zeros(ncl)      # each clip's slope on its input's row (0 at a bound, 1 the identity)
+    ccon = np.zeros(ncl)     # its constant
+    ccol = np.zeros(ncl, dtype=np.int64)    # its new source's column (-1: none) and coefficient
+    ccoef = np.zeros(ncl)
+    G = np.zeros((nO, R + 1))
+    cst = np.zeros(nO)
+    top = np.zeros(K)
+    ps = np.empty(KMAX + 3)
+    rin = np.zeros(cap)
+    any_unif = False
+    for t in range(nt):
+        any_unif = any_unif or unif_n[t] != 0.0
+    ncol = 0
+    pos = 0
+    for k in range(n):
+        first = k == 0
+        W = W0 if first else W1
+        C = C0 if first else C1
+        win = win0 if first else win1
+        c0 = c00 if first else c01
+        csym = csym0 if first else csym1
+        cin = cin0 if first else cin1
+        lo_ = lo0 if first else lo1
+        hi_ = hi0 if first else hi1
+        pc = pc0 if first else pc1
+        pj = cin[pc] if pc >= 0 else -1
+        old = ncol           # columns the registers' rows cover
+        cn = mu_n[0]         # the noise's constant (total(): left to right)
+        for t in range(1, nt):
+            cn = cn + mu_n[t]
+        for t in range(nt):
+            varc[ncol] = 1.0
+            unifc[ncol] = unif_n[t]
+            col_code[ncol] = t
+            col_err[ncol] = 0.0
+            ncol += 1
+        off[k] = pos
+        # the clip inputs: constant, variance, largest uniform terms (clip._form_stats) in one pass
+        for j in range(win.shape[0]):
+            c = c0[j]
+            for r in range(R):
+                if win[j, r] != 0.0:
+                    c += win[j, r] * reg_c[r]
+            c += win[j, R] * cn
+            # the row (axpy passes over the registers' rows), then its sums (four partial sums:
+            # independent chains) and, with uniform noise, its largest squared uniform terms
+            row = PI[pos:pos + ncol] if j == pj else rin[:ncol]
+            _combine(win[j], reg, old, row)
+            for t in range(nt):
+                row[old + t] = win[j, R] * sd_n[t]
+            var = _weighted_squares(row, varc)
+            s4 = 0.0
+            top[:] = 0.0
+            if any_unif:
+                for col in range(ncol):
+                    if unifc[col] != 0.0:
+                        a2 = row[col] * row[col]
+                        s4 += a2 * a2
+                        _push(top, a2, K)
+            mex, s_rest, bnd, k4 = _select(var, top, 1.2 * s4, K, fR[j])
+            if var > 0.0 and not bnd <= _CLOSED_REL * math.sqrt(var):
+                return ncol, k, FAIL_CLIP_FORM
+            cinp[j], fvar[j], fs[j], fm[j] = c, var, s_rest, mex
+            fbound[j], fk4[j], fvd[j], nb[j] = bnd, k4, _var_d(s_rest, fR[j]), 0
+        if pj >= 0:
+            PIc[k] = cinp[pj]
+        # the clips in the tape's order, each plan's new source registered at its point
+        for i in range(csym.shape[0]):
+            j = cin[i]
+            c = cinp[j]
+            var = fvar[j]
+            lo = lo_[i]
+            hi = hi_[i]
+            ccol[i] = -1
+            if not var > 0.0:   # clip_plan: a constant form (its coefficients kept where inside)
+                bet[i] = 1.0 if lo < c < hi else 0.0
+                ccon[i] = min(max(c, lo), hi)
+                continue
+            # the corner sums at each distinct finite bound, once per form
+            mlo, mhi = _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps)
+            eg, beta, sr, _, _, _, _, plan, err = _clip(c, var, fk4[j], fbound[j], lo, hi, mlo, mhi, fvd[j])
+            bet[i] = 0.0 if plan == PLAN_LO or plan == PLAN_HI else (1.0 if plan == PLAN_IDENTITY else beta)
+            ccon[i] = eg
+            if plan != PLAN_VALUE:   # the plan's new source: a residual or a phantom
+                res = plan == PLAN_RESIDUAL
+                varc[ncol] = 1.0 if res else 0.0
+                unifc[ncol] = 0.0
+                col_code[ncol] = -1 if res else -2
+                col_err[ncol] = err
+                ccol[i] = ncol
+                ccoef[i] = sr if res else 1.0
+                ncol += 1
+        # the outputs as G @ [registers' rows, the noise's row] plus the clips' new sources
+        for o in range(nO):
+            a = C[o]
+            for r in range(R):
+                if W[o, r] != 0.0:
+                    a += W[o, r] * reg_c[r]
+            a += W[o, R] * cn
+            for r in range(R + 1):
+                G[o, r] = W[o, r]
+            for i in range(csym.shape[0]):
+                w = W[o, csym[i]]
+                if w != 0.0:
+                    a += w * ccon[i]
+                    for r in range(R + 1):
+                        G[o, r] += w * bet[i] * win[cin[i], r]
+            cst[o] = a
+        for o in range(nO):
+            _combine(G[o], reg, old, nxt[o] if o < R else (E[pos:pos + old] if o == R else P[pos:pos + old]))
+        for col in range(old, ncol):
+            for o in range(nO):
+                a = G[o, R] * sd_n[col - old] if col < old + nt else 0.0
+                if o < R:
+                    nxt[o, col] = a
+                elif o == R:
+                    E[pos + col] = a
+                else:
+                    P[pos + col] = a
+        for i in range(csym.shape[0]):
+            if ccol[i] >= 0:
+                col = ccol[i]
+                for o in range(nO):
+                    a = W[o, csym[i]] * ccoef[i]
+                    if o < R:
+                        nxt[o, col] += a
+                    elif o == R:
+                        E[pos + col] += a
+                    else:
+                        P[pos + col] += a
+        wk = ncol + (-ncol) % 128
+        for col in range(ncol, wk):
+            E[pos + col] = 0.0
+            P[pos + col] = 0.0
+        for col in range(old + nt if pj >= 0 else wk, wk):
+            PI[pos + col] = 0.0
+        Ec[k] = cst[R]
+        Pc[k] = cst[R + 1]
+        for r in range(R):
+            reg_c[r] = cst[r]
+        reg, nxt = nxt, reg
+        width[k] = ncol
+        pos += wk
+    return ncol, -1, 0

@@ -21,6 +21,19 @@ object path. The forms, and so every result, are the objects' bit for bit for ev
 (``tests/test_traced.py``), without building their expression graph. The monitor's twin
 (``twin.DistributionalTwin``) runs the same tape tick by tick.
 
+Compiled single run (:func:`propagate_compiled`, ``analysis.propagate``'s default where it
+applies): for a noise of one new normal or uniform source per term and tick
+(``traced_batch._noise_model``) the traced program's ``n`` ticks run in ONE compiled pass
+(``batch_kernels.single_run``) on dense coefficient rows over the run's sources -- each tick's
+outputs composed as a small matrix times the registers' rows -- every clip by the core's closed
+form through the batch's own compiled kernels (``batch_kernels._clip`` / ``_corners`` /
+``_select``: ``clip.clip_plan``'s closed branch, its plan kinds and error units), its new sources
+registered afterwards in one block (``SourceRegistry.add_block``, in the tape's order). Equal to
+the tape to rounding (every statistic <= 1e-12, measured ~3e-14: ``tests/test_traced_compiled.py``);
+where a clip would leave the closed form (quadrature, more than the core's 3 exact uniform terms)
+it raises :class:`NotCompiled` before registering anything and the tape runs, labelled. The trace
+is cached per (loop_step, model, PID values).
+
 Composed rows (:func:`propagate_traced`, ``traced="rows"``): the same forms as dense
 coefficient rows -- every register one row, one tick a few array operations -- each clip through
 ``clip.clip_plan`` on the composed form. Equal to the objects only to rounding, and the exact
@@ -44,6 +57,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 
 import numpy as np
@@ -54,7 +68,8 @@ from . import core as uq
 from .core import clip as _clip
 from .core.forms import BLOCK, lin_comb
 from .core.graph import TRACED_OP
-from .core.sources import REGISTRY
+from .core.linearise import RESIDUAL_ERR_UNIT
+from .core.sources import KIND_CODES, LAZY_RESIDUAL, REGISTRY
 from .core.value import from_form
 
 _INF = math.inf
@@ -674,6 +689,157 @@ def propagate_traced(scenario, method_options, terms, n, pid=None):
 
     res = Propagation(scenario, "exact", LazyResults(n, evaluator(evals[0])),
                       LazyResults(n, evaluator(evals[1])), 0.0, {}, tuple(evals))
+    res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)
+    res.runtime_s = time.perf_counter() - t0
+    return res
+
+
+# ------------------------------------------------------------------- the compiled single run -----
+class NotCompiled(Exception):
+    """The compiled single run does not reproduce this analysis (the reason): the tape runs it."""
+
+
+#: Traced programs as the compiled run's arrays, by (loop_step, repr(model), repr(pid)): the trace
+#: is a function of exactly these (``trace_loop`` runs ``loop_step`` on the frozen model and PID
+#: config; repr keeps every float's bits, -0.0 included). Oldest entry dropped beyond _PROGRAMS_MAX.
+_PROGRAMS: dict = {}
+_PROGRAMS_MAX = 32
+
+
+def _program_arrays(model, pid, loop_step):
+    """(first, general) program as ``batch_kernels.single_run``'s arrays (W, C, win, c0, csym,
+    cin, lo, hi, pc) and each one's power clip bounds (lo, hi) or None -- arrays None where a clip's
+    input reads a clip's output; cached (``_PROGRAMS``)."""
+    key = (loop_step, repr(model), repr(pid))
+    hit = _PROGRAMS.get(key)
+    if hit is None:
+        out = []
+        for prog in trace_loop(model, pid, loop_step):
+            inputs, clips, W, C, power_clip = _matrices(prog)
+            if any(np.any(w[prog.R + 1:]) for w, _ in inputs):
+                out = [(None, None), (None, None)]     # single_run: clip inputs read no clip output
+                break
+            arrs = (np.ascontiguousarray(W), np.ascontiguousarray(C),
+                    np.array([w for w, _ in inputs]).reshape(len(inputs), W.shape[1]),
+                    np.array([c for _, c in inputs], dtype=float),
+                    np.array([cl[0] for cl in clips], dtype=np.int64), np.array([cl[1] for cl in clips], dtype=np.int64),
+                    np.array([cl[2] for cl in clips], dtype=float), np.array([cl[3] for cl in clips], dtype=float),
+                    -1 if power_clip is None else int(power_clip))
+            bounds = None if power_clip is None else (clips[power_clip][2], clips[power_clip][3])
+            out.append((arrs, bounds))
+        if len(_PROGRAMS) >= _PROGRAMS_MAX:
+            del _PROGRAMS[next(iter(_PROGRAMS))]
+        hit = _PROGRAMS[key] = out
+    return hit
+
+
+#: Row buffers of earlier compiled runs (E, P and PI of one run in one array): a run's rows are
+#: ~2 MB for 200 ticks, and fresh pages cost more than the kernel (measured: 0.7 ms kernel, +1.1
+#: ms page faults). A buffer is reused only when nothing else refers to it (every row view of a
+#: Propagation holds its base), so no live result ever sees its rows overwritten.
+_BUFFERS: list = []
+_BUFFERS_MAX = 4
+
+
+def _row_buffer(size):
+    """A float array of at least ``size`` no live object refers to (from ``_BUFFERS`` if one is
+    free, else new)."""
+    for i in range(len(_BUFFERS)):
+        # references: the list's and getrefcount's argument only
+        if _BUFFERS[i].shape[0] >= size and sys.getrefcount(_BUFFERS[i]) == 2:
+            return _BUFFERS[i]
+    buf = np.empty(size)
+    if len(_BUFFERS) >= _BUFFERS_MAX:
+        _BUFFERS.pop(0)
+    _BUFFERS.append(buf)
+    return buf
+
+
+def _register_block(ncol, code, col_err, noise):
+    """Register the compiled run's ``ncol`` new sources in one block (``SourceRegistry.add_block``)
+    in the run's order: a noise column as the source ``analysis.noise_sources`` made for its term
+    (the probe's registered row and Source object, ``noise[t][3]``), a clip residual as
+    ``clip.plan_sources`` makes it (ResidualSource(err_unit, "clip"), its object made on first
+    access), a phantom as ``add_phantom``. Returns the first id."""
+    nt = len(noise)
+    code = code[:ncol]
+    idx = np.where(code >= 0, code, nt - 1 - code)        # noise terms, then residual (-1), phantom (-2)
+    sids = [t[3] for t in noise]
+    # per kind: var, k3, k4, err, kind, slo, shi, unif, grp (as SourceRegistry.add / add_phantom)
+    table = [[col[s] for s in sids] for col in (REGISTRY.var, REGISTRY.k3, REGISTRY.k4, REGISTRY.err, REGISTRY.kind,
+                                                 REGISTRY.slo, REGISTRY.shi, REGISTRY.unif, REGISTRY.grp)]
+    extra = ((1.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (KIND_CODES["residual"], KIND_CODES["phantom"]),
+             (-_INF, 0.0), (_INF, 0.0), (0.0, 0.0), (-1, -1))
+    columns = [np.array(list(vals) + list(more))[idx] for vals, more in zip(table, extra)]
+    # err: the kernel's for the clips' sources (a residual's beyond its unit, added as clip_plan)
+    err = col_err[:ncol]
+    columns[3] = np.where(code >= 0, columns[3], np.where(code == -1, RESIDUAL_ERR_UNIT + err, err))
+    objs = [REGISTRY.sources[s] for s in sids] + [LAZY_RESIDUAL, None]
+    return REGISTRY.add_block(columns, [objs[i] for i in idx.tolist()])
+
+
+def propagate_compiled(scenario, method_options, terms, n, pid=None):
+    """The exact method's Propagation by ONE compiled pass (``batch_kernels.single_run``): the
+    traced program's ticks on dense coefficient rows over the run's sources, every clip by the
+    core's closed form through the batch's own compiled kernels, the new sources registered in
+    one block afterwards. The forms are the tape's to rounding (every statistic within 1e-12,
+    ``tests/test_traced_compiled.py``). NotCompiled (nothing registered for the run) where it
+    does not apply: a noise that is not one new normal or uniform source per term and tick
+    (``traced_batch._noise_model``), or a tick whose clip the core would not linearise in closed
+    form; TraceError when the loop cannot be traced."""
+    from . import analysis
+    from . import batch_kernels as _k
+    from .core.forms import BLOCK as _B
+    from .traced_batch import _noise_model
+    t0 = time.perf_counter()
+    model = scenario.control_model()
+    pid = scenario.pid if pid is None else pid
+    noise = _noise_model(terms) if terms else None
+    if not noise:
+        raise NotCompiled("the noise is not one new normal or uniform source per term and tick")
+    (p0, b0), (p1, b1) = _program_arrays(model, pid, analysis.loop_step)
+    if p0 is None:
+        raise NotCompiled("a clip's input reads a clip's output")
+    # every tick at most its noise terms and one source per clip: rows packed, a block each
+    per_tick = len(noise) + max(p0[4].shape[0], p1[4].shape[0])
+    w = per_tick * np.arange(1, n + 1)
+    size = int((w + (-w) % _B).sum())
+    rows = _row_buffer(3 * size)
+    E, P, PI = rows[:size], rows[size:2 * size], rows[2 * size:3 * size]
+    Ec, Pc, PIc = np.empty(n), np.empty(n), np.empty(n)
+    off, width = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    code = np.empty(n * per_tick, dtype=np.int64)
+    col_err = np.empty(n * per_tick)
+    mu = np.array([t[0] for t in noise], dtype=float)
+    sd = np.array([t[1] for t in noise], dtype=float)
+    unif = np.array([1.0 if t[2] else 0.0 for t in noise])
+    ncol, tick, fail = _k.single_run(n, mu, sd, unif, *p0, *p1, E, Ec, P, Pc, PI, PIc, off, width, code, col_err)
+    if fail:
+        raise NotCompiled(f"tick {tick}: a clip's form leaves the core's closed form")
+    REGISTRY.align()   # the run's sources from a block start, as the tape's (SourceRegistry.align)
+    base = _register_block(ncol, code, col_err, noise)
+
+    def cols(k):
+        w = int(width[k])
+        return slice(int(off[k]), int(off[k]) + w + (-w) % _B)
+
+    def err_value(k):
+        return _value(Ec[k], E[cols(k)], base)
+
+    def pow_value(k):
+        bounds = b0 if k == 0 else b1
+        row = P[cols(k)]
+        if bounds is None:
+            return _value(Pc[k], row, base)
+        return _value(Pc[k], row, base, "clip", (_value(PIc[k], PI[cols(k)], base),) + bounds)
+
+    evals = [analysis.LazyResults(n, err_value), analysis.LazyResults(n, pow_value)]
+
+    def evaluator(values):
+        return lambda k: uq.evaluate(values[k], method="exact", **method_options)
+
+    res = analysis.Propagation(scenario, "exact", analysis.LazyResults(n, evaluator(evals[0])),
+                               analysis.LazyResults(n, evaluator(evals[1])), 0.0, {}, tuple(evals))
     res.error[n - 1].cdf(0.0), res.power[n - 1].cdf(0.0)
     res.runtime_s = time.perf_counter() - t0
     return res

@@ -155,3 +155,22 @@ def test_a_per_frame_noise_the_camera_cannot_draw_from_is_refused_by_name():
     sc = load_scenario("paper-gaussian")
     with pytest.raises(TypeError, match="per-frame noise must be a frozen scipy.stats distribution or a mixture.*ndarray"):
         propagate(sc, noise=np.zeros(100), iterations=5)
+
+
+def test_assumed_terms_are_built_once_per_scenario_and_noise():
+    # Scenario.assumed_error_terms memoises per (noise, parameters) on the scenario object: the
+    # same immutable terms as a fresh build, other noises and other scenarios their own
+    from sls_uq_monitor.scenario import load_scenario, roi_pixel_count
+    from sls_thermal_plant.measurement_noise import frame_error_distribution
+    sc = load_scenario("paper-uniform")
+    terms = sc.assumed_error_terms()
+    assert sc.assumed_error_terms() is terms
+    fresh = sc.measurement_noise.with_frame_error(frame_error_distribution("uniform", (1.5,)), "uniform") \
+        .roi_error_terms(roi_pixel_count())
+    assert [(t.what, t.distribution.mean(), t.distribution.std()) for t in terms] == \
+        [(t.what, t.distribution.mean(), t.distribution.std()) for t in fresh]
+    other = sc.assumed_error_terms("gaussian", (0.3,))
+    assert other is not terms and other[0].distribution.std() == 0.3
+    assert sc.assumed_error_terms("gaussian", (0.3,)) is other
+    changed = sc.with_overrides(thermal_camera={"noise_parameters": [1.0]})
+    assert changed.assumed_error_terms()[0].distribution.std() == pytest.approx(1.0 / 3 ** 0.5, rel=1e-12)

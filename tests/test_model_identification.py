@@ -2,8 +2,10 @@
 the grid plant's closed loop, the shipped file is what identification gives, and a model for
 other plant parameters is never used silently."""
 import contextlib
+import dataclasses
 import io
 import json
+import os
 
 import numpy as np
 import pytest
@@ -84,6 +86,18 @@ def test_other_plant_parameters_need_their_own_model(tmp_path, monkeypatch):
     # (up to the fit's weighting of the unscaled initial transient)
     assert model.gain == pytest.approx(base.gain * 0.45 / 0.49, rel=2e-3)
     assert model.time_constant == pytest.approx(base.time_constant, rel=1e-4)
+
+
+def test_a_model_file_rewritten_is_read_again(tmp_path, monkeypatch):
+    # load_identified caches a file's contents per (mtime, size): a re-identified model is the new one
+    plant = load_scenario("paper-gaussian").plant
+    shipped = ident.load_identified(plant)
+    monkeypatch.setenv("SLS_UQ_MODEL_PATH", str(tmp_path))
+    path = ident.save(shipped, tmp_path)
+    assert ident.load_identified(plant) == shipped
+    changed = dataclasses.replace(shipped, gain=shipped.gain * 1.5)
+    os.utime(ident.save(changed, tmp_path), ns=(path.stat().st_mtime_ns + 10**9,) * 2)
+    assert ident.load_identified(plant).gain == shipped.gain * 1.5
 
 
 def test_fingerprint_ignores_int_vs_float_and_follows_every_parameter():

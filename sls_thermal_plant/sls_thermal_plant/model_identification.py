@@ -32,6 +32,7 @@ import json
 import math
 import os
 from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,7 @@ class IdentifiedModel:
         return asdict(self)
 
 
+@lru_cache(maxsize=64)   # every analysis asks (~0.1 ms a hash); PlantParams is frozen
 def fingerprint(params: PlantParams) -> str:
     """Hash of what the identified model depends on: every plant parameter, the camera's ROI and
     the identification protocol."""
@@ -178,13 +180,20 @@ def search_path() -> list[Path]:
     return extra + [MODEL_DIR]
 
 
+@lru_cache(maxsize=16)
+def _read_model(path: str, mtime_ns: int, size: int) -> IdentifiedModel:
+    """The model file's contents, read once per version of the file (keyed by its modification
+    time and size: a re-identified model is read again); every analysis loads it (~0.3 ms)."""
+    return IdentifiedModel(**json.loads(Path(path).read_text()))
+
+
 def load_identified(params: PlantParams) -> IdentifiedModel:
     """The identified model for ``params``; StaleModelError if none was identified for them."""
     for directory in search_path():
         path = model_path(params, directory)
         if path.is_file():
-            d = json.loads(path.read_text())
-            model = IdentifiedModel(**d)
+            st = path.stat()
+            model = _read_model(str(path), st.st_mtime_ns, st.st_size)
             if model.fingerprint != fingerprint(params) or model.protocol != PROTOCOL:
                 raise StaleModelError(f"{path}: identified for other plant parameters or protocol; "
                                       "regenerate it with `sls-uq model identify --config <scenario>`")

@@ -128,9 +128,18 @@ class Scenario:
         bad noise."""
         name, parameters = self.assumed_noise(name, parameters)
         if name == MLX_NOISE:
-            return self.sensor_error_terms()
-        frame_error = frame_error_distribution(name, parameters)
-        return self.measurement_noise.with_frame_error(frame_error, name).roi_error_terms(roi_pixel_count())
+            return self.sensor_error_terms()   # per-run draws: new ones on every call
+        # the terms are immutable and per tick: built once per scenario object (~1-2 ms of frozen
+        # scipy laws, about a third of a compiled loop analysis)
+        memo = self.__dict__.setdefault("_assumed_terms", {})
+        key = (name, parameters)
+        if key not in memo:
+            frame_error = frame_error_distribution(name, parameters)
+            terms = self.measurement_noise.with_frame_error(frame_error, name).roi_error_terms(roi_pixel_count())
+            if any(t.per_run for t in terms):
+                return terms
+            memo[key] = terms
+        return memo[key]
 
     def control_model(self) -> ControlModel:
         """The reduced model the loop analysis and the monitor's twin run: the one identified from

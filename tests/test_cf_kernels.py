@@ -200,3 +200,18 @@ def test_laplace_terms_log_magnitude_through_the_overflow_guard():
     assert np.all(phi.imag == 0.0) and phi[0] == 1.0
     got = np.log(phi.real[1:])
     assert np.allclose(got, ref[1:], rtol=1e-13, atol=1e-15)   # (log of phi ~ 1: absolute)
+
+
+def test_compiled_sum_is_numpys_sum_bit_for_bit():
+    """``cf_kernels.np_sum`` (numpy's pairwise order, compiled: the COS loop's truncation estimate
+    decides the term count, so it must keep numpy's bits) against np.sum itself: every size up to
+    300 (the 8-accumulator leaves and their remainders) and sizes around the splits above 128."""
+    from sls_uq_monitor.core import cf_kernels
+    rng = np.random.default_rng(7)
+    sizes = list(range(301)) + [383, 384, 385, 511, 512, 513, 1000, 4095, 4096, 8193, 40000]
+    for n in sizes:
+        a = rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 6, n)   # wide magnitudes: order matters
+        assert cf_kernels.np_sum(a) == np.sum(a), n
+    # a different order does give other bits on such data (the check can fail)
+    a = rng.standard_normal(1000) * 10.0 ** rng.uniform(-6, 6, 1000)
+    assert any(math.fsum(a[:m]) != np.sum(a[:m]) or sum(a[:m].tolist()) != np.sum(a[:m]) for m in range(200, 1000, 50))

@@ -85,10 +85,10 @@ def _terms_at(uv):
         empty = np.zeros(0, dtype=np.int64)
         return uv._c, empty, np.zeros(0), lambda col: col[empty]
     o = uv._o
-    nz = np.flatnonzero(a)
     if o >= REGISTRY.base:
-        pos = nz[REGISTRY.var[o:o + n][nz] > 0]
-        return uv._c, o + pos, a[pos], lambda col: col[o:o + n][pos]
+        pos, coef = _kernels().used_terms(a, REGISTRY.var[o:o + n])
+        return uv._c, o + pos, coef, lambda col: col[o:o + n][pos]
+    nz = np.flatnonzero(a)
     ids = o + nz
     keep = REGISTRY.var[ids] > 0
     ids = ids[keep]
@@ -189,42 +189,51 @@ class _CharFunction:
         if self.laplace.size:
             self._bprep.append((_laplace_table(),) + kern.group_terms(self.laplace, _BOUND_TOP)[2:5])
         self.table_error = float(self.table_error)
+        # the groups as the kernels take them (``cf_kernels.form_phi`` / ``log_bound``; numba
+        # cannot iterate an empty tuple: a group without terms stands in, skipped there)
+        self._tgroups = tuple((tab.cells, apos, aneg, 1.0 / tab.ds, tab.M, tab.s_max, tab.direct is None)
+                              for tab, _, apos, aneg in self.groups) or _NO_TABLE_GROUP
+        self._bgroups = tuple((top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M, tab.s_max, tab.q_c, tab.q_s0)
+                              for tab, top, rest, r2cum in self._bprep) or _NO_BOUND_GROUP
 
     def __call__(self, t):
         t = np.asarray(t, dtype=float)
-        shape = t.shape
-        t = np.ascontiguousarray(t.reshape(-1))
+        return self._phi(np.ascontiguousarray(t.reshape(-1))).reshape(t.shape)
+
+    def _phi(self, t):
+        """phi at every t of a contiguous 1-D array."""
         kern = _kernels()
-        w = self.w
-        ws = wx = _EMPTY
-        if w.size and t.size:
-            tmax = float(np.max(np.abs(t)))
-            n_small = int(np.searchsorted(w, _SERIES_X / tmax, side="right")) if tmax > 0 else w.size
-            ws, wx = w[:n_small], w[n_small:]
-        out = kern.closed_phi(t, self.c, self.s2, ws, _SERIES_C, wx, self.laplace)
-        for tab, a, apos, aneg in self.groups:
-            if kern.table_phi(out, t, apos, aneg, tab.cells, 1.0 / tab.ds, tab.M, tab.s_max,
-                              tab.direct is None):
-                # factors beyond the table's end: its direct cf, phi(-s) = conj phi(s)
-                ta = np.abs(t)
-                for aj in a[np.abs(a) * float(ta.max()) > tab.s_max].tolist():
-                    far = abs(aj) * ta > tab.s_max
-                    v = tab.direct(abs(aj) * ta[far])
-                    out[far] *= np.where((aj < 0) != (t[far] < 0), np.conj(v), v)
-        return out.reshape(shape)
+        out, g = kern.form_phi(t, self.c, self.s2, self.w, _SERIES_X, _SERIES_C, self.laplace, self._tgroups)
+        while g >= 0:
+            # factors beyond group g's table's end: its direct cf, phi(-s) = conj phi(s); then
+            # the later groups' tables (the factors in the same order as group by group)
+            tab, a = self.groups[g][:2]
+            ta = np.abs(t)
+            for aj in a[np.abs(a) * float(ta.max()) > tab.s_max].tolist():
+                far = abs(aj) * ta > tab.s_max
+                v = tab.direct(abs(aj) * ta[far])
+                out[far] *= np.where((aj < 0) != (t[far] < 0), np.conj(v), v)
+            g = kern.tables_phi(out, t, self._tgroups, g + 1)
+        return out
 
     def bound(self, t):
-        """Upper bound on |phi(t)| for t > 0, non-increasing in t."""
+        """Upper bound on |phi(t)| for t > 0, non-increasing in t: the Gaussian and uniform terms'
+        (``cf_kernels.log_bound_uniform``), per source group the largest terms by the table's
+        envelope, the rest by exp(-q_c min(s, s0)^2 / 2) (``cf_kernels.log_bound_table``)."""
         t = np.asarray(t, dtype=float)
-        shape = t.shape
-        t = np.ascontiguousarray(t.reshape(-1))
-        kern = _kernels()
-        log_b = kern.log_bound_uniform(t, self.s2, self.w, self.w2cum, self.logw_tail, SINC_SWITCH)
-        for tab, top, rest, r2cum in self._bprep:
-            # the largest terms by the table's envelope, the rest by exp(-q_c min(s, s0)^2 / 2)
-            kern.log_bound_table(log_b, t, top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M,
-                                 tab.s_max, tab.q_c, tab.q_s0)
-        return np.exp(log_b).reshape(shape)
+        log_b = _kernels().log_bound(np.ascontiguousarray(t.reshape(-1)), self.s2, self.w, self.w2cum,
+                                     self.logw_tail, SINC_SWITCH, self._bgroups)
+        return np.exp(log_b).reshape(t.shape)
+
+    def chunk_bound(self, k0, k1, width):
+        """(t_k = k pi / width for k0 <= k < k1, the bound there; 1 at t = 0) in one call."""
+        t, log_b = _kernels().chunk_log_bound(k0, k1, width, self.s2, self.w, self.w2cum, self.logw_tail,
+                                              SINC_SWITCH, self._bgroups)
+        return t, np.exp(log_b)
+
+
+_NO_TABLE_GROUP = ((np.zeros((1, 8)), _EMPTY, _EMPTY, 1.0, 0, 0.0, True),)
+_NO_BOUND_GROUP = ((_EMPTY, _EMPTY, np.zeros(1), np.zeros(1), 1.0, 0, 0.0, 0.0, 0.0),)
 
 
 def _subgaussian_half_width(w, k2, L):
@@ -242,14 +251,11 @@ def _subgaussian_half_width(w, k2, L):
 def _support(c, ids, coef, at=None):
     if at is None:
         at = _by_id(ids)
-    lo = at(REGISTRY.slo)
-    hi = at(REGISTRY.shi)
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+    finite, low, high = _kernels().support_sums(np.ascontiguousarray(coef, dtype=float),
+                                                at(REGISTRY.slo), at(REGISTRY.shi))
+    if not finite:
         return -math.inf, math.inf
-    p = coef > 0
-    low = c + float(np.sum(np.where(p, coef * lo, coef * hi)))
-    high = c + float(np.sum(np.where(p, coef * hi, coef * lo)))
-    return low, high
+    return c + low, c + high
 
 
 def affine_distribution(uv, tolerance=1e-6):
@@ -312,26 +318,18 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     skip = 1e-5 * target / width
 
     def chunk(k0, k1):
-        t = np.arange(k0, k1, dtype=float) * math.pi / width
-        mag = np.empty(t.size)
-        if k0 == 0:
-            mag[0] = 1.0
-            mag[1:] = cf.bound(t[1:])
-        else:
-            mag[:] = cf.bound(t)
-        need = mag > skip
+        t, bnd = cf.chunk_bound(k0, k1, width)
+        need = bnd > skip
         n_need = int(np.count_nonzero(need))
         if n_need == t.size:
-            bnd = mag.copy()
-            phi = cf(t)
+            phi = cf._phi(t)
             mag = np.abs(phi)
         else:
             phi = np.zeros(t.size, dtype=complex)
             if not n_need:
-                return phi, mag
-            bnd = mag.copy()
-            phi[need] = cf(t[need])
-            mag[need] = np.abs(phi[need])
+                return phi, bnd
+            phi[need] = cf._phi(t[need])
+            mag = np.where(need, np.abs(phi), bnd)
         if t[-1] > cf.t_beyond:
             # a numerical cf table ended below some a_j t: that factor was taken as 0; its
             # true value is within the bound (the tables' envelopes), which joins the error
@@ -345,8 +343,7 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
 
     # the bound at the starting candidates K_MIN .. K_START_MAX in one call (it is elementwise:
     # the same values as one call per K, in a fifth of the time)
-    start_k = K_MIN * 2 ** np.arange(int(math.log2(K_START_MAX // K_MIN)) + 1)
-    tails = dict(zip(start_k.tolist(), cf.bound(start_k * math.pi / width).tolist()))
+    tails = dict(zip(_START_K, cf.bound(_START_KPI / width).tolist()))
 
     def tail(K):
         # the omitted terms k >= K are below the bound at t_K (non-increasing), so their Parseval
@@ -363,9 +360,10 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
         K = K_MIN
     phi, mag = chunk(0, K)
     err = math.inf
+    kern = _kernels()
     while True:
-        kk = np.arange(K // 2, K, dtype=float)
-        err = width * math.sqrt(float(np.sum(2.0 * mag[K // 2:] ** 2 / (kk * math.pi) ** 2)))
+        # (compiled, numpy's summation order: the same bits as np.sum)
+        err = width * math.sqrt(kern.parseval_half(mag, K))
         err = min(err, tail(K))
         if err <= target or K >= K_MAX:
             break
@@ -373,11 +371,8 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
         phi = np.concatenate((phi, p2))
         mag = np.concatenate((mag, m2))
         K *= 2
-    # trim negligible trailing terms (cheaper tables)
-    mag = np.abs(phi)
-    nz = np.flatnonzero(mag > 1e-16 * mag[0])
-    Kt = max(16, int(nz[-1]) + 1 if nz.size else 1)
-    Fk = _kernels().cos_coefficients(phi[:Kt], width, a)
+    # negligible trailing terms trimmed (cheaper tables)
+    Fk = kern.cos_coefficients(phi, np.abs(phi), width, a)
     d = CosDist(a, b, Fk, cum)
     # plus the cf tables' interpolation/quadrature error: |d phi_v| <= sum_j err_j at every t, so
     # the Parseval sum over k >= 1 adds <= width * sum_j err_j * sqrt(2 sum 1/(k pi)^2)
@@ -385,6 +380,11 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     d.details["cos_terms"] = int(K)
     d.details["cos_interval"] = (float(a), float(b))
     return d
+
+
+#: the starting candidates K_MIN .. K_START_MAX (``_cos``) and k pi at each
+_START_K = (K_MIN * 2 ** np.arange(int(math.log2(K_START_MAX // K_MIN)) + 1)).tolist()
+_START_KPI = np.array(_START_K) * math.pi
 
 
 _QN_LAST = [None, 0, 0.0, None]    # (coefficient array, offset, constant, nodes) of the last form

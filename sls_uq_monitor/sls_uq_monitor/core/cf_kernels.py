@@ -257,6 +257,147 @@ def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
 
 
 @njit(cache=True)
+def tables_phi(out, t, tgroups, start):
+    """out *= each source group's table product (:func:`table_phi`; ``tgroups``: (cells, apos, aneg,
+    1 / ds, M, s_max, zero_beyond) per group, entries without terms skipped) from group ``start``
+    on; stops after the first group whose product skipped factors beyond its table and returns
+    its index (the caller multiplies its direct cf in, then continues), -1 when none did."""
+    for g in range(start, len(tgroups)):
+        cells, apos, aneg, inv_ds, M, s_max, zero_beyond = tgroups[g]
+        if (apos.size or aneg.size) and table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+            return g
+    return -1
+
+
+@njit(cache=True)
+def form_phi(t, c, s2, w, series_x, series_c, lap, tgroups):
+    """(phi at every t, :func:`tables_phi`'s group index): the closed-form terms by
+    :func:`closed_phi` -- the uniform half-widths ``w`` (ascending) with ``w max|t| <= series_x``
+    by the series -- then the source groups' tables (``affine_law._CharFunction``)."""
+    n_small = w.size
+    tmax = 0.0
+    for k in range(t.size):
+        tmax = max(tmax, abs(t[k]))
+    if w.size and t.size and tmax > 0:
+        n_small = np.searchsorted(w, series_x / tmax, side="right")
+    if not t.size:
+        n_small = 0
+    out = closed_phi(t, c, s2, w[:n_small], series_c, w[n_small:], lap)
+    return out, tables_phi(out, t, tgroups, 0)
+
+
+@njit(cache=True)
+def log_bound(t, s2, w, w2cum, logw_tail, switch, bgroups):
+    """log of ``_CharFunction.bound`` at every t > 0: :func:`log_bound_uniform` plus
+    :func:`log_bound_table` per source group (``bgroups``: (top, rest, r2cum, env_log, 1 / ds, M,
+    s_max, q_c, q_s0) per group, entries without terms skipped)."""
+    log_b = log_bound_uniform(t, s2, w, w2cum, logw_tail, switch)
+    for g in bgroups:
+        top, rest, r2cum, env_log, inv_ds, M, s_max, q_c, q_s0 = g
+        if top.size or rest.size:
+            log_bound_table(log_b, t, top, rest, r2cum, env_log, inv_ds, M, s_max, q_c, q_s0)
+    return log_b
+
+
+@njit(cache=True)
+def chunk_log_bound(k0, k1, width, s2, w, w2cum, logw_tail, switch, bgroups):
+    """(t_k = k pi / width for k = k0..k1-1, log of the bound there; 0 at t = 0, |phi(0)| = 1):
+    the COS loop's frequencies and their :func:`log_bound` in one call."""
+    t = np.empty(k1 - k0)
+    for i in range(t.size):
+        t[i] = float(k0 + i) * math.pi / width
+    if k0 == 0:
+        lb = np.zeros(t.size)
+        lb[1:] = log_bound(t[1:], s2, w, w2cum, logw_tail, switch, bgroups)
+        return t, lb
+    return t, log_bound(t, s2, w, w2cum, logw_tail, switch, bgroups)
+
+
+@njit(cache=True)
+def _block_sum(a, lo, n):
+    """numpy's pairwise-sum leaf on a[lo:lo + n], n <= 128: a plain loop below 8, else 8
+    accumulators combined as ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)), then the rest."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r = a[lo:lo + 8].copy()
+    i = 8
+    while i < n - n % 8:
+        for j in range(8):
+            r[j] += a[lo + i + j]
+        i += 8
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _pairwise_sum(a, lo, n):
+    """sum of a[lo:lo + n] in numpy's pairwise order (``pairwise_sum`` of numpy's add loops: leaves
+    of <= 128 by :func:`_block_sum`, above that the two halves, the first a multiple of 8 long),
+    so a compiled sum gives numpy's bits. An explicit stack instead of recursion (a recursive
+    kernel reloaded from numba's cache crashed)."""
+    los = np.empty(64, dtype=np.int64)
+    ns = np.empty(64, dtype=np.int64)
+    stage = np.zeros(64, dtype=np.int64)    # 0 new, 1 left half running, 2 right half running
+    part = np.empty(64)                     # a node's left half's sum
+    sp = 0
+    los[0] = lo
+    ns[0] = n
+    while True:
+        m = ns[sp]
+        if m > 128:                         # split: the left half first
+            n2 = m // 2
+            n2 -= n2 % 8
+            stage[sp] = 1
+            sp += 1
+            los[sp] = los[sp - 1]
+            ns[sp] = n2
+            stage[sp] = 0
+            continue
+        v = _block_sum(a, los[sp], m)
+        while True:                         # node sp is done with sum v: hand it to its parent
+            if sp == 0:
+                return v
+            p = sp - 1
+            if stage[p] == 1:               # its left half: now the right half
+                part[p] = v
+                stage[p] = 2
+                n2 = ns[p] // 2
+                n2 -= n2 % 8
+                los[sp] = los[p] + n2
+                ns[sp] = ns[p] - n2
+                stage[sp] = 0
+                break
+            v = part[p] + v                 # its right half: the parent is done
+            sp = p
+
+
+@njit(cache=True)
+def np_sum(a):
+    """np.sum of a 1-D contiguous float array, bit for bit (numpy's reduction: the pairwise sum
+    added to its identity 0; ``tests/test_cf_kernels.py`` checks sizes up to 40000)."""
+    return 0.0 + _pairwise_sum(a, 0, a.size)
+
+
+@njit(cache=True)
+def parseval_half(mag, K):
+    """sum_{k = K/2}^{K-1} 2 |phi_k|^2 / (k pi)^2 (``mag``: K magnitudes), in numpy's order and
+    operations (the COS loop's truncation estimate; it decides K, so it keeps numpy's bits)."""
+    h = K // 2
+    v = np.empty(K - h)
+    for i in range(K - h):
+        m = mag[h + i]
+        kp = float(h + i) * math.pi
+        v[i] = 2.0 * (m * m) / (kp * kp)
+    return np_sum(v)
+
+
+@njit(cache=True)
 def log_bound_uniform(t, s2, w, w2cum, logw_tail, switch):
     """log of the Gaussian and uniform terms' bound on |phi(t)| (t > 0): each sinc by
     exp(-x^2/6) up to x = ``switch``, by 1/x beyond (``w`` ascending)."""
@@ -295,11 +436,17 @@ def log_bound_table(log_b, t, top, rest, r2cum, env_log, inv_ds, M, s_max, q_c, 
 
 
 @njit(cache=True)
-def cos_coefficients(phi, width, a):
-    """The COS cosine coefficients F_k = (2 / width) Re(phi(t_k) exp(-i t_k a)), t_k = k pi / width;
-    F_0 = 2 / width exactly (phi(0) = 1; ``CosDist`` halves the k = 0 term)."""
-    out = np.empty(phi.size)
-    for k in range(phi.size):
+def cos_coefficients(phi, mag, width, a):
+    """The COS cosine coefficients F_k = (2 / width) Re(phi(t_k) exp(-i t_k a)), t_k = k pi / width,
+    up to the last k with |phi_k| (``mag``) > 1e-16 |phi_0| (at least 16: negligible trailing
+    terms make cheaper tables); F_0 = 2 / width exactly (phi(0) = 1; ``CosDist`` halves it)."""
+    last = -1
+    for k in range(mag.size):
+        if mag[k] > 1e-16 * mag[0]:
+            last = k
+    n = max(16, last + 1 if last >= 0 else 1)
+    out = np.empty(n)
+    for k in range(n):
         x = k * math.pi / width * a
         out[k] = (2.0 / width) * (phi[k].real * math.cos(x) + phi[k].imag * math.sin(x))
     out[0] = 2.0 / width
@@ -416,6 +563,127 @@ def cos_table_output(y, Fk0, a, b, M, L):
             run = v
         F[j] = run
     return x, F, f
+
+
+@njit(cache=True, error_model="numpy")
+def mode_on_grid(x, f, plateau_rel):
+    """``result.mode_on_grid`` (its rule, operation by operation): the argmax (the first NaN if
+    any, as np.argmax), the run of cells around it within ``plateau_rel`` of the maximum, its
+    centre between the level's linear crossings, or for a one-cell run the parabola's vertex.
+    One pass instead of ~10 numpy calls on the table; IEEE division (``error_model``) as numpy's."""
+    n = f.size
+    i = 0
+    for k in range(n):
+        if f[k] != f[k]:
+            i = k
+            break
+        if f[k] > f[i]:
+            i = k
+    top = f[i]
+    if not top > 0.0:
+        return x[i]
+    level = (1.0 - plateau_rel) * top
+    lo = i
+    while lo > 0 and f[lo - 1] >= level:
+        lo -= 1
+    hi = i
+    while hi < n - 1 and f[hi + 1] >= level:
+        hi += 1
+    h = x[1] - x[0]
+    if lo == hi:
+        if 0 < i < n - 1:
+            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
+            den = y0 - 2 * y1 + y2
+            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
+            return x[i] + off * h
+        return x[i]
+    left = x[lo] - (h * (f[lo] - level) / (f[lo] - f[lo - 1]) if lo > 0 else 0.0)
+    right = x[hi] + (h * (f[hi] - level) / (f[hi] - f[hi + 1]) if hi < n - 1 else 0.0)
+    return 0.5 * (left + right)
+
+
+@njit(cache=True)
+def used_terms(a, var):
+    """(positions j with a[j] != 0 and var[j] > 0, a there): a form's terms on live sources
+    (``affine_law._terms_at``; as np.flatnonzero(a) then the variance test, in one pass)."""
+    n = 0
+    for j in range(a.size):
+        if a[j] != 0 and var[j] > 0:
+            n += 1
+    pos = np.empty(n, dtype=np.int64)
+    coef = np.empty(n)
+    i = 0
+    for j in range(a.size):
+        if a[j] != 0 and var[j] > 0:
+            pos[i] = j
+            coef[i] = a[j]
+            i += 1
+    return pos, coef
+
+
+@njit(cache=True)
+def support_sums(coef, lo, hi):
+    """(all bounds finite, sum_j min(a_j lo_j, a_j hi_j), sum_j max(...)) as ``affine_law._support``
+    sums them (np.where on the coefficient's sign, then numpy's pairwise sum: the same bits)."""
+    n = coef.size
+    for j in range(n):
+        if not (math.isfinite(lo[j]) and math.isfinite(hi[j])):
+            return False, -math.inf, math.inf
+    low = np.empty(n)
+    high = np.empty(n)
+    for j in range(n):
+        if coef[j] > 0:
+            low[j] = coef[j] * lo[j]
+            high[j] = coef[j] * hi[j]
+        else:
+            low[j] = coef[j] * hi[j]
+            high[j] = coef[j] * lo[j]
+    return True, np_sum(low), np_sum(high)
+
+
+@njit(cache=True)
+def atoms_and_nodes(x, w, lo, hi, mass_lo, mass_hi):
+    """A clipped law's quadrature (``result.ClippedDist``): the continuous part's nodes ``x, w`` and
+    the atoms (lo, mass_lo), (hi, mass_hi), the points with a finite node and positive weight,
+    weights divided by their (numpy-order) sum."""
+    n = x.size
+    xs = np.empty(n + 2)
+    ws = np.empty(n + 2)
+    xs[:n] = x
+    ws[:n] = w
+    xs[n] = lo
+    xs[n + 1] = hi
+    ws[n] = mass_lo
+    ws[n + 1] = mass_hi
+    m = 0
+    for j in range(n + 2):
+        if math.isfinite(xs[j]) and ws[j] > 0:
+            xs[m] = xs[j]
+            ws[m] = ws[j]
+            m += 1
+    xs = xs[:m].copy()
+    ws = ws[:m].copy()
+    total = np_sum(ws)
+    for j in range(m):
+        ws[j] = ws[j] / total
+    return xs, ws
+
+
+@njit(cache=True)
+def central_powers(x, m):
+    """((x - m)^2, (x - m)^3, (x - m)^4) as numpy computes them from d = x - m: d2 = d d,
+    d2 d, d2 d2 (``result._moments_from_nodes``)."""
+    n = x.size
+    d2 = np.empty(n)
+    d3 = np.empty(n)
+    d4 = np.empty(n)
+    for j in range(n):
+        d = x[j] - m
+        q = d * d
+        d2[j] = q
+        d3[j] = q * d
+        d4[j] = q * q
+    return d2, d3, d4
 
 
 @njit(cache=True)

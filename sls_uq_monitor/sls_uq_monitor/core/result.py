@@ -40,30 +40,11 @@ def mode_on_grid(x, f):
     of the plateau or the other from the last bits (1.7 degC apart on the monitor's error), so
     its centre is reported, as for a single uniform source. Around a smooth peak the run is
     +-0.045 std wide (Gaussian) and its centre the peak to O(skewness * 1e-3) std."""
-    i = int(np.argmax(f))
-    top = f[i]
-    if not top > 0.0:
-        return float(x[i])
-    level = (1.0 - MODE_PLATEAU_REL) * top
-    n = f.size
-    # the run [lo, hi] around i of cells >= level: between the nearest cells below it (one
-    # comparison pass instead of a Python loop over a plateau of hundreds of cells)
-    below = np.flatnonzero(~(f >= level))   # (NaN ends a run, as a comparison does)
-    j = int(np.searchsorted(below, i))
-    lo = int(below[j - 1]) + 1 if j > 0 else 0
-    hi = int(below[j]) - 1 if j < below.size else n - 1
-    h = float(x[1] - x[0])
-    if lo == hi:
-        if 0 < i < n - 1:
-            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
-            den = y0 - 2 * y1 + y2
-            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
-            return float(x[i] + off * h)
-        return float(x[i])
-    # the run's ends where the density crosses the level (linear between the cells)
-    left = float(x[lo]) - (h * (f[lo] - level) / (f[lo] - f[lo - 1]) if lo > 0 else 0.0)
-    right = float(x[hi]) + (h * (f[hi] - level) / (f[hi] - f[hi + 1]) if hi < n - 1 else 0.0)
-    return float(0.5 * (left + right))   # (a float: scalar cdf fast paths take it)
+    # compiled (``cf_kernels.mode_on_grid``, the same operations): the numpy version's ~10 calls
+    # on the table cost ~50 us per distribution on the monitor's tick
+    from .cf_kernels import mode_on_grid as kernel
+    return float(kernel(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(f, dtype=float),
+                        MODE_PLATEAU_REL))   # (a float: scalar cdf fast paths take it)
 
 
 def _rng(rng):
@@ -87,14 +68,15 @@ def check_quantile_levels(q):
 
 
 def _moments_from_nodes(x, w):
+    from .cf_kernels import central_powers   # (one pass for the three power arrays)
+    x = np.ascontiguousarray(x, dtype=float)
     m = float(w @ x)
-    d = x - m
-    d2 = d * d
+    d2, d3, d4 = central_powers(x, m)
     v = float(w @ d2)
     if v <= 0:
         return m, 0.0, math.nan, math.nan
-    s = float(w @ (d2 * d)) / v ** 1.5
-    k = float(w @ (d2 * d2)) / (v * v)
+    s = float(w @ d3) / v ** 1.5
+    k = float(w @ d4) / (v * v)
     return m, v, s, k
 
 
@@ -550,11 +532,9 @@ class ClippedDist(Distribution):
         if self._mom is None and isinstance(self.base, CosDist):
             # the continuous part integrated exactly on the cdf's interpolant, cells split at
             # the bounds, plus the exact atoms
+            from .cf_kernels import atoms_and_nodes
             x, w = self.base.density_nodes(self.lo, self.hi)
-            xs = np.concatenate((x, [self.lo, self.hi]))
-            ws = np.concatenate((w, [self.mass_lo, self.mass_hi]))
-            ok = np.isfinite(xs) & (ws > 0)
-            self._mom = _moments_from_nodes(xs[ok], ws[ok] / ws[ok].sum())
+            self._mom = _moments_from_nodes(*atoms_and_nodes(x, w, self.lo, self.hi, self.mass_lo, self.mass_hi))
         if self._mom is None:
             x, w = self.base._quad()
             inside = (x > self.lo) & (x < self.hi)

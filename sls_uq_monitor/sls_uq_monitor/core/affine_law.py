@@ -100,11 +100,8 @@ def cumulants_of(c, ids, coef):
 
 
 def _cumulants(c, coef, k3, k4):
-    a2 = coef * coef
-    k2 = float(a2.sum())
-    k3 = float((a2 * coef) @ k3)
-    k4 = float((a2 * a2) @ k4)
-    return (c, k2, k3, k4)
+    k2, a3, a4 = _kernels().coefficient_powers(np.ascontiguousarray(coef, dtype=float))
+    return (c, float(k2), float(a3 @ k3), float(a4 @ k4))
 
 
 def approximation_error(uv):

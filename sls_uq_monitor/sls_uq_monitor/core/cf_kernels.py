@@ -622,6 +622,41 @@ def used_terms(a, var):
 
 
 @njit(cache=True)
+def used_abs(a, err):
+    """(|a_j|, err_j) over the j with a_j != 0, one pass (``value.UncertainValue.error_estimate``
+    dots them)."""
+    n = 0
+    for j in range(a.size):
+        if a[j] != 0.0:
+            n += 1
+    x = np.empty(n)
+    y = np.empty(n)
+    i = 0
+    for j in range(a.size):
+        if a[j] != 0.0:
+            x[i] = abs(a[j])
+            y[i] = err[j]
+            i += 1
+    return x, y
+
+
+@njit(cache=True)
+def coefficient_powers(coef):
+    """(sum a^2 in numpy's order, a^3 = a^2 a, a^4 = a^2 a^2) of a form's coefficients, as
+    ``affine_law._cumulants`` computes them (its k3, k4 then dot these with the sources')."""
+    n = coef.size
+    a2 = np.empty(n)
+    a3 = np.empty(n)
+    a4 = np.empty(n)
+    for j in range(n):
+        q = coef[j] * coef[j]
+        a2[j] = q
+        a3[j] = q * coef[j]
+        a4[j] = q * q
+    return np_sum(a2), a3, a4
+
+
+@njit(cache=True)
 def support_sums(coef, lo, hi):
     """(all bounds finite, sum_j min(a_j lo_j, a_j hi_j), sum_j max(...)) as ``affine_law._support``
     sums them (np.where on the coefficient's sign, then numpy's pairwise sum: the same bits)."""

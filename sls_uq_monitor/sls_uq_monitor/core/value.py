@@ -455,13 +455,12 @@ class UncertainValue:
         n = a.shape[0]
         if n == 0:
             return 0.0
-        err = REGISTRY.err[self._o:self._o + n]
-        used = a != 0.0
-        if used.all():
-            return float(np.abs(a) @ err)
         # only the sources the form uses: a zero coefficient on a source with an infinite error unit
         # (a log of a value reaching 0, say) must not turn every later estimate into 0 * inf = NaN
-        return float(np.abs(a[used]) @ err[used])
+        # (selected in one compiled pass; the dot stays numpy's)
+        from .cf_kernels import used_abs
+        x, y = used_abs(np.ascontiguousarray(a, dtype=float), REGISTRY.err[self._o:self._o + n])
+        return float(x @ y)
 
     def form(self):
         """The affine form ``c + sum_i a[i] Z_(o + i)`` as ``(c, a, o)`` (public read access;

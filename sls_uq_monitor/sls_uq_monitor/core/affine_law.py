@@ -37,6 +37,7 @@ from scipy.special import zeta as _zeta
 
 from .cos import CosDist
 from .result import AffineSourceDist, NormalDist, PointMass
+from .result import kernels as _kernels   # (clip imports it from here)
 from .sources import REGISTRY, group_source
 
 SQRT3 = math.sqrt(3.0)
@@ -119,17 +120,6 @@ _SERIES_X = 1.5
 SINC_SWITCH = 2.1298834838961294   # exp(-x^2/6) = 1/x
 _SERIES_C = np.array([_zeta(2 * n) / (n * math.pi ** (2 * n)) for n in range(1, 17)])
 _EMPTY = np.zeros(0)
-
-
-def _kernels():
-    """The compiled kernels (imported on first use: numba's import costs ~0.5 s)."""
-    if not _KERNELS:
-        from . import cf_kernels
-        _KERNELS.append(cf_kernels)
-    return _KERNELS[0]
-
-
-_KERNELS = []
 
 
 class _CharFunction:

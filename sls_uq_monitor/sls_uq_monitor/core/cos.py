@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from .result import Distribution, check_quantile_levels, mode_on_grid
+from .result import Distribution, check_quantile_levels, kernels, mode_on_grid
 
 
 def _dct1_dst1(X, S):
@@ -70,8 +70,8 @@ class CosDist(Distribution):
             L = self.b - self.a
             # one compiled pass before and after the FFT (the numpy version of the same
             # operations, ~12 calls on small arrays, cost more than the transform)
-            from .cf_kernels import cos_table_input, cos_table_output
-            x, F, f = cos_table_output(np.fft.rfft(cos_table_input(self.Fk, L, M)), float(self.Fk[0]),
+            kern = kernels()
+            x, F, f = kern.cos_table_output(np.fft.rfft(kern.cos_table_input(self.Fk, L, M)), float(self.Fk[0]),
                                        self.a, self.b, M, L)
             self._tab = (x, F, f, None, L / M)
         return self._tab
@@ -134,8 +134,7 @@ class CosDist(Distribution):
         xg, F, f, _, h = self._table()
         # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton
         # steps (compiled: ~30 numpy calls on a few levels cost far more than the arithmetic)
-        from .cf_kernels import cubic_quantile
-        x = cubic_quantile(np.ascontiguousarray(q.reshape(-1)), xg, F, f, h)
+        x = kernels().cubic_quantile(np.ascontiguousarray(q.reshape(-1)), xg, F, f, h)
         return x.reshape(q.shape) if q.ndim else x[0]
 
     def bounds(self):
@@ -171,8 +170,7 @@ class CosDist(Distribution):
             return np.zeros(0), np.zeros(0)
         i0 = min(int((u - self.a) / h), F.size - 2)
         i1 = min(max(int(math.ceil((v - self.a) / h)), i0 + 1), F.size - 1)
-        from .cf_kernels import cubic_density_nodes
-        return cubic_density_nodes(xg, F, f, h, i0, i1, u, v, _GL_X, _GL_W)
+        return kernels().cubic_density_nodes(xg, F, f, h, i0, i1, u, v, _GL_X, _GL_W)
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(2)

@@ -26,6 +26,19 @@ from scipy import special, stats
 _SQRT2PI = math.sqrt(2 * math.pi)
 
 
+_KERNELS = []
+
+
+def kernels():
+    """``core.cf_kernels``, imported on first use (numba's import costs ~0.5 s: ROS nodes that never
+    evaluate a law do not pay it), then returned from here (an import statement in a function
+    costs ~4 us per call, several per monitor tick)."""
+    if not _KERNELS:
+        from . import cf_kernels
+        _KERNELS.append(cf_kernels)
+    return _KERNELS[0]
+
+
 #: Densities within this fraction of their maximum count as the maximum (:func:`mode_on_grid`).
 MODE_PLATEAU_REL = 1e-3
 
@@ -42,8 +55,7 @@ def mode_on_grid(x, f):
     +-0.045 std wide (Gaussian) and its centre the peak to O(skewness * 1e-3) std."""
     # compiled (``cf_kernels.mode_on_grid``, the same operations): the numpy version's ~10 calls
     # on the table cost ~50 us per distribution on the monitor's tick
-    from .cf_kernels import mode_on_grid as kernel
-    return float(kernel(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(f, dtype=float),
+    return float(kernels().mode_on_grid(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(f, dtype=float),
                         MODE_PLATEAU_REL))   # (a float: scalar cdf fast paths take it)
 
 
@@ -68,10 +80,9 @@ def check_quantile_levels(q):
 
 
 def _moments_from_nodes(x, w):
-    from .cf_kernels import central_powers   # (one pass for the three power arrays)
     x = np.ascontiguousarray(x, dtype=float)
     m = float(w @ x)
-    d2, d3, d4 = central_powers(x, m)
+    d2, d3, d4 = kernels().central_powers(x, m)   # (one pass for the three power arrays)
     v = float(w @ d2)
     if v <= 0:
         return m, 0.0, math.nan, math.nan
@@ -532,9 +543,8 @@ class ClippedDist(Distribution):
         if self._mom is None and isinstance(self.base, CosDist):
             # the continuous part integrated exactly on the cdf's interpolant, cells split at
             # the bounds, plus the exact atoms
-            from .cf_kernels import atoms_and_nodes
             x, w = self.base.density_nodes(self.lo, self.hi)
-            self._mom = _moments_from_nodes(*atoms_and_nodes(x, w, self.lo, self.hi, self.mass_lo, self.mass_hi))
+            self._mom = _moments_from_nodes(*kernels().atoms_and_nodes(x, w, self.lo, self.hi, self.mass_lo, self.mass_hi))
         if self._mom is None:
             x, w = self.base._quad()
             inside = (x > self.lo) & (x < self.hi)

@@ -27,6 +27,7 @@ import numpy as np
 
 from .forms import BLOCK as _BLOCK
 from .forms import _EMPTY, _append_source, lin_comb, add_source
+from .result import kernels
 from .sources import REGISTRY, make_source
 
 _np_clip = np.clip
@@ -458,8 +459,7 @@ class UncertainValue:
         # only the sources the form uses: a zero coefficient on a source with an infinite error unit
         # (a log of a value reaching 0, say) must not turn every later estimate into 0 * inf = NaN
         # (selected in one compiled pass; the dot stays numpy's)
-        from .cf_kernels import used_abs
-        x, y = used_abs(np.ascontiguousarray(a, dtype=float), REGISTRY.err[self._o:self._o + n])
+        x, y = kernels().used_abs(np.ascontiguousarray(a, dtype=float), REGISTRY.err[self._o:self._o + n])
         return float(x @ y)
 
     def form(self):

@@ -32,9 +32,6 @@ def load_core_kernels() -> None:
     for value in (v, np.clip(v, -0.5, 0.5), terms[1] + terms[2], terms[0] + terms[3]):
         d = uq.evaluate(value, "exact")
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode(), d.std()
-    # the source-group tables resumed after a factor beyond a table's end (a direct cf there; rare)
-    from .core import affine_law
-    affine_law._kernels().tables_phi(np.ones(1, dtype=complex), np.ones(1), affine_law._NO_TABLE_GROUP, 0)
 
 
 def main() -> None:

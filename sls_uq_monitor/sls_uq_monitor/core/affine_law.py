@@ -11,7 +11,9 @@ the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; othe
 their source (``sources.CfTable``: computed once per source, interpolated; its error bound joins
 the COS error), one table per group of terms sharing a source.
 The per-frequency products, the bound and the COS coefficients run as compiled loops
-(``cf_kernels``: one fused pass over the terms per frequency).
+(``cf_kernels``: one fused pass over the terms per frequency; a chunk of the COS loop's frequencies
+is two calls, its bound and then the cf where the bound is not negligible; the loop's truncation
+estimate sums in numpy's pairwise order, so the term count and every number keep numpy's bits).
 Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
 
 The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)

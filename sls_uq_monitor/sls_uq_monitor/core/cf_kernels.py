@@ -5,7 +5,10 @@ Hand-written (numba) because the numpy versions built (terms x frequencies) temp
 spent most of a monitor tick in numpy's per-call overhead on small arrays: these loops make one
 fused pass over the terms per frequency instead. They implement exactly the rules documented in
 ``affine_law`` (``_CharFunction``), ``sources.CfTable`` and ``cos.CosDist``, operation by
-operation, so results agree with the former numpy code to rounding (libm vs numpy SIMD).
+operation, so results agree with the former numpy code to rounding (libm vs numpy SIMD); the
+later ones (the COS loop's chunks and truncation estimate, the mode, the live-term selection, the
+support and clipped-law sums) keep numpy's bits exactly: sums in numpy's pairwise order
+(:func:`np_sum`), dot products and |phi| left to numpy.
 Imported lazily by those modules: ROS nodes that never evaluate a distribution do not pay
 numba's import.
 """

@@ -560,7 +560,6 @@ class ClippedDist(Distribution):
         return self._mom
 
     def mode(self):
-        lo, hi = self.bounds()
         m = self.base.mode()
         m = min(max(m, self.lo), self.hi)
         # an atom is the mode when it holds more mass than a 0.1-std bin around the density peak

@@ -27,9 +27,9 @@ def load_core_kernels() -> None:
     terms = [uq.source(d) for d in (stats.norm(0, 0.3), stats.uniform(-1, 2), stats.laplace(0, 0.3),
                                     stats.t(5, 0, 0.3), stats.gamma(3, scale=0.2))]
     v = sum(terms[1:], terms[0])
-    # (the cf kernels compile per number of source groups: 3 here, 1 in the two-term forms; a form
-    # without Gaussian terms has a bounded support)
-    for value in (v, np.clip(v, -0.5, 0.5), terms[1] + terms[2], terms[0] + terms[3]):
+    # (the cf kernels compile per number of source groups: 3 here, then 1, 1 and 2 -- a twin's merge
+    # adds an aggregate's group to the noise's; a form without Gaussian terms has a bounded support)
+    for value in (v, np.clip(v, -0.5, 0.5), terms[1] + terms[2], terms[0] + terms[3], terms[3] + terms[4]):
         d = uq.evaluate(value, "exact")
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode(), d.std()
 

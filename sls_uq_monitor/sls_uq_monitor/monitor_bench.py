@@ -36,14 +36,20 @@ def _rss() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+#: the clocks a run can time with: wall (what the node's latency is) or this thread's CPU time
+#: (the work alone: on a shared machine another job's time slices fall into wall-clock ticks)
+CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
+
+
 def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, window=0, noise=None,
-          evaluator="traced") -> dict:
+          evaluator="traced", clock="wall") -> dict:
     """The monitor node's per-frame work without ROS. Latency = what the node reports: the twin's
     tick, both distributions and every published statistic; then, as the node does after
     publishing, the tick's values are dropped and a due merge runs ("housekeeping"). The work
     per tick is the sum of both. ``noise``: a noise spec (``measurement_noise.parse_noise_spec``)
     replacing the camera's per-frame error, which the twin then assumes. ``evaluator``: the twin's
-    (``twin.EVALUATORS``); the result's ``evaluator`` is what ran (a fallback says so)."""
+    (``twin.EVALUATORS``); the result's ``evaluator`` is what ran (a fallback says so). ``clock``:
+    a key of :data:`CLOCKS` (``cpu``: every figure is this thread's CPU time, not latency)."""
     scenario = load_scenario(config)
     if noise is not None:
         name, params = parse_noise_spec(noise)
@@ -55,7 +61,7 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
     parts = np.empty((ticks, 3))    # the twin's tick, the distributions, the statistics
     merge_ms = []
     mem = []
-    clock = time.perf_counter
+    clock = CLOCKS[clock]
     for k in range(ticks):
         t0 = clock()
         tv = twin.advance(merge=False)
@@ -73,10 +79,10 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
         t1 = clock()
         parts[k] = ta - t0, te, ts
         del tv, v, d
-        t2 = time.perf_counter()
+        t2 = clock()
         if twin.merge_if_due():
-            merge_ms.append((time.perf_counter() - t2) * 1e3)
-        t3 = time.perf_counter()
+            merge_ms.append((clock() - t2) * 1e3)
+        t3 = clock()
         lat[k] = t1 - t0
         work[k] = t3 - t0
         if k % max(1, ticks // 10) == 0:
@@ -84,7 +90,8 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
     after = slice(ticks // 10, None)   # after the start-up transient
     ms = lambda a, q: float(np.percentile(a[after], q) * 1e3)  # noqa: E731
     return {"config": config, "noise": format_noise_spec(scenario.camera.noise, scenario.camera.noise_parameters),
-            "method": method, "evaluator": twin.evaluator, "ticks": ticks, "window": twin.window,
+            "method": method, "evaluator": twin.evaluator, "clock": "wall" if clock is time.perf_counter else "cpu",
+            "ticks": ticks, "window": twin.window,
             "merge_every": twin.merge_every,
             "latency_ms_p50": ms(lat, 50), "latency_ms_p99": ms(lat, 99),
             "latency_ms_max": float(lat[after].max() * 1e3),
@@ -129,6 +136,9 @@ def main(argv=None) -> int:
     p.add_argument("--repeat", type=int, default=1,
                    help="runs per evaluator (fresh twin each); the figures printed are the medians over the "
                         "runs, the shared machine's noise shows in their spread (default: %(default)s)")
+    p.add_argument("--clock", default="wall", choices=tuple(CLOCKS),
+                   help="wall: latency as the node sees it; cpu: this thread's CPU time per tick (the work "
+                        "without other jobs' time slices on a shared machine; not a latency) (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     a = p.parse_args(argv)
     if a.noise is not None:
@@ -140,16 +150,18 @@ def main(argv=None) -> int:
     if a.repeat < 1:
         p.error("argument --repeat: must be >= 1")
     with threadpool_limits(limits=1, user_api="blas"):   # as the uq_monitor node runs
-        runs = [_median_run([bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise, evaluator=e)
+        runs = [_median_run([bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise, evaluator=e,
+                                   clock=a.clock)
                              for _ in range(a.repeat)]) for e in evaluators]
     if a.json:
         print(json.dumps(runs if len(runs) > 1 else runs[0], indent=2))
         return 0
     r = runs[0]
     print(f"{r['config']}, noise {r['noise']} ({r['method']}, window {r['window']}, merge every {r['merge_every']}), "
-          f"{r['ticks']} ticks; {r['machine']}")
+          f"{r['ticks']} ticks; {r['machine']}" + ("; CPU time per tick (not latency)" if a.clock == "cpu" else ""))
     for r in runs:
-        print(f"  {r['evaluator']:>8}: per-tick latency p50 {r['latency_ms_p50']:.3f} ms, p99 {r['latency_ms_p99']:.3f} ms, "
+        what = "CPU time" if r["clock"] == "cpu" else "latency"
+        print(f"  {r['evaluator']:>8}: per-tick {what} p50 {r['latency_ms_p50']:.3f} ms, p99 {r['latency_ms_p99']:.3f} ms, "
               f"max {r['latency_ms_max']:.2f} ms (p50 of the twin's tick {r['tick_ms_p50']:.3f}, distributions "
               f"{r['distributions_ms_p50']:.3f}, statistics {r['statistics_ms_p50']:.3f}; p99 {r['tick_ms_p99']:.3f}, "
               f"{r['distributions_ms_p99']:.3f}, {r['statistics_ms_p99']:.3f}); work incl. merges p50 "

@@ -25,6 +25,7 @@ from sls_thermal_plant.measurement_noise import format_noise_spec, parse_noise_s
 
 from .scenario import load_scenario
 from .twin import EVALUATORS, ONLINE_METHODS, DistributionalTwin
+from .warm_kernels import load_core_kernels
 
 
 def machine() -> str:
@@ -50,6 +51,7 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
     replacing the camera's per-frame error, which the twin then assumes. ``evaluator``: the twin's
     (``twin.EVALUATORS``); the result's ``evaluator`` is what ran (a fallback says so). ``clock``:
     a key of :data:`CLOCKS` (``cpu``: every figure is this thread's CPU time, not latency)."""
+    load_core_kernels()   # as the node does at start-up: no kernel loads lazily inside a timed tick
     scenario = load_scenario(config)
     if noise is not None:
         name, params = parse_noise_spec(noise)

@@ -43,3 +43,18 @@ def test_the_loops_error_under_uniform_noise_reports_its_plateaus_centre():
     for k in (3, 50, 199):
         d = res.error[k]
         assert d.mode() == pytest.approx(float(d.quantile(0.5)), abs=1e-3 * d.std()), k
+
+
+def test_mode_on_grid_rule_on_constructed_tables():
+    """The compiled mode rule on tables whose answer is known exactly: a parabola sampled on a coarse
+    grid (a one-cell run: the vertex through three exact samples), a flat top (the centre of its
+    run), a plateau reaching the grid's end (no crossing beyond it) and a non-positive table."""
+    from sls_uq_monitor.core.result import mode_on_grid
+    x = np.linspace(-1.0, 1.0, 21)                       # h = 0.1
+    assert mode_on_grid(x, 1.0 - (x - 0.337) ** 2) == pytest.approx(0.337, abs=1e-12)
+    f = np.where((x > -0.45) & (x < 0.05), 1.0, 0.0)     # cells -0.4 .. 0.0 at the top
+    assert mode_on_grid(x, f) == pytest.approx(-0.2, abs=1e-12)
+    g = np.where(x > 0.65, 2.0, 0.5)                     # 0.7 .. 1.0: the run's right end is the grid's
+    left = 0.7 - 0.1 * (2.0 - 0.999 * 2.0) / (2.0 - 0.5)
+    assert mode_on_grid(x, g) == pytest.approx(0.5 * (left + 1.0), abs=1e-12)
+    assert mode_on_grid(x, -np.ones(21)) == x[0]

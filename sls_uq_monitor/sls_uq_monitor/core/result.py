@@ -26,6 +26,19 @@ from scipy import special, stats
 _SQRT2PI = math.sqrt(2 * math.pi)
 
 
+_KERNELS = []
+
+
+def kernels():
+    """``core.cf_kernels``, imported on first use (numba's import costs ~0.5 s: ROS nodes that never
+    evaluate a law do not pay it), then returned from here (an import statement in a function
+    costs ~4 us per call, several per monitor tick)."""
+    if not _KERNELS:
+        from . import cf_kernels
+        _KERNELS.append(cf_kernels)
+    return _KERNELS[0]
+
+
 #: Densities within this fraction of their maximum count as the maximum (:func:`mode_on_grid`).
 MODE_PLATEAU_REL = 1e-3
 
@@ -40,30 +53,10 @@ def mode_on_grid(x, f):
     of the plateau or the other from the last bits (1.7 degC apart on the monitor's error), so
     its centre is reported, as for a single uniform source. Around a smooth peak the run is
     +-0.045 std wide (Gaussian) and its centre the peak to O(skewness * 1e-3) std."""
-    i = int(np.argmax(f))
-    top = f[i]
-    if not top > 0.0:
-        return float(x[i])
-    level = (1.0 - MODE_PLATEAU_REL) * top
-    n = f.size
-    # the run [lo, hi] around i of cells >= level: between the nearest cells below it (one
-    # comparison pass instead of a Python loop over a plateau of hundreds of cells)
-    below = np.flatnonzero(~(f >= level))   # (NaN ends a run, as a comparison does)
-    j = int(np.searchsorted(below, i))
-    lo = int(below[j - 1]) + 1 if j > 0 else 0
-    hi = int(below[j]) - 1 if j < below.size else n - 1
-    h = float(x[1] - x[0])
-    if lo == hi:
-        if 0 < i < n - 1:
-            y0, y1, y2 = f[i - 1], f[i], f[i + 1]
-            den = y0 - 2 * y1 + y2
-            off = 0.5 * (y0 - y2) / den if den != 0 else 0.0
-            return float(x[i] + off * h)
-        return float(x[i])
-    # the run's ends where the density crosses the level (linear between the cells)
-    left = float(x[lo]) - (h * (f[lo] - level) / (f[lo] - f[lo - 1]) if lo > 0 else 0.0)
-    right = float(x[hi]) + (h * (f[hi] - level) / (f[hi] - f[hi + 1]) if hi < n - 1 else 0.0)
-    return float(0.5 * (left + right))   # (a float: scalar cdf fast paths take it)
+    # compiled (``cf_kernels.mode_on_grid``, the same operations): the numpy version's ~10 calls
+    # on the table cost ~50 us per distribution on the monitor's tick
+    return float(kernels().mode_on_grid(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(f, dtype=float),
+                        MODE_PLATEAU_REL))   # (a float: scalar cdf fast paths take it)
 
 
 def _rng(rng):
@@ -87,14 +80,14 @@ def check_quantile_levels(q):
 
 
 def _moments_from_nodes(x, w):
+    x = np.ascontiguousarray(x, dtype=float)
     m = float(w @ x)
-    d = x - m
-    d2 = d * d
+    d2, d3, d4 = kernels().central_powers(x, m)   # (one pass for the three power arrays)
     v = float(w @ d2)
     if v <= 0:
         return m, 0.0, math.nan, math.nan
-    s = float(w @ (d2 * d)) / v ** 1.5
-    k = float(w @ (d2 * d2)) / (v * v)
+    s = float(w @ d3) / v ** 1.5
+    k = float(w @ d4) / (v * v)
     return m, v, s, k
 
 
@@ -551,10 +544,7 @@ class ClippedDist(Distribution):
             # the continuous part integrated exactly on the cdf's interpolant, cells split at
             # the bounds, plus the exact atoms
             x, w = self.base.density_nodes(self.lo, self.hi)
-            xs = np.concatenate((x, [self.lo, self.hi]))
-            ws = np.concatenate((w, [self.mass_lo, self.mass_hi]))
-            ok = np.isfinite(xs) & (ws > 0)
-            self._mom = _moments_from_nodes(xs[ok], ws[ok] / ws[ok].sum())
+            self._mom = _moments_from_nodes(*kernels().atoms_and_nodes(x, w, self.lo, self.hi, self.mass_lo, self.mass_hi))
         if self._mom is None:
             x, w = self.base._quad()
             inside = (x > self.lo) & (x < self.hi)
@@ -570,7 +560,6 @@ class ClippedDist(Distribution):
         return self._mom
 
     def mode(self):
-        lo, hi = self.bounds()
         m = self.base.mode()
         m = min(max(m, self.lo), self.hi)
         # an atom is the mode when it holds more mass than a 0.1-std bin around the density peak

@@ -812,7 +812,7 @@ def _weighted_squares(a, v):
 def single_run(n, mu_n, sd_n, unif_n,
                W0, C0, win0, c00, csym0, cin0, lo0, hi0, pc0,
                W1, C1, win1, c01, csym1, cin1, lo1, hi1, pc1,
-               E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err):
+               E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err, block):
     """The traced loop's ``n`` ticks for ONE gain set on the exact method's affine forms as dense
     coefficient rows over the run's sources (``traced.propagate_compiled``), every clip through
     the core's closed form (:func:`_clip`: ``clip.clip_plan``'s closed branch with the core's
@@ -832,7 +832,8 @@ def single_run(n, mu_n, sd_n, unif_n,
     is G @ (the registers' rows) on the older columns, G (outputs, R + 1) composed per tick: one
     pass over the columns for the clip inputs' statistics, one for the outputs.
 
-    Writes per tick k, packed at off[k] (the row's columns rounded up to a block of 128, zeros
+    Writes per tick k, packed at off[k] (the row's columns rounded up to ``block`` -- the forms'
+    coefficient block, ``core.forms.BLOCK``, passed by the caller, which reads the rows back -- zeros
     beyond width[k], the sources so far): the error's row E and constant Ec[k], the power's P,
     Pc[k], the power clip's input PI, PIc[k]; per column col_code (the noise term, -1 a clip
     residual, -2 a phantom) and col_err (the new source's err_unit; a residual's beyond
@@ -896,7 +897,7 @@ def single_run(n, mu_n, sd_n, unif_n,
                 if win[j, r] != 0.0:
                     c += win[j, r] * reg_c[r]
             c += win[j, R] * cn
-            # the row (axpy passes over the registers' rows), then its sums (four partial sums:
+            # the row (axpy passes over the registers' rows), then its sums (two partial sums:
             # independent chains) and, with uniform noise, its largest squared uniform terms
             row = PI[pos:pos + ncol] if j == pj else rin[:ncol]
             _combine(win[j], reg, old, row)
@@ -982,7 +983,7 @@ def single_run(n, mu_n, sd_n, unif_n,
                         E[pos + col] += a
                     else:
                         P[pos + col] += a
-        wk = ncol + (-ncol) % 128
+        wk = ncol + (-ncol) % block
         for col in range(ncol, wk):
             E[pos + col] = 0.0
             P[pos + col] = 0.0

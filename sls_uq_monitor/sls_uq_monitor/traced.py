@@ -813,7 +813,8 @@ def propagate_compiled(scenario, method_options, terms, n, pid=None):
     mu = np.array([t[0] for t in noise], dtype=float)
     sd = np.array([t[1] for t in noise], dtype=float)
     unif = np.array([1.0 if t[2] else 0.0 for t in noise])
-    ncol, tick, fail = _k.single_run(n, mu, sd, unif, *p0, *p1, E, Ec, P, Pc, PI, PIc, off, width, code, col_err)
+    ncol, tick, fail = _k.single_run(n, mu, sd, unif, *p0, *p1, E, Ec, P, Pc, PI, PIc, off, width, code, col_err,
+                                     _B)
     if fail:
         raise NotCompiled(f"tick {tick}: a clip's form leaves the core's closed form")
     REGISTRY.align()   # the run's sources from a block start, as the tape's (SourceRegistry.align)

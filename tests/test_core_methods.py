@@ -270,7 +270,7 @@ def test_registry_release_compacts_and_keeps_live_sources():
             reg.release(recent[:100])
             del recent[:100]
     assert reg.n == 20_001 and reg.live_count() == 1 + len(recent)
-    assert reg.stored_count() <= 4096 and reg.base > 10_000
+    assert reg.stored_count() <= 2 * S._MIN_CAPACITY and reg.base > 10_000
     assert reg.var[pinned] == 1.0 and reg.unif[pinned] == 1.0 and reg.sources[pinned] is src
     assert np.array_equal(reg.k4[np.array([pinned, recent[-1]])], [-1.2, reg.k4[recent[-1]]])
     lo = reg.base - 256

@@ -19,6 +19,7 @@ from sls_thermal_plant.control_model import ControlModel
 from sls_thermal_plant.measurement_noise import sample_error_terms
 
 from . import core as uq
+from .core.forms import SourceLease, release_dead
 from .core.sources import REGISTRY
 from .scenario import Scenario, load_scenario  # noqa: F401  (re-exported: analysis.load_scenario)
 
@@ -142,9 +143,43 @@ class Propagation:
     runtime_s: float
     options: dict = field(default_factory=dict)
     values: tuple | None = None  # (error values, power values) of the core, for method exact/ttr
+    #: the registry sources of the analysis (``core.forms.SourceLease``): released once neither
+    #: this object nor any of its values is left (``hold_sources``)
+    sources: Any = None
 
     def __len__(self):
         return len(self.error)
+
+
+def release_unused_sources() -> int:
+    """Release the registry sources of every analysis no object refers to any more
+    (``core.forms.release_dead``), except a per-run source whose run is still alive (a later
+    analysis with the same error terms shares it, ``noise_sources``). Returns the count.
+    ``propagate`` calls it first: a process analysing again and again keeps a bounded registry."""
+    keep = [int(i) for v in list(_RUN_SOURCES.values()) for i in v.source_ids()]
+    return release_dead(keep)
+
+
+def _hold(v, lease):
+    if type(v) is uq.UncertainValue:
+        v._lease = lease
+    return v
+
+
+def hold_sources(res: Propagation, lease: SourceLease) -> Propagation:
+    """Let the Propagation and each of its values (made now or on first access) hold ``lease``,
+    so the analysis's sources stay registered exactly as long as something can read them."""
+    res.sources = lease
+    for seq in res.values or ():
+        if isinstance(seq, LazyResults):
+            make = seq._make
+            seq._make = lambda k, make=make: _hold(make(k), lease)
+            for v in seq._cache.values():
+                _hold(v, lease)
+        else:
+            for v in seq:
+                _hold(v, lease)
+    return res
 
 
 def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.option_default("ttr", "size"),
@@ -188,6 +223,18 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     terms = scenario.assumed_error_terms() if noise is None else scenario.measurement_error_terms(noise)
     options = {"size": size, "samples": samples, "seed": seed, **core_options}
     t0 = time.perf_counter()
+    release_unused_sources()
+    lease = SourceLease()
+    try:
+        return hold_sources(_propagate(scenario, method, options, terms, n, traced, size, samples, seed, noise,
+                                       core_options, t0), lease.close())
+    finally:
+        if lease.stop is None:      # the analysis failed: its sources go with the lease
+            lease.close()
+
+
+def _propagate(scenario, method, options, terms, n, traced, size, samples, seed, noise, core_options, t0):
+    """``propagate``'s work on validated arguments."""
     if method == "mc":
         if not isinstance(samples, int) or samples < 1:
             raise ValueError(f"samples must be an integer >= 1, got {samples!r}")

@@ -4,12 +4,14 @@ A value's affine form ``c + sum_j a_j Z_j`` (see ``value``) stores its coefficie
 vector ``a`` with the offset ``o`` of the source id ``a[0]`` belongs to. This module holds the
 operations on such (vector, offset) pairs -- linear combination (:func:`lin_comb`), extension by one
 source (:func:`_append_source`) -- the registration of new sources with the indexes of kinds the
-clip fast path must know about, and :func:`release_sources`. Coefficient arrays are never
+clip fast path must know about, :func:`release_sources` and the :class:`SourceLease` that releases
+one computation's sources once nothing uses them. Coefficient arrays are never
 mutated in place, so values can share them.
 """
 from __future__ import annotations
 
 import bisect
+import weakref
 
 import numpy as np
 
@@ -129,3 +131,56 @@ def release_sources(ids):
         if lst and lst[-1] >= lo:
             gone = set(ids.tolist())
             lst[:] = [i for i in lst if i not in gone]
+
+
+#: id ranges (first, stop) of leases no object holds any more, released by :func:`release_dead`
+_DEAD: list = []
+
+
+class SourceLease:
+    """The sources one computation registered (ids ``first`` .. ``stop - 1``), released from the
+    registry once the last object holding the lease is gone.
+
+    An analysis registers hundreds of sources (noise, clip residuals and phantoms) that only its
+    own values use; the registry would keep them for the process's life. Every value and result
+    set of the computation holds its lease (a reference), so the ids are released only when
+    nothing can read them any more. The release is deferred to :func:`release_dead`, which the
+    next analysis calls before it registers anything: a finalizer may run inside any allocation
+    (the cyclic garbage collector), also in the middle of a registry operation."""
+    __slots__ = ("first", "stop", "__weakref__")
+
+    def __init__(self):
+        self.first = REGISTRY.n
+        self.stop = None
+
+    def close(self):
+        """The computation is done: the lease covers every id registered since it was made."""
+        self.stop = REGISTRY.n
+        fin = weakref.finalize(self, _DEAD.append, (self.first, self.stop))
+        fin.atexit = False
+        return self
+
+    def __repr__(self):
+        return f"SourceLease(ids {self.first}..{self.stop})"
+
+
+def release_dead(keep=()) -> int:
+    """Release the sources of every lease no object holds any more, but not the ids in ``keep``
+    (sources that outlive their computation: a run's shared per-run source). Returns the number
+    of ids in the released ranges."""
+    done = 0
+    while _DEAD:
+        first, stop = _DEAD.pop()
+        done += stop - first
+        cuts = sorted(k for k in keep if first <= k < stop)
+        for lo, hi in zip([first] + [k + 1 for k in cuts], cuts + [stop]):
+            if hi > lo:
+                _release_range(lo, hi)
+    return done
+
+
+def _release_range(first, stop):
+    REGISTRY.release_range(first, stop)
+    for lst in (_HEAVY_IDS, _OTHER_IDS):
+        if lst and lst[-1] >= first:
+            del lst[bisect.bisect_left(lst, first):bisect.bisect_left(lst, stop)]

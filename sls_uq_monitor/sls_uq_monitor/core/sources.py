@@ -195,6 +195,7 @@ def group_source(g):
     return _GROUPS[g]
 _ALIGN = 128             # the registry's dense range starts at a multiple of this (= forms.BLOCK)
 _OVERFLOW_COST = 16      # a live id moved out of the dense range must save this many slots
+_MIN_CAPACITY = 4096     # dense slots kept after a compaction (~4 analyses' sources, 300 kB)
 
 
 class ReleasedSourceError(LookupError):
@@ -326,7 +327,7 @@ class SourceRegistry:
     ``slo``, ``shi``, ``unif`` and ``sources`` are indexed by global id as before.
     """
 
-    def __init__(self, capacity: int = 1024):
+    def __init__(self, capacity: int = _MIN_CAPACITY):
         self.n = 0
         self.base = 0                      # the dense arrays hold ids [base, base + capacity)
         self._cols = [np.zeros(capacity, dtype=dt) for dt in _DTYPES]
@@ -468,6 +469,23 @@ class SourceRegistry:
         if self._released >= max(4096, self.n - self.base - self._released):
             self._compact()
 
+    def release_range(self, first, stop) -> None:
+        """:meth:`release` of the ids ``first`` .. ``stop - 1`` (the block of one analysis, those of
+        its ids already released included), by slices rather than per id."""
+        b = self.base
+        i0, i1 = max(first, b) - b, max(min(stop, self.n), b) - b
+        if i1 > i0:
+            self._released += int(np.count_nonzero(self._live[i0:i1]))
+            self._live[i0:i1] = False
+            self._src[i0:i1] = [None] * (i1 - i0)
+        gone = [k for k in self._overflow if first <= k < stop]
+        for k in gone:
+            del self._overflow[k]
+        if gone:
+            self._overflow_arrays()
+        if self._released >= max(4096, self.n - self.base - self._released):
+            self._compact()
+
     def _overflow_arrays(self):
         ids = sorted(self._overflow)
         self._ov_ids = np.array(ids, dtype=np.int64)
@@ -488,25 +506,38 @@ class SourceRegistry:
             k = 0
             new_b = self.n
         new_b -= new_b % _ALIGN
+        moved = False
         for i in live[:k].tolist():
             if b + i < new_b:
                 src = self._residual(i) if self._src[i] is LAZY_RESIDUAL else self._src[i]
                 self._overflow[b + i] = tuple(col[i].item() for col in self._cols) + (src,)
-        self._overflow_arrays()
+                moved = True
+        if moved:
+            self._overflow_arrays()
         s = new_b - b
         keep = m - s
-        cap = max(2 * keep, 1024)
+        cap = max(2 * keep, _MIN_CAPACITY)
         cap += (-cap) % _ALIGN
-        for j, old in enumerate(self._cols):
-            new = np.zeros(cap, dtype=old.dtype)
-            new[:keep] = old[s:m]
-            self._cols[j] = new
-        live_arr = np.zeros(cap, dtype=bool)
-        live_arr[:keep] = self._live[s:m]
-        self._live = live_arr
+        if cap <= self._cols[0].shape[0] <= 4 * cap:
+            # the same arrays, the kept slots shifted down (no fresh pages: an analysis compacts
+            # the previous one's released block away every few calls); the slots past the kept
+            # ones are zero again, as never-used slots (forms' blocks read a little past n)
+            for col in self._cols:
+                col[:keep] = col[s:m]
+                col[keep:m] = 0
+            self._live[:keep] = self._live[s:m]
+            self._live[keep:m] = False
+        else:
+            for j, old in enumerate(self._cols):
+                new = np.zeros(cap, dtype=old.dtype)
+                new[:keep] = old[s:m]
+                self._cols[j] = new
+            live_arr = np.zeros(cap, dtype=bool)
+            live_arr[:keep] = self._live[s:m]
+            self._live = live_arr
         self._src = self._src[s:]
         self.base = new_b
-        self._released = keep - int(np.count_nonzero(live_arr[:keep]))
+        self._released = keep - int(np.count_nonzero(self._live[:keep]))
 
 
 REGISTRY = SourceRegistry()

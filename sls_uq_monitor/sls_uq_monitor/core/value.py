@@ -116,7 +116,9 @@ class UncertainValue:
     # _p, _q: the graph arguments (one UncertainValue or constant each; _q is _NOARG for unary
     # nodes and a tuple of the remaining arguments for nodes with more than two). Storing them
     # in slots instead of a tuple halves the garbage-collector-tracked allocations per op.
-    __slots__ = ("_c", "_a", "_o", "_op", "_p", "_q", "__weakref__")
+    # _lease: the ``forms.SourceLease`` of the analysis that made the value (only on the values
+    # an analysis hands out; a value built from them reaches it through its graph arguments).
+    __slots__ = ("_c", "_a", "_o", "_op", "_p", "_q", "_lease", "__weakref__")
 
     @property
     def _args(self):

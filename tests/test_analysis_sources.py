@@ -41,21 +41,39 @@ def _stats(d):
             d.cdf(-0.5), d.interval(0.9), list(d.sample(5, np.random.default_rng(1))), d.error_estimate]
 
 
+_LOOP = """
+import gc, json, sys
+from sls_uq_monitor import analysis
+from sls_uq_monitor.core.sources import REGISTRY
+traced = json.loads(sys.argv[1])
+sc = analysis.load_scenario("paper-uniform")
+out = []
+for i in range(9):
+    r = analysis.propagate(sc, traced=traced)
+    r.error[199].quantile(0.3)
+    per_call = r.sources.stop - r.sources.first
+    del r
+    gc.collect()
+    analysis.release_unused_sources()
+    out.append((REGISTRY.live_count(), REGISTRY.stored_count(), per_call))
+print(json.dumps(out))
+"""
+
+
 @pytest.mark.parametrize("traced", PATHS)
-def test_repeated_analyses_keep_the_registry_bounded(scenario, traced):
-    analysis.propagate(scenario, traced=traced)
-    _settle()
-    live0 = REGISTRY.live_count()
-    for _ in range(8):
-        r = analysis.propagate(scenario, traced=traced)
-        r.error[199].quantile(0.3)
-        per_call = r.sources.stop - r.sources.first
-        del r
-    _settle()
-    # each analysis registered ~800 sources; all of them are released again
-    assert per_call > 700
-    assert REGISTRY.live_count() <= live0
-    assert REGISTRY.stored_count() <= 4 * _MIN_CAPACITY
+def test_repeated_analyses_keep_the_registry_bounded(traced):
+    # in a fresh process: the registry's storage also depends on what else a process keeps
+    import json
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-c", _LOOP, json.dumps(traced)], capture_output=True, text=True,
+                          timeout=600, check=True)
+    counts = json.loads(proc.stdout)
+    # each analysis registered ~800 sources (noise, clip residuals and phantoms) ...
+    assert all(per_call > 700 for _, _, per_call in counts)
+    # ... and all of them are released again: nothing live is left, the storage is flat
+    assert [live for live, _, _ in counts] == [counts[0][0]] * len(counts) and counts[0][0] < 10
+    assert max(stored for _, stored, _ in counts) <= 2 * _MIN_CAPACITY
 
 
 @pytest.mark.parametrize("traced", PATHS)
@@ -63,7 +81,7 @@ def test_results_and_values_outlive_their_propagation(scenario, traced):
     r = analysis.propagate(scenario, traced=traced)
     d, p = r.error[150], r.power[199]
     ref = _stats(d) + _stats(p)
-    first = r.sources.first
+    ids1 = range(r.sources.first, r.sources.stop)
     del r
     r2 = analysis.propagate(scenario, traced=traced)
     v = r2.values[1][120]
@@ -74,7 +92,7 @@ def test_results_and_values_outlive_their_propagation(scenario, traced):
     for _ in range(10):                # enough released to compact the registry past both
         analysis.propagate(scenario, traced=traced)
     _settle()
-    assert REGISTRY.base > first       # the first analysis's sources were released ...
+    assert all(_released(i) for i in ids1)   # the first analysis's sources were released ...
     assert _stats(d) + _stats(p) == ref      # ... and its results did not need them
     # the second one's are kept by its value (moved to the registry's overflow or not)
     assert all(REGISTRY.sources[int(i)] is not None or REGISTRY.kind[int(i)] == 9 for i in ids)

@@ -31,6 +31,7 @@ import hashlib
 import json
 import math
 import os
+import stat
 from dataclasses import asdict, dataclass, fields
 from functools import lru_cache
 from pathlib import Path
@@ -191,8 +192,11 @@ def load_identified(params: PlantParams) -> IdentifiedModel:
     """The identified model for ``params``; StaleModelError if none was identified for them."""
     for directory in search_path():
         path = model_path(params, directory)
-        if path.is_file():
-            st = path.stat()
+        try:
+            st = os.stat(path)     # one stat per call: every analysis loads the model
+        except OSError:
+            continue
+        if stat.S_ISREG(st.st_mode):
             model = _read_model(str(path), st.st_mtime_ns, st.st_size)
             if model.fingerprint != fingerprint(params) or model.protocol != PROTOCOL:
                 raise StaleModelError(f"{path}: identified for other plant parameters or protocol; "

@@ -755,27 +755,60 @@ def _row_buffer(size):
     return buf
 
 
-def _register_block(ncol, code, col_err, noise):
-    """Register the compiled run's ``ncol`` new sources in one block (``SourceRegistry.add_block``)
-    in the run's order: a noise column as the source ``analysis.noise_sources`` made for its term
-    (the probe's registered row and Source object, ``noise[t][3]``), a clip residual as
-    ``clip.plan_sources`` makes it (ResidualSource(err_unit, "clip"), its object made on first
-    access), a phantom as ``add_phantom``. Returns the first id."""
-    nt = len(noise)
-    code = code[:ncol]
-    idx = np.where(code >= 0, code, nt - 1 - code)        # noise terms, then residual (-1), phantom (-2)
+#: The compiled run's noise by error terms (``_compiled_noise``); the terms are kept as keys, so
+#: an equal key is the same distribution objects. Oldest entry dropped beyond _NOISE_MAX.
+_NOISE: dict = {}
+_NOISE_MAX = 32
+
+
+def _compiled_noise(terms):
+    """(per term (mean, std, is_uniform), the registry rows of the run's kinds of source, their
+    Source objects) when every term is one new normal or uniform source per tick
+    (``traced_batch._noise_model``, which probes ``analysis.noise_sources``), else None. The rows
+    and objects are those of the probe's sources, kept as data (the probe's ids go with its
+    analysis): row j < len(terms) a noise source of term j, then a clip residual, a phantom;
+    cached per terms."""
+    try:
+        key = tuple(terms)
+        hit = _NOISE.get(key)
+    except TypeError:           # (a sample array's term is not hashable)
+        key, hit = None, None
+    if hit is not None:
+        return hit
+    from .traced_batch import _noise_model
+    noise = _noise_model(terms) if terms else None
+    if not noise:
+        return None
     sids = [t[3] for t in noise]
     # per kind: var, k3, k4, err, kind, slo, shi, unif, grp (as SourceRegistry.add / add_phantom)
-    table = [[col[s] for s in sids] for col in (REGISTRY.var, REGISTRY.k3, REGISTRY.k4, REGISTRY.err, REGISTRY.kind,
-                                                 REGISTRY.slo, REGISTRY.shi, REGISTRY.unif, REGISTRY.grp)]
     extra = ((1.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (KIND_CODES["residual"], KIND_CODES["phantom"]),
              (-_INF, 0.0), (_INF, 0.0), (0.0, 0.0), (-1, -1))
-    columns = [np.array(list(vals) + list(more))[idx] for vals, more in zip(table, extra)]
+    rows = tuple(np.array([col[s] for s in sids] + list(more))
+                 for col, more in zip((REGISTRY.var, REGISTRY.k3, REGISTRY.k4, REGISTRY.err, REGISTRY.kind,
+                                       REGISTRY.slo, REGISTRY.shi, REGISTRY.unif, REGISTRY.grp), extra))
+    objs = np.array([REGISTRY.sources[s] for s in sids] + [LAZY_RESIDUAL, None], dtype=object)
+    hit = ([t[:3] for t in noise], rows, objs)
+    if key is not None:
+        if len(_NOISE) >= _NOISE_MAX:
+            del _NOISE[next(iter(_NOISE))]
+        _NOISE[key] = hit
+    return hit
+
+
+def _register_block(ncol, code, col_err, rows, objs):
+    """Register the compiled run's ``ncol`` new sources in one block (``SourceRegistry.add_block``)
+    in the run's order: a noise column as the source ``analysis.noise_sources`` makes for its
+    term, a clip residual as ``clip.plan_sources`` makes it (ResidualSource(err_unit, "clip"), its
+    object made on first access), a phantom as ``add_phantom`` (``rows`` and ``objs`` of
+    ``_compiled_noise``). Returns the first id."""
+    code = code[:ncol]
+    nt = rows[0].shape[0] - 2
+    idx = np.where(code >= 0, code, nt - 1 - code)        # noise terms, then residual (-1), phantom (-2)
+    columns = [r[idx] for r in rows]
     # err: the kernel's for the clips' sources (a residual's beyond its unit, added as clip_plan)
     err = col_err[:ncol]
     columns[3] = np.where(code >= 0, columns[3], np.where(code == -1, RESIDUAL_ERR_UNIT + err, err))
-    objs = [REGISTRY.sources[s] for s in sids] + [LAZY_RESIDUAL, None]
-    return REGISTRY.add_block(columns, [objs[i] for i in idx.tolist()])
+    return REGISTRY.add_block(columns, objs[idx].tolist())
 
 
 def propagate_compiled(scenario, method_options, terms, n, pid=None):
@@ -790,13 +823,13 @@ def propagate_compiled(scenario, method_options, terms, n, pid=None):
     from . import analysis
     from . import batch_kernels as _k
     from .core.forms import BLOCK as _B
-    from .traced_batch import _noise_model
     t0 = time.perf_counter()
     model = scenario.control_model()
     pid = scenario.pid if pid is None else pid
-    noise = _noise_model(terms) if terms else None
-    if not noise:
+    compiled_noise = _compiled_noise(terms)
+    if compiled_noise is None:
         raise NotCompiled("the noise is not one new normal or uniform source per term and tick")
+    noise, noise_rows, noise_objs = compiled_noise
     (p0, b0), (p1, b1) = _program_arrays(model, pid, analysis.loop_step)
     if p0 is None:
         raise NotCompiled("a clip's input reads a clip's output")
@@ -818,7 +851,7 @@ def propagate_compiled(scenario, method_options, terms, n, pid=None):
     if fail:
         raise NotCompiled(f"tick {tick}: a clip's form leaves the core's closed form")
     REGISTRY.align()   # the run's sources from a block start, as the tape's (SourceRegistry.align)
-    base = _register_block(ncol, code, col_err, noise)
+    base = _register_block(ncol, code, col_err, noise_rows, noise_objs)
 
     def cols(k):
         w = int(width[k])

@@ -268,8 +268,13 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         except uq_wire.WireError:
             pass
 
+    in_run = [0]                    # distinct stamps of ticks 0 .. n_ticks - 1 among them
+
     def on_power(msg):
-        stamps.add(stamp_to_ns(msg.header.stamp))
+        ns = stamp_to_ns(msg.header.stamp)
+        if ns not in stamps:
+            stamps.add(ns)
+            in_run[0] += 0 <= tick_of_stamp(ns, dt) < n_ticks
         last_power[0] = float(msg.effort[0]) if msg.effort else None
 
     def on_clock(msg):
@@ -298,7 +303,7 @@ def run(config="paper-gaussian", iterations=None, seed=None, noise=None, realtim
         return COMPLETE_LINE.encode() in text
 
     def answered() -> int:
-        return sum(1 for ns in stamps if 0 <= tick_of_stamp(ns, dt) < n_ticks)
+        return in_run[0]      # (counted as they arrive: the loop asks after every callback)
 
     completion = ""
     executor = SingleThreadedExecutor()

@@ -312,7 +312,8 @@ def propagate_gains(scenario, gains, setpoints=None, iterations=None, noise=None
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
     m = g.shape[0]
     terms = sc.assumed_error_terms() if noise is None else sc.measurement_error_terms(noise)
-    model = _noise_model(terms)
+    compiled = _tr._compiled_noise(terms)      # (cached per terms: no probe sources after the first call)
+    model = None if compiled is None else compiled[0]
     method = np.full(m, "closed form", dtype=object)
     within = float(within)
     if not (math.isfinite(within) and within > 0):

@@ -59,6 +59,15 @@ def hermite_cdf_bound(law, M):
     return (L / M) ** 4 / 384.0 * float(np.abs(Fk) @ (np.arange(Fk.size) * math.pi / L) ** 3)
 
 
+def table_sizes(up_to):
+    """The batch's table sizes 2^j and 3 2^j (pixel_batch.table_cells), from 128 to up_to."""
+    out, m = [], 128
+    while m <= up_to:
+        out += [m, 3 * m // 2]
+        m *= 2
+    return sorted(out)
+
+
 def core_cells(kt):
     m = 256
     while m < 4 * kt:
@@ -304,8 +313,11 @@ def test_the_table_cells_keep_their_stated_bound(params, frames, condition):
         eb = hermite_cdf_bound(law, M)
         assert law.table_bound[0] == pytest.approx(L * eb, rel=1e-12)
         assert L * eb <= pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0]
-        # (the fewest: half as many would break the bound, or alias the series, or go below 256)
-        assert kt <= M <= core_cells(kt) and (M // 2 < max(256, kt) or L * hermite_cdf_bound(law, M // 2)
+        # (a table size, 2^j or 3 2^j; the fewest: the next smaller size would break the bound, or
+        # alias the series, or go below 256)
+        assert M in table_sizes(M)
+        smaller = max(m for m in table_sizes(M) if m < M)
+        assert kt <= M <= core_cells(kt) and (smaller < max(256, kt) or L * hermite_cdf_bound(law, smaller)
                                               > pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0])
         fewer += M < core_cells(kt)
         q = np.array([0.005, 0.05, 0.3, 0.5, 0.7, 0.95, 0.995])

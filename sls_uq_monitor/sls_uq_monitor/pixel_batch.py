@@ -969,8 +969,9 @@ TABLE_W1_SHARE = 0.05
 
 
 def table_cells(a, b, Fk, Kt, std, tolerance):
-    """Cells M per row of the cdf table and their error bound: the fewest (a power of two >= 256
-    and >= the row's terms, at most the core's ``CosDist`` table of >= 4 cells per term) whose
+    """Cells M per row of the cdf table and their error bound: the fewest (a table size, 2^j or
+    3 2^j, >= 256 and >= the row's terms, at most the core's ``CosDist`` table of >= 4 cells per
+    term) whose
     cubic Hermite interpolation keeps the table's W1 distance to the series' own cdf within
     TABLE_W1_SHARE of the COS target ``tolerance * std``. Bound: on a cell of width h = L / M the
     Hermite cubic through the exact F and f = F' errs by <= h^4 / 384 max |f'''| (the cdf's 4th
@@ -988,11 +989,11 @@ def table_cells(a, b, Fk, Kt, std, tolerance):
     def bound(m):
         return L * (L / m) ** 4 / 384.0 * d3
 
-    # the bound's M^-4 solved for M, then rounded up to a power of two (at least the row's terms:
-    # fewer cells would alias the series), one doubling where that rounding fell short
+    # the bound's M^-4 solved for M, then rounded up to a table size (at least the row's terms:
+    # fewer cells would alias the series), the next size where that rounding fell short
     need = np.sqrt(np.sqrt(L ** 5 * d3 / 384.0)) / np.sqrt(np.sqrt(np.maximum(limit, 1e-300)))
-    M = np.minimum(_power_of_two_at_least(np.fmax(need, Kt)), core)
-    M = np.where((M < core) & (bound(M) > limit), 2 * M, M)
+    M = np.minimum(_table_size_at_least(np.fmax(need, Kt)), core)
+    M = np.where((M < core) & (bound(M) > limit), np.minimum(_table_size_at_least(M + 1), core), M)
     return M, bound(M)
 
 
@@ -1000,6 +1001,16 @@ def _power_of_two_at_least(x):
     """The least power of two >= x and >= 256 (CosDist's smallest table), per element (int64)."""
     e = np.ceil(np.log2(np.maximum(np.asarray(x, dtype=float), 256.0)))
     return (2 ** np.minimum(e, 62)).astype(np.int64)
+
+
+def _table_size_at_least(x):
+    """The least M = 2^j or 3 2^j >= x and >= 256, per element (int64): the table's real FFT has
+    length 2 M, and pocketfft's radix-3 pass makes 3 2^j about as cheap per point as 2^j (measured:
+    a length-3072 rfft ~33 us, 4096 ~47 us), so the conditioned pixels' ~1350-1600 needed cells
+    take 1536, not 2048."""
+    p = _power_of_two_at_least(x)
+    three = 3 * (p // 4)                 # (3 2^j between p / 2 and p)
+    return np.where((three >= np.maximum(np.asarray(x, dtype=float), 256.0)) & (three >= 256), three, p)
 
 
 class RowLaws:

@@ -305,6 +305,35 @@ def test_uncertain_auxiliary_words_and_reflected_temperature(params, frames):
     assert abs(uq.evaluate(t, "exact", fallback=None).mean() - mlx.ta(params, f)) < 1e-3
 
 
+def test_aux_with_another_emissivity_is_a_fresh_aux_sharing_the_frame_quantities(params, frames):
+    # _Aux.with_emissivity (the batch's strata): the frame's quantities are the same objects (with
+    # uncertain auxiliary words: not recomputed with new residuals), those of the emissivity / Tr
+    # the numbers of a fresh _Aux -- for floats and for the core's uncertain values
+    from sls_uq_monitor import core as uq
+    f = frame_of(frames, 0)
+    words = [float(w) for w in f]
+    for i in (800, 778, 776):
+        words[i] = f[i] + uq.source(stats.uniform(-0.5, 1.0))
+    ctrl, sub = mlx.validate_frame(words)
+    mode = mlx._mode(ctrl, None)
+    base = mlx._Aux(params, words, ctrl, sub, mode, 0.95, None)
+    for em, tr in ((0.93, None), (uq.source(stats.uniform(0.94, 0.01)), 17.5)):
+        new = base.with_emissivity(em, tr)
+        fresh = mlx._Aux(params, words, ctrl, sub, mode, em, tr)
+        for name in ("vdd", "ta", "kgain", "dta", "dv", "pix_os_cp", "tak4"):
+            assert getattr(new, name) is getattr(base, name)
+        assert new.emissivity is em and base.emissivity == 0.95
+        for name in ("tr", "inv_em", "ta_r"):
+            a, b = getattr(new, name), getattr(fresh, name)
+            if isinstance(b, float):
+                assert a == b
+            else:
+                da, db = uq.evaluate(a, "exact", fallback=None), uq.evaluate(b, "exact", fallback=None)
+                assert da.mean() == pytest.approx(db.mean(), rel=1e-12)
+                assert da.std() == pytest.approx(db.std(), rel=1e-9)
+                assert da.std() > 0
+
+
 def _uq_pixel(params, f, word=True, eps=True):
     from sls_uq_monitor import core as uq
     words = [float(w) for w in f]

@@ -111,6 +111,7 @@ applies when storing them is not reproduced; the reference matches to 2.3e-4 deg
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 from importlib import resources
@@ -540,8 +541,6 @@ class _Aux:
         self.sub, self.mode = sub, mode
         self.vdd = _vdd(p, words, ctrl)
         self.ta = _ta(p, words, self.vdd)
-        self.emissivity = emissivity
-        self.tr = self.ta - TA_SHIFT if tr is None else tr
         self.kgain = p.gainEE / _signed(words[_W_GAIN])                           # 11.2.2.3
         dta, dv = self.ta - 25.0, self.vdd - 3.3
         self.dta, self.dv = dta, dv
@@ -552,11 +551,28 @@ class _Aux:
         self.pix_os_cp = (_signed(cp_word) * self.kgain
                           - cp_off * (1.0 + p.cpKta * dta) * (1.0 + p.cpKv * dv))
         self.cp_alpha = p.cpAlpha[sub]
+        self.tak4 = None
+        self._set_emissivity(emissivity, tr)
+
+    def _set_emissivity(self, emissivity, tr):
+        self.emissivity = emissivity
+        self.tr = self.ta - TA_SHIFT if tr is None else tr
         # 1/emissivity once: an uncertain emissivity is then linearised once, not twice
         self.inv_em = 1.0 / emissivity
-        tak4 = (self.ta + 273.15) ** 4
+        if self.tak4 is None:       # (after 1/emissivity: the order the values are created in)
+            self.tak4 = (self.ta + 273.15) ** 4
         trk4 = (self.tr + 273.15) ** 4
-        self.ta_r = trk4 - (trk4 - tak4) * self.inv_em                             # 11.2.2.9
+        self.ta_r = trk4 - (trk4 - self.tak4) * self.inv_em                        # 11.2.2.9
+
+    def with_emissivity(self, emissivity, tr):
+        """The same frame's quantities for another emissivity / reflected temperature: the ones
+        that do not depend on them (Vdd, Ta, gain, compensation pixel -- uncertain and costly when
+        the auxiliary words are) are these very values, only 1/emissivity and Ta_r recomputed
+        (the conditioned strata: as ``core.condition.replay`` reuses every node the stratified
+        source does not reach)."""
+        out = copy.copy(self)
+        out._set_emissivity(emissivity, tr)
+        return out
 
 
 def _g_range(params, t):

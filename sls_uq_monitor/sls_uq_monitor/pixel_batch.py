@@ -64,15 +64,15 @@ one COS series of the summed characteristic function (:func:`mixture_series`, th
 over all 768 pixels, bench).
 Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140 ms before this session's
 table rule and single conversion, ~450-600 ms before the kernels; the shares measured with them,
-under load): ~30 % the cdf tables (2048 cells per pixel: real FFTs of length 4096, two thirds
-of it, and ``pixel_kernels.table_quantiles``), ~25 % the mixture's series (4 cfs per COS term
+under load): ~30 % the cdf tables (1536 cells for most pixels, :func:`table_cells`: real FFTs of
+length 3072, ~60 % of it, and ``pixel_kernels.table_quantiles``), ~25 % the mixture's series (4 cfs per COS term
 and 1024 terms: the strata's tiny residuals no longer smooth the law's kinks;
 ``pixel_kernels.mixture_cf`` ~2/3 of it), ~30 % the conversion of 3072 rows (the product rule's
 nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``, ~1/3 of it; the rest ~50
-vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
-(~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms (of which the strata's ``_Aux``
-on the core's values ~1.2 ms), the mixture's series ~1.3 ms. The loops numpy cannot fuse are
-numba kernels (``pixel_kernels``).
+vectorised steps' numpy and Python work; the frame's auxiliary quantities once per frame,
+``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel
+(~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms, the mixture's series ~1.3 ms.
+The loops numpy cannot fuse are numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then
@@ -181,6 +181,18 @@ def _const(x, rows):
     return a
 
 
+def _is_core_value(v):
+    return hasattr(v, "form") and hasattr(v, "_o")
+
+
+def _shared_terms(space, value):
+    """(constant, columns, coefficients) of a core uncertain value in ``space`` (its sources'
+    registry columns, shared by every row)."""
+    c, a, o = value.form()
+    nz = np.flatnonzero(a)
+    return float(c), [space.registry(int(o + i)) for i in nz], a[nz]
+
+
 class Forms:
     """Affine forms ``c[i] + sum_j A[i, j] Z_ij`` of the rows i over the columns of ``space``
     (``Z_ij`` = the shared source of column j, or row i's own copy of it). Supports the
@@ -196,14 +208,11 @@ class Forms:
         """other as Forms of this space, or None for a constant (returned as an array)."""
         if isinstance(other, Forms):
             return other
-        if hasattr(other, "form") and hasattr(other, "_o"):        # a core UncertainValue: shared
-            c, a, o = other.form()
-            nz = np.flatnonzero(a)
-            cols = [self.space.registry(int(o + i)) for i in nz]
-            n = len(self.space.kind)
-            A = np.zeros((self.space.rows, n))
-            A[:, cols] = a[nz]
-            return Forms(self.space, np.full(self.space.rows, float(c)), A)
+        if _is_core_value(other):        # a core UncertainValue: shared
+            c, cols, a = _shared_terms(self.space, other)
+            A = np.zeros((self.space.rows, len(self.space.kind)))
+            A[:, cols] = a
+            return Forms(self.space, np.full(self.space.rows, c), A)
         return None
 
     def _new(self, c, A):
@@ -930,9 +939,10 @@ def mixture_series(comps, weights, tolerance):
             out = out + w[j] * e[j]
         return out
 
-    # the bound at every power-of-two K the doubling can ask for, all rows in one call (a call
-    # per K and row set cost ~0.1 ms each for a single pixel)
-    ks = 2 ** np.arange(int(math.log2(_al.K_MIN)), int(math.log2(_al.K_MAX)) + 1)
+    # the bound at every power-of-two K the search for the first K asks for (K_MIN..K_START_MAX;
+    # a doubling beyond, rare, calls bound itself), all rows in one call (a call per K and row
+    # set cost ~0.1 ms each for a single pixel)
+    ks = 2 ** np.arange(int(math.log2(_al.K_MIN)), int(math.log2(_al.K_START_MAX)) + 1)
     at_k = bound(ks[None, :] * (math.pi / width)[:, None], np.arange(rows))
 
     def tail(K, r):
@@ -1118,18 +1128,19 @@ class _AuxRows:
             # (the same value in every block: the same object, or equal plain numbers -- each
             # stratum's _Aux computes its own floats for the quantities that do not depend on it)
             if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
-                if hasattr(v, "_o") and hasattr(v, "form"):
-                    v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + v
+                if _is_core_value(v):
+                    v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0)))._lift(v)
             elif all(isinstance(u, float) for u in vals):     # (plain numbers per block: per row)
                 v = np.empty(space.rows)
                 for blk, u in zip(blocks, vals):
                     v[blk] = u
-            else:       # per block: each lifted on all rows (its sources' columns), its block's rows kept
-                lifted = [Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + u for u in vals]
+            else:       # per block: each block's rows its value's terms (its sources' columns)
+                terms = [_shared_terms(space, u) if _is_core_value(u) else (float(u), [], np.zeros(0))
+                         for u in vals]
                 c, A = np.empty(space.rows), np.zeros((space.rows, len(space.kind)))
-                for blk, f in zip(blocks, lifted):
-                    c[blk] = f.c[blk]
-                    A[blk, :f.A.shape[1]] = f.A[blk]
+                for blk, (c0, cols, a) in zip(blocks, terms):
+                    c[blk] = c0
+                    A[blk, cols] = a
                 v = Forms(space, c, A)
             setattr(self, name, v)
 
@@ -1169,7 +1180,9 @@ def stacked_temperatures(params, parts, quant_src, combos, *, pattern=None, rule
         w = np.array([float(frame_words[int(p)]) for p in pix])
         if quant_src is not None and np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
             raise mlx.Mlx90640Error("an uncertain frame word reaches the two's-complement wrap-around at 32767.5")
-        auxes += [mlx._Aux(params, frame_words, ctrl, sub, mode, em, t) for em, t in combos]
+        # (the frame's quantities once, only those of the emissivity / Tr per combination)
+        first = mlx._Aux(params, frame_words, ctrl, sub, mode, *combos[0])
+        auxes += [first] + [first.with_emissivity(em, t) for em, t in combos[1:]]
         blocks.append([slice(start + k * pix.size, start + (k + 1) * pix.size) for k in range(len(combos))])
         start += pix.size * len(combos)
         words.append(np.tile(w - np.where(w > 32767.5, 65536.0, 0.0), len(combos)))

@@ -561,3 +561,51 @@ def test_the_inputs_draw_independent_sources_from_one_frozen_law_per_range(frame
     assert src.emissivity._args[0].dist is uniform_law(0.93, 0.97)
     point = Inputs(frames, {}, (0.95, 0.95), None, False, False, "uq")
     assert point.emissivity == 0.95 and point.tr is None
+
+
+def test_the_benchmark_profile_names_the_batch_stages_and_kernels():
+    # bench_mlx90640 --profile: where the CLI's all-pixel batch spends its time (no time asserted)
+    from sls_uq_monitor import bench_mlx90640 as bench
+
+    text = bench.profile("quant-emissivity", 1, 60)
+    assert "768 pixels, conditioned; 1 batches" in text
+    for name in ("evaluate_pixels", "stacked_temperatures", "mixture_series", "mixture_cf", "rule_linearise",
+                 "table_quantiles"):
+        assert name in text
+
+
+def test_shared_column_layout_kernel_against_the_numpy_expression():
+    # pixel_kernels.shared_column_layout (pixel_batch._groups' stacked case) against the whole-array
+    # expression it replaced, on random rows: some with a block structure (as many columns per
+    # row, of the same kinds), some without; phantom (not real) columns; rows of one column
+    from sls_uq_monitor import pixel_kernels as pk
+
+    def ref(A, real, kind):
+        used = (A != 0.0) & real[None, :]
+        cnt = used.sum(axis=1)
+        if cnt[0] > 1 and np.all(cnt == cnt[0]):
+            cols = np.nonzero(used)[1].reshape(cnt.size, int(cnt[0]))
+            if np.all(kind[cols] == kind[cols][:1]):
+                return int(cnt[0]), bool(np.all(cols == cols[:1])), cols
+        return 0, False, None
+
+    rng = np.random.default_rng(0)
+    found = {True: 0, False: 0}
+    for _ in range(2000):
+        rows, n = int(rng.integers(1, 6)), int(rng.integers(1, 8))
+        A = rng.normal(size=(rows, n)) * (rng.random((rows, n)) < rng.choice([0.5, 0.9, 1.0]))
+        if rng.random() < 0.5:
+            A = np.zeros((rows, n))
+            k = int(rng.integers(0, n + 1))
+            for i in range(rows):
+                A[i, rng.choice(n, size=k, replace=False)] = rng.normal()
+        real = rng.random(n) < 0.8
+        kind = rng.choice([1, 8], size=n)
+        cols = np.empty((rows, n), dtype=np.int64)
+        m, same = pk.shared_column_layout(A, real, kind, cols)
+        rm, rs, rc = ref(A, real, kind)
+        assert (m, same) == (rm, rs)
+        if m:
+            assert np.array_equal(cols[:, :m], rc)
+            found[same] += 1
+    assert found[True] > 100 and found[False] > 20      # (measured 624 and 36)

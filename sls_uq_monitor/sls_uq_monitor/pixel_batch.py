@@ -389,13 +389,10 @@ def _groups(x, merge=False):
     if merge and x.space.rule == "product" and x.A.shape[0]:
         # (the usual stacked case directly: every row uses as many columns, of the same kinds in
         # the same order -- the merge below, without _row_groups' keys and a group per block)
-        used = (x.A != 0.0) & (var > 0.0)[None, :]
-        cnt = used.sum(axis=1)
-        if cnt[0] > 1 and np.all(cnt == cnt[0]):
-            cols = np.nonzero(used)[1].reshape(cnt.size, int(cnt[0]))
-            kr = kind[cols]
-            if np.all(kr == kr[:1]) and _product_eligible(kr[0]):
-                return [(np.arange(cnt.size), cols[0] if np.all(cols == cols[:1]) else cols)]
+        cols = np.empty(x.A.shape, dtype=np.int64)
+        m, same = _pk.shared_column_layout(np.ascontiguousarray(x.A), var > 0.0, kind, cols)
+        if m and _product_eligible(kind[cols[0, :m]]):
+            return [(np.arange(x.A.shape[0]), cols[0, :m].copy() if same else np.ascontiguousarray(cols[:, :m]))]
     groups = _row_groups(x.A, var, kind)
     if not merge or x.space.rule != "product" or len(groups) < 2:
         return groups
@@ -420,7 +417,8 @@ def _product_eligible(k):
 
 def _merged(x, idx, cols, kind):
     """_quadrature's product rule for a merged group (rows ``idx``, columns ``cols[i]`` per row)."""
-    yield idx, _product_rule(x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), kind[cols[0]])
+    A = x.A if idx.size == x.A.shape[0] and np.array_equal(idx, np.arange(idx.size)) else x.A[idx]
+    yield idx, _product_rule(x.c[idx], np.take_along_axis(A, cols, axis=1), kind[cols[0]])
 
 
 class _ProductRule:

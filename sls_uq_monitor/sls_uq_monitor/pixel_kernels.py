@@ -13,7 +13,8 @@ np.cos (tests/test_mlx90640_batch.py), far below what the numbers it feeds resol
 fuse a row's passes into one loop without (rows x n) temporaries: the cdf table and quantile
 inversion (:func:`table_quantiles`, one merge pass per row), the real FFT's input
 (:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's nodes, g
-at them and the moments (:func:`rule_linearise`) and the product's moments (:func:`product_moments`). Sums run in
+at them and the moments (:func:`rule_linearise`), the product's moments (:func:`product_moments`)
+and the stacked rows' columns (:func:`shared_column_layout`). Sums run in
 order (no fastmath: no reassociation), so results move from the numpy passes' by rounding only
 (batch vs per-pixel path: still <= ~1e-12 relative). No parallel (the cores are shared).
 Imported only by ``pixel_batch`` (numba's import and first call from its cache take ~1 s).
@@ -370,6 +371,35 @@ def product_moments(A, B, var, g3, k4, cx, cy, beta, mean, var_xy, res_var, cons
         mean[i] = m
         var_xy[i] = v
         res_var[i] = v - sb
+
+
+@njit(cache=True, error_model="numpy")
+def shared_column_layout(A, real, kind, cols):
+    """Whether every row of ``A`` uses (A[i, j] != 0 on a ``real`` column j) as many columns, of
+    the same kinds in the same order (``pixel_batch._groups``' stacked case): then their count m
+    (> 1), with each row's columns ascending in ``cols[:, :m]``, and whether all rows use row 0's
+    columns; else (0, False). One pass instead of ~8 whole-array numpy passes (~5 ms a batch)."""
+    rows, n = A.shape
+    m = 0
+    for j in range(n):
+        if A[0, j] != 0.0 and real[j]:
+            cols[0, m] = j
+            m += 1
+    if m < 2:
+        return 0, False
+    same = True
+    for i in range(1, rows):
+        c = 0
+        for j in range(n):
+            if A[i, j] != 0.0 and real[j]:
+                if c == m or kind[j] != kind[cols[0, c]]:
+                    return 0, False
+                cols[i, c] = j
+                same = same and j == cols[0, c]
+                c += 1
+        if c != m:
+            return 0, False
+    return m, same
 
 
 @njit(cache=True, error_model="numpy")

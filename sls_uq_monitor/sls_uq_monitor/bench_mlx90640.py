@@ -4,6 +4,7 @@ The exact method as the CLI runs it: conditioned on the uncertain emissivity (4 
 ``core.condition``); the unconditioned exact method's times (before conditioning) in the same run.
 
     python -m sls_uq_monitor.bench_mlx90640 [--repeats 3] [--case quant-emissivity] [--json]
+    python -m sls_uq_monitor.bench_mlx90640 --profile 25 [--case quant-emissivity]
 
 Per case (the shipped device and frames; ``quant-emissivity``: every pixel word x read as
 x + U(-0.5, 0.5) and emissivity U[0.93, 0.97], the issue's case; ``quant-aux-emissivity``: the
@@ -17,6 +18,9 @@ the largest relative differences of the two all-pixel results (mean, std, the 10
 core's COS-grid quadrature in every linearisation (``rule="core"``) instead of the product rule
 where the core's series converges by 512 terms (the default, ``pixel_batch``). The issue's targets (<= 10 ms for one
 pixel, <= 50 ms for all 768) are printed next to the figures, not asserted (tests never time).
+``--profile N``: instead, where the time of the CLI's all-pixel batch goes -- cProfile's N
+largest entries by own time and by cumulative time over ``repeats`` batches after a warm-up (the
+profiler's overhead inflates the many small Python calls, not the compiled kernels').
 """
 from __future__ import annotations
 
@@ -150,6 +154,36 @@ def report(res):
     return "\n".join(lines)
 
 
+def profile(case_name, repeats, top):
+    """cProfile of the conditioned all-pixel batch (the CLI's case): the ``top`` largest entries
+    by own time and by cumulative time, as text."""
+    import cProfile
+    import io
+    import pstats
+
+    from sls_thermal_plant import mlx90640 as mlx
+
+    from . import core as uq
+    from .mlx90640_cli import _measured_pixels
+
+    params = mlx.extract_parameters(mlx.load_eeprom())
+    frames = mlx.load_frames()
+    pixels = _measured_pixels(frames, None)
+    options = uq.options_for("exact")
+    case = CASES[case_name]
+    _batch(params, frames, pixels, case, options, condition=True)       # (warm-up: kernels loaded)
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(repeats):
+        _batch(params, frames, pixels, case, options, condition=True)
+    prof.disable()
+    out = io.StringIO()
+    out.write(f"{case_name}, {len(pixels)} pixels, conditioned; {repeats} batches (times: totals over them)\n")
+    for key in ("tottime", "cumulative"):
+        pstats.Stats(prof, stream=out).strip_dirs().sort_stats(key).print_stats(top)
+    return out.getvalue()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m sls_uq_monitor.bench_mlx90640", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -157,9 +191,16 @@ def main(argv=None) -> int:
                    help="case(s) to run (default: quant-emissivity and quant-aux-emissivity)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats after a warm-up (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    p.add_argument("--profile", type=int, metavar="N",
+                   help="instead: cProfile's N largest entries for the all-pixel batch of the (first) case")
     a = p.parse_args(argv)
     if a.repeats < 1:
         p.error("--repeats must be >= 1")
+    if a.profile is not None:
+        if a.profile < 1:
+            p.error("--profile must be >= 1")
+        print(profile((a.case or ["quant-emissivity"])[0], a.repeats, a.profile))
+        return 0
     res = run(a.case or ["quant-emissivity", "quant-aux-emissivity"], a.repeats)
     print(json.dumps(res) if a.json else report(res))
     return 0

@@ -64,15 +64,15 @@ one COS series of the summed characteristic function (:func:`mixture_series`, th
 over all 768 pixels, bench).
 Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140 ms before this session's
 table rule and single conversion, ~450-600 ms before the kernels; the shares measured with them,
-under load): ~30 % the cdf tables (2048 cells per pixel: real FFTs of length 4096, two thirds
-of it, and ``pixel_kernels.table_quantiles``), ~25 % the mixture's series (4 cfs per COS term
+under load): ~30 % the cdf tables (1536 cells for most pixels, :func:`table_cells`: real FFTs of
+length 3072, ~60 % of it, and ``pixel_kernels.table_quantiles``), ~25 % the mixture's series (4 cfs per COS term
 and 1024 terms: the strata's tiny residuals no longer smooth the law's kinks;
 ``pixel_kernels.mixture_cf`` ~2/3 of it), ~30 % the conversion of 3072 rows (the product rule's
 nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``, ~1/3 of it; the rest ~50
-vectorised steps' numpy and Python work), the rest bookkeeping. One pixel
-(~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms (of which the strata's ``_Aux``
-on the core's values ~1.2 ms), the mixture's series ~1.3 ms. The loops numpy cannot fuse are
-numba kernels (``pixel_kernels``).
+vectorised steps' numpy and Python work; the frame's auxiliary quantities once per frame,
+``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel
+(~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms, the mixture's series ~1.3 ms.
+The loops numpy cannot fuse are numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
 clip outside the closed form, non-finite moments, a one-source residual form): the caller then
@@ -181,6 +181,18 @@ def _const(x, rows):
     return a
 
 
+def _is_core_value(v):
+    return hasattr(v, "form") and hasattr(v, "_o")
+
+
+def _shared_terms(space, value):
+    """(constant, columns, coefficients) of a core uncertain value in ``space`` (its sources'
+    registry columns, shared by every row)."""
+    c, a, o = value.form()
+    nz = np.flatnonzero(a)
+    return float(c), [space.registry(int(o + i)) for i in nz], a[nz]
+
+
 class Forms:
     """Affine forms ``c[i] + sum_j A[i, j] Z_ij`` of the rows i over the columns of ``space``
     (``Z_ij`` = the shared source of column j, or row i's own copy of it). Supports the
@@ -196,14 +208,11 @@ class Forms:
         """other as Forms of this space, or None for a constant (returned as an array)."""
         if isinstance(other, Forms):
             return other
-        if hasattr(other, "form") and hasattr(other, "_o"):        # a core UncertainValue: shared
-            c, a, o = other.form()
-            nz = np.flatnonzero(a)
-            cols = [self.space.registry(int(o + i)) for i in nz]
-            n = len(self.space.kind)
-            A = np.zeros((self.space.rows, n))
-            A[:, cols] = a[nz]
-            return Forms(self.space, np.full(self.space.rows, float(c)), A)
+        if _is_core_value(other):        # a core UncertainValue: shared
+            c, cols, a = _shared_terms(self.space, other)
+            A = np.zeros((self.space.rows, len(self.space.kind)))
+            A[:, cols] = a
+            return Forms(self.space, np.full(self.space.rows, c), A)
         return None
 
     def _new(self, c, A):
@@ -380,13 +389,10 @@ def _groups(x, merge=False):
     if merge and x.space.rule == "product" and x.A.shape[0]:
         # (the usual stacked case directly: every row uses as many columns, of the same kinds in
         # the same order -- the merge below, without _row_groups' keys and a group per block)
-        used = (x.A != 0.0) & (var > 0.0)[None, :]
-        cnt = used.sum(axis=1)
-        if cnt[0] > 1 and np.all(cnt == cnt[0]):
-            cols = np.nonzero(used)[1].reshape(cnt.size, int(cnt[0]))
-            kr = kind[cols]
-            if np.all(kr == kr[:1]) and _product_eligible(kr[0]):
-                return [(np.arange(cnt.size), cols[0] if np.all(cols == cols[:1]) else cols)]
+        cols = np.empty(x.A.shape, dtype=np.int64)
+        m, same = _pk.shared_column_layout(np.ascontiguousarray(x.A), var > 0.0, kind, cols)
+        if m and _product_eligible(kind[cols[0, :m]]):
+            return [(np.arange(x.A.shape[0]), cols[0, :m].copy() if same else np.ascontiguousarray(cols[:, :m]))]
     groups = _row_groups(x.A, var, kind)
     if not merge or x.space.rule != "product" or len(groups) < 2:
         return groups
@@ -411,7 +417,8 @@ def _product_eligible(k):
 
 def _merged(x, idx, cols, kind):
     """_quadrature's product rule for a merged group (rows ``idx``, columns ``cols[i]`` per row)."""
-    yield idx, _product_rule(x.c[idx], np.take_along_axis(x.A[idx], cols, axis=1), kind[cols[0]])
+    A = x.A if idx.size == x.A.shape[0] and np.array_equal(idx, np.arange(idx.size)) else x.A[idx]
+    yield idx, _product_rule(x.c[idx], np.take_along_axis(A, cols, axis=1), kind[cols[0]])
 
 
 class _ProductRule:
@@ -930,9 +937,10 @@ def mixture_series(comps, weights, tolerance):
             out = out + w[j] * e[j]
         return out
 
-    # the bound at every power-of-two K the doubling can ask for, all rows in one call (a call
-    # per K and row set cost ~0.1 ms each for a single pixel)
-    ks = 2 ** np.arange(int(math.log2(_al.K_MIN)), int(math.log2(_al.K_MAX)) + 1)
+    # the bound at every power-of-two K the search for the first K asks for (K_MIN..K_START_MAX;
+    # a doubling beyond, rare, calls bound itself), all rows in one call (a call per K and row
+    # set cost ~0.1 ms each for a single pixel)
+    ks = 2 ** np.arange(int(math.log2(_al.K_MIN)), int(math.log2(_al.K_START_MAX)) + 1)
     at_k = bound(ks[None, :] * (math.pi / width)[:, None], np.arange(rows))
 
     def tail(K, r):
@@ -969,8 +977,9 @@ TABLE_W1_SHARE = 0.05
 
 
 def table_cells(a, b, Fk, Kt, std, tolerance):
-    """Cells M per row of the cdf table and their error bound: the fewest (a power of two >= 256
-    and >= the row's terms, at most the core's ``CosDist`` table of >= 4 cells per term) whose
+    """Cells M per row of the cdf table and their error bound: the fewest (a table size, 2^j or
+    3 2^j, >= 256 and >= the row's terms, at most the core's ``CosDist`` table of >= 4 cells per
+    term) whose
     cubic Hermite interpolation keeps the table's W1 distance to the series' own cdf within
     TABLE_W1_SHARE of the COS target ``tolerance * std``. Bound: on a cell of width h = L / M the
     Hermite cubic through the exact F and f = F' errs by <= h^4 / 384 max |f'''| (the cdf's 4th
@@ -988,11 +997,11 @@ def table_cells(a, b, Fk, Kt, std, tolerance):
     def bound(m):
         return L * (L / m) ** 4 / 384.0 * d3
 
-    # the bound's M^-4 solved for M, then rounded up to a power of two (at least the row's terms:
-    # fewer cells would alias the series), one doubling where that rounding fell short
+    # the bound's M^-4 solved for M, then rounded up to a table size (at least the row's terms:
+    # fewer cells would alias the series), the next size where that rounding fell short
     need = np.sqrt(np.sqrt(L ** 5 * d3 / 384.0)) / np.sqrt(np.sqrt(np.maximum(limit, 1e-300)))
-    M = np.minimum(_power_of_two_at_least(np.fmax(need, Kt)), core)
-    M = np.where((M < core) & (bound(M) > limit), 2 * M, M)
+    M = np.minimum(_table_size_at_least(np.fmax(need, Kt)), core)
+    M = np.where((M < core) & (bound(M) > limit), np.minimum(_table_size_at_least(M + 1), core), M)
     return M, bound(M)
 
 
@@ -1000,6 +1009,16 @@ def _power_of_two_at_least(x):
     """The least power of two >= x and >= 256 (CosDist's smallest table), per element (int64)."""
     e = np.ceil(np.log2(np.maximum(np.asarray(x, dtype=float), 256.0)))
     return (2 ** np.minimum(e, 62)).astype(np.int64)
+
+
+def _table_size_at_least(x):
+    """The least M = 2^j or 3 2^j >= x and >= 256, per element (int64): the table's real FFT has
+    length 2 M, and pocketfft's radix-3 pass makes 3 2^j about as cheap per point as 2^j (measured:
+    a length-3072 rfft ~33 us, 4096 ~47 us), so the conditioned pixels' ~1350-1600 needed cells
+    take 1536, not 2048."""
+    p = _power_of_two_at_least(x)
+    three = 3 * (p // 4)                 # (3 2^j between p / 2 and p)
+    return np.where((three >= np.maximum(np.asarray(x, dtype=float), 256.0)) & (three >= 256), three, p)
 
 
 class RowLaws:
@@ -1107,18 +1126,19 @@ class _AuxRows:
             # (the same value in every block: the same object, or equal plain numbers -- each
             # stratum's _Aux computes its own floats for the quantities that do not depend on it)
             if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
-                if hasattr(v, "_o") and hasattr(v, "form"):
-                    v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + v
+                if _is_core_value(v):
+                    v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0)))._lift(v)
             elif all(isinstance(u, float) for u in vals):     # (plain numbers per block: per row)
                 v = np.empty(space.rows)
                 for blk, u in zip(blocks, vals):
                     v[blk] = u
-            else:       # per block: each lifted on all rows (its sources' columns), its block's rows kept
-                lifted = [Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0))) + u for u in vals]
+            else:       # per block: each block's rows its value's terms (its sources' columns)
+                terms = [_shared_terms(space, u) if _is_core_value(u) else (float(u), [], np.zeros(0))
+                         for u in vals]
                 c, A = np.empty(space.rows), np.zeros((space.rows, len(space.kind)))
-                for blk, f in zip(blocks, lifted):
-                    c[blk] = f.c[blk]
-                    A[blk, :f.A.shape[1]] = f.A[blk]
+                for blk, (c0, cols, a) in zip(blocks, terms):
+                    c[blk] = c0
+                    A[blk, cols] = a
                 v = Forms(space, c, A)
             setattr(self, name, v)
 
@@ -1158,7 +1178,9 @@ def stacked_temperatures(params, parts, quant_src, combos, *, pattern=None, rule
         w = np.array([float(frame_words[int(p)]) for p in pix])
         if quant_src is not None and np.any(np.abs(w + quant_src.mu - 32767.5) < 10.0 * quant_src.sigma):
             raise mlx.Mlx90640Error("an uncertain frame word reaches the two's-complement wrap-around at 32767.5")
-        auxes += [mlx._Aux(params, frame_words, ctrl, sub, mode, em, t) for em, t in combos]
+        # (the frame's quantities once, only those of the emissivity / Tr per combination)
+        first = mlx._Aux(params, frame_words, ctrl, sub, mode, *combos[0])
+        auxes += [first] + [first.with_emissivity(em, t) for em, t in combos[1:]]
         blocks.append([slice(start + k * pix.size, start + (k + 1) * pix.size) for k in range(len(combos))])
         start += pix.size * len(combos)
         words.append(np.tile(w - np.where(w > 32767.5, 65536.0, 0.0), len(combos)))

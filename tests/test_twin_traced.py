@@ -30,8 +30,9 @@ LOCATION = {"mean", "std", "mode", "error_estimate", "truncation_bound"}
 BAD = {0, 1, 40, 41, 77}   # from tick 0: the plant state a number while the error is uncertain
 
 
-def _run(scenario, evaluator, ticks, noise_terms=None, switch=None, **kw):
-    """Per tick, per output (error, power): the published statistics as (names, values)."""
+def _run(scenario, evaluator, ticks, noise_terms=None, switch=None, dists=None, **kw):
+    """Per tick, per output (error, power): the published statistics as (names, values); each
+    tick's two distributions appended to ``dists`` when given."""
     twin = DistributionalTwin(scenario, evaluator=evaluator, noise_terms=noise_terms, **kw)
     rows = []
     for k in range(ticks):
@@ -42,6 +43,8 @@ def _run(scenario, evaluator, ticks, noise_terms=None, switch=None, **kw):
         for v in (tv.error, tv.power):
             s = summarize(twin.evaluate(v), LEVELS, twin.truncation_bound(v), Finite())
             d = s["dist"]
+            if dists is not None:
+                dists.append(d)
             names = list(SCALARS) + [f"q{j}" for j in range(len(s["quantiles"]))] + ["ci_lo", "ci_hi"] + \
                 ["cdf_0", "cdf_1", "carry"]
             vals = [s[n] for n in SCALARS] + list(s["quantiles"]) + list(s["ci95"]) + \
@@ -112,7 +115,8 @@ def test_switching_the_assumed_noise_mid_run():
 
 def test_evaluator_labels_and_fallbacks(monkeypatch):
     sc = load_scenario("paper-gaussian")
-    assert DistributionalTwin(sc).evaluator == "traced"
+    assert DistributionalTwin(sc).evaluator == "compiled"     # the default (test_twin_compiled.py)
+    assert DistributionalTwin(sc, evaluator="traced").evaluator == "traced"
     assert DistributionalTwin(sc, evaluator="objects").evaluator == "objects"
     ttr = DistributionalTwin(sc, method="ttr")
     assert ttr.evaluator.startswith("objects (traced fallback: method 'ttr'")
@@ -144,7 +148,7 @@ def test_traced_values_carry_the_form_only():
 
 def test_the_example_bags_recorded_monitor_outputs_are_reproduced():
     """bags/example (200 ticks of the whole graph, recorded with the monitor's object twin): the
-    traced twin gives every recorded statistic of /sls/uq/error and /sls/uq/power to <=
+    twin (its default evaluator, compiled) gives every recorded statistic of /sls/uq/error and /sls/uq/power to <=
     BAG_TOL (measured: identical on the recording CPU, an Intel Xeon; 9.8e-12 on an AMD EPYC,
     where numpy's SIMD kernels round reductions differently and the quantile inversions and
     200 ticks of feedback carry those last bits on)."""
@@ -156,7 +160,7 @@ def test_the_example_bags_recorded_monitor_outputs_are_reproduced():
     recs = {t: run.uq[t] for t in ("/sls/uq/error", "/sls/uq/power")}
     assert all(len(r) == sc.iterations for r in recs.values())
     twin = DistributionalTwin(sc)
-    assert twin.evaluator == "traced"
+    assert twin.evaluator == "compiled"
     worst = 0.0
     for k in range(sc.iterations):
         tv = twin.advance(merge=False)

@@ -812,7 +812,8 @@ def _weighted_squares(a, v):
 def single_run(n, mu_n, sd_n, unif_n,
                W0, C0, win0, c00, csym0, cin0, lo0, hi0, pc0,
                W1, C1, win1, c01, csym1, cin1, lo1, hi1, pc1,
-               E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err, block):
+               E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err, block,
+               reg0, reg_c0, var0, unif0, reg_out, reg_c_out):
     """The traced loop's ``n`` ticks for ONE gain set on the exact method's affine forms as dense
     coefficient rows over the run's sources (``traced.propagate_compiled``), every clip through
     the core's closed form (:func:`_clip`: ``clip.clip_plan``'s closed branch with the core's
@@ -839,7 +840,13 @@ def single_run(n, mu_n, sd_n, unif_n,
     residual, -2 a phantom) and col_err (the new source's err_unit; a residual's beyond
     RESIDUAL_ERR_UNIT). Returns (columns, failed
     tick, code): FAIL_CLIP_FORM where a clip's form leaves the closed form (the core would
-    integrate by quadrature), 0 when every tick ran."""
+    integrate by quadrature), 0 when every tick ran.
+
+    A run may start from given registers (the monitor's twin: one tick from its state): rows
+    ``reg0`` (R, m0) over m0 existing columns of variances ``var0`` and uniform flags ``unif0``,
+    constants ``reg_c0``; the new columns start at m0 (the analysis: m0 = 0). The last tick's
+    registers are copied into ``reg_out`` (R, >= columns) and ``reg_c_out`` (R,) when it is that
+    wide (else untouched)."""
     R = W1.shape[0] - 2
     nt = sd_n.shape[0]
     cap = col_code.shape[0]
@@ -852,6 +859,14 @@ def single_run(n, mu_n, sd_n, unif_n,
     reg_c = np.zeros(R)
     varc = np.zeros(cap)
     unifc = np.zeros(cap)
+    m0 = reg0.shape[1]
+    for r in range(R):
+        reg_c[r] = reg_c0[r]
+        for col in range(m0):
+            reg[r, col] = reg0[r, col]
+    for col in range(m0):
+        varc[col] = var0[col]
+        unifc[col] = unif0[col]
     cinp, fvar, _, fm, fR, fs, fbound, fk4, fvd, nb, bval, bmom = _form_scratch(ninp, ncl)
     bet = np.zeros(ncl)      # each clip's slope on its input's row (0 at a bound, 1 the identity)
     ccon = np.zeros(ncl)     # its constant
@@ -865,7 +880,9 @@ def single_run(n, mu_n, sd_n, unif_n,
     any_unif = False
     for t in range(nt):
         any_unif = any_unif or unif_n[t] != 0.0
-    ncol = 0
+    for col in range(m0):
+        any_unif = any_unif or unifc[col] != 0.0
+    ncol = m0
     pos = 0
     for k in range(n):
         first = k == 0
@@ -996,4 +1013,9 @@ def single_run(n, mu_n, sd_n, unif_n,
         reg, nxt = nxt, reg
         width[k] = ncol
         pos += wk
+    if reg_out.shape[1] >= ncol:
+        for r in range(R):
+            reg_c_out[r] = reg_c[r]
+            for col in range(ncol):
+                reg_out[r, col] = reg[r, col]
     return ncol, -1, 0

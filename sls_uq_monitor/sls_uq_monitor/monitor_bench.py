@@ -3,11 +3,13 @@ statistics), without ROS: latency p50/p99 over many ticks and memory growth (res
 
 ``python -m sls_uq_monitor.monitor_bench [--config paper-gaussian] [--ticks 10000] [--repeat 3] [--json]``
 
-Runs the twin's evaluators one after the other in the same process (``--evaluator both``, the
-default: ``traced``, the loop's traced tape on the affine forms, and ``objects``, loop_step on the
-core's value objects; their outputs are equal, ``tests/test_twin_traced.py``) and prints their
-figures side by side, with where a tick's time goes (the twin's tick; the exact distributions,
-``core.evaluate``; the published statistics). Absolute times with a machine description. (The real-time 64 Hz check is a graph run:
+Runs the twin's evaluators one after the other in the same process, their repeats interleaved
+(``--evaluator all``, the default: ``compiled``, one compiled call per tick where the closed form
+applies, else the tape; ``traced``, the loop's traced tape on the affine forms; ``objects``,
+loop_step on the core's value objects; their outputs are equal, ``tests/test_twin_compiled.py``,
+``tests/test_twin_traced.py``) and prints their figures side by side, with where a tick's time
+goes (the twin's tick; the exact distributions, ``core.evaluate``; the published statistics).
+Absolute times with a machine description. (The real-time 64 Hz check is a graph run:
 ``sls-uq run --realtime --control-rate 64``, see the README.) Timing never enters the tests.
 """
 from __future__ import annotations
@@ -25,7 +27,7 @@ from sls_thermal_plant.measurement_noise import format_noise_spec, parse_noise_s
 
 from .scenario import load_scenario
 from .twin import EVALUATORS, ONLINE_METHODS, DistributionalTwin
-from .warm_kernels import load_core_kernels
+from .warm_kernels import load_core_kernels, load_twin_kernels
 
 
 def machine() -> str:
@@ -43,7 +45,7 @@ CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 
 def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, window=0, noise=None,
-          evaluator="traced", clock="wall") -> dict:
+          evaluator="compiled", clock="wall") -> dict:
     """The monitor node's per-frame work without ROS. Latency = what the node reports: the twin's
     tick, both distributions and every published statistic; then, as the node does after
     publishing, the tick's values are dropped and a due merge runs ("housekeeping"). The work
@@ -52,6 +54,7 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
     (``twin.EVALUATORS``); the result's ``evaluator`` is what ran (a fallback says so). ``clock``:
     a key of :data:`CLOCKS` (``cpu``: every figure is this thread's CPU time, not latency)."""
     load_core_kernels()   # as the node does at start-up: no kernel loads lazily inside a timed tick
+    load_twin_kernels()
     scenario = load_scenario(config)
     if noise is not None:
         name, params = parse_noise_spec(noise)
@@ -133,7 +136,7 @@ def main(argv=None) -> int:
                    help="the camera's per-frame noise (and so the twin's), SPEC as `sls-uq run --noise` "
                         "(e.g. laplace:0,0.3536, t:5,0,0.3873, a mixture 0.5*norm:-0.3,0.4 + 0.5*norm:0.3,0.4); "
                         "default: the scenario's")
-    p.add_argument("--evaluator", default="both", choices=("both",) + EVALUATORS,
+    p.add_argument("--evaluator", default="all", choices=("all",) + EVALUATORS,
                    help="the twin's evaluator(s), run one after the other in this process (default: %(default)s)")
     p.add_argument("--repeat", type=int, default=1,
                    help="runs per evaluator (fresh twin each); the figures printed are the medians over the "
@@ -148,13 +151,14 @@ def main(argv=None) -> int:
             parse_noise_spec(a.noise)
         except ValueError as exc:
             p.error(f"argument --noise: {exc}")
-    evaluators = EVALUATORS if a.evaluator == "both" else (a.evaluator,)
+    evaluators = EVALUATORS if a.evaluator == "all" else (a.evaluator,)
     if a.repeat < 1:
         p.error("argument --repeat: must be >= 1")
     with threadpool_limits(limits=1, user_api="blas"):   # as the uq_monitor node runs
-        runs = [_median_run([bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise, evaluator=e,
-                                   clock=a.clock)
-                             for _ in range(a.repeat)]) for e in evaluators]
+        # the evaluators' repeats interleaved: a shared machine's slow minutes fall on all of them
+        raw = [[bench(a.config, a.ticks, a.method, window=a.window, noise=a.noise, evaluator=e, clock=a.clock)
+                for e in evaluators] for _ in range(a.repeat)]
+        runs = [_median_run([rep[i] for rep in raw]) for i in range(len(evaluators))]
     if a.json:
         print(json.dumps(runs if len(runs) > 1 else runs[0], indent=2))
         return 0
@@ -171,9 +175,9 @@ def main(argv=None) -> int:
               f"RSS {r['rss_mb']} MB" + (f"; medians of {r['repeats']} runs (latency p99 from "
                                          f"{r['latency_ms_p99_range'][0]:.3f} to {r['latency_ms_p99_range'][1]:.3f})"
                                          if r["repeats"] > 1 else ""))
-    if len(runs) == 2:
-        t, o = runs
-        print(f"  objects / traced: latency p50 {o['latency_ms_p50'] / t['latency_ms_p50']:.2f}x, "
+    t = runs[0]
+    for o in runs[1:]:
+        print(f"  {o['evaluator']} / {t['evaluator']}: latency p50 {o['latency_ms_p50'] / t['latency_ms_p50']:.2f}x, "
               f"p99 {o['latency_ms_p99'] / t['latency_ms_p99']:.2f}x; the twin's tick "
               f"{o['tick_ms_p50'] / t['tick_ms_p50']:.2f}x")
     return 0

@@ -706,6 +706,23 @@ _PROGRAMS: dict = {}
 _PROGRAMS_MAX = 32
 
 
+def program_arrays(prog):
+    """One traced Program as ``batch_kernels.single_run``'s arrays (W, C, win, c0, csym, cin, lo,
+    hi, pc) and its power clip's bounds (lo, hi) or None; (None, None) where a clip's input reads
+    a clip's output (single_run's clip inputs read only the registers and the noise)."""
+    inputs, clips, W, C, power_clip = _matrices(prog)
+    if any(np.any(w[prog.R + 1:]) for w, _ in inputs):
+        return None, None
+    arrs = (np.ascontiguousarray(W), np.ascontiguousarray(C),
+            np.array([w for w, _ in inputs]).reshape(len(inputs), W.shape[1]),
+            np.array([c for _, c in inputs], dtype=float),
+            np.array([cl[0] for cl in clips], dtype=np.int64), np.array([cl[1] for cl in clips], dtype=np.int64),
+            np.array([cl[2] for cl in clips], dtype=float), np.array([cl[3] for cl in clips], dtype=float),
+            -1 if power_clip is None else int(power_clip))
+    bounds = None if power_clip is None else (clips[power_clip][2], clips[power_clip][3])
+    return arrs, bounds
+
+
 def _program_arrays(model, pid, loop_step):
     """(first, general) program as ``batch_kernels.single_run``'s arrays (W, C, win, c0, csym,
     cin, lo, hi, pc) and each one's power clip bounds (lo, hi) or None -- arrays None where a clip's
@@ -713,20 +730,9 @@ def _program_arrays(model, pid, loop_step):
     key = (loop_step, repr(model), repr(pid))
     hit = _PROGRAMS.get(key)
     if hit is None:
-        out = []
-        for prog in trace_loop(model, pid, loop_step):
-            inputs, clips, W, C, power_clip = _matrices(prog)
-            if any(np.any(w[prog.R + 1:]) for w, _ in inputs):
-                out = [(None, None), (None, None)]     # single_run: clip inputs read no clip output
-                break
-            arrs = (np.ascontiguousarray(W), np.ascontiguousarray(C),
-                    np.array([w for w, _ in inputs]).reshape(len(inputs), W.shape[1]),
-                    np.array([c for _, c in inputs], dtype=float),
-                    np.array([cl[0] for cl in clips], dtype=np.int64), np.array([cl[1] for cl in clips], dtype=np.int64),
-                    np.array([cl[2] for cl in clips], dtype=float), np.array([cl[3] for cl in clips], dtype=float),
-                    -1 if power_clip is None else int(power_clip))
-            bounds = None if power_clip is None else (clips[power_clip][2], clips[power_clip][3])
-            out.append((arrs, bounds))
+        out = [program_arrays(prog) for prog in trace_loop(model, pid, loop_step)]
+        if any(arrs is None for arrs, _ in out):
+            out = [(None, None), (None, None)]
         if len(_PROGRAMS) >= _PROGRAMS_MAX:
             del _PROGRAMS[next(iter(_PROGRAMS))]
         hit = _PROGRAMS[key] = out
@@ -813,8 +819,11 @@ def propagate_compiled(scenario, method_options, terms, n, pid=None):
     mu = np.array([t[0] for t in noise], dtype=float)
     sd = np.array([t[1] for t in noise], dtype=float)
     unif = np.array([1.0 if t[2] else 0.0 for t in noise])
+    R = p1[0].shape[0] - 2
+    # from fresh registers: no columns before the run's, the last registers not kept
+    start = (np.zeros((R, 0)), np.zeros(R), np.zeros(0), np.zeros(0), np.zeros((R, 0)), np.zeros(R))
     ncol, tick, fail = _k.single_run(n, mu, sd, unif, *p0, *p1, E, Ec, P, Pc, PI, PIc, off, width, code, col_err,
-                                     _B)
+                                     _B, *start)
     if fail:
         raise NotCompiled(f"tick {tick}: a clip's form leaves the core's closed form")
     REGISTRY.align()   # the run's sources from a block start, as the tape's (SourceRegistry.align)

@@ -81,11 +81,11 @@ from sls_pid_controller.pid import PidState
 from . import analysis
 from . import core as uq
 from . import traced as _traced
-from .core.clip import clip_bounds
-from .core.forms import release_sources
+from .core.forms import BLOCK, _involves_other, release_sources
 from .core.graph import TRACED_OP
 from .core.merge import error_contribution, merge_state
-from .core.sources import REGISTRY
+from .core.linearise import RESIDUAL_ERR_UNIT
+from .core.sources import KIND_CODES, REGISTRY, ResidualSource
 from .core.value import from_form
 from .scenario import Scenario
 
@@ -101,9 +101,16 @@ DEFAULT_MERGE_EVERY = 64
 _REGISTERS = 3   # x, PidState.integral, PidState.prev_error: the loop's state between ticks
 
 
-#: The twin's evaluators: ``traced`` replays the loop's traced tape on the affine forms (method
-#: exact only), ``objects`` runs ``loop_step`` on the core's value objects.
-EVALUATORS = ("traced", "objects")
+#: The twin's evaluators: ``compiled`` runs the loop's traced program as one compiled call per
+#: tick where its closed form applies, else the tape; ``traced`` replays the traced tape on the
+#: affine forms (both method exact only); ``objects`` runs ``loop_step`` on the core's value objects.
+EVALUATORS = ("compiled", "traced", "objects")
+
+
+def _batch_kernels():
+    """``batch_kernels``, imported on first use (numba's import: a twin of another method never pays it)."""
+    from . import batch_kernels
+    return batch_kernels
 
 
 def bad_frame_step(model, pid, x, state, noise, safe_power):
@@ -125,13 +132,25 @@ def _value(v):
     return from_form(*v, TRACED_OP, (None,)) if type(v) is tuple else v
 
 
-def _tape_program(prog):
-    """(tape, output tape indices, the power clip's input index or None, its (lo, hi) bounds)."""
-    outs = [lin.i for lin in prog.outputs]
-    op = prog.tape[outs[-1]]
-    if op[0] == "clip":
-        return prog.tape, outs, op[1], clip_bounds(op[2], op[3])
-    return prog.tape, outs, None, None
+def _output_deps(prog):
+    """Per output of a traced Program, the bit mask of the tick's input symbols (registers 0..R-1,
+    the noise R) it depends on, through the clips too (structurally: the tape gives a form for an
+    output iff one of these inputs is a form)."""
+    inputs = prog.R + 1
+    clip_deps = {}
+
+    def deps(lin):
+        m = 0
+        for sym in lin.terms:
+            m |= (1 << sym) if sym < inputs else clip_deps[sym]
+        return m
+    for sym, lin, _, _ in prog.clips:
+        clip_deps[sym] = deps(lin)
+    return tuple(deps(lin) for lin in prog.outputs)
+
+
+#: the noise kinds the compiled tick takes (its kernel draws a new normal or uniform column)
+_NOISE_KINDS = (KIND_CODES["norm"], KIND_CODES["uniform"])
 
 
 class TwinError(ValueError):
@@ -153,7 +172,7 @@ class DistributionalTwin:
     """See the module docstring."""
 
     def __init__(self, scenario: Scenario, method: str = "exact", window: int = 0,
-                 merge_every: int = DEFAULT_MERGE_EVERY, noise_terms=None, evaluator: str = "traced",
+                 merge_every: int = DEFAULT_MERGE_EVERY, noise_terms=None, evaluator: str = "compiled",
                  **options):
         """``options``: the core's evaluation options (``core.evaluate`` keywords, e.g. size,
         samples, seed, tolerance); those of other methods are ignored, defaults are the core's
@@ -192,18 +211,20 @@ class DistributionalTwin:
             except (ValueError, TypeError) as exc:
                 raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             release_sources(probe.source_ids())
-        self.evaluator, self._programs = self._trace(evaluator)
+        self._label, self._programs, self._compiled = self._trace(evaluator)
         self.reset()
 
     def _trace(self, evaluator):
-        """(label, programs): the traced tick programs (first good tick, later good ticks, bad
-        frame) as :func:`_tape_program` tuples, or None with the reason the value objects run instead."""
+        """(label, programs, compiled): the traced tick programs (first good tick, later good
+        ticks, bad frame) as ``traced.tape_program`` tuples, or None with the reason the value
+        objects run instead; for ``compiled`` also each program's ``single_run`` arrays, its power
+        clip's bounds and :func:`_output_deps` (None with the reason when it cannot be compiled)."""
         if evaluator == "objects":
-            return "objects", None
+            return "objects", None, None
         if self.method != "exact":
-            return f"objects (traced fallback: method {self.method!r} replays the expression graph)", None
+            return f"objects (traced fallback: method {self.method!r} replays the expression graph)", None, None
         if self.options.params().get("fallback") is not None:
-            return "objects (traced fallback: fallback='mc' needs the expression graph)", None
+            return "objects (traced fallback: fallback='mc' needs the expression graph)", None, None
         from .analysis import loop_step
         safe = self.scenario.safe_power
         try:
@@ -212,8 +233,28 @@ class DistributionalTwin:
                      _traced.trace_tick(self.model, self.pid,
                                         lambda m, p, x, st, n: bad_frame_step(m, p, x, st, n, safe)))
         except _traced.TraceError as exc:
-            return f"objects (traced fallback: {exc})", None
-        return "traced", tuple(_tape_program(p) for p in progs)
+            return f"objects (traced fallback: {exc})", None, None
+        tapes = tuple(_traced.tape_program(p) for p in progs)
+        if evaluator == "traced":
+            return "traced", tapes, None
+        compiled = []
+        for p in progs:
+            arrs, bounds = _traced.program_arrays(p)
+            if arrs is None:
+                return "traced (compiled fallback: a clip's input reads a clip's output)", tapes, None
+            compiled.append((arrs, bounds, _output_deps(p)))
+        return "compiled", tapes, tuple(compiled)
+
+    @property
+    def evaluator(self) -> str:
+        """What runs the ticks: ``compiled``, ``traced`` (the tape), ``objects``, with the fallback
+        and its reason when one ran -- for ``compiled``, how many ticks the tape ran and why the
+        last of them did (e.g. ``compiled (tape on 3 of 500 ticks: a noise that is not normal or
+        uniform)``)."""
+        if self._compiled is None or not self.tape_ticks:
+            return self._label
+        return (f"compiled (tape on {self.tape_ticks} of {self.tape_ticks + self.compiled_ticks} ticks: "
+                f"{self.fallback_reason})")
 
     # ------------------------------------------------------------------------------------------
     def reset(self):
@@ -239,6 +280,9 @@ class DistributionalTwin:
         self._owned: list[int] = []            # registry ids created by this twin, not yet released
         self._to_release: list[int] = []       # ids merged away at the latest merge (see _merge)
         self.merges = 0
+        self.compiled_ticks = 0   # ticks the compiled evaluator ran, and those it left to the tape
+        self.tape_ticks = 0
+        self.fallback_reason = None
         REGISTRY.align()   # the same bits whatever this process computed before (SourceRegistry.align)
 
     def advance(self, merge: bool = True, bad_frame: bool = False) -> TickValues:
@@ -257,8 +301,10 @@ class DistributionalTwin:
         reg = REGISTRY
         n0 = reg.n
         sources = analysis.noise_sources(self._run_terms)
+        sids = []
         for term, v in zip(self._run_terms, sources):
             sid = int(v.source_ids()[0])
+            sids.append(sid)
             if not term.per_run:
                 self._noise_ids.append(sid)
             elif sid in self._handles:
@@ -268,7 +314,7 @@ class DistributionalTwin:
             self._handles[sid] = v
         noise = analysis.total(sources)
         if self._programs is not None:
-            error, power = self._advance_traced(noise, bad_frame)
+            error, power = self._advance_traced(noise, sids, bad_frame)
         elif bad_frame:
             self._x, self._state, error, power = bad_frame_step(self.model, self.pid, self._x, self._state,
                                                                 noise, self.scenario.safe_power)
@@ -282,11 +328,20 @@ class DistributionalTwin:
             self.merge_if_due()
         return out
 
-    def _advance_traced(self, noise, bad_frame):
-        """One tick through the traced program: its tape (``traced.replay_tape``) on the
-        registers' affine forms -- the objects' operations, clip plans and new sources in the same
-        order, so the same bits -- without building the expression graph."""
+    def _advance_traced(self, noise, sids, bad_frame):
+        """One tick through the traced program: compiled (:meth:`_advance_compiled`) where it
+        applies, else its tape (``traced.replay_tape``) on the registers' affine forms -- the
+        objects' operations, clip plans and new sources in the same order, so the same bits --
+        without building the expression graph."""
         which = 2 if bad_frame else (0 if self._pid_fresh else 1)
+        if self._compiled is not None:
+            out = self._advance_compiled(which, sids)
+            if out is not None:
+                self.compiled_ticks += 1
+                if not bad_frame:
+                    self._pid_fresh = False
+                return out
+            self.tape_ticks += 1
         tape, outs, power_in, bounds = self._programs[which]
         symbols = {0: self._regs[0], 1: self._regs[1], 2: self._regs[2], _REGISTERS: _as_form(noise)}
         vals = _traced.replay_tape(tape, symbols)
@@ -301,6 +356,91 @@ class DistributionalTwin:
         else:
             power = _value(power)
         return error, power
+
+    def _advance_compiled(self, which, sids):
+        """One tick of program ``which`` in ONE compiled call (``batch_kernels.single_run`` from
+        the registers' rows: the analysis' kernel, its clips the core's closed form) and its new
+        sources registered after it, in the tape's order (a residual as ``clip.plan_sources``
+        makes it, a phantom as ``add_phantom``). Equal to the tape to rounding (every published
+        statistic <= 1e-12, ``tests/test_twin_compiled.py``). None (nothing registered, the tape
+        runs the tick; ``self.fallback_reason`` says why) where it does not apply: a per-run or
+        non-normal/uniform noise, a form over other source kinds, a register below the registry's
+        dense range, or a clip outside the closed form."""
+        reg = REGISTRY
+        nt = len(sids)
+        nid = reg.n - nt     # the tick's noise sources: the newest ids, in term order
+        if sids != list(range(nid, reg.n)):
+            self.fallback_reason = "a per-run noise source"
+            return None
+        handles = self._handles
+        mu = np.empty(nt)
+        sd = np.empty(nt)
+        unif = np.empty(nt)
+        kinds = reg.kind[nid:reg.n]
+        for t, sid in enumerate(sids):
+            if kinds[t] not in _NOISE_KINDS:
+                self.fallback_reason = "a noise that is not normal or uniform"
+                return None
+            c, a, o = handles[sid].form()
+            mu[t], sd[t], unif[t] = c, a[sid - o], kinds[t] == _NOISE_KINDS[1]
+        regs = self._regs
+        o = nid - nid % BLOCK
+        mask = 1 << _REGISTERS        # the inputs that are forms: the noise, registers below
+        for i in range(_REGISTERS):
+            r = regs[i]
+            if type(r) is tuple:
+                mask |= 1 << i
+                if r[2] < o:
+                    o = r[2]
+                if _involves_other(r[2], r[1].shape[0], r[1]):
+                    self.fallback_reason = "a state over sources other than normal, uniform or a clip's"
+                    return None
+        if o < reg.base:
+            self.fallback_reason = "a state below the registry's dense range"
+            return None
+        arrs, bounds, deps = self._compiled[which]
+        m0 = nid - o
+        reg0 = np.zeros((_REGISTERS, m0))
+        reg_c = np.empty(_REGISTERS)
+        for i in range(_REGISTERS):
+            r = regs[i]
+            if type(r) is tuple:
+                j = r[2] - o
+                w = min(r[1].shape[0], m0 - j)   # (beyond: the block's zeros past the noise)
+                reg0[i, j:j + w] = r[1][:w]
+                reg_c[i] = r[0]
+            else:
+                reg_c[i] = r
+        cap = m0 + nt + arrs[4].shape[0]    # at most one new source per clip
+        wk = cap + (-cap) % BLOCK
+        rows = np.empty(3 * wk)
+        consts = np.empty(3)
+        cols = np.empty(2, dtype=np.int64)
+        code = np.empty(cap, dtype=np.int64)
+        col_err = np.empty(cap)
+        reg_out = np.zeros((_REGISTERS, wk))
+        reg_c_out = np.empty(_REGISTERS)
+        ncol, _, fail = _batch_kernels().single_run(
+            1, mu, sd, unif, *arrs, *arrs, rows[:wk], consts[0:1], rows[wk:2 * wk], consts[1:2],
+            rows[2 * wk:], consts[2:3], cols[0:1], cols[1:2], code, col_err, BLOCK,
+            reg0, reg_c, reg.var[o:nid], reg.unif[o:nid], reg_out, reg_c_out)
+        if fail:
+            self.fallback_reason = "a clip's form leaves the core's closed form"
+            return None
+        for col in range(m0 + nt, ncol):
+            err = float(col_err[col])
+            sid = reg.add(ResidualSource(RESIDUAL_ERR_UNIT + err, "clip")) if code[col] == -1 else reg.add_phantom(err)
+            assert sid == o + col, "the compiled tick's new sources out of the registry's order"
+        self._regs = [(float(reg_c_out[i]), reg_out[i], o) if deps[i] & mask else float(reg_c_out[i])
+                      for i in range(_REGISTERS)]
+        E, P, PI = rows[:wk], rows[wk:2 * wk], rows[2 * wk:]
+        error = _value((float(consts[0]), E, o)) if deps[_REGISTERS] & mask else float(consts[0])
+        if not deps[_REGISTERS + 1] & mask:
+            return error, float(consts[1])
+        if bounds is None:
+            return error, _value((float(consts[1]), P, o))
+        # a clip node over the unclamped form, as np.clip makes: its exact law keeps the clamp's masses
+        return error, from_form(float(consts[1]), P, o, "clip", (_value((float(consts[2]), PI, o)),) + bounds)
 
     def _register(self, i):
         """Register i (0 x, 1 integral, 2 previous error) of the traced state as a value."""

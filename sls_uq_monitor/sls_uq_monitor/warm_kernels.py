@@ -34,12 +34,24 @@ def load_core_kernels() -> None:
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode(), d.std()
 
 
+def load_twin_kernels() -> None:
+    """Load the twin's compiled tick (``batch_kernels.single_run``, ``twin.DistributionalTwin``'s
+    ``compiled`` evaluator) by two ticks of a paper-gaussian twin: the monitor does it at start-up
+    with :func:`load_core_kernels` (its dozen sources stay registered)."""
+    from .scenario import load_scenario
+    from .twin import DistributionalTwin
+
+    twin = DistributionalTwin(load_scenario("paper-gaussian"))
+    twin.advance(), twin.advance()
+
+
 def main() -> None:
     from . import analysis
     from .cli import main as cli_main
 
     t0 = time.perf_counter()
     load_core_kernels()
+    load_twin_kernels()
     for name in ("paper-gaussian", "paper-uniform"):
         res = analysis.propagate(name, iterations=120)   # the compiled single run (batch_kernels.single_run)
         res.error[119].quantile(0.5), res.power[119].quantile(0.5)

@@ -79,7 +79,7 @@ from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HE
 from .. import core as uq
 from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw, learned_noise_terms, noise_check_for
 from ..scenario import LEARNED
-from ..warm_kernels import load_core_kernels
+from ..warm_kernels import load_core_kernels, load_twin_kernels
 from ..twin import ONLINE_DEFAULTS, ONLINE_METHODS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
 from .summary import Finite, exceedance, finite_row, status_row, summarize
@@ -175,6 +175,7 @@ class UqMonitorNode(Node):
             # these sources), not in the first tick's frame callback: numba's import and cache
             # load stalled that callback past the wait for the controller's answer
             load_core_kernels()
+            load_twin_kernels()
         try:
             self.twin = DistributionalTwin(self.scenario, method=v["method"], window=v["window"],
                                            merge_every=v["merge_every"], noise_terms=terms,

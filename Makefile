@@ -9,7 +9,7 @@ KERNEL_STAMP := ros2_ws/install/.kernels
 # the numba kernels' sources (sls_uq_monitor.kernel_cache.KERNEL_SOURCES, checked by a test):
 # a change to one of them gives the kernels a fresh cache, compiled here again
 KERNEL_SOURCES := $(addprefix sls_uq_monitor/sls_uq_monitor/,core/cf_kernels.py pixel_kernels.py \
-	batch_kernels.py core/clip.py kernel_cache.py)
+	batch_kernels.py core/clip.py twin_kernels.py kernel_cache.py)
 PKG_FILES := $(shell find sls_graph sls_thermal_plant sls_pid_controller sls_uq_monitor \
 	\( -name package.xml -o -name setup.py -o -name setup.cfg -o -path '*/resource/*' \
 	   -o -path '*/config/*' -o -path '*/launch/*' \) -type f 2>/dev/null)

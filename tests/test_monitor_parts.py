@@ -156,6 +156,32 @@ def test_summaries_replace_non_finite_values_and_say_so():
     assert exceedance(SimpleNamespace(cdf=lambda x: 0.0 if x < 0 else 0.9), 2.5) == pytest.approx(0.1)
 
 
+def test_normal_quantiles_from_the_cached_levels_are_the_results_own_bits():
+    """summary.quantiles: a normal law and a clipped one from the levels' normal quantiles
+    computed once -- bit for bit the result's own quantile(), at any levels (0 and 1 too); other
+    laws by their own quantile()."""
+    import numpy as np
+    from scipy import stats
+
+    from sls_uq_monitor import core as uq
+    from sls_uq_monitor.core.result import ClippedDist, NormalDist
+    from sls_uq_monitor.monitor.summary import quantiles
+    rng = np.random.default_rng(3)
+    for levels in (np.concatenate((np.arange(1, 20) / 20, [0.025, 0.975])), np.array([0.0, 1e-12, 0.5, 1.0])):
+        for _ in range(50):
+            mu, sigma = rng.normal(0, 50), rng.uniform(1e-3, 30)
+            lo, hi = sorted(rng.normal(mu, 2 * sigma, 2))
+            for d in (NormalDist(mu, sigma), ClippedDist(NormalDist(mu, sigma), lo, hi),
+                      ClippedDist(NormalDist(mu, sigma), -math.inf, hi)):
+                got, want = quantiles(d, levels), np.asarray(d.quantile(levels))
+                assert got.tobytes() == want.tobytes()
+        x = uq.source(stats.uniform(-1, 2)) + uq.source(stats.norm(0, 0.3))
+        d = uq.evaluate(np.clip(x, -0.5, 2.0))
+        assert quantiles(d, levels).tobytes() == np.asarray(d.quantile(levels)).tobytes()
+    with pytest.raises(ValueError):
+        quantiles(NormalDist(0.0, 1.0), np.array([0.5, 1.5]))
+
+
 def test_the_status_row_carries_every_field_and_flags_a_non_finite_cdf():
     finite = Finite()
     rec = SimpleNamespace(tick=4, stamp=DT * 4, flags=0, missed=0, measured=166.0, power=1.2, latency_ms=1.0,

@@ -27,7 +27,7 @@ from sls_uq_monitor.core.result import MODE_PLATEAU_REL
 from sls_uq_monitor.core.sources import REGISTRY
 from sls_uq_monitor.scenario import load_scenario
 from sls_uq_monitor.twin import DistributionalTwin
-from test_twin_traced import _run
+from test_twin_traced import LEVELS, _run
 
 TOL = 1e-12
 BOUND_TOL = 1e-9
@@ -150,3 +150,37 @@ def test_the_compiled_tick_registers_the_tapes_sources():
     print(f"err units: max relative difference {diff.max():.3g} ({err_c[i]!r} vs {err_t[i]!r}, kind "
           f"{[r[1] for tick in got['traced'] for r in tick][i]})")
     assert diff.max() <= ERR_UNIT_TOL
+
+
+@pytest.mark.parametrize("name", ["paper-gaussian", "paper-uniform"])
+def test_the_closed_form_gaussian_laws_are_the_cores(name):
+    """The compiled twin's closed-form law of a tick's Gaussian error / power (``_normal_law``) is
+    bit for bit the result ``core.evaluate`` gives for the same value: its kind, parameters,
+    provenance (error estimate, details) and so every statistic. With uniform noise (non-Gaussian
+    terms) the core evaluates them all."""
+    from sls_uq_monitor import core as uq
+    from sls_uq_monitor.core.result import ClippedDist, NormalDist
+
+    twin = DistributionalTwin(load_scenario(name))
+    closed = 0
+    for k in range(150):
+        tv = twin.advance(merge=False, bad_frame=k in (0, 40, 41))
+        for v in (tv.error, tv.power):
+            got, want = twin.evaluate(v), uq.evaluate_with(v, twin.options)
+            assert type(got) is type(want)
+            if twin._normal_law(v) is not None:
+                closed += 1
+            for d in (got, want):
+                assert d.provenance.method == "exact" and d.provenance.requested == "exact"
+            assert got.provenance == want.provenance, (k, got.provenance, want.provenance)
+            base_g, base_w = (got.base, want.base) if type(got) is ClippedDist else (got, want)
+            if type(base_g) is NormalDist:
+                assert (base_g.mu, base_g.sigma) == (base_w.mu, base_w.sigma)
+            assert list(got.quantile(LEVELS)) == list(want.quantile(LEVELS))
+            assert (got.mean(), got.std(), got.skewness(), got.kurtosis(), got.mode()) == \
+                (want.mean(), want.std(), want.skewness(), want.kurtosis(), want.mode())
+        twin.merge_if_due()
+    if name == "paper-gaussian":
+        assert closed >= 2 * 150 - 10     # all but the first tick's single-source error and the bad frames' powers
+    else:
+        assert closed == 0

@@ -29,7 +29,7 @@ HERE = Path(__file__).resolve().parent
 # every module with compiled kernels, and every module whose functions or constants they compile in
 # (tests/test_kernel_cache.py checks the list against the kernel modules' imports)
 KERNEL_SOURCES = ("core/cf_kernels.py", "pixel_kernels.py", "batch_kernels.py", "core/clip.py",
-                  "kernel_cache.py")
+                  "twin_kernels.py", "kernel_cache.py")
 PRUNE_AFTER_S = 7 * 24 * 3600.0
 
 

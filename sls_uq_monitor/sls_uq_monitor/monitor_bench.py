@@ -23,8 +23,10 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from sls_graph.uq_wire import encode_dist
 from sls_thermal_plant.measurement_noise import format_noise_spec, parse_noise_spec
 
+from .monitor.summary import Finite, exceedance, summarize
 from .scenario import load_scenario
 from .twin import EVALUATORS, ONLINE_METHODS, DistributionalTwin
 from .warm_kernels import load_core_kernels, load_twin_kernels
@@ -73,12 +75,15 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
         twin.tracked_sources()
         ta = clock()
         te = ts = 0.0
-        for v in (tv.error, tv.power):
+        finite = Finite()
+        for v in (tv.error, tv.power):   # as the node's _predict (without the publishing)
             tb = clock()
             d = twin.evaluate(v)
             tc = clock()
-            d.quantile(levels), d.mean(), d.std(), d.skewness(), d.kurtosis(), d.mode(), d.cdf(0.0)
-            twin.truncation_bound(v)
+            st = summarize(d, levels, twin.truncation_bound(v), finite)
+            encode_dist(k, 0, st, st["quantiles"])
+            if v is tv.error:
+                exceedance(d, 2.5)
             te += tc - tb
             ts += clock() - tc
         t1 = clock()

@@ -47,7 +47,21 @@ until the merge after next (at least ``merge_every`` ticks); evaluating an older
 
 Evaluators (``evaluator=``, what ran in ``self.evaluator``)
 -------------------------------------------------------
-* ``traced`` (default, method ``exact``): the loop's step functions (``analysis.loop_step``, and
+* ``compiled`` (default, method ``exact``): the ``traced`` evaluator's programs, each tick ONE
+  compiled call (``batch_kernels.single_run``, the compiled analysis' kernel, started from the
+  registers' rows): the tick's outputs composed as small matrices times the registers' rows,
+  every clip by the core's closed form (``clip.clip_plan``'s closed branch), its new sources
+  registered after the call in the tape's order. Equal to the tape to rounding (every
+  distribution statistic <= 1e-12, measured <= 2.3e-13; the error bounds, sums of far-tail
+  estimates, <= 1e-9 of the std: ``tests/test_twin_compiled.py``). A tick outside that closed
+  form -- a noise that is not one new normal / uniform source per term (per-run terms, Laplace,
+  empirical ...), a state over other source kinds, a clip the core would integrate by
+  quadrature -- runs on the tape, and ``self.evaluator`` says how many did and why (``compiled
+  (tape on 80 of 150 ticks: a noise that is not normal or uniform)``). The latest tick's error
+  and power, when all their live terms are Gaussian, get their law in closed form from one
+  compiled pass over the form (``twin_kernels.gaussian_form``): the core's result objects and
+  provenance, bit for bit.
+* ``traced`` (method ``exact``; the reference and fallback of ``compiled``): the loop's step functions (``analysis.loop_step``, and
   :func:`bad_frame_step` for a bad frame) are traced ONCE on ``traced.Lin`` tracers (the same
   trace ``analysis.propagate`` uses); every tick replays the tracer's *tape* on the registers'
   affine forms (``traced.replay_tape``): the value objects' own float operations in their order,
@@ -63,15 +77,16 @@ Evaluators (``evaluator=``, what ran in ``self.evaluator``)
   replay the expression graph (``ttr``, ``mc``, the exact method's ``fallback='mc'``) and when the
   loop cannot be traced; ``self.evaluator`` then says ``'objects (traced fallback: <reason>)'``.
 
-Measured (``python -m sls_uq_monitor.monitor_bench``, both evaluators in one run): the traced
+Measured (``python -m sls_uq_monitor.monitor_bench``, the evaluators in one run): the traced
 tick itself is ~1.25x cheaper than the objects' (its clips' linearisation and the new sources are
-the same work); a tick's latency is dominated by the exact distributions and their statistics
-(``core.evaluate``), which both evaluators share.
+the same work), the compiled one ~1.5x cheaper than the traced (paper-gaussian: advance() p50
+240 vs 376 us, load ~4; the rest is the noise source, the registry and Python around the call).
 
 Pure Python, no ROS.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,10 +96,12 @@ from sls_pid_controller.pid import PidState
 from . import analysis
 from . import core as uq
 from . import traced as _traced
-from .core.forms import BLOCK, _involves_other, release_sources
+from .core.affine_law import IS_GAUSS
+from .core.forms import BLOCK, release_sources
 from .core.graph import TRACED_OP
 from .core.merge import error_contribution, merge_state
 from .core.linearise import RESIDUAL_ERR_UNIT
+from .core.result import ClippedDist, NormalDist, Provenance, stamp
 from .core.sources import KIND_CODES, REGISTRY, ResidualSource
 from .core.value import from_form
 from .scenario import Scenario
@@ -105,6 +122,17 @@ _REGISTERS = 3   # x, PidState.integral, PidState.prev_error: the loop's state b
 #: tick where its closed form applies, else the tape; ``traced`` replays the traced tape on the
 #: affine forms (both method exact only); ``objects`` runs ``loop_step`` on the core's value objects.
 EVALUATORS = ("compiled", "traced", "objects")
+
+
+def _gaussian(terms) -> bool:
+    """Every error term normal (the twin's Gaussian window, its closed-form laws)."""
+    return all(getattr(getattr(t.distribution, "dist", None), "name", "") == "norm" for t in terms)
+
+
+def _twin_kernels():
+    """``twin_kernels``, imported on first use (as :func:`_batch_kernels`)."""
+    from . import twin_kernels
+    return twin_kernels
 
 
 def _batch_kernels():
@@ -151,6 +179,9 @@ def _output_deps(prog):
 
 #: the noise kinds the compiled tick takes (its kernel draws a new normal or uniform column)
 _NOISE_KINDS = (KIND_CODES["norm"], KIND_CODES["uniform"])
+#: the kinds its closed form covers (its kernel reads a column's variance and uniform flag only)
+_COMPILED_KINDS = np.zeros(16, dtype=bool)
+_COMPILED_KINDS[list(_NOISE_KINDS) + [KIND_CODES["residual"], KIND_CODES["phantom"]]] = True
 
 
 class TwinError(ValueError):
@@ -200,7 +231,7 @@ class DistributionalTwin:
             self.noise_terms = tuple(scenario.assumed_error_terms() if noise_terms is None else noise_terms)
         except ValueError as exc:
             raise TwinError("noise_model", str(exc)) from exc
-        gaussian = all(getattr(getattr(t.distribution, "dist", None), "name", "") == "norm" for t in self.noise_terms)
+        gaussian = _gaussian(self.noise_terms)
         self.window = int(window) if window else (DEFAULT_WINDOW_GAUSSIAN if gaussian else DEFAULT_WINDOW)
         if self.window < 1:
             raise TwinError("window", f"window must be >= 1 (got {window})")
@@ -212,6 +243,11 @@ class DistributionalTwin:
                 raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             release_sources(probe.source_ids())
         self._label, self._programs, self._compiled = self._trace(evaluator)
+        # the exact method's plain options (no conditioning, no Monte Carlo fallback): the latest
+        # tick's Gaussian values get their law in closed form (evaluate)
+        self._closed_form = (evaluator == "compiled" and self._compiled is not None
+                             and self.options.params().get("condition_on", 0) is None)
+        self._gaussian_noise = gaussian   # (other noise: no tick's law is Gaussian, none is tried)
         self.reset()
 
     def _trace(self, evaluator):
@@ -280,6 +316,8 @@ class DistributionalTwin:
         self._owned: list[int] = []            # registry ids created by this twin, not yet released
         self._to_release: list[int] = []       # ids merged away at the latest merge (see _merge)
         self.merges = 0
+        self._latest = (None, None)   # the latest tick's (error, power) and its power's clip parts
+        self._clip_parts = None
         self.compiled_ticks = 0   # ticks the compiled evaluator ran, and those it left to the tape
         self.tape_ticks = 0
         self.fallback_reason = None
@@ -314,7 +352,9 @@ class DistributionalTwin:
             self._handles[sid] = v
         noise = analysis.total(sources)
         if self._programs is not None:
+            self._clip_parts = None
             error, power = self._advance_traced(noise, sids, bad_frame)
+            self._latest = (error, power)
         elif bad_frame:
             self._x, self._state, error, power = bad_frame_step(self.model, self.pid, self._x, self._state,
                                                                 noise, self.scenario.safe_power)
@@ -352,7 +392,9 @@ class DistributionalTwin:
         error = _value(error)
         if power_in is not None and type(power) is tuple and type(vals[power_in]) is tuple:
             # a clip node over the unclamped form, as np.clip makes: its exact law keeps the clamp's masses
-            power = from_form(*power, "clip", (_value(vals[power_in]),) + bounds)
+            inner = _value(vals[power_in])
+            power = from_form(*power, "clip", (inner,) + bounds)
+            self._clip_parts = (power, inner) + bounds
         else:
             power = _value(power)
         return error, power
@@ -392,11 +434,12 @@ class DistributionalTwin:
                 mask |= 1 << i
                 if r[2] < o:
                     o = r[2]
-                if _involves_other(r[2], r[1].shape[0], r[1]):
-                    self.fallback_reason = "a state over sources other than normal, uniform or a clip's"
-                    return None
         if o < reg.base:
             self.fallback_reason = "a state below the registry's dense range"
+            return None
+        # (every id the rows span, used or not: a released one of another kind is a fallback too)
+        if not _COMPILED_KINDS[reg.kind[o:nid]].all():
+            self.fallback_reason = "a state over sources other than normal, uniform or a clip's"
             return None
         arrs, bounds, deps = self._compiled[which]
         m0 = nid - o
@@ -440,7 +483,10 @@ class DistributionalTwin:
         if bounds is None:
             return error, _value((float(consts[1]), P, o))
         # a clip node over the unclamped form, as np.clip makes: its exact law keeps the clamp's masses
-        return error, from_form(float(consts[1]), P, o, "clip", (_value((float(consts[2]), PI, o)),) + bounds)
+        inner = _value((float(consts[2]), PI, o))
+        power = from_form(float(consts[1]), P, o, "clip", (inner,) + bounds)
+        self._clip_parts = (power, inner) + bounds
+        return error, power
 
     def _register(self, i):
         """Register i (0 x, 1 integral, 2 previous error) of the traced state as a value."""
@@ -471,6 +517,7 @@ class DistributionalTwin:
                 raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             release_sources(probe.source_ids())
         self.noise_terms = terms
+        self._gaussian_noise = _gaussian(terms)
         # per-run terms among them start their draw now (the current run's sources stay in the state)
         self._run_terms = tuple(t.next_run() for t in terms)
 
@@ -492,8 +539,47 @@ class DistributionalTwin:
 
     def evaluate(self, value):
         """The distribution of a tick's value with the twin's method and options (a seeded
-        method's seed advances with the tick)."""
+        method's seed advances with the tick). The latest tick's error and power, when their live
+        terms are all Gaussian, in closed form here (:meth:`_normal_law`), else by ``core.evaluate``."""
+        if self._closed_form and self._gaussian_noise and (value is self._latest[0] or value is self._latest[1]):
+            d = self._normal_law(value)
+            if d is not None:
+                return d
         return uq.evaluate_with(value, self.options.reseeded(self.tick))
+
+    def _normal_law(self, value):
+        """The exact method's result for the latest tick's error or power (a clip of a traced form)
+        whose live terms are all Gaussian and at least two: what ``core.evaluate`` returns for it
+        (``core.exact.evaluate_exact``: the form's ``NormalDist``, for the power clipped; the same
+        provenance and details), from one compiled pass over the form (``twin_kernels.gaussian_form``:
+        the same sums, so the same bits, ``tests/test_twin_compiled.py``) instead of the core's
+        general path; None otherwise."""
+        if type(value) is not uq.UncertainValue:
+            return None
+        parts = self._clip_parts
+        clipped = parts is not None and value is parts[0]
+        c, a, o = (parts[1] if clipped else value).form()
+        n = a.shape[0]
+        reg = REGISTRY
+        if n == 0 or o < reg.base:
+            return None
+        ok, m, s2, approx = _twin_kernels().gaussian_form(a, reg.var[o:o + n], reg.kind[o:o + n], reg.err[o:o + n],
+                                                          IS_GAUSS)
+        if not ok or m < 2:    # (one term: the core's single-source law)
+            return None
+        d = base = NormalDist(c, math.sqrt(s2))
+        base.numeric_error = 0.0
+        base.details["cos_terms"] = 0
+        if clipped:
+            d = ClippedDist(base, parts[2], parts[3])
+            d.numeric_error = 0.0
+            d.details.update(base.details)
+            d.details["clip_mass_lo"] = d.mass_lo
+            d.details["clip_mass_hi"] = d.mass_hi
+        d.details["tolerance"] = self.options.tolerance
+        d.details["approximation_error"] = approx
+        d.details["numeric_error"] = 0.0
+        return stamp(d, Provenance("exact", "exact", self.options, float(0.0 + approx), info=d.details))
 
     # ------------------------------------------------------------------------------------------
     def state_values(self):

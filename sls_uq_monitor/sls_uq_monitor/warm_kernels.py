@@ -35,14 +35,17 @@ def load_core_kernels() -> None:
 
 
 def load_twin_kernels() -> None:
-    """Load the twin's compiled tick (``batch_kernels.single_run``, ``twin.DistributionalTwin``'s
-    ``compiled`` evaluator) by two ticks of a paper-gaussian twin: the monitor does it at start-up
-    with :func:`load_core_kernels` (its dozen sources stay registered)."""
+    """Load the twin's compiled kernels (its tick, ``batch_kernels.single_run``; its closed-form
+    Gaussian laws, ``twin_kernels``) by three ticks of a paper-gaussian twin, their values
+    evaluated: the monitor does it at start-up with :func:`load_core_kernels` (the twin's dozen
+    sources stay registered)."""
     from .scenario import load_scenario
     from .twin import DistributionalTwin
 
     twin = DistributionalTwin(load_scenario("paper-gaussian"))
-    twin.advance(), twin.advance()
+    for _ in range(3):
+        tv = twin.advance()
+        twin.evaluate(tv.error).std(), twin.evaluate(tv.power).std()
 
 
 def main() -> None:

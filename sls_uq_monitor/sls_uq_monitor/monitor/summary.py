@@ -8,8 +8,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import special
 
 from sls_graph import uq_wire as W
+
+from ..core.result import ClippedDist, NormalDist, check_quantile_levels
 
 
 class Finite:
@@ -27,12 +30,37 @@ class Finite:
         return replacement
 
 
+#: the standard normal's quantiles at a levels array (its bytes), for :func:`quantiles`
+_NORMAL_Z: dict = {}
+
+
+def quantiles(d, levels) -> np.ndarray:
+    """``d.quantile(levels)`` as a float array. A normal law (the exact method's Gaussian forms),
+    or one clipped (the loop's power), from the standard normal's quantiles at ``levels``
+    computed once: the same operations as ``NormalDist`` / ``ClippedDist.quantile`` on them, so
+    the same bits, without re-checking and re-inverting the levels every tick."""
+    t = type(d)
+    base = d.base if t is ClippedDist else d
+    if type(base) is not NormalDist:
+        return np.atleast_1d(np.asarray(d.quantile(levels), dtype=float))
+    key = levels.tobytes()
+    z = _NORMAL_Z.get(key)
+    if z is None:
+        if len(_NORMAL_Z) >= 16:
+            _NORMAL_Z.clear()
+        z = _NORMAL_Z[key] = special.ndtri(check_quantile_levels(levels))
+    q = base.mu + base.sigma * z
+    return q if t is NormalDist else np.minimum(np.maximum(q, d.lo), d.hi)
+
+
 def summarize(d, levels, truncation_bound, finite: Finite) -> dict:
     """Statistics of the result ``d`` keyed as ``uq_wire.DIST_STATS``, plus 'quantiles' (at
     ``levels[:-2]``), 'ci95' (at ``levels[-2:]``, 0.025 and 0.975) and 'dist' (``d``)."""
-    qs = np.atleast_1d(np.asarray(d.quantile(levels), dtype=float))
+    qs = quantiles(d, np.asarray(levels, dtype=float))
     info = getattr(d, "info", {}) or {}
     est = d.error_estimate
+    # (all finite, the usual case: one check instead of one per quantile)
+    published = qs[:-2].tolist() if np.isfinite(qs).all() else [finite(q) for q in qs[:-2]]
     return {
         "mean": finite(d.mean()), "std": finite(d.std()),
         "skewness": finite(d.skewness(), 0.0, counted=False), "kurtosis": finite(d.kurtosis(), 3.0, counted=False),
@@ -41,7 +69,7 @@ def summarize(d, levels, truncation_bound, finite: Finite) -> dict:
         "mass_upper": finite(info.get("clip_mass_hi", 0.0)),
         "error_estimate": -1.0 if est is None else finite(est, -1.0),
         "truncation_bound": finite(truncation_bound),
-        "quantiles": [finite(q) for q in qs[:-2]],
+        "quantiles": published,
         "ci95": (finite(qs[-2]), finite(qs[-1])), "dist": d,
     }
 

@@ -184,3 +184,13 @@ def test_the_closed_form_gaussian_laws_are_the_cores(name):
         assert closed >= 2 * 150 - 10     # all but the first tick's single-source error and the bad frames' powers
     else:
         assert closed == 0
+
+
+def test_two_noise_terms_per_tick():
+    """A normal and a uniform term per tick (e.g. the camera's error and a rounding term): two new
+    columns per tick in the compiled tick, in the terms' order."""
+    sc = load_scenario("paper-gaussian")
+    terms = tuple(sc.measurement_error_terms(stats.norm(0.05, 0.3))) + \
+        tuple(sc.measurement_error_terms(stats.uniform(-0.4, 0.8)))
+    c, _ = _check(sc, 100, noise_terms=terms, window=24, merge_every=16)
+    assert c.evaluator == "compiled" and c.tape_ticks == 0

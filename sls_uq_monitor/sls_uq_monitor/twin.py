@@ -129,16 +129,17 @@ def _gaussian(terms) -> bool:
     return all(getattr(getattr(t.distribution, "dist", None), "name", "") == "norm" for t in terms)
 
 
-def _twin_kernels():
-    """``twin_kernels``, imported on first use (as :func:`_batch_kernels`)."""
-    from . import twin_kernels
-    return twin_kernels
+_KERNELS: list = []
 
 
-def _batch_kernels():
-    """``batch_kernels``, imported on first use (numba's import: a twin of another method never pays it)."""
-    from . import batch_kernels
-    return batch_kernels
+def _kernels():
+    """(``batch_kernels``, ``twin_kernels``), imported on first use (numba's import: a twin of
+    another method never pays it), then returned from here (an import statement in a function
+    costs ~4 us per call, several per tick)."""
+    if not _KERNELS:
+        from . import batch_kernels, twin_kernels
+        _KERNELS.extend((batch_kernels, twin_kernels))
+    return _KERNELS
 
 
 def bad_frame_step(model, pid, x, state, noise, safe_power):
@@ -463,7 +464,7 @@ class DistributionalTwin:
         col_err = np.empty(cap)
         reg_out = np.zeros((_REGISTERS, wk))
         reg_c_out = np.empty(_REGISTERS)
-        ncol, _, fail = _batch_kernels().single_run(
+        ncol, _, fail = _kernels()[0].single_run(
             1, mu, sd, unif, *arrs, *arrs, rows[:wk], consts[0:1], rows[wk:2 * wk], consts[1:2],
             rows[2 * wk:], consts[2:3], cols[0:1], cols[1:2], code, col_err, BLOCK,
             reg0, reg_c, reg.var[o:nid], reg.unif[o:nid], reg_out, reg_c_out)
@@ -563,7 +564,7 @@ class DistributionalTwin:
         reg = REGISTRY
         if n == 0 or o < reg.base:
             return None
-        ok, m, s2, approx = _twin_kernels().gaussian_form(a, reg.var[o:o + n], reg.kind[o:o + n], reg.err[o:o + n],
+        ok, m, s2, approx = _kernels()[1].gaussian_form(a, reg.var[o:o + n], reg.kind[o:o + n], reg.err[o:o + n],
                                                           IS_GAUSS)
         if not ok or m < 2:    # (one term: the core's single-source law)
             return None

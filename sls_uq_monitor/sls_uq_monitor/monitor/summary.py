@@ -59,8 +59,9 @@ def summarize(d, levels, truncation_bound, finite: Finite) -> dict:
     qs = quantiles(d, np.asarray(levels, dtype=float))
     info = getattr(d, "info", {}) or {}
     est = d.error_estimate
-    # (all finite, the usual case: one check instead of one per quantile)
-    published = qs[:-2].tolist() if np.isfinite(qs).all() else [finite(q) for q in qs[:-2]]
+    # (all finite, the usual case: the list as it is, without a Finite call per quantile)
+    ql = qs.tolist()
+    published = ql[:-2] if all(map(math.isfinite, ql)) else [finite(q) for q in ql[:-2]]
     return {
         "mean": finite(d.mean()), "std": finite(d.std()),
         "skewness": finite(d.skewness(), 0.0, counted=False), "kurtosis": finite(d.kurtosis(), 3.0, counted=False),
@@ -70,7 +71,7 @@ def summarize(d, levels, truncation_bound, finite: Finite) -> dict:
         "error_estimate": -1.0 if est is None else finite(est, -1.0),
         "truncation_bound": finite(truncation_bound),
         "quantiles": published,
-        "ci95": (finite(qs[-2]), finite(qs[-1])), "dist": d,
+        "ci95": (finite(ql[-2]), finite(ql[-1])), "dist": d,
     }
 
 

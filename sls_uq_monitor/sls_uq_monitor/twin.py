@@ -424,8 +424,8 @@ class DistributionalTwin:
             if kinds[t] not in _NOISE_KINDS:
                 self.fallback_reason = "a noise that is not normal or uniform"
                 return None
-            c, a, o = handles[sid].form()
-            mu[t], sd[t], unif[t] = c, a[sid - o], kinds[t] == _NOISE_KINDS[1]
+            cn, an, on = handles[sid].form()
+            mu[t], sd[t], unif[t] = cn, an[sid - on], kinds[t] == _NOISE_KINDS[1]
         regs = self._regs
         o = nid - nid % BLOCK
         mask = 1 << _REGISTERS        # the inputs that are forms: the noise, registers below

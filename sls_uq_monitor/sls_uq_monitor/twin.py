@@ -47,7 +47,21 @@ until the merge after next (at least ``merge_every`` ticks); evaluating an older
 
 Evaluators (``evaluator=``, what ran in ``self.evaluator``)
 -------------------------------------------------------
-* ``traced`` (default, method ``exact``): the loop's step functions (``analysis.loop_step``, and
+* ``compiled`` (default, method ``exact``): the ``traced`` evaluator's programs, each tick ONE
+  compiled call (``batch_kernels.single_run``, the compiled analysis' kernel, started from the
+  registers' rows): the tick's outputs composed as small matrices times the registers' rows,
+  every clip by the core's closed form (``clip.clip_plan``'s closed branch), its new sources
+  registered after the call in the tape's order. Equal to the tape to rounding (every
+  distribution statistic <= 1e-12, measured <= 2.3e-13; the error bounds, sums of far-tail
+  estimates, <= 1e-9 of the std: ``tests/test_twin_compiled.py``). A tick outside that closed
+  form -- a noise that is not one new normal / uniform source per term (per-run terms, Laplace,
+  empirical ...), a state over other source kinds, a clip the core would integrate by
+  quadrature -- runs on the tape, and ``self.evaluator`` says how many did and why (``compiled
+  (tape on 80 of 150 ticks: a noise that is not normal or uniform)``). The latest tick's error
+  and power, when all their live terms are Gaussian, get their law in closed form from one
+  compiled pass over the form (``twin_kernels.gaussian_form``): the core's result objects and
+  provenance, bit for bit.
+* ``traced`` (method ``exact``; the reference and fallback of ``compiled``): the loop's step functions (``analysis.loop_step``, and
   :func:`bad_frame_step` for a bad frame) are traced ONCE on ``traced.Lin`` tracers (the same
   trace ``analysis.propagate`` uses); every tick replays the tracer's *tape* on the registers'
   affine forms (``traced.replay_tape``): the value objects' own float operations in their order,
@@ -63,15 +77,16 @@ Evaluators (``evaluator=``, what ran in ``self.evaluator``)
   replay the expression graph (``ttr``, ``mc``, the exact method's ``fallback='mc'``) and when the
   loop cannot be traced; ``self.evaluator`` then says ``'objects (traced fallback: <reason>)'``.
 
-Measured (``python -m sls_uq_monitor.monitor_bench``, both evaluators in one run): the traced
+Measured (``python -m sls_uq_monitor.monitor_bench``, the evaluators in one run): the traced
 tick itself is ~1.25x cheaper than the objects' (its clips' linearisation and the new sources are
-the same work); a tick's latency is dominated by the exact distributions and their statistics
-(``core.evaluate``), which both evaluators share.
+the same work), the compiled one ~1.5x cheaper than the traced (paper-gaussian: advance() p50
+240 vs 376 us, load ~4; the rest is the noise source, the registry and Python around the call).
 
 Pure Python, no ROS.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,11 +96,13 @@ from sls_pid_controller.pid import PidState
 from . import analysis
 from . import core as uq
 from . import traced as _traced
-from .core.clip import clip_bounds
-from .core.forms import release_sources
+from .core.affine_law import IS_GAUSS
+from .core.forms import BLOCK, release_sources
 from .core.graph import TRACED_OP
 from .core.merge import error_contribution, merge_state
-from .core.sources import REGISTRY
+from .core.linearise import RESIDUAL_ERR_UNIT
+from .core.result import ClippedDist, NormalDist, Provenance, stamp
+from .core.sources import KIND_CODES, REGISTRY, ResidualSource
 from .core.value import from_form
 from .scenario import Scenario
 
@@ -101,9 +118,28 @@ DEFAULT_MERGE_EVERY = 64
 _REGISTERS = 3   # x, PidState.integral, PidState.prev_error: the loop's state between ticks
 
 
-#: The twin's evaluators: ``traced`` replays the loop's traced tape on the affine forms (method
-#: exact only), ``objects`` runs ``loop_step`` on the core's value objects.
-EVALUATORS = ("traced", "objects")
+#: The twin's evaluators: ``compiled`` runs the loop's traced program as one compiled call per
+#: tick where its closed form applies, else the tape; ``traced`` replays the traced tape on the
+#: affine forms (both method exact only); ``objects`` runs ``loop_step`` on the core's value objects.
+EVALUATORS = ("compiled", "traced", "objects")
+
+
+def _gaussian(terms) -> bool:
+    """Every error term normal (the twin's Gaussian window, its closed-form laws)."""
+    return all(getattr(getattr(t.distribution, "dist", None), "name", "") == "norm" for t in terms)
+
+
+_KERNELS: list = []
+
+
+def _kernels():
+    """(``batch_kernels``, ``twin_kernels``), imported on first use (numba's import: a twin of
+    another method never pays it), then returned from here (an import statement in a function
+    costs ~4 us per call, several per tick)."""
+    if not _KERNELS:
+        from . import batch_kernels, twin_kernels
+        _KERNELS.extend((batch_kernels, twin_kernels))
+    return _KERNELS
 
 
 def bad_frame_step(model, pid, x, state, noise, safe_power):
@@ -125,13 +161,28 @@ def _value(v):
     return from_form(*v, TRACED_OP, (None,)) if type(v) is tuple else v
 
 
-def _tape_program(prog):
-    """(tape, output tape indices, the power clip's input index or None, its (lo, hi) bounds)."""
-    outs = [lin.i for lin in prog.outputs]
-    op = prog.tape[outs[-1]]
-    if op[0] == "clip":
-        return prog.tape, outs, op[1], clip_bounds(op[2], op[3])
-    return prog.tape, outs, None, None
+def _output_deps(prog):
+    """Per output of a traced Program, the bit mask of the tick's input symbols (registers 0..R-1,
+    the noise R) it depends on, through the clips too (structurally: the tape gives a form for an
+    output iff one of these inputs is a form)."""
+    inputs = prog.R + 1
+    clip_deps = {}
+
+    def deps(lin):
+        m = 0
+        for sym in lin.terms:
+            m |= (1 << sym) if sym < inputs else clip_deps[sym]
+        return m
+    for sym, lin, _, _ in prog.clips:
+        clip_deps[sym] = deps(lin)
+    return tuple(deps(lin) for lin in prog.outputs)
+
+
+#: the noise kinds the compiled tick takes (its kernel draws a new normal or uniform column)
+_NOISE_KINDS = (KIND_CODES["norm"], KIND_CODES["uniform"])
+#: the kinds its closed form covers (its kernel reads a column's variance and uniform flag only)
+_COMPILED_KINDS = np.zeros(16, dtype=bool)
+_COMPILED_KINDS[list(_NOISE_KINDS) + [KIND_CODES["residual"], KIND_CODES["phantom"]]] = True
 
 
 class TwinError(ValueError):
@@ -153,7 +204,7 @@ class DistributionalTwin:
     """See the module docstring."""
 
     def __init__(self, scenario: Scenario, method: str = "exact", window: int = 0,
-                 merge_every: int = DEFAULT_MERGE_EVERY, noise_terms=None, evaluator: str = "traced",
+                 merge_every: int = DEFAULT_MERGE_EVERY, noise_terms=None, evaluator: str = "compiled",
                  **options):
         """``options``: the core's evaluation options (``core.evaluate`` keywords, e.g. size,
         samples, seed, tolerance); those of other methods are ignored, defaults are the core's
@@ -181,7 +232,7 @@ class DistributionalTwin:
             self.noise_terms = tuple(scenario.assumed_error_terms() if noise_terms is None else noise_terms)
         except ValueError as exc:
             raise TwinError("noise_model", str(exc)) from exc
-        gaussian = all(getattr(getattr(t.distribution, "dist", None), "name", "") == "norm" for t in self.noise_terms)
+        gaussian = _gaussian(self.noise_terms)
         self.window = int(window) if window else (DEFAULT_WINDOW_GAUSSIAN if gaussian else DEFAULT_WINDOW)
         if self.window < 1:
             raise TwinError("window", f"window must be >= 1 (got {window})")
@@ -192,18 +243,25 @@ class DistributionalTwin:
             except (ValueError, TypeError) as exc:
                 raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             release_sources(probe.source_ids())
-        self.evaluator, self._programs = self._trace(evaluator)
+        self._label, self._programs, self._compiled = self._trace(evaluator)
+        # the exact method's plain options (no conditioning, no Monte Carlo fallback): the latest
+        # tick's Gaussian values get their law in closed form (evaluate)
+        self._closed_form = (evaluator == "compiled" and self._compiled is not None
+                             and self.options.params().get("condition_on", 0) is None)
+        self._gaussian_noise = gaussian   # (other noise: no tick's law is Gaussian, none is tried)
         self.reset()
 
     def _trace(self, evaluator):
-        """(label, programs): the traced tick programs (first good tick, later good ticks, bad
-        frame) as :func:`_tape_program` tuples, or None with the reason the value objects run instead."""
+        """(label, programs, compiled): the traced tick programs (first good tick, later good
+        ticks, bad frame) as ``traced.tape_program`` tuples, or None with the reason the value
+        objects run instead; for ``compiled`` also each program's ``single_run`` arrays, its power
+        clip's bounds and :func:`_output_deps` (None with the reason when it cannot be compiled)."""
         if evaluator == "objects":
-            return "objects", None
+            return "objects", None, None
         if self.method != "exact":
-            return f"objects (traced fallback: method {self.method!r} replays the expression graph)", None
+            return f"objects (traced fallback: method {self.method!r} replays the expression graph)", None, None
         if self.options.params().get("fallback") is not None:
-            return "objects (traced fallback: fallback='mc' needs the expression graph)", None
+            return "objects (traced fallback: fallback='mc' needs the expression graph)", None, None
         from .analysis import loop_step
         safe = self.scenario.safe_power
         try:
@@ -212,8 +270,28 @@ class DistributionalTwin:
                      _traced.trace_tick(self.model, self.pid,
                                         lambda m, p, x, st, n: bad_frame_step(m, p, x, st, n, safe)))
         except _traced.TraceError as exc:
-            return f"objects (traced fallback: {exc})", None
-        return "traced", tuple(_tape_program(p) for p in progs)
+            return f"objects (traced fallback: {exc})", None, None
+        tapes = tuple(_traced.tape_program(p) for p in progs)
+        if evaluator == "traced":
+            return "traced", tapes, None
+        compiled = []
+        for p in progs:
+            arrs, bounds = _traced.program_arrays(p)
+            if arrs is None:
+                return "traced (compiled fallback: a clip's input reads a clip's output)", tapes, None
+            compiled.append((arrs, bounds, _output_deps(p)))
+        return "compiled", tapes, tuple(compiled)
+
+    @property
+    def evaluator(self) -> str:
+        """What runs the ticks: ``compiled``, ``traced`` (the tape), ``objects``, with the fallback
+        and its reason when one ran -- for ``compiled``, how many ticks the tape ran and why the
+        last of them did (e.g. ``compiled (tape on 3 of 500 ticks: a noise that is not normal or
+        uniform)``)."""
+        if self._compiled is None or not self.tape_ticks:
+            return self._label
+        return (f"compiled (tape on {self.tape_ticks} of {self.tape_ticks + self.compiled_ticks} ticks: "
+                f"{self.fallback_reason})")
 
     # ------------------------------------------------------------------------------------------
     def reset(self):
@@ -239,6 +317,11 @@ class DistributionalTwin:
         self._owned: list[int] = []            # registry ids created by this twin, not yet released
         self._to_release: list[int] = []       # ids merged away at the latest merge (see _merge)
         self.merges = 0
+        self._latest = (None, None)   # the latest tick's (error, power) and its power's clip parts
+        self._clip_parts = None
+        self.compiled_ticks = 0   # ticks the compiled evaluator ran, and those it left to the tape
+        self.tape_ticks = 0
+        self.fallback_reason = None
         REGISTRY.align()   # the same bits whatever this process computed before (SourceRegistry.align)
 
     def advance(self, merge: bool = True, bad_frame: bool = False) -> TickValues:
@@ -257,8 +340,10 @@ class DistributionalTwin:
         reg = REGISTRY
         n0 = reg.n
         sources = analysis.noise_sources(self._run_terms)
+        sids = []
         for term, v in zip(self._run_terms, sources):
             sid = int(v.source_ids()[0])
+            sids.append(sid)
             if not term.per_run:
                 self._noise_ids.append(sid)
             elif sid in self._handles:
@@ -268,7 +353,9 @@ class DistributionalTwin:
             self._handles[sid] = v
         noise = analysis.total(sources)
         if self._programs is not None:
-            error, power = self._advance_traced(noise, bad_frame)
+            self._clip_parts = None
+            error, power = self._advance_traced(noise, sids, bad_frame)
+            self._latest = (error, power)
         elif bad_frame:
             self._x, self._state, error, power = bad_frame_step(self.model, self.pid, self._x, self._state,
                                                                 noise, self.scenario.safe_power)
@@ -282,11 +369,20 @@ class DistributionalTwin:
             self.merge_if_due()
         return out
 
-    def _advance_traced(self, noise, bad_frame):
-        """One tick through the traced program: its tape (``traced.replay_tape``) on the
-        registers' affine forms -- the objects' operations, clip plans and new sources in the same
-        order, so the same bits -- without building the expression graph."""
+    def _advance_traced(self, noise, sids, bad_frame):
+        """One tick through the traced program: compiled (:meth:`_advance_compiled`) where it
+        applies, else its tape (``traced.replay_tape``) on the registers' affine forms -- the
+        objects' operations, clip plans and new sources in the same order, so the same bits --
+        without building the expression graph."""
         which = 2 if bad_frame else (0 if self._pid_fresh else 1)
+        if self._compiled is not None:
+            out = self._advance_compiled(which, sids)
+            if out is not None:
+                self.compiled_ticks += 1
+                if not bad_frame:
+                    self._pid_fresh = False
+                return out
+            self.tape_ticks += 1
         tape, outs, power_in, bounds = self._programs[which]
         symbols = {0: self._regs[0], 1: self._regs[1], 2: self._regs[2], _REGISTERS: _as_form(noise)}
         vals = _traced.replay_tape(tape, symbols)
@@ -297,9 +393,100 @@ class DistributionalTwin:
         error = _value(error)
         if power_in is not None and type(power) is tuple and type(vals[power_in]) is tuple:
             # a clip node over the unclamped form, as np.clip makes: its exact law keeps the clamp's masses
-            power = from_form(*power, "clip", (_value(vals[power_in]),) + bounds)
+            inner = _value(vals[power_in])
+            power = from_form(*power, "clip", (inner,) + bounds)
+            self._clip_parts = (power, inner) + bounds
         else:
             power = _value(power)
+        return error, power
+
+    def _advance_compiled(self, which, sids):
+        """One tick of program ``which`` in ONE compiled call (``batch_kernels.single_run`` from
+        the registers' rows: the analysis' kernel, its clips the core's closed form) and its new
+        sources registered after it, in the tape's order (a residual as ``clip.plan_sources``
+        makes it, a phantom as ``add_phantom``). Equal to the tape to rounding (every published
+        statistic <= 1e-12, ``tests/test_twin_compiled.py``). None (nothing registered, the tape
+        runs the tick; ``self.fallback_reason`` says why) where it does not apply: a per-run or
+        non-normal/uniform noise, a form over other source kinds, a register below the registry's
+        dense range, or a clip outside the closed form."""
+        reg = REGISTRY
+        nt = len(sids)
+        nid = reg.n - nt     # the tick's noise sources: the newest ids, in term order
+        if sids != list(range(nid, reg.n)):
+            self.fallback_reason = "a per-run noise source"
+            return None
+        handles = self._handles
+        mu = np.empty(nt)
+        sd = np.empty(nt)
+        unif = np.empty(nt)
+        kinds = reg.kind[nid:reg.n]
+        for t, sid in enumerate(sids):
+            if kinds[t] not in _NOISE_KINDS:
+                self.fallback_reason = "a noise that is not normal or uniform"
+                return None
+            cn, an, on = handles[sid].form()
+            mu[t], sd[t], unif[t] = cn, an[sid - on], kinds[t] == _NOISE_KINDS[1]
+        regs = self._regs
+        o = nid - nid % BLOCK
+        mask = 1 << _REGISTERS        # the inputs that are forms: the noise, registers below
+        for i in range(_REGISTERS):
+            r = regs[i]
+            if type(r) is tuple:
+                mask |= 1 << i
+                if r[2] < o:
+                    o = r[2]
+        if o < reg.base:
+            self.fallback_reason = "a state below the registry's dense range"
+            return None
+        # (every id the rows span, used or not: a released one of another kind is a fallback too)
+        if not _COMPILED_KINDS[reg.kind[o:nid]].all():
+            self.fallback_reason = "a state over sources other than normal, uniform or a clip's"
+            return None
+        arrs, bounds, deps = self._compiled[which]
+        m0 = nid - o
+        reg0 = np.zeros((_REGISTERS, m0))
+        reg_c = np.empty(_REGISTERS)
+        for i in range(_REGISTERS):
+            r = regs[i]
+            if type(r) is tuple:
+                j = r[2] - o
+                w = min(r[1].shape[0], m0 - j)   # (beyond: the block's zeros past the noise)
+                reg0[i, j:j + w] = r[1][:w]
+                reg_c[i] = r[0]
+            else:
+                reg_c[i] = r
+        cap = m0 + nt + arrs[4].shape[0]    # at most one new source per clip
+        wk = cap + (-cap) % BLOCK
+        rows = np.empty(3 * wk)
+        consts = np.empty(3)
+        cols = np.empty(2, dtype=np.int64)
+        code = np.empty(cap, dtype=np.int64)
+        col_err = np.empty(cap)
+        reg_out = np.zeros((_REGISTERS, wk))
+        reg_c_out = np.empty(_REGISTERS)
+        ncol, _, fail = _kernels()[0].single_run(
+            1, mu, sd, unif, *arrs, *arrs, rows[:wk], consts[0:1], rows[wk:2 * wk], consts[1:2],
+            rows[2 * wk:], consts[2:3], cols[0:1], cols[1:2], code, col_err, BLOCK,
+            reg0, reg_c, reg.var[o:nid], reg.unif[o:nid], reg_out, reg_c_out)
+        if fail:
+            self.fallback_reason = "a clip's form leaves the core's closed form"
+            return None
+        for col in range(m0 + nt, ncol):
+            err = float(col_err[col])
+            sid = reg.add(ResidualSource(RESIDUAL_ERR_UNIT + err, "clip")) if code[col] == -1 else reg.add_phantom(err)
+            assert sid == o + col, "the compiled tick's new sources out of the registry's order"
+        self._regs = [(float(reg_c_out[i]), reg_out[i], o) if deps[i] & mask else float(reg_c_out[i])
+                      for i in range(_REGISTERS)]
+        E, P, PI = rows[:wk], rows[wk:2 * wk], rows[2 * wk:]
+        error = _value((float(consts[0]), E, o)) if deps[_REGISTERS] & mask else float(consts[0])
+        if not deps[_REGISTERS + 1] & mask:
+            return error, float(consts[1])
+        if bounds is None:
+            return error, _value((float(consts[1]), P, o))
+        # a clip node over the unclamped form, as np.clip makes: its exact law keeps the clamp's masses
+        inner = _value((float(consts[2]), PI, o))
+        power = from_form(float(consts[1]), P, o, "clip", (inner,) + bounds)
+        self._clip_parts = (power, inner) + bounds
         return error, power
 
     def _register(self, i):
@@ -331,6 +518,7 @@ class DistributionalTwin:
                 raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
             release_sources(probe.source_ids())
         self.noise_terms = terms
+        self._gaussian_noise = _gaussian(terms)
         # per-run terms among them start their draw now (the current run's sources stay in the state)
         self._run_terms = tuple(t.next_run() for t in terms)
 
@@ -352,8 +540,47 @@ class DistributionalTwin:
 
     def evaluate(self, value):
         """The distribution of a tick's value with the twin's method and options (a seeded
-        method's seed advances with the tick)."""
+        method's seed advances with the tick). The latest tick's error and power, when their live
+        terms are all Gaussian, in closed form here (:meth:`_normal_law`), else by ``core.evaluate``."""
+        if self._closed_form and self._gaussian_noise and (value is self._latest[0] or value is self._latest[1]):
+            d = self._normal_law(value)
+            if d is not None:
+                return d
         return uq.evaluate_with(value, self.options.reseeded(self.tick))
+
+    def _normal_law(self, value):
+        """The exact method's result for the latest tick's error or power (a clip of a traced form)
+        whose live terms are all Gaussian and at least two: what ``core.evaluate`` returns for it
+        (``core.exact.evaluate_exact``: the form's ``NormalDist``, for the power clipped; the same
+        provenance and details), from one compiled pass over the form (``twin_kernels.gaussian_form``:
+        the same sums, so the same bits, ``tests/test_twin_compiled.py``) instead of the core's
+        general path; None otherwise."""
+        if type(value) is not uq.UncertainValue:
+            return None
+        parts = self._clip_parts
+        clipped = parts is not None and value is parts[0]
+        c, a, o = (parts[1] if clipped else value).form()
+        n = a.shape[0]
+        reg = REGISTRY
+        if n == 0 or o < reg.base:
+            return None
+        ok, m, s2, approx = _kernels()[1].gaussian_form(a, reg.var[o:o + n], reg.kind[o:o + n], reg.err[o:o + n],
+                                                          IS_GAUSS)
+        if not ok or m < 2:    # (one term: the core's single-source law)
+            return None
+        d = base = NormalDist(c, math.sqrt(s2))
+        base.numeric_error = 0.0
+        base.details["cos_terms"] = 0
+        if clipped:
+            d = ClippedDist(base, parts[2], parts[3])
+            d.numeric_error = 0.0
+            d.details.update(base.details)
+            d.details["clip_mass_lo"] = d.mass_lo
+            d.details["clip_mass_hi"] = d.mass_hi
+        d.details["tolerance"] = self.options.tolerance
+        d.details["approximation_error"] = approx
+        d.details["numeric_error"] = 0.0
+        return stamp(d, Provenance("exact", "exact", self.options, float(0.0 + approx), info=d.details))
 
     # ------------------------------------------------------------------------------------------
     def state_values(self):

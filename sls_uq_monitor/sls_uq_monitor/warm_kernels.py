@@ -34,12 +34,27 @@ def load_core_kernels() -> None:
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode(), d.std()
 
 
+def load_twin_kernels() -> None:
+    """Load the twin's compiled kernels (its tick, ``batch_kernels.single_run``; its closed-form
+    Gaussian laws, ``twin_kernels``) by three ticks of a paper-gaussian twin, their values
+    evaluated: the monitor does it at start-up with :func:`load_core_kernels` (the twin's dozen
+    sources stay registered)."""
+    from .scenario import load_scenario
+    from .twin import DistributionalTwin
+
+    twin = DistributionalTwin(load_scenario("paper-gaussian"))
+    for _ in range(3):
+        tv = twin.advance()
+        twin.evaluate(tv.error).std(), twin.evaluate(tv.power).std()
+
+
 def main() -> None:
     from . import analysis
     from .cli import main as cli_main
 
     t0 = time.perf_counter()
     load_core_kernels()
+    load_twin_kernels()
     for name in ("paper-gaussian", "paper-uniform"):
         res = analysis.propagate(name, iterations=120)   # the compiled single run (batch_kernels.single_run)
         res.error[119].quantile(0.5), res.power[119].quantile(0.5)

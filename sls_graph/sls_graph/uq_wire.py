@@ -61,6 +61,8 @@ was advanced only that many ticks; see ``sls_graph.stamps.stamp_problem``), 8192
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 DIST_VERSION = "sls_uq_dist_v1"
 STATUS_VERSION = "sls_uq_status_v2"
 #: Layouts ``decode`` reads: v1 statuses (bags recorded before the innovations) lack the last three fields.
@@ -122,7 +124,9 @@ def dist_labels(count: int) -> list[str]:
     return list(DIST_HEADER) + [f"q{p:.6g}" for p in quantile_levels(count)]
 
 
+@lru_cache(maxsize=64)
 def dist_label(count: int) -> str:
+    # (cached: every dist message carries it, ~34 us to build at 101 quantiles)
     return DIST_VERSION + ":" + ",".join(dist_labels(count))
 
 

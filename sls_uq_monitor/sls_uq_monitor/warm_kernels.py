@@ -29,7 +29,9 @@ def load_core_kernels() -> None:
     v = sum(terms[1:], terms[0])
     # (the cf kernels compile per number of source groups: 3 here, then 1, 1 and 2 -- a twin's merge
     # adds an aggregate's group to the noise's; a form without Gaussian terms has a bounded support)
-    for value in (v, np.clip(v, -0.5, 0.5), terms[1] + terms[2], terms[0] + terms[3], terms[3] + terms[4]):
+    # (terms[0] + terms[1]: a Gaussian + uniform form, whose COS loop is one compiled call)
+    for value in (v, np.clip(v, -0.5, 0.5), terms[1] + terms[2], terms[0] + terms[3], terms[3] + terms[4],
+                  terms[0] + terms[1]):
         d = uq.evaluate(value, "exact")
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode(), d.std()
 

@@ -293,9 +293,17 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     L = 10.0 if tolerance >= 1e-9 else 12.0
     half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
     _, any_gauss, all_subgauss = flags
-    cf = _CharFunction(c, ids, coef, kinds, at)
+    kern = _kernels()
+    if all_subgauss and COMPILED_LOOP:
+        # Gaussian and uniform terms only (no Laplace, no cf tables): the loop below in one call
+        cf = None
+        s2, w, w2cum, logw_tail = kern.split_terms(np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float),
+                                                   IS_GAUSS, SQRT3)[:4]
+    else:
+        cf = _CharFunction(c, ids, coef, kinds, at)
+        w = cf.w
     if all_subgauss:
-        half = min(half, _subgaussian_half_width(cf.w, k2, L))
+        half = min(half, _subgaussian_half_width(w, k2, L))
     a, b = k1 - half, k1 + half
     if not any_gauss:      # (any Gaussian term: unbounded support)
         slo, shi = _support(c, ids, coef, at)
@@ -305,6 +313,11 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     # terms whose |phi| bound is below `skip` are set to 0 without computing them: even all
     # K_MAX of them would move the cdf by < 1e-5 of the target (Parseval, as the estimate below)
     skip = 1e-5 * target / width
+    if cf is None:
+        Fk, err, K = kern.cos_loop_closed(c, s2, w, w2cum, logw_tail, width, a, target, skip, SINC_SWITCH,
+                                          _SERIES_X, _SERIES_C, _EMPTY, _NO_TABLE_GROUP, _NO_BOUND_GROUP,
+                                          _START_K_ARR, _START_KPI, K_MAX)
+        return _cos_dist(a, b, Fk, cum, err, width, 0.0, 0.0, K)
 
     def chunk(k0, k1):
         t, bnd = cf.chunk_bound(k0, k1, width)
@@ -349,7 +362,6 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
         K = K_MIN
     phi, mag = chunk(0, K)
     err = math.inf
-    kern = _kernels()
     while True:
         # (compiled, numpy's summation order: the same bits as np.sum)
         err = width * math.sqrt(kern.parseval_half(mag, K))
@@ -362,10 +374,16 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
         K *= 2
     # negligible trailing terms trimmed (cheaper tables)
     Fk = kern.cos_coefficients(phi, np.abs(phi), width, a)
+    return _cos_dist(a, b, Fk, cum, err, width, cf.table_error, beyond[0], K)
+
+
+def _cos_dist(a, b, Fk, cum, err, width, table_error, beyond, K):
+    """The CosDist of :func:`_cos`'s loop (Python or compiled): truncation estimate ``err``, the cf
+    tables' error sum ``table_error``, the Parseval sum ``beyond`` of the factors beyond a table."""
     d = CosDist(a, b, Fk, cum)
     # plus the cf tables' interpolation/quadrature error: |d phi_v| <= sum_j err_j at every t, so
     # the Parseval sum over k >= 1 adds <= width * sum_j err_j * sqrt(2 sum 1/(k pi)^2)
-    d.numeric_error = float(err + width * cf.table_error / math.sqrt(3.0) + width * math.sqrt(beyond[0]))
+    d.numeric_error = float(err + width * table_error / math.sqrt(3.0) + width * math.sqrt(beyond))
     d.details["cos_terms"] = int(K)
     d.details["cos_interval"] = (float(a), float(b))
     return d
@@ -373,7 +391,11 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
 
 #: the starting candidates K_MIN .. K_START_MAX (``_cos``) and k pi at each
 _START_K = (K_MIN * 2 ** np.arange(int(math.log2(K_START_MAX // K_MIN)) + 1)).tolist()
-_START_KPI = np.array(_START_K) * math.pi
+_START_K_ARR = np.array(_START_K)
+_START_KPI = _START_K_ARR * math.pi
+#: Gaussian + uniform forms run _cos's loop compiled (``cf_kernels.cos_loop_closed``, the same bits);
+#: False runs the Python loop for them (the tests compare the two)
+COMPILED_LOOP = True
 
 
 _QN_LAST = [None, 0, 0.0, None]    # (coefficient array, offset, constant, nodes) of the last form

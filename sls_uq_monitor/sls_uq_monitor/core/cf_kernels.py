@@ -456,6 +456,106 @@ def cos_coefficients(phi, mag, width, a):
     return out
 
 
+@njit(cache=True, fastmath={"contract"})
+def np_abs(z):
+    """|z| as numpy's SIMD complex absolute computes it (not libm's hypot, which differs in the
+    last bit for ~1/4 of the values): max * sqrt(r * r + 1), r = min / max of |re|, |im| (0 when
+    max is 0), inf if a part is inf, else NaN if one is NaN. ``contract`` lets LLVM fuse r * r + 1
+    exactly where numpy's kernel does (MulAdd: fused when the CPU has FMA, both follow the host)."""
+    re = abs(z.real)
+    im = abs(z.imag)
+    if math.isinf(re) or math.isinf(im):
+        return math.inf
+    if math.isnan(re) or math.isnan(im):
+        return math.nan
+    larger = max(re, im)
+    smaller = min(re, im)
+    ratio = smaller / larger if larger != 0.0 else 0.0
+    return math.sqrt(ratio * ratio + 1.0) * larger
+
+
+@njit(cache=True)
+def abs_values(phi):
+    """np.abs of a complex array, bit for bit (:func:`np_abs`)."""
+    out = np.empty(phi.size)
+    for k in range(phi.size):
+        out[k] = np_abs(phi[k])
+    return out
+
+
+_PI2 = math.pi ** 2   # (as Python computes it: a compile-time constant)
+
+
+@njit(cache=True)
+def _parseval_tail(K, width, bound_K):
+    """``affine_law._cos``'s tail(K): width B(t_K) sqrt(2 / (pi^2 (K - 1)))."""
+    return width * bound_K * math.sqrt(2.0 / (_PI2 * (K - 1)))
+
+
+@njit(cache=True)
+def _cos_chunk(k0, k1, width, skip, c, s2, w, w2cum, logw_tail, switch, series_x, series_c, lap, tgroups,
+               bgroups):
+    """``affine_law._cos``'s chunk(k0, k1) for a form without cf tables: (phi, |phi| or the bound
+    where phi was not computed)."""
+    t, lb = chunk_log_bound(k0, k1, width, s2, w, w2cum, logw_tail, switch, bgroups)
+    bnd = np.exp(lb)
+    need = bnd > skip
+    n_need = np.count_nonzero(need)
+    if n_need == t.size:
+        phi = form_phi(t, c, s2, w, series_x, series_c, lap, tgroups)[0]
+        return phi, abs_values(phi)
+    phi = np.zeros(t.size, dtype=np.complex128)
+    if not n_need:
+        return phi, bnd
+    phi[need] = form_phi(t[need], c, s2, w, series_x, series_c, lap, tgroups)[0]
+    mag = abs_values(phi)
+    for k in range(t.size):
+        if not need[k]:
+            mag[k] = bnd[k]
+    return phi, mag
+
+
+@njit(cache=True)
+def cos_loop_closed(c, s2, w, w2cum, logw_tail, width, a, target, skip, switch, series_x, series_c, lap,
+                    tgroups, bgroups, start_k, start_kpi, k_max):
+    """``affine_law._cos``'s doubling loop, in one call, for a form of Gaussian and uniform terms
+    only (no cf tables: nothing beyond a table, no table error): the start K from the bound at
+    ``start_k`` (k pi at ``start_kpi``), chunks, the Parseval estimate, the tail bound, doubling
+    until err <= target or K >= k_max, then the COS coefficients. The Python loop's steps and
+    kernels in its order (the same bits): returns (Fk, err, K)."""
+    tails = np.exp(log_bound(start_kpi / width, s2, w, w2cum, logw_tail, switch, bgroups))
+    ns = start_k.size
+    K = start_k[0]
+    i = 0
+    while i < ns - 1 and _parseval_tail(K, width, tails[i]) > target:
+        K *= 2
+        i += 1
+    if _parseval_tail(K, width, tails[i]) > target:
+        K = start_k[0]
+        i = 0
+    phi, mag = _cos_chunk(0, K, width, skip, c, s2, w, w2cum, logw_tail, switch, series_x, series_c, lap,
+                          tgroups, bgroups)
+    while True:
+        err = width * math.sqrt(parseval_half(mag, K))
+        if i < ns:
+            bK = tails[i]
+        else:
+            bK = math.exp(log_bound(np.array([K * math.pi / width]), s2, w, w2cum, logw_tail, switch,
+                                    bgroups)[0])
+        tl = _parseval_tail(K, width, bK)
+        if tl < err:     # (Python's min(err, tail): the first unless the second is smaller)
+            err = tl
+        if err <= target or K >= k_max:
+            break
+        p2, m2 = _cos_chunk(K, 2 * K, width, skip, c, s2, w, w2cum, logw_tail, switch, series_x, series_c,
+                            lap, tgroups, bgroups)
+        phi = np.concatenate((phi, p2))
+        mag = np.concatenate((mag, m2))
+        K *= 2
+        i += 1
+    return cos_coefficients(phi, abs_values(phi), width, a), err, K
+
+
 @njit(cache=True)
 def _clamp01(x):
     """x clamped to [0, 1], NaN kept (as np.minimum(np.maximum(x, 0), 1))."""

@@ -1,0 +1,156 @@
+"""The compiled COS loop of Gaussian + uniform forms (``cf_kernels.cos_loop_closed``) against the
+Python loop of ``affine_law._cos`` (``COMPILED_LOOP = False``): every CosDist field bit for bit."""
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sls_uq_monitor import core as uq
+from sls_uq_monitor.core import affine_law
+from sls_uq_monitor.core import cf_kernels as ck
+from sls_uq_monitor.core.cos import CosDist
+
+
+def _both(c, ids, coef, tol):
+    """(compiled, Python) laws of one form."""
+    assert affine_law.COMPILED_LOOP
+    new = affine_law._affine_dist(c, ids, coef, tol)
+    affine_law.COMPILED_LOOP = False
+    try:
+        old = affine_law._affine_dist(c, ids, coef, tol)
+    finally:
+        affine_law.COMPILED_LOOP = True
+    return new, old
+
+
+def _assert_same(new, old):
+    assert type(new) is type(old) is CosDist
+    assert new.a == old.a and new.b == old.b
+    assert new.Fk.size == old.Fk.size
+    assert np.array_equal(new.Fk, old.Fk)
+    assert new.numeric_error == old.numeric_error
+    assert new.details == old.details
+    assert new._mom == old._mom
+    x = np.linspace(new.a, new.b, 33)
+    assert np.array_equal(new.cdf(x), old.cdf(x))
+
+
+@pytest.fixture(scope="module")
+def pools():
+    """Registry ids of 600 uniform and 600 Gaussian sources (mixed locations and scales)."""
+    rng = np.random.default_rng(7)
+    ids = {}
+    for name, make in (("u", lambda lo, s: stats.uniform(lo, s)), ("g", lambda lo, s: stats.norm(lo, s))):
+        got = []
+        for lo, s in zip(rng.normal(size=600), np.exp(rng.uniform(-3, 2, 600))):
+            _, i, _ = affine_law.terms(uq.source(make(float(lo), float(s))))
+            got.append(int(i[0]))
+        ids[name] = np.array(got)
+    return ids
+
+
+def _form(rng, pools, n_u, n_g, scale_u=None, scale_g=None):
+    iu = rng.choice(pools["u"], n_u, replace=False)
+    ig = rng.choice(pools["g"], n_g, replace=False)
+    cu = rng.choice([-1, 1], n_u) * (np.exp(rng.uniform(-8, 1, n_u)) if scale_u is None else scale_u)
+    cg = rng.choice([-1, 1], n_g) * (np.exp(rng.uniform(-8, 1, n_g)) if scale_g is None else scale_g)
+    ids = np.concatenate((iu, ig))
+    coef = np.concatenate((cu, cg)).astype(float)
+    order = rng.permutation(ids.size)
+    return float(rng.normal() * 3), ids[order], coef[order]
+
+
+def test_np_abs_is_numpys_complex_absolute():
+    """|phi| decides K and the trimmed Fk: the compiled one must be numpy's (not libm's hypot)."""
+    rng = np.random.default_rng(3)
+    n = 200000
+    z = (rng.normal(size=n) * np.exp(rng.uniform(-40, 5, n))
+         + 1j * rng.normal(size=n) * np.exp(rng.uniform(-40, 5, n)))
+    z = np.concatenate((z, np.exp(1j * rng.uniform(-9, 9, n)) * np.exp(rng.uniform(-700, 0, n)),
+                        rng.normal(size=1000) + 0j, 1j * rng.normal(size=1000),
+                        [0j, complex(0.0, -0.0), complex(math.inf, math.nan), complex(math.nan, 1.0),
+                         complex(1e300, 1e300), complex(5e-324, 5e-324)]))
+    got = ck.abs_values(z)
+    ref = np.abs(z)
+    assert np.array_equal(got, ref, equal_nan=True)
+    # (libm's hypot differs from numpy's on part of these: the comparison can fail)
+    hyp = np.array([math.hypot(v.real, v.imag) for v in z[:20000].tolist()])
+    assert np.count_nonzero(hyp != ref[:20000]) > 0
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_random_gaussian_uniform_forms_bit_for_bit(pools, seed):
+    rng = np.random.default_rng(100 + seed)
+    sizes = [(1, 1), (2, 0), (3, 1), (1, 5), (20, 20), (200, 200), (600, 0), (300, 300),
+             (5, 595), (int(rng.integers(1, 600)), int(rng.integers(0, 600)))]
+    for n_u, n_g in sizes:
+        for tol in (1e-6, 1e-7, 1e-10):
+            c, ids, coef = _form(rng, pools, n_u, n_g)
+            new, old = _both(c, ids, coef, tol)
+            _assert_same(new, old)
+
+
+def test_near_degenerate_forms_bit_for_bit(pools):
+    rng = np.random.default_rng(11)
+    cases = []
+    # one dominant uniform plus a narrow rest (the loop's error), with and without Gaussian terms
+    for n_rest, n_g in ((400, 2), (50, 0), (1, 0), (1, 1), (0, 3), (0, 400)):
+        c, ids, coef = _form(rng, pools, 1 + n_rest, n_g, scale_u=np.concatenate(
+            ([1.0], rng.uniform(1e-4, 0.03, n_rest))), scale_g=rng.uniform(1e-3, 0.05, n_g))
+        cases.append((c, ids, coef))
+    # all tiny coefficients; two equal uniforms (a triangle: slow decay); a uniform and a tiny one
+    cases.append(_form(rng, pools, 100, 100, scale_u=1e-9, scale_g=1e-10))
+    cases.append(_form(rng, pools, 2, 0, scale_u=np.array([1.0, 1.0])))
+    cases.append(_form(rng, pools, 2, 0, scale_u=np.array([1.0, 1e-7])))
+    cases.append(_form(rng, pools, 1, 1, scale_u=np.array([1.0]), scale_g=np.array([1e-9])))
+    k_max = 0
+    for c, ids, coef in cases:
+        for tol in (1e-6, 1e-7, 1e-10, 1e-12):
+            new, old = _both(c, ids, coef, tol)
+            _assert_same(new, old)
+            k_max = max(k_max, new.details["cos_terms"])
+    assert k_max == affine_law.K_MAX      # (some case runs the loop to its end)
+
+
+def test_paper_loop_laws_bit_for_bit():
+    """The paper's uniform loop's error and power laws (uniform, Gaussian residual and
+    zero-variance terms) at several iterations, through evaluate."""
+    from sls_uq_monitor import analysis
+    res = analysis.propagate("paper-uniform", iterations=60, traced=False)
+    for k in (1, 5, 20, 59):
+        for uv in (res.values[0][k], res.values[1][k]):
+            c, ids, coef = affine_law.terms(uv)
+            new, old = _both(c, ids, coef, 1e-6)
+            _assert_same(new, old)
+            affine_law.COMPILED_LOOP = False
+            try:
+                d_old = uq.evaluate(uv, fallback=None)
+            finally:
+                affine_law.COMPILED_LOOP = True
+            d_new = uq.evaluate(uv, fallback=None)
+            assert d_new.method == d_old.method
+            assert d_new.error_estimate == d_old.error_estimate
+            assert d_new.quantile(0.3) == d_old.quantile(0.3) and d_new.cdf(0.0) == d_old.cdf(0.0)
+
+
+def test_other_kinds_keep_the_python_loop(pools):
+    """A Laplace or cf-table term: the Python loop (the compiled one is not called)."""
+    lap = uq.source(stats.laplace(0, 0.3))
+    t5 = uq.source(stats.t(5, 0, 0.3))
+    u = uq.source(stats.uniform(-1, 2))
+    calls = []
+    orig = ck.cos_loop_closed
+
+    def spy(*args):
+        calls.append(1)
+        return orig(*args)
+    ck.cos_loop_closed = spy
+    try:
+        uq.evaluate(u + lap, "exact")
+        uq.evaluate(u + t5, "exact")
+        assert not calls
+        uq.evaluate(u + uq.source(stats.norm(0, 0.3)), "exact")
+        assert calls
+    finally:
+        ck.cos_loop_closed = orig

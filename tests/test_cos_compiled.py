@@ -1,5 +1,7 @@
-"""The compiled COS loop of Gaussian + uniform forms (``cf_kernels.cos_loop_closed``) against the
-Python loop of ``affine_law._cos`` (``COMPILED_LOOP = False``): every CosDist field bit for bit."""
+"""The compiled COS law of Gaussian + uniform forms (``cf_kernels.cos_law_closed``) against the
+Python loop of ``affine_law._cos`` (``COMPILED_LOOP = False``): every CosDist field bit for bit;
+the compiled interval (``cf_kernels.cos_interval``, now used by both) against the former Python
+statements."""
 import math
 
 import numpy as np
@@ -140,12 +142,12 @@ def test_other_kinds_keep_the_python_loop(pools):
     t5 = uq.source(stats.t(5, 0, 0.3))
     u = uq.source(stats.uniform(-1, 2))
     calls = []
-    orig = ck.cos_loop_closed
+    orig = ck.cos_law_closed
 
     def spy(*args):
         calls.append(1)
         return orig(*args)
-    ck.cos_loop_closed = spy
+    ck.cos_law_closed = spy
     try:
         uq.evaluate(u + lap, "exact")
         uq.evaluate(u + t5, "exact")
@@ -153,4 +155,48 @@ def test_other_kinds_keep_the_python_loop(pools):
         uq.evaluate(u + uq.source(stats.norm(0, 0.3)), "exact")
         assert calls
     finally:
-        ck.cos_loop_closed = orig
+        ck.cos_law_closed = orig
+
+
+def _half_width_reference(w, k2, L):
+    best = L * math.sqrt(k2)
+    whole, rest = 0.0, k2
+    for r in w[:-4:-1].tolist():
+        whole += r
+        rest = max(rest - r * r / 3.0, 0.0)
+        best = min(best, whole + L * math.sqrt(rest))
+    return best
+
+
+def _interval_reference(k1, k2, k4, tolerance, w, all_subgauss, slo, shi):
+    """The Python statements ``_cos`` computed its interval with before ``cos_interval``."""
+    sd = math.sqrt(k2)
+    L = 10.0 if tolerance >= 1e-9 else 12.0
+    half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
+    if all_subgauss:
+        half = min(half, _half_width_reference(w, k2, L))
+    a, b = k1 - half, k1 + half
+    a, b = max(a, slo), min(b, shi)
+    width = b - a
+    target = tolerance * sd
+    return a, b, width, target, 1e-5 * target / width
+
+
+def test_cos_interval_is_the_former_python_statements():
+    rng = np.random.default_rng(5)
+    n_diff = 0
+    for _ in range(3000):
+        n = int(rng.integers(0, 8))
+        w = np.sort(np.exp(rng.uniform(-6, 2, n)))
+        k2 = float(w @ w / 3.0 + rng.choice([1e-12, 1.0]) * rng.exponential())
+        k4 = float(-rng.exponential() * k2 * k2)
+        tol = float(rng.choice([1e-6, 1e-7, 1e-10]))
+        k1 = float(rng.normal())
+        slo, shi = (-math.inf, math.inf) if rng.uniform() < 0.5 else (k1 - rng.exponential(), k1 + rng.exponential())
+        sub = bool(rng.uniform() < 0.8)
+        got = ck.cos_interval(k1, k2, k4, tol, w, sub, slo, shi)
+        ref = _interval_reference(k1, k2, k4, tol, w, sub, slo, shi)
+        assert got == ref
+        assert affine_law._subgaussian_half_width(w, k2, 12.0) == _half_width_reference(w, k2, 12.0)
+        n_diff += got[1] != k1 + 10.0 * math.sqrt(k2 + math.sqrt(abs(k4)))
+    assert n_diff > 100      # (the sub-Gaussian width and the support cut are exercised)

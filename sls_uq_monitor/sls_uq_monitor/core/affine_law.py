@@ -227,14 +227,8 @@ _NO_BOUND_GROUP = ((_EMPTY, _EMPTY, np.zeros(1), np.zeros(1), 1.0, 0, 0.0, 0.0, 
 
 def _subgaussian_half_width(w, k2, L):
     """min over m = 0..3 of (sum of the m largest uniform half-widths) + L * std(rest);
-    ``w``: the uniform half-widths sqrt3 |a_j|, ascending."""
-    best = L * math.sqrt(k2)
-    whole, rest = 0.0, k2
-    for r in w[:-4:-1].tolist():
-        whole += r
-        rest = max(rest - r * r / 3.0, 0.0)
-        best = min(best, whole + L * math.sqrt(rest))
-    return best
+    ``w``: the uniform half-widths sqrt3 |a_j|, ascending (``cf_kernels.subgaussian_half_width``)."""
+    return _kernels().subgaussian_half_width(np.ascontiguousarray(w, dtype=float), float(k2), float(L))
 
 
 def _support(c, ids, coef, at=None):
@@ -289,35 +283,21 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     """``kinds``: the terms' kind codes, ``flags``: their ``cf_kernels.kind_flags``, ``at``: their
     registry columns (:func:`_terms_at`)."""
     k1, k2, k3, k4 = cum
-    sd = math.sqrt(k2)
-    L = 10.0 if tolerance >= 1e-9 else 12.0
-    half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
     _, any_gauss, all_subgauss = flags
     kern = _kernels()
+    # (any Gaussian term: unbounded support)
+    slo, shi = (-math.inf, math.inf) if any_gauss else _support(c, ids, coef, at)
     if all_subgauss and COMPILED_LOOP:
-        # Gaussian and uniform terms only (no Laplace, no cf tables): the loop below in one call
-        cf = None
-        s2, w, w2cum, logw_tail = kern.split_terms(np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float),
-                                                   IS_GAUSS, SQRT3)[:4]
-    else:
-        cf = _CharFunction(c, ids, coef, kinds, at)
-        w = cf.w
-    if all_subgauss:
-        half = min(half, _subgaussian_half_width(w, k2, L))
-    a, b = k1 - half, k1 + half
-    if not any_gauss:      # (any Gaussian term: unbounded support)
-        slo, shi = _support(c, ids, coef, at)
-        a, b = max(a, slo), min(b, shi)
-    width = b - a
-    target = tolerance * sd
-    # terms whose |phi| bound is below `skip` are set to 0 without computing them: even all
-    # K_MAX of them would move the cdf by < 1e-5 of the target (Parseval, as the estimate below)
-    skip = 1e-5 * target / width
-    if cf is None:
-        Fk, err, K = kern.cos_loop_closed(c, s2, w, w2cum, logw_tail, width, a, target, skip, SINC_SWITCH,
-                                          _SERIES_X, _SERIES_C, _EMPTY, _NO_TABLE_GROUP, _NO_BOUND_GROUP,
-                                          _START_K_ARR, _START_KPI, K_MAX)
+        # Gaussian and uniform terms only (no Laplace, no cf tables): the steps below in one call
+        a, b, width, Fk, err, K = kern.cos_law_closed(
+            np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float), k1, k2, k4, tolerance, slo, shi,
+            IS_GAUSS, SQRT3, SINC_SWITCH, _SERIES_X, _SERIES_C, _EMPTY, _NO_TABLE_GROUP, _NO_BOUND_GROUP,
+            _START_K_ARR, _START_KPI, K_MAX)
         return _cos_dist(a, b, Fk, cum, err, width, 0.0, 0.0, K)
+    cf = _CharFunction(c, ids, coef, kinds, at)
+    # the interval (k1 -+ L sqrt(k2 + sqrt|k4|), or the sub-Gaussian half-width), cut to
+    # the support; the truncation target; `skip`, the bound below which terms are not computed
+    a, b, width, target, skip = kern.cos_interval(k1, k2, k4, tolerance, cf.w, all_subgauss, slo, shi)
 
     def chunk(k0, k1):
         t, bnd = cf.chunk_bound(k0, k1, width)

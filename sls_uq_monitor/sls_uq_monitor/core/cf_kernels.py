@@ -483,6 +483,52 @@ def abs_values(phi):
     return out
 
 
+@njit(cache=True)
+def subgaussian_half_width(w, k2, L):
+    """min over m = 0..3 of (sum of the m largest uniform half-widths) + L * std(rest);
+    ``w``: the uniform half-widths sqrt3 |a_j|, ascending (``affine_law._subgaussian_half_width``;
+    max / min as Python's: the first argument unless the second is larger / smaller)."""
+    best = L * math.sqrt(k2)
+    whole = 0.0
+    rest = k2
+    n = w.size
+    for i in range(min(3, n)):
+        r = w[n - 1 - i]
+        whole += r
+        x = rest - r * r / 3.0
+        rest = 0.0 if 0.0 > x else x
+        v = whole + L * math.sqrt(rest)
+        if v < best:
+            best = v
+    return best
+
+
+@njit(cache=True)
+def cos_interval(k1, k2, k4, tolerance, w, all_subgauss, slo, shi):
+    """``affine_law._cos``'s COS interval and thresholds: (a, b, width, target, skip) for cumulants
+    k1, k2, k4, the uniform half-widths ``w`` (ascending), the support [slo, shi] (+-inf when
+    unbounded); min / max as Python's."""
+    sd = math.sqrt(k2)
+    L = 10.0 if tolerance >= 1e-9 else 12.0
+    half = L * math.sqrt(k2 + math.sqrt(abs(k4)))
+    if all_subgauss:
+        h = subgaussian_half_width(w, k2, L)
+        if h < half:
+            half = h
+    a = k1 - half
+    b = k1 + half
+    if slo > a:
+        a = slo
+    if shi < b:
+        b = shi
+    width = b - a
+    target = tolerance * sd
+    # terms whose |phi| bound is below `skip` are set to 0 without computing them: even all
+    # K_MAX of them would move the cdf by < 1e-5 of the target (Parseval, as the estimate)
+    skip = 1e-5 * target / width
+    return a, b, width, target, skip
+
+
 _PI2 = math.pi ** 2   # (as Python computes it: a compile-time constant)
 
 
@@ -864,3 +910,16 @@ def split_tail_window(w, xw, y, i0, i1, t, s, e1, e2):
         a3 += f1 * xw[i]
         a4 += abs(corr1) * w[i]
     return a1, a2, a3, a4
+
+
+@njit(cache=True)
+def cos_law_closed(kinds, coef, k1, k2, k4, tolerance, slo, shi, is_gauss, sqrt3, switch, series_x, series_c,
+                   lap, tgroups, bgroups, start_k, start_kpi, k_max):
+    """``affine_law._cos`` for a form of Gaussian and uniform terms only, in one call: its terms
+    (:func:`split_terms`), interval (:func:`cos_interval`) and loop (:func:`cos_loop_closed`):
+    (a, b, width, Fk, err, K)."""
+    s2, w, w2cum, logw_tail = split_terms(kinds, coef, is_gauss, sqrt3)[:4]
+    a, b, width, target, skip = cos_interval(k1, k2, k4, tolerance, w, True, slo, shi)
+    Fk, err, K = cos_loop_closed(k1, s2, w, w2cum, logw_tail, width, a, target, skip, switch, series_x, series_c,
+                                 lap, tgroups, bgroups, start_k, start_kpi, k_max)
+    return a, b, width, Fk, err, K

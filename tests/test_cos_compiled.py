@@ -40,6 +40,10 @@ def _assert_same(new, old):
 
 @pytest.fixture(scope="module")
 def pools():
+    return _pools()
+
+
+def _pools():
     """Registry ids of 600 uniform and 600 Gaussian sources (mixed locations and scales)."""
     rng = np.random.default_rng(7)
     ids = {}
@@ -200,3 +204,27 @@ def test_cos_interval_is_the_former_python_statements():
         assert affine_law._subgaussian_half_width(w, k2, 12.0) == _half_width_reference(w, k2, 12.0)
         n_diff += got[1] != k1 + 10.0 * math.sqrt(k2 + math.sqrt(abs(k4)))
     assert n_diff > 100      # (the sub-Gaussian width and the support cut are exercised)
+
+
+def test_forms_whose_error_is_the_parseval_estimate(pools, monkeypatch):
+    """Few uniform terms of spread widths: forms where the Parseval estimate on the computed |phi|
+    (not the bound's tail) gives numeric_error, so |phi|'s bits and the doubling loop decide; the
+    Python loop's estimates are recorded to check the comparison covers them."""
+    seen = []
+    orig = ck.parseval_half
+
+    def record(mag, K):
+        v = orig(mag, K)
+        seen.append(v)
+        return v
+    monkeypatch.setattr(ck, "parseval_half", record)   # (the Python loop looks it up per call)
+    rng = np.random.default_rng(21)
+    n_parseval = 0
+    for _ in range(150):
+        c, ids, coef = _form(rng, pools, int(rng.integers(2, 9)), int(rng.integers(0, 2)))
+        for tol in (1e-6, 1e-10):
+            seen.clear()
+            new, old = _both(c, ids, coef, tol)
+            _assert_same(new, old)
+            n_parseval += bool(seen) and (old.b - old.a) * math.sqrt(seen[-1]) == old.numeric_error
+    assert n_parseval >= 10

@@ -290,7 +290,7 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     if all_subgauss and COMPILED_LOOP:
         # Gaussian and uniform terms only (no Laplace, no cf tables): the steps below in one call
         a, b, width, Fk, err, K = kern.cos_law_closed(
-            np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float), k1, k2, k4, tolerance, slo, shi,
+            np.ascontiguousarray(kinds), np.ascontiguousarray(coef, dtype=float), c, k1, k2, k4, tolerance, slo, shi,
             IS_GAUSS, SQRT3, SINC_SWITCH, _SERIES_X, _SERIES_C, _EMPTY, _NO_TABLE_GROUP, _NO_BOUND_GROUP,
             _START_K_ARR, _START_KPI, K_MAX)
         return _cos_dist(a, b, Fk, cum, err, width, 0.0, 0.0, K)

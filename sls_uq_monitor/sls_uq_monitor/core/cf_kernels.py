@@ -913,13 +913,13 @@ def split_tail_window(w, xw, y, i0, i1, t, s, e1, e2):
 
 
 @njit(cache=True)
-def cos_law_closed(kinds, coef, k1, k2, k4, tolerance, slo, shi, is_gauss, sqrt3, switch, series_x, series_c,
+def cos_law_closed(kinds, coef, c, k1, k2, k4, tolerance, slo, shi, is_gauss, sqrt3, switch, series_x, series_c,
                    lap, tgroups, bgroups, start_k, start_kpi, k_max):
     """``affine_law._cos`` for a form of Gaussian and uniform terms only, in one call: its terms
     (:func:`split_terms`), interval (:func:`cos_interval`) and loop (:func:`cos_loop_closed`):
-    (a, b, width, Fk, err, K)."""
+    (a, b, width, Fk, err, K) for the form c + sum coef_j Z_j of cumulants k1, k2, k4."""
     s2, w, w2cum, logw_tail = split_terms(kinds, coef, is_gauss, sqrt3)[:4]
     a, b, width, target, skip = cos_interval(k1, k2, k4, tolerance, w, True, slo, shi)
-    Fk, err, K = cos_loop_closed(k1, s2, w, w2cum, logw_tail, width, a, target, skip, switch, series_x, series_c,
+    Fk, err, K = cos_loop_closed(c, s2, w, w2cum, logw_tail, width, a, target, skip, switch, series_x, series_c,
                                  lap, tgroups, bgroups, start_k, start_kpi, k_max)
     return a, b, width, Fk, err, K

@@ -49,6 +49,23 @@ def test_unknown_scenario_names_the_choices():
         scenario_path("paper-banana")
 
 
+def test_scenarios_are_read_as_yaml_safe_load_reads_them():
+    """The scenario parser's libyaml loader (scenario._load_yaml) gives yaml.safe_load's documents,
+    and malformed YAML is still a ValueError that says so."""
+    import yaml
+    from sls_uq_monitor import scenario as S
+    assert S._SAFE_LOADER is (yaml.CSafeLoader if yaml.__with_libyaml__ else yaml.SafeLoader)
+    texts = [scenario_path(name).read_text() for name in S.scenario_names()]
+    texts.append("/**:\n  ros__parameters: {iterations: 0x1F, rate: 1e3, flag: yes, none: ~, s: '07'}\n")
+    for text in texts:
+        assert S._load_yaml(text) == yaml.safe_load(text)
+    assert load_scenario("paper-uniform").with_overrides(iterations=7).iterations == 7
+    with pytest.raises(ValueError, match="not valid YAML"):
+        S.parse_scenario("/**: {ros__parameters: [unclosed\n")
+    with pytest.raises(yaml.constructor.ConstructorError):     # still a safe loader: no Python objects
+        S._load_yaml("x: !!python/object/apply:os.system ['true']\n")
+
+
 def test_calibration_nominal_and_monte_carlo_match_the_paper():
     assert nominal_temperature(59000) == pytest.approx(442.79, abs=0.01)
     x = monte_carlo(59000, 10**6, seed=4)

@@ -24,6 +24,15 @@ from sls_thermal_plant.mlx90640_noise import NAME as MLX_NOISE, from_camera_para
 from sls_thermal_plant.model_identification import load_identified
 from sls_thermal_plant.plant_model import PlantParams
 
+#: PyYAML's libyaml-based safe loader where the wheel has libyaml (it does on the registry's wheels):
+#: the same documents as ``yaml.safe_load``, ~10x faster (a scenario: ~9 -> ~1 ms of every
+#: ``load_scenario`` and ``with_overrides``, i.e. most of ``analysis.propagate('paper-uniform')``).
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def _load_yaml(text: str):
+    return yaml.load(text, Loader=_SAFE_LOADER)
+
 #: The uq_monitor's noise_model that learns the noise from the innovations (monitor.node).
 LEARNED = "learned"
 
@@ -154,7 +163,7 @@ class Scenario:
     def with_overrides(self, **changes) -> "Scenario":
         """A copy with shared or per-node parameters changed, e.g. ``iterations=50`` or
         ``thermal_camera={'seed': 3}``."""
-        doc = yaml.safe_load(self.yaml_text)
+        doc = _load_yaml(self.yaml_text)
         for key, value in changes.items():
             if isinstance(value, dict):
                 doc.setdefault(key, {}).setdefault("ros__parameters", {}).update(value)
@@ -172,7 +181,7 @@ def _section(doc: dict, key: str) -> dict:
 
 def parse_scenario(text: str, default_name: str = "custom") -> Scenario:
     try:
-        doc = yaml.safe_load(text)
+        doc = _load_yaml(text)
     except yaml.YAMLError as exc:
         raise ValueError(f"scenario is not valid YAML: {exc}") from exc
     if not isinstance(doc, dict):

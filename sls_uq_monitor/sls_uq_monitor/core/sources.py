@@ -464,7 +464,12 @@ class SourceRegistry:
         for k in ids[ids < b].tolist():
             if self._overflow.pop(k, None) is not None:
                 ov_changed = True
-        if ov_changed:
+        self._released_some(ov_changed)
+
+    def _released_some(self, overflow_changed):
+        """After a release: the overflow's arrays rebuilt if it lost ids; a compaction once the
+        released slots are many and at least as many as the live ones."""
+        if overflow_changed:
             self._overflow_arrays()
         if self._released >= max(4096, self.n - self.base - self._released):
             self._compact()
@@ -481,10 +486,7 @@ class SourceRegistry:
         gone = [k for k in self._overflow if first <= k < stop]
         for k in gone:
             del self._overflow[k]
-        if gone:
-            self._overflow_arrays()
-        if self._released >= max(4096, self.n - self.base - self._released):
-            self._compact()
+        self._released_some(bool(gone))
 
     def _overflow_arrays(self):
         ids = sorted(self._overflow)

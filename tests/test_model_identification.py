@@ -90,14 +90,24 @@ def test_other_plant_parameters_need_their_own_model(tmp_path, monkeypatch):
 
 def test_a_model_file_rewritten_is_read_again(tmp_path, monkeypatch):
     # load_identified caches a file's contents per (mtime, size): a re-identified model is the new one
-    plant = load_scenario("paper-gaussian").plant
+    # and so is the scenario's control model (cached per identified model) and the analysis's program
+    sc = load_scenario("paper-gaussian")
+    plant = sc.plant
     shipped = ident.load_identified(plant)
+    before = sc.control_model()
+    power = propagate(sc, iterations=20).power[19].mean()
     monkeypatch.setenv("SLS_UQ_MODEL_PATH", str(tmp_path))
     path = ident.save(shipped, tmp_path)
     assert ident.load_identified(plant) == shipped
+    assert sc.control_model() is sc.control_model() and sc.control_model() == before
     changed = dataclasses.replace(shipped, gain=shipped.gain * 1.5)
     os.utime(ident.save(changed, tmp_path), ns=(path.stat().st_mtime_ns + 10**9,) * 2)
     assert ident.load_identified(plant).gain == shipped.gain * 1.5
+    assert sc.control_model().gain == before.gain * 1.5
+    # the analysis of the scenario object used before runs the new model, as a freshly loaded one does
+    after = propagate(sc, iterations=20).power[19].mean()
+    assert after == propagate(load_scenario("paper-gaussian"), iterations=20).power[19].mean()
+    assert abs(after - power) > 0.01
 
 
 def test_fingerprint_ignores_int_vs_float_and_follows_every_parameter():

@@ -176,9 +176,17 @@ def save(model: IdentifiedModel, directory: Path | str = MODEL_DIR) -> Path:
     return path
 
 
+def _search_dirs() -> list[str]:
+    """SLS_UQ_MODEL_PATH's directories, then the package's, as plain strings: every analysis
+    looks the model up (pathlib's parsing was ~60 us of a ~2 ms analysis)."""
+    return [p for p in os.environ.get("SLS_UQ_MODEL_PATH", "").split(":") if p] + [_MODEL_DIR_STR]
+
+
+_MODEL_DIR_STR = str(MODEL_DIR)
+
+
 def search_path() -> list[Path]:
-    extra = [Path(p) for p in os.environ.get("SLS_UQ_MODEL_PATH", "").split(":") if p]
-    return extra + [MODEL_DIR]
+    return [Path(p) for p in _search_dirs()]
 
 
 @lru_cache(maxsize=16)
@@ -190,19 +198,20 @@ def _read_model(path: str, mtime_ns: int, size: int) -> IdentifiedModel:
 
 def load_identified(params: PlantParams) -> IdentifiedModel:
     """The identified model for ``params``; StaleModelError if none was identified for them."""
-    for directory in search_path():
-        path = model_path(params, directory)
+    fp = fingerprint(params)
+    for directory in _search_dirs():
+        path = os.path.join(directory, f"control_model_{fp}.json")
         try:
-            st = os.stat(path)     # one stat per call: every analysis loads the model
+            st = os.stat(path)
         except OSError:
             continue
         if stat.S_ISREG(st.st_mode):
-            model = _read_model(str(path), st.st_mtime_ns, st.st_size)
-            if model.fingerprint != fingerprint(params) or model.protocol != PROTOCOL:
+            model = _read_model(path, st.st_mtime_ns, st.st_size)
+            if model.fingerprint != fp or model.protocol != PROTOCOL:
                 raise StaleModelError(f"{path}: identified for other plant parameters or protocol; "
                                       "regenerate it with `sls-uq model identify --config <scenario>`")
             return model
     raise StaleModelError(
-        f"no control model identified for these plant parameters (fingerprint {fingerprint(params)}, "
+        f"no control model identified for these plant parameters (fingerprint {fp}, "
         f"searched {', '.join(str(p) for p in search_path())}): the reduced model must be identified from "
         "the grid simulator first: `sls-uq model identify --config <scenario>` (about 10 s)")

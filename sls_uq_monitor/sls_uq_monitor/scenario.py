@@ -155,7 +155,14 @@ class Scenario:
         the grid simulator for this scenario's plant (``model_identification``; its closed-loop
         power matches the grid's). StaleModelError (a ValueError naming the command that
         regenerates it) when the plant parameters differ from those it was identified for."""
-        return ControlModel.from_identified(load_identified(self.plant), self.plant, self.dt)
+        identified = load_identified(self.plant)
+        # one ControlModel per identified model (a new file version is a new object): the same
+        # frozen object on every call, so the traced program's cache hits by identity
+        hit = self.__dict__.get("_control_model")
+        if hit is None or hit[0] is not identified:
+            hit = self.__dict__["_control_model"] = (
+                identified, ControlModel.from_identified(identified, self.plant, self.dt))
+        return hit[1]
 
     def node_params(self, node: str) -> dict:
         return dict(self.params.get(node, {}))

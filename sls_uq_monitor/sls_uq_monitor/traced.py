@@ -704,6 +704,9 @@ class NotCompiled(Exception):
 #: config; repr keeps every float's bits, -0.0 included). Oldest entry dropped beyond _PROGRAMS_MAX.
 _PROGRAMS: dict = {}
 _PROGRAMS_MAX = 32
+#: (loop_step, model, pid, entry) of the last lookup, when model and pid are frozen dataclasses:
+#: the same objects again hit without their repr (~25 us a call)
+_LAST_PROGRAM: list = []
 
 
 def program_arrays(prog):
@@ -723,10 +726,17 @@ def program_arrays(prog):
     return arrs, bounds
 
 
+def _frozen(obj) -> bool:
+    return getattr(getattr(type(obj), "__dataclass_params__", None), "frozen", False)
+
+
 def _program_arrays(model, pid, loop_step):
     """(first, general) program as ``batch_kernels.single_run``'s arrays (W, C, win, c0, csym,
     cin, lo, hi, pc) and each one's power clip bounds (lo, hi) or None -- arrays None where a clip's
     input reads a clip's output; cached (``_PROGRAMS``)."""
+    last = _LAST_PROGRAM
+    if last and last[0] is loop_step and last[1] is model and last[2] is pid:
+        return last[3]   # the same frozen objects as the last call (Scenario.control_model's)
     key = (loop_step, repr(model), repr(pid))
     hit = _PROGRAMS.get(key)
     if hit is None:
@@ -736,6 +746,8 @@ def _program_arrays(model, pid, loop_step):
         if len(_PROGRAMS) >= _PROGRAMS_MAX:
             del _PROGRAMS[next(iter(_PROGRAMS))]
         hit = _PROGRAMS[key] = out
+    if _frozen(model) and _frozen(pid):
+        _LAST_PROGRAM[:] = (loop_step, model, pid, hit)
     return hit
 
 

@@ -66,6 +66,26 @@ def test_scenarios_are_read_as_yaml_safe_load_reads_them():
         S._load_yaml("x: !!python/object/apply:os.system ['true']\n")
 
 
+def test_a_scenario_file_is_parsed_once_per_version(tmp_path):
+    import os
+    path = tmp_path / "mine.yaml"
+    path.write_text(scenario_path("paper-gaussian").read_text())
+    first = load_scenario(path)
+    assert load_scenario(str(path)) is first and load_scenario("paper-gaussian") is load_scenario("paper-gaussian")
+    assert first.name == load_scenario("paper-gaussian").name and first is not load_scenario("paper-gaussian")
+    # rewritten (another modification time): read again, its new values
+    path.write_text(path.read_text().replace("iterations: 200", "iterations: 17"))
+    os.utime(path, ns=(path.stat().st_mtime_ns + 10**9,) * 2)
+    again = load_scenario(path)
+    assert again is not first and again.iterations == 17 and first.iterations == 200
+    assert len(propagate(str(path)).error) == 17
+    path.write_text("/**: {ros__parameters: [unclosed\n")     # a broken file is an error every time
+    os.utime(path, ns=(path.stat().st_mtime_ns + 2 * 10**9,) * 2)
+    for _ in range(2):
+        with pytest.raises(ValueError, match="not valid YAML"):
+            load_scenario(path)
+
+
 def test_calibration_nominal_and_monte_carlo_match_the_paper():
     assert nominal_temperature(59000) == pytest.approx(442.79, abs=0.01)
     x = monte_carlo(59000, 10**6, seed=4)

@@ -7,6 +7,7 @@ graph, the monitor's twin and the offline analysis cannot disagree on a paramete
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, fields
 from functools import lru_cache
 from pathlib import Path
@@ -247,6 +248,17 @@ def parse_scenario(text: str, default_name: str = "custom") -> Scenario:
 
 
 def load_scenario(name_or_path) -> Scenario:
-    """Load a scenario by name ('paper-gaussian', 'paper-uniform') or from a YAML path."""
+    """Load a scenario by name ('paper-gaussian', 'paper-uniform') or from a YAML path.
+
+    The file is parsed once per version (its modification time and size): while it is unchanged
+    the same Scenario comes back, with the noise terms and control model it built already (a
+    frozen dataclass; its ``params`` are read, never written, by this package). So
+    ``analysis.propagate('paper-uniform')`` by name costs what a loaded scenario's call does."""
     path = scenario_path(name_or_path)
-    return parse_scenario(path.read_text(), path.stem.replace("_", "-"))
+    st = path.stat()
+    return _parse_file(os.path.abspath(path), st.st_mtime_ns, st.st_size, path.stem.replace("_", "-"))
+
+
+@lru_cache(maxsize=32)
+def _parse_file(path: str, mtime_ns: int, size: int, default_name: str) -> Scenario:
+    return parse_scenario(Path(path).read_text(), default_name)

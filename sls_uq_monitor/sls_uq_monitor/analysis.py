@@ -226,15 +226,17 @@ def propagate(scenario: Scenario | str, method: str = "exact", size: int = uq.op
     release_unused_sources()
     lease = SourceLease()
     try:
-        return hold_sources(_propagate(scenario, method, options, terms, n, traced, size, samples, seed, noise,
-                                       core_options, t0), lease.close())
+        return hold_sources(_propagate(scenario, method, options, terms, n, traced, noise, t0), lease.close())
     finally:
         if lease.stop is None:      # the analysis failed: its sources go with the lease
             lease.close()
 
 
-def _propagate(scenario, method, options, terms, n, traced, size, samples, seed, noise, core_options, t0):
-    """``propagate``'s work on validated arguments."""
+def _propagate(scenario, method, options, terms, n, traced, noise, t0):
+    """``propagate``'s work on validated arguments (``options``: size, samples, seed and the
+    core's keyword arguments)."""
+    samples, seed = options["samples"], options["seed"]
+    core_options = {k: v for k, v in options.items() if k not in ("size", "samples", "seed")}
     if method == "mc":
         if not isinstance(samples, int) or samples < 1:
             raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
@@ -245,7 +247,7 @@ def _propagate(scenario, method, options, terms, n, traced, size, samples, seed,
     # The loop's clip at p_max is active at steady state (~0.3 % of the mass for uniform noise);
     # the core's conservative bound on its linearisation error would switch to Monte Carlo.
     # Keep the exact method's answer and let ``result.error_estimate`` report that bound.
-    opts = uq.options_for(method, **{"size": size, "fallback": None, **core_options}).params()
+    opts = uq.options_for(method, **{"size": options["size"], "fallback": None, **core_options}).params()
     evaluator_label = "objects"
     if method == "exact" and traced and opts.get("fallback") is not None:
         # the Monte Carlo fallback replays the expression graph, which traced values do not carry

@@ -196,6 +196,7 @@ def group_source(g):
 _ALIGN = 128             # the registry's dense range starts at a multiple of this (= forms.BLOCK)
 _OVERFLOW_COST = 16      # a live id moved out of the dense range must save this many slots
 _MIN_CAPACITY = 4096     # dense slots kept after a compaction (~4 analyses' sources, 300 kB)
+_COMPACT_AFTER = 4096    # released slots before a compaction (and at least as many as the live ones)
 
 
 class ReleasedSourceError(LookupError):
@@ -471,7 +472,7 @@ class SourceRegistry:
         released slots are many and at least as many as the live ones."""
         if overflow_changed:
             self._overflow_arrays()
-        if self._released >= max(4096, self.n - self.base - self._released):
+        if self._released >= max(_COMPACT_AFTER, self.n - self.base - self._released):
             self._compact()
 
     def release_range(self, first, stop) -> None:

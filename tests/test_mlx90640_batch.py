@@ -51,9 +51,42 @@ def series_density_and_cdf(law, x):
     return f, F
 
 
+def hermite_w1_bound(law, M):
+    """The cubic Hermite table's W1 bound on M cells (int |H - F|), derived here: per cell h^5 / 720
+    max_cell |f'''|, a cell's max <= its mean + the integral of |f^(4)| over it, Cauchy-Schwarz
+    and Parseval: h^4 / 720 sqrt(L) (||f'''||_2 + h ||f^(4)||_2), ||f^(n)||_2^2 = L / 2
+    sum_k Fk_k^2 (k pi / L)^(2 n)."""
+    L = law.b[0] - law.a[0]
+    Fk = law.Fk[0, :int(law.Kt[0])]
+    w = np.arange(Fk.size) * math.pi / L
+    h = L / M
+    n3, n4 = (math.sqrt(L / 2 * float(np.sum(Fk ** 2 * w ** (2 * n)))) for n in (3, 4))
+    return h ** 4 / 720.0 * math.sqrt(L) * (n3 + h * n4)
+
+
+def hermite_w1_actual(law, M, nodes=6):
+    """int |H - F| over [a, b] by Gauss-Legendre per cell: H the cubic Hermite interpolant of the
+    series' own F and f (direct summation) at the M + 1 grid points, F the series' cdf."""
+    L = law.b[0] - law.a[0]
+    xg = law.a[0] + L * np.arange(M + 1) / M
+    f, F = series_density_and_cdf(law, xg)
+    h = L / M
+    t, wt = np.polynomial.legendre.leggauss(nodes)
+    t, wt = (t + 1) / 2, wt / 2
+    total = 0.0
+    for c0 in range(0, M, 128):
+        c = np.arange(c0, min(M, c0 + 128))
+        tt = t[None, :]
+        H = (F[c, None] * (2 * tt ** 3 - 3 * tt ** 2 + 1) + h * f[c, None] * (tt ** 3 - 2 * tt ** 2 + tt)
+             + F[c + 1, None] * (-2 * tt ** 3 + 3 * tt ** 2) + h * f[c + 1, None] * (tt ** 3 - tt ** 2))
+        _, Fx = series_density_and_cdf(law, (xg[c, None] + h * tt).ravel())
+        total += float(np.abs(H.ravel() - Fx) @ np.tile(wt, c.size)) * h
+    return total
+
+
 def hermite_cdf_bound(law, M):
-    """The cubic Hermite table's cdf error bound on M cells, derived here: h^4 / 384 max |f'''| with
-    |f'''| <= sum_k |Fk_k| (k pi / L)^3."""
+    """The cubic Hermite table's cdf error bound on M cells (sup over x), derived here: h^4 / 384
+    max |f'''| with |f'''| <= sum_k |Fk_k| (k pi / L)^3."""
     L = law.b[0] - law.a[0]
     Fk = law.Fk[0, :int(law.Kt[0])]
     return (L / M) ** 4 / 384.0 * float(np.abs(Fk) @ (np.arange(Fk.size) * math.pi / L) ** 3)
@@ -102,7 +135,9 @@ def assert_same(got, ref, rtol=1e-9):
         assert s0 > 0.05                                  # (a real distribution, not a point)
         assert abs(m / m0 - 1) <= rtol
         assert abs(s / s0 - 1) <= STD_RTOL
-        assert np.max(np.abs(q / q0 - 1)) <= rtol
+        # (to rtol, or the two cdf tables' pointwise bounds over the density: the batch's table
+        # takes the fewest cells its W1 bound allows, pixel_batch.table_cells)
+        assert np.all(np.abs(q / q0 - 1) <= rtol + slack / np.abs(q0))
         # (also small against the spread: the linearisations' moments, plus the tables' bound)
         assert np.all(np.abs(q - q0) <= 3e-8 * s0 + slack)
         assert np.all(np.diff(q) > 0)
@@ -225,6 +260,7 @@ def test_product_rule_has_converged_and_matches_the_core_grid_rule(params, frame
     from sls_uq_monitor.core import linearise as lin
     monkeypatch.setattr(lin, "PRODUCT_LEGENDRE", np.polynomial.legendre.leggauss(12))
     monkeypatch.setattr(lin, "PRODUCT_HERMITE", np.polynomial.hermite_e.hermegauss(10))
+    monkeypatch.setattr(pb, "FEWER_NODES_REL", 0.0)        # (all 12 x 10 nodes)
     fine = pb.evaluate_pixels(*args)[0]
     for g, c, f in zip(gauss, grid, fine, strict=True):
         assert abs(g.std() / f.std() - 1) < STD_RTOL and abs(g.mean() / f.mean() - 1) < 1e-13
@@ -306,24 +342,30 @@ def test_the_table_cells_keep_their_stated_bound(params, frames, condition):
     laws, _ = pb.evaluate_pixels(params, frames, pix, (0.93, 0.97), None, True, False, OPTIONS, LEVELS,
                                  condition=condition)
     fewer = 0
+    limit = pb.TABLE_W1_SHARE * OPTIONS.tolerance
     for i, d in enumerate(laws):
         law = d._laws.row(i)
         M, kt = int(law.M[0]), int(law.Kt[0])
-        L = law.b[0] - law.a[0]
-        eb = hermite_cdf_bound(law, M)
-        assert law.table_bound[0] == pytest.approx(L * eb, rel=1e-12)
-        assert L * eb <= pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0]
+        wb = hermite_w1_bound(law, M)
+        assert law.table_bound[0] == pytest.approx(wb, rel=1e-12)
+        assert wb <= limit * law.std[0]
         # (a table size, 2^j or 3 2^j; the fewest: the next smaller size would break the bound, or
         # alias the series, or go below 256)
         assert M in table_sizes(M)
         smaller = max(m for m in table_sizes(M) if m < M)
-        assert kt <= M <= core_cells(kt) and (smaller < max(256, kt) or L * hermite_cdf_bound(law, smaller)
-                                              > pb.TABLE_W1_SHARE * OPTIONS.tolerance * law.std[0])
+        assert kt <= M <= core_cells(kt) and (smaller < max(256, kt) or hermite_w1_bound(law, smaller)
+                                              > limit * law.std[0])
         fewer += M < core_cells(kt)
+        # the quantiles within the table's sup bound of the series' own cdf (direct summation)
         q = np.array([0.005, 0.05, 0.3, 0.5, 0.7, 0.95, 0.995])
         _, F = series_density_and_cdf(law, d.quantile(q))
-        assert np.all(np.abs(F - q) <= eb + 1e-13)
-    if condition:      # (the conditioned pixels' series need 2 cells per term, not the core's 4)
+        assert np.all(np.abs(F - q) <= hermite_cdf_bound(law, M) + 1e-13)
+        if i in (0, 3):
+            # the W1 bound holds for the interpolant itself, and is not vacuous (the former
+            # bound, the sup bound times L, was ~20x larger still)
+            actual = hermite_w1_actual(law, M)
+            assert actual <= wb < 1e3 * actual
+    if condition:      # (the conditioned pixels' series need 1 cell per term, not the core's 4)
         assert fewer == len(pix)
 
 
@@ -609,3 +651,49 @@ def test_shared_column_layout_kernel_against_the_numpy_expression():
             assert np.array_equal(cols[:, :m], rc)
             found[same] += 1
     assert found[True] > 100 and found[False] > 20      # (measured 624 and 36)
+
+
+@pytest.mark.parametrize("fn", ["reciprocal", "fourth-root"])
+def test_fewer_product_rule_nodes_keep_their_bound(fn, monkeypatch):
+    # pixel_batch._fewest_nodes: the fewest Gauss nodes whose moments provably stay within
+    # FEWER_NODES_REL of the core's rule's (6 x 4 nodes; the mean and Cov(g, v) / sd(v) within
+    # eps std(g), Var g within 2 eps Var g). Checked against the core's rule itself on rows of
+    # narrow to wide forms (two uniform terms and a Gaussian rest, as the conversion's steps), at
+    # the default eps and at looser ones (fewer nodes, larger differences), plus rounding
+    from sls_uq_monitor import pixel_kernels as pk
+
+    code = {"reciprocal": pk.RECIPROCAL, "fourth-root": pk.FOURTH_ROOT}[fn]
+    rng = np.random.default_rng(7)
+    n = 40
+    c = rng.uniform(1.0, 3.0, n) * 1e7
+    k = np.array([1, 1, 0])
+    sizes = {}
+    for rel in (1e-4, 3e-3, 3e-2):
+        coef = np.column_stack([rng.uniform(0.2, 1.0, n), rng.uniform(0.2, 1.0, n),
+                                rng.uniform(0.0, 0.2, n)]) * (rel * c)[:, None]
+        rule = pb._product_rule(c, coef, k)
+
+        def moments(x1, xg, w, rule=rule):
+            m = [np.empty(n) for _ in range(3)]
+            assert pk.rule_linearise(rule.c, rule.R, rule.s, x1, xg, w, code, 0.25, True, *m)
+            return m
+
+        ref = moments(rule.x1, rule.xg, rule.w)
+        sd_v, sd_g = np.sqrt((coef ** 2).sum(axis=1)), np.sqrt(ref[2])
+        rnd = 1e-15 * np.abs(ref[0])                     # (a few ulp of g)
+        for eps in (pb.FEWER_NODES_REL, 1e-6, 1e-3):
+            monkeypatch.setattr(pb, "FEWER_NODES_REL", eps)
+            x1, xg, w = pb._fewest_nodes(rule, code)
+            sizes[(rel, eps)] = (x1.size, xg.size)
+            got = moments(x1, xg, w)
+            assert np.all(np.abs(got[0] - ref[0]) <= eps * sd_g + rnd)
+            assert np.all(np.abs(got[1] - ref[1]) / sd_v <= eps * sd_g + 3 * rnd)
+            assert np.all(np.abs(got[2] - ref[2]) <= 2 * eps * ref[2] + rnd * sd_g)
+    # fewer nodes where the bound allows (narrow forms, looser eps), never more than the core's
+    assert sizes[(1e-4, pb.FEWER_NODES_REL)][0] < 6 and sizes[(1e-4, 1e-3)][0] <= 3
+    assert all(u <= 6 and g <= 4 for u, g in sizes.values())
+    assert sizes[(3e-2, pb.FEWER_NODES_REL)][0] >= sizes[(3e-3, pb.FEWER_NODES_REL)][0]
+    # outside the bound's conditions: the core's rule (c <= 0; other functions)
+    rule = pb._product_rule(-c, coef, k)
+    assert pb._fewest_nodes(rule, code)[2] is rule.w
+    assert pb._fewest_nodes(pb._product_rule(c, coef, k), pk.POWER)[2].size == 144

@@ -463,6 +463,84 @@ def _product_rule(c, coef, k):
 _RULE_WEIGHTS: dict = {}
 _NO_NODES = np.empty(0)
 
+#: the fewer-node product rule (:func:`_fewest_nodes`): each step's mean, linear coefficient and
+#: variance within FEWER_NODES_REL of its std (its variance within 2 FEWER_NODES_REL) of the core's
+#: rule's, by a bound; 0: always the core's rule
+FEWER_NODES_REL = 1e-11
+#: |g_n| <= |g(c)| / c^n (the Taylor coefficients at c) and the first-derivative ratio
+#: kappa = |g_1| c / |g(c)| of the functions the bound covers (1 / v, v ** 0.25)
+_KAPPA = {_pk.RECIPROCAL: 1.0, _pk.FOURTH_ROOT: 0.25}
+#: (h^2)'s coefficients, h = g - g(c): |e_n| <= (n - 1) |g(c)|^2 / c^n <= _SQ_C _SQ_T^n |g(c)|^2 / c^n
+#: (_SQ_C = max_n (n - 1) / _SQ_T^n, computed in ``pixel_kernels.rule_nodes_needed``)
+_SQ_T = 1.1
+_GAUSS_RULES: dict = {}
+
+
+def _gauss_rule(kind, n):
+    """The n-point Gauss-Legendre (kind "u": weights / 2) or Gauss-Hermite (kind "g": weights
+    normalised) rule, cached."""
+    hit = _GAUSS_RULES.get((kind, n))
+    if hit is None:
+        if kind == "u":
+            x, w = np.polynomial.legendre.leggauss(n)
+            hit = (x, w / 2.0)
+        else:
+            x, w = np.polynomial.hermite_e.hermegauss(n)
+            hit = (x, w / w.sum())
+        hit = _GAUSS_RULES[(kind, n)] = hit
+    return hit
+
+
+def _fewest_nodes(rule, code):
+    """(x1, xg, w) of the fewest Gauss nodes per uniform term (n_u) and for the Gaussian rest (n_g),
+    at most the core's (6, 4), whose moments provably stay within FEWER_NODES_REL of the core's
+    rule's for every row of ``rule`` (a :class:`_ProductRule` of the core's nodes); else the core's.
+
+    Bound (both rules have positive weights summing to 1 and agree on every monomial
+    prod_d x_d^e_d with e_d < 2 n_d in each direction d): with v = c + delta, delta = sum_d r_d x_d,
+    a_d = r_d max|x_d| / c (the core's rule's largest nodes), rho = sum_d a_d < 1, and g's Taylor
+    coefficients |g_n| <= G / c^n (G = |g(c)|; 1 / v and v ** 0.25), the two rules' E g differ by
+    <= 2 G P, P = sum_d u_d^(2 n_d) / (1 - rho), u_d = a_d / (1 - rho + a_d) (the multinomial
+    expansion summed over the monomials either rule misses); E g delta by <= 2 G c P; Var g
+    (= E h^2 - (E h)^2, h = g - g(c), |E h| <= G rho / (1 - rho)) by <= 2 _SQ_C G^2 P(_SQ_T a)
+    + 4 G^2 rho / (1 - rho) P. The core's rule's std of g is >= L0 = G lambda kappa',
+    lambda = sd(v) / c, kappa' = kappa - rho / (1 - rho) (Cauchy-Schwarz on its E g delta, of
+    which the first Taylor term is exact). Required: 2 G P <= eps L0 lambda (the linear
+    coefficient; the mean's 2 G P <= eps L0 follows) and the Var g bound <= 2 eps L0^2, i.e.
+    P(_SQ_T a) <= eps lambda^2 min(kappa' / 2, 2 kappa'^2 / (2 _SQ_C + 4 rho / (1 - rho))), half
+    of it for the uniform terms (<= nu u_max^(2 n_u) / (1 - rho)), half for the Gaussian rest.
+    The core's rule is kept for other functions, c <= 0, _SQ_T rho > 0.5 or kappa' <= 0."""
+    nu_a, ng_a = _lin.PRODUCT_LEGENDRE[0].size, _lin.PRODUCT_HERMITE[0].size
+    full = (rule.x1, rule.xg, rule.w)
+    kappa = _KAPPA.get(code)
+    if kappa is None or FEWER_NODES_REL <= 0.0 or rule.c.size == 0:
+        return full
+    nu, gauss = rule.R.shape[1], rule.xg.size > 0
+    n_u, n_g = _pk.rule_nodes_needed(rule.c, rule.R, rule.s if gauss else np.zeros(rule.c.size),
+                                     float(np.max(np.abs(_lin.PRODUCT_LEGENDRE[0]))),
+                                     float(np.max(np.abs(_lin.PRODUCT_HERMITE[0]))) if gauss else 0.0,
+                                     kappa, FEWER_NODES_REL, _SQ_T, nu_a, ng_a)
+    if n_u < 0:
+        return full
+    n_g = n_g if gauss else ng_a
+    if n_u >= nu_a and n_g >= ng_a:
+        return full
+    key = ("fewer", nu, n_u, n_g if gauss else 0)
+    hit = _RULE_WEIGHTS.get(key)
+    if hit is None:
+        x1, w1 = _gauss_rule("u", n_u)
+        w = np.ones(1)
+        for _ in range(nu):
+            w = np.multiply.outer(w, w1).ravel()
+        xg = _NO_NODES
+        if gauss:
+            xg, wg = _gauss_rule("g", n_g)
+            w = np.multiply.outer(w, wg).ravel()
+        if len(_RULE_WEIGHTS) >= 16:
+            _RULE_WEIGHTS.clear()
+        hit = _RULE_WEIGHTS[key] = (x1, xg, w)
+    return hit
+
 
 #: the functions the compiled product rule evaluates: (name, param) -> (code, p)
 _RULE_FUNCTIONS = {("reciprocal", None): (_pk.RECIPROCAL, 0.0), ("power", 0.25): (_pk.FOURTH_ROOT, 0.25)}
@@ -497,8 +575,8 @@ def _unary(x, name, param=None):
         for sub, nodes, *w in (_quadrature(x, idx, cols, kind) if cols.ndim == 1 else _merged(x, idx, cols, kind)):
             if isinstance(nodes, _ProductRule):
                 m = [np.empty(sub.size) for _ in range(3)]
-                if not _pk.rule_linearise(nodes.c, nodes.R, nodes.s, nodes.x1, nodes.xg, nodes.w,
-                                          *_rule_function(name, param), guard, *m):
+                code, p = _rule_function(name, param)
+                if not _pk.rule_linearise(nodes.c, nodes.R, nodes.s, *_fewest_nodes(nodes, code), code, p, guard, *m):
                     raise NotBatchable(f"{name}: non-finite moments")
                 eg[sub], egv[sub], var_g[sub] = m
                 continue
@@ -979,29 +1057,37 @@ TABLE_W1_SHARE = 0.05
 def table_cells(a, b, Fk, Kt, std, tolerance):
     """Cells M per row of the cdf table and their error bound: the fewest (a table size, 2^j or
     3 2^j, >= 256 and >= the row's terms, at most the core's ``CosDist`` table of >= 4 cells per
-    term) whose
-    cubic Hermite interpolation keeps the table's W1 distance to the series' own cdf within
-    TABLE_W1_SHARE of the COS target ``tolerance * std``. Bound: on a cell of width h = L / M the
-    Hermite cubic through the exact F and f = F' errs by <= h^4 / 384 max |f'''| (the cdf's 4th
-    derivative), the series' |f'''| <= sum_k |Fk_k| (k pi / L)^3, and W1 <= L times that. The
-    batch's quantiles then differ from the core's (always >= 4 cells per term) by at most the
-    two tables' cdf bounds over the density (tests/test_mlx90640_batch.py). Returns (M, the W1
-    bound at M)."""
+    term) whose cubic Hermite interpolation H keeps the table's W1 distance to the series' own
+    cdf F within TABLE_W1_SHARE of the COS target ``tolerance * std``. Bound: on a cell of width
+    h = L / M the Hermite cubic through the exact F and f = F' errs by f'''(xi) / 24 (x - x_j)^2
+    (x - x_j+1)^2, so its integral over the cell is <= h^5 / 720 max_cell |f'''|; a cell's max |g|
+    is <= its mean |g| + its integral of |g'|, hence W1 = int |H - F| <= h^4 / 720 (int |f'''| +
+    h int |f^(4)|) <= h^4 / 720 sqrt(L) (||f'''||_2 + h ||f^(4)||_2) (Cauchy-Schwarz), and by
+    Parseval on [a, b] ||f^(n)||_2^2 = L / 2 sum_k Fk_k^2 (k pi / L)^(2 n). (The former bound,
+    L h^4 / 384 sum_k |Fk_k| (k pi / L)^3 -- the sup of |H - F| times L --, is ~20x larger on the
+    conditioned pixels: 1536-2048 cells where 1024 now meet the same W1 share.) The batch's
+    quantiles then differ from the core's (always >= 4 cells per term) by the two tables' errors
+    (tests/test_mlx90640_batch.py). Returns (M, the W1 bound at M)."""
     L = b - a
-    d3 = np.empty(L.size)
-    _pk.cube_weighted_sums(Fk, d3)
-    d3 *= (math.pi / L) ** 3             # >= max |f'''|
+    s6, s8 = np.empty(L.size), np.empty(L.size)
+    _pk.derivative_square_sums(Fk, s6, s8)
+    w = math.pi / L
+    n3 = np.sqrt(0.5 * L * s6) * w ** 3          # ||f'''||_2
+    n4 = np.sqrt(0.5 * L * s8) * w ** 4          # ||f^(4)||_2
     core = _power_of_two_at_least(4 * Kt)
     limit = TABLE_W1_SHARE * tolerance * std
 
     def bound(m):
-        return L * (L / m) ** 4 / 384.0 * d3
+        h = L / m
+        return h ** 4 / 720.0 * np.sqrt(L) * (n3 + h * n4)
 
-    # the bound's M^-4 solved for M, then rounded up to a table size (at least the row's terms:
-    # fewer cells would alias the series), the next size where that rounding fell short
-    need = np.sqrt(np.sqrt(L ** 5 * d3 / 384.0)) / np.sqrt(np.sqrt(np.maximum(limit, 1e-300)))
-    M = np.minimum(_table_size_at_least(np.fmax(need, Kt)), core)
-    M = np.where((M < core) & (bound(M) > limit), np.minimum(_table_size_at_least(M + 1), core), M)
+    # the fewest table sizes from the row's terms up (fewer cells would alias the series)
+    M = np.minimum(_table_size_at_least(Kt), core)
+    while True:
+        more = (M < core) & (bound(M) > limit)
+        if not more.any():
+            break
+        M = np.where(more, np.minimum(_table_size_at_least(M + 1), core), M)
     return M, bound(M)
 
 

@@ -45,6 +45,34 @@ def _rotations(theta, n, c, s):
         s[m] = s[m - 1] * rc + c[m - 1] * rs
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _block_two_uniforms(A, L, P, T, it, C, S, x, cl, sl, re, im, o, first):
+    """One block of :func:`mixture_cf` for a component of two uniform terms (angles 1, 2) and the
+    phase (angle 0), its passes fused into one: buf = A L P, times each sinc, added to re / im,
+    P stepped -- the same operations in the same order (bit for bit the generic passes'), without
+    the block buffer's loads and stores. ``first``: the block of k = 0 (sinc(0) = 1)."""
+    c1, s1, x1 = C[1], S[1], x[1]
+    c2, s2, x2 = C[2], S[2], x[2]
+    c0, s0 = C[0], S[0]
+    cl0, sl0, cl1, sl1, cl2, sl2 = cl[0], sl[0], cl[1], sl[1], cl[2], sl[2]
+    ito = it[o:o + BLOCK]
+    reo = re[o:o + BLOCK]
+    imo = im[o:o + BLOCK]
+    m0 = 0
+    if first:                    # (k = 0: sinc(0) = 1)
+        reo[0] += A * (c0 * cl0[0] - s0 * sl0[0])
+        imo[0] += A * (s0 * cl0[0] + c0 * sl0[0])
+        m0 = 1
+    for m in range(m0, BLOCK):
+        v = A * L[m] * P[m]
+        v *= (s1 * cl1[m] + c1 * sl1[m]) * (ito[m] * x1)
+        v *= (s2 * cl2[m] + c2 * sl2[m]) * (ito[m] * x2)
+        reo[m] += v * (c0 * cl0[m] - s0 * sl0[m])
+        imo[m] += v * (s0 * cl0[m] + c0 * sl0[m])
+    for m in range(BLOCK):
+        P[m] *= T[m]
+
+
 @njit(cache=True, error_model="numpy")
 def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
     """phi[r, k - k0] = sum_j w[j] exp(-s2[j, r] t^2 / 2) prod_i sinc(W[j, r, i] t) exp(i k theta_c[j, r])
@@ -106,6 +134,13 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
             for kb in range(k0, k1, B):
                 o = kb - k0
                 A = wj * math.exp(-alpha * float(kb) * float(kb))
+                if na == 3:          # (the usual two uniforms: one fused pass, the same operations)
+                    _block_two_uniforms(A, L, P, T, it, C, S, x, cl, sl, re, im, o, kb == 0)
+                    for a in range(na):
+                        c = C[a] * RC[a] - S[a] * RS[a]
+                        S[a] = S[a] * RC[a] + C[a] * RS[a]
+                        C[a] = c
+                    continue
                 for m in range(B):
                     buf[m] = A * L[m] * P[m]
                 for a in range(1, na):
@@ -142,7 +177,9 @@ def table_quantiles(Z, q, a, h, out):
     Hermite inversion on it (F and f h at both ends; ``cf_kernels.hermite_cell_inverse``, as
     ``CosDist.quantile``). Into ``out`` (rows x levels).
     One pass over each row's table with the levels in ascending order (a merge instead of a
-    search; the table is never stored), up to the cell of the largest level."""
+    search; the table is never stored), up to the cell of the largest level, which records each
+    level's cell; then the inversions, level by level: independent Newton iterations the CPU
+    overlaps (one after another in the pass, each waited on its divisions: ~1/3 of the time)."""
     n, m1 = Z.shape
     m = m1 - 1
     order = np.argsort(q)
@@ -150,6 +187,9 @@ def table_quantiles(Z, q, a, h, out):
     grid = np.empty(m1)          # j / m (a division per cell costs more than the rest of the pass)
     for j in range(m1):
         grid[j] = j / m
+    cell = np.empty(nq, dtype=np.int64)
+    y0 = np.empty(nq)
+    dy = np.empty(nq)
     for r in range(n):
         hr = h[r]
         k = 0
@@ -161,10 +201,14 @@ def table_quantiles(Z, q, a, h, out):
             prev = top
             top = max(top, v)
             while k < nq and q[order[k]] <= top:
-                i = j - 1
-                t = hermite_cell_inverse(q[order[k]], prev, top - prev, Z[r, i].real * hr, Z[r, j].real * hr)
-                out[r, order[k]] = (a[r] + i * hr) + t * hr
+                cell[k] = j - 1
+                y0[k] = prev
+                dy[k] = top - prev
                 k += 1
+        for kk in range(k):
+            i = cell[kk]
+            t = hermite_cell_inverse(q[order[kk]], y0[kk], dy[kk], Z[r, i].real * hr, Z[r, i + 1].real * hr)
+            out[r, order[kk]] = (a[r] + i * hr) + t * hr
         for kk in range(k, nq):      # (a level above 1 or NaN: none; the callers check levels)
             out[r, order[kk]] = np.nan
 
@@ -403,13 +447,64 @@ def shared_column_layout(A, real, kind, cols):
 
 
 @njit(cache=True, error_model="numpy")
-def cube_weighted_sums(Fk, out):
-    """out[i] = sum_k |Fk[i, k]| k^3 (``pixel_batch.table_cells``' bound on the density's third
-    derivative): one pass, no (rows x K) temporary."""
+def derivative_square_sums(Fk, s6, s8):
+    """s6[i] = sum_k Fk[i, k]^2 k^6 and s8[i] = sum_k Fk[i, k]^2 k^8 (``pixel_batch.table_cells``'
+    bound: by Parseval the L2 norms of the series density's third and fourth derivatives): one
+    pass, no (rows x K) temporary."""
     rows, K = Fk.shape
     for i in range(rows):
-        s = 0.0
+        a = 0.0
+        b = 0.0
         for k in range(1, K):
             fk = float(k)
-            s += abs(Fk[i, k]) * (fk * fk * fk)
-        out[i] = s
+            k2 = fk * fk
+            t = (Fk[i, k] * Fk[i, k]) * (k2 * k2 * k2)
+            a += t
+            b += t * k2
+        s6[i] = a
+        s8[i] = b
+
+
+@njit(cache=True, error_model="numpy")
+def rule_nodes_needed(c, R, s, xu, zg, kappa, eps, t, most_u, most_g):
+    """``pixel_batch._fewest_nodes``' bound, one pass over the rows: the least (n_u, n_g) <=
+    (most_u, most_g) with nu u_max^(2 n_u) and u_g^(2 n_g) each <= the row's share, for every row
+    (``xu`` / ``zg``: the core's rule's largest |node| per uniform / Gaussian term; ``t``: the
+    bound's scale ``_SQ_T``, ``kappa`` the function's |g_1| c / |g(c)|); (-1, -1) where the bound
+    does not apply (c <= 0, t rho > 0.5, kappa' <= 0 or a share that is not finite)."""
+    rows, nu = R.shape
+    sq_c = 0.0
+    for n in range(2, 400):
+        sq_c = max(sq_c, (n - 1) / t ** n)
+    need_u = 1.0
+    need_g = 1.0
+    for r in range(rows):
+        cr = c[r]
+        if not cr > 0.0:
+            return -1, -1
+        amax = 0.0
+        asum = 0.0
+        var = s[r] * s[r]
+        for i in range(nu):
+            a = R[r, i] * xu / cr
+            asum += a
+            amax = max(amax, a)
+            var += R[r, i] * R[r, i] / 3.0
+        ag = s[r] * zg / cr
+        rho1 = asum + ag
+        rho = t * rho1
+        kap = kappa - rho1 / (1.0 - rho1)
+        if not (rho <= 0.5 and kap > 0.0):
+            return -1, -1
+        lam2 = var / (cr * cr)
+        half = 0.5 * eps * lam2 * min(0.5 * kap, 2.0 * kap * kap / (2.0 * sq_c + 4.0 * rho1 / (1.0 - rho1)))
+        half *= 1.0 - rho
+        if not (half > 0.0 and math.isfinite(half)):
+            return -1, -1
+        if amax > 0.0 and nu > 0:
+            u = t * amax / (1.0 - rho + t * amax)
+            need_u = max(need_u, math.log(half / nu) / math.log(u))
+        if ag > 0.0:
+            u = t * ag / (1.0 - rho + t * ag)
+            need_g = max(need_g, math.log(half) / math.log(u))
+    return min(most_u, max(1, int(math.ceil(need_u / 2.0)))), min(most_g, max(1, int(math.ceil(need_g / 2.0))))

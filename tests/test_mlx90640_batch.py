@@ -697,3 +697,31 @@ def test_fewer_product_rule_nodes_keep_their_bound(fn, monkeypatch):
     rule = pb._product_rule(-c, coef, k)
     assert pb._fewest_nodes(rule, code)[2] is rule.w
     assert pb._fewest_nodes(pb._product_rule(c, coef, k), pk.POWER)[2].size == 144
+
+
+def test_conditioned_batch_meets_monte_carlo_in_w1(params, frames):
+    # the CLI's case by the batch itself (the fewer-node product rule, the tables on the cells their
+    # W1 bound needs): W1 to 10^6-sample Monte Carlo of the same conversion within 3x MC's own
+    # noise floor W1(MC, MC), as the per-pixel path (tests/test_mlx90640.py); W1 as the mean of
+    # |Q - Q_MC| over 20000 levels (the tails beyond them: ~1e-5 of the mass)
+    from scipy import stats
+
+    pix = [400, 401]
+    laws, fall = pb.evaluate_pixels(params, frames, pix, (0.93, 0.97), None, True, False, OPTIONS, LEVELS,
+                                    condition=True)
+    assert fall == []
+    m = 10 ** 6
+    p = (np.arange(20000) + 0.5) / 20000
+    for d, pixel in zip(laws, pix, strict=True):
+        f = next(f for f in frames if f[833] == mlx.pixel_subpage(pixel))
+        mcs = []
+        for s in (21, 22):
+            rng = np.random.default_rng(s + pixel)
+            w = [float(x) for x in f]
+            w[pixel] = f[pixel] + rng.uniform(-0.5, 0.5, m)
+            mcs.append(np.asarray(mlx.pixel_temperature(params, w, pixel, emissivity=rng.uniform(0.93, 0.97, m))))
+        floor = stats.wasserstein_distance(*mcs)
+        w1 = float(np.mean(np.abs(d.quantile(p) - np.quantile(mcs[0], p))))
+        assert w1 <= 3 * floor, (pixel, w1, floor)
+        se = mcs[0].std() / math.sqrt(m)
+        assert abs(d.mean() - mcs[0].mean()) < 4 * se and abs(d.std() / mcs[0].std() - 1) < 0.003

@@ -26,20 +26,24 @@ directly), and the unary functions' statistical linearisation (``_linearise_unar
   characteristic-function bound meets the target there: a smooth density), a tensor-product rule
   instead -- Gauss-Legendre per uniform term (at most 3), Gauss-Hermite for the Gaussian rest,
   6 x 6 x 4 nodes; the conversion's steps are analytic on each form's narrow range, so it gives
-  E g to rounding and Var g, Cov(g, v) to ~1e-11, the core's grid those to ~1e-9 (tests). Elsewhere
+  E g to rounding and Var g, Cov(g, v) to ~1e-11, the core's grid those to ~1e-9 (tests); fewer
+  nodes per term where a bound (:func:`_fewest_nodes`) keeps the moments within 1e-11 std of the
+  6 x 6 x 4 rule's (the CLI's conditioned case: 5 x 5 x 3 for ``** 0.25``, 3 x 3 x 2 for the
+  reciprocals; batch with / without: <= 3e-13 relative). Elsewhere
   (e.g. quantisation alone: a uniform plus tiny residuals, 32768 COS terms) the core's rule: there
   the core's grid is off by ~2e-6 in Var g and Cov(g, v) (a near-box density's ringing, clipped
   at 0) and the product rule is not, so using it would change the numbers by ~1e-6 in std.
 
 Then each row's law is the exact method's: the COS density of its form at the options' tolerance,
 ``CosDist``'s cdf table and quantile inversion, vectorised over rows -- the table on the cells its
-interpolation bound needs (:func:`table_cells`: the cubic Hermite cells' W1 error <= 5 % of the
-COS target; the core's ``CosDist`` always takes >= 4 cells per COS term, the conditioned pixels'
-series need 2), so the batch's quantiles may differ from the core's by the two tables' cdf
-bounds over the density (a few 1e-8 std at the 0.5 % levels; measured <= 8e-11 relative, conditioned).
+W1 bound needs (:func:`table_cells`: the cubic Hermite cells' W1 error <= 5 % of the COS target;
+the core's ``CosDist`` always takes >= 4 cells per COS term, the conditioned pixels' series 1),
+so the batch's quantiles may differ from the core's by the two tables' errors (tested: within
+1e-9 relative or the two tables' pointwise cdf bounds over the density; measured <= 1.2e-9
+relative unconditioned, <= 4e-10 conditioned).
 
-Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean and quantiles to
-<= 1e-9 relative (measured ~4e-14 and ~3e-11), std to <= 3e-9 (measured <= 1.5e-9 over all 768
+Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean to <= 1e-9
+relative (measured ~4e-14), quantiles as above, std to <= 3e-9 (measured <= 1.5e-9 over all 768
 pixels): the product rule and the core's COS grid compute the linearisations' moments to ~1e-9
 in std (with the core's grid in every step, ``rule="core"``, the batch agrees to ~6e-11). Both
 compute Var g centred (``E (g - E g)^2``: ``E g^2 - (E g)^2`` cancelled ~8 digits in the
@@ -62,16 +66,16 @@ one COS series of the summed characteristic function (:func:`mixture_series`, th
 ``core.condition.mixture_law``). Its series equal the per-pixel conditioned exact path's to
 <= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured <= 8e-11 relative
 over all 768 pixels, bench).
-Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~140 ms before this session's
-table rule and single conversion, ~450-600 ms before the kernels; the shares measured with them,
-under load): ~30 % the cdf tables (1536 cells for most pixels, :func:`table_cells`: real FFTs of
-length 3072, ~60 % of it, and ``pixel_kernels.table_quantiles``), ~25 % the mixture's series (4 cfs per COS term
-and 1024 terms: the strata's tiny residuals no longer smooth the law's kinks;
-``pixel_kernels.mixture_cf`` ~2/3 of it), ~30 % the conversion of 3072 rows (the product rule's
-nodes, g and moments fused per row, ``pixel_kernels.rule_linearise``, ~1/3 of it; the rest ~50
-vectorised steps' numpy and Python work; the frame's auxiliary quantities once per frame,
+Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~83 ms at load ~4, ~95 ms
+before the W1 table bound and the fewer-node rule, ~140 ms before the previous sessions' table
+rule and single conversion; the shares measured with the phases timed, under load): ~1/3 the
+mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer smooth
+the law's kinks; ``pixel_kernels.mixture_cf`` ~2/3 of it), ~1/4 the cdf tables (1024 cells, real
+FFTs of length 2048, ~40 % of it, and ``pixel_kernels.table_quantiles`` ~35 %), ~1/4 the
+conversion of 3072 rows (``pixel_kernels.rule_linearise`` ~1/4 of it; the rest ~50 vectorised
+steps' numpy and Python work; the frame's auxiliary quantities once per frame,
 ``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel
-(~9 ms CPU) is that Python work on 4 rows: the conversion ~4.7 ms, the mixture's series ~1.3 ms.
+(~7 ms CPU) is that Python work on 4 rows.
 The loops numpy cannot fuse are numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
@@ -1099,9 +1103,8 @@ def _power_of_two_at_least(x):
 
 def _table_size_at_least(x):
     """The least M = 2^j or 3 2^j >= x and >= 256, per element (int64): the table's real FFT has
-    length 2 M, and pocketfft's radix-3 pass makes 3 2^j about as cheap per point as 2^j (measured:
-    a length-3072 rfft ~33 us, 4096 ~47 us), so the conditioned pixels' ~1350-1600 needed cells
-    take 1536, not 2048."""
+    length 2 M, and pocketfft's radix-3 pass makes 3 2^j cheaper than the next 2^j (measured: a
+    length-3072 rfft ~12 us, 4096 ~17 us, 2048 ~7.6 us)."""
     p = _power_of_two_at_least(x)
     three = 3 * (p // 4)                 # (3 2^j between p / 2 and p)
     return np.where((three >= np.maximum(np.asarray(x, dtype=float), 256.0)) & (three >= 256), three, p)
@@ -1127,9 +1130,12 @@ class RowLaws:
 
     def _set(self, mean, std, parts, tolerance):
         self.mean, self.std = np.array(mean, dtype=float), np.asarray(std, dtype=float)
-        kmax = max(p[2].shape[1] for p in parts)
-        self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
-        self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
+        if len(parts) == 1:          # (no copies)
+            self.a, self.b, self.Fk, self.Kt = parts[0]
+        else:
+            kmax = max(p[2].shape[1] for p in parts)
+            self.a, self.b, self.Kt = (np.concatenate([p[j] for p in parts]) for j in (0, 1, 3))
+            self.Fk = np.concatenate([_pad(p[2], kmax) for p in parts])
         self.M, self.table_bound = table_cells(self.a, self.b, self.Fk, self.Kt, self.std, tolerance)
 
     def _table(self, m, r, buf):

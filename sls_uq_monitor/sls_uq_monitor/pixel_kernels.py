@@ -13,8 +13,9 @@ np.cos (tests/test_mlx90640_batch.py), far below what the numbers it feeds resol
 fuse a row's passes into one loop without (rows x n) temporaries: the cdf table and quantile
 inversion (:func:`table_quantiles`, one merge pass per row), the real FFT's input
 (:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's nodes, g
-at them and the moments (:func:`rule_linearise`), the product's moments (:func:`product_moments`)
-and the stacked rows' columns (:func:`shared_column_layout`). Sums run in
+at them and the moments (:func:`rule_linearise`), the product's moments (:func:`product_moments`),
+the stacked rows' columns (:func:`shared_column_layout`), the table bound's sums
+(:func:`derivative_square_sums`) and the fewer-node rule's bound (:func:`rule_nodes_needed`). Sums run in
 order (no fastmath: no reassociation), so results move from the numpy passes' by rounding only
 (batch vs per-pixel path: still <= ~1e-12 relative). No parallel (the cores are shared).
 Imported only by ``pixel_batch`` (numba's import and first call from its cache take ~1 s).

@@ -130,11 +130,21 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
                     na += 1
             for a in range(na):
                 _rotations(th[a], B, cl[a], sl[a])
-                C[a], S[a] = math.cos(th[a] * k0), math.sin(th[a] * k0)
+                if k0 == 0:          # (the first chunk: cos 0, sin 0 exactly, no calls)
+                    C[a], S[a] = 1.0, 0.0
+                else:
+                    C[a], S[a] = math.cos(th[a] * k0), math.sin(th[a] * k0)
                 RC[a], RS[a] = math.cos(th[a] * B), math.sin(th[a] * B)
+            # the blocks' Gaussian factors exp(-alpha kb^2) by ratios (exp(-alpha (2 kb B + B^2)),
+            # itself stepped by exp(-2 alpha B^2)): an exp call per block cost ~1/8 of the kernel
+            A = wj * math.exp(-alpha * float(k0) * float(k0))
+            G = math.exp(-alpha * (2.0 * k0 * B + B * B))
+            H = math.exp(-2.0 * alpha * B * B)
             for kb in range(k0, k1, B):
                 o = kb - k0
-                A = wj * math.exp(-alpha * float(kb) * float(kb))
+                if kb != k0:
+                    A *= G
+                    G *= H
                 if na == 3:          # (the usual two uniforms: one fused pass, the same operations)
                     _block_two_uniforms(A, L, P, T, it, C, S, x, cl, sl, re, im, o, kb == 0)
                     for a in range(na):

@@ -40,7 +40,7 @@ W1 bound needs (:func:`table_cells`: the cubic Hermite cells' W1 error <= 5 % of
 the core's ``CosDist`` always takes >= 4 cells per COS term, the conditioned pixels' series 1),
 so the batch's quantiles may differ from the core's by the two tables' errors (tested: within
 1e-9 relative or the two tables' pointwise cdf bounds over the density; measured <= 1.2e-9
-relative unconditioned, <= 4e-10 conditioned).
+relative, 7 pixels unconditioned and all 768 conditioned, bench).
 
 Agreement with the per-pixel exact path (tests/test_mlx90640_batch.py): mean to <= 1e-9
 relative (measured ~4e-14), quantiles as above, std to <= 3e-9 (measured <= 1.5e-9 over all 768

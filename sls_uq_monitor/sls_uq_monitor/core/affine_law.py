@@ -243,8 +243,31 @@ def _support(c, ids, coef, at=None):
 
 def affine_distribution(uv, tolerance=1e-6):
     """Exact distribution of the affine form of an uncertain value (no final nonlinearity)."""
+    a = uv._a
+    n = a.shape[0]
+    o = uv._o
+    reg = REGISTRY
+    if n and o >= reg.base and DENSE_TERMS:
+        # (the form in the dense range, the usual case: its terms, kinds, cumulant powers and
+        # support sums in one compiled pass over the registry's columns instead of ~10 calls;
+        # the same values, ``tests/test_cos_compiled.py``)
+        i = o - reg.base
+        cols = [col[i:i + n] for col in reg._cols[:7]]
+        pos, coef, kinds, k3, k4, flags, k2, a3, a4, sup = _kernels().dense_terms(
+            a, cols[0], cols[4], cols[1], cols[2], cols[5], cols[6], IS_GAUSS, IS_SUBGAUSS)
+        c = uv._c
+        ids = o + pos
+        if ids.size < 2 or flags[0]:
+            return _affine_dist(c, ids, coef, tolerance, lambda col: col[o:o + n][pos])
+        cum = (c, float(k2), float(a3 @ k3), float(a4 @ k4))
+        support = (c + sup[1], c + sup[2]) if sup[0] else (-math.inf, math.inf)
+        return _cos(c, ids, coef, cum, tolerance, kinds, flags, lambda col: col[o:o + n][pos], support)
     c, ids, coef, at = _terms_at(uv)
     return _affine_dist(c, ids, coef, tolerance, at)
+
+
+#: False: :func:`affine_distribution` takes the general path for every form (the tests compare)
+DENSE_TERMS = True
 
 
 def _affine_dist(c, ids, coef, tolerance, at=None):
@@ -279,14 +302,17 @@ def _by_id(ids):
     return lambda col: col[ids]
 
 
-def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
+def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
     """``kinds``: the terms' kind codes, ``flags``: their ``cf_kernels.kind_flags``, ``at``: their
-    registry columns (:func:`_terms_at`)."""
+    registry columns (:func:`_terms_at`), ``support``: the form's support when known."""
     k1, k2, k3, k4 = cum
     _, any_gauss, all_subgauss = flags
     kern = _kernels()
     # (any Gaussian term: unbounded support)
-    slo, shi = (-math.inf, math.inf) if any_gauss else _support(c, ids, coef, at)
+    if support is not None:
+        slo, shi = support
+    else:
+        slo, shi = (-math.inf, math.inf) if any_gauss else _support(c, ids, coef, at)
     if all_subgauss and COMPILED_LOOP:
         # Gaussian and uniform terms only (no Laplace, no cf tables): the steps below in one call
         a, b, width, Fk, err, K = kern.cos_law_closed(

@@ -668,6 +668,70 @@ def cubic_density_nodes(xg, F, f, h, i0, i1, u, v, gl_x, gl_w):
 
 
 @njit(cache=True)
+def cubic_cdf(x, a, b, F, f, h):
+    """The COS table's cdf at a scalar x (``CosDist.cdf``'s scalar rule, operation by operation:
+    NaN for NaN, 0 at or below a, 1 at or above b, else the bracketing cubic Hermite cell clamped
+    to [0, 1])."""
+    if x != x:
+        return math.nan
+    if x <= a:
+        return 0.0
+    if x >= b:
+        return 1.0
+    pos = (x - a) / h
+    i = min(max(int(math.floor(pos)), 0), F.shape[0] - 2)
+    t = pos - i
+    t2 = t * t
+    t3 = t2 * t
+    v = ((2 * t3 - 3 * t2 + 1) * F[i] + (t3 - 2 * t2 + t) * h * f[i]
+         + (-2 * t3 + 3 * t2) * F[i + 1] + (t3 - t2) * h * f[i + 1])
+    return _py_min(_py_max(v, 0.0), 1.0)
+
+
+@njit(cache=True)
+def _py_max(x, y):
+    """Python's max(x, y) on floats: x unless y > x."""
+    return y if y > x else x
+
+
+@njit(cache=True)
+def _py_min(x, y):
+    """Python's min(x, y) on floats: x unless y < x."""
+    return y if y < x else x
+
+
+@njit(cache=True, error_model="numpy")
+def clipped_cubic_mode(xg, F, f, h, a, b, lo, hi, mass_lo, mass_hi, std, plateau_rel):
+    """``ClippedDist.mode`` of a COS law's clip (its rule, operation by operation): the base's
+    :func:`mode_on_grid` clamped to [lo, hi]; an atom is the mode when it holds more mass than
+    a 0.1-std bin around it (the bin's mass from :func:`cubic_cdf`)."""
+    m = mode_on_grid(xg, f, plateau_rel)
+    m = _py_min(_py_max(m, lo), hi)
+    width = 0.1 * _py_max(std, 1e-300)
+    best = m
+    best_mass = cubic_cdf(m + width / 2, a, b, F, f, h) - cubic_cdf(m - width / 2, a, b, F, f, h)
+    if mass_lo > best_mass:
+        best, best_mass = lo, mass_lo
+    if mass_hi > best_mass:
+        best, best_mass = hi, mass_hi
+    return best
+
+
+@njit(cache=True)
+def clipped_cubic_nodes(xg, F, f, h, a, b, lo, hi, mass_lo, mass_hi, gl_x, gl_w):
+    """A COS law's clip to [lo, hi] as quadrature nodes: ``CosDist.density_nodes(lo, hi)`` (its
+    cells, :func:`cubic_density_nodes`) and the atoms (:func:`atoms_and_nodes`) in one call."""
+    u = _py_max(lo, a)
+    v = _py_min(hi, b)
+    if not v > u:
+        return atoms_and_nodes(np.zeros(0), np.zeros(0), lo, hi, mass_lo, mass_hi)
+    i0 = min(int((u - a) / h), F.size - 2)
+    i1 = min(max(int(math.ceil((v - a) / h)), i0 + 1), F.size - 1)
+    x, w = cubic_density_nodes(xg, F, f, h, i0, i1, u, v, gl_x, gl_w)
+    return atoms_and_nodes(x, w, lo, hi, mass_lo, mass_hi)
+
+
+@njit(cache=True)
 def cos_table_input(Fk, L, M):
     """The real FFT input (length 2M) of ``cos._dct1_dst1`` for the COS table (``CosDist._table``):
     X = 0.5 Fk (zero-padded to M + 1) evenly extended, plus S_k = 0.5 Fk_k L / (k pi) (k = 1..K-1,
@@ -768,6 +832,36 @@ def used_terms(a, var):
             coef[i] = a[j]
             i += 1
     return pos, coef
+
+
+@njit(cache=True)
+def dense_terms(a, var, kind, k3, k4, slo, shi, is_gauss, is_subgauss):
+    """A form's live terms in the registry's dense range and what its law needs from them, in one
+    pass (``affine_law.affine_distribution``): (positions, coefficients, kinds, k3 and k4 there,
+    :func:`kind_flags`, :func:`coefficient_powers`, :func:`support_sums` when no term is
+    Gaussian); the columns are the registry's dense arrays at the form's positions. The same
+    selection and sums as :func:`used_terms` and the per-column lookups, so the same bits."""
+    pos, coef = used_terms(a, var)
+    n = pos.size
+    kinds = np.empty(n, dtype=np.int8)
+    k3s = np.empty(n)
+    k4s = np.empty(n)
+    for i in range(n):
+        j = pos[i]
+        kinds[i] = kind[j]
+        k3s[i] = k3[j]
+        k4s[i] = k4[j]
+    all_g, any_g, all_sub = kind_flags(kinds, is_gauss, is_subgauss)
+    k2, a3, a4 = coefficient_powers(coef)
+    finite, low, high = False, -math.inf, math.inf
+    if not any_g:
+        lo = np.empty(n)
+        hi = np.empty(n)
+        for i in range(n):
+            lo[i] = slo[pos[i]]
+            hi[i] = shi[pos[i]]
+        finite, low, high = support_sums(coef, lo, hi)
+    return pos, coef, kinds, k3s, k4s, (all_g, any_g, all_sub), k2, a3, a4, (finite, low, high)
 
 
 @njit(cache=True)

@@ -8,7 +8,21 @@ import math
 
 import numpy as np
 
-from .result import Distribution, check_quantile_levels, kernels, mode_on_grid
+from .result import MODE_PLATEAU_REL, Distribution, check_quantile_levels, kernels, mode_on_grid
+
+try:   # numpy's pocketfft ufunc behind np.fft.rfft (even lengths): see _rfft
+    from numpy.fft._pocketfft_umath import rfft_n_even as _RFFT_EVEN
+except ImportError:    # pragma: no cover (another numpy layout: its public rfft)
+    _RFFT_EVEN = None
+
+
+def _rfft(z):
+    """np.fft.rfft of a float array of even length: the ufunc it calls, called directly (the same
+    routine and arguments, so the same bits, ``tests/test_cos_statistics.py``; the wrapper's
+    argument handling cost as much as the transform of the monitor's tables)."""
+    if _RFFT_EVEN is None:
+        return np.fft.rfft(z)
+    return _RFFT_EVEN(z, 1, out=np.empty(z.size // 2 + 1, dtype=complex))
 
 
 def _dct1_dst1(X, S):
@@ -71,7 +85,7 @@ class CosDist(Distribution):
             # one compiled pass before and after the FFT (the numpy version of the same
             # operations, ~12 calls on small arrays, cost more than the transform)
             kern = kernels()
-            x, F, f = kern.cos_table_output(np.fft.rfft(kern.cos_table_input(self.Fk, L, M)), float(self.Fk[0]),
+            x, F, f = kern.cos_table_output(_rfft(kern.cos_table_input(self.Fk, L, M)), float(self.Fk[0]),
                                        self.a, self.b, M, L)
             self._tab = (x, F, f, None, L / M)
         return self._tab
@@ -100,27 +114,11 @@ class CosDist(Distribution):
 
     def cdf(self, x):
         xg, F, f, _, h = self._table()
-        if type(x) is float:   # scalar fast path (the monitor asks a few per tick): same formula
-            return np.float64(self._cdf_scalar(x, F, f, h))
+        if type(x) is float:   # scalar fast path (the monitor asks a few per tick): same formula, compiled
+            return np.float64(kernels().cubic_cdf(x, self.a, self.b, F, f, h))
         x = np.asarray(x, dtype=float)
         v = np.minimum(np.maximum(_hermite(self.a, h, F, f, x), 0.0), 1.0)
         return np.where(x <= self.a, 0.0, np.where(x >= self.b, 1.0, v))
-
-    def _cdf_scalar(self, x, F, f, h):
-        if x != x:
-            return math.nan
-        if x <= self.a:
-            return 0.0
-        if x >= self.b:
-            return 1.0
-        pos = (x - self.a) / h
-        i = min(max(int(math.floor(pos)), 0), F.shape[0] - 2)
-        t = pos - i
-        t2 = t * t
-        t3 = t2 * t
-        v = ((2 * t3 - 3 * t2 + 1) * float(F[i]) + (t3 - 2 * t2 + t) * h * float(f[i])
-             + (-2 * t3 + 3 * t2) * float(F[i + 1]) + (t3 - t2) * h * float(f[i + 1]))
-        return min(max(v, 0.0), 1.0)
 
     def pdf(self, x):
         xg, F, f, _, h = self._table()
@@ -131,11 +129,16 @@ class CosDist(Distribution):
 
     def quantile(self, q):
         q = check_quantile_levels(q)
+        x = self.quantiles_checked(np.ascontiguousarray(q.reshape(-1)))
+        return x.reshape(q.shape) if q.ndim else x[0]
+
+    def quantiles_checked(self, q):
+        """The quantiles at ``q``, a contiguous 1-D float array of levels already checked
+        (``check_quantile_levels``; the monitor checks its levels once)."""
         xg, F, f, _, h = self._table()
         # invert the cdf's cubic Hermite piece in the bracketing cell: linear start, 3 Newton
         # steps (compiled: ~30 numpy calls on a few levels cost far more than the arithmetic)
-        x = kernels().cubic_quantile(np.ascontiguousarray(q.reshape(-1)), xg, F, f, h)
-        return x.reshape(q.shape) if q.ndim else x[0]
+        return kernels().cubic_quantile(q, xg, F, f, h)
 
     def bounds(self):
         return (self.a, self.b)
@@ -171,6 +174,20 @@ class CosDist(Distribution):
         i0 = min(int((u - self.a) / h), F.size - 2)
         i1 = min(max(int(math.ceil((v - self.a) / h)), i0 + 1), F.size - 1)
         return kernels().cubic_density_nodes(xg, F, f, h, i0, i1, u, v, _GL_X, _GL_W)
+
+    def clipped_nodes(self, lo, hi, mass_lo, mass_hi):
+        """The nodes and weights of clip(X, lo, hi) (``result.ClippedDist``'s moments): those of
+        :meth:`density_nodes` on [lo, hi] and the atoms (lo, mass_lo), (hi, mass_hi), the points
+        with a finite node and positive weight, weights divided by their sum (one compiled call,
+        ``cf_kernels.clipped_cubic_nodes``)."""
+        xg, F, f, _, h = self._table()
+        return kernels().clipped_cubic_nodes(xg, F, f, h, self.a, self.b, lo, hi, mass_lo, mass_hi, _GL_X, _GL_W)
+
+    def clipped_mode(self, lo, hi, mass_lo, mass_hi):
+        """``ClippedDist.mode`` of clip(X, lo, hi) (its rule, compiled: ``cf_kernels.clipped_cubic_mode``)."""
+        xg, F, f, _, h = self._table()
+        return float(kernels().clipped_cubic_mode(xg, F, f, h, self.a, self.b, lo, hi, mass_lo, mass_hi, self.std(),
+                                                  MODE_PLATEAU_REL))
 
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(2)

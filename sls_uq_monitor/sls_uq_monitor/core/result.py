@@ -536,15 +536,16 @@ class ClippedDist(Distribution):
         return np.clip(x, self.lo, self.hi), w
 
     def _moments(self):
-        from .cos import CosDist
+        if self._mom is not None:
+            return self._mom
         normal = _normal_parameters(self.base)
-        if self._mom is None and normal is not None:
+        if normal is not None:
             self._mom = _clipped_normal_moments(*normal, self.lo, self.hi)
-        if self._mom is None and isinstance(self.base, CosDist):
+        nodes = getattr(self.base, "clipped_nodes", None)     # (a COS law, ``cos.CosDist``)
+        if self._mom is None and nodes is not None:
             # the continuous part integrated exactly on the cdf's interpolant, cells split at
             # the bounds, plus the exact atoms
-            x, w = self.base.density_nodes(self.lo, self.hi)
-            self._mom = _moments_from_nodes(*kernels().atoms_and_nodes(x, w, self.lo, self.hi, self.mass_lo, self.mass_hi))
+            self._mom = _moments_from_nodes(*nodes(self.lo, self.hi, self.mass_lo, self.mass_hi))
         if self._mom is None:
             x, w = self.base._quad()
             inside = (x > self.lo) & (x < self.hi)
@@ -560,6 +561,9 @@ class ClippedDist(Distribution):
         return self._mom
 
     def mode(self):
+        compiled = getattr(self.base, "clipped_mode", None)   # (a COS law: this rule compiled)
+        if compiled is not None and CLIPPED_MODE_COMPILED:
+            return compiled(self.lo, self.hi, self.mass_lo, self.mass_hi)
         m = self.base.mode()
         m = min(max(m, self.lo), self.hi)
         # an atom is the mode when it holds more mass than a 0.1-std bin around the density peak
@@ -570,6 +574,10 @@ class ClippedDist(Distribution):
             if mass > best_mass:
                 best, best_mass = loc, mass
         return float(best)
+
+
+#: False: ``ClippedDist.mode`` runs its Python rule for a COS law too (the tests compare the two)
+CLIPPED_MODE_COMPILED = True
 
 
 _MONO = {

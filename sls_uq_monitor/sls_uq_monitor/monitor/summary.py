@@ -12,6 +12,7 @@ from scipy import special
 
 from sls_graph import uq_wire as W
 
+from ..core.cos import CosDist
 from ..core.result import ClippedDist, NormalDist, check_quantile_levels
 
 
@@ -30,27 +31,37 @@ class Finite:
         return replacement
 
 
-#: the standard normal's quantiles at a levels array (its bytes), for :func:`quantiles`
-_NORMAL_Z: dict = {}
+#: a levels array (its shape and bytes) -> (the levels checked, contiguous 1-D; the standard
+#: normal's quantiles there), for :func:`quantiles`
+_LEVELS: dict = {}
 
 
 def quantiles(d, levels) -> np.ndarray:
     """``d.quantile(levels)`` as a float array. A normal law (the exact method's Gaussian forms),
     or one clipped (the loop's power), from the standard normal's quantiles at ``levels``
-    computed once: the same operations as ``NormalDist`` / ``ClippedDist.quantile`` on them, so
-    the same bits, without re-checking and re-inverting the levels every tick."""
+    computed once; a COS law (Gaussian + uniform forms), or one clipped, from the levels checked
+    once (``CosDist.quantiles_checked``): the same operations as ``NormalDist`` / ``CosDist`` /
+    ``ClippedDist.quantile`` on them, so the same bits, without re-checking (and for a normal
+    law re-inverting) the levels every tick."""
     t = type(d)
     base = d.base if t is ClippedDist else d
-    if type(base) is not NormalDist:
+    tb = type(base)
+    if tb is not NormalDist and tb is not CosDist:
         return np.atleast_1d(np.asarray(d.quantile(levels), dtype=float))
-    key = levels.tobytes()
-    z = _NORMAL_Z.get(key)
-    if z is None:
-        if len(_NORMAL_Z) >= 16:
-            _NORMAL_Z.clear()
-        z = _NORMAL_Z[key] = special.ndtri(check_quantile_levels(levels))
-    q = base.mu + base.sigma * z
-    return q if t is NormalDist else np.minimum(np.maximum(q, d.lo), d.hi)
+    key = (levels.shape, levels.tobytes())
+    got = _LEVELS.get(key)
+    if got is None:
+        if len(_LEVELS) >= 16:
+            _LEVELS.clear()
+        checked = check_quantile_levels(levels)
+        got = _LEVELS[key] = (np.ascontiguousarray(checked.reshape(-1)), special.ndtri(checked))
+    if tb is CosDist:
+        if levels.ndim != 1:
+            return np.atleast_1d(np.asarray(d.quantile(levels), dtype=float))
+        q = base.quantiles_checked(got[0])
+    else:
+        q = base.mu + base.sigma * got[1]
+    return q if t is tb else np.minimum(np.maximum(q, d.lo), d.hi)
 
 
 def summarize(d, levels, truncation_bound, finite: Finite) -> dict:
@@ -59,19 +70,22 @@ def summarize(d, levels, truncation_bound, finite: Finite) -> dict:
     qs = quantiles(d, np.asarray(levels, dtype=float))
     info = getattr(d, "info", {}) or {}
     est = d.error_estimate
-    # (all finite, the usual case: the list as it is, without a Finite call per quantile)
     ql = qs.tolist()
-    published = ql[:-2] if all(map(math.isfinite, ql)) else [finite(q) for q in ql[:-2]]
+    mean, std, skew, kurt, mode = (float(d.mean()), float(d.std()), float(d.skewness()), float(d.kurtosis()),
+                                   float(d.mode()))
+    lo, hi = float(info.get("clip_mass_lo", 0.0)), float(info.get("clip_mass_hi", 0.0))
+    est = -1.0 if est is None else float(est)
+    trunc = float(truncation_bound)
+    if not all(map(math.isfinite, (mean, std, skew, kurt, mode, lo, hi, est, trunc, *ql))):
+        # (the rare case: each value through ``finite``; all finite, the values as they are)
+        mean, std, skew, kurt, mode = (finite(mean), finite(std), finite(skew, 0.0, counted=False),
+                                       finite(kurt, 3.0, counted=False), finite(mode))
+        lo, hi, est, trunc = finite(lo), finite(hi), finite(est, -1.0), finite(trunc)
+        ql = [finite(q) for q in ql]
     return {
-        "mean": finite(d.mean()), "std": finite(d.std()),
-        "skewness": finite(d.skewness(), 0.0, counted=False), "kurtosis": finite(d.kurtosis(), 3.0, counted=False),
-        "mode": finite(d.mode()),
-        "mass_lower": finite(info.get("clip_mass_lo", 0.0)),
-        "mass_upper": finite(info.get("clip_mass_hi", 0.0)),
-        "error_estimate": -1.0 if est is None else finite(est, -1.0),
-        "truncation_bound": finite(truncation_bound),
-        "quantiles": published,
-        "ci95": (finite(ql[-2]), finite(ql[-1])), "dist": d,
+        "mean": mean, "std": std, "skewness": skew, "kurtosis": kurt, "mode": mode,
+        "mass_lower": lo, "mass_upper": hi, "error_estimate": est, "truncation_bound": trunc,
+        "quantiles": ql[:-2], "ci95": (ql[-2], ql[-1]), "dist": d,
     }
 
 

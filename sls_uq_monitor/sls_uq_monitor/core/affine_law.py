@@ -250,7 +250,7 @@ def affine_distribution(uv, tolerance=1e-6):
     if n and o >= reg.base and DENSE_TERMS:
         # (the form in the dense range, the usual case: its terms, kinds, cumulant powers and
         # support sums in one compiled pass over the registry's columns instead of ~10 calls;
-        # the same values, ``tests/test_cos_compiled.py``)
+        # the same values, ``tests/test_cos_statistics.py``)
         i = o - reg.base
         cols = [col[i:i + n] for col in reg._cols[:7]]
         pos, coef, kinds, k3, k4, flags, k2, a3, a4, sup = _kernels().dense_terms(

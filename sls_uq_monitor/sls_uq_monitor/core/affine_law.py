@@ -172,16 +172,17 @@ class _CharFunction:
                 apos, aneg, top, rest, r2cum, amax = kern.group_terms(np.ascontiguousarray(a), _BOUND_TOP)
                 self.groups.append((tab, a, apos, aneg))
                 self._bprep.append((tab, top, rest, r2cum))
-                if tab.direct is None and not tab.tiny_beyond:
+                if tab.direct is None and not tab.tiny_beyond and tab.exp_poly is None:
                     self.t_beyond = min(self.t_beyond, tab.s_max / amax)
-                self.table_error += tab.error * a.size
+                # (a closed form in the kernel: its rounding only, as the table's own 1e-14)
+                self.table_error += (tab.error if tab.exp_poly is None else _EXP_POLY_ERROR) * a.size
         if self.laplace.size:
             self._bprep.append((_laplace_table(),) + kern.group_terms(self.laplace, _BOUND_TOP)[2:5])
         self.table_error = float(self.table_error)
         # the groups as the kernels take them (``cf_kernels.form_phi`` / ``log_bound``; numba
         # cannot iterate an empty tuple: a group without terms stands in, skipped there)
         self._tgroups = tuple((tab.cells, apos, aneg, 1.0 / tab.ds, tab.M, tab.s_max, tab.direct is None)
-                              for tab, _, apos, aneg in self.groups) or _NO_TABLE_GROUP
+                              + (tab.exp_poly or _NO_EXP_POLY) for tab, _, apos, aneg in self.groups) or _NO_TABLE_GROUP
         self._bgroups = tuple((top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M, tab.s_max, tab.q_c, tab.q_s0)
                               for tab, top, rest, r2cum in self._bprep) or _NO_BOUND_GROUP
 
@@ -221,7 +222,9 @@ class _CharFunction:
         return t, np.exp(log_b)
 
 
-_NO_TABLE_GROUP = ((np.zeros((1, 8)), _EMPTY, _EMPTY, 1.0, 0, 0.0, True),)
+_NO_EXP_POLY = (0.0, _EMPTY)     # a table group's (beta, poly): evaluated from the table's cells
+_NO_TABLE_GROUP = ((np.zeros((1, 8)), _EMPTY, _EMPTY, 1.0, 0, 0.0, True) + _NO_EXP_POLY,)
+_EXP_POLY_ERROR = 1e-14          # |error| of one closed-form factor (rounding; CfTable's own term)
 _NO_BOUND_GROUP = ((_EMPTY, _EMPTY, np.zeros(1), np.zeros(1), 1.0, 0, 0.0, 0.0, 0.0),)
 
 

@@ -260,14 +260,61 @@ def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
 
 
 @njit(cache=True)
+def exp_poly_phi(out, t, apos, aneg, beta, poly):
+    """out[k] *= prod_j exp(-x_j) p(x_j), x_j = beta |a_j t_k| (a source group whose cf is
+    exp(-beta |s|) p(beta |s|), real and even: ``sources.ScipySource.exp_poly``): the exponentials
+    as one, exp(-beta |t_k| sum_j |a_j|); the product of the p(x_j) (>= 1: positive coefficients,
+    p(0) = 1) moved into a log before it could overflow. Terms outer, frequencies inner (the
+    inner loops vectorise, as :func:`closed_phi`'s Laplace terms)."""
+    n = t.size
+    ta = np.empty(n)
+    for k in range(n):
+        ta[k] = abs(t[k])
+    q = np.ones(n)
+    s = np.zeros(n)
+    x = np.empty(n)
+    p = np.empty(n)
+    deg = poly.size - 1
+    asum = 0.0
+    for a in (apos, aneg):
+        for j in range(a.size):
+            bj = beta * a[j]
+            asum += a[j]
+            for k in range(n):
+                x[k] = bj * ta[k]
+                p[k] = poly[deg]
+            for m in range(deg - 1, -1, -1):   # Horner in x
+                c = poly[m]
+                for k in range(n):
+                    p[k] = p[k] * x[k] + c
+            over = 0
+            for k in range(n):
+                qk = q[k] * p[k]
+                q[k] = qk
+                over += qk > 1e250
+            if over:
+                for k in range(n):
+                    if q[k] > 1e250:
+                        s[k] += math.log(q[k])
+                        q[k] = 1.0
+    for k in range(n):
+        out[k] *= math.exp(s[k] + math.log(q[k]) - beta * asum * ta[k])
+
+
+@njit(cache=True)
 def tables_phi(out, t, tgroups, start):
     """out *= each source group's table product (:func:`table_phi`; ``tgroups``: (cells, apos, aneg,
-    1 / ds, M, s_max, zero_beyond) per group, entries without terms skipped) from group ``start``
-    on; stops after the first group whose product skipped factors beyond its table and returns
-    its index (the caller multiplies its direct cf in, then continues), -1 when none did."""
+    1 / ds, M, s_max, zero_beyond, beta, poly) per group, entries without terms skipped; a group
+    with a polynomial ``poly`` by :func:`exp_poly_phi` instead) from group ``start`` on; stops after
+    the first group whose product skipped factors beyond its table and returns its index (the
+    caller multiplies its direct cf in, then continues), -1 when none did."""
     for g in range(start, len(tgroups)):
-        cells, apos, aneg, inv_ds, M, s_max, zero_beyond = tgroups[g]
-        if (apos.size or aneg.size) and table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+        cells, apos, aneg, inv_ds, M, s_max, zero_beyond, beta, poly = tgroups[g]
+        if not (apos.size or aneg.size):
+            continue
+        if poly.size:
+            exp_poly_phi(out, t, apos, aneg, beta, poly)
+        elif table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
             return g
     return -1
 

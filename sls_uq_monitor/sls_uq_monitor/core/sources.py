@@ -61,6 +61,7 @@ _CF_S_CLOSED = 32.0          # closed forms: tabulated up to here, evaluated dir
 _CF_S_NUMERIC = 64.0         # numerical transforms: at most up to here (see _numeric_table)
 _CF_TINY = 1e-15             # |phi| below this from s on: the table ends there, phi = 0 beyond
 _CF_BLOCK = 128
+_EXP_POLY_MAX_DF = 41        # t with odd df up to here: closed-form cf in the form's kernel
 
 
 class CfTable:
@@ -78,7 +79,7 @@ class CfTable:
     decay of a density of bounded variation: an estimate, not a bound)."""
 
     __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log", "cells",
-                 "tiny_beyond")
+                 "tiny_beyond", "exp_poly")
 
     def __init__(self, values, ds, m4=None, value_error=0.0, direct=None, values_at=None):
         """``values``: phi at s = -ds, 0, ds, ..., (M + 2) ds (M + 4 of them)."""
@@ -91,6 +92,9 @@ class CfTable:
         self.s_max = M * self.ds
         self.v = v
         self.direct = direct
+        #: (beta, p) when phi(s) = exp(-beta |s|) p(beta |s|) exactly (``ScipySource.exp_poly``):
+        #: a form's terms of this source are then evaluated in closed form, not from the cells
+        self.exp_poly = None
         # cell i's cubic through the points i-1..i+2 (table entries i..i+3), in powers of the
         # cell fraction f: the Lagrange weights -f(f-1)(f-2)/6, (f+1)(f-1)(f-2)/2, ... expanded
         y0, y1, y2, y3 = v[0:M + 1], v[1:M + 2], v[2:M + 3], v[3:M + 4]
@@ -717,8 +721,33 @@ class ScipySource(Source):
         if self.kind in _CLOSED_KINDS:
             m4 = 3.0 + self.k4 if not self.heavy_tailed else None
             vals = _grid_values(self._closed_cf, _CF_DS, _CF_S_CLOSED)
-            return CfTable(vals, _CF_DS, m4=m4, direct=self._closed_cf, values_at=self._closed_cf)
+            tab = CfTable(vals, _CF_DS, m4=m4, direct=self._closed_cf, values_at=self._closed_cf)
+            tab.exp_poly = self.exp_poly()
+            return tab
         return _numeric_table(self)
+
+    def exp_poly(self):
+        """(beta, p) with phi_Z(s) = exp(-beta |s|) p(beta |s|), p a polynomial (coefficients
+        ascending), for a Student t of odd df = 2m + 1 <= _EXP_POLY_MAX_DF; None otherwise.
+
+        K_{m+1/2}(x) = sqrt(pi / (2x)) e^{-x} sum_{k<=m} (m+k)! / (k! (m-k)!) (2x)^{-k}, so the
+        t's cf K_{nu/2}(x) x^{nu/2} / (Gamma(nu/2) 2^{nu/2-1}) at x = sqrt(nu) |u| is e^{-x} times
+        sum_k (m+k)! / (k! (m-k)!) 2^{-k} x^{m-k}, divided by its value (2m)! / (m! 2^m) at x = 0;
+        u = s scale / sigma. The form's kernel evaluates it per term in a few multiply-adds
+        (``cf_kernels.exp_poly_phi``) instead of the table's interpolation."""
+        if self.kind != "t" or self._loc != self.mu:
+            return None
+        nu = self._shapes[0]
+        m2 = nu - 1.0
+        if not (m2 == int(m2) and int(m2) % 2 == 0 and 3 <= nu <= _EXP_POLY_MAX_DF):
+            return None
+        m = int(m2) // 2
+        f = math.factorial
+        norm = f(2 * m) / (f(m) * 2.0 ** m)
+        p = np.zeros(m + 1)
+        for k in range(m + 1):
+            p[m - k] = f(m + k) / (f(k) * f(m - k) * 2.0 ** k) / norm
+        return math.sqrt(nu) * self._scale / self.sigma, p
 
     def _closed_cf(self, t):
         k = self.kind

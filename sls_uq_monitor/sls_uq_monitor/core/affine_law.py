@@ -301,6 +301,13 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None):
     # the interval (k1 -+ L sqrt(k2 + sqrt|k4|), or the sub-Gaussian half-width), cut to
     # the support; the truncation target; `skip`, the bound below which terms are not computed
     a, b, width, target, skip = kern.cos_interval(k1, k2, k4, tolerance, cf.w, all_subgauss, slo, shi)
+    if COMPILED_LOOP and cf.t_beyond == math.inf and all(g[6] or g[8].size for g in cf._tgroups):
+        # no factor is ever skipped beyond a table (each group is 0 there or in closed form): the
+        # loop below in one compiled call (its steps in its order, the same bits; ~0.15 ms a law)
+        Fk, err, K = kern.cos_loop_closed(c, cf.s2, cf.w, cf.w2cum, cf.logw_tail, width, a, target, skip,
+                                          SINC_SWITCH, _SERIES_X, _SERIES_C, cf.laplace, cf._tgroups,
+                                          cf._bgroups, _START_K_ARR, _START_KPI, K_MAX)
+        return _cos_dist(a, b, Fk, cum, err, width, cf.table_error, 0.0, K)
 
     def chunk(k0, k1):
         t, bnd = cf.chunk_bound(k0, k1, width)
@@ -376,8 +383,9 @@ def _cos_dist(a, b, Fk, cum, err, width, table_error, beyond, K):
 _START_K = (K_MIN * 2 ** np.arange(int(math.log2(K_START_MAX // K_MIN)) + 1)).tolist()
 _START_K_ARR = np.array(_START_K)
 _START_KPI = _START_K_ARR * math.pi
-#: Gaussian + uniform forms run _cos's loop compiled (``cf_kernels.cos_loop_closed``, the same bits);
-#: False runs the Python loop for them (the tests compare the two)
+#: Gaussian + uniform forms, and forms none of whose table factors is skipped beyond its table, run
+#: _cos's loop compiled (``cf_kernels.cos_loop_closed``, the same bits); False runs the Python loop
+#: for them (the tests compare the two)
 COMPILED_LOOP = True
 
 

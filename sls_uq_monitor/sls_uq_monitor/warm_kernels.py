@@ -25,15 +25,44 @@ def load_core_kernels() -> None:
     from . import core as uq
 
     terms = [uq.source(d) for d in (stats.norm(0, 0.3), stats.uniform(-1, 2), stats.laplace(0, 0.3),
-                                    stats.t(5, 0, 0.3), stats.gamma(3, scale=0.2))]
-    v = sum(terms[1:], terms[0])
+                                    stats.t(5, 0, 0.3), stats.gamma(3, scale=0.2), stats.logistic(0, 0.2))]
+    v = sum(terms[1:5], terms[0])
     # (the cf kernels compile per number of source groups: 3 here, then 1, 1 and 2 -- a twin's merge
     # adds an aggregate's group to the noise's; a form without Gaussian terms has a bounded support)
-    # (terms[0] + terms[1]: a Gaussian + uniform form, whose COS loop is one compiled call)
+    # (terms[0] + terms[1]: a Gaussian + uniform form, whose COS loop is one compiled call; so are
+    # the forms of Laplace terms and tables never skipped beyond their end: (table groups, bound
+    # groups) = (1, 1) .. (2, 3) below -- a t or logistic noise's twin with its Laplace aggregates)
     for value in (v, np.clip(v, -0.5, 0.5), terms[1] + terms[2], terms[0] + terms[3], terms[3] + terms[4],
-                  terms[0] + terms[1]):
+                  terms[0] + terms[1], terms[0] + terms[2] + terms[3], terms[3] + terms[5],
+                  terms[2] + terms[3] + terms[5]):
         d = uq.evaluate(value, "exact")
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode(), d.std()
+    _warm_group_counts(terms[0] + terms[2] + terms[4])
+
+
+#: source groups per form the cf kernels are loaded for (numba compiles per tuple length): a twin's
+#: form holds its noise's group and the aggregates of its merges (measured: <= 3 table groups, 4
+#: bound groups with the Laplace terms' over the families of bench_families)
+_TABLE_GROUPS = 4
+_BOUND_GROUPS = 5
+
+
+def _warm_group_counts(value):
+    """The cf kernels that take a form's source groups as a tuple, for 1 .. _TABLE_GROUPS table and
+    1 .. _BOUND_GROUPS bound groups (a form's own entries repeated): a form with a count not loaded
+    would compile it inside a monitor's tick."""
+    from .core import affine_law as al
+    from .core import cf_kernels as ck
+
+    c, ids, coef, at = al._terms_at(value)
+    cf = al._CharFunction(c, ids, coef, None, at)
+    t = np.linspace(0.0, 3.0, 16)
+    for n in range(1, _TABLE_GROUPS + 1):
+        out = ck.form_phi(t, cf.c, cf.s2, cf.w, al._SERIES_X, al._SERIES_C, cf.laplace, cf._tgroups[:1] * n)[0]
+        ck.tables_phi(out, t, cf._tgroups[:1] * n, 0)     # (``_CharFunction._phi`` after a direct cf)
+    for n in range(1, _BOUND_GROUPS + 1):
+        ck.log_bound(t[1:], cf.s2, cf.w, cf.w2cum, cf.logw_tail, al.SINC_SWITCH, cf._bgroups[:1] * n)
+        ck.chunk_log_bound(0, 16, 2.0, cf.s2, cf.w, cf.w2cum, cf.logw_tail, al.SINC_SWITCH, cf._bgroups[:1] * n)
 
 
 def load_twin_kernels() -> None:

@@ -123,6 +123,16 @@ def group_terms(a, n_top):
 
 
 @njit(cache=True)
+def _spill_into_log(q, s, reset):
+    """Every q[k] > 1e250 moved into the log sum: s[k] += log1p(q[k]), q[k] = reset (0 for a product
+    kept as its excess over 1, 1 for the product itself): a long running product cannot overflow."""
+    for k in range(q.size):
+        if q[k] > 1e250:
+            s[k] += math.log1p(q[k])
+            q[k] = reset
+
+
+@njit(cache=True)
 def closed_phi(t, c, s2, ws, series_c, wx, lap):
     """exp(i c t - s2 t^2 / 2) prod_j sinc(w_j t) prod_l 1 / (1 + lap_l^2 t^2 / 2) at every t.
 
@@ -176,10 +186,7 @@ def closed_phi(t, c, s2, ws, series_c, wx, lap):
                 q[k] = qk
                 over += qk > 1e250
             if over:
-                for k in range(n):
-                    if q[k] > 1e250:
-                        s[k] += math.log1p(q[k])
-                        q[k] = 0.0
+                _spill_into_log(q, s, 0.0)
         for k in range(n):
             logmag[k] -= s[k] + math.log1p(q[k])
     out = np.empty(n, dtype=np.complex128)
@@ -293,10 +300,7 @@ def exp_poly_phi(out, t, apos, aneg, beta, poly):
                 q[k] = qk
                 over += qk > 1e250
             if over:
-                for k in range(n):
-                    if q[k] > 1e250:
-                        s[k] += math.log(q[k])
-                        q[k] = 1.0
+                _spill_into_log(q, s, 1.0)
     for k in range(n):
         out[k] *= math.exp(s[k] + math.log(q[k]) - beta * asum * ta[k])
 

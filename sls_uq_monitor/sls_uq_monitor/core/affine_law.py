@@ -172,16 +172,17 @@ class _CharFunction:
                 apos, aneg, top, rest, r2cum, amax = kern.group_terms(np.ascontiguousarray(a), _BOUND_TOP)
                 self.groups.append((tab, a, apos, aneg))
                 self._bprep.append((tab, top, rest, r2cum))
-                if tab.direct is None and not tab.tiny_beyond:
+                if tab.direct is None and not tab.tiny_beyond and tab.exp_poly is None:
                     self.t_beyond = min(self.t_beyond, tab.s_max / amax)
-                self.table_error += tab.error * a.size
+                # (a closed form in the kernel: its rounding only, as the table's own 1e-14)
+                self.table_error += (tab.error if tab.exp_poly is None else _EXP_POLY_ERROR) * a.size
         if self.laplace.size:
             self._bprep.append((_laplace_table(),) + kern.group_terms(self.laplace, _BOUND_TOP)[2:5])
         self.table_error = float(self.table_error)
         # the groups as the kernels take them (``cf_kernels.form_phi`` / ``log_bound``; numba
         # cannot iterate an empty tuple: a group without terms stands in, skipped there)
         self._tgroups = tuple((tab.cells, apos, aneg, 1.0 / tab.ds, tab.M, tab.s_max, tab.direct is None)
-                              for tab, _, apos, aneg in self.groups) or _NO_TABLE_GROUP
+                              + (tab.exp_poly or _NO_EXP_POLY) for tab, _, apos, aneg in self.groups) or _NO_TABLE_GROUP
         self._bgroups = tuple((top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M, tab.s_max, tab.q_c, tab.q_s0)
                               for tab, top, rest, r2cum in self._bprep) or _NO_BOUND_GROUP
 
@@ -221,7 +222,9 @@ class _CharFunction:
         return t, np.exp(log_b)
 
 
-_NO_TABLE_GROUP = ((np.zeros((1, 8)), _EMPTY, _EMPTY, 1.0, 0, 0.0, True),)
+_NO_EXP_POLY = (0.0, _EMPTY)     # a table group's (beta, poly): evaluated from the table's cells
+_NO_TABLE_GROUP = ((np.zeros((1, 8)), _EMPTY, _EMPTY, 1.0, 0, 0.0, True) + _NO_EXP_POLY,)
+_EXP_POLY_ERROR = 1e-14          # |error| of one closed-form factor (rounding; CfTable's own term)
 _NO_BOUND_GROUP = ((_EMPTY, _EMPTY, np.zeros(1), np.zeros(1), 1.0, 0, 0.0, 0.0, 0.0),)
 
 
@@ -324,6 +327,13 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
     # the interval (k1 -+ L sqrt(k2 + sqrt|k4|), or the sub-Gaussian half-width), cut to
     # the support; the truncation target; `skip`, the bound below which terms are not computed
     a, b, width, target, skip = kern.cos_interval(k1, k2, k4, tolerance, cf.w, all_subgauss, slo, shi)
+    if COMPILED_LOOP and cf.t_beyond == math.inf and all(g[6] or g[8].size for g in cf._tgroups):
+        # no factor is ever skipped beyond a table (each group is 0 there or in closed form): the
+        # loop below in one compiled call (its steps in its order, the same bits; ~0.15 ms a law)
+        Fk, err, K = kern.cos_loop_closed(c, cf.s2, cf.w, cf.w2cum, cf.logw_tail, width, a, target, skip,
+                                          SINC_SWITCH, _SERIES_X, _SERIES_C, cf.laplace, cf._tgroups,
+                                          cf._bgroups, _START_K_ARR, _START_KPI, K_MAX)
+        return _cos_dist(a, b, Fk, cum, err, width, cf.table_error, 0.0, K)
 
     def chunk(k0, k1):
         t, bnd = cf.chunk_bound(k0, k1, width)
@@ -399,8 +409,9 @@ def _cos_dist(a, b, Fk, cum, err, width, table_error, beyond, K):
 _START_K = (K_MIN * 2 ** np.arange(int(math.log2(K_START_MAX // K_MIN)) + 1)).tolist()
 _START_K_ARR = np.array(_START_K)
 _START_KPI = _START_K_ARR * math.pi
-#: Gaussian + uniform forms run _cos's loop compiled (``cf_kernels.cos_loop_closed``, the same bits);
-#: False runs the Python loop for them (the tests compare the two)
+#: Gaussian + uniform forms, and forms none of whose table factors is skipped beyond its table, run
+#: _cos's loop compiled (``cf_kernels.cos_loop_closed``, the same bits); False runs the Python loop
+#: for them (the tests compare the two)
 COMPILED_LOOP = True
 
 

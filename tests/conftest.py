@@ -64,3 +64,16 @@ def w1_to_sorted_samples(result, sorted_samples, levels=20001):
     q = np.asarray(result.quantile(u), dtype=float)
     qi = np.interp((np.arange(m) + 0.5) / m, u, q)
     return float(np.mean(np.abs(sorted_samples - qi)))
+
+
+def count_calls(monkeypatch, module, name) -> list:
+    """Replace ``module.name`` by a wrapper that appends to the returned list on every call (to
+    assert which path a computation took)."""
+    calls = []
+    orig = getattr(module, name)
+
+    def spy(*args, **kwargs):
+        calls.append(1)
+        return orig(*args, **kwargs)
+    monkeypatch.setattr(module, name, spy)
+    return calls

@@ -11,6 +11,7 @@ from sls_uq_monitor import core as uq
 from sls_uq_monitor.core import affine_law
 from sls_uq_monitor.core import cf_kernels as ck
 
+from conftest import count_calls
 from test_cos_compiled import _assert_same, _both
 
 
@@ -40,23 +41,12 @@ def _form(pools, rng, counts):
     return float(rng.normal()), np.concatenate(ids)[order], np.concatenate(coef).astype(float)[order]
 
 
-def _spy(monkeypatch):
-    calls = []
-    orig = ck.cos_loop_closed
-
-    def spy(*args):
-        calls.append(1)
-        return orig(*args)
-    monkeypatch.setattr(ck, "cos_loop_closed", spy)
-    return calls
-
-
 @pytest.mark.parametrize("counts", [{"lap": 2, "g": 1}, {"lap": 200, "g": 30}, {"t5": 250, "lap": 2, "g": 5},
                                     {"t5": 3}, {"t7": 40, "t5": 40, "u": 20}, {"logi": 100, "g": 3},
                                     {"t4": 120, "lap": 5}, {"lap": 50, "u": 50}])
 def test_compiled_loop_for_laplace_and_table_forms_bit_for_bit(pools, monkeypatch, counts):
     rng = np.random.default_rng(len(str(counts)))
-    calls = _spy(monkeypatch)
+    calls = count_calls(monkeypatch, ck, "cos_loop_closed")
     for _ in range(3):
         c, ids, coef = _form(pools, rng, counts)
         for tol in (1e-6, 1e-7, 1e-10):
@@ -69,7 +59,7 @@ def test_compiled_loop_for_laplace_and_table_forms_bit_for_bit(pools, monkeypatc
 @pytest.mark.parametrize("counts", [{"gam": 20, "g": 1}, {"beta": 30, "lap": 3}])
 def test_tables_with_a_continuation_or_an_early_end_keep_the_python_loop(pools, monkeypatch, counts):
     rng = np.random.default_rng(3)
-    calls = _spy(monkeypatch)
+    calls = count_calls(monkeypatch, ck, "cos_loop_closed")
     c, ids, coef = _form(pools, rng, counts)
     new, old = _both(c, ids, coef, 1e-6)
     assert not calls

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from conftest import count_calls
 from sls_uq_monitor import core as uq
 from sls_uq_monitor.core import affine_law
 from sls_uq_monitor.core import cf_kernels as ck
@@ -180,13 +181,7 @@ def test_dense_terms_pass_is_the_general_path(monkeypatch):
              lambda: stats.norm(rng.normal(), np.exp(rng.uniform(-2, 1))),
              lambda: stats.laplace(0, 0.3), lambda: stats.t(5, 0, 0.4)]
     seen = set()
-    calls = []
-    orig = ck.dense_terms
-
-    def spy(*args):
-        calls.append(1)
-        return orig(*args)
-    monkeypatch.setattr(ck, "dense_terms", spy)
+    calls = count_calls(monkeypatch, ck, "dense_terms")
     for case in range(60):
         n = int(rng.integers(1, 40))
         allowed = (0,) if case % 5 == 0 else (0, 1) if case % 5 < 4 else (0, 1, 2, 3)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from conftest import count_calls
 from sls_uq_monitor import core as uq
 from sls_uq_monitor.core import affine_law
 from sls_uq_monitor.core import cf_kernels as ck
@@ -140,26 +141,18 @@ def test_paper_loop_laws_bit_for_bit():
             assert d_new.quantile(0.3) == d_old.quantile(0.3) and d_new.cdf(0.0) == d_old.cdf(0.0)
 
 
-def test_other_kinds_keep_the_python_loop(pools):
-    """A Laplace or cf-table term: the Python loop (the compiled one is not called)."""
+def test_other_kinds_leave_the_closed_law(pools, monkeypatch):
+    """A Laplace or cf-table term: not the Gaussian + uniform law's one call (``cos_law_closed``;
+    such a form's loop alone may be compiled: tests/test_cos_compiled_tables.py)."""
     lap = uq.source(stats.laplace(0, 0.3))
     t5 = uq.source(stats.t(5, 0, 0.3))
     u = uq.source(stats.uniform(-1, 2))
-    calls = []
-    orig = ck.cos_law_closed
-
-    def spy(*args):
-        calls.append(1)
-        return orig(*args)
-    ck.cos_law_closed = spy
-    try:
-        uq.evaluate(u + lap, "exact")
-        uq.evaluate(u + t5, "exact")
-        assert not calls
-        uq.evaluate(u + uq.source(stats.norm(0, 0.3)), "exact")
-        assert calls
-    finally:
-        ck.cos_law_closed = orig
+    calls = count_calls(monkeypatch, ck, "cos_law_closed")
+    uq.evaluate(u + lap, "exact")
+    uq.evaluate(u + t5, "exact")
+    assert not calls
+    uq.evaluate(u + uq.source(stats.norm(0, 0.3)), "exact")
+    assert calls
 
 
 def _half_width_reference(w, k2, L):

@@ -615,8 +615,9 @@ def _cos_chunk(k0, k1, width, skip, c, s2, w, w2cum, logw_tail, switch, series_x
 @njit(cache=True)
 def cos_loop_closed(c, s2, w, w2cum, logw_tail, width, a, target, skip, switch, series_x, series_c, lap,
                     tgroups, bgroups, start_k, start_kpi, k_max):
-    """``affine_law._cos``'s doubling loop, in one call, for a form of Gaussian and uniform terms
-    only (no cf tables: nothing beyond a table, no table error): the start K from the bound at
+    """``affine_law._cos``'s doubling loop, in one call, for a form whose cf needs no Python step:
+    Gaussian, uniform and Laplace terms, and cf-table groups never evaluated beyond their table
+    (``affine_law._cos`` decides; no table error to add): the start K from the bound at
     ``start_k`` (k pi at ``start_kpi``), chunks, the Parseval estimate, the tail bound, doubling
     until err <= target or K >= k_max, then the COS coefficients. The Python loop's steps and
     kernels in its order (the same bits): returns (Fk, err, K)."""

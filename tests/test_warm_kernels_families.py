@@ -3,12 +3,13 @@ every compiled kernel signature a twin's tick uses with a non-paper noise: no ke
 (or loaded from numba's cache, ~1 s) inside a tick. numba compiles a kernel per argument types --
 for the cf kernels per number of source groups -- so a form shape not warmed would stall a tick
 for seconds (the compile) or ~0.1 s (the cache load)."""
-import gc
+import importlib
 
 import numba
 import numpy as np
 import pytest
 
+from sls_uq_monitor.kernel_cache import KERNEL_SOURCES
 from sls_uq_monitor.monitor.summary import Finite, summarize
 from sls_uq_monitor.scenario import load_scenario
 from sls_uq_monitor.twin import DistributionalTwin
@@ -16,8 +17,14 @@ from sls_uq_monitor.warm_kernels import load_core_kernels, load_twin_kernels
 
 
 def _signatures():
-    return {(o.py_func.__module__, o.py_func.__qualname__): len(o.signatures) for o in gc.get_objects()
-            if isinstance(o, numba.core.registry.CPUDispatcher)}
+    """Compiled signatures per kernel of every kernel module (kernel_cache.KERNEL_SOURCES)."""
+    out = {}
+    for rel in KERNEL_SOURCES:
+        mod = importlib.import_module("sls_uq_monitor." + rel[:-3].replace("/", "."))
+        for name, obj in vars(mod).items():
+            if isinstance(obj, numba.core.registry.CPUDispatcher):
+                out[(mod.__name__, name)] = len(obj.signatures)
+    return out
 
 
 @pytest.mark.parametrize("noise,params", [("t", [5.0, 0.0, 0.3873]), ("laplace", [0.0, 0.3536]),

@@ -23,6 +23,7 @@ def load_core_kernels() -> None:
     this process has them compiled or loaded from the cache: the monitor does it at start-up,
     before its first tick (~1 s with a warm cache)."""
     from . import core as uq
+    from .core import affine_law
 
     terms = [uq.source(d) for d in (stats.norm(0, 0.3), stats.uniform(-1, 2), stats.laplace(0, 0.3),
                                     stats.t(5, 0, 0.3), stats.gamma(3, scale=0.2), stats.logistic(0, 0.2))]
@@ -37,32 +38,7 @@ def load_core_kernels() -> None:
                   terms[2] + terms[3] + terms[5]):
         d = uq.evaluate(value, "exact")
         d.quantile(np.array([0.05, 0.5, 0.95])), d.cdf(0.0), d.mode(), d.std()
-    _warm_group_counts(terms[0] + terms[2] + terms[4])
-
-
-#: source groups per form the cf kernels are loaded for (numba compiles per tuple length): a twin's
-#: form holds its noise's group and the aggregates of its merges (measured: <= 3 table groups, 4
-#: bound groups with the Laplace terms' over the families of bench_families)
-_TABLE_GROUPS = 4
-_BOUND_GROUPS = 5
-
-
-def _warm_group_counts(value):
-    """The cf kernels that take a form's source groups as a tuple, for 1 .. _TABLE_GROUPS table and
-    1 .. _BOUND_GROUPS bound groups (a form's own entries repeated): a form with a count not loaded
-    would compile it inside a monitor's tick."""
-    from .core import affine_law as al
-    from .core import cf_kernels as ck
-
-    c, ids, coef, at = al._terms_at(value)
-    cf = al._CharFunction(c, ids, coef, None, at)
-    t = np.linspace(0.0, 3.0, 16)
-    for n in range(1, _TABLE_GROUPS + 1):
-        out = ck.form_phi(t, cf.c, cf.s2, cf.w, al._SERIES_X, al._SERIES_C, cf.laplace, cf._tgroups[:1] * n)[0]
-        ck.tables_phi(out, t, cf._tgroups[:1] * n, 0)     # (``_CharFunction._phi`` after a direct cf)
-    for n in range(1, _BOUND_GROUPS + 1):
-        ck.log_bound(t[1:], cf.s2, cf.w, cf.w2cum, cf.logw_tail, al.SINC_SWITCH, cf._bgroups[:1] * n)
-        ck.chunk_log_bound(0, 16, 2.0, cf.s2, cf.w, cf.w2cum, cf.logw_tail, al.SINC_SWITCH, cf._bgroups[:1] * n)
+    affine_law.load_group_kernels(terms[0] + terms[2] + terms[4])
 
 
 def load_twin_kernels() -> None:

@@ -244,6 +244,31 @@ def _support(c, ids, coef, at=None):
     return c + low, c + high
 
 
+#: source groups per form the cf kernels are loaded for by :func:`load_group_kernels` (numba
+#: compiles per tuple length): a twin's form holds its noise's group and the aggregates of its
+#: merges (measured: <= 3 table groups, 4 bound groups with the Laplace terms' over the families
+#: of bench_families)
+WARM_TABLE_GROUPS = 4
+WARM_BOUND_GROUPS = 5
+
+
+def load_group_kernels(value) -> None:
+    """Call the cf kernels that take a form's source groups as a tuple for 1 .. WARM_TABLE_GROUPS
+    table and 1 .. WARM_BOUND_GROUPS bound groups (``value``'s own first group repeated), so a
+    monitor loads them at start-up (``warm_kernels``): a count not loaded would compile inside a
+    tick. ``value``: a form with table and bound groups (e.g. Gaussian + Laplace + gamma terms)."""
+    kern = _kernels()
+    c, ids, coef, at = _terms_at(value)
+    cf = _CharFunction(c, ids, coef, None, at)
+    t = np.linspace(0.0, 3.0, 16)
+    for n in range(1, WARM_TABLE_GROUPS + 1):
+        out = kern.form_phi(t, cf.c, cf.s2, cf.w, _SERIES_X, _SERIES_C, cf.laplace, cf._tgroups[:1] * n)[0]
+        kern.tables_phi(out, t, cf._tgroups[:1] * n, 0)     # (``_CharFunction._phi`` after a direct cf)
+    for n in range(1, WARM_BOUND_GROUPS + 1):
+        kern.log_bound(t[1:], cf.s2, cf.w, cf.w2cum, cf.logw_tail, SINC_SWITCH, cf._bgroups[:1] * n)
+        kern.chunk_log_bound(0, 16, 2.0, cf.s2, cf.w, cf.w2cum, cf.logw_tail, SINC_SWITCH, cf._bgroups[:1] * n)
+
+
 def affine_distribution(uv, tolerance=1e-6):
     """Exact distribution of the affine form of an uncertain value (no final nonlinearity)."""
     a = uv._a

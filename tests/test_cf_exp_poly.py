@@ -129,3 +129,16 @@ def test_law_of_a_t_form_agrees_with_the_former_table_path_within_its_error():
     assert d_new.numeric_error < d_old.numeric_error
     # the moments come from the cumulants: the same bits
     assert d_new.mean() == d_old.mean() and d_new.std() == d_old.std()
+
+
+@pytest.mark.parametrize("nu", [3, 5, 41])
+def test_source_cf_of_an_odd_df_t_is_the_closed_form(nu):
+    # Source.cf gives what the forms' kernel uses (not the table's interpolation), and a t of
+    # even df keeps its table
+    src = make_source(stats.t(nu, 0.2, 0.4))
+    t = np.concatenate((np.linspace(-30.0, 30.0, 601), [0.0, 1e-9, 800.0]))
+    np.testing.assert_allclose(src.cf(t), src._closed_cf(t), rtol=0, atol=1e-13)
+    assert src.cf(np.array([0.0]))[0] == 1.0 and src.cf(np.array([800.0]))[0] == 0.0
+    even = make_source(stats.t(4, 0.0, 0.4))
+    assert even.cf_table().exp_poly is None
+    np.testing.assert_array_equal(even.cf(t), even.cf_table()(t))

@@ -716,6 +716,11 @@ class ScipySource(Source):
     def cf(self, t):
         if self.kind in ("norm", "uniform", "laplace"):
             return self._closed_cf(t)
+        ep = self.cf_table().exp_poly
+        if ep is not None:   # an odd-df t: the closed form the forms' kernel evaluates (exp_poly)
+            beta, p = ep
+            x = beta * np.abs(np.asarray(t, dtype=float))
+            return (np.exp(-x) * np.polyval(p[::-1], x)).astype(complex)
         return super().cf(t)     # the cf table (from the closed form, or numerical)
 
     def _make_cf_table(self):

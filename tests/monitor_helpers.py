@@ -40,8 +40,11 @@ def make_monitor(yaml=GAUSSIAN_YAML, overrides=()):
     return UqMonitorNode(cli_args=args, parameter_overrides=list(overrides))
 
 
-def run_live_graph(iterations, seed=1, yaml=GAUSSIAN_YAML, monitor_overrides=(), timeout=600.0):
-    """plant + camera + controller + monitor + probe, lockstep, in one executor."""
+def run_live_graph(iterations, seed=1, yaml=GAUSSIAN_YAML, monitor_overrides=(), timeout=600.0, watchdog_s=None):
+    """plant + camera + controller + monitor + probe, lockstep, in one executor. ``watchdog_s``:
+    the controller's frame_timeout and the plant's resend_timeout (wall seconds; default theirs,
+    2 and 1 s), for runs that test something else than the watchdogs on a shared machine."""
+    watch = [] if watchdog_s is None else [float(watchdog_s)]
     args = ["--ros-args", "--params-file", str(yaml)]
     shared = [Parameter("iterations", value=iterations)]
     monitor = make_monitor(yaml, monitor_overrides)
@@ -52,8 +55,10 @@ def run_live_graph(iterations, seed=1, yaml=GAUSSIAN_YAML, monitor_overrides=(),
     assert spin_until(ex, lambda: monitor.status_pub.get_subscription_count() >= 1
                       and monitor.error_pub.get_subscription_count() >= 1, 10)
     camera = ThermalCameraNode(cli_args=args, parameter_overrides=shared + [Parameter("seed", value=seed)])
-    controller = PidControllerNode(cli_args=args, parameter_overrides=shared)
+    controller = PidControllerNode(cli_args=args, parameter_overrides=shared + [
+        Parameter("frame_timeout", value=w) for w in watch])
     plant = ThermalPlantNode(cli_args=args, parameter_overrides=shared + [
+        Parameter("resend_timeout", value=w) for w in watch] + [
         Parameter("start_delay", value=0.2),
         Parameter("wait_for_subscribers", value=["/sls/plant/temperature_field:1", "/sls/camera/image:2",
                                                  "/sls/laser/power:2"])])

@@ -34,7 +34,11 @@ def all_finite(probe):
 # ------------------------------------------------------------------------------ calibration ---
 @pytest.fixture(scope="module")
 def long_run(ros_context):
-    return run_live_graph(2300, seed=3)
+    # (the wall-clock watchdogs at 30 s: in one CI run the test process stalled 2 s at tick 1368,
+    # the controller commanded its safe power, the plant re-sent the tick and the monitor flagged
+    # the duplicate -- correct handling of a stall, which tests/test_stamp_faults*.py and the fault
+    # tests check; this run is about calibration and a fault-free monitor)
+    return run_live_graph(2300, seed=3, watchdog_s=30.0)
 
 
 def test_live_error_is_calibrated_against_the_prediction(long_run):

@@ -67,6 +67,23 @@ def families() -> dict:
     }
 
 
+def camera_spec(dist) -> str:
+    """The camera's noise spec (``sls-uq run --noise``) of a :func:`families` entry: a frozen scipy
+    law as ``name:shapes...,loc,scale`` at full precision (``uniform`` by its half-width, the
+    camera's convention for that name), a mixture as ``w*spec + w*spec``."""
+    if hasattr(dist, "weights"):
+        return " + ".join(f"{float(w)!r}*{camera_spec(c)}" for w, c in zip(dist.weights, dist.components))
+    name, n = dist.dist.name, dist.dist.numargs
+    shapes, rest = dist.args[:n], dist.args[n:]     # loc and scale may be positional or keywords
+    loc = float(rest[0] if len(rest) > 0 else dist.kwds.get("loc", 0.0))
+    scale = float(rest[1] if len(rest) > 1 else dist.kwds.get("scale", 1.0))
+    if name == "uniform":
+        if loc != -scale / 2:
+            raise ValueError(f"uniform({loc}, {scale}) is not centred: the camera's 'uniform' is symmetric")
+        return f"uniform:{scale / 2!r}"
+    return f"{name}:" + ",".join(repr(float(v)) for v in (*shapes, loc, scale))
+
+
 def w1_sorted(result, sorted_samples) -> float:
     """W1 between a result and the empirical distribution of ``sorted_samples``: the mean of
     |x_(i) - Q((i + 1/2) / m)| (the quantile coupling, exact for an empirical distribution up to

@@ -9,8 +9,8 @@ applies, else the tape; ``traced``, the loop's traced tape on the affine forms; 
 loop_step on the core's value objects; their outputs are equal, ``tests/test_twin_compiled.py``,
 ``tests/test_twin_traced.py``) and prints their figures side by side, with where a tick's time
 goes (the twin's tick; the exact distributions, ``core.evaluate``; the published statistics).
-Absolute times with a machine description. (The real-time 64 Hz check is a graph run:
-``sls-uq run --realtime --control-rate 64``, see the README.) Timing never enters the tests.
+Absolute times with a machine description. (The real-time 64 Hz check runs the graph:
+``python -m sls_uq_monitor.bench_realtime``.) Timing never enters the tests.
 """
 from __future__ import annotations
 

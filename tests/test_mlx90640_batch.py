@@ -725,3 +725,56 @@ def test_conditioned_batch_meets_monte_carlo_in_w1(params, frames):
         assert w1 <= 3 * floor, (pixel, w1, floor)
         se = mcs[0].std() / math.sqrt(m)
         assert abs(d.mean() - mcs[0].mean()) < 4 * se and abs(d.std() / mcs[0].std() - 1) < 0.003
+
+
+@pytest.mark.parametrize("aux", [False, True], ids=["quant+emissivity", "quant+aux+emissivity"])
+def test_blocks_sources_in_shared_slot_columns_change_only_rounding(params, frames, monkeypatch, aux):
+    # _AuxRows' slot columns (each block's own sources -- its stratum's emissivity, the residual of
+    # its 1 / emissivity, a frame's quantised auxiliary words -- in columns the blocks share)
+    # against a column per source: the conversion's matrices have one block's columns, and every
+    # pixel's numbers move by the sums' rounding only (measured <= 5e-14 relative)
+    pixels = list(range(0, 768, 7))
+    got, width = {}, {}
+    orig = pb.stacked_temperatures
+
+    def spy(*a, **k):
+        T = orig(*a, **k)
+        width[pb.SHARED_SLOTS] = T.A.shape[1]
+        return T
+
+    monkeypatch.setattr(pb, "stacked_temperatures", spy)
+    for slots in (True, False):
+        monkeypatch.setattr(pb, "SHARED_SLOTS", slots)
+        laws, fall = pb.evaluate_pixels(params, frames, pixels, (0.93, 0.97), None, True, aux, OPTIONS, LEVELS,
+                                        condition=True)
+        assert not fall
+        got[slots] = np.array([[d.mean(), d.std(), *d.quantile(LEVELS)] for d in laws])
+    assert width[True] < width[False]
+    if not aux:
+        assert (width[True], width[False]) == (11, 21)      # (2 frames x 4 strata x 2 own sources: 16 -> 2)
+    assert np.max(np.abs(got[True] / got[False] - 1)) < 1e-12
+
+
+def test_slot_columns_are_refused_where_a_block_source_is_common_or_of_another_kind():
+    # _AuxRows._slots: None (a column per source) when a block's source is also in a quantity
+    # common to every block, or when the s-th sources of two blocks differ in kind
+    from scipy import stats
+
+    x, y = uq.source(stats.uniform(0.0, 1.0)), uq.source(stats.uniform(0.0, 1.0))
+    g = uq.source(stats.norm(0.0, 1.0))
+
+    class Aux:
+        def __init__(self, **kw):
+            for n in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
+                setattr(self, n, kw.get(n, 1.0))
+
+    names = ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd")
+    kinds = dict.fromkeys(names, "same")
+    kinds["inv_em"] = "blocks"
+    ok = [Aux(kgain=g, inv_em=2.0 * x), Aux(kgain=g, inv_em=3.0 * y)]
+    slots = pb._AuxRows._slots(ok, names, kinds)
+    assert slots is not None and sorted(slots.values()) == [0, 0]
+    common = [Aux(kgain=x, inv_em=2.0 * x), Aux(kgain=x, inv_em=3.0 * y)]
+    assert pb._AuxRows._slots(common, names, kinds) is None
+    other_kind = [Aux(inv_em=2.0 * x), Aux(inv_em=3.0 * g)]
+    assert pb._AuxRows._slots(other_kind, names, kinds) is None

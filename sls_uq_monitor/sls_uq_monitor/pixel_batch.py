@@ -124,6 +124,7 @@ class Space:
         self.max_terms = max_terms
         self.kind, self.var, self.k3, self.k4, self.err, self.node_src, self.shared = ([] for _ in range(7))
         self._by_id = {}
+        self._slot_cols, self._slotted = [], set()       # (_AuxRows' slot columns, their sources)
         self._arrays = {}
 
     def add(self, kind, var, k3, k4, err, node_src=None, shared=None):
@@ -144,9 +145,26 @@ class Space:
         """The column of registry source ``sid`` (shared by every row)."""
         j = self._by_id.get(sid)
         if j is None:
+            if sid in self._slotted:
+                raise NotBatchable("a block's source is also shared by every row")
             j = self._by_id[sid] = self.add(REGISTRY.kind[sid], REGISTRY.var[sid], REGISTRY.k3[sid],
                                             REGISTRY.k4[sid], float(REGISTRY.err[sid]),
                                             REGISTRY.sources[sid], shared=sid)
+        return j
+
+    def slot(self, s, sid, rows):
+        """Slot column s (``_AuxRows``: the s-th source of each block's own quantities), holding
+        registry source ``sid`` for the rows ``rows`` (a slice: one block)."""
+        if sid in self._by_id:
+            raise NotBatchable("a block's source is also shared by every row")
+        self._slotted.add(sid)
+        slots = self._slot_cols
+        if s == len(slots):
+            err = np.full(self.rows, float(REGISTRY.err[sid]))
+            slots.append(self.add(REGISTRY.kind[sid], REGISTRY.var[sid], REGISTRY.k3[sid], REGISTRY.k4[sid], err,
+                                  REGISTRY.sources[sid], shared=sid))
+        j = slots[s]
+        self.err[j][rows] = float(REGISTRY.err[sid])
         return j
 
     def residual(self, err=RESIDUAL_ERR_UNIT):
@@ -924,6 +942,9 @@ def _doubled_series(rows, chunk, tail, width, target):
 
 _TRIG_STEP = 16
 _COS_LAW_ROWS = 128
+#: rows per conditioned mixture series (a frame's 384 pixels in one call: its Python work, ~1 ms a call,
+#: paid once per frame; measured ~5 % faster than blocks of 128, the same numbers bit for bit)
+_MIXTURE_ROWS = 512
 
 
 def _multiples(theta, k0, k1, part):
@@ -1205,34 +1226,98 @@ def laws(x, tolerance=1e-6):
 
 
 # --------------------------------------------------------------------------- conversion -----
+#: the blocks' own sources in shared columns (:class:`_AuxRows`); False: a column per source (a test's reference)
+SHARED_SLOTS = True
+
+
 class _AuxRows:
     """Frames' auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
     values: the same numbers as the per-pixel path) seen by the rows of a batch: the rows of
-    ``blocks[k]`` (a slice) see ``auxes[k]`` (the conditioned strata, the frames)."""
+    ``blocks[k]`` (a slice) see ``auxes[k]`` (the conditioned strata, the frames).
+
+    A quantity that differs between blocks puts each block's sources (its stratum's emissivity,
+    the residual of its 1 / emissivity, a frame's quantised words) in columns the blocks share:
+    the s-th source a block's quantities use (in the order they are met, the same in every
+    block: one code computed them) goes to slot column s. Rows of different blocks are never
+    combined (every step works row by row; a pixel's strata are mixed as separate components and
+    a broken pixel is corrected from its own block's rows), so a column only has to mean one
+    source within a block. The conversion's matrices then have the columns one block uses
+    (2 x 4 strata: 11 instead of 21), not all blocks' side by side, mostly zeros. The slots need
+    sources of the same kind and cumulants in every block, and no block source may also be in a
+    quantity common to all blocks; else (``SHARED_SLOTS`` False too) a column per source."""
 
     def __init__(self, auxes, space, blocks):
         self.mode = auxes[0].mode        # (one reading pattern: stacked_temperatures' callers group by it)
-        for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
+        names = ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd")
+        kinds = {}
+        for name in names:
             vals = [getattr(x, name) for x in auxes]
             v = vals[0]
             # (the same value in every block: the same object, or equal plain numbers -- each
             # stratum's _Aux computes its own floats for the quantities that do not depend on it)
             if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
+                kinds[name] = "same"
+            elif all(isinstance(u, float) for u in vals):
+                kinds[name] = "floats"
+            else:
+                kinds[name] = "blocks"
+        slots = self._slots(auxes, names, kinds) if SHARED_SLOTS and len(blocks) > 1 else None
+        for name in names:
+            vals = [getattr(x, name) for x in auxes]
+            v = vals[0]
+            if kinds[name] == "same":
                 if _is_core_value(v):
                     v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0)))._lift(v)
-            elif all(isinstance(u, float) for u in vals):     # (plain numbers per block: per row)
+            elif kinds[name] == "floats":     # (plain numbers per block: per row)
                 v = np.empty(space.rows)
                 for blk, u in zip(blocks, vals):
                     v[blk] = u
-            else:       # per block: each block's rows its value's terms (its sources' columns)
-                terms = [_shared_terms(space, u) if _is_core_value(u) else (float(u), [], np.zeros(0))
-                         for u in vals]
+            else:       # per block: each block's rows its value's terms
+                terms = [self._terms(space, u, k, blocks, slots) if _is_core_value(u)
+                         else (float(u), [], np.zeros(0)) for k, u in enumerate(vals)]
                 c, A = np.empty(space.rows), np.zeros((space.rows, len(space.kind)))
                 for blk, (c0, cols, a) in zip(blocks, terms):
                     c[blk] = c0
                     A[blk, cols] = a
                 v = Forms(space, c, A)
             setattr(self, name, v)
+
+    @staticmethod
+    def _slots(auxes, names, kinds):
+        """{(block, registry id): slot} for the sources of the per-block quantities, or None
+        where they cannot share columns (class docstring)."""
+        common, slots, stats, count = set(), {}, [], [0] * len(auxes)
+        for name in names:           # (in the order __init__ creates the columns)
+            for k, x in enumerate(auxes):
+                u = getattr(x, name)
+                if not _is_core_value(u):
+                    continue
+                _, a, o = u.form()
+                sids = [int(o + i) for i in np.flatnonzero(a)]
+                if kinds[name] == "same":
+                    common.update(sids)
+                    continue
+                for sid in sids:
+                    if (k, sid) in slots:
+                        continue
+                    s = slots[(k, sid)] = count[k]
+                    count[k] += 1
+                    st = (REGISTRY.kind[sid], REGISTRY.var[sid], REGISTRY.k3[sid], REGISTRY.k4[sid])
+                    if s == len(stats):
+                        stats.append(st)
+                    elif s > len(stats) or stats[s] != st:
+                        return None
+        return None if common & {sid for _, sid in slots} else slots
+
+    @staticmethod
+    def _terms(space, u, k, blocks, slots):
+        """(constant, columns, coefficients) of block k's value ``u``: its sources' slot columns
+        (:meth:`_slots`), or their own registry columns (``slots`` None)."""
+        if slots is None:
+            return _shared_terms(space, u)
+        c, a, o = u.form()
+        nz = np.flatnonzero(a)
+        return float(c), [space.slot(slots[(k, int(o + i))], int(o + i), blocks[k]) for i in nz], a[nz]
 
 
 def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None, rule="gauss",
@@ -1529,9 +1614,8 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
         for g in range(len(per_combo[0])):          # (the same output rows in every combination)
             out = per_combo[0][g][0]
             comps = [row_terms(*pc[g][1:6]) for pc in per_combo]
-            # (in row blocks: cache-sized temporaries, as RowLaws)
-            blocks = [mixture_series([tuple(v[i:i + _COS_LAW_ROWS] for v in cp) for cp in comps], weights,
-                                     options.tolerance) for i in range(0, out.size, _COS_LAW_ROWS)]
+            blocks = [mixture_series([tuple(v[i:i + _MIXTURE_ROWS] for v in cp) for cp in comps], weights,
+                                     options.tolerance) for i in range(0, out.size, _MIXTURE_ROWS)]
             col.add_series(out, np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]),
                            [b[2:] for b in blocks], options.tolerance)
             approx[out] = sum(w * np.abs(pc[g][2] * pc[g][6]).sum(axis=1) for w, pc in zip(weights, per_combo))

@@ -778,3 +778,20 @@ def test_slot_columns_are_refused_where_a_block_source_is_common_or_of_another_k
     assert pb._AuxRows._slots(common, names, kinds) is None
     other_kind = [Aux(inv_em=2.0 * x), Aux(inv_em=3.0 * g)]
     assert pb._AuxRows._slots(other_kind, names, kinds) is None
+
+
+def test_a_pixel_law_answers_any_form_of_levels_alike(params, frames):
+    # PixelLaw's fast path (a float64 array as given) and the other forms: a list, a scalar, a
+    # float32 array, levels not tabulated (computed for the row) -- the same numbers
+    laws, _ = pb.evaluate_pixels(params, frames, [400, 401], (0.93, 0.97), None, True, False, OPTIONS, LEVELS,
+                                 condition=True)
+    d = laws[0]
+    ref = d.quantile(LEVELS)
+    assert isinstance(d.mean(), float) and isinstance(d.std(), float)
+    assert np.array_equal(d.quantile(list(LEVELS)), ref)
+    assert d.quantile(float(LEVELS[7])) == ref[7]
+    lv32 = LEVELS.astype(np.float32)
+    assert np.array_equal(d.quantile(lv32), laws[0]._laws.row(0).quantile(lv32.astype(float))[0])
+    ref[:] = 0.0                                   # (a copy: the table is not changed)
+    assert np.all(d.quantile(LEVELS) > 20.0)
+    assert laws[0].provenance.requested == "exact" and laws[0].provenance.fallback_reason is None

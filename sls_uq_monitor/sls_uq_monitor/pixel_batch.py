@@ -1416,24 +1416,30 @@ class _LevelTable:
 
 class PixelLaw:
     """One pixel's law from a batch: the exact method's mean, std and quantiles (precomputed at
-    the levels the caller named; other levels computed on demand for this row)."""
+    the levels the caller named; other levels computed on demand for this row). Light: 768 of
+    them per batch, each asked its mean, std and quantiles (``__slots__``, one provenance object
+    for the batch, mean / std from Python floats: ~2 us a pixel less than numpy scalars)."""
+    __slots__ = ("_laws", "_row", "_table", "method", "provenance", "_mean", "_std")
 
-    def __init__(self, laws, row, table, label=METHOD_LABEL):
+    def __init__(self, laws, row, table, label=METHOD_LABEL, provenance=None, mean=None, std=None):
         self._laws, self._row, self._table = laws, row, table     # table: a _LevelTable
         self.method = label
-        self.provenance = _Provenance("exact")
+        self.provenance = _Provenance("exact") if provenance is None else provenance
+        self._mean = float(laws.mean[row]) if mean is None else mean
+        self._std = float(laws.std[row]) if std is None else std
 
     def mean(self):
-        return float(self._laws.mean[self._row])
+        return self._mean
 
     def std(self):
-        return float(self._laws.std[self._row])
+        return self._std
 
     def quantile(self, q):
-        qa = np.asarray(q, dtype=float)
-        sub = self._table.at(qa.reshape(-1))      # (it checks the levels)
+        qa = q if type(q) is np.ndarray and q.dtype == np.float64 else np.asarray(q, dtype=float)
+        flat = qa if qa.ndim == 1 else qa.reshape(-1)
+        sub = self._table.at(flat)      # (it checks the levels)
         if sub is None:
-            out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]
+            out = self._laws.row(self._row).quantile(flat)[0]
         else:
             out = sub[self._row].copy()       # (a copy: the caller may change it)
         return out if qa.ndim else float(out[0])
@@ -1628,5 +1634,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     table = _LevelTable(lv, Q)
     fall_set = set(fall)
     label = METHOD_LABEL if not nodes else f"{METHOD_LABEL[:-1]}, {_cond.describe(nodes, options.strata)})"
-    laws = [None if i in fall_set else PixelLaw(col, i, table, label) for i in range(len(pixels))]
+    prov, means, stds = _Provenance("exact"), col.mean.tolist(), col.std.tolist()
+    laws = [None if i in fall_set else PixelLaw(col, i, table, label, prov, means[i], stds[i])
+            for i in range(len(pixels))]
     return laws, fall

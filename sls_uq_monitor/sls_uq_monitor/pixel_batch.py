@@ -1286,28 +1286,32 @@ class _AuxRows:
     def _slots(auxes, names, kinds):
         """{(block, registry id): slot} for the sources of the per-block quantities, or None
         where they cannot share columns (class docstring)."""
-        common, slots, stats, count = set(), {}, [], [0] * len(auxes)
+        common, slots, count = set(), {}, [0] * len(auxes)
         for name in names:           # (in the order __init__ creates the columns)
-            for k, x in enumerate(auxes):
+            for k, x in enumerate(auxes[:1] if kinds[name] == "same" else auxes):
                 u = getattr(x, name)
                 if not _is_core_value(u):
                     continue
                 _, a, o = u.form()
-                sids = [int(o + i) for i in np.flatnonzero(a)]
+                sids = (o + a.nonzero()[0]).tolist()      # (source_ids' flatnonzero: ~5x the cost)
                 if kinds[name] == "same":
                     common.update(sids)
                     continue
                 for sid in sids:
-                    if (k, sid) in slots:
-                        continue
-                    s = slots[(k, sid)] = count[k]
-                    count[k] += 1
-                    st = (REGISTRY.kind[sid], REGISTRY.var[sid], REGISTRY.k3[sid], REGISTRY.k4[sid])
-                    if s == len(stats):
-                        stats.append(st)
-                    elif s > len(stats) or stats[s] != st:
-                        return None
-        return None if common & {sid for _, sid in slots} else slots
+                    if (k, sid) not in slots:
+                        slots[(k, sid)] = count[k]      # (a block's slots in order: s after s - 1)
+                        count[k] += 1
+        if not slots or common.intersection(sid for _, sid in slots):
+            return None
+        # every slot's sources alike (kind, variance, cumulants): one gather per field
+        ids = np.array([sid for _, sid in slots], dtype=np.int64)
+        at = np.array(list(slots.values()), dtype=np.int64)
+        first = np.zeros(max(count), dtype=np.int64)
+        first[at[::-1]] = ids[::-1]          # (the first source met in each slot)
+        for col in (REGISTRY.kind, REGISTRY.var, REGISTRY.k3, REGISTRY.k4):
+            if not np.array_equal(col[ids], col[first[at]]):
+                return None
+        return slots
 
     @staticmethod
     def _terms(space, u, k, blocks, slots):

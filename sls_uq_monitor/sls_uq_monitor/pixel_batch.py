@@ -59,23 +59,24 @@ and inversion, the moments); most of the remaining cost is memory traffic, hence
 Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
 on the uncertain emissivity / reflected temperature): ONE conversion for all frames whose rows are
 the pixels once per frame and stratum combination (:func:`stacked_temperatures`: block (f, k) of
-the rows sees frame f and stratum k's emissivity, a new uniform source; every step by the core's product rule,
+the rows sees frame f and stratum k's emissivity, a new uniform source, in the slot columns the blocks
+share, :class:`_AuxRows`; every step by the core's product rule,
 ``rule="product"``, as the core's conditioned path does; the blocks' product-rule groups, which
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
 ``core.condition.mixture_law``). Its series equal the per-pixel conditioned exact path's to
 <= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured <= 8e-11 relative
 over all 768 pixels, bench).
-Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~83 ms at load ~4, ~95 ms
-before the W1 table bound and the fewer-node rule, ~140 ms before the previous sessions' table
-rule and single conversion; the shares measured with the phases timed, under load): ~1/3 the
-mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer smooth
-the law's kinks; ``pixel_kernels.mixture_cf`` ~2/3 of it), ~1/4 the cdf tables (1024 cells, real
-FFTs of length 2048, ~40 % of it, and ``pixel_kernels.table_quantiles`` ~35 %), ~1/4 the
-conversion of 3072 rows (``pixel_kernels.rule_linearise`` ~1/4 of it; the rest ~50 vectorised
-steps' numpy and Python work; the frame's auxiliary quantities once per frame,
-``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel
-(~7 ms CPU) is that Python work on 4 rows.
+Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores): ~83 ms at load ~4 last
+session; the slot columns, one mixture call per frame and the lighter :class:`PixelLaw` took
+8-16 % off since (old / new alternated at load 3-6). The shares (phases timed at load ~5): ~1/3
+the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer
+smooth the law's kinks; ``pixel_kernels.mixture_cf`` ~3/4 of it), ~1/4 the cdf tables (1024
+cells, real FFTs of length 2048, ~1/2 of it, and ``pixel_kernels.table_quantiles`` ~1/3), ~3/10
+the conversion of 3072 rows x 11 columns (``pixel_kernels.rule_linearise`` ~1/4 of it; the rest
+~50 vectorised steps' numpy and Python work; the frame's auxiliary quantities once per frame,
+``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel (~7 ms CPU) is
+that Python work on 4 rows.
 The loops numpy cannot fuse are numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a

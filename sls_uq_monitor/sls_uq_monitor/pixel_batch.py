@@ -59,23 +59,24 @@ and inversion, the moments); most of the remaining cost is memory traffic, hence
 Conditioned (``evaluate_pixels(..., condition=True)``, the CLI's exact method: ``core.condition``
 on the uncertain emissivity / reflected temperature): ONE conversion for all frames whose rows are
 the pixels once per frame and stratum combination (:func:`stacked_temperatures`: block (f, k) of
-the rows sees frame f and stratum k's emissivity, a new uniform source; every step by the core's product rule,
+the rows sees frame f and stratum k's emissivity, a new uniform source, in the slot columns the blocks
+share, :class:`_AuxRows`; every step by the core's product rule,
 ``rule="product"``, as the core's conditioned path does; the blocks' product-rule groups, which
 differ only in their stratum's columns, share one call), and each pixel's law is the mixture's:
 one COS series of the summed characteristic function (:func:`mixture_series`, the vectorised
 ``core.condition.mixture_law``). Its series equal the per-pixel conditioned exact path's to
 <= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured <= 8e-11 relative
 over all 768 pixels, bench).
-Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores, ~83 ms at load ~4, ~95 ms
-before the W1 table bound and the fewer-node rule, ~140 ms before the previous sessions' table
-rule and single conversion; the shares measured with the phases timed, under load): ~1/3 the
-mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer smooth
-the law's kinks; ``pixel_kernels.mixture_cf`` ~2/3 of it), ~1/4 the cdf tables (1024 cells, real
-FFTs of length 2048, ~40 % of it, and ``pixel_kernels.table_quantiles`` ~35 %), ~1/4 the
-conversion of 3072 rows (``pixel_kernels.rule_linearise`` ~1/4 of it; the rest ~50 vectorised
-steps' numpy and Python work; the frame's auxiliary quantities once per frame,
-``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel
-(~7 ms CPU) is that Python work on 4 rows.
+Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores): ~83 ms at load ~4 last
+session; the slot columns, one mixture call per frame and the lighter :class:`PixelLaw` took
+8-16 % off since (old / new alternated at load 3-6). The shares (phases timed at load ~5): ~1/3
+the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer
+smooth the law's kinks; ``pixel_kernels.mixture_cf`` ~3/4 of it), ~1/4 the cdf tables (1024
+cells, real FFTs of length 2048, ~1/2 of it, and ``pixel_kernels.table_quantiles`` ~1/3), ~3/10
+the conversion of 3072 rows x 11 columns (``pixel_kernels.rule_linearise`` ~1/4 of it; the rest
+~50 vectorised steps' numpy and Python work; the frame's auxiliary quantities once per frame,
+``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel (~7 ms CPU) is
+that Python work on 4 rows.
 The loops numpy cannot fuse are numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a
@@ -124,6 +125,7 @@ class Space:
         self.max_terms = max_terms
         self.kind, self.var, self.k3, self.k4, self.err, self.node_src, self.shared = ([] for _ in range(7))
         self._by_id = {}
+        self._slot_cols, self._slotted = [], set()       # (_AuxRows' slot columns, their sources)
         self._arrays = {}
 
     def add(self, kind, var, k3, k4, err, node_src=None, shared=None):
@@ -144,9 +146,26 @@ class Space:
         """The column of registry source ``sid`` (shared by every row)."""
         j = self._by_id.get(sid)
         if j is None:
+            if sid in self._slotted:
+                raise NotBatchable("a block's source is also shared by every row")
             j = self._by_id[sid] = self.add(REGISTRY.kind[sid], REGISTRY.var[sid], REGISTRY.k3[sid],
                                             REGISTRY.k4[sid], float(REGISTRY.err[sid]),
                                             REGISTRY.sources[sid], shared=sid)
+        return j
+
+    def slot(self, s, sid, rows):
+        """Slot column s (``_AuxRows``: the s-th source of each block's own quantities), holding
+        registry source ``sid`` for the rows ``rows`` (a slice: one block)."""
+        if sid in self._by_id:
+            raise NotBatchable("a block's source is also shared by every row")
+        self._slotted.add(sid)
+        slots = self._slot_cols
+        if s == len(slots):
+            err = np.full(self.rows, float(REGISTRY.err[sid]))
+            slots.append(self.add(REGISTRY.kind[sid], REGISTRY.var[sid], REGISTRY.k3[sid], REGISTRY.k4[sid], err,
+                                  REGISTRY.sources[sid], shared=sid))
+        j = slots[s]
+        self.err[j][rows] = float(REGISTRY.err[sid])
         return j
 
     def residual(self, err=RESIDUAL_ERR_UNIT):
@@ -924,6 +943,9 @@ def _doubled_series(rows, chunk, tail, width, target):
 
 _TRIG_STEP = 16
 _COS_LAW_ROWS = 128
+#: rows per conditioned mixture series (a frame's 384 pixels in one call: its Python work, ~1 ms a call,
+#: paid once per frame; measured ~5 % faster than blocks of 128, the same numbers bit for bit)
+_MIXTURE_ROWS = 512
 
 
 def _multiples(theta, k0, k1, part):
@@ -1205,34 +1227,102 @@ def laws(x, tolerance=1e-6):
 
 
 # --------------------------------------------------------------------------- conversion -----
+#: the blocks' own sources in shared columns (:class:`_AuxRows`); False: a column per source (a test's reference)
+SHARED_SLOTS = True
+
+
 class _AuxRows:
     """Frames' auxiliary quantities (``mlx90640._Aux``, computed by the core on its uncertain
     values: the same numbers as the per-pixel path) seen by the rows of a batch: the rows of
-    ``blocks[k]`` (a slice) see ``auxes[k]`` (the conditioned strata, the frames)."""
+    ``blocks[k]`` (a slice) see ``auxes[k]`` (the conditioned strata, the frames).
+
+    A quantity that differs between blocks puts each block's sources (its stratum's emissivity,
+    the residual of its 1 / emissivity, a frame's quantised words) in columns the blocks share:
+    the s-th source a block's quantities use (in the order they are met, the same in every
+    block: one code computed them) goes to slot column s. Rows of different blocks are never
+    combined (every step works row by row; a pixel's strata are mixed as separate components and
+    a broken pixel is corrected from its own block's rows), so a column only has to mean one
+    source within a block. The conversion's matrices then have the columns one block uses
+    (2 x 4 strata: 11 instead of 21), not all blocks' side by side, mostly zeros. The slots need
+    sources of the same kind and cumulants in every block, and no block source may also be in a
+    quantity common to all blocks; else (``SHARED_SLOTS`` False too) a column per source."""
 
     def __init__(self, auxes, space, blocks):
         self.mode = auxes[0].mode        # (one reading pattern: stacked_temperatures' callers group by it)
-        for name in ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd"):
+        names = ("kgain", "dta", "dv", "inv_em", "pix_os_cp", "cp_alpha", "ta_r", "ta", "vdd")
+        kinds = {}
+        for name in names:
             vals = [getattr(x, name) for x in auxes]
             v = vals[0]
             # (the same value in every block: the same object, or equal plain numbers -- each
             # stratum's _Aux computes its own floats for the quantities that do not depend on it)
             if all(u is v for u in vals) or all(isinstance(u, float) and u == v for u in vals):
+                kinds[name] = "same"
+            elif all(isinstance(u, float) for u in vals):
+                kinds[name] = "floats"
+            else:
+                kinds[name] = "blocks"
+        slots = self._slots(auxes, names, kinds) if SHARED_SLOTS and len(blocks) > 1 else None
+        for name in names:
+            vals = [getattr(x, name) for x in auxes]
+            v = vals[0]
+            if kinds[name] == "same":
                 if _is_core_value(v):
                     v = Forms(space, np.zeros(space.rows), np.zeros((space.rows, 0)))._lift(v)
-            elif all(isinstance(u, float) for u in vals):     # (plain numbers per block: per row)
+            elif kinds[name] == "floats":     # (plain numbers per block: per row)
                 v = np.empty(space.rows)
                 for blk, u in zip(blocks, vals):
                     v[blk] = u
-            else:       # per block: each block's rows its value's terms (its sources' columns)
-                terms = [_shared_terms(space, u) if _is_core_value(u) else (float(u), [], np.zeros(0))
-                         for u in vals]
+            else:       # per block: each block's rows its value's terms
+                terms = [self._terms(space, u, k, blocks, slots) if _is_core_value(u)
+                         else (float(u), [], np.zeros(0)) for k, u in enumerate(vals)]
                 c, A = np.empty(space.rows), np.zeros((space.rows, len(space.kind)))
                 for blk, (c0, cols, a) in zip(blocks, terms):
                     c[blk] = c0
                     A[blk, cols] = a
                 v = Forms(space, c, A)
             setattr(self, name, v)
+
+    @staticmethod
+    def _slots(auxes, names, kinds):
+        """{(block, registry id): slot} for the sources of the per-block quantities, or None
+        where they cannot share columns (class docstring)."""
+        common, slots, count = set(), {}, [0] * len(auxes)
+        for name in names:           # (in the order __init__ creates the columns)
+            for k, x in enumerate(auxes[:1] if kinds[name] == "same" else auxes):
+                u = getattr(x, name)
+                if not _is_core_value(u):
+                    continue
+                _, a, o = u.form()
+                sids = (o + a.nonzero()[0]).tolist()      # (source_ids' flatnonzero: ~5x the cost)
+                if kinds[name] == "same":
+                    common.update(sids)
+                    continue
+                for sid in sids:
+                    if (k, sid) not in slots:
+                        slots[(k, sid)] = count[k]      # (a block's slots in order: s after s - 1)
+                        count[k] += 1
+        if not slots or common.intersection(sid for _, sid in slots):
+            return None
+        # every slot's sources alike (kind, variance, cumulants): one gather per field
+        ids = np.array([sid for _, sid in slots], dtype=np.int64)
+        at = np.array(list(slots.values()), dtype=np.int64)
+        first = np.zeros(max(count), dtype=np.int64)
+        first[at[::-1]] = ids[::-1]          # (the first source met in each slot)
+        for col in (REGISTRY.kind, REGISTRY.var, REGISTRY.k3, REGISTRY.k4):
+            if not np.array_equal(col[ids], col[first[at]]):
+                return None
+        return slots
+
+    @staticmethod
+    def _terms(space, u, k, blocks, slots):
+        """(constant, columns, coefficients) of block k's value ``u``: its sources' slot columns
+        (:meth:`_slots`), or their own registry columns (``slots`` None)."""
+        if slots is None:
+            return _shared_terms(space, u)
+        c, a, o = u.form()
+        nz = np.flatnonzero(a)
+        return float(c), [space.slot(slots[(k, int(o + i))], int(o + i), blocks[k]) for i in nz], a[nz]
 
 
 def batch_temperatures(params, frame_words, quant_src, pixels, emissivity, tr, *, pattern=None, rule="gauss",
@@ -1331,24 +1421,30 @@ class _LevelTable:
 
 class PixelLaw:
     """One pixel's law from a batch: the exact method's mean, std and quantiles (precomputed at
-    the levels the caller named; other levels computed on demand for this row)."""
+    the levels the caller named; other levels computed on demand for this row). Light: 768 of
+    them per batch, each asked its mean, std and quantiles (``__slots__``, one provenance object
+    for the batch, mean / std from Python floats: ~2 us a pixel less than numpy scalars)."""
+    __slots__ = ("_laws", "_row", "_table", "method", "provenance", "_mean", "_std")
 
-    def __init__(self, laws, row, table, label=METHOD_LABEL):
+    def __init__(self, laws, row, table, label=METHOD_LABEL, provenance=None, mean=None, std=None):
         self._laws, self._row, self._table = laws, row, table     # table: a _LevelTable
         self.method = label
-        self.provenance = _Provenance("exact")
+        self.provenance = _Provenance("exact") if provenance is None else provenance
+        self._mean = float(laws.mean[row]) if mean is None else mean
+        self._std = float(laws.std[row]) if std is None else std
 
     def mean(self):
-        return float(self._laws.mean[self._row])
+        return self._mean
 
     def std(self):
-        return float(self._laws.std[self._row])
+        return self._std
 
     def quantile(self, q):
-        qa = np.asarray(q, dtype=float)
-        sub = self._table.at(qa.reshape(-1))      # (it checks the levels)
+        qa = q if type(q) is np.ndarray and q.dtype == np.float64 else np.asarray(q, dtype=float)
+        flat = qa if qa.ndim == 1 else qa.reshape(-1)
+        sub = self._table.at(flat)      # (it checks the levels)
         if sub is None:
-            out = self._laws.row(self._row).quantile(qa.reshape(-1))[0]
+            out = self._laws.row(self._row).quantile(flat)[0]
         else:
             out = sub[self._row].copy()       # (a copy: the caller may change it)
         return out if qa.ndim else float(out[0])
@@ -1529,9 +1625,8 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
         for g in range(len(per_combo[0])):          # (the same output rows in every combination)
             out = per_combo[0][g][0]
             comps = [row_terms(*pc[g][1:6]) for pc in per_combo]
-            # (in row blocks: cache-sized temporaries, as RowLaws)
-            blocks = [mixture_series([tuple(v[i:i + _COS_LAW_ROWS] for v in cp) for cp in comps], weights,
-                                     options.tolerance) for i in range(0, out.size, _COS_LAW_ROWS)]
+            blocks = [mixture_series([tuple(v[i:i + _MIXTURE_ROWS] for v in cp) for cp in comps], weights,
+                                     options.tolerance) for i in range(0, out.size, _MIXTURE_ROWS)]
             col.add_series(out, np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]),
                            [b[2:] for b in blocks], options.tolerance)
             approx[out] = sum(w * np.abs(pc[g][2] * pc[g][6]).sum(axis=1) for w, pc in zip(weights, per_combo))
@@ -1544,5 +1639,7 @@ def evaluate_pixels(params, frames, pixels, emissivity, tr, quant, quant_aux, op
     table = _LevelTable(lv, Q)
     fall_set = set(fall)
     label = METHOD_LABEL if not nodes else f"{METHOD_LABEL[:-1]}, {_cond.describe(nodes, options.strata)})"
-    laws = [None if i in fall_set else PixelLaw(col, i, table, label) for i in range(len(pixels))]
+    prov, means, stds = _Provenance("exact"), col.mean.tolist(), col.std.tolist()
+    laws = [None if i in fall_set else PixelLaw(col, i, table, label, prov, means[i], stds[i])
+            for i in range(len(pixels))]
     return laws, fall

@@ -194,7 +194,7 @@ def test_laplace_terms_log_magnitude_through_the_overflow_guard():
     rng = np.random.default_rng(9)
     lap = rng.uniform(0.5, 1.5, 300) * rng.choice([-1.0, 1.0], 300)
     t = np.array([0.0, 1e-3, 0.3, 1.0, 2.5, 3.0, 3.5])    # (1 + y)^300 ~ 1e30 .. 1e280
-    phi = cf_kernels.closed_phi(t, 0.0, 0.0, np.zeros(0), affine_law._SERIES_C, np.zeros(0), lap)
+    phi = cf_kernels.closed_phi(t, 0.0, 0.0, np.zeros(0), affine_law._SERIES_C, np.zeros(0), lap, 0.0)
     ref = np.array([-math.fsum(math.log1p(0.5 * (a * tk) ** 2) for a in lap) for tk in t])
     assert ref[-1] < -250 * math.log(10) < ref[2]          # both regimes are exercised
     assert np.all(phi.imag == 0.0) and phi[0] == 1.0

@@ -190,10 +190,11 @@ class _CharFunction:
         t = np.asarray(t, dtype=float)
         return self._phi(np.ascontiguousarray(t.reshape(-1))).reshape(t.shape)
 
-    def _phi(self, t):
-        """phi at every t of a contiguous 1-D array."""
+    def _phi(self, t, dt=0.0):
+        """phi at every t of a contiguous 1-D array; ``dt`` > 0: the t are ascending integer
+        multiples of it (a COS chunk: ``cf_kernels.closed_phi``'s rotated sines)."""
         kern = _kernels()
-        out, g = kern.form_phi(t, self.c, self.s2, self.w, _SERIES_X, _SERIES_C, self.laplace, self._tgroups)
+        out, g = kern.form_phi(t, self.c, self.s2, self.w, _SERIES_X, _SERIES_C, self.laplace, self._tgroups, dt)
         while g >= 0:
             # factors beyond group g's table's end: its direct cf, phi(-s) = conj phi(s); then
             # the later groups' tables (the factors in the same order as group by group)
@@ -262,7 +263,7 @@ def load_group_kernels(value) -> None:
     cf = _CharFunction(c, ids, coef, None, at)
     t = np.linspace(0.0, 3.0, 16)
     for n in range(1, WARM_TABLE_GROUPS + 1):
-        out = kern.form_phi(t, cf.c, cf.s2, cf.w, _SERIES_X, _SERIES_C, cf.laplace, cf._tgroups[:1] * n)[0]
+        out = kern.form_phi(t, cf.c, cf.s2, cf.w, _SERIES_X, _SERIES_C, cf.laplace, cf._tgroups[:1] * n, 0.0)[0]
         kern.tables_phi(out, t, cf._tgroups[:1] * n, 0)     # (``_CharFunction._phi`` after a direct cf)
     for n in range(1, WARM_BOUND_GROUPS + 1):
         kern.log_bound(t[1:], cf.s2, cf.w, cf.w2cum, cf.logw_tail, SINC_SWITCH, cf._bgroups[:1] * n)
@@ -364,14 +365,15 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
         t, bnd = cf.chunk_bound(k0, k1, width)
         need = bnd > skip
         n_need = int(np.count_nonzero(need))
+        dt = math.pi / width
         if n_need == t.size:
-            phi = cf._phi(t)
+            phi = cf._phi(t, dt)
             mag = np.abs(phi)
         else:
             phi = np.zeros(t.size, dtype=complex)
             if not n_need:
                 return phi, bnd
-            phi[need] = cf._phi(t[need])
+            phi[need] = cf._phi(t[need], dt)
             mag = np.where(need, np.abs(phi), bnd)
         if t[-1] > cf.t_beyond:
             # a numerical cf table ended below some a_j t: that factor was taken as 0; its

@@ -132,13 +132,20 @@ def _spill_into_log(q, s, reset):
             q[k] = reset
 
 
+#: a COS chunk's explicit sinc factors: frequencies between direct cos / sin anchors (``closed_phi``)
+ROTATE_SPAN = 32
+
+
 @njit(cache=True)
-def closed_phi(t, c, s2, ws, series_c, wx, lap):
+def closed_phi(t, c, s2, ws, series_c, wx, lap, dt):
     """exp(i c t - s2 t^2 / 2) prod_j sinc(w_j t) prod_l 1 / (1 + lap_l^2 t^2 / 2) at every t.
 
     ``ws``: uniform half-widths summed by the log-sinc series on power sums scaled by their
     maximum (as many series terms as the largest ``w t`` needs); ``wx``: the explicit sinc
-    terms (sin y / y; t = 0 gives 1)."""
+    terms (sin y / y; t = 0 gives 1). ``dt`` > 0: the t are integer multiples of it, ascending
+    (a COS chunk's frequencies), and the explicit terms' sines are rotated (below; direct sines
+    were most of the monitor's uniform laws' time: ~30 terms x 64 frequencies);
+    0: direct sines."""
     n = t.size
     logmag = np.empty(n)
     tmax = 0.0
@@ -190,11 +197,54 @@ def closed_phi(t, c, s2, ws, series_c, wx, lap):
         for k in range(n):
             logmag[k] -= s[k] + math.log1p(q[k])
     out = np.empty(n, dtype=np.complex128)
+    nx = wx.size
+    rotated = nx > 0 and dt > 0.0
+    # rotated sines (``dt`` > 0): e^{i m theta_j}, theta_j = w_j dt, for t = m dt, rotated by
+    # e^{i theta_j} from the previous frequency's, or anchored by direct cos / sin every
+    # ROTATE_SPAN frequencies and where m does not step by 1: two transcendental calls per term
+    # and span instead of a sine per frequency; each rotation adds ~1 ulp to |e^{i m theta}| = 1,
+    # so each sine's absolute error, and each factor sin(y) / y's, stays below ~ROTATE_SPAN ulp:
+    # phi within (explicit terms) x ROTATE_SPAN ulp of the direct sines' (measured ~1e-14,
+    # ``tests/test_cos_rotated_sines.py``); sin(y) / y as sin(y) (1 / w_j) (1 / t) (no division per term)
+    th = np.empty(nx if rotated else 0)
+    cr = np.empty(th.size)
+    ci = np.empty(th.size)
+    zr = np.empty(th.size)
+    zi = np.empty(th.size)
+    iw = np.empty(th.size)
+    for j in range(th.size):
+        th[j] = wx[j] * dt
+        cr[j] = math.cos(th[j])
+        ci[j] = math.sin(th[j])
+        iw[j] = 1.0 / wx[j]
+    prev = -2
+    since = 0
     for k in range(n):
         v = cmath.exp(complex(logmag[k], c * t[k]))
-        if wx.size and t[k] != 0.0:
+        if rotated:
+            m = int(t[k] / dt + 0.5)
+            if m != prev + 1 or since == ROTATE_SPAN:
+                for j in range(nx):
+                    a = float(m) * th[j]
+                    zr[j] = math.cos(a)
+                    zi[j] = math.sin(a)
+                since = 0
+            else:
+                for j in range(nx):
+                    r = zr[j] * cr[j] - zi[j] * ci[j]
+                    zi[j] = zr[j] * ci[j] + zi[j] * cr[j]
+                    zr[j] = r
+            since += 1
+            prev = m
+            if t[k] != 0.0:
+                inv_t = 1.0 / t[k]
+                prod = 1.0
+                for j in range(nx):
+                    prod *= zi[j] * (iw[j] * inv_t)
+                v *= prod
+        elif nx and t[k] != 0.0:
             prod = 1.0
-            for j in range(wx.size):
+            for j in range(nx):
                 y = wx[j] * t[k]
                 prod *= math.sin(y) / y
             v *= prod
@@ -324,10 +374,11 @@ def tables_phi(out, t, tgroups, start):
 
 
 @njit(cache=True)
-def form_phi(t, c, s2, w, series_x, series_c, lap, tgroups):
+def form_phi(t, c, s2, w, series_x, series_c, lap, tgroups, dt):
     """(phi at every t, :func:`tables_phi`'s group index): the closed-form terms by
     :func:`closed_phi` -- the uniform half-widths ``w`` (ascending) with ``w max|t| <= series_x``
-    by the series -- then the source groups' tables (``affine_law._CharFunction``)."""
+    by the series; ``dt``: its frequency step (0: any t) -- then the source groups' tables
+    (``affine_law._CharFunction``)."""
     n_small = w.size
     tmax = 0.0
     for k in range(t.size):
@@ -336,7 +387,7 @@ def form_phi(t, c, s2, w, series_x, series_c, lap, tgroups):
         n_small = np.searchsorted(w, series_x / tmax, side="right")
     if not t.size:
         n_small = 0
-    out = closed_phi(t, c, s2, w[:n_small], series_c, w[n_small:], lap)
+    out = closed_phi(t, c, s2, w[:n_small], series_c, w[n_small:], lap, dt)
     return out, tables_phi(out, t, tgroups, 0)
 
 
@@ -598,13 +649,14 @@ def _cos_chunk(k0, k1, width, skip, c, s2, w, w2cum, logw_tail, switch, series_x
     bnd = np.exp(lb)
     need = bnd > skip
     n_need = np.count_nonzero(need)
+    dt = math.pi / width    # (t_k = k pi / width: multiples of it)
     if n_need == t.size:
-        phi = form_phi(t, c, s2, w, series_x, series_c, lap, tgroups)[0]
+        phi = form_phi(t, c, s2, w, series_x, series_c, lap, tgroups, dt)[0]
         return phi, abs_values(phi)
     phi = np.zeros(t.size, dtype=np.complex128)
     if not n_need:
         return phi, bnd
-    phi[need] = form_phi(t[need], c, s2, w, series_x, series_c, lap, tgroups)[0]
+    phi[need] = form_phi(t[need], c, s2, w, series_x, series_c, lap, tgroups, dt)[0]
     mag = abs_values(phi)
     for k in range(t.size):
         if not need[k]:

@@ -29,7 +29,7 @@ from sls_thermal_plant.measurement_noise import format_noise_spec, parse_noise_s
 from .monitor.summary import Finite, exceedance, summarize
 from .scenario import load_scenario
 from .twin import EVALUATORS, ONLINE_METHODS, DistributionalTwin
-from .warm_kernels import load_core_kernels, load_twin_kernels
+from .warm_kernels import freeze_startup_heap, load_core_kernels, load_twin_kernels
 
 
 def machine() -> str:
@@ -62,6 +62,7 @@ def bench(config="paper-gaussian", ticks=10_000, method="exact", quantiles=19, w
         name, params = parse_noise_spec(noise)
         scenario = scenario.with_overrides(thermal_camera={"noise": name, "noise_parameters": list(params)})
     twin = DistributionalTwin(scenario, method=method, window=window, evaluator=evaluator)
+    freeze_startup_heap()   # (as the node, once started)
     levels = np.concatenate((np.arange(1, quantiles + 1) / (quantiles + 1), [0.025, 0.975]))
     lat = np.empty(ticks)
     work = np.empty(ticks)

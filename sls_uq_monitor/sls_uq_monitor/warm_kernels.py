@@ -55,6 +55,19 @@ def load_twin_kernels() -> None:
         twin.evaluate(tv.error).std(), twin.evaluate(tv.power).std()
 
 
+def freeze_startup_heap() -> None:
+    """Collect, then move every object alive now into the collector's permanent generation
+    (``gc.freeze``): the monitor calls it once its kernels and twin are loaded. Start-up leaves
+    ~150 000 tracked objects (numba's compiled kernels, scipy, the scenario) that every full
+    collection during the run would traverse again: measured 0.17-0.24 s per full collection
+    with them (loaded machine), 0.2 ms after the freeze -- a stall of ~10 ticks at 64 Hz
+    whenever the run's allocations trigger one."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def main() -> None:
     from . import analysis
     from .cli import main as cli_main

@@ -79,7 +79,7 @@ from sls_thermal_plant.measurement_noise import NOISE_NAMES, NOISE_PARAMETERS_HE
 from .. import core as uq
 from ..noise_check import InnovationTracker, NoiseCheck, NoiseLaw, learned_noise_terms, noise_check_for
 from ..scenario import LEARNED
-from ..warm_kernels import load_core_kernels, load_twin_kernels
+from ..warm_kernels import freeze_startup_heap, load_core_kernels, load_twin_kernels
 from ..twin import ONLINE_DEFAULTS, ONLINE_METHODS, DistributionalTwin, TwinError
 from .health import ERROR, OK, WARN, Health
 from .summary import Finite, exceedance, finite_row, status_row, summarize
@@ -218,6 +218,7 @@ class UqMonitorNode(Node):
             f"uq monitor ready: scenario {self.scenario.name}, method {v['method']} ({self.twin.evaluator}), assumed noise "
             f"{self.noise_spec}{learned} (camera: {camera}), model {self.twin.model.origin}, window "
             f"{self.twin.window} sources, merge every {self.twin.merge_every} ticks")
+        freeze_startup_heap()   # (after start-up: full collections then skip its objects)
 
     # -- start-up ----------------------------------------------------------------------------
     def _load_scenario(self, scenario_file, shared, cli_args):

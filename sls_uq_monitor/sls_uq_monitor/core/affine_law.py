@@ -181,8 +181,11 @@ class _CharFunction:
         self.table_error = float(self.table_error)
         # the groups as the kernels take them (``cf_kernels.form_phi`` / ``log_bound``; numba
         # cannot iterate an empty tuple: a group without terms stands in, skipped there)
+        # (a group's small terms by its table's cumulant series when it has one: each within the
+        # table's own error bound, so ``table_error`` holds for them too; ``MOMENT_SERIES``)
         self._tgroups = tuple((tab.cells, apos, aneg, 1.0 / tab.ds, tab.M, tab.s_max, tab.direct is None)
-                              + (tab.exp_poly or _NO_EXP_POLY) for tab, _, apos, aneg in self.groups) or _NO_TABLE_GROUP
+                              + (tab.exp_poly or _NO_EXP_POLY) + _series_of(tab)
+                              for tab, _, apos, aneg in self.groups) or _NO_TABLE_GROUP
         self._bgroups = tuple((top, rest, r2cum, tab._env_log, 1.0 / tab.ds, tab.M, tab.s_max, tab.q_c, tab.q_s0)
                               for tab, top, rest, r2cum in self._bprep) or _NO_BOUND_GROUP
 
@@ -223,7 +226,17 @@ class _CharFunction:
 
 
 _NO_EXP_POLY = (0.0, _EMPTY)     # a table group's (beta, poly): evaluated from the table's cells
-_NO_TABLE_GROUP = ((np.zeros((1, 8)), _EMPTY, _EMPTY, 1.0, 0, 0.0, True) + _NO_EXP_POLY,)
+_NO_SERIES = (_EMPTY, 0.0)       # a table group's (series c, r): every term from the cells
+_NO_TABLE_GROUP = ((np.zeros((1, 8)), _EMPTY, _EMPTY, 1.0, 0, 0.0, True) + _NO_EXP_POLY + _NO_SERIES,)
+#: False: every cf-table term from the table's cells (the reference the tests compare the series to)
+MOMENT_SERIES = True
+
+
+def _series_of(tab):
+    """(c, r) of a table's small-term series (``cf_kernels.table_phi``), or none."""
+    if tab.series is None or not MOMENT_SERIES:
+        return _NO_SERIES
+    return tab.series
 _EXP_POLY_ERROR = 1e-14          # |error| of one closed-form factor (rounding; CfTable's own term)
 _NO_BOUND_GROUP = ((_EMPTY, _EMPTY, np.zeros(1), np.zeros(1), 1.0, 0, 0.0, 0.0, 0.0),)
 

@@ -227,13 +227,16 @@ def table_values(cells, s, inv_ds, M):
 
 
 @njit(cache=True)
-def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond):
-    """(prod_j phi(a_j ta) as (re, im), any factor beyond the table skipped) for a_j, ta >= 0;
-    returns a zero product at once when a factor is beyond and ``zero_beyond``."""
+def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond, a_cut):
+    """(prod_j phi(a_j ta) as (re, im), any factor beyond the table skipped) for a_j, ta >= 0,
+    the terms a_j <= ``a_cut`` left out (:func:`table_phi`'s series); returns a zero product at
+    once when a factor is beyond and ``zero_beyond``."""
     pr = 1.0
     pi = 0.0
     skipped = False
     for j in range(a.size):
+        if a[j] <= a_cut:
+            continue
         s = a[j] * ta
         if s > s_max:
             if zero_beyond:
@@ -246,23 +249,91 @@ def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond):
 
 
 @njit(cache=True)
-def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+def _series_sums(apos, aneg, a_cut, n_c):
+    """p[m] = sum of a_j^m over the signed coefficients with |a_j| <= a_cut (m < n_c), and how
+    many there were (``aneg``: the negated negative ones)."""
+    p = np.zeros(n_c)
+    n = 0
+    for sign, a in ((1.0, apos), (-1.0, aneg)):
+        for j in range(a.size):
+            if a[j] <= a_cut:
+                x = sign * a[j]
+                q = 1.0
+                for m in range(1, n_c):
+                    q *= x
+                    p[m] += q
+                n += 1
+    return p, n
+
+
+_SERIES_BLOCK = 64      # frequencies per power-sum pass of table_phi's series
+
+
+@njit(cache=True)
+def _series_block(out, t, k0, k1, apos, aneg, ser_c, ser_r):
+    """out[k] *= exp(sum_m ser_c[m] P_m (i t_k)^m) for k0 <= k < k1, P_m the power sums of the
+    terms with |a_j| max|t_k| <= ser_r over the block; returns that cut on |a_j| (-1: none)."""
+    tmax = 0.0
+    for k in range(k0, k1):
+        tmax = max(tmax, abs(t[k]))
+    if not (ser_r > 0.0 and tmax > 0.0):
+        return -1.0
+    a_cut = ser_r / tmax
+    n_c = ser_c.size
+    p, n_small = _series_sums(apos, aneg, a_cut, n_c)
+    if not n_small:
+        return -1.0
+    # (i t)^m: the even orders real with sign (-1)^(m/2), the odd imaginary with (-1)^((m-1)/2)
+    ce = np.zeros(n_c)
+    co = np.zeros(n_c)
+    for m in range(1, n_c):
+        v = ser_c[m] * p[m]
+        if m % 4 == 1:
+            co[m] = v
+        elif m % 4 == 2:
+            ce[m] = -v
+        elif m % 4 == 3:
+            co[m] = -v
+        else:
+            ce[m] = v
+    for k in range(k0, k1):
+        tk = t[k]
+        re = 0.0
+        im = 0.0
+        for m in range(n_c - 1, 0, -1):   # Horner in t
+            re = (re + ce[m]) * tk
+            im = (im + co[m]) * tk
+        out[k] *= cmath.exp(complex(re, im))
+    return a_cut
+
+
+@njit(cache=True)
+def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond, ser_c, ser_r):
     """out[k] *= prod_j phi(a_j t_k) from a cf table, the terms split by sign (``apos`` the
     positive coefficients, ``aneg`` the negated negative ones): phi(-s) = conj phi(s). Beyond
     the table's end a factor is 0 when ``zero_beyond``; else it is skipped here and the caller
-    multiplies the table's direct cf in (returns whether any was skipped)."""
+    multiplies the table's direct cf in (returns whether any was skipped).
+
+    Per block of ``_SERIES_BLOCK`` frequencies, the terms with |a_j| max|t| <= ``ser_r`` by the
+    table's cumulant series instead (``CfTable.series``: log phi(s) = sum_m ser_c[m] (i s)^m within
+    the table's own error bound for |s| <= ser_r): their product is exp(sum_m ser_c[m] P_m (i t)^m)
+    with the power sums P_m = sum_j a_j^m, one Horner pass per frequency instead of one cell
+    lookup per term (``ser_r`` = 0: every term from the cells, as before the series)."""
     skipped = False
-    for k in range(t.size):
-        tk = t[k]
-        ta = abs(tk)
-        pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond)
-        nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond)
-        skipped = skipped or s1 or s2
-        if tk < 0.0:
-            pi = -pi
-        else:
-            ni = -ni
-        out[k] *= complex(pr * nr - pi * ni, pr * ni + pi * nr)
+    for k0 in range(0, t.size, _SERIES_BLOCK):
+        k1 = min(k0 + _SERIES_BLOCK, t.size)
+        a_cut = _series_block(out, t, k0, k1, apos, aneg, ser_c, ser_r)
+        for k in range(k0, k1):
+            tk = t[k]
+            ta = abs(tk)
+            pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond, a_cut)
+            nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond, a_cut)
+            skipped = skipped or s1 or s2
+            if tk < 0.0:
+                pi = -pi
+            else:
+                ni = -ni
+            out[k] *= complex(pr * nr - pi * ni, pr * ni + pi * nr)
     return skipped
 
 
@@ -308,17 +379,17 @@ def exp_poly_phi(out, t, apos, aneg, beta, poly):
 @njit(cache=True)
 def tables_phi(out, t, tgroups, start):
     """out *= each source group's table product (:func:`table_phi`; ``tgroups``: (cells, apos, aneg,
-    1 / ds, M, s_max, zero_beyond, beta, poly) per group, entries without terms skipped; a group
+    1 / ds, M, s_max, zero_beyond, beta, poly, series c, series r) per group, entries without terms skipped; a group
     with a polynomial ``poly`` by :func:`exp_poly_phi` instead) from group ``start`` on; stops after
     the first group whose product skipped factors beyond its table and returns its index (the
     caller multiplies its direct cf in, then continues), -1 when none did."""
     for g in range(start, len(tgroups)):
-        cells, apos, aneg, inv_ds, M, s_max, zero_beyond, beta, poly = tgroups[g]
+        cells, apos, aneg, inv_ds, M, s_max, zero_beyond, beta, poly, ser_c, ser_r = tgroups[g]
         if not (apos.size or aneg.size):
             continue
         if poly.size:
             exp_poly_phi(out, t, apos, aneg, beta, poly)
-        elif table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+        elif table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond, ser_c, ser_r):
             return g
     return -1
 

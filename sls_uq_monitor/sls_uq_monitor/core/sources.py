@@ -79,7 +79,7 @@ class CfTable:
     decay of a density of bounded variation: an estimate, not a bound)."""
 
     __slots__ = ("ds", "M", "s_max", "v", "error", "direct", "q_c", "q_s0", "_env_log", "cells",
-                 "tiny_beyond", "exp_poly")
+                 "tiny_beyond", "exp_poly", "series")
 
     def __init__(self, values, ds, m4=None, value_error=0.0, direct=None, values_at=None):
         """``values``: phi at s = -ds, 0, ds, ..., (M + 2) ds (M + 4 of them)."""
@@ -95,6 +95,9 @@ class CfTable:
         #: (beta, p) when phi(s) = exp(-beta |s|) p(beta |s|) exactly (``ScipySource.exp_poly``):
         #: a form's terms of this source are then evaluated in closed form, not from the cells
         self.exp_poly = None
+        #: (c, r) when the form's small terms |s| <= r may take log phi(s) = sum_m c_m (i s)^m instead
+        #: of the cells, within the table's own error (:func:`moment_series`); None: cells only
+        self.series = None
         # cell i's cubic through the points i-1..i+2 (table entries i..i+3), in powers of the
         # cell fraction f: the Lagrange weights -f(f-1)(f-2)/6, (f+1)(f-1)(f-2)/2, ... expanded
         y0, y1, y2, y3 = v[0:M + 1], v[1:M + 2], v[2:M + 3], v[3:M + 4]
@@ -153,6 +156,108 @@ class CfTable:
             with np.errstate(divide="ignore"):
                 out = np.where(beyond, self._env_log[self.M] + np.log(self.s_max / np.maximum(s, 1e-300)), out)
         return out
+
+
+_SERIES_M_MAX = 31           # highest cumulant order of a table's small-term series (Horner cost)
+
+
+def _cumulants_from_moments(mom):
+    """(kappa_0..n, the same recursion on |terms|: its rounding scale) from raw moments mom[0..n]
+    (mom[0] = 1): kappa_m = mu_m - sum_{k<m} C(m-1, k-1) kappa_k mu_{m-k}."""
+    n = mom.size - 1
+    k = np.zeros(n + 1)
+    ka = np.zeros(n + 1)
+    for m in range(1, n + 1):
+        acc = mom[m]
+        acc_a = abs(mom[m])
+        for j in range(1, m):
+            c = math.comb(m - 1, j - 1)
+            acc -= c * k[j] * mom[m - j]
+            acc_a += c * ka[j] * abs(mom[m - j])
+        k[m] = acc
+        ka[m] = acc_a
+    return k, ka
+
+
+def _moments_from_cumulants(kappa):
+    """Raw moments mu_0..n from cumulants kappa[0..n] (kappa[0] unused)."""
+    n = kappa.size - 1
+    mu = np.zeros(n + 1)
+    mu[0] = 1.0
+    for m in range(1, n + 1):
+        mu[m] = sum(math.comb(m - 1, j - 1) * kappa[j] * mu[m - j] for j in range(1, m + 1))
+    return mu
+
+
+def _series_error(M, r, kappa, kappa_round, abs_next):
+    """Bound on |phi(s) - exp(sum_{m<=M} kappa_m (is)^m / m!)| for |s| <= r: the Taylor remainder
+    of phi, E|Z|^(M+1) r^(M+1) / (M+1)! (``abs_next``), plus the part of exp(K_M(s)) beyond degree
+    M, bounded by the same part of the majorant exp(sum |kappa_m| r^m / m!) (both expansions agree
+    with phi's Taylor polynomial up to degree M), plus the coefficients' rounding."""
+    f = [math.factorial(m) for m in range(M + 1)]
+    kh = [0.0] + [(abs(kappa[m]) + 1e-14 * kappa_round[m]) * r ** m / f[m] for m in range(1, M + 1)]
+    c = [1.0]
+    for n in range(1, M + 1):     # exp of the majorant polynomial, its coefficients to degree M
+        c.append(sum(j * kh[j] * c[n - j] for j in range(1, n + 1)) / n)
+    if sum(kh) > 50.0:
+        return math.inf
+    big = math.exp(sum(kh))
+    tail = max(big - sum(c), 0.0) + 1e-15 * big        # (its rounding)
+    rnd = sum(1e-14 * kappa_round[m] * r ** m / f[m] for m in range(1, M + 1))
+    return abs_next * r ** (M + 1) / math.factorial(M + 1) + tail + rnd
+
+
+def moment_series(kappa, kappa_round, abs_moment, allow):
+    """(c, r): c_m = kappa_m / m! (m = 0..M, c_0 = 0) and the largest r with the error of
+    :func:`_series_error` <= ``allow`` for |s| <= r, over odd M <= _SERIES_M_MAX (the most
+    reach; M = 7, 11, ..., 31); None when no r >= 1e-3 does. ``abs_moment(n)``: E|Z|^n (an upper bound)."""
+    best = None
+    for M in range(7, min(_SERIES_M_MAX, kappa.size - 1) + 1, 4):
+        a_next = abs_moment(M + 1)
+        if not (math.isfinite(a_next) and np.all(np.isfinite(kappa[:M + 1]))):
+            break
+        lo, hi = 0.0, 4.0
+        if _series_error(M, lo + 1e-3, kappa, kappa_round, a_next) > allow:
+            continue
+        for _ in range(24):
+            mid = 0.5 * (lo + hi)
+            if _series_error(M, mid, kappa, kappa_round, a_next) <= allow:
+                lo = mid
+            else:
+                hi = mid
+        if best is None or lo > best[1]:
+            best = (M, lo)
+    if best is None:
+        return None
+    M, r = best
+    c = np.array([0.0] + [kappa[m] / math.factorial(m) for m in range(1, M + 1)])
+    return c, float(r)
+
+
+def _node_series(x, w, allow):
+    """:func:`moment_series` of the discrete distribution of nodes ``x``, weights ``w`` (a numerical
+    table's values are exactly its cf: its moments are finite sums, its remainder bound exact)."""
+    n = _SERIES_M_MAX + 1
+    ax = np.abs(x)
+    mom = np.array([float(w @ x ** m) for m in range(n + 1)])
+    mom[0] = 1.0
+    kappa, kround = _cumulants_from_moments(mom)
+    return moment_series(kappa, kround, lambda m: float(w @ ax ** m) * (1.0 + 1e-13), allow)
+
+
+def _raw_moment_series(mom, allow):
+    """:func:`moment_series` from exact raw moments mom[0..n] of Z (odd M: E|Z|^(M+1) = mom[M+1])."""
+    kappa, kround = _cumulants_from_moments(mom)
+    return moment_series(kappa, kround, lambda m: float(mom[m]) * (1.0 + 1e-13), allow)
+
+
+def _cumulant_series(kappa, allow):
+    """:func:`moment_series` from exact cumulants (kappa[0..n]) whose even moments are sums of
+    non-negative terms (gamma, logistic)."""
+    mu = _moments_from_cumulants(kappa)
+    kround = np.abs(kappa) * 1e2          # (the formulas' rounding, generously)
+    # (odd M: M + 1 even, E|Z|^(M+1) = E Z^(M+1))
+    return moment_series(kappa, kround, lambda m: float(mu[m]) * (1.0 + 1e-13), allow)
 
 
 def _grid_values(fn, ds, s_max):
@@ -729,8 +834,45 @@ class ScipySource(Source):
             vals = _grid_values(self._closed_cf, _CF_DS, _CF_S_CLOSED)
             tab = CfTable(vals, _CF_DS, m4=m4, direct=self._closed_cf, values_at=self._closed_cf)
             tab.exp_poly = self.exp_poly()
+            kappa = self.cumulants()
+            if kappa is not None:
+                tab.series = _cumulant_series(kappa, tab.error)
+            elif self.kind == "triang":
+                tab.series = _raw_moment_series(self._triang_moments(), tab.error)
             return tab
         return _numeric_table(self)
+
+    def cumulants(self, n=_SERIES_M_MAX + 1):
+        """kappa_0..n of Z in closed form (gamma, logistic; kappa_0 unused), else None."""
+        m = np.arange(n + 1)
+        if self.kind == "gamma":        # Y ~ gamma(a): kappa_m = (m - 1)! a; Z = (Y - a) / sqrt(a)
+            a = self.shape
+            k = np.array([0.0] + [math.factorial(j - 1) * a ** (1.0 - 0.5 * j) for j in m[1:]])
+            k[1] = 0.0
+            return k
+        if self.kind == "logistic":     # log phi_Y = log Gamma(1 + it) + log Gamma(1 - it), Z = Y sqrt3 / pi
+            k = np.zeros(n + 1)
+            for j in range(2, n + 1, 2):
+                k[j] = 2.0 * math.factorial(j - 1) * float(special.zeta(j)) * (3.0 / math.pi ** 2) ** (j // 2)
+            return k
+        return None
+
+    def _triang_moments(self, n=_SERIES_M_MAX + 1):
+        """E Z^m, m = 0..n, of a triangular source: Y on [0, 1] with mode c, u = Y - mu_Y, the
+        density's two linear pieces integrated in closed form, / sigma_Y^m."""
+        c = self._shapes[0]
+        y = self.dist.dist(c)
+        mu, sd = float(y.mean()), float(y.std())
+        lo, mid, hi = -mu, c - mu, 1.0 - mu
+        out = np.empty(n + 1)
+        for m in range(n + 1):
+            # (2 / c) int_lo^mid (u + mu) u^m du + (2 / (1 - c)) int_mid^hi ((1 - mu) - u) u^m du
+            p1, p2 = m + 1, m + 2
+            left = (mid ** p2 - lo ** p2) / p2 + mu * (mid ** p1 - lo ** p1) / p1
+            right = (1.0 - mu) * (hi ** p1 - mid ** p1) / p1 - (hi ** p2 - mid ** p2) / p2
+            out[m] = (2.0 / c * left + 2.0 / (1.0 - c) * right) / sd ** m
+        out[0] = 1.0
+        return out
 
     def exp_poly(self):
         """(beta, p) with phi_Z(s) = exp(-beta |s|) p(beta |s|), p a polynomial (coefficients
@@ -888,7 +1030,10 @@ def _numeric_table(src, ds=_CF_DS, s_cap=_CF_S_NUMERIC):
 
     # no direct continuation beyond the table (the quadrature there is slow and no longer
     # accurate): the exact method takes the factor as 0 and adds its envelope to the COS error
-    return CfTable(vals, ds, m4=m4, value_error=value_error, direct=None, values_at=direct)
+    tab = CfTable(vals, ds, m4=m4, value_error=value_error, direct=None, values_at=direct)
+    # (the series stands for the same node sum the values are: within the interpolation's share)
+    tab.series = _node_series(x, w, tab.error - value_error)
+    return tab
 
 
 def mixture(weights, components):

@@ -107,7 +107,8 @@ def test_remainder_bound_is_a_bound_and_not_vacuous(name):
     assert r < 4.0     # the bisection found a finite radius
     # the error bound grows with r (monotone: what makes every |s| <= r safe)
     kap = np.array([0.0] + [c[m] * math.factorial(m) for m in range(1, c.size)])
-    assert _series_error(7, 0.2, kap, np.abs(kap), 100.0) < _series_error(7, 0.4, kap, np.abs(kap), 100.0)
+    e = _series_error(7, np.linspace(0.01, 1.0, 100), kap, np.abs(kap), 100.0)
+    assert np.all(np.diff(e) > 0)
 
 
 def _group_form(dist, coefs, extra=()):

@@ -9,7 +9,8 @@ For ``v = c + sum_j a_j Z_j`` with independent standardised sources, the cumulan
 residuals) are merged into one variance; uniform terms use ``sinc`` (with a cumulant series for
 the many small terms of a long sum); Laplace terms ``1/(1 + a^2 t^2 / 2)``; others the cf table of
 their source (``sources.CfTable``: computed once per source, interpolated; its error bound joins
-the COS error), one table per group of terms sharing a source.
+the COS error), one table per group of terms sharing a source, the group's small terms by the
+table's cumulant series on their power sums (``CfTable.series``, within the same error bound).
 The per-frequency products, the bound and the COS coefficients run as compiled loops
 (``cf_kernels``: one fused pass over the terms per frequency; a chunk of the COS loop's frequencies
 is two calls, its bound and then the cf where the bound is not negligible; the loop's truncation

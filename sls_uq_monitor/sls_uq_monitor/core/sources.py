@@ -19,6 +19,13 @@ Kinds of source and how the exact method gets their characteristic function (cf)
   in one complex matrix product (``_node_transform``); the values' error is estimated by the
   rule on half the nodes and the table ends where that estimate exceeds 1e-10 (``_numeric_table``).
   ``CfTable.error`` states the bound; ``affine_law`` adds it to the COS error.
+* a form's many small terms of one table (|s| <= ``CfTable.series``' radius r) take the table's
+  cumulant series log phi(s) = sum_{m<=M} kappa_m (is)^m / m! instead (``cf_kernels.table_phi``:
+  power sums of the coefficients, one Horner pass per frequency); r is where the series' error
+  bound (``_series_error``: Taylor remainder from E|Z|^(M+1), the log pass by a majorant series)
+  reaches the table's own interpolation error, so a term's error stays within ``CfTable.error``.
+  Cumulants exact for gamma and logistic, moments exact for triang; a numerical table's from its
+  quadrature nodes (its values are exactly their cf). t keeps its closed form (4 moments for df 5).
 * ``empirical`` (a 1-D sample array): a variance-preserving Gaussian kernel smoothing of the
   sample -- ``Z = lambda * z_J + h * xi`` with ``J`` a uniformly drawn sample index, ``xi`` standard
   normal, bandwidth ``h`` (standardised units) and ``lambda = sqrt(1 - h^2)`` so mean and variance
@@ -190,48 +197,48 @@ def _moments_from_cumulants(kappa):
 
 
 def _series_error(M, r, kappa, kappa_round, abs_next):
-    """Bound on |phi(s) - exp(sum_{m<=M} kappa_m (is)^m / m!)| for |s| <= r: the Taylor remainder
-    of phi, E|Z|^(M+1) r^(M+1) / (M+1)! (``abs_next``), plus the part of exp(K_M(s)) beyond degree
-    M, bounded by the same part of the majorant exp(sum |kappa_m| r^m / m!) (both expansions agree
-    with phi's Taylor polynomial up to degree M), plus the coefficients' rounding."""
-    f = [math.factorial(m) for m in range(M + 1)]
-    kh = [0.0] + [(abs(kappa[m]) + 1e-14 * kappa_round[m]) * r ** m / f[m] for m in range(1, M + 1)]
-    c = [1.0]
-    for n in range(1, M + 1):     # exp of the majorant polynomial, its coefficients to degree M
-        c.append(sum(j * kh[j] * c[n - j] for j in range(1, n + 1)) / n)
-    if sum(kh) > 50.0:
-        return math.inf
-    big = math.exp(sum(kh))
-    tail = max(big - sum(c), 0.0) + 1e-15 * big        # (its rounding)
-    rnd = sum(1e-14 * kappa_round[m] * r ** m / f[m] for m in range(1, M + 1))
-    return abs_next * r ** (M + 1) / math.factorial(M + 1) + tail + rnd
+    """Bound on |phi(s) - exp(sum_{m<=M} kappa_m (is)^m / m!)| for |s| <= r (array): the Taylor
+    remainder of phi, E|Z|^(M+1) r^(M+1) / (M+1)! (``abs_next``), plus the part of exp(K_M(s))
+    beyond degree M, bounded by the same part of the majorant exp(sum |kappa_m| r^m / m!) (both
+    expansions agree with phi's Taylor polynomial up to degree M), plus the coefficients' rounding."""
+    r = np.asarray(r, dtype=float)
+    k = np.array([0.0] + [(abs(kappa[m]) + 1e-14 * kappa_round[m]) / math.factorial(m) for m in range(1, M + 1)])
+    # exp(sum_m k_m x^m) = sum_n C_n x^n: its coefficients to degree M (r enters as x = r)
+    C = [1.0]
+    for n in range(1, M + 1):
+        C.append(sum(j * k[j] * C[n - j] for j in range(1, n + 1)) / n)
+    with np.errstate(over="ignore", invalid="ignore"):
+        lk = np.polyval(k[::-1], r)
+        big = np.exp(np.minimum(lk, 700.0))
+        tail = np.maximum(big - np.polyval(np.array(C)[::-1], r), 0.0) + 1e-15 * big   # (its rounding)
+        rnd = 1e-14 * np.polyval(np.array([0.0] + [kappa_round[m] / math.factorial(m)
+                                                    for m in range(1, M + 1)])[::-1], r)
+        out = abs_next * r ** (M + 1) / math.factorial(M + 1) + tail + rnd
+    return np.where(lk > 50.0, math.inf, out)
+
+
+_SERIES_R = np.arange(1, 4001) * 1e-3     # the radii a series is tried at
 
 
 def moment_series(kappa, kappa_round, abs_moment, allow):
-    """(c, r): c_m = kappa_m / m! (m = 0..M, c_0 = 0) and the largest r with the error of
-    :func:`_series_error` <= ``allow`` for |s| <= r, over odd M <= _SERIES_M_MAX (the most
-    reach; M = 7, 11, ..., 31); None when no r >= 1e-3 does. ``abs_moment(n)``: E|Z|^n (an upper bound)."""
+    """(c, r): c_m = kappa_m / m! (m = 0..M, c_0 = 0) and the largest r of a 1e-3 grid up to 4
+    with the error of :func:`_series_error` <= ``allow`` for every |s| <= r, over M = 7, 11, ...,
+    _SERIES_M_MAX (the most reach); None when not even r = 1e-3 does. ``abs_moment(n)``: E|Z|^n
+    (or an upper bound)."""
     best = None
     for M in range(7, min(_SERIES_M_MAX, kappa.size - 1) + 1, 4):
         a_next = abs_moment(M + 1)
         if not (math.isfinite(a_next) and np.all(np.isfinite(kappa[:M + 1]))):
             break
-        lo, hi = 0.0, 4.0
-        if _series_error(M, lo + 1e-3, kappa, kappa_round, a_next) > allow:
-            continue
-        for _ in range(24):
-            mid = 0.5 * (lo + hi)
-            if _series_error(M, mid, kappa, kappa_round, a_next) <= allow:
-                lo = mid
-            else:
-                hi = mid
-        if best is None or lo > best[1]:
-            best = (M, lo)
+        bad = np.flatnonzero(~(_series_error(M, _SERIES_R, kappa, kappa_round, a_next) <= allow))
+        n_ok = bad[0] if bad.size else _SERIES_R.size
+        if n_ok and (best is None or _SERIES_R[n_ok - 1] > best[1]):
+            best = (M, float(_SERIES_R[n_ok - 1]))
     if best is None:
         return None
     M, r = best
     c = np.array([0.0] + [kappa[m] / math.factorial(m) for m in range(1, M + 1)])
-    return c, float(r)
+    return c, r
 
 
 def _node_series(x, w, allow):

@@ -8,12 +8,12 @@ import math
 
 import numpy as np
 import pytest
-from scipy import special, stats
+from scipy import stats
 
 from sls_uq_monitor import core as uq
 from sls_uq_monitor.bench_families import families
 from sls_uq_monitor.core import affine_law
-from sls_uq_monitor.core.sources import _series_error, make_source
+from sls_uq_monitor.core.sources import _moments_from_cumulants, _series_error, make_source
 
 from test_core_families import _cf_reference
 
@@ -83,7 +83,13 @@ def test_moments_and_cumulants_against_scipy():
     lg = make_source(FAMILIES["logistic"])
     k = lg.cumulants()
     assert k[2] == pytest.approx(1.0, rel=1e-15) and k[4] == pytest.approx(lg.k4, rel=1e-14)
-    assert k[6] == pytest.approx(stats.logistic.moment(6) * 0 + 2 * 120 * special.zeta(6) * (3 / math.pi ** 2) ** 3)
+    # higher orders through the moments they imply, against scipy's numerical integration
+    for src, y in ((lg, stats.logistic()), (g, stats.gamma(3.0))):
+        mu = _moments_from_cumulants(src.cumulants())
+        m0, sd = float(y.mean()), float(y.std())
+        for n in (5, 6, 8, 10):
+            ref = y.expect(lambda v, n=n, m0=m0, sd=sd: ((v - m0) / sd) ** n, epsabs=0, epsrel=1e-12, limit=400)
+            assert mu[n] == pytest.approx(ref, rel=1e-8), (src.kind, n)
     tr = make_source(FAMILIES["triang(0.3)"])
     m = tr._triang_moments()
     y = stats.triang(0.3)

@@ -266,27 +266,16 @@ def _series_sums(apos, aneg, a_cut, n_c):
     return p, n
 
 
-_SERIES_BLOCK = 64      # frequencies per power-sum pass of table_phi's series
-
-
 @njit(cache=True)
-def _series_block(out, t, k0, k1, apos, aneg, ser_c, ser_r):
-    """out[k] *= exp(sum_m ser_c[m] P_m (i t_k)^m) for k0 <= k < k1, P_m the power sums of the
-    terms with |a_j| max|t_k| <= ser_r over the block; returns that cut on |a_j| (-1: none)."""
-    tmax = 0.0
-    for k in range(k0, k1):
-        tmax = max(tmax, abs(t[k]))
-    if not (ser_r > 0.0 and tmax > 0.0):
-        return -1.0
-    a_cut = ser_r / tmax
+def _series_coefficients(apos, aneg, a_cut, ser_c):
+    """(ce, co, n): the real (even m) and imaginary (odd m) Horner coefficients in t of
+    sum_m ser_c[m] P_m (i t)^m, P_m the power sums of the signed coefficients with |a_j| <= a_cut,
+    and how many terms those are."""
     n_c = ser_c.size
     p, n_small = _series_sums(apos, aneg, a_cut, n_c)
-    if not n_small:
-        return -1.0
-    # (i t)^m: the even orders real with sign (-1)^(m/2), the odd imaginary with (-1)^((m-1)/2)
     ce = np.zeros(n_c)
     co = np.zeros(n_c)
-    for m in range(1, n_c):
+    for m in range(1, n_c):     # (i t)^m: even m real, sign (-1)^(m/2); odd imaginary, (-1)^((m-1)/2)
         v = ser_c[m] * p[m]
         if m % 4 == 1:
             co[m] = v
@@ -296,15 +285,7 @@ def _series_block(out, t, k0, k1, apos, aneg, ser_c, ser_r):
             co[m] = -v
         else:
             ce[m] = v
-    for k in range(k0, k1):
-        tk = t[k]
-        re = 0.0
-        im = 0.0
-        for m in range(n_c - 1, 0, -1):   # Horner in t
-            re = (re + ce[m]) * tk
-            im = (im + co[m]) * tk
-        out[k] *= cmath.exp(complex(re, im))
-    return a_cut
+    return ce, co, n_small
 
 
 @njit(cache=True)
@@ -314,26 +295,48 @@ def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond, ser_c, s
     the table's end a factor is 0 when ``zero_beyond``; else it is skipped here and the caller
     multiplies the table's direct cf in (returns whether any was skipped).
 
-    Per block of ``_SERIES_BLOCK`` frequencies, the terms with |a_j| max|t| <= ``ser_r`` by the
-    table's cumulant series instead (``CfTable.series``: log phi(s) = sum_m ser_c[m] (i s)^m within
-    the table's own error bound for |s| <= ser_r): their product is exp(sum_m ser_c[m] P_m (i t)^m)
-    with the power sums P_m = sum_j a_j^m, one Horner pass per frequency instead of one cell
-    lookup per term (``ser_r`` = 0: every term from the cells, as before the series)."""
+    The terms with |a_j| <= ser_r / 2^e, |t_k| < 2^e (e per frequency, from |t_k| alone: phi(-t)
+    stays conj phi(t) exactly whatever the order of t) by the table's cumulant series instead
+    (``CfTable.series``: log phi(s) = sum_m ser_c[m] (i s)^m within the table's own error bound for
+    |s| <= ser_r): their product is exp(sum_m ser_c[m] P_m (i t)^m) with the power sums
+    P_m = sum_j a_j^m, recomputed when e changes (once per octave of an ascending t), one Horner
+    pass per frequency instead of one cell lookup per term (``ser_r`` = 0: cells only)."""
     skipped = False
-    for k0 in range(0, t.size, _SERIES_BLOCK):
-        k1 = min(k0 + _SERIES_BLOCK, t.size)
-        a_cut = _series_block(out, t, k0, k1, apos, aneg, ser_c, ser_r)
-        for k in range(k0, k1):
-            tk = t[k]
-            ta = abs(tk)
-            pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond, a_cut)
-            nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond, a_cut)
-            skipped = skipped or s1 or s2
-            if tk < 0.0:
-                pi = -pi
-            else:
-                ni = -ni
-            out[k] *= complex(pr * nr - pi * ni, pr * ni + pi * nr)
+    n_c = ser_c.size
+    use = ser_r > 0.0 and n_c > 1
+    e_last = 1 << 30
+    a_cut = -1.0
+    ce = np.zeros(n_c)
+    co = np.zeros(n_c)
+    for k in range(t.size):
+        tk = t[k]
+        ta = abs(tk)
+        if use and ta > 0.0:
+            e = math.frexp(ta)[1]          # ta < 2^e
+            if e != e_last:
+                e_last = e
+                a_cut = math.ldexp(ser_r, -e)
+                ce, co, n_small = _series_coefficients(apos, aneg, a_cut, ser_c)
+                if not n_small:
+                    a_cut = -1.0
+            if a_cut > 0.0:
+                re = 0.0
+                im = 0.0
+                for m in range(n_c - 1, 0, -1):   # Horner in t
+                    re = (re + ce[m]) * tk
+                    im = (im + co[m]) * tk
+                out[k] *= cmath.exp(complex(re, im))
+            cut = a_cut
+        else:
+            cut = -1.0
+        pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond, cut)
+        nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond, cut)
+        skipped = skipped or s1 or s2
+        if tk < 0.0:
+            pi = -pi
+        else:
+            ni = -ni
+        out[k] *= complex(pr * nr - pi * ni, pr * ni + pi * nr)
     return skipped
 
 

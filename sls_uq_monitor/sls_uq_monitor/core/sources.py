@@ -217,23 +217,38 @@ def _series_error(M, r, kappa, kappa_round, abs_next):
     return np.where(lk > 50.0, math.inf, out)
 
 
-_SERIES_R = np.arange(1, 4001) * 1e-3     # the radii a series is tried at
+_SERIES_R = np.geomspace(1e-3, 4.0, 64)     # the radii a series is tried at, then refined
+
+
+def _series_reach(M, kappa, kappa_round, a_next, allow):
+    """The largest r (0: none) of :data:`_SERIES_R`, refined on 64 steps to the next, with the
+    error of :func:`_series_error` <= ``allow`` at it and every grid radius below."""
+    def last_ok(r):
+        bad = np.flatnonzero(~(_series_error(M, r, kappa, kappa_round, a_next) <= allow))
+        return bad[0] if bad.size else r.size
+    n = last_ok(_SERIES_R)
+    if n == 0:
+        return 0.0
+    if n == _SERIES_R.size:
+        return float(_SERIES_R[-1])
+    fine = np.linspace(_SERIES_R[n - 1], _SERIES_R[n], 66)[1:-1]
+    m = last_ok(fine)
+    return float(fine[m - 1]) if m else float(_SERIES_R[n - 1])
 
 
 def moment_series(kappa, kappa_round, abs_moment, allow):
-    """(c, r): c_m = kappa_m / m! (m = 0..M, c_0 = 0) and the largest r of a 1e-3 grid up to 4
-    with the error of :func:`_series_error` <= ``allow`` for every |s| <= r, over M = 7, 11, ...,
-    _SERIES_M_MAX (the most reach); None when not even r = 1e-3 does. ``abs_moment(n)``: E|Z|^n
-    (or an upper bound)."""
+    """(c, r): c_m = kappa_m / m! (m = 0..M, c_0 = 0) and the largest r (:func:`_series_reach`,
+    up to 4) with the error of :func:`_series_error` <= ``allow`` for every |s| <= r, over
+    M = 7, 15, 23, 31 (the most reach); None when not even r = 1e-3 does.
+    ``abs_moment(n)``: E|Z|^n (or an upper bound)."""
     best = None
-    for M in range(7, min(_SERIES_M_MAX, kappa.size - 1) + 1, 4):
+    for M in range(7, min(_SERIES_M_MAX, kappa.size - 1) + 1, 8):
         a_next = abs_moment(M + 1)
         if not (math.isfinite(a_next) and np.all(np.isfinite(kappa[:M + 1]))):
             break
-        bad = np.flatnonzero(~(_series_error(M, _SERIES_R, kappa, kappa_round, a_next) <= allow))
-        n_ok = bad[0] if bad.size else _SERIES_R.size
-        if n_ok and (best is None or _SERIES_R[n_ok - 1] > best[1]):
-            best = (M, float(_SERIES_R[n_ok - 1]))
+        r = _series_reach(M, kappa, kappa_round, a_next, allow)
+        if r > 0.0 and (best is None or r > best[1]):
+            best = (M, r)
     if best is None:
         return None
     M, r = best

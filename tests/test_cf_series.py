@@ -15,6 +15,7 @@ from sls_uq_monitor.bench_families import families
 from sls_uq_monitor.core import affine_law
 from sls_uq_monitor.core.sources import _moments_from_cumulants, _series_error, make_source
 
+from test_cf_exp_poly import _cf_of
 from test_core_families import _cf_reference
 
 FAMILIES = families()
@@ -123,11 +124,6 @@ def _group_form(dist, coefs, extra=()):
     for e in extra:
         v = v + e
     return v
-
-
-def _cf_of(v):
-    c, ids, coef, at = affine_law._terms_at(v)
-    return affine_law._CharFunction(c, ids, coef, None, at)
 
 
 def _old(fn):

@@ -277,13 +277,16 @@ def table_values(cells, s, inv_ds, M):
 
 
 @njit(cache=True)
-def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond):
-    """(prod_j phi(a_j ta) as (re, im), any factor beyond the table skipped) for a_j, ta >= 0;
-    returns a zero product at once when a factor is beyond and ``zero_beyond``."""
+def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond, a_cut):
+    """(prod_j phi(a_j ta) as (re, im), any factor beyond the table skipped) for a_j, ta >= 0,
+    the terms a_j <= ``a_cut`` left out (:func:`table_phi`'s series); returns a zero product at
+    once when a factor is beyond and ``zero_beyond``."""
     pr = 1.0
     pi = 0.0
     skipped = False
     for j in range(a.size):
+        if a[j] <= a_cut:
+            continue
         s = a[j] * ta
         if s > s_max:
             if zero_beyond:
@@ -296,17 +299,88 @@ def _table_prod(cells, a, ta, inv_ds, M, s_max, zero_beyond):
 
 
 @njit(cache=True)
-def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+def _series_sums(apos, aneg, a_cut, n_c):
+    """p[m] = sum of a_j^m over the signed coefficients with |a_j| <= a_cut (m < n_c), and how
+    many there were (``aneg``: the negated negative ones)."""
+    p = np.zeros(n_c)
+    n = 0
+    for sign, a in ((1.0, apos), (-1.0, aneg)):
+        for j in range(a.size):
+            if a[j] <= a_cut:
+                x = sign * a[j]
+                q = 1.0
+                for m in range(1, n_c):
+                    q *= x
+                    p[m] += q
+                n += 1
+    return p, n
+
+
+@njit(cache=True)
+def _series_coefficients(apos, aneg, a_cut, ser_c):
+    """(ce, co, n): the real (even m) and imaginary (odd m) Horner coefficients in t of
+    sum_m ser_c[m] P_m (i t)^m, P_m the power sums of the signed coefficients with |a_j| <= a_cut,
+    and how many terms those are."""
+    n_c = ser_c.size
+    p, n_small = _series_sums(apos, aneg, a_cut, n_c)
+    ce = np.zeros(n_c)
+    co = np.zeros(n_c)
+    for m in range(1, n_c):     # (i t)^m: even m real, sign (-1)^(m/2); odd imaginary, (-1)^((m-1)/2)
+        v = ser_c[m] * p[m]
+        if m % 4 == 1:
+            co[m] = v
+        elif m % 4 == 2:
+            ce[m] = -v
+        elif m % 4 == 3:
+            co[m] = -v
+        else:
+            ce[m] = v
+    return ce, co, n_small
+
+
+@njit(cache=True)
+def table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond, ser_c, ser_r):
     """out[k] *= prod_j phi(a_j t_k) from a cf table, the terms split by sign (``apos`` the
     positive coefficients, ``aneg`` the negated negative ones): phi(-s) = conj phi(s). Beyond
     the table's end a factor is 0 when ``zero_beyond``; else it is skipped here and the caller
-    multiplies the table's direct cf in (returns whether any was skipped)."""
+    multiplies the table's direct cf in (returns whether any was skipped).
+
+    The terms with |a_j| <= ser_r / 2^e, |t_k| < 2^e (e per frequency, from |t_k| alone: phi(-t)
+    stays conj phi(t) exactly whatever the order of t) by the table's cumulant series instead
+    (``CfTable.series``: log phi(s) = sum_m ser_c[m] (i s)^m within the table's own error bound for
+    |s| <= ser_r): their product is exp(sum_m ser_c[m] P_m (i t)^m) with the power sums
+    P_m = sum_j a_j^m, recomputed when e changes (once per octave of an ascending t), one Horner
+    pass per frequency instead of one cell lookup per term (``ser_r`` = 0: cells only)."""
     skipped = False
+    n_c = ser_c.size
+    use = ser_r > 0.0 and n_c > 1
+    e_last = 1 << 30
+    a_cut = -1.0
+    ce = np.zeros(n_c)
+    co = np.zeros(n_c)
     for k in range(t.size):
         tk = t[k]
         ta = abs(tk)
-        pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond)
-        nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond)
+        if use and ta > 0.0:
+            e = math.frexp(ta)[1]          # ta < 2^e
+            if e != e_last:
+                e_last = e
+                a_cut = math.ldexp(ser_r, -e)
+                ce, co, n_small = _series_coefficients(apos, aneg, a_cut, ser_c)
+                if not n_small:
+                    a_cut = -1.0
+            if a_cut > 0.0:
+                re = 0.0
+                im = 0.0
+                for m in range(n_c - 1, 0, -1):   # Horner in t
+                    re = (re + ce[m]) * tk
+                    im = (im + co[m]) * tk
+                out[k] *= cmath.exp(complex(re, im))
+            cut = a_cut
+        else:
+            cut = -1.0
+        pr, pi, s1 = _table_prod(cells, apos, ta, inv_ds, M, s_max, zero_beyond, cut)
+        nr, ni, s2 = _table_prod(cells, aneg, ta, inv_ds, M, s_max, zero_beyond, cut)
         skipped = skipped or s1 or s2
         if tk < 0.0:
             pi = -pi
@@ -358,17 +432,17 @@ def exp_poly_phi(out, t, apos, aneg, beta, poly):
 @njit(cache=True)
 def tables_phi(out, t, tgroups, start):
     """out *= each source group's table product (:func:`table_phi`; ``tgroups``: (cells, apos, aneg,
-    1 / ds, M, s_max, zero_beyond, beta, poly) per group, entries without terms skipped; a group
+    1 / ds, M, s_max, zero_beyond, beta, poly, series c, series r) per group, entries without terms skipped; a group
     with a polynomial ``poly`` by :func:`exp_poly_phi` instead) from group ``start`` on; stops after
     the first group whose product skipped factors beyond its table and returns its index (the
     caller multiplies its direct cf in, then continues), -1 when none did."""
     for g in range(start, len(tgroups)):
-        cells, apos, aneg, inv_ds, M, s_max, zero_beyond, beta, poly = tgroups[g]
+        cells, apos, aneg, inv_ds, M, s_max, zero_beyond, beta, poly, ser_c, ser_r = tgroups[g]
         if not (apos.size or aneg.size):
             continue
         if poly.size:
             exp_poly_phi(out, t, apos, aneg, beta, poly)
-        elif table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond):
+        elif table_phi(out, t, apos, aneg, cells, inv_ds, M, s_max, zero_beyond, ser_c, ser_r):
             return g
     return -1
 

@@ -59,6 +59,35 @@ def test_merged_twin_agrees_with_unmerged_twin():
     assert a.truncation_bound(ta.error) > 0
 
 
+def test_a_merge_builds_its_aggregates_cf_tables():
+    # a merge's new gamma aggregate reads its cf from a table: built in the merge (off the tick's
+    # latency path), so the next tick's laws find it ready -- and the laws equal a fresh build's
+    from scipy import stats
+    from sls_uq_monitor.core.sources import KIND_CODES, REGISTRY, group_source
+
+    scenario = load_scenario("paper-gaussian")
+    terms = scenario.measurement_error_terms(stats.gamma(3.0, loc=-0.8660254037844388, scale=0.2886751345948129))
+    twin = DistributionalTwin(scenario, noise_terms=terms, window=16, merge_every=8)
+    seen = set()        # groups whose tables the ticks' laws have built
+    while twin.merges == 0:
+        n0 = REGISTRY.n
+        tick = twin.advance()
+        if twin.merges == 0:
+            twin.evaluate(tick.error)
+            seen |= {int(g) for g in REGISTRY.grp[:REGISTRY.n]}
+    groups = {int(g) for g, k in zip(REGISTRY.grp[n0:REGISTRY.n], REGISTRY.kind[n0:REGISTRY.n])
+              if k not in [KIND_CODES[n] for n in ("norm", "uniform", "laplace", "residual", "phantom")]} - seen
+    assert groups, "the merge made no aggregate read from a table"
+    for g in groups:
+        assert "_cf_tab" in vars(group_source(g))
+    tick = twin.advance()
+    d = twin.evaluate(tick.error)
+    for g in groups:
+        del vars(group_source(g))["_cf_tab"]
+    again = twin.evaluate(tick.error)
+    assert float(d.std()) == float(again.std()) and float(d.quantile(0.9)) == float(again.quantile(0.9))
+
+
 def test_aggregate_components_match_cumulants():
     from sls_uq_monitor.core.merge import aggregate_components
     for k3, k4 in [(0.0, 0.0), (0.0, -0.3), (0.0, 0.8), (0.4, 0.5), (-0.3, 0.9)]:

@@ -102,7 +102,7 @@ from .core.graph import TRACED_OP
 from .core.merge import error_contribution, merge_state
 from .core.linearise import RESIDUAL_ERR_UNIT
 from .core.result import ClippedDist, NormalDist, Provenance, stamp
-from .core.sources import KIND_CODES, REGISTRY, ResidualSource
+from .core.sources import KIND_CODES, REGISTRY, ResidualSource, group_source
 from .core.value import from_form
 from .scenario import Scenario
 
@@ -198,6 +198,22 @@ class TickValues:
     tick: int
     error: object   # UncertainValue (or float without noise)
     power: object
+
+
+#: kind codes the exact method reads from a source's cf table (``cf_kernels.split_terms``' other
+#: terms: neither Gaussian, uniform nor Laplace; a phantom has no law)
+_TABLE_KIND = ~IS_GAUSS
+_TABLE_KIND[[KIND_CODES["uniform"], KIND_CODES["laplace"], KIND_CODES["phantom"]]] = False
+
+
+def _build_tables(lo: int, hi: int) -> None:
+    """The cf tables of the sources lo..hi-1 (a merge's aggregates) that the exact method reads
+    from one, built now -- in the merge, after the tick's outputs are published -- instead of in
+    the next tick's first law: a gamma aggregate's table and its cumulant series took ~25 ms there,
+    the p99 of a 1000-tick run."""
+    kinds = np.asarray(REGISTRY.kind[lo:hi])
+    for g in set(np.asarray(REGISTRY.grp[lo:hi])[_TABLE_KIND[kinds]].tolist()):
+        group_source(int(g)).cf_table()
 
 
 class DistributionalTwin:
@@ -665,6 +681,7 @@ class DistributionalTwin:
         self._trunc_ids = res.trunc_ids
         self._carry_ids = res.carry_ids
         self.merges += 1
+        _build_tables(n0, reg.n)
 
     def _set_registers(self, names, values):
         """The traced state's registers from the merged values."""

@@ -30,11 +30,11 @@ from .monitor_bench import machine
 DEFAULT_FAMILIES = ("norm", "uniform", "laplace", "logistic", "t(5)", "triang(0.3)", "truncnorm(-1,2)")
 
 
-def family_specs(names=None) -> list[str]:
-    """Camera noise specs of bench_families' families (mean 0, std 0.5): ``names`` (default
-    :data:`DEFAULT_FAMILIES` and the mixture), or all of them."""
+def family_specs(every: bool = False) -> list[str]:
+    """Camera noise specs of bench_families' families (mean 0, std 0.5): :data:`DEFAULT_FAMILIES`
+    and the mixture, or (``every``) all of them."""
     fam = families()
-    chosen = list(fam) if names == "all" else [*DEFAULT_FAMILIES, next(n for n in fam if n.startswith("mixture"))]
+    chosen = list(fam) if every else [*DEFAULT_FAMILIES, next(n for n in fam if n.startswith("mixture"))]
     return [camera_spec(fam[n]) for n in chosen]
 
 
@@ -44,6 +44,7 @@ def run_one(noise: str, rate: float, ticks: int, config: str, directory: str) ->
     from .runner import run
 
     bag = os.path.join(directory, f"run-{len(os.listdir(directory))}")
+    load = os.getloadavg()[0]          # (before this run: the graph itself loads the machine)
     t0 = time.monotonic()
     res = run(config=config, iterations=ticks, noise=noise, realtime=True, control_rate=rate, bag=bag,
               progress=False)
@@ -59,7 +60,7 @@ def run_one(noise: str, rate: float, ticks: int, config: str, directory: str) ->
             "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
             "latency_ms_max": float(lat.max()) if lat.size else None, "wall_s": round(wall, 1),
-            "load_before": os.getloadavg()[0]}
+            "load_before": load}
 
 
 def main(argv=None) -> int:
@@ -78,7 +79,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.ticks < 2:
         p.error("--ticks must be at least 2")
-    a.noise = family_specs("all" if a.noise == ["all"] else None) if a.noise in (None, ["all"]) else a.noise
+    if a.noise is None or a.noise == ["all"]:
+        a.noise = family_specs(every=a.noise is not None)
     for spec in a.noise:   # every spec checked before the first run starts
         try:
             parse_noise_spec(spec)

@@ -96,7 +96,7 @@ from sls_pid_controller.pid import PidState
 from . import analysis
 from . import core as uq
 from . import traced as _traced
-from .core.affine_law import IS_GAUSS
+from .core.affine_law import IS_GAUSS, READS_TABLE
 from .core.forms import BLOCK, release_sources
 from .core.graph import TRACED_OP
 from .core.merge import error_contribution, merge_state
@@ -200,19 +200,13 @@ class TickValues:
     power: object
 
 
-#: kind codes the exact method reads from a source's cf table (``cf_kernels.split_terms``' other
-#: terms: neither Gaussian, uniform nor Laplace; a phantom has no law)
-_TABLE_KIND = ~IS_GAUSS
-_TABLE_KIND[[KIND_CODES["uniform"], KIND_CODES["laplace"], KIND_CODES["phantom"]]] = False
-
-
 def _build_tables(lo: int, hi: int) -> None:
     """The cf tables of the sources lo..hi-1 (a merge's aggregates) that the exact method reads
     from one, built now -- in the merge, after the tick's outputs are published -- instead of in
     the next tick's first law: a gamma aggregate's table and its cumulant series took ~25 ms there,
     the p99 of a 1000-tick run."""
     kinds = np.asarray(REGISTRY.kind[lo:hi])
-    for g in set(np.asarray(REGISTRY.grp[lo:hi])[_TABLE_KIND[kinds]].tolist()):
+    for g in set(np.asarray(REGISTRY.grp[lo:hi])[READS_TABLE[kinds]].tolist()):
         group_source(int(g)).cf_table()
 
 

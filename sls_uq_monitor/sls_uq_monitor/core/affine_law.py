@@ -54,6 +54,11 @@ IS_GAUSS = np.zeros(16, dtype=bool)
 IS_GAUSS[[0, 8]] = True
 IS_SUBGAUSS = IS_GAUSS.copy()
 IS_SUBGAUSS[1] = True
+#: kind code -> the exact method reads the source's cf from its table (``cf_kernels.split_terms``'
+#: other terms: neither Gaussian, uniform nor Laplace; a phantom has no law): the twin builds the
+#: tables of a merge's aggregates of these kinds at once
+READS_TABLE = ~IS_GAUSS
+READS_TABLE[[1, 2, 9]] = False
 _BOUND_TOP = 8          # terms per source group bounded by the table's envelope (rest: quadratic)
 _LAPLACE = []
 

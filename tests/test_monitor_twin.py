@@ -88,6 +88,26 @@ def test_a_merge_builds_its_aggregates_cf_tables():
     assert float(d.std()) == float(again.std()) and float(d.quantile(0.9)) == float(again.quantile(0.9))
 
 
+@pytest.mark.parametrize("law", ["weibull", "mixture"])
+def test_the_twin_builds_its_noise_laws_table_and_nodes_at_start_up(law):
+    # every tick's noise source of one law shares one Source object: its cf table (~0.4 s for a
+    # Weibull) and quadrature nodes (~50 ms for a mixture) are built by the constructor, not in
+    # the first ticks' laws and clamps (a 64 Hz run's first frames). Parameters no other test uses:
+    # the shared object is new here.
+    from scipy import stats
+    from sls_thermal_plant.mixture import Mixture
+    from sls_uq_monitor.core.sources import make_source
+
+    dist = (stats.weibull_min(1.37, loc=-0.6, scale=0.7) if law == "weibull"
+            else Mixture([0.3, 0.7], [stats.norm(-0.61, 0.2), stats.norm(0.26, 0.33)]))
+    src = make_source(dist)
+    # (a scipy law's nodes come with its Source; a mixture of normals has its cf in closed form)
+    built = (lambda: "_cf_tab" in vars(src)) if law == "weibull" else (lambda: src._nodes is not None)
+    assert not built()
+    scenario = load_scenario("paper-gaussian")
+    DistributionalTwin(scenario, noise_terms=scenario.measurement_error_terms(dist))
+    assert built()
+
 def test_aggregate_components_match_cumulants():
     from sls_uq_monitor.core.merge import aggregate_components
     for k3, k4 in [(0.0, 0.0), (0.0, -0.3), (0.0, 0.8), (0.4, 0.5), (-0.3, 0.9)]:

@@ -51,7 +51,8 @@ def run_one(noise: str, rate: float, ticks: int, config: str, directory: str) ->
     wall = time.monotonic() - t0
     recorded = open_run(bag)
     status = recorded.uq.get("/sls/uq/status", {})
-    lat = np.array([r["latency_ms"] for r in status.values() if "latency_ms" in r], float)
+    timed = sorted((tick, r["latency_ms"]) for tick, r in status.items() if "latency_ms" in r)
+    lat = np.array([ms for _, ms in timed], float)
     counts = {t: recorded.topics[t].count for t in ("/sls/camera/image", "/sls/laser/power", "/sls/uq/status")
               if t in recorded.topics}
     return {"noise": noise, "ticks": ticks, "answered": res.ticks, "unanswered": len(res.unanswered_ticks),
@@ -59,7 +60,9 @@ def run_one(noise: str, rate: float, ticks: int, config: str, directory: str) ->
             "monitor_missing_ticks": res.monitor_missing_ticks[:20], "bag_counts": counts,
             "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
             "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
-            "latency_ms_max": float(lat.max()) if lat.size else None, "wall_s": round(wall, 1),
+            "latency_ms_max": float(lat.max()) if lat.size else None,
+            # which tick: a start-up cost (tick 0) reads differently from a stall mid-run
+            "latency_max_tick": int(timed[int(lat.argmax())][0]) if lat.size else None, "wall_s": round(wall, 1),
             "load_before": load}
 
 
@@ -97,7 +100,8 @@ def main(argv=None) -> int:
             if not a.json:
                 r = rows[-1]
                 lat = ("-" if r["latency_ms_p50"] is None
-                       else f"{r['latency_ms_p50']:.1f} / {r['latency_ms_p99']:.1f} ms (max {r['latency_ms_max']:.1f})")
+                       else f"{r['latency_ms_p50']:.1f} / {r['latency_ms_p99']:.1f} ms (max {r['latency_ms_max']:.1f} at "
+                          f"tick {r['latency_max_tick']})")
                 print(f"{spec}: answered {r['answered']}/{r['ticks']}, monitor statuses {r['ticks'] - r['monitor_missing']}"
                       f"/{r['ticks']}, bag {r['bag_counts']}, monitor latency p50 / p99 {lat}, load "
                       f"{r['load_before']:.1f}, {r['wall_s']} s", flush=True)

@@ -210,6 +210,25 @@ def _build_tables(lo: int, hi: int) -> None:
         group_source(int(g)).cf_table()
 
 
+def _prepare_noise_terms(terms) -> None:
+    """Check that the core can propagate every term (finite mean and variance) and build now, at
+    start-up, what every tick's source of a term's law shares (one Source object per law): its cf
+    table and quadrature nodes. Built in the first ticks' laws and clamps instead they took ~0.4 s
+    (a Weibull's table) and ~50 ms (a mixture's nodes), a 64 Hz run's first 25 frames."""
+    for term in terms:
+        try:
+            probe = uq.source(term.distribution)
+        except (ValueError, TypeError) as exc:
+            raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
+        ids = probe.source_ids()
+        lo, hi = min(ids), max(ids) + 1
+        _build_tables(lo, hi)
+        kinds = np.asarray(REGISTRY.kind[lo:hi])
+        for g in set(np.asarray(REGISTRY.grp[lo:hi])[~IS_GAUSS[kinds]].tolist()):
+            group_source(int(g)).nodes()
+        release_sources(ids)
+
+
 class DistributionalTwin:
     """See the module docstring."""
 
@@ -247,12 +266,7 @@ class DistributionalTwin:
         if self.window < 1:
             raise TwinError("window", f"window must be >= 1 (got {window})")
         self.merge_every = int(merge_every)
-        for term in self.noise_terms:   # validate once: the core needs finite mean and variance
-            try:
-                probe = uq.source(term.distribution)
-            except (ValueError, TypeError) as exc:
-                raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
-            release_sources(probe.source_ids())
+        _prepare_noise_terms(self.noise_terms)
         self._label, self._programs, self._compiled = self._trace(evaluator)
         # the exact method's plain options (no conditioning, no Monte Carlo fallback): the latest
         # tick's Gaussian values get their law in closed form (evaluate)
@@ -521,12 +535,7 @@ class DistributionalTwin:
         """Assume other measurement error terms from the next tick on (e.g. a noise learned from the
         innovations). Sources already drawn keep their law; the merge window counts ticks as before."""
         terms = tuple(terms)
-        for term in terms:
-            try:
-                probe = uq.source(term.distribution)
-            except (ValueError, TypeError) as exc:
-                raise TwinError("noise", f"the measurement noise ({term.what}) cannot be propagated: {exc}") from exc
-            release_sources(probe.source_ids())
+        _prepare_noise_terms(terms)
         self.noise_terms = terms
         self._gaussian_noise = _gaussian(terms)
         # per-run terms among them start their draw now (the current run's sources stay in the state)

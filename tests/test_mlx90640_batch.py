@@ -441,13 +441,55 @@ def test_mixture_cf_kernel_against_direct_evaluation(k0, k1):
     s2 = rng.uniform(1e-7, 2e-6, (J, R))
     pw = np.pi / rng.uniform(1.0, 1.5, R)
     theta = rng.uniform(-0.5, 0.5, (J, R)) * pw
-    phi, mag = np.empty((R, k1 - k0), dtype=complex), np.empty((R, k1 - k0))
-    pk.mixture_cf(w, theta, W, s2, pw, k0, k1, phi, mag)
+    re_phi, mag = np.empty((R, k1 - k0)), np.empty((R, k1 - k0))
     ref = _mixture_cf_direct(w, theta, W, s2, pw, k0, k1)
-    assert np.max(np.abs(phi - ref)) < 1e-14             # (measured ~5e-16; |phi| <= 1)
+    skip = np.quantile(np.abs(ref), 0.3, axis=1)        # (some values at or below each row's skip)
+    low = pk.mixture_cf(w, theta, W, s2, pw, k0, k1, skip, re_phi, mag)
+    assert np.max(np.abs(re_phi - ref.real)) < 1e-14      # (measured ~5e-16; |phi| <= 1)
     assert np.max(np.abs(mag - np.abs(ref))) < 1e-14
+    # the count of the skip rule's candidates (k > 0, |phi| <= skip), against the direct values
+    # (away from the threshold: the kernel's and numpy's moduli differ by rounding)
+    k = np.arange(k0, k1)[None, :]
+    cand = (mag <= skip[:, None]) & (k > 0)
+    assert low == int(cand.sum()) > 0
+    near = np.abs(np.abs(ref) - skip[:, None]) < 1e-13
+    assert np.array_equal(cand[~near], ((np.abs(ref) <= skip[:, None]) & (k > 0))[~near])
+    assert pk.mixture_cf(w, theta, W, s2, pw, k0, k1, np.zeros(R), re_phi, mag) == 0
     if k0 == 0:
-        assert phi[:, 0] == pytest.approx(np.ones(R), abs=1e-15)
+        assert re_phi[:, 0] == pytest.approx(np.ones(R), abs=1e-15)
+
+
+def test_series_trim_kernel_reads_a_marked_skip_as_zero_and_trims_as_the_core():
+    # pixel_kernels.series_trim on (Re phi, |phi| with skipped values marked -B) against the core's
+    # trim (condition.mixture_law: the last |phi_k| > 1e-16 |phi_0|, >= 16 terms, of phi with the
+    # skipped values 0), out of place and in place
+    from sls_uq_monitor import pixel_kernels as pk
+
+    rng = np.random.default_rng(5)
+    R, K = 6, 256
+    phi = (rng.normal(size=(R, K)) + 1j * rng.normal(size=(R, K))) * np.exp(-0.1 * np.arange(K))[None, :]
+    phi[:, 0] = 1.0
+    phi[1, 100:] = 0.0                   # (a row whose cf vanishes from k = 100)
+    phi[2, 20:] *= 1e-20                 # (below the threshold from k = 20: 20 terms kept)
+    phi[3, 5:] *= 1e-20                  # (below from k = 5: the 16-term floor)
+    skipped = np.zeros((R, K), dtype=bool)
+    skipped[4, 150:] = True              # (the tail skipped: its bound marked, phi read as 0)
+    skipped[5, 60:70] = True             # (a skipped run inside the kept terms)
+    mag = np.where(skipped, -1e-13, np.abs(phi))
+    re = np.where(skipped, 0.0, phi.real)
+    ref_phi = np.where(skipped, 0.0, phi)
+    scale = rng.uniform(1.0, 2.0, R)
+    for i in range(R):
+        big = np.flatnonzero(np.abs(ref_phi[i]) > 1e-16 * abs(ref_phi[i, 0]))
+        kt = max(16, int(big[-1]) + 1)
+        ref = np.where(np.arange(K) < kt, scale[i] * ref_phi[i].real, 0.0)
+        ref[0] = scale[i]
+        for in_place in (False, True):
+            out = re.copy() if in_place else np.empty((R, K))
+            got = pk.series_trim(out if in_place else re, mag, scale, K, out)
+            assert got[i] == kt
+            assert np.array_equal(out[i], ref)
+    assert list(pk.series_trim(re, mag, scale, K, np.empty((R, K)))) == [K, 100, 20, 16, 150, K]
 
 
 @pytest.mark.parametrize("fn", ["reciprocal", "fourth-root", "power"])

@@ -856,7 +856,7 @@ def _cos(c, coef, kinds, k4s, tolerance, probe=None):
     Fk = np.zeros((rows, Kmax))
     Kt = np.zeros(rows, dtype=np.int64)
     for K, parts in phis.items():
-        for r, phi in parts:
+        for r, phi, _ in parts:
             m = np.abs(phi)
             tiny = 1e-16 * m[:, :1]
             big = m > tiny
@@ -884,10 +884,11 @@ def _half_width(k2, k4, W, L):
     return np.minimum(L * np.sqrt(k2 + np.sqrt(np.abs(k4))), best)
 
 
-def _skip_below_bound(phi, mag, k0, pw, r, skip, bound):
+def _skip_below_bound(phi, mag, k0, pw, r, skip, bound, mark=False):
     """The core's skip rule, in place: phi = 0 and |phi| := the cf bound B where B <= skip (rows
     ``r`` x frequencies t = k pw, k = k0, k0 + 1, ...). |phi| <= B, so only where |phi| <= skip can
-    that happen: the bound is computed there only (t = 0, where phi = 1, never)."""
+    that happen: the bound is computed there only (t = 0, where phi = 1, never). ``mark``: |phi| :=
+    -B instead (the Parseval sums square it; ``pixel_kernels.series_trim`` reads a skipped phi as 0)."""
     low = mag <= skip[r, None]
     if k0 == 0:
         low[:, 0] = False
@@ -896,14 +897,14 @@ def _skip_below_bound(phi, mag, k0, pw, r, skip, bound):
         B = bound(((k0 + ki).astype(float) * pw[ri])[:, None], r[ri])[:, 0]
         off = B <= skip[r[ri]]
         phi[ri[off], ki[off]] = 0.0
-        mag[ri[off], ki[off]] = B[off]
+        mag[ri[off], ki[off]] = -B[off] if mark else B[off]
 
 
 def _doubled_series(rows, chunk, tail, width, target):
     """affine_law._cos's choice of the number of terms, for rows: start where the cf bound's tail
     (``tail(K, rows)``) meets ``target`` (else K_MIN), then double until the Parseval estimate of
     the last half of the computed terms (``chunk(rows, k0, k1)`` -> (phi, |phi|)) or the tail
-    does, at most K_MAX. Returns ({K: [(rows, phi)]}, K per row)."""
+    does, at most K_MAX. Returns ({K: [(rows, phi, |phi|)]}, K per row)."""
     K0 = np.full(rows, _al.K_MIN)
     K = _al.K_MIN
     pend = np.arange(rows)
@@ -926,11 +927,11 @@ def _doubled_series(rows, chunk, tail, width, target):
             err = np.minimum(err, tail(K, r))
             done = (err <= target[r]) | (K >= _al.K_MAX)
             if done.all():       # (the usual case: no copies of the (rows x K) arrays)
-                phis.setdefault(K, []).append((r, phi))
+                phis.setdefault(K, []).append((r, phi, mag))
                 Kfin[r] = K
                 break
             if done.any():
-                phis.setdefault(K, []).append((r[done], phi[done]))
+                phis.setdefault(K, []).append((r[done], phi[done], mag[done]))
                 Kfin[r[done]] = K
             r, phi, mag = r[~done], phi[~done], mag[~done]
             if r.size:
@@ -1052,26 +1053,25 @@ def mixture_series(comps, weights, tolerance):
         b = at_k[r, j] if j < ks.size and ks[j] == K else bound((K * math.pi / width[r])[:, None], r)[:, 0]
         return _cond.tail_bound(b, K, width[r])
 
-    def chunk(r, k0, k1):      # sum_j w_j phi_j(t) exp(-i t a) and its magnitude (the bound where skipped)
-        phi = np.empty((r.size, k1 - k0), dtype=complex)
+    def chunk(r, k0, k1):      # Re of sum_j w_j phi_j(t) exp(-i t a), its modulus (-the bound where skipped)
+        re_phi = np.empty((r.size, k1 - k0))
         mag = np.empty((r.size, k1 - k0))
-        _pk.mixture_cf(w, np.ascontiguousarray(theta[:, r]), np.ascontiguousarray(Wst[:, r]),
-                       np.ascontiguousarray(S2[:, r]), pw_all[r], k0, k1, phi, mag)
-        _skip_below_bound(phi, mag, k0, pw_all[r], r, skip, bound)
-        return phi, mag
+        if _pk.mixture_cf(w, np.ascontiguousarray(theta[:, r]), np.ascontiguousarray(Wst[:, r]),
+                          np.ascontiguousarray(S2[:, r]), pw_all[r], k0, k1, skip[r], re_phi, mag):
+            _skip_below_bound(re_phi, mag, k0, pw_all[r], r, skip, bound, mark=True)
+        return re_phi, mag
 
     out_Fk, Kfin = _doubled_series(rows, chunk, tail, width, target)
     (K, parts), *more = out_Fk.items()
     if not more and len(parts) == 1 and parts[0][0].size == rows:   # (the usual case: all rows at one K)
-        Fk = np.empty((rows, K))               # (written whole by the trim: no zeros, no copy)
-        return mean, sd, lo, hi, Fk, _pk.series_trim(parts[0][1], 2.0 / width, K, Fk)
+        _, re_phi, mag = parts[0]              # (trimmed in place: no new array)
+        return mean, sd, lo, hi, re_phi, _pk.series_trim(re_phi, mag, 2.0 / width, K, re_phi)
     Kt = np.zeros(rows, dtype=np.int64)
     Fk = np.zeros((rows, int(Kfin.max())))
     for K, parts in out_Fk.items():
-        for r, phi in parts:
-            F = np.empty((r.size, K))
-            Kt[r] = _pk.series_trim(phi, 2.0 / width[r], K, F)
-            Fk[r, :K] = F
+        for r, re_phi, mag in parts:
+            Kt[r] = _pk.series_trim(re_phi, mag, 2.0 / width[r], K, re_phi)
+            Fk[r, :K] = re_phi
     return mean, sd, lo, hi, Fk, Kt
 
 

@@ -75,10 +75,13 @@ def _block_two_uniforms(A, L, P, T, it, C, S, x, cl, sl, re, im, o, first):
 
 
 @njit(cache=True, error_model="numpy")
-def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
+def mixture_cf(w, theta_c, W, s2, pw, k0, k1, skip, re_phi, mag):
     """phi[r, k - k0] = sum_j w[j] exp(-s2[j, r] t^2 / 2) prod_i sinc(W[j, r, i] t) exp(i k theta_c[j, r])
-    with t = k pw[r], for k0 <= k < k1 (the mixture's cf times exp(-i t a): theta_c = (c_j - a) pw),
-    and mag = |phi|. sinc(0) = 1; a zero half-width W is no term."""
+    with t = k pw[r], for k0 <= k < k1 (the mixture's cf times exp(-i t a): theta_c = (c_j - a) pw):
+    its real part into ``re_phi`` (all the COS coefficients use) and mag = |phi|. sinc(0) = 1; a
+    zero half-width W is no term. Returns how many values at k > 0 have mag <= skip[r] (the skip
+    rule's candidates: none, the usual case, spares its whole-array pass). (No complex output: its
+    imaginary half was 1/3 of the bytes written and read again by the trim.)"""
     J, R, nu = W.shape
     n = k1 - k0
     B = BLOCK
@@ -98,6 +101,7 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
     RS = np.empty(nu + 1)
     x = np.empty(nu + 1)
     it = np.empty(nb)        # 1 / t at the row's terms: one division per term, not one per sinc
+    low = 0
     for r in range(R):
         p = pw[r]
         re[:] = 0.0
@@ -174,9 +178,14 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
                     c = C[a] * RC[a] - S[a] * RS[a]
                     S[a] = S[a] * RC[a] + C[a] * RS[a]
                     C[a] = c
+        sk = skip[r]
         for k in range(n):
-            phi[r, k] = complex(re[k], im[k])
-            mag[r, k] = math.sqrt(re[k] * re[k] + im[k] * im[k])
+            re_phi[r, k] = re[k]
+            m = math.sqrt(re[k] * re[k] + im[k] * im[k])
+            mag[r, k] = m
+            if m <= sk and k0 + k > 0:
+                low += 1
+    return low
 
 
 @njit(cache=True, error_model="numpy")
@@ -355,24 +364,25 @@ def table_input(Fk, r, L, m, K, z):
 
 
 @njit(cache=True, error_model="numpy")
-def series_trim(phi, scale, K, Fk):
-    """The COS coefficients of rows of cf values ``phi`` (rows x K, times exp(-i t a)) as the core
-    trims them: Fk[:, k] = scale Re phi_k up to the last |phi_k| > 1e-16 |phi_0| (at least 16
-    terms), Fk[:, 0] = scale, zeros beyond; returns the counts (rows,)."""
-    rows = phi.shape[0]
+def series_trim(re_phi, mag, scale, K, Fk):
+    """The COS coefficients of rows of cf values (rows x K, times exp(-i t a): their real parts
+    ``re_phi``, their moduli ``mag``, negative where the skip rule set phi to 0) as the core trims
+    them: Fk[:, k] = scale Re phi_k up to the last |phi_k| > 1e-16 |phi_0| (at least 16 terms),
+    Fk[:, 0] = scale, zeros beyond; returns the counts (rows,). ``Fk`` may be ``re_phi`` (in place)."""
+    rows = re_phi.shape[0]
     kt = np.empty(rows, dtype=np.int64)
     for i in range(rows):
-        th = 1e-16 * abs(phi[i, 0])
+        th = 1e-16 * abs(mag[i, 0])
         last = 1
         for k in range(K - 1, -1, -1):
-            if abs(phi[i, k]) > th:
+            if mag[i, k] > th:
                 last = k + 1
                 break
         n = max(16, last)
         kt[i] = n
         Fk[i, 0] = scale[i]
         for k in range(1, K):
-            Fk[i, k] = scale[i] * phi[i, k].real if k < n else 0.0
+            Fk[i, k] = scale[i] * re_phi[i, k] if k < n else 0.0
     return kt
 
 

@@ -34,16 +34,8 @@ from .kernel_cache import njit
 #: block's offsets (angle addition; exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
 #: exp(-2 alpha kb l)), a loop without a recurrence, so the compiler vectorises it
 BLOCK = 64
-
-
-@njit(cache=True, error_model="numpy")
-def _rotations(theta, n, c, s):
-    """c[l], s[l] = cos(l theta), sin(l theta) for l < n, by rotations (error ~l ulp)."""
-    rc, rs = math.cos(theta), math.sin(theta)
-    c[0], s[0] = 1.0, 0.0
-    for m in range(1, n):
-        c[m] = c[m - 1] * rc - s[m - 1] * rs
-        s[m] = s[m - 1] * rc + c[m - 1] * rs
+#: the offsets' tables' second step (:func:`mixture_cf`)
+STRIDE = 8
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -111,19 +103,10 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, skip, re_phi, mag):
         for j in range(J):
             wj = w[j]
             alpha = 0.5 * s2[j, r] * p * p
-            L[0] = 1.0
             ratio = math.exp(-alpha)
             q = math.exp(-2.0 * alpha)
-            for m in range(1, B):
-                L[m] = L[m - 1] * ratio
-                ratio *= q
             t1 = math.exp(-2.0 * alpha * B)
             p1 = math.exp(-2.0 * alpha * k0)
-            T[0] = 1.0
-            P[0] = 1.0
-            for m in range(1, B):
-                T[m] = T[m - 1] * t1
-                P[m] = P[m - 1] * p1
             # the angles: 0 the phase, 1.. the uniforms' (those of a non-zero half-width)
             na = 1
             th[0] = theta_c[j, r]
@@ -132,8 +115,35 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, skip, re_phi, mag):
                     x[na] = 1.0 / W[j, r, i]
                     th[na] = W[j, r, i] * p
                     na += 1
+            # the offsets' tables: L[l] = exp(-alpha l^2) by ratios; T, P the powers and cl, sl the
+            # angles' rotations (cos, sin of l theta) by steps of 1 up to STRIDE, then of STRIDE from
+            # those (error ~l / STRIDE + STRIDE ulp): a chain of 64 dependent steps per table cost ~1/4
+            # of the kernel, steps STRIDE apart are independent (the compiler vectorises them)
+            L[0] = 1.0
+            for m in range(1, B):
+                L[m] = L[m - 1] * ratio
+                ratio *= q
+            T[0] = 1.0
+            P[0] = 1.0
+            for m in range(1, STRIDE + 1):
+                T[m] = T[m - 1] * t1
+                P[m] = P[m - 1] * p1
+            tD, pD = T[STRIDE], P[STRIDE]
+            for m in range(STRIDE + 1, B):
+                T[m] = T[m - STRIDE] * tD
+                P[m] = P[m - STRIDE] * pD
             for a in range(na):
-                _rotations(th[a], B, cl[a], sl[a])
+                ca, sa = cl[a], sl[a]
+                c1, s1 = math.cos(th[a]), math.sin(th[a])
+                ca[0], sa[0] = 1.0, 0.0
+                for m in range(1, STRIDE + 1):
+                    ca[m] = ca[m - 1] * c1 - sa[m - 1] * s1
+                    sa[m] = sa[m - 1] * c1 + ca[m - 1] * s1
+                cD, sD = ca[STRIDE], sa[STRIDE]
+                for m in range(STRIDE + 1, B):
+                    ca[m] = ca[m - STRIDE] * cD - sa[m - STRIDE] * sD
+                    sa[m] = sa[m - STRIDE] * cD + ca[m - STRIDE] * sD
+            for a in range(na):
                 if k0 == 0:          # (the first chunk: cos 0, sin 0 exactly, no calls)
                     C[a], S[a] = 1.0, 0.0
                 else:

@@ -67,16 +67,20 @@ one COS series of the summed characteristic function (:func:`mixture_series`, th
 ``core.condition.mixture_law``). Its series equal the per-pixel conditioned exact path's to
 <= 4e-12 relative; its quantiles differ by the tables' bounds (above; measured <= 8e-11 relative
 over all 768 pixels, bench).
-Its cost (768 pixels, 4 strata; CPU time on 2 shared slow cores): ~83 ms at load ~4 last
-session; the slot columns, one mixture call per frame and the lighter :class:`PixelLaw` took
-8-16 % off since (old / new alternated at load 3-6). The shares (phases timed at load ~5): ~1/3
-the mixture's series (4 cfs per COS term and 1024 terms: the strata's tiny residuals no longer
-smooth the law's kinks; ``pixel_kernels.mixture_cf`` ~3/4 of it), ~1/4 the cdf tables (1024
-cells, real FFTs of length 2048, ~1/2 of it, and ``pixel_kernels.table_quantiles`` ~1/3), ~3/10
-the conversion of 3072 rows x 11 columns (``pixel_kernels.rule_linearise`` ~1/4 of it; the rest
-~50 vectorised steps' numpy and Python work; the frame's auxiliary quantities once per frame,
-``mlx90640._Aux.with_emissivity`` per stratum), the rest bookkeeping. One pixel (~7 ms CPU) is
-that Python work on 4 rows.
+Its cost (768 pixels, 4 strata; CPU time on 2 shared cores): ~30 ms at load ~2.5 (issue #15's
+session; ~9 % less than before it, old / new alternated batch by batch in one process: the
+mixture's cf as its real part and modulus, no complex array, no skip pass when nothing is
+skipped, the trim in place; ``pixel_kernels.mixture_cf``'s offset tables by strides). The shares
+(phases timed, load ~2.5): ~1/3 the conversion of 3072 rows x 11 columns
+(``pixel_kernels.rule_linearise`` ~3/10 of it; the rest ~50 vectorised steps' numpy and Python
+work; the frame's auxiliary quantities once per frame, ``mlx90640._Aux.with_emissivity`` per
+stratum), ~3/10 the cdf tables (1024 cells, real FFTs of length 2048, ~2/5 of it, and
+``pixel_kernels.table_quantiles`` ~2/5), ~1/4 the mixture's series (4 cfs per COS term and 1024
+terms: the strata's tiny residuals no longer smooth the law's kinks; ``mixture_cf`` ~2/3 of it),
+the rest bookkeeping. Page faults add 3-8 ms in some processes: the fresh (rows x terms) arrays
+(~6 MB a frame) when glibc has returned their pages to the system (~2.5 us a fault here; a
+process either has ~2000 a batch or ~0, old code and new alike). One pixel (~3 ms CPU) is the
+Python work on 4 rows.
 The loops numpy cannot fuse are numba kernels (``pixel_kernels``).
 
 What is not vectorised raises :class:`NotBatchable` (other source kinds than uniform / Gaussian, a

@@ -7,9 +7,10 @@ temporaries per stratum (memory traffic: ~250 ms of the ~450 ms batch), and a tr
 per value costs ~20 ns on this machine. :func:`mixture_cf` walks each row's terms in blocks of
 ``BLOCK``: a block's values are block-start values times per-row tables of the offsets (angle
 addition for the cosines / sines, exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
-exp(-2 alpha kb l) for the Gaussian factor), the tables and the block starts by rotations /
-ratios from exact values -- rounding <= ~1e-14 absolute against direct np.exp / np.sin /
-np.cos (tests/test_mlx90640_batch.py), far below what the numbers it feeds resolve. The others
+exp(-2 alpha kb l) for the Gaussian factor), the tables (by steps of 1, then of ``STRIDE``) and
+the block starts by rotations / ratios from exact values -- rounding <= ~1e-14 absolute against
+direct np.exp / np.sin / np.cos (tests/test_mlx90640_batch.py), far below what the numbers it
+feeds resolve. The others
 fuse a row's passes into one loop without (rows x n) temporaries: the cdf table and quantile
 inversion (:func:`table_quantiles`, one merge pass per row), the real FFT's input
 (:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's nodes, g

@@ -837,3 +837,25 @@ def test_a_pixel_law_answers_any_form_of_levels_alike(params, frames):
     ref[:] = 0.0                                   # (a copy: the table is not changed)
     assert np.all(d.quantile(LEVELS) > 20.0)
     assert laws[0].provenance.requested == "exact" and laws[0].provenance.fallback_reason is None
+
+
+def test_mixture_series_of_rows_needing_different_terms_is_each_row_s_own():
+    # pixel_batch.mixture_series when its rows stop at different numbers of terms (parts of
+    # several K, a doubling: the trim of each part in place, then assembled) against each row alone
+    # (one K, the usual path): the same series bit for bit (a row's terms depend on it only)
+    kind = np.array([pb._UNIFORM, pb._UNIFORM, pb._NORM])
+    var = np.ones(3)
+    k4 = np.array([-1.2, -1.2, 0.0])
+    # rows: a smooth law (a wide Gaussian part), a box-like one (a tiny Gaussian part), between,
+    # and a near-box without a Gaussian part, whose cf bound decays too slowly for a first guess
+    # of the terms (from 64, doubled to 16384, leaving row 0 done at 64)
+    A = np.array([[0.3, 0.1, 0.4], [0.3, 0.2, 1e-4], [0.25, 0.1, 0.03], [0.3, 1e-6, 0.0]])
+    comps = [pb.row_terms(np.array([20.0, 21.0, 22.0, 23.0]) + d, A * s, var, kind, k4)
+             for d, s in ((0.0, 1.0), (0.2, 1.1))]
+    weights = np.array([0.4, 0.6])
+    mean, sd, lo, hi, Fk, Kt = pb.mixture_series(comps, weights, 1e-6)
+    assert len(set(Kt.tolist())) == 4 and Kt[3] > 4096      # (the assembled path, a doubling)
+    for i in range(4):
+        one = pb.mixture_series([tuple(v[i:i + 1] for v in cp) for cp in comps], weights, 1e-6)
+        assert (one[0][0], one[1][0], one[2][0], one[3][0], one[5][0]) == (mean[i], sd[i], lo[i], hi[i], Kt[i])
+        assert np.array_equal(one[4][0], Fk[i, :one[4].shape[1]]) and not np.any(Fk[i, one[4].shape[1]:])

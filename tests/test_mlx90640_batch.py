@@ -441,13 +441,55 @@ def test_mixture_cf_kernel_against_direct_evaluation(k0, k1):
     s2 = rng.uniform(1e-7, 2e-6, (J, R))
     pw = np.pi / rng.uniform(1.0, 1.5, R)
     theta = rng.uniform(-0.5, 0.5, (J, R)) * pw
-    phi, mag = np.empty((R, k1 - k0), dtype=complex), np.empty((R, k1 - k0))
-    pk.mixture_cf(w, theta, W, s2, pw, k0, k1, phi, mag)
+    re_phi, mag = np.empty((R, k1 - k0)), np.empty((R, k1 - k0))
     ref = _mixture_cf_direct(w, theta, W, s2, pw, k0, k1)
-    assert np.max(np.abs(phi - ref)) < 1e-14             # (measured ~5e-16; |phi| <= 1)
+    skip = np.quantile(np.abs(ref), 0.3, axis=1)        # (some values at or below each row's skip)
+    low = pk.mixture_cf(w, theta, W, s2, pw, k0, k1, skip, re_phi, mag)
+    assert np.max(np.abs(re_phi - ref.real)) < 1e-14      # (measured ~5e-16; |phi| <= 1)
     assert np.max(np.abs(mag - np.abs(ref))) < 1e-14
+    # the count of the skip rule's candidates (k > 0, |phi| <= skip), against the direct values
+    # (away from the threshold: the kernel's and numpy's moduli differ by rounding)
+    k = np.arange(k0, k1)[None, :]
+    cand = (mag <= skip[:, None]) & (k > 0)
+    assert low == int(cand.sum()) > 0
+    near = np.abs(np.abs(ref) - skip[:, None]) < 1e-13
+    assert np.array_equal(cand[~near], ((np.abs(ref) <= skip[:, None]) & (k > 0))[~near])
+    assert pk.mixture_cf(w, theta, W, s2, pw, k0, k1, np.zeros(R), re_phi, mag) == 0
     if k0 == 0:
-        assert phi[:, 0] == pytest.approx(np.ones(R), abs=1e-15)
+        assert re_phi[:, 0] == pytest.approx(np.ones(R), abs=1e-15)
+
+
+def test_series_trim_kernel_reads_a_marked_skip_as_zero_and_trims_as_the_core():
+    # pixel_kernels.series_trim on (Re phi, |phi| with skipped values marked -B) against the core's
+    # trim (condition.mixture_law: the last |phi_k| > 1e-16 |phi_0|, >= 16 terms, of phi with the
+    # skipped values 0), out of place and in place
+    from sls_uq_monitor import pixel_kernels as pk
+
+    rng = np.random.default_rng(5)
+    R, K = 6, 256
+    phi = (rng.normal(size=(R, K)) + 1j * rng.normal(size=(R, K))) * np.exp(-0.1 * np.arange(K))[None, :]
+    phi[:, 0] = 1.0
+    phi[1, 100:] = 0.0                   # (a row whose cf vanishes from k = 100)
+    phi[2, 20:] *= 1e-20                 # (below the threshold from k = 20: 20 terms kept)
+    phi[3, 5:] *= 1e-20                  # (below from k = 5: the 16-term floor)
+    skipped = np.zeros((R, K), dtype=bool)
+    skipped[4, 150:] = True              # (the tail skipped: its bound marked, phi read as 0)
+    skipped[5, 60:70] = True             # (a skipped run inside the kept terms)
+    mag = np.where(skipped, -1e-13, np.abs(phi))
+    re = np.where(skipped, 0.0, phi.real)
+    ref_phi = np.where(skipped, 0.0, phi)
+    scale = rng.uniform(1.0, 2.0, R)
+    for i in range(R):
+        big = np.flatnonzero(np.abs(ref_phi[i]) > 1e-16 * abs(ref_phi[i, 0]))
+        kt = max(16, int(big[-1]) + 1)
+        ref = np.where(np.arange(K) < kt, scale[i] * ref_phi[i].real, 0.0)
+        ref[0] = scale[i]
+        for in_place in (False, True):
+            out = re.copy() if in_place else np.empty((R, K))
+            got = pk.series_trim(out if in_place else re, mag, scale, K, out)
+            assert got[i] == kt
+            assert np.array_equal(out[i], ref)
+    assert list(pk.series_trim(re, mag, scale, K, np.empty((R, K)))) == [K, 100, 20, 16, 150, K]
 
 
 @pytest.mark.parametrize("fn", ["reciprocal", "fourth-root", "power"])
@@ -795,3 +837,25 @@ def test_a_pixel_law_answers_any_form_of_levels_alike(params, frames):
     ref[:] = 0.0                                   # (a copy: the table is not changed)
     assert np.all(d.quantile(LEVELS) > 20.0)
     assert laws[0].provenance.requested == "exact" and laws[0].provenance.fallback_reason is None
+
+
+def test_mixture_series_of_rows_needing_different_terms_is_each_row_s_own():
+    # pixel_batch.mixture_series when its rows stop at different numbers of terms (parts of
+    # several K, a doubling: the trim of each part in place, then assembled) against each row alone
+    # (one K, the usual path): the same series bit for bit (a row's terms depend on it only)
+    kind = np.array([pb._UNIFORM, pb._UNIFORM, pb._NORM])
+    var = np.ones(3)
+    k4 = np.array([-1.2, -1.2, 0.0])
+    # rows: a smooth law (a wide Gaussian part), a box-like one (a tiny Gaussian part), between,
+    # and a near-box without a Gaussian part, whose cf bound decays too slowly for a first guess
+    # of the terms (from 64, doubled to 16384, leaving row 0 done at 64)
+    A = np.array([[0.3, 0.1, 0.4], [0.3, 0.2, 1e-4], [0.25, 0.1, 0.03], [0.3, 1e-6, 0.0]])
+    comps = [pb.row_terms(np.array([20.0, 21.0, 22.0, 23.0]) + d, A * s, var, kind, k4)
+             for d, s in ((0.0, 1.0), (0.2, 1.1))]
+    weights = np.array([0.4, 0.6])
+    mean, sd, lo, hi, Fk, Kt = pb.mixture_series(comps, weights, 1e-6)
+    assert len(set(Kt.tolist())) == 4 and Kt[3] > 4096      # (the assembled path, a doubling)
+    for i in range(4):
+        one = pb.mixture_series([tuple(v[i:i + 1] for v in cp) for cp in comps], weights, 1e-6)
+        assert (one[0][0], one[1][0], one[2][0], one[3][0], one[5][0]) == (mean[i], sd[i], lo[i], hi[i], Kt[i])
+        assert np.array_equal(one[4][0], Fk[i, :one[4].shape[1]]) and not np.any(Fk[i, one[4].shape[1]:])

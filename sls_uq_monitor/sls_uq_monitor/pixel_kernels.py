@@ -7,9 +7,10 @@ temporaries per stratum (memory traffic: ~250 ms of the ~450 ms batch), and a tr
 per value costs ~20 ns on this machine. :func:`mixture_cf` walks each row's terms in blocks of
 ``BLOCK``: a block's values are block-start values times per-row tables of the offsets (angle
 addition for the cosines / sines, exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
-exp(-2 alpha kb l) for the Gaussian factor), the tables and the block starts by rotations /
-ratios from exact values -- rounding <= ~1e-14 absolute against direct np.exp / np.sin /
-np.cos (tests/test_mlx90640_batch.py), far below what the numbers it feeds resolve. The others
+exp(-2 alpha kb l) for the Gaussian factor), the tables (by steps of 1, then of ``STRIDE``) and
+the block starts by rotations / ratios from exact values -- rounding <= ~1e-14 absolute against
+direct np.exp / np.sin / np.cos (tests/test_mlx90640_batch.py), far below what the numbers it
+feeds resolve. The others
 fuse a row's passes into one loop without (rows x n) temporaries: the cdf table and quantile
 inversion (:func:`table_quantiles`, one merge pass per row), the real FFT's input
 (:func:`table_input`), the series' trim (:func:`series_trim`), the product rule's nodes, g
@@ -34,16 +35,8 @@ from .kernel_cache import njit
 #: block's offsets (angle addition; exp(-alpha (kb + l)^2) = exp(-alpha kb^2) exp(-alpha l^2)
 #: exp(-2 alpha kb l)), a loop without a recurrence, so the compiler vectorises it
 BLOCK = 64
-
-
-@njit(cache=True, error_model="numpy")
-def _rotations(theta, n, c, s):
-    """c[l], s[l] = cos(l theta), sin(l theta) for l < n, by rotations (error ~l ulp)."""
-    rc, rs = math.cos(theta), math.sin(theta)
-    c[0], s[0] = 1.0, 0.0
-    for m in range(1, n):
-        c[m] = c[m - 1] * rc - s[m - 1] * rs
-        s[m] = s[m - 1] * rc + c[m - 1] * rs
+#: the offsets' tables' second step (:func:`mixture_cf`)
+STRIDE = 8
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -75,10 +68,13 @@ def _block_two_uniforms(A, L, P, T, it, C, S, x, cl, sl, re, im, o, first):
 
 
 @njit(cache=True, error_model="numpy")
-def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
+def mixture_cf(w, theta_c, W, s2, pw, k0, k1, skip, re_phi, mag):
     """phi[r, k - k0] = sum_j w[j] exp(-s2[j, r] t^2 / 2) prod_i sinc(W[j, r, i] t) exp(i k theta_c[j, r])
-    with t = k pw[r], for k0 <= k < k1 (the mixture's cf times exp(-i t a): theta_c = (c_j - a) pw),
-    and mag = |phi|. sinc(0) = 1; a zero half-width W is no term."""
+    with t = k pw[r], for k0 <= k < k1 (the mixture's cf times exp(-i t a): theta_c = (c_j - a) pw):
+    its real part into ``re_phi`` (all the COS coefficients use) and mag = |phi|. sinc(0) = 1; a
+    zero half-width W is no term. Returns how many values at k > 0 have mag <= skip[r] (the skip
+    rule's candidates: none, the usual case, spares its whole-array pass). (No complex output: its
+    imaginary half was 1/3 of the bytes written and read again by the trim.)"""
     J, R, nu = W.shape
     n = k1 - k0
     B = BLOCK
@@ -98,6 +94,7 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
     RS = np.empty(nu + 1)
     x = np.empty(nu + 1)
     it = np.empty(nb)        # 1 / t at the row's terms: one division per term, not one per sinc
+    low = 0
     for r in range(R):
         p = pw[r]
         re[:] = 0.0
@@ -107,19 +104,10 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
         for j in range(J):
             wj = w[j]
             alpha = 0.5 * s2[j, r] * p * p
-            L[0] = 1.0
             ratio = math.exp(-alpha)
             q = math.exp(-2.0 * alpha)
-            for m in range(1, B):
-                L[m] = L[m - 1] * ratio
-                ratio *= q
             t1 = math.exp(-2.0 * alpha * B)
             p1 = math.exp(-2.0 * alpha * k0)
-            T[0] = 1.0
-            P[0] = 1.0
-            for m in range(1, B):
-                T[m] = T[m - 1] * t1
-                P[m] = P[m - 1] * p1
             # the angles: 0 the phase, 1.. the uniforms' (those of a non-zero half-width)
             na = 1
             th[0] = theta_c[j, r]
@@ -128,8 +116,35 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
                     x[na] = 1.0 / W[j, r, i]
                     th[na] = W[j, r, i] * p
                     na += 1
+            # the offsets' tables: L[l] = exp(-alpha l^2) by ratios; T, P the powers and cl, sl the
+            # angles' rotations (cos, sin of l theta) by steps of 1 up to STRIDE, then of STRIDE from
+            # those (error ~l / STRIDE + STRIDE ulp): a chain of 64 dependent steps per table cost ~1/4
+            # of the kernel, steps STRIDE apart are independent (the compiler vectorises them)
+            L[0] = 1.0
+            for m in range(1, B):
+                L[m] = L[m - 1] * ratio
+                ratio *= q
+            T[0] = 1.0
+            P[0] = 1.0
+            for m in range(1, STRIDE + 1):
+                T[m] = T[m - 1] * t1
+                P[m] = P[m - 1] * p1
+            tD, pD = T[STRIDE], P[STRIDE]
+            for m in range(STRIDE + 1, B):
+                T[m] = T[m - STRIDE] * tD
+                P[m] = P[m - STRIDE] * pD
             for a in range(na):
-                _rotations(th[a], B, cl[a], sl[a])
+                ca, sa = cl[a], sl[a]
+                c1, s1 = math.cos(th[a]), math.sin(th[a])
+                ca[0], sa[0] = 1.0, 0.0
+                for m in range(1, STRIDE + 1):
+                    ca[m] = ca[m - 1] * c1 - sa[m - 1] * s1
+                    sa[m] = sa[m - 1] * c1 + ca[m - 1] * s1
+                cD, sD = ca[STRIDE], sa[STRIDE]
+                for m in range(STRIDE + 1, B):
+                    ca[m] = ca[m - STRIDE] * cD - sa[m - STRIDE] * sD
+                    sa[m] = sa[m - STRIDE] * cD + ca[m - STRIDE] * sD
+            for a in range(na):
                 if k0 == 0:          # (the first chunk: cos 0, sin 0 exactly, no calls)
                     C[a], S[a] = 1.0, 0.0
                 else:
@@ -174,9 +189,14 @@ def mixture_cf(w, theta_c, W, s2, pw, k0, k1, phi, mag):
                     c = C[a] * RC[a] - S[a] * RS[a]
                     S[a] = S[a] * RC[a] + C[a] * RS[a]
                     C[a] = c
+        sk = skip[r]
         for k in range(n):
-            phi[r, k] = complex(re[k], im[k])
-            mag[r, k] = math.sqrt(re[k] * re[k] + im[k] * im[k])
+            re_phi[r, k] = re[k]
+            m = math.sqrt(re[k] * re[k] + im[k] * im[k])
+            mag[r, k] = m
+            if m <= sk and k0 + k > 0:
+                low += 1
+    return low
 
 
 @njit(cache=True, error_model="numpy")
@@ -355,24 +375,25 @@ def table_input(Fk, r, L, m, K, z):
 
 
 @njit(cache=True, error_model="numpy")
-def series_trim(phi, scale, K, Fk):
-    """The COS coefficients of rows of cf values ``phi`` (rows x K, times exp(-i t a)) as the core
-    trims them: Fk[:, k] = scale Re phi_k up to the last |phi_k| > 1e-16 |phi_0| (at least 16
-    terms), Fk[:, 0] = scale, zeros beyond; returns the counts (rows,)."""
-    rows = phi.shape[0]
+def series_trim(re_phi, mag, scale, K, Fk):
+    """The COS coefficients of rows of cf values (rows x K, times exp(-i t a): their real parts
+    ``re_phi``, their moduli ``mag``, negative where the skip rule set phi to 0) as the core trims
+    them: Fk[:, k] = scale Re phi_k up to the last |phi_k| > 1e-16 |phi_0| (at least 16 terms),
+    Fk[:, 0] = scale, zeros beyond; returns the counts (rows,). ``Fk`` may be ``re_phi`` (in place)."""
+    rows = re_phi.shape[0]
     kt = np.empty(rows, dtype=np.int64)
     for i in range(rows):
-        th = 1e-16 * abs(phi[i, 0])
+        th = 1e-16 * abs(mag[i, 0])
         last = 1
         for k in range(K - 1, -1, -1):
-            if abs(phi[i, k]) > th:
+            if mag[i, k] > th:
                 last = k + 1
                 break
         n = max(16, last)
         kt[i] = n
         Fk[i, 0] = scale[i]
         for k in range(1, K):
-            Fk[i, k] = scale[i] * phi[i, k].real if k < n else 0.0
+            Fk[i, k] = scale[i] * re_phi[i, k] if k < n else 0.0
     return kt
 
 

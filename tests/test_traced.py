@@ -379,7 +379,7 @@ def test_kernel_tail_moments_are_the_cores():
     tails = traced_batch._Tails(m, R, s, k4)
     got = tails.moments(("+", 0.0), t)
     ps = np.empty(bk.KMAX + 3)
-    prob = [bk._prob_density(float(ti) if np.isfinite(ti) else 0.0, s[i], R[i], int(m[i]), ps)[0] for i, ti in enumerate(t)]
+    prob = [bk._prob_density(float(ti) if np.isfinite(ti) else 0.0, s[i], R, i, int(m[i]), ps)[0] for i, ti in enumerate(t)]
     edge = tails.edgeworth(np.where(np.isfinite(t), t, 0.0))
     for i, (ti, si, Ri) in enumerate(cases):
         if not np.isfinite(ti):
@@ -443,9 +443,9 @@ def test_kernel_quantile_inverts_the_cdf():
     z = stats.norm.ppf(0.975)
     for start in (np.nan, 3.5):
         for i in range(n):
-            q, ok = bk._quantile(0.975, z, s[i], R[i], int(m[i]), sd[i], start, ps)
+            q, ok = bk._quantile(0.975, z, s[i], R, i, int(m[i]), sd[i], start, ps)
             assert ok
-            assert abs(1.0 - bk._prob_density(q, s[i], R[i], int(m[i]), ps)[0] - 0.975) <= 1e-12
+            assert abs(1.0 - bk._prob_density(q, s[i], R, i, int(m[i]), ps)[0] - 0.975) <= 1e-12
             if m[i] == 0:
                 assert q == pytest.approx(z * s[i], rel=1e-14, abs=0)
 

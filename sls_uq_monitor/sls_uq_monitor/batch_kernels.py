@@ -35,6 +35,11 @@ FAIL_CLIP_FORM, FAIL_ERROR_FORM, FAIL_QUANTILE = 1, 2, 3
 #: the kinds of a closed-form clip plan (``_clip``; clip.clip_plan's "value", "phantom" over the
 #: input's coefficients, "bound" at lo / hi, "phantom" over scaled ones, "residual")
 PLAN_VALUE, PLAN_IDENTITY, PLAN_LO, PLAN_HI, PLAN_PHANTOM, PLAN_RESIDUAL = 0, 1, 2, 3, 4, 5
+#: forward's far-tail skip (:func:`_bound_moments`): where |t| - sum R_i > Z_FAR * s, D's tail
+#: beyond |t| is that of s Z beyond z > Z_FAR at most (the U_i are bounded), so by the Mills bounds
+#: P <= phi(z) / z < 1e-17, E_+ <= s phi(z) / z^2, E_+^2 <= 2 s^2 phi(z) / z^3 and the Edgeworth
+#: term's |f''| <= (z^2 - 1) phi(z) / s^3: all below 1e-16 of the quantities they enter, so zeros.
+Z_FAR = 8.5
 
 
 # ------------------------------------------------------------ the closed form's corner sums -----
@@ -56,15 +61,15 @@ def _psi(z, nmax, out):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _den(R, m):
+def _den(R, row, m):
     d = 1.0
     for i in range(m):
-        d *= 2.0 * R[i]
+        d *= 2.0 * R[row, i]
     return d
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _shift(t, R, m, mask):
+def _shift(t, R, row, m, mask):
     """The corner t + sum_i eps_i R_i of the sign choices eps_i = +1 where bit i of ``mask`` is
     set (else -1), and its stencil weight (-1)^(number of +1): without branches (eps_i R_i is
     exact, so the same sums as core.clip._corners)."""
@@ -72,14 +77,16 @@ def _shift(t, R, m, mask):
     sign = 1.0
     for i in range(m):
         eps = 2.0 * ((mask >> i) & 1) - 1.0
-        shift += eps * R[i]
+        shift += eps * R[row, i]
         sign *= -eps
     return shift, sign
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _corners(t, s, R, m, ps):
-    """For D = sum_i R_i U_i + s Z (m exact uniform terms R[:m], U_i on [-1, 1]) at a finite t:
+def _corners(t, s, R, row, m, ps):
+    """For D = sum_i R_i U_i + s Z (m exact uniform terms R[row, :m], U_i on [-1, 1]; the R's of
+    every function here are rows of a 2-d array: a view made per call costs two atomic reference
+    counts) at a finite t:
     (P(D > t), E(D - t)_+, E(D - t)_+^2, |d^4/dt^4 E(D - t)_+|), the last the Edgeworth term's
     derivative (0 without uniform terms or s = 0), all from one pass over the 2^m corners
     (core.clip._tail_moments_direct / _edgeworth_direct): sign * s^n Psi_n(corner / s) / n!,
@@ -87,6 +94,9 @@ def _corners(t, s, R, m, ps):
     (m >= 3), Psi_(-1) = phi / s, Psi_(-2) = z phi / s^2."""
     pos = s > 0.0
     ss = s if pos else 1.0
+    if m == 0 and pos:   # Gaussian: the one corner's sums directly (the same numbers, no powers)
+        _psi(t / ss, 2, ps)
+        return ps[0], ss * ps[1], (ss * ss) * ps[2], 0.0
     c0 = ss ** m / _FACT[m]
     c1 = ss ** (m + 1) / _FACT[m + 1]
     c2 = ss ** (m + 2) / _FACT[m + 2]
@@ -96,7 +106,7 @@ def _corners(t, s, R, m, ps):
     a2 = 0.0
     ae = 0.0
     for mask in range(1 << m):
-        shift, sign = _shift(t, R, m, mask)
+        shift, sign = _shift(t, R, row, m, mask)
         if pos:
             z = shift / ss
             ph = _psi(z, m + 2, ps)
@@ -121,16 +131,16 @@ def _corners(t, s, R, m, ps):
             a2 += sign * (y ** (m + 2) / _FACT[m + 2])
     if m == 0:   # no uniform term: s = 0 is a point mass at 0
         return (a0 if pos else (1.0 if t < 0.0 else 0.0)), a1, 2.0 * a2, 0.0
-    d = _den(R, m)
+    d = _den(R, row, m)
     return a0 / d, a1 / d, 2.0 * a2 / d, (abs(ae / d) if pos else 0.0)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _var_d(s, R):
-    """Var D = s^2 + sum R_i^2 / 3 (the row R zero beyond its exact terms)."""
+def _var_d(s, R, row):
+    """Var D = s^2 + sum R_i^2 / 3 (the row R[row] zero beyond its exact terms)."""
     a = 0.0
-    for j in range(R.shape[0]):
-        a += R[j] * R[j]
+    for j in range(R.shape[1]):
+        a += R[row, j] * R[row, j]
     return s * s + a / 3.0
 
 
@@ -152,7 +162,7 @@ def corner_sums(at, s, R, m, k4, p0, p1, p2, edge):
         if not math.isfinite(at[i]):
             p0[i] = p1[i] = p2[i] = edge[i] = 0.0
             continue
-        a, b, c, e = _corners(at[i], s[i], R[i], m[i], ps)
+        a, b, c, e = _corners(at[i], s[i], R, i, m[i], ps)
         p0[i] = a
         p1[i] = b
         p2[i] = c
@@ -163,11 +173,11 @@ def corner_sums(at, s, R, m, k4, p0, p1, p2, edge):
 def signed_moments(t, p, e1, e2, s, R, o0, o1, o2):
     """_from_abs per row: the tail moments at t from those at |t|."""
     for i in range(t.shape[0]):
-        o0[i], o1[i], o2[i] = _from_abs(t[i], p[i], e1[i], e2[i], _var_d(s[i], R[i]))
+        o0[i], o1[i], o2[i] = _from_abs(t[i], p[i], e1[i], e2[i], _var_d(s[i], R, i))
 
 
-@njit(cache=True, error_model="numpy")
-def _prob_density(t, s, R, m, ps):
+@njit(cache=True, error_model="numpy", inline="always")
+def _prob_density(t, s, R, row, m, ps):
     """(P(D > t), density of D at t) of one form: one corner sum for both (the density is the
     same stencil one order lower: -d/dt P(D > t)); the density clipped at 0."""
     pos = s > 0.0
@@ -182,7 +192,7 @@ def _prob_density(t, s, R, m, ps):
     p = 0.0
     f = 0.0
     for mask in range(1 << m):
-        shift, sign = _shift(t, R, m, mask)
+        shift, sign = _shift(t, R, row, m, mask)
         if pos:
             _psi(shift / ss, m, ps)
             p += sign * (cp * ps[m])
@@ -191,12 +201,20 @@ def _prob_density(t, s, R, m, ps):
             y = max(-shift, 0.0)
             p += sign * (y ** m / _FACT[m])
             f += sign * ((1.0 if y > 0.0 else 0.0) if m == 1 else y ** (m - 1) / _FACT[m - 1])
-    d = _den(R, m)
+    d = _den(R, row, m)
     return p / d, max(f / d, 0.0)
 
 
-@njit(cache=True, error_model="numpy")
-def _quantile(u, z, s, R, m, sd, start, ps):
+@njit(cache=True, error_model="numpy", inline="always")
+def _prob(t, s, R, row, m, ps):
+    """P(D > t) of one form (:func:`_prob_density`'s first; Gaussian: one erfc, no density)."""
+    if m == 0 and s > 0.0:
+        return 0.5 * math.erfc(t / s * 0.7071067811865476)
+    return _prob_density(t, s, R, row, m, ps)[0]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _quantile(u, z, s, R, row, m, sd, start, ps):
     """(Q_D(u), converged) of one form (``z``: the standard normal quantile of u): closed form
     without exact uniform terms; otherwise Newton on the closed-form cdf, safeguarded by bisection
     inside [-(sum R + 9 s), sum R + 9 s], until |F(q) - u| <= 1e-12, from start * sd (``start``:
@@ -206,12 +224,12 @@ def _quantile(u, z, s, R, m, sd, start, ps):
     target = 1.0 - u
     b = 9.0 * s
     for j in range(m):
-        b += R[j]
+        b += R[row, j]
     a = -b
     t = min(max((z if math.isnan(start) else start) * sd, a), b)
     err = 1.0
     for _ in range(30):
-        P, f = _prob_density(t, s, R, m, ps)
+        P, f = _prob_density(t, s, R, row, m, ps)
         err = P - target
         if abs(err) <= 1e-12:
             break
@@ -222,7 +240,7 @@ def _quantile(u, z, s, R, m, sd, start, ps):
         newton = t + err / (f if f > 0.0 else 1.0)
         t = newton if (f > 0.0 and a <= newton <= b) else 0.5 * (a + b)
     else:
-        err = _prob_density(t, s, R, m, ps)[0] - target
+        err = _prob_density(t, s, R, row, m, ps)[0] - target
     return t, abs(err) <= 1e-10
 
 
@@ -235,7 +253,7 @@ def _clip(c, var, k4, bound, lo, hi, mlo, mhi, var_d):
     (P(v < lo), P(v > hi), E clip(v), Var clip(v)), and the plan's kind (PLAN_*: clip_plan's
     "value", "phantom" with the coefficients kept / scaled, "bound" at lo / hi, "residual") with
     the W1 error unit its new source carries (a residual's: beyond RESIDUAL_ERR_UNIT). ``mlo`` / ``mhi``: the corner sums
-    (P, E_+, E_+^2, Edgeworth term) at |lo - c| / |hi - c| (unread for an infinite bound)."""
+    (P, E_+, E_+^2, Edgeworth term) at |lo - c| / |hi - c| (tuples; unread for an infinite bound)."""
     sd = math.sqrt(var)
     tl = lo - c
     th = hi - c
@@ -292,7 +310,8 @@ def clip_rows(c, var, s, R, k4, bound, lo, hi, mlo, mhi, eg, beta, sr, pl, pu, e
     """_clip per row: mlo / mhi (4, rows), the corner sums at |lo - c| / |hi - c|."""
     for i in range(c.shape[0]):
         eg[i], beta[i], sr[i], pl[i], pu[i], eg_lin[i], var_g[i], _, _ = _clip(
-            c[i], var[i], k4[i], bound[i], lo[i], hi[i], mlo[:, i], mhi[:, i], _var_d(s[i], R[i]))
+            c[i], var[i], k4[i], bound[i], lo[i], hi[i], (mlo[0, i], mlo[1, i], mlo[2, i], mlo[3, i]),
+            (mhi[0, i], mhi[1, i], mhi[2, i], mhi[3, i]), _var_d(s[i], R, i))
 
 
 # ------------------------------------------------------------------ the forms' uniform terms -----
@@ -309,15 +328,15 @@ def _push(top, x, k):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _select(var, top, s4, k, Rw):
+def _select(var, top, s4, k, Rw, row):
     """core.clip._form_stats' choice for one form from its k largest squared uniform terms
     ``top`` (descending, 0 where fewer) and ``s4`` = 1.2 * the sum of all their squares
     (|kappa_4|): the fewest exact terms whose Edgeworth bound meets CLIP_CLOSED_REL * std, else
     the last of them (all positive ones, at most k) with its bound, which the caller then finds
     above the target. Returns (exact terms m, s_rest, bound, k4 of the rest); their half-widths
-    into Rw (zero beyond m)."""
-    for j in range(Rw.shape[0]):
-        Rw[j] = 0.0
+    into Rw[row] (zero beyond m)."""
+    for j in range(Rw.shape[1]):
+        Rw[row, j] = 0.0
     if not top[0] > 0.0:   # no uniform term: Gaussian
         return 0, math.sqrt(var), 0.0, 0.0
     npos = 0
@@ -341,7 +360,7 @@ def _select(var, top, s4, k, Rw):
             b = math.inf
         if b <= target or mm == npos:
             for j in range(mm):
-                Rw[j] = SQRT3 * math.sqrt(top[j])
+                Rw[row, j] = SQRT3 * math.sqrt(top[j])
             return mm, math.sqrt(rest2), b, k4
     return 0, math.sqrt(var), 0.0, 0.0   # not reached (npos >= 1)
 
@@ -357,7 +376,7 @@ def form_stats(var, au2, k, mex, Rw, s_rest, bound, k4o):
             x = au2[i, j]
             s4 += x * x
             _push(top, x, k)
-        mex[i], s_rest[i], bound[i], k4o[i] = _select(var[i], top, 1.2 * s4, k, Rw[i])
+        mex[i], s_rest[i], bound[i], k4o[i] = _select(var[i], top, 1.2 * s4, k, Rw, i)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -504,25 +523,25 @@ def _advance(U, M, n_old, ncol, K, kn, usd, Wn, k, top_e, top_c, s4_c, fold, row
 
 # ------------------------------------------------------------------ the tick's Gaussian algebra -----
 @njit(cache=True, error_model="numpy", inline="always")
-def _form_moments(w, c0, reg_c, G, mu_n, var_n):
-    """Mean and variance of the form c0 + w[:R] . registers + w[R] * noise: registers with means
-    reg_c (R,) and covariance G (R, R), noise mean mu_n, variance var_n."""
+def _form_moments(win, f, c0, reg_c, G, mu_n, var_n):
+    """Mean and variance of the form c0 + w[:R] . registers + w[R] * noise (w = win[f]): registers
+    with means reg_c (R,) and covariance G (R, R), noise mean mu_n, variance var_n."""
     nR = reg_c.shape[0]
     a = 0.0
     for r in range(nR):
-        a += w[r] * reg_c[r]
-    c = c0 + a + w[nR] * mu_n
+        a += win[f, r] * reg_c[r]
+    c = c0 + a + win[f, nR] * mu_n
     v = 0.0
     for s in range(nR):
         t = 0.0
         for r in range(nR):
-            t += w[r] * G[r, s]
-        v += t * w[s]
-    return c, v + w[nR] * w[nR] * var_n
+            t += win[f, r] * G[r, s]
+        v += t * win[f, s]
+    return c, v + win[f, nR] * win[f, nR] * var_n
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, cov, keep, kn, A, T):
+def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nc, nV, mean, cov, keep, kn, A, T):
     """A tick's outputs (the traced program's affine maps) with its clips linearised (clip j ~
     eg + beta (input - its mean) + sr * residual): mean (out,) and covariance (out, out) of the
     outputs from the registers' means reg_c (R,) and covariance G (R, R) and the noise (mean
@@ -530,10 +549,9 @@ def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, 
     read); and the outputs' weights on the registers and the noise for the first
     R + 1 outputs (the registers and the error): keep (R + 1, R), kn (R + 1,). W (out, R + 1 +
     clips), C (out,); win (inputs, R + 1): the clips' input forms' weights, clip_in: each clip's
-    input; beta, eg, sr (clips,); A (out, R + 1), T (out, R): scratch."""
+    input; beta, eg, sr (the first nc: the clips); A (out, R + 1), T (out, R): scratch."""
     nO = W.shape[0]
     nR = reg_c.shape[0]
-    nc = clip_in.shape[0]
     for o in range(nO):
         for c in range(nR + 1):
             A[o, c] = W[o, c]
@@ -576,6 +594,25 @@ def _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nV, mean, 
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _load(i, W, C, win, c0, clip_in, lo, hi, Wc, Cc, winc, c0c, cic, loc, hic):
+    """Set i's program (forward's arrays) into the scratch Wc .. hic, once per program and set:
+    views made per tick cost two atomic reference counts each. Returns (forms, clips)."""
+    for o in range(W.shape[1]):
+        Cc[o] = C[i, o]
+        for c in range(W.shape[2]):
+            Wc[o, c] = W[i, o, c]
+    for f in range(win.shape[1]):
+        c0c[f] = c0[i, f]
+        for c in range(win.shape[2]):
+            winc[f, c] = win[i, f, c]
+    for j in range(clip_in.shape[0]):
+        cic[j] = clip_in[j]
+        loc[j] = lo[i, j]
+        hic[j] = hi[i, j]
+    return win.shape[1], clip_in.shape[0]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _form_scratch(nf, ncl):
     """Per clip form (nf forms, ncl clips): mean, variance, std, exact uniform terms, their
     half-widths, rest std, bound, k4, Var D; and the corner-sum memo per distinct finite bound
@@ -586,12 +623,14 @@ def _form_scratch(nf, ncl):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps):
+def _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps, zfar):
     """The corner sums (P, E_+, E_+^2, Edgeworth term) of clip form j (mean c, rest std fs[j],
     exact half-widths fR[j, :fm[j]], rest fourth cumulant fk4[j]) at |lo - c| and |hi - c|:
     computed once per distinct finite bound of the form (memo nb / bval / bmom), the rows
-    returned for _clip (an infinite bound's row is unread)."""
-    mlo = mhi = bmom[j, 0]
+    returned for _clip (an infinite bound's row is unread). Zeros where |t| - sum R > zfar * s
+    (forward: Z_FAR's rigorous bound; inf: never). Tuples, not views of bmom: a view made in the
+    tick loop costs two atomic reference counts."""
+    mlo = mhi = (0.0, 0.0, 0.0, 0.0)
     for side in range(2):
         b = lo if side == 0 else hi
         if not math.isfinite(b - c):
@@ -604,15 +643,22 @@ def _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps):
             hit = nb[j]
             nb[j] += 1
             bval[j, hit] = b
-            a0, a1, a2, ae = _corners(abs(b - c), fs[j], fR[j], fm[j], ps)
+            at = abs(b - c)
+            for q in range(fm[j]):
+                at -= fR[j, q]
+            if at > zfar * fs[j]:
+                a0 = a1 = a2 = ae = 0.0
+            else:
+                a0, a1, a2, ae = _corners(abs(b - c), fs[j], fR, j, fm[j], ps)
             bmom[j, hit, 0] = a0
             bmom[j, hit, 1] = a1
             bmom[j, hit, 2] = a2
             bmom[j, hit, 3] = fk4[j] / 24.0 * ae
+        row = (bmom[j, hit, 0], bmom[j, hit, 1], bmom[j, hit, 2], bmom[j, hit, 3])
         if side == 0:
-            mlo = bmom[j, hit]
+            mlo = row
         else:
-            mhi = bmom[j, hit]
+            mhi = row
     return mlo, mhi
 
 
@@ -632,7 +678,6 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
     Writes set i's summaries into out[:, idx[i], :] (traced_batch.SUMMARY_FIELDS' order);
     a set whose forms leave the closed form stops there: fail_tick[i], fail_code[i]. approx[i]:
     some clip kept more than the core's CLIP_EXACT_UNIFORMS exact uniform terms."""
-    m = W1.shape[0]
     nR = W1.shape[2] - 1 - clip_in1.shape[0]
     nu = usd.shape[0]
     nf = win1.shape[1]
@@ -654,7 +699,7 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
     sr = np.empty(ncx)
     fc, fvar, fsd, fmex, fR, fs, fbound, fk4, fvd, nb, bval, bmom = _form_scratch(nfx, ncx)
     ftop = np.empty(KMAX)
-    eR = np.empty(KMAX)
+    eR = np.empty((1, KMAX))   # the error's exact half-widths (row 0)
     # the registers' uniform coefficients (_advance) and their scratch
     U = np.empty((nR, cap))
     M = np.empty((nR, nR))
@@ -667,6 +712,37 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
     Mn = np.empty((nR, nR))
     V = np.empty((1 + nf, nR))
     Wn = np.empty((nf, nR))
+    Wc = np.empty((nO, max(W0.shape[2], W1.shape[2])))
+    Cc = np.empty(nO)
+    win = np.empty((nfx, nR + 1))
+    c0 = np.empty(nfx)
+    clip_in = np.empty(ncx, dtype=np.int64)
+    lo_ = np.empty(ncx)
+    hi_ = np.empty(ncx)
+    _sets(idx, n, within, mu_n, var_n, usd, z975, (W0, C0, win0, c00, clip_in0, lo0, hi0),
+          (W1, C1, win1, c01, clip_in1, lo1, hi1), pc0, pc1, out, fail_tick, fail_code, approx,
+          (ps, reg_c, G, mean, cov, keep, kn, A, T, eg, beta, sr, ftop, eR),
+          (fc, fvar, fsd, fmex, fR, fs, fbound, fk4, fvd, nb, bval, bmom),
+          (U, M, top_e, top_c, s4_c, rows, buf, cand, Mn, V, Wn),
+          (Wc, Cc, win, c0, clip_in, lo_, hi_))
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _sets(idx, n, within, mu_n, var_n, usd, z975, prog0, prog1, pc0, pc1, out, fail_tick, fail_code, approx,
+          tick, forms, unif, cur):
+    """:func:`forward`'s loop over the sets and ticks, on its scratch (the tuples): compiled
+    without reference counting, which costs two atomic operations per array view or alias the
+    inlined helpers make (measured: half the time of the Gaussian tick)."""
+    W0, C0, win0, c00, clip_in0, lo0, hi0 = prog0
+    W1, C1, win1, c01, clip_in1, lo1, hi1 = prog1
+    ps, reg_c, G, mean, cov, keep, kn, A, T, eg, beta, sr, ftop, eR = tick
+    fc, fvar, fsd, fmex, fR, fs, fbound, fk4, fvd, nb, bval, bmom = forms
+    U, M, top_e, top_c, s4_c, rows, buf, cand, Mn, V, Wn = unif
+    Wc, Cc, win, c0, clip_in, lo_, hi_ = cur
+    m = W1.shape[0]
+    nR = W1.shape[2] - 1 - clip_in1.shape[0]
+    nu = usd.shape[0]
+    nf = win1.shape[1]
     for i in range(m):
         o = idx[i]
         reg_c[:] = 0.0
@@ -685,20 +761,16 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
         q_last = math.nan
         for k in range(n):
             first = k == 0
-            W = W0[i] if first else W1[i]
-            C = C0[i] if first else C1[i]
-            win = win0[i] if first else win1[i]
-            c0 = c00[i] if first else c01[i]
-            clip_in = clip_in0 if first else clip_in1
-            lo_ = lo0[i] if first else lo1[i]
-            hi_ = hi0[i] if first else hi1[i]
+            if first:
+                nfk, nck = _load(i, W0, C0, win0, c00, clip_in0, lo0, hi0, Wc, Cc, win, c0, clip_in, lo_, hi_)
+            elif k == 1:
+                nfk, nck = _load(i, W1, C1, win1, c01, clip_in1, lo1, hi1, Wc, Cc, win, c0, clip_in, lo_, hi_)
             pc = pc0 if first else pc1
             code = 0
             # the clips' input forms: moments, uniform terms (the registers' from the last tick's
             # _advance, plus the tick's noise), the core's exact-term choice
-            for jf in range(win.shape[0]):
-                w = win[jf]
-                cv, vv = _form_moments(w, c0[jf], reg_c, G, mu_n, var_n)
+            for jf in range(nfk):
+                cv, vv = _form_moments(win, jf, c0[jf], reg_c, G, mu_n, var_n)
                 if nu:
                     s4 = 0.0
                     for j in range(KMAX):
@@ -706,13 +778,14 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
                     if not first:
                         s4 = s4_c[jf]
                     for t in range(nu):
-                        a = w[nR] * usd[t]
+                        a = win[jf, nR] * usd[t]
                         x = a * a
                         s4 += x * x
                         _push(ftop, x, KMAX)
-                    mex, s_rest, bnd, k4 = _select(vv, ftop, 1.2 * s4, KMAX, fR[jf])
+                    mex, s_rest, bnd, k4 = _select(vv, ftop, 1.2 * s4, KMAX, fR, jf)
                 else:
-                    fR[jf, :] = 0.0
+                    for j in range(KMAX):
+                        fR[jf, j] = 0.0
                     mex, s_rest, bnd, k4 = 0, math.sqrt(vv), 0.0, 0.0
                 if not (vv > 0.0 and bnd <= _CLOSED_REL * math.sqrt(max(vv, 0.0))):
                     code = FAIL_CLIP_FORM
@@ -720,24 +793,24 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
                 if mex > _EXACT_UNIFORMS:
                     approx[i] = True
                 fc[jf], fvar[jf], fsd[jf], fmex[jf], fs[jf] = cv, vv, math.sqrt(vv), mex, s_rest
-                fbound[jf], fk4[jf], fvd[jf], nb[jf] = bnd, k4, _var_d(s_rest, fR[jf]), 0
+                fbound[jf], fk4[jf], fvd[jf], nb[jf] = bnd, k4, _var_d(s_rest, fR, jf), 0
             if code:
                 fail_tick[i], fail_code[i] = k, code
                 break
             # the clips, each form's corner sums once per distinct finite bound
             pj = -1
             p_l = p_u = p_eg = p_vg = p_lo = p_hi = 0.0
-            for jj in range(clip_in.shape[0]):
+            for jj in range(nck):
                 j = clip_in[jj]
                 lo = lo_[jj]
                 hi = hi_[jj]
-                mlo, mhi = _bound_moments(j, fc[j], lo, hi, fs, fR, fmex, fk4, nb, bval, bmom, ps)
+                mlo, mhi = _bound_moments(j, fc[j], lo, hi, fs, fR, fmex, fk4, nb, bval, bmom, ps, Z_FAR)
                 eg[jj], beta[jj], sr[jj], cpl, cpu, ceg, cvg, _, _ = _clip(fc[j], fvar[j], fk4[j], fbound[j], lo, hi,
                                                                            mlo, mhi, fvd[j])
                 if jj == pc:
                     pj, p_l, p_u, p_eg, p_vg, p_lo, p_hi = j, cpl, cpu, ceg, cvg, lo, hi
             # the outputs: the registers, the error, the power
-            _outputs(W, C, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nR + 1 if pc >= 0 else nR + 2,
+            _outputs(Wc, Cc, reg_c, G, mu_n, var_n, beta, eg, sr, win, clip_in, nck, nR + 1 if pc >= 0 else nR + 2,
                      mean, cov, keep, kn, A, T)
             ce = mean[nR]
             ve = max(cov[nR, nR], 0.0)
@@ -747,21 +820,21 @@ def forward(idx, n, within, mu_n, var_n, usd, z975,
             if nu:
                 n_old, ncol, s4_e = _advance(U, M, n_old, ncol, keep, kn, usd, Wn, KMAX, top_e, top_c, s4_c,
                                              (k + 1) % FOLD_TICKS == 0, rows, buf, cand, Mn, V)
-                mex, s_rest, bnd, k4 = _select(ve, top_e, 1.2 * s4_e, KMAX, eR)
+                mex, s_rest, bnd, k4 = _select(ve, top_e, 1.2 * s4_e, KMAX, eR, 0)
             else:
-                eR[:] = 0.0
+                for j in range(KMAX):
+                    eR[0, j] = 0.0
                 mex, s_rest, bnd, k4 = 0, math.sqrt(ve), 0.0, 0.0
             if not (ve > 0.0 and bnd <= _CLOSED_REL * math.sqrt(ve)):
                 fail_tick[i], fail_code[i] = k, FAIL_ERROR_FORM
                 break
-            out[2, o, k] = 1.0 - _prob_density(within - ce, s_rest, eR, mex, ps)[0] \
-                - _prob_density(within + ce, s_rest, eR, mex, ps)[0]
+            out[2, o, k] = 1.0 - _prob(within - ce, s_rest, eR, 0, mex, ps) - _prob(within + ce, s_rest, eR, 0, mex, ps)
             if pj >= 0:   # the power's clip: its exact clipped law, closed form
                 out[3, o, k] = p_eg
                 out[4, o, k] = math.sqrt(p_vg)
                 out[7, o, k] = p_l + p_u
                 # D is symmetric: Q(0.025) = -Q(0.975); Newton from the last tick's (in units of std)
-                q, conv = _quantile(0.975, z975, fs[pj], fR[pj], fmex[pj], fsd[pj], q_last, ps)
+                q, conv = _quantile(0.975, z975, fs[pj], fR, pj, fmex[pj], fsd[pj], q_last, ps)
                 q_last = q / fsd[pj] if fsd[pj] > 0.0 else math.nan
                 out[5, o, k] = min(max(fc[pj] - q, p_lo), p_hi)
                 out[6, o, k] = min(max(fc[pj] + q, p_lo), p_hi)
@@ -929,11 +1002,11 @@ def single_run(n, mu_n, sd_n, unif_n,
                         a2 = row[col] * row[col]
                         s4 += a2 * a2
                         _push(top, a2, K)
-            mex, s_rest, bnd, k4 = _select(var, top, 1.2 * s4, K, fR[j])
+            mex, s_rest, bnd, k4 = _select(var, top, 1.2 * s4, K, fR, j)
             if var > 0.0 and not bnd <= _CLOSED_REL * math.sqrt(var):
                 return ncol, k, FAIL_CLIP_FORM
             cinp[j], fvar[j], fs[j], fm[j] = c, var, s_rest, mex
-            fbound[j], fk4[j], fvd[j], nb[j] = bnd, k4, _var_d(s_rest, fR[j]), 0
+            fbound[j], fk4[j], fvd[j], nb[j] = bnd, k4, _var_d(s_rest, fR, j), 0
         if pj >= 0:
             PIc[k] = cinp[pj]
         # the clips in the tape's order, each plan's new source registered at its point
@@ -949,7 +1022,7 @@ def single_run(n, mu_n, sd_n, unif_n,
                 ccon[i] = min(max(c, lo), hi)
                 continue
             # the corner sums at each distinct finite bound, once per form
-            mlo, mhi = _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps)
+            mlo, mhi = _bound_moments(j, c, lo, hi, fs, fR, fm, fk4, nb, bval, bmom, ps, math.inf)
             eg, beta, sr, _, _, _, _, plan, err = _clip(c, var, fk4[j], fbound[j], lo, hi, mlo, mhi, fvd[j])
             bet[i] = 0.0 if plan == PLAN_LO or plan == PLAN_HI else (1.0 if plan == PLAN_IDENTITY else beta)
             ccon[i] = eg

@@ -36,9 +36,11 @@ FAIL_CLIP_FORM, FAIL_ERROR_FORM, FAIL_QUANTILE = 1, 2, 3
 #: input's coefficients, "bound" at lo / hi, "phantom" over scaled ones, "residual")
 PLAN_VALUE, PLAN_IDENTITY, PLAN_LO, PLAN_HI, PLAN_PHANTOM, PLAN_RESIDUAL = 0, 1, 2, 3, 4, 5
 #: forward's far-tail skip (:func:`_bound_moments`): where |t| - sum R_i > Z_FAR * s, D's tail
-#: beyond |t| is that of s Z beyond z > Z_FAR at most (the U_i are bounded), so by the Mills bounds
-#: P <= phi(z) / z < 1e-17, E_+ <= s phi(z) / z^2, E_+^2 <= 2 s^2 phi(z) / z^3 and the Edgeworth
-#: term's |f''| <= (z^2 - 1) phi(z) / s^3: all below 1e-16 of the quantities they enter, so zeros.
+#: beyond |t| is at most that of s Z beyond z > Z_FAR (the U_i are bounded), so by the Mills bounds
+#: P <= phi(z) / z < 1e-17, E_+ <= s phi(z) / z^2, E_+^2 <= 2 s^2 phi(z) / z^3 (< 1e-16 of the
+#: means and variances they enter) and the Edgeworth term k4 / 24 |f''| <= k4 / 24 (z^2 - 1)
+#: phi(z) / s^3 (forward reads it only for the residual's "value" test, a residual < 1e-13 std):
+#: zeros instead.
 Z_FAR = 8.5
 
 

@@ -393,8 +393,9 @@ def _row_stats(a, n, top, k, cand):
     s1 = 0.0
     s2 = 0.0
     s3 = 0.0
+    nc = 0
     j = 0
-    while j + 4 <= n:
+    while j + 4 <= n:   # one pass: the sums and the candidates (stored always, kept where >= thr)
         x0 = a[j] * a[j]
         x1 = a[j + 1] * a[j + 1]
         x2 = a[j + 2] * a[j + 2]
@@ -403,17 +404,21 @@ def _row_stats(a, n, top, k, cand):
         s1 += x1 * x1
         s2 += x2 * x2
         s3 += x3 * x3
+        cand[nc] = x0
+        nc += x0 >= thr
+        cand[nc] = x1
+        nc += x1 >= thr
+        cand[nc] = x2
+        nc += x2 >= thr
+        cand[nc] = x3
+        nc += x3 >= thr
         j += 4
     while j < n:
         x0 = a[j] * a[j]
         s0 += x0 * x0
+        cand[nc] = x0
+        nc += x0 >= thr
         j += 1
-    nc = 0
-    for j in range(n):
-        x = a[j] * a[j]
-        if x >= thr:
-            cand[nc] = x
-            nc += 1
     top[:] = 0.0
     if nc < k and thr > 0.0:
         for j in range(n):
@@ -428,7 +433,7 @@ def _row_stats(a, n, top, k, cand):
 FOLD_TICKS = 16
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _advance(U, M, n_old, ncol, K, kn, usd, Wn, k, top_e, top_c, s4_c, fold, rows, buf, cand, Mn, V):
     """One tick of one set's registers' uniform coefficients. Their std-scaled coefficients on the
     uniform sources so far are M @ U[:, j] for the n_old "old" sources j < n_old (U stored at the

@@ -221,7 +221,12 @@ def test_exact_loop_analysis_matches_monte_carlo(name):
 # Z_j plus an independent remainder, so every later tick's power loses the one-sided jumps the
 # true loop has (t(5), k = 199: skewness -0.12 vs -0.35 in 2e5-sample MC, kurtosis 4.8 vs 6.2).
 # Measured ratios W1 / sampling error of the power (4e5 samples, k = 140): 8.9 with the
-# anti-windup, 0.9 without its feedback; the error stays ~1.3 in both.
+# anti-windup, 0.9 without its feedback; the error stays ~1.3 in both. What law the remainder
+# needs, measured by Monte Carlo emulations of the linearised loop
+# (docs/experiments/anti_windup_remainder.py, k = 140): an independent remainder of its own true
+# marginal law is worse than the Gaussian one (7.3 vs 5.2); its conditional mean given Z_j plus an
+# independent Gaussian rest, each tick's folded back into an independent Gaussian after 30 ticks,
+# is at 1.15 (t(5) k = 199: 1.75).
 LONG_ITER = 141
 LONG_M = 400_000
 

@@ -223,13 +223,13 @@ class _CharFunction:
         t = np.asarray(t, dtype=float)
         log_b = _kernels().log_bound(np.ascontiguousarray(t.reshape(-1)), self.s2, self.w, self.w2cum,
                                      self.logw_tail, SINC_SWITCH, self._bgroups)
-        return np.exp(log_b).reshape(t.shape)
+        return _kernels().exp_values(log_b).reshape(t.shape)
 
     def chunk_bound(self, k0, k1, width):
         """(t_k = k pi / width for k0 <= k < k1, the bound there; 1 at t = 0) in one call."""
         t, log_b = _kernels().chunk_log_bound(k0, k1, width, self.s2, self.w, self.w2cum, self.logw_tail,
                                               SINC_SWITCH, self._bgroups)
-        return t, np.exp(log_b)
+        return t, _kernels().exp_values(log_b)
 
 
 _NO_EXP_POLY = (0.0, _EMPTY)     # a table group's (beta, poly): evaluated from the table's cells

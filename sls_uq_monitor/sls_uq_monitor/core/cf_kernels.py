@@ -651,6 +651,17 @@ def np_abs(z):
 
 
 @njit(cache=True)
+def exp_values(x):
+    """np.exp of a float array with libm's exp, as the compiled loops take it: on a CPU with
+    AVX-512 numpy's exp is its own SIMD kernel, which differs from libm in the last bit for some
+    values (the Python reference loop then no longer matched the compiled one bit for bit)."""
+    out = np.empty(x.size)
+    for k in range(x.size):
+        out[k] = math.exp(x[k])
+    return out
+
+
+@njit(cache=True)
 def abs_values(phi):
     """np.abs of a complex array, bit for bit (:func:`np_abs`)."""
     out = np.empty(phi.size)

@@ -739,7 +739,9 @@ def _sets(idx, n, within, mu_n, var_n, usd, z975, prog0, prog1, pc0, pc1, out, f
           tick, forms, unif, cur):
     """:func:`forward`'s loop over the sets and ticks, on its scratch (the tuples): compiled
     without reference counting, which costs two atomic operations per array view or alias the
-    inlined helpers make (measured: half the time of the Gaussian tick)."""
+    inlined helpers make (measured: half the time of the Gaussian tick). ``_nrt=False`` is a private
+    numba option (checked with the pinned numba 0.68.1): this function must allocate nothing and
+    take only arrays its caller keeps alive; tests/test_traced.py's batch tests check its results."""
     W0, C0, win0, c00, clip_in0, lo0, hi0 = prog0
     W1, C1, win1, c01, clip_in1, lo1, hi1 = prog1
     ps, reg_c, G, mean, cov, keep, kn, A, T, eg, beta, sr, ftop, eR = tick

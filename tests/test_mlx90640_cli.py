@@ -172,7 +172,7 @@ def test_pixel_temperatures_equals_pixel_temperature(params, frames):
         assert t == pytest.approx(mlx.pixel_temperature(params, list(frame_of(frames, p)), p, 0.94, 18.0), abs=1e-12)
 
 
-def test_all_pixels_table_and_json(capsys, params, frames):
+def test_all_pixels_table_and_json(capsys, params, frames, tmp_path):
     rs = run_json(capsys, "--all")
     img = mlx.temperatures(params, frames, 0.95).reshape(-1)
     assert isinstance(rs, list) and [r["pixel"] for r in rs] == list(range(768))
@@ -188,19 +188,13 @@ def test_all_pixels_table_and_json(capsys, params, frames):
     row = lines[1 + PIX].split()
     assert int(row[0]) == PIX and row[-1] == "exact" and abs(float(row[3]) - img[PIX]) < 1e-3
     # one frame: only its subpage's pixels
-    path = _write_frames(frames[1:])
+    path = _write_frames(frames[1:], tmp_path)
     rs = run_json(capsys, "--all", "--frame", path)
     assert [r["pixel"] for r in rs] == [int(p) for p in np.flatnonzero(mlx.pixel_subpage(np.arange(768)) == 0)]
 
 
-_TMP = {}
-
-
-def _write_frames(frs):
-    import tempfile
-    d = _TMP.setdefault("d", tempfile.mkdtemp(prefix="mlx_cli_"))
-    path = f"{d}/frames{len(_TMP)}.csv"
-    _TMP[path] = True
+def _write_frames(frs, directory):
+    path = f"{directory}/frames.csv"
     with open(path, "w") as f:
         for fr in frs:
             f.write(",".join(str(int(w)) for w in fr) + "\n")
@@ -284,11 +278,11 @@ def test_bad_options_are_exit_2(capsys, argv, match):
     assert rc == 2 and match in err, err
 
 
-def test_unknown_option_and_a_pixel_of_the_missing_subpage(capsys, frames):
+def test_unknown_option_and_a_pixel_of_the_missing_subpage(capsys, frames, tmp_path):
     with pytest.raises(SystemExit) as exc:
         cli.main(["mlx90640", "--bogus"])
     assert exc.value.code == 2 and "unrecognized arguments: --bogus" in capsys.readouterr().err
-    path = _write_frames(frames[1:])                            # subpage 0 only
+    path = _write_frames(frames[1:], tmp_path)                  # subpage 0 only
     rc, _, err = run(capsys, "--frame", path, "--pixel", "401")
     assert rc == 2 and "pixel 401 is not measured in the given frame(s) (subpages [0])" in err
 

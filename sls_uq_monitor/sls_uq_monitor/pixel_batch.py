@@ -1444,8 +1444,8 @@ class PixelLaw:
         return self._std
 
     def quantile(self, q):
-        qa = q if type(q) is np.ndarray and q.dtype == np.float64 else np.asarray(q, dtype=float)
-        flat = qa if qa.ndim == 1 else qa.reshape(-1)
+        qa = np.asarray(q, dtype=float)
+        flat = qa.reshape(-1)
         sub = self._table.at(flat)      # (it checks the levels)
         if sub is None:
             out = self._laws.row(self._row).quantile(flat)[0]

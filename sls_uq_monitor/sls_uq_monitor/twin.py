@@ -205,16 +205,21 @@ def _build_tables(lo: int, hi: int) -> None:
     from one, built now -- in the merge, after the tick's outputs are published -- instead of in
     the next tick's first law: a gamma aggregate's table and its cumulant series took ~25 ms there,
     the p99 of a 1000-tick run."""
+    for g in _groups(lo, hi, READS_TABLE):
+        group_source(g).cf_table()
+
+
+def _groups(lo: int, hi: int, mask) -> set:
+    """The source groups of the sources lo..hi-1 whose kind ``mask`` (indexed by kind code) selects."""
     kinds = np.asarray(REGISTRY.kind[lo:hi])
-    for g in set(np.asarray(REGISTRY.grp[lo:hi])[READS_TABLE[kinds]].tolist()):
-        group_source(int(g)).cf_table()
+    return set(np.asarray(REGISTRY.grp[lo:hi])[mask[kinds]].tolist())
 
 
 def _prepare_noise_terms(terms) -> None:
     """Check that the core can propagate every term (finite mean and variance) and build now, at
     start-up, what every tick's source of a term's law shares (one Source object per law): its cf
-    table and quadrature nodes. Built in the first ticks' laws and clamps instead they took ~0.4 s
-    (a Weibull's table) and ~50 ms (a mixture's nodes), a 64 Hz run's first 25 frames."""
+    table and quadrature nodes. Built in the first ticks' laws and clamps instead, they took ~0.4 s
+    (a Weibull's table) and ~50 ms (a mixture's nodes): a 64 Hz run's first 25 frames."""
     for term in terms:
         try:
             probe = uq.source(term.distribution)
@@ -223,9 +228,8 @@ def _prepare_noise_terms(terms) -> None:
         ids = probe.source_ids()
         lo, hi = min(ids), max(ids) + 1
         _build_tables(lo, hi)
-        kinds = np.asarray(REGISTRY.kind[lo:hi])
-        for g in set(np.asarray(REGISTRY.grp[lo:hi])[~IS_GAUSS[kinds]].tolist()):
-            group_source(int(g)).nodes()
+        for g in _groups(lo, hi, ~IS_GAUSS):
+            group_source(g).nodes()
         release_sources(ids)
 
 

@@ -104,7 +104,8 @@ def test_clip_plan_uses_the_split_and_keeps_the_moments():
     mean, var_g = float(g @ w), float((g * g) @ w) - float(g @ w) ** 2
     cov = float((g * (nodes - c)) @ w)
     _, eg, coefs_p, o2, shared, terms, err3 = plan
-    sr = math.hypot(*shared.combination(terms))   # the remainder's std
+    comb, dcomb = shared.combination(terms)
+    sr = math.hypot(*comb, *dcomb)   # the remainder's std (independent and derived parts: orthonormal)
     err = err3 / 3.0      # the split's error estimate, carried by a phantom
     assert 0.0 < err < C.CLIP_CLOSED_REL * sd
     ref_var_err = abs(float(((nodes - c) ** 2) @ w) - var)
@@ -143,7 +144,7 @@ def test_the_clamp_and_its_excess_share_their_remainders():
     assert abs(d._c) <= skip and var_d <= skip ** 2
     _, a_p, o_p, _ = _form(power)
     kinds = REGISTRY.kind[o_p:o_p + a_p.size]
-    residual = float(np.sqrt(np.sum((a_p[kinds == 8]) ** 2)))
+    residual = float(np.sqrt(np.sum((a_p[(kinds == 8) | (kinds == 13)]) ** 2)))   # independent and derived parts
     assert residual > 1e-2 * sd             # (the clamp's remainder is far from negligible here)
 
 
@@ -177,10 +178,28 @@ def test_shared_tail_remainders_match_monte_carlo():
     for s_, t in ((lo, lo), (hi, hi), (lo, hi)):
         ref = float(np.mean(rho[s_] * rho[t]))
         se = float(np.std(rho[s_] * rho[t])) / math.sqrt(m)
-        got = shared._cov(s_, t)
+        got = shared.remainder_cov(s_, t)
         assert abs(got - ref) <= 4.0 * se + 1e-5 * var, (s_, t, got, ref, se)
-    rows = [shared.rows[lo], shared.rows[hi]]
-    k = max(len(x) for x in rows)
-    R = np.array([np.pad(x, (0, k - len(x))) for x in rows])
-    assert R @ R.T == pytest.approx(np.array([[shared._cov(lo, lo), shared._cov(lo, hi)],
-                                              [shared._cov(lo, hi), shared._cov(hi, hi)]]), abs=1e-15)
+    # the independent rests' rows reproduce their covariance, the derived parts' theirs
+    for rows, cov in ((shared.rows, shared._cov),
+                      (shared.drows, lambda s_, t: shared.remainder_cov(s_, t) - shared._cov(s_, t))):
+        rows = [rows[lo], rows[hi]]
+        k = max(len(x) for x in rows)
+        R = np.array([np.pad(x, (0, k - len(x))) for x in rows])
+        assert R @ R.T == pytest.approx(np.array([[cov(lo, lo), cov(lo, hi)], [cov(lo, hi), cov(hi, hi)]]), abs=1e-15)
+    # the derived part is E[rho_t | Z_j] = m_t(Z_j) - E U_t - kappa_t Z_j, m_t = E[U_t | Z_j]: on the
+    # nodes m_t gives E[U_t f(Z_j)] for functions f of Z_j (tails on either side, a smooth one)
+    # as the draws do, and the derived basis carries exactly its projection h_t (orthogonal to 1, Z_j)
+    st, base_id = shared.split
+    x, w = st[1], st[2]
+    for t in (lo, hi):
+        M, _, _, flipped = C._split_conditional_excess(st, t)
+        mt = M + (st[4] - t) if flipped else M      # (the representation without the linear y - t)
+        ut = np.maximum(v - t, 0.0)
+        for f in (lambda q: np.maximum(q - 1.0, 0.0), lambda q: np.maximum(-1.0 - q, 0.0), np.tanh):
+            mc = ut * f(z)
+            ref, se = float(mc.mean()), float(mc.std()) / math.sqrt(m)
+            assert abs(float((mt * f(x)) @ w) - ref) <= 4.0 * se + 1e-9, (t, ref, se)
+        h = sum(k * (bM - bc - bl * x) for k, (bM, bc, bl) in zip(shared.drows[t], shared.dbasis))
+        mw = mt * w
+        assert h == pytest.approx(mt - mw.sum() - float(mw @ x) * x, abs=1e-12)

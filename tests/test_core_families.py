@@ -213,20 +213,14 @@ def test_exact_loop_analysis_matches_monte_carlo(name):
             assert w1 <= 3.0 * se, (k, w1, se)
 
 
-# ---- where the heavy-tailed families' power bias comes from (issue #11) -------------------------
+# ---- the heavy-tailed families' power with an active clamp (issue #11) ------------------------
 # At ITER = 60 the loop's clamp at p_max is not yet active. From k ~ 80 on it is (t(5): ~0.2 % of
 # the mass beyond 2.3 W per tick), and the anti-windup feeds the clamp's excess back into the
-# integral: its statistical linearisation (alpha + kappa Z_j + beta R + an independent remainder)
-# turns the excess, a hockey stick of the tick's heavy-tailed noise Z_j, into a term linear in
-# Z_j plus an independent remainder, so every later tick's power loses the one-sided jumps the
-# true loop has (t(5), k = 199: skewness -0.12 vs -0.35 in 2e5-sample MC, kurtosis 4.8 vs 6.2).
-# Measured ratios W1 / sampling error of the power (4e5 samples, k = 140): 8.9 with the
-# anti-windup, 0.9 without its feedback; the error stays ~1.3 in both. What law the remainder
-# needs, measured by Monte Carlo emulations of the linearised loop
-# (docs/experiments/anti_windup_remainder.py, k = 140): an independent remainder of its own true
-# marginal law is worse than the Gaussian one (7.3 vs 5.2); its conditional mean given Z_j plus an
-# independent Gaussian rest, each tick's folded back into an independent Gaussian after 30 ticks,
-# is at 1.15 (t(5) k = 199: 1.75).
+# integral. The excess is a hockey stick of the tick's heavy-tailed noise Z_j: its statistical
+# linearisation alpha + kappa Z_j + beta R + remainder needs the remainder's part that is a
+# function of Z_j (E[rho | Z_j], a derived source of Z_j: clip._TailRemainders); with the whole
+# remainder independent the power was 8.5 sampling errors of a 4e5-sample MC off at k = 140
+# (t(5); Laplace 3-5 at k = 199), and the core's ``independent_remainders`` still gives that.
 LONG_ITER = 141
 LONG_M = 400_000
 
@@ -248,8 +242,16 @@ def test_exact_power_with_an_active_clamp_matches_mc_without_anti_windup_feedbac
     assert _power_w1_over_se(sc, FAMILIES[name], LONG_ITER - 1, seed=321) <= 3.0
 
 
-@pytest.mark.xfail(strict=True, reason="issue #11: the anti-windup excess of a heavy-tailed noise is "
-                   "linearised with a remainder independent of the tick's noise (W1/se ~8.5 at 4e5 samples)")
-def test_exact_power_with_anti_windup_matches_mc_for_t5():
+@pytest.mark.parametrize("name, k", [("t(5)", LONG_ITER - 1), ("laplace", 199)])
+def test_exact_power_with_anti_windup_matches_mc(name, k):
     sc = analysis.load_scenario("paper-gaussian")
-    assert _power_w1_over_se(sc, FAMILIES["t(5)"], LONG_ITER - 1, seed=321) <= 3.0
+    assert _power_w1_over_se(sc, FAMILIES[name], k, seed=321) <= 3.0
+
+
+def test_independent_remainders_keep_the_bias_the_derived_sources_remove():
+    # the same comparison with the remainder independent of the tick's noise: far outside
+    # (so the test above measures what the derived sources do, not a lucky seed)
+    from sls_uq_monitor.core import clip
+    sc = analysis.load_scenario("paper-gaussian")
+    with clip.independent_remainders():
+        assert _power_w1_over_se(sc, FAMILIES["t(5)"], LONG_ITER - 1, seed=321) > 5.0

@@ -16,6 +16,10 @@ remainder (today's method) 2.49 / 4.43 / 5.20; the remainder's own marginal law,
 6.37 / 7.29; E[rho | Z_j] plus an independent Gaussian rest 1.15 / 1.20 / 1.05, and with each tick's
 remainder folded back into an independent Gaussian after L ticks: L = 10 1.66 / 2.96 / 3.71 (k = 199
 4.42), L = 20 1.33 / 1.90 / 1.89 (2.89), L = 30 1.15 / 1.48 / 1.15 (1.75), L = 40 1.14 / - / 0.95 (1.09).
+
+The exact method has done the "conditional" variant since session 16 (``core.clip._TailRemainders``:
+E[rho | Z_j] as a derived source of Z_j, node by node; the 48 latest such groups of a law joint):
+1.65 / 1.65 / 1.23 at k = 100 / 120 / 140 (README "exact").
 """
 import numpy as np
 from scipy import special

@@ -96,6 +96,7 @@ from sls_pid_controller.pid import PidState
 from . import analysis
 from . import core as uq
 from . import traced as _traced
+from .core import clip as _clip
 from .core.affine_law import IS_GAUSS, READS_TABLE
 from .core.forms import BLOCK, release_sources
 from .core.graph import TRACED_OP
@@ -380,16 +381,20 @@ class DistributionalTwin:
                 self._run_ids.append(sid)
             self._handles[sid] = v
         noise = analysis.total(sources)
-        if self._programs is not None:
-            self._clip_parts = None
-            error, power = self._advance_traced(noise, sids, bad_frame)
-            self._latest = (error, power)
-        elif bad_frame:
-            self._x, self._state, error, power = bad_frame_step(self.model, self.pid, self._x, self._state,
-                                                                noise, self.scenario.safe_power)
-        else:
-            self._x, self._state, error, power = analysis.loop_step(self.model, self.pid, self._x, self._state,
-                                                                    noise)
+        # (the clips' remainders independent of the tick's noise: the merges and the compiled laws
+        # take independent sources and the per-tick cost stays flat; README "exact" says what
+        # that costs a heavy-tailed noise's power band)
+        with _clip.independent_remainders():
+            if self._programs is not None:
+                self._clip_parts = None
+                error, power = self._advance_traced(noise, sids, bad_frame)
+                self._latest = (error, power)
+            elif bad_frame:
+                self._x, self._state, error, power = bad_frame_step(self.model, self.pid, self._x, self._state,
+                                                                    noise, self.scenario.safe_power)
+            else:
+                self._x, self._state, error, power = analysis.loop_step(self.model, self.pid, self._x,
+                                                                        self._state, noise)
         self._owned.extend(range(n0, reg.n))
         out = TickValues(self.tick, error, power)
         self.tick += 1

@@ -16,6 +16,11 @@ The per-frequency products, the bound and the COS coefficients run as compiled l
 is two calls, its bound and then the cf where the bound is not negligible; the loop's truncation
 estimate sums in numpy's pairwise order, so the term count and every number keep numpy's bits).
 Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
+A source with *derived* terms (``sources.DerivedSource``: functions of it, uncorrelated with it,
+made by a clip's linearisation) is one factor with them, their joint cf (``sources.pair_cf``: the
+source's own table plus a node sum over the few nodes where the derived terms are non-linear),
+and the cumulants get the pairs' cross terms (:func:`derived_cross_cumulants`); such forms take
+the Python loop below.
 
 The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)
 on ``[a, b] = kappa_1 -+ L sqrt(kappa_2 + sqrt|kappa_4|)`` (``L`` = 10, 12 for tolerances below
@@ -41,7 +46,7 @@ from scipy.special import zeta as _zeta
 from .cos import CosDist
 from .result import AffineSourceDist, NormalDist, PointMass
 from .result import kernels as _kernels   # (clip imports it from here)
-from .sources import REGISTRY, group_source
+from .sources import FAMILY_SIZE, KIND_CODES, REGISTRY, group_source, pair_cf
 
 SQRT3 = math.sqrt(3.0)
 K_MIN = 64
@@ -58,7 +63,7 @@ IS_SUBGAUSS[1] = True
 #: other terms: neither Gaussian, uniform nor Laplace; a phantom has no law): the twin builds the
 #: tables of a merge's aggregates of these kinds at once
 READS_TABLE = ~IS_GAUSS
-READS_TABLE[[1, 2, 9]] = False
+READS_TABLE[[1, 2, 9, 13]] = False
 _BOUND_TOP = 8          # terms per source group bounded by the table's envelope (rest: quadratic)
 _LAPLACE = []
 
@@ -113,6 +118,92 @@ def _cumulants(c, coef, k3, k4):
     return (c, float(k2), float(a3 @ k3), float(a4 @ k4))
 
 
+DERIVED_KIND = KIND_CODES["derived"]
+#: A law takes at most this many sources with derived terms (``sources.DerivedSource``) jointly,
+#: the latest by id (in a loop: the latest ticks' clips); the older derived terms count as
+#: independent Gaussians of their variance, each adding E|b G - b N| <= |b| (1 + sqrt(2/pi)) (the
+#: linearisation residual's coupling bound, ``linearise.RESIDUAL_ERR_UNIT``) to the law's
+#: approximation error (``details["derived_independent_error"]``). Each joint pair costs a node
+#: sum per frequency. Measured on the t(5) loop (power W1 / sampling error of a 4e5-sample MC at
+#: k = 100, 120, ..., 180, 199; the law's CPU time): 16 joint: up to 6.8, 3.9 ms; 32: up to 2.9,
+#: 5.8 ms; 48: up to 1.9, 9.3 ms; 64: up to 1.7, 11.6 ms (the latest by id are those of the
+#: largest coefficients there: the same figures).
+DERIVED_JOINT_MAX = 48
+_FOLD_ERR_UNIT = 1.0 + math.sqrt(2.0 / math.pi)
+
+
+def derived_groups(ids, coef, kinds=None):
+    """The derived terms of a form (``ids`` ascending, ``coef``) grouped by their base source:
+    [(base Source, base position in ids or -1, its coefficient a, [(DerivedSource, b)], the
+    derived terms' positions in ids)], and the positions of every derived term and of their
+    bases."""
+    if kinds is None:
+        kinds = REGISTRY.kind[ids]
+    pos = np.flatnonzero((kinds == DERIVED_KIND) & (coef != 0.0)).tolist()
+    groups = {}
+    for p in pos:
+        d = REGISTRY.sources[int(ids[p])]
+        g = groups.get(d.base_id)
+        if g is None:
+            j = int(np.searchsorted(ids, d.base_id))
+            j = j if j < ids.size and ids[j] == d.base_id else -1
+            g = groups[d.base_id] = (d.base, j, float(coef[j]) if j >= 0 else 0.0, [], [])
+        g[3].append((d, float(coef[p])))
+        g[4].append(p)
+    used = pos + [g[1] for g in groups.values() if g[1] >= 0]
+    return list(groups.values()), np.array(sorted(used), dtype=np.int64)
+
+
+def derived_cross_cumulants(ids, coef, kinds=None, groups=None):
+    """(k3, k4) of the form minus those of its terms taken as independent: the cross terms
+    between each base source and its derived terms (``sources.DerivedSource``: uncorrelated, so
+    k1 and k2 are sums; k3 and k4 are not), on the base's nodes. ``groups``: the form's
+    :func:`derived_groups` when known."""
+    d3 = d4 = 0.0
+    if groups is None:
+        groups = derived_groups(ids, coef, kinds)[0]
+    # the usual case, the derived terms of one linearisation (sources.DerivedFamily): with the
+    # coefficients c over (x, g_1, g_2), orthonormal on the nodes, k3 = T3 c^3 and
+    # k4 = T4 c^4 - 3 |c|^4, all groups in one einsum
+    tens, cs, rest = [], [], []
+    for g in groups:
+        fam = g[3][0][0].family
+        t = fam.tensors() if all(d.family is fam for d, _ in g[3]) else None
+        if t is None:
+            rest.append(g)
+            continue
+        c = np.zeros(FAMILY_SIZE)
+        c[0] = g[2]
+        for d, b in g[3]:
+            c[d.index] += b
+        tens.append(t)
+        cs.append(c)
+    if cs:
+        C = np.array(cs)
+        T3 = np.array([t[0] for t in tens])
+        T4 = np.array([t[1] for t in tens])
+        C2 = C * C
+        diag3 = np.einsum("giii->gi", T3)
+        d3 = float(np.einsum("gijk,gi,gj,gk->", T3, C, C, C) - np.sum(C2 * C * diag3))
+        diag4 = np.einsum("giiii->gi", T4)
+        norm2 = C2.sum(axis=1)
+        d4 = float(np.einsum("gijkl,gi,gj,gk,gl->", T4, C, C, C, C) - 3.0 * np.sum(norm2 * norm2)
+                   - np.sum(C2 * C2 * (diag4 - 3.0)))
+    for _, _, a, derived, _ in rest:
+        x, w = derived[0][0].x, derived[0][0].w
+        gs = [(d.values(), b) for d, b in derived]
+        y = a * x
+        for g, b in gs:
+            y = y + b * g
+        y2 = y * y
+        x2 = x * x
+        var = a * a + sum(b * b for _, b in gs)
+        d3 += float(y2 * y @ w) - a ** 3 * float(x2 * x @ w) - sum(b ** 3 * d.k3 for d, b in derived)
+        d4 += (float(y2 @ (y2 * w)) - 3.0 * var * var) - a ** 4 * (float(x2 @ (x2 * w)) - 3.0) \
+            - sum(b ** 4 * d.k4 for d, b in derived)
+    return d3, d4
+
+
 def approximation_error(uv):
     """sum |a_j| err_j over the approximation (residual/phantom) sources of the form."""
     return uv.error_estimate()
@@ -160,6 +251,9 @@ class _CharFunction:
         self._bprep = []
         self.t_beyond = math.inf     # above it some term falls beyond a table without continuation
         self.table_error = 0.0
+        #: factors of a source and its derived terms (``derived_groups``; ``_cos`` sets them):
+        #: their joint cf, ``sources.pair_cf``, |.| <= 1 in the bound
+        self.pairs = ()
         kern = _kernels()
         if other.any():
             grp = at(REGISTRY.grp)[other]
@@ -214,6 +308,8 @@ class _CharFunction:
                 v = tab.direct(abs(aj) * ta[far])
                 out[far] *= np.where((aj < 0) != (t[far] < 0), np.conj(v), v)
             g = kern.tables_phi(out, t, self._tgroups, g + 1)
+        for base, _, a, derived, _ in self.pairs:
+            out *= pair_cf(base, a, derived, t, dt)
         return out
 
     def bound(self, t):
@@ -368,17 +464,51 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
             IS_GAUSS, SQRT3, SINC_SWITCH, _SERIES_X, _SERIES_C, _EMPTY, _NO_TABLE_GROUP, _NO_BOUND_GROUP,
             _START_K_ARR, _START_KPI, K_MAX)
         return _cos_dist(a, b, Fk, cum, err, width, 0.0, 0.0, K)
+    groups, derived = (), None
+    if not all_subgauss and (kinds == DERIVED_KIND).any():
+        # a source and its derived terms: one joint factor each (the rest as independent terms),
+        # the cumulants' cross terms added; beyond the DERIVED_JOINT_MAX latest sources with
+        # derived terms, those terms as independent Gaussians
+        groups, _ = derived_groups(ids, coef, kinds)
+        d3, d4 = derived_cross_cumulants(ids, coef, kinds, groups)
+        cum = (k1, k2, k3 + d3, k4 + d4)
+        k3, k4 = cum[2], cum[3]
+        groups.sort(key=lambda g: -g[3][0][0].base_id)
+        fold_err = _FOLD_ERR_UNIT * sum(abs(b) for g in groups[DERIVED_JOINT_MAX:] for _, b in g[3])
+        derived = {"derived_pairs": min(len(groups), DERIVED_JOINT_MAX),
+                   "derived_pairs_independent": max(len(groups) - DERIVED_JOINT_MAX, 0),
+                   "derived_independent_error": fold_err}
+        groups = groups[:DERIVED_JOINT_MAX]
+        if at is None:
+            at = _by_id(ids)
+        kinds = kinds.copy()
+        kinds[kinds == DERIVED_KIND] = IS_GAUSS.nonzero()[0][-1]     # (the residual's code)
+        keep = np.ones(ids.size, dtype=bool)
+        for _, j, _, _, pos in groups:
+            if j >= 0:
+                keep[j] = False
+            keep[pos] = False
+        at_all = at
+        ids, coef, kinds = ids[keep], coef[keep], kinds[keep]
+        at = lambda col: at_all(col)[keep]    # noqa: E731
     cf = _CharFunction(c, ids, coef, kinds, at)
+    if groups:
+        cf.pairs = groups
+        # the nodes of negligible weight left out of each correction: |d phi| <= 2 w each
+        cf.table_error += 2.0 * sum(d.dropped for g in groups for d, _ in g[3])
     # the interval (k1 -+ L sqrt(k2 + sqrt|k4|), or the sub-Gaussian half-width), cut to
     # the support; the truncation target; `skip`, the bound below which terms are not computed
     a, b, width, target, skip = kern.cos_interval(k1, k2, k4, tolerance, cf.w, all_subgauss, slo, shi)
-    if COMPILED_LOOP and cf.t_beyond == math.inf and all(g[6] or g[8].size for g in cf._tgroups):
+    if COMPILED_LOOP and not groups and cf.t_beyond == math.inf and all(g[6] or g[8].size for g in cf._tgroups):
         # no factor is ever skipped beyond a table (each group is 0 there or in closed form): the
         # loop below in one compiled call (its steps in its order, the same bits; ~0.15 ms a law)
         Fk, err, K = kern.cos_loop_closed(c, cf.s2, cf.w, cf.w2cum, cf.logw_tail, width, a, target, skip,
                                           SINC_SWITCH, _SERIES_X, _SERIES_C, cf.laplace, cf._tgroups,
                                           cf._bgroups, _START_K_ARR, _START_KPI, K_MAX)
-        return _cos_dist(a, b, Fk, cum, err, width, cf.table_error, 0.0, K)
+        d = _cos_dist(a, b, Fk, cum, err, width, cf.table_error, 0.0, K)
+        if derived:
+            d.details.update(derived)
+        return d
 
     def chunk(k0, k1):
         t, bnd = cf.chunk_bound(k0, k1, width)
@@ -436,7 +566,10 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
         K *= 2
     # negligible trailing terms trimmed (cheaper tables)
     Fk = kern.cos_coefficients(phi, np.abs(phi), width, a)
-    return _cos_dist(a, b, Fk, cum, err, width, cf.table_error, beyond[0], K)
+    d = _cos_dist(a, b, Fk, cum, err, width, cf.table_error, beyond[0], K)
+    if derived:
+        d.details.update(derived)
+    return d
 
 
 def _cos_dist(a, b, Fk, cum, err, width, table_error, beyond, K):

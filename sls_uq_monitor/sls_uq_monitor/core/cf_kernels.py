@@ -1206,3 +1206,90 @@ def cos_law_closed(kinds, coef, c, k1, k2, k4, tolerance, slo, shi, is_gauss, sq
     Fk, err, K = cos_loop_closed(c, s2, w, w2cum, logw_tail, width, a, target, skip, switch, series_x, series_c,
                                  lap, tgroups, bgroups, start_k, start_kpi, k_max)
     return a, b, width, Fk, err, K
+
+
+@njit(cache=True, fastmath={"reassoc", "contract"})
+def pair_correction(t, dt, theta, M, w):
+    """sum_n w_n exp(i t theta_n) (exp(i t M_n) - 1) at every t (``sources.pair_cf``'s correction of
+    a base source's cf by its derived terms, over the nodes where they are non-zero). With
+    ``dt`` > 0 the t are ascending integer multiples of it (a COS chunk): from one t to the next
+    every node's two phases advance by a rotation (complex products, vectorised over the nodes),
+    re-started from sincos every 64 steps and at every gap so that rounding cannot accumulate.
+    (fastmath's reassociation lets the node sums vectorise: they move by rounding with the
+    machine's vector width, nothing else reads their bits.)"""
+    nt, nn = t.size, theta.size
+    out = np.zeros(nt, dtype=np.complex128)
+    th2 = theta + M
+    c1, s1, c2, s2 = np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn)    # the phases now
+    r1c, r1s, r2c, r2s = np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn)   # and their steps
+    if dt > 0.0:
+        for n in range(nn):
+            r1c[n], r1s[n] = math.cos(dt * theta[n]), math.sin(dt * theta[n])
+            r2c[n], r2s[n] = math.cos(dt * th2[n]), math.sin(dt * th2[n])
+    prev = -2.0
+    run = 64
+    for i in range(nt):
+        k = t[i] / dt if dt > 0.0 else 0.0
+        if dt > 0.0 and abs(k - prev - 1.0) < 1e-6 and run < 64:
+            for n in range(nn):
+                a, b = c1[n], s1[n]
+                c1[n], s1[n] = a * r1c[n] - b * r1s[n], a * r1s[n] + b * r1c[n]
+                a, b = c2[n], s2[n]
+                c2[n], s2[n] = a * r2c[n] - b * r2s[n], a * r2s[n] + b * r2c[n]
+            run += 1
+        else:
+            ti = t[i]
+            for n in range(nn):
+                c1[n], s1[n] = math.cos(ti * theta[n]), math.sin(ti * theta[n])
+                c2[n], s2[n] = math.cos(ti * th2[n]), math.sin(ti * th2[n])
+            run = 0
+        prev = k
+        re = im = 0.0
+        for n in range(nn):
+            re += w[n] * (c2[n] - c1[n])
+            im += w[n] * (s2[n] - s1[n])
+        out[i] = complex(re, im)
+    return out
+
+
+@njit(cache=True)
+def conditional_excess(x, w, y, i0, i1, t, s, e1, floor, min_weight):
+    """E[U_t | Z_j = x] on the dominant source's nodes (``clip._split_conditional_excess``: the
+    summands of :func:`split_tail_window`'s first sum, node by node; 0 below the window, y - t
+    above it), in the representation non-zero on fewer nodes of weight >= ``min_weight``: itself
+    or minus (y - t) (they differ by a linear function of Z_j). Values below ``floor`` times the
+    largest are 0. Returns (M, E M, E[Z_j M], True when the second representation was taken)."""
+    n = y.size
+    m = np.zeros(n)
+    inv_s = 1.0 / s
+    inv_sqrt2pi = 1.0 / 2.5066282746310002
+    for i in range(i0, i1):
+        d = y[i] - t
+        z = d * inv_s
+        ph = math.exp(-0.5 * z * z) * inv_sqrt2pi
+        z2 = z * z
+        m[i] = s * ph + d * _ndtr(z) + ph * (e1[0] * z + e1[1] * (z2 - 1.0) + e1[2] * ((z2 - 6.0) * z2 + 3.0))
+    for i in range(i1, n):
+        m[i] = y[i] - t
+    low = np.empty(n)
+    top = top_low = 0.0
+    for i in range(n):
+        low[i] = m[i] - (y[i] - t)
+        top = max(top, abs(m[i]))
+        top_low = max(top_low, abs(low[i]))
+    count = count_low = 0
+    for i in range(n):
+        if abs(m[i]) <= floor * top:
+            m[i] = 0.0
+        if abs(low[i]) <= floor * top_low:
+            low[i] = 0.0
+        if w[i] >= min_weight:
+            count += m[i] != 0.0
+            count_low += low[i] != 0.0
+    flip = count_low < count
+    M = low if flip else m
+    e0 = e1_ = 0.0
+    for i in range(n):
+        e0 += w[i] * M[i]
+        e1_ += w[i] * x[i] * M[i]
+    return M, e0, e1_, flip

@@ -5,20 +5,23 @@ that keeps the value and adds a zero-variance *phantom* source when the clipped 
 negligible, closed-form tail moments for forms of Gaussian and uniform sources (the largest
 uniform terms exact, the rest Gaussian, with an Edgeworth error estimate), for forms with other
 sources quadrature over the dominant non-Gaussian source's nodes with the rest Gaussian plus its
-first Edgeworth terms in closed form (``_split_plan``, with an error estimate), and quadrature over
-the exact (COS) distribution when neither estimate is small enough. ``evaluate`` of a clipped
-value itself is exact (``exact``).
+first Edgeworth terms in closed form (``_split_plan``, with an error estimate; the remainder's part
+that is a function of that source goes to *derived* sources of it, ``_TailRemainders``), and
+quadrature over the exact (COS) distribution when neither estimate is small enough. ``evaluate``
+of a clipped value itself is exact (``exact``).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
 from scipy import special as _special
 
 from . import sources as _sources
+from .affine_law import DERIVED_KIND as _DERIVED_KIND
 from .affine_law import _kernels, quadrature_nodes
-from .forms import _EMPTY, _append_source, _involves_heavy, _involves_other
+from .forms import _EMPTY, _append_source, _involves_heavy, _involves_other, add_source
 from .linearise import RESIDUAL_ERR_UNIT
 from .sources import REGISTRY
 from .value import UncertainValue, _check_const, _new
@@ -316,11 +319,15 @@ def plan_sources(plan):
     if plan[0] == "residual":
         return [(REGISTRY.add(_sources.ResidualSource(plan[5], "clip")), plan[4])]
     shared, terms, err = plan[4], plan[5], plan[6]
-    comb = shared.combination(terms)
+    comb, dcomb = shared.combination(terms)
     ids = shared.ids
     while len(ids) < len(comb):
         ids.append(REGISTRY.add(_sources.ResidualSource(RESIDUAL_ERR_UNIT, "clip tail")))
     out = [(ids[j], k) for j, k in enumerate(comb) if k != 0.0]
+    dids = shared.dids
+    while len(dids) < len(dcomb):
+        dids.append(add_source(shared.derived_source(len(dids))))
+    out += [(dids[j], k) for j, k in enumerate(dcomb) if k != 0.0]
     if err > 0.0:
         out.append((REGISTRY.add_phantom(err), 1.0))
     return out
@@ -446,15 +453,13 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     Var clip - kappa_j^2 - beta_R^2 Var R. Returns (coefficients, residual variance), or None
     when there is no such source or the split is inconsistent (negative residual variance).
 
-    Limitation (measured, README "exact" section): the residual stays independent of Z_j. The
-    clip's excess is a hockey stick of a heavy-tailed Z_j. Once the anti-windup feeds that excess
-    back, later ticks lose its one-sided dependence on Z_j (t(5) power: W1 ~9 sampling errors of a
-    4e5-sample MC at k = 140, 0.9 without that feedback). Giving the residual a skewed marginal
-    does not fix this; the residual has to depend on Z_j."""
+    Limitation: the residual stays independent of Z_j here (the split, :func:`_split_plan`, gives
+    it its part that depends on Z_j: ``_TailRemainders``); this path serves the clips the split
+    declines (its error estimate too large, a rest of infinite kurtosis)."""
     reg = REGISTRY
     kinds = reg.kind[o:o + n]
     real = reg.var[o:o + n] > 0
-    cand = real & (kinds != 0) & (kinds != 8) & (a != 0.0)   # non-Gaussian real sources the form uses
+    cand = real & (kinds != 0) & (kinds != 8) & (kinds != _DERIVED_KIND) & (a != 0.0)   # non-Gaussian real sources the form uses
     if not cand.any():
         return None
     i = int(np.argmax(np.where(cand, np.abs(a), 0.0)))
@@ -463,7 +468,7 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     if not var_r > 1e-12 * var:
         return None
     src = reg.sources[o + i]
-    if src is None:
+    if src is None or _has_derived_of(o, n, a, kinds, o + i):
         return None
     x, wz = _split_nodes(src)
     sr = math.sqrt(var_r)
@@ -546,18 +551,28 @@ def _heavy_groups():
     return _HEAVY_GROUPS[1]
 
 
+def _has_derived_of(o, n, a, kinds, base_id):
+    """Does the form have a derived term (``sources.DerivedSource``) of the source ``base_id``?
+    (A derived source is registered after its base: in a loop the tick's new noise, the clips'
+    dominant source, is newer than every derived term of its form, so one comparison answers.)"""
+    pos = np.flatnonzero((kinds == _DERIVED_KIND) & (a != 0.0))
+    if not pos.size or o + int(pos[-1]) < base_id:
+        return False
+    return any(REGISTRY.sources[o + p].base_id == base_id for p in pos.tolist())
+
+
 def _split_setup(c, a, o, n, var):
     """(a_j, nodes x, weights w, x w, y = c + a_j x (ascending), s, k3, k4, lambda, j, suffix sums,
     c) of the split, or None."""
     reg = REGISTRY
     kinds = reg.kind[o:o + n]
-    cand = (kinds != 0) & (kinds != 8) & (kinds != 9)     # real non-Gaussian sources
+    cand = (kinds != 0) & (kinds != 8) & (kinds != 9) & (kinds != _DERIVED_KIND)   # real non-Gaussian sources
     i = int(np.argmax(np.where(cand, np.abs(a), 0.0)))
     aj = float(a[i])
     if not cand[i] or aj == 0.0:
         return None
     src = reg.sources[o + i]
-    if src is None:
+    if src is None or _has_derived_of(o, n, a, kinds, o + i):
         return None
     s2 = var - aj * aj
     if not s2 > (SPLIT_MIN_REST * aj) ** 2:
@@ -570,6 +585,12 @@ def _split_setup(c, a, o, n, var):
             return None
     r = a.copy()
     r[i] = 0.0                  # the rest's cumulants (not by subtraction: exact 0 when Gaussian)
+    # Derived terms count as Gaussian here: their law is the earlier clips' rare excess (a
+    # hockey stick of a heavy-tailed source's far tail, excess kurtosis ~1e6), which moves the
+    # conditional excess by about its probability, while its cumulants would make the Edgeworth
+    # terms meaningless (measured on the t(5) loop: |k4| / s^4 of the rest ~1e2 with them, ~0.2
+    # without; the clip's split was then refused on most ticks)
+    r[kinds == _DERIVED_KIND] = 0.0
     r2 = r * r
     k3 = float((r2 * r) @ reg.k3[o:o + n])
     k4 = float((r2 * r2) @ reg.k4[o:o + n])
@@ -592,21 +613,66 @@ def _split_tail(st, t):
     ezu = d * sxw + aj * sx2w
     if i1 <= i0:
         return eu, eu2, ezu, 0.0
-    # the Edgeworth terms: derivatives in m of f1, f2 (d/dm f_n = n f_{n-1}, f_0 = Phi(m/s)),
-    # corr1 = phi(z) (e1 . (z, z^2 - 1, (z^2 - 6) z^2 + 3)), corr2 = phi(z) (e2 . (1, z, (z^2 - 3) z))
-    c3, c4 = k3 / 6.0, k4 / 24.0
-    c33 = k3 * k3 / 72.0
-    e1 = np.array((-c3 / (s * s), c4 / s ** 3, c33 / s ** 5))
-    e2 = np.array((2.0 * c3 / s, -2.0 * c4 / (s * s), -2.0 * c33 / s ** 4))
+    e1, e2 = _edgeworth_coefficients(s, k3, k4)
     a1, a2, a3, a4 = _kernels().split_tail_window(w, xw, y, i0, i1, t, s, e1, e2)
     return eu + a1, eu2 + a2, ezu + a3, a4
 
 
+def _edgeworth_coefficients(s, k3, k4):
+    """(e1, e2) of the split's Edgeworth terms: derivatives in m of f1, f2 (d/dm f_n = n f_{n-1},
+    f_0 = Phi(m/s)), corr1 = phi(z) (e1 . (z, z^2 - 1, (z^2 - 6) z^2 + 3)),
+    corr2 = phi(z) (e2 . (1, z, (z^2 - 3) z))."""
+    c3, c4 = k3 / 6.0, k4 / 24.0
+    c33 = k3 * k3 / 72.0
+    e1 = np.array((-c3 / (s * s), c4 / s ** 3, c33 / s ** 5))
+    e2 = np.array((2.0 * c3 / s, -2.0 * c4 / (s * s), -2.0 * c33 / s ** 4))
+    return e1, e2
+
+
+#: Below this fraction of its largest value a node's conditional excess counts as 0 (the window's
+#: first nodes sit ~12 std of the rest below the threshold: their excess is ~phi(12) ~ 1e-32 of it)
+_EXCESS_FLOOR = 1e-15
+
+
+def _split_conditional_excess(st, t):
+    """(M, E M, E[Z_j M], flipped) with M = E[U_t | Z_j = x] at each of Z_j's nodes x (the split's order),
+    U_t = (v - t)_+, the rest Gaussian plus its Edgeworth terms (the summands of
+    :func:`_split_tail`'s E U_t, node by node; ``cf_kernels.conditional_excess``): the part of the
+    clip's remainder that is a function of the dominant source -- or M minus (y - t), the same
+    function up to a linear one, when that is non-zero on fewer nodes (0 below the threshold's
+    window, y - t above it; ``flipped``)."""
+    aj, x, w, xw, y, s, k3, k4 = st[:8]
+    i0, i1 = np.searchsorted(y, (t - SPLIT_WINDOW * s, t + SPLIT_WINDOW * s)).tolist()
+    e1 = _edgeworth_coefficients(s, k3, k4)[0]
+    return _kernels().conditional_excess(x, w, y, i0, i1, t, s, e1, _EXCESS_FLOOR, _sources.DERIVED_MIN_WEIGHT)
+
+
+#: The part of a split clip's remainder that is a function of the dominant source Z_j, E[rho | Z_j],
+#: goes to derived sources of Z_j (``sources.DerivedSource``) when on (the default); off
+#: (:func:`independent_remainders`) the whole remainder is independent Gaussians.
+_DERIVED = [True]
+
+
+@contextlib.contextmanager
+def independent_remainders():
+    """Within: a split clip's remainder is made of independent Gaussian sources only (no derived
+    sources of the dominant source). The monitor's twin keeps this: its merges and compiled laws
+    take independent sources, and its per-tick cost stays flat (README "exact": what that costs in
+    accuracy for heavy-tailed noises)."""
+    prev = _DERIVED[0]
+    _DERIVED[0] = False
+    try:
+        yield
+    finally:
+        _DERIVED[0] = prev
+
+
 class _TailRemainders:
     """The remainders rho_t = U_t - lin(U_t) of the tails U_t = (v - t)_+ of one form v, shared by
-    every clip of v that the split linearises, as combinations of new independent Gaussian
-    residual sources with their exact joint covariance (Gram-Schmidt in the order the
-    thresholds first appear).
+    every clip of v that the split linearises: each the sum of its part that is a function of the
+    dominant source Z_j, h_t(Z_j) = E[rho_t | Z_j] (derived sources of Z_j), and of an independent
+    rest (new Gaussian residual sources); both parts with their exact joint covariance over the
+    thresholds (Gram-Schmidt in the order the thresholds first appear).
 
     A clip of v at (lo, hi) is lo + U_lo - U_hi, max(v, lo) is lo + U_lo, min(v, hi) is v - U_hi,
     and the linearisation (E f, Cov(f, Z_j), Cov(f, R)) is linear in f: so their remainders are
@@ -615,31 +681,74 @@ class _TailRemainders:
     plant (through P) and the integrator (through X) saw independent remainders although
     X + P = u exactly, a spurious difference in the loop's later ticks. With the shared
     remainders X + P = u holds for the linearised values too (measured on the t(5) loop: power
-    W1 to 4e5-sample MC 8.9 -> 8.5 sampling errors at k = 140, ~5 % less at every k; the rest of
-    that bias is the remainder's independence of the tick's noise, README "exact").
+    W1 to 4e5-sample MC 8.9 -> 8.5 sampling errors at k = 140).
+
+    Why the derived part: the excess is a hockey stick of a heavy-tailed Z_j; the anti-windup
+    feeds it back into the integral, and a remainder independent of Z_j loses its one-sided
+    dependence in every later tick (t(5), k = 140: power W1 8.5 sampling errors). h_t is computed
+    node by node on Z_j's split nodes with the rest Gaussian + Edgeworth
+    (:func:`_split_conditional_excess`): E[U_t | Z_j] - E U_t - kappa_t Z_j (uncorrelated with
+    Z_j and R, so the form's variance stays a sum); the rest of rho_t, with variance
+    Var rho_t - Var h_t, stays independent Gaussian (a Monte Carlo emulation of both parts:
+    docs/experiments/anti_windup_remainder.py).
 
     Per threshold (the split's sums at t): E U_t, Var U_t, kappa_t = Cov(U_t, Z_j) and
     beta_t = Cov(U_t, R) / s^2; Cov(rho_s, rho_t) = Cov(U_s, U_t) - kappa_s kappa_t
-    - beta_s beta_t s^2 with, for s < t, E[U_s U_t] = E U_t^2 + (t - s) E U_t."""
-    __slots__ = ("c", "aj", "s2", "tol2", "stats", "rows", "owner", "ids")
+    - beta_s beta_t s^2 with, for s < t, E[U_s U_t] = E U_t^2 + (t - s) E U_t; the independent
+    rests' covariance is that minus the derived parts' (node sums)."""
+    __slots__ = ("c", "aj", "s2", "tol2", "stats", "rows", "owner", "ids", "split", "dbasis", "drows",
+                 "dids", "family")
 
-    def __init__(self, c, aj, s, sd):
+    def __init__(self, c, aj, s, sd, split=None):
+        """``split``: (the split's setup, the dominant source's id) to derive h_t; None: no derived
+        part (the whole remainder independent)."""
         self.c, self.aj, self.s2 = c, aj, s * s
         self.tol2 = (1e-13 * sd) ** 2     # a component below this is 0 (as the plain residual's)
         self.stats = {}       # t -> (E U_t, E U_t^2, kappa_t, beta_t)
-        self.rows = {}        # t -> coefficients of rho_t on the basis (its first len(row) vectors)
+        self.rows = {}        # t -> coefficients of rho_t's independent rest on the basis
         self.owner = []       # the threshold that added each basis vector
         self.ids = []         # the basis's registry ids (registered by ``plan_sources``)
+        self.split = split
+        self.dbasis = []      # orthonormal derived parts: (M, const, lin), g = M - const - lin x
+        self.drows = {}       # t -> coefficients of h_t on dbasis
+        self.dids = []        # their registry ids (registered by ``plan_sources``)
+        self.family = None    # their sources.DerivedFamily
 
-    def _cov(self, s, t):
+    def remainder_cov(self, s, t):
+        """Cov(rho_s, rho_t)."""
         lo, hi = min(s, t), max(s, t)
         m_lo, _, k_lo, b_lo = self.stats[lo]
         m_hi, m2_hi, k_hi, b_hi = self.stats[hi]
         cov_u = m2_hi + (hi - lo) * m_hi - m_lo * m_hi       # Cov(U_lo, U_hi) (Var U_t at s = t)
         return cov_u - k_lo * k_hi - b_lo * b_hi * self.s2
 
+    def _cov(self, s, t):
+        """Cov of the independent rests of rho_s and rho_t (that of their derived parts off)."""
+        return self.remainder_cov(s, t) - sum(x * y for x, y in zip(self.drows[s], self.drows[t]))
+
+    def _derive(self, t):
+        """h_t's coefficients on the derived basis, extending it (Gram-Schmidt on the nodes)."""
+        if self.split is None:
+            return []
+        x, w = self.split[0][1:3]
+        M, const, lin, _ = _split_conditional_excess(self.split[0], t)
+        h = M - const - lin * x        # h_t = m - E m - Cov(m, Z_j) Z_j
+        r = []
+        for bM, bc, bl in self.dbasis:
+            v = bM - bc - bl * x
+            k = float((h * v) @ w)
+            r.append(k)
+            h = h - k * v
+            M, const, lin = M - k * bM, const - k * bc, lin - k * bl
+        nrm2 = float((h * h) @ w)
+        if nrm2 > self.tol2:
+            nrm = math.sqrt(nrm2)
+            r.append(nrm)
+            self.dbasis.append((M / nrm, const / nrm, lin / nrm))
+        return r
+
     def add(self, parts):
-        """Make sure every threshold of ``parts`` [(t, sign, split sums at t)] has its row; False
+        """Make sure every threshold of ``parts`` [(t, sign, split sums at t)] has its rows; False
         when a threshold's remainder would need a negative variance (inconsistent sums)."""
         for t, _, sums in parts:
             if t in self.rows:
@@ -647,6 +756,8 @@ class _TailRemainders:
             eu, eu2, ezu = sums[:3]
             beta = (eu2 + (t - self.c) * eu - self.aj * ezu) / self.s2   # Cov(U_t, R) / s^2
             self.stats[t] = (eu, eu2, ezu, beta)
+            nd = len(self.dbasis)
+            self.drows[t] = self._derive(t)
             # forward substitution on the basis vectors' owners (each row is lower-triangular)
             r = []
             for j, b in enumerate(self.owner):
@@ -654,8 +765,9 @@ class _TailRemainders:
                 r.append((self._cov(t, b) - sum(r[i] * rb[i] for i in range(j))) / rb[j])
             var_t = self._cov(t, t)
             left = var_t - sum(x * x for x in r)
-            if left < -max(self.tol2, 1e-12 * var_t):
-                del self.stats[t]         # (the rows added before it are valid and stay)
+            if left < -max(self.tol2, 1e-12 * (var_t + sum(x * x for x in self.drows[t]))):
+                del self.stats[t], self.drows[t]      # (the rows added before it are valid and stay)
+                del self.dbasis[nd:]
                 return False
             if left > self.tol2:
                 r.append(math.sqrt(left))
@@ -664,12 +776,25 @@ class _TailRemainders:
         return True
 
     def combination(self, terms):
-        """sum of sign * rho_t over ``terms`` [(t, sign)] as coefficients on the basis."""
+        """sum of sign * rho_t over ``terms`` [(t, sign)] as coefficients on the independent basis
+        and on the derived basis."""
         out = [0.0] * max((len(self.rows[t]) for t, _ in terms), default=0)
+        dout = [0.0] * max((len(self.drows[t]) for t, _ in terms), default=0)
         for t, sign in terms:
             for i, x in enumerate(self.rows[t]):
                 out[i] += sign * x
-        return out
+            for i, x in enumerate(self.drows[t]):
+                dout[i] += sign * x
+        return out, dout
+
+    def derived_source(self, j):
+        """The derived basis vector j as a ``sources.DerivedSource`` of the dominant source."""
+        st, base_id = self.split
+        M, const, lin = self.dbasis[j]
+        if self.family is None:
+            self.family = _sources.DerivedFamily(st[1], st[2])
+        return _sources.DerivedSource(REGISTRY.sources[base_id], base_id, st[1], st[2], M, const, lin,
+                                      self.family, "clip tail | dominant source")
 
 
 def _split_plan(c, a, o, n, var, sd, lo_f, hi_f):
@@ -681,7 +806,7 @@ def _split_plan(c, a, o, n, var, sd, lo_f, hi_f):
     else:
         st, tails, shared = _split_setup(c, a, o, n, var), {}, None
         if st is not None:
-            shared = _TailRemainders(c, st[0], st[5], sd)
+            shared = _TailRemainders(c, st[0], st[5], sd, (st, o + st[9]) if _DERIVED[0] else None)
         last[0], last[1], last[2], last[3], last[4], last[5] = a, o, c, st, tails, shared
     if st is None:
         return None

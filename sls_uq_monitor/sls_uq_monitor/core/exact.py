@@ -85,16 +85,15 @@ def evaluate_exact(uv, tolerance=1e-6):
             approx_from = inner
     if dist is None:
         dist = affine_distribution(uv, tolerance)
-        approx = approximation_error(uv)
-    else:
-        approx = approximation_error(approx_from)
-        if s != 1.0 or t != 0.0:
-            num = dist.numeric_error
-            details = dist.details
-            dist = AffineMapDist(dist, s, t)
-            dist.details = details
-            dist.numeric_error = num * abs(s)
-            approx *= abs(s)
+    # (plus the derived terms the law took as independent Gaussians: affine_law.DERIVED_JOINT_MAX)
+    approx = approximation_error(approx_from) + dist.details.get("derived_independent_error", 0.0)
+    if approx_from is not uv and (s != 1.0 or t != 0.0):
+        num = dist.numeric_error
+        details = dist.details
+        dist = AffineMapDist(dist, s, t)
+        dist.details = details
+        dist.numeric_error = num * abs(s)
+        approx *= abs(s)
     dist.details["tolerance"] = tolerance
     dist.details["approximation_error"] = approx
     dist.details["numeric_error"] = dist.numeric_error

@@ -305,7 +305,8 @@ _DTYPES = (float, float, float, float, np.int8, float, float, float, np.int64)
 #: object (scipy prototypes) share it, so the exact method groups a form's terms with numpy.
 #: Weak values: a group disappears with its last source (the registry's rows hold them).
 #: Residual sources get none (-1): their cf is closed form, nothing groups them, and each
-#: linearisation makes a new one (two weak-dictionary entries per clip of a monitor's tick).
+#: linearisation makes a new one (two weak-dictionary entries per clip of a monitor's tick);
+#: derived sources neither (their law is joint with their base's).
 _GROUPS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
 _GROUP_OF: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _NEXT_GROUP = [0]
@@ -510,7 +511,7 @@ class SourceRegistry:
         row = (src.var_weight, src.k3, src.k4, src.err_unit, src.kind_code,
                src.lo if real else 0.0, src.hi if real else 0.0,
                1.0 if src.kind == "uniform" else 0.0,
-               group_of(src) if real and src.kind != "residual" else -1)
+               group_of(src) if real and src.kind not in ("residual", "derived") else -1)
         for col, v in zip(self._cols, row):
             col[i] = v
         self._live[i] = True
@@ -678,7 +679,7 @@ REGISTRY = SourceRegistry()
 
 KIND_CODES = {"norm": 0, "uniform": 1, "laplace": 2, "logistic": 3, "expon": 4, "gamma": 5,
               "generic": 6, "empirical": 7, "residual": 8, "phantom": 9, "triang": 10, "t": 11,
-              "mixture": 12}
+              "mixture": 12, "derived": 13}
 #: scipy families with a closed-form cf; all but norm/uniform/laplace (evaluated in closed form
 #: by the exact method's vectorised paths; Laplace's table only serves the cf bound) are
 #: evaluated from a table of it (``CfTable``)
@@ -1392,6 +1393,133 @@ class ResidualSource(_ApproximationSource):
 
     def describe(self):
         return f"residual({self.name})"
+
+
+#: A derived source's nodes of weight below this are left out of its cf correction: each adds at
+#: most 2 w to |phi| (``DerivedSource.dropped``, counted in the law's numeric error); the split's
+#: nodes reach weights of ~1e-19 in the far tails
+DERIVED_MIN_WEIGHT = 1e-16
+
+
+class DerivedFamily:
+    """A base source's node values and those of the derived sources one linearisation made of it
+    (orthonormal on the nodes: the base's x and each g_i, mean 0), for the cumulants' cross terms:
+    the moment tensors of (x, g_1, ..., g_d) padded to FAMILY_SIZE rows (``tensors``)."""
+    __slots__ = ("w", "rows", "_tensors")
+
+    def __init__(self, x, w):
+        self.w = w
+        self.rows = [x]
+        self._tensors = None
+
+    def add(self, g) -> int:
+        """Add a derived source's values; its row index."""
+        self.rows.append(g)
+        self._tensors = None
+        return len(self.rows) - 1
+
+    def tensors(self):
+        """(T3, T4): E[V_i V_j V_k] and E[V_i V_j V_k V_l] over the nodes, V the rows padded with
+        zero rows to FAMILY_SIZE; None beyond that size."""
+        if len(self.rows) > FAMILY_SIZE:
+            return None
+        if self._tensors is None:
+            F = FAMILY_SIZE
+            V = np.zeros((F, self.w.size))
+            V[:len(self.rows)] = self.rows
+            VVw = (V[:, None, :] * V[None, :, :]).reshape(F * F, -1) * self.w    # (two small products)
+            self._tensors = ((VVw @ V.T).reshape(F, F, F),
+                             (VVw @ (V[:, None, :] * V[None, :, :]).reshape(F * F, -1).T).reshape(F, F, F, F))
+        return self._tensors
+
+
+#: rows of a DerivedFamily's moment tensors: the base and a clip's two thresholds' derived parts
+FAMILY_SIZE = 3
+
+
+class DerivedSource(Source):
+    """A standardised function ``G = g(Z)`` of another source ``Z`` (its *base*, registry id
+    ``base_id``): mean 0, variance 1 and uncorrelated with ``Z`` and with every other source, so a
+    form's variance and covariances stay sums over its terms as for independent sources; only its
+    joint law with ``Z`` is not a product (``affine_law``: the pair's cf by quadrature over Z's
+    nodes, the cumulants' cross terms). Made by a clip's linearisation (``clip._TailRemainders``:
+    the part of the clip's remainder that is a function of the form's dominant source).
+
+    ``g`` is given on the base's quadrature nodes ``x`` (weights ``w``; mean 0 and variance 1 on
+    them) as ``g(x) = M(x) - const - lin x``, ``M`` non-zero only on a tail of the nodes (a clip's
+    excess is 0 on one side of its threshold, linear far on the other), so few nodes add anything
+    beyond the base's own cf: ``active`` those of them of weight >= DERIVED_MIN_WEIGHT,
+    ``dropped`` the weight of the others (the correction's error is <= 2 |b| ... <= 2 dropped).
+
+    It carries no error unit of its own: evaluated jointly with its base its law is the
+    linearisation's (whose error the clip's other sources carry); a law that takes it as an
+    independent Gaussian instead (``affine_law.DERIVED_JOINT_MAX``) adds E|b G - b N| <=
+    |b| (1 + sqrt(2/pi)) to its approximation error."""
+    kind = "derived"
+    heavy = True
+
+    def __init__(self, base, base_id, x, w, M, const, lin, family=None, what=""):
+        """``family``: the DerivedFamily of the base's other derived sources from the same
+        linearisation (a new one when None)."""
+        super().__init__(what)
+        self.base, self.base_id = base, int(base_id)
+        self.x, self.w = x, w
+        self.M, self.const, self.lin = M, float(const), float(lin)
+        nz = M != 0.0
+        keep = nz & (w >= DERIVED_MIN_WEIGHT)
+        self.active = np.flatnonzero(keep)
+        self.dropped = float(w[nz & ~keep].sum())
+        self.mu, self.sigma = 0.0, 1.0
+        self._g = g = M - self.const - self.lin * x
+        g2 = g * g
+        self.k3 = float(g2 * g @ w)
+        self.k4 = float(g2 @ (g2 * w)) - 3.0
+        self.family = DerivedFamily(x, w) if family is None else family
+        self.index = self.family.add(g)
+
+    def values(self):
+        """g at every node of the base (read-only)."""
+        return self._g
+
+    def cf(self, t):
+        """phi_G(t): the pair's cf (:func:`pair_cf`) with the base's coefficient 0."""
+        t = np.asarray(t, dtype=float)
+        return pair_cf(self.base, 0.0, [(self, 1.0)], np.ascontiguousarray(t.reshape(-1))).reshape(t.shape)
+
+    def sample(self, rng, n):
+        raise TypeError("a derived source is a function of its base source: it has no samples "
+                        "of its own (sample the base's value)")
+
+    def describe(self):
+        return f"derived({self.name})"
+
+
+def pair_cf(base, a, derived, t, dt=0.0):
+    """phi(t) of ``a Z + sum_i b_i G_i`` for a base source Z and derived sources G_i = M_i(Z) -
+    const_i - lin_i Z of it (``derived``: [(DerivedSource, b_i)], all on Z's nodes), at the real
+    frequencies ``t`` (1-D; ``dt`` > 0: ascending integer multiples of it): with
+    a' = a - sum b_i lin_i, c' = -sum b_i const_i and M = sum b_i M_i,
+    exp(i t c') [phi_Z(a' t) + sum_n w_n exp(i t a' x_n) (exp(i t M_n) - 1)], the base's own cf
+    (its table) and the node quadrature of the correction over the nodes where some M_i is
+    non-zero (``cf_kernels.pair_correction``)."""
+    from .cf_kernels import pair_correction
+    d0 = derived[0][0]
+    x, w = d0.x, d0.w
+    a1 = a - sum(b * d.lin for d, b in derived)
+    c1 = -sum(b * d.const for d, b in derived)
+    if len(derived) == 1:
+        idx, M = d0.active, derived[0][1] * d0.M[d0.active]
+    else:
+        idx = np.unique(np.concatenate([d.active for d, _ in derived]))
+        M = np.zeros(idx.size)
+        for d, b in derived:
+            M += b * d.M[idx]
+    out = base.cf_table()(a1 * t) if a1 != 0.0 else np.ones(t.size, dtype=complex)
+    if idx.size:
+        out += pair_correction(t, dt, a1 * x[idx], M, w[idx])
+    if c1 != 0.0:
+        out *= np.exp(1j * c1 * t)
+    return out
 
 
 class PhantomSource(_ApproximationSource):

@@ -28,7 +28,9 @@ import numpy as np
 from .forms import BLOCK as _BLOCK
 from .forms import _EMPTY, _append_source, lin_comb, add_source
 from .result import kernels
-from .sources import REGISTRY, make_source
+from .sources import KIND_CODES, REGISTRY, make_source
+
+_DERIVED_KIND = KIND_CODES["derived"]
 
 _np_clip = np.clip
 _new_obj = object.__new__
@@ -428,6 +430,10 @@ class UncertainValue:
         a3 = a2 * a
         k3 = float(a3 @ REGISTRY.k3[o:o + n])
         k4 = float((a3 * a) @ REGISTRY.k4[o:o + n])
+        if (REGISTRY.kind[o:o + n] == _DERIVED_KIND).any():   # (a source and its derived terms: not a sum)
+            from .affine_law import derived_cross_cumulants
+            d3, d4 = derived_cross_cumulants(o + np.arange(n), a)
+            k3, k4 = k3 + d3, k4 + d4
         return (self._c, k2, k3, k4)
 
     def mean(self):

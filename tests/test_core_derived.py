@@ -1,0 +1,164 @@
+"""Derived sources (``sources.DerivedSource``): the part of a clip's remainder that is a function
+of the form's dominant source, and the laws of forms that hold them (issue #11)."""
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from sls_uq_monitor import core as uq
+from sls_uq_monitor.bench_families import _w1_ratio
+from sls_uq_monitor.core import affine_law as al
+from sls_uq_monitor.core import clip as C
+from sls_uq_monitor.core.sources import REGISTRY, DerivedSource, pair_cf
+
+T5 = stats.t(5, scale=0.5 / math.sqrt(5.0 / 3.0))     # t(5) of std 0.5
+LAPLACE = stats.laplace(scale=0.5 / math.sqrt(2.0))   # Laplace of std 0.5 (every moment finite)
+DERIVED = 13
+
+
+def _clipped_form(independent=False, dist=T5):
+    """A clip of a form dominated by a heavy-tailed source (t(5): 15 % of the mass clipped), plus
+    a Gaussian term so that the law is that of the linearised form (not the exact clip)."""
+    def build():
+        z, n, e = uq.source(dist), uq.source(stats.norm(0.0, 0.5)), uq.source(stats.norm())
+        return np.clip(2.0 + z + 0.3 * n, 0.0, 2.5) * 1.0 + 0.05 * e
+    C._SPLIT[0] = None
+    if independent:
+        with C.independent_remainders():
+            return build()
+    return build()
+
+
+def _derived_terms(f):
+    """[(DerivedSource, registry id)] of the form's derived terms."""
+    c, ids, coef = al.terms(f)
+    return [(REGISTRY.sources[int(i)], int(i)) for i in ids if REGISTRY.kind[i] == DERIVED]
+
+
+def _sample_form(f, m, rng):
+    """Draws of the form's own representation: every independent source from its law, every
+    derived source as its function (linear interpolation on its base's nodes) of its base's draw."""
+    c, ids, coef = al.terms(f)
+    draws = {}
+    out = np.full(m, c)
+    order = sorted(range(ids.size), key=lambda j: REGISTRY.kind[ids[j]] == DERIVED)   # bases first
+    for j in order:
+        sid, src = int(ids[j]), REGISTRY.sources[int(ids[j])]
+        if isinstance(src, DerivedSource):
+            base = draws.get(src.base_id)
+            if base is None:
+                base = draws[src.base_id] = REGISTRY.sources[src.base_id].sample(rng, m)
+            x = np.clip(base, src.x.min(), src.x.max())
+            order_x = np.argsort(src.x)
+            draws[sid] = np.interp(x, src.x[order_x], src.values()[order_x])
+        elif sid not in draws:
+            draws[sid] = src.sample(rng, m)
+        out = out + coef[j] * draws[sid]
+    return out
+
+
+def test_a_clip_of_a_heavy_tailed_form_gets_a_derived_part_of_its_remainder():
+    f = _clipped_form()
+    derived = _derived_terms(f)
+    assert derived, "no derived source"
+    for d, sid in derived:
+        g = d.values()
+        assert float(g @ d.w) == pytest.approx(0.0, abs=1e-12)            # mean 0
+        assert float((g * g) @ d.w) == pytest.approx(1.0, abs=1e-12)      # variance 1
+        assert float((g * d.x) @ d.w) == pytest.approx(0.0, abs=1e-12)    # uncorrelated with its base
+        assert REGISTRY.var[sid] == 1.0 and REGISTRY.err[sid] == 0.0
+        assert REGISTRY.kind[d.base_id] == 11                             # its base: the t(5) source
+    with pytest.raises(TypeError, match="function of its base"):
+        derived[0][0].sample(np.random.default_rng(0), 3)
+    # off: the whole remainder independent Gaussians
+    assert not _derived_terms(_clipped_form(independent=True))
+
+
+def test_the_law_of_a_form_with_derived_terms_is_that_of_its_representation():
+    # the pair's cf (the base's table plus the node correction), the cumulants' cross terms and
+    # the COS inversion against 4e5 draws of the same representation
+    f = _clipped_form()
+    r = uq.evaluate(f, fallback=None)
+    assert r.details["derived_pairs"] == 1
+    mc = _sample_form(f, 400_000, np.random.default_rng(11))
+    ratio, se = _w1_ratio(r, mc)
+    assert ratio <= 3.0, (ratio, se)
+
+
+def test_the_cumulants_of_a_form_with_derived_terms_have_their_cross_terms():
+    # (a Laplace base: the draws' third and fourth moments have a finite variance)
+    f = _clipped_form(dist=LAPLACE)
+    assert _derived_terms(f)
+    c, k2, k3, k4 = f.cumulants()
+    m = 1_000_000
+    d = _sample_form(f, m, np.random.default_rng(5)) - c
+    d3, d2 = d ** 3, d * d
+    assert k3 == pytest.approx(float(d3.mean()), abs=4.0 * float(d3.std()) / math.sqrt(m))
+    d4 = d2 * d2 - 6.0 * k2 * d2          # E of it: k4 + 3 k2^2 - 6 k2^2 (mean 0, variance k2 exactly)
+    assert k4 == pytest.approx(float(d4.mean()) + 3.0 * k2 * k2, abs=4.0 * float(d4.std()) / math.sqrt(m))
+    # and without the cross terms they would be off by far more than that
+    _, ids, coef = al.terms(f)
+    d3x, d4x = al.derived_cross_cumulants(ids, coef)
+    assert abs(d4x) > 8.0 * float(d4.std()) / math.sqrt(m)
+    r = uq.evaluate(f, fallback=None)
+    assert r.skewness() == pytest.approx(k3 / k2 ** 1.5, rel=1e-12)
+
+
+def test_the_derived_part_moves_the_law_towards_the_true_clip():
+    m = 400_000
+    rng = np.random.default_rng(7)
+    truth = np.clip(2.0 + T5.rvs(m, random_state=rng) + 0.3 * rng.normal(0.0, 0.5, m), 0.0, 2.5) \
+        + 0.05 * rng.standard_normal(m)
+    with_derived = _w1_ratio(uq.evaluate(_clipped_form(), fallback=None), truth)[0]
+    independent = _w1_ratio(uq.evaluate(_clipped_form(independent=True), fallback=None), truth)[0]
+    # measured: 17 and 84 sampling errors (one clip linearised, 15 % of the mass clipped)
+    assert with_derived < 0.35 * independent, (with_derived, independent)
+
+
+def test_pair_cf_against_the_node_sum_and_its_rotated_chunks():
+    f = _clipped_form()
+    c, ids, coef = al.terms(f)
+    groups, _ = al.derived_groups(ids, coef)
+    base, _, a, derived, _ = groups[0]
+    x, w = derived[0][0].x, derived[0][0].w
+    y = a * x + sum(b * d.values() for d, b in derived)
+    t = np.linspace(0.0, 4.0, 41)
+    direct = np.exp(1j * np.multiply.outer(t, y)) @ w
+    # (the base's own cf from its table vs its node law: they agree to ~1e-7 at these t)
+    assert np.abs(pair_cf(base, a, derived, t) - direct).max() <= 1e-6
+    # a COS chunk's ascending multiples of dt, with a gap: the rotations equal the direct sincos
+    dt = 0.37
+    k = np.concatenate((np.arange(3, 150), np.arange(160, 300)))
+    tk = k * dt
+    assert np.abs(pair_cf(base, a, derived, tk, dt) - pair_cf(base, a, derived, tk)).max() <= 1e-12
+
+
+def test_derived_terms_beyond_the_joint_cap_count_as_independent_within_the_stated_error(monkeypatch):
+    f = _clipped_form()
+    joint = uq.evaluate(f, fallback=None)
+    monkeypatch.setattr(al, "DERIVED_JOINT_MAX", 0)
+    folded = uq.evaluate(f, fallback=None)
+    assert folded.details["derived_pairs_independent"] == 1
+    extra = folded.details["derived_independent_error"]
+    assert extra > 0.0
+    assert folded.details["approximation_error"] == pytest.approx(joint.details["approximation_error"] + extra)
+    q = (np.arange(20_000) + 0.5) / 20_000
+    w1 = float(np.mean(np.abs(np.asarray(joint.quantile(q)) - np.asarray(folded.quantile(q)))))
+    assert 0.0 < w1 <= extra
+
+
+def test_the_cross_cumulants_by_moment_tensors_equal_the_node_sums(monkeypatch):
+    from sls_uq_monitor import analysis
+    from sls_uq_monitor.core import sources
+    sc = analysis.load_scenario("paper-gaussian")
+    res = analysis.propagate(sc, method="exact", noise=T5, iterations=120)
+    _, ids, coef = al.terms(res.values[1][119])
+    groups = al.derived_groups(ids, coef)[0]
+    assert len(groups) > 50 and all(len(g[3]) == 2 for g in groups)     # (both thresholds of each tick)
+    fast = al.derived_cross_cumulants(ids, coef, groups=groups)
+    monkeypatch.setattr(sources, "FAMILY_SIZE", 0)      # every group by its node sums instead
+    for g in groups:
+        g[3][0][0].family._tensors = None
+    slow = al.derived_cross_cumulants(ids, coef, groups=groups)
+    assert fast == pytest.approx(slow, rel=1e-12)

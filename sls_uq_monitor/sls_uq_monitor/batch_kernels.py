@@ -930,7 +930,6 @@ def single_run(n, mu_n, sd_n, unif_n,
     registers are copied into ``reg_out`` (R, >= columns) and ``reg_c_out`` (R,) when it is that
     wide (else untouched)."""
     R = W1.shape[0] - 2
-    nt = sd_n.shape[0]
     cap = col_code.shape[0]
     ninp = max(win0.shape[0], win1.shape[0])
     ncl = max(csym0.shape[0], csym1.shape[0])
@@ -959,6 +958,27 @@ def single_run(n, mu_n, sd_n, unif_n,
     top = np.zeros(K)
     ps = np.empty(KMAX + 3)
     rin = np.zeros(cap)
+    return _single_ticks(n, mu_n, sd_n, unif_n, (W0, C0, win0, c00, csym0, cin0, lo0, hi0, pc0),
+                         (W1, C1, win1, c01, csym1, cin1, lo1, hi1, pc1),
+                         (E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err), block, m0, reg_out, reg_c_out,
+                         (reg, nxt, reg_c, varc, unifc, cinp, fvar, fm, fR, fs, fbound, fk4, fvd, nb, bval, bmom,
+                          bet, ccon, ccol, ccoef, G, cst, top, ps, rin))
+
+
+@njit(cache=True, error_model="numpy", _nrt=False)
+def _single_ticks(n, mu_n, sd_n, unif_n, prog0, prog1, outs, block, m0, reg_out, reg_c_out, scratch):
+    """:func:`single_run`'s loop over the ticks on its scratch (the tuples), compiled without
+    reference counting as :func:`_sets` (the same requirements: it allocates nothing and takes
+    only arrays its caller keeps alive); returns single_run's."""
+    W0, C0, win0, c00, csym0, cin0, lo0, hi0, pc0 = prog0
+    W1, C1, win1, c01, csym1, cin1, lo1, hi1, pc1 = prog1
+    E, Ec, P, Pc, PI, PIc, off, width, col_code, col_err = outs
+    (reg, nxt, reg_c, varc, unifc, cinp, fvar, fm, fR, fs, fbound, fk4, fvd, nb, bval, bmom,
+     bet, ccon, ccol, ccoef, G, cst, top, ps, rin) = scratch
+    R = W1.shape[0] - 2
+    nt = sd_n.shape[0]
+    nO = R + 2
+    K = top.shape[0]
     any_unif = False
     for t in range(nt):
         any_unif = any_unif or unif_n[t] != 0.0

@@ -8,8 +8,9 @@ single run, ``traced.propagate_compiled``, where it applies), through the tape
 vectorised Monte Carlo with 416 000 samples
 (``method='mc'``) -- median wall time of ``repeats`` runs after one warm-up (MC: fewer), the
 ratios, and W1 of each to a 10^6-sample MC (another seed) at k = 199, error and power. Batched
-(``traced_batch.propagate_gains``): a grid of gain sets around the paper's, per-set cost against
-one single traced analysis, and the wall time of ``--sets`` sets. Per noise family (the paper
+(``traced_batch.propagate_gains``): a grid of gain sets around the paper's, per-set CPU time
+against one single traced analysis' (median CPU time: the ratio is the issue's target, and CPU
+time is what a process gets of a shared machine), and the wall time of ``--sets`` sets. Per noise family (the paper
 noises, every ``bench_families`` family, a sample array, mlx90640's per-run terms): the compiled
 single run where it applies (``traced.propagate_compiled``), the tape
 (``traced.propagate_tape``), the composed rows (``traced.propagate_traced``) and the value objects, median warm time and each traced path's
@@ -35,13 +36,14 @@ from .table1 import machine
 TARGETS = {"exact_ms": 2.0, "mc_ratio": 300.0, "batch_fraction": 1.0 / 20.0, "sets_10k_s": 10.0}
 
 
-def _median_time(fn, repeats):
+def _median_time(fn, repeats, clock=time.perf_counter):
+    """Median ``clock`` time of ``repeats`` calls after one warm-up (wall by default)."""
     fn()
     ts = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return statistics.median(ts)
 
 
@@ -134,23 +136,25 @@ def bench_paths(repeats=3, iterations=200, only=None):
 
 
 def bench_batch(name, sets, single_ms, small=200):
-    """Per-set cost of ``propagate_gains`` over ``small`` and over ``sets`` gain sets, against
-    ``single_ms`` (one traced analysis), after a warm-up call (its time: ``first_call_s``, the
-    compiled kernels' one-off load from numba's cache, or their compilation on a fresh clone)."""
+    """Per-set CPU time of ``propagate_gains`` over ``small`` and over ``sets`` gain sets, against
+    ``single_ms`` (one traced analysis' CPU time), and the wall time of the ``sets``, after a
+    warm-up call (its time: ``first_call_s``, the compiled kernels' one-off load from numba's
+    cache, or their compilation on a fresh clone)."""
     sc = analysis.load_scenario(name)
     g = gain_grid(sets)
     t0 = time.perf_counter()
     traced_batch.propagate_gains(sc, g[:2], iterations=3)
     first_call = time.perf_counter() - t0
-    b_small = traced_batch.propagate_gains(sc, g[:small])
-    per_set_ms = 1e3 * b_small.runtime_s / small
-    t0 = time.perf_counter()
+    c0 = time.process_time()
+    traced_batch.propagate_gains(sc, g[:small])
+    per_set_ms = 1e3 * (time.process_time() - c0) / small
+    t0, c0 = time.perf_counter(), time.process_time()
     b = traced_batch.propagate_gains(sc, g)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     closed = float(np.mean([str(m).startswith("closed form") for m in b.method]))
     return {"scenario": name, "sets_small": small, "per_set_ms": per_set_ms,
             "per_set_vs_single": per_set_ms / single_ms, "sets": sets, "sets_wall_s": wall,
-            "per_set_ms_at_sets": 1e3 * wall / sets, "per_set_vs_single_at_sets": 1e3 * wall / sets / single_ms,
+            "per_set_ms_at_sets": 1e3 * cpu / sets, "per_set_vs_single_at_sets": 1e3 * cpu / sets / single_ms,
             "closed_form_fraction": closed, "first_call_s": first_call}
 
 
@@ -158,14 +162,13 @@ def run(sets=10_000, repeats=7, mc_repeats=2, paths=True, batch_only=False):
     out = {"machine": machine(), "targets": TARGETS, "noises": [], "batch": [],
            "paths": bench_paths() if paths and not batch_only else []}
     for name in ("paper-gaussian", "paper-uniform"):
-        if batch_only:   # the single traced analysis only, as the batch's yardstick
-            sc = analysis.load_scenario(name)
-            single_ms = 1e3 * _median_time(lambda sc=sc: analysis.propagate(sc), repeats)
-            out["batch"].append(dict(bench_batch(name, sets, single_ms), single_traced_ms=single_ms))
-            continue
-        r = bench_noise(name, repeats, mc_repeats)
-        out["noises"].append(r)
-        out["batch"].append(bench_batch(name, sets, r["traced_ms"]))
+        if not batch_only:
+            out["noises"].append(bench_noise(name, repeats, mc_repeats))
+        # the batch's yardstick: one traced analysis' CPU time
+        sc = analysis.load_scenario(name)
+        single_ms = 1e3 * _median_time(lambda sc=sc: analysis.propagate(sc), repeats, time.process_time)
+        out["batch"].append(dict(bench_batch(name, sets, single_ms), single_traced_cpu_ms=single_ms,
+                                 load_1min=os.getloadavg()[0]))
     return out
 
 
@@ -193,16 +196,17 @@ def report(out) -> str:
                      f"{r['rows_max_diff']:.1e}, compiled {r['compiled_max_diff']:.1e}")
     for b in out["batch"]:
         lines.append(
-            f"{b['scenario']} batched: per set {b['per_set_ms']:.3f} ms over {b['sets_small']} sets = "
-            f"{b['per_set_vs_single']:.3f} of one traced analysis, {b['per_set_ms_at_sets']:.3f} ms over "
+            f"{b['scenario']} batched: per set {b['per_set_ms']:.3f} ms CPU over {b['sets_small']} sets = "
+            f"{b['per_set_vs_single']:.3f} of one traced analysis' CPU time "
+            f"({b['single_traced_cpu_ms']:.3f} ms), {b['per_set_ms_at_sets']:.3f} ms over "
             f"{b['sets']} sets = {b['per_set_vs_single_at_sets']:.3f} (target <= 1/20: "
             f"{'met' if b['per_set_vs_single_at_sets'] <= TARGETS['batch_fraction'] else 'NOT met'} at "
             f"{b['sets']} sets); "
             f"{b['sets']} sets {b['sets_wall_s']:.1f} s (target <= {TARGETS['sets_10k_s']:.0f} s for 10^4: "
             + (("met" if b['sets_wall_s'] <= TARGETS['sets_10k_s'] else "NOT met") if b['sets'] == 10_000
                else "not measured at 10^4") + "), closed form for "
-            f"{100 * b['closed_form_fraction']:.1f} % of the sets; first call (kernels load) {b['first_call_s']:.2f} s"
-            + (f"; one traced analysis {b['single_traced_ms']:.1f} ms" if "single_traced_ms" in b else ""))
+            f"{100 * b['closed_form_fraction']:.1f} % of the sets; first call (kernels load) {b['first_call_s']:.2f} s; "
+            f"load (1 min) {b['load_1min']:.1f}")
     return "\n".join(lines)
 
 

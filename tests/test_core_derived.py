@@ -119,7 +119,7 @@ def test_the_derived_part_moves_the_law_towards_the_true_clip():
 def test_pair_cf_against_the_node_sum_and_its_rotated_chunks():
     f = _clipped_form()
     c, ids, coef = al.terms(f)
-    groups, _ = al.derived_groups(ids, coef)
+    groups = al.derived_groups(ids, coef)
     base, _, a, derived, _ = groups[0]
     x, w = derived[0][0].x, derived[0][0].w
     y = a * x + sum(b * d.values() for d, b in derived)
@@ -154,7 +154,7 @@ def test_the_cross_cumulants_by_moment_tensors_equal_the_node_sums(monkeypatch):
     sc = analysis.load_scenario("paper-gaussian")
     res = analysis.propagate(sc, method="exact", noise=T5, iterations=120)
     _, ids, coef = al.terms(res.values[1][119])
-    groups = al.derived_groups(ids, coef)[0]
+    groups = al.derived_groups(ids, coef)
     assert len(groups) > 50 and all(len(g[3]) == 2 for g in groups)     # (both thresholds of each tick)
     fast = al.derived_cross_cumulants(ids, coef, groups=groups)
     monkeypatch.setattr(sources, "FAMILY_SIZE", 0)      # every group by its node sums instead

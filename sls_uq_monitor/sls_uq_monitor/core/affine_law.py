@@ -135,8 +135,7 @@ _FOLD_ERR_UNIT = 1.0 + math.sqrt(2.0 / math.pi)
 def derived_groups(ids, coef, kinds=None):
     """The derived terms of a form (``ids`` ascending, ``coef``) grouped by their base source:
     [(base Source, base position in ids or -1, its coefficient a, [(DerivedSource, b)], the
-    derived terms' positions in ids)], and the positions of every derived term and of their
-    bases."""
+    derived terms' positions in ids)]."""
     if kinds is None:
         kinds = REGISTRY.kind[ids]
     pos = np.flatnonzero((kinds == DERIVED_KIND) & (coef != 0.0)).tolist()
@@ -150,8 +149,7 @@ def derived_groups(ids, coef, kinds=None):
             g = groups[d.base_id] = (d.base, j, float(coef[j]) if j >= 0 else 0.0, [], [])
         g[3].append((d, float(coef[p])))
         g[4].append(p)
-    used = pos + [g[1] for g in groups.values() if g[1] >= 0]
-    return list(groups.values()), np.array(sorted(used), dtype=np.int64)
+    return list(groups.values())
 
 
 def derived_cross_cumulants(ids, coef, kinds=None, groups=None):
@@ -161,7 +159,7 @@ def derived_cross_cumulants(ids, coef, kinds=None, groups=None):
     :func:`derived_groups` when known."""
     d3 = d4 = 0.0
     if groups is None:
-        groups = derived_groups(ids, coef, kinds)[0]
+        groups = derived_groups(ids, coef, kinds)
     # the usual case, the derived terms of one linearisation (sources.DerivedFamily): with the
     # coefficients c over (x, g_1, g_2), orthonormal on the nodes, k3 = T3 c^3 and
     # k4 = T4 c^4 - 3 |c|^4, all groups in one einsum
@@ -469,7 +467,7 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
         # a source and its derived terms: one joint factor each (the rest as independent terms),
         # the cumulants' cross terms added; beyond the DERIVED_JOINT_MAX latest sources with
         # derived terms, those terms as independent Gaussians
-        groups, _ = derived_groups(ids, coef, kinds)
+        groups = derived_groups(ids, coef, kinds)
         d3, d4 = derived_cross_cumulants(ids, coef, kinds, groups)
         cum = (k1, k2, k3 + d3, k4 + d4)
         k3, k4 = cum[2], cum[3]
@@ -482,7 +480,7 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
         if at is None:
             at = _by_id(ids)
         kinds = kinds.copy()
-        kinds[kinds == DERIVED_KIND] = IS_GAUSS.nonzero()[0][-1]     # (the residual's code)
+        kinds[kinds == DERIVED_KIND] = KIND_CODES["residual"]       # (a Gaussian of their variance)
         keep = np.ones(ids.size, dtype=bool)
         for _, j, _, _, pos in groups:
             if j >= 0:

@@ -801,8 +801,8 @@ def _split_plan(c, a, o, n, var, sd, lo_f, hi_f):
     """clip_plan for a form with non-Gaussian, non-uniform sources by the split above, or None
     when it does not apply or its error estimate is too large."""
     last = _SPLIT
-    if last[0] is a and last[1] == o and last[2] == c:
-        st, tails, shared = last[3], last[4], last[5]
+    if last[0] is a and last[1] == o and last[2] == c and (last[5] is None or (last[5].split is None) != _DERIVED[0]):
+        st, tails, shared = last[3], last[4], last[5]     # (the same form, planned in the same mode)
     else:
         st, tails, shared = _split_setup(c, a, o, n, var), {}, None
         if st is not None:

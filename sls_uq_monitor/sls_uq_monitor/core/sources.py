@@ -1449,7 +1449,7 @@ class DerivedSource(Source):
     them) as ``g(x) = M(x) - const - lin x``, ``M`` non-zero only on a tail of the nodes (a clip's
     excess is 0 on one side of its threshold, linear far on the other), so few nodes add anything
     beyond the base's own cf: ``active`` those of them of weight >= DERIVED_MIN_WEIGHT,
-    ``dropped`` the weight of the others (the correction's error is <= 2 |b| ... <= 2 dropped).
+    ``dropped`` the weight of the others (each moves the cf correction by at most 2 w).
 
     It carries no error unit of its own: evaluated jointly with its base its law is the
     linearisation's (whose error the clip's other sources carry); a law that takes it as an

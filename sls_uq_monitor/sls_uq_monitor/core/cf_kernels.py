@@ -1165,6 +1165,18 @@ def _ndtr(a):
 
 
 @njit(cache=True)
+def _split_excess(m, s, inv_s, e1):
+    """(z, Phi(z), phi(z), f1, corr1) at m = y - t: f1 = E (m + sZ)_+ for Z standard normal and
+    corr1 its Edgeworth correction phi(z) (e1[0] z + e1[1] (z^2 - 1) + e1[2] ((z^2 - 6) z^2 + 3)),
+    z = m / s (:func:`split_tail_window`'s summand and :func:`conditional_excess`'s node value)."""
+    z = m * inv_s
+    q = _ndtr(z)
+    ph = math.exp(-0.5 * z * z) * (1.0 / 2.5066282746310002)
+    z2 = z * z
+    return z, q, ph, s * ph + m * q, ph * (e1[0] * z + e1[1] * (z2 - 1.0) + e1[2] * ((z2 - 6.0) * z2 + 3.0))
+
+
+@njit(cache=True)
 def split_tail_window(w, xw, y, i0, i1, t, s, e1, e2):
     """The window sums of ``clip._split_tail`` over the dominant source's nodes i0..i1-1:
     (sum f1 w, sum f2 w, sum f1 x w, sum |corr1| w) with m = y - t, z = m / s, f1 = E (m + sZ)_+
@@ -1174,18 +1186,12 @@ def split_tail_window(w, xw, y, i0, i1, t, s, e1, e2):
     computed by the caller). One pass instead of ~25 numpy calls on the window's few hundred
     nodes; sums in order (not BLAS's), erfc / exp from libm: the sums agree to rounding."""
     inv_s = 1.0 / s
-    inv_sqrt2pi = 1.0 / 2.5066282746310002
     a1 = a2 = a3 = a4 = 0.0
     for i in range(i0, i1):
         m = y[i] - t
-        z = m * inv_s
-        q = _ndtr(z)
-        ph = math.exp(-0.5 * z * z) * inv_sqrt2pi
-        f1 = s * ph + m * q
+        z, q, ph, f1, corr1 = _split_excess(m, s, inv_s, e1)
         f2 = (m * m + s * s) * q + (m * s) * ph
-        z2 = z * z
-        corr1 = ph * (e1[0] * z + e1[1] * (z2 - 1.0) + e1[2] * ((z2 - 6.0) * z2 + 3.0))
-        corr2 = ph * (e2[0] + e2[1] * z + e2[2] * (z2 - 3.0) * z)
+        corr2 = ph * (e2[0] + e2[1] * z + e2[2] * (z * z - 3.0) * z)
         f1 = f1 + corr1
         f2 = f2 + corr2
         a1 += f1 * w[i]
@@ -1262,13 +1268,9 @@ def conditional_excess(x, w, y, i0, i1, t, s, e1, floor, min_weight):
     n = y.size
     m = np.zeros(n)
     inv_s = 1.0 / s
-    inv_sqrt2pi = 1.0 / 2.5066282746310002
     for i in range(i0, i1):
-        d = y[i] - t
-        z = d * inv_s
-        ph = math.exp(-0.5 * z * z) * inv_sqrt2pi
-        z2 = z * z
-        m[i] = s * ph + d * _ndtr(z) + ph * (e1[0] * z + e1[1] * (z2 - 1.0) + e1[2] * ((z2 - 6.0) * z2 + 3.0))
+        f1, corr1 = _split_excess(y[i] - t, s, inv_s, e1)[3:]
+        m[i] = f1 + corr1
     for i in range(i1, n):
         m[i] = y[i] - t
     low = np.empty(n)

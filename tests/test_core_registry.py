@@ -187,3 +187,25 @@ def test_exact_results_do_not_depend_on_what_the_process_evaluated_before():
         out = {}
         exec(_PROBE.replace("print(", "out['v'] = ("), {"out": out})
     assert out["v"] == fresh.stdout.strip() and keep
+
+
+def test_a_law_in_use_keeps_its_one_source_object_past_the_prototype_cache():
+    """The prototype cache keeps the 128 latest laws; a law pushed out of it while its sources are
+    still alive (registry rows, the compiled run's cached noise) must come back as the same Source
+    object, hence the same group number. A second object made the compiled run's sources (cached
+    probe) and the tape's differ in their ``grp`` column for one law (seen once in a full test run)."""
+    from scipy import stats
+
+    from sls_uq_monitor.core import sources
+    law = stats.norm(0.0, 0.123456)
+    kept = uq.source(law)
+    src = sources.REGISTRY.sources[int(kept.source_ids()[0])]
+    group = sources.group_of(src)
+    for i in range(sources._CACHE_MAX + 5):       # push the law out of both caches
+        uq.source(stats.norm(0.0, 1.0 + 1e-3 * i))
+    key = sources._proto_key(law)
+    assert key not in sources._PROTOTYPES
+    again = uq.source(stats.norm(0.0, 0.123456))   # an equal law, a new frozen object
+    src2 = sources.REGISTRY.sources[int(again.source_ids()[0])]
+    assert src2 is src and sources.group_of(src2) == group
+    assert int(sources.REGISTRY.grp[int(again.source_ids()[0])]) == group

@@ -1556,6 +1556,10 @@ _BY_ID: dict = {}
 #: distribution (a few kB) or a prototype with its quadrature table (64 kB) alive; the least
 #: recently used entry is dropped first.
 _CACHE_MAX = 128
+#: Every prototype still alive (held by a registry row, a value, a cached compiled noise) by key:
+#: a law evicted from _PROTOTYPES but still in use keeps its one Source object, and so its group
+#: number (``grp``), instead of a second object and group for the same law.
+_LIVE_PROTOTYPES: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
 
 
 def make_source(spec, bandwidth=None, name=None) -> Source:
@@ -1584,15 +1588,17 @@ def make_source(spec, bandwidth=None, name=None) -> Source:
                             "data pass the samples as an array")
         key = _proto_key(spec)
         proto = _PROTOTYPES.pop(key, None) if key is not None else None
-        if proto is not None:
-            _PROTOTYPES[key] = proto
-        else:
+        if proto is None and key is not None:
+            proto = _LIVE_PROTOTYPES.get(key)
+        if proto is None:
             proto = ScipySource(spec)
             proto.nodes()  # compute the shared quadrature table once
             if key is not None:
-                if len(_PROTOTYPES) >= _CACHE_MAX:
-                    del _PROTOTYPES[next(iter(_PROTOTYPES))]
-                _PROTOTYPES[key] = proto
+                _LIVE_PROTOTYPES[key] = proto
+        if key is not None:
+            if len(_PROTOTYPES) >= _CACHE_MAX:
+                del _PROTOTYPES[next(iter(_PROTOTYPES))]
+            _PROTOTYPES[key] = proto
         if len(_BY_ID) >= _CACHE_MAX:
             del _BY_ID[next(iter(_BY_ID))]
         _BY_ID[id(spec)] = (spec, proto)   # keeps spec alive, so its id is not reused

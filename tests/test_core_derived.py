@@ -10,7 +10,8 @@ from sls_uq_monitor import core as uq
 from sls_uq_monitor.bench_families import _w1_ratio
 from sls_uq_monitor.core import affine_law as al
 from sls_uq_monitor.core import clip as C
-from sls_uq_monitor.core.sources import REGISTRY, DerivedSource, pair_cf
+from sls_uq_monitor.core import cf_kernels
+from sls_uq_monitor.core.sources import REGISTRY, DerivedSource, PairFactors, pair_cf, pair_terms
 
 T5 = stats.t(5, scale=0.5 / math.sqrt(5.0 / 3.0))     # t(5) of std 0.5
 LAPLACE = stats.laplace(scale=0.5 / math.sqrt(2.0))   # Laplace of std 0.5 (every moment finite)
@@ -132,6 +133,54 @@ def test_pair_cf_against_the_node_sum_and_its_rotated_chunks():
     k = np.concatenate((np.arange(3, 150), np.arange(160, 300)))
     tk = k * dt
     assert np.abs(pair_cf(base, a, derived, tk, dt) - pair_cf(base, a, derived, tk)).max() <= 1e-12
+
+
+def test_the_kernels_sincos_against_libm():
+    """``cf_kernels._sincos`` (branch-free, so the pair kernel's node loops vectorise) within 4e-16
+    of numpy's cos / sin up to its reach (measured 2.2e-16)."""
+    R = cf_kernels.SINCOS_REACH
+    x = np.concatenate((np.linspace(-10.0, 10.0, 200_001), np.random.default_rng(3).uniform(-R, R, 200_000),
+                        [R, -R, np.pi / 4, 3 * np.pi / 4, 0.0]))
+    c, s = cf_kernels.sincos_values(x)
+    assert np.abs(c - np.cos(x)).max() <= 4e-16 and np.abs(s - np.sin(x)).max() <= 4e-16
+
+
+def _pair_reference(base, a, derived, t):
+    """pair_cf's formula with numpy's exp: exp(i t c') [phi_Z(a' t) + sum_n w_n exp(i t a' x_n)
+    (exp(i t M_n) - 1)]."""
+    a1, c1, idx, M = pair_terms(a, derived)
+    x, w = derived[0][0].x[idx], derived[0][0].w[idx]
+    corr = (np.exp(1j * np.multiply.outer(t, a1 * x)) * (np.exp(1j * np.multiply.outer(t, M)) - 1.0)) @ w
+    return np.exp(1j * c1 * t) * (base.cf_table()(a1 * t) + corr)
+
+
+def test_a_laws_pair_factors_equal_the_product_of_their_pair_cfs():
+    """A loop's error form holds many pairs (base + derived terms); ``PairFactors`` multiplies them in
+    one compiled call per base table: equal to the product of the pairs' formula (numpy's exp) within
+    1e-12 at a COS chunk's rotated frequencies (with a gap), at plain frequencies, and at
+    frequencies where the phases pass the kernel's own sincos (libm there)."""
+    from sls_uq_monitor import analysis
+    r = analysis.propagate("paper-gaussian", noise=T5, iterations=40)
+    c, ids, coef = al.terms(r.values[0][39])      # (the tracking error: the plant holds the clips' terms)
+    groups = al.derived_groups(ids, coef)
+    assert len(groups) >= 10
+    pairs = [(base, a, derived) for base, _, a, derived, _ in groups]
+    dt = 0.37
+    k = np.concatenate((np.arange(0, 150), np.arange(160, 300)))
+    # the phases' reach (the largest |a' x_n| and |a' x_n + M_n| on a pair's nodes)
+    def reach_of(a, derived):
+        a1, _, idx, M = pair_terms(a, derived)
+        theta = a1 * derived[0][0].x[idx]
+        return float(np.abs(np.concatenate((theta, theta + M))).max())
+    reach = max(reach_of(a, derived) for _, a, derived in pairs)
+    far = np.linspace(0.5, 3.0, 11) * cf_kernels.SINCOS_REACH / reach
+    for t, step in ((k * dt, dt), (np.linspace(-3.0, 5.0, 61), 0.0), (far, 0.0)):
+        ref = np.ones(t.size, dtype=complex)
+        for p in pairs:
+            ref *= _pair_reference(*p, t)
+            assert np.abs(pair_cf(*p, t, step) - _pair_reference(*p, t)).max() <= 1e-12
+        got = PairFactors(pairs).multiply(np.ones(t.size, dtype=complex), t, step)
+        assert np.abs(got - ref).max() <= 1e-12, (step, np.abs(got - ref).max())
 
 
 def test_derived_terms_beyond_the_joint_cap_count_as_independent_within_the_stated_error(monkeypatch):

@@ -18,9 +18,10 @@ estimate sums in numpy's pairwise order, so the term count and every number keep
 Frequencies where a cheap bound on ``|phi|`` is negligible are not computed (``_CharFunction``).
 A source with *derived* terms (``sources.DerivedSource``: functions of it, uncorrelated with it,
 made by a clip's linearisation) is one factor with them, their joint cf (``sources.pair_cf``: the
-source's own table plus a node sum over the few nodes where the derived terms are non-linear),
-and the cumulants get the pairs' cross terms (:func:`derived_cross_cumulants`); such forms take
-the Python loop below.
+source's own table plus a node sum over the few nodes where the derived terms are non-linear;
+a form's pairs in one compiled call per base table, ``sources.PairFactors``), and the cumulants
+get the pairs' cross terms (:func:`derived_cross_cumulants`); such forms take the Python loop
+below.
 
 The density is recovered with the COS method (Fang & Oosterlee, SIAM J. Sci. Comput. 30, 2008)
 on ``[a, b] = kappa_1 -+ L sqrt(kappa_2 + sqrt|kappa_4|)`` (``L`` = 10, 12 for tolerances below
@@ -46,7 +47,7 @@ from scipy.special import zeta as _zeta
 from .cos import CosDist
 from .result import AffineSourceDist, NormalDist, PointMass
 from .result import kernels as _kernels   # (clip imports it from here)
-from .sources import FAMILY_SIZE, KIND_CODES, REGISTRY, group_source, pair_cf
+from .sources import FAMILY_SIZE, KIND_CODES, REGISTRY, PairFactors, group_source
 
 SQRT3 = math.sqrt(3.0)
 K_MIN = 64
@@ -138,18 +139,24 @@ def derived_groups(ids, coef, kinds=None):
     derived terms' positions in ids)]."""
     if kinds is None:
         kinds = REGISTRY.kind[ids]
-    pos = np.flatnonzero((kinds == DERIVED_KIND) & (coef != 0.0)).tolist()
+    pos = np.flatnonzero((kinds == DERIVED_KIND) & (coef != 0.0))
+    if not pos.size:
+        return []
+    srcs = REGISTRY.sources
     groups = {}
-    for p in pos:
-        d = REGISTRY.sources[int(ids[p])]
+    for p, i, b in zip(pos.tolist(), ids[pos].tolist(), coef[pos].tolist()):
+        d = srcs[i]
         g = groups.get(d.base_id)
         if g is None:
-            j = int(np.searchsorted(ids, d.base_id))
-            j = j if j < ids.size and ids[j] == d.base_id else -1
-            g = groups[d.base_id] = (d.base, j, float(coef[j]) if j >= 0 else 0.0, [], [])
-        g[3].append((d, float(coef[p])))
-        g[4].append(p)
-    return list(groups.values())
+            g = groups[d.base_id] = ([], [])
+        g[0].append((d, b))
+        g[1].append(p)
+    # the bases' positions in ids (-1: a base the form does not hold) in one search
+    bases = np.fromiter(groups, dtype=np.int64, count=len(groups))
+    js = np.minimum(np.searchsorted(ids, bases), ids.size - 1)
+    js = np.where(ids[js] == bases, js, -1).tolist()
+    return [(derived[0][0].base, j, float(coef[j]) if j >= 0 else 0.0, derived, p)
+            for (derived, p), j in zip(groups.values(), js)]
 
 
 def derived_cross_cumulants(ids, coef, kinds=None, groups=None):
@@ -250,8 +257,8 @@ class _CharFunction:
         self.t_beyond = math.inf     # above it some term falls beyond a table without continuation
         self.table_error = 0.0
         #: factors of a source and its derived terms (``derived_groups``; ``_cos`` sets them):
-        #: their joint cf, ``sources.pair_cf``, |.| <= 1 in the bound
-        self.pairs = ()
+        #: their joint cf, ``sources.PairFactors``, |.| <= 1 in the bound
+        self.pairs = None
         kern = _kernels()
         if other.any():
             grp = at(REGISTRY.grp)[other]
@@ -306,8 +313,8 @@ class _CharFunction:
                 v = tab.direct(abs(aj) * ta[far])
                 out[far] *= np.where((aj < 0) != (t[far] < 0), np.conj(v), v)
             g = kern.tables_phi(out, t, self._tgroups, g + 1)
-        for base, _, a, derived, _ in self.pairs:
-            out *= pair_cf(base, a, derived, t, dt)
+        if self.pairs is not None:
+            self.pairs.multiply(out, t, dt)
         return out
 
     def bound(self, t):
@@ -491,7 +498,7 @@ def _cos(c, ids, coef, cum, tolerance, kinds, flags, at=None, support=None):
         at = lambda col: at_all(col)[keep]    # noqa: E731
     cf = _CharFunction(c, ids, coef, kinds, at)
     if groups:
-        cf.pairs = groups
+        cf.pairs = PairFactors([(base, a, derived) for base, _, a, derived, _ in groups])
         # the nodes of negligible weight left out of each correction: |d phi| <= 2 w each
         cf.table_error += 2.0 * sum(d.dropped for g in groups for d, _ in g[3])
     # the interval (k1 -+ L sqrt(k2 + sqrt|k4|), or the sub-Gaussian half-width), cut to

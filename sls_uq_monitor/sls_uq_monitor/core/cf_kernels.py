@@ -1214,48 +1214,126 @@ def cos_law_closed(kinds, coef, c, k1, k2, k4, tolerance, slo, shi, is_gauss, sq
     return a, b, width, Fk, err, K
 
 
+#: rotations between two restarts from sincos in :func:`pairs_phi`: each complex product rounds
+#: by ~1.1e-16 relative, so a run drifts by < 3e-14, while a restart costs as much as ~60
+#: rotations (measured: every 64 steps the restarts were half the kernel)
+_ROTATION_RUN = 256
+# pi/2 in three parts (Cody-Waite): the first of 33 bits, so q * _PIO2_1 is exact for |q| < 2^20
+_PIO2_1 = float.fromhex("0x1.921fb544p+0")
+_PIO2_2 = float.fromhex("0x1.0b4611a626331p-34")
+_PIO2_3 = float.fromhex("0x1.3198a2e037073p-69")
+#: the arguments :func:`_sincos` is accurate for (|q| < 2^20 with room to spare)
+SINCOS_REACH = 1e5
+# Cephes' sin / cos polynomials on [-pi/4, pi/4]
+_SIN_P = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
+          -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
+_COS_P = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
+          2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
+
+
+@njit(cache=True, inline="always")
+def _sincos(x):
+    """(cos x, sin x) for |x| <= SINCOS_REACH, within 2.3e-16 of libm's (measured on 10^6 points;
+    ``tests/test_core_derived.py``). Hand-written because numba has no vector libm here (no SVML):
+    this one is branch-free, so the node loops of :func:`pairs_phi` vectorise over it (measured
+    ~1.5x the kernel against scalar math.cos / math.sin)."""
+    q = math.floor(x * 0.6366197723675814 + 0.5)
+    r = ((x - q * _PIO2_1) - q * _PIO2_2) - q * _PIO2_3
+    z = r * r
+    s = r + r * z * (((((_SIN_P[0] * z + _SIN_P[1]) * z + _SIN_P[2]) * z + _SIN_P[3]) * z + _SIN_P[4]) * z
+                     + _SIN_P[5])
+    c = 1.0 - 0.5 * z + z * z * (((((_COS_P[0] * z + _COS_P[1]) * z + _COS_P[2]) * z + _COS_P[3]) * z
+                                   + _COS_P[4]) * z + _COS_P[5])
+    qi = np.int64(q) & 3
+    odd = (qi & 1) == 1
+    sn = c if odd else s
+    cs = s if odd else c
+    sn = -sn if qi >= 2 else sn
+    cs = -cs if (qi == 1 or qi == 2) else cs
+    return cs, sn
+
+
+@njit(cache=True)
+def sincos_values(x):
+    """:func:`_sincos` at every x (for the tests)."""
+    c, s = np.empty(x.size), np.empty(x.size)
+    for i in range(x.size):
+        c[i], s[i] = _sincos(x[i])
+    return c, s
+
+
 @njit(cache=True, fastmath={"reassoc", "contract"})
-def pair_correction(t, dt, theta, M, w):
-    """sum_n w_n exp(i t theta_n) (exp(i t M_n) - 1) at every t (``sources.pair_cf``'s correction of
-    a base source's cf by its derived terms, over the nodes where they are non-zero). With
-    ``dt`` > 0 the t are ascending integer multiples of it (a COS chunk): from one t to the next
-    every node's two phases advance by a rotation (complex products, vectorised over the nodes),
-    re-started from sincos every 64 steps and at every gap so that rounding cannot accumulate.
-    (fastmath's reassociation lets the node sums vectorise: they move by rounding with the
-    machine's vector width, nothing else reads their bits.)"""
-    nt, nn = t.size, theta.size
-    out = np.zeros(nt, dtype=np.complex128)
-    th2 = theta + M
-    c1, s1, c2, s2 = np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn)    # the phases now
-    r1c, r1s, r2c, r2s = np.empty(nn), np.empty(nn), np.empty(nn), np.empty(nn)   # and their steps
-    if dt > 0.0:
-        for n in range(nn):
-            r1c[n], r1s[n] = math.cos(dt * theta[n]), math.sin(dt * theta[n])
-            r2c[n], r2s[n] = math.cos(dt * th2[n]), math.sin(dt * th2[n])
+def pairs_phi(out, t, dt, a1, starts, ph, ws, cells, inv_ds, M, s_max, with_table):
+    """out[i] *= prod_p [phi_Z(a1_p t_i) + sum_n w_n exp(i t_i theta_n) (exp(i t_i M_n) - 1)] over the
+    pairs p of a base source and its derived terms (``sources.pair_factors``): the base's cf from
+    its table's cells (0 beyond ``s_max``; none when not ``with_table``) plus the node quadrature
+    of the correction over pair p's nodes ``starts[p]:starts[p + 1]`` of ``ph`` / ``ws``, which
+    hold each node twice, the phase theta_n with weight -w_n and theta_n + M_n with +w_n.
+    With ``dt`` > 0 the t are ascending integer multiples of it (a COS chunk): from one t to the
+    next every phase advances by a rotation, re-started from sincos every _ROTATION_RUN steps and
+    at every gap so that rounding cannot accumulate. (fastmath's reassociation lets the node sums
+    vectorise: they move by rounding with the machine's vector width, nothing else reads their
+    bits.)"""
+    nt, npairs = t.size, a1.size
+    rotate = np.zeros(nt, dtype=np.bool_)
     prev = -2.0
-    run = 64
+    run = _ROTATION_RUN
     for i in range(nt):
         k = t[i] / dt if dt > 0.0 else 0.0
-        if dt > 0.0 and abs(k - prev - 1.0) < 1e-6 and run < 64:
-            for n in range(nn):
-                a, b = c1[n], s1[n]
-                c1[n], s1[n] = a * r1c[n] - b * r1s[n], a * r1s[n] + b * r1c[n]
-                a, b = c2[n], s2[n]
-                c2[n], s2[n] = a * r2c[n] - b * r2s[n], a * r2s[n] + b * r2c[n]
-            run += 1
-        else:
-            ti = t[i]
-            for n in range(nn):
-                c1[n], s1[n] = math.cos(ti * theta[n]), math.sin(ti * theta[n])
-                c2[n], s2[n] = math.cos(ti * th2[n]), math.sin(ti * th2[n])
-            run = 0
+        rotate[i] = dt > 0.0 and abs(k - prev - 1.0) < 1e-6 and run < _ROTATION_RUN
+        run = run + 1 if rotate[i] else 0
         prev = k
-        re = im = 0.0
-        for n in range(nn):
-            re += w[n] * (c2[n] - c1[n])
-            im += w[n] * (s2[n] - s1[n])
-        out[i] = complex(re, im)
-    return out
+    # pair by pair over every t, on the pair's own arrays from 0: its state (a few kB) stays in L1
+    # through the frequencies and the node loops vectorise (measured 2x against one state array
+    # indexed from each pair's start)
+    for p in range(npairs):
+        lo, hi = starts[p], starts[p + 1]
+        m = hi - lo
+        P, W = ph[lo:hi], ws[lo:hi]
+        zr, zi, rr, ri = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+        reach = 0.0
+        for n in range(m):
+            reach = max(reach, abs(P[n]))
+        libm = reach * max(abs(t[0]), abs(t[nt - 1])) > SINCOS_REACH if nt else False
+        if dt > 0.0:
+            for n in range(m):
+                rr[n], ri[n] = _sincos(dt * P[n]) if not libm else (math.cos(dt * P[n]), math.sin(dt * P[n]))
+        for i in range(nt):
+            ti = t[i]
+            re = im = 0.0
+            if rotate[i]:
+                for n in range(m):
+                    a = zr[n]
+                    b = zi[n]
+                    c = a * rr[n] - b * ri[n]
+                    d = a * ri[n] + b * rr[n]
+                    zr[n] = c
+                    zi[n] = d
+                    re += W[n] * c
+                    im += W[n] * d
+            elif not libm:
+                for n in range(m):
+                    c, d = _sincos(ti * P[n])
+                    zr[n] = c
+                    zi[n] = d
+                    re += W[n] * c
+                    im += W[n] * d
+            else:                     # (phases beyond _sincos's reach)
+                for n in range(m):
+                    c = math.cos(ti * P[n])
+                    d = math.sin(ti * P[n])
+                    zr[n] = c
+                    zi[n] = d
+                    re += W[n] * c
+                    im += W[n] * d
+            if with_table:
+                s = a1[p] * ti
+                if abs(s) <= s_max:
+                    tr, tim = _cell_value(cells, abs(s), inv_ds, M)
+                    re += tr
+                    im += tim if s >= 0.0 else -tim
+            o = out[i]
+            out[i] = complex(o.real * re - o.imag * im, o.real * im + o.imag * re)
 
 
 @njit(cache=True)

@@ -170,21 +170,25 @@ def derived_cross_cumulants(ids, coef, kinds=None, groups=None):
     # the usual case, the derived terms of one linearisation (sources.DerivedFamily): with the
     # coefficients c over (x, g_1, g_2), orthonormal on the nodes, k3 = T3 c^3 and
     # k4 = T4 c^4 - 3 |c|^4, all groups in one einsum
-    tens, cs, rest = [], [], []
+    tens, rest = [], []
+    base_coef, at_g, at_i, coefs = [], [], [], []
     for g in groups:
         fam = g[3][0][0].family
         t = fam.tensors() if all(d.family is fam for d, _ in g[3]) else None
         if t is None:
             rest.append(g)
             continue
-        c = np.zeros(FAMILY_SIZE)
-        c[0] = g[2]
-        for d, b in g[3]:
-            c[d.index] += b
+        row = len(tens)
         tens.append(t)
-        cs.append(c)
-    if cs:
-        C = np.array(cs)
+        base_coef.append(g[2])
+        for d, b in g[3]:
+            at_g.append(row)
+            at_i.append(d.index)
+            coefs.append(b)
+    if tens:
+        C = np.zeros((len(tens), FAMILY_SIZE))
+        C[:, 0] = base_coef
+        np.add.at(C, (at_g, at_i), coefs)
         T3 = np.array([t[0] for t in tens])
         T4 = np.array([t[1] for t in tens])
         C2 = C * C

@@ -1263,38 +1263,49 @@ def sincos_values(x):
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})
-def pairs_phi(out, t, dt, a1, starts, ph, ws, cells, inv_ds, M, s_max, with_table):
-    """out[i] *= prod_p [phi_Z(a1_p t_i) + sum_n w_n exp(i t_i theta_n) (exp(i t_i M_n) - 1)] over the
-    pairs p of a base source and its derived terms (``sources.pair_factors``): the base's cf from
-    its table's cells (0 beyond ``s_max``; none when not ``with_table``) plus the node quadrature
-    of the correction over pair p's nodes ``starts[p]:starts[p + 1]`` of ``ph`` / ``ws``, which
-    hold each node twice, the phase theta_n with weight -w_n and theta_n + M_n with +w_n.
+def pairs_phi(out, t, dt, a1, B, first, X, W, Mrows, cells, inv_ds, m_cells, s_max, with_table):
+    """out[i] *= prod_p [phi_Z(a1_p t_i) + sum_n w_n exp(i t_i a1_p x_n) (exp(i t_i M_pn) - 1)] over
+    the pairs p of a base source and its derived terms (``sources.PairFactors``): the base's cf
+    from its table's cells (0 beyond ``s_max``; none when not ``with_table``) plus the node
+    quadrature of the correction over pair p's nodes ``first[p]:first[p + 1]`` of ``X`` / ``W``,
+    where M_pn = sum_r B[p, r] Mrows[r, n] (the pair's derived terms' excess on the nodes).
     With ``dt`` > 0 the t are ascending integer multiples of it (a COS chunk): from one t to the
     next every phase advances by a rotation, re-started from sincos every _ROTATION_RUN steps and
     at every gap so that rounding cannot accumulate. (fastmath's reassociation lets the node sums
     vectorise: they move by rounding with the machine's vector width, nothing else reads their
     bits.)"""
-    nt, npairs = t.size, a1.size
+    nt, npairs, nr = t.size, a1.size, Mrows.shape[0]
     rotate = np.zeros(nt, dtype=np.bool_)
     prev = -2.0
     run = _ROTATION_RUN
+    t_max = 0.0
     for i in range(nt):
         k = t[i] / dt if dt > 0.0 else 0.0
         rotate[i] = dt > 0.0 and abs(k - prev - 1.0) < 1e-6 and run < _ROTATION_RUN
         run = run + 1 if rotate[i] else 0
         prev = k
+        t_max = max(t_max, abs(t[i]))
     # pair by pair over every t, on the pair's own arrays from 0: its state (a few kB) stays in L1
     # through the frequencies and the node loops vectorise (measured 2x against one state array
-    # indexed from each pair's start)
+    # indexed from each pair's start). Each node twice: the phase a1 x_n with weight -w_n and
+    # a1 x_n + M_pn with +w_n.
     for p in range(npairs):
-        lo, hi = starts[p], starts[p + 1]
-        m = hi - lo
-        P, W = ph[lo:hi], ws[lo:hi]
+        lo, hi = first[p], first[p + 1]
+        h = hi - lo
+        m = 2 * h
+        P, Wp = np.empty(m), np.empty(m)
+        for n in range(h):
+            theta = a1[p] * X[lo + n]
+            mu = 0.0
+            for r in range(nr):
+                mu += B[p, r] * Mrows[r, lo + n]
+            P[n], P[h + n] = theta, theta + mu
+            Wp[n], Wp[h + n] = -W[lo + n], W[lo + n]
         zr, zi, rr, ri = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
         reach = 0.0
         for n in range(m):
             reach = max(reach, abs(P[n]))
-        libm = reach * max(abs(t[0]), abs(t[nt - 1])) > SINCOS_REACH if nt else False
+        libm = reach * t_max > SINCOS_REACH
         if dt > 0.0:
             for n in range(m):
                 rr[n], ri[n] = _sincos(dt * P[n]) if not libm else (math.cos(dt * P[n]), math.sin(dt * P[n]))
@@ -1309,27 +1320,27 @@ def pairs_phi(out, t, dt, a1, starts, ph, ws, cells, inv_ds, M, s_max, with_tabl
                     d = a * ri[n] + b * rr[n]
                     zr[n] = c
                     zi[n] = d
-                    re += W[n] * c
-                    im += W[n] * d
+                    re += Wp[n] * c
+                    im += Wp[n] * d
             elif not libm:
                 for n in range(m):
                     c, d = _sincos(ti * P[n])
                     zr[n] = c
                     zi[n] = d
-                    re += W[n] * c
-                    im += W[n] * d
+                    re += Wp[n] * c
+                    im += Wp[n] * d
             else:                     # (phases beyond _sincos's reach)
                 for n in range(m):
                     c = math.cos(ti * P[n])
                     d = math.sin(ti * P[n])
                     zr[n] = c
                     zi[n] = d
-                    re += W[n] * c
-                    im += W[n] * d
+                    re += Wp[n] * c
+                    im += Wp[n] * d
             if with_table:
                 s = a1[p] * ti
                 if abs(s) <= s_max:
-                    tr, tim = _cell_value(cells, abs(s), inv_ds, M)
+                    tr, tim = _cell_value(cells, abs(s), inv_ds, m_cells)
                     re += tr
                     im += tim if s >= 0.0 else -tim
             o = out[i]

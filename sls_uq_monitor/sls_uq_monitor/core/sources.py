@@ -1407,18 +1407,40 @@ class DerivedFamily:
     """A base source's node values and those of the derived sources one linearisation made of it
     (orthonormal on the nodes: the base's x and each g_i, mean 0), for the cumulants' cross terms:
     the moment tensors of (x, g_1, ..., g_d) padded to FAMILY_SIZE rows (``tensors``)."""
-    __slots__ = ("w", "rows", "_tensors")
+    __slots__ = ("w", "rows", "_tensors", "_parts", "_packed")
 
     def __init__(self, x, w):
         self.w = w
         self.rows = [x]
         self._tensors = None
+        self._parts = []            # per derived source (M, active, const, lin)
+        self._packed = None
 
-    def add(self, g) -> int:
-        """Add a derived source's values; its row index."""
+    def add(self, g, M, active, const, lin) -> int:
+        """Add a derived source's values ``g`` = M - const - lin x (``active``: the nodes of its
+        correction); its row index."""
         self.rows.append(g)
-        self._tensors = None
+        self._parts.append((M, active, const, lin))
+        self._tensors = self._packed = None
         return len(self.rows) - 1
+
+    def packed(self):
+        """(x, w, M, const, lin) over the union of the members' active nodes, for
+        ``PairFactors``: M one row per member (rows FAMILY_SIZE - 1, zeros beyond the members),
+        const and lin likewise; None beyond that size."""
+        if len(self.rows) > FAMILY_SIZE:
+            return None
+        if self._packed is None:
+            used = np.zeros(self.w.size, dtype=bool)
+            for _, active, _, _ in self._parts:
+                used[active] = True
+            idx = np.flatnonzero(used)
+            F = FAMILY_SIZE - 1
+            M, const, lin = np.zeros((F, idx.size)), np.zeros(F), np.zeros(F)
+            for i, (Mi, _, ci, li) in enumerate(self._parts):
+                M[i], const[i], lin[i] = Mi[idx], ci, li
+            self._packed = (self.rows[0][idx], self.w[idx], M, const, lin)
+        return self._packed
 
     def tensors(self):
         """(T3, T4): E[V_i V_j V_k] and E[V_i V_j V_k V_l] over the nodes, V the rows padded with
@@ -1477,7 +1499,7 @@ class DerivedSource(Source):
         self.k3 = float(g2 * g @ w)
         self.k4 = float(g2 @ (g2 * w)) - 3.0
         self.family = DerivedFamily(x, w) if family is None else family
-        self.index = self.family.add(g)
+        self.index = self.family.add(g, M, self.active, self.const, self.lin)
 
     def values(self):
         """g at every node of the base (read-only)."""
@@ -1517,17 +1539,15 @@ def pair_terms(a, derived):
 
 
 def _pack(terms, x, w):
-    """(a', starts, phases, weights) of pairs' :func:`pair_terms` as ``cf_kernels.pairs_phi``
-    takes them: each node twice, theta = a' x with weight -w and theta + M with +w."""
-    starts = np.zeros(len(terms) + 1, dtype=np.int64)
-    ph, ws = [], []
-    for p, (a1, _, idx, M) in enumerate(terms):
-        theta = a1 * x[idx]
-        ph += [theta, theta + M]
-        ws += [-w[idx], w[idx]]
-        starts[p + 1] = starts[p] + 2 * idx.size
-    return (np.array([tm[0] for tm in terms]), starts,
-            np.concatenate(ph) if ph else np.zeros(0), np.concatenate(ws) if ws else np.zeros(0))
+    """(a', B, first, X, W, Mrows) of pairs' :func:`pair_terms` as ``cf_kernels.pairs_phi`` takes
+    them: pair p's nodes ``first[p]:first[p + 1]`` of X and W, its M as the one row of Mrows
+    there (B = 1)."""
+    first = np.zeros(len(terms) + 1, dtype=np.int64)
+    for p, tm in enumerate(terms):
+        first[p + 1] = first[p] + tm[2].size
+    idx = np.concatenate([tm[2] for tm in terms])
+    return (np.array([tm[0] for tm in terms]), np.ones((len(terms), 1)), first, x[idx], w[idx],
+            np.concatenate([tm[3] for tm in terms])[None, :])
 
 
 def pair_cf(base, a, derived, t, dt=0.0):
@@ -1559,38 +1579,65 @@ class PairFactors:
 
     def __init__(self, pairs):
         by_table = {}
-        self.c1 = 0.0
         for base, a, derived in pairs:
-            terms = pair_terms(a, derived)
-            self.c1 += terms[1]
             tab = base.cf_table()
-            by_table.setdefault(id(tab), (tab, derived[0][0], []))[2].append((base, a, derived, terms))
+            by_table.setdefault(id(tab), (tab, []))[1].append((base, a, derived))
+        self.c1 = 0.0
         self._parts = []
-        for tab, d0, members in by_table.values():
-            a1, starts, ph, ws = _pack([m[3] for m in members], d0.x, d0.w)
-            self._parts.append((tab, members, a1, starts, ph, ws))
+        for tab, members in by_table.values():
+            packed, c1 = _pack_pairs(members)
+            self.c1 += c1
+            self._parts.append((tab, members, packed))
 
     def multiply(self, out, t, dt=0.0):
         """out *= the product at the frequencies ``t`` (as :func:`pair_cf`'s)."""
         from .cf_kernels import pairs_phi
         t_max = float(np.abs(t).max()) if t.size else 0.0
-        for tab, members, a1, starts, ph, ws in self._parts:
+        for tab, members, packed in self._parts:
+            a1 = packed[0]
             far = (np.abs(a1) * t_max > tab.s_max) if tab.direct is not None else None
-            if far is None or not far.any():
-                pairs_phi(out, t, dt, a1, starts, ph, ws, tab.cells, 1.0 / tab.ds, tab.M, tab.s_max, True)
-                continue
-            for p in np.flatnonzero(far).tolist():          # (rare: the base's direct cf beyond its table)
-                base, a, derived, terms = members[p]
-                out *= pair_cf(base, a, derived, t, dt) * np.exp(-1j * terms[1] * t)
-            near = np.flatnonzero(~far)
-            if near.size:
-                sel = np.concatenate([np.arange(starts[p], starts[p + 1]) for p in near.tolist()])
-                sub = np.concatenate(([0], np.cumsum(np.diff(starts)[near])))
-                pairs_phi(out, t, dt, a1[near], sub, ph[sel], ws[sel], tab.cells, 1.0 / tab.ds, tab.M,
-                          tab.s_max, True)
+            if far is not None and far.any():
+                # (rare: the base's direct cf beyond its table) those pairs by pair_cf, the others
+                # as usual
+                for p in np.flatnonzero(far).tolist():
+                    base, a, derived = members[p]
+                    out *= pair_cf(base, a, derived, t, dt) * np.exp(-1j * pair_terms(a, derived)[1] * t)
+                near = np.flatnonzero(~far)
+                if not near.size:
+                    continue
+                a1, B, first, X, W, Mrows = packed
+                sel = np.concatenate([np.arange(first[p], first[p + 1]) for p in near.tolist()])
+                sub = np.concatenate(([0], np.cumsum(np.diff(first)[near])))
+                packed = (a1[near], B[near], sub, X[sel], W[sel], Mrows[:, sel])
+            pairs_phi(out, t, dt, *packed, tab.cells, 1.0 / tab.ds, tab.M, tab.s_max, True)
         if self.c1 != 0.0:
             out *= np.exp(1j * self.c1 * t)
         return out
+
+
+def _pack_pairs(members):
+    """((a', B, first, X, W, Mrows) as ``cf_kernels.pairs_phi`` takes them, sum c') of pairs
+    [(base, a, derived)]. The usual case, each pair's derived terms from one linearisation: the
+    family's nodes and rows (``DerivedFamily.packed``; a term the form does not hold has B = 0),
+    a few array operations for every pair at once; else :func:`_pack` of their
+    :func:`pair_terms`."""
+    fams = [derived[0][0].family for _, _, derived in members]
+    packs = [f.packed() for f in fams]
+    if any(pk is None for pk in packs) or any(d.family is not f for f, (_, _, derived) in zip(fams, members)
+                                             for d, _ in derived):
+        terms = [pair_terms(a, derived) for _, a, derived in members]
+        d0 = members[0][2][0][0]
+        return _pack(terms, d0.x, d0.w), sum(tm[1] for tm in terms)
+    B = np.zeros((len(members), FAMILY_SIZE - 1))
+    for p, (_, _, derived) in enumerate(members):
+        for d, b in derived:
+            B[p, d.index - 1] += b
+    A = np.array([a for _, a, _ in members])
+    a1 = A - (B * np.array([pk[4] for pk in packs])).sum(axis=1)
+    c1 = -float((B * np.array([pk[3] for pk in packs])).sum())
+    first = np.concatenate(([0], np.cumsum([pk[0].size for pk in packs])))
+    return (a1, B, first, np.concatenate([pk[0] for pk in packs]), np.concatenate([pk[1] for pk in packs]),
+            np.concatenate([pk[2] for pk in packs], axis=1)), c1
 
 
 class PhantomSource(_ApproximationSource):

@@ -207,7 +207,9 @@ def run(iterations=200, samples=10**6, repeat=5, stride=1):
     what = "every iteration" if stride == 1 else f"every {stride}th iteration and the last ({len(keep)})"
     print(f"# W1/se: W1(exact, {samples:.0e}-sample MC) / MC sampling error (measured: W1 between its parts); "
           f"max over {what}, and at k = {iterations - 1}")
-    print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'table':>8s} "
+    print(f"# laws = time to evaluate every iteration's error and power law of the timed analysis "
+          f"({2 * iterations} laws, once; what a per-iteration table or plot costs)")
+    print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'table':>8s} {'laws':>8s} "
           f"{'max err':>8s} {'max pow':>8s} {'last err':>8s} {'last pow':>8s} {'se err':>9s} {'se pow':>9s}")
     fams = list(families().items())
     # all timings first, round-robin over the families (best of `repeat`), so that a change of
@@ -226,6 +228,10 @@ def run(iterations=200, samples=10**6, repeat=5, stride=1):
     rows = []
     for index, (name, dist) in enumerate(fams):
         res = results[name]
+        t0 = time.perf_counter()
+        for k in range(iterations):
+            res.error[k], res.power[k]
+        laws = time.perf_counter() - t0
         # independent Monte Carlo streams per family (a shared seed would share its flukes)
         e_mc, p_mc = monte_carlo(sc, dist, samples, iterations, keep, seed=20261215 + 1000 * index)
         ratios = []
@@ -239,6 +245,7 @@ def run(iterations=200, samples=10**6, repeat=5, stride=1):
         w = warm[name]
         rows.append((name, w, worst_e[0], worst_p[1], ratios[-1][0], ratios[-1][1]))
         print(f"{name:44s} {w * 1e3:7.1f}ms {w / gauss_time:7.2f}x {max(first[name] - w, 0) * 1e3:6.0f}ms "
+              f"{laws:7.2f}s "
               f"{worst_e[0]:8.2f} {worst_p[1]:8.2f} {ratios[-1][0]:8.2f} {ratios[-1][1]:8.2f} "
               f"{se_e:9.2e} {se_p:9.2e}   (max at k = {worst_e[2]} / {worst_p[2]})", flush=True)
     _empirical()
@@ -269,9 +276,11 @@ def _empirical(n=10**5):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--iterations", type=int, default=200)
-    ap.add_argument("--samples", type=int, default=10**6)
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--iterations", type=int, default=200, help="loop iterations analysed (default 200)")
+    ap.add_argument("--samples", type=int, default=10**6,
+                    help="samples of the Monte Carlo reference per family (default 10^6)")
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="warm timed runs per family, the best one counts (default 5)")
     ap.add_argument("--stride", type=int, default=1,
                     help="compare with the Monte Carlo at every STRIDE-th iteration (and the last)")
     ap.add_argument("--null", type=int, default=0, metavar="R",

@@ -194,7 +194,7 @@ def _w1_ratio(result, mc):
     return w1_sorted(result, x) / se, se
 
 
-def run(iterations=200, samples=10**6, repeat=5, stride=1):
+def run(iterations=200, samples=10**6, repeat=5, stride=1, times_only=False):
     sc = analysis.load_scenario("paper-gaussian")
     print("# bench_families: exact loop analysis per measurement-noise family (paper-gaussian loop)")
     print(f"# machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
@@ -209,8 +209,10 @@ def run(iterations=200, samples=10**6, repeat=5, stride=1):
           f"max over {what}, and at k = {iterations - 1}")
     print(f"# laws = time to evaluate every iteration's error and power law of the timed analysis "
           f"({2 * iterations} laws, once; what a per-iteration table or plot costs)")
-    print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'table':>8s} {'laws':>8s} "
-          f"{'max err':>8s} {'max pow':>8s} {'last err':>8s} {'last pow':>8s} {'se err':>9s} {'se pow':>9s}")
+    print("# vs norm: the time over the Gaussian's, which takes the compiled single run, and over the "
+          "Gaussian's own tape (traced='tape', timed in the same round-robin), the path the other families take")
+    print(f"{'family':44s} {'time':>9s} {'vs norm':>8s} {'vs tape':>8s} {'table':>8s}" + ("" if times_only else
+          f" {'laws':>8s} {'max err':>8s} {'max pow':>8s} {'last err':>8s} {'last pow':>8s} {'se err':>9s} {'se pow':>9s}"))
     fams = list(families().items())
     # all timings first, round-robin over the families (best of `repeat`), so that a change of
     # the machine's load during the long Monte Carlo part shifts no ratio
@@ -219,15 +221,26 @@ def run(iterations=200, samples=10**6, repeat=5, stride=1):
         t0 = time.perf_counter()
         analysis.propagate(sc, method="exact", noise=dist, iterations=iterations)
         first[name] = time.perf_counter() - t0
+    gauss = fams[0][1]
+    analysis.propagate(sc, method="exact", noise=gauss, iterations=iterations, traced="tape")
+    tape_time = np.inf
     for _ in range(repeat):
         for name, dist in fams:
             t, results[name] = _timed(lambda d=dist: analysis.propagate(sc, method="exact", noise=d,
                                                                         iterations=iterations), 1)
             warm[name] = min(warm[name], t)
+        tape_time = min(tape_time, _timed(lambda: analysis.propagate(sc, method="exact", noise=gauss,
+                                                                     iterations=iterations, traced="tape"), 1)[0])
     gauss_time = warm[fams[0][0]]
+    print(f"# the Gaussian's tape: {tape_time * 1e3:.1f} ms")
     rows = []
     for index, (name, dist) in enumerate(fams):
         res = results[name]
+        if times_only:
+            w = warm[name]
+            print(f"{name:44s} {w * 1e3:7.1f}ms {w / gauss_time:7.2f}x {w / tape_time:7.2f}x "
+                  f"{max(first[name] - w, 0) * 1e3:6.0f}ms", flush=True)
+            continue
         t0 = time.perf_counter()
         for k in range(iterations):
             res.error[k], res.power[k]
@@ -244,7 +257,8 @@ def run(iterations=200, samples=10**6, repeat=5, stride=1):
         worst_p = max(ratios, key=lambda r: r[1])
         w = warm[name]
         rows.append((name, w, worst_e[0], worst_p[1], ratios[-1][0], ratios[-1][1]))
-        print(f"{name:44s} {w * 1e3:7.1f}ms {w / gauss_time:7.2f}x {max(first[name] - w, 0) * 1e3:6.0f}ms "
+        print(f"{name:44s} {w * 1e3:7.1f}ms {w / gauss_time:7.2f}x {w / tape_time:7.2f}x "
+              f"{max(first[name] - w, 0) * 1e3:6.0f}ms "
               f"{laws:7.2f}s "
               f"{worst_e[0]:8.2f} {worst_p[1]:8.2f} {ratios[-1][0]:8.2f} {ratios[-1][1]:8.2f} "
               f"{se_e:9.2e} {se_p:9.2e}   (max at k = {worst_e[2]} / {worst_p[2]})", flush=True)
@@ -290,13 +304,15 @@ def main(argv=None):
                     help="samples per Monte Carlo run of the null (default 10^5; the statistic's law does "
                          "not depend on it)")
     ap.add_argument("--null-only", action="store_true", help="only the null table (no timings, no W1 rows)")
+    ap.add_argument("--times-only", action="store_true",
+                    help="only the timings (no Monte Carlo, no W1 columns, no laws column)")
     a = ap.parse_args(argv)
     for name in ("iterations", "samples", "repeat", "stride", "null_samples"):
         if getattr(a, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1")
     if a.null < 0:
         ap.error("--null must be >= 0")
-    rows = None if a.null_only else run(a.iterations, a.samples, a.repeat, a.stride)
+    rows = None if a.null_only else run(a.iterations, a.samples, a.repeat, a.stride, a.times_only)
     if a.null or a.null_only:
         run_null(a.iterations, max(a.null, 1), a.null_samples, rows)
 

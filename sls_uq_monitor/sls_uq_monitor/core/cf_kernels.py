@@ -1384,3 +1384,29 @@ def conditional_excess(x, w, y, i0, i1, t, s, e1, floor, min_weight):
         e0 += w[i] * M[i]
         e1_ += w[i] * x[i] * M[i]
     return M, e0, e1_, flip
+
+
+@njit(cache=True)
+def derived_terms(M, const, lin, x, w, min_weight):
+    """A derived source's values and moments on its base's nodes (``sources.DerivedSource``): g =
+    M - const - lin x, E g^3, E g^4 - 3, the nodes where M is non-zero of weight >= ``min_weight``
+    and the weight of those below it -- one pass instead of ~10 numpy calls (~20 us a source, 400
+    sources an analysis)."""
+    n = M.size
+    g = np.empty(n)
+    keep = np.empty(n, dtype=np.int64)
+    nk = 0
+    k3 = k4 = dropped = 0.0
+    for i in range(n):
+        gi = M[i] - const - lin * x[i]
+        g[i] = gi
+        g2 = gi * gi
+        k3 += g2 * gi * w[i]
+        k4 += g2 * g2 * w[i]
+        if M[i] != 0.0:
+            if w[i] >= min_weight:
+                keep[nk] = i
+                nk += 1
+            else:
+                dropped += w[i]
+    return g, k3, k4 - 3.0, keep[:nk].copy(), dropped

@@ -317,12 +317,12 @@ def plan_sources(plan):
     coefficient)], registering the new ones (a new residual; the shared remainders' basis
     sources not registered yet, then a phantom for the plan's error estimate)."""
     if plan[0] == "residual":
-        return [(REGISTRY.add(_sources.ResidualSource(plan[5], "clip")), plan[4])]
+        return [(REGISTRY.add_residual(plan[5]), plan[4])]
     shared, terms, err = plan[4], plan[5], plan[6]
     comb, dcomb = shared.combination(terms)
     ids = shared.ids
     while len(ids) < len(comb):
-        ids.append(REGISTRY.add(_sources.ResidualSource(RESIDUAL_ERR_UNIT, "clip tail")))
+        ids.append(REGISTRY.add_residual(RESIDUAL_ERR_UNIT))
     out = [(ids[j], k) for j, k in enumerate(comb) if k != 0.0]
     dids = shared.dids
     while len(dids) < len(dcomb):

@@ -54,6 +54,8 @@ from scipy import special, stats
 
 from sls_thermal_plant.mixture import Mixture
 
+from .result import kernels as _kernels   # (cf_kernels, imported on first use)
+
 SQRT3 = math.sqrt(3.0)
 _Z_NODES = 4097          # normal-score quadrature nodes for generic sources
 _Z_MAX = 8.5
@@ -141,9 +143,8 @@ class CfTable:
 
     def at_nonneg(self, a):
         """phi at the frequencies ``a >= 0`` (array): the cell's cubic in Horner form."""
-        from .cf_kernels import table_values
         a = np.asarray(a, dtype=float)
-        out = table_values(self.cells, np.ascontiguousarray(a.reshape(-1)), 1.0 / self.ds,
+        out = _kernels().table_values(self.cells, np.ascontiguousarray(a.reshape(-1)), 1.0 / self.ds,
                            self.M).reshape(a.shape)
         if a.size and float(a.max()) > self.s_max:
             beyond = a > self.s_max
@@ -535,6 +536,26 @@ class SourceRegistry:
         c[8][i] = -1
         self._live[i] = True
         self._src.append(None)
+        k = self.n
+        self.n = k + 1
+        return k
+
+    def add_residual(self, err_unit: float) -> int:
+        """Fast path for a clip's Gaussian residual source: its registry row now, its
+        ResidualSource object on first access (:data:`LAZY_RESIDUAL`; most are never looked up)."""
+        i = self._slot()
+        c = self._cols
+        c[0][i] = 1.0
+        c[1][i] = 0.0
+        c[2][i] = 0.0
+        c[3][i] = err_unit
+        c[4][i] = KIND_CODES["residual"]
+        c[5][i] = -math.inf
+        c[6][i] = math.inf
+        c[7][i] = 0.0
+        c[8][i] = -1
+        self._live[i] = True
+        self._src.append(LAZY_RESIDUAL)
         k = self.n
         self.n = k + 1
         return k
@@ -1489,15 +1510,10 @@ class DerivedSource(Source):
         self.base, self.base_id = base, int(base_id)
         self.x, self.w = x, w
         self.M, self.const, self.lin = M, float(const), float(lin)
-        nz = M != 0.0
-        keep = nz & (w >= DERIVED_MIN_WEIGHT)
-        self.active = np.flatnonzero(keep)
-        self.dropped = float(w[nz & ~keep].sum())
+        g, self.k3, self.k4, self.active, self.dropped = _kernels().derived_terms(
+            M, self.const, self.lin, x, w, DERIVED_MIN_WEIGHT)
+        self._g = g
         self.mu, self.sigma = 0.0, 1.0
-        self._g = g = M - self.const - self.lin * x
-        g2 = g * g
-        self.k3 = float(g2 * g @ w)
-        self.k4 = float(g2 @ (g2 * w)) - 3.0
         self.family = DerivedFamily(x, w) if family is None else family
         self.index = self.family.add(g, M, self.active, self.const, self.lin)
 
@@ -1556,13 +1572,12 @@ def pair_cf(base, a, derived, t, dt=0.0):
     exp(i t a' x_n) (exp(i t M_n) - 1)], the base's own cf (its table, its direct cf beyond) and
     the node quadrature of the correction over the nodes where some M_i is non-zero
     (``cf_kernels.pairs_phi``)."""
-    from .cf_kernels import pairs_phi
     d0 = derived[0][0]
     a1, c1, idx, M = terms = pair_terms(a, derived)
     tab = base.cf_table()
     out = np.ones(t.size, dtype=complex)
     if idx.size:
-        pairs_phi(out, t, dt, *_pack([terms], d0.x, d0.w), tab.cells, 1.0 / tab.ds, tab.M, tab.s_max, False)
+        _kernels().pairs_phi(out, t, dt, *_pack([terms], d0.x, d0.w), tab.cells, 1.0 / tab.ds, tab.M, tab.s_max, False)
     else:
         out[:] = 0.0
     out += tab(a1 * t) if a1 != 0.0 else 1.0
@@ -1591,7 +1606,7 @@ class PairFactors:
 
     def multiply(self, out, t, dt=0.0):
         """out *= the product at the frequencies ``t`` (as :func:`pair_cf`'s)."""
-        from .cf_kernels import pairs_phi
+        pairs_phi = _kernels().pairs_phi
         t_max = float(np.abs(t).max()) if t.size else 0.0
         for tab, members, packed in self._parts:
             a1 = packed[0]

@@ -11,7 +11,8 @@ from sls_uq_monitor.bench_families import _w1_ratio
 from sls_uq_monitor.core import affine_law as al
 from sls_uq_monitor.core import clip as C
 from sls_uq_monitor.core import cf_kernels
-from sls_uq_monitor.core.sources import REGISTRY, DerivedSource, PairFactors, pair_cf, pair_terms
+from sls_uq_monitor.core.sources import (DERIVED_MIN_WEIGHT, REGISTRY, DerivedSource, PairFactors, pair_cf,
+                                         pair_terms)
 
 T5 = stats.t(5, scale=0.5 / math.sqrt(5.0 / 3.0))     # t(5) of std 0.5
 LAPLACE = stats.laplace(scale=0.5 / math.sqrt(2.0))   # Laplace of std 0.5 (every moment finite)
@@ -70,6 +71,14 @@ def test_a_clip_of_a_heavy_tailed_form_gets_a_derived_part_of_its_remainder():
         assert float((g * d.x) @ d.w) == pytest.approx(0.0, abs=1e-12)    # uncorrelated with its base
         assert REGISTRY.var[sid] == 1.0 and REGISTRY.err[sid] == 0.0
         assert REGISTRY.kind[d.base_id] == 11                             # its base: the t(5) source
+        # its moments and correction nodes (one compiled pass) against numpy on the nodes
+        np.testing.assert_array_equal(g, d.M - d.const - d.lin * d.x)
+        assert d.k3 == pytest.approx(float(g ** 3 @ d.w), rel=1e-12, abs=1e-12)
+        assert d.k4 == pytest.approx(float(g ** 4 @ d.w) - 3.0, rel=1e-12, abs=1e-12)
+        assert REGISTRY.k3[sid] == d.k3 and REGISTRY.k4[sid] == d.k4
+        nz = d.M != 0.0
+        np.testing.assert_array_equal(d.active, np.flatnonzero(nz & (d.w >= DERIVED_MIN_WEIGHT)))
+        assert d.dropped == pytest.approx(float(d.w[nz & (d.w < DERIVED_MIN_WEIGHT)].sum()), rel=1e-12, abs=1e-300)
     with pytest.raises(TypeError, match="function of its base"):
         derived[0][0].sample(np.random.default_rng(0), 3)
     # off: the whole remainder independent Gaussians

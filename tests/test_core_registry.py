@@ -209,3 +209,16 @@ def test_a_law_in_use_keeps_its_one_source_object_past_the_prototype_cache():
     src2 = sources.REGISTRY.sources[int(again.source_ids()[0])]
     assert src2 is src and sources.group_of(src2) == group
     assert int(sources.REGISTRY.grp[int(again.source_ids()[0])]) == group
+
+
+def test_a_clip_residual_by_the_fast_path_is_the_residual_source_registered():
+    """``SourceRegistry.add_residual`` (its object made on first access) writes the row ``add`` of a
+    ResidualSource writes, and the object it makes later is that source."""
+    from sls_uq_monitor.core import sources
+    reg = sources.REGISTRY
+    a = reg.add(sources.ResidualSource(0.37, "clip"))
+    b = reg.add_residual(0.37)
+    for name in ("var", "k3", "k4", "err", "kind", "slo", "shi", "unif", "grp"):
+        assert getattr(reg, name)[a] == getattr(reg, name)[b], name
+    src = reg.sources[b]
+    assert isinstance(src, sources.ResidualSource) and src.err_unit == 0.37 and reg.sources[b] is src

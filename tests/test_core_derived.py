@@ -11,8 +11,8 @@ from sls_uq_monitor.bench_families import _w1_ratio
 from sls_uq_monitor.core import affine_law as al
 from sls_uq_monitor.core import clip as C
 from sls_uq_monitor.core import cf_kernels
-from sls_uq_monitor.core.sources import (DERIVED_MIN_WEIGHT, REGISTRY, DerivedSource, PairFactors, pair_cf,
-                                         pair_terms)
+from sls_uq_monitor.core.sources import (DERIVED_MIN_WEIGHT, REGISTRY, DerivedFamily, DerivedSource, PairFactors,
+                                         pair_cf, pair_terms)
 
 T5 = stats.t(5, scale=0.5 / math.sqrt(5.0 / 3.0))     # t(5) of std 0.5
 LAPLACE = stats.laplace(scale=0.5 / math.sqrt(2.0))   # Laplace of std 0.5 (every moment finite)
@@ -190,6 +190,31 @@ def test_a_laws_pair_factors_equal_the_product_of_their_pair_cfs():
             assert np.abs(pair_cf(*p, t, step) - _pair_reference(*p, t)).max() <= 1e-12
         got = PairFactors(pairs).multiply(np.ones(t.size, dtype=complex), t, step)
         assert np.abs(got - ref).max() <= 1e-12, (step, np.abs(got - ref).max())
+
+
+def test_pair_factors_of_pairs_whose_nodes_run_in_opposite_orders(monkeypatch):
+    """The split orders a base's nodes by the sign of its coefficient, so two pairs of one base table
+    can hold their nodes in opposite orders: each pair's correction on its own nodes, in the usual
+    packing (per linearisation) and in the general one (``DerivedFamily.packed`` off)."""
+    C._SPLIT[0] = None
+    z1, z2 = uq.source(T5), uq.source(T5)
+    n1, n2, e = uq.source(stats.norm(0.0, 0.5)), uq.source(stats.norm(0.0, 0.5)), uq.source(stats.norm())
+    f = np.clip(2.0 + z1 + 0.3 * n1, 0.0, 2.5) + np.clip(2.0 - z2 + 0.3 * n2, 0.0, 2.5) + 0.05 * e
+    c, ids, coef = al.terms(f)
+    groups = al.derived_groups(ids, coef)
+    orders = {bool(g[3][0][0].x[0] < g[3][0][0].x[-1]) for g in groups}
+    assert len(groups) == 2 and orders == {True, False}
+    pairs = [(base, a, derived) for base, _, a, derived, _ in groups]
+    dt = 0.37
+    t = np.arange(0, 200) * dt
+    ref = np.ones(t.size, dtype=complex)
+    for p in pairs:
+        ref *= _pair_reference(*p, t)
+    got = PairFactors(pairs).multiply(np.ones(t.size, dtype=complex), t, dt)
+    assert np.abs(got - ref).max() <= 1e-12
+    monkeypatch.setattr(DerivedFamily, "packed", lambda self: None)
+    got = PairFactors(pairs).multiply(np.ones(t.size, dtype=complex), t, dt)
+    assert np.abs(got - ref).max() <= 1e-12
 
 
 def test_derived_terms_beyond_the_joint_cap_count_as_independent_within_the_stated_error(monkeypatch):

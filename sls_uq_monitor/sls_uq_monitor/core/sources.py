@@ -145,7 +145,7 @@ class CfTable:
         """phi at the frequencies ``a >= 0`` (array): the cell's cubic in Horner form."""
         a = np.asarray(a, dtype=float)
         out = _kernels().table_values(self.cells, np.ascontiguousarray(a.reshape(-1)), 1.0 / self.ds,
-                           self.M).reshape(a.shape)
+                                      self.M).reshape(a.shape)
         if a.size and float(a.max()) > self.s_max:
             beyond = a > self.s_max
             if self.direct is None:
@@ -1554,15 +1554,17 @@ def pair_terms(a, derived):
     return a1, c1, idx, M
 
 
-def _pack(terms, x, w):
+def _pack(terms, nodes):
     """(a', B, first, X, W, Mrows) of pairs' :func:`pair_terms` as ``cf_kernels.pairs_phi`` takes
-    them: pair p's nodes ``first[p]:first[p + 1]`` of X and W, its M as the one row of Mrows
+    them: pair p's nodes ``first[p]:first[p + 1]`` of X and W (from ``nodes[p]``, its base's (x, w):
+    the split orders them by the sign of the dominant coefficient), its M as the one row of Mrows
     there (B = 1)."""
     first = np.zeros(len(terms) + 1, dtype=np.int64)
     for p, tm in enumerate(terms):
         first[p + 1] = first[p] + tm[2].size
-    idx = np.concatenate([tm[2] for tm in terms])
-    return (np.array([tm[0] for tm in terms]), np.ones((len(terms), 1)), first, x[idx], w[idx],
+    return (np.array([tm[0] for tm in terms]), np.ones((len(terms), 1)), first,
+            np.concatenate([x[tm[2]] for tm, (x, _) in zip(terms, nodes)]),
+            np.concatenate([w[tm[2]] for tm, (_, w) in zip(terms, nodes)]),
             np.concatenate([tm[3] for tm in terms])[None, :])
 
 
@@ -1577,7 +1579,8 @@ def pair_cf(base, a, derived, t, dt=0.0):
     tab = base.cf_table()
     out = np.ones(t.size, dtype=complex)
     if idx.size:
-        _kernels().pairs_phi(out, t, dt, *_pack([terms], d0.x, d0.w), tab.cells, 1.0 / tab.ds, tab.M, tab.s_max, False)
+        _kernels().pairs_phi(out, t, dt, *_pack([terms], [(d0.x, d0.w)]), tab.cells, 1.0 / tab.ds, tab.M,
+                             tab.s_max, False)
     else:
         out[:] = 0.0
     out += tab(a1 * t) if a1 != 0.0 else 1.0
@@ -1641,8 +1644,8 @@ def _pack_pairs(members):
     if any(pk is None for pk in packs) or any(d.family is not f for f, (_, _, derived) in zip(fams, members)
                                              for d, _ in derived):
         terms = [pair_terms(a, derived) for _, a, derived in members]
-        d0 = members[0][2][0][0]
-        return _pack(terms, d0.x, d0.w), sum(tm[1] for tm in terms)
+        nodes = [(derived[0][0].x, derived[0][0].w) for _, _, derived in members]
+        return _pack(terms, nodes), sum(tm[1] for tm in terms)
     B = np.zeros((len(members), FAMILY_SIZE - 1))
     for p, (_, _, derived) in enumerate(members):
         for d, b in derived:

@@ -10,7 +10,9 @@ vectorised Monte Carlo with 416 000 samples
 ratios, and W1 of each to a 10^6-sample MC (another seed) at k = 199, error and power. Batched
 (``traced_batch.propagate_gains``): a grid of gain sets around the paper's, per-set CPU time
 against one single traced analysis' (median CPU time: the ratio is the issue's target, and CPU
-time is what a process gets of a shared machine), and the wall time of ``--sets`` sets. Per noise family (the paper
+time is what a process gets of a shared machine) and against that analysis plus the batch's own
+per-iteration summaries from its results (``traced_batch._exact_summaries``: the same output for
+one set through the single path), and the wall time of ``--sets`` sets. Per noise family (the paper
 noises, every ``bench_families`` family, a sample array, mlx90640's per-run terms): the compiled
 single run where it applies (``traced.propagate_compiled``), the tape
 (``traced.propagate_tape``), the composed rows (``traced.propagate_traced``) and the value objects, median warm time and each traced path's
@@ -167,7 +169,13 @@ def run(sets=10_000, repeats=7, mc_repeats=2, paths=True, batch_only=False):
         # the batch's yardstick: one traced analysis' CPU time
         sc = analysis.load_scenario(name)
         single_ms = 1e3 * _median_time(lambda sc=sc: analysis.propagate(sc), repeats, time.process_time)
-        out["batch"].append(dict(bench_batch(name, sets, single_ms), single_traced_cpu_ms=single_ms,
+        # and at equal output: that analysis plus the batch's per-iteration summaries from its
+        # results (what one set's row of ``Batch.summaries`` costs through the single path)
+        full_ms = 1e3 * _median_time(lambda sc=sc: traced_batch._exact_summaries(
+            analysis.propagate(sc), sc.iterations), repeats, time.process_time)
+        row = bench_batch(name, sets, single_ms)
+        out["batch"].append(dict(row, single_traced_cpu_ms=single_ms, single_with_summaries_cpu_ms=full_ms,
+                                 per_set_vs_single_with_summaries=row["per_set_ms_at_sets"] / full_ms,
                                  load_1min=os.getloadavg()[0]))
     return out
 
@@ -201,7 +209,8 @@ def report(out) -> str:
             f"({b['single_traced_cpu_ms']:.3f} ms), {b['per_set_ms_at_sets']:.3f} ms over "
             f"{b['sets']} sets = {b['per_set_vs_single_at_sets']:.3f} (target <= 1/20: "
             f"{'met' if b['per_set_vs_single_at_sets'] <= TARGETS['batch_fraction'] else 'NOT met'} at "
-            f"{b['sets']} sets); "
+            f"{b['sets']} sets); at equal output (one analysis plus the same per-iteration summaries "
+            f"from its results, {b['single_with_summaries_cpu_ms']:.1f} ms) {b['per_set_vs_single_with_summaries']:.4f}; "
             f"{b['sets']} sets {b['sets_wall_s']:.1f} s (target <= {TARGETS['sets_10k_s']:.0f} s for 10^4: "
             + (("met" if b['sets_wall_s'] <= TARGETS['sets_10k_s'] else "NOT met") if b['sets'] == 10_000
                else "not measured at 10^4") + "), closed form for "

@@ -507,55 +507,30 @@ class SourceRegistry:
         self._live = live
 
     def add(self, src) -> int:
-        i = self._slot()
         real = src.var_weight > 0
-        row = (src.var_weight, src.k3, src.k4, src.err_unit, src.kind_code,
-               src.lo if real else 0.0, src.hi if real else 0.0,
-               1.0 if src.kind == "uniform" else 0.0,
-               group_of(src) if real and src.kind not in ("residual", "derived") else -1)
+        return self._add_row((src.var_weight, src.k3, src.k4, src.err_unit, src.kind_code,
+                              src.lo if real else 0.0, src.hi if real else 0.0,
+                              1.0 if src.kind == "uniform" else 0.0,
+                              group_of(src) if real and src.kind not in ("residual", "derived") else -1), src)
+
+    def add_phantom(self, err_unit: float) -> int:
+        """Fast path for a zero-variance error-tracking source (no Source object)."""
+        return self._add_row((0.0, 0.0, 0.0, err_unit, _PHANTOM_CODE, 0.0, 0.0, 0.0, -1), None)
+
+    def add_residual(self, err_unit: float) -> int:
+        """Fast path for a clip's Gaussian residual source: its registry row now (as :meth:`add`
+        writes it), its ResidualSource object on first access (:data:`LAZY_RESIDUAL`; most are
+        never looked up)."""
+        return self._add_row((1.0, 0.0, 0.0, err_unit, _RESIDUAL_CODE, -math.inf, math.inf, 0.0, -1),
+                             LAZY_RESIDUAL)
+
+    def _add_row(self, row, src) -> int:
+        """Register one source: its column values (``_COLUMNS`` order) and object; its id."""
+        i = self._slot()
         for col, v in zip(self._cols, row):
             col[i] = v
         self._live[i] = True
         self._src.append(src)
-        k = self.n
-        self.n = k + 1
-        return k
-
-    def add_phantom(self, err_unit: float) -> int:
-        """Fast path for a zero-variance error-tracking source (no Source object)."""
-        i = self._slot()
-        c = self._cols
-        c[0][i] = 0.0
-        c[1][i] = 0.0
-        c[2][i] = 0.0
-        c[3][i] = err_unit
-        c[4][i] = 9
-        c[5][i] = 0.0
-        c[6][i] = 0.0
-        c[7][i] = 0.0
-        c[8][i] = -1
-        self._live[i] = True
-        self._src.append(None)
-        k = self.n
-        self.n = k + 1
-        return k
-
-    def add_residual(self, err_unit: float) -> int:
-        """Fast path for a clip's Gaussian residual source: its registry row now, its
-        ResidualSource object on first access (:data:`LAZY_RESIDUAL`; most are never looked up)."""
-        i = self._slot()
-        c = self._cols
-        c[0][i] = 1.0
-        c[1][i] = 0.0
-        c[2][i] = 0.0
-        c[3][i] = err_unit
-        c[4][i] = KIND_CODES["residual"]
-        c[5][i] = -math.inf
-        c[6][i] = math.inf
-        c[7][i] = 0.0
-        c[8][i] = -1
-        self._live[i] = True
-        self._src.append(LAZY_RESIDUAL)
         k = self.n
         self.n = k + 1
         return k
@@ -701,6 +676,7 @@ REGISTRY = SourceRegistry()
 KIND_CODES = {"norm": 0, "uniform": 1, "laplace": 2, "logistic": 3, "expon": 4, "gamma": 5,
               "generic": 6, "empirical": 7, "residual": 8, "phantom": 9, "triang": 10, "t": 11,
               "mixture": 12, "derived": 13}
+_RESIDUAL_CODE, _PHANTOM_CODE = KIND_CODES["residual"], KIND_CODES["phantom"]
 #: scipy families with a closed-form cf; all but norm/uniform/laplace (evaluated in closed form
 #: by the exact method's vectorised paths; Laplace's table only serves the cf bound) are
 #: evaluated from a table of it (``CfTable``)

@@ -217,6 +217,29 @@ def test_pair_factors_of_pairs_whose_nodes_run_in_opposite_orders(monkeypatch):
     assert np.abs(got - ref).max() <= 1e-12
 
 
+def test_pair_factors_beyond_a_base_table_with_a_direct_cf():
+    """A Laplace base's table ends at s = 32 and continues by its direct cf: pairs whose base factor
+    reaches beyond it take pair_cf (the base's direct cf there), the others the kernel, in one
+    product equal to the pairs' formula."""
+    C._SPLIT[0] = None
+    z1, z2, e = uq.source(LAPLACE), uq.source(LAPLACE), uq.source(stats.norm())
+    n1, n2 = uq.source(stats.norm(0.0, 0.5)), uq.source(stats.norm(0.0, 0.5))
+    f = np.clip(2.0 + z1 + 0.3 * n1, 0.0, 2.5) + np.clip(2.0 + 0.05 * z2 + 0.02 * n2, 0.0, 2.06) + 0.05 * e
+    c, ids, coef = al.terms(f)
+    groups = al.derived_groups(ids, coef)
+    pairs = [(base, a, derived) for base, _, a, derived, _ in groups]
+    tab = pairs[0][0].cf_table()
+    assert len(pairs) == 2 and tab.direct is not None and not tab.tiny_beyond
+    t = np.arange(0, 300) * 0.37                   # up to 110: one pair's |a'| t passes s_max, one not
+    reach = [abs(pair_terms(a, d)[0]) * t[-1] for _, a, d in pairs]
+    assert min(reach) < tab.s_max < max(reach), reach
+    ref = np.ones(t.size, dtype=complex)
+    for p in pairs:
+        ref *= _pair_reference(*p, t)
+    got = PairFactors(pairs).multiply(np.ones(t.size, dtype=complex), t, 0.37)
+    assert np.abs(got - ref).max() <= 1e-12
+
+
 def test_derived_terms_beyond_the_joint_cap_count_as_independent_within_the_stated_error(monkeypatch):
     f = _clipped_form()
     joint = uq.evaluate(f, fallback=None)

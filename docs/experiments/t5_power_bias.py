@@ -125,11 +125,12 @@ def _with_derived_cumulants(orig, k3_on, k4_on):
         st = orig(c, a, o, n, var)
         if st is None:
             return None
-        aj, x, w, xw, y, s, k3, k4, lam, i, suffix, cc = st
+        aj, x, w, xw, y, s, k3, k4, lam, i, suffix, cc, _ = st
         r = np.where(REGISTRY.kind[o:o + n] == C._DERIVED_KIND, a, 0.0)
         k3 += float((r * r * r) @ REGISTRY.k3[o:o + n]) if k3_on else 0.0
         k4 += float((r ** 4) @ REGISTRY.k4[o:o + n]) if k4_on else 0.0
-        return aj, x, w, xw, y, s, k3, k4, abs(k3) / s ** 3 + abs(k4) / s ** 4, i, suffix, cc
+        return (aj, x, w, xw, y, s, k3, k4, abs(k3) / s ** 3 + abs(k4) / s ** 4, i, suffix, cc,
+                C._edgeworth_coefficients(s, k3, k4))
     return setup
 
 

@@ -47,7 +47,7 @@ from scipy.special import zeta as _zeta
 from .cos import CosDist
 from .result import AffineSourceDist, NormalDist, PointMass
 from .result import kernels as _kernels   # (clip imports it from here)
-from .sources import FAMILY_SIZE, KIND_CODES, REGISTRY, PairFactors, group_source
+from .sources import FAMILY_SIZE, KIND_CODES, REGISTRY, PairFactors, common_family, group_source
 
 SQRT3 = math.sqrt(3.0)
 K_MIN = 64
@@ -173,8 +173,8 @@ def derived_cross_cumulants(ids, coef, kinds=None, groups=None):
     tens, rest = [], []
     base_coef, at_g, at_i, coefs = [], [], [], []
     for g in groups:
-        fam = g[3][0][0].family
-        t = fam.tensors() if all(d.family is fam for d, _ in g[3]) else None
+        fam = common_family(g[3])
+        t = None if fam is None else fam.tensors()
         if t is None:
             rest.append(g)
             continue

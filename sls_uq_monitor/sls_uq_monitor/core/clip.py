@@ -459,7 +459,7 @@ def _dominant_split(c, a, o, n, var, lo, hi, egv, var_g):
     reg = REGISTRY
     kinds = reg.kind[o:o + n]
     real = reg.var[o:o + n] > 0
-    cand = real & (kinds != 0) & (kinds != 8) & (kinds != _DERIVED_KIND) & (a != 0.0)   # non-Gaussian real sources the form uses
+    cand = real & _non_gaussian(kinds) & (a != 0.0)     # non-Gaussian real sources the form uses
     if not cand.any():
         return None
     i = int(np.argmax(np.where(cand, np.abs(a), 0.0)))
@@ -551,6 +551,12 @@ def _heavy_groups():
     return _HEAVY_GROUPS[1]
 
 
+def _non_gaussian(kinds):
+    """The terms a split may take as its dominant source: real sources that are neither Gaussian
+    (normal, residual), phantoms nor derived (a function of another source)."""
+    return (kinds != 0) & (kinds != 8) & (kinds != 9) & (kinds != _DERIVED_KIND)
+
+
 def _has_derived_of(o, n, a, kinds, base_id):
     """Does the form have a derived term (``sources.DerivedSource``) of the source ``base_id``?
     (A derived source is registered after its base: in a loop the tick's new noise, the clips'
@@ -563,10 +569,10 @@ def _has_derived_of(o, n, a, kinds, base_id):
 
 def _split_setup(c, a, o, n, var):
     """(a_j, nodes x, weights w, x w, y = c + a_j x (ascending), s, k3, k4, lambda, j, suffix sums,
-    c) of the split, or None."""
+    c, the rest's Edgeworth coefficients (e1, e2) of k3, k4) of the split, or None."""
     reg = REGISTRY
     kinds = reg.kind[o:o + n]
-    cand = (kinds != 0) & (kinds != 8) & (kinds != 9) & (kinds != _DERIVED_KIND)   # real non-Gaussian sources
+    cand = _non_gaussian(kinds)
     i = int(np.argmax(np.where(cand, np.abs(a), 0.0)))
     aj = float(a[i])
     if not cand[i] or aj == 0.0:
@@ -597,15 +603,15 @@ def _split_setup(c, a, o, n, var):
     s = math.sqrt(s2)
     lam = abs(k3) / (s2 * s) + abs(k4) / (s2 * s2)
     x, w, xw, suffix = _split_nodes_unit(src)[0 if aj > 0 else 1]   # y = c + a_j x ascending
-    return aj, x, w, xw, c + aj * x, s, k3, k4, lam, i, suffix, c
+    return aj, x, w, xw, c + aj * x, s, k3, k4, lam, i, suffix, c, _edgeworth_coefficients(s, k3, k4)
 
 
 def _split_tail(st, t):
     """Sums over Z_j's nodes at threshold t: (E U, E U^2, E Z_j U, correction size) for
     U = (v - t)_+, R Gaussian + Edgeworth terms; m = c + a_j Z_j - t."""
-    aj, x, w, xw, y, s, k3, k4 = st[:8]
-    suffix, d = st[10], st[11] - t       # d = c - t
-    i0, i1 = np.searchsorted(y, (t - SPLIT_WINDOW * s, t + SPLIT_WINDOW * s)).tolist()
+    aj, x, w, xw, y, s = st[:6]
+    suffix, d, (e1, e2) = st[10], st[11] - t, st[12]       # d = c - t
+    i0, i1 = _split_window(y, s, t)
     # nodes above the window: U = m + R, m = (c - t) + a_j x, so E[U | x] = m, E[U^2 | x] = m^2 + s^2
     sw, sxw, sx2w = suffix[:, i1].tolist()
     eu = d * sw + aj * sxw
@@ -613,9 +619,13 @@ def _split_tail(st, t):
     ezu = d * sxw + aj * sx2w
     if i1 <= i0:
         return eu, eu2, ezu, 0.0
-    e1, e2 = _edgeworth_coefficients(s, k3, k4)
     a1, a2, a3, a4 = _kernels().split_tail_window(w, xw, y, i0, i1, t, s, e1, e2)
     return eu + a1, eu2 + a2, ezu + a3, a4
+
+
+def _split_window(y, s, t):
+    """The nodes (i0, i1) whose y lies within SPLIT_WINDOW s of the threshold t."""
+    return np.searchsorted(y, (t - SPLIT_WINDOW * s, t + SPLIT_WINDOW * s)).tolist()
 
 
 def _edgeworth_coefficients(s, k3, k4):
@@ -641,9 +651,9 @@ def _split_conditional_excess(st, t):
     clip's remainder that is a function of the dominant source -- or M minus (y - t), the same
     function up to a linear one, when that is non-zero on fewer nodes (0 below the threshold's
     window, y - t above it; ``flipped``)."""
-    aj, x, w, xw, y, s, k3, k4 = st[:8]
-    i0, i1 = np.searchsorted(y, (t - SPLIT_WINDOW * s, t + SPLIT_WINDOW * s)).tolist()
-    e1 = _edgeworth_coefficients(s, k3, k4)[0]
+    aj, x, w, xw, y, s = st[:6]
+    e1 = st[12][0]
+    i0, i1 = _split_window(y, s, t)
     return _kernels().conditional_excess(x, w, y, i0, i1, t, s, e1, _EXCESS_FLOOR, _sources.DERIVED_MIN_WEIGHT)
 
 

@@ -1458,6 +1458,13 @@ class DerivedFamily:
 FAMILY_SIZE = 3
 
 
+def common_family(derived):
+    """The DerivedFamily of derived terms [(DerivedSource, b)] when they all come from one
+    linearisation (the usual case), else None."""
+    fam = derived[0][0].family
+    return fam if all(d.family is fam for d, _ in derived) else None
+
+
 class DerivedSource(Source):
     """A standardised function ``G = g(Z)`` of another source ``Z`` (its *base*, registry id
     ``base_id``): mean 0, variance 1 and uncorrelated with ``Z`` and with every other source, so a
@@ -1549,27 +1556,37 @@ def pair_cf(base, a, derived, t, dt=0.0):
     ``dt`` > 0: ascending integer multiples of it): exp(i t c') [phi_Z(a' t) + sum_n w_n
     exp(i t a' x_n) (exp(i t M_n) - 1)], the base's own cf (its table, its direct cf beyond) and
     the node quadrature of the correction over the nodes where some M_i is non-zero
-    (``cf_kernels.pairs_phi``)."""
-    d0 = derived[0][0]
-    a1, c1, idx, M = terms = pair_terms(a, derived)
-    tab = base.cf_table()
-    out = np.ones(t.size, dtype=complex)
-    if idx.size:
-        _kernels().pairs_phi(out, t, dt, *_pack([terms], [(d0.x, d0.w)]), tab.cells, 1.0 / tab.ds, tab.M,
-                             tab.s_max, False)
-    else:
-        out[:] = 0.0
-    out += tab(a1 * t) if a1 != 0.0 else 1.0
+    (``cf_kernels.pairs_phi``), packed as :class:`PairFactors` packs a law's pairs."""
+    packed, c1 = _pack_pairs([(base, a, derived)])
+    out = _table_plus_correction(base.cf_table(), packed, t, dt)
     if c1 != 0.0:
         out *= np.exp(1j * c1 * t)
     return out
+
+
+def _table_plus_correction(tab, packed, t, dt):
+    """phi_Z(a' t) + the node correction of ONE pair's packing (its table, its direct cf beyond)."""
+    out = np.ones(t.size, dtype=complex)
+    _kernels().pairs_phi(out, t, dt, *packed, tab.cells, 1.0 / tab.ds, tab.M, tab.s_max, False)
+    a1 = float(packed[0][0])
+    out += tab(a1 * t) if a1 != 0.0 else 1.0
+    return out
+
+
+def _select(packed, pairs):
+    """The packing of the pairs ``pairs`` (positions) of a :func:`_pack_pairs` packing."""
+    a1, B, first, X, W, Mrows = packed
+    sel = np.concatenate([np.arange(first[p], first[p + 1]) for p in pairs])
+    sub = np.concatenate(([0], np.cumsum(np.diff(first)[pairs])))
+    return a1[pairs], B[pairs], sub, X[sel], W[sel], Mrows[:, sel]
 
 
 class PairFactors:
     """The product of the joint cf factors of a form's pairs (a base source and its derived terms:
     :func:`pair_cf` each), set up once per law: the pairs of one base table in one compiled call
     (``cf_kernels.pairs_phi``); a pair whose base factor would reach beyond its table where the
-    table has a direct cf, by :func:`pair_cf`. ``pairs``: [(base Source, a, derived)]."""
+    table has a direct cf, as :func:`pair_cf` (the direct cf there). ``pairs``: [(base Source, a,
+    derived)]."""
 
     def __init__(self, pairs):
         by_table = {}
@@ -1581,28 +1598,23 @@ class PairFactors:
         for tab, members in by_table.values():
             packed, c1 = _pack_pairs(members)
             self.c1 += c1
-            self._parts.append((tab, members, packed))
+            self._parts.append((tab, packed))
 
     def multiply(self, out, t, dt=0.0):
         """out *= the product at the frequencies ``t`` (as :func:`pair_cf`'s)."""
         pairs_phi = _kernels().pairs_phi
         t_max = float(np.abs(t).max()) if t.size else 0.0
-        for tab, members, packed in self._parts:
-            a1 = packed[0]
-            far = (np.abs(a1) * t_max > tab.s_max) if tab.direct is not None else None
+        for tab, packed in self._parts:
+            far = (np.abs(packed[0]) * t_max > tab.s_max) if tab.direct is not None else None
             if far is not None and far.any():
-                # (rare: the base's direct cf beyond its table) those pairs by pair_cf, the others
-                # as usual
+                # (rare: the base's direct cf beyond its table) those pairs one by one as
+                # pair_cf, the others as usual
                 for p in np.flatnonzero(far).tolist():
-                    base, a, derived = members[p]
-                    out *= pair_cf(base, a, derived, t, dt) * np.exp(-1j * pair_terms(a, derived)[1] * t)
+                    out *= _table_plus_correction(tab, _select(packed, [p]), t, dt)
                 near = np.flatnonzero(~far)
                 if not near.size:
                     continue
-                a1, B, first, X, W, Mrows = packed
-                sel = np.concatenate([np.arange(first[p], first[p + 1]) for p in near.tolist()])
-                sub = np.concatenate(([0], np.cumsum(np.diff(first)[near])))
-                packed = (a1[near], B[near], sub, X[sel], W[sel], Mrows[:, sel])
+                packed = _select(packed, near)
             pairs_phi(out, t, dt, *packed, tab.cells, 1.0 / tab.ds, tab.M, tab.s_max, True)
         if self.c1 != 0.0:
             out *= np.exp(1j * self.c1 * t)
@@ -1615,10 +1627,9 @@ def _pack_pairs(members):
     family's nodes and rows (``DerivedFamily.packed``; a term the form does not hold has B = 0),
     a few array operations for every pair at once; else :func:`_pack` of their
     :func:`pair_terms`."""
-    fams = [derived[0][0].family for _, _, derived in members]
-    packs = [f.packed() for f in fams]
-    if any(pk is None for pk in packs) or any(d.family is not f for f, (_, _, derived) in zip(fams, members)
-                                             for d, _ in derived):
+    fams = [common_family(derived) for _, _, derived in members]
+    packs = [None if f is None else f.packed() for f in fams]
+    if any(pk is None for pk in packs):
         terms = [pair_terms(a, derived) for _, a, derived in members]
         nodes = [(derived[0][0].x, derived[0][0].w) for _, _, derived in members]
         return _pack(terms, nodes), sum(tm[1] for tm in terms)
